@@ -122,6 +122,20 @@ class Pac2002Tire:
         bk = bx * kappa
         return dx * np.sin(cx * np.arctan(bk - ex * (bk - np.arctan(bk))))
 
+    def fx0_with_slope(
+        self, kappa: np.ndarray, fz: np.ndarray, mu: np.ndarray | float = 1.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(Fx0, dFx0/dkappa): the slope lets the simulator integrate the stiff wheel-spin equation implicitly."""
+        kappa = np.asarray(kappa, dtype=float)
+        fz = np.maximum(np.asarray(fz, dtype=float), 0.0)
+        bx, cx, dx, ex_base = self._fx_coeffs(fz, np.asarray(mu, dtype=float))
+        ex = np.minimum(ex_base * (1.0 - self.PEX4 * np.sign(kappa)), 1.0)
+        bk = bx * kappa
+        phi = bk - ex * (bk - np.arctan(bk))
+        c_atan = cx * np.arctan(phi)
+        dphi = bx * (1.0 - ex + ex / (1.0 + bk * bk))
+        return dx * np.sin(c_atan), dx * np.cos(c_atan) * cx / (1.0 + phi * phi) * dphi
+
     def peak_slip(self, fz: np.ndarray, mu: np.ndarray | float = 1.0, braking: bool = True) -> np.ndarray:
         """|kappa| at which |Fx0| peaks, solved from C*atan(phi) = pi/2 by Newton iterations."""
         fz = np.maximum(np.asarray(fz, dtype=float), 1.0)
@@ -149,10 +163,16 @@ class Pac2002Tire:
         return dy * np.sin(cy * np.arctan(ba - ey * (ba - np.arctan(ba))))
 
     # --- combined -----------------------------------------------------------------------------
+    @staticmethod
+    def combined_weights(kappa: np.ndarray, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cosine weighting functions (G_xa, G_yk) that reduce Fx under slip angle and Fy under slip ratio."""
+        g_xa = np.cos(np.arctan(R_BX1 * np.cos(np.arctan(R_BX2 * kappa)) * alpha))
+        g_yk = np.cos(np.arctan(R_BY1 * np.cos(np.arctan(R_BY2 * alpha)) * kappa))
+        return g_xa, g_yk
+
     def forces(
         self, kappa: np.ndarray, alpha: np.ndarray, fz: np.ndarray, mu: np.ndarray | float = 1.0
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Combined-slip (Fx, Fy) [N] with cosine weighting functions G_xa, G_yk."""
-        g_xa = np.cos(np.arctan(R_BX1 * np.cos(np.arctan(R_BX2 * kappa)) * alpha))
-        g_yk = np.cos(np.arctan(R_BY1 * np.cos(np.arctan(R_BY2 * alpha)) * kappa))
+        """Combined-slip (Fx, Fy) [N]."""
+        g_xa, g_yk = self.combined_weights(kappa, alpha)
         return self.fx0(kappa, fz, mu) * g_xa, self.fy0(alpha, fz, mu) * g_yk

@@ -1,0 +1,90 @@
+"""``brakesense <command>``: one entry point; each command's module is imported only when it runs,
+so ``serve`` starts without the simulator's, plotting's or training's imports."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import logging
+import sys
+
+from brakesense.vehicle import ConfigError
+
+# command -> (module, help). Each module provides add_arguments(parser) and run(args) -> int.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "simulate": ("brakesense.sim.cli", "simulate a scenario file: sensors + ground truth to CSV/MCAP, plot"),
+    "vehicle-calibrate": ("brakesense.sim.calibrate", "compute a vehicle file's empty static deflections s0"),
+}
+
+
+def register(name: str, module: str, help_text: str) -> None:
+    COMMANDS[name] = (module, help_text)
+
+
+def _extra_commands() -> None:
+    """Commands of later subsystems, registered when their modules exist in this installation."""
+    for name, module, help_text in (
+        ("tire-map", "brakesense.estimation.tire_map_cli", "build the reference tire-force map FX0(Fz, slip)"),
+        ("train", "brakesense.training.cli", "train the per-wheel friction ANNs and export ONNX"),
+        ("evaluate", "brakesense.evaluation.cli", "run the paper's validation scenarios and print Tables 2/3"),
+        ("serve", "brakesense.service.cli", "run the live CAN estimation service"),
+        ("monitor", "brakesense.service.monitor", "show brakesense estimate frames live"),
+        ("demo", "brakesense.service.demo", "run the service on a simulated in-process bus (no hardware)"),
+        ("replay", "brakesense.replay.cli", "replay candump/MCAP/... logs through the estimator"),
+        ("recover", "brakesense.replay.recover", "rewrite a damaged MCAP into a valid one"),
+    ):
+        try:
+            found = importlib.util.find_spec(module) is not None
+        except ModuleNotFoundError:
+            found = False
+        if found:
+            COMMANDS.setdefault(name, (module, help_text))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    _extra_commands()
+    parser = argparse.ArgumentParser(prog="brakesense", description="Live per-wheel brake force, road friction and vehicle mass estimation on the CAN bus.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module)
+        mod = importlib.import_module(module)
+        mod.add_arguments(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = _lazy_parser(argv)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(importlib.import_module(args._module).run(args) or 0)
+    except ConfigError as exc:
+        print(f"brakesense {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+def _lazy_parser(argv: list[str]) -> argparse.ArgumentParser:
+    """Import only the chosen command's module (keeps `serve` start-up free of unrelated imports)."""
+    _extra_commands()
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    if chosen not in COMMANDS:
+        return build_parser()
+    parser = argparse.ArgumentParser(prog="brakesense")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    module, help_text = COMMANDS[chosen]
+    p = sub.add_parser(chosen, help=help_text, description=help_text)
+    p.set_defaults(_module=module)
+    importlib.import_module(module).add_arguments(p)
+    return parser
+
+
+if __name__ == "__main__":
+    sys.exit(main())

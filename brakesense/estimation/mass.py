@@ -1,0 +1,116 @@
+"""Vehicle mass from static suspension deflections (paper Sec. 4, eqs. 11-14, Algorithm 1).
+
+    dm_i  = k_i e_i (s_i - s0_i) / g                    (eq. 14, Algorithm 1 line 2)      [kg]
+    m_raw = sum_i dm_i + m_u + m_s0                     (eqs. 11-13, line 3)              [kg]
+    m_k   = alpha m_{k-1} + (1 - alpha) m_raw           (line 4, first-order low-pass)    [kg]
+
+``k_i`` spring rate [N/m], ``e_i`` vertical projection of the strut force [-], ``s_i`` measured spring
+deflection [m], ``s0_i`` the empty vehicle's static deflection (factory calibration), ``m_u`` total unsprung
+mass, ``m_s0`` empty sprung mass (``VehicleParams.m_sprung_empty_kg``), so ``s = s0`` gives the empty mass.
+
+The filter is specified by its time constant ``tau`` rather than by alpha, so other sample rates behave the
+same: ``alpha = exp(-dt / tau)``. With the default ``tau = 0.04 s`` a step settles to 1 % in
+``tau * ln(100) = 0.18 s`` (the paper reports convergence in under 0.3 s).
+
+The estimator updates only while ``V_x < 10 km/h`` and ``|SWA| <= 20 deg`` (Algorithm 1 line 1; the paper
+writes ``SWA <= 20 deg``, meaning its magnitude) and all four deflections are finite; otherwise it holds its
+value. It starts at the configured nominal mass (default: the empty mass). ``valid`` turns true once the
+filter has been fed ``settle_taus * tau`` seconds of measurements since the last reset (the value then
+reflects the deflections, not the nominal guess); it stays true while the value is held.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from brakesense.vehicle import KPH, G, VehicleParams
+
+
+@dataclass(frozen=True)
+class MassConfig:
+    """Algorithm 1 settings."""
+
+    tau_s: float = 0.04  # low-pass time constant [s]
+    v_max_mps: float = 10.0 * KPH  # active below this speed (strict, Algorithm 1 line 1) [m/s]
+    swa_max_rad: float = math.radians(20.0)  # active while |SWA| <= this [rad]
+    settle_taus: float = 5.0  # measured time (in tau) before the estimate counts as valid (5 tau: 99.3 %)
+    nominal_kg: float | None = None  # initial / fallback value; None: VehicleParams.m_empty_kg
+
+    def __post_init__(self) -> None:
+        if not self.tau_s > 0:
+            raise ValueError(f"MassConfig.tau_s must be > 0, got {self.tau_s}")
+
+
+@dataclass
+class MassState:
+    """What the mass estimator carries from tick to tick."""
+
+    value_kg: float
+    valid: bool = False
+    active: bool = False
+    measured_s: float = 0.0  # time the filter has been fed measurements since reset [s]
+
+
+class MassEstimator:
+    """Algorithm 1 as a small stateful filter; :meth:`update` once per tick."""
+
+    __slots__ = ("dt", "config", "nominal_kg", "alpha", "_c", "_s0", "_base", "state", "_settle_s")
+
+    def __init__(self, vehicle: VehicleParams, dt: float, config: MassConfig | None = None) -> None:
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        self.dt = float(dt)
+        self.config = config or MassConfig()
+        self.nominal_kg = float(self.config.nominal_kg if self.config.nominal_kg is not None else vehicle.m_empty_kg)
+        self.alpha = math.exp(-self.dt / self.config.tau_s)
+        # k_i e_i / g per corner [kg/m]
+        self._c = tuple(k * e / G for k, e in zip(vehicle.k_spring_N_per_m, vehicle.e_projection))
+        self._s0 = tuple(float(v) for v in vehicle.s0_m)
+        self._base = vehicle.m_unsprung_total_kg + vehicle.m_sprung_empty_kg  # m_u + m_s0
+        self._settle_s = self.config.settle_taus * self.config.tau_s
+        self.state = MassState(value_kg=self.nominal_kg)
+
+    # --- read-outs ----------------------------------------------------------------------------
+    @property
+    def value(self) -> float:
+        """Current (filtered) mass estimate [kg]."""
+        return self.state.value_kg
+
+    @property
+    def valid(self) -> bool:
+        return self.state.valid
+
+    @property
+    def active(self) -> bool:
+        """Whether the last :meth:`update` fed the filter."""
+        return self.state.active
+
+    def raw_mass(self, deflection: list[float] | tuple[float, ...]) -> float:
+        """Unfiltered m_raw [kg] from four deflections [m] (Algorithm 1 lines 2-3); NaN if any is NaN."""
+        c, s0 = self._c, self._s0
+        return (self._base + c[0] * (deflection[0] - s0[0]) + c[1] * (deflection[1] - s0[1])
+                + c[2] * (deflection[2] - s0[2]) + c[3] * (deflection[3] - s0[3]))
+
+    def reset(self) -> None:
+        self.state = MassState(value_kg=self.nominal_kg)
+
+    def update(self, vx: float, swa: float, deflection: list[float] | tuple[float, ...]) -> float:
+        """One tick: ``vx`` [m/s], ``swa`` steering-wheel angle [rad], ``deflection`` s_i [m] (4 values,
+        NaN for a missing sensor). Returns the current estimate [kg]."""
+        st = self.state
+        cfg = self.config
+        if vx < cfg.v_max_mps and abs(swa) <= cfg.swa_max_rad:  # False for NaN vx/swa
+            m = self.raw_mass(deflection)
+            if m == m:  # finite check that is cheap and NaN-safe (inf deflections give inf/NaN too)
+                if math.isinf(m):
+                    st.active = False
+                    return st.value_kg
+                st.value_kg = self.alpha * st.value_kg + (1.0 - self.alpha) * m
+                st.measured_s += self.dt
+                if not st.valid and st.measured_s >= self._settle_s - 1e-12:
+                    st.valid = True
+                st.active = True
+                return st.value_kg
+        st.active = False
+        return st.value_kg

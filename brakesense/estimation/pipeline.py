@@ -1,0 +1,509 @@
+"""The integrated estimator (paper Sec. 7, Fig. 1): mass -> per-wheel friction -> per-wheel brake force.
+
+One :meth:`Estimator.step` per sensor sample at a fixed rate (``EstimatorConfig.dt_s``, default 1 kHz).
+Pure and deterministic: no I/O, clock or logging on the tick path; the same input sequence gives
+bit-identical outputs (Python float arithmetic and a single-threaded onnxruntime session). The friction
+network runs only on ticks where an averaging window completes (every 20 ms while estimating).
+
+Per tick:
+
+1. Brake applied = ``brake_on`` or ``brake_pressure_Pa > brake_pressure_threshold_Pa`` (NaN pressure: car
+   with only a brake switch). Input valid = vx, ax, ay, yaw rate, SWA and the four wheel speeds finite.
+2. Mass (Algorithm 1, :mod:`.mass`): updated while V_x < 10 km/h and |SWA| <= 20 deg with finite
+   deflections, held otherwise.
+3. Wheel-axle speeds, slip (eqs. 2-6) and loads with the estimated mass (eqs. 7-10), :mod:`.kinematics`.
+4. Friction (Algorithm 2, :mod:`.friction`): brake-window averaging; when a window completes with a
+   non-zero mean deceleration, the ANN gives a new mu for each wheel.
+5. Brake force (eq. 26, Algorithm 3, :mod:`.brake_force`) with the map FX0 (:mod:`.tire_map`) while the
+   brake is applied; 0 when it is not.
+
+Friction between windows, and before the first window of a braking: the last ANN output is held and
+reported with its age (``mu_age_s``); it counts as valid while younger than ``mu_valid_max_age_s``. The
+brake force uses the held value while valid, otherwise the prior ``mu_prior`` (default 1.0 = mu0, i.e. the
+reference tire itself). Why a high prior: with the similarity method ``F = mu FX0(sigma/mu)`` is
+independent of mu while ``sigma/mu`` is in the linear part of the curve, so a prior above the true mu is
+exact at small slip and only over-estimates once the real tire saturates; a prior below the true mu is
+wrong as soon as ``sigma/mu`` leaves the linear range (it clamps at p = 1.02 and caps the force at
+``mu_prior * Fz``). Those ticks carry ``WheelFlag.MU_PRIOR``.
+
+Modes (:class:`Mode`, one per tick, first match wins):
+
+* ``INVALID_INPUT``: a required signal is not finite. Slip, loads and forces are NaN, the partial
+  friction window is dropped; mass and the held mu carry on.
+* ``INACTIVE_STEERING``: |SWA| > 20 deg. No friction sampling; if braking the force is still computed
+  (best effort) but ``fx_valid`` is False.
+* ``BRAKE_LOW_SPEED``: braking at V_x <= 5 km/h (no new friction windows; slip guard below 0.5 m/s).
+* ``BRAKE_ESTIMATING``: braking, V_x < 0.97 V0 reached: windows accumulate, mu updates every window.
+* ``BRAKE_WAIT_TRIGGER``: braking, V0 latched, V_x still >= 0.97 V0 (force uses held/prior mu).
+* ``STANDSTILL_MASS``: not braking, the mass estimator is updating.
+* ``DRIVING``: none of the above.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from enum import IntEnum, IntFlag
+from pathlib import Path
+
+import numpy as np
+
+from brakesense.estimation.brake_force import MU_MIN, P_MAX, BrakeForceModel
+from brakesense.estimation.friction import (
+    DEFAULT_FEATURES,
+    DEFAULT_MODEL_PATH,
+    BrakeWindowAverager,
+    ConstantFriction,
+    FrictionANN,
+    FrictionModel,
+    FrictionModelError,
+    FrictionWindowConfig,
+    ann_inputs,
+)
+from brakesense.estimation.kinematics import SLIP_V_MIN_MPS, WheelKinematics
+from brakesense.estimation.mass import MassConfig, MassEstimator
+from brakesense.estimation.tire_map import DEFAULT_MAP_PATH, TireMap
+from brakesense.vehicle import BAR, VehicleParams
+
+NAN = math.nan
+INF = math.inf
+
+
+class Mode(IntEnum):
+    """Estimator state of one tick (see module doc for the transitions)."""
+
+    INVALID_INPUT = 0
+    STANDSTILL_MASS = 1
+    DRIVING = 2
+    INACTIVE_STEERING = 3
+    BRAKE_WAIT_TRIGGER = 4
+    BRAKE_ESTIMATING = 5
+    BRAKE_LOW_SPEED = 6
+
+
+class WheelFlag(IntFlag):
+    """Per-wheel diagnostics (``Estimate.wheel_flags``, uint8)."""
+
+    NONE = 0
+    MU_PRIOR = 1  # no valid mu: the brake force used EstimatorConfig.mu_prior
+    MU_UPDATED = 2  # the ANN produced a new mu on this tick
+    SLIP_CLAMPED = 4  # |sigma| mu0/mu reached 1.02 (Alg. 3 line 7): wheel near lock or mu too low
+    FZ_EXTRAPOLATED = 8  # load outside the map's curves (eq. 27-28 extrapolation)
+    LOW_SPEED = 16  # max(r omega, V_wx) < slip_v_min: slip reported as 0
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Integrated-estimator settings; SI units."""
+
+    dt_s: float = 0.001  # fixed sample period [s]
+    swa_max_rad: float = math.radians(20.0)  # friction/brake estimation active while |SWA| <= this
+    brake_pressure_threshold_Pa: float = 0.5 * BAR  # "brake applied" from pressure (also brake_on)
+    mu0: float = 1.0  # reference friction of the tire map
+    mu_prior: float = 1.0  # mu for the brake force when no valid estimate exists (module doc)
+    mu_valid_max_age_s: float = 10.0  # a held ANN output stays valid this long [s]
+    slip_v_min_mps: float = SLIP_V_MIN_MPS  # eq. 2 guard
+    p_max: float = P_MAX  # Alg. 3 line 7 slip clamp
+    mu_min: float = MU_MIN  # floor for mu in eq. 26
+    mass: MassConfig = field(default_factory=MassConfig)
+    friction: FrictionWindowConfig = field(default_factory=FrictionWindowConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("dt_s", "mu0", "mu_prior", "mu_valid_max_age_s", "p_max", "mu_min"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0):
+                raise ValueError(f"EstimatorConfig.{name} must be > 0, got {v!r}")
+
+
+@dataclass(slots=True)
+class SensorSample:
+    """One tick of bus signals, SI units. ``omega_radps`` and ``deflection_m``: 4 values FL, FR, RL, RR."""
+
+    vx_mps: float  # vehicle longitudinal speed [m/s]
+    ax_mps2: float  # longitudinal acceleration, > 0 forward [m/s^2]
+    ay_mps2: float  # lateral acceleration, > 0 left [m/s^2]
+    yaw_rate_radps: float  # > 0 turning left [rad/s]
+    swa_rad: float  # steering-wheel angle [rad]
+    omega_radps: np.ndarray  # wheel spin speeds [rad/s]
+    brake_on: bool = False  # brake switch / brake-light signal
+    brake_pressure_Pa: float = NAN  # master-cylinder pressure; NaN when the car only has a switch
+    deflection_m: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # spring deflections; NaN: none
+
+
+SAMPLE_FIELDS = tuple(f.name for f in fields(SensorSample))
+_OPTIONAL_FIELDS = ("brake_on", "brake_pressure_Pa", "deflection_m")
+
+
+@dataclass(slots=True)
+class Estimate:
+    """One tick of estimates. :meth:`Estimator.step` updates one instance in place: ``copy()`` to keep it."""
+
+    t_s: float = 0.0  # data time of the tick [s] (tick index * dt, or the caller's time stamp)
+    state: Mode = Mode.INVALID_INPUT
+    mass_kg: float = NAN
+    mass_valid: bool = False  # the mass comes from deflection measurements (not the nominal value)
+    mass_active: bool = False  # the mass estimator updated on this tick
+    brake_active: bool = False  # brake applied (switch or pressure)
+    window_ready: bool = False  # a friction window completed (and the ANN ran) on this tick
+    v0_mps: float = NAN  # speed latched at brake onset (NaN when not braking)
+    mu: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # last ANN friction per wheel; NaN: never
+    mu_valid: np.ndarray = field(default_factory=lambda: np.zeros(4, bool))
+    mu_age_s: np.ndarray = field(default_factory=lambda: np.full(4, INF))  # since the last ANN update [s]
+    mu_used: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # mu the brake force used
+    fx_N: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # brake force, < 0 braking [N]
+    fx_valid: np.ndarray = field(default_factory=lambda: np.zeros(4, bool))
+    fz_N: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # vertical loads [N]
+    slip: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # eq. 2 slip ratio [-]
+    wheel_flags: np.ndarray = field(default_factory=lambda: np.zeros(4, np.uint8))  # WheelFlag bits
+
+    def copy(self) -> "Estimate":
+        kw = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            kw[f.name] = v.copy() if isinstance(v, np.ndarray) else v
+        return Estimate(**kw)
+
+    def as_dict(self) -> dict:
+        """Plain Python values (floats, bools, lists; ``state`` as its name) for JSON/logging callers."""
+        d = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, np.ndarray):
+                d[f.name] = v.tolist()
+            elif isinstance(v, Mode):
+                d[f.name] = v.name
+            else:
+                d[f.name] = v
+        return d
+
+
+ESTIMATE_FIELDS = tuple(f.name for f in fields(Estimate))
+_WHEEL_FIELDS = ("mu", "mu_valid", "mu_age_s", "mu_used", "fx_N", "fx_valid", "fz_N", "slip", "wheel_flags")
+
+
+class Estimator:
+    """Integrated mass / friction / brake-force estimator for one vehicle.
+
+    ``model_path``: friction ONNX model (default ``brakesense/data/models/friction_ann_c_class.onnx``);
+    ``tire_map_path``: FX0 map (default ``brakesense/data/models/tire_map_c_class.npz``). Already-loaded
+    objects can be passed instead as ``ann=`` (any :class:`~.friction.FrictionModel`, e.g.
+    :class:`~.friction.ConstantFriction`) and ``tire_map=``.
+    """
+
+    def __init__(
+        self,
+        vehicle: VehicleParams,
+        config: EstimatorConfig | None = None,
+        model_path: str | Path | None = None,
+        tire_map_path: str | Path | None = None,
+        *,
+        ann: FrictionModel | None = None,
+        tire_map: TireMap | None = None,
+    ) -> None:
+        self.vehicle = vehicle
+        self.config = cfg = config or EstimatorConfig()
+        self.dt = float(cfg.dt_s)
+        self.tire_map = tire_map if tire_map is not None else TireMap.load(tire_map_path or DEFAULT_MAP_PATH)
+        self.ann = ann if ann is not None else FrictionANN(model_path or DEFAULT_MODEL_PATH)
+        self._check_model(self.ann)
+        self.mass = MassEstimator(vehicle, self.dt, cfg.mass)
+        self.kin = WheelKinematics(vehicle, cfg.slip_v_min_mps)
+        self.averager = BrakeWindowAverager(self.dt, cfg.friction)
+        self.brake_model = BrakeForceModel(self.tire_map, cfg.mu0, cfg.p_max, cfg.mu_min)
+        self._fz_lo, self._fz_hi = self.tire_map.fz_range
+        self._max_age_ticks = cfg.mu_valid_max_age_s / self.dt
+        self.estimate = Estimate()
+        self.reset()
+
+    def _check_model(self, ann: FrictionModel) -> None:
+        cfg = self.config.friction
+        w = getattr(ann, "window_s", None)
+        if w is not None and abs(w - cfg.window_s) > 1e-9:
+            raise FrictionModelError(
+                f"friction model was trained on {w * 1e3:g} ms averaging windows but the estimator is configured "
+                f"for {cfg.window_s * 1e3:g} ms; set EstimatorConfig.friction.window_s={w} or retrain with "
+                f"`brakesense train`")
+        mode = getattr(ann, "v0_mode", None)
+        if mode is not None and mode != cfg.v0_mode:
+            raise FrictionModelError(
+                f"friction model was trained with V0 mode '{mode}' but the estimator uses '{cfg.v0_mode}' "
+                f"(FrictionWindowConfig.relatch_v0_each_window); make them agree or retrain with `brakesense train`")
+
+    def reset(self) -> None:
+        """Forget everything (mass back to nominal, no friction estimate, tick counter 0)."""
+        self._tick = 0
+        self.mass.reset()
+        self.averager.reset()
+        self._mu = [NAN, NAN, NAN, NAN]
+        self._mu_tick = [-1, -1, -1, -1]  # tick of the last ANN update per wheel, -1: never
+        self._mu_used = [0.0, 0.0, 0.0, 0.0]
+        self._flags = [0, 0, 0, 0]
+        self._valid = [False, False, False, False]
+        self._age = [INF, INF, INF, INF]
+        e = self.estimate
+        fresh = Estimate()
+        for name in ESTIMATE_FIELDS:
+            v = getattr(fresh, name)
+            if isinstance(v, np.ndarray):
+                getattr(e, name)[:] = v
+            else:
+                setattr(e, name, v)
+
+    # --- the tick --------------------------------------------------------------------------------
+    def step(self, sample: SensorSample, t_s: float | None = None) -> Estimate:
+        """Process one sample; returns the (reused) :class:`Estimate`. ``t_s`` overrides the data time."""
+        cfg = self.config
+        k = self._tick
+        self._tick = k + 1
+        e = self.estimate
+        e.t_s = k * self.dt if t_s is None else t_s
+
+        vx = sample.vx_mps
+        ax = sample.ax_mps2
+        ay = sample.ay_mps2
+        yaw = sample.yaw_rate_radps
+        swa = sample.swa_rad
+        om = sample.omega_radps
+        om = om.tolist() if isinstance(om, np.ndarray) else list(om)
+        defl = sample.deflection_m
+        defl = defl.tolist() if isinstance(defl, np.ndarray) else defl
+        brake = bool(sample.brake_on) or sample.brake_pressure_Pa > cfg.brake_pressure_threshold_Pa
+
+        mass = self.mass.update(vx, swa, defl)
+        st = self.mass.state
+        e.mass_kg = mass
+        e.mass_valid = st.valid
+        e.mass_active = st.active
+        e.brake_active = brake
+
+        # one finiteness test for all required signals: a NaN or inf anywhere makes the sum non-finite
+        if len(om) != 4 or not math.isfinite(vx + ax + ay + yaw + swa + om[0] + om[1] + om[2] + om[3]):
+            return self._invalid(e, k)
+
+        steering_ok = abs(swa) <= cfg.swa_max_rad
+        kin = self.kin
+        kin.update(vx, yaw, swa, om)
+        slip = kin.slip
+        fz = kin.loads(mass, ax, ay)
+
+        avg = self.averager
+        ready = avg.update(vx, slip, brake, steering_ok)
+        mu = self._mu
+        mu_tick = self._mu_tick
+        flags = self._flags
+        flags[0] = flags[1] = flags[2] = flags[3] = 0
+        if ready and avg.out_decel != 0.0:  # Alg. 2 ANN lines 2, 7-8: no estimate from a zero deceleration
+            new = self.ann.predict_features(avg.out_v0, avg.out_decel, avg.out_slip, mass)
+            for i in range(4):
+                v = new[i]
+                if math.isfinite(v):
+                    mu[i] = v
+                    mu_tick[i] = k
+                    flags[i] = WheelFlag.MU_UPDATED
+        else:
+            ready = False
+        e.window_ready = ready
+        e.v0_mps = avg.v0
+
+        used = self._mu_used
+        valid = self._valid
+        age = self._age
+        max_age = self._max_age_ticks
+        prior = cfg.mu_prior
+        for i in range(4):
+            kt = mu_tick[i]
+            if kt >= 0:
+                n = k - kt
+                age[i] = n * self.dt
+                ok = n <= max_age
+            else:
+                age[i] = INF
+                ok = False
+            valid[i] = ok
+            if ok:
+                used[i] = mu[i]
+            else:
+                used[i] = prior
+                flags[i] |= WheelFlag.MU_PRIOR
+
+        if brake:
+            fx = self.brake_model.update(fz, slip, used)
+            clamped = self.brake_model.clamped
+            for i in range(4):
+                if clamped[i]:
+                    flags[i] |= WheelFlag.SLIP_CLAMPED
+            e.fx_N[:] = fx
+            fxv = steering_ok
+        else:
+            e.fx_N[:] = (0.0, 0.0, 0.0, 0.0)
+            fxv = True
+        lo, hi = self._fz_lo, self._fz_hi
+        low = kin.low_speed
+        for i in range(4):
+            f = fz[i]
+            if f < lo or f > hi:
+                flags[i] |= WheelFlag.FZ_EXTRAPOLATED
+            if low[i]:
+                flags[i] |= WheelFlag.LOW_SPEED
+
+        if not steering_ok:
+            mode = Mode.INACTIVE_STEERING
+        elif brake:
+            if vx <= cfg.friction.v_emit_mps:
+                mode = Mode.BRAKE_LOW_SPEED
+            elif avg.triggered:
+                mode = Mode.BRAKE_ESTIMATING
+            else:
+                mode = Mode.BRAKE_WAIT_TRIGGER
+        elif st.active:
+            mode = Mode.STANDSTILL_MASS
+        else:
+            mode = Mode.DRIVING
+        e.state = mode
+
+        e.mu[:] = mu
+        e.mu_valid[:] = valid
+        e.mu_age_s[:] = age
+        e.mu_used[:] = used
+        e.fx_valid[:] = (fxv, fxv, fxv, fxv)
+        e.fz_N[:] = fz
+        e.slip[:] = slip
+        e.wheel_flags[:] = flags
+        return e
+
+    def _invalid(self, e: Estimate, k: int) -> Estimate:
+        self.averager.interrupt()
+        e.state = Mode.INVALID_INPUT
+        e.window_ready = False
+        e.v0_mps = self.averager.v0
+        mu_tick = self._mu_tick
+        age = self._age
+        valid = self._valid
+        for i in range(4):
+            kt = mu_tick[i]
+            if kt >= 0:
+                n = k - kt
+                age[i] = n * self.dt
+                valid[i] = n <= self._max_age_ticks
+            else:
+                age[i] = INF
+                valid[i] = False
+        e.mu[:] = self._mu
+        e.mu_valid[:] = valid
+        e.mu_age_s[:] = age
+        e.mu_used[:] = (NAN, NAN, NAN, NAN)
+        e.fx_N[:] = (NAN, NAN, NAN, NAN)
+        e.fx_valid[:] = (False, False, False, False)
+        e.fz_N[:] = (NAN, NAN, NAN, NAN)
+        e.slip[:] = (NAN, NAN, NAN, NAN)
+        e.wheel_flags[:] = (0, 0, 0, 0)
+        return e
+
+
+# --- offline helpers --------------------------------------------------------------------------------
+def _columns(samples: Mapping[str, np.ndarray]) -> tuple[int, dict[str, list]]:
+    unknown = sorted(set(samples) - set(SAMPLE_FIELDS))
+    if unknown:
+        raise ValueError(f"unknown sample keys {unknown}; keys are the SensorSample fields {list(SAMPLE_FIELDS)}")
+    missing = [k for k in SAMPLE_FIELDS if k not in samples and k not in _OPTIONAL_FIELDS]
+    if missing:
+        raise ValueError(f"missing sample keys {missing} (required: "
+                         f"{[k for k in SAMPLE_FIELDS if k not in _OPTIONAL_FIELDS]})")
+    n = len(np.asarray(samples["vx_mps"]))
+    cols: dict[str, list] = {}
+    for name in SAMPLE_FIELDS:
+        wheel = name in ("omega_radps", "deflection_m")
+        if name in samples:
+            a = np.asarray(samples[name], dtype=bool if name == "brake_on" else float)
+        elif name == "brake_on":
+            a = np.zeros(n, bool)
+        else:
+            a = np.full((n, 4) if wheel else n, NAN)
+        expect = (n, 4) if wheel else (n,)
+        if a.shape != expect:
+            raise ValueError(f"sample '{name}' has shape {a.shape}, expected {expect}")
+        cols[name] = a.tolist()
+    return n, cols
+
+
+def _iter_samples(n: int, cols: dict[str, list]):
+    s = SensorSample(0.0, 0.0, 0.0, 0.0, 0.0, [0.0] * 4)
+    c = [cols[name] for name in SAMPLE_FIELDS]
+    for k in range(n):
+        (s.vx_mps, s.ax_mps2, s.ay_mps2, s.yaw_rate_radps, s.swa_rad, s.omega_radps, s.brake_on,
+         s.brake_pressure_Pa, s.deflection_m) = (c[0][k], c[1][k], c[2][k], c[3][k], c[4][k], c[5][k], c[6][k],
+                                                 c[7][k], c[8][k])
+        yield s
+
+
+def run_offline(estimator: Estimator, samples: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Loop :meth:`Estimator.step` over time series (replay, evaluation).
+
+    ``samples``: keys = :class:`SensorSample` field names, arrays ``[T]`` (``[T, 4]`` for ``omega_radps``
+    and ``deflection_m``); ``brake_on``, ``brake_pressure_Pa`` and ``deflection_m`` may be left out.
+    Continues from the estimator's current state (call ``reset()`` first for a fresh run). Returns one array
+    per :class:`Estimate` field: ``[T]`` or ``[T, 4]``; ``state`` as int8 :class:`Mode` values.
+    """
+    n, cols = _columns(samples)
+    proto = Estimate()
+    out: dict[str, np.ndarray] = {}
+    for name in ESTIMATE_FIELDS:
+        v = getattr(proto, name)
+        if isinstance(v, np.ndarray):
+            out[name] = np.empty((n, 4), dtype=v.dtype)
+        elif name == "state":
+            out[name] = np.empty(n, dtype=np.int8)
+        else:
+            out[name] = np.empty(n, dtype=bool if isinstance(v, bool) else float)
+    scalars = [(name, out[name]) for name in ESTIMATE_FIELDS if name not in _WHEEL_FIELDS]
+    wheels = [(name, out[name]) for name in _WHEEL_FIELDS]
+    step = estimator.step
+    for k, s in enumerate(_iter_samples(n, cols)):
+        e = step(s)
+        for name, arr in scalars:
+            arr[k] = getattr(e, name)
+        for name, arr in wheels:
+            arr[k] = getattr(e, name)
+    return out
+
+
+def extract_windows(
+    vehicle: VehicleParams,
+    samples: Mapping[str, np.ndarray],
+    config: EstimatorConfig | None = None,
+    mass_kg: float | None = None,
+    tire_map: TireMap | None = None,
+) -> dict[str, np.ndarray]:
+    """ANN training features from one simulated run, produced exactly as the live estimator produces them.
+
+    Runs a fresh :class:`Estimator` (friction stand-in: the windows do not depend on the ANN) over
+    ``samples`` (as in :func:`run_offline`) and collects every completed window with a non-zero mean
+    deceleration. ``mass_kg`` replaces the estimated mass in the features (e.g. the true mass of the run).
+    Returns ``t_s [W]`` (window end), ``v0_mps [W]``, ``decel_mps2 [W]``, ``slip [W, 4]``, ``mass_kg [W]`` and
+    ``x [W, 4, 4]`` (float32, normalised with ``DEFAULT_FEATURES``).
+    """
+    est = Estimator(vehicle, config, ann=ConstantFriction(1.0), tire_map=tire_map)
+    n, cols = _columns(samples)
+    rows_t, rows_v0, rows_dv, rows_s, rows_m = [], [], [], [], []
+    avg = est.averager
+    for s in _iter_samples(n, cols):
+        e = est.step(s)
+        if e.window_ready:
+            rows_t.append(e.t_s)
+            rows_v0.append(avg.out_v0)
+            rows_dv.append(avg.out_decel)
+            rows_s.append(list(avg.out_slip))
+            rows_m.append(e.mass_kg if mass_kg is None else float(mass_kg))
+    v0 = np.array(rows_v0, dtype=float)
+    dv = np.array(rows_dv, dtype=float)
+    slip = np.array(rows_s, dtype=float).reshape(-1, 4)
+    m = np.array(rows_m, dtype=float)
+    return {
+        "t_s": np.array(rows_t, dtype=float),
+        "v0_mps": v0,
+        "decel_mps2": dv,
+        "slip": slip,
+        "mass_kg": m,
+        "x": ann_inputs(v0, dv, slip, m, DEFAULT_FEATURES),
+    }

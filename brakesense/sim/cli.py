@@ -1,0 +1,59 @@
+"""``brakesense simulate SCENARIO --out run.csv|run.mcap [--plot run.png]``."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from pathlib import Path
+
+from brakesense.vehicle import ConfigError
+
+log = logging.getLogger("brakesense.simulate")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario TOML file, or the name of a shipped scenario (e.g. fig13_mu_transition_1800kg)")
+    p.add_argument("--out", type=Path, help="write sensors + ground truth: .csv or .mcap")
+    p.add_argument("--plot", type=Path, help="write an overview plot (PNG) of the first run")
+    p.add_argument("--to", metavar="INTERFACE:CHANNEL", help="play the run onto a CAN bus in real time (see `serve`)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from brakesense.sim.engine import simulate
+    from brakesense.sim.scenario import load_scenario
+
+    if args.out is not None and args.out.suffix not in (".csv", ".mcap", ".log"):
+        raise ConfigError(f"--out {args.out}: use a .csv, .mcap or .log (candump) file name")
+    runs = load_scenario(args.scenario)
+    t0 = time.perf_counter()
+    results = simulate(runs, progress=not args.quiet)
+    log.info("simulated %d run(s), %.1f s of data in %.1f s", len(results),
+             sum(r.t_s[-1] for r in results), time.perf_counter() - t0)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        if args.out.suffix == ".csv":
+            from brakesense.sim.io import write_csv
+
+            write_csv(results, args.out)
+        elif args.out.suffix == ".mcap":
+            from brakesense.sim.io import write_mcap
+
+            write_mcap(results, args.out)
+        else:
+            from brakesense.sim.traffic import write_candump  # CAN frames of the DBC (service issue)
+
+            write_candump(results, args.out)
+        log.info("wrote %s", args.out)
+    if args.plot is not None:
+        from brakesense.sim.plot import plot_run
+
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        plot_run(results[0], args.plot)
+        log.info("wrote %s%s", args.plot, f" (run 1 of {len(results)})" if len(results) > 1 else "")
+    if args.to:
+        from brakesense.sim.traffic import play_on_bus
+
+        play_on_bus(results[0], args.to)
+    return 0
