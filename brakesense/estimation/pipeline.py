@@ -178,6 +178,13 @@ class Estimate:
         return d
 
 
+# plain ints for the tick path (IntFlag arithmetic is slow)
+_F_MU_PRIOR = int(WheelFlag.MU_PRIOR)
+_F_MU_UPDATED = int(WheelFlag.MU_UPDATED)
+_F_SLIP_CLAMPED = int(WheelFlag.SLIP_CLAMPED)
+_F_FZ_EXTRAPOLATED = int(WheelFlag.FZ_EXTRAPOLATED)
+_F_LOW_SPEED = int(WheelFlag.LOW_SPEED)
+
 ESTIMATE_FIELDS = tuple(f.name for f in fields(Estimate))
 _WHEEL_FIELDS = ("mu", "mu_valid", "mu_age_s", "mu_used", "fx_N", "fx_valid", "fz_N", "slip", "wheel_flags")
 
@@ -300,7 +307,7 @@ class Estimator:
                 if math.isfinite(v):
                     mu[i] = v
                     mu_tick[i] = k
-                    flags[i] = WheelFlag.MU_UPDATED
+                    flags[i] = _F_MU_UPDATED
         else:
             ready = False
         e.window_ready = ready
@@ -325,14 +332,14 @@ class Estimator:
                 used[i] = mu[i]
             else:
                 used[i] = prior
-                flags[i] |= WheelFlag.MU_PRIOR
+                flags[i] |= _F_MU_PRIOR
 
         if brake:
             fx = self.brake_model.update(fz, slip, used)
             clamped = self.brake_model.clamped
             for i in range(4):
                 if clamped[i]:
-                    flags[i] |= WheelFlag.SLIP_CLAMPED
+                    flags[i] |= _F_SLIP_CLAMPED
             e.fx_N[:] = fx
             fxv = steering_ok
         else:
@@ -343,9 +350,9 @@ class Estimator:
         for i in range(4):
             f = fz[i]
             if f < lo or f > hi:
-                flags[i] |= WheelFlag.FZ_EXTRAPOLATED
+                flags[i] |= _F_FZ_EXTRAPOLATED
             if low[i]:
-                flags[i] |= WheelFlag.LOW_SPEED
+                flags[i] |= _F_LOW_SPEED
 
         if not steering_ok:
             mode = Mode.INACTIVE_STEERING

@@ -1,0 +1,83 @@
+"""Algorithm 1: mass from static suspension deflections."""
+
+import math
+
+import pytest
+
+from brakesense.estimation.mass import MassConfig, MassEstimator
+from brakesense.vehicle import KPH, VehicleParams
+
+P = VehicleParams()  # k = (38000, 38000, 36000, 36000) N/m, e = (0.92, 0.92, 0.88, 0.88), s0 = 0, m_empty 1642
+DS = 0.01  # 10 mm more compression on every spring
+# dm = (2*38000*0.92 + 2*36000*0.88) * 0.01 / 9.80665 = (69920 + 63360) * 0.01 / 9.80665 = 135.90772 kg
+M_TRUE = 1642.0 + 1332.8 / 9.80665
+
+
+def test_raw_mass_hand():
+    est = MassEstimator(P, 0.001)
+    assert est.raw_mass([DS] * 4) == pytest.approx(M_TRUE)
+    assert M_TRUE == pytest.approx(1777.90772, abs=1e-4)
+    assert est.raw_mass([0.0] * 4) == pytest.approx(1642.0)  # s = s0: empty mass (m_u + m_s0)
+
+
+def test_first_step_is_the_lowpass_formula():
+    est = MassEstimator(P, 0.001)  # alpha = exp(-0.001/0.04) = 0.975309912
+    est.update(0.0, 0.0, [DS] * 4)
+    alpha = math.exp(-0.001 / 0.04)
+    assert alpha == pytest.approx(0.975309912)
+    assert est.value == pytest.approx(alpha * 1642.0 + (1 - alpha) * M_TRUE)
+    assert est.active and not est.valid
+
+
+@pytest.mark.parametrize("dt", [0.001, 0.0005, 0.01])
+def test_converges_within_1pct_of_step_well_under_0p3s(dt):
+    est = MassEstimator(P, dt)
+    t_conv = None
+    n = int(round(0.3 / dt))
+    for k in range(n):
+        m = est.update(1.0 * KPH, math.radians(5.0), [DS] * 4)
+        if t_conv is None and abs(m - M_TRUE) < 0.01 * (M_TRUE - 1642.0):
+            t_conv = (k + 1) * dt
+    # tau ln(100) = 0.184 s, independent of the sample rate
+    assert t_conv is not None and t_conv < 0.2
+    assert t_conv == pytest.approx(0.04 * math.log(100), abs=dt + 1e-9)
+    assert abs(est.value - M_TRUE) < 0.01 * M_TRUE
+    assert est.valid  # 0.3 s > 5 tau = 0.2 s of measurements
+
+
+def test_holds_above_10kph_and_beyond_20deg():
+    est = MassEstimator(P, 0.001)
+    for _ in range(100):
+        est.update(0.0, 0.0, [DS] * 4)
+    held = est.value
+    for vx, swa in [(10.0 * KPH, 0.0), (20.0, 0.0), (0.0, math.radians(20.5)), (0.0, -math.radians(30))]:
+        for _ in range(50):
+            assert est.update(vx, swa, [0.05] * 4) == held
+            assert not est.active
+    # boundaries: 20 deg counts as "<= 20", 10 km/h does not count as "< 10"
+    est.update(0.0, math.radians(20.0), [DS] * 4)
+    assert est.active
+
+
+def test_missing_deflections_stay_nominal_and_not_valid():
+    est = MassEstimator(P, 0.001, MassConfig(nominal_kg=1700.0))
+    for _ in range(1000):
+        est.update(0.0, 0.0, [math.nan, DS, DS, DS])
+    assert est.value == 1700.0 and not est.valid and not est.active
+    for _ in range(10):
+        est.update(0.0, 0.0, [math.inf] * 4)
+    assert est.value == 1700.0
+    for _ in range(300):
+        est.update(math.nan, 0.0, [DS] * 4)
+    assert est.value == 1700.0
+
+
+def test_valid_is_kept_while_holding_and_reset():
+    est = MassEstimator(P, 0.001)
+    for _ in range(250):
+        est.update(0.0, 0.0, [DS] * 4)
+    assert est.valid
+    est.update(30.0, 0.0, [math.nan] * 4)
+    assert est.valid and not est.active
+    est.reset()
+    assert est.value == 1642.0 and not est.valid
