@@ -8,7 +8,10 @@ Model per run (see docs in README "The simulator"):
   a first-order hydraulic lag, drive torque from a speed controller (4 driven wheels, torque and power
   limited), rolling resistance;
 - PAC2002 tires, combined slip, road friction per wheel through LMUX/LMUY (tire.py);
-- ABS per wheel: slip-threshold dump/hold/build valve logic around the tire's peak slip.
+- ABS per wheel: slip-threshold dump/hold/build valve logic around the tire's peak slip, select-low on the
+  rear axle (as production ABS does, so that split-mu braking stays controllable);
+- driver: speed controller, brake pressure ramps, a steering-wheel profile, and optionally counter-steer
+  that holds the initial heading (a driver keeping the lane on split mu).
 
 Integration: fixed step dt (1 ms by default). The wheel-spin equation is stiff at low speed (time constant
 J*Vx/(Kx*r^2), about 1 ms at 10 m/s), so it is integrated semi-implicitly with the tire's slip stiffness;
@@ -39,6 +42,10 @@ ABS_SLIP_LOW = 0.85  # build below this multiple
 SPEED_KP = 1.2  # [1/s] speed controller, as requested acceleration per speed error
 SPEED_KI = 0.3
 HALT_SPEED_MPS = 0.02
+REAR_SELECT_LOW = True  # ABS drives both rear wheels with the lower pressure (keeps split-mu braking stable)
+HEADING_GAIN = 6.0  # [rad SWA / rad heading error] driver counter-steer when hold_heading is set
+YAW_RATE_GAIN = 1.5  # [rad SWA / (rad/s)]
+SWA_LIMIT_RAD = np.radians(180.0)
 
 WHEEL_SIGNALS = {"omega_radps", "p_wheel_Pa", "defl_m", "fx_N", "fy_N", "fz_N", "mu", "slip", "kappa", "abs_active"}
 
@@ -127,6 +134,7 @@ class _Batch:
                 self.pa_lo[i, j], self.pa_hi[i, j], self.pa_mu[i, j] = pa.start_m, pa.end_m, pa.mu
                 self.pa_mask[i, j] = pa.mask
         self.abs_on = np.array([r.abs_enabled for r in runs])[:, None]
+        self.hold_heading = np.array([r.hold_heading for r in runs])
         self.t_end = np.array([r.duration_s for r in runs])
         self.stop_after = np.array([np.inf if r.stop_after_halt_s is None else r.stop_after_halt_s for r in runs])
 
@@ -155,6 +163,7 @@ class _Batch:
         vx = np.array([r.initial_speed_mps for r in self.runs])
         vy = np.zeros(n)
         yaw_rate = np.zeros(n)
+        heading = np.zeros(n)
         dist = np.zeros(n)
         omega = vx[:, None] / p.r_eff_m * np.ones(4)
         pw = np.zeros((n, 4))
@@ -187,6 +196,8 @@ class _Batch:
             ramp_frac = np.where(ramp > 0, np.clip((t - t0) / np.where(ramp > 0, ramp, 1.0), 0.0, 1.0), 1.0)
             p_cmd = np.where(act == 1, self.seg_p[rows, seg] * ramp_frac, 0.0)
             swa = swa_all[:, k]
+            correction = np.clip(-(HEADING_GAIN * heading + YAW_RATE_GAIN * yaw_rate), -SWA_LIMIT_RAD, SWA_LIMIT_RAD)
+            swa = np.where(self.hold_heading, swa + correction, swa)
             delta = swa / p.steering_ratio
             cos_d = 1.0 - self.front * (1.0 - np.cos(delta))[:, None]
             sin_d = self.front * np.sin(delta)[:, None]
@@ -242,6 +253,7 @@ class _Batch:
             vx_new = np.maximum(vx + dt * (ax + yaw_rate * vy), 0.0)
             vy = vy + dt * (ay - yaw_rate * vx)
             yaw_rate = yaw_rate + dt * mz / self.iz
+            heading = heading + dt * yaw_rate
             still = vx_new < 0.1  # a stopped car has no lateral/yaw motion left
             vy = np.where(still, 0.0, vy)
             yaw_rate = np.where(still, 0.0, yaw_rate)
@@ -278,6 +290,11 @@ class _Batch:
         pw_new = np.where(dump, np.maximum(pw - ABS_DUMP_RATE_PA_S * dt, 0.0), lagged)
         pw_new = np.where(build, np.minimum(pw + ABS_BUILD_RATE_PA_S * dt, lagged), pw_new)
         pw_new = np.where(hold, np.minimum(pw, p_cmd4), pw_new)
+        if REAR_SELECT_LOW:
+            rear_active = abs_active[:, 2:].any(axis=1, keepdims=True)
+            low = pw_new[:, 2:].min(axis=1, keepdims=True)
+            pw_new[:, 2:] = np.where(rear_active, low, pw_new[:, 2:])
+            abs_active[:, 2:] |= rear_active
         return pw_new, abs_active
 
     def _results(self, rec: "_Recorder", steps: int, t_end: np.ndarray) -> list[RunResult]:

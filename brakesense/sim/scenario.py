@@ -23,6 +23,7 @@ A scenario is plain TOML; every key is optional except what a run needs to do so
     [steering]                   # steering-wheel angle, piecewise linear in time
     t_s = [0.0, 5.0, 6.0]
     swa_deg = [0.0, 0.0, 10.0]
+    hold_heading = false         # true: the driver also counter-steers to keep the initial heading
 
     [road]
     mu = 0.8                     # one value, or [FL, FR, RL, RR]
@@ -116,6 +117,7 @@ class RunSpec:
     driver: tuple[DriverSegment, ...]
     steer_t_s: tuple[float, ...]
     steer_swa_rad: tuple[float, ...]
+    hold_heading: bool
     mu0: tuple[float, float, float, float]
     mu_changes: tuple[MuChange, ...]
     mu_patches: tuple[MuPatch, ...]
@@ -234,6 +236,9 @@ def _parse_run(d: dict, source: str, base_dir: Path | None, overrides: dict) -> 
         name += "[" + ",".join(f"{k}={v}" for k, v in overrides.items() if not isinstance(v, dict)) + "]"
     steer = d.get("steering", {"t_s": [0.0], "swa_deg": [0.0]})
     st, sw = steer.get("t_s", [0.0]), steer.get("swa_deg", [0.0])
+    unknown_steer = set(steer) - {"t_s", "swa_deg", "hold_heading"}
+    if unknown_steer:
+        raise ConfigError(f"{source}: unknown [steering] key(s) {sorted(unknown_steer)}; valid: t_s, swa_deg, hold_heading")
     if len(st) != len(sw) or not st or any(b < a for a, b in zip(st, st[1:])):
         raise ConfigError(f"{source}: [steering] t_s and swa_deg must be equal-length lists, t_s increasing")
     import math
@@ -251,6 +256,7 @@ def _parse_run(d: dict, source: str, base_dir: Path | None, overrides: dict) -> 
         driver=_parse_driver(d.get("driver", []), source),
         steer_t_s=tuple(float(x) for x in st),
         steer_swa_rad=tuple(math.radians(float(x)) for x in sw),
+        hold_heading=bool(steer.get("hold_heading", False)),
         **_parse_road(d.get("road", {}), source),
         sensors=_parse_sensors(d.get("sensors", {}), source),
         overrides=overrides,
