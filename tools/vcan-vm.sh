@@ -1,0 +1,127 @@
+#!/usr/bin/env bash
+# Run a command where real SocketCAN vcan interfaces exist, and exit with its status.
+#
+#   tools/vcan-vm.sh COMMAND [ARG...]        e.g.  tools/vcan-vm.sh .venv/bin/python -m pytest -q -m vcan
+#
+# On a Linux host whose kernel has vcan (and we are root), vcan0 and vcan1 are created and the command runs
+# directly. Otherwise (the CI and development machines: no CONFIG_CAN), a stock Debian kernel boots in QEMU
+# with software emulation, the host's root filesystem is shared into the guest over 9p and chrooted into, so
+# the project checkout and its .venv run unchanged; vcan0/vcan1 are brought up there and the command runs in
+# the project directory. Recipe and measurements: ../shared/notes/vcan-in-qemu.md.
+#
+# Environment: BRAKESENSE_VCAN_VM=1 forces the VM even where vcan exists; BRAKESENSE_VM_TIMEOUT (seconds,
+# default 2400) bounds the guest; BRAKESENSE_VM_CACHE (default ~/.cache/brakesense-vcan) keeps the kernel.
+set -euo pipefail
+
+die() { echo "vcan-vm: error: $*" >&2; exit 3; }
+[ $# -ge 1 ] || die "usage: tools/vcan-vm.sh COMMAND [ARG...]"
+project=$(cd "$(dirname "$0")/.." && pwd)
+
+setup_vcan_here() {
+  for ifc in vcan0 vcan1; do
+    ip link show "$ifc" > /dev/null 2>&1 || ip link add dev "$ifc" type vcan
+    ip link set up "$ifc"
+  done
+}
+
+# 1. A host that has vcan: no VM.
+if [ "${BRAKESENSE_VCAN_VM:-0}" != 1 ] && [ "$(id -u)" = 0 ] && { modprobe vcan 2> /dev/null || true; } &&
+   { ip link show vcan0 > /dev/null 2>&1 || ip link add dev vcan0 type vcan 2> /dev/null; }; then
+  setup_vcan_here
+  sysctl -qw net.core.rmem_default=4194304 net.core.rmem_max=8388608 2> /dev/null || true
+  echo "vcan-vm: this kernel has vcan; running directly" >&2
+  cd "$project" && exec "$@"
+fi
+
+# 2. Otherwise boot a guest. Host tools from Debian packages (nothing else is installed on the host).
+need=()
+command -v qemu-system-x86_64 > /dev/null || need+=(qemu-system-x86)
+[ -x /bin/busybox ] && /bin/busybox --list 2> /dev/null | grep -qx insmod || need+=(busybox-static)
+command -v modprobe > /dev/null && command -v depmod > /dev/null || need+=(kmod)
+command -v candump > /dev/null || need+=(can-utils)
+command -v ip > /dev/null || need+=(iproute2)
+command -v cpio > /dev/null || need+=(cpio)
+if [ ${#need[@]} -gt 0 ]; then
+  echo "vcan-vm: installing ${need[*]}" >&2
+  [ "$(id -u)" = 0 ] || die "need root to apt-get install ${need[*]} (or install them yourself)"
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -q "${need[@]}" > /dev/null ||
+    { apt-get update -q > /dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -q "${need[@]}" > /dev/null; } ||
+    die "apt-get install ${need[*]} failed"
+fi
+
+cache=${BRAKESENSE_VM_CACHE:-$HOME/.cache/brakesense-vcan}
+mkdir -p "$cache"
+# The kernel package name changes with Debian point releases: resolve it from the metapackage.
+pkg=$(apt-cache depends linux-image-amd64 2> /dev/null | awk '/Depends: linux-image-[0-9]/ {print $2; exit}')
+[ -n "$pkg" ] || die "cannot resolve linux-image-amd64 (is apt configured?)"
+kver=${pkg#linux-image-}
+# The initramfs depends on this script too: a changed script builds a fresh one.
+kdir="$cache/$kver-$(sha256sum "$0" | cut -c1-12)"
+if [ ! -f "$kdir/initrd.img" ]; then
+  echo "vcan-vm: preparing kernel $kver" >&2
+  work=$(mktemp -d "$cache/prep.XXXXXX")
+  (cd "$work" && apt-get download "$pkg" > /dev/null 2>&1) || die "apt-get download $pkg failed"
+  dpkg -x "$work"/*.deb "$work/root"
+  depmod -b "$work/root" "$kver"
+  mods="virtio_pci 9pnet_virtio 9p overlay virtio_rng vcan can_raw can_bcm can_gw vxcan"
+  list=$(for m in $mods; do modprobe -d "$work/root" -S "$kver" --show-depends "$m"; done |
+         awk '$1 == "insmod" {print $2}' | awk '!seen[$0]++')
+  init="$work/initramfs"
+  mkdir -p "$init"/{bin,proc,sys,dev,mnt,modules}
+  cp /bin/busybox "$init/bin/busybox"
+  : > "$init/modules.list"
+  for f in $list; do cp "$f" "$init/modules/"; echo "/modules/$(basename "$f")" >> "$init/modules.list"; done
+  cat > "$init/init" <<'INIT'
+#!/bin/busybox sh
+/bin/busybox --install -s /bin
+mount -t proc proc /proc && mount -t sysfs sys /sys && mount -t devtmpfs dev /dev
+for m in $(cat /modules.list); do insmod "$m" || echo "vcan-vm guest: insmod $m failed"; done
+rundir=$(sed -n 's/.*brakesense.rundir=\([^ ]*\).*/\1/p' /proc/cmdline)
+mount -t 9p -o trans=virtio,version=9p2000.L,msize=512000,cache=loose hostroot /mnt || { echo "vcan-vm guest: 9p mount failed"; poweroff -f; }
+mount -t proc proc /mnt/proc && mount -t sysfs sys /mnt/sys && mount -o bind /dev /mnt/dev
+mkdir -p /dev/shm /dev/pts
+mount -t tmpfs tmp /mnt/tmp && mount -t tmpfs shm /mnt/dev/shm && mount -t devpts pts /mnt/dev/pts
+chroot /mnt /bin/bash "$rundir/guest.sh" > /dev/console 2>&1
+echo "$?" > "/mnt$rundir/rc.guest"
+sync
+poweroff -f
+INIT
+  chmod +x "$init/init"
+  mkdir -p "$kdir"
+  cp "$work/root/boot/vmlinuz-$kver" "$kdir/vmlinuz"
+  (cd "$init" && find . | cpio -o -H newc --quiet | gzip -1) > "$kdir/initrd.img"
+  rm -rf "$work"
+fi
+
+# The run directory must not be under /tmp: the guest mounts its own tmpfs there (AF_UNIX sockets and
+# FIFOs do not work on 9p).
+rundir=$(mktemp -d /var/tmp/brakesense-vcan.XXXXXX)
+trap 'rm -rf "$rundir"' EXIT
+{
+  echo '#!/bin/bash'
+  echo 'export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin TMPDIR=/tmp HOME=/root'
+  echo 'export BRAKESENSE_IN_VCAN_VM=1 PYTHONDONTWRITEBYTECODE=1'
+  echo 'ip link set lo up'
+  echo 'sysctl -qw net.core.rmem_default=4194304 net.core.rmem_max=8388608'
+  echo 'for i in vcan0 vcan1; do ip link add dev $i type vcan && ip link set up $i || exit 90; done'
+  printf 'cd %q || exit 91\n' "$project"
+  printf '%q ' "$@"; echo
+} > "$rundir/guest.sh"
+
+echo "vcan-vm: booting Debian kernel $kver in QEMU (software emulation; about 20x slower than the host)" >&2
+set +e
+timeout "${BRAKESENSE_VM_TIMEOUT:-2400}" qemu-system-x86_64 \
+  -accel tcg,thread=multi,tb-size=512 -cpu max -m 2G -smp 2 -nodefaults -display none -no-reboot \
+  -serial stdio -kernel "$kdir/vmlinuz" -initrd "$kdir/initrd.img" \
+  -append "console=ttyS0 quiet loglevel=3 panic=-1 brakesense.rundir=$rundir" \
+  -fsdev local,id=hr,path=/,security_model=none,multidevs=remap \
+  -device virtio-9p-pci,fsdev=hr,mount_tag=hostroot \
+  -device virtio-rng-pci < /dev/null
+qemu_rc=$?
+set -e
+if [ ! -f "$rundir/rc.guest" ]; then
+  die "the guest did not run the command (QEMU exit $qemu_rc; 124 means it timed out): see the console output above"
+fi
+rc=$(cat "$rundir/rc.guest")
+echo "vcan-vm: command exited with $rc" >&2
+exit "$rc"
