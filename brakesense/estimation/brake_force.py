@@ -76,7 +76,19 @@ class BrakeForceModel:
         """Four wheels into ``fx`` (and ``clamped``); returns ``fx``."""
         fx = self.fx
         cl = self.clamped
-        force = self.force
-        for i in range(4):
-            fx[i], cl[i] = force(fz[i], slip[i], mu[i])
+        ev = self._eval
+        mu0, inv_mu0, p_max, mu_min = self.mu0, self.inv_mu0, self.p_max, self.mu_min
+        for i in range(4):  # same arithmetic as force(), inlined (this runs every tick)
+            m = mu[i]
+            if not m > mu_min:
+                m = mu_min
+            s = slip[i]
+            p = (-s if s < 0.0 else s) * mu0 / m
+            if p >= p_max:
+                p = p_max
+                cl[i] = True
+            else:
+                cl[i] = False
+            f = m * inv_mu0 * ev(fz[i], p)
+            fx[i] = -f if s < 0.0 else (f if s > 0.0 else 0.0)
         return fx

@@ -73,7 +73,8 @@ ONNX contract (one file for the four wheels; the training engineer exports to th
     anything else (vehicle, data set, date) is kept in :attr:`FrictionANN.metadata`.
 
 The runner uses one onnxruntime session (CPU, intra_op_num_threads = inter_op_num_threads = 1, sequential
-execution) and one ``session.run`` per window for all four wheels, on a preallocated input array.
+execution) and one run per window for all four wheels, on preallocated input/output arrays bound once
+(onnxruntime IO binding).
 """
 
 from __future__ import annotations
@@ -371,11 +372,17 @@ class FrictionANN:
         self.metadata = meta
         self.features, self.window_s, self.v0_mode = self._parse_metadata(meta)
         self.x = np.zeros((4, 4), dtype=np.float32)  # preallocated input, filled in place
-        self._feed = {"x": self.x}
-        self._outputs = ["mu"]
-        mu = self.run()  # warm-up (first run allocates) and shape check
-        if len(mu) != 4:
-            raise FrictionModelError(f"{self.path}: output 'mu' has {len(mu)} values, expected 4 (one per wheel)")
+        self._x_flat = self.x.reshape(-1)
+        first = self.session.run(["mu"], {"x": self.x})[0]  # warm-up (first run allocates) and shape check
+        if first.size != 4:
+            raise FrictionModelError(f"{self.path}: output 'mu' has {first.size} values, expected 4 (one per wheel)")
+        # Bind the preallocated input and output buffers once: a run then neither converts nor allocates.
+        self.mu_out = np.zeros(first.shape, dtype=np.float32)
+        self._mu_flat = self.mu_out.reshape(-1)
+        self._binding = self.session.io_binding()
+        self._binding.bind_cpu_input("x", self.x)
+        self._binding.bind_output("mu", "cpu", 0, np.float32, list(first.shape), self.mu_out.ctypes.data)
+        self._run_bound = self.session.run_with_iobinding
 
     def _check_io(self) -> None:
         inputs = self.session.get_inputs()
@@ -418,7 +425,8 @@ class FrictionANN:
         """mu per wheel from normalised inputs ``x [4, 4]`` (default: the preallocated ``self.x``)."""
         if x is not None:
             self.x[...] = x
-        return self.session.run(self._outputs, self._feed)[0].ravel().tolist()
+        self._run_bound(self._binding)
+        return self._mu_flat.tolist()
 
     def predict_features(self, v0_mps: float, decel_mps2: float, slip: list[float], mass_kg: float) -> list[float]:
         """mu per wheel from raw window features (normalised here with ``self.features``)."""
@@ -427,9 +435,6 @@ class FrictionANN:
         d = decel_mps2 / f.decel_mps2
         m = mass_kg / f.mass_kg
         s = f.slip
-        x = self.x
-        x[0] = (v, d, slip[0] / s, m)
-        x[1] = (v, d, slip[1] / s, m)
-        x[2] = (v, d, slip[2] / s, m)
-        x[3] = (v, d, slip[3] / s, m)
-        return self.session.run(self._outputs, self._feed)[0].ravel().tolist()
+        self._x_flat[:] = (v, d, slip[0] / s, m, v, d, slip[1] / s, m, v, d, slip[2] / s, m, v, d, slip[3] / s, m)
+        self._run_bound(self._binding)
+        return self._mu_flat.tolist()

@@ -99,7 +99,8 @@ class EstimatorConfig:
 
     dt_s: float = 0.001  # fixed sample period [s]
     swa_max_rad: float = math.radians(20.0)  # friction/brake estimation active while |SWA| <= this
-    brake_pressure_threshold_Pa: float = 0.5 * BAR  # "brake applied" from pressure (also brake_on)
+    # "brake applied" from pressure (or brake_on); 1 bar: well above a production sensor's ~0.2 bar noise
+    brake_pressure_threshold_Pa: float = 1.0 * BAR
     mu0: float = 1.0  # reference friction of the tire map
     mu_prior: float = 1.0  # mu for the brake force when no valid estimate exists (module doc)
     mu_valid_max_age_s: float = 10.0  # a held ANN output stays valid this long [s]
@@ -487,16 +488,18 @@ def extract_windows(
     Runs a fresh :class:`Estimator` (friction stand-in: the windows do not depend on the ANN) over
     ``samples`` (as in :func:`run_offline`) and collects every completed window with a non-zero mean
     deceleration. ``mass_kg`` replaces the estimated mass in the features (e.g. the true mass of the run).
-    Returns ``t_s [W]`` (window end), ``v0_mps [W]``, ``decel_mps2 [W]``, ``slip [W, 4]``, ``mass_kg [W]`` and
-    ``x [W, 4, 4]`` (float32, normalised with ``DEFAULT_FEATURES``).
+    Returns ``index [W]`` (tick index of the window's last sample, to look up labels in the run's arrays),
+    ``t_s [W]`` (its data time), ``n_samples`` (samples per window, scalar), ``v0_mps [W]``, ``decel_mps2 [W]``,
+    ``slip [W, 4]``, ``mass_kg [W]`` and ``x [W, 4, 4]`` (float32, normalised with ``DEFAULT_FEATURES``).
     """
     est = Estimator(vehicle, config, ann=ConstantFriction(1.0), tire_map=tire_map)
     n, cols = _columns(samples)
-    rows_t, rows_v0, rows_dv, rows_s, rows_m = [], [], [], [], []
+    rows_k, rows_t, rows_v0, rows_dv, rows_s, rows_m = [], [], [], [], [], []
     avg = est.averager
-    for s in _iter_samples(n, cols):
+    for k, s in enumerate(_iter_samples(n, cols)):
         e = est.step(s)
         if e.window_ready:
+            rows_k.append(k)
             rows_t.append(e.t_s)
             rows_v0.append(avg.out_v0)
             rows_dv.append(avg.out_decel)
@@ -507,7 +510,9 @@ def extract_windows(
     slip = np.array(rows_s, dtype=float).reshape(-1, 4)
     m = np.array(rows_m, dtype=float)
     return {
+        "index": np.array(rows_k, dtype=np.int64),
         "t_s": np.array(rows_t, dtype=float),
+        "n_samples": np.int64(avg.n),
         "v0_mps": v0,
         "decel_mps2": dv,
         "slip": slip,

@@ -1,0 +1,275 @@
+"""The integrated estimator (Sec. 7): modes, mass -> loads, friction windows -> ANN, brake force, determinism."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from brakesense.estimation.brake_force import brake_forces
+from brakesense.estimation.friction import (
+    DEFAULT_FEATURES,
+    DEFAULT_MODEL_PATH,
+    ConstantFriction,
+    FrictionANN,
+    FrictionModelError,
+    FrictionModelNotFound,
+    FrictionWindowConfig,
+    ann_inputs,
+    reference_forward,
+)
+from brakesense.estimation.pipeline import (
+    Estimate,
+    Estimator,
+    EstimatorConfig,
+    Mode,
+    SensorSample,
+    WheelFlag,
+    extract_windows,
+    run_offline,
+)
+from brakesense.estimation.tire_map import TireMap, TireMapError
+from brakesense.vehicle import BAR, G, VehicleParams
+from test_friction import default_metadata, make_friction_onnx, random_weights
+
+P = VehicleParams()
+DS = 0.01
+M_TRUE = 1642.0 + 1332.8 / 9.80665  # see test_mass.py
+SLIP = -0.05
+DECEL = 6.1
+T_BRAKE = 1.0
+
+
+def scenario(dt=0.001, t_end=5.3):
+    """0-0.5 s standstill (payload on the springs), 0.5-1 s cruise at 25 m/s, braking at 6.1 m/s^2 from 1 s with
+    slip -0.05 on every wheel; SWA 30 deg for 2.0-2.1 s; NaN wheel speed for 2.5-2.505 s."""
+    t = np.arange(int(round(t_end / dt))) * dt
+    vx = np.where(t < 0.5, 0.0, 25.0)
+    braking = t >= T_BRAKE
+    vx = np.where(braking, np.maximum(25.0 - DECEL * (t - T_BRAKE), 0.0), vx)
+    ax = np.where(braking & (vx > 0), -DECEL, 0.0)
+    slip = np.where(braking & (vx > 0), SLIP, 0.0)
+    omega = np.repeat((vx * (1 + slip) / P.r_eff_m)[:, None], 4, axis=1)
+    swa = np.where((t >= 2.0) & (t < 2.1), math.radians(30.0), 0.0)
+    omega[(t >= 2.5) & (t < 2.505), 1] = np.nan
+    return t, {
+        "vx_mps": vx, "ax_mps2": ax, "ay_mps2": np.zeros_like(t), "yaw_rate_radps": np.zeros_like(t),
+        "swa_rad": swa, "omega_radps": omega, "brake_on": braking, "brake_pressure_Pa": np.full_like(t, np.nan),
+        "deflection_m": np.full((len(t), 4), DS),
+    }
+
+
+@pytest.fixture(scope="module")
+def weights():
+    return random_weights(7)
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory, weights):
+    return make_friction_onnx(tmp_path_factory.mktemp("m") / "friction.onnx", weights)
+
+
+@pytest.fixture(scope="module")
+def tmap():
+    return TireMap.load()
+
+
+@pytest.fixture(scope="module")
+def run(model_path):
+    est = Estimator(P, model_path=model_path)
+    t, s = scenario()
+    return t, s, run_offline(est, s)
+
+
+def test_missing_model_and_map_name_the_commands(tmp_path, model_path):
+    with pytest.raises(FrictionModelNotFound, match="brakesense train"):
+        Estimator(P, model_path=tmp_path / "none.onnx")
+    with pytest.raises(TireMapError, match="brakesense tire-map --out"):
+        Estimator(P, model_path=model_path, tire_map_path=tmp_path / "none.npz")
+
+
+@pytest.mark.skipif(DEFAULT_MODEL_PATH.is_file(), reason="a default friction model is installed")
+def test_missing_default_model_names_train_command():
+    with pytest.raises(FrictionModelNotFound, match="brakesense train"):
+        Estimator(P)
+
+
+def test_window_and_v0_mode_must_match_the_model(tmp_path, weights):
+    p = make_friction_onnx(tmp_path / "w10.onnx", weights, default_metadata(window_s=0.01))
+    with pytest.raises(FrictionModelError, match="10 ms.*20 ms"):
+        Estimator(P, model_path=p)
+    Estimator(P, EstimatorConfig(friction=FrictionWindowConfig(window_s=0.01)), model_path=p)
+    p2 = make_friction_onnx(tmp_path / "pw.onnx", weights, default_metadata(**{"brakesense.v0_mode": "per_window"}))
+    with pytest.raises(FrictionModelError, match="V0 mode"):
+        Estimator(P, model_path=p2)
+
+
+def test_modes(run):
+    t, _, out = run
+    st = out["state"]
+
+    def at(ts):
+        return Mode(st[int(round(ts / 0.001))])
+
+    assert at(0.2) == Mode.STANDSTILL_MASS
+    assert at(0.7) == Mode.DRIVING
+    assert at(1.05) == Mode.BRAKE_WAIT_TRIGGER  # 25 - 6.1*0.05 = 24.7 > 0.97*25 = 24.25
+    assert at(1.2) == Mode.BRAKE_ESTIMATING
+    assert at(2.05) == Mode.INACTIVE_STEERING
+    assert at(2.502) == Mode.INVALID_INPUT
+    assert at(5.0) == Mode.BRAKE_LOW_SPEED  # vx = 25 - 6.1*4 = 0.6 m/s < 5 km/h
+
+
+def test_mass_feeds_loads(run):
+    t, _, out = run
+    k = int(0.7 / 0.001)
+    assert out["mass_valid"][k] and not out["mass_active"][k]
+    assert out["mass_kg"][k] == pytest.approx(M_TRUE, rel=1e-6)
+    assert out["fz_N"][k].sum() == pytest.approx(M_TRUE * G, rel=1e-6)  # ax = ay = 0
+    assert not out["mass_valid"][10] and out["mass_active"][10]
+
+
+def test_prior_before_first_window_then_ann(run, weights):
+    t, s, out = run
+    k_wait = int(round(1.05 / 0.001))
+    assert np.all(np.isnan(out["mu"][k_wait])) and np.all(np.isinf(out["mu_age_s"][k_wait]))
+    assert not out["mu_valid"][k_wait].any() and np.all(out["mu_used"][k_wait] == 1.0)
+    assert np.all(out["wheel_flags"][k_wait] & WheelFlag.MU_PRIOR)
+    # first window: 0.97 V0 = 24.25 reached after 0.75/6.1 = 0.12295 s -> samples 1.123 ... 1.142
+    ready = np.flatnonzero(out["window_ready"])
+    assert t[ready[0]] == pytest.approx(1.142)
+    assert np.allclose(np.diff(t[ready[:20]]), 0.02)
+    k = ready[0]
+    x = ann_inputs(25.0, -DECEL, np.full(4, SLIP), out["mass_kg"][k])
+    assert out["mu"][k] == pytest.approx(reference_forward(weights, x), abs=2e-5)
+    assert np.all(out["mu_age_s"][k] == 0.0) and out["mu_valid"][k].all()
+    assert np.all(out["wheel_flags"][k] & WheelFlag.MU_UPDATED)
+    assert out["mu_age_s"][k + 7] == pytest.approx([0.007] * 4)
+    assert np.all(out["mu_used"][k + 7] == out["mu"][k])
+
+
+def test_brake_force_is_eq26_with_the_current_mu(run, tmap):
+    t, s, out = run
+    for ts in (1.05, 1.3, 3.0):
+        k = int(round(ts / 0.001))
+        expect = brake_forces(out["fz_N"][k], out["slip"][k], out["mu_used"][k], tmap)
+        assert out["fx_N"][k] == pytest.approx(expect, rel=1e-12)
+        assert np.all(out["fx_N"][k] < 0) and out["fx_valid"][k].all()
+        assert out["slip"][k] == pytest.approx([SLIP] * 4, abs=1e-9)
+    k = int(0.7 / 0.001)
+    assert np.all(out["fx_N"][k] == 0.0) and out["fx_valid"][k].all() and not out["brake_active"][k]
+
+
+def test_inactive_and_invalid_ticks(run):
+    t, s, out = run
+    k = int(round(2.05 / 0.001))
+    assert not out["fx_valid"][k].any() and np.all(np.isfinite(out["fx_N"][k]))
+    assert not out["window_ready"][int(2.0 / 0.001):int(2.1 / 0.001)].any()  # no sampling while steering
+    k = int(round(2.502 / 0.001))
+    assert np.all(np.isnan(out["fx_N"][k])) and not out["fx_valid"][k].any()
+    assert np.all(np.isfinite(out["mu"][k]))  # held through the invalid ticks
+    assert out["v0_mps"][k] == 25.0  # V0 kept
+
+
+def test_mu_validity_expires_and_prior_returns(model_path):
+    est = Estimator(P, EstimatorConfig(mu_valid_max_age_s=0.5), model_path=model_path)
+    t, s = scenario(t_end=2.0)
+    s["brake_on"] = (t >= 1.0) & (t < 1.5)  # release after 0.5 s, keep rolling
+    out = run_offline(est, s)
+    last = np.flatnonzero(out["window_ready"])[-1]
+    k_ok = last + 499
+    k_old = last + 501
+    assert out["mu_valid"][k_ok].all() and not out["mu_valid"][k_old].any()
+    assert np.all(out["mu"][k_old] == out["mu"][last])  # value still held and reported
+    assert out["mu_age_s"][k_old] == pytest.approx([0.501] * 4)
+    assert np.all(out["mu_used"][k_old] == 1.0)
+
+
+def test_brake_from_pressure_only(model_path):
+    est = Estimator(P, model_path=model_path)
+    base = dict(vx_mps=20.0, ax_mps2=-3.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
+                omega_radps=np.full(4, 19.0 / P.r_eff_m))
+    e = est.step(SensorSample(**base, brake_on=False, brake_pressure_Pa=10 * BAR))
+    assert e.brake_active and e.state == Mode.BRAKE_WAIT_TRIGGER and np.all(e.fx_N < 0)
+    e = est.step(SensorSample(**base, brake_on=False, brake_pressure_Pa=math.nan))
+    assert not e.brake_active and np.all(e.fx_N == 0.0)
+    assert np.isnan(e.v0_mps)
+
+
+def _same(a: dict, b: dict) -> bool:
+    return all(np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f") for k in a)
+
+
+def test_determinism_bit_identical(model_path):
+    t, s = scenario(t_end=2.0)
+    rng = np.random.default_rng(3)
+    s["vx_mps"] = s["vx_mps"] + rng.normal(0, 0.03, len(t))
+    s["omega_radps"] = s["omega_radps"] + rng.normal(0, 0.05, s["omega_radps"].shape)
+    e1 = Estimator(P, model_path=model_path)
+    e2 = Estimator(P, model_path=model_path)
+    o1 = run_offline(e1, s)
+    o2 = run_offline(e2, s)
+    assert _same(o1, o2)
+    e1.reset()
+    assert _same(o1, run_offline(e1, s))
+    assert o1["window_ready"].sum() > 10
+
+
+def test_run_offline_validates_keys(model_path):
+    est = Estimator(P, model_path=model_path)
+    t, s = scenario(t_end=0.01)
+    with pytest.raises(ValueError, match="unknown sample keys"):
+        run_offline(est, {**s, "speed": s["vx_mps"]})
+    with pytest.raises(ValueError, match="missing sample keys"):
+        run_offline(est, {k: v for k, v in s.items() if k != "ax_mps2"})
+    with pytest.raises(ValueError, match="shape"):
+        run_offline(est, {**s, "omega_radps": s["omega_radps"][:, :3]})
+    minimal = {k: s[k] for k in ("vx_mps", "ax_mps2", "ay_mps2", "yaw_rate_radps", "swa_rad", "omega_radps")}
+    out = run_offline(est, minimal)
+    assert out["fx_N"].shape == (len(t), 4) and out["state"].dtype == np.int8
+
+
+def test_extract_windows_matches_the_estimator(run):
+    t, s, out = run
+    w = extract_windows(P, s)
+    ready = np.flatnonzero(out["window_ready"])
+    assert np.allclose(w["t_s"], t[ready]) and np.array_equal(w["index"], ready) and w["n_samples"] == 20
+    assert w["x"].shape == (len(ready), 4, 4)
+    assert np.all(w["v0_mps"] == 25.0)
+    assert np.allclose(w["decel_mps2"], -DECEL, rtol=1e-6)
+    assert np.allclose(w["slip"], SLIP, atol=1e-9)
+    w2 = extract_windows(P, s, mass_kg=2000.0)
+    assert np.allclose(w2["x"][:, :, 3], 2000.0 / DEFAULT_FEATURES.mass_kg)
+
+
+def test_constant_friction_and_estimate_copy(tmap):
+    est = Estimator(P, ann=ConstantFriction(0.4), tire_map=tmap)
+    t, s = scenario(t_end=1.5)
+    out = run_offline(est, s)
+    k = np.flatnonzero(out["window_ready"])[0]
+    assert np.all(out["mu"][k] == 0.4)
+    e = est.estimate
+    c = e.copy()
+    c.mu[:] = 9.0
+    assert not np.any(e.mu == 9.0)
+    d = e.as_dict()
+    assert d["state"] == Mode(e.state).name and len(d["fx_N"]) == 4
+    json.dumps(d)
+    assert isinstance(c, Estimate)
+
+
+def test_other_sample_rate_gives_same_windows_in_time(model_path):
+    cfg = EstimatorConfig(dt_s=0.0005)
+    est = Estimator(P, cfg, model_path=model_path)
+    t, s = scenario(dt=0.0005, t_end=1.5)
+    out = run_offline(est, s)
+    ready = np.flatnonzero(out["window_ready"])
+    # 0.97 V0 after 0.12295 s -> first sample at 1.1230, 40 samples -> ends at 1.14250
+    assert t[ready[0]] == pytest.approx(1.1425)
+    assert np.allclose(np.diff(t[ready]), 0.02)
+
+
+def test_real_ann_object_reused(model_path):
+    ann = FrictionANN(model_path)
+    est = Estimator(P, ann=ann)
+    assert est.ann is ann
