@@ -1,0 +1,52 @@
+"""The command line: commands exist, user errors are one line with exit code 2, outputs are written."""
+
+import subprocess
+import sys
+
+import numpy as np
+
+from brakesense.cli import main
+from brakesense.estimation.tire_map import TireMap
+from brakesense.sim.io import read_csv
+
+
+def test_help_lists_commands(capsys):
+    try:
+        main(["--help"])
+    except SystemExit as exc:
+        assert exc.code == 0
+    out = capsys.readouterr().out
+    for cmd in ("simulate", "tire-map", "vehicle-calibrate"):
+        assert cmd in out
+
+
+def test_simulate_writes_csv_and_plot(tmp_path):
+    scen = tmp_path / "s.toml"
+    scen.write_text('duration_s = 1.0\ninitial_speed_kph = 50.0\n[[driver]]\nt_s = 0.0\naction = "speed"\n'
+                    'target_kph = 50.0\n[[driver]]\nt_s = 0.2\naction = "brake"\npressure_bar = 80.0\n')
+    assert main(["simulate", str(scen), "--out", str(tmp_path / "r.csv"), "--plot", str(tmp_path / "r.png"),
+                 "--quiet"]) == 0
+    runs = read_csv(tmp_path / "r.csv")
+    assert len(runs) == 1 and runs[0]["omega_radps"].shape == (1001, 4)
+    assert runs[0]["true_fx_N"][-1].max() < -500.0  # braking by the end
+    assert (tmp_path / "r.png").stat().st_size > 10_000
+
+
+def test_user_errors_are_one_line_and_exit_2(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("duration_s = 1.0\nroad = { mu = 7.0 }\n")
+    for args in (["simulate", str(bad)], ["simulate", "no_such_scenario"],
+                 ["tire-map", "--fz", "5000", "--out", str(tmp_path / "m.npz")],
+                 ["simulate", "fig13_mu_transition_1800kg", "--out", str(tmp_path / "x.txt")]):
+        proc = subprocess.run([sys.executable, "-m", "brakesense.cli", *args], capture_output=True, text=True)
+        assert proc.returncode == 2, args
+        assert "Traceback" not in proc.stderr
+        assert proc.stderr.strip().count("\n") == 0 and "error:" in proc.stderr
+
+
+def test_tire_map_command_rebuilds_the_shipped_map_exactly(tmp_path):
+    out = tmp_path / "map.npz"
+    assert main(["tire-map", "--out", str(out)]) == 0
+    built, shipped = TireMap.load(out), TireMap.load()
+    np.testing.assert_array_equal(built.fx0, shipped.fx0)
+    np.testing.assert_array_equal(built.fz, shipped.fz)
