@@ -1,0 +1,128 @@
+"""Read CAN frames from log files, tolerating damage: everything up to (and around) the damage is kept.
+
+Formats by suffix: ``.log`` (candump ``-L`` / ``-l``), ``.asc``, ``.blf``, ``.trc``, ``.csv`` (python-can's
+readers) and ``.mcap`` (frames recorded by ``brakesense serve`` / ``simulate``, read by mcap's stream reader).
+
+candump lines are checked against the candump format before python-can parses them, because python-can's
+parser stops the whole file at the first bad line (a comment, a line cut in half by a killed writer) and
+silently mis-reads an odd number of hex digits. Bad lines are skipped and counted; the report says where.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+
+from brakesense.vehicle import ConfigError
+
+log = logging.getLogger(__name__)
+
+SUFFIXES = (".log", ".asc", ".blf", ".trc", ".csv", ".mcap")
+
+# (timestamp) interface frame [flag], frame = ID#data | ID#R[len] | ID##<flags><data> (CAN FD)
+_CANDUMP = re.compile(
+    r"^\(\d+\.\d+\)\s+\S+\s+"
+    r"(?:[0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})"
+    r"(?:#(?:[0-9A-Fa-f]{2})*|#R\d{0,2}|##[0-9A-Fa-f](?:[0-9A-Fa-f]{2})*)"
+    r"(?:\s+[TR])?\s*$"
+)
+_CHUNK_LINES = 20000
+
+
+@dataclass
+class ReadReport:
+    """What reading one file found: frames read, lines or records skipped, and whether it was damaged."""
+
+    path: Path
+    frames: int = 0
+    skipped: int = 0
+    comments: int = 0
+    damaged: bool = False
+    problems: list[str] = field(default_factory=list)
+
+    def note(self, problem: str) -> None:
+        if len(self.problems) < 20:
+            self.problems.append(problem)
+
+    def summary(self) -> str:
+        s = f"{self.path.name}: {self.frames} frames"
+        if self.skipped:
+            s += f", {self.skipped} unreadable line(s)/record(s) skipped"
+        if self.damaged:
+            s += " (file damaged: read up to the damage)"
+        return s
+
+
+def read_frames(path: str | Path, report: ReadReport | None = None) -> Iterator[can.Message]:
+    """Yield the frames of one log file in file order; problems go to ``report`` and the log, never raise
+    after the file was opened."""
+    path = Path(path)
+    report = report if report is not None else ReadReport(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such file; give a candump .log, .asc, .blf, .trc, .csv or .mcap file")
+    suffix = path.suffix.lower()
+    if suffix not in SUFFIXES:
+        raise ConfigError(f"{path}: unknown log format '{suffix}'; use one of {', '.join(SUFFIXES)}")
+    if suffix == ".log":
+        gen = _read_candump(path, report)
+    elif suffix == ".mcap":
+        from brakesense.replay.mcap_frames import read_mcap_frames
+
+        gen = read_mcap_frames(path, report)
+    else:
+        gen = _read_python_can(path, report)
+    for msg in gen:
+        report.frames += 1
+        yield msg
+    if report.damaged or report.skipped:
+        log.warning("%s; first problems: %s", report.summary(), "; ".join(report.problems[:3]))
+
+
+def _read_candump(path: Path, report: ReadReport) -> Iterator[can.Message]:
+    chunk: list[str] = []
+    with path.open("r", encoding="ascii", errors="replace", newline="") as fh:
+        for lineno, line in enumerate(fh, 1):
+            stripped = line.strip()
+            if not stripped:
+                continue
+            if stripped.startswith("#"):
+                report.comments += 1
+                continue
+            if not _CANDUMP.match(stripped):
+                report.skipped += 1
+                cut = not line.endswith("\n")
+                report.damaged |= cut
+                report.note(f"line {lineno}: {'cut off' if cut else 'not a candump frame'}: {stripped[:60]!r}")
+                continue
+            chunk.append(stripped)
+            if len(chunk) >= _CHUNK_LINES:
+                yield from can.CanutilsLogReader(io.StringIO("\n".join(chunk)))
+                chunk = []
+    if chunk:
+        yield from can.CanutilsLogReader(io.StringIO("\n".join(chunk)))
+
+
+def _read_python_can(path: Path, report: ReadReport) -> Iterator[can.Message]:
+    try:
+        reader = can.LogReader(path)
+    except Exception as exc:  # python-can raises many types for unreadable headers
+        report.damaged = True
+        report.note(f"cannot open: {exc}")
+        log.warning("%s: cannot read (%s)", path, exc)
+        return
+    try:
+        yield from reader
+    except Exception as exc:  # a truncated BLF/ASC ends python-can's generator with an error: keep what came
+        report.damaged = True
+        report.note(f"after frame {report.frames}: {type(exc).__name__}: {exc}")
+    finally:
+        try:
+            reader.stop()
+        except Exception:  # closing a damaged file must not hide the frames already read
+            pass

@@ -1,0 +1,103 @@
+"""Log readers: every format python-can writes, odd but legal candump lines, and damaged files."""
+
+import logging
+from pathlib import Path
+
+import can
+import pytest
+
+from brakesense.replay.readers import ReadReport, read_frames
+from brakesense.vehicle import ConfigError
+
+DATA = Path(__file__).parent / "data"
+RAV4 = Path(__file__).parents[2] / "shared" / "data" / "real" / "toyota_rav4_2018_highway_60s.log"
+
+
+def _messages(n=200):
+    out = []
+    for i in range(n):
+        ext = i % 7 == 0
+        out.append(can.Message(timestamp=100.0 + i * 0.001, arbitration_id=(0x1ABCDE0 + i) if ext else 0x100 + i % 50,
+                               is_extended_id=ext, data=bytes((i + j) % 256 for j in range(i % 9)), channel=0))
+    return out
+
+
+def test_hand_written_candump_with_odd_lines():
+    report = ReadReport(DATA / "odd_but_legal.log")
+    frames = list(read_frames(DATA / "odd_but_legal.log", report))
+    assert report.skipped == 0 and not report.damaged and report.comments == 2
+    assert len(frames) == 10
+    ext = frames[1]
+    assert ext.is_extended_id and ext.arbitration_id == 0x1ABCDEF0 and ext.data == bytes.fromhex("DEADBEEF")
+    assert frames[2].dlc == 0
+    assert frames[3].is_remote_frame and frames[4].is_remote_frame and frames[4].dlc == 4
+    fd = frames[5]
+    assert fd.is_fd and fd.bitrate_switch and len(fd.data) == 20
+    assert frames[6].is_fd and frames[6].error_state_indicator
+    assert frames[7].is_error_frame
+    assert frames[8].channel == "vcan1"
+    assert [f.timestamp for f in frames] == sorted(f.timestamp for f in frames)
+
+
+def test_candump_cut_in_half_keeps_everything_before_and_warns(tmp_path, caplog):
+    good = [f"({1.0 + i / 1000:.6f}) can0 123#{i % 256:02X}11" for i in range(100)]
+    path = tmp_path / "cut.log"
+    path.write_text("\n".join(good) + "\n(1.100000) can0 12")  # writer killed mid-line
+    report = ReadReport(path)
+    with caplog.at_level(logging.WARNING):
+        frames = list(read_frames(path, report))
+    assert len(frames) == 100 and report.damaged and report.skipped == 1
+    assert "cut off" in report.problems[0]
+    assert "damaged" in caplog.text
+
+
+def test_garbage_lines_in_the_middle_are_skipped_not_fatal(tmp_path):
+    path = tmp_path / "mixed.log"
+    path.write_text("(1.000000) can0 123#11\nthis is not a frame\n(1.001000) can0 123#112\n(1.002000) can0 124#22\n")
+    report = ReadReport(path)
+    frames = list(read_frames(path, report))
+    assert [f.arbitration_id for f in frames] == [0x123, 0x124]
+    assert report.skipped == 2  # prose and an odd number of hex digits (python-can alone would mis-read it)
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf", ".trc", ".csv", ".log"])
+def test_every_python_can_format_round_trips(tmp_path, suffix):
+    msgs = _messages()
+    path = tmp_path / f"msgs{suffix}"
+    with can.Logger(path) as writer:
+        for m in msgs:
+            writer(m)
+    frames = list(read_frames(path))
+    assert len(frames) == len(msgs)
+    for a, b in zip(msgs, frames):
+        assert (a.arbitration_id, a.is_extended_id, bytes(a.data)) == (b.arbitration_id, b.is_extended_id, bytes(b.data))
+        # ASC and BLF store times relative to the file's start: the timeline is what must survive.
+        assert b.timestamp - frames[0].timestamp == pytest.approx(a.timestamp - msgs[0].timestamp, abs=1e-5)
+
+
+def test_truncated_blf_reads_up_to_the_damage(tmp_path):
+    path = tmp_path / "t.blf"
+    with can.Logger(path) as writer:
+        for m in _messages(5000):
+            writer(m)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.blf"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    report = ReadReport(cut)
+    frames = list(read_frames(cut, report))
+    assert 0 < len(frames) < 5000
+    assert [f.arbitration_id for f in frames] == [m.arbitration_id for m in _messages(5000)[: len(frames)]]
+
+
+def test_unknown_suffix_and_missing_file_are_config_errors(tmp_path):
+    with pytest.raises(ConfigError, match="unknown log format"):
+        list(read_frames(Path(__file__)))
+    with pytest.raises(ConfigError, match="no such file"):
+        list(read_frames(tmp_path / "absent.log"))
+
+
+@pytest.mark.skipif(not RAV4.is_file(), reason="shared RAV4 log not beside the checkout")
+def test_real_rav4_log_reads_completely():
+    report = ReadReport(RAV4)
+    frames = list(read_frames(RAV4, report))
+    assert len(frames) == 53800 and report.skipped == 0
