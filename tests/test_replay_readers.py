@@ -10,7 +10,7 @@ from brakesense.replay.readers import ReadReport, read_frames
 from brakesense.vehicle import ConfigError
 
 DATA = Path(__file__).parent / "data"
-RAV4 = Path(__file__).parents[2] / "shared" / "data" / "real" / "toyota_rav4_2018_highway_60s.log"
+RAV4 = Path(__file__).parent / "data" / "real" / "toyota_rav4_2018_highway_60s.log"
 
 
 def _messages(n=200):

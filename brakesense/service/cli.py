@@ -1,0 +1,86 @@
+"""``brakesense serve``: the live CAN estimation service.
+
+    brakesense serve [--config FILE] [--interface socketcan] [--channel can0] [--record DIR] [--realtime]
+
+Exits 0 on SIGTERM/SIGINT (clean stop: last status frame, recording finished), 1 when the bus fails, 2 on a
+configuration error (one line on stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+from pathlib import Path
+
+log = logging.getLogger("brakesense.serve")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default="c_class_can",
+                   help="service configuration TOML, or a shipped name (default: c_class_can)")
+    p.add_argument("--interface", help="python-can interface (overrides the configuration), e.g. socketcan, "
+                                       "virtual, udp_multicast")
+    p.add_argument("--channel", help="CAN channel (overrides the configuration), e.g. can0")
+    p.add_argument("--record", type=Path, metavar="DIR", help="record MCAP files into DIR")
+    p.add_argument("--realtime", action="store_true", help="run the loop with SCHED_FIFO (needs CAP_SYS_NICE)")
+    p.add_argument("--rt-priority", type=int, default=50, help="SCHED_FIFO priority with --realtime (1-99)")
+    p.add_argument("--friction-model", type=Path, help="friction ONNX model (overrides the configuration)")
+    p.add_argument("--listen-only", action="store_true", help="estimate and record, send nothing")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (tests)")
+
+
+def build_service(args, *, bus=None, ann=None, wall_clock_stamps: bool = True):
+    """Configuration, estimator, recorder and bus from the command line (errors: ConfigError)."""
+    from dataclasses import replace
+
+    from brakesense.service.config import load_config
+    from brakesense.service.live import LiveService
+    from brakesense.service.recorder import McapRecorder
+    from brakesense.vehicle import ConfigError
+
+    cfg = load_config(args.config)
+    changes = {}
+    if args.interface:
+        changes["interface"] = args.interface
+    if args.channel:
+        changes["channel"] = args.channel
+    if args.friction_model:
+        changes["friction_model"] = args.friction_model
+    if getattr(args, "listen_only", False):
+        changes["output"] = replace(cfg.output, enabled=False)
+    if changes:
+        cfg = cfg.with_(**changes)
+    if not 1 <= args.rt_priority <= 99:
+        raise ConfigError(f"--rt-priority {args.rt_priority}: use 1..99")
+    record_dir = args.record or cfg.record.dir
+    recorder = None
+    if record_dir is not None:
+        recorder = McapRecorder(record_dir, cfg.record, metadata={
+            "config": cfg.source, "vehicle": cfg.vehicle.name, "dbc": str(cfg.dbc_path),
+            "interface": f"{cfg.interface}:{cfg.channel}", "tick_ms": cfg.tick_ms,
+            "cycle_ms": cfg.output.cycle_ms})
+    svc = LiveService(cfg, bus=bus, ann=ann, recorder=recorder, realtime=args.realtime,
+                      rt_priority=args.rt_priority, wall_clock_stamps=wall_clock_stamps)
+    return svc
+
+
+def run(args: argparse.Namespace) -> int:
+    svc = build_service(args)
+    if svc.recorder is not None:
+        svc.recorder.start()
+
+    def _stop(signum, _frame):
+        log.info("signal %d: stopping", signum)
+        svc.stop()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        return svc.run(max_s=args.duration)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if svc.recorder is not None:
+            svc.recorder.stop()
+            for p in svc.recorder.files:
+                log.info("recording: %s", p)

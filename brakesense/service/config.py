@@ -1,0 +1,479 @@
+"""Service configuration (TOML): the vehicle, the CAN signals that feed the estimator, what it sends.
+
+A file names a vehicle (shipped name or path), a DBC (any car's DBC: shipped name or path) and, for each
+estimator input, the message and signal that carry it plus the unit conversion to SI. Paths are relative
+to the configuration file. The shipped example is ``brakesense/data/configs/c_class_can.toml`` (the
+simulator's car on ``dbc/brakesense.dbc``); :func:`load_config` takes a path or a shipped name.
+
+Inputs (``[inputs.NAME]`` tables, or inline tables under ``[inputs]``)::
+
+    NAME = { message = "ESC_WheelSpeeds", signal = "WhlSpd_FL", unit = "km/h" }
+
+* ``message``, ``signal``: DBC names. ``signal`` may be a list: the values are added (coarse + fine signals,
+  e.g. Toyota's ``STEER_ANGLE + STEER_FRACTION``); all must be in the same message.
+* conversion to SI: ``value = sign * UNIT(sum * factor + offset)``. ``unit`` is a named unit (see
+  :data:`UNITS`; default: the DBC signal's unit when it is a known one); ``factor`` (default 1) and
+  ``offset`` (default 0) are applied first, in the signal's own unit (e.g. a yaw-rate bias);
+  ``sign = -1`` flips the axis (a DBC with y to the right, or deceleration positive).
+  Wheel speeds may be given as an angular rate (rad/s, rpm) or as a circumferential speed (km/h, m/s, mph);
+  speeds are divided by the vehicle's ``r_eff_m``.
+* ``timeout_ms``: the value is stale (not used) this long after its last frame (default ``stale_factor``
+  times the message's DBC cycle time ``GenMsgCycleTime``, or 100 ms if the DBC has none).
+* ``range = [lo, hi]`` overrides the DBC signal range (physical units of the DBC); ``check_range = false``
+  turns the range check off (for DBCs with wrong ranges, e.g. ``[0|65535]`` on a signed quantity).
+  Frames with a value outside the range are dropped and counted.
+* ``brake_switch`` only: ``on_values = [1, ...]`` (default: any non-zero value means pressed).
+
+Input names and what happens when one is missing (each degradation is logged once at start and listed in
+:attr:`ServiceConfig.degradations`):
+
+=====================================  =========================================================================
+``wheel_speed_FL|FR|RL|RR``            required
+``brake_pressure`` / ``brake_switch``  at least one; switch only: braking from the switch, pressure NaN
+``vx``                                 vehicle speed; missing: the fastest wheel's circumferential speed
+``ax``, ``ay``                         accelerations (> 0 forward / left); missing: 0 (no load transfer)
+``yaw_rate``                           > 0 to the left; missing: 0
+``swa``                                steering-wheel angle, > 0 left; missing: 0 (straight ahead assumed)
+``deflection_FL|FR|RL|RR``             all four or none; none: mass = ``nominal_mass_kg`` (MassValid = 0)
+=====================================  =========================================================================
+
+Every bad value raises :class:`~brakesense.vehicle.ConfigError` with a one-line message naming the key and
+the fix.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from brakesense.vehicle import BAR, G, WHEELS, ConfigError, VehicleParams, load_vehicle
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "data" / "configs"
+DEFAULT_CONFIG = "c_class_can"
+
+# named units -> (dimension, factor to SI)
+UNITS: dict[str, tuple[str, float]] = {
+    "m/s": ("speed", 1.0), "km/h": ("speed", 1.0 / 3.6), "kph": ("speed", 1.0 / 3.6), "kmh": ("speed", 1.0 / 3.6),
+    "mph": ("speed", 0.44704),
+    "rad/s": ("angular_rate", 1.0), "deg/s": ("angular_rate", math.pi / 180.0), "°/s": ("angular_rate", math.pi / 180.0),
+    "rpm": ("angular_rate", 2.0 * math.pi / 60.0), "1/min": ("angular_rate", 2.0 * math.pi / 60.0),
+    "rad": ("angle", 1.0), "deg": ("angle", math.pi / 180.0), "°": ("angle", math.pi / 180.0),
+    "m/s^2": ("acceleration", 1.0), "m/s2": ("acceleration", 1.0), "m/s²": ("acceleration", 1.0),
+    "g": ("acceleration", G),
+    "Pa": ("pressure", 1.0), "kPa": ("pressure", 1.0e3), "MPa": ("pressure", 1.0e6), "bar": ("pressure", BAR),
+    "mbar": ("pressure", BAR * 1e-3), "psi": ("pressure", 6894.757293168),
+    "m": ("length", 1.0), "cm": ("length", 1.0e-2), "mm": ("length", 1.0e-3),
+    "": ("none", 1.0), "-": ("none", 1.0),
+}
+
+# input name -> accepted dimensions
+INPUTS: dict[str, tuple[str, ...]] = {
+    "vx": ("speed",), "ax": ("acceleration",), "ay": ("acceleration",), "yaw_rate": ("angular_rate",),
+    "swa": ("angle",),
+    **{f"wheel_speed_{w}": ("angular_rate", "speed") for w in WHEELS},
+    "brake_pressure": ("pressure",), "brake_switch": ("none",),
+    **{f"deflection_{w}": ("length",) for w in WHEELS},
+}
+INPUT_NAMES = tuple(INPUTS)
+WHEEL_SPEED_INPUTS = tuple(f"wheel_speed_{w}" for w in WHEELS)
+DEFLECTION_INPUTS = tuple(f"deflection_{w}" for w in WHEELS)
+INPUT_GROUPS = {  # InputStale bit -> inputs (the status frame's bitmask)
+    0: WHEEL_SPEED_INPUTS, 1: ("vx",), 2: ("ax", "ay", "yaw_rate"), 3: ("swa",),
+    4: ("brake_pressure", "brake_switch"), 5: DEFLECTION_INPUTS,
+}
+OUTPUT_MESSAGES = ("BS_Mass", "BS_Mu", "BS_BrakeForce", "BS_WheelLoad")
+STATUS_MESSAGE = "BS_Status"
+_INPUT_KEYS = {"message", "signal", "unit", "factor", "offset", "sign", "timeout_ms", "range", "check_range",
+               "on_values"}
+
+
+def units_of(dims: tuple[str, ...]) -> list[str]:
+    return [u for u, (d, _) in UNITS.items() if d in dims and u not in ("", "-")]
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """One estimator input: where it comes from and ``si = scale * sum(signals) + bias``."""
+
+    name: str
+    message: str
+    signals: tuple[str, ...]
+    scale: float
+    bias: float
+    timeout_ms: float
+    range: tuple[float | None, float | None] | None = None
+    check_range: bool = True
+    on_values: tuple[float, ...] | None = None  # brake_switch: values meaning pressed (None: non-zero)
+    unit: str = ""
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    enabled: bool = True
+    cycle_ms: int = 10
+    status_cycle_ms: int = 100
+    ids: dict[str, int] = field(default_factory=dict)  # message name -> CAN ID (overrides of the DBC)
+    extended_ids: bool = False
+    dbc_path: Path | None = None  # None: the shipped brakesense.dbc
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    dir: Path | None = None
+    chunk_kib: int = 64
+    rotate_mib: float = 256.0
+    rotate_min: float = 60.0
+    keep_mib: float = 4096.0  # delete the oldest recordings beyond this total (0: keep everything)
+    flush_ms: float = 100.0
+    raw: bool = True
+    inputs: bool = True
+    estimates: bool = True
+    queue_size: int = 200_000
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    source: str
+    vehicle: VehicleParams
+    vehicle_ref: str
+    dbc_path: Path
+    inputs: dict[str, InputSpec]
+    nominal_mass_kg: float
+    output: OutputConfig = field(default_factory=OutputConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
+    interface: str = "socketcan"
+    channel: str = "can0"
+    tick_ms: int = 1
+    stale_factor: float = 3.0
+    silence_timeout_ms: float = 500.0
+    late_ms: float = 1.0
+    friction_model: Path | None = None
+    tire_map: Path | None = None
+    brake_pressure_threshold_Pa: float = 0.5 * BAR
+    mu_prior: float = 1.0
+    degradations: tuple[str, ...] = ()
+
+    @property
+    def has_suspension(self) -> bool:
+        return all(k in self.inputs for k in DEFLECTION_INPUTS)
+
+    @property
+    def brake_switch_only(self) -> bool:
+        return "brake_pressure" not in self.inputs
+
+    def with_(self, **changes) -> "ServiceConfig":
+        return replace(self, **changes)
+
+
+# --- helpers -----------------------------------------------------------------------------------------
+def _num(v, where: str, lo: float | None = None, hi: float | None = None, integer: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ConfigError(f"{where} must be a {'whole ' if integer else ''}number, got {v!r}")
+    if integer and int(v) != v:
+        raise ConfigError(f"{where} must be a whole number, got {v!r}")
+    if lo is not None and v < lo or hi is not None and v > hi:
+        rng = f"between {lo:g} and {hi:g}" if lo is not None and hi is not None else (f">= {lo:g}" if lo is not None else f"<= {hi:g}")
+        raise ConfigError(f"{where} must be {rng}, got {v!r}")
+    return int(v) if integer else float(v)
+
+
+def _bool(v, where: str) -> bool:
+    if not isinstance(v, bool):
+        raise ConfigError(f"{where} must be true or false, got {v!r}")
+    return v
+
+
+def _str(v, where: str) -> str:
+    if not isinstance(v, str) or not v:
+        raise ConfigError(f"{where} must be a non-empty string, got {v!r}")
+    return v
+
+
+def _table(data: dict, key: str, where: str) -> dict:
+    v = data.get(key, {})
+    if not isinstance(v, dict):
+        raise ConfigError(f"{where}: '{key}' must be a table ([{key}]), got {v!r}")
+    return v
+
+
+def _unknown(table: dict, allowed: set[str], where: str) -> None:
+    extra = sorted(set(table) - allowed)
+    if extra:
+        raise ConfigError(f"{where}: unknown key '{extra[0]}'; valid keys: {', '.join(sorted(allowed))}")
+
+
+def _resolve(base: Path | None, p: str) -> Path:
+    q = Path(p).expanduser()
+    return q if q.is_absolute() or base is None else base / q
+
+
+def resolve_config_path(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    if not p.suffix:
+        q = CONFIG_DIR / f"{name_or_path}.toml"
+        if q.is_file():
+            return q
+    shipped = ", ".join(sorted(q.stem for q in CONFIG_DIR.glob("*.toml")))
+    raise ConfigError(f"configuration '{name_or_path}' not found; give a TOML path or a shipped name ({shipped})")
+
+
+def load_config(name_or_path: str | Path = DEFAULT_CONFIG, **overrides) -> ServiceConfig:
+    """Read and check a service configuration file (path or shipped name)."""
+    path = resolve_config_path(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc}); fix the syntax") from exc
+    return config_from_dict(data, str(path), path.parent, **overrides)
+
+
+def config_from_dict(data: dict, source: str = "<config>", base_dir: Path | None = None, **overrides) -> ServiceConfig:
+    """Build a :class:`ServiceConfig` from a parsed TOML table (paths relative to ``base_dir``)."""
+    from brakesense.service.codec import load_dbc
+
+    _unknown(data, {"vehicle", "nominal_mass_kg", "can", "inputs", "output", "estimator", "service", "record"},
+             source)
+    # vehicle
+    vref = data.get("vehicle", "c_class")
+    if not isinstance(vref, str):
+        raise ConfigError(f"{source}: 'vehicle' must be a shipped vehicle name or a path to a vehicle TOML, got {vref!r}")
+    vpath = _resolve(base_dir, vref) if Path(vref).suffix else vref
+    vehicle = load_vehicle(vpath)
+    # CAN
+    can = _table(data, "can", source)
+    _unknown(can, {"interface", "channel", "dbc"}, f"{source} [can]")
+    interface = _str(can.get("interface", "socketcan"), f"{source}: [can] interface")
+    channel = _str(str(can.get("channel", "can0")), f"{source}: [can] channel")
+    dbc_ref = _str(can.get("dbc", "brakesense"), f"{source}: [can] dbc")
+    dbc_path = _dbc_path(dbc_ref, base_dir, f"{source}: [can] dbc")
+    db = load_dbc(dbc_path)
+    # service
+    svc = _table(data, "service", source)
+    _unknown(svc, {"tick_ms", "stale_factor", "silence_timeout_ms", "late_ms"}, f"{source} [service]")
+    tick_ms = _num(svc.get("tick_ms", 1), f"{source}: [service] tick_ms", 1, 10, integer=True)
+    stale_factor = _num(svc.get("stale_factor", 3.0), f"{source}: [service] stale_factor", 1.0, 100.0)
+    silence_ms = _num(svc.get("silence_timeout_ms", 500.0), f"{source}: [service] silence_timeout_ms", 10.0, 60000.0)
+    late_ms = _num(svc.get("late_ms", 1.0), f"{source}: [service] late_ms", 0.1, 1000.0)
+    # inputs
+    inputs_t = _table(data, "inputs", source)
+    inputs: dict[str, InputSpec] = {}
+    for name, spec in inputs_t.items():
+        if name not in INPUTS:
+            raise ConfigError(f"{source}: unknown input '[inputs.{name}]'; inputs are: {', '.join(INPUT_NAMES)}")
+        inputs[name] = _parse_input(name, spec, db, vehicle, stale_factor, f"{source}: [inputs.{name}]")
+    degradations = _check_inputs(inputs, source)
+    # mass
+    nominal = data.get("nominal_mass_kg", vehicle.m_empty_kg)
+    nominal = _num(nominal, f"{source}: nominal_mass_kg", vehicle.m_unsprung_total_kg + 1.0, 20000.0)
+    if not all(k in inputs for k in DEFLECTION_INPUTS):
+        degradations.append(f"no suspension deflection inputs: the mass is the configured nominal "
+                            f"{nominal:g} kg (set nominal_mass_kg; BS_Mass.MassNominal = 1)")
+    # output
+    output = _parse_output(_table(data, "output", source), base_dir, inputs, db, f"{source} [output]")
+    # estimator
+    est = _table(data, "estimator", source)
+    _unknown(est, {"friction_model", "tire_map", "brake_pressure_threshold_bar", "mu_prior"}, f"{source} [estimator]")
+    fm = est.get("friction_model")
+    fm = _resolve(base_dir, _str(fm, f"{source}: [estimator] friction_model")) if fm is not None else None
+    tm = est.get("tire_map")
+    tm = _resolve(base_dir, _str(tm, f"{source}: [estimator] tire_map")) if tm is not None else None
+    thr = _num(est.get("brake_pressure_threshold_bar", 0.5), f"{source}: [estimator] brake_pressure_threshold_bar",
+               0.01, 50.0)
+    mu_prior = _num(est.get("mu_prior", 1.0), f"{source}: [estimator] mu_prior", 0.05, 2.0)
+    # recorder
+    record = _parse_record(_table(data, "record", source), base_dir, f"{source} [record]")
+    cfg = ServiceConfig(source=source, vehicle=vehicle, vehicle_ref=vref, dbc_path=dbc_path, inputs=inputs,
+                        nominal_mass_kg=nominal, output=output, record=record, interface=interface, channel=channel,
+                        tick_ms=tick_ms, stale_factor=stale_factor, silence_timeout_ms=silence_ms, late_ms=late_ms,
+                        friction_model=fm, tire_map=tm, brake_pressure_threshold_Pa=thr * BAR, mu_prior=mu_prior,
+                        degradations=tuple(degradations))
+    return cfg.with_(**overrides) if overrides else cfg
+
+
+def _dbc_path(ref: str, base_dir: Path | None, where: str) -> Path:
+    from brakesense.service.codec import DBC_DIR
+
+    if not Path(ref).suffix:
+        p = DBC_DIR / f"{ref}.dbc"
+        if p.is_file():
+            return p
+    p = _resolve(base_dir, ref)
+    if not p.is_file():
+        shipped = ", ".join(sorted(q.stem for q in DBC_DIR.glob("*.dbc")))
+        raise ConfigError(f"{where}: DBC '{ref}' not found (looked for {p}); give a path relative to the "
+                          f"configuration file or a shipped name ({shipped})")
+    return p
+
+
+def _parse_input(name: str, spec, db, vehicle: VehicleParams, stale_factor: float, where: str) -> InputSpec:
+    if not isinstance(spec, dict):
+        raise ConfigError(f"{where} must be a table like {{ message = \"...\", signal = \"...\", unit = \"...\" }}, "
+                          f"got {spec!r}")
+    _unknown(spec, _INPUT_KEYS, where)
+    if "message" not in spec or "signal" not in spec:
+        raise ConfigError(f"{where} needs 'message' and 'signal' (names in the DBC)")
+    mname = _str(spec["message"], f"{where} message")
+    try:
+        msg = db.get_message_by_name(mname)
+    except KeyError:
+        close = _close(mname, [m.name for m in db.messages])
+        raise ConfigError(f"{where}: message '{mname}' is not in the DBC{close}") from None
+    sigs = spec["signal"]
+    sigs = [sigs] if isinstance(sigs, str) else sigs
+    if not isinstance(sigs, list) or not sigs or not all(isinstance(s, str) and s for s in sigs):
+        raise ConfigError(f"{where}: 'signal' must be a signal name or a list of names, got {spec['signal']!r}")
+    names = [s.name for s in msg.signals]
+    dbc_units = []
+    for s in sigs:
+        if s not in names:
+            raise ConfigError(f"{where}: message '{mname}' has no signal '{s}'{_close(s, names)}")
+        dbc_units.append(msg.get_signal_by_name(s).unit or "")
+    dims = INPUTS[name]
+    if "unit" in spec:
+        unit = spec["unit"]
+        if not isinstance(unit, str) or unit not in UNITS:
+            raise ConfigError(f"{where}: unknown unit {unit!r}; use one of: {', '.join(units_of(dims)) or 'none'}")
+    elif name == "brake_switch":
+        unit = ""
+    elif "factor" in spec:
+        unit = _si_unit(dims[0])  # factor given, no unit: the factor converts to SI
+    elif dbc_units[0] in UNITS and UNITS[dbc_units[0]][0] in dims:
+        unit = dbc_units[0]
+    elif dbc_units[0] in UNITS and dbc_units[0] not in ("", "-"):
+        raise ConfigError(f"{where}: signal '{sigs[0]}' is in {dbc_units[0]!r}, an {UNITS[dbc_units[0]][0]} unit but "
+                          f"{name} needs {' or '.join(dims)}; map the signal that carries it, or set unit = ... "
+                          f"if the DBC's unit is wrong")
+    else:
+        raise ConfigError(f"{where}: the DBC unit of '{sigs[0]}' is {dbc_units[0]!r}, which brakesense cannot "
+                          f"convert; add unit = one of {', '.join(units_of(dims))} (or factor = ... to SI)")
+    dim, k_unit = UNITS[unit]
+    if dim not in dims:
+        raise ConfigError(f"{where}: unit '{unit}' is a {dim} unit but {name} needs {' or '.join(dims)}; use one of: "
+                          f"{', '.join(units_of(dims)) or 'no unit'}")
+    factor = _num(spec.get("factor", 1.0), f"{where} factor")
+    if factor == 0:
+        raise ConfigError(f"{where} factor must not be 0")
+    offset = _num(spec.get("offset", 0.0), f"{where} offset")
+    sign = spec.get("sign", 1)
+    if sign not in (1, -1) or isinstance(sign, bool):
+        raise ConfigError(f"{where} sign must be 1 or -1, got {sign!r}")
+    scale = sign * k_unit * factor
+    bias = sign * k_unit * offset
+    if name.startswith("wheel_speed_") and dim == "speed":
+        scale /= vehicle.r_eff_m  # circumferential speed -> spin speed
+        bias /= vehicle.r_eff_m
+    cycle = msg.cycle_time
+    default_timeout = stale_factor * cycle if cycle else 100.0
+    timeout = _num(spec.get("timeout_ms", default_timeout), f"{where} timeout_ms", 1.0, 60000.0)
+    rng = spec.get("range")
+    if rng is not None:
+        if not (isinstance(rng, list) and len(rng) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                               for v in rng) and rng[0] < rng[1]):
+            raise ConfigError(f"{where} range must be [low, high] with low < high (DBC units), got {rng!r}")
+        rng = (float(rng[0]), float(rng[1]))
+    check = _bool(spec.get("check_range", True), f"{where} check_range")
+    on_values = spec.get("on_values")
+    if on_values is not None:
+        if name != "brake_switch":
+            raise ConfigError(f"{where}: on_values only applies to brake_switch; remove it")
+        if not (isinstance(on_values, list) and on_values and all(isinstance(v, (int, float)) for v in on_values)):
+            raise ConfigError(f"{where} on_values must be a list of numbers, e.g. [1], got {on_values!r}")
+        on_values = tuple(float(v) for v in on_values)
+    return InputSpec(name, mname, tuple(sigs), scale, bias, timeout, rng, check, on_values, unit)
+
+
+def _si_unit(dim: str) -> str:
+    return {"speed": "m/s", "angular_rate": "rad/s", "angle": "rad", "acceleration": "m/s^2", "pressure": "Pa",
+            "length": "m", "none": ""}[dim]
+
+
+def _close(name: str, options: list[str]) -> str:
+    import difflib
+
+    m = difflib.get_close_matches(name, options, n=3)
+    return f"; did you mean {', '.join(repr(x) for x in m)}?" if m else f"; it has: {', '.join(sorted(options)[:12])}" + (
+        ", ..." if len(options) > 12 else "")
+
+
+def _check_inputs(inputs: dict[str, InputSpec], source: str) -> list[str]:
+    missing = [k for k in WHEEL_SPEED_INPUTS if k not in inputs]
+    if missing:
+        raise ConfigError(f"{source}: [inputs] lacks {', '.join(missing)}; the four wheel speeds are required "
+                          f"(e.g. {missing[0]} = {{ message = \"...\", signal = \"...\", unit = \"km/h\" }})")
+    if "brake_pressure" not in inputs and "brake_switch" not in inputs:
+        raise ConfigError(f"{source}: [inputs] needs brake_pressure or brake_switch (or both) to know when the "
+                          f"driver brakes")
+    defl = [k for k in DEFLECTION_INPUTS if k in inputs]
+    if defl and len(defl) != 4:
+        raise ConfigError(f"{source}: [inputs] has {', '.join(defl)} but not all four deflection inputs; map "
+                          f"deflection_FL, _FR, _RL and _RR, or none")
+    out = []
+    if "brake_pressure" not in inputs:
+        out.append("no brake pressure input: braking is detected from the brake switch only "
+                   "(BS_Mass.BrakeSwitchOnly = 1)")
+    if "vx" not in inputs:
+        out.append("no vehicle speed input: vx = the fastest wheel's circumferential speed (biased during braking)")
+    for k, what in (("ax", "longitudinal load transfer"), ("ay", "lateral load transfer"),
+                    ("yaw_rate", "wheel-axle speed correction"), ("swa", "steering checks")):
+        if k not in inputs:
+            out.append(f"no {k} input: 0 is used (no {what})")
+    return out
+
+
+def _parse_output(t: dict, base_dir: Path | None, inputs: dict[str, InputSpec], in_db, where: str) -> OutputConfig:
+    from brakesense.service.codec import load_dbc
+
+    _unknown(t, {"enabled", "cycle_ms", "status_cycle_ms", "ids", "extended_ids", "dbc"}, where)
+    enabled = _bool(t.get("enabled", True), f"{where} enabled")
+    cycle = _num(t.get("cycle_ms", 10), f"{where} cycle_ms", 1, 1000, integer=True)
+    status = _num(t.get("status_cycle_ms", 100), f"{where} status_cycle_ms", 10, 10000, integer=True)
+    ext = _bool(t.get("extended_ids", False), f"{where} extended_ids")
+    dbc = t.get("dbc")
+    dbc_path = _dbc_path(_str(dbc, f"{where} dbc"), base_dir, f"{where} dbc") if dbc is not None else None
+    db = load_dbc(dbc_path)
+    names = {m.name: m for m in db.messages}
+    for m in (*OUTPUT_MESSAGES, STATUS_MESSAGE):
+        if m not in names:
+            raise ConfigError(f"{where} dbc: the output DBC lacks message '{m}'; use dbc/brakesense.dbc or a copy of it")
+    ids_t = t.get("ids", {})
+    if not isinstance(ids_t, dict):
+        raise ConfigError(f"{where} ids must be a table of message = CAN ID, e.g. BS_Mass = 0x3A0")
+    limit = 0x1FFFFFFF if ext else 0x7FF
+    ids = {m: names[m].frame_id for m in (*OUTPUT_MESSAGES, STATUS_MESSAGE)}
+    for k, v in ids_t.items():
+        if k not in ids:
+            raise ConfigError(f"{where} ids: unknown message '{k}'; output messages: {', '.join(ids)}")
+        ids[k] = _num(v, f"{where} ids.{k}", 0, limit, integer=True)
+    seen: dict[int, str] = {}
+    for k, v in ids.items():
+        if v in seen:
+            raise ConfigError(f"{where} ids: {k} and {seen[v]} both use CAN ID {v:#x}; give each its own ID")
+        seen[v] = k
+    in_ids = {in_db.get_message_by_name(s.message).frame_id: s.message for s in inputs.values()}
+    for k, v in ids.items():
+        if v in in_ids:
+            raise ConfigError(f"{where} ids.{k} = {v:#x} is also the input message {in_ids[v]}; choose a free CAN ID")
+    return OutputConfig(enabled, cycle, status, ids, ext, dbc_path)
+
+
+def _parse_record(t: dict, base_dir: Path | None, where: str) -> RecordConfig:
+    _unknown(t, {"dir", "chunk_kib", "rotate_mib", "rotate_min", "keep_mib", "flush_ms", "raw", "inputs",
+                 "estimates", "queue_size"}, where)
+    d = t.get("dir")
+    d = _resolve(base_dir, _str(d, f"{where} dir")) if d is not None else None
+    return RecordConfig(
+        dir=d,
+        chunk_kib=_num(t.get("chunk_kib", 64), f"{where} chunk_kib", 4, 16384, integer=True),
+        rotate_mib=_num(t.get("rotate_mib", 256.0), f"{where} rotate_mib", 0.01, 1.0e6),
+        rotate_min=_num(t.get("rotate_min", 60.0), f"{where} rotate_min", 0.01, 1.0e6),
+        keep_mib=_num(t.get("keep_mib", 4096.0), f"{where} keep_mib", 0.0, 1.0e9),
+        flush_ms=_num(t.get("flush_ms", 100.0), f"{where} flush_ms", 10.0, 10000.0),
+        raw=_bool(t.get("raw", True), f"{where} raw"),
+        inputs=_bool(t.get("inputs", True), f"{where} inputs"),
+        estimates=_bool(t.get("estimates", True), f"{where} estimates"),
+        queue_size=_num(t.get("queue_size", 200_000), f"{where} queue_size", 1000, 10_000_000, integer=True),
+    )

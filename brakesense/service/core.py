@@ -1,0 +1,405 @@
+"""The service core: frames in, 1 ms estimator ticks of data time, estimate frames out.
+
+One class, :class:`ServiceCore`, drives both the live loop (:mod:`brakesense.service.live`) and offline
+replay (:func:`run_frames`), so the same frames give the same output frames bit for bit.
+
+Ticks. Data time is the frames' timestamps in integer microseconds. Tick ``n`` stands for data time
+``T_n = n * tick`` and sees every frame stamped ``<= T_n``. A frame stamped ``t`` belongs to slot
+``ceil(t / tick)``; when it arrives, every tick before its slot is run first, in order (late ticks are
+caught up, never skipped), then the frame is applied. Nothing depends on the wall clock: tick boundaries
+come only from frame timestamps (and from :class:`~.frames.Advance` records, which the live loop emits and
+records when the bus is silent). The first tick is the first frame's slot. A forward jump of more than
+``MAX_GAP_S`` in data time (log concatenation, clock step) restarts the tick grid and resets the estimator;
+a frame stamped more than ``MAX_BACK_S`` before the current tick (the clock stepped back) restarts the grid
+and keeps the estimator's state (both counted in ``stats.time_jumps``); a frame stamped slightly before the
+current tick is applied to the next tick and counted (``stats.late_frames``).
+
+Inputs (:class:`InputAggregator`). Each decoded signal updates the latest value of its input (SI units,
+via the configuration's conversion) and the time until which it stays fresh (frame time + timeout). At a
+tick, stale inputs read NaN (brake switch: released); inputs the configuration does not map use the
+fallbacks documented in :mod:`brakesense.service.config`.
+
+Outputs. Every ``cycle_ms`` (ticks with ``n % cycle_ticks == 0``) the four estimate frames, every
+``status_cycle_ms`` the status frame; stamped with the tick's data time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from brakesense.service.codec import EXT_FLAG, FrameDecoder, load_dbc
+from brakesense.service.config import (
+    DEFLECTION_INPUTS,
+    INPUT_GROUPS,
+    INPUT_NAMES,
+    WHEEL_SPEED_INPUTS,
+    ServiceConfig,
+)
+from brakesense.service.frames import Advance, Frame, as_frame
+from brakesense.service.outputs import OutputEncoder, RecorderState, ServiceState
+from brakesense.vehicle import ConfigError
+
+NAN = math.nan
+MAX_GAP_S = 5.0  # a forward jump of data time beyond this restarts the tick grid and resets the estimator
+MAX_BACK_S = 0.1  # a frame stamped this much before the current tick: the clock stepped back, restart the grid
+SLOT = {name: i for i, name in enumerate(INPUT_NAMES)}
+_VX, _AX, _AY, _YAW, _SWA = (SLOT[k] for k in ("vx", "ax", "ay", "yaw_rate", "swa"))
+_W = tuple(SLOT[k] for k in WHEEL_SPEED_INPUTS)
+_BP, _BS = SLOT["brake_pressure"], SLOT["brake_switch"]
+_D = tuple(SLOT[k] for k in DEFLECTION_INPUTS)
+
+
+class InputAggregator:
+    """Latest value and freshness per estimator input, fed by decoded frames."""
+
+    def __init__(self, cfg: ServiceConfig, db=None) -> None:
+        db = db if db is not None else load_dbc(cfg.dbc_path)
+        wanted: dict[str, list[str]] = {}
+        ranges: dict[str, dict] = {}
+        unchecked: dict[str, list[str]] = {}
+        for spec in cfg.inputs.values():
+            sigs = wanted.setdefault(spec.message, [])
+            for s in spec.signals:
+                if s not in sigs:
+                    sigs.append(s)
+                if spec.range is not None:
+                    ranges.setdefault(spec.message, {})[s] = spec.range
+                if not spec.check_range:
+                    unchecked.setdefault(spec.message, []).append(s)
+        self.decoder = FrameDecoder(db, wanted, ranges, unchecked)
+        n = len(INPUT_NAMES)
+        self.values = [NAN] * n
+        self.until = [-(1 << 62)] * n  # fresh while t_us <= until
+        self.timeout_us = [0] * n
+        self.configured = [False] * n
+        routes: dict[int, list] = {}
+        for spec in cfg.inputs.values():
+            i = SLOT[spec.name]
+            mc = self.decoder.by_name[spec.message]
+            pos = tuple(mc.signal_names.index(s) for s in spec.signals)
+            self.configured[i] = True
+            self.timeout_us[i] = int(round(spec.timeout_ms * 1000))
+            switch = spec.name == "brake_switch"
+            on = spec.on_values if switch else None
+            routes.setdefault(mc.frame_id | (EXT_FLAG if mc.is_extended else 0), []).append(
+                (i, pos, spec.scale, spec.bias, switch, on))
+        self.routes = {k: (self.decoder.by_key[k], tuple(v)) for k, v in routes.items()}
+        self.r_eff = cfg.vehicle.r_eff_m
+        self.stale_groups = [(1 << bit, [SLOT[k] for k in names if self.configured[SLOT[k]]])
+                             for bit, names in INPUT_GROUPS.items()]
+        self.stale_groups = [(b, s) for b, s in self.stale_groups if s]
+        self.ever_fresh = False
+        self.applied = 0
+
+    @property
+    def frame_ids(self) -> list[tuple[int, bool]]:
+        return [(mc.frame_id, mc.is_extended) for mc, _ in self.routes.values()]
+
+    @property
+    def errors(self) -> dict[str, int]:
+        return self.decoder.errors
+
+    def apply(self, f: Frame) -> bool:
+        """Decode one frame into the inputs; False when it was dropped or not an input frame."""
+        dec = self.decoder
+        if f.is_error:
+            dec.errors["error_frame"] += 1
+            return False
+        entry = self.routes.get(f.can_id | EXT_FLAG if f.is_extended else f.can_id)
+        if entry is None:
+            dec.ignored += 1
+            return False
+        if f.is_remote:
+            dec.errors["remote_frame"] += 1
+            return False
+        mc, routes = entry
+        r = mc.decode_checked(f.data)
+        if type(r) is int:
+            dec.errors[("dlc", "range", "nan")[r - 1]] += 1
+            return False
+        dec.decoded += 1
+        values = self.values
+        until = self.until
+        t = f.t_us
+        for i, pos, scale, bias, switch, on in routes:
+            if len(pos) == 1:
+                v = r[pos[0]]
+            else:
+                v = 0.0
+                for p in pos:
+                    v += r[p]
+            if switch:
+                v = (1.0 if v != 0 else 0.0) if on is None else (1.0 if v in on else 0.0)
+            else:
+                v = v * scale + bias
+            values[i] = v
+            until[i] = t + self.timeout_us[i]
+        self.applied += 1
+        return True
+
+    def fill(self, t: int, s) -> int:
+        """Write the inputs at data time ``t`` into SensorSample ``s``; returns the stale-group bitmask."""
+        v = self.values
+        u = self.until
+        c = self.configured
+        om = s.omega_radps
+        wheels_fresh = True
+        for k in range(4):
+            i = _W[k]
+            if t <= u[i]:
+                om[k] = v[i]
+            else:
+                om[k] = NAN
+                wheels_fresh = False
+        if c[_VX]:
+            s.vx_mps = v[_VX] if t <= u[_VX] else NAN
+        else:
+            s.vx_mps = max(om) * self.r_eff if wheels_fresh else NAN
+        s.ax_mps2 = (v[_AX] if t <= u[_AX] else NAN) if c[_AX] else 0.0
+        s.ay_mps2 = (v[_AY] if t <= u[_AY] else NAN) if c[_AY] else 0.0
+        s.yaw_rate_radps = (v[_YAW] if t <= u[_YAW] else NAN) if c[_YAW] else 0.0
+        s.swa_rad = (v[_SWA] if t <= u[_SWA] else NAN) if c[_SWA] else 0.0
+        s.brake_pressure_Pa = v[_BP] if c[_BP] and t <= u[_BP] else NAN
+        s.brake_on = bool(c[_BS] and t <= u[_BS] and v[_BS] > 0.5)
+        d = s.deflection_m
+        for k in range(4):
+            i = _D[k]
+            d[k] = v[i] if c[i] and t <= u[i] else NAN
+        mask = 0
+        for bit, slots in self.stale_groups:
+            for i in slots:
+                if t > u[i]:
+                    mask |= bit
+                    break
+        if wheels_fresh:
+            self.ever_fresh = True
+        return mask
+
+
+@dataclass
+class CoreStats:
+    frames: int = 0
+    ticks: int = 0
+    late_frames: int = 0
+    time_jumps: int = 0
+    advances: int = 0
+    late_ticks: int = 0  # live only: ticks run more than late_ms behind the bus
+    lag_max_us: int = 0
+    lag_hist: list = field(default_factory=lambda: [0] * 8)  # <0.1, <0.3, <1, <3, <10, <30, <100 ms, more
+    outputs: int = 0
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+_LAG_EDGES_US = (100, 300, 1000, 3000, 10000, 30000, 100000)
+
+
+def build_estimator(cfg: ServiceConfig, ann=None, tire_map=None):
+    """The estimation core for a configuration (friction model and tire map files are read here, once)."""
+    from brakesense.estimation import (
+        DEFAULT_MODEL_PATH,
+        Estimator,
+        EstimatorConfig,
+        FrictionModelError,
+        FrictionModelNotFound,
+        MassConfig,
+        TireMapError,
+    )
+
+    ecfg = EstimatorConfig(dt_s=cfg.tick_ms * 1e-3, brake_pressure_threshold_Pa=cfg.brake_pressure_threshold_Pa,
+                           mu_prior=cfg.mu_prior, mass=MassConfig(nominal_kg=cfg.nominal_mass_kg))
+    try:
+        return Estimator(cfg.vehicle, ecfg, model_path=cfg.friction_model, tire_map_path=cfg.tire_map, ann=ann,
+                         tire_map=tire_map)
+    except FrictionModelNotFound as exc:
+        path = cfg.friction_model or DEFAULT_MODEL_PATH
+        raise ConfigError(f"friction model not found: {path}; train and export it with `brakesense train`, or point "
+                          f"[estimator] friction_model in {cfg.source} (or --friction-model) at an ONNX model") from exc
+    except (FrictionModelError, TireMapError) as exc:
+        raise ConfigError(f"{exc} (configuration {cfg.source}: [estimator])") from exc
+
+
+class ServiceCore:
+    """Frames -> ticks -> estimator -> output frames (see the module doc). Not thread-safe: one owner."""
+
+    def __init__(self, cfg: ServiceConfig, *, estimator=None, ann=None, recorder=None, clock_us=None) -> None:
+        from brakesense.estimation import SensorSample
+
+        self.cfg = cfg
+        tick_ms = cfg.tick_ms
+        if cfg.output.cycle_ms % tick_ms or cfg.output.status_cycle_ms % tick_ms:
+            raise ConfigError(f"{cfg.source}: [output] cycle_ms ({cfg.output.cycle_ms}) and status_cycle_ms "
+                              f"({cfg.output.status_cycle_ms}) must be multiples of [service] tick_ms ({tick_ms})")
+        self.agg = InputAggregator(cfg)
+        self.est = estimator if estimator is not None else build_estimator(cfg, ann=ann)
+        if abs(self.est.dt - tick_ms * 1e-3) > 1e-12:
+            raise ConfigError(f"estimator dt {self.est.dt} s differs from [service] tick_ms = {tick_ms}")
+        self.enc = OutputEncoder(cfg)
+        self.tick_us = tick_ms * 1000
+        self.cycle_ticks = cfg.output.cycle_ms // tick_ms
+        self.status_ticks = cfg.output.status_cycle_ms // tick_ms
+        self.outputs_enabled = cfg.output.enabled
+        self.max_gap_ticks = int(MAX_GAP_S * 1e6) // self.tick_us
+        self.max_back_ticks = int(MAX_BACK_S * 1e6) // self.tick_us
+        self.next_tick: int | None = None
+        self.stats = CoreStats()
+        self.recorder = recorder
+        self.clock_us = clock_us  # live: wall clock in the frames' time base (late-tick accounting)
+        self.late_us = int(cfg.late_ms * 1000)
+        self.sample = SensorSample(NAN, NAN, NAN, NAN, NAN, [NAN] * 4, False, NAN, [NAN] * 4)
+        self.stale_mask = 0
+        self.state = ServiceState.INIT
+        self.last_estimate = None
+        self._rec_inputs = recorder is not None and cfg.record.inputs
+        self._rec_est = recorder is not None and cfg.record.estimates
+        self._rec_raw = recorder is not None and cfg.record.raw
+
+    # --- feeding -------------------------------------------------------------------------------
+    def process(self, item, out: list) -> None:
+        """One frame (or Advance) in; due output frames appended to ``out``."""
+        if item.__class__ is not Frame:
+            item = as_frame(item)
+            if item.__class__ is Advance:
+                self.advance(item.t_us, out)
+                return
+        self.on_frame(item, out)
+
+    def on_frame(self, f: Frame, out: list) -> None:
+        tick = self.tick_us
+        slot = -(-f.t_us // tick)
+        nt = self.next_tick
+        st = self.stats
+        st.frames += 1
+        if self._rec_raw:
+            self.recorder.put(("rx", f))
+        if nt is None:
+            self.next_tick = slot
+        elif slot > nt:
+            if slot - nt > self.max_gap_ticks:
+                self._jump(slot)
+            else:
+                self._run_until(slot, out)
+                clock = self.clock_us
+                if clock is not None:
+                    lag = clock() - f.t_us
+                    if lag > st.lag_max_us:
+                        st.lag_max_us = lag
+                    h = st.lag_hist
+                    for b, edge in enumerate(_LAG_EDGES_US):
+                        if lag < edge:
+                            h[b] += 1
+                            break
+                    else:
+                        h[7] += 1
+                    if lag > self.late_us:
+                        st.late_ticks += slot - nt
+        elif slot < nt:
+            if nt - slot > self.max_back_ticks:  # the clock stepped back: restart the grid, keep the state
+                st.time_jumps += 1
+                self.next_tick = slot
+            else:
+                st.late_frames += 1
+        self.agg.apply(f)
+
+    def advance(self, t_us: int, out: list) -> None:
+        """Data time is ``t_us`` and no frame stamped earlier is still to come: run the ticks up to it."""
+        if self.next_tick is None:
+            return
+        if self._rec_raw:
+            self.recorder.put(("adv", t_us))
+        self.stats.advances += 1
+        end = t_us // self.tick_us + 1  # ticks n with n * tick <= t_us
+        if end - self.next_tick > self.max_gap_ticks:
+            self._jump(end)
+        elif end > self.next_tick:
+            self._run_until(end, out)
+
+    def _jump(self, slot: int) -> None:
+        self.stats.time_jumps += 1
+        self.est.reset()
+        self.next_tick = slot
+
+    # --- ticks ---------------------------------------------------------------------------------
+    def _run_until(self, end: int, out: list) -> None:
+        n = self.next_tick
+        tick_us = self.tick_us
+        agg = self.agg
+        est = self.est
+        s = self.sample
+        cyc = self.cycle_ticks
+        stc = self.status_ticks
+        enc = self.enc
+        rec = self.recorder
+        rec_in = self._rec_inputs
+        rec_est = self._rec_est
+        st = self.stats
+        while n < end:
+            t = n * tick_us
+            mask = agg.fill(t, s)
+            e = est.step(s, t * 1e-6)
+            self.stale_mask = mask
+            if rec_in:
+                rec.put(("in", t, s.vx_mps, s.ax_mps2, s.ay_mps2, s.yaw_rate_radps, s.swa_rad, list(s.omega_radps),
+                         s.brake_on, s.brake_pressure_Pa, list(s.deflection_m), mask))
+            if rec_est:
+                rec.put(("est", t, int(e.state), e.mass_kg, e.mass_valid, e.mass_active, e.brake_active,
+                         e.window_ready, e.v0_mps, e.mu.tolist(), e.mu_valid.tolist(), e.mu_age_s.tolist(),
+                         e.mu_used.tolist(), e.fx_N.tolist(), e.fx_valid.tolist(), e.fz_N.tolist(), e.slip.tolist(),
+                         e.wheel_flags.tolist()))
+            if self.outputs_enabled:
+                if n % cyc == 0:
+                    k = len(out)
+                    enc.estimate_frames(e, t, out)
+                    st.outputs += len(out) - k
+                if n % stc == 0:
+                    out.append(self._status(t))
+                    st.outputs += 1
+            n += 1
+        st.ticks += end - self.next_tick
+        self.next_tick = end
+        self.last_estimate = est.estimate
+
+    def _status(self, t: int):
+        if self.state != ServiceState.STOPPING:
+            if not self.agg.ever_fresh:
+                self.state = ServiceState.INIT
+            else:
+                self.state = ServiceState.RUNNING if self.stale_mask == 0 else ServiceState.DEGRADED
+        errs = self.agg.errors
+        dropped = errs["dlc"] + errs["range"] + errs["nan"] + errs["remote_frame"]
+        rec = self.recorder
+        rstate = rec.state if rec is not None else RecorderState.OFF
+        return self.enc.status_frame(t, self.state, self.stats.late_ticks, dropped, errs["error_frame"], rstate,
+                                     self.stale_mask)
+
+    def stopping_frame(self) -> Frame | None:
+        """A last status frame (ServiceState STOPPING) at the current data time, for a clean shutdown."""
+        if self.next_tick is None or not self.outputs_enabled:
+            return None
+        self.state = ServiceState.STOPPING
+        return self._status((self.next_tick - 1) * self.tick_us)
+
+    @property
+    def input_ids(self) -> list[tuple[int, bool]]:
+        return self.agg.frame_ids
+
+    def diagnostics(self) -> dict:
+        d = self.stats.as_dict()
+        d["frame_errors"] = dict(self.agg.errors)
+        d["frames_ignored"] = self.agg.decoder.ignored
+        d["frames_decoded"] = self.agg.decoder.decoded
+        d["stale_mask"] = self.stale_mask
+        d["state"] = ServiceState(self.state).name
+        return d
+
+
+def run_frames(frames, config: ServiceConfig, *, estimator=None, ann=None, recorder=None) -> list[Frame]:
+    """Offline: feed ``frames`` (Frames, Advances, python-can Messages or ``(t_s, id, data)``) through a
+    fresh :class:`ServiceCore`; returns every output frame in order. The live loop gives the same frames."""
+    core = ServiceCore(config, estimator=estimator, ann=ann, recorder=recorder)
+    out: list[Frame] = []
+    for item in frames:
+        core.process(item, out)
+    return out

@@ -1,0 +1,314 @@
+"""``brakesense demo``: the whole product on one machine, no hardware.
+
+    brakesense demo [--out DIR] [--scenario fig13_mu_transition_1800kg] [--realtime]
+
+Simulates a paper scenario, plays its sensor frames (the shipped DBC's) onto an in-process python-can
+``virtual`` bus, runs the live service on that bus (the same :class:`~.live.LiveService` as ``serve``,
+recording MCAP), watches the estimate frames with the monitor, and writes into DIR (default
+``./brakesense-demo``): ``recording/*.mcap`` (open in Foxglove), ``report.png`` (estimates as decoded from
+the bus vs the simulator's ground truth), ``report.json`` and ``report.md`` (the metrics), ``traffic.log``
+(the input frames, ``candump -L``) and ``estimates.jsonl`` (every decoded estimate frame).
+
+By default the traffic is sent as fast as the service takes it, stamped with data time, so a 33 s scenario
+takes a few seconds; ``--realtime`` paces it by the wall clock (and then the loop's lateness is measured).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from brakesense.vehicle import WHEELS, ConfigError
+
+log = logging.getLogger("brakesense.demo")
+DEFAULT_SCENARIO = "fig13_mu_transition_1800kg"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, default=Path("brakesense-demo"), help="output directory (default ./brakesense-demo)")
+    p.add_argument("--scenario", default=DEFAULT_SCENARIO, help=f"scenario name or file (default {DEFAULT_SCENARIO})")
+    p.add_argument("--config", default="c_class_can", help="service configuration (default c_class_can)")
+    p.add_argument("--realtime", action="store_true", help="play the traffic in real time (default: as fast as possible)")
+    p.add_argument("--speed", type=float, default=1.0, help="time scale with --realtime (2 = twice as fast)")
+    p.add_argument("--friction-model", type=Path, help="friction ONNX model (default: the configuration's)")
+    p.add_argument("--quiet", action="store_true", help="no live monitor output")
+
+
+@dataclass
+class DemoResult:
+    out_dir: Path
+    metrics: dict
+    decoded: list = field(default_factory=list)
+    recordings: list = field(default_factory=list)
+    frames_in: int = 0
+    frames_out: int = 0
+    summary: str = ""
+    sent_frames: list = field(default_factory=list)
+    input_frames: list = field(default_factory=list)
+
+
+def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_class_can", *, realtime: bool = False,
+             speed: float = 1.0, ann=None, friction_model: Path | None = None, quiet: bool = True,
+             results=None, report: bool = True, record: bool = True) -> DemoResult:
+    import can
+
+    from brakesense.service.config import load_config
+    from brakesense.service.frames import candump_line, frame_from_message
+    from brakesense.service.live import LiveService
+    from brakesense.service.monitor import MonitorState
+    from brakesense.service.recorder import McapRecorder
+    from brakesense.sim.traffic import play_on_bus, sensor_frames
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    channel = f"brakesense-demo-{os.getpid()}-{id(out_dir):x}"
+    cfg = load_config(config)
+    cfg = cfg.with_(interface="virtual", channel=channel,
+                    **({"friction_model": friction_model} if friction_model is not None else {}))
+    if results is None:
+        from brakesense.sim.engine import simulate
+        from brakesense.sim.scenario import load_scenario
+
+        t0 = time.perf_counter()
+        results = simulate(load_scenario(scenario))
+        log.info("simulated %s: %.1f s of data in %.1f s", scenario, results[0].t_s[-1], time.perf_counter() - t0)
+    run = results[0]
+    frames = sensor_frames(run, cfg)
+    (out_dir / "traffic.log").write_text("".join(candump_line(f) + "\n" for f in frames))
+
+    recorder = McapRecorder(out_dir / "recording", cfg.record, metadata={
+        "scenario": scenario, "config": cfg.source, "mode": "realtime" if realtime else "fast"}) if record else None
+    svc_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    mon_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    play_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    state = MonitorState(cfg)
+    mon_bus.set_filters([{"can_id": cid, "can_mask": 0x7FF, "extended": False} for cid in state.ids])
+    decoded = []
+    sent = []
+    errors: list[BaseException] = []
+    svc = LiveService(cfg, bus=svc_bus, ann=ann, recorder=recorder, wall_clock_stamps=realtime,
+                      on_output=sent.append)
+    if recorder is not None:
+        recorder.start()
+    mon_stop = threading.Event()
+
+    def monitor():
+        while not mon_stop.is_set() or mon_bus.queue.qsize():
+            msg = mon_bus.recv(0.02)
+            if msg is not None:
+                d = state.add(frame_from_message(msg))
+                if d is not None:
+                    decoded.append(d)
+
+    def service():
+        try:
+            svc.run()
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
+            errors.append(exc)
+
+    def player():
+        try:
+            play_on_bus(run, bus=play_bus, frames=frames, realtime=realtime, speed=speed)
+        except BaseException as exc:  # noqa: BLE001
+            errors.append(exc)
+
+    threads = [threading.Thread(target=monitor, name="demo-monitor", daemon=True),
+               threading.Thread(target=service, name="demo-service", daemon=True)]
+    for t in threads:
+        t.start()
+    t_play = threading.Thread(target=player, name="demo-traffic", daemon=True)
+    t_wall = time.monotonic()
+    t_play.start()
+    tty = sys.stdout.isatty()
+    next_print = time.monotonic() + 1.0
+    try:
+        while t_play.is_alive() or svc_bus.queue.qsize():
+            t_play.join(0.05)
+            if errors:
+                break
+            if not quiet and time.monotonic() >= next_print:
+                next_print = time.monotonic() + 1.0
+                text = state.summary(title="(demo, virtual bus)")
+                sys.stdout.write(("\x1b[H\x1b[2J" if tty else "") + text + "\n" + ("" if tty else "\n"))
+                sys.stdout.flush()
+        time.sleep(0.05)  # the service finishes the frame it holds
+    finally:
+        svc.stop()
+        threads[1].join(30)
+        mon_stop.set()
+        threads[0].join(30)
+        if recorder is not None:
+            recorder.stop()
+        for b in (svc_bus, mon_bus, play_bus):
+            b.shutdown()
+    if errors:
+        raise errors[0]
+    wall = time.monotonic() - t_wall
+    summary = state.summary(title="(demo, virtual bus)")
+    res = DemoResult(out_dir, {}, decoded, list(recorder.files) if recorder else [], len(frames), len(sent), summary,
+                     sent, frames)
+    with (out_dir / "estimates.jsonl").open("w") as fh:
+        for d in decoded:
+            fh.write(json.dumps(d.as_dict()) + "\n")
+    res.metrics = evaluate(decoded, run)
+    res.metrics.update(scenario=scenario, wall_s=round(wall, 2), data_s=round(float(run.t_s[-1]), 3),
+                       frames_in=len(frames), frames_out=len(sent), crc_errors=state.dec.crc_errors,
+                       counter_errors=state.dec.counter_errors, realtime=realtime,
+                       late_ticks=svc.core.stats.late_ticks, recorder_dropped=recorder.dropped if recorder else 0)
+    if realtime:  # lateness of the loop behind the bus (frame receive stamp -> its ticks done)
+        st = svc.core.stats
+        m = res.metrics
+        m["lag_max_ms"] = round(st.lag_max_us / 1000.0, 3)
+        m["lag_hist_ms"] = dict(zip(("<0.1", "<0.3", "<1", "<3", "<10", "<30", "<100", ">=100"), st.lag_hist))
+    if report:
+        write_report(res, run)
+    return res
+
+
+# --- evaluation against the simulator's truth -------------------------------------------------------
+def _series(decoded, name: str, keys: list[str]):
+    rows = [d for d in decoded if d.name == name]
+    t = np.array([d.t_us for d in rows], dtype=np.int64)
+    vals = {k: np.array([d.values[k] for d in rows], dtype=float) for k in keys}
+    return t, vals
+
+
+def evaluate(decoded, run) -> dict:
+    """Metrics of the estimates as decoded from the bus vs the run's truth (at the frames' data times)."""
+    dt = float(run.t_s[1] - run.t_s[0])
+    n = run.n
+    out: dict = {}
+    t, v = _series(decoded, "BS_Mass", ["Mass", "MassValid", "Mode", "BrakeActive"])
+    if len(t):
+        k = np.clip(np.round(t * 1e-6 / dt).astype(int), 0, n - 1)
+        m_true = float(run.truth["mass_kg"][0])
+        valid = v["MassValid"] > 0.5
+        out["mass_true_kg"] = m_true
+        if valid.any():
+            first = int(np.argmax(valid))
+            out["mass_valid_after_s"] = round(float(t[first]) * 1e-6, 3)
+            out["mass_kg"] = float(v["Mass"][valid][-1])
+            out["mass_error_pct"] = round(100.0 * (out["mass_kg"] - m_true) / m_true, 3)
+        out["modes"] = {int(m): int(c) for m, c in zip(*np.unique(v["Mode"][np.isfinite(v["Mode"])], return_counts=True))}
+    t, v = _series(decoded, "BS_BrakeForce", [f"Fx_{w}" for w in WHEELS])
+    if len(t):
+        k = np.clip(np.round(t * 1e-6 / dt).astype(int), 0, n - 1)
+        brake = (run.sensors["p_master_Pa"][k] > 1.0e5) & (run.truth["vx_mps"][k] > 5.0 / 3.6)
+        fx_true = run.truth["fx_N"][k]
+        wheels = {}
+        for i, w in enumerate(WHEELS):
+            est = np.nan_to_num(v[f"Fx_{w}"][brake])
+            tru = fx_true[brake, i]
+            if len(tru) > 2 and np.std(est) > 0 and np.std(tru) > 0:
+                corr = float(np.corrcoef(est, tru)[0, 1])
+                nrmse = float(np.sqrt(np.mean((est - tru) ** 2)) / (np.max(tru) - np.min(tru)))
+                wheels[w] = {"fx_corr": round(corr, 4), "fx_nrmse": round(nrmse, 4)}
+        out["brake_samples"] = int(brake.sum())
+        out["wheels"] = wheels
+    t, v = _series(decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS] + [f"MuValid_{w}" for w in WHEELS])
+    t2, v2 = _series(decoded, "BS_Mass", ["Mode"])
+    if len(t) and len(t) == len(t2):
+        k = np.clip(np.round(t * 1e-6 / dt).astype(int), 0, n - 1)
+        est_mode = v2["Mode"] == 5  # BRAKE_ESTIMATING
+        for i, w in enumerate(WHEELS):
+            sel = est_mode & (v[f"MuValid_{w}"] > 0.5) & np.isfinite(v[f"Mu_{w}"])
+            if sel.any():
+                mae = float(np.mean(np.abs(v[f"Mu_{w}"][sel] - run.truth["mu"][k[sel], i])))
+                out.setdefault("wheels", {}).setdefault(w, {})["mu_mae"] = round(mae, 4)
+    return out
+
+
+def write_report(res: DemoResult, run) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    decoded = res.decoded
+    fig, axes = plt.subplots(4, 2, figsize=(13, 12), sharex=True)
+    ts = run.t_s
+    ax = axes[0, 0]
+    ax.plot(ts, run.truth["vx_mps"] * 3.6, "k", lw=1, label="speed (truth) [km/h]")
+    ax.plot(ts, run.sensors["p_master_Pa"] / 1e5, "r", lw=0.8, label="master pressure [bar]")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("drive")
+    ax = axes[0, 1]
+    t, v = _series(decoded, "BS_Mass", ["Mass", "MassValid"])
+    ax.plot(ts, run.truth["mass_kg"], "k--", lw=1, label="truth")
+    ax.plot(t * 1e-6, v["Mass"], "b", lw=1, label="BS_Mass.Mass")
+    ax.set_ylabel("kg")
+    ax.set_title("mass")
+    ax.legend(fontsize=8)
+    t, v = _series(decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS])
+    for j, pair in enumerate((("FL", "FR"), ("RL", "RR"))):
+        ax = axes[1, j]
+        for w, c in zip(pair, ("tab:blue", "tab:orange")):
+            i = WHEELS.index(w)
+            ax.plot(ts, run.truth["mu"][:, i], "--", color=c, lw=1, label=f"truth {w}")
+            ax.plot(t * 1e-6, v[f"Mu_{w}"], color=c, lw=1, label=f"estimate {w}")
+        ax.set_ylim(0, 1.1)
+        ax.set_title("road friction mu")
+        ax.legend(fontsize=7, ncol=2)
+    t, v = _series(decoded, "BS_BrakeForce", [f"Fx_{w}" for w in WHEELS])
+    for i, w in enumerate(WHEELS):
+        ax = axes[2 + i // 2, i % 2]
+        ax.plot(ts, run.truth["fx_N"][:, i], "k", lw=0.6, label="truth")
+        ax.plot(t * 1e-6, v[f"Fx_{w}"], "tab:red", lw=0.8, label="BS_BrakeForce")
+        m = res.metrics.get("wheels", {}).get(w, {})
+        extra = f" (corr {m['fx_corr']:.3f}, NRMSE {m['fx_nrmse']:.3f})" if "fx_corr" in m else ""
+        ax.set_title(f"Fx {w} [N]{extra}", fontsize=9)
+        ax.legend(fontsize=7, loc="lower left")
+    for ax in axes[-1]:
+        ax.set_xlabel("data time [s]")
+    fig.suptitle(f"brakesense demo: {res.metrics.get('scenario', '')} - estimates decoded from the bus vs truth")
+    fig.tight_layout()
+    fig.savefig(res.out_dir / "report.png", dpi=90)
+    plt.close(fig)
+    (res.out_dir / "report.json").write_text(json.dumps(res.metrics, indent=2) + "\n")
+    lines = [f"# brakesense demo: {res.metrics.get('scenario', '')}", "",
+             f"- {res.metrics['frames_in']} input frames in, {res.metrics['frames_out']} frames out "
+             f"({res.metrics['data_s']} s of data in {res.metrics['wall_s']} s, "
+             f"{'real time' if res.metrics['realtime'] else 'as fast as possible'})",
+             f"- E2E errors seen by the monitor: CRC {res.metrics['crc_errors']}, counter "
+             f"{res.metrics['counter_errors']}; late ticks {res.metrics['late_ticks']}; recorder drops "
+             f"{res.metrics['recorder_dropped']}"]
+    if "mass_error_pct" in res.metrics:
+        lines.append(f"- mass: {res.metrics['mass_kg']:.1f} kg vs {res.metrics['mass_true_kg']:.1f} kg "
+                     f"({res.metrics['mass_error_pct']:+.2f} %), valid after {res.metrics['mass_valid_after_s']} s")
+    lines += ["", "| wheel | Fx correlation | Fx NRMSE | mu MAE (estimating) |", "|---|---|---|---|"]
+    for w in WHEELS:
+        m = res.metrics.get("wheels", {}).get(w, {})
+        lines.append(f"| {w} | {m.get('fx_corr', float('nan')):.3f} | {m.get('fx_nrmse', float('nan')):.3f} | "
+                     f"{m.get('mu_mae', float('nan')):.3f} |")
+    lines += ["", "Recordings: " + ", ".join(str(p.name) for p in res.recordings), "", "![report](report.png)", ""]
+    (res.out_dir / "report.md").write_text("\n".join(lines))
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.speed <= 0:
+        raise ConfigError(f"--speed {args.speed}: must be > 0")
+    res = run_demo(args.out, args.scenario, args.config, realtime=args.realtime, speed=args.speed,
+                   friction_model=args.friction_model, quiet=args.quiet)
+    print(res.summary)
+    print()
+    m = res.metrics
+    print(f"{m['frames_in']} frames in, {m['frames_out']} out; {m['data_s']} s of data in {m['wall_s']} s")
+    if "mass_error_pct" in m:
+        print(f"mass {m['mass_kg']:.1f} kg (truth {m['mass_true_kg']:.1f}, {m['mass_error_pct']:+.2f} %)")
+    for w, d in m.get("wheels", {}).items():
+        parts = [f"{k} {v:.3f}" for k, v in d.items() if isinstance(v, float) and math.isfinite(v)]
+        print(f"  {w}: " + ", ".join(parts))
+    for p in res.recordings:
+        print(f"recording: {p}")
+    print(f"report:    {res.out_dir / 'report.png'}, {res.out_dir / 'report.md'}")
+    return 0

@@ -1,0 +1,83 @@
+"""The frame record the service, traffic generator, recorder and replay share (no heavy imports here).
+
+Time is an integer number of microseconds of *data time* (``t_us``): the receive timestamp of a live frame
+(CLOCK_REALTIME on SocketCAN), the log time of a recorded or simulated one. Integer microseconds make tick
+boundaries exact and identical between a live run and the replay of its recording.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+
+class Frame(NamedTuple):
+    t_us: int
+    can_id: int
+    data: bytes
+    is_extended: bool = False
+    is_remote: bool = False
+    is_error: bool = False
+
+    @property
+    def t_s(self) -> float:
+        return self.t_us * 1e-6
+
+
+class Advance(NamedTuple):
+    """Data time moved on without a frame (live bus silence); replay applies it like the live service did."""
+
+    t_us: int
+
+
+def to_us(t_s: float) -> int:
+    return int(round(t_s * 1e6))
+
+
+def frame_from_message(msg) -> Frame:
+    """python-can ``Message`` -> :class:`Frame`."""
+    return Frame(int(round(msg.timestamp * 1e6)), msg.arbitration_id, bytes(msg.data), bool(msg.is_extended_id),
+                 bool(msg.is_remote_frame), bool(msg.is_error_frame))
+
+
+def frame_to_message(f: Frame):
+    import can
+
+    return can.Message(timestamp=f.t_us * 1e-6, arbitration_id=f.can_id, data=f.data, is_extended_id=f.is_extended,
+                       is_remote_frame=f.is_remote, is_error_frame=f.is_error, dlc=len(f.data))
+
+
+def as_frame(item) -> Frame | Advance:
+    """Accept a Frame, an Advance, a python-can Message or a ``(t_s, can_id, data)`` tuple."""
+    if isinstance(item, (Frame, Advance)):
+        return item
+    if hasattr(item, "arbitration_id"):
+        return frame_from_message(item)
+    t, cid, data = item[:3]
+    return Frame(to_us(t), int(cid), bytes(data))
+
+
+def candump_line(f: Frame, interface: str = "can0") -> str:
+    """``candump -L`` line: ``(1700000000.123456) can0 0D0#0011223344556677``."""
+    sec, us = divmod(f.t_us, 1_000_000)
+    ident = f"{f.can_id:08X}" if f.is_extended else f"{f.can_id:03X}"
+    payload = "R" if f.is_remote else f.data.hex().upper()
+    return f"({sec}.{us:06d}) {interface} {ident}#{payload}"
+
+
+def parse_candump_line(line: str) -> Frame | None:
+    """Inverse of :func:`candump_line` (classic CAN; ``None`` for blank or unparsable lines)."""
+    parts = line.split()
+    if len(parts) < 3 or not parts[0].startswith("("):
+        return None
+    try:
+        ts = parts[0].strip("()")
+        sec, _, frac = ts.partition(".")
+        t_us = int(sec) * 1_000_000 + int((frac + "000000")[:6])
+        ident, _, payload = parts[2].partition("#")
+        cid = int(ident, 16)
+        ext = len(ident) > 3
+        if payload.startswith("R"):
+            return Frame(t_us, cid, b"", ext, True)
+        return Frame(t_us, cid, bytes.fromhex(payload), ext)
+    except ValueError:
+        return None

@@ -1,0 +1,177 @@
+"""``brakesense monitor``: brakesense's estimate frames, decoded live (mass, mu, forces, validity, health).
+
+    brakesense monitor [--config FILE] [--interface socketcan] [--channel can0] [--json] [--duration S]
+
+The summary (refreshed once a second) shows the latest values, each message's frame rate and age, and the
+E2E errors (CRC, alive counter) the monitor found; ``--json`` prints one JSON object per decoded frame
+instead (``{"t", "id", "name", "crc_ok", "counter_ok", "signals": {...}}``; NaN/SNA as null).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections import deque
+
+from brakesense.service.frames import Frame, frame_from_message
+from brakesense.vehicle import WHEELS
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default="c_class_can", help="service configuration (output IDs), default c_class_can")
+    p.add_argument("--interface", help="python-can interface (default: the configuration's)")
+    p.add_argument("--channel", help="CAN channel (default: the configuration's)")
+    p.add_argument("--json", action="store_true", help="stream decoded frames as JSON lines")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--interval", type=float, default=1.0, help="summary refresh period [s]")
+
+
+class MonitorState:
+    """Decodes output frames and keeps what the summary shows (used by the CLI and the demo)."""
+
+    def __init__(self, cfg) -> None:
+        from brakesense.service.outputs import OutputDecoder
+
+        self.dec = OutputDecoder(cfg)
+        self.names = {cid: entry[0] for cid, entry in self.dec.by_id.items()}
+        self.latest: dict[str, object] = {}
+        self.count: dict[str, int] = {n: 0 for n in self.names.values()}
+        self.arrivals: dict[str, deque] = {n: deque() for n in self.names.values()}
+        self.last_wall: dict[str, float] = {}
+        self.frames = 0
+
+    @property
+    def ids(self) -> list[int]:
+        return list(self.names)
+
+    def add(self, f: Frame, wall: float | None = None):
+        d = self.dec.decode(f)
+        if d is None:
+            return None
+        wall = time.monotonic() if wall is None else wall
+        self.frames += 1
+        self.latest[d.name] = d
+        self.count[d.name] += 1
+        a = self.arrivals[d.name]
+        a.append(wall)
+        while a and wall - a[0] > 2.0:
+            a.popleft()
+        self.last_wall[d.name] = wall
+        return d
+
+    def rate(self, name: str, now: float) -> float:
+        a = self.arrivals[name]
+        recent = [t for t in a if now - t <= 1.0]
+        return float(len(recent))
+
+    def summary(self, now: float | None = None, title: str = "") -> str:
+        now = time.monotonic() if now is None else now
+        lines = [f"brakesense monitor {title}".rstrip()]
+        m = self.latest.get("BS_Mass")
+        if m is None:
+            lines.append("  no brakesense frames yet")
+        else:
+            v = m.values
+            from brakesense.estimation.pipeline import Mode
+
+            mode = v["Mode"]
+            try:
+                mode = Mode(int(mode)).name
+            except (ValueError, TypeError):
+                mode = str(mode)
+            mass = "-" if not _fin(v["Mass"]) else f"{v['Mass']:.1f} kg"
+            src = "estimated" if v["MassValid"] else ("nominal: no suspension sensors" if v["MassNominal"] else "not yet valid")
+            v0 = "" if not _fin(v["V0"]) else f"  V0 {v['V0']:.1f} km/h"
+            lines.append(f"  mode {mode:<18} brake {'ON ' if v['BrakeActive'] else 'off'}  mass {mass} ({src}){v0}")
+        lines.append("  wheel          " + "".join(f"{w:>9}" for w in WHEELS))
+        mu = self.latest.get("BS_Mu")
+        if mu is not None:
+            v = mu.values
+            lines.append("  mu             " + "".join(_cell(v[f"Mu_{w}"], "{:.3f}", v[f"MuValid_{w}"]) for w in WHEELS)
+                         + (f"   age {v['MuAge']:.1f} s" if _fin(v["MuAge"]) else "   age -"))
+        fx = self.latest.get("BS_BrakeForce")
+        if fx is not None:
+            v = fx.values
+            lines.append("  Fx [N]         " + "".join(_cell(v[f"Fx_{w}"], "{:.0f}", v[f"FxValid_{w}"]) for w in WHEELS))
+        fz = self.latest.get("BS_WheelLoad")
+        if fz is not None:
+            v = fz.values
+            lines.append("  Fz [N]         " + "".join(_cell(v[f"Fz_{w}"], "{:.0f}", True) for w in WHEELS))
+        st = self.latest.get("BS_Status")
+        if st is not None:
+            from brakesense.service.outputs import RecorderState, ServiceState
+
+            v = st.values
+            stale = int(v["InputStale"])
+            groups = ("wheels", "vx", "imu", "steering", "brake", "suspension")
+            stale_s = ",".join(g for b, g in enumerate(groups) if stale >> b & 1) or "-"
+            lines.append(f"  service {_enum(ServiceState, v['ServiceState'])}  late ticks {v['LateTicks']}  "
+                         f"frames dropped {v['FramesDropped']}  error frames {v['ErrorFrames']}  recorder "
+                         f"{_enum(RecorderState, v['RecorderState'])}  stale inputs {stale_s}")
+        rates = []
+        for name in self.count:
+            if name in self.last_wall:
+                age = (now - self.last_wall[name]) * 1e3
+                rates.append(f"{name} {self.rate(name, now):.0f}/s age {age:.0f} ms")
+            else:
+                rates.append(f"{name} -")
+        lines.append("  frames  " + " | ".join(rates))
+        lines.append(f"  errors  crc {self.dec.crc_errors}  counter {self.dec.counter_errors}  "
+                     f"length {self.dec.dlc_errors}  (*: not valid)")
+        return "\n".join(lines)
+
+
+def _fin(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+def _cell(x, fmt: str, valid) -> str:
+    s = "-" if not _fin(x) else fmt.format(x)
+    return f"{s + ('' if valid else '*'):>9}"
+
+
+def _enum(cls, v) -> str:
+    try:
+        return cls(int(v)).name
+    except (ValueError, TypeError):
+        return str(v)
+
+
+def run(args: argparse.Namespace) -> int:
+    from brakesense.service.config import load_config
+    from brakesense.sim.traffic import open_bus
+
+    cfg = load_config(args.config)
+    interface = args.interface or cfg.interface
+    channel = args.channel or cfg.channel
+    state = MonitorState(cfg)
+    mask = 0x1FFFFFFF if cfg.output.extended_ids else 0x7FF
+    filters = [{"can_id": cid, "can_mask": mask, "extended": cfg.output.extended_ids} for cid in state.ids]
+    bus = open_bus(interface, channel, can_filters=filters)
+    t0 = time.monotonic()
+    next_print = t0 + args.interval
+    tty = sys.stdout.isatty()
+    try:
+        while args.duration is None or time.monotonic() - t0 < args.duration:
+            msg = bus.recv(0.05)
+            now = time.monotonic()
+            if msg is not None:
+                d = state.add(frame_from_message(msg), now)
+                if d is not None and args.json:
+                    sys.stdout.write(json.dumps(d.as_dict()) + "\n")
+                    sys.stdout.flush()
+            if not args.json and now >= next_print:
+                next_print = now + args.interval
+                text = state.summary(now, f"{interface}:{channel}")
+                sys.stdout.write(("\x1b[H\x1b[2J" if tty else "") + text + "\n" + ("" if tty else "\n"))
+                sys.stdout.flush()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bus.shutdown()
+    if not args.json:
+        print(state.summary(time.monotonic(), f"{interface}:{channel}"))
+    return 0

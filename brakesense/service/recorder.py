@@ -1,0 +1,340 @@
+"""MCAP recorder in a background thread: raw frames, decoded inputs, estimates, loop diagnostics.
+
+The loop hands plain tuples to :meth:`McapRecorder.put` (a ``deque.append``: no formatting, no I/O, no
+lock on the tick path); the recorder thread turns them into JSON messages (JSON-schema channels that
+Foxglove opens and plots) and writes them with zstd/lz4-compressed chunks of ``chunk_kib`` (64 KiB by
+default). Every ``flush_ms`` (100 ms) the open chunk is closed and flushed to the OS, so a killed process
+loses at most about that much: the file then lacks its summary, but the stream reader (and
+:func:`read_frames`) recovers every complete chunk. Files rotate by size and age; :meth:`stop` drains the
+queue and finishes the file (summary, index) cleanly. When the queue is full, records are dropped and
+counted (``dropped``; status frame ``RecorderState = DROPPING``): the loop never waits for the disk.
+
+Channels (message encoding ``json``, schema encoding ``jsonschema``; ``t_us`` = data time in microseconds,
+also the MCAP log time in ns):
+
+=========================  ==========================================================================
+``/can/rx``                every frame the service received (id, ext, rtr, err, dlc, data hex)
+``/can/tx``                every frame it sent
+``/brakesense/time``       data-time advances during bus silence (replay needs them)
+``/brakesense/inputs``     the estimator's input each tick (SI units, NaN -> null) and the stale mask
+``/brakesense/estimate``   the estimate each tick
+``/brakesense/diagnostics`` loop health once a second (ticks, lateness, frame errors, drops)
+=========================  ==========================================================================
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import struct
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+from brakesense.service.frames import Advance, Frame
+from brakesense.service.outputs import RecorderState
+
+log = logging.getLogger(__name__)
+
+_NUM = {"type": ["number", "null"]}
+_ARR4 = {"type": "array", "items": {"type": ["number", "null"]}, "minItems": 4, "maxItems": 4}
+_BOOL4 = {"type": "array", "items": {"type": "boolean"}, "minItems": 4, "maxItems": 4}
+FRAME_SCHEMA = {"title": "brakesense.CanFrame", "type": "object", "properties": {
+    "t_us": {"type": "integer"}, "id": {"type": "integer"}, "ext": {"type": "boolean"}, "rtr": {"type": "boolean"},
+    "err": {"type": "boolean"}, "dlc": {"type": "integer"}, "data": {"type": "string", "description": "hex"}}}
+TIME_SCHEMA = {"title": "brakesense.TimeAdvance", "type": "object", "properties": {"t_us": {"type": "integer"}}}
+INPUT_KEYS = ("vx_mps", "ax_mps2", "ay_mps2", "yaw_rate_radps", "swa_rad", "omega_radps", "brake_on",
+              "brake_pressure_Pa", "deflection_m", "stale")
+INPUT_SCHEMA = {"title": "brakesense.Inputs", "type": "object", "properties": {
+    "t_us": {"type": "integer"}, "vx_mps": _NUM, "ax_mps2": _NUM, "ay_mps2": _NUM, "yaw_rate_radps": _NUM,
+    "swa_rad": _NUM, "omega_radps": _ARR4, "brake_on": {"type": "boolean"}, "brake_pressure_Pa": _NUM,
+    "deflection_m": _ARR4, "stale": {"type": "integer", "description": "InputStale bitmask"}}}
+EST_KEYS = ("state", "mass_kg", "mass_valid", "mass_active", "brake_active", "window_ready", "v0_mps", "mu",
+            "mu_valid", "mu_age_s", "mu_used", "fx_N", "fx_valid", "fz_N", "slip", "wheel_flags")
+EST_SCHEMA = {"title": "brakesense.Estimate", "type": "object", "properties": {
+    "t_us": {"type": "integer"}, "state": {"type": "integer"}, "state_name": {"type": "string"}, "mass_kg": _NUM,
+    "mass_valid": {"type": "boolean"}, "mass_active": {"type": "boolean"}, "brake_active": {"type": "boolean"},
+    "window_ready": {"type": "boolean"}, "v0_mps": _NUM, "mu": _ARR4, "mu_valid": _BOOL4, "mu_age_s": _ARR4,
+    "mu_used": _ARR4, "fx_N": _ARR4, "fx_valid": _BOOL4, "fz_N": _ARR4, "slip": _ARR4,
+    "wheel_flags": {"type": "array", "items": {"type": "integer"}}}}
+DIAG_SCHEMA = {"title": "brakesense.Diagnostics", "type": "object", "additionalProperties": True,
+               "properties": {"t_us": {"type": "integer"}, "ticks": {"type": "integer"},
+                              "late_ticks": {"type": "integer"}, "lag_max_us": {"type": "integer"},
+                              "recorder_dropped": {"type": "integer"}}}
+CHANNELS = {  # kind -> (topic, schema)
+    "rx": ("/can/rx", FRAME_SCHEMA), "tx": ("/can/tx", FRAME_SCHEMA), "adv": ("/brakesense/time", TIME_SCHEMA),
+    "in": ("/brakesense/inputs", INPUT_SCHEMA), "est": ("/brakesense/estimate", EST_SCHEMA),
+    "diag": ("/brakesense/diagnostics", DIAG_SCHEMA),
+}
+_MODE_NAMES = ("INVALID_INPUT", "STANDSTILL_MASS", "DRIVING", "INACTIVE_STEERING", "BRAKE_WAIT_TRIGGER",
+               "BRAKE_ESTIMATING", "BRAKE_LOW_SPEED")
+
+
+def _clean(v):
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, list):
+        return [_clean(x) for x in v]
+    return v
+
+
+def frame_json(f: Frame) -> dict:
+    return {"t_us": f.t_us, "id": f.can_id, "ext": f.is_extended, "rtr": f.is_remote, "err": f.is_error,
+            "dlc": len(f.data), "data": f.data.hex()}
+
+
+def _to_json(rec: tuple) -> tuple[str, int, dict]:
+    kind = rec[0]
+    if kind in ("rx", "tx"):
+        f = rec[1]
+        return kind, f.t_us, frame_json(f)
+    if kind == "adv":
+        return kind, rec[1], {"t_us": rec[1]}
+    if kind == "in":
+        d = {"t_us": rec[1]}
+        for k, v in zip(INPUT_KEYS, rec[2:]):
+            d[k] = _clean(v)
+        return kind, rec[1], d
+    if kind == "est":
+        d = {"t_us": rec[1]}
+        for k, v in zip(EST_KEYS, rec[2:]):
+            d[k] = _clean(v)
+        d["state_name"] = _MODE_NAMES[d["state"]] if 0 <= d["state"] < len(_MODE_NAMES) else str(d["state"])
+        return kind, rec[1], d
+    if kind == "diag":
+        d = dict(rec[2])
+        d["t_us"] = rec[1]
+        return kind, rec[1], d
+    raise ValueError(f"unknown record kind {kind!r}")
+
+
+class _File:
+    """One MCAP file being written."""
+
+    def __init__(self, path: Path, chunk_size: int, metadata: dict[str, str]) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.path = path
+        self.fh = path.open("wb")
+        try:
+            import zstandard  # noqa: F401
+
+            comp = CompressionType.ZSTD
+        except ImportError:
+            comp = CompressionType.LZ4
+        self.writer = Writer(self.fh, chunk_size=chunk_size, compression=comp)
+        self.writer.start(profile="", library="brakesense")
+        self.channels: dict[str, int] = {}
+        for kind, (topic, schema) in CHANNELS.items():
+            sid = self.writer.register_schema(name=schema["title"], encoding="jsonschema",
+                                              data=json.dumps(schema).encode())
+            self.channels[kind] = self.writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        if metadata:
+            self.writer.add_metadata("brakesense", {k: str(v) for k, v in metadata.items()})
+        self.opened = time.monotonic()
+        self.seq = 0
+
+    def write(self, kind: str, t_us: int, payload: dict) -> None:
+        ns = max(0, t_us) * 1000
+        self.seq += 1
+        self.writer.add_message(self.channels[kind], log_time=ns, publish_time=ns, data=json.dumps(payload).encode(),
+                                sequence=self.seq)
+
+    def size(self) -> int:
+        return self.fh.tell()
+
+    def flush(self) -> None:
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.finish()
+        self.fh.close()
+
+
+class McapRecorder:
+    """Background MCAP writer (see the module doc). ``put`` is safe to call from the loop thread."""
+
+    def __init__(self, directory: str | Path, cfg=None, *, metadata: dict | None = None,
+                 prefix: str = "brakesense") -> None:
+        from brakesense.service.config import RecordConfig
+
+        self.cfg = cfg or RecordConfig()
+        self.dir = Path(directory)
+        self.prefix = prefix
+        self.metadata = dict(metadata or {})
+        self.q: deque = deque()
+        self.maxlen = int(self.cfg.queue_size)
+        self.dropped = 0
+        self.written = 0
+        self.files: list[Path] = []
+        self.error: str | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._file: _File | None = None
+        self._dropping_since = 0.0
+
+    # --- loop side -----------------------------------------------------------------------------
+    def put(self, rec: tuple) -> None:
+        q = self.q
+        if len(q) >= self.maxlen:
+            self.dropped += 1
+            return
+        q.append(rec)
+
+    @property
+    def state(self) -> int:
+        if self.error is not None:
+            return RecorderState.ERROR
+        if self._thread is None:
+            return RecorderState.OFF
+        if self.dropped and time.monotonic() - self._dropping_since < 1.0:
+            return RecorderState.DROPPING
+        return RecorderState.RECORDING
+
+    # --- control -------------------------------------------------------------------------------
+    def start(self) -> "McapRecorder":
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            self._open()
+        except OSError as exc:
+            from brakesense.vehicle import ConfigError
+
+            raise ConfigError(f"cannot record to {self.dir} ({exc}); choose a writable directory with --record") from exc
+        self._thread = threading.Thread(target=self._run, name="brakesense-recorder", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Drain the queue, finish the file cleanly."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        self._thread = None
+
+    def __enter__(self) -> "McapRecorder":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # --- thread --------------------------------------------------------------------------------
+    def _open(self) -> None:
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+        n = len(self.files) + 1
+        path = self.dir / f"{self.prefix}-{stamp}-{n:04d}.mcap"
+        while path.exists():  # a restart within the same second
+            n += 1
+            path = self.dir / f"{self.prefix}-{stamp}-{n:04d}.mcap"
+        self._file = _File(path, int(self.cfg.chunk_kib) * 1024, self.metadata)
+        self.files.append(path)
+        log.info("recording to %s", path)
+        self._prune()
+
+    def _prune(self) -> None:
+        """Delete the oldest finished recordings of this directory beyond ``keep_mib`` in total."""
+        keep = self.cfg.keep_mib * 1024 * 1024
+        if keep <= 0:
+            return
+        old = sorted((p for p in self.dir.glob(f"{self.prefix}-*.mcap") if p != self._file.path),
+                     key=lambda p: p.stat().st_mtime)
+        total = sum(p.stat().st_size for p in old)
+        while old and total > keep:
+            p = old.pop(0)
+            total -= p.stat().st_size
+            try:
+                p.unlink()
+                log.info("deleted old recording %s (keep_mib = %g)", p, self.cfg.keep_mib)
+            except OSError as exc:
+                log.warning("cannot delete %s: %s", p, exc)
+
+    def _rotate_due(self) -> bool:
+        f = self._file
+        return (f.size() >= self.cfg.rotate_mib * 1024 * 1024
+                or time.monotonic() - f.opened >= self.cfg.rotate_min * 60.0)
+
+    def _run(self) -> None:
+        q = self.q
+        flush_s = self.cfg.flush_ms * 1e-3
+        last_flush = time.monotonic()
+        last_dropped = 0
+        try:
+            while True:
+                stopping = self._stop.is_set()
+                n = 0
+                while q and n < 5000:
+                    kind, t_us, payload = _to_json(q.popleft())
+                    self._file.write(kind, t_us, payload)
+                    n += 1
+                self.written += n
+                now = time.monotonic()
+                if self.dropped != last_dropped:
+                    if last_dropped == 0 or now - self._dropping_since > 1.0:
+                        log.warning("recorder queue full: %d records dropped so far", self.dropped)
+                    last_dropped = self.dropped
+                    self._dropping_since = now
+                if now - last_flush >= flush_s:
+                    self._file.flush()
+                    last_flush = now
+                    if self._rotate_due():
+                        self._file.close()
+                        self._open()
+                if stopping and not q:
+                    break
+                if n == 0:
+                    self._stop.wait(0.005)
+        except Exception as exc:  # noqa: BLE001 - disk full, I/O error: report, keep the service running
+            self.error = f"{type(exc).__name__}: {exc}"
+            log.error("recorder stopped: %s", self.error)
+            q.clear()
+            self.maxlen = 0
+        finally:
+            if self._file is not None:
+                try:
+                    self._file.close()
+                except Exception as exc:  # noqa: BLE001
+                    log.error("could not finish %s: %s", self._file.path, exc)
+                self._file = None
+
+
+# --- reading back ---------------------------------------------------------------------------------
+def iter_messages(path: str | Path, topics: set[str] | None = None):
+    """(topic, log_time_ns, decoded JSON) in file order; tolerant of a truncated file (killed writer)."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    channels: dict[int, str] = {}
+    with Path(path).open("rb") as fh:
+        reader = StreamReader(fh, record_size_limit=None)
+        try:
+            for rec in reader.records:
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec.topic
+                elif isinstance(rec, Message):
+                    topic = channels.get(rec.channel_id)
+                    if topics is None or topic in topics:
+                        yield topic, rec.log_time, json.loads(rec.data)
+        except (McapError, EOFError, ValueError, struct.error):
+            return  # truncated: everything up to the last complete record was yielded
+
+
+def read_frames(path: str | Path):
+    """The frames (and data-time advances) a recording's service processed, in order, for replay."""
+    for topic, _t, d in iter_messages(path, {"/can/rx", "/brakesense/time"}):
+        if topic == "/can/rx":
+            yield Frame(int(d["t_us"]), int(d["id"]), bytes.fromhex(d["data"]), bool(d["ext"]), bool(d["rtr"]),
+                        bool(d["err"]))
+        else:
+            yield Advance(int(d["t_us"]))
+
+
+def write_frames(path: str | Path, frames, metadata: dict | None = None, topic_kind: str = "rx") -> None:
+    """A small MCAP with frames on ``/can/rx`` (or ``/can/tx``), synchronous (simulator, tests)."""
+    f = _File(Path(path), 64 * 1024, dict(metadata or {}))
+    try:
+        for fr in frames:
+            f.write(topic_kind, fr.t_us, frame_json(fr))
+    finally:
+        f.close()

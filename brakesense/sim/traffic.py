@@ -1,0 +1,240 @@
+"""Synthetic CAN traffic from a simulated run: the sensor frames a car would send, per the service config.
+
+:func:`sensor_frames` turns a :class:`~brakesense.sim.engine.RunResult` into the frames of the input
+messages of a service configuration (default: the shipped ``c_class_can`` on ``dbc/brakesense.dbc``), each
+message at its DBC cycle time (``GenMsgCycleTime``, overridable), stamped with *data time*. The values are
+the simulator's sensor signals converted back through the configuration's mapping (exact inverse of what the
+service applies), so the same generator makes traffic for any DBC a configuration maps. Signals the
+configuration does not map carry their DBC start value (``GenSigStartValue``, e.g. the ``*_Valid`` flags).
+
+Timing model: message ``i`` (in CAN-ID order) is sent at ``phase_i + k * cycle`` with ``phase_i = i ms``
+(modulo the cycle), carries the sensor sample of that instant, and is stamped ``TX_DELAY_US`` later (the
+time one 8-byte frame takes on a 500 kbit/s bus). The brake switch closes above ``BRAKE_SWITCH_PA`` of master
+pressure. Several runs are written one after another, ``RUN_GAP_S`` apart (a gap that makes the service
+reset its estimator, as it does after any data-time jump of more than 5 s).
+
+``write_candump`` writes a ``candump -L`` log; ``write_frames_mcap`` an MCAP with the frames on ``/can/rx``
+(the recorder's schema); ``play_on_bus`` sends them to a python-can bus in real time.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from brakesense.vehicle import BAR, WHEELS, ConfigError
+
+log = logging.getLogger(__name__)
+
+TX_DELAY_US = 250
+BRAKE_SWITCH_PA = 1.0 * BAR
+RUN_GAP_S = 10.0
+
+# service input -> (sensor signal of the RunResult, wheel index or None)
+SOURCES: dict[str, tuple[str, int | None]] = {
+    "vx": ("vx_mps", None), "ax": ("ax_mps2", None), "ay": ("ay_mps2", None),
+    "yaw_rate": ("yaw_rate_radps", None), "swa": ("swa_rad", None), "brake_pressure": ("p_master_Pa", None),
+    **{f"wheel_speed_{w}": ("omega_radps", i) for i, w in enumerate(WHEELS)},
+    **{f"deflection_{w}": ("defl_m", i) for i, w in enumerate(WHEELS)},
+}
+
+
+def _si_series(result, name: str) -> np.ndarray:
+    if name == "brake_switch":
+        return (np.asarray(result.sensors["p_master_Pa"], float) > BRAKE_SWITCH_PA).astype(float)
+    key, idx = SOURCES[name]
+    a = np.asarray(result.sensors[key], dtype=float)
+    return a if idx is None else a[:, idx]
+
+
+def _split(values: np.ndarray, layouts) -> list[np.ndarray]:
+    """Physical value -> per-signal physical values whose sum reproduces it (coarse first, then finer)."""
+    out = []
+    rem = values.astype(float)
+    for s in layouts:
+        if s.kind == "identity" and not s.is_float:
+            raw = np.round(rem)
+        else:
+            raw = np.round((rem - s.offset) / s.scale)
+        lo = s.raw_lo if s.raw_lo is not None else (-(1 << (s.length - 1)) if s.signed else 0)
+        hi = s.raw_hi if s.raw_hi is not None else ((1 << (s.length - 1)) - 1 if s.signed else s.mask)
+        raw = np.clip(raw, lo, hi)
+        phys = raw if s.kind == "identity" else raw * s.scale + s.offset
+        out.append(phys)
+        rem = rem - phys
+    return out
+
+
+def sensor_frames(result, config=None, *, cycles_ms: dict[str, float] | None = None, t0_s: float = 0.0):
+    """The input frames of ``config`` (default: shipped ``c_class_can``) for one run, sorted by time."""
+    from brakesense.service.codec import MessageCodec, load_dbc
+    from brakesense.service.config import load_config
+    from brakesense.service.frames import Frame
+
+    cfg = config if config is not None else load_config()
+    db = load_dbc(cfg.dbc_path)
+    by_msg: dict[str, list] = {}
+    for spec in cfg.inputs.values():
+        by_msg.setdefault(spec.message, []).append(spec)
+    msgs = sorted((db.get_message_by_name(m) for m in by_msg), key=lambda m: m.frame_id)
+    t = np.asarray(result.t_s, dtype=float)
+    dt = float(t[1] - t[0]) if len(t) > 1 else 1e-3
+    t_end = float(t[-1])
+    cycles_ms = dict(cycles_ms or {})
+    unknown = sorted(set(cycles_ms) - set(by_msg))
+    if unknown:
+        raise ConfigError(f"cycles_ms names {unknown[0]!r}, which is not an input message; input messages: "
+                          f"{', '.join(sorted(by_msg))}")
+    frames = []
+    for i, msg in enumerate(msgs):
+        cycle = float(cycles_ms.get(msg.name) or msg.cycle_time or 10.0)
+        phase = float(i % max(1, int(cycle)))
+        t_nom = np.arange(phase, t_end * 1e3 + 1e-9, cycle) * 1e-3
+        k = np.clip(np.round(t_nom / dt).astype(int), 0, len(t) - 1)
+        mc = MessageCodec(msg)
+        cols: dict[str, np.ndarray] = {}
+        for spec in by_msg[msg.name]:
+            si = _si_series(result, spec.name)[k]
+            if spec.name == "brake_switch":
+                on = spec.on_values[0] if spec.on_values else 1.0
+                phys = [np.where(si > 0.5, on, 0.0)]
+            else:
+                phys = _split((si - spec.bias) / spec.scale,
+                              [mc.layouts[mc.signal_names.index(s)] for s in spec.signals])
+            for name, col in zip(spec.signals, phys):
+                cols[name] = col
+        n = len(k)
+        lists = []
+        for s in msg.signals:
+            if s.name in cols:
+                lists.append(cols[s.name].tolist())
+            else:
+                init = s.initial if s.initial is not None else 0
+                init = getattr(init, "value", init)
+                lists.append([init] * n)
+        enc = mc.encode_tuple
+        stamps = (np.round((t0_s + t_nom) * 1e6).astype(np.int64) + TX_DELAY_US).tolist()
+        cid, ext = msg.frame_id, bool(msg.is_extended_frame)
+        for j, row in enumerate(zip(*lists)):
+            frames.append(Frame(stamps[j], cid, enc(*row), ext))
+    frames.sort(key=lambda f: (f.t_us, f.can_id))
+    return frames
+
+
+def frames_for_results(results, config=None, **kw):
+    """Frames of several runs back to back, ``RUN_GAP_S`` apart."""
+    out = []
+    t0 = 0.0
+    for r in results:
+        out += sensor_frames(r, config, t0_s=t0, **kw)
+        t0 += float(r.t_s[-1]) + RUN_GAP_S
+    return out
+
+
+def write_candump(results, path: str | Path, config=None, interface: str = "can0") -> int:
+    """``candump -L`` log of the runs' sensor frames; returns the number of frames."""
+    from brakesense.service.frames import candump_line
+
+    frames = frames_for_results(results, config)
+    with Path(path).open("w") as fh:
+        for f in frames:
+            fh.write(candump_line(f, interface) + "\n")
+    return len(frames)
+
+
+def write_frames_mcap(results, path: str | Path, config=None) -> int:
+    """MCAP with the runs' sensor frames on ``/can/rx`` (same schema as the service's recordings)."""
+    from brakesense.service.recorder import write_frames
+
+    frames = frames_for_results(results, config)
+    write_frames(path, frames, metadata={"source": "brakesense simulate", "runs": str(len(results))})
+    return len(frames)
+
+
+def parse_bus_spec(spec: str) -> tuple[str, str]:
+    """``"interface:channel"`` -> (interface, channel); the channel may itself contain ':'."""
+    interface, sep, channel = spec.partition(":")
+    if not sep or not interface or not channel:
+        raise ConfigError(f"bus '{spec}': use INTERFACE:CHANNEL, e.g. socketcan:can0, virtual:ch0 or "
+                          f"udp_multicast:239.74.163.2")
+    return interface, channel
+
+
+def open_bus(interface: str, channel: str, **kwargs):
+    """python-can bus; ConfigError (one line) when the interface or channel cannot be opened."""
+    import can
+
+    if interface == "virtual":
+        kwargs.setdefault("preserve_timestamps", True)
+    try:
+        return can.Bus(interface=interface, channel=channel, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
+        raise ConfigError(f"cannot open CAN interface {interface}:{channel} ({exc}); check the interface name and "
+                          f"that the device exists (e.g. `ip link show {channel}`)") from exc
+
+
+def play_on_bus(result, spec: str = "virtual:ch0", *, config=None, realtime: bool = True, speed: float = 1.0,
+                bus=None, frames=None, stop=None) -> int:
+    """Send a run's sensor frames on a bus. ``realtime``: paced by the wall clock (``speed`` x), stamped with
+    the send time; otherwise as fast as possible, stamped with data time (kept by the ``virtual`` bus).
+    ``stop``: optional ``threading.Event``. Returns the number of frames sent."""
+    import can
+
+    from brakesense.service.frames import frame_to_message
+
+    frames = frames if frames is not None else sensor_frames(result, config)
+    own = bus is None
+    if own:
+        bus = open_bus(*parse_bus_spec(spec))
+    sent = errors = 0
+    try:
+        if not frames:
+            return 0
+        t_first = frames[0].t_us
+        wall0 = time.time()
+        last_log = wall0
+        for f in frames:
+            if stop is not None and stop.is_set():
+                break
+            msg = frame_to_message(f)
+            if realtime:
+                target = wall0 + (f.t_us - t_first) * 1e-6 / speed
+                delay = target - time.time()
+                if delay > 0:
+                    time.sleep(delay)
+                msg.timestamp = time.time()
+            for attempt in range(50):
+                try:
+                    bus.send(msg)
+                    sent += 1
+                    break
+                except can.CanError:  # e.g. ENOBUFS: the TX queue is full; wait a little
+                    errors += 1
+                    time.sleep(0.001)
+            if realtime and time.time() - last_log > 5.0:
+                last_log = time.time()
+                log.info("sent %d frames, data time %.1f s", sent, (f.t_us - t_first) * 1e-6)
+    except KeyboardInterrupt:
+        log.info("interrupted after %d frames", sent)
+    finally:
+        if own:
+            bus.shutdown()
+    if errors:
+        log.warning("%d send attempts failed (bus busy)", errors)
+    log.info("sent %d frames%s", sent, f" to {spec}" if own else "")
+    return sent
+
+
+def summary(frames) -> dict[int, int]:
+    """Frames per CAN ID (diagnostics, tests)."""
+    out: dict[int, int] = {}
+    for f in frames:
+        out[f.can_id] = out.get(f.can_id, 0) + 1
+    return out
+
+
+__all__ = ["sensor_frames", "frames_for_results", "write_candump", "write_frames_mcap", "play_on_bus",
+           "parse_bus_spec", "open_bus", "summary"]

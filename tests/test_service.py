@@ -1,0 +1,636 @@
+"""The service end to end: simulated traffic in, estimate frames out; live on a virtual bus == offline replay."""
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from brakesense.estimation import ConstantFriction
+from brakesense.estimation.pipeline import Mode
+from brakesense.service.config import config_from_dict, load_config
+from brakesense.service.core import MAX_GAP_S, ServiceCore, run_frames
+from brakesense.service.frames import Advance, Frame
+from brakesense.service.live import LiveService
+from brakesense.service.outputs import OutputDecoder, RecorderState, ServiceState
+from brakesense.service.recorder import McapRecorder, iter_messages, read_frames
+from brakesense.sim.engine import simulate
+from brakesense.sim.scenario import scenario_runs
+from brakesense.sim.traffic import sensor_frames
+from brakesense.vehicle import WHEELS, ConfigError
+from test_config import shipped_dict
+
+ROOT = Path(__file__).resolve().parent.parent
+MU = 0.8
+# standstill (mass), accelerate, brake to a stop on mu 0.8
+BRAKE_RUN = {"duration_s": 6.0, "stop_after_halt_s": 0.3, "initial_speed_kph": 0.0, "mass_kg": 1850.0,
+             "driver": [{"t_s": 0.0, "action": "coast"}, {"t_s": 0.6, "action": "speed", "target_kph": 60.0},
+                        {"t_s": 3.2, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15}],
+             "road": {"mu": MU}, "sensors": {"noise": True, "seed": 21}}
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config()
+
+
+@pytest.fixture(scope="module")
+def run():
+    return simulate(scenario_runs(BRAKE_RUN))[0]
+
+
+@pytest.fixture(scope="module")
+def frames(run, cfg):
+    return sensor_frames(run, cfg)
+
+
+@pytest.fixture(scope="module")
+def offline(frames, cfg):
+    return run_frames(frames, cfg, ann=ConstantFriction(MU))
+
+
+@pytest.fixture(scope="module")
+def onnx_model(tmp_path_factory):
+    from test_friction import make_friction_onnx, random_weights
+
+    return make_friction_onnx(tmp_path_factory.mktemp("model") / "friction.onnx", random_weights(7))
+
+
+def decode_all(cfg, out):
+    dec = OutputDecoder(cfg)
+    rows = [dec.decode(f) for f in out]
+    assert all(r is not None for r in rows)
+    assert dec.crc_errors == 0 and dec.counter_errors == 0
+    return rows
+
+
+def series(rows, name, key):
+    sel = [r for r in rows if r.name == name]
+    return np.array([r.t_us for r in sel]), np.array([r.values[key] for r in sel], dtype=float)
+
+
+def is_estimate(f: Frame) -> bool:
+    return f.can_id != 0x3AF
+
+
+# --- offline: ticks, cycles, E2E ---------------------------------------------------------------------------
+def test_output_cycle_ids_counters(offline, frames, cfg):
+    rows = decode_all(cfg, offline)
+    first_slot = -(-frames[0].t_us // 1000)
+    last_tick = -(-frames[-1].t_us // 1000) - 1  # the last frame's own slot never runs (no later frame)
+    n_est = sum(1 for n in range(first_slot, last_tick + 1) if n % 10 == 0)
+    n_status = sum(1 for n in range(first_slot, last_tick + 1) if n % 100 == 0)
+    by_id = {}
+    for f in offline:
+        by_id.setdefault(f.can_id, []).append(f)
+    assert {k: len(v) for k, v in by_id.items()} == {0x3A0: n_est, 0x3A1: n_est, 0x3A2: n_est, 0x3A3: n_est,
+                                                       0x3AF: n_status}
+    for cid, fl in by_id.items():
+        ts = [f.t_us for f in fl]
+        assert all(t % (100_000 if cid == 0x3AF else 10_000) == 0 for t in ts)
+        assert np.all(np.diff(ts) == (100_000 if cid == 0x3AF else 10_000))
+    counters = [r.values["AliveCounter"] for r in rows if r.name == "BS_Mass"]
+    assert counters[:16] == list(range(15)) + [0]  # 0..14, 15 never sent
+    assert all(len(f.data) == 8 for f in offline)
+
+
+def test_end_to_end_estimates_match_truth(offline, run, cfg):
+    """What a bus consumer decodes, against the simulator's truth (and against the 1 kHz estimator)."""
+    from brakesense.estimation import run_offline
+    from brakesense.service.core import build_estimator
+
+    rows = decode_all(cfg, offline)
+    t, mass = series(rows, "BS_Mass", "Mass")
+    _, valid = series(rows, "BS_Mass", "MassValid")
+    assert valid[t < 0.6e6].any(), "mass valid during the standstill"
+    m_true = run.truth["mass_kg"][0]
+    assert abs(mass[valid > 0][0] - m_true) < 0.01 * m_true
+    assert abs(mass[-1] - m_true) < 0.01 * m_true
+    first_valid = t[np.argmax(valid > 0)] * 1e-6
+    assert first_valid < 0.35  # convergence within 0.3 s of the first frames (+ one output cycle)
+
+    _, mode = series(rows, "BS_Mass", "Mode")
+    assert Mode.BRAKE_ESTIMATING in set(mode.astype(int))
+    assert Mode.INVALID_INPUT not in set(mode[5:].astype(int))
+    k = np.round(t * 1e-3).astype(int)
+    brake = (run.sensors["p_master_Pa"][k] > 1e5) & (run.truth["vx_mps"][k] > 5 / 3.6)
+    assert brake.sum() > 100
+    # the same run at 1 kHz straight into the estimator, sampled at the frames' times
+    est = build_estimator(cfg, ann=ConstantFriction(MU))
+    s = run.sensors
+    direct = run_offline(est, {"vx_mps": s["vx_mps"], "ax_mps2": s["ax_mps2"], "ay_mps2": s["ay_mps2"],
+                               "yaw_rate_radps": s["yaw_rate_radps"], "swa_rad": s["swa_rad"],
+                               "omega_radps": s["omega_radps"], "brake_pressure_Pa": s["p_master_Pa"],
+                               "deflection_m": s["defl_m"]})
+    report = {}
+    for i, w in enumerate(WHEELS):
+        _, fx = series(rows, "BS_BrakeForce", f"Fx_{w}")
+        truth = run.truth["fx_N"][k, i]
+        c_bus = np.corrcoef(fx[brake], truth[brake])[0, 1]
+        c_1khz = np.corrcoef(direct["fx_N"][k, i][brake], truth[brake])[0, 1]
+        nrmse = np.sqrt(np.mean((fx[brake] - truth[brake]) ** 2)) / np.ptp(truth[brake])
+        report[w] = (round(c_bus, 3), round(c_1khz, 3), round(nrmse, 3))
+        assert c_bus > (0.9 if i < 2 else 0.7), report
+        assert c_bus > c_1khz - 0.08, report  # 10 ms frames cost little against 1 kHz sensors
+        assert nrmse < 0.15, report
+    total = sum(series(rows, "BS_BrakeForce", f"Fx_{w}")[1] for w in WHEELS)
+    assert np.corrcoef(total[brake], run.truth["fx_N"][k].sum(axis=1)[brake])[0, 1] > 0.9, report
+    print("Fx per wheel (corr bus, corr 1 kHz, NRMSE bus):", report)
+    _, mu = series(rows, "BS_Mu", "Mu_FL")
+    assert np.isfinite(mu).sum() > 50 and np.allclose(mu[np.isfinite(mu)], MU, atol=1e-3)  # stand-in friction
+
+
+def test_end_to_end_with_the_trained_friction_model(frames, cfg, run):
+    from brakesense.estimation.friction import DEFAULT_MODEL_PATH
+    from brakesense.service.demo import evaluate
+
+    if not DEFAULT_MODEL_PATH.is_file():
+        pytest.skip("no trained friction model yet (brakesense train)")
+    m = evaluate(decode_all(cfg, run_frames(frames, cfg)), run)
+    assert abs(m["mass_error_pct"]) < 1.0
+    for w, v in m["wheels"].items():
+        assert v["mu_mae"] <= 0.08, (w, v)  # the issue-3 target, here through CAN frames at 10 ms
+        assert v["fx_corr"] > (0.85 if w in ("FL", "FR") else 0.7), (w, v)
+
+
+def test_late_ticks_are_caught_up_in_order(cfg, frames):
+    core = ServiceCore(cfg, ann=ConstantFriction(MU))
+    out = []
+    for f in frames[:30]:
+        core.process(f, out)
+    n_before = core.next_tick
+    gap = Frame(frames[30].t_us + 55_000, 0x123, b"")  # a frame 55 ms later: 55 ticks run at once
+    core.process(gap, out)
+    assert core.next_tick == -(-gap.t_us // 1000)
+    assert core.stats.ticks == core.next_tick - (-(-frames[0].t_us // 1000))
+    est = [f.t_us for f in out if f.can_id == 0x3A0]
+    assert est == sorted(est) and len(set(est)) == len(est)
+    assert core.next_tick - n_before >= 55
+    # stale after the gap: the inputs timed out inside the catch-up
+    assert core.stale_mask & 1
+    assert core.est.estimate.state == Mode.INVALID_INPUT
+
+
+def test_same_frames_any_arrival_pattern_same_output(frames, cfg, offline):
+    """Ticks come from timestamps only: Advance markers in between change nothing."""
+    mixed = []
+    for i, f in enumerate(frames):
+        mixed.append(f)
+        if i % 7 == 0:
+            mixed.append(Advance(f.t_us))  # "nothing earlier than this is still to come": true here
+    assert run_frames(mixed, cfg, ann=ConstantFriction(MU)) == offline
+
+
+def test_bad_frames_are_dropped_and_counted(frames, cfg, offline):
+    import struct
+
+    junk = []
+    for i, f in enumerate(frames):
+        junk.append(f)
+        if i % 50 == 10:
+            t = f.t_us
+            junk += [Frame(t, 0x0D0, f.data[:6]),  # short
+                     Frame(t, 0x0D0, struct.pack("<4H", 65535, 65535, 65535, 65535)),  # SNA
+                     Frame(t, 0x0E4, struct.pack("<3h", -32768, 0, 0) + b"\0\0"),  # SNA accel
+                     Frame(t, 0x0D0, b"", is_remote=True),
+                     Frame(t, 0, b"", is_error=True),
+                     Frame(t, 0x555, b"\x01\x02"),  # someone else's frame
+                     Frame(t, 0x0D0, bytes(8), is_extended=True)]  # another 29-bit frame
+    out = run_frames(junk, cfg, ann=ConstantFriction(MU))
+    assert [f for f in out if is_estimate(f)] == [f for f in offline if is_estimate(f)]
+    rows = decode_all(cfg, out)
+    last = [r for r in rows if r.name == "BS_Status"][-1].values
+    n = sum(1 for i in range(len(frames)) if i % 50 == 10)
+    assert 0 < last["FramesDropped"] <= 4 * n  # short, 2 x SNA, remote; the 29-bit frame is just ignored
+    assert 0 < last["ErrorFrames"] <= n
+
+
+def test_stale_inputs_invalidate_and_recover(frames, cfg):
+    cut0, cut1 = 2.0e6, 2.2e6  # no wheel speeds for 200 ms
+    out = run_frames([f for f in frames if not (f.can_id == 0x0D0 and cut0 < f.t_us < cut1)], cfg,
+                     ann=ConstantFriction(MU))
+    rows = decode_all(cfg, out)
+    t, mode = series(rows, "BS_Mass", "Mode")
+    gap = (t > cut0 + 40_000) & (t < cut1)
+    assert np.all(mode[gap] == Mode.INVALID_INPUT)
+    assert mode[(t > cut1 + 20_000) & (t < cut1 + 50_000)].min() > Mode.INVALID_INPUT
+    st = [r for r in rows if r.name == "BS_Status" and cut0 + 40_000 < r.t_us < cut1]
+    assert st and all(r.values["InputStale"] & 1 and r.values["ServiceState"] == ServiceState.DEGRADED for r in st)
+    st = [r for r in rows if r.name == "BS_Status" and r.t_us > cut1 + 50_000]
+    assert st and all(r.values["InputStale"] == 0 and r.values["ServiceState"] == ServiceState.RUNNING for r in st)
+
+
+def test_time_jumps_and_late_frames(frames, cfg):
+    core = ServiceCore(cfg, ann=ConstantFriction(MU))
+    out = []
+    for f in frames[:500]:
+        core.process(f, out)
+    core.process(frames[495], out)  # a little late: applied to the next tick
+    assert core.stats.late_frames == 1 and core.stats.time_jumps == 0
+    ticks = core.stats.ticks
+    shift = int((MAX_GAP_S + 10) * 1e6)  # forward jump: new grid, estimator reset, the gap not ticked through
+    for f in frames[:500]:
+        core.process(f._replace(t_us=f.t_us + shift), out)
+    assert core.stats.time_jumps == 1 and core.stats.ticks < 2 * ticks + 10
+    back = int(0.5e6)  # the clock steps back by 0.5 s: new grid, state kept
+    mass = core.est.estimate.mass_kg
+    core.process(frames[499]._replace(t_us=frames[499].t_us + shift - back), out)
+    assert core.stats.time_jumps == 2 and core.next_tick == -(-(frames[499].t_us + shift - back) // 1000)
+    assert core.est.estimate.mass_kg == mass
+
+
+def test_degraded_configuration_still_estimates(run, frames):
+    d = shipped_dict()
+    for w in WHEELS:
+        del d["inputs"][f"deflection_{w}"]
+    del d["inputs"]["brake_pressure"]
+    d["nominal_mass_kg"] = 1700.0
+    cfg = config_from_dict(d, "degraded.toml", ROOT / "brakesense" / "data" / "configs")
+    rows = decode_all(cfg, run_frames(frames, cfg, ann=ConstantFriction(MU)))
+    mass = [r.values for r in rows if r.name == "BS_Mass"]
+    assert all(m["Mass"] == 1700.0 and m["MassValid"] == 0 and m["MassNominal"] == 1 and m["BrakeSwitchOnly"] == 1
+               for m in mass)
+    t, fx = series(rows, "BS_BrakeForce", "Fx_FL")
+    k = np.round(t * 1e-3).astype(int)
+    brake = (run.sensors["p_master_Pa"][k] > 5e5) & (run.truth["vx_mps"][k] > 2)
+    assert np.corrcoef(fx[brake], run.truth["fx_N"][k, 0][brake])[0, 1] > 0.85
+
+
+def test_output_configuration(frames, cfg):
+    fast = cfg.with_(output=replace(cfg.output, cycle_ms=1, ids={**cfg.output.ids, "BS_Mass": 0x600}))
+    out = run_frames(frames[:200], fast, ann=ConstantFriction(MU))
+    mass = [f.t_us for f in out if f.can_id == 0x600]
+    assert np.all(np.diff(mass) == 1000) and 0x3A0 not in {f.can_id for f in out}
+    silent = cfg.with_(output=replace(cfg.output, enabled=False))
+    assert run_frames(frames[:200], silent, ann=ConstantFriction(MU)) == []
+    with pytest.raises(ConfigError, match="multiples of"):
+        ServiceCore(cfg.with_(tick_ms=3), ann=ConstantFriction(MU))
+
+
+# --- live on a virtual bus == offline replay --------------------------------------------------------------
+def _wait_connected(channel: str, n: int, timeout: float = 20.0) -> None:
+    from can.interfaces import virtual
+
+    t0 = time.monotonic()
+    while len(virtual.channels.get(channel, [])) < n:
+        if time.monotonic() - t0 > timeout:
+            raise TimeoutError(f"{n} buses on {channel}")
+        time.sleep(0.01)
+
+
+def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_path):
+    channel = "svc-live-test"
+    cfg_v = cfg.with_(interface="virtual", channel=channel)
+    svc_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    mon_bus = can.Bus(interface="virtual", channel=channel)
+    tx_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    mon_bus.set_filters([{"can_id": 0x3A0, "can_mask": 0x7F0}])
+    rec = McapRecorder(tmp_path / "rec", cfg.record).start()
+    sent = []
+    svc = LiveService(cfg_v, bus=svc_bus, ann=ConstantFriction(MU), recorder=rec, wall_clock_stamps=False,
+                      on_output=sent.append)
+    th = threading.Thread(target=svc.run, daemon=True)
+    th.start()
+    try:
+        from brakesense.service.frames import frame_to_message
+
+        for i, f in enumerate(frames):  # bursts and pauses: arrival times must not matter
+            tx_bus.send(frame_to_message(f))
+            if i % 500 == 0:
+                time.sleep(0.02)
+        t0 = time.monotonic()
+        while svc.received < len(frames) and time.monotonic() - t0 < 30:
+            time.sleep(0.01)
+        time.sleep(0.05)
+    finally:
+        svc.stop()
+        th.join(10)
+        rec.stop()
+    assert svc.received == len(frames)
+    seen = []
+    while (m := mon_bus.recv(0.2)) is not None:
+        seen.append(m)
+    for b in (svc_bus, mon_bus, tx_bus):
+        b.shutdown()
+    last = sent.pop()  # the STOPPING status frame at shutdown
+    assert OutputDecoder(cfg).decode(last).values["ServiceState"] == ServiceState.STOPPING
+    # 1) live output == offline output: estimate frames bit for bit, status frames but for the live health
+    assert [f for f in sent if is_estimate(f)] == [f for f in offline if is_estimate(f)]
+    live_st = [r for r in decode_all(cfg, sent) if r.name == "BS_Status"]
+    off_st = [r for r in decode_all(cfg, offline) if r.name == "BS_Status"]
+    assert len(live_st) == len(off_st)
+    for a, b in zip(live_st, off_st):
+        assert a.t_us == b.t_us and a.values["RecorderState"] == RecorderState.RECORDING
+        va = {k: v for k, v in a.values.items() if k not in ("RecorderState", "CRC")}
+        vb = {k: v for k, v in b.values.items() if k not in ("RecorderState", "CRC")}
+        assert va == vb
+    # 2) what a consumer on the bus receives is what the service sent
+    assert [(m.arbitration_id, bytes(m.data)) for m in seen] == [(f.can_id, f.data) for f in sent + [last]]
+    # 3) the recording replays to the same output
+    files = rec.files
+    assert len(files) == 1
+    replayed = run_frames(read_frames(files[0]), cfg, ann=ConstantFriction(MU))
+    assert [f for f in replayed if is_estimate(f)] == [f for f in sent if is_estimate(f)]
+    # 4) the recording has every channel, JSON with null for NaN, Foxglove-style schemas
+    from mcap.reader import make_reader
+
+    with open(files[0], "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        topics = {c.topic for c in summary.channels.values()}
+        assert {"/can/rx", "/can/tx", "/brakesense/inputs", "/brakesense/estimate"} <= topics
+        assert all(s.encoding == "jsonschema" for s in summary.schemas.values())
+        counts = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
+    assert counts["/can/rx"] == len(frames)
+    assert counts["/can/tx"] == len(sent) + 1
+    n_ticks = svc.core.stats.ticks
+    assert counts["/brakesense/estimate"] == counts["/brakesense/inputs"] == n_ticks
+    est = [d for _, _, d in iter_messages(files[0], {"/brakesense/estimate"})]
+    assert est[0]["v0_mps"] is None and isinstance(est[-1]["mass_kg"], float)
+    assert {"state_name", "mu", "fx_N"} <= set(est[0])
+
+
+# --- recorder -------------------------------------------------------------------------------------------
+def test_recorder_survives_kill_rotates_and_prunes(tmp_path, frames, cfg):
+    rc = replace(cfg.record, flush_ms=50.0)
+    rec = McapRecorder(tmp_path / "a", rc).start()
+    for f in frames[:1000]:
+        rec.put(("rx", f))
+    time.sleep(0.3)  # > flush_ms: chunks are on disk
+    for f in frames[1000:1010]:
+        rec.put(("rx", f))
+    snapshot = tmp_path / "killed.mcap"
+    shutil.copy(rec.files[0], snapshot)  # what a SIGKILL would leave: no summary, maybe a partial chunk
+    rec.stop()
+    recovered = list(read_frames(snapshot))
+    assert len(recovered) >= 1000 and recovered == frames[:len(recovered)]
+    assert list(read_frames(rec.files[0])) == frames[:1010]
+    # rotation by size: several complete files, nothing lost
+    rec = McapRecorder(tmp_path / "b", replace(cfg.record, rotate_mib=0.02, flush_ms=10.0)).start()
+    for i, f in enumerate(frames):
+        rec.put(("rx", f))
+        if i % 200 == 0:
+            time.sleep(0.02)
+    rec.stop()
+    assert len(rec.files) >= 3
+    assert [f for p in rec.files for f in read_frames(p)] == frames
+    # retention: the oldest files go once the directory holds more than keep_mib
+    rec = McapRecorder(tmp_path / "b", replace(cfg.record, keep_mib=0.05)).start()
+    rec.stop()
+    left = sorted((tmp_path / "b").glob("*.mcap"))
+    assert sum(p.stat().st_size for p in left if p != rec.files[0]) <= 0.05 * 1024 * 1024
+    assert rec.files[0] in left
+
+
+def test_recorder_queue_full_drops_and_reports(tmp_path, cfg):
+    rec = McapRecorder(tmp_path, replace(cfg.record, queue_size=1000))
+    for i in range(1500):  # not started: nothing drains
+        rec.put(("adv", i))
+    assert rec.dropped == 500 and rec.state == RecorderState.OFF
+    rec.start()
+    rec._dropping_since = time.monotonic()
+    assert rec.state == RecorderState.DROPPING
+    rec.stop()
+
+
+# --- the commands ---------------------------------------------------------------------------------------
+def _feed_when_connected(channel, frames, n_buses):
+    def go():
+        _wait_connected(channel, n_buses)
+        bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+        from brakesense.service.frames import frame_to_message
+
+        for f in frames:
+            bus.send(frame_to_message(f))
+        bus.shutdown()
+
+    th = threading.Thread(target=go, daemon=True)
+    th.start()
+    return th
+
+
+def test_serve_command_on_a_virtual_bus(frames, onnx_model, tmp_path):
+    from brakesense.cli import main
+
+    channel = "svc-serve-cmd"
+    mon = can.Bus(interface="virtual", channel=channel)
+    mon.set_filters([{"can_id": 0x3A0, "can_mask": 0x7F0}])
+    th = _feed_when_connected(channel, frames[:2000], 2)  # the monitor bus + the service's bus
+    rc = main(["serve", "--interface", "virtual", "--channel", channel, "--friction-model", onnx_model,
+               "--record", str(tmp_path), "--duration", "1.5"])
+    th.join(5)
+    got = []
+    while (m := mon.recv(0.1)) is not None:
+        got.append(m)
+    mon.shutdown()
+    assert rc == 0
+    assert len([m for m in got if m.arbitration_id == 0x3A0]) > 50
+    files = list(tmp_path.glob("*.mcap"))
+    assert len(files) == 1
+    rec = list(read_frames(files[0]))
+    assert [r for r in rec if isinstance(r, Frame)] == frames[:2000]
+    assert not any(isinstance(r, Advance) for r in rec)  # frames with their own data time: no clock advances
+
+
+def test_serve_missing_interface_is_one_line(onnx_model, capsys):
+    from brakesense.cli import main
+
+    assert main(["serve", "--interface", "nosuchbus", "--channel", "x", "--friction-model", onnx_model]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "cannot open CAN interface nosuchbus:x" in err and "\n" not in err
+
+
+def test_serve_process_notifies_systemd_and_stops_on_sigterm(onnx_model, tmp_path):
+    sock_path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(sock_path)
+    sock.settimeout(30)
+    env = dict(os.environ, NOTIFY_SOCKET=sock_path, WATCHDOG_USEC="400000", PYTHONPATH=str(ROOT))
+    env.pop("WATCHDOG_PID", None)
+    proc = subprocess.Popen([sys.executable, "-m", "brakesense.cli", "serve", "--interface", "virtual",
+                             "--channel", "x", "--friction-model", onnx_model, "--record", str(tmp_path / "rec")],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    msgs = []
+    try:
+        while not any("WATCHDOG=1" in m for m in msgs):
+            msgs.append(sock.recv(4096).decode())
+        assert msgs[0].startswith("READY=1")
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(20)
+        while not any("STOPPING=1" in m for m in msgs):
+            msgs.append(sock.recv(4096).decode())
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        sock.close()
+    err = proc.stderr.read()
+    assert rc == 0, err
+    assert "signal 15: stopping" in err
+    files = list((tmp_path / "rec").glob("*.mcap"))
+    from mcap.reader import make_reader
+
+    with open(files[0], "rb") as fh:
+        assert make_reader(fh).get_summary() is not None  # finished cleanly
+
+
+def test_notifier_abstract_socket_and_watchdog_env():
+    from brakesense.service.systemd import Notifier
+
+    name = f"brakesense-test-{os.getpid()}"
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind("\0" + name)
+    srv.settimeout(2)
+    n = Notifier({"NOTIFY_SOCKET": "@" + name, "WATCHDOG_USEC": "2000000", "WATCHDOG_PID": str(os.getpid())})
+    assert n.enabled and n.ping_interval_s == 1.0
+    assert n.ready("up")
+    assert srv.recv(100) == b"READY=1\nSTATUS=up"
+    n.close()
+    srv.close()
+    off = Notifier({"WATCHDOG_USEC": "1000", "WATCHDOG_PID": "1"})
+    assert not off.enabled and off.ping_interval_s is None and not off.watchdog()
+
+
+def test_monitor_json_and_summary(offline, cfg, capsys):
+    import argparse
+
+    from brakesense.service import monitor
+
+    channel = "svc-monitor"
+    th = _feed_when_connected(channel, offline[:300], 1)
+    args = argparse.Namespace(config="c_class_can", interface="virtual", channel=channel, json=True, duration=1.0,
+                              interval=1.0)
+    assert monitor.run(args) == 0
+    th.join(5)
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert len(lines) == 300
+    assert all(d["crc_ok"] and d["counter_ok"] for d in lines)
+    assert {d["name"] for d in lines} == {"BS_Mass", "BS_Mu", "BS_BrakeForce", "BS_WheelLoad", "BS_Status"}
+    mass = [d for d in lines if d["name"] == "BS_Mass"]
+    assert mass[-1]["signals"]["V0"] is None  # SNA -> null
+    state = monitor.MonitorState(cfg)
+    for f in offline:
+        state.add(f)
+    text = state.summary()
+    assert "mass 18" in text and "Fx [N]" in text and "BS_Mu" in text and "crc 0" in text
+
+
+def test_demo_writes_recording_and_report(run, tmp_path):
+    from brakesense.service.demo import run_demo
+
+    res = run_demo(tmp_path / "demo", "brake-run", ann=ConstantFriction(MU), results=[run])
+    m = res.metrics
+    for name in ("report.png", "report.json", "report.md", "traffic.log", "estimates.jsonl"):
+        assert (tmp_path / "demo" / name).stat().st_size > 0, name
+    assert len(res.recordings) == 1 and res.recordings[0].stat().st_size > 10_000
+    assert m["crc_errors"] == 0 and m["counter_errors"] == 0 and m["recorder_dropped"] == 0
+    assert abs(m["mass_error_pct"]) < 1.0
+    assert m["wheels"]["FL"]["fx_corr"] > 0.9
+    assert "mode" in res.summary and m["frames_in"] == len(res.input_frames)
+
+
+@pytest.mark.slow
+def test_demo_command_default_scenario(tmp_path):
+    from brakesense.cli import main
+    from brakesense.estimation.friction import DEFAULT_MODEL_PATH
+
+    if not DEFAULT_MODEL_PATH.is_file():
+        pytest.skip("no trained friction model yet (brakesense train)")
+    assert main(["demo", "--out", str(tmp_path), "--quiet"]) == 0
+    m = json.loads((tmp_path / "report.json").read_text())
+    assert abs(m["mass_error_pct"]) < 1.0
+    w = m["wheels"]
+    assert all(v["mu_mae"] <= 0.08 for v in w.values()), w
+    assert w["FL"]["fx_corr"] > 0.9 and w["FR"]["fx_corr"] > 0.9, w  # measured 0.93 with 10 ms frames
+    assert w["RL"]["fx_corr"] > 0.8 and w["RR"]["fx_corr"] > 0.8, w  # 0.83 (0.85 with 1 kHz data)
+
+
+# --- three processes over udp_multicast (serve, simulated traffic, monitor) ---------------------------------
+UDP_SCRIPT = r"""
+import json, signal, subprocess, sys, time
+subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
+subprocess.run(["ip", "route", "add", "224.0.0.0/4", "dev", "lo"], check=True)
+exe = [sys.executable, "-m", "brakesense.cli"]
+grp = "239.74.163.2"
+model, scen = sys.argv[1], sys.argv[2]
+serve = subprocess.Popen(exe + ["serve", "--interface", "udp_multicast", "--channel", grp, "--friction-model", model],
+                         stderr=subprocess.PIPE, text=True)
+mon_out = open(sys.argv[3], "w")  # a file, not a pipe: nobody reads a pipe until the end
+mon = subprocess.Popen(exe + ["monitor", "--interface", "udp_multicast", "--channel", grp, "--json"],
+                       stdout=mon_out, stderr=subprocess.PIPE, text=True)
+log = []
+for line in serve.stderr:
+    log.append(line)
+    if "receiving" in line:
+        break
+time.sleep(1.5)
+sim = subprocess.run(exe + ["simulate", scen, "--to", "udp_multicast:" + grp, "--quiet"], capture_output=True,
+                     text=True, timeout=120)
+time.sleep(0.5)
+serve.send_signal(signal.SIGTERM)
+log += serve.stderr.readlines()
+rc_serve = serve.wait(30)
+mon.send_signal(signal.SIGINT)
+_, err = mon.communicate(timeout=30)
+mon_out.close()
+print(json.dumps({"rc_serve": rc_serve, "rc_sim": sim.returncode, "rc_mon": mon.returncode, "serve_log": log,
+                  "sim_err": sim.stderr[-2000:], "mon_err": err[-2000:]}))
+"""
+
+
+def _udp_possible() -> str | None:
+    if os.geteuid() != 0 or shutil.which("unshare") is None or shutil.which("ip") is None:
+        return "needs root, unshare and ip (private network namespace with a multicast route on lo)"
+    try:
+        import msgpack  # noqa: F401 - python-can's udp_multicast needs it
+    except ImportError:
+        return "python-can's udp_multicast needs msgpack (pip install msgpack)"
+    r = subprocess.run(["unshare", "-n", "true"], capture_output=True)
+    return None if r.returncode == 0 else f"unshare -n failed: {r.stderr.decode().strip()}"
+
+
+@pytest.mark.skipif(_udp_possible() is not None, reason=str(_udp_possible()))
+def test_three_processes_over_udp_multicast(onnx_model, tmp_path):
+    scen = tmp_path / "short.toml"
+    scen.write_text("""duration_s = 2.5
+initial_speed_kph = 0.0
+mass_kg = 1800.0
+[[driver]]
+t_s = 0.0
+action = "coast"
+[[driver]]
+t_s = 0.4
+action = "speed"
+target_kph = 40.0
+[[driver]]
+t_s = 1.6
+action = "brake"
+pressure_bar = 100.0
+ramp_s = 0.1
+[road]
+mu = 0.8
+""")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    mon_out = tmp_path / "monitor.jsonl"
+    r = subprocess.run(["unshare", "-n", sys.executable, "-c", UDP_SCRIPT, onnx_model, str(scen), str(mon_out)],
+                       env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(r.stdout.splitlines()[-1])
+    assert res["rc_serve"] == 0 and res["rc_sim"] == 0 and res["rc_mon"] == 0, res
+    lines = [json.loads(line) for line in mon_out.read_text().splitlines()]
+    mass = [d for d in lines if d["name"] == "BS_Mass"]
+    assert len(mass) > 150, (len(mass), sum(not d["counter_ok"] for d in lines), res["serve_log"][-3:], res["sim_err"], res["mon_err"])
+    assert all(d["crc_ok"] for d in lines)
+    assert sum(not d["counter_ok"] for d in lines) <= 5  # multicast on lo may drop a frame under load
+    valid = [d["signals"]["Mass"] for d in mass if d["signals"]["MassValid"]]
+    assert valid and abs(valid[-1] - 1800.0) < 18.0
+    assert any(d["signals"]["BrakeActive"] for d in mass)
