@@ -6,7 +6,7 @@ from pathlib import Path
 import can
 import pytest
 
-from brakesense.replay.readers import ReadReport, read_frames
+from brakesense.replay.readers import ReadReport, read_messages as read_frames
 from brakesense.vehicle import ConfigError
 
 DATA = Path(__file__).parent / "data"

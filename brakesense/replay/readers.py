@@ -59,24 +59,37 @@ class ReadReport:
         return s
 
 
-def read_frames(path: str | Path, report: ReadReport | None = None) -> Iterator[can.Message]:
-    """Yield the frames of one log file in file order; problems go to ``report`` and the log, never raise
-    after the file was opened."""
+def read_frames(path: str | Path, report: ReadReport | None = None) -> Iterator:
+    """Yield the service's input records (:class:`~brakesense.service.frames.Frame`, and for recordings
+    :class:`~brakesense.service.frames.Advance`) of one log file in file order. Problems go to ``report`` and
+    the log; nothing raises once the file is open."""
+    path = Path(path)
+    if path.suffix.lower() == ".mcap":
+        from brakesense.replay.mcap_frames import read_mcap_frames
+
+        report = report if report is not None else ReadReport(path)
+        if not path.is_file():
+            raise ConfigError(f"{path}: no such file; give a candump .log, .asc, .blf, .trc, .csv or .mcap file")
+        yield from read_mcap_frames(path, report)
+        if report.damaged or report.skipped:
+            log.warning("%s; first problems: %s", report.summary(), "; ".join(report.problems[:3]))
+        return
+    from brakesense.service.frames import frame_from_message
+
+    for msg in read_messages(path, report):
+        yield frame_from_message(msg)
+
+
+def read_messages(path: str | Path, report: ReadReport | None = None) -> Iterator[can.Message]:
+    """python-can Messages of a candump/ASC/BLF/TRC/CSV log in file order (damage-tolerant, see module doc)."""
     path = Path(path)
     report = report if report is not None else ReadReport(path)
     if not path.is_file():
         raise ConfigError(f"{path}: no such file; give a candump .log, .asc, .blf, .trc, .csv or .mcap file")
     suffix = path.suffix.lower()
-    if suffix not in SUFFIXES:
+    if suffix not in SUFFIXES or suffix == ".mcap":
         raise ConfigError(f"{path}: unknown log format '{suffix}'; use one of {', '.join(SUFFIXES)}")
-    if suffix == ".log":
-        gen = _read_candump(path, report)
-    elif suffix == ".mcap":
-        from brakesense.replay.mcap_frames import read_mcap_frames
-
-        gen = read_mcap_frames(path, report)
-    else:
-        gen = _read_python_can(path, report)
+    gen = _read_candump(path, report) if suffix == ".log" else _read_python_can(path, report)
     for msg in gen:
         report.frames += 1
         yield msg

@@ -90,12 +90,23 @@ def _schema(fields: dict[str, np.ndarray]) -> dict:
 
 
 def write_mcap(results: list[RunResult], path: str | Path) -> None:
-    """One ``/sim/sensors`` and one ``/sim/truth`` JSON message per sample, stamped with data time."""
+    """The runs' CAN sensor frames on ``/can/rx`` (as the service records them, so ``brakesense replay``
+    reads the file like a recording), plus one ``/sim/sensors`` and one ``/sim/truth`` JSON message per
+    sample, all stamped with data time. Runs follow each other on the bus ``traffic.RUN_GAP_S`` apart."""
     from mcap.writer import Writer
+
+    from brakesense.service.recorder import FRAME_SCHEMA, frame_json
+    from brakesense.sim.traffic import frames_for_results
 
     with Path(path).open("wb") as fh:
         writer = Writer(fh)
         writer.start(profile="", library="brakesense")
+        sid = writer.register_schema(name=FRAME_SCHEMA["title"], encoding="jsonschema",
+                                     data=json.dumps(FRAME_SCHEMA).encode())
+        cid = writer.register_channel(topic="/can/rx", message_encoding="json", schema_id=sid)
+        for f in frames_for_results(results):
+            writer.add_message(cid, log_time=f.t_us * 1000, publish_time=f.t_us * 1000,
+                               data=json.dumps(frame_json(f)).encode())
         channels = {}
         for topic, key in (("/sim/sensors", "sensors"), ("/sim/truth", "truth")):
             fields = getattr(results[0], key)

@@ -1,0 +1,198 @@
+"""One replay job: a log file in, the service's estimates out, on the data's own timeline.
+
+:func:`replay_file` is a pure function of its (picklable) arguments and returns a plain summary, so a process
+pool runs many files at once today and a distributed engine could run it tomorrow. It drives the very same
+:class:`~brakesense.service.core.ServiceCore` as ``brakesense serve``, so replaying the MCAP the service
+recorded gives exactly the frames the service sent.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from brakesense.replay.readers import ReadReport, read_frames
+from brakesense.vehicle import WHEELS
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    config: str = "c_class_can"  # service configuration (vehicle, DBC, signal mapping, output IDs)
+    out_dir: str | None = None  # where outputs go (one sub-folder per input file when several)
+    mcap: bool = True  # write an MCAP of inputs, estimates, sent frames and diagnostics
+    csv: bool = True  # write a CSV of the decoded estimate frames
+    report_dir: str | None = None  # write PNG plots and a summary here (with ground truth: the accuracy table)
+    progress: bool = False
+
+
+@dataclass
+class ReplaySummary:
+    path: str
+    frames_in: int = 0
+    skipped: int = 0
+    damaged: bool = False
+    problems: list[str] = field(default_factory=list)
+    data_s: float = 0.0
+    wall_s: float = 0.0
+    realtime_factor: float = 0.0
+    frames_out: int = 0
+    estimates: dict = field(default_factory=dict)
+    accuracy: dict | None = None
+    outputs: list[str] = field(default_factory=list)
+    diagnostics: dict = field(default_factory=dict)
+    error: str | None = None
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class _SyncRecorder:
+    """The service recorder's file format, written synchronously: offline replay must not drop records."""
+
+    def __init__(self, path: Path, metadata: dict[str, str]) -> None:
+        from brakesense.service.recorder import _File
+
+        self.file = _File(path, 64 * 1024, metadata)
+        self.dropped = 0
+        self.state = 1  # RecorderState.RECORDING
+
+    def put(self, rec: tuple) -> None:
+        from brakesense.service.recorder import _to_json
+
+        self.file.write(*_to_json(rec))
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySummary:
+    """Replay one file through the service core; never raises for a damaged file (see the summary)."""
+    from brakesense.service.config import load_config
+    from brakesense.service.core import ServiceCore
+
+    src = Path(path)
+    summary = ReplaySummary(str(src))
+    out_dir = Path(options.out_dir) if options.out_dir else None
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    cfg = load_config(options.config)
+    recorder = None
+    if out_dir is not None and options.mcap:
+        mcap_path = out_dir / f"{src.stem}.replay.mcap"
+        recorder = _SyncRecorder(mcap_path, {"source": str(src), "config": options.config, "tool": "brakesense replay"})
+        summary.outputs.append(str(mcap_path))
+    core = ServiceCore(cfg, recorder=recorder)
+    out: list = []
+    report = ReadReport(src)
+    bar = _bar(options.progress, src.name)
+    t_first = t_last = None
+    wall0 = time.perf_counter()
+    try:
+        for item in read_frames(src, report):
+            n_out = len(out)
+            core.process(item, out)
+            if recorder is not None:  # the live loop records what it sends; so does replay
+                for f in out[n_out:]:
+                    recorder.put(("tx", f))
+            t_first = item.t_us if t_first is None else t_first
+            t_last = item.t_us
+            bar.update(1)
+    finally:
+        bar.close()
+        if recorder is not None:
+            recorder.close()
+    summary.wall_s = round(time.perf_counter() - wall0, 3)
+    summary.frames_in, summary.skipped, summary.damaged = report.frames, report.skipped, report.damaged
+    summary.problems = report.problems[:10]
+    summary.data_s = round((t_last - t_first) * 1e-6, 3) if t_first is not None else 0.0
+    summary.realtime_factor = round(summary.data_s / summary.wall_s, 1) if summary.wall_s > 0 else 0.0
+    summary.frames_out = len(out)
+    summary.diagnostics = core.diagnostics()
+    decoded = _decode(out, cfg)
+    summary.estimates = _estimate_summary(decoded)
+    truth = None
+    if src.suffix.lower() == ".mcap":
+        from brakesense.replay.mcap_frames import read_truth
+
+        truth = read_truth(src)
+    if truth is not None:
+        from brakesense.service.demo import evaluate
+
+        summary.accuracy = evaluate(decoded, truth)
+    if out_dir is not None and options.csv:
+        csv_path = out_dir / f"{src.stem}.estimates.csv"
+        _write_csv(decoded, csv_path)
+        summary.outputs.append(str(csv_path))
+    if options.report_dir is not None:
+        from brakesense.replay.report import write_report
+
+        summary.outputs += write_report(decoded, summary, truth, Path(options.report_dir))
+    return summary
+
+
+def _bar(enabled: bool, name: str):
+    if enabled:
+        from tqdm import tqdm
+
+        return tqdm(unit="frame", desc=name, mininterval=0.5, unit_scale=True)
+
+    class _Null:
+        def update(self, _n: int) -> None: ...
+
+        def close(self) -> None: ...
+
+    return _Null()
+
+
+def _decode(frames: list, cfg) -> list:
+    from brakesense.service.outputs import OutputDecoder
+
+    dec = OutputDecoder(cfg)
+    return [d for d in (dec.decode(f) for f in frames) if d is not None]
+
+
+_CSV_SIGNALS = {
+    "BS_Mass": ("Mode", "Mass", "MassValid", "BrakeActive"),
+    "BS_Mu": tuple(f"Mu_{w}" for w in WHEELS) + tuple(f"MuValid_{w}" for w in WHEELS) + ("MuAge",),
+    "BS_BrakeForce": tuple(f"Fx_{w}" for w in WHEELS) + tuple(f"FxValid_{w}" for w in WHEELS),
+}
+
+
+def _write_csv(decoded: list, path: Path) -> None:
+    """One row per output cycle: the estimate frames of that cycle side by side (SI units as in the DBC)."""
+    rows: dict[int, dict] = {}
+    for d in decoded:
+        keys = _CSV_SIGNALS.get(d.name)
+        if keys is None:
+            continue
+        row = rows.setdefault(d.t_us, {"t_s": d.t_us * 1e-6})
+        for k in keys:
+            row[k] = d.values.get(k, math.nan)
+        row[f"{d.name}_crc_ok"] = int(d.crc_ok)
+    header = ["t_s"] + [k for keys in _CSV_SIGNALS.values() for k in keys] + [f"{n}_crc_ok" for n in _CSV_SIGNALS]
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=header, restval="")
+        w.writeheader()
+        for t in sorted(rows):
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in rows[t].items()})
+
+
+def _estimate_summary(decoded: list) -> dict:
+    """Last valid mass, and per wheel the mean/min/max of valid mu and the peak braking force."""
+    out: dict = {"output_frames": len(decoded), "crc_errors": sum(not d.crc_ok for d in decoded)}
+    mass = [d.values["Mass"] for d in decoded if d.name == "BS_Mass" and d.values.get("MassValid") == 1]
+    out["mass_kg"] = round(mass[-1], 1) if mass else None
+    for i, w in enumerate(WHEELS):
+        mu = [d.values[f"Mu_{w}"] for d in decoded if d.name == "BS_Mu" and d.values.get(f"MuValid_{w}") == 1
+              and math.isfinite(d.values[f"Mu_{w}"])]
+        fx = [d.values[f"Fx_{w}"] for d in decoded if d.name == "BS_BrakeForce" and math.isfinite(d.values[f"Fx_{w}"])]
+        out[w] = {"mu_mean": round(sum(mu) / len(mu), 3) if mu else None,
+                  "mu_min": round(min(mu), 3) if mu else None, "mu_max": round(max(mu), 3) if mu else None,
+                  "fx_peak_N": round(min(fx), 1) if fx else None}
+    return out

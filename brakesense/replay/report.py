@@ -1,0 +1,93 @@
+"""Replay report: PNG plots of what the estimator said (and the truth, where the file carries it) + summary."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from brakesense.vehicle import WHEELS
+
+COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
+
+
+def _series(decoded: list, name: str, keys: list[str]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    rows = [d for d in decoded if d.name == name]
+    t = np.array([d.t_us * 1e-6 for d in rows])
+    return t, {k: np.array([d.values.get(k, np.nan) for d in rows], dtype=float) for k in keys}
+
+
+def write_report(decoded: list, summary, truth, out_dir: Path) -> list[str]:
+    """Writes overview.png and summary.md/json into ``out_dir``; returns the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(4, 1, figsize=(12, 12), sharex=True)
+    t, v = _series(decoded, "BS_Mass", ["Mass", "MassValid", "BrakeActive", "V0"])
+    if truth is not None:
+        ax[0].plot(truth.t_s, truth.truth["vx_mps"] * 3.6, "k", lw=1, label="speed (truth) [km/h]")
+        ax[0].plot(truth.t_s, truth.sensors["p_master_Pa"] / 1e5, "m", lw=0.8, label="master pressure [bar]")
+    ax[0].fill_between(t, 0, np.nan_to_num(v["BrakeActive"]) * 10, color="r", alpha=0.3, step="post",
+                       label="BrakeActive (x10)")
+    ax[0].set_title("speed and brake")
+    ax[0].legend(fontsize=8, loc="upper right")
+    tm, vm = _series(decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS])
+    for i, w in enumerate(WHEELS):
+        ax[1].plot(tm, vm[f"Mu_{w}"], color=COLORS[i], lw=1, label=f"mu {w}")
+        if truth is not None:
+            ax[1].plot(truth.t_s, truth.truth["mu"][:, i], "--", color=COLORS[i], lw=0.8)
+    ax[1].set_ylim(0, 1.1)
+    ax[1].set_title("road friction per wheel (dashed: truth)")
+    ax[1].legend(fontsize=8, ncol=4)
+    tf, vf = _series(decoded, "BS_BrakeForce", [f"Fx_{w}" for w in WHEELS])
+    for i, w in enumerate(WHEELS):
+        ax[2].plot(tf, vf[f"Fx_{w}"] * 1e-3, color=COLORS[i], lw=1, label=f"Fx {w}")
+        if truth is not None:
+            ax[2].plot(truth.t_s, truth.truth["fx_N"][:, i] * 1e-3, "--", color=COLORS[i], lw=0.6)
+    ax[2].set_title("brake force per wheel [kN] (dashed: truth)")
+    ax[2].legend(fontsize=8, ncol=4)
+    ax[3].plot(t, v["Mass"], "b", lw=1, label="estimate")
+    if truth is not None:
+        ax[3].plot(truth.t_s, truth.truth["mass_kg"], "k--", lw=1, label="truth")
+    ax[3].set_title("vehicle mass [kg]")
+    ax[3].legend(fontsize=8)
+    ax[3].set_xlabel("data time [s]")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.suptitle(f"brakesense replay: {Path(summary.path).name}")
+    fig.tight_layout()
+    png = out_dir / "overview.png"
+    fig.savefig(png, dpi=90)
+    plt.close(fig)
+    (out_dir / "summary.json").write_text(json.dumps(summary.as_dict(), indent=2, default=str) + "\n")
+    md = out_dir / "summary.md"
+    md.write_text(summary_markdown(summary) + "\n![overview](overview.png)\n")
+    return [str(png), str(md), str(out_dir / "summary.json")]
+
+
+def summary_markdown(s) -> str:
+    lines = [f"# Replay of {Path(s.path).name}", "",
+             f"- {s.frames_in} frames in ({s.data_s} s of data) in {s.wall_s} s: {s.realtime_factor}x real time",
+             f"- {s.frames_out} frames out; skipped input lines/records: {s.skipped}"
+             + ("; the file is damaged (read up to the damage)" if s.damaged else "")]
+    e = s.estimates
+    if e.get("mass_kg") is not None:
+        lines.append(f"- mass: {e['mass_kg']} kg")
+    lines += ["", "| wheel | mu mean | mu min | mu max | peak Fx [N] |", "|---|---|---|---|---|"]
+    for w in WHEELS:
+        d = e.get(w, {})
+        lines.append(f"| {w} | {d.get('mu_mean')} | {d.get('mu_min')} | {d.get('mu_max')} | {d.get('fx_peak_N')} |")
+    if s.accuracy:
+        a = s.accuracy
+        lines += ["", "Accuracy against the file's ground truth (braking phase):", ""]
+        if "mass_error_pct" in a:
+            lines.append(f"- mass error {a['mass_error_pct']:+.2f} % (valid after {a.get('mass_valid_after_s')} s)")
+        lines += ["", "| wheel | Fx correlation | Fx NRMSE | mu MAE |", "|---|---|---|---|"]
+        for w in WHEELS:
+            d = a.get("wheels", {}).get(w, {})
+            lines.append(f"| {w} | {d.get('fx_corr')} | {d.get('fx_nrmse')} | {d.get('mu_mae')} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,199 @@
+"""brakesense replay: same pipeline as the service, every input format, damaged files, many files, playback."""
+
+import json
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from brakesense.replay.cli import expand_inputs, replay_many
+from brakesense.replay.job import ReplayOptions, replay_file
+from brakesense.replay.mcap_frames import iter_records, read_truth
+from brakesense.replay.readers import ReadReport
+from brakesense.replay.recover import recover
+from brakesense.service.config import load_config
+from brakesense.service.recorder import McapRecorder, iter_messages
+from brakesense.sim.engine import simulate
+from brakesense.sim.io import write_mcap
+from brakesense.sim.scenario import scenario_runs
+from brakesense.sim.traffic import sensor_frames, write_candump
+from brakesense.vehicle import ConfigError
+
+RUN = {"duration_s": 4.0, "stop_after_halt_s": 0.2, "initial_speed_kph": 60.0, "mass_kg": 1850.0,
+       "driver": [{"t_s": 0.0, "action": "speed", "target_kph": 60.0},
+                  {"t_s": 0.5, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15}],
+       "road": {"mu": 0.7}, "sensors": {"noise": True, "seed": 4}}
+
+
+@pytest.fixture(scope="module")
+def run():
+    return simulate(scenario_runs(RUN))[0]
+
+
+@pytest.fixture(scope="module")
+def logs(run, tmp_path_factory):
+    d = tmp_path_factory.mktemp("logs")
+    write_candump([run], d / "run.log")
+    write_mcap([run], d / "run.mcap")
+    return d
+
+
+def tx_frames(path: Path):
+    return [(d["t_us"], d["id"], d["data"]) for _, _, d in iter_messages(path, {"/can/tx"})]
+
+
+def csv_rows(path: Path):
+    return path.read_text().splitlines()
+
+
+def test_candump_and_simulate_mcap_give_identical_estimates(logs, tmp_path):
+    a = replay_file(str(logs / "run.log"), ReplayOptions(out_dir=str(tmp_path / "a")))
+    b = replay_file(str(logs / "run.mcap"), ReplayOptions(out_dir=str(tmp_path / "b")))
+    assert a.frames_in == b.frames_in > 1000 and not a.damaged and not b.damaged
+    assert csv_rows(tmp_path / "a" / "run.estimates.csv") == csv_rows(tmp_path / "b" / "run.estimates.csv")
+    assert tx_frames(tmp_path / "a" / "run.replay.mcap") == tx_frames(tmp_path / "b" / "run.replay.mcap")
+    # the replay MCAP has every channel the service records
+    topics = {t for t, _, _ in iter_records(tmp_path / "a" / "run.replay.mcap", ReadReport(Path("x")))}
+    assert {"/can/rx", "/can/tx", "/brakesense/inputs", "/brakesense/estimate"} <= topics
+
+
+def test_replaying_a_service_recording_gives_exactly_what_the_service_sent(run, tmp_path):
+    from brakesense.service.frames import frame_to_message
+    from brakesense.service.live import LiveService
+
+    cfg = load_config()
+    channel = "replay-equivalence"
+    svc_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    tx_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    rec = McapRecorder(tmp_path / "rec", cfg.record).start()
+    svc = LiveService(cfg.with_(interface="virtual", channel=channel), bus=svc_bus, recorder=rec,
+                      wall_clock_stamps=False)
+    th = threading.Thread(target=svc.run, daemon=True)
+    th.start()
+    frames = sensor_frames(run, cfg)
+    try:
+        for f in frames:
+            tx_bus.send(frame_to_message(f))
+        t0 = time.monotonic()
+        while svc.received < len(frames) and time.monotonic() - t0 < 30:
+            time.sleep(0.01)
+        time.sleep(0.05)
+    finally:
+        svc.stop()
+        th.join(10)
+        rec.stop()
+        svc_bus.shutdown()
+        tx_bus.shutdown()
+    recording = rec.files[0]
+    replay_file(str(recording), ReplayOptions(out_dir=str(tmp_path / "replay")))
+    replayed = tx_frames(tmp_path / "replay" / f"{recording.stem}.replay.mcap")
+    original = tx_frames(recording)
+    est = lambda rows: [r for r in rows if r[1] != 0x3AF]  # noqa: E731 (status carries live recorder state)
+    assert len(est(original)) > 100
+    assert est(replayed) == est(original)
+
+
+def test_ground_truth_in_the_file_gives_the_accuracy_table_and_report(logs, tmp_path):
+    truth = read_truth(logs / "run.mcap")
+    assert truth is not None and truth.truth["fx_N"].shape[1] == 4
+    s = replay_file(str(logs / "run.mcap"), ReplayOptions(out_dir=str(tmp_path / "o"), report_dir=str(tmp_path / "r")))
+    acc = s.accuracy
+    assert abs(acc["mass_error_pct"]) < 1.0
+    assert set(acc["wheels"]) == {"FL", "FR", "RL", "RR"}
+    # Plumbing check (truth aligned with the decoded frames): a misaligned or mis-scaled truth gives ~0 or
+    # negative. Accuracy itself is what `brakesense evaluate` measures on the paper's scenarios.
+    assert all(m["fx_corr"] > 0.6 and m["mu_mae"] < 0.1 for m in acc["wheels"].values())
+    assert (tmp_path / "r" / "overview.png").stat().st_size > 20_000
+    md = (tmp_path / "r" / "summary.md").read_text()
+    assert "Fx correlation" in md and "mass error" in md
+    assert json.loads((tmp_path / "r" / "summary.json").read_text())["frames_in"] == s.frames_in
+
+
+def test_truncated_mcap_replays_up_to_the_damage_and_recovers(logs, tmp_path):
+    data = (logs / "run.mcap").read_bytes()
+    cut = tmp_path / "killed.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.5)])  # a writer killed half way
+    s = replay_file(str(cut), ReplayOptions(out_dir=str(tmp_path / "o")))
+    assert s.damaged and 0 < s.frames_in
+    fixed = tmp_path / "fixed.mcap"
+    counts = recover(cut, fixed)
+    assert counts["damaged"] and counts["messages"] > 0
+    from mcap.reader import make_reader
+
+    with fixed.open("rb") as fh:  # the seeking reader needs the summary the killed writer never wrote
+        summary = make_reader(fh).get_summary()
+    assert sum(summary.statistics.channel_message_counts.values()) == counts["messages"]
+    again = replay_file(str(fixed), ReplayOptions(out_dir=str(tmp_path / "o2")))
+    assert not again.damaged and again.frames_in == s.frames_in
+
+
+def test_recover_command_rejects_what_is_not_mcap(tmp_path):
+    bogus = tmp_path / "x.mcap"
+    bogus.write_bytes(b"hello world")
+    proc = subprocess.run([sys.executable, "-m", "brakesense.cli", "recover", str(bogus)], capture_output=True, text=True)
+    assert proc.returncode == 2 and "not an MCAP file" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_a_folder_of_logs_runs_in_a_process_pool_with_the_same_results(logs, tmp_path):
+    folder = tmp_path / "many"
+    folder.mkdir()
+    for i in range(3):
+        shutil.copy(logs / "run.log", folder / f"drive{i}.log")
+    files = expand_inputs([folder])
+    assert [f.name for f in files] == ["drive0.log", "drive1.log", "drive2.log"]
+    pooled = replay_many(files, ReplayOptions(out_dir=str(tmp_path / "p"), mcap=False), jobs=2)
+    single = replay_file(str(files[0]), ReplayOptions(out_dir=str(tmp_path / "s"), mcap=False))
+    assert [r.frames_out for r in pooled] == [single.frames_out] * 3
+    for i in range(3):
+        assert csv_rows(tmp_path / "p" / f"drive{i}_log" / f"drive{i}.estimates.csv") == \
+            csv_rows(tmp_path / "s" / "drive0.estimates.csv")
+
+
+def test_replay_json_summary_through_the_cli(logs, tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "brakesense.cli", "replay", str(logs / "run.log"), "--json",
+                           "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    assert doc["files"][0]["frames_in"] == doc["frames_in"] > 1000
+    assert doc["files"][0]["estimates"]["mass_kg"] == pytest.approx(1850.0, rel=0.01)
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["nope.log"], "no such file"), (["pyproject.toml"], "unknown log format"),
+])
+def test_replay_input_errors_are_one_line(args, fragment, tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "brakesense.cli", "replay", *args, "--out", str(tmp_path)],
+                          capture_output=True, text=True, cwd=Path(__file__).parent.parent)
+    assert proc.returncode == 2 and fragment in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_real_time_playback_keeps_order_and_timing(logs, tmp_path):
+    short = tmp_path / "short.log"
+    lines = [l for l in (logs / "run.log").read_text().splitlines()][:400]
+    short.write_text("\n".join(lines) + "\n")
+    rx = can.Bus(interface="virtual", channel="replay-play")
+    got: list = []
+
+    def listen():
+        while (m := rx.recv(2.0)) is not None:
+            got.append((time.monotonic(), m))
+
+    th = threading.Thread(target=listen)
+    th.start()
+    from brakesense.cli import main
+
+    t0 = time.monotonic()
+    assert main(["replay", str(short), "--to", "virtual:replay-play", "--speed", "4"]) == 0
+    wall = time.monotonic() - t0
+    th.join()
+    rx.shutdown()
+    first, last = (float(l.split(")")[0][1:]) for l in (lines[0], lines[-1]))
+    assert len(got) == 400
+    assert [m.arbitration_id for _, m in got] == [int(l.split()[2].split("#")[0], 16) for l in lines]
+    assert wall == pytest.approx((last - first) / 4, abs=0.3)
