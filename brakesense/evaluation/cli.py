@@ -1,0 +1,57 @@
+"""``brakesense evaluate``: run the paper's validation scenarios (and unseen ones) through the estimator.
+
+    brakesense evaluate [--scenario FILE ...] [--json] [--plots DIR] [--model PATH] [--tire-map PATH]
+
+Prints the brake-force table (correlation eq. 29 and NRMSE per scenario and wheel, next to the paper's
+Tables 2-3 and the wheel-dynamics-observer baseline), the mass table and the targets; ``--json`` prints the
+same numbers as ``{scenario: {wheel: {metric: value}, "vehicle": {...}}}`` instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from brakesense.vehicle import ConfigError
+
+log = logging.getLogger("brakesense.evaluate")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", action="append", metavar="FILE",
+                   help="scenario TOML or shipped scenario name; repeatable (default: the paper's Figs. 12-16 "
+                        "scenarios, every shipped eval_*.toml and patch_front_before_rear)")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON instead of the tables")
+    p.add_argument("--plots", type=Path, metavar="DIR", help="write figures like the paper's Figs. 12-16 here")
+    p.add_argument("--model", type=Path, help="friction ONNX model (default: the shipped one)")
+    p.add_argument("--tire-map", type=Path, help="tire map FX0 (.npz or .csv; default: the shipped one)")
+    p.add_argument("--no-baseline", action="store_true", help="skip the wheel-dynamics observer")
+
+
+def run(args: argparse.Namespace) -> int:
+    from brakesense.estimation import FrictionModelError, TireMapError
+    from brakesense.evaluation.evaluate import default_scenarios, evaluate, format_table, to_json
+
+    for flag, path in (("--model", args.model), ("--tire-map", args.tire_map)):
+        if path is not None and not path.is_file():
+            raise ConfigError(f"{flag} {path}: no such file")
+    scenarios = args.scenario or default_scenarios()
+    try:
+        evals = evaluate(scenarios, model_path=args.model, tire_map_path=args.tire_map,
+                         with_baseline=not args.no_baseline)
+    except (FrictionModelError, TireMapError) as exc:
+        raise ConfigError(str(exc)) from exc
+    if args.json:
+        json.dump(to_json(evals), sys.stdout, indent=2, sort_keys=False, allow_nan=False)
+        sys.stdout.write("\n")
+    else:
+        print(format_table(evals))
+    if args.plots is not None:
+        from brakesense.evaluation.plots import write_plots
+
+        files = write_plots(evals, args.plots)
+        log.info("wrote %d figure(s) to %s", len(files), args.plots)
+    return 0

@@ -1,0 +1,278 @@
+"""Evaluation: simulate scenarios, run the integrated estimator over them, score against the truth.
+
+Per run, the sensor signals go through a *sample source* (:mod:`brakesense.evaluation.sources`, default
+:func:`~brakesense.evaluation.sources.samples_from_sim`) into a fresh :class:`~brakesense.estimation.Estimator`
+(:func:`~brakesense.estimation.run_offline`); the outputs are compared with the simulator's truth:
+
+per wheel (runs with braking), over the braking phase (:func:`~brakesense.evaluation.metrics.braking_phase`):
+
+* ``corr``, ``nrmse``: brake force ``Estimate.fx_N`` against the true tire force ``fx_N`` (eq. 29 and
+  range-normalised RMSE). Every tick counts with what the estimator output, whatever its state;
+* ``paper_corr``: the paper's Table 2/3 value for that scenario and wheel (where there is one);
+* ``wdo_corr``/``wdo_nrmse``: the wheel-dynamics observer with wheel-cylinder pressures;
+  ``wdo_pm_corr``/``wdo_pm_nrmse``: the same observer fed the master pressure through the hydraulic lag
+  model (:mod:`brakesense.evaluation.baseline`);
+* ``mu_mae``: mean ``|mu - mu_true|`` over the braking ticks on which the estimator reports a valid ANN
+  friction (``mu_valid``); ``mu_coverage``: the share of braking ticks with a valid friction;
+  ``mu_mae_used``: the same over *all* braking ticks using the friction the brake force used (``mu_used``:
+  the prior ``EstimatorConfig.mu_prior`` before the first window, or a value held from an earlier braking);
+
+per run (key ``"vehicle"``): ``mass_true_kg``, ``mass_est_kg`` (the estimate at the end of the run),
+``mass_err_pct``, ``mass_conv_s`` (time from the first Algorithm 1 update until the estimate stays within
+1 % of the truth; NaN if the car never stood still or it never converged), ``mass_measured`` (whether
+Algorithm 1 ran at all), ``mass_braking_kg``/``mass_braking_err_pct`` (mean estimate over the braking
+phase: what the loads and the ANN used; the nominal mass when the run starts at speed), ``braking_s``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from brakesense.estimation import Estimator, EstimatorConfig, run_offline
+from brakesense.evaluation.baseline import baseline_forces
+from brakesense.evaluation.metrics import braking_phase, commanded_pressure, convergence_time, correlation, nrmse
+from brakesense.evaluation.sources import samples_from_sim
+from brakesense.vehicle import WHEELS
+
+PAPER_MASS_SCENARIOS = ("fig12_mass_1780", "fig12_mass_1980", "fig12_mass_2180")
+PAPER_FORCE_SCENARIOS = ("fig13_mu_transition_1800kg", "fig14_mu_transition_2100kg", "fig15_split_mu_07_05",
+                         "fig16_split_mu_03_05")
+PAPER_SCENARIOS = PAPER_MASS_SCENARIOS + PAPER_FORCE_SCENARIOS
+# Tables 2 and 3 of the paper: brake-force correlation coefficient per wheel (fraction, not %)
+PAPER_CORRELATION = {
+    "fig13_mu_transition_1800kg": {"FL": 0.9293, "FR": 0.9350, "RL": 0.9008, "RR": 0.9202},
+    "fig14_mu_transition_2100kg": {"FL": 0.8985, "FR": 0.8860, "RL": 0.8795, "RR": 0.8709},
+    "fig15_split_mu_07_05": {"FL": 0.9303, "FR": 0.9621, "RL": 0.9308, "RR": 0.9212},
+    "fig16_split_mu_03_05": {"FL": 0.9085, "FR": 0.9360, "RL": 0.9105, "RR": 0.9509},
+}
+PAPER_MIN_CORRELATION = 0.87  # "the braking force coincides with the actual one by more than 87 %"
+TARGETS = {"corr_min": 0.95, "mass_err_pct": 1.0, "mass_conv_s": 0.3, "mu_mae": 0.08}
+MASS_TOL = 0.01
+
+
+def extra_scenarios() -> list[str]:
+    """Shipped scenarios not used for training: ``eval_*.toml`` and ``patch_front_before_rear``."""
+    from brakesense.sim.scenario import SCENARIO_DIR
+
+    names = sorted(p.stem for p in SCENARIO_DIR.glob("eval_*.toml"))
+    if (SCENARIO_DIR / "patch_front_before_rear.toml").is_file():
+        names.append("patch_front_before_rear")
+    return names
+
+
+def default_scenarios() -> list[str]:
+    return list(PAPER_SCENARIOS) + extra_scenarios()
+
+
+@dataclass
+class RunEvaluation:
+    """One evaluated run: inputs, estimator outputs, baseline forces, phase mask and metrics."""
+
+    name: str
+    scenario: str
+    result: object  # brakesense.sim.engine.RunResult
+    est: dict[str, np.ndarray]
+    baseline: dict[str, np.ndarray]
+    phase: np.ndarray
+    metrics: dict[str, dict[str, float]] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    @property
+    def has_braking(self) -> bool:
+        return bool(self.phase.any())
+
+
+def make_estimator(vehicle, dt_s: float, model_path=None, tire_map_path=None, config: EstimatorConfig | None = None,
+                   **kw) -> Estimator:
+    cfg = config or EstimatorConfig(dt_s=dt_s)
+    return Estimator(vehicle, cfg, model_path=model_path, tire_map_path=tire_map_path, **kw)
+
+
+def evaluate_run(result, estimator: Estimator, source: Callable = samples_from_sim, scenario: str | None = None,
+                 with_baseline: bool = True) -> RunEvaluation:
+    """Run ``estimator`` (reset first) over one simulated run and compute the metrics of the module doc."""
+    t0 = time.perf_counter()
+    estimator.reset()
+    est = run_offline(estimator, source(result))
+    seconds = time.perf_counter() - t0
+    s, tr = result.sensors, result.truth
+    dt = float(result.spec.dt_s)
+    phase = braking_phase(commanded_pressure(result.spec, result.t_s), tr["vx_mps"])
+    base = baseline_forces(result.spec.vehicle, s, dt) if with_baseline else {}
+    ev = RunEvaluation(name=result.spec.name, scenario=scenario or result.spec.name, result=result, est=est,
+                       baseline=base, phase=phase, seconds=seconds)
+    ev.metrics = compute_metrics(ev)
+    return ev
+
+
+def compute_metrics(ev: RunEvaluation) -> dict[str, dict[str, float]]:
+    r, est, ph = ev.result, ev.est, ev.phase
+    tr = r.truth
+    out: dict[str, dict[str, float]] = {}
+    if ph.any():
+        fx_true = np.asarray(tr["fx_N"], dtype=float)
+        mu_true = np.asarray(tr["mu"], dtype=float)
+        paper = PAPER_CORRELATION.get(ev.scenario, {})
+        for i, w in enumerate(WHEELS):
+            x = fx_true[ph, i]
+            m: dict[str, float] = {
+                "corr": correlation(x, est["fx_N"][ph, i]),
+                "nrmse": nrmse(x, est["fx_N"][ph, i]),
+                "paper_corr": paper.get(w, math.nan),
+            }
+            if "wheel" in ev.baseline:
+                m["wdo_corr"] = correlation(x, ev.baseline["wheel"][ph, i])
+                m["wdo_nrmse"] = nrmse(x, ev.baseline["wheel"][ph, i])
+            m["wdo_pm_corr"] = correlation(x, ev.baseline["master"][ph, i]) if ev.baseline else math.nan
+            m["wdo_pm_nrmse"] = nrmse(x, ev.baseline["master"][ph, i]) if ev.baseline else math.nan
+            valid = ph & est["mu_valid"][:, i]
+            m["mu_mae"] = float(np.mean(np.abs(est["mu"][valid, i] - mu_true[valid, i]))) if valid.any() else math.nan
+            m["mu_coverage"] = float(valid.sum() / ph.sum())
+            m["mu_mae_used"] = float(np.mean(np.abs(est["mu_used"][ph, i] - mu_true[ph, i])))
+            out[w] = m
+    mass_true = float(r.spec.mass_kg)
+    mass_est = est["mass_kg"]
+    active = np.flatnonzero(est["mass_active"])
+    measured = active.size > 0
+    v = {"mass_true_kg": mass_true, "mass_est_kg": float(mass_est[-1]),
+         "mass_err_pct": float(100.0 * (mass_est[-1] - mass_true) / mass_true),
+         "mass_measured": bool(measured),
+         "mass_conv_s": convergence_time(r.t_s, mass_est, mass_true, MASS_TOL, t0=float(r.t_s[active[0]]))
+         if measured else math.nan,
+         "braking_s": float(ph.sum() * float(r.spec.dt_s))}
+    if ph.any():  # the mass the loads (eqs. 7-10) and the ANN actually used while braking
+        mb = float(np.mean(mass_est[ph]))
+        v["mass_braking_kg"] = mb
+        v["mass_braking_err_pct"] = float(100.0 * (mb - mass_true) / mass_true)
+    out["vehicle"] = v
+    return out
+
+
+def evaluate(scenarios: Sequence[str | Path] | None = None, model_path=None, tire_map_path=None,
+             source: Callable = samples_from_sim, progress: bool = False, with_baseline: bool = True,
+             config: EstimatorConfig | None = None) -> list[RunEvaluation]:
+    """Simulate the scenarios (default :func:`default_scenarios`) and evaluate every run."""
+    from brakesense.sim.engine import simulate
+    from brakesense.sim.scenario import load_scenario
+
+    scenarios = list(scenarios) if scenarios else default_scenarios()
+    results, labels = [], []
+    for sc in scenarios:
+        runs = load_scenario(sc)
+        label = Path(str(sc)).stem
+        # one simulate() call per scenario file: the simulator seeds a run's sensor noise with (scenario
+        # seed, index of the run in the call), so this keeps a scenario's data independent of which other
+        # scenarios are evaluated with it
+        results += simulate(runs, progress=progress)
+        labels += [label if len(runs) == 1 else r.name for r in runs]
+    out = []
+    estimators: dict = {}
+    for label, res in zip(labels, results):
+        key = (id(res.spec.vehicle), res.spec.dt_s)
+        if key not in estimators:
+            estimators[key] = make_estimator(res.spec.vehicle, res.spec.dt_s, model_path, tire_map_path,
+                                             config=config if config is None else
+                                             _with_dt(config, res.spec.dt_s))
+        out.append(evaluate_run(res, estimators[key], source, scenario=label, with_baseline=with_baseline))
+    return out
+
+
+def _with_dt(cfg: EstimatorConfig, dt: float) -> EstimatorConfig:
+    from dataclasses import replace
+
+    return replace(cfg, dt_s=dt)
+
+
+# --- reporting ----------------------------------------------------------------------------------------
+def to_json(evals: Sequence[RunEvaluation]) -> dict:
+    """``{scenario: {wheel: {metric: value}, "vehicle": {...}}}``; NaN becomes null."""
+    def clean(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+
+    return {ev.scenario: {k: {mk: clean(mv) for mk, mv in d.items()} for k, d in ev.metrics.items()}
+            for ev in evals}
+
+
+def _f(v, fmt="{:.3f}", width=6) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-".rjust(width)
+    return fmt.format(v).rjust(width)
+
+
+def format_table(evals: Sequence[RunEvaluation]) -> str:
+    """Plain-text tables: brake force (cf. paper Tables 2-3) with the baseline, mass, and the targets."""
+    lines = []
+    force = [ev for ev in evals if ev.has_braking]
+    if force:
+        w_sc = max(26, max(len(ev.scenario) for ev in force))
+        lines.append("Brake force over the braking phase: correlation coefficient (eq. 29) and NRMSE; mu MAE while braking")
+        lines.append("  ours = integrated estimator (ANN friction + tire map); paper = Tables 2/3; "
+                     "WDO = wheel-dynamics observer (pw: wheel pressures, pm: master pressure + lag model)")
+        head = (f"{'scenario':<{w_sc}} {'wheel':<5} {'corr':>6} {'paper':>6} {'NRMSE':>6} | "
+                f"{'WDOpw':>6} {'NRMSE':>6} | {'WDOpm':>6} {'NRMSE':>6} | {'muMAE':>6} {'cover':>6} {'MAEall':>6}")
+        lines.append(head)
+        lines.append("-" * len(head))
+        for ev in force:
+            for w in WHEELS:
+                m = ev.metrics[w]
+                lines.append(
+                    f"{ev.scenario if w == 'FL' else '':<{w_sc}} {w:<5} {_f(m['corr'])} {_f(m['paper_corr'])} "
+                    f"{_f(m['nrmse'])} | {_f(m.get('wdo_corr'))} {_f(m.get('wdo_nrmse'))} | "
+                    f"{_f(m['wdo_pm_corr'])} {_f(m['wdo_pm_nrmse'])} | {_f(m['mu_mae'])} "
+                    f"{_f(m['mu_coverage'], '{:.2f}')} {_f(m['mu_mae_used'])}")
+        lines.append("")
+    w_sc = max(26, max(len(ev.scenario) for ev in evals))
+    lines.append("Mass (Algorithm 1): estimate at the end of the run, time to stay within 1 %, mean while braking")
+    head = (f"{'scenario':<{w_sc}} {'true kg':>8} {'est kg':>8} {'err %':>7} {'t(1%) s':>8} | "
+            f"{'braking kg':>10} {'err %':>7}")
+    lines.append(head)
+    lines.append("-" * len(head))
+    for ev in evals:
+        v = ev.metrics["vehicle"]
+        br = (f"{v['mass_braking_kg']:10.1f} {v['mass_braking_err_pct']:+7.2f}" if "mass_braking_kg" in v
+              else f"{'-':>10} {'-':>7}")
+        lines.append(f"{ev.scenario:<{w_sc}} {v['mass_true_kg']:8.1f} {v['mass_est_kg']:8.1f} "
+                     f"{v['mass_err_pct']:+7.2f} {_f(v['mass_conv_s'], '{:.3f}', 8)} | {br}")
+    lines.append("")
+    lines += format_targets(evals)
+    return "\n".join(lines)
+
+
+def target_summary(evals: Sequence[RunEvaluation]) -> dict:
+    paper_force = [ev for ev in evals if ev.scenario in PAPER_FORCE_SCENARIOS and ev.has_braking]
+    paper_mass = [ev for ev in evals if ev.scenario in PAPER_MASS_SCENARIOS]
+    res: dict = {}
+    if paper_force:
+        corrs = [ev.metrics[w]["corr"] for ev in paper_force for w in WHEELS]
+        maes = [ev.metrics[w]["mu_mae"] for ev in paper_force for w in WHEELS]
+        res["corr_min"] = float(np.nanmin(corrs)) if corrs else math.nan
+        res["mu_mae_max"] = float(np.nanmax(maes)) if maes else math.nan
+    if paper_mass:
+        res["mass_err_pct_max"] = float(max(abs(ev.metrics["vehicle"]["mass_err_pct"]) for ev in paper_mass))
+        res["mass_conv_s_max"] = float(max(ev.metrics["vehicle"]["mass_conv_s"] for ev in paper_mass))
+    return res
+
+
+def format_targets(evals: Sequence[RunEvaluation]) -> list[str]:
+    s = target_summary(evals)
+    lines = ["Targets (paper scenarios)"]
+    if "corr_min" in s:
+        ok = s["corr_min"] >= TARGETS["corr_min"]
+        lines.append(f"  brake-force correlation, worst wheel: {s['corr_min']:.3f}  (target >= {TARGETS['corr_min']}, "
+                     f"paper >= {PAPER_MIN_CORRELATION})  {'met' if ok else 'MISSED'}")
+        ok = s["mu_mae_max"] <= TARGETS["mu_mae"]
+        lines.append(f"  mu MAE while braking, worst wheel:   {s['mu_mae_max']:.3f}  (target <= {TARGETS['mu_mae']})  "
+                     f"{'met' if ok else 'MISSED'}")
+    if "mass_err_pct_max" in s:
+        ok = s["mass_err_pct_max"] <= TARGETS["mass_err_pct"] and s["mass_conv_s_max"] < TARGETS["mass_conv_s"]
+        lines.append(f"  mass: worst error {s['mass_err_pct_max']:.2f} %, worst time to 1 % {s['mass_conv_s_max']:.3f} s  "
+                     f"(target within 1 % in < {TARGETS['mass_conv_s']} s)  {'met' if ok else 'MISSED'}")
+    return lines

@@ -1,0 +1,244 @@
+"""Evaluation: eq. 29, NRMSE, the braking phase, the baseline observer, and end-to-end runs with the shipped model."""
+
+import functools
+import json
+import math
+
+import numpy as np
+import pytest
+
+from brakesense.estimation import DEFAULT_MODEL_PATH, Estimator
+from brakesense.evaluation.baseline import butter2_coeffs, hydraulic_lag, lowpass, wheel_dynamics_observer
+from brakesense.evaluation.evaluate import (
+    PAPER_CORRELATION,
+    PAPER_MIN_CORRELATION,
+    evaluate,
+    evaluate_run,
+    format_table,
+    to_json,
+)
+from brakesense.evaluation.metrics import (
+    braking_phase,
+    commanded_pressure,
+    convergence_time,
+    correlation,
+    correlation_eq29,
+    nrmse,
+)
+from brakesense.evaluation.sources import samples_from_sim, sensors_to_samples
+from brakesense.sim.engine import simulate
+from brakesense.sim.scenario import load_scenario, scenario_runs
+from brakesense.vehicle import BAR, KPH, WHEELS, load_vehicle
+from conftest import straight_brake
+
+needs_model = pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="no shipped friction model (brakesense train)")
+
+
+# --- eq. 29 and NRMSE --------------------------------------------------------------------------------
+def test_correlation_hand_computed():
+    # n = 4, Sx = 10, Sy = 15, Sxy = 41, Sxx = 30, Syy = 61
+    # C = (4*41 - 10*15) / sqrt((4*30 - 100) (4*61 - 225)) = 14 / sqrt(20 * 19)
+    x, y = [1.0, 2.0, 3.0, 4.0], [2.0, 4.0, 5.0, 4.0]
+    want = 14.0 / math.sqrt(380.0)
+    assert correlation_eq29(x, y) == pytest.approx(want, rel=1e-12)
+    assert correlation(x, y) == pytest.approx(want, rel=1e-12)
+    assert correlation(x, [-v for v in y]) == pytest.approx(-want, rel=1e-12)
+    assert correlation(x, [3.0 * v + 7.0 for v in x]) == pytest.approx(1.0)  # scale and offset invariant
+
+
+def test_correlation_matches_numpy_corrcoef():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        x = rng.normal(-2000.0, 800.0, 5000)  # brake forces of a few kN
+        y = 0.8 * x + rng.normal(0.0, 300.0, x.size) + 150.0
+        assert correlation(x, y) == pytest.approx(np.corrcoef(x, y)[0, 1], abs=1e-12)
+        assert correlation_eq29(x, y) == pytest.approx(np.corrcoef(x, y)[0, 1], abs=1e-7)
+
+
+def test_correlation_degenerate_cases():
+    assert math.isnan(correlation([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]))
+    assert math.isnan(correlation([1.0, 2.0], [1.0, float("nan")]))
+    with pytest.raises(ValueError):
+        correlation([1.0, 2.0], [1.0, 2.0, 3.0])
+
+
+def test_nrmse_hand_computed():
+    # errors (0, 0, 0, 2): RMSE = sqrt(4/4) = 1; range of the truth = 3
+    assert nrmse([0.0, 1.0, 2.0, 3.0], [0.0, 1.0, 2.0, 5.0]) == pytest.approx(1.0 / 3.0)
+    assert nrmse([0.0, -4000.0], [0.0, -4000.0]) == 0.0
+    assert math.isnan(nrmse([5.0, 5.0], [1.0, 2.0]))
+
+
+def test_convergence_time():
+    t = np.arange(0, 1.0, 0.01)
+    est = 1000.0 + 500.0 * np.exp(-t / 0.05)  # enters +/-1 % (10 kg) at 0.05 ln(50) = 0.196 s
+    assert convergence_time(t, est, 1000.0) == pytest.approx(0.2, abs=0.011)
+    est2 = est.copy()
+    est2[50] = 1100.0  # leaves the band once at 0.5 s: converged only after that
+    assert convergence_time(t, est2, 1000.0) == pytest.approx(0.51)
+    assert math.isnan(convergence_time(t, np.full(t.size, 1200.0), 1000.0))
+    assert convergence_time(t, np.full(t.size, 1000.0), 1000.0) == 0.0
+
+
+def test_braking_phase_uses_commanded_pressure_and_motion(sim_one):
+    r = sim_one(straight_brake(mu=0.8, speed_kph=40.0))
+    p = commanded_pressure(r.spec, r.t_s)
+    assert p[r.t_s < 0.3].max() == 0.0
+    assert p[np.searchsorted(r.t_s, 0.375)] == pytest.approx(75.0 * BAR, rel=0.01)  # half-way up the ramp
+    assert p[-1] == pytest.approx(150.0 * BAR)
+    ph = braking_phase(p, r.truth["vx_mps"])
+    assert not ph[r.t_s < 0.3].any()
+    assert not ph[r.truth["vx_mps"] <= 1.0 * KPH].any()
+    assert ph.sum() > 500
+
+
+# --- sample source --------------------------------------------------------------------------------------
+def test_sensor_to_sample_mapping():
+    n = 5
+    sensors = {k: np.zeros(n) for k in ("vx_mps", "ax_mps2", "ay_mps2", "yaw_rate_radps", "swa_rad")}
+    sensors["omega_radps"] = np.ones((n, 4))
+    sensors["p_master_Pa"] = np.array([0.0, 0.5, 1.0, 1.01, 40.0]) * BAR
+    s = sensors_to_samples(sensors)
+    assert s["brake_on"].tolist() == [False, False, False, True, True]  # brake switch: > 1 bar
+    np.testing.assert_array_equal(s["brake_pressure_Pa"], sensors["p_master_Pa"])
+    assert s["deflection_m"].shape == (n, 4) and np.isnan(s["deflection_m"]).all()
+    sensors["defl_m"] = np.full((n, 4), 0.1)
+    assert (sensors_to_samples(sensors)["deflection_m"] == 0.1).all()
+
+
+# --- baseline ---------------------------------------------------------------------------------------------
+def test_butterworth_coefficients_and_dc_gain():
+    b, a = butter2_coeffs(20.0, 0.001)
+    assert sum(b) / sum(a) == pytest.approx(1.0)
+    # magnitude at the cut-off is 1/sqrt(2)
+    z = np.exp(1j * 2 * np.pi * 20.0 * 0.001)
+    h = (b[0] + b[1] / z + b[2] / z**2) / (a[0] + a[1] / z + a[2] / z**2)
+    assert abs(h) == pytest.approx(1 / math.sqrt(2), rel=1e-9)
+    assert np.allclose(lowpass(np.full((100, 4), 3.0), 20.0, 0.001), 3.0)
+
+
+def test_wheel_dynamics_observer_inverts_the_wheel_equation():
+    veh = load_vehicle()
+    dt = 0.001
+    t = np.arange(0.0, 1.0, dt)
+    fx_true = np.array([-3000.0, -2900.0, -1500.0, -1400.0])
+    p = np.full((t.size, 4), 60.0 * BAR)
+    kb = veh.brake_gain_Nm_per_Pa
+    # J domega/dt = -r Fx - Kb p  ->  constant wheel deceleration
+    domega = (-veh.r_eff_m * fx_true - kb * p[0]) / veh.j_wheel_kgm2
+    omega = 80.0 + domega * t[:, None]
+    fx = wheel_dynamics_observer(veh, omega, p, dt)
+    np.testing.assert_allclose(fx[t > 0.2], np.broadcast_to(fx_true, fx[t > 0.2].shape), rtol=1e-6)
+
+
+def test_hydraulic_lag_first_order():
+    pm = np.full(2000, 100.0 * BAR)
+    pw = hydraulic_lag(pm, 0.03, 0.001)
+    k = 30  # after one time constant: 1 - 1/e
+    assert pw[k - 1, 0] / pm[0] == pytest.approx(1 - math.exp(-1), abs=0.01)
+    assert pw[-1, 3] == pytest.approx(pm[0], rel=1e-6)
+
+
+# --- end to end with the shipped model -----------------------------------------------------------
+@needs_model
+def test_end_to_end_paper_like_braking():
+    """Simulate a short full braking (1800 kg, 80 km/h, mu 0.8, ESC noise), run the estimator, score it."""
+    d = straight_brake(mu=0.8, speed_kph=80.0, mass=1800.0, noise=True, seed=5)
+    r = simulate(scenario_runs(d))[0]
+    veh = load_vehicle()
+    est = Estimator(veh)
+    ev = evaluate_run(r, est)
+    assert ev.has_braking
+    for w in WHEELS:
+        m = ev.metrics[w]
+        # measured with the shipped model (seed 5): corr 0.61-0.79, NRMSE 0.14-0.16, mu MAE 0.06-0.08 (the true force
+        # is nearly flat under ABS, so eq. 29 mostly scores the brake onset and the last metres)
+        assert m["corr"] > 0.5, (w, m)
+        assert m["nrmse"] < 0.2, (w, m)
+        assert m["mu_mae"] < 0.1, (w, m)
+        assert m["mu_coverage"] > 0.8
+        assert m["wdo_corr"] > 0.5
+    v = ev.metrics["vehicle"]
+    # starts at speed: mostly the nominal mass while braking (Algorithm 1 starts below 10 km/h)
+    assert load_vehicle().m_empty_kg - 1.0 < v["mass_braking_kg"] < 1700.0
+    assert v["mass_measured"] and abs(v["mass_err_pct"]) < 1.0
+    # the estimator is deterministic: a second pass gives identical outputs
+    ev2 = evaluate_run(r, est)
+    assert np.array_equal(ev.est["fx_N"], ev2.est["fx_N"], equal_nan=True)
+    # the pluggable sample source is what feeds the estimator
+    calls = []
+
+    def source(result):
+        calls.append(result)
+        return samples_from_sim(result)
+
+    evaluate_run(r, est, source=source, with_baseline=False)
+    assert calls == [r]
+    table = format_table([ev])
+    assert "corr" in table and "FL" in table
+    js = to_json([ev])
+    assert set(js[r.spec.name]) == set(WHEELS) | {"vehicle"}
+    json.dumps(js, allow_nan=False)
+
+
+@needs_model
+def test_mass_scenario_converges_within_1_percent():
+    (ev,) = evaluate(["fig12_mass_1980"])
+    v = ev.metrics["vehicle"]
+    assert v["mass_measured"] and abs(v["mass_err_pct"]) < 1.0
+    assert v["mass_conv_s"] < 0.3
+    assert not ev.has_braking
+
+
+@functools.lru_cache(maxsize=1)
+def _fig15():
+    return evaluate(["fig15_split_mu_07_05"], with_baseline=False)[0]
+
+
+@needs_model
+@pytest.mark.xfail(strict=True, reason=(
+    "paper's own minimum (0.87) not reached on fig15 with the current estimation core: measured FL 0.64 "
+    "FR 0.59 RL 0.27 RR 0.16. Even with the true friction the current estimator reaches only 0.52-0.75 "
+    "here (flat true force under ABS + rear select-low; prior mu=1 before the first window; slip guard). "
+    "See the evaluation report for the proposed estimation changes; remove this marker when it passes."))
+def test_fig15_correlation_at_least_the_papers_minimum():
+    ev = _fig15()
+    corr = {w: ev.metrics[w]["corr"] for w in WHEELS}
+    assert min(corr.values()) >= PAPER_MIN_CORRELATION, corr
+
+
+@needs_model
+def test_fig15_no_regression_below_current_level():
+    """Guard at the level measured with the shipped model (see the xfail test above for the paper's 0.87)."""
+    ev = _fig15()
+    assert set(PAPER_CORRELATION["fig15_split_mu_07_05"]) == set(WHEELS)
+    for w in WHEELS:
+        assert ev.metrics[w]["corr"] >= 0.05, (w, ev.metrics[w]["corr"])  # measured 0.16 (RR) ... 0.64 (FL)
+        assert ev.metrics[w]["paper_corr"] == PAPER_CORRELATION["fig15_split_mu_07_05"][w]
+
+
+@needs_model
+def test_evaluate_cli_json(capsys):
+    from brakesense.cli import main
+
+    rc = main(["evaluate", "--scenario", "fig12_mass_1780", "--json"])
+    assert rc == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["fig12_mass_1780"]["vehicle"]["mass_true_kg"] == 1780.0
+
+
+def test_evaluate_cli_bad_model_is_a_user_error(tmp_path, capsys):
+    from brakesense.cli import main
+
+    rc = main(["evaluate", "--scenario", "fig12_mass_1780", "--model", str(tmp_path / "none.onnx")])
+    assert rc == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@needs_model
+def test_full_evaluation_runs():
+    evals = evaluate()
+    names = {ev.scenario for ev in evals}
+    assert set(PAPER_CORRELATION) <= names and any(n.startswith("eval_") for n in names)
+    assert load_scenario("fig13_mu_transition_1800kg")
