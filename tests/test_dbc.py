@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parent.parent
 LINK = ROOT / "dbc" / "brakesense.dbc"
 SENSOR_MSGS = {"SAS_SteeringAngle", "ESC_WheelSpeeds", "ESC_VehicleSpeed", "ESC_Brake", "ACU_Kinematics",
                "SUS_Deflection"}
-OUTPUT_MSGS = {"BS_Mass", "BS_Mu", "BS_BrakeForce", "BS_WheelLoad", "BS_Status"}
+OUTPUT_MSGS = {"BS_Mass", "BS_Mu", "BS_BrakeForce", "BS_WheelLoad", "BS_Status", "BS_Diag"}
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +44,9 @@ def test_messages_and_ids(db):
     ids = {m.name: m.frame_id for m in db.messages}
     # sensor frames have higher priority (lower IDs) than brakesense's own frames
     assert max(ids[n] for n in SENSOR_MSGS) < min(ids[n] for n in OUTPUT_MSGS)
-    assert {db.get_message_by_name(n).cycle_time for n in OUTPUT_MSGS - {"BS_Status"}} == {10}
+    assert {db.get_message_by_name(n).cycle_time for n in OUTPUT_MSGS - {"BS_Status", "BS_Diag"}} == {10}
     assert db.get_message_by_name("BS_Status").cycle_time == 100
+    assert db.get_message_by_name("BS_Diag").cycle_time == 100
 
 
 def test_signals_units_ranges_and_sna(db):
@@ -62,7 +63,7 @@ def test_signals_units_ranges_and_sna(db):
                 sna_phys = lay.sna_raw * s.scale + s.offset
                 assert not (s.minimum <= sna_phys <= s.maximum), f"{m.name}.{s.name}: SNA inside the range"
             if s.length > 1 and s.name not in ("CRC", "AliveCounter", "Mode", "ServiceState", "RecorderState",
-                                               "InputStale", "LateTicks", "FramesDropped", "ErrorFrames") \
+                                               "InputStale", "LateTicks", "FramesDropped", "ErrorFrames", "BusState") \
                     and not s.name.startswith("Mu_"):  # friction is dimensionless
                 assert s.unit, f"{m.name}.{s.name}: unit"
             assert s.byte_order == "little_endian"

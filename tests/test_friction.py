@@ -32,7 +32,8 @@ def random_weights(seed: int = 0, scale: float = 0.5) -> dict[str, np.ndarray]:
 
 def default_metadata(window_s: float = 0.02, **extra: str) -> dict[str, str]:
     meta = {"brakesense.normalisation": DEFAULT_FEATURES.to_json(), "brakesense.window_s": repr(window_s),
-            "brakesense.contract": "friction-ann/1", "brakesense.wheels": "FL,FR,RL,RR"}
+            "brakesense.contract": "friction-ann/1", "brakesense.wheels": "FL,FR,RL,RR",
+            "brakesense.decel_source": "ax"}
     meta.update(extra)
     return meta
 
@@ -110,7 +111,7 @@ def drive(avg, dt, t_end, v_of_t, slip=(-0.05, -0.04, -0.03, -0.02), brake=lambd
 def test_window_hand_eq15():
     # N = 4 samples (window 4 ms at 1 kHz). Speeds 20.0 (latch V0), 19.3 (< 0.97*20 = 19.4: counted), 19.25, 19.19, 19.1
     # dV/dt: (19.3-20)/0.001 = -700, (19.25-19.3)/0.001 = -50, -60, -90 -> mean = -900/4 = -225 m/s^2
-    avg = BrakeWindowAverager(0.001, FrictionWindowConfig(window_s=0.004))
+    avg = BrakeWindowAverager(0.001, FrictionWindowConfig(decel_source="vx", window_s=0.004))
     assert avg.n == 4
     speeds = [20.0, 19.3, 19.25, 19.19, 19.1]
     slips = [[0.0] * 4, [-0.1] * 4, [-0.2] * 4, [-0.3] * 4, [-0.4, -0.2, 0.0, 0.2]]
@@ -126,7 +127,7 @@ def test_window_hand_eq15():
 def test_trigger_at_0p97_v0_and_back_to_back_windows():
     # v = 20 - 4.3 t from brake onset: 0.97 V0 = 19.4 reached at t = 0.6/4.3 = 0.13953 s -> first counted tick t = 0.140
     dt = 0.001
-    avg = BrakeWindowAverager(dt)
+    avg = BrakeWindowAverager(dt, FrictionWindowConfig(decel_source="vx"))
     assert avg.n == 20
     wins = drive(avg, dt, 0.5, lambda t: 20.0 - 4.3 * t)
     t_first = 0.140 + 19 * dt  # 20 samples: t = 0.140 ... 0.159
@@ -141,8 +142,8 @@ def test_trigger_at_0p97_v0_and_back_to_back_windows():
 
 def test_window_is_defined_in_time():
     v = lambda t: 20.0 - 4.3 * t
-    w1 = drive(BrakeWindowAverager(0.001, FrictionWindowConfig(window_s=0.02)), 0.001, 0.5, v)
-    a2 = BrakeWindowAverager(0.0005, FrictionWindowConfig(window_s=0.02))
+    w1 = drive(BrakeWindowAverager(0.001, FrictionWindowConfig(decel_source="vx", window_s=0.02)), 0.001, 0.5, v)
+    a2 = BrakeWindowAverager(0.0005, FrictionWindowConfig(decel_source="vx", window_s=0.02))
     assert a2.n == 40
     w2 = drive(a2, 0.0005, 0.5, v)
     assert len(w1) == len(w2)
@@ -150,11 +151,11 @@ def test_window_is_defined_in_time():
     assert np.allclose([w[0] for w in w1], [w[0] for w in w2], atol=0.001)
     assert np.allclose([w[2] for w in w1], [w[2] for w in w2])
     # 10 ms at 2 kHz is 20 samples, like the paper's 20 samples at 1 kHz
-    assert BrakeWindowAverager(0.0005, FrictionWindowConfig(window_s=0.01)).n == 20
+    assert BrakeWindowAverager(0.0005, FrictionWindowConfig(decel_source="vx", window_s=0.01)).n == 20
 
 
 def test_relatch_each_window_literal_mode():
-    cfg = FrictionWindowConfig(relatch_v0_each_window=True)
+    cfg = FrictionWindowConfig(decel_source="vx", relatch_v0_each_window=True)
     wins = drive(BrakeWindowAverager(0.001, cfg), 0.001, 0.6, lambda t: 20.0 - 4.3 * t)
     # first window as before; then V0 is latched again at t = 0.160 (v = 19.312) and the next window waits for
     # v < 0.97*19.312 = 18.73264, i.e. t > (20-18.73264)/4.3 = 0.29474 -> counted from 0.295, ends at 0.314
@@ -165,14 +166,14 @@ def test_relatch_each_window_literal_mode():
 
 def test_release_relatches_v0_and_steering_drops_partial_window():
     dt = 0.001
-    avg = BrakeWindowAverager(dt)
+    avg = BrakeWindowAverager(dt, FrictionWindowConfig(decel_source="vx"))
     # brake from 0 to 0.2 s, release 0.2-0.3 s, brake again from 0.3 s
     v = lambda t: 20.0 - 4.3 * t
     wins = drive(avg, dt, 0.5, v, brake=lambda t: not (0.2 <= t < 0.3))
     second = [w for w in wins if w[0] > 0.3]
     assert second and all(w[1] == pytest.approx(v(0.3)) for w in second)
     # steering beyond 20 deg for 5 ms in the middle of a window: that window is lost, the next ones restart cleanly
-    avg2 = BrakeWindowAverager(dt)
+    avg2 = BrakeWindowAverager(dt, FrictionWindowConfig(decel_source="vx"))
     wins2 = drive(avg2, dt, 0.3, v, swa_ok=lambda t: not (0.165 <= t < 0.170))
     ends = [round(w[0], 6) for w in wins2]
     assert 0.159 in ends and 0.179 not in ends and 0.189 in ends  # restart at 0.170 -> 0.170 ... 0.189
@@ -181,7 +182,7 @@ def test_release_relatches_v0_and_steering_drops_partial_window():
 
 def test_no_windows_below_5kph_and_outputs_held():
     dt = 0.001
-    avg = BrakeWindowAverager(dt)
+    avg = BrakeWindowAverager(dt, FrictionWindowConfig(decel_source="vx"))
     v = lambda t: max(6.0 * KPH - 2.0 * t, 0.0)  # from 6 km/h down to 0 at 2 m/s^2
     wins = drive(avg, dt, 1.0, v)
     assert all(v(w[0]) > 5.0 * KPH for w in wins)
@@ -190,7 +191,7 @@ def test_no_windows_below_5kph_and_outputs_held():
 
 
 def test_interrupt_forgets_previous_speed():
-    avg = BrakeWindowAverager(0.001, FrictionWindowConfig(window_s=0.002))
+    avg = BrakeWindowAverager(0.001, FrictionWindowConfig(decel_source="vx", window_s=0.002))
     avg.update(20.0, [0.0] * 4, True, True)
     avg.update(19.0, [0.0] * 4, True, True)  # counted, count = 1
     avg.interrupt()
@@ -257,3 +258,35 @@ def test_predict_is_deterministic(tmp_path):
     r2 = [b.predict_features(20.0 + i, -5.0, [-0.05] * 4, 1800.0) for i in range(20)]
     assert r1 == r2
     assert all(math.isfinite(v) for row in r1 for v in row)
+
+
+def test_window_deceleration_from_the_accelerometer_is_its_mean():
+    # decel_source="ax" (the default): the window's deceleration is the mean of ax over its samples, here
+    # ax = -5, -6, -7, -8 -> -6.5 m/s^2, whatever the (noisy) speed samples do.
+    avg = BrakeWindowAverager(0.001, FrictionWindowConfig(window_s=0.004))
+    vx = [20.0, 19.0, 19.3, 19.1, 19.2, 19.0]  # first sample latches V0; 0.97*V0 = 19.4
+    ax = [0.0, -5.0, -6.0, -7.0, -8.0, -9.0]
+    ready = [avg.update(v, [-0.05] * 4, True, True, a) for v, a in zip(vx, ax)]
+    assert ready.index(True) == 4  # samples 1..4 (sample 0 latches V0 and gives the previous speed)
+    assert avg.out_decel == pytest.approx((-5.0 - 6.0 - 7.0 - 8.0) / 4)
+
+
+def test_window_with_a_locked_wheel_gives_no_friction_update():
+    avg = BrakeWindowAverager(0.001, FrictionWindowConfig(window_s=0.003))
+    slips = [-0.06, -0.06, -0.95, -0.06]  # RL locked
+    out = [avg.update(20.0 - 0.01 * k - (1.0 if k else 0.0), slips, True, True, -7.0) for k in range(8)]
+    assert not any(out)
+    ok = BrakeWindowAverager(0.001, FrictionWindowConfig(window_s=0.003))
+    out = [ok.update(20.0 - 0.01 * k - (1.0 if k else 0.0), [-0.06] * 4, True, True, -7.0) for k in range(8)]
+    assert any(out)
+
+
+def test_decel_source_mismatch_between_model_and_estimator_is_refused(tmp_path):
+    from brakesense.estimation import Estimator, EstimatorConfig
+    from brakesense.estimation.friction import FrictionModelError
+    from brakesense.vehicle import load_vehicle
+
+    p = make_friction_onnx(tmp_path / "vx.onnx", random_weights(1), default_metadata(**{"brakesense.decel_source": "vx"}))
+    with pytest.raises(FrictionModelError, match="decel_source='vx'"):
+        Estimator(load_vehicle(), EstimatorConfig(), model_path=p)
+    Estimator(load_vehicle(), EstimatorConfig(friction=FrictionWindowConfig(decel_source="vx")), model_path=p)

@@ -42,8 +42,8 @@ def test_wheel_axle_velocities_broadcast_and_out():
 
 
 def test_slip_ratio_hand():
-    r_omega = np.array([18.0, 22.0, 0.0, 0.3])
-    v = np.array([20.0, 20.0, 20.0, 0.2])
+    r_omega = np.array([18.0, 22.0, 0.0, 0.15])
+    v = np.array([20.0, 20.0, 20.0, 0.1])
     # braking (18-20)/20 = -0.1; driving (22-20)/22 = 0.090909; locked (0-20)/20 = -1; standstill guard -> 0
     s = slip_ratio(r_omega, v)
     assert s == pytest.approx([-0.1, 2.0 / 22.0, -1.0, 0.0])

@@ -40,6 +40,14 @@ DECEL = 6.1
 T_BRAKE = 1.0
 
 
+def prior_mu(ax, slip):
+    """The estimator's mu without a valid estimate: max(|ax|/g, |slip|/p_peak), within [mu_min, mu_prior=1]."""
+    from brakesense.estimation.brake_force import MU_MIN
+
+    bound = np.maximum(abs(ax) / G, np.abs(np.asarray(slip)) / TireMap.load().peak_slip())
+    return np.clip(bound, MU_MIN, 1.0)
+
+
 def scenario(dt=0.001, t_end=5.3):
     """0-0.5 s standstill (payload on the springs), 0.5-1 s cruise at 25 m/s, braking at 6.1 m/s^2 from 1 s with
     slip -0.05 on every wheel; SWA 30 deg for 2.0-2.1 s; NaN wheel speed for 2.5-2.505 s."""
@@ -133,7 +141,10 @@ def test_prior_before_first_window_then_ann(run, weights):
     t, s, out = run
     k_wait = int(round(1.05 / 0.001))
     assert np.all(np.isnan(out["mu"][k_wait])) and np.all(np.isinf(out["mu_age_s"][k_wait]))
-    assert not out["mu_valid"][k_wait].any() and np.all(out["mu_used"][k_wait] == 1.0)
+    assert not out["mu_valid"][k_wait].any()
+    # -0.05 / 0.129 = 0.387 > 6.1 / g = 0.622? no: the deceleration bound 0.622 is the larger one
+    assert out["mu_used"][k_wait] == pytest.approx(prior_mu(s["ax_mps2"][k_wait], out["slip"][k_wait]))
+    assert out["mu_used"][k_wait] == pytest.approx([DECEL / G] * 4, rel=1e-3)
     assert np.all(out["wheel_flags"][k_wait] & WheelFlag.MU_PRIOR)
     # first window: 0.97 V0 = 24.25 reached after 0.75/6.1 = 0.12295 s -> samples 1.123 ... 1.142
     ready = np.flatnonzero(out["window_ready"])
@@ -182,7 +193,7 @@ def test_mu_validity_expires_and_prior_returns(model_path):
     assert out["mu_valid"][k_ok].all() and not out["mu_valid"][k_old].any()
     assert np.all(out["mu"][k_old] == out["mu"][last])  # value still held and reported
     assert out["mu_age_s"][k_old] == pytest.approx([0.501] * 4)
-    assert np.all(out["mu_used"][k_old] == 1.0)
+    assert out["mu_used"][k_old] == pytest.approx(prior_mu(s["ax_mps2"][k_old], out["slip"][k_old]))
 
 
 def test_brake_from_pressure_only(model_path):

@@ -80,7 +80,7 @@ def series(rows, name, key):
 
 
 def is_estimate(f: Frame) -> bool:
-    return f.can_id != 0x3AF
+    return f.can_id not in (0x3AF, 0x3AE)  # BS_Status, BS_Diag: service health
 
 
 # --- offline: ticks, cycles, E2E ---------------------------------------------------------------------------
@@ -94,11 +94,11 @@ def test_output_cycle_ids_counters(offline, frames, cfg):
     for f in offline:
         by_id.setdefault(f.can_id, []).append(f)
     assert {k: len(v) for k, v in by_id.items()} == {0x3A0: n_est, 0x3A1: n_est, 0x3A2: n_est, 0x3A3: n_est,
-                                                       0x3AF: n_status}
+                                                       0x3AF: n_status, 0x3AE: n_status}
     for cid, fl in by_id.items():
         ts = [f.t_us for f in fl]
-        assert all(t % (100_000 if cid == 0x3AF else 10_000) == 0 for t in ts)
-        assert np.all(np.diff(ts) == (100_000 if cid == 0x3AF else 10_000))
+        assert all(t % (10_000 if is_estimate(fl[0]) else 100_000) == 0 for t in ts)
+        assert np.all(np.diff(ts) == (10_000 if is_estimate(fl[0]) else 100_000))
     counters = [r.values["AliveCounter"] for r in rows if r.name == "BS_Mass"]
     assert counters[:16] == list(range(15)) + [0]  # 0..14, 15 never sent
     assert all(len(f.data) == 8 for f in offline)
@@ -514,7 +514,7 @@ def test_monitor_json_and_summary(offline, cfg, capsys):
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert len(lines) == 300
     assert all(d["crc_ok"] and d["counter_ok"] for d in lines)
-    assert {d["name"] for d in lines} == {"BS_Mass", "BS_Mu", "BS_BrakeForce", "BS_WheelLoad", "BS_Status"}
+    assert {d["name"] for d in lines} == {"BS_Mass", "BS_Mu", "BS_BrakeForce", "BS_WheelLoad", "BS_Status", "BS_Diag"}
     mass = [d for d in lines if d["name"] == "BS_Mass"]
     assert mass[-1]["signals"]["V0"] is None  # SNA -> null
     state = monitor.MonitorState(cfg)

@@ -94,6 +94,8 @@ LAYER_SIZES = (4, 25, 25, 5, 1)  # paper Fig. 4
 META_NORMALISATION = "brakesense.normalisation"
 META_WINDOW = "brakesense.window_s"
 META_V0_MODE = "brakesense.v0_mode"
+META_DECEL = "brakesense.decel_source"
+DECEL_SOURCES = ("ax", "vx")
 META_CONTRACT = "brakesense.contract"
 META_WHEELS = "brakesense.wheels"
 CONTRACT = "friction-ann/1"
@@ -184,6 +186,20 @@ class FrictionWindowConfig:
     v_floor_mps: float = 1.0 * KPH  # samples count only above this speed (eq. 15)
     v_emit_mps: float = 5.0 * KPH  # a completed window is output only above this speed (Alg. 2 line 14)
     relatch_v0_each_window: bool = False  # True: literal Alg. 2 line 18 (V0 re-latched after every window)
+    # Where the window's mean deceleration comes from. "vx": Alg. 2 lines 8-10 / eq. 15, the mean of
+    # (Vx_t - Vx_t-1)/dt, which telescopes to (Vx_end - Vx_start)/window: two samples of a speed that an ESC
+    # sends every 10 ms with ~0.03 m/s noise give +-2 m/s^2 per 20 ms window, i.e. +-0.2 in mu. "ax" (default):
+    # the mean of the longitudinal accelerometer over the same window, the same physical quantity (the
+    # vehicle's velocity derivative) measured directly, ~50x less noisy. The model records which one it was
+    # trained with (metadata brakesense.decel_source) and the estimator refuses a mismatch.
+    decel_source: str = "ax"
+    # A window in which a wheel is locked (mean slip below this) says nothing about the road's peak friction:
+    # it gives no new mu for any wheel (happens below ABS's cut-off speed, and without ABS).
+    locked_slip: float = -0.5
+
+    def __post_init__(self) -> None:
+        if self.decel_source not in DECEL_SOURCES:
+            raise ValueError(f"FrictionWindowConfig.decel_source must be one of {DECEL_SOURCES}, got {self.decel_source!r}")
 
     @property
     def v0_mode(self) -> str:
@@ -203,7 +219,7 @@ class BrakeWindowAverager:
     whether ``V_x < trigger_ratio * V0`` has been reached in this braking.
     """
 
-    __slots__ = ("dt", "config", "n", "_inv_dt", "latched", "v0", "triggered", "count", "sum_dv", "sum_slip",
+    __slots__ = ("dt", "config", "n", "_inv_dt", "_use_ax", "latched", "v0", "triggered", "count", "sum_dv", "sum_slip",
                  "pre_vx", "out_v0", "out_decel", "out_slip", "windows", "ready")
 
     def __init__(self, dt: float, config: FrictionWindowConfig | None = None) -> None:
@@ -213,6 +229,7 @@ class BrakeWindowAverager:
         self.config = config or FrictionWindowConfig()
         self.n = self.config.samples_per_window(self.dt)
         self._inv_dt = 1.0 / self.dt
+        self._use_ax = self.config.decel_source == "ax"
         self.sum_slip = [0.0, 0.0, 0.0, 0.0]
         self.out_slip = [0.0, 0.0, 0.0, 0.0]
         self.reset()
@@ -253,9 +270,11 @@ class BrakeWindowAverager:
         self.pre_vx = math.nan
         self.ready = False
 
-    def update(self, vx: float, slip: list[float] | tuple[float, ...], braking: bool, steering_ok: bool) -> bool:
+    def update(self, vx: float, slip: list[float] | tuple[float, ...], braking: bool, steering_ok: bool,
+               ax: float = math.nan) -> bool:
         """One tick. ``vx`` [m/s], ``slip`` per wheel [-], ``braking``: brake applied, ``steering_ok``:
-        ``|SWA| <= 20 deg``. Returns True when a window completed on this tick (``ready``)."""
+        ``|SWA| <= 20 deg``, ``ax`` longitudinal acceleration [m/s^2] (used when ``decel_source == "ax"``).
+        Returns True when a window completed on this tick (``ready``)."""
         self.ready = False
         if not braking:
             if self.latched or self.count:
@@ -273,15 +292,16 @@ class BrakeWindowAverager:
                 pre = self.pre_vx
                 if pre == pre:  # previous speed known (not NaN)
                     self.count += 1
-                    self.sum_dv += (vx - pre) * self._inv_dt  # lines 8-9
+                    self.sum_dv += ax if self._use_ax else (vx - pre) * self._inv_dt  # lines 8-9
                     s = self.sum_slip
                     s[0] += slip[0]  # line 12
                     s[1] += slip[1]
                     s[2] += slip[2]
                     s[3] += slip[3]
                     if self.count >= self.n:  # line 14
-                        if vx > cfg.v_emit_mps:
-                            inv_n = 1.0 / self.count
+                        inv_n = 1.0 / self.count
+                        locked = min(s) * inv_n < cfg.locked_slip
+                        if vx > cfg.v_emit_mps and not locked:
                             self.out_decel = self.sum_dv * inv_n  # line 10 / 16
                             o = self.out_slip
                             o[0] = s[0] * inv_n  # line 13 / 15
@@ -326,6 +346,7 @@ class FrictionModel(Protocol):
     features: FrictionFeatures
     window_s: float | None
     v0_mode: str | None
+    decel_source: str | None
 
     def predict_features(self, v0_mps: float, decel_mps2: float, slip: list[float], mass_kg: float) -> list[float]:
         ...
@@ -339,6 +360,7 @@ class ConstantFriction:
         self.features = features
         self.window_s: float | None = None
         self.v0_mode: str | None = None
+        self.decel_source: str | None = None
         self.metadata: dict[str, str] = {}
 
     def predict_features(self, v0_mps: float, decel_mps2: float, slip: list[float], mass_kg: float) -> list[float]:
@@ -371,6 +393,11 @@ class FrictionANN:
         meta = dict(self.session.get_modelmeta().custom_metadata_map)
         self.metadata = meta
         self.features, self.window_s, self.v0_mode = self._parse_metadata(meta)
+        # Models exported before the option existed were trained on Vx differences.
+        self.decel_source = meta.get(META_DECEL, "vx")
+        if self.decel_source not in DECEL_SOURCES:
+            raise FrictionModelError(f"{self.path}: '{META_DECEL}' must be one of {DECEL_SOURCES}, "
+                                     f"got {self.decel_source!r}")
         self.x = np.zeros((4, 4), dtype=np.float32)  # preallocated input, filled in place
         self._x_flat = self.x.reshape(-1)
         first = self.session.run(["mu"], {"x": self.x})[0]  # warm-up (first run allocates) and shape check

@@ -33,7 +33,7 @@ import numpy as np
 
 from brakesense.vehicle import G, VehicleParams
 
-SLIP_V_MIN_MPS = 0.5  # below this max(r*omega, V_wx) the slip ratio is reported as 0 (eq. 2 guard)
+SLIP_V_MIN_MPS = 0.2  # below this max(r*omega, V_wx) the slip ratio is reported as 0 (eq. 2 guard)
 
 
 def steer_angle(swa_rad: float | np.ndarray, steering_ratio: float) -> float | np.ndarray:

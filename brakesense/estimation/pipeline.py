@@ -37,6 +37,17 @@ Modes (:class:`Mode`, one per tick, first match wins):
 * ``BRAKE_WAIT_TRIGGER``: braking, V0 latched, V_x still >= 0.97 V0 (force uses held/prior mu).
 * ``STANDSTILL_MASS``: not braking, the mass estimator is updating.
 * ``DRIVING``: none of the above.
+
+``INVALID_INPUT`` also when ``SensorSample.brake_valid`` is False (the service's brake inputs are all stale:
+whether the driver brakes is unknown, so no force or friction can be claimed).
+
+Sensor plausibility (:mod:`.plausibility`, ``EstimatorConfig.plausibility``): a stuck wheel speed, a wheel
+speed far from the other three, or a deflection outside the suspension travel makes *that wheel's*
+estimates invalid (``mu_valid``/``fx_valid`` False, ``WheelFlag.WHEEL_SPEED_IMPLAUSIBLE`` /
+``DEFLECTION_IMPLAUSIBLE``) while the other wheels carry on; implausible deflections (and raw masses
+outside the plausible range) are not fed to the mass estimator. ANN outputs outside ``[0, mu_max]`` are not
+accepted as estimates. :attr:`Estimator.implausible_wheels` / :attr:`Estimator.implausible_deflections` are
+the current bitmasks (bit i = wheel i).
 """
 
 from __future__ import annotations
@@ -63,11 +74,13 @@ from brakesense.estimation.friction import (
 )
 from brakesense.estimation.kinematics import SLIP_V_MIN_MPS, WheelKinematics
 from brakesense.estimation.mass import MassConfig, MassEstimator
+from brakesense.estimation.plausibility import PlausibilityConfig, WheelPlausibility
 from brakesense.estimation.tire_map import DEFAULT_MAP_PATH, TireMap
-from brakesense.vehicle import BAR, VehicleParams
+from brakesense.vehicle import BAR, G, VehicleParams
 
 NAN = math.nan
 INF = math.inf
+_INV_G = 1.0 / G
 
 
 class Mode(IntEnum):
@@ -91,6 +104,8 @@ class WheelFlag(IntFlag):
     SLIP_CLAMPED = 4  # |sigma| mu0/mu reached 1.02 (Alg. 3 line 7): wheel near lock or mu too low
     FZ_EXTRAPOLATED = 8  # load outside the map's curves (eq. 27-28 extrapolation)
     LOW_SPEED = 16  # max(r omega, V_wx) < slip_v_min: slip reported as 0
+    WHEEL_SPEED_IMPLAUSIBLE = 32  # stuck, or far from the other wheels: this wheel's estimates are invalid
+    DEFLECTION_IMPLAUSIBLE = 64  # deflection outside the suspension travel: this wheel's estimates are invalid
 
 
 @dataclass(frozen=True)
@@ -109,6 +124,7 @@ class EstimatorConfig:
     mu_min: float = MU_MIN  # floor for mu in eq. 26
     mass: MassConfig = field(default_factory=MassConfig)
     friction: FrictionWindowConfig = field(default_factory=FrictionWindowConfig)
+    plausibility: PlausibilityConfig = field(default_factory=PlausibilityConfig)
 
     def __post_init__(self) -> None:
         for name in ("dt_s", "mu0", "mu_prior", "mu_valid_max_age_s", "p_max", "mu_min"):
@@ -130,10 +146,11 @@ class SensorSample:
     brake_on: bool = False  # brake switch / brake-light signal
     brake_pressure_Pa: float = NAN  # master-cylinder pressure; NaN when the car only has a switch
     deflection_m: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # spring deflections; NaN: none
+    brake_valid: bool = True  # False: the brake signals are unknown (stale): the tick is INVALID_INPUT
 
 
 SAMPLE_FIELDS = tuple(f.name for f in fields(SensorSample))
-_OPTIONAL_FIELDS = ("brake_on", "brake_pressure_Pa", "deflection_m")
+_OPTIONAL_FIELDS = ("brake_on", "brake_pressure_Pa", "deflection_m", "brake_valid")
 
 
 @dataclass(slots=True)
@@ -185,6 +202,9 @@ _F_MU_UPDATED = int(WheelFlag.MU_UPDATED)
 _F_SLIP_CLAMPED = int(WheelFlag.SLIP_CLAMPED)
 _F_FZ_EXTRAPOLATED = int(WheelFlag.FZ_EXTRAPOLATED)
 _F_LOW_SPEED = int(WheelFlag.LOW_SPEED)
+_F_SPEED_BAD = int(WheelFlag.WHEEL_SPEED_IMPLAUSIBLE)
+_F_DEFL_BAD = int(WheelFlag.DEFLECTION_IMPLAUSIBLE)
+_NAN4 = (NAN, NAN, NAN, NAN)
 
 ESTIMATE_FIELDS = tuple(f.name for f in fields(Estimate))
 _WHEEL_FIELDS = ("mu", "mu_valid", "mu_age_s", "mu_used", "fx_N", "fx_valid", "fz_N", "slip", "wheel_flags")
@@ -221,6 +241,12 @@ class Estimator:
         self.brake_model = BrakeForceModel(self.tire_map, cfg.mu0, cfg.p_max, cfg.mu_min)
         self._fz_lo, self._fz_hi = self.tire_map.fz_range
         self._max_age_ticks = cfg.mu_valid_max_age_s / self.dt
+        self._p_peak = self.tire_map.peak_slip()
+        pc = cfg.plausibility
+        self.plaus = (WheelPlausibility(vehicle, self.dt, pc, self.mass.nominal_kg) if pc.enabled else None)
+        self._mu_max = pc.mu_max
+        self.implausible_wheels = 0  # bitmask: wheel speeds found implausible (bit i = wheel i)
+        self.implausible_deflections = 0  # bitmask: deflections outside the suspension travel
         self.estimate = Estimate()
         self.reset()
 
@@ -231,6 +257,12 @@ class Estimator:
             raise FrictionModelError(
                 f"friction model was trained on {w * 1e3:g} ms averaging windows but the estimator is configured "
                 f"for {cfg.window_s * 1e3:g} ms; set EstimatorConfig.friction.window_s={w} or retrain with "
+                f"`brakesense train`")
+        src = getattr(ann, "decel_source", None)
+        if src is not None and src != cfg.decel_source:
+            raise FrictionModelError(
+                f"friction model was trained with window deceleration from '{src}' but the estimator uses "
+                f"'{cfg.decel_source}'; set EstimatorConfig.friction.decel_source='{src}' or retrain with "
                 f"`brakesense train`")
         mode = getattr(ann, "v0_mode", None)
         if mode is not None and mode != cfg.v0_mode:
@@ -249,6 +281,10 @@ class Estimator:
         self._flags = [0, 0, 0, 0]
         self._valid = [False, False, False, False]
         self._age = [INF, INF, INF, INF]
+        if self.plaus is not None:
+            self.plaus.reset()
+        self.implausible_wheels = 0
+        self.implausible_deflections = 0
         e = self.estimate
         fresh = Estimate()
         for name in ESTIMATE_FIELDS:
@@ -278,6 +314,12 @@ class Estimator:
         defl = defl.tolist() if isinstance(defl, np.ndarray) else defl
         brake = bool(sample.brake_on) or sample.brake_pressure_Pa > cfg.brake_pressure_threshold_Pa
 
+        plaus = self.plaus
+        dbad = 0
+        if plaus is not None:
+            dbad = self.implausible_deflections = plaus.deflections(defl)
+            if dbad or not plaus.mass_ok(self.mass.raw_mass(defl)):
+                defl = _NAN4  # not fed to the mass filter: it holds its value
         mass = self.mass.update(vx, swa, defl)
         st = self.mass.state
         e.mass_kg = mass
@@ -286,26 +328,30 @@ class Estimator:
         e.brake_active = brake
 
         # one finiteness test for all required signals: a NaN or inf anywhere makes the sum non-finite
-        if len(om) != 4 or not math.isfinite(vx + ax + ay + yaw + swa + om[0] + om[1] + om[2] + om[3]):
+        if len(om) != 4 or not math.isfinite(vx + ax + ay + yaw + swa + om[0] + om[1] + om[2] + om[3]) \
+                or not sample.brake_valid:
             return self._invalid(e, k)
 
         steering_ok = abs(swa) <= cfg.swa_max_rad
         kin = self.kin
         kin.update(vx, yaw, swa, om)
+        wbad = self.implausible_wheels = plaus.speeds(om, kin.v_wx, vx, brake) if plaus is not None else 0
+        bad = wbad | dbad
         slip = kin.slip
         fz = kin.loads(mass, ax, ay)
 
         avg = self.averager
-        ready = avg.update(vx, slip, brake, steering_ok)
+        ready = avg.update(vx, slip, brake, steering_ok, ax)
         mu = self._mu
         mu_tick = self._mu_tick
         flags = self._flags
         flags[0] = flags[1] = flags[2] = flags[3] = 0
         if ready and avg.out_decel != 0.0:  # Alg. 2 ANN lines 2, 7-8: no estimate from a zero deceleration
             new = self.ann.predict_features(avg.out_v0, avg.out_decel, avg.out_slip, mass)
+            mu_max = self._mu_max
             for i in range(4):
                 v = new[i]
-                if math.isfinite(v):
+                if 0.0 <= v <= mu_max and not bad >> i & 1:  # False for NaN; not from an implausible wheel
                     mu[i] = v
                     mu_tick[i] = k
                     flags[i] = _F_MU_UPDATED
@@ -319,6 +365,12 @@ class Estimator:
         age = self._age
         max_age = self._max_age_ticks
         prior = cfg.mu_prior
+        # Without a valid estimate, bound mu from what the car is doing instead of assuming mu0: the car
+        # cannot decelerate harder than the mean friction allows (|ax|/g), and an ABS-controlled wheel sits
+        # near its peak slip, which the similarity method scales with mu (|slip| / p_peak). The larger bound
+        # keeps a wheel in its linear range exact and stops a braking on ice reading as twice its force.
+        bound = abs(ax) * _INV_G
+        p_peak = self._p_peak
         for i in range(4):
             kt = mu_tick[i]
             if kt >= 0:
@@ -332,7 +384,10 @@ class Estimator:
             if ok:
                 used[i] = mu[i]
             else:
-                used[i] = prior
+                si = slip[i]
+                b = (-si if si < 0.0 else si) / p_peak
+                b = bound if bound > b else b
+                used[i] = prior if b > prior else (b if b > cfg.mu_min else cfg.mu_min)
                 flags[i] |= _F_MU_PRIOR
 
         if brake:
@@ -341,6 +396,8 @@ class Estimator:
             for i in range(4):
                 if clamped[i]:
                     flags[i] |= _F_SLIP_CLAMPED
+                if fx[i] > 0.0:  # a braked wheel (no drive torque) cannot push: positive slip here is noise
+                    fx[i] = 0.0
             e.fx_N[:] = fx
             fxv = steering_ok
         else:
@@ -378,7 +435,24 @@ class Estimator:
         e.fz_N[:] = fz
         e.slip[:] = slip
         e.wheel_flags[:] = flags
+        if bad:
+            self._implausible(e, wbad, dbad)
         return e
+
+    def _implausible(self, e: Estimate, wbad: int, dbad: int) -> None:
+        """That wheel's estimates invalid (see the module doc); the other wheels are untouched."""
+        for i in range(4):
+            if wbad >> i & 1:
+                e.fx_N[i] = NAN
+                e.slip[i] = NAN
+                e.mu_used[i] = NAN
+                e.wheel_flags[i] |= _F_SPEED_BAD
+            elif dbad >> i & 1:
+                e.wheel_flags[i] |= _F_DEFL_BAD
+            else:
+                continue
+            e.fx_valid[i] = False
+            e.mu_valid[i] = False
 
     def _invalid(self, e: Estimate, k: int) -> Estimate:
         self.averager.interrupt()
@@ -422,10 +496,11 @@ def _columns(samples: Mapping[str, np.ndarray]) -> tuple[int, dict[str, list]]:
     cols: dict[str, list] = {}
     for name in SAMPLE_FIELDS:
         wheel = name in ("omega_radps", "deflection_m")
+        flag = name in ("brake_on", "brake_valid")
         if name in samples:
-            a = np.asarray(samples[name], dtype=bool if name == "brake_on" else float)
-        elif name == "brake_on":
-            a = np.zeros(n, bool)
+            a = np.asarray(samples[name], dtype=bool if flag else float)
+        elif flag:
+            a = np.full(n, name == "brake_valid", bool)
         else:
             a = np.full((n, 4) if wheel else n, NAN)
         expect = (n, 4) if wheel else (n,)
@@ -440,8 +515,8 @@ def _iter_samples(n: int, cols: dict[str, list]):
     c = [cols[name] for name in SAMPLE_FIELDS]
     for k in range(n):
         (s.vx_mps, s.ax_mps2, s.ay_mps2, s.yaw_rate_radps, s.swa_rad, s.omega_radps, s.brake_on,
-         s.brake_pressure_Pa, s.deflection_m) = (c[0][k], c[1][k], c[2][k], c[3][k], c[4][k], c[5][k], c[6][k],
-                                                 c[7][k], c[8][k])
+         s.brake_pressure_Pa, s.deflection_m, s.brake_valid) = (c[0][k], c[1][k], c[2][k], c[3][k], c[4][k],
+                                                                c[5][k], c[6][k], c[7][k], c[8][k], c[9][k])
         yield s
 
 
@@ -449,7 +524,7 @@ def run_offline(estimator: Estimator, samples: Mapping[str, np.ndarray]) -> dict
     """Loop :meth:`Estimator.step` over time series (replay, evaluation).
 
     ``samples``: keys = :class:`SensorSample` field names, arrays ``[T]`` (``[T, 4]`` for ``omega_radps``
-    and ``deflection_m``); ``brake_on``, ``brake_pressure_Pa`` and ``deflection_m`` may be left out.
+    and ``deflection_m``); ``brake_on``, ``brake_pressure_Pa``, ``deflection_m`` and ``brake_valid`` may be left out.
     Continues from the estimator's current state (call ``reset()`` first for a fresh run). Returns one array
     per :class:`Estimate` field: ``[T]`` or ``[T, 4]``; ``state`` as int8 :class:`Mode` values.
     """

@@ -139,6 +139,10 @@ class TireMap:
                          mu0=np.array(self.mu0), source=np.array(self.source))
         return path
 
+    def peak_slip(self) -> float:
+        """Slip at which FX0 peaks, averaged over the load curves (the reference tire's ABS operating point)."""
+        return float(np.mean(self.slip[np.argmax(self.fx0, axis=1)]))
+
     @classmethod
     def load(cls, path: str | Path = DEFAULT_MAP_PATH) -> "TireMap":
         path = Path(path)

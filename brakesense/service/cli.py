@@ -1,9 +1,13 @@
 """``brakesense serve``: the live CAN estimation service.
 
     brakesense serve [--config FILE] [--interface socketcan] [--channel can0] [--record DIR] [--realtime]
+                     [--listen-only] [--wait]
 
-Exits 0 on SIGTERM/SIGINT (clean stop: last status frame, recording finished), 1 when the bus fails, 2 on a
-configuration error (one line on stderr).
+Exits 0 on SIGTERM/SIGINT (clean stop: last status frame, recording finished) and 2 on a configuration error
+or a missing CAN interface (one line on stderr, no traceback). With ``--wait``, or when run by systemd
+(``NOTIFY_SOCKET`` set), a missing interface is waited for with exponential backoff instead (``STATUS=``
+says so). Once running, bus faults (interface lost, bus-off, send buffer full) and recording faults (disk
+full) never end the service: it reports them and resumes (``docs/failure-modes.md``).
 """
 
 from __future__ import annotations
@@ -26,12 +30,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--realtime", action="store_true", help="run the loop with SCHED_FIFO (needs CAP_SYS_NICE)")
     p.add_argument("--rt-priority", type=int, default=50, help="SCHED_FIFO priority with --realtime (1-99)")
     p.add_argument("--friction-model", type=Path, help="friction ONNX model (overrides the configuration)")
-    p.add_argument("--listen-only", action="store_true", help="estimate and record, send nothing")
+    p.add_argument("--listen-only", action="store_true", help="estimate and record, never transmit")
+    p.add_argument("--wait", action="store_true",
+                   help="wait for a missing CAN interface (exponential backoff) instead of failing; the default "
+                        "under systemd (NOTIFY_SOCKET set)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (tests)")
 
 
 def build_service(args, *, bus=None, ann=None, wall_clock_stamps: bool = True):
     """Configuration, estimator, recorder and bus from the command line (errors: ConfigError)."""
+    import os
     from dataclasses import replace
 
     from brakesense.service.config import load_config
@@ -60,8 +68,10 @@ def build_service(args, *, bus=None, ann=None, wall_clock_stamps: bool = True):
             "config": cfg.source, "vehicle": cfg.vehicle.name, "dbc": str(cfg.dbc_path),
             "interface": f"{cfg.interface}:{cfg.channel}", "tick_ms": cfg.tick_ms,
             "cycle_ms": cfg.output.cycle_ms})
+    wait = bool(getattr(args, "wait", False) or os.environ.get("NOTIFY_SOCKET"))
     svc = LiveService(cfg, bus=bus, ann=ann, recorder=recorder, realtime=args.realtime,
-                      rt_priority=args.rt_priority, wall_clock_stamps=wall_clock_stamps)
+                      rt_priority=args.rt_priority, wall_clock_stamps=wall_clock_stamps, wait_for_bus=wait,
+                      listen_only=bool(getattr(args, "listen_only", False)) or None)
     return svc
 
 

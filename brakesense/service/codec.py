@@ -17,10 +17,11 @@ ints where cantools gives ints; choices are not applied). Messages with multiple
 cantools for decoding (correct, not fast).
 
 Bad frames never raise: :meth:`FrameDecoder.decode` returns ``None`` and counts the reason in
-:attr:`FrameDecoder.errors` (``dlc``: payload length differs from the DBC; ``range``: a signal's raw value
-outside the DBC's ``[min|max]`` (this includes the SNA raw values); ``nan``: an IEEE float signal is NaN;
-``error_frame``, ``remote_frame``; frames of IDs the decoder was not asked for are counted in ``ignored``,
-which is not an error).
+:attr:`FrameDecoder.errors` (``dlc``: payload length differs from the DBC; ``fd``: a CAN FD frame on a
+message the DBC defines as classic CAN; ``range``: a signal's raw value outside the DBC's ``[min|max]``
+(this includes the SNA raw values); ``nan``: an IEEE float signal is NaN or infinite; ``error_frame``,
+``remote_frame``; frames of IDs the decoder was not asked for are counted in ``ignored``, which is not an
+error: other nodes' traffic).
 
 E2E (output frames): CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, xorout 0xFF, no reflection, check("123456789")
 = 0x4B) over the 16-bit data ID (low byte, high byte) and every payload byte except the CRC byte; an alive
@@ -45,7 +46,7 @@ EXT_FLAG = 0x8000_0000  # key bit for 29-bit IDs in the decoder's table
 E_DLC = 1
 E_RANGE = 2
 E_NAN = 3
-ERROR_KINDS = ("dlc", "range", "nan", "error_frame", "remote_frame")
+ERROR_KINDS = ("dlc", "fd", "range", "nan", "error_frame", "remote_frame")
 _CODE_KIND = {E_DLC: "dlc", E_RANGE: "range", E_NAN: "nan"}
 
 
@@ -255,6 +256,7 @@ class MessageCodec:
         self.is_extended: bool = bool(message.is_extended_frame)
         self.length: int = message.length
         self.cycle_time_ms: float | None = message.cycle_time
+        self.is_fd: bool = bool(getattr(message, "is_fd", False))
         all_names = [s.name for s in message.signals]
         names = list(all_names if signals is None else signals)
         for n in names:
@@ -326,7 +328,7 @@ class MessageCodec:
                     cl.append("        return E_RANGE")
                 cl.append(f"    v{i} = {_phys_expr(s, f'r{i}')}")
                 if s.is_float:
-                    cl.append(f"    if v{i} != v{i}:")
+                    cl.append(f"    if v{i} - v{i} != 0.0:")  # NaN or +-inf (inf - inf is NaN)
                     cl.append("        return E_NAN")
                     fc = []
                     if s.minimum is not None:
@@ -432,7 +434,7 @@ class FrameDecoder:
         return [(mc.frame_id, mc.is_extended) for mc in self.by_key.values()]
 
     def decode(self, can_id: int, data: bytes, is_extended: bool = False, is_remote: bool = False,
-               is_error: bool = False):
+               is_error: bool = False, is_fd: bool = False):
         """``(MessageCodec, values tuple)`` or ``None`` (counted)."""
         if is_error:
             self.errors["error_frame"] += 1
@@ -443,6 +445,9 @@ class FrameDecoder:
             return None
         if is_remote:
             self.errors["remote_frame"] += 1
+            return None
+        if is_fd and not mc.is_fd:
+            self.errors["fd"] += 1
             return None
         r = mc.decode_checked(data)
         if type(r) is int:

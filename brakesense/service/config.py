@@ -85,6 +85,7 @@ INPUT_GROUPS = {  # InputStale bit -> inputs (the status frame's bitmask)
 }
 OUTPUT_MESSAGES = ("BS_Mass", "BS_Mu", "BS_BrakeForce", "BS_WheelLoad")
 STATUS_MESSAGE = "BS_Status"
+DIAG_MESSAGE = "BS_Diag"  # optional: sent with BS_Status when the output DBC has it
 _INPUT_KEYS = {"message", "signal", "unit", "factor", "offset", "sign", "timeout_ms", "range", "check_range",
                "on_values"}
 
@@ -117,6 +118,10 @@ class OutputConfig:
     ids: dict[str, int] = field(default_factory=dict)  # message name -> CAN ID (overrides of the DBC)
     extended_ids: bool = False
     dbc_path: Path | None = None  # None: the shipped brakesense.dbc
+    # bus safety: another node sending on one of brakesense's output IDs stops all transmission (fail silent)
+    # until none has been seen for foreign_resume_ms of data time (0: stay silent until restarted)
+    stop_on_foreign: bool = True
+    foreign_resume_ms: float = 2000.0
 
 
 @dataclass(frozen=True)
@@ -131,6 +136,7 @@ class RecordConfig:
     inputs: bool = True
     estimates: bool = True
     queue_size: int = 200_000
+    retry_s: float = 5.0  # after a write error (disk full, directory gone): try a new file this often
 
 
 @dataclass(frozen=True)
@@ -225,7 +231,14 @@ def load_config(name_or_path: str | Path = DEFAULT_CONFIG, **overrides) -> Servi
     """Read and check a service configuration file (path or shipped name)."""
     path = resolve_config_path(name_or_path)
     try:
-        data = tomllib.loads(path.read_text())
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a UTF-8 text file ({exc.reason} at byte {exc.start}); save it as UTF-8 "
+                          f"TOML") from exc
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read it ({exc.strerror or exc}); check the path and its permissions") from exc
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc}); fix the syntax") from exc
     return config_from_dict(data, str(path), path.parent, **overrides)
@@ -427,8 +440,11 @@ def _check_inputs(inputs: dict[str, InputSpec], source: str) -> list[str]:
 def _parse_output(t: dict, base_dir: Path | None, inputs: dict[str, InputSpec], in_db, where: str) -> OutputConfig:
     from brakesense.service.codec import load_dbc
 
-    _unknown(t, {"enabled", "cycle_ms", "status_cycle_ms", "ids", "extended_ids", "dbc"}, where)
+    _unknown(t, {"enabled", "cycle_ms", "status_cycle_ms", "ids", "extended_ids", "dbc", "stop_on_foreign",
+                 "foreign_resume_ms"}, where)
     enabled = _bool(t.get("enabled", True), f"{where} enabled")
+    stop_on_foreign = _bool(t.get("stop_on_foreign", True), f"{where} stop_on_foreign")
+    resume_ms = _num(t.get("foreign_resume_ms", 2000.0), f"{where} foreign_resume_ms", 0.0, 3.6e6)
     cycle = _num(t.get("cycle_ms", 10), f"{where} cycle_ms", 1, 1000, integer=True)
     status = _num(t.get("status_cycle_ms", 100), f"{where} status_cycle_ms", 10, 10000, integer=True)
     ext = _bool(t.get("extended_ids", False), f"{where} extended_ids")
@@ -444,6 +460,11 @@ def _parse_output(t: dict, base_dir: Path | None, inputs: dict[str, InputSpec], 
         raise ConfigError(f"{where} ids must be a table of message = CAN ID, e.g. BS_Mass = 0x3A0")
     limit = 0x1FFFFFFF if ext else 0x7FF
     ids = {m: names[m].frame_id for m in (*OUTPUT_MESSAGES, STATUS_MESSAGE)}
+    if DIAG_MESSAGE in ids_t:  # optional, sent only when configured: no new ID appears on a bus unasked
+        if DIAG_MESSAGE not in names:
+            raise ConfigError(f"{where} ids: the output DBC has no message '{DIAG_MESSAGE}'; remove it or use "
+                              f"dbc/brakesense.dbc")
+        ids[DIAG_MESSAGE] = names[DIAG_MESSAGE].frame_id
     for k, v in ids_t.items():
         if k not in ids:
             raise ConfigError(f"{where} ids: unknown message '{k}'; output messages: {', '.join(ids)}")
@@ -457,12 +478,12 @@ def _parse_output(t: dict, base_dir: Path | None, inputs: dict[str, InputSpec], 
     for k, v in ids.items():
         if v in in_ids:
             raise ConfigError(f"{where} ids.{k} = {v:#x} is also the input message {in_ids[v]}; choose a free CAN ID")
-    return OutputConfig(enabled, cycle, status, ids, ext, dbc_path)
+    return OutputConfig(enabled, cycle, status, ids, ext, dbc_path, stop_on_foreign, resume_ms)
 
 
 def _parse_record(t: dict, base_dir: Path | None, where: str) -> RecordConfig:
     _unknown(t, {"dir", "chunk_kib", "rotate_mib", "rotate_min", "keep_mib", "flush_ms", "raw", "inputs",
-                 "estimates", "queue_size"}, where)
+                 "estimates", "queue_size", "retry_s"}, where)
     d = t.get("dir")
     d = _resolve(base_dir, _str(d, f"{where} dir")) if d is not None else None
     return RecordConfig(
@@ -476,4 +497,5 @@ def _parse_record(t: dict, base_dir: Path | None, where: str) -> RecordConfig:
         inputs=_bool(t.get("inputs", True), f"{where} inputs"),
         estimates=_bool(t.get("estimates", True), f"{where} estimates"),
         queue_size=_num(t.get("queue_size", 200_000), f"{where} queue_size", 1000, 10_000_000, integer=True),
+        retry_s=_num(t.get("retry_s", 5.0), f"{where} retry_s", 0.05, 3600.0),
     )

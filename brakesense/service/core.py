@@ -15,16 +15,34 @@ and keeps the estimator's state (both counted in ``stats.time_jumps``); a frame 
 current tick is applied to the next tick and counted (``stats.late_frames``).
 
 Inputs (:class:`InputAggregator`). Each decoded signal updates the latest value of its input (SI units,
-via the configuration's conversion) and the time until which it stays fresh (frame time + timeout). At a
-tick, stale inputs read NaN (brake switch: released); inputs the configuration does not map use the
-fallbacks documented in :mod:`brakesense.service.config`.
+via the configuration's conversion) and the time until which it stays fresh (frame time + timeout, the
+timeout defaulting to ``stale_factor`` times the message's DBC cycle time). At a tick, stale inputs read NaN
+(brake switch: released), which makes the estimator report ``INVALID_INPUT`` (no valid forces) from the first
+tick after the timeout; when every configured brake input is stale the brake state is unknown and the tick
+is invalid too (``SensorSample.brake_valid``); stale deflections hold the mass (``MassActive = 0``). Inputs
+the configuration does not map use the fallbacks documented in :mod:`brakesense.service.config` (the
+vehicle-speed fallback leaves out wheels the estimator found implausible).
+
+Bad and missing frames. Every kind of bad frame (wrong length, CAN FD on a classic message, value out of
+range or SNA, NaN/inf, remote frame, error frame) is dropped and counted per kind (:attr:`~.codec.FrameDecoder.errors`);
+frames of other IDs are ignored (counted). Gaps in the cyclic input messages (more than 1.5 cycle times
+between two frames of one message) count the frames that never arrived (``InputAggregator.missed``); the
+live loop adds the frames the kernel reported dropped (``kernel_drops``).
+
+Bus health. Error frames drive :class:`~.health.BusMonitor` (bus-off, error-passive, warnings). A frame on one
+of brakesense's own output IDs was sent by another node (the live loop never passes brakesense's own
+frames in): it is counted and, with ``[output] stop_on_foreign`` (default), all transmission stops until no
+such frame has been seen for ``foreign_resume_ms`` of data time. All of this runs on data time, so a replay
+reproduces it.
 
 Outputs. Every ``cycle_ms`` (ticks with ``n % cycle_ticks == 0``) the four estimate frames, every
-``status_cycle_ms`` the status frame; stamped with the tick's data time.
+``status_cycle_ms`` the status frame and ``BS_Diag`` (per-kind counters, bus state); stamped with the tick's
+data time. With a recorder, each status cycle also records a ``health`` record (every counter in full).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -37,9 +55,11 @@ from brakesense.service.config import (
     ServiceConfig,
 )
 from brakesense.service.frames import Advance, Frame, as_frame
+from brakesense.service.health import BusMonitor, BusState, Episode
 from brakesense.service.outputs import OutputEncoder, RecorderState, ServiceState
 from brakesense.vehicle import ConfigError
 
+log = logging.getLogger("brakesense.serve")
 NAN = math.nan
 MAX_GAP_S = 5.0  # a forward jump of data time beyond this restarts the tick grid and resets the estimator
 MAX_BACK_S = 0.1  # a frame stamped this much before the current tick: the clock stepped back, restart the grid
@@ -48,6 +68,8 @@ _VX, _AX, _AY, _YAW, _SWA = (SLOT[k] for k in ("vx", "ax", "ay", "yaw_rate", "sw
 _W = tuple(SLOT[k] for k in WHEEL_SPEED_INPUTS)
 _BP, _BS = SLOT["brake_pressure"], SLOT["brake_switch"]
 _D = tuple(SLOT[k] for k in DEFLECTION_INPUTS)
+FOREVER_US = 1 << 62
+CONFLICT_REPORT_US = 1_000_000  # BS_Diag.IdConflict stays set this long after the last foreign frame
 
 
 class InputAggregator:
@@ -85,6 +107,10 @@ class InputAggregator:
             routes.setdefault(mc.frame_id | (EXT_FLAG if mc.is_extended else 0), []).append(
                 (i, pos, spec.scale, spec.bias, switch, on))
         self.routes = {k: (self.decoder.by_key[k], tuple(v)) for k, v in routes.items()}
+        # missing-frame detection: the DBC cycle time per input message (0: not cyclic, not checked)
+        self.cycle_us = {k: int(round((mc.cycle_time_ms or 0) * 1000)) for k, (mc, _) in self.routes.items()}
+        self.last_rx: dict[int, int | None] = {k: None for k in self.routes}
+        self.missed = 0
         self.r_eff = cfg.vehicle.r_eff_m
         self.stale_groups = [(1 << bit, [SLOT[k] for k in names if self.configured[SLOT[k]]])
                              for bit, names in INPUT_GROUPS.items()]
@@ -100,20 +126,38 @@ class InputAggregator:
     def errors(self) -> dict[str, int]:
         return self.decoder.errors
 
+    def reset_gaps(self) -> None:
+        """Data time restarted (a jump): the next frame of each message starts a new gap count."""
+        for k in self.last_rx:
+            self.last_rx[k] = None
+
     def apply(self, f: Frame) -> bool:
         """Decode one frame into the inputs; False when it was dropped or not an input frame."""
         dec = self.decoder
         if f.is_error:
             dec.errors["error_frame"] += 1
             return False
-        entry = self.routes.get(f.can_id | EXT_FLAG if f.is_extended else f.can_id)
+        key = f.can_id | EXT_FLAG if f.is_extended else f.can_id
+        entry = self.routes.get(key)
         if entry is None:
             dec.ignored += 1
             return False
+        t = f.t_us
+        last = self.last_rx[key]
+        if last is None or t > last:
+            cyc = self.cycle_us[key]
+            if last is not None and cyc:
+                gap = t - last
+                if gap > cyc + (cyc >> 1):  # more than 1.5 cycles: (gap / cycle - 1) frames never arrived
+                    self.missed += (gap + (cyc >> 1)) // cyc - 1
+            self.last_rx[key] = t
         if f.is_remote:
             dec.errors["remote_frame"] += 1
             return False
         mc, routes = entry
+        if f.is_fd and not mc.is_fd:
+            dec.errors["fd"] += 1
+            return False
         r = mc.decode_checked(f.data)
         if type(r) is int:
             dec.errors[("dlc", "range", "nan")[r - 1]] += 1
@@ -121,7 +165,6 @@ class InputAggregator:
         dec.decoded += 1
         values = self.values
         until = self.until
-        t = f.t_us
         for i, pos, scale, bias, switch, on in routes:
             if len(pos) == 1:
                 v = r[pos[0]]
@@ -138,8 +181,10 @@ class InputAggregator:
         self.applied += 1
         return True
 
-    def fill(self, t: int, s) -> int:
-        """Write the inputs at data time ``t`` into SensorSample ``s``; returns the stale-group bitmask."""
+    def fill(self, t: int, s, bad_wheels: int = 0) -> int:
+        """Write the inputs at data time ``t`` into SensorSample ``s``; returns the stale-group bitmask.
+        ``bad_wheels``: bitmask of wheels whose speed the estimator found implausible (left out of the
+        vehicle-speed fallback)."""
         v = self.values
         u = self.until
         c = self.configured
@@ -154,14 +199,21 @@ class InputAggregator:
                 wheels_fresh = False
         if c[_VX]:
             s.vx_mps = v[_VX] if t <= u[_VX] else NAN
+        elif not wheels_fresh:
+            s.vx_mps = NAN
+        elif bad_wheels and bad_wheels != 15:
+            s.vx_mps = max(om[k] for k in range(4) if not bad_wheels >> k & 1) * self.r_eff
         else:
-            s.vx_mps = max(om) * self.r_eff if wheels_fresh else NAN
+            s.vx_mps = max(om) * self.r_eff
         s.ax_mps2 = (v[_AX] if t <= u[_AX] else NAN) if c[_AX] else 0.0
         s.ay_mps2 = (v[_AY] if t <= u[_AY] else NAN) if c[_AY] else 0.0
         s.yaw_rate_radps = (v[_YAW] if t <= u[_YAW] else NAN) if c[_YAW] else 0.0
         s.swa_rad = (v[_SWA] if t <= u[_SWA] else NAN) if c[_SWA] else 0.0
-        s.brake_pressure_Pa = v[_BP] if c[_BP] and t <= u[_BP] else NAN
-        s.brake_on = bool(c[_BS] and t <= u[_BS] and v[_BS] > 0.5)
+        bp_fresh = c[_BP] and t <= u[_BP]
+        bs_fresh = c[_BS] and t <= u[_BS]
+        s.brake_pressure_Pa = v[_BP] if bp_fresh else NAN
+        s.brake_on = bool(bs_fresh and v[_BS] > 0.5)
+        s.brake_valid = bool(bp_fresh or bs_fresh)  # every configured brake input stale: braking unknown
         d = s.deflection_m
         for k in range(4):
             i = _D[k]
@@ -188,6 +240,8 @@ class CoreStats:
     lag_max_us: int = 0
     lag_hist: list = field(default_factory=lambda: [0] * 8)  # <0.1, <0.3, <1, <3, <10, <30, <100 ms, more
     outputs: int = 0
+    outputs_held: int = 0  # output frames not produced while transmission was held (foreign frames on our IDs)
+    foreign_frames: int = 0  # frames on brakesense's output IDs that another node sent
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -237,6 +291,7 @@ class ServiceCore:
         if abs(self.est.dt - tick_ms * 1e-3) > 1e-12:
             raise ConfigError(f"estimator dt {self.est.dt} s differs from [service] tick_ms = {tick_ms}")
         self.enc = OutputEncoder(cfg)
+        self.out_keys = {cid | EXT_FLAG if ext else cid for cid, ext in self.enc.keys}
         self.tick_us = tick_ms * 1000
         self.cycle_ticks = cfg.output.cycle_ms // tick_ms
         self.status_ticks = cfg.output.status_cycle_ms // tick_ms
@@ -255,6 +310,36 @@ class ServiceCore:
         self._rec_inputs = recorder is not None and cfg.record.inputs
         self._rec_est = recorder is not None and cfg.record.estimates
         self._rec_raw = recorder is not None and cfg.record.raw
+        self._plaus = hasattr(self.est, "implausible_wheels")
+        # bus health (data time) and bus safety
+        self.bus = BusMonitor()
+        self.stop_on_foreign = cfg.output.stop_on_foreign
+        self.foreign_resume_us = int(cfg.output.foreign_resume_ms * 1000) or FOREVER_US
+        self.tx_hold_until = -FOREVER_US  # no output frames while the tick's data time is before this
+        self.last_foreign_us = -FOREVER_US
+        self.foreign_ids: dict[int, int] = {}  # CAN ID -> foreign frames seen
+        self.foreign = Episode("foreign_tx", "another node sends on brakesense's output IDs", sink=self._event)
+        self.bus_episode = Episode("bus_error", "CAN bus error state", sink=self._event)
+        # set by the live loop (not known offline)
+        self.tx_errors = 0
+        self.tx_blocked = False  # sending fails at the moment (transmit buffer full, bus-off)
+        self.link_down = False  # the interface is gone or down
+        self.kernel_drops = 0
+
+    def _event(self, d: dict) -> None:
+        if self.recorder is not None:
+            t = (self.next_tick - 1) * self.tick_us if self.next_tick is not None else 0
+            self.recorder.put(("event", t, d))
+
+    @property
+    def bus_state(self) -> BusState:
+        return BusState.DOWN if self.link_down else self.bus.state
+
+    @property
+    def tx_held(self) -> bool:
+        """Transmission is held at the current data time (another node sent on our IDs)."""
+        nt = self.next_tick
+        return nt is not None and (nt - 1) * self.tick_us < self.tx_hold_until
 
     # --- feeding -------------------------------------------------------------------------------
     def process(self, item, out: list) -> None:
@@ -299,9 +384,39 @@ class ServiceCore:
             if nt - slot > self.max_back_ticks:  # the clock stepped back: restart the grid, keep the state
                 st.time_jumps += 1
                 self.next_tick = slot
+                self.agg.reset_gaps()
             else:
                 st.late_frames += 1
+        if f.is_error:
+            self.agg.apply(f)  # counted
+            if self.bus.on_error_frame(f.t_us, f.can_id, f.data):
+                self._bus_changed()
+            return
+        if (f.can_id | EXT_FLAG if f.is_extended else f.can_id) in self.out_keys:
+            self._on_foreign(f)
+            return
         self.agg.apply(f)
+        if self.bus.state:
+            if self.bus.on_frame(f.t_us):
+                self._bus_changed()
+
+    def _bus_changed(self) -> None:
+        b = self.bus
+        if b.state == BusState.ERROR_ACTIVE:
+            self.bus_episode.clear()
+        elif not self.bus_episode.hit(b.state.name):
+            log.warning("CAN bus state now %s", b.state.name)  # a change within the episode (e.g. to bus-off)
+
+    def _on_foreign(self, f: Frame) -> None:
+        """A frame on one of our output IDs that we did not send: an ID conflict on the bus."""
+        self.stats.foreign_frames += 1
+        self.foreign_ids[f.can_id] = self.foreign_ids.get(f.can_id, 0) + 1
+        self.last_foreign_us = f.t_us
+        if self.stop_on_foreign:
+            self.tx_hold_until = f.t_us + self.foreign_resume_us if self.foreign_resume_us < FOREVER_US else FOREVER_US
+        self.foreign.hit(f"ID {f.can_id:#x}" + ("; brakesense stops transmitting until they stop"
+                                                 if self.stop_on_foreign else "; brakesense keeps transmitting "
+                                                 "([output] stop_on_foreign = false)"))
 
     def advance(self, t_us: int, out: list) -> None:
         """Data time is ``t_us`` and no frame stamped earlier is still to come: run the ticks up to it."""
@@ -320,6 +435,7 @@ class ServiceCore:
         self.stats.time_jumps += 1
         self.est.reset()
         self.next_tick = slot
+        self.agg.reset_gaps()
 
     # --- ticks ---------------------------------------------------------------------------------
     def _run_until(self, end: int, out: list) -> None:
@@ -335,9 +451,10 @@ class ServiceCore:
         rec_in = self._rec_inputs
         rec_est = self._rec_est
         st = self.stats
+        plaus = self._plaus
         while n < end:
             t = n * tick_us
-            mask = agg.fill(t, s)
+            mask = agg.fill(t, s, est.implausible_wheels if plaus else 0)
             e = est.step(s, t * 1e-6)
             self.stale_mask = mask
             if rec_in:
@@ -348,35 +465,102 @@ class ServiceCore:
                          e.window_ready, e.v0_mps, e.mu.tolist(), e.mu_valid.tolist(), e.mu_age_s.tolist(),
                          e.mu_used.tolist(), e.fx_N.tolist(), e.fx_valid.tolist(), e.fz_N.tolist(), e.slip.tolist(),
                          e.wheel_flags.tolist()))
-            if self.outputs_enabled:
-                if n % cyc == 0:
+            if self.outputs_enabled and n % cyc == 0:
+                if t >= self.tx_hold_until:
                     k = len(out)
                     enc.estimate_frames(e, t, out)
                     st.outputs += len(out) - k
-                if n % stc == 0:
-                    out.append(self._status(t))
-                    st.outputs += 1
+                else:
+                    st.outputs_held += 4
+            if n % stc == 0:
+                self._status_cycle(t, out)
             n += 1
         st.ticks += end - self.next_tick
         self.next_tick = end
         self.last_estimate = est.estimate
 
-    def _status(self, t: int):
+    def _status_cycle(self, t: int, out: list) -> None:
+        """Status tick: BS_Status + BS_Diag (unless transmission is held), the health record."""
+        if self.foreign.active and t - self.last_foreign_us > max(CONFLICT_REPORT_US, self.foreign_resume_us
+                                                                  if self.stop_on_foreign else 0):
+            self.foreign.clear()
+        if not self.outputs_enabled:
+            if self.recorder is not None:
+                self._update_state(t)
+                self.recorder.put(("health", t, self.health(t)))
+            return
+        if t >= self.tx_hold_until:
+            out.append(self._status(t))
+            d = self._diag(t)
+            n = 1
+            if d is not None:
+                out.append(d)
+                n = 2
+            self.stats.outputs += n
+        else:
+            self._update_state(t)
+            self.stats.outputs_held += 2
+        if self.recorder is not None:
+            self.recorder.put(("health", t, self.health(t)))
+
+    def _recorder_state(self) -> int:
+        rec = self.recorder
+        return rec.state if rec is not None else RecorderState.OFF
+
+    def _update_state(self, t: int) -> int:
+        """ServiceState at data time ``t``: FAULT (bus-off, interface down, sending fails), DEGRADED (stale
+        inputs, implausible sensors, bus warnings, recorder error, transmission held), else RUNNING."""
         if self.state != ServiceState.STOPPING:
+            bad = (self.est.implausible_wheels | self.est.implausible_deflections) if self._plaus else 0
+            bus = self.bus_state
             if not self.agg.ever_fresh:
                 self.state = ServiceState.INIT
+            elif bus >= BusState.BUS_OFF or self.tx_blocked:
+                self.state = ServiceState.FAULT
+            elif (self.stale_mask or bad or bus != BusState.ERROR_ACTIVE or t < self.tx_hold_until
+                  or self._recorder_state() == RecorderState.ERROR):
+                self.state = ServiceState.DEGRADED
             else:
-                self.state = ServiceState.RUNNING if self.stale_mask == 0 else ServiceState.DEGRADED
+                self.state = ServiceState.RUNNING
+        return self.state
+
+    def _status(self, t: int):
+        self._update_state(t)
         errs = self.agg.errors
-        dropped = errs["dlc"] + errs["range"] + errs["nan"] + errs["remote_frame"]
-        rec = self.recorder
-        rstate = rec.state if rec is not None else RecorderState.OFF
-        return self.enc.status_frame(t, self.state, self.stats.late_ticks, dropped, errs["error_frame"], rstate,
-                                     self.stale_mask)
+        dropped = errs["dlc"] + errs["fd"] + errs["range"] + errs["nan"] + errs["remote_frame"]
+        return self.enc.status_frame(t, self.state, self.stats.late_ticks, dropped, errs["error_frame"],
+                                     self._recorder_state(), self.stale_mask)
+
+    @property
+    def missed_frames(self) -> int:
+        """Input frames that never arrived: cycle gaps, controller overflows and kernel drops."""
+        return self.agg.missed + self.bus.rx_overflows + self.kernel_drops
+
+    def _diag(self, t: int):
+        return self.enc.diag_frame(t, self.bus_state, t - self.last_foreign_us <= CONFLICT_REPORT_US,
+                                   self.agg.errors, self.missed_frames, self.tx_errors)
+
+    def health(self, t: int | None = None) -> dict:
+        """Every health counter in full (the recording's ``/brakesense/health`` channel, diagnostics)."""
+        est = self.est
+        return {
+            "state": ServiceState(self.state).name, "frame_errors": dict(self.agg.errors),
+            "frames_ignored": self.agg.decoder.ignored, "frames_decoded": self.agg.decoder.decoded,
+            "missed_frames": self.agg.missed, "kernel_drops": self.kernel_drops,
+            "controller_rx_overflows": self.bus.rx_overflows, "stale_mask": self.stale_mask,
+            "implausible_wheel_speeds": est.implausible_wheels if self._plaus else 0,
+            "implausible_deflections": est.implausible_deflections if self._plaus else 0,
+            "bus_state": self.bus_state.name, "error_classes": dict(self.bus.classes),
+            "foreign_frames": self.stats.foreign_frames,
+            "foreign_ids": {f"{k:#x}": v for k, v in self.foreign_ids.items()},
+            "tx_held": t is not None and t < self.tx_hold_until, "outputs_held": self.stats.outputs_held,
+            "tx_errors": self.tx_errors, "tx_blocked": self.tx_blocked, "link_down": self.link_down,
+            "late_ticks": self.stats.late_ticks, "time_jumps": self.stats.time_jumps,
+        }
 
     def stopping_frame(self) -> Frame | None:
         """A last status frame (ServiceState STOPPING) at the current data time, for a clean shutdown."""
-        if self.next_tick is None or not self.outputs_enabled:
+        if self.next_tick is None or not self.outputs_enabled or self.tx_held:
             return None
         self.state = ServiceState.STOPPING
         return self._status((self.next_tick - 1) * self.tick_us)
@@ -392,6 +576,12 @@ class ServiceCore:
         d["frames_decoded"] = self.agg.decoder.decoded
         d["stale_mask"] = self.stale_mask
         d["state"] = ServiceState(self.state).name
+        d["missed_frames"] = self.agg.missed
+        d["kernel_drops"] = self.kernel_drops
+        d["bus"] = self.bus.as_dict()
+        d["bus_state"] = self.bus_state.name
+        d["tx_errors"] = self.tx_errors
+        d["tx_held"] = self.tx_held
         return d
 
 

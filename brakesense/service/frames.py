@@ -17,6 +17,7 @@ class Frame(NamedTuple):
     is_extended: bool = False
     is_remote: bool = False
     is_error: bool = False
+    is_fd: bool = False  # a CAN FD frame (counted and dropped on IDs the DBC defines as classic CAN)
 
     @property
     def t_s(self) -> float:
@@ -34,16 +35,24 @@ def to_us(t_s: float) -> int:
 
 
 def frame_from_message(msg) -> Frame:
-    """python-can ``Message`` -> :class:`Frame`."""
-    return Frame(int(round(msg.timestamp * 1e6)), msg.arbitration_id, bytes(msg.data), bool(msg.is_extended_id),
-                 bool(msg.is_remote_frame), bool(msg.is_error_frame))
+    """python-can ``Message`` -> :class:`Frame`. Never raises for a malformed message: a missing or non-finite
+    timestamp becomes 0 (the core then sees a clock step), missing data an empty payload."""
+    ts = msg.timestamp
+    try:
+        t_us = int(round(ts * 1e6))
+    except (TypeError, ValueError, OverflowError):
+        t_us = 0
+    data = msg.data
+    return Frame(t_us, int(msg.arbitration_id or 0), bytes(data) if data is not None else b"",
+                 bool(msg.is_extended_id), bool(msg.is_remote_frame), bool(msg.is_error_frame),
+                 bool(getattr(msg, "is_fd", False)))
 
 
 def frame_to_message(f: Frame):
     import can
 
     return can.Message(timestamp=f.t_us * 1e-6, arbitration_id=f.can_id, data=f.data, is_extended_id=f.is_extended,
-                       is_remote_frame=f.is_remote, is_error_frame=f.is_error, dlc=len(f.data))
+                       is_remote_frame=f.is_remote, is_error_frame=f.is_error, dlc=len(f.data), is_fd=f.is_fd)
 
 
 def as_frame(item) -> Frame | Advance:

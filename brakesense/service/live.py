@@ -1,71 +1,190 @@
 """The live loop: receive -> :class:`~.core.ServiceCore` -> send, plus recorder, systemd and diagnostics.
 
-One thread does everything on the frame path: ``bus.recv`` (kernel-side filters for the input IDs), the
+One thread does everything on the frame path: ``bus.recv`` (kernel-side filters for the input and output
+IDs on SocketCAN; other interfaces deliver everything, so error frames and foreign frames get through), the
 core (decode, catch-up ticks, estimator, output encoding) and ``bus.send``. Once a second it pings the
-systemd watchdog, updates ``STATUS=`` and hands a diagnostics record to the recorder. The recorder is the
-only other thread and does all formatting and disk I/O. When the bus is silent for longer than
-``silence_timeout_ms``, data time follows the wall clock from the last frame (``Advance``, recorded, so a
-replay of the recording still gives the same output frames). Both need frames stamped with the wall clock
-(SocketCAN, udp_multicast, a virtual bus without preserved stamps); frames carrying their own data time are
-detected on the first frame and then drive the ticks alone.
+systemd watchdog, updates ``STATUS=``, polls the kernel's drop counters and hands a diagnostics record to the
+recorder. The recorder is the only other thread and does all formatting and disk I/O. When the bus is
+silent for longer than ``silence_timeout_ms``, data time follows the wall clock from the last frame
+(``Advance``, recorded, so a replay of the recording still gives the same output frames). Both need frames
+stamped with the wall clock (SocketCAN, udp_multicast, a virtual bus without preserved stamps); frames
+carrying their own data time are detected on the first frame and then drive the ticks alone.
+
+Faults never stop the loop (each is logged once per episode, shown in ``STATUS=``, the status frames and the
+recording's ``/brakesense/events``; see ``docs/failure-modes.md``):
+
+* interface missing at start: a one-line error (exit 2), or with ``wait_for_bus`` (``serve --wait``, or
+  under systemd) retries with exponential backoff, reporting ``STATUS=`` and extending the start timeout;
+* receive fails (interface down or removed): ``BusState = DOWN``, the bus is reopened with backoff, data time
+  follows the clock meanwhile (inputs go stale, estimates invalid, the recording goes on);
+* send fails (transmit buffer full ``ENOBUFS``, bus-off, link down): counted (``BS_Diag.TxErrors``),
+  ``ServiceState = FAULT`` while it lasts, every later frame is tried again (that is how it resumes);
+* only the configured output IDs are ever sent (anything else is refused and logged); ``listen_only`` never
+  calls ``send``; frames brakesense itself sent that come back (``is_rx`` False, or a payload it just sent:
+  udp_multicast loops datagrams back) are not taken for another node's;
+* after a stall the catch-up would send several cycles of one frame back to back: at most
+  ``MAX_BURST`` frames per ID go out per batch (the newest; the others are counted in ``tx_skipped``).
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import sys
 import threading
 import time
+from collections import deque
 
 from brakesense.service.core import ServiceCore
 from brakesense.service.frames import Frame, frame_from_message, frame_to_message
+from brakesense.service.health import BusState, Episode, KernelDrops
 from brakesense.service.systemd import Notifier, enable_realtime
+from brakesense.vehicle import ConfigError
 
 log = logging.getLogger("brakesense.serve")
 
+MAX_BURST = 2  # frames of one ID sent per batch (a catch-up after a stall sends the newest only)
+_GONE = {errno.ENODEV, errno.ENXIO, errno.EBADF, errno.ENETDOWN}
+_STALE_GROUPS = ("wheels", "vx", "imu", "steering", "brake", "suspension")
+
 
 def can_filters(core: ServiceCore) -> list[dict]:
-    return [{"can_id": cid, "can_mask": 0x1FFFFFFF if ext else 0x7FF, "extended": ext}
-            for cid, ext in core.input_ids]
+    """Kernel filters: the input IDs and brakesense's own output IDs (to see other nodes sending on them)."""
+    keys = list(dict.fromkeys([*core.input_ids, *sorted(core.enc.keys)]))
+    return [{"can_id": cid, "can_mask": 0x1FFFFFFF if ext else 0x7FF, "extended": ext} for cid, ext in keys]
+
+
+def _is_socketcan(bus) -> bool:
+    return type(bus).__name__ == "SocketcanBus"
+
+
+def _errno(exc: BaseException) -> int | None:
+    e = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+    cause = exc.__cause__
+    if e is None and cause is not None:
+        e = getattr(cause, "errno", None)
+    return e if isinstance(e, int) else None
 
 
 class LiveService:
     """Run a :class:`ServiceCore` on a python-can bus until ``stop`` is set (or SIGTERM via the CLI).
 
-    ``bus``: an open python-can bus (default: opened from the configuration's interface/channel with
-    kernel filters). ``wall_clock_stamps``: the received frames carry wall-clock timestamps (SocketCAN,
-    udp_multicast, virtual without preserved stamps); enables the lateness accounting. ``on_output``:
-    optional callback per sent frame (tests, demo).
+    ``bus``: an open python-can bus; ``bus_factory``: a callable returning a new bus (used to open it and to
+    reopen it after it failed); neither: opened from the configuration's interface/channel. ``wait_for_bus``:
+    do not fail when the interface is missing, wait for it in :meth:`run` (exponential backoff from
+    ``backoff_s`` to ``backoff_max_s``). ``wall_clock_stamps``: the received frames carry wall-clock
+    timestamps; enables the lateness accounting. ``on_output``: optional callback per sent frame (tests,
+    demo). ``listen_only``: never transmit (default: when the configuration's ``[output] enabled`` is false).
     """
 
-    def __init__(self, cfg, *, bus=None, estimator=None, ann=None, recorder=None, notifier: Notifier | None = None,
-                 realtime: bool = False, rt_priority: int = 50, wall_clock_stamps: bool = True,
-                 recv_timeout_s: float = 0.01, on_output=None, apply_filters: bool = True) -> None:
+    def __init__(self, cfg, *, bus=None, bus_factory=None, estimator=None, ann=None, recorder=None,
+                 notifier: Notifier | None = None, realtime: bool = False, rt_priority: int = 50,
+                 wall_clock_stamps: bool = True, recv_timeout_s: float = 0.01, on_output=None,
+                 apply_filters: bool = True, wait_for_bus: bool = False, backoff_s: float = 0.25,
+                 backoff_max_s: float = 30.0, listen_only: bool | None = None) -> None:
         self.cfg = cfg
         self.recorder = recorder
         clock = (lambda: int(time.time() * 1e6)) if wall_clock_stamps else None
         self.core = ServiceCore(cfg, estimator=estimator, ann=ann, recorder=recorder, clock_us=clock)
-        self.own_bus = bus is None
-        if bus is None:
-            from brakesense.sim.traffic import open_bus
-
-            bus = open_bus(cfg.interface, cfg.channel, can_filters=can_filters(self.core))
-        elif apply_filters:
-            bus.set_filters(can_filters(self.core))
-        self.bus = bus
+        self.listen_only = (not cfg.output.enabled) if listen_only is None else bool(listen_only)
+        if self.listen_only:
+            self.core.outputs_enabled = False
+        self.allowed_tx = frozenset(self.core.enc.keys)
+        self.apply_filters = apply_filters
         self.notifier = notifier or Notifier()
         self.realtime = realtime
         self.rt_priority = rt_priority
         self.recv_timeout_s = recv_timeout_s
         self.on_output = on_output
         self.wall_clock_stamps = wall_clock_stamps
+        self.backoff0 = backoff_s
+        self.backoff_max = backoff_max_s
         self.stop_event = threading.Event()
         self.tx_errors = 0
+        self.tx_skipped = 0
         self.sent = 0
         self.received = 0
+        self.rx_errors = 0
+        self.own_echoes = 0
+        self.refused = 0
+        self.reopens = 0
+        self._recent_tx: dict[tuple[int, bool], deque] = {k: deque(maxlen=8) for k in self.allowed_tx}
+        sink = self._event
+        where = f"{cfg.interface}:{cfg.channel}"
+        self.tx_episode = Episode("tx_failed", f"sending on {where} fails", sink=sink)
+        self.rx_episode = Episode("rx_failed", f"receiving on {where} fails (interface lost?)", sink=sink)
+        self.open_episode = Episode("bus_missing", f"CAN interface {where} not available", sink=sink)
+        self.drop_episode = Episode("kernel_drops", f"the kernel dropped frames on {where}", sink=sink)
+        self.refuse_episode = Episode("tx_refused", "refusing to send a frame that is not a configured output",
+                                      sink=sink, level=logging.ERROR)
+        self.kernel_drops: KernelDrops | None = None
+        self.own_bus = bus is None
+        if bus is None and bus_factory is None:
+            bus_factory = self._open_configured
+        self.bus_factory = bus_factory
+        self.bus = None
+        if bus is not None:
+            self._attach(bus)
+        elif not wait_for_bus:
+            self._attach(self.bus_factory())  # ConfigError (one line, exit 2) when the interface is missing
+
+    # --- bus handling ---------------------------------------------------------------------------------
+    def _open_configured(self):
+        from brakesense.sim.traffic import open_bus
+
+        kw = {}
+        if self.cfg.interface == "socketcan" and self.apply_filters:
+            kw["can_filters"] = can_filters(self.core)
+        quiet = logging.getLogger("can")
+        level = quiet.level
+        quiet.setLevel(logging.CRITICAL)  # python-can logs its own copy of the error we report in one line
+        try:
+            return open_bus(self.cfg.interface, self.cfg.channel, **kw)
+        finally:
+            quiet.setLevel(level)
+
+    def _attach(self, bus) -> None:
+        if self.apply_filters and not self.own_bus:
+            # kernel filters on SocketCAN; elsewhere python-can filters in software and would drop error
+            # frames and other nodes' frames on our IDs, so take everything (unknown IDs cost one lookup)
+            bus.set_filters(can_filters(self.core) if _is_socketcan(bus) else None)
+        self.bus = bus
+        self.kernel_drops = KernelDrops(bus, self.cfg.channel)
+
+    def _close_bus(self) -> None:
+        bus, self.bus = self.bus, None
+        if bus is not None and self.bus_factory is not None:
+            try:
+                bus.shutdown()
+            except Exception as exc:  # noqa: BLE001 - a dead interface may fail to close too
+                log.debug("closing the failed bus: %s", exc)
+
+    def _wait_for_bus(self) -> bool:
+        """Open the bus, retrying with exponential backoff; False when stopped while waiting."""
+        delay = self.backoff0
+        where = f"{self.cfg.interface}:{self.cfg.channel}"
+        while not self.stop_event.is_set():
+            try:
+                self._attach(self.bus_factory())
+                if self.open_episode.clear():
+                    log.info("CAN interface %s is there now", where)
+                return True
+            except ConfigError as exc:
+                self.open_episode.hit(str(exc))
+                self.notifier.status(f"waiting for CAN interface {where}: {exc}; next try in {delay:.1f} s")
+                self.notifier.notify(f"EXTEND_TIMEOUT_USEC={int((delay + 10.0) * 1e6)}")
+                self.stop_event.wait(delay)
+                delay = min(delay * 2.0, self.backoff_max)
+        return False
 
     def stop(self) -> None:
         self.stop_event.set()
+
+    def _event(self, d: dict) -> None:
+        rec = self.recorder
+        if rec is not None:
+            nt = self.core.next_tick
+            rec.put(("event", (nt - 1) * self.core.tick_us if nt is not None else 0, d))
 
     def _check_time_base(self, f: Frame) -> None:
         """Frames stamped with something other than the wall clock (a log replayed with its own time stamps
@@ -77,23 +196,115 @@ class LiveService:
             self.wall_clock_stamps = False
             self.core.clock_us = None
 
+    # --- sending --------------------------------------------------------------------------------------
     def _send(self, frames: list[Frame]) -> None:
+        if self.listen_only:  # never transmit (the core produces nothing then; this is the last guard)
+            self.refused += len(frames)
+            frames.clear()
+            return
         bus = self.bus
         rec = self.recorder
         cb = self.on_output
+        core = self.core
+        allowed = self.allowed_tx
+        if len(frames) > MAX_BURST * len(allowed):
+            frames[:] = self._cap_burst(frames)
         for f in frames:
+            key = (f.can_id, f.is_extended)
+            if key not in allowed:
+                self.refused += 1
+                self.refuse_episode.hit(f"ID {f.can_id:#x}")
+                continue
+            if bus is None:
+                self.tx_errors += 1
+                core.tx_errors = self.tx_errors
+                self.tx_episode.hit("interface down")
+                continue
             try:
                 bus.send(frame_to_message(f))
-                self.sent += 1
-            except Exception as exc:  # noqa: BLE001 - can.CanError / OSError (ENOBUFS): count, never stop
+            except Exception as exc:  # noqa: BLE001 - can.CanError / OSError (ENOBUFS): count, report, go on
                 self.tx_errors += 1
-                if self.tx_errors in (1, 10, 100, 1000) or self.tx_errors % 10000 == 0:
-                    log.warning("send failed (%d so far): %s", self.tx_errors, exc)
+                core.tx_errors = self.tx_errors
+                core.tx_blocked = True
+                e = _errno(exc)
+                if e in _GONE:
+                    core.link_down = True
+                self.tx_episode.hit(str(exc) or type(exc).__name__)
+                continue
+            self.sent += 1
+            if core.tx_blocked:
+                core.tx_blocked = False
+                self.tx_episode.clear()
+            self._recent_tx[key].append(f.data)
             if rec is not None:
                 rec.put(("tx", f))
             if cb is not None:
                 cb(f)
         frames.clear()
+
+    def _cap_burst(self, frames: list[Frame]) -> list[Frame]:
+        """Keep the newest MAX_BURST frames per ID (in their order); count the rest in ``tx_skipped``."""
+        seen: dict[tuple[int, bool], int] = {}
+        keep = []
+        for f in reversed(frames):
+            key = (f.can_id, f.is_extended)
+            n = seen.get(key, 0)
+            if n < MAX_BURST:
+                keep.append(f)
+            else:
+                self.tx_skipped += 1
+            seen[key] = n + 1
+        keep.reverse()
+        return keep
+
+    # --- receiving ------------------------------------------------------------------------------------
+    def _own_echo(self, msg, f: Frame) -> bool:
+        """A frame on one of our output IDs that we sent ourselves (loopback, multicast echo)."""
+        key = (f.can_id, f.is_extended)
+        if key not in self.allowed_tx:
+            return False
+        if getattr(msg, "is_rx", True) is False:
+            return True
+        return f.data in self._recent_tx[key]
+
+    def _rx_failed(self, exc: BaseException, consecutive: int) -> float:
+        """A receive error: report, mark the link down, maybe reopen; returns how long to back off."""
+        self.rx_errors += 1
+        self.core.link_down = True
+        self.rx_episode.hit(str(exc) or type(exc).__name__)
+        delay = min(self.backoff0 * (2.0 ** min(consecutive - 1, 16)), self.backoff_max)
+        if self.bus_factory is not None and (consecutive >= 3 or _errno(exc) in _GONE):
+            self._close_bus()
+        return delay
+
+    # --- status ---------------------------------------------------------------------------------------
+    def faults(self) -> list[str]:
+        core = self.core
+        out = []
+        bs = core.bus_state
+        if bs != BusState.ERROR_ACTIVE:
+            out.append(f"bus {bs.name}")
+        if self.rx_episode.active:
+            out.append(f"receive failing ({self.rx_episode.count}): {self.rx_episode.detail}")
+        if self.tx_episode.active:
+            out.append(f"send failing ({self.tx_episode.count}): {self.tx_episode.detail}")
+        if core.tx_held:
+            ids = ",".join(f"{k:#x}" for k in core.foreign_ids)
+            out.append(f"transmission stopped: another node sends on {ids}")
+        elif core.foreign.active:
+            out.append("another node sends on brakesense's IDs")
+        rec = self.recorder
+        if rec is not None and rec.error is not None:
+            out.append(f"recorder ERROR: {rec.error}")
+        if core.stale_mask:
+            out.append("stale: " + ",".join(g for b, g in enumerate(_STALE_GROUPS) if core.stale_mask >> b & 1))
+        est = core.est
+        bad = getattr(est, "implausible_wheels", 0) | getattr(est, "implausible_deflections", 0)
+        if bad:
+            from brakesense.vehicle import WHEELS
+
+            out.append("implausible: " + ",".join(w for i, w in enumerate(WHEELS) if bad >> i & 1))
+        return out
 
     def status_text(self) -> str:
         st = self.core.stats
@@ -102,17 +313,41 @@ class LiveService:
         est = ""
         if e is not None:
             est = f" mode={e.state.name} mass={e.mass_kg:.0f}kg"
-        return (f"{self.core.state.name.lower()} rx={self.received} tx={self.sent} ticks={st.ticks} "
-                f"late={st.late_ticks} frame_errors={errs}{est}")
+        mode = " listen-only" if self.listen_only else ""
+        faults = self.faults()
+        return (f"{self.core.state.name.lower()}{mode} rx={self.received} tx={self.sent} ticks={st.ticks} "
+                f"late={st.late_ticks} frame_errors={errs} missed={self.core.missed_frames} "
+                f"tx_errors={self.tx_errors}{est}" + (" | " + "; ".join(faults) if faults else ""))
 
+    def _housekeeping(self) -> None:
+        kd = self.kernel_drops
+        if kd is not None and kd.available:
+            new = kd.poll()
+            if new:
+                self.core.kernel_drops += new
+                self.drop_episode.hit(f"{new} frame(s) in the last second")
+            else:
+                self.drop_episode.clear()
+        self.notifier.status(self.status_text())
+        if self.recorder is not None:
+            core = self.core
+            d = core.diagnostics()
+            d.update(tx_errors=self.tx_errors, tx_skipped=self.tx_skipped, rx_errors=self.rx_errors,
+                     received=self.received, sent=self.sent, own_echoes=self.own_echoes, refused=self.refused,
+                     reopens=self.reopens, recorder_dropped=self.recorder.dropped,
+                     recorder_lost=getattr(self.recorder, "lost", 0), recorder_queue=len(self.recorder.q),
+                     recorder_error=getattr(self.recorder, "error", None), faults=self.faults())
+            self.recorder.put(("diag", core.next_tick * core.tick_us if core.next_tick else 0, d))
+
+    # --- the loop -------------------------------------------------------------------------------------
     def run(self, max_s: float | None = None) -> int:
-        """The loop; returns the process exit status (0 clean stop, 1 bus failure)."""
-        import can
-
+        """The loop; returns the process exit status (0: stopped). Bus faults do not end it."""
         core = self.core
-        bus = self.bus
         stop = self.stop_event
         notifier = self.notifier
+        if self.bus is None and not self._wait_for_bus():
+            notifier.stopping("stopped while waiting for the CAN interface")
+            return 0
         out: list[Frame] = []
         silence_us = int(self.cfg.silence_timeout_ms * 1000)
         ping = notifier.ping_interval_s
@@ -123,6 +358,8 @@ class LiveService:
                 log.error("--realtime: %s; continuing with normal scheduling", problem)
         for d in self.cfg.degradations:
             log.warning("degraded: %s", d)
+        if self.listen_only:
+            log.info("listen-only: brakesense will not transmit")
         log.info("receiving %d input IDs (%s); estimate frames every %d ms", len(core.input_ids),
                  ", ".join(f"{cid:#x}" for cid, _ in core.input_ids), self.cfg.output.cycle_ms)
         notifier.ready(f"receiving on {self.cfg.interface}:{self.cfg.channel}")
@@ -131,25 +368,51 @@ class LiveService:
         next_ping = t_start + (ping if ping else 1e18)
         last_rx_wall = None
         last_rx_t = 0
-        rc = 0
-        recv = bus.recv
         timeout = self.recv_timeout_s
+        consecutive = 0
+        reopen_at = 0.0
         try:
             while not stop.is_set():
-                try:
-                    msg = recv(timeout)
-                except (can.CanError, OSError) as exc:
-                    log.error("CAN receive failed: %s", exc)
-                    rc = 1
-                    break
+                bus = self.bus
+                msg = None
+                if bus is None:  # lost: reopen with backoff, data time follows the clock meanwhile
+                    now = time.monotonic()
+                    if now >= reopen_at:
+                        try:
+                            self._attach(self.bus_factory())
+                            self.reopens += 1
+                            log.info("CAN interface %s:%s reopened", self.cfg.interface, self.cfg.channel)
+                        except Exception as exc:  # noqa: BLE001 - ConfigError from open_bus, a factory's own
+                            consecutive += 1
+                            reopen_at = now + min(self.backoff0 * 2.0 ** min(consecutive, 16), self.backoff_max)
+                            self.rx_episode.hit(str(exc))
+                    if self.bus is None:
+                        stop.wait(min(0.05, max(0.0, reopen_at - time.monotonic())))
+                else:
+                    try:
+                        msg = bus.recv(timeout)
+                    except Exception as exc:  # noqa: BLE001 - can.CanError, OSError, a driver's own errors
+                        consecutive += 1
+                        delay = self._rx_failed(exc, consecutive)
+                        if self.bus is None:
+                            reopen_at = time.monotonic() + delay
+                        else:
+                            stop.wait(delay)
                 if msg is not None:
+                    if consecutive or core.link_down:
+                        consecutive = 0
+                        core.link_down = False
+                        self.rx_episode.clear()
                     f = frame_from_message(msg)
-                    self.received += 1
-                    if last_rx_wall is None and self.wall_clock_stamps:
-                        self._check_time_base(f)
-                    core.on_frame(f, out)
-                    last_rx_wall = time.monotonic()
-                    last_rx_t = f.t_us
+                    if self._own_echo(msg, f):
+                        self.own_echoes += 1
+                    else:
+                        self.received += 1
+                        if last_rx_wall is None and self.wall_clock_stamps:
+                            self._check_time_base(f)
+                        core.on_frame(f, out)
+                        last_rx_wall = time.monotonic()
+                        last_rx_t = f.t_us
                 elif last_rx_wall is not None and self.wall_clock_stamps:
                     idle_us = int((time.monotonic() - last_rx_wall) * 1e6)
                     if idle_us > silence_us:
@@ -162,22 +425,20 @@ class LiveService:
                     next_ping = now + ping
                 if now >= next_house:
                     next_house = now + 1.0
-                    notifier.status(self.status_text())
-                    if self.recorder is not None:
-                        d = core.diagnostics()
-                        d.update(tx_errors=self.tx_errors, received=self.received, sent=self.sent,
-                                 recorder_dropped=self.recorder.dropped, recorder_queue=len(self.recorder.q))
-                        self.recorder.put(("diag", core.next_tick * core.tick_us if core.next_tick else 0, d))
+                    self._housekeeping()
                     if max_s is not None and now - t_start >= max_s:
                         break
         finally:
             last = core.stopping_frame()
-            if last is not None and rc == 0:
+            if last is not None and self.bus is not None:
                 out.append(last)
                 self._send(out)
             notifier.stopping(self.status_text())
             sys.setswitchinterval(old_switch)
-            if self.own_bus:
-                bus.shutdown()
+            if self.own_bus and self.bus is not None:
+                try:
+                    self.bus.shutdown()
+                except Exception as exc:  # noqa: BLE001
+                    log.debug("bus shutdown: %s", exc)
         log.info("stopped: %s", self.status_text())
-        return rc
+        return 0

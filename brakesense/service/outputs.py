@@ -12,7 +12,7 @@ import math
 from enum import IntEnum
 
 from brakesense.service.codec import E2EProtector, MessageCodec, load_dbc
-from brakesense.service.config import OUTPUT_MESSAGES, STATUS_MESSAGE, ServiceConfig
+from brakesense.service.config import DIAG_MESSAGE, OUTPUT_MESSAGES, STATUS_MESSAGE, ServiceConfig
 from brakesense.service.frames import Frame
 from brakesense.vehicle import WHEELS, ConfigError
 
@@ -51,7 +51,8 @@ class _Out:
 def _prepare(cfg: ServiceConfig) -> dict[str, tuple[MessageCodec, E2EProtector, int]]:
     db = load_dbc(cfg.output.dbc_path)
     out = {}
-    for name in (*OUTPUT_MESSAGES, STATUS_MESSAGE):
+    names = [*OUTPUT_MESSAGES, STATUS_MESSAGE] + ([DIAG_MESSAGE] if DIAG_MESSAGE in cfg.output.ids else [])
+    for name in names:
         msg = db.get_message_by_name(name)
         mc = MessageCodec(msg)
         attr = msg.dbc.attributes.get("BS_E2E_DataID") if msg.dbc is not None else None
@@ -76,6 +77,7 @@ class OutputEncoder:
         self.switch_only = 1 if cfg.brake_switch_only else 0
         self._est = [self.msgs[n] for n in OUTPUT_MESSAGES]
         self._status = self.msgs[STATUS_MESSAGE]
+        self._diag = self.msgs.get(DIAG_MESSAGE)
 
     def _frame(self, o: _Out, values: dict, t_us: int) -> Frame:
         values["AliveCounter"] = o.counter
@@ -124,9 +126,26 @@ class OutputEncoder:
             "ErrorFrames": error_frames & 0xFF, "RecorderState": int(recorder_state), "InputStale": stale_mask & 0x3F,
         }, t_us)
 
+    def diag_frame(self, t_us: int, bus_state: int, id_conflict: bool, errors: dict, missed: int,
+                   tx_errors: int) -> Frame | None:
+        """BS_Diag (None when the output DBC has no BS_Diag): per-kind bad-frame counters and bus health."""
+        o = self._diag
+        if o is None:
+            return None
+        return self._frame(o, {
+            "BusState": int(bus_state), "IdConflict": 1 if id_conflict else 0, "DlcErrors": errors["dlc"] & 0xFF,
+            "RangeErrors": errors["range"] & 0xFF, "NanErrors": errors["nan"] & 0xFF,
+            "RemoteFrames": errors["remote_frame"] & 0xF, "FdFrames": errors["fd"] & 0xF,
+            "MissedFrames": missed & 0xFF, "TxErrors": tx_errors & 0xFF}, t_us)
+
     @property
     def ids(self) -> dict[str, int]:
         return {n: o.can_id for n, o in self.msgs.items()}
+
+    @property
+    def keys(self) -> set[tuple[int, bool]]:
+        """(CAN ID, extended) of every frame brakesense may send."""
+        return {(o.can_id, o.extended) for o in self.msgs.values()}
 
 
 class DecodedOutput:

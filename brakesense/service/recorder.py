@@ -9,6 +9,13 @@ loses at most about that much: the file then lacks its summary, but the stream r
 queue and finishes the file (summary, index) cleanly. When the queue is full, records are dropped and
 counted (``dropped``; status frame ``RecorderState = DROPPING``): the loop never waits for the disk.
 
+Write errors never stop the service. A directory that cannot be created or written at start, a full disk
+(``ENOSPC``) or an I/O error while writing: the recorder logs it once, reports ``RecorderState = ERROR``
+(status frame, ``STATUS=``, :attr:`McapRecorder.error`), closes what it can of the current file (everything
+up to its last flushed chunk stays readable), drops records while it cannot write (counted in ``lost``)
+and tries a new file every ``retry_s``; when that works it logs that it records again. ``opener`` (a
+callable path -> binary file) replaces :meth:`pathlib.Path.open` for tests that simulate a failing disk.
+
 Channels (message encoding ``json``, schema encoding ``jsonschema``; ``t_us`` = data time in microseconds,
 also the MCAP log time in ns):
 
@@ -19,6 +26,9 @@ also the MCAP log time in ns):
 ``/brakesense/inputs``     the estimator's input each tick (SI units, NaN -> null) and the stale mask
 ``/brakesense/estimate``   the estimate each tick
 ``/brakesense/diagnostics`` loop health once a second (ticks, lateness, frame errors, drops)
+``/brakesense/health``     every status cycle (data time): bad frames per kind, missed frames, bus state,
+                           foreign frames on brakesense's IDs, implausible sensors, stale inputs
+``/brakesense/events``     fault episodes starting and ending (bus, send, receive, recorder, ID conflict)
 =========================  ==========================================================================
 """
 
@@ -43,7 +53,8 @@ _ARR4 = {"type": "array", "items": {"type": ["number", "null"]}, "minItems": 4, 
 _BOOL4 = {"type": "array", "items": {"type": "boolean"}, "minItems": 4, "maxItems": 4}
 FRAME_SCHEMA = {"title": "brakesense.CanFrame", "type": "object", "properties": {
     "t_us": {"type": "integer"}, "id": {"type": "integer"}, "ext": {"type": "boolean"}, "rtr": {"type": "boolean"},
-    "err": {"type": "boolean"}, "dlc": {"type": "integer"}, "data": {"type": "string", "description": "hex"}}}
+    "err": {"type": "boolean"}, "fd": {"type": "boolean"}, "dlc": {"type": "integer"},
+    "data": {"type": "string", "description": "hex"}}}
 TIME_SCHEMA = {"title": "brakesense.TimeAdvance", "type": "object", "properties": {"t_us": {"type": "integer"}}}
 INPUT_KEYS = ("vx_mps", "ax_mps2", "ay_mps2", "yaw_rate_radps", "swa_rad", "omega_radps", "brake_on",
               "brake_pressure_Pa", "deflection_m", "stale")
@@ -63,10 +74,18 @@ DIAG_SCHEMA = {"title": "brakesense.Diagnostics", "type": "object", "additionalP
                "properties": {"t_us": {"type": "integer"}, "ticks": {"type": "integer"},
                               "late_ticks": {"type": "integer"}, "lag_max_us": {"type": "integer"},
                               "recorder_dropped": {"type": "integer"}}}
+HEALTH_SCHEMA = {"title": "brakesense.Health", "type": "object", "additionalProperties": True,
+                 "properties": {"t_us": {"type": "integer"}, "state": {"type": "string"},
+                                "frame_errors": {"type": "object"}, "missed_frames": {"type": "integer"},
+                                "bus_state": {"type": "string"}, "foreign_frames": {"type": "integer"}}}
+EVENT_SCHEMA = {"title": "brakesense.Event", "type": "object", "additionalProperties": True,
+                "properties": {"t_us": {"type": "integer"}, "event": {"type": "string"},
+                               "state": {"type": "string", "description": "start or end of the episode"}}}
 CHANNELS = {  # kind -> (topic, schema)
     "rx": ("/can/rx", FRAME_SCHEMA), "tx": ("/can/tx", FRAME_SCHEMA), "adv": ("/brakesense/time", TIME_SCHEMA),
     "in": ("/brakesense/inputs", INPUT_SCHEMA), "est": ("/brakesense/estimate", EST_SCHEMA),
-    "diag": ("/brakesense/diagnostics", DIAG_SCHEMA),
+    "diag": ("/brakesense/diagnostics", DIAG_SCHEMA), "health": ("/brakesense/health", HEALTH_SCHEMA),
+    "event": ("/brakesense/events", EVENT_SCHEMA),
 }
 _MODE_NAMES = ("INVALID_INPUT", "STANDSTILL_MASS", "DRIVING", "INACTIVE_STEERING", "BRAKE_WAIT_TRIGGER",
                "BRAKE_ESTIMATING", "BRAKE_LOW_SPEED")
@@ -80,9 +99,13 @@ def _clean(v):
     return v
 
 
+def _clean_dict(d: dict) -> dict:
+    return {k: (_clean_dict(v) if isinstance(v, dict) else _clean(v)) for k, v in d.items()}
+
+
 def frame_json(f: Frame) -> dict:
     return {"t_us": f.t_us, "id": f.can_id, "ext": f.is_extended, "rtr": f.is_remote, "err": f.is_error,
-            "dlc": len(f.data), "data": f.data.hex()}
+            "fd": f.is_fd, "dlc": len(f.data), "data": f.data.hex()}
 
 
 def _to_json(rec: tuple) -> tuple[str, int, dict]:
@@ -103,8 +126,8 @@ def _to_json(rec: tuple) -> tuple[str, int, dict]:
             d[k] = _clean(v)
         d["state_name"] = _MODE_NAMES[d["state"]] if 0 <= d["state"] < len(_MODE_NAMES) else str(d["state"])
         return kind, rec[1], d
-    if kind == "diag":
-        d = dict(rec[2])
+    if kind in ("diag", "health", "event"):
+        d = _clean_dict(rec[2])
         d["t_us"] = rec[1]
         return kind, rec[1], d
     raise ValueError(f"unknown record kind {kind!r}")
@@ -113,11 +136,18 @@ def _to_json(rec: tuple) -> tuple[str, int, dict]:
 class _File:
     """One MCAP file being written."""
 
-    def __init__(self, path: Path, chunk_size: int, metadata: dict[str, str]) -> None:
+    def __init__(self, path: Path, chunk_size: int, metadata: dict[str, str], opener=None) -> None:
+        self.path = path
+        self.fh = path.open("wb") if opener is None else opener(path)
+        try:
+            self._start(chunk_size, metadata)
+        except BaseException:
+            self.fh.close()
+            raise
+
+    def _start(self, chunk_size: int, metadata: dict[str, str]) -> None:
         from mcap.writer import CompressionType, Writer
 
-        self.path = path
-        self.fh = path.open("wb")
         try:
             import zstandard  # noqa: F401
 
@@ -149,31 +179,44 @@ class _File:
         self.writer.flush()
 
     def close(self) -> None:
-        self.writer.finish()
-        self.fh.close()
+        try:
+            self.writer.finish()
+        finally:
+            self.fh.close()
+
+    def abort(self) -> None:
+        """After a write error: close the file as it is (readable up to its last complete chunk)."""
+        try:
+            self.fh.close()
+        except OSError:
+            pass
 
 
 class McapRecorder:
     """Background MCAP writer (see the module doc). ``put`` is safe to call from the loop thread."""
 
     def __init__(self, directory: str | Path, cfg=None, *, metadata: dict | None = None,
-                 prefix: str = "brakesense") -> None:
+                 prefix: str = "brakesense", opener=None) -> None:
         from brakesense.service.config import RecordConfig
 
         self.cfg = cfg or RecordConfig()
         self.dir = Path(directory)
         self.prefix = prefix
         self.metadata = dict(metadata or {})
+        self.opener = opener
         self.q: deque = deque()
         self.maxlen = int(self.cfg.queue_size)
-        self.dropped = 0
+        self.dropped = 0  # records dropped because the queue was full (the disk too slow)
+        self.lost = 0  # records dropped because the recorder could not write (error state)
         self.written = 0
+        self.write_errors = 0  # write errors (episodes) since start
         self.files: list[Path] = []
         self.error: str | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._file: _File | None = None
         self._dropping_since = 0.0
+        self._next_retry = 0.0
 
     # --- loop side -----------------------------------------------------------------------------
     def put(self, rec: tuple) -> None:
@@ -195,13 +238,12 @@ class McapRecorder:
 
     # --- control -------------------------------------------------------------------------------
     def start(self) -> "McapRecorder":
+        """Open the first file and start the writer thread. Never raises: a directory that cannot be written
+        is reported (``error``, state ERROR, logged once) and retried every ``retry_s``."""
         try:
-            self.dir.mkdir(parents=True, exist_ok=True)
             self._open()
-        except OSError as exc:
-            from brakesense.vehicle import ConfigError
-
-            raise ConfigError(f"cannot record to {self.dir} ({exc}); choose a writable directory with --record") from exc
+        except Exception as exc:  # noqa: BLE001 - OSError, mcap errors: the service runs on without a file
+            self._failed(exc, "cannot start recording")
         self._thread = threading.Thread(target=self._run, name="brakesense-recorder", daemon=True)
         self._thread.start()
         return self
@@ -221,16 +263,44 @@ class McapRecorder:
 
     # --- thread --------------------------------------------------------------------------------
     def _open(self) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
         n = len(self.files) + 1
         path = self.dir / f"{self.prefix}-{stamp}-{n:04d}.mcap"
         while path.exists():  # a restart within the same second
             n += 1
             path = self.dir / f"{self.prefix}-{stamp}-{n:04d}.mcap"
-        self._file = _File(path, int(self.cfg.chunk_kib) * 1024, self.metadata)
+        self._file = _File(path, int(self.cfg.chunk_kib) * 1024, self.metadata, self.opener)
         self.files.append(path)
         log.info("recording to %s", path)
-        self._prune()
+        try:
+            self._prune()
+        except OSError as exc:
+            log.warning("cannot prune old recordings in %s: %s", self.dir, exc)
+
+    def _failed(self, exc: BaseException, what: str) -> None:
+        """A write error: report once per episode, drop the file, retry later."""
+        f = self._file
+        self._file = None
+        if f is not None:
+            f.abort()
+        first = self.error is None
+        self.error = f"{what}: {type(exc).__name__}: {exc}"
+        if first:
+            self.write_errors += 1
+            log.error("recorder: %s; estimation goes on without recording, retrying every %g s", self.error,
+                      self.cfg.retry_s)
+        self._next_retry = time.monotonic() + self.cfg.retry_s
+
+    def _retry(self) -> None:
+        try:
+            self._open()
+        except Exception as exc:  # noqa: BLE001
+            self._failed(exc, "cannot open a new recording")
+            return
+        log.info("recorder: recording again to %s (after: %s; %d records lost so far)", self._file.path,
+                 self.error, self.lost)
+        self.error = None
 
     def _prune(self) -> None:
         """Delete the oldest finished recordings of this directory beyond ``keep_mib`` in total."""
@@ -259,43 +329,54 @@ class McapRecorder:
         flush_s = self.cfg.flush_ms * 1e-3
         last_flush = time.monotonic()
         last_dropped = 0
-        try:
-            while True:
-                stopping = self._stop.is_set()
-                n = 0
+        while True:
+            stopping = self._stop.is_set()
+            n = 0
+            if self._file is None:  # write error: drop what comes in (counted), retry now and then
+                n = len(q)
+                for _ in range(n):
+                    q.popleft()
+                self.lost += n
+                now = time.monotonic()
+                if not stopping and now >= self._next_retry:
+                    self._retry()
+                if stopping:
+                    break
+                self._stop.wait(0.02)
+                continue
+            try:
                 while q and n < 5000:
                     kind, t_us, payload = _to_json(q.popleft())
                     self._file.write(kind, t_us, payload)
                     n += 1
                 self.written += n
                 now = time.monotonic()
-                if self.dropped != last_dropped:
-                    if last_dropped == 0 or now - self._dropping_since > 1.0:
-                        log.warning("recorder queue full: %d records dropped so far", self.dropped)
-                    last_dropped = self.dropped
-                    self._dropping_since = now
                 if now - last_flush >= flush_s:
                     self._file.flush()
                     last_flush = now
                     if self._rotate_due():
                         self._file.close()
+                        self._file = None
                         self._open()
-                if stopping and not q:
-                    break
-                if n == 0:
-                    self._stop.wait(0.005)
-        except Exception as exc:  # noqa: BLE001 - disk full, I/O error: report, keep the service running
-            self.error = f"{type(exc).__name__}: {exc}"
-            log.error("recorder stopped: %s", self.error)
-            q.clear()
-            self.maxlen = 0
-        finally:
-            if self._file is not None:
-                try:
-                    self._file.close()
-                except Exception as exc:  # noqa: BLE001
-                    log.error("could not finish %s: %s", self._file.path, exc)
-                self._file = None
+            except Exception as exc:  # noqa: BLE001 - disk full, I/O error: report, keep the service running
+                self._failed(exc, "write failed")
+                continue
+            if self.dropped != last_dropped:
+                if last_dropped == 0 or now - self._dropping_since > 1.0:
+                    log.warning("recorder queue full: %d records dropped so far", self.dropped)
+                last_dropped = self.dropped
+                self._dropping_since = now
+            if stopping and not q:
+                break
+            if n == 0:
+                self._stop.wait(0.005)
+        if self._file is not None:
+            try:
+                self._file.close()
+            except Exception as exc:  # noqa: BLE001
+                log.error("could not finish %s: %s", self._file.path, exc)
+                self._file.abort()
+            self._file = None
 
 
 # --- reading back ---------------------------------------------------------------------------------
@@ -325,7 +406,7 @@ def read_frames(path: str | Path):
     for topic, _t, d in iter_messages(path, {"/can/rx", "/brakesense/time"}):
         if topic == "/can/rx":
             yield Frame(int(d["t_us"]), int(d["id"]), bytes.fromhex(d["data"]), bool(d["ext"]), bool(d["rtr"]),
-                        bool(d["err"]))
+                        bool(d["err"]), bool(d.get("fd", False)))
         else:
             yield Advance(int(d["t_us"]))
 

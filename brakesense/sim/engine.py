@@ -222,7 +222,7 @@ class _Batch:
             g_xa, g_yk = self.tire.combined_weights(kappa, alpha)
             fx = fx0 * g_xa
             fy = self.tire.fy0(alpha, fz, mu) * g_yk
-            # Drive torque: PI speed control, torque/power limits, ideal traction control.
+            # Drive torque: PI speed control, torque/power limits.
             speed_mode = act == 0
             err = np.where(speed_mode, self.seg_target[rows, seg] - vx, 0.0)
             t_req = self.m * p.r_eff_m * (SPEED_KP * err + SPEED_KI * integ)
@@ -236,7 +236,10 @@ class _Batch:
             # Wheel spin, semi-implicit in the tire's slip stiffness; brakes hold a stopped wheel.
             t_brake = self.kb * pw
             t_rr = p.rolling_resistance * fz * p.r_eff_m * np.minimum(v_roll / 0.5, 1.0)
-            net = t_drive[:, None] * self.drive_split - t_rr - p.r_eff_m * fx - t_brake
+            # Traction control (ideal, per wheel, as ESC brake intervention does): no wheel gets more drive
+            # torque than its road can take, so open differentials do not spin a wheel on split mu.
+            t_wheel = np.minimum(t_drive[:, None] * self.drive_split, 0.9 * p.r_eff_m * mu * fz)
+            net = t_wheel - t_rr - p.r_eff_m * fx - t_brake
             stiff = np.maximum(dfx * g_xa, 0.0) * p.r_eff_m**2 / vden
             omega = np.maximum(omega + dt / p.j_wheel_kgm2 * net / (1.0 + dt / p.j_wheel_kgm2 * stiff), 0.0)
             # Body.

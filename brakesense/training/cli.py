@@ -113,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
                                                  + (["extra_training_scenarios"] if extra else [])),
             "brakesense.loss": "binary cross-entropy, soft targets (paper eq. 25 / Appendix A)",
             "brakesense.seed": str(args.seed), "brakesense.epochs": str(args.epochs)}
-    check = export_and_verify(res, ws, out, cfg.window_s, cfg.v0_mode, meta)
+    check = export_and_verify(res, ws, out, cfg.window_s, cfg.v0_mode, meta, decel_source=cfg.decel_source)
     log.info("wrote %s (onnxruntime vs torch: max |diff| %.2g over %d windows)", out,
              check["max_abs_diff_onnx_vs_torch"], check["windows"])
     val = res.metrics.get("val", res.metrics["train"])

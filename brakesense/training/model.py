@@ -26,6 +26,7 @@ from brakesense.estimation.friction import (
     META_CONTRACT,
     META_NORMALISATION,
     META_V0_MODE,
+    META_DECEL,
     META_WHEELS,
     META_WINDOW,
     FrictionFeatures,
@@ -87,7 +88,7 @@ class FrictionNets(nn.Module):
 
 
 def export_onnx(weights: dict[str, np.ndarray], path, features: FrictionFeatures, window_s: float, v0_mode: str,
-                metadata: dict[str, str] | None = None) -> bytes:
+                metadata: dict[str, str] | None = None, decel_source: str = "ax") -> bytes:
     """Write the friction ONNX model of the contract in :mod:`brakesense.estimation.friction`.
 
     Graph (all float32): ``x [4,4] -> Reshape [4,1,4] -> MatMul W1^T [4,4,25] -> Add b1 [4,1,25] -> Tanh ->
@@ -127,6 +128,7 @@ def export_onnx(weights: dict[str, np.ndarray], path, features: FrictionFeatures
         META_NORMALISATION: features.to_json(),
         META_WINDOW: repr(float(window_s)),
         META_V0_MODE: v0_mode,
+        META_DECEL: decel_source,
         META_CONTRACT: CONTRACT,
         META_WHEELS: ",".join(WHEELS),
     }

@@ -185,13 +185,14 @@ def verify_onnx(path: str | Path, model: FrictionNets, x: np.ndarray, tol: float
 
 
 def export_and_verify(res: TrainResult, ws: WindowSet, out: str | Path, window_s: float, v0_mode: str,
-                      metadata: dict[str, str], features: FrictionFeatures = DEFAULT_FEATURES) -> dict:
+                      metadata: dict[str, str], features: FrictionFeatures = DEFAULT_FEATURES,
+                      decel_source: str = "ax") -> dict:
     """Export to a temporary file next to ``out``, verify it, then move it into place (never leaves an
     unverified model at ``out``)."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
-    export_onnx(res.model.paper_weights(), tmp, features, window_s, v0_mode, metadata)
+    export_onnx(res.model.paper_weights(), tmp, features, window_s, v0_mode, metadata, decel_source)
     try:
         check = verify_onnx(tmp, res.model, ws.x)
     except Exception:
