@@ -40,6 +40,10 @@ DECEL = 6.1
 T_BRAKE = 1.0
 
 
+# The hand-computed checks follow the paper's arithmetic on the bus speed itself: speed filter off.
+PAPER = EstimatorConfig(vx_filter_tau_s=0.0)
+
+
 def prior_mu(ax, slip):
     """The estimator's mu without a valid estimate: max(|ax|/g, |slip|/p_peak), within [mu_min, mu_prior=1]."""
     from brakesense.estimation.brake_force import MU_MIN
@@ -84,7 +88,7 @@ def tmap():
 
 @pytest.fixture(scope="module")
 def run(model_path):
-    est = Estimator(P, model_path=model_path)
+    est = Estimator(P, PAPER, model_path=model_path)
     t, s = scenario()
     return t, s, run_offline(est, s)
 
@@ -183,7 +187,7 @@ def test_inactive_and_invalid_ticks(run):
 
 
 def test_mu_validity_expires_and_prior_returns(model_path):
-    est = Estimator(P, EstimatorConfig(mu_valid_max_age_s=0.5), model_path=model_path)
+    est = Estimator(P, EstimatorConfig(mu_valid_max_age_s=0.5, vx_filter_tau_s=0.0), model_path=model_path)
     t, s = scenario(t_end=2.0)
     s["brake_on"] = (t >= 1.0) & (t < 1.5)  # release after 0.5 s, keep rolling
     out = run_offline(est, s)
@@ -197,7 +201,7 @@ def test_mu_validity_expires_and_prior_returns(model_path):
 
 
 def test_brake_from_pressure_only(model_path):
-    est = Estimator(P, model_path=model_path)
+    est = Estimator(P, PAPER, model_path=model_path)
     base = dict(vx_mps=20.0, ax_mps2=-3.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
                 omega_radps=np.full(4, 19.0 / P.r_eff_m))
     e = est.step(SensorSample(**base, brake_on=False, brake_pressure_Pa=10 * BAR))
@@ -227,7 +231,7 @@ def test_determinism_bit_identical(model_path):
 
 
 def test_run_offline_validates_keys(model_path):
-    est = Estimator(P, model_path=model_path)
+    est = Estimator(P, PAPER, model_path=model_path)
     t, s = scenario(t_end=0.01)
     with pytest.raises(ValueError, match="unknown sample keys"):
         run_offline(est, {**s, "speed": s["vx_mps"]})
@@ -242,14 +246,14 @@ def test_run_offline_validates_keys(model_path):
 
 def test_extract_windows_matches_the_estimator(run):
     t, s, out = run
-    w = extract_windows(P, s)
+    w = extract_windows(P, s, PAPER)
     ready = np.flatnonzero(out["window_ready"])
     assert np.allclose(w["t_s"], t[ready]) and np.array_equal(w["index"], ready) and w["n_samples"] == 20
     assert w["x"].shape == (len(ready), 4, 4)
     assert np.all(w["v0_mps"] == 25.0)
     assert np.allclose(w["decel_mps2"], -DECEL, rtol=1e-6)
     assert np.allclose(w["slip"], SLIP, atol=1e-9)
-    w2 = extract_windows(P, s, mass_kg=2000.0)
+    w2 = extract_windows(P, s, PAPER, mass_kg=2000.0)
     assert np.allclose(w2["x"][:, :, 3], 2000.0 / DEFAULT_FEATURES.mass_kg)
 
 
@@ -270,7 +274,7 @@ def test_constant_friction_and_estimate_copy(tmap):
 
 
 def test_other_sample_rate_gives_same_windows_in_time(model_path):
-    cfg = EstimatorConfig(dt_s=0.0005)
+    cfg = EstimatorConfig(dt_s=0.0005, vx_filter_tau_s=0.0)
     est = Estimator(P, cfg, model_path=model_path)
     t, s = scenario(dt=0.0005, t_end=1.5)
     out = run_offline(est, s)
@@ -284,3 +288,26 @@ def test_real_ann_object_reused(model_path):
     ann = FrictionANN(model_path)
     est = Estimator(P, ann=ann)
     assert est.ann is ann
+
+
+def test_speed_filter_removes_bus_noise_without_bias():
+    """The complementary V_x filter: noisy 10 ms bus speed + accelerometer -> slip noise ~10x lower."""
+    rng = np.random.default_rng(3)
+    dt, n = 0.001, 3000
+    t = np.arange(n) * dt
+    v_true = 25.0 - 6.0 * t
+    v_bus = v_true + rng.normal(0.0, 0.03, n)
+    v_bus = v_bus[(np.arange(n) // 10) * 10]  # sample-and-hold of a 10 ms CAN cycle
+    r_omega = v_true * 0.95  # 5 % braking slip
+    outs = {}
+    for tau in (0.0, 0.05):
+        est = Estimator(P, EstimatorConfig(vx_filter_tau_s=tau), ann=ConstantFriction(0.8))
+        slips = []
+        for k in range(n):
+            e = est.step(SensorSample(vx_mps=v_bus[k], ax_mps2=-6.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
+                                      omega_radps=np.full(4, r_omega[k] / P.r_eff_m), brake_on=True))
+            slips.append(e.slip[0])
+        outs[tau] = np.array(slips[500:])
+    assert outs[0.0].std() > 2.5 * outs[0.05].std()
+    # the bus speed is held for up to 10 ms while the car slows: ~0.03 m/s, i.e. < 0.4 % slip at 7 m/s
+    assert outs[0.05].mean() == pytest.approx(-0.05, abs=0.004)

@@ -630,7 +630,9 @@ mu = 0.8
     mass = [d for d in lines if d["name"] == "BS_Mass"]
     assert len(mass) > 150, (len(mass), sum(not d["counter_ok"] for d in lines), res["serve_log"][-3:], res["sim_err"], res["mon_err"])
     assert all(d["crc_ok"] for d in lines)
-    assert sum(not d["counter_ok"] for d in lines) <= 5  # multicast on lo may drop a frame under load
+    # multicast on lo may drop a frame under load (5); and when the traffic ends, the catch-up after the
+    # silence timeout sends only the newest frames of each ID, not a burst (one counter jump per ID, 6 IDs)
+    assert sum(not d["counter_ok"] for d in lines) <= 5 + 6
     valid = [d["signals"]["Mass"] for d in mass if d["signals"]["MassValid"]]
     assert valid and abs(valid[-1] - 1800.0) < 18.0
     assert any(d["signals"]["BrakeActive"] for d in mass)

@@ -120,6 +120,12 @@ class EstimatorConfig:
     mu_prior: float = 1.0  # mu for the brake force when no valid estimate exists (module doc)
     mu_valid_max_age_s: float = 10.0  # a held ANN output stays valid this long [s]
     slip_v_min_mps: float = SLIP_V_MIN_MPS  # eq. 2 guard
+    # Complementary filter on V_x for the slip ratios (eq. 2) and the braking windows: integrate the
+    # accelerometer, pull towards the bus speed with this time constant. An ESC's speed on CAN (10 ms cycle,
+    # ~0.03 m/s noise) differenced against wheel speeds gives ~1 % slip noise at 10 km/h, i.e. +-0.7 kN of
+    # force noise in the tire's linear range; filtered it is ~10x less. The accelerometer's pitch error
+    # (~0.3 m/s^2 in hard braking) biases the speed by only bias*tau = 0.015 m/s. 0 disables the filter.
+    vx_filter_tau_s: float = 0.05
     p_max: float = P_MAX  # Alg. 3 line 7 slip clamp
     mu_min: float = MU_MIN  # floor for mu in eq. 26
     mass: MassConfig = field(default_factory=MassConfig)
@@ -242,6 +248,8 @@ class Estimator:
         self._fz_lo, self._fz_hi = self.tire_map.fz_range
         self._max_age_ticks = cfg.mu_valid_max_age_s / self.dt
         self._p_peak = self.tire_map.peak_slip()
+        tau = cfg.vx_filter_tau_s
+        self._vx_alpha = 1.0 if not tau > 0 else min(1.0, self.dt / tau)
         pc = cfg.plausibility
         self.plaus = (WheelPlausibility(vehicle, self.dt, pc, self.mass.nominal_kg) if pc.enabled else None)
         self._mu_max = pc.mu_max
@@ -273,6 +281,7 @@ class Estimator:
     def reset(self) -> None:
         """Forget everything (mass back to nominal, no friction estimate, tick counter 0)."""
         self._tick = 0
+        self._vx_f = NAN
         self.mass.reset()
         self.averager.reset()
         self._mu = [NAN, NAN, NAN, NAN]
@@ -334,6 +343,15 @@ class Estimator:
 
         steering_ok = abs(swa) <= cfg.swa_max_rad
         kin = self.kin
+        vf = self._vx_f
+        if self._vx_alpha >= 1.0 or vf != vf:
+            vf = vx
+        else:
+            vf += self.dt * ax + self._vx_alpha * (vx - vf - self.dt * ax)
+            if vf < 0.0:
+                vf = 0.0
+        self._vx_f = vf
+        vx = vf
         kin.update(vx, yaw, swa, om)
         wbad = self.implausible_wheels = plaus.speeds(om, kin.v_wx, vx, brake) if plaus is not None else 0
         bad = wbad | dbad
@@ -456,6 +474,7 @@ class Estimator:
 
     def _invalid(self, e: Estimate, k: int) -> Estimate:
         self.averager.interrupt()
+        self._vx_f = NAN  # restart the speed filter from the bus speed when the inputs return
         e.state = Mode.INVALID_INPUT
         e.window_ready = False
         e.v0_mps = self.averager.v0

@@ -111,6 +111,15 @@ class MonitorState:
             lines.append(f"  service {_enum(ServiceState, v['ServiceState'])}  late ticks {v['LateTicks']}  "
                          f"frames dropped {v['FramesDropped']}  error frames {v['ErrorFrames']}  recorder "
                          f"{_enum(RecorderState, v['RecorderState'])}  stale inputs {stale_s}")
+        dg = self.latest.get("BS_Diag")
+        if dg is not None:
+            from brakesense.service.health import BusState
+
+            v = dg.values
+            lines.append(f"  bus {_enum(BusState, v['BusState'])}{'  ID CONFLICT' if v['IdConflict'] else ''}  "
+                         f"bad frames: length {v['DlcErrors']} range {v['RangeErrors']} nan {v['NanErrors']} "
+                         f"remote {v['RemoteFrames']} fd {v['FdFrames']}  missed {v['MissedFrames']}  "
+                         f"tx errors {v['TxErrors']}")
         rates = []
         for name in self.count:
             if name in self.last_wall:
