@@ -81,3 +81,21 @@ def test_valid_is_kept_while_holding_and_reset():
     assert est.valid and not est.active
     est.reset()
     assert est.value == 1642.0 and not est.valid
+
+
+def test_pulling_away_below_10_kph_does_not_disturb_the_estimate():
+    """Deflections under 0.5 g of acceleration are not static: the estimate holds while |ax| > 1 m/s^2."""
+    from brakesense.sim.engine import simulate
+    from brakesense.sim.scenario import load_scenario
+    from brakesense.vehicle import load_vehicle
+
+    r = simulate(load_scenario("fig12_mass_2180"))[0]
+    veh = load_vehicle()
+    est = MassEstimator(veh, 0.001)
+    values = [est.update(float(r.sensors["vx_mps"][k]), 0.0, r.sensors["defl_m"][k].tolist(),
+                         float(r.sensors["ax_mps2"][k])) for k in range(r.n)]
+    assert abs(values[-1] - 2180.0) / 2180.0 < 0.002
+    paper = MassEstimator(veh, 0.001, MassConfig(accel_max_mps2=math.inf))  # Algorithm 1 as printed
+    for k in range(r.n):
+        paper.update(float(r.sensors["vx_mps"][k]), 0.0, r.sensors["defl_m"][k].tolist(), float(r.sensors["ax_mps2"][k]))
+    assert abs(paper.value - 2180.0) > abs(values[-1] - 2180.0)

@@ -25,7 +25,8 @@ from brakesense.sim.scenario import scenario_runs
 from brakesense.sim.traffic import sensor_frames, write_candump
 from brakesense.vehicle import ConfigError
 
-RUN = {"duration_s": 4.0, "stop_after_halt_s": 0.2, "initial_speed_kph": 60.0, "mass_kg": 1850.0,
+RUN = {"duration_s": 6.0, "stop_after_halt_s": 1.5,  # the mass is read at rest after the stop
+       "initial_speed_kph": 60.0, "mass_kg": 1850.0,
        "driver": [{"t_s": 0.0, "action": "speed", "target_kph": 60.0},
                   {"t_s": 0.5, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15}],
        "road": {"mu": 0.7}, "sensors": {"noise": True, "seed": 4}}

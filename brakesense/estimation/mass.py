@@ -34,6 +34,10 @@ class MassConfig:
     tau_s: float = 0.04  # low-pass time constant [s]
     v_max_mps: float = 10.0 * KPH  # active below this speed (strict, Algorithm 1 line 1) [m/s]
     swa_max_rad: float = math.radians(20.0)  # active while |SWA| <= this [rad]
+    # Algorithm 1 reads *static* deflections; below 10 km/h a car pulling away at 0.5 g still pitches and
+    # heaves (measured in the simulator: +-0.6 % of mass, frozen at 10 km/h). So also require a quasi-static
+    # car: |ax| and |ay| below this [m/s^2]. Not in the paper's Algorithm 1; inf restores it exactly.
+    accel_max_mps2: float = 1.0
     settle_taus: float = 5.0  # measured time (in tau) before the estimate counts as valid (5 tau: 99.3 %)
     nominal_kg: float | None = None  # initial / fallback value; None: VehicleParams.m_empty_kg
 
@@ -95,12 +99,15 @@ class MassEstimator:
     def reset(self) -> None:
         self.state = MassState(value_kg=self.nominal_kg)
 
-    def update(self, vx: float, swa: float, deflection: list[float] | tuple[float, ...]) -> float:
+    def update(self, vx: float, swa: float, deflection: list[float] | tuple[float, ...], ax: float = 0.0,
+               ay: float = 0.0) -> float:
         """One tick: ``vx`` [m/s], ``swa`` steering-wheel angle [rad], ``deflection`` s_i [m] (4 values,
-        NaN for a missing sensor). Returns the current estimate [kg]."""
+        NaN for a missing sensor), ``ax``/``ay`` [m/s^2]. Returns the current estimate [kg]."""
         st = self.state
         cfg = self.config
-        if vx < cfg.v_max_mps and abs(swa) <= cfg.swa_max_rad:  # False for NaN vx/swa
+        a_max = cfg.accel_max_mps2
+        if (vx < cfg.v_max_mps and abs(swa) <= cfg.swa_max_rad  # False for NaN vx/swa
+                and not abs(ax) > a_max and not abs(ay) > a_max):  # NaN accelerations do not block it
             m = self.raw_mass(deflection)
             if m == m:  # finite check that is cheap and NaN-safe (inf deflections give inf/NaN too)
                 if math.isinf(m):

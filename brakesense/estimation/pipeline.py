@@ -329,7 +329,7 @@ class Estimator:
             dbad = self.implausible_deflections = plaus.deflections(defl)
             if dbad or not plaus.mass_ok(self.mass.raw_mass(defl)):
                 defl = _NAN4  # not fed to the mass filter: it holds its value
-        mass = self.mass.update(vx, swa, defl)
+        mass = self.mass.update(vx, swa, defl, ax, ay)
         st = self.mass.state
         e.mass_kg = mass
         e.mass_valid = st.valid
@@ -455,6 +455,11 @@ class Estimator:
         e.wheel_flags[:] = flags
         if bad:
             self._implausible(e, wbad, dbad)
+        if fxv and not math.isfinite(e.fx_N[0] + e.fx_N[1] + e.fx_N[2] + e.fx_N[3]):
+            for i in range(4):  # inputs finite but absurd (overflow): such a force is never valid
+                if not math.isfinite(e.fx_N[i]):
+                    e.fx_N[i] = NAN
+                    e.fx_valid[i] = False
         return e
 
     def _implausible(self, e: Estimate, wbad: int, dbad: int) -> None:

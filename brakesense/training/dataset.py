@@ -263,7 +263,9 @@ def _braking(name: str, speed_kph: float, mass: float, mu, seed: int, t_brake: f
          "initial_speed_kph": float(speed_kph), "abs": True,
          "driver": [{"t_s": 0.0, "action": "speed", "target_kph": float(speed_kph)},
                     {"t_s": t_brake, "action": "brake", "pressure_bar": pressure_bar, "ramp_s": 0.15}],
-         "road": {"mu": mu}, "sensors": {"noise": True, "seed": int(seed)}}
+         "road": {"mu": mu}, "sensors": {"noise": True, "seed": int(seed)},
+         # a driver keeps the lane: on split mu an unheld car yaws away and its data is not a braking
+         "steering": {"t_s": [0.0], "swa_deg": [0.0], "hold_heading": True}}
     d.update(extra)
     return d
 
@@ -307,14 +309,16 @@ def extra_training_scenarios(seed: int = EXTRA_SEED) -> list[dict]:
         steps = _step_schedule(rng, speed * KPH, t_brake + float(rng.uniform(0.3, 1.2)), mu0)
         runs.append(_braking(f"extra_steps_{j:02d}", speed, mass, mu0, s, t_brake,
                              road={"mu": mu0, "change": [{"t_s": t, "mu": m} for t, m in steps]}))
-    # 3. split mu: constant, then with per-side steps
-    for j in range(12):
+    # 3. split mu: constant, then with per-side steps. Plenty of them: on a uniform road the vehicle's
+    # deceleration alone tells mu, and a net trained mostly on those reads every wheel of a split road as
+    # the mean; split runs teach it the per-wheel slip cue.
+    for j in range(36):
         s += 1
         speed = float(rng.choice([70.0, 90.0, 110.0, 120.0]))
         mass = round(float(rng.uniform(1642.0, 2242.0)), 0)
         left, right = (round(float(v), 2) for v in rng.uniform(0.1, 1.0, size=2))
         road: dict = {"mu": [left, right, left, right]}
-        if j >= 6:
+        if j >= 18:
             side = ["FL", "RL"] if j % 2 else ["FR", "RR"]
             steps = _step_schedule(rng, speed * KPH, 1.2 + float(rng.uniform(0.0, 1.0)), min(left, right))
             road["change"] = [{"t_s": t, "mu": m, "wheels": side} for t, m in steps[:3]]
