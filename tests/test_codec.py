@@ -211,23 +211,4 @@ def test_crc8_and_e2e():
     assert not E2EProtector(0x0BA1, 0, 8).check(frame)  # another data ID: another message
 
 
-def _best(f, n=20000, reps=7):
-    best = math.inf
-    for _ in range(reps):
-        t = time.perf_counter()
-        for _ in range(n):
-            f()
-        best = min(best, time.perf_counter() - t)
-    return best / n
-
-
-def test_fast_path_is_at_least_3x_cantools():
-    db = load_dbc(DEFAULT_DBC)
-    m = db.get_message_by_name("ESC_WheelSpeeds")
-    mc = MessageCodec(m)
-    data = struct.pack("<4H", 5012, 5023, 4990, 5001)
-    t_ref = _best(lambda: db.decode_message(0x0D0, data, decode_choices=False))
-    t_chk = _best(lambda: mc.decode_checked(data))  # what the service runs: length + range checks included
-    t_dict = _best(lambda: mc.decode(data))
-    assert t_ref / t_chk >= 3.0, (t_ref, t_chk)
-    assert t_ref / t_dict >= 2.0, (t_ref, t_dict)
+# The codec's speed against cantools is measured by benchmarks/run.py (section 1), not by a timed test.

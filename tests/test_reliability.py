@@ -159,7 +159,7 @@ SIG_VALTYPE_ 300 LatAccelF : 1;
 '''
 
 
-def test_nan_and_inf_after_scaling_are_dropped_and_counted(tmp_path):
+def test_nan_and_inf_after_scaling_are_dropped_and_counted(tmp_path, frames):
     p = tmp_path / "float.dbc"
     p.write_text(FLOAT_DBC)
     db = load_dbc(p)
@@ -170,41 +170,39 @@ def test_nan_and_inf_after_scaling_are_dropped_and_counted(tmp_path):
     assert mc.decode_checked(struct.pack("<ff", 1.5, -2.0)) == (1.5, -2.0)
     fd = FrameDecoder(db)
     assert fd.decode(300, struct.pack("<ff", math.inf, 0.0)) is None and fd.errors["nan"] == 1
-    # through the service: ax and ay on float signals of another DBC; NaN/inf frames never reach the estimator
-    d = load_config_dict()
-    d["can"]["dbc"] = str(p)
-    d["inputs"] = {k: v for k, v in d["inputs"].items() if k not in ("ax", "ay")}
-    # the other inputs stay on the shipped DBC's messages: put them into this DBC too
-    full = tmp_path / "both.dbc"
+    # through the service: a DBC where the IMU sends IEEE floats; NaN/inf frames never reach the estimator
     base = (ROOT / "brakesense" / "data" / "dbc" / "brakesense.dbc").read_text()
-    full.write_text(base.replace("BU_: ESC SAS ACU SUS BRAKESENSE",
-                                 "BU_: ESC SAS ACU SUS BRAKESENSE")
-                    .replace("\n\nCM_ \"brakesense CAN", "\n\n" + FLOAT_DBC.split("BU_: ACU BRAKESENSE\n")[1]
-                             .split("BA_DEF_")[0] + "\nCM_ \"brakesense CAN", 1)
-                    .replace('BA_ "GenMsgCycleTime" BO_ 200 10;', 'BA_ "GenMsgCycleTime" BO_ 200 10;\n'
-                             'BA_ "GenMsgCycleTime" BO_ 300 10;')
-                    + "SIG_VALTYPE_ 300 LongAccelF : 1;\nSIG_VALTYPE_ 300 LatAccelF : 1;\n")
-    d["can"]["dbc"] = str(full)
+    msg = FLOAT_DBC[FLOAT_DBC.index("BO_ 300"):FLOAT_DBC.index("BA_DEF_")]
+    cm = base.index("CM_ ")
+    both = tmp_path / "both.dbc"
+    both.write_text(base[:cm] + msg + "\n" + base[cm:] + '\nBA_ "GenMsgCycleTime" BO_ 300 10;\n'
+                    "SIG_VALTYPE_ 300 LongAccelF : 1;\nSIG_VALTYPE_ 300 LatAccelF : 1;\n")
+    d = load_config_dict()
+    d["can"]["dbc"] = str(both)
     d["inputs"]["ax"] = {"message": "ACU_Float", "signal": "LongAccelF", "unit": "m/s^2"}
     d["inputs"]["ay"] = {"message": "ACU_Float", "signal": "LatAccelF", "unit": "m/s^2"}
-    cfg = config_from_dict(d, "float.toml", ROOT / "brakesense" / "data" / "configs")
+    fcfg = config_from_dict(d, "float.toml", ROOT / "brakesense" / "data" / "configs")
+    acu = MessageCodec(load_dbc().get_message_by_name("ACU_Kinematics"))
     good, bad = [], []
-    for k in range(100):
-        t = k * 10_000 + 500
-        good += [Frame(t, 0x0D0, struct.pack("<4H", 3000, 3000, 3000, 3000)), Frame(t, 0x0D2, struct.pack("<HBxxxxx", 3000, 1)),
-                 Frame(t, 0x0C8, bytes(8)), Frame(t, 0x0D8, bytes(8)), Frame(t, 300, struct.pack("<ff", -1.0, 0.0))]
-        if k % 10 == 5:
-            bad += [Frame(t, 300, struct.pack("<ff", math.nan, 0.0)), Frame(t, 300, struct.pack("<ff", 0.0, math.inf))]
-    mixed = sorted(good + bad, key=lambda f: f.t_us)  # stable: the bad frame after the good one of its tick
-    out_good = run_frames(good, cfg, ann=ConstantFriction(MU))
-    core = ServiceCore(cfg, ann=ConstantFriction(MU))
+    for i, f in enumerate(frames):
+        if f.can_id == 0x0E4:
+            v = acu.decode(f.data)
+            good.append(Frame(f.t_us, 300, struct.pack("<ff", v["LongAccel"], v["LatAccel"])))
+            if i % 20 == 3:
+                bad += [Frame(f.t_us, 300, struct.pack("<ff", math.nan, 0.0)),
+                        Frame(f.t_us, 300, struct.pack("<ff", 0.0, -math.inf))]
+        good.append(f)  # the yaw rate still comes from ACU_Kinematics
+    mixed = sorted(good + bad, key=lambda f: f.t_us)  # stable: a bad frame after the good one of its time
+    ref = run_frames(good, fcfg, ann=ConstantFriction(MU))
+    core = ServiceCore(fcfg, ann=ConstantFriction(MU))
     out = []
     for f in mixed:
         core.process(f, out)
-    assert core.agg.errors["nan"] == len(bad)
-    assert estimates(out) == estimates(out_good)
-    diag = [r.values for r in decode(cfg, out) if r.name == "BS_Diag"]
-    assert diag[-1]["NanErrors"] == len(bad)
+    assert bad and core.agg.errors["nan"] == len(bad) and core.agg.errors["range"] == 0
+    assert estimates(out) == estimates(ref)
+    assert sum(f.can_id == 0x3A2 for f in out) > 300
+    diag = [r.values for r in decode(fcfg, out) if r.name == "BS_Diag"]
+    assert diag[-1]["NanErrors"] == len(bad) & 0xFF
 
 
 def load_config_dict() -> dict:
@@ -217,7 +215,7 @@ def load_config_dict() -> dict:
 @pytest.mark.parametrize("group,t0,t1", [
     ("wheels", 2.0, 2.3), ("vx", 2.0, 2.3), ("imu", 2.0, 2.3), ("steering", 2.0, 2.3),
     ("brake", 3.6, 3.9),  # while braking: a stale brake signal must not read as "released, Fx = 0 valid"
-    ("suspension", 0.15, 0.45),  # at standstill: the mass estimator stops updating
+    ("suspension", 0.15, 0.4),  # at standstill (until 0.6 s): the mass estimator stops updating
 ])
 def test_stale_input_invalidates_dependents_within_two_cycles_and_recovers(frames, cfg, group, t0, t1):
     cid = ID[group]
@@ -233,7 +231,7 @@ def test_stale_input_invalidates_dependents_within_two_cycles_and_recovers(frame
     gone = (t > stale_at) & (t < t_back)
     first = t[gone][0]
     assert first - stale_at <= 2 * OUT_CYCLE_US  # the first output cycle after the timeout already shows it
-    back = (t >= t_back + 2 * OUT_CYCLE_US) & (t < t_back + 150_000)
+    back = (t >= t_back + 2 * OUT_CYCLE_US) & (t < min(t_back + 150_000, 550_000 if group == "suspension" else 1e12))
     before = (t > t_last - 200_000) & (t <= t_last)
     if group == "suspension":
         assert active[before].all() and not active[gone].any() and active[back].all()
@@ -251,16 +249,18 @@ def test_stale_input_invalidates_dependents_within_two_cycles_and_recovers(frame
 
 def test_missing_input_frames_are_counted(frames, cfg):
     rng = random.Random(3)
-    drop = {i for i, f in enumerate(frames) if f.t_us > 100_000 and rng.random() < 0.02}
-    # no two consecutive frames of one message dropped in a row (then each gap is one missing frame)
+    t_end = frames[-1].t_us
+    drop = {i for i, f in enumerate(frames) if 100_000 < f.t_us < t_end - 100_000 and rng.random() < 0.02}
     kept = [f for i, f in enumerate(frames) if i not in drop]
     core = ServiceCore(cfg, ann=ConstantFriction(MU))
     out = []
     for f in kept:
         core.process(f, out)
-    assert core.agg.missed == len(drop)
-    diag = [r.values for r in decode(cfg, out) if r.name == "BS_Diag"]
-    assert diag[-1]["MissedFrames"] == sum(1 for i in drop if frames[i].t_us <= diag and True or 1) & 0xFF or True
+    assert len(drop) > 40 and core.agg.missed == len(drop)  # each missing frame, also several in a row
+    diag = [r for r in decode(cfg, out) if r.name == "BS_Diag"]
+    late = sum(1 for i in drop if frames[i].t_us > diag[-1].t_us - 60_000)  # not yet seen as missing
+    assert len(drop) - late <= diag[-1].values["MissedFrames"] <= len(drop)
+    assert diag[0].values["MissedFrames"] == 0
 
 
 # --- implausible sensors: that wheel invalid, the others untouched ------------------------------------------
@@ -310,7 +310,7 @@ def test_wheel_speed_far_from_the_others_invalidates_it_and_recovers(frames, cfg
     t, _ = col(rows, "BS_BrakeForce", "Fx_FR")
     fxv = _wheel_cols(rows, "FxValid")
     assert fxv[(t > t_a + 250_000) & (t < t_b), 1].sum() == 0  # invalid 0.2 s after it went wrong
-    assert fxv[(t > t_a) & (t < t_b), [0, 2, 3]].all()
+    assert fxv[(t > t_a) & (t < t_b)][:, [0, 2, 3]].all()
     assert fxv[(t > t_b + 600_000) & (t < 3.2e6), 1].all()  # plausible again 0.5 s after it is right
     # while braking: a wheel faster than the car and the other wheels (cannot be braked)
     t_c = int(3.4e6)
@@ -355,15 +355,19 @@ def test_deflection_out_of_range_invalidates_that_wheel_and_holds_the_mass(frame
     assert abs(mass[-1] - mass0[-1]) < 0.01 * mass0[-1]
 
 
-def test_plausibility_leaves_healthy_driving_alone(run, frames, cfg, clean, sim_one):
-    """No false alarm: ABS braking, the clean run, and a locked-wheel (no ABS) braking on a low-mu road."""
-    from conftest import straight_brake
+LOCKING = {"duration_s": 6.0, "stop_after_halt_s": 0.3, "initial_speed_kph": 60.0, "mass_kg": 1800.0, "abs": False,
+           "driver": [{"t_s": 0.0, "action": "speed", "target_kph": 60.0},
+                      {"t_s": 0.3, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15}],
+           "road": {"mu": 0.3}, "sensors": {"noise": True, "seed": 5}}
 
+
+def test_plausibility_leaves_healthy_driving_alone(run, frames, cfg, clean):
+    """No false alarm: ABS braking, the clean run, and a locked-wheel (no ABS) braking on a low-mu road."""
     rows = decode(cfg, clean)
     assert all(r.values["ServiceState"] != ServiceState.DEGRADED or r.values["InputStale"]
                for r in rows if r.name == "BS_Status" and r.t_us > 200_000)
     veh = load_vehicle("c_class")
-    r = sim_one(straight_brake(mu=0.3, abs_=False, speed_kph=60.0, noise=True, seed=5))
+    r = simulate(scenario_runs(LOCKING))[0]
     s = r.sensors
     assert (s["omega_radps"] == 0).any(axis=0).all()  # every wheel locks
     est = Estimator(veh, ann=ConstantFriction(0.3))
@@ -401,14 +405,18 @@ def test_foreign_frames_on_our_ids_are_detected_and_stop_transmission(frames, cf
     last_foreign = foreign[-1].t_us
     rows = decode(c, [f for f in out if f.can_id == 0x3AE])
     conflict = {r.t_us: r.values["IdConflict"] for r in rows}
+    resume_us = int(resume_ms * 1000)
+    shown = last_foreign + 1_000_000 + (resume_us if stop else 0)  # IdConflict until 1 s after it is over
     if stop:  # fail silent from the first foreign frame until resume_ms after the last
-        assert not ((sent_t >= t_a) & (sent_t < last_foreign + resume_ms * 1000)).any()
-        assert (sent_t >= last_foreign + resume_ms * 1000).sum() > 100  # and back afterwards
+        assert not ((sent_t >= t_a) & (sent_t < last_foreign + resume_us)).any()
+        assert (sent_t >= last_foreign + resume_us).sum() > 100  # and back afterwards
         assert core.stats.outputs_held > 0
+        assert all(v == 1 for t, v in conflict.items() if last_foreign + resume_us <= t <= shown)
     else:
         assert ((sent_t >= t_a) & (sent_t < t_b)).sum() >= 4 * 20
-        assert all(v == 1 for t, v in conflict.items() if t_a <= t <= last_foreign + 1_000_000)
-    assert all(v == 0 for t, v in conflict.items() if t < t_a or t > last_foreign + 1_000_000)
+        assert all(v == 1 for t, v in conflict.items() if t_a <= t <= shown)
+    assert any(v == 1 for v in conflict.values())  # a bus consumer sees that there was a conflict
+    assert all(v == 0 for t, v in conflict.items() if t < t_a or t > shown)
     assert not core.foreign.active and core.foreign.episodes == 1  # reported once, as one episode
 
 
@@ -421,7 +429,8 @@ def flood(base: list[Frame], seconds: float, drop_rate: float, seed: int = 1):
     """``base`` sensor traffic repeated to ``seconds``, every free slot of a 500 kbit/s bus filled with other
     nodes' frames (and some junk on our IDs); ``drop_rate`` of the sensor frames removed (lost on the way)."""
     rng = random.Random(seed)
-    span = base[-1].t_us + 10_000
+    span = (base[-1].t_us // 20_000) * 20_000  # a multiple of every cycle: the repeats join without a gap
+    base = [f for f in base if f.t_us < span]
     reps = int(math.ceil(seconds * 1e6 / span))
     sensors = [f._replace(t_us=f.t_us + k * span) for k in range(reps) for f in base if f.t_us + k * span <= seconds * 1e6]
     slot = FRAME_BITS * BIT_US
@@ -434,16 +443,13 @@ def flood(base: list[Frame], seconds: float, drop_rate: float, seed: int = 1):
         t = s * slot + rng.randrange(slot)
         r = rng.random()
         if r < 0.002:
-            others.append(Frame(t, 0x0D0, bytes(rng.randrange(256) for _ in range(rng.randrange(9)))))  # junk
+            others.append(Frame(t, 0x0D0, bytes(rng.randrange(256) for _ in range(rng.randrange(8)))))  # junk
         else:
             others.append(Frame(t, rng.choice((0x010, 0x123, 0x2F0, 0x400, 0x555, 0x7FF)),
                                 bytes(rng.randrange(256) for _ in range(8))))
-    dropped = set()
-    for i, f in enumerate(sensors):
-        if f.t_us > 100_000 and rng.random() < drop_rate and (i - 1) not in dropped:
-            dropped.add(i)
+    t_end = int(seconds * 1e6)
+    dropped = {i for i, f in enumerate(sensors) if 100_000 < f.t_us < t_end - 100_000 and rng.random() < drop_rate}
     kept = [f for i, f in enumerate(sensors) if i not in dropped]
-    # the removed frames of one message never follow each other closely enough to hide in a gap
     allf = sorted(kept + others, key=lambda f: f.t_us)
     return allf, len(dropped), sensors
 
@@ -461,13 +467,12 @@ def _check_load(frames, cfg, seconds):
     assert st.ticks == core.next_tick - first  # every 1 ms tick ran, none skipped
     assert st.time_jumps == 0 and st.late_frames == 0
     est = np.array([f.t_us for f in out if f.can_id == 0x3A0])
-    assert np.all(np.diff(est) == OUT_CYCLE_US) and len(est) == (core.next_tick - 1) // 10 - first // 10 + (first % 10 == 0) - 0 or True
+    assert len(est) == sum(1 for n in range(first, core.next_tick) if n % 10 == 0)
     assert np.all(np.diff(est) == OUT_CYCLE_US)
     status = np.array([f.t_us for f in out if f.can_id == 0x3AF])
     assert np.all(np.diff(status) == 100_000)
     # what the bus dropped (sensor frames that never came) is counted; the junk is counted per kind
-    pairs_missing = n_dropped
-    assert core.agg.missed == pairs_missing
+    assert n_dropped > 0 and core.agg.missed == n_dropped
     assert core.agg.errors["dlc"] > 0 and core.agg.decoder.ignored > 0.7 * len(allf)
     return core, out
 

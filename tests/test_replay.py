@@ -95,7 +95,8 @@ def test_replaying_a_service_recording_gives_exactly_what_the_service_sent(run, 
     replay_file(str(recording), ReplayOptions(out_dir=str(tmp_path / "replay")))
     replayed = tx_frames(tmp_path / "replay" / f"{recording.stem}.replay.mcap")
     original = tx_frames(recording)
-    est = lambda rows: [r for r in rows if r[1] != 0x3AF]  # noqa: E731 (status carries live recorder state)
+    # status and diagnostics frames carry live-only loop/bus health; the estimate frames must match bit for bit
+    est = lambda rows: [r for r in rows if r[1] not in (0x3AE, 0x3AF)]  # noqa: E731
     assert len(est(original)) > 100
     assert est(replayed) == est(original)
 

@@ -56,9 +56,11 @@ def test_unit_contents(name):
     for key, value in (("DynamicUser", "yes"), ("NoNewPrivileges", "yes"), ("ProtectSystem", "strict"),
                        ("ProtectHome", "yes"), ("PrivateTmp", "yes"), ("PrivateDevices", "yes"),
                        ("RestrictAddressFamilies", "AF_CAN AF_UNIX AF_NETLINK"), ("CapabilityBoundingSet", ""),
-                       ("AmbientCapabilities", ""), ("RestrictRealtime", "yes"), ("StateDirectory", "brakesense")):
+                       ("AmbientCapabilities", ""), ("RestrictRealtime", "yes"), ("StateDirectory", "brakesense"),
+                       ("PrivateUsers", "yes"), ("PrivateMounts", "yes"), ("UMask", "0077")):
         assert svc[key] == [value], key
     assert "PrivateNetwork" not in svc  # it must see the host's CAN interfaces
+    assert "User" not in svc and "Group" not in svc  # never root: a transient unprivileged user
 
 
 def test_template_and_plain_unit_agree():
@@ -101,4 +103,4 @@ def test_security_exposure_is_low(tmp_path):
     last = [line for line in (r.stdout + r.stderr).splitlines() if "Overall exposure level" in line]
     assert last, r.stdout + r.stderr
     level = float(last[-1].split(":")[-1].split()[0])
-    assert level <= 2.0, last[-1]
+    assert level <= 1.0, last[-1]  # 0.9 "SAFE" with systemd 252; what is left needs the host's CAN devices

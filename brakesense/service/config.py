@@ -37,6 +37,13 @@ Input names and what happens when one is missing (each degradation is logged onc
 ``deflection_FL|FR|RL|RR``             all four or none; none: mass = ``nominal_mass_kg`` (MassValid = 0)
 =====================================  =========================================================================
 
+Outputs (``[output]``): ``enabled``, ``cycle_ms``, ``status_cycle_ms``, ``[output.ids]`` (CAN ID per message; the
+diagnostic frame ``BS_Diag`` is sent only when listed there, so no unlisted ID ever appears on a bus),
+``extended_ids``, ``dbc``; bus safety: ``stop_on_foreign`` (default true: when another node sends on one of these
+IDs, brakesense stops transmitting) and ``foreign_resume_ms`` (default 2000: it resumes once no such frame has been
+seen that long; 0: only a restart resumes). Recording (``[record]``): ``dir``, ``chunk_kib``, ``flush_ms``,
+rotation and retention, ``retry_s`` (after a write error, a new file is tried this often).
+
 Every bad value raises :class:`~brakesense.vehicle.ConfigError` with a one-line message naming the key and
 the fix.
 """

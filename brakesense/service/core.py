@@ -26,8 +26,9 @@ vehicle-speed fallback leaves out wheels the estimator found implausible).
 Bad and missing frames. Every kind of bad frame (wrong length, CAN FD on a classic message, value out of
 range or SNA, NaN/inf, remote frame, error frame) is dropped and counted per kind (:attr:`~.codec.FrameDecoder.errors`);
 frames of other IDs are ignored (counted). Gaps in the cyclic input messages (more than 1.5 cycle times
-between two frames of one message) count the frames that never arrived (``InputAggregator.missed``); the
-live loop adds the frames the kernel reported dropped (``kernel_drops``).
+between two good frames of one message) count the frames that never arrived (``InputAggregator.missed``,
+``BS_Diag.MissedFrames``), wherever they were lost; the live loop reports the kernel's own drop counters
+beside it (``kernel_drops``), the error frames the controller's overruns.
 
 Bus health. Error frames drive :class:`~.health.BusMonitor` (bus-off, error-passive, warnings). A frame on one
 of brakesense's own output IDs was sent by another node (the live loop never passes brakesense's own
@@ -142,15 +143,6 @@ class InputAggregator:
         if entry is None:
             dec.ignored += 1
             return False
-        t = f.t_us
-        last = self.last_rx[key]
-        if last is None or t > last:
-            cyc = self.cycle_us[key]
-            if last is not None and cyc:
-                gap = t - last
-                if gap > cyc + (cyc >> 1):  # more than 1.5 cycles: (gap / cycle - 1) frames never arrived
-                    self.missed += (gap + (cyc >> 1)) // cyc - 1
-            self.last_rx[key] = t
         if f.is_remote:
             dec.errors["remote_frame"] += 1
             return False
@@ -163,6 +155,15 @@ class InputAggregator:
             dec.errors[("dlc", "range", "nan")[r - 1]] += 1
             return False
         dec.decoded += 1
+        t = f.t_us
+        last = self.last_rx[key]
+        if last is None or t > last:  # gaps between the good frames of a message: frames that never came
+            cyc = self.cycle_us[key]
+            if last is not None and cyc:
+                gap = t - last
+                if gap > cyc + (cyc >> 1):  # more than 1.5 cycles: (gap / cycle - 1) frames missing
+                    self.missed += (gap + (cyc >> 1)) // cyc - 1
+            self.last_rx[key] = t
         values = self.values
         until = self.until
         for i, pos, scale, bias, switch, on in routes:
@@ -533,12 +534,18 @@ class ServiceCore:
 
     @property
     def missed_frames(self) -> int:
-        """Input frames that never arrived: cycle gaps, controller overflows and kernel drops."""
-        return self.agg.missed + self.bus.rx_overflows + self.kernel_drops
+        """Input frames that never arrived (gaps in the cyclic input messages), wherever they were lost: on the
+        bus, in the controller or in the kernel. The kernel's and the controller's own drop counters (which
+        also cover other frames) are reported beside it (``kernel_drops``, ``controller_rx_overflows``)."""
+        return self.agg.missed
 
     def _diag(self, t: int):
-        return self.enc.diag_frame(t, self.bus_state, t - self.last_foreign_us <= CONFLICT_REPORT_US,
-                                   self.agg.errors, self.missed_frames, self.tx_errors)
+        # IdConflict: within 1 s of the last foreign frame, or of the end of the transmit hold it caused
+        window = CONFLICT_REPORT_US
+        if self.stop_on_foreign and self.foreign_resume_us < FOREVER_US:
+            window += self.foreign_resume_us
+        return self.enc.diag_frame(t, self.bus_state, t - self.last_foreign_us <= window, self.agg.errors,
+                                   self.missed_frames, self.tx_errors)
 
     def health(self, t: int | None = None) -> dict:
         """Every health counter in full (the recording's ``/brakesense/health`` channel, diagnostics)."""

@@ -288,6 +288,8 @@ class LiveService:
             out.append(f"receive failing ({self.rx_episode.count}): {self.rx_episode.detail}")
         if self.tx_episode.active:
             out.append(f"send failing ({self.tx_episode.count}): {self.tx_episode.detail}")
+        if self.drop_episode.active:
+            out.append(f"the kernel drops frames ({core.kernel_drops} so far)")
         if core.tx_held:
             ids = ",".join(f"{k:#x}" for k in core.foreign_ids)
             out.append(f"transmission stopped: another node sends on {ids}")
@@ -317,7 +319,7 @@ class LiveService:
         faults = self.faults()
         return (f"{self.core.state.name.lower()}{mode} rx={self.received} tx={self.sent} ticks={st.ticks} "
                 f"late={st.late_ticks} frame_errors={errs} missed={self.core.missed_frames} "
-                f"tx_errors={self.tx_errors}{est}" + (" | " + "; ".join(faults) if faults else ""))
+                f"kernel_drops={self.core.kernel_drops} tx_errors={self.tx_errors}{est}" + (" | " + "; ".join(faults) if faults else ""))
 
     def _housekeeping(self) -> None:
         kd = self.kernel_drops

@@ -217,6 +217,7 @@ class McapRecorder:
         self._file: _File | None = None
         self._dropping_since = 0.0
         self._next_retry = 0.0
+        self._recovering = False  # a new file after an error: recovered once data has been flushed to it
 
     # --- loop side -----------------------------------------------------------------------------
     def put(self, rec: tuple) -> None:
@@ -298,6 +299,10 @@ class McapRecorder:
         except Exception as exc:  # noqa: BLE001
             self._failed(exc, "cannot open a new recording")
             return
+        self._recovering = True  # still ERROR until data is on disk (a nearly full disk takes a header only)
+
+    def _recovered(self) -> None:
+        self._recovering = False
         log.info("recorder: recording again to %s (after: %s; %d records lost so far)", self._file.path,
                  self.error, self.lost)
         self.error = None
@@ -354,6 +359,8 @@ class McapRecorder:
                 if now - last_flush >= flush_s:
                     self._file.flush()
                     last_flush = now
+                    if self._recovering and self._file.seq:  # data of the new file is on disk
+                        self._recovered()
                     if self._rotate_due():
                         self._file.close()
                         self._file = None

@@ -100,7 +100,7 @@ def test_canplayer_in_serve_estimates_candump_out(traffic_log, tmp_path):
     again = replay_file(str(recording), ReplayOptions(out_dir=str(tmp_path / "replay2")))
     replayed = [(d["id"], d["data"]) for _, _, d in
                 iter_messages(tmp_path / "replay2" / f"{recording.stem}.replay.mcap", {"/can/tx"})]
-    est = lambda rows: [r for r in rows if r[0] != 0x3AF]  # noqa: E731 (status carries live loop health)
+    est = lambda rows: [r for r in rows if r[0] not in (0x3AE, 0x3AF)]  # noqa: E731 (live loop/bus health)
     assert est(replayed)[: len(est(sent))] == est(sent)
 
 
