@@ -80,7 +80,7 @@ rundir=$(sed -n 's/.*brakesense.rundir=\([^ ]*\).*/\1/p' /proc/cmdline)
 mount -t 9p -o trans=virtio,version=9p2000.L,msize=512000,cache=loose hostroot /mnt || { echo "vcan-vm guest: 9p mount failed"; poweroff -f; }
 mount -t proc proc /mnt/proc && mount -t sysfs sys /mnt/sys && mount -o bind /dev /mnt/dev
 mkdir -p /dev/shm /dev/pts
-mount -t tmpfs tmp /mnt/tmp && mount -t tmpfs shm /mnt/dev/shm && mount -t devpts pts /mnt/dev/pts
+mount -t tmpfs shm /mnt/dev/shm && mount -t devpts pts /mnt/dev/pts && mkdir -p /mnt/dev/shm/tmp
 chroot /mnt /bin/bash "$rundir/guest.sh" > /dev/console 2>&1
 echo "$?" > "/mnt$rundir/rc.guest"
 sync
@@ -93,13 +93,13 @@ INIT
   rm -rf "$work"
 fi
 
-# The run directory must not be under /tmp: the guest mounts its own tmpfs there (AF_UNIX sockets and
-# FIFOs do not work on 9p).
 rundir=$(mktemp -d /var/tmp/brakesense-vcan.XXXXXX)
 trap 'rm -rf "$rundir"' EXIT
 {
   echo '#!/bin/bash'
-  echo 'export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin TMPDIR=/tmp HOME=/root'
+  # temporary files on a guest tmpfs (AF_UNIX sockets and FIFOs do not work on 9p); not over /tmp, which
+  # may hold the checkout itself
+  echo 'export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin TMPDIR=/dev/shm/tmp HOME=/root'
   echo 'export BRAKESENSE_IN_VCAN_VM=1 PYTHONDONTWRITEBYTECODE=1'
   echo 'ip link set lo up'
   echo 'sysctl -qw net.core.rmem_default=4194304 net.core.rmem_max=8388608'
