@@ -184,13 +184,19 @@ def _series(decoded, name: str, keys: list[str]):
 
 
 def evaluate(decoded, run) -> dict:
-    """Metrics of the estimates as decoded from the bus vs the run's truth (at the frames' data times)."""
+    """Metrics of the estimates as decoded from the bus vs the run's truth, sampled at the frames' data times,
+    with the same definitions as ``brakesense evaluate`` (brakesense.evaluation.metrics)."""
+    from brakesense.evaluation.metrics import braking_phase, correlation, mae, nrmse
+
     dt = float(run.t_s[1] - run.t_s[0])
     n = run.n
+
+    def at(t_us):
+        return np.clip(np.round(t_us * 1e-6 / dt).astype(int), 0, n - 1)
+
     out: dict = {}
     t, v = _series(decoded, "BS_Mass", ["Mass", "MassValid", "Mode", "BrakeActive"])
     if len(t):
-        k = np.clip(np.round(t * 1e-6 / dt).astype(int), 0, n - 1)
         m_true = float(run.truth["mass_kg"][0])
         valid = v["MassValid"] > 0.5
         out["mass_true_kg"] = m_true
@@ -202,29 +208,28 @@ def evaluate(decoded, run) -> dict:
         out["modes"] = {int(m): int(c) for m, c in zip(*np.unique(v["Mode"][np.isfinite(v["Mode"])], return_counts=True))}
     t, v = _series(decoded, "BS_BrakeForce", [f"Fx_{w}" for w in WHEELS])
     if len(t):
-        k = np.clip(np.round(t * 1e-6 / dt).astype(int), 0, n - 1)
-        brake = (run.sensors["p_master_Pa"][k] > 1.0e5) & (run.truth["vx_mps"][k] > 5.0 / 3.6)
+        k = at(t)
+        brake = braking_phase(run.sensors["p_master_Pa"][k], run.truth["vx_mps"][k])
         fx_true = run.truth["fx_N"][k]
         wheels = {}
         for i, w in enumerate(WHEELS):
-            est = np.nan_to_num(v[f"Fx_{w}"][brake])
+            est = np.nan_to_num(v[f"Fx_{w}"][brake])  # what the system outputs counts, invalid included
             tru = fx_true[brake, i]
-            if len(tru) > 2 and np.std(est) > 0 and np.std(tru) > 0:
-                corr = float(np.corrcoef(est, tru)[0, 1])
-                nrmse = float(np.sqrt(np.mean((est - tru) ** 2)) / (np.max(tru) - np.min(tru)))
-                wheels[w] = {"fx_corr": round(corr, 4), "fx_nrmse": round(nrmse, 4)}
+            corr, err = correlation(tru, est), nrmse(tru, est)
+            if math.isfinite(corr):
+                wheels[w] = {"fx_corr": round(corr, 4), "fx_nrmse": round(err, 4)}
         out["brake_samples"] = int(brake.sum())
         out["wheels"] = wheels
     t, v = _series(decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS] + [f"MuValid_{w}" for w in WHEELS])
     t2, v2 = _series(decoded, "BS_Mass", ["Mode"])
     if len(t) and len(t) == len(t2):
-        k = np.clip(np.round(t * 1e-6 / dt).astype(int), 0, n - 1)
+        k = at(t)
         est_mode = v2["Mode"] == 5  # BRAKE_ESTIMATING
         for i, w in enumerate(WHEELS):
             sel = est_mode & (v[f"MuValid_{w}"] > 0.5) & np.isfinite(v[f"Mu_{w}"])
             if sel.any():
-                mae = float(np.mean(np.abs(v[f"Mu_{w}"][sel] - run.truth["mu"][k[sel], i])))
-                out.setdefault("wheels", {}).setdefault(w, {})["mu_mae"] = round(mae, 4)
+                err = mae(run.truth["mu"][k[sel], i], v[f"Mu_{w}"][sel])
+                out.setdefault("wheels", {}).setdefault(w, {})["mu_mae"] = round(err, 4)
     return out
 
 
