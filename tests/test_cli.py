@@ -50,3 +50,12 @@ def test_tire_map_command_rebuilds_the_shipped_map_exactly(tmp_path):
     built, shipped = TireMap.load(out), TireMap.load()
     np.testing.assert_array_equal(built.fx0, shipped.fx0)
     np.testing.assert_array_equal(built.fz, shipped.fz)
+
+
+def test_the_daemon_never_imports_training_or_plotting_libraries():
+    code = ("import sys\nfrom brakesense.cli import main\n"
+            "main(['serve', '--interface', 'virtual', '--channel', 'no-torch', '--duration', '0.3'])\n"
+            "bad = [m for m in ('torch', 'onnx', 'matplotlib') if m in sys.modules]\n"
+            "assert not bad, bad\nprint('ok')\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr
