@@ -19,12 +19,14 @@ Per tick:
 
 Friction between windows, and before the first window of a braking: the last ANN output is held and
 reported with its age (``mu_age_s``); it counts as valid while younger than ``mu_valid_max_age_s``. The
-brake force uses the held value while valid, otherwise the prior ``mu_prior`` (default 1.0 = mu0, i.e. the
-reference tire itself). Why a high prior: with the similarity method ``F = mu FX0(sigma/mu)`` is
-independent of mu while ``sigma/mu`` is in the linear part of the curve, so a prior above the true mu is
-exact at small slip and only over-estimates once the real tire saturates; a prior below the true mu is
-wrong as soon as ``sigma/mu`` leaves the linear range (it clamps at p = 1.02 and caps the force at
-``mu_prior * Fz``). Those ticks carry ``WheelFlag.MU_PRIOR``.
+brake force uses the held value while valid, otherwise a bound from what the car is doing:
+``max(|ax|/g, |sigma_i|/p_peak)`` within ``[mu_min, mu_prior]`` (``mu_prior`` default 1.0 = mu0). With the
+similarity method ``F = mu FX0(sigma/mu)`` is independent of mu while ``sigma/mu`` is in the linear part of
+the curve, so a mu above the true one is exact at small slip and over-estimates once the real tire saturates
+(mu0 itself doubled the force of an ice braking until the first window); a mu below the true one caps the
+force at ``mu * Fz``. The car cannot decelerate harder than its mean friction allows (|ax|/g) and an
+ABS-controlled wheel sits near its peak slip, which scales with mu (|sigma|/p_peak): the larger of the two is a
+lower bound that keeps the linear range exact. Those ticks carry ``WheelFlag.MU_PRIOR``.
 
 Modes (:class:`Mode`, one per tick, first match wins):
 
