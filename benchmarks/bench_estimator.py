@@ -48,6 +48,39 @@ def percentiles(ns: np.ndarray) -> tuple[float, float, float]:
     return float(np.percentile(us, 50)), float(np.percentile(us, 99)), float(us.max())
 
 
+
+def _baseline(s: SensorSample) -> float:
+    return s.vx_mps * 2.0
+
+
+def time_steps(est: Estimator, samples: list[SensorSample], repeat: int, skip: int = 1000):
+    """Time ``est.step`` and a trivial baseline tick by tick, interleaved, ``repeat`` times; keep the run with
+    the lowest p99. Returns (step percentiles, baseline percentiles, step ns [T], ANN-tick mask [T], modes [T])
+    without the first ``skip`` warm-up ticks."""
+    clock = time.perf_counter_ns
+    best = None
+    for _ in range(repeat):
+        est.reset()
+        step = est.step
+        t_est = np.empty(len(samples), np.int64)
+        t_base = np.empty(len(samples), np.int64)
+        modes = np.empty(len(samples), np.int8)
+        ann_ticks = np.zeros(len(samples), bool)
+        for k, s in enumerate(samples):
+            t0 = clock()
+            e = step(s)
+            t1 = clock()
+            _baseline(s)
+            t2 = clock()
+            t_est[k] = t1 - t0
+            t_base[k] = t2 - t1
+            modes[k] = e.state
+            ann_ticks[k] = e.window_ready
+        pe, pb = percentiles(t_est[skip:]), percentiles(t_base[skip:])
+        if best is None or pe[1] < best[0][1]:
+            best = (pe, pb, t_est[skip:], ann_ticks[skip:], modes[skip:])
+    return best
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, default=None)
@@ -78,33 +111,7 @@ def main() -> None:
     gc.collect()
     gc.freeze()
 
-    def baseline(s: SensorSample) -> float:
-        return s.vx_mps * 2.0
-
-    best = None
-    for r in range(args.repeat):
-        est.reset()
-        step = est.step
-        t_est = np.empty(len(samples), np.int64)
-        t_base = np.empty(len(samples), np.int64)
-        modes = np.empty(len(samples), np.int8)
-        ann_ticks = np.zeros(len(samples), bool)
-        for k, s in enumerate(samples):
-            t0 = clock()
-            e = step(s)
-            t1 = clock()
-            baseline(s)
-            t2 = clock()
-            t_est[k] = t1 - t0
-            t_base[k] = t2 - t1
-            modes[k] = e.state
-            ann_ticks[k] = e.window_ready
-        skip = 1000  # warm-up
-        pe = percentiles(t_est[skip:])
-        pb = percentiles(t_base[skip:])
-        if best is None or pe[1] < best[0][1]:
-            best = (pe, pb, t_est[skip:], ann_ticks[skip:], modes[skip:])
-    pe, pb, t_est, ann_ticks, modes = best
+    pe, pb, t_est, ann_ticks, modes = time_steps(est, samples, args.repeat)
     ann = FrictionANN(model)
     t_ann = []
     for _ in range(5000):

@@ -188,31 +188,9 @@ def bench_estimator(d: Data, quick: bool) -> None:
     samples = be.synthetic_samples(ticks, p, np.random.default_rng(0))
     gc.collect()
     gc.freeze()
-    clock = time.perf_counter_ns
 
-    def baseline(s):
-        return s.vx_mps * 2.0
-
-    best = None
-    for _ in range(2 if quick else 3):
-        est.reset()
-        step = est.step
-        te = np.empty(ticks, np.int64)
-        tb = np.empty(ticks, np.int64)
-        ann = np.zeros(ticks, bool)
-        for k, s in enumerate(samples):
-            t0 = clock()
-            e = step(s)
-            t1 = clock()
-            baseline(s)
-            t2 = clock()
-            te[k] = t1 - t0
-            tb[k] = t2 - t1
-            ann[k] = e.window_ready
-        pe, pb = be.percentiles(te[1000:]), be.percentiles(tb[1000:])
-        if best is None or pe[1] < best[0][1]:
-            best = (pe, pb, ann[1000:], te[1000:] / 1e3)
-    pe, pb, ann, te_us = best
+    pe, pb, t_ns, ann, _modes = be.time_steps(est, samples, 2 if quick else 3)
+    te_us = t_ns / 1e3
     # allocation per tick: tracemalloc peak above the level before the step (transient bytes), and the
     # net change of live blocks over the run (sys.getallocatedblocks), on a separate pass (tracemalloc is slow)
     est.reset()

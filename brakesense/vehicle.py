@@ -176,9 +176,3 @@ def empty_static_deflections(p: VehicleParams) -> np.ndarray:
 
     return static_spring_deflections(p, payload_kg=0.0, payload_xyz_m=(0.0, 0.0, 0.0))
 
-
-def with_calibration(p: VehicleParams) -> VehicleParams:
-    """Copy of ``p`` with ``s0_m`` set from its own static equilibrium."""
-    from dataclasses import replace
-
-    return replace(p, s0_m=tuple(float(v) for v in empty_static_deflections(p)))

@@ -47,8 +47,6 @@ HEADING_GAIN = 6.0  # [rad SWA / rad heading error] driver counter-steer when ho
 YAW_RATE_GAIN = 1.5  # [rad SWA / (rad/s)]
 SWA_LIMIT_RAD = np.radians(180.0)
 
-WHEEL_SIGNALS = {"omega_radps", "p_wheel_Pa", "defl_m", "fx_N", "fy_N", "fz_N", "mu", "slip", "kappa", "abs_active"}
-
 
 @dataclass
 class RunResult:
