@@ -52,25 +52,6 @@ class ReplaySummary:
         return asdict(self)
 
 
-class _SyncRecorder:
-    """The service recorder's file format, written synchronously: offline replay must not drop records."""
-
-    def __init__(self, path: Path, metadata: dict[str, str]) -> None:
-        from brakesense.service.recorder import _File
-
-        self.file = _File(path, 64 * 1024, metadata)
-        self.dropped = 0
-        self.state = 1  # RecorderState.RECORDING
-
-    def put(self, rec: tuple) -> None:
-        from brakesense.service.recorder import _to_json
-
-        self.file.write(*_to_json(rec))
-
-    def close(self) -> None:
-        self.file.close()
-
-
 def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySummary:
     """Replay one file through the service core; never raises for a damaged file (see the summary)."""
     from brakesense.service.config import load_config
@@ -85,7 +66,9 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySu
     recorder = None
     if out_dir is not None and options.mcap:
         mcap_path = out_dir / f"{src.stem}.replay.mcap"
-        recorder = _SyncRecorder(mcap_path, {"source": str(src), "config": options.config, "tool": "brakesense replay"})
+        from brakesense.service.recorder import SyncRecorder
+
+        recorder = SyncRecorder(mcap_path, {"source": str(src), "config": options.config, "tool": "brakesense replay"})
         summary.outputs.append(str(mcap_path))
     core = ServiceCore(cfg, recorder=recorder)
     out: list = []

@@ -426,6 +426,23 @@ def read_frames(path: str | Path):
             yield Advance(int(d["t_us"]))
 
 
+class SyncRecorder:
+    """The recorder's file format written synchronously, same ``put`` as :class:`McapRecorder`: for offline
+    replay, which must not drop records and has no loop to protect from the disk."""
+
+    dropped = 0
+    state = RecorderState.RECORDING
+
+    def __init__(self, path: str | Path, metadata: dict | None = None, chunk_size: int = 64 * 1024) -> None:
+        self.file = _File(Path(path), chunk_size, {k: str(v) for k, v in (metadata or {}).items()})
+
+    def put(self, rec: tuple) -> None:
+        self.file.write(*_to_json(rec))
+
+    def close(self) -> None:
+        self.file.close()
+
+
 def write_frames(path: str | Path, frames, metadata: dict | None = None, topic_kind: str = "rx") -> None:
     """A small MCAP with frames on ``/can/rx`` (or ``/can/tx``), synchronous (simulator, tests)."""
     f = _File(Path(path), 64 * 1024, dict(metadata or {}))
