@@ -41,7 +41,7 @@ T_BRAKE = 1.0
 
 
 # The hand-computed checks follow the paper's arithmetic on the bus speed itself: speed filter off.
-PAPER = EstimatorConfig(vx_filter_tau_s=0.0)
+PAPER = EstimatorConfig.paper()
 
 
 def prior_mu(ax, slip):
@@ -187,7 +187,7 @@ def test_inactive_and_invalid_ticks(run):
 
 
 def test_mu_validity_expires_and_prior_returns(model_path):
-    est = Estimator(P, EstimatorConfig(mu_valid_max_age_s=0.5, vx_filter_tau_s=0.0), model_path=model_path)
+    est = Estimator(P, EstimatorConfig.paper(mu_valid_max_age_s=0.5), model_path=model_path)
     t, s = scenario(t_end=2.0)
     s["brake_on"] = (t >= 1.0) & (t < 1.5)  # release after 0.5 s, keep rolling
     out = run_offline(est, s)

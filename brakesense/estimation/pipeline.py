@@ -63,6 +63,7 @@ from pathlib import Path
 import numpy as np
 
 from brakesense.estimation.brake_force import MU_MIN, P_MAX, BrakeForceModel
+from brakesense.estimation.force_balance import ForceBalance, ForceBalanceConfig
 from brakesense.estimation.friction import (
     DEFAULT_FEATURES,
     DEFAULT_MODEL_PATH,
@@ -108,6 +109,7 @@ class WheelFlag(IntFlag):
     LOW_SPEED = 16  # max(r omega, V_wx) < slip_v_min: slip reported as 0
     WHEEL_SPEED_IMPLAUSIBLE = 32  # stuck, or far from the other wheels: this wheel's estimates are invalid
     DEFLECTION_IMPLAUSIBLE = 64  # deflection outside the suspension travel: this wheel's estimates are invalid
+    FORCE_BALANCED = 128  # the brake force was scaled to the accelerometer's total (force_balance module)
 
 
 @dataclass(frozen=True)
@@ -128,11 +130,26 @@ class EstimatorConfig:
     # force noise in the tire's linear range; filtered it is ~10x less. The accelerometer's pitch error
     # (~0.3 m/s^2 in hard braking) biases the speed by only bias*tau = 0.015 m/s. 0 disables the filter.
     vx_filter_tau_s: float = 0.05
+    # Low-pass on the slip that goes into the brake force (Algorithm 3), not into the friction windows (the
+    # ANN was trained on eq. 2 slip). Wheel-speed noise (~0.05 rad/s) is ~0.1 % of slip at 100 km/h but
+    # ~1 % at 10 km/h, where it makes the force estimate of a lightly loaded wheel mostly noise; 3 ms
+    # halves it and lags an ABS cycle (~70 ms) by a few degrees. 0 disables the filter.
+    slip_filter_tau_s: float = 0.003
     p_max: float = P_MAX  # Alg. 3 line 7 slip clamp
     mu_min: float = MU_MIN  # floor for mu in eq. 26
     mass: MassConfig = field(default_factory=MassConfig)
     friction: FrictionWindowConfig = field(default_factory=FrictionWindowConfig)
     plausibility: PlausibilityConfig = field(default_factory=PlausibilityConfig)
+    force_balance: ForceBalanceConfig = field(default_factory=ForceBalanceConfig)
+
+    @classmethod
+    def paper(cls, **overrides) -> "EstimatorConfig":
+        """The paper's algorithms without brakesense's additions: no speed or slip filter, no force balance,
+        mass updated at any acceleration below 10 km/h. For comparisons and for checking the equations."""
+        kw = dict(vx_filter_tau_s=0.0, slip_filter_tau_s=0.0, force_balance=ForceBalanceConfig(enabled=False),
+                  mass=MassConfig(accel_max_mps2=INF))
+        kw.update(overrides)
+        return cls(**kw)
 
     def __post_init__(self) -> None:
         for name in ("dt_s", "mu0", "mu_prior", "mu_valid_max_age_s", "p_max", "mu_min"):
@@ -212,6 +229,7 @@ _F_FZ_EXTRAPOLATED = int(WheelFlag.FZ_EXTRAPOLATED)
 _F_LOW_SPEED = int(WheelFlag.LOW_SPEED)
 _F_SPEED_BAD = int(WheelFlag.WHEEL_SPEED_IMPLAUSIBLE)
 _F_DEFL_BAD = int(WheelFlag.DEFLECTION_IMPLAUSIBLE)
+_F_BALANCED = int(WheelFlag.FORCE_BALANCED)
 _NAN4 = (NAN, NAN, NAN, NAN)
 
 ESTIMATE_FIELDS = tuple(f.name for f in fields(Estimate))
@@ -252,6 +270,10 @@ class Estimator:
         self._p_peak = self.tire_map.peak_slip()
         tau = cfg.vx_filter_tau_s
         self._vx_alpha = 1.0 if not tau > 0 else min(1.0, self.dt / tau)
+        tau = cfg.slip_filter_tau_s
+        self._slip_alpha = 1.0 if not tau > 0 else min(1.0, self.dt / tau)
+        self._slip_f = [NAN, NAN, NAN, NAN]
+        self.balance = ForceBalance(vehicle, self.dt, cfg.force_balance) if cfg.force_balance.enabled else None
         pc = cfg.plausibility
         self.plaus = (WheelPlausibility(vehicle, self.dt, pc, self.mass.nominal_kg) if pc.enabled else None)
         self._mu_max = pc.mu_max
@@ -284,6 +306,9 @@ class Estimator:
         """Forget everything (mass back to nominal, no friction estimate, tick counter 0)."""
         self._tick = 0
         self._vx_f = NAN
+        self._slip_f[:] = _NAN4
+        if self.balance is not None:
+            self.balance.reset()
         self.mass.reset()
         self.averager.reset()
         self._mu = [NAN, NAN, NAN, NAN]
@@ -359,6 +384,14 @@ class Estimator:
         bad = wbad | dbad
         slip = kin.slip
         fz = kin.loads(mass, ax, ay)
+        sf = self._slip_f
+        a = self._slip_alpha
+        for i in range(4):
+            f = sf[i]
+            sf[i] = slip[i] if f != f else f + a * (slip[i] - f)
+        balance = self.balance
+        if balance is not None:
+            balance.update(ax)
 
         avg = self.averager
         ready = avg.update(vx, slip, brake, steering_ok, ax)
@@ -404,20 +437,24 @@ class Estimator:
             if ok:
                 used[i] = mu[i]
             else:
-                si = slip[i]
+                si = sf[i]
                 b = (-si if si < 0.0 else si) / p_peak
                 b = bound if bound > b else b
                 used[i] = prior if b > prior else (b if b > cfg.mu_min else cfg.mu_min)
                 flags[i] |= _F_MU_PRIOR
 
         if brake:
-            fx = self.brake_model.update(fz, slip, used)
+            fx = self.brake_model.update(fz, sf, used)
             clamped = self.brake_model.clamped
             for i in range(4):
                 if clamped[i]:
                     flags[i] |= _F_SLIP_CLAMPED
                 if fx[i] > 0.0:  # a braked wheel (no drive torque) cannot push: positive slip here is noise
                     fx[i] = 0.0
+            # the total is attributable only when every wheel's share is believable
+            if balance is not None and steering_ok and not bad and balance.scale(fx, mass, vx) != 1.0:
+                for i in range(4):
+                    flags[i] |= _F_BALANCED
             e.fx_N[:] = fx
             fxv = steering_ok
         else:
@@ -482,6 +519,9 @@ class Estimator:
     def _invalid(self, e: Estimate, k: int) -> Estimate:
         self.averager.interrupt()
         self._vx_f = NAN  # restart the speed filter from the bus speed when the inputs return
+        self._slip_f[:] = _NAN4
+        if self.balance is not None:
+            self.balance.reset()
         e.state = Mode.INVALID_INPUT
         e.window_ready = False
         e.v0_mps = self.averager.v0

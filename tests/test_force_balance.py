@@ -1,0 +1,101 @@
+"""Force balance (brakesense.estimation.force_balance): sum of the brake forces = m a_x + air drag."""
+
+import math
+
+import numpy as np
+import pytest
+
+from brakesense.estimation.force_balance import ForceBalance, ForceBalanceConfig
+from brakesense.estimation.friction import ConstantFriction
+from brakesense.estimation.pipeline import Estimator, EstimatorConfig, WheelFlag, run_offline
+from brakesense.vehicle import VehicleParams
+
+P = VehicleParams()
+DRAG_20 = 0.5 * P.air_density_kg_m3 * P.cd_a_m2 * 20.0**2  # air drag at 20 m/s [N]
+
+
+def balance(**kw) -> ForceBalance:
+    fb = ForceBalance(P, 0.001, ForceBalanceConfig(tau_s=0.0, **kw))
+    fb.update(-2.0)
+    return fb
+
+
+def test_scales_to_the_accelerometer_total_by_hand():
+    fb = balance()
+    fx = [-1000.0, -1000.0, -500.0, -500.0]
+    r = fb.scale(fx, 1500.0, 20.0)
+    want = 1500.0 * -2.0 + DRAG_20  # -2841.6 N: drag decelerates the car without any tire force
+    assert r == pytest.approx(want / -3000.0, rel=1e-12)
+    assert sum(fx) == pytest.approx(want, rel=1e-12)
+    assert fx[0] / fx[2] == pytest.approx(2.0)  # the split between the wheels is kept
+    assert fb.ratio == r
+
+
+@pytest.mark.parametrize("have, expect", [(-1000.0, 2.0), (-20000.0, 0.5)])
+def test_factor_is_limited(have, expect):
+    fb = balance()
+    fx = [have / 4] * 4
+    assert fb.scale(fx, 1500.0, 0.0) == expect
+    assert sum(fx) == pytest.approx(have * expect)
+
+
+@pytest.mark.parametrize("ax, fx, why", [
+    (0.3, [-100.0] * 4, "accelerating: the brake forces do not make the total"),
+    (-2.0, [-50.0] * 4, "estimated total below min_total_N: nothing to divide by"),
+    (-0.1, [-500.0] * 4, "accelerometer total below min_total_N"),
+    (math.nan, [-500.0] * 4, "no accelerometer"),
+])
+def test_no_scaling(ax, fx, why):
+    fb = ForceBalance(P, 0.001, ForceBalanceConfig(tau_s=0.0))
+    fb.update(ax)
+    before = list(fx)
+    assert fb.scale(fx, 1500.0, 0.0) == 1.0, why
+    assert fx == before and fb.ratio == 1.0
+
+
+def test_accelerometer_low_pass_starts_at_the_first_sample():
+    fb = ForceBalance(P, 0.001, ForceBalanceConfig(tau_s=0.004))
+    fb.update(-8.0)
+    assert fb.ax_f == -8.0
+    fb.update(0.0)
+    assert fb.ax_f == pytest.approx(-8.0 * (1 - 0.25))
+    fb.reset()
+    assert math.isnan(fb.ax_f) and fb.ratio == 1.0
+
+
+@pytest.mark.parametrize("kw", [dict(tau_s=-1.0), dict(min_total_N=0.0), dict(ratio_min=1.5), dict(ratio_max=0.9)])
+def test_bad_config_says_what_is_allowed(kw):
+    with pytest.raises(ValueError, match="ForceBalanceConfig: need"):
+        ForceBalanceConfig(**kw)
+
+
+def _braking(n=400, wheel_nan=False):
+    v = 20.0 - 5.0 * np.arange(n) * 0.001
+    om = np.repeat((v * 0.97 / P.r_eff_m)[:, None], 4, axis=1)
+    if wheel_nan:
+        om[:, 3] *= 2.0  # a wheel twice as fast as the other three: implausible
+    return {"vx_mps": v, "ax_mps2": np.full(n, -5.0), "ay_mps2": np.zeros(n), "yaw_rate_radps": np.zeros(n),
+            "swa_rad": np.zeros(n), "omega_radps": om, "brake_on": np.ones(n, bool)}
+
+
+def test_estimator_forces_add_up_to_m_ax_plus_drag():
+    est = Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.3))  # mu far too low: forces capped low
+    out = run_offline(est, _braking())
+    k = 300
+    vx = 20.0 - 5.0 * k * 0.001  # no noise: the filtered speed is the bus speed
+    assert np.all(out["wheel_flags"][k] & WheelFlag.FORCE_BALANCED)
+    assert out["fx_N"][k].sum() == pytest.approx(out["mass_kg"][k] * -5.0 + 0.5 * P.air_density_kg_m3 * P.cd_a_m2
+                                                 * vx**2, rel=1e-9)
+
+
+def test_paper_config_does_not_balance():
+    out = run_offline(Estimator(P, EstimatorConfig.paper(), ann=ConstantFriction(0.3)), _braking())
+    assert not np.any(out["wheel_flags"] & WheelFlag.FORCE_BALANCED)
+
+
+def test_no_balance_when_a_wheel_is_implausible():
+    out = run_offline(Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.3)), _braking(wheel_nan=True))
+    k = 300
+    assert out["wheel_flags"][k, 3] & WheelFlag.WHEEL_SPEED_IMPLAUSIBLE
+    assert not np.any(out["wheel_flags"][k] & WheelFlag.FORCE_BALANCED)
+    assert np.isnan(out["fx_N"][k, 3]) and np.all(np.isfinite(out["fx_N"][k, :3]))
