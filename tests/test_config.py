@@ -87,6 +87,22 @@ def test_shipped_config():
     assert cfg.vehicle == load_vehicle("c_class")
     assert cfg.inputs["wheel_speed_FL"].timeout_ms == 30.0  # 3 x the DBC's 10 ms cycle
     assert cfg.inputs["deflection_FL"].timeout_ms == 60.0
+    assert cfg.method == "brakesense"
+
+
+def test_estimator_method_selects_the_papers_algorithms():
+    from brakesense.estimation import EstimatorConfig
+    from brakesense.service.core import estimator_config
+
+    ours = estimator_config(load_config())
+    assert ours.force_balance.enabled and ours.mu_filter_tau_s > 0
+    assert ours.brake_pressure_threshold_Pa == pytest.approx(1.0 * BAR)  # from the shipped file
+    paper = estimator_config(cfg_with(**{"estimator.method": "paper"}))
+    ref = EstimatorConfig.paper()
+    assert not paper.force_balance.enabled
+    assert (paper.vx_filter_tau_s, paper.slip_filter_tau_s, paper.mu_filter_tau_s) == (0.0, 0.0, 0.0)
+    assert paper.mass.accel_max_mps2 == ref.mass.accel_max_mps2 and paper.mass.nominal_kg == ours.mass.nominal_kg
+    assert paper.brake_pressure_threshold_Pa == ours.brake_pressure_threshold_Pa
 
 
 def test_unit_conversions():
@@ -155,6 +171,7 @@ BAD = [
     ({"service.tick_ms": 0}, "tick_ms must be between 1 and 10"),
     ({"record.chunk_kib": 1}, "chunk_kib must be"),
     ({"estimator.mu_prior": 0}, "mu_prior must be"),
+    ({"estimator.method": "carsim"}, r"method = 'carsim'; use one of \['brakesense', 'paper'\]"),
 ]
 
 

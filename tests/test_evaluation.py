@@ -196,25 +196,15 @@ def _fig15():
 
 
 @needs_model
-@pytest.mark.xfail(strict=True, reason=(
-    "paper's own minimum (0.87) not reached on fig15 with the current estimation core: measured FL 0.64 "
-    "FR 0.59 RL 0.27 RR 0.16. Even with the true friction the current estimator reaches only 0.52-0.75 "
-    "here (flat true force under ABS + rear select-low; prior mu=1 before the first window; slip guard). "
-    "See the evaluation report for the proposed estimation changes; remove this marker when it passes."))
-def test_fig15_correlation_at_least_the_papers_minimum():
-    ev = _fig15()
-    corr = {w: ev.metrics[w]["corr"] for w in WHEELS}
-    assert min(corr.values()) >= PAPER_MIN_CORRELATION, corr
-
-
-@needs_model
-def test_fig15_no_regression_below_current_level():
-    """Guard at the level measured with the shipped model (see the xfail test above for the paper's 0.87)."""
+def test_fig15_split_mu_correlation_at_least_the_papers_minimum():
+    """Split mu 0.7/0.5 with ABS: the hardest paper scenario; the paper's own minimum (0.87) on every wheel."""
     ev = _fig15()
     assert set(PAPER_CORRELATION["fig15_split_mu_07_05"]) == set(WHEELS)
+    corr = {w: ev.metrics[w]["corr"] for w in WHEELS}
+    assert min(corr.values()) >= PAPER_MIN_CORRELATION, corr
     for w in WHEELS:
-        assert ev.metrics[w]["corr"] >= 0.05, (w, ev.metrics[w]["corr"])  # measured 0.16 (RR) ... 0.64 (FL)
         assert ev.metrics[w]["paper_corr"] == PAPER_CORRELATION["fig15_split_mu_07_05"][w]
+        assert ev.metrics[w]["mu_mae"] <= 0.08, (w, ev.metrics[w]["mu_mae"])
 
 
 @needs_model
@@ -241,4 +231,8 @@ def test_full_evaluation_runs():
     evals = evaluate()
     names = {ev.scenario for ev in evals}
     assert set(PAPER_CORRELATION) <= names and any(n.startswith("eval_") for n in names)
+    for ev in evals:  # every wheel of every paper scenario at least at the paper's own minimum
+        if ev.scenario in PAPER_CORRELATION:
+            for w in WHEELS:
+                assert ev.metrics[w]["corr"] >= PAPER_MIN_CORRELATION, (ev.scenario, w, ev.metrics[w]["corr"])
     assert load_scenario("fig13_mu_transition_1800kg")

@@ -311,3 +311,58 @@ def test_speed_filter_removes_bus_noise_without_bias():
     assert outs[0.0].std() > 2.5 * outs[0.05].std()
     # the bus speed is held for up to 10 ms while the car slows: ~0.03 m/s, i.e. < 0.4 % slip at 7 m/s
     assert outs[0.05].mean() == pytest.approx(-0.05, abs=0.004)
+
+
+class _SequenceFriction(ConstantFriction):
+    """Answers the given values in turn, the same for every wheel."""
+
+    def __init__(self, values):
+        super().__init__()
+        self.values = list(values)
+        self.calls = 0
+
+    def predict_features(self, v0_mps, decel_mps2, slip, mass_kg):
+        v = self.values[min(self.calls, len(self.values) - 1)]
+        self.calls += 1
+        return [v, v, v, v]
+
+
+def test_friction_filter_is_an_ema_over_the_windows_of_a_braking():
+    t, s = scenario(t_end=2.4)
+    answers = [0.8, 0.4, 0.4] + [0.6] * 200
+    est = Estimator(P, EstimatorConfig(mu_filter_tau_s=0.08), ann=_SequenceFriction(answers))  # alpha 0.02/0.08
+    out = run_offline(est, s)
+    ready = np.flatnonzero(out["window_ready"])
+    mu = out["mu"][ready, 0]
+    assert mu[:3] == pytest.approx([0.8, 0.8 + 0.25 * (0.4 - 0.8), 0.7 + 0.25 * (0.4 - 0.7)], abs=1e-12)
+    assert np.all(out["mu_used"][ready[1]:ready[2], 0] == mu[1])  # held between windows
+    # SWA 30 deg for 2.0-2.1 s stops the windows for longer than 2.5 windows: the next one starts afresh
+    after = ready[t[ready] > 2.1][0]
+    assert out["mu"][after, 0] == 0.6
+    raw = run_offline(Estimator(P, EstimatorConfig(mu_filter_tau_s=0.0), ann=_SequenceFriction(answers)), s)
+    assert raw["mu"][ready[:3], 0] == pytest.approx([0.8, 0.4, 0.4])
+
+
+@pytest.mark.parametrize("name", ["vx_filter_tau_s", "slip_filter_tau_s", "mu_filter_tau_s"])
+def test_negative_filter_constant_is_refused(name):
+    with pytest.raises(ValueError, match=f"EstimatorConfig.{name} must be >= 0"):
+        EstimatorConfig(**{name: -0.01})
+
+
+def _slip_step(vx, cfg, n=3):
+    """Filtered slip after ``n`` ticks of a slip step 0 -> -0.05 at constant speed ``vx``."""
+    est = Estimator(P, cfg, ann=ConstantFriction(0.8))
+    for k in range(n + 1):
+        sl = 0.0 if k == 0 else -0.05
+        est.step(SensorSample(vx_mps=vx, ax_mps2=0.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
+                              omega_radps=np.full(4, vx * (1 + sl) / P.r_eff_m), brake_on=True))
+    return est.slip_force[0]
+
+
+def test_slip_filter_time_constant_grows_at_low_speed():
+    cfg = EstimatorConfig(slip_filter_tau_s=0.004, slip_filter_v_ref_mps=5.0)  # alpha 0.25 at >= 5 m/s
+    assert _slip_step(20.0, cfg, 1) == pytest.approx(-0.05 * 0.25, rel=1e-9)
+    assert _slip_step(2.5, cfg, 1) == pytest.approx(-0.05 * 0.125, rel=1e-9)  # tau x 2 at half v_ref
+    assert _slip_step(0.2, cfg, 1) == pytest.approx(-0.05 * 0.025, rel=1e-9)  # at most 10x
+    assert _slip_step(20.0, cfg, 2) == pytest.approx(-0.05 * (1 - 0.75**2), rel=1e-9)
+    assert _slip_step(2.5, EstimatorConfig.paper(), 1) == pytest.approx(-0.05, rel=1e-12)  # no filter

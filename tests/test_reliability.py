@@ -60,6 +60,16 @@ def clean(frames, cfg):
     return run_frames(frames, cfg, ann=ConstantFriction(MU))
 
 
+def unbalanced(frames, cfg):
+    """The clean run without the force balance: what the healthy wheels give while another is implausible (the
+    balance needs all four shares, so it is skipped then; force_balance module)."""
+    from brakesense.estimation.force_balance import ForceBalanceConfig
+    from brakesense.service.core import estimator_config
+
+    ecfg = replace(estimator_config(cfg), force_balance=ForceBalanceConfig(enabled=False))
+    return run_frames(frames, cfg, estimator=Estimator(cfg.vehicle, ecfg, ann=ConstantFriction(MU)))
+
+
 def decode(cfg, out):
     dec = OutputDecoder(cfg)
     rows = [dec.decode(f) for f in out]
@@ -288,9 +298,10 @@ def test_stuck_wheel_speed_invalidates_that_wheel_only(frames, cfg, clean):
     late = (t > t_stuck + 500_000) & (t < 4.3e6)  # detected within 0.5 s (1.5 m/s of deceleration + 0.2 s)
     assert late.sum() > 30
     assert not fxv[late, 0].any() and not muv[late, 0].any() and np.isnan(fx[late, 0]).all()
-    # the other wheels: exactly what they are without the fault
-    assert np.array_equal(fx[:, 1:], fx0[:, 1:], equal_nan=True) and np.array_equal(fxv[:, 1:], fxv0[:, 1:])
-    assert fxv[late, 1:].all()
+    # the other wheels: valid throughout; once the fault is found, exactly their unbalanced values
+    assert np.array_equal(fxv[:, 1:], fxv0[:, 1:]) and fxv[late, 1:].all()
+    fx_nb = _wheel_cols(decode(cfg, unbalanced(frames, cfg)), "Fx")
+    assert np.array_equal(fx[late, 1:], fx_nb[late, 1:])
     early = t < t_stuck
     assert np.array_equal(fx[early], fx0[early], equal_nan=True)
     st = [r.values["ServiceState"] for r in rows if r.name == "BS_Status" and t_stuck + 500_000 < r.t_us < 4.3e6]
@@ -327,7 +338,10 @@ def test_wheel_speed_far_from_the_others_invalidates_it_and_recovers(frames, cfg
     fx, fxv, fx0 = _wheel_cols(rows, "Fx"), _wheel_cols(rows, "FxValid"), _wheel_cols(ref, "Fx")
     sel = (t > t_c + 250_000) & (t < 4.3e6)
     assert sel.sum() > 50 and not fxv[sel, 2].any()
-    assert np.array_equal(fx[:, [0, 1, 3]], fx0[:, [0, 1, 3]], equal_nan=True) and fxv[sel][:, [0, 1, 3]].all()
+    ok = [0, 1, 3]
+    assert np.array_equal(fx[t < t_c], fx0[t < t_c], equal_nan=True) and fxv[sel][:, ok].all()
+    fx_nb = _wheel_cols(decode(cfg, unbalanced(frames, cfg)), "Fx")
+    assert np.array_equal(fx[sel][:, ok], fx_nb[sel][:, ok])
 
 
 def test_deflection_out_of_range_invalidates_that_wheel_and_holds_the_mass(frames, cfg, clean):

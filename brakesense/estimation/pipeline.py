@@ -13,9 +13,16 @@ Per tick:
    deflections, held otherwise.
 3. Wheel-axle speeds, slip (eqs. 2-6) and loads with the estimated mass (eqs. 7-10), :mod:`.kinematics`.
 4. Friction (Algorithm 2, :mod:`.friction`): brake-window averaging; when a window completes with a
-   non-zero mean deceleration, the ANN gives a new mu for each wheel.
-5. Brake force (eq. 26, Algorithm 3, :mod:`.brake_force`) with the map FX0 (:mod:`.tire_map`) while the
-   brake is applied; 0 when it is not.
+   non-zero mean deceleration, the ANN gives a new mu for each wheel, low-passed over the windows of the
+   braking (``mu_filter_tau_s``).
+5. Brake force (eq. 26, Algorithm 3, :mod:`.brake_force`) with the map FX0 (:mod:`.tire_map`) and the
+   low-passed slip (``slip_filter_tau_s``) while the brake is applied; 0 when it is not. Then the force
+   balance (:mod:`.force_balance`): the four forces scaled by one factor so that they add up to
+   ``m a_x + F_aero``.
+
+Steps 4-5 go beyond the paper in three places, each a config field that :meth:`EstimatorConfig.paper`
+turns off: the slip filter, the friction filter and the force balance (plus the V_x filter of step 3).
+``brakesense evaluate --paper`` scores the paper's algorithms as printed next to the defaults.
 
 Friction between windows, and before the first window of a braking: the last ANN output is held and
 reported with its age (``mu_age_s``); it counts as valid while younger than ``mu_valid_max_age_s``. The
@@ -135,6 +142,15 @@ class EstimatorConfig:
     # ~1 % at 10 km/h, where it makes the force estimate of a lightly loaded wheel mostly noise; 3 ms
     # halves it and lags an ABS cycle (~70 ms) by a few degrees. 0 disables the filter.
     slip_filter_tau_s: float = 0.003
+    # ... and the noise grows as 1/V_x: below this speed the time constant grows as v_ref/V_x (at most 10x,
+    # i.e. 30 ms at 0.5 m/s) [m/s]; 0: a fixed time constant
+    slip_filter_v_ref_mps: float = 5.0
+    # Low-pass on the ANN's friction, over the windows of one braking: under ABS a 20 ms window sees a
+    # different part of the ~70 ms pressure cycle each time, and the network's answer jitters by +-0.05-0.1
+    # with it; F = mu FX0(sigma/mu) near the peak is proportional to that mu. The first window of a braking
+    # (or after a gap of more than 2.5 windows) is taken as it is. 0 disables the filter (Algorithm 2 as
+    # printed). The lag it adds at a road change is mostly taken out by the force balance.
+    mu_filter_tau_s: float = 0.08
     p_max: float = P_MAX  # Alg. 3 line 7 slip clamp
     mu_min: float = MU_MIN  # floor for mu in eq. 26
     mass: MassConfig = field(default_factory=MassConfig)
@@ -144,14 +160,19 @@ class EstimatorConfig:
 
     @classmethod
     def paper(cls, **overrides) -> "EstimatorConfig":
-        """The paper's algorithms without brakesense's additions: no speed or slip filter, no force balance,
+        """The paper's algorithms without brakesense's additions: no speed, slip or friction filter, no force balance,
         mass updated at any acceleration below 10 km/h. For comparisons and for checking the equations."""
-        kw = dict(vx_filter_tau_s=0.0, slip_filter_tau_s=0.0, force_balance=ForceBalanceConfig(enabled=False),
+        kw = dict(vx_filter_tau_s=0.0, slip_filter_tau_s=0.0, slip_filter_v_ref_mps=0.0, mu_filter_tau_s=0.0,
+                  force_balance=ForceBalanceConfig(enabled=False),
                   mass=MassConfig(accel_max_mps2=INF))
         kw.update(overrides)
         return cls(**kw)
 
     def __post_init__(self) -> None:
+        for name in ("vx_filter_tau_s", "slip_filter_tau_s", "slip_filter_v_ref_mps", "mu_filter_tau_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v >= 0):
+                raise ValueError(f"EstimatorConfig.{name} must be >= 0 (0 disables the filter), got {v!r}")
         for name in ("dt_s", "mu0", "mu_prior", "mu_valid_max_age_s", "p_max", "mu_min"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0):
@@ -190,7 +211,7 @@ class Estimate:
     brake_active: bool = False  # brake applied (switch or pressure)
     window_ready: bool = False  # a friction window completed (and the ANN ran) on this tick
     v0_mps: float = NAN  # speed latched at brake onset (NaN when not braking)
-    mu: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # last ANN friction per wheel; NaN: never
+    mu: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # friction per wheel (filtered ANN); NaN: never
     mu_valid: np.ndarray = field(default_factory=lambda: np.zeros(4, bool))
     mu_age_s: np.ndarray = field(default_factory=lambda: np.full(4, INF))  # since the last ANN update [s]
     mu_used: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # mu the brake force used
@@ -273,6 +294,10 @@ class Estimator:
         tau = cfg.slip_filter_tau_s
         self._slip_alpha = 1.0 if not tau > 0 else min(1.0, self.dt / tau)
         self._slip_f = [NAN, NAN, NAN, NAN]
+        self._slip_vref = float(cfg.slip_filter_v_ref_mps)
+        tau = cfg.mu_filter_tau_s
+        self._mu_alpha = 1.0 if not tau > 0 else min(1.0, cfg.friction.window_s / tau)
+        self._mu_gap_ticks = 2.5 * cfg.friction.window_s / self.dt
         self.balance = ForceBalance(vehicle, self.dt, cfg.force_balance) if cfg.force_balance.enabled else None
         pc = cfg.plausibility
         self.plaus = (WheelPlausibility(vehicle, self.dt, pc, self.mass.nominal_kg) if pc.enabled else None)
@@ -281,6 +306,11 @@ class Estimator:
         self.implausible_deflections = 0  # bitmask: deflections outside the suspension travel
         self.estimate = Estimate()
         self.reset()
+
+    @property
+    def slip_force(self) -> tuple[float, float, float, float]:
+        """The low-passed slip per wheel that the last tick's brake force used (``Estimate.slip`` is eq. 2's)."""
+        return tuple(self._slip_f)
 
     def _check_model(self, ann: FrictionModel) -> None:
         cfg = self.config.friction
@@ -386,6 +416,9 @@ class Estimator:
         fz = kin.loads(mass, ax, ay)
         sf = self._slip_f
         a = self._slip_alpha
+        vref = self._slip_vref
+        if vref > 0.0 and vx < vref:
+            a = a * (vx if vx > 0.1 * vref else 0.1 * vref) / vref
         for i in range(4):
             f = sf[i]
             sf[i] = slip[i] if f != f else f + a * (slip[i] - f)
@@ -405,6 +438,9 @@ class Estimator:
             for i in range(4):
                 v = new[i]
                 if 0.0 <= v <= mu_max and not bad >> i & 1:  # False for NaN; not from an implausible wheel
+                    kt = mu_tick[i]
+                    if self._mu_alpha < 1.0 and kt >= 0 and k - kt <= self._mu_gap_ticks:
+                        v = mu[i] + self._mu_alpha * (v - mu[i])
                     mu[i] = v
                     mu_tick[i] = k
                     flags[i] = _F_MU_UPDATED

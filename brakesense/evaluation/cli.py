@@ -1,10 +1,12 @@
 """``brakesense evaluate``: run the paper's validation scenarios (and unseen ones) through the estimator.
 
-    brakesense evaluate [--scenario FILE ...] [--json] [--plots DIR] [--model PATH] [--tire-map PATH]
+    brakesense evaluate [--scenario FILE ...] [--json] [--plots DIR] [--model PATH] [--tire-map PATH] [--paper]
 
 Prints the brake-force table (correlation eq. 29 and NRMSE per scenario and wheel, next to the paper's
 Tables 2-3 and the wheel-dynamics-observer baseline), the mass table and the targets; ``--json`` prints the
-same numbers as ``{scenario: {wheel: {metric: value}, "vehicle": {...}}}`` instead.
+same numbers as ``{scenario: {wheel: {metric: value}, "vehicle": {...}}}`` instead. ``--paper`` scores the
+paper's algorithms as printed (``EstimatorConfig.paper()``: no speed, slip or friction filter, no force balance)
+instead of brakesense's defaults, to show what each adds.
 """
 
 from __future__ import annotations
@@ -29,10 +31,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=Path, help="friction ONNX model (default: the shipped one)")
     p.add_argument("--tire-map", type=Path, help="tire map FX0 (.npz or .csv; default: the shipped one)")
     p.add_argument("--no-baseline", action="store_true", help="skip the wheel-dynamics observer")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper's algorithms as printed (no speed/slip/friction filter, no force balance)")
 
 
 def run(args: argparse.Namespace) -> int:
-    from brakesense.estimation import FrictionModelError, TireMapError
+    from brakesense.estimation import EstimatorConfig, FrictionModelError, TireMapError
     from brakesense.evaluation.evaluate import default_scenarios, evaluate, format_table, to_json
 
     for flag, path in (("--model", args.model), ("--tire-map", args.tire_map)):
@@ -41,14 +45,15 @@ def run(args: argparse.Namespace) -> int:
     scenarios = args.scenario or default_scenarios()
     try:
         evals = evaluate(scenarios, model_path=args.model, tire_map_path=args.tire_map,
-                         with_baseline=not args.no_baseline)
+                         with_baseline=not args.no_baseline, config=EstimatorConfig.paper() if args.paper else None)
     except (FrictionModelError, TireMapError) as exc:
         raise ConfigError(str(exc)) from exc
     if args.json:
         json.dump(to_json(evals), sys.stdout, indent=2, sort_keys=False, allow_nan=False)
         sys.stdout.write("\n")
     else:
-        print(format_table(evals))
+        print(format_table(evals, "the paper's algorithms as printed (EstimatorConfig.paper())") if args.paper
+              else format_table(evals))
     if args.plots is not None:
         from brakesense.evaluation.plots import write_plots
 

@@ -207,14 +207,16 @@ def _f(v, fmt="{:.3f}", width=6) -> str:
     return fmt.format(v).rjust(width)
 
 
-def format_table(evals: Sequence[RunEvaluation]) -> str:
-    """Plain-text tables: brake force (cf. paper Tables 2-3) with the baseline, mass, and the targets."""
+def format_table(evals: Sequence[RunEvaluation], ours: str = "integrated estimator (ANN friction + tire map + "
+                 "force balance)") -> str:
+    """Plain-text tables: brake force (cf. paper Tables 2-3) with the baseline, mass, and the targets; ``ours``
+    says what the ``corr`` column is."""
     lines = []
     force = [ev for ev in evals if ev.has_braking]
     if force:
         w_sc = max(26, max(len(ev.scenario) for ev in force))
         lines.append("Brake force over the braking phase: correlation coefficient (eq. 29) and NRMSE; mu MAE while braking")
-        lines.append("  ours = integrated estimator (ANN friction + tire map); paper = Tables 2/3; "
+        lines.append(f"  corr = {ours}; paper = Tables 2/3; "
                      "WDO = wheel-dynamics observer (pw: wheel pressures, pm: master pressure + lag model)")
         head = (f"{'scenario':<{w_sc}} {'wheel':<5} {'corr':>6} {'paper':>6} {'NRMSE':>6} | "
                 f"{'WDOpw':>6} {'NRMSE':>6} | {'WDOpm':>6} {'NRMSE':>6} | {'muMAE':>6} {'cover':>6} {'MAEall':>6}")

@@ -93,6 +93,7 @@ INPUT_GROUPS = {  # InputStale bit -> inputs (the status frame's bitmask)
 OUTPUT_MESSAGES = ("BS_Mass", "BS_Mu", "BS_BrakeForce", "BS_WheelLoad")
 STATUS_MESSAGE = "BS_Status"
 DIAG_MESSAGE = "BS_Diag"  # optional: sent with BS_Status when the output DBC has it
+ESTIMATOR_METHODS = ("brakesense", "paper")  # [estimator] method
 _INPUT_KEYS = {"message", "signal", "unit", "factor", "offset", "sign", "timeout_ms", "range", "check_range",
                "on_values"}
 
@@ -166,6 +167,7 @@ class ServiceConfig:
     tire_map: Path | None = None
     brake_pressure_threshold_Pa: float = 0.5 * BAR
     mu_prior: float = 1.0
+    method: str = "brakesense"  # or "paper": the paper's algorithms as printed (EstimatorConfig.paper())
     degradations: tuple[str, ...] = ()
 
     @property
@@ -296,7 +298,8 @@ def config_from_dict(data: dict, source: str = "<config>", base_dir: Path | None
     output = _parse_output(_table(data, "output", source), base_dir, inputs, db, f"{source} [output]")
     # estimator
     est = _table(data, "estimator", source)
-    _unknown(est, {"friction_model", "tire_map", "brake_pressure_threshold_bar", "mu_prior"}, f"{source} [estimator]")
+    _unknown(est, {"friction_model", "tire_map", "brake_pressure_threshold_bar", "mu_prior", "method"},
+             f"{source} [estimator]")
     fm = est.get("friction_model")
     fm = _resolve(base_dir, _str(fm, f"{source}: [estimator] friction_model")) if fm is not None else None
     tm = est.get("tire_map")
@@ -304,12 +307,16 @@ def config_from_dict(data: dict, source: str = "<config>", base_dir: Path | None
     thr = _num(est.get("brake_pressure_threshold_bar", 0.5), f"{source}: [estimator] brake_pressure_threshold_bar",
                0.01, 50.0)
     mu_prior = _num(est.get("mu_prior", 1.0), f"{source}: [estimator] mu_prior", 0.05, 2.0)
+    method = est.get("method", "brakesense")
+    if method not in ESTIMATOR_METHODS:
+        raise ConfigError(f"{source}: [estimator] method = {method!r}; use one of {list(ESTIMATOR_METHODS)} "
+                          f"(\"paper\": the paper's algorithms without brakesense's filters and force balance)")
     # recorder
     record = _parse_record(_table(data, "record", source), base_dir, f"{source} [record]")
     cfg = ServiceConfig(source=source, vehicle=vehicle, vehicle_ref=vref, dbc_path=dbc_path, inputs=inputs,
                         nominal_mass_kg=nominal, output=output, record=record, interface=interface, channel=channel,
                         tick_ms=tick_ms, stale_factor=stale_factor, silence_timeout_ms=silence_ms, late_ms=late_ms,
-                        friction_model=fm, tire_map=tm, brake_pressure_threshold_Pa=thr * BAR, mu_prior=mu_prior,
+                        friction_model=fm, tire_map=tm, brake_pressure_threshold_Pa=thr * BAR, mu_prior=mu_prior, method=method,
                         degradations=tuple(degradations))
     return cfg.with_(**overrides) if overrides else cfg
 

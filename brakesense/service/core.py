@@ -251,20 +251,31 @@ class CoreStats:
 _LAG_EDGES_US = (100, 300, 1000, 3000, 10000, 30000, 100000)
 
 
+def estimator_config(cfg: ServiceConfig):
+    """The :class:`~brakesense.estimation.EstimatorConfig` a service configuration asks for ([estimator] table;
+    ``method = "paper"``: the paper's algorithms as printed, :meth:`EstimatorConfig.paper`)."""
+    from brakesense.estimation import EstimatorConfig, MassConfig
+
+    kw = dict(dt_s=cfg.tick_ms * 1e-3, brake_pressure_threshold_Pa=cfg.brake_pressure_threshold_Pa,
+              mu_prior=cfg.mu_prior)
+    if cfg.method == "paper":
+        paper = EstimatorConfig.paper()
+        return EstimatorConfig.paper(**kw, mass=MassConfig(nominal_kg=cfg.nominal_mass_kg,
+                                                           accel_max_mps2=paper.mass.accel_max_mps2))
+    return EstimatorConfig(**kw, mass=MassConfig(nominal_kg=cfg.nominal_mass_kg))
+
+
 def build_estimator(cfg: ServiceConfig, ann=None, tire_map=None):
     """The estimation core for a configuration (friction model and tire map files are read here, once)."""
     from brakesense.estimation import (
         DEFAULT_MODEL_PATH,
         Estimator,
-        EstimatorConfig,
         FrictionModelError,
         FrictionModelNotFound,
-        MassConfig,
         TireMapError,
     )
 
-    ecfg = EstimatorConfig(dt_s=cfg.tick_ms * 1e-3, brake_pressure_threshold_Pa=cfg.brake_pressure_threshold_Pa,
-                           mu_prior=cfg.mu_prior, mass=MassConfig(nominal_kg=cfg.nominal_mass_kg))
+    ecfg = estimator_config(cfg)
     try:
         return Estimator(cfg.vehicle, ecfg, model_path=cfg.friction_model, tire_map_path=cfg.tire_map, ann=ann,
                          tire_map=tire_map)
