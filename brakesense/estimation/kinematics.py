@@ -145,8 +145,8 @@ class WheelKinematics:
     value per wheel; :meth:`loads` fills ``fz`` (eqs. 7-10). Nothing is allocated per call.
     """
 
-    __slots__ = ("r_eff", "inv_ratio", "half_tf", "half_tr", "lf", "v_min", "_c", "v_wx", "slip", "low_speed",
-                 "fz")
+    __slots__ = ("r_eff", "inv_ratio", "half_tf", "half_tr", "lf", "v_min", "_c", "_cm", "v_wx", "slip",
+                 "low_speed", "fz")
 
     def __init__(self, vehicle: VehicleParams, v_min: float = SLIP_V_MIN_MPS) -> None:
         self.r_eff = vehicle.r_eff_m
@@ -157,6 +157,7 @@ class WheelKinematics:
         self.v_min = v_min
         c = _load_coeffs(vehicle)
         self._c = (c["static_f"], c["static_r"], c["long"], c["lat_f"], c["lat_r"])
+        self._cm = (1.0 / (2.0 * vehicle.wheelbase_m), c["lat_f"] / vehicle.hc_m, c["lat_r"] / vehicle.hc_m)
         self.v_wx = [0.0, 0.0, 0.0, 0.0]
         self.slip = [0.0, 0.0, 0.0, 0.0]
         self.low_speed = [True, True, True, True]
@@ -189,6 +190,22 @@ class WheelKinematics:
             else:
                 slip[i] = 0.0
                 low[i] = True
+
+    def loads_from_moments(self, mass: float, mx: float, my: float) -> list[float]:
+        """Eqs. 7-10 with the load-transfer moments ``mx`` = m h_c a_x and ``my`` = m h_c a_y [N m] given
+        (:mod:`.load_transfer`: the moments the struts carry so far) into ``fz`` [N]; returns ``fz``."""
+        sf, sr = self._c[0], self._c[1]
+        lg, lat_f, lat_r = self._cm
+        lf_ = mass * sf - mx * lg
+        lr_ = mass * sr + mx * lg
+        yf = my * lat_f
+        yr = my * lat_r
+        fz = self.fz
+        fz[0] = lf_ - yf
+        fz[1] = lf_ + yf
+        fz[2] = lr_ - yr
+        fz[3] = lr_ + yr
+        return fz
 
     def loads(self, mass: float, ax: float, ay: float) -> list[float]:
         """Eqs. 7-10 into ``fz`` [N]; returns ``fz``."""

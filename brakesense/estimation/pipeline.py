@@ -11,7 +11,8 @@ Per tick:
    with only a brake switch). Input valid = vx, ax, ay, yaw rate, SWA and the four wheel speeds finite.
 2. Mass (Algorithm 1, :mod:`.mass`): updated while V_x < 10 km/h and |SWA| <= 20 deg with finite
    deflections, held otherwise.
-3. Wheel-axle speeds, slip (eqs. 2-6) and loads with the estimated mass (eqs. 7-10), :mod:`.kinematics`.
+3. Wheel-axle speeds, slip (eqs. 2-6) and loads with the estimated mass (eqs. 7-10), :mod:`.kinematics`,
+   the load transfer passed through the sprung mass's pitch and roll (:mod:`.load_transfer`).
 4. Friction (Algorithm 2, :mod:`.friction`): brake-window averaging; when a window completes with a
    non-zero mean deceleration, the ANN gives a new mu for each wheel, low-passed over the windows of the
    braking (``mu_filter_tau_s``).
@@ -20,8 +21,9 @@ Per tick:
    balance (:mod:`.force_balance`): the four forces scaled by one factor so that they add up to
    ``m a_x + F_aero``.
 
-Steps 4-5 go beyond the paper in three places, each a config field that :meth:`EstimatorConfig.paper`
-turns off: the slip filter, the friction filter and the force balance (plus the V_x filter of step 3).
+Steps 3-5 go beyond the paper in four places, each a config field that :meth:`EstimatorConfig.paper`
+turns off: the load-transfer dynamics, the slip filter, the friction filter and the force balance (plus the
+V_x filter of step 3).
 ``brakesense evaluate --paper`` scores the paper's algorithms as printed next to the defaults.
 
 Friction between windows, and before the first window of a braking: the last ANN output is held and
@@ -83,6 +85,7 @@ from brakesense.estimation.friction import (
     ann_inputs,
 )
 from brakesense.estimation.kinematics import SLIP_V_MIN_MPS, WheelKinematics
+from brakesense.estimation.load_transfer import LoadTransfer
 from brakesense.estimation.mass import MassConfig, MassEstimator
 from brakesense.estimation.plausibility import PlausibilityConfig, WheelPlausibility
 from brakesense.estimation.tire_map import DEFAULT_MAP_PATH, TireMap
@@ -151,6 +154,9 @@ class EstimatorConfig:
     # (or after a gap of more than 2.5 windows) is taken as it is. 0 disables the filter (Algorithm 2 as
     # printed). The lag it adds at a road change is mostly taken out by the force balance.
     mu_filter_tau_s: float = 0.08
+    # Loads (eqs. 7-10) with the load transfer passed through the sprung mass's pitch and roll (load_transfer
+    # module): the tire loads lag and overshoot a brake application like the car's do. False: quasi-static.
+    load_dynamics: bool = True
     p_max: float = P_MAX  # Alg. 3 line 7 slip clamp
     mu_min: float = MU_MIN  # floor for mu in eq. 26
     mass: MassConfig = field(default_factory=MassConfig)
@@ -163,6 +169,7 @@ class EstimatorConfig:
         """The paper's algorithms without brakesense's additions: no speed, slip or friction filter, no force balance,
         mass updated at any acceleration below 10 km/h. For comparisons and for checking the equations."""
         kw = dict(vx_filter_tau_s=0.0, slip_filter_tau_s=0.0, slip_filter_v_ref_mps=0.0, mu_filter_tau_s=0.0,
+                  load_dynamics=False,
                   force_balance=ForceBalanceConfig(enabled=False),
                   mass=MassConfig(accel_max_mps2=INF))
         kw.update(overrides)
@@ -299,6 +306,7 @@ class Estimator:
         self._mu_alpha = 1.0 if not tau > 0 else min(1.0, cfg.friction.window_s / tau)
         self._mu_gap_ticks = 2.5 * cfg.friction.window_s / self.dt
         self.balance = ForceBalance(vehicle, self.dt, cfg.force_balance) if cfg.force_balance.enabled else None
+        self.load_transfer = LoadTransfer(vehicle, self.dt) if cfg.load_dynamics else None
         pc = cfg.plausibility
         self.plaus = (WheelPlausibility(vehicle, self.dt, pc, self.mass.nominal_kg) if pc.enabled else None)
         self._mu_max = pc.mu_max
@@ -339,6 +347,8 @@ class Estimator:
         self._slip_f[:] = _NAN4
         if self.balance is not None:
             self.balance.reset()
+        if self.load_transfer is not None:
+            self.load_transfer.reset()
         self.mass.reset()
         self.averager.reset()
         self._mu = [NAN, NAN, NAN, NAN]
@@ -413,7 +423,12 @@ class Estimator:
         wbad = self.implausible_wheels = plaus.speeds(om, kin.v_wx, vx, brake) if plaus is not None else 0
         bad = wbad | dbad
         slip = kin.slip
-        fz = kin.loads(mass, ax, ay)
+        lt = self.load_transfer
+        if lt is not None:
+            mx, my = lt.update(mass, ax, ay)
+            fz = kin.loads_from_moments(mass, mx, my)
+        else:
+            fz = kin.loads(mass, ax, ay)
         sf = self._slip_f
         a = self._slip_alpha
         vref = self._slip_vref
@@ -558,6 +573,8 @@ class Estimator:
         self._slip_f[:] = _NAN4
         if self.balance is not None:
             self.balance.reset()
+        if self.load_transfer is not None:
+            self.load_transfer.reset()
         e.state = Mode.INVALID_INPUT
         e.window_ready = False
         e.v0_mps = self.averager.v0
