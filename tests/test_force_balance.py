@@ -79,13 +79,28 @@ def _braking(n=400, wheel_nan=False):
 
 
 def test_estimator_forces_add_up_to_m_ax_plus_drag():
-    est = Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.3))  # mu far too low: forces capped low
+    est = Estimator(P, EstimatorConfig(load_dynamics=False), ann=ConstantFriction(0.3))  # mu far too low
     out = run_offline(est, _braking())
     k = 300
     vx = 20.0 - 5.0 * k * 0.001  # no noise: the filtered speed is the bus speed
     assert np.all(out["wheel_flags"][k] & WheelFlag.FORCE_BALANCED)
     assert out["fx_N"][k].sum() == pytest.approx(out["mass_kg"][k] * -5.0 + 0.5 * P.air_density_kg_m3 * P.cd_a_m2
                                                  * vx**2, rel=1e-9)
+
+
+def test_balance_takes_the_accelerometer_pitch_out():
+    """Nose down by the pitch angle, the accelerometer reads a_x - g sin(pitch): the balance adds it back."""
+    est = Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.3))
+    out = run_offline(est, _braking())
+    k = 300
+    vx = 20.0 - 5.0 * k * 0.001
+    pitch = est.load_transfer.pitch_rad  # settled from the first tick: a constant -5 m/s^2
+    m = out["mass_kg"][k]
+    assert pitch == pytest.approx((m * P.hc_m - P.m_unsprung_total_kg * P.h_unsprung_m) * 5.0
+                                  / est.load_transfer.k_p, rel=1e-9)
+    assert 0.005 < pitch < 0.05  # nose down, ~1 deg
+    want = m * (-5.0 + 9.80665 * np.sin(pitch)) + 0.5 * P.air_density_kg_m3 * P.cd_a_m2 * vx**2
+    assert out["fx_N"][k].sum() == pytest.approx(want, rel=1e-9)
 
 
 def test_paper_config_does_not_balance():

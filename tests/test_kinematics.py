@@ -95,3 +95,26 @@ def test_wheel_kinematics_low_speed_guard():
     assert kin.slip == [0.0] * 4 and kin.low_speed == [True] * 4
     kin.update(10.0, 0.0, 0.0, [9.0 / P.r_eff_m] * 4)
     assert kin.slip == pytest.approx([-0.1] * 4) and kin.low_speed == [False] * 4
+
+
+def test_loads_from_moments_with_measured_shares():
+    from brakesense.estimation.kinematics import WheelKinematics
+    from brakesense.vehicle import VehicleParams
+
+    p = VehicleParams()
+    kin = WheelKinematics(p)
+    m, ax, ay = 1900.0, -6.0, 1.5
+    eq = list(kin.loads(m, ax, ay))
+    l = p.lf_m + p.lr_m
+    nominal = [p.lr_m / (2 * l)] * 2 + [p.lf_m / (2 * l)] * 2
+    mx, my = m * p.hc_m * ax, m * p.hc_m * ay
+    assert list(kin.loads_from_moments(m, mx, my)) == pytest.approx(eq, rel=1e-12)
+    assert list(kin.loads_from_moments(m, mx, my, nominal)) == pytest.approx(eq, rel=1e-12)
+    share = [0.24, 0.22, 0.28, 0.26]  # heavier rear and left
+    fz = list(kin.loads_from_moments(m, mx, my, share))
+    g = 9.80665
+    assert sum(fz) == pytest.approx(m * g, rel=1e-12)
+    dx = -mx / (2 * l)  # braking moves load forward
+    front = share[0] + share[1]
+    assert fz[0] == pytest.approx(m * g * share[0] + dx - my * front / p.tf_m, rel=1e-12)
+    assert fz[3] == pytest.approx(m * g * share[3] - dx + my * (1 - front) / p.tr_m, rel=1e-12)

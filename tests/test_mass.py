@@ -99,3 +99,22 @@ def test_pulling_away_below_10_kph_does_not_disturb_the_estimate():
     for k in range(r.n):
         paper.update(float(r.sensors["vx_mps"][k]), 0.0, r.sensors["defl_m"][k].tolist(), float(r.sensors["ax_mps2"][k]))
     assert abs(paper.value - 2180.0) > abs(values[-1] - 2180.0)
+
+
+def test_corner_shares_start_nominal_and_follow_a_boot_payload():
+    est = MassEstimator(P, 0.001)
+    l = P.lf_m + P.lr_m
+    nominal = [P.lr_m / (2 * l)] * 2 + [P.lf_m / (2 * l)] * 2
+    assert est.corner_share == pytest.approx(nominal, rel=1e-12)
+    defl = [0.0, 0.0, 0.02, 0.02]  # only the rear springs compress: a payload over the rear axle
+    for _ in range(1000):
+        est.update(0.0, 0.0, defl)
+    dm_rear = 36000.0 * 0.88 * 0.02 / 9.80665  # per rear corner [kg]
+    m0_rear = 1642.0 * P.lf_m / (2 * l)
+    assert est.value == pytest.approx(1642.0 + 2 * dm_rear, rel=1e-6)
+    assert est.corner_share[2] == pytest.approx((m0_rear + dm_rear) / (1642.0 + 2 * dm_rear), rel=1e-6)
+    assert sum(est.corner_share) == pytest.approx(1.0, rel=1e-12)
+    est.update(50.0, 0.0, [0.1] * 4)  # above 10 km/h: held
+    assert est.corner_share[2] == pytest.approx((m0_rear + dm_rear) / (1642.0 + 2 * dm_rear), rel=1e-6)
+    est.reset()
+    assert est.corner_share == pytest.approx(nominal, rel=1e-12)

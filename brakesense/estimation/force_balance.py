@@ -20,9 +20,10 @@ On a uniform road this removes most of what is left between the estimate and the
 wrong left/right split (split-mu roads): only the per-wheel friction can. The factor is limited to ``[ratio_min, ratio_max]`` and the scaling is skipped
 (factor 1) when the estimated total is too small to divide by, or the car is not decelerating.
 
-The accelerometer is low-passed (``tau_s``) because its noise, times the mass, lands on the forces. Its pitch
-error in hard braking (~0.3 m/s^2 for ~8 m/s^2) makes the level a few per cent uncertain; that is what the
-ratio limits and the minimum total are for, not a calibration.
+The accelerometer is low-passed (``tau_s``) because its noise, times the mass, lands on the forces. It is
+body-mounted: nose down in braking it reads ``g sin(pitch)`` of extra deceleration (~0.3 m/s^2 at 8 m/s^2);
+the estimator adds back the pitch of its load-transfer model (:mod:`.load_transfer`) before the balance. The
+ratio limits and the minimum total guard against what is left (road bumps, a wrong mass), not a calibration.
 """
 
 from __future__ import annotations

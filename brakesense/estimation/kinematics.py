@@ -145,7 +145,7 @@ class WheelKinematics:
     value per wheel; :meth:`loads` fills ``fz`` (eqs. 7-10). Nothing is allocated per call.
     """
 
-    __slots__ = ("r_eff", "inv_ratio", "half_tf", "half_tr", "lf", "v_min", "_c", "_cm", "v_wx", "slip",
+    __slots__ = ("r_eff", "inv_ratio", "half_tf", "half_tr", "lf", "v_min", "_c", "_cm", "_inv_t", "v_wx", "slip",
                  "low_speed", "fz")
 
     def __init__(self, vehicle: VehicleParams, v_min: float = SLIP_V_MIN_MPS) -> None:
@@ -158,6 +158,7 @@ class WheelKinematics:
         c = _load_coeffs(vehicle)
         self._c = (c["static_f"], c["static_r"], c["long"], c["lat_f"], c["lat_r"])
         self._cm = (1.0 / (2.0 * vehicle.wheelbase_m), c["lat_f"] / vehicle.hc_m, c["lat_r"] / vehicle.hc_m)
+        self._inv_t = (1.0 / vehicle.tf_m, 1.0 / vehicle.tr_m)
         self.v_wx = [0.0, 0.0, 0.0, 0.0]
         self.slip = [0.0, 0.0, 0.0, 0.0]
         self.low_speed = [True, True, True, True]
@@ -191,20 +192,36 @@ class WheelKinematics:
                 slip[i] = 0.0
                 low[i] = True
 
-    def loads_from_moments(self, mass: float, mx: float, my: float) -> list[float]:
+    def loads_from_moments(self, mass: float, mx: float, my: float,
+                           share: list[float] | tuple[float, ...] | None = None) -> list[float]:
         """Eqs. 7-10 with the load-transfer moments ``mx`` = m h_c a_x and ``my`` = m h_c a_y [N m] given
-        (:mod:`.load_transfer`: the moments the struts carry so far) into ``fz`` [N]; returns ``fz``."""
-        sf, sr = self._c[0], self._c[1]
-        lg, lat_f, lat_r = self._cm
-        lf_ = mass * sf - mx * lg
-        lr_ = mass * sr + mx * lg
-        yf = my * lat_f
-        yr = my * lat_r
+        (:mod:`.load_transfer`: the moments the struts carry so far) into ``fz`` [N]; returns ``fz``.
+
+        ``share``: measured static load share per corner (:attr:`.mass.MassEstimator.corner_share`) in place
+        of the nominal ``l_r/(2l)``, ``l_f/(2l)``; it also splits the lateral transfer between the axles."""
         fz = self.fz
-        fz[0] = lf_ - yf
-        fz[1] = lf_ + yf
-        fz[2] = lr_ - yr
-        fz[3] = lr_ + yr
+        lg = self._cm[0]
+        if share is None:
+            sf, sr = self._c[0], self._c[1]
+            lat_f, lat_r = self._cm[1], self._cm[2]
+            lf_ = mass * sf - mx * lg
+            lr_ = mass * sr + mx * lg
+            yf = my * lat_f
+            yr = my * lat_r
+            fz[0] = lf_ - yf
+            fz[1] = lf_ + yf
+            fz[2] = lr_ - yr
+            fz[3] = lr_ + yr
+            return fz
+        mg = mass * G
+        dx = mx * lg
+        front = share[0] + share[1]
+        yf = my * front * self._inv_t[0]
+        yr = my * (1.0 - front) * self._inv_t[1]
+        fz[0] = mg * share[0] - dx - yf
+        fz[1] = mg * share[1] - dx + yf
+        fz[2] = mg * share[2] + dx - yr
+        fz[3] = mg * share[3] + dx + yr
         return fz
 
     def loads(self, mass: float, ax: float, ay: float) -> list[float]:

@@ -67,6 +67,11 @@ class LoadTransfer:
         self.started = False
         self.th = self.thd = self.ph = self.phd = 0.0
 
+    @property
+    def pitch_rad(self) -> float:
+        """Body pitch from the load transfer, nose down positive [rad] (0 before the first update)."""
+        return -self.th
+
     def natural_frequencies_hz(self) -> tuple[float, float]:
         """(pitch, roll) undamped natural frequencies of the sprung mass [Hz]."""
         return (math.sqrt(self.k_p / self.i_p) / (2 * math.pi), math.sqrt(self.k_r / self.i_r) / (2 * math.pi))

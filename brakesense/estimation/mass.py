@@ -12,6 +12,11 @@ The filter is specified by its time constant ``tau`` rather than by alpha, so ot
 same: ``alpha = exp(-dt / tau)``. With the default ``tau = 0.04 s`` a step settles to 1 % in
 ``tau * ln(100) = 0.18 s`` (the paper reports convergence in under 0.3 s).
 
+Per corner, the same filter runs on the corner masses ``m_i = m_empty,i + dm_i`` (``m_empty,i`` the empty
+car's static corner load over g, eqs. 7-10 at rest): :attr:`MassEstimator.corner_share` ``m_i / sum m_i``
+is where the payload put the load, which eqs. 7-10 with the empty car's ``l_f``/``l_r`` cannot know. Not in
+the paper (it uses the nominal geometry); the estimator uses it for the static term of the loads.
+
 The estimator updates only while ``V_x < 10 km/h`` and ``|SWA| <= 20 deg`` (Algorithm 1 line 1; the paper
 writes ``SWA <= 20 deg``, meaning its magnitude) and all four deflections are finite; otherwise it holds its
 value. It starts at the configured nominal mass (default: the empty mass). ``valid`` turns true once the
@@ -59,7 +64,8 @@ class MassState:
 class MassEstimator:
     """Algorithm 1 as a small stateful filter; :meth:`update` once per tick."""
 
-    __slots__ = ("dt", "config", "nominal_kg", "alpha", "_c", "_s0", "_base", "state", "_settle_s")
+    __slots__ = ("dt", "config", "nominal_kg", "alpha", "_c", "_s0", "_base", "state", "_settle_s", "_m0",
+                 "_mc", "corner_share")
 
     def __init__(self, vehicle: VehicleParams, dt: float, config: MassConfig | None = None) -> None:
         if not dt > 0:
@@ -73,6 +79,11 @@ class MassEstimator:
         self._s0 = tuple(float(v) for v in vehicle.s0_m)
         self._base = vehicle.m_unsprung_total_kg + vehicle.m_sprung_empty_kg  # m_u + m_s0
         self._settle_s = self.config.settle_taus * self.config.tau_s
+        l = vehicle.lf_m + vehicle.lr_m
+        f, r = vehicle.m_empty_kg * vehicle.lr_m / (2 * l), vehicle.m_empty_kg * vehicle.lf_m / (2 * l)
+        self._m0 = (f, f, r, r)  # empty corner masses [kg] (eqs. 7-10 at rest)
+        self._mc = list(self._m0)  # filtered corner masses [kg]
+        self.corner_share = [m / vehicle.m_empty_kg for m in self._m0]  # static load share per corner [-]
         self.state = MassState(value_kg=self.nominal_kg)
 
     # --- read-outs ----------------------------------------------------------------------------
@@ -98,6 +109,21 @@ class MassEstimator:
 
     def reset(self) -> None:
         self.state = MassState(value_kg=self.nominal_kg)
+        self._mc[:] = self._m0
+        tot = sum(self._m0)
+        self.corner_share[:] = [m / tot for m in self._m0]
+
+    def _update_corners(self, deflection) -> None:
+        a = self.alpha
+        b = 1.0 - a
+        c, s0, m0, mc = self._c, self._s0, self._m0, self._mc
+        for i in range(4):
+            mc[i] = a * mc[i] + b * (m0[i] + c[i] * (deflection[i] - s0[i]))
+        tot = mc[0] + mc[1] + mc[2] + mc[3]
+        if tot > 0.0:
+            sh = self.corner_share
+            for i in range(4):
+                sh[i] = mc[i] / tot
 
     def update(self, vx: float, swa: float, deflection: list[float] | tuple[float, ...], ax: float = 0.0,
                ay: float = 0.0) -> float:
@@ -114,6 +140,7 @@ class MassEstimator:
                     st.active = False
                     return st.value_kg
                 st.value_kg = self.alpha * st.value_kg + (1.0 - self.alpha) * m
+                self._update_corners(deflection)
                 st.measured_s += self.dt
                 if not st.valid and st.measured_s >= self._settle_s - 1e-12:
                     st.valid = True

@@ -157,6 +157,9 @@ class EstimatorConfig:
     # Loads (eqs. 7-10) with the load transfer passed through the sprung mass's pitch and roll (load_transfer
     # module): the tire loads lag and overshoot a brake application like the car's do. False: quasi-static.
     load_dynamics: bool = True
+    # Static term of the loads from the measured corner masses (mass module: Algorithm 1 per corner) instead
+    # of the empty car's l_f/l_r: a payload in the boot moves load to the rear axle. Needs load_dynamics.
+    corner_loads: bool = True
     p_max: float = P_MAX  # Alg. 3 line 7 slip clamp
     mu_min: float = MU_MIN  # floor for mu in eq. 26
     mass: MassConfig = field(default_factory=MassConfig)
@@ -169,7 +172,7 @@ class EstimatorConfig:
         """The paper's algorithms without brakesense's additions: no speed, slip or friction filter, no force balance,
         mass updated at any acceleration below 10 km/h. For comparisons and for checking the equations."""
         kw = dict(vx_filter_tau_s=0.0, slip_filter_tau_s=0.0, slip_filter_v_ref_mps=0.0, mu_filter_tau_s=0.0,
-                  load_dynamics=False,
+                  load_dynamics=False, corner_loads=False,
                   force_balance=ForceBalanceConfig(enabled=False),
                   mass=MassConfig(accel_max_mps2=INF))
         kw.update(overrides)
@@ -426,7 +429,7 @@ class Estimator:
         lt = self.load_transfer
         if lt is not None:
             mx, my = lt.update(mass, ax, ay)
-            fz = kin.loads_from_moments(mass, mx, my)
+            fz = kin.loads_from_moments(mass, mx, my, self.mass.corner_share if cfg.corner_loads else None)
         else:
             fz = kin.loads(mass, ax, ay)
         sf = self._slip_f
@@ -439,7 +442,9 @@ class Estimator:
             sf[i] = slip[i] if f != f else f + a * (slip[i] - f)
         balance = self.balance
         if balance is not None:
-            balance.update(ax)
+            # The accelerometer pitches with the body: nose down in braking it reads g sin(pitch) of extra
+            # deceleration (~4 % at 0.4 g), which would all land on the forces.
+            balance.update(ax if lt is None else ax + G * math.sin(lt.pitch_rad))
 
         avg = self.averager
         ready = avg.update(vx, slip, brake, steering_ok, ax)
