@@ -288,6 +288,9 @@ def _step_schedule(rng: np.random.Generator, v0_mps: float, t0: float, mu0: floa
     return steps
 
 
+SPLIT_RUNS = 108  # split-mu extra runs, half of them with per-side mu steps
+
+
 def extra_training_scenarios(seed: int = EXTRA_SEED) -> list[dict]:
     """The extra simulated runs of the module doc, as scenario dicts (deterministic for a given seed)."""
     rng = np.random.default_rng(seed)
@@ -311,14 +314,16 @@ def extra_training_scenarios(seed: int = EXTRA_SEED) -> list[dict]:
                              road={"mu": mu0, "change": [{"t_s": t, "mu": m} for t, m in steps]}))
     # 3. split mu: constant, then with per-side steps. Plenty of them: on a uniform road the vehicle's
     # deceleration alone tells mu, and a net trained mostly on those reads every wheel of a split road as
-    # the mean; split runs teach it the per-wheel slip cue.
-    for j in range(36):
+    # the mean; split runs teach it the per-wheel slip cue. With 36 of them the low side of an unseen
+    # 0.8/0.2 road still read ~0.35; with 108 far less (`brakesense evaluate`,
+    # eval_split_mu_08_02_2000kg), for ~0.01 more mu MAE on uniform roads.
+    for j in range(SPLIT_RUNS):
         s += 1
         speed = float(rng.choice([70.0, 90.0, 110.0, 120.0]))
         mass = round(float(rng.uniform(1642.0, 2242.0)), 0)
         left, right = (round(float(v), 2) for v in rng.uniform(0.1, 1.0, size=2))
         road: dict = {"mu": [left, right, left, right]}
-        if j >= 18:
+        if j >= SPLIT_RUNS // 2:
             side = ["FL", "RL"] if j % 2 else ["FR", "RR"]
             steps = _step_schedule(rng, speed * KPH, 1.2 + float(rng.uniform(0.0, 1.0)), min(left, right))
             road["change"] = [{"t_s": t, "mu": m, "wheels": side} for t, m in steps[:3]]
