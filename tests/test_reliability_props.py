@@ -252,3 +252,23 @@ def test_sanity_checks_catch_a_broken_estimate():
     bad.mu[1] = 1.7
     with pytest.raises(AssertionError):
         check_estimate(bad, est)
+
+
+@pytest.mark.parametrize("field, value", [("vx_mps", -6e307), ("ax_mps2", 2.1e305), ("ax_mps2", -1e308),
+                                          ("omega", 1e308), ("omega", -1e308), ("ay_mps2", 1e306),
+                                          ("vx_mps", 1e308)])
+def test_estimator_survives_finite_but_absurd_values(field, value):
+    """Found by the property test above: overflowing intermediate values (filters, pitch, slip) never raise."""
+    est = Estimator(load_vehicle("c_class"), EstimatorConfig(), ann=ConstantFriction(0.8), tire_map=_tire_map())
+    normal = dict(vx_mps=20.0, ax_mps2=-5.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
+                  omega_radps=np.full(4, 19.0 / 0.334), brake_on=True)
+    for k in range(60):
+        kw = dict(normal)
+        if 20 <= k < 25:
+            if field == "omega":
+                kw["omega_radps"] = np.array([value, 19.0 / 0.334, -value, 19.0 / 0.334])
+            else:
+                kw[field] = value
+        e = est.step(SensorSample(**kw))
+        check_estimate(e, est)
+    assert np.all(np.isfinite(e.fx_N)) and e.fx_valid.all()  # back to normal after the burst

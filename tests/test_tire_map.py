@@ -1,5 +1,7 @@
 """Reference map FX0(Fz, slip): eqs. 27-28 interpolation/extrapolation, files, errors."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -145,3 +147,11 @@ def test_csv_carsim_style(tmp_path):
     p.write_text("# my CarSim table\nslip,1000,3000\n0,0,0\n0.1,800,2400\n0.2,1000,3000\n")
     m = TireMap.load(p)
     assert m(2000.0, 0.05) == pytest.approx(800.0)
+
+
+def test_eval_scalar_nan_slip_is_the_first_point_not_an_error():
+    from brakesense.estimation.tire_map import TireMap
+
+    tm = TireMap.load()
+    assert tm.eval_scalar(4000.0, math.nan) == tm.eval_scalar(4000.0, 0.0)
+    assert tm.eval_scalar(math.nan, 0.05) == 0.0

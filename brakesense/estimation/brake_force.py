@@ -84,7 +84,7 @@ class BrakeForceModel:
                 m = mu_min
             s = slip[i]
             p = (-s if s < 0.0 else s) * mu0 / m
-            if p >= p_max:
+            if not p < p_max:  # also a NaN slip: clamped, the force then comes out 0 (sign test below)
                 p = p_max
                 cl[i] = True
             else:

@@ -92,6 +92,9 @@ class LoadTransfer:
             self.phd += dt * (mr - self.c_r * self.phd - self.k_r * self.ph) / self.i_r
             self.ph += dt * self.phd
         muh = self.m_u_h_u
-        self.mx = self.k_p * self.th + self.c_p * self.thd + muh * ax
-        self.my = self.k_r * self.ph + self.c_r * self.phd + muh * ay
-        return self.mx, self.my
+        mx = self.k_p * self.th + self.c_p * self.thd + muh * ax
+        my = self.k_r * self.ph + self.c_r * self.phd + muh * ay
+        if mx - mx != 0.0 or my - my != 0.0:  # overflowed (absurd inputs): start settled on the next tick
+            self.started = False
+        self.mx, self.my = mx, my
+        return mx, my

@@ -444,7 +444,8 @@ class Estimator:
         if balance is not None:
             # The accelerometer pitches with the body: nose down in braking it reads g sin(pitch) of extra
             # deceleration (~4 % at 0.4 g), which would all land on the forces.
-            balance.update(ax if lt is None else ax + G * math.sin(lt.pitch_rad))
+            pitch = 0.0 if lt is None else lt.pitch_rad
+            balance.update(ax + G * math.sin(pitch) if -0.5 < pitch < 0.5 else ax)  # False for NaN/absurd
 
         avg = self.averager
         ready = avg.update(vx, slip, brake, steering_ok, ax)

@@ -95,7 +95,7 @@ class TireMap:
     def eval_scalar(self, fz: float, slip: float) -> float:
         """FX0 [N] at one (F_z, slip magnitude) on Python floats (the estimator's per-tick path)."""
         sl = self._slip_l
-        if slip <= sl[0]:
+        if not slip > sl[0]:  # also NaN: the first point rather than an index error on the 1 ms path
             j, w = 0, 0.0
         elif slip >= sl[-1]:
             j, w = self._smax - 1, 1.0
