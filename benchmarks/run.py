@@ -3,8 +3,8 @@
     .venv/bin/python benchmarks/run.py [--quick] [--only decode,estimator,replay,recording,live,startup]
 
 Figures (issue 7): decode (service codec vs cantools), estimation step (p50/p99 per tick, allocation per tick),
-replay (data seconds per wall second, candump and MCAP, vs python-can LogReader + cantools), recording (MCAP
-throughput), live loop on a python-can virtual bus (tick lateness, frames lost, CPU, RSS; with/without a
+replay (data seconds per wall second, candump and MCAP, of a log at the DBC cycle times and of a full-traffic log,
+each vs python-can LogReader + cantools on the same file), recording (MCAP throughput), live loop on a python-can virtual bus (tick lateness, frames lost, CPU, RSS; with/without a
 competing CPU load and SCHED_FIFO), start-up (``brakesense serve`` to READY). Not part of the test suite.
 The machines are noisy and shared: only the ratios against the same-run baselines are meaningful.
 """
@@ -95,17 +95,20 @@ class Data:
               f"{time.perf_counter() - t0:.1f} s wall)", flush=True)
         self._frames = {}
 
-    def frames(self, copies: int = 1, cycles_ms: dict | None = None):
-        """Sensor frames of ``copies`` time-shifted copies of the run, back to back (no gap: continuous data)."""
+    def frames(self, copies: int = 1, cycles_ms: dict | None = None, keep: bool = True):
+        """Sensor frames of ``copies`` time-shifted copies of the run, back to back (no gap: continuous data).
+        ``keep=False``: not cached (replay's long logs, which would otherwise stay in the live loop's RSS)."""
         from brakesense.sim.traffic import sensor_frames
 
         key = (copies, tuple(sorted((cycles_ms or {}).items())))
-        if key not in self._frames:
-            fr = []
-            for k in range(copies):
-                fr += sensor_frames(self.result, self.cfg, cycles_ms=cycles_ms, t0_s=k * (self.run_s + 0.001))
+        if key in self._frames:
+            return self._frames[key]
+        fr = []
+        for k in range(copies):
+            fr += sensor_frames(self.result, self.cfg, cycles_ms=cycles_ms, t0_s=k * (self.run_s + 0.001))
+        if keep:
             self._frames[key] = fr
-        return self._frames[key]
+        return fr
 
     def input_messages(self) -> list[str]:
         return sorted({spec.message for spec in self.cfg.inputs.values()})
@@ -248,95 +251,195 @@ def bench_estimator(d: Data, quick: bool) -> None:
 
 
 # --- 3. replay ------------------------------------------------------------------------------------------
-def bench_replay(d: Data, quick: bool, tmp: Path) -> list:
-    import can
-
-    from brakesense.replay.job import ReplayOptions, replay_file
+def _write_logs(frames: list, tmp: Path, name: str) -> tuple[Path, Path]:
+    """The frames as a candump -L log and as an MCAP (as ``brakesense simulate`` writes them)."""
     from brakesense.service.frames import candump_line
     from brakesense.service.recorder import write_frames
 
-    copies = max(1, round((120 if quick else 600) / d.run_s))
-    frames = d.frames(copies)
-    data_s = (frames[-1].t_us - frames[0].t_us) * 1e-6
-    log = tmp / "replay.log"
+    log = tmp / f"{name}.log"
     with log.open("w") as fh:
         for f in frames:
             fh.write(candump_line(f, "can0") + "\n")
-    mcap = tmp / "replay.mcap"
+    mcap = tmp / f"{name}.mcap"
     write_frames(mcap, frames, metadata={"source": "benchmarks/run.py"})
-    db = d.db
+    return log, mcap
 
-    def base_candump():
-        n = 0
-        for msg in can.LogReader(str(log)):
-            db.decode_message(msg.arbitration_id, msg.data)
+
+def _baseline_candump(db, log: Path) -> int:
+    """python-can's reader + cantools decode of every frame (no estimation)."""
+    import can
+
+    n = 0
+    for msg in can.LogReader(str(log)):
+        db.decode_message(msg.arbitration_id, msg.data)
+        n += 1
+    return n
+
+
+def _baseline_mcap(db, mcap: Path) -> int:
+    """mcap's reader + json.loads + cantools decode of every frame (python-can has no MCAP reader)."""
+    from mcap.reader import make_reader
+
+    n = 0
+    with open(mcap, "rb") as fh:
+        for _schema, _ch, m in make_reader(fh).iter_messages(topics=["/can/rx"]):
+            j = json.loads(m.data)
+            db.decode_message(j["id"], bytes.fromhex(j["data"]))
             n += 1
-        return n
+    return n
 
-    def base_mcap():
-        from mcap.reader import make_reader
 
-        n = 0
-        with open(mcap, "rb") as fh:
-            for _schema, _ch, m in make_reader(fh).iter_messages(topics=["/can/rx"]):
-                j = json.loads(m.data)
-                db.decode_message(j["id"], bytes.fromhex(j["data"]))
-                n += 1
-        return n
+def _timed(fn) -> tuple[float, object]:
+    t0 = time.perf_counter()
+    r = fn()
+    return time.perf_counter() - t0, r
 
-    def timed(fn):
-        t0 = time.perf_counter()
-        r = fn()
-        return time.perf_counter() - t0, r
 
+class _StepTimer:
+    """Delegates to the real estimator and sums the wall time of its steps: the part of a replay that is the
+    1 kHz estimator itself, which nothing outside it can make faster."""
+
+    def __init__(self, est) -> None:
+        self.__dict__["_est"] = est
+        self.__dict__["ns"] = 0
+
+    def step(self, s, t_s=None):
+        t0 = time.perf_counter_ns()
+        e = self._est.step(s, t_s)
+        self.__dict__["ns"] += time.perf_counter_ns() - t0
+        return e
+
+    def __getattr__(self, name):
+        return getattr(self._est, name)
+
+    def __setattr__(self, name, value):
+        setattr(self._est, name, value)
+
+
+def _estimator_seconds(path: Path, tmp: Path) -> tuple[float, int]:
+    """(seconds inside ``Estimator.step``, ticks) of one replay_file run of ``path`` (mcap=False)."""
+    import brakesense.service.core as core
+    from brakesense.replay.job import ReplayOptions, replay_file
+
+    real = core.build_estimator
+    timers: list[_StepTimer] = []
+
+    def timed_estimator(*args, **kwargs):
+        timers.append(_StepTimer(real(*args, **kwargs)))
+        return timers[-1]
+
+    core.build_estimator = timed_estimator  # replay_file builds its core, and so its estimator, itself
+    try:
+        s = replay_file(str(path), ReplayOptions(out_dir=str(tmp / "steptimer"), mcap=False, csv=False))
+    finally:
+        core.build_estimator = real
+    return timers[0].ns * 1e-9, s.diagnostics["ticks"]
+
+
+def _replay_case(d: Data, tmp: Path, name: str, frames: list) -> dict:
+    """Baselines and replays of one log, as a candump log and as an MCAP."""
+    from brakesense.replay.job import ReplayOptions, replay_file
+
+    log, mcap = _write_logs(frames, tmp, name)
+    data_s = (frames[-1].t_us - frames[0].t_us) * 1e-6
     rows = []
-    res = {}
-    for name, path, base in (("candump", log, base_candump), ("MCAP", mcap, base_mcap)):
-        tb, nb = timed(base)
-        t1, s1 = timed(lambda: replay_file(str(path), ReplayOptions(out_dir=str(tmp / f"o1{name}"), mcap=False,
-                                                                    csv=False)))
-        t2, s2 = timed(lambda: replay_file(str(path), ReplayOptions(out_dir=str(tmp / f"o2{name}"), mcap=True,
-                                                                    csv=False)))
-        res[name] = (tb, t1, t2, s1, s2)
-        rows.append((name, data_s / tb, data_s / t1, data_s / t2, tb / t1, tb / t2, s1.frames_in, nb, s2))
+    for fmt, path, base in (("candump", log, _baseline_candump), ("MCAP", mcap, _baseline_mcap)):
+        tb, nb = _timed(lambda: base(d.db, path))
+        t1, s1 = _timed(lambda: replay_file(str(path), ReplayOptions(out_dir=str(tmp / f"o1{name}{fmt}"), mcap=False,
+                                                                     csv=False)))
+        t2, s2 = _timed(lambda: replay_file(str(path), ReplayOptions(out_dir=str(tmp / f"o2{name}{fmt}"), mcap=True,
+                                                                     csv=False)))
+        rows.append({"fmt": fmt, "path": path, "base": data_s / tb, "r1": data_s / t1, "r2": data_s / t2,
+                     "q1": tb / t1, "q2": tb / t2, "n": s1.frames_in, "nb": nb, "size": path.stat().st_size})
+    est_s, ticks = _estimator_seconds(log, tmp)
+    return {"name": name, "frames": frames, "data_s": data_s, "fps": len(frames) / data_s, "rows": rows,
+            "est_s": est_s, "ticks": ticks, "floor": data_s / est_s}
+
+
+def _mcap_cost_us(case: dict) -> float:
+    """What writing the output MCAP adds to the candump replay of a log, in us per estimator tick."""
+    r = next(r for r in case["rows"] if r["fmt"] == "candump")
+    return (case["data_s"] / r["r2"] - case["data_s"] / r["r1"]) / case["ticks"] * 1e6
+
+
+def bench_replay(d: Data, quick: bool, tmp: Path) -> None:
+    from brakesense.replay.job import ReplayOptions, replay_file
+
+    copies = max(1, round((120 if quick else 600) / d.run_s))
+    full_s = 30 if quick else 120  # full traffic has 11x the frames per second of data: a shorter log
+    cyc = {m: 1 for m in d.input_messages()}  # every sensor frame every 1 ms: section 5's live traffic
+    full = d.frames(max(1, math.ceil(full_s / d.run_s)), cyc, keep=False)
+    full = [f for f in full if f.t_us - full[0].t_us <= full_s * 1e6]
+    cases = [_replay_case(d, tmp, "cycle", d.frames(copies, keep=False)), _replay_case(d, tmp, "full", full)]
+    ticks_per_s = 1000 // d.cfg.tick_ms
     out("## 3. Replay")
     out()
-    out(f"{copies} back-to-back copies of {SCENARIO}: {data_s:.0f} s of data, {len(frames)} frames "
-        f"({len(frames) / data_s:.0f} frames/s of data), as a candump -L log ({log.stat().st_size / 1e6:.1f} MB) "
-        f"and an MCAP ({mcap.stat().st_size / 1e6:.1f} MB). Wall time includes opening, estimation of every 1 ms "
-        f"tick, output frames and the summary (`replay_file`). Data seconds per wall second (x real time):")
+    dbc, fl = cases
+    out(f"Two logs: (a) {copies} back-to-back copies of {SCENARIO} with the sensor messages at their DBC cycle "
+        f"times (10 ms, suspension 20 ms): {dbc['data_s']:.0f} s of data, {len(dbc['frames'])} frames "
+        f"({dbc['fps']:.0f} frames/s of data); (b) full traffic, every sensor message every 1 ms as in section 5's "
+        f"live loop: {fl['data_s']:.0f} s of data, {len(fl['frames'])} frames ({fl['fps']:.0f} frames/s). Each as a "
+        f"candump -L log and as an MCAP. Wall time includes opening, estimation of every 1 ms tick, output frames "
+        f"and the summary (`replay_file`). Data seconds per wall second (x real time), every baseline measured "
+        f"in this run on the same file:")
     out()
-    out("| input | baseline: read + cantools decode | replay_file mcap=False | replay_file mcap=True | "
+    out("| log | input | size MB | baseline: read + cantools decode | replay_file mcap=False | replay_file mcap=True | "
         "ratio mcap=False / baseline | ratio mcap=True / baseline |")
-    out("|---|---:|---:|---:|---:|---:|")
-    for name, rb, r1, r2, q1, q2, n1, nb, _ in rows:
-        out(f"| {name} | {rb:.0f}x | {r1:.0f}x | {r2:.0f}x | {q1:.2f} | {q2:.2f} |")
+    out("|---|---|---:|---:|---:|---:|---:|---:|")
+    for c in cases:
+        label = f"({'a' if c is dbc else 'b'}) {c['fps']:.0f} frames/s"
+        for r in c["rows"]:
+            out(f"| {label} | {r['fmt']} | {r['size'] / 1e6:.1f} | {r['base']:.0f}x | {r['r1']:.0f}x | "
+                f"{r['r2']:.1f}x | {r['q1']:.2f} | {r['q2']:.2f} |")
     out()
     out("Baselines: candump: python-can `can.LogReader` + cantools `decode_message` of every frame; MCAP: "
         "`mcap.reader.make_reader().iter_messages` + `json.loads` + cantools `decode_message` (python-can has no "
         "MCAP reader). No estimation in the baselines.")
-    out(f"Frames read: replay {rows[0][6]} / baseline {rows[0][7]} (candump), {rows[1][6]} / {rows[1][7]} (MCAP).")
+    out("Frames read, replay / baseline: " + "; ".join(
+        f"({'a' if c is dbc else 'b'}) {r['fmt']} {r['n']} / {r['nb']}" for c in cases for r in c["rows"]) + ".")
     out()
-    worst = min(min(r[4], r[5]) for r in rows)
-    out(f"Target (full replay no slower than the baseline): **{'met' if worst >= 1 else 'NOT met'}** "
-        f"(worst ratio {worst:.2f}); stretch 2x: {'met' if worst >= 2 else 'not met'}.")
+    out(f"The estimator alone (`Estimator.step`, timed inside a candump replay of the same log): "
+        + "; ".join(f"({'a' if c is dbc else 'b'}) {c['est_s']:.2f} s for {c['ticks']} ticks "
+                    f"({c['est_s'] / c['ticks'] * 1e6:.1f} us per tick), i.e. at most **{c['floor']:.0f}x** real "
+                    f"time for any replay of this log" for c in cases) + ".")
     out()
-    ticks_per_s = 1000 // d.cfg.tick_ms
-    out(f"Why the ratio is far below 1: per second of data the baseline decodes {len(frames) / data_s:.0f} frames, "
-        f"while replay decodes the same frames *and* runs {ticks_per_s} estimator ticks (1 ms grid, "
-        f"see section 2 for the per-tick cost) plus output encoding; with mcap=True it also JSON-encodes "
-        f"every input, estimate and frame record.")
+    for c in cases:
+        tag = "(a) DBC cycle times" if c is dbc else "(b) full traffic"
+        worst = min(min(r["q1"], r["q2"]) for r in c["rows"])
+        best1 = max(r["q1"] for r in c["rows"])
+        c["worst"] = worst
+        out(f"Target (full replay no slower than the baseline), {tag}: **{'met' if worst >= 1 else 'NOT met'}** "
+            f"(worst ratio {worst:.2f}; without MCAP output {min(r['q1'] for r in c['rows']):.2f}-{best1:.2f}); "
+            f"stretch 2x: {'met' if worst >= 2 else 'not met'}.")
     out()
-    if worst < 1:
-        name = min(rows, key=lambda r: min(r[4], r[5]))[0]
-        path = log if name == "candump" else mcap
+    base_a = min(r["base"] for r in dbc["rows"])
+    out(f"Why: per second of data, the baseline decodes {dbc['fps']:.0f} frames in (a) and {fl['fps']:.0f} in (b), "
+        f"while replay decodes the same frames *and* runs {ticks_per_s} estimator ticks whatever the frame rate "
+        f"(1 ms grid of data time, section 2). At DBC cycle times the baseline has little to do "
+        f"(at least {base_a:.0f}x real time) and the Python estimator alone caps replay at {dbc['floor']:.0f}x, so "
+        f"no work outside the estimator can reach the target there: the 1 kHz estimator is the floor. At full "
+        f"traffic the baseline's work grows {fl['fps'] / dbc['fps']:.0f}-fold and the estimator's does not (cap "
+        f"{fl['floor']:.0f}x): there the frame path (read, decode, apply) decides, and replay without MCAP output "
+        f"runs at {min(r['q1'] for r in fl['rows']):.2f}-{max(r['q1'] for r in fl['rows']):.2f}x the baseline. With "
+        f"mcap=True, replay also writes every frame and, every tick, the input and estimate records as JSON into "
+        f"the MCAP (section 4): " + "; ".join(
+            f"({'a' if c is dbc else 'b'}) {_mcap_cost_us(c):.0f} us more per tick of data" for c in cases)
+        + f", against {dbc['est_s'] / dbc['ticks'] * 1e6:.0f} us for the estimator step.")
+    out()
+    for c in cases:
+        if c["worst"] >= 1:
+            continue
+        tag = "DBC cycle times" if c is dbc else "full traffic"
+        # profile a prefix of at most 30 s of data of the candump log: enough to show where the time goes
+        prefix = [f for f in c["frames"] if f.t_us - c["frames"][0].t_us <= 30e6]
+        plog, _ = _write_logs(prefix, tmp, f"prof-{c['name']}")
         for mc in (False, True):
-            missed(f"Replay ({name}, mcap={mc}) slower than the baseline",
-                   f"ratio {min(rows, key=lambda r: min(r[4], r[5]))[4 if not mc else 5]:.2f} "
-                   f"(replay {'without' if not mc else 'with'} MCAP output vs read + decode only)",
-                   profile_text(lambda: replay_file(str(path), ReplayOptions(out_dir=str(tmp / "prof"), mcap=mc,
-                                                                             csv=False))))
-    return frames
+            q = min(r["q2" if mc else "q1"] for r in c["rows"])
+            missed(f"Replay ({tag}, mcap={mc}) slower than the baseline",
+                   f"worst ratio {q:.2f} (replay {'with' if mc else 'without'} MCAP output vs read + decode only); "
+                   f"profile of the candump replay of the first {min(30.0, c['data_s']):.0f} s of the log",
+                   profile_text(lambda: replay_file(str(plog), ReplayOptions(out_dir=str(tmp / "prof"), mcap=mc,
+                                                                              csv=False))))
 
 
 # --- 4. recording ---------------------------------------------------------------------------------------
@@ -351,7 +454,7 @@ class _Collect:
 
 def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     from brakesense.service.core import ServiceCore
-    from brakesense.service.recorder import McapRecorder, _File, _to_json
+    from brakesense.service.recorder import McapRecorder, _File, _to_json, dumps_null, record_text
 
     seconds = 20 if quick else 60
     cyc = {m: 1 for m in d.input_messages()}  # full traffic: every sensor frame every 1 ms
@@ -370,24 +473,74 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     kinds = {}
     for r in recs:
         kinds[r[0]] = kinds.get(r[0], 0) + 1
+    tick_recs = [r for r in recs if r[0] in ("in", "est")]
 
-    def sync_file():
+    def sync_file():  # as replay (SyncRecorder) and the recorder thread write now
         fh = _File(tmp / "rec_sync.mcap", 64 * 1024, {"bench": "1"})
         for r in recs:
-            fh.write(*_to_json(r))
+            fh.write_text(*record_text(r))
         fh.close()
+
+    def mcap_lib_file(path: Path):
+        """A recording file as _File opened it before brakesense's ChunkedWriter: mcap's own Writer."""
+        from mcap.writer import CompressionType, Writer
+
+        from brakesense.service.recorder import CHANNELS
+
+        fh = path.open("wb")
+        w = Writer(fh, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
+        w.start(profile="", library="brakesense")
+        ch = {}
+        for kind, (topic, schema) in CHANNELS.items():
+            sid = w.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
+            ch[kind] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        w.add_metadata("brakesense", {"bench": "1"})
+        return fh, w, ch
+
+    def sync_file_before():  # as replay wrote before: json.dumps of a dict per record into mcap's Writer
+        fh, w, ch = mcap_lib_file(tmp / "rec_before.mcap")
+        for seq, r in enumerate(recs, 1):
+            kind, t, payload = _to_json(r)
+            ns = max(0, t) * 1000
+            w.add_message(ch[kind], log_time=ns, publish_time=ns, data=dumps_null(payload).encode(), sequence=seq)
+        w.finish()
+        fh.close()
+
+    def text_only():
+        for r in recs:
+            record_text(r)[2].encode()
 
     def json_only():
         dumps = json.dumps
         for r in recs:
             dumps(_to_json(r)[2]).encode()
 
-    t0 = time.perf_counter()
-    json_only()
-    tj = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    sync_file()
-    tf = time.perf_counter() - t0
+    texts = [(k, t, x.encode()) for k, t, x in map(record_text, recs)]
+
+    def writer_only():  # brakesense's MCAP writer alone: add_message of the already-encoded texts
+        fh = _File(tmp / "rec_writer_only.mcap", 64 * 1024, {"bench": "1"})
+        add, ch = fh.writer.add_message, fh.channels
+        for k, t, x in texts:
+            add(ch[k], log_time=t * 1000, publish_time=t * 1000, data=x, sequence=0)
+        fh.close()
+
+    def mcap_lib_only():  # the same with mcap's Writer
+        fh, w, ch = mcap_lib_file(tmp / "rec_mcap_only.mcap")
+        for k, t, x in texts:
+            w.add_message(ch[k], log_time=t * 1000, publish_time=t * 1000, data=x, sequence=0)
+        w.finish()
+        fh.close()
+
+    same = all(record_text(r)[2] == dumps_null(_to_json(r)[2]) for r in recs)
+    tj, _ = _timed(json_only)
+    tx, _ = _timed(text_only)
+    tf, _ = _timed(sync_file)
+    td, _ = _timed(sync_file_before)
+    tw, _ = _timed(writer_only)
+    tm, _ = _timed(mcap_lib_only)
+    identical = (tmp / "rec_sync.mcap").read_bytes() == (tmp / "rec_before.mcap").read_bytes()
+    t_tick_text, _ = _timed(lambda: [record_text(r) for r in tick_recs])
+    t_tick_json, _ = _timed(lambda: [dumps_null(_to_json(r)[2]) for r in tick_recs])
     size = (tmp / "rec_sync.mcap").stat().st_size
     # the threaded recorder: put everything (queue large enough), then stop() drains and finishes the file
     from dataclasses import replace
@@ -401,27 +554,46 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     rec.stop(timeout=300)
     tt = time.perf_counter() - t0
     need = len(recs) / data_s
+    n = len(recs)
     out("## 4. Recording")
     out()
     out(f"The records the service core produces for {data_s:.0f} s of full traffic (6 input messages every 1 ms, "
-        f"~{len(frames) / data_s:.0f} frames/s): {len(recs)} records ({', '.join(f'{k} {v}' for k, v in kinds.items())}), "
-        f"i.e. {need:,.0f} records per second of data.")
+        f"~{len(frames) / data_s:.0f} frames/s): {n} records ({', '.join(f'{k} {v}' for k, v in kinds.items())}), "
+        f"i.e. {need:,.0f} records per second of data. Frames and the per-tick `in`/`est` records are written as "
+        f"JSON text from templates (`recorder.record_text`; the other records through json.dumps of a dict, as all "
+        f"were before) by `mcap_writer.ChunkedWriter` (mcap's `Writer` with a one-pack `add_message`).")
     out()
     out("| writer | records/s | x real time (records/s needed: " f"{need:,.0f}) |")
     out("|---|---:|---:|")
-    out(f"| `_File` (synchronous, as replay writes; JSON + zstd/lz4 MCAP chunks) | {len(recs) / tf:,.0f} | "
-        f"{len(recs) / tf / need:.1f}x |")
+    out(f"| `_File`: `record_text` + `ChunkedWriter` (synchronous, as replay writes; zstd chunks) | {n / tf:,.0f} | "
+        f"{n / tf / need:.1f}x |")
     out(f"| `McapRecorder` (background thread, put all then stop/drain; dropped {rec.dropped}) | "
-        f"{len(recs) / tt:,.0f} | {len(recs) / tt / need:.1f}x |")
-    out(f"| baseline: `json.dumps` of the same payloads only (no MCAP) | {len(recs) / tj:,.0f} | "
-        f"{len(recs) / tj / need:.1f}x |")
-    out(f"| ratio `_File` / json-only | {tj / tf:.2f} | |")
+        f"{n / tt:,.0f} | {n / tt / need:.1f}x |")
+    out(f"| before: json.dumps of a dict per record + mcap's `Writer` | {n / td:,.0f} | {n / td / need:.1f}x |")
+    out(f"| encoding only: `record_text` (no MCAP) | {n / tx:,.0f} | {n / tx / need:.1f}x |")
+    out(f"| baseline: `json.dumps` of the same payloads only (no MCAP) | {n / tj:,.0f} | {n / tj / need:.1f}x |")
+    out(f"| writing only: `ChunkedWriter.add_message` of the encoded texts | {n / tw:,.0f} | {n / tw / need:.1f}x |")
+    out(f"| writing only: mcap's `Writer.add_message` of the encoded texts | {n / tm:,.0f} | {n / tm / need:.1f}x |")
+    out(f"| ratio `_File` / json-only baseline | {tj / tf:.2f} | |")
+    out(f"| ratio `_File` / before | {td / tf:.2f} | |")
+    out()
+    out(f"The file `_File` wrote is byte for byte the one the previous way (json.dumps + mcap's `Writer`) wrote: "
+        f"{'yes' if identical else 'NO'}.")
+    out()
+    out(f"Per-tick records alone ({len(tick_recs)} `in` + `est`): {t_tick_text / len(tick_recs) * 2e6:.1f} us per "
+        f"tick as text vs {t_tick_json / len(tick_recs) * 2e6:.1f} us through json.dumps "
+        f"({t_tick_json / t_tick_text:.1f}x); most of what is left is float formatting (every value in its "
+        f"shortest round-trip form, as json.dumps writes it). Documents identical to json.dumps with NaN/inf as "
+        f"null: {'yes' if same else 'NO'} ({n} records compared).")
     out()
     out(f"File: {size / 1e6:.2f} MB for {data_s:.0f} s = **{size / data_s / 1e3:.0f} kB per second of data** "
         f"({size / data_s * 3600 / 1e9:.2f} GB per hour); write throughput {size / tf / 1e6:.2f} MB/s of file.")
     out()
-    if len(recs) / tf < need:
-        missed("Recording slower than real time at full traffic", f"{len(recs) / tf:,.0f} records/s < {need:,.0f}",
+    if not same or not identical:
+        missed("Recording differs from json.dumps + mcap's Writer", f"texts identical: {same}, files identical: "
+               f"{identical}", None)
+    if n / tf < need:
+        missed("Recording slower than real time at full traffic", f"{n / tf:,.0f} records/s < {need:,.0f}",
                profile_text(sync_file))
 
 
@@ -636,7 +808,7 @@ def bench_startup(quick: bool, tmp: Path) -> None:
 # --- main -----------------------------------------------------------------------------------------------
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="short version (~4 min)")
+    ap.add_argument("--quick", action="store_true", help="short version: shorter logs and runs")
     ap.add_argument("--only", default="decode,estimator,replay,recording,live,startup")
     ap.add_argument("--out", type=Path, default=HERE / "RESULTS.md")
     args = ap.parse_args()

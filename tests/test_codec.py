@@ -212,3 +212,12 @@ def test_crc8_and_e2e():
 
 
 # The codec's speed against cantools is measured by benchmarks/run.py (section 1), not by a timed test.
+
+
+def test_shipped_dbc_name_beats_a_folder_of_that_name(tmp_path, monkeypatch):
+    """In the source tree `brakesense` is also a folder: the name still means the shipped DBC."""
+    from brakesense.service.codec import load_dbc
+
+    (tmp_path / "brakesense").mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert any(m.name == "BS_Mass" for m in load_dbc("brakesense").messages)

@@ -636,3 +636,22 @@ mu = 0.8
     valid = [d["signals"]["Mass"] for d in mass if d["signals"]["MassValid"]]
     assert valid and abs(valid[-1] - 1800.0) < 18.0
     assert any(d["signals"]["BrakeActive"] for d in mass)
+
+
+def test_non_finite_estimates_go_out_as_sna_never_an_exception(cfg):
+    """An overflowing load or force (absurd inputs) is not a number a frame can carry: SNA, like NaN."""
+    import math
+
+    from brakesense.estimation.pipeline import Estimate
+    from brakesense.service.outputs import OutputDecoder, OutputEncoder
+
+    e = Estimate()
+    e.fz_N[:] = [math.inf, -math.inf, math.nan, 4000.0]
+    e.fx_N[:] = [-math.inf, math.nan, -1000.0, 0.0]
+    out = []
+    OutputEncoder(cfg).estimate_frames(e, 0, out)
+    rows = {r.name: r.values for r in (OutputDecoder(cfg).decode(f) for f in out)}
+    load, force = rows["BS_WheelLoad"], rows["BS_BrakeForce"]
+    assert [math.isnan(load[f"Fz_{w}"]) for w in ("FL", "FR", "RL")] == [True, True, True]
+    assert load["Fz_RR"] == pytest.approx(4000.0, abs=10.0)
+    assert math.isnan(force["Fx_FL"]) and math.isnan(force["Fx_FR"]) and force["Fx_RL"] == pytest.approx(-1000.0, abs=10)

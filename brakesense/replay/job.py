@@ -9,9 +9,11 @@ recorded gives exactly the frames the service sent.
 from __future__ import annotations
 
 import csv
+import itertools
 import logging
 import math
 import time
+from collections.abc import Generator, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -73,21 +75,12 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySu
     core = ServiceCore(cfg, recorder=recorder)
     out: list = []
     report = ReadReport(src)
-    bar = _bar(options.progress, src.name)
-    t_first = t_last = None
+    items = _progress(read_frames(src, report), options.progress, src.name)
     wall0 = time.perf_counter()
     try:
-        for item in read_frames(src, report):
-            n_out = len(out)
-            core.process(item, out)
-            if recorder is not None:  # the live loop records what it sends; so does replay
-                for f in out[n_out:]:
-                    recorder.put(("tx", f))
-            t_first = item.t_us if t_first is None else t_first
-            t_last = item.t_us
-            bar.update(1)
+        t_first, t_last = _feed(core, items, out, recorder)
     finally:
-        bar.close()
+        items.close()  # the reader's generator or the progress bar
         if recorder is not None:
             recorder.close()
     summary.wall_s = round(time.perf_counter() - wall0, 3)
@@ -119,18 +112,38 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySu
     return summary
 
 
-def _bar(enabled: bool, name: str):
+def _feed(core, items: Iterable, out: list, recorder) -> tuple[int | None, int | None]:
+    """Every item through the core, output frames appended to ``out`` (and recorded, as the live loop records
+    what it sends); returns the first and last item's data time. The loops carry no per-item bookkeeping
+    beyond that: at full bus load they run 6000 times per second of data."""
+    items = iter(items)
+    first = next(items, None)
+    if first is None:
+        return None, None
+    process = core.process
+    last = first
+    if recorder is None:
+        process(first, out)
+        for last in items:
+            process(last, out)
+        return first.t_us, last.t_us
+    put = recorder.put
+    for last in itertools.chain((first,), items):
+        n = len(out)
+        process(last, out)
+        if len(out) > n:
+            for f in out[n:]:
+                put(("tx", f))
+    return first.t_us, last.t_us
+
+
+def _progress(items: Generator, enabled: bool, name: str):
+    """``items``, wrapped in a tqdm progress bar when enabled; either way iterable and with ``close()``."""
     if enabled:
         from tqdm import tqdm
 
-        return tqdm(unit="frame", desc=name, mininterval=0.5, unit_scale=True)
-
-    class _Null:
-        def update(self, _n: int) -> None: ...
-
-        def close(self) -> None: ...
-
-    return _Null()
+        return tqdm(items, unit="frame", desc=name, mininterval=0.5, unit_scale=True)
+    return items
 
 
 def _decode(frames: list, cfg) -> list:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -21,6 +22,14 @@ FRAME_TOPIC = "/can/rx"
 TIME_TOPIC = "/brakesense/time"
 TRUTH_TOPIC = "/sim/truth"
 SENSOR_TOPIC = "/sim/sensors"
+# A /can/rx message exactly as brakesense writes it (json.dumps layout, see recorder.frame_text): read with one
+# match instead of json.loads, which costs as much as the rest of reading a frame. Anything else (another
+# writer's layout, extra keys, escapes) goes through json.loads as before; the match accepts only what
+# json.loads reads as the same values (JSON integers without leading zeros, the literals true/false).
+_INT = r"(-?(?:0|[1-9][0-9]*))"
+_BOOL = r"(true|false)"
+_FRAME_DOC = re.compile(rf'{{"t_us": {_INT}, "id": {_INT}, "ext": {_BOOL}, "rtr": {_BOOL}, "err": {_BOOL}, '
+                        rf'"fd": {_BOOL}, "dlc": {_INT}, "data": "([0-9a-f]*)"}}'.encode())
 
 
 def iter_records(path: Path, report) -> Iterator[tuple[str, int, bytes]]:
@@ -43,8 +52,16 @@ def iter_records(path: Path, report) -> Iterator[tuple[str, int, bytes]]:
 
 def read_mcap_frames(path: Path, report) -> Iterator[Frame | Advance]:
     """The input the service saw: received frames and data-time advances (bus silence)."""
+    plain = _FRAME_DOC.fullmatch
     for topic, _t, data in iter_records(path, report):
         if topic not in (FRAME_TOPIC, TIME_TOPIC):
+            continue
+        m = plain(data) if topic == FRAME_TOPIC else None
+        if m is not None and not len(m[8]) & 1:  # an odd number of hex digits: json's path reports it
+            report.frames += 1
+            t_us, can_id, ext, rtr, err, _fd, _dlc, hexdata = m.groups()
+            yield Frame(int(t_us), int(can_id), bytes.fromhex(hexdata.decode()), ext == b"true", rtr == b"true",
+                        err == b"true")
             continue
         try:
             d = json.loads(data)

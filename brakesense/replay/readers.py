@@ -6,6 +6,12 @@ readers) and ``.mcap`` (frames recorded by ``brakesense serve`` / ``simulate``, 
 candump lines are checked against the candump format before python-can parses them, because python-can's
 parser stops the whole file at the first bad line (a comment, a line cut in half by a killed writer) and
 silently mis-reads an odd number of hex digits. Bad lines are skipped and counted; the report says where.
+
+For replay (:func:`read_frames`), the usual ``candump -L`` line (single spaces, a classic data frame) is parsed
+here straight into a :class:`~brakesense.service.frames.Frame` with python-can's exact semantics (timestamp
+through ``float``, error-flag IDs as error frames, ID masked to 29 bits): python-can's parser and the
+``can.Message`` it builds cost about four times as much per frame. Every other line the format check accepts
+(remote and CAN FD frames, tabs, several spaces) still goes through python-can, one line at a time, in order.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from pathlib import Path
 
 import can
 
+from brakesense.service.frames import Frame, frame_from_message
 from brakesense.vehicle import ConfigError
 
 log = logging.getLogger(__name__)
@@ -33,6 +40,12 @@ _CANDUMP = re.compile(
     r"(?:\s+[TR])?\s*$"
 )
 _CHUNK_LINES = 20000
+# the common candump -L line: timestamp, interface, 3- or 8-digit ID, data digits (an even number: checked
+# after the match, twice as fast as a repeated pair group), optional direction; single spaces only, so
+# python-can's own split gives the same fields (see _fast_frame)
+_CANDUMP_PLAIN = re.compile(r"\((\d+\.\d+)\) \S+ ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#([0-9A-Fa-f]*)(?: [TR])?")
+_CAN_ERR_FLAG = 0x20000000  # python-can's CanutilsLogReader: an ID with both bits is an error frame
+_CAN_ERR_BUSERROR = 0x00000080
 
 
 @dataclass
@@ -74,8 +87,11 @@ def read_frames(path: str | Path, report: ReadReport | None = None) -> Iterator:
         if report.damaged or report.skipped:
             log.warning("%s; first problems: %s", report.summary(), "; ".join(report.problems[:3]))
         return
-    from brakesense.service.frames import frame_from_message
-
+    if path.suffix.lower() == ".log":
+        if not path.is_file():
+            raise ConfigError(f"{path}: no such file; give a candump .log, .asc, .blf, .trc, .csv or .mcap file")
+        yield from _read_candump_frames(path, report if report is not None else ReadReport(path))
+        return
     for msg in read_messages(path, report):
         yield frame_from_message(msg)
 
@@ -119,6 +135,62 @@ def _read_candump(path: Path, report: ReadReport) -> Iterator[can.Message]:
                 chunk = []
     if chunk:
         yield from can.CanutilsLogReader(io.StringIO("\n".join(chunk)))
+
+
+def _read_candump_frames(path: Path, report: ReadReport) -> Iterator[Frame]:
+    """Frames of a candump log: the same lines, checks, report and frames as ``read_messages`` followed by
+    ``frame_from_message``, with the common line shape parsed without python-can (module doc)."""
+    plain = _CANDUMP_PLAIN.fullmatch
+    fast = _fast_frame
+    with path.open("r", encoding="ascii", errors="replace", newline="") as fh:
+        for lineno, line in enumerate(fh, 1):
+            stripped = line.strip()
+            if not stripped:
+                continue
+            m = plain(stripped)
+            if m is not None and not len(m[3]) & 1:
+                report.frames += 1
+                yield fast(*m.groups())
+                continue
+            if stripped.startswith("#"):
+                report.comments += 1
+                continue
+            if not _CANDUMP.match(stripped):
+                report.skipped += 1
+                cut = not line.endswith("\n")
+                report.damaged |= cut
+                report.note(f"line {lineno}: {'cut off' if cut else 'not a candump frame'}: {stripped[:60]!r}")
+                continue
+            f = _python_can_frame(stripped, lineno, report)
+            if f is not None:
+                report.frames += 1
+                yield f
+    if report.damaged or report.skipped:
+        log.warning("%s; first problems: %s", report.summary(), "; ".join(report.problems[:3]))
+
+
+def _fast_frame(ts: str, ident: str, data: str) -> Frame:
+    """One plain candump line's fields -> Frame, exactly as CanutilsLogReader + frame_from_message give it."""
+    try:
+        t_us = round(float(ts) * 1e6)  # python-can parses the timestamp as a float; frame_from_message rounds
+    except OverflowError:  # hundreds of digits: infinite as a float; frame_from_message makes it 0
+        t_us = 0
+    can_id = int(ident, 16)
+    if can_id & _CAN_ERR_FLAG and can_id & _CAN_ERR_BUSERROR:  # python-can: Message(is_error_frame=True)
+        return Frame(t_us, 0, b"", True, False, True, False)
+    return Frame(t_us, can_id & 0x1FFFFFFF, bytes.fromhex(data), len(ident) > 3, False, False, False)
+
+
+def _python_can_frame(stripped: str, lineno: int, report: ReadReport) -> Frame | None:
+    """A line the format check accepts but the plain pattern does not (remote, CAN FD, odd spacing), parsed by
+    python-can as before; None (skipped, noted) where python-can cannot parse it (an FD flag digit A-F)."""
+    try:
+        msg = next(iter(can.CanutilsLogReader(io.StringIO(stripped))))
+    except (ValueError, StopIteration) as exc:
+        report.skipped += 1
+        report.note(f"line {lineno}: python-can cannot parse it ({exc}): {stripped[:60]!r}")
+        return None
+    return frame_from_message(msg)
 
 
 def _read_python_can(path: Path, report: ReadReport) -> Iterator[can.Message]:

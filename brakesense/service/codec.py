@@ -96,10 +96,12 @@ class E2EProtector:
     def crc(self, payload: bytes | bytearray) -> int:
         c = self._seed
         t = _CRC8
-        skip = self.crc_byte
-        for i, b in enumerate(payload):
-            if i != skip:
-                c = t[c ^ b]
+        k = self.crc_byte
+        # the bytes before and after the CRC byte (two slices: no per-byte index test on this 100 Hz path)
+        for b in payload[:k]:
+            c = t[c ^ b]
+        for b in payload[k + 1:]:
+            c = t[c ^ b]
         return c ^ CRC8_XOROUT
 
     def protect(self, payload: bytearray) -> bytes:
@@ -243,8 +245,8 @@ class MessageCodec:
     * ``decode_tuple(data)``: values in :attr:`signal_names` order; no length or range checks (fastest).
     * ``decode(data)``: dict name -> value (like ``cantools decode_message(..., decode_choices=False)``).
     * ``decode_checked(data)``: the value tuple, or an int error code (E_DLC, E_RANGE, E_NAN).
-    * ``encode(values)``: bytes from a dict (missing signals raw 0); NaN -> the signal's SNA raw value (0 if
-      it has none), values saturate at the DBC range.
+    * ``encode(values)``: bytes from a dict (missing signals raw 0); NaN or infinite -> the signal's SNA raw
+      value (0 if it has none), finite values saturate at the DBC range.
     """
 
     def __init__(self, message, signals: Iterable[str] | None = None,
@@ -362,7 +364,7 @@ class MessageCodec:
                 lines.append(f"    r = {conv}({expr})")
             else:
                 expr = f"v{i}" if s.kind == "identity" else f"(v{i} - {s.offset!r}) / {s.scale!r}"
-                lines += [f"    if v{i} != v{i}:",
+                lines += [f"    if v{i} - v{i} != 0:",  # NaN or +-inf: SNA (an infinite float has no raw value)
                           f"        r = {sna}",
                           "    else:",
                           f"        r = _round({expr})",
@@ -391,7 +393,7 @@ def load_dbc(path: str | Path | None = None):
     import cantools
 
     p = Path(path) if path is not None else DEFAULT_DBC
-    if not p.suffix and not p.exists():
+    if not p.suffix and not p.is_file():  # a name (a folder of that name, e.g. the source tree, is not a DBC)
         p = DBC_DIR / f"{p}.dbc"
     if not p.is_file():
         shipped = ", ".join(sorted(q.stem for q in DBC_DIR.glob("*.dbc")))

@@ -96,20 +96,27 @@ class InputAggregator:
         self.until = [-(1 << 62)] * n  # fresh while t_us <= until
         self.timeout_us = [0] * n
         self.configured = [False] * n
-        routes: dict[int, list] = {}
+        # per input message: the inputs that are one scaled signal (the common case, a tight loop in apply)
+        # and the others (sums of several signals, the brake switch)
+        plain: dict[int, list] = {}
+        other: dict[int, list] = {}
         for spec in cfg.inputs.values():
             i = SLOT[spec.name]
             mc = self.decoder.by_name[spec.message]
             pos = tuple(mc.signal_names.index(s) for s in spec.signals)
             self.configured[i] = True
-            self.timeout_us[i] = int(round(spec.timeout_ms * 1000))
+            tmo = self.timeout_us[i] = int(round(spec.timeout_ms * 1000))
             switch = spec.name == "brake_switch"
-            on = spec.on_values if switch else None
-            routes.setdefault(mc.frame_id | (EXT_FLAG if mc.is_extended else 0), []).append(
-                (i, pos, spec.scale, spec.bias, switch, on))
-        self.routes = {k: (self.decoder.by_key[k], tuple(v)) for k, v in routes.items()}
+            key = mc.frame_id | (EXT_FLAG if mc.is_extended else 0)
+            plain.setdefault(key, [])
+            other.setdefault(key, [])
+            if len(pos) == 1 and not switch:
+                plain[key].append((i, pos[0], spec.scale, spec.bias, tmo))
+            else:
+                other[key].append((i, pos, spec.scale, spec.bias, switch, spec.on_values if switch else None, tmo))
+        self.routes = {k: (self.decoder.by_key[k], tuple(plain[k]), tuple(other[k])) for k in plain}
         # missing-frame detection: the DBC cycle time per input message (0: not cyclic, not checked)
-        self.cycle_us = {k: int(round((mc.cycle_time_ms or 0) * 1000)) for k, (mc, _) in self.routes.items()}
+        self.cycle_us = {k: int(round((mc.cycle_time_ms or 0) * 1000)) for k, (mc, _, _) in self.routes.items()}
         self.last_rx: dict[int, int | None] = {k: None for k in self.routes}
         self.missed = 0
         self.r_eff = cfg.vehicle.r_eff_m
@@ -121,7 +128,7 @@ class InputAggregator:
 
     @property
     def frame_ids(self) -> list[tuple[int, bool]]:
-        return [(mc.frame_id, mc.is_extended) for mc, _ in self.routes.values()]
+        return [(mc.frame_id, mc.is_extended) for mc, _, _ in self.routes.values()]
 
     @property
     def errors(self) -> dict[str, int]:
@@ -134,27 +141,29 @@ class InputAggregator:
 
     def apply(self, f: Frame) -> bool:
         """Decode one frame into the inputs; False when it was dropped or not an input frame."""
-        dec = self.decoder
         if f.is_error:
-            dec.errors["error_frame"] += 1
+            self.decoder.errors["error_frame"] += 1
             return False
-        key = f.can_id | EXT_FLAG if f.is_extended else f.can_id
+        return self.apply_keyed(f, f.can_id | EXT_FLAG if f.is_extended else f.can_id)
+
+    def apply_keyed(self, f: Frame, key: int) -> bool:
+        """:meth:`apply` of a frame that is not an error frame, its decoder key (ID | EXT_FLAG) computed."""
         entry = self.routes.get(key)
         if entry is None:
-            dec.ignored += 1
+            self.decoder.ignored += 1
             return False
+        mc, plain, other = entry
         if f.is_remote:
-            dec.errors["remote_frame"] += 1
+            self.decoder.errors["remote_frame"] += 1
             return False
-        mc, routes = entry
         if f.is_fd and not mc.is_fd:
-            dec.errors["fd"] += 1
+            self.decoder.errors["fd"] += 1
             return False
         r = mc.decode_checked(f.data)
         if type(r) is int:
-            dec.errors[("dlc", "range", "nan")[r - 1]] += 1
+            self.decoder.errors[("dlc", "range", "nan")[r - 1]] += 1
             return False
-        dec.decoded += 1
+        self.decoder.decoded += 1
         t = f.t_us
         last = self.last_rx[key]
         if last is None or t > last:  # gaps between the good frames of a message: frames that never came
@@ -166,7 +175,10 @@ class InputAggregator:
             self.last_rx[key] = t
         values = self.values
         until = self.until
-        for i, pos, scale, bias, switch, on in routes:
+        for i, p, scale, bias, tmo in plain:
+            values[i] = r[p] * scale + bias
+            until[i] = t + tmo
+        for i, pos, scale, bias, switch, on, tmo in other:  # usually none
             if len(pos) == 1:
                 v = r[pos[0]]
             else:
@@ -178,7 +190,7 @@ class InputAggregator:
             else:
                 v = v * scale + bias
             values[i] = v
-            until[i] = t + self.timeout_us[i]
+            until[i] = t + tmo
         self.applied += 1
         return True
 
@@ -404,10 +416,11 @@ class ServiceCore:
             if self.bus.on_error_frame(f.t_us, f.can_id, f.data):
                 self._bus_changed()
             return
-        if (f.can_id | EXT_FLAG if f.is_extended else f.can_id) in self.out_keys:
+        key = f.can_id | EXT_FLAG if f.is_extended else f.can_id
+        if key in self.out_keys:
             self._on_foreign(f)
             return
-        self.agg.apply(f)
+        self.agg.apply_keyed(f, key)
         if self.bus.state:
             if self.bus.on_frame(f.t_us):
                 self._bus_changed()

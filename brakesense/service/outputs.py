@@ -3,12 +3,13 @@
 The frames are the ``BS_*`` messages of ``dbc/brakesense.dbc`` (see its comments for the signals and the
 E2E scheme) with the CAN IDs of the configuration's ``[output.ids]``. Every frame carries an alive counter
 (0..14, per message) and a CRC-8/SAE-J1850 over its data ID and payload (:class:`~.codec.E2EProtector`).
-NaN estimates are sent as the signal's SNA raw value; values outside a signal's range saturate.
+NaN or infinite estimates are sent as the signal's SNA raw value; finite values outside a signal's range saturate.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from enum import IntEnum
 
 from brakesense.service.codec import E2EProtector, MessageCodec, load_dbc
@@ -36,8 +37,19 @@ class RecorderState(IntEnum):
     DROPPING = 3
 
 
+# The estimate frames' values, in the order OutputEncoder.estimate_frames builds them (every 10 ms: a tuple
+# in a fixed order to a generated positional encoder, instead of a dict per frame and a lookup per signal).
+_EST_SIGNALS = {
+    "BS_Mass": ("Mode", "Mass", "MassValid", "MassActive", "BrakeActive", "MassNominal", "BrakeSwitchOnly", "V0"),
+    "BS_Mu": ("MuAge", *(f"Mu_{w}" for w in WHEELS), *(f"MuValid_{w}" for w in WHEELS)),
+    "BS_BrakeForce": (*(f"Fx_{w}" for w in WHEELS), *(f"FxValid_{w}" for w in WHEELS)),
+    "BS_WheelLoad": (*(f"Fz_{w}" for w in WHEELS), *(f"FzExtrap_{w}" for w in WHEELS)),
+}
+_E2E_SIGNALS = ("AliveCounter", "CRC")
+
+
 class _Out:
-    __slots__ = ("name", "codec", "e2e", "can_id", "extended", "counter")
+    __slots__ = ("name", "codec", "e2e", "can_id", "extended", "counter", "positional", "zeros")
 
     def __init__(self, name: str, codec: MessageCodec, e2e: E2EProtector, can_id: int, extended: bool) -> None:
         self.name = name
@@ -46,6 +58,20 @@ class _Out:
         self.can_id = can_id
         self.extended = extended
         self.counter = 0
+        self.positional: Callable[..., bytes] | None = None  # (*values, counter, crc, *zeros): _positional_codec
+        self.zeros: tuple[int, ...] = ()
+        names = _EST_SIGNALS.get(name)
+        if names is not None and set(names) <= set(codec.signal_names):
+            self.positional, self.zeros = _positional_codec(codec, names)
+
+
+def _positional_codec(codec: MessageCodec, names: tuple[str, ...]) -> tuple[Callable[..., bytes], tuple[int, ...]]:
+    """A codec of ``codec``'s message taking ``names``, the E2E signals and then every other signal of the
+    message positionally; the other signals get 0, as ``MessageCodec.encode`` gives a signal missing from
+    its dict, so both encodings produce the same bytes."""
+    rest = tuple(n for n in codec.signal_names if n not in names and n not in _E2E_SIGNALS)
+    mc = MessageCodec(codec.message, (*names, *_E2E_SIGNALS, *rest))
+    return mc.encode_tuple, (0,) * len(rest)
 
 
 def _prepare(cfg: ServiceConfig) -> dict[str, tuple[MessageCodec, E2EProtector, int]]:
@@ -86,38 +112,30 @@ class OutputEncoder:
         payload = bytearray(o.codec.encode(values))
         return Frame(t_us, o.can_id, o.e2e.protect(payload), o.extended)
 
+    def _frame_values(self, o: _Out, values: tuple, t_us: int) -> Frame:
+        """Like :meth:`_frame` from the values of ``_EST_SIGNALS[o.name]`` in order (same bytes)."""
+        if o.positional is None:  # an output DBC without some of our signals: the dict path ignores them
+            return self._frame(o, dict(zip(_EST_SIGNALS[o.name], values)), t_us)
+        c = o.counter
+        o.counter = c + 1 if c < 14 else 0
+        payload = bytearray(o.positional(*values, c, 0, *o.zeros))
+        return Frame(t_us, o.can_id, o.e2e.protect(payload), o.extended)
+
     def estimate_frames(self, e, t_us: int, out: list) -> None:
+        """The four estimate frames of estimate ``e`` at data time ``t_us``, appended to ``out``."""
         mass, mu_m, fx_m, fz_m = self._est
+        frame = self._frame_values
         v0 = e.v0_mps
-        out.append(self._frame(mass, {
-            "Mode": int(e.state), "Mass": e.mass_kg, "MassValid": int(e.mass_valid), "MassActive": int(e.mass_active),
-            "BrakeActive": int(e.brake_active), "MassNominal": self.mass_nominal,
-            "BrakeSwitchOnly": self.switch_only, "V0": v0 * 3.6 if v0 == v0 else NAN}, t_us))
-        mu = e.mu.tolist()
-        mv = e.mu_valid.tolist()
-        ages = e.mu_age_s.tolist()
-        age = max(ages)
+        out.append(frame(mass, (int(e.state), e.mass_kg, int(e.mass_valid), int(e.mass_active), int(e.brake_active),
+                                self.mass_nominal, self.switch_only, v0 * 3.6 if v0 == v0 else NAN), t_us))
+        age = max(e.mu_age_s.tolist())
         if not age <= MU_AGE_MAX_S:
             age = NAN
-        d = {"MuAge": age}
-        for i, w in enumerate(WHEELS):
-            d[f"Mu_{w}"] = mu[i]
-            d[f"MuValid_{w}"] = int(mv[i])
-        out.append(self._frame(mu_m, d, t_us))
-        fx = e.fx_N.tolist()
-        fv = e.fx_valid.tolist()
-        d = {}
-        for i, w in enumerate(WHEELS):
-            d[f"Fx_{w}"] = fx[i]
-            d[f"FxValid_{w}"] = int(fv[i])
-        out.append(self._frame(fx_m, d, t_us))
-        fz = e.fz_N.tolist()
-        fl = e.wheel_flags.tolist()
-        d = {}
-        for i, w in enumerate(WHEELS):
-            d[f"Fz_{w}"] = fz[i]
-            d[f"FzExtrap_{w}"] = 1 if fl[i] & _FZ_EXTRAPOLATED else 0
-        out.append(self._frame(fz_m, d, t_us))
+        # the valid flags go in as Python bools (tolist): an integer signal encodes round(True) = 1, as int(True)
+        out.append(frame(mu_m, (age, *e.mu.tolist(), *e.mu_valid.tolist()), t_us))
+        out.append(frame(fx_m, (*e.fx_N.tolist(), *e.fx_valid.tolist()), t_us))
+        extrap = [1 if f & _FZ_EXTRAPOLATED else 0 for f in e.wheel_flags.tolist()]
+        out.append(frame(fz_m, (*e.fz_N.tolist(), *extrap), t_us))
 
     def status_frame(self, t_us: int, state: int, late_ticks: int, dropped: int, error_frames: int,
                      recorder_state: int, stale_mask: int) -> Frame:

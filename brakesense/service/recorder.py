@@ -113,6 +113,99 @@ def frame_json(f: Frame) -> dict:
             "fd": f.is_fd, "dlc": len(f.data), "data": f.data.hex()}
 
 
+# --- per-record JSON text ---------------------------------------------------------------------------
+# The records that come at bus rate or every tick (rx/tx frames, inputs, estimates: ~8000 a second of data
+# at full traffic) are written from a text template made once from their keys in json.dumps' layout (dict
+# order, ", " and ": " separators, a list as str() writes it), filled by one %-format; then the few tokens
+# str() spells differently from JSON are replaced: True/False -> true/false, None -> null, nan/inf/-inf ->
+# null (JSON has no NaN; Foxglove expects null). That is byte for byte the document json.dumps writes for the
+# record's dict with non-finite values as null, without building the dict or walking it. It holds because no
+# literal part of a template and no string value contains those tokens (checked when a template is made;
+# mode names are upper case), and str() of a Python int, bool or float (numpy's float64 too) is json.dumps'
+# text once they are replaced. A value inside a list prints its repr: a numpy scalar there ("np.float64(1.5)")
+# or any other type shows a "(" in the text, and such a record takes the json.dumps path instead.
+_TOKENS = (("True", "true"), ("False", "false"), ("None", "null"), ("nan", "null"), ("-inf", "null"),
+           ("inf", "null"))
+
+
+def json_template(keys: tuple[str, ...], strings: tuple[str, ...] = ()) -> str:
+    """A %-template of the JSON object with ``keys`` in order, one ``%s`` per value (``"%s"`` for the keys in
+    ``strings``, whose values must be plain ASCII without quotes or backslashes)."""
+    parts = [f'{json.dumps(k)}: "%s"' if k in strings else f"{json.dumps(k)}: %s" for k in keys]
+    text = "{" + ", ".join(parts) + "}"
+    literal = text.replace("%s", "")
+    bad = [tok for tok, _ in _TOKENS if tok in literal] + (["%"] if "%" in literal or "(" in literal else [])
+    if bad:
+        raise ValueError(f"JSON template keys {keys} contain {bad}, which the text encoding would rewrite")
+    return text
+
+
+def json_tokens(text: str) -> str:
+    """str() spellings -> JSON: True/False -> true/false, None and nan/inf/-inf -> null (see the comment
+    above)."""
+    return (text.replace("True", "true").replace("False", "false").replace("None", "null")
+            .replace("nan", "null").replace("-inf", "null").replace("inf", "null"))
+
+
+_FRAME_TEXT = json_template(("t_us", "id", "ext", "rtr", "err", "fd", "dlc", "data"), strings=("data",))
+_IN_TEXT = json_template((*INPUT_KEYS, "t_us"))
+_EST_TEXT = json_template((*EST_KEYS, "t_us", "state_name"), strings=("state_name",))
+if any(tok in name for name in _MODE_NAMES for tok in (*dict(_TOKENS), "(")):  # they go into est as strings
+    raise ValueError("a mode name contains a token the text encoding would rewrite")
+
+
+def frame_text(f: Frame) -> str:
+    """:func:`frame_json`'s document as JSON text."""
+    return json_tokens(_FRAME_TEXT % (f.t_us, f.can_id, f.is_extended, f.is_remote, f.is_error, f.is_fd,
+                                      len(f.data), f.data.hex()))
+
+
+def inputs_text(rec: tuple) -> str | None:
+    """The ``in`` record's document as JSON text; None when it needs the json.dumps path."""
+    if len(rec) != len(INPUT_KEYS) + 2:
+        return None
+    text = _IN_TEXT % (*rec[2:], rec[1])
+    return None if "(" in text else json_tokens(text)
+
+
+def estimate_text(rec: tuple) -> str | None:
+    """The ``est`` record's document as JSON text; None when it needs the json.dumps path."""
+    if len(rec) != len(EST_KEYS) + 2 or type(rec[2]) is not int:
+        return None
+    state = rec[2]
+    name = _MODE_NAMES[state] if 0 <= state < len(_MODE_NAMES) else str(state)
+    text = _EST_TEXT % (*rec[2:], rec[1], name)
+    return None if "(" in text else json_tokens(text)
+
+
+def record_text(rec: tuple) -> tuple[str, int, str]:
+    """(kind, data time in us, JSON text) of one recorder record: :func:`_to_json`'s document, non-finite
+    values as null; the text encoders above where they apply, json.dumps otherwise."""
+    kind = rec[0]
+    if kind == "rx" or kind == "tx":
+        f = rec[1]
+        if f.__class__ is Frame:
+            return kind, f.t_us, frame_text(f)
+    elif kind == "in":
+        text = inputs_text(rec)
+        if text is not None:
+            return kind, rec[1], text
+    elif kind == "est":
+        text = estimate_text(rec)
+        if text is not None:
+            return kind, rec[1], text
+    kind, t_us, payload = _to_json(rec)
+    return kind, t_us, dumps_null(payload)
+
+
+def dumps_null(payload: dict) -> str:
+    """json.dumps with NaN/inf written as null."""
+    text = json.dumps(payload)
+    if "NaN" in text or "Infinity" in text:  # JSON has no NaN/inf: null, as Foxglove expects
+        text = _NON_FINITE.sub("null", text)
+    return text
+
+
 def _to_json(rec: tuple) -> tuple[str, int, dict]:
     kind = rec[0]
     if kind in ("rx", "tx"):
@@ -120,8 +213,8 @@ def _to_json(rec: tuple) -> tuple[str, int, dict]:
         return kind, f.t_us, frame_json(f)
     if kind == "adv":
         return kind, rec[1], {"t_us": rec[1]}
-    # Per-tick records (1 kHz) are not walked value by value for NaN/inf: _File.write turns the
-    # non-finite tokens of the encoded text into null (a tenth of the cost, measured on replay).
+    # Per-tick records (1 kHz) are not walked value by value for NaN/inf: dumps_null turns the non-finite
+    # tokens of the encoded text into null (and record_text writes them without a dict at all).
     if kind == "in":
         d = dict(zip(INPUT_KEYS, rec[2:]))
         d["t_us"] = rec[1]
@@ -151,15 +244,15 @@ class _File:
             raise
 
     def _start(self, chunk_size: int, metadata: dict[str, str]) -> None:
-        from mcap.writer import CompressionType, Writer
+        from brakesense.service.mcap_writer import ChunkedWriter
 
         try:
             import zstandard  # noqa: F401
 
-            comp = CompressionType.ZSTD
+            comp = "zstd"
         except ImportError:
-            comp = CompressionType.LZ4
-        self.writer = Writer(self.fh, chunk_size=chunk_size, compression=comp)
+            comp = "lz4"
+        self.writer = ChunkedWriter(self.fh, chunk_size=chunk_size, compression=comp)
         self.writer.start(profile="", library="brakesense")
         self.channels: dict[str, int] = {}
         for kind, (topic, schema) in CHANNELS.items():
@@ -172,11 +265,12 @@ class _File:
         self.seq = 0
 
     def write(self, kind: str, t_us: int, payload: dict) -> None:
+        self.write_text(kind, t_us, dumps_null(payload))
+
+    def write_text(self, kind: str, t_us: int, text: str) -> None:
+        """One message of JSON text (see :func:`record_text`) on the channel of record kind ``kind``."""
         ns = max(0, t_us) * 1000
         self.seq += 1
-        text = json.dumps(payload)
-        if "NaN" in text or "Infinity" in text:  # JSON has no NaN/inf: null, as Foxglove expects
-            text = _NON_FINITE.sub("null", text)
         self.writer.add_message(self.channels[kind], log_time=ns, publish_time=ns, data=text.encode(),
                                 sequence=self.seq)
 
@@ -359,8 +453,7 @@ class McapRecorder:
                 continue
             try:
                 while q and n < 5000:
-                    kind, t_us, payload = _to_json(q.popleft())
-                    self._file.write(kind, t_us, payload)
+                    self._file.write_text(*record_text(q.popleft()))
                     n += 1
                 self.written += n
                 now = time.monotonic()
@@ -437,7 +530,7 @@ class SyncRecorder:
         self.file = _File(Path(path), chunk_size, {k: str(v) for k, v in (metadata or {}).items()})
 
     def put(self, rec: tuple) -> None:
-        self.file.write(*_to_json(rec))
+        self.file.write_text(*record_text(rec))
 
     def close(self) -> None:
         self.file.close()
@@ -448,6 +541,6 @@ def write_frames(path: str | Path, frames, metadata: dict | None = None, topic_k
     f = _File(Path(path), 64 * 1024, dict(metadata or {}))
     try:
         for fr in frames:
-            f.write(topic_kind, fr.t_us, frame_json(fr))
+            f.write_text(topic_kind, fr.t_us, frame_text(fr))
     finally:
         f.close()

@@ -1,0 +1,253 @@
+"""The recorder's text encoders: the same JSON documents as json.dumps of the records' dicts (non-finite -> null),
+byte for byte, and readable by every reader of recordings (recorder, replay, mcap's readers, recover)."""
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from brakesense.replay.mcap_frames import read_mcap_frames
+from brakesense.replay.readers import ReadReport
+from brakesense.replay.recover import recover
+from brakesense.service.frames import Advance, Frame
+from brakesense.service.recorder import (
+    EST_KEYS,
+    INPUT_KEYS,
+    SyncRecorder,
+    _to_json,
+    dumps_null,
+    estimate_text,
+    frame_text,
+    inputs_text,
+    iter_messages,
+    json_template,
+    read_frames,
+    record_text,
+)
+
+NAN, INF = math.nan, math.inf
+# every kind of float json.dumps and str() might spell differently: non-finite, signed zero, subnormal, huge
+FLOATS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([NAN, INF, -INF, -0.0, 0.0, 5e-324,
+                                                                                   1e16, 1e-5, 1.0, 1e300]))
+NUMBERS = st.one_of(FLOATS, st.integers(-(1 << 40), 1 << 40), st.booleans())
+FOUR = st.lists(FLOATS, min_size=4, max_size=4)
+BOOLS4 = st.lists(st.booleans(), min_size=4, max_size=4)
+
+
+def expected(rec: tuple) -> str:
+    """The document as the recorder wrote it before the text encoders: json.dumps of the dict, NaN/inf -> null."""
+    return dumps_null(_to_json(rec)[2])
+
+
+def in_record(t, scalars, om, brake_on, bp, defl, stale):
+    return ("in", t, *scalars, om, brake_on, bp, defl, stale)
+
+
+def est_record(t, state, mass, flags4, v0, lists):
+    mu, mu_valid, age, used, fx, fx_valid, fz, slip, wf = lists
+    return ("est", t, state, mass, *flags4, v0, mu, mu_valid, age, used, fx, fx_valid, fz, slip, wf)
+
+
+@settings(max_examples=300, deadline=None)
+@given(t=st.integers(0, 1 << 50), scalars=st.lists(NUMBERS, min_size=5, max_size=5), om=FOUR, brake_on=st.booleans(),
+       bp=FLOATS, defl=st.lists(NUMBERS, min_size=4, max_size=4), stale=st.integers(0, 63))
+def test_inputs_text_is_json_dumps_with_null(t, scalars, om, brake_on, bp, defl, stale):
+    rec = in_record(t, scalars, om, brake_on, bp, defl, stale)
+    text = inputs_text(rec)
+    assert text == expected(rec)
+    assert record_text(rec) == ("in", t, text)
+    assert list(json.loads(text)) == [*INPUT_KEYS, "t_us"]
+
+
+@settings(max_examples=300, deadline=None)
+@given(t=st.integers(0, 1 << 50), state=st.integers(-3, 9), mass=FLOATS, flags4=BOOLS4, v0=FLOATS,
+       floats=st.lists(FOUR, min_size=6, max_size=6), bools=st.lists(BOOLS4, min_size=2, max_size=2),
+       wf=st.lists(st.integers(0, 255), min_size=4, max_size=4))
+def test_estimate_text_is_json_dumps_with_null(t, state, mass, flags4, v0, floats, bools, wf):
+    mu, age, used, fx, fz, slip = floats
+    rec = est_record(t, state, mass, flags4, v0, (mu, bools[0], age, used, fx, bools[1], fz, slip, wf))
+    text = estimate_text(rec)
+    assert text == expected(rec)
+    assert record_text(rec) == ("est", t, text)
+    assert list(json.loads(text)) == [*EST_KEYS, "t_us", "state_name"]
+
+
+@settings(max_examples=200, deadline=None)
+@given(t=st.integers(0, 1 << 50), cid=st.integers(0, (1 << 29) - 1), data=st.binary(max_size=64),
+       flags=st.lists(st.booleans(), min_size=4, max_size=4))
+def test_frame_text_is_json_dumps(t, cid, data, flags):
+    f = Frame(t, cid, data, *flags)
+    assert frame_text(f) == json.dumps(_to_json(("rx", f))[2])
+    assert record_text(("tx", f)) == ("tx", t, frame_text(f))
+
+
+def test_non_finite_values_are_null():
+    rec = in_record(7, [NAN, INF, -INF, 0.5, -0.0], [NAN, 1.0, INF, -INF], True, NAN, [NAN] * 4, 3)
+    d = json.loads(inputs_text(rec))
+    assert d["vx_mps"] is None and d["ax_mps2"] is None and d["ay_mps2"] is None and d["yaw_rate_radps"] == 0.5
+    assert d["omega_radps"] == [None, 1.0, None, None] and d["deflection_m"] == [None] * 4
+    assert d["brake_on"] is True and d["brake_pressure_Pa"] is None and d["stale"] == 3 and d["t_us"] == 7
+    assert "NaN" not in inputs_text(rec) and "Infinity" not in inputs_text(rec)
+    lists = ([NAN] * 4, [False] * 4, [INF] * 4, [1.0] * 4, [NAN] * 4, [True] * 4, [-INF] * 4, [NAN] * 4, [0] * 4)
+    e = json.loads(estimate_text(est_record(9, 5, NAN, [True, False, True, False], INF, lists)))
+    assert e["mass_kg"] is None and e["v0_mps"] is None and e["mu_age_s"] == [None] * 4
+    assert e["state_name"] == "BRAKE_ESTIMATING" and e["mu_valid"] == [False] * 4 and e["fx_valid"] == [True] * 4
+
+
+def test_numpy_values_fall_back_to_json_dumps_or_match_it():
+    # a numpy float inside a list prints as "np.float64(...)": that record takes the json.dumps path
+    om = [np.float64(1.5), 2.0, np.float64(NAN), 3.0]
+    rec = in_record(1, [np.float64(0.25), 0.0, 0.0, 0.0, 0.0], om, False, np.float64(INF), [0.0] * 4, 0)
+    assert record_text(rec)[2] == expected(rec)
+    assert json.loads(record_text(rec)[2])["omega_radps"] == [1.5, 2.0, None, 3.0]
+    # an unknown mode number is written as its digits, as before
+    lists = tuple([0.0] * 4 for _ in range(9))
+    rec = est_record(2, 42, 1800.0, [False] * 4, NAN, lists)
+    assert record_text(rec)[2] == expected(rec) and json.loads(record_text(rec)[2])["state_name"] == "42"
+
+
+def test_other_records_and_odd_shapes_keep_the_json_path():
+    health = ("health", 5, {"state": "RUNNING", "x": NAN, "nested": {"y": INF}})
+    assert record_text(health) == ("health", 5, expected(health))
+    assert json.loads(record_text(health)[2]) == {"state": "RUNNING", "x": None, "nested": {"y": None}, "t_us": 5}
+    assert record_text(("adv", 9)) == ("adv", 9, '{"t_us": 9}')
+    short = ("in", 1, 0.0, 0.0)  # not the record the core writes: still what json.dumps of its dict gives
+    assert record_text(short) == ("in", 1, expected(short))
+
+
+def test_templates_refuse_keys_the_token_rewrite_would_change():
+    for bad in ("nan_count", "inflow", "True", "pct%", "f(x)"):
+        with pytest.raises(ValueError):
+            json_template(("ok", bad))
+    assert json_template(("a", "b"), strings=("b",)) % (1, "x") == '{"a": 1, "b": "x"}'
+
+
+def _records():
+    frames = [Frame(1000 * k, 0x0D0 + k % 3, bytes(range(k % 9)), k % 5 == 0) for k in range(300)]
+    recs = []
+    for k, f in enumerate(frames):
+        recs.append(("rx", f))
+        om = [10.0 + k / 7, NAN if k % 11 == 0 else 10.1, 10.2, INF if k % 13 == 0 else 10.3]
+        recs.append(("in", f.t_us, 27.7 + k / 3, -0.5, 0.1, NAN, 0.0, om, k % 2 == 0, 1e5 / 3, [0.01] * 4, k % 64))
+        lists = ([0.5, NAN, 0.3, 0.2], [True, False, True, True], [0.01, INF, 0.02, 0.03], [0.5, 1.0, 0.3, 0.2],
+                 [-3000.5, -2999.25, -1500.125, -1499.0], [True] * 4, [5000.0, 5001.0, 4000.0, 3999.0],
+                 [-0.05, -0.04, NAN, -0.02], [1, 0, 8, 9])
+        recs.append(est_record(f.t_us, k % 7, 1800.0 + k / 9, [k % 2 == 0, False, True, False], NAN, lists))
+        if k % 10 == 0:
+            recs.append(("tx", Frame(f.t_us, 0x3A0, bytes(8))))
+        if k % 100 == 0:
+            recs.append(("adv", f.t_us + 1))
+            recs.append(("health", f.t_us, {"state": "RUNNING", "missed_frames": k, "ratio": NAN}))
+    return frames, recs
+
+
+TOPIC = {"rx": "/can/rx", "tx": "/can/tx", "in": "/brakesense/inputs", "est": "/brakesense/estimate",
+         "adv": "/brakesense/time", "health": "/brakesense/health"}
+
+
+def _write(path: Path, recs) -> None:
+    rec = SyncRecorder(path, {"test": "1"})
+    for r in recs:
+        rec.put(r)
+    rec.close()
+
+
+def test_round_trip_through_every_reader(tmp_path):
+    frames, recs = _records()
+    path = tmp_path / "r.mcap"
+    _write(path, recs)
+    want = [(TOPIC[r[0]], json.loads(expected(r))) for r in recs]
+    got = [(topic, d) for topic, _t, d in iter_messages(path)]
+    assert json.dumps(got) == json.dumps(want)  # None for every non-finite value, same order, same keys
+    # the raw message bytes are json.dumps' text
+    from mcap.reader import make_reader
+
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        raw = [m.data.decode() for _s, _c, m in reader.iter_messages(log_time_order=False)]
+        counts = reader.get_summary().statistics.channel_message_counts
+    assert raw == [expected(r) for r in recs] and sum(counts.values()) == len(recs)
+    # replay's readers: frames and data-time advances back, as recorded
+    advances = [Advance(r[1]) for r in recs if r[0] == "adv"]
+    back = list(read_frames(path))
+    assert [x for x in back if isinstance(x, Frame)] == frames
+    assert [x for x in back if isinstance(x, Advance)] == advances
+    report = ReadReport(path)
+    assert [x for x in read_mcap_frames(path, report) if isinstance(x, Frame)] == frames and not report.damaged
+    # a recording cut by a killed writer: recover rewrites every complete message
+    cut = tmp_path / "cut.mcap"
+    shutil.copy(path, cut)
+    with cut.open("r+b") as fh:
+        fh.truncate(path.stat().st_size * 2 // 3)
+    fixed = tmp_path / "fixed.mcap"
+    counts = recover(cut, fixed)
+    assert counts["damaged"] and 0 < counts["messages"] < len(recs)
+    assert [d for _t, _l, d in iter_messages(fixed)] == [d for _t, d in want[:counts["messages"]]]
+
+
+# --- the MCAP writer ------------------------------------------------------------------------------------
+OPS = st.lists(st.one_of(
+    st.tuples(st.just("msg"), st.integers(0, 9), st.integers(0, 1 << 40), st.binary(max_size=300),
+              st.integers(0, (1 << 32) - 1)),
+    st.tuples(st.just("channel"), st.text(max_size=8)), st.tuples(st.just("schema"), st.binary(max_size=50)),
+    st.tuples(st.just("meta"), st.dictionaries(st.text(max_size=5), st.text(max_size=5), max_size=3)),
+    st.tuples(st.just("flush"))), max_size=80)
+
+
+def _drive(writer, ops) -> None:
+    writer.start(profile="", library="brakesense")
+    sid = writer.register_schema(name="s", encoding="jsonschema", data=b"{}")
+    channels = [writer.register_channel(topic="/a", message_encoding="json", schema_id=sid)]
+    for op in ops:
+        if op[0] == "msg":
+            _, k, t, data, seq = op
+            writer.add_message(channels[k % len(channels)], log_time=t, publish_time=t, data=data, sequence=seq)
+        elif op[0] == "channel":
+            channels.append(writer.register_channel(topic=f"/{op[1]}", message_encoding="json", schema_id=sid))
+        elif op[0] == "schema":
+            sid = writer.register_schema(name="x", encoding="jsonschema", data=op[1])
+        elif op[0] == "meta":
+            writer.add_metadata("brakesense", op[1])
+        else:
+            writer.flush()
+    writer.finish()
+
+
+@settings(max_examples=150, deadline=None)
+@given(ops=OPS, chunk_size=st.sampled_from([0, 100, 700, 64 * 1024]), compression=st.sampled_from(["zstd", "lz4", ""]))
+def test_chunked_writer_writes_the_file_mcaps_writer_writes(ops, chunk_size, compression):
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    from brakesense.service.mcap_writer import ChunkedWriter
+
+    ours, theirs = io.BytesIO(), io.BytesIO()
+    _drive(ChunkedWriter(ours, chunk_size=chunk_size, compression=compression), ops)
+    kind = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "": CompressionType.NONE}[compression]
+    _drive(Writer(theirs, chunk_size=chunk_size, compression=kind), ops)
+    assert ours.getvalue() == theirs.getvalue()
+
+
+def test_recordings_open_in_mcaps_seeking_reader(tmp_path):
+    from mcap.reader import make_reader
+
+    _frames, recs = _records()
+    path = tmp_path / "r.mcap"
+    rec = SyncRecorder(path, {"test": "1"}, chunk_size=2048)  # many chunks
+    for r in recs:
+        rec.put(r)
+    rec.close()
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == len(recs) and len(summary.chunk_indexes) > 10
+        times = [m.log_time for _s, _c, m in reader.iter_messages(topics=["/brakesense/estimate"])]
+        meta = list(reader.iter_metadata())
+    assert times == sorted(r[1] * 1000 for r in recs if r[0] == "est")
+    assert meta[0].metadata == {"test": "1"}
