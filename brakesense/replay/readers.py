@@ -113,6 +113,21 @@ def read_messages(path: str | Path, report: ReadReport | None = None) -> Iterato
         log.warning("%s; first problems: %s", report.summary(), "; ".join(report.problems[:3]))
 
 
+def _frame_line(line: str, stripped: str, lineno: int, report: ReadReport) -> bool:
+    """Whether a non-empty candump line is a frame to parse; a comment or a damaged line is counted (and noted)
+    in ``report`` instead."""
+    if stripped.startswith("#"):
+        report.comments += 1
+        return False
+    if not _CANDUMP.match(stripped):
+        report.skipped += 1
+        cut = not line.endswith("\n")
+        report.damaged |= cut
+        report.note(f"line {lineno}: {'cut off' if cut else 'not a candump frame'}: {stripped[:60]!r}")
+        return False
+    return True
+
+
 def _read_candump(path: Path, report: ReadReport) -> Iterator[can.Message]:
     chunk: list[str] = []
     with path.open("r", encoding="ascii", errors="replace", newline="") as fh:
@@ -120,14 +135,7 @@ def _read_candump(path: Path, report: ReadReport) -> Iterator[can.Message]:
             stripped = line.strip()
             if not stripped:
                 continue
-            if stripped.startswith("#"):
-                report.comments += 1
-                continue
-            if not _CANDUMP.match(stripped):
-                report.skipped += 1
-                cut = not line.endswith("\n")
-                report.damaged |= cut
-                report.note(f"line {lineno}: {'cut off' if cut else 'not a candump frame'}: {stripped[:60]!r}")
+            if not _frame_line(line, stripped, lineno, report):
                 continue
             chunk.append(stripped)
             if len(chunk) >= _CHUNK_LINES:
@@ -152,14 +160,7 @@ def _read_candump_frames(path: Path, report: ReadReport) -> Iterator[Frame]:
                 report.frames += 1
                 yield fast(*m.groups())
                 continue
-            if stripped.startswith("#"):
-                report.comments += 1
-                continue
-            if not _CANDUMP.match(stripped):
-                report.skipped += 1
-                cut = not line.endswith("\n")
-                report.damaged |= cut
-                report.note(f"line {lineno}: {'cut off' if cut else 'not a candump frame'}: {stripped[:60]!r}")
+            if not _frame_line(line, stripped, lineno, report):
                 continue
             f = _python_can_frame(stripped, lineno, report)
             if f is not None:
