@@ -78,9 +78,8 @@ def test_candump_fast_reader_equals_python_can_on_random_lines(tmp_path_factory,
 
 def _estimate(rng: np.random.Generator) -> Estimate:
     e = Estimate()
-    # what an estimate holds: NaN, zeros, out-of-range values (saturated), ordinary ones (an infinite force or load
-    # is not produced by the estimator; both encoders raise on it alike)
-    pick = lambda: rng.choice([math.nan, 0.0, -0.0, 1e9, -1e9, float(rng.normal() * 5000)])  # noqa: E731
+    # what an estimate can hold: NaN, +-inf (SNA, like NaN), zeros, out-of-range values (saturated), ordinary ones
+    pick = lambda: rng.choice([math.nan, math.inf, -math.inf, 0.0, -0.0, 1e9, -1e9, float(rng.normal() * 5000)])  # noqa: E731
     e.state = int(rng.integers(0, 7))
     e.mass_kg = float(rng.choice([math.nan, rng.uniform(500, 4000), 1e7]))
     e.mass_valid, e.mass_active, e.brake_active = (bool(x) for x in rng.integers(0, 2, 3))
@@ -160,7 +159,7 @@ def _json_frames(path: Path, report: ReadReport) -> list:
                 d = json.loads(data)
                 report.frames += 1
                 out.append(Frame(int(d["t_us"]), int(d["id"]), bytes.fromhex(d["data"]), bool(d["ext"]),
-                                 bool(d["rtr"]), bool(d["err"])))
+                                 bool(d["rtr"]), bool(d["err"]), bool(d.get("fd", False))))
             elif topic == "/brakesense/time":
                 out.append(Advance(int(json.loads(data)["t_us"])))
         except (ValueError, KeyError, TypeError) as exc:
@@ -194,5 +193,8 @@ def test_mcap_frame_reader_equals_json_loads(tmp_path_factory, frames, odd):
         rec.file.write_text("rx", 0, text)
     rec.close()
     r1, r2 = ReadReport(path), ReadReport(path)
-    assert list(read_mcap_frames(path, r1)) == _json_frames(path, r2)
+    got = list(read_mcap_frames(path, r1))
+    assert got == _json_frames(path, r2)
     assert vars(r1) == vars(r2)
+    # every flag of a recorded frame comes back, FD included (live, an FD frame on a classic ID is dropped)
+    assert [f for f in got if isinstance(f, Frame)][:len(frames)] == [Frame(*fr) for fr in frames]

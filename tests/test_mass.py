@@ -118,3 +118,23 @@ def test_corner_shares_start_nominal_and_follow_a_boot_payload():
     assert est.corner_share[2] == pytest.approx((m0_rear + dm_rear) / (1642.0 + 2 * dm_rear), rel=1e-6)
     est.reset()
     assert est.corner_share == pytest.approx(nominal, rel=1e-12)
+
+
+def test_corner_shares_do_not_take_a_grade_for_payload():
+    """At rest on a 8 % grade (nose down) the accelerometer reads g sin(grade) and the front springs carry the
+    eqs. 7-10 transfer of it: the shares stay the car's own."""
+    from brakesense.estimation.kinematics import vertical_loads
+
+    g = 9.80665
+    ax = -g * math.sin(math.atan(0.08))  # facing downhill: specific force backwards
+    m = 1642.0
+    level = vertical_loads(m, 0.0, 0.0, P)
+    graded = vertical_loads(m, ax, 0.0, P)
+    k_e = [38000.0 * 0.92, 38000.0 * 0.92, 36000.0 * 0.88, 36000.0 * 0.88]
+    defl = [(graded[i] - level[i]) / k_e[i] for i in range(4)]  # s0 = 0: only the transfer compresses springs
+    est = MassEstimator(P, 0.001)
+    nominal = list(est.corner_share)
+    for _ in range(1000):
+        est.update(0.0, 0.0, defl, ax, 0.0)
+    assert est.corner_share == pytest.approx(nominal, abs=1e-9)
+    assert est.value == pytest.approx(m, rel=1e-9)

@@ -15,14 +15,15 @@ level: while braking, the four forces are scaled by one common factor::
 
     F_x,i <- F_x,i * (m a_x + F_aero) / sum_j F_x,j
 
-On a uniform road this removes most of what is left between the estimate and the truth (README, the
-``brakesense evaluate`` table, with ``EstimatorConfig.paper()`` for the forces without it). It cannot fix a
-wrong left/right split (split-mu roads): only the per-wheel friction can. The factor is limited to ``[ratio_min, ratio_max]`` and the scaling is skipped
+On a uniform road this removes most of what is left between the estimate and the truth (compare
+``brakesense evaluate`` with the default configuration and with ``ForceBalanceConfig(enabled=False)``). It
+cannot fix a wrong left/right split (split-mu roads): only the per-wheel friction can. The factor is limited to ``[ratio_min, ratio_max]`` and the scaling is skipped
 (factor 1) when the estimated total is too small to divide by, or the car is not decelerating.
 
 The accelerometer is low-passed (``tau_s``) because its noise, times the mass, lands on the forces. It is
 body-mounted: nose down in braking it reads ``g sin(pitch)`` of extra deceleration (~0.3 m/s^2 at 8 m/s^2);
-the estimator adds back the pitch of its load-transfer model (:mod:`.load_transfer`) before the balance. The
+with ``EstimatorConfig.load_dynamics`` the estimator adds back the pitch of its load-transfer model
+(:mod:`.load_transfer`) before the balance. The
 ratio limits and the minimum total guard against what is left (road bumps, a wrong mass), not a calibration.
 """
 

@@ -22,7 +22,11 @@ where ``a_x,pitch = M_s / (m_s h_s)`` is the acceleration the struts have transf
 from static deflections). With the filter settled, ``M_x = m h_c a_x``: eqs. 7-10 exactly.
 
 Integrated semi-implicitly at the estimator's tick (stable for ``dt`` well below ``2 / omega_n``, i.e.
-0.2 s here); it starts settled at the first tick and after every invalid input.
+0.17 s for the shipped car's roll mode); it starts settled at the first tick and after every invalid input.
+
+The model is the textbook sprung body without anti-dive/anti-squat geometry (the same structure as the
+project's simulator). A real car's suspension links carry part of the braking moment straight to the body,
+which shortens the lag: set ``load_dynamics=False`` where that matters more than the pitch mode.
 """
 
 from __future__ import annotations

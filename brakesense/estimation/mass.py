@@ -15,7 +15,10 @@ same: ``alpha = exp(-dt / tau)``. With the default ``tau = 0.04 s`` a step settl
 Per corner, the same filter runs on the corner masses ``m_i = m_empty,i + dm_i`` (``m_empty,i`` the empty
 car's static corner load over g, eqs. 7-10 at rest): :attr:`MassEstimator.corner_share` ``m_i / sum m_i``
 is where the payload put the load, which eqs. 7-10 with the empty car's ``l_f``/``l_r`` cannot know. Not in
-the paper (it uses the nominal geometry); the estimator uses it for the static term of the loads.
+the paper (it uses the nominal geometry); the estimator uses it for the static term of the loads. The load that
+the measured ``a_x``/``a_y`` move between the corners (eqs. 7-10's transfer terms: a road grade reads as
+``a_x``, a car still pitching after a stop too) is taken out first, so that it does not pass for payload;
+each share is kept within [0, 1].
 
 The estimator updates only while ``V_x < 10 km/h`` and ``|SWA| <= 20 deg`` (Algorithm 1 line 1; the paper
 writes ``SWA <= 20 deg``, meaning its magnitude) and all four deflections are finite; otherwise it holds its
@@ -65,7 +68,7 @@ class MassEstimator:
     """Algorithm 1 as a small stateful filter; :meth:`update` once per tick."""
 
     __slots__ = ("dt", "config", "nominal_kg", "alpha", "_c", "_s0", "_base", "state", "_settle_s", "_m0",
-                 "_mc", "corner_share")
+                 "_mc", "_k", "corner_share")
 
     def __init__(self, vehicle: VehicleParams, dt: float, config: MassConfig | None = None) -> None:
         if not dt > 0:
@@ -83,6 +86,9 @@ class MassEstimator:
         f, r = vehicle.m_empty_kg * vehicle.lr_m / (2 * l), vehicle.m_empty_kg * vehicle.lf_m / (2 * l)
         self._m0 = (f, f, r, r)  # empty corner masses [kg] (eqs. 7-10 at rest)
         self._mc = list(self._m0)  # filtered corner masses [kg]
+        h = vehicle.hc_m
+        # eqs. 7-10 transfer per unit mass and acceleration, over g: [kg per kg per m/s^2]
+        self._k = (h / (2 * l) / G, h * vehicle.lr_m / (vehicle.tf_m * l) / G, h * vehicle.lf_m / (vehicle.tr_m * l) / G)
         self.corner_share = [m / vehicle.m_empty_kg for m in self._m0]  # static load share per corner [-]
         self.state = MassState(value_kg=self.nominal_kg)
 
@@ -113,17 +119,23 @@ class MassEstimator:
         tot = sum(self._m0)
         self.corner_share[:] = [m / tot for m in self._m0]
 
-    def _update_corners(self, deflection) -> None:
+    def _update_corners(self, deflection, mass: float, ax: float, ay: float) -> None:
         a = self.alpha
         b = 1.0 - a
         c, s0, m0, mc = self._c, self._s0, self._m0, self._mc
+        kx, kyf, kyr = self._k
+        ax = ax if ax == ax else 0.0
+        ay = ay if ay == ay else 0.0
+        lon = mass * ax * kx
+        t = (-lon - mass * ay * kyf, -lon + mass * ay * kyf, lon - mass * ay * kyr, lon + mass * ay * kyr)
         for i in range(4):
-            mc[i] = a * mc[i] + b * (m0[i] + c[i] * (deflection[i] - s0[i]))
+            mc[i] = a * mc[i] + b * (m0[i] + c[i] * (deflection[i] - s0[i]) - t[i])
         tot = mc[0] + mc[1] + mc[2] + mc[3]
         if tot > 0.0:
             sh = self.corner_share
             for i in range(4):
-                sh[i] = mc[i] / tot
+                v = mc[i] / tot
+                sh[i] = 0.0 if not v > 0.0 else (1.0 if v > 1.0 else v)
 
     def update(self, vx: float, swa: float, deflection: list[float] | tuple[float, ...], ax: float = 0.0,
                ay: float = 0.0) -> float:
@@ -140,7 +152,7 @@ class MassEstimator:
                     st.active = False
                     return st.value_kg
                 st.value_kg = self.alpha * st.value_kg + (1.0 - self.alpha) * m
-                self._update_corners(deflection)
+                self._update_corners(deflection, m, ax, ay)
                 st.measured_s += self.dt
                 if not st.valid and st.measured_s >= self._settle_s - 1e-12:
                     st.valid = True

@@ -21,9 +21,9 @@ Per tick:
    balance (:mod:`.force_balance`): the four forces scaled by one factor so that they add up to
    ``m a_x + F_aero``.
 
-Steps 3-5 go beyond the paper in four places, each a config field that :meth:`EstimatorConfig.paper`
-turns off: the load-transfer dynamics, the slip filter, the friction filter and the force balance (plus the
-V_x filter of step 3).
+Steps 3-5 go beyond the paper in these places, each a config field that :meth:`EstimatorConfig.paper`
+turns off: the V_x filter, the load-transfer dynamics and measured corner loads, the slip filter, the friction
+filter and the force balance (what that method keeps is in its docstring).
 ``brakesense evaluate --paper`` scores the paper's algorithms as printed next to the defaults.
 
 Friction between windows, and before the first window of a braking: the last ANN output is held and
@@ -109,7 +109,8 @@ class Mode(IntEnum):
 
 
 class WheelFlag(IntFlag):
-    """Per-wheel diagnostics (``Estimate.wheel_flags``, uint8)."""
+    """Per-wheel diagnostics (``Estimate.wheel_flags``, uint8: all eight bits are used; widen it, and the
+    recorder's schema, before adding a flag)."""
 
     NONE = 0
     MU_PRIOR = 1  # no valid mu: the brake force used EstimatorConfig.mu_prior
@@ -169,8 +170,11 @@ class EstimatorConfig:
 
     @classmethod
     def paper(cls, **overrides) -> "EstimatorConfig":
-        """The paper's algorithms without brakesense's additions: no speed, slip or friction filter, no force balance,
-        mass updated at any acceleration below 10 km/h. For comparisons and for checking the equations."""
+        """The paper's estimators without brakesense's additions to them: no speed, slip or friction filter, no
+        load-transfer dynamics or measured corner loads, no force balance, mass updated at any acceleration below
+        10 km/h. For comparisons and for checking the equations. What stays: the window deceleration from the
+        accelerometer (``FrictionWindowConfig.decel_source``, which the shipped model was trained with), the
+        friction bound before the first window, the plausibility checks and ``Fx <= 0`` while braking."""
         kw = dict(vx_filter_tau_s=0.0, slip_filter_tau_s=0.0, slip_filter_v_ref_mps=0.0, mu_filter_tau_s=0.0,
                   load_dynamics=False, corner_loads=False,
                   force_balance=ForceBalanceConfig(enabled=False),
@@ -305,6 +309,7 @@ class Estimator:
         self._slip_alpha = 1.0 if not tau > 0 else min(1.0, self.dt / tau)
         self._slip_f = [NAN, NAN, NAN, NAN]
         self._slip_vref = float(cfg.slip_filter_v_ref_mps)
+        self._hc = vehicle.hc_m
         tau = cfg.mu_filter_tau_s
         self._mu_alpha = 1.0 if not tau > 0 else min(1.0, cfg.friction.window_s / tau)
         self._mu_gap_ticks = 2.5 * cfg.friction.window_s / self.dt
@@ -427,19 +432,26 @@ class Estimator:
         bad = wbad | dbad
         slip = kin.slip
         lt = self.load_transfer
+        share = self.mass.corner_share if cfg.corner_loads else None
         if lt is not None:
             mx, my = lt.update(mass, ax, ay)
-            fz = kin.loads_from_moments(mass, mx, my, self.mass.corner_share if cfg.corner_loads else None)
+            fz = kin.loads_from_moments(mass, mx, my, share)
+        elif share is not None:  # quasi-static transfer, measured static shares
+            mhc = mass * self._hc
+            fz = kin.loads_from_moments(mass, mhc * ax, mhc * ay, share)
         else:
             fz = kin.loads(mass, ax, ay)
         sf = self._slip_f
         a = self._slip_alpha
-        vref = self._slip_vref
-        if vref > 0.0 and vx < vref:
-            a = a * (vx if vx > 0.1 * vref else 0.1 * vref) / vref
-        for i in range(4):
-            f = sf[i]
-            sf[i] = slip[i] if f != f else f + a * (slip[i] - f)
+        if a < 1.0:
+            vref = self._slip_vref
+            if vref > 0.0 and vx < vref:
+                a = a * (vx if vx > 0.1 * vref else 0.1 * vref) / vref
+            for i in range(4):
+                f = sf[i]
+                sf[i] = slip[i] if f != f else f + a * (slip[i] - f)
+        else:  # no filter: eq. 2's slip itself
+            sf[:] = slip
         balance = self.balance
         if balance is not None:
             # The accelerometer pitches with the body: nose down in braking it reads g sin(pitch) of extra

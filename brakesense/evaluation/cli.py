@@ -32,7 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tire-map", type=Path, help="tire map FX0 (.npz or .csv; default: the shipped one)")
     p.add_argument("--no-baseline", action="store_true", help="skip the wheel-dynamics observer")
     p.add_argument("--paper", action="store_true",
-                   help="the paper's algorithms as printed (no speed/slip/friction filter, no force balance)")
+                   help="the paper's estimators without brakesense's filters, load dynamics, corner loads and "
+                        "force balance (EstimatorConfig.paper())")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -59,16 +59,16 @@ def read_mcap_frames(path: Path, report) -> Iterator[Frame | Advance]:
         m = plain(data) if topic == FRAME_TOPIC else None
         if m is not None and not len(m[8]) & 1:  # an odd number of hex digits: json's path reports it
             report.frames += 1
-            t_us, can_id, ext, rtr, err, _fd, _dlc, hexdata = m.groups()
+            t_us, can_id, ext, rtr, err, fd, _dlc, hexdata = m.groups()
             yield Frame(int(t_us), int(can_id), bytes.fromhex(hexdata.decode()), ext == b"true", rtr == b"true",
-                        err == b"true")
+                        err == b"true", fd == b"true")  # FD kept: live, an FD frame on a classic ID is dropped
             continue
         try:
             d = json.loads(data)
             if topic == FRAME_TOPIC:
                 report.frames += 1
                 yield Frame(int(d["t_us"]), int(d["id"]), bytes.fromhex(d["data"]), bool(d["ext"]), bool(d["rtr"]),
-                            bool(d["err"]))
+                            bool(d["err"]), bool(d.get("fd", False)))
             else:
                 yield Advance(int(d["t_us"]))
         except (ValueError, KeyError, TypeError) as exc:
