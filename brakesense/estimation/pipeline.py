@@ -24,7 +24,7 @@ Per tick:
 Steps 3-5 go beyond the paper in these places, each a config field that :meth:`EstimatorConfig.paper`
 turns off: the V_x filter, the load-transfer dynamics and measured corner loads, the slip filter, the friction
 filter and the force balance (what that method keeps is in its docstring).
-``brakesense evaluate --paper`` scores the paper's algorithms as printed next to the defaults.
+``brakesense evaluate --paper`` scores the estimator without them, for comparison with the defaults.
 
 Friction between windows, and before the first window of a braking: the last ANN output is held and
 reported with its age (``mu_age_s``); it counts as valid while younger than ``mu_valid_max_age_s``. The
@@ -159,7 +159,7 @@ class EstimatorConfig:
     # module): the tire loads lag and overshoot a brake application like the car's do. False: quasi-static.
     load_dynamics: bool = True
     # Static term of the loads from the measured corner masses (mass module: Algorithm 1 per corner) instead
-    # of the empty car's l_f/l_r: a payload in the boot moves load to the rear axle. Needs load_dynamics.
+    # of the empty car's l_f/l_r: a payload in the boot moves load to the rear axle.
     corner_loads: bool = True
     p_max: float = P_MAX  # Alg. 3 line 7 slip clamp
     mu_min: float = MU_MIN  # floor for mu in eq. 26

@@ -5,7 +5,7 @@
 Prints the brake-force table (correlation eq. 29 and NRMSE per scenario and wheel, next to the paper's
 Tables 2-3 and the wheel-dynamics-observer baseline), the mass table and the targets; ``--json`` prints the
 same numbers as ``{scenario: {wheel: {metric: value}, "vehicle": {...}}}`` instead. ``--paper`` scores the
-paper's algorithms as printed (``EstimatorConfig.paper()``: no speed, slip or friction filter, no force balance)
+paper's estimators without brakesense's additions (``EstimatorConfig.paper()``: no filters, load dynamics, corner loads or force balance)
 instead of brakesense's defaults, to show what each adds.
 """
 
@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         json.dump(to_json(evals), sys.stdout, indent=2, sort_keys=False, allow_nan=False)
         sys.stdout.write("\n")
     else:
-        print(format_table(evals, "the paper's algorithms as printed (EstimatorConfig.paper())") if args.paper
+        print(format_table(evals, "the paper's estimators without brakesense's additions (EstimatorConfig.paper())") if args.paper
               else format_table(evals))
     if args.plots is not None:
         from brakesense.evaluation.plots import write_plots

@@ -167,7 +167,7 @@ class ServiceConfig:
     tire_map: Path | None = None
     brake_pressure_threshold_Pa: float = 0.5 * BAR
     mu_prior: float = 1.0
-    method: str = "brakesense"  # or "paper": the paper's algorithms as printed (EstimatorConfig.paper())
+    method: str = "brakesense"  # or "paper": without brakesense's additions (EstimatorConfig.paper())
     degradations: tuple[str, ...] = ()
 
     @property

@@ -265,7 +265,7 @@ _LAG_EDGES_US = (100, 300, 1000, 3000, 10000, 30000, 100000)
 
 def estimator_config(cfg: ServiceConfig):
     """The :class:`~brakesense.estimation.EstimatorConfig` a service configuration asks for ([estimator] table;
-    ``method = "paper"``: the paper's algorithms as printed, :meth:`EstimatorConfig.paper`)."""
+    ``method = "paper"``: the paper's estimators without brakesense's additions, :meth:`EstimatorConfig.paper`)."""
     from brakesense.estimation import EstimatorConfig, MassConfig
 
     kw = dict(dt_s=cfg.tick_ms * 1e-3, brake_pressure_threshold_Pa=cfg.brake_pressure_threshold_Pa,
