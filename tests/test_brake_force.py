@@ -38,6 +38,24 @@ def test_update_four_wheels():
     fx = m.update([1000.0, 2000.0, 1000.0, 1000.0], [-0.05, -0.03, -1.0, 0.05], [0.5, 0.2, 0.5, 0.5])
     assert fx == pytest.approx([-400.0, -360.0, -450.0, 400.0])
     assert m.clamped == [False, False, True, False]
+    # sensitivities (module doc): wheel 0 at p = 0.1 (a node: the segment above it), slope (1000-800)/0.1 = 2000,
+    # dF/dln mu = 0.5 (800 - 0.1*2000) = 300; wheel 1 at p = 0.15, slopes 2000 and 6000 blended at a = 0.5 = 4000,
+    # 0.2 (1800 - 0.15*4000) = 240; wheel 2 clamped: 0.5 * 900 = 450 and no slip sensitivity; wheel 3 as wheel 0
+    assert m.dmu == pytest.approx([300.0, 240.0, 450.0, 300.0])
+    assert m.dslip == pytest.approx([2000.0, 4000.0, 0.0, 2000.0])
+
+
+def test_sensitivities_are_the_derivatives_of_the_force(tmap):
+    m = BrakeForceModel(tmap)
+    for fz, s, mu in [(4000.0, -0.031, 0.8), (5500.0, -0.05, 0.3), (2500.0, -0.004, 0.5), (6000.0, -0.2, 0.9)]:  # off grid nodes
+        m.update([fz] * 4, [s] * 4, [mu] * 4)
+        h = 1e-6
+        dln = (m.force(fz, s, mu * (1 + h))[0] - m.force(fz, s, mu * (1 - h))[0]) / (2 * h)
+        dsl = (m.force(fz, s + h, mu)[0] - m.force(fz, s - h, mu)[0]) / (2 * h)
+        assert m.dmu[0] == pytest.approx(abs(dln), rel=1e-3, abs=1e-3)
+        assert m.dslip[0] == pytest.approx(abs(dsl), rel=1e-3)
+    m.update([4000.0] * 4, [-0.002] * 4, [1.0] * 4)  # linear range: the force hardly depends on mu
+    assert m.dmu[0] < 0.05 * abs(m.fx[0])
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ def balance(**kw) -> ForceBalance:
 
 
 def test_scales_to_the_accelerometer_total_by_hand():
-    fb = balance()
+    fb = balance()  # without sensitivities the weighting falls back to one common factor
     fx = [-1000.0, -1000.0, -500.0, -500.0]
     r = fb.scale(fx, 1500.0, 20.0)
     want = 1500.0 * -2.0 + DRAG_20  # -2841.6 N: drag decelerates the car without any tire force
@@ -29,6 +29,57 @@ def test_scales_to_the_accelerometer_total_by_hand():
     assert sum(fx) == pytest.approx(want, rel=1e-12)
     assert fx[0] / fx[2] == pytest.approx(2.0)  # the split between the wheels is kept
     assert fb.ratio == r
+
+
+def test_proportional_weighting_ignores_sensitivities():
+    fb = balance(weighting="proportional")
+    fx = [-1000.0, -1000.0, -500.0, -500.0]
+    fb.scale(fx, 1500.0, 20.0, [1000.0, 0.0, 0.0, 0.0], [0.0] * 4)
+    assert fx[0] / fx[2] == pytest.approx(2.0) and fx[1] / fx[3] == pytest.approx(2.0)
+
+
+def test_sensitivity_weighting_by_hand():
+    # friction term only: w = (0.1 dF/dln mu)^2 = [1e4, 0, 2500, 0]; the residual R = want - have = DRAG_20 goes
+    # 4/5 to wheel 0 and 1/5 to wheel 2; wheels whose force does not depend on mu are left alone
+    fb = balance(mu_rel_sigma=0.1, fz_rel_sigma=0.0, slip_sigma=0.0)
+    fx = [-1000.0, -1000.0, -500.0, -500.0]
+    r = fb.scale(fx, 1500.0, 20.0, [1000.0, 0.0, 500.0, 0.0], [5e4, 5e4, 5e4, 5e4])
+    assert fx == pytest.approx([-1000.0 + 0.8 * DRAG_20, -1000.0, -500.0 + 0.2 * DRAG_20, -500.0], rel=1e-12)
+    assert sum(fx) == pytest.approx(1500.0 * -2.0 + DRAG_20, rel=1e-12)
+    assert r == pytest.approx(sum(fx) / -3000.0) and fb.ratio == r
+
+
+def test_sensitivity_weighting_all_terms_by_hand():
+    # slip noise 0.001 at 20 m/s, at 10 m/s: 0.002; w_i = (0.1 dmu)^2 + (0.05 F)^2 + (0.002 dslip)^2
+    fb = balance(mu_rel_sigma=0.1, fz_rel_sigma=0.05, slip_sigma=0.001, slip_sigma_v_ref_mps=20.0)
+    fx = [-800.0, -800.0, -800.0, -800.0]
+    dmu, dslip = [1000.0, 0.0, 0.0, 0.0], [0.0, 25000.0, 0.0, 0.0]
+    w = [100.0**2 + 40.0**2, 40.0**2 + 50.0**2, 40.0**2, 40.0**2]
+    want = 1500.0 * -2.0 + 0.5 * P.air_density_kg_m3 * P.cd_a_m2 * 10.0**2
+    fb.scale(fx, 1500.0, 10.0, dmu, dslip)
+    res = want + 3200.0
+    assert fx == pytest.approx([-800.0 + res * wi / sum(w) for wi in w], rel=1e-12)
+    # below 2 m/s the slip term stops growing: at 0.5 m/s it is the one at 2 m/s
+    a, b = balance(slip_sigma=0.001), balance(slip_sigma=0.001)
+    fa, fb_ = [-1000.0, -500.0, -500.0, -500.0], [-1000.0, -500.0, -500.0, -500.0]
+    a.scale(fa, 1500.0, 0.5, [0.0] * 4, [3e4, 0.0, 0.0, 0.0])
+    b.scale(fb_, 1500.0, 2.0, [0.0] * 4, [3e4, 0.0, 0.0, 0.0])
+    assert fa == pytest.approx(fb_, rel=1e-3)  # drag differs by 0.5 rho CdA (4 - 0.25) ~ 2 N
+
+
+def test_sensitivity_weighting_limits_each_wheel_factor():
+    # all of the correction wants to go to wheel 0, whose factor stops at ratio_max = 2
+    fb = balance(mu_rel_sigma=0.1, fz_rel_sigma=0.0, slip_sigma=0.0)
+    fb.update(-8.0)
+    fb.update(-8.0)  # tau 0: ax = -8 -> want = -12000 + drag, far beyond what wheel 0 may take
+    fx = [-1000.0, -1000.0, -500.0, -500.0]
+    fb.scale(fx, 1500.0, 0.0, [1000.0, 0.0, 0.0, 0.0], [0.0] * 4)
+    assert fx == [-2000.0, -1000.0, -500.0, -500.0]
+    # no wheel with any error variance (e.g. only zero forces and sensitivities): one common factor
+    fb2 = balance(mu_rel_sigma=0.1, fz_rel_sigma=0.0, slip_sigma=0.0)
+    fx2 = [-1000.0, -1000.0, -500.0, -500.0]
+    fb2.scale(fx2, 1500.0, 20.0, [0.0] * 4, [0.0] * 4)
+    assert fx2[0] / fx2[2] == pytest.approx(2.0) and sum(fx2) == pytest.approx(1500.0 * -2.0 + DRAG_20)
 
 
 @pytest.mark.parametrize("have, expect", [(-1000.0, 2.0), (-20000.0, 0.5)])
@@ -63,10 +114,17 @@ def test_accelerometer_low_pass_starts_at_the_first_sample():
     assert math.isnan(fb.ax_f) and fb.ratio == 1.0
 
 
-@pytest.mark.parametrize("kw", [dict(tau_s=-1.0), dict(min_total_N=0.0), dict(ratio_min=1.5), dict(ratio_max=0.9)])
+@pytest.mark.parametrize("kw", [dict(tau_s=-1.0), dict(min_total_N=0.0), dict(ratio_min=1.5), dict(ratio_max=0.9),
+                                dict(mu_rel_sigma=-0.1), dict(mu_rel_sigma=0.0, fz_rel_sigma=0.0, slip_sigma=0.0),
+                                dict(slip_sigma_v_ref_mps=0.0)])
 def test_bad_config_says_what_is_allowed(kw):
     with pytest.raises(ValueError, match="ForceBalanceConfig: need"):
         ForceBalanceConfig(**kw)
+
+
+def test_unknown_weighting_lists_the_choices():
+    with pytest.raises(ValueError, match="sensitivity.*proportional"):
+        ForceBalanceConfig(weighting="equal")
 
 
 def _braking(n=400, wheel_nan=False):

@@ -127,7 +127,7 @@ def test_window_hand_eq15():
 def test_trigger_at_0p97_v0_and_back_to_back_windows():
     # v = 20 - 4.3 t from brake onset: 0.97 V0 = 19.4 reached at t = 0.6/4.3 = 0.13953 s -> first counted tick t = 0.140
     dt = 0.001
-    avg = BrakeWindowAverager(dt, FrictionWindowConfig(decel_source="vx"))
+    avg = BrakeWindowAverager(dt, FrictionWindowConfig.paper(decel_source="vx"))
     assert avg.n == 20
     wins = drive(avg, dt, 0.5, lambda t: 20.0 - 4.3 * t)
     t_first = 0.140 + 19 * dt  # 20 samples: t = 0.140 ... 0.159
@@ -138,6 +138,20 @@ def test_trigger_at_0p97_v0_and_back_to_back_windows():
         assert dv == pytest.approx(-4.3, rel=1e-9)
         assert s == pytest.approx([-0.05, -0.04, -0.03, -0.02])
     assert avg.triggered
+
+
+def test_default_trigger_at_0p99_v0_and_last_window_above_7kph():
+    # brakesense's defaults: 0.99 V0 = 19.8 reached at t = 0.2/4.3 = 0.046512 s -> counted from 0.047, ends 0.066
+    dt = 0.001
+    cfg = FrictionWindowConfig(decel_source="vx")
+    assert (cfg.trigger_ratio, cfg.v_emit_mps) == (0.99, pytest.approx(7.0 * KPH))
+    wins = drive(BrakeWindowAverager(dt, cfg), dt, 0.3, lambda t: 20.0 - 4.3 * t)
+    assert wins[0][0] == pytest.approx(0.066)
+    slow = drive(BrakeWindowAverager(dt, cfg), dt, 1.0, lambda t: max(8.0 * KPH - 2.0 * t, 0.0))
+    v = lambda t: max(8.0 * KPH - 2.0 * t, 0.0)
+    assert slow and all(v(w[0]) > 7.0 * KPH for w in slow)
+    assert FrictionWindowConfig.paper(window_s=0.01) == FrictionWindowConfig(trigger_ratio=0.97, v_emit_mps=5.0 * KPH,
+                                                                             window_s=0.01)
 
 
 def test_window_is_defined_in_time():
@@ -155,7 +169,7 @@ def test_window_is_defined_in_time():
 
 
 def test_relatch_each_window_literal_mode():
-    cfg = FrictionWindowConfig(decel_source="vx", relatch_v0_each_window=True)
+    cfg = FrictionWindowConfig.paper(decel_source="vx", relatch_v0_each_window=True)
     wins = drive(BrakeWindowAverager(0.001, cfg), 0.001, 0.6, lambda t: 20.0 - 4.3 * t)
     # first window as before; then V0 is latched again at t = 0.160 (v = 19.312) and the next window waits for
     # v < 0.97*19.312 = 18.73264, i.e. t > (20-18.73264)/4.3 = 0.29474 -> counted from 0.295, ends at 0.314
@@ -166,14 +180,14 @@ def test_relatch_each_window_literal_mode():
 
 def test_release_relatches_v0_and_steering_drops_partial_window():
     dt = 0.001
-    avg = BrakeWindowAverager(dt, FrictionWindowConfig(decel_source="vx"))
+    avg = BrakeWindowAverager(dt, FrictionWindowConfig.paper(decel_source="vx"))
     # brake from 0 to 0.2 s, release 0.2-0.3 s, brake again from 0.3 s
     v = lambda t: 20.0 - 4.3 * t
     wins = drive(avg, dt, 0.5, v, brake=lambda t: not (0.2 <= t < 0.3))
     second = [w for w in wins if w[0] > 0.3]
     assert second and all(w[1] == pytest.approx(v(0.3)) for w in second)
     # steering beyond 20 deg for 5 ms in the middle of a window: that window is lost, the next ones restart cleanly
-    avg2 = BrakeWindowAverager(dt, FrictionWindowConfig(decel_source="vx"))
+    avg2 = BrakeWindowAverager(dt, FrictionWindowConfig.paper(decel_source="vx"))
     wins2 = drive(avg2, dt, 0.3, v, swa_ok=lambda t: not (0.165 <= t < 0.170))
     ends = [round(w[0], 6) for w in wins2]
     assert 0.159 in ends and 0.179 not in ends and 0.189 in ends  # restart at 0.170 -> 0.170 ... 0.189
@@ -182,7 +196,7 @@ def test_release_relatches_v0_and_steering_drops_partial_window():
 
 def test_no_windows_below_5kph_and_outputs_held():
     dt = 0.001
-    avg = BrakeWindowAverager(dt, FrictionWindowConfig(decel_source="vx"))
+    avg = BrakeWindowAverager(dt, FrictionWindowConfig.paper(decel_source="vx"))
     v = lambda t: max(6.0 * KPH - 2.0 * t, 0.0)  # from 6 km/h down to 0 at 2 m/s^2
     wins = drive(avg, dt, 1.0, v)
     assert all(v(w[0]) > 5.0 * KPH for w in wins)

@@ -274,7 +274,7 @@ def test_constant_friction_and_estimate_copy(tmap):
 
 
 def test_other_sample_rate_gives_same_windows_in_time(model_path):
-    cfg = EstimatorConfig(dt_s=0.0005, vx_filter_tau_s=0.0)
+    cfg = EstimatorConfig(dt_s=0.0005, vx_filter_tau_s=0.0, friction=FrictionWindowConfig.paper())
     est = Estimator(P, cfg, model_path=model_path)
     t, s = scenario(dt=0.0005, t_end=1.5)
     out = run_offline(est, s)

@@ -44,6 +44,29 @@ def test_small_map_hand(fz, slip, expect):
     assert SMALL.eval_scalar(fz, slip) == pytest.approx(expect)
 
 
+@pytest.mark.parametrize("fz, slip, expect", [
+    (1000.0, 0.05, (400.0, 8000.0)),  # segment 0-0.1 of the 1000 N curve: 800/0.1
+    (2000.0, 0.05, (800.0, 16000.0)),  # eq. 27 blend of 8000 and 24000 at a = 0.5
+    (2000.0, 0.15, (1800.0, 4000.0)),  # blend of 2000 and 6000
+    (1000.0, 0.5, (1000.0, 0.0)),  # beyond the grid the value is clamped: no slope
+    (0.0, 0.1, (0.0, 0.0)),
+])
+def test_slope_by_hand(fz, slip, expect):
+    v, d = SMALL.eval_with_slope(fz, slip)
+    assert (v, d) == pytest.approx(expect)
+    assert v == SMALL.eval_scalar(fz, slip)
+
+
+def test_slope_matches_finite_differences(tmap):
+    rng = np.random.default_rng(3)
+    for fz, s in zip(rng.uniform(1000, 9000, 200), rng.uniform(0.001, 0.29, 200)):
+        v, d = tmap.eval_with_slope(float(fz), float(s))
+        assert v == tmap.eval_scalar(float(fz), float(s))
+        h = 1e-7  # inside one grid segment (0.0025 wide) almost everywhere
+        fd = (tmap.eval_scalar(float(fz), float(s) + h) - tmap.eval_scalar(float(fz), float(s) - h)) / (2 * h)
+        assert d == pytest.approx(fd, rel=1e-4, abs=1e-3) or abs(s / 0.0025 - round(s / 0.0025)) < 1e-4
+
+
 def test_negative_extrapolation_is_clipped():
     m = TireMap([1000.0, 2000.0], [0.0, 1.0], [[0.0, 1000.0], [0.0, 3000.0]])
     # 200 N: 1000 + (-0.8)*2000 = -600 -> 0

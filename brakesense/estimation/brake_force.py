@@ -20,6 +20,16 @@ Notes on the equations as printed:
   forcing it negative, so that sensor noise does not bias the estimate. The map is the braking half of the
   curve; the PAC2002 drive/brake asymmetry (PEX4) is negligible.
 * ``mu_i`` below ``mu_min`` (1e-3) is replaced by ``mu_min``; the force then tends to 0 continuously.
+
+Sensitivities (for the force balance, :mod:`.force_balance`; not in the paper). With ``FX0'`` the map's slope
+in slip at ``p``::
+
+    dF/d(ln mu) = (mu/mu0) (FX0(p) - p FX0'(p))     how much a relative friction error moves the force
+    dF/d sigma  = FX0'(p)                           how much a slip error moves it
+
+In the linear range (``FX0 ~ C p``) the first is ~0: the similarity method keeps the slip stiffness, so the
+force there does not depend on mu. At the peak (``FX0' = 0``) it is the force itself. A clamped ``p`` has no
+slip sensitivity.
 """
 
 from __future__ import annotations
@@ -46,7 +56,8 @@ def brake_forces(
 class BrakeForceModel:
     """Per-tick eq. 26 on Python floats; :meth:`update` fills ``fx`` and ``clamped`` for four wheels."""
 
-    __slots__ = ("tire_map", "mu0", "inv_mu0", "p_max", "mu_min", "fx", "clamped", "_eval")
+    __slots__ = ("tire_map", "mu0", "inv_mu0", "p_max", "mu_min", "fx", "clamped", "dmu", "dslip", "_eval",
+                 "_eval_slope")
 
     def __init__(self, tire_map: TireMap, mu0: float = 1.0, p_max: float = P_MAX, mu_min: float = MU_MIN) -> None:
         if not (mu0 > 0 and p_max > 0 and mu_min > 0):
@@ -57,8 +68,11 @@ class BrakeForceModel:
         self.p_max = float(p_max)
         self.mu_min = float(mu_min)
         self._eval = tire_map.eval_scalar
+        self._eval_slope = tire_map.eval_with_slope
         self.fx = [0.0, 0.0, 0.0, 0.0]
         self.clamped = [False, False, False, False]  # p reached p_max (wheel near lock / mu too low)
+        self.dmu = [0.0, 0.0, 0.0, 0.0]  # |dF/d(ln mu)| [N] (module doc), from the last update()
+        self.dslip = [0.0, 0.0, 0.0, 0.0]  # |dF/d sigma| [N]
 
     def force(self, fz: float, slip: float, mu: float) -> tuple[float, bool]:
         """(F_x [N], clamped) for one wheel."""
@@ -73,10 +87,12 @@ class BrakeForceModel:
         return (-f if slip < 0.0 else (f if slip > 0.0 else 0.0)), clamped
 
     def update(self, fz: list[float], slip: list[float], mu: list[float]) -> list[float]:
-        """Four wheels into ``fx`` (and ``clamped``); returns ``fx``."""
+        """Four wheels into ``fx`` (and ``clamped``, ``dmu``, ``dslip``); returns ``fx``."""
         fx = self.fx
         cl = self.clamped
-        ev = self._eval
+        dmu = self.dmu
+        dsl = self.dslip
+        ev = self._eval_slope
         mu0, inv_mu0, p_max, mu_min = self.mu0, self.inv_mu0, self.p_max, self.mu_min
         for i in range(4):  # same arithmetic as force(), inlined (this runs every tick)
             m = mu[i]
@@ -87,8 +103,15 @@ class BrakeForceModel:
             if not p < p_max:  # also a NaN slip: clamped, the force then comes out 0 (sign test below)
                 p = p_max
                 cl[i] = True
+                v, d = ev(fz[i], p)
+                d = 0.0
             else:
                 cl[i] = False
-            f = m * inv_mu0 * ev(fz[i], p)
+                v, d = ev(fz[i], p)
+            g = m * inv_mu0
+            f = g * v
             fx[i] = -f if s < 0.0 else (f if s > 0.0 else 0.0)
+            dm = g * (v - p * d)
+            dmu[i] = dm if dm > 0.0 else -dm
+            dsl[i] = d if d > 0.0 else -d
         return fx

@@ -8,23 +8,30 @@ road-wheel angles ~1 deg, the estimator's own activation condition)::
 An accelerometer measures specific force (not d V_x / dt), so road grade does not enter: ``m a_x,meas`` is
 the sum of the non-gravitational forces, i.e. tire forces minus air drag. ``m`` is Algorithm 1's mass.
 
-The similarity method (eq. 26) gets the *split* between the wheels from each wheel's slip and load, but its
-*level* is only as good as the friction it is fed: a mu that lags a road change by a window or two, the
-bound used before the first window, a CG that a payload moved. The balance keeps the split and fixes the
-level: while braking, the four forces are scaled by one common factor::
+The similarity method (eq. 26) gets each wheel's force from its slip, load and friction; the balance
+corrects the four so that their sum is right, and shares the correction ``R = (m a_x + F_aero) - sum F_x,i``
+by how wrong each wheel's force is likely to be (``weighting = "sensitivity"``, the default)::
 
-    F_x,i <- F_x,i * (m a_x + F_aero) / sum_j F_x,j
+    F_x,i <- F_x,i + R w_i / sum_j w_j,
+    w_i = (s_mu dF_i/d(ln mu))^2 + (s_fz F_x,i)^2 + (s_sigma(V_x) dF_i/d sigma)^2
 
-On a uniform road this removes most of what is left between the estimate and the truth (compare
-``brakesense evaluate`` with the default configuration and with ``ForceBalanceConfig(enabled=False)``). It
-cannot fix a wrong left/right split (split-mu roads): only the per-wheel friction can. The factor is limited to ``[ratio_min, ratio_max]`` and the scaling is skipped
-(factor 1) when the estimated total is too small to divide by, or the car is not decelerating.
+i.e. the least-squares correction of four independent errors under one exact constraint. The three terms
+are the estimate's error sources: the friction (``mu_rel_sigma``, relative), the load and map
+(``fz_rel_sigma``, relative) and the slip (``slip_sigma`` at ``slip_sigma_v_ref_mps``, growing as 1/V_x
+because wheel-speed noise over V_x is slip noise). The sensitivities come from the brake-force model
+(:mod:`.brake_force`). A wheel in the tire's linear range has ``dF/d(ln mu) ~ 0``: its force follows from
+its slip whatever the friction, so a friction error elsewhere (the low side of a split-mu road, a lagging
+estimate at a road change) is put where it comes from, on the wheels near their peak. ``weighting =
+"proportional"`` scales the four by one factor instead (``F_x,i <- F_x,i (m a_x + F_aero) / sum F_x,j``).
+
+Either way each wheel's factor ``F_new / F_old`` is limited to ``[ratio_min, ratio_max]``, and nothing is
+changed (factor 1) when the estimated total is too small to divide by, or the car is not decelerating.
 
 The accelerometer is low-passed (``tau_s``) because its noise, times the mass, lands on the forces. It is
 body-mounted: nose down in braking it reads ``g sin(pitch)`` of extra deceleration (~0.3 m/s^2 at 8 m/s^2);
 with ``EstimatorConfig.load_dynamics`` the estimator adds back the pitch of its load-transfer model
-(:mod:`.load_transfer`) before the balance. The
-ratio limits and the minimum total guard against what is left (road bumps, a wrong mass), not a calibration.
+(:mod:`.load_transfer`) before the balance. The ratio limits and the minimum total guard against what is
+left (road bumps, a wrong mass), not a calibration.
 """
 
 from __future__ import annotations
@@ -32,6 +39,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from brakesense.vehicle import VehicleParams
+
+WEIGHTINGS = ("sensitivity", "proportional")
+V_MIN_MPS = 2.0  # the slip-noise term stops growing below this speed (the slip filter takes over there)
 
 
 @dataclass(frozen=True)
@@ -43,6 +53,14 @@ class ForceBalanceConfig:
     min_total_N: float = 300.0  # no scaling while |sum of estimated forces| or |m a_x + F_aero| is below this
     ratio_min: float = 0.5
     ratio_max: float = 2.0
+    weighting: str = "sensitivity"  # or "proportional" (module doc)
+    # Error model of the sensitivity weighting. Friction: the shipped ANN's validation RMSE is 0.045-0.07
+    # over mu 0.1-1 (reports/training), i.e. ~10 % at mid mu. Load and map: a few per cent. Slip: wheel-speed
+    # noise (~0.05 rad/s per sample) and the vehicle speed's through the 3 ms slip filter, ~0.08 % at 20 m/s.
+    mu_rel_sigma: float = 0.10
+    fz_rel_sigma: float = 0.02
+    slip_sigma: float = 0.0008
+    slip_sigma_v_ref_mps: float = 20.0
 
     def __post_init__(self) -> None:
         if not (self.tau_s >= 0 and self.min_total_N > 0 and 0 < self.ratio_min <= 1.0 <= self.ratio_max):
@@ -50,19 +68,30 @@ class ForceBalanceConfig:
                 f"ForceBalanceConfig: need tau_s >= 0, min_total_N > 0 and 0 < ratio_min <= 1 <= ratio_max, got "
                 f"tau_s={self.tau_s}, min_total_N={self.min_total_N}, ratio_min={self.ratio_min}, "
                 f"ratio_max={self.ratio_max}")
+        if self.weighting not in WEIGHTINGS:
+            raise ValueError(f"ForceBalanceConfig: weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
+        sig = (self.mu_rel_sigma, self.fz_rel_sigma, self.slip_sigma)
+        if not (all(x >= 0 for x in sig) and any(x > 0 for x in sig) and self.slip_sigma_v_ref_mps > 0):
+            raise ValueError(
+                "ForceBalanceConfig: need mu_rel_sigma, fz_rel_sigma, slip_sigma >= 0 (not all 0) and "
+                f"slip_sigma_v_ref_mps > 0, got {sig} and {self.slip_sigma_v_ref_mps}")
 
 
 class ForceBalance:
     """Per-tick force balance on Python floats: :meth:`update` every tick, :meth:`scale` while braking."""
 
-    __slots__ = ("config", "alpha", "half_rho_cda", "ax_f", "ratio")
+    __slots__ = ("config", "alpha", "half_rho_cda", "ax_f", "ratio", "_weighted", "_smu2", "_sfz2", "_ss_v")
 
     def __init__(self, vehicle: VehicleParams, dt: float, config: ForceBalanceConfig | None = None) -> None:
         self.config = cfg = config or ForceBalanceConfig()
         self.alpha = 1.0 if cfg.tau_s <= 0 else min(1.0, dt / cfg.tau_s)
         self.half_rho_cda = 0.5 * vehicle.air_density_kg_m3 * vehicle.cd_a_m2
         self.ax_f = float("nan")
-        self.ratio = 1.0  # factor applied on the last tick (1.0: not scaled)
+        self.ratio = 1.0  # total factor of the last tick: sum after / sum before (1.0: not balanced)
+        self._weighted = cfg.weighting == "sensitivity"
+        self._smu2 = cfg.mu_rel_sigma ** 2
+        self._sfz2 = cfg.fz_rel_sigma ** 2
+        self._ss_v = cfg.slip_sigma * cfg.slip_sigma_v_ref_mps
 
     def reset(self) -> None:
         self.ax_f = float("nan")
@@ -77,8 +106,11 @@ class ForceBalance:
         """Sum of the tire forces the accelerometer implies [N] (negative when braking)."""
         return mass * self.ax_f + self.half_rho_cda * vx * vx
 
-    def scale(self, fx: list[float], mass: float, vx: float) -> float:
-        """Scale the four forces ``fx`` [N] in place so that they sum to :meth:`total`; returns the factor."""
+    def scale(self, fx: list[float], mass: float, vx: float, dmu: list[float] | None = None,
+              dslip: list[float] | None = None) -> float:
+        """Correct the four forces ``fx`` [N] in place so that they sum to :meth:`total`; returns the total's
+        factor (1.0: unchanged). ``dmu``, ``dslip``: |dF/d(ln mu)|, |dF/d sigma| per wheel [N] for the
+        sensitivity weighting; without them (or with ``weighting = "proportional"``) one common factor."""
         cfg = self.config
         want = self.total(mass, vx)
         have = fx[0] + fx[1] + fx[2] + fx[3]
@@ -86,6 +118,10 @@ class ForceBalance:
         if not (want < -m and have < -m):  # False for NaN too
             self.ratio = 1.0
             return 1.0
+        if self._weighted and dmu is not None and dslip is not None and self._share(fx, want - have, vx, dmu, dslip):
+            r = (fx[0] + fx[1] + fx[2] + fx[3]) / have
+            self.ratio = r
+            return r
         r = want / have
         if r < cfg.ratio_min:
             r = cfg.ratio_min
@@ -97,3 +133,29 @@ class ForceBalance:
         fx[3] *= r
         self.ratio = r
         return r
+
+    def _share(self, fx: list[float], res: float, vx: float, dmu: list[float], dslip: list[float]) -> bool:
+        """Add ``res`` [N] to the forces by their error variances (module doc); False if no wheel has any."""
+        ss = self._ss_v / (vx if vx > V_MIN_MPS else V_MIN_MPS)
+        ss2 = ss * ss
+        smu2 = self._smu2
+        sfz2 = self._sfz2
+        w0 = smu2 * dmu[0] * dmu[0] + sfz2 * fx[0] * fx[0] + ss2 * dslip[0] * dslip[0]
+        w1 = smu2 * dmu[1] * dmu[1] + sfz2 * fx[1] * fx[1] + ss2 * dslip[1] * dslip[1]
+        w2 = smu2 * dmu[2] * dmu[2] + sfz2 * fx[2] * fx[2] + ss2 * dslip[2] * dslip[2]
+        w3 = smu2 * dmu[3] * dmu[3] + sfz2 * fx[3] * fx[3] + ss2 * dslip[3] * dslip[3]
+        wsum = w0 + w1 + w2 + w3
+        if not wsum > 0.0:  # also NaN
+            return False
+        k = res / wsum
+        lo, hi = self.config.ratio_min, self.config.ratio_max
+        for i, w in ((0, w0), (1, w1), (2, w2), (3, w3)):
+            f = fx[i]
+            g = f + k * w
+            # limits of the factor g / f; f <= 0 here (braked wheels), so f * hi is the most negative
+            if g < f * hi:
+                g = f * hi
+            elif g > f * lo:
+                g = f * lo
+            fx[i] = g
+        return True

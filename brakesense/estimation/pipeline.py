@@ -18,12 +18,13 @@ Per tick:
    braking (``mu_filter_tau_s``).
 5. Brake force (eq. 26, Algorithm 3, :mod:`.brake_force`) with the map FX0 (:mod:`.tire_map`) and the
    low-passed slip (``slip_filter_tau_s``) while the brake is applied; 0 when it is not. Then the force
-   balance (:mod:`.force_balance`): the four forces scaled by one factor so that they add up to
-   ``m a_x + F_aero``.
+   balance (:mod:`.force_balance`): the four forces corrected so that they add up to ``m a_x + F_aero``, each
+   by how sensitive it is to the friction, load and slip errors.
 
 Steps 3-5 go beyond the paper in these places, each a config field that :meth:`EstimatorConfig.paper`
 turns off: the V_x filter, the load-transfer dynamics and measured corner loads, the slip filter, the friction
-filter and the force balance (what that method keeps is in its docstring).
+filter, the force balance, and Algorithm 2's trigger (``0.99 V0`` instead of ``0.97 V0``) and last window
+speed (7 instead of 5 km/h; :class:`.FrictionWindowConfig`). What that method keeps is in its docstring.
 ``brakesense evaluate --paper`` scores the estimator without them, for comparison with the defaults.
 
 Friction between windows, and before the first window of a braking: the last ANN output is held and
@@ -172,12 +173,15 @@ class EstimatorConfig:
     def paper(cls, **overrides) -> "EstimatorConfig":
         """The paper's estimators without brakesense's additions to them: no speed, slip or friction filter, no
         load-transfer dynamics or measured corner loads, no force balance, mass updated at any acceleration below
-        10 km/h. For comparisons and for checking the equations. What stays: the window deceleration from the
+        10 km/h, Algorithm 2's windows from 0.97 V0 down to 5 km/h. For comparisons and for checking the
+        equations. The shipped model was trained on windows from 0.99 V0 down to 7 km/h, which contain the
+        paper's except those between 5 and 7 km/h. What stays: the window deceleration from the
         accelerometer (``FrictionWindowConfig.decel_source``, which the shipped model was trained with), the
         friction bound before the first window, the plausibility checks and ``Fx <= 0`` while braking."""
         kw = dict(vx_filter_tau_s=0.0, slip_filter_tau_s=0.0, slip_filter_v_ref_mps=0.0, mu_filter_tau_s=0.0,
                   load_dynamics=False, corner_loads=False,
                   force_balance=ForceBalanceConfig(enabled=False),
+                  friction=FrictionWindowConfig.paper(),
                   mass=MassConfig(accel_max_mps2=INF))
         kw.update(overrides)
         return cls(**kw)
@@ -521,7 +525,9 @@ class Estimator:
                 if fx[i] > 0.0:  # a braked wheel (no drive torque) cannot push: positive slip here is noise
                     fx[i] = 0.0
             # the total is attributable only when every wheel's share is believable
-            if balance is not None and steering_ok and not bad and balance.scale(fx, mass, vx) != 1.0:
+            bm = self.brake_model
+            if balance is not None and steering_ok and not bad \
+                    and balance.scale(fx, mass, vx, bm.dmu, bm.dslip) != 1.0:
                 for i in range(4):
                     flags[i] |= _F_BALANCED
             e.fx_N[:] = fx

@@ -117,6 +117,38 @@ class TireMap:
         v = lo + (fz - fzl[k]) * self._inv_dfz[k] * (hi - lo)
         return v if v > 0.0 else 0.0
 
+    def eval_with_slope(self, fz: float, slip: float) -> tuple[float, float]:
+        """(FX0 [N], dFX0/dslip [N]) at one (F_z, slip magnitude): the value of :meth:`eval_scalar` and the slope
+        of the same piecewise-linear interpolant in slip (the grid segment's, blended between the two load
+        curves). The slope is 0 outside the slip grid (the value is clamped there) and where the value is."""
+        sl = self._slip_l
+        if not slip > sl[0]:
+            j, w, inside = 0, 0.0, False
+        elif slip >= sl[-1]:
+            j, w, inside = self._smax - 1, 1.0, False
+        else:
+            j = bisect.bisect_right(sl, slip) - 1
+            w = (slip - sl[j]) * self._inv_dslip[j]
+            inside = True
+        if not fz > 0.0:
+            return 0.0, 0.0
+        fzl = self._fz_l
+        k = bisect.bisect_right(fzl, fz) - 1
+        if k < 0:
+            k = 0
+        elif k > self._kmax:
+            k = self._kmax
+        r0 = self._rows[k]
+        r1 = self._rows[k + 1]
+        d0 = r0[j + 1] - r0[j]
+        d1 = r1[j + 1] - r1[j]
+        a = (fz - fzl[k]) * self._inv_dfz[k]
+        lo = r0[j] + w * d0
+        v = lo + a * (r1[j] + w * d1 - lo)
+        if not v > 0.0:
+            return 0.0, 0.0
+        return v, ((d0 + a * (d1 - d0)) * self._inv_dslip[j] if inside else 0.0)
+
     # --- files ------------------------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
         path = Path(path)
