@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from brakesense.estimation.brake_force import brake_forces
+from brakesense.estimation.force_balance import ForceBalanceConfig
 from brakesense.estimation.friction import (
     DEFAULT_FEATURES,
     DEFAULT_MODEL_PATH,
@@ -139,6 +140,29 @@ def test_mass_feeds_loads(run):
     assert out["mass_kg"][k] == pytest.approx(M_TRUE, rel=1e-6)
     assert out["fz_N"][k].sum() == pytest.approx(M_TRUE * G, rel=1e-6)  # ax = ay = 0
     assert not out["mass_valid"][10] and out["mass_active"][10]
+
+
+def test_prior_slip_is_low_passed_so_an_abs_overshoot_is_not_friction(tmap):
+    # a wheel that jumps to 12 % slip at brake onset (an ABS cycle's first overshoot); ax small, so the slip
+    # bound decides. Filters on V_x and slip off: the bound's slip is |slip| low-passed over 20 ms,
+    # |s| (1 - (1 - dt/tau)^n) after n ticks, against the instantaneous |s| of the paper configuration.
+    n, s_w = 200, -0.12
+    t = np.arange(n) * 0.001
+    vx = np.full(n, 25.0)
+    omega = np.full((n, 4), 25.0 / P.r_eff_m)
+    omega[:, 0] *= 1 + s_w
+    sig = {"vx_mps": vx, "ax_mps2": np.full(n, -0.5), "ay_mps2": np.zeros(n), "yaw_rate_radps": np.zeros(n),
+           "swa_rad": np.zeros(n), "omega_radps": omega, "brake_on": np.ones(n, bool),
+           "brake_pressure_Pa": np.full(n, np.nan), "deflection_m": np.full((n, 4), DS)}
+    cfg = EstimatorConfig(vx_filter_tau_s=0.0, slip_filter_tau_s=0.0, force_balance=ForceBalanceConfig(enabled=False))
+    out = run_offline(Estimator(P, cfg, ann=ConstantFriction(0.5), tire_map=tmap), sig)
+    paper = run_offline(Estimator(P, PAPER, ann=ConstantFriction(0.5), tire_map=tmap), sig)
+    p_peak = tmap.peak_slip()
+    for k in (0, 9, 49):
+        lp = 0.12 * (1 - (1 - 0.001 / 0.02) ** (k + 1))
+        assert out["mu_used"][k, 0] == pytest.approx(max(lp / p_peak, 0.5 / G), rel=1e-9)
+    assert paper["mu_used"][9, 0] == pytest.approx(0.12 / p_peak, rel=1e-9)
+    assert out["mu_used"][9, 0] < 0.7 * paper["mu_used"][9, 0]
 
 
 def test_prior_before_first_window_then_ann(run, weights):

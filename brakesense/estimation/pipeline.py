@@ -30,7 +30,9 @@ speed (7 instead of 5 km/h; :class:`.FrictionWindowConfig`). What that method ke
 Friction between windows, and before the first window of a braking: the last ANN output is held and
 reported with its age (``mu_age_s``); it counts as valid while younger than ``mu_valid_max_age_s``. The
 brake force uses the held value while valid, otherwise a bound from what the car is doing:
-``max(|ax|/g, |sigma_i|/p_peak)`` within ``[mu_min, mu_prior]`` (``mu_prior`` default 1.0 = mu0). With the
+``max(|ax|/g, |sigma_i|/p_peak)`` within ``[mu_min, mu_prior]`` (``mu_prior`` default 1.0 = mu0; ``|sigma_i|``
+low-passed over ``prior_slip_tau_s``, 20 ms, so that the first ABS cycle's overshoot past the peak does not
+read as friction). With the
 similarity method ``F = mu FX0(sigma/mu)`` is independent of mu while ``sigma/mu`` is in the linear part of
 the curve, so a mu above the true one is exact at small slip and over-estimates once the real tire saturates
 (mu0 itself doubled the force of an ice braking until the first window); a mu below the true one caps the
@@ -156,6 +158,10 @@ class EstimatorConfig:
     # (or after a gap of more than 2.5 windows) is taken as it is. 0 disables the filter (Algorithm 2 as
     # printed). The lag it adds at a road change is mostly taken out by the force balance.
     mu_filter_tau_s: float = 0.08
+    # Low-pass on |slip| for the friction bound before the first window (module doc): under ABS a wheel's slip
+    # overshoots its peak by up to ~2x on the first cycle, and |slip|/p_peak with it; the cycle's mean sits at
+    # the peak. 0: the instantaneous slip.
+    prior_slip_tau_s: float = 0.02
     # Loads (eqs. 7-10) with the load transfer passed through the sprung mass's pitch and roll (load_transfer
     # module): the tire loads lag and overshoot a brake application like the car's do. False: quasi-static.
     load_dynamics: bool = True
@@ -179,7 +185,7 @@ class EstimatorConfig:
         accelerometer (``FrictionWindowConfig.decel_source``, which the shipped model was trained with), the
         friction bound before the first window, the plausibility checks and ``Fx <= 0`` while braking."""
         kw = dict(vx_filter_tau_s=0.0, slip_filter_tau_s=0.0, slip_filter_v_ref_mps=0.0, mu_filter_tau_s=0.0,
-                  load_dynamics=False, corner_loads=False,
+                  prior_slip_tau_s=0.0, load_dynamics=False, corner_loads=False,
                   force_balance=ForceBalanceConfig(enabled=False),
                   friction=FrictionWindowConfig.paper(),
                   mass=MassConfig(accel_max_mps2=INF))
@@ -187,7 +193,8 @@ class EstimatorConfig:
         return cls(**kw)
 
     def __post_init__(self) -> None:
-        for name in ("vx_filter_tau_s", "slip_filter_tau_s", "slip_filter_v_ref_mps", "mu_filter_tau_s"):
+        for name in ("vx_filter_tau_s", "slip_filter_tau_s", "slip_filter_v_ref_mps", "mu_filter_tau_s",
+                     "prior_slip_tau_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0):
                 raise ValueError(f"EstimatorConfig.{name} must be >= 0 (0 disables the filter), got {v!r}")
@@ -312,6 +319,9 @@ class Estimator:
         tau = cfg.slip_filter_tau_s
         self._slip_alpha = 1.0 if not tau > 0 else min(1.0, self.dt / tau)
         self._slip_f = [NAN, NAN, NAN, NAN]
+        tau = cfg.prior_slip_tau_s
+        self._prior_alpha = 1.0 if not tau > 0 else min(1.0, self.dt / tau)
+        self._slip_abs_f = [0.0, 0.0, 0.0, 0.0]  # low-passed |slip| for the friction bound
         self._slip_vref = float(cfg.slip_filter_v_ref_mps)
         self._hc = vehicle.hc_m
         tau = cfg.mu_filter_tau_s
@@ -357,6 +367,7 @@ class Estimator:
         self._tick = 0
         self._vx_f = NAN
         self._slip_f[:] = _NAN4
+        self._slip_abs_f[:] = (0.0, 0.0, 0.0, 0.0)
         if self.balance is not None:
             self.balance.reset()
         if self.load_transfer is not None:
@@ -497,7 +508,12 @@ class Estimator:
         # keeps a wheel in its linear range exact and stops a braking on ice reading as twice its force.
         bound = abs(ax) * _INV_G
         p_peak = self._p_peak
+        sa = self._slip_abs_f
+        pa = self._prior_alpha
         for i in range(4):
+            si = sf[i]
+            f = sa[i] + pa * ((-si if si < 0.0 else si) - sa[i])
+            sa[i] = f if f == f else 0.0  # an absurd input's overflow must not stick
             kt = mu_tick[i]
             if kt >= 0:
                 n = k - kt
@@ -510,8 +526,7 @@ class Estimator:
             if ok:
                 used[i] = mu[i]
             else:
-                si = sf[i]
-                b = (-si if si < 0.0 else si) / p_peak
+                b = sa[i] / p_peak
                 b = bound if bound > b else b
                 used[i] = prior if b > prior else (b if b > cfg.mu_min else cfg.mu_min)
                 flags[i] |= _F_MU_PRIOR
@@ -595,6 +610,7 @@ class Estimator:
         self.averager.interrupt()
         self._vx_f = NAN  # restart the speed filter from the bus speed when the inputs return
         self._slip_f[:] = _NAN4
+        self._slip_abs_f[:] = (0.0, 0.0, 0.0, 0.0)
         if self.balance is not None:
             self.balance.reset()
         if self.load_transfer is not None:
