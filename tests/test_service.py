@@ -524,6 +524,39 @@ def test_monitor_json_and_summary(offline, cfg, capsys):
     assert "mass 18" in text and "Fx [N]" in text and "BS_Mu" in text and "crc 0" in text
 
 
+def test_monitor_summary_while_another_thread_adds_frames(offline, cfg):
+    # the demo's receiving thread adds frames while the main thread renders: that once raised "deque mutated
+    # during iteration" out of the rate count and killed the demo
+    import threading
+
+    from brakesense.service import monitor
+
+    state = monitor.MonitorState(cfg)
+    stop = threading.Event()
+    errors = []
+
+    def feed():
+        try:
+            t = 0.0
+            while not stop.is_set():
+                for f in offline[:600]:
+                    t += 0.001
+                    state.add(f, t)
+        except BaseException as exc:  # noqa: BLE001 - checked below
+            errors.append(exc)
+
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    try:
+        for _ in range(300):
+            text = state.summary(now=1e9)
+            assert "frames" in text
+    finally:
+        stop.set()
+        th.join(10)
+    assert not errors and state.frames > 0
+
+
 def test_demo_writes_recording_and_report(run, tmp_path):
     from brakesense.service.demo import run_demo
 

@@ -13,6 +13,7 @@ import argparse
 import json
 import math
 import sys
+import threading
 import time
 from collections import deque
 
@@ -30,7 +31,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 class MonitorState:
-    """Decodes output frames and keeps what the summary shows (used by the CLI and the demo)."""
+    """Decodes output frames and keeps what the summary shows (used by the CLI and the demo).
+
+    Thread-safe: the demo feeds :meth:`add` from its receiving thread while the main thread renders
+    :meth:`summary`; one lock keeps the arrival queues and latest values consistent between the two."""
 
     def __init__(self, cfg) -> None:
         from brakesense.service.outputs import OutputDecoder
@@ -42,12 +46,17 @@ class MonitorState:
         self.arrivals: dict[str, deque] = {n: deque() for n in self.names.values()}
         self.last_wall: dict[str, float] = {}
         self.frames = 0
+        self._lock = threading.RLock()
 
     @property
     def ids(self) -> list[int]:
         return list(self.names)
 
     def add(self, f: Frame, wall: float | None = None):
+        with self._lock:
+            return self._add(f, wall)
+
+    def _add(self, f: Frame, wall: float | None):
         d = self.dec.decode(f)
         if d is None:
             return None
@@ -63,11 +72,15 @@ class MonitorState:
         return d
 
     def rate(self, name: str, now: float) -> float:
-        a = self.arrivals[name]
-        recent = [t for t in a if now - t <= 1.0]
-        return float(len(recent))
+        """Frames of ``name`` that arrived within the last second before ``now`` [1/s]."""
+        with self._lock:
+            return float(sum(1 for t in self.arrivals[name] if now - t <= 1.0))
 
     def summary(self, now: float | None = None, title: str = "") -> str:
+        with self._lock:
+            return self._summary(now, title)
+
+    def _summary(self, now: float | None, title: str) -> str:
         now = time.monotonic() if now is None else now
         lines = [f"brakesense monitor {title}".rstrip()]
         m = self.latest.get("BS_Mass")
