@@ -12,6 +12,7 @@ from brakesense.evaluation.baseline import butter2_coeffs, hydraulic_lag, lowpas
 from brakesense.evaluation.evaluate import (
     PAPER_CORRELATION,
     PAPER_MIN_CORRELATION,
+    TARGETS,
     evaluate,
     evaluate_run,
     format_table,
@@ -197,11 +198,13 @@ def _fig15():
 
 @needs_model
 def test_fig15_split_mu_correlation_at_least_the_papers_minimum():
-    """Split mu 0.7/0.5 with ABS: the hardest paper scenario; the paper's own minimum (0.87) on every wheel."""
+    """Split mu 0.7/0.5 with ABS: the paper's own minimum (0.87) on every wheel, and brakesense's target (0.95,
+    measured 0.967-0.983 when this was written)."""
     ev = _fig15()
     assert set(PAPER_CORRELATION["fig15_split_mu_07_05"]) == set(WHEELS)
     corr = {w: ev.metrics[w]["corr"] for w in WHEELS}
     assert min(corr.values()) >= PAPER_MIN_CORRELATION, corr
+    assert min(corr.values()) >= TARGETS["corr_min"], corr
     for w in WHEELS:
         assert ev.metrics[w]["paper_corr"] == PAPER_CORRELATION["fig15_split_mu_07_05"][w]
         assert ev.metrics[w]["mu_mae"] <= 0.08, (w, ev.metrics[w]["mu_mae"])
