@@ -140,22 +140,27 @@ class ForceBalance:
         ss2 = ss * ss
         smu2 = self._smu2
         sfz2 = self._sfz2
-        w0 = smu2 * dmu[0] * dmu[0] + sfz2 * fx[0] * fx[0] + ss2 * dslip[0] * dslip[0]
-        w1 = smu2 * dmu[1] * dmu[1] + sfz2 * fx[1] * fx[1] + ss2 * dslip[1] * dslip[1]
-        w2 = smu2 * dmu[2] * dmu[2] + sfz2 * fx[2] * fx[2] + ss2 * dslip[2] * dslip[2]
-        w3 = smu2 * dmu[3] * dmu[3] + sfz2 * fx[3] * fx[3] + ss2 * dslip[3] * dslip[3]
+        f0, f1, f2, f3 = fx
+        m0, m1, m2, m3 = dmu
+        s0, s1, s2, s3 = dslip
+        w0 = smu2 * m0 * m0 + sfz2 * f0 * f0 + ss2 * s0 * s0
+        w1 = smu2 * m1 * m1 + sfz2 * f1 * f1 + ss2 * s1 * s1
+        w2 = smu2 * m2 * m2 + sfz2 * f2 * f2 + ss2 * s2 * s2
+        w3 = smu2 * m3 * m3 + sfz2 * f3 * f3 + ss2 * s3 * s3
         wsum = w0 + w1 + w2 + w3
         if not wsum > 0.0:  # also NaN
             return False
         k = res / wsum
-        lo, hi = self.config.ratio_min, self.config.ratio_max
-        for i, w in ((0, w0), (1, w1), (2, w2), (3, w3)):
-            f = fx[i]
-            g = f + k * w
-            # limits of the factor g / f; f <= 0 here (braked wheels), so f * hi is the most negative
-            if g < f * hi:
-                g = f * hi
-            elif g > f * lo:
-                g = f * lo
-            fx[i] = g
+        cfg = self.config
+        lo, hi = cfg.ratio_min, cfg.ratio_max
+        # each wheel's factor g / f kept in [lo, hi]; f <= 0 (a braked wheel), so f * hi is the most negative
+        # force allowed (unrolled: this runs every braking tick)
+        g = f0 + k * w0
+        fx[0] = f0 * hi if g < f0 * hi else (f0 * lo if g > f0 * lo else g)
+        g = f1 + k * w1
+        fx[1] = f1 * hi if g < f1 * hi else (f1 * lo if g > f1 * lo else g)
+        g = f2 + k * w2
+        fx[2] = f2 * hi if g < f2 * hi else (f2 * lo if g > f2 * lo else g)
+        g = f3 + k * w3
+        fx[3] = f3 * hi if g < f3 * hi else (f3 * lo if g > f3 * lo else g)
         return True

@@ -93,36 +93,16 @@ class TireMap:
         return np.where(fz > 0.0, np.maximum(lo + a * (hi - lo), 0.0), 0.0)  # eq. 27; no load, no force
 
     def eval_scalar(self, fz: float, slip: float) -> float:
-        """FX0 [N] at one (F_z, slip magnitude) on Python floats (the estimator's per-tick path)."""
-        sl = self._slip_l
-        if not slip > sl[0]:  # also NaN: the first point rather than an index error on the 1 ms path
-            j, w = 0, 0.0
-        elif slip >= sl[-1]:
-            j, w = self._smax - 1, 1.0
-        else:
-            j = bisect.bisect_right(sl, slip) - 1
-            w = (slip - sl[j]) * self._inv_dslip[j]
-        if not fz > 0.0:
-            return 0.0  # unloaded (or NaN) wheel
-        fzl = self._fz_l
-        k = bisect.bisect_right(fzl, fz) - 1
-        if k < 0:
-            k = 0
-        elif k > self._kmax:
-            k = self._kmax
-        r0 = self._rows[k]
-        r1 = self._rows[k + 1]
-        lo = r0[j] + w * (r0[j + 1] - r0[j])
-        hi = r1[j] + w * (r1[j + 1] - r1[j])
-        v = lo + (fz - fzl[k]) * self._inv_dfz[k] * (hi - lo)
-        return v if v > 0.0 else 0.0
+        """FX0 [N] at one (F_z, slip magnitude) on Python floats (NaN slip: the first grid point, no error)."""
+        return self.eval_with_slope(fz, slip)[0]
 
     def eval_with_slope(self, fz: float, slip: float) -> tuple[float, float]:
-        """(FX0 [N], dFX0/dslip [N]) at one (F_z, slip magnitude): the value of :meth:`eval_scalar` and the slope
-        of the same piecewise-linear interpolant in slip (the grid segment's, blended between the two load
-        curves). The slope is 0 outside the slip grid (the value is clamped there) and where the value is."""
+        """(FX0 [N], dFX0/dslip [N]) at one (F_z, slip magnitude) on Python floats (the estimator's per-tick
+        path): the bilinear value of :meth:`__call__` and the slope of the same piecewise-linear interpolant in
+        slip (the grid segment's, blended between the two load curves). The slope is 0 outside the slip grid
+        (the value is clamped there) and where the value is clipped to 0."""
         sl = self._slip_l
-        if not slip > sl[0]:
+        if not slip > sl[0]:  # also NaN: the first point rather than an index error on the 1 ms path
             j, w, inside = 0, 0.0, False
         elif slip >= sl[-1]:
             j, w, inside = self._smax - 1, 1.0, False
