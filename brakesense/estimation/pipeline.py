@@ -308,6 +308,7 @@ class Estimator:
         self.ann = ann if ann is not None else FrictionANN(model_path or DEFAULT_MODEL_PATH)
         self._check_model(self.ann)
         self.mass = MassEstimator(vehicle, self.dt, cfg.mass)
+        self._mass_v_max = cfg.mass.v_max_mps
         self.kin = WheelKinematics(vehicle, cfg.slip_v_min_mps)
         self.averager = BrakeWindowAverager(self.dt, cfg.friction)
         self.brake_model = BrakeForceModel(self.tire_map, cfg.mu0, cfg.p_max, cfg.mu_min)
@@ -417,7 +418,8 @@ class Estimator:
         dbad = 0
         if plaus is not None:
             dbad = self.implausible_deflections = plaus.deflections(defl)
-            if dbad or not plaus.mass_ok(self.mass.raw_mass(defl)):
+            # the raw mass is only checked where the mass filter would take it (Algorithm 1's speed gate)
+            if dbad or (vx < self._mass_v_max and not plaus.mass_ok(self.mass.raw_mass(defl))):
                 defl = _NAN4  # not fed to the mass filter: it holds its value
         mass = self.mass.update(vx, swa, defl, ax, ay)
         st = self.mass.state
