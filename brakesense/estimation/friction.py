@@ -4,15 +4,16 @@ Data averaging (:class:`BrakeWindowAverager`, Algorithm 2 first part)
 ---------------------------------------------------------------------
 At brake onset the vehicle speed is latched, ``V0 = V_x`` (flag = 1). Once ``V_x < 0.97 V0`` (the trigger:
 it skips the pressure build-up; ``trigger_ratio``, 0.99 by default, see :class:`FrictionWindowConfig`),
-samples with ``1 km/h < V_x < 0.97 V0`` are accumulated in windows of
+samples with ``1 km/h < V_x < 0.97 V0`` (``trigger_ratio V0``) are accumulated in windows of
 ``N = round(window_s / dt)`` samples (paper: 20 samples at 1 kHz; here specified in time, 0.020 s, so another
 sample rate gives the same window in seconds). Per window:
 
     dVx_mean    = (1/N) sum_t (V_x,t - V_x,t-1) / dt       (eq. 15, Alg. 2 lines 8-10)    [m/s^2, < 0 braking]
     sigma_mean_i = (1/N) sum_t sigma_i,t                     (Alg. 2 lines 11-13)          [-, < 0 braking]
 
-When the window is complete and ``V_x > 5 km/h`` (``v_emit_mps``, 7 km/h by default) the window outputs are latched (``out_V0``, ``out_dVx``,
-``out_sigma_i``, lines 14-17) and a *window-ready* flag is raised; the counters restart (lines 19-21).
+When the window is complete and ``V_x > 5 km/h`` (``v_emit_mps``, 7 km/h by default) the window outputs are
+latched (``out_V0``, ``out_dVx``, ``out_sigma_i``, lines 14-17) and a *window-ready* flag is raised; the
+counters restart (lines 19-21).
 Outputs are held otherwise (eq. 15-16 second branch).
 
 Choices where the paper is ambiguous or inconsistent (the training-data generator uses this same class, so
@@ -36,7 +37,7 @@ training and live estimation agree whatever is chosen here):
 * **Ends of a braking event.** Algorithm 2 has no rule for brake release (its flag would stay set into the
   next braking). Here releasing the brake clears the latch, the trigger and the partial window; held outputs
   stay. While braking with ``|SWA| > 20 deg`` (or invalid input) the partial window is discarded and V0 kept.
-  A window that completes at ``V_x <= 5 km/h`` is discarded (the literal algorithm would keep counting past
+  A window that completes at ``V_x <= v_emit_mps`` is discarded (the literal algorithm would keep counting past
   ``N`` forever).
 
 ANN classifier (:class:`FrictionANN`, Algorithm 2 second part, eqs. 17-22)

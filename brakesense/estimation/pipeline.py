@@ -46,9 +46,10 @@ Modes (:class:`Mode`, one per tick, first match wins):
   friction window is dropped; mass and the held mu carry on.
 * ``INACTIVE_STEERING``: |SWA| > 20 deg. No friction sampling; if braking the force is still computed
   (best effort) but ``fx_valid`` is False.
-* ``BRAKE_LOW_SPEED``: braking at V_x <= 5 km/h (no new friction windows; slip guard below 0.5 m/s).
-* ``BRAKE_ESTIMATING``: braking, V_x < 0.97 V0 reached: windows accumulate, mu updates every window.
-* ``BRAKE_WAIT_TRIGGER``: braking, V0 latched, V_x still >= 0.97 V0 (force uses held/prior mu).
+* ``BRAKE_LOW_SPEED``: braking at V_x <= ``v_emit_mps`` (7 km/h; no new friction windows; slip guard below 0.5 m/s).
+* ``BRAKE_ESTIMATING``: braking, V_x < trigger_ratio V0 reached (0.99; paper 0.97): windows accumulate, mu
+  updates every window.
+* ``BRAKE_WAIT_TRIGGER``: braking, V0 latched, V_x still >= trigger_ratio V0 (force uses held/prior mu).
 * ``STANDSTILL_MASS``: not braking, the mass estimator is updating.
 * ``DRIVING``: none of the above.
 
