@@ -146,6 +146,20 @@ def test_estimator_forces_add_up_to_m_ax_plus_drag():
                                                  * vx**2, rel=1e-9)
 
 
+def test_wheel_with_positive_slip_keeps_zero_and_the_others_take_the_balance():
+    # FR spins 0.5 % faster than the ground while braking (noise on a lightly braked wheel): its force is 0 and
+    # stays 0, and the other three carry the whole total
+    sig = _braking()
+    sig["omega_radps"][:, 1] = sig["vx_mps"] * 1.005 / P.r_eff_m
+    est = Estimator(P, EstimatorConfig(load_dynamics=False), ann=ConstantFriction(0.8))
+    out = run_offline(est, sig)
+    k = 300
+    vx = 20.0 - 5.0 * k * 0.001
+    assert out["fx_N"][k, 1] == 0.0 and out["wheel_flags"][k, 1] & WheelFlag.FORCE_BALANCED
+    assert out["fx_N"][k].sum() == pytest.approx(out["mass_kg"][k] * -5.0 + 0.5 * P.air_density_kg_m3 * P.cd_a_m2
+                                                 * vx**2, rel=1e-9)
+
+
 def test_balance_takes_the_accelerometer_pitch_out():
     """Nose down by the pitch angle, the accelerometer reads a_x - g sin(pitch): the balance adds it back."""
     est = Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.3))

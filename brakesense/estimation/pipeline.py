@@ -535,15 +535,16 @@ class Estimator:
                 flags[i] |= _F_MU_PRIOR
 
         if brake:
-            fx = self.brake_model.update(fz, sf, used)
-            clamped = self.brake_model.clamped
+            bm = self.brake_model
+            fx = bm.update(fz, sf, used)
+            clamped = bm.clamped
             for i in range(4):
                 if clamped[i]:
                     flags[i] |= _F_SLIP_CLAMPED
                 if fx[i] > 0.0:  # a braked wheel (no drive torque) cannot push: positive slip here is noise
                     fx[i] = 0.0
+                    bm.dmu[i] = bm.dslip[i] = 0.0  # and takes no share of the force balance
             # the total is attributable only when every wheel's share is believable
-            bm = self.brake_model
             if balance is not None and steering_ok and not bad \
                     and balance.scale(fx, mass, vx, bm.dmu, bm.dslip) != 1.0:
                 for i in range(4):
