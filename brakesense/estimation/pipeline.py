@@ -367,13 +367,7 @@ class Estimator:
     def reset(self) -> None:
         """Forget everything (mass back to nominal, no friction estimate, tick counter 0)."""
         self._tick = 0
-        self._vx_f = NAN
-        self._slip_f[:] = _NAN4
-        self._slip_abs_f[:] = (0.0, 0.0, 0.0, 0.0)
-        if self.balance is not None:
-            self.balance.reset()
-        if self.load_transfer is not None:
-            self.load_transfer.reset()
+        self._restart_filters()
         self.mass.reset()
         self.averager.reset()
         self._mu = [NAN, NAN, NAN, NAN]
@@ -610,15 +604,19 @@ class Estimator:
             e.fx_valid[i] = False
             e.mu_valid[i] = False
 
-    def _invalid(self, e: Estimate, k: int) -> Estimate:
-        self.averager.interrupt()
-        self._vx_f = NAN  # restart the speed filter from the bus speed when the inputs return
+    def _restart_filters(self) -> None:
+        """Speed, slip, accelerometer and load-transfer filters start again from the next sample."""
+        self._vx_f = NAN
         self._slip_f[:] = _NAN4
         self._slip_abs_f[:] = (0.0, 0.0, 0.0, 0.0)
         if self.balance is not None:
             self.balance.reset()
         if self.load_transfer is not None:
             self.load_transfer.reset()
+
+    def _invalid(self, e: Estimate, k: int) -> Estimate:
+        self.averager.interrupt()
+        self._restart_filters()  # from the bus values when the inputs return
         e.state = Mode.INVALID_INPUT
         e.window_ready = False
         e.v0_mps = self.averager.v0
