@@ -100,14 +100,13 @@ class BrakeForceModel:
                 m = mu_min
             s = slip[i]
             p = (-s if s < 0.0 else s) * mu0 / m
-            if not p < p_max:  # also a NaN slip: clamped, the force then comes out 0 (sign test below)
+            c = not p < p_max  # also a NaN slip: clamped, the force then comes out 0 (sign test below)
+            if c:
                 p = p_max
-                cl[i] = True
-                v, d = ev(fz[i], p)
-                d = 0.0
-            else:
-                cl[i] = False
-                v, d = ev(fz[i], p)
+            cl[i] = c
+            v, d = ev(fz[i], p)
+            if c:
+                d = 0.0  # the clamp holds p: a slip error does not move the force
             g = m * inv_mu0
             f = g * v
             fx[i] = -f if s < 0.0 else (f if s > 0.0 else 0.0)
