@@ -221,3 +221,18 @@ def test_shipped_dbc_name_beats_a_folder_of_that_name(tmp_path, monkeypatch):
     (tmp_path / "brakesense").mkdir()
     monkeypatch.chdir(tmp_path)
     assert any(m.name == "BS_Mass" for m in load_dbc("brakesense").messages)
+
+
+def test_encode_takes_numpy_floats_and_sends_infinity_as_sna():
+    import numpy as np
+
+    from brakesense.service.codec import load_dbc
+
+    m = load_dbc("brakesense").get_message_by_name("BS_Mass")
+    mc = MessageCodec(m)
+    vals = {"Mass": 1800.0, "MassValid": True, "V0": 50.0}
+    ref = mc.encode(vals)
+    assert mc.encode({"Mass": np.float32(1800.0), "MassValid": True, "V0": np.float64(50.0)}) == ref
+    sna = mc.encode({**vals, "V0": math.nan})
+    assert mc.encode({**vals, "V0": math.inf}) == sna == mc.encode({**vals, "V0": -math.inf})
+    assert mc.decode(sna)["V0"] != mc.decode(ref)["V0"]

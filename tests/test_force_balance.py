@@ -75,6 +75,14 @@ def test_sensitivity_weighting_limits_each_wheel_factor():
     fx = [-1000.0, -1000.0, -500.0, -500.0]
     fb.scale(fx, 1500.0, 0.0, [1000.0, 0.0, 0.0, 0.0], [0.0] * 4)
     assert fx == [-2000.0, -1000.0, -500.0, -500.0]
+    # what a wheel at its limit cannot take goes to the others by their weights: the total is still reached
+    fb3 = balance(mu_rel_sigma=0.1, fz_rel_sigma=0.0, slip_sigma=0.0)
+    fx3 = [-100.0, -1000.0, -1000.0, -1000.0]  # wheel 0: a lightly braked wheel with most of the weight
+    want = 1500.0 * -2.0 + DRAG_20
+    fb3.scale(fx3, 1500.0, 20.0, [3000.0, 1000.0, 1000.0, 0.0], [0.0] * 4)
+    assert fx3[0] == -50.0  # factor 0.5 (ratio_min): the correction here is positive (less braking)
+    assert fx3[1] == pytest.approx(fx3[2]) and fx3[3] == -1000.0  # the rest split 1:1, wheel 3 has no weight
+    assert sum(fx3) == pytest.approx(want, rel=1e-12)
     # no wheel with any error variance (e.g. only zero forces and sensitivities): one common factor
     fb2 = balance(mu_rel_sigma=0.1, fz_rel_sigma=0.0, slip_sigma=0.0)
     fx2 = [-1000.0, -1000.0, -500.0, -500.0]
@@ -120,6 +128,10 @@ def test_accelerometer_low_pass_starts_at_the_first_sample():
 def test_bad_config_says_what_is_allowed(kw):
     with pytest.raises(ValueError, match="ForceBalanceConfig: need"):
         ForceBalanceConfig(**kw)
+
+
+def test_proportional_weighting_needs_no_error_model():
+    ForceBalanceConfig(weighting="proportional", mu_rel_sigma=0.0, fz_rel_sigma=0.0, slip_sigma=0.0)
 
 
 def test_unknown_weighting_lists_the_choices():

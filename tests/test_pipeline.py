@@ -367,7 +367,8 @@ def test_friction_filter_is_an_ema_over_the_windows_of_a_braking():
     assert raw["mu"][ready[:3], 0] == pytest.approx([0.8, 0.4, 0.4])
 
 
-@pytest.mark.parametrize("name", ["vx_filter_tau_s", "slip_filter_tau_s", "mu_filter_tau_s"])
+@pytest.mark.parametrize("name", ["vx_filter_tau_s", "slip_filter_tau_s", "slip_filter_v_ref_mps", "mu_filter_tau_s",
+                                  "prior_slip_tau_s"])
 def test_negative_filter_constant_is_refused(name):
     with pytest.raises(ValueError, match=f"EstimatorConfig.{name} must be >= 0"):
         EstimatorConfig(**{name: -0.01})

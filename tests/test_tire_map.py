@@ -54,14 +54,14 @@ def test_small_map_hand(fz, slip, expect):
 def test_slope_by_hand(fz, slip, expect):
     v, d = SMALL.eval_with_slope(fz, slip)
     assert (v, d) == pytest.approx(expect)
-    assert v == SMALL.eval_scalar(fz, slip)
+    assert v == pytest.approx(float(SMALL(fz, slip)))  # the vectorised evaluation agrees
 
 
 def test_slope_matches_finite_differences(tmap):
     rng = np.random.default_rng(3)
     for fz, s in zip(rng.uniform(1000, 9000, 200), rng.uniform(0.001, 0.29, 200)):
         v, d = tmap.eval_with_slope(float(fz), float(s))
-        assert v == tmap.eval_scalar(float(fz), float(s))
+        assert v == pytest.approx(float(tmap(float(fz), float(s))), rel=1e-12)
         h = 1e-7  # inside one grid segment (0.0025 wide) almost everywhere
         fd = (tmap.eval_scalar(float(fz), float(s) + h) - tmap.eval_scalar(float(fz), float(s) - h)) / (2 * h)
         assert d == pytest.approx(fd, rel=1e-4, abs=1e-3) or abs(s / 0.0025 - round(s / 0.0025)) < 1e-4

@@ -80,7 +80,7 @@ class BrakeForceModel:
             mu = self.mu_min
         a = -slip if slip < 0.0 else slip
         p = a * self.mu0 / mu
-        clamped = p >= self.p_max
+        clamped = not p < self.p_max  # also a NaN slip, as in update()
         if clamped:
             p = self.p_max
         f = mu * self.inv_mu0 * self._eval(fz, p)
@@ -94,7 +94,7 @@ class BrakeForceModel:
         dsl = self.dslip
         ev = self._eval_slope
         mu0, inv_mu0, p_max, mu_min = self.mu0, self.inv_mu0, self.p_max, self.mu_min
-        for i in range(4):  # same arithmetic as force(), inlined (this runs every tick)
+        for i in range(4):  # force()'s arithmetic inlined (this runs every tick), plus the sensitivities
             m = mu[i]
             if not m > mu_min:
                 m = mu_min

@@ -71,9 +71,12 @@ class ForceBalanceConfig:
         if self.weighting not in WEIGHTINGS:
             raise ValueError(f"ForceBalanceConfig: weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
         sig = (self.mu_rel_sigma, self.fz_rel_sigma, self.slip_sigma)
-        if not (all(x >= 0 for x in sig) and any(x > 0 for x in sig) and self.slip_sigma_v_ref_mps > 0):
+        weighted = self.weighting == "sensitivity"  # the error model is only read by that weighting
+        if not (all(x >= 0 for x in sig) and (any(x > 0 for x in sig) or not weighted)
+                and self.slip_sigma_v_ref_mps > 0):
             raise ValueError(
-                "ForceBalanceConfig: need mu_rel_sigma, fz_rel_sigma, slip_sigma >= 0 (not all 0) and "
+                "ForceBalanceConfig: need mu_rel_sigma, fz_rel_sigma, slip_sigma >= 0 (not all 0 with the sensitivity "
+                "weighting) and "
                 f"slip_sigma_v_ref_mps > 0, got {sig} and {self.slip_sigma_v_ref_mps}")
 
 
@@ -153,14 +156,48 @@ class ForceBalance:
         k = res / wsum
         cfg = self.config
         lo, hi = cfg.ratio_min, cfg.ratio_max
-        # each wheel's factor g / f kept in [lo, hi]; f <= 0 (a braked wheel), so f * hi is the most negative
-        # force allowed (unrolled: this runs every braking tick)
-        g = f0 + k * w0
-        fx[0] = f0 * hi if g < f0 * hi else (f0 * lo if g > f0 * lo else g)
-        g = f1 + k * w1
-        fx[1] = f1 * hi if g < f1 * hi else (f1 * lo if g > f1 * lo else g)
-        g = f2 + k * w2
-        fx[2] = f2 * hi if g < f2 * hi else (f2 * lo if g > f2 * lo else g)
-        g = f3 + k * w3
-        fx[3] = f3 * hi if g < f3 * hi else (f3 * lo if g > f3 * lo else g)
+        g0 = f0 + k * w0
+        g1 = f1 + k * w1
+        g2 = f2 + k * w2
+        g3 = f3 + k * w3
+        # each wheel's factor g / f must stay in [lo, hi]; f <= 0 (a braked wheel), so f * hi is the most
+        # negative force allowed. The common case (no wheel at a limit) stays unrolled: it runs every braking tick.
+        if (f0 * hi <= g0 <= f0 * lo and f1 * hi <= g1 <= f1 * lo and f2 * hi <= g2 <= f2 * lo
+                and f3 * hi <= g3 <= f3 * lo):
+            fx[0] = g0
+            fx[1] = g1
+            fx[2] = g2
+            fx[3] = g3
+        else:
+            _share_limited(fx, res, [w0, w1, w2, w3], lo, hi)
         return True
+
+
+def _share_limited(fx: list[float], res: float, w: list[float], lo: float, hi: float) -> None:
+    """Share ``res`` by the weights ``w`` with each factor in ``[lo, hi]``: a wheel that reaches its limit stays
+    there and what it cannot take goes to the others by their weights (at most four rounds, one per wheel)."""
+    f = list(fx)
+    free = [True, True, True, True]
+    left = res
+    for _ in range(4):
+        wsum = sum(w[i] for i in range(4) if free[i])
+        if not wsum > 0.0:
+            break
+        k = left / wsum
+        limited = False
+        for i in range(4):
+            if free[i]:
+                g = f[i] + k * w[i]
+                if g < f[i] * hi or g > f[i] * lo:
+                    fx[i] = f[i] * hi if g < f[i] * hi else f[i] * lo
+                    free[i] = False
+                    left -= fx[i] - f[i]
+                    limited = True
+        if not limited:
+            for i in range(4):
+                if free[i]:
+                    fx[i] = f[i] + k * w[i]
+            return
+    for i in range(4):  # no weight left (or every wheel at a limit): the rest keep their forces
+        if free[i]:
+            fx[i] = f[i]

@@ -2,16 +2,16 @@
 
 Data averaging (:class:`BrakeWindowAverager`, Algorithm 2 first part)
 ---------------------------------------------------------------------
-At brake onset the vehicle speed is latched, ``V0 = V_x`` (flag = 1). Once ``V_x < 0.97 V0`` (the trigger:
-it skips the pressure build-up; ``trigger_ratio``, 0.99 by default, see :class:`FrictionWindowConfig`),
-samples with ``1 km/h < V_x < 0.97 V0`` (``trigger_ratio V0``) are accumulated in windows of
+At brake onset the vehicle speed is latched, ``V0 = V_x`` (flag = 1). Once ``V_x < r V0`` (the trigger: it
+skips the pressure build-up; ``r = trigger_ratio``: paper 0.97, default 0.99, see :class:`FrictionWindowConfig`),
+samples with ``1 km/h < V_x < r V0`` are accumulated in windows of
 ``N = round(window_s / dt)`` samples (paper: 20 samples at 1 kHz; here specified in time, 0.020 s, so another
 sample rate gives the same window in seconds). Per window:
 
     dVx_mean    = (1/N) sum_t (V_x,t - V_x,t-1) / dt       (eq. 15, Alg. 2 lines 8-10)    [m/s^2, < 0 braking]
     sigma_mean_i = (1/N) sum_t sigma_i,t                     (Alg. 2 lines 11-13)          [-, < 0 braking]
 
-When the window is complete and ``V_x > 5 km/h`` (``v_emit_mps``, 7 km/h by default) the window outputs are
+When the window is complete and ``V_x > v_emit_mps`` (paper 5 km/h, default 7 km/h) the window outputs are
 latched (``out_V0``, ``out_dVx``, ``out_sigma_i``, lines 14-17) and a *window-ready* flag is raised; the
 counters restart (lines 19-21).
 Outputs are held otherwise (eq. 15-16 second branch).
@@ -184,16 +184,16 @@ class FrictionWindowConfig:
     """Algorithm 2 data-averaging settings (see module doc for the semantics)."""
 
     window_s: float = 0.020  # averaging window [s] (paper: 20 samples at 1 kHz)
-    # Windows start once V_x < trigger_ratio * V0. Paper: 0.97. At 110 km/h and 0.4 g that is ~0.25 s after
+    # Windows start once V_x < trigger_ratio * V0. Paper: 0.97. At 110 km/h and 0.4 g that is ~0.23 s after
     # the onset, during which the brake force of a split-mu road runs on a friction bound (the mean of the two
-    # sides): 0.99 gives the first window ~0.15 s sooner. The shipped model is trained on these windows.
+    # sides): 0.99 gives the first window after ~0.08 s. The shipped model is trained on these windows.
     trigger_ratio: float = 0.99
     v_floor_mps: float = 1.0 * KPH  # samples count only above this speed (eq. 15)
     # A completed window is output only above this speed (Alg. 2 line 14; paper: 5 km/h). ABS hands the
     # wheels back to the driver at ~5 km/h (the simulator's: 5.4 km/h) and the locked wheels that follow run on
     # the last friction: the windows of the last km/h before that see the hand-over and wheel-speed noise
-    # over a small V_x, and a high-mu wheel that the rear axle's select-low keeps below its peak read 0.6 for
-    # 0.5 there. 7 km/h keeps them out.
+    # over a small V_x (worst for a wheel that the rear axle's select-low keeps below its peak, whose friction
+    # the network then guesses). 7 km/h keeps them out.
     v_emit_mps: float = 7.0 * KPH
     relatch_v0_each_window: bool = False  # True: literal Alg. 2 line 18 (V0 re-latched after every window)
     # Where the window's mean deceleration comes from. "vx": Alg. 2 lines 8-10 / eq. 15, the mean of

@@ -40,7 +40,7 @@ class LoadTransfer:
     """Pitch and roll filters of the module doc; :meth:`update` once per tick with finite inputs."""
 
     __slots__ = ("dt", "m_u_h_u", "hc", "k_p", "c_p", "i_p", "k_r", "c_r", "i_r", "th", "thd", "ph", "phd",
-                 "started", "mx", "my")
+                 "started")
 
     def __init__(self, vehicle: VehicleParams, dt: float) -> None:
         self.dt = float(dt)
@@ -62,8 +62,6 @@ class LoadTransfer:
                                  f"got {v} (fix the vehicle file, or set EstimatorConfig.load_dynamics=False)")
         self.m_u_h_u = vehicle.m_unsprung_total_kg * vehicle.h_unsprung_m
         self.hc = vehicle.hc_m
-        self.mx = 0.0  # effective m h_c a_x of the last tick [N m]
-        self.my = 0.0
         self.reset()
 
     def reset(self) -> None:
@@ -100,5 +98,4 @@ class LoadTransfer:
         my = self.k_r * self.ph + self.c_r * self.phd + muh * ay
         if mx - mx != 0.0 or my - my != 0.0:  # overflowed (absurd inputs): start settled on the next tick
             self.started = False
-        self.mx, self.my = mx, my
         return mx, my

@@ -124,7 +124,7 @@ class WheelFlag(IntFlag):
     LOW_SPEED = 16  # max(r omega, V_wx) < slip_v_min: slip reported as 0
     WHEEL_SPEED_IMPLAUSIBLE = 32  # stuck, or far from the other wheels: this wheel's estimates are invalid
     DEFLECTION_IMPLAUSIBLE = 64  # deflection outside the suspension travel: this wheel's estimates are invalid
-    FORCE_BALANCED = 128  # the brake force was scaled to the accelerometer's total (force_balance module)
+    FORCE_BALANCED = 128  # the brake forces were corrected to the accelerometer's total (force_balance module)
 
 
 @dataclass(frozen=True)
@@ -160,7 +160,7 @@ class EstimatorConfig:
     # printed). The lag it adds at a road change is mostly taken out by the force balance.
     mu_filter_tau_s: float = 0.08
     # Low-pass on |slip| for the friction bound before the first window (module doc): under ABS a wheel's slip
-    # overshoots its peak by up to ~2x on the first cycle, and |slip|/p_peak with it; the cycle's mean sits at
+    # overshoots its peak by ~1.5x on the first cycle, and |slip|/p_peak with it; the cycle's mean sits at
     # the peak. 0: the instantaneous slip.
     prior_slip_tau_s: float = 0.02
     # Loads (eqs. 7-10) with the load transfer passed through the sprung mass's pitch and roll (load_transfer

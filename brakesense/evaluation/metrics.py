@@ -13,7 +13,7 @@
   sample mapping; :func:`commanded_pressure` rebuilds it from the scenario) while the car is moving (true
   speed above 1 km/h, eq. 15's lower speed bound). Standstill with the pedal held is excluded (both
   forces are 0 there and would inflate the correlation). Every sample in the phase counts with whatever the
-  estimator output, whatever its state (waiting for the trigger at 0.99 V0, prior friction, ...).
+  estimator output, whatever its state (waiting for the trigger at trigger_ratio V0, prior friction, ...).
 * :func:`convergence_time`: first time after which an estimate stays within a relative band of the truth.
 """
 

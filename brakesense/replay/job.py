@@ -75,12 +75,15 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySu
     core = ServiceCore(cfg, recorder=recorder)
     out: list = []
     report = ReadReport(src)
-    items = _progress(read_frames(src, report), options.progress, src.name)
+    frames = read_frames(src, report)
+    items = _progress(frames, options.progress, src.name)
     wall0 = time.perf_counter()
     try:
         t_first, t_last = _feed(core, items, out, recorder)
     finally:
-        items.close()  # the reader's generator or the progress bar
+        if items is not frames:
+            items.close()  # the progress bar (it does not close what it wraps)
+        frames.close()  # the reader's generator: its file is closed now, also after an error
         if recorder is not None:
             recorder.close()
     summary.wall_s = round(time.perf_counter() - wall0, 3)

@@ -227,7 +227,7 @@ def _f64_bits(v: float) -> int:
 
 
 _GLOBALS = {"_f32": _f32, "_f64": _f64, "_f32_bits": _f32_bits, "_f64_bits": _f64_bits, "_from": int.from_bytes,
-            "_nan": math.nan, "_round": round, "E_DLC": E_DLC, "E_RANGE": E_RANGE, "E_NAN": E_NAN,
+            "_nan": math.nan, "_inf": math.inf, "_round": round, "E_DLC": E_DLC, "E_RANGE": E_RANGE, "E_NAN": E_NAN,
             "__builtins__": {"len": len, "bytes": bytes, "dict": dict, "zip": zip}}
 
 
@@ -245,8 +245,8 @@ class MessageCodec:
     * ``decode_tuple(data)``: values in :attr:`signal_names` order; no length or range checks (fastest).
     * ``decode(data)``: dict name -> value (like ``cantools decode_message(..., decode_choices=False)``).
     * ``decode_checked(data)``: the value tuple, or an int error code (E_DLC, E_RANGE, E_NAN).
-    * ``encode(values)``: bytes from a dict (missing signals raw 0); NaN or infinite -> the signal's SNA raw
-      value (0 if it has none), finite values saturate at the DBC range.
+    * ``encode(values)``: bytes from a dict (missing signals physical 0); for integer signals NaN or infinite
+      -> the signal's SNA raw value (0 if it has none), finite values saturate at the DBC range.
     """
 
     def __init__(self, message, signals: Iterable[str] | None = None,
@@ -364,7 +364,7 @@ class MessageCodec:
                 lines.append(f"    r = {conv}({expr})")
             else:
                 expr = f"v{i}" if s.kind == "identity" else f"(v{i} - {s.offset!r}) / {s.scale!r}"
-                lines += [f"    if v{i} - v{i} != 0:",  # NaN or +-inf: SNA (an infinite float has no raw value)
+                lines += [f"    if not -_inf < v{i} < _inf:",  # NaN or +-inf: SNA (no raw value); bools pass
                           f"        r = {sna}",
                           "    else:",
                           f"        r = _round({expr})",

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from brakesense.service.codec import EXT_FLAG, FrameDecoder, load_dbc
 from brakesense.service.config import (
@@ -94,7 +94,6 @@ class InputAggregator:
         n = len(INPUT_NAMES)
         self.values = [NAN] * n
         self.until = [-(1 << 62)] * n  # fresh while t_us <= until
-        self.timeout_us = [0] * n
         self.configured = [False] * n
         # per input message: the inputs that are one scaled signal (the common case, a tight loop in apply)
         # and the others (sums of several signals, the brake switch)
@@ -105,7 +104,7 @@ class InputAggregator:
             mc = self.decoder.by_name[spec.message]
             pos = tuple(mc.signal_names.index(s) for s in spec.signals)
             self.configured[i] = True
-            tmo = self.timeout_us[i] = int(round(spec.timeout_ms * 1000))
+            tmo = int(round(spec.timeout_ms * 1000))
             switch = spec.name == "brake_switch"
             key = mc.frame_id | (EXT_FLAG if mc.is_extended else 0)
             plain.setdefault(key, [])
@@ -266,15 +265,12 @@ _LAG_EDGES_US = (100, 300, 1000, 3000, 10000, 30000, 100000)
 def estimator_config(cfg: ServiceConfig):
     """The :class:`~brakesense.estimation.EstimatorConfig` a service configuration asks for ([estimator] table;
     ``method = "paper"``: the paper's estimators without brakesense's additions, :meth:`EstimatorConfig.paper`)."""
-    from brakesense.estimation import EstimatorConfig, MassConfig
+    from brakesense.estimation import EstimatorConfig
 
     kw = dict(dt_s=cfg.tick_ms * 1e-3, brake_pressure_threshold_Pa=cfg.brake_pressure_threshold_Pa,
               mu_prior=cfg.mu_prior)
-    if cfg.method == "paper":
-        paper = EstimatorConfig.paper()
-        return EstimatorConfig.paper(**kw, mass=MassConfig(nominal_kg=cfg.nominal_mass_kg,
-                                                           accel_max_mps2=paper.mass.accel_max_mps2))
-    return EstimatorConfig(**kw, mass=MassConfig(nominal_kg=cfg.nominal_mass_kg))
+    base = EstimatorConfig.paper(**kw) if cfg.method == "paper" else EstimatorConfig(**kw)
+    return replace(base, mass=replace(base.mass, nominal_kg=cfg.nominal_mass_kg))
 
 
 def build_estimator(cfg: ServiceConfig, ann=None, tire_map=None):

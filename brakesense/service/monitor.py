@@ -33,8 +33,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 class MonitorState:
     """Decodes output frames and keeps what the summary shows (used by the CLI and the demo).
 
-    Thread-safe: the demo feeds :meth:`add` from its receiving thread while the main thread renders
-    :meth:`summary`; one lock keeps the arrival queues and latest values consistent between the two."""
+    :meth:`add`, :meth:`rate` and :meth:`summary` may be called from different threads (the demo adds from its
+    receiving thread while the main thread renders); one lock keeps the arrival queues and latest values
+    consistent between them. Read the other attributes (``dec`` counters, ``frames``) once the adding thread
+    has stopped, as the demo does."""
 
     def __init__(self, cfg) -> None:
         from brakesense.service.outputs import OutputDecoder

@@ -264,9 +264,6 @@ class _File:
         self.opened = time.monotonic()
         self.seq = 0
 
-    def write(self, kind: str, t_us: int, payload: dict) -> None:
-        self.write_text(kind, t_us, dumps_null(payload))
-
     def write_text(self, kind: str, t_us: int, text: str) -> None:
         """One message of JSON text (see :func:`record_text`) on the channel of record kind ``kind``."""
         ns = max(0, t_us) * 1000
