@@ -298,7 +298,9 @@ def test_interface_lost_while_running_stays_up_reports_and_resumes(cfg, frames, 
         rec.stop()
     starts, ends = episode_logs(caplog, "receiving on socketcan:can0 fails")
     assert len(starts) == 1 and len(ends) == 1  # once per episode, not per failed recv
-    assert svc.rx_errors > 5
+    # backoff 0.02, 0.04, 0.08, 0.1 s over the 0.4 s outage: ~5 failed receives, fewer on a loaded machine (CI
+    # once saw 4); several of them against one log line is the point
+    assert svc.rx_errors >= 3
     assert status_during and all("receive failing" in s for s in status_during)
     assert not svc.core.link_down and svc.core.bus_state == BusState.ERROR_ACTIVE  # resumed
     if reopen:
