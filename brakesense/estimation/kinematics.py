@@ -165,8 +165,13 @@ class WheelKinematics:
         self.fz = [0.0, 0.0, 0.0, 0.0]
 
     def update(self, vx: float, yaw_rate: float, swa: float, omega: list[float] | tuple[float, ...],
-               vy: float = 0.0) -> None:
-        """Eqs. 3-6 then eq. 2 for the four wheels (``omega`` [rad/s], FL, FR, RL, RR)."""
+               vy: float = 0.0, ax: float = 0.0, age: list[float] | tuple[float, ...] | None = None) -> None:
+        """Eqs. 3-6 then eq. 2 for the four wheels (``omega`` [rad/s], FL, FR, RL, RR).
+
+        ``age``: per wheel, how long ago its ``omega`` was sampled [s]; the wheel is then compared with the
+        vehicle speed of that instant, ``vx - ax * age`` (``ax`` [m/s^2]). Without it a wheel speed held for
+        10 ms while the car brakes at 1 g reads up to 0.1 m/s too fast: 0.5 % of slip at 20 m/s, 2 % at 5 m/s,
+        which in the tire's linear range is 20-70 % of the force."""
         delta = swa * self.inv_ratio
         c = math.cos(delta)
         lat = (vy + yaw_rate * self.lf) * math.sin(delta)
@@ -177,6 +182,11 @@ class WheelKinematics:
         v[1] = (vx + dfr) * c + lat
         v[2] = vx - drr
         v[3] = vx + drr
+        if age is not None:
+            v[0] -= ax * age[0]
+            v[1] -= ax * age[1]
+            v[2] -= ax * age[2]
+            v[3] -= ax * age[3]
         r = self.r_eff
         vmin = self.v_min
         slip = self.slip

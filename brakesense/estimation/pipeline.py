@@ -219,10 +219,15 @@ class SensorSample:
     brake_pressure_Pa: float = NAN  # master-cylinder pressure; NaN when the car only has a switch
     deflection_m: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # spring deflections; NaN: none
     brake_valid: bool = True  # False: the brake signals are unknown (stale): the tick is INVALID_INPUT
+    # How long ago the held values were sampled [s] (a bus message arrives every 10-20 ms and is held until
+    # the next one; the service knows when each arrived): the slip compares a wheel speed with the vehicle
+    # speed at that wheel speed's own instant. 0: sampled this tick (1 kHz signals).
+    vx_age_s: float = 0.0
+    omega_age_s: np.ndarray = field(default_factory=lambda: np.zeros(4))
 
 
 SAMPLE_FIELDS = tuple(f.name for f in fields(SensorSample))
-_OPTIONAL_FIELDS = ("brake_on", "brake_pressure_Pa", "deflection_m", "brake_valid")
+_OPTIONAL_FIELDS = ("brake_on", "brake_pressure_Pa", "deflection_m", "brake_valid", "vx_age_s", "omega_age_s")
 
 
 @dataclass(slots=True)
@@ -434,12 +439,16 @@ class Estimator:
         if self._vx_alpha >= 1.0 or vf != vf:
             vf = vx
         else:
-            vf += self.dt * ax + self._vx_alpha * (vx - vf - self.dt * ax)
+            # the bus speed is compared with the filter's speed at the bus speed's own instant
+            vf += self.dt * ax + self._vx_alpha * (vx - vf + ax * sample.vx_age_s - self.dt * ax)
             if vf < 0.0:
                 vf = 0.0
         self._vx_f = vf
         vx = vf
-        kin.update(vx, yaw, swa, om)
+        ages = sample.omega_age_s
+        if isinstance(ages, np.ndarray):
+            ages = ages.tolist()
+        kin.update(vx, yaw, swa, om, 0.0, ax, ages)
         wbad = self.implausible_wheels = plaus.speeds(om, kin.v_wx, vx, brake) if plaus is not None else 0
         bad = wbad | dbad
         slip = kin.slip
@@ -656,12 +665,14 @@ def _columns(samples: Mapping[str, np.ndarray]) -> tuple[int, dict[str, list]]:
     n = len(np.asarray(samples["vx_mps"]))
     cols: dict[str, list] = {}
     for name in SAMPLE_FIELDS:
-        wheel = name in ("omega_radps", "deflection_m")
+        wheel = name in ("omega_radps", "deflection_m", "omega_age_s")
         flag = name in ("brake_on", "brake_valid")
         if name in samples:
             a = np.asarray(samples[name], dtype=bool if flag else float)
         elif flag:
             a = np.full(n, name == "brake_valid", bool)
+        elif name in ("vx_age_s", "omega_age_s"):
+            a = np.zeros((n, 4) if wheel else n)
         else:
             a = np.full((n, 4) if wheel else n, NAN)
         expect = (n, 4) if wheel else (n,)
@@ -676,8 +687,9 @@ def _iter_samples(n: int, cols: dict[str, list]):
     c = [cols[name] for name in SAMPLE_FIELDS]
     for k in range(n):
         (s.vx_mps, s.ax_mps2, s.ay_mps2, s.yaw_rate_radps, s.swa_rad, s.omega_radps, s.brake_on,
-         s.brake_pressure_Pa, s.deflection_m, s.brake_valid) = (c[0][k], c[1][k], c[2][k], c[3][k], c[4][k],
-                                                                c[5][k], c[6][k], c[7][k], c[8][k], c[9][k])
+         s.brake_pressure_Pa, s.deflection_m, s.brake_valid, s.vx_age_s, s.omega_age_s) = (
+            c[0][k], c[1][k], c[2][k], c[3][k], c[4][k], c[5][k], c[6][k], c[7][k], c[8][k], c[9][k], c[10][k],
+            c[11][k])
         yield s
 
 

@@ -94,6 +94,7 @@ class InputAggregator:
         n = len(INPUT_NAMES)
         self.values = [NAN] * n
         self.until = [-(1 << 62)] * n  # fresh while t_us <= until
+        self.stamp = [0] * n  # data time of the frame that brought the value [us]
         self.configured = [False] * n
         # per input message: the inputs that are one scaled signal (the common case, a tight loop in apply)
         # and the others (sums of several signals, the brake switch)
@@ -174,9 +175,11 @@ class InputAggregator:
             self.last_rx[key] = t
         values = self.values
         until = self.until
+        stamp = self.stamp
         for i, p, scale, bias, tmo in plain:
             values[i] = r[p] * scale + bias
             until[i] = t + tmo
+            stamp[i] = t
         for i, pos, scale, bias, switch, on, tmo in other:  # usually none
             if len(pos) == 1:
                 v = r[pos[0]]
@@ -190,6 +193,7 @@ class InputAggregator:
                 v = v * scale + bias
             values[i] = v
             until[i] = t + tmo
+            stamp[i] = t
         self.applied += 1
         return True
 
@@ -201,22 +205,28 @@ class InputAggregator:
         u = self.until
         c = self.configured
         om = s.omega_radps
+        age = s.omega_age_s
+        stamp = self.stamp
         wheels_fresh = True
         for k in range(4):
             i = _W[k]
             if t <= u[i]:
                 om[k] = v[i]
+                age[k] = (t - stamp[i]) * 1e-6
             else:
                 om[k] = NAN
                 wheels_fresh = False
         if c[_VX]:
             s.vx_mps = v[_VX] if t <= u[_VX] else NAN
+            s.vx_age_s = (t - stamp[_VX]) * 1e-6
         elif not wheels_fresh:
             s.vx_mps = NAN
         elif bad_wheels and bad_wheels != 15:
             s.vx_mps = max(om[k] for k in range(4) if not bad_wheels >> k & 1) * self.r_eff
+            s.vx_age_s = age[0]
         else:
             s.vx_mps = max(om) * self.r_eff
+            s.vx_age_s = age[0]
         s.ax_mps2 = (v[_AX] if t <= u[_AX] else NAN) if c[_AX] else 0.0
         s.ay_mps2 = (v[_AY] if t <= u[_AY] else NAN) if c[_AY] else 0.0
         s.yaw_rate_radps = (v[_YAW] if t <= u[_YAW] else NAN) if c[_YAW] else 0.0
@@ -298,7 +308,10 @@ def build_estimator(cfg: ServiceConfig, ann=None, tire_map=None):
 class ServiceCore:
     """Frames -> ticks -> estimator -> output frames (see the module doc). Not thread-safe: one owner."""
 
-    def __init__(self, cfg: ServiceConfig, *, estimator=None, ann=None, recorder=None, clock_us=None) -> None:
+    def __init__(self, cfg: ServiceConfig, *, estimator=None, ann=None, recorder=None, clock_us=None,
+                 tick_sink=None) -> None:
+        """``tick_sink(t_us, sample, estimate)``, if given, is called after every tick (the evaluation's view of
+        what the estimator saw and said; both objects are reused: copy what you keep)."""
         from brakesense.estimation import SensorSample
 
         self.cfg = cfg
@@ -322,8 +335,9 @@ class ServiceCore:
         self.stats = CoreStats()
         self.recorder = recorder
         self.clock_us = clock_us  # live: wall clock in the frames' time base (late-tick accounting)
+        self.tick_sink = tick_sink
         self.late_us = int(cfg.late_ms * 1000)
-        self.sample = SensorSample(NAN, NAN, NAN, NAN, NAN, [NAN] * 4, False, NAN, [NAN] * 4)
+        self.sample = SensorSample(NAN, NAN, NAN, NAN, NAN, [NAN] * 4, False, NAN, [NAN] * 4, True, 0.0, [0.0] * 4)
         self.stale_mask = 0
         self.state = ServiceState.INIT
         self.last_estimate = None
@@ -473,11 +487,14 @@ class ServiceCore:
         rec_est = self._rec_est
         st = self.stats
         plaus = self._plaus
+        sink = self.tick_sink
         while n < end:
             t = n * tick_us
             mask = agg.fill(t, s, est.implausible_wheels if plaus else 0)
             e = est.step(s, t * 1e-6)
             self.stale_mask = mask
+            if sink is not None:
+                sink(t, s, e)
             if rec_in:
                 rec.put(("in", t, s.vx_mps, s.ax_mps2, s.ay_mps2, s.yaw_rate_radps, s.swa_rad, list(s.omega_radps),
                          s.brake_on, s.brake_pressure_Pa, list(s.deflection_m), mask))
