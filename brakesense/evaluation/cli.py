@@ -1,10 +1,14 @@
 """``brakesense evaluate``: run the paper's validation scenarios (and unseen ones) through the estimator.
 
     brakesense evaluate [--scenario FILE ...] [--json] [--plots DIR] [--model PATH] [--tire-map PATH] [--paper]
+                        [--no-baseline] [--no-can]
 
 Prints the brake-force table (correlation eq. 29 and NRMSE per scenario and wheel, next to the paper's
 Tables 2-3 and the wheel-dynamics-observer baseline), the mass table and the targets; ``--json`` prints the
-same numbers as ``{scenario: {wheel: {metric: value}, "vehicle": {...}}}`` instead. ``--paper`` scores the
+same numbers as ``{scenario: {wheel: {metric: value}, "vehicle": {...}}}`` instead. Each run is scored twice: fed
+the simulator's 1 kHz sensor signals (the paper's setting), and through the CAN frames a car would send (the
+shipped DBC's messages at their cycle times, through the service core: ``CAN`` and ``ceil`` columns;
+``--no-can`` skips it). ``--paper`` scores the
 paper's estimators without brakesense's additions (``EstimatorConfig.paper()``: no filters, load dynamics, corner loads or force balance)
 instead of brakesense's defaults, to show what each adds.
 """
@@ -31,6 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=Path, help="friction ONNX model (default: the shipped one)")
     p.add_argument("--tire-map", type=Path, help="tire map FX0 (.npz or .csv; default: the shipped one)")
     p.add_argument("--no-baseline", action="store_true", help="skip the wheel-dynamics observer")
+    p.add_argument("--no-can", action="store_true",
+                   help="skip the CAN path (the runs' DBC frames at their cycle times through the service core)")
     p.add_argument("--paper", action="store_true",
                    help="the paper's estimators without brakesense's filters, load dynamics, corner loads and "
                         "force balance (EstimatorConfig.paper())")
@@ -46,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     scenarios = args.scenario or default_scenarios()
     try:
         evals = evaluate(scenarios, model_path=args.model, tire_map_path=args.tire_map,
-                         with_baseline=not args.no_baseline, config=EstimatorConfig.paper() if args.paper else None)
+                         with_baseline=not args.no_baseline, config=EstimatorConfig.paper() if args.paper else None,
+                         via_can=not args.no_can)
     except (FrictionModelError, TireMapError) as exc:
         raise ConfigError(str(exc)) from exc
     if args.json:

@@ -17,6 +17,14 @@ per wheel (runs with braking), over the braking phase (:func:`~brakesense.evalua
   ``mu_mae_used``: the same over *all* braking ticks using the friction the brake force used (``mu_used``:
   the prior ``EstimatorConfig.mu_prior`` before the first window, or a value held from an earlier braking);
 
+through the CAN frames (``via_can``, :mod:`brakesense.evaluation.can_path`: the run's sensor frames of the
+shipped service configuration at their DBC cycle times, through the service core, same estimator):
+
+* ``can_corr``, ``can_nrmse``, ``can_mu_mae``: as above (an invalid force, e.g. on stale inputs, counts as
+  0 N); ``can_ceiling``: the correlation of the true force sampled where the held wheel speeds were taken,
+  i.e. the best any estimator fed those frames can do; ``can_mass_est_kg``, ``can_mass_err_pct``,
+  ``can_mass_conv_s`` in ``"vehicle"``;
+
 per run (key ``"vehicle"``): ``mass_true_kg``, ``mass_est_kg`` (the estimate at the end of the run),
 ``mass_err_pct``, ``mass_conv_s`` (time from the first Algorithm 1 update until the estimate stays within
 1 % of the truth; NaN if the car never stood still or it never converged), ``mass_measured`` (whether
@@ -82,6 +90,7 @@ class RunEvaluation:
     phase: np.ndarray
     metrics: dict[str, dict[str, float]] = field(default_factory=dict)
     seconds: float = 0.0
+    can: object = None  # brakesense.evaluation.can_path.CanRun when evaluated through the CAN frames
 
     @property
     def has_braking(self) -> bool:
@@ -95,18 +104,24 @@ def make_estimator(vehicle, dt_s: float, model_path=None, tire_map_path=None, co
 
 
 def evaluate_run(result, estimator: Estimator, source: Callable = samples_from_sim, scenario: str | None = None,
-                 with_baseline: bool = True) -> RunEvaluation:
-    """Run ``estimator`` (reset first) over one simulated run and compute the metrics of the module doc."""
+                 with_baseline: bool = True, via_can: bool = False, can_config=None) -> RunEvaluation:
+    """Run ``estimator`` (reset first) over one simulated run and compute the metrics of the module doc;
+    ``via_can``: also through the CAN frames of ``can_config`` (default: the shipped service configuration)."""
     t0 = time.perf_counter()
     estimator.reset()
     est = run_offline(estimator, source(result))
     seconds = time.perf_counter() - t0
+    can = None
+    if via_can:
+        from brakesense.evaluation.can_path import estimates_via_can
+
+        can = estimates_via_can(result, estimator, can_config)
     s, tr = result.sensors, result.truth
     dt = float(result.spec.dt_s)
     phase = braking_phase(commanded_pressure(result.spec, result.t_s), tr["vx_mps"])
     base = baseline_forces(result.spec.vehicle, s, dt) if with_baseline else {}
     ev = RunEvaluation(name=result.spec.name, scenario=scenario or result.spec.name, result=result, est=est,
-                       baseline=base, phase=phase, seconds=seconds)
+                       baseline=base, phase=phase, seconds=seconds, can=can)
     ev.metrics = compute_metrics(ev)
     return ev
 
@@ -135,17 +150,27 @@ def compute_metrics(ev: RunEvaluation) -> dict[str, dict[str, float]]:
             m["mu_mae"] = float(np.mean(np.abs(est["mu"][valid, i] - mu_true[valid, i]))) if valid.any() else math.nan
             m["mu_coverage"] = float(valid.sum() / ph.sum())
             m["mu_mae_used"] = float(np.mean(np.abs(est["mu_used"][ph, i] - mu_true[ph, i])))
+            if ev.can is not None:
+                ce = ev.can.est
+                fx = np.nan_to_num(ce["fx_N"][ph, i])
+                m["can_corr"] = correlation(x, fx)
+                m["can_nrmse"] = nrmse(x, fx)
+                m["can_ceiling"] = correlation(x, ev.can.held_fx[ph, i])
+                valid = ph & ce["mu_valid"][:, i]
+                m["can_mu_mae"] = (float(np.mean(np.abs(ce["mu"][valid, i] - mu_true[valid, i]))) if valid.any()
+                                   else math.nan)
             out[w] = m
     mass_true = float(r.spec.mass_kg)
-    mass_est = est["mass_kg"]
-    active = np.flatnonzero(est["mass_active"])
-    measured = active.size > 0
+    mass_est, measured, conv = _mass(r.t_s, est, mass_true)
     v = {"mass_true_kg": mass_true, "mass_est_kg": float(mass_est[-1]),
          "mass_err_pct": float(100.0 * (mass_est[-1] - mass_true) / mass_true),
-         "mass_measured": bool(measured),
-         "mass_conv_s": convergence_time(r.t_s, mass_est, mass_true, MASS_TOL, t0=float(r.t_s[active[0]]))
-         if measured else math.nan,
+         "mass_measured": measured, "mass_conv_s": conv,
          "braking_s": float(ph.sum() * float(r.spec.dt_s))}
+    if ev.can is not None:
+        m_can, _, conv_can = _mass(r.t_s, ev.can.est, mass_true)
+        v["can_mass_est_kg"] = float(m_can[-1])
+        v["can_mass_err_pct"] = float(100.0 * (m_can[-1] - mass_true) / mass_true)
+        v["can_mass_conv_s"] = conv_can
     if ph.any():  # the mass the loads (eqs. 7-10) and the ANN actually used while braking
         mb = float(np.mean(mass_est[ph]))
         v["mass_braking_kg"] = mb
@@ -154,10 +179,20 @@ def compute_metrics(ev: RunEvaluation) -> dict[str, dict[str, float]]:
     return out
 
 
+def _mass(t_s: np.ndarray, est: dict[str, np.ndarray], mass_true: float) -> tuple[np.ndarray, bool, float]:
+    """(mass estimate [T], whether Algorithm 1 ran, time from its first update to staying within 1 %)."""
+    mass_est = est["mass_kg"]
+    active = np.flatnonzero(est["mass_active"])
+    if active.size == 0:
+        return mass_est, False, math.nan
+    return mass_est, True, convergence_time(t_s, mass_est, mass_true, MASS_TOL, t0=float(t_s[active[0]]))
+
+
 def evaluate(scenarios: Sequence[str | Path] | None = None, model_path=None, tire_map_path=None,
              source: Callable = samples_from_sim, progress: bool = False, with_baseline: bool = True,
-             config: EstimatorConfig | None = None) -> list[RunEvaluation]:
-    """Simulate the scenarios (default :func:`default_scenarios`) and evaluate every run."""
+             config: EstimatorConfig | None = None, via_can: bool = False, can_config=None) -> list[RunEvaluation]:
+    """Simulate the scenarios (default :func:`default_scenarios`) and evaluate every run (``via_can``: also
+    through the CAN frames, :mod:`brakesense.evaluation.can_path`)."""
     from brakesense.sim.engine import simulate
     from brakesense.sim.scenario import load_scenario
 
@@ -179,7 +214,8 @@ def evaluate(scenarios: Sequence[str | Path] | None = None, model_path=None, tir
             estimators[key] = make_estimator(res.spec.vehicle, res.spec.dt_s, model_path, tire_map_path,
                                              config=config if config is None else
                                              _with_dt(config, res.spec.dt_s))
-        out.append(evaluate_run(res, estimators[key], source, scenario=label, with_baseline=with_baseline))
+        out.append(evaluate_run(res, estimators[key], source, scenario=label, with_baseline=with_baseline,
+                                via_can=via_can, can_config=can_config))
     return out
 
 
@@ -215,34 +251,45 @@ def format_table(evals: Sequence[RunEvaluation], ours: str = "integrated estimat
     force = [ev for ev in evals if ev.has_braking]
     if force:
         w_sc = max(26, max(len(ev.scenario) for ev in force))
+        can = any(ev.can is not None for ev in force)
         lines.append("Brake force over the braking phase: correlation coefficient (eq. 29) and NRMSE; mu MAE while braking")
-        lines.append(f"  corr = {ours}; paper = Tables 2/3; "
-                     "WDO = wheel-dynamics observer (pw: wheel pressures, pm: master pressure + lag model)")
+        lines.append(f"  corr = {ours}, fed the simulator's 1 kHz sensor signals (the paper's setting); paper = "
+                     "Tables 2/3; WDO = wheel-dynamics observer (pw: wheel pressures, pm: master pressure + lag model)")
+        if can:
+            lines.append("  CAN = the same estimator fed the run's CAN frames (shipped DBC, 10 ms cycles) through the "
+                         "service core; ceil = the truth sampled like those frames: the best any estimator can do")
         head = (f"{'scenario':<{w_sc}} {'wheel':<5} {'corr':>6} {'paper':>6} {'NRMSE':>6} | "
-                f"{'WDOpw':>6} {'NRMSE':>6} | {'WDOpm':>6} {'NRMSE':>6} | {'muMAE':>6} {'cover':>6} {'MAEall':>6}")
+                + (f"{'CAN':>6} {'ceil':>6} {'NRMSE':>6} | " if can else "")
+                + f"{'WDOpw':>6} {'NRMSE':>6} | {'WDOpm':>6} {'NRMSE':>6} | {'muMAE':>6} {'cover':>6} {'MAEall':>6}")
         lines.append(head)
         lines.append("-" * len(head))
         for ev in force:
             for w in WHEELS:
                 m = ev.metrics[w]
+                cols = (f"{_f(m.get('can_corr'))} {_f(m.get('can_ceiling'))} {_f(m.get('can_nrmse'))} | "
+                        if can else "")
                 lines.append(
                     f"{ev.scenario if w == 'FL' else '':<{w_sc}} {w:<5} {_f(m['corr'])} {_f(m['paper_corr'])} "
-                    f"{_f(m['nrmse'])} | {_f(m.get('wdo_corr'))} {_f(m.get('wdo_nrmse'))} | "
+                    f"{_f(m['nrmse'])} | {cols}{_f(m.get('wdo_corr'))} {_f(m.get('wdo_nrmse'))} | "
                     f"{_f(m['wdo_pm_corr'])} {_f(m['wdo_pm_nrmse'])} | {_f(m['mu_mae'])} "
                     f"{_f(m['mu_coverage'], '{:.2f}')} {_f(m['mu_mae_used'])}")
         lines.append("")
     w_sc = max(26, max(len(ev.scenario) for ev in evals))
-    lines.append("Mass (Algorithm 1): estimate at the end of the run, time to stay within 1 %, mean while braking")
+    can = any(ev.can is not None for ev in evals)
+    lines.append("Mass (Algorithm 1): estimate at the end of the run, time to stay within 1 %, mean while braking"
+                 + ("; CAN: through the CAN frames" if can else ""))
     head = (f"{'scenario':<{w_sc}} {'true kg':>8} {'est kg':>8} {'err %':>7} {'t(1%) s':>8} | "
-            f"{'braking kg':>10} {'err %':>7}")
+            f"{'braking kg':>10} {'err %':>7}" + (f" | {'CAN kg':>8} {'err %':>7} {'t(1%) s':>8}" if can else ""))
     lines.append(head)
     lines.append("-" * len(head))
     for ev in evals:
         v = ev.metrics["vehicle"]
         br = (f"{v['mass_braking_kg']:10.1f} {v['mass_braking_err_pct']:+7.2f}" if "mass_braking_kg" in v
               else f"{'-':>10} {'-':>7}")
+        cm = (f" | {_f(v.get('can_mass_est_kg'), '{:.1f}', 8)} {_f(v.get('can_mass_err_pct'), '{:+.2f}', 7)} "
+              f"{_f(v.get('can_mass_conv_s'), '{:.3f}', 8)}" if can else "")
         lines.append(f"{ev.scenario:<{w_sc}} {v['mass_true_kg']:8.1f} {v['mass_est_kg']:8.1f} "
-                     f"{v['mass_err_pct']:+7.2f} {_f(v['mass_conv_s'], '{:.3f}', 8)} | {br}")
+                     f"{v['mass_err_pct']:+7.2f} {_f(v['mass_conv_s'], '{:.3f}', 8)} | {br}{cm}")
     lines.append("")
     lines += format_targets(evals)
     return "\n".join(lines)
@@ -257,6 +304,11 @@ def target_summary(evals: Sequence[RunEvaluation]) -> dict:
         maes = [ev.metrics[w]["mu_mae"] for ev in paper_force for w in WHEELS]
         res["corr_min"] = float(np.nanmin(corrs)) if corrs else math.nan
         res["mu_mae_max"] = float(np.nanmax(maes)) if maes else math.nan
+        if all(ev.can is not None for ev in paper_force):
+            worst = min(((ev.metrics[w]["can_corr"], ev.metrics[w]["can_ceiling"], ev.scenario, w)
+                         for ev in paper_force for w in WHEELS), key=lambda c: c[0])
+            res["can_corr_min"], res["can_ceiling_at_min"], res["can_worst"] = worst[0], worst[1], f"{worst[2]} {worst[3]}"
+            res["can_ceiling_min"] = float(min(ev.metrics[w]["can_ceiling"] for ev in paper_force for w in WHEELS))
     if paper_mass:
         res["mass_err_pct_max"] = float(max(abs(ev.metrics["vehicle"]["mass_err_pct"]) for ev in paper_mass))
         res["mass_conv_s_max"] = float(max(ev.metrics["vehicle"]["mass_conv_s"] for ev in paper_mass))
@@ -272,6 +324,11 @@ def format_targets(evals: Sequence[RunEvaluation]) -> list[str]:
                      f"paper >= {PAPER_MIN_CORRELATION})  {'met' if ok else 'MISSED'}")
         ok = s["mu_mae_max"] <= TARGETS["mu_mae"]
         lines.append(f"  mu MAE while braking, worst wheel:   {s['mu_mae_max']:.3f}  (target <= {TARGETS['mu_mae']})  "
+                     f"{'met' if ok else 'MISSED'}")
+    if "can_corr_min" in s:
+        ok = s["can_corr_min"] >= TARGETS["corr_min"]
+        lines.append(f"  through the CAN frames, worst wheel: {s['can_corr_min']:.3f}  ({s['can_worst']}; the frames' "
+                     f"sampling allows {s['can_ceiling_at_min']:.3f} there, {s['can_ceiling_min']:.3f} at worst)  "
                      f"{'met' if ok else 'MISSED'}")
     if "mass_err_pct_max" in s:
         ok = s["mass_err_pct_max"] <= TARGETS["mass_err_pct"] and s["mass_conv_s_max"] < TARGETS["mass_conv_s"]
