@@ -100,7 +100,7 @@ def test_estimator_method_selects_the_papers_algorithms():
     paper = estimator_config(cfg_with(**{"estimator.method": "paper"}))
     ref = EstimatorConfig.paper()
     assert not paper.force_balance.enabled
-    assert (paper.vx_filter_tau_s, paper.slip_filter_tau_s, paper.mu_filter_tau_s) == (0.0, 0.0, 0.0)
+    assert (paper.vx_filter_tau_s, paper.slip_filter_q_per_s, paper.mu_filter_tau_s) == (0.0, 0.0, 0.0)
     assert paper.mass.accel_max_mps2 == ref.mass.accel_max_mps2 and paper.mass.nominal_kg == ours.mass.nominal_kg
     assert paper.brake_pressure_threshold_Pa == ours.brake_pressure_threshold_Pa
 

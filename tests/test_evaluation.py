@@ -183,6 +183,53 @@ def test_end_to_end_paper_like_braking():
 
 
 @needs_model
+def test_can_path_is_what_the_service_sends(sim_one):
+    """The CAN path scores what the service puts on the bus: the run's DBC frames through the service core;
+    its per-tick forces are those of the estimate frames the core sends (to the DBC's 10 N resolution)."""
+    from brakesense.evaluation.can_path import estimates_via_can
+    from brakesense.service.config import load_config
+    from brakesense.service.core import run_frames
+    from brakesense.service.outputs import OutputDecoder
+    from brakesense.sim.traffic import sensor_frames
+
+    r = sim_one(straight_brake(mu=0.8, speed_kph=60.0, noise=True, seed=3))
+    cfg = load_config()
+    est = Estimator(load_vehicle())
+    can = estimates_via_can(r, est, cfg)
+    n = len(r.t_s)
+    assert can.est["fx_N"].shape == (n, 4) and can.held_index.shape == (n, 4)
+    assert can.frames_in > 0.9 * 5 * n / 10  # five 10 ms input messages (and the 20 ms suspension one)
+    assert np.isnan(can.est["fx_N"][0]).all()  # before the first frame: nothing estimated
+    sent = run_frames(sensor_frames(r, cfg), cfg, estimator=Estimator(load_vehicle()))
+    dec = OutputDecoder(cfg)
+    checked = 0
+    for f in sent:
+        d = dec.decode(f)
+        if d is not None and d.name == "BS_BrakeForce":
+            k = int(round(f.t_us / 1000))
+            fx = can.est["fx_N"][k]
+            for i, w in enumerate(WHEELS):
+                if d.values[f"FxValid_{w}"]:
+                    assert d.values[f"Fx_{w}"] == pytest.approx(fx[i], abs=5.0 + 1e-6)
+                    checked += 1
+    assert checked > 1000
+    # the held truth: each tick's value is the true force at the instant of the wheel speed it holds
+    k = int(np.flatnonzero(can.held_index[:, 0] >= 0)[0]) + 500
+    assert can.held_fx[k, 0] == r.truth["fx_N"][can.held_index[k, 0], 0]
+    assert 0 <= k - can.held_index[k, 0] <= 11  # at most one 10 ms cycle (+ the frame's time on the bus) old
+    ev = evaluate_run(r, est, via_can=True, can_config=cfg)
+    for w in WHEELS:
+        m = ev.metrics[w]
+        assert 0.5 < m["can_corr"] <= 1.0 and 0.9 < m["can_ceiling"] <= 1.0, (w, m)
+        assert m["can_mu_mae"] < 0.1
+    assert abs(ev.metrics["vehicle"]["can_mass_err_pct"]) < 1.0
+    table = format_table([ev])
+    assert " CAN " in table and "ceil" in table and "through the CAN frames, worst wheel" not in table  # not a paper run
+    js = to_json([ev])
+    assert "can_corr" in js[r.spec.name]["FL"]
+
+
+@needs_model
 def test_mass_scenario_converges_within_1_percent():
     (ev,) = evaluate(["fig12_mass_1980"])
     v = ev.metrics["vehicle"]
@@ -193,7 +240,7 @@ def test_mass_scenario_converges_within_1_percent():
 
 @functools.lru_cache(maxsize=1)
 def _fig15():
-    return evaluate(["fig15_split_mu_07_05"], with_baseline=False)[0]
+    return evaluate(["fig15_split_mu_07_05"], with_baseline=False, via_can=True)[0]
 
 
 @needs_model
@@ -208,6 +255,10 @@ def test_fig15_split_mu_correlation_at_least_the_papers_minimum():
     for w in WHEELS:
         assert ev.metrics[w]["paper_corr"] == PAPER_CORRELATION["fig15_split_mu_07_05"][w]
         assert ev.metrics[w]["mu_mae"] <= 0.08, (w, ev.metrics[w]["mu_mae"])
+    # through the 10 ms CAN frames: measured 0.848-0.970 (RL, under ABS on the low side, is where the frames'
+    # sampling costs most: their ceiling there is 0.896)
+    can = {w: ev.metrics[w]["can_corr"] for w in WHEELS}
+    assert min(can.values()) >= 0.8, can
 
 
 @needs_model

@@ -97,6 +97,16 @@ def test_wheel_kinematics_low_speed_guard():
     assert kin.slip == pytest.approx([-0.1] * 4) and kin.low_speed == [False] * 4
 
 
+def test_wheel_speed_age_compares_with_the_vehicle_speed_of_its_instant():
+    # braking at 8 m/s^2: a wheel speed sampled 10 ms ago met the car when it was 0.08 m/s faster
+    kin = WheelKinematics(P)
+    kin.update(20.0, 0.0, 0.0, [19.0 / P.r_eff_m] * 4, 0.0, -8.0, [0.0, 0.01, 0.005, 0.0])
+    assert kin.v_wx == pytest.approx([20.0, 20.08, 20.04, 20.0], rel=1e-12)
+    assert kin.slip == pytest.approx([-1.0 / 20.0, -1.08 / 20.08, -1.04 / 20.04, -1.0 / 20.0], rel=1e-12)
+    kin.update(20.0, 0.0, 0.0, [19.0 / P.r_eff_m] * 4, 0.0, -8.0, None)  # no ages: this instant
+    assert kin.v_wx == pytest.approx([20.0] * 4, rel=1e-12)
+
+
 def test_loads_from_moments_with_measured_shares():
     from brakesense.estimation.kinematics import WheelKinematics
     from brakesense.vehicle import VehicleParams

@@ -154,7 +154,7 @@ def test_prior_slip_is_low_passed_so_an_abs_overshoot_is_not_friction(tmap):
     sig = {"vx_mps": vx, "ax_mps2": np.full(n, -0.5), "ay_mps2": np.zeros(n), "yaw_rate_radps": np.zeros(n),
            "swa_rad": np.zeros(n), "omega_radps": omega, "brake_on": np.ones(n, bool),
            "brake_pressure_Pa": np.full(n, np.nan), "deflection_m": np.full((n, 4), DS)}
-    cfg = EstimatorConfig(vx_filter_tau_s=0.0, slip_filter_tau_s=0.0, force_balance=ForceBalanceConfig(enabled=False))
+    cfg = EstimatorConfig(vx_filter_tau_s=0.0, slip_filter_q_per_s=0.0, force_balance=ForceBalanceConfig(enabled=False))
     out = run_offline(Estimator(P, cfg, ann=ConstantFriction(0.5), tire_map=tmap), sig)
     paper = run_offline(Estimator(P, PAPER, ann=ConstantFriction(0.5), tire_map=tmap), sig)
     p_peak = tmap.peak_slip()
@@ -367,27 +367,63 @@ def test_friction_filter_is_an_ema_over_the_windows_of_a_braking():
     assert raw["mu"][ready[:3], 0] == pytest.approx([0.8, 0.4, 0.4])
 
 
-@pytest.mark.parametrize("name", ["vx_filter_tau_s", "slip_filter_tau_s", "slip_filter_v_ref_mps", "mu_filter_tau_s",
+@pytest.mark.parametrize("name", ["vx_filter_tau_s", "slip_filter_q_per_s", "wheel_speed_noise_mps", "mu_filter_tau_s",
                                   "prior_slip_tau_s"])
 def test_negative_filter_constant_is_refused(name):
     with pytest.raises(ValueError, match=f"EstimatorConfig.{name} must be >= 0"):
         EstimatorConfig(**{name: -0.01})
 
 
-def _slip_step(vx, cfg, n=3):
-    """Filtered slip after ``n`` ticks of a slip step 0 -> -0.05 at constant speed ``vx``."""
+def _slip_steps(vx, cfg, n=3, ages=None):
+    """Filtered slip per tick of a slip step 0 -> -0.05 at constant speed ``vx`` (``ages``: the wheel-speed
+    age on each tick, as the service passes held bus values on)."""
     est = Estimator(P, cfg, ann=ConstantFriction(0.8))
+    out = []
     for k in range(n + 1):
         sl = 0.0 if k == 0 else -0.05
+        age = 0.0 if ages is None else ages[k]
         est.step(SensorSample(vx_mps=vx, ax_mps2=0.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
-                              omega_radps=np.full(4, vx * (1 + sl) / P.r_eff_m), brake_on=True))
-    return est.slip_force[0]
+                              omega_radps=np.full(4, vx * (1 + sl) / P.r_eff_m), brake_on=True,
+                              omega_age_s=np.full(4, age)))
+        out.append(est.slip_force[0])
+    return out
 
 
-def test_slip_filter_time_constant_grows_at_low_speed():
-    cfg = EstimatorConfig(slip_filter_tau_s=0.004, slip_filter_v_ref_mps=5.0)  # alpha 0.25 at >= 5 m/s
-    assert _slip_step(20.0, cfg, 1) == pytest.approx(-0.05 * 0.25, rel=1e-9)
-    assert _slip_step(2.5, cfg, 1) == pytest.approx(-0.05 * 0.125, rel=1e-9)  # tau x 2 at half v_ref
-    assert _slip_step(0.2, cfg, 1) == pytest.approx(-0.05 * 0.025, rel=1e-9)  # at most 10x
-    assert _slip_step(20.0, cfg, 2) == pytest.approx(-0.05 * (1 - 0.75**2), rel=1e-9)
-    assert _slip_step(2.5, EstimatorConfig.paper(), 1) == pytest.approx(-0.05, rel=1e-12)  # no filter
+def _kalman(vx, q, sigma, steps):
+    """The scalar filter by hand: random walk (variance q per tick), measurement noise (sigma / vx)^2, slip
+    0 then -0.05; ``steps``: ticks of prediction before each measurement after the first; the estimates."""
+    r = (sigma / vx) ** 2
+    x, p = 0.0, r  # the first sample is taken as it is
+    xs = [x]
+    for n in steps:
+        p += n * q
+        g = p / (p + r)
+        x += g * (-0.05 - x)
+        p *= 1 - g
+        xs.append(x)
+    return xs
+
+
+def test_slip_kalman_filter_gain_by_hand():
+    cfg = EstimatorConfig(slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02)
+    q = 1e-3 * cfg.dt_s
+    for vx in (20.0, 2.5):  # the measurement noise grows as 1/V: 64 times the variance at 1/8 of the speed
+        assert _slip_steps(vx, cfg, 3) == pytest.approx(_kalman(vx, q, 0.02, [1, 1, 1]), rel=1e-9, abs=1e-15)
+    fast, slow = _slip_steps(20.0, cfg, 1)[1], _slip_steps(2.5, cfg, 1)[1]
+    assert -0.05 < fast < slow < 0.0  # less of the step comes through at low speed
+    assert _slip_steps(2.5, EstimatorConfig.paper(), 1)[1] == pytest.approx(-0.05, rel=1e-12)  # no filter
+
+
+def test_slip_filter_updates_once_per_held_bus_sample():
+    # a wheel speed held for 10 ticks (age 0, 1, ..., 9 ms) is one measurement, taken when it arrived: the
+    # filter holds between arrivals, and the next arrival's gain has 10 ticks of variance growth behind it
+    cfg = EstimatorConfig(slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02)
+    ages = [(k % 10) * 1e-3 for k in range(31)]
+    got = _slip_steps(20.0, cfg, 30, ages)
+    want = _kalman(20.0, 1e-3 * cfg.dt_s, 0.02, [10, 10, 10])
+    # the helper's slip steps on tick 1, but ticks 1-9 are tick 0's sample held (their age grows), so the
+    # filter sees the step with the sample of tick 10
+    assert got[:10] == pytest.approx([0.0] * 10, abs=1e-15)
+    assert got[10:20] == pytest.approx([want[1]] * 10, rel=1e-9)
+    assert got[20:30] == pytest.approx([want[2]] * 10, rel=1e-9)
+    assert got[30] == pytest.approx(want[3], rel=1e-9)

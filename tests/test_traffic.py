@@ -83,6 +83,29 @@ def test_frames_decode_back_to_the_sensors(run, cfg):
     assert np.allclose(s.deflection_m, run.sensors["defl_m"][k], atol=5e-6)
 
 
+def test_held_values_carry_their_age(run, cfg):
+    """The service holds a value between frames and tells the estimator how old it is: data time of the tick
+    minus that of the frame that brought it."""
+    from brakesense.estimation import SensorSample
+
+    agg = InputAggregator(cfg)
+    s = SensorSample(0.0, 0.0, 0.0, 0.0, 0.0, [0.0] * 4, False, math.nan, [math.nan] * 4)
+    last = {}
+    checked = 0
+    for f in sensor_frames(run, cfg):
+        agg.apply(f)
+        last[f.can_id] = f.t_us
+        if 0x0D0 in last and 0x0D2 in last:
+            for lag in (0, 3000, 9000):
+                t = f.t_us + lag
+                if t - last[0x0D0] <= 10_000:
+                    agg.fill(t, s)
+                    assert s.omega_age_s == pytest.approx([(t - last[0x0D0]) * 1e-6] * 4, abs=1e-12)
+                    assert s.vx_age_s == pytest.approx((t - last[0x0D2]) * 1e-6, abs=1e-12)
+                    checked += 1
+    assert checked > 300
+
+
 def test_brake_switch_and_pressure(run, cfg):
     frames = [f for f in sensor_frames(run, cfg) if f.can_id == 0x0D8]
     from brakesense.service.codec import MessageCodec, load_dbc

@@ -17,7 +17,7 @@ Per tick:
    non-zero mean deceleration, the ANN gives a new mu for each wheel, low-passed over the windows of the
    braking (``mu_filter_tau_s``).
 5. Brake force (eq. 26, Algorithm 3, :mod:`.brake_force`) with the map FX0 (:mod:`.tire_map`) and the
-   low-passed slip (``slip_filter_tau_s``) while the brake is applied; 0 when it is not. Then the force
+   filtered slip (``slip_filter_q_per_s``) while the brake is applied; 0 when it is not. Then the force
    balance (:mod:`.force_balance`): the four forces corrected so that they add up to ``m a_x + F_aero``, each
    by how sensitive it is to the friction, load and slip errors.
 
@@ -145,14 +145,16 @@ class EstimatorConfig:
     # force noise in the tire's linear range; filtered it is ~10x less. The accelerometer's pitch error
     # (~0.3 m/s^2 in hard braking) biases the speed by only bias*tau = 0.015 m/s. 0 disables the filter.
     vx_filter_tau_s: float = 0.05
-    # Low-pass on the slip that goes into the brake force (Algorithm 3), not into the friction windows (the
-    # ANN was trained on eq. 2 slip). Wheel-speed noise (~0.05 rad/s) is ~0.1 % of slip at 100 km/h but
-    # ~1 % at 10 km/h, where it makes the force estimate of a lightly loaded wheel mostly noise; 3 ms
-    # halves it and lags an ABS cycle (~70 ms) by a few degrees. 0 disables the filter.
-    slip_filter_tau_s: float = 0.003
-    # ... and the noise grows as 1/V_x: below this speed the time constant grows as v_ref/V_x (at most 10x,
-    # i.e. 30 ms at 0.5 m/s) [m/s]; 0: a fixed time constant
-    slip_filter_v_ref_mps: float = 5.0
+    # Per-wheel Kalman filter on the slip that goes into the brake force (Algorithm 3), not into the friction
+    # windows (the ANN was trained on eq. 2 slip). The slip is modelled as a random walk whose variance
+    # grows by slip_filter_q_per_s per second; each new wheel-speed sample measures it with the noise
+    # wheel_speed_noise_mps / V (~0.05 rad/s of wheel speed: 0.05 % of slip at 100 km/h, 1 % at 5 km/h,
+    # where it makes the force of a wheel in the tire's linear range mostly noise). The gain follows: ~1 at
+    # speed, small near standstill, and it adapts to the sample rate: a wheel speed held between bus frames
+    # (SensorSample.omega_age_s) updates the filter once, when it arrives. q: the best of 3e-5..1e-3 on the
+    # paper's split-mu runs fed both 1 kHz signals and 10 ms CAN frames. 0 for either disables the filter.
+    slip_filter_q_per_s: float = 3e-4
+    wheel_speed_noise_mps: float = 0.015
     # Low-pass on the ANN's friction, over the windows of one braking: under ABS a 20 ms window sees a
     # different part of the ~70 ms pressure cycle each time, and the network's answer jitters by +-0.05-0.1
     # with it; F = mu FX0(sigma/mu) near the peak is proportional to that mu. The first window of a braking
@@ -185,7 +187,7 @@ class EstimatorConfig:
         paper's except those between 5 and 7 km/h. What stays: the window deceleration from the
         accelerometer (``FrictionWindowConfig.decel_source``, which the shipped model was trained with), the
         friction bound before the first window, the plausibility checks and ``Fx <= 0`` while braking."""
-        kw = dict(vx_filter_tau_s=0.0, slip_filter_tau_s=0.0, slip_filter_v_ref_mps=0.0, mu_filter_tau_s=0.0,
+        kw = dict(vx_filter_tau_s=0.0, slip_filter_q_per_s=0.0, mu_filter_tau_s=0.0,
                   prior_slip_tau_s=0.0, load_dynamics=False, corner_loads=False,
                   force_balance=ForceBalanceConfig(enabled=False),
                   friction=FrictionWindowConfig.paper(),
@@ -194,7 +196,7 @@ class EstimatorConfig:
         return cls(**kw)
 
     def __post_init__(self) -> None:
-        for name in ("vx_filter_tau_s", "slip_filter_tau_s", "slip_filter_v_ref_mps", "mu_filter_tau_s",
+        for name in ("vx_filter_tau_s", "slip_filter_q_per_s", "wheel_speed_noise_mps", "mu_filter_tau_s",
                      "prior_slip_tau_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0):
@@ -323,13 +325,15 @@ class Estimator:
         self._p_peak = self.tire_map.peak_slip()
         tau = cfg.vx_filter_tau_s
         self._vx_alpha = 1.0 if not tau > 0 else min(1.0, self.dt / tau)
-        tau = cfg.slip_filter_tau_s
-        self._slip_alpha = 1.0 if not tau > 0 else min(1.0, self.dt / tau)
+        self._slip_kf = cfg.slip_filter_q_per_s > 0 and cfg.wheel_speed_noise_mps > 0
+        self._slip_q = cfg.slip_filter_q_per_s * self.dt  # variance growth per tick
+        self._slip_r = cfg.wheel_speed_noise_mps ** 2  # [m^2/s^2], over V^2 per sample
         self._slip_f = [NAN, NAN, NAN, NAN]
+        self._slip_p = [0.0, 0.0, 0.0, 0.0]  # its variance
+        self._slip_age = [INF, INF, INF, INF]  # the last tick's wheel-speed ages: a smaller one is a new sample
         tau = cfg.prior_slip_tau_s
         self._prior_alpha = 1.0 if not tau > 0 else min(1.0, self.dt / tau)
         self._slip_abs_f = [0.0, 0.0, 0.0, 0.0]  # low-passed |slip| for the friction bound
-        self._slip_vref = float(cfg.slip_filter_v_ref_mps)
         self._hc = vehicle.hc_m
         tau = cfg.mu_filter_tau_s
         self._mu_alpha = 1.0 if not tau > 0 else min(1.0, cfg.friction.window_s / tau)
@@ -463,14 +467,8 @@ class Estimator:
         else:
             fz = kin.loads(mass, ax, ay)
         sf = self._slip_f
-        a = self._slip_alpha
-        if a < 1.0:
-            vref = self._slip_vref
-            if vref > 0.0 and vx < vref:
-                a = a * (vx if vx > 0.1 * vref else 0.1 * vref) / vref
-            for i in range(4):
-                f = sf[i]
-                sf[i] = slip[i] if f != f else f + a * (slip[i] - f)
+        if self._slip_kf:
+            self._filter_slip(slip, ages, kin.v_wx)
         else:  # no filter: eq. 2's slip itself
             sf[:] = slip
         balance = self.balance
@@ -613,10 +611,39 @@ class Estimator:
             e.fx_valid[i] = False
             e.mu_valid[i] = False
 
+    def _filter_slip(self, slip: list[float], ages: list[float], v_wx: list[float]) -> None:
+        """One tick of the per-wheel slip Kalman filter (``slip_filter_q_per_s``): predict, and update with
+        the wheels whose speed is a new sample (its age did not grow since the last tick)."""
+        sf = self._slip_f
+        pv = self._slip_p
+        last = self._slip_age
+        q = self._slip_q
+        r = self._slip_r
+        vmin = self.kin.v_min
+        for i in range(4):
+            ag = ages[i]
+            p = pv[i] + q
+            if ag <= last[i]:
+                d = v_wx[i]
+                if d < vmin:
+                    d = vmin
+                rv = r / (d * d)
+                f = sf[i]
+                if f != f:  # first sample after a (re)start
+                    sf[i] = slip[i]
+                    p = rv
+                else:
+                    g = p / (p + rv)
+                    sf[i] = f + g * (slip[i] - f)
+                    p -= g * p
+            pv[i] = p
+            last[i] = ag
+
     def _restart_filters(self) -> None:
         """Speed, slip, accelerometer and load-transfer filters start again from the next sample."""
         self._vx_f = NAN
         self._slip_f[:] = _NAN4
+        self._slip_age[:] = (INF, INF, INF, INF)
         self._slip_abs_f[:] = (0.0, 0.0, 0.0, 0.0)
         if self.balance is not None:
             self.balance.reset()

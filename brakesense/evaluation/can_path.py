@@ -30,8 +30,9 @@ from brakesense.estimation.pipeline import ESTIMATE_FIELDS
 class CanRun:
     """One run through the CAN path."""
 
-    est: dict[str, np.ndarray]  # run_offline's arrays; ticks before the first frame keep Estimate()'s defaults
+    est: dict[str, np.ndarray]  # run_offline's arrays; the ticks before the first frame hold Estimate()'s defaults
     held_fx: np.ndarray  # [T, 4] true force at the instant of the wheel speed held on each tick [N]
+    held_index: np.ndarray  # [T, 4] the run's sample index of that instant (-1: no wheel speed yet)
     frames_in: int
     frames_out: int
 
@@ -71,11 +72,12 @@ def estimates_via_can(result, estimator: Estimator, config=None) -> CanRun:
     out: list = []
     for f in frames:
         core.process(f, out)
+    core.advance(int(round(float(t[-1]) * 1e6)), out)  # the ticks after the last frame, to the run's end
     fx_true = np.asarray(result.truth["fx_N"], dtype=float)
     idx = np.clip(src, 0, n - 1)
     held = np.take_along_axis(fx_true, idx, axis=0)
     held[src < 0] = 0.0  # no wheel speed yet: nothing to estimate from
-    return CanRun(est=est, held_fx=held, frames_in=len(frames), frames_out=len(out))
+    return CanRun(est=est, held_fx=held, held_index=src, frames_in=len(frames), frames_out=len(out))
 
 
 def _empty_estimates(n: int) -> dict[str, np.ndarray]:
