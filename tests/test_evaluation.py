@@ -271,6 +271,32 @@ def test_evaluate_cli_json(capsys):
     assert data["fig12_mass_1780"]["vehicle"]["mass_true_kg"] == 1780.0
 
 
+@pytest.mark.parametrize("arg", ["ESC_WheelSpeeds", "ESC_WheelSpeeds=0", "=5", "ESC_WheelSpeeds=fast"])
+def test_evaluate_cli_bad_can_cycle_is_a_user_error(arg, capsys):
+    from brakesense.cli import main
+
+    rc = main(["evaluate", "--scenario", "fig12_mass_1780", "--can-cycle", arg])
+    assert rc == 2
+    assert "expected MESSAGE=MS" in capsys.readouterr().err
+
+
+@needs_model
+def test_evaluate_cli_plots_and_a_faster_wheel_speed_cycle(tmp_path, capsys, sim_one):
+    """--can-cycle sends a message faster on the CAN path: a 5 ms wheel-speed cycle samples the force twice as
+    often, so the ceiling rises; --plots draws both paths."""
+    from brakesense.evaluation.plots import write_plots
+
+    r = sim_one(straight_brake(mu=0.8, speed_kph=60.0, noise=True, seed=3))
+    est = Estimator(load_vehicle())
+    slow = evaluate_run(r, est, with_baseline=False, via_can=True)
+    fast = evaluate_run(r, est, with_baseline=False, via_can=True, can_cycles_ms={"ESC_WheelSpeeds": 5.0})
+    assert np.diff(np.flatnonzero(np.diff(fast.can.held_index[:, 0]) > 0)).max() <= 6
+    for w in WHEELS:
+        assert fast.metrics[w]["can_ceiling"] >= slow.metrics[w]["can_ceiling"]
+    files = write_plots([fast], tmp_path)
+    assert files and all(p.stat().st_size > 10_000 for p in files)
+
+
 def test_evaluate_cli_bad_model_is_a_user_error(tmp_path, capsys):
     from brakesense.cli import main
 

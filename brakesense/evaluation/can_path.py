@@ -37,9 +37,10 @@ class CanRun:
     frames_out: int
 
 
-def estimates_via_can(result, estimator: Estimator, config=None) -> CanRun:
+def estimates_via_can(result, estimator: Estimator, config=None, cycles_ms: dict[str, float] | None = None) -> CanRun:
     """Run ``result`` (a :class:`~brakesense.sim.engine.RunResult`) through the CAN path with ``estimator``
-    (reset first); ``config``: a :class:`~brakesense.service.config.ServiceConfig` (default: the shipped one)."""
+    (reset first); ``config``: a :class:`~brakesense.service.config.ServiceConfig` (default: the shipped one);
+    ``cycles_ms``: message name -> cycle time [ms] instead of the DBC's (a car that sends faster or slower)."""
     from brakesense.service.config import load_config
     from brakesense.service.core import ServiceCore
     from brakesense.sim.traffic import TX_DELAY_US, sensor_frames
@@ -68,7 +69,7 @@ def estimates_via_can(result, estimator: Estimator, config=None) -> CanRun:
 
     estimator.reset()
     core = ServiceCore(cfg, estimator=estimator, tick_sink=sink)
-    frames = sensor_frames(result, cfg)
+    frames = sensor_frames(result, cfg, cycles_ms=cycles_ms)
     out: list = []
     for f in frames:
         core.process(f, out)

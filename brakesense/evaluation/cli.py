@@ -1,7 +1,7 @@
 """``brakesense evaluate``: run the paper's validation scenarios (and unseen ones) through the estimator.
 
     brakesense evaluate [--scenario FILE ...] [--json] [--plots DIR] [--model PATH] [--tire-map PATH] [--paper]
-                        [--no-baseline] [--no-can]
+                        [--no-baseline] [--no-can] [--can-cycle MESSAGE=MS ...]
 
 Prints the brake-force table (correlation eq. 29 and NRMSE per scenario and wheel, next to the paper's
 Tables 2-3 and the wheel-dynamics-observer baseline), the mass table and the targets; ``--json`` prints the
@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from pathlib import Path
 
@@ -37,9 +38,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-baseline", action="store_true", help="skip the wheel-dynamics observer")
     p.add_argument("--no-can", action="store_true",
                    help="skip the CAN path (the runs' DBC frames at their cycle times through the service core)")
+    p.add_argument("--can-cycle", action="append", metavar="MESSAGE=MS", default=[],
+                   help="send this input message every MS milliseconds on the CAN path instead of its DBC cycle "
+                        "time, e.g. ESC_WheelSpeeds=5; repeatable")
     p.add_argument("--paper", action="store_true",
                    help="the paper's estimators without brakesense's filters, load dynamics, corner loads and "
                         "force balance (EstimatorConfig.paper())")
+
+
+def _cycles(items: list[str]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, ms = item.partition("=")
+        try:
+            v = float(ms)
+        except ValueError:
+            v = math.nan
+        if not sep or not name or not (v > 0 and math.isfinite(v)):
+            raise ConfigError(f"--can-cycle {item!r}: expected MESSAGE=MS with a positive cycle time in ms, "
+                              f"e.g. --can-cycle ESC_WheelSpeeds=5")
+        out[name] = v
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,11 +68,12 @@ def run(args: argparse.Namespace) -> int:
     for flag, path in (("--model", args.model), ("--tire-map", args.tire_map)):
         if path is not None and not path.is_file():
             raise ConfigError(f"{flag} {path}: no such file")
+    cycles = _cycles(args.can_cycle)
     scenarios = args.scenario or default_scenarios()
     try:
         evals = evaluate(scenarios, model_path=args.model, tire_map_path=args.tire_map,
                          with_baseline=not args.no_baseline, config=EstimatorConfig.paper() if args.paper else None,
-                         via_can=not args.no_can)
+                         via_can=not args.no_can, can_cycles_ms=cycles)
     except (FrictionModelError, TireMapError) as exc:
         raise ConfigError(str(exc)) from exc
     if args.json:

@@ -104,9 +104,11 @@ def make_estimator(vehicle, dt_s: float, model_path=None, tire_map_path=None, co
 
 
 def evaluate_run(result, estimator: Estimator, source: Callable = samples_from_sim, scenario: str | None = None,
-                 with_baseline: bool = True, via_can: bool = False, can_config=None) -> RunEvaluation:
+                 with_baseline: bool = True, via_can: bool = False, can_config=None,
+                 can_cycles_ms: dict[str, float] | None = None) -> RunEvaluation:
     """Run ``estimator`` (reset first) over one simulated run and compute the metrics of the module doc;
-    ``via_can``: also through the CAN frames of ``can_config`` (default: the shipped service configuration)."""
+    ``via_can``: also through the CAN frames of ``can_config`` (default: the shipped service configuration),
+    each message at its DBC cycle time or at ``can_cycles_ms[message name]``."""
     t0 = time.perf_counter()
     estimator.reset()
     est = run_offline(estimator, source(result))
@@ -115,7 +117,7 @@ def evaluate_run(result, estimator: Estimator, source: Callable = samples_from_s
     if via_can:
         from brakesense.evaluation.can_path import estimates_via_can
 
-        can = estimates_via_can(result, estimator, can_config)
+        can = estimates_via_can(result, estimator, can_config, can_cycles_ms)
     s, tr = result.sensors, result.truth
     dt = float(result.spec.dt_s)
     phase = braking_phase(commanded_pressure(result.spec, result.t_s), tr["vx_mps"])
@@ -190,7 +192,8 @@ def _mass(t_s: np.ndarray, est: dict[str, np.ndarray], mass_true: float) -> tupl
 
 def evaluate(scenarios: Sequence[str | Path] | None = None, model_path=None, tire_map_path=None,
              source: Callable = samples_from_sim, progress: bool = False, with_baseline: bool = True,
-             config: EstimatorConfig | None = None, via_can: bool = False, can_config=None) -> list[RunEvaluation]:
+             config: EstimatorConfig | None = None, via_can: bool = False, can_config=None,
+             can_cycles_ms: dict[str, float] | None = None) -> list[RunEvaluation]:
     """Simulate the scenarios (default :func:`default_scenarios`) and evaluate every run (``via_can``: also
     through the CAN frames, :mod:`brakesense.evaluation.can_path`)."""
     from brakesense.sim.engine import simulate
@@ -215,7 +218,7 @@ def evaluate(scenarios: Sequence[str | Path] | None = None, model_path=None, tir
                                              config=config if config is None else
                                              _with_dt(config, res.spec.dt_s))
         out.append(evaluate_run(res, estimators[key], source, scenario=label, with_baseline=with_baseline,
-                                via_can=via_can, can_config=can_config))
+                                via_can=via_can, can_config=can_config, can_cycles_ms=can_cycles_ms))
     return out
 
 

@@ -73,7 +73,10 @@ def plot_braking(ev, path: Path) -> Path:
         a = ax[2 + i]
         m = ev.metrics[w]
         a.plot(t[sel], r.truth["fx_N"][sel, i], "k", lw=1.2, label="true")
-        a.plot(t[sel], est["fx_N"][sel, i], "r", lw=0.7, label=f"estimated (corr {m['corr']:.3f})")
+        a.plot(t[sel], est["fx_N"][sel, i], "r", lw=0.7, label=f"estimated, 1 kHz signals (corr {m['corr']:.3f})")
+        if ev.can is not None:
+            a.plot(t[sel], ev.can.est["fx_N"][sel, i], color="tab:blue", lw=0.6, alpha=0.8,
+                   label=f"estimated, CAN frames (corr {m['can_corr']:.3f})")
         if "wheel" in ev.baseline:
             a.plot(t[sel], ev.baseline["wheel"][sel, i], color="tab:green", lw=0.6, alpha=0.7,
                    label=f"WDO, wheel pressure (corr {m['wdo_corr']:.3f})")
