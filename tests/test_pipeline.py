@@ -2,6 +2,7 @@
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -367,20 +368,20 @@ def test_friction_filter_is_an_ema_over_the_windows_of_a_braking():
     assert raw["mu"][ready[:3], 0] == pytest.approx([0.8, 0.4, 0.4])
 
 
-@pytest.mark.parametrize("name", ["vx_filter_tau_s", "slip_filter_q_per_s", "wheel_speed_noise_mps", "mu_filter_tau_s",
-                                  "prior_slip_tau_s"])
+@pytest.mark.parametrize("name", ["vx_filter_tau_s", "slip_filter_q_per_s", "wheel_speed_noise_mps",
+                                  "slip_filter_jump_sigma", "mu_filter_tau_s", "prior_slip_tau_s"])
 def test_negative_filter_constant_is_refused(name):
     with pytest.raises(ValueError, match=f"EstimatorConfig.{name} must be >= 0"):
         EstimatorConfig(**{name: -0.01})
 
 
-def _slip_steps(vx, cfg, n=3, ages=None):
-    """Filtered slip per tick of a slip step 0 -> -0.05 at constant speed ``vx`` (``ages``: the wheel-speed
-    age on each tick, as the service passes held bus values on)."""
+def _slip_steps(vx, cfg, n=3, ages=None, settle=1):
+    """Filtered slip per tick: ``settle`` ticks of slip 0, then ``n`` of -0.05, at constant speed ``vx``
+    (``ages``: the wheel-speed age on each tick, as the service passes held bus values on)."""
     est = Estimator(P, cfg, ann=ConstantFriction(0.8))
     out = []
-    for k in range(n + 1):
-        sl = 0.0 if k == 0 else -0.05
+    for k in range(settle + n):
+        sl = 0.0 if k < settle else -0.05
         age = 0.0 if ages is None else ages[k]
         est.step(SensorSample(vx_mps=vx, ax_mps2=0.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
                               omega_radps=np.full(4, vx * (1 + sl) / P.r_eff_m), brake_on=True,
@@ -389,23 +390,25 @@ def _slip_steps(vx, cfg, n=3, ages=None):
     return out
 
 
-def _kalman(vx, q, sigma, steps):
-    """The scalar filter by hand: random walk (variance q per tick), measurement noise (sigma / vx)^2, slip
-    0 then -0.05; ``steps``: ticks of prediction before each measurement after the first; the estimates."""
+def _kalman(vx, q, sigma, steps, jump_sigma=0.0, settle=1):
+    """The scalar filter by hand: random walk (variance q per tick), measurement noise (sigma / vx)^2;
+    ``settle`` samples of slip 0, then -0.05 with ``steps[j]`` ticks of prediction before each; the estimates."""
     r = (sigma / vx) ** 2
     x, p = 0.0, r  # the first sample is taken as it is
     xs = [x]
-    for n in steps:
+    for n, z in [(1, 0.0)] * (settle - 1) + [(n, -0.05) for n in steps]:
         p += n * q
+        if jump_sigma and (z - x) ** 2 / jump_sigma ** 2 - r > p:
+            p = (z - x) ** 2 / jump_sigma ** 2 - r
         g = p / (p + r)
-        x += g * (-0.05 - x)
+        x += g * (z - x)
         p *= 1 - g
         xs.append(x)
     return xs
 
 
 def test_slip_kalman_filter_gain_by_hand():
-    cfg = EstimatorConfig(slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02)
+    cfg = EstimatorConfig(slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02, slip_filter_jump_sigma=0.0)
     q = 1e-3 * cfg.dt_s
     for vx in (20.0, 2.5):  # the measurement noise grows as 1/V: 64 times the variance at 1/8 of the speed
         assert _slip_steps(vx, cfg, 3) == pytest.approx(_kalman(vx, q, 0.02, [1, 1, 1]), rel=1e-9, abs=1e-15)
@@ -417,7 +420,7 @@ def test_slip_kalman_filter_gain_by_hand():
 def test_slip_filter_updates_once_per_held_bus_sample():
     # a wheel speed held for 10 ticks (age 0, 1, ..., 9 ms) is one measurement, taken when it arrived: the
     # filter holds between arrivals, and the next arrival's gain has 10 ticks of variance growth behind it
-    cfg = EstimatorConfig(slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02)
+    cfg = EstimatorConfig(slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02, slip_filter_jump_sigma=0.0)
     ages = [(k % 10) * 1e-3 for k in range(31)]
     got = _slip_steps(20.0, cfg, 30, ages)
     want = _kalman(20.0, 1e-3 * cfg.dt_s, 0.02, [10, 10, 10])
@@ -427,3 +430,22 @@ def test_slip_filter_updates_once_per_held_bus_sample():
     assert got[10:20] == pytest.approx([want[1]] * 10, rel=1e-9)
     assert got[20:30] == pytest.approx([want[2]] * 10, rel=1e-9)
     assert got[30] == pytest.approx(want[3], rel=1e-9)
+
+
+def test_slip_filter_takes_a_jump_mostly_at_once():
+    # at 2.5 m/s the settled filter passes ~12 % of a step (sigma of the noise 0.8 % of slip); a 5 % step is 6
+    # sigma of noise alone: with jump_sigma 3 the variance is raised so that the step sits at 3 sigma and the
+    # gain is 1 - r 3^2 / 0.05^2 = 0.77
+    cfg = EstimatorConfig(slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02, slip_filter_jump_sigma=3.0)
+    q = 1e-3 * cfg.dt_s
+    got = _slip_steps(2.5, cfg, 3, settle=300)
+    assert got[299:] == pytest.approx(_kalman(2.5, q, 0.02, [1, 1, 1], 3.0, settle=300)[299:], rel=1e-9, abs=1e-15)
+    r = (0.02 / 2.5) ** 2
+    assert got[300] == pytest.approx(-0.05 * (1 - r * 9 / 0.05 ** 2), rel=1e-9)
+    without = _slip_steps(2.5, replace(cfg, slip_filter_jump_sigma=0.0), 1, settle=300)[300]
+    assert without == pytest.approx(_kalman(2.5, q, 0.02, [1], settle=300)[300], rel=1e-9)
+    assert -0.05 * 0.13 < without < -0.05 * 0.10
+    # a step within the noise (here 0.5 sigma) is filtered as before
+    noisy = replace(cfg, wheel_speed_noise_mps=0.02 * 0.05 / 0.008 * 2)
+    assert _slip_steps(2.5, noisy, 2, settle=300) == _slip_steps(2.5, replace(noisy, slip_filter_jump_sigma=0.0), 2,
+                                                               settle=300)

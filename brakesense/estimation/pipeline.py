@@ -155,6 +155,11 @@ class EstimatorConfig:
     # paper's split-mu runs fed both 1 kHz signals and 10 ms CAN frames. 0 for either disables the filter.
     slip_filter_q_per_s: float = 3e-4
     wheel_speed_noise_mps: float = 0.015
+    # A new sample further than this many standard deviations from the prediction is a real change (an ABS
+    # release, a wheel starting to lock), not noise: the filter's variance is raised so that it takes it at
+    # that many sigmas, i.e. mostly at once. Near standstill, where the noise model asks for heavy filtering,
+    # this is what keeps a lock-up from lagging. Any value of 4-12 does the same on the paper's runs; 0: off.
+    slip_filter_jump_sigma: float = 6.0
     # Low-pass on the ANN's friction, over the windows of one braking: under ABS a 20 ms window sees a
     # different part of the ~70 ms pressure cycle each time, and the network's answer jitters by +-0.05-0.1
     # with it; F = mu FX0(sigma/mu) near the peak is proportional to that mu. The first window of a braking
@@ -196,8 +201,8 @@ class EstimatorConfig:
         return cls(**kw)
 
     def __post_init__(self) -> None:
-        for name in ("vx_filter_tau_s", "slip_filter_q_per_s", "wheel_speed_noise_mps", "mu_filter_tau_s",
-                     "prior_slip_tau_s"):
+        for name in ("vx_filter_tau_s", "slip_filter_q_per_s", "wheel_speed_noise_mps", "slip_filter_jump_sigma",
+                     "mu_filter_tau_s", "prior_slip_tau_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0):
                 raise ValueError(f"EstimatorConfig.{name} must be >= 0 (0 disables the filter), got {v!r}")
@@ -328,6 +333,8 @@ class Estimator:
         self._slip_kf = cfg.slip_filter_q_per_s > 0 and cfg.wheel_speed_noise_mps > 0
         self._slip_q = cfg.slip_filter_q_per_s * self.dt  # variance growth per tick
         self._slip_r = cfg.wheel_speed_noise_mps ** 2  # [m^2/s^2], over V^2 per sample
+        js = cfg.slip_filter_jump_sigma
+        self._slip_jump = 1.0 / (js * js) if js > 0 else 0.0
         self._slip_f = [NAN, NAN, NAN, NAN]
         self._slip_p = [0.0, 0.0, 0.0, 0.0]  # its variance
         self._slip_age = [INF, INF, INF, INF]  # the last tick's wheel-speed ages: a smaller one is a new sample
@@ -613,12 +620,14 @@ class Estimator:
 
     def _filter_slip(self, slip: list[float], ages: list[float], v_wx: list[float]) -> None:
         """One tick of the per-wheel slip Kalman filter (``slip_filter_q_per_s``): predict, and update with
-        the wheels whose speed is a new sample (its age did not grow since the last tick)."""
+        the wheels whose speed is a new sample (its age did not grow since the last tick); a jump beyond
+        ``slip_filter_jump_sigma`` raises the variance first."""
         sf = self._slip_f
         pv = self._slip_p
         last = self._slip_age
         q = self._slip_q
         r = self._slip_r
+        jump = self._slip_jump
         vmin = self.kin.v_min
         for i in range(4):
             ag = ages[i]
@@ -633,8 +642,12 @@ class Estimator:
                     sf[i] = slip[i]
                     p = rv
                 else:
+                    inn = slip[i] - f
+                    e2 = inn * inn * jump - rv  # variance at which this innovation is jump_sigma sigmas
+                    if e2 > p:
+                        p = e2
                     g = p / (p + rv)
-                    sf[i] = f + g * (slip[i] - f)
+                    sf[i] = f + g * inn
                     p -= g * p
             pv[i] = p
             last[i] = ag
