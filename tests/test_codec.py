@@ -223,7 +223,7 @@ def test_shipped_dbc_name_beats_a_folder_of_that_name(tmp_path, monkeypatch):
     assert any(m.name == "BS_Mass" for m in load_dbc("brakesense").messages)
 
 
-def test_encode_takes_numpy_floats_and_sends_infinity_as_sna():
+def test_encode_takes_numpy_scalars_and_sends_infinity_as_sna():
     import numpy as np
 
     from brakesense.service.codec import load_dbc
@@ -233,6 +233,8 @@ def test_encode_takes_numpy_floats_and_sends_infinity_as_sna():
     vals = {"Mass": 1800.0, "MassValid": True, "V0": 50.0}
     ref = mc.encode(vals)
     assert mc.encode({"Mass": np.float32(1800.0), "MassValid": True, "V0": np.float64(50.0)}) == ref
+    assert mc.encode({**vals, "MassValid": np.bool_(True)}) == ref  # numpy bools too (Estimate's flag arrays)
+    assert mc.encode({**vals, "MassValid": np.int64(1), "Mode": np.uint8(3)}) == mc.encode({**vals, "Mode": 3})
     sna = mc.encode({**vals, "V0": math.nan})
     assert mc.encode({**vals, "V0": math.inf}) == sna == mc.encode({**vals, "V0": -math.inf})
     assert mc.decode(sna)["V0"] != mc.decode(ref)["V0"]

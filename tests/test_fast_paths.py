@@ -122,17 +122,33 @@ def test_positional_estimate_frames_equal_the_dict_encoder():
         assert got == want
 
 
-def test_an_output_dbc_without_some_signals_uses_the_dict_encoder():
+def test_an_output_dbc_without_some_signals_uses_the_dict_encoder(tmp_path):
+    """A user's DBC whose BS_Mass lacks MassNominal: that message goes through the dict encoder, which leaves the
+    signal out; every other signal decodes to what the full DBC's positional encoder sends."""
+    from dataclasses import replace
+
+    from brakesense.service.outputs import OutputDecoder
+
     cfg = load_config()
-    enc = OutputEncoder(cfg)
-    o = enc.msgs["BS_Mass"]
-    o.positional = None  # as for a DBC lacking e.g. MassNominal
-    ref = OutputEncoder(cfg)
+    text = cfg.dbc_path.read_text()
+    lines = [ln for ln in text.splitlines() if " MassNominal " not in ln]
+    assert len(lines) < len(text.splitlines())
+    dbc = tmp_path / "no_mass_nominal.dbc"
+    dbc.write_text("\n".join(lines) + "\n")
+    small = replace(cfg, output=replace(cfg.output, dbc_path=dbc))
+    enc, ref = OutputEncoder(small), OutputEncoder(cfg)
+    assert enc.msgs["BS_Mass"].positional is None and enc.msgs["BS_Mu"].positional is not None
     e = _estimate(np.random.default_rng(1))
     a, b = [], []
     enc.estimate_frames(e, 0, a)
     ref.estimate_frames(e, 0, b)
-    assert a == b
+    assert [f.can_id for f in a] == [f.can_id for f in b]
+    got = {d.name: d for d in map(OutputDecoder(small).decode, a)}
+    want = {d.name: d for d in map(OutputDecoder(cfg).decode, b)}
+    for name, d in want.items():
+        assert got[name].crc_ok
+        expect = {k: v for k, v in d.values.items() if k != "MassNominal"}
+        assert got[name].values == pytest.approx(expect, nan_ok=True), name
 
 
 @settings(max_examples=200, deadline=None)

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from brakesense.estimation.filters import ema_gain
 from brakesense.vehicle import VehicleParams
 
 WEIGHTINGS = ("sensitivity", "proportional")
@@ -87,7 +88,7 @@ class ForceBalance:
 
     def __init__(self, vehicle: VehicleParams, dt: float, config: ForceBalanceConfig | None = None) -> None:
         self.config = cfg = config or ForceBalanceConfig()
-        self.alpha = 1.0 if cfg.tau_s <= 0 else min(1.0, dt / cfg.tau_s)
+        self.alpha = ema_gain(dt, cfg.tau_s)
         self.half_rho_cda = 0.5 * vehicle.air_density_kg_m3 * vehicle.cd_a_m2
         self.ax_f = float("nan")
         self.ratio = 1.0  # total factor of the last tick: sum after / sum before (1.0: not balanced)

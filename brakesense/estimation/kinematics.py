@@ -111,7 +111,7 @@ def vertical_loads(
         F_z,RL = m [g l_f/(2l) + a_x h_c/(2l) - a_y h_c l_f/(t_r l)]     (9)
         F_z,RR = m [g l_f/(2l) + a_x h_c/(2l) + a_y h_c l_f/(t_r l)]     (10)
     """
-    c = _load_coeffs(vehicle)
+    c = load_coefficients(vehicle)
     mass = np.asarray(mass, dtype=float)
     ax = np.asarray(ax, dtype=float)
     ay = np.asarray(ay, dtype=float)
@@ -127,7 +127,9 @@ def vertical_loads(
     return out
 
 
-def _load_coeffs(p: VehicleParams) -> dict[str, float]:
+def load_coefficients(p: VehicleParams) -> dict[str, float]:
+    """Eqs. 7-10 per unit mass: ``F_z = m (static -+ a_x long -+ a_y lat)``; static shares times g [m/s^2],
+    transfer coefficients [-] (front/rear axle: ``_f``/``_r``)."""
     l = p.lf_m + p.lr_m
     return {
         "static_f": G * p.lr_m / (2.0 * l),
@@ -145,8 +147,8 @@ class WheelKinematics:
     value per wheel; :meth:`loads` fills ``fz`` (eqs. 7-10). Nothing is allocated per call.
     """
 
-    __slots__ = ("r_eff", "inv_ratio", "half_tf", "half_tr", "lf", "v_min", "_c", "_cm", "_inv_t", "v_wx", "slip",
-                 "low_speed", "fz")
+    __slots__ = ("r_eff", "inv_ratio", "half_tf", "half_tr", "lf", "v_min", "hc", "_c", "_cm", "_inv_t", "v_wx",
+                 "slip", "low_speed", "fz")
 
     def __init__(self, vehicle: VehicleParams, v_min: float = SLIP_V_MIN_MPS) -> None:
         self.r_eff = vehicle.r_eff_m
@@ -155,8 +157,9 @@ class WheelKinematics:
         self.half_tr = 0.5 * vehicle.tr_m
         self.lf = vehicle.lf_m
         self.v_min = v_min
-        c = _load_coeffs(vehicle)
-        self._c = (c["static_f"], c["static_r"], c["long"], c["lat_f"], c["lat_r"])
+        c = load_coefficients(vehicle)
+        self.hc = vehicle.hc_m
+        self._c = (c["static_f"], c["static_r"])
         self._cm = (1.0 / (2.0 * vehicle.wheelbase_m), c["lat_f"] / vehicle.hc_m, c["lat_r"] / vehicle.hc_m)
         self._inv_t = (1.0 / vehicle.tf_m, 1.0 / vehicle.tr_m)
         self.v_wx = [0.0, 0.0, 0.0, 0.0]
@@ -235,15 +238,6 @@ class WheelKinematics:
         return fz
 
     def loads(self, mass: float, ax: float, ay: float) -> list[float]:
-        """Eqs. 7-10 into ``fz`` [N]; returns ``fz``."""
-        sf, sr, lg, lat_f, lat_r = self._c
-        lf_ = sf - ax * lg
-        lr_ = sr + ax * lg
-        yf = ay * lat_f
-        yr = ay * lat_r
-        fz = self.fz
-        fz[0] = mass * (lf_ - yf)
-        fz[1] = mass * (lf_ + yf)
-        fz[2] = mass * (lr_ - yr)
-        fz[3] = mass * (lr_ + yr)
-        return fz
+        """Eqs. 7-10 (quasi-static transfer, nominal shares) into ``fz`` [N]; returns ``fz``."""
+        mh = mass * self.hc
+        return self.loads_from_moments(mass, mh * ax, mh * ay)

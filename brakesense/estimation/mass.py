@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from brakesense.estimation.kinematics import load_coefficients
 from brakesense.vehicle import KPH, G, VehicleParams
 
 
@@ -82,13 +83,12 @@ class MassEstimator:
         self._s0 = tuple(float(v) for v in vehicle.s0_m)
         self._base = vehicle.m_unsprung_total_kg + vehicle.m_sprung_empty_kg  # m_u + m_s0
         self._settle_s = self.config.settle_taus * self.config.tau_s
-        l = vehicle.lf_m + vehicle.lr_m
-        f, r = vehicle.m_empty_kg * vehicle.lr_m / (2 * l), vehicle.m_empty_kg * vehicle.lf_m / (2 * l)
+        c = load_coefficients(vehicle)
+        f, r = vehicle.m_empty_kg * c["static_f"] / G, vehicle.m_empty_kg * c["static_r"] / G
         self._m0 = (f, f, r, r)  # empty corner masses [kg] (eqs. 7-10 at rest)
         self._mc = list(self._m0)  # filtered corner masses [kg]
-        h = vehicle.hc_m
         # eqs. 7-10 transfer per unit mass and acceleration, over g: [kg per kg per m/s^2]
-        self._k = (h / (2 * l) / G, h * vehicle.lr_m / (vehicle.tf_m * l) / G, h * vehicle.lf_m / (vehicle.tr_m * l) / G)
+        self._k = (c["long"] / G, c["lat_f"] / G, c["lat_r"] / G)
         self.corner_share = [m / vehicle.m_empty_kg for m in self._m0]  # static load share per corner [-]
         self.state = MassState(value_kg=self.nominal_kg)
 

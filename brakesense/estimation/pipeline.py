@@ -76,6 +76,7 @@ from pathlib import Path
 import numpy as np
 
 from brakesense.estimation.brake_force import MU_MIN, P_MAX, BrakeForceModel
+from brakesense.estimation.filters import ema_gain
 from brakesense.estimation.force_balance import ForceBalance, ForceBalanceConfig
 from brakesense.estimation.friction import (
     DEFAULT_FEATURES,
@@ -328,8 +329,7 @@ class Estimator:
         self._fz_lo, self._fz_hi = self.tire_map.fz_range
         self._max_age_ticks = cfg.mu_valid_max_age_s / self.dt
         self._p_peak = self.tire_map.peak_slip()
-        tau = cfg.vx_filter_tau_s
-        self._vx_alpha = 1.0 if not tau > 0 else min(1.0, self.dt / tau)
+        self._vx_alpha = ema_gain(self.dt, cfg.vx_filter_tau_s)
         self._slip_kf = cfg.slip_filter_q_per_s > 0 and cfg.wheel_speed_noise_mps > 0
         self._slip_q = cfg.slip_filter_q_per_s * self.dt  # variance growth per tick
         self._slip_r = cfg.wheel_speed_noise_mps ** 2  # [m^2/s^2], over V^2 per sample
@@ -338,12 +338,10 @@ class Estimator:
         self._slip_f = [NAN, NAN, NAN, NAN]
         self._slip_p = [0.0, 0.0, 0.0, 0.0]  # its variance
         self._slip_age = [INF, INF, INF, INF]  # the last tick's wheel-speed ages: a smaller one is a new sample
-        tau = cfg.prior_slip_tau_s
-        self._prior_alpha = 1.0 if not tau > 0 else min(1.0, self.dt / tau)
+        self._prior_alpha = ema_gain(self.dt, cfg.prior_slip_tau_s)
         self._slip_abs_f = [0.0, 0.0, 0.0, 0.0]  # low-passed |slip| for the friction bound
         self._hc = vehicle.hc_m
-        tau = cfg.mu_filter_tau_s
-        self._mu_alpha = 1.0 if not tau > 0 else min(1.0, cfg.friction.window_s / tau)
+        self._mu_alpha = ema_gain(cfg.friction.window_s, cfg.mu_filter_tau_s)  # run once per window
         self._mu_gap_ticks = 2.5 * cfg.friction.window_s / self.dt
         self.balance = ForceBalance(vehicle, self.dt, cfg.force_balance) if cfg.force_balance.enabled else None
         self.load_transfer = LoadTransfer(vehicle, self.dt) if cfg.load_dynamics else None

@@ -306,6 +306,9 @@ def target_summary(evals: Sequence[RunEvaluation]) -> dict:
         corrs = [ev.metrics[w]["corr"] for ev in paper_force for w in WHEELS]
         maes = [ev.metrics[w]["mu_mae"] for ev in paper_force for w in WHEELS]
         res["corr_min"] = float(np.nanmin(corrs)) if corrs else math.nan
+        worst = min(((ev.metrics[w]["corr"], ev.scenario, w) for ev in paper_force for w in WHEELS),
+                    key=lambda c: c[0] if math.isfinite(c[0]) else -math.inf)
+        res["corr_worst"] = f"{worst[1]} {worst[2]}"
         res["mu_mae_max"] = float(np.nanmax(maes)) if maes else math.nan
         if all(ev.can is not None for ev in paper_force):
             worst = min(((ev.metrics[w]["can_corr"], ev.metrics[w]["can_ceiling"], ev.scenario, w)
@@ -323,14 +326,14 @@ def format_targets(evals: Sequence[RunEvaluation]) -> list[str]:
     lines = ["Targets (paper scenarios)"]
     if "corr_min" in s:
         ok = s["corr_min"] >= TARGETS["corr_min"]
-        lines.append(f"  brake-force correlation, worst wheel: {s['corr_min']:.3f}  (target >= {TARGETS['corr_min']}, "
-                     f"paper >= {PAPER_MIN_CORRELATION})  {'met' if ok else 'MISSED'}")
+        lines.append(f"  brake-force correlation, worst wheel: {s['corr_min']:.4f}  ({s['corr_worst']}; target >= "
+                     f"{TARGETS['corr_min']}, paper >= {PAPER_MIN_CORRELATION})  {'met' if ok else 'MISSED'}")
         ok = s["mu_mae_max"] <= TARGETS["mu_mae"]
         lines.append(f"  mu MAE while braking, worst wheel:   {s['mu_mae_max']:.3f}  (target <= {TARGETS['mu_mae']})  "
                      f"{'met' if ok else 'MISSED'}")
     if "can_corr_min" in s:
         ok = s["can_corr_min"] >= TARGETS["corr_min"]
-        lines.append(f"  through the CAN frames, worst wheel: {s['can_corr_min']:.3f}  ({s['can_worst']}; the frames' "
+        lines.append(f"  through the CAN frames, worst wheel: {s['can_corr_min']:.4f}  ({s['can_worst']}; the frames' "
                      f"sampling allows {s['can_ceiling_at_min']:.3f} there, {s['can_ceiling_min']:.3f} at worst)  "
                      f"{'met' if ok else 'MISSED'}")
     if "mass_err_pct_max" in s:

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from brakesense.service.frames import Advance, Frame
+from brakesense.service.recorder import FRAME_KEYS, FRAME_TEXT, frame_from_json
 
 log = logging.getLogger(__name__)
 
@@ -22,14 +23,25 @@ FRAME_TOPIC = "/can/rx"
 TIME_TOPIC = "/brakesense/time"
 TRUTH_TOPIC = "/sim/truth"
 SENSOR_TOPIC = "/sim/sensors"
-# A /can/rx message exactly as brakesense writes it (json.dumps layout, see recorder.frame_text): read with one
+# A /can/rx message exactly as brakesense writes it (recorder.FRAME_TEXT, json.dumps' layout): read with one
 # match instead of json.loads, which costs as much as the rest of reading a frame. Anything else (another
 # writer's layout, extra keys, escapes) goes through json.loads as before; the match accepts only what
 # json.loads reads as the same values (JSON integers without leading zeros, the literals true/false).
 _INT = r"(-?(?:0|[1-9][0-9]*))"
 _BOOL = r"(true|false)"
-_FRAME_DOC = re.compile(rf'{{"t_us": {_INT}, "id": {_INT}, "ext": {_BOOL}, "rtr": {_BOOL}, "err": {_BOOL}, '
-                        rf'"fd": {_BOOL}, "dlc": {_INT}, "data": "([0-9a-f]*)"}}'.encode())
+_VALUE = {"t_us": _INT, "id": _INT, "ext": _BOOL, "rtr": _BOOL, "err": _BOOL, "fd": _BOOL, "dlc": _INT,
+          "data": r"([0-9a-f]*)"}
+
+
+def _frame_pattern() -> re.Pattern:
+    parts = FRAME_TEXT.split("%s")
+    if len(parts) != len(FRAME_KEYS) + 1 or set(_VALUE) != set(FRAME_KEYS):
+        raise RuntimeError("recorder.FRAME_TEXT and the frame reader's pattern disagree")
+    text = re.escape(parts[0]) + "".join(_VALUE[k] + re.escape(p) for k, p in zip(FRAME_KEYS, parts[1:]))
+    return re.compile(text.encode())
+
+
+_FRAME_DOC = _frame_pattern()
 
 
 def iter_records(path: Path, report) -> Iterator[tuple[str, int, bytes]]:
@@ -67,8 +79,7 @@ def read_mcap_frames(path: Path, report) -> Iterator[Frame | Advance]:
             d = json.loads(data)
             if topic == FRAME_TOPIC:
                 report.frames += 1
-                yield Frame(int(d["t_us"]), int(d["id"]), bytes.fromhex(d["data"]), bool(d["ext"]), bool(d["rtr"]),
-                            bool(d["err"]), bool(d.get("fd", False)))
+                yield frame_from_json(d)
             else:
                 yield Advance(int(d["t_us"]))
         except (ValueError, KeyError, TypeError) as exc:

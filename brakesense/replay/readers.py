@@ -25,7 +25,7 @@ from pathlib import Path
 
 import can
 
-from brakesense.service.frames import Frame, frame_from_message
+from brakesense.service.frames import CANDUMP_PLAIN, Frame, candump_frame, frame_from_message
 from brakesense.vehicle import ConfigError
 
 log = logging.getLogger(__name__)
@@ -40,12 +40,6 @@ _CANDUMP = re.compile(
     r"(?:\s+[TR])?\s*$"
 )
 _CHUNK_LINES = 20000
-# the common candump -L line: timestamp, interface, 3- or 8-digit ID, data digits (an even number: checked
-# after the match, twice as fast as a repeated pair group), optional direction; single spaces only, so
-# python-can's own split gives the same fields (see _fast_frame)
-_CANDUMP_PLAIN = re.compile(r"\((\d+\.\d+)\) \S+ ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#([0-9A-Fa-f]*)(?: [TR])?")
-_CAN_ERR_FLAG = 0x20000000  # python-can's CanutilsLogReader: an ID with both bits is an error frame
-_CAN_ERR_BUSERROR = 0x00000080
 
 
 @dataclass
@@ -81,15 +75,13 @@ def read_frames(path: str | Path, report: ReadReport | None = None) -> Iterator:
         from brakesense.replay.mcap_frames import read_mcap_frames
 
         report = report if report is not None else ReadReport(path)
-        if not path.is_file():
-            raise ConfigError(f"{path}: no such file; give a candump .log, .asc, .blf, .trc, .csv or .mcap file")
+        _require_file(path)
         yield from read_mcap_frames(path, report)
         if report.damaged or report.skipped:
             log.warning("%s; first problems: %s", report.summary(), "; ".join(report.problems[:3]))
         return
     if path.suffix.lower() == ".log":
-        if not path.is_file():
-            raise ConfigError(f"{path}: no such file; give a candump .log, .asc, .blf, .trc, .csv or .mcap file")
+        _require_file(path)
         yield from _read_candump_frames(path, report if report is not None else ReadReport(path))
         return
     for msg in read_messages(path, report):
@@ -100,8 +92,7 @@ def read_messages(path: str | Path, report: ReadReport | None = None) -> Iterato
     """python-can Messages of a candump/ASC/BLF/TRC/CSV log in file order (damage-tolerant, see module doc)."""
     path = Path(path)
     report = report if report is not None else ReadReport(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such file; give a candump .log, .asc, .blf, .trc, .csv or .mcap file")
+    _require_file(path)
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES or suffix == ".mcap":
         raise ConfigError(f"{path}: unknown log format '{suffix}'; use one of {', '.join(SUFFIXES)}")
@@ -111,6 +102,11 @@ def read_messages(path: str | Path, report: ReadReport | None = None) -> Iterato
         yield msg
     if report.damaged or report.skipped:
         log.warning("%s; first problems: %s", report.summary(), "; ".join(report.problems[:3]))
+
+
+def _require_file(path: Path) -> None:
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such file; give a candump .log, .asc, .blf, .trc, .csv or .mcap file")
 
 
 def _frame_line(line: str, stripped: str, lineno: int, report: ReadReport) -> bool:
@@ -148,8 +144,8 @@ def _read_candump(path: Path, report: ReadReport) -> Iterator[can.Message]:
 def _read_candump_frames(path: Path, report: ReadReport) -> Iterator[Frame]:
     """Frames of a candump log: the same lines, checks, report and frames as ``read_messages`` followed by
     ``frame_from_message``, with the common line shape parsed without python-can (module doc)."""
-    plain = _CANDUMP_PLAIN.fullmatch
-    fast = _fast_frame
+    plain = CANDUMP_PLAIN.fullmatch
+    fast = candump_frame
     with path.open("r", encoding="ascii", errors="replace", newline="") as fh:
         for lineno, line in enumerate(fh, 1):
             stripped = line.strip()
@@ -168,18 +164,6 @@ def _read_candump_frames(path: Path, report: ReadReport) -> Iterator[Frame]:
                 yield f
     if report.damaged or report.skipped:
         log.warning("%s; first problems: %s", report.summary(), "; ".join(report.problems[:3]))
-
-
-def _fast_frame(ts: str, ident: str, data: str) -> Frame:
-    """One plain candump line's fields -> Frame, exactly as CanutilsLogReader + frame_from_message give it."""
-    try:
-        t_us = round(float(ts) * 1e6)  # python-can parses the timestamp as a float; frame_from_message rounds
-    except OverflowError:  # hundreds of digits: infinite as a float; frame_from_message makes it 0
-        t_us = 0
-    can_id = int(ident, 16)
-    if can_id & _CAN_ERR_FLAG and can_id & _CAN_ERR_BUSERROR:  # python-can: Message(is_error_frame=True)
-        return Frame(t_us, 0, b"", True, False, True, False)
-    return Frame(t_us, can_id & 0x1FFFFFFF, bytes.fromhex(data), len(ident) > 3, False, False, False)
 
 
 def _python_can_frame(stripped: str, lineno: int, report: ReadReport) -> Frame | None:

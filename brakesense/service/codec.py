@@ -363,7 +363,8 @@ class MessageCodec:
                 expr = f"v{i}" if s.kind == "identity" else f"(v{i} - {s.offset!r}) / {s.scale!r}"
                 lines.append(f"    r = {conv}({expr})")
             else:
-                expr = f"v{i}" if s.kind == "identity" else f"(v{i} - {s.offset!r}) / {s.scale!r}"
+                # "+ 0": a numpy bool has no __round__, its sum with 0 (a numpy int) has; a Python value is unchanged
+                expr = f"v{i} + 0" if s.kind == "identity" else f"(v{i} - {s.offset!r}) / {s.scale!r}"
                 lines += [f"    if not -_inf < v{i} < _inf:",  # NaN or +-inf: SNA (no raw value); bools pass
                           f"        r = {sna}",
                           "    else:",

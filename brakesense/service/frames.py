@@ -7,6 +7,7 @@ boundaries exact and identical between a live run and the replay of its recordin
 
 from __future__ import annotations
 
+import re
 from typing import NamedTuple
 
 
@@ -73,20 +74,31 @@ def candump_line(f: Frame, interface: str = "can0") -> str:
     return f"({sec}.{us:06d}) {interface} {ident}#{payload}"
 
 
-def parse_candump_line(line: str) -> Frame | None:
-    """Inverse of :func:`candump_line` (classic CAN; ``None`` for blank or unparsable lines)."""
-    parts = line.split()
-    if len(parts) < 3 or not parts[0].startswith("("):
-        return None
+# the common candump -L line: timestamp, interface, 3- or 8-digit ID, data digits (an even number: checked
+# after the match, twice as fast as a repeated pair group), optional direction; single spaces only, so
+# python-can's own split gives the same fields (see candump_frame)
+CANDUMP_PLAIN = re.compile(r"\((\d+\.\d+)\) \S+ ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#([0-9A-Fa-f]*)(?: [TR])?")
+_CAN_ERR_FLAG = 0x20000000  # python-can's CanutilsLogReader: an ID with both bits is an error frame
+_CAN_ERR_BUSERROR = 0x00000080
+
+
+def candump_frame(ts: str, ident: str, data: str) -> Frame:
+    """A plain candump line's fields (``CANDUMP_PLAIN``'s groups) -> Frame, exactly as python-can's
+    ``CanutilsLogReader`` followed by ``frame_from_message`` gives it."""
     try:
-        ts = parts[0].strip("()")
-        sec, _, frac = ts.partition(".")
-        t_us = int(sec) * 1_000_000 + int((frac + "000000")[:6])
-        ident, _, payload = parts[2].partition("#")
-        cid = int(ident, 16)
-        ext = len(ident) > 3
-        if payload.startswith("R"):
-            return Frame(t_us, cid, b"", ext, True)
-        return Frame(t_us, cid, bytes.fromhex(payload), ext)
-    except ValueError:
+        t_us = round(float(ts) * 1e6)  # python-can parses the timestamp as a float; frame_from_message rounds
+    except OverflowError:  # hundreds of digits: infinite as a float; frame_from_message makes it 0
+        t_us = 0
+    can_id = int(ident, 16)
+    if can_id & _CAN_ERR_FLAG and can_id & _CAN_ERR_BUSERROR:  # python-can: Message(is_error_frame=True)
+        return Frame(t_us, 0, b"", True, False, True, False)
+    return Frame(t_us, can_id & 0x1FFFFFFF, bytes.fromhex(data), len(ident) > 3, False, False, False)
+
+
+def parse_candump_line(line: str) -> Frame | None:
+    """Inverse of :func:`candump_line` for data frames; ``None`` for anything else (blank, remote, CAN FD,
+    unparsable: :func:`brakesense.replay.readers.read_frames` reads those through python-can)."""
+    m = CANDUMP_PLAIN.fullmatch(line.strip())
+    if m is None or len(m[3]) & 1:
         return None
+    return candump_frame(*m.groups())

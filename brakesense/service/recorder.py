@@ -113,6 +113,16 @@ def frame_json(f: Frame) -> dict:
             "fd": f.is_fd, "dlc": len(f.data), "data": f.data.hex()}
 
 
+def frame_from_json(d: dict) -> Frame:
+    """Inverse of :func:`frame_json` (``fd`` optional: recordings from before it existed); raises KeyError,
+    ValueError or TypeError for a document that is not one."""
+    return Frame(int(d["t_us"]), int(d["id"]), bytes.fromhex(d["data"]), bool(d["ext"]), bool(d["rtr"]),
+                 bool(d["err"]), bool(d.get("fd", False)))
+
+
+FRAME_KEYS = ("t_us", "id", "ext", "rtr", "err", "fd", "dlc", "data")  # frame_json's, in its order
+
+
 # --- per-record JSON text ---------------------------------------------------------------------------
 # The records that come at bus rate or every tick (rx/tx frames, inputs, estimates: ~8000 a second of data
 # at full traffic) are written from a text template made once from their keys in json.dumps' layout (dict
@@ -141,13 +151,14 @@ def json_template(keys: tuple[str, ...], strings: tuple[str, ...] = ()) -> str:
 
 
 def json_tokens(text: str) -> str:
-    """str() spellings -> JSON: True/False -> true/false, None and nan/inf/-inf -> null (see the comment
-    above)."""
-    return (text.replace("True", "true").replace("False", "false").replace("None", "null")
-            .replace("nan", "null").replace("-inf", "null").replace("inf", "null"))
+    """str() spellings -> JSON: True/False -> true/false, None and nan/inf/-inf -> null (``_TOKENS``, in its
+    order: "-inf" before "inf"; see the comment above)."""
+    for tok, rep in _TOKENS:
+        text = text.replace(tok, rep)
+    return text
 
 
-_FRAME_TEXT = json_template(("t_us", "id", "ext", "rtr", "err", "fd", "dlc", "data"), strings=("data",))
+FRAME_TEXT = json_template(FRAME_KEYS, strings=("data",))
 _IN_TEXT = json_template((*INPUT_KEYS, "t_us"))
 _EST_TEXT = json_template((*EST_KEYS, "t_us", "state_name"), strings=("state_name",))
 if any(tok in name for name in _MODE_NAMES for tok in (*dict(_TOKENS), "(")):  # they go into est as strings
@@ -156,7 +167,7 @@ if any(tok in name for name in _MODE_NAMES for tok in (*dict(_TOKENS), "(")):  #
 
 def frame_text(f: Frame) -> str:
     """:func:`frame_json`'s document as JSON text."""
-    return json_tokens(_FRAME_TEXT % (f.t_us, f.can_id, f.is_extended, f.is_remote, f.is_error, f.is_fd,
+    return json_tokens(FRAME_TEXT % (f.t_us, f.can_id, f.is_extended, f.is_remote, f.is_error, f.is_fd,
                                       len(f.data), f.data.hex()))
 
 
@@ -510,8 +521,7 @@ def read_frames(path: str | Path):
     """The frames (and data-time advances) a recording's service processed, in order, for replay."""
     for topic, _t, d in iter_messages(path, {"/can/rx", "/brakesense/time"}):
         if topic == "/can/rx":
-            yield Frame(int(d["t_us"]), int(d["id"]), bytes.fromhex(d["data"]), bool(d["ext"]), bool(d["rtr"]),
-                        bool(d["err"]), bool(d.get("fd", False)))
+            yield frame_from_json(d)
         else:
             yield Advance(int(d["t_us"]))
 
