@@ -315,6 +315,7 @@ def target_summary(evals: Sequence[RunEvaluation]) -> dict:
                          for ev in paper_force for w in WHEELS), key=lambda c: c[0])
             res["can_corr_min"], res["can_ceiling_at_min"], res["can_worst"] = worst[0], worst[1], f"{worst[2]} {worst[3]}"
             res["can_ceiling_min"] = float(min(ev.metrics[w]["can_ceiling"] for ev in paper_force for w in WHEELS))
+            res["can_mu_mae_max"] = float(np.nanmax([ev.metrics[w]["can_mu_mae"] for ev in paper_force for w in WHEELS]))
     if paper_mass:
         res["mass_err_pct_max"] = float(max(abs(ev.metrics["vehicle"]["mass_err_pct"]) for ev in paper_mass))
         res["mass_conv_s_max"] = float(max(ev.metrics["vehicle"]["mass_conv_s"] for ev in paper_mass))
@@ -328,8 +329,9 @@ def format_targets(evals: Sequence[RunEvaluation]) -> list[str]:
         ok = s["corr_min"] >= TARGETS["corr_min"]
         lines.append(f"  brake-force correlation, worst wheel: {s['corr_min']:.4f}  ({s['corr_worst']}; target >= "
                      f"{TARGETS['corr_min']}, paper >= {PAPER_MIN_CORRELATION})  {'met' if ok else 'MISSED'}")
-        ok = s["mu_mae_max"] <= TARGETS["mu_mae"]
-        lines.append(f"  mu MAE while braking, worst wheel:   {s['mu_mae_max']:.3f}  (target <= {TARGETS['mu_mae']})  "
+        ok = s["mu_mae_max"] <= TARGETS["mu_mae"] and not s.get("can_mu_mae_max", 0.0) > TARGETS["mu_mae"]
+        can = f"; through the CAN frames {s['can_mu_mae_max']:.3f}" if "can_mu_mae_max" in s else ""
+        lines.append(f"  mu MAE while braking, worst wheel:   {s['mu_mae_max']:.3f}  (target <= {TARGETS['mu_mae']}{can})  "
                      f"{'met' if ok else 'MISSED'}")
     if "can_corr_min" in s:
         ok = s["can_corr_min"] >= TARGETS["corr_min"]
