@@ -449,3 +449,24 @@ def test_slip_filter_takes_a_jump_mostly_at_once():
     noisy = replace(cfg, wheel_speed_noise_mps=0.02 * 0.05 / 0.008 * 2)
     assert _slip_steps(2.5, noisy, 2, settle=300) == _slip_steps(2.5, replace(noisy, slip_filter_jump_sigma=0.0), 2,
                                                                settle=300)
+
+
+@pytest.mark.parametrize("held_ms", [1, 10])
+def test_a_locked_wheel_force_ends_with_the_stop(held_ms):
+    # wheels locked (omega 0) while the car slides to a stop at 8 m/s^2, brake held: slip -1 until eq. 2's
+    # speed guard, then 0. The force must end with the motion, also when the wheel speeds come every 10 ms
+    # (the slip filter's noise model alone would fade the -1 out over a second at standstill)
+    est = Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.5))
+    fx, t_stop = [], None
+    for k in range(1000):
+        vx = max(0.0, 3.0 - 8.0 * k * 1e-3)
+        if vx == 0.0 and t_stop is None:
+            t_stop = k
+        e = est.step(SensorSample(vx_mps=vx, ax_mps2=-8.0 if vx > 0 else 0.0, ay_mps2=0.0, yaw_rate_radps=0.0,
+                                  swa_rad=0.0, omega_radps=np.zeros(4), brake_on=True,
+                                  omega_age_s=np.full(4, (k % held_ms) * 1e-3), vx_age_s=(k % held_ms) * 1e-3))
+        fx.append(e.fx_N.copy())
+    fx = np.array(fx)
+    assert np.all(fx[t_stop - 100:t_stop - 30] < -500.0)  # sliding: mu Fz
+    assert np.all(np.abs(fx[t_stop + 150:]) < 20.0)  # stopped: the force is gone within 0.15 s
+    assert np.all(np.abs(fx[t_stop + 300:]) < 0.1)

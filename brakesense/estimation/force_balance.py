@@ -57,7 +57,9 @@ class ForceBalanceConfig:
     weighting: str = "sensitivity"  # or "proportional" (module doc)
     # Error model of the sensitivity weighting. Friction: the shipped ANN's validation RMSE is 0.045-0.07
     # over mu 0.1-1 (reports/training), i.e. ~10 % at mid mu. Load and map: a few per cent. Slip: wheel-speed
-    # noise (~0.05 rad/s per sample) and the vehicle speed's through the 3 ms slip filter, ~0.08 % at 20 m/s.
+    # noise (~0.05 rad/s per sample) and the vehicle speed's after the slip filter, ~0.08 % at 20 m/s (set with the
+    # fixed 3 ms low-pass; the Kalman filter that replaced it leaves about the same: on Fig. 16's rear right wheel
+    # at 15-25 m/s the filtered slip's error has a standard deviation of 0.05 % against 0.06 % before).
     mu_rel_sigma: float = 0.10
     fz_rel_sigma: float = 0.02
     slip_sigma: float = 0.0008

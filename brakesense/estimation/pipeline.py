@@ -98,6 +98,9 @@ from brakesense.vehicle import BAR, G, VehicleParams
 
 NAN = math.nan
 INF = math.inf
+# Below eq. 2's speed guard (the last ~0.2 m/s of a stop, ~25 ms at 0.8 g) the filtered slip goes to 0 over this
+# time constant [s]: about as long as a locked wheel still slides.
+SLIP_STOP_TAU_S = 0.02
 _INV_G = 1.0 / G
 
 
@@ -338,6 +341,7 @@ class Estimator:
         self._slip_f = [NAN, NAN, NAN, NAN]
         self._slip_p = [0.0, 0.0, 0.0, 0.0]  # its variance
         self._slip_age = [INF, INF, INF, INF]  # the last tick's wheel-speed ages: a smaller one is a new sample
+        self._slip_stop = ema_gain(self.dt, SLIP_STOP_TAU_S)
         self._prior_alpha = ema_gain(self.dt, cfg.prior_slip_tau_s)
         self._slip_abs_f = [0.0, 0.0, 0.0, 0.0]  # low-passed |slip| for the friction bound
         self._hc = vehicle.hc_m
@@ -473,7 +477,7 @@ class Estimator:
             fz = kin.loads(mass, ax, ay)
         sf = self._slip_f
         if self._slip_kf:
-            self._filter_slip(slip, ages, kin.v_wx)
+            self._filter_slip(slip, ages, kin.v_wx, kin.low_speed)
         else:  # no filter: eq. 2's slip itself
             sf[:] = slip
         balance = self.balance
@@ -616,21 +620,28 @@ class Estimator:
             e.fx_valid[i] = False
             e.mu_valid[i] = False
 
-    def _filter_slip(self, slip: list[float], ages: list[float], v_wx: list[float]) -> None:
+    def _filter_slip(self, slip: list[float], ages: list[float], v_wx: list[float], low: list[bool]) -> None:
         """One tick of the per-wheel slip Kalman filter (``slip_filter_q_per_s``): predict, and update with
         the wheels whose speed is a new sample (its age did not grow since the last tick); a jump beyond
-        ``slip_filter_jump_sigma`` raises the variance first."""
+        ``slip_filter_jump_sigma`` raises the variance first. Below eq. 2's speed guard (``low``: the slip is 0
+        by definition: the car is stopping) the filter goes to it over ``SLIP_STOP_TAU_S`` per tick, whatever
+        the noise model would say there, so that a locked wheel's -1 does not linger into the standstill."""
         sf = self._slip_f
         pv = self._slip_p
         last = self._slip_age
         q = self._slip_q
         r = self._slip_r
         jump = self._slip_jump
+        stop = self._slip_stop
         vmin = self.kin.v_min
         for i in range(4):
             ag = ages[i]
             p = pv[i] + q
-            if ag <= last[i]:
+            if low[i]:
+                f = sf[i]
+                sf[i] = slip[i] if f != f else f + stop * (slip[i] - f)
+                p = r / (vmin * vmin)
+            elif ag <= last[i]:
                 d = v_wx[i]
                 if d < vmin:
                     d = vmin

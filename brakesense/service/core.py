@@ -21,7 +21,10 @@ timeout defaulting to ``stale_factor`` times the message's DBC cycle time). At a
 tick after the timeout; when every configured brake input is stale the brake state is unknown and the tick
 is invalid too (``SensorSample.brake_valid``); stale deflections hold the mass (``MassActive = 0``). Inputs
 the configuration does not map use the fallbacks documented in :mod:`brakesense.service.config` (the
-vehicle-speed fallback leaves out wheels the estimator found implausible).
+vehicle-speed fallback leaves out wheels the estimator found implausible). A fresh value is held between its
+frames and goes to the estimator with its age (data time of the tick minus that of its frame:
+``SensorSample.omega_age_s``, ``vx_age_s``), so that a wheel speed is compared with the vehicle speed of the
+instant it was measured and the slip filter takes each frame once.
 
 Bad and missing frames. Every kind of bad frame (wrong length, CAN FD on a classic message, value out of
 range or SNA, NaN/inf, remote frame, error frame) is dropped and counted per kind (:attr:`~.codec.FrameDecoder.errors`);
