@@ -308,11 +308,15 @@ def test_evaluate_cli_bad_model_is_a_user_error(tmp_path, capsys):
 @pytest.mark.slow
 @needs_model
 def test_full_evaluation_runs():
-    evals = evaluate()
+    evals = evaluate(via_can=True)
     names = {ev.scenario for ev in evals}
     assert set(PAPER_CORRELATION) <= names and any(n.startswith("eval_") for n in names)
     for ev in evals:  # every wheel of every paper scenario at least at the paper's own minimum
         if ev.scenario in PAPER_CORRELATION:
             for w in WHEELS:
-                assert ev.metrics[w]["corr"] >= PAPER_MIN_CORRELATION, (ev.scenario, w, ev.metrics[w]["corr"])
+                m = ev.metrics[w]
+                assert m["corr"] >= PAPER_MIN_CORRELATION, (ev.scenario, w, m["corr"])
+                # through the CAN frames: within 15 % of what the frames' sampling allows (measured: 9.5 % at
+                # worst, Fig. 16 RR 0.727 of 0.803)
+                assert m["can_corr"] >= 0.85 * m["can_ceiling"], (ev.scenario, w, m["can_corr"], m["can_ceiling"])
     assert load_scenario("fig13_mu_transition_1800kg")
