@@ -211,6 +211,18 @@ def test_inactive_and_invalid_ticks(run):
     assert out["v0_mps"][k] == 25.0  # V0 kept
 
 
+@pytest.mark.parametrize("bad", [dict(vx_age_s=math.nan), dict(omega_age_s=[0.0, math.inf, 0.0, 0.0]),
+                                 dict(omega_age_s=[0.0, 0.0, 0.0])])
+def test_an_unknown_sample_age_is_invalid_input(bad):
+    est = Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.8))
+    base = dict(vx_mps=20.0, ax_mps2=-3.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
+                omega_radps=np.full(4, 19.0 / P.r_eff_m), brake_on=True)
+    assert est.step(SensorSample(**base)).state != Mode.INVALID_INPUT
+    e = est.step(SensorSample(**base, **bad))
+    assert e.state == Mode.INVALID_INPUT and np.all(np.isnan(e.fx_N))
+    assert est.step(SensorSample(**base)).state != Mode.INVALID_INPUT  # and the next good sample goes on
+
+
 def test_mu_validity_expires_and_prior_returns(model_path):
     est = Estimator(P, EstimatorConfig.paper(mu_valid_max_age_s=0.5), model_path=model_path)
     t, s = scenario(t_end=2.0)

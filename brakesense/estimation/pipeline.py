@@ -441,9 +441,14 @@ class Estimator:
         e.mass_active = st.active
         e.brake_active = brake
 
-        # one finiteness test for all required signals: a NaN or inf anywhere makes the sum non-finite
-        if len(om) != 4 or not math.isfinite(vx + ax + ay + yaw + swa + om[0] + om[1] + om[2] + om[3]) \
-                or not sample.brake_valid:
+        ages = sample.omega_age_s
+        if isinstance(ages, np.ndarray):
+            ages = ages.tolist()
+        # one finiteness test for all required signals (and the ages: an unknown sample time is as bad as an
+        # unknown value): a NaN or inf anywhere makes the sum non-finite
+        if len(om) != 4 or len(ages) != 4 or not math.isfinite(
+                vx + ax + ay + yaw + swa + om[0] + om[1] + om[2] + om[3]
+                + sample.vx_age_s + ages[0] + ages[1] + ages[2] + ages[3]) or not sample.brake_valid:
             return self._invalid(e, k)
 
         steering_ok = abs(swa) <= cfg.swa_max_rad
@@ -458,9 +463,6 @@ class Estimator:
                 vf = 0.0
         self._vx_f = vf
         vx = vf
-        ages = sample.omega_age_s
-        if isinstance(ages, np.ndarray):
-            ages = ages.tolist()
         kin.update(vx, yaw, swa, om, 0.0, ax, ages)
         wbad = self.implausible_wheels = plaus.speeds(om, kin.v_wx, vx, brake) if plaus is not None else 0
         bad = wbad | dbad
