@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from brakesense.estimation import DEFAULT_MODEL_PATH, Estimator
+from brakesense.estimation import DEFAULT_MODEL_PATH, Estimator, EstimatorConfig
 from brakesense.evaluation.baseline import butter2_coeffs, hydraulic_lag, lowpass, wheel_dynamics_observer
 from brakesense.evaluation.evaluate import (
     PAPER_CORRELATION,
@@ -230,6 +230,17 @@ def test_can_path_is_what_the_service_sends(sim_one):
 
 
 @needs_model
+def test_a_run_at_another_time_step_skips_the_can_path(sim_one, caplog):
+    r = sim_one(straight_brake(mu=0.8, speed_kph=30.0, duration_s=2.5, dt_s=0.0005))
+    est = Estimator(load_vehicle(), EstimatorConfig(dt_s=0.0005))
+    with caplog.at_level("WARNING"):
+        ev = evaluate_run(r, est, with_baseline=False, via_can=True)
+    assert ev.can is None and "not evaluated through the CAN frames" in caplog.text
+    assert "can_corr" not in ev.metrics["FL"] and math.isfinite(ev.metrics["FL"]["corr"])
+    assert " CAN " not in format_table([ev])
+
+
+@needs_model
 def test_mass_scenario_converges_within_1_percent():
     (ev,) = evaluate(["fig12_mass_1980"])
     v = ev.metrics["vehicle"]
@@ -281,9 +292,9 @@ def test_evaluate_cli_bad_can_cycle_is_a_user_error(arg, capsys):
 
 
 @needs_model
-def test_evaluate_cli_plots_and_a_faster_wheel_speed_cycle(tmp_path, capsys, sim_one):
-    """--can-cycle sends a message faster on the CAN path: a 5 ms wheel-speed cycle samples the force twice as
-    often, so the ceiling rises; --plots draws both paths."""
+def test_a_faster_wheel_speed_cycle_raises_the_ceiling_and_plots_draw_both_paths(tmp_path, sim_one):
+    """can_cycles_ms (the CLI's --can-cycle) sends a message faster on the CAN path: a 5 ms wheel-speed cycle
+    samples the force twice as often, so the ceiling rises; the plots draw both paths."""
     from brakesense.evaluation.plots import write_plots
 
     r = sim_one(straight_brake(mu=0.8, speed_kph=60.0, noise=True, seed=3))

@@ -482,3 +482,29 @@ def test_a_locked_wheel_force_ends_with_the_stop(held_ms):
     assert np.all(fx[t_stop - 100:t_stop - 30] < -500.0)  # sliding: mu Fz
     assert np.all(np.abs(fx[t_stop + 150:]) < 20.0)  # stopped: the force is gone within 0.15 s
     assert np.all(np.abs(fx[t_stop + 300:]) < 0.1)
+
+
+def test_held_speed_and_wheels_of_one_instant_give_the_slip_of_that_instant():
+    # a free-rolling car braking at 8 m/s^2, bus speed and wheel speeds sampled together every 10 ms and held:
+    # with their ages the slip stays 0, with or without the V_x filter (the paper's configuration has none)
+    for cfg in (EstimatorConfig(), EstimatorConfig.paper()):
+        est = Estimator(P, cfg, ann=ConstantFriction(0.8))
+        slips = []
+        for k in range(200):
+            k0 = k - k % 10
+            v0 = 20.0 - 8.0 * k0 * 1e-3
+            age = (k - k0) * 1e-3
+            e = est.step(SensorSample(vx_mps=v0, ax_mps2=-8.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
+                                      omega_radps=np.full(4, v0 / P.r_eff_m), brake_on=False,
+                                      vx_age_s=age, omega_age_s=np.full(4, age)))
+            slips.append(e.slip.copy())
+        assert np.abs(np.array(slips)[20:]).max() < 1e-9, cfg.vx_filter_tau_s
+
+
+def test_a_new_wheel_sample_counts_also_when_frames_jitter_within_a_tick():
+    # ages 0.2 ms then 0.5 ms on consecutive ticks: the second is a new frame (a held one would be 1.2 ms)
+    cfg = EstimatorConfig(slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02, slip_filter_jump_sigma=0.0)
+    got = _slip_steps(20.0, cfg, 2, ages=[0.0002, 0.0005, 0.0015])
+    want = _kalman(20.0, 1e-3 * cfg.dt_s, 0.02, [1])
+    assert got[1] == pytest.approx(want[1], rel=1e-9)  # updated with the step
+    assert got[2] == got[1]  # 1.5 ms: the 0.5 ms frame, held

@@ -101,3 +101,18 @@ def test_real_rav4_log_reads_completely():
     report = ReadReport(RAV4)
     frames = list(read_frames(RAV4, report))
     assert len(frames) == 53800 and report.skipped == 0
+
+
+def test_the_mcap_frame_pattern_follows_the_recorder_template(monkeypatch):
+    """The fast MCAP frame reader's pattern is built from recorder.FRAME_TEXT; a template whose keys are in
+    another order (the reader unpacks by position) is refused instead of read wrong."""
+    from brakesense.replay import mcap_frames
+    from brakesense.service.frames import Frame
+    from brakesense.service.recorder import frame_text
+
+    f = Frame(123456, 0x1ABCDE0, bytes(range(8)), True, False, False, False)
+    m = mcap_frames._FRAME_DOC.fullmatch(frame_text(f).encode())
+    assert m is not None and m.groups()[:2] == (b"123456", str(0x1ABCDE0).encode())
+    monkeypatch.setattr(mcap_frames, "FRAME_KEYS", ("id", "t_us", "ext", "rtr", "err", "fd", "dlc", "data"))
+    with pytest.raises(RuntimeError, match="disagree"):
+        mcap_frames._frame_pattern()

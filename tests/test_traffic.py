@@ -258,3 +258,25 @@ def test_simulate_cli_plays_onto_a_bus(tmp_path):
         rx.shutdown()
     assert len(got) == 31 + 4 * 30 + 15
     assert {m.arbitration_id for m in got} == {0x0C8, 0x0D0, 0x0D2, 0x0D8, 0x0E4, 0x1F4}
+
+
+def test_held_value_ages_are_never_negative_and_the_fallback_speed_has_its_wheels_age(cfg):
+    from brakesense.estimation import SensorSample
+    from brakesense.service.core import _VX, _W
+
+    agg = InputAggregator(cfg)
+    s = SensorSample(0.0, 0.0, 0.0, 0.0, 0.0, [0.0] * 4, False, math.nan, [math.nan] * 4, True, 0.0, [0.0] * 4)
+    for k, i in enumerate(_W):
+        agg.values[i] = 50.0 + k  # RR fastest
+        agg.stamp[i] = 1000 * k
+        agg.until[i] = 1_000_000
+    agg.values[_VX] = 20.0
+    agg.stamp[_VX] = 9000
+    agg.until[_VX] = 1_000_000
+    agg.fill(5000, s)  # the speed's frame is stamped after this tick (a clock that stepped back)
+    assert s.vx_age_s == 0.0 and s.omega_age_s == pytest.approx([0.005, 0.004, 0.003, 0.002])
+    agg.configured[_VX] = False  # no speed signal: the fastest wheel's speed, with that wheel's age
+    agg.fill(5000, s)
+    assert s.vx_mps == pytest.approx(53.0 * cfg.vehicle.r_eff_m) and s.vx_age_s == pytest.approx(0.002)
+    agg.fill(5000, s, bad_wheels=0b1000)  # RR implausible: RL
+    assert s.vx_mps == pytest.approx(52.0 * cfg.vehicle.r_eff_m) and s.vx_age_s == pytest.approx(0.003)

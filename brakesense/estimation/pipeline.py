@@ -340,8 +340,9 @@ class Estimator:
         self._slip_jump = 1.0 / (js * js) if js > 0 else 0.0
         self._slip_f = [NAN, NAN, NAN, NAN]
         self._slip_p = [0.0, 0.0, 0.0, 0.0]  # its variance
-        self._slip_age = [INF, INF, INF, INF]  # the last tick's wheel-speed ages: a smaller one is a new sample
+        self._slip_age = [INF, INF, INF, INF]  # the last tick's wheel-speed ages: one not a tick older is new
         self._slip_stop = ema_gain(self.dt, SLIP_STOP_TAU_S)
+        self._half_dt = 0.5 * self.dt
         self._prior_alpha = ema_gain(self.dt, cfg.prior_slip_tau_s)
         self._slip_abs_f = [0.0, 0.0, 0.0, 0.0]  # low-passed |slip| for the friction bound
         self._hc = vehicle.hc_m
@@ -359,7 +360,7 @@ class Estimator:
 
     @property
     def slip_force(self) -> tuple[float, float, float, float]:
-        """The low-passed slip per wheel that the last tick's brake force used (``Estimate.slip`` is eq. 2's)."""
+        """The filtered slip per wheel that the last tick's brake force used (``Estimate.slip`` is eq. 2's)."""
         return tuple(self._slip_f)
 
     def _check_model(self, ann: FrictionModel) -> None:
@@ -455,7 +456,7 @@ class Estimator:
         kin = self.kin
         vf = self._vx_f
         if self._vx_alpha >= 1.0 or vf != vf:
-            vf = vx
+            vf = vx + ax * sample.vx_age_s  # the held bus speed, brought to this tick
         else:
             # the bus speed is compared with the filter's speed at the bus speed's own instant
             vf += self.dt * ax + self._vx_alpha * (vx - vf + ax * sample.vx_age_s - self.dt * ax)
@@ -624,7 +625,7 @@ class Estimator:
 
     def _filter_slip(self, slip: list[float], ages: list[float], v_wx: list[float], low: list[bool]) -> None:
         """One tick of the per-wheel slip Kalman filter (``slip_filter_q_per_s``): predict, and update with
-        the wheels whose speed is a new sample (its age did not grow since the last tick); a jump beyond
+        the wheels whose speed is a new sample (its age did not grow by a tick since the last one); a jump beyond
         ``slip_filter_jump_sigma`` raises the variance first. Below eq. 2's speed guard (``low``: the slip is 0
         by definition: the car is stopping) the filter goes to it over ``SLIP_STOP_TAU_S`` per tick, whatever
         the noise model would say there, so that a locked wheel's -1 does not linger into the standstill."""
@@ -635,15 +636,18 @@ class Estimator:
         r = self._slip_r
         jump = self._slip_jump
         stop = self._slip_stop
+        half = self._half_dt
         vmin = self.kin.v_min
         for i in range(4):
             ag = ages[i]
-            p = pv[i] + q
             if low[i]:
                 f = sf[i]
                 sf[i] = slip[i] if f != f else f + stop * (slip[i] - f)
-                p = r / (vmin * vmin)
-            elif ag <= last[i]:
+                pv[i] = r / (vmin * vmin)
+                last[i] = ag
+                continue
+            p = pv[i] + q
+            if ag < last[i] + half:  # a held value is a tick older; a new one younger, also with some jitter
                 d = v_wx[i]
                 if d < vmin:
                     d = vmin
@@ -667,6 +671,7 @@ class Estimator:
         """Speed, slip, accelerometer and load-transfer filters start again from the next sample."""
         self._vx_f = NAN
         self._slip_f[:] = _NAN4
+        self._slip_p[:] = (0.0, 0.0, 0.0, 0.0)
         self._slip_age[:] = (INF, INF, INF, INF)
         self._slip_abs_f[:] = (0.0, 0.0, 0.0, 0.0)
         if self.balance is not None:

@@ -13,7 +13,12 @@ value's age on (``SensorSample.omega_age_s`` / ``vx_age_s``) and the estimator c
 the vehicle speed of that wheel speed's own instant. What no estimator can take back is the hold itself: a
 tire force that moves within one cycle (a wheel whose pressure the ABS modulates) is seen only at the frame
 instants. :attr:`CanRun.held_fx` is the true force sampled at the instants the wheel speeds held on each tick
-were taken; its correlation with the truth bounds what any estimator fed these frames can reach.
+were taken: its correlation with the truth is what an estimator that knew the force at every frame's instant
+and held it until the next frame would score, a ceiling for one that, like brakesense's, does not predict
+between frames.
+
+The service runs a fixed tick (``[service] tick_ms``, 1 ms): a run simulated at another time step cannot go
+this way (:func:`can_path_applies`).
 """
 
 from __future__ import annotations
@@ -35,6 +40,14 @@ class CanRun:
     held_index: np.ndarray  # [T, 4] the run's sample index of that instant (-1: no wheel speed yet)
     frames_in: int
     frames_out: int
+
+
+def can_path_applies(result, config=None) -> bool:
+    """Whether ``result``'s time step is the service's tick (the CAN path's estimator runs on that tick)."""
+    from brakesense.service.config import load_config
+
+    cfg = config if config is not None else load_config()
+    return abs(float(result.spec.dt_s) - cfg.tick_ms * 1e-3) < 1e-12
 
 
 def estimates_via_can(result, estimator: Estimator, config=None, cycles_ms: dict[str, float] | None = None) -> CanRun:

@@ -21,8 +21,8 @@ through the CAN frames (``via_can``, :mod:`brakesense.evaluation.can_path`: the 
 shipped service configuration at their DBC cycle times, through the service core, same estimator):
 
 * ``can_corr``, ``can_nrmse``, ``can_mu_mae``: as above (an invalid force, e.g. on stale inputs, counts as
-  0 N); ``can_ceiling``: the correlation of the true force sampled where the held wheel speeds were taken,
-  i.e. the best any estimator fed those frames can do; ``can_mass_est_kg``, ``can_mass_err_pct``,
+  0 N); ``can_ceiling``: the correlation of the true force sampled where the held wheel speeds were taken
+  and held (the ceiling for an estimator that does not predict between frames); ``can_mass_est_kg``, ``can_mass_err_pct``,
   ``can_mass_conv_s`` in ``"vehicle"``;
 
 per run (key ``"vehicle"``): ``mass_true_kg``, ``mass_est_kg`` (the estimate at the end of the run),
@@ -34,6 +34,7 @@ phase: what the loads and the ANN used; the nominal mass when the run starts at 
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -62,6 +63,7 @@ PAPER_CORRELATION = {
 PAPER_MIN_CORRELATION = 0.87  # "the braking force coincides with the actual one by more than 87 %"
 TARGETS = {"corr_min": 0.95, "mass_err_pct": 1.0, "mass_conv_s": 0.3, "mu_mae": 0.08}
 MASS_TOL = 0.01
+log = logging.getLogger(__name__)
 
 
 def extra_scenarios() -> list[str]:
@@ -115,9 +117,13 @@ def evaluate_run(result, estimator: Estimator, source: Callable = samples_from_s
     seconds = time.perf_counter() - t0
     can = None
     if via_can:
-        from brakesense.evaluation.can_path import estimates_via_can
+        from brakesense.evaluation.can_path import can_path_applies, estimates_via_can
 
-        can = estimates_via_can(result, estimator, can_config, can_cycles_ms)
+        if can_path_applies(result, can_config):
+            can = estimates_via_can(result, estimator, can_config, can_cycles_ms)
+        else:
+            log.warning("%s: time step %g s is not the service's tick: not evaluated through the CAN frames",
+                        result.spec.name, result.spec.dt_s)
     s, tr = result.sensors, result.truth
     dt = float(result.spec.dt_s)
     phase = braking_phase(commanded_pressure(result.spec, result.t_s), tr["vx_mps"])
@@ -259,8 +265,9 @@ def format_table(evals: Sequence[RunEvaluation], ours: str = "integrated estimat
         lines.append(f"  corr = {ours}, fed the simulator's 1 kHz sensor signals (the paper's setting); paper = "
                      "Tables 2/3; WDO = wheel-dynamics observer (pw: wheel pressures, pm: master pressure + lag model)")
         if can:
-            lines.append("  CAN = the same estimator fed the run's CAN frames (shipped DBC, 10 ms cycles) through the "
-                         "service core; ceil = the truth sampled like those frames: the best any estimator can do")
+            lines.append("  CAN = the same estimator fed the run's CAN frames (the service configuration's DBC at its cycle "
+                         "times) through the service core; ceil = the truth sampled at those frames' instants and held: "
+                         "the ceiling for an estimator that does not predict between frames")
         head = (f"{'scenario':<{w_sc}} {'wheel':<5} {'corr':>6} {'paper':>6} {'NRMSE':>6} | "
                 + (f"{'CAN':>6} {'ceil':>6} {'NRMSE':>6} | " if can else "")
                 + f"{'WDOpw':>6} {'NRMSE':>6} | {'WDOpm':>6} {'NRMSE':>6} | {'muMAE':>6} {'cover':>6} {'MAEall':>6}")
@@ -312,9 +319,10 @@ def target_summary(evals: Sequence[RunEvaluation]) -> dict:
         res["mu_mae_max"] = float(np.nanmax(maes)) if maes else math.nan
         if all(ev.can is not None for ev in paper_force):
             worst = min(((ev.metrics[w]["can_corr"], ev.metrics[w]["can_ceiling"], ev.scenario, w)
-                         for ev in paper_force for w in WHEELS), key=lambda c: c[0])
+                         for ev in paper_force for w in WHEELS),
+                        key=lambda c: c[0] if math.isfinite(c[0]) else -math.inf)
             res["can_corr_min"], res["can_ceiling_at_min"], res["can_worst"] = worst[0], worst[1], f"{worst[2]} {worst[3]}"
-            res["can_ceiling_min"] = float(min(ev.metrics[w]["can_ceiling"] for ev in paper_force for w in WHEELS))
+            res["can_ceiling_min"] = float(np.nanmin([ev.metrics[w]["can_ceiling"] for ev in paper_force for w in WHEELS]))
             res["can_mu_mae_max"] = float(np.nanmax([ev.metrics[w]["can_mu_mae"] for ev in paper_force for w in WHEELS]))
     if paper_mass:
         res["mass_err_pct_max"] = float(max(abs(ev.metrics["vehicle"]["mass_err_pct"]) for ev in paper_mass))

@@ -35,7 +35,7 @@ _VALUE = {"t_us": _INT, "id": _INT, "ext": _BOOL, "rtr": _BOOL, "err": _BOOL, "f
 
 def _frame_pattern() -> re.Pattern:
     parts = FRAME_TEXT.split("%s")
-    if len(parts) != len(FRAME_KEYS) + 1 or set(_VALUE) != set(FRAME_KEYS):
+    if len(parts) != len(FRAME_KEYS) + 1 or tuple(_VALUE) != FRAME_KEYS:  # the reader unpacks by position
         raise RuntimeError("recorder.FRAME_TEXT and the frame reader's pattern disagree")
     text = re.escape(parts[0]) + "".join(_VALUE[k] + re.escape(p) for k, p in zip(FRAME_KEYS, parts[1:]))
     return re.compile(text.encode())

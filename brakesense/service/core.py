@@ -215,21 +215,22 @@ class InputAggregator:
             i = _W[k]
             if t <= u[i]:
                 om[k] = v[i]
-                age[k] = (t - stamp[i]) * 1e-6
+                a = t - stamp[i]
+                age[k] = a * 1e-6 if a > 0 else 0.0  # never negative (a frame stamped ahead of a stepped-back clock)
             else:
                 om[k] = NAN
                 wheels_fresh = False
         if c[_VX]:
             s.vx_mps = v[_VX] if t <= u[_VX] else NAN
-            s.vx_age_s = (t - stamp[_VX]) * 1e-6
+            a = t - stamp[_VX]
+            s.vx_age_s = a * 1e-6 if a > 0 else 0.0
         elif not wheels_fresh:
             s.vx_mps = NAN
-        elif bad_wheels and bad_wheels != 15:
-            s.vx_mps = max(om[k] for k in range(4) if not bad_wheels >> k & 1) * self.r_eff
-            s.vx_age_s = age[0]
-        else:
-            s.vx_mps = max(om) * self.r_eff
-            s.vx_age_s = age[0]
+        else:  # the fastest plausible wheel, with that wheel's age
+            j = max((k for k in range(4) if not bad_wheels >> k & 1), key=om.__getitem__) \
+                if bad_wheels and bad_wheels != 15 else max(range(4), key=om.__getitem__)
+            s.vx_mps = om[j] * self.r_eff
+            s.vx_age_s = age[j]
         s.ax_mps2 = (v[_AX] if t <= u[_AX] else NAN) if c[_AX] else 0.0
         s.ay_mps2 = (v[_AY] if t <= u[_AY] else NAN) if c[_AY] else 0.0
         s.yaw_rate_radps = (v[_YAW] if t <= u[_YAW] else NAN) if c[_YAW] else 0.0

@@ -23,7 +23,8 @@ also the MCAP log time in ns):
 ``/can/rx``                every frame the service received (id, ext, rtr, err, dlc, data hex)
 ``/can/tx``                every frame it sent
 ``/brakesense/time``       data-time advances during bus silence (replay needs them)
-``/brakesense/inputs``     the estimator's input each tick (SI units, NaN -> null) and the stale mask
+``/brakesense/inputs``     the estimator's input values each tick (SI units, NaN -> null) and the stale mask
+                           (not the held values' ages: they follow from the ``/can/rx`` frames' times)
 ``/brakesense/estimate``   the estimate each tick
 ``/brakesense/diagnostics`` loop health once a second (ticks, lateness, frame errors, drops)
 ``/brakesense/health``     every status cycle (data time): bad frames per kind, missed frames, bus state,

@@ -116,7 +116,9 @@ def sensor_frames(result, config=None, *, cycles_ms: dict[str, float] | None = N
                 init = getattr(init, "value", init)
                 lists.append([init] * n)
         enc = mc.encode_tuple
-        stamps = (np.round((t0_s + t_nom) * 1e6).astype(np.int64) + TX_DELAY_US).tolist()
+        # stamped at the instant of the sample it carries (for a cycle that is not a multiple of dt, t_nom falls
+        # between samples and k rounds it to one)
+        stamps = (np.round((t0_s + t[k]) * 1e6).astype(np.int64) + TX_DELAY_US).tolist()
         cid, ext = msg.frame_id, bool(msg.is_extended_frame)
         for j, row in enumerate(zip(*lists)):
             frames.append(Frame(stamps[j], cid, enc(*row), ext))
