@@ -144,6 +144,8 @@ def test_candump_line_helpers():
     f = Frame(12_345_678, 0x1ABCDE0, b"\x01\x02", True)
     assert candump_line(f, "vcan0") == "(12.345678) vcan0 01ABCDE0#0102"
     assert parse_candump_line(candump_line(f)) == f
+    remote = Frame(2_000_001, 0x123, b"", False, True)
+    assert candump_line(remote) == "(2.000001) can0 123#R" and parse_candump_line(candump_line(remote)) == remote
     assert parse_candump_line("garbage") is None
     assert parse_candump_line("(1.000000) can0 351#") == Frame(1_000_000, 0x351, b"")
 

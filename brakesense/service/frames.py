@@ -95,10 +95,18 @@ def candump_frame(ts: str, ident: str, data: str) -> Frame:
     return Frame(t_us, can_id & 0x1FFFFFFF, bytes.fromhex(data), len(ident) > 3, False, False, False)
 
 
+_CANDUMP_REMOTE = re.compile(r"\((\d+\.\d+)\) \S+ ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#R\d?(?: [TR])?")
+
+
 def parse_candump_line(line: str) -> Frame | None:
-    """Inverse of :func:`candump_line` for data frames; ``None`` for anything else (blank, remote, CAN FD,
+    """Inverse of :func:`candump_line` (data and remote frames); ``None`` for anything else (blank, CAN FD,
     unparsable: :func:`brakesense.replay.readers.read_frames` reads those through python-can)."""
-    m = CANDUMP_PLAIN.fullmatch(line.strip())
-    if m is None or len(m[3]) & 1:
-        return None
-    return candump_frame(*m.groups())
+    text = line.strip()
+    m = CANDUMP_PLAIN.fullmatch(text)
+    if m is not None and not len(m[3]) & 1:
+        return candump_frame(*m.groups())
+    m = _CANDUMP_REMOTE.fullmatch(text)
+    if m is not None:
+        f = candump_frame(m[1], m[2], "")
+        return f._replace(is_remote=True) if not f.is_error else f
+    return None
