@@ -131,7 +131,11 @@ def test_bad_config_says_what_is_allowed(kw):
 
 
 def test_proportional_weighting_needs_no_error_model():
-    ForceBalanceConfig(weighting="proportional", mu_rel_sigma=0.0, fz_rel_sigma=0.0, slip_sigma=0.0)
+    fb = balance(weighting="proportional", mu_rel_sigma=0.0, fz_rel_sigma=0.0, slip_sigma=0.0)
+    fx = [-1000.0, -1000.0, -500.0, -500.0]
+    r = fb.scale(fx, 1500.0, 20.0, [1000.0] * 4, [1.0] * 4)  # sensitivities given, not read
+    assert r == pytest.approx((1500.0 * -2.0 + DRAG_20) / -3000.0)
+    assert fx == pytest.approx([-1000.0 * r, -1000.0 * r, -500.0 * r, -500.0 * r])
 
 
 def test_unknown_weighting_lists_the_choices():

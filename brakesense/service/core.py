@@ -226,9 +226,12 @@ class InputAggregator:
             s.vx_age_s = a * 1e-6 if a > 0 else 0.0
         elif not wheels_fresh:
             s.vx_mps = NAN
-        else:  # the fastest plausible wheel, with that wheel's age
-            j = max((k for k in range(4) if not bad_wheels >> k & 1), key=om.__getitem__) \
-                if bad_wheels and bad_wheels != 15 else max(range(4), key=om.__getitem__)
+        else:  # the fastest plausible wheel (all four if none is), with that wheel's age
+            skip = bad_wheels if bad_wheels != 15 else 0
+            j = -1
+            for k in range(4):
+                if not skip >> k & 1 and (j < 0 or om[k] > om[j]):
+                    j = k
             s.vx_mps = om[j] * self.r_eff
             s.vx_age_s = age[j]
         s.ax_mps2 = (v[_AX] if t <= u[_AX] else NAN) if c[_AX] else 0.0
