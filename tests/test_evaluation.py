@@ -249,6 +249,16 @@ def test_mass_scenario_converges_within_1_percent():
     assert not ev.has_braking
 
 
+@needs_model
+def test_sensor_seed_redraws_the_noise_of_the_same_manoeuvre():
+    (a,) = evaluate(["fig12_mass_1980"], with_baseline=False)
+    (b,) = evaluate(["fig12_mass_1980"], with_baseline=False, sensor_seed=a.result.spec.sensors.seed + 1)
+    assert b.result.spec.sensors.seed == a.result.spec.sensors.seed + 1
+    np.testing.assert_array_equal(a.result.truth["vx_mps"], b.result.truth["vx_mps"])  # the same manoeuvre
+    assert not np.array_equal(a.result.sensors["defl_m"], b.result.sensors["defl_m"])  # another noise draw
+    assert abs(b.metrics["vehicle"]["mass_err_pct"]) < 1.0
+
+
 @functools.lru_cache(maxsize=1)
 def _fig15():
     return evaluate(["fig15_split_mu_07_05"], with_baseline=False, via_can=True)[0]

@@ -140,16 +140,17 @@ def test_trigger_at_0p97_v0_and_back_to_back_windows():
     assert avg.triggered
 
 
-def test_default_trigger_at_0p99_v0_and_last_window_above_7kph():
+def test_default_trigger_at_0p99_v0_and_last_window_above_10kph():
     # brakesense's defaults: 0.99 V0 = 19.8 reached at t = 0.2/4.3 = 0.046512 s -> counted from 0.047, ends 0.066
     dt = 0.001
     cfg = FrictionWindowConfig(decel_source="vx")
-    assert (cfg.trigger_ratio, cfg.v_emit_mps) == (0.99, pytest.approx(7.0 * KPH))
+    assert (cfg.trigger_ratio, cfg.v_emit_mps) == (0.99, pytest.approx(10.0 * KPH))
     wins = drive(BrakeWindowAverager(dt, cfg), dt, 0.3, lambda t: 20.0 - 4.3 * t)
     assert wins[0][0] == pytest.approx(0.066)
-    slow = drive(BrakeWindowAverager(dt, cfg), dt, 1.0, lambda t: max(8.0 * KPH - 2.0 * t, 0.0))
-    v = lambda t: max(8.0 * KPH - 2.0 * t, 0.0)
-    assert slow and all(v(w[0]) > 7.0 * KPH for w in slow)
+    slow = drive(BrakeWindowAverager(dt, cfg), dt, 1.0, lambda t: max(11.0 * KPH - 2.0 * t, 0.0))
+    v = lambda t: max(11.0 * KPH - 2.0 * t, 0.0)
+    assert slow and all(v(w[0]) > 10.0 * KPH for w in slow)
+    assert v(slow[-1][0]) < 10.0 * KPH + 2.0 * cfg.window_s  # the last window is the last one above 10 km/h
     assert FrictionWindowConfig.paper(window_s=0.01) == FrictionWindowConfig(trigger_ratio=0.97, v_emit_mps=5.0 * KPH,
                                                                              window_s=0.01)
 

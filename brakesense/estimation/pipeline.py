@@ -46,7 +46,7 @@ Modes (:class:`Mode`, one per tick, first match wins):
   friction window is dropped; mass and the held mu carry on.
 * ``INACTIVE_STEERING``: |SWA| > 20 deg. No friction sampling; if braking the force is still computed
   (best effort) but ``fx_valid`` is False.
-* ``BRAKE_LOW_SPEED``: braking at V_x <= ``v_emit_mps`` (7 km/h; no new friction windows; slip guard below 0.5 m/s).
+* ``BRAKE_LOW_SPEED``: braking at V_x <= ``v_emit_mps`` (10 km/h; no new friction windows; slip guard below 0.5 m/s).
 * ``BRAKE_ESTIMATING``: braking, V_x < trigger_ratio V0 reached (0.99; paper 0.97): windows accumulate, mu
   updates every window.
 * ``BRAKE_WAIT_TRIGGER``: braking, V0 latched, V_x still >= trigger_ratio V0 (force uses held/prior mu).
@@ -192,8 +192,8 @@ class EstimatorConfig:
         """The paper's estimators without brakesense's additions to them: no speed, slip or friction filter, no
         load-transfer dynamics or measured corner loads, no force balance, mass updated at any acceleration below
         10 km/h, Algorithm 2's windows from 0.97 V0 down to 5 km/h. For comparisons and for checking the
-        equations. The shipped model was trained on windows from 0.99 V0 down to 7 km/h, which contain the
-        paper's except those between 5 and 7 km/h. What stays: the window deceleration from the
+        equations. The shipped model was trained on windows from 0.99 V0 down to 10 km/h, which contain the
+        paper's except those between 5 and 10 km/h. What stays: the window deceleration from the
         accelerometer (``FrictionWindowConfig.decel_source``, which the shipped model was trained with), the
         friction bound before the first window, the plausibility checks and ``Fx <= 0`` while braking."""
         kw = dict(vx_filter_tau_s=0.0, slip_filter_q_per_s=0.0, mu_filter_tau_s=0.0,

@@ -41,6 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--can-cycle", action="append", metavar="MESSAGE=MS", default=[],
                    help="send this input message every MS milliseconds on the CAN path instead of its DBC cycle "
                         "time, e.g. ESC_WheelSpeeds=5; repeatable")
+    p.add_argument("--sensor-seed", type=int, metavar="N",
+                   help="draw the sensor noise of every run from seed N instead of the scenario's (the same "
+                        "manoeuvres with another noise draw)")
     p.add_argument("--paper", action="store_true",
                    help="the paper's estimators without brakesense's filters, load dynamics, corner loads and "
                         "force balance (EstimatorConfig.paper())")
@@ -73,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         evals = evaluate(scenarios, model_path=args.model, tire_map_path=args.tire_map,
                          with_baseline=not args.no_baseline, config=EstimatorConfig.paper() if args.paper else None,
-                         via_can=not args.no_can, can_cycles_ms=cycles)
+                         via_can=not args.no_can, can_cycles_ms=cycles, sensor_seed=args.sensor_seed)
     except (FrictionModelError, TireMapError) as exc:
         raise ConfigError(str(exc)) from exc
     if args.json:

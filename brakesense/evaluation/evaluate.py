@@ -199,9 +199,13 @@ def _mass(t_s: np.ndarray, est: dict[str, np.ndarray], mass_true: float) -> tupl
 def evaluate(scenarios: Sequence[str | Path] | None = None, model_path=None, tire_map_path=None,
              source: Callable = samples_from_sim, progress: bool = False, with_baseline: bool = True,
              config: EstimatorConfig | None = None, via_can: bool = False, can_config=None,
-             can_cycles_ms: dict[str, float] | None = None) -> list[RunEvaluation]:
+             can_cycles_ms: dict[str, float] | None = None, sensor_seed: int | None = None) -> list[RunEvaluation]:
     """Simulate the scenarios (default :func:`default_scenarios`) and evaluate every run (``via_can``: also
-    through the CAN frames, :mod:`brakesense.evaluation.can_path`)."""
+    through the CAN frames, :mod:`brakesense.evaluation.can_path`); ``sensor_seed``: draw every run's sensor
+    noise from this seed instead of its scenario's (the same manoeuvre with other noise: how much a figure owes
+    to one draw)."""
+    from dataclasses import replace
+
     from brakesense.sim.engine import simulate
     from brakesense.sim.scenario import load_scenario
 
@@ -209,6 +213,8 @@ def evaluate(scenarios: Sequence[str | Path] | None = None, model_path=None, tir
     results, labels = [], []
     for sc in scenarios:
         runs = load_scenario(sc)
+        if sensor_seed is not None:
+            runs = [replace(r, sensors=replace(r.sensors, seed=sensor_seed)) for r in runs]
         label = Path(str(sc)).stem
         # one simulate() call per scenario file: the simulator seeds a run's sensor noise with (scenario
         # seed, index of the run in the call), so this keeps a scenario's data independent of which other
