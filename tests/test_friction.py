@@ -150,7 +150,7 @@ def test_default_trigger_at_0p99_v0_and_last_window_above_10kph():
     slow = drive(BrakeWindowAverager(dt, cfg), dt, 1.0, lambda t: max(11.0 * KPH - 2.0 * t, 0.0))
     v = lambda t: max(11.0 * KPH - 2.0 * t, 0.0)
     assert slow and all(v(w[0]) > 10.0 * KPH for w in slow)
-    assert v(slow[-1][0]) < 10.0 * KPH + 2.0 * cfg.window_s  # the last window is the last one above 10 km/h
+    assert v(slow[-1][0]) < 10.0 * KPH + 2.0 * cfg.window_s  # and the last one: the next ends 2 m/s^2 x 20 ms lower
     assert FrictionWindowConfig.paper(window_s=0.01) == FrictionWindowConfig(trigger_ratio=0.97, v_emit_mps=5.0 * KPH,
                                                                              window_s=0.01)
 

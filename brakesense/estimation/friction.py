@@ -191,12 +191,12 @@ class FrictionWindowConfig:
     v_floor_mps: float = 1.0 * KPH  # samples count only above this speed (eq. 15)
     # A completed window is output only above this speed (Alg. 2 line 14; paper: 5 km/h). ABS hands the
     # wheels back to the driver at ~5 km/h (the simulator's: 5.4 km/h) and the locked wheels that follow run on
-    # the last friction. Below ~10 km/h the wheel-speed noise (~0.015 m/s: 0.5 % slip at 10 km/h) is a third of a 1.5 % slip:
-    # a wheel that the rear axle's select-low keeps below its peak, whose friction the network can only guess
-    # from that slip, read 0.5 as 0.6-0.65 there, and its locked wheel after the hand-over 20 % too strong.
-    # 10 km/h (model retrained on the windows above it) against 7 km/h: the unseen 0.8/0.2 road's RR 0.72 ->
-    # 0.85, the paper's scenarios' worst wheel 0.950 -> 0.953 (``brakesense evaluate --no-can``). The shipped
-    # model is trained on the windows above it.
+    # the last friction. Below ~10 km/h the wheel-speed noise (~0.015 m/s, 0.5 % of slip at 10 km/h) is a third
+    # of a 1.5 % slip and more: a wheel that the rear axle's select-low keeps below its peak, whose friction the
+    # network can only guess from that slip, is read well above its friction there, and the locked wheel after
+    # the hand-over then runs too strong. 10 km/h (model retrained on the windows above it) against 7 km/h: the
+    # unseen 0.8/0.2 road's RR 0.72 -> 0.85, the paper's scenarios' worst wheel 0.950 -> 0.953
+    # (``brakesense evaluate --no-can``).
     v_emit_mps: float = 10.0 * KPH
     relatch_v0_each_window: bool = False  # True: literal Alg. 2 line 18 (V0 re-latched after every window)
     # Where the window's mean deceleration comes from. "vx": Alg. 2 lines 8-10 / eq. 15, the mean of
