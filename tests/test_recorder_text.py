@@ -44,8 +44,8 @@ def expected(rec: tuple) -> str:
     return dumps_null(_to_json(rec)[2])
 
 
-def in_record(t, scalars, om, brake_on, bp, defl, stale):
-    return ("in", t, *scalars, om, brake_on, bp, defl, stale)
+def in_record(t, scalars, om, brake_on, bp, defl, stale, valid=True, vx_age=0.0, om_age=(0.0, 0.0, 0.0, 0.0)):
+    return ("in", t, *scalars, om, brake_on, bp, defl, valid, vx_age, list(om_age), stale)
 
 
 def est_record(t, state, mass, flags4, v0, lists):
@@ -55,9 +55,10 @@ def est_record(t, state, mass, flags4, v0, lists):
 
 @settings(max_examples=300, deadline=None)
 @given(t=st.integers(0, 1 << 50), scalars=st.lists(NUMBERS, min_size=5, max_size=5), om=FOUR, brake_on=st.booleans(),
-       bp=FLOATS, defl=st.lists(NUMBERS, min_size=4, max_size=4), stale=st.integers(0, 63))
-def test_inputs_text_is_json_dumps_with_null(t, scalars, om, brake_on, bp, defl, stale):
-    rec = in_record(t, scalars, om, brake_on, bp, defl, stale)
+       bp=FLOATS, defl=st.lists(NUMBERS, min_size=4, max_size=4), stale=st.integers(0, 63), valid=st.booleans(),
+       vx_age=FLOATS, om_age=FOUR)
+def test_inputs_text_is_json_dumps_with_null(t, scalars, om, brake_on, bp, defl, stale, valid, vx_age, om_age):
+    rec = in_record(t, scalars, om, brake_on, bp, defl, stale, valid, vx_age, om_age)
     text = inputs_text(rec)
     assert text == expected(rec)
     assert record_text(rec) == ("in", t, text)
@@ -133,7 +134,8 @@ def _records():
     for k, f in enumerate(frames):
         recs.append(("rx", f))
         om = [10.0 + k / 7, NAN if k % 11 == 0 else 10.1, 10.2, INF if k % 13 == 0 else 10.3]
-        recs.append(("in", f.t_us, 27.7 + k / 3, -0.5, 0.1, NAN, 0.0, om, k % 2 == 0, 1e5 / 3, [0.01] * 4, k % 64))
+        recs.append(in_record(f.t_us, [27.7 + k / 3, -0.5, 0.1, NAN, 0.0], om, k % 2 == 0, 1e5 / 3, [0.01] * 4, k % 64,
+                              k % 17 != 0, (k % 10) * 1e-3, [(k % 10) * 1e-3, 0.001, 0.0, 0.009]))
         lists = ([0.5, NAN, 0.3, 0.2], [True, False, True, True], [0.01, INF, 0.02, 0.03], [0.5, 1.0, 0.3, 0.2],
                  [-3000.5, -2999.25, -1500.125, -1499.0], [True] * 4, [5000.0, 5001.0, 4000.0, 3999.0],
                  [-0.05, -0.04, NAN, -0.02], [1, 0, 8, 9])

@@ -16,14 +16,14 @@ import can
 import numpy as np
 import pytest
 
-from brakesense.estimation import ConstantFriction
+from brakesense.estimation import ConstantFriction, run_offline
 from brakesense.estimation.pipeline import Mode
 from brakesense.service.config import config_from_dict, load_config
-from brakesense.service.core import MAX_GAP_S, ServiceCore, run_frames
+from brakesense.service.core import MAX_GAP_S, ServiceCore, build_estimator, run_frames
 from brakesense.service.frames import Advance, Frame
 from brakesense.service.live import LiveService
 from brakesense.service.outputs import OutputDecoder, RecorderState, ServiceState
-from brakesense.service.recorder import McapRecorder, iter_messages, read_frames
+from brakesense.service.recorder import McapRecorder, iter_messages, read_frames, read_inputs
 from brakesense.sim.engine import simulate
 from brakesense.sim.scenario import scenario_runs
 from brakesense.sim.traffic import sensor_frames
@@ -358,6 +358,12 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
     est = [d for _, _, d in iter_messages(files[0], {"/brakesense/estimate"})]
     assert est[0]["v0_mps"] is None and isinstance(est[-1]["mass_kg"], float)
     assert {"state_name", "mu", "fx_N"} <= set(est[0])
+    # 5) the recorded inputs, held values with their ages, give the recorded estimates offline, bit for bit
+    inputs = read_inputs(files[0])
+    assert len(inputs.t_s) == n_ticks and inputs.samples["omega_age_s"].max() > 0.005  # 10 ms frames held
+    off = run_offline(build_estimator(cfg_v, ann=ConstantFriction(MU)), inputs.samples)
+    for key in ("fx_N", "mu", "slip", "fz_N", "mass_kg", "state"):
+        np.testing.assert_array_equal(off[key], np.array([d[key] for d in est], dtype=float), err_msg=key)
 
 
 # --- recorder -------------------------------------------------------------------------------------------

@@ -504,7 +504,8 @@ class ServiceCore:
                 sink(t, s, e)
             if rec_in:
                 rec.put(("in", t, s.vx_mps, s.ax_mps2, s.ay_mps2, s.yaw_rate_radps, s.swa_rad, list(s.omega_radps),
-                         s.brake_on, s.brake_pressure_Pa, list(s.deflection_m), mask))
+                         s.brake_on, s.brake_pressure_Pa, list(s.deflection_m), s.brake_valid, s.vx_age_s,
+                         list(s.omega_age_s), mask))
             if rec_est:
                 rec.put(("est", t, int(e.state), e.mass_kg, e.mass_valid, e.mass_active, e.brake_active,
                          e.window_ready, e.v0_mps, e.mu.tolist(), e.mu_valid.tolist(), e.mu_age_s.tolist(),

@@ -23,8 +23,9 @@ also the MCAP log time in ns):
 ``/can/rx``                every frame the service received (id, ext, rtr, err, dlc, data hex)
 ``/can/tx``                every frame it sent
 ``/brakesense/time``       data-time advances during bus silence (replay needs them)
-``/brakesense/inputs``     the estimator's input values each tick (SI units, NaN -> null) and the stale mask
-                           (not the held values' ages: they follow from the ``/can/rx`` frames' times)
+``/brakesense/inputs``     the estimator's input each tick, every SensorSample field (SI units, NaN -> null,
+                           held values with their ages) and the stale mask: :func:`read_inputs` gives them
+                           back for :func:`~brakesense.estimation.run_offline`, which then gives the estimates
 ``/brakesense/estimate``   the estimate each tick
 ``/brakesense/diagnostics`` loop health once a second (ticks, lateness, frame errors, drops)
 ``/brakesense/health``     every status cycle (data time): bad frames per kind, missed frames, bus state,
@@ -43,7 +44,10 @@ import struct
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from brakesense.service.frames import Advance, Frame
 from brakesense.service.outputs import RecorderState
@@ -58,12 +62,16 @@ FRAME_SCHEMA = {"title": "brakesense.CanFrame", "type": "object", "properties": 
     "err": {"type": "boolean"}, "fd": {"type": "boolean"}, "dlc": {"type": "integer"},
     "data": {"type": "string", "description": "hex"}}}
 TIME_SCHEMA = {"title": "brakesense.TimeAdvance", "type": "object", "properties": {"t_us": {"type": "integer"}}}
+# The SensorSample fields in their order (read_inputs turns a record back into one), then the stale mask.
 INPUT_KEYS = ("vx_mps", "ax_mps2", "ay_mps2", "yaw_rate_radps", "swa_rad", "omega_radps", "brake_on",
-              "brake_pressure_Pa", "deflection_m", "stale")
+              "brake_pressure_Pa", "deflection_m", "brake_valid", "vx_age_s", "omega_age_s", "stale")
 INPUT_SCHEMA = {"title": "brakesense.Inputs", "type": "object", "properties": {
     "t_us": {"type": "integer"}, "vx_mps": _NUM, "ax_mps2": _NUM, "ay_mps2": _NUM, "yaw_rate_radps": _NUM,
     "swa_rad": _NUM, "omega_radps": _ARR4, "brake_on": {"type": "boolean"}, "brake_pressure_Pa": _NUM,
-    "deflection_m": _ARR4, "stale": {"type": "integer", "description": "InputStale bitmask"}}}
+    "deflection_m": _ARR4, "brake_valid": {"type": "boolean"},
+    "vx_age_s": {**_NUM, "description": "how long ago the held vehicle speed was sampled [s]"},
+    "omega_age_s": {**_ARR4, "description": "how long ago each held wheel speed was sampled [s]"},
+    "stale": {"type": "integer", "description": "InputStale bitmask"}}}
 EST_KEYS = ("state", "mass_kg", "mass_valid", "mass_active", "brake_active", "window_ready", "v0_mps", "mu",
             "mu_valid", "mu_age_s", "mu_used", "fx_N", "fx_valid", "fz_N", "slip", "wheel_flags")
 EST_SCHEMA = {"title": "brakesense.Estimate", "type": "object", "properties": {
@@ -525,6 +533,41 @@ def read_frames(path: str | Path):
             yield frame_from_json(d)
         else:
             yield Advance(int(d["t_us"]))
+
+
+_WHEEL_INPUTS = ("omega_radps", "deflection_m", "omega_age_s")
+_LATER_INPUTS = ("brake_valid", "vx_age_s", "omega_age_s")  # recorded since 2026-12: older files lack them
+
+
+@dataclass
+class RecordedInputs:
+    """A recording's ``/brakesense/inputs`` (:func:`read_inputs`)."""
+
+    samples: dict[str, np.ndarray]  # run_offline's samples: SensorSample field -> [T] or [T, 4], null -> NaN
+    t_s: np.ndarray  # [T] data time of each tick [s]
+    stale: np.ndarray  # [T] the InputStale bitmask
+
+
+def read_inputs(path: str | Path) -> RecordedInputs:
+    """The estimator's inputs a recording holds, one row per tick: ``run_offline(estimator, r.samples)`` with
+    the estimator the service ran gives the recorded estimates, bit for bit (where the recorder dropped no
+    records: the diagnostics channel counts them). A recording made before the ages were recorded leaves them
+    out (run_offline then takes every value as sampled on its tick)."""
+    rows = [d for _topic, _t, d in iter_messages(path, {"/brakesense/inputs"})]
+    n = len(rows)
+    samples: dict[str, np.ndarray] = {}
+    for k in INPUT_KEYS:
+        if k == "stale":
+            continue
+        col = [d.get(k) for d in rows]
+        if k in _LATER_INPUTS and all(v is None for v in col):
+            continue
+        if k in ("brake_on", "brake_valid"):
+            samples[k] = np.array(col, dtype=bool)
+        else:  # None (JSON null) -> NaN
+            samples[k] = np.array(col, dtype=float).reshape((n, 4) if k in _WHEEL_INPUTS else (n,))
+    return RecordedInputs(samples, np.array([d["t_us"] for d in rows], dtype=np.int64) * 1e-6,
+                          np.array([d.get("stale", 0) for d in rows], dtype=np.int64))
 
 
 class SyncRecorder:
