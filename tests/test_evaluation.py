@@ -292,6 +292,19 @@ def test_evaluate_cli_json(capsys):
     assert data["fig12_mass_1780"]["vehicle"]["mass_true_kg"] == 1780.0
 
 
+@needs_model
+def test_evaluate_cli_sensor_seed(capsys):
+    from brakesense.cli import main
+
+    assert main(["evaluate", "--scenario", "fig12_mass_1780", "--json", "--sensor-seed", "3"]) == 0
+    seeded = json.loads(capsys.readouterr().out)["fig12_mass_1780"]["vehicle"]
+    assert main(["evaluate", "--scenario", "fig12_mass_1780", "--json"]) == 0
+    own = json.loads(capsys.readouterr().out)["fig12_mass_1780"]["vehicle"]
+    assert seeded["mass_est_kg"] != own["mass_est_kg"]  # another noise draw reached the estimator
+    assert main(["evaluate", "--scenario", "fig12_mass_1780", "--sensor-seed", "-1"]) == 2
+    assert "--sensor-seed -1" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("arg", ["ESC_WheelSpeeds", "ESC_WheelSpeeds=0", "=5", "ESC_WheelSpeeds=fast"])
 def test_evaluate_cli_bad_can_cycle_is_a_user_error(arg, capsys):
     from brakesense.cli import main

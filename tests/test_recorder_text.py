@@ -11,14 +11,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from brakesense.estimation import ConstantFriction, Estimator, run_offline
 from brakesense.replay.mcap_frames import read_mcap_frames
 from brakesense.replay.readers import ReadReport
 from brakesense.replay.recover import recover
 from brakesense.service.frames import Advance, Frame
+from brakesense.vehicle import VehicleParams
 from brakesense.service.recorder import (
     EST_KEYS,
     INPUT_KEYS,
     SyncRecorder,
+    _File,
     _to_json,
     dumps_null,
     estimate_text,
@@ -27,6 +30,7 @@ from brakesense.service.recorder import (
     iter_messages,
     json_template,
     read_frames,
+    read_inputs,
     record_text,
 )
 
@@ -190,6 +194,42 @@ def test_round_trip_through_every_reader(tmp_path):
     counts = recover(cut, fixed)
     assert counts["damaged"] and 0 < counts["messages"] < len(recs)
     assert [d for _t, _l, d in iter_messages(fixed)] == [d for _t, d in want[:counts["messages"]]]
+
+
+def test_read_inputs_gives_run_offline_samples_and_marks_breaks(tmp_path):
+    _frames, recs = _records()
+    ins = [r for r in recs if r[0] == "in"]
+    gap = ins[:150] + [("in", r[1] + 3_000_000, *r[2:]) for r in ins[150:]]  # data time jumps 3 s at row 150
+    path = tmp_path / "in.mcap"
+    _write(path, gap)
+    got = read_inputs(path)
+    assert list(got.samples) == list(INPUT_KEYS[:-1]) and got.samples["omega_age_s"].shape == (300, 4)
+    om = got.samples["omega_radps"]  # null (a NaN or inf recorded) -> NaN
+    np.testing.assert_array_equal(om[:2], [[10.0, NAN, 10.2, NAN], [10.0 + 1 / 7, 10.1, 10.2, 10.3]])
+    assert got.samples["brake_valid"].dtype == bool and not got.samples["brake_valid"][0]
+    assert got.breaks.tolist() == [150] and got.t_s[150] - got.t_s[149] == pytest.approx(3.001)
+    assert got.stale.tolist() == [r[-1] for r in ins]
+    run_offline(Estimator(VehicleParams(), ann=ConstantFriction(0.8)), got.samples)  # takes them as they are
+
+
+def test_read_inputs_of_an_older_recording_and_of_an_empty_one(tmp_path):
+    old = tmp_path / "old.mcap"  # input records from before brake_valid and the ages were recorded
+    f = _File(old, 64 * 1024, {})
+    for k in range(5):
+        f.write_text("in", 1000 * k, json.dumps({"vx_mps": 20.0, "ax_mps2": -3.0, "ay_mps2": 0.0, "yaw_rate_radps": 0.0,
+                                                  "swa_rad": 0.0, "omega_radps": [59.0] * 4, "brake_on": True,
+                                                  "brake_pressure_Pa": None, "deflection_m": [None] * 4,
+                                                  "stale": 0, "t_us": 1000 * k}))
+    f.close()
+    got = read_inputs(old)
+    assert not {"brake_valid", "vx_age_s", "omega_age_s"} & set(got.samples) and len(got.t_s) == 5
+    assert np.isnan(got.samples["brake_pressure_Pa"]).all() and got.breaks.size == 0
+    out = run_offline(Estimator(VehicleParams(), ann=ConstantFriction(0.8)), got.samples)
+    assert out["brake_active"].all()
+    empty = tmp_path / "empty.mcap"
+    _write(empty, [])
+    e = read_inputs(empty)
+    assert e.t_s.size == 0 and e.samples["omega_radps"].shape == (0, 4)
 
 
 # --- the MCAP writer ------------------------------------------------------------------------------------

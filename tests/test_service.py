@@ -23,7 +23,7 @@ from brakesense.service.core import MAX_GAP_S, ServiceCore, build_estimator, run
 from brakesense.service.frames import Advance, Frame
 from brakesense.service.live import LiveService
 from brakesense.service.outputs import OutputDecoder, RecorderState, ServiceState
-from brakesense.service.recorder import McapRecorder, iter_messages, read_frames, read_inputs
+from brakesense.service.recorder import EST_KEYS, McapRecorder, iter_messages, read_frames, read_inputs
 from brakesense.sim.engine import simulate
 from brakesense.sim.scenario import scenario_runs
 from brakesense.sim.traffic import sensor_frames
@@ -361,9 +361,12 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
     # 5) the recorded inputs, held values with their ages, give the recorded estimates offline, bit for bit
     inputs = read_inputs(files[0])
     assert len(inputs.t_s) == n_ticks and inputs.samples["omega_age_s"].max() > 0.005  # 10 ms frames held
+    assert len(inputs.breaks) == 0
     off = run_offline(build_estimator(cfg_v, ann=ConstantFriction(MU)), inputs.samples)
-    for key in ("fx_N", "mu", "slip", "fz_N", "mass_kg", "state"):
-        np.testing.assert_array_equal(off[key], np.array([d[key] for d in est], dtype=float), err_msg=key)
+    for key in EST_KEYS:  # every recorded field (JSON has null for NaN and inf)
+        o = np.asarray(off[key], dtype=float)
+        np.testing.assert_array_equal(np.where(np.isfinite(o), o, np.nan),
+                                      np.array([d[key] for d in est], dtype=float), err_msg=key)
 
 
 # --- recorder -------------------------------------------------------------------------------------------

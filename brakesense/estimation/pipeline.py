@@ -238,6 +238,8 @@ class SensorSample:
 
 
 SAMPLE_FIELDS = tuple(f.name for f in fields(SensorSample))
+SAMPLE_WHEEL_FIELDS = ("omega_radps", "deflection_m", "omega_age_s")  # [4] per sample, [T, 4] in run_offline
+SAMPLE_FLAG_FIELDS = ("brake_on", "brake_valid")  # booleans
 _OPTIONAL_FIELDS = ("brake_on", "brake_pressure_Pa", "deflection_m", "brake_valid", "vx_age_s", "omega_age_s")
 
 
@@ -721,8 +723,8 @@ def _columns(samples: Mapping[str, np.ndarray]) -> tuple[int, dict[str, list]]:
     n = len(np.asarray(samples["vx_mps"]))
     cols: dict[str, list] = {}
     for name in SAMPLE_FIELDS:
-        wheel = name in ("omega_radps", "deflection_m", "omega_age_s")
-        flag = name in ("brake_on", "brake_valid")
+        wheel = name in SAMPLE_WHEEL_FIELDS
+        flag = name in SAMPLE_FLAG_FIELDS
         if name in samples:
             a = np.asarray(samples[name], dtype=bool if flag else float)
         elif flag:
@@ -752,8 +754,9 @@ def _iter_samples(n: int, cols: dict[str, list]):
 def run_offline(estimator: Estimator, samples: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Loop :meth:`Estimator.step` over time series (replay, evaluation).
 
-    ``samples``: keys = :class:`SensorSample` field names, arrays ``[T]`` (``[T, 4]`` for ``omega_radps``
-    and ``deflection_m``); ``brake_on``, ``brake_pressure_Pa``, ``deflection_m`` and ``brake_valid`` may be left out.
+    ``samples``: keys = :class:`SensorSample` field names, arrays ``[T]`` (``[T, 4]`` for ``omega_radps``,
+    ``deflection_m`` and ``omega_age_s``); ``brake_on``, ``brake_pressure_Pa``, ``deflection_m``, ``brake_valid``
+    and the ages may be left out (off, NaN, NaN, valid, 0: every value sampled on its tick).
     Continues from the estimator's current state (call ``reset()`` first for a fresh run). Returns one array
     per :class:`Estimate` field: ``[T]`` or ``[T, 4]``; ``state`` as int8 :class:`Mode` values.
     """

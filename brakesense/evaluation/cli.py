@@ -72,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
         if path is not None and not path.is_file():
             raise ConfigError(f"{flag} {path}: no such file")
     cycles = _cycles(args.can_cycle)
+    if args.sensor_seed is not None and args.sensor_seed < 0:
+        raise ConfigError(f"--sensor-seed {args.sensor_seed}: a noise seed is a non-negative integer")
     scenarios = args.scenario or default_scenarios()
     try:
         evals = evaluate(scenarios, model_path=args.model, tire_map_path=args.tire_map,

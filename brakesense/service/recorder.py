@@ -49,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from brakesense.estimation.pipeline import SAMPLE_FIELDS, SAMPLE_FLAG_FIELDS, SAMPLE_WHEEL_FIELDS
 from brakesense.service.frames import Advance, Frame
 from brakesense.service.outputs import RecorderState
 
@@ -62,9 +63,9 @@ FRAME_SCHEMA = {"title": "brakesense.CanFrame", "type": "object", "properties": 
     "err": {"type": "boolean"}, "fd": {"type": "boolean"}, "dlc": {"type": "integer"},
     "data": {"type": "string", "description": "hex"}}}
 TIME_SCHEMA = {"title": "brakesense.TimeAdvance", "type": "object", "properties": {"t_us": {"type": "integer"}}}
-# The SensorSample fields in their order (read_inputs turns a record back into one), then the stale mask.
-INPUT_KEYS = ("vx_mps", "ax_mps2", "ay_mps2", "yaw_rate_radps", "swa_rad", "omega_radps", "brake_on",
-              "brake_pressure_Pa", "deflection_m", "brake_valid", "vx_age_s", "omega_age_s", "stale")
+# Every SensorSample field in its order (the core puts them so; read_inputs turns a record back into samples),
+# then the stale mask.
+INPUT_KEYS = (*SAMPLE_FIELDS, "stale")
 INPUT_SCHEMA = {"title": "brakesense.Inputs", "type": "object", "properties": {
     "t_us": {"type": "integer"}, "vx_mps": _NUM, "ax_mps2": _NUM, "ay_mps2": _NUM, "yaw_rate_radps": _NUM,
     "swa_rad": _NUM, "omega_radps": _ARR4, "brake_on": {"type": "boolean"}, "brake_pressure_Pa": _NUM,
@@ -535,8 +536,8 @@ def read_frames(path: str | Path):
             yield Advance(int(d["t_us"]))
 
 
-_WHEEL_INPUTS = ("omega_radps", "deflection_m", "omega_age_s")
 _LATER_INPUTS = ("brake_valid", "vx_age_s", "omega_age_s")  # recorded since 2026-12: older files lack them
+_ROWS_PER_PART = 65536
 
 
 @dataclass
@@ -546,28 +547,48 @@ class RecordedInputs:
     samples: dict[str, np.ndarray]  # run_offline's samples: SensorSample field -> [T] or [T, 4], null -> NaN
     t_s: np.ndarray  # [T] data time of each tick [s]
     stale: np.ndarray  # [T] the InputStale bitmask
+    breaks: np.ndarray  # indices i where tick i does not follow tick i - 1 (a data-time jump, lost records)
 
 
-def read_inputs(path: str | Path) -> RecordedInputs:
-    """The estimator's inputs a recording holds, one row per tick: ``run_offline(estimator, r.samples)`` with
-    the estimator the service ran gives the recorded estimates, bit for bit (where the recorder dropped no
-    records: the diagnostics channel counts them). A recording made before the ages were recorded leaves them
-    out (run_offline then takes every value as sampled on its tick)."""
-    rows = [d for _topic, _t, d in iter_messages(path, {"/brakesense/inputs"})]
-    n = len(rows)
-    samples: dict[str, np.ndarray] = {}
-    for k in INPUT_KEYS:
-        if k == "stale":
-            continue
-        col = [d.get(k) for d in rows]
-        if k in _LATER_INPUTS and all(v is None for v in col):
-            continue
-        if k in ("brake_on", "brake_valid"):
-            samples[k] = np.array(col, dtype=bool)
-        else:  # None (JSON null) -> NaN
-            samples[k] = np.array(col, dtype=float).reshape((n, 4) if k in _WHEEL_INPUTS else (n,))
-    return RecordedInputs(samples, np.array([d["t_us"] for d in rows], dtype=np.int64) * 1e-6,
-                          np.array([d.get("stale", 0) for d in rows], dtype=np.int64))
+def read_inputs(path: str | Path, tick_ms: float = 1.0) -> RecordedInputs:
+    """The estimator's inputs a recording holds, one row per tick (``tick_ms``: the service's tick). Fed to
+    :func:`~brakesense.estimation.run_offline`, a fresh estimator built like the service's
+    (:func:`~brakesense.service.core.build_estimator` with the recording's configuration) gives the recorded
+    estimates bit for bit, segment by segment: the service restarts its estimator after a jump in data time,
+    so reset it at each of ``breaks`` (also where the recorder lost records), and a rotated file's later parts
+    start from the state the previous part left. A recording made before the ages were recorded leaves them
+    and ``brake_valid`` out (run_offline then takes every value as sampled on its tick and the brake signals as
+    valid)."""
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in (*SAMPLE_FIELDS, "t_us", "stale")}
+    rows: list[dict] = []
+
+    def flush() -> None:  # rows -> arrays every _ROWS_PER_PART rows: an hour's file stays arrays, not objects
+        n = len(rows)
+        for k, out in parts.items():
+            col = [d.get(k) for d in rows]
+            if k in _LATER_INPUTS and all(v is None for v in col):
+                col = [[0.0] * 4] * n if k in SAMPLE_WHEEL_FIELDS else [0.0] * n  # not recorded: dropped below
+            if k in ("t_us", "stale"):
+                out.append(np.array([0 if v is None else v for v in col], dtype=np.int64))
+            elif k in SAMPLE_FLAG_FIELDS:
+                out.append(np.array(col, dtype=bool))
+            else:  # None (JSON null) -> NaN
+                out.append(np.array(col, dtype=float).reshape((n, 4) if k in SAMPLE_WHEEL_FIELDS else (n,)))
+        seen.update(k for k in _LATER_INPUTS if any(k in d for d in rows))
+        rows.clear()
+
+    seen: set[str] = set()
+    for _topic, _t, d in iter_messages(path, {"/brakesense/inputs"}):
+        rows.append(d)
+        if len(rows) >= _ROWS_PER_PART:
+            flush()
+    flush()
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    t = cat.pop("t_us")
+    stale = cat.pop("stale")
+    samples = {k: v for k, v in cat.items() if k not in _LATER_INPUTS or k in seen}
+    breaks = np.flatnonzero(np.diff(t) != int(round(tick_ms * 1000))) + 1
+    return RecordedInputs(samples, t * 1e-6, stale, breaks)
 
 
 class SyncRecorder:
