@@ -305,3 +305,27 @@ def test_decel_source_mismatch_between_model_and_estimator_is_refused(tmp_path):
     with pytest.raises(FrictionModelError, match="decel_source='vx'"):
         Estimator(load_vehicle(), EstimatorConfig(), model_path=p)
     Estimator(load_vehicle(), EstimatorConfig(friction=FrictionWindowConfig(decel_source="vx")), model_path=p)
+
+
+def test_window_limits_the_model_was_trained_on_are_checked(tmp_path, caplog):
+    from brakesense.estimation import Estimator, EstimatorConfig
+    from brakesense.vehicle import load_vehicle
+
+    trained = {"brakesense.trigger_ratio": "0.99", "brakesense.v_emit_mps": repr(10.0 * KPH)}
+    p = make_friction_onnx(tmp_path / "m.onnx", random_weights(1), default_metadata(**trained))
+    assert FrictionANN(p).trigger_ratio == 0.99 and FrictionANN(p).v_emit_mps == pytest.approx(10.0 * KPH)
+    with caplog.at_level("WARNING", logger="brakesense.estimation.pipeline"):
+        Estimator(load_vehicle(), EstimatorConfig(), model_path=p)  # the defaults: what it was trained on
+        assert not caplog.records
+        Estimator(load_vehicle(), EstimatorConfig.paper(), model_path=p)  # runs, and says so
+    assert "from 0.99 V0 down to 10 km/h" in caplog.text and "0.97 V0 down to 5 km/h" in caplog.text
+    bad = make_friction_onnx(tmp_path / "bad.onnx", random_weights(1),
+                             default_metadata(**{"brakesense.v_emit_mps": "fast"}))
+    with pytest.raises(FrictionModelError, match="v_emit_mps' must be a non-negative number"):
+        FrictionANN(bad)
+
+
+def test_the_shipped_model_records_the_windows_it_was_trained_on():
+    ann = FrictionANN()
+    cfg = FrictionWindowConfig()
+    assert (ann.trigger_ratio, ann.v_emit_mps) == (cfg.trigger_ratio, cfg.v_emit_mps)

@@ -71,6 +71,9 @@ ONNX contract (one file for the four wheels; the training engineer exports to th
     ``"0.02"``; the estimator refuses a model whose window differs from its configuration.
   - ``brakesense.v0_mode`` (optional, default ``"brake_onset"``): ``"brake_onset"`` or ``"per_window"``
     (``relatch_v0_each_window``); must match the estimator configuration.
+  - ``brakesense.trigger_ratio``, ``brakesense.v_emit_mps`` (optional): the windows the training data came
+    from (``FrictionWindowConfig.trigger_ratio`` / ``v_emit_mps``); an estimator configured otherwise runs, and
+    logs a warning: its network then reads windows of a part of the braking it was not trained on.
   - ``brakesense.contract`` (optional): ``"friction-ann/1"``; ``brakesense.wheels``: ``"FL,FR,RL,RR"``;
     anything else (vehicle, data set, date) is kept in :attr:`FrictionANN.metadata`.
 
@@ -97,6 +100,8 @@ META_NORMALISATION = "brakesense.normalisation"
 META_WINDOW = "brakesense.window_s"
 META_V0_MODE = "brakesense.v0_mode"
 META_DECEL = "brakesense.decel_source"
+META_TRIGGER = "brakesense.trigger_ratio"
+META_V_EMIT = "brakesense.v_emit_mps"
 DECEL_SOURCES = ("ax", "vx")
 META_CONTRACT = "brakesense.contract"
 META_WHEELS = "brakesense.wheels"
@@ -418,6 +423,8 @@ class FrictionANN:
         if self.decel_source not in DECEL_SOURCES:
             raise FrictionModelError(f"{self.path}: '{META_DECEL}' must be one of {DECEL_SOURCES}, "
                                      f"got {self.decel_source!r}")
+        self.trigger_ratio = self._optional_number(meta, META_TRIGGER)
+        self.v_emit_mps = self._optional_number(meta, META_V_EMIT)
         self.x = np.zeros((4, 4), dtype=np.float32)  # preallocated input, filled in place
         self._x_flat = self.x.reshape(-1)
         first = self.session.run(["mu"], {"x": self.x})[0]  # warm-up (first run allocates) and shape check
@@ -448,6 +455,17 @@ class FrictionANN:
         out = outputs[names.index("mu")]
         if out.type != "tensor(float)":
             raise FrictionModelError(f"{self.path}: output 'mu' must be float32, got {out.type}")
+
+    def _optional_number(self, meta: dict[str, str], key: str) -> float | None:
+        if key not in meta:
+            return None
+        try:
+            v = float(meta[key])
+        except ValueError:
+            v = math.nan
+        if not (math.isfinite(v) and v >= 0):
+            raise FrictionModelError(f"{self.path}: '{key}' must be a non-negative number, got {meta[key]!r}")
+        return v
 
     def _parse_metadata(self, meta: dict[str, str]) -> tuple[FrictionFeatures, float, str]:
         if META_NORMALISATION not in meta or META_WINDOW not in meta:

@@ -67,6 +67,7 @@ the current bitmasks (bit i = wheel i).
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
@@ -94,8 +95,9 @@ from brakesense.estimation.load_transfer import LoadTransfer
 from brakesense.estimation.mass import MassConfig, MassEstimator
 from brakesense.estimation.plausibility import PlausibilityConfig, WheelPlausibility
 from brakesense.estimation.tire_map import DEFAULT_MAP_PATH, TireMap
-from brakesense.vehicle import BAR, G, VehicleParams
+from brakesense.vehicle import BAR, KPH, G, VehicleParams
 
+log = logging.getLogger(__name__)
 NAN = math.nan
 INF = math.inf
 # Below eq. 2's speed guard (the last ~0.2 m/s of a stop, ~25 ms at 0.8 g) the filtered slip goes to 0 over this
@@ -384,6 +386,16 @@ class Estimator:
             raise FrictionModelError(
                 f"friction model was trained with V0 mode '{mode}' but the estimator uses '{cfg.v0_mode}' "
                 f"(FrictionWindowConfig.relatch_v0_each_window); make them agree or retrain with `brakesense train`")
+        # Other window limits still give windows the network can read (EstimatorConfig.paper() runs the paper's
+        # on the shipped model, for comparison), so a mismatch is said, not refused.
+        trig, v_emit = getattr(ann, "trigger_ratio", None), getattr(ann, "v_emit_mps", None)
+        if (trig is not None and abs(trig - cfg.trigger_ratio) > 1e-9) or (
+                v_emit is not None and abs(v_emit - cfg.v_emit_mps) > 1e-9):
+            log.warning("friction model was trained on windows from %s V0 down to %s km/h, the estimator takes "
+                        "them from %g V0 down to %.3g km/h: its friction comes from windows it was not trained on "
+                        "(retrain with `brakesense train` for this configuration)",
+                        "?" if trig is None else f"{trig:g}", "?" if v_emit is None else f"{v_emit / KPH:.3g}",
+                        cfg.trigger_ratio, cfg.v_emit_mps / KPH)
 
     def reset(self) -> None:
         """Forget everything (mass back to nominal, no friction estimate, tick counter 0)."""

@@ -90,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
     if args.epochs < 1:
         raise ConfigError(f"--epochs must be >= 1, got {args.epochs}")
     from brakesense.estimation import EstimatorConfig
+    from brakesense.estimation.friction import META_TRIGGER, META_V_EMIT
     from brakesense.training.dataset import DEFAULT_TRAINING_SCENARIO, build_window_set
     from brakesense.training.train import TrainConfig, build_summary, export_and_verify, train, write_report
 
@@ -112,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
             "brakesense.training_data": ",".join([str(s) for s in scenarios] + [str(c) for c in args.csv or []]
                                                  + (["extra_training_scenarios"] if extra else [])),
             "brakesense.loss": "binary cross-entropy, soft targets (paper eq. 25 / Appendix A)",
-            "brakesense.seed": str(args.seed), "brakesense.epochs": str(args.epochs)}
+            "brakesense.seed": str(args.seed), "brakesense.epochs": str(args.epochs),
+            META_TRIGGER: repr(cfg.trigger_ratio), META_V_EMIT: repr(cfg.v_emit_mps)}
     check = export_and_verify(res, ws, out, cfg.window_s, cfg.v0_mode, meta, decel_source=cfg.decel_source)
     log.info("wrote %s (onnxruntime vs torch: max |diff| %.2g over %d windows)", out,
              check["max_abs_diff_onnx_vs_torch"], check["windows"])
