@@ -16,6 +16,8 @@ from brakesense.evaluation.evaluate import (
     evaluate,
     evaluate_run,
     format_table,
+    format_targets,
+    target_summary,
     to_json,
 )
 from brakesense.evaluation.metrics import (
@@ -238,6 +240,24 @@ def test_a_run_at_another_time_step_skips_the_can_path(sim_one, caplog):
     assert ev.can is None and "not evaluated through the CAN frames" in caplog.text
     assert "can_corr" not in ev.metrics["FL"] and math.isfinite(ev.metrics["FL"]["corr"])
     assert " CAN " not in format_table([ev])
+
+
+def test_targets_name_the_worst_wheel_and_a_nan_correlation_misses():
+    from types import SimpleNamespace
+
+    def run(name, corr):
+        m = {w: {"corr": c, "mu_mae": 0.03, "can_corr": c - 0.1, "can_ceiling": 0.9, "can_mu_mae": 0.04}
+             for w, c in zip(WHEELS, corr)}
+        return SimpleNamespace(scenario=name, has_braking=True, can=object(), metrics=m)
+
+    evals = [run("fig15_split_mu_07_05", [0.99, 0.98, 0.97, 0.96]), run("fig16_split_mu_03_05", [0.99, 0.96, 0.955, 0.99])]
+    s = target_summary(evals)
+    assert (s["corr_min"], s["corr_worst"]) == (0.955, "fig16_split_mu_03_05 RL") and s["can_ceiling_at_min"] == 0.9
+    assert "0.9550  (fig16_split_mu_03_05 RL;" in "\n".join(format_targets(evals))
+    evals[0].metrics["FR"]["corr"] = math.nan  # an undefined correlation is no pass
+    s = target_summary(evals)
+    assert math.isnan(s["corr_min"]) and s["corr_worst"] == "fig15_split_mu_07_05 FR"
+    assert "MISSED" in format_targets(evals)[1]
 
 
 @needs_model

@@ -196,7 +196,7 @@ def test_round_trip_through_every_reader(tmp_path):
     assert [d for _t, _l, d in iter_messages(fixed)] == [d for _t, d in want[:counts["messages"]]]
 
 
-def test_read_inputs_gives_run_offline_samples_and_marks_breaks(tmp_path):
+def test_read_inputs_gives_run_offline_samples_and_marks_breaks(tmp_path, monkeypatch):
     _frames, recs = _records()
     ins = [r for r in recs if r[0] == "in"]
     gap = ins[:150] + [("in", r[1] + 3_000_000, *r[2:]) for r in ins[150:]]  # data time jumps 3 s at row 150
@@ -210,6 +210,11 @@ def test_read_inputs_gives_run_offline_samples_and_marks_breaks(tmp_path):
     assert got.breaks.tolist() == [150] and got.t_s[150] - got.t_s[149] == pytest.approx(3.001)
     assert got.stale.tolist() == [r[-1] for r in ins]
     run_offline(Estimator(VehicleParams(), ann=ConstantFriction(0.8)), got.samples)  # takes them as they are
+    monkeypatch.setattr("brakesense.service.recorder._ROWS_PER_PART", 7)  # read in parts: the same arrays
+    parted = read_inputs(path)
+    for k, v in got.samples.items():
+        np.testing.assert_array_equal(parted.samples[k], v, err_msg=k)
+    assert parted.breaks.tolist() == [150] and np.array_equal(parted.t_s, got.t_s)
 
 
 def test_read_inputs_of_an_older_recording_and_of_an_empty_one(tmp_path):

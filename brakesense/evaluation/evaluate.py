@@ -316,24 +316,28 @@ def target_summary(evals: Sequence[RunEvaluation]) -> dict:
     paper_mass = [ev for ev in evals if ev.scenario in PAPER_MASS_SCENARIOS]
     res: dict = {}
     if paper_force:
-        corrs = [ev.metrics[w]["corr"] for ev in paper_force for w in WHEELS]
         maes = [ev.metrics[w]["mu_mae"] for ev in paper_force for w in WHEELS]
-        res["corr_min"] = float(np.nanmin(corrs)) if corrs else math.nan
-        worst = min(((ev.metrics[w]["corr"], ev.scenario, w) for ev in paper_force for w in WHEELS),
-                    key=lambda c: c[0] if math.isfinite(c[0]) else -math.inf)
-        res["corr_worst"] = f"{worst[1]} {worst[2]}"
+        v, ev, w = _worst(paper_force, "corr")
+        res["corr_min"], res["corr_worst"] = v, f"{ev.scenario} {w}"
         res["mu_mae_max"] = float(np.nanmax(maes)) if maes else math.nan
         if all(ev.can is not None for ev in paper_force):
-            worst = min(((ev.metrics[w]["can_corr"], ev.metrics[w]["can_ceiling"], ev.scenario, w)
-                         for ev in paper_force for w in WHEELS),
-                        key=lambda c: c[0] if math.isfinite(c[0]) else -math.inf)
-            res["can_corr_min"], res["can_ceiling_at_min"], res["can_worst"] = worst[0], worst[1], f"{worst[2]} {worst[3]}"
+            v, ev, w = _worst(paper_force, "can_corr")
+            res["can_corr_min"], res["can_worst"] = v, f"{ev.scenario} {w}"
+            res["can_ceiling_at_min"] = ev.metrics[w]["can_ceiling"]
             res["can_ceiling_min"] = float(np.nanmin([ev.metrics[w]["can_ceiling"] for ev in paper_force for w in WHEELS]))
             res["can_mu_mae_max"] = float(np.nanmax([ev.metrics[w]["can_mu_mae"] for ev in paper_force for w in WHEELS]))
     if paper_mass:
         res["mass_err_pct_max"] = float(max(abs(ev.metrics["vehicle"]["mass_err_pct"]) for ev in paper_mass))
         res["mass_conv_s_max"] = float(max(ev.metrics["vehicle"]["mass_conv_s"] for ev in paper_mass))
     return res
+
+
+def _worst(evals: Sequence[RunEvaluation], metric: str) -> tuple[float, RunEvaluation, str]:
+    """The lowest ``metric`` over every wheel of ``evals``, with the run and wheel it is on; a NaN counts as the
+    worst (a wheel whose correlation is undefined has met no target)."""
+    v, i, w = min(((ev.metrics[w][metric], i, w) for i, ev in enumerate(evals) for w in WHEELS),
+                  key=lambda c: c[0] if math.isfinite(c[0]) else -math.inf)
+    return float(v), evals[i], w
 
 
 def format_targets(evals: Sequence[RunEvaluation]) -> list[str]:

@@ -559,34 +559,32 @@ def read_inputs(path: str | Path, tick_ms: float = 1.0) -> RecordedInputs:
     start from the state the previous part left. A recording made before the ages were recorded leaves them
     and ``brake_valid`` out (run_offline then takes every value as sampled on its tick and the brake signals as
     valid)."""
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in (*SAMPLE_FIELDS, "t_us", "stale")}
+    parts: dict[str, list[np.ndarray]] = {}
     rows: list[dict] = []
 
     def flush() -> None:  # rows -> arrays every _ROWS_PER_PART rows: an hour's file stays arrays, not objects
+        if not parts:  # one recording, one writer: the first row says which fields it has
+            keys = [k for k in SAMPLE_FIELDS if k not in _LATER_INPUTS or not rows or k in rows[0]]
+            parts.update((k, []) for k in (*keys, "t_us", "stale"))
         n = len(rows)
         for k, out in parts.items():
             col = [d.get(k) for d in rows]
-            if k in _LATER_INPUTS and all(v is None for v in col):
-                col = [[0.0] * 4] * n if k in SAMPLE_WHEEL_FIELDS else [0.0] * n  # not recorded: dropped below
             if k in ("t_us", "stale"):
                 out.append(np.array([0 if v is None else v for v in col], dtype=np.int64))
             elif k in SAMPLE_FLAG_FIELDS:
                 out.append(np.array(col, dtype=bool))
             else:  # None (JSON null) -> NaN
                 out.append(np.array(col, dtype=float).reshape((n, 4) if k in SAMPLE_WHEEL_FIELDS else (n,)))
-        seen.update(k for k in _LATER_INPUTS if any(k in d for d in rows))
         rows.clear()
 
-    seen: set[str] = set()
     for _topic, _t, d in iter_messages(path, {"/brakesense/inputs"}):
         rows.append(d)
         if len(rows) >= _ROWS_PER_PART:
             flush()
     flush()
-    cat = {k: np.concatenate(v) for k, v in parts.items()}
-    t = cat.pop("t_us")
-    stale = cat.pop("stale")
-    samples = {k: v for k, v in cat.items() if k not in _LATER_INPUTS or k in seen}
+    samples = {k: np.concatenate(v) for k, v in parts.items()}
+    t = samples.pop("t_us")
+    stale = samples.pop("stale")
     breaks = np.flatnonzero(np.diff(t) != int(round(tick_ms * 1000))) + 1
     return RecordedInputs(samples, t * 1e-6, stale, breaks)
 
