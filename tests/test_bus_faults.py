@@ -41,9 +41,8 @@ from brakesense.service.health import (
 from brakesense.service.live import LiveService
 from brakesense.service.outputs import OutputDecoder, RecorderState, ServiceState
 from brakesense.service.recorder import McapRecorder, iter_messages, read_frames
-from brakesense.sim.engine import simulate
-from brakesense.sim.scenario import scenario_runs
 from brakesense.sim.traffic import sensor_frames
+from conftest import simulated
 from test_reliability import RUN, estimates, flood
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -57,7 +56,7 @@ def cfg():
 
 @pytest.fixture(scope="module")
 def frames(cfg):
-    return sensor_frames(simulate(scenario_runs(RUN))[0], cfg)
+    return sensor_frames(simulated(RUN), cfg)
 
 
 @pytest.fixture(scope="module")
@@ -791,3 +790,30 @@ def test_serve_runs_as_an_unprivileged_user(model_dir):
         assert files and files[0].stat().st_uid == 65534
     finally:
         shutil.rmtree(d, ignore_errors=True)
+
+
+def test_catch_up_skips_cycles_but_the_alive_counter_stays_plus_one_per_transmission(cfg, frames):
+    """A stall makes the core emit many output cycles in one batch; the loop sends only the newest
+    MAX_BURST per ID, and the frames it sends still count +1 per transmission with right CRCs (checked by an
+    independent E2E implementation): a receiver sees no lost frame where none was lost."""
+    from e2e_check import IndependentE2E
+
+    from brakesense.service.live import MAX_BURST
+
+    bus = FakeBus()
+    svc = LiveService(cfg, bus=bus, ann=ConstantFriction(MU), wall_clock_stamps=False)
+    check = IndependentE2E(cfg.output.ids)
+    batches = (frames[:300], frames[300:2000], frames[2000:2300])  # normal, a long stall, normal again
+    for batch in batches:
+        out: list = []
+        for f in batch:
+            svc.core.process(f, out)
+            if batch is not batches[1]:
+                svc._send(out)  # the loop sends after every frame when it keeps up
+        svc._send(out)
+    assert svc.tx_skipped > 0
+    ok = [check.check(m.arbitration_id, bytes(m.data))[0] for m in bus.sent]
+    assert all(ok) and check.report.counter_jumps == 0, check.report.counters
+    mass_id = cfg.output.ids["BS_Mass"]
+    assert len(check.report.counters[mass_id]) < len({f.t_us // 10_000 for f in frames[:2300]}) - MAX_BURST
+    bus.shutdown()

@@ -44,12 +44,16 @@ def test_user_errors_are_one_line_and_exit_2(tmp_path):
         assert proc.stderr.strip().count("\n") == 0 and "error:" in proc.stderr
 
 
-def test_tire_map_command_rebuilds_the_shipped_map_exactly(tmp_path):
+def test_tire_map_command_rebuilds_the_shipped_map(tmp_path):
+    """`brakesense tire-map` rebuilds the shipped map from the tire file. The grid is the same to the bit; the
+    forces to 1e-12 relative, not to the bit: the Magic Formula's transcendental functions come from numpy,
+    whose last digit may differ between releases (numpy 2.4.6 moves 3 of 942 values by 2e-16 relative)."""
     out = tmp_path / "map.npz"
     assert main(["tire-map", "--out", str(out)]) == 0
     built, shipped = TireMap.load(out), TireMap.load()
-    np.testing.assert_array_equal(built.fx0, shipped.fx0)
     np.testing.assert_array_equal(built.fz, shipped.fz)
+    np.testing.assert_array_equal(built.slip, shipped.slip)
+    np.testing.assert_allclose(built.fx0, shipped.fx0, rtol=1e-12, atol=0.0)
 
 
 def test_the_daemon_never_imports_training_or_plotting_libraries():

@@ -30,11 +30,27 @@ from brakesense.evaluation.metrics import (
 )
 from brakesense.evaluation.sources import samples_from_sim, sensors_to_samples
 from brakesense.sim.engine import simulate
-from brakesense.sim.scenario import load_scenario, scenario_runs
+from brakesense.sim.scenario import SCENARIO_DIR, load_scenario, scenario_runs
 from brakesense.vehicle import BAR, KPH, WHEELS, load_vehicle
 from conftest import straight_brake
 
 needs_model = pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="no shipped friction model (brakesense train)")
+
+
+@pytest.fixture(scope="module")
+def short_fig12(tmp_path_factory):
+    """A shipped Fig. 12 mass scenario cut to 3 s (2 s parked, 1 s pulling away), under its own name: the
+    mass converges at rest within 0.3 s, so the rest of the 8 s run only costs simulation time."""
+    d = tmp_path_factory.mktemp("fig12")
+
+    def make(name: str):
+        src = (SCENARIO_DIR / f"{name}.toml").read_text()
+        assert "duration_s = 8.0" in src
+        path = d / f"{name}.toml"
+        path.write_text(src.replace("duration_s = 8.0", "duration_s = 3.0"))
+        return str(path)
+
+    return make
 
 
 # --- eq. 29 and NRMSE --------------------------------------------------------------------------------
@@ -261,8 +277,8 @@ def test_targets_name_the_worst_wheel_and_a_nan_correlation_misses():
 
 
 @needs_model
-def test_mass_scenario_converges_within_1_percent():
-    (ev,) = evaluate(["fig12_mass_1980"])
+def test_mass_scenario_converges_within_1_percent(short_fig12):
+    (ev,) = evaluate([short_fig12("fig12_mass_1980")])
     v = ev.metrics["vehicle"]
     assert v["mass_measured"] and abs(v["mass_err_pct"]) < 1.0
     assert v["mass_conv_s"] < 0.3
@@ -270,9 +286,9 @@ def test_mass_scenario_converges_within_1_percent():
 
 
 @needs_model
-def test_sensor_seed_redraws_the_noise_of_the_same_manoeuvre():
-    (a,) = evaluate(["fig12_mass_1980"], with_baseline=False)
-    (b,) = evaluate(["fig12_mass_1980"], with_baseline=False, sensor_seed=a.result.spec.sensors.seed + 1)
+def test_sensor_seed_redraws_the_noise_of_the_same_manoeuvre(short_fig12):
+    (a,) = evaluate([short_fig12("fig12_mass_1980")], with_baseline=False)
+    (b,) = evaluate([short_fig12("fig12_mass_1980")], with_baseline=False, sensor_seed=a.result.spec.sensors.seed + 1)
     assert b.result.spec.sensors.seed == a.result.spec.sensors.seed + 1
     np.testing.assert_array_equal(a.result.truth["vx_mps"], b.result.truth["vx_mps"])  # the same manoeuvre
     assert not np.array_equal(a.result.sensors["defl_m"], b.result.sensors["defl_m"])  # another noise draw
@@ -284,6 +300,7 @@ def _fig15():
     return evaluate(["fig15_split_mu_07_05"], with_baseline=False, via_can=True)[0]
 
 
+@pytest.mark.slow
 @needs_model
 def test_fig15_split_mu_correlation_at_least_the_papers_minimum():
     """Split mu 0.7/0.5 with ABS: the paper's own minimum (0.87) on every wheel, and brakesense's target (0.95,
@@ -303,22 +320,23 @@ def test_fig15_split_mu_correlation_at_least_the_papers_minimum():
 
 
 @needs_model
-def test_evaluate_cli_json(capsys):
+def test_evaluate_cli_json(capsys, short_fig12):
     from brakesense.cli import main
 
-    rc = main(["evaluate", "--scenario", "fig12_mass_1780", "--json"])
+    rc = main(["evaluate", "--scenario", short_fig12("fig12_mass_1780"), "--json"])
     assert rc == 0
     data = json.loads(capsys.readouterr().out)
     assert data["fig12_mass_1780"]["vehicle"]["mass_true_kg"] == 1780.0
 
 
 @needs_model
-def test_evaluate_cli_sensor_seed(capsys):
+def test_evaluate_cli_sensor_seed(capsys, short_fig12):
     from brakesense.cli import main
 
-    assert main(["evaluate", "--scenario", "fig12_mass_1780", "--json", "--sensor-seed", "3"]) == 0
+    short = short_fig12("fig12_mass_1780")
+    assert main(["evaluate", "--scenario", short, "--json", "--sensor-seed", "3"]) == 0
     seeded = json.loads(capsys.readouterr().out)["fig12_mass_1780"]["vehicle"]
-    assert main(["evaluate", "--scenario", "fig12_mass_1780", "--json"]) == 0
+    assert main(["evaluate", "--scenario", short, "--json"]) == 0
     own = json.loads(capsys.readouterr().out)["fig12_mass_1780"]["vehicle"]
     assert seeded["mass_est_kg"] != own["mass_est_kg"]  # another noise draw reached the estimator
     assert main(["evaluate", "--scenario", "fig12_mass_1780", "--sensor-seed", "-1"]) == 2

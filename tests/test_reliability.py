@@ -22,10 +22,9 @@ from brakesense.service.frames import Frame
 from brakesense.service.health import CAN_ERR_PROT
 from brakesense.service.outputs import OutputDecoder, ServiceState
 from brakesense.service.recorder import McapRecorder, iter_messages
-from brakesense.sim.engine import simulate
-from brakesense.sim.scenario import scenario_runs
 from brakesense.sim.traffic import sensor_frames
 from brakesense.vehicle import WHEELS, load_vehicle
+from conftest import simulated
 
 ROOT = Path(__file__).resolve().parent.parent
 MU = 0.8
@@ -47,7 +46,7 @@ def cfg():
 
 @pytest.fixture(scope="module")
 def run():
-    return simulate(scenario_runs(RUN))[0]
+    return simulated(RUN)
 
 
 @pytest.fixture(scope="module")
@@ -381,7 +380,7 @@ def test_plausibility_leaves_healthy_driving_alone(run, frames, cfg, clean):
     assert all(r.values["ServiceState"] != ServiceState.DEGRADED or r.values["InputStale"]
                for r in rows if r.name == "BS_Status" and r.t_us > 200_000)
     veh = load_vehicle("c_class")
-    r = simulate(scenario_runs(LOCKING))[0]
+    r = simulated(LOCKING)
     s = r.sensors
     assert (s["omega_radps"] == 0).any(axis=0).all()  # every wheel locks
     est = Estimator(veh, ann=ConstantFriction(0.3))

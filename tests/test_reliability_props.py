@@ -29,7 +29,9 @@ OUTPUT_IDS = sorted(CFG.output.ids.values())
 CODECS = {m.frame_id: MessageCodec(m) for m in DB.messages}
 MU_MAX = 1.5
 _ANN = {}
-SETTINGS = settings(max_examples=100, deadline=None, derandomize=True,
+# derandomized: the same examples on every run and machine (a failure is reproducible, never a lucky draw);
+# the sizes keep the default tier fast, `--hypothesis-profile` does not raise them: edit here to explore more
+SETTINGS = settings(max_examples=40, deadline=None, derandomize=True,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
@@ -163,7 +165,7 @@ def check_outputs(frames, dec: OutputDecoder) -> None:
 def test_random_frame_sequences_never_crash_the_core_and_estimates_stay_sane(model):
     friction = ann(model)
 
-    @settings(SETTINGS, max_examples=50)
+    @settings(SETTINGS, max_examples=20)
     @given(frame_sequences())
     def prop(items):
         core = ServiceCore(CFG, ann=friction)

@@ -19,11 +19,10 @@ from brakesense.replay.readers import ReadReport
 from brakesense.replay.recover import recover
 from brakesense.service.config import load_config
 from brakesense.service.recorder import McapRecorder, iter_messages
-from brakesense.sim.engine import simulate
 from brakesense.sim.io import write_mcap
-from brakesense.sim.scenario import scenario_runs
 from brakesense.sim.traffic import sensor_frames, write_candump
 from brakesense.vehicle import ConfigError
+from conftest import simulated
 
 RUN = {"duration_s": 6.0, "stop_after_halt_s": 1.5,  # the mass is read at rest after the stop
        "initial_speed_kph": 60.0, "mass_kg": 1850.0,
@@ -34,7 +33,7 @@ RUN = {"duration_s": 6.0, "stop_after_halt_s": 1.5,  # the mass is read at rest 
 
 @pytest.fixture(scope="module")
 def run():
-    return simulate(scenario_runs(RUN))[0]
+    return simulated(RUN)
 
 
 @pytest.fixture(scope="module")

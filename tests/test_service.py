@@ -24,11 +24,10 @@ from brakesense.service.frames import Advance, Frame
 from brakesense.service.live import LiveService
 from brakesense.service.outputs import OutputDecoder, RecorderState, ServiceState
 from brakesense.service.recorder import EST_KEYS, McapRecorder, iter_messages, read_frames, read_inputs
-from brakesense.sim.engine import simulate
-from brakesense.sim.scenario import scenario_runs
 from brakesense.sim.traffic import sensor_frames
 from brakesense.vehicle import WHEELS, ConfigError
 from test_config import shipped_dict
+from conftest import simulated
 
 ROOT = Path(__file__).resolve().parent.parent
 MU = 0.8
@@ -46,7 +45,7 @@ def cfg():
 
 @pytest.fixture(scope="module")
 def run():
-    return simulate(scenario_runs(BRAKE_RUN))[0]
+    return simulated(BRAKE_RUN)
 
 
 @pytest.fixture(scope="module")
@@ -604,8 +603,8 @@ subprocess.run(["ip", "route", "add", "224.0.0.0/4", "dev", "lo"], check=True)
 exe = [sys.executable, "-m", "brakesense.cli"]
 grp = "239.74.163.2"
 model, scen = sys.argv[1], sys.argv[2]
-serve = subprocess.Popen(exe + ["serve", "--interface", "udp_multicast", "--channel", grp, "--friction-model", model],
-                         stderr=subprocess.PIPE, text=True)
+serve = subprocess.Popen(exe + ["serve", "--interface", "udp_multicast", "--channel", grp, "--friction-model", model,
+                                "--record", sys.argv[4]], stderr=subprocess.PIPE, text=True)
 mon_out = open(sys.argv[3], "w")  # a file, not a pipe: nobody reads a pipe until the end
 mon = subprocess.Popen(exe + ["monitor", "--interface", "udp_multicast", "--channel", grp, "--json"],
                        stdout=mon_out, stderr=subprocess.PIPE, text=True)
@@ -662,19 +661,43 @@ ramp_s = 0.1
 mu = 0.8
 """)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    mon_out = tmp_path / "monitor.jsonl"
-    r = subprocess.run(["unshare", "-n", sys.executable, "-c", UDP_SCRIPT, onnx_model, str(scen), str(mon_out)],
-                       env=env, capture_output=True, text=True, timeout=240)
+    mon_out, rec = tmp_path / "monitor.jsonl", tmp_path / "rec"
+    r = subprocess.run(["unshare", "-n", sys.executable, "-c", UDP_SCRIPT, onnx_model, str(scen), str(mon_out),
+                        str(rec)], env=env, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(r.stdout.splitlines()[-1])
     assert res["rc_serve"] == 0 and res["rc_sim"] == 0 and res["rc_mon"] == 0, res
+    # what the service sent (its recording), checked by an independent E2E implementation: right CRCs and
+    # +1 per transmission, however far the service fell behind on a loaded machine
+    from e2e_check import IndependentE2E
+
+    sent_check = IndependentE2E(cfg_ids := load_config().output.ids)
+    recording = next(rec.glob("*.mcap"))
+    sent: dict[int, list[tuple[int, int]]] = {}  # per ID: (alive counter, CRC) of each frame, in order
+    for _, _, d in iter_messages(recording, {"/can/tx"}):
+        data = bytes.fromhex(d["data"])
+        ok, counter = sent_check.check(d["id"], data)
+        assert ok, d
+        sent.setdefault(d["id"], []).append((counter, data[0]))
+    assert sent_check.report.counter_jumps == 0, sent_check.report.counters
+    # what the monitor received in another process: a subsequence of what was sent, per ID; multicast on a
+    # loaded machine may lose datagrams, and the monitor flags a counter jump exactly where one was lost
     lines = [json.loads(line) for line in mon_out.read_text().splitlines()]
-    mass = [d for d in lines if d["name"] == "BS_Mass"]
-    assert len(mass) > 150, (len(mass), sum(not d["counter_ok"] for d in lines), res["serve_log"][-3:], res["sim_err"], res["mon_err"])
     assert all(d["crc_ok"] for d in lines)
-    # multicast on lo may drop a frame under load (5); and when the traffic ends, the catch-up after the
-    # silence timeout sends only the newest frames of each ID, not a burst (one counter jump per ID, 6 IDs)
-    assert sum(not d["counter_ok"] for d in lines) <= 5 + 6
+    for cid, frames in sent.items():
+        got = [d for d in lines if d["id"] == cid]
+        pos, i = [], 0
+        for d in got:
+            key = (d["signals"]["AliveCounter"], d["signals"]["CRC"])
+            while i < len(frames) and frames[i] != key:
+                i += 1
+            assert i < len(frames), f"{cid:#x}: the monitor decoded a frame the service never sent: {d}"
+            pos.append(i)
+            i += 1
+        lost_before = [b - a > 1 for a, b in zip(pos, pos[1:])]
+        assert [not d["counter_ok"] for d in got[1:]] == lost_before, cid
+    mass = [d for d in lines if d["name"] == "BS_Mass"]
+    assert len(sent[cfg_ids["BS_Mass"]]) >= 240 and len(mass) >= 0.9 * len(sent[cfg_ids["BS_Mass"]])
     valid = [d["signals"]["Mass"] for d in mass if d["signals"]["MassValid"]]
     assert valid and abs(valid[-1] - 1800.0) < 18.0
     assert any(d["signals"]["BrakeActive"] for d in mass)

@@ -60,7 +60,7 @@ def test_sum_of_longitudinal_forces_is_mass_times_acceleration(sim_one):
 
 @pytest.mark.parametrize("mu", [0.8, 0.3])
 def test_abs_decelerates_near_the_friction_limit_without_exceeding_it(sim_one, mu):
-    r = sim_one(straight_brake(mu=mu))
+    r = sim_one(straight_brake(mu=mu, speed_kph=50.0))
     sel = braking_window(r)
     decel = -r.truth["ax_mps2"][sel]
     assert decel.mean() >= 0.85 * mu * G
@@ -69,11 +69,11 @@ def test_abs_decelerates_near_the_friction_limit_without_exceeding_it(sim_one, m
 
 
 def test_wheels_lock_without_abs_and_not_with_it(sim_one):
-    locked = sim_one(straight_brake(mu=0.5, abs_=False))
+    locked = sim_one(straight_brake(mu=0.5, abs_=False, speed_kph=50.0))
     sel = braking_window(locked)
     assert (locked.sensors["omega_radps"][sel] < 0.1).all(axis=0).sum() >= 2
     assert (locked.truth["slip"][sel] < -0.9).mean() > 0.5
-    with_abs = sim_one(straight_brake(mu=0.5, abs_=True))
+    with_abs = sim_one(straight_brake(mu=0.5, abs_=True, speed_kph=50.0))
     sel = braking_window(with_abs)
     assert not (with_abs.sensors["omega_radps"][sel] < 0.1).any()
     # ABS stops shorter than locked wheels on the same road.
@@ -81,7 +81,7 @@ def test_wheels_lock_without_abs_and_not_with_it(sim_one):
 
 
 def test_split_mu_braking_yaws_towards_the_high_mu_side(sim_one):
-    r = sim_one(straight_brake(mu=[0.8, 0.3, 0.8, 0.3], speed_kph=100.0))
+    r = sim_one(straight_brake(mu=[0.8, 0.3, 0.8, 0.3], speed_kph=100.0, duration_s=3.0))
     sel = braking_window(r)
     yaw = r.sensors["yaw_rate_radps"][sel]
     assert yaw.max() > 0.02  # left (high mu) brakes harder: yaw to the left, positive
@@ -103,7 +103,7 @@ def test_patch_reaches_front_wheels_before_rear(sim_one):
 
 
 def test_step_change_during_braking_changes_deceleration(sim_one):
-    d = straight_brake(mu=0.9, speed_kph=100.0)
+    d = straight_brake(mu=0.9, speed_kph=100.0, duration_s=2.6)
     d["road"]["change"] = [{"t_s": 1.5, "mu": 0.2}]
     r = sim_one(d)
     ax = r.truth["ax_mps2"]
@@ -111,21 +111,23 @@ def test_step_change_during_braking_changes_deceleration(sim_one):
     assert -ax[(r.t_s > 2.0) & (r.t_s < 2.5)].mean() == pytest.approx(0.2 * G, rel=0.15)
 
 
-def test_same_seed_same_output_other_seed_other_noise(sim_one):
-    a = sim_one(straight_brake(noise=True, seed=5))
-    b = sim_one(straight_brake(noise=True, seed=5))
-    c = sim_one(straight_brake(noise=True, seed=6))
+def test_same_seed_same_output_other_seed_other_noise():
+    # two separate simulate() calls (not the session's shared runs): the same seed must draw the same noise
+    def run(seed):
+        return simulate(scenario_runs(straight_brake(speed_kph=40.0, noise=True, seed=seed)))[0]
+
+    a, b, c = run(5), run(5), run(6)
     for k in a.sensors:
         np.testing.assert_array_equal(a.sensors[k], b.sensors[k])
     assert not np.array_equal(a.sensors["vx_mps"], c.sensors["vx_mps"])
     np.testing.assert_array_equal(a.truth["fx_N"], c.truth["fx_N"])  # noise never feeds the physics
 
 
-def test_batch_equals_single_runs():
-    d = straight_brake(noise=True, seed=2)
+def test_batch_equals_single_runs(sim_one):
+    d = straight_brake(speed_kph=40.0, noise=True, seed=2)
     d["sweep"] = {"road.mu": [0.3, 0.9]}
     batch = simulate(scenario_runs(d))
-    single = simulate(scenario_runs({**straight_brake(mu=0.9, noise=True, seed=2)}))[0]
+    single = sim_one(straight_brake(mu=0.9, speed_kph=40.0, noise=True, seed=2))
     np.testing.assert_allclose(batch[1].truth["fx_N"], single.truth["fx_N"], rtol=1e-6, atol=1e-3)
     assert batch[0].t_s[-1] > batch[1].t_s[-1]  # low mu stops later; each run keeps its own length
 

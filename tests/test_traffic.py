@@ -12,8 +12,6 @@ import pytest
 from brakesense.service.config import config_from_dict, load_config
 from brakesense.service.core import InputAggregator
 from brakesense.service.frames import Frame, candump_line, parse_candump_line
-from brakesense.sim.engine import simulate
-from brakesense.sim.scenario import scenario_runs
 from brakesense.sim.traffic import (
     BRAKE_SWITCH_PA,
     RUN_GAP_S,
@@ -26,6 +24,7 @@ from brakesense.sim.traffic import (
     write_frames_mcap,
 )
 from brakesense.vehicle import ConfigError
+from conftest import simulated
 
 SHORT = {"duration_s": 2.0, "initial_speed_kph": 40.0, "mass_kg": 1800.0,
          "driver": [{"t_s": 0.0, "action": "speed", "target_kph": 40.0},
@@ -35,7 +34,7 @@ SHORT = {"duration_s": 2.0, "initial_speed_kph": 40.0, "mass_kg": 1800.0,
 
 @pytest.fixture(scope="module")
 def run():
-    return simulate(scenario_runs(SHORT))[0]
+    return simulated(SHORT)
 
 
 @pytest.fixture(scope="module")

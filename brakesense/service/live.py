@@ -23,7 +23,8 @@ recording's ``/brakesense/events``; see ``docs/failure-modes.md``):
   calls ``send``; frames brakesense itself sent that come back (``is_rx`` False, or a payload it just sent:
   udp_multicast loops datagrams back) are not taken for another node's;
 * after a stall the catch-up would send several cycles of one frame back to back: at most
-  ``MAX_BURST`` frames per ID go out per batch (the newest; the others are counted in ``tx_skipped``).
+  ``MAX_BURST`` frames per ID go out per batch (the newest; the others are counted in ``tx_skipped``), and
+  the alive counter stays +1 per transmission across the frames left out (:meth:`~.outputs.OutputEncoder.recount`).
 """
 
 from __future__ import annotations
@@ -243,8 +244,10 @@ class LiveService:
         frames.clear()
 
     def _cap_burst(self, frames: list[Frame]) -> list[Frame]:
-        """Keep the newest MAX_BURST frames per ID (in their order); count the rest in ``tx_skipped``."""
+        """Keep the newest MAX_BURST frames per ID (in their order); count the rest in ``tx_skipped``. The
+        kept frames' alive counters are renumbered: a skipped cycle is a gap in time, not in the counter."""
         seen: dict[tuple[int, bool], int] = {}
+        unsent: dict[tuple[int, bool], int] = {}
         keep = []
         for f in reversed(frames):
             key = (f.can_id, f.is_extended)
@@ -253,9 +256,10 @@ class LiveService:
                 keep.append(f)
             else:
                 self.tx_skipped += 1
+                unsent[key] = unsent.get(key, 0) + 1
             seen[key] = n + 1
         keep.reverse()
-        return keep
+        return self.core.enc.recount(keep, unsent) if unsent else keep
 
     # --- receiving ------------------------------------------------------------------------------------
     def _own_echo(self, msg, f: Frame) -> bool:

@@ -49,7 +49,7 @@ _E2E_SIGNALS = ("AliveCounter", "CRC")
 
 
 class _Out:
-    __slots__ = ("name", "codec", "e2e", "can_id", "extended", "counter", "positional", "zeros")
+    __slots__ = ("name", "codec", "e2e", "can_id", "extended", "counter", "positional", "zeros", "counter_at")
 
     def __init__(self, name: str, codec: MessageCodec, e2e: E2EProtector, can_id: int, extended: bool) -> None:
         self.name = name
@@ -58,6 +58,8 @@ class _Out:
         self.can_id = can_id
         self.extended = extended
         self.counter = 0
+        alive = next(s for s in codec.layouts if s.name == "AliveCounter")
+        self.counter_at = (alive.pos // 8, alive.pos % 8)  # (byte, shift): checked in _prepare
         self.positional: Callable[..., bytes] | None = None  # (*values, counter, crc, *zeros): _positional_codec
         self.zeros: tuple[int, ...] = ()
         names = _EST_SIGNALS.get(name)
@@ -87,8 +89,9 @@ def _prepare(cfg: ServiceConfig) -> dict[str, tuple[MessageCodec, E2EProtector, 
         crc = next((s for s in mc.layouts if s.name == "CRC"), None)
         if crc is None or crc.length != 8 or crc.pos % 8 or crc.big_endian:
             raise ConfigError(f"output DBC: message {name} needs an 8-bit byte-aligned Intel signal 'CRC'")
-        if "AliveCounter" not in mc.signal_names:
-            raise ConfigError(f"output DBC: message {name} needs a signal 'AliveCounter'")
+        alive = next((s for s in mc.layouts if s.name == "AliveCounter"), None)
+        if alive is None or alive.big_endian or alive.length != 4 or alive.pos % 8 + 4 > 8:
+            raise ConfigError(f"output DBC: message {name} needs a 4-bit Intel signal 'AliveCounter' inside one byte")
         out[name] = (mc, E2EProtector(int(attr.value), crc.pos // 8, mc.length), cfg.output.ids[name])
     return out
 
@@ -155,6 +158,30 @@ class OutputEncoder:
             "RangeErrors": errors["range"] & 0xFF, "NanErrors": errors["nan"] & 0xFF,
             "RemoteFrames": errors["remote_frame"] & 0xF, "FdFrames": errors["fd"] & 0xF,
             "MissedFrames": missed & 0xFF, "TxErrors": tx_errors & 0xFF}, t_us)
+
+    def recount(self, frames: list[Frame], unsent: dict[tuple[int, bool], int]) -> list[Frame]:
+        """``frames`` (in order) after ``unsent[key]`` older frames of ID ``key`` were left unsent: each later
+        frame of such an ID gets the alive counter (and CRC) it has when those frames never existed, and the
+        encoder goes on from there, so the counter steps +1 per transmission (AUTOSAR E2E profile 1: a
+        receiver reads a counter jump as lost frames). Frames of other IDs are returned unchanged."""
+        by_key = {(o.can_id, o.extended): o for o in self.msgs.values()}
+        out = []
+        for f in frames:
+            n = unsent.get((f.can_id, f.is_extended), 0)
+            o = by_key.get((f.can_id, f.is_extended))
+            if n == 0 or o is None:
+                out.append(f)
+                continue
+            k, shift = o.counter_at
+            payload = bytearray(f.data)
+            c = ((payload[k] >> shift & 0xF) - n) % 15
+            payload[k] = payload[k] & ~(0xF << shift) & 0xFF | c << shift
+            out.append(f._replace(data=o.e2e.protect(payload)))
+        for key, n in unsent.items():
+            o = by_key.get(key)
+            if o is not None and n:
+                o.counter = (o.counter - n) % 15
+        return out
 
     @property
     def ids(self) -> dict[str, int]:
