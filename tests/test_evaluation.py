@@ -32,7 +32,7 @@ from brakesense.evaluation.sources import samples_from_sim, sensors_to_samples
 from brakesense.sim.engine import simulate
 from brakesense.sim.scenario import SCENARIO_DIR, load_scenario, scenario_runs
 from brakesense.vehicle import BAR, KPH, WHEELS, load_vehicle
-from conftest import straight_brake
+from simcache import straight_brake
 
 needs_model = pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="no shipped friction model (brakesense train)")
 

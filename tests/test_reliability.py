@@ -24,7 +24,7 @@ from brakesense.service.outputs import OutputDecoder, ServiceState
 from brakesense.service.recorder import McapRecorder, iter_messages
 from brakesense.sim.traffic import sensor_frames
 from brakesense.vehicle import WHEELS, load_vehicle
-from conftest import simulated
+from simcache import simulated
 
 ROOT = Path(__file__).resolve().parent.parent
 MU = 0.8

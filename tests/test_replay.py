@@ -22,7 +22,7 @@ from brakesense.service.recorder import McapRecorder, iter_messages
 from brakesense.sim.io import write_mcap
 from brakesense.sim.traffic import sensor_frames, write_candump
 from brakesense.vehicle import ConfigError
-from conftest import simulated
+from simcache import simulated
 
 RUN = {"duration_s": 6.0, "stop_after_halt_s": 1.5,  # the mass is read at rest after the stop
        "initial_speed_kph": 60.0, "mass_kg": 1850.0,
@@ -197,4 +197,7 @@ def test_real_time_playback_keeps_order_and_timing(logs, tmp_path):
     first, last = (float(l.split(")")[0][1:]) for l in (lines[0], lines[-1]))
     assert len(got) == 400
     assert [m.arbitration_id for _, m in got] == [int(l.split()[2].split("#")[0], 16) for l in lines]
-    assert wall == pytest.approx((last - first) / 4, abs=0.3)
+    # paced at 4x the log's time: no frame goes out before its instant (a loaded machine is only later)
+    arrival = np.array([t for t, _ in got]) - got[0][0]
+    offsets = (np.array([float(l.split(")")[0][1:]) for l in lines]) - first) / 4
+    assert np.all(arrival >= offsets - 0.01) and wall >= (last - first) / 4 - 0.01

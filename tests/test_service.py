@@ -27,7 +27,7 @@ from brakesense.service.recorder import EST_KEYS, McapRecorder, iter_messages, r
 from brakesense.sim.traffic import sensor_frames
 from brakesense.vehicle import WHEELS, ConfigError
 from test_config import shipped_dict
-from conftest import simulated
+from simcache import simulated
 
 ROOT = Path(__file__).resolve().parent.parent
 MU = 0.8
@@ -597,34 +597,36 @@ def test_demo_command_default_scenario(tmp_path):
 
 # --- three processes over udp_multicast (serve, simulated traffic, monitor) ---------------------------------
 UDP_SCRIPT = r"""
-import json, signal, subprocess, sys, time
+import json, os, signal, subprocess, sys, time
 subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
 subprocess.run(["ip", "route", "add", "224.0.0.0/4", "dev", "lo"], check=True)
 exe = [sys.executable, "-m", "brakesense.cli"]
 grp = "239.74.163.2"
-model, scen = sys.argv[1], sys.argv[2]
+model, scen, mon_path, rec = sys.argv[1:5]
+out = os.path.dirname(mon_path)
+# every output to a file: a pipe nobody reads until the end fills up and blocks its writer (a loaded machine
+# makes both processes log more)
+serve_log, mon_err = open(os.path.join(out, "serve.log"), "w"), open(os.path.join(out, "monitor.err"), "w")
 serve = subprocess.Popen(exe + ["serve", "--interface", "udp_multicast", "--channel", grp, "--friction-model", model,
-                                "--record", sys.argv[4]], stderr=subprocess.PIPE, text=True)
-mon_out = open(sys.argv[3], "w")  # a file, not a pipe: nobody reads a pipe until the end
+                                "--record", rec], stderr=serve_log, text=True)
+mon_out = open(mon_path, "w")
 mon = subprocess.Popen(exe + ["monitor", "--interface", "udp_multicast", "--channel", grp, "--json"],
-                       stdout=mon_out, stderr=subprocess.PIPE, text=True)
-log = []
-for line in serve.stderr:
-    log.append(line)
-    if "receiving" in line:
-        break
-time.sleep(1.5)
+                       stdout=mon_out, stderr=mon_err, text=True)
+end = time.monotonic() + 300
+while "receiving" not in open(serve_log.name).read() and serve.poll() is None and time.monotonic() < end:
+    time.sleep(0.1)
+while "monitor ready" not in open(mon_err.name).read() and mon.poll() is None and time.monotonic() < end:
+    time.sleep(0.1)
 sim = subprocess.run(exe + ["simulate", scen, "--to", "udp_multicast:" + grp, "--quiet"], capture_output=True,
-                     text=True, timeout=120)
+                     text=True, timeout=600)
 time.sleep(0.5)
 serve.send_signal(signal.SIGTERM)
-log += serve.stderr.readlines()
-rc_serve = serve.wait(30)
+rc_serve = serve.wait(300)  # generous: a loaded machine is slow, not broken
 mon.send_signal(signal.SIGINT)
-_, err = mon.communicate(timeout=30)
-mon_out.close()
-print(json.dumps({"rc_serve": rc_serve, "rc_sim": sim.returncode, "rc_mon": mon.returncode, "serve_log": log,
-                  "sim_err": sim.stderr[-2000:], "mon_err": err[-2000:]}))
+rc_mon = mon.wait(300)
+print(json.dumps({"rc_serve": rc_serve, "rc_sim": sim.returncode, "rc_mon": rc_mon,
+                  "serve_log": open(serve_log.name).read()[-2000:], "sim_err": sim.stderr[-2000:],
+                  "mon_err": open(mon_err.name).read()[-2000:]}))
 """
 
 
@@ -663,7 +665,7 @@ mu = 0.8
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     mon_out, rec = tmp_path / "monitor.jsonl", tmp_path / "rec"
     r = subprocess.run(["unshare", "-n", sys.executable, "-c", UDP_SCRIPT, onnx_model, str(scen), str(mon_out),
-                        str(rec)], env=env, capture_output=True, text=True, timeout=240)
+                        str(rec)], env=env, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(r.stdout.splitlines()[-1])
     assert res["rc_serve"] == 0 and res["rc_sim"] == 0 and res["rc_mon"] == 0, res

@@ -7,7 +7,7 @@ from brakesense.sim.engine import simulate
 from brakesense.sim.scenario import SCENARIO_DIR, load_scenario, scenario_runs
 from brakesense.sim.vehicle_model import static_spring_deflections
 from brakesense.vehicle import G, ConfigError, empty_static_deflections, load_vehicle
-from conftest import straight_brake
+from simcache import straight_brake
 
 STANDSTILL = {"duration_s": 0.5, "driver": [{"t_s": 0.0, "action": "coast"}], "road": {"mu": 0.9}}
 

@@ -24,7 +24,7 @@ from brakesense.training.dataset import (  # noqa: E402
 from brakesense.training.model import FrictionNets, export_onnx  # noqa: E402
 from brakesense.training.train import TrainConfig, TrainingError, export_and_verify, train, verify_onnx  # noqa: E402
 from brakesense.vehicle import ConfigError, load_vehicle  # noqa: E402
-from conftest import straight_brake  # noqa: E402
+from simcache import straight_brake  # noqa: E402
 
 TINY = TrainConfig(epochs=3, batch_size=256, seed=3)
 

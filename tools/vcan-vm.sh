@@ -1,21 +1,32 @@
 #!/usr/bin/env bash
 # Run a command where real SocketCAN vcan interfaces exist, and exit with its status.
 #
-#   tools/vcan-vm.sh COMMAND [ARG...]        e.g.  tools/vcan-vm.sh .venv/bin/python -m pytest -q -m vcan
+#   tools/vcan-vm.sh [COMMAND [ARG...]]
+#
+# Without a command it runs the vcan suite, and only that folder (collecting the whole tests/ tree would
+# import torch, onnx and hypothesis in the guest for nothing):
+#   .venv/bin/python -m pytest -q -n 0 -m vcan tests/vcan
 #
 # On a Linux host whose kernel has vcan (and we are root), vcan0 and vcan1 are created and the command runs
 # directly. Otherwise (the CI and development machines: no CONFIG_CAN), a stock Debian kernel boots in QEMU
 # with software emulation, the host's root filesystem is shared into the guest over 9p and chrooted into, so
 # the project checkout and its .venv run unchanged; vcan0/vcan1 are brought up there and the command runs in
-# the project directory. Recipe and measurements: ../shared/notes/vcan-in-qemu.md.
+# the project directory. Recipe and measurements: docs/vcan-in-qemu.md.
+#
+# Python in the guest: imports over 9p cost a round trip per file lookup in an emulated machine, so before
+# the command runs, the guest copies the virtual environment's Python standard library and site-packages
+# (without torch, onnx and the other training-only packages, which the vcan suite never imports) into its
+# own RAM (tmpfs) and mounts the copies over the originals, inside the guest only. BRAKESENSE_VM_STAGE=0
+# turns that off (then everything is read over 9p, as a command that needs torch in the guest requires).
 #
 # Environment: BRAKESENSE_VCAN_VM=1 forces the VM even where vcan exists; BRAKESENSE_VM_TIMEOUT (seconds,
-# default 2400) bounds the guest; BRAKESENSE_VM_CACHE (default ~/.cache/brakesense-vcan) keeps the kernel.
+# default 2400) bounds the guest; BRAKESENSE_VM_CACHE (default ~/.cache/brakesense-vcan) keeps the kernel;
+# BRAKESENSE_VM_STAGE (default 1), above.
 set -euo pipefail
 
 die() { echo "vcan-vm: error: $*" >&2; exit 3; }
-[ $# -ge 1 ] || die "usage: tools/vcan-vm.sh COMMAND [ARG...]"
 project=$(cd "$(dirname "$0")/.." && pwd)
+[ $# -ge 1 ] || set -- .venv/bin/python -m pytest -q -n 0 -m vcan tests/vcan
 
 setup_vcan_here() {
   for ifc in vcan0 vcan1; do
@@ -63,7 +74,7 @@ if [ ! -f "$kdir/initrd.img" ]; then
   (cd "$work" && apt-get download "$pkg" > /dev/null 2>&1) || die "apt-get download $pkg failed"
   dpkg -x "$work"/*.deb "$work/root"
   depmod -b "$work/root" "$kver"
-  mods="virtio_pci 9pnet_virtio 9p overlay virtio_rng vcan can_raw can_bcm can_gw vxcan"
+  mods="virtio_pci virtio_blk 9pnet_virtio 9p overlay virtio_rng vcan can_raw can_bcm can_gw vxcan"
   list=$(for m in $mods; do modprobe -d "$work/root" -S "$kver" --show-depends "$m"; done |
          awk '$1 == "insmod" {print $2}' | awk '!seen[$0]++')
   init="$work/initramfs"
@@ -95,6 +106,20 @@ fi
 
 rundir=$(mktemp -d /var/tmp/brakesense-vcan.XXXXXX)
 trap 'rm -rf "$rundir"' EXIT
+stage_src=()
+drives=()
+if [ "${BRAKESENSE_VM_STAGE:-1}" = 1 ] && [ -x "$project/.venv/bin/python" ]; then
+  # Python's library and the venv's packages as plain tar archives attached read-only as virtio disks: the
+  # guest untars them into RAM (bulk reads from a disk, instead of a 9p round trip per file lookup)
+  mapfile -t stage_src < <("$project/.venv/bin/python" -c 'import sysconfig as s; p = s.get_paths(); print(p["stdlib"]); print(p["purelib"])')
+  tar -C "${stage_src[0]}" --exclude=./site-packages --exclude=./test --exclude=./idlelib --exclude=./tkinter \
+    --exclude=./turtledemo --exclude=./ensurepip -cf "$rundir/stdlib.tar" .
+  tar -C "${stage_src[1]}" --exclude=./torch --exclude=./torchgen --exclude=./functorch --exclude='./nvidia*' \
+    --exclude=./triton --exclude=./sympy --exclude=./networkx --exclude=./onnx --exclude=./pip \
+    -cf "$rundir/purelib.tar" .
+  drives=(-drive "file=$rundir/stdlib.tar,if=virtio,format=raw,readonly=on"
+          -drive "file=$rundir/purelib.tar,if=virtio,format=raw,readonly=on")
+fi
 {
   echo '#!/bin/bash'
   # temporary files on a guest tmpfs (AF_UNIX sockets and FIFOs do not work on 9p); not over /tmp, which
@@ -104,6 +129,16 @@ trap 'rm -rf "$rundir"' EXIT
   echo 'ip link set lo up'
   echo 'sysctl -qw net.core.rmem_default=4194304 net.core.rmem_max=8388608'
   echo 'for i in vcan0 vcan1; do ip link add dev $i type vcan && ip link set up $i || exit 90; done'
+  if [ ${#stage_src[@]} -gt 0 ]; then
+    # the interpreter's library and the venv's packages from the tar archives attached as disks (see header)
+    echo 'stage() { d=/dev/shm/stage-${1##*/}; mkdir -p "$d" && tar -C "$d" -xf "$1" && mount --bind "$d" "$2"; }'
+    echo 't0=$(date +%s.%N)'
+    printf 'stage /dev/vda %q || echo "vcan-vm guest: staging %q failed; reading it over 9p"\n' \
+      "${stage_src[0]}" "${stage_src[0]}"
+    printf 'stage /dev/vdb %q || echo "vcan-vm guest: staging %q failed; reading it over 9p"\n' \
+      "${stage_src[1]}" "${stage_src[1]}"
+    echo 'echo "vcan-vm guest: Python staged in RAM in $(echo "$(date +%s.%N) - $t0" | bc) s"'
+  fi
   printf 'cd %q || exit 91\n' "$project"
   printf '%q ' "$@"; echo
 } > "$rundir/guest.sh"
@@ -111,12 +146,12 @@ trap 'rm -rf "$rundir"' EXIT
 echo "vcan-vm: booting Debian kernel $kver in QEMU (software emulation; about 20x slower than the host)" >&2
 set +e
 timeout "${BRAKESENSE_VM_TIMEOUT:-2400}" qemu-system-x86_64 \
-  -accel tcg,thread=multi,tb-size=512 -cpu max -m 2G -smp 2 -nodefaults -display none -no-reboot \
+  -accel tcg,thread=multi,tb-size=512 -cpu max -m 3G -smp 2 -nodefaults -display none -no-reboot \
   -serial stdio -kernel "$kdir/vmlinuz" -initrd "$kdir/initrd.img" \
   -append "console=ttyS0 quiet loglevel=3 panic=-1 brakesense.rundir=$rundir" \
   -fsdev local,id=hr,path=/,security_model=none,multidevs=remap \
   -device virtio-9p-pci,fsdev=hr,mount_tag=hostroot \
-  -device virtio-rng-pci < /dev/null
+  -device virtio-rng-pci "${drives[@]}" < /dev/null
 qemu_rc=$?
 set -e
 if [ ! -f "$rundir/rc.guest" ]; then

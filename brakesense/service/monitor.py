@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 import threading
@@ -19,6 +20,8 @@ from collections import deque
 
 from brakesense.service.frames import Frame, frame_from_message
 from brakesense.vehicle import WHEELS
+
+log = logging.getLogger("brakesense.monitor")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -175,6 +178,8 @@ def run(args: argparse.Namespace) -> int:
     mask = 0x1FFFFFFF if cfg.output.extended_ids else 0x7FF
     filters = [{"can_id": cid, "can_mask": mask, "extended": cfg.output.extended_ids} for cid in state.ids]
     bus = open_bus(interface, channel, can_filters=filters)
+    # the line a script waits for before it starts traffic (serve's counterpart: "receiving ...")
+    log.info("monitor ready: listening on %s:%s for %d IDs", interface, channel, len(state.ids))
     t0 = time.monotonic()
     next_print = t0 + args.interval
     tty = sys.stdout.isatty()

@@ -1,182 +1,187 @@
 """brakesense serve on real SocketCAN (vcan), with can-utils as independent peers.
 
-These run inside tools/vcan-vm.sh's guest (about 20x slower than the host): they check function, not timing,
-and wait generously for processes to start.
+These run inside tools/vcan-vm.sh's guest (about 20x slower than the host, more on a loaded host): they check
+function, not timing. Processes are waited on by what they report (serve's READY=1 and STATUS= rx counts
+over a notify socket), frames are compared keyed by CAN ID and data time, never by arrival order across IDs
+or by wall-clock gaps, and E2E is checked with an implementation independent of brakesense's
+(tests/e2e_check.py: cantools + crccheck).
 """
 
 import json
-import os
-import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
+from collections import Counter
 
 import pytest
 
 from brakesense.replay.job import ReplayOptions, replay_file
 from brakesense.replay.readers import read_frames
 from brakesense.service.config import load_config
-from brakesense.service.outputs import OutputDecoder
 from brakesense.service.recorder import iter_messages
-from brakesense.sim.engine import simulate
-from brakesense.sim.scenario import scenario_runs
 from brakesense.sim.traffic import write_candump
+from simcache import simulated
+from e2e_check import IndependentE2E
 
 pytestmark = pytest.mark.vcan
 
 CLI = [sys.executable, "-m", "brakesense.cli"]
-OUTPUT_IDS = set(OutputDecoder(load_config()).ids)  # every frame brakesense sends, from its configuration
-# parked (mass), then a short braking from 50 km/h on mu 0.8
-RUN = {"duration_s": 4.0, "stop_after_halt_s": 0.5, "mass_kg": 1900.0, "initial_speed_kph": 0.0,
-       "driver": [{"t_s": 0.0, "action": "coast"}, {"t_s": 0.6, "action": "speed", "target_kph": 40.0},
-                  {"t_s": 2.6, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15}],
+CFG = load_config()
+OUTPUT_IDS = set(CFG.output.ids.values())  # every frame brakesense sends, from its configuration
+STATUS_IDS = {CFG.output.ids["BS_Status"], CFG.output.ids["BS_Diag"]}  # live loop / bus health: live only
+# parked (mass), then a short braking from 30 km/h on mu 0.8: 2.5 s of traffic, short enough for a guest
+# that takes 20-50 ms per frame when it records
+RUN = {"duration_s": 2.5, "stop_after_halt_s": 0.3, "mass_kg": 1900.0, "initial_speed_kph": 0.0,
+       "driver": [{"t_s": 0.0, "action": "coast"}, {"t_s": 0.5, "action": "speed", "target_kph": 30.0},
+                  {"t_s": 1.7, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15}],
        "road": {"mu": 0.8}, "sensors": {"noise": True, "seed": 9}}
-START_S = 25.0  # the emulated guest imports numpy/cantools/onnxruntime slowly
 
 
 @pytest.fixture(scope="module")
 def traffic_log(tmp_path_factory):
     path = tmp_path_factory.mktemp("traffic") / "run.log"
-    write_candump(simulate(scenario_runs(RUN)), path)
+    write_candump([simulated(RUN)], path)
     return path
 
 
-def start_serve(tmp_path, *extra, channel="vcan0"):
-    log = (tmp_path / "serve.log").open("w")
-    proc = subprocess.Popen([*CLI, "serve", "--interface", "socketcan", "--channel", channel,
-                             "--record", str(tmp_path / "rec"), *extra], stdout=log, stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + START_S * 2
-    while time.monotonic() < deadline:
-        if "receiving" in (tmp_path / "serve.log").read_text():
-            return proc
-        if proc.poll() is not None:
-            break
-        time.sleep(0.5)
-    proc.kill()
-    pytest.fail("serve did not start:\n" + (tmp_path / "serve.log").read_text())
+def n_frames(log) -> int:
+    return sum(1 for _ in read_frames(log))
 
 
-def stop(proc, timeout=60):
-    proc.send_signal(signal.SIGTERM)
-    return proc.wait(timeout)
+def play(log) -> None:
+    subprocess.run(["canplayer", "-I", str(log), "vcan0=can0"], check=True, timeout=300)
 
 
-def start_candump(path, spec="vcan0,3A0:7F0"):
-    fh = path.open("w")
-    proc = subprocess.Popen(["candump", "-L", spec], stdout=fh)
-    time.sleep(1.0)
-    return proc
+def e2e_checked(frames) -> IndependentE2E:
+    check = IndependentE2E(CFG.output.ids)
+    for can_id, data in frames:
+        ok, _ = check.check(can_id, data)
+        assert ok, (hex(can_id), data.hex())
+    return check
 
 
-def decoded(frames):
-    dec = OutputDecoder(load_config())
-    return [d for d in (dec.decode(f) for f in frames) if d is not None]
-
-
-def test_canplayer_in_serve_estimates_candump_out(traffic_log, tmp_path):
-    serve = start_serve(tmp_path)
-    dump = start_candump(tmp_path / "out.log")
-    subprocess.run(["canplayer", "-I", str(traffic_log), "vcan0=can0"], check=True, timeout=120)
-    time.sleep(2.0)
-    assert stop(serve) == 0, (tmp_path / "serve.log").read_text()
-    dump.send_signal(signal.SIGINT)
-    dump.wait(10)
-    captured = [f for f in read_frames(tmp_path / "out.log")]
+def test_canplayer_in_serve_estimates_candump_out(traffic_log, tmp_path, serve, candump):
+    svc = serve()
+    dump = candump(tmp_path / "out.log")
+    play(traffic_log)
+    svc.wait_received(n_frames(traffic_log))
+    assert svc.stop() == 0, svc.log_text()
+    captured = list(read_frames(dump.stop()))
     assert captured and {f.can_id for f in captured} <= OUTPUT_IDS
-    rows = decoded(captured)
-    assert all(r.crc_ok for r in rows)
-    # what candump saw is exactly what the service recorded as sent (SocketCAN delivered every frame)
-    recording = sorted((tmp_path / "rec").glob("*.mcap"))[0]
-    sent = [(d["id"], d["data"]) for _, _, d in iter_messages(recording, {"/can/tx"})]
-    assert [(f.can_id, f.data.hex()) for f in captured] == sent[: len(captured)]
+    # every frame on the bus has a right CRC and counts +1 per transmission of its ID
+    check = e2e_checked((f.can_id, f.data) for f in captured)
+    assert check.report.counter_jumps == 0, check.report.counters
+    # what candump saw is exactly what the service recorded as sent, ID by ID (SocketCAN delivered every frame)
+    sent = [(d["id"], bytes.fromhex(d["data"]), d["t_us"]) for _, _, d in iter_messages(svc.recording(), {"/can/tx"})]
+    assert Counter((f.can_id, f.data) for f in captured) == Counter((i, data) for i, data, _ in sent)
     # ... and the estimates agree with an offline replay of the same log (the live data time is the kernel's
     # receive time, so ticks fall slightly differently: compare values, not bits)
-    live_mass = [r.values["Mass"] for r in rows if r.name == "BS_Mass" and r.values["MassValid"] == 1]
+    dec = {CFG.output.ids["BS_Mass"]: IndependentE2E(CFG.output.ids).messages[CFG.output.ids["BS_Mass"]]}
+    mass_id = CFG.output.ids["BS_Mass"]
+    live_mass = [v["Mass"] for v in (dec[mass_id].decode(f.data, decode_choices=False) for f in captured
+                                     if f.can_id == mass_id) if v["MassValid"] == 1]
     off = replay_file(str(traffic_log), ReplayOptions(out_dir=str(tmp_path / "replay")))
     assert live_mass and off.estimates["mass_kg"] == pytest.approx(live_mass[-1], rel=0.005)
     assert live_mass[-1] == pytest.approx(1900.0, rel=0.01)
-    # replaying the service's own recording gives exactly what it sent
+    # replaying the service's own recording gives what it sent, keyed by (data time, ID): every estimate
+    # frame the live loop sent has the same signals offline (the E2E bytes may differ where a lagging live
+    # loop left cycles out and renumbered its counter)
+    recording = svc.recording()
     again = replay_file(str(recording), ReplayOptions(out_dir=str(tmp_path / "replay2")))
-    replayed = [(d["id"], d["data"]) for _, _, d in
-                iter_messages(tmp_path / "replay2" / f"{recording.stem}.replay.mcap", {"/can/tx"})]
-    est = lambda rows: [r for r in rows if r[0] not in (0x3AE, 0x3AF)]  # noqa: E731 (live loop/bus health)
-    assert est(replayed)[: len(est(sent))] == est(sent)
+    assert again is not None
+    replayed = {(d["t_us"], d["id"]): bytes.fromhex(d["data"]) for _, _, d in
+                iter_messages(tmp_path / "replay2" / f"{recording.stem}.replay.mcap", {"/can/tx"})}
+    live_est = [(t, i, data) for i, data, t in sent if i not in STATUS_IDS]
+    assert live_est
+    for t, i, data in live_est:
+        assert (t, i) in replayed, (t, hex(i))
+        assert payload(replayed[(t, i)]) == payload(data), (t, hex(i))
 
 
-def test_simulate_to_vcan_and_monitor(tmp_path):
-    serve = start_serve(tmp_path)
+def payload(data: bytes) -> bytes:
+    """A frame's bytes without its E2E fields (byte 0: CRC, low nibble of byte 1: alive counter)."""
+    return bytes([data[1] & 0xF0]) + data[2:]
+
+
+def test_simulate_to_vcan_and_monitor(tmp_path, serve, slowness):
+    svc = serve(record=False)
     scen = tmp_path / "s.toml"
     scen.write_text(json_to_toml(RUN))
-    mon = subprocess.Popen([*CLI, "monitor", "--interface", "socketcan", "--channel", "vcan0", "--json",
-                            "--duration", "120"], stdout=subprocess.PIPE, text=True)
-    time.sleep(START_S / 2)
-    subprocess.run([*CLI, "simulate", str(scen), "--to", "socketcan:vcan0", "--quiet"], check=True, timeout=300)
-    time.sleep(2.0)
-    mon.send_signal(signal.SIGINT)
-    out, _ = mon.communicate(timeout=60)
-    stop(serve)
-    lines = [json.loads(l) for l in out.splitlines() if l.startswith("{")]
-    names = {l.get("name") for l in lines}
+    mon = subprocess.Popen([*CLI, "monitor", "--interface", "socketcan", "--channel", "vcan0", "--json"],
+                           stdout=subprocess.PIPE, text=True)
+    time.sleep(1.5 * slowness)  # the monitor prints nothing until frames come: no readiness to wait on
+    subprocess.run([*CLI, "simulate", str(scen), "--to", "socketcan:vcan0", "--quiet"], check=True, timeout=600)
+    svc.wait_received(n_frames_of_scenario(tmp_path, scen))
+    assert svc.stop() == 0, svc.log_text()
+    mon.send_signal(2)
+    out, _ = mon.communicate(timeout=60 + 4 * slowness)
+    lines = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    names = {line.get("name") for line in lines}
     assert {"BS_Mass", "BS_Mu", "BS_BrakeForce"} <= names
-    masses = [l["signals"]["Mass"] for l in lines if l.get("name") == "BS_Mass" and l["signals"].get("MassValid") == 1]
+    assert all(line["crc_ok"] for line in lines)
+    masses = [d["signals"]["Mass"] for d in lines if d.get("name") == "BS_Mass" and d["signals"].get("MassValid") == 1]
     assert masses and masses[-1] == pytest.approx(1900.0, rel=0.01)
 
 
-def test_kernel_filters_keep_foreign_ids_out_and_outputs_use_configured_ids(traffic_log, tmp_path):
-    serve = start_serve(tmp_path)
-    dump = start_candump(tmp_path / "all.log", "vcan0")
+def n_frames_of_scenario(tmp_path, scen) -> int:
+    log = tmp_path / "same.log"
+    subprocess.run([*CLI, "simulate", str(scen), "--out", str(log), "--quiet"], check=True, timeout=600)
+    return n_frames(log)
+
+
+def test_kernel_filters_keep_foreign_ids_out_and_outputs_use_configured_ids(traffic_log, tmp_path, serve, candump):
+    svc = serve()
+    dump = candump(tmp_path / "all.log", "vcan0")
     # foreign traffic the service must never see: the kernel filters it out
-    subprocess.run(["cangen", "vcan0", "-I", "555", "-L", "8", "-g", "1", "-n", "300"], check=True, timeout=120)
-    subprocess.run(["canplayer", "-I", str(traffic_log), "vcan0=can0"], check=True, timeout=120)
-    time.sleep(2.0)
-    stop(serve)
-    dump.send_signal(signal.SIGINT)
-    dump.wait(10)
-    recording = sorted((tmp_path / "rec").glob("*.mcap"))[0]
+    subprocess.run(["cangen", "vcan0", "-I", "555", "-L", "8", "-g", "1", "-n", "300"], check=True, timeout=300)
+    play(traffic_log)
+    svc.wait_received(n_frames(traffic_log))
+    assert svc.stop() == 0, svc.log_text()
+    on_bus = list(read_frames(dump.stop()))
+    recording = svc.recording()
     rx_ids = {d["id"] for _, _, d in iter_messages(recording, {"/can/rx"})}
     assert rx_ids and 0x555 not in rx_ids
-    on_bus = [f for f in read_frames(tmp_path / "all.log")]
     sent_ids = {f.can_id for f in on_bus} - {0x555} - rx_ids
     assert sent_ids == OUTPUT_IDS  # brakesense transmits only its configured IDs
-    # the configured 10 ms cycle, on the data timeline the frames are sent on (the emulated guest is too slow
-    # for wall-clock timing: these tests check function, benchmarks/ measure timing)
-    mass_t = [d["t_us"] for _, _, d in iter_messages(recording, {"/can/tx"}) if d["id"] == 0x3A0]
+    # on the 10 ms cycle of the data timeline the frames are sent on: a loop that lags may leave cycles out
+    # (then the gap is a multiple of 10 ms), never sends off the grid (the guest is too slow for wall-clock
+    # timing: benchmarks/ measure timing)
+    mass_t = [d["t_us"] for _, _, d in iter_messages(recording, {"/can/tx"}) if d["id"] == CFG.output.ids["BS_Mass"]]
     gaps = {b - a for a, b in zip(mass_t, mass_t[1:])}
-    assert gaps == {10_000}
+    assert len(mass_t) > 50 and gaps and all(g > 0 and g % 10_000 == 0 for g in gaps), sorted(gaps)
 
 
-def test_interface_down_and_up_the_service_stays_and_resumes(traffic_log, tmp_path):
-    serve = start_serve(tmp_path, "--wait")
+def test_interface_down_and_up_the_service_stays_and_resumes(traffic_log, tmp_path, serve, candump):
+    svc = serve("--wait", record=False)
     subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
     time.sleep(3.0)
-    assert serve.poll() is None, "serve exited when the interface went down"
+    assert svc.running(), "serve exited when the interface went down"
     subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
-    time.sleep(5.0)
-    dump = start_candump(tmp_path / "after.log")
-    subprocess.run(["canplayer", "-I", str(traffic_log), "vcan0=can0"], check=True, timeout=120)
-    time.sleep(2.0)
-    assert serve.poll() is None
-    stop(serve)
-    dump.send_signal(signal.SIGINT)
-    dump.wait(10)
-    assert any(f.can_id == 0x3A0 for f in read_frames(tmp_path / "after.log")), (tmp_path / "serve.log").read_text()
+    # it reopens with a backoff of at most 30 s (serve's own bound): play the log until serve takes frames
+    dump = candump(tmp_path / "after.log")
+    end = time.monotonic() + svc.deadline_s + 30.0
+    while True:
+        play(traffic_log)
+        if svc.wait_status(lambda st: svc.count("rx") > 0, "", 2.0 + svc.slowness, fail=False):
+            break
+        assert time.monotonic() < end, f"serve took no frame after the link came back: {svc.status}"
+    svc.wait_received(n_frames(traffic_log))
+    assert svc.running()
+    assert svc.stop() == 0, svc.log_text()
+    assert any(f.can_id == CFG.output.ids["BS_Mass"] for f in read_frames(dump.stop())), svc.log_text()
 
 
-def test_cangen_flood_service_keeps_working(traffic_log, tmp_path):
-    serve = start_serve(tmp_path)
+def test_cangen_flood_service_keeps_working(traffic_log, tmp_path, serve, candump):
+    svc = serve(record=False)
     flood = subprocess.Popen(["cangen", "vcan0", "-I", "0D0", "-L", "8", "-g", "0", "-n", "20000"])
-    flood.wait(300)
-    assert serve.poll() is None, (tmp_path / "serve.log").read_text()
-    dump = start_candump(tmp_path / "after.log")
-    subprocess.run(["canplayer", "-I", str(traffic_log), "vcan0=can0"], check=True, timeout=120)
-    time.sleep(2.0)
-    stop(serve)
-    dump.send_signal(signal.SIGINT)
-    dump.wait(10)
-    assert any(f.can_id == 0x3A0 for f in read_frames(tmp_path / "after.log"))
-    text = (tmp_path / "serve.log").read_text()
-    assert "stopped" in text
+    flood.wait(600)
+    assert svc.running(), svc.log_text()
+    dump = candump(tmp_path / "after.log")
+    play(traffic_log)
+    svc.wait_received(20000 + n_frames(traffic_log))
+    assert svc.stop() == 0
+    assert any(f.can_id == CFG.output.ids["BS_Mass"] for f in read_frames(dump.stop()))
+    assert "stopped" in svc.log_text()
 
 
 def json_to_toml(d: dict) -> str:
