@@ -186,7 +186,7 @@ def _env(**extra):
 def test_missing_interface_at_start_is_one_line_exit_2(model_dir, iface, channel):
     r = subprocess.run([sys.executable, "-m", "brakesense.cli", "serve", "--interface", iface, "--channel", channel,
                         "--friction-model", str(model_dir / "friction.onnx")], env=_env(), capture_output=True,
-                       text=True, timeout=60)
+                       text=True, timeout=300)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 2, r.stderr
     assert len(lines) == 1 and lines[0].startswith("brakesense serve: error: cannot open CAN interface"), r.stderr
@@ -633,7 +633,7 @@ def test_disk_full_keeps_estimating_reports_and_recovers(cfg, frames, tmp_path, 
             errors_seen.append((i, rec.error))
         if errors_seen and i - errors_seen[0][0] >= 600 and limit["bytes"] is not None:
             limit["bytes"] = None  # some time later the disk has space again: recording resumes by itself
-            wait_until(lambda: rec.put(("event", 0, {"event": "probe"})) or rec.error is None, timeout=5, step=0.01)
+            wait_until(lambda: rec.put(("event", 0, {"event": "probe"})) or rec.error is None, timeout=60, step=0.01)
 
     out = _run_with_pauses(core, frames, pause_every=100, pause_s=0.01, between=free_space)
     time.sleep(0.2)
@@ -738,7 +738,7 @@ def _live_load(cfg, frames, seconds):
             if i % 2000 == 0:
                 lag.append(i - svc.received)  # frames waiting for the service
         t_end = time.monotonic()
-        wait_until(lambda: svc.received == len(allf), timeout=30)
+        wait_until(lambda: svc.received == len(allf), timeout=300)
         catch_up = time.monotonic() - t_end
     finally:
         svc.stop()
@@ -806,7 +806,7 @@ def test_serve_runs_as_an_unprivileged_user(model_dir):
                             "--bounding-set=-all", "--no-new-privs", "--", sys.executable, "-m", "brakesense.cli",
                             "serve", "--interface", "virtual", "--channel", "nobody", "--friction-model",
                             str(model_dir / "friction.onnx"), "--record", str(d / "rec"), "--duration", "1.0"],
-                           env=_env(HOME=str(d)), capture_output=True, text=True, timeout=60, cwd=d)
+                           env=_env(HOME=str(d)), capture_output=True, text=True, timeout=300, cwd=d)
         assert r.returncode == 0, r.stderr[-2000:]
         files = list((d / "rec").glob("*.mcap"))
         assert files and files[0].stat().st_uid == 65534

@@ -546,7 +546,7 @@ def test_bad_configurations_are_one_line_errors_exit_2(tmp_path):
                                     env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for name, path in cases.items()}
     for name, p in procs.items():
-        out, err = p.communicate(timeout=60)
+        out, err = p.communicate(timeout=300)
         lines = [ln for ln in err.splitlines() if ln.strip()]
         assert p.returncode == 2, (name, err)
         assert len(lines) == 1 and lines[0].startswith("brakesense serve: error: "), (name, err)

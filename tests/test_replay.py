@@ -21,7 +21,6 @@ from brakesense.service.config import load_config
 from brakesense.service.recorder import McapRecorder, iter_messages
 from brakesense.sim.io import write_mcap
 from brakesense.sim.traffic import sensor_frames, write_candump
-from brakesense.vehicle import ConfigError
 from simcache import simulated
 
 RUN = {"duration_s": 6.0, "stop_after_halt_s": 1.5,  # the mass is read at rest after the stop

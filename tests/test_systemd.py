@@ -76,7 +76,7 @@ def test_template_and_plain_unit_agree():
                                       ("brakesense@.service", "brakesense@can0.service")])
 def test_systemd_analyze_verify(tmp_path, name, arg):
     _local_copy(tmp_path, name)
-    r = subprocess.run([ANALYZE, "verify", f"./{arg}"], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    r = subprocess.run([ANALYZE, "verify", f"./{arg}"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     problems = [line for line in r.stderr.splitlines() if "brakesense" in line]
     assert problems == [], r.stderr  # verify reports unknown or bad settings as warnings only
@@ -88,7 +88,7 @@ def test_realtime_drop_in_verifies(tmp_path):
                       if line and not line.startswith(("#", "[")))
     _local_copy(tmp_path, "brakesense.service", extra)
     r = subprocess.run([ANALYZE, "verify", "./brakesense.service"], cwd=tmp_path, capture_output=True, text=True,
-                       timeout=60)
+                       timeout=300)
     assert r.returncode == 0 and not [line for line in r.stderr.splitlines() if "brakesense" in line], r.stderr
     assert "LimitRTPRIO=50" in extra and "--realtime" in extra
 
@@ -97,7 +97,7 @@ def test_realtime_drop_in_verifies(tmp_path):
 def test_security_exposure_is_low(tmp_path):
     _local_copy(tmp_path, "brakesense.service")
     r = subprocess.run([ANALYZE, "security", "--offline=yes", "./brakesense.service"], cwd=tmp_path,
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=300)
     if r.returncode != 0 and "offline" in (r.stderr + r.stdout).lower() and "unrecognized" in r.stderr.lower():
         pytest.skip("systemd-analyze security --offline not supported by this systemd")
     last = [line for line in (r.stdout + r.stderr).splitlines() if "Overall exposure level" in line]

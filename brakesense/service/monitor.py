@@ -13,6 +13,7 @@ import argparse
 import json
 import logging
 import math
+import signal
 import sys
 import threading
 import time
@@ -167,6 +168,21 @@ def _enum(cls, v) -> str:
         return str(v)
 
 
+def _stop_on_signals(stop: threading.Event):
+    """SIGTERM and SIGINT end the monitor cleanly (exit 0, final summary), like ``serve``: also when it was
+    started with SIGINT ignored (a background job of a non-interactive shell, where Python would never raise
+    KeyboardInterrupt). Returns the function that restores the previous handlers; a no-op off the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
+
+    def restore() -> None:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+    return restore
+
+
 def run(args: argparse.Namespace) -> int:
     from brakesense.service.config import load_config
     from brakesense.sim.traffic import open_bus
@@ -178,13 +194,15 @@ def run(args: argparse.Namespace) -> int:
     mask = 0x1FFFFFFF if cfg.output.extended_ids else 0x7FF
     filters = [{"can_id": cid, "can_mask": mask, "extended": cfg.output.extended_ids} for cid in state.ids]
     bus = open_bus(interface, channel, can_filters=filters)
+    stop = threading.Event()
+    restore = _stop_on_signals(stop)
     # the line a script waits for before it starts traffic (serve's counterpart: "receiving ...")
     log.info("monitor ready: listening on %s:%s for %d IDs", interface, channel, len(state.ids))
     t0 = time.monotonic()
     next_print = t0 + args.interval
     tty = sys.stdout.isatty()
     try:
-        while args.duration is None or time.monotonic() - t0 < args.duration:
+        while not stop.is_set() and (args.duration is None or time.monotonic() - t0 < args.duration):
             msg = bus.recv(0.05)
             now = time.monotonic()
             if msg is not None:
@@ -200,6 +218,7 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         pass
     finally:
+        restore()
         bus.shutdown()
     if not args.json:
         print(state.summary(time.monotonic(), f"{interface}:{channel}"))

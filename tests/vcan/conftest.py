@@ -156,7 +156,8 @@ def serve(tmp_path, slowness):
 
 
 class Candump:
-    """candump -L into a file, started before traffic and stopped with SIGINT."""
+    """candump -L into a file, started before traffic and stopped with SIGTERM (candump handles it; SIGINT
+    may be ignored in a background job)."""
 
     def __init__(self, path: Path, spec: str, slowness: float) -> None:
         self.path = path
@@ -165,7 +166,7 @@ class Candump:
         time.sleep(min(0.2 * slowness, 5.0))  # candump is C: it has its socket open long before this
 
     def stop(self) -> Path:
-        self.proc.send_signal(2)
+        self.proc.terminate()
         self.proc.wait(30)
         self.fh.close()
         return self.path

@@ -20,8 +20,8 @@ from brakesense.replay.readers import read_frames
 from brakesense.service.config import load_config
 from brakesense.service.recorder import iter_messages
 from brakesense.sim.traffic import write_candump
-from simcache import simulated
 from e2e_check import IndependentE2E
+from simcache import simulated
 
 pytestmark = pytest.mark.vcan
 
@@ -113,7 +113,7 @@ def test_simulate_to_vcan_and_monitor(tmp_path, serve, slowness):
     subprocess.run([*CLI, "simulate", str(scen), "--to", "socketcan:vcan0", "--quiet"], check=True, timeout=600)
     svc.wait_received(n_frames_of_scenario(tmp_path, scen))
     assert svc.stop() == 0, svc.log_text()
-    mon.send_signal(2)
+    mon.terminate()
     out, _ = mon.communicate(timeout=60 + 4 * slowness)
     lines = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
     names = {line.get("name") for line in lines}
