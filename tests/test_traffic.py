@@ -4,6 +4,7 @@ import math
 import re
 import threading
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -25,6 +26,8 @@ from brakesense.sim.traffic import (
 )
 from brakesense.vehicle import ConfigError
 from simcache import simulated
+
+ROOT = Path(__file__).resolve().parent.parent
 
 SHORT = {"duration_s": 2.0, "initial_speed_kph": 40.0, "mass_kg": 1800.0,
          "driver": [{"t_s": 0.0, "action": "speed", "target_kph": 40.0},
@@ -281,3 +284,21 @@ def test_held_value_ages_are_never_negative_and_the_fallback_speed_has_its_wheel
     assert s.vx_mps == pytest.approx(53.0 * cfg.vehicle.r_eff_m) and s.vx_age_s == pytest.approx(0.002)
     agg.fill(5000, s, bad_wheels=0b1000)  # RR implausible: RL
     assert s.vx_mps == pytest.approx(52.0 * cfg.vehicle.r_eff_m) and s.vx_age_s == pytest.approx(0.003)
+
+
+def test_the_vcan_suites_stored_traffic_is_what_the_simulator_makes(tmp_path):
+    """tests/data/vcan/run.log (played in the slow guest instead of simulating there) is regenerated and
+    compared: the same frames at the same instants; payloads may differ in a rare last bit where numpy's
+    last digit moves a value across a DBC quantisation step."""
+    import importlib.util
+
+    from brakesense.replay.readers import read_frames
+
+    spec = importlib.util.spec_from_file_location("vcan_traffic", ROOT / "tests" / "vcan" / "traffic.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    stored = list(read_frames(mod.LOG))
+    fresh = list(read_frames(mod.write(tmp_path / "run.log")))
+    assert [(f.t_us, f.can_id) for f in fresh] == [(f.t_us, f.can_id) for f in stored]
+    assert sum(a.data != b.data for a, b in zip(fresh, stored)) <= 0.005 * len(stored), \
+        "the simulator changed: regenerate with .venv/bin/python tests/vcan/traffic.py"

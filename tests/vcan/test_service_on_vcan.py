@@ -19,9 +19,8 @@ from brakesense.replay.job import ReplayOptions, replay_file
 from brakesense.replay.readers import read_frames
 from brakesense.service.config import load_config
 from brakesense.service.recorder import iter_messages
-from brakesense.sim.traffic import write_candump
 from e2e_check import IndependentE2E
-from simcache import simulated
+from traffic import LOG, RUN
 
 pytestmark = pytest.mark.vcan
 
@@ -29,19 +28,12 @@ CLI = [sys.executable, "-m", "brakesense.cli"]
 CFG = load_config()
 OUTPUT_IDS = set(CFG.output.ids.values())  # every frame brakesense sends, from its configuration
 STATUS_IDS = {CFG.output.ids["BS_Status"], CFG.output.ids["BS_Diag"]}  # live loop / bus health: live only
-# parked (mass), then a short braking from 30 km/h on mu 0.8: 2.5 s of traffic, short enough for a guest
-# that takes 20-50 ms per frame when it records
-RUN = {"duration_s": 2.5, "stop_after_halt_s": 0.3, "mass_kg": 1900.0, "initial_speed_kph": 0.0,
-       "driver": [{"t_s": 0.0, "action": "coast"}, {"t_s": 0.5, "action": "speed", "target_kph": 30.0},
-                  {"t_s": 1.7, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15}],
-       "road": {"mu": 0.8}, "sensors": {"noise": True, "seed": 9}}
 
 
 @pytest.fixture(scope="module")
-def traffic_log(tmp_path_factory):
-    path = tmp_path_factory.mktemp("traffic") / "run.log"
-    write_candump([simulated(RUN)], path)
-    return path
+def traffic_log():
+    assert LOG.is_file(), "tests/data/vcan/run.log is missing: .venv/bin/python tests/vcan/traffic.py"
+    return LOG
 
 
 def n_frames(log) -> int:
@@ -93,6 +85,12 @@ def test_canplayer_in_serve_estimates_candump_out(traffic_log, tmp_path, serve, 
                 iter_messages(tmp_path / "replay2" / f"{recording.stem}.replay.mcap", {"/can/tx"})}
     live_est = [(t, i, data) for i, data, t in sent if i not in STATUS_IDS]
     assert live_est
+    # on the 10 ms cycle of the data timeline: a loop that lags may leave cycles out (then the gap is a
+    # multiple of 10 ms), never sends off the grid (the guest is too slow for wall-clock timing: benchmarks/
+    # measure timing)
+    mass_t = [t for t, i, _ in live_est if i == mass_id]
+    gaps = {b - a for a, b in zip(mass_t, mass_t[1:])}
+    assert len(mass_t) > 50 and gaps and all(g > 0 and g % 10_000 == 0 for g in gaps), sorted(gaps)
     for t, i, data in live_est:
         assert (t, i) in replayed, (t, hex(i))
         assert payload(replayed[(t, i)]) == payload(data), (t, hex(i))
@@ -107,11 +105,16 @@ def test_simulate_to_vcan_and_monitor(tmp_path, serve, slowness):
     svc = serve(record=False)
     scen = tmp_path / "s.toml"
     scen.write_text(json_to_toml(RUN))
-    mon = subprocess.Popen([*CLI, "monitor", "--interface", "socketcan", "--channel", "vcan0", "--json"],
-                           stdout=subprocess.PIPE, text=True)
-    time.sleep(1.5 * slowness)  # the monitor prints nothing until frames come: no readiness to wait on
+    err = tmp_path / "monitor.err"
+    with err.open("w") as fh:
+        mon = subprocess.Popen([*CLI, "monitor", "--interface", "socketcan", "--channel", "vcan0", "--json"],
+                               stdout=subprocess.PIPE, stderr=fh, text=True)
+    end = time.monotonic() + svc.deadline_s
+    while "monitor ready" not in err.read_text():
+        assert mon.poll() is None and time.monotonic() < end, err.read_text()
+        time.sleep(0.2)
     subprocess.run([*CLI, "simulate", str(scen), "--to", "socketcan:vcan0", "--quiet"], check=True, timeout=600)
-    svc.wait_received(n_frames_of_scenario(tmp_path, scen))
+    svc.wait_received(n_frames(LOG))  # the same run as the stored log, so the same frames
     assert svc.stop() == 0, svc.log_text()
     mon.terminate()
     out, _ = mon.communicate(timeout=60 + 4 * slowness)
@@ -123,32 +126,22 @@ def test_simulate_to_vcan_and_monitor(tmp_path, serve, slowness):
     assert masses and masses[-1] == pytest.approx(1900.0, rel=0.01)
 
 
-def n_frames_of_scenario(tmp_path, scen) -> int:
-    log = tmp_path / "same.log"
-    subprocess.run([*CLI, "simulate", str(scen), "--out", str(log), "--quiet"], check=True, timeout=600)
-    return n_frames(log)
-
-
 def test_kernel_filters_keep_foreign_ids_out_and_outputs_use_configured_ids(traffic_log, tmp_path, serve, candump):
-    svc = serve()
+    svc = serve(record=False)
     dump = candump(tmp_path / "all.log", "vcan0")
-    # foreign traffic the service must never see: the kernel filters it out
+    # foreign traffic the service must never see: the kernel filters it out, so serve's receive count is the
+    # log's frames exactly (the 300 foreign frames never reach its socket)
     subprocess.run(["cangen", "vcan0", "-I", "555", "-L", "8", "-g", "1", "-n", "300"], check=True, timeout=300)
     play(traffic_log)
-    svc.wait_received(n_frames(traffic_log))
+    n = n_frames(traffic_log)
+    svc.wait_received(n)
     assert svc.stop() == 0, svc.log_text()
+    assert svc.count("rx") == n and svc.count("kernel_drops") == 0, svc.status
     on_bus = list(read_frames(dump.stop()))
-    recording = svc.recording()
-    rx_ids = {d["id"] for _, _, d in iter_messages(recording, {"/can/rx"})}
-    assert rx_ids and 0x555 not in rx_ids
-    sent_ids = {f.can_id for f in on_bus} - {0x555} - rx_ids
-    assert sent_ids == OUTPUT_IDS  # brakesense transmits only its configured IDs
-    # on the 10 ms cycle of the data timeline the frames are sent on: a loop that lags may leave cycles out
-    # (then the gap is a multiple of 10 ms), never sends off the grid (the guest is too slow for wall-clock
-    # timing: benchmarks/ measure timing)
-    mass_t = [d["t_us"] for _, _, d in iter_messages(recording, {"/can/tx"}) if d["id"] == CFG.output.ids["BS_Mass"]]
-    gaps = {b - a for a, b in zip(mass_t, mass_t[1:])}
-    assert len(mass_t) > 50 and gaps and all(g > 0 and g % 10_000 == 0 for g in gaps), sorted(gaps)
+    assert sum(f.can_id == 0x555 for f in on_bus) == 300  # they were on the bus
+    inputs = {f.can_id for f in read_frames(traffic_log)}
+    sent_ids = {f.can_id for f in on_bus} - {0x555} - inputs
+    assert sent_ids == OUTPUT_IDS  # brakesense transmits only its configured IDs, and all of them
 
 
 def test_interface_down_and_up_the_service_stays_and_resumes(traffic_log, tmp_path, serve, candump):
