@@ -20,7 +20,7 @@ from brakesense.replay.readers import read_frames
 from brakesense.service.config import load_config
 from brakesense.service.recorder import iter_messages
 from e2e_check import IndependentE2E
-from traffic import LOG, RUN
+from traffic import LOG
 
 pytestmark = pytest.mark.vcan
 
@@ -101,10 +101,11 @@ def payload(data: bytes) -> bytes:
     return bytes([data[1] & 0xF0]) + data[2:]
 
 
-def test_simulate_to_vcan_and_monitor(tmp_path, serve, slowness):
+def test_replay_to_vcan_in_real_time_and_monitor(traffic_log, tmp_path, serve):
+    """`replay --to` plays a log onto SocketCAN like canplayer; serve estimates, `monitor` decodes. (The
+    simulator's own `--to` is the same player, tested on a virtual bus in the default tier: simulating in the
+    emulated guest would only cost a minute.)"""
     svc = serve(record=False)
-    scen = tmp_path / "s.toml"
-    scen.write_text(json_to_toml(RUN))
     err = tmp_path / "monitor.err"
     with err.open("w") as fh:
         mon = subprocess.Popen([*CLI, "monitor", "--interface", "socketcan", "--channel", "vcan0", "--json"],
@@ -113,11 +114,12 @@ def test_simulate_to_vcan_and_monitor(tmp_path, serve, slowness):
     while "monitor ready" not in err.read_text():
         assert mon.poll() is None and time.monotonic() < end, err.read_text()
         time.sleep(0.2)
-    subprocess.run([*CLI, "simulate", str(scen), "--to", "socketcan:vcan0", "--quiet"], check=True, timeout=600)
-    svc.wait_received(n_frames(LOG))  # the same run as the stored log, so the same frames
+    subprocess.run([*CLI, "replay", str(traffic_log), "--to", "socketcan:vcan0", "--speed", "1"], check=True,
+                   timeout=600, capture_output=True)
+    svc.wait_received(n_frames(traffic_log))
     assert svc.stop() == 0, svc.log_text()
     mon.terminate()
-    out, _ = mon.communicate(timeout=60 + 4 * slowness)
+    out, _ = mon.communicate(timeout=svc.deadline_s)
     lines = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
     names = {line.get("name") for line in lines}
     assert {"BS_Mass", "BS_Mu", "BS_BrakeForce"} <= names
@@ -175,20 +177,3 @@ def test_cangen_flood_service_keeps_working(traffic_log, tmp_path, serve, candum
     assert svc.stop() == 0
     assert any(f.can_id == CFG.output.ids["BS_Mass"] for f in read_frames(dump.stop()))
     assert "stopped" in svc.log_text()
-
-
-def json_to_toml(d: dict) -> str:
-    """The RUN dict as a scenario file (the CLI reads TOML)."""
-    lines = []
-    for k, v in d.items():
-        if isinstance(v, (int, float)):
-            lines.append(f"{k} = {v}")
-    for seg in d["driver"]:
-        lines.append("[[driver]]")
-        lines += [f"{k} = {json.dumps(v)}" for k, v in seg.items()]
-    lines.append("[road]")
-    lines.append(f"mu = {d['road']['mu']}")
-    lines.append("[sensors]")
-    lines.append("noise = true")
-    lines.append(f"seed = {d['sensors']['seed']}")
-    return "\n".join(lines) + "\n"
