@@ -14,3 +14,31 @@ settings.load_profile("brakesense")
 @pytest.fixture(scope="session")
 def sim_one():
     return simulated
+
+
+class FakeClock:
+    """Stands in for the ``time`` module of the real-time player (brakesense.sim.traffic): ``sleep`` advances
+    a virtual clock instead of waiting, so the pacing is checked exactly, however loaded the machine is."""
+
+    def __init__(self, start: float = 1_000_000.0) -> None:
+        self.now = start
+        self.slept = 0.0
+
+    def time(self) -> float:
+        return self.now
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, s: float) -> None:
+        self.now += max(s, 0.0)
+        self.slept += max(s, 0.0)
+
+
+@pytest.fixture
+def player_clock(monkeypatch):
+    import brakesense.sim.traffic as traffic
+
+    clock = FakeClock()
+    monkeypatch.setattr(traffic, "time", clock)
+    return clock

@@ -173,30 +173,22 @@ def test_replay_input_errors_are_one_line(args, fragment, tmp_path):
     assert proc.returncode == 2 and fragment in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_real_time_playback_keeps_order_and_timing(logs, tmp_path):
+def test_real_time_playback_keeps_order_and_timing(logs, tmp_path, player_clock):
+    """`replay --to` at --speed 4: every frame goes out in order, stamped and sent at its instant in the log
+    divided by 4 (a fake clock: exact, whatever the machine's load)."""
     short = tmp_path / "short.log"
     lines = [l for l in (logs / "run.log").read_text().splitlines()][:400]
     short.write_text("\n".join(lines) + "\n")
-    rx = can.Bus(interface="virtual", channel="replay-play")
-    got: list = []
-
-    def listen():
-        while (m := rx.recv(2.0)) is not None:
-            got.append((time.monotonic(), m))
-
-    th = threading.Thread(target=listen)
-    th.start()
+    rx = can.Bus(interface="virtual", channel="replay-play", preserve_timestamps=True)
     from brakesense.cli import main
 
-    t0 = time.monotonic()
+    t0 = player_clock.now
     assert main(["replay", str(short), "--to", "virtual:replay-play", "--speed", "4"]) == 0
-    wall = time.monotonic() - t0
-    th.join()
+    got = []
+    while (m := rx.recv(0.5)) is not None:
+        got.append(m)
     rx.shutdown()
-    first, last = (float(l.split(")")[0][1:]) for l in (lines[0], lines[-1]))
-    assert len(got) == 400
-    assert [m.arbitration_id for _, m in got] == [int(l.split()[2].split("#")[0], 16) for l in lines]
-    # paced at 4x the log's time: no frame goes out before its instant (a loaded machine is only later)
-    arrival = np.array([t for t, _ in got]) - got[0][0]
-    offsets = (np.array([float(l.split(")")[0][1:]) for l in lines]) - first) / 4
-    assert np.all(arrival >= offsets - 0.01) and wall >= (last - first) / 4 - 0.01
+    stamps = [float(l.split(")")[0][1:]) for l in lines]
+    assert [m.arbitration_id for m in got] == [int(l.split()[2].split("#")[0], 16) for l in lines]
+    sent_at = np.array([m.timestamp for m in got]) - t0
+    np.testing.assert_allclose(sent_at, (np.array(stamps) - stamps[0]) / 4, atol=1e-6)

@@ -508,6 +508,27 @@ def test_notifier_abstract_socket_and_watchdog_env():
     assert not off.enabled and off.ping_interval_s is None and not off.watchdog()
 
 
+def test_a_notify_socket_nobody_reads_drops_notifications_instead_of_blocking():
+    """A full notify queue (net.unix.max_dgram_qlen, 10 by default without systemd) must not stall the live
+    loop: sends fail at once and are dropped (warned once)."""
+    import threading
+
+    from brakesense.service.systemd import Notifier
+
+    name = f"brakesense-full-{os.getpid()}"
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind("\0" + name)
+    n = Notifier({"NOTIFY_SOCKET": "@" + name})
+    results: list[bool] = []
+    t = threading.Thread(target=lambda: results.extend(n.status(f"s{i}") for i in range(2000)), daemon=True)
+    t.start()
+    t.join(60)  # a bound: blocking sends would never return
+    assert not t.is_alive() and len(results) == 2000
+    assert results[0] and not all(results)  # the first went through; once the queue was full, sends dropped
+    n.close()
+    srv.close()
+
+
 def test_monitor_json_and_summary(offline, cfg, capsys):
     import argparse
 
@@ -619,7 +640,7 @@ def test_demo_command_default_scenario(tmp_path):
 
 # --- three processes over udp_multicast (serve, simulated traffic, monitor) ---------------------------------
 UDP_SCRIPT = r"""
-import json, os, signal, subprocess, sys, time
+import json, os, re, signal, socket, subprocess, sys, time
 subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
 subprocess.run(["ip", "route", "add", "224.0.0.0/4", "dev", "lo"], check=True)
 exe = [sys.executable, "-m", "brakesense.cli"]
@@ -629,8 +650,15 @@ out = os.path.dirname(mon_path)
 # every output to a file: a pipe nobody reads until the end fills up and blocks its writer (a loaded machine
 # makes both processes log more)
 serve_log, mon_err = open(os.path.join(out, "serve.log"), "w"), open(os.path.join(out, "monitor.err"), "w")
+# the frames simulate will send (the same run as a log): serve is stopped only once it has taken them all
+subprocess.run(exe + ["simulate", scen, "--out", os.path.join(out, "same.log"), "--quiet"], check=True, timeout=600)
+n_frames = sum(1 for line in open(os.path.join(out, "same.log")) if line.startswith("("))
+notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+notify.bind(os.path.join(out, "notify"))
+notify.settimeout(1.0)
 serve = subprocess.Popen(exe + ["serve", "--interface", "udp_multicast", "--channel", grp, "--friction-model", model,
-                                "--record", rec], stderr=serve_log, text=True)
+                                "--record", rec], stderr=serve_log, text=True,
+                         env=dict(os.environ, NOTIFY_SOCKET=os.path.join(out, "notify")))
 mon_out = open(mon_path, "w")
 mon = subprocess.Popen(exe + ["monitor", "--interface", "udp_multicast", "--channel", grp, "--json"],
                        stdout=mon_out, stderr=mon_err, text=True)
@@ -641,7 +669,14 @@ while "monitor ready" not in open(mon_err.name).read() and mon.poll() is None an
     time.sleep(0.1)
 sim = subprocess.run(exe + ["simulate", scen, "--to", "udp_multicast:" + grp, "--quiet"], capture_output=True,
                      text=True, timeout=600)
-time.sleep(0.5)
+rx = 0
+while rx < n_frames and serve.poll() is None and time.monotonic() < end + 300:
+    try:
+        msg = notify.recv(65536).decode()
+    except TimeoutError:
+        continue
+    m = re.search(r"STATUS=\S+ rx=(\d+)", msg)
+    rx = int(m.group(1)) if m else rx
 serve.send_signal(signal.SIGTERM)
 rc_serve = serve.wait(300)  # generous: a loaded machine is slow, not broken
 mon.send_signal(signal.SIGTERM)
@@ -697,12 +732,14 @@ mu = 0.8
 
     sent_check = IndependentE2E(cfg_ids := load_config().output.ids)
     recording = next(rec.glob("*.mcap"))
-    sent: dict[int, list[tuple[int, int]]] = {}  # per ID: (alive counter, CRC) of each frame, in order
+    decoder = OutputDecoder(load_config())
+    sent: dict[int, list[str]] = {}  # per ID: every decoded signal of each frame sent, in order
     for _, _, d in iter_messages(recording, {"/can/tx"}):
         data = bytes.fromhex(d["data"])
-        ok, counter = sent_check.check(d["id"], data)
+        ok, _ = sent_check.check(d["id"], data)
         assert ok, d
-        sent.setdefault(d["id"], []).append((counter, data[0]))
+        signals = decoder.decode(Frame(d["t_us"], d["id"], data)).as_dict()["signals"]
+        sent.setdefault(d["id"], []).append(json.dumps(signals, sort_keys=True))
     assert sent_check.report.counter_jumps == 0, sent_check.report.counters
     # what the monitor received in another process: a subsequence of what was sent, per ID; multicast on a
     # loaded machine may lose datagrams, and the monitor flags a counter jump exactly where one was lost
@@ -712,24 +749,25 @@ mu = 0.8
         got = [d for d in lines if d["id"] == cid]
         pos, i = [], 0
         for d in got:
-            key = (d["signals"]["AliveCounter"], d["signals"]["CRC"])
+            key = json.dumps(d["signals"], sort_keys=True)
             while i < len(frames) and frames[i] != key:
                 i += 1
             assert i < len(frames), f"{cid:#x}: the monitor decoded a frame the service never sent: {d}"
             pos.append(i)
             i += 1
-        lost_before = [b - a > 1 for a, b in zip(pos, pos[1:])]
+        # a counter jump where frames were lost; 15 k lost frames bring the 0..14 counter round again
+        lost_before = [(b - a) % 15 != 1 for a, b in zip(pos, pos[1:], strict=False)]
         assert [not d["counter_ok"] for d in got[1:]] == lost_before, cid
-    # the service's mass frames cover the 2.5 s of traffic (however many cycles a lagging loop left out), and
-    # most of them reached the monitor (a starved receiver's socket buffer overflows: the drops are checked
-    # exactly above, this only says the path works)
-    mass_t = [d["t_us"] for _, _, d in iter_messages(recording, {"/can/tx"}) if d["id"] == cfg_ids["BS_Mass"]]
+    # the service took every frame (the script waited for it) and estimated the run: mass at rest, then the
+    # braking, in the frames it sent (what reached the monitor depends on multicast under load: checked above)
+    mass_id = cfg_ids["BS_Mass"]
+    sent_mass = [json.loads(x) for x in sent[mass_id]]
+    mass_t = [d["t_us"] for _, _, d in iter_messages(recording, {"/can/tx"}) if d["id"] == mass_id]
     assert mass_t[-1] - mass_t[0] >= 2_400_000
-    mass = [d for d in lines if d["name"] == "BS_Mass"]
-    assert len(mass) >= 0.5 * len(mass_t)
-    valid = [d["signals"]["Mass"] for d in mass if d["signals"]["MassValid"]]
+    valid = [d["Mass"] for d in sent_mass if d["MassValid"]]
     assert valid and abs(valid[-1] - 1800.0) < 18.0
-    assert any(d["signals"]["BrakeActive"] for d in mass)
+    assert any(d["BrakeActive"] for d in sent_mass)
+    assert any(d["name"] == "BS_Mass" for d in lines)
 
 
 def test_non_finite_estimates_go_out_as_sna_never_an_exception(cfg):

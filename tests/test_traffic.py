@@ -212,20 +212,19 @@ def test_parse_bus_spec():
             parse_bus_spec(bad)
 
 
-def test_play_on_bus_real_time_and_fast(run, cfg):
+def test_play_on_bus_real_time_and_fast(run, cfg, player_clock):
     frames = sensor_frames(run, cfg)[:300]  # ~0.5 s of data
-    rx = can.Bus(interface="virtual", channel="traffic-test")
+    rx = can.Bus(interface="virtual", channel="traffic-test", preserve_timestamps=True)
     try:
-        t0 = time.monotonic()
+        # real time at 2x (a fake clock: the schedule exactly, whatever the machine's load): each frame is
+        # stamped and sent at its data time / 2 after the start
+        t0 = player_clock.now
         n = play_on_bus(run, "virtual:traffic-test", frames=frames, realtime=True, speed=2.0)
-        wall = time.monotonic() - t0
-        span = (frames[-1].t_us - frames[0].t_us) * 1e-6
         assert n == 300
-        assert wall > span / 2.0 - 0.02  # paced at 2x real time: never faster (a loaded machine is only slower)
         got = [rx.recv(1.0) for _ in range(300)]
         assert [m.arbitration_id for m in got] == [f.can_id for f in frames]
-        gaps = np.diff([m.timestamp for m in got])
-        assert gaps.min() >= 0
+        np.testing.assert_allclose([m.timestamp - t0 for m in got],
+                                   [(f.t_us - frames[0].t_us) * 1e-6 / 2.0 for f in frames], atol=1e-6)
         # fast mode: data-time stamps survive on the virtual bus
         n = play_on_bus(run, "virtual:traffic-test", frames=frames, realtime=False)
         got = [rx.recv(1.0) for _ in range(300)]

@@ -25,7 +25,11 @@ class Notifier:
         if addr:
             self.addr = "\0" + addr[1:] if addr.startswith("@") else addr
             try:
-                self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                # non-blocking: the live loop sends STATUS= once a second; a notify socket nobody reads
+                # (its queue holds net.unix.max_dgram_qlen datagrams, 10 by default) must drop notifications,
+                # never stall the 1 ms loop
+                self.sock = socket.socket(socket.AF_UNIX,
+                                          socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK)
             except OSError as exc:
                 log.warning("NOTIFY_SOCKET set but no AF_UNIX socket (%s); systemd notifications off", exc)
         usec = env.get("WATCHDOG_USEC")

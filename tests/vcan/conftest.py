@@ -15,10 +15,13 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 import pytest
+
+from brakesense.replay.readers import read_frames
 
 VCAN = ("vcan0", "vcan1")
 CLI = [sys.executable, "-m", "brakesense.cli"]
@@ -51,66 +54,77 @@ def slowness() -> float:
 
 
 class Serve:
-    """`brakesense serve` on a vcan interface, started and waited for like systemd does (Type=notify)."""
+    """`brakesense serve` on a vcan interface, started and waited for like systemd does (Type=notify). A
+    thread drains the notify socket all the time (an unread socket would fill up), keeping the last STATUS=."""
 
     def __init__(self, tmp_path: Path, slowness: float, *extra: str, channel: str = "vcan0",
                  record: bool = True) -> None:
         self.log_path = tmp_path / "serve.log"
         self.rec = tmp_path / "rec"
         self.slowness = slowness
+        self.deadline_s = 30.0 + 8.0 * slowness
         self.status = ""
-        sock_dir = Path(tempfile.mkdtemp(prefix="bs-notify-"))  # TMPDIR: a tmpfs in the guest (no 9p sockets)
-        self.sock_path = sock_dir / "notify"
+        self.ready = threading.Event()
+        self._changed = threading.Condition()
+        self._sock_dir = Path(tempfile.mkdtemp(prefix="bs-notify-"))  # TMPDIR: the guest's tmpfs (not 9p)
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(str(self.sock_path))
-        env = dict(os.environ, NOTIFY_SOCKET=str(self.sock_path))
+        self.sock.bind(str(self._sock_dir / "notify"))
+        self.sock.settimeout(0.2)
+        env = dict(os.environ, NOTIFY_SOCKET=str(self._sock_dir / "notify"))
         with self.log_path.open("w") as log:
             self.proc = subprocess.Popen([*CLI, "serve", "--interface", "socketcan", "--channel", channel,
                                           *(["--record", str(self.rec)] if record else []), *extra],
                                          stdout=log, stderr=subprocess.STDOUT, env=env)
-        self.deadline_s = 30.0 + 8.0 * slowness
-        self._wait_ready()
+        self._drain = threading.Thread(target=self._read_notifications, daemon=True)
+        self._drain.start()
+        if not self.wait_status(lambda _: self.ready.is_set(), "READY=1", fail=False):
+            self.close()
+            pytest.fail(f"serve sent no READY=1 within {self.deadline_s:.0f} s:\n{self.log_text()}")
 
-    def _notifications(self, deadline_s: float):
-        """The sd_notify datagrams serve sends, until the deadline or its exit."""
-        end = time.monotonic() + deadline_s
-        self.sock.settimeout(0.5)
-        while time.monotonic() < end and self.proc.poll() is None:
+    def _read_notifications(self) -> None:
+        while True:
             try:
                 lines = self.sock.recv(65536).decode().split("\n")
             except TimeoutError:
+                if self.proc.poll() is not None:
+                    return
                 continue
-            for line in lines:
-                if line.startswith("STATUS="):
-                    self.status = line[7:]
-            yield lines
-
-    def _wait_ready(self) -> None:
-        for lines in self._notifications(self.deadline_s):
-            if "READY=1" in lines:
+            except OSError:  # closed
                 return
-        self.proc.kill()
-        pytest.fail(f"serve sent no READY=1 within {self.deadline_s:.0f} s:\n{self.log_text()}")
+            with self._changed:
+                for line in lines:
+                    if line.startswith("STATUS="):
+                        self.status = line[7:]
+                    elif line == "READY=1":
+                        self.ready.set()
+                self._changed.notify_all()
 
     def wait_status(self, ok, what: str, deadline_s: float | None = None, fail: bool = True) -> bool:
         """Until ``ok(STATUS text)`` holds for serve's STATUS= (sent once a second); False (or a test failure
-        with ``fail``) when it does not within the deadline."""
-        deadline = self.deadline_s if deadline_s is None else deadline_s
-        for _ in self._notifications(deadline):
-            if self.status and ok(self.status):
+        with ``fail``) when it does not within the deadline or serve exits."""
+        end = time.monotonic() + (self.deadline_s if deadline_s is None else deadline_s)
+        with self._changed:
+            while not ok(self.status):
+                left = end - time.monotonic()
+                if left <= 0 or (self.proc.poll() is not None and not self._drain.is_alive()):
+                    break
+                self._changed.wait(min(left, 0.5))
+            else:
                 return True
-        if not fail:
-            return False
-        pytest.fail(f"serve's STATUS= never showed {what} within {deadline:.0f} s; last STATUS={self.status}\n"
-                    f"{self.log_text()}")
+        if fail:
+            pytest.fail(f"serve's STATUS= never showed {what} within the deadline; last STATUS={self.status}\n"
+                        f"{self.log_text()}")
+        return False
 
     def wait_received(self, n: int) -> None:
         """Until serve has taken ``n`` frames off the bus or counted them dropped by the kernel (a slow machine
-        works through the kernel's receive queue long after the sender is done)."""
+        works through the kernel's receive queue long after the sender is done). The deadline grows with n
+        (the guest takes 2-50 ms per frame) up to 15 minutes."""
         def taken(status: str) -> bool:
             return status_count(status, "rx") + status_count(status, "kernel_drops") >= n
 
-        self.wait_status(taken, f"{n} frames taken", self.deadline_s + 0.5 * self.slowness * max(n / 100.0, 1.0))
+        self.wait_status(taken, f"{n} frames taken",
+                         min(self.deadline_s + 0.05 * self.slowness * max(n / 10.0, 1.0), 900.0))
 
     def count(self, key: str) -> int:
         """A counter of the last STATUS= (``rx``, ``tx``, ``kernel_drops``, ...)."""
@@ -123,12 +137,20 @@ class Serve:
         return self.proc.poll() is None
 
     def stop(self) -> int:
+        """SIGTERM, as systemd stops it; its exit code. The last STATUS= stays in ``status``."""
         self.proc.terminate()
         try:
             return self.proc.wait(self.deadline_s)
         finally:
-            self.sock.close()
-            shutil.rmtree(self.sock_path.parent, ignore_errors=True)
+            self._drain.join(5)
+            self.close()
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(30)
+        self.sock.close()
+        shutil.rmtree(self._sock_dir, ignore_errors=True)
 
     def recording(self) -> Path:
         return sorted(self.rec.glob("*.mcap"))[0]
@@ -151,31 +173,51 @@ def serve(tmp_path, slowness):
 
     yield start
     for s in started:
-        if s.running():
-            s.proc.kill()
+        s.close()
+
+
+PROBE_ID = 0x3AC  # passes candump's output filter (3A0:7F0); neither an input nor an output of brakesense
 
 
 class Candump:
-    """candump -L into a file, started before traffic and stopped with SIGTERM (candump handles it; SIGINT
-    may be ignored in a background job)."""
+    """candump -L into a file. Ready once a probe frame it was sent shows up in the file; stopped (SIGTERM,
+    which candump handles; SIGINT may be ignored in a background job) only after the frames a test expects
+    are in the file, so nothing it has not written yet is lost."""
 
-    def __init__(self, path: Path, spec: str, slowness: float) -> None:
+    def __init__(self, path: Path, spec: str, deadline_s: float) -> None:
         self.path = path
+        self.deadline_s = deadline_s
         self.fh = path.open("w")
         self.proc = subprocess.Popen(["candump", "-L", spec], stdout=self.fh)
-        time.sleep(min(0.2 * slowness, 5.0))  # candump is C: it has its socket open long before this
+        end = time.monotonic() + deadline_s
+        while f"{PROBE_ID:03X}#" not in path.read_text():
+            if self.proc.poll() is not None or time.monotonic() > end:
+                self.proc.kill()
+                pytest.fail(f"candump {spec} did not start within {deadline_s:.0f} s")
+            subprocess.run(["cansend", spec.split(",")[0], f"{PROBE_ID:03X}#"], check=True)
+            time.sleep(0.2)
 
-    def stop(self) -> Path:
+    def frames(self):
+        return [f for f in read_frames(self.path) if f.can_id != PROBE_ID]
+
+    def wait_for(self, n: int) -> None:
+        """Until the file holds ``n`` frames besides the probes."""
+        end = time.monotonic() + self.deadline_s
+        while len(self.frames()) < n and time.monotonic() < end:
+            time.sleep(0.2)
+
+    def stop(self) -> list:
+        """Stop candump; the frames it wrote, without the probes."""
         self.proc.terminate()
         self.proc.wait(30)
         self.fh.close()
-        return self.path
+        return self.frames()
 
 
 @pytest.fixture
 def candump(slowness):
     def start(path: Path, spec: str = "vcan0,3A0:7F0") -> Candump:
-        return Candump(path, spec, slowness)
+        return Candump(path, spec, 30.0 + 8.0 * slowness)
 
     return start
 

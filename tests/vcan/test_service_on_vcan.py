@@ -58,13 +58,14 @@ def test_canplayer_in_serve_estimates_candump_out(traffic_log, tmp_path, serve, 
     play(traffic_log)
     svc.wait_received(n_frames(traffic_log))
     assert svc.stop() == 0, svc.log_text()
-    captured = list(read_frames(dump.stop()))
+    sent = [(d["id"], bytes.fromhex(d["data"]), d["t_us"]) for _, _, d in iter_messages(svc.recording(), {"/can/tx"})]
+    dump.wait_for(len(sent))
+    captured = dump.stop()
     assert captured and {f.can_id for f in captured} <= OUTPUT_IDS
     # every frame on the bus has a right CRC and counts +1 per transmission of its ID
     check = e2e_checked((f.can_id, f.data) for f in captured)
     assert check.report.counter_jumps == 0, check.report.counters
     # what candump saw is exactly what the service recorded as sent, ID by ID (SocketCAN delivered every frame)
-    sent = [(d["id"], bytes.fromhex(d["data"]), d["t_us"]) for _, _, d in iter_messages(svc.recording(), {"/can/tx"})]
     assert Counter((f.can_id, f.data) for f in captured) == Counter((i, data) for i, data, _ in sent)
     # ... and the estimates agree with an offline replay of the same log (the live data time is the kernel's
     # receive time, so ticks fall slightly differently: compare values, not bits)
@@ -106,10 +107,10 @@ def test_replay_to_vcan_in_real_time_and_monitor(traffic_log, tmp_path, serve):
     simulator's own `--to` is the same player, tested on a virtual bus in the default tier: simulating in the
     emulated guest would only cost a minute.)"""
     svc = serve(record=False)
-    err = tmp_path / "monitor.err"
-    with err.open("w") as fh:
+    err, out_path = tmp_path / "monitor.err", tmp_path / "monitor.jsonl"
+    with err.open("w") as fh, out_path.open("w") as out_fh:  # files: an unread pipe would block the monitor
         mon = subprocess.Popen([*CLI, "monitor", "--interface", "socketcan", "--channel", "vcan0", "--json"],
-                               stdout=subprocess.PIPE, stderr=fh, text=True)
+                               stdout=out_fh, stderr=fh, text=True)
     end = time.monotonic() + svc.deadline_s
     while "monitor ready" not in err.read_text():
         assert mon.poll() is None and time.monotonic() < end, err.read_text()
@@ -119,8 +120,8 @@ def test_replay_to_vcan_in_real_time_and_monitor(traffic_log, tmp_path, serve):
     svc.wait_received(n_frames(traffic_log))
     assert svc.stop() == 0, svc.log_text()
     mon.terminate()
-    out, _ = mon.communicate(timeout=svc.deadline_s)
-    lines = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    assert mon.wait(svc.deadline_s) == 0, err.read_text()
+    lines = [json.loads(line) for line in out_path.read_text().splitlines() if line.startswith("{")]
     names = {line.get("name") for line in lines}
     assert {"BS_Mass", "BS_Mu", "BS_BrakeForce"} <= names
     assert all(line["crc_ok"] for line in lines)
@@ -137,9 +138,11 @@ def test_kernel_filters_keep_foreign_ids_out_and_outputs_use_configured_ids(traf
     play(traffic_log)
     n = n_frames(traffic_log)
     svc.wait_received(n)
-    assert svc.stop() == 0, svc.log_text()
+    time.sleep(2.0)  # two more STATUS= (once a second): a foreign frame let through would show in rx
     assert svc.count("rx") == n and svc.count("kernel_drops") == 0, svc.status
-    on_bus = list(read_frames(dump.stop()))
+    assert svc.stop() == 0, svc.log_text()
+    dump.wait_for(300 + n)
+    on_bus = dump.stop()
     assert sum(f.can_id == 0x555 for f in on_bus) == 300  # they were on the bus
     inputs = {f.can_id for f in read_frames(traffic_log)}
     sent_ids = {f.can_id for f in on_bus} - {0x555} - inputs
@@ -149,7 +152,7 @@ def test_kernel_filters_keep_foreign_ids_out_and_outputs_use_configured_ids(traf
 def test_interface_down_and_up_the_service_stays_and_resumes(traffic_log, tmp_path, serve, candump):
     svc = serve("--wait", record=False)
     subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
-    time.sleep(3.0)
+    svc.wait_status(lambda st: "receive failing" in st or "DOWN" in st, "the link going down")
     assert svc.running(), "serve exited when the interface went down"
     subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
     # it reopens with a backoff of at most 30 s (serve's own bound): play the log until serve takes frames
@@ -163,17 +166,20 @@ def test_interface_down_and_up_the_service_stays_and_resumes(traffic_log, tmp_pa
     svc.wait_received(n_frames(traffic_log))
     assert svc.running()
     assert svc.stop() == 0, svc.log_text()
-    assert any(f.can_id == CFG.output.ids["BS_Mass"] for f in read_frames(dump.stop())), svc.log_text()
+    assert any(f.can_id == CFG.output.ids["BS_Mass"] for f in dump.stop()), svc.log_text()
 
 
 def test_cangen_flood_service_keeps_working(traffic_log, tmp_path, serve, candump):
     svc = serve(record=False)
-    flood = subprocess.Popen(["cangen", "vcan0", "-I", "0D0", "-L", "8", "-g", "0", "-n", "20000"])
-    flood.wait(600)
+    # 20000 wheel-speed frames of random bytes back to back; -p: wait when the send queue is full (ENOBUFS)
+    # instead of giving up, so all of them go out
+    flood = subprocess.run(["cangen", "vcan0", "-I", "0D0", "-L", "8", "-g", "0", "-p", "1000", "-n", "20000"],
+                           timeout=900)
+    assert flood.returncode == 0
     assert svc.running(), svc.log_text()
     dump = candump(tmp_path / "after.log")
     play(traffic_log)
-    svc.wait_received(20000 + n_frames(traffic_log))
+    svc.wait_received(20000 + n_frames(traffic_log))  # taken, or counted as dropped by the kernel
     assert svc.stop() == 0
-    assert any(f.can_id == CFG.output.ids["BS_Mass"] for f in read_frames(dump.stop()))
+    assert any(f.can_id == CFG.output.ids["BS_Mass"] for f in dump.stop())
     assert "stopped" in svc.log_text()
