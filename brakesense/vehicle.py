@@ -6,8 +6,9 @@ Wheel order everywhere is FL, FR, RL, RR. Geometry is measured from the *empty* 
 
 from __future__ import annotations
 
+import hashlib
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ BAR = 1.0e5  # [Pa]
 KPH = 1.0 / 3.6  # [m/s]
 
 VEHICLE_DIR = Path(__file__).parent / "data" / "vehicles"
+TIRE_DIR = Path(__file__).parent / "data" / "tires"
 DEFAULT_VEHICLE = "c_class"
 
 
@@ -64,6 +66,9 @@ class VehicleParams:
     cd_a_m2: float = 0.66  # drag coefficient times frontal area
     air_density_kg_m3: float = 1.2
     tire_file: str = "Sedan_Pac02Tire.tir"
+    # The file the parameters were read from ("" when built in code): a relative tire_file resolves beside
+    # it, and model metadata records a hash of its text. Not a TOML key, not part of equality.
+    source: str = field(default="", compare=False, repr=False)
 
     # --- derived ------------------------------------------------------------------------------
     @property
@@ -97,8 +102,21 @@ class VehicleParams:
         return np.asarray(self.k_spring_N_per_m) * np.asarray(self.e_projection) ** 2
 
     def tire_path(self) -> Path:
-        p = Path(self.tire_file)
-        return p if p.is_absolute() else Path(__file__).parent / "data" / "tires" / p
+        """The .tir file: absolute as given; relative: beside the vehicle file, else a shipped tire of that name.
+
+        The shipped tire folder is the fallback so that vehicle files naming ``Sedan_Pac02Tire.tir`` (like the
+        shipped c_class.toml, which sits in another folder than its tire) keep working; a tire found in
+        neither place is reported at the path beside the vehicle file, where the user's tire belongs.
+        """
+        p = Path(self.tire_file).expanduser()
+        if p.is_absolute():
+            return p
+        shipped = TIRE_DIR / p
+        if self.source:
+            beside = Path(self.source).parent / p
+            if beside.is_file() or not shipped.is_file():
+                return beside
+        return shipped
 
 
 # TOML keys that carry a unit other than SI are converted here: file key -> (field, factor).
@@ -109,9 +127,12 @@ _UNIT_KEYS = {
 }
 
 
+_NOT_KEYS = {"source"}  # fields that are not vehicle-file keys
+
+
 def vehicle_from_dict(data: dict, source: str = "<dict>") -> VehicleParams:
     """Build VehicleParams from a parsed TOML table, checking every key and value."""
-    known = {f.name: f for f in fields(VehicleParams)}
+    known = {f.name: f for f in fields(VehicleParams) if f.name not in _NOT_KEYS}
     kwargs: dict = {}
     for key, value in data.items():
         name, factor = _UNIT_KEYS.get(key, (key, 1.0))
@@ -161,9 +182,22 @@ def load_vehicle(name_or_path: str | Path = DEFAULT_VEHICLE) -> VehicleParams:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc}); fix the syntax") from exc
     table = data.get("vehicle", data)
-    if not isinstance(table, dict):
-        raise ConfigError(f"{path}: [vehicle] must be a table")
-    return vehicle_from_dict(table, str(path))
+    if not isinstance(table, dict) or ("vehicle" not in data and _SERVICE_KEYS & set(data)):
+        from brakesense.filekind import wrong_kind
+
+        raise ConfigError(wrong_kind(path, data, "a vehicle file"))
+    if "name" not in table:  # a user's car without a name is called after its file, never "c_class"
+        table = {"name": path.stem, **table}
+    params = vehicle_from_dict(table, str(path))
+    return replace(params, source=str(path.resolve()))
+
+
+_SERVICE_KEYS = {"can", "inputs", "output", "estimator", "service", "record", "nominal_mass_kg"}
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes (model metadata and the calibration's record of its inputs)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def empty_static_deflections(p: VehicleParams) -> np.ndarray:

@@ -250,6 +250,10 @@ def load_config(name_or_path: str | Path = DEFAULT_CONFIG, **overrides) -> Servi
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc}); fix the syntax") from exc
+    from brakesense.filekind import kind_of_toml, wrong_kind
+
+    if kind_of_toml(data) in ("vehicle", "scenario"):  # else its first table would be dumped into the error
+        raise ConfigError(wrong_kind(path, data, "a service configuration", "--config"))
     return config_from_dict(data, str(path), path.parent, **overrides)
 
 
