@@ -74,8 +74,11 @@ ONNX contract (one file for the four wheels; the training engineer exports to th
   - ``brakesense.trigger_ratio``, ``brakesense.v_emit_mps`` (optional): the windows the training data came
     from (``FrictionWindowConfig.trigger_ratio`` / ``v_emit_mps``); an estimator configured otherwise runs, and
     logs a warning: its network then reads windows of a part of the braking it was not trained on.
+  - ``brakesense.vehicle``, ``brakesense.vehicle_sha256``, ``brakesense.tire_sha256`` (optional): the car
+    the training runs were simulated on (its name, sha256 of its vehicle file and .tir file); ``serve`` and
+    ``replay`` warn when the configured vehicle differs (:func:`brakesense.service.core.model_vehicle_mismatch`).
   - ``brakesense.contract`` (optional): ``"friction-ann/1"``; ``brakesense.wheels``: ``"FL,FR,RL,RR"``;
-    anything else (vehicle, data set, date) is kept in :attr:`FrictionANN.metadata`.
+    anything else (data set, date) is kept in :attr:`FrictionANN.metadata`.
 
 The runner uses one onnxruntime session (CPU, intra_op_num_threads = inter_op_num_threads = 1, sequential
 execution) and one run per window for all four wheels, on preallocated input/output arrays bound once
@@ -102,6 +105,9 @@ META_V0_MODE = "brakesense.v0_mode"
 META_DECEL = "brakesense.decel_source"
 META_TRIGGER = "brakesense.trigger_ratio"
 META_V_EMIT = "brakesense.v_emit_mps"
+META_VEHICLE = "brakesense.vehicle"
+META_VEHICLE_SHA = "brakesense.vehicle_sha256"
+META_TIRE_SHA = "brakesense.tire_sha256"
 DECEL_SOURCES = ("ax", "vx")
 META_CONTRACT = "brakesense.contract"
 META_WHEELS = "brakesense.wheels"

@@ -63,6 +63,8 @@ CarSim names to map: ``Vx`` (km/h -> /3.6), ``Ax``/``Ay`` (g -> *9.80665), ``AVz
 
 from __future__ import annotations
 
+import copy
+import tomllib
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -235,7 +237,8 @@ def _column(samples: dict, key: str, n: int) -> list:
 
 
 def windows_from_recordings(recs: Iterable[Recording], config: EstimatorConfig | None = None,
-                            progress: bool = False) -> WindowSet:
+                            progress: bool = False, tire_map=None) -> WindowSet:
+    """Labelled windows of all runs; ``tire_map``: the car's FX0 map (default: the shipped one)."""
     recs = list(recs)
     it = recs
     if progress:
@@ -244,7 +247,7 @@ def windows_from_recordings(recs: Iterable[Recording], config: EstimatorConfig |
         it = tqdm(recs, desc="features", unit="run", mininterval=0.5)
     parts = []
     for i, rec in enumerate(it):
-        w = extract_labelled_windows(rec, config)
+        w = extract_labelled_windows(rec, config, tire_map=tire_map)
         parts.append((i, w))
     x = np.concatenate([w["x"] for _, w in parts]).astype(np.float32).reshape(-1, 4, 4)
     y = np.concatenate([w["y"] for _, w in parts]).reshape(-1, 4)
@@ -341,31 +344,115 @@ def extra_training_scenarios(seed: int = EXTRA_SEED) -> list[dict]:
     return runs
 
 
-def simulate_scenarios(scenarios: Sequence[str | Path], extra: bool = True, progress: bool = False,
-                       source: Callable = samples_from_sim) -> list[Recording]:
-    """Simulate the given scenario files (names of shipped ones or paths) and, if ``extra``, the extra runs."""
-    from brakesense.sim.engine import simulate
+# --- the training design for a given car -------------------------------------------------------------
+# The design's masses were written for the paper's C-class (1642 kg empty). For another car they are scaled
+# by the ratio of the empty masses, so the same share of payload is covered and no run is lighter than the
+# empty car; speeds and friction stay as they are. For the C-class the ratio is 1 and nothing changes.
+DESIGN_EMPTY_MASS_KG = 1642.0
+
+ScenarioRef = str | Path | dict  # shipped scenario name, path to a scenario file, or a parsed scenario table
+
+
+def scale_design_masses(data: dict, ratio: float, m_empty_kg: float) -> dict:
+    """A scenario table with ``mass_kg`` (top level and in ``[sweep]``) times ``ratio``, at least ``m_empty_kg``."""
+    if ratio == 1.0:
+        return data
+
+    def scaled(m):
+        return max(float(m_empty_kg), round(float(m) * ratio, 1)) if isinstance(m, (int, float)) else m
+
+    out = copy.deepcopy(data)
+    if "mass_kg" in out:
+        out["mass_kg"] = scaled(out["mass_kg"])
+    for axis, values in (out.get("sweep") or {}).items():
+        if not isinstance(values, list):
+            continue
+        for i, v in enumerate(values):
+            if axis == "mass_kg":
+                values[i] = scaled(v)
+            elif isinstance(v, dict) and "mass_kg" in v:
+                v["mass_kg"] = scaled(v["mass_kg"])
+    return out  # a run without mass_kg is the empty car of whatever vehicle it names
+
+
+def for_vehicle(data: dict, vehicle_path: str | Path) -> dict:
+    """A scenario table simulated on the car of ``vehicle_path`` instead of the one it names."""
+    vehicle = load_vehicle(vehicle_path)
+    out = dict(data)
+    out["vehicle"] = str(Path(vehicle_path).resolve()) if Path(str(vehicle_path)).suffix else str(vehicle_path)
+    return scale_design_masses(out, vehicle.m_empty_kg / DESIGN_EMPTY_MASS_KG, vehicle.m_empty_kg)
+
+
+def _scenario_table(sc: ScenarioRef) -> tuple[dict, str, Path | None]:
+    from brakesense.sim.scenario import resolve_scenario_path
+
+    if isinstance(sc, dict):
+        return sc, str(sc.get("name", "<scenario>")), None
+    path = resolve_scenario_path(sc)
+    try:
+        return tomllib.loads(path.read_text()), str(path), path.parent
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc}); fix the syntax") from exc
+
+
+def training_batches(scenarios: Sequence[ScenarioRef], extra: bool = True,
+                     vehicle: str | Path | None = None) -> list[list]:
+    """The run specs of each scenario (and, if ``extra``, of the extra runs), on ``vehicle`` when given."""
     from brakesense.sim.scenario import load_scenario, scenario_runs
 
-    batches = [load_scenario(sc) for sc in scenarios]
+    batches = []
+    for sc in scenarios:
+        if vehicle is None and not isinstance(sc, dict):
+            batches.append(load_scenario(sc))
+            continue
+        data, source, base = _scenario_table(sc)
+        if vehicle is not None:
+            data = for_vehicle(data, vehicle)
+        batches.append(scenario_runs(data, source=source, base_dir=base))
     if extra:
-        batches.append([spec for d in extra_training_scenarios()
-                        for spec in scenario_runs(d, source="<extra training run>")])
+        extras = extra_training_scenarios()
+        if vehicle is not None:
+            extras = [for_vehicle(d, vehicle) for d in extras]
+        batches.append([spec for d in extras for spec in scenario_runs(d, source="<extra training run>")])
+    return batches
+
+
+def simulate_batches(batches: Sequence[Sequence], progress: bool = False,
+                     source: Callable = samples_from_sim) -> list[Recording]:
+    from brakesense.sim.engine import simulate
+
     # one simulate() call per scenario file (and one for the extras): the simulator seeds a run's sensor
     # noise with (scenario seed, index of the run in the call), so each file's data stays the same whatever
     # else is simulated with it
     return [recording_from_sim(r, source) for specs in batches if specs for r in simulate(specs, progress=progress)]
 
 
-def build_window_set(scenarios: Sequence[str | Path] = (DEFAULT_TRAINING_SCENARIO,), csvs: Sequence[str | Path] = (),
-                     extra: bool = True, progress: bool = False, vehicle: VehicleParams | None = None) -> WindowSet:
-    """The complete training set: simulated scenarios (+ extras) and recorded CSV runs."""
-    recs = simulate_scenarios(scenarios, extra=extra, progress=progress)
+def simulate_scenarios(scenarios: Sequence[ScenarioRef], extra: bool = True, progress: bool = False,
+                       source: Callable = samples_from_sim, vehicle: str | Path | None = None) -> list[Recording]:
+    """Simulate the given scenarios (shipped names, paths or tables) and, if ``extra``, the extra runs.
+
+    ``vehicle``: simulate every run, extras included, on this car (vehicle file path or shipped name), with
+    the design's masses scaled to it (:func:`scale_design_masses`); default: the car each scenario names.
+    """
+    return simulate_batches(training_batches(scenarios, extra, vehicle), progress, source)
+
+
+def build_window_set(scenarios: Sequence[ScenarioRef] = (DEFAULT_TRAINING_SCENARIO,), csvs: Sequence[str | Path] = (),
+                     extra: bool = True, progress: bool = False, vehicle: VehicleParams | str | Path | None = None,
+                     tire_map=None) -> WindowSet:
+    """The complete training set: simulated scenarios (+ extras) and recorded CSV runs.
+
+    ``vehicle`` (a path or shipped name): the car the scenarios are simulated on and the CSV runs were
+    recorded with; ``tire_map``: that car's FX0 map for the feature extraction (default: the shipped map).
+    """
+    vref = None if vehicle is None or isinstance(vehicle, VehicleParams) else vehicle
+    params = vehicle if isinstance(vehicle, VehicleParams) else (load_vehicle(vref) if vref is not None else None)
+    recs = simulate_scenarios(scenarios, extra=extra, progress=progress, vehicle=vref)
     for path in csvs:
-        recs += recordings_from_csv(path, vehicle)
+        recs += recordings_from_csv(path, params)
     if not recs:
         raise ConfigError("no training data: give --scenario and/or --csv")
-    ws = windows_from_recordings(recs, progress=progress)
+    ws = windows_from_recordings(recs, progress=progress, tire_map=tire_map)
     if ws.n == 0:
         raise ConfigError("the training runs produced no friction windows (no braking from above ~6 km/h "
                           "with |SWA| <= 20 deg?)")
@@ -385,6 +472,7 @@ def describe(ws: WindowSet) -> dict:
     }
 
 
-__all__ = ["Recording", "WindowSet", "build_window_set", "describe", "extra_training_scenarios",
+__all__ = ["Recording", "WindowSet", "build_window_set", "describe", "extra_training_scenarios", "for_vehicle",
+           "scale_design_masses", "simulate_batches", "training_batches",
            "extract_labelled_windows", "recording_from_sim", "recordings_from_csv", "simulate_scenarios",
            "windows_from_recordings", "DEFAULT_TRAINING_SCENARIO"]
