@@ -49,6 +49,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 from brakesense.service.codec import EXT_FLAG, FrameDecoder, load_dbc
 from brakesense.service.config import (
@@ -302,14 +303,48 @@ def build_estimator(cfg: ServiceConfig, ann=None, tire_map=None):
 
     ecfg = estimator_config(cfg)
     try:
-        return Estimator(cfg.vehicle, ecfg, model_path=cfg.friction_model, tire_map_path=cfg.tire_map, ann=ann,
-                         tire_map=tire_map)
+        est = Estimator(cfg.vehicle, ecfg, model_path=cfg.friction_model, tire_map_path=cfg.tire_map, ann=ann,
+                        tire_map=tire_map)
     except FrictionModelNotFound as exc:
         path = cfg.friction_model or DEFAULT_MODEL_PATH
         raise ConfigError(f"friction model not found: {path}; train and export it with `brakesense train`, or point "
                           f"[estimator] friction_model in {cfg.source} (or --friction-model) at an ONNX model") from exc
     except (FrictionModelError, TireMapError) as exc:
         raise ConfigError(f"{exc} (configuration {cfg.source}: [estimator])") from exc
+    warning = model_vehicle_mismatch(cfg, getattr(est.ann, "metadata", {}) or {})
+    if warning and (cfg.source, warning) not in _WARNED:
+        _WARNED.add((cfg.source, warning))  # once per process: replay builds one estimator per input file
+        log.warning("%s", warning)
+    return est
+
+
+_WARNED: set[tuple[str, str]] = set()
+
+
+def model_vehicle_mismatch(cfg: ServiceConfig, meta: dict[str, str]) -> str | None:
+    """One line when the friction model was trained for another car than the configuration's, else None.
+
+    Compared: the vehicle name, and the sha256 of the vehicle file's text when the model records one (a
+    renamed copy of another car's file, or an edited file under the old name). A model without the
+    metadata (older exports) is not judged.
+    """
+    from brakesense.estimation.friction import META_VEHICLE, META_VEHICLE_SHA
+    from brakesense.vehicle import file_sha256
+
+    trained = meta.get(META_VEHICLE)
+    if not trained:
+        return None
+    model = cfg.friction_model or "the shipped friction model"
+    fix = f"calibrate one with `brakesense calibrate {cfg.vehicle.source or cfg.vehicle_ref} --out DIR`"
+    if trained != cfg.vehicle.name:
+        return (f"{model} was trained for vehicle '{trained}' but {cfg.source} configures '{cfg.vehicle.name}'; "
+                f"its friction estimates are for the other car ({fix})")
+    sha = meta.get(META_VEHICLE_SHA)
+    src = cfg.vehicle.source
+    if sha and src and Path(src).is_file() and file_sha256(src) != sha:
+        return (f"{model} was trained for another version of vehicle '{trained}' (vehicle file sha256 "
+                f"{sha[:12]}, {src} has {file_sha256(src)[:12]}); retrain it or {fix}")
+    return None
 
 
 class ServiceCore:
