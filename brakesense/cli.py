@@ -27,6 +27,7 @@ def _extra_commands() -> None:
     for name, module, help_text in (
         ("tire-map", "brakesense.estimation.tire_map_cli", "build the reference tire-force map FX0(Fz, slip)"),
         ("train", "brakesense.training.cli", "train the per-wheel friction ANNs and export ONNX"),
+        ("calibrate", "brakesense.calibrate", "calibrate for your own car: s0, tire map, friction ANNs, service config"),
         ("evaluate", "brakesense.evaluation.cli", "run the paper's validation scenarios and print Tables 2/3"),
         ("serve", "brakesense.service.cli", "run the live CAN estimation service"),
         ("monitor", "brakesense.service.monitor", "show brakesense estimate frames live"),
