@@ -43,6 +43,9 @@ diagnostic frame ``BS_Diag`` is sent only when listed there, so no unlisted ID e
 IDs, brakesense stops transmitting) and ``foreign_resume_ms`` (default 2000: it resumes once no such frame has been
 seen that long; 0: only a restart resumes). Recording (``[record]``): ``dir``, ``chunk_kib``, ``flush_ms``,
 rotation and retention, ``retry_s`` (after a write error, a new file is tried this often).
+Estimator (``[estimator]``): ``friction_model`` (ONNX) and ``tire_map`` (``.npz``/``.csv``), default the shipped
+C-class files (``brakesense calibrate`` writes a configuration with both for another car),
+``brake_pressure_threshold_bar``, ``mu_prior``, ``method``.
 
 Every bad value raises :class:`~brakesense.vehicle.ConfigError` with a one-line message naming the key and
 the fix.
