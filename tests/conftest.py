@@ -5,7 +5,7 @@ from simcache import simulated
 
 # Property tests draw the same examples on every run and machine (derandomize), keep no example database
 # between runs and have no per-example deadline: a loaded machine changes how long they take, never whether
-# they pass. `--hypothesis-seed` or another profile still explores further by hand.
+# they pass. To explore further by hand, load another profile (derandomize=False) or raise max_examples.
 settings.register_profile("brakesense", derandomize=True, database=None, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile("brakesense")

@@ -31,12 +31,14 @@ class IndependentE2E:
         self.report = E2EReport()
 
     def check(self, can_id: int, data: bytes) -> tuple[bool, int]:
-        """(CRC right, alive counter) of one frame; updates the report."""
+        """(E2E right: length, CRC and a counter in 0..14; alive counter) of one frame; updates the report.
+        As dbc/README.md specifies: byte 0 the CRC over the data ID (low byte first) and bytes 1..7, the
+        counter the low nibble of byte 1."""
         msg = self.messages[can_id]
         data_id = int(msg.dbc.attributes["BS_E2E_DataID"].value)
         crc = Crc8SaeJ1850.calc(bytes([data_id & 0xFF, data_id >> 8]) + bytes(data[1:]))
-        ok = crc == data[0]
-        counter = int(msg.decode(bytes(data), decode_choices=False)["AliveCounter"])
+        counter = data[1] & 0xF if len(data) > 1 else -1
+        ok = len(data) == msg.length and crc == data[0] and 0 <= counter < COUNTER_MODULO
         r = self.report
         seen = r.counters.setdefault(can_id, [])
         if seen and counter != (seen[-1] + 1) % COUNTER_MODULO:

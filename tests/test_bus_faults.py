@@ -197,7 +197,7 @@ def test_missing_interface_under_systemd_waits_with_backoff_and_reports(model_di
     sock_path = str(tmp_path / "notify.sock")
     srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     srv.bind(sock_path)
-    srv.settimeout(20)
+    srv.settimeout(300)
     proc = subprocess.Popen([sys.executable, "-m", "brakesense.cli", "serve", "--interface", "nosuchbus",
                              "--channel", "x", "--friction-model", str(model_dir / "friction.onnx")],
                             env=_env(NOTIFY_SOCKET=sock_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -208,7 +208,7 @@ def test_missing_interface_under_systemd_waits_with_backoff_and_reports(model_di
             msgs.append(srv.recv(4096).decode())
         assert proc.poll() is None  # still up, waiting
         proc.send_signal(signal.SIGTERM)
-        rc = proc.wait(20)
+        rc = proc.wait(300)
         while not any("STOPPING=1" in m for m in msgs):
             msgs.append(srv.recv(4096).decode())
     finally:
@@ -273,24 +273,28 @@ def test_interface_lost_while_running_stays_up_reports_and_resumes(cfg, frames, 
     th = start(svc)
     status_during = []
     t0, f0 = time.time(), frames[0].t_us
-    sel = [f for f in frames if f.t_us < 1.3e6]
-    i = 0
+    # real-time traffic stamped with the wall clock; after 0.4 s the link fails (frames meanwhile are lost)
+    # until the service has failed to receive 3 times, said so in its status and 0.4 s have passed (longer on
+    # a loaded machine: the phases follow what the service did, not the clock); then 0.5 s more traffic
+    out_since = back_at = None
+    for f in frames:
+        while (f.t_us - f0) * 1e-6 > time.time() - t0:
+            time.sleep(0.001)
+        now = time.time()
+        if out_since is None and now - t0 > 0.4:
+            outage["on"], out_since = True, now
+        if outage["on"]:
+            if "receive failing" in (text := svc.status_text()) and len(status_during) < 3:
+                status_during.append(text)
+            if (svc.rx_errors >= 3 and status_during and now - out_since >= 0.4) or now - out_since > 120:
+                outage["on"], back_at = False, f.t_us
+            continue
+        if back_at is not None and f.t_us - back_at > 500_000:
+            break
+        m = frame_to_message(f)
+        m.timestamp = now
+        buses[-1].rx.append(m)
     try:
-        while i < len(sel):  # real-time traffic stamped with the wall clock
-            f = sel[i]
-            now = time.time()
-            if (f.t_us - f0) * 1e-6 > now - t0:
-                time.sleep(0.001)
-                continue
-            outage["on"] = 0.4 < now - t0 < 0.8
-            if outage["on"]:
-                if len(status_during) < 3 and now - t0 > 0.6:
-                    status_during.append(svc.status_text())
-            else:
-                m = frame_to_message(f)
-                m.timestamp = now
-                buses[-1].rx.append(m)
-            i += 1
         wait_until(lambda: not buses[-1].rx)
         time.sleep(0.2)
         assert th.is_alive()  # the daemon stayed up
@@ -300,8 +304,8 @@ def test_interface_lost_while_running_stays_up_reports_and_resumes(cfg, frames, 
         rec.stop()
     starts, ends = episode_logs(caplog, "receiving on socketcan:can0 fails")
     assert len(starts) == 1 and len(ends) == 1  # once per episode, not per failed recv
-    # backoff 0.02, 0.04, 0.08, 0.1 s over the 0.4 s outage: ~5 failed receives, fewer on a loaded machine (CI
-    # once saw 4); several of them against one log line is the point
+    # backoff 0.02, 0.04, 0.08, 0.1 s: the outage lasted until 3 failed receives; several of them against one
+    # log line is the point
     assert svc.rx_errors >= 3
     assert status_during and all("receive failing" in s for s in status_during)
     assert not svc.core.link_down and svc.core.bus_state == BusState.ERROR_ACTIVE  # resumed
@@ -535,7 +539,7 @@ def send(f):
 
 
 # 2 s of traffic in real time; then, once the service has taken every frame and the recorder has written
-# them and had 3 flush periods (100 ms each) to flush, a few frames more and the kill comes while those are
+# them and flushed every one of them (its `flushed` count), a few frames more and the kill comes while those are
 # at most in an open chunk: what was flushed must be there, only what came after may be lost (on a loaded
 # machine the recorder lags, so a kill at a wall-clock instant would lose more: that is not this property)
 head = [f for f in frames if f.t_us - f0 <= 2_000_000]
@@ -544,9 +548,13 @@ for f in head:
     if d > 0:
         time.sleep(d)
     send(f)
-while svc.received < sent or svc.recorder.q:
+def settled():
+    r = svc.recorder
+    return svc.received == sent and not r.q and r.flushed == r.written
+
+
+while not (settled() and time.sleep(0.2) is None and settled()):  # twice, 0.2 s apart: nothing in between
     time.sleep(0.01)
-time.sleep(0.3)
 print("FLUSHED", flush=True)
 for f in frames[len(head):len(head) + 5]:
     send(f)
@@ -568,7 +576,7 @@ def test_sigkill_mid_recording_loses_only_what_came_after_the_last_flush(frames,
     try:
         wait_until(lambda: any(ln.startswith("KILLME") for ln in lines), timeout=600)
         os.kill(proc.pid, signal.SIGKILL)  # the real thing: no handler, no flush, no summary
-        proc.wait(10)
+        proc.wait(60)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -629,6 +637,8 @@ def test_disk_full_keeps_estimating_reports_and_recovers(cfg, frames, tmp_path, 
     errors_seen = []
 
     def free_space(i):
+        if i == 1400 and not errors_seen:  # the 120 kB fill by frame ~400 when idle; a loaded writer lags
+            wait_until(lambda: rec.error is not None, timeout=120, step=0.01)
         if rec.error is not None:
             errors_seen.append((i, rec.error))
         if errors_seen and i - errors_seen[0][0] >= 600 and limit["bytes"] is not None:
@@ -640,7 +650,7 @@ def test_disk_full_keeps_estimating_reports_and_recovers(cfg, frames, tmp_path, 
     rec.stop()
     ref = run_frames(frames, cfg, ann=ConstantFriction(MU))
     assert estimates(out) == estimates(ref)  # estimation never noticed
-    assert errors_seen and "No space left on device" in errors_seen[0][1] and errors_seen[0][0] < 1500
+    assert errors_seen and "No space left on device" in errors_seen[0][1] and errors_seen[0][0] <= 1400
     rows = decoded(cfg, out)
     rs = [(r.values["RecorderState"], r.values["ServiceState"]) for r in rows if r.name == "BS_Status"]
     assert (RecorderState.ERROR, ServiceState.DEGRADED) in rs  # reported on the bus

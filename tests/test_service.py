@@ -308,7 +308,7 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
             if i % 500 == 0:
                 time.sleep(0.02)
         t0 = time.monotonic()
-        while svc.received < len(frames) and time.monotonic() - t0 < 30:
+        while svc.received < len(frames) and time.monotonic() - t0 < 300:  # a bound for a loaded machine
             time.sleep(0.01)
         time.sleep(0.05)
     finally:
@@ -374,7 +374,9 @@ def test_recorder_survives_kill_rotates_and_prunes(tmp_path, frames, cfg):
     rec = McapRecorder(tmp_path / "a", rc).start()
     for f in frames[:1000]:
         rec.put(("rx", f))
-    time.sleep(0.3)  # > flush_ms: chunks are on disk
+    deadline = time.monotonic() + 300  # a bound for a loaded machine
+    while rec.flushed < 1000 and time.monotonic() < deadline:  # the first 1000 are in flushed chunks
+        time.sleep(0.01)
     for f in frames[1000:1010]:
         rec.put(("rx", f))
     snapshot = tmp_path / "killed.mcap"
@@ -435,8 +437,8 @@ def test_serve_command_on_a_virtual_bus(frames, onnx_model, tmp_path):
     mon.set_filters([{"can_id": 0x3A0, "can_mask": 0x7F0}])
     th = _feed_when_connected(channel, frames[:2000], 2)  # the monitor bus + the service's bus
     rc = main(["serve", "--interface", "virtual", "--channel", channel, "--friction-model", onnx_model,
-               "--record", str(tmp_path), "--duration", "1.5"])
-    th.join(5)
+               "--record", str(tmp_path), "--duration", "4"])  # wall time: 2000 frames take ~0.1 s when idle
+    th.join(60)
     got = []
     while (m := mon.recv(0.1)) is not None:
         got.append(m)
@@ -462,7 +464,7 @@ def test_serve_process_notifies_systemd_and_stops_on_sigterm(onnx_model, tmp_pat
     sock_path = str(tmp_path / "notify.sock")
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(sock_path)
-    sock.settimeout(30)
+    sock.settimeout(300)  # a bound for a cold start on a loaded machine
     env = dict(os.environ, NOTIFY_SOCKET=sock_path, WATCHDOG_USEC="400000", PYTHONPATH=str(ROOT))
     env.pop("WATCHDOG_PID", None)
     proc = subprocess.Popen([sys.executable, "-m", "brakesense.cli", "serve", "--interface", "virtual",
@@ -474,7 +476,7 @@ def test_serve_process_notifies_systemd_and_stops_on_sigterm(onnx_model, tmp_pat
             msgs.append(sock.recv(4096).decode())
         assert msgs[0].startswith("READY=1")
         proc.send_signal(signal.SIGTERM)
-        rc = proc.wait(20)
+        rc = proc.wait(300)
         while not any("STOPPING=1" in m for m in msgs):
             msgs.append(sock.recv(4096).decode())
     finally:
@@ -536,10 +538,11 @@ def test_monitor_json_and_summary(offline, cfg, capsys):
 
     channel = "svc-monitor"
     th = _feed_when_connected(channel, offline[:300], 1)
-    args = argparse.Namespace(config="c_class_can", interface="virtual", channel=channel, json=True, duration=1.0,
+    # duration is wall time; decoding the 300 frames takes ~10 ms on an idle machine
+    args = argparse.Namespace(config="c_class_can", interface="virtual", channel=channel, json=True, duration=3.0,
                               interval=1.0)
     assert monitor.run(args) == 0
-    th.join(5)
+    th.join(60)
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert len(lines) == 300
     assert all(d["crc_ok"] and d["counter_ok"] for d in lines)
@@ -553,15 +556,16 @@ def test_monitor_json_and_summary(offline, cfg, capsys):
     assert "mass 18" in text and "Fx [N]" in text and "BS_Mu" in text and "crc 0" in text
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_monitor_stops_cleanly_on_a_signal_also_as_a_background_job(tmp_path, sig):
-    """SIGTERM or SIGINT: exit 0 with the final summary, also when started with SIGINT ignored, as a
-    non-interactive shell starts its background jobs (then Python itself never raises KeyboardInterrupt)."""
+@pytest.mark.parametrize("ignore_int, sig", [(False, signal.SIGINT), (False, signal.SIGTERM), (True, signal.SIGTERM)])
+def test_monitor_stops_cleanly_on_sigterm_and_ctrl_c(tmp_path, ignore_int, sig):
+    """SIGTERM or SIGINT: exit 0 with the final summary. SIGTERM also when the monitor runs as a background
+    job of a non-interactive shell (SIGINT ignored: Python then never raises KeyboardInterrupt)."""
     err = tmp_path / "monitor.err"
+    cmd = [sys.executable, "-m", "brakesense.cli", "monitor", "--interface", "virtual", "--channel", "mon-sig"]
+    if ignore_int:
+        cmd = ["sh", "-c", 'trap "" INT; exec "$0" "$@"', *cmd]
     with err.open("w") as fh:
-        proc = subprocess.Popen([sys.executable, "-m", "brakesense.cli", "monitor", "--interface", "virtual",
-                                 "--channel", "monitor-signal"], stdout=subprocess.PIPE, stderr=fh, text=True,
-                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=fh, text=True)
     try:
         deadline = time.monotonic() + 300
         while "monitor ready" not in err.read_text() and proc.poll() is None and time.monotonic() < deadline:
@@ -572,7 +576,7 @@ def test_monitor_stops_cleanly_on_a_signal_also_as_a_background_job(tmp_path, si
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err.read_text()
-    assert "virtual:monitor-signal" in out  # the final summary
+    assert "virtual:mon-sig" in out  # the final summary
 
 
 def test_monitor_summary_while_another_thread_adds_frames(offline, cfg):

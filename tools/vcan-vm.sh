@@ -112,6 +112,7 @@ if [ "${BRAKESENSE_VM_STAGE:-1}" = 1 ] && [ -x "$project/.venv/bin/python" ]; th
   # Python's library and the venv's packages as plain tar archives attached read-only as virtio disks: the
   # guest untars them into RAM (bulk reads from a disk, instead of a 9p round trip per file lookup)
   mapfile -t stage_src < <("$project/.venv/bin/python" -c 'import sysconfig as s; p = s.get_paths(); print(p["stdlib"]); print(p["purelib"])')
+  [ ${#stage_src[@]} -eq 2 ] || die "cannot ask $project/.venv/bin/python for its library paths (BRAKESENSE_VM_STAGE=0 skips staging)"
   tar -C "${stage_src[0]}" --exclude=./site-packages --exclude=./test --exclude=./idlelib --exclude=./tkinter \
     --exclude=./turtledemo --exclude=./ensurepip -cf "$rundir/stdlib.tar" .
   tar -C "${stage_src[1]}" --exclude=./torch --exclude=./torchgen --exclude=./functorch --exclude='./nvidia*' \
@@ -132,12 +133,12 @@ fi
   if [ ${#stage_src[@]} -gt 0 ]; then
     # the interpreter's library and the venv's packages from the tar archives attached as disks (see header)
     echo 'stage() { d=/dev/shm/stage-${1##*/}; mkdir -p "$d" && tar -C "$d" -xf "$1" && mount --bind "$d" "$2"; }'
-    echo 't0=$(date +%s.%N)'
+    echo 't0=$(date +%s%N)'
     printf 'stage /dev/vda %q || echo "vcan-vm guest: staging %q failed; reading it over 9p"\n' \
       "${stage_src[0]}" "${stage_src[0]}"
     printf 'stage /dev/vdb %q || echo "vcan-vm guest: staging %q failed; reading it over 9p"\n' \
       "${stage_src[1]}" "${stage_src[1]}"
-    echo 'echo "vcan-vm guest: Python staged in RAM in $(echo "$(date +%s.%N) - $t0" | bc) s"'
+    echo 'echo "vcan-vm guest: Python staged in RAM in $(( ($(date +%s%N) - t0) / 1000000 )) ms"'
   fi
   printf 'cd %q || exit 91\n' "$project"
   printf '%q ' "$@"; echo

@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 
 from brakesense.service.frames import Frame, frame_from_message
 from brakesense.vehicle import WHEELS
@@ -168,17 +169,19 @@ def _enum(cls, v) -> str:
         return str(v)
 
 
-def _stop_on_signals(stop: threading.Event):
-    """SIGTERM and SIGINT end the monitor cleanly (exit 0, final summary), like ``serve``: also when it was
-    started with SIGINT ignored (a background job of a non-interactive shell, where Python would never raise
-    KeyboardInterrupt). Returns the function that restores the previous handlers; a no-op off the main thread."""
+def _stop_on_signals(stop: threading.Event) -> Callable[[], None]:
+    """SIGTERM (how scripts, systemd and tests stop it) and SIGINT (Ctrl-C) end the monitor cleanly: exit 0
+    with the final summary. A SIGINT that was ignored when the monitor started (a background job of a
+    non-interactive shell) stays ignored, as the shell intends. Returns the function that restores the
+    previous handlers; a no-op off the main thread."""
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
+    sigs = [signal.SIGTERM] + ([signal.SIGINT] if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN else [])
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in sigs}
 
     def restore() -> None:
         for s, h in old.items():
-            signal.signal(s, h)
+            signal.signal(s, h if h is not None else signal.SIG_DFL)  # None: a handler installed from C
 
     return restore
 

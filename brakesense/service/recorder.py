@@ -329,6 +329,7 @@ class McapRecorder:
         self.dropped = 0  # records dropped because the queue was full (the disk too slow)
         self.lost = 0  # records dropped because the recorder could not write (error state)
         self.written = 0
+        self.flushed = 0  # records written when the last chunk was flushed: on disk even after a SIGKILL
         self.write_errors = 0  # write errors (episodes) since start
         self.files: list[Path] = []
         self.error: str | None = None
@@ -478,6 +479,7 @@ class McapRecorder:
                 if now - last_flush >= flush_s:
                     self._file.flush()
                     last_flush = now
+                    self.flushed = self.written
                     if self._recovering and self._file.seq:  # data of the new file is on disk
                         self._recovered()
                     if self._rotate_due():
