@@ -1,7 +1,10 @@
 """The service core: frames in, 1 ms estimator ticks of data time, estimate frames out.
 
 One class, :class:`ServiceCore`, drives both the live loop (:mod:`brakesense.service.live`) and offline
-replay (:func:`run_frames`), so the same frames give the same output frames bit for bit.
+replay (:func:`run_frames`), so the same frames give the same output frames bit for bit. (One exception, live
+only: after a stall the live loop sends only the newest frames of each ID and renumbers the alive counter so it
+stays +1 per transmission; from then on that ID's counter and CRC bytes differ from a replay's, the signals do
+not.)
 
 Ticks. Data time is the frames' timestamps in integer microseconds. Tick ``n`` stands for data time
 ``T_n = n * tick`` and sees every frame stamped ``<= T_n``. A frame stamped ``t`` belongs to slot
