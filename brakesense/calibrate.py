@@ -11,9 +11,9 @@ From the car's parameters alone, four steps, each written into DIR:
    *that* car: the whole training design (``training_set`` plus the extra runs, masses scaled to the car's
    empty mass, speeds and friction unchanged), features with the car's own tire map; report in
    ``DIR/training/``. The model's metadata names the car and the sha256 of its vehicle and tire files;
-4. ``config``: ``DIR/brakesense.toml``, a service configuration for ``serve``, ``replay``, ``demo`` and
-   ``evaluate --config``: the DBC and signal mapping of ``--base-config`` (default: the shipped
-   ``c_class_can``), with this car's vehicle file, model and tire map.
+4. ``config``: ``DIR/brakesense.toml``, a service configuration for ``serve``, ``replay`` and ``demo``: the
+   DBC and signal mapping of ``--base-config`` (default: the shipped ``c_class_can``), with this car's vehicle
+   file, model and tire map.
 
 ``DIR/calibration.json`` records for each step the sha256 of its inputs (file texts, design, seed, epochs,
 options) and of its outputs; a rerun skips a step whose inputs are unchanged and whose outputs are intact,
@@ -390,5 +390,5 @@ def format_summary(s: dict) -> str:
         f"  friction networks: {fit['windows']} windows from {fit['runs']} runs, best epoch {fit['best_epoch']}, "
         f"validation RMSE of mu per wheel: {rmse}",
         f"  configuration: {cfg}",
-        f"  run: brakesense serve --config {cfg}  (or replay / demo / evaluate --config {cfg})",
+        f"  run: brakesense serve --config {cfg}  (or replay / demo --config {cfg})",
     ])
