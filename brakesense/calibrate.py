@@ -17,7 +17,8 @@ From the car's parameters alone, four steps, each written into DIR:
 
 ``DIR/calibration.json`` records for each step the sha256 of its inputs (file texts, design, seed, epochs,
 options) and of its outputs; a rerun skips a step whose inputs are unchanged and whose outputs are intact,
-and says so. A changed vehicle file therefore redoes everything, a changed ``--epochs`` only the training.
+and says so. A changed vehicle file redoes what depends on it (the tire map only when its load curves
+change), a changed ``--epochs`` only the training.
 """
 
 from __future__ import annotations
@@ -136,7 +137,9 @@ def write_vehicle(src: Path, params: VehicleParams, tire: Path, out_dir: Path) -
     text = _set_key(text, "tire_file", json.dumps(tire.name))
     text = _set_key(text, "s0_mm", "[" + ", ".join(f"{v:.4f}" for v in s0_mm) + "]")
     text = _set_key(text, "name", json.dumps(params.name))  # the file is vehicle.toml: keep the car's name
-    header = (f"# Written by `brakesense calibrate` from {src.resolve()}: s0_mm computed for the empty car, "
+    # the source's name only: the file's sha256 goes into the model's metadata, and the same car calibrated
+    # from another folder must hash the same
+    header = (f"# Written by `brakesense calibrate` from {src.name}: s0_mm computed for the empty car, "
               f"tire_file copied beside this file.\n")
     out = out_dir / VEHICLE_OUT
     out.write_text(header + text, encoding="utf-8")
@@ -300,6 +303,9 @@ def run(args: argparse.Namespace) -> int:
     if args.base_config is not None:
         check_kind(base, "config", "--base-config")
     out_dir = args.out
+    if src.resolve() == (out_dir / VEHICLE_OUT).resolve():
+        raise ConfigError(f"{src} is the vehicle file calibrate writes into --out {out_dir}: give the car's own "
+                          f"vehicle file, or another --out")
     out_dir.mkdir(parents=True, exist_ok=True)
     state = State.load(out_dir / STATE_FILE)
     if args.force:

@@ -64,11 +64,22 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(importlib.import_module(args._module).run(args) or 0)
-    except ConfigError as exc:
-        print(f"brakesense {args.command}: error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:
+        if not _is_user_error(exc):
+            raise
+        print(f"brakesense {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _is_user_error(exc: Exception) -> bool:
+    """Errors about the user's files and settings, whose messages name the fix: one line, exit 2."""
+    from brakesense.estimation.friction import FrictionModelError
+    from brakesense.estimation.tire_map import TireMapError
+    from brakesense.tire import TireFileError
+
+    return isinstance(exc, (ConfigError, TireFileError, TireMapError, FrictionModelError))
 
 
 def _lazy_parser(argv: list[str]) -> argparse.ArgumentParser:

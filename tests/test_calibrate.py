@@ -210,3 +210,17 @@ def test_calibrate_full_design(tmp_path, capsys):
     fit = state["summary"]["fit"]
     assert fit["runs"] == 90 + 224
     assert max(fit["val_rmse"].values()) < 0.12, fit
+
+
+def test_a_users_own_scenario_keeps_its_masses_on_a_heavier_car(tmp_path):
+    """Only the shipped design (written for the 1642 kg C-class) is scaled to another car's empty mass; a
+    user's scenario names masses for their car and is simulated as written."""
+    veh = tmp_path / "suv.toml"
+    veh.write_text((VEHICLE_DIR / "c_class.toml").read_text().replace("m_empty_kg = 1642.0", "m_empty_kg = 2100.0"))
+    scen = tmp_path / "suv_runs.toml"
+    scen.write_text(f'vehicle = "{veh}"\nmass_kg = 2200.0\nduration_s = 1.0\n[[driver]]\nt_s = 0.0\n'
+                    'action = "coast"\n[road]\nmu = 0.8\n')
+    (own,) = training_batches([str(scen)], extra=False, vehicle=str(veh))
+    assert [r.mass_kg for r in own] == [2200.0]
+    (design,) = training_batches(["training_set"], extra=False, vehicle=str(veh))
+    assert min(r.mass_kg for r in design) >= 2100.0 and max(r.mass_kg for r in design) > 2200.0

@@ -561,9 +561,12 @@ def test_monitor_stops_cleanly_on_sigterm_and_ctrl_c(tmp_path, ignore_int, sig):
     """SIGTERM or SIGINT: exit 0 with the final summary. SIGTERM also when the monitor runs as a background
     job of a non-interactive shell (SIGINT ignored: Python then never raises KeyboardInterrupt)."""
     err = tmp_path / "monitor.err"
-    cmd = [sys.executable, "-m", "brakesense.cli", "monitor", "--interface", "virtual", "--channel", "mon-sig"]
-    if ignore_int:
-        cmd = ["sh", "-c", 'trap "" INT; exec "$0" "$@"', *cmd]
+    # SIGINT's disposition set explicitly before exec, whatever this process inherited (a CI job started in
+    # the background has it ignored, and sh cannot reset an inherited ignore)
+    disposition = "SIG_IGN" if ignore_int else "SIG_DFL"
+    cmd = [sys.executable, "-c", f"import os, signal, sys; signal.signal(signal.SIGINT, signal.{disposition}); "
+           "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])",
+           "-m", "brakesense.cli", "monitor", "--interface", "virtual", "--channel", "mon-sig"]
     with err.open("w") as fh:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=fh, text=True)
     try:

@@ -375,12 +375,26 @@ def scale_design_masses(data: dict, ratio: float, m_empty_kg: float) -> dict:
     return out  # a run without mass_kg is the empty car of whatever vehicle it names
 
 
-def for_vehicle(data: dict, vehicle_path: str | Path) -> dict:
-    """A scenario table simulated on the car of ``vehicle_path`` instead of the one it names."""
+def for_vehicle(data: dict, vehicle_path: str | Path, scale_masses: bool = True) -> dict:
+    """A scenario table simulated on the car of ``vehicle_path`` instead of the one it names; ``scale_masses``:
+    the table is the shipped design (written for the C-class), so its masses follow the car's empty mass. A
+    user's own scenario is written for their car: its masses stay as written."""
     vehicle = load_vehicle(vehicle_path)
     out = dict(data)
     out["vehicle"] = str(Path(vehicle_path).resolve()) if Path(str(vehicle_path)).suffix else str(vehicle_path)
+    if not scale_masses:
+        return out
     return scale_design_masses(out, vehicle.m_empty_kg / DESIGN_EMPTY_MASS_KG, vehicle.m_empty_kg)
+
+
+def _is_shipped_design(sc: ScenarioRef) -> bool:
+    """Tables built in code (the extra runs, the tiny design) and the shipped scenario files are the design
+    written for the C-class; any other file is the user's."""
+    from brakesense.sim.scenario import SCENARIO_DIR, resolve_scenario_path
+
+    if isinstance(sc, dict):
+        return True
+    return resolve_scenario_path(sc).resolve().parent == SCENARIO_DIR.resolve()
 
 
 def _scenario_table(sc: ScenarioRef) -> tuple[dict, str, Path | None]:
@@ -407,7 +421,7 @@ def training_batches(scenarios: Sequence[ScenarioRef], extra: bool = True,
             continue
         data, source, base = _scenario_table(sc)
         if vehicle is not None:
-            data = for_vehicle(data, vehicle)
+            data = for_vehicle(data, vehicle, scale_masses=_is_shipped_design(sc))
         batches.append(scenario_runs(data, source=source, base_dir=base))
     if extra:
         extras = extra_training_scenarios()
