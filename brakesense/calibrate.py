@@ -6,7 +6,7 @@ From the car's parameters alone, four steps, each written into DIR:
    ``s0_mm`` (what ``brakesense vehicle-calibrate`` computes) and its tire copied beside it
    (``DIR/<tire>.tir``, so DIR is self-contained: a relative ``tire_file`` resolves beside the vehicle file);
 2. ``tire_map``: ``DIR/tire_map.npz``, the reference map FX0(Fz, slip) of that tire (load curves extended
-   for heavy cars, :func:`brakesense.training.cli.fz_curves_for`);
+   for heavy cars, :func:`brakesense.estimation.tire_map.fz_curves_for`);
 3. ``friction_model``: ``DIR/friction_ann.onnx``, the four friction networks trained on simulated runs of
    *that* car: the whole training design (``training_set`` plus the extra runs, masses scaled to the car's
    empty mass, speeds and friction unchanged), features with the car's own tire map; report in
@@ -284,7 +284,8 @@ def run(args: argparse.Namespace) -> int:
     from brakesense.filekind import check_kind
     from brakesense.service.config import resolve_config_path
     from brakesense.tire import Pac2002Tire, TireFileError
-    from brakesense.training.cli import TrainJob, check_torch, fz_curves_for, run_training
+    from brakesense.estimation.tire_map import fz_curves_for
+    from brakesense.training.cli import TrainJob, check_torch, run_training
 
     if args.epochs < 1:
         raise ConfigError(f"--epochs must be >= 1, got {args.epochs}")

@@ -32,10 +32,15 @@ import bisect
 import csv
 import io
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from brakesense.tire import DEFAULT_TIR, Pac2002Tire
+from brakesense.vehicle import G
+
+if TYPE_CHECKING:
+    from brakesense.vehicle import VehicleParams
 
 FORMAT = "brakesense.tire_map/1"
 DEFAULT_MAP_PATH = Path(__file__).resolve().parent.parent / "data" / "models" / "tire_map_c_class.npz"
@@ -270,3 +275,16 @@ def main_build(out_path: str | Path = DEFAULT_MAP_PATH, tire_path: str | Path | 
     tire = Pac2002Tire.from_file(tir)
     tmap = build_tire_map(tire, fz_curves, slip_grid, source=f"PAC2002 fx0 at mu0=1 from {tir.name}")
     return tmap.save(out_path)
+
+
+def fz_curves_for(vehicle: "VehicleParams") -> tuple[float, ...]:
+    """Load curves of a car's tire map: the shipped ones, extended in 1500 N steps for heavier cars.
+
+    The shipped curves end at 9000 N, about the front-wheel load of the C-class at the design's top mass
+    (1.37 x empty) braking at mu = 1 (0.4 of its weight); a heavier car gets curves up to its own.
+    """
+    need = 0.4 * 1.37 * vehicle.m_empty_kg * G
+    curves = list(DEFAULT_FZ_CURVES_N)
+    while curves[-1] < need:
+        curves.append(curves[-1] + 1500.0)
+    return tuple(curves)

@@ -12,7 +12,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from brakesense.estimation.tire_map import DEFAULT_FZ_CURVES_N, DEFAULT_MAP_PATH, TireMap, main_build
+from brakesense.estimation.tire_map import DEFAULT_FZ_CURVES_N, DEFAULT_MAP_PATH, TireMap, fz_curves_for, main_build
 from brakesense.tire import DEFAULT_TIR, TireFileError
 from brakesense.vehicle import ConfigError
 
@@ -25,8 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=None,
                    help="map file, .npz or .csv (default ./tire_map_<vehicle>.npz; the shipped map "
                         f"{DEFAULT_MAP_PATH.name} is replaced only when its path is given here)")
-    p.add_argument("--fz", type=float, nargs="+", default=list(DEFAULT_FZ_CURVES_N),
-                   help="vertical loads of the reference curves [N] (at least 2)")
+    p.add_argument("--fz", type=float, nargs="+", default=None,
+                   help="vertical loads of the reference curves [N] (at least 2; default: the shipped curves, "
+                        "extended for a heavier --vehicle as calibrate and train --vehicle do)")
 
 
 def resolve_tire(tire: Path | None, vehicle: str | None) -> tuple[Path, str]:
@@ -46,9 +47,13 @@ def resolve_tire(tire: Path | None, vehicle: str | None) -> tuple[Path, str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    tir, name = resolve_tire(args.tire, args.vehicle)
+    if args.fz is None:  # the curves calibrate and train --vehicle extract features with
+        from brakesense.vehicle import load_vehicle
+
+        args.fz = list(fz_curves_for(load_vehicle(args.vehicle)) if args.vehicle else DEFAULT_FZ_CURVES_N)
     if len(args.fz) < 2 or sorted(args.fz) != args.fz or min(args.fz) <= 0:
         raise ConfigError("--fz needs at least two increasing positive loads in newtons, e.g. --fz 3187.16 4780.74")
-    tir, name = resolve_tire(args.tire, args.vehicle)
     out = args.out if args.out is not None else Path.cwd() / f"tire_map_{name}.npz"
     if args.out is None:
         log.info("no --out: writing %s (the shipped map is replaced only with --out %s)", out, DEFAULT_MAP_PATH)

@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from brakesense.estimation.tire_map import fz_curves_for
 from brakesense.vehicle import DEFAULT_VEHICLE, VEHICLE_DIR, ConfigError, G, VehicleParams, file_sha256, load_vehicle
 
 log = logging.getLogger("brakesense.train")
@@ -158,21 +159,6 @@ def features_tire_map(vehicle: VehicleParams, path: Path | None):
         return TireMap.load(DEFAULT_MAP_PATH)  # the shipped map is the sedan tire's (bit-identical features)
     log.info("features with a tire map of %s (built in memory; `brakesense tire-map` writes one)", tir)
     return build_tire_map(Pac2002Tire.from_file(tir), fz_curves_for(vehicle), source=f"PAC2002 fx0 from {tir.name}")
-
-
-def fz_curves_for(vehicle: VehicleParams) -> tuple[float, ...]:
-    """Load curves of a car's tire map: the shipped ones, extended in 1500 N steps for heavier cars.
-
-    The shipped curves end at 9000 N, about the front-wheel load of the C-class at the design's top mass
-    (1.37 x empty) braking at mu = 1 (0.4 of its weight); a heavier car gets curves up to its own.
-    """
-    from brakesense.estimation.tire_map import DEFAULT_FZ_CURVES_N
-
-    need = 0.4 * 1.37 * vehicle.m_empty_kg * G
-    curves = list(DEFAULT_FZ_CURVES_N)
-    while curves[-1] < need:
-        curves.append(curves[-1] + 1500.0)
-    return tuple(curves)
 
 
 def run_training(job: TrainJob) -> dict:
