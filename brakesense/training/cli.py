@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from brakesense.estimation.tire_map import fz_curves_for
-from brakesense.vehicle import DEFAULT_VEHICLE, VEHICLE_DIR, ConfigError, G, VehicleParams, file_sha256, load_vehicle
+from brakesense.vehicle import DEFAULT_VEHICLE, VEHICLE_DIR, ConfigError, VehicleParams, file_sha256, load_vehicle
 
 log = logging.getLogger("brakesense.train")
 
