@@ -163,6 +163,9 @@ def test_interface_down_and_up_the_service_stays_and_resumes(traffic_log, tmp_pa
         if svc.wait_status(lambda st: svc.count("rx") > 0, "", 2.0 + svc.slowness, fail=False):
             break
         assert time.monotonic() < end, f"serve took no frame after the link came back: {svc.status}"
+    # the play that showed it was back may have started before the reopen (its first frames lost): one whole
+    # log more, so at least a log's worth of frames is taken after the reopen
+    play(traffic_log)
     svc.wait_received(n_frames(traffic_log))
     assert svc.running()
     assert svc.stop() == 0, svc.log_text()
