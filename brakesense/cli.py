@@ -28,6 +28,8 @@ def _extra_commands() -> None:
         ("tire-map", "brakesense.estimation.tire_map_cli", "build the reference tire-force map FX0(Fz, slip)"),
         ("train", "brakesense.training.cli", "train the per-wheel friction ANNs and export ONNX"),
         ("calibrate", "brakesense.calibrate", "calibrate for your own car: s0, tire map, friction ANNs, service config"),
+        ("commonroad-car", "brakesense.sim.commonroad_cli",
+         "write a CommonRoad parameter set as a brakesense vehicle and tire file (plant extra)"),
         ("evaluate", "brakesense.evaluation.cli", "run the paper's validation scenarios and print Tables 2/3"),
         ("serve", "brakesense.service.cli", "run the live CAN estimation service"),
         ("monitor", "brakesense.service.monitor", "show brakesense estimate frames live"),

@@ -1,7 +1,8 @@
 """``brakesense evaluate``: run the paper's validation scenarios (and unseen ones) through the estimator.
 
-    brakesense evaluate [--scenario FILE ...] [--json] [--plots DIR] [--model PATH] [--tire-map PATH] [--paper]
-                        [--no-baseline] [--no-can] [--can-cycle MESSAGE=MS ...]
+    brakesense evaluate [--scenario FILE ...] [--plant sim|commonroad[:N]] [--config FILE] [--json] [--plots DIR]
+                        [--model PATH] [--tire-map PATH] [--paper] [--no-baseline] [--no-can]
+                        [--can-cycle MESSAGE=MS ...]
 
 Prints the brake-force table (correlation eq. 29 and NRMSE per scenario and wheel, next to the paper's
 Tables 2-3 and the wheel-dynamics-observer baseline), the mass table and the targets; ``--json`` prints the
@@ -11,6 +12,14 @@ shipped DBC's messages at their cycle times, through the service core: ``CAN`` a
 ``--no-can`` skips it). ``--paper`` scores the
 paper's estimators without brakesense's additions (``EstimatorConfig.paper()``: no filters, load dynamics, corner loads or force balance)
 instead of brakesense's defaults, to show what each adds.
+
+``--plant`` picks the vehicle model the scenarios run on (:mod:`brakesense.evaluation.plants`): ``sim``
+(default, brakesense's own simulator) or ``commonroad:N``, the CommonRoad multi-body model with parameter set
+N (1: Ford Escort, 3: VW Vanagon), an independent plant standing in for a real car; ``commonroad`` alone runs
+both, each with the calibration shipped for it. ``--config`` evaluates the estimator a service configuration
+describes (vehicle, friction model, tire map, [estimator]; its DBC on the CAN path), e.g. the
+``brakesense.toml`` that ``brakesense calibrate`` writes. With several plants, ``--json`` prints
+``{plant: {scenario: ...}}``.
 """
 
 from __future__ import annotations
@@ -31,6 +40,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", action="append", metavar="FILE",
                    help="scenario TOML or shipped scenario name; repeatable (default: the paper's Figs. 12-16 "
                         "scenarios, every shipped eval_*.toml and patch_front_before_rear)")
+    p.add_argument("--plant", default="sim", metavar="PLANT",
+                   help="vehicle model to run the scenarios on: sim (brakesense's simulator, default), "
+                        "commonroad:1 (Ford Escort), commonroad:3 (VW Vanagon), or commonroad (both; needs the "
+                        "plant extra)")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="service configuration whose estimator to evaluate (vehicle, friction model, tire map; "
+                        "its DBC on the CAN path), e.g. DIR/brakesense.toml from `brakesense calibrate` (default: "
+                        "the shipped C-class estimator on sim, each CommonRoad car's shipped calibration there)")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON instead of the tables")
     p.add_argument("--plots", type=Path, metavar="DIR", help="write figures like the paper's Figs. 12-16 here")
     p.add_argument("--model", type=Path, help="friction ONNX model (default: the shipped one)")
@@ -67,6 +84,7 @@ def _cycles(items: list[str]) -> dict[str, float]:
 def run(args: argparse.Namespace) -> int:
     from brakesense.estimation import EstimatorConfig, FrictionModelError, TireMapError
     from brakesense.evaluation.evaluate import default_scenarios, evaluate, format_table, to_json
+    from brakesense.evaluation.plants import resolve_plants
 
     for flag, path in (("--model", args.model), ("--tire-map", args.tire_map)):
         if path is not None and not path.is_file():
@@ -75,21 +93,60 @@ def run(args: argparse.Namespace) -> int:
     if args.sensor_seed is not None and args.sensor_seed < 0:
         raise ConfigError(f"--sensor-seed {args.sensor_seed}: a noise seed is a non-negative integer")
     scenarios = args.scenario or default_scenarios()
-    try:
-        evals = evaluate(scenarios, model_path=args.model, tire_map_path=args.tire_map,
-                         with_baseline=not args.no_baseline, config=EstimatorConfig.paper() if args.paper else None,
-                         via_can=not args.no_can, can_cycles_ms=cycles, sensor_seed=args.sensor_seed)
-    except (FrictionModelError, TireMapError) as exc:
-        raise ConfigError(str(exc)) from exc
+    user_cfg = _load_config(args.config, "--config") if args.config else None
+    plants = resolve_plants(args.plant, user_cfg.vehicle.name if user_cfg is not None else None)
+    by_plant = {}
+    for plant in plants:
+        cfg = user_cfg
+        if cfg is None and plant.calibration is not None:
+            cfg = _load_config(plant.calibration, f"the calibration shipped for {plant.name}")
+        if cfg is not None:
+            cfg = _override(cfg, args)
+        try:
+            evals = evaluate(scenarios, model_path=args.model, tire_map_path=args.tire_map,
+                             with_baseline=not args.no_baseline,
+                             config=EstimatorConfig.paper() if args.paper else None,
+                             via_can=not args.no_can, can_cycles_ms=cycles, sensor_seed=args.sensor_seed,
+                             progress=not args.json, plant=plant, service_config=cfg)
+        except (FrictionModelError, TireMapError) as exc:
+            raise ConfigError(str(exc)) from exc
+        by_plant[plant.name] = evals
+        if not args.json:
+            if len(plants) > 1 or plant.name != "sim" or cfg is not None:
+                print(f"== plant: {plant.description}; estimator: "
+                      f"{cfg.source if cfg is not None else 'shipped C-class defaults'}")
+            print(format_table(evals, "the paper's estimators without brakesense's additions (EstimatorConfig.paper())")
+                  if args.paper else format_table(evals))
     if args.json:
-        json.dump(to_json(evals), sys.stdout, indent=2, sort_keys=False, allow_nan=False)
+        doc = ({name: to_json(ev) for name, ev in by_plant.items()} if len(by_plant) > 1
+               else to_json(next(iter(by_plant.values()))))
+        json.dump(doc, sys.stdout, indent=2, sort_keys=False, allow_nan=False)
         sys.stdout.write("\n")
-    else:
-        print(format_table(evals, "the paper's estimators without brakesense's additions (EstimatorConfig.paper())") if args.paper
-              else format_table(evals))
+    evals = [ev for evs in by_plant.values() for ev in evs]
     if args.plots is not None:
         from brakesense.evaluation.plots import write_plots
 
         files = write_plots(evals, args.plots)
         log.info("wrote %d figure(s) to %s", len(files), args.plots)
     return 0
+
+
+def _load_config(path, what: str):
+    from brakesense.service.config import load_config
+
+    if not Path(path).is_file():
+        raise ConfigError(f"{what}: {path}: no such file; `brakesense calibrate VEHICLE.toml --out DIR` writes "
+                          f"DIR/brakesense.toml")
+    return load_config(path)
+
+
+def _override(cfg, args: argparse.Namespace):
+    """The configuration with the command line's --model, --tire-map and --paper applied."""
+    changes = {}
+    if args.model is not None:
+        changes["friction_model"] = args.model
+    if args.tire_map is not None:
+        changes["tire_map"] = args.tire_map
+    if args.paper:
+        changes["method"] = "paper"
+    return cfg.with_(**changes) if changes else cfg

@@ -47,7 +47,7 @@ from brakesense.estimation import Estimator, EstimatorConfig, run_offline
 from brakesense.evaluation.baseline import baseline_forces
 from brakesense.evaluation.metrics import braking_phase, commanded_pressure, convergence_time, correlation, nrmse
 from brakesense.evaluation.sources import samples_from_sim
-from brakesense.vehicle import WHEELS
+from brakesense.vehicle import WHEELS, ConfigError
 
 PAPER_MASS_SCENARIOS = ("fig12_mass_1780", "fig12_mass_1980", "fig12_mass_2180")
 PAPER_FORCE_SCENARIOS = ("fig13_mu_transition_1800kg", "fig14_mu_transition_2100kg", "fig15_split_mu_07_05",
@@ -199,39 +199,77 @@ def _mass(t_s: np.ndarray, est: dict[str, np.ndarray], mass_true: float) -> tupl
 def evaluate(scenarios: Sequence[str | Path] | None = None, model_path=None, tire_map_path=None,
              source: Callable = samples_from_sim, progress: bool = False, with_baseline: bool = True,
              config: EstimatorConfig | None = None, via_can: bool = False, can_config=None,
-             can_cycles_ms: dict[str, float] | None = None, sensor_seed: int | None = None) -> list[RunEvaluation]:
+             can_cycles_ms: dict[str, float] | None = None, sensor_seed: int | None = None,
+             plant=None, service_config=None) -> list[RunEvaluation]:
     """Simulate the scenarios (default :func:`default_scenarios`) and evaluate every run (``via_can``: also
     through the CAN frames, :mod:`brakesense.evaluation.can_path`); ``sensor_seed``: draw every run's sensor
     noise from this seed instead of its scenario's (the same manoeuvre with other noise: how much a figure owes
-    to one draw)."""
+    to one draw).
+
+    ``plant``: a :class:`~brakesense.evaluation.plants.Plant` (default: brakesense's simulator);
+    ``service_config``: a :class:`~brakesense.service.config.ServiceConfig` whose estimator (vehicle, friction
+    model, tire map, [estimator] table) is evaluated and whose DBC the CAN path uses; the shipped scenarios are
+    then retargeted to the plant's car, or to the configuration's car on brakesense's simulator."""
     from dataclasses import replace
 
-    from brakesense.sim.engine import simulate
-    from brakesense.sim.scenario import load_scenario
-
     scenarios = list(scenarios) if scenarios else default_scenarios()
+    if plant is None:
+        from brakesense.evaluation.plants import resolve_plants
+
+        plant = resolve_plants("sim")[0]
+    vehicle_file = plant.vehicle_file
+    if vehicle_file is None and service_config is not None and service_config.vehicle.source:
+        vehicle_file = Path(service_config.vehicle.source)
     results, labels = [], []
     for sc in scenarios:
-        runs = load_scenario(sc)
+        runs = load_runs(sc, vehicle_file)
         if sensor_seed is not None:
             runs = [replace(r, sensors=replace(r.sensors, seed=sensor_seed)) for r in runs]
         label = Path(str(sc)).stem
+        if progress:
+            log.info("%s: simulating %s on %s", label, f"{len(runs)} run(s)", plant.description)
         # one simulate() call per scenario file: the simulator seeds a run's sensor noise with (scenario
         # seed, index of the run in the call), so this keeps a scenario's data independent of which other
         # scenarios are evaluated with it
-        results += simulate(runs, progress=progress)
+        results += plant.simulate(runs, progress=False)
         labels += [label if len(runs) == 1 else r.name for r in runs]
     out = []
     estimators: dict = {}
     for label, res in zip(labels, results):
         key = (id(res.spec.vehicle), res.spec.dt_s)
+        if service_config is not None:
+            key = ("config", res.spec.dt_s)
         if key not in estimators:
-            estimators[key] = make_estimator(res.spec.vehicle, res.spec.dt_s, model_path, tire_map_path,
-                                             config=config if config is None else
-                                             _with_dt(config, res.spec.dt_s))
+            if service_config is not None:
+                from brakesense.service.core import build_estimator
+
+                estimators[key] = build_estimator(service_config)
+            else:
+                estimators[key] = make_estimator(res.spec.vehicle, res.spec.dt_s, model_path, tire_map_path,
+                                                 config=config if config is None else _with_dt(config, res.spec.dt_s))
         out.append(evaluate_run(res, estimators[key], source, scenario=label, with_baseline=with_baseline,
-                                via_can=via_can, can_config=can_config, can_cycles_ms=can_cycles_ms))
+                                via_can=via_can, can_config=can_config if can_config is not None else service_config,
+                                can_cycles_ms=can_cycles_ms))
+        if progress:
+            log.info("%s: evaluated", label)
     return out
+
+
+def load_runs(scenario: str | Path, vehicle_file: Path | None = None) -> list:
+    """A scenario's runs; with ``vehicle_file``, on that car (a shipped scenario's masses scaled to it)."""
+    import tomllib
+
+    from brakesense.sim.scenario import SCENARIO_DIR, for_vehicle, load_scenario, resolve_scenario_path, scenario_runs
+
+    if vehicle_file is None:
+        return load_scenario(scenario)
+    path = resolve_scenario_path(scenario)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc}); fix the syntax") from exc
+    shipped = path.resolve().parent == SCENARIO_DIR.resolve()
+    return scenario_runs(for_vehicle(data, vehicle_file, scale_masses=shipped), source=str(path), base_dir=path.parent)
 
 
 def _with_dt(cfg: EstimatorConfig, dt: float) -> EstimatorConfig:

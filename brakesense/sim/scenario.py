@@ -333,3 +333,44 @@ def _parse_sensors(s: dict, source: str) -> SensorOptions:
         bias={k: float(v) for k, v in s.get("bias", {}).items()},
         quantum={k: float(v) for k, v in s.get("quantum", {}).items()},
     )
+
+
+# --- the shipped scenarios on another car --------------------------------------------------------------
+# The design's masses were written for the paper's C-class (1642 kg empty). For another car they are scaled
+# by the ratio of the empty masses, so the same share of payload is covered and no run is lighter than the
+# empty car; speeds and friction stay as they are. For the C-class the ratio is 1 and nothing changes.
+DESIGN_EMPTY_MASS_KG = 1642.0
+
+
+def scale_design_masses(data: dict, ratio: float, m_empty_kg: float) -> dict:
+    """A scenario table with ``mass_kg`` (top level and in ``[sweep]``) times ``ratio``, at least ``m_empty_kg``."""
+    if ratio == 1.0:
+        return data
+
+    def scaled(m):
+        return max(float(m_empty_kg), round(float(m) * ratio, 1)) if isinstance(m, (int, float)) else m
+
+    out = copy.deepcopy(data)
+    if "mass_kg" in out:
+        out["mass_kg"] = scaled(out["mass_kg"])
+    for axis, values in (out.get("sweep") or {}).items():
+        if not isinstance(values, list):
+            continue
+        for i, v in enumerate(values):
+            if axis == "mass_kg":
+                values[i] = scaled(v)
+            elif isinstance(v, dict) and "mass_kg" in v:
+                v["mass_kg"] = scaled(v["mass_kg"])
+    return out  # a run without mass_kg is the empty car of whatever vehicle it names
+
+
+def for_vehicle(data: dict, vehicle_path: str | Path, scale_masses: bool = True) -> dict:
+    """A scenario table simulated on the car of ``vehicle_path`` instead of the one it names; ``scale_masses``:
+    the table is the shipped design (written for the C-class), so its masses follow the car's empty mass. A
+    user's own scenario is written for their car: its masses stay as written."""
+    vehicle = load_vehicle(vehicle_path)
+    out = dict(data)
+    out["vehicle"] = str(Path(vehicle_path).resolve()) if Path(str(vehicle_path)).suffix else str(vehicle_path)
+    if not scale_masses:
+        return out
+    return scale_design_masses(out, vehicle.m_empty_kg / DESIGN_EMPTY_MASS_KG, vehicle.m_empty_kg)
