@@ -215,8 +215,12 @@ def write_config(base: Path, out_dir: Path, params: VehicleParams) -> Path:
     from brakesense.service.config import load_config
     from brakesense.service.core import build_estimator
 
+    from brakesense.service.config import CONFIG_DIR
+
+    shipped = base.resolve().parent == CONFIG_DIR.resolve()
+    origin = f"the shipped {base.name}" if shipped else str(base.resolve())  # the same text from any clone
     header = (f"# brakesense service configuration for '{params.name}', written by `brakesense calibrate` from\n"
-              f"# {base.resolve()} (DBC and signal mapping) and this directory's vehicle file, friction model and\n"
+              f"# {origin} (DBC and signal mapping) and this directory's vehicle file, friction model and\n"
               f"# tire map. Paths are relative to this file. Format: brakesense/service/config.py.")
     out = out_dir / CONFIG_OUT
     out.write_text(dump_toml(service_config(base, out_dir, params), header), encoding="utf-8")

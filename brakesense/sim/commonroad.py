@@ -440,8 +440,10 @@ class Abs:
                 ph, self.step_t[i] = DUMP, 0.0
             elif a_w > -prm.decel_threshold_mps2:
                 ph, self.step_t[i] = STEP, 0.0
-        elif ph == DUMP:
-            if a_w > -prm.decel_threshold_mps2 and self.step_t[i] >= prm.dump_min_s:
+        elif ph == DUMP:  # until the wheel re-accelerates, or has stopped decelerating at a small slip
+            recovering = a_w > prm.accel_threshold_mps2 or (a_w > -prm.decel_threshold_mps2
+                                                            and slip < prm.slip_threshold)
+            if recovering and self.step_t[i] >= prm.dump_min_s:
                 ph, self.step_t[i] = HOLD_RECOVER, 0.0
         elif ph == HOLD_RECOVER:
             if a_w < prm.accel_threshold_mps2 and slip < prm.slip_threshold:
