@@ -55,6 +55,7 @@ VEHICLE_NAMES = {1: "commonroad_ford_escort", 3: "commonroad_vw_vanagon"}
 N_STATES = 29
 I_VX, I_YAW_RATE, I_ROLL, I_PITCH, I_VY = 3, 5, 6, 8, 10
 I_OMEGA = 23  # 23..26: LF, RF, LR, RR wheel spin
+STOP_SPEED_MPS = 0.3
 
 
 @dataclass(frozen=True)
@@ -607,7 +608,9 @@ class _Run:
             t_brake = tuple(self.gain[i] * pw[i] for i in range(4))
             # at walking pace the package switches to a kinematic model driven by the acceleration input: a
             # braked car below it has stopped
-            kinematic = abs(vx) < 0.1
+            # the package's slips divide by each wheel's ground speed, zero for a wheel of a car that yaws at
+            # walking pace; a car braking or coasting that slowly is taken as stopped
+            kinematic = abs(vx) < 0.1 or (s.action != "speed" and vx < STOP_SPEED_MPS)
             if kinematic and (s.action != "speed"):
                 self.x[I_VX] = 0.0
                 self.x[I_VY] = 0.0
