@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -150,3 +151,59 @@ def test_sensors_are_noisy_quantised_and_another_draw_than_the_simulator():
     ax = res.sensors["ax_mps2"]
     assert 0.02 < float(np.std(ax)) < 0.2
     np.testing.assert_allclose(ax / 0.01, np.round(ax / 0.01), atol=1e-6)
+
+
+SHORT_BRAKING = """
+name = "short_braking"
+duration_s = 8.0
+stop_after_halt_s = 0.2
+mass_kg = 1800.0                # on the C-class: 158 kg of payload; on the Escort scaled to 1344 kg
+initial_speed_kph = 0.0
+[[driver]]
+t_s = 0.0
+action = "coast"                # parked first: the mass comes from the static deflections
+[[driver]]
+t_s = 0.6
+action = "speed"
+target_kph = 40.0
+[[driver]]
+t_s = 4.0
+action = "brake"
+pressure_bar = 150.0
+ramp_s = 0.15
+[road]
+mu = 0.8
+[sensors]
+noise = true
+seed = 5
+"""
+
+
+def test_evaluate_on_the_commonroad_plant_with_its_shipped_calibration(tmp_path, capsys):
+    from brakesense.cli import main
+
+    sc = tmp_path / "short_braking.toml"
+    sc.write_text(SHORT_BRAKING)
+    assert main(["evaluate", "--plant", "commonroad:1", "--scenario", str(sc), "--json", "--no-baseline"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    run = doc["short_braking"]
+    # a user's scenario file keeps its masses (only the shipped ones are scaled to the car): 1800 kg Escort
+    assert run["vehicle"]["mass_true_kg"] == pytest.approx(1800.0)
+    # Algorithm 1 on the plant's strut deflections, parked before driving off (what the braking used)
+    assert abs(run["vehicle"]["mass_braking_err_pct"]) < 0.5
+    for w in ("FL", "FR", "RL", "RR"):
+        assert run[w]["corr"] > 0.8 and run[w]["can_corr"] > 0.8, (w, run[w])
+
+
+def test_plant_choice_errors_name_the_fix(tmp_path):
+    from brakesense.evaluation.plants import resolve_plants
+    from brakesense.vehicle import ConfigError
+
+    assert [p.name for p in resolve_plants("commonroad")] == ["commonroad:1", "commonroad:3"]
+    assert [p.name for p in resolve_plants("commonroad", "commonroad_vw_vanagon")] == ["commonroad:3"]
+    with pytest.raises(ConfigError, match="commonroad:1"):
+        resolve_plants("commonroad", "c_class")
+    with pytest.raises(ConfigError, match="parameter sets are"):
+        resolve_plants("commonroad:2")
+    with pytest.raises(ConfigError, match="choose one of"):
+        resolve_plants("carsim")

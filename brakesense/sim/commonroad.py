@@ -84,7 +84,7 @@ class AbsParams:
     step_rate_Pa_s: float = 800.0 * BAR
     dump_min_s: float = 0.005  # an outlet-valve opening lasts at least one loop
     recover_wait_s: float = 0.02  # a wheel that has not re-accelerated by then gets another dump
-    min_speed_mps: float = 2.0  # below this the ABS hands the brakes back to the driver
+    min_speed_mps: float = 1.5  # below this the ABS hands the brakes back to the driver
     ref_decel_max_mps2: float = 12.0  # the reference speed never falls faster than this
     filter_s: float = 0.004  # wheel-acceleration filter time constant
 
@@ -501,6 +501,7 @@ class _Run:
         gf, gr = brake_gains_Nm_per_Pa(parameters(o.parameter_set), o.hydraulics)
         self.gain = (gf, gf, gr, gr)
         self.abs = Abs(o.abs, p.R_w)
+        self.stopped_sliding = 0  # ticks on which a car sliding at walking pace was taken as stopped
 
     def _traction_share(self, x: list[float]) -> float:
         """Traction control: the share of the requested drive the driven wheels get, falling from 1 at 5 %
@@ -620,7 +621,15 @@ class _Run:
                     self.x[I_OMEGA + i] = max(self.x[I_VX], 0.0) / p.R_w
             u = [steer_rate, a_drive]
             x0 = list(self.x)
-            self._step(u, t_brake, dt)
+            try:
+                self._step(u, t_brake, dt)
+            except ZeroDivisionError:
+                # a wheel's ground speed reached zero while the car still moves: the package's slip is
+                # undefined there (a car sliding sideways at walking pace); it is taken as stopped
+                self.x = list(x0)
+                for i in (I_VX, I_VY, I_YAW_RATE, *range(I_OMEGA, I_OMEGA + 4)):
+                    self.x[i] = 0.0
+                self.stopped_sliding += 1
             # what the car did this tick (the forces recorded at its start)
             tr = self.tires
             d = x0[2]
@@ -686,7 +695,7 @@ class _Run:
         }
         return RunResult(spec, np.arange(n) * dt, true_sensors, truth,
                          {"name": spec.name, "mass_kg": spec.mass_kg, "dt_s": dt, "plant": "commonroad",
-                          "parameter_set": self.o.parameter_set})
+                          "parameter_set": self.o.parameter_set, "stopped_sliding_ticks": self.stopped_sliding})
 
 
 # --- sensors -----------------------------------------------------------------------------------------------
