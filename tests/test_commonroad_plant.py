@@ -211,3 +211,17 @@ def test_plant_choice_errors_name_the_fix(tmp_path):
         resolve_plants("commonroad:2")
     with pytest.raises(ConfigError, match="choose one of"):
         resolve_plants("carsim")
+
+
+def test_accelerometers_read_gravity_along_the_tilted_body_and_zero_on_the_parked_empty_car():
+    parked = _run(duration_s=0.5, speed_kph=0.0, brake_at=None, mass_kg=1225.89)
+    assert abs(float(np.mean(parked.sensors["ax_mps2"]))) < 0.005
+    data = {"name": "corner", "duration_s": 3.0, "vehicle": ESCORT, "mass_kg": 1300.0, "initial_speed_kph": 60.0,
+            "driver": [{"t_s": 0.0, "action": "speed", "target_kph": 60.0}],
+            "steering": {"t_s": [0.0, 0.5, 3.0], "swa_deg": [0.0, 60.0, 60.0]}, "road": {"mu": 0.9}}
+    res = cr.simulate(scenario_runs(data))[0]
+    late = res.t_s > 2.0
+    ay_true, ay_meas = res.truth["ay_mps2"][late].mean(), res.sensors["ay_mps2"][late].mean()
+    assert ay_true > 2.0  # a left turn
+    # the body rolls out of the turn (right side down): the sensor's left axis tilts up and reads more
+    assert ay_meas > ay_true + 0.05

@@ -243,6 +243,10 @@ def evaluate(scenarios: Sequence[str | Path] | None = None, model_path=None, tir
             if service_config is not None:
                 from brakesense.service.core import build_estimator
 
+                if abs(res.spec.dt_s - service_config.tick_ms * 1e-3) > 1e-12:
+                    raise ConfigError(f"{label}: time step {res.spec.dt_s:g} s is not the tick of "
+                                      f"{service_config.source} ({service_config.tick_ms} ms); set dt_s = "
+                                      f"{service_config.tick_ms * 1e-3:g} in the scenario")
                 estimators[key] = build_estimator(service_config)
             else:
                 estimators[key] = make_estimator(res.spec.vehicle, res.spec.dt_s, model_path, tire_map_path,

@@ -498,6 +498,7 @@ class _Run:
         self.rhs = multibody_rhs(self.tires)
         del vm_mod
         self.x = equilibrium_state(p, spec.initial_speed_mps, init_mb)
+        self.pitch0 = equilibrium_state(load_car(o.parameter_set, 0.0, (0.0, 0.0, 0.0)).p, 0.0, init_mb)[I_PITCH]
         gf, gr = brake_gains_Nm_per_Pa(parameters(o.parameter_set), o.hydraulics)
         self.gain = (gf, gf, gr, gr)
         self.abs = Abs(o.abs, p.R_w)
@@ -648,8 +649,6 @@ class _Run:
             rec["ax"].append(ax)
             rec["ay"].append(ay_iso)
             rec["yaw_rate"].append(-x0[I_YAW_RATE])
-            # accelerometer on the sprung mass: gravity along its tilted axes (SAE pitch: nose up positive,
-            # roll: right side down positive)
             rec["swa"].append(swa)
             rec["omega"].append(omega)
             rec["p_cmd"].append(p_cmd)
@@ -682,8 +681,11 @@ class _Run:
         pitch, roll = d["attitude"][:, 0], d["attitude"][:, 1]
         true_sensors = {
             "vx_mps": d["vx"],
-            "ax_mps2": d["ax"] + G * np.sin(pitch),
-            "ay_mps2": d["ay"] - G * np.sin(roll),
+            # accelerometers on the sprung mass, zeroed on the empty car at rest (as the simulator's and a
+            # car's factory calibration are): gravity along the tilted axes, SAE pitch nose up and roll right
+            # side down positive
+            "ax_mps2": d["ax"] + G * np.sin(pitch - self.pitch0),
+            "ay_mps2": d["ay"] + G * np.sin(roll),
             "yaw_rate_radps": d["yaw_rate"], "swa_rad": d["swa"], "omega_radps": d["omega"],
             "p_master_Pa": d["p_cmd"], "p_wheel_Pa": d["pw"], "defl_m": d["defl"],
         }
