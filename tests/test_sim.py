@@ -176,3 +176,26 @@ def test_every_shipped_scenario_simulates(tmp_path):
         for r in results:
             assert np.isfinite(r.truth["fx_N"]).all(), f.stem
             assert (r.truth["vx_mps"] >= 0).all()
+
+
+def test_abs_tuning_fixed_thresholds_hold_the_slip_the_scenario_names():
+    from brakesense.sim.engine import simulate
+    from brakesense.sim.scenario import scenario_runs
+
+    def run(tuning):
+        data = {"name": "t", "duration_s": 2.0, "initial_speed_kph": 80.0, "road": {"mu": 0.3},
+                "driver": [{"t_s": 0.0, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.1}]}
+        if tuning:
+            data["abs_tuning"] = tuning
+        return simulate(scenario_runs(data))[0]
+
+    own, fixed = run({}), run({"strategy": "fixed", "slip_dump": 0.12, "slip_build": 0.08, "select_low": False})
+    on = own.t_s > 0.5
+    p90_own = float(np.percentile(-own.truth["kappa"][on], 90))
+    p90_fixed = float(np.percentile(-fixed.truth["kappa"][on], 90))
+    assert p90_own < 0.06  # held around the peak slip of mu 0.3 (about 4 %)
+    assert 0.10 < p90_fixed < 0.15  # let run past the peak up to the fixed dump threshold of 12 %
+    with pytest.raises(ConfigError, match="slip_build must be below slip_dump"):
+        scenario_runs({"abs_tuning": {"slip_dump": 0.1, "slip_build": 0.2}})
+    with pytest.raises(ConfigError, match="strategy"):
+        scenario_runs({"abs_tuning": {"strategy": "bosch"}})

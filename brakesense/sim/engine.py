@@ -9,7 +9,8 @@ Model per run (see docs in README "The simulator"):
   limited), rolling resistance;
 - PAC2002 tires, combined slip, road friction per wheel through LMUX/LMUY (tire.py);
 - ABS per wheel: slip-threshold dump/hold/build valve logic around the tire's peak slip, select-low on the
-  rear axle (as production ABS does, so that split-mu braking stays controllable);
+  rear axle (as production ABS does, so that split-mu braking stays controllable); thresholds, rates and
+  select-low can be tuned per run (scenario ``[abs_tuning]``, :class:`~brakesense.sim.scenario.AbsTuning`);
 - driver: speed controller, brake pressure ramps, a steering-wheel profile, and optionally counter-steer
   that holds the initial heading (a driver keeping the lane on split mu).
 
@@ -35,10 +36,7 @@ log = logging.getLogger(__name__)
 
 V_LOW_MPS = 1.0  # slip denominators never below this (the tire file's VXLOW)
 ABS_MIN_SPEED_MPS = 1.5  # ABS hands back to the driver below this speed, so the car can stop
-ABS_DUMP_RATE_PA_S = 2500.0 * BAR
-ABS_BUILD_RATE_PA_S = 500.0 * BAR
-ABS_SLIP_HIGH = 1.15  # dump above this multiple of the peak slip
-ABS_SLIP_LOW = 0.85  # build below this multiple
+# thresholds, rates and select-low per run: brakesense.sim.scenario.AbsTuning (its defaults are this ABS)
 SPEED_KP = 1.2  # [1/s] speed controller, as requested acceleration per speed error
 SPEED_KI = 0.3
 HALT_SPEED_MPS = 0.02
@@ -132,6 +130,13 @@ class _Batch:
                 self.pa_lo[i, j], self.pa_hi[i, j], self.pa_mu[i, j] = pa.start_m, pa.end_m, pa.mu
                 self.pa_mask[i, j] = pa.mask
         self.abs_on = np.array([r.abs_enabled for r in runs])[:, None]
+        tun = [r.abs_tuning for r in runs]
+        self.abs_fixed = np.array([t.strategy == "fixed" for t in tun])[:, None]
+        self.abs_hi = np.array([t.slip_dump for t in tun])[:, None]
+        self.abs_lo = np.array([t.slip_build for t in tun])[:, None]
+        self.abs_dump = np.array([t.dump_rate_bar_s * BAR for t in tun])[:, None]
+        self.abs_build = np.array([t.build_rate_bar_s * BAR for t in tun])[:, None]
+        self.abs_select_low = np.array([t.select_low for t in tun])[:, None]
         self.hold_heading = np.array([r.hold_heading for r in runs])
         self.t_end = np.array([r.duration_s for r in runs])
         self.stop_after = np.array([np.inf if r.stop_after_halt_s is None else r.stop_after_halt_s for r in runs])
@@ -282,17 +287,19 @@ class _Batch:
         p_cmd4 = p_cmd[:, None]
         lagged = pw + dt / tau * (p_cmd4 - pw)
         peak = self.tire.peak_slip(np.maximum(fz, 1.0), mu)
+        scale = np.where(self.abs_fixed, 1.0, peak)  # "fixed": absolute thresholds, blind to the tire
         slip_mag = -kappa
         engaged = self.abs_on & (p_cmd4 > 0) & (vx[:, None] > ABS_MIN_SPEED_MPS)
-        dump = engaged & (slip_mag > ABS_SLIP_HIGH * peak)
+        dump = engaged & (slip_mag > self.abs_hi * scale)
         abs_active = (abs_active | dump) & engaged
-        build = abs_active & ~dump & (slip_mag < ABS_SLIP_LOW * peak)
+        build = abs_active & ~dump & (slip_mag < self.abs_lo * scale)
         hold = abs_active & ~dump & ~build
-        pw_new = np.where(dump, np.maximum(pw - ABS_DUMP_RATE_PA_S * dt, 0.0), lagged)
-        pw_new = np.where(build, np.minimum(pw + ABS_BUILD_RATE_PA_S * dt, lagged), pw_new)
+        pw_new = np.where(dump, np.maximum(pw - self.abs_dump * dt, 0.0), lagged)
+        pw_new = np.where(build, np.minimum(pw + self.abs_build * dt, lagged), pw_new)
         pw_new = np.where(hold, np.minimum(pw, p_cmd4), pw_new)
-        if REAR_SELECT_LOW:
-            rear_active = abs_active[:, 2:].any(axis=1, keepdims=True)
+        if REAR_SELECT_LOW and self.abs_select_low.any():
+            sel = self.abs_select_low  # [runs, 1]
+            rear_active = abs_active[:, 2:].any(axis=1, keepdims=True) & sel
             low = pw_new[:, 2:].min(axis=1, keepdims=True)
             pw_new[:, 2:] = np.where(rear_active, low, pw_new[:, 2:])
             abs_active[:, 2:] |= rear_active

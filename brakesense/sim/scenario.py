@@ -37,6 +37,12 @@ A scenario is plain TOML; every key is optional except what a run needs to do so
     mu = 0.2
     side = "both"                # "left", "right" or "both"
 
+    [abs_tuning]                 # optional: another ABS than the simulator's own (AbsTuning below)
+    strategy = "fixed"           # "peak": thresholds are multiples of the tire's peak slip; "fixed": slips
+    slip_dump = 0.10
+    slip_build = 0.05
+    select_low = false
+
     [sensors]
     noise = true                 # ESC-like noise, bias and quantisation (defaults in sensors.py)
     seed = 7
@@ -102,6 +108,26 @@ class SensorOptions:
 
 
 @dataclass(frozen=True)
+class AbsTuning:
+    """How the simulator's ABS controls a wheel (defaults: brakesense's ABS, engine.py's constants).
+
+    ``strategy = "peak"``: dump above ``slip_dump`` times the tire's peak slip, build below ``slip_build``
+    times it (the ABS knows the tire); ``"fixed"``: the same thresholds as absolute slips, as an ABS that
+    knows nothing of the tire does. Training over several tunings keeps the friction networks from learning
+    one controller's signature (the slip it holds)."""
+
+    strategy: str = "peak"
+    slip_dump: float = 1.15
+    slip_build: float = 0.85
+    dump_rate_bar_s: float = 2500.0
+    build_rate_bar_s: float = 500.0
+    select_low: bool = True
+
+
+ABS_STRATEGIES = ("peak", "fixed")
+
+
+@dataclass(frozen=True)
 class RunSpec:
     """One fully resolved simulation run."""
 
@@ -123,6 +149,7 @@ class RunSpec:
     mu_patches: tuple[MuPatch, ...]
     sensors: SensorOptions
     overrides: dict = field(default_factory=dict)
+    abs_tuning: AbsTuning = field(default_factory=AbsTuning)
 
     @property
     def payload_kg(self) -> float:
@@ -198,7 +225,8 @@ def _apply_overrides(data: dict, overrides: dict, source: str) -> dict:
 
 
 _TOP_KEYS = {"name", "description", "duration_s", "stop_after_halt_s", "dt_s", "vehicle", "mass_kg",
-             "payload_position_m", "initial_speed_kph", "abs", "driver", "steering", "road", "sensors"}
+             "payload_position_m", "initial_speed_kph", "abs", "abs_tuning", "driver", "steering", "road",
+             "sensors"}
 
 
 def _num(table: dict, key: str, source: str, default: float | None = None, lo: float | None = None) -> float:
@@ -260,7 +288,30 @@ def _parse_run(d: dict, source: str, base_dir: Path | None, overrides: dict) -> 
         **_parse_road(d.get("road", {}), source),
         sensors=_parse_sensors(d.get("sensors", {}), source),
         overrides=overrides,
+        abs_tuning=_parse_abs_tuning(d.get("abs_tuning", {}), source),
     )
+
+
+def _parse_abs_tuning(t: dict, source: str) -> AbsTuning:
+    where = f"{source}: [abs_tuning]"
+    if not isinstance(t, dict):
+        raise ConfigError(f"{where} must be a table")
+    unknown = set(t) - set(AbsTuning.__dataclass_fields__)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; valid: {sorted(AbsTuning.__dataclass_fields__)}")
+    strategy = t.get("strategy", "peak")
+    if strategy not in ABS_STRATEGIES:
+        raise ConfigError(f"{where}: strategy must be one of {ABS_STRATEGIES}, got {strategy!r}")
+    d = AbsTuning()
+    out = AbsTuning(strategy=strategy,
+                    slip_dump=_num(t, "slip_dump", where, d.slip_dump, lo=1e-3),
+                    slip_build=_num(t, "slip_build", where, d.slip_build, lo=0.0),
+                    dump_rate_bar_s=_num(t, "dump_rate_bar_s", where, d.dump_rate_bar_s, lo=1.0),
+                    build_rate_bar_s=_num(t, "build_rate_bar_s", where, d.build_rate_bar_s, lo=1.0),
+                    select_low=bool(t.get("select_low", d.select_low)))
+    if out.slip_build >= out.slip_dump:
+        raise ConfigError(f"{where}: slip_build must be below slip_dump")
+    return out
 
 
 def _parse_driver(segments: list, source: str) -> tuple[DriverSegment, ...]:
