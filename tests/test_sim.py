@@ -196,6 +196,6 @@ def test_abs_tuning_fixed_thresholds_hold_the_slip_the_scenario_names():
     assert p90_own < 0.06  # held around the peak slip of mu 0.3 (about 4 %)
     assert 0.10 < p90_fixed < 0.15  # let run past the peak up to the fixed dump threshold of 12 %
     with pytest.raises(ConfigError, match="slip_build must be below slip_dump"):
-        scenario_runs({"abs_tuning": {"slip_dump": 0.1, "slip_build": 0.2}})
+        scenario_runs({"duration_s": 1.0, "abs_tuning": {"slip_dump": 0.1, "slip_build": 0.2}})
     with pytest.raises(ConfigError, match="strategy"):
-        scenario_runs({"abs_tuning": {"strategy": "bosch"}})
+        scenario_runs({"duration_s": 1.0, "abs_tuning": {"strategy": "bosch"}})
