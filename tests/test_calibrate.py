@@ -224,3 +224,13 @@ def test_a_users_own_scenario_keeps_its_masses_on_a_heavier_car(tmp_path):
     assert [r.mass_kg for r in own] == [2200.0]
     (design,) = training_batches(["training_set"], extra=False, vehicle=str(veh))
     assert min(r.mass_kg for r in design) >= 2100.0 and max(r.mass_kg for r in design) > 2200.0
+
+
+def test_demo_with_a_calibrated_configuration_drives_that_car(tmp_path):
+    from brakesense.service.demo import run_demo
+
+    cfg = Path(__file__).resolve().parent.parent / "brakesense/data/calibrations/commonroad_ford_escort/brakesense.toml"
+    res = run_demo(tmp_path, "fig12_mass_1780", str(cfg), report=False, record=False)
+    # the shipped scenario's 1780 kg C-class scaled to the Escort's empty mass: the same share of payload
+    assert res.metrics["mass_true_kg"] == pytest.approx(1780.0 * 1225.89 / 1642.0, abs=0.1)
+    assert abs(res.metrics["mass_error_pct"]) < 0.5  # read from the estimate frames on the bus

@@ -2,7 +2,8 @@
 
     brakesense demo [--out DIR] [--scenario fig13_mu_transition_1800kg] [--realtime]
 
-Simulates a paper scenario, plays its sensor frames (the shipped DBC's) onto an in-process python-can
+Simulates a paper scenario on the configuration's car (``--config``; a shipped scenario's masses scaled by
+that car's empty mass / 1642 kg), plays its sensor frames (the shipped DBC's) onto an in-process python-can
 ``virtual`` bus, runs the live service on that bus (the same :class:`~.live.LiveService` as ``serve``,
 recording MCAP), watches the estimate frames with the monitor, and writes into DIR (default
 ``./brakesense-demo``): ``recording/*.mcap`` (open in Foxglove), ``report.png`` (estimates as decoded from
@@ -76,11 +77,13 @@ def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_c
     cfg = cfg.with_(interface="virtual", channel=channel,
                     **({"friction_model": friction_model} if friction_model is not None else {}))
     if results is None:
+        from brakesense.evaluation.evaluate import load_runs
         from brakesense.sim.engine import simulate
-        from brakesense.sim.scenario import load_scenario
 
         t0 = time.perf_counter()
-        results = simulate(load_scenario(scenario))
+        # the configuration's car drives the scenario (a shipped one scaled to its empty mass)
+        vehicle_file = Path(cfg.vehicle.source) if cfg.vehicle.source else None
+        results = simulate(load_runs(scenario, vehicle_file))
         log.info("simulated %s: %.1f s of data in %.1f s", scenario, results[0].t_s[-1], time.perf_counter() - t0)
     run = results[0]
     frames = sensor_frames(run, cfg)
