@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from brakesense.sim.scenario import scenario_runs  # noqa: E402
 from brakesense.vehicle import G, empty_static_deflections, load_vehicle  # noqa: E402
 
 ESCORT = "commonroad_ford_escort"
+CALIBRATIONS = Path(__file__).resolve().parent.parent / "brakesense" / "data" / "calibrations"
 
 
 def _run(duration_s=3.0, speed_kph=80.0, mu=0.8, brake_at=0.5, pressure_bar=150.0, mass_kg=1300.0,
@@ -225,3 +227,18 @@ def test_accelerometers_read_gravity_along_the_tilted_body_and_zero_on_the_parke
     assert ay_true > 2.0  # a left turn
     # the body rolls out of the turn (right side down): the sensor's left axis tilts up and reads more
     assert ay_meas > ay_true + 0.05
+
+
+def test_a_log_of_the_plant_replays_with_the_cars_calibration(tmp_path, capsys):
+    from brakesense.cli import main
+
+    log_file = tmp_path / "escort.log"
+    assert main(["simulate", "fig12_mass_1780", "--plant", "commonroad:1", "--out", str(log_file), "--quiet"]) == 0
+    cal = str(CALIBRATIONS / "commonroad_ford_escort" / "brakesense.toml")
+    capsys.readouterr()
+    assert main(["replay", str(log_file), "--config", cal, "--json", "--out", str(tmp_path / "out")]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    est = doc["files"][0]["estimates"]
+    # fig12_mass_1780 on the Escort: 1780 kg scaled by 1225.89 / 1642
+    assert est["mass_kg"] == pytest.approx(1780.0 * 1225.89 / 1642.0, rel=0.005)
+    assert est["output_frames"] > 1000 and est["crc_errors"] == 0

@@ -1,4 +1,10 @@
-"""``brakesense simulate SCENARIO --out run.csv|run.mcap [--plot run.png]``."""
+"""``brakesense simulate SCENARIO --out run.csv|run.mcap|run.log [--plot run.png] [--plant commonroad:N]``.
+
+``--plant commonroad:N`` runs the scenario on the CommonRoad multi-body plant instead of brakesense's simulator
+(:mod:`brakesense.evaluation.plants`; a shipped scenario's masses scaled to that car), e.g. to replay a log of
+a car brakesense was not built on: ``brakesense simulate fig13_mu_transition_1800kg --plant commonroad:1 --out
+escort.log`` then ``brakesense replay escort.log --config brakesense/data/calibrations/commonroad_ford_escort/
+brakesense.toml``."""
 
 from __future__ import annotations
 
@@ -17,6 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, help="write sensors + ground truth: .csv or .mcap")
     p.add_argument("--plot", type=Path, help="write an overview plot (PNG) of the first run")
     p.add_argument("--to", metavar="INTERFACE:CHANNEL", help="play the run onto a CAN bus in real time (see `serve`)")
+    p.add_argument("--plant", default="sim", metavar="PLANT",
+                   help="sim (brakesense's simulator, default) or commonroad:1 / commonroad:3 (the independent "
+                        "CommonRoad plant, Ford Escort / VW Vanagon; needs the plant extra)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -26,9 +35,17 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out is not None and args.out.suffix not in (".csv", ".mcap", ".log"):
         raise ConfigError(f"--out {args.out}: use a .csv, .mcap or .log (candump) file name")
-    runs = load_scenario(args.scenario)
     t0 = time.perf_counter()
-    results = simulate(runs, progress=not args.quiet)
+    if args.plant == "sim":
+        results = simulate(load_scenario(args.scenario), progress=not args.quiet)
+    else:
+        from brakesense.evaluation.evaluate import load_runs
+        from brakesense.evaluation.plants import resolve_plants
+
+        plants = resolve_plants(args.plant)
+        if len(plants) != 1:
+            raise ConfigError(f"--plant {args.plant}: name one car, e.g. --plant commonroad:1")
+        results = plants[0].simulate(load_runs(args.scenario, plants[0].vehicle_file))
     log.info("simulated %d run(s), %.1f s of data in %.1f s", len(results),
              sum(r.t_s[-1] for r in results), time.perf_counter() - t0)
     if args.out is not None:
