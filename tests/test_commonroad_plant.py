@@ -242,3 +242,16 @@ def test_a_log_of_the_plant_replays_with_the_cars_calibration(tmp_path, capsys):
     # fig12_mass_1780 on the Escort: 1780 kg scaled by 1225.89 / 1642
     assert est["mass_kg"] == pytest.approx(1780.0 * 1225.89 / 1642.0, rel=0.005)
     assert est["output_frames"] > 1000 and est["crc_errors"] == 0
+
+
+def test_evaluate_prints_every_plant_and_a_summary_side_by_side(tmp_path, capsys):
+    from brakesense.cli import main
+
+    sc = tmp_path / "short_braking.toml"
+    sc.write_text(SHORT_BRAKING)
+    assert main(["evaluate", "--plant", "sim", "--plant", "commonroad:1", "--scenario", str(sc), "--no-baseline",
+                 "--no-can"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("Brake force over the braking phase") == 2
+    summary = out[out.index("Plants side by side"):].splitlines()
+    assert [line.split()[0] for line in summary[2:4]] == ["sim", "commonroad:1"]

@@ -40,10 +40,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", action="append", metavar="FILE",
                    help="scenario TOML or shipped scenario name; repeatable (default: the paper's Figs. 12-16 "
                         "scenarios, every shipped eval_*.toml and patch_front_before_rear)")
-    p.add_argument("--plant", default="sim", metavar="PLANT",
+    p.add_argument("--plant", action="append", metavar="PLANT",
                    help="vehicle model to run the scenarios on: sim (brakesense's simulator, default), "
                         "commonroad:1 (Ford Escort), commonroad:3 (VW Vanagon), or commonroad (both; needs the "
-                        "plant extra)")
+                        "plant extra); repeatable: --plant sim --plant commonroad prints every plant's tables "
+                        "and a summary side by side")
     p.add_argument("--config", default=None, metavar="FILE",
                    help="service configuration whose estimator to evaluate (vehicle, friction model, tire map; "
                         "its DBC on the CAN path), e.g. DIR/brakesense.toml from `brakesense calibrate` (default: "
@@ -83,7 +84,7 @@ def _cycles(items: list[str]) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> int:
     from brakesense.estimation import EstimatorConfig, FrictionModelError, TireMapError
-    from brakesense.evaluation.evaluate import default_scenarios, evaluate, format_table, to_json
+    from brakesense.evaluation.evaluate import default_scenarios, evaluate, format_plant_summary, format_table, to_json
     from brakesense.evaluation.plants import resolve_plants
 
     for flag, path in (("--model", args.model), ("--tire-map", args.tire_map)):
@@ -94,7 +95,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--sensor-seed {args.sensor_seed}: a noise seed is a non-negative integer")
     scenarios = args.scenario or default_scenarios()
     user_cfg = _load_config(args.config, "--config") if args.config else None
-    plants = resolve_plants(args.plant, user_cfg.vehicle.name if user_cfg is not None else None)
+    plants = [pl for spec in (args.plant or ["sim"])
+              for pl in resolve_plants(spec, user_cfg.vehicle.name if user_cfg is not None else None)]
     by_plant = {}
     for plant in plants:
         cfg = user_cfg
@@ -117,6 +119,8 @@ def run(args: argparse.Namespace) -> int:
                       f"{cfg.source if cfg is not None else 'shipped C-class defaults'}")
             print(format_table(evals, "the paper's estimators without brakesense's additions (EstimatorConfig.paper())")
                   if args.paper else format_table(evals))
+    if len(by_plant) > 1 and not args.json:
+        print(format_plant_summary(by_plant))
     if args.json:
         doc = ({name: to_json(ev) for name, ev in by_plant.items()} if len(by_plant) > 1
                else to_json(next(iter(by_plant.values()))))
