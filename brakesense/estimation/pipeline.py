@@ -167,11 +167,15 @@ class EstimatorConfig:
     # this is what keeps a lock-up from lagging. Any value of 4-12 does the same on the paper's runs; 0: off.
     slip_filter_jump_sigma: float = 6.0
     # Low-pass on the ANN's friction, over the windows of one braking: under ABS a 20 ms window sees a
-    # different part of the ~70 ms pressure cycle each time, and the network's answer jitters by +-0.05-0.1
-    # with it; F = mu FX0(sigma/mu) near the peak is proportional to that mu. The first window of a braking
-    # (or after a gap of more than 2.5 windows) is taken as it is. 0 disables the filter (Algorithm 2 as
-    # printed). The lag it adds at a road change is mostly taken out by the force balance.
-    mu_filter_tau_s: float = 0.08
+    # different part of the pressure cycle each time, and the network's answer jitters with it (+-0.05-0.1 under
+    # the simulator's ~70 ms cycle, 0.1-0.2 under the CommonRoad plant's 2-6 Hz production-like ABS); F = mu
+    # FX0(sigma/mu) near the peak is proportional to that mu. The first window of a braking (or after a gap of
+    # more than 2.5 windows) is taken as it is. 0 disables the filter (Algorithm 2 as printed). The lag it adds
+    # at a road change is mostly taken out by the force balance. 0.15 s (was 0.08): one value for both plants
+    # (`tools/config_sweep.py mu_filter_tau_s=...`): split mu on the CommonRoad cars +0.03-0.09, every paper
+    # wheel on the simulator within 0.003 of 0.08's, mu MAE on the simulator's mu steps 0.043 -> 0.058; longer
+    # time constants lag the mu steps more than they smooth (0.3: Fig. 13 rear wheels -0.04 on the Escort).
+    mu_filter_tau_s: float = 0.15
     # Low-pass on |slip| for the friction bound before the first window (module doc): under ABS a wheel's slip
     # overshoots its peak by ~1.5x on the first cycle, and |slip|/p_peak with it; the cycle's mean sits at
     # the peak. 0: the instantaneous slip.

@@ -481,7 +481,7 @@ def _substeps(vx: float) -> int:
 
 class _Run:
     def __init__(self, spec: RunSpec, o: PlantOptions) -> None:
-        vm_mod = _require_package()[0]
+        _require_package()  # the one-line error naming the extra, before any import below can fail
         self.spec, self.o = spec, o
         payload = spec.mass_kg - parameters(o.parameter_set).m
         if payload < -1.0:
@@ -496,7 +496,6 @@ class _Run:
 
         self.tires = _WheelTires(tire_module, p.tire)
         self.rhs = multibody_rhs(self.tires)
-        del vm_mod
         self.x = equilibrium_state(p, spec.initial_speed_mps, init_mb)
         self.pitch0 = equilibrium_state(load_car(o.parameter_set, 0.0, (0.0, 0.0, 0.0)).p, 0.0, init_mb)[I_PITCH]
         gf, gr = brake_gains_Nm_per_Pa(parameters(o.parameter_set), o.hydraulics)
