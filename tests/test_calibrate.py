@@ -156,7 +156,9 @@ def _check_calibration(vehicle: Path, out: Path, m_empty: float) -> dict:
     assert car.name == "my_suv" and car.m_empty_kg == m_empty
     assert car.tire_path() == (out / "my_tire.tir").resolve()
     assert np.allclose(car.s0_m, empty_static_deflections(load_vehicle(vehicle)), atol=1e-7)
-    assert TireMap.load(out / "tire_map.npz").fz.max() >= 0.4 * 1.37 * m_empty * 9.80665
+    # the map covers a front wheel braking at 1 g at the design's top mass (1.37 x empty)
+    front_share = (car.lr_m + car.hc_m) / (2.0 * car.wheelbase_m)
+    assert TireMap.load(out / "tire_map.npz").fz.max() >= front_share * 1.37 * m_empty * 9.80665
     meta = FrictionANN(out / "friction_ann.onnx").metadata
     assert meta[META_VEHICLE] == "my_suv"
     assert meta[META_VEHICLE_SHA] == file_sha256(out / "vehicle.toml")

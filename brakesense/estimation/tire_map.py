@@ -281,9 +281,11 @@ def fz_curves_for(vehicle: "VehicleParams") -> tuple[float, ...]:
     """Load curves of a car's tire map: the shipped ones, extended in 1500 N steps for heavier cars.
 
     The shipped curves end at 9000 N, about the front-wheel load of the C-class at the design's top mass
-    (1.37 x empty) braking at mu = 1 (0.4 of its weight); a heavier car gets curves up to its own.
+    (1.37 x empty) braking at mu = 1; a car whose front wheel carries more then (heavier, a higher CG, a
+    shorter wheelbase: m g (l_r + h) / 2 l at 1 g) gets curves up to its own.
     """
-    need = 0.4 * 1.37 * vehicle.m_empty_kg * G
+    front_share = (vehicle.lr_m + vehicle.hc_m) / (2.0 * vehicle.wheelbase_m)  # one front wheel, braking at 1 g
+    need = front_share * 1.37 * vehicle.m_empty_kg * G
     curves = list(DEFAULT_FZ_CURVES_N)
     while curves[-1] < need:
         curves.append(curves[-1] + 1500.0)
