@@ -255,3 +255,28 @@ def test_evaluate_prints_every_plant_and_a_summary_side_by_side(tmp_path, capsys
     assert out.count("Brake force over the braking phase") == 2
     summary = out[out.index("Plants side by side"):].splitlines()
     assert [line.split()[0] for line in summary[2:4]] == ["sim", "commonroad:1"]
+
+
+def test_calibrate_the_escort_from_its_vehicle_file_then_evaluate_and_replay_with_that_folder(tmp_path, capsys):
+    """The issue's "done": calibrate parameter set 1's vehicle file; evaluate --plant commonroad and replay take
+    DIR/brakesense.toml unchanged (tiny training design: this checks the workflow, not the accuracy)."""
+    from brakesense.cli import main
+    from brakesense.vehicle import VEHICLE_DIR
+
+    out = tmp_path / "escort"
+    assert main(["calibrate", str(VEHICLE_DIR / f"{ESCORT}.toml"), "--out", str(out), "--design", "tiny",
+                 "--quiet"]) == 0
+    cfg = str(out / "brakesense.toml")
+    sc = tmp_path / "short_braking.toml"
+    sc.write_text(SHORT_BRAKING)
+    capsys.readouterr()
+    assert main(["evaluate", "--plant", "commonroad", "--config", cfg, "--scenario", str(sc), "--json",
+                 "--no-baseline"]) == 0
+    run = json.loads(capsys.readouterr().out)["short_braking"]  # one plant: the car the configuration is
+    assert abs(run["vehicle"]["mass_braking_err_pct"]) < 0.5
+    log_file = tmp_path / "escort.log"
+    assert main(["simulate", str(sc), "--plant", "commonroad:1", "--out", str(log_file), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["replay", str(log_file), "--config", cfg, "--json", "--out", str(tmp_path / "replay")]) == 0
+    est = json.loads(capsys.readouterr().out)["files"][0]["estimates"]
+    assert est["mass_kg"] == pytest.approx(1800.0, rel=0.01)  # a user's scenario keeps its 1800 kg

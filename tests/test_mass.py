@@ -54,9 +54,9 @@ def test_holds_above_10kph_and_beyond_20deg():
         for _ in range(50):
             assert est.update(vx, swa, [0.05] * 4) == held
             assert not est.active
-    # boundaries: 20 deg counts as "<= 20", 10 km/h does not count as "< 10"
-    est.update(0.0, math.radians(20.0), [DS] * 4)
-    assert est.active
+    # boundaries: 20 deg counts as "<= 20", 10 km/h does not count as "< 10" (once the deflections, which
+    # jumped above, are still again: within a second)
+    assert any((est.update(0.0, math.radians(20.0), [DS] * 4), est.active)[1] for _ in range(1000))
 
 
 def test_missing_deflections_stay_nominal_and_not_valid():
@@ -138,3 +138,30 @@ def test_corner_shares_do_not_take_a_grade_for_payload():
         est.update(0.0, 0.0, defl, ax, 0.0)
     assert est.corner_share == pytest.approx(nominal, abs=1e-9)
     assert est.value == pytest.approx(m, rel=1e-9)
+
+
+def test_a_rocking_body_is_not_weighed_until_it_is_still():
+    def rock(config: MassConfig) -> tuple[float, float, list[bool], MassEstimator]:
+        est = MassEstimator(P, 0.001, config)
+        est.update(0.0, 0.0, [DS] * 4)
+        assert est.active  # parked from the start: weighed at once
+        for _ in range(300):
+            est.update(0.0, 0.0, [DS] * 4)
+        settled, worst, active = est.value, 0.0, []
+        # after a stop the sprung mass heaves: +-10 mm (+-9 % of the raw mass) at 1.3 Hz, decaying, ax ~ 0
+        for k in range(1500):
+            t = k * 0.001
+            d = DS + 0.010 * math.exp(-t / 0.6) * math.sin(2 * math.pi * 1.3 * t)
+            est.update(0.0, 0.0, [d] * 4)
+            active.append(est.active)
+            worst = max(worst, abs(est.value - settled) / settled)
+        return settled, worst, active, est
+
+    settled, worst, active, est = rock(MassConfig())
+    assert sum(active[:800]) < 20  # not while it rocks (only its first ~15 ms, within 1 % of the mean)
+    assert worst < 0.01  # held through it, to within what the check lets through (still_dev_frac)
+    for _ in range(1500):
+        est.update(0.0, 0.0, [DS] * 4)
+    assert est.active and abs(est.value - settled) < 0.001 * settled
+    _, worst_unchecked, _, _ = rock(MassConfig(still_dev_frac=math.inf))
+    assert worst_unchecked > 0.05  # what the check keeps out

@@ -48,6 +48,15 @@ class MassConfig:
     # car: |ax| and |ay| below this [m/s^2]. Not in the paper's Algorithm 1; inf restores it exactly.
     accel_max_mps2: float = 1.0
     settle_taus: float = 5.0  # measured time (in tau) before the estimate counts as valid (5 tau: 99.3 %)
+    # ... and a body at rest on its springs: after a stop the sprung mass pitches and heaves for a second or
+    # more (the CommonRoad plant: +-4 % of mass in the deflections' sum at ~1.3 Hz), with |ax| well below
+    # accel_max. The raw mass must stay within still_dev_frac of the nominal mass of its own running mean
+    # (over still_tau_s); the largest departure is held and decays with still_tau_s, so a swing blocks the
+    # estimate until the body has been still for about that long. The raw mass is followed on every tick
+    # with deflections, moving or not. Parked from the start the departures are the sensors' noise (~0.1 %)
+    # and the estimate converges as fast as without the check. inf: off.
+    still_dev_frac: float = 0.01
+    still_tau_s: float = 0.25
     nominal_kg: float | None = None  # initial / fallback value; None: VehicleParams.m_empty_kg
 
     def __post_init__(self) -> None:
@@ -69,7 +78,7 @@ class MassEstimator:
     """Algorithm 1 as a small stateful filter; :meth:`update` once per tick."""
 
     __slots__ = ("dt", "config", "nominal_kg", "alpha", "_c", "_s0", "_base", "state", "_settle_s", "_m0",
-                 "_mc", "_k", "corner_share")
+                 "_mc", "_k", "corner_share", "_still_a", "_still_dev_max", "_raw_mean", "_raw_dev")
 
     def __init__(self, vehicle: VehicleParams, dt: float, config: MassConfig | None = None) -> None:
         if not dt > 0:
@@ -91,6 +100,10 @@ class MassEstimator:
         self._k = (c["long"] / G, c["lat_f"] / G, c["lat_r"] / G)
         self.corner_share = [m / vehicle.m_empty_kg for m in self._m0]  # static load share per corner [-]
         self.state = MassState(value_kg=self.nominal_kg)
+        self._still_a = math.exp(-self.dt / self.config.still_tau_s)
+        self._still_dev_max = self.config.still_dev_frac * self.nominal_kg
+        self._raw_mean = math.nan  # running mean of the raw mass and its held departure (body-at-rest check)
+        self._raw_dev = 0.0
 
     # --- read-outs ----------------------------------------------------------------------------
     @property
@@ -115,6 +128,8 @@ class MassEstimator:
 
     def reset(self) -> None:
         self.state = MassState(value_kg=self.nominal_kg)
+        self._raw_mean = math.nan
+        self._raw_dev = 0.0
         self._mc[:] = self._m0
         tot = sum(self._m0)
         self.corner_share[:] = [m / tot for m in self._m0]
@@ -137,6 +152,22 @@ class MassEstimator:
                 v = mc[i] / tot
                 sh[i] = 0.0 if not v > 0.0 else (1.0 if v > 1.0 else v)
 
+    def _track_spread(self, m: float) -> bool:
+        """Feed the raw mass ``m`` to the body-at-rest check; True while it holds (module config,
+        ``still_dev_frac``). A NaN or infinite ``m`` leaves the check as it is."""
+        if not (m == m) or math.isinf(m):
+            return self._raw_dev <= self._still_dev_max
+        mean = self._raw_mean
+        if mean != mean:  # the first deflections: nothing to compare with yet
+            self._raw_mean = m
+            return True
+        a = self._still_a
+        d = m - mean
+        self._raw_mean = mean + (1.0 - a) * d
+        dev = self._raw_dev * a
+        self._raw_dev = dev if dev > abs(d) else abs(d)
+        return self._raw_dev <= self._still_dev_max
+
     def update(self, vx: float, swa: float, deflection: list[float] | tuple[float, ...], ax: float = 0.0,
                ay: float = 0.0) -> float:
         """One tick: ``vx`` [m/s], ``swa`` steering-wheel angle [rad], ``deflection`` s_i [m] (4 values,
@@ -144,9 +175,10 @@ class MassEstimator:
         st = self.state
         cfg = self.config
         a_max = cfg.accel_max_mps2
+        m = self.raw_mass(deflection)
+        still = self._track_spread(m)
         if (vx < cfg.v_max_mps and abs(swa) <= cfg.swa_max_rad  # False for NaN vx/swa
-                and not abs(ax) > a_max and not abs(ay) > a_max):  # NaN accelerations do not block it
-            m = self.raw_mass(deflection)
+                and not abs(ax) > a_max and not abs(ay) > a_max and still):  # NaN accelerations do not block it
             if m == m:  # finite check that is cheap and NaN-safe (inf deflections give inf/NaN too)
                 if math.isinf(m):
                     st.active = False
