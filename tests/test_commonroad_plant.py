@@ -202,7 +202,7 @@ def test_evaluate_on_the_commonroad_plant_with_its_shipped_calibration(tmp_path,
 
 
 def test_plant_choice_errors_name_the_fix(tmp_path):
-    from brakesense.evaluation.plants import resolve_plants
+    from brakesense.sim.plants import resolve_plants
     from brakesense.vehicle import ConfigError
 
     assert [p.name for p in resolve_plants("commonroad")] == ["commonroad:1", "commonroad:3"]

@@ -46,7 +46,7 @@ def test_converges_within_1pct_of_step_well_under_0p3s(dt):
 
 
 def test_holds_above_10kph_and_beyond_20deg():
-    est = MassEstimator(P, 0.001)
+    est = MassEstimator(P, 0.001, MassConfig(still_dev_frac=math.inf, still_after_s=0.0))  # only speed, steering
     for _ in range(100):
         est.update(0.0, 0.0, [DS] * 4)
     held = est.value
@@ -54,9 +54,9 @@ def test_holds_above_10kph_and_beyond_20deg():
         for _ in range(50):
             assert est.update(vx, swa, [0.05] * 4) == held
             assert not est.active
-    # boundaries: 20 deg counts as "<= 20", 10 km/h does not count as "< 10" (once the deflections, which
-    # jumped above, are still again: within a second)
-    assert any((est.update(0.0, math.radians(20.0), [DS] * 4), est.active)[1] for _ in range(1000))
+    # boundaries: 20 deg counts as "<= 20", 10 km/h does not count as "< 10"
+    est.update(0.0, math.radians(20.0), [DS] * 4)
+    assert est.active
 
 
 def test_missing_deflections_stay_nominal_and_not_valid():
@@ -95,7 +95,8 @@ def test_pulling_away_below_10_kph_does_not_disturb_the_estimate():
     values = [est.update(float(r.sensors["vx_mps"][k]), 0.0, r.sensors["defl_m"][k].tolist(),
                          float(r.sensors["ax_mps2"][k])) for k in range(r.n)]
     assert abs(values[-1] - 2180.0) / 2180.0 < 0.002
-    paper = MassEstimator(veh, 0.001, MassConfig(accel_max_mps2=math.inf))  # Algorithm 1 as printed
+    paper = MassEstimator(veh, 0.001, MassConfig(accel_max_mps2=math.inf, still_dev_frac=math.inf,
+                                                 still_after_s=0.0))  # Algorithm 1 as printed
     for k in range(r.n):
         paper.update(float(r.sensors["vx_mps"][k]), 0.0, r.sensors["defl_m"][k].tolist(), float(r.sensors["ax_mps2"][k]))
     assert abs(paper.value - 2180.0) > abs(values[-1] - 2180.0)
@@ -158,10 +159,35 @@ def test_a_rocking_body_is_not_weighed_until_it_is_still():
         return settled, worst, active, est
 
     settled, worst, active, est = rock(MassConfig())
-    assert sum(active[:800]) < 20  # not while it rocks (only its first ~15 ms, within 1 % of the mean)
-    assert worst < 0.01  # held through it, to within what the check lets through (still_dev_frac)
+    assert sum(active[:800]) < 50  # not while it rocks (only its first ~30 ms, within 0.5 % of the mean)
+    assert worst < 0.02  # held through it, to within what the check lets through (4 corners x still_dev_frac)
     for _ in range(1500):
         est.update(0.0, 0.0, [DS] * 4)
     assert est.active and abs(est.value - settled) < 0.001 * settled
-    _, worst_unchecked, _, _ = rock(MassConfig(still_dev_frac=math.inf))
+    _, worst_unchecked, _, _ = rock(MassConfig(still_dev_frac=math.inf, still_after_s=0.0))
     assert worst_unchecked > 0.05  # what the check keeps out
+
+
+def test_body_at_rest_settings_are_checked():
+    with pytest.raises(ValueError, match="still_tau_s"):
+        MassConfig(still_tau_s=0.0)
+    with pytest.raises(ValueError, match="still_dev_frac"):
+        MassConfig(still_dev_frac=-0.01)
+
+
+def test_the_instant_a_braking_ends_is_not_weighed():
+    """At the stop the body still leans on its front springs, steadily: quasi-static for 0.5 s first."""
+    est = MassEstimator(P, 0.001)
+    for _ in range(300):
+        est.update(0.0, 0.0, [DS] * 4)
+    settled = est.value
+    for _ in range(500):  # braking to the stop: 8 m/s^2, nose down
+        est.update(2.0, 0.0, [DS + 0.03, DS + 0.03, DS - 0.03, DS - 0.03], -8.0)
+    stopped = [DS + 0.03, DS + 0.03, DS - 0.03, DS - 0.03]  # stopped, still leaning, ax back near 0
+    active = []
+    for _ in range(450):
+        est.update(0.0, 0.0, stopped, -0.3)
+        active.append(est.active)
+    assert not any(active)
+    assert est.corner_share == pytest.approx(MassEstimator(P, 0.001).corner_share, abs=0.01)
+    assert est.value == pytest.approx(settled)

@@ -199,3 +199,13 @@ def test_abs_tuning_fixed_thresholds_hold_the_slip_the_scenario_names():
         scenario_runs({"duration_s": 1.0, "abs_tuning": {"slip_dump": 0.1, "slip_build": 0.2}})
     with pytest.raises(ConfigError, match="strategy"):
         scenario_runs({"duration_s": 1.0, "abs_tuning": {"strategy": "bosch"}})
+
+
+def test_abs_tuning_mistakes_are_one_line_errors():
+    base = {"duration_s": 1.0}
+    with pytest.raises(ConfigError, match="needs slip_dump and slip_build"):
+        scenario_runs({**base, "abs_tuning": {"strategy": "fixed"}})
+    with pytest.raises(ConfigError, match="slip ratio"):
+        scenario_runs({**base, "abs_tuning": {"strategy": "fixed", "slip_dump": 1.2, "slip_build": 0.8}})
+    with pytest.raises(ConfigError, match="true or false"):
+        scenario_runs({**base, "abs_tuning": {"select_low": "false"}})

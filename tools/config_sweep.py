@@ -15,10 +15,11 @@ import argparse
 from dataclasses import replace
 
 from brakesense.estimation import Estimator
-from brakesense.evaluation.evaluate import PAPER_FORCE_SCENARIOS, evaluate_run, load_runs
-from brakesense.evaluation.plants import commonroad_plant, resolve_plants
+from brakesense.evaluation.evaluate import PAPER_FORCE_SCENARIOS, evaluate_run
+from brakesense.sim.plants import commonroad_plant, resolve_plants
 from brakesense.service.config import load_config
 from brakesense.service.core import build_estimator, estimator_config
+from brakesense.sim.scenario import load_runs
 from brakesense.vehicle import WHEELS
 
 
@@ -28,7 +29,13 @@ def parse_variant(text: str) -> dict:
     out: dict = {}
     for item in text.split(","):
         key, _, value = item.partition("=")
-        out[key] = type(getattr(estimator_config(load_config("c_class_can")), key))(value)
+        default = getattr(estimator_config(load_config("c_class_can")), key)
+        if isinstance(default, bool):
+            if value not in ("true", "false"):
+                raise SystemExit(f"{key}: true or false, got {value!r}")
+            out[key] = value == "true"
+        else:
+            out[key] = type(default)(value)
     return out
 
 

@@ -15,11 +15,12 @@ import argparse
 import numpy as np
 
 from brakesense.estimation.brake_force import brake_forces
-from brakesense.evaluation.evaluate import evaluate_run, load_runs, make_estimator
+from brakesense.evaluation.evaluate import evaluate_run, make_estimator
 from brakesense.evaluation.metrics import correlation
-from brakesense.evaluation.plants import resolve_plants
+from brakesense.sim.plants import resolve_plants
 from brakesense.service.config import load_config
 from brakesense.service.core import build_estimator
+from brakesense.sim.scenario import load_runs
 from brakesense.vehicle import WHEELS
 
 

@@ -13,7 +13,7 @@ shipped DBC's messages at their cycle times, through the service core: ``CAN`` a
 paper's estimators without brakesense's additions (``EstimatorConfig.paper()``: no filters, load dynamics, corner loads or force balance)
 instead of brakesense's defaults, to show what each adds.
 
-``--plant`` picks the vehicle model the scenarios run on (:mod:`brakesense.evaluation.plants`): ``sim``
+``--plant`` picks the vehicle model the scenarios run on (:mod:`brakesense.sim.plants`): ``sim``
 (default, brakesense's own simulator) or ``commonroad:N``, the CommonRoad multi-body model with parameter set
 N (1: Ford Escort, 3: VW Vanagon), an independent plant standing in for a real car; ``commonroad`` alone runs
 both, each with the calibration shipped for it. ``--config`` evaluates the estimator a service configuration
@@ -85,7 +85,7 @@ def _cycles(items: list[str]) -> dict[str, float]:
 def run(args: argparse.Namespace) -> int:
     from brakesense.estimation import EstimatorConfig, FrictionModelError, TireMapError
     from brakesense.evaluation.evaluate import default_scenarios, evaluate, format_plant_summary, format_table, to_json
-    from brakesense.evaluation.plants import resolve_plants
+    from brakesense.sim.plants import resolve_plants
 
     for flag, path in (("--model", args.model), ("--tire-map", args.tire_map)):
         if path is not None and not path.is_file():
@@ -95,8 +95,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--sensor-seed {args.sensor_seed}: a noise seed is a non-negative integer")
     scenarios = args.scenario or default_scenarios()
     user_cfg = _load_config(args.config, "--config") if args.config else None
-    plants = [pl for spec in (args.plant or ["sim"])
-              for pl in resolve_plants(spec, user_cfg.vehicle.name if user_cfg is not None else None)]
+    plants = list({pl.name: pl for spec in (args.plant or ["sim"])  # each plant once, in the order named
+                   for pl in resolve_plants(spec, user_cfg.vehicle.name if user_cfg is not None else None)}.values())
     by_plant = {}
     for plant in plants:
         cfg = user_cfg

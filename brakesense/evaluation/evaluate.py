@@ -206,15 +206,17 @@ def evaluate(scenarios: Sequence[str | Path] | None = None, model_path=None, tir
     noise from this seed instead of its scenario's (the same manoeuvre with other noise: how much a figure owes
     to one draw).
 
-    ``plant``: a :class:`~brakesense.evaluation.plants.Plant` (default: brakesense's simulator);
+    ``plant``: a :class:`~brakesense.sim.plants.Plant` (default: brakesense's simulator);
     ``service_config``: a :class:`~brakesense.service.config.ServiceConfig` whose estimator (vehicle, friction
     model, tire map, [estimator] table) is evaluated and whose DBC the CAN path uses; the shipped scenarios are
     then retargeted to the plant's car, or to the configuration's car on brakesense's simulator."""
     from dataclasses import replace
 
+    from brakesense.sim.scenario import load_runs
+
     scenarios = list(scenarios) if scenarios else default_scenarios()
     if plant is None:
-        from brakesense.evaluation.plants import resolve_plants
+        from brakesense.sim.plants import resolve_plants
 
         plant = resolve_plants("sim")[0]
     vehicle_file = plant.vehicle_file
@@ -231,7 +233,7 @@ def evaluate(scenarios: Sequence[str | Path] | None = None, model_path=None, tir
         # one simulate() call per scenario file: the simulator seeds a run's sensor noise with (scenario
         # seed, index of the run in the call), so this keeps a scenario's data independent of which other
         # scenarios are evaluated with it
-        results += plant.simulate(runs, progress=False)
+        results += plant.simulate(runs, progress=False)  # one log line per scenario instead of bars
         labels += [label if len(runs) == 1 else r.name for r in runs]
     out = []
     estimators: dict = {}
@@ -257,23 +259,6 @@ def evaluate(scenarios: Sequence[str | Path] | None = None, model_path=None, tir
         if progress:
             log.info("%s: evaluated", label)
     return out
-
-
-def load_runs(scenario: str | Path, vehicle_file: Path | None = None) -> list:
-    """A scenario's runs; with ``vehicle_file``, on that car (a shipped scenario's masses scaled to it)."""
-    import tomllib
-
-    from brakesense.sim.scenario import SCENARIO_DIR, for_vehicle, load_scenario, resolve_scenario_path, scenario_runs
-
-    if vehicle_file is None:
-        return load_scenario(scenario)
-    path = resolve_scenario_path(scenario)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc}); fix the syntax") from exc
-    shipped = path.resolve().parent == SCENARIO_DIR.resolve()
-    return scenario_runs(for_vehicle(data, vehicle_file, scale_masses=shipped), source=str(path), base_dir=path.parent)
 
 
 def _with_dt(cfg: EstimatorConfig, dt: float) -> EstimatorConfig:

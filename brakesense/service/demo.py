@@ -1,6 +1,6 @@
 """``brakesense demo``: the whole product on one machine, no hardware.
 
-    brakesense demo [--out DIR] [--scenario fig13_mu_transition_1800kg] [--realtime]
+    brakesense demo [--out DIR] [--scenario fig13_mu_transition_1800kg] [--config FILE] [--realtime]
 
 Simulates a paper scenario on the configuration's car (``--config``; a shipped scenario's masses scaled by
 that car's empty mass / 1642 kg), plays its sensor frames (the shipped DBC's) onto an in-process python-can
@@ -77,7 +77,7 @@ def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_c
     cfg = cfg.with_(interface="virtual", channel=channel,
                     **({"friction_model": friction_model} if friction_model is not None else {}))
     if results is None:
-        from brakesense.evaluation.evaluate import load_runs
+        from brakesense.sim.scenario import load_runs
         from brakesense.sim.engine import simulate
 
         t0 = time.perf_counter()

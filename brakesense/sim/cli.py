@@ -1,7 +1,7 @@
 """``brakesense simulate SCENARIO --out run.csv|run.mcap|run.log [--plot run.png] [--plant commonroad:N]``.
 
 ``--plant commonroad:N`` runs the scenario on the CommonRoad multi-body plant instead of brakesense's simulator
-(:mod:`brakesense.evaluation.plants`; a shipped scenario's masses scaled to that car), e.g. to replay a log of
+(:mod:`brakesense.sim.plants`; a shipped scenario's masses scaled to that car), e.g. to replay a log of
 a car brakesense was not built on: ``brakesense simulate fig13_mu_transition_1800kg --plant commonroad:1 --out
 escort.log`` then ``brakesense replay escort.log --config brakesense/data/calibrations/commonroad_ford_escort/
 brakesense.toml``."""
@@ -39,8 +39,8 @@ def run(args: argparse.Namespace) -> int:
     if args.plant == "sim":
         results = simulate(load_scenario(args.scenario), progress=not args.quiet)
     else:
-        from brakesense.evaluation.evaluate import load_runs
-        from brakesense.evaluation.plants import resolve_plants
+        from brakesense.sim.scenario import load_runs
+        from brakesense.sim.plants import resolve_plants
 
         plants = resolve_plants(args.plant)
         if len(plants) != 1:

@@ -738,9 +738,14 @@ def apply_sensors(true: dict[str, np.ndarray], spec: RunSpec, prm: SensorParams,
 
 def simulate(runs: list[RunSpec], options: PlantOptions | None = None, progress: bool = False) -> list[RunResult]:
     """Run every scenario run on the plant; same result type as :func:`brakesense.sim.engine.simulate`."""
+    from brakesense.sim.scenario import AbsTuning
+
     o = options or PlantOptions()
     out = []
     for i, spec in enumerate(runs):
+        if spec.abs_tuning != AbsTuning():
+            log.warning("%s: [abs_tuning] tunes brakesense's simulator; the CommonRoad plant brakes with its own "
+                        "ABS (brakesense.sim.commonroad.AbsParams)", spec.name)
         if abs(spec.dt_s - o.dt_s) > 1e-12:
             spec = replace(spec, dt_s=o.dt_s)
         if progress:

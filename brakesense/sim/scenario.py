@@ -302,15 +302,23 @@ def _parse_abs_tuning(t: dict, source: str) -> AbsTuning:
     strategy = t.get("strategy", "peak")
     if strategy not in ABS_STRATEGIES:
         raise ConfigError(f"{where}: strategy must be one of {ABS_STRATEGIES}, got {strategy!r}")
+    if strategy == "fixed" and not {"slip_dump", "slip_build"} <= set(t):
+        raise ConfigError(f"{where}: strategy \"fixed\" needs slip_dump and slip_build as slip ratios, "
+                          f"e.g. slip_dump = 0.10, slip_build = 0.05")
+    select_low = t.get("select_low", AbsTuning.select_low)
+    if not isinstance(select_low, bool):
+        raise ConfigError(f"{where}: select_low must be true or false, got {select_low!r}")
     d = AbsTuning()
     out = AbsTuning(strategy=strategy,
                     slip_dump=_num(t, "slip_dump", where, d.slip_dump, lo=1e-3),
                     slip_build=_num(t, "slip_build", where, d.slip_build, lo=0.0),
                     dump_rate_bar_s=_num(t, "dump_rate_bar_s", where, d.dump_rate_bar_s, lo=1.0),
                     build_rate_bar_s=_num(t, "build_rate_bar_s", where, d.build_rate_bar_s, lo=1.0),
-                    select_low=bool(t.get("select_low", d.select_low)))
+                    select_low=select_low)
     if out.slip_build >= out.slip_dump:
         raise ConfigError(f"{where}: slip_build must be below slip_dump")
+    if strategy == "fixed" and out.slip_dump >= 1.0:
+        raise ConfigError(f"{where}: with strategy \"fixed\" slip_dump is a slip ratio (< 1), got {out.slip_dump}")
     return out
 
 
@@ -425,3 +433,17 @@ def for_vehicle(data: dict, vehicle_path: str | Path, scale_masses: bool = True)
     if not scale_masses:
         return out
     return scale_design_masses(out, vehicle.m_empty_kg / DESIGN_EMPTY_MASS_KG, vehicle.m_empty_kg)
+
+
+def load_runs(scenario: str | Path, vehicle_file: str | Path | None = None) -> list[RunSpec]:
+    """A scenario's runs; with ``vehicle_file``, on that car (a shipped scenario's masses scaled to it by
+    :func:`for_vehicle`; a user's scenario keeps its masses)."""
+    if vehicle_file is None:
+        return load_scenario(scenario)
+    path = resolve_scenario_path(scenario)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc}); fix the syntax") from exc
+    shipped = path.resolve().parent == SCENARIO_DIR.resolve()
+    return scenario_runs(for_vehicle(data, vehicle_file, scale_masses=shipped), source=str(path), base_dir=path.parent)
