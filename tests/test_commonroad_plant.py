@@ -158,7 +158,7 @@ def test_sensors_are_noisy_quantised_and_another_draw_than_the_simulator():
 SHORT_BRAKING = """
 name = "short_braking"
 duration_s = 8.0
-stop_after_halt_s = 0.2
+stop_after_halt_s = 3.0           # standing long enough for the body to settle after the stop
 mass_kg = 1800.0                # on the C-class: 158 kg of payload; on the Escort scaled to 1344 kg
 initial_speed_kph = 0.0
 [[driver]]

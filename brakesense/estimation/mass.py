@@ -21,9 +21,7 @@ the measured ``a_x``/``a_y`` move between the corners (eqs. 7-10's transfer term
 each share is kept within [0, 1].
 
 The estimator updates only while ``V_x < 10 km/h`` and ``|SWA| <= 20 deg`` (Algorithm 1 line 1; the paper
-writes ``SWA <= 20 deg``, meaning its magnitude), all four deflections are finite and, beyond the paper, the car
-is quasi-static (``|a_x|``, ``|a_y|`` below ``accel_max_mps2``) with its body at rest on the springs (the raw
-mass within ``still_dev_frac`` of its running mean: no heave or pitch left from a stop); otherwise it holds its
+writes ``SWA <= 20 deg``, meaning its magnitude) and all four deflections are finite; otherwise it holds its
 value. It starts at the configured nominal mass (default: the empty mass). ``valid`` turns true once the
 filter has been fed ``settle_taus * tau`` seconds of measurements since the last reset (the value then
 reflects the deflections, not the nominal guess); it stays true while the value is held.
@@ -47,35 +45,14 @@ class MassConfig:
     swa_max_rad: float = math.radians(20.0)  # active while |SWA| <= this [rad]
     # Algorithm 1 reads *static* deflections; below 10 km/h a car pulling away at 0.5 g still pitches and
     # heaves (measured in the simulator: +-0.6 % of mass, frozen at 10 km/h). So also require a quasi-static
-    # car: |ax| and |ay| below this [m/s^2]. Not in the paper's Algorithm 1; inf here and for still_dev_frac
-    # restores it exactly.
+    # car: |ax| and |ay| below this [m/s^2]. Not in the paper's Algorithm 1; inf restores it exactly.
     accel_max_mps2: float = 1.0
     settle_taus: float = 5.0  # measured time (in tau) before the estimate counts as valid (5 tau: 99.3 %)
-    # ... and a body at rest on its springs: after a stop the sprung mass pitches and heaves for a second or
-    # more (the CommonRoad plant: +-4 % of mass in the deflections' sum at ~1.3 Hz), with |ax| well below
-    # accel_max, and its pitch moves load between the axles at a nearly constant sum. Each corner's load from
-    # its spring must stay within still_dev_frac of the nominal mass of its own running mean (over
-    # still_tau_s); the largest departure is held and decays over twice that (longer than half a body cycle
-    # of ~1.3 Hz, so it does not lapse between two swings), so a swing blocks the estimate (and the corner
-    # shares) until the body has been still for about that long. The deflections are followed
-    # on every tick, moving or not. Parked from the start the departures are the sensors' noise and the
-    # estimate converges as fast as without the check. inf: off.
-    still_dev_frac: float = 0.005
-    still_tau_s: float = 0.25
-    still_after_s: float = 0.5  # and quasi-static for this long since it last moved (0.5 s: a stopped body
-    # has begun its swing, which the departures then see); parked since the reset: at once
     nominal_kg: float | None = None  # initial / fallback value; None: VehicleParams.m_empty_kg
 
     def __post_init__(self) -> None:
         if not self.tau_s > 0:
             raise ValueError(f"MassConfig.tau_s must be > 0, got {self.tau_s}")
-        if not self.still_tau_s > 0:
-            raise ValueError(f"MassConfig.still_tau_s must be > 0, got {self.still_tau_s}")
-        if not self.still_after_s >= 0:
-            raise ValueError(f"MassConfig.still_after_s must be >= 0, got {self.still_after_s}")
-        if not self.still_dev_frac >= 0:
-            raise ValueError(f"MassConfig.still_dev_frac must be >= 0 (inf: no body-at-rest check), "
-                             f"got {self.still_dev_frac}")
 
 
 @dataclass
@@ -92,8 +69,7 @@ class MassEstimator:
     """Algorithm 1 as a small stateful filter; :meth:`update` once per tick."""
 
     __slots__ = ("dt", "config", "nominal_kg", "alpha", "_c", "_s0", "_base", "state", "_settle_s", "_m0",
-                 "_mc", "_k", "corner_share", "_still_a", "_still_hold", "_still_dev_max", "_raw_mean", "_raw_dev",
-                 "_moved", "_quiet_s")
+                 "_mc", "_k", "corner_share")
 
     def __init__(self, vehicle: VehicleParams, dt: float, config: MassConfig | None = None) -> None:
         if not dt > 0:
@@ -115,14 +91,6 @@ class MassEstimator:
         self._k = (c["long"] / G, c["lat_f"] / G, c["lat_r"] / G)
         self.corner_share = [m / vehicle.m_empty_kg for m in self._m0]  # static load share per corner [-]
         self.state = MassState(value_kg=self.nominal_kg)
-        self._still_a = math.exp(-self.dt / self.config.still_tau_s)
-        self._still_hold = math.exp(-self.dt / (2.0 * self.config.still_tau_s))  # decay of the held departure
-        self._still_dev_max = self.config.still_dev_frac * self.nominal_kg
-        # body-at-rest check: running mean of each corner's load from its spring, and the largest departure
-        self._raw_mean = [math.nan, math.nan, math.nan, math.nan]
-        self._raw_dev = 0.0
-        self._moved = False  # since the last reset
-        self._quiet_s = 0.0  # quasi-static since [s]
 
     # --- read-outs ----------------------------------------------------------------------------
     @property
@@ -147,10 +115,6 @@ class MassEstimator:
 
     def reset(self) -> None:
         self.state = MassState(value_kg=self.nominal_kg)
-        self._raw_mean = [math.nan, math.nan, math.nan, math.nan]
-        self._raw_dev = 0.0
-        self._moved = False  # since the last reset
-        self._quiet_s = 0.0  # quasi-static since [s]
         self._mc[:] = self._m0
         tot = sum(self._m0)
         self.corner_share[:] = [m / tot for m in self._m0]
@@ -173,40 +137,6 @@ class MassEstimator:
                 v = mc[i] / tot
                 sh[i] = 0.0 if not v > 0.0 else (1.0 if v > 1.0 else v)
 
-    def _track_spread(self, deflection) -> bool:
-        """Feed the four deflections to the body-at-rest check; True while it holds: every corner's load from
-        its spring (``k e s / g`` [kg]) within ``still_dev_frac`` of the nominal mass of its running mean, so
-        that a pitching body, whose corners swing against each other at a nearly constant sum, counts as
-        moving too. A NaN or infinite deflection leaves the check as it is."""
-        c, mean = self._c, self._raw_mean
-        for i in range(4):
-            v = deflection[i]
-            if not (v == v) or math.isinf(v):
-                return self._raw_dev <= self._still_dev_max
-        a = self._still_a
-        dev = self._raw_dev * self._still_hold
-        for i in range(4):
-            m = c[i] * deflection[i]
-            if mean[i] != mean[i]:  # the first deflections: nothing to compare with yet
-                mean[i] = m
-                continue
-            d = m - mean[i]
-            mean[i] += (1.0 - a) * d
-            d = -d if d < 0.0 else d
-            if d > dev:
-                dev = d
-        self._raw_dev = dev
-        return dev <= self._still_dev_max
-
-    def _settled(self, quasi_static: bool) -> bool:
-        """Whether the car has been quasi-static for ``still_after_s`` (or not moved at all since the reset):
-        at the instant a braking ends the body still leans on its front springs, steadily, before it swings."""
-        if not quasi_static:
-            self._moved, self._quiet_s = True, 0.0
-            return False
-        self._quiet_s += self.dt
-        return not self._moved or self._quiet_s >= self.config.still_after_s - 1e-12
-
     def update(self, vx: float, swa: float, deflection: list[float] | tuple[float, ...], ax: float = 0.0,
                ay: float = 0.0) -> float:
         """One tick: ``vx`` [m/s], ``swa`` steering-wheel angle [rad], ``deflection`` s_i [m] (4 values,
@@ -214,10 +144,9 @@ class MassEstimator:
         st = self.state
         cfg = self.config
         a_max = cfg.accel_max_mps2
-        m = self.raw_mass(deflection)
-        quasi_static = vx < cfg.v_max_mps and not abs(ax) > a_max and not abs(ay) > a_max  # NaN a: no block
-        still = self._track_spread(deflection) and self._settled(quasi_static)
-        if abs(swa) <= cfg.swa_max_rad and quasi_static and still:  # False for NaN vx/swa
+        if (vx < cfg.v_max_mps and abs(swa) <= cfg.swa_max_rad  # False for NaN vx/swa
+                and not abs(ax) > a_max and not abs(ay) > a_max):  # NaN accelerations do not block it
+            m = self.raw_mass(deflection)
             if m == m:  # finite check that is cheap and NaN-safe (inf deflections give inf/NaN too)
                 if math.isinf(m):
                     st.active = False
