@@ -304,7 +304,7 @@ def _fig15():
 @needs_model
 def test_fig15_split_mu_correlation_at_least_the_papers_minimum():
     """Split mu 0.7/0.5 with ABS: the paper's own minimum (0.87) on every wheel, and brakesense's target (0.95,
-    measured 0.967-0.983 when this was written)."""
+    measured 0.967-0.987 when this was written)."""
     ev = _fig15()
     assert set(PAPER_CORRELATION["fig15_split_mu_07_05"]) == set(WHEELS)
     corr = {w: ev.metrics[w]["corr"] for w in WHEELS}
@@ -313,7 +313,7 @@ def test_fig15_split_mu_correlation_at_least_the_papers_minimum():
     for w in WHEELS:
         assert ev.metrics[w]["paper_corr"] == PAPER_CORRELATION["fig15_split_mu_07_05"][w]
         assert ev.metrics[w]["mu_mae"] <= 0.08, (w, ev.metrics[w]["mu_mae"])
-    # through the 10 ms CAN frames: measured 0.848-0.970 (RL, under ABS on the low side, is where the frames'
+    # through the 10 ms CAN frames: measured 0.838-0.973 (RL, under ABS on the low side, is where the frames'
     # sampling costs most: their ceiling there is 0.896)
     can = {w: ev.metrics[w]["can_corr"] for w in WHEELS}
     assert min(can.values()) >= 0.8, can
@@ -388,7 +388,7 @@ def test_full_evaluation_runs():
             for w in WHEELS:
                 m = ev.metrics[w]
                 assert m["corr"] >= PAPER_MIN_CORRELATION, (ev.scenario, w, m["corr"])
-                # through the CAN frames: within 15 % of what the frames' sampling allows (measured: 9.5 % at
-                # worst, Fig. 16 RR 0.727 of 0.803)
+                # through the CAN frames: within 15 % of what the frames' sampling allows (measured: 10 % at
+                # worst, Fig. 16 RR 0.722 of 0.803)
                 assert m["can_corr"] >= 0.85 * m["can_ceiling"], (ev.scenario, w, m["can_corr"], m["can_ceiling"])
     assert load_scenario("fig13_mu_transition_1800kg")
