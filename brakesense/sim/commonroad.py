@@ -321,7 +321,6 @@ class LoadedCar:
     p: object
     payload_kg: float
     preload_N: tuple[float, float, float, float]  # static spring force per corner
-    empty_preload_N: tuple[float, float, float, float]
     x_wheel_m: tuple[float, float, float, float]  # wheel x from the loaded sprung CG
 
 
@@ -347,7 +346,7 @@ def load_car(parameter_set: int, payload_kg: float, payload_xyz_m: tuple[float, 
         r = q.m_s * G * q.a / (2.0 * (q.a + q.b))
         return (f, f, r, r)
 
-    return LoadedCar(p, pl, corners(p), corners(base), (p.a, p.a, -p.b, -p.b))
+    return LoadedCar(p, pl, corners(p), (p.a, p.a, -p.b, -p.b))
 
 
 def static_deflections_m(car: LoadedCar) -> np.ndarray:
@@ -400,7 +399,6 @@ class Abs:
         self.v_prev: list[float] | None = None
         self.a_w = [0.0] * 4
         self.step_t = [0.0] * 4
-        self.active = [False] * 4
 
     def update(self, omega: list[float], braking: bool, dt: float) -> list[str]:
         """Valve command per wheel: ``"follow"`` (the driver's pressure), ``"hold"``, ``"dump"``, ``"step"``."""
@@ -414,7 +412,6 @@ class Abs:
         self.v_ref = max(max(v), self.v_ref - prm.ref_decel_max_mps2 * dt)
         if not braking or self.v_ref < prm.min_speed_mps:
             self.phase = [BUILD] * 4
-            self.active = [False] * 4
             self.v_ref = max(v)
             return ["follow"] * 4
         out = []
@@ -432,10 +429,8 @@ class Abs:
         unstable = a_w < -prm.decel_threshold_mps2 and slip > prm.slip_min
         if ph in (BUILD, STEP) and unstable:
             ph, self.step_t[i] = HOLD_DECEL, 0.0
-            self.active[i] = True
         elif ph in (BUILD, STEP) and slip > prm.slip_threshold:
             ph, self.step_t[i] = DUMP, 0.0
-            self.active[i] = True
         elif ph == HOLD_DECEL:
             if slip > prm.slip_threshold:
                 ph, self.step_t[i] = DUMP, 0.0
