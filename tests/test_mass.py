@@ -46,7 +46,7 @@ def test_converges_within_1pct_of_step_well_under_0p3s(dt):
 
 
 def test_holds_above_10kph_and_beyond_20deg():
-    est = MassEstimator(P, 0.001)
+    est = MassEstimator(P, 0.001, MassConfig(still_dev_frac=math.inf, still_after_s=0.0))  # the gates alone
     for _ in range(100):
         est.update(0.0, 0.0, [DS] * 4)
     held = est.value
@@ -95,7 +95,8 @@ def test_pulling_away_below_10_kph_does_not_disturb_the_estimate():
     values = [est.update(float(r.sensors["vx_mps"][k]), 0.0, r.sensors["defl_m"][k].tolist(),
                          float(r.sensors["ax_mps2"][k])) for k in range(r.n)]
     assert abs(values[-1] - 2180.0) / 2180.0 < 0.002
-    paper = MassEstimator(veh, 0.001, MassConfig(accel_max_mps2=math.inf))  # Algorithm 1 as printed
+    paper = MassEstimator(veh, 0.001, MassConfig(accel_max_mps2=math.inf, still_dev_frac=math.inf,
+                                                 still_after_s=0.0))  # Algorithm 1 as printed
     for k in range(r.n):
         paper.update(float(r.sensors["vx_mps"][k]), 0.0, r.sensors["defl_m"][k].tolist(), float(r.sensors["ax_mps2"][k]))
     assert abs(paper.value - 2180.0) > abs(values[-1] - 2180.0)
@@ -138,3 +139,58 @@ def test_corner_shares_do_not_take_a_grade_for_payload():
         est.update(0.0, 0.0, defl, ax, 0.0)
     assert est.corner_share == pytest.approx(nominal, abs=1e-9)
     assert est.value == pytest.approx(m, rel=1e-9)
+
+
+def _rock(config: MassConfig):
+    """Parked, then the body heaves +-10 mm (+-9 % of the raw mass) at 1.3 Hz, decaying, ax ~ 0."""
+    est = MassEstimator(P, 0.001, config)
+    est.update(0.0, 0.0, [DS] * 4)
+    assert est.active  # parked from the start: weighed at once
+    for _ in range(300):
+        est.update(0.0, 0.0, [DS] * 4)
+    settled, worst, active = est.value, 0.0, []
+    for k in range(1500):
+        t = k * 0.001
+        d = DS + 0.010 * math.exp(-t / 0.6) * math.sin(2 * math.pi * 1.3 * t)
+        est.update(0.0, 0.0, [d] * 4)
+        active.append(est.active)
+        worst = max(worst, abs(est.value - settled) / settled)
+    return settled, worst, active, est
+
+
+def test_a_rocking_body_is_not_weighed_until_it_is_still():
+    settled, worst, active, est = _rock(MassConfig())
+    assert sum(active[:800]) < 30  # not while it rocks (only the first ms of the swing, within 1 % of the mean)
+    assert worst < 0.01  # held through it, to within what the check lets through (still_dev_frac)
+    for _ in range(1500):
+        est.update(0.0, 0.0, [DS] * 4)
+    assert est.active and abs(est.value - settled) < 0.001 * settled
+    _, worst_unchecked, _, _ = _rock(MassConfig(still_dev_frac=math.inf, still_after_s=0.0))
+    assert worst_unchecked > 0.05  # what the check keeps out
+
+
+def test_the_instant_a_braking_ends_is_not_weighed():
+    """At the stop the body still leans on its front springs, steadily, at a sum like at rest: the first 0.1 s
+    after the car last moved are not weighed (then it swings, and the departures see that)."""
+    est = MassEstimator(P, 0.001)
+    for _ in range(300):
+        est.update(0.0, 0.0, [DS] * 4)
+    shares = list(est.corner_share)
+    lean = [DS + 0.03, DS + 0.03, DS - 0.03, DS - 0.03]  # nose down: front compressed, rear extended
+    for _ in range(500):  # braking to the stop
+        est.update(2.0, 0.0, lean, -8.0)
+    active = []
+    for _ in range(99):  # stopped, still leaning, ax back near 0
+        est.update(0.0, 0.0, lean, -0.3)
+        active.append(est.active)
+    assert not any(active) and est.corner_share == pytest.approx(shares)
+    est.update(0.0, 0.0, lean, math.nan)  # an unknown acceleration is not motion: the quiet time runs on
+    est.update(0.0, 0.0, lean, -0.3)
+    assert est.active
+
+
+def test_body_at_rest_settings_are_checked():
+    with pytest.raises(ValueError, match="still_tau_s"):
+        MassConfig(still_tau_s=0.0)
+    with pytest.raises(ValueError, match="still_dev_frac"):
+        MassConfig(still_dev_frac=-0.01)

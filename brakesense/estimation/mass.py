@@ -48,11 +48,27 @@ class MassConfig:
     # car: |ax| and |ay| below this [m/s^2]. Not in the paper's Algorithm 1; inf restores it exactly.
     accel_max_mps2: float = 1.0
     settle_taus: float = 5.0  # measured time (in tau) before the estimate counts as valid (5 tau: 99.3 %)
+    # ... and a body at rest on its springs: after a stop the sprung mass heaves and pitches for a second or
+    # more (the CommonRoad plant: +-4 % of mass in the deflections' sum at ~1.3 Hz) with |ax| below accel_max.
+    # The raw mass must stay within still_dev_frac of the nominal mass of its own running mean (over
+    # still_tau_s; the largest departure is held and decays over twice that, longer than half a body cycle),
+    # and the car must have been quasi-static for still_after_s since it last moved (the instant a braking
+    # ends the body still leans on its front springs, steadily; 0.1 s later it swings, which the departures
+    # see). Parked since the reset: at once, and the departures are the sensors' noise (~0.1 %). Not in the
+    # paper's Algorithm 1: still_dev_frac = inf and still_after_s = 0 restore it.
+    still_dev_frac: float = 0.01
+    still_tau_s: float = 0.25
+    still_after_s: float = 0.1
     nominal_kg: float | None = None  # initial / fallback value; None: VehicleParams.m_empty_kg
 
     def __post_init__(self) -> None:
         if not self.tau_s > 0:
             raise ValueError(f"MassConfig.tau_s must be > 0, got {self.tau_s}")
+        if not self.still_tau_s > 0:
+            raise ValueError(f"MassConfig.still_tau_s must be > 0, got {self.still_tau_s}")
+        if not (self.still_dev_frac >= 0 and self.still_after_s >= 0):
+            raise ValueError(f"MassConfig.still_dev_frac and still_after_s must be >= 0, got "
+                             f"{self.still_dev_frac}, {self.still_after_s}")
 
 
 @dataclass
@@ -69,7 +85,8 @@ class MassEstimator:
     """Algorithm 1 as a small stateful filter; :meth:`update` once per tick."""
 
     __slots__ = ("dt", "config", "nominal_kg", "alpha", "_c", "_s0", "_base", "state", "_settle_s", "_m0",
-                 "_mc", "_k", "corner_share")
+                 "_mc", "_k", "corner_share", "_still_a", "_still_hold", "_still_dev_max", "_raw_mean", "_raw_dev",
+                 "_moved", "_quiet_s")
 
     def __init__(self, vehicle: VehicleParams, dt: float, config: MassConfig | None = None) -> None:
         if not dt > 0:
@@ -91,6 +108,16 @@ class MassEstimator:
         self._k = (c["long"] / G, c["lat_f"] / G, c["lat_r"] / G)
         self.corner_share = [m / vehicle.m_empty_kg for m in self._m0]  # static load share per corner [-]
         self.state = MassState(value_kg=self.nominal_kg)
+        self._still_a = math.exp(-self.dt / self.config.still_tau_s)
+        self._still_hold = math.exp(-self.dt / (2.0 * self.config.still_tau_s))
+        self._still_dev_max = self.config.still_dev_frac * self.nominal_kg
+        self._reset_still()
+
+    def _reset_still(self) -> None:
+        self._raw_mean = math.nan  # running mean of the raw mass
+        self._raw_dev = 0.0  # its largest departure, held
+        self._moved = False  # since the reset
+        self._quiet_s = 0.0  # quasi-static since [s]
 
     # --- read-outs ----------------------------------------------------------------------------
     @property
@@ -115,6 +142,7 @@ class MassEstimator:
 
     def reset(self) -> None:
         self.state = MassState(value_kg=self.nominal_kg)
+        self._reset_still()
         self._mc[:] = self._m0
         tot = sum(self._m0)
         self.corner_share[:] = [m / tot for m in self._m0]
@@ -137,6 +165,27 @@ class MassEstimator:
                 v = mc[i] / tot
                 sh[i] = 0.0 if not v > 0.0 else (1.0 if v > 1.0 else v)
 
+    def _at_rest(self, m: float, moving: bool) -> bool:
+        """The body-at-rest check (``MassConfig.still_*``) fed this tick's raw mass ``m`` (NaN or infinite:
+        left as it is) and whether the car is moving (speed or acceleration above the gates; unknown counts as
+        not moving)."""
+        if moving:
+            self._moved, self._quiet_s = True, 0.0
+        else:
+            self._quiet_s += self.dt
+        if m == m and not math.isinf(m):
+            mean = self._raw_mean
+            if mean != mean:  # the first deflections: nothing to compare with yet
+                self._raw_mean = m
+            else:
+                d = m - mean
+                self._raw_mean = mean + (1.0 - self._still_a) * d
+                d = -d if d < 0.0 else d
+                dev = self._raw_dev * self._still_hold
+                self._raw_dev = dev if dev > d else d
+        return (self._raw_dev <= self._still_dev_max
+                and (not self._moved or self._quiet_s >= self.config.still_after_s - 1e-12))
+
     def update(self, vx: float, swa: float, deflection: list[float] | tuple[float, ...], ax: float = 0.0,
                ay: float = 0.0) -> float:
         """One tick: ``vx`` [m/s], ``swa`` steering-wheel angle [rad], ``deflection`` s_i [m] (4 values,
@@ -144,9 +193,10 @@ class MassEstimator:
         st = self.state
         cfg = self.config
         a_max = cfg.accel_max_mps2
+        m = self.raw_mass(deflection)
+        at_rest = self._at_rest(m, vx >= cfg.v_max_mps or abs(ax) > a_max or abs(ay) > a_max)
         if (vx < cfg.v_max_mps and abs(swa) <= cfg.swa_max_rad  # False for NaN vx/swa
-                and not abs(ax) > a_max and not abs(ay) > a_max):  # NaN accelerations do not block it
-            m = self.raw_mass(deflection)
+                and not abs(ax) > a_max and not abs(ay) > a_max and at_rest):  # NaN accelerations do not block it
             if m == m:  # finite check that is cheap and NaN-safe (inf deflections give inf/NaN too)
                 if math.isinf(m):
                     st.active = False

@@ -206,7 +206,7 @@ class EstimatorConfig:
                   prior_slip_tau_s=0.0, load_dynamics=False, corner_loads=False,
                   force_balance=ForceBalanceConfig(enabled=False),
                   friction=FrictionWindowConfig.paper(),
-                  mass=MassConfig(accel_max_mps2=INF))
+                  mass=MassConfig(accel_max_mps2=INF, still_dev_frac=INF, still_after_s=0.0))
         kw.update(overrides)
         return cls(**kw)
 
