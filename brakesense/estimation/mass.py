@@ -21,8 +21,9 @@ the measured ``a_x``/``a_y`` move between the corners (eqs. 7-10's transfer term
 each share is kept within [0, 1].
 
 The estimator updates only while ``V_x < 10 km/h`` and ``|SWA| <= 20 deg`` (Algorithm 1 line 1; the paper
-writes ``SWA <= 20 deg``, meaning its magnitude) and all four deflections are finite; otherwise it holds its
-value. It starts at the configured nominal mass (default: the empty mass). ``valid`` turns true once the
+writes ``SWA <= 20 deg``, meaning its magnitude) and all four deflections are finite, and, beyond the paper,
+while the car is quasi-static (``|a_x|``, ``|a_y|`` below ``accel_max_mps2``) with its body at rest on the springs
+(``still_*``: no heave or pitch left from a stop); otherwise it holds its value. It starts at the configured nominal mass (default: the empty mass). ``valid`` turns true once the
 filter has been fed ``settle_taus * tau`` seconds of measurements since the last reset (the value then
 reflects the deflections, not the nominal guess); it stays true while the value is held.
 """
