@@ -45,13 +45,35 @@ def _extra_commands() -> None:
             COMMANDS.setdefault(name, (module, help_text))
 
 
-def build_parser() -> argparse.ArgumentParser:
-    _extra_commands()
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("brakesense")
+    except PackageNotFoundError:  # a source tree run without installing
+        return "unknown (not installed)"
+
+
+def _top_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="brakesense", description="Live per-wheel brake force, road friction and vehicle mass estimation on the CAN bus.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("--version", action="version", version=f"brakesense {_version()}")
+    return parser
+
+
+def _common() -> argparse.ArgumentParser:
+    """Flags every command also takes after its name (``brakesense serve -v``)."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="debug logging")
+    return common
+
+
+def build_parser() -> argparse.ArgumentParser:
+    _extra_commands()
+    parser = _top_parser()
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
+        p = sub.add_parser(name, help=help_text, description=help_text, parents=[_common()])
         p.set_defaults(_module=module)
         mod = importlib.import_module(module)
         mod.add_arguments(p)
@@ -90,11 +112,10 @@ def _lazy_parser(argv: list[str]) -> argparse.ArgumentParser:
     chosen = next((a for a in argv if not a.startswith("-")), None)
     if chosen not in COMMANDS:
         return build_parser()
-    parser = argparse.ArgumentParser(prog="brakesense")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser = _top_parser()
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     module, help_text = COMMANDS[chosen]
-    p = sub.add_parser(chosen, help=help_text, description=help_text)
+    p = sub.add_parser(chosen, help=help_text, description=help_text, parents=[_common()])
     p.set_defaults(_module=module)
     importlib.import_module(module).add_arguments(p)
     return parser

@@ -63,3 +63,44 @@ def test_the_daemon_never_imports_training_or_plotting_libraries():
             "assert not bad, bad\nprint('ok')\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr
+
+
+def test_version_and_verbose_after_the_command(capsys):
+    import pytest
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0 and capsys.readouterr().out.startswith("brakesense ")
+    from brakesense.cli import _lazy_parser
+
+    for argv in (["-v", "vehicle-calibrate"], ["vehicle-calibrate", "-v"], ["vehicle-calibrate", "--verbose"]):
+        assert _lazy_parser(argv).parse_args(argv).verbose is True, argv
+    assert _lazy_parser(["vehicle-calibrate"]).parse_args(["vehicle-calibrate"]).verbose is False
+
+
+def test_simulate_with_nothing_to_do_or_into_a_missing_folder_is_one_line(tmp_path, capsys):
+    assert main(["simulate", "fig13_mu_transition_1800kg"]) == 2
+    assert "nothing to do" in capsys.readouterr().err
+    missing = tmp_path / "no" / "such" / "run.csv"
+    assert main(["simulate", "fig13_mu_transition_1800kg", "--out", str(missing)]) == 2
+    assert "does not exist" in capsys.readouterr().err and not (tmp_path / "no").exists()
+
+
+def test_replay_csv_keeps_the_microseconds_of_epoch_stamped_logs(tmp_path):
+    import csv
+
+    scen = tmp_path / "s.toml"
+    scen.write_text('duration_s = 1.0\n[[driver]]\nt_s = 0.0\naction = "coast"\n')
+    rel = tmp_path / "rel.log"
+    assert main(["simulate", str(scen), "--out", str(rel), "--quiet"]) == 0
+    epoch = tmp_path / "epoch.log"
+    lines = []
+    for line in rel.read_text().splitlines():
+        t, rest = line[1:].split(")", 1)
+        lines.append(f"({1733050000.0 + float(t):.6f}){rest}")
+    epoch.write_text("\n".join(lines) + "\n")
+    assert main(["replay", str(epoch), "--out", str(tmp_path / "out")]) == 0
+    with (tmp_path / "out" / "epoch.estimates.csv").open() as fh:
+        t = [float(r["t_s"]) for r in csv.DictReader(fh)]
+    assert len(t) > 50 and len(set(t)) == len(t)  # one row per output instant, each its own time
+    assert 0.009 < min(b - a for a, b in zip(t, t[1:])) and t[0] > 1.7e9

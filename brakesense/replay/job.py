@@ -179,7 +179,9 @@ def _write_csv(decoded: list, path: Path) -> None:
         w = csv.DictWriter(fh, fieldnames=header, restval="")
         w.writeheader()
         for t in sorted(rows):
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in rows[t].items()})
+            # the time to the frames' microsecond (6 significant digits lost it past 1000 s and for epoch stamps)
+            w.writerow({k: (f"{v:.6f}" if k == "t_s" else f"{v:.6g}" if isinstance(v, float) else v)
+                        for k, v in rows[t].items()})
 
 
 def _estimate_summary(decoded: list) -> dict:

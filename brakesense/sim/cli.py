@@ -35,6 +35,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out is not None and args.out.suffix not in (".csv", ".mcap", ".log"):
         raise ConfigError(f"--out {args.out}: use a .csv, .mcap or .log (candump) file name")
+    if args.out is None and args.plot is None and not args.to:
+        raise ConfigError("nothing to do: give --out FILE (.csv, .mcap, .log), --plot FILE.png or --to "
+                          "INTERFACE:CHANNEL")
+    for flag, path in (("--out", args.out), ("--plot", args.plot)):
+        if path is not None and not path.parent.is_dir():
+            raise ConfigError(f"{flag} {path}: folder {path.parent} does not exist; create it or choose another")
     t0 = time.perf_counter()
     if args.plant == "sim":
         results = simulate(load_scenario(args.scenario), progress=not args.quiet)
@@ -49,7 +55,6 @@ def run(args: argparse.Namespace) -> int:
     log.info("simulated %d run(s), %.1f s of data in %.1f s", len(results),
              sum(r.t_s[-1] for r in results), time.perf_counter() - t0)
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
         if args.out.suffix == ".csv":
             from brakesense.sim.io import write_csv
 
@@ -66,7 +71,6 @@ def run(args: argparse.Namespace) -> int:
     if args.plot is not None:
         from brakesense.sim.plot import plot_run
 
-        args.plot.parent.mkdir(parents=True, exist_ok=True)
         plot_run(results[0], args.plot)
         log.info("wrote %s%s", args.plot, f" (run 1 of {len(results)})" if len(results) > 1 else "")
     if args.to:
