@@ -209,3 +209,15 @@ def test_abs_tuning_mistakes_are_one_line_errors():
         scenario_runs({**base, "abs_tuning": {"strategy": "fixed", "slip_dump": 1.2, "slip_build": 0.8}})
     with pytest.raises(ConfigError, match="true or false"):
         scenario_runs({**base, "abs_tuning": {"select_low": "false"}})
+
+
+@pytest.mark.parametrize("bad, fragment", [
+    ({"road": {"mu_": 0.3}}, "did you mean 'mu'"),
+    ({"driver": [{"action": "brake", "presure_bar": 100.0}]}, "did you mean 'pressure_bar'"),
+    ({"sensors": {"noize": True}}, "did you mean 'noise'"),
+    ({"road": {"change": [{"t_s": 1.0, "mu": 0.3, "wheel": ["FL"]}]}}, "did you mean 'wheels'"),
+    ({"road": {"patch": [{"start_m": 1.0, "end_m": 2.0, "mu": 0.3, "sides": "left"}]}}, "did you mean 'side'"),
+])
+def test_a_typo_inside_a_scenario_table_is_an_error_with_the_closest_key(bad, fragment):
+    with pytest.raises(ConfigError, match=fragment):
+        scenario_runs({"duration_s": 1.0, **bad})

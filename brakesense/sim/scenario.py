@@ -229,6 +229,18 @@ _TOP_KEYS = {"name", "description", "duration_s", "stop_after_halt_s", "dt_s", "
              "sensors"}
 
 
+def _known_keys(table: dict, valid: set[str] | frozenset[str], where: str) -> None:
+    """A key the table does not know is a typo until proven otherwise: one line with the closest valid key."""
+    import difflib
+
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where} must be a table")
+    for key in sorted(set(table) - set(valid)):
+        close = difflib.get_close_matches(key, sorted(valid), n=1)
+        hint = f"did you mean '{close[0]}'? " if close else ""
+        raise ConfigError(f"{where}: unknown key '{key}'; {hint}valid: {', '.join(sorted(valid))}")
+
+
 def _num(table: dict, key: str, source: str, default: float | None = None, lo: float | None = None) -> float:
     if key not in table:
         if default is None:
@@ -328,6 +340,7 @@ def _parse_driver(segments: list, source: str) -> tuple[DriverSegment, ...]:
     out = []
     for i, s in enumerate(segments):
         where = f"{source}: driver[{i}]"
+        _known_keys(s, {"t_s", "action", "target_kph", "pressure_bar", "ramp_s"}, where)
         action = s.get("action", "speed")
         if action not in ACTIONS:
             raise ConfigError(f"{where}: action '{action}' is not one of {ACTIONS}")
@@ -353,9 +366,11 @@ def _mu4(v, where: str) -> tuple[float, float, float, float]:
 
 
 def _parse_road(road: dict, source: str) -> dict:
+    _known_keys(road, {"mu", "change", "patch"}, f"{source}: [road]")
     changes = []
     for i, c in enumerate(road.get("change", [])):
         where = f"{source}: road.change[{i}]"
+        _known_keys(c, {"t_s", "mu", "wheels"}, where)
         wheels = c.get("wheels", list(WHEELS))
         if any(w not in WHEELS for w in wheels):
             raise ConfigError(f"{where}: wheels must be among {WHEELS}, got {wheels}")
@@ -364,6 +379,7 @@ def _parse_road(road: dict, source: str) -> dict:
     patches = []
     for i, p in enumerate(road.get("patch", [])):
         where = f"{source}: road.patch[{i}]"
+        _known_keys(p, {"start_m", "end_m", "mu", "side"}, where)
         side = p.get("side", "both")
         if side not in _SIDES:
             raise ConfigError(f"{where}: side must be one of {sorted(_SIDES)}")
@@ -381,6 +397,7 @@ def _parse_road(road: dict, source: str) -> dict:
 def _parse_sensors(s: dict, source: str) -> SensorOptions:
     from brakesense.sim.sensors import SIGNALS
 
+    _known_keys(s, {"noise", "seed", "noise_std", "bias", "quantum"}, f"{source}: [sensors]")
     for table in ("noise_std", "bias", "quantum"):
         for k in s.get(table, {}):
             if k not in SIGNALS:
