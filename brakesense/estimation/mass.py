@@ -22,8 +22,9 @@ each share is kept within [0, 1].
 
 The estimator updates only while ``V_x < 10 km/h`` and ``|SWA| <= 20 deg`` (Algorithm 1 line 1; the paper
 writes ``SWA <= 20 deg``, meaning its magnitude) and all four deflections are finite, and, beyond the paper,
-while the car is quasi-static (``|a_x|``, ``|a_y|`` below ``accel_max_mps2``) with its body at rest on the springs
-(``still_*``: no heave or pitch left from a stop); otherwise it holds its value. It starts at the configured nominal mass (default: the empty mass). ``valid`` turns true once the
+while the car is quasi-static (``|a_x|``, ``|a_y|`` below ``accel_max_mps2``) with its body at rest on the
+springs (``still_*``: no heave or pitch left from a stop); otherwise it holds its value. It starts at the
+configured nominal mass (default: the empty mass). ``valid`` turns true once the
 filter has been fed ``settle_taus * tau`` seconds of measurements since the last reset (the value then
 reflects the deflections, not the nominal guess); it stays true while the value is held.
 """
@@ -87,7 +88,7 @@ class MassEstimator:
 
     __slots__ = ("dt", "config", "nominal_kg", "alpha", "_c", "_s0", "_base", "state", "_settle_s", "_m0",
                  "_mc", "_k", "corner_share", "_still_a", "_still_hold", "_still_dev_max", "_raw_mean", "_raw_dev",
-                 "_moved", "_quiet_s")
+                 "_quiet_s")
 
     def __init__(self, vehicle: VehicleParams, dt: float, config: MassConfig | None = None) -> None:
         if not dt > 0:
@@ -117,8 +118,7 @@ class MassEstimator:
     def _reset_still(self) -> None:
         self._raw_mean = math.nan  # running mean of the raw mass
         self._raw_dev = 0.0  # its largest departure, held
-        self._moved = False  # since the reset
-        self._quiet_s = 0.0  # quasi-static since [s]
+        self._quiet_s = math.inf  # quasi-static since [s]; inf: has not moved since the reset
 
     # --- read-outs ----------------------------------------------------------------------------
     @property
@@ -170,10 +170,7 @@ class MassEstimator:
         """The body-at-rest check (``MassConfig.still_*``) fed this tick's raw mass ``m`` (NaN or infinite:
         left as it is) and whether the car is moving (speed or acceleration above the gates; unknown counts as
         not moving)."""
-        if moving:
-            self._moved, self._quiet_s = True, 0.0
-        else:
-            self._quiet_s += self.dt
+        self._quiet_s = 0.0 if moving else self._quiet_s + self.dt
         if m == m and not math.isinf(m):
             mean = self._raw_mean
             if mean != mean:  # the first deflections: nothing to compare with yet
@@ -184,8 +181,7 @@ class MassEstimator:
                 d = -d if d < 0.0 else d
                 dev = self._raw_dev * self._still_hold
                 self._raw_dev = dev if dev > d else d
-        return (self._raw_dev <= self._still_dev_max
-                and (not self._moved or self._quiet_s >= self.config.still_after_s - 1e-12))
+        return self._raw_dev <= self._still_dev_max and self._quiet_s >= self.config.still_after_s - 1e-12
 
     def update(self, vx: float, swa: float, deflection: list[float] | tuple[float, ...], ax: float = 0.0,
                ay: float = 0.0) -> float:

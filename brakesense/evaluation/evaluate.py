@@ -396,12 +396,14 @@ def format_plant_summary(by_plant: dict[str, Sequence[RunEvaluation]]) -> str:
              f"  {'plant':<14} {'corr 1 kHz':>22} {'corr CAN':>22} {'mu MAE':>7} {'mass err %':>10}"]
     for name, evals in by_plant.items():
         s = target_summary(evals)
-        def short(where: str) -> str:  # "fig16_split_mu_03_05 RR" -> "fig16 RR"
-            sc, _, wheel = where.rpartition(" ")
-            return f"{sc.split('_')[0]} {wheel}"
-
-        corr = f"{s['corr_min']:.3f} ({short(s['corr_worst'])})" if "corr_min" in s else "-"
-        can = f"{s['can_corr_min']:.3f} ({short(s['can_worst'])})" if "can_corr_min" in s else "-"
+        corr = f"{s['corr_min']:.3f} ({_short_where(s['corr_worst'])})" if "corr_min" in s else "-"
+        can = f"{s['can_corr_min']:.3f} ({_short_where(s['can_worst'])})" if "can_corr_min" in s else "-"
         lines.append(f"  {name:<14} {corr:>22} {can:>22} {_f(s.get('mu_mae_max'), width=7)} "
                      f"{_f(s.get('mass_err_pct_max'), '{:.2f}', 10)}")
     return "\n".join(lines)
+
+
+def _short_where(where: str) -> str:
+    """``"fig16_split_mu_03_05 RR"`` -> ``"fig16 RR"``."""
+    sc, _, wheel = where.rpartition(" ")
+    return f"{sc.split('_')[0]} {wheel}"

@@ -40,7 +40,6 @@ ABS_MIN_SPEED_MPS = 1.5  # ABS hands back to the driver below this speed, so the
 SPEED_KP = 1.2  # [1/s] speed controller, as requested acceleration per speed error
 SPEED_KI = 0.3
 HALT_SPEED_MPS = 0.02
-REAR_SELECT_LOW = True  # ABS drives both rear wheels with the lower pressure (keeps split-mu braking stable)
 HEADING_GAIN = 6.0  # [rad SWA / rad heading error] driver counter-steer when hold_heading is set
 YAW_RATE_GAIN = 1.5  # [rad SWA / (rad/s)]
 SWA_LIMIT_RAD = np.radians(180.0)
@@ -297,9 +296,8 @@ class _Batch:
         pw_new = np.where(dump, np.maximum(pw - self.abs_dump * dt, 0.0), lagged)
         pw_new = np.where(build, np.minimum(pw + self.abs_build * dt, lagged), pw_new)
         pw_new = np.where(hold, np.minimum(pw, p_cmd4), pw_new)
-        if REAR_SELECT_LOW and self.abs_select_low.any():
-            sel = self.abs_select_low  # [runs, 1]
-            rear_active = abs_active[:, 2:].any(axis=1, keepdims=True) & sel
+        if self.abs_select_low.any():  # ABS drives both rear wheels with the lower pressure (AbsTuning)
+            rear_active = abs_active[:, 2:].any(axis=1, keepdims=True) & self.abs_select_low
             low = pw_new[:, 2:].min(axis=1, keepdims=True)
             pw_new[:, 2:] = np.where(rear_active, low, pw_new[:, 2:])
             abs_active[:, 2:] |= rear_active
