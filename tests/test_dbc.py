@@ -63,7 +63,7 @@ def test_signals_units_ranges_and_sna(db):
                 sna_phys = lay.sna_raw * s.scale + s.offset
                 assert not (s.minimum <= sna_phys <= s.maximum), f"{m.name}.{s.name}: SNA inside the range"
             if s.length > 1 and s.name not in ("CRC", "AliveCounter", "Mode", "ServiceState", "RecorderState",
-                                               "InputStale", "LateTicks", "FramesDropped", "ErrorFrames", "BusState") \
+                                               "InputStale", "InputFaults", "LateTicks", "FramesDropped", "ErrorFrames", "BusState") \
                     and not s.name.startswith("Mu_"):  # friction is dimensionless
                 assert s.unit, f"{m.name}.{s.name}: unit"
             assert s.byte_order == "little_endian"

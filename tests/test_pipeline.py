@@ -30,6 +30,7 @@ from brakesense.estimation.pipeline import (
     extract_windows,
     run_offline,
 )
+from brakesense.estimation.signal_checks import SignalCheckConfig
 from brakesense.estimation.tire_map import TireMap, TireMapError
 from brakesense.vehicle import BAR, G, VehicleParams
 from test_friction import default_metadata, make_friction_onnx, random_weights
@@ -42,8 +43,11 @@ DECEL = 6.1
 T_BRAKE = 1.0
 
 
-# The hand-computed checks follow the paper's arithmetic on the bus speed itself: speed filter off.
-PAPER = EstimatorConfig.paper()
+# The hand-computed checks follow the paper's arithmetic on the bus speed itself: speed filter off. The
+# synthetic scenario steps speed, deceleration and steering within one tick, which no car does: the input
+# checks (signal_checks, tested on their own) would rightly flag it, so they are off here.
+NO_CHECKS = SignalCheckConfig(enabled=False)
+PAPER = EstimatorConfig.paper(signal_checks=NO_CHECKS)
 
 
 def prior_mu(ax, slip):
@@ -224,7 +228,7 @@ def test_an_unknown_sample_age_is_invalid_input(bad):
 
 
 def test_mu_validity_expires_and_prior_returns(model_path):
-    est = Estimator(P, EstimatorConfig.paper(mu_valid_max_age_s=0.5), model_path=model_path)
+    est = Estimator(P, EstimatorConfig.paper(mu_valid_max_age_s=0.5, signal_checks=NO_CHECKS), model_path=model_path)
     t, s = scenario(t_end=2.0)
     s["brake_on"] = (t >= 1.0) & (t < 1.5)  # release after 0.5 s, keep rolling
     out = run_offline(est, s)
@@ -295,7 +299,7 @@ def test_extract_windows_matches_the_estimator(run):
 
 
 def test_constant_friction_and_estimate_copy(tmap):
-    est = Estimator(P, ann=ConstantFriction(0.4), tire_map=tmap)
+    est = Estimator(P, EstimatorConfig(signal_checks=NO_CHECKS), ann=ConstantFriction(0.4), tire_map=tmap)
     t, s = scenario(t_end=1.5)
     out = run_offline(est, s)
     k = np.flatnonzero(out["window_ready"])[0]
@@ -367,7 +371,7 @@ class _SequenceFriction(ConstantFriction):
 def test_friction_filter_is_an_ema_over_the_windows_of_a_braking():
     t, s = scenario(t_end=2.4)
     answers = [0.8, 0.4, 0.4] + [0.6] * 200
-    est = Estimator(P, EstimatorConfig(mu_filter_tau_s=0.08), ann=_SequenceFriction(answers))  # alpha 0.02/0.08
+    est = Estimator(P, EstimatorConfig(mu_filter_tau_s=0.08, signal_checks=NO_CHECKS), ann=_SequenceFriction(answers))  # alpha 0.02/0.08
     out = run_offline(est, s)
     ready = np.flatnonzero(out["window_ready"])
     mu = out["mu"][ready, 0]
@@ -376,7 +380,7 @@ def test_friction_filter_is_an_ema_over_the_windows_of_a_braking():
     # SWA 30 deg for 2.0-2.1 s stops the windows for longer than 2.5 windows: the next one starts afresh
     after = ready[t[ready] > 2.1][0]
     assert out["mu"][after, 0] == 0.6
-    raw = run_offline(Estimator(P, EstimatorConfig(mu_filter_tau_s=0.0), ann=_SequenceFriction(answers)), s)
+    raw = run_offline(Estimator(P, EstimatorConfig(mu_filter_tau_s=0.0, signal_checks=NO_CHECKS), ann=_SequenceFriction(answers)), s)
     assert raw["mu"][ready[:3], 0] == pytest.approx([0.8, 0.4, 0.4])
 
 

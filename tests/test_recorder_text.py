@@ -52,9 +52,9 @@ def in_record(t, scalars, om, brake_on, bp, defl, stale, valid=True, vx_age=0.0,
     return ("in", t, *scalars, om, brake_on, bp, defl, valid, vx_age, list(om_age), stale)
 
 
-def est_record(t, state, mass, flags4, v0, lists):
+def est_record(t, state, mass, flags4, v0, lists, faults=0):
     mu, mu_valid, age, used, fx, fx_valid, fz, slip, wf = lists
-    return ("est", t, state, mass, *flags4, v0, mu, mu_valid, age, used, fx, fx_valid, fz, slip, wf)
+    return ("est", t, state, mass, *flags4, v0, mu, mu_valid, age, used, fx, fx_valid, fz, slip, wf, faults)
 
 
 @settings(max_examples=300, deadline=None)
@@ -72,10 +72,10 @@ def test_inputs_text_is_json_dumps_with_null(t, scalars, om, brake_on, bp, defl,
 @settings(max_examples=300, deadline=None)
 @given(t=st.integers(0, 1 << 50), state=st.integers(-3, 9), mass=FLOATS, flags4=BOOLS4, v0=FLOATS,
        floats=st.lists(FOUR, min_size=6, max_size=6), bools=st.lists(BOOLS4, min_size=2, max_size=2),
-       wf=st.lists(st.integers(0, 255), min_size=4, max_size=4))
-def test_estimate_text_is_json_dumps_with_null(t, state, mass, flags4, v0, floats, bools, wf):
+       wf=st.lists(st.integers(0, 255), min_size=4, max_size=4), faults=st.integers(0, 255))
+def test_estimate_text_is_json_dumps_with_null(t, state, mass, flags4, v0, floats, bools, wf, faults):
     mu, age, used, fx, fz, slip = floats
-    rec = est_record(t, state, mass, flags4, v0, (mu, bools[0], age, used, fx, bools[1], fz, slip, wf))
+    rec = est_record(t, state, mass, flags4, v0, (mu, bools[0], age, used, fx, bools[1], fz, slip, wf), faults)
     text = estimate_text(rec)
     assert text == expected(rec)
     assert record_text(rec) == ("est", t, text)

@@ -260,11 +260,16 @@ def test_sanity_checks_catch_a_broken_estimate():
                                           ("omega", 1e308), ("omega", -1e308), ("ay_mps2", 1e306),
                                           ("vx_mps", 1e308)])
 def test_estimator_survives_finite_but_absurd_values(field, value):
-    """Found by the property test above: overflowing intermediate values (filters, pitch, slip) never raise."""
+    """Found by the property test above: overflowing intermediate values (filters, pitch, slip) never raise;
+    the input checks flag the burst (the ay burst is too short for the ay/yaw cross-check, and the estimate
+    only has to survive it) and the estimates are valid again once their clean time has passed."""
     est = Estimator(load_vehicle("c_class"), EstimatorConfig(), ann=ConstantFriction(0.8), tire_map=_tire_map())
-    normal = dict(vx_mps=20.0, ax_mps2=-5.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
+    # a constant speed: a constant deceleration would contradict it (the speed-vs-accelerometer check)
+    normal = dict(vx_mps=20.0, ax_mps2=-0.2, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
                   omega_radps=np.full(4, 19.0 / 0.334), brake_on=True)
-    for k in range(60):
+    clean = int(round(est.config.signal_checks.clean_s / est.dt))
+    flagged = 0
+    for k in range(30 + clean + 20):
         kw = dict(normal)
         if 20 <= k < 25:
             if field == "omega":
@@ -273,4 +278,7 @@ def test_estimator_survives_finite_but_absurd_values(field, value):
                 kw[field] = value
         e = est.step(SensorSample(**kw))
         check_estimate(e, est)
-    assert np.all(np.isfinite(e.fx_N)) and e.fx_valid.all()  # back to normal after the burst
+        flagged += bool(e.input_faults)
+    assert flagged >= (0 if field == "ay_mps2" else clean)
+    assert not e.input_faults and e.fx_valid.all()  # normal after the clean time
+    assert np.all((e.fx_N < 0) & (e.fx_N > -20_000)), e.fx_N  # and no filter kept the burst

@@ -94,6 +94,7 @@ from brakesense.estimation.kinematics import SLIP_V_MIN_MPS, WheelKinematics
 from brakesense.estimation.load_transfer import LoadTransfer
 from brakesense.estimation.mass import MassConfig, MassEstimator
 from brakesense.estimation.plausibility import PlausibilityConfig, WheelPlausibility
+from brakesense.estimation.signal_checks import VEHICLE_FAULTS, SignalCheckConfig, SignalChecks
 from brakesense.estimation.tire_map import DEFAULT_MAP_PATH, TireMap
 from brakesense.vehicle import BAR, KPH, G, VehicleParams
 
@@ -191,6 +192,7 @@ class EstimatorConfig:
     mass: MassConfig = field(default_factory=MassConfig)
     friction: FrictionWindowConfig = field(default_factory=FrictionWindowConfig)
     plausibility: PlausibilityConfig = field(default_factory=PlausibilityConfig)
+    signal_checks: SignalCheckConfig = field(default_factory=SignalCheckConfig)  # rates and cross-checks
     force_balance: ForceBalanceConfig = field(default_factory=ForceBalanceConfig)
 
     @classmethod
@@ -261,6 +263,7 @@ class Estimate:
     brake_active: bool = False  # brake applied (switch or pressure)
     window_ready: bool = False  # a friction window completed (and the ANN ran) on this tick
     v0_mps: float = NAN  # speed latched at brake onset (NaN when not braking)
+    input_faults: int = 0  # InputFault bits (signal_checks): inputs no car produces; 0: none
     mu: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # friction per wheel (filtered ANN); NaN: never
     mu_valid: np.ndarray = field(default_factory=lambda: np.zeros(4, bool))
     mu_age_s: np.ndarray = field(default_factory=lambda: np.full(4, INF))  # since the last ANN update [s]
@@ -363,6 +366,9 @@ class Estimator:
         self._mu_max = pc.mu_max
         self.implausible_wheels = 0  # bitmask: wheel speeds found implausible (bit i = wheel i)
         self.implausible_deflections = 0  # bitmask: deflections outside the suspension travel
+        sc = cfg.signal_checks
+        self.checks = SignalChecks(self.dt, vehicle.r_eff_m, sc) if sc.enabled else None
+        self.input_faults = 0  # InputFault bits of the last tick
         self.estimate = Estimate()
         self.reset()
 
@@ -417,6 +423,9 @@ class Estimator:
             self.plaus.reset()
         self.implausible_wheels = 0
         self.implausible_deflections = 0
+        if self.checks is not None:
+            self.checks.reset()
+        self.input_faults = 0
         e = self.estimate
         fresh = Estimate()
         for name in ESTIMATE_FIELDS:
@@ -448,7 +457,9 @@ class Estimator:
 
         plaus = self.plaus
         dbad = 0
-        if plaus is not None:
+        if self.input_faults & VEHICLE_FAULTS:  # last tick's inputs were no car's: the mass holds
+            defl = _NAN4
+        elif plaus is not None:
             dbad = self.implausible_deflections = plaus.deflections(defl)
             # the raw mass is only checked where the mass filter would take it (Algorithm 1's speed gate)
             if dbad or (vx < self._mass_v_max and not plaus.mass_ok(self.mass.raw_mass(defl))):
@@ -472,6 +483,7 @@ class Estimator:
 
         steering_ok = abs(swa) <= cfg.swa_max_rad
         kin = self.kin
+        vx_bus = vx
         vf = self._vx_f
         if self._vx_alpha >= 1.0 or vf != vf:
             vf = vx + ax * sample.vx_age_s  # the held bus speed, brought to this tick
@@ -483,8 +495,20 @@ class Estimator:
         self._vx_f = vf
         vx = vf
         kin.update(vx, yaw, swa, om, 0.0, ax, ages)
-        wbad = self.implausible_wheels = plaus.speeds(om, kin.v_wx, vx, brake) if plaus is not None else 0
+        wbad = plaus.speeds(om, kin.v_wx, vx, brake) if plaus is not None else 0
+        checks = self.checks
+        faults = 0
+        if checks is not None:
+            faults = checks.update(e.t_s, vx_bus, sample.vx_age_s, ax, ay, yaw, swa, om, ages, kin.v_wx, brake,
+                                   bool(sample.brake_on), sample.brake_pressure_Pa)
+            wbad |= checks.wheel_mask
+        self.implausible_wheels = wbad
+        self.input_faults = e.input_faults = faults
         bad = wbad | dbad
+        if faults & VEHICLE_FAULTS:
+            bad = 15  # every wheel: no new friction, no force balance
+            # and no filter keeps what no car produced: they start again from the values after the fault
+            self._restart_filters()
         slip = kin.slip
         lt = self.load_transfer
         share = self.mass.corner_share if cfg.corner_loads else None
@@ -619,6 +643,9 @@ class Estimator:
         e.wheel_flags[:] = flags
         if bad:
             self._implausible(e, wbad, dbad)
+            if faults & VEHICLE_FAULTS:  # inputs every wheel depends on: values kept (best effort), not valid
+                e.mu_valid[:] = (False, False, False, False)
+                e.fx_valid[:] = (False, False, False, False)
         if fxv and not math.isfinite(e.fx_N[0] + e.fx_N[1] + e.fx_N[2] + e.fx_N[3]):
             for i in range(4):  # inputs finite but absurd (overflow): such a force is never valid
                 if not math.isfinite(e.fx_N[i]):
@@ -700,6 +727,9 @@ class Estimator:
     def _invalid(self, e: Estimate, k: int) -> Estimate:
         self.averager.interrupt()
         self._restart_filters()  # from the bus values when the inputs return
+        if self.checks is not None:
+            self.checks.forget()  # the returning values are a new baseline, not a jump
+        self.input_faults = e.input_faults = 0  # the state says it: INVALID_INPUT
         e.state = Mode.INVALID_INPUT
         e.window_ready = False
         e.v0_mps = self.averager.v0
@@ -786,7 +816,8 @@ def run_offline(estimator: Estimator, samples: Mapping[str, np.ndarray]) -> dict
         elif name == "state":
             out[name] = np.empty(n, dtype=np.int8)
         else:
-            out[name] = np.empty(n, dtype=bool if isinstance(v, bool) else float)
+            out[name] = np.empty(n, dtype=bool if isinstance(v, bool) else (np.int32 if isinstance(v, int)
+                                                                             else float))
     scalars = [(name, out[name]) for name in ESTIMATE_FIELDS if name not in _WHEEL_FIELDS]
     wheels = [(name, out[name]) for name in _WHEEL_FIELDS]
     step = estimator.step

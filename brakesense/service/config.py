@@ -55,7 +55,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from brakesense.vehicle import BAR, G, WHEELS, ConfigError, VehicleParams, load_vehicle
@@ -172,6 +172,8 @@ class ServiceConfig:
     mu_prior: float = 1.0
     method: str = "brakesense"  # or "paper": without brakesense's additions (EstimatorConfig.paper())
     degradations: tuple[str, ...] = ()
+    # [estimator.checks]: SignalCheckConfig overrides (brake_switch is set from the inputs)
+    signal_checks: tuple[tuple[str, float | bool], ...] = ()
 
     @property
     def has_suspension(self) -> bool:
@@ -305,8 +307,9 @@ def config_from_dict(data: dict, source: str = "<config>", base_dir: Path | None
     output = _parse_output(_table(data, "output", source), base_dir, inputs, db, f"{source} [output]")
     # estimator
     est = _table(data, "estimator", source)
-    _unknown(est, {"friction_model", "tire_map", "brake_pressure_threshold_bar", "mu_prior", "method"},
+    _unknown(est, {"friction_model", "tire_map", "brake_pressure_threshold_bar", "mu_prior", "method", "checks"},
              f"{source} [estimator]")
+    checks = _parse_checks(_table(est, "checks", f"{source} [estimator]"), source)
     fm = est.get("friction_model")
     fm = _resolve(base_dir, _str(fm, f"{source}: [estimator] friction_model")) if fm is not None else None
     tm = est.get("tire_map")
@@ -324,8 +327,26 @@ def config_from_dict(data: dict, source: str = "<config>", base_dir: Path | None
                         nominal_mass_kg=nominal, output=output, record=record, interface=interface, channel=channel,
                         tick_ms=tick_ms, stale_factor=stale_factor, silence_timeout_ms=silence_ms, late_ms=late_ms,
                         friction_model=fm, tire_map=tm, brake_pressure_threshold_Pa=thr * BAR, mu_prior=mu_prior, method=method,
-                        degradations=tuple(degradations))
+                        degradations=tuple(degradations), signal_checks=checks)
     return cfg.with_(**overrides) if overrides else cfg
+
+
+def _parse_checks(table: dict, source: str) -> tuple[tuple[str, float | bool], ...]:
+    """``[estimator.checks]``: the input checks' settings by their ``SignalCheckConfig`` names (SI units in the
+    names), validated here so that a bad value fails at load, not at the first tick."""
+    from brakesense.estimation.signal_checks import SignalCheckConfig
+
+    names = {f.name for f in fields(SignalCheckConfig)} - {"brake_switch"}
+    _unknown(table, names, f"{source} [estimator.checks]")
+    where = f"{source}: [estimator.checks]"
+    items = []
+    for k, v in sorted(table.items()):
+        items.append((k, _bool(v, f"{where} {k}") if k == "enabled" else _num(v, f"{where} {k}")))
+    try:
+        SignalCheckConfig(**dict(items))
+    except ValueError as exc:
+        raise ConfigError(f"{where} {exc}") from None
+    return tuple(items)
 
 
 def _dbc_path(ref: str, base_dir: Path | None, where: str) -> Path:

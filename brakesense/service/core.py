@@ -54,6 +54,7 @@ import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from brakesense.estimation.signal_checks import fault_names
 from brakesense.service.codec import EXT_FLAG, FrameDecoder, load_dbc
 from brakesense.service.config import (
     DEFLECTION_INPUTS,
@@ -291,7 +292,13 @@ def estimator_config(cfg: ServiceConfig):
     kw = dict(dt_s=cfg.tick_ms * 1e-3, brake_pressure_threshold_Pa=cfg.brake_pressure_threshold_Pa,
               mu_prior=cfg.mu_prior)
     base = EstimatorConfig.paper(**kw) if cfg.method == "paper" else EstimatorConfig(**kw)
-    return replace(base, mass=replace(base.mass, nominal_kg=cfg.nominal_mass_kg))
+    # the switch is checked against the pressure only where the car sends both
+    periods = [cfg.inputs[n].timeout_ms / cfg.stale_factor * 1e-3 for n in ("ax", "ay", "yaw_rate", "swa")
+               if n in cfg.inputs]
+    checks = replace(base.signal_checks, **dict(cfg.signal_checks),
+                     brake_switch="brake_switch" in cfg.inputs and "brake_pressure" in cfg.inputs,
+                     frame_period_s=max(periods, default=base.signal_checks.frame_period_s))
+    return replace(base, mass=replace(base.mass, nominal_kg=cfg.nominal_mass_kg), signal_checks=checks)
 
 
 def build_estimator(cfg: ServiceConfig, ann=None, tire_map=None):
@@ -399,6 +406,9 @@ class ServiceCore:
         self.foreign_ids: dict[int, int] = {}  # CAN ID -> foreign frames seen
         self.foreign = Episode("foreign_tx", "another node sends on brakesense's output IDs", sink=self._event)
         self.bus_episode = Episode("bus_error", "CAN bus error state", sink=self._event)
+        # inputs no car produces (signal_checks): logged once per episode, checked every status cycle
+        self.inputs_episode = Episode("implausible_inputs", "inputs no car produces, estimates invalid",
+                                      sink=self._event)
         # set by the live loop (not known offline)
         self.tx_errors = 0
         self.tx_blocked = False  # sending fails at the moment (transmit buffer full, bus-off)
@@ -548,7 +558,7 @@ class ServiceCore:
                 rec.put(("est", t, int(e.state), e.mass_kg, e.mass_valid, e.mass_active, e.brake_active,
                          e.window_ready, e.v0_mps, e.mu.tolist(), e.mu_valid.tolist(), e.mu_age_s.tolist(),
                          e.mu_used.tolist(), e.fx_N.tolist(), e.fx_valid.tolist(), e.fz_N.tolist(), e.slip.tolist(),
-                         e.wheel_flags.tolist()))
+                         e.wheel_flags.tolist(), e.input_faults))
             if self.outputs_enabled and n % cyc == 0:
                 if t >= self.tx_hold_until:
                     k = len(out)
@@ -565,6 +575,11 @@ class ServiceCore:
 
     def _status_cycle(self, t: int, out: list) -> None:
         """Status tick: BS_Status + BS_Diag (unless transmission is held), the health record."""
+        faults = getattr(self.est, "input_faults", 0)
+        if faults:
+            self.inputs_episode.hit(", ".join(fault_names(faults)))
+        elif self.inputs_episode.active:
+            self.inputs_episode.clear()
         if self.foreign.active and t - self.last_foreign_us > max(CONFLICT_REPORT_US, self.foreign_resume_us
                                                                   if self.stop_on_foreign else 0):
             self.foreign.clear()
@@ -596,6 +611,7 @@ class ServiceCore:
         inputs, implausible sensors, bus warnings, recorder error, transmission held), else RUNNING."""
         if self.state != ServiceState.STOPPING:
             bad = (self.est.implausible_wheels | self.est.implausible_deflections) if self._plaus else 0
+            bad |= getattr(self.est, "input_faults", 0)
             bus = self.bus_state
             if not self.agg.ever_fresh:
                 self.state = ServiceState.INIT
@@ -640,6 +656,7 @@ class ServiceCore:
             "controller_rx_overflows": self.bus.rx_overflows, "stale_mask": self.stale_mask,
             "implausible_wheel_speeds": est.implausible_wheels if self._plaus else 0,
             "implausible_deflections": est.implausible_deflections if self._plaus else 0,
+            "implausible_inputs": fault_names(getattr(est, "input_faults", 0)),
             "bus_state": self.bus_state.name, "error_classes": dict(self.bus.classes),
             "foreign_frames": self.stats.foreign_frames,
             "foreign_ids": {f"{k:#x}": v for k, v in self.foreign_ids.items()},

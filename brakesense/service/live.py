@@ -310,6 +310,11 @@ class LiveService:
             from brakesense.vehicle import WHEELS
 
             out.append("implausible: " + ",".join(w for i, w in enumerate(WHEELS) if bad >> i & 1))
+        faults = getattr(est, "input_faults", 0)
+        if faults:
+            from brakesense.estimation.signal_checks import fault_names
+
+            out.append("implausible inputs: " + ",".join(fault_names(faults)))
         return out
 
     def status_text(self) -> str:

@@ -106,6 +106,12 @@ class MonitorState:
             src = "estimated" if v["MassValid"] else ("nominal: no suspension sensors" if v["MassNominal"] else "not yet valid")
             v0 = "" if not _fin(v["V0"]) else f"  V0 {v['V0']:.1f} km/h"
             lines.append(f"  mode {mode:<18} brake {'ON ' if v['BrakeActive'] else 'off'}  mass {mass} ({src}){v0}")
+            faults = v.get("InputFaults")  # absent from an older or a user's output DBC
+            if _fin(faults) and int(faults):
+                from brakesense.estimation.signal_checks import fault_names
+
+                lines.append("  IMPLAUSIBLE INPUTS: " + ", ".join(fault_names(int(faults)))
+                             + " (estimates not valid)")
         lines.append("  wheel          " + "".join(f"{w:>9}" for w in WHEELS))
         mu = self.latest.get("BS_Mu")
         if mu is not None:

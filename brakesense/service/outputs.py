@@ -40,7 +40,8 @@ class RecorderState(IntEnum):
 # The estimate frames' values, in the order OutputEncoder.estimate_frames builds them (every 10 ms: a tuple
 # in a fixed order to a generated positional encoder, instead of a dict per frame and a lookup per signal).
 _EST_SIGNALS = {
-    "BS_Mass": ("Mode", "Mass", "MassValid", "MassActive", "BrakeActive", "MassNominal", "BrakeSwitchOnly", "V0"),
+    "BS_Mass": ("Mode", "Mass", "MassValid", "MassActive", "BrakeActive", "MassNominal", "BrakeSwitchOnly", "V0",
+                "InputFaults"),
     "BS_Mu": ("MuAge", *(f"Mu_{w}" for w in WHEELS), *(f"MuValid_{w}" for w in WHEELS)),
     "BS_BrakeForce": (*(f"Fx_{w}" for w in WHEELS), *(f"FxValid_{w}" for w in WHEELS)),
     "BS_WheelLoad": (*(f"Fz_{w}" for w in WHEELS), *(f"FzExtrap_{w}" for w in WHEELS)),
@@ -130,7 +131,8 @@ class OutputEncoder:
         frame = self._frame_values
         v0 = e.v0_mps
         out.append(frame(mass, (int(e.state), e.mass_kg, int(e.mass_valid), int(e.mass_active), int(e.brake_active),
-                                self.mass_nominal, self.switch_only, v0 * 3.6 if v0 == v0 else NAN), t_us))
+                                self.mass_nominal, self.switch_only, v0 * 3.6 if v0 == v0 else NAN,
+                                e.input_faults & 0xFF), t_us))
         age = max(e.mu_age_s.tolist())
         if not age <= MU_AGE_MAX_S:
             age = NAN

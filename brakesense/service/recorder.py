@@ -74,13 +74,14 @@ INPUT_SCHEMA = {"title": "brakesense.Inputs", "type": "object", "properties": {
     "omega_age_s": {**_ARR4, "description": "how long ago each held wheel speed was sampled [s]"},
     "stale": {"type": "integer", "description": "InputStale bitmask"}}}
 EST_KEYS = ("state", "mass_kg", "mass_valid", "mass_active", "brake_active", "window_ready", "v0_mps", "mu",
-            "mu_valid", "mu_age_s", "mu_used", "fx_N", "fx_valid", "fz_N", "slip", "wheel_flags")
+            "mu_valid", "mu_age_s", "mu_used", "fx_N", "fx_valid", "fz_N", "slip", "wheel_flags", "input_faults")
 EST_SCHEMA = {"title": "brakesense.Estimate", "type": "object", "properties": {
     "t_us": {"type": "integer"}, "state": {"type": "integer"}, "state_name": {"type": "string"}, "mass_kg": _NUM,
     "mass_valid": {"type": "boolean"}, "mass_active": {"type": "boolean"}, "brake_active": {"type": "boolean"},
     "window_ready": {"type": "boolean"}, "v0_mps": _NUM, "mu": _ARR4, "mu_valid": _BOOL4, "mu_age_s": _ARR4,
     "mu_used": _ARR4, "fx_N": _ARR4, "fx_valid": _BOOL4, "fz_N": _ARR4, "slip": _ARR4,
-    "wheel_flags": {"type": "array", "items": {"type": "integer"}}}}
+    "wheel_flags": {"type": "array", "items": {"type": "integer"}},
+    "input_faults": {"type": "integer", "description": "InputFault bits: inputs no car produces (0: none)"}}}
 DIAG_SCHEMA = {"title": "brakesense.Diagnostics", "type": "object", "additionalProperties": True,
                "properties": {"t_us": {"type": "integer"}, "ticks": {"type": "integer"},
                               "late_ticks": {"type": "integer"}, "lag_max_us": {"type": "integer"},
