@@ -151,7 +151,7 @@ def test_bad_frames_are_counted_never_raised():
     assert fd.decode(0x123, good) is None  # not an input: ignored, not an error
     assert fd.decode(0x0D0, good, is_extended=True) is None  # 29-bit 0xD0 is another frame
     assert fd.decode(0x0C8, struct.pack("<hH", -32768, 0) + bytes(4)) is None  # SNA of a signed signal
-    assert fd.errors == {"dlc": 2, "fd": 0, "range": 3, "nan": 0, "error_frame": 1, "remote_frame": 1}
+    assert fd.errors == {"dlc": 2, "fd": 0, "range": 3, "nan": 0, "error_frame": 1, "remote_frame": 1, "e2e": 0}
     assert fd.ignored == 2 and fd.decoded == 1
     for junk in (b"", b"\xff" * 64, bytearray(8), memoryview(bytes(8))):
         fd.decode(0x0D0, bytes(junk))  # no exception whatever the payload

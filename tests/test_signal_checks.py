@@ -293,3 +293,126 @@ def test_the_monitor_names_the_implausible_inputs():
         if f.t_us < 1.0e6:
             state.add(f)
     assert "IMPLAUSIBLE" not in state.summary()
+
+
+# --- E2E protection of input messages ([e2e.<message>]) ------------------------------------------------
+def _e2e_config(tmp_path, e2e: dict):
+    """The shipped configuration on a copy of the shipped DBC whose ESC_Brake carries a counter and a CRC."""
+    from brakesense.service.codec import DBC_DIR
+
+    text = (DBC_DIR / "brakesense.dbc").read_text()
+    anchor = ' SG_ BrkPress_Valid : 13|1@1+ (1,0) [0|1] "" BRAKESENSE\n'
+    assert anchor in text
+    text = text.replace(anchor, anchor + ' SG_ BrkCounter : 48|4@1+ (1,0) [0|14] "" BRAKESENSE\n'
+                                          ' SG_ BrkCRC : 56|8@1+ (1,0) [0|255] "" BRAKESENSE\n')
+    (tmp_path / "e2e.dbc").write_text(text)
+    path = resolve_config_path(DEFAULT_CONFIG)
+    data = tomllib.loads(path.read_text())
+    data["can"]["dbc"] = str(tmp_path / "e2e.dbc")
+    data["e2e"] = {"ESC_Brake": e2e}
+    for k, v in list(data.items()):  # the shipped configuration's relative paths stay relative to it
+        if k == "vehicle" and isinstance(v, str) and v.endswith(".toml"):
+            data[k] = str(path.parent / v)
+    return config_from_dict(data, "e2e.toml", path.parent)
+
+
+def _protect(frames, cfg, corrupt=lambda k, counter, payload: (counter, payload)):
+    """ESC_Brake frames with counter +1 per frame and a valid CRC; ``corrupt(k, counter, payload)`` may
+    change the k-th frame's counter and payload (after the CRC, for a CRC error)."""
+    from brakesense.service.codec import E2EProtector
+
+    db = load_dbc(cfg.dbc_path)
+    msg = db.get_message_by_name("ESC_Brake")
+    mc = MessageCodec(msg)
+    prot = E2EProtector(0x0D8, 7, 8)
+    out, k = [], 0
+    for f in frames:
+        if f.can_id == msg.frame_id:
+            v = mc.decode(f.data)
+            c = k % 15
+            v["BrkCounter"], v["BrkCRC"] = c, 0
+            payload = prot.protect(bytearray(mc.encode(v)))
+            c2, payload = corrupt(k, c, payload)
+            if c2 != c:
+                v["BrkCounter"] = c2
+                payload = prot.protect(bytearray(mc.encode(v)))
+            f = f._replace(data=bytes(payload))
+            k += 1
+        out.append(f)
+    return out
+
+
+def _stale_brake_ticks(frames, cfg):
+    """Data times [us] of the ticks whose brake inputs were stale (InputStale bit 4), and the core."""
+    stale = []
+    core = ServiceCore(cfg, estimator=Estimator(cfg.vehicle, estimator_config(cfg), ann=ConstantFriction(0.8)),
+                       tick_sink=lambda t, s, e: None)
+    out: list = []
+    for f in frames:
+        core.process(f, out)
+        if core.stale_mask & 16:
+            stale.append(f.t_us)
+    return stale, core
+
+
+def test_input_e2e_good_frames_pass_and_a_bad_crc_or_counter_stales_the_message_for_its_clean_time(tmp_path):
+    cfg = _e2e_config(tmp_path, {"counter": "BrkCounter", "crc": "BrkCRC", "data_id": 0x0D8, "clean_ms": 200.0})
+    assert cfg.e2e[0].counter_max == 14 and cfg.e2e[0].max_delta == 1
+    frames = sensor_frames(simulated(GARBAGE_RUN), cfg)
+    stale, core = _stale_brake_ticks(_protect(frames, cfg), cfg)
+    assert core.agg.errors["e2e"] == 0 and not [t for t in stale if t > 100_000]  # all good: never stale
+
+    def bad_crc(k, c, p):
+        if k == 100:  # ESC_Brake every 10 ms: at 1.0 s
+            p = bytearray(p)
+            p[7] ^= 0x55
+        return c, p
+
+    stale, core = _stale_brake_ticks(_protect(frames, cfg, bad_crc), cfg)
+    assert core.agg.errors["e2e"] == 1
+    late = [t for t in stale if t > 100_000]
+    assert late and abs(late[0] - 1_000_000) <= 10_000  # stale from the failing frame on
+    assert 1_190_000 <= late[-1] <= 1_230_000  # and fresh again after the 200 ms clean time
+
+    def repeated(k, c, p):
+        return ((c - 1) % 15 if k == 150 else c), p  # the frame of 1.5 s repeats the counter of the one before
+
+    stale, core = _stale_brake_ticks(_protect(frames, cfg, repeated), cfg)
+    assert core.agg.errors["e2e"] >= 1 and min(t for t in stale if t > 100_000) >= 1_490_000
+
+
+def test_input_e2e_counter_steps_within_max_delta_are_frames_lost_not_faults(tmp_path):
+    def two_lost(cfg):
+        frames = _protect(sensor_frames(simulated(GARBAGE_RUN), cfg), cfg)
+        brake = [i for i, f in enumerate(frames) if f.can_id == 0x0D8]
+        lost = {brake[100], brake[101]}
+        return [f for i, f in enumerate(frames) if i not in lost]
+
+    cfg = _e2e_config(tmp_path, {"counter": "BrkCounter", "max_delta": 3})
+    _, core = _stale_brake_ticks(two_lost(cfg), cfg)
+    assert core.agg.errors["e2e"] == 0 and core.missed_frames >= 2  # counted as missing frames
+    cfg = _e2e_config(tmp_path, {"counter": "BrkCounter"})  # max_delta 1: a step of 3 is a wrong sequence
+    _, core = _stale_brake_ticks(two_lost(cfg), cfg)
+    assert core.agg.errors["e2e"] == 1
+
+
+@pytest.mark.parametrize("e2e, match", [
+    ({"counter": "NoSuch"}, r"\[e2e.ESC_Brake\] counter: ESC_Brake has no signal 'NoSuch'"),
+    ({}, r"needs 'counter' or 'crc'"),
+    ({"counter": "BrkCounter", "max_delta": 0}, r"max_delta must be between 1 and 14"),
+    ({"crc": "BrkPress_Master"}, r"crc: 'BrkPress_Master' must be one whole byte"),
+    ({"counter": "BrkCounter", "bogus": 1}, r"unknown key 'bogus'"),
+])
+def test_input_e2e_configuration_errors_name_the_fix(tmp_path, e2e, match):
+    with pytest.raises(ConfigError, match=match):
+        _e2e_config(tmp_path, e2e)
+
+
+def test_input_e2e_only_for_input_messages(tmp_path):
+    cfg = _e2e_config(tmp_path, {"counter": "BrkCounter"})
+    path = resolve_config_path(DEFAULT_CONFIG)
+    data = tomllib.loads(path.read_text())
+    data["can"]["dbc"] = str(cfg.dbc_path)
+    data["e2e"] = {"BS_Mass": {"counter": "AliveCounter"}}
+    with pytest.raises(ConfigError, match="'BS_Mass' is not an input message"):
+        config_from_dict(data, "e2e.toml", path.parent)

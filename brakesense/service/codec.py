@@ -46,7 +46,7 @@ EXT_FLAG = 0x8000_0000  # key bit for 29-bit IDs in the decoder's table
 E_DLC = 1
 E_RANGE = 2
 E_NAN = 3
-ERROR_KINDS = ("dlc", "fd", "range", "nan", "error_frame", "remote_frame")
+ERROR_KINDS = ("dlc", "fd", "range", "nan", "error_frame", "remote_frame", "e2e")
 _CODE_KIND = {E_DLC: "dlc", E_RANGE: "range", E_NAN: "nan"}
 
 

@@ -45,7 +45,17 @@ seen that long; 0: only a restart resumes). Recording (``[record]``): ``dir``, `
 rotation and retention, ``retry_s`` (after a write error, a new file is tried this often).
 Estimator (``[estimator]``): ``friction_model`` (ONNX) and ``tire_map`` (``.npz``/``.csv``), default the shipped
 C-class files (``brakesense calibrate`` writes a configuration with both for another car),
-``brake_pressure_threshold_bar``, ``mu_prior``, ``method``.
+``brake_pressure_threshold_bar``, ``mu_prior``, ``method``; ``[estimator.checks]``: the input plausibility
+checks' thresholds by their :class:`~brakesense.estimation.signal_checks.SignalCheckConfig` names (``clean_s``,
+``wheel_accel_max_mps2``, ..., ``enabled``; docs/failure-modes.md lists them).
+
+E2E protection of input messages (``[e2e.MESSAGE]``, for a DBC whose sensor frames carry an alive counter and
+a CRC): ``counter`` (signal: +1 per transmission, 0 after ``counter_max``, default the signal's DBC maximum),
+``max_delta`` (default 1: a larger step is a wrong sequence; 3 accepts up to two frames lost), ``crc`` (an 8-bit
+signal: CRC-8/SAE-J1850 over ``data_id`` low byte, high byte and the other payload bytes, the scheme of
+brakesense's own frames), ``data_id``, ``clean_ms`` (default 500). A wrong CRC, a repeated counter or a wrong
+sequence drops the frame, counts an ``e2e`` frame error and makes that message's inputs stale at once, until
+``clean_ms`` after the last failure.
 
 Every bad value raises :class:`~brakesense.vehicle.ConfigError` with a one-line message naming the key and
 the fix.
@@ -136,6 +146,19 @@ class OutputConfig:
 
 
 @dataclass(frozen=True)
+class InputE2E:
+    """End-to-end protection of one input message (``[e2e.<message>]``): its alive counter and CRC."""
+
+    message: str
+    counter: str | None = None  # counter signal: +1 per transmission, 0 after counter_max
+    counter_max: int = 14
+    max_delta: int = 1  # a step up to this is accepted (max_delta - 1 frames lost on the way)
+    crc: str | None = None  # CRC-8/SAE-J1850 over data_id (low, high byte) and the other payload bytes
+    data_id: int = 0
+    clean_ms: float = 500.0  # after a failure, the message's frames are used again after this long
+
+
+@dataclass(frozen=True)
 class RecordConfig:
     dir: Path | None = None
     chunk_kib: int = 64
@@ -174,6 +197,7 @@ class ServiceConfig:
     degradations: tuple[str, ...] = ()
     # [estimator.checks]: SignalCheckConfig overrides (brake_switch is set from the inputs)
     signal_checks: tuple[tuple[str, float | bool], ...] = ()
+    e2e: tuple[InputE2E, ...] = ()  # [e2e.<message>]: input messages with a counter and/or CRC
 
     @property
     def has_suspension(self) -> bool:
@@ -266,8 +290,8 @@ def config_from_dict(data: dict, source: str = "<config>", base_dir: Path | None
     """Build a :class:`ServiceConfig` from a parsed TOML table (paths relative to ``base_dir``)."""
     from brakesense.service.codec import load_dbc
 
-    _unknown(data, {"vehicle", "nominal_mass_kg", "can", "inputs", "output", "estimator", "service", "record"},
-             source)
+    _unknown(data, {"vehicle", "nominal_mass_kg", "can", "inputs", "output", "estimator", "service", "record",
+                    "e2e"}, source)
     # vehicle
     vref = data.get("vehicle", "c_class")
     if not isinstance(vref, str):
@@ -297,6 +321,7 @@ def config_from_dict(data: dict, source: str = "<config>", base_dir: Path | None
             raise ConfigError(f"{source}: unknown input '[inputs.{name}]'; inputs are: {', '.join(INPUT_NAMES)}")
         inputs[name] = _parse_input(name, spec, db, vehicle, stale_factor, f"{source}: [inputs.{name}]")
     degradations = _check_inputs(inputs, source)
+    e2e = _parse_e2e(_table(data, "e2e", source), inputs, db, source)
     # mass
     nominal = data.get("nominal_mass_kg", vehicle.m_empty_kg)
     nominal = _num(nominal, f"{source}: nominal_mass_kg", vehicle.m_unsprung_total_kg + 1.0, 20000.0)
@@ -327,7 +352,7 @@ def config_from_dict(data: dict, source: str = "<config>", base_dir: Path | None
                         nominal_mass_kg=nominal, output=output, record=record, interface=interface, channel=channel,
                         tick_ms=tick_ms, stale_factor=stale_factor, silence_timeout_ms=silence_ms, late_ms=late_ms,
                         friction_model=fm, tire_map=tm, brake_pressure_threshold_Pa=thr * BAR, mu_prior=mu_prior, method=method,
-                        degradations=tuple(degradations), signal_checks=checks)
+                        degradations=tuple(degradations), signal_checks=checks, e2e=e2e)
     return cfg.with_(**overrides) if overrides else cfg
 
 
@@ -347,6 +372,49 @@ def _parse_checks(table: dict, source: str) -> tuple[tuple[str, float | bool], .
     except ValueError as exc:
         raise ConfigError(f"{where} {exc}") from None
     return tuple(items)
+
+
+_E2E_KEYS = {"counter", "counter_max", "max_delta", "crc", "data_id", "clean_ms"}
+
+
+def _parse_e2e(table: dict, inputs: dict[str, InputSpec], db, source: str) -> tuple[InputE2E, ...]:
+    """``[e2e.<message>]`` tables: each names an input message and its counter and/or CRC signal."""
+    used = sorted({spec.message for spec in inputs.values()})
+    out = []
+    for mname, t in table.items():
+        where = f"{source}: [e2e.{mname}]"
+        if mname not in used:
+            raise ConfigError(f"{where}: '{mname}' is not an input message{_close(mname, used)}; inputs come from "
+                              f"{', '.join(used)}")
+        if not isinstance(t, dict):
+            raise ConfigError(f"{where} must be a table like {{ counter = \"...\", crc = \"...\", data_id = ... }}")
+        _unknown(t, _E2E_KEYS, f"{source} [e2e.{mname}]")
+        msg = db.get_message_by_name(mname)
+        names = [sg.name for sg in msg.signals]
+        counter, crc = t.get("counter"), t.get("crc")
+        if counter is None and crc is None:
+            raise ConfigError(f"{where} needs 'counter' or 'crc' (signal names in {mname})")
+        for key, sig in (("counter", counter), ("crc", crc)):
+            if sig is not None and (not isinstance(sig, str) or sig not in names):
+                raise ConfigError(f"{where} {key}: {mname} has no signal {sig!r}{_close(str(sig), names)}")
+        cmax = 14
+        if counter is not None:
+            cs = msg.get_signal_by_name(counter)
+            if cs.length > 16 or cs.is_signed or cs.scale != 1 or cs.offset != 0:
+                raise ConfigError(f"{where} counter: '{counter}' must be an unsigned raw integer of at most 16 bits")
+            dflt = int(cs.maximum) if cs.maximum is not None else (1 << cs.length) - 1
+            cmax = int(_num(t.get("counter_max", dflt), f"{where} counter_max", 1, (1 << cs.length) - 1,
+                            integer=True))
+        if crc is not None:
+            c = msg.get_signal_by_name(crc)
+            if c.length != 8 or c.start % 8 != (0 if c.byte_order == "little_endian" else 7):
+                raise ConfigError(f"{where} crc: '{crc}' must be one whole byte of the payload")
+        out.append(InputE2E(
+            message=mname, counter=counter, counter_max=cmax,
+            max_delta=int(_num(t.get("max_delta", 1), f"{where} max_delta", 1, max(1, cmax), integer=True)),
+            crc=crc, data_id=int(_num(t.get("data_id", 0), f"{where} data_id", 0, 0xFFFF, integer=True)),
+            clean_ms=_num(t.get("clean_ms", 500.0), f"{where} clean_ms", 0.0, 60000.0)))
+    return tuple(out)
 
 
 def _dbc_path(ref: str, base_dir: Path | None, where: str) -> Path:

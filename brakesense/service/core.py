@@ -81,6 +81,58 @@ FOREVER_US = 1 << 62
 CONFLICT_REPORT_US = 1_000_000  # BS_Diag.IdConflict stays set this long after the last foreign frame
 
 
+class _E2ECheck:
+    """The receiver's side of one input message's E2E protection (``[e2e.<message>]``, AUTOSAR E2E profile 1
+    like): a wrong CRC, a repeated counter (a replayed or stuck frame) or a counter step beyond ``max_delta``
+    drops the frame; after a failure the message's frames are used again only after ``clean_ms`` of data
+    time (the counter resynchronises on the failing frame). ``check`` is on every frame of that message."""
+
+    __slots__ = ("spec", "crc", "counter_at", "modulo", "last", "blocked_until", "failures")
+
+    def __init__(self, spec, msg) -> None:
+        from brakesense.service.codec import E2EProtector, signal_layout
+
+        self.spec = spec
+        self.crc = None
+        if spec.crc is not None:
+            sig = msg.get_signal_by_name(spec.crc)
+            self.crc = E2EProtector(spec.data_id, sig.start // 8, msg.length)
+        self.counter_at = None
+        if spec.counter is not None:
+            lay = signal_layout(msg.get_signal_by_name(spec.counter), msg.length, check_range=False)
+            self.counter_at = lay
+        self.modulo = spec.counter_max + 1
+        self.last: int | None = None
+        self.blocked_until = -(1 << 62)
+        self.failures = 0
+
+    def _counter(self, data: bytes) -> int:
+        lay = self.counter_at  # pos: the LSB in the payload read as one integer of the signal's byte order
+        return (int.from_bytes(data, "big" if lay.big_endian else "little") >> lay.pos) & lay.mask
+
+    def check(self, data: bytes, t: int) -> int:
+        """E2E_OK, E2E_FAILED (this frame) or E2E_BLOCKED (a good frame within the clean time of a failure)."""
+        ok = True
+        if self.crc is not None and not self.crc.check(data):
+            ok = False
+            if self.last is not None:  # its counter is not to be trusted: count it as the next one, lost
+                self.last = (self.last + 1) % self.modulo
+        elif self.counter_at is not None:
+            c = self._counter(data)
+            if self.last is not None:
+                d = (c - self.last) % self.modulo
+                ok = 1 <= d <= self.spec.max_delta and c < self.modulo
+            self.last = c
+        if not ok:
+            self.failures += 1
+            self.blocked_until = t + int(self.spec.clean_ms * 1000)
+            return E2E_FAILED
+        return E2E_OK if t >= self.blocked_until else E2E_BLOCKED
+
+
+E2E_OK, E2E_FAILED, E2E_BLOCKED = 0, 1, 2
+
+
 class InputAggregator:
     """Latest value and freshness per estimator input, fed by decoded frames."""
 
@@ -123,6 +175,13 @@ class InputAggregator:
             else:
                 other[key].append((i, pos, spec.scale, spec.bias, switch, spec.on_values if switch else None, tmo))
         self.routes = {k: (self.decoder.by_key[k], tuple(plain[k]), tuple(other[k])) for k in plain}
+        # input messages with E2E protection: their checks and the inputs they carry (made stale on a failure)
+        self.e2e: dict[int, tuple[_E2ECheck, tuple[int, ...]]] = {}
+        for spec in cfg.e2e:
+            mc = self.decoder.by_name[spec.message]
+            key = mc.frame_id | (EXT_FLAG if mc.is_extended else 0)
+            slots = tuple(e[0] for e in plain[key]) + tuple(e[0] for e in other[key])
+            self.e2e[key] = (_E2ECheck(spec, db.get_message_by_name(spec.message)), slots)
         # missing-frame detection: the DBC cycle time per input message (0: not cyclic, not checked)
         self.cycle_us = {k: int(round((mc.cycle_time_ms or 0) * 1000)) for k, (mc, _, _) in self.routes.items()}
         self.last_rx: dict[int, int | None] = {k: None for k in self.routes}
@@ -171,8 +230,17 @@ class InputAggregator:
         if type(r) is int:
             self.decoder.errors[("dlc", "range", "nan")[r - 1]] += 1
             return False
-        self.decoder.decoded += 1
         t = f.t_us
+        if self.e2e and key in self.e2e:
+            chk, slots = self.e2e[key]
+            r_e2e = chk.check(f.data, t)
+            if r_e2e:
+                if r_e2e == E2E_FAILED:
+                    self.decoder.errors["e2e"] += 1
+                for i in slots:  # not fresh from now until the clean time has passed: stale on the next tick
+                    self.until[i] = -(1 << 62)
+                return False
+        self.decoder.decoded += 1
         last = self.last_rx[key]
         if last is None or t > last:  # gaps between the good frames of a message: frames that never came
             cyc = self.cycle_us[key]
@@ -627,7 +695,7 @@ class ServiceCore:
     def _status(self, t: int):
         self._update_state(t)
         errs = self.agg.errors
-        dropped = errs["dlc"] + errs["fd"] + errs["range"] + errs["nan"] + errs["remote_frame"]
+        dropped = errs["dlc"] + errs["fd"] + errs["range"] + errs["nan"] + errs["remote_frame"] + errs["e2e"]
         return self.enc.status_frame(t, self.state, self.stats.late_ticks, dropped, errs["error_frame"],
                                      self._recorder_state(), self.stale_mask)
 
@@ -657,6 +725,7 @@ class ServiceCore:
             "implausible_wheel_speeds": est.implausible_wheels if self._plaus else 0,
             "implausible_deflections": est.implausible_deflections if self._plaus else 0,
             "implausible_inputs": fault_names(getattr(est, "input_faults", 0)),
+            "e2e_failures": {chk.spec.message: chk.failures for chk, _ in self.agg.e2e.values()},
             "bus_state": self.bus_state.name, "error_classes": dict(self.bus.classes),
             "foreign_frames": self.stats.foreign_frames,
             "foreign_ids": {f"{k:#x}": v for k, v in self.foreign_ids.items()},
