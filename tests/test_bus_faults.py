@@ -849,3 +849,27 @@ def test_catch_up_skips_cycles_but_the_alive_counter_stays_plus_one_per_transmis
     mass_id = cfg.output.ids["BS_Mass"]
     assert len(check.report.counters[mass_id]) < len({f.t_us // 10_000 for f in frames[:2300]}) - MAX_BURST
     bus.shutdown()
+
+
+def test_a_node_repeating_our_frames_later_is_foreign_not_our_echo(cfg, frames):
+    """The echo rule takes back the bytes of a frame brakesense sent only within ECHO_WINDOW_S and only once:
+    a node that replays brakesense's recent frames later is another node on its IDs (fail silent)."""
+    from brakesense.service import live as live_mod
+
+    bus = FakeBus(msgs_of(frames[:1500]), echo="rx")
+    svc = LiveService(cfg, bus=bus, ann=ConstantFriction(MU), wall_clock_stamps=False, apply_filters=False)
+    th = start(svc)
+    try:
+        wait_until(lambda: svc.received == 1500 and not bus.rx)
+        echoes = svc.own_echoes
+        assert echoes > 300 and svc.core.stats.foreign_frames == 0  # the immediate loop-backs are echoes
+        last_mu = next(m for m in reversed(bus.sent) if m.arbitration_id == 0x3A1)
+        time.sleep(live_mod.ECHO_WINDOW_S + 0.1)
+        bus.rx.append(can.Message(timestamp=last_mu.timestamp, arbitration_id=0x3A1, is_extended_id=False,
+                                  data=bytes(last_mu.data), is_rx=True))  # the bytes brakesense sent, later
+        wait_until(lambda: svc.received == 1501)
+    finally:
+        svc.stop()
+        th.join(10)
+    assert svc.own_echoes == echoes
+    assert svc.core.stats.foreign_frames == 1 and svc.core.foreign_ids == {0x3A1: 1}

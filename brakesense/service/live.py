@@ -45,6 +45,7 @@ from brakesense.vehicle import ConfigError
 log = logging.getLogger("brakesense.serve")
 
 MAX_BURST = 2  # frames of one ID sent per batch (a catch-up after a stall sends the newest only)
+ECHO_WINDOW_S = 0.1  # a looped-back copy of a sent frame arrives within this (udp_multicast: < 1 ms)
 _GONE = {errno.ENODEV, errno.ENXIO, errno.EBADF, errno.ENETDOWN}
 _STALE_GROUPS = ("wheels", "vx", "imu", "steering", "brake", "suspension")
 
@@ -109,6 +110,8 @@ class LiveService:
         self.own_echoes = 0
         self.refused = 0
         self.reopens = 0
+        # (payload, monotonic send time) of the last frames sent per ID: an echo is one of them coming back
+        # within ECHO_WINDOW_S, each taken once
         self._recent_tx: dict[tuple[int, bool], deque] = {k: deque(maxlen=8) for k in self.allowed_tx}
         sink = self._event
         where = f"{cfg.interface}:{cfg.channel}"
@@ -236,7 +239,7 @@ class LiveService:
             if core.tx_blocked:
                 core.tx_blocked = False
                 self.tx_episode.clear()
-            self._recent_tx[key].append(f.data)
+            self._recent_tx[key].append((f.data, time.monotonic()))
             if rec is not None:
                 rec.put(("tx", f))
             if cb is not None:
@@ -263,13 +266,22 @@ class LiveService:
 
     # --- receiving ------------------------------------------------------------------------------------
     def _own_echo(self, msg, f: Frame) -> bool:
-        """A frame on one of our output IDs that we sent ourselves (loopback, multicast echo)."""
+        """A frame on one of our output IDs that we sent ourselves: marked so by the interface (SocketCAN's
+        own-message flag, ``is_rx`` False), or the bytes of a frame sent within ``ECHO_WINDOW_S`` coming back
+        (udp_multicast loops datagrams back), each sent frame matched once. The same bytes later, or twice, are
+        another node repeating brakesense's frames: foreign, like any other frame on these IDs."""
         key = (f.can_id, f.is_extended)
         if key not in self.allowed_tx:
             return False
         if getattr(msg, "is_rx", True) is False:
             return True
-        return f.data in self._recent_tx[key]
+        recent = self._recent_tx[key]
+        now = time.monotonic()
+        for i, (data, t_sent) in enumerate(recent):
+            if data == f.data and now - t_sent <= ECHO_WINDOW_S:
+                del recent[i]
+                return True
+        return False
 
     def _rx_failed(self, exc: BaseException, consecutive: int) -> float:
         """A receive error: report, mark the link down, maybe reopen; returns how long to back off."""
