@@ -24,7 +24,7 @@ import can
 import numpy as np
 import pytest
 
-from brakesense.estimation import ConstantFriction
+from brakesense.estimation import ConstantFriction, Estimator
 from brakesense.service.config import load_config
 from brakesense.service.core import run_frames
 from brakesense.service.frames import Frame, candump_line, frame_to_message
@@ -873,3 +873,79 @@ def test_a_node_repeating_our_frames_later_is_foreign_not_our_echo(cfg, frames):
         th.join(10)
     assert svc.own_echoes == echoes
     assert svc.core.stats.foreign_frames == 1 and svc.core.foreign_ids == {0x3A1: 1}
+
+
+def test_an_outage_while_behind_keeps_the_backlog_and_the_estimator(cfg, frames, caplog):
+    """Issue #19: a service 4 s behind the bus loses the link for ~2 s. The frames still queued are read and
+    processed before the interface is closed, data time follows the wall clock through the outage, and the
+    first frame after the reopen (6 s of data time later) neither resets the estimator nor loses a frame."""
+    caplog.set_level(logging.INFO, logger="brakesense")
+    c = cfg.with_(silence_timeout_ms=50.0)
+    f0 = frames[0].t_us
+    t_lag = time.time() - 4.0
+    a = [f for f in frames if f.t_us - f0 < 400_000]  # 0.4 s, stamped 4 s in the past: a backlog
+    b = [f for f in frames if 400_000 <= f.t_us - f0 < 900_000]
+    state = {"popped": 0, "failed": False, "opened": 0, "down_until": None}
+
+    def msgs(fs, t0):
+        out = []
+        for f in fs:
+            m = frame_to_message(f)
+            m.timestamp = t0 + (f.t_us - fs[0].t_us) * 1e-6
+            out.append(m)
+        return out
+
+    class Lagging(FakeBus):
+        def _recv_internal(self, timeout):
+            if not state["failed"] and state["popped"] == len(a) // 2:  # half read: the link goes down once
+                state["failed"] = True
+                state["down_until"] = time.monotonic() + 2.0
+                raise can.CanOperationError("Failed to receive: Network is down", errno.ENETDOWN)
+            m, filtered = super()._recv_internal(timeout)
+            if m is not None:
+                state["popped"] += 1
+            return m, filtered
+
+    def make():
+        state["opened"] += 1
+        if state["opened"] == 1:
+            return Lagging(msgs(a, t_lag))
+        if time.monotonic() < state["down_until"]:
+            from brakesense.vehicle import ConfigError
+
+            raise ConfigError("CAN interface can0 not found")
+        return FakeBus(msgs(b, time.time()))
+
+    svc = LiveService(c, ann=ConstantFriction(MU), bus_factory=make, backoff_s=0.05, backoff_max_s=0.2)
+    th = start(svc)
+    try:
+        wait_until(lambda: svc.received == len(a) + len(b), timeout=30)
+    finally:
+        svc.stop()
+        th.join(10)
+    assert state["failed"] and svc.reopens >= 1
+    assert svc.backlog_drained == len(a) - len(a) // 2  # the queued half, read before closing
+    assert svc.core.stats.time_jumps == 0  # no reset across the outage
+    assert any("still queued" in r.getMessage() for r in caplog.records)
+
+
+def test_a_long_advance_skips_ticks_and_keeps_the_estimator_state(cfg, frames):
+    """Time that really passed (an Advance of the live loop) beyond MAX_GAP_S is skipped, not a reset: mass and
+    friction stay, aged by the skipped time; a frame-driven jump that far still resets."""
+    from brakesense.service.core import MAX_GAP_S, ServiceCore
+    from brakesense.service.frames import Advance
+
+    est = Estimator(cfg.vehicle, ann=ConstantFriction(MU))
+    core = ServiceCore(cfg, estimator=est)
+    out: list = []
+    for f in frames:
+        core.process(f, out)
+    tick = est._tick
+    assert est.mass.state.valid
+    t_end = frames[-1].t_us
+    core.process(Advance(t_end + int((MAX_GAP_S + 5.0) * 1e6)), out)
+    assert core.stats.ticks_skipped > (MAX_GAP_S + 4.0) * 1000 and core.stats.time_jumps == 0
+    assert est._tick >= tick + core.stats.ticks_skipped and est.mass.state.valid
+    core.process(frames[0]._replace(t_us=t_end + int((2 * MAX_GAP_S + 30.0) * 1e6)), out)
+    assert core.stats.time_jumps == 1  # a frame that far ahead: a log concatenation, the estimator starts over
+    assert not est.mass.state.valid

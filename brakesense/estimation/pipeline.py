@@ -435,6 +435,15 @@ class Estimator:
             else:
                 setattr(e, name, v)
 
+    def skip(self, n_ticks: int) -> None:
+        """``n_ticks`` of data time passed without inputs (a link outage): the friction window and every filter
+        start again from the next sample; mass and friction are kept and age by that time."""
+        self._tick += int(n_ticks)
+        self.averager.interrupt()
+        self._restart_filters()
+        if self.checks is not None:
+            self.checks.forget()
+
     # --- the tick --------------------------------------------------------------------------------
     def step(self, sample: SensorSample, t_s: float | None = None) -> Estimate:
         """Process one sample; returns the (reused) :class:`Estimate`. ``t_s`` overrides the data time."""

@@ -344,6 +344,7 @@ class CoreStats:
     outputs: int = 0
     outputs_held: int = 0  # output frames not produced while transmission was held (foreign frames on our IDs)
     foreign_frames: int = 0  # frames on brakesense's output IDs that another node sent
+    ticks_skipped: int = 0  # data time that passed in one Advance beyond MAX_GAP_S (an outage): not run, state kept
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -577,7 +578,12 @@ class ServiceCore:
                                                  "([output] stop_on_foreign = false)"))
 
     def advance(self, t_us: int, out: list) -> None:
-        """Data time is ``t_us`` and no frame stamped earlier is still to come: run the ticks up to it."""
+        """Data time is ``t_us`` and no frame stamped earlier is still to come: run the ticks up to it.
+
+        An Advance is time that really passed (the live loop emits it while the bus is silent or the link is
+        down), so beyond ``MAX_GAP_S`` the ticks are skipped, not run, and the estimator keeps its state (mass
+        and friction age by that time); a frame-driven jump that far is a log concatenation or a clock step
+        and resets it instead."""
         if self.next_tick is None:
             return
         if self._rec_raw:
@@ -585,9 +591,20 @@ class ServiceCore:
         self.stats.advances += 1
         end = t_us // self.tick_us + 1  # ticks n with n * tick <= t_us
         if end - self.next_tick > self.max_gap_ticks:
-            self._jump(end)
+            self._skip(end)
         elif end > self.next_tick:
             self._run_until(end, out)
+
+    def _skip(self, slot: int) -> None:
+        n = slot - self.next_tick
+        self.stats.ticks_skipped += n
+        skip = getattr(self.est, "skip", None)
+        if skip is not None:
+            skip(n)
+        else:
+            self.est.reset()
+        self.next_tick = slot
+        self.agg.reset_gaps()  # the outage is reported as such, not as frames missing from the bus
 
     def _jump(self, slot: int) -> None:
         self.stats.time_jumps += 1

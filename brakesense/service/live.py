@@ -15,8 +15,9 @@ recording's ``/brakesense/events``; see ``docs/failure-modes.md``):
 
 * interface missing at start: a one-line error (exit 2), or with ``wait_for_bus`` (``serve --wait``, or
   under systemd) retries with exponential backoff, reporting ``STATUS=`` and extending the start timeout;
-* receive fails (interface down or removed): ``BusState = DOWN``, the bus is reopened with backoff, data time
-  follows the clock meanwhile (inputs go stale, estimates invalid, the recording goes on);
+* receive fails (interface down or removed): ``BusState = DOWN``, the frames still queued are read and processed,
+  the bus is reopened with backoff, data time follows the wall clock meanwhile (inputs go stale, estimates
+  invalid, the recording goes on; a service that was behind skips the ticks beyond 5 s keeping its state);
 * send fails (transmit buffer full ``ENOBUFS``, bus-off, link down): counted (``BS_Diag.TxErrors``),
   ``ServiceState = FAULT`` while it lasts, every later frame is tried again (that is how it resumes);
 * only the configured output IDs are ever sent (anything else is refused and logged); ``listen_only`` never
@@ -45,6 +46,7 @@ from brakesense.vehicle import ConfigError
 log = logging.getLogger("brakesense.serve")
 
 MAX_BURST = 2  # frames of one ID sent per batch (a catch-up after a stall sends the newest only)
+DRAIN_MAX = 1_000_000  # frames read from a failed interface's queue before closing it (a kernel queue holds less)
 ECHO_WINDOW_S = 0.1  # a looped-back copy of a sent frame arrives within this (udp_multicast: < 1 ms)
 _GONE = {errno.ENODEV, errno.ENXIO, errno.EBADF, errno.ENETDOWN}
 _STALE_GROUPS = ("wheels", "vx", "imu", "steering", "brake", "suspension")
@@ -110,6 +112,9 @@ class LiveService:
         self.own_echoes = 0
         self.refused = 0
         self.reopens = 0
+        self.backlog_drained = 0  # frames still queued when the link failed, read and processed before closing
+        self._last_rx_wall: float | None = None  # monotonic time of the last frame taken
+        self._last_rx_t = 0  # its data time [us]
         # (payload, monotonic send time) of the last frames sent per ID: an echo is one of them coming back
         # within ECHO_WINDOW_S, each taken once
         self._recent_tx: dict[tuple[int, bool], deque] = {k: deque(maxlen=8) for k in self.allowed_tx}
@@ -283,15 +288,47 @@ class LiveService:
                 return True
         return False
 
-    def _rx_failed(self, exc: BaseException, consecutive: int) -> float:
-        """A receive error: report, mark the link down, maybe reopen; returns how long to back off."""
+    def _rx_failed(self, exc: BaseException, consecutive: int, out: list) -> float:
+        """A receive error: report, mark the link down, maybe reopen; returns how long to back off. Before the
+        bus is closed, the frames still queued for it are read and processed (a service that lags behind the
+        bus has a backlog there, which closing would throw away)."""
         self.rx_errors += 1
         self.core.link_down = True
         self.rx_episode.hit(str(exc) or type(exc).__name__)
         delay = min(self.backoff0 * (2.0 ** min(consecutive - 1, 16)), self.backoff_max)
         if self.bus_factory is not None and (consecutive >= 3 or _errno(exc) in _GONE):
+            self._drain(out)
             self._close_bus()
         return delay
+
+    def _drain(self, out: list) -> None:
+        bus = self.bus
+        n = 0
+        while bus is not None and n < DRAIN_MAX:
+            try:
+                msg = bus.recv(0.0)
+            except Exception:  # noqa: BLE001 - the failed link may refuse to give anything
+                break
+            if msg is None:
+                break
+            self._take(msg, out)
+            n += 1
+        if n:
+            self.backlog_drained += n
+            log.info("read the %d frame(s) still queued before closing the failed interface", n)
+
+    def _take(self, msg, out: list) -> None:
+        """One received message into the core (unless it is our own echo)."""
+        f = frame_from_message(msg)
+        if self._own_echo(msg, f):
+            self.own_echoes += 1
+            return
+        self.received += 1
+        if self._last_rx_wall is None and self.wall_clock_stamps:
+            self._check_time_base(f)
+        self.core.on_frame(f, out)
+        self._last_rx_wall = time.monotonic()
+        self._last_rx_t = f.t_us
 
     # --- status ---------------------------------------------------------------------------------------
     def faults(self) -> list[str]:
@@ -357,7 +394,8 @@ class LiveService:
             d = core.diagnostics()
             d.update(tx_errors=self.tx_errors, tx_skipped=self.tx_skipped, rx_errors=self.rx_errors,
                      received=self.received, sent=self.sent, own_echoes=self.own_echoes, refused=self.refused,
-                     reopens=self.reopens, recorder_dropped=self.recorder.dropped,
+                     reopens=self.reopens, backlog_drained=self.backlog_drained,
+                     recorder_dropped=self.recorder.dropped,
                      recorder_lost=getattr(self.recorder, "lost", 0), recorder_queue=len(self.recorder.q),
                      recorder_error=getattr(self.recorder, "error", None), faults=self.faults())
             self.recorder.put(("diag", core.next_tick * core.tick_us if core.next_tick else 0, d))
@@ -389,8 +427,6 @@ class LiveService:
         t_start = time.monotonic()
         next_house = t_start + 1.0
         next_ping = t_start + (ping if ping else 1e18)
-        last_rx_wall = None
-        last_rx_t = 0
         timeout = self.recv_timeout_s
         consecutive = 0
         reopen_at = 0.0
@@ -416,7 +452,7 @@ class LiveService:
                         msg = bus.recv(timeout)
                     except Exception as exc:  # noqa: BLE001 - can.CanError, OSError, a driver's own errors
                         consecutive += 1
-                        delay = self._rx_failed(exc, consecutive)
+                        delay = self._rx_failed(exc, consecutive, out)
                         if self.bus is None:
                             reopen_at = time.monotonic() + delay
                         else:
@@ -426,20 +462,15 @@ class LiveService:
                         consecutive = 0
                         core.link_down = False
                         self.rx_episode.clear()
-                    f = frame_from_message(msg)
-                    if self._own_echo(msg, f):
-                        self.own_echoes += 1
-                    else:
-                        self.received += 1
-                        if last_rx_wall is None and self.wall_clock_stamps:
-                            self._check_time_base(f)
-                        core.on_frame(f, out)
-                        last_rx_wall = time.monotonic()
-                        last_rx_t = f.t_us
-                elif last_rx_wall is not None and self.wall_clock_stamps:
-                    idle_us = int((time.monotonic() - last_rx_wall) * 1e6)
-                    if idle_us > silence_us:
-                        core.advance(last_rx_t + idle_us, out)
+                    self._take(msg, out)
+                elif self._last_rx_wall is not None and self.wall_clock_stamps:
+                    idle_us = int((time.monotonic() - self._last_rx_wall) * 1e6)
+                    if self.bus is None:
+                        # the failed interface is closed: data time is the wall clock (the frames' own time
+                        # base), also when the service was behind the bus; its queue was read first (_drain)
+                        core.advance(max(self._last_rx_t + idle_us, int(time.time() * 1e6)), out)
+                    elif idle_us > silence_us:
+                        core.advance(self._last_rx_t + idle_us, out)
                 if out:
                     self._send(out)
                 now = time.monotonic()
