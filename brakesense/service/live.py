@@ -271,15 +271,15 @@ class LiveService:
 
     # --- receiving ------------------------------------------------------------------------------------
     def _own_echo(self, msg, f: Frame) -> bool:
-        """A frame on one of our output IDs that we sent ourselves: marked so by the interface (SocketCAN's
-        own-message flag, ``is_rx`` False), or the bytes of a frame sent within ``ECHO_WINDOW_S`` coming back
-        (udp_multicast loops datagrams back), each sent frame matched once. The same bytes later, or twice, are
-        another node repeating brakesense's frames: foreign, like any other frame on these IDs."""
+        """A frame on one of our output IDs that we sent ourselves: the bytes of a frame sent within
+        ``ECHO_WINDOW_S`` coming back (udp_multicast loops datagrams back), each sent frame matched once. The same
+        bytes later, or twice, are another node repeating brakesense's frames: foreign, like any other frame on
+        these IDs. ``is_rx`` is no evidence: python-can's SocketCAN sets it False for every frame created on this
+        host (MSG_DONTROUTE), another process's included, and the bus is opened without
+        ``receive_own_messages``, so the kernel never hands brakesense its own frames back there."""
         key = (f.can_id, f.is_extended)
         if key not in self.allowed_tx:
             return False
-        if getattr(msg, "is_rx", True) is False:
-            return True
         recent = self._recent_tx[key]
         now = time.monotonic()
         for i, (data, t_sent) in enumerate(recent):

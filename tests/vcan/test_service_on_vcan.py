@@ -186,3 +186,30 @@ def test_cangen_flood_service_keeps_working(traffic_log, tmp_path, serve, candum
     assert svc.stop() == 0
     assert any(f.can_id == CFG.output.ids["BS_Mass"] for f in dump.stop())
     assert "stopped" in svc.log_text()
+
+
+def test_a_local_node_sending_on_our_ids_is_foreign_and_silences_us(traffic_log, tmp_path, serve):
+    """cangen on this host sending random bytes on BS_Mu's ID (a babbling node; python-can marks a frame made on
+    this host is_rx False, so that flag cannot mean "our own echo"): another node on brakesense's IDs, the
+    fail-silent rule holds transmission, serve keeps running."""
+    svc = serve(record=False)
+    flood = subprocess.run(["cangen", "vcan0", "-I", "3A1", "-L", "8", "-g", "5", "-n", "40"], timeout=300)
+    assert flood.returncode == 0
+    svc.wait_status(lambda st: "another node sends on" in st, "the foreign sender on 0x3a1")
+    assert svc.running(), svc.log_text()
+    assert svc.stop() == 0
+    assert "another node sends on brakesense's output IDs: ID 0x3a1" in svc.log_text()
+
+
+def test_controller_error_frames_are_counted_bus_off_reported_and_recovered(tmp_path, serve):
+    """Error frames as a CAN controller's driver sends them (cansend with CAN_ERR_FLAG): bus-off is reported
+    (ServiceState FAULT, `bus BUS_OFF` in STATUS=), a controller restart ends it, serve keeps running."""
+    svc = serve(record=False)
+    subprocess.run(["cansend", "vcan0", "20000040#0000000000000000"], check=True)  # CAN_ERR_BUSOFF
+    svc.wait_status(lambda st: "BUS_OFF" in st, "bus-off")
+    assert svc.status.startswith("fault")
+    subprocess.run(["cansend", "vcan0", "20000100#0000000000000000"], check=True)  # CAN_ERR_RESTARTED
+    svc.wait_status(lambda st: "BUS_OFF" not in st and svc.count("frame_errors") >= 2, "the restart")
+    assert svc.running()
+    assert svc.stop() == 0
+    assert "CAN bus error state: BUS_OFF" in svc.log_text()
