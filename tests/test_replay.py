@@ -192,3 +192,98 @@ def test_real_time_playback_keeps_order_and_timing(logs, tmp_path, player_clock)
     assert [m.arbitration_id for m in got] == [int(l.split()[2].split("#")[0], 16) for l in lines]
     sent_at = np.array([m.timestamp for m in got]) - t0
     np.testing.assert_allclose(sent_at, (np.array(stamps) - stamps[0]) / 4, atol=1e-6)
+
+
+# --- replay tells the truth (issue #18) ------------------------------------------------------------------
+REAL = Path(__file__).resolve().parent / "data" / "real"
+RAV4_LOG = REAL / "toyota_rav4_2018_highway_60s.log"
+
+
+def _replay_cli(*args):
+    return subprocess.run([sys.executable, "-m", "brakesense.cli", "replay", *map(str, args)], capture_output=True,
+                          text=True)
+
+
+def _printable(text: str) -> bool:
+    return text.isascii() and all(c.isprintable() or c in "\n\t" for c in text)
+
+
+@pytest.mark.skipif(not RAV4_LOG.is_file(), reason="real RAV4 log not present")
+def test_the_real_rav4_log_on_the_default_configuration_exits_1_in_one_line(tmp_path):
+    proc = _replay_cli(RAV4_LOG, "--out", tmp_path / "o")
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 1, proc.stderr
+    assert len(lines) == 1, proc.stderr
+    assert "none of its 53800 frames match the inputs of configuration" in lines[0]
+    assert "ESC_WheelSpeeds 0xd0" in lines[0] and "--config FILE" in lines[0]
+    assert not list((tmp_path / "o").iterdir())  # no output file that looks like a result
+
+
+@pytest.mark.parametrize("name, content", [
+    ("empty.log", b""),
+    ("random.log", np.random.default_rng(1).bytes(100_000)),
+    ("random.mcap", np.random.default_rng(2).bytes(100_000)),
+])
+def test_a_file_with_nothing_to_estimate_from_exits_1_in_printable_text(tmp_path, name, content):
+    p = tmp_path / name
+    p.write_bytes(content)
+    proc = _replay_cli(p, "--out", tmp_path / "o")
+    assert proc.returncode == 1 and f"{name}: no CAN frames" in proc.stderr, proc.stderr
+    assert _printable(proc.stderr), proc.stderr[:300]
+    assert "Traceback" not in proc.stderr
+
+
+def test_a_folder_with_one_bad_file_exits_1_and_still_replays_the_good_one(logs, tmp_path):
+    folder = tmp_path / "in"
+    folder.mkdir()
+    shutil.copy(logs / "run.log", folder / "good.log")
+    (folder / "bad.log").write_bytes(b"")
+    proc = _replay_cli(folder, "--out", tmp_path / "o", "--no-mcap")
+    assert proc.returncode == 1
+    assert "bad.log: no CAN frames" in proc.stderr and "1 of 2 files gave nothing to estimate from" in proc.stderr
+    assert (tmp_path / "o" / "good_log" / "good.estimates.csv").is_file()
+
+
+def test_inputs_that_never_arrive_and_frames_dropped_as_bad_are_named(logs, tmp_path):
+    no_vx = tmp_path / "no_vx.log"
+    no_vx.write_text("".join(line for line in (logs / "run.log").read_text().splitlines(True)
+                             if " 0D2#" not in line))
+    s = replay_file(str(no_vx), ReplayOptions(out_dir=str(tmp_path / "a")))
+    assert not s.error and any("inputs never received: vx (ESC_VehicleSpeed)" in w for w in s.warnings), s.warnings
+    # a range that no wheel speed fits: nearly every wheel-speed frame is dropped, and the replay says so
+    shipped = Path(load_config().source)
+    text = shipped.read_text().replace(
+        'wheel_speed_FL = { message = "ESC_WheelSpeeds", signal = "WhlSpd_FL", unit = "km/h" }',
+        'wheel_speed_FL = { message = "ESC_WheelSpeeds", signal = "WhlSpd_FL", unit = "km/h", range = [0, 1] }')
+    cfg_path = tmp_path / "narrow.toml"
+    cfg_path.write_text(text)
+    s = replay_file(str(logs / "run.log"), ReplayOptions(config=str(cfg_path), out_dir=str(tmp_path / "b")))
+    assert any("input frames dropped as bad (range" in w and "check_range" in w for w in s.warnings), s.warnings
+
+
+def test_truth_covering_part_of_a_run_is_said_and_only_that_part_is_scored(logs, tmp_path):
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    src, cut = logs / "run.mcap", tmp_path / "short_truth.mcap"
+    t_end_ns = 3_000_000_000  # truth and sensors end at 3 s of the 6 s run; the frames go on
+    with src.open("rb") as fh, cut.open("wb") as out:
+        w = Writer(out)
+        w.start()
+        schemas, channels = {}, {}
+        for schema, channel, msg in make_reader(fh).iter_messages():
+            if channel.topic.startswith("/sim/") and msg.log_time > t_end_ns:
+                continue
+            if schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                          schemas[schema.id], channel.metadata)
+            w.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time)
+        w.finish()
+    full = replay_file(str(src), ReplayOptions(out_dir=str(tmp_path / "f")))
+    short = replay_file(str(cut), ReplayOptions(out_dir=str(tmp_path / "s")))
+    assert not any("ground truth covers" in w for w in full.warnings)
+    assert short.accuracy["truth_coverage"] < 0.9 and full.accuracy["truth_coverage"] >= 0.99
+    assert any("the ground truth covers" in w and "scored on the covered part only" in w for w in short.warnings)
+    assert short.accuracy["truth_s"] == pytest.approx(3.0, abs=0.2)

@@ -100,7 +100,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--jobs must be >= 1")
     from brakesense.service.config import load_config
 
-    load_config(args.config)  # a bad configuration is one clear error before any job starts
+    cfg = load_config(args.config)  # a bad configuration is one clear error before any job starts
+    for d in cfg.degradations:  # as serve says them
+        log.warning("degraded: %s", d)
     options = ReplayOptions(config=args.config, out_dir=str(args.out), mcap=not args.no_mcap, csv=not args.no_csv,
                             report_dir=str(args.report) if args.report else None, progress=sys.stderr.isatty())
     results = replay_many(files, options, args.jobs, args.report)
@@ -109,14 +111,22 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"files": [r.as_dict() for r in results], "frames_in": total_frames}, indent=2, default=str))
     else:
         for r in results:
+            if r.error:
+                log.error("%s", r.error)
+                continue
             state = " DAMAGED (read up to the damage)" if r.damaged else ""
             log.info("%s: %d frames, %.1f s of data in %.2f s (%.0fx real time), %d frames out%s",
                      Path(r.path).name, r.frames_in, r.data_s, r.wall_s, r.realtime_factor, r.frames_out, state)
+            for w in r.warnings:
+                log.warning("%s: %s", Path(r.path).name, w)
             if r.accuracy and r.accuracy.get("wheels"):
                 cells = ", ".join(f"{w} {m.get('fx_corr', float('nan')):.3f}" for w, m in r.accuracy["wheels"].items())
                 log.info("  brake-force correlation vs ground truth: %s", cells)
-        for p in (o for r in results for o in r.outputs):
+        for p in (o for r in results if not r.error for o in r.outputs):
             log.info("wrote %s", p)
+        if len(results) > 1 and any(r.error for r in results):
+            log.error("%d of %d files gave nothing to estimate from", sum(1 for r in results if r.error),
+                      len(results))
     return 1 if any(r.error for r in results) else 0
 
 

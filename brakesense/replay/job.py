@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from brakesense.replay.readers import ReadReport, read_frames
+from brakesense.service.codec import EXT_FLAG
 from brakesense.vehicle import WHEELS
 
 log = logging.getLogger(__name__)
@@ -48,7 +49,8 @@ class ReplaySummary:
     accuracy: dict | None = None
     outputs: list[str] = field(default_factory=list)
     diagnostics: dict = field(default_factory=dict)
-    error: str | None = None
+    error: str | None = None  # the file gave nothing to estimate from (one line naming the problem and the fix)
+    warnings: list[str] = field(default_factory=list)  # estimated, but the user must know this (one line each)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -93,6 +95,12 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySu
     summary.realtime_factor = round(summary.data_s / summary.wall_s, 1) if summary.wall_s > 0 else 0.0
     summary.frames_out = len(out)
     summary.diagnostics = core.diagnostics()
+    _verdict(summary, core, cfg, report, src)
+    if summary.error:  # nothing estimated: no output file that looks like a result
+        for p in summary.outputs:
+            Path(p).unlink(missing_ok=True)
+        summary.outputs = []
+        return summary
     decoded = _decode(out, cfg)
     summary.estimates = _estimate_summary(decoded)
     truth = None
@@ -104,6 +112,11 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySu
         from brakesense.service.demo import evaluate
 
         summary.accuracy = evaluate(decoded, truth)
+        cov = summary.accuracy.get("truth_coverage")
+        if cov is not None and cov < 0.99:
+            summary.warnings.append(
+                f"the ground truth covers {100 * cov:.0f} % of the estimates' time ({summary.accuracy['truth_s']:.1f} s "
+                f"of {summary.accuracy['estimates_s']:.1f} s): the accuracy is scored on the covered part only")
     if out_dir is not None and options.csv:
         csv_path = out_dir / f"{src.stem}.estimates.csv"
         _write_csv(decoded, csv_path)
@@ -113,6 +126,56 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySu
 
         summary.outputs += write_report(decoded, summary, truth, Path(options.report_dir))
     return summary
+
+
+def _verdict(summary: ReplaySummary, core, cfg, report: ReadReport, src: Path) -> None:
+    """Whether the file gave the estimator anything (else ``summary.error``), and what a user must be told."""
+    agg = core.agg
+    dec = agg.decoder
+    if report.frames == 0:
+        why = ("nothing readable in it: not a candump .log, .asc, .blf, .trc, .csv or MCAP recording, or damaged "
+               "from the start" if report.damaged or report.skipped else "it is empty")
+        summary.error = f"{src.name}: no CAN frames ({why}); check the file"
+        return
+    keys = {name: dec.by_name[spec.message] for name, spec in cfg.inputs.items()}
+    if dec.decoded == 0:
+        wanted = sorted({(mc.frame_id, mc.name) for mc in keys.values()})
+        seen = _ids_in(src)
+        summary.error = (
+            f"{src.name}: none of its {report.frames} frames match the inputs of configuration {cfg.source} "
+            f"(it reads {', '.join(f'{n} {i:#x}' for i, n in wanted)}; the file has {len(seen)} other ID(s)"
+            + (f", e.g. {', '.join(f'{i:#x}' for i in seen[:6])}" if seen else "") + "); replay it with the "
+            "configuration of the car that recorded it: --config FILE (see `brakesense calibrate`)")
+        return
+    never = [f"{name} ({mc.name})" for name, mc in keys.items()
+             if agg.last_rx.get(mc.frame_id | (EXT_FLAG if mc.is_extended else 0)) is None]
+    if never:
+        summary.warnings.append("inputs never received: " + ", ".join(never) + ": their estimates are invalid "
+                                "throughout (check the configuration's [inputs] against the log)")
+    errs = dec.errors
+    bad = errs["dlc"] + errs["range"] + errs["nan"] + errs["fd"]
+    if bad > 0.05 * (bad + dec.decoded):
+        kinds = ", ".join(f"{k} {errs[k]}" for k in ("range", "nan", "dlc", "fd") if errs[k])
+        summary.warnings.append(f"{bad} of {bad + dec.decoded} input frames dropped as bad ({kinds}): check the DBC's "
+                                f"signal ranges or the configuration's [inputs] range / check_range")
+    # damage: the reader has said where it starts and how much was read (one warning, printable)
+
+
+def _ids_in(src: Path) -> list[int]:
+    """The CAN IDs of a file, most frequent first (read again: only when nothing in it matched)."""
+    from collections import Counter
+
+    from brakesense.service.frames import Frame
+
+    counts: Counter = Counter()
+    frames = read_frames(src)
+    try:
+        for f in frames:
+            if isinstance(f, Frame) and not f.is_error:
+                counts[f.can_id] += 1
+    finally:
+        frames.close()
+    return [i for i, _ in counts.most_common()]
 
 
 def _feed(core, items: Iterable, out: list, recorder) -> tuple[int | None, int | None]:

@@ -54,8 +54,8 @@ class ReadReport:
     problems: list[str] = field(default_factory=list)
 
     def note(self, problem: str) -> None:
-        if len(self.problems) < 20:
-            self.problems.append(problem)
+        if len(self.problems) < 20:  # printable: a binary file's bytes must not reach the terminal
+            self.problems.append(problem.encode("ascii", "backslashreplace").decode("ascii")[:200])
 
     def summary(self) -> str:
         s = f"{self.path.name}: {self.frames} frames"

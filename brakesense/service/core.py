@@ -692,16 +692,17 @@ class ServiceCore:
         return rec.state if rec is not None else RecorderState.OFF
 
     def _update_state(self, t: int) -> int:
-        """ServiceState at data time ``t``: FAULT (bus-off, interface down, sending fails), DEGRADED (stale
-        inputs, implausible sensors, bus warnings, recorder error, transmission held), else RUNNING."""
+        """ServiceState at data time ``t``: FAULT (bus-off, interface down, sending fails; also before the first
+        inputs), INIT (no input fresh yet), DEGRADED (stale inputs, implausible sensors or inputs, bus warnings,
+        recorder error, transmission held), else RUNNING."""
         if self.state != ServiceState.STOPPING:
             bad = (self.est.implausible_wheels | self.est.implausible_deflections) if self._plaus else 0
             bad |= getattr(self.est, "input_faults", 0)
             bus = self.bus_state
-            if not self.agg.ever_fresh:
-                self.state = ServiceState.INIT
-            elif bus >= BusState.BUS_OFF or self.tx_blocked:
+            if bus >= BusState.BUS_OFF or self.tx_blocked:  # also before the first inputs: it cannot send
                 self.state = ServiceState.FAULT
+            elif not self.agg.ever_fresh:
+                self.state = ServiceState.INIT
             elif (self.stale_mask or bad or bus != BusState.ERROR_ACTIVE or t < self.tx_hold_until
                   or self._recorder_state() == RecorderState.ERROR):
                 self.state = ServiceState.DEGRADED

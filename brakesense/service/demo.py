@@ -193,12 +193,26 @@ def evaluate(decoded, run) -> dict:
 
     dt = float(run.t_s[1] - run.t_s[0])
     n = run.n
+    t_lo, t_hi = float(run.t_s[0]) - 0.5 * dt, float(run.t_s[-1]) + 0.5 * dt
 
     def at(t_us):
         return np.clip(np.round(t_us * 1e-6 / dt).astype(int), 0, n - 1)
 
+    def series(name, keys):
+        """The frames of ``name`` within the truth's time span (a truncated truth scores what it covers)."""
+        t, v = _series(decoded, name, keys)
+        keep = (t * 1e-6 >= t_lo) & (t * 1e-6 <= t_hi)
+        return t[keep], {k: a[keep] for k, a in v.items()}
+
     out: dict = {}
-    t, v = _series(decoded, "BS_Mass", ["Mass", "MassValid", "Mode", "BrakeActive"])
+    t_all = np.array([d.t_us for d in decoded], dtype=np.int64) * 1e-6
+    if len(t_all):
+        span = float(t_all.max() - t_all.min())
+        covered = float(min(t_all.max(), t_hi) - max(t_all.min(), t_lo))
+        out["estimates_s"] = round(span, 3)
+        out["truth_s"] = round(max(covered, 0.0), 3)
+        out["truth_coverage"] = round(max(covered, 0.0) / span, 4) if span > 0 else 1.0
+    t, v = series("BS_Mass", ["Mass", "MassValid", "Mode", "BrakeActive"])
     if len(t):
         m_true = float(run.truth["mass_kg"][0])
         valid = v["MassValid"] > 0.5
@@ -209,7 +223,7 @@ def evaluate(decoded, run) -> dict:
             out["mass_kg"] = float(v["Mass"][valid][-1])
             out["mass_error_pct"] = round(100.0 * (out["mass_kg"] - m_true) / m_true, 3)
         out["modes"] = {int(m): int(c) for m, c in zip(*np.unique(v["Mode"][np.isfinite(v["Mode"])], return_counts=True))}
-    t, v = _series(decoded, "BS_BrakeForce", [f"Fx_{w}" for w in WHEELS])
+    t, v = series("BS_BrakeForce", [f"Fx_{w}" for w in WHEELS])
     if len(t):
         k = at(t)
         brake = braking_phase(run.sensors["p_master_Pa"][k], run.truth["vx_mps"][k])
@@ -223,8 +237,8 @@ def evaluate(decoded, run) -> dict:
                 wheels[w] = {"fx_corr": round(corr, 4), "fx_nrmse": round(err, 4)}
         out["brake_samples"] = int(brake.sum())
         out["wheels"] = wheels
-    t, v = _series(decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS] + [f"MuValid_{w}" for w in WHEELS])
-    t2, v2 = _series(decoded, "BS_Mass", ["Mode"])
+    t, v = series("BS_Mu", [f"Mu_{w}" for w in WHEELS] + [f"MuValid_{w}" for w in WHEELS])
+    t2, v2 = series("BS_Mass", ["Mode"])
     if len(t) and len(t) == len(t2):
         k = at(t)
         est_mode = v2["Mode"] == 5  # BRAKE_ESTIMATING
