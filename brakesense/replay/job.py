@@ -114,9 +114,10 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySu
         summary.accuracy = evaluate(decoded, truth)
         cov = summary.accuracy.get("truth_coverage")
         if cov is not None and cov < 0.99:
+            acc = summary.accuracy
             summary.warnings.append(
-                f"the ground truth covers {100 * cov:.0f} % of the estimates' time ({summary.accuracy['truth_s']:.1f} s "
-                f"of {summary.accuracy['estimates_s']:.1f} s): the accuracy is scored on the covered part only")
+                f"the ground truth covers {100 * cov:.0f} % of the estimates' time ({acc['truth_s']:.1f} s of "
+                f"{acc['estimates_s']:.1f} s): the accuracy is scored on the covered part only")
     if out_dir is not None and options.csv:
         csv_path = out_dir / f"{src.stem}.estimates.csv"
         _write_csv(decoded, csv_path)
