@@ -70,9 +70,10 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySu
     recorder = None
     if out_dir is not None and options.mcap:
         mcap_path = out_dir / f"{src.stem}.replay.mcap"
-        from brakesense.service.recorder import SyncRecorder
+        from brakesense.service.recorder import SyncRecorder, dbc_attachments
 
-        recorder = SyncRecorder(mcap_path, {"source": str(src), "config": options.config, "tool": "brakesense replay"})
+        recorder = SyncRecorder(mcap_path, {"source": str(src), "config": options.config, "tool": "brakesense replay"},
+                                attachments=dbc_attachments(cfg))
         summary.outputs.append(str(mcap_path))
     core = ServiceCore(cfg, recorder=recorder)
     out: list = []

@@ -44,7 +44,7 @@ def build_service(args, *, bus=None, ann=None, wall_clock_stamps: bool = True):
 
     from brakesense.service.config import load_config
     from brakesense.service.live import LiveService
-    from brakesense.service.recorder import McapRecorder
+    from brakesense.service.recorder import McapRecorder, dbc_attachments
     from brakesense.vehicle import ConfigError
 
     cfg = load_config(args.config)
@@ -67,7 +67,7 @@ def build_service(args, *, bus=None, ann=None, wall_clock_stamps: bool = True):
         recorder = McapRecorder(record_dir, cfg.record, metadata={
             "config": cfg.source, "vehicle": cfg.vehicle.name, "dbc": str(cfg.dbc_path),
             "interface": f"{cfg.interface}:{cfg.channel}", "tick_ms": cfg.tick_ms,
-            "cycle_ms": cfg.output.cycle_ms})
+            "cycle_ms": cfg.output.cycle_ms}, attachments=dbc_attachments(cfg))
     wait = bool(getattr(args, "wait", False) or os.environ.get("NOTIFY_SOCKET"))
     svc = LiveService(cfg, bus=bus, ann=ann, recorder=recorder, realtime=args.realtime,
                       rt_priority=args.rt_priority, wall_clock_stamps=wall_clock_stamps, wait_for_bus=wait,

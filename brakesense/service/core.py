@@ -473,6 +473,7 @@ class ServiceCore:
         self.tx_hold_until = -FOREVER_US  # no output frames while the tick's data time is before this
         self.last_foreign_us = -FOREVER_US
         self.foreign_ids: dict[int, int] = {}  # CAN ID -> foreign frames seen
+        self._early_events: list[dict] = []
         self.foreign = Episode("foreign_tx", "another node sends on brakesense's output IDs", sink=self._event)
         self.bus_episode = Episode("bus_error", "CAN bus error state", sink=self._event)
         # inputs no car produces (signal_checks): logged once per episode, checked every status cycle
@@ -486,8 +487,16 @@ class ServiceCore:
 
     def _event(self, d: dict) -> None:
         if self.recorder is not None:
-            t = (self.next_tick - 1) * self.tick_us if self.next_tick is not None else 0
-            self.recorder.put(("event", t, d))
+            if self.next_tick is None:  # before the first frame there is no data time: recorded with it
+                self._early_events.append(d)
+                return
+            self.recorder.put(("event", (self.next_tick - 1) * self.tick_us, d))
+
+    def _first_frame(self, slot: int) -> None:
+        self.next_tick = slot
+        for d in self._early_events:
+            self.recorder.put(("event", slot * self.tick_us, d))
+        self._early_events.clear()
 
     @property
     def bus_state(self) -> BusState:
@@ -518,7 +527,7 @@ class ServiceCore:
         if self._rec_raw:
             self.recorder.put(("rx", f))
         if nt is None:
-            self.next_tick = slot
+            self._first_frame(slot)
         elif slot > nt:
             if slot - nt > self.max_gap_ticks:
                 self._jump(slot)

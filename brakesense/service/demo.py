@@ -67,7 +67,7 @@ def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_c
     from brakesense.service.frames import candump_line, frame_from_message
     from brakesense.service.live import LiveService
     from brakesense.service.monitor import MonitorState
-    from brakesense.service.recorder import McapRecorder
+    from brakesense.service.recorder import McapRecorder, dbc_attachments
     from brakesense.sim.traffic import play_on_bus, sensor_frames
 
     out_dir = Path(out_dir)
@@ -90,7 +90,8 @@ def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_c
     (out_dir / "traffic.log").write_text("".join(candump_line(f) + "\n" for f in frames))
 
     recorder = McapRecorder(out_dir / "recording", cfg.record, metadata={
-        "scenario": scenario, "config": cfg.source, "mode": "realtime" if realtime else "fast"}) if record else None
+        "scenario": scenario, "config": cfg.source, "mode": "realtime" if realtime else "fast"},
+        attachments=dbc_attachments(cfg)) if record else None
     svc_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     mon_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     play_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)

@@ -398,7 +398,8 @@ class LiveService:
                      recorder_dropped=self.recorder.dropped,
                      recorder_lost=getattr(self.recorder, "lost", 0), recorder_queue=len(self.recorder.q),
                      recorder_error=getattr(self.recorder, "error", None), faults=self.faults())
-            self.recorder.put(("diag", core.next_tick * core.tick_us if core.next_tick else 0, d))
+            if core.next_tick is not None:  # on data time: nothing before the first frame (no log time 0)
+                self.recorder.put(("diag", core.next_tick * core.tick_us, d))
 
     # --- the loop -------------------------------------------------------------------------------------
     def run(self, max_s: float | None = None) -> int:

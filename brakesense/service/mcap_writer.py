@@ -25,6 +25,8 @@ from typing import IO
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
+    Attachment,
+    AttachmentIndex,
     Channel,
     Chunk,
     ChunkIndex,
@@ -59,6 +61,7 @@ class ChunkedWriter:
         self._channels: OrderedDict[int, Channel] = OrderedDict()
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
         self._stats = Statistics(attachment_count=0, channel_count=0, channel_message_counts=defaultdict(int),
                                  chunk_count=0, message_count=0, metadata_count=0, message_start_time=0,
                                  message_end_time=0, schema_count=0)
@@ -121,6 +124,18 @@ class ChunkedWriter:
         if len(chunk) > self._chunk_size:
             self._finish_chunk()
 
+    def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str, data: bytes) -> None:
+        """As ``mcap.writer.Writer.add_attachment`` (the record and its index, outside chunks)."""
+        self._flush()
+        offset = self._stream.tell()
+        self._stats.attachment_count += 1
+        att = Attachment(create_time=create_time, log_time=log_time, name=name, media_type=media_type, data=data)
+        att.write(self._records)
+        self._attachment_indexes.append(AttachmentIndex(
+            offset=offset, length=self._records.count, create_time=create_time, log_time=log_time,
+            data_size=len(data), name=name, media_type=media_type))
+        self._flush()
+
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._flush()
         offset = self._stream.tell()
@@ -145,7 +160,8 @@ class ChunkedWriter:
         offsets: list[SummaryOffset] = []
         groups = ((Opcode.SCHEMA, list(self._schemas.values())), (Opcode.CHANNEL, list(self._channels.values())),
                   (Opcode.STATISTICS, [self._stats]), (Opcode.CHUNK_INDEX, self._chunk_indexes),
-                  (Opcode.ATTACHMENT_INDEX, []), (Opcode.METADATA_INDEX, self._metadata_indexes))
+                  (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
+                  (Opcode.METADATA_INDEX, self._metadata_indexes))
         for opcode, records in groups:
             group_start = summary.count
             for rec in records:

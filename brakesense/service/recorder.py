@@ -50,13 +50,17 @@ from pathlib import Path
 import numpy as np
 
 from brakesense.estimation.pipeline import SAMPLE_FIELDS, SAMPLE_FLAG_FIELDS, SAMPLE_WHEEL_FIELDS
+from brakesense.service.codec import ERROR_KINDS
 from brakesense.service.frames import Advance, Frame
 from brakesense.service.outputs import RecorderState
 
 log = logging.getLogger(__name__)
 
-_NUM = {"type": ["number", "null"]}
-_ARR4 = {"type": "array", "items": {"type": ["number", "null"]}, "minItems": 4, "maxItems": 4}
+# One type per field, as Foxglove's JSON Schema parser requires (it rejects a list of types such as
+# ["number", "null"]); a value that is not available (NaN, stale) is written as null all the same.
+_NUM = {"type": "number", "description": "null: not available"}
+_ARR4 = {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4,
+         "description": "FL, FR, RL, RR; null: not available"}
 _BOOL4 = {"type": "array", "items": {"type": "boolean"}, "minItems": 4, "maxItems": 4}
 FRAME_SCHEMA = {"title": "brakesense.CanFrame", "type": "object", "properties": {
     "t_us": {"type": "integer"}, "id": {"type": "integer"}, "ext": {"type": "boolean"}, "rtr": {"type": "boolean"},
@@ -88,7 +92,9 @@ DIAG_SCHEMA = {"title": "brakesense.Diagnostics", "type": "object", "additionalP
                               "recorder_dropped": {"type": "integer"}}}
 HEALTH_SCHEMA = {"title": "brakesense.Health", "type": "object", "additionalProperties": True,
                  "properties": {"t_us": {"type": "integer"}, "state": {"type": "string"},
-                                "frame_errors": {"type": "object"}, "missed_frames": {"type": "integer"},
+                                "frame_errors": {"type": "object", "properties": {
+                                    k: {"type": "integer"} for k in ERROR_KINDS}},
+                                "missed_frames": {"type": "integer"},
                                 "bus_state": {"type": "string"}, "foreign_frames": {"type": "integer"}}}
 EVENT_SCHEMA = {"title": "brakesense.Event", "type": "object", "additionalProperties": True,
                 "properties": {"t_us": {"type": "integer"}, "event": {"type": "string"},
@@ -256,16 +262,17 @@ def _to_json(rec: tuple) -> tuple[str, int, dict]:
 class _File:
     """One MCAP file being written."""
 
-    def __init__(self, path: Path, chunk_size: int, metadata: dict[str, str], opener=None) -> None:
+    def __init__(self, path: Path, chunk_size: int, metadata: dict[str, str], opener=None,
+                 attachments: tuple = ()) -> None:
         self.path = path
         self.fh = path.open("wb") if opener is None else opener(path)
         try:
-            self._start(chunk_size, metadata)
+            self._start(chunk_size, metadata, attachments)
         except BaseException:
             self.fh.close()
             raise
 
-    def _start(self, chunk_size: int, metadata: dict[str, str]) -> None:
+    def _start(self, chunk_size: int, metadata: dict[str, str], attachments: tuple) -> None:
         from brakesense.service.mcap_writer import ChunkedWriter
 
         try:
@@ -283,6 +290,9 @@ class _File:
             self.channels[kind] = self.writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
         if metadata:
             self.writer.add_metadata("brakesense", {k: str(v) for k, v in metadata.items()})
+        for name, media_type, data in attachments:
+            self.writer.add_attachment(create_time=time.time_ns(), log_time=0, name=name, media_type=media_type,
+                                       data=data)
         self.opened = time.monotonic()
         self.seq = 0
 
@@ -317,13 +327,14 @@ class McapRecorder:
     """Background MCAP writer (see the module doc). ``put`` is safe to call from the loop thread."""
 
     def __init__(self, directory: str | Path, cfg=None, *, metadata: dict | None = None,
-                 prefix: str = "brakesense", opener=None) -> None:
+                 prefix: str = "brakesense", opener=None, attachments: tuple = ()) -> None:
         from brakesense.service.config import RecordConfig
 
         self.cfg = cfg or RecordConfig()
         self.dir = Path(directory)
         self.prefix = prefix
         self.metadata = dict(metadata or {})
+        self.attachments = tuple(attachments)  # (name, media type, bytes): in every file (the DBCs)
         self.opener = opener
         self.q: deque = deque()
         self.maxlen = int(self.cfg.queue_size)
@@ -393,7 +404,7 @@ class McapRecorder:
         while path.exists():  # a restart within the same second
             n += 1
             path = self.dir / f"{self.prefix}-{stamp}-{n:04d}.mcap"
-        self._file = _File(path, int(self.cfg.chunk_kib) * 1024, self.metadata, self.opener)
+        self._file = _File(path, int(self.cfg.chunk_kib) * 1024, self.metadata, self.opener, self.attachments)
         self.files.append(path)
         log.info("recording to %s", path)
         try:
@@ -599,14 +610,31 @@ class SyncRecorder:
     dropped = 0
     state = RecorderState.RECORDING
 
-    def __init__(self, path: str | Path, metadata: dict | None = None, chunk_size: int = 64 * 1024) -> None:
-        self.file = _File(Path(path), chunk_size, {k: str(v) for k, v in (metadata or {}).items()})
+    def __init__(self, path: str | Path, metadata: dict | None = None, chunk_size: int = 64 * 1024,
+                 attachments: tuple = ()) -> None:
+        self.file = _File(Path(path), chunk_size, {k: str(v) for k, v in (metadata or {}).items()},
+                          attachments=attachments)
 
     def put(self, rec: tuple) -> None:
         self.file.write_text(*record_text(rec))
 
     def close(self) -> None:
         self.file.close()
+
+
+DBC_MEDIA_TYPE = "text/x-dbc"
+
+
+def dbc_attachments(cfg) -> tuple[tuple[str, str, bytes], ...]:
+    """The configuration's DBCs (inputs, and outputs where they differ) as MCAP attachments, so a recording
+    carries what decodes its frames (Foxglove lists them; ``mcap get attachment`` extracts them)."""
+    from brakesense.service.codec import DBC_DIR
+
+    paths = [Path(cfg.dbc_path)]
+    out_dbc = cfg.output.dbc_path or DBC_DIR / "brakesense.dbc"
+    if Path(out_dbc).resolve() != paths[0].resolve():
+        paths.append(Path(out_dbc))
+    return tuple((p.name, DBC_MEDIA_TYPE, p.read_bytes()) for p in paths if p.is_file())
 
 
 def write_frames(path: str | Path, frames, metadata: dict | None = None, topic_kind: str = "rx") -> None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -104,6 +105,12 @@ def write_mcap(results: list[RunResult], path: str | Path) -> None:
         sid = writer.register_schema(name=FRAME_SCHEMA["title"], encoding="jsonschema",
                                      data=json.dumps(FRAME_SCHEMA).encode())
         cid = writer.register_channel(topic="/can/rx", message_encoding="json", schema_id=sid)
+        from brakesense.service.codec import DBC_DIR
+        from brakesense.service.recorder import DBC_MEDIA_TYPE
+
+        dbc = DBC_DIR / "brakesense.dbc"  # the frames' DBC travels with them
+        writer.add_attachment(create_time=time.time_ns(), log_time=0, name=dbc.name, media_type=DBC_MEDIA_TYPE,
+                              data=dbc.read_bytes())
         for f in frames_for_results(results):
             writer.add_message(cid, log_time=f.t_us * 1000, publish_time=f.t_us * 1000,
                                data=json.dumps(frame_json(f)).encode())
