@@ -34,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wait", action="store_true",
                    help="wait for a missing CAN interface (exponential backoff) instead of failing; the default "
                         "under systemd (NOTIFY_SOCKET set)")
+    p.add_argument("--foxglove", metavar="[HOST:]PORT",
+                   help="stream estimates, inputs and health live over the Foxglove WebSocket protocol (e.g. 8765 "
+                        "for this machine, 0.0.0.0:8765 for every interface; needs the foxglove extra)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (tests)")
 
 
@@ -69,9 +72,15 @@ def build_service(args, *, bus=None, ann=None, wall_clock_stamps: bool = True):
             "interface": f"{cfg.interface}:{cfg.channel}", "tick_ms": cfg.tick_ms,
             "cycle_ms": cfg.output.cycle_ms}, attachments=dbc_attachments(cfg))
     wait = bool(getattr(args, "wait", False) or os.environ.get("NOTIFY_SOCKET"))
+    fx = None
+    if getattr(args, "foxglove", None):
+        from brakesense.service.foxglove_live import FoxgloveLive, parse_address
+
+        host, port = parse_address(args.foxglove)
+        fx = FoxgloveLive(host, port, every_ms=cfg.output.cycle_ms, tick_us=cfg.tick_ms * 1000)
     svc = LiveService(cfg, bus=bus, ann=ann, recorder=recorder, realtime=args.realtime,
                       rt_priority=args.rt_priority, wall_clock_stamps=wall_clock_stamps, wait_for_bus=wait,
-                      listen_only=bool(getattr(args, "listen_only", False)) or None)
+                      listen_only=bool(getattr(args, "listen_only", False)) or None, foxglove=fx)
     return svc
 
 
@@ -90,6 +99,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        if svc.foxglove is not None:
+            svc.foxglove.stop()
         if svc.recorder is not None:
             svc.recorder.stop()
             for p in svc.recorder.files:

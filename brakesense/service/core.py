@@ -370,6 +370,20 @@ def estimator_config(cfg: ServiceConfig):
     return replace(base, mass=replace(base.mass, nominal_kg=cfg.nominal_mass_kg), signal_checks=checks)
 
 
+def input_record(t_us: int, s, stale_mask: int) -> tuple:
+    """The recorder's ``in`` record of one tick (the values copied: the sample is reused)."""
+    return ("in", t_us, s.vx_mps, s.ax_mps2, s.ay_mps2, s.yaw_rate_radps, s.swa_rad, list(s.omega_radps),
+            s.brake_on, s.brake_pressure_Pa, list(s.deflection_m), s.brake_valid, s.vx_age_s, list(s.omega_age_s),
+            stale_mask)
+
+
+def estimate_record(t_us: int, e) -> tuple:
+    """The recorder's ``est`` record of one tick (``recorder.EST_KEYS`` in order; the estimate is reused)."""
+    return ("est", t_us, int(e.state), e.mass_kg, e.mass_valid, e.mass_active, e.brake_active, e.window_ready,
+            e.v0_mps, e.mu.tolist(), e.mu_valid.tolist(), e.mu_age_s.tolist(), e.mu_used.tolist(), e.fx_N.tolist(),
+            e.fx_valid.tolist(), e.fz_N.tolist(), e.slip.tolist(), e.wheel_flags.tolist(), e.input_faults)
+
+
 def build_estimator(cfg: ServiceConfig, ann=None, tire_map=None):
     """The estimation core for a configuration (friction model and tire map files are read here, once)."""
     from brakesense.estimation import (
@@ -645,14 +659,9 @@ class ServiceCore:
             if sink is not None:
                 sink(t, s, e)
             if rec_in:
-                rec.put(("in", t, s.vx_mps, s.ax_mps2, s.ay_mps2, s.yaw_rate_radps, s.swa_rad, list(s.omega_radps),
-                         s.brake_on, s.brake_pressure_Pa, list(s.deflection_m), s.brake_valid, s.vx_age_s,
-                         list(s.omega_age_s), mask))
+                rec.put(input_record(t, s, mask))
             if rec_est:
-                rec.put(("est", t, int(e.state), e.mass_kg, e.mass_valid, e.mass_active, e.brake_active,
-                         e.window_ready, e.v0_mps, e.mu.tolist(), e.mu_valid.tolist(), e.mu_age_s.tolist(),
-                         e.mu_used.tolist(), e.fx_N.tolist(), e.fx_valid.tolist(), e.fz_N.tolist(), e.slip.tolist(),
-                         e.wheel_flags.tolist(), e.input_faults))
+                rec.put(estimate_record(t, e))
             if self.outputs_enabled and n % cyc == 0:
                 if t >= self.tx_hold_until:
                     k = len(out)

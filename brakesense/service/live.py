@@ -85,11 +85,14 @@ class LiveService:
                  notifier: Notifier | None = None, realtime: bool = False, rt_priority: int = 50,
                  wall_clock_stamps: bool = True, recv_timeout_s: float = 0.01, on_output=None,
                  apply_filters: bool = True, wait_for_bus: bool = False, backoff_s: float = 0.25,
-                 backoff_max_s: float = 30.0, listen_only: bool | None = None) -> None:
+                 backoff_max_s: float = 30.0, listen_only: bool | None = None, foxglove=None) -> None:
         self.cfg = cfg
         self.recorder = recorder
         clock = (lambda: int(time.time() * 1e6)) if wall_clock_stamps else None
         self.core = ServiceCore(cfg, estimator=estimator, ann=ann, recorder=recorder, clock_us=clock)
+        self.foxglove = foxglove  # FoxgloveLive (serve --foxglove): the ticks and the health, live
+        if foxglove is not None:
+            foxglove.attach(self.core)
         self.listen_only = (not cfg.output.enabled) if listen_only is None else bool(listen_only)
         if self.listen_only:
             self.core.outputs_enabled = False
@@ -400,6 +403,10 @@ class LiveService:
                      recorder_error=getattr(self.recorder, "error", None), faults=self.faults())
             if core.next_tick is not None:  # on data time: nothing before the first frame (no log time 0)
                 self.recorder.put(("diag", core.next_tick * core.tick_us, d))
+        fx = self.foxglove
+        if fx is not None and self.core.next_tick is not None:
+            t = self.core.next_tick * self.core.tick_us
+            fx.health(t, self.core.health(t))
 
     # --- the loop -------------------------------------------------------------------------------------
     def run(self, max_s: float | None = None) -> int:
