@@ -130,10 +130,11 @@ def test_the_shipped_layout_plots_fields_the_channels_have():
         assert topic in schemas and _schema_has(schemas[topic], field), p
 
 
-def test_the_shipped_layout_is_what_the_tool_writes(tmp_path, monkeypatch):
+def test_the_shipped_layout_is_what_the_tool_writes():
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("foxglove_layout", LAYOUT.parent.parent / "tools" / "foxglove_layout.py")
+    tool = LAYOUT.parent.parent / "tools" / "foxglove_layout.py"
+    spec = importlib.util.spec_from_file_location("foxglove_layout", tool)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     assert mod.layout().to_json() + "\n" == LAYOUT.read_text()
