@@ -1,7 +1,8 @@
 """``brakesense serve``: the live CAN estimation service.
 
-    brakesense serve [--config FILE] [--interface socketcan] [--channel can0] [--record DIR] [--realtime]
-                     [--listen-only] [--wait]
+    brakesense serve [--config FILE] [-i socketcan] [-c can0] [-b BITRATE] [--fd] [--data-bitrate N]
+                     [--bus-kwargs KEY=VALUE ...] [--record DIR] [--realtime] [--listen-only] [--wait]
+                     [--foxglove [HOST:]PORT]
 
 Exits 0 on SIGTERM/SIGINT (clean stop: last status frame, recording finished) and 2 on a configuration error
 or a missing CAN interface (one line on stderr, no traceback). With ``--wait``, or when run by systemd
@@ -17,15 +18,15 @@ import logging
 import signal
 from pathlib import Path
 
+from brakesense.service.bus import add_bus_arguments, choose_bus, cli_bus_kwargs
+
 log = logging.getLogger("brakesense.serve")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default="c_class_can",
                    help="service configuration TOML, or a shipped name (default: c_class_can)")
-    p.add_argument("--interface", help="python-can interface (overrides the configuration), e.g. socketcan, "
-                                       "virtual, udp_multicast")
-    p.add_argument("--channel", help="CAN channel (overrides the configuration), e.g. can0")
+    add_bus_arguments(p)
     p.add_argument("--record", type=Path, metavar="DIR", help="record MCAP files into DIR")
     p.add_argument("--realtime", action="store_true", help="run the loop with SCHED_FIFO (needs CAP_SYS_NICE)")
     p.add_argument("--rt-priority", type=int, default=50, help="SCHED_FIFO priority with --realtime (1-99)")
@@ -52,10 +53,11 @@ def build_service(args, *, bus=None, ann=None, wall_clock_stamps: bool = True):
 
     cfg = load_config(args.config)
     changes = {}
-    if args.interface:
-        changes["interface"] = args.interface
-    if args.channel:
-        changes["channel"] = args.channel
+    named = cfg.bus_named
+    choice = choose_bus(args.interface, args.channel, cfg.interface if named else None,
+                        cfg.channel if named else None, {**dict(cfg.bus_kwargs), **cli_bus_kwargs(args)})
+    changes.update(interface=choice.interface, channel=choice.channel, bus_kwargs=choice.kwargs)
+    log.debug("CAN bus %s:%s (from the %s)", choice.interface, choice.channel, choice.source)
     if args.friction_model:
         changes["friction_model"] = args.friction_model
     if getattr(args, "listen_only", False):

@@ -185,6 +185,8 @@ class ServiceConfig:
     record: RecordConfig = field(default_factory=RecordConfig)
     interface: str = "socketcan"
     channel: str = "can0"
+    bus_named: bool = False  # [can] names the interface or channel (else python-can's configuration may)
+    bus_kwargs: tuple[tuple[str, object], ...] = ()  # for can.Bus: bitrate, fd, data_bitrate, [can.bus_kwargs]
     tick_ms: int = 1
     stale_factor: float = 3.0
     silence_timeout_ms: float = 500.0
@@ -300,9 +302,10 @@ def config_from_dict(data: dict, source: str = "<config>", base_dir: Path | None
     vehicle = load_vehicle(vpath)
     # CAN
     can = _table(data, "can", source)
-    _unknown(can, {"interface", "channel", "dbc"}, f"{source} [can]")
+    _unknown(can, {"interface", "channel", "dbc", "bitrate", "fd", "data_bitrate", "bus_kwargs"}, f"{source} [can]")
     interface = _str(can.get("interface", "socketcan"), f"{source}: [can] interface")
     channel = _str(str(can.get("channel", "can0")), f"{source}: [can] channel")
+    bus_kwargs = _parse_bus_kwargs(can, source)
     dbc_ref = _str(can.get("dbc", "brakesense"), f"{source}: [can] dbc")
     dbc_path = _dbc_path(dbc_ref, base_dir, f"{source}: [can] dbc")
     db = load_dbc(dbc_path)
@@ -351,6 +354,7 @@ def config_from_dict(data: dict, source: str = "<config>", base_dir: Path | None
     cfg = ServiceConfig(source=source, vehicle=vehicle, vehicle_ref=vref, dbc_path=dbc_path, inputs=inputs,
                         nominal_mass_kg=nominal, output=output, record=record, interface=interface, channel=channel,
                         tick_ms=tick_ms, stale_factor=stale_factor, silence_timeout_ms=silence_ms, late_ms=late_ms,
+                        bus_named="interface" in can or "channel" in can, bus_kwargs=bus_kwargs,
                         friction_model=fm, tire_map=tm, brake_pressure_threshold_Pa=thr * BAR, mu_prior=mu_prior, method=method,
                         degradations=tuple(degradations), signal_checks=checks, e2e=e2e)
     return cfg.with_(**overrides) if overrides else cfg
@@ -372,6 +376,22 @@ def _parse_checks(table: dict, source: str) -> tuple[tuple[str, float | bool], .
     except ValueError as exc:
         raise ConfigError(f"{where} {exc}") from None
     return tuple(items)
+
+
+def _parse_bus_kwargs(can: dict, source: str) -> tuple[tuple[str, object], ...]:
+    """``[can]`` bitrate, fd, data_bitrate and ``[can.bus_kwargs]``: keyword arguments for python-can's Bus."""
+    kw: dict = {}
+    for key in ("bitrate", "data_bitrate"):
+        if key in can:
+            kw[key] = int(_num(can[key], f"{source}: [can] {key}", 1, 20_000_000, integer=True))
+    if "fd" in can:
+        kw["fd"] = _bool(can["fd"], f"{source}: [can] fd")
+    extra = can.get("bus_kwargs", {})
+    if not isinstance(extra, dict):
+        raise ConfigError(f"{source}: [can] bus_kwargs must be a table of python-can Bus keyword arguments, e.g. "
+                          f"bus_kwargs = {{ receive_own_messages = false }}")
+    kw.update(extra)
+    return tuple(sorted(kw.items()))
 
 
 _E2E_KEYS = {"counter", "counter_max", "max_delta", "crc", "data_id", "clean_ms"}

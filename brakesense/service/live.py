@@ -142,9 +142,9 @@ class LiveService:
 
     # --- bus handling ---------------------------------------------------------------------------------
     def _open_configured(self):
-        from brakesense.sim.traffic import open_bus
+        from brakesense.service.bus import open_bus
 
-        kw = {}
+        kw = dict(self.cfg.bus_kwargs)
         if self.cfg.interface == "socketcan" and self.apply_filters:
             kw["can_filters"] = can_filters(self.core)
         quiet = logging.getLogger("can")

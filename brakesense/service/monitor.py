@@ -28,8 +28,9 @@ log = logging.getLogger("brakesense.monitor")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default="c_class_can", help="service configuration (output IDs), default c_class_can")
-    p.add_argument("--interface", help="python-can interface (default: the configuration's)")
-    p.add_argument("--channel", help="CAN channel (default: the configuration's)")
+    from brakesense.service.bus import add_bus_arguments
+
+    add_bus_arguments(p)
     p.add_argument("--json", action="store_true", help="stream decoded frames as JSON lines")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--interval", type=float, default=1.0, help="summary refresh period [s]")
@@ -193,16 +194,18 @@ def _stop_on_signals(stop: threading.Event) -> Callable[[], None]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from brakesense.service.bus import choose_bus, cli_bus_kwargs, open_bus
     from brakesense.service.config import load_config
-    from brakesense.sim.traffic import open_bus
 
     cfg = load_config(args.config)
-    interface = args.interface or cfg.interface
-    channel = args.channel or cfg.channel
+    named = cfg.bus_named
+    choice = choose_bus(args.interface, args.channel, cfg.interface if named else None,
+                        cfg.channel if named else None, {**dict(cfg.bus_kwargs), **cli_bus_kwargs(args)})
+    interface, channel = choice.interface, choice.channel
     state = MonitorState(cfg)
     mask = 0x1FFFFFFF if cfg.output.extended_ids else 0x7FF
     filters = [{"can_id": cid, "can_mask": mask, "extended": cfg.output.extended_ids} for cid in state.ids]
-    bus = open_bus(interface, channel, can_filters=filters)
+    bus = open_bus(interface, channel, can_filters=filters, **dict(choice.kwargs))
     stop = threading.Event()
     restore = _stop_on_signals(stop)
     # the line a script waits for before it starts traffic (serve's counterpart: "receiving ...")

@@ -166,16 +166,10 @@ def parse_bus_spec(spec: str) -> tuple[str, str]:
 
 
 def open_bus(interface: str, channel: str, **kwargs):
-    """python-can bus; ConfigError (one line) when the interface or channel cannot be opened."""
-    import can
+    """python-can bus (:func:`brakesense.service.bus.open_bus`: the one place a bus is opened)."""
+    from brakesense.service.bus import open_bus as _open
 
-    if interface == "virtual":
-        kwargs.setdefault("preserve_timestamps", True)
-    try:
-        return can.Bus(interface=interface, channel=channel, **kwargs)
-    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
-        raise ConfigError(f"cannot open CAN interface {interface}:{channel} ({exc}); check the interface name and "
-                          f"that the device exists (e.g. `ip link show {channel}`)") from exc
+    return _open(interface, channel, **kwargs)
 
 
 def play_on_bus(result, spec: str = "virtual:ch0", *, config=None, realtime: bool = True, speed: float = 1.0,
