@@ -275,3 +275,24 @@ def test_rav4_log_runs_through_the_service(rav4, rav4_frames):
     assert {f.can_id for f in out} == {0x700, 0x701, 0x702, 0x703, 0x70F}
     status = [d.values for d in decoded if d.name == "BS_Status"]
     assert status[-1]["FramesDropped"] == 0 and status[-1]["InputStale"] == 0
+
+
+def test_an_unknown_key_suggests_the_closest_valid_one(tmp_path):
+    from brakesense.service.config import DEFAULT_CONFIG, resolve_config_path
+
+    path = resolve_config_path(DEFAULT_CONFIG)
+    text = path.read_text().replace("tick_ms = 1 ", "tickms = 1 ", 1)
+    p = tmp_path / "typo.toml"
+    p.write_text(text.replace('dbc = "brakesense"', f'dbc = "{path.parent.parent / "dbc" / "brakesense.dbc"}"'))
+    with pytest.raises(ConfigError, match=r"\[service\]: unknown key 'tickms' \(did you mean 'tick_ms'\?\)"):
+        load_config(p)
+
+
+@needs_real
+def test_output_ids_that_a_message_of_the_cars_dbc_uses_are_refused(tmp_path):
+    """0x2E4 is STEERING_LKA in the RAV4's DBC (not an input here): another node sends on it, so brakesense must
+    not (at run time it would see that node on its own ID and fall silent)."""
+    p = tmp_path / "rav4.toml"
+    p.write_text(RAV4_TOML.replace("BS_Mu = 0x701", "BS_Mu = 0x2E4"))
+    with pytest.raises(ConfigError, match=r"ids.BS_Mu = 0x2e4 is message STEERING_LKA of the car's DBC"):
+        load_config(p)

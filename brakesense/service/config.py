@@ -247,7 +247,11 @@ def _table(data: dict, key: str, where: str) -> dict:
 def _unknown(table: dict, allowed: set[str], where: str) -> None:
     extra = sorted(set(table) - allowed)
     if extra:
-        raise ConfigError(f"{where}: unknown key '{extra[0]}'; valid keys: {', '.join(sorted(allowed))}")
+        import difflib
+
+        close = difflib.get_close_matches(extra[0], sorted(allowed), n=1)
+        hint = f" (did you mean '{close[0]}'?)" if close else ""
+        raise ConfigError(f"{where}: unknown key '{extra[0]}'{hint}; valid keys: {', '.join(sorted(allowed))}")
 
 
 def _resolve(base: Path | None, p: str) -> Path:
@@ -605,9 +609,16 @@ def _parse_output(t: dict, base_dir: Path | None, inputs: dict[str, InputSpec], 
             raise ConfigError(f"{where} ids: {k} and {seen[v]} both use CAN ID {v:#x}; give each its own ID")
         seen[v] = k
     in_ids = {in_db.get_message_by_name(s.message).frame_id: s.message for s in inputs.values()}
+    ours = {*OUTPUT_MESSAGES, STATUS_MESSAGE, DIAG_MESSAGE}
+    # every other message of the car's DBC: another node sends it, and two senders on one ID corrupt both
+    # (at run time brakesense would see that node on its own ID and fall silent)
+    car = {(m.frame_id, bool(m.is_extended_frame)): m.name for m in in_db.messages if m.name not in ours}
     for k, v in ids.items():
         if v in in_ids:
             raise ConfigError(f"{where} ids.{k} = {v:#x} is also the input message {in_ids[v]}; choose a free CAN ID")
+        if (v, ext) in car:
+            raise ConfigError(f"{where} ids.{k} = {v:#x} is message {car[(v, ext)]} of the car's DBC; another node "
+                              f"sends on it: choose a CAN ID no message of the DBC uses")
     return OutputConfig(enabled, cycle, status, ids, ext, dbc_path, stop_on_foreign, resume_ms)
 
 
