@@ -36,6 +36,7 @@ def _extra_commands() -> None:
         ("demo", "brakesense.service.demo", "run the service on a simulated in-process bus (no hardware)"),
         ("replay", "brakesense.replay.cli", "replay candump/MCAP/... logs through the estimator"),
         ("recover", "brakesense.replay.recover", "rewrite a damaged MCAP into a valid one"),
+        ("export", "brakesense.replay.export", "write a recording's CAN frames as BLF, ASC, MF4, candump, CSV, TRC"),
     ):
         try:
             found = importlib.util.find_spec(module) is not None
@@ -86,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
+    # python-can imports asammdf when it is installed (extra mdf), which imports numexpr, which logs its thread
+    # count at INFO on import: not a line brakesense's users asked for
+    logging.getLogger("numexpr").setLevel(logging.WARNING)
     try:
         return int(importlib.import_module(args._module).run(args) or 0)
     except KeyboardInterrupt:

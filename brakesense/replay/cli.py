@@ -18,14 +18,14 @@ from dataclasses import replace
 from pathlib import Path
 
 from brakesense.replay.job import ReplayOptions, ReplaySummary, replay_file
-from brakesense.replay.readers import SUFFIXES
+from brakesense.replay.readers import formats_text, is_log
 from brakesense.vehicle import ConfigError
 
 log = logging.getLogger("brakesense.replay")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("inputs", nargs="+", type=Path, help=f"log files ({', '.join(SUFFIXES)}) or folders of them")
+    p.add_argument("inputs", nargs="+", type=Path, help=f"log files ({formats_text()}) or folders of them")
     p.add_argument("--out", type=Path, default=Path("replay-out"), help="output folder (default ./replay-out)")
     p.add_argument("--report", type=Path, metavar="DIR", help="write PNG plots and a summary per file into DIR")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
@@ -41,13 +41,13 @@ def expand_inputs(inputs: list[Path]) -> list[Path]:
     files: list[Path] = []
     for p in inputs:
         if p.is_dir():
-            found = sorted(f for f in p.iterdir() if f.suffix.lower() in SUFFIXES and f.is_file())
+            found = sorted(f for f in p.iterdir() if is_log(f) and f.is_file())
             if not found:
-                raise ConfigError(f"{p}: no log files ({', '.join(SUFFIXES)}) in this folder")
+                raise ConfigError(f"{p}: no log files ({formats_text()}) in this folder")
             files += found
         elif p.is_file():
-            if p.suffix.lower() not in SUFFIXES:
-                raise ConfigError(f"{p}: unknown log format '{p.suffix}'; use one of {', '.join(SUFFIXES)}")
+            if not is_log(p):
+                raise ConfigError(f"{p}: unknown log format '{p.suffix}'; use one of {formats_text()}")
             files.append(p)
         else:
             raise ConfigError(f"{p}: no such file or folder")

@@ -30,7 +30,29 @@ from brakesense.vehicle import ConfigError
 
 log = logging.getLogger(__name__)
 
-SUFFIXES = (".log", ".asc", ".blf", ".trc", ".csv", ".mcap")
+SUFFIXES = (".log", ".asc", ".blf", ".trc", ".csv", ".db", ".mf4", ".mcap")
+GZIPPED = (".log", ".asc", ".trc", ".csv")  # the text formats also as FILE.SUFFIX.gz (python-can's habit)
+MDF_HINT = "reading and writing ASAM MDF4 (.mf4) needs asammdf: pip install 'brakesense[mdf]' (tools/setup.sh installs it)"
+
+
+def log_format(path: str | Path) -> tuple[str, bool]:
+    """(format suffix, gzip-compressed) of a log file name: ``run.asc.gz`` -> (".asc", True)."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix == ".gz":
+        inner = Path(p.stem).suffix.lower()
+        return inner, True
+    return suffix, False
+
+
+def is_log(path: str | Path) -> bool:
+    """A file name of a format :func:`read_frames` reads."""
+    suffix, gz = log_format(path)
+    return suffix in (GZIPPED if gz else SUFFIXES)
+
+
+def formats_text() -> str:
+    return ", ".join(SUFFIXES) + " (and .gz of " + ", ".join(GZIPPED) + ")"
 
 # (timestamp) interface frame [flag], frame = ID#data | ID#R[len] | ID##<flags><data> (CAN FD)
 _CANDUMP = re.compile(
@@ -71,7 +93,8 @@ def read_frames(path: str | Path, report: ReadReport | None = None) -> Iterator:
     :class:`~brakesense.service.frames.Advance`) of one log file in file order. Problems go to ``report`` and
     the log; nothing raises once the file is open."""
     path = Path(path)
-    if path.suffix.lower() == ".mcap":
+    suffix, gz = log_format(path)
+    if suffix == ".mcap" and not gz:
         from brakesense.replay.mcap_frames import read_mcap_frames
 
         report = report if report is not None else ReadReport(path)
@@ -80,7 +103,7 @@ def read_frames(path: str | Path, report: ReadReport | None = None) -> Iterator:
         if report.damaged or report.skipped:
             log.warning("%s; first problems: %s", report.summary(), "; ".join(report.problems[:3]))
         return
-    if path.suffix.lower() == ".log":
+    if suffix == ".log":
         _require_file(path)
         yield from _read_candump_frames(path, report if report is not None else ReadReport(path))
         return
@@ -93,9 +116,11 @@ def read_messages(path: str | Path, report: ReadReport | None = None) -> Iterato
     path = Path(path)
     report = report if report is not None else ReadReport(path)
     _require_file(path)
-    suffix = path.suffix.lower()
-    if suffix not in SUFFIXES or suffix == ".mcap":
-        raise ConfigError(f"{path}: unknown log format '{suffix}'; use one of {', '.join(SUFFIXES)}")
+    suffix, _ = log_format(path)
+    if not is_log(path) or suffix == ".mcap":
+        raise ConfigError(f"{path}: unknown log format '{path.suffix}'; use one of {formats_text()}")
+    if suffix == ".mf4":
+        _require_asammdf()
     gen = _read_candump(path, report) if suffix == ".log" else _read_python_can(path, report)
     for msg in gen:
         report.frames += 1
@@ -106,7 +131,23 @@ def read_messages(path: str | Path, report: ReadReport | None = None) -> Iterato
 
 def _require_file(path: Path) -> None:
     if not path.is_file():
-        raise ConfigError(f"{path}: no such file; give a candump .log, .asc, .blf, .trc, .csv or .mcap file")
+        raise ConfigError(f"{path}: no such file; give a log file: {formats_text()}")
+
+
+def _require_asammdf() -> None:
+    import importlib.util
+
+    if importlib.util.find_spec("asammdf") is None:
+        raise ConfigError(MDF_HINT)
+
+
+def _open_text(path: Path):
+    """A candump log as text, gzip-compressed or not."""
+    if log_format(path)[1]:
+        import gzip
+
+        return gzip.open(path, "rt", encoding="ascii", errors="replace", newline="")
+    return path.open("r", encoding="ascii", errors="replace", newline="")
 
 
 def _frame_line(line: str, stripped: str, lineno: int, report: ReadReport) -> bool:
@@ -126,7 +167,7 @@ def _frame_line(line: str, stripped: str, lineno: int, report: ReadReport) -> bo
 
 def _read_candump(path: Path, report: ReadReport) -> Iterator[can.Message]:
     chunk: list[str] = []
-    with path.open("r", encoding="ascii", errors="replace", newline="") as fh:
+    with _open_text(path) as fh:
         for lineno, line in enumerate(fh, 1):
             stripped = line.strip()
             if not stripped:
@@ -146,7 +187,7 @@ def _read_candump_frames(path: Path, report: ReadReport) -> Iterator[Frame]:
     ``frame_from_message``, with the common line shape parsed without python-can (module doc)."""
     plain = CANDUMP_PLAIN.fullmatch
     fast = candump_frame
-    with path.open("r", encoding="ascii", errors="replace", newline="") as fh:
+    with _open_text(path) as fh:
         for lineno, line in enumerate(fh, 1):
             stripped = line.strip()
             if not stripped:

@@ -1,0 +1,87 @@
+"""`brakesense export`: a recording's frames through python-can's writers, and back through replay's readers
+(python-can's `can/io` habit: every format written, then read)."""
+
+import subprocess
+import sys
+
+import pytest
+
+from brakesense.replay.export import WRITABLE, export, messages
+from brakesense.replay.job import ReplayOptions, replay_file
+from brakesense.replay.readers import ReadReport, is_log, read_frames
+from brakesense.sim.traffic import write_candump
+from brakesense.vehicle import ConfigError
+from simcache import simulated, straight_brake
+
+RUN = straight_brake(speed_kph=50.0, noise=True, seed=5)
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rec")
+    write_candump([simulated(RUN)], d / "run.log")
+    s = replay_file(str(d / "run.log"), ReplayOptions(out_dir=str(d / "o")))
+    return next(p for p in map(__import__("pathlib").Path, s.outputs) if p.suffix == ".mcap")
+
+
+def _key(f):
+    return f.can_id, f.data, f.is_extended
+
+
+@pytest.mark.parametrize("suffix", [*WRITABLE, ".log.gz", ".asc.gz", ".csv.gz", ".trc.gz"])
+def test_every_format_written_reads_back_frame_for_frame(recording, tmp_path, suffix):
+    if suffix.startswith(".mf4"):
+        pytest.importorskip("asammdf")
+    out = tmp_path / f"drive{suffix}"
+    n = export(recording, out, ("rx", "tx"))
+    want = list(messages(recording))
+    assert n == len(want) > 1000 and is_log(out)
+    report = ReadReport(out)
+    got = list(read_frames(out, report))
+    assert not report.damaged and not report.skipped
+    assert [_key(f) for f in got] == [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in want]
+    t0 = want[0].timestamp
+    for f, m in zip(got[::97], want[::97]):
+        if suffix.startswith(".asc"):  # ASC stores time relative to the first frame
+            assert f.t_us * 1e-6 == pytest.approx(m.timestamp - t0, abs=2e-6)
+        else:
+            assert f.t_us * 1e-6 == pytest.approx(m.timestamp, abs=1e-4 if suffix.startswith(".trc") else 2e-6)
+
+
+def test_directions_and_channel_are_kept_where_the_format_has_them(recording, tmp_path):
+    import can
+
+    out = tmp_path / "d.asc"
+    export(recording, out)
+    msgs = list(can.LogReader(out))
+    rx = sum(1 for m in msgs if m.is_rx)
+    tx = sum(1 for m in msgs if not m.is_rx)
+    assert rx > 500 and tx > 100  # received sensor frames and brakesense's own estimate frames
+    tx_ids = {m.arbitration_id for m in msgs if not m.is_rx}
+    assert tx_ids <= set(range(0x3A0, 0x3B0))
+    assert n_only(recording, tmp_path, "tx") == tx
+
+
+def n_only(recording, tmp_path, kind):
+    return export(recording, tmp_path / f"only-{kind}.blf", (kind,))
+
+
+def test_export_errors_are_one_line(recording, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "brakesense.cli", "export", str(recording), "--to",
+                        str(tmp_path / "x.pcap")], capture_output=True, text=True)
+    assert r.returncode == 2 and "unknown output format '.pcap'" in r.stderr and "Traceback" not in r.stderr
+    with pytest.raises(ConfigError, match="does not exist; create it first"):
+        export(recording, tmp_path / "nope" / "x.blf")
+    not_mcap = tmp_path / "x.log"
+    not_mcap.write_text("(1.0) can0 123#00\n")
+    with pytest.raises(ConfigError, match="not an MCAP recording"):
+        export(not_mcap, tmp_path / "y.blf")
+    with pytest.raises(ConfigError, match=r"unknown output format '.gz'"):
+        export(recording, tmp_path / "y.blf.gz")
+
+
+def test_replay_reads_gzipped_logs_and_folders_of_them(recording, tmp_path):
+    out = tmp_path / "drive.log.gz"
+    export(recording, out, ("rx",))
+    s = replay_file(str(out), ReplayOptions(out_dir=str(tmp_path / "o"), mcap=False))
+    assert not s.error and s.frames_in > 1000
