@@ -41,7 +41,7 @@ def test_every_format_written_reads_back_frame_for_frame(recording, tmp_path, su
     assert not report.damaged and not report.skipped
     assert [_key(f) for f in got] == [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in want]
     t0 = want[0].timestamp
-    for f, m in zip(got[::97], want[::97]):
+    for f, m in zip(got[::97], want[::97], strict=True):
         if suffix.startswith(".asc"):  # ASC stores time relative to the first frame
             assert f.t_us * 1e-6 == pytest.approx(m.timestamp - t0, abs=2e-6)
         else:

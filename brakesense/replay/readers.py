@@ -32,7 +32,8 @@ log = logging.getLogger(__name__)
 
 SUFFIXES = (".log", ".asc", ".blf", ".trc", ".csv", ".db", ".mf4", ".mcap")
 GZIPPED = (".log", ".asc", ".trc", ".csv")  # the text formats also as FILE.SUFFIX.gz (python-can's habit)
-MDF_HINT = "reading and writing ASAM MDF4 (.mf4) needs asammdf: pip install 'brakesense[mdf]' (tools/setup.sh installs it)"
+MDF_HINT = ("reading and writing ASAM MDF4 (.mf4) needs asammdf: pip install 'brakesense[mdf]' (tools/setup.sh "
+            "installs it)")
 
 
 def log_format(path: str | Path) -> tuple[str, bool]:
