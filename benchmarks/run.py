@@ -454,7 +454,7 @@ class _Collect:
 
 def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     from brakesense.service.core import ServiceCore
-    from brakesense.service.recorder import McapRecorder, _File, _to_json, dumps_null, record_text
+    from brakesense.service.recorder import McapRecorder, _File, _to_json, dumps_null, record_bytes, record_text
 
     seconds = 20 if quick else 60
     cyc = {m: 1 for m in d.input_messages()}  # full traffic: every sensor frame every 1 ms
@@ -475,7 +475,13 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
         kinds[r[0]] = kinds.get(r[0], 0) + 1
     tick_recs = [r for r in recs if r[0] in ("in", "est")]
 
-    def sync_file():  # as replay (SyncRecorder) and the recorder thread write now
+    def sync_file_pb():  # the default since #17: frames, inputs and estimates as protobuf (records_pb)
+        fh = _File(tmp / "rec_pb.mcap", 64 * 1024, {"bench": "1"}, encoding="protobuf")
+        for r in recs:
+            fh.put(r)
+        fh.close()
+
+    def sync_file():  # JSON text ([record] encoding = "json")
         fh = _File(tmp / "rec_sync.mcap", 64 * 1024, {"bench": "1"})
         for r in recs:
             fh.write_text(*record_text(r))
@@ -535,6 +541,9 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     tj, _ = _timed(json_only)
     tx, _ = _timed(text_only)
     tf, _ = _timed(sync_file)
+    tp, _ = _timed(sync_file_pb)
+    t_tick_pb, _ = _timed(lambda: [record_bytes(r) for r in tick_recs])
+    size_pb = (tmp / "rec_pb.mcap").stat().st_size
     td, _ = _timed(sync_file_before)
     tw, _ = _timed(writer_only)
     tm, _ = _timed(mcap_lib_only)
@@ -588,6 +597,18 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     out()
     out(f"File: {size / 1e6:.2f} MB for {data_s:.0f} s = **{size / data_s / 1e3:.0f} kB per second of data** "
         f"({size / data_s * 3600 / 1e9:.2f} GB per hour); write throughput {size / tf / 1e6:.2f} MB/s of file.")
+    out()
+    out("Compact records (`[record] encoding = \"protobuf\"`, the default; `records_pb`: one `struct.pack` per "
+        "record of a fixed protobuf layout), the same records, same run:")
+    out()
+    out("| | JSON text | protobuf | protobuf / JSON |")
+    out("|---|---:|---:|---:|")
+    out(f"| file size [kB per second of data] | {size / data_s / 1e3:.0f} | {size_pb / data_s / 1e3:.0f} | "
+        f"{size_pb / size:.2f} |")
+    out(f"| `_File` write, records/s (x real time) | {n / tf:,.0f} ({n / tf / need:.1f}x) | {n / tp:,.0f} "
+        f"({n / tp / need:.1f}x) | {tf / tp:.2f}x faster |")
+    out(f"| per-tick `in` + `est` encoding [us per tick] | {t_tick_text / len(tick_recs) * 2e6:.1f} | "
+        f"{t_tick_pb / len(tick_recs) * 2e6:.1f} | {t_tick_text / t_tick_pb:.1f}x faster |")
     out()
     if not same or not identical:
         missed("Recording differs from json.dumps + mcap's Writer", f"texts identical: {same}, files identical: "

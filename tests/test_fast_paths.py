@@ -200,7 +200,7 @@ def test_mcap_frame_reader_equals_json_loads(tmp_path_factory, frames, odd):
     from brakesense.service.recorder import SyncRecorder
 
     path = tmp_path_factory.mktemp("mcap") / "f.mcap"
-    rec = SyncRecorder(path)
+    rec = SyncRecorder(path, encoding="json")  # the JSON reader's fast path (protobuf: tests/test_records_pb.py)
     for k, fr in enumerate(frames):
         rec.put(("rx", Frame(*fr)))
         if k % 7 == 3:

@@ -70,18 +70,42 @@ def value_problems(schema: dict, value, where: str) -> list[str]:
     return []
 
 
+def _protobuf_class(schema):
+    """The message class of a protobuf channel's schema, by google.protobuf from the FileDescriptorSet alone
+    (what Foxglove does with it)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    pool = descriptor_pool.DescriptorPool()
+    for f in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+        pool.Add(f)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+
+
 def check_recording(path: Path, first_data_ns: int | None = None) -> dict:
-    """Every Foxglove requirement above on one file; returns its attachments by name."""
+    """Every Foxglove requirement above on one file; returns its attachments by name. Protobuf channels: the
+    schema's FileDescriptorSet has the message it names, and every message parses with google.protobuf."""
     with path.open("rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
+        classes = {}
         for sch in summary.schemas.values():
+            if sch.encoding == "protobuf":
+                classes[sch.id] = _protobuf_class(sch)
+                continue
             assert sch.encoding == "jsonschema"
             assert not foxglove_schema_problems(json.loads(sch.data)), (sch.name, foxglove_schema_problems(
                 json.loads(sch.data)))
         problems = []
         n = 0
         for schema, channel, msg in reader.iter_messages():
+            if schema.id in classes:
+                assert channel.message_encoding == "protobuf"
+                m = classes[schema.id].FromString(msg.data)
+                assert m.t_us * 1000 == msg.log_time or channel.topic.startswith("/can/"), channel.topic
+                n += 1
+                if first_data_ns is not None:
+                    assert msg.log_time >= first_data_ns, (channel.topic, msg.log_time, first_data_ns)
+                continue
             doc = json.loads(msg.data)  # strict JSON: no NaN or Infinity tokens
             problems += value_problems(json.loads(schema.data), doc, channel.topic)[:3]
             if first_data_ns is not None:  # nothing stamped before the data (a diagnostic at 0 spans 1970 to now)

@@ -157,7 +157,7 @@ TOPIC = {"rx": "/can/rx", "tx": "/can/tx", "in": "/brakesense/inputs", "est": "/
 
 
 def _write(path: Path, recs) -> None:
-    rec = SyncRecorder(path, {"test": "1"})
+    rec = SyncRecorder(path, {"test": "1"}, encoding="json")  # these tests are about the JSON text encoding
     for r in recs:
         rec.put(r)
     rec.close()

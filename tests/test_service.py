@@ -340,7 +340,7 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
     assert len(files) == 1
     replayed = run_frames(read_frames(files[0]), cfg, ann=ConstantFriction(MU))
     assert [f for f in replayed if is_estimate(f)] == [f for f in sent if is_estimate(f)]
-    # 4) the recording has every channel, JSON with null for NaN, Foxglove-style schemas
+    # 4) the recording has every channel: frames, inputs and estimates as protobuf, the rest JSON
     from mcap.reader import make_reader
 
     with open(files[0], "rb") as fh:
@@ -348,23 +348,24 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
         summary = reader.get_summary()
         topics = {c.topic for c in summary.channels.values()}
         assert {"/can/rx", "/can/tx", "/brakesense/inputs", "/brakesense/estimate"} <= topics
-        assert all(s.encoding == "jsonschema" for s in summary.schemas.values())
+        enc = {summary.channels[cid].topic: summary.channels[cid].message_encoding for cid in summary.channels}
+        assert {enc[t] for t in ("/can/rx", "/can/tx", "/brakesense/inputs", "/brakesense/estimate")} == {"protobuf"}
+        assert {s.encoding for s in summary.schemas.values()} == {"jsonschema", "protobuf"}
         counts = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
     assert counts["/can/rx"] == len(frames)
     assert counts["/can/tx"] == len(sent) + 1
     n_ticks = svc.core.stats.ticks
     assert counts["/brakesense/estimate"] == counts["/brakesense/inputs"] == n_ticks
     est = [d for _, _, d in iter_messages(files[0], {"/brakesense/estimate"})]
-    assert est[0]["v0_mps"] is None and isinstance(est[-1]["mass_kg"], float)
+    assert np.isnan(est[0]["v0_mps"]) and isinstance(est[-1]["mass_kg"], float)  # protobuf keeps NaN as NaN
     assert {"state_name", "mu", "fx_N"} <= set(est[0])
     # 5) the recorded inputs, held values with their ages, give the recorded estimates offline, bit for bit
     inputs = read_inputs(files[0])
     assert len(inputs.t_s) == n_ticks and inputs.samples["omega_age_s"].max() > 0.005  # 10 ms frames held
     assert len(inputs.breaks) == 0
     off = run_offline(build_estimator(cfg_v, ann=ConstantFriction(MU)), inputs.samples)
-    for key in EST_KEYS:  # every recorded field (JSON has null for NaN and inf)
-        o = np.asarray(off[key], dtype=float)
-        np.testing.assert_array_equal(np.where(np.isfinite(o), o, np.nan),
+    for key in EST_KEYS:  # every recorded field, NaN and inf as they were (protobuf doubles)
+        np.testing.assert_array_equal(np.asarray(off[key], dtype=float),
                                       np.array([d[key] for d in est], dtype=float), err_msg=key)
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import struct
 from pathlib import Path
 
 from brakesense.replay.mcap_frames import iter_records
@@ -57,19 +58,20 @@ def messages(path: Path, kinds=("rx", "tx"), channel: str | None = None, report:
     """python-can Messages of a recording's frames, in data-time order."""
     import can
 
+    from brakesense.service.records_pb import decode_frame
     from brakesense.service.recorder import frame_from_json
 
     report = report if report is not None else ReadReport(path)
     chan = channel or _channel(path)
     wanted = {TOPICS[k]: k for k in kinds}
     rows = []
-    for topic, _t, data in iter_records(path, report):
+    for topic, _t, data, enc in iter_records(path, report, encodings=True):
         kind = wanted.get(topic)
         if kind is None:
             continue
         try:
-            f = frame_from_json(json.loads(data))
-        except (ValueError, KeyError, TypeError) as exc:
+            f = decode_frame(data) if enc == "protobuf" else frame_from_json(json.loads(data))
+        except (ValueError, KeyError, TypeError, struct.error) as exc:
             report.skipped += 1
             report.note(f"unreadable {topic} message: {exc}")
             continue

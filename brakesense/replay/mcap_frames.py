@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import logging
 import re
+import struct
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -16,6 +17,7 @@ import numpy as np
 
 from brakesense.service.frames import Advance, Frame
 from brakesense.service.recorder import FRAME_KEYS, FRAME_TEXT, frame_from_json
+from brakesense.service.records_pb import decode_frame
 
 log = logging.getLogger(__name__)
 
@@ -44,19 +46,24 @@ def _frame_pattern() -> re.Pattern:
 _FRAME_DOC = _frame_pattern()
 
 
-def iter_records(path: Path, report) -> Iterator[tuple[str, int, bytes]]:
-    """(topic, log_time_ns, data) of every complete message, in file order."""
+def iter_records(path: Path, report, encodings: bool = False) -> Iterator[tuple]:
+    """(topic, log_time_ns, data) of every complete message, in file order; ``encodings``: (topic, log_time_ns,
+    data, the channel's message encoding)."""
     from mcap.records import Channel, Message
     from mcap.stream_reader import StreamReader
 
-    channels: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}
     with path.open("rb") as fh:
         try:
             for rec in StreamReader(fh, record_size_limit=None).records:
                 if isinstance(rec, Channel):
-                    channels[rec.id] = rec.topic
+                    channels[rec.id] = (rec.topic, rec.message_encoding)
                 elif isinstance(rec, Message):
-                    yield channels.get(rec.channel_id, "?"), rec.log_time, rec.data
+                    topic, enc = channels.get(rec.channel_id, ("?", ""))
+                    if encodings:
+                        yield topic, rec.log_time, rec.data, enc
+                    else:
+                        yield topic, rec.log_time, rec.data
         except Exception as exc:  # the mcap reader raises several types on a cut or corrupt file
             report.damaged = True
             report.note(f"at byte {fh.tell()}: {type(exc).__name__}: {exc}")
@@ -65,8 +72,18 @@ def iter_records(path: Path, report) -> Iterator[tuple[str, int, bytes]]:
 def read_mcap_frames(path: Path, report) -> Iterator[Frame | Advance]:
     """The input the service saw: received frames and data-time advances (bus silence)."""
     plain = _FRAME_DOC.fullmatch
-    for topic, _t, data in iter_records(path, report):
+    for topic, _t, data, enc in iter_records(path, report, encodings=True):
         if topic not in (FRAME_TOPIC, TIME_TOPIC):
+            continue
+        if enc == "protobuf":  # a protobuf CanFrame (records_pb)
+            try:
+                f = decode_frame(data)
+            except (ValueError, struct.error) as exc:
+                report.skipped += 1
+                report.note(f"unreadable {topic} message: {exc}")
+                continue
+            report.frames += 1
+            yield f
             continue
         m = plain(data) if topic == FRAME_TOPIC else None
         if m is not None and not len(m[8]) & 1:  # an odd number of hex digits: json's path reports it

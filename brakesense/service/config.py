@@ -171,6 +171,7 @@ class RecordConfig:
     estimates: bool = True
     queue_size: int = 200_000
     retry_s: float = 5.0  # after a write error (disk full, directory gone): try a new file this often
+    encoding: str = "protobuf"  # frames, inputs and estimates as protobuf (records_pb); "json": as text
 
 
 @dataclass(frozen=True)
@@ -624,7 +625,10 @@ def _parse_output(t: dict, base_dir: Path | None, inputs: dict[str, InputSpec], 
 
 def _parse_record(t: dict, base_dir: Path | None, where: str) -> RecordConfig:
     _unknown(t, {"dir", "chunk_kib", "rotate_mib", "rotate_min", "keep_mib", "flush_ms", "raw", "inputs",
-                 "estimates", "queue_size", "retry_s"}, where)
+                 "estimates", "queue_size", "retry_s", "encoding"}, where)
+    enc = t.get("encoding", "protobuf")
+    if enc not in ("protobuf", "json"):
+        raise ConfigError(f"{where} encoding = {enc!r}: use \"protobuf\" (compact, Foxglove decodes it) or \"json\"")
     d = t.get("dir")
     d = _resolve(base_dir, _str(d, f"{where} dir")) if d is not None else None
     return RecordConfig(
@@ -639,4 +643,5 @@ def _parse_record(t: dict, base_dir: Path | None, where: str) -> RecordConfig:
         estimates=_bool(t.get("estimates", True), f"{where} estimates"),
         queue_size=_num(t.get("queue_size", 200_000), f"{where} queue_size", 1000, 10_000_000, integer=True),
         retry_s=_num(t.get("retry_s", 5.0), f"{where} retry_s", 0.05, 3600.0),
+        encoding=enc,
     )

@@ -1,8 +1,9 @@
 """MCAP recorder in a background thread: raw frames, decoded inputs, estimates, loop diagnostics.
 
 The loop hands plain tuples to :meth:`McapRecorder.put` (a ``deque.append``: no formatting, no I/O, no
-lock on the tick path); the recorder thread turns them into JSON messages (JSON-schema channels that
-Foxglove opens and plots) and writes them with zstd/lz4-compressed chunks of ``chunk_kib`` (64 KiB by
+lock on the tick path); the recorder thread encodes them (frames, inputs and estimates as compact protobuf
+messages, :mod:`.records_pb`, the default; ``[record] encoding = "json"``: JSON text; diagnostics, health and
+events always JSON: every channel one Foxglove opens and plots) and writes them with zstd/lz4-compressed chunks of ``chunk_kib`` (64 KiB by
 default). Every ``flush_ms`` (100 ms) the open chunk is closed and flushed to the OS, so a killed process
 loses at most about that much: the file then lacks its summary, but the stream reader (and
 :func:`read_frames`) recovers every complete chunk. Files rotate by size and age; :meth:`stop` drains the
@@ -206,6 +207,35 @@ def estimate_text(rec: tuple) -> str | None:
     return None if "(" in text else json_tokens(text)
 
 
+PB_MESSAGES = {"rx": "brakesense.pb.CanFrame", "tx": "brakesense.pb.CanFrame", "in": "brakesense.pb.Inputs",
+               "est": "brakesense.pb.Estimate"}  # the record kinds written as protobuf (records_pb)
+
+
+def record_bytes(rec: tuple) -> tuple[str, int, bytes]:
+    """(kind, data time in us, message bytes) of one record for a protobuf recording: frames, inputs and
+    estimates as protobuf (:mod:`.records_pb`), the rest (diagnostics, health, events, time) as JSON text."""
+    from brakesense.service import records_pb as pb
+
+    kind = rec[0]
+    if kind == "rx" or kind == "tx":
+        f = rec[1]
+        if f.__class__ is Frame:
+            return kind, f.t_us, pb.encode_frame(f)
+    elif kind == "in" and len(rec) == 15:
+        return kind, rec[1], pb.encode_inputs(rec)
+    elif kind == "est" and len(rec) == 19:
+        return kind, rec[1], pb.encode_estimate(rec)
+    kind, t_us, text = record_text(rec)
+    if kind in PB_MESSAGES:  # a record of another shape (a numpy value, an old tuple): no such message
+        raise ValueError(f"recorder: a {kind!r} record of {len(rec)} values has no protobuf layout")
+    return kind, t_us, text.encode()
+
+
+def _record_json_bytes(rec: tuple) -> tuple[str, int, bytes]:
+    kind, t_us, text = record_text(rec)
+    return kind, t_us, text.encode()
+
+
 def record_text(rec: tuple) -> tuple[str, int, str]:
     """(kind, data time in us, JSON text) of one recorder record: :func:`_to_json`'s document, non-finite
     values as null; the text encoders above where they apply, json.dumps otherwise."""
@@ -263,8 +293,9 @@ class _File:
     """One MCAP file being written."""
 
     def __init__(self, path: Path, chunk_size: int, metadata: dict[str, str], opener=None,
-                 attachments: tuple = ()) -> None:
+                 attachments: tuple = (), encoding: str = "json") -> None:
         self.path = path
+        self.encoding = encoding
         self.fh = path.open("wb") if opener is None else opener(path)
         try:
             self._start(chunk_size, metadata, attachments)
@@ -284,10 +315,22 @@ class _File:
         self.writer = ChunkedWriter(self.fh, chunk_size=chunk_size, compression=comp)
         self.writer.start(profile="", library="brakesense")
         self.channels: dict[str, int] = {}
+        binary = self.encoding == "protobuf"
+        fds = None
         for kind, (topic, schema) in CHANNELS.items():
+            if binary and kind in PB_MESSAGES:
+                if fds is None:
+                    from brakesense.service.records_pb import file_descriptor_set
+
+                    fds = file_descriptor_set()
+                sid = self.writer.register_schema(name=PB_MESSAGES[kind], encoding="protobuf", data=fds)
+                self.channels[kind] = self.writer.register_channel(topic=topic, message_encoding="protobuf",
+                                                                   schema_id=sid)
+                continue
             sid = self.writer.register_schema(name=schema["title"], encoding="jsonschema",
                                               data=json.dumps(schema).encode())
             self.channels[kind] = self.writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        self.encode = record_bytes if binary else _record_json_bytes
         if metadata:
             self.writer.add_metadata("brakesense", {k: str(v) for k, v in metadata.items()})
         for name, media_type, data in attachments:
@@ -298,10 +341,16 @@ class _File:
 
     def write_text(self, kind: str, t_us: int, text: str) -> None:
         """One message of JSON text (see :func:`record_text`) on the channel of record kind ``kind``."""
+        self.write(kind, t_us, text.encode())
+
+    def write(self, kind: str, t_us: int, data: bytes) -> None:
         ns = max(0, t_us) * 1000
         self.seq += 1
-        self.writer.add_message(self.channels[kind], log_time=ns, publish_time=ns, data=text.encode(),
-                                sequence=self.seq)
+        self.writer.add_message(self.channels[kind], log_time=ns, publish_time=ns, data=data, sequence=self.seq)
+
+    def put(self, rec: tuple) -> None:
+        """One recorder record, encoded as this file's channels are (protobuf or JSON)."""
+        self.write(*self.encode(rec))
 
     def size(self) -> int:
         return self.fh.tell()
@@ -404,7 +453,8 @@ class McapRecorder:
         while path.exists():  # a restart within the same second
             n += 1
             path = self.dir / f"{self.prefix}-{stamp}-{n:04d}.mcap"
-        self._file = _File(path, int(self.cfg.chunk_kib) * 1024, self.metadata, self.opener, self.attachments)
+        self._file = _File(path, int(self.cfg.chunk_kib) * 1024, self.metadata, self.opener, self.attachments,
+                           getattr(self.cfg, "encoding", "protobuf"))
         self.files.append(path)
         log.info("recording to %s", path)
         try:
@@ -483,8 +533,9 @@ class McapRecorder:
                 self._stop.wait(0.02)
                 continue
             try:
+                put = self._file.put
                 while q and n < 5000:
-                    self._file.write_text(*record_text(q.popleft()))
+                    put(q.popleft())
                     n += 1
                 self.written += n
                 now = time.monotonic()
@@ -521,22 +572,30 @@ class McapRecorder:
 
 # --- reading back ---------------------------------------------------------------------------------
 def iter_messages(path: str | Path, topics: set[str] | None = None):
-    """(topic, log_time_ns, decoded JSON) in file order; tolerant of a truncated file (killed writer)."""
+    """(topic, log_time_ns, document) in file order, the document as the JSON channel has it (a protobuf
+    record decoded to the same keys, NaN where JSON has null); tolerant of a truncated file (killed writer)."""
     from mcap.exceptions import McapError
-    from mcap.records import Channel, Message
+    from mcap.records import Channel, Message, Schema
     from mcap.stream_reader import StreamReader
 
-    channels: dict[int, str] = {}
+    from brakesense.service.records_pb import DECODERS
+
+    channels: dict[int, tuple[str, object]] = {}
+    schemas: dict[int, str] = {}
     with Path(path).open("rb") as fh:
         reader = StreamReader(fh, record_size_limit=None)
         try:
             for rec in reader.records:
-                if isinstance(rec, Channel):
-                    channels[rec.id] = rec.topic
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec.name
+                elif isinstance(rec, Channel):
+                    decode = DECODERS.get(schemas.get(rec.schema_id, "")) if rec.message_encoding == "protobuf" \
+                        else json.loads
+                    channels[rec.id] = (rec.topic, decode or json.loads)
                 elif isinstance(rec, Message):
-                    topic = channels.get(rec.channel_id)
+                    topic, decode = channels.get(rec.channel_id, (None, json.loads))
                     if topics is None or topic in topics:
-                        yield topic, rec.log_time, json.loads(rec.data)
+                        yield topic, rec.log_time, decode(rec.data)
         except (McapError, EOFError, ValueError, struct.error):
             return  # truncated: everything up to the last complete record was yielded
 
@@ -611,12 +670,12 @@ class SyncRecorder:
     state = RecorderState.RECORDING
 
     def __init__(self, path: str | Path, metadata: dict | None = None, chunk_size: int = 64 * 1024,
-                 attachments: tuple = ()) -> None:
+                 attachments: tuple = (), encoding: str = "protobuf") -> None:
         self.file = _File(Path(path), chunk_size, {k: str(v) for k, v in (metadata or {}).items()},
-                          attachments=attachments)
+                          attachments=attachments, encoding=encoding)
 
     def put(self, rec: tuple) -> None:
-        self.file.write_text(*record_text(rec))
+        self.file.put(rec)
 
     def close(self) -> None:
         self.file.close()
