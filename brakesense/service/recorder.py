@@ -3,8 +3,8 @@
 The loop hands plain tuples to :meth:`McapRecorder.put` (a ``deque.append``: no formatting, no I/O, no
 lock on the tick path); the recorder thread encodes them (frames, inputs and estimates as compact protobuf
 messages, :mod:`.records_pb`, the default; ``[record] encoding = "json"``: JSON text; diagnostics, health and
-events always JSON: every channel one Foxglove opens and plots) and writes them with zstd/lz4-compressed chunks of ``chunk_kib`` (64 KiB by
-default). Every ``flush_ms`` (100 ms) the open chunk is closed and flushed to the OS, so a killed process
+events always JSON: every channel one Foxglove opens and plots) and writes them with zstd/lz4-compressed
+chunks of ``chunk_kib`` (64 KiB by default). Every ``flush_ms`` (100 ms) the open chunk is closed and flushed to the OS, so a killed process
 loses at most about that much: the file then lacks its summary, but the stream reader (and
 :func:`read_frames`) recovers every complete chunk. Files rotate by size and age; :meth:`stop` drains the
 queue and finishes the file (summary, index) cleanly. When the queue is full, records are dropped and
