@@ -287,3 +287,25 @@ def test_truth_covering_part_of_a_run_is_said_and_only_that_part_is_scored(logs,
     assert short.accuracy["truth_coverage"] < 0.9 and full.accuracy["truth_coverage"] >= 0.99
     assert any("the ground truth covers" in w and "scored on the covered part only" in w for w in short.warnings)
     assert short.accuracy["truth_s"] == pytest.approx(3.0, abs=0.2)
+
+
+def test_a_report_without_truth_has_no_truth_labels_and_no_none_cells(logs, tmp_path, monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    titles = []
+    real_savefig = plt.Figure.savefig
+
+    def keep_titles(fig, *a, **kw):
+        titles.extend(ax.get_title() for ax in fig.axes)
+        titles.extend(t.get_text() for ax in fig.axes for t in (ax.get_legend().get_texts() if ax.get_legend() else ()))
+        return real_savefig(fig, *a, **kw)
+
+    monkeypatch.setattr(plt.Figure, "savefig", keep_titles)
+    s = replay_file(str(logs / "run.log"), ReplayOptions(out_dir=str(tmp_path / "o"), report_dir=str(tmp_path / "r")))
+    md = (tmp_path / "r" / "summary.md").read_text()
+    assert "None" not in md and not s.error
+    assert titles and not any("truth" in t for t in titles), titles
+    assert any("vehicle speed (log)" in t for t in titles)  # the log's own speed, without truth

@@ -75,7 +75,15 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySu
         recorder = SyncRecorder(mcap_path, {"source": str(src), "config": options.config, "tool": "brakesense replay"},
                                 attachments=dbc_attachments(cfg))
         summary.outputs.append(str(mcap_path))
-    core = ServiceCore(cfg, recorder=recorder)
+    seen: dict[str, list] = {"t_s": [], "vx_mps": [], "p_Pa": []}
+
+    def sample(t_us: int, s, _e) -> None:  # the log's own speed and pressure for the report, every 10 ms
+        if t_us % 10_000 < cfg.tick_ms * 1000:
+            seen["t_s"].append(t_us * 1e-6)
+            seen["vx_mps"].append(s.vx_mps)
+            seen["p_Pa"].append(s.brake_pressure_Pa)
+
+    core = ServiceCore(cfg, recorder=recorder, tick_sink=sample if options.report_dir is not None else None)
     out: list = []
     report = ReadReport(src)
     frames = read_frames(src, report)
@@ -126,7 +134,10 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySu
     if options.report_dir is not None:
         from brakesense.replay.report import write_report
 
-        summary.outputs += write_report(decoded, summary, truth, Path(options.report_dir))
+        import numpy as np
+
+        inputs = {k: np.asarray(v, dtype=float) for k, v in seen.items()}
+        summary.outputs += write_report(decoded, summary, truth, Path(options.report_dir), inputs)
     return summary
 
 

@@ -18,8 +18,19 @@ def _series(decoded: list, name: str, keys: list[str]) -> tuple[np.ndarray, dict
     return t, {k: np.array([d.values.get(k, np.nan) for d in rows], dtype=float) for k in keys}
 
 
-def write_report(decoded: list, summary, truth, out_dir: Path) -> list[str]:
-    """Writes overview.png and summary.md/json into ``out_dir``; returns the paths."""
+def _shade(ax, t: np.ndarray, on: np.ndarray) -> None:
+    """Shade where ``on`` (the braking phases the accuracy is scored on: BrakeActive in the estimate frames)."""
+    on = np.nan_to_num(on) > 0.5
+    if not len(t) or not on.any():
+        return
+    edges = np.flatnonzero(np.diff(np.r_[0, on.astype(int), 0]))
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
+        ax.axvspan(t[a], t[min(b, len(t) - 1)], color="0.85", zorder=0, lw=0)
+
+
+def write_report(decoded: list, summary, truth, out_dir: Path, inputs: dict | None = None) -> list[str]:
+    """Writes overview.png and summary.md/json into ``out_dir``; returns the paths. ``inputs``: the log's own
+    vehicle speed and master pressure (``t_s``, ``vx_mps``, ``p_Pa``), drawn where the file has them."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -28,29 +39,39 @@ def write_report(decoded: list, summary, truth, out_dir: Path) -> list[str]:
     out_dir.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(4, 1, figsize=(12, 12), sharex=True)
     t, v = _series(decoded, "BS_Mass", ["Mass", "MassValid", "BrakeActive", "V0"])
+    for a in ax:
+        _shade(a, t, v["BrakeActive"])
+    dashed = " (dashed: truth)" if truth is not None else ""
+    if inputs is not None and len(inputs.get("t_s", ())):
+        ax[0].plot(inputs["t_s"], inputs["vx_mps"] * 3.6, "b", lw=1, label="vehicle speed (log) [km/h]")
+        if np.isfinite(inputs["p_Pa"]).any():
+            ax[0].plot(inputs["t_s"], inputs["p_Pa"] / 1e5, "m", lw=0.8, label="master pressure (log) [bar]")
     if truth is not None:
-        ax[0].plot(truth.t_s, truth.truth["vx_mps"] * 3.6, "k", lw=1, label="speed (truth) [km/h]")
-        ax[0].plot(truth.t_s, truth.sensors["p_master_Pa"] / 1e5, "m", lw=0.8, label="master pressure [bar]")
-    ax[0].fill_between(t, 0, np.nan_to_num(v["BrakeActive"]) * 10, color="r", alpha=0.3, step="post",
-                       label="BrakeActive (x10)")
-    ax[0].set_title("speed and brake")
-    ax[0].legend(fontsize=8, loc="upper right")
-    tm, vm = _series(decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS])
+        ax[0].plot(truth.t_s, truth.truth["vx_mps"] * 3.6, "k--", lw=1, label="speed (truth) [km/h]")
+    ax[0].set_title("speed and brake (shaded: braking, BrakeActive)")
+    if ax[0].get_legend_handles_labels()[0]:
+        ax[0].legend(fontsize=8, loc="upper right")
+    tm, vm = _series(decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS] + [f"MuValid_{w}" for w in WHEELS])
     for i, w in enumerate(WHEELS):
-        ax[1].plot(tm, vm[f"Mu_{w}"], color=COLORS[i], lw=1, label=f"mu {w}")
+        mu = np.where(vm[f"MuValid_{w}"] > 0.5, vm[f"Mu_{w}"], np.nan)  # only what the frames claim valid
+        ax[1].plot(tm, mu, color=COLORS[i], lw=1, label=f"mu {w}")
         if truth is not None:
             ax[1].plot(truth.t_s, truth.truth["mu"][:, i], "--", color=COLORS[i], lw=0.8)
     ax[1].set_ylim(0, 1.1)
-    ax[1].set_title("road friction per wheel (dashed: truth)")
+    ax[1].set_title(f"road friction per wheel, valid estimates{dashed}")
     ax[1].legend(fontsize=8, ncol=4)
     tf, vf = _series(decoded, "BS_BrakeForce", [f"Fx_{w}" for w in WHEELS])
     for i, w in enumerate(WHEELS):
         ax[2].plot(tf, vf[f"Fx_{w}"] * 1e-3, color=COLORS[i], lw=1, label=f"Fx {w}")
-        if truth is not None:
-            ax[2].plot(truth.t_s, truth.truth["fx_N"][:, i] * 1e-3, "--", color=COLORS[i], lw=0.6)
-    ax[2].set_title("brake force per wheel [kN] (dashed: truth)")
+        if truth is not None:  # the brake force only: a drive force is not what is estimated
+            ax[2].plot(truth.t_s, np.minimum(truth.truth["fx_N"][:, i], 0.0) * 1e-3, "--", color=COLORS[i], lw=0.6)
+    ax[2].set_title(f"brake force per wheel [kN]{dashed}")
     ax[2].legend(fontsize=8, ncol=4)
-    ax[3].plot(t, v["Mass"], "b", lw=1, label="estimate")
+    measured = v["MassValid"] > 0.5
+    ax[3].plot(t, np.where(measured, v["Mass"], np.nan), "b", lw=1, label="estimate (from the struts)")
+    if (~measured).any():
+        ax[3].plot(t, np.where(measured, np.nan, v["Mass"]), color="0.5", ls=":", lw=1,
+                   label="nominal (not measured)")
     if truth is not None:
         ax[3].plot(truth.t_s, truth.truth["mass_kg"], "k--", lw=1, label="truth")
     ax[3].set_title("vehicle mass [kg]")
@@ -69,6 +90,10 @@ def write_report(decoded: list, summary, truth, out_dir: Path) -> list[str]:
     return [str(png), str(md), str(out_dir / "summary.json")]
 
 
+def _cell(v) -> str:
+    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else str(v)
+
+
 def summary_markdown(s) -> str:
     lines = [f"# Replay of {Path(s.path).name}", "",
              f"- {s.frames_in} frames in ({s.data_s} s of data) in {s.wall_s} s: {s.realtime_factor}x real time",
@@ -76,18 +101,21 @@ def summary_markdown(s) -> str:
              + ("; the file is damaged (read up to the damage)" if s.damaged else "")]
     e = s.estimates
     if e.get("mass_kg") is not None:
-        lines.append(f"- mass: {e['mass_kg']} kg")
+        lines.append(f"- mass: {e['mass_kg']} kg (measured from the struts)")
+    else:
+        lines.append("- mass: not measured (the frames carry the configured nominal mass)")
     lines += ["", "| wheel | mu mean | mu min | mu max | peak Fx [N] |", "|---|---|---|---|---|"]
     for w in WHEELS:
         d = e.get(w, {})
-        lines.append(f"| {w} | {d.get('mu_mean')} | {d.get('mu_min')} | {d.get('mu_max')} | {d.get('fx_peak_N')} |")
+        lines.append(f"| {w} | {_cell(d.get('mu_mean'))} | {_cell(d.get('mu_min'))} | {_cell(d.get('mu_max'))} | "
+                     f"{_cell(d.get('fx_peak_N'))} |")
     if s.accuracy:
         a = s.accuracy
         lines += ["", "Accuracy against the file's ground truth (braking phase):", ""]
         if "mass_error_pct" in a:
-            lines.append(f"- mass error {a['mass_error_pct']:+.2f} % (valid after {a.get('mass_valid_after_s')} s)")
+            lines.append(f"- mass error {a['mass_error_pct']:+.2f} % (valid after {_cell(a.get('mass_valid_after_s'))} s)")
         lines += ["", "| wheel | Fx correlation | Fx NRMSE | mu MAE |", "|---|---|---|---|"]
         for w in WHEELS:
             d = a.get("wheels", {}).get(w, {})
-            lines.append(f"| {w} | {d.get('fx_corr')} | {d.get('fx_nrmse')} | {d.get('mu_mae')} |")
+            lines.append(f"| {w} | {_cell(d.get('fx_corr'))} | {_cell(d.get('fx_nrmse'))} | {_cell(d.get('mu_mae'))} |")
     return "\n".join(lines) + "\n"
