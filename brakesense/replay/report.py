@@ -113,7 +113,8 @@ def summary_markdown(s) -> str:
         a = s.accuracy
         lines += ["", "Accuracy against the file's ground truth (braking phase):", ""]
         if "mass_error_pct" in a:
-            lines.append(f"- mass error {a['mass_error_pct']:+.2f} % (valid after {_cell(a.get('mass_valid_after_s'))} s)")
+            after = _cell(a.get("mass_valid_after_s"))
+            lines.append(f"- mass error {a['mass_error_pct']:+.2f} % (valid after {after} s)")
         lines += ["", "| wheel | Fx correlation | Fx NRMSE | mu MAE |", "|---|---|---|---|"]
         for w in WHEELS:
             d = a.get("wheels", {}).get(w, {})
