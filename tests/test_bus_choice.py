@@ -85,8 +85,9 @@ def test_python_can_flags_parse_and_go_to_the_bus():
 def test_can_table_keys_for_the_bus(no_python_can_config):
     cfg = _cfg({"bitrate": 500000, "fd": True, "data_bitrate": 2000000, "bus_kwargs": {"sjw": 2}})
     assert dict(cfg.bus_kwargs) == {"bitrate": 500000, "fd": True, "data_bitrate": 2000000, "sjw": 2}
-    assert not cfg.bus_named  # the shipped configuration leaves the interface to python-can's configuration
-    assert _cfg({"interface": "virtual"}).bus_named
+    assert not cfg.interface_named and not cfg.channel_named  # the shipped configuration leaves the bus to python-can
+    c = _cfg({"channel": "vcan3"})
+    assert c.channel_named and not c.interface_named  # python-can's CAN_INTERFACE may still name the interface
     with pytest.raises(ConfigError, match=r"\[can\] fd must be true or false"):
         _cfg({"fd": "yes"})
     with pytest.raises(ConfigError, match=r"\[can\] bus_kwargs must be a table"):
@@ -110,3 +111,24 @@ def test_a_kernel_without_socketcan_is_said_in_words(monkeypatch):
 def test_the_shipped_configuration_still_loads_with_its_defaults(no_python_can_config):
     cfg = load_config()
     assert (cfg.interface, cfg.channel) == ("socketcan", "can0")
+
+
+def test_a_broken_python_can_configuration_is_one_line(no_python_can_config, tmp_path):
+    (tmp_path / ".canrc").write_text("interface = virtual\n")  # no [default] section header
+    with pytest.raises(ConfigError, match=r"python-can's configuration .* is not usable: MissingSectionHeaderError"):
+        choose_bus(None, None, None, None)
+
+
+def test_the_rate_checks_frame_period_comes_from_the_dbc(no_python_can_config):
+    from brakesense.service.core import estimator_config
+
+    assert estimator_config(load_config()).signal_checks.frame_period_s == pytest.approx(0.01)  # ACU, SAS: 10 ms
+    with pytest.raises(ConfigError, match="unknown key 'frame_period_s'"):
+        _cfg_with_checks({"frame_period_s": 0.05})
+
+
+def _cfg_with_checks(checks):
+    path = resolve_config_path(DEFAULT_CONFIG)
+    data = tomllib.loads(path.read_text())
+    data.setdefault("estimator", {})["checks"] = checks
+    return config_from_dict(data, str(path), path.parent)

@@ -852,10 +852,8 @@ def test_catch_up_skips_cycles_but_the_alive_counter_stays_plus_one_per_transmis
 
 
 def test_a_node_repeating_our_frames_later_is_foreign_not_our_echo(cfg, frames):
-    """The echo rule takes back the bytes of a frame brakesense sent only within ECHO_WINDOW_S and only once:
-    a node that replays brakesense's recent frames later is another node on its IDs (fail silent)."""
-    from brakesense.service import live as live_mod
-
+    """The echo rule takes back the bytes of a frame brakesense sent only once: a node that replays brakesense's
+    frames after their echo came back is another node on its IDs (fail silent)."""
     bus = FakeBus(msgs_of(frames[:1500]), echo="rx")
     svc = LiveService(cfg, bus=bus, ann=ConstantFriction(MU), wall_clock_stamps=False, apply_filters=False)
     th = start(svc)
@@ -864,7 +862,6 @@ def test_a_node_repeating_our_frames_later_is_foreign_not_our_echo(cfg, frames):
         echoes = svc.own_echoes
         assert echoes > 300 and svc.core.stats.foreign_frames == 0  # the immediate loop-backs are echoes
         last_mu = next(m for m in reversed(bus.sent) if m.arbitration_id == 0x3A1)
-        time.sleep(live_mod.ECHO_WINDOW_S + 0.1)
         bus.rx.append(can.Message(timestamp=last_mu.timestamp, arbitration_id=0x3A1, is_extended_id=False,
                                   data=bytes(last_mu.data), is_rx=True))  # the bytes brakesense sent, later
         wait_until(lambda: svc.received == 1501)

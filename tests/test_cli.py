@@ -104,3 +104,31 @@ def test_replay_csv_keeps_the_microseconds_of_epoch_stamped_logs(tmp_path):
         t = [float(r["t_s"]) for r in csv.DictReader(fh)]
     assert len(t) > 50 and len(set(t)) == len(t)  # one row per output instant, each its own time
     assert 0.009 < min(b - a for a, b in zip(t, t[1:])) and t[0] > 1.7e9
+
+
+def test_progress_is_a_bar_only_on_a_terminal_and_plain_lines_in_a_log(monkeypatch, caplog):
+    import logging
+
+    from brakesense import progress
+
+    monkeypatch.setattr(progress, "LINE_EVERY_S", 0.0)
+    caplog.set_level(logging.INFO, logger="brakesense.progress")
+    b = progress.bar(total=4, desc="simulate", unit="step")  # pytest's stderr is not a terminal
+    assert isinstance(b, progress._Lines)
+    for _ in range(4):
+        b.update(1)
+    b.close()
+    lines = [r.getMessage() for r in caplog.records]
+    assert any("simulate: 2/4 step (50 %)" in m for m in lines) and any("done, 4 step" in m for m in lines)
+    assert all("\r" not in m for m in lines)
+    assert list(progress.bar(range(3), enabled=False)) == [0, 1, 2]
+
+
+def test_simulate_into_a_redirected_log_writes_no_bar(tmp_path):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "brakesense.cli", "simulate", "fig12_mass_1780", "--out",
+                        str(tmp_path / "x.csv")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "\r" not in r.stderr and "it/s" not in r.stderr and "step/s" not in r.stderr

@@ -122,12 +122,19 @@ def _layout_paths(node) -> list[str]:
 
 
 def test_the_shipped_layout_plots_fields_the_channels_have():
+    """In both encodings: the JSON Schemas (live, JSON recordings) and the protobuf messages (recordings)."""
+    from brakesense.service.records_pb import MESSAGES
+    from brakesense.service.recorder import PB_MESSAGES
+
     paths = _layout_paths(json.loads(LAYOUT.read_text()))
     schemas = {topic: schema for topic, schema in CHANNELS.values()}
+    pb_fields = {CHANNELS[k][0]: {name for name, _ in MESSAGES[m.rpartition(".")[2]]} for k, m in PB_MESSAGES.items()}
     assert len(paths) >= 15
     for p in paths:
         topic, _, field = p.partition(".")
         assert topic in schemas and _schema_has(schemas[topic], field), p
+        if topic in pb_fields:
+            assert re.match(r"[A-Za-z_]\w*", field)[0] in pb_fields[topic], p
 
 
 def test_the_shipped_layout_is_what_the_tool_writes():

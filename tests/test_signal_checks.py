@@ -169,10 +169,45 @@ def test_estimator_a_vehicle_fault_invalidates_every_wheel_and_a_wheel_fault_tha
     for _ in range(300):
         v -= 6.0 * DT
         e = est.step(_sample(v))
-    mass = e.mass_kg
     e = est.step(_sample(v + 5.0))  # the vehicle speed 5 m/s up in a tick
     assert e.input_faults & InputFault.VEHICLE_SPEED_RATE
-    assert not e.fx_valid.any() and not e.mu_valid.any() and e.mass_kg == mass
+    assert not e.fx_valid.any() and not e.mu_valid.any()
+
+
+def test_a_parked_car_holds_its_mass_through_a_fault():
+    """At standstill the mass is read from the struts; while a vehicle-speed fault is latched (a speed jumping
+    0 <-> 2.5 m/s from one tick to the next) the deflections of a heavier car must not reach it."""
+    est = Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.8))
+    defl = np.asarray(P.s0_m) * 1.1
+
+    def parked(vx=0.0, d=defl):
+        return SensorSample(vx, 0.0, 0.0, 0.0, 0.0, np.full(4, vx / R), False, 0.0, np.asarray(d))
+
+    for _ in range(1500):
+        e = est.step(parked())
+    assert e.mass_valid and e.input_faults == 0
+    held = e.mass_kg
+    for k in range(1, 400):
+        e = est.step(parked(vx=2.5 * (k % 2), d=defl * 1.6))
+        assert e.input_faults & InputFault.VEHICLE_SPEED_RATE, k
+    assert e.mass_kg == pytest.approx(held, rel=0.002)  # 1.6x the deflection would read far heavier
+    for _ in range(3000):  # the same heavier deflections with a plausible (still) speed: now they count
+        e = est.step(parked(d=defl * 1.6))
+    assert e.mass_kg > held * 1.1
+
+
+def test_a_fault_clears_after_its_clean_time_also_across_invalid_ticks():
+    est = Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.8))
+    v = 25.0
+    for _ in range(100):
+        e = est.step(_sample(v, a=0.0))
+    e = est.step(_sample(v + 5.0, a=0.0))
+    assert e.input_faults & InputFault.VEHICLE_SPEED_RATE
+    bad = SensorSample(math.nan, 0.0, 0.0, 0.0, 0.0, np.full(4, v / R), True, 80 * BAR)
+    for _ in range(int(SignalCheckConfig().clean_s / DT) + 5):  # the inputs unknown for longer than the clean time
+        est.step(bad)
+    e = est.step(_sample(v + 5.0, a=0.0))
+    assert e.input_faults == 0  # cleared while the inputs were away
 
 
 def _shipped_with(checks: dict | None, drop_switch: bool = False):

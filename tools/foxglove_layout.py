@@ -37,7 +37,8 @@ def layout() -> fl.Layout:
                per_wheel("fz_N", "wheel load Fz [N]"))
     right = col(one(f"{EST}.mass_kg", "mass", "mass [kg]"),
                 fl.StateTransitionsPanel(title="mode and faults", config=fl.StateTransitionsConfig(paths=[
-                    fl.StateTransitionsSeries(value=f"{EST}.state_name", label="estimator mode",
+                    # state: an enum in the protobuf records (Foxglove shows the mode names), the number in JSON
+                    fl.StateTransitionsSeries(value=f"{EST}.state", label="estimator mode",
                                               timestamp_method="logTime"),
                     fl.StateTransitionsSeries(value=f"{EST}.input_faults", label="input faults (bits)",
                                               timestamp_method="logTime"),

@@ -443,6 +443,7 @@ class Estimator:
         self._restart_filters()
         if self.checks is not None:
             self.checks.forget()
+            self.checks.idle(int(n_ticks))
 
     # --- the tick --------------------------------------------------------------------------------
     def step(self, sample: SensorSample, t_s: float | None = None) -> Estimate:
@@ -738,6 +739,7 @@ class Estimator:
         self._restart_filters()  # from the bus values when the inputs return
         if self.checks is not None:
             self.checks.forget()  # the returning values are a new baseline, not a jump
+            self.checks.idle(1)  # and this tick counts towards a fault's clean time
         self.input_faults = e.input_faults = 0  # the state says it: INVALID_INPUT
         e.state = Mode.INVALID_INPUT
         e.window_ready = False

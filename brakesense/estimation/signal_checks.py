@@ -38,16 +38,19 @@ disagreements):
   wrong vehicle speed drifts from the integral at the car's deceleration.
 * **wheel speeds against the vehicle speed**, not braking: the median circumferential wheel speed (corrected
   for a curve as the wheel plausibility does) more than ``2 m/s + 0.15 V`` from ``V``.
-* **lateral acceleration against yaw rate x speed**: both low-passed over 0.1 s, ``|a_y - r V| > 3 m/s^2 +
-  0.3 |a_y|`` for 0.5 s (the side-slip rate makes up the difference only briefly).
+* **lateral acceleration against yaw rate x speed** (above 3 m/s and ``|r V| <= 1.2 g``: beyond that the car
+  slides and the side-slip rate makes up the difference): both low-passed over 0.1 s, ``|a_y - r V| > 4 m/s^2 +
+  0.5 |a_y|`` for 0.5 s.
 * **brake switch against pressure** (only where the car sends both, ``SignalCheckConfig.brake_switch``):
   pressure above 10 bar with the switch off for 0.3 s. The brake is then applied by pressure but the switch,
   a hard-wired safety signal, says not: one of them is wrong.
 
 Dependencies: a wheel's own rate makes that wheel invalid (the other wheels carry on); any other failure makes
-every wheel's friction and force invalid (these inputs enter every wheel's slip, load or friction window), no
-new friction window is taken and the mass holds. All of it is float comparisons on Python floats, no
-allocation, no clock: the checks run on data time like the rest of the estimator.
+every wheel's friction and force invalid on the failing tick (these inputs enter every wheel's slip, load or
+friction window), no new friction window is taken, and the mass holds from the next tick (the mass filter runs
+first in a tick; one 1 ms sample of a 40 ms filter). Ticks without usable inputs (INVALID_INPUT) and ticks
+skipped over an outage count towards the clean time. All of it is float comparisons on Python floats, no
+clock: the checks run on data time like the rest of the estimator.
 """
 
 from __future__ import annotations
@@ -262,6 +265,13 @@ class SignalChecks:
         self._ay_f = NAN
         self._ryaw_f = NAN
 
+    def idle(self, n_ticks: int) -> None:
+        """``n_ticks`` passed without a check (inputs unknown, an outage): they count towards the clean time."""
+        for latch in (*self._wheel_latch, *self._rate_latch, self._speed_accel, self._wheels_speed, self._lat,
+                      self._switch):
+            latch.run = 0
+            latch.since = min(latch.clean, latch.since + n_ticks)
+
     def reset(self) -> None:
         self.forget()
         for latch in (*self._wheel_latch, *self._rate_latch, self._speed_accel, self._wheels_speed, self._lat,
@@ -327,9 +337,13 @@ class SignalChecks:
         far = False
         if not braking:
             vbar = 0.25 * (v_wx[0] + v_wx[1] + v_wx[2] + v_wx[3])
-            a = sorted((r * omega[0] - (v_wx[0] - vbar), r * omega[1] - (v_wx[1] - vbar),
-                        r * omega[2] - (v_wx[2] - vbar), r * omega[3] - (v_wx[3] - vbar)))
-            dv = 0.5 * (a[1] + a[2]) - vx
+            a0 = r * omega[0] - (v_wx[0] - vbar)
+            a1 = r * omega[1] - (v_wx[1] - vbar)
+            a2 = r * omega[2] - (v_wx[2] - vbar)
+            a3 = r * omega[3] - (v_wx[3] - vbar)
+            lo = min(a0, a1, a2, a3)
+            hi = max(a0, a1, a2, a3)
+            dv = 0.5 * (a0 + a1 + a2 + a3 - lo - hi) - vx  # the median of four, without a list
             far = (dv if dv > 0.0 else -dv) > cfg.wheels_speed_tol_mps + cfg.wheels_speed_tol_rel * vx
         if self._wheels_speed.update(far):
             faults |= _WHEELS_VS_SPEED

@@ -78,9 +78,9 @@ def replay_many(files: list[Path], options: ReplayOptions, jobs: int, report_dir
 def _progress(futures, enabled: bool):
     if not enabled:
         return futures
-    from tqdm import tqdm
+    from brakesense.progress import bar
 
-    return tqdm(futures, unit="file", desc="replay")
+    return bar(futures, unit="file", desc="replay")
 
 
 def _reports(results: list[ReplaySummary], report_dir: Path) -> None:
@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     for d in cfg.degradations:  # as serve says them
         log.warning("degraded: %s", d)
     options = ReplayOptions(config=args.config, out_dir=str(args.out), mcap=not args.no_mcap, csv=not args.no_csv,
-                            report_dir=str(args.report) if args.report else None, progress=sys.stderr.isatty())
+                            report_dir=str(args.report) if args.report else None, progress=True)
     results = replay_many(files, options, args.jobs, args.report)
     total_frames = sum(r.frames_in for r in results)
     if args.json:

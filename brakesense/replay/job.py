@@ -17,7 +17,7 @@ from collections.abc import Generator, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from brakesense.replay.readers import ReadReport, read_frames
+from brakesense.replay.readers import ReadReport, formats_text, read_frames
 from brakesense.service.codec import EXT_FLAG
 from brakesense.vehicle import WHEELS
 
@@ -146,11 +146,18 @@ def _verdict(summary: ReplaySummary, core, cfg, report: ReadReport, src: Path) -
     agg = core.agg
     dec = agg.decoder
     if report.frames == 0:
-        why = ("nothing readable in it: not a candump .log, .asc, .blf, .trc, .csv or MCAP recording, or damaged "
-               "from the start" if report.damaged or report.skipped else "it is empty")
+        why = (f"nothing readable in it: not a log ({formats_text()}), or damaged from the start"
+               if report.damaged or report.skipped else "it is empty")
         summary.error = f"{src.name}: no CAN frames ({why}); check the file"
         return
     keys = {name: dec.by_name[spec.message] for name, spec in cfg.inputs.items()}
+    errs = dec.errors
+    bad = errs["dlc"] + errs["range"] + errs["nan"] + errs["fd"] + errs["e2e"]
+    kinds = ", ".join(f"{k} {errs[k]}" for k in ("range", "nan", "dlc", "fd", "e2e") if errs[k])
+    if dec.decoded == 0 and bad:
+        summary.error = (f"{src.name}: every one of its {bad} input frames was dropped as bad ({kinds}): check "
+                         f"the DBC's signal ranges, the configuration's [inputs] range / check_range and [e2e]")
+        return
     if dec.decoded == 0:
         wanted = sorted({(mc.frame_id, mc.name) for mc in keys.values()})
         seen = _ids_in(src)
@@ -161,14 +168,11 @@ def _verdict(summary: ReplaySummary, core, cfg, report: ReadReport, src: Path) -
             "configuration of the car that recorded it: --config FILE (see `brakesense calibrate`)")
         return
     never = [f"{name} ({mc.name})" for name, mc in keys.items()
-             if agg.last_rx.get(mc.frame_id | (EXT_FLAG if mc.is_extended else 0)) is None]
+             if (mc.frame_id | (EXT_FLAG if mc.is_extended else 0)) not in agg.ever_rx]
     if never:
         summary.warnings.append("inputs never received: " + ", ".join(never) + ": their estimates are invalid "
                                 "throughout (check the configuration's [inputs] against the log)")
-    errs = dec.errors
-    bad = errs["dlc"] + errs["range"] + errs["nan"] + errs["fd"]
     if bad > 0.05 * (bad + dec.decoded):
-        kinds = ", ".join(f"{k} {errs[k]}" for k in ("range", "nan", "dlc", "fd") if errs[k])
         summary.warnings.append(f"{bad} of {bad + dec.decoded} input frames dropped as bad ({kinds}): check the DBC's "
                                 f"signal ranges or the configuration's [inputs] range / check_range")
     # damage: the reader has said where it starts and how much was read (one warning, printable)
@@ -217,11 +221,12 @@ def _feed(core, items: Iterable, out: list, recorder) -> tuple[int | None, int |
 
 
 def _progress(items: Generator, enabled: bool, name: str):
-    """``items``, wrapped in a tqdm progress bar when enabled; either way iterable and with ``close()``."""
+    """``items`` with progress when enabled (a bar on a terminal, plain lines elsewhere); either way iterable and
+    with ``close()``."""
     if enabled:
-        from tqdm import tqdm
+        from brakesense.progress import bar
 
-        return tqdm(items, unit="frame", desc=name, mininterval=0.5, unit_scale=True)
+        return bar(items, unit="frame", desc=name)
     return items
 
 

@@ -39,16 +39,18 @@ def python_can_defaults() -> dict:
     interface)."""
     import can
 
-    # load_config raises when no source names an interface: ask the sources first
-    named = can.util.load_environment_config().get("interface") or can.util.load_file_config().get("interface")
-    if not named:
-        return {}
     try:
-        found = can.util.load_config()
-    except Exception as exc:  # noqa: BLE001 - python-can's own error for a bad entry in its config files
+        # load_config raises when no source names an interface: ask the sources first
+        named = can.util.load_environment_config().get("interface") or can.util.load_file_config().get("interface")
+        if not named:
+            return {}
+        found = {k: v for k, v in can.util.load_config().items() if v is not None}
+        if "bitrate" in found:
+            found["bitrate"] = int(found["bitrate"])
+    except Exception as exc:  # noqa: BLE001 - python-can's errors for a bad file or entry (configparser's, ValueError)
         raise ConfigError(f"python-can's configuration (CAN_INTERFACE, ~/.canrc, /etc/can.conf) is not usable: "
-                          f"{exc}; fix it or give --interface") from None
-    return {k: v for k, v in found.items() if v is not None}
+                          f"{type(exc).__name__}: {exc}; fix it or give --interface") from None
+    return found
 
 
 def choose_bus(cli_interface: str | None, cli_channel: str | None, toml_interface: str | None,
@@ -70,7 +72,7 @@ def choose_bus(cli_interface: str | None, cli_channel: str | None, toml_interfac
             iface = pc["interface"]
             chan = chan or pc.get("channel")
             if "bitrate" in pc and "bitrate" not in kw:
-                kw["bitrate"] = int(pc["bitrate"])
+                kw["bitrate"] = pc["bitrate"]
             source = "python-can configuration"
     return BusChoice(iface or DEFAULT_INTERFACE, str(chan or DEFAULT_CHANNEL), tuple(sorted(kw.items())), source)
 

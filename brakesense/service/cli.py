@@ -53,9 +53,8 @@ def build_service(args, *, bus=None, ann=None, wall_clock_stamps: bool = True):
 
     cfg = load_config(args.config)
     changes = {}
-    named = cfg.bus_named
-    choice = choose_bus(args.interface, args.channel, cfg.interface if named else None,
-                        cfg.channel if named else None, {**dict(cfg.bus_kwargs), **cli_bus_kwargs(args)})
+    choice = choose_bus(args.interface, args.channel, cfg.interface if cfg.interface_named else None,
+                        cfg.channel if cfg.channel_named else None, {**dict(cfg.bus_kwargs), **cli_bus_kwargs(args)})
     changes.update(interface=choice.interface, channel=choice.channel, bus_kwargs=choice.kwargs)
     log.debug("CAN bus %s:%s (from the %s)", choice.interface, choice.channel, choice.source)
     if args.friction_model:

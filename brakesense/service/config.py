@@ -129,6 +129,7 @@ class InputSpec:
     check_range: bool = True
     on_values: tuple[float, ...] | None = None  # brake_switch: values meaning pressed (None: non-zero)
     unit: str = ""
+    cycle_ms: float | None = None  # the message's DBC cycle time (GenMsgCycleTime), None where it has none
 
 
 @dataclass(frozen=True)
@@ -186,7 +187,8 @@ class ServiceConfig:
     record: RecordConfig = field(default_factory=RecordConfig)
     interface: str = "socketcan"
     channel: str = "can0"
-    bus_named: bool = False  # [can] names the interface or channel (else python-can's configuration may)
+    interface_named: bool = False  # [can] names the interface (else python-can's configuration may)
+    channel_named: bool = False  # [can] names the channel
     bus_kwargs: tuple[tuple[str, object], ...] = ()  # for can.Bus: bitrate, fd, data_bitrate, [can.bus_kwargs]
     tick_ms: int = 1
     stale_factor: float = 3.0
@@ -359,7 +361,7 @@ def config_from_dict(data: dict, source: str = "<config>", base_dir: Path | None
     cfg = ServiceConfig(source=source, vehicle=vehicle, vehicle_ref=vref, dbc_path=dbc_path, inputs=inputs,
                         nominal_mass_kg=nominal, output=output, record=record, interface=interface, channel=channel,
                         tick_ms=tick_ms, stale_factor=stale_factor, silence_timeout_ms=silence_ms, late_ms=late_ms,
-                        bus_named="interface" in can or "channel" in can, bus_kwargs=bus_kwargs,
+                        interface_named="interface" in can, channel_named="channel" in can, bus_kwargs=bus_kwargs,
                         friction_model=fm, tire_map=tm, brake_pressure_threshold_Pa=thr * BAR, mu_prior=mu_prior, method=method,
                         degradations=tuple(degradations), signal_checks=checks, e2e=e2e)
     return cfg.with_(**overrides) if overrides else cfg
@@ -370,7 +372,7 @@ def _parse_checks(table: dict, source: str) -> tuple[tuple[str, float | bool], .
     names), validated here so that a bad value fails at load, not at the first tick."""
     from brakesense.estimation.signal_checks import SignalCheckConfig
 
-    names = {f.name for f in fields(SignalCheckConfig)} - {"brake_switch"}
+    names = {f.name for f in fields(SignalCheckConfig)} - {"brake_switch", "frame_period_s"}  # from the inputs
     _unknown(table, names, f"{source} [estimator.checks]")
     where = f"{source}: [estimator.checks]"
     items = []
@@ -531,7 +533,8 @@ def _parse_input(name: str, spec, db, vehicle: VehicleParams, stale_factor: floa
         if not (isinstance(on_values, list) and on_values and all(isinstance(v, (int, float)) for v in on_values)):
             raise ConfigError(f"{where} on_values must be a list of numbers, e.g. [1], got {on_values!r}")
         on_values = tuple(float(v) for v in on_values)
-    return InputSpec(name, mname, tuple(sigs), scale, bias, timeout, rng, check, on_values, unit)
+    return InputSpec(name, mname, tuple(sigs), scale, bias, timeout, rng, check, on_values, unit,
+                     float(msg.cycle_time) if msg.cycle_time else None)
 
 
 def _si_unit(dim: str) -> str:

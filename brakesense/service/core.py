@@ -102,9 +102,13 @@ class _E2ECheck:
             lay = signal_layout(msg.get_signal_by_name(spec.counter), msg.length, check_range=False)
             self.counter_at = lay
         self.modulo = spec.counter_max + 1
+        self.failures = 0
+        self.restart()
+
+    def restart(self) -> None:
+        """Data time restarted: the counter resynchronises on the next frame, nothing stays blocked."""
         self.last: int | None = None
         self.blocked_until = -(1 << 62)
-        self.failures = 0
 
     def _counter(self, data: bytes) -> int:
         lay = self.counter_at  # pos: the LSB in the payload read as one integer of the signal's byte order
@@ -185,6 +189,7 @@ class InputAggregator:
         # missing-frame detection: the DBC cycle time per input message (0: not cyclic, not checked)
         self.cycle_us = {k: int(round((mc.cycle_time_ms or 0) * 1000)) for k, (mc, _, _) in self.routes.items()}
         self.last_rx: dict[int, int | None] = {k: None for k in self.routes}
+        self.ever_rx: set[int] = set()  # input messages seen at least once (decodable), whatever came after
         self.missed = 0
         self.r_eff = cfg.vehicle.r_eff_m
         self.stale_groups = [(1 << bit, [SLOT[k] for k in names if self.configured[SLOT[k]]])
@@ -202,9 +207,12 @@ class InputAggregator:
         return self.decoder.errors
 
     def reset_gaps(self) -> None:
-        """Data time restarted (a jump): the next frame of each message starts a new gap count."""
+        """Data time restarted (a jump): the next frame of each message starts a new gap count and a new E2E
+        counter sequence."""
         for k in self.last_rx:
             self.last_rx[k] = None
+        for chk, _slots in self.e2e.values():
+            chk.restart()
 
     def apply(self, f: Frame) -> bool:
         """Decode one frame into the inputs; False when it was dropped or not an input frame."""
@@ -231,7 +239,17 @@ class InputAggregator:
             self.decoder.errors[("dlc", "range", "nan")[r - 1]] += 1
             return False
         t = f.t_us
-        if self.e2e and key in self.e2e:
+        last = self.last_rx[key]
+        if last is None or t > last:  # gaps between the decodable frames of a message: frames that never came
+            cyc = self.cycle_us[key]
+            if last is not None and cyc:
+                gap = t - last
+                if gap > cyc + (cyc >> 1):  # more than 1.5 cycles: (gap / cycle - 1) frames missing
+                    self.missed += (gap + (cyc >> 1)) // cyc - 1
+            elif last is None:
+                self.ever_rx.add(key)
+            self.last_rx[key] = t
+        if self.e2e and key in self.e2e:  # it arrived (no gap), but its contents are not to be used
             chk, slots = self.e2e[key]
             r_e2e = chk.check(f.data, t)
             if r_e2e:
@@ -241,14 +259,6 @@ class InputAggregator:
                     self.until[i] = -(1 << 62)
                 return False
         self.decoder.decoded += 1
-        last = self.last_rx[key]
-        if last is None or t > last:  # gaps between the good frames of a message: frames that never came
-            cyc = self.cycle_us[key]
-            if last is not None and cyc:
-                gap = t - last
-                if gap > cyc + (cyc >> 1):  # more than 1.5 cycles: (gap / cycle - 1) frames missing
-                    self.missed += (gap + (cyc >> 1)) // cyc - 1
-            self.last_rx[key] = t
         values = self.values
         until = self.until
         stamp = self.stamp
@@ -362,8 +372,9 @@ def estimator_config(cfg: ServiceConfig):
               mu_prior=cfg.mu_prior)
     base = EstimatorConfig.paper(**kw) if cfg.method == "paper" else EstimatorConfig(**kw)
     # the switch is checked against the pressure only where the car sends both
-    periods = [cfg.inputs[n].timeout_ms / cfg.stale_factor * 1e-3 for n in ("ax", "ay", "yaw_rate", "swa")
-               if n in cfg.inputs]
+    # the rate checks without sample times (IMU, steering) count a change over at most one frame period
+    periods = [cfg.inputs[n].cycle_ms * 1e-3 for n in ("ax", "yaw_rate", "swa")
+               if n in cfg.inputs and cfg.inputs[n].cycle_ms]
     checks = replace(base.signal_checks, **dict(cfg.signal_checks),
                      brake_switch="brake_switch" in cfg.inputs and "brake_pressure" in cfg.inputs,
                      frame_period_s=max(periods, default=base.signal_checks.frame_period_s))

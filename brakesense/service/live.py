@@ -47,7 +47,9 @@ log = logging.getLogger("brakesense.serve")
 
 MAX_BURST = 2  # frames of one ID sent per batch (a catch-up after a stall sends the newest only)
 DRAIN_MAX = 1_000_000  # frames read from a failed interface's queue before closing it (a kernel queue holds less)
-ECHO_WINDOW_S = 0.1  # a looped-back copy of a sent frame arrives within this (udp_multicast: < 1 ms)
+# an echo matches one of the last frames sent on its ID, each once: 2.56 s of sending at the 10 ms cycle, so a loop
+# that reads its echoes late (behind a backlog) still knows them
+ECHO_FRAMES = 256
 _GONE = {errno.ENODEV, errno.ENXIO, errno.EBADF, errno.ENETDOWN}
 _STALE_GROUPS = ("wheels", "vx", "imu", "steering", "brake", "suspension")
 
@@ -118,9 +120,8 @@ class LiveService:
         self.backlog_drained = 0  # frames still queued when the link failed, read and processed before closing
         self._last_rx_wall: float | None = None  # monotonic time of the last frame taken
         self._last_rx_t = 0  # its data time [us]
-        # (payload, monotonic send time) of the last frames sent per ID: an echo is one of them coming back
-        # within ECHO_WINDOW_S, each taken once
-        self._recent_tx: dict[tuple[int, bool], deque] = {k: deque(maxlen=8) for k in self.allowed_tx}
+        # the payloads of the last ECHO_FRAMES frames sent per ID: an echo is one of them coming back, each once
+        self._recent_tx: dict[tuple[int, bool], deque] = {k: deque(maxlen=ECHO_FRAMES) for k in self.allowed_tx}
         sink = self._event
         where = f"{cfg.interface}:{cfg.channel}"
         self.tx_episode = Episode("tx_failed", f"sending on {where} fails", sink=sink)
@@ -193,10 +194,7 @@ class LiveService:
         self.stop_event.set()
 
     def _event(self, d: dict) -> None:
-        rec = self.recorder
-        if rec is not None:
-            nt = self.core.next_tick
-            rec.put(("event", (nt - 1) * self.core.tick_us if nt is not None else 0, d))
+        self.core._event(d)  # on data time; before the first frame, recorded with it
 
     def _check_time_base(self, f: Frame) -> None:
         """Frames stamped with something other than the wall clock (a log replayed with its own time stamps
@@ -247,7 +245,7 @@ class LiveService:
             if core.tx_blocked:
                 core.tx_blocked = False
                 self.tx_episode.clear()
-            self._recent_tx[key].append((f.data, time.monotonic()))
+            self._recent_tx[key].append(f.data)
             if rec is not None:
                 rec.put(("tx", f))
             if cb is not None:
@@ -274,33 +272,35 @@ class LiveService:
 
     # --- receiving ------------------------------------------------------------------------------------
     def _own_echo(self, msg, f: Frame) -> bool:
-        """A frame on one of our output IDs that we sent ourselves: the bytes of a frame sent within
-        ``ECHO_WINDOW_S`` coming back (udp_multicast loops datagrams back), each sent frame matched once. The same
-        bytes later, or twice, are another node repeating brakesense's frames: foreign, like any other frame on
-        these IDs. ``is_rx`` is no evidence: python-can's SocketCAN sets it False for every frame created on this
-        host (MSG_DONTROUTE), another process's included, and the bus is opened without
-        ``receive_own_messages``, so the kernel never hands brakesense its own frames back there."""
+        """A frame on one of our output IDs that we sent ourselves: the bytes of one of the last ``ECHO_FRAMES``
+        frames sent on that ID coming back (udp_multicast loops datagrams back), each sent frame matched once.
+        The window counts transmissions, not seconds: a loop behind the bus reads its echoes late, behind the
+        backlog. The same bytes again, or older ones, are another node repeating brakesense's frames: foreign,
+        like any other frame on these IDs. ``is_rx`` is no evidence: python-can's SocketCAN sets it False for
+        every frame created on this host (MSG_DONTROUTE), another process's included, and the bus is opened
+        without ``receive_own_messages``, so the kernel never hands brakesense its own frames back there."""
         key = (f.can_id, f.is_extended)
         if key not in self.allowed_tx:
             return False
         recent = self._recent_tx[key]
-        now = time.monotonic()
-        for i, (data, t_sent) in enumerate(recent):
-            if data == f.data and now - t_sent <= ECHO_WINDOW_S:
-                del recent[i]
-                return True
-        return False
+        try:
+            recent.remove(f.data)  # the oldest equal payload: taken once
+        except ValueError:
+            return False
+        return True
 
     def _rx_failed(self, exc: BaseException, consecutive: int, out: list) -> float:
         """A receive error: report, mark the link down, maybe reopen; returns how long to back off. Before the
         bus is closed, the frames still queued for it are read and processed (a service that lags behind the
         bus has a backlog there, which closing would throw away)."""
         self.rx_errors += 1
+        closing = self.bus_factory is not None and (consecutive >= 3 or _errno(exc) in _GONE)
+        if closing:
+            self._drain(out)  # the backlog is data from before the failure: processed with the link still up
         self.core.link_down = True
         self.rx_episode.hit(str(exc) or type(exc).__name__)
         delay = min(self.backoff0 * (2.0 ** min(consecutive - 1, 16)), self.backoff_max)
-        if self.bus_factory is not None and (consecutive >= 3 or _errno(exc) in _GONE):
-            self._drain(out)
+        if closing:
             self._close_bus()
         return delay
 

@@ -198,9 +198,8 @@ def run(args: argparse.Namespace) -> int:
     from brakesense.service.config import load_config
 
     cfg = load_config(args.config)
-    named = cfg.bus_named
-    choice = choose_bus(args.interface, args.channel, cfg.interface if named else None,
-                        cfg.channel if named else None, {**dict(cfg.bus_kwargs), **cli_bus_kwargs(args)})
+    choice = choose_bus(args.interface, args.channel, cfg.interface if cfg.interface_named else None,
+                        cfg.channel if cfg.channel_named else None, {**dict(cfg.bus_kwargs), **cli_bus_kwargs(args)})
     interface, channel = choice.interface, choice.channel
     state = MonitorState(cfg)
     mask = 0x1FFFFFFF if cfg.output.extended_ids else 0x7FF

@@ -591,13 +591,23 @@ def iter_messages(path: str | Path, topics: set[str] | None = None):
                 elif isinstance(rec, Channel):
                     decode = DECODERS.get(schemas.get(rec.schema_id, "")) if rec.message_encoding == "protobuf" \
                         else json.loads
-                    channels[rec.id] = (rec.topic, decode or json.loads)
+                    channels[rec.id] = (rec.topic, decode or _undecodable)
                 elif isinstance(rec, Message):
                     topic, decode = channels.get(rec.channel_id, (None, json.loads))
                     if topics is None or topic in topics:
-                        yield topic, rec.log_time, decode(rec.data)
+                        try:
+                            doc = decode(rec.data)
+                        except (ValueError, struct.error) as exc:  # one bad message, not the end of the file
+                            log.warning("%s: unreadable %s message at %d ns skipped (%s)", path, topic,
+                                        rec.log_time, exc)
+                            continue
+                        yield topic, rec.log_time, doc
         except (McapError, EOFError, ValueError, struct.error):
             return  # truncated: everything up to the last complete record was yielded
+
+
+def _undecodable(data: bytes):
+    raise ValueError("a protobuf schema this reader does not know")
 
 
 def read_frames(path: str | Path):

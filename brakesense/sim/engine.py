@@ -278,6 +278,10 @@ class _Batch:
             halted_at = np.where(newly, t, halted_at)
             t_end = np.minimum(t_end, halted_at + self.stop_after)
             bar.update(1)
+        if bar.total and bar.n < bar.total:  # the runs stopped early (standing still after braking): done all the same
+            bar.total = bar.n
+            if hasattr(bar, "refresh"):
+                bar.refresh()
         bar.close()
         return self._results(rec, k + 1, t_end)
 
@@ -358,14 +362,6 @@ class _Recorder:
 
 
 def _progress(total: int, enabled: bool):
-    if enabled:
-        from tqdm import tqdm
+    from brakesense.progress import bar
 
-        return tqdm(total=total, unit="step", desc="simulate", mininterval=0.5)
-
-    class _Null:
-        def update(self, _n: int) -> None: ...
-
-        def close(self) -> None: ...
-
-    return _Null()
+    return bar(total=total, unit="step", desc="simulate", enabled=enabled)

@@ -242,9 +242,9 @@ def windows_from_recordings(recs: Iterable[Recording], config: EstimatorConfig |
     recs = list(recs)
     it = recs
     if progress:
-        from tqdm import tqdm
+        from brakesense.progress import bar
 
-        it = tqdm(recs, desc="features", unit="run", mininterval=0.5)
+        it = bar(recs, desc="features", unit="run")
     parts = []
     for i, rec in enumerate(it):
         w = extract_labelled_windows(rec, config, tire_map=tire_map)
