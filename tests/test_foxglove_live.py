@@ -155,3 +155,44 @@ def test_foxglove_address(spec, expect):
 def test_a_bad_foxglove_address_is_one_line():
     with pytest.raises(ConfigError, match=r"give \[HOST:\]PORT"):
         parse_address("localhost")
+
+
+def test_replay_streams_a_log_to_a_foxglove_client_at_its_speed(tmp_path):
+    from brakesense.replay.cli import add_arguments, run
+    from brakesense.sim.traffic import write_candump
+
+    log = tmp_path / "run.log"
+    write_candump([simulated(straight_brake(speed_kph=50.0))], log)
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    args = p.parse_args([str(log), "--out", str(tmp_path / "o"), "--foxglove", "127.0.0.1:0", "--speed", "4"])
+    result: dict = {}
+    from brakesense.service import foxglove_live
+
+    started = threading.Event()
+    real_init = foxglove_live.FoxgloveLive.__init__
+
+    def spy_init(self, *a, **kw):
+        real_init(self, *a, **kw)
+        result["port"] = self.port
+        started.set()
+
+    foxglove_live.FoxgloveLive.__init__ = spy_init
+    try:
+        th = threading.Thread(target=lambda: result.update(rc=run(args)), daemon=True)
+        t0 = time.monotonic()
+        th.start()
+        assert started.wait(30)
+        got = asyncio.run(_subscribe_and_read(result["port"], ["/brakesense/estimate"], want=20))
+        th.join(120)
+    finally:
+        foxglove_live.FoxgloveLive.__init__ = real_init
+    assert result["rc"] == 0
+    est = [d for _, d in got["messages"]["/brakesense/estimate"]]
+    assert len(est) >= 20 and all("fx_N" in d for d in est)
+    from brakesense.replay.readers import read_frames
+
+    ts = [f.t_us for f in read_frames(log)]
+    data_s = (ts[-1] - ts[0]) * 1e-6
+    took = time.monotonic() - t0
+    assert data_s / 4 * 0.9 <= took < data_s / 4 + 30, (took, data_s)  # paced at 4x: not as fast as it can

@@ -34,7 +34,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-csv", action="store_true", help="do not write the estimates CSV")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel files (default: all cores)")
     p.add_argument("--to", metavar="INTERFACE:CHANNEL", help="play the frames onto a bus in real time instead")
-    p.add_argument("--speed", type=float, default=1.0, help="playback speed factor with --to (default 1.0)")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="playback speed factor with --to or --foxglove (default 1.0: real time)")
+    p.add_argument("--foxglove", metavar="[HOST:]PORT",
+                   help="stream the estimates, inputs and health to Foxglove while replaying at --speed (one file; "
+                        "e.g. 8765; needs the foxglove extra)")
 
 
 def expand_inputs(inputs: list[Path]) -> list[Path]:
@@ -101,6 +105,8 @@ def run(args: argparse.Namespace) -> int:
     from brakesense.service.config import load_config
 
     cfg = load_config(args.config)  # a bad configuration is one clear error before any job starts
+    if getattr(args, "foxglove", None):
+        return _foxglove(files, args, cfg)
     for d in cfg.degradations:  # as serve says them
         log.warning("degraded: %s", d)
     options = ReplayOptions(config=args.config, out_dir=str(args.out), mcap=not args.no_mcap, csv=not args.no_csv,
@@ -128,6 +134,29 @@ def run(args: argparse.Namespace) -> int:
             log.error("%d of %d files gave nothing to estimate from", sum(1 for r in results if r.error),
                       len(results))
     return 1 if any(r.error for r in results) else 0
+
+
+def _foxglove(files: list[Path], args, cfg) -> int:
+    """One file through the same pipeline, paced at ``--speed`` and streamed live to Foxglove."""
+    from brakesense.service.foxglove_live import FoxgloveLive, parse_address
+
+    if len(files) != 1:
+        raise ConfigError(f"--foxglove replays one file at a time (got {len(files)}); give one log")
+    if args.speed <= 0:
+        raise ConfigError(f"--speed {args.speed}: must be > 0")
+    host, port = parse_address(args.foxglove)
+    live = FoxgloveLive(host, port, every_ms=cfg.output.cycle_ms, tick_us=cfg.tick_ms * 1000)
+    try:
+        options = ReplayOptions(config=args.config, out_dir=str(args.out), mcap=not args.no_mcap,
+                                csv=not args.no_csv, progress=True)
+        r = replay_file(str(files[0]), options, live=live, speed=args.speed)
+    finally:
+        live.stop()
+    if r.error:
+        log.error("%s", r.error)
+        return 1
+    log.info("%s: %.1f s of data streamed to Foxglove at %gx", files[0].name, r.data_s, args.speed)
+    return 0
 
 
 def _play(files: list[Path], spec: str, speed: float) -> int:

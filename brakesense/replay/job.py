@@ -56,8 +56,11 @@ class ReplaySummary:
         return asdict(self)
 
 
-def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySummary:
-    """Replay one file through the service core; never raises for a damaged file (see the summary)."""
+def replay_file(path: str, options: ReplayOptions = ReplayOptions(), live=None, speed: float | None = None
+                ) -> ReplaySummary:
+    """Replay one file through the service core; never raises for a damaged file (see the summary). ``live``: a
+    :class:`~brakesense.service.foxglove_live.FoxgloveLive` fed the ticks, the frames paced to data time at
+    ``speed`` (x real time)."""
     from brakesense.service.config import load_config
     from brakesense.service.core import ServiceCore
 
@@ -86,7 +89,10 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySu
     core = ServiceCore(cfg, recorder=recorder, tick_sink=sample if options.report_dir is not None else None)
     out: list = []
     report = ReadReport(src)
-    frames = read_frames(src, report)
+    frames = reader = read_frames(src, report)
+    if live is not None:
+        live.attach(core)  # (the report's sampler, if any, gives way to it)
+        frames = _paced(frames, speed or 1.0)
     items = _progress(frames, options.progress, src.name)
     wall0 = time.perf_counter()
     try:
@@ -94,7 +100,8 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions()) -> ReplaySu
     finally:
         if items is not frames:
             items.close()  # the progress bar (it does not close what it wraps)
-        frames.close()  # the reader's generator: its file is closed now, also after an error
+        frames.close()
+        reader.close()  # the reader's generator: its file is closed now, also after an error
         if recorder is not None:
             recorder.close()
     summary.wall_s = round(time.perf_counter() - wall0, 3)
@@ -218,6 +225,18 @@ def _feed(core, items: Iterable, out: list, recorder) -> tuple[int | None, int |
             for f in out[n:]:
                 put(("tx", f))
     return first.t_us, last.t_us
+
+
+def _paced(items, speed: float):
+    """``items`` no faster than their data time at ``speed`` x real time (a viewer follows it live)."""
+    t0 = first = None
+    for x in items:
+        if first is None:
+            first, t0 = x.t_us, time.monotonic()
+        wait = (x.t_us - first) * 1e-6 / speed - (time.monotonic() - t0)
+        if wait > 0:
+            time.sleep(wait)
+        yield x
 
 
 def _progress(items: Generator, enabled: bool, name: str):
