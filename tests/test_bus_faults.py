@@ -946,3 +946,49 @@ def test_a_long_advance_skips_ticks_and_keeps_the_estimator_state(cfg, frames):
     core.process(frames[0]._replace(t_us=t_end + int((2 * MAX_GAP_S + 30.0) * 1e6)), out)
     assert core.stats.time_jumps == 1  # a frame that far ahead: a log concatenation, the estimator starts over
     assert not est.mass.state.valid
+
+
+def test_overload_sheds_the_per_tick_records_first_and_says_so(cfg, frames, caplog):
+    """Issue #17: a loop behind the bus drops recording detail first: while it is more than 20 ms behind, no
+    input or estimate records are made (frames are still recorded, estimates and output frames go on), BS_Status
+    says RecorderState DROPPING, the diagnostics count the shed ticks and one log line covers the episode."""
+    from brakesense.service.core import ServiceCore
+    from brakesense.service.outputs import OutputDecoder
+
+    class Rec:
+        state = RecorderState.RECORDING
+        dropped = 0
+
+        def __init__(self):
+            self.recs = []
+
+        def put(self, r):
+            self.recs.append(r)
+
+    caplog.set_level(logging.INFO, logger="brakesense")
+    behind = {"us": 0}
+    rec = Rec()
+    core = ServiceCore(cfg, estimator=Estimator(cfg.vehicle, ann=ConstantFriction(MU)), recorder=rec,
+                       clock_us=lambda: current["t"] + behind["us"])
+    current = {"t": 0}
+    out: list = []
+    t_mid0, t_mid1 = frames[len(frames) // 3].t_us, frames[2 * len(frames) // 3].t_us
+    for f in frames:
+        current["t"] = f.t_us
+        behind["us"] = 200_000 if t_mid0 <= f.t_us < t_mid1 else 0  # 200 ms behind in the middle third
+        core.process(f, out)
+    ticks_in = [r[1] for r in rec.recs if r[0] == "in"]
+    rx = [r for r in rec.recs if r[0] == "rx"]
+    assert len(rx) == len(frames)  # every received frame recorded
+    gap = [t for t in ticks_in if t_mid0 + 20_000 < t < t_mid1 - 20_000]
+    assert not gap and ticks_in[-1] > t_mid1  # shed in the middle, recorded again after
+    assert core.stats.shed_ticks > 0.9 * (t_mid1 - t_mid0) / 1000
+    dec = OutputDecoder(cfg)
+    status = [d for d in map(dec.decode, out) if d is not None and d.name == "BS_Status"]
+    states = {d.values["RecorderState"] for d in status if t_mid0 + 50_000 < d.t_us < t_mid1}
+    assert states == {RecorderState.DROPPING}
+    n_est = sum(1 for d in map(dec.decode, out) if d is not None and d.name == "BS_BrakeForce")
+    assert n_est >= (frames[-1].t_us - frames[0].t_us) / 10_000 - 2  # estimate frames every 10 ms throughout
+    starts = [r for r in caplog.records if "per-tick input and estimate records shed" in r.getMessage()
+              and "episode" in r.getMessage()]
+    assert len(starts) == 1

@@ -71,6 +71,8 @@ from brakesense.vehicle import ConfigError
 log = logging.getLogger("brakesense.serve")
 NAN = math.nan
 MAX_GAP_S = 5.0  # a forward jump of data time beyond this restarts the tick grid and resets the estimator
+SHED_LAG_US = 20_000  # live: this far behind the bus, the per-tick records are shed (recording detail first)
+RESUME_LAG_US = 5_000  # and recorded again once the loop is this close
 MAX_BACK_S = 0.1  # a frame stamped this much before the current tick: the clock stepped back, restart the grid
 SLOT = {name: i for i, name in enumerate(INPUT_NAMES)}
 _VX, _AX, _AY, _YAW, _SWA = (SLOT[k] for k in ("vx", "ax", "ay", "yaw_rate", "swa"))
@@ -354,7 +356,8 @@ class CoreStats:
     outputs: int = 0
     outputs_held: int = 0  # output frames not produced while transmission was held (foreign frames on our IDs)
     foreign_frames: int = 0  # frames on brakesense's output IDs that another node sent
-    ticks_skipped: int = 0  # data time that passed in one Advance beyond MAX_GAP_S (an outage): not run, state kept
+    ticks_skipped: int = 0
+    shed_ticks: int = 0  # live: ticks whose input and estimate records were shed while the loop was behind  # data time that passed in one Advance beyond MAX_GAP_S (an outage): not run, state kept
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -499,6 +502,9 @@ class ServiceCore:
         self.last_foreign_us = -FOREVER_US
         self.foreign_ids: dict[int, int] = {}  # CAN ID -> foreign frames seen
         self._early_events: list[dict] = []
+        self.shedding = False  # live: behind the bus by SHED_LAG_US: the per-tick records are not recorded
+        self.shed_episode = Episode("overload", "behind the bus: per-tick input and estimate records shed (frames, "
+                                    "estimates and outputs go on)", sink=self._event)
         self.foreign = Episode("foreign_tx", "another node sends on brakesense's output IDs", sink=self._event)
         self.bus_episode = Episode("bus_error", "CAN bus error state", sink=self._event)
         # inputs no car produces (signal_checks): logged once per episode, checked every status cycle
@@ -563,6 +569,7 @@ class ServiceCore:
                     lag = clock() - f.t_us
                     if lag > st.lag_max_us:
                         st.lag_max_us = lag
+                    self._shed(lag)
                     h = st.lag_hist
                     for b, edge in enumerate(_LAG_EDGES_US):
                         if lag < edge:
@@ -657,8 +664,11 @@ class ServiceCore:
         stc = self.status_ticks
         enc = self.enc
         rec = self.recorder
-        rec_in = self._rec_inputs
-        rec_est = self._rec_est
+        shed = self.shedding
+        rec_in = self._rec_inputs and not shed
+        rec_est = self._rec_est and not shed
+        if shed and (self._rec_inputs or self._rec_est):
+            self.stats.shed_ticks += end - n
         st = self.stats
         plaus = self._plaus
         sink = self.tick_sink
@@ -716,9 +726,21 @@ class ServiceCore:
         if self.recorder is not None:
             self.recorder.put(("health", t, self.health(t)))
 
+    def _shed(self, lag_us: int) -> None:
+        """Overload sheds before it lags: recording detail first (issue #17), never frames or estimates."""
+        if self.shedding:
+            if lag_us < RESUME_LAG_US:
+                self.shedding = False
+                self.shed_episode.clear()
+        elif lag_us > SHED_LAG_US and (self._rec_inputs or self._rec_est):
+            self.shedding = True
+            self.shed_episode.hit(f"{lag_us / 1000:.0f} ms behind")
+
     def _recorder_state(self) -> int:
         rec = self.recorder
-        return rec.state if rec is not None else RecorderState.OFF
+        if rec is None:
+            return RecorderState.OFF
+        return RecorderState.DROPPING if self.shedding and rec.state == RecorderState.RECORDING else rec.state
 
     def _update_state(self, t: int) -> int:
         """ServiceState at data time ``t``: FAULT (bus-off, interface down, sending fails; also before the first
@@ -779,6 +801,7 @@ class ServiceCore:
             "tx_held": t is not None and t < self.tx_hold_until, "outputs_held": self.stats.outputs_held,
             "tx_errors": self.tx_errors, "tx_blocked": self.tx_blocked, "link_down": self.link_down,
             "late_ticks": self.stats.late_ticks, "time_jumps": self.stats.time_jumps,
+            "shed_ticks": self.stats.shed_ticks, "shedding": self.shedding,
         }
 
     def stopping_frame(self) -> Frame | None:
