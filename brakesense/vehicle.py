@@ -206,7 +206,7 @@ def empty_static_deflections(p: VehicleParams) -> np.ndarray:
     The sprung body is a rigid plate on four springs: heave, pitch and roll balance gravity. The empty
     sprung CG sits where the whole-car CG is at the origin once the unsprung masses are counted.
     """
-    from brakesense.sim.vehicle_model import static_spring_deflections  # sim owns the body model
+    from brakesense.sprung_body import static_spring_deflections  # the body statics need VehicleParams
 
     return static_spring_deflections(p, payload_kg=0.0, payload_xyz_m=(0.0, 0.0, 0.0))
 

@@ -5,7 +5,7 @@ import pytest
 
 from brakesense.sim.engine import simulate
 from brakesense.sim.scenario import SCENARIO_DIR, load_scenario, scenario_runs
-from brakesense.sim.vehicle_model import static_spring_deflections
+from brakesense.sprung_body import static_spring_deflections
 from brakesense.vehicle import G, ConfigError, empty_static_deflections, load_vehicle
 from simcache import straight_brake
 

@@ -2,7 +2,7 @@
 
 Model per run (see docs in README "The simulator"):
 - planar body: longitudinal, lateral and yaw motion; aerodynamic drag;
-- sprung mass on four spring/damper struts: heave, pitch and roll (vehicle_model.py), so every corner's
+- sprung mass on four spring/damper struts: heave, pitch and roll (brakesense/sprung_body.py), so every corner's
   strut deflection responds to load, load transfer and payload; unsprung masses carry their own transfer;
 - four wheels: spin dynamics (inertia, effective radius), brake torque = gain * wheel-cylinder pressure with
   a first-order hydraulic lag, drive torque from a speed controller (4 driven wheels, torque and power
@@ -28,7 +28,7 @@ import numpy as np
 
 from brakesense.sim.scenario import RunSpec
 from brakesense.sim.sensors import apply_sensor_model
-from brakesense.sim.vehicle_model import corner_matrix, sprung_body, static_ride
+from brakesense.sprung_body import corner_matrix, sprung_body, static_ride
 from brakesense.tire import Pac2002Tire
 from brakesense.vehicle import BAR, G, VehicleParams
 

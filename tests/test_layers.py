@@ -1,0 +1,53 @@
+"""The layers the architecture wants, kept by a test (issue #20): types and units -> estimation core ->
+service (core, I/O) -> applications. Every import counts, module-level and in-function (an in-function import
+is still a dependency; it only defers the cost). What the daemon must never load is checked too."""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent / "brakesense"
+TYPES = {"vehicle", "tire", "filekind", "sprung_body"}  # parameters, units, errors, file kinds, body statics
+ALLOWED = {
+    # package (or module) -> the brakesense packages it may import besides itself
+    "vehicle": TYPES, "tire": TYPES, "filekind": TYPES, "sprung_body": TYPES,
+    "estimation": TYPES,  # the pure core: no I/O, no service, no simulator
+    "service": TYPES | {"estimation"},  # service core and its I/O (bus, codec, recorder, outputs, Foxglove)
+}
+APPLICATIONS_IN_SERVICE = {"brakesense.service.demo": "the demo drives the simulator's car through the service"}
+
+
+def _imports(path: Path) -> set[str]:
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.add(node.module)
+        elif isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+    return {n.split(".")[1] for n in out if n.startswith("brakesense.") and n.count(".") >= 1}
+
+
+def _modules():
+    for p in sorted(ROOT.rglob("*.py")):
+        rel = p.relative_to(ROOT.parent).with_suffix("")
+        yield ".".join(rel.parts), p
+
+
+@pytest.mark.parametrize("module, path", [m for m in _modules() if m[0].split(".")[1] in ALLOWED
+                                          and m[0] not in APPLICATIONS_IN_SERVICE])
+def test_each_layer_imports_only_the_layers_below_it(module, path):
+    own = module.split(".")[1]  # a package, or a top-level module
+    bad = _imports(path) - ALLOWED[own] - {own}
+    assert not bad, f"{module} imports brakesense.{', brakesense.'.join(sorted(bad))}: a lower layer must not"
+
+
+def test_the_daemon_does_not_load_training_or_plotting():
+    """What `serve` imports: no torch, onnx, matplotlib, the simulator, training or the evaluation."""
+    code = ("import sys, brakesense.service.cli, brakesense.service.live, brakesense.service.core;"
+            "bad = [m for m in ('torch', 'onnx', 'matplotlib', 'brakesense.sim', 'brakesense.training',"
+            " 'brakesense.evaluation', 'brakesense.replay') if m in sys.modules]; print(bad)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.strip() == "[]", r.stdout
