@@ -1,6 +1,7 @@
 """The service end to end: simulated traffic in, estimate frames out; live on a virtual bus == offline replay."""
 
 import json
+import re
 import os
 import shutil
 import signal
@@ -628,6 +629,10 @@ def test_demo_writes_recording_and_report(run, tmp_path):
     assert abs(m["mass_error_pct"]) < 1.0
     assert m["wheels"]["FL"]["fx_corr"] > 0.9
     assert "mode" in res.summary and m["frames_in"] == len(res.input_frames)
+    # faster than real time: said, and the rates are per second of data (BS_Mass every 10 ms: ~100 a second)
+    assert "faster than real time): input stopped (end of the scenario), not a fault" in res.summary
+    rate = int(re.search(r"BS_Mass (\d+)/s of data", res.summary)[1])
+    assert 90 <= rate <= 110, res.summary
 
 
 @pytest.mark.slow

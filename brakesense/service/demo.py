@@ -95,7 +95,8 @@ def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_c
     svc_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     mon_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     play_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
-    state = MonitorState(cfg)
+    state = MonitorState(cfg, data_time=not realtime)  # faster than real time: rates per second of data
+    title = "(demo, virtual bus)" if realtime else "(demo, virtual bus, faster than real time)"
     mon_bus.set_filters([{"can_id": cid, "can_mask": 0x7FF, "extended": False} for cid in state.ids])
     decoded = []
     sent = []
@@ -142,7 +143,7 @@ def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_c
                 break
             if not quiet and time.monotonic() >= next_print:
                 next_print = time.monotonic() + 1.0
-                text = state.summary(title="(demo, virtual bus)")
+                text = state.summary(title=title)
                 sys.stdout.write(("\x1b[H\x1b[2J" if tty else "") + text + "\n" + ("" if tty else "\n"))
                 sys.stdout.flush()
         time.sleep(0.05)  # the service finishes the frame it holds
@@ -158,7 +159,8 @@ def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_c
     if errors:
         raise errors[0]
     wall = time.monotonic() - t_wall
-    summary = state.summary(title="(demo, virtual bus)")
+    # the scenario's traffic has ended: the last frames say INVALID_INPUT / DEGRADED because the inputs stopped
+    summary = state.summary(title=title + ": input stopped (end of the scenario), not a fault")
     res = DemoResult(out_dir, {}, decoded, list(recorder.files) if recorder else [], len(frames), len(sent), summary,
                      sent, frames)
     with (out_dir / "estimates.jsonl").open("w") as fh:

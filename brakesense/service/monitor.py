@@ -44,9 +44,13 @@ class MonitorState:
     consistent between them. Read the other attributes (``dec`` counters, ``frames``) once the adding thread
     has stopped, as the demo does."""
 
-    def __init__(self, cfg) -> None:
+    def __init__(self, cfg, data_time: bool = False) -> None:
+        """``data_time``: rates per second of the frames' own time (a demo or replay faster than real time),
+        not of the wall clock."""
         from brakesense.service.outputs import OutputDecoder
 
+        self.data_time = data_time
+        self.data_arrivals: dict[str, deque] = {}
         self.dec = OutputDecoder(cfg)
         self.names = {cid: entry[0] for cid, entry in self.dec.by_id.items()}
         self.latest: dict[str, object] = {}
@@ -76,12 +80,21 @@ class MonitorState:
         a.append(wall)
         while a and wall - a[0] > 2.0:
             a.popleft()
+        if self.data_time:
+            b = self.data_arrivals.setdefault(d.name, deque())
+            b.append(f.t_us)
+            while b and f.t_us - b[0] > 2_000_000:
+                b.popleft()
         self.last_wall[d.name] = wall
         return d
 
     def rate(self, name: str, now: float) -> float:
-        """Frames of ``name`` that arrived within the last second before ``now`` [1/s]."""
+        """Frames of ``name`` that arrived within the last second before ``now`` [1/s] (``data_time``: within the
+        last second of data before its newest frame)."""
         with self._lock:
+            if self.data_time:
+                b = self.data_arrivals.get(name)
+                return float(sum(1 for t in b if b[-1] - t < 1_000_000)) if b else 0.0
             return float(sum(1 for t in self.arrivals[name] if now - t <= 1.0))
 
     def summary(self, now: float | None = None, title: str = "") -> str:
@@ -151,7 +164,8 @@ class MonitorState:
         for name in self.count:
             if name in self.last_wall:
                 age = (now - self.last_wall[name]) * 1e3
-                rates.append(f"{name} {self.rate(name, now):.0f}/s age {age:.0f} ms")
+                unit = "/s of data" if self.data_time else "/s"
+                rates.append(f"{name} {self.rate(name, now):.0f}{unit} age {age:.0f} ms")
             else:
                 rates.append(f"{name} -")
         lines.append("  frames  " + " | ".join(rates))
