@@ -69,15 +69,60 @@ def _common() -> argparse.ArgumentParser:
     return common
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Every option's default in its help (unless the help already says it); the examples kept as written."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        h = action.help or ""
+        if (action.default not in (None, False, argparse.SUPPRESS) and "default" not in h.lower()
+                and action.option_strings and action.nargs != 0):
+            h += " (default: %(default)s)"
+        return h
+
+
+EXAMPLES = {  # shown under every command's --help (README has the same)
+    "serve": ("brakesense serve -i socketcan -c can0 --record /var/lib/brakesense",
+              "brakesense serve --config my_car/brakesense.toml --foxglove 8765"),
+    "monitor": ("brakesense monitor -i socketcan -c vcan0", "brakesense monitor --json --duration 10"),
+    "demo": ("brakesense demo --out demo-out", "brakesense demo --realtime --scenario fig16_split_mu_03_05"),
+    "replay": ("brakesense replay run.mcap --out replay-out --report replay-report",
+               "brakesense replay logs/ --jobs 2", "brakesense replay run.log --to socketcan:vcan0 --speed 1",
+               "brakesense replay run.log --foxglove 8765"),
+    "export": ("brakesense export recording.mcap --to drive.blf", "brakesense export recording.mcap --to drive.log.gz"),
+    "recover": ("brakesense recover killed.mcap",),
+    "simulate": ("brakesense simulate fig13_mu_transition_1800kg --out run.mcap --plot run.png",
+                 "brakesense simulate fig16_split_mu_03_05 --plant commonroad:1 --out escort.log"),
+    "evaluate": ("brakesense evaluate", "brakesense evaluate --plant sim --plant commonroad --no-baseline"),
+    "train": ("brakesense train --out friction.onnx --report reports/training",),
+    "calibrate": ("brakesense calibrate my_car.toml --tire my_tire.tir --out my_car/",),
+    "tire-map": ("brakesense tire-map --out tire_map.npz",),
+    "vehicle-calibrate": ("brakesense vehicle-calibrate my_car.toml",),
+    "commonroad-car": ("brakesense commonroad-car 1 --out escort/",),
+}
+
+
+def _examples(name: str, mod) -> str | None:
+    """The command's examples (``EXAMPLES``, else the ``brakesense ...`` lines of its module docstring)."""
+    lines = list(EXAMPLES.get(name, ())) or [ln.strip() for ln in (mod.__doc__ or "").splitlines()
+                                             if ln.startswith("    brakesense ")]
+    return "examples:\n" + "\n".join(f"  {ln}" for ln in lines) if lines else None
+
+
+def _add_command(sub, name: str, module: str, help_text: str) -> None:
+    p = sub.add_parser(name, help=help_text, description=help_text, parents=[_common()],
+                       formatter_class=_HelpFormatter)
+    p.set_defaults(_module=module)
+    mod = importlib.import_module(module)
+    mod.add_arguments(p)
+    p.epilog = _examples(name, mod)
+
+
 def build_parser() -> argparse.ArgumentParser:
     _extra_commands()
     parser = _top_parser()
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text, parents=[_common()])
-        p.set_defaults(_module=module)
-        mod = importlib.import_module(module)
-        mod.add_arguments(p)
+        _add_command(sub, name, module, help_text)
     return parser
 
 
@@ -119,9 +164,7 @@ def _lazy_parser(argv: list[str]) -> argparse.ArgumentParser:
     parser = _top_parser()
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     module, help_text = COMMANDS[chosen]
-    p = sub.add_parser(chosen, help=help_text, description=help_text, parents=[_common()])
-    p.set_defaults(_module=module)
-    importlib.import_module(module).add_arguments(p)
+    _add_command(sub, chosen, module, help_text)
     return parser
 
 

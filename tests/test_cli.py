@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from brakesense.cli import main
 from brakesense.estimation.tire_map import TireMap
@@ -132,3 +133,17 @@ def test_simulate_into_a_redirected_log_writes_no_bar(tmp_path):
                         str(tmp_path / "x.csv")], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     assert "\r" not in r.stderr and "it/s" not in r.stderr and "step/s" not in r.stderr
+
+
+def test_every_command_help_has_examples_and_shows_defaults(capsys):
+    from brakesense.cli import COMMANDS, _extra_commands, main
+
+    _extra_commands()
+    for name in COMMANDS:
+        with pytest.raises(SystemExit):
+            main([name, "--help"])
+        out = capsys.readouterr().out
+        assert "examples:\n  brakesense " + name in out, name
+    with pytest.raises(SystemExit):
+        main(["replay", "--help"])
+    assert "(default: c_class_can)" in " ".join(capsys.readouterr().out.split())  # --config's default, said
