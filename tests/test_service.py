@@ -800,3 +800,12 @@ def test_non_finite_estimates_go_out_as_sna_never_an_exception(cfg):
     assert [math.isnan(load[f"Fz_{w}"]) for w in ("FL", "FR", "RL")] == [True, True, True]
     assert load["Fz_RR"] == pytest.approx(4000.0, abs=10.0)
     assert math.isnan(force["Fx_FL"]) and math.isnan(force["Fx_FR"]) and force["Fx_RL"] == pytest.approx(-1000.0, abs=10)
+
+
+def test_demo_with_a_missing_friction_model_fails_before_it_simulates(tmp_path):
+    from brakesense.service.demo import run_demo
+
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError, match="friction model not found"):
+        run_demo(tmp_path / "d", friction_model=tmp_path / "none.onnx")
+    assert time.monotonic() - t0 < 10 and not (tmp_path / "d" / "traffic.log").exists()

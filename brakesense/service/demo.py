@@ -76,6 +76,10 @@ def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_c
     cfg = load_config(config)
     cfg = cfg.with_(interface="virtual", channel=channel,
                     **({"friction_model": friction_model} if friction_model is not None else {}))
+    if ann is None:  # a missing or wrong friction model is said now, not after a minute of simulation
+        from brakesense.service.core import build_estimator
+
+        build_estimator(cfg)
     if results is None:
         from brakesense.sim.scenario import load_runs
         from brakesense.sim.engine import simulate
@@ -83,7 +87,8 @@ def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_c
         t0 = time.perf_counter()
         # the configuration's car drives the scenario (a shipped one scaled to its empty mass)
         vehicle_file = Path(cfg.vehicle.source) if cfg.vehicle.source else None
-        results = simulate(load_runs(scenario, vehicle_file))
+        log.info("simulating %s (the demo's traffic; progress below)", scenario)
+        results = simulate(load_runs(scenario, vehicle_file), progress=True)  # a bar on a terminal, lines in a log
         log.info("simulated %s: %.1f s of data in %.1f s", scenario, results[0].t_s[-1], time.perf_counter() - t0)
     run = results[0]
     frames = sensor_frames(run, cfg)
