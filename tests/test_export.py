@@ -85,3 +85,20 @@ def test_replay_reads_gzipped_logs_and_folders_of_them(recording, tmp_path):
     export(recording, out, ("rx",))
     s = replay_file(str(out), ReplayOptions(out_dir=str(tmp_path / "o"), mcap=False))
     assert not s.error and s.frames_in > 1000
+
+
+def test_decoded_signals_come_out_with_the_dbc_attached_to_the_recording(recording, tmp_path):
+    import csv
+
+    from brakesense.replay.export import export_signals
+
+    out = tmp_path / "sig.csv"
+    n = export_signals(recording, out)
+    rows = list(csv.DictReader(out.open()))
+    assert n == len(rows) > 1000
+    wheel = [r for r in rows if r["message"] == "ESC_WheelSpeeds" and r["signal"] == "WhlSpd_FL"]
+    assert wheel and all(r["dir"] == "rx" for r in wheel) and 30.0 < max(float(r["value"]) for r in wheel) < 60.0
+    assert any(r["message"] == "BS_BrakeForce" and r["dir"] == "tx" for r in rows)  # brakesense's own frames
+    r = subprocess.run([sys.executable, "-m", "brakesense.cli", "export", str(recording)], capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and "needs --to OUT" in r.stderr

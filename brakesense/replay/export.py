@@ -5,6 +5,7 @@
     brakesense export recording.mcap --to drive.mf4          # ASAM MDF4 (asammdf, CANape; extra mdf)
     brakesense export recording.mcap --to drive.log.gz       # candump -L, gzip-compressed
     brakesense export recording.mcap --to drive.csv --only rx
+    brakesense export recording.mcap --signals signals.csv   # every decoded signal, one row each
 
 Writes the frames of ``/can/rx`` (received) and ``/can/tx`` (sent by brakesense) in data-time order through
 python-can's own writers (the format by suffix, as ``can.Logger`` picks it; ``.gz`` compresses), with the
@@ -34,8 +35,12 @@ WRITABLE = (".log", ".asc", ".blf", ".trc", ".csv", ".mf4")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", type=Path, help="an MCAP written by serve, replay, demo or simulate")
-    p.add_argument("--to", type=Path, required=True, metavar="OUT",
+    p.add_argument("--to", type=Path, metavar="OUT",
                    help=f"output log; format by suffix: {', '.join(WRITABLE)} (and .gz of {', '.join(GZIPPED)})")
+    p.add_argument("--signals", type=Path, metavar="OUT.csv",
+                   help="the frames' decoded signals as CSV (t_s, dir, id, message, signal, value), decoded with "
+                        "the DBC attached to the recording (or --dbc)")
+    p.add_argument("--dbc", type=Path, help="DBC for --signals instead of the recording's attached one")
     p.add_argument("--only", choices=("rx", "tx"), help="only the received (rx) or only the sent (tx) frames")
     p.add_argument("--channel", help="channel name to write (default: the recording's, else can0)")
 
@@ -120,8 +125,70 @@ def export(src: Path, dst: Path, kinds=("rx", "tx"), channel: str | None = None)
     return n
 
 
+def _attached_dbcs(path: Path) -> list[str]:
+    """The DBC texts attached to a recording (serve, replay, demo and simulate attach theirs)."""
+    from mcap.reader import make_reader
+
+    from brakesense.service.recorder import DBC_MEDIA_TYPE
+
+    try:
+        with path.open("rb") as fh:
+            return [a.data.decode("utf-8", "replace") for a in make_reader(fh).iter_attachments()
+                    if a.media_type == DBC_MEDIA_TYPE]
+    except Exception:  # noqa: BLE001 - no summary (a killed writer): then --dbc is needed
+        return []
+
+
+def export_signals(src: Path, dst: Path, kinds=("rx", "tx"), dbc: Path | None = None) -> int:
+    """Every frame's decoded signals as CSV rows (t_s, dir, id, message, signal, value); returns the rows."""
+    import csv
+
+    import cantools
+
+    if not src.is_file():
+        raise ConfigError(f"{src}: no such file; give an MCAP recording")
+    if not dst.parent.is_dir():
+        raise ConfigError(f"--signals {dst}: folder {dst.parent} does not exist; create it first")
+    texts = [dbc.read_text()] if dbc is not None else _attached_dbcs(src)
+    if not texts:
+        raise ConfigError(f"{src}: no DBC attached (a recording from before they were, or a killed writer); "
+                          f"give one with --dbc FILE")
+    dbs = []
+    for text in texts:
+        try:
+            dbs.append(cantools.database.load_string(text, database_format="dbc", strict=False))
+        except Exception as exc:  # noqa: BLE001 - cantools raises several types for a bad DBC
+            raise ConfigError(f"the DBC for --signals does not parse ({exc}); give another with --dbc") from None
+    by_id = {}
+    for db in reversed(dbs):  # the first (the inputs') wins where both define an ID
+        by_id.update({(m.frame_id, bool(m.is_extended_frame)): m for m in db.messages})
+    rows = 0
+    with dst.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(("t_s", "dir", "id", "message", "signal", "value"))
+        for msg in messages(src, kinds):
+            m = by_id.get((msg.arbitration_id, msg.is_extended_id))
+            if m is None or msg.is_error_frame or msg.is_remote_frame:
+                continue
+            try:
+                values = m.decode(bytes(msg.data), decode_choices=False)
+            except Exception:  # noqa: BLE001 - a frame of the wrong length for its DBC message: skipped
+                continue
+            d = "rx" if msg.is_rx else "tx"
+            for name, v in values.items():
+                w.writerow((f"{msg.timestamp:.6f}", d, f"0x{msg.arbitration_id:x}", m.name, name, v))
+                rows += 1
+    return rows
+
+
 def run(args: argparse.Namespace) -> int:
     kinds = (args.only,) if args.only else ("rx", "tx")
-    n = export(args.recording, args.to, kinds, args.channel)
-    log.info("wrote %d frames to %s", n, args.to)
+    if args.to is None and args.signals is None:
+        raise ConfigError("export needs --to OUT (frames as a log) and/or --signals OUT.csv (decoded signals)")
+    if args.to is not None:
+        n = export(args.recording, args.to, kinds, args.channel)
+        log.info("wrote %d frames to %s", n, args.to)
+    if args.signals is not None:
+        n = export_signals(args.recording, args.signals, kinds, args.dbc)
+        log.info("wrote %d signal values to %s", n, args.signals)
     return 0
