@@ -74,7 +74,8 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         h = action.help or ""
-        if (action.default not in (None, False, argparse.SUPPRESS) and "default" not in h.lower()
+        d = action.default
+        if (d is not None and d is not False and d is not argparse.SUPPRESS and "default" not in h.lower()
                 and action.option_strings and action.nargs != 0):
             h += " (default: %(default)s)"
         return h
@@ -88,7 +89,8 @@ EXAMPLES = {  # shown under every command's --help (README has the same)
     "replay": ("brakesense replay run.mcap --out replay-out --report replay-report",
                "brakesense replay logs/ --jobs 2", "brakesense replay run.log --to socketcan:vcan0 --speed 1",
                "brakesense replay run.log --foxglove 8765"),
-    "export": ("brakesense export recording.mcap --to drive.blf", "brakesense export recording.mcap --to drive.log.gz"),
+    "export": ("brakesense export recording.mcap --to drive.blf", "brakesense export recording.mcap --to drive.log.gz",
+               "brakesense export recording.mcap --signals signals.csv"),
     "recover": ("brakesense recover killed.mcap",),
     "simulate": ("brakesense simulate fig13_mu_transition_1800kg --out run.mcap --plot run.png",
                  "brakesense simulate fig16_split_mu_03_05 --plant commonroad:1 --out escort.log"),

@@ -23,11 +23,15 @@ APPLICATIONS_IN_SERVICE = {"brakesense.service.demo": "the demo drives the simul
 def _imports(path: Path) -> set[str]:
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            out.add(node.module)
+        if isinstance(node, ast.ImportFrom):
+            assert node.level == 0, f"{path}: a relative import; the project imports absolutely"
+            if node.module == "brakesense":  # from brakesense import sim
+                out.update(f"brakesense.{a.name}" for a in node.names)
+            elif node.module:
+                out.add(node.module)
         elif isinstance(node, ast.Import):
             out.update(a.name for a in node.names)
-    return {n.split(".")[1] for n in out if n.startswith("brakesense.") and n.count(".") >= 1}
+    return {n.split(".")[1] for n in out if n.startswith("brakesense.")}
 
 
 def _modules():

@@ -176,24 +176,26 @@ def test_estimator_a_vehicle_fault_invalidates_every_wheel_and_a_wheel_fault_tha
 
 def test_a_parked_car_holds_its_mass_through_a_fault():
     """At standstill the mass is read from the struts; while a vehicle-speed fault is latched (a speed jumping
-    0 <-> 2.5 m/s from one tick to the next) the deflections of a heavier car must not reach it."""
-    est = Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.8))
+    0 <-> 2.5 m/s from one tick to the next) the deflections of a heavier car must not reach it. Without the
+    checks the same inputs do (the control)."""
     defl = np.asarray(P.s0_m) * 1.1
 
     def parked(vx=0.0, d=defl):
         return SensorSample(vx, 0.0, 0.0, 0.0, 0.0, np.full(4, vx / R), False, 0.0, np.asarray(d))
 
-    for _ in range(1500):
-        e = est.step(parked())
-    assert e.mass_valid and e.input_faults == 0
-    held = e.mass_kg
-    for k in range(1, 400):
-        e = est.step(parked(vx=2.5 * (k % 2), d=defl * 1.6))
-        assert e.input_faults & InputFault.VEHICLE_SPEED_RATE, k
-    assert e.mass_kg == pytest.approx(held, rel=0.002)  # 1.6x the deflection would read far heavier
-    for _ in range(3000):  # the same heavier deflections with a plausible (still) speed: now they count
-        e = est.step(parked(d=defl * 1.6))
-    assert e.mass_kg > held * 1.1
+    masses = {}
+    for on in (True, False):
+        est = Estimator(P, EstimatorConfig(signal_checks=SignalCheckConfig(enabled=on)), ann=ConstantFriction(0.8))
+        for _ in range(1500):
+            e = est.step(parked())
+        assert e.mass_valid and e.input_faults == 0
+        held = e.mass_kg
+        for k in range(1, 4000):
+            e = est.step(parked(vx=2.5 * (k % 2), d=defl * 1.6))
+            assert bool(e.input_faults & InputFault.VEHICLE_SPEED_RATE) == on, k
+        masses[on] = e.mass_kg
+    assert masses[True] == pytest.approx(held, rel=0.002)
+    assert masses[False] > held * 1.3  # the control: 1.6x the deflection reads far heavier
 
 
 def test_a_fault_clears_after_its_clean_time_also_across_invalid_ticks():

@@ -37,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=1.0,
                    help="playback speed factor with --to or --foxglove (default 1.0: real time)")
     p.add_argument("--foxglove", metavar="[HOST:]PORT",
-                   help="stream the estimates, inputs and health to Foxglove while replaying at --speed (one file; "
+                   help="stream the estimates and inputs to Foxglove while replaying at --speed (one file; "
                         "e.g. 8765; needs the foxglove extra)")
 
 

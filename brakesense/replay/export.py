@@ -147,8 +147,12 @@ def export_signals(src: Path, dst: Path, kinds=("rx", "tx"), dbc: Path | None = 
 
     if not src.is_file():
         raise ConfigError(f"{src}: no such file; give an MCAP recording")
+    if log_format(src) != (".mcap", False):
+        raise ConfigError(f"{src}: not an MCAP recording (export reads what serve, replay, demo or simulate wrote)")
     if not dst.parent.is_dir():
         raise ConfigError(f"--signals {dst}: folder {dst.parent} does not exist; create it first")
+    if dbc is not None and not dbc.is_file():
+        raise ConfigError(f"--dbc {dbc}: no such file")
     texts = [dbc.read_text()] if dbc is not None else _attached_dbcs(src)
     if not texts:
         raise ConfigError(f"{src}: no DBC attached (a recording from before they were, or a killed writer); "
@@ -178,6 +182,10 @@ def export_signals(src: Path, dst: Path, kinds=("rx", "tx"), dbc: Path | None = 
             for name, v in values.items():
                 w.writerow((f"{msg.timestamp:.6f}", d, f"0x{msg.arbitration_id:x}", m.name, name, v))
                 rows += 1
+    if rows == 0:
+        dst.unlink(missing_ok=True)
+        raise ConfigError(f"{src}: no frame decodes with the DBC ({', '.join(TOPICS[k] for k in kinds)}); nothing "
+                          f"written (give the car's DBC with --dbc)")
     return rows
 
 

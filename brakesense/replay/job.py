@@ -181,7 +181,7 @@ def _verdict(summary: ReplaySummary, core, cfg, report: ReadReport, src: Path) -
                                 "throughout (check the configuration's [inputs] against the log)")
     if bad > 0.05 * (bad + dec.decoded):
         summary.warnings.append(f"{bad} of {bad + dec.decoded} input frames dropped as bad ({kinds}): check the DBC's "
-                                f"signal ranges or the configuration's [inputs] range / check_range")
+                                f"signal ranges, the configuration's [inputs] range / check_range and [e2e]")
     # damage: the reader has said where it starts and how much was read (one warning, printable)
 
 
@@ -229,10 +229,13 @@ def _feed(core, items: Iterable, out: list, recorder) -> tuple[int | None, int |
 
 def _paced(items, speed: float):
     """``items`` no faster than their data time at ``speed`` x real time (a viewer follows it live)."""
-    t0 = first = None
+    from brakesense.service.core import MAX_GAP_S
+
+    t0 = first = last = None
     for x in items:
-        if first is None:
+        if first is None or x.t_us < last or x.t_us - last > MAX_GAP_S * 1e6:  # a jump in the log: start again
             first, t0 = x.t_us, time.monotonic()
+        last = x.t_us
         wait = (x.t_us - first) * 1e-6 / speed - (time.monotonic() - t0)
         if wait > 0:
             time.sleep(wait)

@@ -356,8 +356,8 @@ class CoreStats:
     outputs: int = 0
     outputs_held: int = 0  # output frames not produced while transmission was held (foreign frames on our IDs)
     foreign_frames: int = 0  # frames on brakesense's output IDs that another node sent
-    ticks_skipped: int = 0
-    shed_ticks: int = 0  # live: ticks whose input and estimate records were shed while the loop was behind  # data time that passed in one Advance beyond MAX_GAP_S (an outage): not run, state kept
+    ticks_skipped: int = 0  # data time that passed in one Advance beyond MAX_GAP_S (an outage): not run, state kept
+    shed_ticks: int = 0  # live: ticks whose input and estimate records were shed while the loop was behind
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -630,6 +630,8 @@ class ServiceCore:
         if self._rec_raw:
             self.recorder.put(("adv", t_us))
         self.stats.advances += 1
+        if self.clock_us is not None:  # a silent bus or a closed link: the loop is as far behind as this says
+            self._shed(self.clock_us() - t_us)
         end = t_us // self.tick_us + 1  # ticks n with n * tick <= t_us
         if end - self.next_tick > self.max_gap_ticks:
             self._skip(end)

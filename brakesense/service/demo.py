@@ -165,7 +165,11 @@ def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_c
         raise errors[0]
     wall = time.monotonic() - t_wall
     # the scenario's traffic has ended: the last frames say INVALID_INPUT / DEGRADED because the inputs stopped
-    summary = state.summary(title=title + ": input stopped (end of the scenario), not a fault")
+    from brakesense.service.health import BusState
+
+    # no fault of the bus or of sending: what the last frames show (INVALID_INPUT, DEGRADED) is the end of the input
+    clean = svc.tx_errors == 0 and svc.core.bus_state == BusState.ERROR_ACTIVE
+    summary = state.summary(title=title + (": input stopped (end of the scenario), not a fault" if clean else ""))
     res = DemoResult(out_dir, {}, decoded, list(recorder.files) if recorder else [], len(frames), len(sent), summary,
                      sent, frames)
     with (out_dir / "estimates.jsonl").open("w") as fh:

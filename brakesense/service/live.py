@@ -122,6 +122,7 @@ class LiveService:
         self._last_rx_t = 0  # its data time [us]
         # the payloads of the last ECHO_FRAMES frames sent per ID: an echo is one of them coming back, each once
         self._recent_tx: dict[tuple[int, bool], deque] = {k: deque(maxlen=ECHO_FRAMES) for k in self.allowed_tx}
+        self._echoes = True  # the bus loops our frames back (set per bus in _attach)
         sink = self._event
         where = f"{cfg.interface}:{cfg.channel}"
         self.tx_episode = Episode("tx_failed", f"sending on {where} fails", sink=sink)
@@ -163,6 +164,13 @@ class LiveService:
             bus.set_filters(can_filters(self.core) if _is_socketcan(bus) else None)
         self.bus = bus
         self.kernel_drops = KernelDrops(bus, self.cfg.channel)
+        # Only an interface that loops our frames back needs them remembered: SocketCAN and python-can's virtual
+        # bus never hand a socket its own frames unless asked to (receive_own_messages), so there every frame on
+        # our IDs is another node's, also one with the bytes of a frame we sent
+        own = bool(dict(self.cfg.bus_kwargs).get("receive_own_messages"))
+        self._echoes = own or not (_is_socketcan(bus) or type(bus).__name__ == "VirtualBus")
+        for d in self._recent_tx.values():
+            d.clear()
 
     def _close_bus(self) -> None:
         bus, self.bus = self.bus, None
@@ -245,7 +253,8 @@ class LiveService:
             if core.tx_blocked:
                 core.tx_blocked = False
                 self.tx_episode.clear()
-            self._recent_tx[key].append(f.data)
+            if self._echoes:
+                self._recent_tx[key].append(f.data)
             if rec is not None:
                 rec.put(("tx", f))
             if cb is not None:
@@ -282,11 +291,15 @@ class LiveService:
         key = (f.can_id, f.is_extended)
         if key not in self.allowed_tx:
             return False
+        if not self._echoes:
+            return False
         recent = self._recent_tx[key]
         try:
-            recent.remove(f.data)  # the oldest equal payload: taken once
+            i = recent.index(f.data)
         except ValueError:
             return False
+        for _ in range(i + 1):  # echoes come back in order: older ones still outstanding were lost on the way
+            recent.popleft()
         return True
 
     def _rx_failed(self, exc: BaseException, consecutive: int, out: list) -> float:
@@ -296,7 +309,8 @@ class LiveService:
         self.rx_errors += 1
         closing = self.bus_factory is not None and (consecutive >= 3 or _errno(exc) in _GONE)
         if closing:
-            self._drain(out)  # the backlog is data from before the failure: processed with the link still up
+            self.core.link_down = False  # the backlog is data from before the failure: processed with the link up
+            self._drain(out)
         self.core.link_down = True
         self.rx_episode.hit(str(exc) or type(exc).__name__)
         delay = min(self.backoff0 * (2.0 ** min(consecutive - 1, 16)), self.backoff_max)

@@ -51,6 +51,7 @@ class MonitorState:
 
         self.data_time = data_time
         self.data_arrivals: dict[str, deque] = {}
+        self._newest_t = -(1 << 62)
         self.dec = OutputDecoder(cfg)
         self.names = {cid: entry[0] for cid, entry in self.dec.by_id.items()}
         self.latest: dict[str, object] = {}
@@ -85,6 +86,7 @@ class MonitorState:
             b.append(f.t_us)
             while b and f.t_us - b[0] > 2_000_000:
                 b.popleft()
+            self._newest_t = max(self._newest_t, f.t_us)
         self.last_wall[d.name] = wall
         return d
 
@@ -93,8 +95,9 @@ class MonitorState:
         last second of data before its newest frame)."""
         with self._lock:
             if self.data_time:
-                b = self.data_arrivals.get(name)
-                return float(sum(1 for t in b if b[-1] - t < 1_000_000)) if b else 0.0
+                b = self.data_arrivals.get(name)  # within the last second of the newest data of any message:
+                newest = self._newest_t  # a message that stopped goes to 0
+                return float(sum(1 for t in b if newest - t < 1_000_000)) if b else 0.0
             return float(sum(1 for t in self.arrivals[name] if now - t <= 1.0))
 
     def summary(self, now: float | None = None, title: str = "") -> str:
