@@ -578,7 +578,10 @@ def iter_messages(path: str | Path, topics: set[str] | None = None):
     from mcap.records import Channel, Message, Schema
     from mcap.stream_reader import StreamReader
 
-    from brakesense.service.records_pb import DECODERS
+    from brakesense.service import records_pb as pb
+
+    decoders = {"brakesense.pb.Inputs": pb.decode_inputs, "brakesense.pb.Estimate": pb.decode_estimate,
+                "brakesense.pb.CanFrame": lambda data: frame_json(pb.decode_frame(data))}  # the JSON channel's doc
 
     channels: dict[int, tuple[str, object]] = {}
     schemas: dict[int, str] = {}
@@ -589,7 +592,7 @@ def iter_messages(path: str | Path, topics: set[str] | None = None):
                 if isinstance(rec, Schema):
                     schemas[rec.id] = rec.name
                 elif isinstance(rec, Channel):
-                    decode = DECODERS.get(schemas.get(rec.schema_id, "")) if rec.message_encoding == "protobuf" \
+                    decode = decoders.get(schemas.get(rec.schema_id, "")) if rec.message_encoding == "protobuf" \
                         else json.loads
                     channels[rec.id] = (rec.topic, decode or _undecodable)
                 elif isinstance(rec, Message):

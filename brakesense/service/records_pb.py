@@ -145,16 +145,6 @@ def decode_frame(data: bytes) -> Frame:
     return Frame(v[1], v[3], bytes(data[head + 2:]), bool(v[5]), bool(v[7]), bool(v[9]), bool(v[11]))
 
 
-def frame_doc(f: Frame) -> dict:
-    """The frame as the JSON channel's document (``recorder.frame_json``)."""
-    return {"t_us": f.t_us, "id": f.can_id, "ext": f.is_extended, "rtr": f.is_remote, "err": f.is_error,
-            "fd": f.is_fd, "dlc": len(f.data), "data": f.data.hex()}
-
-
-DECODERS = {"brakesense.pb.Inputs": decode_inputs, "brakesense.pb.Estimate": decode_estimate,
-            "brakesense.pb.CanFrame": lambda data: frame_doc(decode_frame(data))}
-
-
 def file_descriptor_set() -> bytes:
     """The shipped schema (``FDS_PATH``)."""
     return FDS_PATH.read_bytes()
