@@ -35,6 +35,7 @@ def _extra_commands() -> None:
         ("monitor", "brakesense.service.monitor", "show brakesense estimate frames live"),
         ("demo", "brakesense.service.demo", "run the service on a simulated in-process bus (no hardware)"),
         ("replay", "brakesense.replay.cli", "replay candump/MCAP/... logs through the estimator"),
+        ("fleet", "brakesense.fleet.cli", "replay a fleet's logs on Ray into a Parquet table of every braking"),
         ("recover", "brakesense.replay.recover", "rewrite a damaged MCAP into a valid one"),
         ("export", "brakesense.replay.export", "write a recording's CAN frames as BLF, ASC, MF4, candump, CSV, TRC"),
     ):
@@ -89,6 +90,8 @@ EXAMPLES = {  # shown under every command's --help (README has the same)
     "replay": ("brakesense replay run.mcap --out replay-out --report replay-report",
                "brakesense replay logs/ --jobs 2", "brakesense replay run.log --to socketcan:vcan0 --speed 1",
                "brakesense replay run.log --foxglove 8765"),
+    "fleet": ("brakesense fleet logs/ --out fleet-out", "brakesense fleet 'logs/**/*.mcap' --out fleet-out --ray auto",
+              "brakesense fleet logs/ --out fleet-out --ray ray://head.example:10001 --config my_car/brakesense.toml"),
     "export": ("brakesense export recording.mcap --to drive.blf", "brakesense export recording.mcap --to drive.log.gz",
                "brakesense export recording.mcap --signals signals.csv"),
     "recover": ("brakesense recover killed.mcap",),

@@ -196,8 +196,10 @@ _SERVICE_KEYS = {"can", "inputs", "output", "estimator", "service", "record", "n
 
 
 def file_sha256(path: str | Path) -> str:
-    """Hex sha256 of a file's bytes (model metadata and the calibration's record of its inputs)."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    """Hex sha256 of a file's bytes (model metadata, the calibration's record of its inputs, the fleet's ledger),
+    read in blocks: a log of several GB is never held in memory."""
+    with Path(path).open("rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
 
 
 def empty_static_deflections(p: VehicleParams) -> np.ndarray:

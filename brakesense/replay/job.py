@@ -17,6 +17,7 @@ from collections.abc import Generator, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from brakesense.replay.events import SampleCollector, braking_events, status_figures
 from brakesense.replay.readers import ReadReport, formats_text, read_frames
 from brakesense.service.codec import EXT_FLAG
 from brakesense.vehicle import WHEELS
@@ -32,6 +33,7 @@ class ReplayOptions:
     csv: bool = True  # write a CSV of the decoded estimate frames
     report_dir: str | None = None  # write PNG plots and a summary here (with ground truth: the accuracy table)
     progress: bool = False
+    events: bool = False  # derive the braking events and the status figures (brakesense.replay.events)
 
 
 @dataclass
@@ -42,6 +44,7 @@ class ReplaySummary:
     damaged: bool = False
     problems: list[str] = field(default_factory=list)
     data_s: float = 0.0
+    t_first_us: int | None = None  # the first frame's data time (the log's own clock: epoch on candump -t a)
     wall_s: float = 0.0
     realtime_factor: float = 0.0
     frames_out: int = 0
@@ -51,6 +54,8 @@ class ReplaySummary:
     diagnostics: dict = field(default_factory=dict)
     error: str | None = None  # the file gave nothing to estimate from (one line naming the problem and the fix)
     warnings: list[str] = field(default_factory=list)  # estimated, but the user must know this (one line each)
+    events: list[dict] = field(default_factory=list)  # with ReplayOptions.events: one row per braking event
+    status: dict = field(default_factory=dict)  # with ReplayOptions.events: state and stale shares (BS_Status)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -86,7 +91,9 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions(), live=None, 
             seen["vx_mps"].append(s.vx_mps)
             seen["p_Pa"].append(s.brake_pressure_Pa)
 
-    core = ServiceCore(cfg, recorder=recorder, tick_sink=sample if options.report_dir is not None else None)
+    collector = SampleCollector() if options.events else None
+    sinks = [f for f in (sample if options.report_dir is not None else None, collector) if f is not None]
+    core = ServiceCore(cfg, recorder=recorder, tick_sink=_fan_out(sinks))
     out: list = []
     report = ReadReport(src)
     frames = reader = read_frames(src, report)
@@ -108,6 +115,7 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions(), live=None, 
     summary.frames_in, summary.skipped, summary.damaged = report.frames, report.skipped, report.damaged
     summary.problems = report.problems[:10]
     summary.data_s = round((t_last - t_first) * 1e-6, 3) if t_first is not None else 0.0
+    summary.t_first_us = t_first
     summary.realtime_factor = round(summary.data_s / summary.wall_s, 1) if summary.wall_s > 0 else 0.0
     summary.frames_out = len(out)
     summary.diagnostics = core.diagnostics()
@@ -134,6 +142,9 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions(), live=None, 
             summary.warnings.append(
                 f"the ground truth covers {100 * cov:.0f} % of the estimates' time ({acc['truth_s']:.1f} s of "
                 f"{acc['estimates_s']:.1f} s): the accuracy is scored on the covered part only")
+    if collector is not None:
+        summary.events = braking_events(decoded, collector.samples(), truth)
+        summary.status = status_figures(decoded)
     if out_dir is not None and options.csv:
         csv_path = out_dir / f"{src.stem}.estimates.csv"
         _write_csv(decoded, csv_path)
@@ -146,6 +157,18 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions(), live=None, 
         inputs = {k: np.asarray(v, dtype=float) for k, v in seen.items()}
         summary.outputs += write_report(decoded, summary, truth, Path(options.report_dir), inputs)
     return summary
+
+
+def _fan_out(sinks: list):
+    """One tick sink calling each of ``sinks`` (None without any: the core then calls nothing per tick)."""
+    if len(sinks) <= 1:
+        return sinks[0] if sinks else None
+
+    def sink(t_us: int, s, e) -> None:
+        for f in sinks:
+            f(t_us, s, e)
+
+    return sink
 
 
 def _verdict(summary: ReplaySummary, core, cfg, report: ReadReport, src: Path) -> None:

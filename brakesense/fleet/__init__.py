@@ -1,0 +1,1 @@
+"""Fleet replay on Ray: many logs, one table of every braking (``brakesense fleet``)."""
