@@ -116,3 +116,24 @@ def test_the_mcap_frame_pattern_follows_the_recorder_template(monkeypatch):
     monkeypatch.setattr(mcap_frames, "FRAME_KEYS", ("id", "t_us", "ext", "rtr", "err", "fd", "dlc", "data"))
     with pytest.raises(RuntimeError, match="disagree"):
         mcap_frames._frame_pattern()
+
+
+@pytest.mark.parametrize("fast_path", [True, False])
+def test_a_gz_log_that_is_not_gzip_or_is_cut_off_is_damage_not_a_crash(tmp_path, fast_path):
+    """A .log.gz that is random bytes reads no frames and says why; one cut off mid-stream keeps every line
+    before the cut (both the service's frame reader and the python-can message reader)."""
+    import gzip
+
+    from brakesense.replay.readers import read_frames as read_service_frames
+
+    reader = read_service_frames if fast_path else read_frames
+    text = RAV4.read_text()
+    whole = gzip.compress(text.encode())
+    (tmp_path / "cut.log.gz").write_bytes(whole[: len(whole) // 2])
+    (tmp_path / "noise.log.gz").write_bytes(bytes(range(256)) * 40)
+    cut = ReadReport(tmp_path / "cut.log.gz")
+    n_cut = sum(1 for _ in reader(tmp_path / "cut.log.gz", cut))
+    noise = ReadReport(tmp_path / "noise.log.gz")
+    n_noise = sum(1 for _ in reader(tmp_path / "noise.log.gz", noise))
+    assert cut.damaged and 1000 < n_cut < text.count("\n") and "compressed stream is damaged" in cut.problems[-1]
+    assert noise.damaged and n_noise == 0 and "BadGzipFile" in noise.problems[-1]

@@ -151,6 +151,20 @@ def _open_text(path: Path):
     return path.open("r", encoding="ascii", errors="replace", newline="")
 
 
+def _lines(path: Path, report: ReadReport) -> Iterator[tuple[int, str]]:
+    """(line number, line) of a candump log; a .gz that is not gzip, or is cut off, ends the lines there as
+    damage (noted in ``report``) instead of raising: the lines before it are kept."""
+    import zlib
+
+    with _open_text(path) as fh:
+        try:
+            yield from enumerate(fh, 1)
+        except (OSError, EOFError, zlib.error) as exc:  # gzip.BadGzipFile is an OSError
+            report.damaged = True
+            report.note(f"after line {report.frames + report.skipped + report.comments}: the compressed stream is "
+                        f"damaged ({type(exc).__name__}: {exc})")
+
+
 def _frame_line(line: str, stripped: str, lineno: int, report: ReadReport) -> bool:
     """Whether a non-empty candump line is a frame to parse; a comment or a damaged line is counted (and noted)
     in ``report`` instead."""
@@ -168,17 +182,16 @@ def _frame_line(line: str, stripped: str, lineno: int, report: ReadReport) -> bo
 
 def _read_candump(path: Path, report: ReadReport) -> Iterator[can.Message]:
     chunk: list[str] = []
-    with _open_text(path) as fh:
-        for lineno, line in enumerate(fh, 1):
-            stripped = line.strip()
-            if not stripped:
-                continue
-            if not _frame_line(line, stripped, lineno, report):
-                continue
-            chunk.append(stripped)
-            if len(chunk) >= _CHUNK_LINES:
-                yield from can.CanutilsLogReader(io.StringIO("\n".join(chunk)))
-                chunk = []
+    for lineno, line in _lines(path, report):
+        stripped = line.strip()
+        if not stripped:
+            continue
+        if not _frame_line(line, stripped, lineno, report):
+            continue
+        chunk.append(stripped)
+        if len(chunk) >= _CHUNK_LINES:
+            yield from can.CanutilsLogReader(io.StringIO("\n".join(chunk)))
+            chunk = []
     if chunk:
         yield from can.CanutilsLogReader(io.StringIO("\n".join(chunk)))
 
@@ -188,22 +201,21 @@ def _read_candump_frames(path: Path, report: ReadReport) -> Iterator[Frame]:
     ``frame_from_message``, with the common line shape parsed without python-can (module doc)."""
     plain = CANDUMP_PLAIN.fullmatch
     fast = candump_frame
-    with _open_text(path) as fh:
-        for lineno, line in enumerate(fh, 1):
-            stripped = line.strip()
-            if not stripped:
-                continue
-            m = plain(stripped)
-            if m is not None and not len(m[3]) & 1:
-                report.frames += 1
-                yield fast(*m.groups())
-                continue
-            if not _frame_line(line, stripped, lineno, report):
-                continue
-            f = _python_can_frame(stripped, lineno, report)
-            if f is not None:
-                report.frames += 1
-                yield f
+    for lineno, line in _lines(path, report):
+        stripped = line.strip()
+        if not stripped:
+            continue
+        m = plain(stripped)
+        if m is not None and not len(m[3]) & 1:
+            report.frames += 1
+            yield fast(*m.groups())
+            continue
+        if not _frame_line(line, stripped, lineno, report):
+            continue
+        f = _python_can_frame(stripped, lineno, report)
+        if f is not None:
+            report.frames += 1
+            yield f
     if report.damaged or report.skipped:
         log.warning("%s; first problems: %s", report.summary(), "; ".join(report.problems[:3]))
 
