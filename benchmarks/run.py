@@ -1,11 +1,11 @@
 """brakesense benchmark suite: every figure next to a baseline measured in the same run, written to RESULTS.md.
 
-    .venv/bin/python benchmarks/run.py [--quick] [--only decode,estimator,replay,recording,live,startup]
+    .venv/bin/python benchmarks/run.py [--quick] [--only decode,estimator,replay,recording,live,startup,fleet]
 
 Figures (issue 7): decode (service codec vs cantools), estimation step (p50/p99 per tick, allocation per tick),
 replay (data seconds per wall second, candump and MCAP, of a log at the DBC cycle times and of a full-traffic log,
 each vs python-can LogReader + cantools on the same file), recording (MCAP throughput), live loop on a python-can virtual bus (tick lateness, frames lost, CPU, RSS; with/without a
-competing CPU load and SCHED_FIFO), start-up (``brakesense serve`` to READY). Not part of the test suite.
+competing CPU load and SCHED_FIFO), start-up (``brakesense serve`` to READY), fleet (the same logs on 1 and 2 Ray workers). Not part of the test suite.
 The machines are noisy and shared: only the ratios against the same-run baselines are meaningful.
 """
 
@@ -827,10 +827,68 @@ def bench_startup(quick: bool, tmp: Path) -> None:
 
 
 # --- main -----------------------------------------------------------------------------------------------
+# --- 7. fleet -------------------------------------------------------------------------------------------
+def bench_fleet(d: Data, quick: bool, tmp: Path) -> None:
+    """The same logs on 1 and 2 Ray workers (a fresh local instance each), against replay_file in one process."""
+    from brakesense.fleet.batch import FleetOptions, run_fleet
+    from brakesense.replay.job import ReplayOptions, replay_file
+
+    n = 6 if quick else 20
+    logs = tmp / "fleet-logs"
+    logs.mkdir()
+    files = []
+    for k in range(n):  # distinct content (time-shifted): a copy would be found done by its hash
+        files.append(_fleet_log(d, logs, k))
+    data_s = n * d.run_s
+    t_serial, _ = _timed(lambda: [replay_file(str(f), ReplayOptions(out_dir=None)) for f in files])
+    runs = {}
+    for w in (1, 2):
+        t, r = _timed(lambda: run_fleet(files, FleetOptions(out_dir=tmp / f"fleet-out-{w}", workers=w,
+                                                            progress=False)))
+        assert r.replayed == n and not r.failed, (r.replayed, r.failed)
+        runs[w] = {"wall": t, "start": r.ray_start_s, "tasks": t - r.ray_start_s, "events": len(r.events)}
+    speedup = runs[1]["tasks"] / runs[2]["tasks"]
+    per_core_h = lambda wall, cores: data_s / 3600 / (wall / 3600 * cores)  # noqa: E731
+    out("## 7. Fleet (Ray)")
+    out()
+    out(f"{n} candump logs, each one {SCENARIO} run ({d.run_s:.1f} s of data, DBC cycle times), time-shifted so "
+        f"their contents differ; {data_s / 3600:.3f} h of data. `run_fleet` (what `brakesense fleet` runs) on a fresh "
+        f"local Ray instance with 1 and with 2 workers, against `replay_file` on the same files one after the other "
+        f"in this process (no outputs). Ray's start is timed apart (`ray.init` of a new local instance); the "
+        f"tasks' time is the rest (submission, replays, results, parts, the two Parquet tables).")
+    out()
+    out("| run | wall s | Ray start s | tasks s | data h per core-hour (tasks) |")
+    out("|---|---:|---:|---:|---:|")
+    out(f"| replay_file, one process | {t_serial:.1f} | - | {t_serial:.1f} | {per_core_h(t_serial, 1):.0f} |")
+    for w, r in runs.items():
+        out(f"| fleet, {w} worker{'s' if w > 1 else ''} | {r['wall']:.1f} | {r['start']:.1f} | {r['tasks']:.1f} | "
+            f"{per_core_h(r['tasks'], w):.0f} |")
+    out()
+    out(f"Speed-up 2 workers / 1 worker (tasks): **{speedup:.2f}x** (target >= 1.8x: "
+        f"**{'met' if speedup >= 1.8 else 'NOT met'}**); {runs[2]['events']} braking events in the table. Per "
+        f"core, a fleet worker does {per_core_h(runs[1]['tasks'], 1) / per_core_h(t_serial, 1):.2f} of what "
+        f"replay_file does in one process (the difference: Ray's task overhead, hashing each file, the tables).")
+    out()
+    if speedup < 1.8:
+        missed("Fleet speed-up on 2 workers below 1.8x", f"{speedup:.2f}x on {os.cpu_count()} CPUs: the driver, "
+               "Ray's raylet and GCS share the two cores with the workers", None)
+
+
+def _fleet_log(d: Data, logs: Path, k: int) -> Path:
+    from brakesense.service.frames import candump_line
+    from brakesense.sim.traffic import sensor_frames
+
+    path = logs / f"car{k:02d}.log"
+    with path.open("w") as fh:
+        for f in sensor_frames(d.result, d.cfg, t0_s=1000.0 * k):
+            fh.write(candump_line(f, "can0") + "\n")
+    return path
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short version: shorter logs and runs")
-    ap.add_argument("--only", default="decode,estimator,replay,recording,live,startup")
+    ap.add_argument("--only", default="decode,estimator,replay,recording,live,startup,fleet")
     ap.add_argument("--out", type=Path, default=HERE / "RESULTS.md")
     args = ap.parse_args()
     only = set(args.only.split(","))
@@ -852,7 +910,8 @@ def main() -> None:
         steps = [("decode", lambda: bench_decode(d, args.quick)), ("estimator", lambda: bench_estimator(d, args.quick)),
                  ("replay", lambda: bench_replay(d, args.quick, tmp)),
                  ("recording", lambda: bench_recording(d, args.quick, tmp)),
-                 ("live", lambda: bench_live(d, args.quick)), ("startup", lambda: bench_startup(args.quick, tmp))]
+                 ("live", lambda: bench_live(d, args.quick)), ("startup", lambda: bench_startup(args.quick, tmp)),
+                 ("fleet", lambda: bench_fleet(d, args.quick, tmp))]
         for name, fn in steps:
             if name not in only:
                 continue
