@@ -172,7 +172,7 @@ def test_bad_inputs_are_one_line_errors(tmp_path):
 
 def _frames(t_ms, active, v0_kmh=50.0, mass=1700.0, valid=True):
     out = []
-    for t, a in zip(t_ms, active):
+    for t, a in zip(t_ms, active, strict=True):
         vals = {"BrakeActive": a, "Mode": 5 if a else 2, "Mass": mass, "MassValid": int(valid), "MassNominal":
                 int(not valid), "V0": v0_kmh if a else float("nan")}
         out.append(DecodedOutput(int(t * 1000), "BS_Mass", 928, vals, True, True))
@@ -191,7 +191,8 @@ def test_a_short_brake_light_dropout_does_not_split_a_stop_and_a_long_pause_does
     e = ev[0]
     assert e["decel_mean_mps2"] == 6.0 and e["fx_peak_N_FL"] == 2000.0 and e["v0_kmh"] == 50.0
     assert e["decel_from_fx_mean_mps2"] == pytest.approx(4 * 2000.0 / 1700.0, abs=1e-3)
-    assert e["mass_source"] == "measured" and e["modes"] == ["BRAKE_ESTIMATING", "DRIVING"] and e["truth_mass_kg"] is None
+    assert e["mass_source"] == "measured" and e["truth_mass_kg"] is None
+    assert e["modes"] == ["BRAKE_ESTIMATING", "DRIVING"]  # the dropout's mode is in the event too
 
 
 def test_an_epoch_stamped_log_gives_the_wall_time_and_a_nominal_mass_says_so():
@@ -200,3 +201,12 @@ def test_an_epoch_stamped_log_gives_the_wall_time_and_a_nominal_mass_says_so():
     s = Samples(t.astype(np.int64) * 1000, np.full(len(t), 10.0), np.full(len(t), -3.0))
     (ev,) = braking_events(_frames(t, (t >= t0 + 200).astype(int), valid=False), s)
     assert ev["wall_start"].isoformat() == "2024-11-30T20:53:20.200000+00:00" and ev["mass_source"] == "nominal"
+
+
+def test_a_file_gone_since_it_was_listed_is_recorded_without_starting_ray(tmp_path):
+    from brakesense.fleet.batch import FleetOptions, run_fleet
+
+    r = run_fleet([tmp_path / "gone.log"], FleetOptions(out_dir=tmp_path / "out", progress=False))
+    (row,) = _rows(tmp_path / "out" / "files.parquet")
+    assert row["status"] == "failed" and "No such file" in row["error"] and row["attempts"] == 0
+    assert r.ray_start_s == 0.0 and r.failed == [r.files[0]]

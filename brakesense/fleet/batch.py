@@ -158,7 +158,12 @@ def run_fleet(files: list[Path], options: FleetOptions) -> FleetResult:
     todo: list[Path] = []
     chosen: dict[str, dict] = {}  # input path -> its part
     for f in files:
-        st = f.stat()
+        try:
+            st = f.stat()
+        except OSError as exc:  # gone since it was listed: recorded, the batch goes on
+            chosen[str(f)] = _failed(f, options.config, cfg_sha, f"cannot read it ({exc.strerror or exc})", 0)
+            log.warning("%s: cannot read it (%s)", f, exc.strerror or exc)
+            continue
         part = by_stat.get((str(f), st.st_size, st.st_mtime_ns))
         if part is not None:
             chosen[str(f)] = part
@@ -188,8 +193,9 @@ def _run_tasks(ray, todo: list[Path], options: FleetOptions, cfg_sha: str, parts
     done_ref = ray.put(frozenset(p["file"]["file_sha256"] for p in parts.values()))
     per_file = str(Path(options.out_dir) / PER_FILE_DIR) if options.per_file else None
     width = options.workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-    queue = sorted(todo, key=lambda f: f.stat().st_size, reverse=True)
-    progress = _Progress(todo, options.progress)
+    sizes = {f: _size(f) for f in todo}
+    queue = sorted(todo, key=sizes.__getitem__, reverse=True)
+    progress = _Progress(sizes, options.progress)
     pending: dict = {}
 
     def submit(path: Path, attempt: int) -> None:
@@ -223,6 +229,13 @@ def _run_tasks(ray, todo: list[Path], options: FleetOptions, cfg_sha: str, parts
     progress.close()
 
 
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:  # gone meanwhile: its task says so
+        return 0
+
+
 def _renamed(part: dict, ident: dict) -> dict:
     """An earlier file's part for a copy of it: the copy's path, size and time, the same results."""
     keys = ("file", "size_bytes", "mtime_ns")
@@ -243,16 +256,18 @@ def _reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[0] if text else ''}"
 
 
-def _failed(path: Path, config: str, cfg_sha: str, error: str) -> dict:
+def _failed(path: Path, config: str, cfg_sha: str, error: str, attempts: int = 2) -> dict:
+    """The part of a file that gave an error instead of a result (no content hash: it may not be readable)."""
+    size: int | None = None
+    mtime: int | None = None
     try:
         st = path.stat()
         size, mtime = st.st_size, st.st_mtime_ns
     except OSError:
-        size = mtime = None
-    sha = hashlib.sha256(f"failed:{path}".encode()).hexdigest()  # not its content: it may not be readable
-    return {"file": {"file": str(path), "file_sha256": sha, "size_bytes": size, "mtime_ns": mtime,
+        pass
+    return {"file": {"file": str(path), "file_sha256": None, "size_bytes": size, "mtime_ns": mtime,
                      "config": config, "config_sha256": cfg_sha, "name": path.name, "status": "failed",
-                     "error": error, "attempts": 2, "events": 0}, "events": []}
+                     "error": error, "attempts": attempts, "events": 0}, "events": []}
 
 
 def _part_path(parts_dir: Path, part: dict) -> Path:
@@ -326,10 +341,10 @@ def _check_reachable(address: str) -> None:
 class _Progress:
     """Files and hours of data done, the rate and the time left (by bytes), one line every PROGRESS_EVERY_S."""
 
-    def __init__(self, files: list[Path], enabled: bool) -> None:
+    def __init__(self, sizes: dict[Path, int], enabled: bool) -> None:
         self.enabled = enabled
-        self.total = len(files)
-        self.bytes_total = sum(f.stat().st_size for f in files) or 1
+        self.total = len(sizes)
+        self.bytes_total = sum(sizes.values()) or 1
         self.n = self.bytes = 0
         self.data_s = 0.0
         self.t0 = self.last = time.monotonic()

@@ -73,7 +73,7 @@ def _series(decoded: Iterable, name: str, keys: Sequence[str]) -> tuple[np.ndarr
 def _spans(t_us: np.ndarray, active: np.ndarray) -> list[tuple[int, int]]:
     """[first, last] frame times of each run of ``active`` frames, runs closer than MERGE_GAP_S merged."""
     out: list[list[int]] = []
-    for t, a in zip(t_us.tolist(), active.tolist()):
+    for t, a in zip(t_us.tolist(), active.tolist(), strict=True):
         if not a:
             continue
         if out and t - out[-1][1] <= MERGE_GAP_S * 1e6:

@@ -315,7 +315,7 @@ def _estimate_summary(decoded: list) -> dict:
     out: dict = {"output_frames": len(decoded), "crc_errors": sum(not d.crc_ok for d in decoded)}
     mass = [d.values["Mass"] for d in decoded if d.name == "BS_Mass" and d.values.get("MassValid") == 1]
     out["mass_kg"] = round(mass[-1], 1) if mass else None
-    for i, w in enumerate(WHEELS):
+    for w in WHEELS:
         mu = [d.values[f"Mu_{w}"] for d in decoded if d.name == "BS_Mu" and d.values.get(f"MuValid_{w}") == 1
               and math.isfinite(d.values[f"Mu_{w}"])]
         fx = [d.values[f"Fx_{w}"] for d in decoded if d.name == "BS_BrakeForce" and math.isfinite(d.values[f"Fx_{w}"])]
