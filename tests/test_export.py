@@ -102,3 +102,21 @@ def test_decoded_signals_come_out_with_the_dbc_attached_to_the_recording(recordi
     r = subprocess.run([sys.executable, "-m", "brakesense.cli", "export", str(recording)], capture_output=True,
                        text=True)
     assert r.returncode == 2 and "needs --to OUT" in r.stderr
+
+
+def test_decoded_signals_as_parquet_equal_the_csv_rows(recording, tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet")
+    import csv
+
+    from brakesense.replay.export import export_signals
+
+    n_csv = export_signals(recording, tmp_path / "sig.csv")
+    n_pq = export_signals(recording, tmp_path / "sig.parquet")
+    table = pq.read_table(tmp_path / "sig.parquet").to_pylist()
+    rows = list(csv.DictReader((tmp_path / "sig.csv").open()))
+    assert n_pq == n_csv == len(table) == len(rows) > 1000
+    for a, b in zip(rows, table, strict=True):
+        assert (a["dir"], int(a["id"], 16), a["message"], a["signal"]) == (b["dir"], b["id"], b["message"], b["signal"])
+        assert float(a["t_s"]) == pytest.approx(b["t_s"], abs=1e-6) and float(a["value"]) == pytest.approx(b["value"])
+    with pytest.raises(ConfigError, match="unknown format '.xlsx'"):
+        export_signals(recording, tmp_path / "sig.xlsx")

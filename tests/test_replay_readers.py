@@ -6,7 +6,7 @@ from pathlib import Path
 import can
 import pytest
 
-from brakesense.replay.readers import ReadReport, read_messages as read_frames
+from brakesense.replay.readers import ReadReport, read_frames as read_service_frames, read_messages as read_frames
 from brakesense.vehicle import ConfigError
 
 DATA = Path(__file__).parent / "data"
@@ -137,3 +137,29 @@ def test_a_gz_log_that_is_not_gzip_or_is_cut_off_is_damage_not_a_crash(tmp_path,
     n_noise = sum(1 for _ in reader(tmp_path / "noise.log.gz", noise))
     assert cut.damaged and 1000 < n_cut < text.count("\n") and "compressed stream is damaged" in cut.problems[-1]
     assert noise.damaged and n_noise == 0 and "BadGzipFile" in noise.problems[-1]
+
+
+@pytest.mark.parametrize("suffix, exact", [(".blf", True), (".db", True), (".mcap", True), (".log", False),
+                                           (".log.gz", False), (".asc", False), (".trc", False), (".csv", False)])
+def test_a_replay_knows_about_how_many_frames_are_coming(tmp_path, suffix, exact):
+    """The progress total of a single-file replay (and so its ETA): exact where the format records a count,
+    within 10 % from the file size for text logs; None for what is not a log of that format."""
+    from brakesense.replay.readers import expected_items
+    from brakesense.service.frames import frame_from_message
+    from brakesense.service.recorder import write_frames
+
+    msgs = _messages(3000)
+    path = tmp_path / f"msgs{suffix}"
+    if suffix == ".mcap":
+        write_frames(path, [frame_from_message(m) for m in msgs])
+    else:
+        with can.Logger(path) as writer:
+            for m in msgs:
+                writer(m)
+    n = sum(1 for _ in read_service_frames(path))
+    # python-can's SqliteWriter returns from stop() before its thread wrote everything (see replay/export.py)
+    assert n == len(msgs) or (suffix == ".db" and n > 100)
+    got = expected_items(path)
+    assert got == n if exact else abs(got - n) <= 0.1 * n, (got, n)
+    (tmp_path / f"noise{suffix}").write_bytes(b"\x00\xff" * 100)
+    assert expected_items(tmp_path / f"noise{suffix}") in (None, 0, 1, 2)  # nothing to count: no claim

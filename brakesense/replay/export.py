@@ -6,6 +6,7 @@
     brakesense export recording.mcap --to drive.log.gz       # candump -L, gzip-compressed
     brakesense export recording.mcap --to drive.csv --only rx
     brakesense export recording.mcap --signals signals.csv   # every decoded signal, one row each
+    brakesense export recording.mcap --signals signals.parquet   # the same as Parquet (pyarrow)
 
 Writes the frames of ``/can/rx`` (received) and ``/can/tx`` (sent by brakesense) in data-time order through
 python-can's own writers (the format by suffix, as ``can.Logger`` picks it; ``.gz`` compresses), with the
@@ -16,6 +17,8 @@ direction (received/transmitted, in formats that keep it) and the channel the se
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import itertools
 import json
 import logging
 import struct
@@ -37,9 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", type=Path, help="an MCAP written by serve, replay, demo or simulate")
     p.add_argument("--to", type=Path, metavar="OUT",
                    help=f"output log; format by suffix: {', '.join(WRITABLE)} (and .gz of {', '.join(GZIPPED)})")
-    p.add_argument("--signals", type=Path, metavar="OUT.csv",
-                   help="the frames' decoded signals as CSV (t_s, dir, id, message, signal, value), decoded with "
-                        "the DBC attached to the recording (or --dbc)")
+    p.add_argument("--signals", type=Path, metavar="OUT.csv|OUT.parquet",
+                   help="the frames' decoded signals as CSV or Parquet (t_s, dir, id, message, signal, value), "
+                        "decoded with the DBC attached to the recording (or --dbc); Parquet needs pyarrow")
     p.add_argument("--dbc", type=Path, help="DBC for --signals instead of the recording's attached one")
     p.add_argument("--only", choices=("rx", "tx"), help="only the received (rx) or only the sent (tx) frames")
     p.add_argument("--channel", help="channel name to write (default: the recording's, else can0)")
@@ -139,12 +142,18 @@ def _attached_dbcs(path: Path) -> list[str]:
         return []
 
 
+SIGNAL_FORMATS = (".csv", ".parquet")
+_PARQUET_BATCH = 65536  # rows per row group: a long recording is written in parts, never held whole
+
+
 def export_signals(src: Path, dst: Path, kinds=("rx", "tx"), dbc: Path | None = None) -> int:
-    """Every frame's decoded signals as CSV rows (t_s, dir, id, message, signal, value); returns the rows."""
-    import csv
-
-    import cantools
-
+    """Every frame's decoded signals, one row per value (t_s, dir, id, message, signal, value), as CSV or
+    Parquet by ``dst``'s suffix; returns the rows."""
+    suffix = dst.suffix.lower()
+    if suffix not in SIGNAL_FORMATS:
+        raise ConfigError(f"--signals {dst}: unknown format '{dst.suffix}'; use {' or '.join(SIGNAL_FORMATS)}")
+    if suffix == ".parquet" and importlib.util.find_spec("pyarrow") is None:
+        raise ConfigError("--signals OUT.parquet needs pyarrow: pip install 'brakesense[fleet]' (or pyarrow)")
     if not src.is_file():
         raise ConfigError(f"{src}: no such file; give an MCAP recording")
     if log_format(src) != (".mcap", False):
@@ -153,6 +162,19 @@ def export_signals(src: Path, dst: Path, kinds=("rx", "tx"), dbc: Path | None = 
         raise ConfigError(f"--signals {dst}: folder {dst.parent} does not exist; create it first")
     if dbc is not None and not dbc.is_file():
         raise ConfigError(f"--dbc {dbc}: no such file")
+    rows = _signal_rows(src, kinds, _signal_dbcs(src, dbc))
+    n = _write_parquet(rows, dst) if suffix == ".parquet" else _write_signal_csv(rows, dst)
+    if n == 0:
+        dst.unlink(missing_ok=True)
+        raise ConfigError(f"{src}: no frame decodes with the DBC ({', '.join(TOPICS[k] for k in kinds)}); nothing "
+                          f"written (give the car's DBC with --dbc)")
+    return n
+
+
+def _signal_dbcs(src: Path, dbc: Path | None) -> dict:
+    """(frame id, extended) -> cantools message, from ``dbc`` or the DBCs attached to the recording."""
+    import cantools
+
     texts = [dbc.read_text()] if dbc is not None else _attached_dbcs(src)
     if not texts:
         raise ConfigError(f"{src}: no DBC attached (a recording from before they were, or a killed writer); "
@@ -166,33 +188,63 @@ def export_signals(src: Path, dst: Path, kinds=("rx", "tx"), dbc: Path | None = 
     by_id = {}
     for db in reversed(dbs):  # the first (the inputs') wins where both define an ID
         by_id.update({(m.frame_id, bool(m.is_extended_frame)): m for m in db.messages})
-    rows = 0
+    return by_id
+
+
+def _signal_rows(src: Path, kinds, by_id: dict):
+    """(t_s, dir, id, message, signal, value) of every decodable frame, in data-time order."""
+    for msg in messages(src, kinds):
+        m = by_id.get((msg.arbitration_id, msg.is_extended_id))
+        if m is None or msg.is_error_frame or msg.is_remote_frame:
+            continue
+        try:
+            values = m.decode(bytes(msg.data), decode_choices=False)
+        except Exception:  # noqa: BLE001 - a frame of the wrong length for its DBC message: skipped
+            continue
+        d = "rx" if msg.is_rx else "tx"
+        for name, v in values.items():
+            yield msg.timestamp, d, msg.arbitration_id, m.name, name, v
+
+
+def _write_signal_csv(rows, dst: Path) -> int:
+    import csv
+
+    n = 0
     with dst.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(("t_s", "dir", "id", "message", "signal", "value"))
-        for msg in messages(src, kinds):
-            m = by_id.get((msg.arbitration_id, msg.is_extended_id))
-            if m is None or msg.is_error_frame or msg.is_remote_frame:
-                continue
-            try:
-                values = m.decode(bytes(msg.data), decode_choices=False)
-            except Exception:  # noqa: BLE001 - a frame of the wrong length for its DBC message: skipped
-                continue
-            d = "rx" if msg.is_rx else "tx"
-            for name, v in values.items():
-                w.writerow((f"{msg.timestamp:.6f}", d, f"0x{msg.arbitration_id:x}", m.name, name, v))
-                rows += 1
-    if rows == 0:
-        dst.unlink(missing_ok=True)
-        raise ConfigError(f"{src}: no frame decodes with the DBC ({', '.join(TOPICS[k] for k in kinds)}); nothing "
-                          f"written (give the car's DBC with --dbc)")
-    return rows
+        for t, d, i, msg, sig, v in rows:
+            w.writerow((f"{t:.6f}", d, f"0x{i:x}", msg, sig, v))
+            n += 1
+    return n
+
+
+def _write_parquet(rows, dst: Path) -> int:
+    """The rows as Parquet (zstd; ``id`` an integer, ``dir``, ``message`` and ``signal`` dictionary-encoded:
+    a signal name repeats on every frame), row group by row group."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    schema = pa.schema([("t_s", pa.float64()), ("dir", pa.string()), ("id", pa.int64()), ("message", pa.string()),
+                        ("signal", pa.string()), ("value", pa.float64())])
+    n = 0
+    with pq.ParquetWriter(dst, schema, compression="zstd") as writer:
+        while True:
+            batch = list(itertools.islice(rows, _PARQUET_BATCH))
+            if not batch:
+                break
+            cols = list(zip(*batch, strict=True))
+            writer.write_table(pa.table([pa.array(c, type=f.type) for c, f in zip(cols, schema, strict=True)],
+                                        schema=schema))
+            n += len(batch)
+    return n
 
 
 def run(args: argparse.Namespace) -> int:
     kinds = (args.only,) if args.only else ("rx", "tx")
     if args.to is None and args.signals is None:
-        raise ConfigError("export needs --to OUT (frames as a log) and/or --signals OUT.csv (decoded signals)")
+        raise ConfigError("export needs --to OUT (frames as a log) and/or --signals OUT.csv|OUT.parquet (decoded "
+                          "signals)")
     if args.to is not None:
         n = export(args.recording, args.to, kinds, args.channel)
         log.info("wrote %d frames to %s", n, args.to)

@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from brakesense.replay.events import SampleCollector, braking_events, status_figures
-from brakesense.replay.readers import ReadReport, formats_text, read_frames
+from brakesense.replay.readers import ReadReport, expected_items, formats_text, read_frames
 from brakesense.service.codec import EXT_FLAG
 from brakesense.vehicle import WHEELS
 
@@ -100,7 +100,7 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions(), live=None, 
     if live is not None:
         live.attach(core)  # (the report's sampler, if any, gives way to it)
         frames = _paced(frames, speed or 1.0)
-    items = _progress(frames, options.progress, src.name)
+    items = _progress(frames, options.progress, src.name, expected_items(src) if options.progress else None)
     wall0 = time.perf_counter()
     try:
         t_first, t_last = _feed(core, items, out, recorder)
@@ -265,13 +265,13 @@ def _paced(items, speed: float):
         yield x
 
 
-def _progress(items: Generator, enabled: bool, name: str):
-    """``items`` with progress when enabled (a bar on a terminal, plain lines elsewhere); either way iterable and
-    with ``close()``."""
+def _progress(items: Generator, enabled: bool, name: str, total: int | None = None):
+    """``items`` with progress when enabled (a bar on a terminal, plain lines elsewhere, with the share done and
+    the time left where ``total`` is known); either way iterable and with ``close()``."""
     if enabled:
         from brakesense.progress import bar
 
-        return bar(items, unit="frame", desc=name)
+        return bar(items, total=total, unit="frame", desc=name)
     return items
 
 

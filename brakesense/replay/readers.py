@@ -112,6 +112,62 @@ def read_frames(path: str | Path, report: ReadReport | None = None) -> Iterator:
         yield frame_from_message(msg)
 
 
+_SAMPLE_BYTES = 1 << 18  # text read to learn a log's mean line length
+
+
+def expected_items(path: str | Path) -> int | None:
+    """About how many items :func:`read_frames` yields for ``path``, for a progress total and ETA, without
+    reading the file: exact for an MCAP with its summary (message counts), a BLF (its header's object count)
+    and SQLite (a count); estimated for text logs from the file size and the mean length of the first lines
+    (a .gz by its trailer's uncompressed size); None where the format says nothing cheaply (MF4, damage)."""
+    path = Path(path)
+    try:
+        suffix, gz = log_format(path)
+        if suffix == ".mcap" and not gz:
+            return _mcap_count(path)
+        if suffix == ".blf":
+            return int(can.BLFReader(str(path)).object_count) or None
+        if suffix == ".db":
+            import sqlite3
+
+            with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
+                return int(db.execute("SELECT COUNT(*) FROM messages").fetchone()[0])
+        if suffix in (".log", ".asc", ".trc", ".csv"):
+            return _text_lines(path, gz)
+    except Exception:  # noqa: BLE001 - a damaged or odd file: no total, the replay says what is wrong
+        return None
+    return None
+
+
+def _mcap_count(path: Path) -> int | None:
+    from mcap.reader import make_reader
+
+    from brakesense.replay.mcap_frames import FRAME_TOPIC, TIME_TOPIC
+
+    with path.open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+    if summary is None or summary.statistics is None:
+        return None
+    ids = [cid for cid, ch in summary.channels.items() if ch.topic in (FRAME_TOPIC, TIME_TOPIC)]
+    return sum(summary.statistics.channel_message_counts.get(cid, 0) for cid in ids)
+
+
+def _text_lines(path: Path, gz: bool) -> int | None:
+    import gzip
+
+    with (gzip.open(path, "rb") if gz else path.open("rb")) as fh:
+        head = fh.read(_SAMPLE_BYTES)
+    if not head:
+        return 0
+    if gz:  # the gzip trailer: uncompressed size modulo 2**32 (right for logs under 4 GiB)
+        with path.open("rb") as fh:
+            fh.seek(-4, 2)
+            size = int.from_bytes(fh.read(4), "little")
+    else:
+        size = path.stat().st_size
+    return max(1, round(size * head.count(b"\n") / len(head)))
+
+
 def read_messages(path: str | Path, report: ReadReport | None = None) -> Iterator[can.Message]:
     """python-can Messages of a candump/ASC/BLF/TRC/CSV log in file order (damage-tolerant, see module doc)."""
     path = Path(path)
