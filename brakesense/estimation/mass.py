@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from brakesense.estimation.filters import exp_decay
 from brakesense.estimation.kinematics import load_coefficients
 from brakesense.vehicle import KPH, G, VehicleParams
 
@@ -96,7 +97,7 @@ class MassEstimator:
         self.dt = float(dt)
         self.config = config or MassConfig()
         self.nominal_kg = float(self.config.nominal_kg if self.config.nominal_kg is not None else vehicle.m_empty_kg)
-        self.alpha = math.exp(-self.dt / self.config.tau_s)
+        self.alpha = exp_decay(self.dt, self.config.tau_s)
         # k_i e_i / g per corner [kg/m]
         self._c = tuple(k * e / G for k, e in zip(vehicle.k_spring_N_per_m, vehicle.e_projection))
         self._s0 = tuple(float(v) for v in vehicle.s0_m)
@@ -110,8 +111,8 @@ class MassEstimator:
         self._k = (c["long"] / G, c["lat_f"] / G, c["lat_r"] / G)
         self.corner_share = [m / vehicle.m_empty_kg for m in self._m0]  # static load share per corner [-]
         self.state = MassState(value_kg=self.nominal_kg)
-        self._still_a = math.exp(-self.dt / self.config.still_tau_s)
-        self._still_hold = math.exp(-self.dt / (2.0 * self.config.still_tau_s))
+        self._still_a = exp_decay(self.dt, self.config.still_tau_s)
+        self._still_hold = exp_decay(self.dt, 2.0 * self.config.still_tau_s)
         self._still_dev_max = self.config.still_dev_frac * self.nominal_kg
         self._reset_still()
 

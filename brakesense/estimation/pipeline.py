@@ -71,13 +71,15 @@ import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
-from enum import IntEnum, IntFlag
 from pathlib import Path
 
 import numpy as np
 
 from brakesense.estimation.brake_force import MU_MIN, P_MAX, BrakeForceModel
-from brakesense.estimation.filters import ema_gain
+from brakesense.estimation.friction_filter import FrictionFilter, FrictionPrior
+from brakesense.estimation.modes import Mode, WheelFlag, select_mode
+from brakesense.estimation.slip_filter import SlipFilter
+from brakesense.estimation.speed_filter import SpeedFilter
 from brakesense.estimation.force_balance import ForceBalance, ForceBalanceConfig
 from brakesense.estimation.friction import (
     DEFAULT_FEATURES,
@@ -103,35 +105,7 @@ NAN = math.nan
 INF = math.inf
 # Below eq. 2's speed guard (the last ~0.2 m/s of a stop, ~25 ms at 0.8 g) the filtered slip goes to 0 over this
 # time constant [s]: about as long as a locked wheel still slides.
-SLIP_STOP_TAU_S = 0.02
 _INV_G = 1.0 / G
-
-
-class Mode(IntEnum):
-    """Estimator state of one tick (see module doc for the transitions)."""
-
-    INVALID_INPUT = 0
-    STANDSTILL_MASS = 1
-    DRIVING = 2
-    INACTIVE_STEERING = 3
-    BRAKE_WAIT_TRIGGER = 4
-    BRAKE_ESTIMATING = 5
-    BRAKE_LOW_SPEED = 6
-
-
-class WheelFlag(IntFlag):
-    """Per-wheel diagnostics (``Estimate.wheel_flags``, uint8: all eight bits are used; widen it, and the
-    recorder's schema, before adding a flag)."""
-
-    NONE = 0
-    MU_PRIOR = 1  # no valid mu: the brake force used EstimatorConfig.mu_prior
-    MU_UPDATED = 2  # the ANN produced a new mu on this tick
-    SLIP_CLAMPED = 4  # |sigma| mu0/mu reached 1.02 (Alg. 3 line 7): wheel near lock or mu too low
-    FZ_EXTRAPOLATED = 8  # load outside the map's curves (eq. 27-28 extrapolation)
-    LOW_SPEED = 16  # max(r omega, V_wx) < slip_v_min: slip reported as 0
-    WHEEL_SPEED_IMPLAUSIBLE = 32  # stuck, or far from the other wheels: this wheel's estimates are invalid
-    DEFLECTION_IMPLAUSIBLE = 64  # deflection outside the suspension travel: this wheel's estimates are invalid
-    FORCE_BALANCED = 128  # the brake forces were corrected to the accelerometer's total (force_balance module)
 
 
 @dataclass(frozen=True)
@@ -341,29 +315,18 @@ class Estimator:
         self.averager = BrakeWindowAverager(self.dt, cfg.friction)
         self.brake_model = BrakeForceModel(self.tire_map, cfg.mu0, cfg.p_max, cfg.mu_min)
         self._fz_lo, self._fz_hi = self.tire_map.fz_range
-        self._max_age_ticks = cfg.mu_valid_max_age_s / self.dt
-        self._p_peak = self.tire_map.peak_slip()
-        self._vx_alpha = ema_gain(self.dt, cfg.vx_filter_tau_s)
-        self._slip_kf = cfg.slip_filter_q_per_s > 0 and cfg.wheel_speed_noise_mps > 0
-        self._slip_q = cfg.slip_filter_q_per_s * self.dt  # variance growth per tick
-        self._slip_r = cfg.wheel_speed_noise_mps ** 2  # [m^2/s^2], over V^2 per sample
-        js = cfg.slip_filter_jump_sigma
-        self._slip_jump = 1.0 / (js * js) if js > 0 else 0.0
-        self._slip_f = [NAN, NAN, NAN, NAN]
-        self._slip_p = [0.0, 0.0, 0.0, 0.0]  # its variance
-        self._slip_age = [INF, INF, INF, INF]  # the last tick's wheel-speed ages: one not a tick older is new
-        self._slip_stop = ema_gain(self.dt, SLIP_STOP_TAU_S)
-        self._half_dt = 0.5 * self.dt
-        self._prior_alpha = ema_gain(self.dt, cfg.prior_slip_tau_s)
-        self._slip_abs_f = [0.0, 0.0, 0.0, 0.0]  # low-passed |slip| for the friction bound
+        self.speed_filter = SpeedFilter(self.dt, cfg.vx_filter_tau_s)
+        self.slip_filter = SlipFilter(self.dt, cfg.slip_filter_q_per_s, cfg.wheel_speed_noise_mps,
+                                      cfg.slip_filter_jump_sigma, self.kin.v_min)
+        pc = cfg.plausibility
+        self.friction = FrictionFilter(self.dt, cfg.friction.window_s, cfg.mu_filter_tau_s, pc.mu_max,
+                                       cfg.mu_valid_max_age_s)
+        self.prior = FrictionPrior(self.dt, cfg.prior_slip_tau_s, self.tire_map.peak_slip(), cfg.mu_prior,
+                                   cfg.mu_min)
         self._hc = vehicle.hc_m
-        self._mu_alpha = ema_gain(cfg.friction.window_s, cfg.mu_filter_tau_s)  # run once per window
-        self._mu_gap_ticks = 2.5 * cfg.friction.window_s / self.dt
         self.balance = ForceBalance(vehicle, self.dt, cfg.force_balance) if cfg.force_balance.enabled else None
         self.load_transfer = LoadTransfer(vehicle, self.dt) if cfg.load_dynamics else None
-        pc = cfg.plausibility
         self.plaus = (WheelPlausibility(vehicle, self.dt, pc, self.mass.nominal_kg) if pc.enabled else None)
-        self._mu_max = pc.mu_max
         self.implausible_wheels = 0  # bitmask: wheel speeds found implausible (bit i = wheel i)
         self.implausible_deflections = 0  # bitmask: deflections outside the suspension travel
         sc = cfg.signal_checks
@@ -375,7 +338,8 @@ class Estimator:
     @property
     def slip_force(self) -> tuple[float, float, float, float]:
         """The filtered slip per wheel that the last tick's brake force used (``Estimate.slip`` is eq. 2's)."""
-        return tuple(self._slip_f)
+        sf = self.slip_filter.slip
+        return (sf[0], sf[1], sf[2], sf[3])
 
     def _check_model(self, ann: FrictionModel) -> None:
         cfg = self.config.friction
@@ -413,12 +377,9 @@ class Estimator:
         self._restart_filters()
         self.mass.reset()
         self.averager.reset()
-        self._mu = [NAN, NAN, NAN, NAN]
-        self._mu_tick = [-1, -1, -1, -1]  # tick of the last ANN update per wheel, -1: never
+        self.friction.reset()
         self._mu_used = [0.0, 0.0, 0.0, 0.0]
         self._flags = [0, 0, 0, 0]
-        self._valid = [False, False, False, False]
-        self._age = [INF, INF, INF, INF]
         if self.plaus is not None:
             self.plaus.reset()
         self.implausible_wheels = 0
@@ -447,7 +408,12 @@ class Estimator:
 
     # --- the tick --------------------------------------------------------------------------------
     def step(self, sample: SensorSample, t_s: float | None = None) -> Estimate:
-        """Process one sample; returns the (reused) :class:`Estimate`. ``t_s`` overrides the data time."""
+        """Process one sample; returns the (reused) :class:`Estimate`. ``t_s`` overrides the data time.
+
+        The tick in the order the paper's algorithms need it: the mass (Algorithm 1), then with valid inputs the
+        speed filter, the wheel kinematics (eqs. 2-6) and the input checks, the loads (eqs. 7-10), the slip
+        filter, the friction (Algorithm 2 and its filter, or the prior bound), the brake forces (Algorithm 3,
+        eqs. 26-28) and the mode."""
         cfg = self.config
         k = self._tick
         self._tick = k + 1
@@ -461,24 +427,8 @@ class Estimator:
         swa = sample.swa_rad
         om = sample.omega_radps
         om = om.tolist() if isinstance(om, np.ndarray) else list(om)
-        defl = sample.deflection_m
-        defl = defl.tolist() if isinstance(defl, np.ndarray) else defl
         brake = bool(sample.brake_on) or sample.brake_pressure_Pa > cfg.brake_pressure_threshold_Pa
-
-        plaus = self.plaus
-        dbad = 0
-        if self.input_faults & VEHICLE_FAULTS:  # last tick's inputs were no car's: the mass holds
-            defl = _NAN4
-        elif plaus is not None:
-            dbad = self.implausible_deflections = plaus.deflections(defl)
-            # the raw mass is only checked where the mass filter would take it (Algorithm 1's speed gate)
-            if dbad or (vx < self._mass_v_max and not plaus.mass_ok(self.mass.raw_mass(defl))):
-                defl = _NAN4  # not fed to the mass filter: it holds its value
-        mass = self.mass.update(vx, swa, defl, ax, ay)
-        st = self.mass.state
-        e.mass_kg = mass
-        e.mass_valid = st.valid
-        e.mass_active = st.active
+        mass, dbad = self._mass_tick(e, sample, vx, swa, ax, ay)
         e.brake_active = brake
 
         ages = sample.omega_age_s
@@ -494,163 +444,31 @@ class Estimator:
         steering_ok = abs(swa) <= cfg.swa_max_rad
         kin = self.kin
         vx_bus = vx
-        vf = self._vx_f
-        if self._vx_alpha >= 1.0 or vf != vf:
-            vf = vx + ax * sample.vx_age_s  # the held bus speed, brought to this tick
-        else:
-            # the bus speed is compared with the filter's speed at the bus speed's own instant
-            vf += self.dt * ax + self._vx_alpha * (vx - vf + ax * sample.vx_age_s - self.dt * ax)
-            if vf < 0.0:
-                vf = 0.0
-        self._vx_f = vf
-        vx = vf
+        vx = self.speed_filter.update(vx, ax, sample.vx_age_s)
         kin.update(vx, yaw, swa, om, 0.0, ax, ages)
-        wbad = plaus.speeds(om, kin.v_wx, vx, brake) if plaus is not None else 0
-        checks = self.checks
-        faults = 0
-        if checks is not None:
-            faults = checks.update(e.t_s, vx_bus, sample.vx_age_s, ax, ay, yaw, swa, om, ages, kin.v_wx, brake,
-                                   bool(sample.brake_on), sample.brake_pressure_Pa)
-            wbad |= checks.wheel_mask
-        self.implausible_wheels = wbad
-        self.input_faults = e.input_faults = faults
+        wbad, faults = self._check_inputs(e, sample, vx_bus, vx, ax, ay, yaw, swa, om, ages, brake)
         bad = wbad | dbad
         if faults & VEHICLE_FAULTS:
             bad = 15  # every wheel: no new friction, no force balance
             # and no filter keeps what no car produced: they start again from the values after the fault
             self._restart_filters()
         slip = kin.slip
-        lt = self.load_transfer
-        share = self.mass.corner_share if cfg.corner_loads else None
-        if lt is not None:
-            mx, my = lt.update(mass, ax, ay)
-            fz = kin.loads_from_moments(mass, mx, my, share)
-        elif share is not None:  # quasi-static transfer, measured static shares
-            mhc = mass * self._hc
-            fz = kin.loads_from_moments(mass, mhc * ax, mhc * ay, share)
-        else:
-            fz = kin.loads(mass, ax, ay)
-        sf = self._slip_f
-        if self._slip_kf:
-            self._filter_slip(slip, ages, kin.v_wx, kin.low_speed)
-        else:  # no filter: eq. 2's slip itself
-            sf[:] = slip
+        fz = self._loads(mass, ax, ay)
+        sf = self.slip_filter.update(slip, ages, kin.v_wx, kin.low_speed)
         balance = self.balance
         if balance is not None:
             # The accelerometer pitches with the body: nose down in braking it reads g sin(pitch) of extra
             # deceleration (~4 % at 0.4 g), which would all land on the forces.
+            lt = self.load_transfer
             pitch = 0.0 if lt is None else lt.pitch_rad
             balance.update(ax + G * math.sin(pitch) if -0.5 < pitch < 0.5 else ax)  # False for NaN/absurd
-
-        avg = self.averager
-        ready = avg.update(vx, slip, brake, steering_ok, ax)
-        mu = self._mu
-        mu_tick = self._mu_tick
         flags = self._flags
         flags[0] = flags[1] = flags[2] = flags[3] = 0
-        if ready and avg.out_decel != 0.0:  # Alg. 2 ANN lines 2, 7-8: no estimate from a zero deceleration
-            new = self.ann.predict_features(avg.out_v0, avg.out_decel, avg.out_slip, mass)
-            mu_max = self._mu_max
-            for i in range(4):
-                v = new[i]
-                if 0.0 <= v <= mu_max and not bad >> i & 1:  # False for NaN; not from an implausible wheel
-                    kt = mu_tick[i]
-                    if self._mu_alpha < 1.0 and kt >= 0 and k - kt <= self._mu_gap_ticks:
-                        v = mu[i] + self._mu_alpha * (v - mu[i])
-                    mu[i] = v
-                    mu_tick[i] = k
-                    flags[i] = _F_MU_UPDATED
-        else:
-            ready = False
-        e.window_ready = ready
-        e.v0_mps = avg.v0
-
-        used = self._mu_used
-        valid = self._valid
-        age = self._age
-        max_age = self._max_age_ticks
-        prior = cfg.mu_prior
-        # Without a valid estimate, bound mu from what the car is doing instead of assuming mu0: the car
-        # cannot decelerate harder than the mean friction allows (|ax|/g), and an ABS-controlled wheel sits
-        # near its peak slip, which the similarity method scales with mu (|slip| / p_peak). The larger bound
-        # keeps a wheel in its linear range exact and stops a braking on ice reading as twice its force.
-        bound = abs(ax) * _INV_G
-        p_peak = self._p_peak
-        sa = self._slip_abs_f
-        pa = self._prior_alpha
-        for i in range(4):
-            si = sf[i]
-            f = sa[i] + pa * ((-si if si < 0.0 else si) - sa[i])
-            sa[i] = f if f == f else 0.0  # an absurd input's overflow must not stick
-            kt = mu_tick[i]
-            if kt >= 0:
-                n = k - kt
-                age[i] = n * self.dt
-                ok = n <= max_age
-            else:
-                age[i] = INF
-                ok = False
-            valid[i] = ok
-            if ok:
-                used[i] = mu[i]
-            else:
-                b = sa[i] / p_peak
-                b = bound if bound > b else b
-                used[i] = prior if b > prior else (b if b > cfg.mu_min else cfg.mu_min)
-                flags[i] |= _F_MU_PRIOR
-
-        if brake:
-            bm = self.brake_model
-            fx = bm.update(fz, sf, used)
-            clamped = bm.clamped
-            for i in range(4):
-                if clamped[i]:
-                    flags[i] |= _F_SLIP_CLAMPED
-                if fx[i] > 0.0:  # a braked wheel (no drive torque) cannot push: positive slip here is noise
-                    fx[i] = 0.0
-                    bm.dmu[i] = bm.dslip[i] = 0.0  # and takes no share of the force balance
-            # the total is attributable only when every wheel's share is believable
-            if balance is not None and steering_ok and not bad \
-                    and balance.scale(fx, mass, vx, bm.dmu, bm.dslip) != 1.0:
-                for i in range(4):
-                    flags[i] |= _F_BALANCED
-            e.fx_N[:] = fx
-            fxv = steering_ok
-        else:
-            e.fx_N[:] = (0.0, 0.0, 0.0, 0.0)
-            fxv = True
-        lo, hi = self._fz_lo, self._fz_hi
-        low = kin.low_speed
-        for i in range(4):
-            f = fz[i]
-            if f < lo or f > hi:
-                flags[i] |= _F_FZ_EXTRAPOLATED
-            if low[i]:
-                flags[i] |= _F_LOW_SPEED
-
-        if not steering_ok:
-            mode = Mode.INACTIVE_STEERING
-        elif brake:
-            if vx <= cfg.friction.v_emit_mps:
-                mode = Mode.BRAKE_LOW_SPEED
-            elif avg.triggered:
-                mode = Mode.BRAKE_ESTIMATING
-            else:
-                mode = Mode.BRAKE_WAIT_TRIGGER
-        elif st.active:
-            mode = Mode.STANDSTILL_MASS
-        else:
-            mode = Mode.DRIVING
-        e.state = mode
-
-        e.mu[:] = mu
-        e.mu_valid[:] = valid
-        e.mu_age_s[:] = age
-        e.mu_used[:] = used
-        e.fx_valid[:] = (fxv, fxv, fxv, fxv)
-        e.fz_N[:] = fz
-        e.slip[:] = slip
-        e.wheel_flags[:] = flags
+        used = self._friction(e, k, vx, slip, sf, brake, steering_ok, ax, mass, bad)
+        fxv = self._brake_forces(e, fz, sf, used, mass, vx, brake, steering_ok, bad)
+        self._publish(e, fz, slip, fxv)
+        e.state = select_mode(steering_ok, brake, vx, cfg.friction.v_emit_mps, self.averager.triggered,
+                              self.mass.state.active)
         if bad:
             self._implausible(e, wbad, dbad)
             if faults & VEHICLE_FAULTS:  # inputs every wheel depends on: values kept (best effort), not valid
@@ -662,6 +480,134 @@ class Estimator:
                     e.fx_N[i] = NAN
                     e.fx_valid[i] = False
         return e
+
+    def _mass_tick(self, e: Estimate, sample: SensorSample, vx: float, swa: float, ax: float, ay: float
+                   ) -> tuple[float, int]:
+        """Algorithm 1 on this tick's deflections, those found implausible (returned as a wheel mask) or of a
+        tick after inputs no car produces held out; the mass fields of ``e``."""
+        defl = sample.deflection_m
+        defl = defl.tolist() if isinstance(defl, np.ndarray) else defl
+        plaus = self.plaus
+        dbad = 0
+        if self.input_faults & VEHICLE_FAULTS:  # last tick's inputs were no car's: the mass holds
+            defl = _NAN4
+        elif plaus is not None:
+            dbad = self.implausible_deflections = plaus.deflections(defl)
+            # the raw mass is only checked where the mass filter would take it (Algorithm 1's speed gate)
+            if dbad or (vx < self._mass_v_max and not plaus.mass_ok(self.mass.raw_mass(defl))):
+                defl = _NAN4  # not fed to the mass filter: it holds its value
+        mass = self.mass.update(vx, swa, defl, ax, ay)
+        st = self.mass.state
+        e.mass_kg = mass
+        e.mass_valid = st.valid
+        e.mass_active = st.active
+        return mass, dbad
+
+    def _check_inputs(self, e: Estimate, sample: SensorSample, vx_bus: float, vx: float, ax: float, ay: float,
+                      yaw: float, swa: float, om: list[float], ages: list[float], brake: bool) -> tuple[int, int]:
+        """The wheel plausibility and the signal checks; returns (implausible wheel mask, InputFault bits)."""
+        kin = self.kin
+        plaus = self.plaus
+        wbad = plaus.speeds(om, kin.v_wx, vx, brake) if plaus is not None else 0
+        checks = self.checks
+        faults = 0
+        if checks is not None:
+            faults = checks.update(e.t_s, vx_bus, sample.vx_age_s, ax, ay, yaw, swa, om, ages, kin.v_wx, brake,
+                                   bool(sample.brake_on), sample.brake_pressure_Pa)
+            wbad |= checks.wheel_mask
+        self.implausible_wheels = wbad
+        self.input_faults = e.input_faults = faults
+        return wbad, faults
+
+    def _loads(self, mass: float, ax: float, ay: float) -> list[float]:
+        """Wheel loads (eqs. 7-10): dynamic load transfer, or quasi-static with the measured static shares, or
+        the paper's quasi-static form."""
+        kin = self.kin
+        lt = self.load_transfer
+        share = self.mass.corner_share if self.config.corner_loads else None
+        if lt is not None:
+            mx, my = lt.update(mass, ax, ay)
+            return kin.loads_from_moments(mass, mx, my, share)
+        if share is not None:  # quasi-static transfer, measured static shares
+            mhc = mass * self._hc
+            return kin.loads_from_moments(mass, mhc * ax, mhc * ay, share)
+        return kin.loads(mass, ax, ay)
+
+    def _friction(self, e: Estimate, k: int, vx: float, slip: list[float], sf: list[float], brake: bool,
+                  steering_ok: bool, ax: float, mass: float, bad: int) -> list[float]:
+        """The friction window (Algorithm 2), the ANN on a completed one, its filter, and per wheel the friction
+        the brake force uses: the estimate while valid, else the prior bound; flags MU_UPDATED / MU_PRIOR."""
+        avg = self.averager
+        ready = avg.update(vx, slip, brake, steering_ok, ax)
+        fr = self.friction
+        flags = self._flags
+        if ready and avg.out_decel != 0.0:  # Alg. 2 ANN lines 2, 7-8: no estimate from a zero deceleration
+            updated = fr.update(k, self.ann.predict_features(avg.out_v0, avg.out_decel, avg.out_slip, mass), bad)
+            for i in range(4):
+                if updated >> i & 1:
+                    flags[i] = _F_MU_UPDATED
+        else:
+            ready = False
+        e.window_ready = ready
+        e.v0_mps = avg.v0
+        fr.refresh(k)
+        used = self._mu_used
+        prior = self.prior
+        prior.update(sf)
+        # the mean friction the car's deceleration needs bounds the prior
+        on_prior = prior.fill(used, fr.mu, fr.valid, abs(ax) * _INV_G)
+        if on_prior:
+            for i in range(4):
+                if on_prior >> i & 1:
+                    flags[i] |= _F_MU_PRIOR
+        return used
+
+    def _brake_forces(self, e: Estimate, fz: list[float], sf: list[float], used: list[float], mass: float,
+                      vx: float, brake: bool, steering_ok: bool, bad: int) -> bool:
+        """Algorithm 3 (eqs. 26-28) while braking, scaled to the accelerometer's total where every wheel is
+        believable; 0 otherwise. Returns whether the forces are valid."""
+        flags = self._flags
+        if not brake:
+            e.fx_N[:] = (0.0, 0.0, 0.0, 0.0)
+            return True
+        bm = self.brake_model
+        fx = bm.update(fz, sf, used)
+        clamped = bm.clamped
+        for i in range(4):
+            if clamped[i]:
+                flags[i] |= _F_SLIP_CLAMPED
+            if fx[i] > 0.0:  # a braked wheel (no drive torque) cannot push: positive slip here is noise
+                fx[i] = 0.0
+                bm.dmu[i] = bm.dslip[i] = 0.0  # and takes no share of the force balance
+        # the total is attributable only when every wheel's share is believable
+        balance = self.balance
+        if balance is not None and steering_ok and not bad \
+                and balance.scale(fx, mass, vx, bm.dmu, bm.dslip) != 1.0:
+            for i in range(4):
+                flags[i] |= _F_BALANCED
+        e.fx_N[:] = fx
+        return steering_ok
+
+    def _publish(self, e: Estimate, fz: list[float], slip: list[float], fxv: bool) -> None:
+        """The per-wheel estimates and flags of this tick into ``e``."""
+        flags = self._flags
+        lo, hi = self._fz_lo, self._fz_hi
+        low = self.kin.low_speed
+        for i in range(4):
+            f = fz[i]
+            if f < lo or f > hi:
+                flags[i] |= _F_FZ_EXTRAPOLATED
+            if low[i]:
+                flags[i] |= _F_LOW_SPEED
+        fr = self.friction
+        e.mu[:] = fr.mu
+        e.mu_valid[:] = fr.valid
+        e.mu_age_s[:] = fr.age
+        e.mu_used[:] = self._mu_used
+        e.fx_valid[:] = (fxv, fxv, fxv, fxv)
+        e.fz_N[:] = fz
+        e.slip[:] = slip
+        e.wheel_flags[:] = flags
 
     def _implausible(self, e: Estimate, wbad: int, dbad: int) -> None:
         """That wheel's estimates invalid (see the module doc); the other wheels are untouched."""
@@ -678,57 +624,11 @@ class Estimator:
             e.fx_valid[i] = False
             e.mu_valid[i] = False
 
-    def _filter_slip(self, slip: list[float], ages: list[float], v_wx: list[float], low: list[bool]) -> None:
-        """One tick of the per-wheel slip Kalman filter (``slip_filter_q_per_s``): predict, and update with
-        the wheels whose speed is a new sample (its age did not grow by a tick since the last one); a jump beyond
-        ``slip_filter_jump_sigma`` raises the variance first. Below eq. 2's speed guard (``low``: the slip is 0
-        by definition: the car is stopping) the filter goes to it over ``SLIP_STOP_TAU_S`` per tick, whatever
-        the noise model would say there, so that a locked wheel's -1 does not linger into the standstill."""
-        sf = self._slip_f
-        pv = self._slip_p
-        last = self._slip_age
-        q = self._slip_q
-        r = self._slip_r
-        jump = self._slip_jump
-        stop = self._slip_stop
-        half = self._half_dt
-        vmin = self.kin.v_min
-        for i in range(4):
-            ag = ages[i]
-            if low[i]:
-                f = sf[i]
-                sf[i] = slip[i] if f != f else f + stop * (slip[i] - f)
-                pv[i] = r / (vmin * vmin)
-                last[i] = ag
-                continue
-            p = pv[i] + q
-            if ag < last[i] + half:  # a held value is a tick older; a new one younger, also with some jitter
-                d = v_wx[i]
-                if d < vmin:
-                    d = vmin
-                rv = r / (d * d)
-                f = sf[i]
-                if f != f:  # first sample after a (re)start
-                    sf[i] = slip[i]
-                    p = rv
-                else:
-                    inn = slip[i] - f
-                    e2 = inn * inn * jump - rv  # variance at which this innovation is jump_sigma sigmas
-                    if e2 > p:
-                        p = e2
-                    g = p / (p + rv)
-                    sf[i] = f + g * inn
-                    p -= g * p
-            pv[i] = p
-            last[i] = ag
-
     def _restart_filters(self) -> None:
         """Speed, slip, accelerometer and load-transfer filters start again from the next sample."""
-        self._vx_f = NAN
-        self._slip_f[:] = _NAN4
-        self._slip_p[:] = (0.0, 0.0, 0.0, 0.0)
-        self._slip_age[:] = (INF, INF, INF, INF)
-        self._slip_abs_f[:] = (0.0, 0.0, 0.0, 0.0)
+        self.speed_filter.reset()
+        self.slip_filter.reset()
+        self.prior.reset()
         if self.balance is not None:
             self.balance.reset()
         if self.load_transfer is not None:
@@ -744,21 +644,11 @@ class Estimator:
         e.state = Mode.INVALID_INPUT
         e.window_ready = False
         e.v0_mps = self.averager.v0
-        mu_tick = self._mu_tick
-        age = self._age
-        valid = self._valid
-        for i in range(4):
-            kt = mu_tick[i]
-            if kt >= 0:
-                n = k - kt
-                age[i] = n * self.dt
-                valid[i] = n <= self._max_age_ticks
-            else:
-                age[i] = INF
-                valid[i] = False
-        e.mu[:] = self._mu
-        e.mu_valid[:] = valid
-        e.mu_age_s[:] = age
+        fr = self.friction
+        fr.refresh(k)
+        e.mu[:] = fr.mu
+        e.mu_valid[:] = fr.valid
+        e.mu_age_s[:] = fr.age
         e.mu_used[:] = (NAN, NAN, NAN, NAN)
         e.fx_N[:] = (NAN, NAN, NAN, NAN)
         e.fx_valid[:] = (False, False, False, False)
