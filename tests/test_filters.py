@@ -1,10 +1,18 @@
-"""Filter helpers."""
+"""The estimator's named filters, each alone: first-order gains, the speed filter, the slip Kalman filter, the
+friction filter and its prior bound, and the mode rule (tests/test_pipeline.py checks them inside the tick)."""
 
 import math
 
 import pytest
 
-from brakesense.estimation.filters import ema_gain
+from brakesense.estimation.filters import ema_gain, exp_decay
+from brakesense.estimation.friction_filter import FrictionFilter, FrictionPrior
+from brakesense.estimation.modes import Mode, select_mode
+from brakesense.estimation.slip_filter import SLIP_STOP_TAU_S, SlipFilter
+from brakesense.estimation.speed_filter import SpeedFilter
+
+DT = 0.001
+NAN = math.nan
 
 
 def test_ema_gain():
@@ -12,3 +20,148 @@ def test_ema_gain():
     assert ema_gain(0.02, 0.08) == pytest.approx(0.25)
     assert ema_gain(0.01, 0.004) == 1.0  # a time constant below the step: no filter, not an overshoot
     assert ema_gain(0.001, 0.0) == 1.0 and ema_gain(0.001, -1.0) == 1.0 and ema_gain(0.001, math.nan) == 1.0
+
+
+def test_exp_decay_is_the_exact_step_response():
+    a = exp_decay(0.001, 0.04)
+    x = 0.0
+    for _ in range(40):  # one time constant
+        x = a * x + (1 - a) * 1.0
+    assert x == pytest.approx(1 - math.exp(-1), rel=1e-12)
+
+
+# --- speed ---------------------------------------------------------------------------------------------------
+
+def test_speed_filter_brings_a_held_bus_speed_to_the_tick_and_follows_the_accelerometer_between_frames():
+    f = SpeedFilter(DT, 0.05)
+    assert f.update(20.0, -8.0, 0.0) == 20.0  # the first value as it is
+    g = SpeedFilter(DT, 0.05)
+    assert g.update(20.0, -8.0, 0.005) == pytest.approx(20.0 - 8.0 * 0.005)  # a held one brought to the tick
+    # braking at 8 m/s^2, bus speed every 10 ms, exact: the filter tracks the truth whatever the frame phase
+    for k in range(1, 200):
+        k0 = k - k % 10
+        v = f.update(20.0 - 8.0 * k0 * DT, -8.0, (k - k0) * DT)
+        assert v == pytest.approx(20.0 - 8.0 * k * DT, abs=1e-9)
+
+
+def test_speed_filter_pulls_an_accelerometer_bias_back_to_the_bus_speed_over_its_time_constant():
+    f = SpeedFilter(DT, 0.05)
+    f.update(10.0, 0.0, 0.0)
+    for _ in range(1000):  # 1 s of a 0.5 m/s^2 bias on a constant 10 m/s
+        v = f.update(10.0, 0.5, 0.0)
+    assert v == pytest.approx(10.0 + 0.5 * 0.05, rel=0.05)  # the steady offset of a complementary filter: b tau
+
+
+def test_speed_filter_never_goes_below_standstill_and_restarts_from_the_bus():
+    f = SpeedFilter(DT, 0.05)
+    f.update(0.1, 0.0, 0.0)
+    assert f.update(0.0, -100.0, 0.0) == 0.0
+    f.reset()
+    assert f.update(7.0, 0.0, 0.0) == 7.0
+    paper = SpeedFilter(DT, 0.0)  # no filter: the held bus value brought to the tick, every tick
+    paper.update(7.0, 0.0, 0.0)
+    assert paper.update(9.0, 1.0, 0.002) == 9.002
+
+
+# --- slip ----------------------------------------------------------------------------------------------------
+
+def _kalman(r, q, zs):
+    """The scalar Kalman filter by hand: random walk of variance q per tick, measurement variance r."""
+    x, p = zs[0], r
+    out = [x]
+    for z in zs[1:]:
+        p += q
+        g = p / (p + r)
+        x += g * (z - x)
+        p *= 1 - g
+        out.append(x)
+    return out
+
+
+def test_slip_filter_is_a_kalman_filter_with_noise_over_speed_squared():
+    q_per_s, sigma, v = 1e-3, 0.02, 20.0
+    f = SlipFilter(DT, q_per_s, sigma, 0.0, 0.5)
+    zs = [0.0, -0.05, -0.05, -0.05, -0.04]
+    got = [f.update([z] * 4, [0.0] * 4, [v] * 4, [False] * 4)[0] for z in zs]
+    assert got == pytest.approx(_kalman((sigma / v) ** 2, q_per_s * DT, zs), rel=1e-12, abs=1e-15)
+
+
+def test_slip_filter_takes_a_held_sample_once_and_a_jump_at_once():
+    f = SlipFilter(DT, 1e-3, 0.02, 0.0, 0.5)
+    f.update([0.0] * 4, [0.0] * 4, [20.0] * 4, [False] * 4)
+    held = [f.update([-0.05] * 4, [a] * 4, [20.0] * 4, [False] * 4)[0] for a in (0.001, 0.002, 0.003)]
+    assert held == [0.0, 0.0, 0.0]  # the same bus sample, a tick older each time: no new measurement
+    jumpy = SlipFilter(DT, 1e-3, 0.02, 3.0, 0.5)
+    calm = SlipFilter(DT, 1e-3, 0.02, 0.0, 0.5)
+    for flt in (jumpy, calm):
+        for _ in range(300):
+            flt.update([0.0] * 4, [0.0] * 4, [2.5] * 4, [False] * 4)
+    r = (0.02 / 2.5) ** 2
+    assert jumpy.update([-0.05] * 4, [0.0] * 4, [2.5] * 4, [False] * 4)[0] == pytest.approx(
+        -0.05 * (1 - r * 9 / 0.05 ** 2), rel=1e-9)  # the innovation put at 3 sigma
+    assert -0.05 * 0.13 < calm.update([-0.05] * 4, [0.0] * 4, [2.5] * 4, [False] * 4)[0] < -0.05 * 0.10
+
+
+def test_slip_filter_below_the_speed_guard_goes_to_the_guard_value_over_its_stop_time():
+    f = SlipFilter(DT, 1e-3, 0.02, 6.0, 0.5)
+    f.update([-1.0] * 4, [0.0] * 4, [3.0] * 4, [False] * 4)  # a locked wheel
+    n = int(SLIP_STOP_TAU_S / DT)
+    for _ in range(5 * n):
+        s = f.update([0.0] * 4, [0.0] * 4, [0.1] * 4, [True] * 4)[0]
+    assert -0.01 < s <= 0.0  # gone within five stop times
+    off = SlipFilter(DT, 0.0, 0.02, 6.0, 0.5)  # the paper's: eq. 2 itself
+    assert off.update([-0.3, -0.2, -0.1, 0.0], [0.0] * 4, [3.0] * 4, [False] * 4) == [-0.3, -0.2, -0.1, 0.0]
+
+
+# --- friction --------------------------------------------------------------------------------------------------
+
+def test_friction_filter_low_passes_consecutive_windows_and_restarts_after_a_gap():
+    f = FrictionFilter(DT, window_s=0.02, tau_s=0.04, mu_max=1.2, max_age_s=10.0)  # gain 0.5 per window
+    assert f.update(0, [0.8, 0.8, 0.8, 0.8], 0) == 0b1111 and f.mu == [0.8] * 4
+    f.update(20, [0.4, 0.4, 0.4, 0.4], 0)
+    assert f.mu == pytest.approx([0.6] * 4)
+    f.update(20 + 51, [0.2] * 4, 0)  # 2.55 windows later: the low-pass starts again
+    assert f.mu == pytest.approx([0.2] * 4)
+
+
+def test_friction_filter_refuses_impossible_outputs_and_implausible_wheels_and_ages_its_values():
+    f = FrictionFilter(DT, window_s=0.02, tau_s=0.0, mu_max=1.2, max_age_s=0.5)
+    assert f.update(0, [NAN, -0.1, 1.5, 0.7], 0) == 0b1000
+    assert f.update(1, [0.5, 0.5, 0.5, 0.5], 0b0001) == 0b1110  # wheel FL found implausible: not taken
+    f.refresh(501)
+    assert f.valid == [False, True, True, True] and f.age[0] == math.inf and f.age[1] == pytest.approx(0.5)
+    f.refresh(502)
+    assert f.valid == [False] * 4 and f.mu[1:] == [0.5, 0.5, 0.5]  # kept, no longer valid
+    f.reset()
+    f.refresh(0)
+    assert f.valid == [False] * 4 and all(math.isnan(m) for m in f.mu)
+
+
+def test_friction_prior_is_the_larger_of_the_deceleration_and_slip_bounds_within_its_limits():
+    p = FrictionPrior(DT, 0.0, p_peak=0.1, prior=1.0, mu_min=0.05)
+    p.update([-0.03, -0.3, 0.0, -0.001])  # no low-pass (tau 0): |slip| itself
+    used = [0.0] * 4
+    mask = p.fill(used, [0.9, NAN, NAN, NAN], [True, False, False, False], decel_bound=0.2)
+    assert mask == 0b1110
+    assert used == pytest.approx([0.9, 1.0, 0.2, 0.2])  # estimate; slip bound capped at the prior; ax bound
+    assert p.value(3, 0.01) == 0.05  # the floor
+    slow = FrictionPrior(DT, 0.02, p_peak=0.1, prior=1.0, mu_min=0.05)
+    slow.update([-0.1] * 4)
+    assert slow.slip_abs[0] == pytest.approx(0.1 * DT / 0.02)  # an ABS overshoot of one tick barely counts
+    slow.update([math.inf] * 4)
+    slow.update([math.inf] * 4)  # inf - inf: NaN
+    assert slow.slip_abs == [0.0] * 4  # an absurd input's overflow does not stick
+
+
+# --- mode ----------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("steering_ok, braking, vx, triggered, mass_active, mode", [
+    (False, True, 20.0, True, False, Mode.INACTIVE_STEERING),
+    (True, True, 2.0, True, False, Mode.BRAKE_LOW_SPEED),
+    (True, True, 20.0, True, False, Mode.BRAKE_ESTIMATING),
+    (True, True, 20.0, False, False, Mode.BRAKE_WAIT_TRIGGER),
+    (True, False, 0.0, False, True, Mode.STANDSTILL_MASS),
+    (True, False, 20.0, False, False, Mode.DRIVING),
+])
+def test_the_mode_of_a_tick(steering_ok, braking, vx, triggered, mass_active, mode):
+    assert select_mode(steering_ok, braking, vx, 10 / 3.6, triggered, mass_active) is mode
