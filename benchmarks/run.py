@@ -231,6 +231,7 @@ def bench_estimator(d: Data, quick: bool) -> None:
     out()
     out(f"p99 target <= 50 us: **{'met' if pe[1] <= 50 else 'NOT met'}** ({pe[1]:.1f} us).")
     out()
+    _compiled_vs_python(ticks, quick)
     wa, na = te_us[ann], te_us[~ann]
     split = (f"Split: ticks without ANN p50 {np.percentile(na, 50):.1f} / p99 {np.percentile(na, 99):.1f} us; "
              f"ticks with ANN ({ann.sum()}) p50 {np.percentile(wa, 50):.1f} / p99 {np.percentile(wa, 99):.1f} us; "
@@ -248,6 +249,74 @@ def bench_estimator(d: Data, quick: bool) -> None:
                profile_text(lambda: [est.step(s) for s in samples[:5000]]))
     if tmp is not None:
         tmp.cleanup()
+
+
+_CORE_TIMING = """
+import gc, sys, json
+import numpy as np
+sys.path.insert(0, {bench!r})
+import bench_estimator as be
+from brakesense._core_build import core_kind
+from brakesense.estimation import Estimator
+from brakesense.vehicle import VehicleParams
+p = VehicleParams()
+est = Estimator(p)
+samples = be.synthetic_samples({ticks}, p, np.random.default_rng(0))
+gc.collect(); gc.freeze()
+pe, _pb, t_ns, ann, _ = be.time_steps(est, samples, {repeat})
+t = t_ns / 1e3
+print(json.dumps({{"kind": core_kind(), "p50": pe[0], "p99": pe[1], "mean": float(t.mean()),
+                  "p99_no_ann": float(np.percentile(t[~ann], 99)), "mean_no_ann": float(t[~ann].mean())}}))
+"""
+
+
+def _compiled_vs_python(ticks: int, quick: bool) -> None:
+    """The same ticks through the compiled core and through its Python source (BRAKESENSE_PURE_PYTHON=1), each
+    in a fresh process, alternately (the machine's load then weighs on both alike)."""
+    runs: dict[str, list[dict]] = {"compiled": [], "python": []}
+    code = _CORE_TIMING.format(bench=str(HERE), ticks=ticks, repeat=2 if quick else 3)
+    for _ in range(1 if quick else 2):
+        for pure in (False, True):
+            env = {k: v for k, v in os.environ.items() if k != "BRAKESENSE_PURE_PYTHON"}
+            if pure:
+                env["BRAKESENSE_PURE_PYTHON"] = "1"
+            r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
+            if r.returncode != 0:
+                out(f"(compiled vs Python: the run failed: {r.stderr.strip()[-300:]})")
+                return
+            d = json.loads(r.stdout.strip().splitlines()[-1])
+            runs[d["kind"] if d["kind"] in runs else ("python" if pure else "compiled")].append(d)
+    if not runs["compiled"] or not runs["python"] or runs["compiled"][0]["kind"] != "compiled":
+        out("Compiled core: **not built on this machine** (no C compiler at install, or BRAKESENSE_PURE_PYTHON "
+            "set): only the Python figures above.")
+        out()
+        return
+    best = {k: min(v, key=lambda d: d["p99"]) for k, v in runs.items()}
+    out("Compiled core (Cython, from the same sources; `brakesense --version` says which runs) against its Python "
+        "source run alone (`BRAKESENSE_PURE_PYTHON=1`), same ticks, fresh processes, alternately, best by p99:")
+    out()
+    out("| core | p50 us | p99 us | mean us | ticks without ANN: p99 us | mean us |")
+    out("|---|---:|---:|---:|---:|---:|")
+    for k in ("compiled", "python"):
+        d = best[k]
+        out(f"| {k} | {d['p50']:.2f} | {d['p99']:.2f} | {d['mean']:.2f} | {d['p99_no_ann']:.2f} | "
+            f"{d['mean_no_ann']:.2f} |")
+    c, py = best["compiled"], best["python"]
+    out(f"| ratio python / compiled | {py['p50'] / c['p50']:.2f}x | {py['p99'] / c['p99']:.2f}x | "
+        f"{py['mean'] / c['mean']:.2f}x | {py['p99_no_ann'] / c['p99_no_ann']:.2f}x | "
+        f"{py['mean_no_ann'] / c['mean_no_ann']:.2f}x |")
+    out()
+    targets = [("ticks without ANN p99 <= 5 us", c["p99_no_ann"] <= 5), ("all ticks p99 <= 20 us", c["p99"] <= 20),
+               ("mean <= 4 us", c["mean"] <= 4)]
+    out("Issue 17 targets (compiled): " + "; ".join(f"{t}: **{'met' if ok else 'NOT met'}**" for t, ok in targets)
+        + ".")
+    out()
+    if not all(ok for _t, ok in targets):
+        missed("Compiled estimation step above the issue-17 targets",
+               f"compiled p99 {c['p99']:.1f} us (without ANN {c['p99_no_ann']:.1f} us), mean {c['mean']:.1f} us: "
+               "the modules are compiled with Python semantics kept (annotations are not C types), so each "
+               "attribute, list element and float is still a Python object; typed state (C doubles in "
+               "extension types) is the next step", None)
 
 
 # --- 3. replay ------------------------------------------------------------------------------------------

@@ -6,3 +6,7 @@ Appl. Sci. 2022, 12(19), 9727.
 """
 
 __version__ = "0.1.0"
+
+from brakesense import _core_build
+
+_core_build.install()  # compiled estimation modules only where they are their sources compiled (see there)

@@ -56,10 +56,22 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
+class _Version(argparse.Action):
+    """``--version``: the package's version and the estimation core's kind (looked up only when asked: it
+    imports the core)."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        from brakesense._core_build import core_kind
+
+        print(f"brakesense {_version()} (estimation core: {core_kind()})")
+        parser.exit()
+
+
 def _top_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="brakesense", description="Live per-wheel brake force, road friction and vehicle mass estimation on the CAN bus.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    parser.add_argument("--version", action="version", version=f"brakesense {_version()}")
+    parser.add_argument("--version", action=_Version, nargs=0, help="show the version and whether the estimation "
+                        "core is compiled, and exit")
     return parser
 
 

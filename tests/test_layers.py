@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent / "brakesense"
-TYPES = {"vehicle", "tire", "filekind", "sprung_body"}  # parameters, units, errors, file kinds, body statics
+TYPES = {"vehicle", "tire", "filekind", "sprung_body", "_core_build"}  # parameters, units, errors, file kinds,
+# body statics, and which core modules load compiled
 ALLOWED = {
     # package (or module) -> the brakesense packages it may import besides itself
     "vehicle": TYPES, "tire": TYPES, "filekind": TYPES, "sprung_body": TYPES,

@@ -37,6 +37,7 @@ import threading
 import time
 from collections import deque
 
+from brakesense._core_build import core_kind
 from brakesense.service.core import ServiceCore
 from brakesense.service.frames import Frame, frame_from_message, frame_to_message
 from brakesense.service.health import BusState, Episode, KernelDrops
@@ -443,8 +444,9 @@ class LiveService:
             log.warning("degraded: %s", d)
         if self.listen_only:
             log.info("listen-only: brakesense will not transmit")
-        log.info("receiving %d input IDs (%s); estimate frames every %d ms", len(core.input_ids),
-                 ", ".join(f"{cid:#x}" for cid, _ in core.input_ids), self.cfg.output.cycle_ms)
+        log.info("receiving %d input IDs (%s); estimate frames every %d ms; estimation core: %s",
+                 len(core.input_ids), ", ".join(f"{cid:#x}" for cid, _ in core.input_ids), self.cfg.output.cycle_ms,
+                 core_kind())
         notifier.ready(f"receiving on {self.cfg.interface}:{self.cfg.channel}")
         t_start = time.monotonic()
         next_house = t_start + 1.0

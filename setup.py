@@ -1,0 +1,82 @@
+"""Build hook: the estimation core compiled by Cython, from the same .py sources that run as Python.
+
+``pip install .`` / ``pip install -e .`` (what tools/setup.sh runs) compiles the modules of
+``brakesense._core_build.CORE_MODULES`` into C extensions beside their sources when Cython (a build requirement)
+and a C compiler are there, and writes the sources' hashes to ``brakesense/estimation/_compiled.json``. Without
+a compiler, or with ``BRAKESENSE_PURE_PYTHON=1`` at build time, nothing is compiled and the package is the
+same, pure Python. At run time :mod:`brakesense._core_build` loads a compiled module only when its source is
+unchanged since the build (an edited .py runs as Python until the next build).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+from pathlib import Path
+
+from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext
+
+ROOT = Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT))
+from brakesense._core_build import CORE_DIR, CORE_MODULES, STAMP_FILE, cython_directives  # noqa: E402
+
+
+class OptionalBuildExt(build_ext):
+    """A module that does not compile stays Python (with a warning), and the build records what did."""
+
+    def run(self) -> None:
+        self.built: dict[str, str] = {}
+        try:
+            super().run()
+        except Exception as exc:  # noqa: BLE001 - no compiler at all: the package stays pure Python
+            print(f"brakesense: compiled core not built ({exc}); the estimation core runs as Python",
+                  file=sys.stderr)
+        self._stamp()
+
+    def build_extension(self, ext: Extension) -> None:
+        try:
+            super().build_extension(ext)
+        except Exception as exc:  # noqa: BLE001 - one module that does not compile stays Python
+            print(f"brakesense: {ext.name} not compiled ({exc}); it runs as Python", file=sys.stderr)
+            return
+        src = Path(ext.name.replace(".", "/") + ".py")
+        self.built[ext.name.rpartition(".")[2]] = hashlib.sha256((ROOT / src).read_bytes()).hexdigest()
+
+    def _stamp(self) -> None:
+        """The hashes of the sources compiled, beside the extensions (in place, and in the build tree)."""
+        text = json.dumps({"cython": _cython_version(), "modules": self.built}, indent=1, sort_keys=True)
+        for base in {ROOT, Path(self.build_lib)} if self.built else ():
+            path = base / CORE_DIR / STAMP_FILE
+            if path.parent.is_dir():
+                path.write_text(text + "\n")
+
+
+def _cython_version() -> str:
+    try:
+        import Cython
+
+        return Cython.__version__
+    except ImportError:
+        return ""
+
+
+def ext_modules() -> list:
+    if os.environ.get("BRAKESENSE_PURE_PYTHON"):
+        return []
+    try:
+        from Cython.Build import cythonize
+    except ImportError:
+        print("brakesense: Cython is not installed; the estimation core runs as Python", file=sys.stderr)
+        return []
+    # no FMA contraction: the C code then rounds exactly as Python does (bit-identical estimates)
+    flags = ["-O2", "-ffp-contract=off"] if os.name != "nt" else []
+    exts = [Extension(f"brakesense.estimation.{m}", [f"{CORE_DIR}/{m}.py"], extra_compile_args=flags)
+            for m in CORE_MODULES]
+    return cythonize(exts, compiler_directives=cython_directives(), build_dir="build/cython", quiet=True,
+                     nthreads=os.cpu_count() or 1)
+
+
+setup(ext_modules=ext_modules(), cmdclass={"build_ext": OptionalBuildExt})
