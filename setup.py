@@ -1,11 +1,12 @@
-"""Build hook: the estimation core compiled by Cython, from the same .py sources that run as Python.
+"""Build hook: the estimation core compiled by mypyc, from the same typed .py sources that run as Python.
 
 ``pip install .`` / ``pip install -e .`` (what tools/setup.sh runs) compiles the modules of
-``brakesense._core_build.CORE_MODULES`` into C extensions beside their sources when Cython (a build requirement)
-and a C compiler are there, and writes the sources' hashes to ``brakesense/estimation/_compiled.json``. Without
-a compiler, or with ``BRAKESENSE_PURE_PYTHON=1`` at build time, nothing is compiled and the package is the
-same, pure Python. At run time :mod:`brakesense._core_build` loads a compiled module only when its source is
-unchanged since the build (an edited .py runs as Python until the next build).
+``brakesense._core_build.CORE_MODULES`` into C extensions beside their sources when mypyc (part of mypy, a
+build requirement) and a C compiler are there, and writes the sources' hashes to
+``brakesense/estimation/_compiled.json``. Without a compiler, or with ``BRAKESENSE_PURE_PYTHON=1`` at build time,
+nothing is compiled and the package is the same, pure Python. At run time :mod:`brakesense._core_build` loads a
+compiled module only when its source is unchanged since the build (an edited .py runs as Python until the next
+build).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from setuptools.command.build_ext import build_ext
 
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
-from brakesense._core_build import CORE_DIR, CORE_MODULES, STAMP_FILE, cython_directives  # noqa: E402
+from brakesense._core_build import CORE_DIR, CORE_MODULES, STAMP_FILE  # noqa: E402
 
 
 class OptionalBuildExt(build_ext):
@@ -42,23 +43,25 @@ class OptionalBuildExt(build_ext):
         except Exception as exc:  # noqa: BLE001 - one module that does not compile stays Python
             print(f"brakesense: {ext.name} not compiled ({exc}); it runs as Python", file=sys.stderr)
             return
-        src = Path(ext.name.replace(".", "/") + ".py")
-        self.built[ext.name.rpartition(".")[2]] = hashlib.sha256((ROOT / src).read_bytes()).hexdigest()
+        name = ext.name.rpartition(".")[2]
+        if name in CORE_MODULES:  # (not mypyc's helper libraries)
+            src = ROOT / CORE_DIR / f"{name}.py"
+            self.built[name] = hashlib.sha256(src.read_bytes()).hexdigest()
 
     def _stamp(self) -> None:
         """The hashes of the sources compiled, beside the extensions (in place, and in the build tree)."""
-        text = json.dumps({"cython": _cython_version(), "modules": self.built}, indent=1, sort_keys=True)
+        text = json.dumps({"mypyc": _mypy_version(), "modules": self.built}, indent=1, sort_keys=True)
         for base in {ROOT, Path(self.build_lib)} if self.built else ():
             path = base / CORE_DIR / STAMP_FILE
             if path.parent.is_dir():
                 path.write_text(text + "\n")
 
 
-def _cython_version() -> str:
+def _mypy_version() -> str:
     try:
-        import Cython
+        from mypy.version import __version__
 
-        return Cython.__version__
+        return __version__
     except ImportError:
         return ""
 
@@ -67,16 +70,18 @@ def ext_modules() -> list:
     if os.environ.get("BRAKESENSE_PURE_PYTHON"):
         return []
     try:
-        from Cython.Build import cythonize
+        from mypyc.build import mypycify
     except ImportError:
-        print("brakesense: Cython is not installed; the estimation core runs as Python", file=sys.stderr)
+        print("brakesense: mypyc (mypy) is not installed; the estimation core runs as Python", file=sys.stderr)
         return []
+    # one extension per module (no shared library outside the package, so editable installs import them too);
     # no FMA contraction: the C code then rounds exactly as Python does (bit-identical estimates)
-    flags = ["-O2", "-ffp-contract=off"] if os.name != "nt" else []
-    exts = [Extension(f"brakesense.estimation.{m}", [f"{CORE_DIR}/{m}.py"], extra_compile_args=flags)
-            for m in CORE_MODULES]
-    return cythonize(exts, compiler_directives=cython_directives(), build_dir="build/cython", quiet=True,
-                     nthreads=os.cpu_count() or 1)
+    exts = mypycify([f"{CORE_DIR}/{m}.py" for m in CORE_MODULES], separate=True, opt_level="3",
+                    verbose=False)
+    for ext in exts:
+        if os.name != "nt":
+            ext.extra_compile_args = [*ext.extra_compile_args, "-ffp-contract=off"]
+    return exts
 
 
 setup(ext_modules=ext_modules(), cmdclass={"build_ext": OptionalBuildExt})

@@ -1,12 +1,14 @@
-"""Which estimation modules are compiled (setup.py, Cython) and how a compiled module is chosen at import.
+"""Which estimation modules are compiled (setup.py, mypyc) and how a compiled module is chosen at import.
 
-One source: ``brakesense/estimation/*.py`` run as Python, or compiled by Cython from the same files at install.
+One source: ``brakesense/estimation/*.py`` run as Python, or compiled by mypyc from the same typed files at
+install (mypyc turns the type annotations into C types: classes become native classes, floats C doubles).
 :func:`install` (run by ``brakesense/__init__.py``) puts a finder first on ``sys.meta_path`` that gives the
 Python source of a core module instead of its extension when
 
 * ``BRAKESENSE_PURE_PYTHON=1`` is set (the reference run of the parity test, or to debug), or
-* its source changed since the build (its sha256 differs from ``_compiled.json``): an edited module runs as
-  what it now says, never as a stale binary, until ``tools/setup.sh`` (or ``pip install -e .``) rebuilds it.
+* its source changed since the build (its sha256 differs from ``_compiled.json``, or the build did not compile
+  it: an extension left from an older build): an edited module runs as what it now says, never as a stale
+  binary, until ``tools/setup.sh`` (or ``pip install -e .``) rebuilds it.
 
 Otherwise Python's own finder loads the extension, which it prefers to the source.
 """
@@ -26,17 +28,11 @@ CORE_DIR = "brakesense/estimation"
 STAMP_FILE = "_compiled.json"
 PURE_ENV = "BRAKESENSE_PURE_PYTHON"
 PACKAGE = "brakesense.estimation"
-# the modules of the 1 ms tick (tire_map_cli is a command, __init__ a re-export)
-CORE_MODULES = ("pipeline", "kinematics", "mass", "friction", "brake_force", "force_balance", "load_transfer",
-                "plausibility", "signal_checks", "tire_map", "filters", "speed_filter", "slip_filter",
-                "friction_filter", "modes")
-
-
-def cython_directives() -> dict:
-    """Python semantics kept exactly: annotations are documentation (not C types), no type inference, Python's
-    division; functions keep their signatures for introspection."""
-    return {"language_level": 3, "annotation_typing": False, "infer_types": False, "binding": True,
-            "embedsignature": True}
+# the modules of the 1 ms tick (tire_map_cli is a command, __init__ a re-export). friction stays Python: its
+# FrictionModelNotFound(FrictionModelError, FileNotFoundError) inherits two builtin exceptions, which mypyc does
+# not compile, and its per-tick work is the window average and the onnxruntime call.
+CORE_MODULES = ("pipeline", "kinematics", "mass", "brake_force", "force_balance", "load_transfer", "plausibility",
+                "signal_checks", "tire_map", "filters", "speed_filter", "slip_filter", "friction_filter", "modes")
 
 
 class _SourceWhenStale(importlib.abc.MetaPathFinder):
@@ -47,7 +43,7 @@ class _SourceWhenStale(importlib.abc.MetaPathFinder):
 
     def find_spec(self, fullname, path=None, target=None):
         pkg, _, name = fullname.rpartition(".")
-        if pkg != PACKAGE or name not in CORE_MODULES:
+        if pkg != PACKAGE or name.endswith("__mypyc"):  # (mypyc's helper library of a module: the extension's)
             return None
         src = self.directory / f"{name}.py"
         if not src.is_file() or not _has_extension(self.directory, name):

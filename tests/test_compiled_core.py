@@ -1,4 +1,4 @@
-"""The compiled estimation core (Cython, built by setup.py from the very .py files) against those files run as
+"""The compiled estimation core (mypyc, built by setup.py from the very .py files) against those files run as
 Python: bit for bit. And the loader's rule: a compiled module is used only while it is its source compiled."""
 
 import json
@@ -72,9 +72,16 @@ def test_an_unchanged_source_leaves_the_extension_to_python_s_finder_unless_pure
     assert _SourceWhenStale(d, stamps, pure=False).find_spec(f"{PACKAGE}.pipeline") is None
     spec = _SourceWhenStale(d, stamps, pure=True).find_spec(f"{PACKAGE}.pipeline")
     assert spec is not None and spec.origin == str(d / "pipeline.py")
-    # not a core module, or no extension beside it: the finder stays out of it
+    # no extension beside it, or outside the core: the finder stays out of it
     assert _SourceWhenStale(d, stamps, pure=True).find_spec(f"{PACKAGE}.tire_map_cli") is None
     assert _SourceWhenStale(d, stamps, pure=True).find_spec("brakesense.service.core") is None
+
+
+def test_an_extension_the_build_did_not_compile_is_never_loaded(tmp_path):
+    """A leftover of an older build (a module no longer compiled, so not in the stamp): its source runs."""
+    d, _stamps = _fake_core(tmp_path, "same")
+    spec = _SourceWhenStale(d, {}, pure=False).find_spec(f"{PACKAGE}.pipeline")
+    assert spec is not None and spec.origin == str(d / "pipeline.py")
 
 
 def test_the_build_stamp_names_every_core_module_it_compiled():

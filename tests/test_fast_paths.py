@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from brakesense.estimation.pipeline import Estimate
+from brakesense.estimation.pipeline import Estimate, Mode
 from brakesense.replay.readers import ReadReport, read_frames, read_messages
 from brakesense.service.codec import E2EProtector, crc8_sae_j1850
 from brakesense.service.config import load_config
@@ -80,7 +80,7 @@ def _estimate(rng: np.random.Generator) -> Estimate:
     e = Estimate()
     # what an estimate can hold: NaN, +-inf (SNA, like NaN), zeros, out-of-range values (saturated), ordinary ones
     pick = lambda: rng.choice([math.nan, math.inf, -math.inf, 0.0, -0.0, 1e9, -1e9, float(rng.normal() * 5000)])  # noqa: E731
-    e.state = int(rng.integers(0, 7))
+    e.state = Mode(int(rng.integers(0, 7)))  # (a compiled core checks the type, as its annotation says)
     e.mass_kg = float(rng.choice([math.nan, rng.uniform(500, 4000), 1e7]))
     e.mass_valid, e.mass_active, e.brake_active = (bool(x) for x in rng.integers(0, 2, 3))
     e.v0_mps = float(rng.choice([math.nan, rng.uniform(0, 80), 500.0]))

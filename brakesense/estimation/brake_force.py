@@ -38,11 +38,6 @@ import numpy as np
 
 from brakesense.estimation.tire_map import TireMap
 
-try:
-    import cython
-except ImportError:  # run as Python without Cython: the declarations below declare nothing
-    from brakesense.estimation import cython_shim as cython
-
 P_MAX = 1.02  # Algorithm 3 line 7
 MU_MIN = 1e-3
 
@@ -91,9 +86,6 @@ class BrakeForceModel:
         f = mu * self.inv_mu0 * self._eval(fz, p)
         return (-f if slip < 0.0 else (f if slip > 0.0 else 0.0)), clamped
 
-    @cython.locals(i=cython.Py_ssize_t, m=cython.double, s=cython.double, p=cython.double, c=cython.bint,
-                   v=cython.double, d=cython.double, g=cython.double, f=cython.double, dm=cython.double,
-                   mu0=cython.double, inv_mu0=cython.double, p_max=cython.double, mu_min=cython.double)
     def update(self, fz: list[float], slip: list[float], mu: list[float]) -> list[float]:
         """Four wheels into ``fx`` (and ``clamped``, ``dmu``, ``dslip``); returns ``fx``."""
         fx = self.fx

@@ -91,7 +91,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -228,7 +228,7 @@ class FrictionWindowConfig:
     @classmethod
     def paper(cls, **overrides) -> "FrictionWindowConfig":
         """Algorithm 2 as printed: trigger 0.97 V0, windows output above 5 km/h."""
-        kw = dict(trigger_ratio=0.97, v_emit_mps=5.0 * KPH)
+        kw: dict[str, Any] = dict(trigger_ratio=0.97, v_emit_mps=5.0 * KPH)
         kw.update(overrides)
         return cls(**kw)
 

@@ -17,11 +17,6 @@ from __future__ import annotations
 
 from brakesense.estimation.filters import ema_gain
 
-try:
-    import cython
-except ImportError:  # run as Python without Cython: the declarations below declare nothing
-    from brakesense.estimation import cython_shim as cython
-
 NAN = float("nan")
 INF = float("inf")
 GAP_WINDOWS = 2.5  # more windows than this between two outputs: the low-pass starts again
@@ -48,8 +43,6 @@ class FrictionFilter:
         self.age[:] = (INF, INF, INF, INF)
         self.valid[:] = (False, False, False, False)
 
-    @cython.locals(k=cython.Py_ssize_t, bad=cython.Py_ssize_t, mu_max=cython.double, alpha=cython.double,
-                   updated=cython.Py_ssize_t, i=cython.Py_ssize_t, v=cython.double, kt=cython.Py_ssize_t)
     def update(self, k: int, new, bad: int) -> int:
         """The ANN's outputs ``new`` (one per wheel) at tick ``k``; ``bad``: bitmask of wheels not to take an
         output from. Returns the bitmask of wheels updated."""
@@ -69,7 +62,6 @@ class FrictionFilter:
                 updated |= 1 << i
         return updated
 
-    @cython.locals(k=cython.Py_ssize_t, i=cython.Py_ssize_t, kt=cython.Py_ssize_t, n=cython.Py_ssize_t)
     def refresh(self, k: int) -> None:
         """Each wheel's age and validity at tick ``k``."""
         tick = self.tick
@@ -99,7 +91,6 @@ class FrictionPrior:
     def reset(self) -> None:
         self.slip_abs[:] = (0.0, 0.0, 0.0, 0.0)
 
-    @cython.locals(a=cython.double, i=cython.Py_ssize_t, si=cython.double, f=cython.double)
     def update(self, slip: list[float]) -> None:
         """One tick of the |slip| low-pass (the slip the brake force is read at)."""
         sa = self.slip_abs
@@ -116,8 +107,6 @@ class FrictionPrior:
         prior = self.prior
         return prior if b > prior else (b if b > self.mu_min else self.mu_min)
 
-    @cython.locals(decel_bound=cython.double, p_peak=cython.double, prior=cython.double, mu_min=cython.double,
-                   mask=cython.Py_ssize_t, i=cython.Py_ssize_t, b=cython.double)
     def fill(self, used: list[float], mu: list[float], valid: list[bool], decel_bound: float) -> int:
         """``used``: each wheel's estimate where valid, else :meth:`value`; returns the mask of the latter."""
         sa = self.slip_abs

@@ -33,11 +33,6 @@ import numpy as np
 
 from brakesense.vehicle import G, VehicleParams
 
-try:
-    import cython
-except ImportError:  # run as Python without Cython: the declarations below declare nothing
-    from brakesense.estimation import cython_shim as cython
-
 SLIP_V_MIN_MPS = 0.2  # below this max(r*omega, V_wx) the slip ratio is reported as 0 (eq. 2 guard)
 
 
@@ -172,10 +167,6 @@ class WheelKinematics:
         self.low_speed = [True, True, True, True]
         self.fz = [0.0, 0.0, 0.0, 0.0]
 
-    @cython.locals(vx=cython.double, yaw_rate=cython.double, swa=cython.double, vy=cython.double, ax=cython.double,
-                   delta=cython.double, c=cython.double, lat=cython.double, dfr=cython.double, drr=cython.double,
-                   r=cython.double, vmin=cython.double, i=cython.Py_ssize_t, rw=cython.double, vw=cython.double,
-                   den=cython.double)
     def update(self, vx: float, yaw_rate: float, swa: float, omega: list[float] | tuple[float, ...],
                vy: float = 0.0, ax: float = 0.0, age: list[float] | tuple[float, ...] | None = None) -> None:
         """Eqs. 3-6 then eq. 2 for the four wheels (``omega`` [rad/s], FL, FR, RL, RR).

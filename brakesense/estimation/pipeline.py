@@ -71,6 +71,7 @@ import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
+from typing import Any
 from pathlib import Path
 
 import numpy as np
@@ -178,7 +179,7 @@ class EstimatorConfig:
         paper's except those between 5 and 10 km/h. What stays: the window deceleration from the
         accelerometer (``FrictionWindowConfig.decel_source``, which the shipped model was trained with), the
         friction bound before the first window, the plausibility checks and ``Fx <= 0`` while braking."""
-        kw = dict(vx_filter_tau_s=0.0, slip_filter_q_per_s=0.0, mu_filter_tau_s=0.0,
+        kw: dict[str, Any] = dict(vx_filter_tau_s=0.0, slip_filter_q_per_s=0.0, mu_filter_tau_s=0.0,
                   prior_slip_tau_s=0.0, load_dynamics=False, corner_loads=False,
                   force_balance=ForceBalanceConfig(enabled=False),
                   friction=FrictionWindowConfig.paper(),
@@ -249,7 +250,7 @@ class Estimate:
     wheel_flags: np.ndarray = field(default_factory=lambda: np.zeros(4, np.uint8))  # WheelFlag bits
 
     def copy(self) -> "Estimate":
-        kw = {}
+        kw: dict[str, Any] = {}
         for f in fields(self):
             v = getattr(self, f.name)
             kw[f.name] = v.copy() if isinstance(v, np.ndarray) else v
@@ -341,7 +342,7 @@ class Estimator:
         sf = self.slip_filter.slip
         return (sf[0], sf[1], sf[2], sf[3])
 
-    def _check_model(self, ann: FrictionModel) -> None:
+    def _check_model(self, ann: object) -> None:
         cfg = self.config.friction
         w = getattr(ann, "window_s", None)
         if w is not None and abs(w - cfg.window_s) > 1e-9:
@@ -485,8 +486,8 @@ class Estimator:
                    ) -> tuple[float, int]:
         """Algorithm 1 on this tick's deflections, those found implausible (returned as a wheel mask) or of a
         tick after inputs no car produces held out; the mass fields of ``e``."""
-        defl = sample.deflection_m
-        defl = defl.tolist() if isinstance(defl, np.ndarray) else defl
+        d = sample.deflection_m
+        defl: list[float] | tuple[float, ...] = d.tolist() if isinstance(d, np.ndarray) else d
         plaus = self.plaus
         dbad = 0
         if self.input_faults & VEHICLE_FAULTS:  # last tick's inputs were no car's: the mass holds
@@ -688,7 +689,7 @@ def _columns(samples: Mapping[str, np.ndarray]) -> tuple[int, dict[str, list]]:
 
 
 def _iter_samples(n: int, cols: dict[str, list]):
-    s = SensorSample(0.0, 0.0, 0.0, 0.0, 0.0, [0.0] * 4)
+    s = SensorSample(0.0, 0.0, 0.0, 0.0, 0.0, np.zeros(4))  # every field is replaced by the first row
     c = [cols[name] for name in SAMPLE_FIELDS]
     for k in range(n):
         (s.vx_mps, s.ax_mps2, s.ay_mps2, s.yaw_rate_radps, s.swa_rad, s.omega_radps, s.brake_on,
@@ -737,7 +738,7 @@ def extract_windows(
     config: EstimatorConfig | None = None,
     mass_kg: float | None = None,
     tire_map: TireMap | None = None,
-) -> dict[str, np.ndarray]:
+) -> dict[str, Any]:
     """ANN training features from one simulated run, produced exactly as the live estimator produces them.
 
     Runs a fresh :class:`Estimator` (friction stand-in: the windows do not depend on the ANN) over

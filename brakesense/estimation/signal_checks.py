@@ -56,16 +56,11 @@ clock: the checks run on data time like the rest of the estimator.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from enum import IntFlag
 
 from brakesense.estimation.filters import ema_gain
 from brakesense.vehicle import BAR, G
-
-try:
-    import cython
-except ImportError:  # run as Python without Cython: the declarations below declare nothing
-    from brakesense.estimation import cython_shim as cython
 
 NAN = math.nan
 INF = math.inf
@@ -102,7 +97,7 @@ VEHICLE_FAULTS = 0xFF & ~_WHEEL_SPEED_RATE
 
 def fault_names(mask: int) -> list[str]:
     """The names of the faults in ``mask`` (lower case, for logs, health and the monitor)."""
-    return [f.name.lower() for f in InputFault if f and mask & f]
+    return [str(f.name).lower() for f in InputFault if f and mask & f]
 
 
 @dataclass(frozen=True)
@@ -141,7 +136,8 @@ class SignalCheckConfig:
     brake_switch_persist_s: float = 0.3
 
     def __post_init__(self) -> None:
-        for name, v in vars(self).items():
+        for f in fields(self):  # (not vars(): a compiled dataclass has no __dict__)
+            name, v = f.name, getattr(self, f.name)
             if isinstance(v, bool):
                 continue
             if not (isinstance(v, (int, float)) and v > 0):
@@ -153,10 +149,6 @@ _A_MAX = 3.0 * G
 _YAW_MAX = 5.0  # [rad/s]
 
 
-@cython.cfunc
-@cython.inline
-@cython.returns(cython.double)
-@cython.locals(v=cython.double, lim=cython.double)
 def _clip(v: float, lim: float) -> float:
     return lim if v > lim else (-lim if v < -lim else v)
 
@@ -164,7 +156,6 @@ def _clip(v: float, lim: float) -> float:
 _SAME_INSTANT_S = 1e-7  # sample instants closer than this are the same sample (float rounding of t - age)
 
 
-@cython.cclass
 class _Rate:
     """Change of one held signal between samples, against ``rate x dt + noise``.
 
@@ -174,12 +165,7 @@ class _Rate:
     at most ``dt_max`` (the signal's frame period) so that a value constant for a while does not excuse any
     jump: a real value changes by at most ``rate x period`` from one frame to the next."""
 
-    rate = cython.declare(cython.double)
-    noise = cython.declare(cython.double)
-    timed = cython.declare(cython.bint)
-    dt_max = cython.declare(cython.double)
-    last = cython.declare(cython.double, visibility="public")
-    t_last = cython.declare(cython.double, visibility="public")
+    __slots__ = ("rate", "noise", "timed", "dt_max", "last", "t_last")
 
     def __init__(self, rate: float, noise: float, timed: bool, dt_max: float = INF) -> None:
         self.rate = rate
@@ -192,9 +178,6 @@ class _Rate:
         self.last = NAN
         self.t_last = NAN
 
-    @cython.ccall
-    @cython.returns(cython.bint)
-    @cython.locals(v=cython.double, t=cython.double, last=cython.double, dt=cython.double, d=cython.double)
     def bad(self, v: float, t: float) -> bool:
         """True when ``v`` (sampled at ``t``) is a change no car makes; the first value is the baseline."""
         last = self.last
@@ -216,14 +199,10 @@ class _Rate:
         return (d if d > 0.0 else -d) > self.rate * (dt if dt > 0.0 else 0.0) + self.noise
 
 
-@cython.cclass
 class _Latch:
     """A fault that sets after ``persist`` failing ticks in a row and clears ``clean`` ticks after the last."""
 
-    persist = cython.declare(cython.Py_ssize_t, visibility="public")
-    clean = cython.declare(cython.Py_ssize_t, visibility="public")
-    run = cython.declare(cython.Py_ssize_t, visibility="public")
-    since = cython.declare(cython.Py_ssize_t, visibility="public")
+    __slots__ = ("persist", "clean", "run", "since")
 
     def __init__(self, persist: int, clean: int) -> None:
         self.persist = persist
@@ -231,9 +210,6 @@ class _Latch:
         self.run = 0
         self.since = clean  # ticks since the last failure that counted
 
-    @cython.ccall
-    @cython.returns(cython.bint)
-    @cython.locals(failing=cython.bint)
     def update(self, failing: bool) -> bool:
         if failing:
             self.run += 1
@@ -252,46 +228,9 @@ class _Latch:
         self.since = self.clean
 
 
-@cython.cclass
 class SignalChecks:
     """The checks of the module doc; call :meth:`update` every tick with finite inputs, :meth:`forget` when
     the inputs were unknown (the next values are a new baseline)."""
-
-    # compiled: an extension type whose state is C doubles and integers (the declarations do nothing in Python)
-    cfg = cython.declare(object, visibility="public")
-    dt = cython.declare(cython.double, visibility="public")
-    r_eff = cython.declare(cython.double, visibility="public")
-    wheels = cython.declare(list)
-    vx = cython.declare(_Rate)
-    ax = cython.declare(_Rate)
-    yaw = cython.declare(_Rate)
-    swa = cython.declare(_Rate)
-    _wheel_latch = cython.declare(list)
-    _rate_latch = cython.declare(list)
-    _speed_accel = cython.declare(_Latch)
-    _wheels_speed = cython.declare(_Latch)
-    _lat = cython.declare(_Latch)
-    _switch = cython.declare(_Latch)
-    _hp = cython.declare(cython.double)
-    _lp = cython.declare(cython.double)
-    faults = cython.declare(cython.Py_ssize_t, visibility="public")
-    wheel_mask = cython.declare(cython.Py_ssize_t, visibility="public")
-    _v_int = cython.declare(cython.double)
-    _r_lp = cython.declare(cython.double)
-    _ay_f = cython.declare(cython.double)
-    _ryaw_f = cython.declare(cython.double)
-    # the thresholds of the tick, from cfg
-    _v_min = cython.declare(cython.double)
-    _sa_lat_max = cython.declare(cython.double)
-    _sa_tol = cython.declare(cython.double)
-    _sa_tol_rel = cython.declare(cython.double)
-    _ws_tol = cython.declare(cython.double)
-    _ws_tol_rel = cython.declare(cython.double)
-    _lat_steady = cython.declare(cython.double)
-    _lat_tol = cython.declare(cython.double)
-    _lat_tol_rel = cython.declare(cython.double)
-    _switch_on = cython.declare(cython.bint)
-    _switch_p = cython.declare(cython.double)
 
     def __init__(self, dt: float, r_eff_m: float, cfg: SignalCheckConfig | None = None) -> None:
         self.cfg = cfg = cfg or SignalCheckConfig()
@@ -313,17 +252,6 @@ class SignalChecks:
         self._switch = _Latch(n(cfg.brake_switch_persist_s), clean)
         self._hp = ema_gain(dt, cfg.speed_accel_tau_s)
         self._lp = ema_gain(dt, cfg.lat_filter_tau_s)
-        self._v_min = cfg.v_min_mps
-        self._sa_lat_max = cfg.speed_accel_lat_max_mps2
-        self._sa_tol = cfg.speed_accel_tol_mps
-        self._sa_tol_rel = cfg.speed_accel_tol_rel
-        self._ws_tol = cfg.wheels_speed_tol_mps
-        self._ws_tol_rel = cfg.wheels_speed_tol_rel
-        self._lat_steady = cfg.lat_steady_max_mps2
-        self._lat_tol = cfg.lat_tol_mps2
-        self._lat_tol_rel = cfg.lat_tol_rel
-        self._switch_on = cfg.brake_switch
-        self._switch_p = cfg.brake_switch_pressure_Pa
         self.faults = 0
         self.wheel_mask = 0
         self.forget()
@@ -353,43 +281,31 @@ class SignalChecks:
         self.faults = 0
         self.wheel_mask = 0
 
-    @cython.ccall
-    @cython.locals(t=cython.double, vx=cython.double, vx_age=cython.double, ax=cython.double, ay=cython.double,
-                   yaw=cython.double, swa=cython.double, braking=cython.bint, brake_on=cython.bint,
-                   pressure_Pa=cython.double, r=cython.double, faults=cython.Py_ssize_t, mask=cython.Py_ssize_t,
-                   i=cython.Py_ssize_t, latch=_Latch, rate=_Rate, vx_jump=cython.bint, imu_a=cython.bint,
-                   imu_y=cython.bint, moving=cython.bint, ry=cython.double, ry_abs=cython.double,
-                   jump=cython.bint, vi=cython.double, d=cython.double, res=cython.double, far=cython.bint,
-                   vbar=cython.double, a0=cython.double, a1=cython.double, a2=cython.double, a3=cython.double,
-                   lo=cython.double, hi=cython.double, dv=cython.double, f=cython.double, ayf=cython.double,
-                   dl=cython.double, w0=cython.double, w1=cython.double, w2=cython.double, w3=cython.double)
     def update(self, t: float, vx: float, vx_age: float, ax: float, ay: float, yaw: float, swa: float,
                omega: list[float], omega_age: list[float], v_wx: list[float], braking: bool,
                brake_on: bool, pressure_Pa: float) -> int:
         """One tick (``t`` data time [s]; ``v_wx``: eqs. 3-6 wheel-centre speeds); returns the fault mask and
         sets :attr:`wheel_mask` (wheels whose own speed rate failed)."""
+        cfg = self.cfg
         r = self.r_eff
         faults = 0
         mask = 0
+        wl = self._wheel_latch
         for i in range(4):
-            latch = self._wheel_latch[i]
-            rate = self.wheels[i]
-            if latch.update(rate.bad(r * omega[i], t - omega_age[i])):
+            if wl[i].update(self.wheels[i].bad(r * omega[i], t - omega_age[i])):
                 mask |= 1 << i
         if mask:
             faults |= _WHEEL_SPEED_RATE
+        rl = self._rate_latch
         vx_jump = self.vx.bad(vx, t - vx_age)
-        latch = self._rate_latch[0]
-        if latch.update(vx_jump):
+        if rl[0].update(vx_jump):
             faults |= _VEHICLE_SPEED_RATE
         imu_a = self.ax.bad(ax, t)  # both rates run every tick: each keeps its own last value
         imu_y = self.yaw.bad(yaw, t)
-        moving = vx > self._v_min  # a car coming to rest jolts and stops its spin within a tick or two
-        latch = self._rate_latch[1]
-        if latch.update((imu_a or imu_y) and moving):
+        moving = vx > cfg.v_min_mps  # a car coming to rest jolts and stops its spin within a tick or two
+        if rl[1].update((imu_a or imu_y) and moving):
             faults |= _IMU_RATE
-        latch = self._rate_latch[2]
-        if latch.update(self.swa.bad(swa, t)):
+        if rl[2].update(self.swa.bad(swa, t)):
             faults |= _STEERING_RATE
         # The cross-checks' filters see the values clipped to what a car can do: the rate checks have flagged
         # anything beyond, and an absurd burst must not stay in an integral or a low-pass for minutes.
@@ -406,7 +322,7 @@ class SignalChecks:
         # are compared with each other, not with it.
         jump = vx_jump or imu_a or imu_y
         vi = self._v_int
-        if vi != vi or not moving or jump or ry_abs > self._sa_lat_max:
+        if vi != vi or not moving or jump or ry_abs > cfg.speed_accel_lat_max_mps2:
             vi = vx  # starts again from here
             self._r_lp = 0.0
         else:
@@ -415,21 +331,21 @@ class SignalChecks:
         d = vx - vi
         self._r_lp += self._hp * (d - self._r_lp)
         res = d - self._r_lp
-        if self._speed_accel.update((res if res > 0.0 else -res) > self._sa_tol + self._sa_tol_rel * vx):
+        if self._speed_accel.update((res if res > 0.0 else -res) > cfg.speed_accel_tol_mps
+                                    + cfg.speed_accel_tol_rel * vx):
             faults |= _SPEED_VS_ACCEL
         # wheels against the vehicle speed (not braking: then every wheel may slip below it)
         far = False
         if not braking:
-            w0, w1, w2, w3 = v_wx[0], v_wx[1], v_wx[2], v_wx[3]
-            vbar = 0.25 * (w0 + w1 + w2 + w3)
-            a0 = r * omega[0] - (w0 - vbar)
-            a1 = r * omega[1] - (w1 - vbar)
-            a2 = r * omega[2] - (w2 - vbar)
-            a3 = r * omega[3] - (w3 - vbar)
+            vbar = 0.25 * (v_wx[0] + v_wx[1] + v_wx[2] + v_wx[3])
+            a0 = r * omega[0] - (v_wx[0] - vbar)
+            a1 = r * omega[1] - (v_wx[1] - vbar)
+            a2 = r * omega[2] - (v_wx[2] - vbar)
+            a3 = r * omega[3] - (v_wx[3] - vbar)
             lo = min(a0, a1, a2, a3)
             hi = max(a0, a1, a2, a3)
             dv = 0.5 * (a0 + a1 + a2 + a3 - lo - hi) - vx  # the median of four, without a list
-            far = (dv if dv > 0.0 else -dv) > self._ws_tol + self._ws_tol_rel * vx
+            far = (dv if dv > 0.0 else -dv) > cfg.wheels_speed_tol_mps + cfg.wheels_speed_tol_rel * vx
         if self._wheels_speed.update(far):
             faults |= _WHEELS_VS_SPEED
         # lateral acceleration against yaw rate x speed: r V beyond what tires can hold in a steady curve means
@@ -442,10 +358,10 @@ class SignalChecks:
             self._ryaw_f += self._lp * (ry - self._ryaw_f)
         ayf = self._ay_f
         dl = ayf - self._ryaw_f
-        if self._lat.update(moving and ry_abs <= self._lat_steady and (dl if dl > 0.0 else -dl)
-                            > self._lat_tol + self._lat_tol_rel * (ayf if ayf > 0.0 else -ayf)):
+        if self._lat.update(moving and ry_abs <= cfg.lat_steady_max_mps2 and (dl if dl > 0.0 else -dl)
+                            > cfg.lat_tol_mps2 + cfg.lat_tol_rel * (ayf if ayf > 0.0 else -ayf)):
             faults |= _LAT_ACCEL_VS_YAW
-        if self._switch_on and self._switch.update(not brake_on and pressure_Pa > self._switch_p):
+        if cfg.brake_switch and self._switch.update(not brake_on and pressure_Pa > cfg.brake_switch_pressure_Pa):
             faults |= _BRAKE_SWITCH
         self.faults = faults
         self.wheel_mask = mask

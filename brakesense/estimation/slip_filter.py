@@ -13,11 +13,6 @@ from __future__ import annotations
 
 from brakesense.estimation.filters import ema_gain
 
-try:
-    import cython
-except ImportError:  # run as Python without Cython: the declarations below declare nothing
-    from brakesense.estimation import cython_shim as cython
-
 SLIP_STOP_TAU_S = 0.02
 NAN = float("nan")
 INF = float("inf")
@@ -44,9 +39,6 @@ class SlipFilter:
         self.p[:] = (0.0, 0.0, 0.0, 0.0)
         self.age[:] = (INF, INF, INF, INF)
 
-    @cython.locals(q=cython.double, r=cython.double, jump=cython.double, stop=cython.double, half=cython.double,
-                   vmin=cython.double, i=cython.Py_ssize_t, ag=cython.double, f=cython.double, p=cython.double,
-                   d=cython.double, rv=cython.double, inn=cython.double, e2=cython.double, g=cython.double)
     def update(self, slip: list[float], ages: list[float], v_wx: list[float], low: list[bool]) -> list[float]:
         """One tick: eq. 2's slip, the wheel speeds' ages, the wheel-centre speeds (eqs. 3-6) and eq. 2's speed
         guard per wheel; returns the filtered slip (this filter's list, updated in place)."""

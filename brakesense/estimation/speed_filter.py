@@ -10,11 +10,6 @@ from __future__ import annotations
 
 from brakesense.estimation.filters import ema_gain
 
-try:
-    import cython
-except ImportError:  # run as Python without Cython: the declarations below declare nothing
-    from brakesense.estimation import cython_shim as cython
-
 NAN = float("nan")
 
 
@@ -30,7 +25,6 @@ class SpeedFilter:
         """Start again from the next bus speed."""
         self.v = NAN
 
-    @cython.locals(vx_bus=cython.double, ax=cython.double, vx_age_s=cython.double, v=cython.double)
     def update(self, vx_bus: float, ax: float, vx_age_s: float) -> float:
         """One tick: the bus speed ``vx_bus`` sampled ``vx_age_s`` ago, the acceleration ``ax``; the speed."""
         v = self.v

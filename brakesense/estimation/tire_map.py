@@ -39,11 +39,6 @@ import numpy as np
 from brakesense.tire import DEFAULT_TIR, Pac2002Tire
 from brakesense.vehicle import G
 
-try:
-    import cython
-except ImportError:  # run as Python without Cython: the declarations below declare nothing
-    from brakesense.estimation import cython_shim as cython
-
 if TYPE_CHECKING:
     from brakesense.vehicle import VehicleParams
 
@@ -106,9 +101,6 @@ class TireMap:
         """FX0 [N] at one (F_z, slip magnitude) on Python floats (NaN slip: the first grid point, no error)."""
         return self.eval_with_slope(fz, slip)[0]
 
-    @cython.locals(fz=cython.double, slip=cython.double, j=cython.Py_ssize_t, w=cython.double, inside=cython.bint,
-                   k=cython.Py_ssize_t, d0=cython.double, d1=cython.double, a=cython.double, lo=cython.double,
-                   v=cython.double)
     def eval_with_slope(self, fz: float, slip: float) -> tuple[float, float]:
         """(FX0 [N], dFX0/dslip [N]) at one (F_z, slip magnitude) on Python floats (the estimator's per-tick
         path): the bilinear value of :meth:`__call__` and the slope of the same piecewise-linear interpolant in
