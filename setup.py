@@ -76,8 +76,13 @@ def ext_modules() -> list:
         return []
     # one extension per module (no shared library outside the package, so editable installs import them too);
     # no FMA contraction: the C code then rounds exactly as Python does (bit-identical estimates)
-    exts = mypycify([f"{CORE_DIR}/{m}.py" for m in CORE_MODULES], separate=True, opt_level="3",
-                    verbose=False)
+    try:
+        exts = mypycify([f"{CORE_DIR}/{m}.py" for m in CORE_MODULES], separate=True, opt_level="3",
+                        verbose=False)
+    except (Exception, SystemExit) as exc:  # noqa: BLE001 - a type error in the core: it installs as Python
+        print(f"brakesense: the estimation core does not type-check for mypyc ({exc}); it runs as Python "
+              "(`python -m mypy brakesense/estimation` shows why)", file=sys.stderr)
+        return []
     for ext in exts:
         if os.name != "nt":
             ext.extra_compile_args = [*ext.extra_compile_args, "-ffp-contract=off"]

@@ -292,7 +292,7 @@ def _compiled_vs_python(ticks: int, quick: bool) -> None:
         out()
         return
     best = {k: min(v, key=lambda d: d["p99"]) for k, v in runs.items()}
-    out("Compiled core (Cython, from the same sources; `brakesense --version` says which runs) against its Python "
+    out("Compiled core (mypyc, from the same typed sources; `brakesense --version` says which runs) against its Python "
         "source run alone (`BRAKESENSE_PURE_PYTHON=1`), same ticks, fresh processes, alternately, best by p99:")
     out()
     out("| core | p50 us | p99 us | mean us | ticks without ANN: p99 us | mean us |")
@@ -314,9 +314,10 @@ def _compiled_vs_python(ticks: int, quick: bool) -> None:
     if not all(ok for _t, ok in targets):
         missed("Compiled estimation step above the issue-17 targets",
                f"compiled p99 {c['p99']:.1f} us (without ANN {c['p99_no_ann']:.1f} us), mean {c['mean']:.1f} us: "
-               "the modules are compiled with Python semantics kept (annotations are not C types), so each "
-               "attribute, list element and float is still a Python object; typed state (C doubles in "
-               "extension types) is the next step", None)
+               "mypyc compiles the typed sources as they are: native classes and C doubles, but the four "
+               "wheels are Python lists, numpy arrays stay Python objects (the Estimate's eight per-wheel "
+               "arrays are written each tick), the friction module and the ANN call stay Python, and the "
+               "tick's ~40 calls between modules go through Python's calling convention", None)
 
 
 # --- 3. replay ------------------------------------------------------------------------------------------

@@ -84,9 +84,56 @@ def test_an_extension_the_build_did_not_compile_is_never_loaded(tmp_path):
     assert spec is not None and spec.origin == str(d / "pipeline.py")
 
 
+def test_where_the_build_must_compile_the_core_it_did():
+    """CI sets BRAKESENSE_REQUIRE_COMPILED=1: there a core that fell back to Python (a type error, no compiler)
+    is a failure, not a slower pass."""
+    if not os.environ.get("BRAKESENSE_REQUIRE_COMPILED"):
+        pytest.skip("BRAKESENSE_REQUIRE_COMPILED not set: a pure-Python core is allowed here")
+    assert core_kind() == "compiled", "the estimation core runs as Python: rebuild with tools/setup.sh and read its " \
+        "warnings (python -m mypy brakesense/estimation)"
+
+
 def test_the_build_stamp_names_every_core_module_it_compiled():
     path = ROOT / "brakesense" / "estimation" / "_compiled.json"
     if core_kind() != "compiled":
         pytest.skip("not compiled here")
     stamps = json.loads(path.read_text())["modules"]
     assert set(stamps) == set(CORE_MODULES)
+
+
+_SCENARIO_RUN = """
+import sys, numpy as np
+from brakesense._core_build import core_kind
+from brakesense.estimation import Estimator, EstimatorConfig, run_offline
+from brakesense.evaluation.sources import samples_from_sim
+from brakesense.sim.engine import simulate
+from brakesense.sim.scenario import load_scenario
+out = {{"kind": np.array(core_kind())}}
+for name in {names!r}:
+    for j, run in enumerate(simulate(load_scenario(name))):
+        dt = run.spec.dt_s
+        for method, cfg in (("brakesense", EstimatorConfig(dt_s=dt)), ("paper", EstimatorConfig.paper(dt_s=dt))):
+            est = run_offline(Estimator(run.spec.vehicle, cfg), samples_from_sim(run))
+            out.update({{f"{{name}}/{{j}}/{{method}}/{{k}}": v for k, v in est.items()}})
+np.savez({out!r}, **out)
+"""
+
+
+@pytest.mark.slow
+@compiled_only
+def test_every_shipped_scenario_gives_the_same_estimates_compiled_and_as_python(tmp_path):
+    """Every output of every shipped scenario (the paper's figures and the evaluation's extra runs), with
+    brakesense's configuration and the paper's: compiled = Python, bit for bit (issue #17 allows 1e-9)."""
+    names = sorted(p.stem for p in (ROOT / "brakesense" / "data" / "scenarios").glob("*.toml")
+                   if not p.stem.startswith("training"))
+    got = {}
+    for pure in (True, False):
+        out = tmp_path / f"{pure}.npz"
+        env = {**os.environ, PURE_ENV: "1"} if pure else {k: v for k, v in os.environ.items() if k != PURE_ENV}
+        subprocess.run([sys.executable, "-c", _SCENARIO_RUN.format(names=names, out=str(out))], env=env,
+                       check=True, timeout=3000)
+        got[pure] = dict(np.load(out))
+    assert str(got[True].pop("kind")) == "python" and str(got[False].pop("kind")) == "compiled"
+    assert set(got[True]) == set(got[False]) and len(got[True]) > 100
+    bad = [k for k in got[True] if not np.array_equal(got[True][k], got[False][k], equal_nan=True)]
+    assert not bad, bad[:10]
