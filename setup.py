@@ -26,35 +26,42 @@ from brakesense._core_build import CORE_DIR, CORE_MODULES, STAMP_FILE  # noqa: E
 
 
 class OptionalBuildExt(build_ext):
-    """A module that does not compile stays Python (with a warning), and the build records what did."""
+    """All or nothing: the stamp names the core's modules only when every one of them (and mypyc's library of
+    each) compiled; otherwise it names none, and the whole core runs as Python (a mix would crash: the
+    extensions call each other natively). A build failure is a warning, never a failed install."""
 
     def run(self) -> None:
         self.built: dict[str, str] = {}
+        self.failed: list[str] = []
         try:
             super().run()
         except Exception as exc:  # noqa: BLE001 - no compiler at all: the package stays pure Python
-            print(f"brakesense: compiled core not built ({exc}); the estimation core runs as Python",
-                  file=sys.stderr)
+            self.failed.append(f"build_ext ({exc})")
         self._stamp()
 
     def build_extension(self, ext: Extension) -> None:
         try:
             super().build_extension(ext)
-        except Exception as exc:  # noqa: BLE001 - one module that does not compile stays Python
-            print(f"brakesense: {ext.name} not compiled ({exc}); it runs as Python", file=sys.stderr)
+        except Exception as exc:  # noqa: BLE001 - see the class doc
+            self.failed.append(f"{ext.name} ({exc})")
             return
         name = ext.name.rpartition(".")[2]
-        if name in CORE_MODULES:  # (not mypyc's helper libraries)
-            src = ROOT / CORE_DIR / f"{name}.py"
-            self.built[name] = hashlib.sha256(src.read_bytes()).hexdigest()
+        if name in CORE_MODULES:  # (its __mypyc library is checked at import: compiled_is_current)
+            self.built[name] = hashlib.sha256((ROOT / CORE_DIR / f"{name}.py").read_bytes()).hexdigest()
 
     def _stamp(self) -> None:
-        """The hashes of the sources compiled, beside the extensions (in place, and in the build tree)."""
-        text = json.dumps({"mypyc": _mypy_version(), "modules": self.built}, indent=1, sort_keys=True)
-        for base in {ROOT, Path(self.build_lib)} if self.built else ():
-            path = base / CORE_DIR / STAMP_FILE
-            if path.parent.is_dir():
-                path.write_text(text + "\n")
+        """The hashes of the sources compiled, where this build put the extensions (the source tree for an
+        in-place or editable build, else the build tree that the wheel is made of)."""
+        complete = not self.failed and set(self.built) == set(CORE_MODULES)
+        if not complete:
+            print("brakesense: the estimation core was not compiled (" + "; ".join(self.failed or ["incomplete"])
+                  + "); it runs as Python", file=sys.stderr)
+        text = json.dumps({"mypyc": _mypy_version(), "modules": self.built if complete else {}}, indent=1,
+                          sort_keys=True)
+        base = ROOT if self.inplace else Path(self.build_lib)
+        path = base / CORE_DIR / STAMP_FILE
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text + "\n")
 
 
 def _mypy_version() -> str:

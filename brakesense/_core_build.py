@@ -3,14 +3,15 @@
 One source: ``brakesense/estimation/*.py`` run as Python, or compiled by mypyc from the same typed files at
 install (mypyc turns the type annotations into C types: classes become native classes, floats C doubles).
 :func:`install` (run by ``brakesense/__init__.py``) puts a finder first on ``sys.meta_path`` that gives the
-Python source of a core module instead of its extension when
+Python source of every core module instead of its extension when
 
 * ``BRAKESENSE_PURE_PYTHON=1`` is set (the reference run of the parity test, or to debug), or
-* its source changed since the build (its sha256 differs from ``_compiled.json``, or the build did not compile
-  it: an extension left from an older build): an edited module runs as what it now says, never as a stale
-  binary, until ``tools/setup.sh`` (or ``pip install -e .``) rebuilds it.
+* any core module's source changed since the build (its sha256 differs from ``_compiled.json``), or the build
+  did not compile every module (a failed one, a leftover of an older build): an edited core runs as what it now
+  says, never as a stale binary, until ``tools/setup.sh`` (or ``pip install -e .``) rebuilds it.
 
-Otherwise Python's own finder loads the extension, which it prefers to the source.
+Otherwise Python's own finder loads the extensions, which it prefers to the sources. The choice is made once
+for the whole core: mypyc's extensions call each other natively, so a mix would run stale code or crash.
 """
 
 from __future__ import annotations
@@ -36,36 +37,58 @@ CORE_MODULES = ("pipeline", "kinematics", "mass", "brake_force", "force_balance"
 
 
 class _SourceWhenStale(importlib.abc.MetaPathFinder):
-    def __init__(self, directory: Path, stamps: dict[str, str], pure: bool) -> None:
+    """Gives every core module's source when ``pure`` (see :func:`install`), else leaves them to Python's finder
+    (which prefers the extensions); an extension of a module the build does not compile (a leftover) is never
+    loaded. Never a mix: mypyc's extensions call each other natively, so one module from source beside the
+    others compiled would run stale code or crash."""
+
+    def __init__(self, directory: Path, pure: bool) -> None:
         self.directory = directory
-        self.stamps = stamps
         self.pure = pure
 
     def find_spec(self, fullname, path=None, target=None):
         pkg, _, name = fullname.rpartition(".")
-        if pkg != PACKAGE or name.endswith("__mypyc"):  # (mypyc's helper library of a module: the extension's)
+        if pkg != PACKAGE or name.endswith("__mypyc"):
             return None
+        if not self.pure and name in CORE_MODULES:
+            return None  # the current compiled core
         src = self.directory / f"{name}.py"
-        if not src.is_file() or not _has_extension(self.directory, name):
-            return None
-        if not self.pure and self.stamps.get(name) == hashlib.sha256(src.read_bytes()).hexdigest():
-            return None  # the extension is this source compiled: Python's finder loads it
+        if not src.is_file() or not _extensions(self.directory, name):
+            return None  # nothing compiled beside it: Python's finder gives the source anyway
         return importlib.util.spec_from_file_location(fullname, src)
 
 
-def _has_extension(directory: Path, name: str) -> bool:
-    return any((directory / f"{name}{s}").is_file() for s in importlib.machinery.EXTENSION_SUFFIXES)
+def _extensions(directory: Path, name: str) -> list[Path]:
+    return [p for s in importlib.machinery.EXTENSION_SUFFIXES if (p := directory / f"{name}{s}").is_file()]
 
 
-def install() -> None:
-    directory = Path(__file__).resolve().parent / "estimation"
+def compiled_is_current(directory: Path) -> bool:
+    """Whether the extensions beside the sources are this very source compiled, every core module of them:
+    the stamp names each one with its source's sha256 as it is now, and each has its extension and mypyc's
+    library. Any other state (a source edited since the build, a module that did not build, a leftover of an
+    older build, no stamp) is not current."""
     try:
         stamps = json.loads((directory / STAMP_FILE).read_text())["modules"]
     except (OSError, ValueError, KeyError, TypeError):
-        stamps = {}
+        return False
+    for name in CORE_MODULES:
+        src = directory / f"{name}.py"
+        if not (isinstance(stamps, dict) and src.is_file() and _extensions(directory, name)
+                and _extensions(directory, f"{name}__mypyc")):
+            return False
+        if stamps.get(name) != hashlib.sha256(src.read_bytes()).hexdigest():
+            return False
+    return True
+
+
+def install() -> None:
+    """Decide once, for the whole core, before any of it is imported: compiled only when it is current
+    (:func:`compiled_is_current`) and ``BRAKESENSE_PURE_PYTHON`` is not set; else every module from source."""
     if any(isinstance(f, _SourceWhenStale) for f in sys.meta_path):
         return
-    sys.meta_path.insert(0, _SourceWhenStale(directory, stamps, bool(os.environ.get(PURE_ENV))))
+    directory = Path(__file__).resolve().parent / "estimation"
+    pure = bool(os.environ.get(PURE_ENV)) or not compiled_is_current(directory)
+    sys.meta_path.insert(0, _SourceWhenStale(directory, pure))
 
 
 def core_kind() -> str:

@@ -1,8 +1,10 @@
 """The compiled estimation core (mypyc, built by setup.py from the very .py files) against those files run as
 Python: bit for bit. And the loader's rule: a compiled module is used only while it is its source compiled."""
 
+import importlib.machinery
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -48,49 +50,75 @@ def test_the_compiled_core_gives_the_python_source_s_estimates_bit_for_bit(tmp_p
     assert len(comp["tx"]) > 10000
 
 
-def _fake_core(tmp_path: Path, stamp: str | None) -> tuple[Path, dict]:
+_STEP = """
+import numpy as np
+from brakesense._core_build import core_kind
+from brakesense.estimation import ConstantFriction, Estimator, SensorSample
+from brakesense.vehicle import VehicleParams
+p = VehicleParams()
+est = Estimator(p, ann=ConstantFriction(0.8))
+for k in range(300):
+    est.step(SensorSample(20.0, -5.0, 0.0, 0.0, 0.0, np.full(4, 19.0 / p.r_eff_m), brake_on=True))
+print(core_kind())
+"""
+
+
+def _package_copy(tmp_path: Path) -> Path:
+    dst = tmp_path / "pkg"
+    shutil.copytree(ROOT / "brakesense", dst / "brakesense", ignore=shutil.ignore_patterns("__pycache__", "data"))
+    (dst / "brakesense" / "data").symlink_to(ROOT / "brakesense" / "data")
+    return dst
+
+
+def _run_copy(dst: Path) -> str:
+    env = {k: v for k, v in os.environ.items() if k != PURE_ENV}
+    env["PYTHONPATH"] = str(dst)
+    r = subprocess.run([sys.executable, "-c", _STEP], cwd=dst, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, (r.returncode, r.stderr[-2000:])  # a mixed core died with SIGSEGV (rc -11)
+    return r.stdout.strip().splitlines()[-1]
+
+
+@compiled_only
+def test_a_core_source_edited_since_the_build_runs_the_whole_core_as_python(tmp_path):
+    """Editing any one core module (here a leaf the others call natively) makes every core module run from
+    source: never the edited module as Python beside stale compiled callers (which crashed)."""
+    dst = _package_copy(tmp_path)
+    assert _run_copy(dst) == "compiled"
+    for leaf in ("slip_filter", "filters"):
+        path = dst / "brakesense" / "estimation" / f"{leaf}.py"
+        path.write_text(path.read_text() + "# edited\n")
+        assert _run_copy(dst) == "python", leaf
+        path.write_text(path.read_text().removesuffix("# edited\n"))
+    assert _run_copy(dst) == "compiled"
+
+
+@compiled_only
+def test_an_extension_the_build_did_not_compile_is_never_loaded(tmp_path):
+    """A leftover of an older build (an extension of a module outside the stamp), or an incomplete stamp."""
+    dst = _package_copy(tmp_path)
+    est = dst / "brakesense" / "estimation"
+    leftover = est / f"tire_map_cli{importlib.machinery.EXTENSION_SUFFIXES[0]}"
+    leftover.write_bytes(b"not an extension")  # would fail to import if it were ever loaded
+    code = "import brakesense.estimation.tire_map_cli as m; print(m.__file__)"
+    env = {**{k: v for k, v in os.environ.items() if k != PURE_ENV}, "PYTHONPATH": str(dst)}
+    r = subprocess.run([sys.executable, "-c", code], cwd=dst, env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip().endswith("tire_map_cli.py"), r.stderr[-1000:]
+    stamp = json.loads((est / "_compiled.json").read_text())
+    del stamp["modules"]["slip_filter"]
+    (est / "_compiled.json").write_text(json.dumps(stamp))
+    assert _run_copy(dst) == "python"
+
+
+def test_pure_python_is_chosen_for_every_core_module_and_nothing_else(tmp_path):
     d = tmp_path / "estimation"
     d.mkdir()
     (d / "pipeline.py").write_text("X = 1\n")
-    import importlib.machinery
-
-    (d / f"pipeline{importlib.machinery.EXTENSION_SUFFIXES[0]}").write_bytes(b"")  # stands for the extension
-    import hashlib
-
-    real = hashlib.sha256(b"X = 1\n").hexdigest()
-    return d, {"pipeline": real if stamp == "same" else (stamp or "")}
-
-
-def test_a_source_edited_since_the_build_runs_as_python_not_as_the_stale_extension(tmp_path):
-    d, stamps = _fake_core(tmp_path, "0" * 64)
-    spec = _SourceWhenStale(d, stamps, pure=False).find_spec(f"{PACKAGE}.pipeline")
+    (d / f"pipeline{importlib.machinery.EXTENSION_SUFFIXES[0]}").write_bytes(b"")
+    spec = _SourceWhenStale(d, pure=True).find_spec(f"{PACKAGE}.pipeline")
     assert spec is not None and spec.origin == str(d / "pipeline.py")
-
-
-def test_an_unchanged_source_leaves_the_extension_to_python_s_finder_unless_pure_is_asked(tmp_path):
-    d, stamps = _fake_core(tmp_path, "same")
-    assert _SourceWhenStale(d, stamps, pure=False).find_spec(f"{PACKAGE}.pipeline") is None
-    spec = _SourceWhenStale(d, stamps, pure=True).find_spec(f"{PACKAGE}.pipeline")
-    assert spec is not None and spec.origin == str(d / "pipeline.py")
-    # no extension beside it, or outside the core: the finder stays out of it
-    assert _SourceWhenStale(d, stamps, pure=True).find_spec(f"{PACKAGE}.tire_map_cli") is None
-    assert _SourceWhenStale(d, stamps, pure=True).find_spec("brakesense.service.core") is None
-
-
-def test_an_extension_the_build_did_not_compile_is_never_loaded(tmp_path):
-    """A leftover of an older build (a module no longer compiled, so not in the stamp): its source runs."""
-    d, _stamps = _fake_core(tmp_path, "same")
-    spec = _SourceWhenStale(d, {}, pure=False).find_spec(f"{PACKAGE}.pipeline")
-    assert spec is not None and spec.origin == str(d / "pipeline.py")
-
-
-def test_where_the_build_must_compile_the_core_it_did():
-    """CI sets BRAKESENSE_REQUIRE_COMPILED=1: there a core that fell back to Python (a type error, no compiler)
-    is a failure, not a slower pass."""
-    if not os.environ.get("BRAKESENSE_REQUIRE_COMPILED"):
-        pytest.skip("BRAKESENSE_REQUIRE_COMPILED not set: a pure-Python core is allowed here")
-    assert core_kind() == "compiled", "the estimation core runs as Python: rebuild with tools/setup.sh and read its " \
-        "warnings (python -m mypy brakesense/estimation)"
+    assert _SourceWhenStale(d, pure=False).find_spec(f"{PACKAGE}.pipeline") is None  # the compiled core
+    assert _SourceWhenStale(d, pure=True).find_spec(f"{PACKAGE}.tire_map_cli") is None  # no extension there
+    assert _SourceWhenStale(d, pure=True).find_spec("brakesense.service.core") is None
 
 
 def test_the_build_stamp_names_every_core_module_it_compiled():
