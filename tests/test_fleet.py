@@ -110,7 +110,8 @@ def test_the_readme_query_runs_on_the_table(batch):
 
 def test_a_rerun_skips_what_is_done_and_replays_only_what_is_new(batch, logs, tmp_path):
     """Same logs again: nothing replayed (by path, size and time); a copy under a new name: found done by its
-    content; a file whose part was lost: replayed. The tables come out the same plus the copy."""
+    content; two files of one content in a batch: the brakings counted once (the later names the first in
+    duplicate_of); a file whose part was lost: replayed."""
     out0 = batch[0]
     out = tmp_path / "out"
     shutil.copytree(out0, out)
@@ -126,10 +127,14 @@ def test_a_rerun_skips_what_is_done_and_replays_only_what_is_new(batch, logs, tm
     for part in (out / "parts").glob("*.json"):
         if json.loads(part.read_text())["file"]["file"].endswith("truth.mcap"):
             part.unlink()
-    rc, _stdout, stderr = _fleet(logs2 / "truth.mcap", logs2 / "copy_of_plain.log", "--out", out)
-    assert rc == 0 and "1 replayed, 1 done before" in stderr, stderr
+    rc, _stdout, stderr = _fleet(logs2 / "truth.mcap", logs2 / "copy_of_plain.log", logs2 / "plain.log", "--out",
+                                 out)
+    assert rc == 0 and "1 replayed, 2 done before" in stderr, stderr  # both plain.log copies by content
+    files = {r["name"]: r for r in _rows(out / "files.parquet")}
+    assert files["copy_of_plain.log"]["duplicate_of"] is None and files["copy_of_plain.log"]["events"] == 1
+    assert files["plain.log"]["duplicate_of"] == str(logs2 / "copy_of_plain.log") and files["plain.log"]["events"] == 0
     events = {Path(r["file"]).name: r for r in _rows(out / "events.parquet")}
-    assert set(events) == {"truth.mcap", "copy_of_plain.log"}
+    assert set(events) == {"truth.mcap", "copy_of_plain.log"}  # one content, one braking: counted once
     plain = next(r for r in before if r["file"].endswith("plain.log"))
     assert {**events["copy_of_plain.log"], "file": None} == {**plain, "file": None}
 

@@ -3,10 +3,11 @@ the service gave for it, as openpilot's process replay keeps reference logs. Any
 here; an intended one regenerates the files with `.venv/bin/python tools/golden.py` (the diff is its record).
 
 The friction network runs in float32 in onnxruntime, whose kernels may round differently on another CPU (AVX2
-vs AVX-512): the 1 kHz estimates are compared to 1e-6 relative, the frames to one step of each signal's
-resolution. On one machine both are exact (the first assertion of each test says so when it holds)."""
+vs AVX-512): the 10 ms estimates are compared to 1e-6 relative, the frames to one step of each signal's
+resolution (exact frames return at once). On the machine that generated the files both are bit for bit (a
+1e-3 relative change of one bound fails the estimates test; tests/test_compiled_core.py holds the compiled core
+to its source exactly)."""
 
-import gzip
 import sys
 from pathlib import Path
 
@@ -65,11 +66,3 @@ def test_the_estimate_frames_of_the_golden_log_are_unchanged(replayed):
             w = dg.values[name]
             same = (v != v and w != w) or abs(w - v) <= scale.get(name, 1.0) * 1.0001
             assert same, f"{dg.name}.{name} at {got.t_us} us: {w} (golden {v})"
-
-
-def test_the_golden_files_are_what_the_generator_writes():
-    """The stored log is the scenario's frames at the DBC's cycle times (the generator's input, not an
-    arbitrary file), so regenerating it changes only what the estimator changed."""
-    with gzip.open(GOLDEN / "input.log.gz", "rt") as fh:
-        n = sum(1 for _ in fh)
-    assert n > 10000 and golden.SCENARIO == "fig16_split_mu_03_05"

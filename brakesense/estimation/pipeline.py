@@ -104,8 +104,6 @@ from brakesense.vehicle import BAR, KPH, G, VehicleParams
 log = logging.getLogger(__name__)
 NAN = math.nan
 INF = math.inf
-# Below eq. 2's speed guard (the last ~0.2 m/s of a stop, ~25 ms at 0.8 g) the filtered slip goes to 0 over this
-# time constant [s]: about as long as a locked wheel still slides.
 _INV_G = 1.0 / G
 
 

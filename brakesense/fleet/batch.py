@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import hashlib
 import json
 import logging
@@ -74,6 +75,11 @@ def replay_task(path: str, config: str, config_sha: str, done: frozenset, per_fi
     part: the file's row and its events."""
     from brakesense.replay.job import ReplayOptions, replay_file
 
+    here = config_sha256(config)
+    if here != config_sha:  # another brakesense, configuration, DBC or model on this node than on the driver
+        raise RuntimeError(f"this node's configuration or brakesense differs from the driver's (config hash "
+                           f"{here[:12]} here, {config_sha[:12]} there): install the same brakesense and give "
+                           f"the same files on every node")
     st = os.stat(path)
     sha = file_sha256(path)
     ident = {"file": path, "file_sha256": sha, "size_bytes": st.st_size, "mtime_ns": st.st_mtime_ns,
@@ -110,15 +116,32 @@ def _iso(t) -> str | None:
 
 # --- the driver ---------------------------------------------------------------------------------------------
 
+@functools.lru_cache(maxsize=8)
 def config_sha256(config: str) -> str:
-    """The hash of everything in a configuration that changes an estimate (module doc)."""
-    from brakesense import __version__
+    """The hash of everything that changes an estimate (module doc): the configuration's settings, the bytes of
+    the DBC, the friction model and the tire map it uses (the shipped ones where it names none), and the code
+    that replays (brakesense's sources, so a changed estimator is never taken for done)."""
+    from brakesense.estimation import DEFAULT_MODEL_PATH
+    from brakesense.estimation.tire_map import DEFAULT_MAP_PATH
     from brakesense.service.config import load_config
 
     cfg = load_config(config)
     doc = {k: v for k, v in _canonical(cfg).items() if k not in _CONFIG_IGNORED}
-    doc["brakesense"] = __version__
+    doc["friction_model"] = _canonical(cfg.friction_model or DEFAULT_MODEL_PATH)
+    doc["tire_map"] = _canonical(cfg.tire_map or DEFAULT_MAP_PATH)
+    doc["code"] = _code_sha256()
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
+def _code_sha256() -> str:
+    """brakesense's Python sources (the package as installed here), in a stable order."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*.py")):
+        h.update(str(p.relative_to(root)).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
 
 
 def _canonical(x):
@@ -178,7 +201,7 @@ def run_fleet(files: list[Path], options: FleetOptions) -> FleetResult:
         finally:
             ray.shutdown()
     result.wall_s = round(time.perf_counter() - t0, 3)
-    rows = [chosen[str(f)] for f in files if str(f) in chosen]
+    rows = _counted_once([chosen[str(f)] for f in files if str(f) in chosen])
     result.files = [p["file"] for p in rows]
     result.events = [e for p in rows for e in p["events"]]
     result.outputs = write_tables(result.files, result.events, out)
@@ -192,7 +215,9 @@ def _run_tasks(ray, todo: list[Path], options: FleetOptions, cfg_sha: str, parts
     task = ray.remote(num_cpus=1, max_retries=0)(replay_task)
     done_ref = ray.put(frozenset(p["file"]["file_sha256"] for p in parts.values()))
     per_file = str(Path(options.out_dir) / PER_FILE_DIR) if options.per_file else None
-    width = options.workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+    # --workers bounds the files in flight; without it every file is submitted and Ray schedules them on what
+    # the cluster has (an autoscaler sees the whole demand)
+    width = options.workers or len(todo)
     sizes = {f: _size(f) for f in todo}
     queue = sorted(todo, key=sizes.__getitem__, reverse=True)
     progress = _Progress(sizes, options.progress)
@@ -215,7 +240,7 @@ def _run_tasks(ray, todo: list[Path], options: FleetOptions, cfg_sha: str, parts
                     submit(path, 2)
                     continue
                 part = _failed(path, options.config, cfg_sha, _reason(exc))
-            if part["file"]["status"] == "done":  # the same content, already done under another name
+            if part["file"]["status"] == "done":  # the same content, done before under another name
                 part = _renamed(parts[part["file"]["file_sha256"]], part["file"])
                 result.skipped += 1
             else:
@@ -241,6 +266,24 @@ def _renamed(part: dict, ident: dict) -> dict:
     keys = ("file", "size_bytes", "mtime_ns")
     row = {**part["file"], **{k: ident[k] for k in keys}, "name": Path(ident["file"]).name}
     return {"file": row, "events": [{**e, "file": ident["file"]} for e in part["events"]]}
+
+
+def _counted_once(rows: list[dict]) -> list[dict]:
+    """The batch's parts with each content's brakings once: the first file of a content (in input order)
+    keeps its events; a later copy in the same batch keeps its row, naming that file in ``duplicate_of``."""
+    first: dict[str, str] = {}
+    out = []
+    for part in rows:
+        f = part["file"]
+        sha = f.get("file_sha256")
+        if sha is None or f["status"] == "failed":
+            out.append(part)
+        elif sha not in first:
+            first[sha] = f["file"]
+            out.append({"file": {**f, "duplicate_of": None}, "events": part["events"]})
+        else:
+            out.append({"file": {**f, "duplicate_of": first[sha], "events": 0}, "events": []})
+    return out
 
 
 def _reason(exc: BaseException) -> str:
@@ -310,8 +353,13 @@ def _start_ray(options: FleetOptions) -> float:
         if options.workers is not None and options.workers < 1:
             raise ConfigError("--workers must be >= 1")
         # errors only: its notices on cluster security (token authentication) concern clusters, not this instance
-        ray.init(address="local", num_cpus=options.workers or os.cpu_count() or 1, include_dashboard=False,
-                 log_to_driver=False, logging_level=logging.ERROR)
+        try:
+            ray.init(address="local", num_cpus=options.workers or os.cpu_count() or 1, include_dashboard=False,
+                     log_to_driver=False, logging_level=logging.ERROR)
+        except (ConnectionError, RuntimeError, OSError, ValueError) as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ConfigError(f"cannot start a local Ray instance ({first}); check free ports and space in "
+                              f"/tmp (RAY_TMPDIR), or join a running one with --ray") from exc
         return time.perf_counter() - t0
     if address != "auto":
         _check_reachable(address)
@@ -327,11 +375,15 @@ def _start_ray(options: FleetOptions) -> float:
 def _check_reachable(address: str) -> None:
     """HOST:PORT or ray://HOST:PORT answers on TCP within CONNECT_TIMEOUT_S (Ray itself waits minutes)."""
     parts = urlsplit(address if "://" in address else f"gcs://{address}")
-    if parts.scheme not in ("ray", "gcs") or not parts.hostname or parts.port is None:
+    try:
+        port = parts.port
+    except ValueError:  # not a number, or beyond 65535
+        port = None
+    if parts.scheme not in ("ray", "gcs") or not parts.hostname or port is None:
         raise ConfigError(f"--ray {address}: not a Ray address; use auto, HOST:PORT (the head's GCS port, "
                           "6379 by default) or ray://HOST:PORT (Ray Client, 10001 by default)")
     try:
-        with socket.create_connection((parts.hostname, parts.port), timeout=CONNECT_TIMEOUT_S):
+        with socket.create_connection((parts.hostname, port), timeout=CONNECT_TIMEOUT_S):
             pass
     except OSError as exc:
         raise ConfigError(f"--ray {address}: nothing answers there ({exc.strerror or exc}); start the cluster "

@@ -76,8 +76,10 @@ def run(args: argparse.Namespace) -> int:
     files = expand(args.inputs)
     if args.workers is not None and args.workers < 1:
         raise ConfigError("--workers must be >= 1")
-    opts = FleetOptions(out_dir=args.out, config=args.config, ray_address=args.ray_address, workers=args.workers,
-                        per_file=args.per_file)
+    # paths as the driver sees them: every node gets the same absolute path (the README's shared storage)
+    config = str(Path(args.config).resolve()) if Path(args.config).is_file() else args.config
+    opts = FleetOptions(out_dir=args.out.resolve(), config=config, ray_address=args.ray_address,
+                        workers=args.workers, per_file=args.per_file)
     r = run_fleet(files, opts)
     data_h = sum(f.get("data_s") or 0.0 for f in r.files) / 3600
     if args.json:

@@ -41,7 +41,8 @@ EVENT_SCHEMA = pa.schema([
 
 FILE_SCHEMA = pa.schema([
     ("file", _STR), ("name", _STR), ("file_sha256", _STR), ("size_bytes", _I), ("mtime_ns", _I), ("config", _STR),
-    ("config_sha256", _STR), ("vehicle", _STR), ("status", _STR), ("error", _STR), ("attempts", _I),
+    ("config_sha256", _STR), ("vehicle", _STR), ("status", _STR), ("error", _STR), ("duplicate_of", _STR),
+    ("attempts", _I),
     ("damaged", pa.bool_()), ("wall_start", _TS), ("data_s", _F), ("wall_s", _F), ("realtime_factor", _F),
     ("frames_in", _I), ("frames_decoded", _I), ("frames_bad", _I), ("frames_out", _I),
     *[(f"bad_{k}", _I) for k in ERROR_KINDS], ("events", _I), ("status_frames", _I),

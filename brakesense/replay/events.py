@@ -47,15 +47,17 @@ class Samples:
 
 
 class SampleCollector:
-    """A tick sink (``ServiceCore(tick_sink=...)``) that keeps one tick of each :data:`SAMPLE_US` of data."""
+    """A tick sink (``ServiceCore(tick_sink=...)``) that keeps one tick of each :data:`SAMPLE_US` of data
+    (``tick_us``: the service's tick)."""
 
-    def __init__(self) -> None:
+    def __init__(self, tick_us: int = 1000) -> None:
+        self.tick_us = tick_us
         self.t_us: list[int] = []
         self.vx: list[float] = []
         self.ax: list[float] = []
 
     def __call__(self, t_us: int, s, _e) -> None:
-        if t_us % SAMPLE_US < 1000:  # the service ticks every 1 ms at most: one tick of each 10 ms
+        if t_us % SAMPLE_US < self.tick_us:  # one tick of each 10 ms
             self.t_us.append(t_us)
             self.vx.append(s.vx_mps)
             self.ax.append(s.ax_mps2)
@@ -208,7 +210,7 @@ def events_from_recording(replay_mcap: str | Path, config: str = "c_class_can", 
                            iter_messages(replay_mcap, {"/can/tx"})) if d is not None]
     rec = read_inputs(replay_mcap, cfg.tick_ms)
     t_us = np.round(rec.t_s * 1e6).astype(np.int64)
-    keep = t_us % SAMPLE_US < 1000
+    keep = t_us % SAMPLE_US < int(round(cfg.tick_ms * 1000))
     samples = Samples(t_us[keep], rec.samples["vx_mps"][keep], rec.samples["ax_mps2"][keep])
     truth = read_truth(Path(source)) if source is not None and Path(source).suffix.lower() == ".mcap" else None
     return braking_events(decoded, samples, truth)

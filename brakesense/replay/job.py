@@ -91,7 +91,7 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions(), live=None, 
             seen["vx_mps"].append(s.vx_mps)
             seen["p_Pa"].append(s.brake_pressure_Pa)
 
-    collector = SampleCollector() if options.events else None
+    collector = SampleCollector(cfg.tick_ms * 1000) if options.events else None
     sinks = [f for f in (sample if options.report_dir is not None else None, collector) if f is not None]
     core = ServiceCore(cfg, recorder=recorder, tick_sink=_fan_out(sinks))
     out: list = []

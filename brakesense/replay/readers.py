@@ -117,20 +117,27 @@ _SAMPLE_BYTES = 1 << 18  # text read to learn a log's mean line length
 
 def expected_items(path: str | Path) -> int | None:
     """About how many items :func:`read_frames` yields for ``path``, for a progress total and ETA, without
-    reading the file: exact for an MCAP with its summary (message counts), a BLF (its header's object count)
-    and SQLite (a count); estimated for text logs from the file size and the mean length of the first lines
-    (a .gz by its trailer's uncompressed size); None where the format says nothing cheaply (MF4, damage)."""
+    reading the file: exact for an MCAP with its summary (message counts) and SQLite (a count), a BLF's header
+    object count (its CAN frames and whatever other objects the logger wrote); estimated for text logs from the
+    file size and the mean length of the first lines (a .gz by its trailer's uncompressed size); None where the
+    format says nothing cheaply (MF4, damage)."""
     path = Path(path)
     try:
         suffix, gz = log_format(path)
         if suffix == ".mcap" and not gz:
             return _mcap_count(path)
-        if suffix == ".blf":
-            return int(can.BLFReader(str(path)).object_count) or None
+        if suffix == ".blf":  # the header's object count: CAN frames, and any other objects the logger wrote
+            reader = can.BLFReader(str(path))
+            try:
+                return int(reader.object_count) or None
+            finally:
+                reader.stop()
         if suffix == ".db":
             import sqlite3
+            from contextlib import closing
+            from urllib.parse import quote
 
-            with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
+            with closing(sqlite3.connect(f"file:{quote(str(path.resolve()))}?mode=ro", uri=True)) as db:
                 return int(db.execute("SELECT COUNT(*) FROM messages").fetchone()[0])
         if suffix in (".log", ".asc", ".trc", ".csv"):
             return _text_lines(path, gz)
