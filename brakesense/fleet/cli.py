@@ -10,12 +10,12 @@ reason), 2 for bad arguments or an unreachable cluster.
 from __future__ import annotations
 
 import argparse
-import glob
 import importlib.util
 import logging
 from pathlib import Path
 
-from brakesense.replay.readers import formats_text, is_log
+from brakesense.replay.cli import expand_inputs
+from brakesense.replay.readers import formats_text
 from brakesense.vehicle import ConfigError
 
 log = logging.getLogger("brakesense.fleet")
@@ -37,29 +37,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def expand(inputs: list[str]) -> list[Path]:
-    """Files, folders (recursively) and globs -> the log files, each once, in a stable order."""
-    found: list[Path] = []
-    for spec in inputs:
-        p = Path(spec)
-        if any(c in spec for c in "*?["):
-            hits = [Path(h) for h in sorted(glob.glob(spec, recursive=True)) if is_log(h) and Path(h).is_file()]
-            if not hits:
-                raise ConfigError(f"{spec}: matches no log files ({formats_text()})")
-            found += hits
-        elif p.is_dir():
-            hits = sorted(f for f in p.rglob("*") if f.is_file() and is_log(f))
-            if not hits:
-                raise ConfigError(f"{p}: no log files ({formats_text()}) in this folder or below it")
-            found += hits
-        elif p.is_file():
-            if not is_log(p):
-                raise ConfigError(f"{p}: unknown log format '{p.suffix}'; use one of {formats_text()}")
-            found.append(p)
-        else:
-            raise ConfigError(f"{p}: no such file or folder")
+    """Files, folders (recursively) and globs -> the log files, each once (by real path), in a stable order."""
     seen: set[Path] = set()
     out = []
-    for f in found:
+    for f in expand_inputs([Path(p) for p in inputs], recursive=True):
         key = f.resolve()
         if key not in seen:
             seen.add(key)

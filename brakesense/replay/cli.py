@@ -9,10 +9,10 @@ decoded estimate frames). Several files or a folder use all cores, one independe
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 import logging
 import os
-import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
@@ -41,13 +41,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "e.g. 8765; needs the foxglove extra)")
 
 
-def expand_inputs(inputs: list[Path]) -> list[Path]:
+def expand_inputs(inputs: list[Path], recursive: bool = False) -> list[Path]:
+    """Files and folders (``recursive``: and their sub-folders; quoted globs such as ``logs/**/*.mcap``) -> the
+    log files, in a stable order; anything else is one ConfigError naming it."""
     files: list[Path] = []
     for p in inputs:
-        if p.is_dir():
-            found = sorted(f for f in p.iterdir() if is_log(f) and f.is_file())
+        if recursive and any(c in str(p) for c in "*?["):
+            hits = [Path(h) for h in sorted(glob.glob(str(p), recursive=True)) if is_log(h) and Path(h).is_file()]
+            if not hits:
+                raise ConfigError(f"{p}: matches no log files ({formats_text()})")
+            files += hits
+        elif p.is_dir():
+            found = sorted(f for f in (p.rglob("*") if recursive else p.iterdir()) if is_log(f) and f.is_file())
             if not found:
-                raise ConfigError(f"{p}: no log files ({formats_text()}) in this folder")
+                raise ConfigError(f"{p}: no log files ({formats_text()}) in this folder"
+                                  + (" or below it" if recursive else ""))
             files += found
         elif p.is_file():
             if not is_log(p):
@@ -58,7 +66,8 @@ def expand_inputs(inputs: list[Path]) -> list[Path]:
     return files
 
 
-def replay_many(files: list[Path], options: ReplayOptions, jobs: int, report_dir: Path | None = None) -> list[ReplaySummary]:
+def replay_many(files: list[Path], options: ReplayOptions, jobs: int, report_dir: Path | None = None
+                ) -> list[ReplaySummary]:
     """One job per file, in a process pool when there are several; results in input order."""
     def opts(f: Path) -> ReplayOptions:
         if len(files) == 1:
