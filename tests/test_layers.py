@@ -53,7 +53,8 @@ def test_the_daemon_does_not_load_training_or_plotting():
     """What `serve` imports: no torch, onnx, matplotlib, Ray, pyarrow, the simulator, training, the evaluation, replay
     or the fleet."""
     code = ("import sys, brakesense.service.cli, brakesense.service.live, brakesense.service.core;"
-            "bad = [m for m in ('torch', 'onnx', 'matplotlib', 'ray', 'pyarrow', 'brakesense.sim', 'brakesense.training',"
-            " 'brakesense.evaluation', 'brakesense.replay', 'brakesense.fleet') if m in sys.modules]; print(bad)")
+            "bad = [m for m in ('torch', 'onnx', 'matplotlib', 'ray', 'pyarrow', 'brakesense.sim',"
+            " 'brakesense.training', 'brakesense.evaluation', 'brakesense.replay', 'brakesense.fleet')"
+            " if m in sys.modules]; print(bad)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert r.stdout.strip() == "[]", r.stdout
