@@ -33,6 +33,8 @@ class OptionalBuildExt(build_ext):
     def run(self) -> None:
         self.built: dict[str, str] = {}
         self.failed: list[str] = []
+        if self.inplace:  # an interrupted rebuild of the extensions beside the sources leaves no stamp: Python
+            (ROOT / CORE_DIR / STAMP_FILE).unlink(missing_ok=True)
         try:
             super().run()
         except Exception as exc:  # noqa: BLE001 - no compiler at all: the package stays pure Python
@@ -73,14 +75,22 @@ def _mypy_version() -> str:
         return ""
 
 
+def _no_core() -> list:
+    """Nothing to compile: an empty stamp in the source tree, so that extensions of an earlier build beside the
+    sources are not taken for this build's (the core runs as Python; a wheel carries the empty stamp too)."""
+    path = ROOT / CORE_DIR / STAMP_FILE
+    path.write_text(json.dumps({"mypyc": "", "modules": {}}) + "\n")
+    return []
+
+
 def ext_modules() -> list:
     if os.environ.get("BRAKESENSE_PURE_PYTHON"):
-        return []
+        return _no_core()
     try:
         from mypyc.build import mypycify
     except ImportError:
         print("brakesense: mypyc (mypy) is not installed; the estimation core runs as Python", file=sys.stderr)
-        return []
+        return _no_core()
     # one extension per module (no shared library outside the package, so editable installs import them too);
     # no FMA contraction: the C code then rounds exactly as Python does (bit-identical estimates)
     try:
@@ -89,7 +99,7 @@ def ext_modules() -> list:
     except (Exception, SystemExit) as exc:  # noqa: BLE001 - a type error in the core: it installs as Python
         print(f"brakesense: the estimation core does not type-check for mypyc ({exc}); it runs as Python "
               "(`python -m mypy brakesense/estimation` shows why)", file=sys.stderr)
-        return []
+        return _no_core()
     for ext in exts:
         if os.name != "nt":
             ext.extra_compile_args = [*ext.extra_compile_args, "-ffp-contract=off"]

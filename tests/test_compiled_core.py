@@ -121,6 +121,15 @@ def test_pure_python_is_chosen_for_every_core_module_and_nothing_else(tmp_path):
     assert _SourceWhenStale(d, pure=True).find_spec("brakesense.service.core") is None
 
 
+def test_where_the_build_must_compile_the_core_it_did():
+    """CI sets BRAKESENSE_REQUIRE_COMPILED=1: there a core that fell back to Python (a type error, no compiler, a
+    stale stamp) is a failure, not a slower pass with the compiled-only tests skipped."""
+    if not os.environ.get("BRAKESENSE_REQUIRE_COMPILED"):
+        pytest.skip("BRAKESENSE_REQUIRE_COMPILED not set: a pure-Python core is allowed here")
+    assert core_kind() == "compiled", ("the estimation core runs as Python: rebuild with tools/setup.sh and read its "
+                                       "warnings (python -m mypy brakesense/estimation)")
+
+
 def test_the_build_stamp_names_every_core_module_it_compiled():
     path = ROOT / "brakesense" / "estimation" / "_compiled.json"
     if core_kind() != "compiled":

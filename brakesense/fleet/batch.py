@@ -8,8 +8,9 @@
   interrupted batch loses only the files in flight. A rerun with the same configuration skips every file
   whose part is there: by path, size and modification time without reading it, else by the sha256 of its
   content (computed in the task, so a renamed or moved copy is still found done). The configuration's hash covers
-  everything that changes an estimate: its settings, the bytes of the DBC, model and tire map it names,
-  and brakesense's version.
+  everything that changes an estimate: its settings, the bytes of the DBC, model and tire map it uses (the
+  shipped ones where it names none), brakesense's sources on the replay path and its libraries' versions; each
+  task checks that its node has the same (else the batch stops: one line).
 * A task that raises, or whose worker dies, is retried once; then the file is recorded as ``failed`` with the
   error, and the batch goes on. A file that gives nothing to estimate from (``replay``'s verdict) is recorded
   as ``no_data`` with the reason and not retried (it would say the same again).
@@ -70,6 +71,10 @@ class FleetResult:
 
 # --- the task (runs on a Ray worker) -------------------------------------------------------------------------
 
+class NodeMismatch(RuntimeError):
+    """A worker runs other code or files than the driver: no file of the batch can be replayed comparably."""
+
+
 def replay_task(path: str, config: str, config_sha: str, done: frozenset, per_file_dir: str | None) -> dict:
     """Hash one file, and unless ``done`` holds its hash, replay it as ``brakesense replay`` does; returns the
     part: the file's row and its events."""
@@ -77,9 +82,10 @@ def replay_task(path: str, config: str, config_sha: str, done: frozenset, per_fi
 
     here = config_sha256(config)
     if here != config_sha:  # another brakesense, configuration, DBC or model on this node than on the driver
-        raise RuntimeError(f"this node's configuration or brakesense differs from the driver's (config hash "
-                           f"{here[:12]} here, {config_sha[:12]} there): install the same brakesense and give "
-                           f"the same files on every node")
+        raise NodeMismatch(f"a node's brakesense, libraries or configuration files differ from the driver's "
+                           f"(hash {here[:12]} there, {config_sha[:12]} on the driver): install the same brakesense "
+                           f"on every node, give the same files at the same paths, and run the command outside a "
+                           f"checkout that shadows the installed package")
     st = os.stat(path)
     sha = file_sha256(path)
     ident = {"file": path, "file_sha256": sha, "size_bytes": st.st_size, "mtime_ns": st.st_mtime_ns,
@@ -116,11 +122,11 @@ def _iso(t) -> str | None:
 
 # --- the driver ---------------------------------------------------------------------------------------------
 
-@functools.lru_cache(maxsize=8)
 def config_sha256(config: str) -> str:
     """The hash of everything that changes an estimate (module doc): the configuration's settings, the bytes of
-    the DBC, the friction model and the tire map it uses (the shipped ones where it names none), and the code
-    that replays (brakesense's sources, so a changed estimator is never taken for done)."""
+    the DBC, the friction model and the tire map it uses (the shipped ones where it names none), the code on
+    the replay path and the versions of the libraries it runs on (so a changed estimator is never taken for
+    done). Not cached: a file edited between two batches in one process changes it."""
     from brakesense.estimation import DEFAULT_MODEL_PATH
     from brakesense.estimation.tire_map import DEFAULT_MAP_PATH
     from brakesense.service.config import load_config
@@ -133,14 +139,29 @@ def config_sha256(config: str) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
+_REPLAY_PATH = ("estimation", "service", "replay", "vehicle.py", "tire.py", "sprung_body.py", "filekind.py",
+                "_core_build.py")  # what a replay runs (not the CLI, training, the simulator or this package)
+_LIBRARIES = ("numpy", "onnxruntime", "cantools", "python-can", "mcap")
+
+
 @functools.lru_cache(maxsize=1)
 def _code_sha256() -> str:
-    """brakesense's Python sources (the package as installed here), in a stable order."""
+    """The sources on the replay path (as installed here) and the libraries' versions, in a stable order."""
+    from importlib.metadata import PackageNotFoundError, version
+
     root = Path(__file__).resolve().parent.parent
     h = hashlib.sha256()
-    for p in sorted(root.rglob("*.py")):
-        h.update(str(p.relative_to(root)).encode())
-        h.update(p.read_bytes())
+    for part in _REPLAY_PATH:
+        top = root / part
+        for p in sorted(top.rglob("*.py")) if top.is_dir() else [top]:
+            if p.is_file():  # (not an editor's dangling lock link)
+                h.update(str(p.relative_to(root)).encode())
+                h.update(p.read_bytes())
+    for lib in _LIBRARIES:
+        try:
+            h.update(f"{lib}=={version(lib)}".encode())
+        except PackageNotFoundError:
+            h.update(f"{lib} missing".encode())
     return h.hexdigest()
 
 
@@ -217,7 +238,8 @@ def _run_tasks(ray, todo: list[Path], options: FleetOptions, cfg_sha: str, parts
     per_file = str(Path(options.out_dir) / PER_FILE_DIR) if options.per_file else None
     # --workers bounds the files in flight; without it every file is submitted and Ray schedules them on what
     # the cluster has (an autoscaler sees the whole demand)
-    width = options.workers or len(todo)
+    cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
+    width = options.workers or max(256, 4 * cpus)
     sizes = {f: _size(f) for f in todo}
     queue = sorted(todo, key=sizes.__getitem__, reverse=True)
     progress = _Progress(sizes, options.progress)
@@ -229,12 +251,16 @@ def _run_tasks(ray, todo: list[Path], options: FleetOptions, cfg_sha: str, parts
     while queue or pending:
         while queue and len(pending) < width:
             submit(queue.pop(0), 1)
-        ready, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_EVERY_S)
+        ready, rest = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_EVERY_S)
+        if ready and rest:  # everything else that is done too, without waiting
+            ready += ray.wait(rest, num_returns=len(rest), timeout=0)[0]
         for ref in ready:
             path, attempt = pending.pop(ref)
             try:
                 part = ray.get(ref)
             except ray.exceptions.RayError as exc:
+                if isinstance(getattr(exc, "cause", None), NodeMismatch):  # the same for every file: stop
+                    raise ConfigError(str(exc.cause)) from exc
                 if attempt == 1:
                     log.warning("%s: %s; retrying once", path.name, _reason(exc))
                     submit(path, 2)
@@ -356,7 +382,7 @@ def _start_ray(options: FleetOptions) -> float:
         try:
             ray.init(address="local", num_cpus=options.workers or os.cpu_count() or 1, include_dashboard=False,
                      log_to_driver=False, logging_level=logging.ERROR)
-        except (ConnectionError, RuntimeError, OSError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - Ray raises plain Exceptions for start-up failures
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise ConfigError(f"cannot start a local Ray instance ({first}); check free ports and space in "
                               f"/tmp (RAY_TMPDIR), or join a running one with --ray") from exc
@@ -365,7 +391,7 @@ def _start_ray(options: FleetOptions) -> float:
         _check_reachable(address)
     try:
         ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
-    except (ConnectionError, TimeoutError, ValueError, RuntimeError) as exc:
+    except Exception as exc:  # noqa: BLE001 - Ray raises plain Exceptions for connection failures
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ConfigError(f"--ray {address}: cannot join the Ray cluster ({first}); start one with `ray start "
                           "--head` or check the address") from exc

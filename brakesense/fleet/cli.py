@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     opts = FleetOptions(out_dir=args.out.resolve(), config=config, ray_address=args.ray_address,
                         workers=args.workers, per_file=args.per_file)
     r = run_fleet(files, opts)
-    data_h = sum(f.get("data_s") or 0.0 for f in r.files) / 3600
+    data_h = sum(f.get("data_s") or 0.0 for f in r.files if not f.get("duplicate_of")) / 3600
     if args.json:
         import json
 

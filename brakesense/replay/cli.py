@@ -46,7 +46,7 @@ def expand_inputs(inputs: list[Path], recursive: bool = False) -> list[Path]:
     log files, in a stable order; anything else is one ConfigError naming it."""
     files: list[Path] = []
     for p in inputs:
-        if recursive and any(c in str(p) for c in "*?["):
+        if recursive and not p.exists() and any(c in str(p) for c in "*?["):
             hits = [Path(h) for h in sorted(glob.glob(str(p), recursive=True)) if is_log(h) and Path(h).is_file()]
             if not hits:
                 raise ConfigError(f"{p}: matches no log files ({formats_text()})")
