@@ -26,15 +26,15 @@ ROOT = Path(__file__).resolve().parent.parent
 CLI = [sys.executable, "-m", "brakesense.cli"]
 
 
-def _run(log: Path, pure: bool, work: Path) -> dict:
-    rec = work / ("pure" if pure else "compiled")
+def _run(log: Path, pure: bool, work: Path, record: bool = True) -> dict:
+    rec = work / (("pure" if pure else "compiled") + ("" if record else "-norecord"))
     rec.mkdir(parents=True)
     env = {k: v for k, v in os.environ.items() if k != "BRAKESENSE_PURE_PYTHON"}
     if pure:
         env["BRAKESENSE_PURE_PYTHON"] = "1"
     err = (work / f"{rec.name}.log").open("w")
-    svc = subprocess.Popen([*CLI, "serve", "-i", "socketcan", "-c", "vcan0", "--record", str(rec)], env=env,
-                           stdout=err, stderr=subprocess.STDOUT, cwd=ROOT)
+    args = [*CLI, "serve", "-i", "socketcan", "-c", "vcan0", *(["--record", str(rec)] if record else [])]
+    svc = subprocess.Popen(args, env=env, stdout=err, stderr=subprocess.STDOUT, cwd=ROOT)
     t0 = time.monotonic()
     while "receiving" not in (work / f"{rec.name}.log").read_text():  # its start line (after READY's work)
         if svc.poll() is not None or time.monotonic() - t0 > 600:
@@ -49,8 +49,16 @@ def _run(log: Path, pure: bool, work: Path) -> dict:
     svc.send_signal(signal.SIGTERM)
     svc.wait(timeout=600)
     err.close()
-    return {"core": "python" if pure else "compiled", "ready_s": round(ready_s, 1), "play_s": round(play_s, 1),
-            "played": played, **_figures(rec)}
+    text = (work / f"{rec.name}.log").read_text()
+    kind = text.split("estimation core: ", 1)[1].split()[0] if "estimation core: " in text else "?"
+    out = {"core": kind, "record": record, "ready_s": round(ready_s, 1), "play_s": round(play_s, 1),
+           "played": played}
+    if record:
+        out.update(_figures(rec))
+    else:  # no recording: the service's last status line says what it received
+        stopped = [ln for ln in text.splitlines() if "stopped: " in ln]
+        out["stopped"] = stopped[-1].split("stopped: ", 1)[1] if stopped else None
+    return out
 
 
 def _figures(rec: Path) -> dict:
@@ -83,11 +91,11 @@ def main() -> None:
     log = Path(sys.argv[1]).resolve()
     results = []
     with tempfile.TemporaryDirectory(prefix="bslive-") as td:
-        for pure in (False, True):
-            results.append(_run(log, pure, Path(td)))
+        for pure, record in ((False, True), (True, True), (False, False)):
+            results.append(_run(log, pure, Path(td), record))
             print(json.dumps(results[-1]), flush=True)
     print()
-    keys = ("core", "ready_s", "played", "received", "kernel_drops", "late_ticks_over_10ms", "lag_max_ms",
+    keys = ("core", "record", "ready_s", "played", "received", "kernel_drops", "late_ticks_over_10ms", "lag_max_ms",
             "end_lag_ms", "shed_ticks")
     print("| " + " | ".join(keys) + " |")
     print("|" + "---|" * len(keys))
