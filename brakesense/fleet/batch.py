@@ -236,12 +236,12 @@ def _run_tasks(ray, todo: list[Path], options: FleetOptions, cfg_sha: str, parts
     task = ray.remote(num_cpus=1, max_retries=0)(replay_task)
     done_ref = ray.put(frozenset(p["file"]["file_sha256"] for p in parts.values()))
     per_file = str(Path(options.out_dir) / PER_FILE_DIR) if options.per_file else None
-    # --workers bounds the files in flight; without it every file is submitted and Ray schedules them on what
-    # the cluster has (an autoscaler sees the whole demand)
+    # --workers bounds the files in flight; without it a window of several times the cluster's CPUs keeps Ray
+    # (and an autoscaler) seeing more demand than there are cores, without every task spec held at once
     cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
     width = options.workers or max(256, 4 * cpus)
     sizes = {f: _size(f) for f in todo}
-    queue = sorted(todo, key=sizes.__getitem__, reverse=True)
+    queue = sorted(todo, key=sizes.__getitem__)  # largest last: popped first
     progress = _Progress(sizes, options.progress)
     pending: dict = {}
 
@@ -250,7 +250,7 @@ def _run_tasks(ray, todo: list[Path], options: FleetOptions, cfg_sha: str, parts
 
     while queue or pending:
         while queue and len(pending) < width:
-            submit(queue.pop(0), 1)
+            submit(queue.pop(), 1)
         ready, rest = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_EVERY_S)
         if ready and rest:  # everything else that is done too, without waiting
             ready += ray.wait(rest, num_returns=len(rest), timeout=0)[0]
