@@ -12,6 +12,7 @@ build).
 from __future__ import annotations
 
 import hashlib
+import importlib.machinery
 import json
 import os
 import sys
@@ -58,8 +59,8 @@ class OptionalBuildExt(build_ext):
         if not complete:
             print("brakesense: the estimation core was not compiled (" + "; ".join(self.failed or ["incomplete"])
                   + "); it runs as Python", file=sys.stderr)
-        text = json.dumps({"mypyc": _mypy_version(), "modules": self.built if complete else {}}, indent=1,
-                          sort_keys=True)
+        text = json.dumps({"mypyc": _mypy_version(), "abi": importlib.machinery.EXTENSION_SUFFIXES[0],
+                           "modules": self.built if complete else {}}, indent=1, sort_keys=True)
         base = ROOT if self.inplace else Path(self.build_lib)
         path = base / CORE_DIR / STAMP_FILE
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -7,7 +7,8 @@ Python source of every core module instead of its extension when
 
 * ``BRAKESENSE_PURE_PYTHON=1`` is set (the reference run of the parity test, or to debug), or
 * any core module's source changed since the build (its sha256 differs from ``_compiled.json``), or the build
-  did not compile every module (a failed one, a leftover of an older build): an edited core runs as what it now
+  did not compile every module (a failed one, a leftover of an older build), or another Python built it (the
+  stamp names the extension ABI): an edited core runs as what it now
   says, never as a stale binary, until ``tools/setup.sh`` (or ``pip install -e .``) rebuilds it.
 
 Otherwise Python's own finder loads the extensions, which it prefers to the sources. The choice is made once
@@ -63,13 +64,16 @@ def _extensions(directory: Path, name: str) -> list[Path]:
 
 
 def compiled_is_current(directory: Path) -> bool:
-    """Whether the extensions beside the sources are this very source compiled, every core module of them:
-    the stamp names each one with its source's sha256 as it is now, and each has its extension and mypyc's
-    library. Any other state (a source edited since the build, a module that did not build, a leftover of an
-    older build, no stamp) is not current."""
+    """Whether the extensions beside the sources are this very source compiled, every core module of them, for
+    this interpreter: the stamp names this Python's extension ABI and each module with its source's sha256 as it
+    is now, and each has its extension and mypyc's library. Any other state (a source edited since the build, a
+    module that did not build, a leftover of an older build, another Python's build, no stamp) is not current."""
     try:
-        stamps = json.loads((directory / STAMP_FILE).read_text())["modules"]
+        doc = json.loads((directory / STAMP_FILE).read_text())
+        stamps = doc["modules"]
     except (OSError, ValueError, KeyError, TypeError):
+        return False
+    if doc.get("abi") != importlib.machinery.EXTENSION_SUFFIXES[0]:  # built by another Python into this tree
         return False
     for name in CORE_MODULES:
         src = directory / f"{name}.py"

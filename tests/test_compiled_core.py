@@ -104,9 +104,11 @@ def test_an_extension_the_build_did_not_compile_is_never_loaded(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], cwd=dst, env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.strip().endswith("tire_map_cli.py"), r.stderr[-1000:]
     stamp = json.loads((est / "_compiled.json").read_text())
+    (est / "_compiled.json").write_text(json.dumps({**stamp, "abi": ".cpython-399-x86_64-linux-gnu.so"}))
+    assert _run_copy(dst) == "python"  # another interpreter's build in this tree
     del stamp["modules"]["slip_filter"]
     (est / "_compiled.json").write_text(json.dumps(stamp))
-    assert _run_copy(dst) == "python"
+    assert _run_copy(dst) == "python"  # an incomplete build
 
 
 def test_pure_python_is_chosen_for_every_core_module_and_nothing_else(tmp_path):
