@@ -8,8 +8,8 @@ Python source of every core module instead of its extension when
 * ``BRAKESENSE_PURE_PYTHON=1`` is set (the reference run of the parity test, or to debug), or
 * any core module's source changed since the build (its sha256 differs from ``_compiled.json``), or the build
   did not compile every module (a failed one, a leftover of an older build), or another Python built it (the
-  stamp names the extension ABI): an edited core runs as what it now
-  says, never as a stale binary, until ``tools/setup.sh`` (or ``pip install -e .``) rebuilds it.
+  stamp names the extension ABI): an edited core runs as what it now says, never as a stale binary, until
+  ``tools/setup.sh`` (or ``pip install -e .``) rebuilds it.
 
 Otherwise Python's own finder loads the extensions, which it prefers to the sources. The choice is made once
 for the whole core: mypyc's extensions call each other natively, so a mix would run stale code or crash.
