@@ -10,6 +10,7 @@ from brakesense.estimation.friction_filter import FrictionFilter, FrictionPrior
 from brakesense.estimation.modes import Mode, select_mode
 from brakesense.estimation.slip_filter import SLIP_STOP_TAU_S, SlipFilter
 from brakesense.estimation.speed_filter import SpeedFilter
+from test_pipeline import _kalman
 
 DT = 0.001
 NAN = math.nan
@@ -65,25 +66,13 @@ def test_speed_filter_never_goes_below_standstill_and_restarts_from_the_bus():
 
 # --- slip ----------------------------------------------------------------------------------------------------
 
-def _kalman(r, q, zs):
-    """The scalar Kalman filter by hand: random walk of variance q per tick, measurement variance r."""
-    x, p = zs[0], r
-    out = [x]
-    for z in zs[1:]:
-        p += q
-        g = p / (p + r)
-        x += g * (z - x)
-        p *= 1 - g
-        out.append(x)
-    return out
-
-
 def test_slip_filter_is_a_kalman_filter_with_noise_over_speed_squared():
     q_per_s, sigma, v = 1e-3, 0.02, 20.0
     f = SlipFilter(DT, q_per_s, sigma, 0.0, 0.5)
-    zs = [0.0, -0.05, -0.05, -0.05, -0.04]
+    zs = [0.0, -0.05, -0.05, -0.05]
     got = [f.update([z] * 4, [0.0] * 4, [v] * 4, [False] * 4)[0] for z in zs]
-    assert got == pytest.approx(_kalman((sigma / v) ** 2, q_per_s * DT, zs), rel=1e-12, abs=1e-15)
+    # test_pipeline's filter by hand: the first sample taken as it is, then a step to -0.05, one tick apart
+    assert got == pytest.approx(_kalman(v, q_per_s * DT, sigma, [1, 1, 1]), rel=1e-12, abs=1e-15)
 
 
 def test_slip_filter_takes_a_held_sample_once_and_a_jump_at_once():

@@ -71,16 +71,12 @@ import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
-from typing import Any
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from brakesense.estimation.brake_force import MU_MIN, P_MAX, BrakeForceModel
-from brakesense.estimation.friction_filter import FrictionFilter, FrictionPrior
-from brakesense.estimation.modes import Mode, WheelFlag, select_mode
-from brakesense.estimation.slip_filter import SlipFilter
-from brakesense.estimation.speed_filter import SpeedFilter
 from brakesense.estimation.force_balance import ForceBalance, ForceBalanceConfig
 from brakesense.estimation.friction import (
     DEFAULT_FEATURES,
@@ -93,11 +89,15 @@ from brakesense.estimation.friction import (
     FrictionWindowConfig,
     ann_inputs,
 )
+from brakesense.estimation.friction_filter import FrictionFilter, FrictionPrior
 from brakesense.estimation.kinematics import SLIP_V_MIN_MPS, WheelKinematics
 from brakesense.estimation.load_transfer import LoadTransfer
 from brakesense.estimation.mass import MassConfig, MassEstimator
+from brakesense.estimation.modes import Mode, WheelFlag, select_mode
 from brakesense.estimation.plausibility import PlausibilityConfig, WheelPlausibility
 from brakesense.estimation.signal_checks import VEHICLE_FAULTS, SignalCheckConfig, SignalChecks
+from brakesense.estimation.slip_filter import SlipFilter
+from brakesense.estimation.speed_filter import SpeedFilter
 from brakesense.estimation.tire_map import DEFAULT_MAP_PATH, TireMap
 from brakesense.vehicle import BAR, KPH, G, VehicleParams
 
@@ -318,8 +318,8 @@ class Estimator:
         self.slip_filter = SlipFilter(self.dt, cfg.slip_filter_q_per_s, cfg.wheel_speed_noise_mps,
                                       cfg.slip_filter_jump_sigma, self.kin.v_min)
         pc = cfg.plausibility
-        self.friction = FrictionFilter(self.dt, cfg.friction.window_s, cfg.mu_filter_tau_s, pc.mu_max,
-                                       cfg.mu_valid_max_age_s)
+        self.friction_filter = FrictionFilter(self.dt, cfg.friction.window_s, cfg.mu_filter_tau_s, pc.mu_max,
+                                              cfg.mu_valid_max_age_s)
         self.prior = FrictionPrior(self.dt, cfg.prior_slip_tau_s, self.tire_map.peak_slip(), cfg.mu_prior,
                                    cfg.mu_min)
         self._hc = vehicle.hc_m
@@ -376,7 +376,7 @@ class Estimator:
         self._restart_filters()
         self.mass.reset()
         self.averager.reset()
-        self.friction.reset()
+        self.friction_filter.reset()
         self._mu_used = [0.0, 0.0, 0.0, 0.0]
         self._flags = [0, 0, 0, 0]
         if self.plaus is not None:
@@ -538,7 +538,7 @@ class Estimator:
         the brake force uses: the estimate while valid, else the prior bound; flags MU_UPDATED / MU_PRIOR."""
         avg = self.averager
         ready = avg.update(vx, slip, brake, steering_ok, ax)
-        fr = self.friction
+        fr = self.friction_filter
         flags = self._flags
         if ready and avg.out_decel != 0.0:  # Alg. 2 ANN lines 2, 7-8: no estimate from a zero deceleration
             updated = fr.update(k, self.ann.predict_features(avg.out_v0, avg.out_decel, avg.out_slip, mass), bad)
@@ -598,7 +598,7 @@ class Estimator:
                 flags[i] |= _F_FZ_EXTRAPOLATED
             if low[i]:
                 flags[i] |= _F_LOW_SPEED
-        fr = self.friction
+        fr = self.friction_filter
         e.mu[:] = fr.mu
         e.mu_valid[:] = fr.valid
         e.mu_age_s[:] = fr.age
@@ -643,7 +643,7 @@ class Estimator:
         e.state = Mode.INVALID_INPUT
         e.window_ready = False
         e.v0_mps = self.averager.v0
-        fr = self.friction
+        fr = self.friction_filter
         fr.refresh(k)
         e.mu[:] = fr.mu
         e.mu_valid[:] = fr.valid
