@@ -34,7 +34,8 @@ PACKAGE = "brakesense.estimation"
 # FrictionModelNotFound(FrictionModelError, FileNotFoundError) inherits two builtin exceptions, which mypyc does
 # not compile, and its per-tick work is the window average and the onnxruntime call.
 CORE_MODULES = ("pipeline", "kinematics", "mass", "brake_force", "force_balance", "load_transfer", "plausibility",
-                "signal_checks", "tire_map", "filters", "speed_filter", "slip_filter", "friction_filter", "modes")
+                "signal_checks", "tire_map", "filters", "speed_filter", "slip_filter", "friction_filter", "modes",
+                "yaw_moment")
 
 
 class _SourceWhenStale(importlib.abc.MetaPathFinder):

@@ -149,6 +149,11 @@ class Pac2002Tire:
         return x / bx
 
     # --- lateral ------------------------------------------------------------------------------
+    def cornering_stiffness(self, fz: float) -> float:
+        """dFy0/dalpha at alpha = 0 [N/rad] at load ``fz`` [N] (the Magic Formula's K_y, no camber)."""
+        fz = max(float(fz), 0.0)
+        return float(abs(self.PKY1) * self.fz0 * np.sin(2.0 * np.arctan(fz / (self.PKY2 * self.fz0))) * self.LKY)
+
     def fy0(self, alpha: np.ndarray, fz: np.ndarray, mu: np.ndarray | float = 1.0) -> np.ndarray:
         """Pure-slip lateral force Fy0(alpha, Fz) [N], positive for positive alpha (see module doc)."""
         alpha = np.asarray(alpha, dtype=float)

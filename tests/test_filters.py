@@ -154,3 +154,104 @@ def test_friction_prior_is_the_larger_of_the_deceleration_and_slip_bounds_within
 ])
 def test_the_mode_of_a_tick(steering_ok, braking, vx, triggered, mass_active, mode):
     assert select_mode(steering_ok, braking, vx, 10 / 3.6, triggered, mass_active) is mode
+
+
+# --- the friction observer (friction_filter module doc) ---------------------------------------------------------
+
+def _observer(**kw):
+    f = FrictionFilter(DT, window_s=0.02, tau_s=0.15, mu_max=1.2, max_age_s=10.0, q_per_s=0.05, **kw)
+    return f
+
+
+def _estimates(f, mu, k=0):
+    f.update(k, mu, 0)
+    f.refresh(k)
+
+
+def test_friction_observer_takes_the_ann_outputs_as_kalman_measurements():
+    f = _observer(ann_rel_sigma=0.15)
+    _estimates(f, [0.8, 0.8, 0.8, 0.8])
+    assert f.mu == pytest.approx([0.8] * 4)  # a first output is taken as it is
+    f.update(20, [0.4, 0.8, 0.8, 0.8], 0)
+    p = 0.15 ** 2 + 0.05 * 0.020  # its variance after one window of random walk
+    gain = p / (p + 0.15 ** 2)
+    assert f.mu[0] == pytest.approx(math.exp(math.log(0.8) + gain * math.log(0.4 / 0.8)), rel=1e-12)
+    assert f.mu[1:] == pytest.approx([0.8] * 3)
+    f.update(20 + 60, [0.4, 0.8, 0.8, 0.8], 0)  # after a gap of 3 windows: starts again from the output
+    assert f.mu[0] == pytest.approx(0.4)
+
+
+def test_friction_observer_corrects_only_the_wheels_whose_force_depends_on_their_friction():
+    f = _observer()
+    _estimates(f, [0.8, 0.8, 0.8, 0.8])
+    # the front wheels at their peak (dF/d ln mu = F), the rear ones in the tire's linear range (0); the car
+    # decelerates less than the four forces say
+    fx, dmu, dslip = [-3000.0, -3000.0, -1000.0, -1000.0], [3000.0, 3000.0, 0.0, 0.0], [0.0] * 4
+    for k in range(1, 51):
+        f.observe(k, fx, dmu, dslip, -6000.0, 0.02 ** 2, 1e-6)
+    assert f.mu[0] == f.mu[1] < 0.7 and f.mu[2] == f.mu[3] == pytest.approx(0.8, abs=1e-12)
+    f.observe(51, fx, dmu, dslip, float("nan"), 0.02 ** 2, 1e-6)  # a NaN total changes nothing
+    assert f.mu[0] == f.mu[1] < 0.7
+
+
+def test_friction_observer_scales_the_prior_bound_of_wheels_without_an_estimate_during_a_braking():
+    f = _observer()
+    f.refresh(0)  # no estimate on any wheel
+    assert f.prior_factor() == 1.0
+    # an ice braking read as mu ~ 1 from the slip a production ABS allows: four wheels at their peak, whose
+    # forces scale with the factor, and a car that decelerates at a tenth of what they say
+    for k in range(1, 201):
+        c = f.prior_factor()
+        f.observe(k, [-3000.0 * c] * 4, [3000.0 * c] * 4, [0.0] * 4, -1200.0, 0.02 ** 2, 1e-6)
+    assert f.prior_factor() == pytest.approx(0.1, rel=0.05) and all(m != m for m in f.mu)  # NaN: no estimate
+    f.end_braking()
+    assert f.prior_factor() == 1.0
+
+
+def test_friction_observer_tells_the_sides_apart_from_the_yaw_moment():
+    f = _observer()
+    _estimates(f, [0.5, 0.5, 0.5, 0.5])
+    half_t = [-0.79, 0.79, -0.775, 0.775]
+    fx, dmu = [-2000.0] * 4, [2000.0] * 4  # equal forces: no yaw moment, but the car needs -1000 N m
+    for k in range(1, 51):
+        f.observe_yaw(k, fx, dmu, half_t, -1000.0, 300.0 ** 2, 50.0)
+    assert f.mu[1] > 0.5 > f.mu[0] and f.mu[3] > 0.5 > f.mu[2]  # the right side brakes harder
+
+
+def test_friction_observer_is_off_without_a_random_walk():
+    f = FrictionFilter(DT, window_s=0.02, tau_s=0.04, mu_max=1.2, max_age_s=10.0)
+    _estimates(f, [0.8, 0.8, 0.8, 0.8])
+    f.observe(1, [-3000.0] * 4, [3000.0] * 4, [0.0] * 4, -1000.0, 0.02 ** 2, 1e-6)
+    f.observe_yaw(1, [-3000.0] * 4, [3000.0] * 4, [-0.8, 0.8, -0.8, 0.8], 1000.0, 1.0, 1.0)
+    assert not f.observer and f.mu == [0.8] * 4 and f.prior_factor() == 1.0
+
+
+# --- the yaw moment of the brake forces (yaw_moment module doc) --------------------------------------------------
+
+def _yaw(**kw):
+    from brakesense.estimation.yaw_moment import YawMoment
+
+    return YawMoment(DT, 0.05, 80e3, 100e3, 1.2, 1.5, 2900.0, 15.0, 1.6, 1.6, **kw)
+
+
+def test_yaw_moment_of_a_steady_counter_steer_is_the_front_axle_force_times_the_wheelbase():
+    y = _yaw()
+    delta = 0.01  # road-wheel angle [rad]: the driver holds the car straight against the brakes
+    for _ in range(1000):
+        assert y.update(DT, 0.0, 0.0, delta * 15.0, 20.0, 1600.0) or not y.ok
+    c_eq = 80e3 * 100e3 / 180e3
+    assert y.ok and y.value == pytest.approx(-2.7 * c_eq * delta, rel=1e-6)
+    assert y.var == pytest.approx((0.4 * 2.7 * c_eq * delta) ** 2 + 150.0 ** 2, rel=1e-6)
+
+
+def test_yaw_moment_is_zero_driving_straight_and_not_given_slow_or_cornering_hard():
+    y = _yaw()
+    for _ in range(300):
+        y.update(DT, 0.0, 0.0, 0.0, 20.0, 1600.0)
+    assert y.ok and y.value == pytest.approx(0.0, abs=1e-9)
+    y.update(DT, 0.0, 0.0, 0.0, 3.0, 1600.0)
+    assert not y.ok  # below 5 m/s
+    y.reset()
+    for _ in range(300):
+        y.update(DT, 0.0, 6.0, 0.0, 20.0, 1600.0)
+    assert not y.ok  # 6 m/s^2: outside the tires' linear range

@@ -299,7 +299,9 @@ def test_extract_windows_matches_the_estimator(run):
 
 
 def test_constant_friction_and_estimate_copy(tmap):
-    est = Estimator(P, EstimatorConfig(signal_checks=NO_CHECKS), ann=ConstantFriction(0.4), tire_map=tmap)
+    # the observer off: the network's output is the estimate (with it, the force balance corrects it)
+    est = Estimator(P, EstimatorConfig(signal_checks=NO_CHECKS, mu_observer_q_per_s=0.0), ann=ConstantFriction(0.4),
+                    tire_map=tmap)
     t, s = scenario(t_end=1.5)
     out = run_offline(est, s)
     k = np.flatnonzero(out["window_ready"])[0]
@@ -371,7 +373,9 @@ class _SequenceFriction(ConstantFriction):
 def test_friction_filter_is_an_ema_over_the_windows_of_a_braking():
     t, s = scenario(t_end=2.4)
     answers = [0.8, 0.4, 0.4] + [0.6] * 200
-    est = Estimator(P, EstimatorConfig(mu_filter_tau_s=0.08, signal_checks=NO_CHECKS), ann=_SequenceFriction(answers))  # alpha 0.02/0.08
+    # the low-pass is the friction filter with the observer off; alpha 0.02/0.08
+    est = Estimator(P, EstimatorConfig(mu_filter_tau_s=0.08, signal_checks=NO_CHECKS, mu_observer_q_per_s=0.0),
+                    ann=_SequenceFriction(answers))
     out = run_offline(est, s)
     ready = np.flatnonzero(out["window_ready"])
     mu = out["mu"][ready, 0]
@@ -380,12 +384,15 @@ def test_friction_filter_is_an_ema_over_the_windows_of_a_braking():
     # SWA 30 deg for 2.0-2.1 s stops the windows for longer than 2.5 windows: the next one starts afresh
     after = ready[t[ready] > 2.1][0]
     assert out["mu"][after, 0] == 0.6
-    raw = run_offline(Estimator(P, EstimatorConfig(mu_filter_tau_s=0.0, signal_checks=NO_CHECKS), ann=_SequenceFriction(answers)), s)
+    raw = run_offline(Estimator(P, EstimatorConfig(mu_filter_tau_s=0.0, signal_checks=NO_CHECKS, mu_observer_q_per_s=0.0),
+                                ann=_SequenceFriction(answers)), s)
     assert raw["mu"][ready[:3], 0] == pytest.approx([0.8, 0.4, 0.4])
 
 
 @pytest.mark.parametrize("name", ["vx_filter_tau_s", "slip_filter_q_per_s", "wheel_speed_noise_mps",
-                                  "slip_filter_jump_sigma", "mu_filter_tau_s", "prior_slip_tau_s"])
+                                  "slip_filter_jump_sigma", "mu_filter_tau_s", "prior_slip_tau_s",
+                                  "mu_observer_q_per_s", "mu_observer_corr_s", "mu_observer_ann_sigma",
+                                  "mu_yaw_rel_sigma", "mu_yaw_corr_s"])
 def test_negative_filter_constant_is_refused(name):
     with pytest.raises(ValueError, match=f"EstimatorConfig.{name} must be >= 0"):
         EstimatorConfig(**{name: -0.01})
@@ -512,3 +519,23 @@ def test_a_new_wheel_sample_counts_also_when_frames_jitter_within_a_tick():
     want = _kalman(20.0, 1e-3 * cfg.dt_s, 0.02, [1])
     assert got[1] == pytest.approx(want[1], rel=1e-9)  # updated with the step
     assert got[2] == got[1]  # 1.5 ms: the 0.5 ms frame, held
+
+
+def test_the_friction_observer_corrects_a_network_that_reads_the_wrong_friction():
+    """A network stuck at 0.8 on a 0.4 road: the force balance (the car decelerates less than 0.8 allows) takes
+    the estimate towards the road; with the observer off the network's 0.8 is the estimate."""
+    from simcache import simulated, straight_brake
+
+    run = simulated(straight_brake(mu=0.4, noise=True, seed=3))
+    s = run.sensors
+    samples = {"vx_mps": s["vx_mps"], "ax_mps2": s["ax_mps2"], "ay_mps2": s["ay_mps2"],
+               "yaw_rate_radps": s["yaw_rate_radps"], "swa_rad": s["swa_rad"], "omega_radps": s["omega_radps"],
+               "brake_pressure_Pa": s["p_master_Pa"], "deflection_m": s["defl_m"]}
+    car = run.spec.vehicle
+    on = run_offline(Estimator(car, EstimatorConfig(), ann=ConstantFriction(0.8)), samples)
+    off = run_offline(Estimator(car, EstimatorConfig(mu_observer_q_per_s=0.0), ann=ConstantFriction(0.8)), samples)
+    braking = on["mu_valid"][:, 0] & (run.truth["vx_mps"] > 5.0)
+    assert braking.sum() > 1000
+    assert np.all(off["mu"][braking] == 0.8)
+    late = np.flatnonzero(braking)[len(np.flatnonzero(braking)) // 2:]  # the second half of the braking
+    assert np.abs(on["mu"][late] - 0.4).mean() < 0.1

@@ -59,14 +59,22 @@ def clean(frames, cfg):
     return run_frames(frames, cfg, ann=ConstantFriction(MU))
 
 
+def held_friction(cfg, **changes):
+    """The shipped estimator with the friction observer off: the friction is the ANN's alone, so a fault's
+    effect on the forces is the force balance's alone (the observer would carry the balance's corrections from
+    before the fault in the friction)."""
+    from brakesense.service.core import estimator_config
+
+    ecfg = replace(estimator_config(cfg), mu_observer_q_per_s=0.0, **changes)
+    return Estimator(cfg.vehicle, ecfg, ann=ConstantFriction(MU))
+
+
 def unbalanced(frames, cfg):
     """The clean run without the force balance: what the healthy wheels give while another is implausible (the
     balance needs all four shares, so it is skipped then; force_balance module)."""
     from brakesense.estimation.force_balance import ForceBalanceConfig
-    from brakesense.service.core import estimator_config
 
-    ecfg = replace(estimator_config(cfg), force_balance=ForceBalanceConfig(enabled=False))
-    return run_frames(frames, cfg, estimator=Estimator(cfg.vehicle, ecfg, ann=ConstantFriction(MU)))
+    return run_frames(frames, cfg, estimator=held_friction(cfg, force_balance=ForceBalanceConfig(enabled=False)))
 
 
 def decode(cfg, out):
@@ -289,8 +297,8 @@ def test_stuck_wheel_speed_invalidates_that_wheel_only(frames, cfg, clean):
             return v
         return None
 
-    rows = decode(cfg, run_frames(recode(frames, 0x0D0, stuck), cfg, ann=ConstantFriction(MU)))
-    ref = decode(cfg, clean)
+    rows = decode(cfg, run_frames(recode(frames, 0x0D0, stuck), cfg, estimator=held_friction(cfg)))
+    ref = decode(cfg, run_frames(frames, cfg, estimator=held_friction(cfg)))
     t, _ = col(rows, "BS_BrakeForce", "Fx_FL")
     fx, fxv, muv = _wheel_cols(rows, "Fx"), _wheel_cols(rows, "FxValid"), _wheel_cols(rows, "MuValid")
     fx0, fxv0 = _wheel_cols(ref, "Fx"), _wheel_cols(ref, "FxValid")
@@ -331,8 +339,8 @@ def test_wheel_speed_far_from_the_others_invalidates_it_and_recovers(frames, cfg
             return v
         return None
 
-    rows = decode(cfg, run_frames(recode(frames, 0x0D0, far_braking), cfg, ann=ConstantFriction(MU)))
-    ref = decode(cfg, clean)
+    rows = decode(cfg, run_frames(recode(frames, 0x0D0, far_braking), cfg, estimator=held_friction(cfg)))
+    ref = decode(cfg, run_frames(frames, cfg, estimator=held_friction(cfg)))
     t, _ = col(rows, "BS_BrakeForce", "Fx_RL")
     fx, fxv, fx0 = _wheel_cols(rows, "Fx"), _wheel_cols(rows, "FxValid"), _wheel_cols(ref, "Fx")
     sel = (t > t_c + 250_000) & (t < 4.3e6)

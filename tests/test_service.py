@@ -147,7 +147,8 @@ def test_end_to_end_estimates_match_truth(offline, run, cfg):
     assert np.corrcoef(total[brake], run.truth["fx_N"][k].sum(axis=1)[brake])[0, 1] > 0.9, report
     print("Fx per wheel (corr bus, corr 1 kHz, NRMSE bus):", report)
     _, mu = series(rows, "BS_Mu", "Mu_FL")
-    assert np.isfinite(mu).sum() > 50 and np.allclose(mu[np.isfinite(mu)], MU, atol=1e-3)  # stand-in friction
+    # the stand-in network says MU, the road's friction; the friction observer keeps it near (the issue-3 target)
+    assert np.isfinite(mu).sum() > 50 and np.abs(mu[np.isfinite(mu)] - MU).max() < 0.08
 
 
 def test_end_to_end_with_the_trained_friction_model(frames, cfg, run):

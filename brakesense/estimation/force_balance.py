@@ -108,6 +108,16 @@ class ForceBalance:
         f = self.ax_f
         self.ax_f = ax if f != f else f + self.alpha * (ax - f)
 
+    def slip_var(self, vx: float) -> float:
+        """Variance of a slip estimate at ``vx`` [m/s] (the error model, module doc)."""
+        ss = self._ss_v / (vx if vx > V_MIN_MPS else V_MIN_MPS)
+        return ss * ss
+
+    @property
+    def fz_var(self) -> float:
+        """Relative variance of a load (and of the map), the error model's second term."""
+        return self._sfz2
+
     def total(self, mass: float, vx: float) -> float:
         """Sum of the tire forces the accelerometer implies [N] (negative when braking)."""
         return mass * self.ax_f + self.half_rho_cda * vx * vx

@@ -11,21 +11,51 @@ ABS-controlled wheel sits near its peak slip, which the similarity method scales
 the slip low-passed over ``prior_slip_tau_s`` so that the first ABS cycle's overshoot past the peak does not
 count). The larger bound, within ``[mu_min, mu_prior]``, keeps a wheel in its linear range exact and stops a
 braking on ice reading as twice its force.
+
+The friction observer (not in the paper; on with ``q_per_s > 0``, in place of the low-pass): the ANN reads a
+wheel's friction from what its ABS does to it (the slip it holds, the deceleration it gets), which holds only
+for ABS controllers like the one it was trained under. Newton does not depend on the ABS. So the frictions are
+the states of a Kalman filter, in ``ln mu`` (a relative error model; mu stays positive): one per wheel with an
+estimate, and one common factor ``c`` on the prior bound of the wheels without one (a braking on ice reads
+|slip| / p_peak ~ 1 under an ABS that lets the slip run past the peak: the factor takes it down to what the car
+does). Its measurements:
+
+* each ANN output: ``ln mu_ANN,i = ln mu_i + v``, standard deviation ``ann_rel_sigma``;
+* on each braking tick where the force balance applies (:meth:`FrictionFilter.observe`), the sum of the forces
+  of eq. 26: ``sum_i |F_x,i| = |m a_x + F_aero| + w``, linearised at the current friction with
+  ``H_i = |dF_i/d(ln mu_i)|`` (:mod:`.brake_force`). A wheel in the tire's linear range has ``H_i ~ 0`` (its
+  force does not depend on mu) and learns nothing; a wheel at its peak has ``H_i = |F_x,i|``. Its variance is
+  the balance's own error model (the loads' and the slips'), times ``corr_s / dt``: tick after tick they are
+  the same errors, not new ones;
+* the yaw moment of the brake forces (:meth:`FrictionFilter.observe_yaw`, :mod:`.yaw_moment`), which the sum
+  cannot give: which side of a split-mu road brakes harder.
+
+Between measurements each state is a random walk, variance ``q_per_s`` per second (a road change), never more
+uncertain than the prior (``prior_rel_sigma``). A wheel's first ANN output of a braking (or the first after a
+gap) starts its state at that value with the ANN's variance.
 """
 
 from __future__ import annotations
+
+import math
 
 from brakesense.estimation.filters import ema_gain
 
 NAN = float("nan")
 INF = float("inf")
 GAP_WINDOWS = 2.5  # more windows than this between two outputs: the low-pass starts again
+NS = 5  # observer states: ln mu of the four wheels, ln of the prior bound's factor
+CMAX = 3.0  # |ln| of that factor: within 1/20..20
 
 
 class FrictionFilter:
-    __slots__ = ("dt", "alpha", "gap_ticks", "mu_max", "max_age_ticks", "mu", "tick", "age", "valid")
+    __slots__ = ("dt", "alpha", "gap_ticks", "mu_max", "max_age_ticks", "mu", "tick", "age", "valid",
+                 "observer", "q_tick", "r_ann", "corr_ticks", "prior_var", "ln_mu_min", "ln_mu_max", "y", "P",
+                 "k_pred", "_ph", "_h")
 
-    def __init__(self, dt_s: float, window_s: float, tau_s: float, mu_max: float, max_age_s: float) -> None:
+    def __init__(self, dt_s: float, window_s: float, tau_s: float, mu_max: float, max_age_s: float,
+                 q_per_s: float = 0.0, corr_s: float = 0.02, ann_rel_sigma: float = 0.15,
+                 prior_rel_sigma: float = 0.5, mu_floor: float = 0.05) -> None:
         self.dt = dt_s
         self.alpha = ema_gain(window_s, tau_s)  # run once per window
         self.gap_ticks = GAP_WINDOWS * window_s / dt_s
@@ -35,6 +65,20 @@ class FrictionFilter:
         self.tick = [-1, -1, -1, -1]  # tick of the last update per wheel, -1: never
         self.age = [INF, INF, INF, INF]  # [s] since then
         self.valid = [False, False, False, False]
+        self.observer = q_per_s > 0.0  # the observer (module doc) in place of the low-pass
+        self.q_tick = q_per_s * dt_s
+        self.r_ann = ann_rel_sigma * ann_rel_sigma
+        self.corr_ticks = corr_s / dt_s if corr_s > dt_s else 1.0
+        self.prior_var = prior_rel_sigma * prior_rel_sigma
+        self.ln_mu_min = math.log(mu_floor)
+        self.ln_mu_max = math.log(mu_max)
+        # the state: ln mu of each wheel, then ln of the factor on the prior bound (module doc)
+        self.y = [0.0] * NS
+        self.P = [0.0] * (NS * NS)  # its covariance, row-major
+        self.P[NS * NS - 1] = self.prior_var
+        self.k_pred = 0  # tick the covariance was last propagated to
+        self._ph = [0.0] * NS
+        self._h = [0.0] * NS
 
     def reset(self) -> None:
         """No estimate on any wheel."""
@@ -42,6 +86,15 @@ class FrictionFilter:
         self.tick[:] = (-1, -1, -1, -1)
         self.age[:] = (INF, INF, INF, INF)
         self.valid[:] = (False, False, False, False)
+        P = self.P
+        for j in range(NS * NS):
+            P[j] = 0.0
+        self.end_braking()
+
+    def end_braking(self) -> None:
+        """The prior bound's factor starts again from 1 (its own variance, no correlation) at the next braking."""
+        if self.y[NS - 1] != 0.0 or self.P[NS * NS - 1] != self.prior_var:
+            self._restart(NS - 1, 0.0, self.prior_var)
 
     def update(self, k: int, new, bad: int) -> int:
         """The ANN's outputs ``new`` (one per wheel) at tick ``k``; ``bad``: bitmask of wheels not to take an
@@ -50,17 +103,154 @@ class FrictionFilter:
         tick = self.tick
         mu_max = self.mu_max
         alpha = self.alpha
+        observer = self.observer
+        if observer:
+            self._predict(k)
         updated = 0
         for i in range(4):
             v = new[i]
             if 0.0 <= v <= mu_max and not bad >> i & 1:  # False for NaN; not from an implausible wheel
                 kt = tick[i]
-                if alpha < 1.0 and kt >= 0 and k - kt <= self.gap_ticks:
+                follows = kt >= 0 and k - kt <= self.gap_ticks
+                if observer:
+                    v = self._take_ann(i, v, follows)
+                elif follows and alpha < 1.0:
                     v = mu[i] + alpha * (v - mu[i])
                 mu[i] = v
                 tick[i] = k
                 updated |= 1 << i
         return updated
+
+    def _predict(self, k: int) -> None:
+        """Random walk of each state up to tick ``k``; a variance never grows past the prior's."""
+        n = k - self.k_pred
+        if n > 0:
+            dq = self.q_tick * n
+            cap = self.prior_var
+            P = self.P
+            for j in range(NS):
+                d = (NS + 1) * j
+                v = P[d] + dq
+                P[d] = cap if v > cap else v
+        self.k_pred = k
+
+    def _restart(self, i: int, value: float, var: float) -> None:
+        """State ``i`` at ``value`` with variance ``var``, uncorrelated with the others."""
+        P = self.P
+        for j in range(NS):
+            P[NS * i + j] = 0.0
+            P[NS * j + i] = 0.0
+        P[(NS + 1) * i] = var
+        self.y[i] = value
+
+    def _measure(self, h: list[float], e: float, r: float) -> None:
+        """Kalman update with a scalar measurement: innovation ``e``, sensitivities ``h`` to the state, variance
+        ``r``."""
+        P = self.P
+        ph = self._ph
+        s = r
+        for j in range(NS):
+            a = 0.0
+            for m in range(NS):
+                a += P[NS * j + m] * h[m]
+            ph[j] = a
+            s += h[j] * a
+        if not (s > 0.0 and math.isfinite(e + s)):
+            return
+        y = self.y
+        for j in range(NS):
+            g = ph[j] / s
+            y[j] += g * e
+            for m in range(NS):
+                P[NS * j + m] -= g * ph[m]
+        lo = self.ln_mu_min
+        hi = self.ln_mu_max
+        for j in range(4):
+            v = y[j]
+            y[j] = lo if v < lo else (hi if v > hi else v)
+        c = y[4]
+        y[4] = -CMAX if c < -CMAX else (CMAX if c > CMAX else c)
+
+    def _take_ann(self, i: int, v: float, follows: bool) -> float:
+        """One ANN output into wheel ``i``'s state; returns the new mu. A first output (or one after a gap)
+        starts the wheel again: its value as it is, with the ANN's variance and no correlation to the others."""
+        z = math.log(v if v > 1e-6 else 1e-6)
+        if follows:
+            h = self._h
+            for j in range(NS):
+                h[j] = 0.0
+            h[i] = 1.0
+            self._measure(h, z - self.y[i], self.r_ann)
+        else:
+            self._restart(i, z, self.r_ann)
+        return math.exp(self.y[i])
+
+    def observe(self, k: int, fx: list[float], dmu: list[float], dslip: list[float], want: float,
+                var_fz: float, var_slip: float) -> None:
+        """The force balance as a measurement of the friction (module doc), at braking tick ``k``: ``fx`` the
+        four forces of eq. 26 [N], ``dmu`` / ``dslip`` their ``|dF/d(ln mu)|`` and ``|dF/d sigma|`` [N],
+        ``want`` the total the accelerometer implies [N] (negative), ``var_fz`` / ``var_slip`` the balance's
+        relative load variance and slip variance. A wheel with an estimate is corrected through its own state,
+        the wheels on their prior bound through the bound's common factor (:meth:`prior_factor`)."""
+        if not self.observer:
+            return
+        self._predict(k)
+        valid = self.valid
+        h = self._h
+        r = 0.0
+        have = 0.0
+        hc = 0.0
+        for i in range(4):
+            f = fx[i]
+            ds = dslip[i]
+            have += f
+            r += var_fz * f * f + var_slip * ds * ds
+            if valid[i]:
+                h[i] = dmu[i]
+            else:
+                h[i] = 0.0
+                hc += dmu[i]
+        h[4] = hc
+        # |want| - |have|: the tires do more than the estimate says when positive
+        self._measure(h, have - want, r * self.corr_ticks)
+        mu = self.mu
+        y = self.y
+        for i in range(4):
+            if valid[i]:
+                mu[i] = math.exp(y[i])
+
+    def observe_yaw(self, k: int, fx: list[float], dmu: list[float], half_t: list[float], value: float,
+                    var: float, corr_ticks: float) -> None:
+        """The yaw moment of the brake forces (:mod:`.yaw_moment`) as a measurement: ``value`` [N m] with
+        variance ``var``, ``half_t`` each wheel's lever arm (+ right, - left) [m]; ``fx``, ``dmu`` as in
+        :meth:`observe`. It is what tells the sides of a split-mu road apart."""
+        if not self.observer:
+            return
+        self._predict(k)
+        valid = self.valid
+        h = self._h
+        have = 0.0
+        hc = 0.0
+        for i in range(4):
+            a = half_t[i]
+            have += a * fx[i]
+            d = -a * dmu[i]  # a braking force grows more negative with mu
+            if valid[i]:
+                h[i] = d
+            else:
+                h[i] = 0.0
+                hc += d
+        h[4] = hc
+        self._measure(h, value - have, var * corr_ticks)
+        mu = self.mu
+        y = self.y
+        for i in range(4):
+            if valid[i]:
+                mu[i] = math.exp(y[i])
+
+    def prior_factor(self) -> float:
+        """The factor the balance has found for the prior bound during this braking (1: none)."""
+        return math.exp(self.y[4])
 
     def refresh(self, k: int) -> None:
         """Each wheel's age and validity at tick ``k``."""

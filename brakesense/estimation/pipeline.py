@@ -14,8 +14,12 @@ Per tick:
 3. Wheel-axle speeds, slip (eqs. 2-6) and loads with the estimated mass (eqs. 7-10), :mod:`.kinematics`,
    the load transfer passed through the sprung mass's pitch and roll (:mod:`.load_transfer`).
 4. Friction (Algorithm 2, :mod:`.friction`): brake-window averaging; when a window completes with a
-   non-zero mean deceleration, the ANN gives a new mu for each wheel, low-passed over the windows of the
-   braking (``mu_filter_tau_s``).
+   non-zero mean deceleration, the ANN gives a new mu for each wheel. By default these are one measurement
+   of a Kalman filter on each wheel's friction (the friction observer, :mod:`.friction_filter`,
+   ``mu_observer_*``), whose others are the force balance (the four forces of step 5 must add up to what the
+   accelerometer says) and the yaw moment of the brake forces from the car's yaw and counter-steer
+   (:mod:`.yaw_moment`, ``mu_yaw_*``): Newton instead of one ABS's signature. With the observer off, the ANN's
+   outputs are low-passed over the windows of the braking (``mu_filter_tau_s``).
 5. Brake force (eq. 26, Algorithm 3, :mod:`.brake_force`) with the map FX0 (:mod:`.tire_map`) and the
    filtered slip (``slip_filter_q_per_s``) while the brake is applied; 0 when it is not. Then the force
    balance (:mod:`.force_balance`): the four forces corrected so that they add up to ``m a_x + F_aero``, each
@@ -23,7 +27,7 @@ Per tick:
 
 Steps 3-5 go beyond the paper in these places, each a config field that :meth:`EstimatorConfig.paper`
 turns off: the V_x filter, the load-transfer dynamics and measured corner loads, the slip filter, the friction
-filter, the force balance, and Algorithm 2's trigger (``0.99 V0`` instead of ``0.97 V0``) and last window
+filter and observer, the force balance, and Algorithm 2's trigger (``0.99 V0`` instead of ``0.97 V0``) and last window
 speed (7 instead of 5 km/h; :class:`.FrictionWindowConfig`). What that method keeps is in its docstring.
 ``brakesense evaluate --paper`` scores the estimator without them, for comparison with the defaults.
 
@@ -38,7 +42,10 @@ the curve, so a mu above the true one is exact at small slip and over-estimates 
 (mu0 itself doubled the force of an ice braking until the first window); a mu below the true one caps the
 force at ``mu * Fz``. The car cannot decelerate harder than its mean friction allows (|ax|/g) and an
 ABS-controlled wheel sits near its peak slip, which scales with mu (|sigma|/p_peak): the larger of the two is a
-lower bound that keeps the linear range exact. Those ticks carry ``WheelFlag.MU_PRIOR``.
+lower bound that keeps the linear range exact. Those ticks carry ``WheelFlag.MU_PRIOR``. The second holds
+only for an ABS that keeps the wheel near its peak; with the observer on, the force balance scales the bound
+of those wheels by one common factor during the braking (a production ABS that lets the slip run to 15 % on
+ice would otherwise read mu ~ 1 there).
 
 Modes (:class:`Mode`, one per tick, first match wins):
 
@@ -90,6 +97,7 @@ from brakesense.estimation.friction import (
     ann_inputs,
 )
 from brakesense.estimation.friction_filter import FrictionFilter, FrictionPrior
+from brakesense.estimation.yaw_moment import YawMoment
 from brakesense.estimation.kinematics import SLIP_V_MIN_MPS, WheelKinematics
 from brakesense.estimation.load_transfer import LoadTransfer
 from brakesense.estimation.mass import MassConfig, MassEstimator
@@ -150,6 +158,19 @@ class EstimatorConfig:
     # wheel on the simulator within 0.003 of 0.08's, mu MAE on the simulator's mu steps 0.043 -> 0.058; longer
     # time constants lag the mu steps more than they smooth (0.3: Fig. 13 rear wheels -0.04 on the Escort).
     mu_filter_tau_s: float = 0.15
+    # Friction observer (friction_filter module): the force balance's residual as a measurement of each wheel's
+    # friction, beside the ANN's outputs, in a Kalman filter on ln mu. q: how fast a road's friction may change
+    # (variance of ln mu per second: 0.5/s is a 0.8 -> 0.3 road change, ln 2.7 ~ 1, at 1.4 sigma over 1 s); the
+    # ANN's weight follows from it and mu_filter_tau_s (the same gain where the balance says nothing). corr_s: how
+    # long the balance's errors stay the same errors. 0 for q: off, the ANN alone through the low-pass.
+    mu_observer_q_per_s: float = 0.5
+    mu_observer_corr_s: float = 0.02
+    mu_observer_ann_sigma: float = 0.15
+    # The yaw moment of the brake forces from the car's yaw and steering (yaw_moment module) as a second
+    # measurement for the observer: what tells the two sides of a split-mu road apart. Relative standard
+    # deviation of its lateral term (a braked tire's cornering stiffness is below the tire file's); 0: off.
+    mu_yaw_rel_sigma: float = 0.4
+    mu_yaw_corr_s: float = 0.05  # how long its errors stay the same errors (the inputs' low-pass, an ABS phase)
     # Low-pass on |slip| for the friction bound before the first window (module doc): under ABS a wheel's slip
     # overshoots its peak by ~1.5x on the first cycle, and |slip|/p_peak with it; the cycle's mean sits at
     # the peak. 0: the instantaneous slip.
@@ -178,6 +199,7 @@ class EstimatorConfig:
         accelerometer (``FrictionWindowConfig.decel_source``, which the shipped model was trained with), the
         friction bound before the first window, the plausibility checks and ``Fx <= 0`` while braking."""
         kw: dict[str, Any] = dict(vx_filter_tau_s=0.0, slip_filter_q_per_s=0.0, mu_filter_tau_s=0.0,
+                  mu_observer_q_per_s=0.0,
                   prior_slip_tau_s=0.0, load_dynamics=False, corner_loads=False,
                   force_balance=ForceBalanceConfig(enabled=False),
                   friction=FrictionWindowConfig.paper(),
@@ -187,7 +209,8 @@ class EstimatorConfig:
 
     def __post_init__(self) -> None:
         for name in ("vx_filter_tau_s", "slip_filter_q_per_s", "wheel_speed_noise_mps", "slip_filter_jump_sigma",
-                     "mu_filter_tau_s", "prior_slip_tau_s"):
+                     "mu_filter_tau_s", "prior_slip_tau_s", "mu_observer_q_per_s", "mu_observer_corr_s",
+                     "mu_observer_ann_sigma", "mu_yaw_rel_sigma", "mu_yaw_corr_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0):
                 raise ValueError(f"EstimatorConfig.{name} must be >= 0 (0 disables the filter), got {v!r}")
@@ -318,8 +341,14 @@ class Estimator:
         self.slip_filter = SlipFilter(self.dt, cfg.slip_filter_q_per_s, cfg.wheel_speed_noise_mps,
                                       cfg.slip_filter_jump_sigma, self.kin.v_min)
         pc = cfg.plausibility
+        # the observer measures with the force balance: without it there is nothing to observe
+        q_obs = cfg.mu_observer_q_per_s if cfg.force_balance.enabled else 0.0
         self.friction_filter = FrictionFilter(self.dt, cfg.friction.window_s, cfg.mu_filter_tau_s, pc.mu_max,
-                                              cfg.mu_valid_max_age_s)
+                                              cfg.mu_valid_max_age_s, q_obs, cfg.mu_observer_corr_s,
+                                              cfg.mu_observer_ann_sigma)
+        self._yaw_corr_ticks = max(cfg.mu_yaw_corr_s / self.dt, 1.0)
+        self.yaw = (_yaw_moment(vehicle, self.dt, cfg.mu_yaw_rel_sigma)
+                    if self.friction_filter.observer and cfg.mu_yaw_rel_sigma > 0 else None)
         self.prior = FrictionPrior(self.dt, cfg.prior_slip_tau_s, self.tire_map.peak_slip(), cfg.mu_prior,
                                    cfg.mu_min)
         self._hc = vehicle.hc_m
@@ -453,6 +482,8 @@ class Estimator:
             self._restart_filters()
         slip = kin.slip
         fz = self._loads(mass, ax, ay)
+        if self.yaw is not None:
+            self.yaw.update(self.dt, yaw, ay, swa, vx, mass)
         sf = self.slip_filter.update(slip, ages, kin.v_wx, kin.low_speed)
         balance = self.balance
         if balance is not None:
@@ -555,6 +586,16 @@ class Estimator:
         prior.update(sf)
         # the mean friction the car's deceleration needs bounds the prior
         on_prior = prior.fill(used, fr.mu, fr.valid, abs(ax) * _INV_G)
+        if fr.observer:
+            if not brake:
+                fr.end_braking()
+            elif on_prior:  # the prior bound as the balance has scaled it during this braking
+                c = fr.prior_factor()
+                mu_max = fr.mu_max
+                for i in range(4):
+                    if on_prior >> i & 1:
+                        u = used[i] * c
+                        used[i] = u if u < mu_max else mu_max
         if on_prior:
             for i in range(4):
                 if on_prior >> i & 1:
@@ -580,10 +621,22 @@ class Estimator:
                 bm.dmu[i] = bm.dslip[i] = 0.0  # and takes no share of the force balance
         # the total is attributable only when every wheel's share is believable
         balance = self.balance
-        if balance is not None and steering_ok and not bad \
-                and balance.scale(fx, mass, vx, bm.dmu, bm.dslip) != 1.0:
-            for i in range(4):
-                flags[i] |= _F_BALANCED
+        if balance is not None and steering_ok and not bad:
+            fr = self.friction_filter
+            # the balance's residual before it is shared out corrects the friction; not below Algorithm 2's last
+            # window speed, where the slip is mostly wheel-speed noise (and a wheel near lock reads any mu)
+            if fr.observer and vx > self.config.friction.v_emit_mps:
+                want = balance.total(mass, vx)
+                m = -balance.config.min_total_N
+                if want < m and fx[0] + fx[1] + fx[2] + fx[3] < m:
+                    fr.observe(self._tick - 1, fx, bm.dmu, bm.dslip, want, balance.fz_var, balance.slip_var(vx))
+                    yaw = self.yaw
+                    if yaw is not None and yaw.ok:
+                        fr.observe_yaw(self._tick - 1, fx, bm.dmu, yaw.half_t, yaw.value, yaw.var,
+                                       self._yaw_corr_ticks)
+            if balance.scale(fx, mass, vx, bm.dmu, bm.dslip) != 1.0:
+                for i in range(4):
+                    flags[i] |= _F_BALANCED
         e.fx_N[:] = fx
         return steering_ok
 
@@ -628,6 +681,9 @@ class Estimator:
         self.speed_filter.reset()
         self.slip_filter.reset()
         self.prior.reset()
+        self.friction_filter.end_braking()
+        if self.yaw is not None:
+            self.yaw.reset()
         if self.balance is not None:
             self.balance.reset()
         if self.load_transfer is not None:
@@ -655,6 +711,30 @@ class Estimator:
         e.slip[:] = (NAN, NAN, NAN, NAN)
         e.wheel_flags[:] = (0, 0, 0, 0)
         return e
+
+
+_YAW_TAU_S = 0.05  # the yaw moment's inputs low-passed over this (tire relaxation, ABS cycle)
+
+
+def _yaw_moment(vehicle: VehicleParams, dt: float, rel_sigma: float) -> YawMoment | None:
+    """The yaw-moment measurement with the vehicle's tire file's cornering stiffness at the static axle loads,
+    or None (logged) without a readable tire file."""
+    from brakesense.tire import Pac2002Tire
+
+    try:
+        tire = Pac2002Tire.from_file(vehicle.tire_path())
+    except (OSError, ValueError) as exc:
+        log.warning("no yaw-moment measurement for the friction observer: tire file %s: %s", vehicle.tire_path(), exc)
+        return None
+    L = vehicle.lf_m + vehicle.lr_m
+    w = vehicle.m_empty_kg * G
+    cf = 2.0 * tire.cornering_stiffness(0.5 * w * vehicle.lr_m / L)
+    cr = 2.0 * tire.cornering_stiffness(0.5 * w * vehicle.lf_m / L)
+    if not (cf > 0 and cr > 0):
+        log.warning("no yaw-moment measurement for the friction observer: the tire file gives no cornering stiffness")
+        return None
+    return YawMoment(dt, _YAW_TAU_S, cf, cr, vehicle.lf_m, vehicle.lr_m, vehicle.iz_kgm2, vehicle.steering_ratio,
+                     vehicle.tf_m, vehicle.tr_m, rel_sigma)
 
 
 # --- offline helpers --------------------------------------------------------------------------------

@@ -1,0 +1,94 @@
+"""The yaw moment of the four brake forces, from how the car yaws and how it is steered (not in the paper).
+
+The force balance (:mod:`.force_balance`) pins the sum of the four forces; on a split-mu road it cannot say
+which side brakes harder. The car can: more force on one side turns it towards that side, and the driver
+holds it straight with counter-steer. With the lateral tire forces linear in the slip angles (a single-track
+model, small angles, axle cornering stiffnesses ``C_f``, ``C_r``)::
+
+    m a_y        = F_yf + F_yr
+    I_z r_dot    = l_f F_yf - l_r F_yr + M_x,     M_x = (t_f / 2)(F_x,FR - F_x,FL) + (t_r / 2)(F_x,RR - F_x,RL)
+    F_yf / C_f - F_yr / C_r = delta - L r / V_x      (the two slip angles less the unknown side slip)
+
+so, with the side slip eliminated and ``C_eq = C_f C_r / (C_f + C_r)``::
+
+    F_yf = C_eq (delta - L r / V_x) + (C_eq / C_r) m a_y
+    M_x  = I_z r_dot + l_r m a_y - L F_yf                                                       (N m)
+
+``delta`` is the road-wheel angle (steering-wheel angle / ratio). The stiffnesses are the tire file's
+(``Pac2002Tire.cornering_stiffness`` at the static axle loads, two tires per axle); a braked tire near its
+peak has less, so the measurement's standard deviation is ``rel_sigma`` of the lateral term plus a floor for
+the yaw-rate derivative's and accelerometer's noise. The inputs are low-passed over ``tau_s`` (the tires'
+relaxation and the ABS cycle average out); ``FrictionFilter.observe_yaw`` takes ``M_x`` as a measurement of
+the friction states.
+"""
+
+from __future__ import annotations
+
+from brakesense.estimation.filters import ema_gain
+
+NAN = float("nan")
+V_MIN_MPS = 5.0  # below this the slip-angle model is not used (r / V_x, and a driver steering at parking speed)
+AY_MAX_MPS2 = 3.0  # the tires' linear range
+
+
+class YawMoment:
+    __slots__ = ("alpha", "c_eq", "c_eq_over_cr", "L", "lr", "iz", "inv_ratio", "half_t", "rel_sigma",
+                 "floor_Nm", "r_f", "ay_f", "delta_f", "r_prev", "rdot_f", "value", "var", "ok")
+
+    def __init__(self, dt_s: float, tau_s: float, c_front_N_per_rad: float, c_rear_N_per_rad: float, lf_m: float,
+                 lr_m: float, iz_kgm2: float, steering_ratio: float, tf_m: float, tr_m: float,
+                 rel_sigma: float = 0.4, floor_Nm: float = 150.0) -> None:
+        cf, cr = c_front_N_per_rad, c_rear_N_per_rad
+        self.alpha = ema_gain(dt_s, tau_s)
+        self.c_eq = cf * cr / (cf + cr)
+        self.c_eq_over_cr = cf / (cf + cr)
+        self.L = lf_m + lr_m
+        self.lr = lr_m
+        self.iz = iz_kgm2
+        self.inv_ratio = 1.0 / steering_ratio
+        # lever arm of each wheel's braking force about the CG, + right / - left (M_x = sum half_t_i * F_x,i)
+        self.half_t = [-0.5 * tf_m, 0.5 * tf_m, -0.5 * tr_m, 0.5 * tr_m]
+        self.rel_sigma = rel_sigma
+        self.floor_Nm = floor_Nm
+        self.reset()
+
+    def reset(self) -> None:
+        self.r_f = NAN
+        self.ay_f = 0.0
+        self.delta_f = 0.0
+        self.r_prev = 0.0
+        self.rdot_f = 0.0
+        self.value = NAN
+        self.var = INF
+        self.ok = False
+
+    def update(self, dt_s: float, yaw_rate: float, ay: float, swa: float, vx: float, mass: float) -> bool:
+        """One tick of the filters; :attr:`value` (M_x [N m]) and :attr:`var` where :attr:`ok`."""
+        a = self.alpha
+        delta = swa * self.inv_ratio
+        r_f = self.r_f
+        if r_f != r_f:  # NaN: the first tick
+            self.r_f = yaw_rate
+            self.r_prev = yaw_rate
+            self.ay_f = ay
+            self.delta_f = delta
+            self.ok = False
+            return False
+        r_new = r_f + a * (yaw_rate - r_f)
+        self.rdot_f += a * ((r_new - self.r_prev) / dt_s - self.rdot_f)
+        self.r_prev = r_new
+        self.r_f = r_new
+        self.ay_f += a * (ay - self.ay_f)
+        self.delta_f += a * (delta - self.delta_f)
+        ok = vx > V_MIN_MPS and -AY_MAX_MPS2 < self.ay_f < AY_MAX_MPS2
+        self.ok = ok
+        if ok:
+            may = mass * self.ay_f
+            lat = self.c_eq * (self.delta_f - self.L * r_new / vx) + self.c_eq_over_cr * may
+            self.value = self.iz * self.rdot_f + self.lr * may - self.L * lat
+            s = self.rel_sigma * self.L * lat
+            self.var = s * s + self.floor_Nm * self.floor_Nm
+        return ok
+
+
+INF = float("inf")
