@@ -51,17 +51,23 @@ def replay(frames, cfg):
     return out, {k: np.asarray(v) for k, v in rows.items()}
 
 
+def _write_log(path: Path, frames) -> None:
+    """A candump .log.gz whose bytes depend on the frames only (gzip's header time 0): a regeneration that moves
+    nothing leaves no diff."""
+    text = "".join(candump_line(f, "can0") + "\n" for f in frames).encode()
+    with open(path, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", compresslevel=9, mtime=0, filename="") as fh:
+        fh.write(text)
+
+
 def main() -> None:
     cfg = load_config(CONFIG)
     frames = frames_for_results(simulate(load_scenario(SCENARIO)), cfg)
     OUT.mkdir(parents=True, exist_ok=True)
-    with gzip.open(OUT / "input.log.gz", "wt", compresslevel=9) as fh:
-        fh.writelines(candump_line(f, "can0") + "\n" for f in frames)
+    _write_log(OUT / "input.log.gz", frames)
     from brakesense.replay.readers import read_frames
 
     sent, est = replay(read_frames(OUT / "input.log.gz"), cfg)  # from the file as stored, as the test reads it
-    with gzip.open(OUT / "expected_tx.log.gz", "wt", compresslevel=9) as fh:
-        fh.writelines(candump_line(f, "can0") + "\n" for f in sent)
+    _write_log(OUT / "expected_tx.log.gz", sent)
     np.savez_compressed(OUT / "expected_estimates.npz", **est)
     print(f"{SCENARIO}: {len(frames)} frames in, {len(sent)} out, {len(est['t_us'])} estimate rows -> {OUT}")
 
