@@ -190,8 +190,11 @@ def test_friction_observer_corrects_only_the_wheels_whose_force_depends_on_their
     for k in range(1, 51):
         f.observe(k, fx, dmu, dslip, -6000.0, 0.02 ** 2, 1e-6)
     assert f.mu[0] == f.mu[1] < 0.7 and f.mu[2] == f.mu[3] == pytest.approx(0.8, abs=1e-12)
+    before = (list(f.y), list(f.mu))
     f.observe(51, fx, dmu, dslip, float("nan"), 0.02 ** 2, 1e-6)  # a NaN total changes nothing
-    assert f.mu[0] == f.mu[1] < 0.7
+    f.observe(52, [NAN] * 4, dmu, dslip, -6000.0, 0.02 ** 2, 1e-6)  # nor do NaN forces
+    f.observe(53, fx, [0.0] * 4, dslip, -6000.0, 0.02 ** 2, 1e-6)  # nor four wheels in their linear range
+    assert (f.y, f.mu) == (before[0], before[1])  # (the variances grow with the time that passed)
 
 
 def test_friction_observer_scales_the_prior_bound_of_wheels_without_an_estimate_during_a_braking():
@@ -206,6 +209,20 @@ def test_friction_observer_scales_the_prior_bound_of_wheels_without_an_estimate_
     assert f.prior_factor() == pytest.approx(0.1, rel=0.05) and all(m != m for m in f.mu)  # NaN: no estimate
     f.end_braking()
     assert f.prior_factor() == 1.0
+    # a bound held at a limit (not in ``free``) does not move with the factor: no wind-up while the forces
+    # cannot follow it
+    for k in range(201, 401):
+        f.observe(k, [-1000.0] * 4, [1000.0] * 4, [0.0] * 4, -9000.0, 0.02 ** 2, 1e-6, free=0)
+    assert f.prior_factor() == 1.0
+
+
+def test_friction_prior_scales_only_its_slip_bound_and_says_which_wheels_follow_the_factor():
+    p = FrictionPrior(DT, tau_s=0.0, p_peak=0.1, prior=1.0, mu_min=0.01)
+    p.update([-0.09, -0.03, -0.2, -0.0005])
+    used = [0.0] * 4
+    assert p.fill(used, [NAN] * 4, [False] * 4, 0.2, 0.5) == 15
+    assert used == pytest.approx([0.45, 0.2, 1.0, 0.2])  # 0.9 x 0.5; the deceleration bound; 2 x 0.5 = 1; decel
+    assert p.free == 0b0001
 
 
 def test_friction_observer_tells_the_sides_apart_from_the_yaw_moment():
@@ -214,7 +231,7 @@ def test_friction_observer_tells_the_sides_apart_from_the_yaw_moment():
     half_t = [-0.79, 0.79, -0.775, 0.775]
     fx, dmu = [-2000.0] * 4, [2000.0] * 4  # equal forces: no yaw moment, but the car needs -1000 N m
     for k in range(1, 51):
-        f.observe_yaw(k, fx, dmu, half_t, -1000.0, 300.0 ** 2, 50.0)
+        f.observe_yaw(k, fx, dmu, [0.0] * 4, half_t, -1000.0, 300.0 ** 2, 0.02 ** 2, 1e-6)
     assert f.mu[1] > 0.5 > f.mu[0] and f.mu[3] > 0.5 > f.mu[2]  # the right side brakes harder
 
 
@@ -222,7 +239,7 @@ def test_friction_observer_is_off_without_a_random_walk():
     f = FrictionFilter(DT, window_s=0.02, tau_s=0.04, mu_max=1.2, max_age_s=10.0)
     _estimates(f, [0.8, 0.8, 0.8, 0.8])
     f.observe(1, [-3000.0] * 4, [3000.0] * 4, [0.0] * 4, -1000.0, 0.02 ** 2, 1e-6)
-    f.observe_yaw(1, [-3000.0] * 4, [3000.0] * 4, [-0.8, 0.8, -0.8, 0.8], 1000.0, 1.0, 1.0)
+    f.observe_yaw(1, [-3000.0] * 4, [3000.0] * 4, [0.0] * 4, [-0.8, 0.8, -0.8, 0.8], 1000.0, 1.0, 0.0, 0.0)
     assert not f.observer and f.mu == [0.8] * 4 and f.prior_factor() == 1.0
 
 
@@ -238,7 +255,7 @@ def test_yaw_moment_of_a_steady_counter_steer_is_the_front_axle_force_times_the_
     y = _yaw()
     delta = 0.01  # road-wheel angle [rad]: the driver holds the car straight against the brakes
     for _ in range(1000):
-        assert y.update(DT, 0.0, 0.0, delta * 15.0, 20.0, 1600.0) or not y.ok
+        y.update(0.0, 0.0, delta * 15.0, 20.0, 1600.0, True)
     c_eq = 80e3 * 100e3 / 180e3
     assert y.ok and y.value == pytest.approx(-2.7 * c_eq * delta, rel=1e-6)
     assert y.var == pytest.approx((0.4 * 2.7 * c_eq * delta) ** 2 + 150.0 ** 2, rel=1e-6)
@@ -247,11 +264,35 @@ def test_yaw_moment_of_a_steady_counter_steer_is_the_front_axle_force_times_the_
 def test_yaw_moment_is_zero_driving_straight_and_not_given_slow_or_cornering_hard():
     y = _yaw()
     for _ in range(300):
-        y.update(DT, 0.0, 0.0, 0.0, 20.0, 1600.0)
+        y.update(0.0, 0.0, 0.0, 20.0, 1600.0, True)
     assert y.ok and y.value == pytest.approx(0.0, abs=1e-9)
-    y.update(DT, 0.0, 0.0, 0.0, 3.0, 1600.0)
+    y.update(0.0, 0.0, 0.0, 3.0, 1600.0, True)
     assert not y.ok  # below 5 m/s
     y.reset()
     for _ in range(300):
-        y.update(DT, 0.0, 6.0, 0.0, 20.0, 1600.0)
+        y.update(0.0, 6.0, 0.0, 20.0, 1600.0, True)
     assert not y.ok  # 6 m/s^2: outside the tires' linear range
+
+
+def test_yaw_moment_of_a_steady_turn_the_model_explains_is_zero():
+    y = _yaw()
+    v, r = 20.0, 0.1  # a 200 m turn, 2 m/s^2; the steering that the single-track model needs for it
+    ay = v * r
+    cf, cr, lf, lr, m = 80e3, 100e3, 1.2, 1.5, 1600.0
+    fyf = m * ay * lr / 2.7
+    fyr = m * ay - fyf
+    delta = fyf / cf - fyr / cr + 2.7 * r / v
+    for _ in range(2000):
+        y.update(r, ay, delta * 15.0, v, m, True)
+    assert y.ok and y.value == pytest.approx(0.0, abs=1e-6)
+
+
+def test_yaw_moment_learns_its_offset_while_not_braking_and_takes_it_off_while_braking():
+    y = _yaw()
+    swa_offset = 0.01 * 15.0  # a steering-angle sensor 8.6 deg off
+    for _ in range(3000):
+        y.update(0.0, 0.0, swa_offset, 20.0, 1600.0, False)  # driving straight
+    assert y.value == pytest.approx(0.0, abs=1.0)
+    for _ in range(500):
+        y.update(0.0, 0.0, swa_offset + 0.01 * 15.0, 20.0, 1600.0, True)  # braking: 0.01 rad of counter-steer
+    assert y.value == pytest.approx(-2.7 * 80e3 * 100e3 / 180e3 * 0.01, rel=1e-3)

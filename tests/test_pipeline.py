@@ -391,8 +391,7 @@ def test_friction_filter_is_an_ema_over_the_windows_of_a_braking():
 
 @pytest.mark.parametrize("name", ["vx_filter_tau_s", "slip_filter_q_per_s", "wheel_speed_noise_mps",
                                   "slip_filter_jump_sigma", "mu_filter_tau_s", "prior_slip_tau_s",
-                                  "mu_observer_q_per_s", "mu_observer_corr_s", "mu_observer_ann_sigma",
-                                  "mu_yaw_rel_sigma", "mu_yaw_corr_s"])
+                                  "mu_observer_q_per_s", "mu_observer_corr_s", "mu_yaw_rel_sigma", "mu_yaw_corr_s"])
 def test_negative_filter_constant_is_refused(name):
     with pytest.raises(ValueError, match=f"EstimatorConfig.{name} must be >= 0"):
         EstimatorConfig(**{name: -0.01})

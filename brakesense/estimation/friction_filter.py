@@ -46,16 +46,17 @@ INF = float("inf")
 GAP_WINDOWS = 2.5  # more windows than this between two outputs: the low-pass starts again
 NS = 5  # observer states: ln mu of the four wheels, ln of the prior bound's factor
 CMAX = 3.0  # |ln| of that factor: within 1/20..20
+R_MIN_N2 = 1.0e4  # the force sum is never believed to better than 100 N per tick (an error model set to 0)
 
 
 class FrictionFilter:
     __slots__ = ("dt", "alpha", "gap_ticks", "mu_max", "max_age_ticks", "mu", "tick", "age", "valid",
                  "observer", "q_tick", "r_ann", "corr_ticks", "prior_var", "ln_mu_min", "ln_mu_max", "y", "P",
-                 "k_pred", "_ph", "_h")
+                 "k_pred", "corr_yaw_ticks", "_ph", "_h", "_dy")
 
     def __init__(self, dt_s: float, window_s: float, tau_s: float, mu_max: float, max_age_s: float,
                  q_per_s: float = 0.0, corr_s: float = 0.02, ann_rel_sigma: float = 0.15,
-                 prior_rel_sigma: float = 0.5, mu_floor: float = 0.05) -> None:
+                 yaw_corr_s: float = 0.05, prior_rel_sigma: float = 0.5, mu_floor: float = 0.05) -> None:
         self.dt = dt_s
         self.alpha = ema_gain(window_s, tau_s)  # run once per window
         self.gap_ticks = GAP_WINDOWS * window_s / dt_s
@@ -69,6 +70,7 @@ class FrictionFilter:
         self.q_tick = q_per_s * dt_s
         self.r_ann = ann_rel_sigma * ann_rel_sigma
         self.corr_ticks = corr_s / dt_s if corr_s > dt_s else 1.0
+        self.corr_yaw_ticks = yaw_corr_s / dt_s if yaw_corr_s > dt_s else 1.0
         self.prior_var = prior_rel_sigma * prior_rel_sigma
         self.ln_mu_min = math.log(mu_floor)
         self.ln_mu_max = math.log(mu_max)
@@ -79,6 +81,7 @@ class FrictionFilter:
         self.k_pred = 0  # tick the covariance was last propagated to
         self._ph = [0.0] * NS
         self._h = [0.0] * NS
+        self._dy = [0.0] * NS  # the change of the state by this tick's force-sum measurement
 
     def reset(self) -> None:
         """No estimate on any wheel."""
@@ -89,7 +92,16 @@ class FrictionFilter:
         P = self.P
         for j in range(NS * NS):
             P[j] = 0.0
+        for j in range(NS):
+            self.y[j] = 0.0
+        self.k_pred = 0
         self.end_braking()
+
+    def forget(self, i: int) -> None:
+        """Wheel ``i`` was found implausible: what the balance taught its state while it was wrong goes, it is
+        as uncertain as a prior again (and uncorrelated), until its next ANN output."""
+        if self.observer:
+            self._restart(i, self.y[i], self.prior_var)
 
     def end_braking(self) -> None:
         """The prior bound's factor starts again from 1 (its own variance, no correlation) at the next braking."""
@@ -119,7 +131,18 @@ class FrictionFilter:
                 mu[i] = v
                 tick[i] = k
                 updated |= 1 << i
+        if observer and updated:
+            self._publish()  # an output moves the wheels correlated with it too
         return updated
+
+    def _publish(self) -> None:
+        """mu of every wheel that has had an estimate, from the state."""
+        mu = self.mu
+        y = self.y
+        tick = self.tick
+        for i in range(4):
+            if tick[i] >= 0:
+                mu[i] = math.exp(y[i])
 
     def _predict(self, k: int) -> None:
         """Random walk of each state up to tick ``k``; a variance never grows past the prior's."""
@@ -174,7 +197,8 @@ class FrictionFilter:
     def _take_ann(self, i: int, v: float, follows: bool) -> float:
         """One ANN output into wheel ``i``'s state; returns the new mu. A first output (or one after a gap)
         starts the wheel again: its value as it is, with the ANN's variance and no correlation to the others."""
-        z = math.log(v if v > 1e-6 else 1e-6)
+        z = math.log(v) if v > 0.0 else self.ln_mu_min
+        z = self.ln_mu_min if z < self.ln_mu_min else z
         if follows:
             h = self._h
             for j in range(NS):
@@ -182,19 +206,20 @@ class FrictionFilter:
             h[i] = 1.0
             self._measure(h, z - self.y[i], self.r_ann)
         else:
-            self._restart(i, z, self.r_ann)
+            r = self.r_ann
+            self._restart(i, z, r if r < self.prior_var else self.prior_var)
         return math.exp(self.y[i])
 
     def observe(self, k: int, fx: list[float], dmu: list[float], dslip: list[float], want: float,
-                var_fz: float, var_slip: float) -> None:
+                var_fz: float, var_slip: float, free: int = 15) -> None:
         """The force balance as a measurement of the friction (module doc), at braking tick ``k``: ``fx`` the
         four forces of eq. 26 [N], ``dmu`` / ``dslip`` their ``|dF/d(ln mu)|`` and ``|dF/d sigma|`` [N],
         ``want`` the total the accelerometer implies [N] (negative), ``var_fz`` / ``var_slip`` the balance's
         relative load variance and slip variance. A wheel with an estimate is corrected through its own state,
-        the wheels on their prior bound through the bound's common factor (:meth:`prior_factor`)."""
+        the wheels on their prior bound through the bound's common factor (:meth:`prior_factor`), those of
+        them in ``free`` (bitmask) only: a bound held at a limit does not move with the factor."""
         if not self.observer:
             return
-        self._predict(k)
         valid = self.valid
         h = self._h
         r = 0.0
@@ -209,39 +234,59 @@ class FrictionFilter:
                 h[i] = dmu[i]
             else:
                 h[i] = 0.0
-                hc += dmu[i]
+                if free >> i & 1:
+                    hc += dmu[i]
         h[4] = hc
-        # |want| - |have|: the tires do more than the estimate says when positive
-        self._measure(h, have - want, r * self.corr_ticks)
-        mu = self.mu
+        dy = self._dy
+        if not (h[0] + h[1] + h[2] + h[3] + hc > 0.0):  # every wheel in its linear range: nothing to learn
+            for j in range(NS):
+                dy[j] = 0.0
+            return
+        self._predict(k)
         y = self.y
+        for j in range(NS):
+            dy[j] = y[j]
+        # |want| - |have|: the tires do more than the estimate says when positive
+        self._measure(h, have - want, (r if r > R_MIN_N2 else R_MIN_N2) * self.corr_ticks)
+        for j in range(NS):
+            dy[j] = y[j] - dy[j]
+        mu = self.mu
         for i in range(4):
             if valid[i]:
                 mu[i] = math.exp(y[i])
 
-    def observe_yaw(self, k: int, fx: list[float], dmu: list[float], half_t: list[float], value: float,
-                    var: float, corr_ticks: float) -> None:
+    def observe_yaw(self, k: int, fx: list[float], dmu: list[float], dslip: list[float], half_t: list[float],
+                    value: float, var: float, var_fz: float, var_slip: float, free: int = 15) -> None:
         """The yaw moment of the brake forces (:mod:`.yaw_moment`) as a measurement: ``value`` [N m] with
-        variance ``var``, ``half_t`` each wheel's lever arm (+ right, - left) [m]; ``fx``, ``dmu`` as in
-        :meth:`observe`. It is what tells the sides of a split-mu road apart."""
+        variance ``var``, ``half_t`` each wheel's lever arm (+ right, - left) [m]; the rest as in
+        :meth:`observe`, right after which it runs (its prediction includes that update's correction). It is
+        what tells the sides of a split-mu road apart."""
         if not self.observer:
             return
-        self._predict(k)
         valid = self.valid
         h = self._h
+        dy = self._dy
         have = 0.0
         hc = 0.0
+        r = 0.0
         for i in range(4):
             a = half_t[i]
-            have += a * fx[i]
+            f = fx[i]
+            have += a * f
             d = -a * dmu[i]  # a braking force grows more negative with mu
+            ds = a * dslip[i]
+            r += var_fz * a * a * f * f + var_slip * ds * ds  # the predicted moment's own errors
             if valid[i]:
                 h[i] = d
             else:
                 h[i] = 0.0
-                hc += d
+                if free >> i & 1:
+                    hc += d
         h[4] = hc
-        self._measure(h, value - have, var * corr_ticks)
+        for j in range(NS):
+            have += h[j] * dy[j]  # the force-sum update of this tick, to first order
+        self._predict(k)
+        self._measure(h, value - have, (var + r) * self.corr_yaw_ticks)
         mu = self.mu
         y = self.y
         for i in range(4):
@@ -269,7 +314,7 @@ class FrictionFilter:
 
 
 class FrictionPrior:
-    __slots__ = ("alpha", "p_peak", "prior", "mu_min", "slip_abs")
+    __slots__ = ("alpha", "p_peak", "prior", "mu_min", "slip_abs", "free")
 
     def __init__(self, dt_s: float, tau_s: float, p_peak: float, prior: float, mu_min: float) -> None:
         self.alpha = ema_gain(dt_s, tau_s)
@@ -277,6 +322,7 @@ class FrictionPrior:
         self.prior = prior
         self.mu_min = mu_min
         self.slip_abs = [0.0, 0.0, 0.0, 0.0]  # low-passed |slip|
+        self.free = 0  # fill(): wheels whose value is the scaled slip bound
 
     def reset(self) -> None:
         self.slip_abs[:] = (0.0, 0.0, 0.0, 0.0)
@@ -297,19 +343,26 @@ class FrictionPrior:
         prior = self.prior
         return prior if b > prior else (b if b > self.mu_min else self.mu_min)
 
-    def fill(self, used: list[float], mu: list[float], valid: list[bool], decel_bound: float) -> int:
-        """``used``: each wheel's estimate where valid, else :meth:`value`; returns the mask of the latter."""
+    def fill(self, used: list[float], mu: list[float], valid: list[bool], decel_bound: float,
+             slip_factor: float = 1.0) -> int:
+        """``used``: each wheel's estimate where valid, else :meth:`value` with its slip bound times
+        ``slip_factor`` (the friction observer's); returns the mask of the latter. :attr:`free`: those of them
+        whose value is that scaled slip bound, not the deceleration bound or a limit."""
         sa = self.slip_abs
         p_peak = self.p_peak
         prior = self.prior
         mu_min = self.mu_min
         mask = 0
+        free = 0
         for i in range(4):
             if valid[i]:
                 used[i] = mu[i]
                 continue
-            b = sa[i] / p_peak  # the same as value(i, decel_bound), without a call per wheel on the 1 ms path
+            b = sa[i] / p_peak * slip_factor  # value(i, decel_bound), without a call per wheel on the 1 ms path
+            if b > decel_bound and mu_min < b < prior:
+                free |= 1 << i
             b = decel_bound if decel_bound > b else b
             used[i] = prior if b > prior else (b if b > mu_min else mu_min)
             mask |= 1 << i
+        self.free = free
         return mask

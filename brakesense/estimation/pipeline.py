@@ -97,7 +97,6 @@ from brakesense.estimation.friction import (
     ann_inputs,
 )
 from brakesense.estimation.friction_filter import FrictionFilter, FrictionPrior
-from brakesense.estimation.yaw_moment import YawMoment
 from brakesense.estimation.kinematics import SLIP_V_MIN_MPS, WheelKinematics
 from brakesense.estimation.load_transfer import LoadTransfer
 from brakesense.estimation.mass import MassConfig, MassEstimator
@@ -107,6 +106,8 @@ from brakesense.estimation.signal_checks import VEHICLE_FAULTS, SignalCheckConfi
 from brakesense.estimation.slip_filter import SlipFilter
 from brakesense.estimation.speed_filter import SpeedFilter
 from brakesense.estimation.tire_map import DEFAULT_MAP_PATH, TireMap
+from brakesense.estimation.yaw_moment import YawMoment
+from brakesense.tire import Pac2002Tire
 from brakesense.vehicle import BAR, KPH, G, VehicleParams
 
 log = logging.getLogger(__name__)
@@ -158,14 +159,16 @@ class EstimatorConfig:
     # wheel on the simulator within 0.003 of 0.08's, mu MAE on the simulator's mu steps 0.043 -> 0.058; longer
     # time constants lag the mu steps more than they smooth (0.3: Fig. 13 rear wheels -0.04 on the Escort).
     mu_filter_tau_s: float = 0.15
-    # Friction observer (friction_filter module): the force balance's residual as a measurement of each wheel's
-    # friction, beside the ANN's outputs, in a Kalman filter on ln mu. q: how fast a road's friction may change
-    # (variance of ln mu per second: 0.5/s is a 0.8 -> 0.3 road change, ln 2.7 ~ 1, at 1.4 sigma over 1 s); the
-    # ANN's weight follows from it and mu_filter_tau_s (the same gain where the balance says nothing). corr_s: how
-    # long the balance's errors stay the same errors. 0 for q: off, the ANN alone through the low-pass.
-    mu_observer_q_per_s: float = 0.5
+    # Friction observer (friction_filter module): the ANN's outputs, the force balance and the brake forces' yaw
+    # moment as measurements of a Kalman filter on each wheel's ln mu. q: the random walk of ln mu per second
+    # between measurements (how fast a road may change against how much one window's output is believed; 0.05:
+    # sigma 0.22 over 1 s); ann_sigma: the ANN's error per output, relative (its validation RMSE is 0.045-0.07
+    # over mu 0.1-1, and it jitters with the ABS cycle); corr_s: how long the balance's errors stay the same
+    # errors. 0 for q: off, the ANN alone through the low-pass above. The settings were compared on both plants
+    # (tools/config_sweep.py mu_observer_q_per_s=0.02 ...) and are one value for every car: README, Two plants.
+    mu_observer_q_per_s: float = 0.05
     mu_observer_corr_s: float = 0.02
-    mu_observer_ann_sigma: float = 0.15
+    mu_observer_ann_sigma: float = 0.15  # > 0
     # The yaw moment of the brake forces from the car's yaw and steering (yaw_moment module) as a second
     # measurement for the observer: what tells the two sides of a split-mu road apart. Relative standard
     # deviation of its lateral term (a braked tire's cornering stiffness is below the tire file's); 0: off.
@@ -210,11 +213,11 @@ class EstimatorConfig:
     def __post_init__(self) -> None:
         for name in ("vx_filter_tau_s", "slip_filter_q_per_s", "wheel_speed_noise_mps", "slip_filter_jump_sigma",
                      "mu_filter_tau_s", "prior_slip_tau_s", "mu_observer_q_per_s", "mu_observer_corr_s",
-                     "mu_observer_ann_sigma", "mu_yaw_rel_sigma", "mu_yaw_corr_s"):
+                     "mu_yaw_rel_sigma", "mu_yaw_corr_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0):
                 raise ValueError(f"EstimatorConfig.{name} must be >= 0 (0 disables the filter), got {v!r}")
-        for name in ("dt_s", "mu0", "mu_prior", "mu_valid_max_age_s", "p_max", "mu_min"):
+        for name in ("dt_s", "mu0", "mu_prior", "mu_valid_max_age_s", "p_max", "mu_min", "mu_observer_ann_sigma"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0):
                 raise ValueError(f"EstimatorConfig.{name} must be > 0, got {v!r}")
@@ -345,8 +348,11 @@ class Estimator:
         q_obs = cfg.mu_observer_q_per_s if cfg.force_balance.enabled else 0.0
         self.friction_filter = FrictionFilter(self.dt, cfg.friction.window_s, cfg.mu_filter_tau_s, pc.mu_max,
                                               cfg.mu_valid_max_age_s, q_obs, cfg.mu_observer_corr_s,
-                                              cfg.mu_observer_ann_sigma)
-        self._yaw_corr_ticks = max(cfg.mu_yaw_corr_s / self.dt, 1.0)
+                                              cfg.mu_observer_ann_sigma, cfg.mu_yaw_corr_s)
+        # not below Algorithm 2's last window speed, where the slip is mostly wheel-speed noise (and a wheel near
+        # lock reads any mu); not while the totals are too small to divide (the balance's own rule)
+        self._observe_v_min = cfg.friction.v_emit_mps
+        self._observe_total_min = -cfg.force_balance.min_total_N
         self.yaw = (_yaw_moment(vehicle, self.dt, cfg.mu_yaw_rel_sigma)
                     if self.friction_filter.observer and cfg.mu_yaw_rel_sigma > 0 else None)
         self.prior = FrictionPrior(self.dt, cfg.prior_slip_tau_s, self.tire_map.peak_slip(), cfg.mu_prior,
@@ -483,7 +489,7 @@ class Estimator:
         slip = kin.slip
         fz = self._loads(mass, ax, ay)
         if self.yaw is not None:
-            self.yaw.update(self.dt, yaw, ay, swa, vx, mass)
+            self.yaw.update(yaw, ay, swa, vx, mass, brake)
         sf = self.slip_filter.update(slip, ages, kin.v_wx, kin.low_speed)
         balance = self.balance
         if balance is not None:
@@ -584,18 +590,15 @@ class Estimator:
         used = self._mu_used
         prior = self.prior
         prior.update(sf)
-        # the mean friction the car's deceleration needs bounds the prior
-        on_prior = prior.fill(used, fr.mu, fr.valid, abs(ax) * _INV_G)
+        # the mean friction the car's deceleration needs bounds the prior; the slip bound, which holds for an ABS
+        # that keeps its wheels near their peak only, as the friction observer has scaled it during this braking
+        c = 1.0
         if fr.observer:
-            if not brake:
-                fr.end_braking()
-            elif on_prior:  # the prior bound as the balance has scaled it during this braking
+            if brake:
                 c = fr.prior_factor()
-                mu_max = fr.mu_max
-                for i in range(4):
-                    if on_prior >> i & 1:
-                        u = used[i] * c
-                        used[i] = u if u < mu_max else mu_max
+            else:
+                fr.end_braking()
+        on_prior = prior.fill(used, fr.mu, fr.valid, abs(ax) * _INV_G, c)
         if on_prior:
             for i in range(4):
                 if on_prior >> i & 1:
@@ -623,17 +626,18 @@ class Estimator:
         balance = self.balance
         if balance is not None and steering_ok and not bad:
             fr = self.friction_filter
-            # the balance's residual before it is shared out corrects the friction; not below Algorithm 2's last
-            # window speed, where the slip is mostly wheel-speed noise (and a wheel near lock reads any mu)
-            if fr.observer and vx > self.config.friction.v_emit_mps:
+            # the balance's residual before it is shared out corrects the friction
+            if fr.observer and vx > self._observe_v_min:
                 want = balance.total(mass, vx)
-                m = -balance.config.min_total_N
+                m = self._observe_total_min
                 if want < m and fx[0] + fx[1] + fx[2] + fx[3] < m:
-                    fr.observe(self._tick - 1, fx, bm.dmu, bm.dslip, want, balance.fz_var, balance.slip_var(vx))
+                    k = self._tick - 1
+                    free = self.prior.free
+                    v_fz, v_sl = balance.fz_var, balance.slip_var(vx)
+                    fr.observe(k, fx, bm.dmu, bm.dslip, want, v_fz, v_sl, free)
                     yaw = self.yaw
                     if yaw is not None and yaw.ok:
-                        fr.observe_yaw(self._tick - 1, fx, bm.dmu, yaw.half_t, yaw.value, yaw.var,
-                                       self._yaw_corr_ticks)
+                        fr.observe_yaw(k, fx, bm.dmu, bm.dslip, yaw.half_t, yaw.value, yaw.var, v_fz, v_sl, free)
             if balance.scale(fx, mass, vx, bm.dmu, bm.dslip) != 1.0:
                 for i in range(4):
                     flags[i] |= _F_BALANCED
@@ -665,6 +669,7 @@ class Estimator:
         """That wheel's estimates invalid (see the module doc); the other wheels are untouched."""
         for i in range(4):
             if wbad >> i & 1:
+                self.friction_filter.forget(i)  # what the balance taught it before the fault was found
                 e.fx_N[i] = NAN
                 e.slip[i] = NAN
                 e.mu_used[i] = NAN
@@ -719,19 +724,20 @@ _YAW_TAU_S = 0.05  # the yaw moment's inputs low-passed over this (tire relaxati
 def _yaw_moment(vehicle: VehicleParams, dt: float, rel_sigma: float) -> YawMoment | None:
     """The yaw-moment measurement with the vehicle's tire file's cornering stiffness at the static axle loads,
     or None (logged) without a readable tire file."""
-    from brakesense.tire import Pac2002Tire
-
-    try:
-        tire = Pac2002Tire.from_file(vehicle.tire_path())
-    except (OSError, ValueError) as exc:
-        log.warning("no yaw-moment measurement for the friction observer: tire file %s: %s", vehicle.tire_path(), exc)
-        return None
+    fix = "give the vehicle file's tire_file with PKY1/PKY2, or set mu_yaw_rel_sigma = 0 to run without it"
     L = vehicle.lf_m + vehicle.lr_m
     w = vehicle.m_empty_kg * G
-    cf = 2.0 * tire.cornering_stiffness(0.5 * w * vehicle.lr_m / L)
-    cr = 2.0 * tire.cornering_stiffness(0.5 * w * vehicle.lf_m / L)
+    try:
+        tire = Pac2002Tire.from_file(vehicle.tire_path())
+        cf = 2.0 * tire.cornering_stiffness(0.5 * w * vehicle.lr_m / L)
+        cr = 2.0 * tire.cornering_stiffness(0.5 * w * vehicle.lf_m / L)
+    except (OSError, ValueError, ZeroDivisionError) as exc:
+        log.warning("no yaw-moment measurement for the friction observer: tire file %s: %s (%s)",
+                    vehicle.tire_path(), exc, fix)
+        return None
     if not (cf > 0 and cr > 0):
-        log.warning("no yaw-moment measurement for the friction observer: the tire file gives no cornering stiffness")
+        log.warning("no yaw-moment measurement for the friction observer: %s gives no cornering stiffness (%s)",
+                    vehicle.tire_path(), fix)
         return None
     return YawMoment(dt, _YAW_TAU_S, cf, cr, vehicle.lf_m, vehicle.lr_m, vehicle.iz_kgm2, vehicle.steering_ratio,
                      vehicle.tf_m, vehicle.tr_m, rel_sigma)

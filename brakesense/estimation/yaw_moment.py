@@ -27,19 +27,24 @@ from __future__ import annotations
 from brakesense.estimation.filters import ema_gain
 
 NAN = float("nan")
+INF = float("inf")
 V_MIN_MPS = 5.0  # below this the slip-angle model is not used (r / V_x, and a driver steering at parking speed)
 AY_MAX_MPS2 = 3.0  # the tires' linear range
+OFFSET_TAU_S = 1.0  # the offset is the model's mean over about this long before a braking
 
 
 class YawMoment:
-    __slots__ = ("alpha", "c_eq", "c_eq_over_cr", "L", "lr", "iz", "inv_ratio", "half_t", "rel_sigma",
-                 "floor_Nm", "r_f", "ay_f", "delta_f", "r_prev", "rdot_f", "value", "var", "ok")
+    __slots__ = ("alpha", "alpha_off", "inv_dt", "c_eq", "c_eq_over_cr", "L", "lr", "iz", "inv_ratio", "half_t",
+                 "rel_sigma", "floor_Nm", "r_f", "ay_f", "delta_f", "rdot_f", "offset", "n_off", "value", "var",
+                 "ok")
 
     def __init__(self, dt_s: float, tau_s: float, c_front_N_per_rad: float, c_rear_N_per_rad: float, lf_m: float,
                  lr_m: float, iz_kgm2: float, steering_ratio: float, tf_m: float, tr_m: float,
                  rel_sigma: float = 0.4, floor_Nm: float = 150.0) -> None:
         cf, cr = c_front_N_per_rad, c_rear_N_per_rad
         self.alpha = ema_gain(dt_s, tau_s)
+        self.alpha_off = ema_gain(dt_s, OFFSET_TAU_S)
+        self.inv_dt = 1.0 / dt_s
         self.c_eq = cf * cr / (cf + cr)
         self.c_eq_over_cr = cf / (cf + cr)
         self.L = lf_m + lr_m
@@ -56,39 +61,43 @@ class YawMoment:
         self.r_f = NAN
         self.ay_f = 0.0
         self.delta_f = 0.0
-        self.r_prev = 0.0
         self.rdot_f = 0.0
+        self.offset = 0.0
+        self.n_off = 0  # ticks the offset has been learnt over
         self.value = NAN
         self.var = INF
         self.ok = False
 
-    def update(self, dt_s: float, yaw_rate: float, ay: float, swa: float, vx: float, mass: float) -> bool:
-        """One tick of the filters; :attr:`value` (M_x [N m]) and :attr:`var` where :attr:`ok`."""
+    def update(self, yaw_rate: float, ay: float, swa: float, vx: float, mass: float, braking: bool) -> bool:
+        """One tick of the filters; :attr:`value` (M_x [N m]) and :attr:`var` where :attr:`ok`. While not
+        braking the brake forces have no moment: what the model reads then is its offset (a steering-angle or
+        yaw-rate sensor offset, a tire pull), learnt over ``OFFSET_TAU_S`` and taken off while braking."""
         a = self.alpha
         delta = swa * self.inv_ratio
         r_f = self.r_f
         if r_f != r_f:  # NaN: the first tick
             self.r_f = yaw_rate
-            self.r_prev = yaw_rate
             self.ay_f = ay
             self.delta_f = delta
             self.ok = False
             return False
         r_new = r_f + a * (yaw_rate - r_f)
-        self.rdot_f += a * ((r_new - self.r_prev) / dt_s - self.rdot_f)
-        self.r_prev = r_new
+        self.rdot_f = (r_new - r_f) * self.inv_dt  # of the low-passed rate: as filtered as the other inputs
         self.r_f = r_new
         self.ay_f += a * (ay - self.ay_f)
         self.delta_f += a * (delta - self.delta_f)
         ok = vx > V_MIN_MPS and -AY_MAX_MPS2 < self.ay_f < AY_MAX_MPS2
+        if not ok:
+            self.ok = False
+            return False
+        may = mass * self.ay_f
+        lat = self.c_eq * (self.delta_f - self.L * r_new / vx) + self.c_eq_over_cr * may
+        m = self.iz * self.rdot_f + self.lr * may - self.L * lat
+        if not braking:
+            self.offset += (m - self.offset) * (1.0 if self.n_off == 0 else self.alpha_off)
+            self.n_off += 1
+        self.value = m - self.offset
+        s = self.rel_sigma * self.L * lat
+        self.var = s * s + self.floor_Nm * self.floor_Nm
         self.ok = ok
-        if ok:
-            may = mass * self.ay_f
-            lat = self.c_eq * (self.delta_f - self.L * r_new / vx) + self.c_eq_over_cr * may
-            self.value = self.iz * self.rdot_f + self.lr * may - self.L * lat
-            s = self.rel_sigma * self.L * lat
-            self.var = s * s + self.floor_Nm * self.floor_Nm
         return ok
-
-
-INF = float("inf")
