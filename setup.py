@@ -16,6 +16,7 @@ import importlib.machinery
 import json
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 from setuptools import Extension, setup
@@ -94,9 +95,14 @@ def ext_modules() -> list:
         return _no_core()
     # one extension per module (no shared library outside the package, so editable installs import them too);
     # no FMA contraction: the C code then rounds exactly as Python does (bit-identical estimates)
+    sources = [f"{CORE_DIR}/{m}.py" for m in CORE_MODULES]
     try:
-        exts = mypycify([f"{CORE_DIR}/{m}.py" for m in CORE_MODULES], separate=True, opt_level="3",
-                        verbose=False)
+        try:
+            exts = mypycify(sources, separate=True, opt_level="3", verbose=False)
+        except Exception:  # noqa: BLE001 - mypy's incremental cache can fail after an edit ("value is not in
+            # list"): once more from an empty cache, as a fresh clone builds
+            os.environ["MYPY_CACHE_DIR"] = tempfile.mkdtemp(prefix="brakesense-mypy-")
+            exts = mypycify(sources, separate=True, opt_level="3", verbose=False)
     except (Exception, SystemExit) as exc:  # noqa: BLE001 - a type error in the core: it installs as Python
         print(f"brakesense: the estimation core does not type-check for mypyc ({exc}); it runs as Python "
               "(`python -m mypy brakesense/estimation` shows why)", file=sys.stderr)

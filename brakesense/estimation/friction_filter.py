@@ -1,9 +1,10 @@
 """The friction Algorithm 3 scales the tire map with, per wheel.
 
-:class:`FrictionFilter`: the ANN's outputs (Algorithm 2, one per completed window) kept per wheel and low-passed
-over ``mu_filter_tau_s`` while the windows follow each other (a gap of more than 2.5 windows starts again from
-the next output); an output outside ``[0, mu_max]`` or from a wheel found implausible is not taken. The value
-stays valid for ``mu_valid_max_age_s`` after its last update.
+:class:`FrictionFilter`: the ANN's outputs (Algorithm 2, one per completed window) kept per wheel, and either
+low-passed over ``mu_filter_tau_s`` while the windows follow each other (a gap of more than 2.5 windows starts
+again from the next output) or, by default, fused with the force balance and the yaw moment by the friction
+observer below; an output outside ``[0, mu_max]`` or from a wheel found implausible is not taken. The value
+stays valid for ``mu_valid_max_age_s`` after the last ANN output taken.
 
 :class:`FrictionPrior`: without a valid estimate, the friction is bounded from what the car is doing instead of
 assuming mu0: the car cannot decelerate harder than the mean friction allows (``|ax| / g``), and an
@@ -46,6 +47,7 @@ INF = float("inf")
 GAP_WINDOWS = 2.5  # more windows than this between two outputs: the low-pass starts again
 NS = 5  # observer states: ln mu of the four wheels, ln of the prior bound's factor
 CMAX = 3.0  # |ln| of that factor: within 1/20..20
+OBSERVE_EVERY = 5  # ticks between two balance / yaw measurements (5 ms: a quarter of their correlation time)
 R_MIN_N2 = 1.0e4  # the force sum is never believed to better than 100 N per tick (an error model set to 0)
 
 
@@ -69,8 +71,11 @@ class FrictionFilter:
         self.observer = q_per_s > 0.0  # the observer (module doc) in place of the low-pass
         self.q_tick = q_per_s * dt_s
         self.r_ann = ann_rel_sigma * ann_rel_sigma
-        self.corr_ticks = corr_s / dt_s if corr_s > dt_s else 1.0
-        self.corr_yaw_ticks = yaw_corr_s / dt_s if yaw_corr_s > dt_s else 1.0
+        # the balance and the yaw moment are measured once every OBSERVE_EVERY ticks: each measurement stands for
+        # the ticks up to the next, whose errors are the same errors over the correlation time
+        n = float(OBSERVE_EVERY)
+        self.corr_ticks = corr_s / dt_s / n if corr_s > dt_s * n else 1.0
+        self.corr_yaw_ticks = yaw_corr_s / dt_s / n if yaw_corr_s > dt_s * n else 1.0
         self.prior_var = prior_rel_sigma * prior_rel_sigma
         self.ln_mu_min = math.log(mu_floor)
         self.ln_mu_max = math.log(mu_max)

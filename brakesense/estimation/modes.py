@@ -23,7 +23,7 @@ class WheelFlag(IntFlag):
     recorder's schema, before adding a flag)."""
 
     NONE = 0
-    MU_PRIOR = 1  # no valid mu: the brake force used EstimatorConfig.mu_prior
+    MU_PRIOR = 1  # no valid mu: the brake force used the prior bound (friction_filter.FrictionPrior)
     MU_UPDATED = 2  # the ANN produced a new mu on this tick
     SLIP_CLAMPED = 4  # |sigma| mu0/mu reached 1.02 (Alg. 3 line 7): wheel near lock or mu too low
     FZ_EXTRAPOLATED = 8  # load outside the map's curves (eq. 27-28 extrapolation)

@@ -31,9 +31,10 @@ filter and observer, the force balance, and Algorithm 2's trigger (``0.99 V0`` i
 speed (7 instead of 5 km/h; :class:`.FrictionWindowConfig`). What that method keeps is in its docstring.
 ``brakesense evaluate --paper`` scores the estimator without them, for comparison with the defaults.
 
-Friction between windows, and before the first window of a braking: the last ANN output is held and
-reported with its age (``mu_age_s``); it counts as valid while younger than ``mu_valid_max_age_s``. The
-brake force uses the held value while valid, otherwise a bound from what the car is doing:
+Friction between windows, and before the first window of a braking: the estimate is held (with the observer,
+corrected by the force balance and the yaw moment while braking) and reported with the age of its last ANN
+output (``mu_age_s``); it counts as valid while that is younger than ``mu_valid_max_age_s``. The brake force
+uses it while valid, otherwise a bound from what the car is doing:
 ``max(|ax|/g, |sigma_i|/p_peak)`` within ``[mu_min, mu_prior]`` (``mu_prior`` default 1.0 = mu0; ``|sigma_i|``
 low-passed over ``prior_slip_tau_s``, 20 ms, so that the first ABS cycle's overshoot past the peak does not
 read as friction). With the
@@ -96,7 +97,7 @@ from brakesense.estimation.friction import (
     FrictionWindowConfig,
     ann_inputs,
 )
-from brakesense.estimation.friction_filter import FrictionFilter, FrictionPrior
+from brakesense.estimation.friction_filter import OBSERVE_EVERY, FrictionFilter, FrictionPrior
 from brakesense.estimation.kinematics import SLIP_V_MIN_MPS, WheelKinematics
 from brakesense.estimation.load_transfer import LoadTransfer
 from brakesense.estimation.mass import MassConfig, MassEstimator
@@ -149,7 +150,8 @@ class EstimatorConfig:
     # that many sigmas, i.e. mostly at once. Near standstill, where the noise model asks for heavy filtering,
     # this is what keeps a lock-up from lagging. Any value of 4-12 does the same on the paper's runs; 0: off.
     slip_filter_jump_sigma: float = 6.0
-    # Low-pass on the ANN's friction, over the windows of one braking: under ABS a 20 ms window sees a
+    # With the friction observer off (mu_observer_q_per_s = 0, and the paper's method): a low-pass on the ANN's
+    # friction, over the windows of one braking. Under ABS a 20 ms window sees a
     # different part of the pressure cycle each time, and the network's answer jitters with it (+-0.05-0.1 under
     # the simulator's ~70 ms cycle, 0.1-0.2 under the CommonRoad plant's 2-6 Hz production-like ABS); F = mu
     # FX0(sigma/mu) near the peak is proportional to that mu. The first window of a braking (or after a gap of
@@ -263,7 +265,7 @@ class Estimate:
     window_ready: bool = False  # a friction window completed (and the ANN ran) on this tick
     v0_mps: float = NAN  # speed latched at brake onset (NaN when not braking)
     input_faults: int = 0  # InputFault bits (signal_checks): inputs no car produces; 0: none
-    mu: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # friction per wheel (filtered ANN); NaN: never
+    mu: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # friction per wheel (friction_filter); NaN: never
     mu_valid: np.ndarray = field(default_factory=lambda: np.zeros(4, bool))
     mu_age_s: np.ndarray = field(default_factory=lambda: np.full(4, INF))  # since the last ANN update [s]
     mu_used: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # mu the brake force used
@@ -627,7 +629,7 @@ class Estimator:
         if balance is not None and steering_ok and not bad:
             fr = self.friction_filter
             # the balance's residual before it is shared out corrects the friction
-            if fr.observer and vx > self._observe_v_min:
+            if fr.observer and vx > self._observe_v_min and (self._tick - 1) % OBSERVE_EVERY == 0:
                 want = balance.total(mass, vx)
                 m = self._observe_total_min
                 if want < m and fx[0] + fx[1] + fx[2] + fx[3] < m:

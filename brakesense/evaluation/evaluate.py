@@ -285,8 +285,8 @@ def _f(v, fmt="{:.3f}", width=6) -> str:
     return fmt.format(v).rjust(width)
 
 
-def format_table(evals: Sequence[RunEvaluation], ours: str = "integrated estimator (ANN friction + tire map + "
-                 "force balance)") -> str:
+def format_table(evals: Sequence[RunEvaluation], ours: str = "integrated estimator (ANN friction and friction "
+                 "observer + tire map + force balance)") -> str:
     """Plain-text tables: brake force (cf. paper Tables 2-3) with the baseline, mass, and the targets; ``ours``
     says what the ``corr`` column is."""
     lines = []
