@@ -278,7 +278,7 @@ def test_yaw_moment_of_a_steady_turn_the_model_explains_is_zero():
     y = _yaw()
     v, r = 20.0, 0.1  # a 200 m turn, 2 m/s^2; the steering that the single-track model needs for it
     ay = v * r
-    cf, cr, lf, lr, m = 80e3, 100e3, 1.2, 1.5, 1600.0
+    cf, cr, lr, m = 80e3, 100e3, 1.5, 1600.0
     fyf = m * ay * lr / 2.7
     fyr = m * ay - fyf
     delta = fyf / cf - fyr / cr + 2.7 * r / v
