@@ -225,7 +225,6 @@ class FrictionFilter:
         them in ``free`` (bitmask) only: a bound held at a limit does not move with the factor."""
         if not self.observer:
             return
-        valid = self.valid
         h = self._h
         r = 0.0
         have = 0.0
@@ -235,12 +234,7 @@ class FrictionFilter:
             ds = dslip[i]
             have += f
             r += var_fz * f * f + var_slip * ds * ds
-            if valid[i]:
-                h[i] = dmu[i]
-            else:
-                h[i] = 0.0
-                if free >> i & 1:
-                    hc += dmu[i]
+            hc = self._sensitivity(i, dmu[i], free, hc)
         h[4] = hc
         dy = self._dy
         if not (h[0] + h[1] + h[2] + h[3] + hc > 0.0):  # every wheel in its linear range: nothing to learn
@@ -255,10 +249,7 @@ class FrictionFilter:
         self._measure(h, have - want, (r if r > R_MIN_N2 else R_MIN_N2) * self.corr_ticks)
         for j in range(NS):
             dy[j] = y[j] - dy[j]
-        mu = self.mu
-        for i in range(4):
-            if valid[i]:
-                mu[i] = math.exp(y[i])
+        self._publish_valid()
 
     def observe_yaw(self, k: int, fx: list[float], dmu: list[float], dslip: list[float], half_t: list[float],
                     value: float, var: float, var_fz: float, var_slip: float, free: int = 15) -> None:
@@ -268,7 +259,6 @@ class FrictionFilter:
         what tells the sides of a split-mu road apart."""
         if not self.observer:
             return
-        valid = self.valid
         h = self._h
         dy = self._dy
         have = 0.0
@@ -278,22 +268,30 @@ class FrictionFilter:
             a = half_t[i]
             f = fx[i]
             have += a * f
-            d = -a * dmu[i]  # a braking force grows more negative with mu
             ds = a * dslip[i]
             r += var_fz * a * a * f * f + var_slip * ds * ds  # the predicted moment's own errors
-            if valid[i]:
-                h[i] = d
-            else:
-                h[i] = 0.0
-                if free >> i & 1:
-                    hc += d
+            hc = self._sensitivity(i, -a * dmu[i], free, hc)  # a braking force grows more negative with mu
         h[4] = hc
         for j in range(NS):
             have += h[j] * dy[j]  # the force-sum update of this tick, to first order
         self._predict(k)
         self._measure(h, value - have, (var + r) * self.corr_yaw_ticks)
+        self._publish_valid()
+
+    def _sensitivity(self, i: int, d: float, free: int, hc: float) -> float:
+        """Wheel ``i``'s sensitivity ``d`` to its friction: into its own state's entry of the measurement if it
+        has an estimate, else (in ``free``) added to the prior factor's, ``hc``, which is returned."""
+        if self.valid[i]:
+            self._h[i] = d
+            return hc
+        self._h[i] = 0.0
+        return hc + d if free >> i & 1 else hc
+
+    def _publish_valid(self) -> None:
+        """mu of the wheels with an estimate, from the state."""
         mu = self.mu
         y = self.y
+        valid = self.valid
         for i in range(4):
             if valid[i]:
                 mu[i] = math.exp(y[i])
