@@ -296,3 +296,15 @@ def test_yaw_moment_learns_its_offset_while_not_braking_and_takes_it_off_while_b
     for _ in range(500):
         y.update(0.0, 0.0, swa_offset + 0.01 * 15.0, 20.0, 1600.0, True)  # braking: 0.01 rad of counter-steer
     assert y.value == pytest.approx(-2.7 * 80e3 * 100e3 / 180e3 * 0.01, rel=1e-3)
+
+
+def test_friction_observer_distrusts_what_the_balance_taught_once_a_wheel_is_found_implausible():
+    f = _observer(ann_rel_sigma=0.15)
+    _estimates(f, [0.8, 0.8, 0.8, 0.8])
+    for k in range(1, 51):  # the balance has made the states confident and correlated
+        f.observe(k, [-3000.0] * 4, [3000.0] * 4, [0.0] * 4, -11000.0, 0.02 ** 2, 1e-6)
+    assert f.P[0] < 0.15 ** 2 and f.P[1] != 0.0
+    y = list(f.y)
+    f.distrust()
+    assert f.y == y  # the values stay; the next ANN outputs weigh as much as they did after a restart
+    assert all(f.P[6 * i] == pytest.approx(0.15 ** 2) for i in range(4)) and f.P[1] == f.P[5 * 4 - 1] == 0.0

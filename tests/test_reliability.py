@@ -315,6 +315,31 @@ def test_stuck_wheel_speed_invalidates_that_wheel_only(frames, cfg, clean):
     assert st and all(s == ServiceState.DEGRADED for s in st)
 
 
+def test_a_stuck_wheel_under_the_friction_observer_leaves_the_other_wheels_friction_as_without_it(frames, cfg, clean):
+    """The shipped estimator (observer on): the stuck wheel's own friction and force go invalid, and what it
+    fed the force balance before it was found does not stay in the others' friction."""
+    t_stuck = int(3.35e6)
+    frozen = {}
+
+    def stuck(t, v):
+        if t >= t_stuck:
+            frozen.setdefault("FL", v["WhlSpd_FL"])
+            v["WhlSpd_FL"] = frozen["FL"]
+            return v
+        return None
+
+    rows = decode(cfg, run_frames(recode(frames, 0x0D0, stuck), cfg, ann=ConstantFriction(MU)))
+    ref = decode(cfg, clean)
+    t, _ = col(rows, "BS_Mu", "Mu_FL")
+    mu, muv, mu0 = _wheel_cols(rows, "Mu"), _wheel_cols(rows, "MuValid"), _wheel_cols(ref, "Mu")
+    late = (t > t_stuck + 500_000) & (t < 4.3e6)
+    assert late.sum() > 30 and not muv[late, 0].any()
+    assert muv[late][:, 1:].all()
+    # the others: as on the clean run, to within the mu target (0.22 off before a new fault made them distrust
+    # what the balance had taught them)
+    assert np.nanmax(np.abs(mu[late][:, 1:] - mu0[late][:, 1:])) < 0.08
+
+
 def test_wheel_speed_far_from_the_others_invalidates_it_and_recovers(frames, cfg, clean):
     t_a, t_b = int(1.5e6), int(2.2e6)  # FR reads 40 km/h too fast while driving, then right again
 

@@ -102,6 +102,18 @@ class FrictionFilter:
         self.k_pred = 0
         self.end_braking()
 
+    def distrust(self) -> None:
+        """A wheel was just found implausible: until then its force fed the balance, and through it every wheel's
+        state. Each wheel's variance goes back to at least one ANN output's (uncorrelated), so that the next
+        outputs take them back to what the networks read."""
+        if not self.observer:
+            return
+        r = self.r_ann if self.r_ann < self.prior_var else self.prior_var
+        P = self.P
+        for i in range(4):
+            v = P[(NS + 1) * i]
+            self._restart(i, self.y[i], v if v > r else r)
+
     def forget(self, i: int) -> None:
         """Wheel ``i`` was found implausible: what the balance taught its state while it was wrong goes, it is
         as uncertain as a prior again (and uncorrelated), until its next ANN output."""

@@ -553,6 +553,8 @@ class Estimator:
             faults = checks.update(e.t_s, vx_bus, sample.vx_age_s, ax, ay, yaw, swa, om, ages, kin.v_wx, brake,
                                    bool(sample.brake_on), sample.brake_pressure_Pa)
             wbad |= checks.wheel_mask
+        if wbad & ~self.implausible_wheels:  # a wheel just found implausible: its force fed the others' friction
+            self.friction_filter.distrust()
         self.implausible_wheels = wbad
         self.input_faults = e.input_faults = faults
         return wbad, faults
