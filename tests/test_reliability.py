@@ -286,18 +286,26 @@ def _wheel_cols(rows, key):
                      for w in WHEELS]).T
 
 
-def test_stuck_wheel_speed_invalidates_that_wheel_only(frames, cfg, clean):
-    t_stuck = int(3.35e6)  # braking: the vehicle slows down, the FL sensor keeps its last value
+T_STUCK = int(3.35e6)  # braking: the vehicle slows down, the FL sensor keeps its last value
+
+
+def stuck_fl(frames):
+    """The run's frames with the FL wheel speed frozen from T_STUCK on."""
     frozen = {}
 
     def stuck(t, v):
-        if t >= t_stuck:
+        if t >= T_STUCK:
             frozen.setdefault("FL", v["WhlSpd_FL"])
             v["WhlSpd_FL"] = frozen["FL"]
             return v
         return None
 
-    rows = decode(cfg, run_frames(recode(frames, 0x0D0, stuck), cfg, estimator=held_friction(cfg)))
+    return recode(frames, 0x0D0, stuck)
+
+
+def test_stuck_wheel_speed_invalidates_that_wheel_only(frames, cfg):
+    t_stuck = T_STUCK
+    rows = decode(cfg, run_frames(stuck_fl(frames), cfg, estimator=held_friction(cfg)))
     ref = decode(cfg, run_frames(frames, cfg, estimator=held_friction(cfg)))
     t, _ = col(rows, "BS_BrakeForce", "Fx_FL")
     fx, fxv, muv = _wheel_cols(rows, "Fx"), _wheel_cols(rows, "FxValid"), _wheel_cols(rows, "MuValid")
@@ -318,17 +326,8 @@ def test_stuck_wheel_speed_invalidates_that_wheel_only(frames, cfg, clean):
 def test_a_stuck_wheel_under_the_friction_observer_leaves_the_other_wheels_friction_as_without_it(frames, cfg, clean):
     """The shipped estimator (observer on): the stuck wheel's own friction and force go invalid, and what it
     fed the force balance before it was found does not stay in the others' friction."""
-    t_stuck = int(3.35e6)
-    frozen = {}
-
-    def stuck(t, v):
-        if t >= t_stuck:
-            frozen.setdefault("FL", v["WhlSpd_FL"])
-            v["WhlSpd_FL"] = frozen["FL"]
-            return v
-        return None
-
-    rows = decode(cfg, run_frames(recode(frames, 0x0D0, stuck), cfg, ann=ConstantFriction(MU)))
+    t_stuck = T_STUCK
+    rows = decode(cfg, run_frames(stuck_fl(frames), cfg, ann=ConstantFriction(MU)))
     ref = decode(cfg, clean)
     t, _ = col(rows, "BS_Mu", "Mu_FL")
     mu, muv, mu0 = _wheel_cols(rows, "Mu"), _wheel_cols(rows, "MuValid"), _wheel_cols(ref, "Mu")
@@ -340,7 +339,7 @@ def test_a_stuck_wheel_under_the_friction_observer_leaves_the_other_wheels_frict
     assert np.nanmax(np.abs(mu[late][:, 1:] - mu0[late][:, 1:])) < 0.08
 
 
-def test_wheel_speed_far_from_the_others_invalidates_it_and_recovers(frames, cfg, clean):
+def test_wheel_speed_far_from_the_others_invalidates_it_and_recovers(frames, cfg):
     t_a, t_b = int(1.5e6), int(2.2e6)  # FR reads 40 km/h too fast while driving, then right again
 
     def far(t, v):
