@@ -223,6 +223,7 @@ def test_friction_prior_scales_only_its_slip_bound_and_says_which_wheels_follow_
     assert p.fill(used, [NAN] * 4, [False] * 4, 0.2, 0.5) == 15
     assert used == pytest.approx([0.45, 0.2, 1.0, 0.2])  # 0.9 x 0.5; the deceleration bound; 2 x 0.5 = 1; decel
     assert p.free == 0b0001
+    assert used == [p.value(i, 0.2, 0.5) for i in range(4)]  # the same bound, one wheel at a time
 
 
 def test_friction_observer_tells_the_sides_apart_from_the_yaw_moment():

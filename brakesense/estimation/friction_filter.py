@@ -351,9 +351,10 @@ class FrictionPrior:
             f = sa[i] + a * ((-si if si < 0.0 else si) - sa[i])
             sa[i] = f if f == f else 0.0  # an absurd input's overflow must not stick
 
-    def value(self, i: int, decel_bound: float) -> float:
-        """Wheel ``i``'s friction without an estimate; ``decel_bound``: ``|ax| / g`` of this tick."""
-        b = self.slip_abs[i] / self.p_peak
+    def value(self, i: int, decel_bound: float, slip_factor: float = 1.0) -> float:
+        """Wheel ``i``'s friction without an estimate; ``decel_bound``: ``|ax| / g`` of this tick, ``slip_factor``
+        the friction observer's factor on the slip bound."""
+        b = self.slip_abs[i] / self.p_peak * slip_factor
         b = decel_bound if decel_bound > b else b
         prior = self.prior
         return prior if b > prior else (b if b > self.mu_min else self.mu_min)
@@ -373,7 +374,7 @@ class FrictionPrior:
             if valid[i]:
                 used[i] = mu[i]
                 continue
-            b = sa[i] / p_peak * slip_factor  # value(i, decel_bound), without a call per wheel on the 1 ms path
+            b = sa[i] / p_peak * slip_factor  # value(i, decel_bound, slip_factor) without a call per wheel
             if b > decel_bound and mu_min < b < prior:
                 free |= 1 << i
             b = decel_bound if decel_bound > b else b
