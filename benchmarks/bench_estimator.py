@@ -1,12 +1,14 @@
-"""Per-tick cost of the estimation core (brakesense.estimation.Estimator.step) with a real onnxruntime model.
+"""Per-tick cost of the estimation core (brakesense.estimation.Estimator.step) with a real
+onnxruntime model.
 
     .venv/bin/python benchmarks/bench_estimator.py [--model PATH] [--ticks N] [--repeat R]
 
-Without --model it uses brakesense/data/models/friction_ann_c_class.onnx if present, otherwise a randomly
-initialised 4 x (4-25-25-5-1) model that follows the ONNX contract (built with onnx.helper, as in the tests).
-The input is a synthetic 1 kHz drive with repeated braking, so that the ANN runs every 20 ms for most of the
-run (its cost is in the p99). Prints p50/p99/max microseconds per step, and the same for a trivial baseline loop
-(one attribute read and a multiply per tick) measured in the same run, with the ratio.
+Without --model it uses brakesense/data/models/friction_ann_c_class.onnx if present, otherwise a
+randomly initialised 4 x (4-25-25-5-1) model that follows the ONNX contract (built with onnx.helper,
+as in the tests). The input is a synthetic 1 kHz drive with repeated braking, so that the ANN runs
+every 20 ms for most of the run (its cost is in the p99). Prints p50/p99/max microseconds per step,
+and the same for a trivial baseline loop (one attribute read and a multiply per tick) measured in
+the same run, with the ratio.
 """
 
 from __future__ import annotations
@@ -24,12 +26,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from brakesense.estimation import DEFAULT_MODEL_PATH, Estimator, FrictionANN, Mode, SensorSample  # noqa: E402
-from brakesense.vehicle import VehicleParams  # noqa: E402
+from brakesense.estimation import DEFAULT_MODEL_PATH, Estimator, FrictionANN, Mode, SensorSample
+from brakesense.vehicle import VehicleParams
 
 
 def synthetic_samples(n: int, p: VehicleParams, rng: np.random.Generator) -> list[SensorSample]:
-    """Cycles of 0.3 s cruise at 30 m/s then 1.7 s braking at 6 m/s^2, slip -0.06, with sensor noise."""
+    """Cycles of 0.3 s cruise at 30 m/s then 1.7 s braking at 6 m/s^2, slip -0.06, with sensor
+    noise."""
     out = []
     for k in range(n):
         tc = (k % 2000) * 1e-3
@@ -37,9 +40,19 @@ def synthetic_samples(n: int, p: VehicleParams, rng: np.random.Generator) -> lis
         vx = 30.0 - 6.0 * (tc - 0.3) if braking else 30.0
         slip = -0.06 if braking else 0.0
         omega = np.full(4, vx * (1 + slip) / p.r_eff_m) + rng.normal(0, 0.05, 4)
-        out.append(SensorSample(vx + rng.normal(0, 0.03), -6.0 if braking else 0.0, rng.normal(0, 0.05),
-                                rng.normal(0, 0.002), rng.normal(0, 0.002), omega, braking, math.nan,
-                                np.full(4, 0.01)))
+        out.append(
+            SensorSample(
+                vx + rng.normal(0, 0.03),
+                -6.0 if braking else 0.0,
+                rng.normal(0, 0.05),
+                rng.normal(0, 0.002),
+                rng.normal(0, 0.002),
+                omega,
+                braking,
+                math.nan,
+                np.full(4, 0.01),
+            )
+        )
     return out
 
 
@@ -48,15 +61,14 @@ def percentiles(ns: np.ndarray) -> tuple[float, float, float]:
     return float(np.percentile(us, 50)), float(np.percentile(us, 99)), float(us.max())
 
 
-
 def _baseline(s: SensorSample) -> float:
     return s.vx_mps * 2.0
 
 
 def time_steps(est: Estimator, samples: list[SensorSample], repeat: int, skip: int = 1000):
-    """Time ``est.step`` and a trivial baseline tick by tick, interleaved, ``repeat`` times; keep the run with
-    the lowest p99. Returns (step percentiles, baseline percentiles, step ns [T], ANN-tick mask [T], modes [T])
-    without the first ``skip`` warm-up ticks."""
+    """Time ``est.step`` and a trivial baseline tick by tick, interleaved, ``repeat`` times; keep
+    the run with the lowest p99. Returns (step percentiles, baseline percentiles, step ns [T],
+    ANN-tick mask [T], modes [T]) without the first ``skip`` warm-up ticks."""
     clock = time.perf_counter_ns
     best = None
     for _ in range(repeat):
@@ -80,6 +92,7 @@ def time_steps(est: Estimator, samples: list[SensorSample], repeat: int, skip: i
         if best is None or pe[1] < best[0][1]:
             best = (pe, pb, t_est[skip:], ann_ticks[skip:], modes[skip:])
     return best
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -106,8 +119,9 @@ def main() -> None:
     est = Estimator(p, model_path=model)
     samples = synthetic_samples(args.ticks, p, np.random.default_rng(0))
     clock = time.perf_counter_ns
-    # The 60k pre-built samples are long-lived objects; freeze them out of the cyclic GC so that a full
-    # collection over them does not land in the timings (a service keeps only a few samples alive).
+    # The 60k pre-built samples are long-lived objects; freeze them out of the cyclic GC so that a
+    # full collection over them does not land in the timings (a service keeps only a few samples
+    # alive).
     gc.collect()
     gc.freeze()
 
@@ -121,12 +135,20 @@ def main() -> None:
     pa = percentiles(np.array(t_ann[500:]))
     win = t_est[ann_ticks] / 1e3
     nowin = t_est[~ann_ticks] / 1e3
-    print(f"ticks: {len(t_est)} (best of {args.repeat} runs by p99), ANN ticks: {ann_ticks.sum()} "
-          f"({100 * ann_ticks.mean():.1f} %), braking-estimating ticks: "
-          f"{100 * np.mean(modes == Mode.BRAKE_ESTIMATING):.0f} %")
+    print(
+        f"ticks: {len(t_est)} (best of {args.repeat} runs by p99), ANN ticks: {ann_ticks.sum()} "
+        f"({100 * ann_ticks.mean():.1f} %), braking-estimating ticks: "
+        f"{100 * np.mean(modes == Mode.BRAKE_ESTIMATING):.0f} %"
+    )
     print(f"Estimator.step       p50 {pe[0]:7.2f} us   p99 {pe[1]:7.2f} us   max {pe[2]:8.1f} us")
-    print(f"  ticks without ANN  p50 {np.percentile(nowin, 50):7.2f} us   p99 {np.percentile(nowin, 99):7.2f} us")
-    print(f"  ticks with ANN     p50 {np.percentile(win, 50):7.2f} us   p99 {np.percentile(win, 99):7.2f} us")
+    print(
+        f"  ticks without ANN  p50 {np.percentile(nowin, 50):7.2f} us   p99 "
+        f"{np.percentile(nowin, 99):7.2f} us"
+    )
+    print(
+        f"  ticks with ANN     p50 {np.percentile(win, 50):7.2f} us   p99 "
+        f"{np.percentile(win, 99):7.2f} us"
+    )
     print(f"FrictionANN.run only p50 {pa[0]:7.2f} us   p99 {pa[1]:7.2f} us")
     print(f"baseline loop        p50 {pb[0]:7.2f} us   p99 {pb[1]:7.2f} us")
     print(f"ratio step/baseline  p50 {pe[0] / pb[0]:7.1f} x    p99 {pe[1] / pb[1]:7.1f} x")

@@ -1,16 +1,19 @@
-"""Which compiler for the estimation core: one per-tick filter (SlipFilter.update, the slip Kalman filter of every
-tick) built by each candidate from the same source, timed per call from Python as the tick calls it.
+"""Which compiler for the estimation core: one per-tick filter (SlipFilter.update, the slip Kalman
+filter of every tick) built by each candidate from the same source, timed per call from Python as
+the tick calls it.
 
     .venv/bin/python benchmarks/compilers.py
 
-Candidates (each only where it is installed: `pip install cython numba` for the two not in the project):
+Candidates (each only where it is installed: `pip install cython numba` for the two not in the
+project):
 * Python: the source as it is;
 * mypyc: the source as it is (its type annotations become C types), built into a temporary folder;
-* Cython: the source as it is, annotations taken as C types where Cython can (``annotation_typing``), built
-  into a temporary folder;
-* numba: the same arithmetic as an ``@njit`` function on numpy arrays (numba compiles functions, not classes),
-  with its import and first-call (compile) times, which a service start pays.
-Also the installed core (what ``brakesense --version`` names) for reference. Not part of the test suite.
+* Cython: the source as it is, annotations taken as C types where Cython can
+  (``annotation_typing``), built into a temporary folder;
+* numba: the same arithmetic as an ``@njit`` function on numpy arrays (numba compiles functions, not
+  classes), with its import and first-call (compile) times, which a service start pays.
+Also the installed core (what ``brakesense --version`` names) for reference. Not part of the test
+suite.
 """
 
 from __future__ import annotations
@@ -46,11 +49,13 @@ _TIMER = textwrap.dedent("""
 
 
 def _standalone(dst: Path) -> Path:
-    """The slip filter as a module of its own (its one import inlined), for a compiler to build alone."""
+    """The slip filter as a module of its own (its one import inlined), for a compiler to build
+    alone."""
     text = SOURCE.read_text().replace(
         "from brakesense.estimation.filters import ema_gain\n",
         "def ema_gain(step_s: float, tau_s: float) -> float:\n"
-        "    return 1.0 if not tau_s > 0 else min(1.0, step_s / tau_s)\n")
+        "    return 1.0 if not tau_s > 0 else min(1.0, step_s / tau_s)\n",
+    )
     path = dst / "slip_alone.py"
     path.write_text(text)
     return path
@@ -58,7 +63,9 @@ def _standalone(dst: Path) -> Path:
 
 def _time(path: Path, setup: str, env: dict | None = None) -> float:
     code = _TIMER.format(path=str(path), setup=setup, args=ARGS, calls=CALLS)
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
+    )
     if r.returncode != 0:
         raise RuntimeError(r.stderr.strip()[-400:])
     return float(r.stdout.strip().splitlines()[-1])
@@ -69,24 +76,34 @@ _NEW = "f = m.SlipFilter(0.001, 3e-4, 0.015, 6.0, 0.2); upd = f.update"
 
 def _mypyc(tmp: Path) -> float:
     src = _standalone(tmp)
-    subprocess.run([sys.executable, "-m", "mypyc", src.name], cwd=tmp, check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "mypyc", src.name], cwd=tmp, check=True, capture_output=True
+    )
     return _time(tmp, f"import slip_alone as m; assert m.__file__.endswith('.so'); {_NEW}")
 
 
 def _cython(tmp: Path) -> float:
     src = _standalone(tmp)
-    subprocess.run([sys.executable, "-m", "cython", "-3", "-X", "annotation_typing=True", src.name],
-                   cwd=tmp, check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "cython", "-3", "-X", "annotation_typing=True", src.name],
+        cwd=tmp,
+        check=True,
+        capture_output=True,
+    )
     import sysconfig
 
     inc = sysconfig.get_paths()["include"]
     so = tmp / f"slip_alone{sysconfig.get_config_var('EXT_SUFFIX')}"
-    subprocess.run(["cc", "-shared", "-fPIC", "-O2", f"-I{inc}", "slip_alone.c", "-o", str(so)], cwd=tmp,
-                   check=True, capture_output=True)
+    subprocess.run(
+        ["cc", "-shared", "-fPIC", "-O2", f"-I{inc}", "slip_alone.c", "-o", str(so)],
+        cwd=tmp,
+        check=True,
+        capture_output=True,
+    )
     return _time(tmp, f"import slip_alone as m; assert m.__file__.endswith('.so'); {_NEW}")
 
 
-_NUMBA = textwrap.dedent('''
+_NUMBA = textwrap.dedent("""
     import numpy as np
     from numba import njit
 
@@ -120,7 +137,7 @@ _NUMBA = textwrap.dedent('''
                     p -= g * p
             pv[i] = p
             last[i] = ag
-''')
+""")
 
 
 def _numba(tmp: Path) -> tuple[float, float, float]:
@@ -132,16 +149,19 @@ def _numba(tmp: Path) -> tuple[float, float, float]:
         import numpy as np, slip_numba
         st = (np.full(4, np.nan), np.zeros(4), np.full(4, np.inf))
         t = time.perf_counter()
-        slip_numba.update(*st, np.zeros(4), np.zeros(4), np.full(4, 20.0), np.zeros(4, bool), 3e-7, 2.25e-4,
-                          1 / 36, 0.05, 5e-4, 0.2)
+        inputs = (np.zeros(4), np.zeros(4), np.full(4, 20.0), np.zeros(4, bool))
+        slip_numba.update(*st, *inputs, 3e-7, 2.25e-4, 1 / 36, 0.05, 5e-4, 0.2)
         print(t_import, time.perf_counter() - t)
     """)
-    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=600, check=True)
+    r = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, timeout=600, check=True
+    )
     t_import, t_first = map(float, r.stdout.split())
-    setup = ("import numpy as np, slip_numba as m\n"
-             "st = (np.full(4, np.nan), np.zeros(4), np.full(4, np.inf))\n"
-             "upd = lambda s, a, v, lo: m.update(*st, np.asarray(s), np.asarray(a), np.asarray(v), np.asarray(lo), "
-             "3e-7, 2.25e-4, 1 / 36, 0.05, 5e-4, 0.2)")
+    setup = (
+        "import numpy as np, slip_numba as m\nst = (np.full(4, np.nan), np.zeros(4), np.full(4, "
+        "np.inf))\nupd = lambda s, a, v, lo: m.update(*st, np.asarray(s), np.asarray(a), "
+        "np.asarray(v), np.asarray(lo), 3e-7, 2.25e-4, 1 / 36, 0.05, 5e-4, 0.2)"
+    )
     return _time(tmp, setup), t_import, t_first
 
 
@@ -152,7 +172,10 @@ def main() -> None:
     from brakesense._core_build import core_kind
 
     rows.append((f"installed core ({core_kind()})", _time(ROOT, setup), "what the service runs"))
-    for name, module, fn in (("mypyc", "mypyc", _mypyc), ("Cython, annotations as C types", "Cython", _cython)):
+    for name, module, fn in (
+        ("mypyc", "mypyc", _mypyc),
+        ("Cython, annotations as C types", "Cython", _cython),
+    ):
         if importlib.util.find_spec(module) is None:
             rows.append((name, float("nan"), f"not installed (pip install {module.lower()})"))
             continue
@@ -166,15 +189,27 @@ def main() -> None:
     else:
         with tempfile.TemporaryDirectory() as td:
             ns, t_import, t_first = _numba(Path(td))
-            rows.append(("numba @njit (array rewrite)", ns, f"import {t_import:.2f} s, first call (compile) "
-                                                            f"{t_first:.2f} s"))
+            rows.append(
+                (
+                    "numba @njit (array rewrite)",
+                    ns,
+                    f"import {t_import:.2f} s, first call (compile) {t_first:.2f} s",
+                )
+            )
     base = rows[0][1]
-    print(f"SlipFilter.update, one call from Python, best of 5 x {CALLS} calls ({shutil.which('cc') or 'no cc'}):")
+    print(
+        f"SlipFilter.update, one call from Python, best of 5 x {CALLS} calls "
+        f"({shutil.which('cc') or 'no cc'}):"
+    )
     print()
     print("| build | ns per call | x Python | note |")
     print("|---|---:|---:|---|")
     for name, ns, note in rows:
-        print(f"| {name} | {ns:.0f} | {base / ns:.2f}x | {note} |" if ns == ns else f"| {name} | - | - | {note} |")
+        print(
+            f"| {name} | {ns:.0f} | {base / ns:.2f}x | {note} |"
+            if ns == ns
+            else f"| {name} | - | - | {note} |"
+        )
 
 
 if __name__ == "__main__":

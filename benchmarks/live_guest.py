@@ -1,14 +1,17 @@
-"""Live on a slow CPU: `serve --record` on real SocketCAN in the QEMU guest, fed a Fig. 13 log by canplayer at real
-time, once with the compiled estimation core and once with its Python source, alternately.
+"""Live on a slow CPU: `serve --record` on real SocketCAN in the QEMU guest, fed a Fig. 13 log by
+canplayer at real time, once with the compiled estimation core and once with its Python source,
+alternately.
 
-    .venv/bin/brakesense simulate fig13_mu_transition_1800kg --out out/fig13.log      # on the host (out/: ignored)
-    bash tools/vcan-vm.sh .venv/bin/python benchmarks/live_guest.py out/fig13.log    # in the guest (~6 min)
+    .venv/bin/brakesense simulate fig13_mu_transition_1800kg --out out/fig13.log      # on the host
+    (out/: ignored) bash tools/vcan-vm.sh .venv/bin/python benchmarks/live_guest.py out/fig13.log
+    # in the guest (~6 min)
 
-The guest is software-emulated (roughly an ECU-class core or slower; tools/vcan-vm.sh). Per run it prints the
-service's own end-of-run figures from its recording's last diagnostics record: frames received against frames
-played, kernel drops, ticks late beyond 10 ms, the largest lag behind the bus, ticks whose records were shed,
-and the data-time lag at the end (last frame's data time against the last tick). Targets (issue #17): lag at the
-end <= 100 ms, 0 kernel drops, 0 late ticks beyond 10 ms. Not part of the test suite.
+The guest is software-emulated (roughly an ECU-class core or slower; tools/vcan-vm.sh). Per run it
+prints the service's own end-of-run figures from its recording's last diagnostics record: frames
+received against frames played, kernel drops, ticks late beyond 10 ms, the largest lag behind the
+bus, ticks whose records were shed, and the data-time lag at the end (last frame's data time against
+the last tick). Targets (issue #17): lag at the end <= 100 ms, 0 kernel drops, 0 late ticks beyond
+10 ms. Not part of the test suite.
 """
 
 from __future__ import annotations
@@ -33,10 +36,20 @@ def _run(log: Path, pure: bool, work: Path, record: bool = True) -> dict:
     if pure:
         env["BRAKESENSE_PURE_PYTHON"] = "1"
     err = (work / f"{rec.name}.log").open("w")
-    args = [*CLI, "serve", "-i", "socketcan", "-c", "vcan0", *(["--record", str(rec)] if record else [])]
+    args = [
+        *CLI,
+        "serve",
+        "-i",
+        "socketcan",
+        "-c",
+        "vcan0",
+        *(["--record", str(rec)] if record else []),
+    ]
     svc = subprocess.Popen(args, env=env, stdout=err, stderr=subprocess.STDOUT, cwd=ROOT)
     t0 = time.monotonic()
-    while "receiving" not in (work / f"{rec.name}.log").read_text():  # its start line (after READY's work)
+    while (
+        "receiving" not in (work / f"{rec.name}.log").read_text()
+    ):  # its start line (after READY's work)
         if svc.poll() is not None or time.monotonic() - t0 > 600:
             raise RuntimeError((work / f"{rec.name}.log").read_text()[-2000:])
         time.sleep(0.5)
@@ -51,8 +64,13 @@ def _run(log: Path, pure: bool, work: Path, record: bool = True) -> dict:
     err.close()
     text = (work / f"{rec.name}.log").read_text()
     kind = text.split("estimation core: ", 1)[1].split()[0] if "estimation core: " in text else "?"
-    out = {"core": kind, "record": record, "ready_s": round(ready_s, 1), "play_s": round(play_s, 1),
-           "played": played}
+    out = {
+        "core": kind,
+        "record": record,
+        "ready_s": round(ready_s, 1),
+        "play_s": round(play_s, 1),
+        "played": played,
+    }
     if record:
         out.update(_figures(rec))
     else:  # no recording: the service's last status line says what it received
@@ -67,7 +85,9 @@ def _figures(rec: Path) -> dict:
     files = sorted(rec.glob("*.mcap"))
     diag, last_rx, last_tick = None, None, None
     for f in files:
-        for topic, _t, d in iter_messages(f, {"/brakesense/diagnostics", "/can/rx", "/brakesense/estimate"}):
+        for topic, _t, d in iter_messages(
+            f, {"/brakesense/diagnostics", "/can/rx", "/brakesense/estimate"}
+        ):
             if topic == "/brakesense/diagnostics":
                 diag = d
             elif topic == "/can/rx":
@@ -77,9 +97,14 @@ def _figures(rec: Path) -> dict:
     out: dict = {"recordings": len(files)}
     if diag is not None:
         hist = diag.get("lag_hist") or [0] * 8
-        out.update(received=diag.get("frames"), kernel_drops=diag.get("kernel_drops"),
-                   late_ticks_over_10ms=sum(hist[5:]), lag_max_ms=round((diag.get("lag_max_us") or 0) / 1000, 1),
-                   shed_ticks=diag.get("shed_ticks"), late_ticks=diag.get("late_ticks"))
+        out.update(
+            received=diag.get("frames"),
+            kernel_drops=diag.get("kernel_drops"),
+            late_ticks_over_10ms=sum(hist[5:]),
+            lag_max_ms=round((diag.get("lag_max_us") or 0) / 1000, 1),
+            shed_ticks=diag.get("shed_ticks"),
+            late_ticks=diag.get("late_ticks"),
+        )
     if last_rx is not None and last_tick is not None:
         out["end_lag_ms"] = round((last_rx - last_tick) / 1000, 1)
     return out
@@ -95,8 +120,18 @@ def main() -> None:
             results.append(_run(log, pure, Path(td), record))
             print(json.dumps(results[-1]), flush=True)
     print()
-    keys = ("core", "record", "ready_s", "played", "received", "kernel_drops", "late_ticks_over_10ms", "lag_max_ms",
-            "end_lag_ms", "shed_ticks")
+    keys = (
+        "core",
+        "record",
+        "ready_s",
+        "played",
+        "received",
+        "kernel_drops",
+        "late_ticks_over_10ms",
+        "lag_max_ms",
+        "end_lag_ms",
+        "shed_ticks",
+    )
     print("| " + " | ".join(keys) + " |")
     print("|" + "---|" * len(keys))
     for r in results:

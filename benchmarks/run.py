@@ -1,12 +1,16 @@
-"""brakesense benchmark suite: every figure next to a baseline measured in the same run, written to RESULTS.md.
+"""brakesense benchmark suite: every figure next to a baseline measured in the same run, written to
+RESULTS.md.
 
-    .venv/bin/python benchmarks/run.py [--quick] [--only decode,estimator,replay,recording,live,startup,fleet]
+    .venv/bin/python benchmarks/run.py [--quick] [--only
+    decode,estimator,replay,recording,live,startup,fleet]
 
-Figures (issue 7): decode (service codec vs cantools), estimation step (p50/p99 per tick, allocation per tick),
-replay (data seconds per wall second, candump and MCAP, of a log at the DBC cycle times and of a full-traffic log,
-each vs python-can LogReader + cantools on the same file), recording (MCAP throughput), live loop on a python-can virtual bus (tick lateness, frames lost, CPU, RSS; with/without a
-competing CPU load and SCHED_FIFO), start-up (``brakesense serve`` to READY), fleet (the same logs on 1 and 2 Ray workers). Not part of the test suite.
-The machines are noisy and shared: only the ratios against the same-run baselines are meaningful.
+Figures (issue 7): decode (service codec vs cantools), estimation step (p50/p99 per tick, allocation
+per tick), replay (data seconds per wall second, candump and MCAP, of a log at the DBC cycle times
+and of a full-traffic log, each vs python-can LogReader + cantools on the same file), recording
+(MCAP throughput), live loop on a python-can virtual bus (tick lateness, frames lost, CPU, RSS;
+with/without a competing CPU load and SCHED_FIFO), start-up (``brakesense serve`` to READY), fleet
+(the same logs on 1 and 2 Ray workers). Not part of the test suite. The machines are noisy and
+shared: only the ratios against the same-run baselines are meaningful.
 """
 
 from __future__ import annotations
@@ -61,7 +65,10 @@ def profile_text(fn, top: int = 14) -> str:
 
 
 def missed(title: str, why: str, prof: str | None) -> None:
-    MISSED.append(f"### {title}\n\n{why}\n" + (f"\ncProfile, top entries by own time:\n\n```\n{prof}\n```\n" if prof else ""))
+    MISSED.append(
+        f"### {title}\n\n{why}\n"
+        + (f"\ncProfile, top entries by own time:\n\n```\n{prof}\n```\n" if prof else "")
+    )
 
 
 def machine() -> dict:
@@ -73,11 +80,17 @@ def machine() -> dict:
                 break
     except OSError:
         pass
-    return {"nproc": os.cpu_count(), "cpu": model, "python": platform.python_version(),
-            "load": " ".join(f"{x:.2f}" for x in os.getloadavg()), "kernel": platform.release()}
+    return {
+        "nproc": os.cpu_count(),
+        "cpu": model,
+        "python": platform.python_version(),
+        "load": " ".join(f"{x:.2f}" for x in os.getloadavg()),
+        "kernel": platform.release(),
+    }
 
 
-# --- data -----------------------------------------------------------------------------------------------
+# --- data
+# -----------------------------------------------------------------------------------------------
 class Data:
     def __init__(self) -> None:
         from brakesense.service.codec import load_dbc
@@ -91,13 +104,17 @@ class Data:
         self.results = simulate(load_scenario(SCENARIO))
         self.result = self.results[0]
         self.run_s = float(self.result.t_s[-1])
-        print(f"(simulated {SCENARIO}: {len(self.results)} run(s), {self.run_s:.1f} s, "
-              f"{time.perf_counter() - t0:.1f} s wall)", flush=True)
+        print(
+            f"(simulated {SCENARIO}: {len(self.results)} run(s), {self.run_s:.1f} s, "
+            f"{time.perf_counter() - t0:.1f} s wall)",
+            flush=True,
+        )
         self._frames = {}
 
     def frames(self, copies: int = 1, cycles_ms: dict | None = None, keep: bool = True):
-        """Sensor frames of ``copies`` time-shifted copies of the run, back to back (no gap: continuous data).
-        ``keep=False``: not cached (replay's long logs, which would otherwise stay in the live loop's RSS)."""
+        """Sensor frames of ``copies`` time-shifted copies of the run, back to back (no gap:
+        continuous data). ``keep=False``: not cached (replay's long logs, which would otherwise stay
+        in the live loop's RSS)."""
         from brakesense.sim.traffic import sensor_frames
 
         key = (copies, tuple(sorted((cycles_ms or {}).items())))
@@ -105,7 +122,9 @@ class Data:
             return self._frames[key]
         fr = []
         for k in range(copies):
-            fr += sensor_frames(self.result, self.cfg, cycles_ms=cycles_ms, t0_s=k * (self.run_s + 0.001))
+            fr += sensor_frames(
+                self.result, self.cfg, cycles_ms=cycles_ms, t0_s=k * (self.run_s + 0.001)
+            )
         if keep:
             self._frames[key] = fr
         return fr
@@ -114,7 +133,8 @@ class Data:
         return sorted({spec.message for spec in self.cfg.inputs.values()})
 
 
-# --- 1. decode ------------------------------------------------------------------------------------------
+# --- 1. decode
+# ------------------------------------------------------------------------------------------
 def bench_decode(d: Data, quick: bool) -> None:
     from brakesense.service.codec import FrameDecoder
 
@@ -155,8 +175,10 @@ def bench_decode(d: Data, quick: bool) -> None:
     ratio = fs / fr
     out("## 1. Decode")
     out()
-    out(f"{len(data)} sensor frames of one simulated {SCENARIO} run ({d.run_s:.0f} s, 6 messages at their DBC "
-        f"cycle times), all signals of each message, best of {reps}.")
+    out(
+        f"{len(data)} sensor frames of one simulated {SCENARIO} run ({d.run_s:.0f} s, 6 messages "
+        f"at their DBC cycle times), all signals of each message, best of {reps}."
+    )
     out()
     out("| decoder | frames/s |")
     out("|---|---:|")
@@ -164,13 +186,17 @@ def bench_decode(d: Data, quick: bool) -> None:
     out(f"| baseline: cantools `Database.decode_message` | {fr:,.0f} |")
     out(f"| **ratio** | **{ratio:.1f}x** (target >= 3x: {'met' if ratio >= 3 else 'NOT met'}) |")
     out()
-    out(f"Values equal to cantools (`decode_choices=False`) on {len(data) - bad}/{len(data)} frames.")
+    out(
+        f"Values equal to cantools (`decode_choices=False`) on {len(data) - bad}/{len(data)} "
+        "frames."
+    )
     out()
     if ratio < 3:
         missed("Decode below 3x cantools", f"ratio {ratio:.1f}x", profile_text(svc))
 
 
-# --- 2. estimation step ---------------------------------------------------------------------------------
+# --- 2. estimation step
+# ---------------------------------------------------------------------------------
 def bench_estimator(d: Data, quick: bool) -> None:
     import bench_estimator as be
 
@@ -194,21 +220,22 @@ def bench_estimator(d: Data, quick: bool) -> None:
 
     pe, pb, t_ns, ann, _modes = be.time_steps(est, samples, 2 if quick else 3)
     te_us = t_ns / 1e3
-    # allocation per tick: tracemalloc peak above the level before the step (transient bytes), and the
-    # net change of live blocks over the run (sys.getallocatedblocks), on a separate pass (tracemalloc is slow)
+    # allocation per tick: tracemalloc peak above the level before the step (transient bytes), and
+    # the net change of live blocks over the run (sys.getallocatedblocks), on a separate pass
+    # (tracemalloc is slow)
     est.reset()
     n_alloc = min(ticks, 5000)
     for s in samples[:500]:
         est.step(s)
     gc.collect()
     blocks0 = sys.getallocatedblocks()
-    for s in samples[500:500 + n_alloc]:
+    for s in samples[500 : 500 + n_alloc]:
         est.step(s)
     gc.collect()
     blocks_net = (sys.getallocatedblocks() - blocks0) / n_alloc
     tracemalloc.start()
     transient = []
-    for s in samples[500 + n_alloc:500 + 2 * n_alloc] or samples[:n_alloc]:
+    for s in samples[500 + n_alloc : 500 + 2 * n_alloc] or samples[:n_alloc]:
         cur0, _ = tracemalloc.get_traced_memory()
         tracemalloc.reset_peak()
         est.step(s)
@@ -219,9 +246,11 @@ def bench_estimator(d: Data, quick: bool) -> None:
     tr = np.array(transient)
     out("## 2. Estimation step")
     out()
-    out(f"`Estimator.step` (4 wheels, shipped ONNX friction ANN, every 20 ms window during braking) on "
-        f"{ticks} synthetic 1 kHz ticks (benchmarks/bench_estimator.py's drive), best of runs by p99, "
-        f"{100 * ann.mean():.1f} % of ticks run the ANN.")
+    out(
+        "`Estimator.step` (4 wheels, shipped ONNX friction ANN, every 20 ms window during "
+        f"braking) on {ticks} synthetic 1 kHz ticks (benchmarks/bench_estimator.py's drive), best "
+        f"of runs by p99, {100 * ann.mean():.1f} % of ticks run the ANN."
+    )
     out()
     out("| | p50 us | p99 us | max us |")
     out("|---|---:|---:|---:|")
@@ -233,20 +262,30 @@ def bench_estimator(d: Data, quick: bool) -> None:
     out()
     _compiled_vs_python(ticks, quick)
     wa, na = te_us[ann], te_us[~ann]
-    split = (f"Split: ticks without ANN p50 {np.percentile(na, 50):.1f} / p99 {np.percentile(na, 99):.1f} us; "
-             f"ticks with ANN ({ann.sum()}) p50 {np.percentile(wa, 50):.1f} / p99 {np.percentile(wa, 99):.1f} us; "
-             f"ticks above 50 us: {np.mean(te_us > 50) * 100:.2f} % ({np.sum((te_us > 50) & ann)} of them ANN ticks).")
+    split = (
+        f"Split: ticks without ANN p50 {np.percentile(na, 50):.1f} / p99 "
+        f"{np.percentile(na, 99):.1f} us; "
+        f"ticks with ANN ({ann.sum()}) p50 {np.percentile(wa, 50):.1f} / p99 "
+        f"{np.percentile(wa, 99):.1f} us; "
+        f"ticks above 50 us: {np.mean(te_us > 50) * 100:.2f} % ({np.sum((te_us > 50) & ann)} of "
+        "them ANN ticks)."
+    )
     out(split)
     out()
-    out(f"Allocation per tick (tracemalloc, {len(tr)} ticks): transient peak mean {tr.mean():.0f} B, p99 "
-        f"{np.percentile(tr, 99):.0f} B, max {tr.max()} B; net live blocks "
-        f"{blocks_net:+.3f} per tick over {n_alloc} ticks (sys.getallocatedblocks, ~0 = no leak).")
+    out(
+        f"Allocation per tick (tracemalloc, {len(tr)} ticks): transient peak mean {tr.mean():.0f} "
+        f"B, p99 {np.percentile(tr, 99):.0f} B, max {tr.max()} B; net live blocks "
+        f"{blocks_net:+.3f} per tick over {n_alloc} ticks (sys.getallocatedblocks, ~0 = no leak)."
+    )
     out()
     if pe[1] > 50:
-        missed("Estimation step p99 above 50 us", f"p99 {pe[1]:.1f} us. {split} On a loaded 2-CPU machine "
-               f"the tail also holds preemptions (max {pe[2]:.0f} us vs the trivial baseline's max "
-               f"{pb[2]:.0f} us).",
-               profile_text(lambda: [est.step(s) for s in samples[:5000]]))
+        missed(
+            "Estimation step p99 above 50 us",
+            f"p99 {pe[1]:.1f} us. {split} On a loaded 2-CPU machine "
+            f"the tail also holds preemptions (max {pe[2]:.0f} us vs the trivial baseline's max "
+            f"{pb[2]:.0f} us).",
+            profile_text(lambda: [est.step(s) for s in samples[:5000]]),
+        )
     if tmp is not None:
         tmp.cleanup()
 
@@ -265,14 +304,17 @@ samples = be.synthetic_samples({ticks}, p, np.random.default_rng(0))
 gc.collect(); gc.freeze()
 pe, _pb, t_ns, ann, _ = be.time_steps(est, samples, {repeat})
 t = t_ns / 1e3
+no_ann = t[~ann]
 print(json.dumps({{"kind": core_kind(), "p50": pe[0], "p99": pe[1], "mean": float(t.mean()),
-                  "p99_no_ann": float(np.percentile(t[~ann], 99)), "mean_no_ann": float(t[~ann].mean())}}))
+                  "p99_no_ann": float(np.percentile(no_ann, 99)),
+                  "mean_no_ann": float(no_ann.mean())}}))
 """
 
 
 def _compiled_vs_python(ticks: int, quick: bool) -> None:
-    """The same ticks through the compiled core and through its Python source (BRAKESENSE_PURE_PYTHON=1), each
-    in a fresh process, alternately (the machine's load then weighs on both alike)."""
+    """The same ticks through the compiled core and through its Python source
+    (BRAKESENSE_PURE_PYTHON=1), each in a fresh process, alternately (the machine's load then weighs
+    on both alike)."""
     runs: dict[str, list[dict]] = {"compiled": [], "python": []}
     code = _CORE_TIMING.format(bench=str(HERE), ticks=ticks, repeat=2 if quick else 3)
     for _ in range(1 if quick else 2):
@@ -280,47 +322,69 @@ def _compiled_vs_python(ticks: int, quick: bool) -> None:
             env = {k: v for k, v in os.environ.items() if k != "BRAKESENSE_PURE_PYTHON"}
             if pure:
                 env["BRAKESENSE_PURE_PYTHON"] = "1"
-            r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
+            r = subprocess.run(
+                [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900
+            )
             if r.returncode != 0:
                 out(f"(compiled vs Python: the run failed: {r.stderr.strip()[-300:]})")
                 return
             d = json.loads(r.stdout.strip().splitlines()[-1])
             runs[d["kind"] if d["kind"] in runs else ("python" if pure else "compiled")].append(d)
     if not runs["compiled"] or not runs["python"] or runs["compiled"][0]["kind"] != "compiled":
-        out("Compiled core: **not built on this machine** (no C compiler at install, or BRAKESENSE_PURE_PYTHON "
-            "set): only the Python figures above.")
+        out(
+            "Compiled core: **not built on this machine** (no C compiler at install, or "
+            "BRAKESENSE_PURE_PYTHON set): only the Python figures above."
+        )
         out()
         return
     best = {k: min(v, key=lambda d: d["p99"]) for k, v in runs.items()}
-    out("Compiled core (mypyc, from the same typed sources; `brakesense --version` says which runs) against its Python "
-        "source run alone (`BRAKESENSE_PURE_PYTHON=1`), same ticks, fresh processes, alternately, best by p99:")
+    out(
+        "Compiled core (mypyc, from the same typed sources; `brakesense --version` says which "
+        "runs) against its Python source run alone (`BRAKESENSE_PURE_PYTHON=1`), same ticks, "
+        "fresh processes, alternately, best by p99:"
+    )
     out()
     out("| core | p50 us | p99 us | mean us | ticks without ANN: p99 us | mean us |")
     out("|---|---:|---:|---:|---:|---:|")
     for k in ("compiled", "python"):
         d = best[k]
-        out(f"| {k} | {d['p50']:.2f} | {d['p99']:.2f} | {d['mean']:.2f} | {d['p99_no_ann']:.2f} | "
-            f"{d['mean_no_ann']:.2f} |")
+        out(
+            f"| {k} | {d['p50']:.2f} | {d['p99']:.2f} | {d['mean']:.2f} | {d['p99_no_ann']:.2f} | "
+            f"{d['mean_no_ann']:.2f} |"
+        )
     c, py = best["compiled"], best["python"]
-    out(f"| ratio python / compiled | {py['p50'] / c['p50']:.2f}x | {py['p99'] / c['p99']:.2f}x | "
+    out(
+        f"| ratio python / compiled | {py['p50'] / c['p50']:.2f}x | {py['p99'] / c['p99']:.2f}x | "
         f"{py['mean'] / c['mean']:.2f}x | {py['p99_no_ann'] / c['p99_no_ann']:.2f}x | "
-        f"{py['mean_no_ann'] / c['mean_no_ann']:.2f}x |")
+        f"{py['mean_no_ann'] / c['mean_no_ann']:.2f}x |"
+    )
     out()
-    targets = [("ticks without ANN p99 <= 5 us", c["p99_no_ann"] <= 5), ("all ticks p99 <= 20 us", c["p99"] <= 20),
-               ("mean <= 4 us", c["mean"] <= 4)]
-    out("Issue 17 targets (compiled): " + "; ".join(f"{t}: **{'met' if ok else 'NOT met'}**" for t, ok in targets)
-        + ".")
+    targets = [
+        ("ticks without ANN p99 <= 5 us", c["p99_no_ann"] <= 5),
+        ("all ticks p99 <= 20 us", c["p99"] <= 20),
+        ("mean <= 4 us", c["mean"] <= 4),
+    ]
+    out(
+        "Issue 17 targets (compiled): "
+        + "; ".join(f"{t}: **{'met' if ok else 'NOT met'}**" for t, ok in targets)
+        + "."
+    )
     out()
     if not all(ok for _t, ok in targets):
-        missed("Compiled estimation step above the issue-17 targets",
-               f"compiled p99 {c['p99']:.1f} us (without ANN {c['p99_no_ann']:.1f} us), mean {c['mean']:.1f} us: "
-               "mypyc compiles the typed sources as they are: native classes and C doubles, but the four "
-               "wheels are Python lists, numpy arrays stay Python objects (the Estimate's eight per-wheel "
-               "arrays are written each tick), the friction module and the ANN call stay Python, and the "
-               "tick's ~40 calls between modules go through Python's calling convention", None)
+        missed(
+            "Compiled estimation step above the issue-17 targets",
+            f"compiled p99 {c['p99']:.1f} us (without ANN {c['p99_no_ann']:.1f} us), mean "
+            f"{c['mean']:.1f} us: mypyc compiles the typed sources as they are: native classes and "
+            "C doubles, but the four wheels are Python lists, numpy arrays stay Python objects "
+            "(the Estimate's eight per-wheel arrays are written each tick), the friction module "
+            "and the ANN call stay Python, and the tick's ~40 calls between modules go through "
+            "Python's calling convention",
+            None,
+        )
 
 
-# --- 3. replay ------------------------------------------------------------------------------------------
+# --- 3. replay
+# ------------------------------------------------------------------------------------------
 def _write_logs(frames: list, tmp: Path, name: str) -> tuple[Path, Path]:
     """The frames as a candump -L log and as an MCAP (as ``brakesense simulate`` writes them)."""
     from brakesense.service.frames import candump_line
@@ -347,7 +411,8 @@ def _baseline_candump(db, log: Path) -> int:
 
 
 def _baseline_mcap(db, mcap: Path) -> int:
-    """mcap's reader + json.loads + cantools decode of every frame (python-can has no MCAP reader)."""
+    """mcap's reader + json.loads + cantools decode of every frame (python-can has no MCAP
+    reader)."""
     from mcap.reader import make_reader
 
     n = 0
@@ -366,8 +431,8 @@ def _timed(fn) -> tuple[float, object]:
 
 
 class _StepTimer:
-    """Delegates to the real estimator and sums the wall time of its steps: the part of a replay that is the
-    1 kHz estimator itself, which nothing outside it can make faster."""
+    """Delegates to the real estimator and sums the wall time of its steps: the part of a replay
+    that is the 1 kHz estimator itself, which nothing outside it can make faster."""
 
     def __init__(self, est) -> None:
         self.__dict__["_est"] = est
@@ -387,7 +452,8 @@ class _StepTimer:
 
 
 def _estimator_seconds(path: Path, tmp: Path) -> tuple[float, int]:
-    """(seconds inside ``Estimator.step``, ticks) of one replay_file run of ``path`` (mcap=False)."""
+    """(seconds inside ``Estimator.step``, ticks) of one replay_file run of ``path``
+    (mcap=False)."""
     import brakesense.service.core as core
     from brakesense.replay.job import ReplayOptions, replay_file
 
@@ -398,9 +464,13 @@ def _estimator_seconds(path: Path, tmp: Path) -> tuple[float, int]:
         timers.append(_StepTimer(real(*args, **kwargs)))
         return timers[-1]
 
-    core.build_estimator = timed_estimator  # replay_file builds its core, and so its estimator, itself
+    core.build_estimator = (
+        timed_estimator  # replay_file builds its core, and so its estimator, itself
+    )
     try:
-        s = replay_file(str(path), ReplayOptions(out_dir=str(tmp / "steptimer"), mcap=False, csv=False))
+        s = replay_file(
+            str(path), ReplayOptions(out_dir=str(tmp / "steptimer"), mcap=False, csv=False)
+        )
     finally:
         core.build_estimator = real
     return timers[0].ns * 1e-9, s.diagnostics["ticks"]
@@ -415,19 +485,46 @@ def _replay_case(d: Data, tmp: Path, name: str, frames: list) -> dict:
     rows = []
     for fmt, path, base in (("candump", log, _baseline_candump), ("MCAP", mcap, _baseline_mcap)):
         tb, nb = _timed(lambda: base(d.db, path))
-        t1, s1 = _timed(lambda: replay_file(str(path), ReplayOptions(out_dir=str(tmp / f"o1{name}{fmt}"), mcap=False,
-                                                                     csv=False)))
-        t2, s2 = _timed(lambda: replay_file(str(path), ReplayOptions(out_dir=str(tmp / f"o2{name}{fmt}"), mcap=True,
-                                                                     csv=False)))
-        rows.append({"fmt": fmt, "path": path, "base": data_s / tb, "r1": data_s / t1, "r2": data_s / t2,
-                     "q1": tb / t1, "q2": tb / t2, "n": s1.frames_in, "nb": nb, "size": path.stat().st_size})
+        t1, s1 = _timed(
+            lambda: replay_file(
+                str(path), ReplayOptions(out_dir=str(tmp / f"o1{name}{fmt}"), mcap=False, csv=False)
+            )
+        )
+        t2, s2 = _timed(
+            lambda: replay_file(
+                str(path), ReplayOptions(out_dir=str(tmp / f"o2{name}{fmt}"), mcap=True, csv=False)
+            )
+        )
+        rows.append(
+            {
+                "fmt": fmt,
+                "path": path,
+                "base": data_s / tb,
+                "r1": data_s / t1,
+                "r2": data_s / t2,
+                "q1": tb / t1,
+                "q2": tb / t2,
+                "n": s1.frames_in,
+                "nb": nb,
+                "size": path.stat().st_size,
+            }
+        )
     est_s, ticks = _estimator_seconds(log, tmp)
-    return {"name": name, "frames": frames, "data_s": data_s, "fps": len(frames) / data_s, "rows": rows,
-            "est_s": est_s, "ticks": ticks, "floor": data_s / est_s}
+    return {
+        "name": name,
+        "frames": frames,
+        "data_s": data_s,
+        "fps": len(frames) / data_s,
+        "rows": rows,
+        "est_s": est_s,
+        "ticks": ticks,
+        "floor": data_s / est_s,
+    }
 
 
 def _mcap_cost_us(case: dict) -> float:
-    """What writing the output MCAP adds to the candump replay of a log, in us per estimator tick."""
+    """What writing the output MCAP adds to the candump replay of a log, in us per estimator
+    tick."""
     r = next(r for r in case["rows"] if r["fmt"] == "candump")
     return (case["data_s"] / r["r2"] - case["data_s"] / r["r1"]) / case["ticks"] * 1e6
 
@@ -436,83 +533,131 @@ def bench_replay(d: Data, quick: bool, tmp: Path) -> None:
     from brakesense.replay.job import ReplayOptions, replay_file
 
     copies = max(1, round((120 if quick else 600) / d.run_s))
-    full_s = 30 if quick else 120  # full traffic has 11x the frames per second of data: a shorter log
-    cyc = {m: 1 for m in d.input_messages()}  # every sensor frame every 1 ms: section 5's live traffic
+    full_s = (
+        30 if quick else 120
+    )  # full traffic has 11x the frames per second of data: a shorter log
+    cyc = {
+        m: 1 for m in d.input_messages()
+    }  # every sensor frame every 1 ms: section 5's live traffic
     full = d.frames(max(1, math.ceil(full_s / d.run_s)), cyc, keep=False)
     full = [f for f in full if f.t_us - full[0].t_us <= full_s * 1e6]
-    cases = [_replay_case(d, tmp, "cycle", d.frames(copies, keep=False)), _replay_case(d, tmp, "full", full)]
+    cases = [
+        _replay_case(d, tmp, "cycle", d.frames(copies, keep=False)),
+        _replay_case(d, tmp, "full", full),
+    ]
     ticks_per_s = 1000 // d.cfg.tick_ms
     out("## 3. Replay")
     out()
     dbc, fl = cases
-    out(f"Two logs: (a) {copies} back-to-back copies of {SCENARIO} with the sensor messages at their DBC cycle "
-        f"times (10 ms, suspension 20 ms): {dbc['data_s']:.0f} s of data, {len(dbc['frames'])} frames "
-        f"({dbc['fps']:.0f} frames/s of data); (b) full traffic, every sensor message every 1 ms as in section 5's "
-        f"live loop: {fl['data_s']:.0f} s of data, {len(fl['frames'])} frames ({fl['fps']:.0f} frames/s). Each as a "
-        f"candump -L log and as an MCAP. Wall time includes opening, estimation of every 1 ms tick, output frames "
-        f"and the summary (`replay_file`). Data seconds per wall second (x real time), every baseline measured "
-        f"in this run on the same file:")
+    out(
+        f"Two logs: (a) {copies} back-to-back copies of {SCENARIO} with the sensor messages at "
+        f"their DBC cycle times (10 ms, suspension 20 ms): {dbc['data_s']:.0f} s of data, "
+        f"{len(dbc['frames'])} frames ({dbc['fps']:.0f} frames/s of data); (b) full traffic, every "
+        f"sensor message every 1 ms as in section 5's live loop: {fl['data_s']:.0f} s of data, "
+        f"{len(fl['frames'])} frames ({fl['fps']:.0f} frames/s). Each as a candump -L log and as "
+        "an MCAP. Wall time includes opening, estimation of every 1 ms tick, output frames and "
+        "the summary (`replay_file`). Data seconds per wall second (x real time), every baseline "
+        "measured in this run on the same file:"
+    )
     out()
-    out("| log | input | size MB | baseline: read + cantools decode | replay_file mcap=False | replay_file mcap=True | "
-        "ratio mcap=False / baseline | ratio mcap=True / baseline |")
+    out(
+        "| log | input | size MB | baseline: read + cantools decode | replay_file mcap=False | "
+        "replay_file mcap=True | ratio mcap=False / baseline | ratio mcap=True / baseline |"
+    )
     out("|---|---|---:|---:|---:|---:|---:|---:|")
     for c in cases:
         label = f"({'a' if c is dbc else 'b'}) {c['fps']:.0f} frames/s"
         for r in c["rows"]:
-            out(f"| {label} | {r['fmt']} | {r['size'] / 1e6:.1f} | {r['base']:.0f}x | {r['r1']:.0f}x | "
-                f"{r['r2']:.1f}x | {r['q1']:.2f} | {r['q2']:.2f} |")
+            out(
+                f"| {label} | {r['fmt']} | {r['size'] / 1e6:.1f} | {r['base']:.0f}x | "
+                f"{r['r1']:.0f}x | {r['r2']:.1f}x | {r['q1']:.2f} | {r['q2']:.2f} |"
+            )
     out()
-    out("Baselines: candump: python-can `can.LogReader` + cantools `decode_message` of every frame; MCAP: "
-        "`mcap.reader.make_reader().iter_messages` + `json.loads` + cantools `decode_message` (python-can has no "
-        "MCAP reader). No estimation in the baselines.")
-    out("Frames read, replay / baseline: " + "; ".join(
-        f"({'a' if c is dbc else 'b'}) {r['fmt']} {r['n']} / {r['nb']}" for c in cases for r in c["rows"]) + ".")
+    out(
+        "Baselines: candump: python-can `can.LogReader` + cantools `decode_message` of every "
+        "frame; MCAP: `mcap.reader.make_reader().iter_messages` + `json.loads` + cantools "
+        "`decode_message` (python-can has no MCAP reader). No estimation in the baselines."
+    )
+    out(
+        "Frames read, replay / baseline: "
+        + "; ".join(
+            f"({'a' if c is dbc else 'b'}) {r['fmt']} {r['n']} / {r['nb']}"
+            for c in cases
+            for r in c["rows"]
+        )
+        + "."
+    )
     out()
-    out(f"The estimator alone (`Estimator.step`, timed inside a candump replay of the same log): "
-        + "; ".join(f"({'a' if c is dbc else 'b'}) {c['est_s']:.2f} s for {c['ticks']} ticks "
-                    f"({c['est_s'] / c['ticks'] * 1e6:.1f} us per tick), i.e. at most **{c['floor']:.0f}x** real "
-                    f"time for any replay of this log" for c in cases) + ".")
+    out(
+        "The estimator alone (`Estimator.step`, timed inside a candump replay of the same log): "
+        + "; ".join(
+            f"({'a' if c is dbc else 'b'}) {c['est_s']:.2f} s for {c['ticks']} ticks "
+            f"({c['est_s'] / c['ticks'] * 1e6:.1f} us per tick), i.e. at most "
+            f"**{c['floor']:.0f}x** real time for any replay of this log"
+            for c in cases
+        )
+        + "."
+    )
     out()
     for c in cases:
         tag = "(a) DBC cycle times" if c is dbc else "(b) full traffic"
         worst = min(min(r["q1"], r["q2"]) for r in c["rows"])
         best1 = max(r["q1"] for r in c["rows"])
         c["worst"] = worst
-        out(f"Target (full replay no slower than the baseline), {tag}: **{'met' if worst >= 1 else 'NOT met'}** "
-            f"(worst ratio {worst:.2f}; without MCAP output {min(r['q1'] for r in c['rows']):.2f}-{best1:.2f}); "
-            f"stretch 2x: {'met' if worst >= 2 else 'not met'}.")
+        out(
+            f"Target (full replay no slower than the baseline), {tag}: "
+            f"**{'met' if worst >= 1 else 'NOT met'}** "
+            f"(worst ratio {worst:.2f}; without MCAP output "
+            f"{min(r['q1'] for r in c['rows']):.2f}-{best1:.2f}); "
+            f"stretch 2x: {'met' if worst >= 2 else 'not met'}."
+        )
     out()
     base_a = min(r["base"] for r in dbc["rows"])
-    out(f"Why: per second of data, the baseline decodes {dbc['fps']:.0f} frames in (a) and {fl['fps']:.0f} in (b), "
-        f"while replay decodes the same frames *and* runs {ticks_per_s} estimator ticks whatever the frame rate "
-        f"(1 ms grid of data time, section 2). At DBC cycle times the baseline has little to do "
-        f"(at least {base_a:.0f}x real time) and the Python estimator alone caps replay at {dbc['floor']:.0f}x, so "
-        f"no work outside the estimator can reach the target there: the 1 kHz estimator is the floor. At full "
-        f"traffic the baseline's work grows {fl['fps'] / dbc['fps']:.0f}-fold and the estimator's does not (cap "
-        f"{fl['floor']:.0f}x): there the frame path (read, decode, apply) decides, and replay without MCAP output "
-        f"runs at {min(r['q1'] for r in fl['rows']):.2f}-{max(r['q1'] for r in fl['rows']):.2f}x the baseline. With "
-        f"mcap=True, replay also writes every frame and, every tick, the input and estimate records as JSON into "
-        f"the MCAP (section 4): " + "; ".join(
-            f"({'a' if c is dbc else 'b'}) {_mcap_cost_us(c):.0f} us more per tick of data" for c in cases)
-        + f", against {dbc['est_s'] / dbc['ticks'] * 1e6:.0f} us for the estimator step.")
+    out(
+        f"Why: per second of data, the baseline decodes {dbc['fps']:.0f} frames in (a) and "
+        f"{fl['fps']:.0f} in (b), while replay decodes the same frames *and* runs {ticks_per_s} "
+        "estimator ticks whatever the frame rate (1 ms grid of data time, section 2). At DBC "
+        f"cycle times the baseline has little to do (at least {base_a:.0f}x real time) and the "
+        f"Python estimator alone caps replay at {dbc['floor']:.0f}x, so no work outside the "
+        "estimator can reach the target there: the 1 kHz estimator is the floor. At full traffic "
+        f"the baseline's work grows {fl['fps'] / dbc['fps']:.0f}-fold and the estimator's does not "
+        f"(cap {fl['floor']:.0f}x): there the frame path (read, decode, apply) decides, and replay "
+        "without MCAP output runs at "
+        f"{min(r['q1'] for r in fl['rows']):.2f}-{max(r['q1'] for r in fl['rows']):.2f}x the "
+        "baseline. With mcap=True, replay also writes every frame and, every tick, the input and "
+        "estimate records as JSON into the MCAP (section 4): "
+        + "; ".join(
+            f"({'a' if c is dbc else 'b'}) {_mcap_cost_us(c):.0f} us more per tick of data"
+            for c in cases
+        )
+        + f", against {dbc['est_s'] / dbc['ticks'] * 1e6:.0f} us for the estimator step."
+    )
     out()
     for c in cases:
         if c["worst"] >= 1:
             continue
         tag = "DBC cycle times" if c is dbc else "full traffic"
-        # profile a prefix of at most 30 s of data of the candump log: enough to show where the time goes
+        # profile a prefix of at most 30 s of data of the candump log: enough to show where the time
+        # goes
         prefix = [f for f in c["frames"] if f.t_us - c["frames"][0].t_us <= 30e6]
         plog, _ = _write_logs(prefix, tmp, f"prof-{c['name']}")
         for mc in (False, True):
             q = min(r["q2" if mc else "q1"] for r in c["rows"])
-            missed(f"Replay ({tag}, mcap={mc}) slower than the baseline",
-                   f"worst ratio {q:.2f} (replay {'with' if mc else 'without'} MCAP output vs read + decode only); "
-                   f"profile of the candump replay of the first {min(30.0, c['data_s']):.0f} s of the log",
-                   profile_text(lambda: replay_file(str(plog), ReplayOptions(out_dir=str(tmp / "prof"), mcap=mc,
-                                                                              csv=False))))
+            missed(
+                f"Replay ({tag}, mcap={mc}) slower than the baseline",
+                f"worst ratio {q:.2f} (replay {'with' if mc else 'without'} MCAP output vs read + "
+                "decode only); profile of the candump replay of the first "
+                f"{min(30.0, c['data_s']):.0f} s of the log",
+                profile_text(
+                    lambda: replay_file(
+                        str(plog), ReplayOptions(out_dir=str(tmp / "prof"), mcap=mc, csv=False)
+                    )
+                ),
+            )
 
 
-# --- 4. recording ---------------------------------------------------------------------------------------
+# --- 4. recording
+# ---------------------------------------------------------------------------------------
 class _Collect:
     dropped = 0
     state = 1
@@ -524,7 +669,14 @@ class _Collect:
 
 def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     from brakesense.service.core import ServiceCore
-    from brakesense.service.recorder import McapRecorder, _File, _to_json, dumps_null, record_bytes, record_text
+    from brakesense.service.recorder import (
+        McapRecorder,
+        _File,
+        _to_json,
+        dumps_null,
+        record_bytes,
+        record_text,
+    )
 
     seconds = 20 if quick else 60
     cyc = {m: 1 for m in d.input_messages()}  # full traffic: every sensor frame every 1 ms
@@ -545,7 +697,8 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
         kinds[r[0]] = kinds.get(r[0], 0) + 1
     tick_recs = [r for r in recs if r[0] in ("in", "est")]
 
-    def sync_file_pb():  # the default since #17: frames, inputs and estimates as protobuf (records_pb)
+    # the default since #17: frames, inputs and estimates as protobuf (records_pb)
+    def sync_file_pb():
         fh = _File(tmp / "rec_pb.mcap", 64 * 1024, {"bench": "1"}, encoding="protobuf")
         for r in recs:
             fh.put(r)
@@ -558,7 +711,8 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
         fh.close()
 
     def mcap_lib_file(path: Path):
-        """A recording file as _File opened it before brakesense's ChunkedWriter: mcap's own Writer."""
+        """A recording file as _File opened it before brakesense's ChunkedWriter: mcap's own
+        Writer."""
         from mcap.writer import CompressionType, Writer
 
         from brakesense.service.recorder import CHANNELS
@@ -568,17 +722,26 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
         w.start(profile="", library="brakesense")
         ch = {}
         for kind, (topic, schema) in CHANNELS.items():
-            sid = w.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
+            sid = w.register_schema(
+                name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
+            )
             ch[kind] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
         w.add_metadata("brakesense", {"bench": "1"})
         return fh, w, ch
 
-    def sync_file_before():  # as replay wrote before: json.dumps of a dict per record into mcap's Writer
+    # as replay wrote before: json.dumps of a dict per record into mcap's Writer
+    def sync_file_before():
         fh, w, ch = mcap_lib_file(tmp / "rec_before.mcap")
         for seq, r in enumerate(recs, 1):
             kind, t, payload = _to_json(r)
             ns = max(0, t) * 1000
-            w.add_message(ch[kind], log_time=ns, publish_time=ns, data=dumps_null(payload).encode(), sequence=seq)
+            w.add_message(
+                ch[kind],
+                log_time=ns,
+                publish_time=ns,
+                data=dumps_null(payload).encode(),
+                sequence=seq,
+            )
         w.finish()
         fh.close()
 
@@ -621,7 +784,8 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     t_tick_text, _ = _timed(lambda: [record_text(r) for r in tick_recs])
     t_tick_json, _ = _timed(lambda: [dumps_null(_to_json(r)[2]) for r in tick_recs])
     size = (tmp / "rec_sync.mcap").stat().st_size
-    # the threaded recorder: put everything (queue large enough), then stop() drains and finishes the file
+    # the threaded recorder: put everything (queue large enough), then stop() drains and finishes
+    # the file
     from dataclasses import replace
 
     rcfg = replace(d.cfg.record, queue_size=max(len(recs) + 10, 1000))
@@ -636,61 +800,107 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     n = len(recs)
     out("## 4. Recording")
     out()
-    out(f"The records the service core produces for {data_s:.0f} s of full traffic (6 input messages every 1 ms, "
-        f"~{len(frames) / data_s:.0f} frames/s): {n} records ({', '.join(f'{k} {v}' for k, v in kinds.items())}), "
-        f"i.e. {need:,.0f} records per second of data. Frames and the per-tick `in`/`est` records are written as "
-        f"JSON text from templates (`recorder.record_text`; the other records through json.dumps of a dict, as all "
-        f"were before) by `mcap_writer.ChunkedWriter` (mcap's `Writer` with a one-pack `add_message`).")
+    out(
+        f"The records the service core produces for {data_s:.0f} s of full traffic (6 input "
+        f"messages every 1 ms, ~{len(frames) / data_s:.0f} frames/s): {n} records "
+        f"({', '.join(f'{k} {v}' for k, v in kinds.items())}), i.e. {need:,.0f} records per second "
+        "of data. Frames and the per-tick `in`/`est` records are written as JSON text from "
+        "templates (`recorder.record_text`; the other records through json.dumps of a dict, as "
+        "all were before) by `mcap_writer.ChunkedWriter` (mcap's `Writer` with a one-pack "
+        "`add_message`)."
+    )
     out()
-    out("| writer | records/s | x real time (records/s needed: " f"{need:,.0f}) |")
+    out(f"| writer | records/s | x real time (records/s needed: {need:,.0f}) |")
     out("|---|---:|---:|")
-    out(f"| `_File`: `record_text` + `ChunkedWriter` (synchronous, as replay writes; zstd chunks) | {n / tf:,.0f} | "
-        f"{n / tf / need:.1f}x |")
-    out(f"| `McapRecorder` (background thread, put all then stop/drain; dropped {rec.dropped}) | "
-        f"{n / tt:,.0f} | {n / tt / need:.1f}x |")
-    out(f"| before: json.dumps of a dict per record + mcap's `Writer` | {n / td:,.0f} | {n / td / need:.1f}x |")
+    out(
+        "| `_File`: `record_text` + `ChunkedWriter` (synchronous, as replay writes; zstd chunks) "
+        f"| {n / tf:,.0f} | {n / tf / need:.1f}x |"
+    )
+    out(
+        f"| `McapRecorder` (background thread, put all then stop/drain; dropped {rec.dropped}) | "
+        f"{n / tt:,.0f} | {n / tt / need:.1f}x |"
+    )
+    out(
+        f"| before: json.dumps of a dict per record + mcap's `Writer` | {n / td:,.0f} | "
+        f"{n / td / need:.1f}x |"
+    )
     out(f"| encoding only: `record_text` (no MCAP) | {n / tx:,.0f} | {n / tx / need:.1f}x |")
-    out(f"| baseline: `json.dumps` of the same payloads only (no MCAP) | {n / tj:,.0f} | {n / tj / need:.1f}x |")
-    out(f"| writing only: `ChunkedWriter.add_message` of the encoded texts | {n / tw:,.0f} | {n / tw / need:.1f}x |")
-    out(f"| writing only: mcap's `Writer.add_message` of the encoded texts | {n / tm:,.0f} | {n / tm / need:.1f}x |")
+    out(
+        f"| baseline: `json.dumps` of the same payloads only (no MCAP) | {n / tj:,.0f} | "
+        f"{n / tj / need:.1f}x |"
+    )
+    out(
+        f"| writing only: `ChunkedWriter.add_message` of the encoded texts | {n / tw:,.0f} | "
+        f"{n / tw / need:.1f}x |"
+    )
+    out(
+        f"| writing only: mcap's `Writer.add_message` of the encoded texts | {n / tm:,.0f} | "
+        f"{n / tm / need:.1f}x |"
+    )
     out(f"| ratio `_File` / json-only baseline | {tj / tf:.2f} | |")
     out(f"| ratio `_File` / before | {td / tf:.2f} | |")
     out()
-    out(f"The file `_File` wrote is byte for byte the one the previous way (json.dumps + mcap's `Writer`) wrote: "
-        f"{'yes' if identical else 'NO'}.")
+    out(
+        "The file `_File` wrote is byte for byte the one the previous way (json.dumps + mcap's "
+        f"`Writer`) wrote: {'yes' if identical else 'NO'}."
+    )
     out()
-    out(f"Per-tick records alone ({len(tick_recs)} `in` + `est`): {t_tick_text / len(tick_recs) * 2e6:.1f} us per "
-        f"tick as text vs {t_tick_json / len(tick_recs) * 2e6:.1f} us through json.dumps "
-        f"({t_tick_json / t_tick_text:.1f}x); most of what is left is float formatting (every value in its "
-        f"shortest round-trip form, as json.dumps writes it). Documents identical to json.dumps with NaN/inf as "
-        f"null: {'yes' if same else 'NO'} ({n} records compared).")
+    out(
+        f"Per-tick records alone ({len(tick_recs)} `in` + `est`): "
+        f"{t_tick_text / len(tick_recs) * 2e6:.1f} us per tick as text vs "
+        f"{t_tick_json / len(tick_recs) * 2e6:.1f} us through json.dumps "
+        f"({t_tick_json / t_tick_text:.1f}x); most of what is left is float formatting (every "
+        "value in its shortest round-trip form, as json.dumps writes it). Documents identical to "
+        f"json.dumps with NaN/inf as null: {'yes' if same else 'NO'} ({n} records compared)."
+    )
     out()
-    out(f"File: {size / 1e6:.2f} MB for {data_s:.0f} s = **{size / data_s / 1e3:.0f} kB per second of data** "
-        f"({size / data_s * 3600 / 1e9:.2f} GB per hour); write throughput {size / tf / 1e6:.2f} MB/s of file.")
+    out(
+        f"File: {size / 1e6:.2f} MB for {data_s:.0f} s = **{size / data_s / 1e3:.0f} kB per second "
+        f"of data** ({size / data_s * 3600 / 1e9:.2f} GB per hour); write throughput "
+        f"{size / tf / 1e6:.2f} MB/s of file."
+    )
     out()
-    out("Compact records (`[record] encoding = \"protobuf\"`, the default; `records_pb`: one `struct.pack` per "
-        "record of a fixed protobuf layout), the same records, same run:")
+    out(
+        'Compact records (`[record] encoding = "protobuf"`, the default; `records_pb`: one '
+        "`struct.pack` per record of a fixed protobuf layout), the same records, same run:"
+    )
     out()
     out("| | JSON text | protobuf | protobuf / JSON |")
     out("|---|---:|---:|---:|")
-    out(f"| file size [kB per second of data] | {size / data_s / 1e3:.0f} | {size_pb / data_s / 1e3:.0f} | "
-        f"{size_pb / size:.2f} |")
-    out(f"| `_File` write, records/s (x real time) | {n / tf:,.0f} ({n / tf / need:.1f}x) | {n / tp:,.0f} "
-        f"({n / tp / need:.1f}x) | {tf / tp:.2f}x faster |")
-    out(f"| per-tick `in` + `est` encoding [us per tick] | {t_tick_text / len(tick_recs) * 2e6:.1f} | "
-        f"{t_tick_pb / len(tick_recs) * 2e6:.1f} | {t_tick_text / t_tick_pb:.1f}x faster |")
+    out(
+        f"| file size [kB per second of data] | {size / data_s / 1e3:.0f} | "
+        f"{size_pb / data_s / 1e3:.0f} | "
+        f"{size_pb / size:.2f} |"
+    )
+    out(
+        f"| `_File` write, records/s (x real time) | {n / tf:,.0f} ({n / tf / need:.1f}x) | "
+        f"{n / tp:,.0f} ({n / tp / need:.1f}x) | {tf / tp:.2f}x faster |"
+    )
+    out(
+        "| per-tick `in` + `est` encoding [us per tick] | "
+        f"{t_tick_text / len(tick_recs) * 2e6:.1f} | {t_tick_pb / len(tick_recs) * 2e6:.1f} | "
+        f"{t_tick_text / t_tick_pb:.1f}x faster |"
+    )
     out()
     if not same or not identical:
-        missed("Recording differs from json.dumps + mcap's Writer", f"texts identical: {same}, files identical: "
-               f"{identical}", None)
+        missed(
+            "Recording differs from json.dumps + mcap's Writer",
+            f"texts identical: {same}, files identical: {identical}",
+            None,
+        )
     if n / tf < need:
-        missed("Recording slower than real time at full traffic", f"{n / tf:,.0f} records/s < {need:,.0f}",
-               profile_text(sync_file))
+        missed(
+            "Recording slower than real time at full traffic",
+            f"{n / tf:,.0f} records/s < {need:,.0f}",
+            profile_text(sync_file),
+        )
 
 
-# --- 5. live loop ---------------------------------------------------------------------------------------
+# --- 5. live loop
+# ---------------------------------------------------------------------------------------
 class _TimedEstimator:
-    """Delegates to the real estimator; records wall-clock lateness of every tick (wall - tick data time)."""
+    """Delegates to the real estimator; records wall-clock lateness of every tick (wall - tick data
+    time)."""
 
     def __init__(self, est, n: int) -> None:
         self.__dict__["_est"] = est
@@ -752,7 +962,9 @@ def live_run(d: Data, seconds: float, *, load: bool, fifo: bool, idx: int) -> di
         svc.run()
         w1 = time.perf_counter()
         r1 = resource.getrusage(resource.RUSAGE_THREAD)
-        info["cpu_pct"] = 100 * ((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)) / (w1 - w0)
+        info["cpu_pct"] = (
+            100 * ((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)) / (w1 - w0)
+        )
 
     busy = None
     if load:
@@ -777,41 +989,72 @@ def live_run(d: Data, seconds: float, *, load: bool, fifo: bool, idx: int) -> di
     rss = _rss_mb()
     for b in (svc_bus, tx_bus):
         b.shutdown()
-    lat = est.lat_us[:est.k] / 1e3  # ms
+    lat = est.lat_us[: est.k] / 1e3  # ms
     lat = lat[500:] if len(lat) > 1500 else lat  # skip the first 0.5 s (start-up)
     st = svc.core.stats
-    return {"load": load, "fifo": fifo, "sent": sent, "received": svc.received, "lost": sent - svc.received,
-            "ticks": len(lat), "p50": float(np.percentile(lat, 50)), "p90": float(np.percentile(lat, 90)), "p99": float(np.percentile(lat, 99)),
-            "max": float(lat.max()), "late1ms_per_1e5": float(np.mean(lat > 1.0) * 1e5),
-            "late_ticks": st.late_ticks, "late_ms": d.cfg.late_ms, "lag_max_ms": st.lag_max_us / 1e3,
-            "cpu_pct": info.get("cpu_pct", float("nan")), "fifo_problems": info.get("fifo_problems"),
-            "proc_cpu_pct": 100 * ((rp1.ru_utime - rp0.ru_utime) + (rp1.ru_stime - rp0.ru_stime)) / wall,
-            "rss_mb": rss, "wall": wall, "data_s": (frames[-1].t_us - frames[0].t_us) * 1e-6,
-            "fps": sent / wall}
+    return {
+        "load": load,
+        "fifo": fifo,
+        "sent": sent,
+        "received": svc.received,
+        "lost": sent - svc.received,
+        "ticks": len(lat),
+        "p50": float(np.percentile(lat, 50)),
+        "p90": float(np.percentile(lat, 90)),
+        "p99": float(np.percentile(lat, 99)),
+        "max": float(lat.max()),
+        "late1ms_per_1e5": float(np.mean(lat > 1.0) * 1e5),
+        "late_ticks": st.late_ticks,
+        "late_ms": d.cfg.late_ms,
+        "lag_max_ms": st.lag_max_us / 1e3,
+        "cpu_pct": info.get("cpu_pct", float("nan")),
+        "fifo_problems": info.get("fifo_problems"),
+        "proc_cpu_pct": 100
+        * ((rp1.ru_utime - rp0.ru_utime) + (rp1.ru_stime - rp0.ru_stime))
+        / wall,
+        "rss_mb": rss,
+        "wall": wall,
+        "data_s": (frames[-1].t_us - frames[0].t_us) * 1e-6,
+        "fps": sent / wall,
+    }
 
 
 def bench_live(d: Data, quick: bool) -> None:
     seconds = 10 if quick else 60
     why = _fifo_ok()
-    combos = [(False, False), (True, False)] + ([(False, True), (True, True)] if why is None else [])
+    combos = [(False, False), (True, False)] + (
+        [(False, True), (True, True)] if why is None else []
+    )
     rows = [live_run(d, seconds, load=ld, fifo=ff, idx=i) for i, (ld, ff) in enumerate(combos)]
     out("## 5. Live loop")
     out()
-    out(f"`LiveService` on a python-can `virtual` bus, {seconds} s of full synthetic traffic (6 input messages "
-        f"every 1 ms) sent in real time by `play_on_bus` from another thread of the same process (stamped with "
-        f"the wall clock at send). Tick lateness = wall clock when the tick's `Estimator.step` starts minus the "
-        f"tick's data time (a tick runs when the first frame after it arrives, so ~1 ms is inherent at 1 ms frame "
-        f"spacing). Competing load: one busy-looping Python subprocess. CPU %: the service thread's "
-        f"getrusage(RUSAGE_THREAD) over its wall time; process CPU includes the sender thread. The sender shares the service's GIL (the virtual bus is in-process), so its own scheduling adds to the lateness tail.")
+    out(
+        f"`LiveService` on a python-can `virtual` bus, {seconds} s of full synthetic traffic (6 "
+        "input messages every 1 ms) sent in real time by `play_on_bus` from another thread of the "
+        "same process (stamped with the wall clock at send). Tick lateness = wall clock when the "
+        "tick's `Estimator.step` starts minus the tick's data time (a tick runs when the first "
+        "frame after it arrives, so ~1 ms is inherent at 1 ms frame spacing). Competing load: one "
+        "busy-looping Python subprocess. CPU %: the service thread's getrusage(RUSAGE_THREAD) "
+        "over its wall time; process CPU includes the sender thread. The sender shares the "
+        "service's GIL (the virtual bus is in-process), so its own scheduling adds to the "
+        "lateness tail."
+    )
     out()
-    out("| load | SCHED_FIFO | frames sent | received | lost | sent frames/s | lateness p50 ms | p90 ms | p99 ms | max ms | "
-        "ticks late > 1 ms per 1e5 | core late_ticks (> late_ms) | service CPU % | process CPU % | RSS MB |")
+    out(
+        "| load | SCHED_FIFO | frames sent | received | lost | sent frames/s | lateness p50 ms | "
+        "p90 ms | p99 ms | max ms | "
+        "ticks late > 1 ms per 1e5 | core late_ticks (> late_ms) | service CPU % | process CPU % | "
+        "RSS MB |"
+    )
     out("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        out(f"| {'busy subprocess' if r['load'] else 'none'} | {'yes' if r['fifo'] else 'no'} | {r['sent']} | "
-            f"{r['received']} | {r['lost']} | {r['fps']:.0f} | {r['p50']:.3f} | {r['p90']:.3f} | {r['p99']:.3f} | {r['max']:.1f} | "
-            f"{r['late1ms_per_1e5']:.0f} | {r['late_ticks']} (late_ms={r['late_ms']}) | {r['cpu_pct']:.0f} | "
-            f"{r['proc_cpu_pct']:.0f} | {r['rss_mb']:.0f} |")
+        out(
+            f"| {'busy subprocess' if r['load'] else 'none'} | {'yes' if r['fifo'] else 'no'} | "
+            f"{r['sent']} | {r['received']} | {r['lost']} | {r['fps']:.0f} | {r['p50']:.3f} | "
+            f"{r['p90']:.3f} | {r['p99']:.3f} | {r['max']:.1f} | {r['late1ms_per_1e5']:.0f} | "
+            f"{r['late_ticks']} (late_ms={r['late_ms']}) | {r['cpu_pct']:.0f} | "
+            f"{r['proc_cpu_pct']:.0f} | {r['rss_mb']:.0f} |"
+        )
     out()
     if why is not None:
         out(f"SCHED_FIFO rows skipped: not permitted here ({why}).")
@@ -819,16 +1062,22 @@ def bench_live(d: Data, quick: bool) -> None:
         out(f"SCHED_FIFO problems: {[r['fifo_problems'] for r in rows if r['fifo_problems']]}")
     base = rows[0]
     if len(rows) > 1:
-        out(f"Ratio loaded / unloaded (no FIFO): p99 lateness {rows[1]['p99'] / base['p99']:.2f}x, "
-            f"service CPU {rows[1]['cpu_pct'] / base['cpu_pct']:.2f}x.")
+        out(
+            f"Ratio loaded / unloaded (no FIFO): p99 lateness {rows[1]['p99'] / base['p99']:.2f}x, "
+            f"service CPU {rows[1]['cpu_pct'] / base['cpu_pct']:.2f}x."
+        )
     lost = sum(r["lost"] for r in rows)
-    out(f"Frames lost target 0: **{'met' if lost == 0 else 'NOT met'}** ({lost} lost over all runs).")
+    out(
+        f"Frames lost target 0: **{'met' if lost == 0 else 'NOT met'}** ({lost} lost over all "
+        "runs)."
+    )
     out()
     if lost:
         missed("Live loop lost frames", f"{lost} frames lost", None)
 
 
-# --- 6. start-up ----------------------------------------------------------------------------------------
+# --- 6. start-up
+# ----------------------------------------------------------------------------------------
 def startup_once(tmp: Path, k: int) -> tuple[float, float | None]:
     sock_path = str(tmp / f"notify{k}.sock")
     s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -846,7 +1095,7 @@ def startup_once(tmp: Path, k: int) -> tuple[float, float | None]:
             if "READY=1" in msg:
                 t_ready = time.perf_counter() - t0
                 break
-    except socket.timeout:
+    except TimeoutError:
         pass
     log, _ = p.communicate(timeout=30)
     s.close()
@@ -873,33 +1122,50 @@ def bench_startup(quick: bool, tmp: Path) -> None:
         subprocess.run([sys.executable, "-c", "pass"], check=True)
         base.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-c", "import can, cantools, numpy, onnxruntime, mcap"], check=True)
+        subprocess.run(
+            [sys.executable, "-c", "import can, cantools, numpy, onnxruntime, mcap"], check=True
+        )
         imp.append(time.perf_counter() - t0)
     out("## 6. Start-up")
     out()
-    out(f"`brakesense serve --interface virtual --channel x --duration 1`, process start to `READY=1` on a "
-        f"`NOTIFY_SOCKET` datagram socket the benchmark binds (sent right after the \"receiving\" log line), "
-        f"median of {n}:")
+    out(
+        "`brakesense serve --interface virtual --channel x --duration 1`, process start to "
+        "`READY=1` on a "
+        '`NOTIFY_SOCKET` datagram socket the benchmark binds (sent right after the "receiving" log '
+        f"line), median of {n}:"
+    )
     out()
     out("| | median s | min s |")
     out("|---|---:|---:|")
     if ready:
         out(f"| `brakesense serve` to READY | {statistics.median(ready):.2f} | {min(ready):.2f} |")
     out(f"| baseline: `python -c pass` | {statistics.median(base):.3f} | {min(base):.3f} |")
-    out(f"| baseline: `python -c 'import can, cantools, numpy, onnxruntime, mcap'` | {statistics.median(imp):.2f} | "
-        f"{min(imp):.2f} |")
+    out(
+        "| baseline: `python -c 'import can, cantools, numpy, onnxruntime, mcap'` | "
+        f"{statistics.median(imp):.2f} | "
+        f"{min(imp):.2f} |"
+    )
     if ready:
-        out(f"| ratio serve / imports baseline | {statistics.median(ready) / statistics.median(imp):.2f}x | |")
+        out(
+            "| ratio serve / imports baseline | "
+            f"{statistics.median(ready) / statistics.median(imp):.2f}x | |"
+        )
     out()
     if not ok:
-        out(f"Some runs did not reach READY or exited non-zero; last output:\n\n```\n{last[-1500:]}\n```")
+        out(
+            "Some runs did not reach READY or exited non-zero; last "
+            f"output:\n\n```\n{last[-1500:]}\n```"
+        )
         out()
 
 
-# --- main -----------------------------------------------------------------------------------------------
-# --- 7. fleet -------------------------------------------------------------------------------------------
+# --- main
+# -----------------------------------------------------------------------------------------------
+# --- 7. fleet
+# -------------------------------------------------------------------------------------------
 def bench_fleet(d: Data, quick: bool, tmp: Path) -> None:
-    """The same logs on 1 and 2 Ray workers (a fresh local instance each), against replay_file in one process."""
+    """The same logs on 1 and 2 Ray workers (a fresh local instance each), against replay_file in
+    one process."""
     from brakesense.fleet.batch import FleetOptions, run_fleet
     from brakesense.replay.job import ReplayOptions, replay_file
 
@@ -913,35 +1179,58 @@ def bench_fleet(d: Data, quick: bool, tmp: Path) -> None:
     t_serial, _ = _timed(lambda: [replay_file(str(f), ReplayOptions(out_dir=None)) for f in files])
     runs = {}
     for w in (1, 2):
-        t, r = _timed(lambda: run_fleet(files, FleetOptions(out_dir=tmp / f"fleet-out-{w}", workers=w,
-                                                            progress=False)))
+        t, r = _timed(
+            lambda: run_fleet(
+                files, FleetOptions(out_dir=tmp / f"fleet-out-{w}", workers=w, progress=False)
+            )
+        )
         assert r.replayed == n and not r.failed, (r.replayed, r.failed)
-        runs[w] = {"wall": t, "start": r.ray_start_s, "tasks": t - r.ray_start_s, "events": len(r.events)}
+        runs[w] = {
+            "wall": t,
+            "start": r.ray_start_s,
+            "tasks": t - r.ray_start_s,
+            "events": len(r.events),
+        }
     speedup = runs[1]["tasks"] / runs[2]["tasks"]
     per_core_h = lambda wall, cores: data_s / 3600 / (wall / 3600 * cores)  # noqa: E731
     out("## 7. Fleet (Ray)")
     out()
-    out(f"{n} candump logs, each one {SCENARIO} run ({d.run_s:.1f} s of data, DBC cycle times), time-shifted so "
-        f"their contents differ; {data_s / 3600:.3f} h of data. `run_fleet` (what `brakesense fleet` runs) on a fresh "
-        f"local Ray instance with 1 and with 2 workers, against `replay_file` on the same files one after the other "
-        f"in this process (no outputs). Ray's start is timed apart (`ray.init` of a new local instance); the "
-        f"tasks' time is the rest (submission, replays, results, parts, the two Parquet tables).")
+    out(
+        f"{n} candump logs, each one {SCENARIO} run ({d.run_s:.1f} s of data, DBC cycle times), "
+        f"time-shifted so their contents differ; {data_s / 3600:.3f} h of data. `run_fleet` (what "
+        "`brakesense fleet` runs) on a fresh local Ray instance with 1 and with 2 workers, "
+        "against `replay_file` on the same files one after the other in this process (no "
+        "outputs). Ray's start is timed apart (`ray.init` of a new local instance); the tasks' "
+        "time is the rest (submission, replays, results, parts, the two Parquet tables)."
+    )
     out()
     out("| run | wall s | Ray start s | tasks s | data h per core-hour (tasks) |")
     out("|---|---:|---:|---:|---:|")
-    out(f"| replay_file, one process | {t_serial:.1f} | - | {t_serial:.1f} | {per_core_h(t_serial, 1):.0f} |")
+    out(
+        f"| replay_file, one process | {t_serial:.1f} | - | {t_serial:.1f} | "
+        f"{per_core_h(t_serial, 1):.0f} |"
+    )
     for w, r in runs.items():
-        out(f"| fleet, {w} worker{'s' if w > 1 else ''} | {r['wall']:.1f} | {r['start']:.1f} | {r['tasks']:.1f} | "
-            f"{per_core_h(r['tasks'], w):.0f} |")
+        out(
+            f"| fleet, {w} worker{'s' if w > 1 else ''} | {r['wall']:.1f} | {r['start']:.1f} | "
+            f"{r['tasks']:.1f} | {per_core_h(r['tasks'], w):.0f} |"
+        )
     out()
-    out(f"Speed-up 2 workers / 1 worker (tasks): **{speedup:.2f}x** (target >= 1.8x: "
-        f"**{'met' if speedup >= 1.8 else 'NOT met'}**); {runs[2]['events']} braking events in the table. Per "
-        f"core, a fleet worker does {per_core_h(runs[1]['tasks'], 1) / per_core_h(t_serial, 1):.2f} of what "
-        f"replay_file does in one process (the difference: Ray's task overhead, hashing each file, the tables).")
+    out(
+        f"Speed-up 2 workers / 1 worker (tasks): **{speedup:.2f}x** (target >= 1.8x: "
+        f"**{'met' if speedup >= 1.8 else 'NOT met'}**); {runs[2]['events']} braking events in the "
+        "table. Per core, a fleet worker does "
+        f"{per_core_h(runs[1]['tasks'], 1) / per_core_h(t_serial, 1):.2f} of what replay_file does "
+        "in one process (the difference: Ray's task overhead, hashing each file, the tables)."
+    )
     out()
     if speedup < 1.8:
-        missed("Fleet speed-up on 2 workers below 1.8x", f"{speedup:.2f}x on {os.cpu_count()} CPUs: the driver, "
-               "Ray's raylet and GCS share the two cores with the workers", None)
+        missed(
+            "Fleet speed-up on 2 workers below 1.8x",
+            f"{speedup:.2f}x on {os.cpu_count()} CPUs: the driver, "
+            "Ray's raylet and GCS share the two cores with the workers",
+            None,
+        )
 
 
 def _fleet_log(d: Data, logs: Path, k: int) -> Path:
@@ -969,26 +1258,34 @@ def main() -> None:
     out()
     out(f"Command: `{cmd}`  ")
     out(f"Date: {time.strftime('%Y-%m-%d %H:%M:%S %Z')}  ")
-    out(f"Machine: {m['nproc']} CPUs ({m['cpu']}), Linux {m['kernel']}, Python {m['python']}, "
-        f"load average at start {m['load']}  ")
-    out("The machine is shared (other sessions, possibly a QEMU VM): absolute numbers are noisy, the ratios "
-        "against baselines measured in the same run are what count.")
+    out(
+        f"Machine: {m['nproc']} CPUs ({m['cpu']}), Linux {m['kernel']}, Python {m['python']}, "
+        f"load average at start {m['load']}  "
+    )
+    out(
+        "The machine is shared (other sessions, possibly a QEMU VM): absolute numbers are noisy, "
+        "the ratios against baselines measured in the same run are what count."
+    )
     out()
     d = Data()
     with tempfile.TemporaryDirectory(prefix="bsbench-") as td:
         tmp = Path(td)
-        steps = [("decode", lambda: bench_decode(d, args.quick)), ("estimator", lambda: bench_estimator(d, args.quick)),
-                 ("replay", lambda: bench_replay(d, args.quick, tmp)),
-                 ("recording", lambda: bench_recording(d, args.quick, tmp)),
-                 ("live", lambda: bench_live(d, args.quick)), ("startup", lambda: bench_startup(args.quick, tmp)),
-                 ("fleet", lambda: bench_fleet(d, args.quick, tmp))]
+        steps = [
+            ("decode", lambda: bench_decode(d, args.quick)),
+            ("estimator", lambda: bench_estimator(d, args.quick)),
+            ("replay", lambda: bench_replay(d, args.quick, tmp)),
+            ("recording", lambda: bench_recording(d, args.quick, tmp)),
+            ("live", lambda: bench_live(d, args.quick)),
+            ("startup", lambda: bench_startup(args.quick, tmp)),
+            ("fleet", lambda: bench_fleet(d, args.quick, tmp)),
+        ]
         for name, fn in steps:
             if name not in only:
                 continue
             t0 = time.perf_counter()
             try:
                 fn()
-            except Exception as exc:  # noqa: BLE001 - one failing figure must not lose the others
+            except Exception as exc:  # one failing figure must not lose the others
                 import traceback
 
                 out(f"## {name}: FAILED\n\n```\n{traceback.format_exc()[-2000:]}\n```\n")
@@ -1002,8 +1299,10 @@ def main() -> None:
     else:
         out("None.")
     out()
-    out(f"Load average at end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}; total wall time "
-        f"{time.perf_counter() - t_start:.0f} s.")
+    out(
+        f"Load average at end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}; total wall time "
+        f"{time.perf_counter() - t_start:.0f} s."
+    )
     args.out.write_text("\n".join(LINES) + "\n")
     print(f"wrote {args.out}")
 

@@ -1,24 +1,27 @@
-"""``brakesense calibrate VEHICLE.toml [--tire FILE.tir] --out DIR``: everything brakesense needs for one car.
+"""``brakesense calibrate VEHICLE.toml [--tire FILE.tir] --out DIR``: everything brakesense needs
+for one car.
 
 From the car's parameters alone, four steps, each written into DIR:
 
 1. ``vehicle``: ``DIR/vehicle.toml``, the vehicle file with the empty car's static strut deflections
    ``s0_mm`` (what ``brakesense vehicle-calibrate`` computes) and its tire copied beside it
-   (``DIR/<tire>.tir``, so DIR is self-contained: a relative ``tire_file`` resolves beside the vehicle file);
-2. ``tire_map``: ``DIR/tire_map.npz``, the reference map FX0(Fz, slip) of that tire (load curves extended
-   for heavy cars, :func:`brakesense.estimation.tire_map.fz_curves_for`);
-3. ``friction_model``: ``DIR/friction_ann.onnx``, the four friction networks trained on simulated runs of
-   *that* car: the whole training design (``training_set`` plus the extra runs, masses scaled to the car's
-   empty mass, speeds and friction unchanged), features with the car's own tire map; report in
-   ``DIR/training/``. The model's metadata names the car and the sha256 of its vehicle and tire files;
-4. ``config``: ``DIR/brakesense.toml``, a service configuration for ``serve``, ``replay`` and ``demo``: the
-   DBC and signal mapping of ``--base-config`` (default: the shipped ``c_class_can``), with this car's vehicle
-   file, model and tire map.
+   (``DIR/<tire>.tir``, so DIR is self-contained: a relative ``tire_file`` resolves beside the
+   vehicle file);
+2. ``tire_map``: ``DIR/tire_map.npz``, the reference map FX0(Fz, slip) of that tire (load curves
+   extended for heavy cars, :func:`brakesense.estimation.tire_map.fz_curves_for`);
+3. ``friction_model``: ``DIR/friction_ann.onnx``, the four friction networks trained on simulated
+   runs of *that* car: the whole training design (``training_set`` plus the extra runs, masses
+   scaled to the car's empty mass, speeds and friction unchanged), features with the car's own tire
+   map; report in ``DIR/training/``. The model's metadata names the car and the sha256 of its
+   vehicle and tire files;
+4. ``config``: ``DIR/brakesense.toml``, a service configuration for ``serve``, ``replay`` and
+   ``demo``: the DBC and signal mapping of ``--base-config`` (default: the shipped ``c_class_can``),
+   with this car's vehicle file, model and tire map.
 
-``DIR/calibration.json`` records for each step the sha256 of its inputs (file texts, design, seed, epochs,
-options) and of its outputs; a rerun skips a step whose inputs are unchanged and whose outputs are intact,
-and says so. A changed vehicle file redoes what depends on it (the tire map only when its load curves
-change), a changed ``--epochs`` only the training.
+``DIR/calibration.json`` records for each step the sha256 of its inputs (file texts, design, seed,
+epochs, options) and of its outputs; a rerun skips a step whose inputs are unchanged and whose
+outputs are intact, and says so. A changed vehicle file redoes what depends on it (the tire map only
+when its load curves change), a changed ``--epochs`` only the training.
 """
 
 from __future__ import annotations
@@ -53,22 +56,54 @@ STEPS = ("vehicle", "tire_map", "friction_model", "config")
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from brakesense.training.cli import DEFAULT_EPOCHS, DEFAULT_SEED
 
-    p.add_argument("vehicle", help="the car's vehicle TOML (format: brakesense/data/vehicles/c_class.toml)")
-    p.add_argument("--tire", type=Path, default=None, metavar="FILE.tir",
-                   help="the car's PAC2002 tire file (default: the vehicle file's tire_file)")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory to write the calibration into")
-    p.add_argument("--base-config", default=None, metavar="FILE",
-                   help="service configuration whose DBC and signal mapping to use (default: the shipped c_class_can)")
-    p.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS, help=f"training epochs (default {DEFAULT_EPOCHS})")
-    p.add_argument("--seed", type=int, default=DEFAULT_SEED, help=f"training seed (default {DEFAULT_SEED})")
-    p.add_argument("--design", choices=DESIGNS, default="full",
-                   help="training design: full (training_set + extra runs, ~320 runs) or tiny (4 short runs, "
-                        "for tests and a quick look; not for use in a car)")
-    p.add_argument("--force", action="store_true", help="redo every step even if its inputs did not change")
+    p.add_argument(
+        "vehicle", help="the car's vehicle TOML (format: brakesense/data/vehicles/c_class.toml)"
+    )
+    p.add_argument(
+        "--tire",
+        type=Path,
+        default=None,
+        metavar="FILE.tir",
+        help="the car's PAC2002 tire file (default: the vehicle file's tire_file)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        metavar="DIR",
+        help="directory to write the calibration into",
+    )
+    p.add_argument(
+        "--base-config",
+        default=None,
+        metavar="FILE",
+        help="service configuration whose DBC and signal mapping to use (default: the shipped "
+        "c_class_can)",
+    )
+    p.add_argument(
+        "--epochs",
+        type=int,
+        default=DEFAULT_EPOCHS,
+        help=f"training epochs (default {DEFAULT_EPOCHS})",
+    )
+    p.add_argument(
+        "--seed", type=int, default=DEFAULT_SEED, help=f"training seed (default {DEFAULT_SEED})"
+    )
+    p.add_argument(
+        "--design",
+        choices=DESIGNS,
+        default="full",
+        help="training design: full (training_set + extra runs, ~320 runs) or tiny (4 short runs, "
+        "for tests and a quick look; not for use in a car)",
+    )
+    p.add_argument(
+        "--force", action="store_true", help="redo every step even if its inputs did not change"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-# --- the record of finished steps -------------------------------------------------------------------------
+# --- the record of finished steps
+# -------------------------------------------------------------------------
 @dataclass
 class State:
     """``DIR/calibration.json``: per step the hash of its inputs and of each output file."""
@@ -78,7 +113,7 @@ class State:
     summary: dict = field(default_factory=dict)
 
     @classmethod
-    def load(cls, path: Path) -> "State":
+    def load(cls, path: Path) -> State:
         try:
             data = json.loads(path.read_text())
         except (OSError, ValueError):
@@ -89,7 +124,10 @@ class State:
 
     def save(self) -> None:
         tmp = self.path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps({"format": FORMAT, "steps": self.steps, "summary": self.summary}, indent=2) + "\n")
+        tmp.write_text(
+            json.dumps({"format": FORMAT, "steps": self.steps, "summary": self.summary}, indent=2)
+            + "\n"
+        )
         tmp.replace(self.path)  # a killed run leaves the old record, never half a file
 
     def done(self, step: str, inputs: str, out_dir: Path) -> bool:
@@ -97,11 +135,19 @@ class State:
         if not rec or rec.get("inputs_sha256") != inputs:
             return False
         outs = rec.get("outputs", {})
-        return bool(outs) and all((out_dir / f).is_file() and file_sha256(out_dir / f) == h for f, h in outs.items())
+        return bool(outs) and all(
+            (out_dir / f).is_file() and file_sha256(out_dir / f) == h for f, h in outs.items()
+        )
 
-    def finish(self, step: str, inputs: str, out_dir: Path, outputs: list[str], info: dict | None = None) -> None:
-        self.steps[step] = {"inputs_sha256": inputs, "outputs": {f: file_sha256(out_dir / f) for f in outputs},
-                            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **({"info": info} if info else {})}
+    def finish(
+        self, step: str, inputs: str, out_dir: Path, outputs: list[str], info: dict | None = None
+    ) -> None:
+        self.steps[step] = {
+            "inputs_sha256": inputs,
+            "outputs": {f: file_sha256(out_dir / f) for f in outputs},
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            **({"info": info} if info else {}),
+        }
         self.save()
 
 
@@ -110,23 +156,28 @@ def inputs_hash(**parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
 
 
-# --- step 1: vehicle file with s0 and its tire beside it ----------------------------------------------
+# --- step 1: vehicle file with s0 and its tire beside it
+# ----------------------------------------------
 def _set_key(text: str, key: str, value: str) -> str:
-    """Set a one-line ``key = value`` of the vehicle table (replaced in place, else added to the table)."""
+    """Set a one-line ``key = value`` of the vehicle table (replaced in place, else added to the
+    table)."""
     line = f"{key} = {value}"
     new, n = re.subn(rf"(?m)^[ \t]*{re.escape(key)}[ \t]*=.*$", lambda _: line, text)
     if n:
         return new
     m = re.search(r"(?m)^\[vehicle\][ \t]*(#.*)?$", text)
     if m:  # first key of the [vehicle] table
-        return text[:m.end()] + "\n" + line + text[m.end():]
+        return text[: m.end()] + "\n" + line + text[m.end() :]
     m = re.search(r"(?m)^\[", text)  # top-level keys: before any other table
     pos = m.start() if m else len(text)
     return text[:pos] + line + "\n" + text[pos:]
 
 
-def write_vehicle(src: Path, params: VehicleParams, tire: Path, out_dir: Path) -> tuple[Path, list[float]]:
-    """``DIR/vehicle.toml`` (name, s0_mm, tire beside it) and the tire copy; returns the file and s0 [mm]."""
+def write_vehicle(
+    src: Path, params: VehicleParams, tire: Path, out_dir: Path
+) -> tuple[Path, list[float]]:
+    """``DIR/vehicle.toml`` (name, s0_mm, tire beside it) and the tire copy; returns the file and s0
+    [mm]."""
     from brakesense.vehicle import empty_static_deflections
 
     s0_mm = [round(float(v) * 1e3, 4) for v in empty_static_deflections(params)]
@@ -136,21 +187,30 @@ def write_vehicle(src: Path, params: VehicleParams, tire: Path, out_dir: Path) -
     text = src.read_text(encoding="utf-8")
     text = _set_key(text, "tire_file", json.dumps(tire.name))
     text = _set_key(text, "s0_mm", "[" + ", ".join(f"{v:.4f}" for v in s0_mm) + "]")
-    text = _set_key(text, "name", json.dumps(params.name))  # the file is vehicle.toml: keep the car's name
-    # the source's name only: the file's sha256 goes into the model's metadata, and the same car calibrated
-    # from another folder must hash the same
-    header = (f"# Written by `brakesense calibrate` from {src.name}: s0_mm computed for the empty car, "
-              f"tire_file copied beside this file.\n")
+    text = _set_key(
+        text, "name", json.dumps(params.name)
+    )  # the file is vehicle.toml: keep the car's name
+    # the source's name only: the file's sha256 goes into the model's metadata, and the same car
+    # calibrated from another folder must hash the same
+    header = (
+        f"# Written by `brakesense calibrate` from {src.name}: s0_mm computed for the empty car, "
+        f"tire_file copied beside this file.\n"
+    )
     out = out_dir / VEHICLE_OUT
     out.write_text(header + text, encoding="utf-8")
     got = load_vehicle(out)  # what serve will read: the edit must have landed
-    if [round(v * 1e3, 4) for v in got.s0_m] != s0_mm or got.tire_path().resolve() != tire_copy.resolve():
-        raise ConfigError(f"{src}: could not set s0_mm / tire_file in a copy of it; write each of them on one "
-                          f"line (key = value) and rerun")
+    if [
+        round(v * 1e3, 4) for v in got.s0_m
+    ] != s0_mm or got.tire_path().resolve() != tire_copy.resolve():
+        raise ConfigError(
+            f"{src}: could not set s0_mm / tire_file in a copy of it; write each of them on one "
+            f"line (key = value) and rerun"
+        )
     return out, s0_mm
 
 
-# --- step 4: the service configuration ---------------------------------------------------------------
+# --- step 4: the service configuration
+# ---------------------------------------------------------------
 def _toml_value(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
@@ -174,12 +234,17 @@ def _toml_key(k: str) -> str:
 
 
 def dump_toml(data: dict, header: str = "") -> str:
-    """A configuration table as TOML: top-level values, then one ``[table]`` per table (nested: inline)."""
+    """A configuration table as TOML: top-level values, then one ``[table]`` per table (nested:
+    inline)."""
     lines = [header.rstrip("\n")] if header else []
-    lines += [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    lines += [
+        f"{_toml_key(k)} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)
+    ]
     for k, v in data.items():
         if isinstance(v, dict):
-            lines += ["", f"[{_toml_key(k)}]"] + [f"{_toml_key(a)} = {_toml_value(b)}" for a, b in v.items()]
+            lines += ["", f"[{_toml_key(k)}]"] + [
+                f"{_toml_key(a)} = {_toml_value(b)}" for a, b in v.items()
+            ]
     return "\n".join(lines) + "\n"
 
 
@@ -190,13 +255,19 @@ def service_config(base: Path, out_dir: Path, params: VehicleParams) -> dict:
     data = tomllib.loads(base.read_text(encoding="utf-8"))
 
     def absolute(ref: str, shipped_dir: Path | None = None, ext: str = "") -> str:
-        if shipped_dir is not None and not Path(ref).suffix and (shipped_dir / f"{ref}{ext}").is_file():
+        if (
+            shipped_dir is not None
+            and not Path(ref).suffix
+            and (shipped_dir / f"{ref}{ext}").is_file()
+        ):
             return ref  # a shipped name stays a name
         p = Path(ref).expanduser()
         return str(p if p.is_absolute() else (base.parent / p).resolve())
 
     data["vehicle"] = VEHICLE_OUT
-    data["nominal_mass_kg"] = params.m_empty_kg  # the mass reported without suspension sensors: this car's
+    data["nominal_mass_kg"] = (
+        params.m_empty_kg
+    )  # the mass reported without suspension sensors: this car's
     can = data.get("can", {})
     if "dbc" in can:
         can["dbc"] = absolute(can["dbc"], DBC_DIR, ".dbc")
@@ -212,25 +283,30 @@ def service_config(base: Path, out_dir: Path, params: VehicleParams) -> dict:
 
 
 def write_config(base: Path, out_dir: Path, params: VehicleParams) -> Path:
-    from brakesense.service.config import load_config
+    from brakesense.service.config import CONFIG_DIR, load_config
     from brakesense.service.core import build_estimator
 
-    from brakesense.service.config import CONFIG_DIR
-
     shipped = base.resolve().parent == CONFIG_DIR.resolve()
-    origin = f"the shipped {base.name}" if shipped else str(base.resolve())  # the same text from any clone
-    header = (f"# brakesense service configuration for '{params.name}', written by `brakesense calibrate` from\n"
-              f"# {origin} (DBC and signal mapping) and this directory's vehicle file, friction model and\n"
-              f"# tire map. Paths are relative to this file. Format: brakesense/service/config.py.")
+    origin = (
+        f"the shipped {base.name}" if shipped else str(base.resolve())
+    )  # the same text from any clone
+    header = (
+        f"# brakesense service configuration for '{params.name}', written by `brakesense "
+        f"calibrate` from\n# {origin} (DBC and signal mapping) and this directory's vehicle file, "
+        "friction model and\n# tire map. Paths are relative to this file. Format: "
+        "brakesense/service/config.py."
+    )
     out = out_dir / CONFIG_OUT
     out.write_text(dump_toml(service_config(base, out_dir, params), header), encoding="utf-8")
     build_estimator(load_config(out))  # serve reads it as it is: check that now, not in the car
     return out
 
 
-# --- the workflow ------------------------------------------------------------------------------------
+# --- the workflow
+# ------------------------------------------------------------------------------------
 def tiny_design() -> list[dict]:
-    """Four short brakings (two speeds, mild and high friction, one mid-braking step): seconds to simulate.
+    """Four short brakings (two speeds, mild and high friction, one mid-braking step): seconds to
+    simulate.
 
     A test hook and a quick look at the workflow; its networks have seen far too little to be used.
     """
@@ -239,11 +315,22 @@ def tiny_design() -> list[dict]:
         road: dict = {"mu": mu}
         if i == 3:
             road["change"] = [{"t_s": 1.2, "mu": 0.3}]
-        runs.append({"name": f"tiny_{i}", "duration_s": 6.0, "stop_after_halt_s": 0.2, "mass_kg": 1750.0,
-                     "initial_speed_kph": v, "abs": True,
-                     "driver": [{"t_s": 0.0, "action": "speed", "target_kph": v},
-                                {"t_s": 0.3, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15}],
-                     "road": road, "sensors": {"noise": True, "seed": 100 + i}})
+        runs.append(
+            {
+                "name": f"tiny_{i}",
+                "duration_s": 6.0,
+                "stop_after_halt_s": 0.2,
+                "mass_kg": 1750.0,
+                "initial_speed_kph": v,
+                "abs": True,
+                "driver": [
+                    {"t_s": 0.0, "action": "speed", "target_kph": v},
+                    {"t_s": 0.3, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15},
+                ],
+                "road": road,
+                "sensors": {"noise": True, "seed": 100 + i},
+            }
+        )
     return runs
 
 
@@ -256,8 +343,11 @@ def design(name: str) -> tuple[list, bool, str]:
         sc = tiny_design()
         return sc, False, inputs_hash(design=sc)
     path = resolve_scenario_path(DEFAULT_TRAINING_SCENARIO)
-    return [DEFAULT_TRAINING_SCENARIO], True, inputs_hash(training_set=path.read_text(),
-                                                         extra=extra_training_scenarios())
+    return (
+        [DEFAULT_TRAINING_SCENARIO],
+        True,
+        inputs_hash(training_set=path.read_text(), extra=extra_training_scenarios()),
+    )
 
 
 def _vehicle_path(ref: str) -> Path:
@@ -267,28 +357,30 @@ def _vehicle_path(ref: str) -> Path:
     if not p.suffix and not p.exists():
         p = VEHICLE_DIR / f"{ref}.toml"  # a shipped name
     if not p.is_file():
-        raise ConfigError(f"vehicle file {ref} not found; give the path of your car's vehicle TOML "
-                          f"(format: brakesense/data/vehicles/c_class.toml)")
+        raise ConfigError(
+            f"vehicle file {ref} not found; give the path of your car's vehicle TOML "
+            f"(format: brakesense/data/vehicles/c_class.toml)"
+        )
     check_kind(p, "vehicle", "calibrate VEHICLE")
     return p
 
 
 def _code_version() -> str:
-    # the simulator and estimator numerics are part of a step's inputs: a new brakesense version retrains
+    # the simulator and estimator numerics are part of a step's inputs: a new brakesense version
+    # retrains
     try:
         from importlib.metadata import version
 
         return version("brakesense")
-    except Exception:  # noqa: BLE001 - not installed (source tree): no version to compare
+    except Exception:  # not installed (source tree): no version to compare
         return "source"
 
 
 def run(args: argparse.Namespace) -> int:
-    from brakesense.estimation.tire_map import TireMap, build_tire_map
+    from brakesense.estimation.tire_map import TireMap, build_tire_map, fz_curves_for
     from brakesense.filekind import check_kind
     from brakesense.service.config import resolve_config_path
     from brakesense.tire import Pac2002Tire, TireFileError
-    from brakesense.estimation.tire_map import fz_curves_for
     from brakesense.training.cli import TrainJob, check_torch, run_training
 
     if args.epochs < 1:
@@ -298,8 +390,14 @@ def run(args: argparse.Namespace) -> int:
     tire = args.tire if args.tire is not None else params.tire_path()
     check_kind(tire, "tire", "--tire")
     if not tire.is_file():
-        where = "--tire" if args.tire is not None else f"tire_file of {src} (relative: beside the vehicle file)"
-        raise ConfigError(f"tire file {tire} not found ({where}); give the car's PAC2002 .tir with --tire")
+        where = (
+            "--tire"
+            if args.tire is not None
+            else f"tire_file of {src} (relative: beside the vehicle file)"
+        )
+        raise ConfigError(
+            f"tire file {tire} not found ({where}); give the car's PAC2002 .tir with --tire"
+        )
     try:
         tire_model = Pac2002Tire.from_file(tire)
     except TireFileError as exc:
@@ -309,8 +407,10 @@ def run(args: argparse.Namespace) -> int:
         check_kind(base, "config", "--base-config")
     out_dir = args.out
     if src.resolve() == (out_dir / VEHICLE_OUT).resolve():
-        raise ConfigError(f"{src} is the vehicle file calibrate writes into --out {out_dir}: give the car's own "
-                          f"vehicle file, or another --out")
+        raise ConfigError(
+            f"{src} is the vehicle file calibrate writes into --out {out_dir}: give the car's own "
+            f"vehicle file, or another --out"
+        )
     out_dir.mkdir(parents=True, exist_ok=True)
     state = State.load(out_dir / STATE_FILE)
     if args.force:
@@ -320,7 +420,9 @@ def run(args: argparse.Namespace) -> int:
     log.info("calibrating '%s' from %s (tire %s) into %s", params.name, src, tire, out_dir)
 
     # 1. vehicle file with s0
-    h = inputs_hash(vehicle=file_sha256(src), tire=file_sha256(tire), tire_name=tire.name, code=version)
+    h = inputs_hash(
+        vehicle=file_sha256(src), tire=file_sha256(tire), tire_name=tire.name, code=version
+    )
     if state.done("vehicle", h, out_dir):
         log.info("[1/4] vehicle: up to date (inputs unchanged), skipped")
         s0_mm = state.steps["vehicle"]["info"]["s0_mm"]
@@ -337,37 +439,74 @@ def run(args: argparse.Namespace) -> int:
     if state.done("tire_map", h, out_dir):
         log.info("[2/4] tire map: up to date (inputs unchanged), skipped")
     else:
-        log.info("[2/4] tire map: FX0(Fz, slip) of %s at %d loads %.0f..%.0f N", tire.name, len(fz), fz[0], fz[-1])
-        build_tire_map(tire_model, fz, source=f"PAC2002 fx0 at mu0=1 from {tire.name}").save(out_dir / TIRE_MAP_OUT)
+        log.info(
+            "[2/4] tire map: FX0(Fz, slip) of %s at %d loads %.0f..%.0f N",
+            tire.name,
+            len(fz),
+            fz[0],
+            fz[-1],
+        )
+        build_tire_map(tire_model, fz, source=f"PAC2002 fx0 at mu0=1 from {tire.name}").save(
+            out_dir / TIRE_MAP_OUT
+        )
         state.finish("tire_map", h, out_dir, [TIRE_MAP_OUT])
     tmap = TireMap.load(out_dir / TIRE_MAP_OUT)
 
     # 3. friction networks
     scenarios, extra, design_hash = design(args.design)
-    h = inputs_hash(vehicle=file_sha256(vehicle_file), tire=file_sha256(out_dir / tire.name),
-                    tire_map=file_sha256(out_dir / TIRE_MAP_OUT), design=args.design, design_sha256=design_hash,
-                    epochs=args.epochs, seed=args.seed, code=version)
+    h = inputs_hash(
+        vehicle=file_sha256(vehicle_file),
+        tire=file_sha256(out_dir / tire.name),
+        tire_map=file_sha256(out_dir / TIRE_MAP_OUT),
+        design=args.design,
+        design_sha256=design_hash,
+        epochs=args.epochs,
+        seed=args.seed,
+        code=version,
+    )
     if state.done("friction_model", h, out_dir):
         log.info("[3/4] friction networks: up to date (inputs unchanged), skipped")
         fit = state.steps["friction_model"]["info"]
     else:
         check_torch()
         n = "training_set + extra runs" if extra else f"{len(scenarios)} short runs (tiny design)"
-        log.info("[3/4] friction networks: simulating %s on '%s', then %d epochs (the full design takes minutes)",
-                 n, car.name, args.epochs)
-        cmd = shlex.join(["brakesense", "calibrate", str(args.vehicle), "--out", str(out_dir)]
-                         + (["--tire", str(args.tire)] if args.tire else [])
-                         + ([] if args.design == "full" else ["--design", args.design])
-                         + ["--epochs", str(args.epochs), "--seed", str(args.seed)])
-        fit = run_training(TrainJob(scenarios=scenarios, csvs=[], extra=extra, out=out_dir / MODEL_OUT, command=cmd,
-                                    epochs=args.epochs, seed=args.seed, vehicle=vehicle_file,
-                                    tire_map=out_dir / TIRE_MAP_OUT, report=out_dir / "training",
-                                    progress=not args.quiet))
+        log.info(
+            "[3/4] friction networks: simulating %s on '%s', then %d epochs (the full design takes "
+            "minutes)",
+            n,
+            car.name,
+            args.epochs,
+        )
+        cmd = shlex.join(
+            ["brakesense", "calibrate", str(args.vehicle), "--out", str(out_dir)]
+            + (["--tire", str(args.tire)] if args.tire else [])
+            + ([] if args.design == "full" else ["--design", args.design])
+            + ["--epochs", str(args.epochs), "--seed", str(args.seed)]
+        )
+        fit = run_training(
+            TrainJob(
+                scenarios=scenarios,
+                csvs=[],
+                extra=extra,
+                out=out_dir / MODEL_OUT,
+                command=cmd,
+                epochs=args.epochs,
+                seed=args.seed,
+                vehicle=vehicle_file,
+                tire_map=out_dir / TIRE_MAP_OUT,
+                report=out_dir / "training",
+                progress=not args.quiet,
+            )
+        )
         state.finish("friction_model", h, out_dir, [MODEL_OUT], fit)
 
     # 4. service configuration
-    h = inputs_hash(base=file_sha256(base), base_path=str(base.resolve()), vehicle=file_sha256(vehicle_file),
-                    code=version)
+    h = inputs_hash(
+        base=file_sha256(base),
+        base_path=str(base.resolve()),
+        vehicle=file_sha256(vehicle_file),
+        code=version,
+    )
     if state.done("config", h, out_dir):
         log.info("[4/4] configuration: up to date (inputs unchanged), skipped")
     else:
@@ -381,25 +520,45 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def summary(car: VehicleParams, s0_mm: list[float], tmap, tire: Path, fit: dict, out_dir: Path,
-            seconds: float) -> dict:
-    return {"vehicle": car.name, "m_empty_kg": car.m_empty_kg, "s0_mm": s0_mm, "tire": tire.name,
-            "tire_map": {"curves": len(tmap.fz), "fz_N": [float(tmap.fz.min()), float(tmap.fz.max())],
-                         "peak_slip": round(float(tmap.peak_slip()), 4)},
-            "fit": fit, "config": str(out_dir / CONFIG_OUT), "seconds": round(seconds, 1)}
+def summary(
+    car: VehicleParams,
+    s0_mm: list[float],
+    tmap,
+    tire: Path,
+    fit: dict,
+    out_dir: Path,
+    seconds: float,
+) -> dict:
+    return {
+        "vehicle": car.name,
+        "m_empty_kg": car.m_empty_kg,
+        "s0_mm": s0_mm,
+        "tire": tire.name,
+        "tire_map": {
+            "curves": len(tmap.fz),
+            "fz_N": [float(tmap.fz.min()), float(tmap.fz.max())],
+            "peak_slip": round(float(tmap.peak_slip()), 4),
+        },
+        "fit": fit,
+        "config": str(out_dir / CONFIG_OUT),
+        "seconds": round(seconds, 1),
+    }
 
 
 def format_summary(s: dict) -> str:
     fit = s["fit"]
     rmse = ", ".join(f"{w} {v:.3f}" for w, v in fit["val_rmse"].items())
     cfg = s["config"]
-    return "\n".join([
-        f"calibrated '{s['vehicle']}' (empty {s['m_empty_kg']:g} kg) in {s['seconds']:.1f} s:",
-        f"  s0_mm = [{', '.join(f'{v:.4f}' for v in s['s0_mm'])}]",
-        f"  tire map of {s['tire']}: {s['tire_map']['curves']} load curves {s['tire_map']['fz_N'][0]:.0f}.."
-        f"{s['tire_map']['fz_N'][1]:.0f} N, peak slip {s['tire_map']['peak_slip']:.3f}",
-        f"  friction networks: {fit['windows']} windows from {fit['runs']} runs, best epoch {fit['best_epoch']}, "
-        f"validation RMSE of mu per wheel: {rmse}",
-        f"  configuration: {cfg}",
-        f"  run: brakesense serve --config {cfg}  (or replay / demo --config {cfg})",
-    ])
+    return "\n".join(
+        [
+            f"calibrated '{s['vehicle']}' (empty {s['m_empty_kg']:g} kg) in {s['seconds']:.1f} s:",
+            f"  s0_mm = [{', '.join(f'{v:.4f}' for v in s['s0_mm'])}]",
+            f"  tire map of {s['tire']}: {s['tire_map']['curves']} load curves "
+            f"{s['tire_map']['fz_N'][0]:.0f}.."
+            f"{s['tire_map']['fz_N'][1]:.0f} N, peak slip {s['tire_map']['peak_slip']:.3f}",
+            f"  friction networks: {fit['windows']} windows from {fit['runs']} runs, best epoch "
+            f"{fit['best_epoch']}, validation RMSE of mu per wheel: {rmse}",
+            f"  configuration: {cfg}",
+            f"  run: brakesense serve --config {cfg}  (or replay / demo --config {cfg})",
+        ]
+    )

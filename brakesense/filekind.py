@@ -1,7 +1,9 @@
-"""What kind of brakesense file a path is, for one-line errors when a file is given to the wrong option.
+"""What kind of brakesense file a path is, for one-line errors when a file is given to the wrong
+option.
 
-A vehicle file passed as ``--config`` used to fail on its first table with the whole table in the message;
-a user needs to hear "this is a vehicle file; that option wants a service configuration" instead.
+A vehicle file passed as ``--config`` used to fail on its first table with the whole table in the
+message; a user needs to hear "this is a vehicle file; that option wants a service configuration"
+instead.
 """
 
 from __future__ import annotations
@@ -21,7 +23,15 @@ KINDS: dict[str, tuple[str, str]] = {
 }
 
 _CONFIG_KEYS = {"can", "inputs", "output", "estimator", "service", "record", "nominal_mass_kg"}
-_SCENARIO_KEYS = {"driver", "road", "sweep", "duration_s", "initial_speed_kph", "steering", "sensors"}
+_SCENARIO_KEYS = {
+    "driver",
+    "road",
+    "sweep",
+    "duration_s",
+    "initial_speed_kph",
+    "steering",
+    "sensors",
+}
 _VEHICLE_KEYS = {"m_empty_kg", "lf_m", "lr_m", "k_spring_N_per_m", "tire_file", "r_eff_m"}
 
 
@@ -37,7 +47,8 @@ def kind_of_toml(data: dict) -> str | None:
 
 
 def kind_of_file(path: str | Path) -> str | None:
-    """The kind of a file from its name and, for TOML, its keys (None: not a brakesense file we know)."""
+    """The kind of a file from its name and, for TOML, its keys (None: not a brakesense file we
+    know)."""
     p = Path(path)
     suffix = p.suffix.lower()
     by_suffix = {".tir": "tire", ".onnx": "model", ".npz": "tire_map", ".dbc": "dbc"}
@@ -51,8 +62,11 @@ def kind_of_file(path: str | Path) -> str | None:
     return None
 
 
-def wrong_kind(path: str | Path, data: dict | None, expected: str, option: str | None = None) -> str:
-    """One line: what the file is and what was expected (``expected`` is a phrase of :data:`KINDS`)."""
+def wrong_kind(
+    path: str | Path, data: dict | None, expected: str, option: str | None = None
+) -> str:
+    """One line: what the file is and what was expected (``expected`` is a phrase of
+    :data:`KINDS`)."""
     kind = kind_of_toml(data) if data is not None else kind_of_file(path)
     what = f"{path} is {KINDS[kind][0]}" if kind else f"{path} is not {expected}"
     example = next((ex for name, ex in KINDS.values() if name == expected), None)

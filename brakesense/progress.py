@@ -1,5 +1,5 @@
-"""Progress of long jobs: a tqdm bar on a terminal, plain log lines anywhere else (a redirected log, systemd,
-CI), never bar redraws in a file."""
+"""Progress of long jobs: a tqdm bar on a terminal, plain log lines anywhere else (a redirected log,
+systemd, CI), never bar redraws in a file."""
 
 from __future__ import annotations
 
@@ -12,11 +12,18 @@ LINE_EVERY_S = 10.0  # a plain progress line at most this often
 
 
 class _Lines:
-    """tqdm's update/close/iteration subset, reporting as a log line every LINE_EVERY_S and at the end."""
+    """tqdm's update/close/iteration subset, reporting as a log line every LINE_EVERY_S and at the
+    end."""
 
-    def __init__(self, iterable=None, total: int | None = None, desc: str = "", unit: str = "it") -> None:
+    def __init__(
+        self, iterable=None, total: int | None = None, desc: str = "", unit: str = "it"
+    ) -> None:
         self.iterable = iterable
-        self.total = total if total is not None else (len(iterable) if hasattr(iterable, "__len__") else None)
+        self.total = (
+            total
+            if total is not None
+            else (len(iterable) if hasattr(iterable, "__len__") else None)
+        )
         self.desc, self.unit = desc, unit
         self.n = 0
         self.t0 = self.last = time.monotonic()
@@ -39,8 +46,16 @@ class _Lines:
         rate = self.n / max(now - self.t0, 1e-9)
         if self.total:
             left = (self.total - self.n) / rate if rate > 0 else float("nan")
-            log.info("%s: %d/%d %s (%.0f %%), %.0f s, about %.0f s left", self.desc, self.n, self.total, self.unit,
-                     100.0 * self.n / self.total, now - self.t0, left)
+            log.info(
+                "%s: %d/%d %s (%.0f %%), %.0f s, about %.0f s left",
+                self.desc,
+                self.n,
+                self.total,
+                self.unit,
+                100.0 * self.n / self.total,
+                now - self.t0,
+                left,
+            )
         else:
             log.info("%s: %d %s, %.0f s", self.desc, self.n, self.unit, now - self.t0)
 
@@ -48,12 +63,21 @@ class _Lines:
         if not self.closed:
             self.closed = True
             if time.monotonic() - self.t0 >= LINE_EVERY_S:  # a short job needs no closing line
-                log.info("%s: done, %d %s in %.0f s", self.desc, self.n, self.unit, time.monotonic() - self.t0)
+                log.info(
+                    "%s: done, %d %s in %.0f s",
+                    self.desc,
+                    self.n,
+                    self.unit,
+                    time.monotonic() - self.t0,
+                )
 
 
-def bar(iterable=None, total: int | None = None, desc: str = "", unit: str = "it", enabled: bool = True):
+def bar(
+    iterable=None, total: int | None = None, desc: str = "", unit: str = "it", enabled: bool = True
+):
     """tqdm on a terminal (stderr), plain lines otherwise; with ``enabled`` False, silent."""
     if not enabled:
+
         class _Null(_Lines):
             def _line(self, now: float) -> None: ...
 

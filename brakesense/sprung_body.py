@@ -1,11 +1,12 @@
 """Sprung body on four springs: static equilibrium and the ride (heave, pitch, roll) coordinates.
 
-Coordinates are *compressions*: heave ``h`` (down positive), pitch ``p`` (front compresses, nose down positive)
-and roll ``q`` (left compresses positive). Corner i's wheel travel (bump positive) is
-``u_i = h + x_i p + y_i q``; the strut compresses ``s_i = e_i u_i`` (what the deflection sensor reads); the
-vertical force on the body is ``k_i e_i s_i = k_i e_i^2 u_i`` (plus damping). Inertial forces act at the sprung
-CG height (pitch and roll centres at ground level: no anti-dive or anti-squat geometry), so steady load
-transfer through the springs is m_s a h_s / l, and the whole car transfers m a h_c / l as eqs. 7-10 assume.
+Coordinates are *compressions*: heave ``h`` (down positive), pitch ``p`` (front compresses, nose
+down positive) and roll ``q`` (left compresses positive). Corner i's wheel travel (bump positive) is
+``u_i = h + x_i p + y_i q``; the strut compresses ``s_i = e_i u_i`` (what the deflection sensor
+reads); the vertical force on the body is ``k_i e_i s_i = k_i e_i^2 u_i`` (plus damping). Inertial
+forces act at the sprung CG height (pitch and roll centres at ground level: no anti-dive or
+anti-squat geometry), so steady load transfer through the springs is m_s a h_s / l, and the whole
+car transfers m a h_c / l as eqs. 7-10 assume.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ class SprungBody:
 
 
 def empty_sprung_cg(p: VehicleParams) -> tuple[float, float]:
-    """(x, height) of the empty sprung CG such that the whole empty car's CG is at x=0, height hc."""
+    """(x, height) of the empty sprung CG such that the whole empty car's CG is at x=0, height
+    hc."""
     mu = np.asarray(p.m_unsprung_kg)
     ms0 = p.m_sprung_empty_kg
     x_s0 = -float(mu @ p.x_wheel_m) / ms0
@@ -38,7 +40,9 @@ def empty_sprung_cg(p: VehicleParams) -> tuple[float, float]:
     return x_s0, h_s0
 
 
-def sprung_body(p: VehicleParams, payload_kg: float, payload_xyz_m: tuple[float, float, float]) -> SprungBody:
+def sprung_body(
+    p: VehicleParams, payload_kg: float, payload_xyz_m: tuple[float, float, float]
+) -> SprungBody:
     """Empty sprung mass plus a point payload at (x, y, z) [m] (z: height above ground)."""
     x_s0, h_s0 = empty_sprung_cg(p)
     ms0 = p.m_sprung_empty_kg
@@ -48,8 +52,16 @@ def sprung_body(p: VehicleParams, payload_kg: float, payload_xyz_m: tuple[float,
     y_s = payload_kg * py / m_s
     h_s = (ms0 * h_s0 + payload_kg * pz) / m_s
     # Parallel-axis terms keep the inertias consistent as the payload moves the CG.
-    i_x = p.ix_sprung_kgm2 + ms0 * (h_s0 - h_s) ** 2 + payload_kg * ((py - y_s) ** 2 + (pz - h_s) ** 2)
-    i_y = p.iy_sprung_kgm2 + ms0 * ((x_s0 - x_s) ** 2 + (h_s0 - h_s) ** 2) + payload_kg * ((px - x_s) ** 2 + (pz - h_s) ** 2)
+    i_x = (
+        p.ix_sprung_kgm2
+        + ms0 * (h_s0 - h_s) ** 2
+        + payload_kg * ((py - y_s) ** 2 + (pz - h_s) ** 2)
+    )
+    i_y = (
+        p.iy_sprung_kgm2
+        + ms0 * ((x_s0 - x_s) ** 2 + (h_s0 - h_s) ** 2)
+        + payload_kg * ((px - x_s) ** 2 + (pz - h_s) ** 2)
+    )
     return SprungBody(m_s, x_s, y_s, h_s, i_x, i_y)
 
 

@@ -1,7 +1,8 @@
 """Vehicle parameters: one dataclass shared by the simulator and the estimators, loaded from TOML.
 
-Wheel order everywhere is FL, FR, RL, RR. Geometry is measured from the *empty* vehicle's centre of gravity
-(CG), x forward, y left, z up. SI units inside; the TOML file names carry their units (``_bar``, ``_kph``).
+Wheel order everywhere is FL, FR, RL, RR. Geometry is measured from the *empty* vehicle's centre of
+gravity (CG), x forward, y left, z up. SI units inside; the TOML file names carry their units
+(``_bar``, ``_kph``).
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """A passenger car as the simulator and the estimators see it (defaults: the paper's Table 1 C-class)."""
+    """A passenger car as the simulator and the estimators see it (defaults: the paper's Table 1
+    C-class)."""
 
     name: str = "c_class"
     m_empty_kg: float = 1642.0  # total mass of the empty vehicle (Table 1)
@@ -43,14 +45,16 @@ class VehicleParams:
     iz_kgm2: float = 2900.0  # yaw inertia of the whole car
     ix_sprung_kgm2: float = 540.0  # roll inertia of the sprung mass
     iy_sprung_kgm2: float = 2500.0  # pitch inertia of the sprung mass
-    # Suspension, per corner. The spring compresses by s (the deflection sensor reads s); its force k*s acts
-    # on the body along the strut, whose vertical projection is e: vertical force k*e*s (paper eq. 14).
-    # Geometry ties strut compression to wheel travel u by s = e*u, so the vertical wheel rate is k*e^2.
+    # Suspension, per corner. The spring compresses by s (the deflection sensor reads s); its force
+    # k*s acts on the body along the strut, whose vertical projection is e: vertical force k*e*s
+    # (paper eq. 14). Geometry ties strut compression to wheel travel u by s = e*u, so the vertical
+    # wheel rate is k*e^2.
     k_spring_N_per_m: tuple[float, float, float, float] = (38000.0, 38000.0, 36000.0, 36000.0)
     e_projection: tuple[float, float, float, float] = (0.92, 0.92, 0.88, 0.88)
     c_damper_Ns_per_m: tuple[float, float, float, float] = (4200.0, 4200.0, 3800.0, 3800.0)
-    # Empty-vehicle static spring deflections (the calibration the mass estimator subtracts, Algorithm 1's s0).
-    # Regenerate with `brakesense vehicle-calibrate` after changing mass, geometry or springs.
+    # Empty-vehicle static spring deflections (the calibration the mass estimator subtracts,
+    # Algorithm 1's s0). Regenerate with `brakesense vehicle-calibrate` after changing mass,
+    # geometry or springs.
     s0_m: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     # Wheels, brakes, drive.
     r_eff_m: float = 0.334  # effective rolling radius
@@ -66,8 +70,9 @@ class VehicleParams:
     cd_a_m2: float = 0.66  # drag coefficient times frontal area
     air_density_kg_m3: float = 1.2
     tire_file: str = "Sedan_Pac02Tire.tir"
-    # The file the parameters were read from ("" when built in code): a relative tire_file resolves beside
-    # it, and model metadata records a hash of its text. Not a TOML key, not part of equality.
+    # The file the parameters were read from ("" when built in code): a relative tire_file resolves
+    # beside it, and model metadata records a hash of its text. Not a TOML key, not part of
+    # equality.
     source: str = field(default="", compare=False, repr=False)
 
     # --- derived ------------------------------------------------------------------------------
@@ -102,11 +107,13 @@ class VehicleParams:
         return np.asarray(self.k_spring_N_per_m) * np.asarray(self.e_projection) ** 2
 
     def tire_path(self) -> Path:
-        """The .tir file: absolute as given; relative: beside the vehicle file, else a shipped tire of that name.
+        """The .tir file: absolute as given; relative: beside the vehicle file, else a shipped tire
+        of that name.
 
-        The shipped tire folder is the fallback so that vehicle files naming ``Sedan_Pac02Tire.tir`` (like the
-        shipped c_class.toml, which sits in another folder than its tire) keep working; a tire found in
-        neither place is reported at the path beside the vehicle file, where the user's tire belongs.
+        The shipped tire folder is the fallback so that vehicle files naming ``Sedan_Pac02Tire.tir``
+        (like the shipped c_class.toml, which sits in another folder than its tire) keep working; a
+        tire found in neither place is reported at the path beside the vehicle file, where the
+        user's tire belongs.
         """
         p = Path(self.tire_file).expanduser()
         if p.is_absolute():
@@ -137,11 +144,19 @@ def vehicle_from_dict(data: dict, source: str = "<dict>") -> VehicleParams:
     for key, value in data.items():
         name, factor = _UNIT_KEYS.get(key, (key, 1.0))
         if name not in known:
-            raise ConfigError(f"{source}: unknown vehicle key '{key}'; valid keys: {', '.join(sorted(known))}")
+            raise ConfigError(
+                f"{source}: unknown vehicle key '{key}'; valid keys: {', '.join(sorted(known))}"
+            )
         default = known[name].default
         if isinstance(default, tuple):
-            if not (isinstance(value, list) and len(value) == 4 and all(isinstance(x, (int, float)) for x in value)):
-                raise ConfigError(f"{source}: '{key}' must be a list of 4 numbers (FL, FR, RL, RR), got {value!r}")
+            if not (
+                isinstance(value, list)
+                and len(value) == 4
+                and all(isinstance(x, (int, float)) for x in value)
+            ):
+                raise ConfigError(
+                    f"{source}: '{key}' must be a list of 4 numbers (FL, FR, RL, RR), got {value!r}"
+                )
             kwargs[name] = tuple(float(x) * factor for x in value)
         elif isinstance(default, str):
             if not isinstance(value, str):
@@ -157,26 +172,44 @@ def vehicle_from_dict(data: dict, source: str = "<dict>") -> VehicleParams:
 
 
 def _check(p: VehicleParams, source: str) -> None:
-    positive = ["m_empty_kg", "lf_m", "lr_m", "hc_m", "tf_m", "tr_m", "iz_kgm2", "r_eff_m", "j_wheel_kgm2",
-                "steering_ratio", "brake_lag_s"]
+    positive = [
+        "m_empty_kg",
+        "lf_m",
+        "lr_m",
+        "hc_m",
+        "tf_m",
+        "tr_m",
+        "iz_kgm2",
+        "r_eff_m",
+        "j_wheel_kgm2",
+        "steering_ratio",
+        "brake_lag_s",
+    ]
     for key in positive:
         if not getattr(p, key) > 0:
             raise ConfigError(f"{source}: '{key}' must be > 0, got {getattr(p, key)}")
     for key in ("k_spring_N_per_m", "e_projection", "m_unsprung_kg"):
         if any(v <= 0 for v in getattr(p, key)):
-            raise ConfigError(f"{source}: every entry of '{key}' must be > 0, got {getattr(p, key)}")
+            raise ConfigError(
+                f"{source}: every entry of '{key}' must be > 0, got {getattr(p, key)}"
+            )
     if p.m_unsprung_total_kg >= p.m_empty_kg:
-        raise ConfigError(f"{source}: unsprung mass {p.m_unsprung_total_kg} kg must be below m_empty_kg")
+        raise ConfigError(
+            f"{source}: unsprung mass {p.m_unsprung_total_kg} kg must be below m_empty_kg"
+        )
 
 
 def load_vehicle(name_or_path: str | Path = DEFAULT_VEHICLE) -> VehicleParams:
-    """Load a vehicle by built-in name (``c_class``) or by path to a TOML file (``[vehicle]`` table or top level)."""
+    """Load a vehicle by built-in name (``c_class``) or by path to a TOML file (``[vehicle]`` table
+    or top level)."""
     path = Path(name_or_path)
     if not path.suffix:
         path = VEHICLE_DIR / f"{name_or_path}.toml"
     if not path.is_file():
         builtin = ", ".join(sorted(p.stem for p in VEHICLE_DIR.glob("*.toml")))
-        raise ConfigError(f"vehicle '{name_or_path}' not found; give a TOML path or one of: {builtin}")
+        raise ConfigError(
+            f"vehicle '{name_or_path}' not found; give a TOML path or one of: {builtin}"
+        )
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
@@ -196,19 +229,22 @@ _SERVICE_KEYS = {"can", "inputs", "output", "estimator", "service", "record", "n
 
 
 def file_sha256(path: str | Path) -> str:
-    """Hex sha256 of a file's bytes (model metadata, the calibration's record of its inputs, the fleet's ledger),
-    read in blocks: a log of several GB is never held in memory."""
+    """Hex sha256 of a file's bytes (model metadata, the calibration's record of its inputs, the
+    fleet's ledger), read in blocks: a log of several GB is never held in memory."""
     with Path(path).open("rb") as fh:
         return hashlib.file_digest(fh, "sha256").hexdigest()
 
 
 def empty_static_deflections(p: VehicleParams) -> np.ndarray:
-    """Spring deflections s0 [m] of the empty vehicle at rest (what the factory calibration records).
+    """Spring deflections s0 [m] of the empty vehicle at rest (what the factory calibration
+    records).
 
-    The sprung body is a rigid plate on four springs: heave, pitch and roll balance gravity. The empty
-    sprung CG sits where the whole-car CG is at the origin once the unsprung masses are counted.
+    The sprung body is a rigid plate on four springs: heave, pitch and roll balance gravity. The
+    empty sprung CG sits where the whole-car CG is at the origin once the unsprung masses are
+    counted.
     """
-    from brakesense.sprung_body import static_spring_deflections  # the body statics need VehicleParams
+    from brakesense.sprung_body import (
+        static_spring_deflections,
+    )  # the body statics need VehicleParams
 
     return static_spring_deflections(p, payload_kg=0.0, payload_xyz_m=(0.0, 0.0, 0.0))
-

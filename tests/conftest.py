@@ -1,13 +1,18 @@
 import pytest
 from hypothesis import HealthCheck, settings
-
 from simcache import simulated
 
-# Property tests draw the same examples on every run and machine (derandomize), keep no example database
-# between runs and have no per-example deadline: a loaded machine changes how long they take, never whether
-# they pass. To explore further by hand, load another profile (derandomize=False) or raise max_examples.
-settings.register_profile("brakesense", derandomize=True, database=None, deadline=None,
-                          suppress_health_check=[HealthCheck.too_slow])
+# Property tests draw the same examples on every run and machine (derandomize), keep no example
+# database between runs and have no per-example deadline: a loaded machine changes how long they
+# take, never whether they pass. To explore further by hand, load another profile
+# (derandomize=False) or raise max_examples.
+settings.register_profile(
+    "brakesense",
+    derandomize=True,
+    database=None,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+)
 settings.load_profile("brakesense")
 
 
@@ -17,8 +22,9 @@ def sim_one():
 
 
 class FakeClock:
-    """Stands in for the ``time`` module of the real-time player (brakesense.sim.traffic): ``sleep`` advances
-    a virtual clock instead of waiting, so the pacing is checked exactly, however loaded the machine is."""
+    """Stands in for the ``time`` module of the real-time player (brakesense.sim.traffic): ``sleep``
+    advances a virtual clock instead of waiting, so the pacing is checked exactly, however loaded
+    the machine is."""
 
     def __init__(self, start: float = 1_000_000.0) -> None:
         self.now = start

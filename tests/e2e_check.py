@@ -1,6 +1,7 @@
-"""An E2E check of brakesense's output frames that shares no code with brakesense: the DBC read by cantools,
-the CRC computed by crccheck (CRC-8/SAE-J1850), the data ID and counter as dbc/README.md specifies them. Tests
-check what went over a bus with this, so a bug in brakesense's own E2E code cannot hide itself."""
+"""An E2E check of brakesense's output frames that shares no code with brakesense: the DBC read by
+cantools, the CRC computed by crccheck (CRC-8/SAE-J1850), the data ID and counter as dbc/README.md
+specifies them. Tests check what went over a bus with this, so a bug in brakesense's own E2E code
+cannot hide itself."""
 
 from __future__ import annotations
 
@@ -23,7 +24,8 @@ class E2EReport:
 
 
 class IndependentE2E:
-    """Checks (CAN ID, payload) pairs in arrival order; ``ids`` maps the configured CAN IDs to message names."""
+    """Checks (CAN ID, payload) pairs in arrival order; ``ids`` maps the configured CAN IDs to
+    message names."""
 
     def __init__(self, ids: dict[str, int]) -> None:
         db = cantools.database.load_file(str(DBC))
@@ -31,9 +33,9 @@ class IndependentE2E:
         self.report = E2EReport()
 
     def check(self, can_id: int, data: bytes) -> tuple[bool, int]:
-        """(E2E right: length, CRC and a counter in 0..14; alive counter) of one frame; updates the report.
-        As dbc/README.md specifies: byte 0 the CRC over the data ID (low byte first) and bytes 1..7, the
-        counter the low nibble of byte 1."""
+        """(E2E right: length, CRC and a counter in 0..14; alive counter) of one frame; updates the
+        report. As dbc/README.md specifies: byte 0 the CRC over the data ID (low byte first) and
+        bytes 1..7, the counter the low nibble of byte 1."""
         msg = self.messages[can_id]
         data_id = int(msg.dbc.attributes["BS_E2E_DataID"].value)
         crc = Crc8SaeJ1850.calc(bytes([data_id & 0xFF, data_id >> 8]) + bytes(data[1:]))

@@ -7,7 +7,11 @@ from brakesense.estimation.brake_force import BrakeForceModel, brake_forces
 from brakesense.estimation.tire_map import DEFAULT_FZ_CURVES_N, TireMap, build_tire_map
 from brakesense.tire import Pac2002Tire
 
-SMALL = TireMap([1000.0, 3000.0], [0.0, 0.1, 0.2, 1.02], [[0.0, 800.0, 1000.0, 900.0], [0.0, 2400.0, 3000.0, 2700.0]])
+SMALL = TireMap(
+    [1000.0, 3000.0],
+    [0.0, 0.1, 0.2, 1.02],
+    [[0.0, 800.0, 1000.0, 900.0], [0.0, 2400.0, 3000.0, 2700.0]],
+)
 
 
 @pytest.mark.parametrize(
@@ -15,7 +19,8 @@ SMALL = TireMap([1000.0, 3000.0], [0.0, 0.1, 0.2, 1.02], [[0.0, 800.0, 1000.0, 9
     [
         # p = |-0.05| * 1 / 0.5 = 0.1 -> FX0(1000, 0.1) = 800 -> Fx = -(0.5/1) * 800 = -400
         (1000.0, -0.05, 0.5, -400.0, False),
-        # p = 0.03/0.2 = 0.15 -> FX0(2000, 0.15): curves 900 and 2700, a = 0.5 -> 1800 -> Fx = -0.2*1800 = -360
+        # p = 0.03/0.2 = 0.15 -> FX0(2000, 0.15): curves 900 and 2700, a = 0.5 -> 1800 -> Fx =
+        # -0.2*1800 = -360
         (2000.0, -0.03, 0.2, -360.0, False),
         # locked wheel: p = 1/0.5 = 2 -> clamp 1.02 -> FX0 = 900 -> -450
         (1000.0, -1.0, 0.5, -450.0, True),
@@ -35,19 +40,27 @@ def test_hand_values(fz, slip, mu, expect, clamped):
 
 def test_update_four_wheels():
     m = BrakeForceModel(SMALL)
-    fx = m.update([1000.0, 2000.0, 1000.0, 1000.0], [-0.05, -0.03, -1.0, 0.05], [0.5, 0.2, 0.5, 0.5])
+    fx = m.update(
+        [1000.0, 2000.0, 1000.0, 1000.0], [-0.05, -0.03, -1.0, 0.05], [0.5, 0.2, 0.5, 0.5]
+    )
     assert fx == pytest.approx([-400.0, -360.0, -450.0, 400.0])
     assert m.clamped == [False, False, True, False]
-    # sensitivities (module doc): wheel 0 at p = 0.1 (a node: the segment above it), slope (1000-800)/0.1 = 2000,
-    # dF/dln mu = 0.5 (800 - 0.1*2000) = 300; wheel 1 at p = 0.15, slopes 2000 and 6000 blended at a = 0.5 = 4000,
-    # 0.2 (1800 - 0.15*4000) = 240; wheel 2 clamped: 0.5 * 900 = 450 and no slip sensitivity; wheel 3 as wheel 0
+    # sensitivities (module doc): wheel 0 at p = 0.1 (a node: the segment above it), slope
+    # (1000-800)/0.1 = 2000, dF/dln mu = 0.5 (800 - 0.1*2000) = 300; wheel 1 at p = 0.15, slopes
+    # 2000 and 6000 blended at a = 0.5 = 4000, 0.2 (1800 - 0.15*4000) = 240; wheel 2 clamped: 0.5 *
+    # 900 = 450 and no slip sensitivity; wheel 3 as wheel 0
     assert m.dmu == pytest.approx([300.0, 240.0, 450.0, 300.0])
     assert m.dslip == pytest.approx([2000.0, 4000.0, 0.0, 2000.0])
 
 
 def test_sensitivities_are_the_derivatives_of_the_force(tmap):
     m = BrakeForceModel(tmap)
-    for fz, s, mu in [(4000.0, -0.031, 0.8), (5500.0, -0.05, 0.3), (2500.0, -0.004, 0.5), (6000.0, -0.2, 0.9)]:  # off grid nodes
+    for fz, s, mu in [
+        (4000.0, -0.031, 0.8),
+        (5500.0, -0.05, 0.3),
+        (2500.0, -0.004, 0.5),
+        (6000.0, -0.2, 0.9),
+    ]:  # off grid nodes
         m.update([fz] * 4, [s] * 4, [mu] * 4)
         h = 1e-6
         dln = (m.force(fz, s, mu * (1 + h))[0] - m.force(fz, s, mu * (1 - h))[0]) / (2 * h)
@@ -70,7 +83,8 @@ def tmap(tire):
 
 @pytest.mark.parametrize("mu", [0.1, 0.2, 0.35, 0.5, 0.75, 0.9, 1.0])
 def test_similarity_exact_for_pac2002_below_peak(tire, tmap, mu):
-    """With the map built from the tire, eq. 26 (sigma mu0/mu form) reproduces tire.fx0 at that mu."""
+    """With the map built from the tire, eq. 26 (sigma mu0/mu form) reproduces tire.fx0 at that
+    mu."""
     model = BrakeForceModel(tmap)
     for fz in DEFAULT_FZ_CURVES_N:
         peak = float(tire.peak_slip(np.array(fz), mu))
@@ -83,7 +97,8 @@ def test_similarity_exact_for_pac2002_below_peak(tire, tmap, mu):
 
 
 def test_printed_eq26_form_would_not_preserve_slip_stiffness(tire, tmap):
-    # documents why sigma*mu0/mu is used: (mu/mu0) FX0(mu sigma) is off by (mu)^2 in the linear range
+    # documents why sigma*mu0/mu is used: (mu/mu0) FX0(mu sigma) is off by (mu)^2 in the linear
+    # range
     fz, mu, slip = 4500.0, 0.3, -0.005
     truth = float(tire.fx0(slip, fz, mu))
     ours = float(brake_forces(fz, slip, mu, tmap))

@@ -1,4 +1,5 @@
-"""`brakesense calibrate`: the per-car workflow end to end, reruns, model/vehicle mismatch, package untouched."""
+"""`brakesense calibrate`: the per-car workflow end to end, reruns, model/vehicle mismatch, package
+untouched."""
 
 import json
 import logging
@@ -9,7 +10,12 @@ import numpy as np
 import pytest
 
 from brakesense.estimation import ConstantFriction, TireMap
-from brakesense.estimation.friction import DEFAULT_MODEL_PATH, META_TIRE_SHA, META_VEHICLE, META_VEHICLE_SHA
+from brakesense.estimation.friction import (
+    DEFAULT_MODEL_PATH,
+    META_TIRE_SHA,
+    META_VEHICLE,
+    META_VEHICLE_SHA,
+)
 from brakesense.estimation.tire_map import DEFAULT_MAP_PATH
 from brakesense.service.config import load_config
 from brakesense.service.core import _WARNED, build_estimator, model_vehicle_mismatch
@@ -24,9 +30,12 @@ SHIPPED_CONFIG = VEHICLE_DIR.parent / "configs" / "c_class_can.toml"
 def _my_car(folder: Path, m_empty: float = 2100.0) -> Path:
     """A heavier car without a name key, its tire beside its file under a relative name."""
     folder.mkdir(parents=True, exist_ok=True)
-    text = (SHIPPED_VEHICLE.read_text().replace('name = "c_class"\n', "")
-            .replace("m_empty_kg = 1642.0", f"m_empty_kg = {m_empty}")
-            .replace('tire_file = "Sedan_Pac02Tire.tir"', 'tire_file = "my_tire.tir"'))
+    text = (
+        SHIPPED_VEHICLE.read_text()
+        .replace('name = "c_class"\n', "")
+        .replace("m_empty_kg = 1642.0", f"m_empty_kg = {m_empty}")
+        .replace('tire_file = "Sedan_Pac02Tire.tir"', 'tire_file = "my_tire.tir"')
+    )
     shutil.copyfile(SHIPPED_TIRE, folder / "my_tire.tir")
     path = folder / "my_suv.toml"
     path.write_text(text)
@@ -37,7 +46,8 @@ def _package_hashes() -> dict[str, str]:
     return {p.name: file_sha256(p) for p in (DEFAULT_MODEL_PATH, DEFAULT_MAP_PATH)}
 
 
-# --- vehicle files ---------------------------------------------------------------------------------------
+# --- vehicle files
+# ---------------------------------------------------------------------------------------
 def test_relative_tire_file_resolves_beside_the_vehicle_file(tmp_path):
     car = load_vehicle(_my_car(tmp_path / "car"))
     assert car.name == "my_suv"  # named after its file, never the default "c_class"
@@ -52,16 +62,23 @@ def test_wrong_kind_of_file_is_one_line(tmp_path):
     msg = str(e.value)
     assert "is a vehicle file; --config expects a service configuration" in msg and "\n" not in msg
     assert "m_empty_kg" not in msg  # no table dumped
-    with pytest.raises(ConfigError, match="is a service configuration; a vehicle file was expected"):
+    with pytest.raises(
+        ConfigError, match="is a service configuration; a vehicle file was expected"
+    ):
         load_vehicle(SHIPPED_CONFIG)
 
 
 def test_calibrate_cli_refuses_a_config_as_vehicle_in_one_line(tmp_path, capsys):
     from brakesense.cli import main
 
-    assert main(["calibrate", str(SHIPPED_CONFIG), "--out", str(tmp_path / "o"), "--design", "tiny"]) == 2
+    assert (
+        main(["calibrate", str(SHIPPED_CONFIG), "--out", str(tmp_path / "o"), "--design", "tiny"])
+        == 2
+    )
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "is a service configuration" in err and "vehicle file" in err
+    assert (
+        len(err.splitlines()) == 1 and "is a service configuration" in err and "vehicle file" in err
+    )
 
 
 def test_training_design_follows_the_car():
@@ -71,14 +88,26 @@ def test_training_design_follows_the_car():
     assert [len(x) for x in a] == [len(x) for x in b] == [90, 224]
     assert all(x == y for xa, xb in zip(a, b) for x, y in zip(xa, xb))
     # a heavier car: masses scaled to its empty mass, none below it, speeds unchanged
-    d = scale_design_masses({"mass_kg": 1700.0, "sweep": {"mass_kg": [1642.0, 2042.0],
-                                                          "s": [{"mass_kg": 1500.0, "initial_speed_kph": 50.0}]}},
-                            2100.0 / 1642.0, 2100.0)
+    d = scale_design_masses(
+        {
+            "mass_kg": 1700.0,
+            "sweep": {
+                "mass_kg": [1642.0, 2042.0],
+                "s": [{"mass_kg": 1500.0, "initial_speed_kph": 50.0}],
+            },
+        },
+        2100.0 / 1642.0,
+        2100.0,
+    )
     assert d["mass_kg"] == round(1700.0 * 2100.0 / 1642.0, 1)
-    assert d["sweep"]["mass_kg"][0] == 2100.0 and d["sweep"]["s"][0] == {"mass_kg": 2100.0, "initial_speed_kph": 50.0}
+    assert d["sweep"]["mass_kg"][0] == 2100.0 and d["sweep"]["s"][0] == {
+        "mass_kg": 2100.0,
+        "initial_speed_kph": 50.0,
+    }
 
 
-# --- model / configuration mismatch ----------------------------------------------------------------------
+# --- model / configuration mismatch
+# ----------------------------------------------------------------------
 def _ann(**meta) -> ConstantFriction:
     ann = ConstantFriction(0.8)
     ann.metadata = dict(meta)
@@ -89,13 +118,19 @@ def test_mismatch_warning_names_both_vehicles_once(caplog):
     cfg = load_config("c_class_can")
     assert model_vehicle_mismatch(cfg, {}) is None  # models without the metadata are not judged
     assert model_vehicle_mismatch(cfg, {META_VEHICLE: "c_class"}) is None
-    assert build_estimator(cfg).ann.metadata[META_VEHICLE] == "c_class"  # shipped model and config agree
+    assert (
+        build_estimator(cfg).ann.metadata[META_VEHICLE] == "c_class"
+    )  # shipped model and config agree
     msg = model_vehicle_mismatch(cfg, {META_VEHICLE: "my_suv"})
     assert "trained for vehicle 'my_suv'" in msg and "'c_class'" in msg and "\n" not in msg
     stale = model_vehicle_mismatch(cfg, {META_VEHICLE: "c_class", META_VEHICLE_SHA: "0" * 64})
     assert "another version of vehicle 'c_class'" in stale
-    assert model_vehicle_mismatch(cfg, {META_VEHICLE: "c_class",
-                                        META_VEHICLE_SHA: file_sha256(SHIPPED_VEHICLE)}) is None
+    assert (
+        model_vehicle_mismatch(
+            cfg, {META_VEHICLE: "c_class", META_VEHICLE_SHA: file_sha256(SHIPPED_VEHICLE)}
+        )
+        is None
+    )
     _WARNED.clear()
     with caplog.at_level(logging.WARNING, logger="brakesense.serve"):
         build_estimator(cfg, ann=_ann(**{META_VEHICLE: "my_suv"}))
@@ -104,7 +139,8 @@ def test_mismatch_warning_names_both_vehicles_once(caplog):
     assert len(lines) == 1
 
 
-# --- train / tire-map never write into the package -------------------------------------------------------
+# --- train / tire-map never write into the package
+# -------------------------------------------------------
 def test_tire_map_without_out_writes_to_the_current_directory(tmp_path, monkeypatch):
     from brakesense.cli import main
 
@@ -126,10 +162,11 @@ def test_train_without_out_writes_to_the_current_directory(tmp_path, monkeypatch
     before = _package_hashes()
     sc = tmp_path / "tiny.toml"
     sc.write_text(
-        'duration_s = 4.0\nstop_after_halt_s = 0.2\nmass_kg = 1800.0\ninitial_speed_kph = 40.0\n'
+        "duration_s = 4.0\nstop_after_halt_s = 0.2\nmass_kg = 1800.0\ninitial_speed_kph = 40.0\n"
         '[[driver]]\nt_s = 0.0\naction = "speed"\ntarget_kph = 40.0\n'
         '[[driver]]\nt_s = 0.3\naction = "brake"\npressure_bar = 150.0\nramp_s = 0.15\n'
-        '[sensors]\nnoise = true\n[sweep]\n"road.mu" = [0.3, 0.8]\n')
+        '[sensors]\nnoise = true\n[sweep]\n"road.mu" = [0.3, 0.8]\n'
+    )
     monkeypatch.chdir(tmp_path)
     assert main(["train", "--scenario", str(sc), "--no-extra", "--epochs", "1", "--quiet"]) == 0
     ann = FrictionANN(tmp_path / "friction_ann_c_class.onnx")
@@ -138,7 +175,8 @@ def test_train_without_out_writes_to_the_current_directory(tmp_path, monkeypatch
     assert _package_hashes() == before
 
 
-# --- calibrate end to end --------------------------------------------------------------------------------
+# --- calibrate end to end
+# --------------------------------------------------------------------------------
 def _calibrate(vehicle: Path, out: Path, *extra: str) -> int:
     from brakesense.cli import main
 
@@ -149,8 +187,15 @@ def _check_calibration(vehicle: Path, out: Path, m_empty: float) -> dict:
     from brakesense.estimation import FrictionANN
     from brakesense.vehicle import empty_static_deflections
 
-    for f in ("vehicle.toml", "my_tire.tir", "tire_map.npz", "friction_ann.onnx", "brakesense.toml",
-              "calibration.json", "training/report.md"):
+    for f in (
+        "vehicle.toml",
+        "my_tire.tir",
+        "tire_map.npz",
+        "friction_ann.onnx",
+        "brakesense.toml",
+        "calibration.json",
+        "training/report.md",
+    ):
         assert (out / f).is_file(), f
     car = load_vehicle(out / "vehicle.toml")
     assert car.name == "my_suv" and car.m_empty_kg == m_empty
@@ -166,7 +211,9 @@ def _check_calibration(vehicle: Path, out: Path, m_empty: float) -> dict:
     cfg = load_config(out / "brakesense.toml")  # serve/replay/demo take it as it is
     assert cfg.vehicle.name == "my_suv" and cfg.friction_model == out / "friction_ann.onnx"
     assert cfg.tire_map == out / "tire_map.npz" and cfg.nominal_mass_kg == m_empty
-    assert set(cfg.inputs) == set(load_config("c_class_can").inputs)  # signal mapping of the base config
+    assert set(cfg.inputs) == set(
+        load_config("c_class_can").inputs
+    )  # signal mapping of the base config
     assert model_vehicle_mismatch(cfg, meta) is None
     build_estimator(cfg)
     return json.loads((out / "calibration.json").read_text())
@@ -180,7 +227,9 @@ def test_calibrate_tiny_end_to_end_and_rerun_skips(tmp_path, caplog, capsys):
     before = _package_hashes()
     assert _calibrate(vehicle, out, "--design", "tiny", "--epochs", "2") == 0
     printed = capsys.readouterr().out
-    assert "calibrated 'my_suv'" in printed and "validation RMSE" in printed and "s0_mm = [" in printed
+    assert (
+        "calibrated 'my_suv'" in printed and "validation RMSE" in printed and "s0_mm = [" in printed
+    )
     state = _check_calibration(vehicle, out, 2100.0)
     assert set(state["steps"]) == {"vehicle", "tire_map", "friction_model", "config"}
     assert state["summary"]["fit"]["runs"] == 4
@@ -189,7 +238,9 @@ def test_calibrate_tiny_end_to_end_and_rerun_skips(tmp_path, caplog, capsys):
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="brakesense.calibrate"):
         assert _calibrate(vehicle, out, "--design", "tiny", "--epochs", "2") == 0
-    assert sum("up to date (inputs unchanged), skipped" in r.getMessage() for r in caplog.records) == 4
+    assert (
+        sum("up to date (inputs unchanged), skipped" in r.getMessage() for r in caplog.records) == 4
+    )
     # other epochs: only the networks are retrained
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="brakesense.calibrate"):
@@ -202,7 +253,8 @@ def test_calibrate_tiny_end_to_end_and_rerun_skips(tmp_path, caplog, capsys):
 
 @pytest.mark.slow
 def test_calibrate_full_design(tmp_path, capsys):
-    """The whole training design on a heavier car (minutes): every run of it, a fit worth the name."""
+    """The whole training design on a heavier car (minutes): every run of it, a fit worth the
+    name."""
     pytest.importorskip("torch")
     pytest.importorskip("onnx")
     vehicle = _my_car(tmp_path / "car")
@@ -215,13 +267,19 @@ def test_calibrate_full_design(tmp_path, capsys):
 
 
 def test_a_users_own_scenario_keeps_its_masses_on_a_heavier_car(tmp_path):
-    """Only the shipped design (written for the 1642 kg C-class) is scaled to another car's empty mass; a
-    user's scenario names masses for their car and is simulated as written."""
+    """Only the shipped design (written for the 1642 kg C-class) is scaled to another car's empty
+    mass; a user's scenario names masses for their car and is simulated as written."""
     veh = tmp_path / "suv.toml"
-    veh.write_text((VEHICLE_DIR / "c_class.toml").read_text().replace("m_empty_kg = 1642.0", "m_empty_kg = 2100.0"))
+    veh.write_text(
+        (VEHICLE_DIR / "c_class.toml")
+        .read_text()
+        .replace("m_empty_kg = 1642.0", "m_empty_kg = 2100.0")
+    )
     scen = tmp_path / "suv_runs.toml"
-    scen.write_text(f'vehicle = "{veh}"\nmass_kg = 2200.0\nduration_s = 1.0\n[[driver]]\nt_s = 0.0\n'
-                    'action = "coast"\n[road]\nmu = 0.8\n')
+    scen.write_text(
+        f'vehicle = "{veh}"\nmass_kg = 2200.0\nduration_s = 1.0\n[[driver]]\nt_s = 0.0\n'
+        'action = "coast"\n[road]\nmu = 0.8\n'
+    )
     (own,) = training_batches([str(scen)], extra=False, vehicle=str(veh))
     assert [r.mass_kg for r in own] == [2200.0]
     (design,) = training_batches(["training_set"], extra=False, vehicle=str(veh))
@@ -231,8 +289,12 @@ def test_a_users_own_scenario_keeps_its_masses_on_a_heavier_car(tmp_path):
 def test_demo_with_a_calibrated_configuration_drives_that_car(tmp_path):
     from brakesense.service.demo import run_demo
 
-    cfg = Path(__file__).resolve().parent.parent / "brakesense/data/calibrations/commonroad_ford_escort/brakesense.toml"
+    cfg = (
+        Path(__file__).resolve().parent.parent
+        / "brakesense/data/calibrations/commonroad_ford_escort/brakesense.toml"
+    )
     res = run_demo(tmp_path, "fig12_mass_1780", str(cfg), report=False, record=False)
-    # the shipped scenario's 1780 kg C-class scaled to the Escort's empty mass: the same share of payload
+    # the shipped scenario's 1780 kg C-class scaled to the Escort's empty mass: the same share of
+    # payload
     assert res.metrics["mass_true_kg"] == pytest.approx(1780.0 * 1225.89 / 1642.0, abs=0.1)
     assert abs(res.metrics["mass_error_pct"]) < 0.5  # read from the estimate frames on the bus

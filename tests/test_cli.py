@@ -1,4 +1,5 @@
-"""The command line: commands exist, user errors are one line with exit code 2, outputs are written."""
+"""The command line: commands exist, user errors are one line with exit code 2, outputs are
+written."""
 
 import subprocess
 import sys
@@ -23,10 +24,24 @@ def test_help_lists_commands(capsys):
 
 def test_simulate_writes_csv_and_plot(tmp_path):
     scen = tmp_path / "s.toml"
-    scen.write_text('duration_s = 1.0\ninitial_speed_kph = 50.0\n[[driver]]\nt_s = 0.0\naction = "speed"\n'
-                    'target_kph = 50.0\n[[driver]]\nt_s = 0.2\naction = "brake"\npressure_bar = 80.0\n')
-    assert main(["simulate", str(scen), "--out", str(tmp_path / "r.csv"), "--plot", str(tmp_path / "r.png"),
-                 "--quiet"]) == 0
+    scen.write_text(
+        'duration_s = 1.0\ninitial_speed_kph = 50.0\n[[driver]]\nt_s = 0.0\naction = "speed"\n'
+        'target_kph = 50.0\n[[driver]]\nt_s = 0.2\naction = "brake"\npressure_bar = 80.0\n'
+    )
+    assert (
+        main(
+            [
+                "simulate",
+                str(scen),
+                "--out",
+                str(tmp_path / "r.csv"),
+                "--plot",
+                str(tmp_path / "r.png"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     runs = read_csv(tmp_path / "r.csv")
     assert len(runs) == 1 and runs[0]["omega_radps"].shape == (1001, 4)
     assert runs[0]["true_fx_N"][-1].max() < -500.0  # braking by the end
@@ -36,19 +51,25 @@ def test_simulate_writes_csv_and_plot(tmp_path):
 def test_user_errors_are_one_line_and_exit_2(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("duration_s = 1.0\nroad = { mu = 7.0 }\n")
-    for args in (["simulate", str(bad)], ["simulate", "no_such_scenario"],
-                 ["tire-map", "--fz", "5000", "--out", str(tmp_path / "m.npz")],
-                 ["simulate", "fig13_mu_transition_1800kg", "--out", str(tmp_path / "x.txt")]):
-        proc = subprocess.run([sys.executable, "-m", "brakesense.cli", *args], capture_output=True, text=True)
+    for args in (
+        ["simulate", str(bad)],
+        ["simulate", "no_such_scenario"],
+        ["tire-map", "--fz", "5000", "--out", str(tmp_path / "m.npz")],
+        ["simulate", "fig13_mu_transition_1800kg", "--out", str(tmp_path / "x.txt")],
+    ):
+        proc = subprocess.run(
+            [sys.executable, "-m", "brakesense.cli", *args], capture_output=True, text=True
+        )
         assert proc.returncode == 2, args
         assert "Traceback" not in proc.stderr
         assert proc.stderr.strip().count("\n") == 0 and "error:" in proc.stderr
 
 
 def test_tire_map_command_rebuilds_the_shipped_map(tmp_path):
-    """`brakesense tire-map` rebuilds the shipped map from the tire file. The grid is the same to the bit; the
-    forces to 1e-12 relative, not to the bit: the Magic Formula's transcendental functions come from numpy,
-    whose last digit may differ between releases (numpy 2.4.6 moves 3 of 942 values by 2e-16 relative)."""
+    """`brakesense tire-map` rebuilds the shipped map from the tire file. The grid is the same to
+    the bit; the forces to 1e-12 relative, not to the bit: the Magic Formula's transcendental
+    functions come from numpy, whose last digit may differ between releases (numpy 2.4.6 moves 3 of
+    942 values by 2e-16 relative)."""
     out = tmp_path / "map.npz"
     assert main(["tire-map", "--out", str(out)]) == 0
     built, shipped = TireMap.load(out), TireMap.load()
@@ -58,10 +79,12 @@ def test_tire_map_command_rebuilds_the_shipped_map(tmp_path):
 
 
 def test_the_daemon_never_imports_training_or_plotting_libraries():
-    code = ("import sys\nfrom brakesense.cli import main\n"
-            "main(['serve', '--interface', 'virtual', '--channel', 'no-torch', '--duration', '0.3'])\n"
-            "bad = [m for m in ('torch', 'onnx', 'matplotlib') if m in sys.modules]\n"
-            "assert not bad, bad\nprint('ok')\n")
+    code = (
+        "import sys\nfrom brakesense.cli import main\n"
+        "main(['serve', '--interface', 'virtual', '--channel', 'no-torch', '--duration', '0.3'])\n"
+        "bad = [m for m in ('torch', 'onnx', 'matplotlib') if m in sys.modules]\n"
+        "assert not bad, bad\nprint('ok')\n"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr
 
@@ -74,7 +97,11 @@ def test_version_and_verbose_after_the_command(capsys):
     assert exc.value.code == 0 and capsys.readouterr().out.startswith("brakesense ")
     from brakesense.cli import _lazy_parser
 
-    for argv in (["-v", "vehicle-calibrate"], ["vehicle-calibrate", "-v"], ["vehicle-calibrate", "--verbose"]):
+    for argv in (
+        ["-v", "vehicle-calibrate"],
+        ["vehicle-calibrate", "-v"],
+        ["vehicle-calibrate", "--verbose"],
+    ):
         assert _lazy_parser(argv).parse_args(argv).verbose is True, argv
     assert _lazy_parser(["vehicle-calibrate"]).parse_args(["vehicle-calibrate"]).verbose is False
 
@@ -120,7 +147,9 @@ def test_progress_is_a_bar_only_on_a_terminal_and_plain_lines_in_a_log(monkeypat
         b.update(1)
     b.close()
     lines = [r.getMessage() for r in caplog.records]
-    assert any("simulate: 2/4 step (50 %)" in m for m in lines) and any("done, 4 step" in m for m in lines)
+    assert any("simulate: 2/4 step (50 %)" in m for m in lines) and any(
+        "done, 4 step" in m for m in lines
+    )
     assert all("\r" not in m for m in lines)
     assert list(progress.bar(range(3), enabled=False)) == [0, 1, 2]
 
@@ -129,8 +158,20 @@ def test_simulate_into_a_redirected_log_writes_no_bar(tmp_path):
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-m", "brakesense.cli", "simulate", "fig12_mass_1780", "--out",
-                        str(tmp_path / "x.csv")], capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "brakesense.cli",
+            "simulate",
+            "fig12_mass_1780",
+            "--out",
+            str(tmp_path / "x.csv"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr
     assert "\r" not in r.stderr and "it/s" not in r.stderr and "step/s" not in r.stderr
 
@@ -146,4 +187,6 @@ def test_every_command_help_has_examples_and_shows_defaults(capsys):
         assert "examples:\n  brakesense " + name in out, name
     with pytest.raises(SystemExit):
         main(["replay", "--help"])
-    assert "(default: c_class_can)" in " ".join(capsys.readouterr().out.split())  # --config's default, said
+    assert "(default: c_class_can)" in " ".join(
+        capsys.readouterr().out.split()
+    )  # --config's default, said

@@ -3,7 +3,6 @@
 import math
 import random
 import struct
-import time
 from pathlib import Path
 
 import cantools
@@ -23,9 +22,13 @@ from brakesense.vehicle import ConfigError
 REAL = Path(__file__).parent / "data" / "real"  # copied from shared/data/real (MIT; see its README)
 RAV4_DBC = REAL / "toyota_new_mc_pt_generated.dbc"
 RAV4_LOG = REAL / "toyota_rav4_2018_highway_60s.log"
-needs_real = pytest.mark.skipif(not (RAV4_DBC.is_file() and RAV4_LOG.is_file()),
-                                reason="real RAV4 DBC/log not present (see tests/data/real/README.md)")
-CANTOOLS_CANNOT_DECODE = {"PCS_HUD"}  # overlapping signals in opendbc's file: cantools' decoder fails on it
+needs_real = pytest.mark.skipif(
+    not (RAV4_DBC.is_file() and RAV4_LOG.is_file()),
+    reason="real RAV4 DBC/log not present (see tests/data/real/README.md)",
+)
+CANTOOLS_CANNOT_DECODE = {
+    "PCS_HUD"
+}  # overlapping signals in opendbc's file: cantools' decoder fails on it
 
 
 def _same(a: dict, b: dict) -> bool:
@@ -144,14 +147,28 @@ def test_bad_frames_are_counted_never_raised():
     assert fd.decode(0x0D0, good) is not None
     assert fd.decode(0x0D0, good[:7]) is None  # wrong length
     assert fd.decode(0x0D0, good + b"\0") is None
-    assert fd.decode(0x0D0, struct.pack("<4H", 65535, 5000, 5000, 5000)) is None  # SNA / out of range
-    assert fd.decode(0x0D0, struct.pack("<4H", 50001, 5000, 5000, 5000)) is None  # 500.01 km/h > max
+    assert (
+        fd.decode(0x0D0, struct.pack("<4H", 65535, 5000, 5000, 5000)) is None
+    )  # SNA / out of range
+    assert (
+        fd.decode(0x0D0, struct.pack("<4H", 50001, 5000, 5000, 5000)) is None
+    )  # 500.01 km/h > max
     assert fd.decode(0x0D0, b"", is_remote=True) is None
     assert fd.decode(0, b"", is_error=True) is None
     assert fd.decode(0x123, good) is None  # not an input: ignored, not an error
     assert fd.decode(0x0D0, good, is_extended=True) is None  # 29-bit 0xD0 is another frame
-    assert fd.decode(0x0C8, struct.pack("<hH", -32768, 0) + bytes(4)) is None  # SNA of a signed signal
-    assert fd.errors == {"dlc": 2, "fd": 0, "range": 3, "nan": 0, "error_frame": 1, "remote_frame": 1, "e2e": 0}
+    assert (
+        fd.decode(0x0C8, struct.pack("<hH", -32768, 0) + bytes(4)) is None
+    )  # SNA of a signed signal
+    assert fd.errors == {
+        "dlc": 2,
+        "fd": 0,
+        "range": 3,
+        "nan": 0,
+        "error_frame": 1,
+        "remote_frame": 1,
+        "e2e": 0,
+    }
     assert fd.ignored == 2 and fd.decoded == 1
     for junk in (b"", b"\xff" * 64, bytearray(8), memoryview(bytes(8))):
         fd.decode(0x0D0, bytes(junk))  # no exception whatever the payload
@@ -180,9 +197,13 @@ SIG_VALTYPE_ 100 VAL : 1;
 def test_range_override_and_unchecked():
     db = load_dbc(DEFAULT_DBC)
     data = struct.pack("<4H", 40000, 0, 0, 0)  # 400 km/h
-    strict = FrameDecoder(db, {"ESC_WheelSpeeds": None}, ranges={"ESC_WheelSpeeds": {"WhlSpd_FL": (0.0, 300.0)}})
+    strict = FrameDecoder(
+        db, {"ESC_WheelSpeeds": None}, ranges={"ESC_WheelSpeeds": {"WhlSpd_FL": (0.0, 300.0)}}
+    )
     assert strict.decode(0x0D0, data) is None
-    loose = FrameDecoder(db, {"ESC_WheelSpeeds": None}, unchecked={"ESC_WheelSpeeds": ["WhlSpd_FL"]})
+    loose = FrameDecoder(
+        db, {"ESC_WheelSpeeds": None}, unchecked={"ESC_WheelSpeeds": ["WhlSpd_FL"]}
+    )
     assert loose.decode(0x0D0, struct.pack("<4H", 65535, 0, 0, 0))[1][0] == pytest.approx(655.35)
 
 
@@ -211,7 +232,8 @@ def test_crc8_and_e2e():
     assert not E2EProtector(0x0BA1, 0, 8).check(frame)  # another data ID: another message
 
 
-# The codec's speed against cantools is measured by benchmarks/run.py (section 1), not by a timed test.
+# The codec's speed against cantools is measured by benchmarks/run.py (section 1), not by a timed
+# test.
 
 
 def test_shipped_dbc_name_beats_a_folder_of_that_name(tmp_path, monkeypatch):
@@ -233,8 +255,12 @@ def test_encode_takes_numpy_scalars_and_sends_infinity_as_sna():
     vals = {"Mass": 1800.0, "MassValid": True, "V0": 50.0}
     ref = mc.encode(vals)
     assert mc.encode({"Mass": np.float32(1800.0), "MassValid": True, "V0": np.float64(50.0)}) == ref
-    assert mc.encode({**vals, "MassValid": np.bool_(True)}) == ref  # numpy bools too (Estimate's flag arrays)
-    assert mc.encode({**vals, "MassValid": np.int64(1), "Mode": np.uint8(3)}) == mc.encode({**vals, "Mode": 3})
+    assert (
+        mc.encode({**vals, "MassValid": np.bool_(True)}) == ref
+    )  # numpy bools too (Estimate's flag arrays)
+    assert mc.encode({**vals, "MassValid": np.int64(1), "Mode": np.uint8(3)}) == mc.encode(
+        {**vals, "Mode": 3}
+    )
     sna = mc.encode({**vals, "V0": math.nan})
     assert mc.encode({**vals, "V0": math.inf}) == sna == mc.encode({**vals, "V0": -math.inf})
     assert mc.decode(sna)["V0"] != mc.decode(ref)["V0"]

@@ -1,5 +1,6 @@
-"""The compiled estimation core (mypyc, built by setup.py from the very .py files) against those files run as
-Python: bit for bit. And the loader's rule: a compiled module is used only while it is its source compiled."""
+"""The compiled estimation core (mypyc, built by setup.py from the very .py files) against those
+files run as Python: bit for bit. And the loader's rule: a compiled module is used only while it is
+its source compiled."""
 
 import importlib.machinery
 import json
@@ -17,8 +18,11 @@ from brakesense._core_build import CORE_MODULES, PACKAGE, PURE_ENV, _SourceWhenS
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = ROOT / "tests" / "data" / "golden"
 
-compiled_only = pytest.mark.skipif(core_kind() != "compiled", reason="the estimation core is not compiled here "
-                                   "(no C compiler at install, or BRAKESENSE_PURE_PYTHON): nothing to compare")
+compiled_only = pytest.mark.skipif(
+    core_kind() != "compiled",
+    reason="the estimation core is not compiled here "
+    "(no C compiler at install, or BRAKESENSE_PURE_PYTHON): nothing to compare",
+)
 
 _RUN = """
 import sys, numpy as np
@@ -28,13 +32,18 @@ from brakesense._core_build import core_kind
 from brakesense.replay.readers import read_frames
 from brakesense.service.config import load_config
 sent, est = golden.replay(read_frames({log!r}), load_config(golden.CONFIG))
-np.savez({out!r}, kind=np.array(core_kind()), tx=np.array([f.data for f in sent], dtype=object), **est)
+tx = np.array([f.data for f in sent], dtype=object)
+np.savez({out!r}, kind=np.array(core_kind()), tx=tx, **est)
 """
 
 
 def _golden_run(tmp_path: Path, pure: bool) -> dict:
     out = tmp_path / f"{'pure' if pure else 'compiled'}.npz"
-    env = {**os.environ, PURE_ENV: "1"} if pure else {k: v for k, v in os.environ.items() if k != PURE_ENV}
+    env = (
+        {**os.environ, PURE_ENV: "1"}
+        if pure
+        else {k: v for k, v in os.environ.items() if k != PURE_ENV}
+    )
     code = _RUN.format(tools=str(ROOT / "tools"), log=str(GOLDEN / "input.log.gz"), out=str(out))
     subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
     return dict(np.load(out, allow_pickle=True))
@@ -65,7 +74,11 @@ print(core_kind())
 
 def _package_copy(tmp_path: Path) -> Path:
     dst = tmp_path / "pkg"
-    shutil.copytree(ROOT / "brakesense", dst / "brakesense", ignore=shutil.ignore_patterns("__pycache__", "data"))
+    shutil.copytree(
+        ROOT / "brakesense",
+        dst / "brakesense",
+        ignore=shutil.ignore_patterns("__pycache__", "data"),
+    )
     (dst / "brakesense" / "data").symlink_to(ROOT / "brakesense" / "data")
     return dst
 
@@ -73,15 +86,21 @@ def _package_copy(tmp_path: Path) -> Path:
 def _run_copy(dst: Path) -> str:
     env = {k: v for k, v in os.environ.items() if k != PURE_ENV}
     env["PYTHONPATH"] = str(dst)
-    r = subprocess.run([sys.executable, "-c", _STEP], cwd=dst, env=env, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, (r.returncode, r.stderr[-2000:])  # a mixed core died with SIGSEGV (rc -11)
+    r = subprocess.run(
+        [sys.executable, "-c", _STEP], cwd=dst, env=env, capture_output=True, text=True, timeout=120
+    )
+    assert r.returncode == 0, (
+        r.returncode,
+        r.stderr[-2000:],
+    )  # a mixed core died with SIGSEGV (rc -11)
     return r.stdout.strip().splitlines()[-1]
 
 
 @compiled_only
 def test_a_core_source_edited_since_the_build_runs_the_whole_core_as_python(tmp_path):
-    """Editing any one core module (here a leaf the others call natively) makes every core module run from
-    source: never the edited module as Python beside stale compiled callers (which crashed)."""
+    """Editing any one core module (here a leaf the others call natively) makes every core module
+    run from source: never the edited module as Python beside stale compiled callers (which
+    crashed)."""
     dst = _package_copy(tmp_path)
     assert _run_copy(dst) == "compiled"
     for leaf in ("slip_filter", "filters"):
@@ -94,17 +113,22 @@ def test_a_core_source_edited_since_the_build_runs_the_whole_core_as_python(tmp_
 
 @compiled_only
 def test_an_extension_the_build_did_not_compile_is_never_loaded(tmp_path):
-    """A leftover of an older build (an extension of a module outside the stamp), or an incomplete stamp."""
+    """A leftover of an older build (an extension of a module outside the stamp), or an incomplete
+    stamp."""
     dst = _package_copy(tmp_path)
     est = dst / "brakesense" / "estimation"
     leftover = est / f"tire_map_cli{importlib.machinery.EXTENSION_SUFFIXES[0]}"
     leftover.write_bytes(b"not an extension")  # would fail to import if it were ever loaded
     code = "import brakesense.estimation.tire_map_cli as m; print(m.__file__)"
     env = {**{k: v for k, v in os.environ.items() if k != PURE_ENV}, "PYTHONPATH": str(dst)}
-    r = subprocess.run([sys.executable, "-c", code], cwd=dst, env=env, capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-c", code], cwd=dst, env=env, capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 0 and r.stdout.strip().endswith("tire_map_cli.py"), r.stderr[-1000:]
     stamp = json.loads((est / "_compiled.json").read_text())
-    (est / "_compiled.json").write_text(json.dumps({**stamp, "abi": ".cpython-399-x86_64-linux-gnu.so"}))
+    (est / "_compiled.json").write_text(
+        json.dumps({**stamp, "abi": ".cpython-399-x86_64-linux-gnu.so"})
+    )
     assert _run_copy(dst) == "python"  # another interpreter's build in this tree
     del stamp["modules"]["slip_filter"]
     (est / "_compiled.json").write_text(json.dumps(stamp))
@@ -118,18 +142,25 @@ def test_pure_python_is_chosen_for_every_core_module_and_nothing_else(tmp_path):
     (d / f"pipeline{importlib.machinery.EXTENSION_SUFFIXES[0]}").write_bytes(b"")
     spec = _SourceWhenStale(d, pure=True).find_spec(f"{PACKAGE}.pipeline")
     assert spec is not None and spec.origin == str(d / "pipeline.py")
-    assert _SourceWhenStale(d, pure=False).find_spec(f"{PACKAGE}.pipeline") is None  # the compiled core
-    assert _SourceWhenStale(d, pure=True).find_spec(f"{PACKAGE}.tire_map_cli") is None  # no extension there
+    assert (
+        _SourceWhenStale(d, pure=False).find_spec(f"{PACKAGE}.pipeline") is None
+    )  # the compiled core
+    assert (
+        _SourceWhenStale(d, pure=True).find_spec(f"{PACKAGE}.tire_map_cli") is None
+    )  # no extension there
     assert _SourceWhenStale(d, pure=True).find_spec("brakesense.service.core") is None
 
 
 def test_where_the_build_must_compile_the_core_it_did():
-    """CI sets BRAKESENSE_REQUIRE_COMPILED=1: there a core that fell back to Python (a type error, no compiler, a
-    stale stamp) is a failure, not a slower pass with the compiled-only tests skipped."""
+    """CI sets BRAKESENSE_REQUIRE_COMPILED=1: there a core that fell back to Python (a type error,
+    no compiler, a stale stamp) is a failure, not a slower pass with the compiled-only tests
+    skipped."""
     if not os.environ.get("BRAKESENSE_REQUIRE_COMPILED"):
         pytest.skip("BRAKESENSE_REQUIRE_COMPILED not set: a pure-Python core is allowed here")
-    assert core_kind() == "compiled", ("the estimation core runs as Python: rebuild with tools/setup.sh and read its "
-                                       "warnings (python -m mypy brakesense/estimation)")
+    assert core_kind() == "compiled", (
+        "the estimation core runs as Python: rebuild with tools/setup.sh and read its "
+        "warnings (python -m mypy brakesense/estimation)"
+    )
 
 
 def test_the_build_stamp_names_every_core_module_it_compiled():
@@ -151,7 +182,11 @@ out = {{"kind": np.array(core_kind())}}
 for name in {names!r}:
     for j, run in enumerate(simulate(load_scenario(name))):
         dt = run.spec.dt_s
-        for method, cfg in (("brakesense", EstimatorConfig(dt_s=dt)), ("paper", EstimatorConfig.paper(dt_s=dt))):
+        configs = (
+            ("brakesense", EstimatorConfig(dt_s=dt)),
+            ("paper", EstimatorConfig.paper(dt_s=dt)),
+        )
+        for method, cfg in configs:
             est = run_offline(Estimator(run.spec.vehicle, cfg), samples_from_sim(run))
             out.update({{f"{{name}}/{{j}}/{{method}}/{{k}}": v for k, v in est.items()}})
 np.savez({out!r}, **out)
@@ -161,16 +196,28 @@ np.savez({out!r}, **out)
 @pytest.mark.slow
 @compiled_only
 def test_every_shipped_scenario_gives_the_same_estimates_compiled_and_as_python(tmp_path):
-    """Every output of every shipped scenario (the paper's figures and the evaluation's extra runs), with
-    brakesense's configuration and the paper's: compiled = Python, bit for bit (issue #17 allows 1e-9)."""
-    names = sorted(p.stem for p in (ROOT / "brakesense" / "data" / "scenarios").glob("*.toml")
-                   if not p.stem.startswith("training"))
+    """Every output of every shipped scenario (the paper's figures and the evaluation's extra runs),
+    with brakesense's configuration and the paper's: compiled = Python, bit for bit (issue #17
+    allows 1e-9)."""
+    names = sorted(
+        p.stem
+        for p in (ROOT / "brakesense" / "data" / "scenarios").glob("*.toml")
+        if not p.stem.startswith("training")
+    )
     got = {}
     for pure in (True, False):
         out = tmp_path / f"{pure}.npz"
-        env = {**os.environ, PURE_ENV: "1"} if pure else {k: v for k, v in os.environ.items() if k != PURE_ENV}
-        subprocess.run([sys.executable, "-c", _SCENARIO_RUN.format(names=names, out=str(out))], env=env,
-                       check=True, timeout=3000)
+        env = (
+            {**os.environ, PURE_ENV: "1"}
+            if pure
+            else {k: v for k, v in os.environ.items() if k != PURE_ENV}
+        )
+        subprocess.run(
+            [sys.executable, "-c", _SCENARIO_RUN.format(names=names, out=str(out))],
+            env=env,
+            check=True,
+            timeout=3000,
+        )
         got[pure] = dict(np.load(out))
     assert str(got[True].pop("kind")) == "python" and str(got[False].pop("kind")) == "compiled"
     assert set(got[True]) == set(got[False]) and len(got[True]) > 100

@@ -1,4 +1,5 @@
-"""Service configuration: signal mapping of any DBC, unit conversion, degradation, one-line errors."""
+"""Service configuration: signal mapping of any DBC, unit conversion, degradation, one-line
+errors."""
 
 import math
 import tomllib
@@ -17,12 +18,14 @@ from brakesense.service.config import (
 from brakesense.service.core import InputAggregator, run_frames
 from brakesense.service.frames import parse_candump_line
 from brakesense.service.outputs import OutputDecoder
-from brakesense.vehicle import BAR, G, ConfigError, load_vehicle
+from brakesense.vehicle import BAR, ConfigError, G, load_vehicle
 
 REAL = Path(__file__).parent / "data" / "real"  # copied from shared/data/real (MIT; see its README)
 RAV4_DBC = REAL / "toyota_new_mc_pt_generated.dbc"
 RAV4_LOG = REAL / "toyota_rav4_2018_highway_60s.log"
-needs_real = pytest.mark.skipif(not (RAV4_DBC.is_file() and RAV4_LOG.is_file()), reason="real RAV4 data not present")
+needs_real = pytest.mark.skipif(
+    not (RAV4_DBC.is_file() and RAV4_LOG.is_file()), reason="real RAV4 data not present"
+)
 
 # A user's own car: the 2017 Toyota RAV4 on opendbc's DBC, mapped per tests/data/real/README.md.
 RAV4_TOML = f"""
@@ -100,8 +103,15 @@ def test_estimator_method_selects_the_papers_algorithms():
     paper = estimator_config(cfg_with(**{"estimator.method": "paper"}))
     ref = EstimatorConfig.paper()
     assert not paper.force_balance.enabled
-    assert (paper.vx_filter_tau_s, paper.slip_filter_q_per_s, paper.mu_filter_tau_s) == (0.0, 0.0, 0.0)
-    assert paper.mass.accel_max_mps2 == ref.mass.accel_max_mps2 and paper.mass.nominal_kg == ours.mass.nominal_kg
+    assert (paper.vx_filter_tau_s, paper.slip_filter_q_per_s, paper.mu_filter_tau_s) == (
+        0.0,
+        0.0,
+        0.0,
+    )
+    assert (
+        paper.mass.accel_max_mps2 == ref.mass.accel_max_mps2
+        and paper.mass.nominal_kg == ours.mass.nominal_kg
+    )
     assert paper.brake_pressure_threshold_Pa == ours.brake_pressure_threshold_Pa
 
 
@@ -116,15 +126,33 @@ def test_unit_conversions():
     assert cfg.inputs["brake_pressure"].scale == pytest.approx(BAR)
     assert cfg.inputs["deflection_RR"].scale == pytest.approx(1e-3)
     assert UNITS["g"] == ("acceleration", G)
-    c = cfg_with(**{"inputs.ax": {"message": "ACU_Kinematics", "signal": "LongAccel", "unit": "g", "sign": -1,
-                                  "factor": 2.0, "offset": 0.1}})
+    c = cfg_with(
+        **{
+            "inputs.ax": {
+                "message": "ACU_Kinematics",
+                "signal": "LongAccel",
+                "unit": "g",
+                "sign": -1,
+                "factor": 2.0,
+                "offset": 0.1,
+            }
+        }
+    )
     ax = c.inputs["ax"]
     assert ax.scale * 1.0 + ax.bias == pytest.approx(-G * (2.0 + 0.1))
     # no unit given: the DBC's unit is used
     c = cfg_with(**{"inputs.vx": {"message": "ESC_VehicleSpeed", "signal": "VehSpd"}})
     assert c.inputs["vx"].scale == pytest.approx(1 / 3.6)
     # rpm wheel speeds need no radius
-    c = cfg_with(**{"inputs.wheel_speed_FL": {"message": "ESC_WheelSpeeds", "signal": "WhlSpd_FL", "unit": "rpm"}})
+    c = cfg_with(
+        **{
+            "inputs.wheel_speed_FL": {
+                "message": "ESC_WheelSpeeds",
+                "signal": "WhlSpd_FL",
+                "unit": "rpm",
+            }
+        }
+    )
     assert c.inputs["wheel_speed_FL"].scale == pytest.approx(2 * math.pi / 60)
 
 
@@ -142,20 +170,50 @@ def test_degradations_are_reported():
 
 BAD = [
     ({"inputs.wheel_speed_FL": None}, "wheel_speed_FL"),
-    ({"inputs.brake_pressure": None, "inputs.brake_switch": None}, "brake_pressure or brake_switch"),
+    (
+        {"inputs.brake_pressure": None, "inputs.brake_switch": None},
+        "brake_pressure or brake_switch",
+    ),
     ({"inputs.deflection_FL": None}, "all four deflection"),
-    ({"inputs.speed": {"message": "ESC_VehicleSpeed", "signal": "VehSpd"}}, "unknown input '\\[inputs.speed\\]'"),
-    ({"inputs.vx": {"message": "ESC_VehSpeed", "signal": "VehSpd"}}, "did you mean 'ESC_VehicleSpeed'"),
+    (
+        {"inputs.speed": {"message": "ESC_VehicleSpeed", "signal": "VehSpd"}},
+        "unknown input '\\[inputs.speed\\]'",
+    ),
+    (
+        {"inputs.vx": {"message": "ESC_VehSpeed", "signal": "VehSpd"}},
+        "did you mean 'ESC_VehicleSpeed'",
+    ),
     ({"inputs.vx": {"message": "ESC_VehicleSpeed", "signal": "Speed"}}, "no signal 'Speed'"),
-    ({"inputs.vx": {"message": "ESC_VehicleSpeed", "signal": "VehSpd", "unit": "furlong/s"}}, "unknown unit"),
-    ({"inputs.vx": {"message": "ESC_VehicleSpeed", "signal": "VehSpd", "unit": "bar"}}, "pressure unit but vx"),
-    ({"inputs.vx": {"message": "ESC_VehicleSpeed", "signal": "VehSpd", "sign": 2}}, "sign must be 1 or -1"),
-    ({"inputs.vx": {"message": "ESC_VehicleSpeed", "signal": "VehSpd", "gain": 2}}, "unknown key 'gain'"),
-    ({"inputs.vx": {"message": "ESC_VehicleSpeed", "signal": "VehSpd", "timeout_ms": 0}}, "timeout_ms must be"),
-    ({"inputs.vx": {"message": "ESC_VehicleSpeed", "signal": "VehSpd", "range": [5, 1]}}, "range must be"),
+    (
+        {"inputs.vx": {"message": "ESC_VehicleSpeed", "signal": "VehSpd", "unit": "furlong/s"}},
+        "unknown unit",
+    ),
+    (
+        {"inputs.vx": {"message": "ESC_VehicleSpeed", "signal": "VehSpd", "unit": "bar"}},
+        "pressure unit but vx",
+    ),
+    (
+        {"inputs.vx": {"message": "ESC_VehicleSpeed", "signal": "VehSpd", "sign": 2}},
+        "sign must be 1 or -1",
+    ),
+    (
+        {"inputs.vx": {"message": "ESC_VehicleSpeed", "signal": "VehSpd", "gain": 2}},
+        "unknown key 'gain'",
+    ),
+    (
+        {"inputs.vx": {"message": "ESC_VehicleSpeed", "signal": "VehSpd", "timeout_ms": 0}},
+        "timeout_ms must be",
+    ),
+    (
+        {"inputs.vx": {"message": "ESC_VehicleSpeed", "signal": "VehSpd", "range": [5, 1]}},
+        "range must be",
+    ),
     ({"inputs.vx": {"message": "ESC_VehicleSpeed"}}, "needs 'message' and 'signal'"),
     ({"inputs.vx": "ESC_VehicleSpeed.VehSpd"}, "must be a table"),
-    ({"inputs.swa": {"message": "SAS_SteeringAngle", "signal": "SteerWhlRate"}}, "angular_rate unit but swa"),
+    (
+        {"inputs.swa": {"message": "SAS_SteeringAngle", "signal": "SteerWhlRate"}},
+        "angular_rate unit but swa",
+    ),
     ({"output.cycle_ms": 0}, "cycle_ms must be between 1 and 1000"),
     ({"output.cycle_ms": 1500}, "cycle_ms must be between 1 and 1000"),
     ({"output.cycle_ms": 2.5}, "whole number"),
@@ -195,13 +253,21 @@ def test_cli_prints_config_errors_as_one_line(tmp_path, capsys):
     from brakesense.cli import main
 
     p = tmp_path / "c.toml"
-    p.write_text('vehicle = "c_class"\n[inputs]\nwheel_speed_FL = { message = "ESC_WheelSpeeds", signal = "X" }\n')
+    p.write_text(
+        'vehicle = "c_class"\n[inputs]\nwheel_speed_FL = { message = "ESC_WheelSpeeds", signal = '
+        '"X" }\n'
+    )
     assert main(["serve", "--config", str(p)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "no signal 'X'" in err and err.startswith("brakesense serve: error:")
+    assert (
+        err.count("\n") == 0
+        and "no signal 'X'" in err
+        and err.startswith("brakesense serve: error:")
+    )
 
 
-# --- a DBC brakesense did not write: the real RAV4 --------------------------------------------------------
+# --- a DBC brakesense did not write: the real RAV4
+# --------------------------------------------------------
 @pytest.fixture(scope="module")
 def rav4(tmp_path_factory):
     p = tmp_path_factory.mktemp("rav4") / "rav4.toml"
@@ -233,7 +299,17 @@ def test_rav4_log_decodes_through_the_mapping(rav4, rav4_frames):
         agg.apply(f)
         if f.t_us >= next_t:  # sample the inputs every 10 ms
             agg.fill(f.t_us, s)
-            rows.append((s.vx_mps, s.ax_mps2, s.ay_mps2, s.yaw_rate_radps, s.swa_rad, *s.omega_radps, s.brake_on))
+            rows.append(
+                (
+                    s.vx_mps,
+                    s.ax_mps2,
+                    s.ay_mps2,
+                    s.yaw_rate_radps,
+                    s.swa_rad,
+                    *s.omega_radps,
+                    s.brake_on,
+                )
+            )
             next_t += 10_000
     a = np.array(rows[20:], dtype=float)  # skip the first 0.2 s (not all messages seen yet)
     assert not np.isnan(a).any()
@@ -271,7 +347,9 @@ def test_rav4_log_runs_through_the_service(rav4, rav4_frames):
     assert len(mass) == pytest.approx(6000, abs=10)  # 60 s at 10 ms
     modes = [int(m["Mode"]) for m in mass[10:]]
     assert modes.count(Mode.DRIVING) > 0.98 * len(modes)
-    assert all(m["MassNominal"] == 1 and m["BrakeSwitchOnly"] == 1 and m["Mass"] == 1650.0 for m in mass)
+    assert all(
+        m["MassNominal"] == 1 and m["BrakeSwitchOnly"] == 1 and m["Mass"] == 1650.0 for m in mass
+    )
     assert {f.can_id for f in out} == {0x700, 0x701, 0x702, 0x703, 0x70F}
     status = [d.values for d in decoded if d.name == "BS_Status"]
     assert status[-1]["FramesDropped"] == 0 and status[-1]["InputStale"] == 0
@@ -283,16 +361,24 @@ def test_an_unknown_key_suggests_the_closest_valid_one(tmp_path):
     path = resolve_config_path(DEFAULT_CONFIG)
     text = path.read_text().replace("tick_ms = 1 ", "tickms = 1 ", 1)
     p = tmp_path / "typo.toml"
-    p.write_text(text.replace('dbc = "brakesense"', f'dbc = "{path.parent.parent / "dbc" / "brakesense.dbc"}"'))
-    with pytest.raises(ConfigError, match=r"\[service\]: unknown key 'tickms' \(did you mean 'tick_ms'\?\)"):
+    p.write_text(
+        text.replace(
+            'dbc = "brakesense"', f'dbc = "{path.parent.parent / "dbc" / "brakesense.dbc"}"'
+        )
+    )
+    with pytest.raises(
+        ConfigError, match=r"\[service\]: unknown key 'tickms' \(did you mean 'tick_ms'\?\)"
+    ):
         load_config(p)
 
 
 @needs_real
 def test_output_ids_that_a_message_of_the_cars_dbc_uses_are_refused(tmp_path):
-    """0x2E4 is STEERING_LKA in the RAV4's DBC (not an input here): another node sends on it, so brakesense must
-    not (at run time it would see that node on its own ID and fall silent)."""
+    """0x2E4 is STEERING_LKA in the RAV4's DBC (not an input here): another node sends on it, so
+    brakesense must not (at run time it would see that node on its own ID and fall silent)."""
     p = tmp_path / "rav4.toml"
     p.write_text(RAV4_TOML.replace("BS_Mu = 0x701", "BS_Mu = 0x2E4"))
-    with pytest.raises(ConfigError, match=r"ids.BS_Mu = 0x2e4 is message STEERING_LKA of the car's DBC"):
+    with pytest.raises(
+        ConfigError, match=r"ids.BS_Mu = 0x2e4 is message STEERING_LKA of the car's DBC"
+    ):
         load_config(p)

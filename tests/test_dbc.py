@@ -11,14 +11,22 @@ from brakesense.service.codec import DEFAULT_DBC, crc8_sae_j1850, signal_layout
 
 ROOT = Path(__file__).resolve().parent.parent
 LINK = ROOT / "dbc" / "brakesense.dbc"
-SENSOR_MSGS = {"SAS_SteeringAngle", "ESC_WheelSpeeds", "ESC_VehicleSpeed", "ESC_Brake", "ACU_Kinematics",
-               "SUS_Deflection"}
+SENSOR_MSGS = {
+    "SAS_SteeringAngle",
+    "ESC_WheelSpeeds",
+    "ESC_VehicleSpeed",
+    "ESC_Brake",
+    "ACU_Kinematics",
+    "SUS_Deflection",
+}
 OUTPUT_MSGS = {"BS_Mass", "BS_Mu", "BS_BrakeForce", "BS_WheelLoad", "BS_Status", "BS_Diag"}
 
 
 @pytest.fixture(scope="module")
 def db():
-    return cantools.database.load_file(str(DEFAULT_DBC), strict=True)  # strict: no overlapping signals
+    return cantools.database.load_file(
+        str(DEFAULT_DBC), strict=True
+    )  # strict: no overlapping signals
 
 
 def test_dbc_dir_is_a_relative_symlink_to_the_packaged_file():
@@ -26,8 +34,9 @@ def test_dbc_dir_is_a_relative_symlink_to_the_packaged_file():
     target = os.readlink(LINK)
     assert not os.path.isabs(target)  # works from any clone location
     assert LINK.resolve() == DEFAULT_DBC.resolve()
-    tracked = subprocess.run(["git", "ls-files", "-s", "dbc/brakesense.dbc"], cwd=ROOT, capture_output=True,
-                             text=True)
+    tracked = subprocess.run(
+        ["git", "ls-files", "-s", "dbc/brakesense.dbc"], cwd=ROOT, capture_output=True, text=True
+    )
     if tracked.returncode == 0 and tracked.stdout.strip():
         assert tracked.stdout.split()[0] == "120000"  # git stores it as a symlink, not a copy
 
@@ -44,7 +53,9 @@ def test_messages_and_ids(db):
     ids = {m.name: m.frame_id for m in db.messages}
     # sensor frames have higher priority (lower IDs) than brakesense's own frames
     assert max(ids[n] for n in SENSOR_MSGS) < min(ids[n] for n in OUTPUT_MSGS)
-    assert {db.get_message_by_name(n).cycle_time for n in OUTPUT_MSGS - {"BS_Status", "BS_Diag"}} == {10}
+    assert {
+        db.get_message_by_name(n).cycle_time for n in OUTPUT_MSGS - {"BS_Status", "BS_Diag"}
+    } == {10}
     assert db.get_message_by_name("BS_Status").cycle_time == 100
     assert db.get_message_by_name("BS_Diag").cycle_time == 100
 
@@ -59,12 +70,31 @@ def test_signals_units_ranges_and_sna(db):
             # the range is representable
             assert raw_min * s.scale + s.offset <= s.minimum + 1e-9, f"{m.name}.{s.name}"
             assert raw_max * s.scale + s.offset >= s.maximum - 1e-9, f"{m.name}.{s.name}"
-            if s.choices and lay.sna_raw is not None:  # SNA lies outside the range, so receivers drop it
+            if (
+                s.choices and lay.sna_raw is not None
+            ):  # SNA lies outside the range, so receivers drop it
                 sna_phys = lay.sna_raw * s.scale + s.offset
-                assert not (s.minimum <= sna_phys <= s.maximum), f"{m.name}.{s.name}: SNA inside the range"
-            if s.length > 1 and s.name not in ("CRC", "AliveCounter", "Mode", "ServiceState", "RecorderState",
-                                               "InputStale", "InputFaults", "LateTicks", "FramesDropped", "ErrorFrames", "BusState") \
-                    and not s.name.startswith("Mu_"):  # friction is dimensionless
+                assert not (s.minimum <= sna_phys <= s.maximum), (
+                    f"{m.name}.{s.name}: SNA inside the range"
+                )
+            if (
+                s.length > 1
+                and s.name
+                not in (
+                    "CRC",
+                    "AliveCounter",
+                    "Mode",
+                    "ServiceState",
+                    "RecorderState",
+                    "InputStale",
+                    "InputFaults",
+                    "LateTicks",
+                    "FramesDropped",
+                    "ErrorFrames",
+                    "BusState",
+                )
+                and not s.name.startswith("Mu_")
+            ):  # friction is dimensionless
                 assert s.unit, f"{m.name}.{s.name}: unit"
             assert s.byte_order == "little_endian"
 
@@ -76,7 +106,9 @@ def test_sensor_resolutions_and_ranges(db):
     w = sig("ESC_WheelSpeeds", "WhlSpd_FL")
     assert (w.scale, w.unit, w.minimum, w.maximum) == (0.01, "km/h", 0, 500)
     a = sig("SAS_SteeringAngle", "SteerWhlAngle")
-    assert a.is_signed and (a.scale, a.unit) == (0.1, "deg") and a.minimum <= -720 and a.maximum >= 720
+    assert (
+        a.is_signed and (a.scale, a.unit) == (0.1, "deg") and a.minimum <= -720 and a.maximum >= 720
+    )
     p = sig("ESC_Brake", "BrkPress_Master")
     assert (p.scale, p.unit) == (0.1, "bar") and p.maximum >= 250
     assert sig("ESC_Brake", "BrkSwitch").length == 1

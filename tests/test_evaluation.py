@@ -1,4 +1,5 @@
-"""Evaluation: eq. 29, NRMSE, the braking phase, the baseline observer, and end-to-end runs with the shipped model."""
+"""Evaluation: eq. 29, NRMSE, the braking phase, the baseline observer, and end-to-end runs with the
+shipped model."""
 
 import functools
 import json
@@ -6,9 +7,15 @@ import math
 
 import numpy as np
 import pytest
+from simcache import straight_brake
 
 from brakesense.estimation import DEFAULT_MODEL_PATH, Estimator, EstimatorConfig
-from brakesense.evaluation.baseline import butter2_coeffs, hydraulic_lag, lowpass, wheel_dynamics_observer
+from brakesense.evaluation.baseline import (
+    butter2_coeffs,
+    hydraulic_lag,
+    lowpass,
+    wheel_dynamics_observer,
+)
 from brakesense.evaluation.evaluate import (
     PAPER_CORRELATION,
     PAPER_MIN_CORRELATION,
@@ -32,15 +39,17 @@ from brakesense.evaluation.sources import samples_from_sim, sensors_to_samples
 from brakesense.sim.engine import simulate
 from brakesense.sim.scenario import SCENARIO_DIR, load_scenario, scenario_runs
 from brakesense.vehicle import BAR, KPH, WHEELS, load_vehicle
-from simcache import straight_brake
 
-needs_model = pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="no shipped friction model (brakesense train)")
+needs_model = pytest.mark.skipif(
+    not DEFAULT_MODEL_PATH.is_file(), reason="no shipped friction model (brakesense train)"
+)
 
 
 @pytest.fixture(scope="module")
 def short_fig12(tmp_path_factory):
-    """A shipped Fig. 12 mass scenario cut to 3 s (2 s parked, 1 s pulling away), under its own name: the
-    mass converges at rest within 0.3 s, so the rest of the 8 s run only costs simulation time."""
+    """A shipped Fig. 12 mass scenario cut to 3 s (2 s parked, 1 s pulling away), under its own
+    name: the mass converges at rest within 0.3 s, so the rest of the 8 s run only costs simulation
+    time."""
     d = tmp_path_factory.mktemp("fig12")
 
     def make(name: str):
@@ -53,7 +62,8 @@ def short_fig12(tmp_path_factory):
     return make
 
 
-# --- eq. 29 and NRMSE --------------------------------------------------------------------------------
+# --- eq. 29 and NRMSE
+# --------------------------------------------------------------------------------
 def test_correlation_hand_computed():
     # n = 4, Sx = 10, Sy = 15, Sxy = 41, Sxx = 30, Syy = 61
     # C = (4*41 - 10*15) / sqrt((4*30 - 100) (4*61 - 225)) = 14 / sqrt(20 * 19)
@@ -62,7 +72,9 @@ def test_correlation_hand_computed():
     assert correlation_eq29(x, y) == pytest.approx(want, rel=1e-12)
     assert correlation(x, y) == pytest.approx(want, rel=1e-12)
     assert correlation(x, [-v for v in y]) == pytest.approx(-want, rel=1e-12)
-    assert correlation(x, [3.0 * v + 7.0 for v in x]) == pytest.approx(1.0)  # scale and offset invariant
+    assert correlation(x, [3.0 * v + 7.0 for v in x]) == pytest.approx(
+        1.0
+    )  # scale and offset invariant
 
 
 def test_correlation_matches_numpy_corrcoef():
@@ -103,7 +115,9 @@ def test_braking_phase_uses_commanded_pressure_and_motion(sim_one):
     r = sim_one(straight_brake(mu=0.8, speed_kph=40.0))
     p = commanded_pressure(r.spec, r.t_s)
     assert p[r.t_s < 0.3].max() == 0.0
-    assert p[np.searchsorted(r.t_s, 0.375)] == pytest.approx(75.0 * BAR, rel=0.01)  # half-way up the ramp
+    assert p[np.searchsorted(r.t_s, 0.375)] == pytest.approx(
+        75.0 * BAR, rel=0.01
+    )  # half-way up the ramp
     assert p[-1] == pytest.approx(150.0 * BAR)
     ph = braking_phase(p, r.truth["vx_mps"])
     assert not ph[r.t_s < 0.3].any()
@@ -111,10 +125,13 @@ def test_braking_phase_uses_commanded_pressure_and_motion(sim_one):
     assert ph.sum() > 500
 
 
-# --- sample source --------------------------------------------------------------------------------------
+# --- sample source
+# --------------------------------------------------------------------------------------
 def test_sensor_to_sample_mapping():
     n = 5
-    sensors = {k: np.zeros(n) for k in ("vx_mps", "ax_mps2", "ay_mps2", "yaw_rate_radps", "swa_rad")}
+    sensors = {
+        k: np.zeros(n) for k in ("vx_mps", "ax_mps2", "ay_mps2", "yaw_rate_radps", "swa_rad")
+    }
     sensors["omega_radps"] = np.ones((n, 4))
     sensors["p_master_Pa"] = np.array([0.0, 0.5, 1.0, 1.01, 40.0]) * BAR
     s = sensors_to_samples(sensors)
@@ -125,7 +142,8 @@ def test_sensor_to_sample_mapping():
     assert (sensors_to_samples(sensors)["deflection_m"] == 0.1).all()
 
 
-# --- baseline ---------------------------------------------------------------------------------------------
+# --- baseline
+# ---------------------------------------------------------------------------------------------
 def test_butterworth_coefficients_and_dc_gain():
     b, a = butter2_coeffs(20.0, 0.001)
     assert sum(b) / sum(a) == pytest.approx(1.0)
@@ -161,7 +179,8 @@ def test_hydraulic_lag_first_order():
 # --- end to end with the shipped model -----------------------------------------------------------
 @needs_model
 def test_end_to_end_paper_like_braking():
-    """Simulate a short full braking (1800 kg, 80 km/h, mu 0.8, ESC noise), run the estimator, score it."""
+    """Simulate a short full braking (1800 kg, 80 km/h, mu 0.8, ESC noise), run the estimator, score
+    it."""
     d = straight_brake(mu=0.8, speed_kph=80.0, mass=1800.0, noise=True, seed=5)
     r = simulate(scenario_runs(d))[0]
     veh = load_vehicle()
@@ -170,8 +189,9 @@ def test_end_to_end_paper_like_braking():
     assert ev.has_braking
     for w in WHEELS:
         m = ev.metrics[w]
-        # measured with the shipped model (seed 5): corr 0.61-0.79, NRMSE 0.14-0.16, mu MAE 0.06-0.08 (the true force
-        # is nearly flat under ABS, so eq. 29 mostly scores the brake onset and the last metres)
+        # measured with the shipped model (seed 5): corr 0.61-0.79, NRMSE 0.14-0.16, mu MAE
+        # 0.06-0.08 (the true force is nearly flat under ABS, so eq. 29 mostly scores the brake
+        # onset and the last metres)
         assert m["corr"] > 0.5, (w, m)
         assert m["nrmse"] < 0.2, (w, m)
         assert m["mu_mae"] < 0.1, (w, m)
@@ -202,8 +222,9 @@ def test_end_to_end_paper_like_braking():
 
 @needs_model
 def test_can_path_is_what_the_service_sends(sim_one):
-    """The CAN path scores what the service puts on the bus: the run's DBC frames through the service core;
-    its per-tick forces are those of the estimate frames the core sends (to the DBC's 10 N resolution)."""
+    """The CAN path scores what the service puts on the bus: the run's DBC frames through the
+    service core; its per-tick forces are those of the estimate frames the core sends (to the DBC's
+    10 N resolution)."""
     from brakesense.evaluation.can_path import estimates_via_can
     from brakesense.service.config import load_config
     from brakesense.service.core import run_frames
@@ -216,7 +237,9 @@ def test_can_path_is_what_the_service_sends(sim_one):
     can = estimates_via_can(r, est, cfg)
     n = len(r.t_s)
     assert can.est["fx_N"].shape == (n, 4) and can.held_index.shape == (n, 4)
-    assert can.frames_in > 0.9 * 5 * n / 10  # five 10 ms input messages (and the 20 ms suspension one)
+    assert (
+        can.frames_in > 0.9 * 5 * n / 10
+    )  # five 10 ms input messages (and the 20 ms suspension one)
     assert np.isnan(can.est["fx_N"][0]).all()  # before the first frame: nothing estimated
     sent = run_frames(sensor_frames(r, cfg), cfg, estimator=Estimator(load_vehicle()))
     dec = OutputDecoder(cfg)
@@ -234,7 +257,9 @@ def test_can_path_is_what_the_service_sends(sim_one):
     # the held truth: each tick's value is the true force at the instant of the wheel speed it holds
     k = int(np.flatnonzero(can.held_index[:, 0] >= 0)[0]) + 500
     assert can.held_fx[k, 0] == r.truth["fx_N"][can.held_index[k, 0], 0]
-    assert 0 <= k - can.held_index[k, 0] <= 11  # at most one 10 ms cycle (+ the frame's time on the bus) old
+    assert (
+        0 <= k - can.held_index[k, 0] <= 11
+    )  # at most one 10 ms cycle (+ the frame's time on the bus) old
     ev = evaluate_run(r, est, via_can=True, can_config=cfg)
     for w in WHEELS:
         m = ev.metrics[w]
@@ -242,7 +267,9 @@ def test_can_path_is_what_the_service_sends(sim_one):
         assert m["can_mu_mae"] < 0.1
     assert abs(ev.metrics["vehicle"]["can_mass_err_pct"]) < 1.0
     table = format_table([ev])
-    assert " CAN " in table and "ceil" in table and "through the CAN frames, worst wheel" not in table  # not a paper run
+    assert (
+        " CAN " in table and "ceil" in table and "through the CAN frames, worst wheel" not in table
+    )  # not a paper run
     js = to_json([ev])
     assert "can_corr" in js[r.spec.name]["FL"]
 
@@ -262,13 +289,26 @@ def test_targets_name_the_worst_wheel_and_a_nan_correlation_misses():
     from types import SimpleNamespace
 
     def run(name, corr):
-        m = {w: {"corr": c, "mu_mae": 0.03, "can_corr": c - 0.1, "can_ceiling": 0.9, "can_mu_mae": 0.04}
-             for w, c in zip(WHEELS, corr)}
+        m = {
+            w: {
+                "corr": c,
+                "mu_mae": 0.03,
+                "can_corr": c - 0.1,
+                "can_ceiling": 0.9,
+                "can_mu_mae": 0.04,
+            }
+            for w, c in zip(WHEELS, corr)
+        }
         return SimpleNamespace(scenario=name, has_braking=True, can=object(), metrics=m)
 
-    evals = [run("fig15_split_mu_07_05", [0.99, 0.98, 0.97, 0.96]), run("fig16_split_mu_03_05", [0.99, 0.96, 0.955, 0.99])]
+    evals = [
+        run("fig15_split_mu_07_05", [0.99, 0.98, 0.97, 0.96]),
+        run("fig16_split_mu_03_05", [0.99, 0.96, 0.955, 0.99]),
+    ]
     s = target_summary(evals)
-    assert (s["corr_min"], s["corr_worst"]) == (0.955, "fig16_split_mu_03_05 RL") and s["can_ceiling_at_min"] == 0.9
+    assert (s["corr_min"], s["corr_worst"]) == (0.955, "fig16_split_mu_03_05 RL") and s[
+        "can_ceiling_at_min"
+    ] == 0.9
     assert "0.9550  (fig16_split_mu_03_05 RL;" in "\n".join(format_targets(evals))
     evals[0].metrics["FR"]["corr"] = math.nan  # an undefined correlation is no pass
     s = target_summary(evals)
@@ -288,10 +328,18 @@ def test_mass_scenario_converges_within_1_percent(short_fig12):
 @needs_model
 def test_sensor_seed_redraws_the_noise_of_the_same_manoeuvre(short_fig12):
     (a,) = evaluate([short_fig12("fig12_mass_1980")], with_baseline=False)
-    (b,) = evaluate([short_fig12("fig12_mass_1980")], with_baseline=False, sensor_seed=a.result.spec.sensors.seed + 1)
+    (b,) = evaluate(
+        [short_fig12("fig12_mass_1980")],
+        with_baseline=False,
+        sensor_seed=a.result.spec.sensors.seed + 1,
+    )
     assert b.result.spec.sensors.seed == a.result.spec.sensors.seed + 1
-    np.testing.assert_array_equal(a.result.truth["vx_mps"], b.result.truth["vx_mps"])  # the same manoeuvre
-    assert not np.array_equal(a.result.sensors["defl_m"], b.result.sensors["defl_m"])  # another noise draw
+    np.testing.assert_array_equal(
+        a.result.truth["vx_mps"], b.result.truth["vx_mps"]
+    )  # the same manoeuvre
+    assert not np.array_equal(
+        a.result.sensors["defl_m"], b.result.sensors["defl_m"]
+    )  # another noise draw
     assert abs(b.metrics["vehicle"]["mass_err_pct"]) < 1.0
 
 
@@ -303,8 +351,8 @@ def _fig15():
 @pytest.mark.slow
 @needs_model
 def test_fig15_split_mu_correlation_at_least_the_papers_minimum():
-    """Split mu 0.7/0.5 with ABS: the paper's own minimum (0.87) on every wheel, and brakesense's target (0.95,
-    measured 0.967-0.987 when this was written)."""
+    """Split mu 0.7/0.5 with ABS: the paper's own minimum (0.87) on every wheel, and brakesense's
+    target (0.95, measured 0.967-0.987 when this was written)."""
     ev = _fig15()
     assert set(PAPER_CORRELATION["fig15_split_mu_07_05"]) == set(WHEELS)
     corr = {w: ev.metrics[w]["corr"] for w in WHEELS}
@@ -313,8 +361,8 @@ def test_fig15_split_mu_correlation_at_least_the_papers_minimum():
     for w in WHEELS:
         assert ev.metrics[w]["paper_corr"] == PAPER_CORRELATION["fig15_split_mu_07_05"][w]
         assert ev.metrics[w]["mu_mae"] <= 0.08, (w, ev.metrics[w]["mu_mae"])
-    # through the 10 ms CAN frames: measured 0.838-0.973 (RL, under ABS on the low side, is where the frames'
-    # sampling costs most: their ceiling there is 0.896)
+    # through the 10 ms CAN frames: measured 0.838-0.973 (RL, under ABS on the low side, is where
+    # the frames' sampling costs most: their ceiling there is 0.896)
     can = {w: ev.metrics[w]["can_corr"] for w in WHEELS}
     assert min(can.values()) >= 0.8, can
 
@@ -343,7 +391,9 @@ def test_evaluate_cli_sensor_seed(capsys, short_fig12):
     assert "--sensor-seed -1" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("arg", ["ESC_WheelSpeeds", "ESC_WheelSpeeds=0", "=5", "ESC_WheelSpeeds=fast"])
+@pytest.mark.parametrize(
+    "arg", ["ESC_WheelSpeeds", "ESC_WheelSpeeds=0", "=5", "ESC_WheelSpeeds=fast"]
+)
 def test_evaluate_cli_bad_can_cycle_is_a_user_error(arg, capsys):
     from brakesense.cli import main
 
@@ -354,14 +404,17 @@ def test_evaluate_cli_bad_can_cycle_is_a_user_error(arg, capsys):
 
 @needs_model
 def test_a_faster_wheel_speed_cycle_raises_the_ceiling_and_plots_draw_both_paths(tmp_path, sim_one):
-    """can_cycles_ms (the CLI's --can-cycle) sends a message faster on the CAN path: a 5 ms wheel-speed cycle
-    samples the force twice as often, so the ceiling rises; the plots draw both paths."""
+    """can_cycles_ms (the CLI's --can-cycle) sends a message faster on the CAN path: a 5 ms
+    wheel-speed cycle samples the force twice as often, so the ceiling rises; the plots draw both
+    paths."""
     from brakesense.evaluation.plots import write_plots
 
     r = sim_one(straight_brake(mu=0.8, speed_kph=60.0, noise=True, seed=3))
     est = Estimator(load_vehicle())
     slow = evaluate_run(r, est, with_baseline=False, via_can=True)
-    fast = evaluate_run(r, est, with_baseline=False, via_can=True, can_cycles_ms={"ESC_WheelSpeeds": 5.0})
+    fast = evaluate_run(
+        r, est, with_baseline=False, via_can=True, can_cycles_ms={"ESC_WheelSpeeds": 5.0}
+    )
     assert np.diff(np.flatnonzero(np.diff(fast.can.held_index[:, 0]) > 0)).max() <= 6
     for w in WHEELS:
         assert fast.metrics[w]["can_ceiling"] >= slow.metrics[w]["can_ceiling"]
@@ -388,7 +441,12 @@ def test_full_evaluation_runs():
             for w in WHEELS:
                 m = ev.metrics[w]
                 assert m["corr"] >= PAPER_MIN_CORRELATION, (ev.scenario, w, m["corr"])
-                # through the CAN frames: within 15 % of what the frames' sampling allows (measured: 10 % at
-                # worst, Fig. 16 RR 0.722 of 0.803)
-                assert m["can_corr"] >= 0.85 * m["can_ceiling"], (ev.scenario, w, m["can_corr"], m["can_ceiling"])
+                # through the CAN frames: within 15 % of what the frames' sampling allows (measured:
+                # 10 % at worst, Fig. 16 RR 0.722 of 0.803)
+                assert m["can_corr"] >= 0.85 * m["can_ceiling"], (
+                    ev.scenario,
+                    w,
+                    m["can_corr"],
+                    m["can_ceiling"],
+                )
     assert load_scenario("fig13_mu_transition_1800kg")

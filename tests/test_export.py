@@ -1,17 +1,17 @@
-"""`brakesense export`: a recording's frames through python-can's writers, and back through replay's readers
-(python-can's `can/io` habit: every format written, then read)."""
+"""`brakesense export`: a recording's frames through python-can's writers, and back through replay's
+readers (python-can's `can/io` habit: every format written, then read)."""
 
 import subprocess
 import sys
 
 import pytest
+from simcache import simulated, straight_brake
 
 from brakesense.replay.export import WRITABLE, export, messages
 from brakesense.replay.job import ReplayOptions, replay_file
 from brakesense.replay.readers import ReadReport, is_log, read_frames
 from brakesense.sim.traffic import write_candump
 from brakesense.vehicle import ConfigError
-from simcache import simulated, straight_brake
 
 RUN = straight_brake(speed_kph=50.0, noise=True, seed=5)
 
@@ -39,13 +39,17 @@ def test_every_format_written_reads_back_frame_for_frame(recording, tmp_path, su
     report = ReadReport(out)
     got = list(read_frames(out, report))
     assert not report.damaged and not report.skipped
-    assert [_key(f) for f in got] == [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in want]
+    assert [_key(f) for f in got] == [
+        (m.arbitration_id, bytes(m.data), m.is_extended_id) for m in want
+    ]
     t0 = want[0].timestamp
     for f, m in zip(got[::97], want[::97], strict=True):
         if suffix.startswith(".asc"):  # ASC stores time relative to the first frame
             assert f.t_us * 1e-6 == pytest.approx(m.timestamp - t0, abs=2e-6)
         else:
-            assert f.t_us * 1e-6 == pytest.approx(m.timestamp, abs=1e-4 if suffix.startswith(".trc") else 2e-6)
+            assert f.t_us * 1e-6 == pytest.approx(
+                m.timestamp, abs=1e-4 if suffix.startswith(".trc") else 2e-6
+            )
 
 
 def test_directions_and_channel_are_kept_where_the_format_has_them(recording, tmp_path):
@@ -67,9 +71,24 @@ def n_only(recording, tmp_path, kind):
 
 
 def test_export_errors_are_one_line(recording, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "brakesense.cli", "export", str(recording), "--to",
-                        str(tmp_path / "x.pcap")], capture_output=True, text=True)
-    assert r.returncode == 2 and "unknown output format '.pcap'" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "brakesense.cli",
+            "export",
+            str(recording),
+            "--to",
+            str(tmp_path / "x.pcap"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert (
+        r.returncode == 2
+        and "unknown output format '.pcap'" in r.stderr
+        and "Traceback" not in r.stderr
+    )
     with pytest.raises(ConfigError, match="does not exist; create it first"):
         export(recording, tmp_path / "nope" / "x.blf")
     not_mcap = tmp_path / "x.log"
@@ -97,10 +116,19 @@ def test_decoded_signals_come_out_with_the_dbc_attached_to_the_recording(recordi
     rows = list(csv.DictReader(out.open()))
     assert n == len(rows) > 1000
     wheel = [r for r in rows if r["message"] == "ESC_WheelSpeeds" and r["signal"] == "WhlSpd_FL"]
-    assert wheel and all(r["dir"] == "rx" for r in wheel) and 30.0 < max(float(r["value"]) for r in wheel) < 60.0
-    assert any(r["message"] == "BS_BrakeForce" and r["dir"] == "tx" for r in rows)  # brakesense's own frames
-    r = subprocess.run([sys.executable, "-m", "brakesense.cli", "export", str(recording)], capture_output=True,
-                       text=True)
+    assert (
+        wheel
+        and all(r["dir"] == "rx" for r in wheel)
+        and 30.0 < max(float(r["value"]) for r in wheel) < 60.0
+    )
+    assert any(
+        r["message"] == "BS_BrakeForce" and r["dir"] == "tx" for r in rows
+    )  # brakesense's own frames
+    r = subprocess.run(
+        [sys.executable, "-m", "brakesense.cli", "export", str(recording)],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "needs --to OUT" in r.stderr
 
 
@@ -116,7 +144,14 @@ def test_decoded_signals_as_parquet_equal_the_csv_rows(recording, tmp_path):
     rows = list(csv.DictReader((tmp_path / "sig.csv").open()))
     assert n_pq == n_csv == len(table) == len(rows) > 1000
     for a, b in zip(rows, table, strict=True):
-        assert (a["dir"], int(a["id"], 16), a["message"], a["signal"]) == (b["dir"], b["id"], b["message"], b["signal"])
-        assert float(a["t_s"]) == pytest.approx(b["t_s"], abs=1e-6) and float(a["value"]) == pytest.approx(b["value"])
+        assert (a["dir"], int(a["id"], 16), a["message"], a["signal"]) == (
+            b["dir"],
+            b["id"],
+            b["message"],
+            b["signal"],
+        )
+        assert float(a["t_s"]) == pytest.approx(b["t_s"], abs=1e-6) and float(
+            a["value"]
+        ) == pytest.approx(b["value"])
     with pytest.raises(ConfigError, match="unknown format '.xlsx'"):
         export_signals(recording, tmp_path / "sig.xlsx")

@@ -1,16 +1,17 @@
-"""The estimator's named filters, each alone: first-order gains, the speed filter, the slip Kalman filter, the
-friction filter and its prior bound, and the mode rule (tests/test_pipeline.py checks them inside the tick)."""
+"""The estimator's named filters, each alone: first-order gains, the speed filter, the slip Kalman
+filter, the friction filter and its prior bound, and the mode rule (tests/test_pipeline.py checks
+them inside the tick)."""
 
 import math
 
 import pytest
+from test_pipeline import _kalman
 
 from brakesense.estimation.filters import ema_gain, exp_decay
 from brakesense.estimation.friction_filter import FrictionFilter, FrictionPrior
 from brakesense.estimation.modes import Mode, select_mode
 from brakesense.estimation.slip_filter import SLIP_STOP_TAU_S, SlipFilter
 from brakesense.estimation.speed_filter import SpeedFilter
-from test_pipeline import _kalman
 
 DT = 0.001
 NAN = math.nan
@@ -19,8 +20,14 @@ NAN = math.nan
 def test_ema_gain():
     assert ema_gain(0.001, 0.004) == pytest.approx(0.25)
     assert ema_gain(0.02, 0.08) == pytest.approx(0.25)
-    assert ema_gain(0.01, 0.004) == 1.0  # a time constant below the step: no filter, not an overshoot
-    assert ema_gain(0.001, 0.0) == 1.0 and ema_gain(0.001, -1.0) == 1.0 and ema_gain(0.001, math.nan) == 1.0
+    assert (
+        ema_gain(0.01, 0.004) == 1.0
+    )  # a time constant below the step: no filter, not an overshoot
+    assert (
+        ema_gain(0.001, 0.0) == 1.0
+        and ema_gain(0.001, -1.0) == 1.0
+        and ema_gain(0.001, math.nan) == 1.0
+    )
 
 
 def test_exp_decay_is_the_exact_step_response():
@@ -31,14 +38,19 @@ def test_exp_decay_is_the_exact_step_response():
     assert x == pytest.approx(1 - math.exp(-1), rel=1e-12)
 
 
-# --- speed ---------------------------------------------------------------------------------------------------
+# --- speed
+# ------------------------------------------------------------------------------------------------
 
-def test_speed_filter_brings_a_held_bus_speed_to_the_tick_and_follows_the_accelerometer_between_frames():
+
+def test_speed_filter_brings_a_held_bus_speed_to_the_tick_and_follows_the_accelerometer():
     f = SpeedFilter(DT, 0.05)
     assert f.update(20.0, -8.0, 0.0) == 20.0  # the first value as it is
     g = SpeedFilter(DT, 0.05)
-    assert g.update(20.0, -8.0, 0.005) == pytest.approx(20.0 - 8.0 * 0.005)  # a held one brought to the tick
-    # braking at 8 m/s^2, bus speed every 10 ms, exact: the filter tracks the truth whatever the frame phase
+    assert g.update(20.0, -8.0, 0.005) == pytest.approx(
+        20.0 - 8.0 * 0.005
+    )  # a held one brought to the tick
+    # braking at 8 m/s^2, bus speed every 10 ms, exact: the filter tracks the truth whatever the
+    # frame phase
     for k in range(1, 200):
         k0 = k - k % 10
         v = f.update(20.0 - 8.0 * k0 * DT, -8.0, (k - k0) * DT)
@@ -50,7 +62,9 @@ def test_speed_filter_pulls_an_accelerometer_bias_back_to_the_bus_speed_over_its
     f.update(10.0, 0.0, 0.0)
     for _ in range(1000):  # 1 s of a 0.5 m/s^2 bias on a constant 10 m/s
         v = f.update(10.0, 0.5, 0.0)
-    assert v == pytest.approx(10.0 + 0.5 * 0.05, rel=0.05)  # the steady offset of a complementary filter: b tau
+    assert v == pytest.approx(
+        10.0 + 0.5 * 0.05, rel=0.05
+    )  # the steady offset of a complementary filter: b tau
 
 
 def test_speed_filter_never_goes_below_standstill_and_restarts_from_the_bus():
@@ -64,22 +78,31 @@ def test_speed_filter_never_goes_below_standstill_and_restarts_from_the_bus():
     assert paper.update(9.0, 1.0, 0.002) == 9.002
 
 
-# --- slip ----------------------------------------------------------------------------------------------------
+# --- slip
+# ------------------------------------------------------------------------------------------------
+
 
 def test_slip_filter_is_a_kalman_filter_with_noise_over_speed_squared():
     q_per_s, sigma, v = 1e-3, 0.02, 20.0
     f = SlipFilter(DT, q_per_s, sigma, 0.0, 0.5)
     zs = [0.0, -0.05, -0.05, -0.05]
     got = [f.update([z] * 4, [0.0] * 4, [v] * 4, [False] * 4)[0] for z in zs]
-    # test_pipeline's filter by hand: the first sample taken as it is, then a step to -0.05, one tick apart
+    # test_pipeline's filter by hand: the first sample taken as it is, then a step to -0.05, one
+    # tick apart
     assert got == pytest.approx(_kalman(v, q_per_s * DT, sigma, [1, 1, 1]), rel=1e-12, abs=1e-15)
 
 
 def test_slip_filter_takes_a_held_sample_once_and_a_jump_at_once():
     f = SlipFilter(DT, 1e-3, 0.02, 0.0, 0.5)
     f.update([0.0] * 4, [0.0] * 4, [20.0] * 4, [False] * 4)
-    held = [f.update([-0.05] * 4, [a] * 4, [20.0] * 4, [False] * 4)[0] for a in (0.001, 0.002, 0.003)]
-    assert held == [0.0, 0.0, 0.0]  # the same bus sample, a tick older each time: no new measurement
+    held = [
+        f.update([-0.05] * 4, [a] * 4, [20.0] * 4, [False] * 4)[0] for a in (0.001, 0.002, 0.003)
+    ]
+    assert held == [
+        0.0,
+        0.0,
+        0.0,
+    ]  # the same bus sample, a tick older each time: no new measurement
     jumpy = SlipFilter(DT, 1e-3, 0.02, 3.0, 0.5)
     calm = SlipFilter(DT, 1e-3, 0.02, 0.0, 0.5)
     for flt in (jumpy, calm):
@@ -87,8 +110,11 @@ def test_slip_filter_takes_a_held_sample_once_and_a_jump_at_once():
             flt.update([0.0] * 4, [0.0] * 4, [2.5] * 4, [False] * 4)
     r = (0.02 / 2.5) ** 2
     assert jumpy.update([-0.05] * 4, [0.0] * 4, [2.5] * 4, [False] * 4)[0] == pytest.approx(
-        -0.05 * (1 - r * 9 / 0.05 ** 2), rel=1e-9)  # the innovation put at 3 sigma
-    assert -0.05 * 0.13 < calm.update([-0.05] * 4, [0.0] * 4, [2.5] * 4, [False] * 4)[0] < -0.05 * 0.10
+        -0.05 * (1 - r * 9 / 0.05**2), rel=1e-9
+    )  # the innovation put at 3 sigma
+    assert (
+        -0.05 * 0.13 < calm.update([-0.05] * 4, [0.0] * 4, [2.5] * 4, [False] * 4)[0] < -0.05 * 0.10
+    )
 
 
 def test_slip_filter_below_the_speed_guard_goes_to_the_guard_value_over_its_stop_time():
@@ -99,13 +125,22 @@ def test_slip_filter_below_the_speed_guard_goes_to_the_guard_value_over_its_stop
         s = f.update([0.0] * 4, [0.0] * 4, [0.1] * 4, [True] * 4)[0]
     assert -0.01 < s <= 0.0  # gone within five stop times
     off = SlipFilter(DT, 0.0, 0.02, 6.0, 0.5)  # the paper's: eq. 2 itself
-    assert off.update([-0.3, -0.2, -0.1, 0.0], [0.0] * 4, [3.0] * 4, [False] * 4) == [-0.3, -0.2, -0.1, 0.0]
+    assert off.update([-0.3, -0.2, -0.1, 0.0], [0.0] * 4, [3.0] * 4, [False] * 4) == [
+        -0.3,
+        -0.2,
+        -0.1,
+        0.0,
+    ]
 
 
-# --- friction --------------------------------------------------------------------------------------------------
+# --- friction
+# ------------------------------------------------------------------------------------------------
+
 
 def test_friction_filter_low_passes_consecutive_windows_and_restarts_after_a_gap():
-    f = FrictionFilter(DT, window_s=0.02, tau_s=0.04, mu_max=1.2, max_age_s=10.0)  # gain 0.5 per window
+    f = FrictionFilter(
+        DT, window_s=0.02, tau_s=0.04, mu_max=1.2, max_age_s=10.0
+    )  # gain 0.5 per window
     assert f.update(0, [0.8, 0.8, 0.8, 0.8], 0) == 0b1111 and f.mu == [0.8] * 4
     f.update(20, [0.4, 0.4, 0.4, 0.4], 0)
     assert f.mu == pytest.approx([0.6] * 4)
@@ -116,9 +151,15 @@ def test_friction_filter_low_passes_consecutive_windows_and_restarts_after_a_gap
 def test_friction_filter_refuses_impossible_outputs_and_implausible_wheels_and_ages_its_values():
     f = FrictionFilter(DT, window_s=0.02, tau_s=0.0, mu_max=1.2, max_age_s=0.5)
     assert f.update(0, [NAN, -0.1, 1.5, 0.7], 0) == 0b1000
-    assert f.update(1, [0.5, 0.5, 0.5, 0.5], 0b0001) == 0b1110  # wheel FL found implausible: not taken
+    assert (
+        f.update(1, [0.5, 0.5, 0.5, 0.5], 0b0001) == 0b1110
+    )  # wheel FL found implausible: not taken
     f.refresh(501)
-    assert f.valid == [False, True, True, True] and f.age[0] == math.inf and f.age[1] == pytest.approx(0.5)
+    assert (
+        f.valid == [False, True, True, True]
+        and f.age[0] == math.inf
+        and f.age[1] == pytest.approx(0.5)
+    )
     f.refresh(502)
     assert f.valid == [False] * 4 and f.mu[1:] == [0.5, 0.5, 0.5]  # kept, no longer valid
     f.reset()
@@ -132,34 +173,47 @@ def test_friction_prior_is_the_larger_of_the_deceleration_and_slip_bounds_within
     used = [0.0] * 4
     mask = p.fill(used, [0.9, NAN, NAN, NAN], [True, False, False, False], decel_bound=0.2)
     assert mask == 0b1110
-    assert used == pytest.approx([0.9, 1.0, 0.2, 0.2])  # estimate; slip bound capped at the prior; ax bound
+    assert used == pytest.approx(
+        [0.9, 1.0, 0.2, 0.2]
+    )  # estimate; slip bound capped at the prior; ax bound
     assert p.value(3, 0.01) == 0.05  # the floor
     slow = FrictionPrior(DT, 0.02, p_peak=0.1, prior=1.0, mu_min=0.05)
     slow.update([-0.1] * 4)
-    assert slow.slip_abs[0] == pytest.approx(0.1 * DT / 0.02)  # an ABS overshoot of one tick barely counts
+    assert slow.slip_abs[0] == pytest.approx(
+        0.1 * DT / 0.02
+    )  # an ABS overshoot of one tick barely counts
     slow.update([math.inf] * 4)
     slow.update([math.inf] * 4)  # inf - inf: NaN
     assert slow.slip_abs == [0.0] * 4  # an absurd input's overflow does not stick
 
 
-# --- mode ----------------------------------------------------------------------------------------------------
+# --- mode
+# ------------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("steering_ok, braking, vx, triggered, mass_active, mode", [
-    (False, True, 20.0, True, False, Mode.INACTIVE_STEERING),
-    (True, True, 2.0, True, False, Mode.BRAKE_LOW_SPEED),
-    (True, True, 20.0, True, False, Mode.BRAKE_ESTIMATING),
-    (True, True, 20.0, False, False, Mode.BRAKE_WAIT_TRIGGER),
-    (True, False, 0.0, False, True, Mode.STANDSTILL_MASS),
-    (True, False, 20.0, False, False, Mode.DRIVING),
-])
+
+@pytest.mark.parametrize(
+    "steering_ok, braking, vx, triggered, mass_active, mode",
+    [
+        (False, True, 20.0, True, False, Mode.INACTIVE_STEERING),
+        (True, True, 2.0, True, False, Mode.BRAKE_LOW_SPEED),
+        (True, True, 20.0, True, False, Mode.BRAKE_ESTIMATING),
+        (True, True, 20.0, False, False, Mode.BRAKE_WAIT_TRIGGER),
+        (True, False, 0.0, False, True, Mode.STANDSTILL_MASS),
+        (True, False, 20.0, False, False, Mode.DRIVING),
+    ],
+)
 def test_the_mode_of_a_tick(steering_ok, braking, vx, triggered, mass_active, mode):
     assert select_mode(steering_ok, braking, vx, 10 / 3.6, triggered, mass_active) is mode
 
 
-# --- the friction observer (friction_filter module doc) ---------------------------------------------------------
+# --- the friction observer (friction_filter module doc)
+# ---------------------------------------------------------
+
 
 def _observer(**kw):
-    f = FrictionFilter(DT, window_s=0.02, tau_s=0.15, mu_max=1.2, max_age_s=10.0, q_per_s=0.05, **kw)
+    f = FrictionFilter(
+        DT, window_s=0.02, tau_s=0.15, mu_max=1.2, max_age_s=10.0, q_per_s=0.05, **kw
+    )
     return f
 
 
@@ -173,27 +227,31 @@ def test_friction_observer_takes_the_ann_outputs_as_kalman_measurements():
     _estimates(f, [0.8, 0.8, 0.8, 0.8])
     assert f.mu == pytest.approx([0.8] * 4)  # a first output is taken as it is
     f.update(20, [0.4, 0.8, 0.8, 0.8], 0)
-    p = 0.15 ** 2 + 0.05 * 0.020  # its variance after one window of random walk
-    gain = p / (p + 0.15 ** 2)
+    p = 0.15**2 + 0.05 * 0.020  # its variance after one window of random walk
+    gain = p / (p + 0.15**2)
     assert f.mu[0] == pytest.approx(math.exp(math.log(0.8) + gain * math.log(0.4 / 0.8)), rel=1e-12)
     assert f.mu[1:] == pytest.approx([0.8] * 3)
-    f.update(20 + 60, [0.4, 0.8, 0.8, 0.8], 0)  # after a gap of 3 windows: starts again from the output
+    f.update(
+        20 + 60, [0.4, 0.8, 0.8, 0.8], 0
+    )  # after a gap of 3 windows: starts again from the output
     assert f.mu[0] == pytest.approx(0.4)
 
 
 def test_friction_observer_corrects_only_the_wheels_whose_force_depends_on_their_friction():
     f = _observer()
     _estimates(f, [0.8, 0.8, 0.8, 0.8])
-    # the front wheels at their peak (dF/d ln mu = F), the rear ones in the tire's linear range (0); the car
-    # decelerates less than the four forces say
+    # the front wheels at their peak (dF/d ln mu = F), the rear ones in the tire's linear range (0);
+    # the car decelerates less than the four forces say
     fx, dmu, dslip = [-3000.0, -3000.0, -1000.0, -1000.0], [3000.0, 3000.0, 0.0, 0.0], [0.0] * 4
     for k in range(1, 51):
-        f.observe(k, fx, dmu, dslip, -6000.0, 0.02 ** 2, 1e-6)
+        f.observe(k, fx, dmu, dslip, -6000.0, 0.02**2, 1e-6)
     assert f.mu[0] == f.mu[1] < 0.7 and f.mu[2] == f.mu[3] == pytest.approx(0.8, abs=1e-12)
     before = (list(f.y), list(f.mu))
-    f.observe(51, fx, dmu, dslip, float("nan"), 0.02 ** 2, 1e-6)  # a NaN total changes nothing
-    f.observe(52, [NAN] * 4, dmu, dslip, -6000.0, 0.02 ** 2, 1e-6)  # nor do NaN forces
-    f.observe(53, fx, [0.0] * 4, dslip, -6000.0, 0.02 ** 2, 1e-6)  # nor four wheels in their linear range
+    f.observe(51, fx, dmu, dslip, float("nan"), 0.02**2, 1e-6)  # a NaN total changes nothing
+    f.observe(52, [NAN] * 4, dmu, dslip, -6000.0, 0.02**2, 1e-6)  # nor do NaN forces
+    f.observe(
+        53, fx, [0.0] * 4, dslip, -6000.0, 0.02**2, 1e-6
+    )  # nor four wheels in their linear range
     assert (f.y, f.mu) == (before[0], before[1])  # (the variances grow with the time that passed)
 
 
@@ -201,18 +259,21 @@ def test_friction_observer_scales_the_prior_bound_of_wheels_without_an_estimate_
     f = _observer()
     f.refresh(0)  # no estimate on any wheel
     assert f.prior_factor() == 1.0
-    # an ice braking read as mu ~ 1 from the slip a production ABS allows: four wheels at their peak, whose
-    # forces scale with the factor, and a car that decelerates at a tenth of what they say
+    # an ice braking read as mu ~ 1 from the slip a production ABS allows: four wheels at their
+    # peak, whose forces scale with the factor, and a car that decelerates at a tenth of what they
+    # say
     for k in range(1, 201):
         c = f.prior_factor()
-        f.observe(k, [-3000.0 * c] * 4, [3000.0 * c] * 4, [0.0] * 4, -1200.0, 0.02 ** 2, 1e-6)
-    assert f.prior_factor() == pytest.approx(0.1, rel=0.05) and all(m != m for m in f.mu)  # NaN: no estimate
+        f.observe(k, [-3000.0 * c] * 4, [3000.0 * c] * 4, [0.0] * 4, -1200.0, 0.02**2, 1e-6)
+    assert f.prior_factor() == pytest.approx(0.1, rel=0.05) and all(
+        m != m for m in f.mu
+    )  # NaN: no estimate
     f.end_braking()
     assert f.prior_factor() == 1.0
-    # a bound held at a limit (not in ``free``) does not move with the factor: no wind-up while the forces
-    # cannot follow it
+    # a bound held at a limit (not in ``free``) does not move with the factor: no wind-up while the
+    # forces cannot follow it
     for k in range(201, 401):
-        f.observe(k, [-1000.0] * 4, [1000.0] * 4, [0.0] * 4, -9000.0, 0.02 ** 2, 1e-6, free=0)
+        f.observe(k, [-1000.0] * 4, [1000.0] * 4, [0.0] * 4, -9000.0, 0.02**2, 1e-6, free=0)
     assert f.prior_factor() == 1.0
 
 
@@ -221,7 +282,9 @@ def test_friction_prior_scales_only_its_slip_bound_and_says_which_wheels_follow_
     p.update([-0.09, -0.03, -0.2, -0.0005])
     used = [0.0] * 4
     assert p.fill(used, [NAN] * 4, [False] * 4, 0.2, 0.5) == 15
-    assert used == pytest.approx([0.45, 0.2, 1.0, 0.2])  # 0.9 x 0.5; the deceleration bound; 2 x 0.5 = 1; decel
+    assert used == pytest.approx(
+        [0.45, 0.2, 1.0, 0.2]
+    )  # 0.9 x 0.5; the deceleration bound; 2 x 0.5 = 1; decel
     assert p.free == 0b0001
     assert used == [p.value(i, 0.2, 0.5) for i in range(4)]  # the same bound, one wheel at a time
 
@@ -230,21 +293,28 @@ def test_friction_observer_tells_the_sides_apart_from_the_yaw_moment():
     f = _observer()
     _estimates(f, [0.5, 0.5, 0.5, 0.5])
     half_t = [-0.79, 0.79, -0.775, 0.775]
-    fx, dmu = [-2000.0] * 4, [2000.0] * 4  # equal forces: no yaw moment, but the car needs -1000 N m
+    fx, dmu = (
+        [-2000.0] * 4,
+        [2000.0] * 4,
+    )  # equal forces: no yaw moment, but the car needs -1000 N m
     for k in range(1, 51):
-        f.observe_yaw(k, fx, dmu, [0.0] * 4, half_t, -1000.0, 300.0 ** 2, 0.02 ** 2, 1e-6)
+        f.observe_yaw(k, fx, dmu, [0.0] * 4, half_t, -1000.0, 300.0**2, 0.02**2, 1e-6)
     assert f.mu[1] > 0.5 > f.mu[0] and f.mu[3] > 0.5 > f.mu[2]  # the right side brakes harder
 
 
 def test_friction_observer_is_off_without_a_random_walk():
     f = FrictionFilter(DT, window_s=0.02, tau_s=0.04, mu_max=1.2, max_age_s=10.0)
     _estimates(f, [0.8, 0.8, 0.8, 0.8])
-    f.observe(1, [-3000.0] * 4, [3000.0] * 4, [0.0] * 4, -1000.0, 0.02 ** 2, 1e-6)
-    f.observe_yaw(1, [-3000.0] * 4, [3000.0] * 4, [0.0] * 4, [-0.8, 0.8, -0.8, 0.8], 1000.0, 1.0, 0.0, 0.0)
+    f.observe(1, [-3000.0] * 4, [3000.0] * 4, [0.0] * 4, -1000.0, 0.02**2, 1e-6)
+    f.observe_yaw(
+        1, [-3000.0] * 4, [3000.0] * 4, [0.0] * 4, [-0.8, 0.8, -0.8, 0.8], 1000.0, 1.0, 0.0, 0.0
+    )
     assert not f.observer and f.mu == [0.8] * 4 and f.prior_factor() == 1.0
 
 
-# --- the yaw moment of the brake forces (yaw_moment module doc) --------------------------------------------------
+# --- the yaw moment of the brake forces (yaw_moment module doc)
+# --------------------------------------------------
+
 
 def _yaw(**kw):
     from brakesense.estimation.yaw_moment import YawMoment
@@ -259,7 +329,7 @@ def test_yaw_moment_of_a_steady_counter_steer_is_the_front_axle_force_times_the_
         y.update(0.0, 0.0, delta * 15.0, 20.0, 1600.0, True)
     c_eq = 80e3 * 100e3 / 180e3
     assert y.ok and y.value == pytest.approx(-2.7 * c_eq * delta, rel=1e-6)
-    assert y.var == pytest.approx((0.4 * 2.7 * c_eq * delta) ** 2 + 150.0 ** 2, rel=1e-6)
+    assert y.var == pytest.approx((0.4 * 2.7 * c_eq * delta) ** 2 + 150.0**2, rel=1e-6)
 
 
 def test_yaw_moment_is_zero_driving_straight_and_not_given_slow_or_cornering_hard():
@@ -295,7 +365,9 @@ def test_yaw_moment_learns_its_offset_while_not_braking_and_takes_it_off_while_b
         y.update(0.0, 0.0, swa_offset, 20.0, 1600.0, False)  # driving straight
     assert y.value == pytest.approx(0.0, abs=1.0)
     for _ in range(500):
-        y.update(0.0, 0.0, swa_offset + 0.01 * 15.0, 20.0, 1600.0, True)  # braking: 0.01 rad of counter-steer
+        y.update(
+            0.0, 0.0, swa_offset + 0.01 * 15.0, 20.0, 1600.0, True
+        )  # braking: 0.01 rad of counter-steer
     assert y.value == pytest.approx(-2.7 * 80e3 * 100e3 / 180e3 * 0.01, rel=1e-3)
 
 
@@ -303,9 +375,14 @@ def test_friction_observer_distrusts_what_the_balance_taught_once_a_wheel_is_fou
     f = _observer(ann_rel_sigma=0.15)
     _estimates(f, [0.8, 0.8, 0.8, 0.8])
     for k in range(1, 51):  # the balance has made the states confident and correlated
-        f.observe(k, [-3000.0] * 4, [3000.0] * 4, [0.0] * 4, -11000.0, 0.02 ** 2, 1e-6)
-    assert f.P[0] < 0.15 ** 2 and f.P[1] != 0.0
+        f.observe(k, [-3000.0] * 4, [3000.0] * 4, [0.0] * 4, -11000.0, 0.02**2, 1e-6)
+    assert f.P[0] < 0.15**2 and f.P[1] != 0.0
     y = list(f.y)
     f.distrust()
-    assert f.y == y  # the values stay; the next ANN outputs weigh as much as they did after a restart
-    assert all(f.P[6 * i] == pytest.approx(0.15 ** 2) for i in range(4)) and f.P[1] == f.P[5 * 4 - 1] == 0.0
+    assert (
+        f.y == y
+    )  # the values stay; the next ANN outputs weigh as much as they did after a restart
+    assert (
+        all(f.P[6 * i] == pytest.approx(0.15**2) for i in range(4))
+        and f.P[1] == f.P[5 * 4 - 1] == 0.0
+    )

@@ -1,4 +1,5 @@
-"""Force balance (brakesense.estimation.force_balance): sum of the brake forces = m a_x + air drag."""
+"""Force balance (brakesense.estimation.force_balance): sum of the brake forces = m a_x + air
+drag."""
 
 import math
 
@@ -39,12 +40,15 @@ def test_proportional_weighting_ignores_sensitivities():
 
 
 def test_sensitivity_weighting_by_hand():
-    # friction term only: w = (0.1 dF/dln mu)^2 = [1e4, 0, 2500, 0]; the residual R = want - have = DRAG_20 goes
-    # 4/5 to wheel 0 and 1/5 to wheel 2; wheels whose force does not depend on mu are left alone
+    # friction term only: w = (0.1 dF/dln mu)^2 = [1e4, 0, 2500, 0]; the residual R = want - have =
+    # DRAG_20 goes 4/5 to wheel 0 and 1/5 to wheel 2; wheels whose force does not depend on mu are
+    # left alone
     fb = balance(mu_rel_sigma=0.1, fz_rel_sigma=0.0, slip_sigma=0.0)
     fx = [-1000.0, -1000.0, -500.0, -500.0]
     r = fb.scale(fx, 1500.0, 20.0, [1000.0, 0.0, 500.0, 0.0], [5e4, 5e4, 5e4, 5e4])
-    assert fx == pytest.approx([-1000.0 + 0.8 * DRAG_20, -1000.0, -500.0 + 0.2 * DRAG_20, -500.0], rel=1e-12)
+    assert fx == pytest.approx(
+        [-1000.0 + 0.8 * DRAG_20, -1000.0, -500.0 + 0.2 * DRAG_20, -500.0], rel=1e-12
+    )
     assert sum(fx) == pytest.approx(1500.0 * -2.0 + DRAG_20, rel=1e-12)
     assert r == pytest.approx(sum(fx) / -3000.0) and fb.ratio == r
 
@@ -75,19 +79,29 @@ def test_sensitivity_weighting_limits_each_wheel_factor():
     fx = [-1000.0, -1000.0, -500.0, -500.0]
     fb.scale(fx, 1500.0, 0.0, [1000.0, 0.0, 0.0, 0.0], [0.0] * 4)
     assert fx == [-2000.0, -1000.0, -500.0, -500.0]
-    # what a wheel at its limit cannot take goes to the others by their weights: the total is still reached
+    # what a wheel at its limit cannot take goes to the others by their weights: the total is still
+    # reached
     fb3 = balance(mu_rel_sigma=0.1, fz_rel_sigma=0.0, slip_sigma=0.0)
-    fx3 = [-100.0, -1000.0, -1000.0, -1000.0]  # wheel 0: a lightly braked wheel with most of the weight
+    fx3 = [
+        -100.0,
+        -1000.0,
+        -1000.0,
+        -1000.0,
+    ]  # wheel 0: a lightly braked wheel with most of the weight
     want = 1500.0 * -2.0 + DRAG_20
     fb3.scale(fx3, 1500.0, 20.0, [3000.0, 1000.0, 1000.0, 0.0], [0.0] * 4)
     assert fx3[0] == -50.0  # factor 0.5 (ratio_min): the correction here is positive (less braking)
-    assert fx3[1] == pytest.approx(fx3[2]) and fx3[3] == -1000.0  # the rest split 1:1, wheel 3 has no weight
+    assert (
+        fx3[1] == pytest.approx(fx3[2]) and fx3[3] == -1000.0
+    )  # the rest split 1:1, wheel 3 has no weight
     assert sum(fx3) == pytest.approx(want, rel=1e-12)
     # no wheel with any error variance (e.g. only zero forces and sensitivities): one common factor
     fb2 = balance(mu_rel_sigma=0.1, fz_rel_sigma=0.0, slip_sigma=0.0)
     fx2 = [-1000.0, -1000.0, -500.0, -500.0]
     fb2.scale(fx2, 1500.0, 20.0, [0.0] * 4, [0.0] * 4)
-    assert fx2[0] / fx2[2] == pytest.approx(2.0) and sum(fx2) == pytest.approx(1500.0 * -2.0 + DRAG_20)
+    assert fx2[0] / fx2[2] == pytest.approx(2.0) and sum(fx2) == pytest.approx(
+        1500.0 * -2.0 + DRAG_20
+    )
 
 
 @pytest.mark.parametrize("have, expect", [(-1000.0, 2.0), (-20000.0, 0.5)])
@@ -98,12 +112,15 @@ def test_factor_is_limited(have, expect):
     assert sum(fx) == pytest.approx(have * expect)
 
 
-@pytest.mark.parametrize("ax, fx, why", [
-    (0.3, [-100.0] * 4, "accelerating: the brake forces do not make the total"),
-    (-2.0, [-50.0] * 4, "estimated total below min_total_N: nothing to divide by"),
-    (-0.1, [-500.0] * 4, "accelerometer total below min_total_N"),
-    (math.nan, [-500.0] * 4, "no accelerometer"),
-])
+@pytest.mark.parametrize(
+    "ax, fx, why",
+    [
+        (0.3, [-100.0] * 4, "accelerating: the brake forces do not make the total"),
+        (-2.0, [-50.0] * 4, "estimated total below min_total_N: nothing to divide by"),
+        (-0.1, [-500.0] * 4, "accelerometer total below min_total_N"),
+        (math.nan, [-500.0] * 4, "no accelerometer"),
+    ],
+)
 def test_no_scaling(ax, fx, why):
     fb = ForceBalance(P, 0.001, ForceBalanceConfig(tau_s=0.0))
     fb.update(ax)
@@ -122,9 +139,18 @@ def test_accelerometer_low_pass_starts_at_the_first_sample():
     assert math.isnan(fb.ax_f) and fb.ratio == 1.0
 
 
-@pytest.mark.parametrize("kw", [dict(tau_s=-1.0), dict(min_total_N=0.0), dict(ratio_min=1.5), dict(ratio_max=0.9),
-                                dict(mu_rel_sigma=-0.1), dict(mu_rel_sigma=0.0, fz_rel_sigma=0.0, slip_sigma=0.0),
-                                dict(slip_sigma_v_ref_mps=0.0)])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(tau_s=-1.0),
+        dict(min_total_N=0.0),
+        dict(ratio_min=1.5),
+        dict(ratio_max=0.9),
+        dict(mu_rel_sigma=-0.1),
+        dict(mu_rel_sigma=0.0, fz_rel_sigma=0.0, slip_sigma=0.0),
+        dict(slip_sigma_v_ref_mps=0.0),
+    ],
+)
 def test_bad_config_says_what_is_allowed(kw):
     with pytest.raises(ValueError, match="ForceBalanceConfig: need"):
         ForceBalanceConfig(**kw)
@@ -148,23 +174,33 @@ def _braking(n=400, wheel_nan=False):
     om = np.repeat((v * 0.97 / P.r_eff_m)[:, None], 4, axis=1)
     if wheel_nan:
         om[:, 3] *= 2.0  # a wheel twice as fast as the other three: implausible
-    return {"vx_mps": v, "ax_mps2": np.full(n, -5.0), "ay_mps2": np.zeros(n), "yaw_rate_radps": np.zeros(n),
-            "swa_rad": np.zeros(n), "omega_radps": om, "brake_on": np.ones(n, bool)}
+    return {
+        "vx_mps": v,
+        "ax_mps2": np.full(n, -5.0),
+        "ay_mps2": np.zeros(n),
+        "yaw_rate_radps": np.zeros(n),
+        "swa_rad": np.zeros(n),
+        "omega_radps": om,
+        "brake_on": np.ones(n, bool),
+    }
 
 
 def test_estimator_forces_add_up_to_m_ax_plus_drag():
-    est = Estimator(P, EstimatorConfig(load_dynamics=False), ann=ConstantFriction(0.3))  # mu far too low
+    est = Estimator(
+        P, EstimatorConfig(load_dynamics=False), ann=ConstantFriction(0.3)
+    )  # mu far too low
     out = run_offline(est, _braking())
     k = 300
     vx = 20.0 - 5.0 * k * 0.001  # no noise: the filtered speed is the bus speed
     assert np.all(out["wheel_flags"][k] & WheelFlag.FORCE_BALANCED)
-    assert out["fx_N"][k].sum() == pytest.approx(out["mass_kg"][k] * -5.0 + 0.5 * P.air_density_kg_m3 * P.cd_a_m2
-                                                 * vx**2, rel=1e-9)
+    assert out["fx_N"][k].sum() == pytest.approx(
+        out["mass_kg"][k] * -5.0 + 0.5 * P.air_density_kg_m3 * P.cd_a_m2 * vx**2, rel=1e-9
+    )
 
 
 def test_wheel_with_positive_slip_keeps_zero_and_the_others_take_the_balance():
-    # FR spins 0.5 % faster than the ground while braking (noise on a lightly braked wheel): its force is 0 and
-    # stays 0, and the other three carry the whole total
+    # FR spins 0.5 % faster than the ground while braking (noise on a lightly braked wheel): its
+    # force is 0 and stays 0, and the other three carry the whole total
     sig = _braking()
     sig["omega_radps"][:, 1] = sig["vx_mps"] * 1.005 / P.r_eff_m
     est = Estimator(P, EstimatorConfig(load_dynamics=False), ann=ConstantFriction(0.8))
@@ -172,20 +208,24 @@ def test_wheel_with_positive_slip_keeps_zero_and_the_others_take_the_balance():
     k = 300
     vx = 20.0 - 5.0 * k * 0.001
     assert out["fx_N"][k, 1] == 0.0 and out["wheel_flags"][k, 1] & WheelFlag.FORCE_BALANCED
-    assert out["fx_N"][k].sum() == pytest.approx(out["mass_kg"][k] * -5.0 + 0.5 * P.air_density_kg_m3 * P.cd_a_m2
-                                                 * vx**2, rel=1e-9)
+    assert out["fx_N"][k].sum() == pytest.approx(
+        out["mass_kg"][k] * -5.0 + 0.5 * P.air_density_kg_m3 * P.cd_a_m2 * vx**2, rel=1e-9
+    )
 
 
 def test_balance_takes_the_accelerometer_pitch_out():
-    """Nose down by the pitch angle, the accelerometer reads a_x - g sin(pitch): the balance adds it back."""
+    """Nose down by the pitch angle, the accelerometer reads a_x - g sin(pitch): the balance adds it
+    back."""
     est = Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.3))
     out = run_offline(est, _braking())
     k = 300
     vx = 20.0 - 5.0 * k * 0.001
     pitch = est.load_transfer.pitch_rad  # settled from the first tick: a constant -5 m/s^2
     m = out["mass_kg"][k]
-    assert pitch == pytest.approx((m * P.hc_m - P.m_unsprung_total_kg * P.h_unsprung_m) * 5.0
-                                  / est.load_transfer.k_p, rel=1e-9)
+    assert pitch == pytest.approx(
+        (m * P.hc_m - P.m_unsprung_total_kg * P.h_unsprung_m) * 5.0 / est.load_transfer.k_p,
+        rel=1e-9,
+    )
     assert 0.005 < pitch < 0.05  # nose down, ~1 deg
     want = m * (-5.0 + 9.80665 * np.sin(pitch)) + 0.5 * P.air_density_kg_m3 * P.cd_a_m2 * vx**2
     assert out["fx_N"][k].sum() == pytest.approx(want, rel=1e-9)
@@ -197,7 +237,9 @@ def test_paper_config_does_not_balance():
 
 
 def test_no_balance_when_a_wheel_is_implausible():
-    out = run_offline(Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.3)), _braking(wheel_nan=True))
+    out = run_offline(
+        Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.3)), _braking(wheel_nan=True)
+    )
     k = 300
     assert out["wheel_flags"][k, 3] & WheelFlag.WHEEL_SPEED_IMPLAUSIBLE
     assert not np.any(out["wheel_flags"][k] & WheelFlag.FORCE_BALANCED)

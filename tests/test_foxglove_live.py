@@ -1,6 +1,6 @@
-"""`brakesense serve --foxglove`: a real WebSocket client speaking Foxglove's protocol (the websockets package,
-not the SDK) connects, reads the channel advertisements, subscribes and decodes the estimates; the shipped
-layout's paths all exist in the channels' schemas."""
+"""`brakesense serve --foxglove`: a real WebSocket client speaking Foxglove's protocol (the
+websockets package, not the SDK) connects, reads the channel advertisements, subscribes and decodes
+the estimates; the shipped layout's paths all exist in the channels' schemas."""
 
 import argparse
 import asyncio
@@ -17,23 +17,29 @@ import pytest
 pytest.importorskip("foxglove")
 websockets = pytest.importorskip("websockets")
 
-from brakesense.estimation import ConstantFriction  # noqa: E402
-from brakesense.service.cli import build_service  # noqa: E402
-from brakesense.service.config import load_config  # noqa: E402
-from brakesense.service.foxglove_live import parse_address  # noqa: E402
-from brakesense.service.frames import frame_to_message  # noqa: E402
-from brakesense.service.recorder import CHANNELS  # noqa: E402
-from brakesense.sim.traffic import sensor_frames  # noqa: E402
-from brakesense.vehicle import ConfigError  # noqa: E402
-from simcache import simulated, straight_brake  # noqa: E402
+from simcache import simulated, straight_brake
+
+from brakesense.estimation import ConstantFriction
+from brakesense.service.cli import build_service
+from brakesense.service.config import load_config
+from brakesense.service.foxglove_live import parse_address
+from brakesense.service.frames import frame_to_message
+from brakesense.service.recorder import CHANNELS
+from brakesense.sim.traffic import sensor_frames
+from brakesense.vehicle import ConfigError
 
 LAYOUT = Path(__file__).resolve().parent.parent / "foxglove" / "brakesense.json"
-SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk's server speaks (the foxglove.websocket.v1 wire format)
+SUBPROTOCOL = (
+    "foxglove.sdk.v1"  # what foxglove-sdk's server speaks (the foxglove.websocket.v1 wire format)
+)
 OP_MESSAGE_DATA = 1
 
 
-async def _subscribe_and_read(port: int, topics: list[str], want: int, timeout: float = 60.0) -> dict:
-    """Connect, wait for the topics' advertisements, subscribe, collect ``want`` messages per topic."""
+async def _subscribe_and_read(
+    port: int, topics: list[str], want: int, timeout: float = 60.0
+) -> dict:
+    """Connect, wait for the topics' advertisements, subscribe, collect ``want`` messages per
+    topic."""
     got: dict[str, list] = {t: [] for t in topics}
     async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL]) as ws:
         channels: dict[str, dict] = {}
@@ -43,8 +49,16 @@ async def _subscribe_and_read(port: int, topics: list[str], want: int, timeout: 
             if msg["op"] == "advertise":
                 channels.update({c["topic"]: c for c in msg["channels"]})
         subs = {i + 1: topic for i, topic in enumerate(topics)}
-        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-            {"id": sid, "channelId": channels[t]["id"]} for sid, t in subs.items()]}))
+        await ws.send(
+            json.dumps(
+                {
+                    "op": "subscribe",
+                    "subscriptions": [
+                        {"id": sid, "channelId": channels[t]["id"]} for sid, t in subs.items()
+                    ],
+                }
+            )
+        )
         while any(len(v) < want for v in got.values()):
             data = await asyncio.wait_for(ws.recv(), max(0.1, end - time.monotonic()))
             if isinstance(data, bytes) and data[0] == OP_MESSAGE_DATA:
@@ -55,18 +69,36 @@ async def _subscribe_and_read(port: int, topics: list[str], want: int, timeout: 
 
 def test_serve_streams_estimates_inputs_and_health_to_a_foxglove_websocket_client():
     cfg = load_config()
-    frames = [f for f in sensor_frames(simulated(straight_brake(speed_kph=60.0)), cfg) if f.t_us < 2_500_000]
-    args = argparse.Namespace(config="c_class_can", interface="virtual", channel="fox-ws", record=None,
-                              realtime=False, rt_priority=50, friction_model=None, listen_only=False, duration=None,
-                              wait=False, foxglove="127.0.0.1:0")
+    frames = [
+        f
+        for f in sensor_frames(simulated(straight_brake(speed_kph=60.0)), cfg)
+        if f.t_us < 2_500_000
+    ]
+    args = argparse.Namespace(
+        config="c_class_can",
+        interface="virtual",
+        channel="fox-ws",
+        record=None,
+        realtime=False,
+        rt_priority=50,
+        friction_model=None,
+        listen_only=False,
+        duration=None,
+        wait=False,
+        foxglove="127.0.0.1:0",
+    )
     svc = build_service(args, ann=ConstantFriction(0.8))
     th = threading.Thread(target=svc.run, daemon=True)
     th.start()
     bus = can.Bus(interface="virtual", channel="fox-ws", preserve_timestamps=True)
     result: dict = {}
     topics = ["/brakesense/estimate", "/brakesense/inputs", "/brakesense/health"]
-    client = threading.Thread(target=lambda: result.update(asyncio.run(
-        _subscribe_and_read(svc.foxglove.port, topics, want=2))), daemon=True)
+    client = threading.Thread(
+        target=lambda: result.update(
+            asyncio.run(_subscribe_and_read(svc.foxglove.port, topics, want=2))
+        ),
+        daemon=True,
+    )
     client.start()
     try:
         time.sleep(0.5)  # the client subscribes before the traffic
@@ -88,12 +120,22 @@ def test_serve_streams_estimates_inputs_and_health_to_a_foxglove_websocket_clien
         ch = result["channels"][topic]
         kind = next(k for k, (t, _) in CHANNELS.items() if t == topic)
         assert ch["encoding"] == "json" and ch["schemaEncoding"] == "jsonschema"
-        assert json.loads(ch["schema"]) == CHANNELS[kind][1]  # the recording's schema, as advertised
+        assert (
+            json.loads(ch["schema"]) == CHANNELS[kind][1]
+        )  # the recording's schema, as advertised
     est = [d for _, d in result["messages"]["/brakesense/estimate"]]
-    assert all(set(d) >= {"state_name", "mass_kg", "fx_N", "mu", "fz_N", "input_faults"} for d in est)
+    assert all(
+        set(d) >= {"state_name", "mass_kg", "fx_N", "mu", "fz_N", "input_faults"} for d in est
+    )
     log_times = [t for t, _ in result["messages"]["/brakesense/estimate"]]
-    assert all(abs(t * 1e-9 - time.time()) < 120 for t in log_times)  # data time: the frames' wall-clock stamps
-    assert result["messages"]["/brakesense/health"][0][1]["state"] in ("INIT", "RUNNING", "DEGRADED")
+    assert all(
+        abs(t * 1e-9 - time.time()) < 120 for t in log_times
+    )  # data time: the frames' wall-clock stamps
+    assert result["messages"]["/brakesense/health"][0][1]["state"] in (
+        "INIT",
+        "RUNNING",
+        "DEGRADED",
+    )
     assert svc.foxglove.sent > 0 and svc.foxglove.dropped == 0
 
 
@@ -114,7 +156,11 @@ def _schema_has(schema: dict, path: str) -> bool:
 
 def _layout_paths(node) -> list[str]:
     if isinstance(node, dict):
-        out = [node["value"]] if isinstance(node.get("value"), str) and node["value"].startswith("/") else []
+        out = (
+            [node["value"]]
+            if isinstance(node.get("value"), str) and node["value"].startswith("/")
+            else []
+        )
         return out + [p for v in node.values() for p in _layout_paths(v)]
     if isinstance(node, list):
         return [p for v in node for p in _layout_paths(v)]
@@ -122,13 +168,17 @@ def _layout_paths(node) -> list[str]:
 
 
 def test_the_shipped_layout_plots_fields_the_channels_have():
-    """In both encodings: the JSON Schemas (live, JSON recordings) and the protobuf messages (recordings)."""
-    from brakesense.service.records_pb import MESSAGES
+    """In both encodings: the JSON Schemas (live, JSON recordings) and the protobuf messages
+    (recordings)."""
     from brakesense.service.recorder import PB_MESSAGES
+    from brakesense.service.records_pb import MESSAGES
 
     paths = _layout_paths(json.loads(LAYOUT.read_text()))
     schemas = {topic: schema for topic, schema in CHANNELS.values()}
-    pb_fields = {CHANNELS[k][0]: {name for name, _ in MESSAGES[m.rpartition(".")[2]]} for k, m in PB_MESSAGES.items()}
+    pb_fields = {
+        CHANNELS[k][0]: {name for name, _ in MESSAGES[m.rpartition(".")[2]]}
+        for k, m in PB_MESSAGES.items()
+    }
     assert len(paths) >= 15
     for p in paths:
         topic, _, field = p.partition(".")
@@ -147,7 +197,9 @@ def test_the_shipped_layout_is_what_the_tool_writes():
     assert mod.layout().to_json() + "\n" == LAYOUT.read_text()
 
 
-@pytest.mark.parametrize("spec, expect", [("8765", ("127.0.0.1", 8765)), ("0.0.0.0:9000", ("0.0.0.0", 9000))])
+@pytest.mark.parametrize(
+    "spec, expect", [("8765", ("127.0.0.1", 8765)), ("0.0.0.0:9000", ("0.0.0.0", 9000))]
+)
 def test_foxglove_address(spec, expect):
     assert parse_address(spec) == expect
 
@@ -165,7 +217,9 @@ def test_replay_streams_a_log_to_a_foxglove_client_at_its_speed(tmp_path):
     write_candump([simulated(straight_brake(speed_kph=50.0))], log)
     p = argparse.ArgumentParser()
     add_arguments(p)
-    args = p.parse_args([str(log), "--out", str(tmp_path / "o"), "--foxglove", "127.0.0.1:0", "--speed", "4"])
+    args = p.parse_args(
+        [str(log), "--out", str(tmp_path / "o"), "--foxglove", "127.0.0.1:0", "--speed", "4"]
+    )
     result: dict = {}
     from brakesense.service import foxglove_live
 
@@ -195,4 +249,7 @@ def test_replay_streams_a_log_to_a_foxglove_client_at_its_speed(tmp_path):
     ts = [f.t_us for f in read_frames(log)]
     data_s = (ts[-1] - ts[0]) * 1e-6
     took = time.monotonic() - t0
-    assert data_s / 4 * 0.9 <= took < data_s / 4 + 30, (took, data_s)  # paced at 4x: not as fast as it can
+    assert data_s / 4 * 0.9 <= took < data_s / 4 + 30, (
+        took,
+        data_s,
+    )  # paced at 4x: not as fast as it can

@@ -22,45 +22,73 @@ from brakesense.estimation.friction import (
 from brakesense.vehicle import KPH
 
 
-# --- ONNX test-model builder (also used by test_pipeline.py and benchmarks/bench_estimator.py) -------------
+# --- ONNX test-model builder (also used by test_pipeline.py and benchmarks/bench_estimator.py)
+# -------------
 def random_weights(seed: int = 0, scale: float = 0.5) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
-    shapes = {"W1": (4, 25, 4), "b1": (4, 25), "W2": (4, 25, 25), "b2": (4, 25), "W3": (4, 5, 25), "b3": (4, 5),
-              "W4": (4, 1, 5), "b4": (4, 1)}
+    shapes = {
+        "W1": (4, 25, 4),
+        "b1": (4, 25),
+        "W2": (4, 25, 25),
+        "b2": (4, 25),
+        "W3": (4, 5, 25),
+        "b3": (4, 5),
+        "W4": (4, 1, 5),
+        "b4": (4, 1),
+    }
     return {k: rng.normal(0.0, scale, s).astype(np.float32) for k, s in shapes.items()}
 
 
 def default_metadata(window_s: float = 0.02, **extra: str) -> dict[str, str]:
-    meta = {"brakesense.normalisation": DEFAULT_FEATURES.to_json(), "brakesense.window_s": repr(window_s),
-            "brakesense.contract": "friction-ann/1", "brakesense.wheels": "FL,FR,RL,RR",
-            "brakesense.decel_source": "ax"}
+    meta = {
+        "brakesense.normalisation": DEFAULT_FEATURES.to_json(),
+        "brakesense.window_s": repr(window_s),
+        "brakesense.contract": "friction-ann/1",
+        "brakesense.wheels": "FL,FR,RL,RR",
+        "brakesense.decel_source": "ax",
+    }
     meta.update(extra)
     return meta
 
 
-def make_friction_onnx(path, weights: dict[str, np.ndarray], metadata: dict[str, str] | None = None,
-                       input_name: str = "x", output_shape=(4, 1)) -> str:
+def make_friction_onnx(
+    path,
+    weights: dict[str, np.ndarray],
+    metadata: dict[str, str] | None = None,
+    input_name: str = "x",
+    output_shape=(4, 1),
+) -> str:
     """The four 4-25-25-5-1 networks as one batched-MatMul graph (the contract in friction.py)."""
-    inits = [numpy_helper.from_array(np.array([4, 1, 4], np.int64), "shape_in"),
-             numpy_helper.from_array(np.array(output_shape, np.int64), "shape_out")]
+    inits = [
+        numpy_helper.from_array(np.array([4, 1, 4], np.int64), "shape_in"),
+        numpy_helper.from_array(np.array(output_shape, np.int64), "shape_out"),
+    ]
     nodes = [helper.make_node("Reshape", [input_name, "shape_in"], ["a0"])]
     acts = ["Tanh", "Sigmoid", "Sigmoid", "Sigmoid"]
     prev = "a0"
     for layer, act in enumerate(acts, start=1):
-        w = np.ascontiguousarray(np.transpose(weights[f"W{layer}"], (0, 2, 1))).astype(np.float32)  # [4, in, out]
+        w = np.ascontiguousarray(np.transpose(weights[f"W{layer}"], (0, 2, 1))).astype(
+            np.float32
+        )  # [4, in, out]
         b = weights[f"b{layer}"].astype(np.float32)[:, None, :]  # [4, 1, out]
         inits += [numpy_helper.from_array(w, f"W{layer}T"), numpy_helper.from_array(b, f"b{layer}")]
-        nodes += [helper.make_node("MatMul", [prev, f"W{layer}T"], [f"m{layer}"]),
-                  helper.make_node("Add", [f"m{layer}", f"b{layer}"], [f"z{layer}"]),
-                  helper.make_node(act, [f"z{layer}"], [f"a{layer}"])]
+        nodes += [
+            helper.make_node("MatMul", [prev, f"W{layer}T"], [f"m{layer}"]),
+            helper.make_node("Add", [f"m{layer}", f"b{layer}"], [f"z{layer}"]),
+            helper.make_node(act, [f"z{layer}"], [f"a{layer}"]),
+        ]
         prev = f"a{layer}"
     nodes.append(helper.make_node("Reshape", [prev, "shape_out"], ["mu"]))
     graph = helper.make_graph(
-        nodes, "friction_ann",
+        nodes,
+        "friction_ann",
         [helper.make_tensor_value_info(input_name, TensorProto.FLOAT, [4, 4])],
         [helper.make_tensor_value_info("mu", TensorProto.FLOAT, list(output_shape))],
-        initializer=inits)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="brakesense-tests")
+        initializer=inits,
+    )
+    model = helper.make_model(
+        graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="brakesense-tests"
+    )
     model.ir_version = 9
     for k, v in (default_metadata() if metadata is None else metadata).items():
         model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
@@ -69,7 +97,8 @@ def make_friction_onnx(path, weights: dict[str, np.ndarray], metadata: dict[str,
     return str(path)
 
 
-# --- features -----------------------------------------------------------------------------------------------
+# --- features
+# ------------------------------------------------------------------------------------------------
 def test_ann_inputs_hand():
     # V0 25 m/s = 90 km/h -> 90/80 = 1.125; dV/dt -6 -> -0.6; slip as is; 1800 kg / 4000 = 0.45
     x = ann_inputs(25.0, -6.0, np.array([-0.05, -0.04, -0.03, -0.02]), 1800.0)
@@ -94,11 +123,22 @@ def test_features_json_roundtrip_and_errors():
     with pytest.raises(FrictionModelError, match="not JSON"):
         FrictionFeatures.from_json("{oops")
     with pytest.raises(FrictionModelError, match="non-zero"):
-        FrictionFeatures.from_json(json.dumps({"v0_kph": 0, "decel_mps2": 10, "slip": 1, "mass_kg": 4000}))
+        FrictionFeatures.from_json(
+            json.dumps({"v0_kph": 0, "decel_mps2": 10, "slip": 1, "mass_kg": 4000})
+        )
 
 
-# --- averaging ------------------------------------------------------------------------------------------------
-def drive(avg, dt, t_end, v_of_t, slip=(-0.05, -0.04, -0.03, -0.02), brake=lambda t: True, swa_ok=lambda t: True):
+# --- averaging
+# ------------------------------------------------------------------------------------------------
+def drive(
+    avg,
+    dt,
+    t_end,
+    v_of_t,
+    slip=(-0.05, -0.04, -0.03, -0.02),
+    brake=lambda t: True,
+    swa_ok=lambda t: True,
+):
     """Run the averager; returns [(t, v0, decel, slip)] for the windows."""
     out = []
     for k in range(int(round(t_end / dt))):
@@ -109,8 +149,9 @@ def drive(avg, dt, t_end, v_of_t, slip=(-0.05, -0.04, -0.03, -0.02), brake=lambd
 
 
 def test_window_hand_eq15():
-    # N = 4 samples (window 4 ms at 1 kHz). Speeds 20.0 (latch V0), 19.3 (< 0.97*20 = 19.4: counted), 19.25, 19.19, 19.1
-    # dV/dt: (19.3-20)/0.001 = -700, (19.25-19.3)/0.001 = -50, -60, -90 -> mean = -900/4 = -225 m/s^2
+    # N = 4 samples (window 4 ms at 1 kHz). Speeds 20.0 (latch V0), 19.3 (< 0.97*20 = 19.4:
+    # counted), 19.25, 19.19, 19.1 dV/dt: (19.3-20)/0.001 = -700, (19.25-19.3)/0.001 = -50, -60, -90
+    # -> mean = -900/4 = -225 m/s^2
     avg = BrakeWindowAverager(0.001, FrictionWindowConfig(decel_source="vx", window_s=0.004))
     assert avg.n == 4
     speeds = [20.0, 19.3, 19.25, 19.19, 19.1]
@@ -125,7 +166,8 @@ def test_window_hand_eq15():
 
 
 def test_trigger_at_0p97_v0_and_back_to_back_windows():
-    # v = 20 - 4.3 t from brake onset: 0.97 V0 = 19.4 reached at t = 0.6/4.3 = 0.13953 s -> first counted tick t = 0.140
+    # v = 20 - 4.3 t from brake onset: 0.97 V0 = 19.4 reached at t = 0.6/4.3 = 0.13953 s -> first
+    # counted tick t = 0.140
     dt = 0.001
     avg = BrakeWindowAverager(dt, FrictionWindowConfig.paper(decel_source="vx"))
     assert avg.n == 20
@@ -133,7 +175,7 @@ def test_trigger_at_0p97_v0_and_back_to_back_windows():
     t_first = 0.140 + 19 * dt  # 20 samples: t = 0.140 ... 0.159
     assert wins[0][0] == pytest.approx(t_first)
     assert [w[0] for w in wins] == pytest.approx([t_first + 0.02 * i for i in range(len(wins))])
-    for t, v0, dv, s in wins:
+    for _t, v0, dv, s in wins:
         assert v0 == 20.0
         assert dv == pytest.approx(-4.3, rel=1e-9)
         assert s == pytest.approx([-0.05, -0.04, -0.03, -0.02])
@@ -141,23 +183,37 @@ def test_trigger_at_0p97_v0_and_back_to_back_windows():
 
 
 def test_default_trigger_at_0p99_v0_and_last_window_above_10kph():
-    # brakesense's defaults: 0.99 V0 = 19.8 reached at t = 0.2/4.3 = 0.046512 s -> counted from 0.047, ends 0.066
+    # brakesense's defaults: 0.99 V0 = 19.8 reached at t = 0.2/4.3 = 0.046512 s -> counted from
+    # 0.047, ends 0.066
     dt = 0.001
     cfg = FrictionWindowConfig(decel_source="vx")
     assert (cfg.trigger_ratio, cfg.v_emit_mps) == (0.99, pytest.approx(10.0 * KPH))
     wins = drive(BrakeWindowAverager(dt, cfg), dt, 0.3, lambda t: 20.0 - 4.3 * t)
     assert wins[0][0] == pytest.approx(0.066)
     slow = drive(BrakeWindowAverager(dt, cfg), dt, 1.0, lambda t: max(11.0 * KPH - 2.0 * t, 0.0))
-    v = lambda t: max(11.0 * KPH - 2.0 * t, 0.0)
+
+    def v(t):
+        return max(11.0 * KPH - 2.0 * t, 0.0)
+
     assert slow and all(v(w[0]) > 10.0 * KPH for w in slow)
-    assert v(slow[-1][0]) < 10.0 * KPH + 2.0 * cfg.window_s  # and the last one: the next ends 2 m/s^2 x 20 ms lower
-    assert FrictionWindowConfig.paper(window_s=0.01) == FrictionWindowConfig(trigger_ratio=0.97, v_emit_mps=5.0 * KPH,
-                                                                             window_s=0.01)
+    assert (
+        v(slow[-1][0]) < 10.0 * KPH + 2.0 * cfg.window_s
+    )  # and the last one: the next ends 2 m/s^2 x 20 ms lower
+    assert FrictionWindowConfig.paper(window_s=0.01) == FrictionWindowConfig(
+        trigger_ratio=0.97, v_emit_mps=5.0 * KPH, window_s=0.01
+    )
 
 
 def test_window_is_defined_in_time():
-    v = lambda t: 20.0 - 4.3 * t
-    w1 = drive(BrakeWindowAverager(0.001, FrictionWindowConfig(decel_source="vx", window_s=0.02)), 0.001, 0.5, v)
+    def v(t):
+        return 20.0 - 4.3 * t
+
+    w1 = drive(
+        BrakeWindowAverager(0.001, FrictionWindowConfig(decel_source="vx", window_s=0.02)),
+        0.001,
+        0.5,
+        v,
+    )
     a2 = BrakeWindowAverager(0.0005, FrictionWindowConfig(decel_source="vx", window_s=0.02))
     assert a2.n == 40
     w2 = drive(a2, 0.0005, 0.5, v)
@@ -166,14 +222,17 @@ def test_window_is_defined_in_time():
     assert np.allclose([w[0] for w in w1], [w[0] for w in w2], atol=0.001)
     assert np.allclose([w[2] for w in w1], [w[2] for w in w2])
     # 10 ms at 2 kHz is 20 samples, like the paper's 20 samples at 1 kHz
-    assert BrakeWindowAverager(0.0005, FrictionWindowConfig(decel_source="vx", window_s=0.01)).n == 20
+    assert (
+        BrakeWindowAverager(0.0005, FrictionWindowConfig(decel_source="vx", window_s=0.01)).n == 20
+    )
 
 
 def test_relatch_each_window_literal_mode():
     cfg = FrictionWindowConfig.paper(decel_source="vx", relatch_v0_each_window=True)
     wins = drive(BrakeWindowAverager(0.001, cfg), 0.001, 0.6, lambda t: 20.0 - 4.3 * t)
-    # first window as before; then V0 is latched again at t = 0.160 (v = 19.312) and the next window waits for
-    # v < 0.97*19.312 = 18.73264, i.e. t > (20-18.73264)/4.3 = 0.29474 -> counted from 0.295, ends at 0.314
+    # first window as before; then V0 is latched again at t = 0.160 (v = 19.312) and the next window
+    # waits for v < 0.97*19.312 = 18.73264, i.e. t > (20-18.73264)/4.3 = 0.29474 -> counted from
+    # 0.295, ends at 0.314
     assert wins[0][1] == 20.0
     assert wins[1][1] == pytest.approx(20.0 - 4.3 * 0.160)
     assert wins[1][0] == pytest.approx(0.314)
@@ -182,23 +241,32 @@ def test_relatch_each_window_literal_mode():
 def test_release_relatches_v0_and_steering_drops_partial_window():
     dt = 0.001
     avg = BrakeWindowAverager(dt, FrictionWindowConfig.paper(decel_source="vx"))
+
     # brake from 0 to 0.2 s, release 0.2-0.3 s, brake again from 0.3 s
-    v = lambda t: 20.0 - 4.3 * t
+    def v(t):
+        return 20.0 - 4.3 * t
+
     wins = drive(avg, dt, 0.5, v, brake=lambda t: not (0.2 <= t < 0.3))
     second = [w for w in wins if w[0] > 0.3]
     assert second and all(w[1] == pytest.approx(v(0.3)) for w in second)
-    # steering beyond 20 deg for 5 ms in the middle of a window: that window is lost, the next ones restart cleanly
+    # steering beyond 20 deg for 5 ms in the middle of a window: that window is lost, the next ones
+    # restart cleanly
     avg2 = BrakeWindowAverager(dt, FrictionWindowConfig.paper(decel_source="vx"))
     wins2 = drive(avg2, dt, 0.3, v, swa_ok=lambda t: not (0.165 <= t < 0.170))
     ends = [round(w[0], 6) for w in wins2]
-    assert 0.159 in ends and 0.179 not in ends and 0.189 in ends  # restart at 0.170 -> 0.170 ... 0.189
+    assert (
+        0.159 in ends and 0.179 not in ends and 0.189 in ends
+    )  # restart at 0.170 -> 0.170 ... 0.189
     assert all(w[1] == 20.0 for w in wins2)  # V0 kept through the steering excursion
 
 
 def test_no_windows_below_5kph_and_outputs_held():
     dt = 0.001
     avg = BrakeWindowAverager(dt, FrictionWindowConfig.paper(decel_source="vx"))
-    v = lambda t: max(6.0 * KPH - 2.0 * t, 0.0)  # from 6 km/h down to 0 at 2 m/s^2
+
+    def v(t):
+        return max(6.0 * KPH - 2.0 * t, 0.0)  # from 6 km/h down to 0 at 2 m/s^2
+
     wins = drive(avg, dt, 1.0, v)
     assert all(v(w[0]) > 5.0 * KPH for w in wins)
     last = (avg.out_v0, avg.out_decel)
@@ -218,7 +286,7 @@ def test_interrupt_forgets_previous_speed():
     assert avg.out_decel == pytest.approx(-100.0)
 
 
-# --- ANN ------------------------------------------------------------------------------------------------------
+# --- ANN ----------------------------------------------------------------------------------------
 def test_reference_forward_hand():
     # all weights 0 except W4 = 1: a1 = tanh(0) = 0, a2 = sigmoid(0) = 0.5, a3 = sigmoid(0) = 0.5,
     # mu = sigmoid(5 * 0.5) = 1/(1+exp(-2.5)) = 0.924141820
@@ -238,8 +306,12 @@ def test_onnx_matches_numpy_reference(tmp_path):
     # raw-feature entry point == reference on the normalised features
     slip = [-0.08, -0.07, -0.05, -0.04]
     mu = ann.predict_features(25.0, -6.5, slip, 1850.0)
-    assert np.allclose(mu, reference_forward(w, ann_inputs(25.0, -6.5, np.array(slip), 1850.0)), atol=1e-6)
-    assert ann.window_s == 0.02 and ann.features == DEFAULT_FEATURES and ann.v0_mode == "brake_onset"
+    assert np.allclose(
+        mu, reference_forward(w, ann_inputs(25.0, -6.5, np.array(slip), 1850.0)), atol=1e-6
+    )
+    assert (
+        ann.window_s == 0.02 and ann.features == DEFAULT_FEATURES and ann.v0_mode == "brake_onset"
+    )
 
 
 def test_onnx_flat_output_shape_accepted(tmp_path):
@@ -260,9 +332,17 @@ def test_model_errors(tmp_path):
     with pytest.raises(FrictionModelError, match="input named 'x'"):
         FrictionANN(make_friction_onnx(tmp_path / "a.onnx", w, input_name="features"))
     with pytest.raises(FrictionModelError, match="brakesense.window_s"):
-        FrictionANN(make_friction_onnx(tmp_path / "b.onnx", w, {"brakesense.normalisation": DEFAULT_FEATURES.to_json()}))
+        FrictionANN(
+            make_friction_onnx(
+                tmp_path / "b.onnx", w, {"brakesense.normalisation": DEFAULT_FEATURES.to_json()}
+            )
+        )
     with pytest.raises(FrictionModelError, match="v0_mode"):
-        FrictionANN(make_friction_onnx(tmp_path / "c.onnx", w, default_metadata(**{"brakesense.v0_mode": "x"})))
+        FrictionANN(
+            make_friction_onnx(
+                tmp_path / "c.onnx", w, default_metadata(**{"brakesense.v0_mode": "x"})
+            )
+        )
 
 
 def test_predict_is_deterministic(tmp_path):
@@ -276,8 +356,8 @@ def test_predict_is_deterministic(tmp_path):
 
 
 def test_window_deceleration_from_the_accelerometer_is_its_mean():
-    # decel_source="ax" (the default): the window's deceleration is the mean of ax over its samples, here
-    # ax = -5, -6, -7, -8 -> -6.5 m/s^2, whatever the (noisy) speed samples do.
+    # decel_source="ax" (the default): the window's deceleration is the mean of ax over its samples,
+    # here ax = -5, -6, -7, -8 -> -6.5 m/s^2, whatever the (noisy) speed samples do.
     avg = BrakeWindowAverager(0.001, FrictionWindowConfig(window_s=0.004))
     vx = [20.0, 19.0, 19.3, 19.1, 19.2, 19.0]  # first sample latches V0; 0.97*V0 = 19.4
     ax = [0.0, -5.0, -6.0, -7.0, -8.0, -9.0]
@@ -289,10 +369,15 @@ def test_window_deceleration_from_the_accelerometer_is_its_mean():
 def test_window_with_a_locked_wheel_gives_no_friction_update():
     avg = BrakeWindowAverager(0.001, FrictionWindowConfig(window_s=0.003))
     slips = [-0.06, -0.06, -0.95, -0.06]  # RL locked
-    out = [avg.update(20.0 - 0.01 * k - (1.0 if k else 0.0), slips, True, True, -7.0) for k in range(8)]
+    out = [
+        avg.update(20.0 - 0.01 * k - (1.0 if k else 0.0), slips, True, True, -7.0) for k in range(8)
+    ]
     assert not any(out)
     ok = BrakeWindowAverager(0.001, FrictionWindowConfig(window_s=0.003))
-    out = [ok.update(20.0 - 0.01 * k - (1.0 if k else 0.0), [-0.06] * 4, True, True, -7.0) for k in range(8)]
+    out = [
+        ok.update(20.0 - 0.01 * k - (1.0 if k else 0.0), [-0.06] * 4, True, True, -7.0)
+        for k in range(8)
+    ]
     assert any(out)
 
 
@@ -301,10 +386,18 @@ def test_decel_source_mismatch_between_model_and_estimator_is_refused(tmp_path):
     from brakesense.estimation.friction import FrictionModelError
     from brakesense.vehicle import load_vehicle
 
-    p = make_friction_onnx(tmp_path / "vx.onnx", random_weights(1), default_metadata(**{"brakesense.decel_source": "vx"}))
+    p = make_friction_onnx(
+        tmp_path / "vx.onnx",
+        random_weights(1),
+        default_metadata(**{"brakesense.decel_source": "vx"}),
+    )
     with pytest.raises(FrictionModelError, match="decel_source='vx'"):
         Estimator(load_vehicle(), EstimatorConfig(), model_path=p)
-    Estimator(load_vehicle(), EstimatorConfig(friction=FrictionWindowConfig(decel_source="vx")), model_path=p)
+    Estimator(
+        load_vehicle(),
+        EstimatorConfig(friction=FrictionWindowConfig(decel_source="vx")),
+        model_path=p,
+    )
 
 
 def test_window_limits_the_model_was_trained_on_are_checked(tmp_path, caplog):
@@ -313,14 +406,21 @@ def test_window_limits_the_model_was_trained_on_are_checked(tmp_path, caplog):
 
     trained = {"brakesense.trigger_ratio": "0.99", "brakesense.v_emit_mps": repr(10.0 * KPH)}
     p = make_friction_onnx(tmp_path / "m.onnx", random_weights(1), default_metadata(**trained))
-    assert FrictionANN(p).trigger_ratio == 0.99 and FrictionANN(p).v_emit_mps == pytest.approx(10.0 * KPH)
+    assert FrictionANN(p).trigger_ratio == 0.99 and FrictionANN(p).v_emit_mps == pytest.approx(
+        10.0 * KPH
+    )
     with caplog.at_level("WARNING", logger="brakesense.estimation.pipeline"):
-        Estimator(load_vehicle(), EstimatorConfig(), model_path=p)  # the defaults: what it was trained on
+        Estimator(
+            load_vehicle(), EstimatorConfig(), model_path=p
+        )  # the defaults: what it was trained on
         assert not caplog.records
         Estimator(load_vehicle(), EstimatorConfig.paper(), model_path=p)  # runs, and says so
     assert "from 0.99 V0 down to 10 km/h" in caplog.text and "0.97 V0 down to 5 km/h" in caplog.text
-    bad = make_friction_onnx(tmp_path / "bad.onnx", random_weights(1),
-                             default_metadata(**{"brakesense.v_emit_mps": "fast"}))
+    bad = make_friction_onnx(
+        tmp_path / "bad.onnx",
+        random_weights(1),
+        default_metadata(**{"brakesense.v_emit_mps": "fast"}),
+    )
     with pytest.raises(FrictionModelError, match="v_emit_mps' must be a non-negative number"):
         FrictionANN(bad)
 

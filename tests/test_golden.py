@@ -1,12 +1,13 @@
-"""The golden replay: a stored CAN log (a shipped split-mu scenario) and the estimate frames and 10 ms estimates
-the service gave for it, as openpilot's process replay keeps reference logs. Any change of an estimate fails
-here; an intended one regenerates the files with `.venv/bin/python tools/golden.py` (the diff is its record).
+"""The golden replay: a stored CAN log (a shipped split-mu scenario) and the estimate frames and 10
+ms estimates the service gave for it, as openpilot's process replay keeps reference logs. Any change
+of an estimate fails here; an intended one regenerates the files with `.venv/bin/python
+tools/golden.py` (the diff is its record).
 
-The friction network runs in float32 in onnxruntime, whose kernels may round differently on another CPU (AVX2
-vs AVX-512): the 10 ms estimates are compared to 1e-6 relative, the frames to one step of each signal's
-resolution (exact frames return at once). On the machine that generated the files both are bit for bit (a
-1e-3 relative change of one bound fails the estimates test; tests/test_compiled_core.py holds the compiled core
-to its source exactly)."""
+The friction network runs in float32 in onnxruntime, whose kernels may round differently on another
+CPU (AVX2 vs AVX-512): the 10 ms estimates are compared to 1e-6 relative, the frames to one step of
+each signal's resolution (exact frames return at once). On the machine that generated the files both
+are bit for bit (a 1e-3 relative change of one bound fails the estimates test;
+tests/test_compiled_core.py holds the compiled core to its source exactly)."""
 
 import sys
 from pathlib import Path
@@ -18,11 +19,11 @@ ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = ROOT / "tests" / "data" / "golden"
 sys.path.insert(0, str(ROOT / "tools"))
 
-import golden  # noqa: E402
+import golden
 
-from brakesense.replay.readers import read_frames  # noqa: E402
-from brakesense.service.config import load_config  # noqa: E402
-from brakesense.service.outputs import OutputDecoder  # noqa: E402
+from brakesense.replay.readers import read_frames
+from brakesense.service.config import load_config
+from brakesense.service.outputs import OutputDecoder
 
 E2E_SIGNALS = ("CRC", "AliveCounter")
 
@@ -47,7 +48,9 @@ def test_the_estimates_of_the_golden_log_are_unchanged(replayed):
         np.testing.assert_array_equal(est[k], want[k], err_msg=k)
     for k in golden.FIELDS:
         np.testing.assert_allclose(est[k], want[k], rtol=1e-6, atol=1e-9, equal_nan=True, err_msg=k)
-    assert len(want["t_us"]) > 2000 and np.nanmin(want["fx_N"]) < -1000.0  # it holds brakings, not zeros
+    assert (
+        len(want["t_us"]) > 2000 and np.nanmin(want["fx_N"]) < -1000.0
+    )  # it holds brakings, not zeros
 
 
 def test_the_estimate_frames_of_the_golden_log_are_unchanged(replayed):

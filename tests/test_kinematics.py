@@ -23,11 +23,13 @@ def test_steer_angle():
 
 def test_wheel_axle_velocities_hand():
     # vx = 20 m/s, yaw rate 0.1 rad/s, delta = 0.02 rad, vy = 0
-    # FL: (20 - 0.1*1.58/2) cos(0.02) + (0 + 0.1*1.12) sin(0.02) = 19.921*0.9998000067 + 0.112*0.0199986667
-    # FR: (20 + 0.079) cos(0.02) + 0.112 sin(0.02);  RL: 20 - 0.1*1.55/2 = 19.9225;  RR: 20.0775
+    # FL: (20 - 0.1*1.58/2) cos(0.02) + (0 + 0.1*1.12) sin(0.02) = 19.921*0.9998000067 +
+    # 0.112*0.0199986667 FR: (20 + 0.079) cos(0.02) + 0.112 sin(0.02);  RL: 20 - 0.1*1.55/2 =
+    # 19.9225;  RR: 20.0775
     v = wheel_axle_velocities(20.0, 0.1, 0.02, P.lf_m, P.tf_m, P.tr_m)
     assert v == pytest.approx([19.919255783, 20.077224185, 19.9225, 20.0775], abs=1e-8)
-    # the lateral-velocity term (eq. 3-4 with V_y, see module doc): vy = 0.5 adds 0.5*sin(0.02) to the fronts
+    # the lateral-velocity term (eq. 3-4 with V_y, see module doc): vy = 0.5 adds 0.5*sin(0.02) to
+    # the fronts
     v2 = wheel_axle_velocities(20.0, 0.1, 0.02, P.lf_m, P.tf_m, P.tr_m, vy=0.5)
     assert v2[:2] - v[:2] == pytest.approx([0.5 * math.sin(0.02)] * 2)
     assert v2[2:] == pytest.approx(v[2:])
@@ -44,7 +46,8 @@ def test_wheel_axle_velocities_broadcast_and_out():
 def test_slip_ratio_hand():
     r_omega = np.array([18.0, 22.0, 0.0, 0.15])
     v = np.array([20.0, 20.0, 20.0, 0.1])
-    # braking (18-20)/20 = -0.1; driving (22-20)/22 = 0.090909; locked (0-20)/20 = -1; standstill guard -> 0
+    # braking (18-20)/20 = -0.1; driving (22-20)/22 = 0.090909; locked (0-20)/20 = -1; standstill
+    # guard -> 0
     s = slip_ratio(r_omega, v)
     assert s == pytest.approx([-0.1, 2.0 / 22.0, -1.0, 0.0])
     out = np.full(4, 7.0)
@@ -102,7 +105,9 @@ def test_wheel_speed_age_compares_with_the_vehicle_speed_of_its_instant():
     kin = WheelKinematics(P)
     kin.update(20.0, 0.0, 0.0, [19.0 / P.r_eff_m] * 4, 0.0, -8.0, [0.0, 0.01, 0.005, 0.0])
     assert kin.v_wx == pytest.approx([20.0, 20.08, 20.04, 20.0], rel=1e-12)
-    assert kin.slip == pytest.approx([-1.0 / 20.0, -1.08 / 20.08, -1.04 / 20.04, -1.0 / 20.0], rel=1e-12)
+    assert kin.slip == pytest.approx(
+        [-1.0 / 20.0, -1.08 / 20.08, -1.04 / 20.04, -1.0 / 20.0], rel=1e-12
+    )
     kin.update(20.0, 0.0, 0.0, [19.0 / P.r_eff_m] * 4, 0.0, -8.0, None)  # no ages: this instant
     assert kin.v_wx == pytest.approx([20.0] * 4, rel=1e-12)
 

@@ -56,7 +56,9 @@ def test_reset_settles_again():
     lt.update(M, 0.0, 0.0)
     lt.update(M, -8.0, 0.0)
     lt.reset()
-    assert lt.update(M, -8.0, 1.0) == pytest.approx((M * P.hc_m * -8.0, M * P.hc_m * 1.0), rel=1e-12)
+    assert lt.update(M, -8.0, 1.0) == pytest.approx(
+        (M * P.hc_m * -8.0, M * P.hc_m * 1.0), rel=1e-12
+    )
 
 
 def test_vehicle_without_inertia_says_how_to_fix_it():
@@ -71,8 +73,16 @@ def test_estimator_loads_follow_the_pitch_only_by_default():
         est = Estimator(P, cfg, ann=ConstantFriction(0.8))
         for k in range(21):
             ax = 0.0 if k == 0 else -8.0
-            e = est.step(SensorSample(vx_mps=20.0, ax_mps2=ax, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
-                                      omega_radps=np.full(4, 20.0 / P.r_eff_m)))
+            e = est.step(
+                SensorSample(
+                    vx_mps=20.0,
+                    ax_mps2=ax,
+                    ay_mps2=0.0,
+                    yaw_rate_radps=0.0,
+                    swa_rad=0.0,
+                    omega_radps=np.full(4, 20.0 / P.r_eff_m),
+                )
+            )
         return e.fz_N.copy(), e.mass_kg
 
     quasi = lambda m: vertical_loads(m, -8.0, 0.0, P)  # noqa: E731

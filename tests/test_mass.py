@@ -7,9 +7,12 @@ import pytest
 from brakesense.estimation.mass import MassConfig, MassEstimator
 from brakesense.vehicle import KPH, VehicleParams
 
-P = VehicleParams()  # k = (38000, 38000, 36000, 36000) N/m, e = (0.92, 0.92, 0.88, 0.88), s0 = 0, m_empty 1642
+P = (
+    VehicleParams()
+)  # k = (38000, 38000, 36000, 36000) N/m, e = (0.92, 0.92, 0.88, 0.88), s0 = 0, m_empty 1642
 DS = 0.01  # 10 mm more compression on every spring
-# dm = (2*38000*0.92 + 2*36000*0.88) * 0.01 / 9.80665 = (69920 + 63360) * 0.01 / 9.80665 = 135.90772 kg
+# dm = (2*38000*0.92 + 2*36000*0.88) * 0.01 / 9.80665 = (69920 + 63360) * 0.01 / 9.80665 = 135.90772
+# kg
 M_TRUE = 1642.0 + 1332.8 / 9.80665
 
 
@@ -46,11 +49,18 @@ def test_converges_within_1pct_of_step_well_under_0p3s(dt):
 
 
 def test_holds_above_10kph_and_beyond_20deg():
-    est = MassEstimator(P, 0.001, MassConfig(still_dev_frac=math.inf, still_after_s=0.0))  # the gates alone
+    est = MassEstimator(
+        P, 0.001, MassConfig(still_dev_frac=math.inf, still_after_s=0.0)
+    )  # the gates alone
     for _ in range(100):
         est.update(0.0, 0.0, [DS] * 4)
     held = est.value
-    for vx, swa in [(10.0 * KPH, 0.0), (20.0, 0.0), (0.0, math.radians(20.5)), (0.0, -math.radians(30))]:
+    for vx, swa in [
+        (10.0 * KPH, 0.0),
+        (20.0, 0.0),
+        (0.0, math.radians(20.5)),
+        (0.0, -math.radians(30)),
+    ]:
         for _ in range(50):
             assert est.update(vx, swa, [0.05] * 4) == held
             assert not est.active
@@ -84,7 +94,8 @@ def test_valid_is_kept_while_holding_and_reset():
 
 
 def test_pulling_away_below_10_kph_does_not_disturb_the_estimate():
-    """Deflections under 0.5 g of acceleration are not static: the estimate holds while |ax| > 1 m/s^2."""
+    """Deflections under 0.5 g of acceleration are not static: the estimate holds while |ax| > 1
+    m/s^2."""
     from brakesense.sim.engine import simulate
     from brakesense.sim.scenario import load_scenario
     from brakesense.vehicle import load_vehicle
@@ -92,13 +103,26 @@ def test_pulling_away_below_10_kph_does_not_disturb_the_estimate():
     r = simulate(load_scenario("fig12_mass_2180"))[0]
     veh = load_vehicle()
     est = MassEstimator(veh, 0.001)
-    values = [est.update(float(r.sensors["vx_mps"][k]), 0.0, r.sensors["defl_m"][k].tolist(),
-                         float(r.sensors["ax_mps2"][k])) for k in range(r.n)]
+    values = [
+        est.update(
+            float(r.sensors["vx_mps"][k]),
+            0.0,
+            r.sensors["defl_m"][k].tolist(),
+            float(r.sensors["ax_mps2"][k]),
+        )
+        for k in range(r.n)
+    ]
     assert abs(values[-1] - 2180.0) / 2180.0 < 0.002
-    paper = MassEstimator(veh, 0.001, MassConfig(accel_max_mps2=math.inf, still_dev_frac=math.inf,
-                                                 still_after_s=0.0))  # Algorithm 1 as printed
+    paper = MassEstimator(
+        veh, 0.001, MassConfig(accel_max_mps2=math.inf, still_dev_frac=math.inf, still_after_s=0.0)
+    )  # Algorithm 1 as printed
     for k in range(r.n):
-        paper.update(float(r.sensors["vx_mps"][k]), 0.0, r.sensors["defl_m"][k].tolist(), float(r.sensors["ax_mps2"][k]))
+        paper.update(
+            float(r.sensors["vx_mps"][k]),
+            0.0,
+            r.sensors["defl_m"][k].tolist(),
+            float(r.sensors["ax_mps2"][k]),
+        )
     assert abs(paper.value - 2180.0) > abs(values[-1] - 2180.0)
 
 
@@ -113,17 +137,21 @@ def test_corner_shares_start_nominal_and_follow_a_boot_payload():
     dm_rear = 36000.0 * 0.88 * 0.02 / 9.80665  # per rear corner [kg]
     m0_rear = 1642.0 * P.lf_m / (2 * l)
     assert est.value == pytest.approx(1642.0 + 2 * dm_rear, rel=1e-6)
-    assert est.corner_share[2] == pytest.approx((m0_rear + dm_rear) / (1642.0 + 2 * dm_rear), rel=1e-6)
+    assert est.corner_share[2] == pytest.approx(
+        (m0_rear + dm_rear) / (1642.0 + 2 * dm_rear), rel=1e-6
+    )
     assert sum(est.corner_share) == pytest.approx(1.0, rel=1e-12)
     est.update(50.0, 0.0, [0.1] * 4)  # above 10 km/h: held
-    assert est.corner_share[2] == pytest.approx((m0_rear + dm_rear) / (1642.0 + 2 * dm_rear), rel=1e-6)
+    assert est.corner_share[2] == pytest.approx(
+        (m0_rear + dm_rear) / (1642.0 + 2 * dm_rear), rel=1e-6
+    )
     est.reset()
     assert est.corner_share == pytest.approx(nominal, rel=1e-12)
 
 
 def test_corner_shares_do_not_take_a_grade_for_payload():
-    """At rest on a 8 % grade (nose down) the accelerometer reads g sin(grade) and the front springs carry the
-    eqs. 7-10 transfer of it: the shares stay the car's own."""
+    """At rest on a 8 % grade (nose down) the accelerometer reads g sin(grade) and the front springs
+    carry the eqs. 7-10 transfer of it: the shares stay the car's own."""
     from brakesense.estimation.kinematics import vertical_loads
 
     g = 9.80665
@@ -132,7 +160,9 @@ def test_corner_shares_do_not_take_a_grade_for_payload():
     level = vertical_loads(m, 0.0, 0.0, P)
     graded = vertical_loads(m, ax, 0.0, P)
     k_e = [38000.0 * 0.92, 38000.0 * 0.92, 36000.0 * 0.88, 36000.0 * 0.88]
-    defl = [(graded[i] - level[i]) / k_e[i] for i in range(4)]  # s0 = 0: only the transfer compresses springs
+    defl = [
+        (graded[i] - level[i]) / k_e[i] for i in range(4)
+    ]  # s0 = 0: only the transfer compresses springs
     est = MassEstimator(P, 0.001)
     nominal = list(est.corner_share)
     for _ in range(1000):
@@ -160,7 +190,9 @@ def _rock(config: MassConfig):
 
 def test_a_rocking_body_is_not_weighed_until_it_is_still():
     settled, worst, active, est = _rock(MassConfig())
-    assert sum(active[:800]) < 30  # not while it rocks (only the first ms of the swing, within 1 % of the mean)
+    assert (
+        sum(active[:800]) < 30
+    )  # not while it rocks (only the first ms of the swing, within 1 % of the mean)
     assert worst < 0.01  # held through it, to within what the check lets through (still_dev_frac)
     for _ in range(1500):
         est.update(0.0, 0.0, [DS] * 4)
@@ -170,13 +202,19 @@ def test_a_rocking_body_is_not_weighed_until_it_is_still():
 
 
 def test_the_instant_a_braking_ends_is_not_weighed():
-    """At the stop the body still leans on its front springs, steadily, at a sum like at rest: the first 0.1 s
-    after the car last moved are not weighed (then it swings, and the departures see that)."""
+    """At the stop the body still leans on its front springs, steadily, at a sum like at rest: the
+    first 0.1 s after the car last moved are not weighed (then it swings, and the departures see
+    that)."""
     est = MassEstimator(P, 0.001)
     for _ in range(300):
         est.update(0.0, 0.0, [DS] * 4)
     shares = list(est.corner_share)
-    lean = [DS + 0.03, DS + 0.03, DS - 0.03, DS - 0.03]  # nose down: front compressed, rear extended
+    lean = [
+        DS + 0.03,
+        DS + 0.03,
+        DS - 0.03,
+        DS - 0.03,
+    ]  # nose down: front compressed, rear extended
     for _ in range(500):  # braking to the stop
         est.update(2.0, 0.0, lean, -8.0)
     active = []
@@ -184,7 +222,9 @@ def test_the_instant_a_braking_ends_is_not_weighed():
         est.update(0.0, 0.0, lean, -0.3)
         active.append(est.active)
     assert not any(active) and est.corner_share == pytest.approx(shares)
-    est.update(0.0, 0.0, lean, math.nan)  # an unknown acceleration is not motion: the quiet time runs on
+    est.update(
+        0.0, 0.0, lean, math.nan
+    )  # an unknown acceleration is not motion: the quiet time runs on
     est.update(0.0, 0.0, lean, -0.3)
     assert est.active
 

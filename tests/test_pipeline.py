@@ -1,4 +1,5 @@
-"""The integrated estimator (Sec. 7): modes, mass -> loads, friction windows -> ANN, brake force, determinism."""
+"""The integrated estimator (Sec. 7): modes, mass -> loads, friction windows -> ANN, brake force,
+determinism."""
 
 import json
 import math
@@ -6,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from test_friction import default_metadata, make_friction_onnx, random_weights
 
 from brakesense.estimation.brake_force import brake_forces
 from brakesense.estimation.force_balance import ForceBalanceConfig
@@ -33,7 +35,6 @@ from brakesense.estimation.pipeline import (
 from brakesense.estimation.signal_checks import SignalCheckConfig
 from brakesense.estimation.tire_map import TireMap, TireMapError
 from brakesense.vehicle import BAR, G, VehicleParams
-from test_friction import default_metadata, make_friction_onnx, random_weights
 
 P = VehicleParams()
 DS = 0.01
@@ -43,15 +44,16 @@ DECEL = 6.1
 T_BRAKE = 1.0
 
 
-# The hand-computed checks follow the paper's arithmetic on the bus speed itself: speed filter off. The
-# synthetic scenario steps speed, deceleration and steering within one tick, which no car does: the input
-# checks (signal_checks, tested on their own) would rightly flag it, so they are off here.
+# The hand-computed checks follow the paper's arithmetic on the bus speed itself: speed filter off.
+# The synthetic scenario steps speed, deceleration and steering within one tick, which no car does:
+# the input checks (signal_checks, tested on their own) would rightly flag it, so they are off here.
 NO_CHECKS = SignalCheckConfig(enabled=False)
 PAPER = EstimatorConfig.paper(signal_checks=NO_CHECKS)
 
 
 def prior_mu(ax, slip):
-    """The estimator's mu without a valid estimate: max(|ax|/g, |slip|/p_peak), within [mu_min, mu_prior=1]."""
+    """The estimator's mu without a valid estimate: max(|ax|/g, |slip|/p_peak), within [mu_min,
+    mu_prior=1]."""
     from brakesense.estimation.brake_force import MU_MIN
 
     bound = np.maximum(abs(ax) / G, np.abs(np.asarray(slip)) / TireMap.load().peak_slip())
@@ -59,8 +61,9 @@ def prior_mu(ax, slip):
 
 
 def scenario(dt=0.001, t_end=5.3):
-    """0-0.5 s standstill (payload on the springs), 0.5-1 s cruise at 25 m/s, braking at 6.1 m/s^2 from 1 s with
-    slip -0.05 on every wheel; SWA 30 deg for 2.0-2.1 s; NaN wheel speed for 2.5-2.505 s."""
+    """0-0.5 s standstill (payload on the springs), 0.5-1 s cruise at 25 m/s, braking at 6.1 m/s^2
+    from 1 s with slip -0.05 on every wheel; SWA 30 deg for 2.0-2.1 s; NaN wheel speed for 2.5-2.505
+    s."""
     t = np.arange(int(round(t_end / dt))) * dt
     vx = np.where(t < 0.5, 0.0, 25.0)
     braking = t >= T_BRAKE
@@ -71,8 +74,14 @@ def scenario(dt=0.001, t_end=5.3):
     swa = np.where((t >= 2.0) & (t < 2.1), math.radians(30.0), 0.0)
     omega[(t >= 2.5) & (t < 2.505), 1] = np.nan
     return t, {
-        "vx_mps": vx, "ax_mps2": ax, "ay_mps2": np.zeros_like(t), "yaw_rate_radps": np.zeros_like(t),
-        "swa_rad": swa, "omega_radps": omega, "brake_on": braking, "brake_pressure_Pa": np.full_like(t, np.nan),
+        "vx_mps": vx,
+        "ax_mps2": ax,
+        "ay_mps2": np.zeros_like(t),
+        "yaw_rate_radps": np.zeros_like(t),
+        "swa_rad": swa,
+        "omega_radps": omega,
+        "brake_on": braking,
+        "brake_pressure_Pa": np.full_like(t, np.nan),
         "deflection_m": np.full((len(t), 4), DS),
     }
 
@@ -117,7 +126,9 @@ def test_window_and_v0_mode_must_match_the_model(tmp_path, weights):
     with pytest.raises(FrictionModelError, match="10 ms.*20 ms"):
         Estimator(P, model_path=p)
     Estimator(P, EstimatorConfig(friction=FrictionWindowConfig(window_s=0.01)), model_path=p)
-    p2 = make_friction_onnx(tmp_path / "pw.onnx", weights, default_metadata(**{"brakesense.v0_mode": "per_window"}))
+    p2 = make_friction_onnx(
+        tmp_path / "pw.onnx", weights, default_metadata(**{"brakesense.v0_mode": "per_window"})
+    )
     with pytest.raises(FrictionModelError, match="V0 mode"):
         Estimator(P, model_path=p2)
 
@@ -148,18 +159,32 @@ def test_mass_feeds_loads(run):
 
 
 def test_prior_slip_is_low_passed_so_an_abs_overshoot_is_not_friction(tmap):
-    # a wheel that jumps to 12 % slip at brake onset (an ABS cycle's first overshoot); ax small, so the slip
-    # bound decides. Filters on V_x and slip off: the bound's slip is |slip| low-passed over 20 ms,
-    # |s| (1 - (1 - dt/tau)^n) after n ticks, against the instantaneous |s| of the paper configuration.
+    # a wheel that jumps to 12 % slip at brake onset (an ABS cycle's first overshoot); ax small, so
+    # the slip bound decides. Filters on V_x and slip off: the bound's slip is |slip| low-passed
+    # over 20 ms,
+    # |s| (1 - (1 - dt/tau)^n) after n ticks, against the instantaneous |s| of the paper
+    # configuration.
     n, s_w = 200, -0.12
-    t = np.arange(n) * 0.001
+    np.arange(n) * 0.001
     vx = np.full(n, 25.0)
     omega = np.full((n, 4), 25.0 / P.r_eff_m)
     omega[:, 0] *= 1 + s_w
-    sig = {"vx_mps": vx, "ax_mps2": np.full(n, -0.5), "ay_mps2": np.zeros(n), "yaw_rate_radps": np.zeros(n),
-           "swa_rad": np.zeros(n), "omega_radps": omega, "brake_on": np.ones(n, bool),
-           "brake_pressure_Pa": np.full(n, np.nan), "deflection_m": np.full((n, 4), DS)}
-    cfg = EstimatorConfig(vx_filter_tau_s=0.0, slip_filter_q_per_s=0.0, force_balance=ForceBalanceConfig(enabled=False))
+    sig = {
+        "vx_mps": vx,
+        "ax_mps2": np.full(n, -0.5),
+        "ay_mps2": np.zeros(n),
+        "yaw_rate_radps": np.zeros(n),
+        "swa_rad": np.zeros(n),
+        "omega_radps": omega,
+        "brake_on": np.ones(n, bool),
+        "brake_pressure_Pa": np.full(n, np.nan),
+        "deflection_m": np.full((n, 4), DS),
+    }
+    cfg = EstimatorConfig(
+        vx_filter_tau_s=0.0,
+        slip_filter_q_per_s=0.0,
+        force_balance=ForceBalanceConfig(enabled=False),
+    )
     out = run_offline(Estimator(P, cfg, ann=ConstantFriction(0.5), tire_map=tmap), sig)
     paper = run_offline(Estimator(P, PAPER, ann=ConstantFriction(0.5), tire_map=tmap), sig)
     p_peak = tmap.peak_slip()
@@ -176,7 +201,9 @@ def test_prior_before_first_window_then_ann(run, weights):
     assert np.all(np.isnan(out["mu"][k_wait])) and np.all(np.isinf(out["mu_age_s"][k_wait]))
     assert not out["mu_valid"][k_wait].any()
     # -0.05 / 0.129 = 0.387 > 6.1 / g = 0.622? no: the deceleration bound 0.622 is the larger one
-    assert out["mu_used"][k_wait] == pytest.approx(prior_mu(s["ax_mps2"][k_wait], out["slip"][k_wait]))
+    assert out["mu_used"][k_wait] == pytest.approx(
+        prior_mu(s["ax_mps2"][k_wait], out["slip"][k_wait])
+    )
     assert out["mu_used"][k_wait] == pytest.approx([DECEL / G] * 4, rel=1e-3)
     assert np.all(out["wheel_flags"][k_wait] & WheelFlag.MU_PRIOR)
     # first window: 0.97 V0 = 24.25 reached after 0.75/6.1 = 0.12295 s -> samples 1.123 ... 1.142
@@ -208,27 +235,48 @@ def test_inactive_and_invalid_ticks(run):
     t, s, out = run
     k = int(round(2.05 / 0.001))
     assert not out["fx_valid"][k].any() and np.all(np.isfinite(out["fx_N"][k]))
-    assert not out["window_ready"][int(2.0 / 0.001):int(2.1 / 0.001)].any()  # no sampling while steering
+    assert not out["window_ready"][
+        int(2.0 / 0.001) : int(2.1 / 0.001)
+    ].any()  # no sampling while steering
     k = int(round(2.502 / 0.001))
     assert np.all(np.isnan(out["fx_N"][k])) and not out["fx_valid"][k].any()
     assert np.all(np.isfinite(out["mu"][k]))  # held through the invalid ticks
     assert out["v0_mps"][k] == 25.0  # V0 kept
 
 
-@pytest.mark.parametrize("bad", [dict(vx_age_s=math.nan), dict(omega_age_s=[0.0, math.inf, 0.0, 0.0]),
-                                 dict(omega_age_s=[0.0, 0.0, 0.0])])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(vx_age_s=math.nan),
+        dict(omega_age_s=[0.0, math.inf, 0.0, 0.0]),
+        dict(omega_age_s=[0.0, 0.0, 0.0]),
+    ],
+)
 def test_an_unknown_sample_age_is_invalid_input(bad):
     est = Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.8))
-    base = dict(vx_mps=20.0, ax_mps2=-3.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
-                omega_radps=np.full(4, 19.0 / P.r_eff_m), brake_on=True)
+    base = dict(
+        vx_mps=20.0,
+        ax_mps2=-3.0,
+        ay_mps2=0.0,
+        yaw_rate_radps=0.0,
+        swa_rad=0.0,
+        omega_radps=np.full(4, 19.0 / P.r_eff_m),
+        brake_on=True,
+    )
     assert est.step(SensorSample(**base)).state != Mode.INVALID_INPUT
     e = est.step(SensorSample(**base, **bad))
     assert e.state == Mode.INVALID_INPUT and np.all(np.isnan(e.fx_N))
-    assert est.step(SensorSample(**base)).state != Mode.INVALID_INPUT  # and the next good sample goes on
+    assert (
+        est.step(SensorSample(**base)).state != Mode.INVALID_INPUT
+    )  # and the next good sample goes on
 
 
 def test_mu_validity_expires_and_prior_returns(model_path):
-    est = Estimator(P, EstimatorConfig.paper(mu_valid_max_age_s=0.5, signal_checks=NO_CHECKS), model_path=model_path)
+    est = Estimator(
+        P,
+        EstimatorConfig.paper(mu_valid_max_age_s=0.5, signal_checks=NO_CHECKS),
+        model_path=model_path,
+    )
     t, s = scenario(t_end=2.0)
     s["brake_on"] = (t >= 1.0) & (t < 1.5)  # release after 0.5 s, keep rolling
     out = run_offline(est, s)
@@ -243,8 +291,14 @@ def test_mu_validity_expires_and_prior_returns(model_path):
 
 def test_brake_from_pressure_only(model_path):
     est = Estimator(P, PAPER, model_path=model_path)
-    base = dict(vx_mps=20.0, ax_mps2=-3.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
-                omega_radps=np.full(4, 19.0 / P.r_eff_m))
+    base = dict(
+        vx_mps=20.0,
+        ax_mps2=-3.0,
+        ay_mps2=0.0,
+        yaw_rate_radps=0.0,
+        swa_rad=0.0,
+        omega_radps=np.full(4, 19.0 / P.r_eff_m),
+    )
     e = est.step(SensorSample(**base, brake_on=False, brake_pressure_Pa=10 * BAR))
     assert e.brake_active and e.state == Mode.BRAKE_WAIT_TRIGGER and np.all(e.fx_N < 0)
     e = est.step(SensorSample(**base, brake_on=False, brake_pressure_Pa=math.nan))
@@ -280,7 +334,10 @@ def test_run_offline_validates_keys(model_path):
         run_offline(est, {k: v for k, v in s.items() if k != "ax_mps2"})
     with pytest.raises(ValueError, match="shape"):
         run_offline(est, {**s, "omega_radps": s["omega_radps"][:, :3]})
-    minimal = {k: s[k] for k in ("vx_mps", "ax_mps2", "ay_mps2", "yaw_rate_radps", "swa_rad", "omega_radps")}
+    minimal = {
+        k: s[k]
+        for k in ("vx_mps", "ax_mps2", "ay_mps2", "yaw_rate_radps", "swa_rad", "omega_radps")
+    }
     out = run_offline(est, minimal)
     assert out["fx_N"].shape == (len(t), 4) and out["state"].dtype == np.int8
 
@@ -289,7 +346,11 @@ def test_extract_windows_matches_the_estimator(run):
     t, s, out = run
     w = extract_windows(P, s, PAPER)
     ready = np.flatnonzero(out["window_ready"])
-    assert np.allclose(w["t_s"], t[ready]) and np.array_equal(w["index"], ready) and w["n_samples"] == 20
+    assert (
+        np.allclose(w["t_s"], t[ready])
+        and np.array_equal(w["index"], ready)
+        and w["n_samples"] == 20
+    )
     assert w["x"].shape == (len(ready), 4, 4)
     assert np.all(w["v0_mps"] == 25.0)
     assert np.allclose(w["decel_mps2"], -DECEL, rtol=1e-6)
@@ -299,9 +360,14 @@ def test_extract_windows_matches_the_estimator(run):
 
 
 def test_constant_friction_and_estimate_copy(tmap):
-    # the observer off: the network's output is the estimate (with it, the force balance corrects it)
-    est = Estimator(P, EstimatorConfig(signal_checks=NO_CHECKS, mu_observer_q_per_s=0.0), ann=ConstantFriction(0.4),
-                    tire_map=tmap)
+    # the observer off: the network's output is the estimate (with it, the force balance corrects
+    # it)
+    est = Estimator(
+        P,
+        EstimatorConfig(signal_checks=NO_CHECKS, mu_observer_q_per_s=0.0),
+        ann=ConstantFriction(0.4),
+        tire_map=tmap,
+    )
     t, s = scenario(t_end=1.5)
     out = run_offline(est, s)
     k = np.flatnonzero(out["window_ready"])[0]
@@ -334,7 +400,8 @@ def test_real_ann_object_reused(model_path):
 
 
 def test_speed_filter_removes_bus_noise_without_bias():
-    """The complementary V_x filter: noisy 10 ms bus speed + accelerometer -> slip noise ~10x lower."""
+    """The complementary V_x filter: noisy 10 ms bus speed + accelerometer -> slip noise ~10x
+    lower."""
     rng = np.random.default_rng(3)
     dt, n = 0.001, 3000
     t = np.arange(n) * dt
@@ -347,12 +414,22 @@ def test_speed_filter_removes_bus_noise_without_bias():
         est = Estimator(P, EstimatorConfig(vx_filter_tau_s=tau), ann=ConstantFriction(0.8))
         slips = []
         for k in range(n):
-            e = est.step(SensorSample(vx_mps=v_bus[k], ax_mps2=-6.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
-                                      omega_radps=np.full(4, r_omega[k] / P.r_eff_m), brake_on=True))
+            e = est.step(
+                SensorSample(
+                    vx_mps=v_bus[k],
+                    ax_mps2=-6.0,
+                    ay_mps2=0.0,
+                    yaw_rate_radps=0.0,
+                    swa_rad=0.0,
+                    omega_radps=np.full(4, r_omega[k] / P.r_eff_m),
+                    brake_on=True,
+                )
+            )
             slips.append(e.slip[0])
         outs[tau] = np.array(slips[500:])
     assert outs[0.0].std() > 2.5 * outs[0.05].std()
-    # the bus speed is held for up to 10 ms while the car slows: ~0.03 m/s, i.e. < 0.4 % slip at 7 m/s
+    # the bus speed is held for up to 10 ms while the car slows: ~0.03 m/s, i.e. < 0.4 % slip at 7
+    # m/s
     assert outs[0.05].mean() == pytest.approx(-0.05, abs=0.004)
 
 
@@ -374,54 +451,89 @@ def test_friction_filter_is_an_ema_over_the_windows_of_a_braking():
     t, s = scenario(t_end=2.4)
     answers = [0.8, 0.4, 0.4] + [0.6] * 200
     # the low-pass is the friction filter with the observer off; alpha 0.02/0.08
-    est = Estimator(P, EstimatorConfig(mu_filter_tau_s=0.08, signal_checks=NO_CHECKS, mu_observer_q_per_s=0.0),
-                    ann=_SequenceFriction(answers))
+    est = Estimator(
+        P,
+        EstimatorConfig(mu_filter_tau_s=0.08, signal_checks=NO_CHECKS, mu_observer_q_per_s=0.0),
+        ann=_SequenceFriction(answers),
+    )
     out = run_offline(est, s)
     ready = np.flatnonzero(out["window_ready"])
     mu = out["mu"][ready, 0]
-    assert mu[:3] == pytest.approx([0.8, 0.8 + 0.25 * (0.4 - 0.8), 0.7 + 0.25 * (0.4 - 0.7)], abs=1e-12)
-    assert np.all(out["mu_used"][ready[1]:ready[2], 0] == mu[1])  # held between windows
-    # SWA 30 deg for 2.0-2.1 s stops the windows for longer than 2.5 windows: the next one starts afresh
+    assert mu[:3] == pytest.approx(
+        [0.8, 0.8 + 0.25 * (0.4 - 0.8), 0.7 + 0.25 * (0.4 - 0.7)], abs=1e-12
+    )
+    assert np.all(out["mu_used"][ready[1] : ready[2], 0] == mu[1])  # held between windows
+    # SWA 30 deg for 2.0-2.1 s stops the windows for longer than 2.5 windows: the next one starts
+    # afresh
     after = ready[t[ready] > 2.1][0]
     assert out["mu"][after, 0] == 0.6
-    raw = run_offline(Estimator(P, EstimatorConfig(mu_filter_tau_s=0.0, signal_checks=NO_CHECKS, mu_observer_q_per_s=0.0),
-                                ann=_SequenceFriction(answers)), s)
+    raw = run_offline(
+        Estimator(
+            P,
+            EstimatorConfig(mu_filter_tau_s=0.0, signal_checks=NO_CHECKS, mu_observer_q_per_s=0.0),
+            ann=_SequenceFriction(answers),
+        ),
+        s,
+    )
     assert raw["mu"][ready[:3], 0] == pytest.approx([0.8, 0.4, 0.4])
 
 
-@pytest.mark.parametrize("name", ["vx_filter_tau_s", "slip_filter_q_per_s", "wheel_speed_noise_mps",
-                                  "slip_filter_jump_sigma", "mu_filter_tau_s", "prior_slip_tau_s",
-                                  "mu_observer_q_per_s", "mu_observer_corr_s", "mu_yaw_rel_sigma", "mu_yaw_corr_s"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "vx_filter_tau_s",
+        "slip_filter_q_per_s",
+        "wheel_speed_noise_mps",
+        "slip_filter_jump_sigma",
+        "mu_filter_tau_s",
+        "prior_slip_tau_s",
+        "mu_observer_q_per_s",
+        "mu_observer_corr_s",
+        "mu_yaw_rel_sigma",
+        "mu_yaw_corr_s",
+    ],
+)
 def test_negative_filter_constant_is_refused(name):
     with pytest.raises(ValueError, match=f"EstimatorConfig.{name} must be >= 0"):
         EstimatorConfig(**{name: -0.01})
 
 
 def _slip_steps(vx, cfg, n=3, ages=None, settle=1):
-    """Filtered slip per tick: ``settle`` ticks of slip 0, then ``n`` of -0.05, at constant speed ``vx``
-    (``ages``: the wheel-speed age on each tick, as the service passes held bus values on)."""
+    """Filtered slip per tick: ``settle`` ticks of slip 0, then ``n`` of -0.05, at constant speed
+    ``vx`` (``ages``: the wheel-speed age on each tick, as the service passes held bus values
+    on)."""
     est = Estimator(P, cfg, ann=ConstantFriction(0.8))
     out = []
     for k in range(settle + n):
         sl = 0.0 if k < settle else -0.05
         age = 0.0 if ages is None else ages[k]
-        est.step(SensorSample(vx_mps=vx, ax_mps2=0.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
-                              omega_radps=np.full(4, vx * (1 + sl) / P.r_eff_m), brake_on=True,
-                              omega_age_s=np.full(4, age)))
+        est.step(
+            SensorSample(
+                vx_mps=vx,
+                ax_mps2=0.0,
+                ay_mps2=0.0,
+                yaw_rate_radps=0.0,
+                swa_rad=0.0,
+                omega_radps=np.full(4, vx * (1 + sl) / P.r_eff_m),
+                brake_on=True,
+                omega_age_s=np.full(4, age),
+            )
+        )
         out.append(est.slip_force[0])
     return out
 
 
 def _kalman(vx, q, sigma, steps, jump_sigma=0.0, settle=1):
-    """The scalar filter by hand: random walk (variance q per tick), measurement noise (sigma / vx)^2;
-    ``settle`` samples of slip 0, then -0.05 with ``steps[j]`` ticks of prediction before each; the estimates."""
+    """The scalar filter by hand: random walk (variance q per tick), measurement noise (sigma /
+    vx)^2; ``settle`` samples of slip 0, then -0.05 with ``steps[j]`` ticks of prediction before
+    each; the estimates."""
     r = (sigma / vx) ** 2
     x, p = 0.0, r  # the first sample is taken as it is
     xs = [x]
     for n, z in [(1, 0.0)] * (settle - 1) + [(n, -0.05) for n in steps]:
         p += n * q
-        if jump_sigma and (z - x) ** 2 / jump_sigma ** 2 - r > p:
-            p = (z - x) ** 2 / jump_sigma ** 2 - r
+        if jump_sigma and (z - x) ** 2 / jump_sigma**2 - r > p:
+            p = (z - x) ** 2 / jump_sigma**2 - r
         g = p / (p + r)
         x += g * (z - x)
         p *= 1 - g
@@ -430,24 +542,36 @@ def _kalman(vx, q, sigma, steps, jump_sigma=0.0, settle=1):
 
 
 def test_slip_kalman_filter_gain_by_hand():
-    cfg = EstimatorConfig(slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02, slip_filter_jump_sigma=0.0)
+    cfg = EstimatorConfig(
+        slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02, slip_filter_jump_sigma=0.0
+    )
     q = 1e-3 * cfg.dt_s
-    for vx in (20.0, 2.5):  # the measurement noise grows as 1/V: 64 times the variance at 1/8 of the speed
-        assert _slip_steps(vx, cfg, 3) == pytest.approx(_kalman(vx, q, 0.02, [1, 1, 1]), rel=1e-9, abs=1e-15)
+    for vx in (
+        20.0,
+        2.5,
+    ):  # the measurement noise grows as 1/V: 64 times the variance at 1/8 of the speed
+        assert _slip_steps(vx, cfg, 3) == pytest.approx(
+            _kalman(vx, q, 0.02, [1, 1, 1]), rel=1e-9, abs=1e-15
+        )
     fast, slow = _slip_steps(20.0, cfg, 1)[1], _slip_steps(2.5, cfg, 1)[1]
     assert -0.05 < fast < slow < 0.0  # less of the step comes through at low speed
-    assert _slip_steps(2.5, EstimatorConfig.paper(), 1)[1] == pytest.approx(-0.05, rel=1e-12)  # no filter
+    assert _slip_steps(2.5, EstimatorConfig.paper(), 1)[1] == pytest.approx(
+        -0.05, rel=1e-12
+    )  # no filter
 
 
 def test_slip_filter_updates_once_per_held_bus_sample():
-    # a wheel speed held for 10 ticks (age 0, 1, ..., 9 ms) is one measurement, taken when it arrived: the
-    # filter holds between arrivals, and the next arrival's gain has 10 ticks of variance growth behind it
-    cfg = EstimatorConfig(slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02, slip_filter_jump_sigma=0.0)
+    # a wheel speed held for 10 ticks (age 0, 1, ..., 9 ms) is one measurement, taken when it
+    # arrived: the filter holds between arrivals, and the next arrival's gain has 10 ticks of
+    # variance growth behind it
+    cfg = EstimatorConfig(
+        slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02, slip_filter_jump_sigma=0.0
+    )
     ages = [(k % 10) * 1e-3 for k in range(31)]
     got = _slip_steps(20.0, cfg, 30, ages)
     want = _kalman(20.0, 1e-3 * cfg.dt_s, 0.02, [10, 10, 10])
-    # the helper's slip steps on tick 1, but ticks 1-9 are tick 0's sample held (their age grows), so the
-    # filter sees the step with the sample of tick 10
+    # the helper's slip steps on tick 1, but ticks 1-9 are tick 0's sample held (their age grows),
+    # so the filter sees the step with the sample of tick 10
     assert got[:10] == pytest.approx([0.0] * 10, abs=1e-15)
     assert got[10:20] == pytest.approx([want[1]] * 10, rel=1e-9)
     assert got[20:30] == pytest.approx([want[2]] * 10, rel=1e-9)
@@ -455,48 +579,65 @@ def test_slip_filter_updates_once_per_held_bus_sample():
 
 
 def test_slip_filter_takes_a_jump_mostly_at_once():
-    # at 2.5 m/s the settled filter passes ~12 % of a step (sigma of the noise 0.8 % of slip); a 5 % step is 6
-    # sigma of noise alone: with jump_sigma 3 the variance is raised so that the step sits at 3 sigma and the
-    # gain is 1 - r 3^2 / 0.05^2 = 0.77
-    cfg = EstimatorConfig(slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02, slip_filter_jump_sigma=3.0)
+    # at 2.5 m/s the settled filter passes ~12 % of a step (sigma of the noise 0.8 % of slip); a 5 %
+    # step is 6 sigma of noise alone: with jump_sigma 3 the variance is raised so that the step sits
+    # at 3 sigma and the gain is 1 - r 3^2 / 0.05^2 = 0.77
+    cfg = EstimatorConfig(
+        slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02, slip_filter_jump_sigma=3.0
+    )
     q = 1e-3 * cfg.dt_s
     got = _slip_steps(2.5, cfg, 3, settle=300)
-    assert got[299:] == pytest.approx(_kalman(2.5, q, 0.02, [1, 1, 1], 3.0, settle=300)[299:], rel=1e-9, abs=1e-15)
+    assert got[299:] == pytest.approx(
+        _kalman(2.5, q, 0.02, [1, 1, 1], 3.0, settle=300)[299:], rel=1e-9, abs=1e-15
+    )
     r = (0.02 / 2.5) ** 2
-    assert got[300] == pytest.approx(-0.05 * (1 - r * 9 / 0.05 ** 2), rel=1e-9)
+    assert got[300] == pytest.approx(-0.05 * (1 - r * 9 / 0.05**2), rel=1e-9)
     without = _slip_steps(2.5, replace(cfg, slip_filter_jump_sigma=0.0), 1, settle=300)[300]
     assert without == pytest.approx(_kalman(2.5, q, 0.02, [1], settle=300)[300], rel=1e-9)
     assert -0.05 * 0.13 < without < -0.05 * 0.10
     # a step within the noise (here 0.5 sigma) is filtered as before
     noisy = replace(cfg, wheel_speed_noise_mps=0.02 * 0.05 / 0.008 * 2)
-    assert _slip_steps(2.5, noisy, 2, settle=300) == _slip_steps(2.5, replace(noisy, slip_filter_jump_sigma=0.0), 2,
-                                                               settle=300)
+    assert _slip_steps(2.5, noisy, 2, settle=300) == _slip_steps(
+        2.5, replace(noisy, slip_filter_jump_sigma=0.0), 2, settle=300
+    )
 
 
 @pytest.mark.parametrize("held_ms", [1, 10])
 def test_a_locked_wheel_force_ends_with_the_stop(held_ms):
-    # wheels locked (omega 0) while the car slides to a stop at 8 m/s^2, brake held: slip -1 until eq. 2's
-    # speed guard, then 0. The force must end with the motion, also when the wheel speeds come every 10 ms
-    # (the slip filter's noise model alone would fade the -1 out over a second at standstill)
+    # wheels locked (omega 0) while the car slides to a stop at 8 m/s^2, brake held: slip -1 until
+    # eq. 2's speed guard, then 0. The force must end with the motion, also when the wheel speeds
+    # come every 10 ms (the slip filter's noise model alone would fade the -1 out over a second at
+    # standstill)
     est = Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.5))
     fx, t_stop = [], None
     for k in range(1000):
         vx = max(0.0, 3.0 - 8.0 * k * 1e-3)
         if vx == 0.0 and t_stop is None:
             t_stop = k
-        e = est.step(SensorSample(vx_mps=vx, ax_mps2=-8.0 if vx > 0 else 0.0, ay_mps2=0.0, yaw_rate_radps=0.0,
-                                  swa_rad=0.0, omega_radps=np.zeros(4), brake_on=True,
-                                  omega_age_s=np.full(4, (k % held_ms) * 1e-3), vx_age_s=(k % held_ms) * 1e-3))
+        e = est.step(
+            SensorSample(
+                vx_mps=vx,
+                ax_mps2=-8.0 if vx > 0 else 0.0,
+                ay_mps2=0.0,
+                yaw_rate_radps=0.0,
+                swa_rad=0.0,
+                omega_radps=np.zeros(4),
+                brake_on=True,
+                omega_age_s=np.full(4, (k % held_ms) * 1e-3),
+                vx_age_s=(k % held_ms) * 1e-3,
+            )
+        )
         fx.append(e.fx_N.copy())
     fx = np.array(fx)
-    assert np.all(fx[t_stop - 100:t_stop - 30] < -500.0)  # sliding: mu Fz
-    assert np.all(np.abs(fx[t_stop + 150:]) < 20.0)  # stopped: the force is gone within 0.15 s
-    assert np.all(np.abs(fx[t_stop + 300:]) < 0.1)
+    assert np.all(fx[t_stop - 100 : t_stop - 30] < -500.0)  # sliding: mu Fz
+    assert np.all(np.abs(fx[t_stop + 150 :]) < 20.0)  # stopped: the force is gone within 0.15 s
+    assert np.all(np.abs(fx[t_stop + 300 :]) < 0.1)
 
 
 def test_held_speed_and_wheels_of_one_instant_give_the_slip_of_that_instant():
-    # a free-rolling car braking at 8 m/s^2, bus speed and wheel speeds sampled together every 10 ms and held:
-    # with their ages the slip stays 0, with or without the V_x filter (the paper's configuration has none)
+    # a free-rolling car braking at 8 m/s^2, bus speed and wheel speeds sampled together every 10 ms
+    # and held: with their ages the slip stays 0, with or without the V_x filter (the paper's
+    # configuration has none)
     for cfg in (EstimatorConfig(), EstimatorConfig.paper()):
         est = Estimator(P, cfg, ann=ConstantFriction(0.8))
         slips = []
@@ -504,16 +645,29 @@ def test_held_speed_and_wheels_of_one_instant_give_the_slip_of_that_instant():
             k0 = k - k % 10
             v0 = 20.0 - 8.0 * k0 * 1e-3
             age = (k - k0) * 1e-3
-            e = est.step(SensorSample(vx_mps=v0, ax_mps2=-8.0, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
-                                      omega_radps=np.full(4, v0 / P.r_eff_m), brake_on=False,
-                                      vx_age_s=age, omega_age_s=np.full(4, age)))
+            e = est.step(
+                SensorSample(
+                    vx_mps=v0,
+                    ax_mps2=-8.0,
+                    ay_mps2=0.0,
+                    yaw_rate_radps=0.0,
+                    swa_rad=0.0,
+                    omega_radps=np.full(4, v0 / P.r_eff_m),
+                    brake_on=False,
+                    vx_age_s=age,
+                    omega_age_s=np.full(4, age),
+                )
+            )
             slips.append(e.slip.copy())
         assert np.abs(np.array(slips)[20:]).max() < 1e-9, cfg.vx_filter_tau_s
 
 
 def test_a_new_wheel_sample_counts_also_when_frames_jitter_within_a_tick():
-    # ages 0.2 ms then 0.5 ms on consecutive ticks: the second is a new frame (a held one would be 1.2 ms)
-    cfg = EstimatorConfig(slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02, slip_filter_jump_sigma=0.0)
+    # ages 0.2 ms then 0.5 ms on consecutive ticks: the second is a new frame (a held one would be
+    # 1.2 ms)
+    cfg = EstimatorConfig(
+        slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02, slip_filter_jump_sigma=0.0
+    )
     got = _slip_steps(20.0, cfg, 2, ages=[0.0002, 0.0005, 0.0015])
     want = _kalman(20.0, 1e-3 * cfg.dt_s, 0.02, [1])
     assert got[1] == pytest.approx(want[1], rel=1e-9)  # updated with the step
@@ -521,20 +675,32 @@ def test_a_new_wheel_sample_counts_also_when_frames_jitter_within_a_tick():
 
 
 def test_the_friction_observer_corrects_a_network_that_reads_the_wrong_friction():
-    """A network stuck at 0.8 on a 0.4 road: the force balance (the car decelerates less than 0.8 allows) takes
-    the estimate towards the road; with the observer off the network's 0.8 is the estimate."""
+    """A network stuck at 0.8 on a 0.4 road: the force balance (the car decelerates less than 0.8
+    allows) takes the estimate towards the road; with the observer off the network's 0.8 is the
+    estimate."""
     from simcache import simulated, straight_brake
 
     run = simulated(straight_brake(mu=0.4, noise=True, seed=3))
     s = run.sensors
-    samples = {"vx_mps": s["vx_mps"], "ax_mps2": s["ax_mps2"], "ay_mps2": s["ay_mps2"],
-               "yaw_rate_radps": s["yaw_rate_radps"], "swa_rad": s["swa_rad"], "omega_radps": s["omega_radps"],
-               "brake_pressure_Pa": s["p_master_Pa"], "deflection_m": s["defl_m"]}
+    samples = {
+        "vx_mps": s["vx_mps"],
+        "ax_mps2": s["ax_mps2"],
+        "ay_mps2": s["ay_mps2"],
+        "yaw_rate_radps": s["yaw_rate_radps"],
+        "swa_rad": s["swa_rad"],
+        "omega_radps": s["omega_radps"],
+        "brake_pressure_Pa": s["p_master_Pa"],
+        "deflection_m": s["defl_m"],
+    }
     car = run.spec.vehicle
     on = run_offline(Estimator(car, EstimatorConfig(), ann=ConstantFriction(0.8)), samples)
-    off = run_offline(Estimator(car, EstimatorConfig(mu_observer_q_per_s=0.0), ann=ConstantFriction(0.8)), samples)
+    off = run_offline(
+        Estimator(car, EstimatorConfig(mu_observer_q_per_s=0.0), ann=ConstantFriction(0.8)), samples
+    )
     braking = on["mu_valid"][:, 0] & (run.truth["vx_mps"] > 5.0)
     assert braking.sum() > 1000
     assert np.all(off["mu"][braking] == 0.8)
-    late = np.flatnonzero(braking)[len(np.flatnonzero(braking)) // 2:]  # the second half of the braking
+    late = np.flatnonzero(braking)[
+        len(np.flatnonzero(braking)) // 2 :
+    ]  # the second half of the braking
     assert np.abs(on["mu"][late] - 0.4).mean() < 0.1

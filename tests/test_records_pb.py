@@ -1,5 +1,6 @@
-"""Compact records (brakesense.service.records_pb): the shipped schema is what the code builds, the one-pack
-encoding is what google.protobuf parses, and a protobuf recording reads back exactly (NaN and inf kept)."""
+"""Compact records (brakesense.service.records_pb): the shipped schema is what the code builds, the
+one-pack encoding is what google.protobuf parses, and a protobuf recording reads back exactly (NaN
+and inf kept)."""
 
 import math
 
@@ -11,7 +12,13 @@ from brakesense.replay.mcap_frames import read_mcap_frames
 from brakesense.replay.readers import ReadReport
 from brakesense.service import records_pb as pb
 from brakesense.service.frames import Frame
-from brakesense.service.recorder import EST_KEYS, INPUT_KEYS, SyncRecorder, iter_messages, read_frames
+from brakesense.service.recorder import (
+    EST_KEYS,
+    INPUT_KEYS,
+    SyncRecorder,
+    iter_messages,
+    read_frames,
+)
 
 protobuf = pytest.importorskip("google.protobuf")
 
@@ -27,8 +34,10 @@ def _classes():
     pool = descriptor_pool.DescriptorPool()
     for f in descriptor_pb2.FileDescriptorSet.FromString(pb.file_descriptor_set()).file:
         pool.Add(f)
-    return {name: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{pb.PACKAGE}.{name}"))
-            for name in pb.MESSAGES}
+    return {
+        name: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{pb.PACKAGE}.{name}"))
+        for name in pb.MESSAGES
+    }
 
 
 CLASSES = _classes()
@@ -48,26 +57,55 @@ def test_the_shipped_schema_is_what_the_code_builds():
 
 
 @settings(max_examples=200, deadline=None)
-@given(t=T, s=st.lists(F, min_size=5, max_size=5), om=F4, on=st.booleans(), bp=F, defl=F4, valid=st.booleans(),
-       age=F, ages=F4, stale=st.integers(0, 63))
-def test_inputs_parse_with_google_protobuf_and_decode_back(t, s, om, on, bp, defl, valid, age, ages, stale):
+@given(
+    t=T,
+    s=st.lists(F, min_size=5, max_size=5),
+    om=F4,
+    on=st.booleans(),
+    bp=F,
+    defl=F4,
+    valid=st.booleans(),
+    age=F,
+    ages=F4,
+    stale=st.integers(0, 63),
+)
+def test_inputs_parse_with_google_protobuf_and_decode_back(
+    t, s, om, on, bp, defl, valid, age, ages, stale
+):
     rec = ("in", t, *s, om, on, bp, defl, valid, age, ages, stale)
     data = pb.encode_inputs(rec)
     m = CLASSES["Inputs"].FromString(data)
     d = pb.decode_inputs(data)
     assert set(d) == {"t_us", *INPUT_KEYS}
-    for k, v in zip(("t_us", *INPUT_KEYS), (t, *s, om, on, bp, defl, valid, age, ages, stale), strict=True):
+    for k, v in zip(
+        ("t_us", *INPUT_KEYS), (t, *s, om, on, bp, defl, valid, age, ages, stale), strict=True
+    ):
         got = getattr(m, k)
         assert same(list(got) if isinstance(v, list) else got, v), k
         assert same(d[k], v), k
 
 
 @settings(max_examples=200, deadline=None)
-@given(t=T, state=st.integers(0, 6), mass=F, flags=B4, v0=F, mu=F4, mu_valid=B4, age=F4, used=F4, fx=F4,
-       fx_valid=B4, fz=F4, slip=F4, wf=st.lists(st.integers(0, 255), min_size=4, max_size=4),
-       faults=st.integers(0, 255))
-def test_estimates_parse_with_google_protobuf_and_decode_back(t, state, mass, flags, v0, mu, mu_valid, age, used,
-                                                              fx, fx_valid, fz, slip, wf, faults):
+@given(
+    t=T,
+    state=st.integers(0, 6),
+    mass=F,
+    flags=B4,
+    v0=F,
+    mu=F4,
+    mu_valid=B4,
+    age=F4,
+    used=F4,
+    fx=F4,
+    fx_valid=B4,
+    fz=F4,
+    slip=F4,
+    wf=st.lists(st.integers(0, 255), min_size=4, max_size=4),
+    faults=st.integers(0, 255),
+)
+def test_estimates_parse_with_google_protobuf_and_decode_back(
+    t, state, mass, flags, v0, mu, mu_valid, age, used, fx, fx_valid, fz, slip, wf, faults
+):
     values = (state, mass, *flags, v0, mu, mu_valid, age, used, fx, fx_valid, fz, slip, wf, faults)
     data = pb.encode_estimate(("est", t, *values))
     m = CLASSES["Estimate"].FromString(data)
@@ -81,13 +119,23 @@ def test_estimates_parse_with_google_protobuf_and_decode_back(t, state, mass, fl
 
 
 @settings(max_examples=200, deadline=None)
-@given(t=T, cid=st.integers(0, (1 << 29) - 1), data=st.binary(max_size=64),
-       flags=st.lists(st.booleans(), min_size=4, max_size=4))
+@given(
+    t=T,
+    cid=st.integers(0, (1 << 29) - 1),
+    data=st.binary(max_size=64),
+    flags=st.lists(st.booleans(), min_size=4, max_size=4),
+)
 def test_frames_parse_with_google_protobuf_and_decode_back(t, cid, data, flags):
     f = Frame(t, cid, data, *flags)
     b = pb.encode_frame(f)
     m = CLASSES["CanFrame"].FromString(b)
-    assert (m.t_us, m.id, m.data, m.dlc, m.ext, m.rtr, m.err, m.fd) == (t, cid, data, len(data), *flags)
+    assert (m.t_us, m.id, m.data, m.dlc, m.ext, m.rtr, m.err, m.fd) == (
+        t,
+        cid,
+        data,
+        len(data),
+        *flags,
+    )
     assert pb.decode_frame(b) == f
 
 
@@ -97,10 +145,48 @@ def test_a_protobuf_recording_reads_back_exactly(tmp_path):
     recs = []
     for k, f in enumerate(frames):
         recs.append(("rx", f))
-        recs.append(("in", f.t_us, 20.0, -3.0, 0.0, nan, 0.0, [60.0, nan, inf, -inf], True, 5e5, [0.1] * 4, True,
-                     0.001, [0.0] * 4, k % 64))
-        recs.append(("est", f.t_us, 5, 1800.0, True, False, True, False, nan, [0.5] * 4, [True] * 4, [0.0] * 4,
-                     [0.5] * 4, [-1000.0] * 4, [True] * 4, [4000.0] * 4, [-0.05] * 4, [0, 1, 2, 3], 0))
+        recs.append(
+            (
+                "in",
+                f.t_us,
+                20.0,
+                -3.0,
+                0.0,
+                nan,
+                0.0,
+                [60.0, nan, inf, -inf],
+                True,
+                5e5,
+                [0.1] * 4,
+                True,
+                0.001,
+                [0.0] * 4,
+                k % 64,
+            )
+        )
+        recs.append(
+            (
+                "est",
+                f.t_us,
+                5,
+                1800.0,
+                True,
+                False,
+                True,
+                False,
+                nan,
+                [0.5] * 4,
+                [True] * 4,
+                [0.0] * 4,
+                [0.5] * 4,
+                [-1000.0] * 4,
+                [True] * 4,
+                [4000.0] * 4,
+                [-0.05] * 4,
+                [0, 1, 2, 3],
+                0,
+            )
+        )
         recs.append(("health", f.t_us, {"state": "RUNNING", "missed_frames": k}))
     path = tmp_path / "r.mcap"
     rec = SyncRecorder(path, {"test": "1"})
@@ -108,15 +194,32 @@ def test_a_protobuf_recording_reads_back_exactly(tmp_path):
         rec.put(r)
     rec.close()
     docs = list(iter_messages(path))
-    assert [t for t, _, _ in docs] == [{"rx": "/can/rx", "in": "/brakesense/inputs", "est": "/brakesense/estimate",
-                                        "health": "/brakesense/health"}[r[0]] for r in recs]
+    assert [t for t, _, _ in docs] == [
+        {
+            "rx": "/can/rx",
+            "in": "/brakesense/inputs",
+            "est": "/brakesense/estimate",
+            "health": "/brakesense/health",
+        }[r[0]]
+        for r in recs
+    ]
     ins = [d for t, _, d in docs if t == "/brakesense/inputs"]
-    assert same(ins[0]["omega_radps"], [60.0, nan, inf, -inf]) and math.isnan(ins[0]["yaw_rate_radps"])
+    assert same(ins[0]["omega_radps"], [60.0, nan, inf, -inf]) and math.isnan(
+        ins[0]["yaw_rate_radps"]
+    )
     assert [d["stale"] for d in ins] == [k % 64 for k in range(50)]
-    assert docs[3][2] == {"state": "RUNNING", "missed_frames": 0, "t_us": 0}  # the JSON channels stay JSON
+    assert docs[3][2] == {
+        "state": "RUNNING",
+        "missed_frames": 0,
+        "t_us": 0,
+    }  # the JSON channels stay JSON
     assert list(read_frames(path)) == frames
     report = ReadReport(path)
-    assert list(read_mcap_frames(path, report)) == frames and not report.damaged and report.frames == 50
+    assert (
+        list(read_mcap_frames(path, report)) == frames
+        and not report.damaged
+        and report.frames == 50
+    )
 
 
 def test_a_json_recording_is_still_written_and_read_by_option(tmp_path):
@@ -134,10 +237,19 @@ def test_a_json_recording_is_still_written_and_read_by_option(tmp_path):
 
 
 def test_record_encoding_is_a_configuration_key(tmp_path):
-    from brakesense.service.config import DEFAULT_CONFIG, ConfigError, load_config, resolve_config_path
+    from brakesense.service.config import (
+        DEFAULT_CONFIG,
+        ConfigError,
+        load_config,
+        resolve_config_path,
+    )
 
     assert load_config().record.encoding == "protobuf"
-    text = resolve_config_path(DEFAULT_CONFIG).read_text().replace("[record]\n", "[record]\nencoding = \"json\"\n")
+    text = (
+        resolve_config_path(DEFAULT_CONFIG)
+        .read_text()
+        .replace("[record]\n", '[record]\nencoding = "json"\n')
+    )
     p = tmp_path / "c.toml"
     p.write_text(text)
     assert load_config(p).record.encoding == "json"

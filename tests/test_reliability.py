@@ -1,5 +1,5 @@
-"""Issue 8, on the data timeline: bad frames per kind, stale inputs, implausible sensors, bus safety (foreign
-frames on brakesense's IDs), 100 % bus load, and configuration errors through the CLI."""
+"""Issue 8, on the data timeline: bad frames per kind, stale inputs, implausible sensors, bus safety
+(foreign frames on brakesense's IDs), 100 % bus load, and configuration errors through the CLI."""
 
 import math
 import os
@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from simcache import simulated
 
 from brakesense.estimation import ConstantFriction
 from brakesense.estimation.pipeline import Estimator, Mode, SensorSample, WheelFlag
@@ -24,17 +25,39 @@ from brakesense.service.outputs import OutputDecoder, ServiceState
 from brakesense.service.recorder import McapRecorder, iter_messages
 from brakesense.sim.traffic import sensor_frames
 from brakesense.vehicle import WHEELS, load_vehicle
-from simcache import simulated
 
 ROOT = Path(__file__).resolve().parent.parent
 MU = 0.8
 # standstill 0-0.6 s (mass), accelerate to 60 km/h, brake at 3.2 s to a stop
-RUN = {"duration_s": 6.0, "stop_after_halt_s": 0.3, "initial_speed_kph": 0.0, "mass_kg": 1850.0,
-       "driver": [{"t_s": 0.0, "action": "coast"}, {"t_s": 0.6, "action": "speed", "target_kph": 60.0},
-                  {"t_s": 3.2, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15}],
-       "road": {"mu": MU}, "sensors": {"noise": True, "seed": 21}}
-ID = {"wheels": 0x0D0, "vx": 0x0D2, "imu": 0x0E4, "steering": 0x0C8, "brake": 0x0D8, "suspension": 0x1F4}
-CYCLE_US = {"wheels": 10_000, "vx": 10_000, "imu": 10_000, "steering": 10_000, "brake": 10_000, "suspension": 20_000}
+RUN = {
+    "duration_s": 6.0,
+    "stop_after_halt_s": 0.3,
+    "initial_speed_kph": 0.0,
+    "mass_kg": 1850.0,
+    "driver": [
+        {"t_s": 0.0, "action": "coast"},
+        {"t_s": 0.6, "action": "speed", "target_kph": 60.0},
+        {"t_s": 3.2, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15},
+    ],
+    "road": {"mu": MU},
+    "sensors": {"noise": True, "seed": 21},
+}
+ID = {
+    "wheels": 0x0D0,
+    "vx": 0x0D2,
+    "imu": 0x0E4,
+    "steering": 0x0C8,
+    "brake": 0x0D8,
+    "suspension": 0x1F4,
+}
+CYCLE_US = {
+    "wheels": 10_000,
+    "vx": 10_000,
+    "imu": 10_000,
+    "steering": 10_000,
+    "brake": 10_000,
+    "suspension": 20_000,
+}
 STATUS_IDS = (0x3AF, 0x3AE)
 OUT_CYCLE_US = 10_000
 
@@ -60,9 +83,9 @@ def clean(frames, cfg):
 
 
 def held_friction(cfg, **changes):
-    """The shipped estimator with the friction observer off: the friction is the ANN's alone, so a fault's
-    effect on the forces is the force balance's alone (the observer would carry the balance's corrections from
-    before the fault in the friction)."""
+    """The shipped estimator with the friction observer off: the friction is the ANN's alone, so a
+    fault's effect on the forces is the force balance's alone (the observer would carry the
+    balance's corrections from before the fault in the friction)."""
     from brakesense.service.core import estimator_config
 
     ecfg = replace(estimator_config(cfg), mu_observer_q_per_s=0.0, **changes)
@@ -70,11 +93,13 @@ def held_friction(cfg, **changes):
 
 
 def unbalanced(frames, cfg):
-    """The clean run without the force balance: what the healthy wheels give while another is implausible (the
-    balance needs all four shares, so it is skipped then; force_balance module)."""
+    """The clean run without the force balance: what the healthy wheels give while another is
+    implausible (the balance needs all four shares, so it is skipped then; force_balance module)."""
     from brakesense.estimation.force_balance import ForceBalanceConfig
 
-    return run_frames(frames, cfg, estimator=held_friction(cfg, force_balance=ForceBalanceConfig(enabled=False)))
+    return run_frames(
+        frames, cfg, estimator=held_friction(cfg, force_balance=ForceBalanceConfig(enabled=False))
+    )
 
 
 def decode(cfg, out):
@@ -94,7 +119,8 @@ def estimates(out):
 
 
 def recode(frames, can_id, change):
-    """Frames with the signals of ``can_id`` changed by ``change(t_us, values_dict)`` (returns the dict)."""
+    """Frames with the signals of ``can_id`` changed by ``change(t_us, values_dict)`` (returns the
+    dict)."""
     db = load_dbc()
     mc = MessageCodec(next(m for m in db.messages if m.frame_id == can_id))
     out = []
@@ -107,17 +133,23 @@ def recode(frames, can_id, change):
     return out
 
 
-# --- bad frames: every kind dropped, counted per kind (status frames, recording), never a crash ---------
+# --- bad frames: every kind dropped, counted per kind (status frames, recording), never a crash
+# ---------
 def test_bad_frames_counted_per_kind_in_status_and_recording(frames, cfg, clean, tmp_path):
     good = next(f for f in frames if f.can_id == 0x0D0).data
     kinds = {
         "dlc": lambda t: [Frame(t, 0x0D0, good[:5]), Frame(t, 0x0D0, good + b"\0")],  # short, long
         "fd": lambda t: [Frame(t, 0x0D0, good, is_fd=True)],  # CAN FD on a classic message
-        "range": lambda t: [Frame(t, 0x0D0, struct.pack("<4H", 65535, 5000, 5000, 5000)),  # SNA
-                            Frame(t, 0x0D0, struct.pack("<4H", 50001, 5000, 5000, 5000))],  # > 500 km/h
+        "range": lambda t: [
+            Frame(t, 0x0D0, struct.pack("<4H", 65535, 5000, 5000, 5000)),  # SNA
+            Frame(t, 0x0D0, struct.pack("<4H", 50001, 5000, 5000, 5000)),
+        ],  # > 500 km/h
         "remote_frame": lambda t: [Frame(t, 0x0D0, b"", is_remote=True)],
         "error_frame": lambda t: [Frame(t, CAN_ERR_PROT, bytes(8), is_error=True)],
-        "ignored": lambda t: [Frame(t, 0x555, b"\x01\x02"), Frame(t, 0x0D0, good, is_extended=True)],
+        "ignored": lambda t: [
+            Frame(t, 0x555, b"\x01\x02"),
+            Frame(t, 0x0D0, good, is_extended=True),
+        ],
     }
     junk, injected = [], []
     for i, f in enumerate(frames):
@@ -137,8 +169,9 @@ def test_bad_frames_counted_per_kind_in_status_and_recording(frames, cfg, clean,
     assert estimates(out) == estimates(clean)
     total = {k: sum(1 for _, kk in injected if kk == k) for k in kinds}
     errs = core.agg.errors
-    assert {k: errs[k] for k in ("dlc", "fd", "range", "remote_frame", "error_frame")} == \
-        {k: total[k] for k in ("dlc", "fd", "range", "remote_frame", "error_frame")}
+    assert {k: errs[k] for k in ("dlc", "fd", "range", "remote_frame", "error_frame")} == {
+        k: total[k] for k in ("dlc", "fd", "range", "remote_frame", "error_frame")
+    }
     assert errs["nan"] == 0 and core.agg.decoder.ignored >= total["ignored"]
     # the status frames count per kind, up to their own data time
     rows = decode(cfg, out)
@@ -148,7 +181,11 @@ def test_bad_frames_counted_per_kind_in_status_and_recording(frames, cfg, clean,
     for t in list(diag)[::7]:
         n = {k: sum(1 for tj, kk in injected if kk == k and tj <= t) for k in kinds}
         d, s = diag[t], status[t]
-        assert (d["DlcErrors"], d["RangeErrors"], d["NanErrors"]) == (n["dlc"] & 0xFF, n["range"] & 0xFF, 0)
+        assert (d["DlcErrors"], d["RangeErrors"], d["NanErrors"]) == (
+            n["dlc"] & 0xFF,
+            n["range"] & 0xFF,
+            0,
+        )
         assert (d["FdFrames"], d["RemoteFrames"]) == (n["fd"] & 0xF, n["remote_frame"] & 0xF)
         assert s["FramesDropped"] == n["dlc"] + n["fd"] + n["range"] + n["remote_frame"]
         assert s["ErrorFrames"] == n["error_frame"] & 0xFF
@@ -157,12 +194,13 @@ def test_bad_frames_counted_per_kind_in_status_and_recording(frames, cfg, clean,
     assert len(health) == len(diag)
     last = health[-1]
     n = {k: sum(1 for tj, kk in injected if kk == k and tj <= last["t_us"]) for k in kinds}
-    assert {k: last["frame_errors"][k] for k in ("dlc", "fd", "range", "remote_frame", "error_frame")} == \
-        {k: n[k] for k in ("dlc", "fd", "range", "remote_frame", "error_frame")}
+    assert {
+        k: last["frame_errors"][k] for k in ("dlc", "fd", "range", "remote_frame", "error_frame")
+    } == {k: n[k] for k in ("dlc", "fd", "range", "remote_frame", "error_frame")}
     assert last["frames_ignored"] >= n["ignored"]
 
 
-FLOAT_DBC = '''VERSION ""
+FLOAT_DBC = """VERSION ""
 NS_ :
 BS_:
 BU_: ACU BRAKESENSE
@@ -173,7 +211,7 @@ BA_DEF_ BO_  "GenMsgCycleTime" INT 0 65535;
 BA_ "GenMsgCycleTime" BO_ 300 10;
 SIG_VALTYPE_ 300 LongAccelF : 1;
 SIG_VALTYPE_ 300 LatAccelF : 1;
-'''
+"""
 
 
 def test_nan_and_inf_after_scaling_are_dropped_and_counted(tmp_path, frames):
@@ -187,13 +225,16 @@ def test_nan_and_inf_after_scaling_are_dropped_and_counted(tmp_path, frames):
     assert mc.decode_checked(struct.pack("<ff", 1.5, -2.0)) == (1.5, -2.0)
     fd = FrameDecoder(db)
     assert fd.decode(300, struct.pack("<ff", math.inf, 0.0)) is None and fd.errors["nan"] == 1
-    # through the service: a DBC where the IMU sends IEEE floats; NaN/inf frames never reach the estimator
+    # through the service: a DBC where the IMU sends IEEE floats; NaN/inf frames never reach the
+    # estimator
     base = (ROOT / "brakesense" / "data" / "dbc" / "brakesense.dbc").read_text()
-    msg = FLOAT_DBC[FLOAT_DBC.index("BO_ 300"):FLOAT_DBC.index("BA_DEF_")]
+    msg = FLOAT_DBC[FLOAT_DBC.index("BO_ 300") : FLOAT_DBC.index("BA_DEF_")]
     cm = base.index("CM_ ")
     both = tmp_path / "both.dbc"
-    both.write_text(base[:cm] + msg + "\n" + base[cm:] + '\nBA_ "GenMsgCycleTime" BO_ 300 10;\n'
-                    "SIG_VALTYPE_ 300 LongAccelF : 1;\nSIG_VALTYPE_ 300 LatAccelF : 1;\n")
+    both.write_text(
+        base[:cm] + msg + "\n" + base[cm:] + '\nBA_ "GenMsgCycleTime" BO_ 300 10;\n'
+        "SIG_VALTYPE_ 300 LongAccelF : 1;\nSIG_VALTYPE_ 300 LatAccelF : 1;\n"
+    )
     d = load_config_dict()
     d["can"]["dbc"] = str(both)
     d["inputs"]["ax"] = {"message": "ACU_Float", "signal": "LongAccelF", "unit": "m/s^2"}
@@ -206,10 +247,14 @@ def test_nan_and_inf_after_scaling_are_dropped_and_counted(tmp_path, frames):
             v = acu.decode(f.data)
             good.append(Frame(f.t_us, 300, struct.pack("<ff", v["LongAccel"], v["LatAccel"])))
             if i % 20 == 3:
-                bad += [Frame(f.t_us, 300, struct.pack("<ff", math.nan, 0.0)),
-                        Frame(f.t_us, 300, struct.pack("<ff", 0.0, -math.inf))]
+                bad += [
+                    Frame(f.t_us, 300, struct.pack("<ff", math.nan, 0.0)),
+                    Frame(f.t_us, 300, struct.pack("<ff", 0.0, -math.inf)),
+                ]
         good.append(f)  # the yaw rate still comes from ACU_Kinematics
-    mixed = sorted(good + bad, key=lambda f: f.t_us)  # stable: a bad frame after the good one of its time
+    mixed = sorted(
+        good + bad, key=lambda f: f.t_us
+    )  # stable: a bad frame after the good one of its time
     ref = run_frames(good, fcfg, ann=ConstantFriction(MU))
     core = ServiceCore(fcfg, ann=ConstantFriction(MU))
     out = []
@@ -225,16 +270,31 @@ def test_nan_and_inf_after_scaling_are_dropped_and_counted(tmp_path, frames):
 def load_config_dict() -> dict:
     import tomllib
 
-    return tomllib.loads((ROOT / "brakesense" / "data" / "configs" / "c_class_can.toml").read_text())
+    return tomllib.loads(
+        (ROOT / "brakesense" / "data" / "configs" / "c_class_can.toml").read_text()
+    )
 
 
-# --- stale and missing inputs: invalid within two output cycles, valid again when they return --------------
-@pytest.mark.parametrize("group,t0,t1", [
-    ("wheels", 2.0, 2.3), ("vx", 2.0, 2.3), ("imu", 2.0, 2.3), ("steering", 2.0, 2.3),
-    ("brake", 3.6, 3.9),  # while braking: a stale brake signal must not read as "released, Fx = 0 valid"
-    ("suspension", 0.15, 0.4),  # at standstill (until 0.6 s): the mass estimator stops updating
-])
-def test_stale_input_invalidates_dependents_within_two_cycles_and_recovers(frames, cfg, group, t0, t1):
+# --- stale and missing inputs: invalid within two output cycles, valid again when they return
+# --------------
+@pytest.mark.parametrize(
+    "group,t0,t1",
+    [
+        ("wheels", 2.0, 2.3),
+        ("vx", 2.0, 2.3),
+        ("imu", 2.0, 2.3),
+        ("steering", 2.0, 2.3),
+        (
+            "brake",
+            3.6,
+            3.9,
+        ),  # while braking: a stale brake signal must not read as "released, Fx = 0 valid"
+        ("suspension", 0.15, 0.4),  # at standstill (until 0.6 s): the mass estimator stops updating
+    ],
+)
+def test_stale_input_invalidates_dependents_within_two_cycles_and_recovers(
+    frames, cfg, group, t0, t1
+):
     cid = ID[group]
     t0_us, t1_us = int(t0 * 1e6), int(t1 * 1e6)
     cut = [f for f in frames if not (f.can_id == cid and t0_us <= f.t_us < t1_us)]
@@ -247,8 +307,12 @@ def test_stale_input_invalidates_dependents_within_two_cycles_and_recovers(frame
     fxv = np.array([col(rows, "BS_BrakeForce", f"FxValid_{w}")[1] for w in WHEELS]).T
     gone = (t > stale_at) & (t < t_back)
     first = t[gone][0]
-    assert first - stale_at <= 2 * OUT_CYCLE_US  # the first output cycle after the timeout already shows it
-    back = (t >= t_back + 2 * OUT_CYCLE_US) & (t < min(t_back + 150_000, 550_000 if group == "suspension" else 1e12))
+    assert (
+        first - stale_at <= 2 * OUT_CYCLE_US
+    )  # the first output cycle after the timeout already shows it
+    back = (t >= t_back + 2 * OUT_CYCLE_US) & (
+        t < min(t_back + 150_000, 550_000 if group == "suspension" else 1e12)
+    )
     before = (t > t_last - 200_000) & (t <= t_last)
     if group == "suspension":
         assert active[before].all() and not active[gone].any() and active[back].all()
@@ -259,7 +323,9 @@ def test_stale_input_invalidates_dependents_within_two_cycles_and_recovers(frame
         assert np.all(mode[before] != Mode.INVALID_INPUT) and fxv[before].all()
     bit = 1 << list(ID).index(group)
     st = [r.values for r in rows if r.name == "BS_Status" and stale_at < r.t_us < t_back]
-    assert st and all(v["InputStale"] & bit and v["ServiceState"] == ServiceState.DEGRADED for v in st)
+    assert st and all(
+        v["InputStale"] & bit and v["ServiceState"] == ServiceState.DEGRADED for v in st
+    )
     st = [r.values for r in rows if r.name == "BS_Status" and r.t_us > t_back + 2 * OUT_CYCLE_US]
     assert st[0]["InputStale"] & bit == 0
 
@@ -267,23 +333,36 @@ def test_stale_input_invalidates_dependents_within_two_cycles_and_recovers(frame
 def test_missing_input_frames_are_counted(frames, cfg):
     rng = random.Random(3)
     t_end = frames[-1].t_us
-    drop = {i for i, f in enumerate(frames) if 100_000 < f.t_us < t_end - 100_000 and rng.random() < 0.02}
+    drop = {
+        i
+        for i, f in enumerate(frames)
+        if 100_000 < f.t_us < t_end - 100_000 and rng.random() < 0.02
+    }
     kept = [f for i, f in enumerate(frames) if i not in drop]
     core = ServiceCore(cfg, ann=ConstantFriction(MU))
     out = []
     for f in kept:
         core.process(f, out)
-    assert len(drop) > 40 and core.agg.missed == len(drop)  # each missing frame, also several in a row
+    assert len(drop) > 40 and core.agg.missed == len(
+        drop
+    )  # each missing frame, also several in a row
     diag = [r for r in decode(cfg, out) if r.name == "BS_Diag"]
-    late = sum(1 for i in drop if frames[i].t_us > diag[-1].t_us - 60_000)  # not yet seen as missing
+    late = sum(
+        1 for i in drop if frames[i].t_us > diag[-1].t_us - 60_000
+    )  # not yet seen as missing
     assert len(drop) - late <= diag[-1].values["MissedFrames"] <= len(drop)
     assert diag[0].values["MissedFrames"] == 0
 
 
-# --- implausible sensors: that wheel invalid, the others untouched ------------------------------------------
+# --- implausible sensors: that wheel invalid, the others untouched
+# ------------------------------------------
 def _wheel_cols(rows, key):
-    return np.array([col(rows, "BS_BrakeForce" if key.startswith("Fx") else "BS_Mu", f"{key}_{w}")[1]
-                     for w in WHEELS]).T
+    return np.array(
+        [
+            col(rows, "BS_BrakeForce" if key.startswith("Fx") else "BS_Mu", f"{key}_{w}")[1]
+            for w in WHEELS
+        ]
+    ).T
 
 
 T_STUCK = int(3.35e6)  # braking: the vehicle slows down, the FL sensor keeps its last value
@@ -308,9 +387,15 @@ def test_stuck_wheel_speed_invalidates_that_wheel_only(frames, cfg):
     rows = decode(cfg, run_frames(stuck_fl(frames), cfg, estimator=held_friction(cfg)))
     ref = decode(cfg, run_frames(frames, cfg, estimator=held_friction(cfg)))
     t, _ = col(rows, "BS_BrakeForce", "Fx_FL")
-    fx, fxv, muv = _wheel_cols(rows, "Fx"), _wheel_cols(rows, "FxValid"), _wheel_cols(rows, "MuValid")
+    fx, fxv, muv = (
+        _wheel_cols(rows, "Fx"),
+        _wheel_cols(rows, "FxValid"),
+        _wheel_cols(rows, "MuValid"),
+    )
     fx0, fxv0 = _wheel_cols(ref, "Fx"), _wheel_cols(ref, "FxValid")
-    late = (t > t_stuck + 500_000) & (t < 4.3e6)  # detected within 0.5 s (1.5 m/s of deceleration + 0.2 s)
+    late = (t > t_stuck + 500_000) & (
+        t < 4.3e6
+    )  # detected within 0.5 s (1.5 m/s of deceleration + 0.2 s)
     assert late.sum() > 30
     assert not fxv[late, 0].any() and not muv[late, 0].any() and np.isnan(fx[late, 0]).all()
     # the other wheels: valid throughout; once the fault is found, exactly their unbalanced values
@@ -319,13 +404,19 @@ def test_stuck_wheel_speed_invalidates_that_wheel_only(frames, cfg):
     assert np.array_equal(fx[late, 1:], fx_nb[late, 1:])
     early = t < t_stuck
     assert np.array_equal(fx[early], fx0[early], equal_nan=True)
-    st = [r.values["ServiceState"] for r in rows if r.name == "BS_Status" and t_stuck + 500_000 < r.t_us < 4.3e6]
+    st = [
+        r.values["ServiceState"]
+        for r in rows
+        if r.name == "BS_Status" and t_stuck + 500_000 < r.t_us < 4.3e6
+    ]
     assert st and all(s == ServiceState.DEGRADED for s in st)
 
 
-def test_a_stuck_wheel_under_the_friction_observer_leaves_the_other_wheels_friction_as_without_it(frames, cfg, clean):
-    """The shipped estimator (observer on): the stuck wheel's own friction and force go invalid, and what it
-    fed the force balance before it was found does not stay in the others' friction."""
+def test_a_stuck_wheel_under_the_friction_observer_leaves_the_other_wheels_friction_as_without_it(
+    frames, cfg, clean
+):
+    """The shipped estimator (observer on): the stuck wheel's own friction and force go invalid, and
+    what it fed the force balance before it was found does not stay in the others' friction."""
     t_stuck = T_STUCK
     rows = decode(cfg, run_frames(stuck_fl(frames), cfg, ann=ConstantFriction(MU)))
     ref = decode(cfg, clean)
@@ -334,8 +425,8 @@ def test_a_stuck_wheel_under_the_friction_observer_leaves_the_other_wheels_frict
     late = (t > t_stuck + 500_000) & (t < 4.3e6)
     assert late.sum() > 30 and not muv[late, 0].any()
     assert muv[late][:, 1:].all()
-    # the others: as on the clean run, to within the mu target (0.22 off before a new fault made them distrust
-    # what the balance had taught them)
+    # the others: as on the clean run, to within the mu target (0.22 off before a new fault made
+    # them distrust what the balance had taught them)
     assert np.nanmax(np.abs(mu[late][:, 1:] - mu0[late][:, 1:])) < 0.08
 
 
@@ -353,7 +444,9 @@ def test_wheel_speed_far_from_the_others_invalidates_it_and_recovers(frames, cfg
     fxv = _wheel_cols(rows, "FxValid")
     assert fxv[(t > t_a + 250_000) & (t < t_b), 1].sum() == 0  # invalid 0.2 s after it went wrong
     assert fxv[(t > t_a) & (t < t_b)][:, [0, 2, 3]].all()
-    assert fxv[(t > t_b + 600_000) & (t < 3.2e6), 1].all()  # plausible again 0.5 s after it is right
+    assert fxv[
+        (t > t_b + 600_000) & (t < 3.2e6), 1
+    ].all()  # plausible again 0.5 s after it is right
     # while braking: a wheel faster than the car and the other wheels (cannot be braked)
     t_c = int(3.4e6)
 
@@ -363,7 +456,9 @@ def test_wheel_speed_far_from_the_others_invalidates_it_and_recovers(frames, cfg
             return v
         return None
 
-    rows = decode(cfg, run_frames(recode(frames, 0x0D0, far_braking), cfg, estimator=held_friction(cfg)))
+    rows = decode(
+        cfg, run_frames(recode(frames, 0x0D0, far_braking), cfg, estimator=held_friction(cfg))
+    )
     ref = decode(cfg, run_frames(frames, cfg, estimator=held_friction(cfg)))
     t, _ = col(rows, "BS_BrakeForce", "Fx_RL")
     fx, fxv, fx0 = _wheel_cols(rows, "Fx"), _wheel_cols(rows, "FxValid"), _wheel_cols(ref, "Fx")
@@ -376,7 +471,10 @@ def test_wheel_speed_far_from_the_others_invalidates_it_and_recovers(frames, cfg
 
 
 def test_deflection_out_of_range_invalidates_that_wheel_and_holds_the_mass(frames, cfg, clean):
-    t_a, t_b = int(0.2e6), int(0.4e6)  # at standstill: RL reads 350 mm (in the DBC range, beyond the travel)
+    t_a, t_b = (
+        int(0.2e6),
+        int(0.4e6),
+    )  # at standstill: RL reads 350 mm (in the DBC range, beyond the travel)
 
     def bad(t, v):
         if t_a <= t < t_b:
@@ -400,17 +498,30 @@ def test_deflection_out_of_range_invalidates_that_wheel_and_holds_the_mass(frame
     assert abs(mass[-1] - mass0[-1]) < 0.01 * mass0[-1]
 
 
-LOCKING = {"duration_s": 6.0, "stop_after_halt_s": 0.3, "initial_speed_kph": 60.0, "mass_kg": 1800.0, "abs": False,
-           "driver": [{"t_s": 0.0, "action": "speed", "target_kph": 60.0},
-                      {"t_s": 0.3, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15}],
-           "road": {"mu": 0.3}, "sensors": {"noise": True, "seed": 5}}
+LOCKING = {
+    "duration_s": 6.0,
+    "stop_after_halt_s": 0.3,
+    "initial_speed_kph": 60.0,
+    "mass_kg": 1800.0,
+    "abs": False,
+    "driver": [
+        {"t_s": 0.0, "action": "speed", "target_kph": 60.0},
+        {"t_s": 0.3, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15},
+    ],
+    "road": {"mu": 0.3},
+    "sensors": {"noise": True, "seed": 5},
+}
 
 
 def test_plausibility_leaves_healthy_driving_alone(run, frames, cfg, clean):
-    """No false alarm: ABS braking, the clean run, and a locked-wheel (no ABS) braking on a low-mu road."""
+    """No false alarm: ABS braking, the clean run, and a locked-wheel (no ABS) braking on a low-mu
+    road."""
     rows = decode(cfg, clean)
-    assert all(r.values["ServiceState"] != ServiceState.DEGRADED or r.values["InputStale"]
-               for r in rows if r.name == "BS_Status" and r.t_us > 200_000)
+    assert all(
+        r.values["ServiceState"] != ServiceState.DEGRADED or r.values["InputStale"]
+        for r in rows
+        if r.name == "BS_Status" and r.t_us > 200_000
+    )
     veh = load_vehicle("c_class")
     r = simulated(LOCKING)
     s = r.sensors
@@ -418,13 +529,25 @@ def test_plausibility_leaves_healthy_driving_alone(run, frames, cfg, clean):
     est = Estimator(veh, ann=ConstantFriction(0.3))
     flags = 0
     for k in range(len(r.t_s)):
-        e = est.step(SensorSample(s["vx_mps"][k], s["ax_mps2"][k], s["ay_mps2"][k], s["yaw_rate_radps"][k],
-                                  s["swa_rad"][k], s["omega_radps"][k], False, s["p_master_Pa"][k], s["defl_m"][k]))
+        e = est.step(
+            SensorSample(
+                s["vx_mps"][k],
+                s["ax_mps2"][k],
+                s["ay_mps2"][k],
+                s["yaw_rate_radps"][k],
+                s["swa_rad"][k],
+                s["omega_radps"][k],
+                False,
+                s["p_master_Pa"][k],
+                s["defl_m"][k],
+            )
+        )
         flags |= int(np.bitwise_or.reduce(e.wheel_flags))
     assert not flags & (WheelFlag.WHEEL_SPEED_IMPLAUSIBLE | WheelFlag.DEFLECTION_IMPLAUSIBLE)
 
 
-# --- bus safety: only brakesense's IDs, on its cycle; another node on them -> detected, reported, silent ----
+# --- bus safety: only brakesense's IDs, on its cycle; another node on them -> detected, reported,
+# silent ----
 def test_transmits_only_its_configured_ids_on_its_cycle(clean, cfg):
     ids = {f.can_id for f in clean}
     assert ids == set(cfg.output.ids.values())
@@ -451,7 +574,9 @@ def test_foreign_frames_on_our_ids_are_detected_and_stop_transmission(frames, cf
     rows = decode(c, [f for f in out if f.can_id == 0x3AE])
     conflict = {r.t_us: r.values["IdConflict"] for r in rows}
     resume_us = int(resume_ms * 1000)
-    shown = last_foreign + 1_000_000 + (resume_us if stop else 0)  # IdConflict until 1 s after it is over
+    shown = (
+        last_foreign + 1_000_000 + (resume_us if stop else 0)
+    )  # IdConflict until 1 s after it is over
     if stop:  # fail silent from the first foreign frame until resume_ms after the last
         assert not ((sent_t >= t_a) & (sent_t < last_foreign + resume_us)).any()
         assert (sent_t >= last_foreign + resume_us).sum() > 100  # and back afterwards
@@ -465,19 +590,28 @@ def test_foreign_frames_on_our_ids_are_detected_and_stop_transmission(frames, cf
     assert not core.foreign.active and core.foreign.episodes == 1  # reported once, as one episode
 
 
-# --- 100 % bus load: the tick schedule on the data timeline holds, what was dropped is counted ----------------
+# --- 100 % bus load: the tick schedule on the data timeline holds, what was dropped is counted
+# ----------------
 BIT_US = 2  # 500 kbit/s
 FRAME_BITS = 111  # 11-bit ID, 8 data bytes, without stuffing
 
 
 def flood(base: list[Frame], seconds: float, drop_rate: float, seed: int = 1):
-    """``base`` sensor traffic repeated to ``seconds``, every free slot of a 500 kbit/s bus filled with other
-    nodes' frames (and some junk on our IDs); ``drop_rate`` of the sensor frames removed (lost on the way)."""
+    """``base`` sensor traffic repeated to ``seconds``, every free slot of a 500 kbit/s bus filled
+    with other nodes' frames (and some junk on our IDs); ``drop_rate`` of the sensor frames removed
+    (lost on the way)."""
     rng = random.Random(seed)
-    span = (base[-1].t_us // 20_000) * 20_000  # a multiple of every cycle: the repeats join without a gap
+    span = (
+        base[-1].t_us // 20_000
+    ) * 20_000  # a multiple of every cycle: the repeats join without a gap
     base = [f for f in base if f.t_us < span]
     reps = int(math.ceil(seconds * 1e6 / span))
-    sensors = [f._replace(t_us=f.t_us + k * span) for k in range(reps) for f in base if f.t_us + k * span <= seconds * 1e6]
+    sensors = [
+        f._replace(t_us=f.t_us + k * span)
+        for k in range(reps)
+        for f in base
+        if f.t_us + k * span <= seconds * 1e6
+    ]
     slot = FRAME_BITS * BIT_US
     busy = {f.t_us // slot for f in sensors}
     others = []
@@ -488,12 +622,23 @@ def flood(base: list[Frame], seconds: float, drop_rate: float, seed: int = 1):
         t = s * slot + rng.randrange(slot)
         r = rng.random()
         if r < 0.002:
-            others.append(Frame(t, 0x0D0, bytes(rng.randrange(256) for _ in range(rng.randrange(8)))))  # junk
+            others.append(
+                Frame(t, 0x0D0, bytes(rng.randrange(256) for _ in range(rng.randrange(8))))
+            )  # junk
         else:
-            others.append(Frame(t, rng.choice((0x010, 0x123, 0x2F0, 0x400, 0x555, 0x7FF)),
-                                bytes(rng.randrange(256) for _ in range(8))))
+            others.append(
+                Frame(
+                    t,
+                    rng.choice((0x010, 0x123, 0x2F0, 0x400, 0x555, 0x7FF)),
+                    bytes(rng.randrange(256) for _ in range(8)),
+                )
+            )
     t_end = int(seconds * 1e6)
-    dropped = {i for i, f in enumerate(sensors) if 100_000 < f.t_us < t_end - 100_000 and rng.random() < drop_rate}
+    dropped = {
+        i
+        for i, f in enumerate(sensors)
+        if 100_000 < f.t_us < t_end - 100_000 and rng.random() < drop_rate
+    }
     kept = [f for i, f in enumerate(sensors) if i not in dropped]
     allf = sorted(kept + others, key=lambda f: f.t_us)
     return allf, len(dropped), sensors
@@ -531,7 +676,8 @@ def test_full_bus_load_keeps_the_tick_schedule_60s(frames, cfg):
     _check_load(frames, cfg, 60.0)
 
 
-# --- configuration errors: one line naming the key and the fix, exit 2, no traceback -------------------------
+# --- configuration errors: one line naming the key and the fix, exit 2, no traceback
+# -------------------------
 def _variant(tmp: Path, name: str, edit) -> str:
     text = (ROOT / "brakesense" / "data" / "configs" / "c_class_can.toml").read_text()
     p = tmp / f"{name}.toml"
@@ -545,22 +691,57 @@ def _variant(tmp: Path, name: str, edit) -> str:
 
 
 CONFIG_CASES = {  # name -> (edit, what the message must name)
-    "unknown_signal": (lambda t: t.replace('signal = "WhlSpd_FL"', 'signal = "WhlSpd_XX"'),
-                       ["[inputs.wheel_speed_FL]", "WhlSpd_XX", "did you mean"]),
-    "unknown_message": (lambda t: t.replace('message = "ESC_WheelSpeeds", signal = "WhlSpd_FR"',
-                                            'message = "ESC_Wheels", signal = "WhlSpd_FR"'),
-                        ["[inputs.wheel_speed_FR]", "ESC_Wheels", "did you mean"]),
-    "unknown_input": (lambda t: t.replace("[inputs]\n", '[inputs]\nwheel_speed_XX = { message = "ESC_WheelSpeeds", '
-                                          'signal = "WhlSpd_FL" }\n'), ["wheel_speed_XX", "inputs are"]),
-    "unknown_key": (lambda t: t.replace("[service]\n", "[service]\ntick_msec = 1\n"), ["tick_msec", "valid keys"]),
-    "bad_value": (lambda t: t.replace("cycle_ms = 10 ", 'cycle_ms = "ten" '), ["cycle_ms", "whole number"]),
-    "out_of_range": (lambda t: t.replace("tick_ms = 1 ", "tick_ms = 0 "), ["tick_ms", "between 1 and 10"]),
-    "bad_unit": (lambda t: t.replace('signal = "WhlSpd_FL", unit = "km/h"', 'signal = "WhlSpd_FL", unit = "furlong"'),
-                 ["wheel_speed_FL", "furlong", "use one of"]),
-    "id_clash": (lambda t: t.replace("BS_Mass = 0x3A0", "BS_Mass = 0xD0"), ["BS_Mass", "choose a free CAN ID"]),
-    "missing_dbc": (lambda t: t.replace('dbc = "brakesense"', 'dbc = "nope.dbc"'), ["[can] dbc", "nope.dbc"]),
-    "missing_model": (lambda t: t.replace('# friction_model = "../models/friction_ann_c_class.onnx"',
-                                          'friction_model = "nope.onnx"'), ["friction_model", "brakesense train"]),
+    "unknown_signal": (
+        lambda t: t.replace('signal = "WhlSpd_FL"', 'signal = "WhlSpd_XX"'),
+        ["[inputs.wheel_speed_FL]", "WhlSpd_XX", "did you mean"],
+    ),
+    "unknown_message": (
+        lambda t: t.replace(
+            'message = "ESC_WheelSpeeds", signal = "WhlSpd_FR"',
+            'message = "ESC_Wheels", signal = "WhlSpd_FR"',
+        ),
+        ["[inputs.wheel_speed_FR]", "ESC_Wheels", "did you mean"],
+    ),
+    "unknown_input": (
+        lambda t: t.replace(
+            "[inputs]\n",
+            '[inputs]\nwheel_speed_XX = { message = "ESC_WheelSpeeds", signal = "WhlSpd_FL" }\n',
+        ),
+        ["wheel_speed_XX", "inputs are"],
+    ),
+    "unknown_key": (
+        lambda t: t.replace("[service]\n", "[service]\ntick_msec = 1\n"),
+        ["tick_msec", "valid keys"],
+    ),
+    "bad_value": (
+        lambda t: t.replace("cycle_ms = 10 ", 'cycle_ms = "ten" '),
+        ["cycle_ms", "whole number"],
+    ),
+    "out_of_range": (
+        lambda t: t.replace("tick_ms = 1 ", "tick_ms = 0 "),
+        ["tick_ms", "between 1 and 10"],
+    ),
+    "bad_unit": (
+        lambda t: t.replace(
+            'signal = "WhlSpd_FL", unit = "km/h"', 'signal = "WhlSpd_FL", unit = "furlong"'
+        ),
+        ["wheel_speed_FL", "furlong", "use one of"],
+    ),
+    "id_clash": (
+        lambda t: t.replace("BS_Mass = 0x3A0", "BS_Mass = 0xD0"),
+        ["BS_Mass", "choose a free CAN ID"],
+    ),
+    "missing_dbc": (
+        lambda t: t.replace('dbc = "brakesense"', 'dbc = "nope.dbc"'),
+        ["[can] dbc", "nope.dbc"],
+    ),
+    "missing_model": (
+        lambda t: t.replace(
+            '# friction_model = "../models/friction_ann_c_class.onnx"',
+            'friction_model = "nope.onnx"',
+        ),
+        ["friction_model", "brakesense train"],
+    ),
     "bad_toml": (lambda t: t.replace("[can]", "[can"), ["not valid TOML", "fix the syntax"]),
     "not_utf8": (b"\xff\xfe vehicle = 1", ["UTF-8"]),
 }
@@ -573,10 +754,30 @@ def test_bad_configurations_are_one_line_errors_exit_2(tmp_path):
     cases["missing_file"] = str(tmp_path / "does-not-exist.toml")
     expect = {name: words for name, (_, words) in CONFIG_CASES.items()}
     expect["missing_file"] = ["does-not-exist.toml", "not found"]
-    procs = {name: subprocess.Popen([sys.executable, "-m", "brakesense.cli", "serve", "--config", path,
-                                     "--interface", "virtual", "--channel", "cfgtest", "--duration", "0.1"],
-                                    env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for name, path in cases.items()}
+    procs = {
+        name: subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "brakesense.cli",
+                "serve",
+                "--config",
+                path,
+                "--interface",
+                "virtual",
+                "--channel",
+                "cfgtest",
+                "--duration",
+                "0.1",
+            ],
+            env=env,
+            cwd=tmp_path,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for name, path in cases.items()
+    }
     for name, p in procs.items():
         out, err = p.communicate(timeout=300)
         lines = [ln for ln in err.splitlines() if ln.strip()]

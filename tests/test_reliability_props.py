@@ -1,6 +1,7 @@
-"""Property-based (hypothesis): random frames and random frame sequences never crash the codec, the service
-core or the estimator, and every estimate stays sane: finite or flagged invalid, mass within its physical
-bounds, mu in [0, 1.5] or invalid, validity flags consistent with the values and the mode."""
+"""Property-based (hypothesis): random frames and random frame sequences never crash the codec, the
+service core or the estimator, and every estimate stays sane: finite or flagged invalid, mass within
+its physical bounds, mu in [0, 1.5] or invalid, validity flags consistent with the values and the
+mode."""
 
 import math
 import tempfile
@@ -29,14 +30,20 @@ OUTPUT_IDS = sorted(CFG.output.ids.values())
 CODECS = {m.frame_id: MessageCodec(m) for m in DB.messages}
 MU_MAX = 1.5
 _ANN = {}
-# derandomized: the same examples on every run and machine (a failure is reproducible, never a lucky draw);
-# the sizes keep the default tier fast, `--hypothesis-profile` does not raise them: edit here to explore more
-SETTINGS = settings(max_examples=40, deadline=None, derandomize=True,
-                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+# derandomized: the same examples on every run and machine (a failure is reproducible, never a lucky
+# draw); the sizes keep the default tier fast, `--hypothesis-profile` does not raise them: edit here
+# to explore more
+SETTINGS = settings(
+    max_examples=40,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
 
 def ann(kind: str):
-    """ConstantFriction, or a real onnxruntime network with random weights (any output in (0, 1))."""
+    """ConstantFriction, or a real onnxruntime network with random weights (any output in (0,
+    1))."""
     if kind not in _ANN:
         if kind == "const":
             _ANN[kind] = ConstantFriction(0.8)
@@ -48,7 +55,8 @@ def ann(kind: str):
     return _ANN[kind]
 
 
-# --- codec ---------------------------------------------------------------------------------------------
+# --- codec
+# ---------------------------------------------------------------------------------------------
 def _dbcs():
     dbs = [DB]
     if REAL_DBC.is_file():
@@ -79,8 +87,19 @@ def test_codec_never_raises_and_returns_finite_values_or_a_code(i, data):
 
 
 @SETTINGS
-@given(st.lists(st.tuples(st.integers(0, 0x1FFFFFFF), st.binary(max_size=64), st.booleans(), st.booleans(),
-                          st.booleans(), st.booleans()), max_size=40))
+@given(
+    st.lists(
+        st.tuples(
+            st.integers(0, 0x1FFFFFFF),
+            st.binary(max_size=64),
+            st.booleans(),
+            st.booleans(),
+            st.booleans(),
+            st.booleans(),
+        ),
+        max_size=40,
+    )
+)
 def test_frame_decoder_never_raises_and_counts_every_frame(frames):
     fd = FrameDecoder(DB)
     n_ok = 0
@@ -91,9 +110,11 @@ def test_frame_decoder_never_raises_and_counts_every_frame(frames):
     assert fd.decoded + fd.ignored + sum(fd.errors.values()) == len(frames)
 
 
-# --- frame sequences through the service core ---------------------------------------------------------------
+# --- frame sequences through the service core
+# ---------------------------------------------------------------
 def _valid_payload(draw, cid: int) -> bytes:
-    """A frame the DBC accepts, with random values anywhere in the signals' ranges (wild but decodable)."""
+    """A frame the DBC accepts, with random values anywhere in the signals' ranges (wild but
+    decodable)."""
     mc = CODECS[cid]
     vals = {}
     for s in mc.layouts:
@@ -110,10 +131,17 @@ def frame_sequences(draw):
     items = []
     for _ in range(n):
         step = draw(st.sampled_from(["small"] * 12 + ["same", "back", "far_back", "gap", "jump"]))
-        t += {"small": draw(st.integers(0, 4_000)), "same": 0, "back": -draw(st.integers(1, 50_000)),
-              "far_back": -draw(st.integers(100_001, 3_000_000)), "gap": draw(st.integers(4_000, 200_000)),
-              "jump": draw(st.integers(5_000_001, 9_000_000))}[step]
-        kind = draw(st.sampled_from(["valid"] * 6 + ["random", "error", "remote", "fd", "ours", "advance"]))
+        t += {
+            "small": draw(st.integers(0, 4_000)),
+            "same": 0,
+            "back": -draw(st.integers(1, 50_000)),
+            "far_back": -draw(st.integers(100_001, 3_000_000)),
+            "gap": draw(st.integers(4_000, 200_000)),
+            "jump": draw(st.integers(5_000_001, 9_000_000)),
+        }[step]
+        kind = draw(
+            st.sampled_from(["valid"] * 6 + ["random", "error", "remote", "fd", "ours", "advance"])
+        )
         if kind == "advance":
             items.append(Advance(t))
             continue
@@ -123,8 +151,17 @@ def frame_sequences(draw):
             continue
         cid = draw(st.sampled_from(INPUT_IDS + OUTPUT_IDS + [0, 0x7FF, 0x1ABCDEF]))
         data = draw(st.binary(max_size=64))
-        items.append(Frame(t, cid, data, is_extended=cid > 0x7FF or draw(st.booleans()) and kind == "random",
-                           is_remote=kind == "remote", is_error=kind == "error", is_fd=kind == "fd"))
+        items.append(
+            Frame(
+                t,
+                cid,
+                data,
+                is_extended=cid > 0x7FF or draw(st.booleans()) and kind == "random",
+                is_remote=kind == "remote",
+                is_error=kind == "error",
+                is_fd=kind == "fd",
+            )
+        )
     return items
 
 
@@ -136,7 +173,9 @@ def check_estimate(e, est) -> None:
             assert math.isfinite(e.mu[i]) and 0.0 <= e.mu[i] <= MU_MAX, e.mu
         if e.fx_valid[i]:
             assert math.isfinite(e.fx_N[i]), e.fx_N
-        if e.wheel_flags[i] & (WheelFlag.WHEEL_SPEED_IMPLAUSIBLE | WheelFlag.DEFLECTION_IMPLAUSIBLE):
+        if e.wheel_flags[i] & (
+            WheelFlag.WHEEL_SPEED_IMPLAUSIBLE | WheelFlag.DEFLECTION_IMPLAUSIBLE
+        ):
             assert not e.fx_valid[i] and not e.mu_valid[i]
         assert not (math.isfinite(e.mu_age_s[i]) and e.mu_age_s[i] < 0)
     if e.state == Mode.INVALID_INPUT:
@@ -173,19 +212,27 @@ def test_random_frame_sequences_never_crash_the_core_and_estimates_stay_sane(mod
         out = []
         for item in items:
             core.process(item, out)  # never raises
-            if core.est._tick:  # stepped since the last (re)start: the estimate describes real ticks
+            if (
+                core.est._tick
+            ):  # stepped since the last (re)start: the estimate describes real ticks
                 check_estimate(core.est.estimate, core.est)
             check_outputs(out, dec)
             out.clear()
         st_ = core.stats
         assert st_.frames == sum(isinstance(i, Frame) for i in items)
-        assert core.agg.decoder.decoded + core.agg.decoder.ignored + sum(core.agg.errors.values()) \
-            + st_.foreign_frames == st_.frames
+        assert (
+            core.agg.decoder.decoded
+            + core.agg.decoder.ignored
+            + sum(core.agg.errors.values())
+            + st_.foreign_frames
+            == st_.frames
+        )
 
     prop()
 
 
-# --- the estimator on its own: any sample, finite or not ---------------------------------------------------
+# --- the estimator on its own: any sample, finite or not
+# ---------------------------------------------------
 _ANY = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-1e3, 1e3), st.just(0.0))
 _SPEED = st.one_of(st.floats(-5.0, 200.0), _ANY)
 _DEFL = st.one_of(st.floats(-0.1, 0.5), _ANY)
@@ -199,11 +246,23 @@ def samples(draw):
     for _ in range(n):
         wild = draw(st.booleans())
         om = [draw(_SPEED) if wild else base / 0.334 * draw(st.floats(0.0, 1.2)) for _ in range(4)]
-        out.append(SensorSample(
-            draw(_SPEED) if wild else base, draw(st.one_of(st.floats(-15, 15), _ANY)), draw(st.floats(-15, 15)),
-            draw(st.floats(-2, 2)), draw(st.one_of(st.floats(-1, 1), _ANY)), om, draw(st.booleans()),
-            draw(st.one_of(st.floats(0, 3e7), _ANY)), [draw(_DEFL) for _ in range(4)], draw(st.booleans())))
-        for _ in range(draw(st.integers(0, 30))):  # the same sample held for a while (frames are 10 ms)
+        out.append(
+            SensorSample(
+                draw(_SPEED) if wild else base,
+                draw(st.one_of(st.floats(-15, 15), _ANY)),
+                draw(st.floats(-15, 15)),
+                draw(st.floats(-2, 2)),
+                draw(st.one_of(st.floats(-1, 1), _ANY)),
+                om,
+                draw(st.booleans()),
+                draw(st.one_of(st.floats(0, 3e7), _ANY)),
+                [draw(_DEFL) for _ in range(4)],
+                draw(st.booleans()),
+            )
+        )
+        for _ in range(
+            draw(st.integers(0, 30))
+        ):  # the same sample held for a while (frames are 10 ms)
             out.append(out[-1])
     return out
 
@@ -256,17 +315,37 @@ def test_sanity_checks_catch_a_broken_estimate():
         check_estimate(bad, est)
 
 
-@pytest.mark.parametrize("field, value", [("vx_mps", -6e307), ("ax_mps2", 2.1e305), ("ax_mps2", -1e308),
-                                          ("omega", 1e308), ("omega", -1e308), ("ay_mps2", 1e306),
-                                          ("vx_mps", 1e308)])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("vx_mps", -6e307),
+        ("ax_mps2", 2.1e305),
+        ("ax_mps2", -1e308),
+        ("omega", 1e308),
+        ("omega", -1e308),
+        ("ay_mps2", 1e306),
+        ("vx_mps", 1e308),
+    ],
+)
 def test_estimator_survives_finite_but_absurd_values(field, value):
-    """Found by the property test above: overflowing intermediate values (filters, pitch, slip) never raise;
-    the input checks flag the burst (the ay burst is too short for the ay/yaw cross-check, and the estimate
-    only has to survive it) and the estimates are valid again once their clean time has passed."""
-    est = Estimator(load_vehicle("c_class"), EstimatorConfig(), ann=ConstantFriction(0.8), tire_map=_tire_map())
-    # a constant speed: a constant deceleration would contradict it (the speed-vs-accelerometer check)
-    normal = dict(vx_mps=20.0, ax_mps2=-0.2, ay_mps2=0.0, yaw_rate_radps=0.0, swa_rad=0.0,
-                  omega_radps=np.full(4, 19.0 / 0.334), brake_on=True)
+    """Found by the property test above: overflowing intermediate values (filters, pitch, slip)
+    never raise; the input checks flag the burst (the ay burst is too short for the ay/yaw
+    cross-check, and the estimate only has to survive it) and the estimates are valid again once
+    their clean time has passed."""
+    est = Estimator(
+        load_vehicle("c_class"), EstimatorConfig(), ann=ConstantFriction(0.8), tire_map=_tire_map()
+    )
+    # a constant speed: a constant deceleration would contradict it (the speed-vs-accelerometer
+    # check)
+    normal = dict(
+        vx_mps=20.0,
+        ax_mps2=-0.2,
+        ay_mps2=0.0,
+        yaw_rate_radps=0.0,
+        swa_rad=0.0,
+        omega_radps=np.full(4, 19.0 / 0.334),
+        brake_on=True,
+    )
     clean = int(round(est.config.signal_checks.clean_s / est.dt))
     flagged = 0
     for k in range(30 + clean + 20):

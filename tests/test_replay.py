@@ -1,4 +1,5 @@
-"""brakesense replay: same pipeline as the service, every input format, damaged files, many files, playback."""
+"""brakesense replay: same pipeline as the service, every input format, damaged files, many files,
+playback."""
 
 import json
 import shutil
@@ -11,6 +12,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from simcache import simulated
 
 from brakesense.replay.cli import expand_inputs, replay_many
 from brakesense.replay.job import ReplayOptions, replay_file
@@ -21,13 +23,19 @@ from brakesense.service.config import load_config
 from brakesense.service.recorder import McapRecorder, iter_messages
 from brakesense.sim.io import write_mcap
 from brakesense.sim.traffic import sensor_frames, write_candump
-from simcache import simulated
 
-RUN = {"duration_s": 6.0, "stop_after_halt_s": 1.5,  # the mass is read at rest after the stop
-       "initial_speed_kph": 60.0, "mass_kg": 1850.0,
-       "driver": [{"t_s": 0.0, "action": "speed", "target_kph": 60.0},
-                  {"t_s": 0.5, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15}],
-       "road": {"mu": 0.7}, "sensors": {"noise": True, "seed": 4}}
+RUN = {
+    "duration_s": 6.0,
+    "stop_after_halt_s": 1.5,  # the mass is read at rest after the stop
+    "initial_speed_kph": 60.0,
+    "mass_kg": 1850.0,
+    "driver": [
+        {"t_s": 0.0, "action": "speed", "target_kph": 60.0},
+        {"t_s": 0.5, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15},
+    ],
+    "road": {"mu": 0.7},
+    "sensors": {"noise": True, "seed": 4},
+}
 
 
 @pytest.fixture(scope="module")
@@ -55,10 +63,16 @@ def test_candump_and_simulate_mcap_give_identical_estimates(logs, tmp_path):
     a = replay_file(str(logs / "run.log"), ReplayOptions(out_dir=str(tmp_path / "a")))
     b = replay_file(str(logs / "run.mcap"), ReplayOptions(out_dir=str(tmp_path / "b")))
     assert a.frames_in == b.frames_in > 1000 and not a.damaged and not b.damaged
-    assert csv_rows(tmp_path / "a" / "run.estimates.csv") == csv_rows(tmp_path / "b" / "run.estimates.csv")
-    assert tx_frames(tmp_path / "a" / "run.replay.mcap") == tx_frames(tmp_path / "b" / "run.replay.mcap")
+    assert csv_rows(tmp_path / "a" / "run.estimates.csv") == csv_rows(
+        tmp_path / "b" / "run.estimates.csv"
+    )
+    assert tx_frames(tmp_path / "a" / "run.replay.mcap") == tx_frames(
+        tmp_path / "b" / "run.replay.mcap"
+    )
     # the replay MCAP has every channel the service records
-    topics = {t for t, _, _ in iter_records(tmp_path / "a" / "run.replay.mcap", ReadReport(Path("x")))}
+    topics = {
+        t for t, _, _ in iter_records(tmp_path / "a" / "run.replay.mcap", ReadReport(Path("x")))
+    }
     assert {"/can/rx", "/can/tx", "/brakesense/inputs", "/brakesense/estimate"} <= topics
 
 
@@ -71,8 +85,12 @@ def test_replaying_a_service_recording_gives_exactly_what_the_service_sent(run, 
     svc_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     tx_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     rec = McapRecorder(tmp_path / "rec", cfg.record).start()
-    svc = LiveService(cfg.with_(interface="virtual", channel=channel), bus=svc_bus, recorder=rec,
-                      wall_clock_stamps=False)
+    svc = LiveService(
+        cfg.with_(interface="virtual", channel=channel),
+        bus=svc_bus,
+        recorder=rec,
+        wall_clock_stamps=False,
+    )
     th = threading.Thread(target=svc.run, daemon=True)
     th.start()
     frames = sensor_frames(run, cfg)
@@ -80,7 +98,9 @@ def test_replaying_a_service_recording_gives_exactly_what_the_service_sent(run, 
         for f in frames:
             tx_bus.send(frame_to_message(f))
         t0 = time.monotonic()
-        while svc.received < len(frames) and time.monotonic() - t0 < 300:  # a bound for a loaded machine
+        while (
+            svc.received < len(frames) and time.monotonic() - t0 < 300
+        ):  # a bound for a loaded machine
             time.sleep(0.01)
         time.sleep(0.05)
     finally:
@@ -93,7 +113,8 @@ def test_replaying_a_service_recording_gives_exactly_what_the_service_sent(run, 
     replay_file(str(recording), ReplayOptions(out_dir=str(tmp_path / "replay")))
     replayed = tx_frames(tmp_path / "replay" / f"{recording.stem}.replay.mcap")
     original = tx_frames(recording)
-    # status and diagnostics frames carry live-only loop/bus health; the estimate frames must match bit for bit
+    # status and diagnostics frames carry live-only loop/bus health; the estimate frames must match
+    # bit for bit
     est = lambda rows: [r for r in rows if r[1] not in (0x3AE, 0x3AF)]  # noqa: E731
     assert len(est(original)) > 100
     assert est(replayed) == est(original)
@@ -102,12 +123,16 @@ def test_replaying_a_service_recording_gives_exactly_what_the_service_sent(run, 
 def test_ground_truth_in_the_file_gives_the_accuracy_table_and_report(logs, tmp_path):
     truth = read_truth(logs / "run.mcap")
     assert truth is not None and truth.truth["fx_N"].shape[1] == 4
-    s = replay_file(str(logs / "run.mcap"), ReplayOptions(out_dir=str(tmp_path / "o"), report_dir=str(tmp_path / "r")))
+    s = replay_file(
+        str(logs / "run.mcap"),
+        ReplayOptions(out_dir=str(tmp_path / "o"), report_dir=str(tmp_path / "r")),
+    )
     acc = s.accuracy
     assert abs(acc["mass_error_pct"]) < 1.0
     assert set(acc["wheels"]) == {"FL", "FR", "RL", "RR"}
-    # Plumbing check (truth aligned with the decoded frames): a misaligned or mis-scaled truth gives ~0 or
-    # negative. Accuracy itself is what `brakesense evaluate` measures on the paper's scenarios.
+    # Plumbing check (truth aligned with the decoded frames): a misaligned or mis-scaled truth gives
+    # ~0 or negative. Accuracy itself is what `brakesense evaluate` measures on the paper's
+    # scenarios.
     assert all(m["fx_corr"] > 0.6 and m["mu_mae"] < 0.1 for m in acc["wheels"].values())
     assert (tmp_path / "r" / "overview.png").stat().st_size > 20_000
     md = (tmp_path / "r" / "summary.md").read_text()
@@ -126,7 +151,9 @@ def test_truncated_mcap_replays_up_to_the_damage_and_recovers(logs, tmp_path):
     assert counts["damaged"] and counts["messages"] > 0
     from mcap.reader import make_reader
 
-    with fixed.open("rb") as fh:  # the seeking reader needs the summary the killed writer never wrote
+    with fixed.open(
+        "rb"
+    ) as fh:  # the seeking reader needs the summary the killed writer never wrote
         summary = make_reader(fh).get_summary()
     assert sum(summary.statistics.channel_message_counts.values()) == counts["messages"]
     again = replay_file(str(fixed), ReplayOptions(out_dir=str(tmp_path / "o2")))
@@ -136,8 +163,16 @@ def test_truncated_mcap_replays_up_to_the_damage_and_recovers(logs, tmp_path):
 def test_recover_command_rejects_what_is_not_mcap(tmp_path):
     bogus = tmp_path / "x.mcap"
     bogus.write_bytes(b"hello world")
-    proc = subprocess.run([sys.executable, "-m", "brakesense.cli", "recover", str(bogus)], capture_output=True, text=True)
-    assert proc.returncode == 2 and "not an MCAP file" in proc.stderr and "Traceback" not in proc.stderr
+    proc = subprocess.run(
+        [sys.executable, "-m", "brakesense.cli", "recover", str(bogus)],
+        capture_output=True,
+        text=True,
+    )
+    assert (
+        proc.returncode == 2
+        and "not an MCAP file" in proc.stderr
+        and "Traceback" not in proc.stderr
+    )
 
 
 def test_a_folder_of_logs_runs_in_a_process_pool_with_the_same_results(logs, tmp_path):
@@ -151,31 +186,52 @@ def test_a_folder_of_logs_runs_in_a_process_pool_with_the_same_results(logs, tmp
     single = replay_file(str(files[0]), ReplayOptions(out_dir=str(tmp_path / "s"), mcap=False))
     assert [r.frames_out for r in pooled] == [single.frames_out] * 3
     for i in range(3):
-        assert csv_rows(tmp_path / "p" / f"drive{i}_log" / f"drive{i}.estimates.csv") == \
-            csv_rows(tmp_path / "s" / "drive0.estimates.csv")
+        assert csv_rows(tmp_path / "p" / f"drive{i}_log" / f"drive{i}.estimates.csv") == csv_rows(
+            tmp_path / "s" / "drive0.estimates.csv"
+        )
 
 
 def test_replay_json_summary_through_the_cli(logs, tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "brakesense.cli", "replay", str(logs / "run.log"), "--json",
-                           "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "brakesense.cli",
+            "replay",
+            str(logs / "run.log"),
+            "--json",
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert doc["files"][0]["frames_in"] == doc["frames_in"] > 1000
     assert doc["files"][0]["estimates"]["mass_kg"] == pytest.approx(1850.0, rel=0.01)
 
 
-@pytest.mark.parametrize("args, fragment", [
-    (["nope.log"], "no such file"), (["pyproject.toml"], "unknown log format"),
-])
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["nope.log"], "no such file"),
+        (["pyproject.toml"], "unknown log format"),
+    ],
+)
 def test_replay_input_errors_are_one_line(args, fragment, tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "brakesense.cli", "replay", *args, "--out", str(tmp_path)],
-                          capture_output=True, text=True, cwd=Path(__file__).parent.parent)
+    proc = subprocess.run(
+        [sys.executable, "-m", "brakesense.cli", "replay", *args, "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).parent.parent,
+    )
     assert proc.returncode == 2 and fragment in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_real_time_playback_keeps_order_and_timing(logs, tmp_path, player_clock):
-    """`replay --to` at --speed 4: every frame goes out in order, stamped and sent at its instant in the log
-    divided by 4 (a fake clock: exact, whatever the machine's load)."""
+    """`replay --to` at --speed 4: every frame goes out in order, stamped and sent at its instant in
+    the log divided by 4 (a fake clock: exact, whatever the machine's load)."""
     short = tmp_path / "short.log"
     lines = [l for l in (logs / "run.log").read_text().splitlines()][:400]
     short.write_text("\n".join(lines) + "\n")
@@ -194,14 +250,18 @@ def test_real_time_playback_keeps_order_and_timing(logs, tmp_path, player_clock)
     np.testing.assert_allclose(sent_at, (np.array(stamps) - stamps[0]) / 4, atol=1e-6)
 
 
-# --- replay tells the truth (issue #18) ------------------------------------------------------------------
+# --- replay tells the truth (issue #18)
+# ------------------------------------------------------------------
 REAL = Path(__file__).resolve().parent / "data" / "real"
 RAV4_LOG = REAL / "toyota_rav4_2018_highway_60s.log"
 
 
 def _replay_cli(*args):
-    return subprocess.run([sys.executable, "-m", "brakesense.cli", "replay", *map(str, args)], capture_output=True,
-                          text=True)
+    return subprocess.run(
+        [sys.executable, "-m", "brakesense.cli", "replay", *map(str, args)],
+        capture_output=True,
+        text=True,
+    )
 
 
 def _printable(text: str) -> bool:
@@ -219,11 +279,14 @@ def test_the_real_rav4_log_on_the_default_configuration_exits_1_in_one_line(tmp_
     assert not list((tmp_path / "o").iterdir())  # no output file that looks like a result
 
 
-@pytest.mark.parametrize("name, content", [
-    ("empty.log", b""),
-    ("random.log", np.random.default_rng(1).bytes(100_000)),
-    ("random.mcap", np.random.default_rng(2).bytes(100_000)),
-])
+@pytest.mark.parametrize(
+    "name, content",
+    [
+        ("empty.log", b""),
+        ("random.log", np.random.default_rng(1).bytes(100_000)),
+        ("random.mcap", np.random.default_rng(2).bytes(100_000)),
+    ],
+)
 def test_a_file_with_nothing_to_estimate_from_exits_1_in_printable_text(tmp_path, name, content):
     p = tmp_path / name
     p.write_bytes(content)
@@ -240,25 +303,40 @@ def test_a_folder_with_one_bad_file_exits_1_and_still_replays_the_good_one(logs,
     (folder / "bad.log").write_bytes(b"")
     proc = _replay_cli(folder, "--out", tmp_path / "o", "--no-mcap")
     assert proc.returncode == 1
-    assert "bad.log: no CAN frames" in proc.stderr and "1 of 2 files gave nothing to estimate from" in proc.stderr
+    assert (
+        "bad.log: no CAN frames" in proc.stderr
+        and "1 of 2 files gave nothing to estimate from" in proc.stderr
+    )
     assert (tmp_path / "o" / "good_log" / "good.estimates.csv").is_file()
 
 
 def test_inputs_that_never_arrive_and_frames_dropped_as_bad_are_named(logs, tmp_path):
     no_vx = tmp_path / "no_vx.log"
-    no_vx.write_text("".join(line for line in (logs / "run.log").read_text().splitlines(True)
-                             if " 0D2#" not in line))
+    no_vx.write_text(
+        "".join(
+            line for line in (logs / "run.log").read_text().splitlines(True) if " 0D2#" not in line
+        )
+    )
     s = replay_file(str(no_vx), ReplayOptions(out_dir=str(tmp_path / "a")))
-    assert not s.error and any("inputs never received: vx (ESC_VehicleSpeed)" in w for w in s.warnings), s.warnings
-    # a range that no wheel speed fits: nearly every wheel-speed frame is dropped, and the replay says so
+    assert not s.error and any(
+        "inputs never received: vx (ESC_VehicleSpeed)" in w for w in s.warnings
+    ), s.warnings
+    # a range that no wheel speed fits: nearly every wheel-speed frame is dropped, and the replay
+    # says so
     shipped = Path(load_config().source)
     text = shipped.read_text().replace(
         'wheel_speed_FL = { message = "ESC_WheelSpeeds", signal = "WhlSpd_FL", unit = "km/h" }',
-        'wheel_speed_FL = { message = "ESC_WheelSpeeds", signal = "WhlSpd_FL", unit = "km/h", range = [0, 1] }')
+        'wheel_speed_FL = { message = "ESC_WheelSpeeds", signal = "WhlSpd_FL", unit = "km/h", '
+        "range = [0, 1] }",
+    )
     cfg_path = tmp_path / "narrow.toml"
     cfg_path.write_text(text)
-    s = replay_file(str(logs / "run.log"), ReplayOptions(config=str(cfg_path), out_dir=str(tmp_path / "b")))
-    assert any("input frames dropped as bad (range" in w and "check_range" in w for w in s.warnings), s.warnings
+    s = replay_file(
+        str(logs / "run.log"), ReplayOptions(config=str(cfg_path), out_dir=str(tmp_path / "b"))
+    )
+    assert any(
+        "input frames dropped as bad (range" in w and "check_range" in w for w in s.warnings
+    ), s.warnings
 
 
 def test_truth_covering_part_of_a_run_is_said_and_only_that_part_is_scored(logs, tmp_path):
@@ -277,15 +355,19 @@ def test_truth_covering_part_of_a_run_is_said_and_only_that_part_is_scored(logs,
             if schema.id not in schemas:
                 schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
             if channel.id not in channels:
-                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
-                                                          schemas[schema.id], channel.metadata)
+                channels[channel.id] = w.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata
+                )
             w.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time)
         w.finish()
     full = replay_file(str(src), ReplayOptions(out_dir=str(tmp_path / "f")))
     short = replay_file(str(cut), ReplayOptions(out_dir=str(tmp_path / "s")))
     assert not any("ground truth covers" in w for w in full.warnings)
     assert short.accuracy["truth_coverage"] < 0.9 and full.accuracy["truth_coverage"] >= 0.99
-    assert any("the ground truth covers" in w and "scored on the covered part only" in w for w in short.warnings)
+    assert any(
+        "the ground truth covers" in w and "scored on the covered part only" in w
+        for w in short.warnings
+    )
     assert short.accuracy["truth_s"] == pytest.approx(3.0, abs=0.2)
 
 
@@ -300,11 +382,18 @@ def test_a_report_without_truth_has_no_truth_labels_and_no_none_cells(logs, tmp_
 
     def keep_titles(fig, *a, **kw):
         titles.extend(ax.get_title() for ax in fig.axes)
-        titles.extend(t.get_text() for ax in fig.axes for t in (ax.get_legend().get_texts() if ax.get_legend() else ()))
+        titles.extend(
+            t.get_text()
+            for ax in fig.axes
+            for t in (ax.get_legend().get_texts() if ax.get_legend() else ())
+        )
         return real_savefig(fig, *a, **kw)
 
     monkeypatch.setattr(plt.Figure, "savefig", keep_titles)
-    s = replay_file(str(logs / "run.log"), ReplayOptions(out_dir=str(tmp_path / "o"), report_dir=str(tmp_path / "r")))
+    s = replay_file(
+        str(logs / "run.log"),
+        ReplayOptions(out_dir=str(tmp_path / "o"), report_dir=str(tmp_path / "r")),
+    )
     md = (tmp_path / "r" / "summary.md").read_text()
     assert "None" not in md and not s.error
     assert titles and not any("truth" in t for t in titles), titles

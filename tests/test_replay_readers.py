@@ -6,7 +6,15 @@ from pathlib import Path
 import can
 import pytest
 
-from brakesense.replay.readers import ReadReport, read_frames as read_service_frames, read_messages as read_frames
+from brakesense.replay.readers import (
+    ReadReport,
+)
+from brakesense.replay.readers import (
+    read_frames as read_service_frames,
+)
+from brakesense.replay.readers import (
+    read_messages as read_frames,
+)
 from brakesense.vehicle import ConfigError
 
 DATA = Path(__file__).parent / "data"
@@ -17,8 +25,15 @@ def _messages(n=200):
     out = []
     for i in range(n):
         ext = i % 7 == 0
-        out.append(can.Message(timestamp=100.0 + i * 0.001, arbitration_id=(0x1ABCDE0 + i) if ext else 0x100 + i % 50,
-                               is_extended_id=ext, data=bytes((i + j) % 256 for j in range(i % 9)), channel=0))
+        out.append(
+            can.Message(
+                timestamp=100.0 + i * 0.001,
+                arbitration_id=(0x1ABCDE0 + i) if ext else 0x100 + i % 50,
+                is_extended_id=ext,
+                data=bytes((i + j) % 256 for j in range(i % 9)),
+                channel=0,
+            )
+        )
     return out
 
 
@@ -28,7 +43,11 @@ def test_hand_written_candump_with_odd_lines():
     assert report.skipped == 0 and not report.damaged and report.comments == 2
     assert len(frames) == 10
     ext = frames[1]
-    assert ext.is_extended_id and ext.arbitration_id == 0x1ABCDEF0 and ext.data == bytes.fromhex("DEADBEEF")
+    assert (
+        ext.is_extended_id
+        and ext.arbitration_id == 0x1ABCDEF0
+        and ext.data == bytes.fromhex("DEADBEEF")
+    )
     assert frames[2].dlc == 0
     assert frames[3].is_remote_frame and frames[4].is_remote_frame and frames[4].dlc == 4
     fd = frames[5]
@@ -53,11 +72,16 @@ def test_candump_cut_in_half_keeps_everything_before_and_warns(tmp_path, caplog)
 
 def test_garbage_lines_in_the_middle_are_skipped_not_fatal(tmp_path):
     path = tmp_path / "mixed.log"
-    path.write_text("(1.000000) can0 123#11\nthis is not a frame\n(1.001000) can0 123#112\n(1.002000) can0 124#22\n")
+    path.write_text(
+        "(1.000000) can0 123#11\nthis is not a frame\n(1.001000) can0 123#112\n(1.002000) can0 "
+        "124#22\n"
+    )
     report = ReadReport(path)
     frames = list(read_frames(path, report))
     assert [f.arbitration_id for f in frames] == [0x123, 0x124]
-    assert report.skipped == 2  # prose and an odd number of hex digits (python-can alone would mis-read it)
+    assert (
+        report.skipped == 2
+    )  # prose and an odd number of hex digits (python-can alone would mis-read it)
 
 
 @pytest.mark.parametrize("suffix", [".asc", ".blf", ".trc", ".csv", ".log"])
@@ -70,9 +94,15 @@ def test_every_python_can_format_round_trips(tmp_path, suffix):
     frames = list(read_frames(path))
     assert len(frames) == len(msgs)
     for a, b in zip(msgs, frames):
-        assert (a.arbitration_id, a.is_extended_id, bytes(a.data)) == (b.arbitration_id, b.is_extended_id, bytes(b.data))
+        assert (a.arbitration_id, a.is_extended_id, bytes(a.data)) == (
+            b.arbitration_id,
+            b.is_extended_id,
+            bytes(b.data),
+        )
         # ASC and BLF store times relative to the file's start: the timeline is what must survive.
-        assert b.timestamp - frames[0].timestamp == pytest.approx(a.timestamp - msgs[0].timestamp, abs=1e-5)
+        assert b.timestamp - frames[0].timestamp == pytest.approx(
+            a.timestamp - msgs[0].timestamp, abs=1e-5
+        )
 
 
 def test_truncated_blf_reads_up_to_the_damage(tmp_path):
@@ -86,7 +116,9 @@ def test_truncated_blf_reads_up_to_the_damage(tmp_path):
     report = ReadReport(cut)
     frames = list(read_frames(cut, report))
     assert 0 < len(frames) < 5000
-    assert [f.arbitration_id for f in frames] == [m.arbitration_id for m in _messages(5000)[: len(frames)]]
+    assert [f.arbitration_id for f in frames] == [
+        m.arbitration_id for m in _messages(5000)[: len(frames)]
+    ]
 
 
 def test_unknown_suffix_and_missing_file_are_config_errors(tmp_path):
@@ -104,8 +136,8 @@ def test_real_rav4_log_reads_completely():
 
 
 def test_the_mcap_frame_pattern_follows_the_recorder_template(monkeypatch):
-    """The fast MCAP frame reader's pattern is built from recorder.FRAME_TEXT; a template whose keys are in
-    another order (the reader unpacks by position) is refused instead of read wrong."""
+    """The fast MCAP frame reader's pattern is built from recorder.FRAME_TEXT; a template whose keys
+    are in another order (the reader unpacks by position) is refused instead of read wrong."""
     from brakesense.replay import mcap_frames
     from brakesense.service.frames import Frame
     from brakesense.service.recorder import frame_text
@@ -113,15 +145,18 @@ def test_the_mcap_frame_pattern_follows_the_recorder_template(monkeypatch):
     f = Frame(123456, 0x1ABCDE0, bytes(range(8)), True, False, False, False)
     m = mcap_frames._FRAME_DOC.fullmatch(frame_text(f).encode())
     assert m is not None and m.groups()[:2] == (b"123456", str(0x1ABCDE0).encode())
-    monkeypatch.setattr(mcap_frames, "FRAME_KEYS", ("id", "t_us", "ext", "rtr", "err", "fd", "dlc", "data"))
+    monkeypatch.setattr(
+        mcap_frames, "FRAME_KEYS", ("id", "t_us", "ext", "rtr", "err", "fd", "dlc", "data")
+    )
     with pytest.raises(RuntimeError, match="disagree"):
         mcap_frames._frame_pattern()
 
 
 @pytest.mark.parametrize("fast_path", [True, False])
 def test_a_gz_log_that_is_not_gzip_or_is_cut_off_is_damage_not_a_crash(tmp_path, fast_path):
-    """A .log.gz that is random bytes reads no frames and says why; one cut off mid-stream keeps every line
-    before the cut (both the service's frame reader and the python-can message reader)."""
+    """A .log.gz that is random bytes reads no frames and says why; one cut off mid-stream keeps
+    every line before the cut (both the service's frame reader and the python-can message
+    reader)."""
     import gzip
 
     from brakesense.replay.readers import read_frames as read_service_frames
@@ -135,15 +170,31 @@ def test_a_gz_log_that_is_not_gzip_or_is_cut_off_is_damage_not_a_crash(tmp_path,
     n_cut = sum(1 for _ in reader(tmp_path / "cut.log.gz", cut))
     noise = ReadReport(tmp_path / "noise.log.gz")
     n_noise = sum(1 for _ in reader(tmp_path / "noise.log.gz", noise))
-    assert cut.damaged and 1000 < n_cut < text.count("\n") and "compressed stream is damaged" in cut.problems[-1]
+    assert (
+        cut.damaged
+        and 1000 < n_cut < text.count("\n")
+        and "compressed stream is damaged" in cut.problems[-1]
+    )
     assert noise.damaged and n_noise == 0 and "BadGzipFile" in noise.problems[-1]
 
 
-@pytest.mark.parametrize("suffix, exact", [(".blf", True), (".db", True), (".mcap", True), (".log", False),
-                                           (".log.gz", False), (".asc", False), (".trc", False), (".csv", False)])
+@pytest.mark.parametrize(
+    "suffix, exact",
+    [
+        (".blf", True),
+        (".db", True),
+        (".mcap", True),
+        (".log", False),
+        (".log.gz", False),
+        (".asc", False),
+        (".trc", False),
+        (".csv", False),
+    ],
+)
 def test_a_replay_knows_about_how_many_frames_are_coming(tmp_path, suffix, exact):
-    """The progress total of a single-file replay (and so its ETA): exact where the format records a count,
-    within 10 % from the file size for text logs; None for what is not a log of that format."""
+    """The progress total of a single-file replay (and so its ETA): exact where the format records a
+    count, within 10 % from the file size for text logs; None for what is not a log of that
+    format."""
     from brakesense.replay.readers import expected_items
     from brakesense.service.frames import frame_from_message
     from brakesense.service.recorder import write_frames
@@ -157,9 +208,15 @@ def test_a_replay_knows_about_how_many_frames_are_coming(tmp_path, suffix, exact
             for m in msgs:
                 writer(m)
     n = sum(1 for _ in read_service_frames(path))
-    # python-can's SqliteWriter returns from stop() before its thread wrote everything (see replay/export.py)
+    # python-can's SqliteWriter returns from stop() before its thread wrote everything (see
+    # replay/export.py)
     assert n == len(msgs) or (suffix == ".db" and n > 100)
     got = expected_items(path)
     assert got == n if exact else abs(got - n) <= 0.1 * n, (got, n)
     (tmp_path / f"noise{suffix}").write_bytes(b"\x00\xff" * 100)
-    assert expected_items(tmp_path / f"noise{suffix}") in (None, 0, 1, 2)  # nothing to count: no claim
+    assert expected_items(tmp_path / f"noise{suffix}") in (
+        None,
+        0,
+        1,
+        2,
+    )  # nothing to count: no claim

@@ -1,8 +1,9 @@
-"""The service end to end: simulated traffic in, estimate frames out; live on a virtual bus == offline replay."""
+"""The service end to end: simulated traffic in, estimate frames out; live on a virtual bus ==
+offline replay."""
 
 import json
-import re
 import os
+import re
 import shutil
 import signal
 import socket
@@ -16,6 +17,8 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from simcache import simulated
+from test_config import shipped_dict
 
 from brakesense.estimation import ConstantFriction, run_offline
 from brakesense.estimation.pipeline import Mode
@@ -24,19 +27,32 @@ from brakesense.service.core import MAX_GAP_S, ServiceCore, build_estimator, run
 from brakesense.service.frames import Advance, Frame
 from brakesense.service.live import LiveService
 from brakesense.service.outputs import OutputDecoder, RecorderState, ServiceState
-from brakesense.service.recorder import EST_KEYS, McapRecorder, iter_messages, read_frames, read_inputs
+from brakesense.service.recorder import (
+    EST_KEYS,
+    McapRecorder,
+    iter_messages,
+    read_frames,
+    read_inputs,
+)
 from brakesense.sim.traffic import sensor_frames
 from brakesense.vehicle import WHEELS, ConfigError
-from test_config import shipped_dict
-from simcache import simulated
 
 ROOT = Path(__file__).resolve().parent.parent
 MU = 0.8
 # standstill (mass), accelerate, brake to a stop on mu 0.8
-BRAKE_RUN = {"duration_s": 6.0, "stop_after_halt_s": 0.3, "initial_speed_kph": 0.0, "mass_kg": 1850.0,
-             "driver": [{"t_s": 0.0, "action": "coast"}, {"t_s": 0.6, "action": "speed", "target_kph": 60.0},
-                        {"t_s": 3.2, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15}],
-             "road": {"mu": MU}, "sensors": {"noise": True, "seed": 21}}
+BRAKE_RUN = {
+    "duration_s": 6.0,
+    "stop_after_halt_s": 0.3,
+    "initial_speed_kph": 0.0,
+    "mass_kg": 1850.0,
+    "driver": [
+        {"t_s": 0.0, "action": "coast"},
+        {"t_s": 0.6, "action": "speed", "target_kph": 60.0},
+        {"t_s": 3.2, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.15},
+    ],
+    "road": {"mu": MU},
+    "sensors": {"noise": True, "seed": 21},
+}
 
 
 @pytest.fixture(scope="module")
@@ -83,19 +99,28 @@ def is_estimate(f: Frame) -> bool:
     return f.can_id not in (0x3AF, 0x3AE)  # BS_Status, BS_Diag: service health
 
 
-# --- offline: ticks, cycles, E2E ---------------------------------------------------------------------------
+# --- offline: ticks, cycles, E2E
+# ---------------------------------------------------------------------------
 def test_output_cycle_ids_counters(offline, frames, cfg):
     rows = decode_all(cfg, offline)
     first_slot = -(-frames[0].t_us // 1000)
-    last_tick = -(-frames[-1].t_us // 1000) - 1  # the last frame's own slot never runs (no later frame)
+    last_tick = (
+        -(-frames[-1].t_us // 1000) - 1
+    )  # the last frame's own slot never runs (no later frame)
     n_est = sum(1 for n in range(first_slot, last_tick + 1) if n % 10 == 0)
     n_status = sum(1 for n in range(first_slot, last_tick + 1) if n % 100 == 0)
     by_id = {}
     for f in offline:
         by_id.setdefault(f.can_id, []).append(f)
-    assert {k: len(v) for k, v in by_id.items()} == {0x3A0: n_est, 0x3A1: n_est, 0x3A2: n_est, 0x3A3: n_est,
-                                                       0x3AF: n_status, 0x3AE: n_status}
-    for cid, fl in by_id.items():
+    assert {k: len(v) for k, v in by_id.items()} == {
+        0x3A0: n_est,
+        0x3A1: n_est,
+        0x3A2: n_est,
+        0x3A3: n_est,
+        0x3AF: n_status,
+        0x3AE: n_status,
+    }
+    for _cid, fl in by_id.items():
         ts = [f.t_us for f in fl]
         assert all(t % (10_000 if is_estimate(fl[0]) else 100_000) == 0 for t in ts)
         assert np.all(np.diff(ts) == (10_000 if is_estimate(fl[0]) else 100_000))
@@ -105,7 +130,8 @@ def test_output_cycle_ids_counters(offline, frames, cfg):
 
 
 def test_end_to_end_estimates_match_truth(offline, run, cfg):
-    """What a bus consumer decodes, against the simulator's truth (and against the 1 kHz estimator)."""
+    """What a bus consumer decodes, against the simulator's truth (and against the 1 kHz
+    estimator)."""
     from brakesense.estimation import run_offline
     from brakesense.service.core import build_estimator
 
@@ -128,10 +154,19 @@ def test_end_to_end_estimates_match_truth(offline, run, cfg):
     # the same run at 1 kHz straight into the estimator, sampled at the frames' times
     est = build_estimator(cfg, ann=ConstantFriction(MU))
     s = run.sensors
-    direct = run_offline(est, {"vx_mps": s["vx_mps"], "ax_mps2": s["ax_mps2"], "ay_mps2": s["ay_mps2"],
-                               "yaw_rate_radps": s["yaw_rate_radps"], "swa_rad": s["swa_rad"],
-                               "omega_radps": s["omega_radps"], "brake_pressure_Pa": s["p_master_Pa"],
-                               "deflection_m": s["defl_m"]})
+    direct = run_offline(
+        est,
+        {
+            "vx_mps": s["vx_mps"],
+            "ax_mps2": s["ax_mps2"],
+            "ay_mps2": s["ay_mps2"],
+            "yaw_rate_radps": s["yaw_rate_radps"],
+            "swa_rad": s["swa_rad"],
+            "omega_radps": s["omega_radps"],
+            "brake_pressure_Pa": s["p_master_Pa"],
+            "deflection_m": s["defl_m"],
+        },
+    )
     report = {}
     for i, w in enumerate(WHEELS):
         _, fx = series(rows, "BS_BrakeForce", f"Fx_{w}")
@@ -147,7 +182,8 @@ def test_end_to_end_estimates_match_truth(offline, run, cfg):
     assert np.corrcoef(total[brake], run.truth["fx_N"][k].sum(axis=1)[brake])[0, 1] > 0.9, report
     print("Fx per wheel (corr bus, corr 1 kHz, NRMSE bus):", report)
     _, mu = series(rows, "BS_Mu", "Mu_FL")
-    # the stand-in network says MU, the road's friction; the friction observer keeps it near (the issue-3 target)
+    # the stand-in network says MU, the road's friction; the friction observer keeps it near (the
+    # issue-3 target)
     assert np.isfinite(mu).sum() > 50 and np.abs(mu[np.isfinite(mu)] - MU).max() < 0.08
 
 
@@ -200,35 +236,46 @@ def test_bad_frames_are_dropped_and_counted(frames, cfg, offline):
         junk.append(f)
         if i % 50 == 10:
             t = f.t_us
-            junk += [Frame(t, 0x0D0, f.data[:6]),  # short
-                     Frame(t, 0x0D0, struct.pack("<4H", 65535, 65535, 65535, 65535)),  # SNA
-                     Frame(t, 0x0E4, struct.pack("<3h", -32768, 0, 0) + b"\0\0"),  # SNA accel
-                     Frame(t, 0x0D0, b"", is_remote=True),
-                     Frame(t, 0, b"", is_error=True),
-                     Frame(t, 0x555, b"\x01\x02"),  # someone else's frame
-                     Frame(t, 0x0D0, bytes(8), is_extended=True)]  # another 29-bit frame
+            junk += [
+                Frame(t, 0x0D0, f.data[:6]),  # short
+                Frame(t, 0x0D0, struct.pack("<4H", 65535, 65535, 65535, 65535)),  # SNA
+                Frame(t, 0x0E4, struct.pack("<3h", -32768, 0, 0) + b"\0\0"),  # SNA accel
+                Frame(t, 0x0D0, b"", is_remote=True),
+                Frame(t, 0, b"", is_error=True),
+                Frame(t, 0x555, b"\x01\x02"),  # someone else's frame
+                Frame(t, 0x0D0, bytes(8), is_extended=True),
+            ]  # another 29-bit frame
     out = run_frames(junk, cfg, ann=ConstantFriction(MU))
     assert [f for f in out if is_estimate(f)] == [f for f in offline if is_estimate(f)]
     rows = decode_all(cfg, out)
     last = [r for r in rows if r.name == "BS_Status"][-1].values
     n = sum(1 for i in range(len(frames)) if i % 50 == 10)
-    assert 0 < last["FramesDropped"] <= 4 * n  # short, 2 x SNA, remote; the 29-bit frame is just ignored
+    assert (
+        0 < last["FramesDropped"] <= 4 * n
+    )  # short, 2 x SNA, remote; the 29-bit frame is just ignored
     assert 0 < last["ErrorFrames"] <= n
 
 
 def test_stale_inputs_invalidate_and_recover(frames, cfg):
     cut0, cut1 = 2.0e6, 2.2e6  # no wheel speeds for 200 ms
-    out = run_frames([f for f in frames if not (f.can_id == 0x0D0 and cut0 < f.t_us < cut1)], cfg,
-                     ann=ConstantFriction(MU))
+    out = run_frames(
+        [f for f in frames if not (f.can_id == 0x0D0 and cut0 < f.t_us < cut1)],
+        cfg,
+        ann=ConstantFriction(MU),
+    )
     rows = decode_all(cfg, out)
     t, mode = series(rows, "BS_Mass", "Mode")
     gap = (t > cut0 + 40_000) & (t < cut1)
     assert np.all(mode[gap] == Mode.INVALID_INPUT)
     assert mode[(t > cut1 + 20_000) & (t < cut1 + 50_000)].min() > Mode.INVALID_INPUT
     st = [r for r in rows if r.name == "BS_Status" and cut0 + 40_000 < r.t_us < cut1]
-    assert st and all(r.values["InputStale"] & 1 and r.values["ServiceState"] == ServiceState.DEGRADED for r in st)
+    assert st and all(
+        r.values["InputStale"] & 1 and r.values["ServiceState"] == ServiceState.DEGRADED for r in st
+    )
     st = [r for r in rows if r.name == "BS_Status" and r.t_us > cut1 + 50_000]
-    assert st and all(r.values["InputStale"] == 0 and r.values["ServiceState"] == ServiceState.RUNNING for r in st)
+    assert st and all(
+        r.values["InputStale"] == 0 and r.values["ServiceState"] == ServiceState.RUNNING for r in st
+    )
 
 
 def test_time_jumps_and_late_frames(frames, cfg):
@@ -239,14 +286,18 @@ def test_time_jumps_and_late_frames(frames, cfg):
     core.process(frames[495], out)  # a little late: applied to the next tick
     assert core.stats.late_frames == 1 and core.stats.time_jumps == 0
     ticks = core.stats.ticks
-    shift = int((MAX_GAP_S + 10) * 1e6)  # forward jump: new grid, estimator reset, the gap not ticked through
+    shift = int(
+        (MAX_GAP_S + 10) * 1e6
+    )  # forward jump: new grid, estimator reset, the gap not ticked through
     for f in frames[:500]:
         core.process(f._replace(t_us=f.t_us + shift), out)
     assert core.stats.time_jumps == 1 and core.stats.ticks < 2 * ticks + 10
     back = int(0.5e6)  # the clock steps back by 0.5 s: new grid, state kept
     mass = core.est.estimate.mass_kg
     core.process(frames[499]._replace(t_us=frames[499].t_us + shift - back), out)
-    assert core.stats.time_jumps == 2 and core.next_tick == -(-(frames[499].t_us + shift - back) // 1000)
+    assert core.stats.time_jumps == 2 and core.next_tick == -(
+        -(frames[499].t_us + shift - back) // 1000
+    )
     assert core.est.estimate.mass_kg == mass
 
 
@@ -259,8 +310,13 @@ def test_degraded_configuration_still_estimates(run, frames):
     cfg = config_from_dict(d, "degraded.toml", ROOT / "brakesense" / "data" / "configs")
     rows = decode_all(cfg, run_frames(frames, cfg, ann=ConstantFriction(MU)))
     mass = [r.values for r in rows if r.name == "BS_Mass"]
-    assert all(m["Mass"] == 1700.0 and m["MassValid"] == 0 and m["MassNominal"] == 1 and m["BrakeSwitchOnly"] == 1
-               for m in mass)
+    assert all(
+        m["Mass"] == 1700.0
+        and m["MassValid"] == 0
+        and m["MassNominal"] == 1
+        and m["BrakeSwitchOnly"] == 1
+        for m in mass
+    )
     t, fx = series(rows, "BS_BrakeForce", "Fx_FL")
     k = np.round(t * 1e-3).astype(int)
     brake = (run.sensors["p_master_Pa"][k] > 5e5) & (run.truth["vx_mps"][k] > 2)
@@ -268,7 +324,9 @@ def test_degraded_configuration_still_estimates(run, frames):
 
 
 def test_output_configuration(frames, cfg):
-    fast = cfg.with_(output=replace(cfg.output, cycle_ms=1, ids={**cfg.output.ids, "BS_Mass": 0x600}))
+    fast = cfg.with_(
+        output=replace(cfg.output, cycle_ms=1, ids={**cfg.output.ids, "BS_Mass": 0x600})
+    )
     out = run_frames(frames[:200], fast, ann=ConstantFriction(MU))
     mass = [f.t_us for f in out if f.can_id == 0x600]
     assert np.all(np.diff(mass) == 1000) and 0x3A0 not in {f.can_id for f in out}
@@ -278,7 +336,8 @@ def test_output_configuration(frames, cfg):
         ServiceCore(cfg.with_(tick_ms=3), ann=ConstantFriction(MU))
 
 
-# --- live on a virtual bus == offline replay --------------------------------------------------------------
+# --- live on a virtual bus == offline replay
+# --------------------------------------------------------------
 def _wait_connected(channel: str, n: int, timeout: float = 20.0) -> None:
     from can.interfaces import virtual
 
@@ -298,8 +357,14 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
     mon_bus.set_filters([{"can_id": 0x3A0, "can_mask": 0x7F0}])
     rec = McapRecorder(tmp_path / "rec", cfg.record).start()
     sent = []
-    svc = LiveService(cfg_v, bus=svc_bus, ann=ConstantFriction(MU), recorder=rec, wall_clock_stamps=False,
-                      on_output=sent.append)
+    svc = LiveService(
+        cfg_v,
+        bus=svc_bus,
+        ann=ConstantFriction(MU),
+        recorder=rec,
+        wall_clock_stamps=False,
+        on_output=sent.append,
+    )
     th = threading.Thread(target=svc.run, daemon=True)
     th.start()
     try:
@@ -310,7 +375,9 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
             if i % 500 == 0:
                 time.sleep(0.02)
         t0 = time.monotonic()
-        while svc.received < len(frames) and time.monotonic() - t0 < 300:  # a bound for a loaded machine
+        while (
+            svc.received < len(frames) and time.monotonic() - t0 < 300
+        ):  # a bound for a loaded machine
             time.sleep(0.01)
         time.sleep(0.05)
     finally:
@@ -325,7 +392,8 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
         b.shutdown()
     last = sent.pop()  # the STOPPING status frame at shutdown
     assert OutputDecoder(cfg).decode(last).values["ServiceState"] == ServiceState.STOPPING
-    # 1) live output == offline output: estimate frames bit for bit, status frames but for the live health
+    # 1) live output == offline output: estimate frames bit for bit, status frames but for the live
+    # health
     assert [f for f in sent if is_estimate(f)] == [f for f in offline if is_estimate(f)]
     live_st = [r for r in decode_all(cfg, sent) if r.name == "BS_Status"]
     off_st = [r for r in decode_all(cfg, offline) if r.name == "BS_Status"]
@@ -336,7 +404,9 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
         vb = {k: v for k, v in b.values.items() if k not in ("RecorderState", "CRC")}
         assert va == vb
     # 2) what a consumer on the bus receives is what the service sent
-    assert [(m.arbitration_id, bytes(m.data)) for m in seen] == [(f.can_id, f.data) for f in sent + [last]]
+    assert [(m.arbitration_id, bytes(m.data)) for m in seen] == [
+        (f.can_id, f.data) for f in sent + [last]
+    ]
     # 3) the recording replays to the same output
     files = rec.files
     assert len(files) == 1
@@ -350,43 +420,64 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
         summary = reader.get_summary()
         topics = {c.topic for c in summary.channels.values()}
         assert {"/can/rx", "/can/tx", "/brakesense/inputs", "/brakesense/estimate"} <= topics
-        enc = {summary.channels[cid].topic: summary.channels[cid].message_encoding for cid in summary.channels}
-        assert {enc[t] for t in ("/can/rx", "/can/tx", "/brakesense/inputs", "/brakesense/estimate")} == {"protobuf"}
+        enc = {
+            summary.channels[cid].topic: summary.channels[cid].message_encoding
+            for cid in summary.channels
+        }
+        assert {
+            enc[t] for t in ("/can/rx", "/can/tx", "/brakesense/inputs", "/brakesense/estimate")
+        } == {"protobuf"}
         assert {s.encoding for s in summary.schemas.values()} == {"jsonschema", "protobuf"}
-        counts = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
+        counts = {
+            summary.channels[cid].topic: n
+            for cid, n in summary.statistics.channel_message_counts.items()
+        }
     assert counts["/can/rx"] == len(frames)
     assert counts["/can/tx"] == len(sent) + 1
     n_ticks = svc.core.stats.ticks
     assert counts["/brakesense/estimate"] == counts["/brakesense/inputs"] == n_ticks
     est = [d for _, _, d in iter_messages(files[0], {"/brakesense/estimate"})]
-    assert np.isnan(est[0]["v0_mps"]) and isinstance(est[-1]["mass_kg"], float)  # protobuf keeps NaN as NaN
+    assert np.isnan(est[0]["v0_mps"]) and isinstance(
+        est[-1]["mass_kg"], float
+    )  # protobuf keeps NaN as NaN
     assert {"state_name", "mu", "fx_N"} <= set(est[0])
-    # 5) the recorded inputs, held values with their ages, give the recorded estimates offline, bit for bit
+    # 5) the recorded inputs, held values with their ages, give the recorded estimates offline, bit
+    # for bit
     inputs = read_inputs(files[0])
-    assert len(inputs.t_s) == n_ticks and inputs.samples["omega_age_s"].max() > 0.005  # 10 ms frames held
+    assert (
+        len(inputs.t_s) == n_ticks and inputs.samples["omega_age_s"].max() > 0.005
+    )  # 10 ms frames held
     assert len(inputs.breaks) == 0
     off = run_offline(build_estimator(cfg_v, ann=ConstantFriction(MU)), inputs.samples)
     for key in EST_KEYS:  # every recorded field, NaN and inf as they were (protobuf doubles)
-        np.testing.assert_array_equal(np.asarray(off[key], dtype=float),
-                                      np.array([d[key] for d in est], dtype=float), err_msg=key)
+        np.testing.assert_array_equal(
+            np.asarray(off[key], dtype=float),
+            np.array([d[key] for d in est], dtype=float),
+            err_msg=key,
+        )
 
 
-# --- recorder -------------------------------------------------------------------------------------------
+# --- recorder
+# -------------------------------------------------------------------------------------------
 def test_recorder_survives_kill_rotates_and_prunes(tmp_path, frames, cfg):
     rc = replace(cfg.record, flush_ms=50.0)
     rec = McapRecorder(tmp_path / "a", rc).start()
     for f in frames[:1000]:
         rec.put(("rx", f))
     deadline = time.monotonic() + 300  # a bound for a loaded machine
-    while rec.flushed < 1000 and time.monotonic() < deadline:  # the first 1000 are in flushed chunks
+    while (
+        rec.flushed < 1000 and time.monotonic() < deadline
+    ):  # the first 1000 are in flushed chunks
         time.sleep(0.01)
     for f in frames[1000:1010]:
         rec.put(("rx", f))
     snapshot = tmp_path / "killed.mcap"
-    shutil.copy(rec.files[0], snapshot)  # what a SIGKILL would leave: no summary, maybe a partial chunk
+    shutil.copy(
+        rec.files[0], snapshot
+    )  # what a SIGKILL would leave: no summary, maybe a partial chunk
     rec.stop()
     recovered = list(read_frames(snapshot))
-    assert len(recovered) >= 1000 and recovered == frames[:len(recovered)]
+    assert len(recovered) >= 1000 and recovered == frames[: len(recovered)]
     assert list(read_frames(rec.files[0])) == frames[:1010]
     # rotation by size: several complete files, nothing lost
     rec = McapRecorder(tmp_path / "b", replace(cfg.record, rotate_mib=0.02, flush_ms=10.0)).start()
@@ -416,7 +507,8 @@ def test_recorder_queue_full_drops_and_reports(tmp_path, cfg):
     rec.stop()
 
 
-# --- the commands ---------------------------------------------------------------------------------------
+# --- the commands
+# ---------------------------------------------------------------------------------------
 def _feed_when_connected(channel, frames, n_buses):
     def go():
         _wait_connected(channel, n_buses)
@@ -439,8 +531,21 @@ def test_serve_command_on_a_virtual_bus(frames, onnx_model, tmp_path):
     mon = can.Bus(interface="virtual", channel=channel)
     mon.set_filters([{"can_id": 0x3A0, "can_mask": 0x7F0}])
     th = _feed_when_connected(channel, frames[:2000], 2)  # the monitor bus + the service's bus
-    rc = main(["serve", "--interface", "virtual", "--channel", channel, "--friction-model", onnx_model,
-               "--record", str(tmp_path), "--duration", "4"])  # wall time: 2000 frames take ~0.1 s when idle
+    rc = main(
+        [
+            "serve",
+            "--interface",
+            "virtual",
+            "--channel",
+            channel,
+            "--friction-model",
+            onnx_model,
+            "--record",
+            str(tmp_path),
+            "--duration",
+            "4",
+        ]
+    )  # wall time: 2000 frames take ~0.1 s when idle
     th.join(60)
     got = []
     while (m := mon.recv(0.1)) is not None:
@@ -452,13 +557,20 @@ def test_serve_command_on_a_virtual_bus(frames, onnx_model, tmp_path):
     assert len(files) == 1
     rec = list(read_frames(files[0]))
     assert [r for r in rec if isinstance(r, Frame)] == frames[:2000]
-    assert not any(isinstance(r, Advance) for r in rec)  # frames with their own data time: no clock advances
+    assert not any(
+        isinstance(r, Advance) for r in rec
+    )  # frames with their own data time: no clock advances
 
 
 def test_serve_missing_interface_is_one_line(onnx_model, capsys):
     from brakesense.cli import main
 
-    assert main(["serve", "--interface", "nosuchbus", "--channel", "x", "--friction-model", onnx_model]) == 2
+    assert (
+        main(
+            ["serve", "--interface", "nosuchbus", "--channel", "x", "--friction-model", onnx_model]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip()
     assert "cannot open CAN interface nosuchbus:x" in err and "\n" not in err
 
@@ -470,9 +582,26 @@ def test_serve_process_notifies_systemd_and_stops_on_sigterm(onnx_model, tmp_pat
     sock.settimeout(300)  # a bound for a cold start on a loaded machine
     env = dict(os.environ, NOTIFY_SOCKET=sock_path, WATCHDOG_USEC="400000", PYTHONPATH=str(ROOT))
     env.pop("WATCHDOG_PID", None)
-    proc = subprocess.Popen([sys.executable, "-m", "brakesense.cli", "serve", "--interface", "virtual",
-                             "--channel", "x", "--friction-model", onnx_model, "--record", str(tmp_path / "rec")],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "brakesense.cli",
+            "serve",
+            "--interface",
+            "virtual",
+            "--channel",
+            "x",
+            "--friction-model",
+            onnx_model,
+            "--record",
+            str(tmp_path / "rec"),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     msgs = []
     try:
         while not any("WATCHDOG=1" in m for m in msgs):
@@ -503,7 +632,9 @@ def test_notifier_abstract_socket_and_watchdog_env():
     srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     srv.bind("\0" + name)
     srv.settimeout(2)
-    n = Notifier({"NOTIFY_SOCKET": "@" + name, "WATCHDOG_USEC": "2000000", "WATCHDOG_PID": str(os.getpid())})
+    n = Notifier(
+        {"NOTIFY_SOCKET": "@" + name, "WATCHDOG_USEC": "2000000", "WATCHDOG_PID": str(os.getpid())}
+    )
     assert n.enabled and n.ping_interval_s == 1.0
     assert n.ready("up")
     assert srv.recv(100) == b"READY=1\nSTATUS=up"
@@ -514,8 +645,8 @@ def test_notifier_abstract_socket_and_watchdog_env():
 
 
 def test_a_notify_socket_nobody_reads_drops_notifications_instead_of_blocking():
-    """A full notify queue (net.unix.max_dgram_qlen, 10 by default without systemd) must not stall the live
-    loop: sends fail at once and are dropped (warned once)."""
+    """A full notify queue (net.unix.max_dgram_qlen, 10 by default without systemd) must not stall
+    the live loop: sends fail at once and are dropped (warned once)."""
     import threading
 
     from brakesense.service.systemd import Notifier
@@ -525,11 +656,15 @@ def test_a_notify_socket_nobody_reads_drops_notifications_instead_of_blocking():
     srv.bind("\0" + name)
     n = Notifier({"NOTIFY_SOCKET": "@" + name})
     results: list[bool] = []
-    t = threading.Thread(target=lambda: results.extend(n.status(f"s{i}") for i in range(2000)), daemon=True)
+    t = threading.Thread(
+        target=lambda: results.extend(n.status(f"s{i}") for i in range(2000)), daemon=True
+    )
     t.start()
     t.join(60)  # a bound: blocking sends would never return
     assert not t.is_alive() and len(results) == 2000
-    assert results[0] and not all(results)  # the first went through; once the queue was full, sends dropped
+    assert results[0] and not all(
+        results
+    )  # the first went through; once the queue was full, sends dropped
     n.close()
     srv.close()
 
@@ -542,14 +677,27 @@ def test_monitor_json_and_summary(offline, cfg, capsys):
     channel = "svc-monitor"
     th = _feed_when_connected(channel, offline[:300], 1)
     # duration is wall time; decoding the 300 frames takes ~10 ms on an idle machine
-    args = argparse.Namespace(config="c_class_can", interface="virtual", channel=channel, json=True, duration=3.0,
-                              interval=1.0)
+    args = argparse.Namespace(
+        config="c_class_can",
+        interface="virtual",
+        channel=channel,
+        json=True,
+        duration=3.0,
+        interval=1.0,
+    )
     assert monitor.run(args) == 0
     th.join(60)
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert len(lines) == 300
     assert all(d["crc_ok"] and d["counter_ok"] for d in lines)
-    assert {d["name"] for d in lines} == {"BS_Mass", "BS_Mu", "BS_BrakeForce", "BS_WheelLoad", "BS_Status", "BS_Diag"}
+    assert {d["name"] for d in lines} == {
+        "BS_Mass",
+        "BS_Mu",
+        "BS_BrakeForce",
+        "BS_WheelLoad",
+        "BS_Status",
+        "BS_Diag",
+    }
     mass = [d for d in lines if d["name"] == "BS_Mass"]
     assert mass[-1]["signals"]["V0"] is None  # SNA -> null
     state = monitor.MonitorState(cfg)
@@ -559,22 +707,39 @@ def test_monitor_json_and_summary(offline, cfg, capsys):
     assert "mass 18" in text and "Fx [N]" in text and "BS_Mu" in text and "crc 0" in text
 
 
-@pytest.mark.parametrize("ignore_int, sig", [(False, signal.SIGINT), (False, signal.SIGTERM), (True, signal.SIGTERM)])
+@pytest.mark.parametrize(
+    "ignore_int, sig", [(False, signal.SIGINT), (False, signal.SIGTERM), (True, signal.SIGTERM)]
+)
 def test_monitor_stops_cleanly_on_sigterm_and_ctrl_c(tmp_path, ignore_int, sig):
-    """SIGTERM or SIGINT: exit 0 with the final summary. SIGTERM also when the monitor runs as a background
-    job of a non-interactive shell (SIGINT ignored: Python then never raises KeyboardInterrupt)."""
+    """SIGTERM or SIGINT: exit 0 with the final summary. SIGTERM also when the monitor runs as a
+    background job of a non-interactive shell (SIGINT ignored: Python then never raises
+    KeyboardInterrupt)."""
     err = tmp_path / "monitor.err"
-    # SIGINT's disposition set explicitly before exec, whatever this process inherited (a CI job started in
-    # the background has it ignored, and sh cannot reset an inherited ignore)
+    # SIGINT's disposition set explicitly before exec, whatever this process inherited (a CI job
+    # started in the background has it ignored, and sh cannot reset an inherited ignore)
     disposition = "SIG_IGN" if ignore_int else "SIG_DFL"
-    cmd = [sys.executable, "-c", f"import os, signal, sys; signal.signal(signal.SIGINT, signal.{disposition}); "
-           "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])",
-           "-m", "brakesense.cli", "monitor", "--interface", "virtual", "--channel", "mon-sig"]
+    cmd = [
+        sys.executable,
+        "-c",
+        f"import os, signal, sys; signal.signal(signal.SIGINT, signal.{disposition}); "
+        "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])",
+        "-m",
+        "brakesense.cli",
+        "monitor",
+        "--interface",
+        "virtual",
+        "--channel",
+        "mon-sig",
+    ]
     with err.open("w") as fh:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=fh, text=True)
     try:
         deadline = time.monotonic() + 300
-        while "monitor ready" not in err.read_text() and proc.poll() is None and time.monotonic() < deadline:
+        while (
+            "monitor ready" not in err.read_text()
+            and proc.poll() is None
+            and time.monotonic() < deadline
+        ):
             time.sleep(0.05)
         proc.send_signal(sig)
         out, _ = proc.communicate(timeout=300)
@@ -586,8 +751,8 @@ def test_monitor_stops_cleanly_on_sigterm_and_ctrl_c(tmp_path, ignore_int, sig):
 
 
 def test_monitor_summary_while_another_thread_adds_frames(offline, cfg):
-    # the demo's receiving thread adds frames while the main thread renders: that once raised "deque mutated
-    # during iteration" out of the rate count and killed the demo
+    # the demo's receiving thread adds frames while the main thread renders: that once raised "deque
+    # mutated during iteration" out of the rate count and killed the demo
     import threading
 
     from brakesense.service import monitor
@@ -603,7 +768,7 @@ def test_monitor_summary_while_another_thread_adds_frames(offline, cfg):
                 for f in offline[:600]:
                     t += 0.001
                     state.add(f, t)
-        except BaseException as exc:  # noqa: BLE001 - checked below
+        except BaseException as exc:  # checked below
             errors.append(exc)
 
     th = threading.Thread(target=feed, daemon=True)
@@ -630,7 +795,8 @@ def test_demo_writes_recording_and_report(run, tmp_path):
     assert abs(m["mass_error_pct"]) < 1.0
     assert m["wheels"]["FL"]["fx_corr"] > 0.9
     assert "mode" in res.summary and m["frames_in"] == len(res.input_frames)
-    # faster than real time: said, and the rates are per second of data (BS_Mass every 10 ms: ~100 a second)
+    # faster than real time: said, and the rates are per second of data (BS_Mass every 10 ms: ~100 a
+    # second)
     assert "faster than real time): input stopped (end of the scenario), not a fault" in res.summary
     rate = int(re.search(r"BS_Mass (\d+)/s of data", res.summary)[1])
     assert 90 <= rate <= 110, res.summary
@@ -648,11 +814,14 @@ def test_demo_command_default_scenario(tmp_path):
     assert abs(m["mass_error_pct"]) < 1.0
     w = m["wheels"]
     assert all(v["mu_mae"] <= 0.08 for v in w.values()), w
-    assert w["FL"]["fx_corr"] > 0.9 and w["FR"]["fx_corr"] > 0.9, w  # measured 0.93 with 10 ms frames
+    assert w["FL"]["fx_corr"] > 0.9 and w["FR"]["fx_corr"] > 0.9, (
+        w
+    )  # measured 0.93 with 10 ms frames
     assert w["RL"]["fx_corr"] > 0.8 and w["RR"]["fx_corr"] > 0.8, w  # 0.83 (0.85 with 1 kHz data)
 
 
-# --- three processes over udp_multicast (serve, simulated traffic, monitor) ---------------------------------
+# --- three processes over udp_multicast (serve, simulated traffic, monitor)
+# ---------------------------------
 UDP_SCRIPT = r"""
 import json, os, re, signal, socket, subprocess, sys, time
 subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
@@ -661,28 +830,41 @@ exe = [sys.executable, "-m", "brakesense.cli"]
 grp = "239.74.163.2"
 model, scen, mon_path, rec = sys.argv[1:5]
 out = os.path.dirname(mon_path)
-# every output to a file: a pipe nobody reads until the end fills up and blocks its writer (a loaded machine
-# makes both processes log more)
-serve_log, mon_err = open(os.path.join(out, "serve.log"), "w"), open(os.path.join(out, "monitor.err"), "w")
-# the frames simulate will send (the same run as a log): serve is stopped only once it has taken them all
-subprocess.run(exe + ["simulate", scen, "--out", os.path.join(out, "same.log"), "--quiet"], check=True, timeout=600)
+# every output to a file: a pipe nobody reads until the end fills up and blocks its writer (a
+# loaded machine makes both processes log more)
+serve_log = open(os.path.join(out, "serve.log"), "w")
+mon_err = open(os.path.join(out, "monitor.err"), "w")
+# the frames simulate will send (the same run as a log): serve is stopped only once it has taken
+# them all
+same = os.path.join(out, "same.log")
+subprocess.run(exe + ["simulate", scen, "--out", same, "--quiet"], check=True, timeout=600)
 n_frames = sum(1 for line in open(os.path.join(out, "same.log")) if line.startswith("("))
 notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
 notify.bind(os.path.join(out, "notify"))
 notify.settimeout(1.0)
-serve = subprocess.Popen(exe + ["serve", "--interface", "udp_multicast", "--channel", grp, "--friction-model", model,
-                                "--record", rec], stderr=serve_log, text=True,
-                         env=dict(os.environ, NOTIFY_SOCKET=os.path.join(out, "notify")))
+serve = subprocess.Popen(
+    exe + ["serve", "--interface", "udp_multicast", "--channel", grp, "--friction-model", model,
+           "--record", rec],
+    stderr=serve_log, text=True, env=dict(os.environ, NOTIFY_SOCKET=os.path.join(out, "notify")),
+)
 mon_out = open(mon_path, "w")
-mon = subprocess.Popen(exe + ["monitor", "--interface", "udp_multicast", "--channel", grp, "--json"],
-                       stdout=mon_out, stderr=mon_err, text=True)
+mon = subprocess.Popen(
+    exe + ["monitor", "--interface", "udp_multicast", "--channel", grp, "--json"],
+    stdout=mon_out, stderr=mon_err, text=True,
+)
 end = time.monotonic() + 300
-while "receiving" not in open(serve_log.name).read() and serve.poll() is None and time.monotonic() < end:
+def waiting(log, proc, text):
+    return text not in open(log.name).read() and proc.poll() is None and time.monotonic() < end
+
+
+while waiting(serve_log, serve, "receiving"):
     time.sleep(0.1)
-while "monitor ready" not in open(mon_err.name).read() and mon.poll() is None and time.monotonic() < end:
+while waiting(mon_err, mon, "monitor ready"):
     time.sleep(0.1)
-sim = subprocess.run(exe + ["simulate", scen, "--to", "udp_multicast:" + grp, "--quiet"], capture_output=True,
-                     text=True, timeout=600)
+sim = subprocess.run(
+    exe + ["simulate", scen, "--to", "udp_multicast:" + grp, "--quiet"],
+    capture_output=True, text=True, timeout=600,
+)
 rx = 0
 while rx < n_frames and serve.poll() is None and time.monotonic() < end + 300:
     try:
@@ -735,13 +917,28 @@ mu = 0.8
 """)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     mon_out, rec = tmp_path / "monitor.jsonl", tmp_path / "rec"
-    r = subprocess.run(["unshare", "-n", sys.executable, "-c", UDP_SCRIPT, onnx_model, str(scen), str(mon_out),
-                        str(rec)], env=env, capture_output=True, text=True, timeout=900)
+    r = subprocess.run(
+        [
+            "unshare",
+            "-n",
+            sys.executable,
+            "-c",
+            UDP_SCRIPT,
+            onnx_model,
+            str(scen),
+            str(mon_out),
+            str(rec),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(r.stdout.splitlines()[-1])
     assert res["rc_serve"] == 0 and res["rc_sim"] == 0 and res["rc_mon"] == 0, res
-    # what the service sent (its recording), checked by an independent E2E implementation: right CRCs and
-    # +1 per transmission, however far the service fell behind on a loaded machine
+    # what the service sent (its recording), checked by an independent E2E implementation: right
+    # CRCs and +1 per transmission, however far the service fell behind on a loaded machine
     from e2e_check import IndependentE2E
 
     sent_check = IndependentE2E(cfg_ids := load_config().output.ids)
@@ -755,8 +952,9 @@ mu = 0.8
         signals = decoder.decode(Frame(d["t_us"], d["id"], data)).as_dict()["signals"]
         sent.setdefault(d["id"], []).append(json.dumps(signals, sort_keys=True))
     assert sent_check.report.counter_jumps == 0, sent_check.report.counters
-    # what the monitor received in another process: a subsequence of what was sent, per ID; multicast on a
-    # loaded machine may lose datagrams, and the monitor flags a counter jump exactly where one was lost
+    # what the monitor received in another process: a subsequence of what was sent, per ID;
+    # multicast on a loaded machine may lose datagrams, and the monitor flags a counter jump exactly
+    # where one was lost
     lines = [json.loads(line) for line in mon_out.read_text().splitlines()]
     assert all(d["crc_ok"] for d in lines)
     for cid, frames in sent.items():
@@ -766,14 +964,18 @@ mu = 0.8
             key = json.dumps(d["signals"], sort_keys=True)
             while i < len(frames) and frames[i] != key:
                 i += 1
-            assert i < len(frames), f"{cid:#x}: the monitor decoded a frame the service never sent: {d}"
+            assert i < len(frames), (
+                f"{cid:#x}: the monitor decoded a frame the service never sent: {d}"
+            )
             pos.append(i)
             i += 1
-        # a counter jump where frames were lost; 15 k lost frames bring the 0..14 counter round again
+        # a counter jump where frames were lost; 15 k lost frames bring the 0..14 counter round
+        # again
         lost_before = [(b - a) % 15 != 1 for a, b in zip(pos, pos[1:], strict=False)]
         assert [not d["counter_ok"] for d in got[1:]] == lost_before, cid
-    # the service took every frame (the script waited for it) and estimated the run: mass at rest, then the
-    # braking, in the frames it sent (what reached the monitor depends on multicast under load: checked above)
+    # the service took every frame (the script waited for it) and estimated the run: mass at rest,
+    # then the braking, in the frames it sent (what reached the monitor depends on multicast under
+    # load: checked above)
     mass_id = cfg_ids["BS_Mass"]
     sent_mass = [json.loads(x) for x in sent[mass_id]]
     mass_t = [d["t_us"] for _, _, d in iter_messages(recording, {"/can/tx"}) if d["id"] == mass_id]
@@ -785,7 +987,8 @@ mu = 0.8
 
 
 def test_non_finite_estimates_go_out_as_sna_never_an_exception(cfg):
-    """An overflowing load or force (absurd inputs) is not a number a frame can carry: SNA, like NaN."""
+    """An overflowing load or force (absurd inputs) is not a number a frame can carry: SNA, like
+    NaN."""
     import math
 
     from brakesense.estimation.pipeline import Estimate
@@ -800,7 +1003,11 @@ def test_non_finite_estimates_go_out_as_sna_never_an_exception(cfg):
     load, force = rows["BS_WheelLoad"], rows["BS_BrakeForce"]
     assert [math.isnan(load[f"Fz_{w}"]) for w in ("FL", "FR", "RL")] == [True, True, True]
     assert load["Fz_RR"] == pytest.approx(4000.0, abs=10.0)
-    assert math.isnan(force["Fx_FL"]) and math.isnan(force["Fx_FR"]) and force["Fx_RL"] == pytest.approx(-1000.0, abs=10)
+    assert (
+        math.isnan(force["Fx_FL"])
+        and math.isnan(force["Fx_FR"])
+        and force["Fx_RL"] == pytest.approx(-1000.0, abs=10)
+    )
 
 
 def test_demo_with_a_missing_friction_model_fails_before_it_simulates(tmp_path):

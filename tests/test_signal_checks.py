@@ -1,5 +1,5 @@
-"""Physical plausibility of the inputs (brakesense.estimation.signal_checks): each check alone, the estimator's
-reaction, the service's frames, and the garbage-wheel-speed replay of issue #19."""
+"""Physical plausibility of the inputs (brakesense.estimation.signal_checks): each check alone, the
+estimator's reaction, the service's frames, and the garbage-wheel-speed replay of issue #19."""
 
 import math
 import random
@@ -7,18 +7,34 @@ import tomllib
 
 import numpy as np
 import pytest
+from simcache import simulated, straight_brake
+from test_config import RAV4_LOG, RAV4_TOML, needs_real
 
-from brakesense.estimation import ConstantFriction, Estimator, EstimatorConfig, SensorSample, WheelFlag
-from brakesense.estimation.signal_checks import InputFault, SignalCheckConfig, SignalChecks, fault_names
+from brakesense.estimation import (
+    ConstantFriction,
+    Estimator,
+    EstimatorConfig,
+    SensorSample,
+    WheelFlag,
+)
+from brakesense.estimation.signal_checks import (
+    InputFault,
+    SignalCheckConfig,
+    SignalChecks,
+    fault_names,
+)
 from brakesense.service.codec import MessageCodec, load_dbc
-from brakesense.service.config import DEFAULT_CONFIG, config_from_dict, load_config, resolve_config_path
+from brakesense.service.config import (
+    DEFAULT_CONFIG,
+    config_from_dict,
+    load_config,
+    resolve_config_path,
+)
 from brakesense.service.core import ServiceCore, estimator_config
 from brakesense.service.frames import parse_candump_line
 from brakesense.service.outputs import OutputDecoder
 from brakesense.sim.traffic import sensor_frames
-from brakesense.vehicle import BAR, G, ConfigError, load_vehicle
-from simcache import simulated, straight_brake
-from test_config import RAV4_LOG, RAV4_TOML, needs_real
+from brakesense.vehicle import BAR, ConfigError, G, load_vehicle
 
 P = load_vehicle("c_class")
 DT = 0.001
@@ -26,11 +42,13 @@ R = P.r_eff_m
 
 
 class Drive:
-    """A car at constant deceleration ``a`` from ``v0`` in a straight line, held bus values every ``cycle``
-    ticks (as the service holds them), fed to :class:`SignalChecks`; ``override(k, d)`` changes a tick's
-    values (``d``: the keyword dict)."""
+    """A car at constant deceleration ``a`` from ``v0`` in a straight line, held bus values every
+    ``cycle`` ticks (as the service holds them), fed to :class:`SignalChecks`; ``override(k, d)``
+    changes a tick's values (``d``: the keyword dict)."""
 
-    def __init__(self, cfg=None, v0=25.0, a=0.0, cycle=10, braking=False, brake_on=None, pressure=0.0):
+    def __init__(
+        self, cfg=None, v0=25.0, a=0.0, cycle=10, braking=False, brake_on=None, pressure=0.0
+    ):
         self.c = SignalChecks(DT, R, cfg or SignalCheckConfig(frame_period_s=cycle * DT))
         self.v0, self.a, self.cycle, self.braking = v0, a, cycle, braking
         self.brake_on = braking if brake_on is None else brake_on
@@ -39,9 +57,20 @@ class Drive:
     def values(self, k):
         held = k - k % self.cycle
         v = max(self.v0 + self.a * held * DT, 0.0)
-        return dict(vx=v, vx_age=(k - held) * DT, ax=self.a, ay=0.0, yaw=0.0, swa=0.0, omega=[v / R] * 4,
-                    omega_age=[(k - held) * DT] * 4, v_wx=[v] * 4, braking=self.braking, brake_on=self.brake_on,
-                    pressure_Pa=self.pressure)
+        return dict(
+            vx=v,
+            vx_age=(k - held) * DT,
+            ax=self.a,
+            ay=0.0,
+            yaw=0.0,
+            swa=0.0,
+            omega=[v / R] * 4,
+            omega_age=[(k - held) * DT] * 4,
+            v_wx=[v] * 4,
+            braking=self.braking,
+            brake_on=self.brake_on,
+            pressure_Pa=self.pressure,
+        )
 
     def run(self, n, start=0, override=None):
         out = []
@@ -57,14 +86,19 @@ def test_a_steady_braking_car_raises_no_fault():
     assert not Drive(a=-9.0, braking=True, pressure=100 * BAR).run(2500).any()
 
 
-@pytest.mark.parametrize("key, jump, fault", [
-    ("omega", 30.0 / R, InputFault.WHEEL_SPEED_RATE),  # 30 m/s in 10 ms: 306 g
-    ("vx", 3.0, InputFault.VEHICLE_SPEED_RATE),  # 3 m/s in 10 ms: 31 g
-    ("ax", 25.0, InputFault.IMU_RATE),  # 25 m/s^2 in one 10 ms frame
-    ("yaw", 0.5, InputFault.IMU_RATE),  # 0.5 rad/s in 10 ms: 50 rad/s^2
-    ("swa", math.radians(45.0), InputFault.STEERING_RATE),  # 4500 deg/s
-])
-def test_a_change_no_car_makes_is_flagged_on_its_tick_and_clears_after_the_clean_time(key, jump, fault):
+@pytest.mark.parametrize(
+    "key, jump, fault",
+    [
+        ("omega", 30.0 / R, InputFault.WHEEL_SPEED_RATE),  # 30 m/s in 10 ms: 306 g
+        ("vx", 3.0, InputFault.VEHICLE_SPEED_RATE),  # 3 m/s in 10 ms: 31 g
+        ("ax", 25.0, InputFault.IMU_RATE),  # 25 m/s^2 in one 10 ms frame
+        ("yaw", 0.5, InputFault.IMU_RATE),  # 0.5 rad/s in 10 ms: 50 rad/s^2
+        ("swa", math.radians(45.0), InputFault.STEERING_RATE),  # 4500 deg/s
+    ],
+)
+def test_a_change_no_car_makes_is_flagged_on_its_tick_and_clears_after_the_clean_time(
+    key, jump, fault
+):
     drive = Drive()
     drive.run(1000)  # settled
     k_bad = 1000
@@ -80,7 +114,7 @@ def test_a_change_no_car_makes_is_flagged_on_its_tick_and_clears_after_the_clean
     assert f[0] & fault, fault_names(f[0])  # the frame's own tick
     clean = int(SignalCheckConfig().clean_s / DT)
     # the jump back is a failure too: clean from the frame after it
-    assert np.all(f[: 10 + clean] & fault) and not np.any(f[11 + clean:] & fault)
+    assert np.all(f[: 10 + clean] & fault) and not np.any(f[11 + clean :] & fault)
     if key == "omega":
         assert drive.c.wheel_mask == 0 and f[0] == InputFault.WHEEL_SPEED_RATE
     else:
@@ -88,7 +122,8 @@ def test_a_change_no_car_makes_is_flagged_on_its_tick_and_clears_after_the_clean
 
 
 def test_the_largest_changes_real_cars_make_pass():
-    """A wheel locking under ABS (40 g), a 1 g stop in 10 ms frames, a 1 kHz tick's jolt at standstill."""
+    """A wheel locking under ABS (40 g), a 1 g stop in 10 ms frames, a 1 kHz tick's jolt at
+    standstill."""
     drive = Drive(braking=True)
     drive.run(100)
 
@@ -119,7 +154,9 @@ def test_wheels_far_from_the_vehicle_speed_are_flagged_not_braking():
     drive = Drive()
 
     def scale(k, d):
-        d["omega"] = [w * 1.6 for w in d["omega"]]  # a wrong tire size or a wheel-speed signal for another car
+        d["omega"] = [
+            w * 1.6 for w in d["omega"]
+        ]  # a wrong tire size or a wheel-speed signal for another car
 
     f = drive.run(1000, override=scale)
     assert np.all(f[300:] & InputFault.WHEELS_VS_SPEED) and not np.any(f[:150])
@@ -130,6 +167,7 @@ def test_lateral_acceleration_against_yaw_rate_flags_a_sign_error_not_a_curve():
         def f(k, d):
             d["yaw"] = 0.2  # 0.2 rad/s at 25 m/s: a steady 5 m/s^2 curve
             d["ay"] = sign * 5.0
+
         return f
 
     assert not Drive().run(2000, override=curve(1.0)).any()
@@ -141,7 +179,9 @@ def test_pressure_without_the_brake_switch_is_flagged_only_where_the_car_sends_b
     cfg = SignalCheckConfig(brake_switch=True, frame_period_s=0.01)
     f = Drive(cfg, braking=True, brake_on=False, pressure=40 * BAR).run(1000)
     assert np.all(f[400:] & InputFault.BRAKE_SWITCH) and not np.any(f[:250])
-    assert not Drive(braking=True, brake_on=False, pressure=40 * BAR).run(1000).any()  # switch not sent
+    assert (
+        not Drive(braking=True, brake_on=False, pressure=40 * BAR).run(1000).any()
+    )  # switch not sent
     assert not Drive(cfg, braking=True, brake_on=True, pressure=40 * BAR).run(1000).any()
 
 
@@ -151,8 +191,16 @@ def test_bad_thresholds_are_refused():
 
 
 def _sample(v, a=-6.0, omega=None):
-    return SensorSample(v, a, 0.0, 0.0, 0.0, np.full(4, v / R) if omega is None else np.asarray(omega), True,
-                        80 * BAR)
+    return SensorSample(
+        v,
+        a,
+        0.0,
+        0.0,
+        0.0,
+        np.full(4, v / R) if omega is None else np.asarray(omega),
+        True,
+        80 * BAR,
+    )
 
 
 def test_estimator_a_vehicle_fault_invalidates_every_wheel_and_a_wheel_fault_that_wheel():
@@ -175,9 +223,9 @@ def test_estimator_a_vehicle_fault_invalidates_every_wheel_and_a_wheel_fault_tha
 
 
 def test_a_parked_car_holds_its_mass_through_a_fault():
-    """At standstill the mass is read from the struts; while a vehicle-speed fault is latched (a speed jumping
-    0 <-> 2.5 m/s from one tick to the next) the deflections of a heavier car must not reach it. Without the
-    checks the same inputs do (the control)."""
+    """At standstill the mass is read from the struts; while a vehicle-speed fault is latched (a
+    speed jumping 0 <-> 2.5 m/s from one tick to the next) the deflections of a heavier car must not
+    reach it. Without the checks the same inputs do (the control)."""
     defl = np.asarray(P.s0_m) * 1.1
 
     def parked(vx=0.0, d=defl):
@@ -185,7 +233,11 @@ def test_a_parked_car_holds_its_mass_through_a_fault():
 
     masses = {}
     for on in (True, False):
-        est = Estimator(P, EstimatorConfig(signal_checks=SignalCheckConfig(enabled=on)), ann=ConstantFriction(0.8))
+        est = Estimator(
+            P,
+            EstimatorConfig(signal_checks=SignalCheckConfig(enabled=on)),
+            ann=ConstantFriction(0.8),
+        )
         for _ in range(1500):
             e = est.step(parked())
         assert e.mass_valid and e.input_faults == 0
@@ -206,7 +258,9 @@ def test_a_fault_clears_after_its_clean_time_also_across_invalid_ticks():
     e = est.step(_sample(v + 5.0, a=0.0))
     assert e.input_faults & InputFault.VEHICLE_SPEED_RATE
     bad = SensorSample(math.nan, 0.0, 0.0, 0.0, 0.0, np.full(4, v / R), True, 80 * BAR)
-    for _ in range(int(SignalCheckConfig().clean_s / DT) + 5):  # the inputs unknown for longer than the clean time
+    for _ in range(
+        int(SignalCheckConfig().clean_s / DT) + 5
+    ):  # the inputs unknown for longer than the clean time
         est.step(bad)
     e = est.step(_sample(v + 5.0, a=0.0))
     assert e.input_faults == 0  # cleared while the inputs were away
@@ -223,9 +277,13 @@ def _shipped_with(checks: dict | None, drop_switch: bool = False):
 
 
 def test_service_config_checks_table_and_the_brake_switch_follows_the_inputs():
-    assert estimator_config(load_config()).signal_checks.brake_switch  # the shipped DBC sends switch and pressure
+    assert estimator_config(
+        load_config()
+    ).signal_checks.brake_switch  # the shipped DBC sends switch and pressure
     assert not estimator_config(_shipped_with(None, drop_switch=True)).signal_checks.brake_switch
-    sc = estimator_config(_shipped_with({"clean_s": 1.5, "wheel_accel_max_mps2": 600.0})).signal_checks
+    sc = estimator_config(
+        _shipped_with({"clean_s": 1.5, "wheel_accel_max_mps2": 600.0})
+    ).signal_checks
     assert sc.clean_s == 1.5 and sc.wheel_accel_max_mps2 == 600.0 and sc.brake_switch
     with pytest.raises(ConfigError, match=r"\[estimator.checks\]: unknown key 'clean'"):
         _shipped_with({"clean": 1.0})
@@ -239,7 +297,8 @@ GARBAGE_RUN = straight_brake(mu=0.8, speed_kph=100.0, noise=True, seed=3)
 
 
 def _garbage(frames, t0_us, t1_us, seed=5):
-    """ESC_WheelSpeeds frames between t0 and t1 replaced by random ones, every value within the DBC's range."""
+    """ESC_WheelSpeeds frames between t0 and t1 replaced by random ones, every value within the
+    DBC's range."""
     db = load_dbc()
     msg = db.get_message_by_name("ESC_WheelSpeeds")
     mc = MessageCodec(msg)
@@ -254,7 +313,9 @@ def _garbage(frames, t0_us, t1_us, seed=5):
 
 
 def _service_out(frames, cfg):
-    core = ServiceCore(cfg, estimator=Estimator(cfg.vehicle, estimator_config(cfg), ann=ConstantFriction(0.8)))
+    core = ServiceCore(
+        cfg, estimator=Estimator(cfg.vehicle, estimator_config(cfg), ann=ConstantFriction(0.8))
+    )
     out: list = []
     for f in frames:
         core.process(f, out)
@@ -270,9 +331,10 @@ def _brake_force_frames(frames, cfg):
 
 
 def test_random_in_range_wheel_speeds_during_a_braking_give_no_valid_force():
-    """Issue #19: one second of random ESC_WheelSpeeds frames (each value within the DBC's range) during a
-    braking: at most 5 % of the BS_BrakeForce frames of that second claim a valid force (here: none on the
-    second frame on), BS_Mass.InputFaults says why, and the clean braking around it raises no alarm."""
+    """Issue #19: one second of random ESC_WheelSpeeds frames (each value within the DBC's range)
+    during a braking: at most 5 % of the BS_BrakeForce frames of that second claim a valid force
+    (here: none on the second frame on), BS_Mass.InputFaults says why, and the clean braking around
+    it raises no alarm."""
     cfg = load_config()
     run = simulated(GARBAGE_RUN)
     clean = sensor_frames(run, cfg)
@@ -293,7 +355,8 @@ def test_random_in_range_wheel_speeds_during_a_braking_give_no_valid_force():
 
 @needs_real
 def test_the_real_rav4_log_raises_no_input_fault(tmp_path):
-    """60 s of a real car's traffic (highway, curves, speed changes) through its own mapping: no check fires."""
+    """60 s of a real car's traffic (highway, curves, speed changes) through its own mapping: no
+    check fires."""
     p = tmp_path / "rav4.toml"
     p.write_text(RAV4_TOML)
     cfg = load_config(p)
@@ -304,8 +367,11 @@ def test_the_real_rav4_log_raises_no_input_fault(tmp_path):
         faults[0] |= e.input_faults
         wheels[0] |= int(np.bitwise_or.reduce(e.wheel_flags))
 
-    core = ServiceCore(cfg, estimator=Estimator(cfg.vehicle, estimator_config(cfg), ann=ConstantFriction(0.8)),
-                       tick_sink=sink)
+    core = ServiceCore(
+        cfg,
+        estimator=Estimator(cfg.vehicle, estimator_config(cfg), ann=ConstantFriction(0.8)),
+        tick_sink=sink,
+    )
     out: list = []
     for f in filter(None, map(parse_candump_line, RAV4_LOG.read_text().splitlines())):
         core.process(f, out)
@@ -332,30 +398,37 @@ def test_the_monitor_names_the_implausible_inputs():
     assert "IMPLAUSIBLE" not in state.summary()
 
 
-# --- E2E protection of input messages ([e2e.<message>]) ------------------------------------------------
+# --- E2E protection of input messages ([e2e.<message>])
+# ------------------------------------------------
 def _e2e_config(tmp_path, e2e: dict):
-    """The shipped configuration on a copy of the shipped DBC whose ESC_Brake carries a counter and a CRC."""
+    """The shipped configuration on a copy of the shipped DBC whose ESC_Brake carries a counter and
+    a CRC."""
     from brakesense.service.codec import DBC_DIR
 
     text = (DBC_DIR / "brakesense.dbc").read_text()
     anchor = ' SG_ BrkPress_Valid : 13|1@1+ (1,0) [0|1] "" BRAKESENSE\n'
     assert anchor in text
-    text = text.replace(anchor, anchor + ' SG_ BrkCounter : 48|4@1+ (1,0) [0|14] "" BRAKESENSE\n'
-                                          ' SG_ BrkCRC : 56|8@1+ (1,0) [0|255] "" BRAKESENSE\n')
+    text = text.replace(
+        anchor,
+        anchor + ' SG_ BrkCounter : 48|4@1+ (1,0) [0|14] "" BRAKESENSE\n'
+        ' SG_ BrkCRC : 56|8@1+ (1,0) [0|255] "" BRAKESENSE\n',
+    )
     (tmp_path / "e2e.dbc").write_text(text)
     path = resolve_config_path(DEFAULT_CONFIG)
     data = tomllib.loads(path.read_text())
     data["can"]["dbc"] = str(tmp_path / "e2e.dbc")
     data["e2e"] = {"ESC_Brake": e2e}
-    for k, v in list(data.items()):  # the shipped configuration's relative paths stay relative to it
+    for k, v in list(
+        data.items()
+    ):  # the shipped configuration's relative paths stay relative to it
         if k == "vehicle" and isinstance(v, str) and v.endswith(".toml"):
             data[k] = str(path.parent / v)
     return config_from_dict(data, "e2e.toml", path.parent)
 
 
 def _protect(frames, cfg, corrupt=lambda k, counter, payload: (counter, payload)):
-    """ESC_Brake frames with counter +1 per frame and a valid CRC; ``corrupt(k, counter, payload)`` may
-    change the k-th frame's counter and payload (after the CRC, for a CRC error)."""
+    """ESC_Brake frames with counter +1 per frame and a valid CRC; ``corrupt(k, counter, payload)``
+    may change the k-th frame's counter and payload (after the CRC, for a CRC error)."""
     from brakesense.service.codec import E2EProtector
 
     db = load_dbc(cfg.dbc_path)
@@ -380,10 +453,14 @@ def _protect(frames, cfg, corrupt=lambda k, counter, payload: (counter, payload)
 
 
 def _stale_brake_ticks(frames, cfg):
-    """Data times [us] of the ticks whose brake inputs were stale (InputStale bit 4), and the core."""
+    """Data times [us] of the ticks whose brake inputs were stale (InputStale bit 4), and the
+    core."""
     stale = []
-    core = ServiceCore(cfg, estimator=Estimator(cfg.vehicle, estimator_config(cfg), ann=ConstantFriction(0.8)),
-                       tick_sink=lambda t, s, e: None)
+    core = ServiceCore(
+        cfg,
+        estimator=Estimator(cfg.vehicle, estimator_config(cfg), ann=ConstantFriction(0.8)),
+        tick_sink=lambda t, s, e: None,
+    )
     out: list = []
     for f in frames:
         core.process(f, out)
@@ -392,12 +469,18 @@ def _stale_brake_ticks(frames, cfg):
     return stale, core
 
 
-def test_input_e2e_good_frames_pass_and_a_bad_crc_or_counter_stales_the_message_for_its_clean_time(tmp_path):
-    cfg = _e2e_config(tmp_path, {"counter": "BrkCounter", "crc": "BrkCRC", "data_id": 0x0D8, "clean_ms": 200.0})
+def test_input_e2e_good_frames_pass_and_a_bad_crc_or_counter_stales_the_message_for_its_clean_time(
+    tmp_path,
+):
+    cfg = _e2e_config(
+        tmp_path, {"counter": "BrkCounter", "crc": "BrkCRC", "data_id": 0x0D8, "clean_ms": 200.0}
+    )
     assert cfg.e2e[0].counter_max == 14 and cfg.e2e[0].max_delta == 1
     frames = sensor_frames(simulated(GARBAGE_RUN), cfg)
     stale, core = _stale_brake_ticks(_protect(frames, cfg), cfg)
-    assert core.agg.errors["e2e"] == 0 and not [t for t in stale if t > 100_000]  # all good: never stale
+    assert core.agg.errors["e2e"] == 0 and not [
+        t for t in stale if t > 100_000
+    ]  # all good: never stale
 
     def bad_crc(k, c, p):
         if k == 100:  # ESC_Brake every 10 ms: at 1.0 s
@@ -412,7 +495,9 @@ def test_input_e2e_good_frames_pass_and_a_bad_crc_or_counter_stales_the_message_
     assert 1_190_000 <= late[-1] <= 1_230_000  # and fresh again after the 200 ms clean time
 
     def repeated(k, c, p):
-        return ((c - 1) % 15 if k == 150 else c), p  # the frame of 1.5 s repeats the counter of the one before
+        return (
+            (c - 1) % 15 if k == 150 else c
+        ), p  # the frame of 1.5 s repeats the counter of the one before
 
     stale, core = _stale_brake_ticks(_protect(frames, cfg, repeated), cfg)
     assert core.agg.errors["e2e"] >= 1 and min(t for t in stale if t > 100_000) >= 1_490_000
@@ -428,18 +513,23 @@ def test_input_e2e_counter_steps_within_max_delta_are_frames_lost_not_faults(tmp
     cfg = _e2e_config(tmp_path, {"counter": "BrkCounter", "max_delta": 3})
     _, core = _stale_brake_ticks(two_lost(cfg), cfg)
     assert core.agg.errors["e2e"] == 0 and core.missed_frames >= 2  # counted as missing frames
-    cfg = _e2e_config(tmp_path, {"counter": "BrkCounter"})  # max_delta 1: a step of 3 is a wrong sequence
+    cfg = _e2e_config(
+        tmp_path, {"counter": "BrkCounter"}
+    )  # max_delta 1: a step of 3 is a wrong sequence
     _, core = _stale_brake_ticks(two_lost(cfg), cfg)
     assert core.agg.errors["e2e"] == 1
 
 
-@pytest.mark.parametrize("e2e, match", [
-    ({"counter": "NoSuch"}, r"\[e2e.ESC_Brake\] counter: ESC_Brake has no signal 'NoSuch'"),
-    ({}, r"needs 'counter' or 'crc'"),
-    ({"counter": "BrkCounter", "max_delta": 0}, r"max_delta must be between 1 and 14"),
-    ({"crc": "BrkPress_Master"}, r"crc: 'BrkPress_Master' must be one whole byte"),
-    ({"counter": "BrkCounter", "bogus": 1}, r"unknown key 'bogus'"),
-])
+@pytest.mark.parametrize(
+    "e2e, match",
+    [
+        ({"counter": "NoSuch"}, r"\[e2e.ESC_Brake\] counter: ESC_Brake has no signal 'NoSuch'"),
+        ({}, r"needs 'counter' or 'crc'"),
+        ({"counter": "BrkCounter", "max_delta": 0}, r"max_delta must be between 1 and 14"),
+        ({"crc": "BrkPress_Master"}, r"crc: 'BrkPress_Master' must be one whole byte"),
+        ({"counter": "BrkCounter", "bogus": 1}, r"unknown key 'bogus'"),
+    ],
+)
 def test_input_e2e_configuration_errors_name_the_fix(tmp_path, e2e, match):
     with pytest.raises(ConfigError, match=match):
         _e2e_config(tmp_path, e2e)

@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
+from simcache import straight_brake
 
 from brakesense.sim.engine import simulate
 from brakesense.sim.scenario import SCENARIO_DIR, load_scenario, scenario_runs
 from brakesense.sprung_body import static_spring_deflections
-from brakesense.vehicle import G, ConfigError, empty_static_deflections, load_vehicle
-from simcache import straight_brake
+from brakesense.vehicle import ConfigError, G, empty_static_deflections, load_vehicle
 
 STANDSTILL = {"duration_s": 0.5, "driver": [{"t_s": 0.0, "action": "coast"}], "road": {"mu": 0.9}}
 
@@ -112,7 +112,8 @@ def test_step_change_during_braking_changes_deceleration(sim_one):
 
 
 def test_same_seed_same_output_other_seed_other_noise():
-    # two separate simulate() calls (not the session's shared runs): the same seed must draw the same noise
+    # two separate simulate() calls (not the session's shared runs): the same seed must draw the
+    # same noise
     def run(seed):
         return simulate(scenario_runs(straight_brake(speed_kph=40.0, noise=True, seed=seed)))[0]
 
@@ -150,15 +151,18 @@ def test_every_shipped_scenario_parses():
     assert counts["training_set"] == 90
 
 
-@pytest.mark.parametrize("bad, fragment", [
-    ({"duration_s": 1.0, "bogus": 1}, "unknown scenario key"),
-    ({"duration_s": 1.0, "road": {"mu": 3.0}}, "mu values must lie"),
-    ({"duration_s": 1.0, "driver": [{"action": "fly"}]}, "action 'fly'"),
-    ({"duration_s": 1.0, "mass_kg": 900.0}, "below the vehicle's empty mass"),
-    ({"duration_s": 1.0, "vehicle": "no_such_car"}, "vehicle 'no_such_car' not found"),
-    ({"duration_s": 1.0, "sensors": {"noise_std": {"speedo": 1.0}}}, "not a sensor signal"),
-    ({"duration_s": 1.0, "sweep": {"driver.7.target_kph": [1.0]}}, "does not exist"),
-])
+@pytest.mark.parametrize(
+    "bad, fragment",
+    [
+        ({"duration_s": 1.0, "bogus": 1}, "unknown scenario key"),
+        ({"duration_s": 1.0, "road": {"mu": 3.0}}, "mu values must lie"),
+        ({"duration_s": 1.0, "driver": [{"action": "fly"}]}, "action 'fly'"),
+        ({"duration_s": 1.0, "mass_kg": 900.0}, "below the vehicle's empty mass"),
+        ({"duration_s": 1.0, "vehicle": "no_such_car"}, "vehicle 'no_such_car' not found"),
+        ({"duration_s": 1.0, "sensors": {"noise_std": {"speedo": 1.0}}}, "not a sensor signal"),
+        ({"duration_s": 1.0, "sweep": {"driver.7.target_kph": [1.0]}}, "does not exist"),
+    ],
+)
 def test_bad_scenarios_say_what_is_wrong(bad, fragment):
     with pytest.raises(ConfigError, match=fragment):
         scenario_runs(bad)
@@ -183,13 +187,21 @@ def test_abs_tuning_fixed_thresholds_hold_the_slip_the_scenario_names():
     from brakesense.sim.scenario import scenario_runs
 
     def run(tuning):
-        data = {"name": "t", "duration_s": 2.0, "initial_speed_kph": 80.0, "road": {"mu": 0.3},
-                "driver": [{"t_s": 0.0, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.1}]}
+        data = {
+            "name": "t",
+            "duration_s": 2.0,
+            "initial_speed_kph": 80.0,
+            "road": {"mu": 0.3},
+            "driver": [{"t_s": 0.0, "action": "brake", "pressure_bar": 150.0, "ramp_s": 0.1}],
+        }
         if tuning:
             data["abs_tuning"] = tuning
         return simulate(scenario_runs(data))[0]
 
-    own, fixed = run({}), run({"strategy": "fixed", "slip_dump": 0.12, "slip_build": 0.08, "select_low": False})
+    own, fixed = (
+        run({}),
+        run({"strategy": "fixed", "slip_dump": 0.12, "slip_build": 0.08, "select_low": False}),
+    )
     on = own.t_s > 0.5
     p90_own = float(np.percentile(-own.truth["kappa"][on], 90))
     p90_fixed = float(np.percentile(-fixed.truth["kappa"][on], 90))
@@ -206,18 +218,26 @@ def test_abs_tuning_mistakes_are_one_line_errors():
     with pytest.raises(ConfigError, match="needs slip_dump and slip_build"):
         scenario_runs({**base, "abs_tuning": {"strategy": "fixed"}})
     with pytest.raises(ConfigError, match="slip ratio"):
-        scenario_runs({**base, "abs_tuning": {"strategy": "fixed", "slip_dump": 1.2, "slip_build": 0.8}})
+        scenario_runs(
+            {**base, "abs_tuning": {"strategy": "fixed", "slip_dump": 1.2, "slip_build": 0.8}}
+        )
     with pytest.raises(ConfigError, match="true or false"):
         scenario_runs({**base, "abs_tuning": {"select_low": "false"}})
 
 
-@pytest.mark.parametrize("bad, fragment", [
-    ({"road": {"mu_": 0.3}}, "did you mean 'mu'"),
-    ({"driver": [{"action": "brake", "presure_bar": 100.0}]}, "did you mean 'pressure_bar'"),
-    ({"sensors": {"noize": True}}, "did you mean 'noise'"),
-    ({"road": {"change": [{"t_s": 1.0, "mu": 0.3, "wheel": ["FL"]}]}}, "did you mean 'wheels'"),
-    ({"road": {"patch": [{"start_m": 1.0, "end_m": 2.0, "mu": 0.3, "sides": "left"}]}}, "did you mean 'side'"),
-])
+@pytest.mark.parametrize(
+    "bad, fragment",
+    [
+        ({"road": {"mu_": 0.3}}, "did you mean 'mu'"),
+        ({"driver": [{"action": "brake", "presure_bar": 100.0}]}, "did you mean 'pressure_bar'"),
+        ({"sensors": {"noize": True}}, "did you mean 'noise'"),
+        ({"road": {"change": [{"t_s": 1.0, "mu": 0.3, "wheel": ["FL"]}]}}, "did you mean 'wheels'"),
+        (
+            {"road": {"patch": [{"start_m": 1.0, "end_m": 2.0, "mu": 0.3, "sides": "left"}]}},
+            "did you mean 'side'",
+        ),
+    ],
+)
 def test_a_typo_inside_a_scenario_table_is_an_error_with_the_closest_key(bad, fragment):
     with pytest.raises(ConfigError, match=fragment):
         scenario_runs({"duration_s": 1.0, **bad})

@@ -25,16 +25,18 @@ SMALL = TireMap([1000.0, 3000.0], [0.0, 0.1, 0.2], [[0.0, 800.0, 1000.0], [0.0, 
     [
         # interpolation in slip on a curve: 1000 N, slip 0.05 -> (800 + 0)/2 = 400
         (1000.0, 0.05, 400.0),
-        # eq. 28: 2000 = (1-a)*3000 + a*1000 -> a = 0.5; eq. 27: FX0 = 0.5*FX02 + 0.5*FX01 at slip 0.05:
-        # 0.5*1200 + 0.5*400 = 800
+        # eq. 28: 2000 = (1-a)*3000 + a*1000 -> a = 0.5; eq. 27: FX0 = 0.5*FX02 + 0.5*FX01 at slip
+        # 0.05: 0.5*1200 + 0.5*400 = 800
         (2000.0, 0.05, 800.0),
-        # extrapolation above: 4000 N -> a = -0.5; slip 0.15: FX01 = 900, FX02 = 2700 -> 1.5*2700 - 0.5*900 = 3600
+        # extrapolation above: 4000 N -> a = -0.5; slip 0.15: FX01 = 900, FX02 = 2700 -> 1.5*2700 -
+        # 0.5*900 = 3600
         (4000.0, 0.15, 3600.0),
         # extrapolation below: 500 N -> a = 1.25; slip 0.1: -0.25*2400 + 1.25*800 = 400
         (500.0, 0.1, 400.0),
         # slip beyond the grid clamps to the last point: 1000 N, slip 0.5 -> 1000
         (1000.0, 0.5, 1000.0),
-        # far below: 2*... would go negative: 100 N, slip 0.1 -> -0.45*2400 + 1.45*800 = 80; 0 N -> 0 (no load)
+        # far below: 2*... would go negative: 100 N, slip 0.1 -> -0.45*2400 + 1.45*800 = 80; 0 N ->
+        # 0 (no load)
         (100.0, 0.1, 80.0),
         (0.0, 0.1, 0.0),
     ],
@@ -44,13 +46,16 @@ def test_small_map_hand(fz, slip, expect):
     assert SMALL.eval_scalar(fz, slip) == pytest.approx(expect)
 
 
-@pytest.mark.parametrize("fz, slip, expect", [
-    (1000.0, 0.05, (400.0, 8000.0)),  # segment 0-0.1 of the 1000 N curve: 800/0.1
-    (2000.0, 0.05, (800.0, 16000.0)),  # eq. 27 blend of 8000 and 24000 at a = 0.5
-    (2000.0, 0.15, (1800.0, 4000.0)),  # blend of 2000 and 6000
-    (1000.0, 0.5, (1000.0, 0.0)),  # beyond the grid the value is clamped: no slope
-    (0.0, 0.1, (0.0, 0.0)),
-])
+@pytest.mark.parametrize(
+    "fz, slip, expect",
+    [
+        (1000.0, 0.05, (400.0, 8000.0)),  # segment 0-0.1 of the 1000 N curve: 800/0.1
+        (2000.0, 0.05, (800.0, 16000.0)),  # eq. 27 blend of 8000 and 24000 at a = 0.5
+        (2000.0, 0.15, (1800.0, 4000.0)),  # blend of 2000 and 6000
+        (1000.0, 0.5, (1000.0, 0.0)),  # beyond the grid the value is clamped: no slope
+        (0.0, 0.1, (0.0, 0.0)),
+    ],
+)
 def test_slope_by_hand(fz, slip, expect):
     v, d = SMALL.eval_with_slope(fz, slip)
     assert (v, d) == pytest.approx(expect)
@@ -63,8 +68,12 @@ def test_slope_matches_finite_differences(tmap):
         v, d = tmap.eval_with_slope(float(fz), float(s))
         assert v == pytest.approx(float(tmap(float(fz), float(s))), rel=1e-12)
         h = 1e-7  # inside one grid segment (0.0025 wide) almost everywhere
-        fd = (tmap.eval_scalar(float(fz), float(s) + h) - tmap.eval_scalar(float(fz), float(s) - h)) / (2 * h)
-        assert d == pytest.approx(fd, rel=1e-4, abs=1e-3) or abs(s / 0.0025 - round(s / 0.0025)) < 1e-4
+        fd = (
+            tmap.eval_scalar(float(fz), float(s) + h) - tmap.eval_scalar(float(fz), float(s) - h)
+        ) / (2 * h)
+        assert (
+            d == pytest.approx(fd, rel=1e-4, abs=1e-3) or abs(s / 0.0025 - round(s / 0.0025)) < 1e-4
+        )
 
 
 def test_negative_extrapolation_is_clipped():
@@ -141,18 +150,40 @@ def test_bad_files_give_clear_errors(tmp_path):
     with pytest.raises(TireMapError, match="missing key.*fx0_N"):
         TireMap.load(_npz(tmp_path / "a.npz", fz_N=[1000.0, 2000.0], slip=[0.0, 0.1]))
     with pytest.raises(TireMapError, match="shape"):
-        TireMap.load(_npz(tmp_path / "b.npz", fz_N=[1000.0, 2000.0], slip=[0.0, 0.1], fx0_N=np.zeros((3, 2))))
+        TireMap.load(
+            _npz(tmp_path / "b.npz", fz_N=[1000.0, 2000.0], slip=[0.0, 0.1], fx0_N=np.zeros((3, 2)))
+        )
     with pytest.raises(TireMapError, match="at least two load curves"):
-        TireMap.load(_npz(tmp_path / "c.npz", fz_N=[1000.0], slip=[0.0, 0.1], fx0_N=np.zeros((1, 2))))
+        TireMap.load(
+            _npz(tmp_path / "c.npz", fz_N=[1000.0], slip=[0.0, 0.1], fx0_N=np.zeros((1, 2)))
+        )
     with pytest.raises(TireMapError, match="strictly increasing"):
-        TireMap.load(_npz(tmp_path / "d.npz", fz_N=[2000.0, 1000.0], slip=[0.0, 0.1], fx0_N=np.zeros((2, 2))))
+        TireMap.load(
+            _npz(tmp_path / "d.npz", fz_N=[2000.0, 1000.0], slip=[0.0, 0.1], fx0_N=np.zeros((2, 2)))
+        )
     with pytest.raises(TireMapError, match="magnitudes.*negate"):
-        TireMap.load(_npz(tmp_path / "e.npz", fz_N=[1000.0, 2000.0], slip=[0.0, 0.1], fx0_N=-np.ones((2, 2))))
+        TireMap.load(
+            _npz(tmp_path / "e.npz", fz_N=[1000.0, 2000.0], slip=[0.0, 0.1], fx0_N=-np.ones((2, 2)))
+        )
     with pytest.raises(TireMapError, match="non-finite"):
-        TireMap.load(_npz(tmp_path / "f.npz", fz_N=[1000.0, 2000.0], slip=[0.0, 0.1], fx0_N=np.full((2, 2), np.nan)))
+        TireMap.load(
+            _npz(
+                tmp_path / "f.npz",
+                fz_N=[1000.0, 2000.0],
+                slip=[0.0, 0.1],
+                fx0_N=np.full((2, 2), np.nan),
+            )
+        )
     with pytest.raises(TireMapError, match="format"):
-        TireMap.load(_npz(tmp_path / "g.npz", format="other/2", fz_N=[1000.0, 2000.0], slip=[0.0, 0.1],
-                          fx0_N=np.ones((2, 2))))
+        TireMap.load(
+            _npz(
+                tmp_path / "g.npz",
+                format="other/2",
+                fz_N=[1000.0, 2000.0],
+                slip=[0.0, 0.1],
+                fx0_N=np.ones((2, 2)),
+            )
+        )
     bad_csv = tmp_path / "h.csv"
     bad_csv.write_text("slip,1000,2000\n0,0,0\n0.1,5,oops\n")
     with pytest.raises(TireMapError, match="row 3 is not numeric"):
@@ -187,7 +218,9 @@ def test_load_curves_reach_the_front_wheel_of_a_heavy_car_with_a_high_cg():
     from brakesense.vehicle import G, load_vehicle
 
     c = load_vehicle("c_class")
-    van = replace(c, m_empty_kg=2400.0, hc_m=0.9, lf_m=1.0, lr_m=1.6)  # a loaded van: more on the front wheel
+    van = replace(
+        c, m_empty_kg=2400.0, hc_m=0.9, lf_m=1.0, lr_m=1.6
+    )  # a loaded van: more on the front wheel
     need = 1.37 * van.m_empty_kg * G * (van.lr_m + van.hc_m) / (2.0 * van.wheelbase_m)
     assert fz_curves_for(c)[-1] == 9000.0  # the shipped curves cover the C-class
     assert need <= fz_curves_for(van)[-1] < need + 1500.0

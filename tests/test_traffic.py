@@ -1,4 +1,5 @@
-"""Synthetic CAN traffic from the simulator: frames, cycle times, candump, MCAP, playing onto a bus."""
+"""Synthetic CAN traffic from the simulator: frames, cycle times, candump, MCAP, playing onto a
+bus."""
 
 import math
 import re
@@ -9,6 +10,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from simcache import simulated
 
 from brakesense.service.config import config_from_dict, load_config
 from brakesense.service.core import InputAggregator
@@ -25,14 +27,20 @@ from brakesense.sim.traffic import (
     write_frames_mcap,
 )
 from brakesense.vehicle import ConfigError
-from simcache import simulated
 
 ROOT = Path(__file__).resolve().parent.parent
 
-SHORT = {"duration_s": 2.0, "initial_speed_kph": 40.0, "mass_kg": 1800.0,
-         "driver": [{"t_s": 0.0, "action": "speed", "target_kph": 40.0},
-                    {"t_s": 1.0, "action": "brake", "pressure_bar": 60.0, "ramp_s": 0.1}],
-         "road": {"mu": 0.8}, "sensors": {"noise": True, "seed": 5}}
+SHORT = {
+    "duration_s": 2.0,
+    "initial_speed_kph": 40.0,
+    "mass_kg": 1800.0,
+    "driver": [
+        {"t_s": 0.0, "action": "speed", "target_kph": 40.0},
+        {"t_s": 1.0, "action": "brake", "pressure_bar": 60.0, "ramp_s": 0.1},
+    ],
+    "road": {"mu": 0.8},
+    "sensors": {"noise": True, "seed": 5},
+}
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +67,8 @@ def test_frames_follow_the_dbc_cycle_times(run, cfg):
 
 
 def test_frames_decode_back_to_the_sensors(run, cfg):
-    """Traffic -> the service's own decoding reproduces the simulator's sensor values to DBC resolution."""
+    """Traffic -> the service's own decoding reproduces the simulator's sensor values to DBC
+    resolution."""
     from brakesense.estimation import SensorSample
 
     frames = sensor_frames(run, cfg)
@@ -86,8 +95,8 @@ def test_frames_decode_back_to_the_sensors(run, cfg):
 
 
 def test_held_values_carry_their_age(run, cfg):
-    """The service holds a value between frames and tells the estimator how old it is: data time of the tick
-    minus that of the frame that brought it."""
+    """The service holds a value between frames and tells the estimator how old it is: data time of
+    the tick minus that of the frame that brought it."""
     from brakesense.estimation import SensorSample
 
     agg = InputAggregator(cfg)
@@ -147,7 +156,10 @@ def test_candump_line_helpers():
     assert candump_line(f, "vcan0") == "(12.345678) vcan0 01ABCDE0#0102"
     assert parse_candump_line(candump_line(f)) == f
     remote = Frame(2_000_001, 0x123, b"", False, True)
-    assert candump_line(remote) == "(2.000001) can0 123#R" and parse_candump_line(candump_line(remote)) == remote
+    assert (
+        candump_line(remote) == "(2.000001) can0 123#R"
+        and parse_candump_line(candump_line(remote)) == remote
+    )
     assert parse_candump_line("garbage") is None
     assert parse_candump_line("(1.000000) can0 351#") == Frame(1_000_000, 0x351, b"")
 
@@ -170,11 +182,14 @@ def test_simulate_cli_writes_candump(tmp_path):
     out = tmp_path / "s.log"
     assert main(["simulate", str(scen), "--out", str(out), "--quiet"]) == 0
     lines = out.read_text().splitlines()
-    assert len(lines) == 51 + 4 * 50 + 25  # 0..500 ms: 10 ms messages at phases 0..4 ms, the 20 ms one at 5 ms
+    assert (
+        len(lines) == 51 + 4 * 50 + 25
+    )  # 0..500 ms: 10 ms messages at phases 0..4 ms, the 20 ms one at 5 ms
 
 
 def test_any_dbc_via_its_config(run, tmp_path):
-    """The generator inverts any configuration's mapping: RAV4-format traffic, multi-signal steering included."""
+    """The generator inverts any configuration's mapping: RAV4-format traffic, multi-signal steering
+    included."""
     from test_config import RAV4_DBC, RAV4_TOML
 
     if not RAV4_DBC.is_file():
@@ -206,7 +221,9 @@ def test_any_dbc_via_its_config(run, tmp_path):
 def test_parse_bus_spec():
     assert parse_bus_spec("virtual:ch0") == ("virtual", "ch0")
     assert parse_bus_spec("udp_multicast:ff15:7079:7468:6f6e:6465:6d6f:6d63:6173") == (
-        "udp_multicast", "ff15:7079:7468:6f6e:6465:6d6f:6d63:6173")
+        "udp_multicast",
+        "ff15:7079:7468:6f6e:6465:6d6f:6d63:6173",
+    )
     for bad in ("can0", ":x", "virtual:"):
         with pytest.raises(ConfigError, match="INTERFACE:CHANNEL"):
             parse_bus_spec(bad)
@@ -216,15 +233,18 @@ def test_play_on_bus_real_time_and_fast(run, cfg, player_clock):
     frames = sensor_frames(run, cfg)[:300]  # ~0.5 s of data
     rx = can.Bus(interface="virtual", channel="traffic-test", preserve_timestamps=True)
     try:
-        # real time at 2x (a fake clock: the schedule exactly, whatever the machine's load): each frame is
-        # stamped and sent at its data time / 2 after the start
+        # real time at 2x (a fake clock: the schedule exactly, whatever the machine's load): each
+        # frame is stamped and sent at its data time / 2 after the start
         t0 = player_clock.now
         n = play_on_bus(run, "virtual:traffic-test", frames=frames, realtime=True, speed=2.0)
         assert n == 300
         got = [rx.recv(1.0) for _ in range(300)]
         assert [m.arbitration_id for m in got] == [f.can_id for f in frames]
-        np.testing.assert_allclose([m.timestamp - t0 for m in got],
-                                   [(f.t_us - frames[0].t_us) * 1e-6 / 2.0 for f in frames], atol=1e-6)
+        np.testing.assert_allclose(
+            [m.timestamp - t0 for m in got],
+            [(f.t_us - frames[0].t_us) * 1e-6 / 2.0 for f in frames],
+            atol=1e-6,
+        )
         # fast mode: data-time stamps survive on the virtual bus
         n = play_on_bus(run, "virtual:traffic-test", frames=frames, realtime=False)
         got = [rx.recv(1.0) for _ in range(300)]
@@ -268,7 +288,9 @@ def test_held_value_ages_are_never_negative_and_the_fallback_speed_has_its_wheel
     from brakesense.service.core import _VX, _W
 
     agg = InputAggregator(cfg)
-    s = SensorSample(0.0, 0.0, 0.0, 0.0, 0.0, [0.0] * 4, False, math.nan, [math.nan] * 4, True, 0.0, [0.0] * 4)
+    s = SensorSample(
+        0.0, 0.0, 0.0, 0.0, 0.0, [0.0] * 4, False, math.nan, [math.nan] * 4, True, 0.0, [0.0] * 4
+    )
     for k, i in enumerate(_W):
         agg.values[i] = 50.0 + k  # RR fastest
         agg.stamp[i] = 1000 * k
@@ -280,24 +302,31 @@ def test_held_value_ages_are_never_negative_and_the_fallback_speed_has_its_wheel
     assert s.vx_age_s == 0.0 and s.omega_age_s == pytest.approx([0.005, 0.004, 0.003, 0.002])
     agg.configured[_VX] = False  # no speed signal: the fastest wheel's speed, with that wheel's age
     agg.fill(5000, s)
-    assert s.vx_mps == pytest.approx(53.0 * cfg.vehicle.r_eff_m) and s.vx_age_s == pytest.approx(0.002)
+    assert s.vx_mps == pytest.approx(53.0 * cfg.vehicle.r_eff_m) and s.vx_age_s == pytest.approx(
+        0.002
+    )
     agg.fill(5000, s, bad_wheels=0b1000)  # RR implausible: RL
-    assert s.vx_mps == pytest.approx(52.0 * cfg.vehicle.r_eff_m) and s.vx_age_s == pytest.approx(0.003)
+    assert s.vx_mps == pytest.approx(52.0 * cfg.vehicle.r_eff_m) and s.vx_age_s == pytest.approx(
+        0.003
+    )
 
 
 def test_the_vcan_suites_stored_traffic_is_what_the_simulator_makes(tmp_path):
-    """tests/data/vcan/run.log (played in the slow guest instead of simulating there) is regenerated and
-    compared: the same frames at the same instants; payloads may differ in a rare last bit where numpy's
-    last digit moves a value across a DBC quantisation step."""
+    """tests/data/vcan/run.log (played in the slow guest instead of simulating there) is regenerated
+    and compared: the same frames at the same instants; payloads may differ in a rare last bit where
+    numpy's last digit moves a value across a DBC quantisation step."""
     import importlib.util
 
     from brakesense.replay.readers import read_frames
 
-    spec = importlib.util.spec_from_file_location("vcan_traffic", ROOT / "tests" / "vcan" / "traffic.py")
+    spec = importlib.util.spec_from_file_location(
+        "vcan_traffic", ROOT / "tests" / "vcan" / "traffic.py"
+    )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     stored = list(read_frames(mod.LOG))
     fresh = list(read_frames(mod.write(tmp_path / "run.log")))
     assert [(f.t_us, f.can_id) for f in fresh] == [(f.t_us, f.can_id) for f in stored]
-    assert sum(a.data != b.data for a, b in zip(fresh, stored)) <= 0.005 * len(stored), \
+    assert sum(a.data != b.data for a, b in zip(fresh, stored)) <= 0.005 * len(stored), (
         "the simulator changed: regenerate with .venv/bin/python tests/vcan/traffic.py"
+    )

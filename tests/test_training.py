@@ -1,4 +1,5 @@
-"""Friction ANN training: data set from the estimator's own code path, reproducibility, ONNX export."""
+"""Friction ANN training: data set from the estimator's own code path, reproducibility, ONNX
+export."""
 
 import json
 import sys
@@ -9,11 +10,13 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("onnx")
 
-from brakesense.estimation import Estimator, FrictionANN, extract_windows  # noqa: E402
-from brakesense.estimation.friction import META_NORMALISATION, META_WINDOW, reference_forward  # noqa: E402
-from brakesense.sim.engine import simulate  # noqa: E402
-from brakesense.sim.scenario import scenario_runs  # noqa: E402
-from brakesense.training.dataset import (  # noqa: E402
+from simcache import straight_brake
+
+from brakesense.estimation import Estimator, FrictionANN, extract_windows
+from brakesense.estimation.friction import META_NORMALISATION, META_WINDOW, reference_forward
+from brakesense.sim.engine import simulate
+from brakesense.sim.scenario import scenario_runs
+from brakesense.training.dataset import (
     WindowSet,
     extra_training_scenarios,
     extract_labelled_windows,
@@ -21,10 +24,15 @@ from brakesense.training.dataset import (  # noqa: E402
     recordings_from_csv,
     windows_from_recordings,
 )
-from brakesense.training.model import FrictionNets, export_onnx  # noqa: E402
-from brakesense.training.train import TrainConfig, TrainingError, export_and_verify, train, verify_onnx  # noqa: E402
-from brakesense.vehicle import ConfigError, load_vehicle  # noqa: E402
-from simcache import straight_brake  # noqa: E402
+from brakesense.training.model import FrictionNets, export_onnx
+from brakesense.training.train import (
+    TrainConfig,
+    TrainingError,
+    export_and_verify,
+    train,
+    verify_onnx,
+)
+from brakesense.vehicle import ConfigError, load_vehicle
 
 TINY = TrainConfig(epochs=3, batch_size=256, seed=3)
 
@@ -77,8 +85,12 @@ def test_training_is_bit_reproducible(tiny_set, tmp_path):
         assert ka == kb and torch.equal(va, vb), ka
     assert a.history == b.history
     meta = {"brakesense.trained_by": "test"}
-    pa = export_onnx(a.model.paper_weights(), tmp_path / "a.onnx", _features(), 0.02, "brake_onset", meta)
-    pb = export_onnx(b.model.paper_weights(), tmp_path / "b.onnx", _features(), 0.02, "brake_onset", meta)
+    pa = export_onnx(
+        a.model.paper_weights(), tmp_path / "a.onnx", _features(), 0.02, "brake_onset", meta
+    )
+    pb = export_onnx(
+        b.model.paper_weights(), tmp_path / "b.onnx", _features(), 0.02, "brake_onset", meta
+    )
     assert pa == pb
     c = train(tiny_set, TrainConfig(epochs=3, batch_size=256, seed=4))
     assert not torch.equal(c.model.weights[0], a.model.weights[0])
@@ -93,7 +105,9 @@ def _features():
 def test_onnx_matches_torch_and_loads_in_the_estimator(tiny_set, tmp_path):
     res = train(tiny_set, TINY)
     out = tmp_path / "m.onnx"
-    check = export_and_verify(res, tiny_set, out, 0.02, "brake_onset", {"brakesense.trained_by": "brakesense train x"})
+    check = export_and_verify(
+        res, tiny_set, out, 0.02, "brake_onset", {"brakesense.trained_by": "brakesense train x"}
+    )
     assert check["max_abs_diff_onnx_vs_torch"] <= 1e-5
     assert check["windows"] == tiny_set.n
     ann = FrictionANN(out)
@@ -107,7 +121,9 @@ def test_onnx_matches_torch_and_loads_in_the_estimator(tiny_set, tmp_path):
     got = np.array([ann.run(xi) for xi in x])
     np.testing.assert_allclose(got, want, atol=1e-5)
     np.testing.assert_allclose(reference_forward(res.model.paper_weights(), x), want, atol=1e-5)
-    est = Estimator(load_vehicle(), model_path=out)  # the estimator accepts it (window/V0 mode checks)
+    est = Estimator(
+        load_vehicle(), model_path=out
+    )  # the estimator accepts it (window/V0 mode checks)
     assert est.ann.window_s == 0.02
 
 
@@ -176,18 +192,42 @@ def test_train_cli_end_to_end(tmp_path):
 
     sc = tmp_path / "tiny.toml"
     sc.write_text(
-        'duration_s = 6.0\nstop_after_halt_s = 0.2\nmass_kg = 1800.0\ninitial_speed_kph = 40.0\n'
+        "duration_s = 6.0\nstop_after_halt_s = 0.2\nmass_kg = 1800.0\ninitial_speed_kph = 40.0\n"
         '[[driver]]\nt_s = 0.0\naction = "speed"\ntarget_kph = 40.0\n'
         '[[driver]]\nt_s = 0.3\naction = "brake"\npressure_bar = 150.0\nramp_s = 0.15\n'
-        '[sensors]\nnoise = true\n[sweep]\n"road.mu" = [0.3, 0.8]\n')
+        '[sensors]\nnoise = true\n[sweep]\n"road.mu" = [0.3, 0.8]\n'
+    )
     out, rep = tmp_path / "m.onnx", tmp_path / "report"
-    rc = main(["train", "--scenario", str(sc), "--no-extra", "--epochs", "2", "--seed", "1", "--out", str(out),
-               "--report", str(rep), "--quiet"])
+    rc = main(
+        [
+            "train",
+            "--scenario",
+            str(sc),
+            "--no-extra",
+            "--epochs",
+            "2",
+            "--seed",
+            "1",
+            "--out",
+            str(out),
+            "--report",
+            str(rep),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     ann = FrictionANN(out)
     cmd = ann.metadata["brakesense.trained_by"]
-    assert cmd.startswith("brakesense train --scenario ") and "--epochs 2" in cmd and "--seed 1" in cmd
-    for f in ("loss.png", "fit_per_wheel.png", "scatter_per_wheel.png", "summary.json", "report.md"):
+    assert (
+        cmd.startswith("brakesense train --scenario ") and "--epochs 2" in cmd and "--seed 1" in cmd
+    )
+    for f in (
+        "loss.png",
+        "fit_per_wheel.png",
+        "scatter_per_wheel.png",
+        "summary.json",
+        "report.md",
+    ):
         assert (rep / f).is_file(), f
     summary = json.loads((rep / "summary.json").read_text())
     assert summary["command"] == cmd

@@ -1,10 +1,12 @@
-"""Regenerate the golden replay (tests/data/golden/): a shipped scenario's CAN log, and the estimate frames and
-10 ms estimates the service gives for it today. tests/test_golden.py replays the log and fails on any change.
+"""Regenerate the golden replay (tests/data/golden/): a shipped scenario's CAN log, and the estimate
+frames and 10 ms estimates the service gives for it today. tests/test_golden.py replays the log and
+fails on any change.
 
-    .venv/bin/python tools/golden.py            # after an intended change of the estimates, with the reason in git
+    .venv/bin/python tools/golden.py            # after an intended change of the estimates, with
+    the reason in git
 
-Regenerate only for a change that is meant to move estimates (a retrained model, a new filter), never to make
-the test pass: its diff is the record of what moved.
+Regenerate only for a change that is meant to move estimates (a retrained model, a new filter),
+never to make the test pass: its diff is the record of what moved.
 """
 
 from __future__ import annotations
@@ -18,12 +20,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from brakesense.service.config import load_config  # noqa: E402
-from brakesense.service.core import ServiceCore  # noqa: E402
-from brakesense.service.frames import candump_line  # noqa: E402
-from brakesense.sim.engine import simulate  # noqa: E402
-from brakesense.sim.scenario import load_scenario  # noqa: E402
-from brakesense.sim.traffic import frames_for_results  # noqa: E402
+from brakesense.service.config import load_config
+from brakesense.service.core import ServiceCore
+from brakesense.service.frames import candump_line
+from brakesense.sim.engine import simulate
+from brakesense.sim.scenario import load_scenario
+from brakesense.sim.traffic import frames_for_results
 
 SCENARIO = "fig16_split_mu_03_05"  # split mu, ABS on every wheel, a stop and the mass at rest
 OUT = ROOT / "tests" / "data" / "golden"
@@ -34,7 +36,8 @@ CODES = ("state", "input_faults", "wheel_flags")  # integers
 
 
 def replay(frames, cfg):
-    """(sent frames, {field: array} of the estimate every EVERY_US) of ``frames`` through a fresh core."""
+    """(sent frames, {field: array} of the estimate every EVERY_US) of ``frames`` through a fresh
+    core."""
     rows: dict[str, list] = {k: [] for k in ("t_us", *FIELDS, *CODES, "mu_valid", "fx_valid")}
 
     def sink(t_us, _s, e):
@@ -52,10 +55,13 @@ def replay(frames, cfg):
 
 
 def _write_log(path: Path, frames) -> None:
-    """A candump .log.gz whose bytes depend on the frames only (gzip's header time 0): a regeneration that moves
-    nothing leaves no diff."""
+    """A candump .log.gz whose bytes depend on the frames only (gzip's header time 0): a
+    regeneration that moves nothing leaves no diff."""
     text = "".join(candump_line(f, "can0") + "\n" for f in frames).encode()
-    with open(path, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", compresslevel=9, mtime=0, filename="") as fh:
+    with (
+        open(path, "wb") as raw,
+        gzip.GzipFile(fileobj=raw, mode="wb", compresslevel=9, mtime=0, filename="") as fh,
+    ):
         fh.write(text)
 
 
@@ -66,10 +72,15 @@ def main() -> None:
     _write_log(OUT / "input.log.gz", frames)
     from brakesense.replay.readers import read_frames
 
-    sent, est = replay(read_frames(OUT / "input.log.gz"), cfg)  # from the file as stored, as the test reads it
+    sent, est = replay(
+        read_frames(OUT / "input.log.gz"), cfg
+    )  # from the file as stored, as the test reads it
     _write_log(OUT / "expected_tx.log.gz", sent)
     np.savez_compressed(OUT / "expected_estimates.npz", **est)
-    print(f"{SCENARIO}: {len(frames)} frames in, {len(sent)} out, {len(est['t_us'])} estimate rows -> {OUT}")
+    print(
+        f"{SCENARIO}: {len(frames)} frames in, {len(sent)} out, {len(est['t_us'])} estimate rows "
+        f"-> {OUT}"
+    )
 
 
 if __name__ == "__main__":

@@ -1,10 +1,12 @@
-"""False alarms of the input checks: every shipped evaluation scenario, on each plant, 1 kHz and CAN frames.
+"""False alarms of the input checks: every shipped evaluation scenario, on each plant, 1 kHz and CAN
+frames.
 
     .venv/bin/python tools/input_alarms.py [--plant sim] [--plant commonroad:1] [SCENARIO ...]
 
-Prints, per run, the share of ticks on which an input check (``brakesense.estimation.signal_checks``) or the
-per-wheel plausibility found the inputs implausible, and which checks fired. On clean simulated runs every
-figure should be 0: anything else is a false alarm (the thresholds in docs/failure-modes.md).
+Prints, per run, the share of ticks on which an input check
+(``brakesense.estimation.signal_checks``) or the per-wheel plausibility found the inputs
+implausible, and which checks fired. On clean simulated runs every figure should be 0: anything else
+is a false alarm (the thresholds in docs/failure-modes.md).
 """
 
 from __future__ import annotations
@@ -29,8 +31,14 @@ def _one(plant_name: str, scenario: str) -> list[str]:
     cfg = load_config(plant.calibration) if plant.calibration else load_config()
     lines = []
     for res in plant.simulate(load_runs(scenario, plant.vehicle_file)):
-        est = build_estimator(cfg) if plant.calibration else make_estimator(res.spec.vehicle, res.spec.dt_s)
-        ev = evaluate_run(res, est, scenario=scenario, with_baseline=False, via_can=True, can_config=cfg)
+        est = (
+            build_estimator(cfg)
+            if plant.calibration
+            else make_estimator(res.spec.vehicle, res.spec.dt_s)
+        )
+        ev = evaluate_run(
+            res, est, scenario=scenario, with_baseline=False, via_can=True, can_config=cfg
+        )
         for path, e in (("1 kHz", ev.est), ("CAN", ev.can.est if ev.can is not None else None)):
             if e is None:
                 continue
@@ -40,9 +48,15 @@ def _one(plant_name: str, scenario: str) -> list[str]:
             any_bad = (f != 0) | wheel
             mask = int(np.bitwise_or.reduce(f)) if len(f) else 0
             names = fault_names(mask) + (["wheel plausibility"] if wheel.any() else [])
-            first = f"first at {float(np.asarray(e['t_s'])[np.argmax(any_bad)]):.3f} s" if any_bad.any() else ""
-            lines.append(f"{plant_name:<14} {res.spec.name:<34} {path:<5} {100 * any_bad.mean():6.2f} % "
-                         f"{','.join(names)} {first}")
+            first = (
+                f"first at {float(np.asarray(e['t_s'])[np.argmax(any_bad)]):.3f} s"
+                if any_bad.any()
+                else ""
+            )
+            lines.append(
+                f"{plant_name:<14} {res.spec.name:<34} {path:<5} {100 * any_bad.mean():6.2f} % "
+                f"{','.join(names)} {first}"
+            )
     return lines
 
 

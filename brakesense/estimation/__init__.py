@@ -1,4 +1,5 @@
-"""Pure, deterministic estimation core (paper Secs. 3-7): kinematics, mass, friction, tire map, brake force.
+"""Pure, deterministic estimation core (paper Secs. 3-7): kinematics, mass, friction, tire map,
+brake force.
 
 Nothing here does I/O on the tick path; files are read once when an :class:`Estimator` is built.
 """
@@ -35,13 +36,46 @@ from brakesense.estimation.pipeline import (
     extract_windows,
     run_offline,
 )
-from brakesense.estimation.tire_map import DEFAULT_MAP_PATH, TireMap, TireMapError, build_tire_map, main_build
+from brakesense.estimation.tire_map import (
+    DEFAULT_MAP_PATH,
+    TireMap,
+    TireMapError,
+    build_tire_map,
+    main_build,
+)
 
 __all__ = [
-    "BrakeForceModel", "BrakeWindowAverager", "ConstantFriction", "DEFAULT_FEATURES", "DEFAULT_MAP_PATH",
-    "DEFAULT_MODEL_PATH", "Estimate", "Estimator", "EstimatorConfig", "FrictionANN", "FrictionFeatures",
-    "FrictionModelError", "FrictionModelNotFound", "FrictionWindowConfig", "MassConfig", "MassEstimator", "Mode",
-    "SensorSample", "TireMap", "TireMapError", "WheelFlag", "WheelKinematics", "ann_inputs", "brake_forces",
-    "build_tire_map", "extract_windows", "main_build", "reference_forward", "run_offline", "slip_ratio",
-    "steer_angle", "vertical_loads", "wheel_axle_velocities",
+    "BrakeForceModel",
+    "BrakeWindowAverager",
+    "ConstantFriction",
+    "DEFAULT_FEATURES",
+    "DEFAULT_MAP_PATH",
+    "DEFAULT_MODEL_PATH",
+    "Estimate",
+    "Estimator",
+    "EstimatorConfig",
+    "FrictionANN",
+    "FrictionFeatures",
+    "FrictionModelError",
+    "FrictionModelNotFound",
+    "FrictionWindowConfig",
+    "MassConfig",
+    "MassEstimator",
+    "Mode",
+    "SensorSample",
+    "TireMap",
+    "TireMapError",
+    "WheelFlag",
+    "WheelKinematics",
+    "ann_inputs",
+    "brake_forces",
+    "build_tire_map",
+    "extract_windows",
+    "main_build",
+    "reference_forward",
+    "run_offline",
+    "slip_ratio",
+    "steer_angle",
+    "vertical_loads",
+    "wheel_axle_velocities",
 ]

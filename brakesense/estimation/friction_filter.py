@@ -1,39 +1,41 @@
 """The friction Algorithm 3 scales the tire map with, per wheel.
 
-:class:`FrictionFilter`: the ANN's outputs (Algorithm 2, one per completed window) kept per wheel, and either
-low-passed over ``mu_filter_tau_s`` while the windows follow each other (a gap of more than 2.5 windows starts
-again from the next output) or, by default, fused with the force balance and the yaw moment by the friction
-observer below; an output outside ``[0, mu_max]`` or from a wheel found implausible is not taken. The value
-stays valid for ``mu_valid_max_age_s`` after the last ANN output taken.
+:class:`FrictionFilter`: the ANN's outputs (Algorithm 2, one per completed window) kept per wheel,
+and either low-passed over ``mu_filter_tau_s`` while the windows follow each other (a gap of more
+than 2.5 windows starts again from the next output) or, by default, fused with the force balance and
+the yaw moment by the friction observer below; an output outside ``[0, mu_max]`` or from a wheel
+found implausible is not taken. The value stays valid for ``mu_valid_max_age_s`` after the last ANN
+output taken.
 
-:class:`FrictionPrior`: without a valid estimate, the friction is bounded from what the car is doing instead of
-assuming mu0: the car cannot decelerate harder than the mean friction allows (``|ax| / g``), and an
-ABS-controlled wheel sits near its peak slip, which the similarity method scales with mu (``|slip| / p_peak``,
-the slip low-passed over ``prior_slip_tau_s`` so that the first ABS cycle's overshoot past the peak does not
-count). The larger bound, within ``[mu_min, mu_prior]``, keeps a wheel in its linear range exact and stops a
-braking on ice reading as twice its force.
+:class:`FrictionPrior`: without a valid estimate, the friction is bounded from what the car is doing
+instead of assuming mu0: the car cannot decelerate harder than the mean friction allows (``|ax| /
+g``), and an ABS-controlled wheel sits near its peak slip, which the similarity method scales with
+mu (``|slip| / p_peak``, the slip low-passed over ``prior_slip_tau_s`` so that the first ABS cycle's
+overshoot past the peak does not count). The larger bound, within ``[mu_min, mu_prior]``, keeps a
+wheel in its linear range exact and stops a braking on ice reading as twice its force.
 
-The friction observer (not in the paper; on with ``q_per_s > 0``, in place of the low-pass): the ANN reads a
-wheel's friction from what its ABS does to it (the slip it holds, the deceleration it gets), which holds only
-for ABS controllers like the one it was trained under. Newton does not depend on the ABS. So the frictions are
-the states of a Kalman filter, in ``ln mu`` (a relative error model; mu stays positive): one per wheel with an
-estimate, and one common factor ``c`` on the prior bound of the wheels without one (a braking on ice reads
-|slip| / p_peak ~ 1 under an ABS that lets the slip run past the peak: the factor takes it down to what the car
-does). Its measurements:
+The friction observer (not in the paper; on with ``q_per_s > 0``, in place of the low-pass): the ANN
+reads a wheel's friction from what its ABS does to it (the slip it holds, the deceleration it gets),
+which holds only for ABS controllers like the one it was trained under. Newton does not depend on
+the ABS. So the frictions are the states of a Kalman filter, in ``ln mu`` (a relative error model;
+mu stays positive): one per wheel with an estimate, and one common factor ``c`` on the prior bound
+of the wheels without one (a braking on ice reads
+|slip| / p_peak ~ 1 under an ABS that lets the slip run past the peak: the factor takes it down to
+what the car does). Its measurements:
 
 * each ANN output: ``ln mu_ANN,i = ln mu_i + v``, standard deviation ``ann_rel_sigma``;
-* on each braking tick where the force balance applies (:meth:`FrictionFilter.observe`), the sum of the forces
-  of eq. 26: ``sum_i |F_x,i| = |m a_x + F_aero| + w``, linearised at the current friction with
-  ``H_i = |dF_i/d(ln mu_i)|`` (:mod:`.brake_force`). A wheel in the tire's linear range has ``H_i ~ 0`` (its
-  force does not depend on mu) and learns nothing; a wheel at its peak has ``H_i = |F_x,i|``. Its variance is
-  the balance's own error model (the loads' and the slips'), times ``corr_s / dt``: tick after tick they are
-  the same errors, not new ones;
-* the yaw moment of the brake forces (:meth:`FrictionFilter.observe_yaw`, :mod:`.yaw_moment`), which the sum
-  cannot give: which side of a split-mu road brakes harder.
+* on each braking tick where the force balance applies (:meth:`FrictionFilter.observe`), the sum of
+  the forces of eq. 26: ``sum_i |F_x,i| = |m a_x + F_aero| + w``, linearised at the current friction
+  with ``H_i = |dF_i/d(ln mu_i)|`` (:mod:`.brake_force`). A wheel in the tire's linear range has
+  ``H_i ~ 0`` (its force does not depend on mu) and learns nothing; a wheel at its peak has ``H_i =
+  |F_x,i|``. Its variance is the balance's own error model (the loads' and the slips'), times
+  ``corr_s / dt``: tick after tick they are the same errors, not new ones;
+* the yaw moment of the brake forces (:meth:`FrictionFilter.observe_yaw`, :mod:`.yaw_moment`), which
+  the sum cannot give: which side of a split-mu road brakes harder.
 
-Between measurements each state is a random walk, variance ``q_per_s`` per second (a road change), never more
-uncertain than the prior (``prior_rel_sigma``). A wheel's first ANN output of a braking (or the first after a
-gap) starts its state at that value with the ANN's variance.
+Between measurements each state is a random walk, variance ``q_per_s`` per second (a road change),
+never more uncertain than the prior (``prior_rel_sigma``). A wheel's first ANN output of a braking
+(or the first after a gap) starts its state at that value with the ANN's variance.
 """
 
 from __future__ import annotations
@@ -47,18 +49,55 @@ INF = float("inf")
 GAP_WINDOWS = 2.5  # more windows than this between two outputs: the low-pass starts again
 NS = 5  # observer states: ln mu of the four wheels, ln of the prior bound's factor
 CMAX = 3.0  # |ln| of that factor: within 1/20..20
-OBSERVE_EVERY = 5  # ticks between two balance / yaw measurements (5 ms: a quarter of their correlation time)
-R_MIN_N2 = 1.0e4  # the force sum is never believed to better than 100 N per tick (an error model set to 0)
+OBSERVE_EVERY = (
+    5  # ticks between two balance / yaw measurements (5 ms: a quarter of their correlation time)
+)
+R_MIN_N2 = (
+    1.0e4  # the force sum is never believed to better than 100 N per tick (an error model set to 0)
+)
 
 
 class FrictionFilter:
-    __slots__ = ("dt", "alpha", "gap_ticks", "mu_max", "max_age_ticks", "mu", "tick", "age", "valid",
-                 "observer", "q_tick", "r_ann", "corr_ticks", "prior_var", "ln_mu_min", "ln_mu_max", "y", "P",
-                 "k_pred", "corr_yaw_ticks", "_ph", "_h", "_dy")
+    __slots__ = (
+        "dt",
+        "alpha",
+        "gap_ticks",
+        "mu_max",
+        "max_age_ticks",
+        "mu",
+        "tick",
+        "age",
+        "valid",
+        "observer",
+        "q_tick",
+        "r_ann",
+        "corr_ticks",
+        "prior_var",
+        "ln_mu_min",
+        "ln_mu_max",
+        "y",
+        "P",
+        "k_pred",
+        "corr_yaw_ticks",
+        "_ph",
+        "_h",
+        "_dy",
+    )
 
-    def __init__(self, dt_s: float, window_s: float, tau_s: float, mu_max: float, max_age_s: float,
-                 q_per_s: float = 0.0, corr_s: float = 0.02, ann_rel_sigma: float = 0.15,
-                 yaw_corr_s: float = 0.05, prior_rel_sigma: float = 0.5, mu_floor: float = 0.05) -> None:
+    def __init__(
+        self,
+        dt_s: float,
+        window_s: float,
+        tau_s: float,
+        mu_max: float,
+        max_age_s: float,
+        q_per_s: float = 0.0,
+        corr_s: float = 0.02,
+        ann_rel_sigma: float = 0.15,
+        yaw_corr_s: float = 0.05,
+        prior_rel_sigma: float = 0.5,
+        mu_floor: float = 0.05,
+    ) -> None:
         self.dt = dt_s
         self.alpha = ema_gain(window_s, tau_s)  # run once per window
         self.gap_ticks = GAP_WINDOWS * window_s / dt_s
@@ -71,8 +110,9 @@ class FrictionFilter:
         self.observer = q_per_s > 0.0  # the observer (module doc) in place of the low-pass
         self.q_tick = q_per_s * dt_s
         self.r_ann = ann_rel_sigma * ann_rel_sigma
-        # the balance and the yaw moment are measured once every OBSERVE_EVERY ticks: each measurement stands for
-        # the ticks up to the next, whose errors are the same errors over the correlation time
+        # the balance and the yaw moment are measured once every OBSERVE_EVERY ticks: each
+        # measurement stands for the ticks up to the next, whose errors are the same errors over the
+        # correlation time
         n = float(OBSERVE_EVERY)
         self.corr_ticks = corr_s / dt_s / n if corr_s > dt_s * n else 1.0
         self.corr_yaw_ticks = yaw_corr_s / dt_s / n if yaw_corr_s > dt_s * n else 1.0
@@ -103,9 +143,9 @@ class FrictionFilter:
         self.end_braking()
 
     def distrust(self) -> None:
-        """A wheel was just found implausible: until then its force fed the balance, and through it every wheel's
-        state. Each wheel's variance goes back to at least one ANN output's (uncorrelated), so that the next
-        outputs take them back to what the networks read."""
+        """A wheel was just found implausible: until then its force fed the balance, and through it
+        every wheel's state. Each wheel's variance goes back to at least one ANN output's
+        (uncorrelated), so that the next outputs take them back to what the networks read."""
         if not self.observer:
             return
         r = self.r_ann if self.r_ann < self.prior_var else self.prior_var
@@ -115,19 +155,20 @@ class FrictionFilter:
             self._restart(i, self.y[i], v if v > r else r)
 
     def forget(self, i: int) -> None:
-        """Wheel ``i`` was found implausible: what the balance taught its state while it was wrong goes, it is
-        as uncertain as a prior again (and uncorrelated), until its next ANN output."""
+        """Wheel ``i`` was found implausible: what the balance taught its state while it was wrong
+        goes, it is as uncertain as a prior again (and uncorrelated), until its next ANN output."""
         if self.observer:
             self._restart(i, self.y[i], self.prior_var)
 
     def end_braking(self) -> None:
-        """The prior bound's factor starts again from 1 (its own variance, no correlation) at the next braking."""
+        """The prior bound's factor starts again from 1 (its own variance, no correlation) at the
+        next braking."""
         if self.y[NS - 1] != 0.0 or self.P[NS * NS - 1] != self.prior_var:
             self._restart(NS - 1, 0.0, self.prior_var)
 
     def update(self, k: int, new, bad: int) -> int:
-        """The ANN's outputs ``new`` (one per wheel) at tick ``k``; ``bad``: bitmask of wheels not to take an
-        output from. Returns the bitmask of wheels updated."""
+        """The ANN's outputs ``new`` (one per wheel) at tick ``k``; ``bad``: bitmask of wheels not
+        to take an output from. Returns the bitmask of wheels updated."""
         mu = self.mu
         tick = self.tick
         mu_max = self.mu_max
@@ -138,7 +179,9 @@ class FrictionFilter:
         updated = 0
         for i in range(4):
             v = new[i]
-            if 0.0 <= v <= mu_max and not bad >> i & 1:  # False for NaN; not from an implausible wheel
+            if (
+                0.0 <= v <= mu_max and not bad >> i & 1
+            ):  # False for NaN; not from an implausible wheel
                 kt = tick[i]
                 follows = kt >= 0 and k - kt <= self.gap_ticks
                 if observer:
@@ -184,8 +227,8 @@ class FrictionFilter:
         self.y[i] = value
 
     def _measure(self, h: list[float], e: float, r: float) -> None:
-        """Kalman update with a scalar measurement: innovation ``e``, sensitivities ``h`` to the state, variance
-        ``r``."""
+        """Kalman update with a scalar measurement: innovation ``e``, sensitivities ``h`` to the
+        state, variance ``r``."""
         P = self.P
         ph = self._ph
         s = r
@@ -212,8 +255,9 @@ class FrictionFilter:
         y[4] = -CMAX if c < -CMAX else (CMAX if c > CMAX else c)
 
     def _take_ann(self, i: int, v: float, follows: bool) -> float:
-        """One ANN output into wheel ``i``'s state; returns the new mu. A first output (or one after a gap)
-        starts the wheel again: its value as it is, with the ANN's variance and no correlation to the others."""
+        """One ANN output into wheel ``i``'s state; returns the new mu. A first output (or one after
+        a gap) starts the wheel again: its value as it is, with the ANN's variance and no
+        correlation to the others."""
         z = math.log(v) if v > 0.0 else self.ln_mu_min
         z = self.ln_mu_min if z < self.ln_mu_min else z
         if follows:
@@ -227,14 +271,24 @@ class FrictionFilter:
             self._restart(i, z, r if r < self.prior_var else self.prior_var)
         return math.exp(self.y[i])
 
-    def observe(self, k: int, fx: list[float], dmu: list[float], dslip: list[float], want: float,
-                var_fz: float, var_slip: float, free: int = 15) -> None:
-        """The force balance as a measurement of the friction (module doc), at braking tick ``k``: ``fx`` the
-        four forces of eq. 26 [N], ``dmu`` / ``dslip`` their ``|dF/d(ln mu)|`` and ``|dF/d sigma|`` [N],
-        ``want`` the total the accelerometer implies [N] (negative), ``var_fz`` / ``var_slip`` the balance's
-        relative load variance and slip variance. A wheel with an estimate is corrected through its own state,
-        the wheels on their prior bound through the bound's common factor (:meth:`prior_factor`), those of
-        them in ``free`` (bitmask) only: a bound held at a limit does not move with the factor."""
+    def observe(
+        self,
+        k: int,
+        fx: list[float],
+        dmu: list[float],
+        dslip: list[float],
+        want: float,
+        var_fz: float,
+        var_slip: float,
+        free: int = 15,
+    ) -> None:
+        """The force balance as a measurement of the friction (module doc), at braking tick ``k``:
+        ``fx`` the four forces of eq. 26 [N], ``dmu`` / ``dslip`` their ``|dF/d(ln mu)|`` and
+        ``|dF/d sigma|`` [N], ``want`` the total the accelerometer implies [N] (negative),
+        ``var_fz`` / ``var_slip`` the balance's relative load variance and slip variance. A wheel
+        with an estimate is corrected through its own state, the wheels on their prior bound through
+        the bound's common factor (:meth:`prior_factor`), those of them in ``free`` (bitmask) only:
+        a bound held at a limit does not move with the factor."""
         if not self.observer:
             return
         h = self._h
@@ -249,7 +303,9 @@ class FrictionFilter:
             hc = self._sensitivity(i, dmu[i], free, hc)
         h[4] = hc
         dy = self._dy
-        if not (h[0] + h[1] + h[2] + h[3] + hc > 0.0):  # every wheel in its linear range: nothing to learn
+        if not (
+            h[0] + h[1] + h[2] + h[3] + hc > 0.0
+        ):  # every wheel in its linear range: nothing to learn
             for j in range(NS):
                 dy[j] = 0.0
             return
@@ -263,12 +319,24 @@ class FrictionFilter:
             dy[j] = y[j] - dy[j]
         self._publish_valid()
 
-    def observe_yaw(self, k: int, fx: list[float], dmu: list[float], dslip: list[float], half_t: list[float],
-                    value: float, var: float, var_fz: float, var_slip: float, free: int = 15) -> None:
-        """The yaw moment of the brake forces (:mod:`.yaw_moment`) as a measurement: ``value`` [N m] with
-        variance ``var``, ``half_t`` each wheel's lever arm (+ right, - left) [m]; the rest as in
-        :meth:`observe`, right after which it runs (its prediction includes that update's correction). It is
-        what tells the sides of a split-mu road apart."""
+    def observe_yaw(
+        self,
+        k: int,
+        fx: list[float],
+        dmu: list[float],
+        dslip: list[float],
+        half_t: list[float],
+        value: float,
+        var: float,
+        var_fz: float,
+        var_slip: float,
+        free: int = 15,
+    ) -> None:
+        """The yaw moment of the brake forces (:mod:`.yaw_moment`) as a measurement: ``value`` [N m]
+        with variance ``var``, ``half_t`` each wheel's lever arm (+ right, - left) [m]; the rest as
+        in
+        :meth:`observe`, right after which it runs (its prediction includes that update's
+        correction). It is what tells the sides of a split-mu road apart."""
         if not self.observer:
             return
         h = self._h
@@ -282,7 +350,9 @@ class FrictionFilter:
             have += a * f
             ds = a * dslip[i]
             r += var_fz * a * a * f * f + var_slip * ds * ds  # the predicted moment's own errors
-            hc = self._sensitivity(i, -a * dmu[i], free, hc)  # a braking force grows more negative with mu
+            hc = self._sensitivity(
+                i, -a * dmu[i], free, hc
+            )  # a braking force grows more negative with mu
         h[4] = hc
         for j in range(NS):
             have += h[j] * dy[j]  # the force-sum update of this tick, to first order
@@ -291,8 +361,9 @@ class FrictionFilter:
         self._publish_valid()
 
     def _sensitivity(self, i: int, d: float, free: int, hc: float) -> float:
-        """Wheel ``i``'s sensitivity ``d`` to its friction: into its own state's entry of the measurement if it
-        has an estimate, else (in ``free``) added to the prior factor's, ``hc``, which is returned."""
+        """Wheel ``i``'s sensitivity ``d`` to its friction: into its own state's entry of the
+        measurement if it has an estimate, else (in ``free``) added to the prior factor's, ``hc``,
+        which is returned."""
         if self.valid[i]:
             self._h[i] = d
             return hc
@@ -331,7 +402,9 @@ class FrictionFilter:
 class FrictionPrior:
     __slots__ = ("alpha", "p_peak", "prior", "mu_min", "slip_abs", "free")
 
-    def __init__(self, dt_s: float, tau_s: float, p_peak: float, prior: float, mu_min: float) -> None:
+    def __init__(
+        self, dt_s: float, tau_s: float, p_peak: float, prior: float, mu_min: float
+    ) -> None:
         self.alpha = ema_gain(dt_s, tau_s)
         self.p_peak = p_peak
         self.prior = prior
@@ -352,18 +425,25 @@ class FrictionPrior:
             sa[i] = f if f == f else 0.0  # an absurd input's overflow must not stick
 
     def value(self, i: int, decel_bound: float, slip_factor: float = 1.0) -> float:
-        """Wheel ``i``'s friction without an estimate; ``decel_bound``: ``|ax| / g`` of this tick, ``slip_factor``
-        the friction observer's factor on the slip bound."""
+        """Wheel ``i``'s friction without an estimate; ``decel_bound``: ``|ax| / g`` of this tick,
+        ``slip_factor`` the friction observer's factor on the slip bound."""
         b = self.slip_abs[i] / self.p_peak * slip_factor
         b = decel_bound if decel_bound > b else b
         prior = self.prior
         return prior if b > prior else (b if b > self.mu_min else self.mu_min)
 
-    def fill(self, used: list[float], mu: list[float], valid: list[bool], decel_bound: float,
-             slip_factor: float = 1.0) -> int:
+    def fill(
+        self,
+        used: list[float],
+        mu: list[float],
+        valid: list[bool],
+        decel_bound: float,
+        slip_factor: float = 1.0,
+    ) -> int:
         """``used``: each wheel's estimate where valid, else :meth:`value` with its slip bound times
-        ``slip_factor`` (the friction observer's); returns the mask of the latter. :attr:`free`: those of them
-        whose value is that scaled slip bound, not the deceleration bound or a limit."""
+        ``slip_factor`` (the friction observer's); returns the mask of the latter. :attr:`free`:
+        those of them whose value is that scaled slip bound, not the deceleration bound or a
+        limit."""
         sa = self.slip_abs
         p_peak = self.p_peak
         prior = self.prior
@@ -374,7 +454,9 @@ class FrictionPrior:
             if valid[i]:
                 used[i] = mu[i]
                 continue
-            b = sa[i] / p_peak * slip_factor  # value(i, decel_bound, slip_factor) without a call per wheel
+            b = (
+                sa[i] / p_peak * slip_factor
+            )  # value(i, decel_bound, slip_factor) without a call per wheel
             if b > decel_bound and mu_min < b < prior:
                 free |= 1 << i
             b = decel_bound if decel_bound > b else b

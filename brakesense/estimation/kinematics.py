@@ -1,28 +1,31 @@
 """Wheel kinematics and vertical loads (paper Sec. 3, eqs. 2-10).
 
-Conventions (SI, vehicle frame of :mod:`brakesense.vehicle`): x forward, y left, z up; wheel order FL, FR,
-RL, RR. ``ax > 0`` accelerates forward (braking gives ``ax < 0``), ``ay > 0`` points left (a left turn),
-``yaw_rate > 0`` turns left. Slip ratio is negative while braking (eq. 2), matching :mod:`brakesense.tire`.
+Conventions (SI, vehicle frame of :mod:`brakesense.vehicle`): x forward, y left, z up; wheel order
+FL, FR, RL, RR. ``ax > 0`` accelerates forward (braking gives ``ax < 0``), ``ay > 0`` points left (a
+left turn), ``yaw_rate > 0`` turns left. Slip ratio is negative while braking (eq. 2), matching
+:mod:`brakesense.tire`.
 
 Two forms of every function:
 
-* numpy functions (``wheel_axle_velocities``, ``slip_ratio``, ``vertical_loads``) that broadcast over any
-  leading shape ``[..., 4]`` (time series, tests, training-data generation), with ``out=`` parameters;
-* :class:`WheelKinematics`, the per-tick form the live estimator uses: constants folded once, plain Python
-  float arithmetic on the four wheels (cheaper than numpy on 4-element arrays), results written into
-  preallocated lists. The two forms are checked against each other in the tests.
+* numpy functions (``wheel_axle_velocities``, ``slip_ratio``, ``vertical_loads``) that broadcast
+  over any leading shape ``[..., 4]`` (time series, tests, training-data generation), with ``out=``
+  parameters;
+* :class:`WheelKinematics`, the per-tick form the live estimator uses: constants folded once, plain
+  Python float arithmetic on the four wheels (cheaper than numpy on 4-element arrays), results
+  written into preallocated lists. The two forms are checked against each other in the tests.
 
 Deviations from the paper as printed, both typos in the source:
 
 * eqs. 3-4 print ``(V_x + psi_dot*l_f) sin(delta)``. The front wheel-centre velocity is
-  ``(V_x -/+ psi_dot*t_f/2, V_y + psi_dot*l_f)`` and its component along the wheel heading ``delta`` is
-  ``v_x cos(delta) + v_y sin(delta)``, so the lateral velocity ``V_y`` belongs there (the paper's own
-  text says eqs. 3-6 are built from V_x, V_y and the yaw rate). With ``V_x`` in that term a 20 deg
-  steering-wheel angle at 100 km/h would add ~0.6 m/s, i.e. a 2 % slip error. ``V_y`` is not measured on
-  the bus; the estimator passes ``vy = 0`` (small at |SWA| <= 20 deg, where the estimator is active).
-* eqs. 7-8 (front wheels) print the rear track ``t_r`` and eqs. 9-10 (rear wheels) the front track ``t_f``
-  in the lateral load-transfer term. The lateral load transferred across an axle acts over *that* axle's
-  track, so the front uses ``t_f`` and the rear ``t_r``; that is what is implemented.
+  ``(V_x -/+ psi_dot*t_f/2, V_y + psi_dot*l_f)`` and its component along the wheel heading ``delta``
+  is ``v_x cos(delta) + v_y sin(delta)``, so the lateral velocity ``V_y`` belongs there (the paper's
+  own text says eqs. 3-6 are built from V_x, V_y and the yaw rate). With ``V_x`` in that term a 20
+  deg steering-wheel angle at 100 km/h would add ~0.6 m/s, i.e. a 2 % slip error. ``V_y`` is not
+  measured on the bus; the estimator passes ``vy = 0`` (small at |SWA| <= 20 deg, where the
+  estimator is active).
+* eqs. 7-8 (front wheels) print the rear track ``t_r`` and eqs. 9-10 (rear wheels) the front track
+  ``t_f`` in the lateral load-transfer term. The lateral load transferred across an axle acts over
+  *that* axle's track, so the front uses ``t_f`` and the rear ``t_r``; that is what is implemented.
 """
 
 from __future__ import annotations
@@ -54,8 +57,8 @@ def wheel_axle_velocities(
     """Longitudinal velocity of each wheel axle in its own heading, V_wx,i [m/s] (eqs. 3-6).
 
     ``vx`` [m/s], ``yaw_rate`` [rad/s], ``delta`` road-wheel steer angle [rad] (front wheels only),
-    ``vy`` [m/s] lateral velocity of the CG (see module doc for the eq. 3-4 correction). Scalars or arrays
-    of shape ``[...]``; returns ``[..., 4]`` (FL, FR, RL, RR), written into ``out`` if given.
+    ``vy`` [m/s] lateral velocity of the CG (see module doc for the eq. 3-4 correction). Scalars or
+    arrays of shape ``[...]``; returns ``[..., 4]`` (FL, FR, RL, RR), written into ``out`` if given.
 
         V_wx,FL = (V_x - psi_dot t_f/2) cos(delta) + (V_y + psi_dot l_f) sin(delta)     (3)
         V_wx,FR = (V_x + psi_dot t_f/2) cos(delta) + (V_y + psi_dot l_f) sin(delta)     (4)
@@ -78,12 +81,16 @@ def wheel_axle_velocities(
 
 
 def slip_ratio(
-    r_omega: np.ndarray, v_wx: np.ndarray, v_min: float = SLIP_V_MIN_MPS, out: np.ndarray | None = None
+    r_omega: np.ndarray,
+    v_wx: np.ndarray,
+    v_min: float = SLIP_V_MIN_MPS,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
     """Longitudinal slip ratio sigma = (r*omega - V_wx) / max(r*omega, V_wx) [-] (eq. 2).
 
-    ``r_omega`` = r_eff * omega_i [m/s] and ``v_wx`` [m/s], broadcastable arrays. Negative when braking,
-    -1 for a locked wheel. Where ``max(r*omega, V_wx) < v_min`` (standstill: 0/0) the slip is 0.
+    ``r_omega`` = r_eff * omega_i [m/s] and ``v_wx`` [m/s], broadcastable arrays. Negative when
+    braking, -1 for a locked wheel. Where ``max(r*omega, V_wx) < v_min`` (standstill: 0/0) the slip
+    is 0.
     """
     r_omega = np.asarray(r_omega, dtype=float)
     v_wx = np.asarray(v_wx, dtype=float)
@@ -98,10 +105,14 @@ def slip_ratio(
 
 
 def vertical_loads(
-    mass: float | np.ndarray, ax: float | np.ndarray, ay: float | np.ndarray, vehicle: VehicleParams,
+    mass: float | np.ndarray,
+    ax: float | np.ndarray,
+    ay: float | np.ndarray,
+    vehicle: VehicleParams,
     out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Quasi-static vertical tire loads F_z,i [N] (eqs. 7-10, track widths corrected, see module doc).
+    """Quasi-static vertical tire loads F_z,i [N] (eqs. 7-10, track widths corrected, see module
+    doc).
 
     ``mass`` total vehicle mass m_v [kg], ``ax``/``ay`` [m/s^2] (signs in module doc). Geometry from
     ``vehicle``: l_f, l_r, h_c, t_f, t_r; l = l_f + l_r.
@@ -128,8 +139,8 @@ def vertical_loads(
 
 
 def load_coefficients(p: VehicleParams) -> dict[str, float]:
-    """Eqs. 7-10 per unit mass: ``F_z = m (static -+ a_x long -+ a_y lat)``; static shares times g [m/s^2],
-    transfer coefficients [-] (front/rear axle: ``_f``/``_r``)."""
+    """Eqs. 7-10 per unit mass: ``F_z = m (static -+ a_x long -+ a_y lat)``; static shares times g
+    [m/s^2], transfer coefficients [-] (front/rear axle: ``_f``/``_r``)."""
     l = p.lf_m + p.lr_m
     return {
         "static_f": G * p.lr_m / (2.0 * l),
@@ -143,12 +154,26 @@ def load_coefficients(p: VehicleParams) -> dict[str, float]:
 class WheelKinematics:
     """Per-tick eqs. 2-10 for one vehicle, on Python floats, into preallocated lists.
 
-    After :meth:`update`, ``v_wx`` (eqs. 3-6), ``slip`` (eq. 2) and ``low_speed`` (guard active) hold one
-    value per wheel; :meth:`loads` fills ``fz`` (eqs. 7-10). Nothing is allocated per call.
+    After :meth:`update`, ``v_wx`` (eqs. 3-6), ``slip`` (eq. 2) and ``low_speed`` (guard active)
+    hold one value per wheel; :meth:`loads` fills ``fz`` (eqs. 7-10). Nothing is allocated per call.
     """
 
-    __slots__ = ("r_eff", "inv_ratio", "half_tf", "half_tr", "lf", "v_min", "hc", "_c", "_cm", "_inv_t", "v_wx",
-                 "slip", "low_speed", "fz")
+    __slots__ = (
+        "r_eff",
+        "inv_ratio",
+        "half_tf",
+        "half_tr",
+        "lf",
+        "v_min",
+        "hc",
+        "_c",
+        "_cm",
+        "_inv_t",
+        "v_wx",
+        "slip",
+        "low_speed",
+        "fz",
+    )
 
     def __init__(self, vehicle: VehicleParams, v_min: float = SLIP_V_MIN_MPS) -> None:
         self.r_eff = vehicle.r_eff_m
@@ -160,21 +185,34 @@ class WheelKinematics:
         c = load_coefficients(vehicle)
         self.hc = vehicle.hc_m
         self._c = (c["static_f"], c["static_r"])
-        self._cm = (1.0 / (2.0 * vehicle.wheelbase_m), c["lat_f"] / vehicle.hc_m, c["lat_r"] / vehicle.hc_m)
+        self._cm = (
+            1.0 / (2.0 * vehicle.wheelbase_m),
+            c["lat_f"] / vehicle.hc_m,
+            c["lat_r"] / vehicle.hc_m,
+        )
         self._inv_t = (1.0 / vehicle.tf_m, 1.0 / vehicle.tr_m)
         self.v_wx = [0.0, 0.0, 0.0, 0.0]
         self.slip = [0.0, 0.0, 0.0, 0.0]
         self.low_speed = [True, True, True, True]
         self.fz = [0.0, 0.0, 0.0, 0.0]
 
-    def update(self, vx: float, yaw_rate: float, swa: float, omega: list[float] | tuple[float, ...],
-               vy: float = 0.0, ax: float = 0.0, age: list[float] | tuple[float, ...] | None = None) -> None:
+    def update(
+        self,
+        vx: float,
+        yaw_rate: float,
+        swa: float,
+        omega: list[float] | tuple[float, ...],
+        vy: float = 0.0,
+        ax: float = 0.0,
+        age: list[float] | tuple[float, ...] | None = None,
+    ) -> None:
         """Eqs. 3-6 then eq. 2 for the four wheels (``omega`` [rad/s], FL, FR, RL, RR).
 
-        ``age``: per wheel, how long ago its ``omega`` was sampled [s]; the wheel is then compared with the
-        vehicle speed of that instant, ``vx - ax * age`` (``ax`` [m/s^2]). Without it a wheel speed held for
-        10 ms while the car brakes at 1 g reads up to 0.1 m/s too fast: 0.5 % of slip at 20 m/s, 2 % at 5 m/s,
-        which in the tire's linear range is 20-70 % of the force."""
+        ``age``: per wheel, how long ago its ``omega`` was sampled [s]; the wheel is then compared
+        with the vehicle speed of that instant, ``vx - ax * age`` (``ax`` [m/s^2]). Without it a
+        wheel speed held for 10 ms while the car brakes at 1 g reads up to 0.1 m/s too fast: 0.5 %
+        of slip at 20 m/s, 2 % at 5 m/s, which in the tire's linear range is 20-70 % of the
+        force."""
         delta = swa * self.inv_ratio
         c = math.cos(delta)
         lat = (vy + yaw_rate * self.lf) * math.sin(delta)
@@ -205,13 +243,20 @@ class WheelKinematics:
                 slip[i] = 0.0
                 low[i] = True
 
-    def loads_from_moments(self, mass: float, mx: float, my: float,
-                           share: list[float] | tuple[float, ...] | None = None) -> list[float]:
-        """Eqs. 7-10 with the load-transfer moments ``mx`` = m h_c a_x and ``my`` = m h_c a_y [N m] given
-        (:mod:`.load_transfer`: the moments the struts carry so far) into ``fz`` [N]; returns ``fz``.
+    def loads_from_moments(
+        self,
+        mass: float,
+        mx: float,
+        my: float,
+        share: list[float] | tuple[float, ...] | None = None,
+    ) -> list[float]:
+        """Eqs. 7-10 with the load-transfer moments ``mx`` = m h_c a_x and ``my`` = m h_c a_y [N m]
+        given (:mod:`.load_transfer`: the moments the struts carry so far) into ``fz`` [N]; returns
+        ``fz``.
 
-        ``share``: measured static load share per corner (:attr:`.mass.MassEstimator.corner_share`) in place
-        of the nominal ``l_r/(2l)``, ``l_f/(2l)``; it also splits the lateral transfer between the axles."""
+        ``share``: measured static load share per corner (:attr:`.mass.MassEstimator.corner_share`)
+        in place of the nominal ``l_r/(2l)``, ``l_f/(2l)``; it also splits the lateral transfer
+        between the axles."""
         fz = self.fz
         lg = self._cm[0]
         if share is None:

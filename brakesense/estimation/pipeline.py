@@ -1,76 +1,85 @@
-"""The integrated estimator (paper Sec. 7, Fig. 1): mass -> per-wheel friction -> per-wheel brake force.
+"""The integrated estimator (paper Sec. 7, Fig. 1): mass -> per-wheel friction -> per-wheel brake
+force.
 
-One :meth:`Estimator.step` per sensor sample at a fixed rate (``EstimatorConfig.dt_s``, default 1 kHz).
-Pure and deterministic: no I/O, clock or logging on the tick path; the same input sequence gives
-bit-identical outputs (Python float arithmetic and a single-threaded onnxruntime session). The friction
-network runs only on ticks where an averaging window completes (every 20 ms while estimating).
+One :meth:`Estimator.step` per sensor sample at a fixed rate (``EstimatorConfig.dt_s``, default 1
+kHz). Pure and deterministic: no I/O, clock or logging on the tick path; the same input sequence
+gives bit-identical outputs (Python float arithmetic and a single-threaded onnxruntime session). The
+friction network runs only on ticks where an averaging window completes (every 20 ms while
+estimating).
 
 Per tick:
 
-1. Brake applied = ``brake_on`` or ``brake_pressure_Pa > brake_pressure_threshold_Pa`` (NaN pressure: car
-   with only a brake switch). Input valid = vx, ax, ay, yaw rate, SWA and the four wheel speeds finite.
+1. Brake applied = ``brake_on`` or ``brake_pressure_Pa > brake_pressure_threshold_Pa`` (NaN
+   pressure: car with only a brake switch). Input valid = vx, ax, ay, yaw rate, SWA and the four
+   wheel speeds finite.
 2. Mass (Algorithm 1, :mod:`.mass`): updated while V_x < 10 km/h and |SWA| <= 20 deg with finite
    deflections, held otherwise.
-3. Wheel-axle speeds, slip (eqs. 2-6) and loads with the estimated mass (eqs. 7-10), :mod:`.kinematics`,
-   the load transfer passed through the sprung mass's pitch and roll (:mod:`.load_transfer`).
+3. Wheel-axle speeds, slip (eqs. 2-6) and loads with the estimated mass (eqs. 7-10),
+   :mod:`.kinematics`, the load transfer passed through the sprung mass's pitch and roll
+   (:mod:`.load_transfer`).
 4. Friction (Algorithm 2, :mod:`.friction`): brake-window averaging; when a window completes with a
-   non-zero mean deceleration, the ANN gives a new mu for each wheel. By default these are one measurement
-   of a Kalman filter on each wheel's friction (the friction observer, :mod:`.friction_filter`,
-   ``mu_observer_*``), whose others are the force balance (the four forces of step 5 must add up to what the
-   accelerometer says) and the yaw moment of the brake forces from the car's yaw and counter-steer
-   (:mod:`.yaw_moment`, ``mu_yaw_*``): Newton instead of one ABS's signature. With the observer off, the ANN's
-   outputs are low-passed over the windows of the braking (``mu_filter_tau_s``).
-5. Brake force (eq. 26, Algorithm 3, :mod:`.brake_force`) with the map FX0 (:mod:`.tire_map`) and the
-   filtered slip (``slip_filter_q_per_s``) while the brake is applied; 0 when it is not. Then the force
-   balance (:mod:`.force_balance`): the four forces corrected so that they add up to ``m a_x + F_aero``, each
-   by how sensitive it is to the friction, load and slip errors.
+   non-zero mean deceleration, the ANN gives a new mu for each wheel. By default these are one
+   measurement of a Kalman filter on each wheel's friction (the friction observer,
+   :mod:`.friction_filter`, ``mu_observer_*``), whose others are the force balance (the four forces
+   of step 5 must add up to what the accelerometer says) and the yaw moment of the brake forces from
+   the car's yaw and counter-steer (:mod:`.yaw_moment`, ``mu_yaw_*``): Newton instead of one ABS's
+   signature. With the observer off, the ANN's outputs are low-passed over the windows of the
+   braking (``mu_filter_tau_s``).
+5. Brake force (eq. 26, Algorithm 3, :mod:`.brake_force`) with the map FX0 (:mod:`.tire_map`) and
+   the filtered slip (``slip_filter_q_per_s``) while the brake is applied; 0 when it is not. Then
+   the force balance (:mod:`.force_balance`): the four forces corrected so that they add up to ``m
+   a_x + F_aero``, each by how sensitive it is to the friction, load and slip errors.
 
-Steps 3-5 go beyond the paper in these places, each a config field that :meth:`EstimatorConfig.paper`
-turns off: the V_x filter, the load-transfer dynamics and measured corner loads, the slip filter, the friction
-filter and observer, the force balance, and Algorithm 2's trigger (``0.99 V0`` instead of ``0.97 V0``) and last window
-speed (7 instead of 5 km/h; :class:`.FrictionWindowConfig`). What that method keeps is in its docstring.
-``brakesense evaluate --paper`` scores the estimator without them, for comparison with the defaults.
+Steps 3-5 go beyond the paper in these places, each a config field that
+:meth:`EstimatorConfig.paper` turns off: the V_x filter, the load-transfer dynamics and measured
+corner loads, the slip filter, the friction filter and observer, the force balance, and Algorithm
+2's trigger (``0.99 V0`` instead of ``0.97 V0``) and last window speed (7 instead of 5 km/h;
+:class:`.FrictionWindowConfig`). What that method keeps is in its docstring. ``brakesense evaluate
+--paper`` scores the estimator without them, for comparison with the defaults.
 
-Friction between windows, and before the first window of a braking: the estimate is held (with the observer,
-corrected by the force balance and the yaw moment while braking) and reported with the age of its last ANN
-output (``mu_age_s``); it counts as valid while that is younger than ``mu_valid_max_age_s``. The brake force
-uses it while valid, otherwise a bound from what the car is doing:
-``max(|ax|/g, |sigma_i|/p_peak)`` within ``[mu_min, mu_prior]`` (``mu_prior`` default 1.0 = mu0; ``|sigma_i|``
-low-passed over ``prior_slip_tau_s``, 20 ms, so that the first ABS cycle's overshoot past the peak does not
-read as friction). With the
-similarity method ``F = mu FX0(sigma/mu)`` is independent of mu while ``sigma/mu`` is in the linear part of
-the curve, so a mu above the true one is exact at small slip and over-estimates once the real tire saturates
-(mu0 itself doubled the force of an ice braking until the first window); a mu below the true one caps the
-force at ``mu * Fz``. The car cannot decelerate harder than its mean friction allows (|ax|/g) and an
-ABS-controlled wheel sits near its peak slip, which scales with mu (|sigma|/p_peak): the larger of the two is a
-lower bound that keeps the linear range exact. Those ticks carry ``WheelFlag.MU_PRIOR``. The second holds
-only for an ABS that keeps the wheel near its peak; with the observer on, the force balance scales the bound
-of those wheels by one common factor during the braking (a production ABS that lets the slip run to 15 % on
-ice would otherwise read mu ~ 1 there).
+Friction between windows, and before the first window of a braking: the estimate is held (with the
+observer, corrected by the force balance and the yaw moment while braking) and reported with the age
+of its last ANN output (``mu_age_s``); it counts as valid while that is younger than
+``mu_valid_max_age_s``. The brake force uses it while valid, otherwise a bound from what the car is
+doing: ``max(|ax|/g, |sigma_i|/p_peak)`` within ``[mu_min, mu_prior]`` (``mu_prior`` default 1.0 =
+mu0; ``|sigma_i|`` low-passed over ``prior_slip_tau_s``, 20 ms, so that the first ABS cycle's
+overshoot past the peak does not read as friction). With the
+similarity method ``F = mu FX0(sigma/mu)`` is independent of mu while ``sigma/mu`` is in the linear
+part of the curve, so a mu above the true one is exact at small slip and over-estimates once the
+real tire saturates (mu0 itself doubled the force of an ice braking until the first window); a mu
+below the true one caps the force at ``mu * Fz``. The car cannot decelerate harder than its mean
+friction allows (|ax|/g) and an ABS-controlled wheel sits near its peak slip, which scales with mu
+(|sigma|/p_peak): the larger of the two is a lower bound that keeps the linear range exact. Those
+ticks carry ``WheelFlag.MU_PRIOR``. The second holds only for an ABS that keeps the wheel near its
+peak; with the observer on, the force balance scales the bound of those wheels by one common factor
+during the braking (a production ABS that lets the slip run to 15 % on ice would otherwise read mu ~
+1 there).
 
 Modes (:class:`Mode`, one per tick, first match wins):
 
 * ``INVALID_INPUT``: a required signal is not finite. Slip, loads and forces are NaN, the partial
   friction window is dropped; mass and the held mu carry on.
-* ``INACTIVE_STEERING``: |SWA| > 20 deg. No friction sampling; if braking the force is still computed
-  (best effort) but ``fx_valid`` is False.
-* ``BRAKE_LOW_SPEED``: braking at V_x <= ``v_emit_mps`` (10 km/h; no new friction windows; slip guard below 0.5 m/s).
-* ``BRAKE_ESTIMATING``: braking, V_x < trigger_ratio V0 reached (0.99; paper 0.97): windows accumulate, mu
-  updates every window.
-* ``BRAKE_WAIT_TRIGGER``: braking, V0 latched, V_x still >= trigger_ratio V0 (force uses held/prior mu).
+* ``INACTIVE_STEERING``: |SWA| > 20 deg. No friction sampling; if braking the force is still
+  computed (best effort) but ``fx_valid`` is False.
+* ``BRAKE_LOW_SPEED``: braking at V_x <= ``v_emit_mps`` (10 km/h; no new friction windows; slip
+  guard below 0.5 m/s).
+* ``BRAKE_ESTIMATING``: braking, V_x < trigger_ratio V0 reached (0.99; paper 0.97): windows
+  accumulate, mu updates every window.
+* ``BRAKE_WAIT_TRIGGER``: braking, V0 latched, V_x still >= trigger_ratio V0 (force uses held/prior
+  mu).
 * ``STANDSTILL_MASS``: not braking, the mass estimator is updating.
 * ``DRIVING``: none of the above.
 
-``INVALID_INPUT`` also when ``SensorSample.brake_valid`` is False (the service's brake inputs are all stale:
-whether the driver brakes is unknown, so no force or friction can be claimed).
+``INVALID_INPUT`` also when ``SensorSample.brake_valid`` is False (the service's brake inputs are
+all stale: whether the driver brakes is unknown, so no force or friction can be claimed).
 
-Sensor plausibility (:mod:`.plausibility`, ``EstimatorConfig.plausibility``): a stuck wheel speed, a wheel
-speed far from the other three, or a deflection outside the suspension travel makes *that wheel's*
-estimates invalid (``mu_valid``/``fx_valid`` False, ``WheelFlag.WHEEL_SPEED_IMPLAUSIBLE`` /
+Sensor plausibility (:mod:`.plausibility`, ``EstimatorConfig.plausibility``): a stuck wheel speed, a
+wheel speed far from the other three, or a deflection outside the suspension travel makes *that
+wheel's* estimates invalid (``mu_valid``/``fx_valid`` False, ``WheelFlag.WHEEL_SPEED_IMPLAUSIBLE`` /
 ``DEFLECTION_IMPLAUSIBLE``) while the other wheels carry on; implausible deflections (and raw masses
-outside the plausible range) are not fed to the mass estimator. ANN outputs outside ``[0, mu_max]`` are not
-accepted as estimates. :attr:`Estimator.implausible_wheels` / :attr:`Estimator.implausible_deflections` are
-the current bitmasks (bit i = wheel i).
+outside the plausible range) are not fed to the mass estimator. ANN outputs outside ``[0, mu_max]``
+are not accepted as estimates. :attr:`Estimator.implausible_wheels` /
+:attr:`Estimator.implausible_deflections` are the current bitmasks (bit i = wheel i).
 """
 
 from __future__ import annotations
@@ -123,103 +132,144 @@ class EstimatorConfig:
 
     dt_s: float = 0.001  # fixed sample period [s]
     swa_max_rad: float = math.radians(20.0)  # friction/brake estimation active while |SWA| <= this
-    # "brake applied" from pressure (or brake_on); 1 bar: well above a production sensor's ~0.2 bar noise
+    # "brake applied" from pressure (or brake_on); 1 bar: well above a production sensor's ~0.2 bar
+    # noise
     brake_pressure_threshold_Pa: float = 1.0 * BAR
     mu0: float = 1.0  # reference friction of the tire map
     mu_prior: float = 1.0  # mu for the brake force when no valid estimate exists (module doc)
     mu_valid_max_age_s: float = 10.0  # a held ANN output stays valid this long [s]
     slip_v_min_mps: float = SLIP_V_MIN_MPS  # eq. 2 guard
     # Complementary filter on V_x for the slip ratios (eq. 2) and the braking windows: integrate the
-    # accelerometer, pull towards the bus speed with this time constant. An ESC's speed on CAN (10 ms cycle,
-    # ~0.03 m/s noise) differenced against wheel speeds gives ~1 % slip noise at 10 km/h, i.e. +-0.7 kN of
-    # force noise in the tire's linear range; filtered it is ~10x less. The accelerometer's pitch error
-    # (~0.3 m/s^2 in hard braking) biases the speed by only bias*tau = 0.015 m/s. 0 disables the filter.
+    # accelerometer, pull towards the bus speed with this time constant. An ESC's speed on CAN (10
+    # ms cycle, ~0.03 m/s noise) differenced against wheel speeds gives ~1 % slip noise at 10 km/h,
+    # i.e. +-0.7 kN of force noise in the tire's linear range; filtered it is ~10x less. The
+    # accelerometer's pitch error (~0.3 m/s^2 in hard braking) biases the speed by only bias*tau =
+    # 0.015 m/s. 0 disables the filter.
     vx_filter_tau_s: float = 0.05
-    # Per-wheel Kalman filter on the slip that goes into the brake force (Algorithm 3), not into the friction
-    # windows (the ANN was trained on eq. 2 slip). The slip is modelled as a random walk whose variance
-    # grows by slip_filter_q_per_s per second; each new wheel-speed sample measures it with the noise
-    # wheel_speed_noise_mps / V (~0.05 rad/s of wheel speed: 0.05 % of slip at 100 km/h, 1 % at 5 km/h,
-    # where it makes the force of a wheel in the tire's linear range mostly noise). The gain follows: ~1 at
-    # speed, small near standstill, and it adapts to the sample rate: a wheel speed held between bus frames
-    # (SensorSample.omega_age_s) updates the filter once, when it arrives. q: the best of 3e-5..1e-3 on the
-    # paper's split-mu runs fed both 1 kHz signals and 10 ms CAN frames. 0 for either disables the filter.
+    # Per-wheel Kalman filter on the slip that goes into the brake force (Algorithm 3), not into the
+    # friction windows (the ANN was trained on eq. 2 slip). The slip is modelled as a random walk
+    # whose variance grows by slip_filter_q_per_s per second; each new wheel-speed sample measures
+    # it with the noise wheel_speed_noise_mps / V (~0.05 rad/s of wheel speed: 0.05 % of slip at 100
+    # km/h, 1 % at 5 km/h, where it makes the force of a wheel in the tire's linear range mostly
+    # noise). The gain follows: ~1 at speed, small near standstill, and it adapts to the sample
+    # rate: a wheel speed held between bus frames (SensorSample.omega_age_s) updates the filter
+    # once, when it arrives. q: the best of 3e-5..1e-3 on the paper's split-mu runs fed both 1 kHz
+    # signals and 10 ms CAN frames. 0 for either disables the filter.
     slip_filter_q_per_s: float = 3e-4
     wheel_speed_noise_mps: float = 0.015
-    # A new sample further than this many standard deviations from the prediction is a real change (an ABS
-    # release, a wheel starting to lock), not noise: the filter's variance is raised so that it takes it at
-    # that many sigmas, i.e. mostly at once. Near standstill, where the noise model asks for heavy filtering,
-    # this is what keeps a lock-up from lagging. Any value of 4-12 does the same on the paper's runs; 0: off.
+    # A new sample further than this many standard deviations from the prediction is a real change
+    # (an ABS release, a wheel starting to lock), not noise: the filter's variance is raised so that
+    # it takes it at that many sigmas, i.e. mostly at once. Near standstill, where the noise model
+    # asks for heavy filtering, this is what keeps a lock-up from lagging. Any value of 4-12 does
+    # the same on the paper's runs; 0: off.
     slip_filter_jump_sigma: float = 6.0
-    # With the friction observer off (mu_observer_q_per_s = 0, and the paper's method): a low-pass on the ANN's
-    # friction, over the windows of one braking. Under ABS a 20 ms window sees a
-    # different part of the pressure cycle each time, and the network's answer jitters with it (+-0.05-0.1 under
-    # the simulator's ~70 ms cycle, 0.1-0.2 under the CommonRoad plant's 2-6 Hz production-like ABS); F = mu
-    # FX0(sigma/mu) near the peak is proportional to that mu. The first window of a braking (or after a gap of
-    # more than 2.5 windows) is taken as it is. 0 disables the filter (Algorithm 2 as printed). The lag it adds
-    # at a road change is mostly taken out by the force balance. 0.15 s (was 0.08): one value for both plants
-    # (`tools/config_sweep.py mu_filter_tau_s=...`): split mu on the CommonRoad cars +0.03-0.09, every paper
-    # wheel on the simulator within 0.003 of 0.08's, mu MAE on the simulator's mu steps 0.043 -> 0.058; longer
-    # time constants lag the mu steps more than they smooth (0.3: Fig. 13 rear wheels -0.04 on the Escort).
+    # With the friction observer off (mu_observer_q_per_s = 0, and the paper's method): a low-pass
+    # on the ANN's friction, over the windows of one braking. Under ABS a 20 ms window sees a
+    # different part of the pressure cycle each time, and the network's answer jitters with it
+    # (+-0.05-0.1 under the simulator's ~70 ms cycle, 0.1-0.2 under the CommonRoad plant's 2-6 Hz
+    # production-like ABS); F = mu FX0(sigma/mu) near the peak is proportional to that mu. The first
+    # window of a braking (or after a gap of more than 2.5 windows) is taken as it is. 0 disables
+    # the filter (Algorithm 2 as printed). The lag it adds at a road change is mostly taken out by
+    # the force balance. 0.15 s (was 0.08): one value for both plants (`tools/config_sweep.py
+    # mu_filter_tau_s=...`): split mu on the CommonRoad cars +0.03-0.09, every paper wheel on the
+    # simulator within 0.003 of 0.08's, mu MAE on the simulator's mu steps 0.043 -> 0.058; longer
+    # time constants lag the mu steps more than they smooth (0.3: Fig. 13 rear wheels -0.04 on the
+    # Escort).
     mu_filter_tau_s: float = 0.15
-    # Friction observer (friction_filter module): the ANN's outputs, the force balance and the brake forces' yaw
-    # moment as measurements of a Kalman filter on each wheel's ln mu. q: the random walk of ln mu per second
-    # between measurements (how fast a road may change against how much one window's output is believed; 0.05:
-    # sigma 0.22 over 1 s); ann_sigma: the ANN's error per output, relative (its validation RMSE is 0.045-0.07
-    # over mu 0.1-1, and it jitters with the ABS cycle); corr_s: how long the balance's errors stay the same
-    # errors. 0 for q: off, the ANN alone through the low-pass above. The settings were compared on both plants
-    # (tools/config_sweep.py mu_observer_q_per_s=0.02 ...) and are one value for every car: README, Two plants.
+    # Friction observer (friction_filter module): the ANN's outputs, the force balance and the brake
+    # forces' yaw moment as measurements of a Kalman filter on each wheel's ln mu. q: the random
+    # walk of ln mu per second between measurements (how fast a road may change against how much one
+    # window's output is believed; 0.05: sigma 0.22 over 1 s); ann_sigma: the ANN's error per
+    # output, relative (its validation RMSE is 0.045-0.07 over mu 0.1-1, and it jitters with the ABS
+    # cycle); corr_s: how long the balance's errors stay the same errors. 0 for q: off, the ANN
+    # alone through the low-pass above. The settings were compared on both plants
+    # (tools/config_sweep.py mu_observer_q_per_s=0.02 ...) and are one value for every car: README,
+    # Two plants.
     mu_observer_q_per_s: float = 0.05
     mu_observer_corr_s: float = 0.02
     mu_observer_ann_sigma: float = 0.15  # > 0
-    # The yaw moment of the brake forces from the car's yaw and steering (yaw_moment module) as a second
-    # measurement for the observer: what tells the two sides of a split-mu road apart. Relative standard
-    # deviation of its lateral term (a braked tire's cornering stiffness is below the tire file's); 0: off.
+    # The yaw moment of the brake forces from the car's yaw and steering (yaw_moment module) as a
+    # second measurement for the observer: what tells the two sides of a split-mu road apart.
+    # Relative standard deviation of its lateral term (a braked tire's cornering stiffness is below
+    # the tire file's); 0: off.
     mu_yaw_rel_sigma: float = 0.4
-    mu_yaw_corr_s: float = 0.05  # how long its errors stay the same errors (the inputs' low-pass, an ABS phase)
-    # Low-pass on |slip| for the friction bound before the first window (module doc): under ABS a wheel's slip
-    # overshoots its peak by ~1.5x on the first cycle, and |slip|/p_peak with it; the cycle's mean sits at
-    # the peak. 0: the instantaneous slip.
+    mu_yaw_corr_s: float = (
+        0.05  # how long its errors stay the same errors (the inputs' low-pass, an ABS phase)
+    )
+    # Low-pass on |slip| for the friction bound before the first window (module doc): under ABS a
+    # wheel's slip overshoots its peak by ~1.5x on the first cycle, and |slip|/p_peak with it; the
+    # cycle's mean sits at the peak. 0: the instantaneous slip.
     prior_slip_tau_s: float = 0.02
-    # Loads (eqs. 7-10) with the load transfer passed through the sprung mass's pitch and roll (load_transfer
-    # module): the tire loads lag and overshoot a brake application like the car's do. False: quasi-static.
+    # Loads (eqs. 7-10) with the load transfer passed through the sprung mass's pitch and roll
+    # (load_transfer module): the tire loads lag and overshoot a brake application like the car's
+    # do. False: quasi-static.
     load_dynamics: bool = True
-    # Static term of the loads from the measured corner masses (mass module: Algorithm 1 per corner) instead
-    # of the empty car's l_f/l_r: a payload in the boot moves load to the rear axle.
+    # Static term of the loads from the measured corner masses (mass module: Algorithm 1 per corner)
+    # instead of the empty car's l_f/l_r: a payload in the boot moves load to the rear axle.
     corner_loads: bool = True
     p_max: float = P_MAX  # Alg. 3 line 7 slip clamp
     mu_min: float = MU_MIN  # floor for mu in eq. 26
     mass: MassConfig = field(default_factory=MassConfig)
     friction: FrictionWindowConfig = field(default_factory=FrictionWindowConfig)
     plausibility: PlausibilityConfig = field(default_factory=PlausibilityConfig)
-    signal_checks: SignalCheckConfig = field(default_factory=SignalCheckConfig)  # rates and cross-checks
+    signal_checks: SignalCheckConfig = field(
+        default_factory=SignalCheckConfig
+    )  # rates and cross-checks
     force_balance: ForceBalanceConfig = field(default_factory=ForceBalanceConfig)
 
     @classmethod
-    def paper(cls, **overrides) -> "EstimatorConfig":
-        """The paper's estimators without brakesense's additions to them: no speed, slip or friction filter, no
-        load-transfer dynamics or measured corner loads, no force balance, mass updated at any acceleration below
-        10 km/h, Algorithm 2's windows from 0.97 V0 down to 5 km/h. For comparisons and for checking the
-        equations. The shipped model was trained on windows from 0.99 V0 down to 10 km/h, which contain the
-        paper's except those between 5 and 10 km/h. What stays: the window deceleration from the
-        accelerometer (``FrictionWindowConfig.decel_source``, which the shipped model was trained with), the
-        friction bound before the first window, the plausibility checks and ``Fx <= 0`` while braking."""
-        kw: dict[str, Any] = dict(vx_filter_tau_s=0.0, slip_filter_q_per_s=0.0, mu_filter_tau_s=0.0,
-                  mu_observer_q_per_s=0.0,
-                  prior_slip_tau_s=0.0, load_dynamics=False, corner_loads=False,
-                  force_balance=ForceBalanceConfig(enabled=False),
-                  friction=FrictionWindowConfig.paper(),
-                  mass=MassConfig(accel_max_mps2=INF, still_dev_frac=INF, still_after_s=0.0))
+    def paper(cls, **overrides) -> EstimatorConfig:
+        """The paper's estimators without brakesense's additions to them: no speed, slip or friction
+        filter, no load-transfer dynamics or measured corner loads, no force balance, mass updated
+        at any acceleration below 10 km/h, Algorithm 2's windows from 0.97 V0 down to 5 km/h. For
+        comparisons and for checking the equations. The shipped model was trained on windows from
+        0.99 V0 down to 10 km/h, which contain the paper's except those between 5 and 10 km/h. What
+        stays: the window deceleration from the accelerometer
+        (``FrictionWindowConfig.decel_source``, which the shipped model was trained with), the
+        friction bound before the first window, the plausibility checks and ``Fx <= 0`` while
+        braking."""
+        kw: dict[str, Any] = dict(
+            vx_filter_tau_s=0.0,
+            slip_filter_q_per_s=0.0,
+            mu_filter_tau_s=0.0,
+            mu_observer_q_per_s=0.0,
+            prior_slip_tau_s=0.0,
+            load_dynamics=False,
+            corner_loads=False,
+            force_balance=ForceBalanceConfig(enabled=False),
+            friction=FrictionWindowConfig.paper(),
+            mass=MassConfig(accel_max_mps2=INF, still_dev_frac=INF, still_after_s=0.0),
+        )
         kw.update(overrides)
         return cls(**kw)
 
     def __post_init__(self) -> None:
-        for name in ("vx_filter_tau_s", "slip_filter_q_per_s", "wheel_speed_noise_mps", "slip_filter_jump_sigma",
-                     "mu_filter_tau_s", "prior_slip_tau_s", "mu_observer_q_per_s", "mu_observer_corr_s",
-                     "mu_yaw_rel_sigma", "mu_yaw_corr_s"):
+        for name in (
+            "vx_filter_tau_s",
+            "slip_filter_q_per_s",
+            "wheel_speed_noise_mps",
+            "slip_filter_jump_sigma",
+            "mu_filter_tau_s",
+            "prior_slip_tau_s",
+            "mu_observer_q_per_s",
+            "mu_observer_corr_s",
+            "mu_yaw_rel_sigma",
+            "mu_yaw_corr_s",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0):
-                raise ValueError(f"EstimatorConfig.{name} must be >= 0 (0 disables the filter), got {v!r}")
-        for name in ("dt_s", "mu0", "mu_prior", "mu_valid_max_age_s", "p_max", "mu_min", "mu_observer_ann_sigma"):
+                raise ValueError(
+                    f"EstimatorConfig.{name} must be >= 0 (0 disables the filter), got {v!r}"
+                )
+        for name in (
+            "dt_s",
+            "mu0",
+            "mu_prior",
+            "mu_valid_max_age_s",
+            "p_max",
+            "mu_min",
+            "mu_observer_ann_sigma",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0):
                 raise ValueError(f"EstimatorConfig.{name} must be > 0, got {v!r}")
@@ -227,7 +277,8 @@ class EstimatorConfig:
 
 @dataclass(slots=True)
 class SensorSample:
-    """One tick of bus signals, SI units. ``omega_radps`` and ``deflection_m``: 4 values FL, FR, RL, RR."""
+    """One tick of bus signals, SI units. ``omega_radps`` and ``deflection_m``: 4 values FL, FR, RL,
+    RR."""
 
     vx_mps: float  # vehicle longitudinal speed [m/s]
     ax_mps2: float  # longitudinal acceleration, > 0 forward [m/s^2]
@@ -237,24 +288,41 @@ class SensorSample:
     omega_radps: np.ndarray  # wheel spin speeds [rad/s]
     brake_on: bool = False  # brake switch / brake-light signal
     brake_pressure_Pa: float = NAN  # master-cylinder pressure; NaN when the car only has a switch
-    deflection_m: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # spring deflections; NaN: none
-    brake_valid: bool = True  # False: the brake signals are unknown (stale): the tick is INVALID_INPUT
-    # How long ago the held values were sampled [s] (a bus message arrives every 10-20 ms and is held until
-    # the next one; the service knows when each arrived): the slip compares a wheel speed with the vehicle
-    # speed at that wheel speed's own instant. 0: sampled this tick (1 kHz signals).
+    deflection_m: np.ndarray = field(
+        default_factory=lambda: np.full(4, NAN)
+    )  # spring deflections; NaN: none
+    brake_valid: bool = (
+        True  # False: the brake signals are unknown (stale): the tick is INVALID_INPUT
+    )
+    # How long ago the held values were sampled [s] (a bus message arrives every 10-20 ms and is
+    # held until the next one; the service knows when each arrived): the slip compares a wheel speed
+    # with the vehicle speed at that wheel speed's own instant. 0: sampled this tick (1 kHz
+    # signals).
     vx_age_s: float = 0.0
     omega_age_s: np.ndarray = field(default_factory=lambda: np.zeros(4))
 
 
 SAMPLE_FIELDS = tuple(f.name for f in fields(SensorSample))
-SAMPLE_WHEEL_FIELDS = ("omega_radps", "deflection_m", "omega_age_s")  # [4] per sample, [T, 4] in run_offline
+SAMPLE_WHEEL_FIELDS = (
+    "omega_radps",
+    "deflection_m",
+    "omega_age_s",
+)  # [4] per sample, [T, 4] in run_offline
 SAMPLE_FLAG_FIELDS = ("brake_on", "brake_valid")  # booleans
-_OPTIONAL_FIELDS = ("brake_on", "brake_pressure_Pa", "deflection_m", "brake_valid", "vx_age_s", "omega_age_s")
+_OPTIONAL_FIELDS = (
+    "brake_on",
+    "brake_pressure_Pa",
+    "deflection_m",
+    "brake_valid",
+    "vx_age_s",
+    "omega_age_s",
+)
 
 
 @dataclass(slots=True)
 class Estimate:
-    """One tick of estimates. :meth:`Estimator.step` updates one instance in place: ``copy()`` to keep it."""
+    """One tick of estimates. :meth:`Estimator.step` updates one instance in place: ``copy()`` to
+    keep it."""
 
     t_s: float = 0.0  # data time of the tick [s] (tick index * dt, or the caller's time stamp)
     state: Mode = Mode.INVALID_INPUT
@@ -265,17 +333,23 @@ class Estimate:
     window_ready: bool = False  # a friction window completed (and the ANN ran) on this tick
     v0_mps: float = NAN  # speed latched at brake onset (NaN when not braking)
     input_faults: int = 0  # InputFault bits (signal_checks): inputs no car produces; 0: none
-    mu: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # friction per wheel (friction_filter); NaN: never
+    mu: np.ndarray = field(
+        default_factory=lambda: np.full(4, NAN)
+    )  # friction per wheel (friction_filter); NaN: never
     mu_valid: np.ndarray = field(default_factory=lambda: np.zeros(4, bool))
-    mu_age_s: np.ndarray = field(default_factory=lambda: np.full(4, INF))  # since the last ANN update [s]
+    mu_age_s: np.ndarray = field(
+        default_factory=lambda: np.full(4, INF)
+    )  # since the last ANN update [s]
     mu_used: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # mu the brake force used
-    fx_N: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # brake force, < 0 braking [N]
+    fx_N: np.ndarray = field(
+        default_factory=lambda: np.full(4, NAN)
+    )  # brake force, < 0 braking [N]
     fx_valid: np.ndarray = field(default_factory=lambda: np.zeros(4, bool))
     fz_N: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # vertical loads [N]
     slip: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # eq. 2 slip ratio [-]
     wheel_flags: np.ndarray = field(default_factory=lambda: np.zeros(4, np.uint8))  # WheelFlag bits
 
-    def copy(self) -> "Estimate":
+    def copy(self) -> Estimate:
         kw: dict[str, Any] = {}
         for f in fields(self):
             v = getattr(self, f.name)
@@ -283,7 +357,8 @@ class Estimate:
         return Estimate(**kw)
 
     def as_dict(self) -> dict:
-        """Plain Python values (floats, bools, lists; ``state`` as its name) for JSON/logging callers."""
+        """Plain Python values (floats, bools, lists; ``state`` as its name) for JSON/logging
+        callers."""
         d = {}
         for f in fields(self):
             v = getattr(self, f.name)
@@ -308,15 +383,26 @@ _F_BALANCED = int(WheelFlag.FORCE_BALANCED)
 _NAN4 = (NAN, NAN, NAN, NAN)
 
 ESTIMATE_FIELDS = tuple(f.name for f in fields(Estimate))
-_WHEEL_FIELDS = ("mu", "mu_valid", "mu_age_s", "mu_used", "fx_N", "fx_valid", "fz_N", "slip", "wheel_flags")
+_WHEEL_FIELDS = (
+    "mu",
+    "mu_valid",
+    "mu_age_s",
+    "mu_used",
+    "fx_N",
+    "fx_valid",
+    "fz_N",
+    "slip",
+    "wheel_flags",
+)
 
 
 class Estimator:
     """Integrated mass / friction / brake-force estimator for one vehicle.
 
-    ``model_path``: friction ONNX model (default ``brakesense/data/models/friction_ann_c_class.onnx``);
-    ``tire_map_path``: FX0 map (default ``brakesense/data/models/tire_map_c_class.npz``). Already-loaded
-    objects can be passed instead as ``ann=`` (any :class:`~.friction.FrictionModel`, e.g.
+    ``model_path``: friction ONNX model (default
+    ``brakesense/data/models/friction_ann_c_class.onnx``); ``tire_map_path``: FX0 map (default
+    ``brakesense/data/models/tire_map_c_class.npz``). Already-loaded objects can be passed instead
+    as ``ann=`` (any :class:`~.friction.FrictionModel`, e.g.
     :class:`~.friction.ConstantFriction`) and ``tire_map=``.
     """
 
@@ -333,7 +419,9 @@ class Estimator:
         self.vehicle = vehicle
         self.config = cfg = config or EstimatorConfig()
         self.dt = float(cfg.dt_s)
-        self.tire_map = tire_map if tire_map is not None else TireMap.load(tire_map_path or DEFAULT_MAP_PATH)
+        self.tire_map = (
+            tire_map if tire_map is not None else TireMap.load(tire_map_path or DEFAULT_MAP_PATH)
+        )
         self.ann = ann if ann is not None else FrictionANN(model_path or DEFAULT_MODEL_PATH)
         self._check_model(self.ann)
         self.mass = MassEstimator(vehicle, self.dt, cfg.mass)
@@ -343,26 +431,48 @@ class Estimator:
         self.brake_model = BrakeForceModel(self.tire_map, cfg.mu0, cfg.p_max, cfg.mu_min)
         self._fz_lo, self._fz_hi = self.tire_map.fz_range
         self.speed_filter = SpeedFilter(self.dt, cfg.vx_filter_tau_s)
-        self.slip_filter = SlipFilter(self.dt, cfg.slip_filter_q_per_s, cfg.wheel_speed_noise_mps,
-                                      cfg.slip_filter_jump_sigma, self.kin.v_min)
+        self.slip_filter = SlipFilter(
+            self.dt,
+            cfg.slip_filter_q_per_s,
+            cfg.wheel_speed_noise_mps,
+            cfg.slip_filter_jump_sigma,
+            self.kin.v_min,
+        )
         pc = cfg.plausibility
         # the observer measures with the force balance: without it there is nothing to observe
         q_obs = cfg.mu_observer_q_per_s if cfg.force_balance.enabled else 0.0
-        self.friction_filter = FrictionFilter(self.dt, cfg.friction.window_s, cfg.mu_filter_tau_s, pc.mu_max,
-                                              cfg.mu_valid_max_age_s, q_obs, cfg.mu_observer_corr_s,
-                                              cfg.mu_observer_ann_sigma, cfg.mu_yaw_corr_s)
-        # not below Algorithm 2's last window speed, where the slip is mostly wheel-speed noise (and a wheel near
-        # lock reads any mu); not while the totals are too small to divide (the balance's own rule)
+        self.friction_filter = FrictionFilter(
+            self.dt,
+            cfg.friction.window_s,
+            cfg.mu_filter_tau_s,
+            pc.mu_max,
+            cfg.mu_valid_max_age_s,
+            q_obs,
+            cfg.mu_observer_corr_s,
+            cfg.mu_observer_ann_sigma,
+            cfg.mu_yaw_corr_s,
+        )
+        # not below Algorithm 2's last window speed, where the slip is mostly wheel-speed noise (and
+        # a wheel near lock reads any mu); not while the totals are too small to divide (the
+        # balance's own rule)
         self._observe_v_min = cfg.friction.v_emit_mps
         self._observe_total_min = -cfg.force_balance.min_total_N
-        self.yaw = (_yaw_moment(vehicle, self.dt, cfg.mu_yaw_rel_sigma)
-                    if self.friction_filter.observer and cfg.mu_yaw_rel_sigma > 0 else None)
-        self.prior = FrictionPrior(self.dt, cfg.prior_slip_tau_s, self.tire_map.peak_slip(), cfg.mu_prior,
-                                   cfg.mu_min)
+        self.yaw = (
+            _yaw_moment(vehicle, self.dt, cfg.mu_yaw_rel_sigma)
+            if self.friction_filter.observer and cfg.mu_yaw_rel_sigma > 0
+            else None
+        )
+        self.prior = FrictionPrior(
+            self.dt, cfg.prior_slip_tau_s, self.tire_map.peak_slip(), cfg.mu_prior, cfg.mu_min
+        )
         self._hc = vehicle.hc_m
-        self.balance = ForceBalance(vehicle, self.dt, cfg.force_balance) if cfg.force_balance.enabled else None
+        self.balance = (
+            ForceBalance(vehicle, self.dt, cfg.force_balance) if cfg.force_balance.enabled else None
+        )
         self.load_transfer = LoadTransfer(vehicle, self.dt) if cfg.load_dynamics else None
-        self.plaus = (WheelPlausibility(vehicle, self.dt, pc, self.mass.nominal_kg) if pc.enabled else None)
+        self.plaus = (
+            WheelPlausibility(vehicle, self.dt, pc, self.mass.nominal_kg) if pc.enabled else None
+        )
         self.implausible_wheels = 0  # bitmask: wheel speeds found implausible (bit i = wheel i)
         self.implausible_deflections = 0  # bitmask: deflections outside the suspension travel
         sc = cfg.signal_checks
@@ -373,7 +483,8 @@ class Estimator:
 
     @property
     def slip_force(self) -> tuple[float, float, float, float]:
-        """The filtered slip per wheel that the last tick's brake force used (``Estimate.slip`` is eq. 2's)."""
+        """The filtered slip per wheel that the last tick's brake force used (``Estimate.slip`` is
+        eq. 2's)."""
         sf = self.slip_filter.slip
         return (sf[0], sf[1], sf[2], sf[3])
 
@@ -382,30 +493,39 @@ class Estimator:
         w = getattr(ann, "window_s", None)
         if w is not None and abs(w - cfg.window_s) > 1e-9:
             raise FrictionModelError(
-                f"friction model was trained on {w * 1e3:g} ms averaging windows but the estimator is configured "
-                f"for {cfg.window_s * 1e3:g} ms; set EstimatorConfig.friction.window_s={w} or retrain with "
-                f"`brakesense train`")
+                f"friction model was trained on {w * 1e3:g} ms averaging windows but the estimator "
+                f"is configured for {cfg.window_s * 1e3:g} ms; set "
+                f"EstimatorConfig.friction.window_s={w} or retrain with `brakesense train`"
+            )
         src = getattr(ann, "decel_source", None)
         if src is not None and src != cfg.decel_source:
             raise FrictionModelError(
-                f"friction model was trained with window deceleration from '{src}' but the estimator uses "
-                f"'{cfg.decel_source}'; set EstimatorConfig.friction.decel_source='{src}' or retrain with "
-                f"`brakesense train`")
+                f"friction model was trained with window deceleration from '{src}' but the "
+                f"estimator uses '{cfg.decel_source}'; set "
+                f"EstimatorConfig.friction.decel_source='{src}' or retrain with `brakesense train`"
+            )
         mode = getattr(ann, "v0_mode", None)
         if mode is not None and mode != cfg.v0_mode:
             raise FrictionModelError(
-                f"friction model was trained with V0 mode '{mode}' but the estimator uses '{cfg.v0_mode}' "
-                f"(FrictionWindowConfig.relatch_v0_each_window); make them agree or retrain with `brakesense train`")
-        # Other window limits still give windows the network can read (EstimatorConfig.paper() runs the paper's
-        # on the shipped model, for comparison), so a mismatch is said, not refused.
+                f"friction model was trained with V0 mode '{mode}' but the estimator uses "
+                f"'{cfg.v0_mode}' (FrictionWindowConfig.relatch_v0_each_window); make them agree "
+                "or retrain with `brakesense train`"
+            )
+        # Other window limits still give windows the network can read (EstimatorConfig.paper() runs
+        # the paper's on the shipped model, for comparison), so a mismatch is said, not refused.
         trig, v_emit = getattr(ann, "trigger_ratio", None), getattr(ann, "v_emit_mps", None)
         if (trig is not None and abs(trig - cfg.trigger_ratio) > 1e-9) or (
-                v_emit is not None and abs(v_emit - cfg.v_emit_mps) > 1e-9):
-            log.warning("friction model was trained on windows from %s V0 down to %s km/h, the estimator takes "
-                        "them from %g V0 down to %.3g km/h: its friction comes from windows it was not trained on "
-                        "(retrain with `brakesense train` for this configuration)",
-                        "?" if trig is None else f"{trig:g}", "?" if v_emit is None else f"{v_emit / KPH:.3g}",
-                        cfg.trigger_ratio, cfg.v_emit_mps / KPH)
+            v_emit is not None and abs(v_emit - cfg.v_emit_mps) > 1e-9
+        ):
+            log.warning(
+                "friction model was trained on windows from %s V0 down to %s km/h, the estimator "
+                "takes them from %g V0 down to %.3g km/h: its friction comes from windows it was "
+                "not trained on (retrain with `brakesense train` for this configuration)",
+                "?" if trig is None else f"{trig:g}",
+                "?" if v_emit is None else f"{v_emit / KPH:.3g}",
+                cfg.trigger_ratio,
+                cfg.v_emit_mps / KPH,
+            )
 
     def reset(self) -> None:
         """Forget everything (mass back to nominal, no friction estimate, tick counter 0)."""
@@ -433,8 +553,9 @@ class Estimator:
                 setattr(e, name, v)
 
     def skip(self, n_ticks: int) -> None:
-        """``n_ticks`` of data time passed without inputs (a link outage): the friction window and every filter
-        start again from the next sample; mass and friction are kept and age by that time."""
+        """``n_ticks`` of data time passed without inputs (a link outage): the friction window and
+        every filter start again from the next sample; mass and friction are kept and age by that
+        time."""
         self._tick += int(n_ticks)
         self.averager.interrupt()
         self._restart_filters()
@@ -444,12 +565,13 @@ class Estimator:
 
     # --- the tick --------------------------------------------------------------------------------
     def step(self, sample: SensorSample, t_s: float | None = None) -> Estimate:
-        """Process one sample; returns the (reused) :class:`Estimate`. ``t_s`` overrides the data time.
+        """Process one sample; returns the (reused) :class:`Estimate`. ``t_s`` overrides the data
+        time.
 
-        The tick in the order the paper's algorithms need it: the mass (Algorithm 1), then with valid inputs the
-        speed filter, the wheel kinematics (eqs. 2-6) and the input checks, the loads (eqs. 7-10), the slip
-        filter, the friction (Algorithm 2 and its filter, or the prior bound), the brake forces (Algorithm 3,
-        eqs. 26-28) and the mode."""
+        The tick in the order the paper's algorithms need it: the mass (Algorithm 1), then with
+        valid inputs the speed filter, the wheel kinematics (eqs. 2-6) and the input checks, the
+        loads (eqs. 7-10), the slip filter, the friction (Algorithm 2 and its filter, or the prior
+        bound), the brake forces (Algorithm 3, eqs. 26-28) and the mode."""
         cfg = self.config
         k = self._tick
         self._tick = k + 1
@@ -470,11 +592,29 @@ class Estimator:
         ages = sample.omega_age_s
         if isinstance(ages, np.ndarray):
             ages = ages.tolist()
-        # one finiteness test for all required signals (and the ages: an unknown sample time is as bad as an
-        # unknown value): a NaN or inf anywhere makes the sum non-finite
-        if len(om) != 4 or len(ages) != 4 or not math.isfinite(
-                vx + ax + ay + yaw + swa + om[0] + om[1] + om[2] + om[3]
-                + sample.vx_age_s + ages[0] + ages[1] + ages[2] + ages[3]) or not sample.brake_valid:
+        # one finiteness test for all required signals (and the ages: an unknown sample time is as
+        # bad as an unknown value): a NaN or inf anywhere makes the sum non-finite
+        if (
+            len(om) != 4
+            or len(ages) != 4
+            or not math.isfinite(
+                vx
+                + ax
+                + ay
+                + yaw
+                + swa
+                + om[0]
+                + om[1]
+                + om[2]
+                + om[3]
+                + sample.vx_age_s
+                + ages[0]
+                + ages[1]
+                + ages[2]
+                + ages[3]
+            )
+            or not sample.brake_valid
+        ):
             return self._invalid(e, k)
 
         steering_ok = abs(swa) <= cfg.swa_max_rad
@@ -486,7 +626,8 @@ class Estimator:
         bad = wbad | dbad
         if faults & VEHICLE_FAULTS:
             bad = 15  # every wheel: no new friction, no force balance
-            # and no filter keeps what no car produced: they start again from the values after the fault
+            # and no filter keeps what no car produced: they start again from the values after the
+            # fault
             self._restart_filters()
         slip = kin.slip
         fz = self._loads(mass, ax, ay)
@@ -495,21 +636,31 @@ class Estimator:
         sf = self.slip_filter.update(slip, ages, kin.v_wx, kin.low_speed)
         balance = self.balance
         if balance is not None:
-            # The accelerometer pitches with the body: nose down in braking it reads g sin(pitch) of extra
-            # deceleration (~4 % at 0.4 g), which would all land on the forces.
+            # The accelerometer pitches with the body: nose down in braking it reads g sin(pitch) of
+            # extra deceleration (~4 % at 0.4 g), which would all land on the forces.
             lt = self.load_transfer
             pitch = 0.0 if lt is None else lt.pitch_rad
-            balance.update(ax + G * math.sin(pitch) if -0.5 < pitch < 0.5 else ax)  # False for NaN/absurd
+            balance.update(
+                ax + G * math.sin(pitch) if -0.5 < pitch < 0.5 else ax
+            )  # False for NaN/absurd
         flags = self._flags
         flags[0] = flags[1] = flags[2] = flags[3] = 0
         used = self._friction(e, k, vx, slip, sf, brake, steering_ok, ax, mass, bad)
         fxv = self._brake_forces(e, fz, sf, used, mass, vx, brake, steering_ok, bad)
         self._publish(e, fz, slip, fxv)
-        e.state = select_mode(steering_ok, brake, vx, cfg.friction.v_emit_mps, self.averager.triggered,
-                              self.mass.state.active)
+        e.state = select_mode(
+            steering_ok,
+            brake,
+            vx,
+            cfg.friction.v_emit_mps,
+            self.averager.triggered,
+            self.mass.state.active,
+        )
         if bad:
             self._implausible(e, wbad, dbad)
-            if faults & VEHICLE_FAULTS:  # inputs every wheel depends on: values kept (best effort), not valid
+            if (
+                faults & VEHICLE_FAULTS
+            ):  # inputs every wheel depends on: values kept (best effort), not valid
                 e.mu_valid[:] = (False, False, False, False)
                 e.fx_valid[:] = (False, False, False, False)
         if fxv and not math.isfinite(e.fx_N[0] + e.fx_N[1] + e.fx_N[2] + e.fx_N[3]):
@@ -519,10 +670,11 @@ class Estimator:
                     e.fx_valid[i] = False
         return e
 
-    def _mass_tick(self, e: Estimate, sample: SensorSample, vx: float, swa: float, ax: float, ay: float
-                   ) -> tuple[float, int]:
-        """Algorithm 1 on this tick's deflections, those found implausible (returned as a wheel mask) or of a
-        tick after inputs no car produces held out; the mass fields of ``e``."""
+    def _mass_tick(
+        self, e: Estimate, sample: SensorSample, vx: float, swa: float, ax: float, ay: float
+    ) -> tuple[float, int]:
+        """Algorithm 1 on this tick's deflections, those found implausible (returned as a wheel
+        mask) or of a tick after inputs no car produces held out; the mass fields of ``e``."""
         d = sample.deflection_m
         defl: list[float] | tuple[float, ...] = d.tolist() if isinstance(d, np.ndarray) else d
         plaus = self.plaus
@@ -531,7 +683,8 @@ class Estimator:
             defl = _NAN4
         elif plaus is not None:
             dbad = self.implausible_deflections = plaus.deflections(defl)
-            # the raw mass is only checked where the mass filter would take it (Algorithm 1's speed gate)
+            # the raw mass is only checked where the mass filter would take it (Algorithm 1's speed
+            # gate)
             if dbad or (vx < self._mass_v_max and not plaus.mass_ok(self.mass.raw_mass(defl))):
                 defl = _NAN4  # not fed to the mass filter: it holds its value
         mass = self.mass.update(vx, swa, defl, ax, ay)
@@ -541,27 +694,55 @@ class Estimator:
         e.mass_active = st.active
         return mass, dbad
 
-    def _check_inputs(self, e: Estimate, sample: SensorSample, vx_bus: float, vx: float, ax: float, ay: float,
-                      yaw: float, swa: float, om: list[float], ages: list[float], brake: bool) -> tuple[int, int]:
-        """The wheel plausibility and the signal checks; returns (implausible wheel mask, InputFault bits)."""
+    def _check_inputs(
+        self,
+        e: Estimate,
+        sample: SensorSample,
+        vx_bus: float,
+        vx: float,
+        ax: float,
+        ay: float,
+        yaw: float,
+        swa: float,
+        om: list[float],
+        ages: list[float],
+        brake: bool,
+    ) -> tuple[int, int]:
+        """The wheel plausibility and the signal checks; returns (implausible wheel mask, InputFault
+        bits)."""
         kin = self.kin
         plaus = self.plaus
         wbad = plaus.speeds(om, kin.v_wx, vx, brake) if plaus is not None else 0
         checks = self.checks
         faults = 0
         if checks is not None:
-            faults = checks.update(e.t_s, vx_bus, sample.vx_age_s, ax, ay, yaw, swa, om, ages, kin.v_wx, brake,
-                                   bool(sample.brake_on), sample.brake_pressure_Pa)
+            faults = checks.update(
+                e.t_s,
+                vx_bus,
+                sample.vx_age_s,
+                ax,
+                ay,
+                yaw,
+                swa,
+                om,
+                ages,
+                kin.v_wx,
+                brake,
+                bool(sample.brake_on),
+                sample.brake_pressure_Pa,
+            )
             wbad |= checks.wheel_mask
-        if wbad & ~self.implausible_wheels:  # a wheel just found implausible: its force fed the others' friction
+        if (
+            wbad & ~self.implausible_wheels
+        ):  # a wheel just found implausible: its force fed the others' friction
             self.friction_filter.distrust()
         self.implausible_wheels = wbad
         self.input_faults = e.input_faults = faults
         return wbad, faults
 
     def _loads(self, mass: float, ax: float, ay: float) -> list[float]:
-        """Wheel loads (eqs. 7-10): dynamic load transfer, or quasi-static with the measured static shares, or
-        the paper's quasi-static form."""
+        """Wheel loads (eqs. 7-10): dynamic load transfer, or quasi-static with the measured static
+        shares, or the paper's quasi-static form."""
         kin = self.kin
         lt = self.load_transfer
         share = self.mass.corner_share if self.config.corner_loads else None
@@ -573,16 +754,32 @@ class Estimator:
             return kin.loads_from_moments(mass, mhc * ax, mhc * ay, share)
         return kin.loads(mass, ax, ay)
 
-    def _friction(self, e: Estimate, k: int, vx: float, slip: list[float], sf: list[float], brake: bool,
-                  steering_ok: bool, ax: float, mass: float, bad: int) -> list[float]:
-        """The friction window (Algorithm 2), the ANN on a completed one, its filter, and per wheel the friction
-        the brake force uses: the estimate while valid, else the prior bound; flags MU_UPDATED / MU_PRIOR."""
+    def _friction(
+        self,
+        e: Estimate,
+        k: int,
+        vx: float,
+        slip: list[float],
+        sf: list[float],
+        brake: bool,
+        steering_ok: bool,
+        ax: float,
+        mass: float,
+        bad: int,
+    ) -> list[float]:
+        """The friction window (Algorithm 2), the ANN on a completed one, its filter, and per wheel
+        the friction the brake force uses: the estimate while valid, else the prior bound; flags
+        MU_UPDATED / MU_PRIOR."""
         avg = self.averager
         ready = avg.update(vx, slip, brake, steering_ok, ax)
         fr = self.friction_filter
         flags = self._flags
-        if ready and avg.out_decel != 0.0:  # Alg. 2 ANN lines 2, 7-8: no estimate from a zero deceleration
-            updated = fr.update(k, self.ann.predict_features(avg.out_v0, avg.out_decel, avg.out_slip, mass), bad)
+        if (
+            ready and avg.out_decel != 0.0
+        ):  # Alg. 2 ANN lines 2, 7-8: no estimate from a zero deceleration
+            updated = fr.update(
+                k, self.ann.predict_features(avg.out_v0, avg.out_decel, avg.out_slip, mass), bad
+            )
             for i in range(4):
                 if updated >> i & 1:
                     flags[i] = _F_MU_UPDATED
@@ -594,8 +791,9 @@ class Estimator:
         used = self._mu_used
         prior = self.prior
         prior.update(sf)
-        # the mean friction the car's deceleration needs bounds the prior; the slip bound, which holds for an ABS
-        # that keeps its wheels near their peak only, as the friction observer has scaled it during this braking
+        # the mean friction the car's deceleration needs bounds the prior; the slip bound, which
+        # holds for an ABS that keeps its wheels near their peak only, as the friction observer has
+        # scaled it during this braking
         c = 1.0
         if fr.observer:
             if brake:
@@ -609,10 +807,20 @@ class Estimator:
                     flags[i] |= _F_MU_PRIOR
         return used
 
-    def _brake_forces(self, e: Estimate, fz: list[float], sf: list[float], used: list[float], mass: float,
-                      vx: float, brake: bool, steering_ok: bool, bad: int) -> bool:
-        """Algorithm 3 (eqs. 26-28) while braking, scaled to the accelerometer's total where every wheel is
-        believable; 0 otherwise. Returns whether the forces are valid."""
+    def _brake_forces(
+        self,
+        e: Estimate,
+        fz: list[float],
+        sf: list[float],
+        used: list[float],
+        mass: float,
+        vx: float,
+        brake: bool,
+        steering_ok: bool,
+        bad: int,
+    ) -> bool:
+        """Algorithm 3 (eqs. 26-28) while braking, scaled to the accelerometer's total where every
+        wheel is believable; 0 otherwise. Returns whether the forces are valid."""
         flags = self._flags
         if not brake:
             e.fx_N[:] = (0.0, 0.0, 0.0, 0.0)
@@ -623,7 +831,9 @@ class Estimator:
         for i in range(4):
             if clamped[i]:
                 flags[i] |= _F_SLIP_CLAMPED
-            if fx[i] > 0.0:  # a braked wheel (no drive torque) cannot push: positive slip here is noise
+            if (
+                fx[i] > 0.0
+            ):  # a braked wheel (no drive torque) cannot push: positive slip here is noise
                 fx[i] = 0.0
                 bm.dmu[i] = bm.dslip[i] = 0.0  # and takes no share of the force balance
         # the total is attributable only when every wheel's share is believable
@@ -641,7 +851,18 @@ class Estimator:
                     fr.observe(k, fx, bm.dmu, bm.dslip, want, v_fz, v_sl, free)
                     yaw = self.yaw
                     if yaw is not None and yaw.ok:
-                        fr.observe_yaw(k, fx, bm.dmu, bm.dslip, yaw.half_t, yaw.value, yaw.var, v_fz, v_sl, free)
+                        fr.observe_yaw(
+                            k,
+                            fx,
+                            bm.dmu,
+                            bm.dslip,
+                            yaw.half_t,
+                            yaw.value,
+                            yaw.var,
+                            v_fz,
+                            v_sl,
+                            free,
+                        )
             if balance.scale(fx, mass, vx, bm.dmu, bm.dslip) != 1.0:
                 for i in range(4):
                     flags[i] |= _F_BALANCED
@@ -673,7 +894,9 @@ class Estimator:
         """That wheel's estimates invalid (see the module doc); the other wheels are untouched."""
         for i in range(4):
             if wbad >> i & 1:
-                self.friction_filter.forget(i)  # what the balance taught it before the fault was found
+                self.friction_filter.forget(
+                    i
+                )  # what the balance taught it before the fault was found
                 e.fx_N[i] = NAN
                 e.slip[i] = NAN
                 e.mu_used[i] = NAN
@@ -726,9 +949,12 @@ _YAW_TAU_S = 0.05  # the yaw moment's inputs low-passed over this (tire relaxati
 
 
 def _yaw_moment(vehicle: VehicleParams, dt: float, rel_sigma: float) -> YawMoment | None:
-    """The yaw-moment measurement with the vehicle's tire file's cornering stiffness at the static axle loads,
-    or None (logged) without a readable tire file."""
-    fix = "give the vehicle file's tire_file with PKY1/PKY2, or set mu_yaw_rel_sigma = 0 to run without it"
+    """The yaw-moment measurement with the vehicle's tire file's cornering stiffness at the static
+    axle loads, or None (logged) without a readable tire file."""
+    fix = (
+        "give the vehicle file's tire_file with PKY1/PKY2, or set mu_yaw_rel_sigma = 0 to run "
+        "without it"
+    )
     L = vehicle.lf_m + vehicle.lr_m
     w = vehicle.m_empty_kg * G
     try:
@@ -736,26 +962,50 @@ def _yaw_moment(vehicle: VehicleParams, dt: float, rel_sigma: float) -> YawMomen
         cf = 2.0 * tire.cornering_stiffness(0.5 * w * vehicle.lr_m / L)
         cr = 2.0 * tire.cornering_stiffness(0.5 * w * vehicle.lf_m / L)
     except (OSError, ValueError, ZeroDivisionError) as exc:
-        log.warning("no yaw-moment measurement for the friction observer: tire file %s: %s (%s)",
-                    vehicle.tire_path(), exc, fix)
+        log.warning(
+            "no yaw-moment measurement for the friction observer: tire file %s: %s (%s)",
+            vehicle.tire_path(),
+            exc,
+            fix,
+        )
         return None
     if not (cf > 0 and cr > 0):
-        log.warning("no yaw-moment measurement for the friction observer: %s gives no cornering stiffness (%s)",
-                    vehicle.tire_path(), fix)
+        log.warning(
+            "no yaw-moment measurement for the friction observer: %s gives no cornering stiffness "
+            "(%s)",
+            vehicle.tire_path(),
+            fix,
+        )
         return None
-    return YawMoment(dt, _YAW_TAU_S, cf, cr, vehicle.lf_m, vehicle.lr_m, vehicle.iz_kgm2, vehicle.steering_ratio,
-                     vehicle.tf_m, vehicle.tr_m, rel_sigma)
+    return YawMoment(
+        dt,
+        _YAW_TAU_S,
+        cf,
+        cr,
+        vehicle.lf_m,
+        vehicle.lr_m,
+        vehicle.iz_kgm2,
+        vehicle.steering_ratio,
+        vehicle.tf_m,
+        vehicle.tr_m,
+        rel_sigma,
+    )
 
 
-# --- offline helpers --------------------------------------------------------------------------------
+# --- offline helpers
+# --------------------------------------------------------------------------------
 def _columns(samples: Mapping[str, np.ndarray]) -> tuple[int, dict[str, list]]:
     unknown = sorted(set(samples) - set(SAMPLE_FIELDS))
     if unknown:
-        raise ValueError(f"unknown sample keys {unknown}; keys are the SensorSample fields {list(SAMPLE_FIELDS)}")
+        raise ValueError(
+            f"unknown sample keys {unknown}; keys are the SensorSample fields {list(SAMPLE_FIELDS)}"
+        )
     missing = [k for k in SAMPLE_FIELDS if k not in samples and k not in _OPTIONAL_FIELDS]
     if missing:
-        raise ValueError(f"missing sample keys {missing} (required: "
-                         f"{[k for k in SAMPLE_FIELDS if k not in _OPTIONAL_FIELDS]})")
+        raise ValueError(
+            f"missing sample keys {missing} (required: "
+            f"{[k for k in SAMPLE_FIELDS if k not in _OPTIONAL_FIELDS]})"
+        )
     n = len(np.asarray(samples["vx_mps"]))
     cols: dict[str, list] = {}
     for name in SAMPLE_FIELDS:
@@ -777,24 +1027,50 @@ def _columns(samples: Mapping[str, np.ndarray]) -> tuple[int, dict[str, list]]:
 
 
 def _iter_samples(n: int, cols: dict[str, list]):
-    s = SensorSample(0.0, 0.0, 0.0, 0.0, 0.0, np.zeros(4))  # every field is replaced by the first row
+    s = SensorSample(
+        0.0, 0.0, 0.0, 0.0, 0.0, np.zeros(4)
+    )  # every field is replaced by the first row
     c = [cols[name] for name in SAMPLE_FIELDS]
     for k in range(n):
-        (s.vx_mps, s.ax_mps2, s.ay_mps2, s.yaw_rate_radps, s.swa_rad, s.omega_radps, s.brake_on,
-         s.brake_pressure_Pa, s.deflection_m, s.brake_valid, s.vx_age_s, s.omega_age_s) = (
-            c[0][k], c[1][k], c[2][k], c[3][k], c[4][k], c[5][k], c[6][k], c[7][k], c[8][k], c[9][k], c[10][k],
-            c[11][k])
+        (
+            s.vx_mps,
+            s.ax_mps2,
+            s.ay_mps2,
+            s.yaw_rate_radps,
+            s.swa_rad,
+            s.omega_radps,
+            s.brake_on,
+            s.brake_pressure_Pa,
+            s.deflection_m,
+            s.brake_valid,
+            s.vx_age_s,
+            s.omega_age_s,
+        ) = (
+            c[0][k],
+            c[1][k],
+            c[2][k],
+            c[3][k],
+            c[4][k],
+            c[5][k],
+            c[6][k],
+            c[7][k],
+            c[8][k],
+            c[9][k],
+            c[10][k],
+            c[11][k],
+        )
         yield s
 
 
 def run_offline(estimator: Estimator, samples: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Loop :meth:`Estimator.step` over time series (replay, evaluation).
 
-    ``samples``: keys = :class:`SensorSample` field names, arrays ``[T]`` (``[T, 4]`` for ``omega_radps``,
-    ``deflection_m`` and ``omega_age_s``); ``brake_on``, ``brake_pressure_Pa``, ``deflection_m``, ``brake_valid``
-    and the ages may be left out (off, NaN, NaN, valid, 0: every value sampled on its tick).
-    Continues from the estimator's current state (call ``reset()`` first for a fresh run). Returns one array
-    per :class:`Estimate` field: ``[T]`` or ``[T, 4]``; ``state`` as int8 :class:`Mode` values.
+    ``samples``: keys = :class:`SensorSample` field names, arrays ``[T]`` (``[T, 4]`` for
+    ``omega_radps``, ``deflection_m`` and ``omega_age_s``); ``brake_on``, ``brake_pressure_Pa``,
+    ``deflection_m``, ``brake_valid`` and the ages may be left out (off, NaN, NaN, valid, 0: every
+    value sampled on its tick). Continues from the estimator's current state (call ``reset()`` first
+    for a fresh run). Returns one array per :class:`Estimate` field: ``[T]`` or ``[T, 4]``;
+    ``state`` as int8 :class:`Mode` values.
     """
     n, cols = _columns(samples)
     proto = Estimate()
@@ -806,8 +1082,10 @@ def run_offline(estimator: Estimator, samples: Mapping[str, np.ndarray]) -> dict
         elif name == "state":
             out[name] = np.empty(n, dtype=np.int8)
         else:
-            out[name] = np.empty(n, dtype=bool if isinstance(v, bool) else (np.int32 if isinstance(v, int)
-                                                                             else float))
+            out[name] = np.empty(
+                n,
+                dtype=bool if isinstance(v, bool) else (np.int32 if isinstance(v, int) else float),
+            )
     scalars = [(name, out[name]) for name in ESTIMATE_FIELDS if name not in _WHEEL_FIELDS]
     wheels = [(name, out[name]) for name in _WHEEL_FIELDS]
     step = estimator.step
@@ -827,14 +1105,16 @@ def extract_windows(
     mass_kg: float | None = None,
     tire_map: TireMap | None = None,
 ) -> dict[str, Any]:
-    """ANN training features from one simulated run, produced exactly as the live estimator produces them.
+    """ANN training features from one simulated run, produced exactly as the live estimator produces
+    them.
 
     Runs a fresh :class:`Estimator` (friction stand-in: the windows do not depend on the ANN) over
     ``samples`` (as in :func:`run_offline`) and collects every completed window with a non-zero mean
-    deceleration. ``mass_kg`` replaces the estimated mass in the features (e.g. the true mass of the run).
-    Returns ``index [W]`` (tick index of the window's last sample, to look up labels in the run's arrays),
-    ``t_s [W]`` (its data time), ``n_samples`` (samples per window, scalar), ``v0_mps [W]``, ``decel_mps2 [W]``,
-    ``slip [W, 4]``, ``mass_kg [W]`` and ``x [W, 4, 4]`` (float32, normalised with ``DEFAULT_FEATURES``).
+    deceleration. ``mass_kg`` replaces the estimated mass in the features (e.g. the true mass of the
+    run). Returns ``index [W]`` (tick index of the window's last sample, to look up labels in the
+    run's arrays), ``t_s [W]`` (its data time), ``n_samples`` (samples per window, scalar), ``v0_mps
+    [W]``, ``decel_mps2 [W]``, ``slip [W, 4]``, ``mass_kg [W]`` and ``x [W, 4, 4]`` (float32,
+    normalised with ``DEFAULT_FEATURES``).
     """
     est = Estimator(vehicle, config, ann=ConstantFriction(1.0), tire_map=tire_map)
     n, cols = _columns(samples)

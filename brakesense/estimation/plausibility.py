@@ -1,37 +1,44 @@
-"""Per-wheel sensor plausibility: stuck or outlying wheel speeds, deflections outside the suspension travel.
+"""Per-wheel sensor plausibility: stuck or outlying wheel speeds, deflections outside the suspension
+travel.
 
-A sensor that delivers finite, in-range values can still be wrong: a wheel-speed sensor stuck at its last
-value, a wheel speed far from the other three (wrong wiring, a damaged tone ring), a strut sensor reading
-beyond the suspension's travel. The estimator (:class:`~.pipeline.Estimator`) runs these checks every tick
-and declares *that wheel* implausible; its estimates become invalid, the other wheels are unaffected:
+A sensor that delivers finite, in-range values can still be wrong: a wheel-speed sensor stuck at its
+last value, a wheel speed far from the other three (wrong wiring, a damaged tone ring), a strut
+sensor reading beyond the suspension's travel. The estimator (:class:`~.pipeline.Estimator`) runs
+these checks every tick and declares *that wheel* implausible; its estimates become invalid, the
+other wheels are unaffected:
 
-* wheel speed implausible: no new friction for that wheel (the window's slip of that wheel is garbage),
-  ``mu_valid`` and ``fx_valid`` False, ``fx_N`` and ``slip`` NaN, ``WheelFlag.WHEEL_SPEED_IMPLAUSIBLE``;
-  the service also leaves the wheel out of its vehicle-speed fallback;
-* deflection implausible: the mass is not updated from deflections while any corner is implausible (it
-  holds its value; ``mass_active`` False), that wheel's ``mu_valid``/``fx_valid`` False (a corner outside its
-  travel means the quasi-static load model of eqs. 7-10 does not describe it: bump stop, broken spring, or a
-  faulty sensor on that corner's harness), ``WheelFlag.DEFLECTION_IMPLAUSIBLE``.
+* wheel speed implausible: no new friction for that wheel (the window's slip of that wheel is
+  garbage), ``mu_valid`` and ``fx_valid`` False, ``fx_N`` and ``slip`` NaN,
+  ``WheelFlag.WHEEL_SPEED_IMPLAUSIBLE``; the service also leaves the wheel out of its vehicle-speed
+  fallback;
+* deflection implausible: the mass is not updated from deflections while any corner is implausible
+  (it holds its value; ``mass_active`` False), that wheel's ``mu_valid``/``fx_valid`` False (a
+  corner outside its travel means the quasi-static load model of eqs. 7-10 does not describe it:
+  bump stop, broken spring, or a faulty sensor on that corner's harness),
+  ``WheelFlag.DEFLECTION_IMPLAUSIBLE``.
 
-Checks (circumferential speeds ``v_i = r_eff * omega_i``; ``a_i = v_i - (V_wx,i - mean V_wx)`` removes the
-left/right and front/rear differences a curve explains, from eqs. 3-6; ``ref`` = median of the four ``a_i``):
+Checks (circumferential speeds ``v_i = r_eff * omega_i``; ``a_i = v_i - (V_wx,i - mean V_wx)``
+removes the left/right and front/rear differences a curve explains, from eqs. 3-6; ``ref`` = median
+of the four ``a_i``):
 
-* far from the others, not braking: ``|a_i - ref| > speed_tol_mps + speed_tol_rel * |ref|``. While braking
-  wheels legitimately slip far below the others (ABS, a locked wheel), so only a wheel *faster* than every
-  other wheel and than the vehicle (``v_i - V_wx,i``) by that tolerance counts (a braked wheel cannot run
-  ahead of the car).
-* stuck: the value has not changed while the reference speed moved by more than ``stuck_dv_mps`` (a frozen
-  value on a car that is accelerating or slowing down); a frozen value below ``lock_speed_mps`` while
-  braking is a locked wheel, not a stuck sensor.
-* deflection outside ``[deflection_min_m, s0_i + deflection_travel_m]`` (``s0_i``: the empty car's static
-  deflection of that corner). NaN (missing, stale) is not implausible: the mass estimator holds by itself.
-* raw mass from the four deflections outside ``[mass_min_factor, mass_max_factor] * m_empty`` (widened to
-  include the configured nominal mass): not fed to the mass filter, so the estimate stays in that range.
+* far from the others, not braking: ``|a_i - ref| > speed_tol_mps + speed_tol_rel * |ref|``. While
+  braking wheels legitimately slip far below the others (ABS, a locked wheel), so only a wheel
+  *faster* than every other wheel and than the vehicle (``v_i - V_wx,i``) by that tolerance counts
+  (a braked wheel cannot run ahead of the car).
+* stuck: the value has not changed while the reference speed moved by more than ``stuck_dv_mps`` (a
+  frozen value on a car that is accelerating or slowing down); a frozen value below
+  ``lock_speed_mps`` while braking is a locked wheel, not a stuck sensor.
+* deflection outside ``[deflection_min_m, s0_i + deflection_travel_m]`` (``s0_i``: the empty car's
+  static deflection of that corner). NaN (missing, stale) is not implausible: the mass estimator
+  holds by itself.
+* raw mass from the four deflections outside ``[mass_min_factor, mass_max_factor] * m_empty``
+  (widened to include the configured nominal mass): not fed to the mass filter, so the estimate
+  stays in that range.
 
-A wheel speed becomes implausible after ``speed_persist_s`` of failing checks and plausible again after
-``recover_s`` of passing the full (two-sided) check with the brake released; a deflection after
-``recover_s`` back in range. All of it is a few float comparisons per wheel and tick, no allocation, no
-clock: deterministic like the rest of the estimator.
+A wheel speed becomes implausible after ``speed_persist_s`` of failing checks and plausible again
+after ``recover_s`` of passing the full (two-sided) check with the brake released; a deflection
+after ``recover_s`` back in range. All of it is a few float comparisons per wheel and tick, no
+allocation, no clock: deterministic like the rest of the estimator.
 """
 
 from __future__ import annotations
@@ -62,8 +69,15 @@ class PlausibilityConfig:
     mu_max: float = 1.5  # an ANN output outside [0, mu_max] is not accepted as an estimate
 
     def __post_init__(self) -> None:
-        for name in ("speed_tol_mps", "speed_persist_s", "stuck_dv_mps", "recover_s", "deflection_travel_m",
-                     "mass_max_factor", "mu_max"):
+        for name in (
+            "speed_tol_mps",
+            "speed_persist_s",
+            "stuck_dv_mps",
+            "recover_s",
+            "deflection_travel_m",
+            "mass_max_factor",
+            "mu_max",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0):
                 raise ValueError(f"PlausibilityConfig.{name} must be > 0, got {v!r}")
@@ -74,11 +88,33 @@ class PlausibilityConfig:
 class WheelPlausibility:
     """The per-tick checks of the module doc; state per wheel, Python floats only."""
 
-    __slots__ = ("cfg", "r_eff", "persist", "recover", "d_lo", "d_hi", "mass_lo", "mass_hi", "last", "ref_at",
-                 "bad_n", "good_n", "speed_bad", "defl_good_n", "defl_bad", "speed_mask", "defl_mask")
+    __slots__ = (
+        "cfg",
+        "r_eff",
+        "persist",
+        "recover",
+        "d_lo",
+        "d_hi",
+        "mass_lo",
+        "mass_hi",
+        "last",
+        "ref_at",
+        "bad_n",
+        "good_n",
+        "speed_bad",
+        "defl_good_n",
+        "defl_bad",
+        "speed_mask",
+        "defl_mask",
+    )
 
-    def __init__(self, vehicle: VehicleParams, dt: float, cfg: PlausibilityConfig | None = None,
-                 nominal_mass_kg: float | None = None) -> None:
+    def __init__(
+        self,
+        vehicle: VehicleParams,
+        dt: float,
+        cfg: PlausibilityConfig | None = None,
+        nominal_mass_kg: float | None = None,
+    ) -> None:
         self.cfg = cfg = cfg or PlausibilityConfig()
         self.r_eff = vehicle.r_eff_m
         self.persist = max(1, int(round(cfg.speed_persist_s / dt)))
@@ -112,11 +148,13 @@ class WheelPlausibility:
         self.defl_mask = 0
 
     def mass_ok(self, m: float) -> bool:
-        """False for a raw mass outside the plausible range (NaN passes: the mass filter skips it itself)."""
+        """False for a raw mass outside the plausible range (NaN passes: the mass filter skips it
+        itself)."""
         return not (m < self.mass_lo or m > self.mass_hi)
 
     def deflections(self, defl) -> int:
-        """Update the deflection check with this tick's four deflections [m]; returns the implausible mask."""
+        """Update the deflection check with this tick's four deflections [m]; returns the
+        implausible mask."""
         lo = self.d_lo
         hi = self.d_hi
         bad = self.defl_bad
@@ -138,8 +176,8 @@ class WheelPlausibility:
         return mask
 
     def speeds(self, omega, v_wx, vx: float, braking: bool) -> int:
-        """Update the wheel-speed checks (``omega`` [rad/s], ``v_wx`` eqs. 3-6 [m/s], finite); returns the
-        implausible mask."""
+        """Update the wheel-speed checks (``omega`` [rad/s], ``v_wx`` eqs. 3-6 [m/s], finite);
+        returns the implausible mask."""
         cfg = self.cfg
         r = self.r_eff
         vbar = 0.25 * (v_wx[0] + v_wx[1] + v_wx[2] + v_wx[3])
@@ -169,7 +207,9 @@ class WheelPlausibility:
                 stuck = False
             else:
                 d = ref - ref_at[i]
-                stuck = (d > cfg.stuck_dv_mps or d < -cfg.stuck_dv_mps) and not (braking and r * w < cfg.lock_speed_mps)
+                stuck = (d > cfg.stuck_dv_mps or d < -cfg.stuck_dv_mps) and not (
+                    braking and r * w < cfg.lock_speed_mps
+                )
             # far from the others
             if braking:
                 others = second if ai == hi else hi  # the fastest of the other three

@@ -1,56 +1,55 @@
-"""Physical plausibility of the inputs: rates no car can reach, and signals that contradict each other.
+"""Physical plausibility of the inputs: rates no car can reach, and signals that contradict each
+other.
 
-A bus signal within its DBC range can still be garbage: a node sending random but in-range wheel speeds, an
-accelerometer that jumps, a steering angle that teleports. The sensor frames carry no E2E protection of their
-own, so only physics can catch that: no wheel decelerates at 280 g. Every tick the estimator
-(:class:`~.pipeline.Estimator`) runs the checks below on its inputs; a failed check makes the estimates that
-depend on that input invalid on that very tick (so within one output cycle), sets a reason
-(:class:`InputFault`, ``Estimate.input_faults``; a wheel's own rate goes to that wheel's
-``WheelFlag.WHEEL_SPEED_IMPLAUSIBLE``), and clears ``clean_s`` after the last failure.
+A bus signal within its DBC range can still be garbage: a node sending random but in-range wheel
+speeds, an accelerometer that jumps, a steering angle that teleports. The sensor frames carry no E2E
+protection of their own, so only physics can catch that: no wheel decelerates at 280 g. Every tick
+the estimator (:class:`~.pipeline.Estimator`) runs the checks below on its inputs; a failed check
+makes the estimates that depend on that input invalid on that very tick (so within one output
+cycle), sets a reason (:class:`InputFault`, ``Estimate.input_faults``; a wheel's own rate goes to
+that wheel's ``WheelFlag.WHEEL_SPEED_IMPLAUSIBLE``), and clears ``clean_s`` after the last failure.
 
-Rates (the change between two samples over the time between them: a wheel speed's and the vehicle speed's
-own sample instants, which the service knows; for the other signals, held between frames, the time since the
-value last changed, at most their frame period (``frame_period_s``, from the configuration's cycle times).
-A noise allowance covers quantisation and the sensors' noise on a one-tick change of 1 kHz signals):
+Rates (the change between two samples over the time between them: a wheel speed's and the vehicle
+speed's own sample instants, which the service knows; for the other signals, held between frames,
+the time since the value last changed, at most their frame period (``frame_period_s``, from the
+configuration's cycle times). A noise allowance covers quantisation and the sensors' noise on a
+one-tick change of 1 kHz signals):
 
-=================  ================================  ===================================================
-check              fails when the change exceeds     why that limit
-=================  ================================  ===================================================
-wheel speed        100 g x dt + 1 m/s                a wheel's circumferential acceleration is brake
-                                                     torque (or tire force) over its inertia: 20-50 g
-                                                     when ABS lets a wheel lock or spin up again
-vehicle speed      2 g x dt + 2 m/s                  no tire pushes a car harder than ~1.2 g; a real car's
-                                                     displayed speed jumps by up to 1.2 m/s from one frame
-                                                     to the next (the RAV4 log's SPEED)
-longitudinal acc.  1000 m/s^3 x dt + 8 m/s^2         brake onset, ABS and road shocks give 100-500 m/s^3;
-                                                     the allowance covers a stop's jolt in one 1 ms tick
-                                                     (6 m/s^2 in the CommonRoad plant, 5 in ours)
-yaw rate           10 rad/s^2 x dt + 0.1 rad/s       a car's yaw acceleration is its tire moment over Iz:
-                                                     <= 5-8 rad/s^2 at the friction limit
-steering angle     2000 deg/s x dt + 5 deg           the DBC's own rate range; hands reach ~1000 deg/s
-=================  ================================  ===================================================
+* **wheel speed**: fails when the change exceeds 100 g x dt + 1 m/s. A wheel's circumferential
+  acceleration is brake torque (or tire force) over its inertia: 20-50 g when ABS lets a wheel
+  lock or spin up again.
+* **vehicle speed**: 2 g x dt + 2 m/s. No tire pushes a car harder than ~1.2 g; a real car's
+  displayed speed jumps by up to 1.2 m/s from one frame to the next (the RAV4 log's SPEED).
+* **longitudinal acceleration**: 1000 m/s^3 x dt + 8 m/s^2. Brake onset, ABS and road shocks give
+  100-500 m/s^3; the allowance covers a stop's jolt in one 1 ms tick (6 m/s^2 in the CommonRoad
+  plant, 5 in ours).
+* **yaw rate**: 10 rad/s^2 x dt + 0.1 rad/s. A car's yaw acceleration is its tire moment over Iz:
+  <= 5-8 rad/s^2 at the friction limit.
+* **steering angle**: 2000 deg/s x dt + 5 deg. The DBC's own rate range; hands reach ~1000 deg/s.
 
-Cross-checks (each must persist ``persist_s`` or the stated time before it fails: transients explain short
-disagreements):
+Cross-checks (each must persist ``persist_s`` or the stated time before it fails: transients explain
+short disagreements):
 
-* **vehicle speed against the integrated accelerometer**: ``r = (V - integral of a_x) - its 1 s low-pass``
-  (the low-pass absorbs accelerometer bias and road grade); fails when ``|r| > 2 m/s + 0.05 V``. A stuck or
-  wrong vehicle speed drifts from the integral at the car's deceleration.
-* **wheel speeds against the vehicle speed**, not braking: the median circumferential wheel speed (corrected
-  for a curve as the wheel plausibility does) more than ``2 m/s + 0.15 V`` from ``V``.
-* **lateral acceleration against yaw rate x speed** (above 3 m/s and ``|r V| <= 1.2 g``: beyond that the car
-  slides and the side-slip rate makes up the difference): both low-passed over 0.1 s, ``|a_y - r V| > 4 m/s^2 +
-  0.5 |a_y|`` for 0.5 s.
-* **brake switch against pressure** (only where the car sends both, ``SignalCheckConfig.brake_switch``):
-  pressure above 10 bar with the switch off for 0.3 s. The brake is then applied by pressure but the switch,
-  a hard-wired safety signal, says not: one of them is wrong.
+* **vehicle speed against the integrated accelerometer**: ``r = (V - integral of a_x) - its 1 s
+  low-pass`` (the low-pass absorbs accelerometer bias and road grade); fails when ``|r| > 2 m/s +
+  0.05 V``. A stuck or wrong vehicle speed drifts from the integral at the car's deceleration.
+* **wheel speeds against the vehicle speed**, not braking: the median circumferential wheel speed
+  (corrected for a curve as the wheel plausibility does) more than ``2 m/s + 0.15 V`` from ``V``.
+* **lateral acceleration against yaw rate x speed** (above 3 m/s and ``|r V| <= 1.2 g``: beyond that
+  the car slides and the side-slip rate makes up the difference): both low-passed over 0.1 s, ``|a_y
+  - r V| > 4 m/s^2 + 0.5 |a_y|`` for 0.5 s.
+* **brake switch against pressure** (only where the car sends both,
+  ``SignalCheckConfig.brake_switch``): pressure above 10 bar with the switch off for 0.3 s. The
+  brake is then applied by pressure but the switch, a hard-wired safety signal, says not: one of
+  them is wrong.
 
-Dependencies: a wheel's own rate makes that wheel invalid (the other wheels carry on); any other failure makes
-every wheel's friction and force invalid on the failing tick (these inputs enter every wheel's slip, load or
-friction window), no new friction window is taken, and the mass holds from the next tick (the mass filter runs
-first in a tick; one 1 ms sample of a 40 ms filter). Ticks without usable inputs (INVALID_INPUT) and ticks
-skipped over an outage count towards the clean time. All of it is float comparisons on Python floats, no
-clock: the checks run on data time like the rest of the estimator.
+Dependencies: a wheel's own rate makes that wheel invalid (the other wheels carry on); any other
+failure makes every wheel's friction and force invalid on the failing tick (these inputs enter every
+wheel's slip, load or friction window), no new friction window is taken, and the mass holds from the
+next tick (the mass filter runs first in a tick; one 1 ms sample of a 40 ms filter). Ticks without
+usable inputs (INVALID_INPUT) and ticks skipped over an outage count towards the clean time. All of
+it is float comparisons on Python floats, no clock: the checks run on data time like the rest of the
+estimator.
 """
 
 from __future__ import annotations
@@ -67,12 +66,17 @@ INF = math.inf
 
 
 class InputFault(IntFlag):
-    """Why the inputs are implausible (``Estimate.input_faults``; one bit per check of the module doc)."""
+    """Why the inputs are implausible (``Estimate.input_faults``; one bit per check of the module
+    doc)."""
 
     NONE = 0
-    WHEEL_SPEED_RATE = 1  # a wheel speed changed faster than a wheel can (that wheel's bit in wheel_mask too)
+    WHEEL_SPEED_RATE = (
+        1  # a wheel speed changed faster than a wheel can (that wheel's bit in wheel_mask too)
+    )
     VEHICLE_SPEED_RATE = 2
-    IMU_RATE = 4  # longitudinal acceleration (jerk) or yaw rate (yaw acceleration): the IMU's message
+    IMU_RATE = (
+        4  # longitudinal acceleration (jerk) or yaw rate (yaw acceleration): the IMU's message
+    )
     STEERING_RATE = 8
     SPEED_VS_ACCEL = 16  # vehicle speed against the integrated accelerometer
     WHEELS_VS_SPEED = 32  # wheel speeds against the vehicle speed
@@ -107,8 +111,11 @@ class SignalCheckConfig:
     enabled: bool = True
     clean_s: float = 0.5  # a fault clears this long after its last failure
     persist_s: float = 0.2  # a cross-check must fail this long in a row
-    v_min_mps: float = 3.0  # below: no IMU rate, speed-vs-accelerometer or lateral check (stopping, parking)
-    # the longest frame period of the IMU and steering signals (the service sets it from the configuration)
+    v_min_mps: float = (
+        3.0  # below: no IMU rate, speed-vs-accelerometer or lateral check (stopping, parking)
+    )
+    # the longest frame period of the IMU and steering signals (the service sets it from the
+    # configuration)
     frame_period_s: float = 0.02
     wheel_accel_max_mps2: float = 100.0 * G
     wheel_noise_mps: float = 1.0
@@ -153,17 +160,20 @@ def _clip(v: float, lim: float) -> float:
     return lim if v > lim else (-lim if v < -lim else v)
 
 
-_SAME_INSTANT_S = 1e-7  # sample instants closer than this are the same sample (float rounding of t - age)
+_SAME_INSTANT_S = (
+    1e-7  # sample instants closer than this are the same sample (float rounding of t - age)
+)
 
 
 class _Rate:
     """Change of one held signal between samples, against ``rate x dt + noise``.
 
-    ``timed``: the caller gives each value's own sample instant (the service knows when each wheel speed
-    and vehicle speed arrived), so ``dt`` is the time between two samples, also when the value did not
-    change. Otherwise ``dt`` is the time since the value last changed (a held value changes once per frame),
-    at most ``dt_max`` (the signal's frame period) so that a value constant for a while does not excuse any
-    jump: a real value changes by at most ``rate x period`` from one frame to the next."""
+    ``timed``: the caller gives each value's own sample instant (the service knows when each wheel
+    speed and vehicle speed arrived), so ``dt`` is the time between two samples, also when the value
+    did not change. Otherwise ``dt`` is the time since the value last changed (a held value changes
+    once per frame), at most ``dt_max`` (the signal's frame period) so that a value constant for a
+    while does not excuse any jump: a real value changes by at most ``rate x period`` from one frame
+    to the next."""
 
     __slots__ = ("rate", "noise", "timed", "dt_max", "last", "t_last")
 
@@ -179,7 +189,8 @@ class _Rate:
         self.t_last = NAN
 
     def bad(self, v: float, t: float) -> bool:
-        """True when ``v`` (sampled at ``t``) is a change no car makes; the first value is the baseline."""
+        """True when ``v`` (sampled at ``t``) is a change no car makes; the first value is the
+        baseline."""
         last = self.last
         dt = t - self.t_last
         if self.timed:
@@ -200,7 +211,8 @@ class _Rate:
 
 
 class _Latch:
-    """A fault that sets after ``persist`` failing ticks in a row and clears ``clean`` ticks after the last."""
+    """A fault that sets after ``persist`` failing ticks in a row and clears ``clean`` ticks after
+    the last."""
 
     __slots__ = ("persist", "clean", "run", "since")
 
@@ -229,8 +241,8 @@ class _Latch:
 
 
 class SignalChecks:
-    """The checks of the module doc; call :meth:`update` every tick with finite inputs, :meth:`forget` when
-    the inputs were unknown (the next values are a new baseline)."""
+    """The checks of the module doc; call :meth:`update` every tick with finite inputs,
+    :meth:`forget` when the inputs were unknown (the next values are a new baseline)."""
 
     def __init__(self, dt: float, r_eff_m: float, cfg: SignalCheckConfig | None = None) -> None:
         self.cfg = cfg = cfg or SignalCheckConfig()
@@ -257,8 +269,8 @@ class SignalChecks:
         self.forget()
 
     def forget(self) -> None:
-        """The inputs were unknown: rates and integrals start again from the next values; latched faults run
-        out their clean time."""
+        """The inputs were unknown: rates and integrals start again from the next values; latched
+        faults run out their clean time."""
         for r in (*self.wheels, self.vx, self.ax, self.yaw, self.swa):
             r.forget()
         self._v_int = NAN  # integral of a_x, started at V
@@ -267,25 +279,51 @@ class SignalChecks:
         self._ryaw_f = NAN
 
     def idle(self, n_ticks: int) -> None:
-        """``n_ticks`` passed without a check (inputs unknown, an outage): they count towards the clean time."""
-        for latch in (*self._wheel_latch, *self._rate_latch, self._speed_accel, self._wheels_speed, self._lat,
-                      self._switch):
+        """``n_ticks`` passed without a check (inputs unknown, an outage): they count towards the
+        clean time."""
+        for latch in (
+            *self._wheel_latch,
+            *self._rate_latch,
+            self._speed_accel,
+            self._wheels_speed,
+            self._lat,
+            self._switch,
+        ):
             latch.run = 0
             latch.since = min(latch.clean, latch.since + n_ticks)
 
     def reset(self) -> None:
         self.forget()
-        for latch in (*self._wheel_latch, *self._rate_latch, self._speed_accel, self._wheels_speed, self._lat,
-                      self._switch):
+        for latch in (
+            *self._wheel_latch,
+            *self._rate_latch,
+            self._speed_accel,
+            self._wheels_speed,
+            self._lat,
+            self._switch,
+        ):
             latch.reset()
         self.faults = 0
         self.wheel_mask = 0
 
-    def update(self, t: float, vx: float, vx_age: float, ax: float, ay: float, yaw: float, swa: float,
-               omega: list[float], omega_age: list[float], v_wx: list[float], braking: bool,
-               brake_on: bool, pressure_Pa: float) -> int:
-        """One tick (``t`` data time [s]; ``v_wx``: eqs. 3-6 wheel-centre speeds); returns the fault mask and
-        sets :attr:`wheel_mask` (wheels whose own speed rate failed)."""
+    def update(
+        self,
+        t: float,
+        vx: float,
+        vx_age: float,
+        ax: float,
+        ay: float,
+        yaw: float,
+        swa: float,
+        omega: list[float],
+        omega_age: list[float],
+        v_wx: list[float],
+        braking: bool,
+        brake_on: bool,
+        pressure_Pa: float,
+    ) -> int:
+        """One tick (``t`` data time [s]; ``v_wx``: eqs. 3-6 wheel-centre speeds); returns the fault
+        mask and sets :attr:`wheel_mask` (wheels whose own speed rate failed)."""
         cfg = self.cfg
         r = self.r_eff
         faults = 0
@@ -302,24 +340,27 @@ class SignalChecks:
             faults |= _VEHICLE_SPEED_RATE
         imu_a = self.ax.bad(ax, t)  # both rates run every tick: each keeps its own last value
         imu_y = self.yaw.bad(yaw, t)
-        moving = vx > cfg.v_min_mps  # a car coming to rest jolts and stops its spin within a tick or two
+        moving = (
+            vx > cfg.v_min_mps
+        )  # a car coming to rest jolts and stops its spin within a tick or two
         if rl[1].update((imu_a or imu_y) and moving):
             faults |= _IMU_RATE
         if rl[2].update(self.swa.bad(swa, t)):
             faults |= _STEERING_RATE
-        # The cross-checks' filters see the values clipped to what a car can do: the rate checks have flagged
-        # anything beyond, and an absurd burst must not stay in an integral or a low-pass for minutes.
+        # The cross-checks' filters see the values clipped to what a car can do: the rate checks
+        # have flagged anything beyond, and an absurd burst must not stay in an integral or a
+        # low-pass for minutes.
         vx = _clip(vx, _V_MAX)
         ax = _clip(ax, _A_MAX)
         ay = _clip(ay, _A_MAX)
         yaw = _clip(yaw, _YAW_MAX)
         ry = yaw * vx
         ry_abs = ry if ry > 0.0 else -ry
-        # vehicle speed against the integrated accelerometer (high-passed: bias and grade drift out). Only
-        # going nearly straight: in a curve the body's x axis turns (a_x = dV_x/dt - r V_y, V_y unknown), and
-        # a sliding or spinning car moves sideways while its a_x says little about its speed.
-        # A value that failed its rate check restarts the comparison: it is flagged already, and the next values
-        # are compared with each other, not with it.
+        # vehicle speed against the integrated accelerometer (high-passed: bias and grade drift
+        # out). Only going nearly straight: in a curve the body's x axis turns (a_x = dV_x/dt - r
+        # V_y, V_y unknown), and a sliding or spinning car moves sideways while its a_x says little
+        # about its speed. A value that failed its rate check restarts the comparison: it is flagged
+        # already, and the next values are compared with each other, not with it.
         jump = vx_jump or imu_a or imu_y
         vi = self._v_int
         if vi != vi or not moving or jump or ry_abs > cfg.speed_accel_lat_max_mps2:
@@ -331,8 +372,9 @@ class SignalChecks:
         d = vx - vi
         self._r_lp += self._hp * (d - self._r_lp)
         res = d - self._r_lp
-        if self._speed_accel.update((res if res > 0.0 else -res) > cfg.speed_accel_tol_mps
-                                    + cfg.speed_accel_tol_rel * vx):
+        if self._speed_accel.update(
+            (res if res > 0.0 else -res) > cfg.speed_accel_tol_mps + cfg.speed_accel_tol_rel * vx
+        ):
             faults |= _SPEED_VS_ACCEL
         # wheels against the vehicle speed (not braking: then every wheel may slip below it)
         far = False
@@ -345,11 +387,14 @@ class SignalChecks:
             lo = min(a0, a1, a2, a3)
             hi = max(a0, a1, a2, a3)
             dv = 0.5 * (a0 + a1 + a2 + a3 - lo - hi) - vx  # the median of four, without a list
-            far = (dv if dv > 0.0 else -dv) > cfg.wheels_speed_tol_mps + cfg.wheels_speed_tol_rel * vx
+            far = (
+                dv if dv > 0.0 else -dv
+            ) > cfg.wheels_speed_tol_mps + cfg.wheels_speed_tol_rel * vx
         if self._wheels_speed.update(far):
             faults |= _WHEELS_VS_SPEED
-        # lateral acceleration against yaw rate x speed: r V beyond what tires can hold in a steady curve means
-        # the car slides (side-slip rate), where the two differ by physics, not by a fault
+        # lateral acceleration against yaw rate x speed: r V beyond what tires can hold in a steady
+        # curve means the car slides (side-slip rate), where the two differ by physics, not by a
+        # fault
         f = self._ay_f
         if f != f or jump:
             self._ay_f, self._ryaw_f = ay, ry
@@ -358,10 +403,16 @@ class SignalChecks:
             self._ryaw_f += self._lp * (ry - self._ryaw_f)
         ayf = self._ay_f
         dl = ayf - self._ryaw_f
-        if self._lat.update(moving and ry_abs <= cfg.lat_steady_max_mps2 and (dl if dl > 0.0 else -dl)
-                            > cfg.lat_tol_mps2 + cfg.lat_tol_rel * (ayf if ayf > 0.0 else -ayf)):
+        if self._lat.update(
+            moving
+            and ry_abs <= cfg.lat_steady_max_mps2
+            and (dl if dl > 0.0 else -dl)
+            > cfg.lat_tol_mps2 + cfg.lat_tol_rel * (ayf if ayf > 0.0 else -ayf)
+        ):
             faults |= _LAT_ACCEL_VS_YAW
-        if cfg.brake_switch and self._switch.update(not brake_on and pressure_Pa > cfg.brake_switch_pressure_Pa):
+        if cfg.brake_switch and self._switch.update(
+            not brake_on and pressure_Pa > cfg.brake_switch_pressure_Pa
+        ):
             faults |= _BRAKE_SWITCH
         self.faults = faults
         self.wheel_mask = mask

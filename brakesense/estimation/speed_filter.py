@@ -1,9 +1,10 @@
 """The vehicle speed the estimator uses: the bus speed blended with the integrated accelerometer.
 
-A held bus speed (it arrives every 10-20 ms) is brought to the tick by the acceleration over its age, and the
-filter compares it with its own speed at the bus speed's instant: a complementary filter whose speed follows
-the accelerometer between frames and the bus speed over ``tau_s`` (``EstimatorConfig.vx_filter_tau_s``). With
-``tau_s <= 0`` the speed is the held bus speed brought to the tick (the paper's configuration).
+A held bus speed (it arrives every 10-20 ms) is brought to the tick by the acceleration over its
+age, and the filter compares it with its own speed at the bus speed's instant: a complementary
+filter whose speed follows the accelerometer between frames and the bus speed over ``tau_s``
+(``EstimatorConfig.vx_filter_tau_s``). With ``tau_s <= 0`` the speed is the held bus speed brought
+to the tick (the paper's configuration).
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ class SpeedFilter:
         self.v = NAN
 
     def update(self, vx_bus: float, ax: float, vx_age_s: float) -> float:
-        """One tick: the bus speed ``vx_bus`` sampled ``vx_age_s`` ago, the acceleration ``ax``; the speed."""
+        """One tick: the bus speed ``vx_bus`` sampled ``vx_age_s`` ago, the acceleration ``ax``; the
+        speed."""
         v = self.v
         if self.alpha >= 1.0 or v != v:
             v = vx_bus + ax * vx_age_s  # the held bus speed, brought to this tick

@@ -1,27 +1,29 @@
 """Reference longitudinal-force map FX0(F_z, slip) at mu0 = 1 (paper Sec. 6, Fig. 6-7, eqs. 27-28).
 
-The map is a set of curves, one per vertical load ``F_z,k`` (ascending, at least two), sampled on one
-slip grid (ascending, from 0). Values are the **magnitude** of the braking force [N] (positive) against the
-**magnitude** of the slip ratio (positive), at the reference friction mu0 = 1. The brake-force step
-(:mod:`brakesense.estimation.brake_force`) applies the sign.
+The map is a set of curves, one per vertical load ``F_z,k`` (ascending, at least two), sampled on
+one slip grid (ascending, from 0). Values are the **magnitude** of the braking force [N] (positive)
+against the **magnitude** of the slip ratio (positive), at the reference friction mu0 = 1. The
+brake-force step (:mod:`brakesense.estimation.brake_force`) applies the sign.
 
 Evaluation at ``(F_z, p)``:
 
 * slip: linear interpolation on the grid (``np.interp``), clamped at the grid ends;
 * load: linear interpolation between the two bracketing curves, eqs. 27-28,
-  ``FX0 = (1 - a) FX0_2 + a FX0_1`` with ``F_z = (1 - a) F_z02 + a F_z01``; outside the load range, linear
-  extrapolation from the two outermost curves (``a < 0`` or ``a > 1``). The result is clipped at 0 (a
-  curve extrapolated to very low load must not pull the other way) and is 0 for ``F_z <= 0``.
+  ``FX0 = (1 - a) FX0_2 + a FX0_1`` with ``F_z = (1 - a) F_z02 + a F_z01``; outside the load range,
+  linear extrapolation from the two outermost curves (``a < 0`` or ``a > 1``). The result is clipped
+  at 0 (a curve extrapolated to very low load must not pull the other way) and is 0 for ``F_z <=
+  0``.
 
 File formats (``TireMap.save`` / ``TireMap.load`` pick by suffix):
 
 * ``.npz`` (shipped default ``brakesense/data/models/tire_map_c_class.npz``), keys:
-  ``format`` = ``"brakesense.tire_map/1"``, ``fz_N`` [K] loads, ``slip`` [S] slip grid, ``fx0_N`` [K, S]
-  force magnitudes, ``mu0`` scalar (must be 1), ``source`` (free text). Build it from arrays with
-  ``np.savez(path, format="brakesense.tire_map/1", fz_N=..., slip=..., fx0_N=..., mu0=1.0, source="...")``.
-* ``.csv``: a CarSim-style table. Header ``slip,<Fz_1>,<Fz_2>,...`` (loads in N), then one row per slip
-  value: ``slip,FX0 at Fz_1,FX0 at Fz_2,...``; ``#`` lines are comments. Give magnitudes (if your table
-  has negative braking forces, negate them).
+  ``format`` = ``"brakesense.tire_map/1"``, ``fz_N`` [K] loads, ``slip`` [S] slip grid, ``fx0_N``
+  [K, S] force magnitudes, ``mu0`` scalar (must be 1), ``source`` (free text). Build it from arrays
+  with ``np.savez(path, format="brakesense.tire_map/1", fz_N=..., slip=..., fx0_N=..., mu0=1.0,
+  source="...")``.
+* ``.csv``: a CarSim-style table. Header ``slip,<Fz_1>,<Fz_2>,...`` (loads in N), then one row per
+  slip value: ``slip,FX0 at Fz_1,FX0 at Fz_2,...``; ``#`` lines are comments. Give magnitudes (if
+  your table has negative braking forces, negate them).
 
 Regenerate the default map with ``brakesense tire-map --out PATH`` (:func:`main_build`).
 """
@@ -43,7 +45,9 @@ if TYPE_CHECKING:
     from brakesense.vehicle import VehicleParams
 
 FORMAT = "brakesense.tire_map/1"
-DEFAULT_MAP_PATH = Path(__file__).resolve().parent.parent / "data" / "models" / "tire_map_c_class.npz"
+DEFAULT_MAP_PATH = (
+    Path(__file__).resolve().parent.parent / "data" / "models" / "tire_map_c_class.npz"
+)
 DEFAULT_FZ_CURVES_N = (1500.0, 3000.0, 4500.0, 6000.0, 7500.0, 9000.0)
 REGEN_HINT = "regenerate it with `brakesense tire-map --out PATH`"
 
@@ -56,13 +60,17 @@ def default_slip_grid() -> np.ndarray:
 
 
 class TireMapError(ValueError):
-    """A tire-map file that is missing, unreadable or malformed; the message says what and how to fix it."""
+    """A tire-map file that is missing, unreadable or malformed; the message says what and how to
+    fix it."""
 
 
 class TireMap:
-    """FX0(F_z, slip) at mu0 = 1. ``fz`` [K] ascending, ``slip`` [S] ascending >= 0, ``fx0`` [K, S] >= 0 [N]."""
+    """FX0(F_z, slip) at mu0 = 1. ``fz`` [K] ascending, ``slip`` [S] ascending >= 0, ``fx0`` [K, S]
+    >= 0 [N]."""
 
-    def __init__(self, fz: np.ndarray, slip: np.ndarray, fx0: np.ndarray, mu0: float = 1.0, source: str = "") -> None:
+    def __init__(
+        self, fz: np.ndarray, slip: np.ndarray, fx0: np.ndarray, mu0: float = 1.0, source: str = ""
+    ) -> None:
         self.fz = np.array(fz, dtype=float)
         self.slip = np.array(slip, dtype=float)
         self.fx0 = np.array(fx0, dtype=float)
@@ -94,20 +102,28 @@ class TireMap:
         w = (s - self.slip[j]) / (self.slip[j + 1] - self.slip[j])
         lo = self.fx0[k, j] * (1.0 - w) + self.fx0[k, j + 1] * w
         hi = self.fx0[k + 1, j] * (1.0 - w) + self.fx0[k + 1, j + 1] * w
-        a = (fz - self.fz[k]) / (self.fz[k + 1] - self.fz[k])  # eq. 28 (a measured from the lower curve)
-        return np.where(fz > 0.0, np.maximum(lo + a * (hi - lo), 0.0), 0.0)  # eq. 27; no load, no force
+        a = (fz - self.fz[k]) / (
+            self.fz[k + 1] - self.fz[k]
+        )  # eq. 28 (a measured from the lower curve)
+        return np.where(
+            fz > 0.0, np.maximum(lo + a * (hi - lo), 0.0), 0.0
+        )  # eq. 27; no load, no force
 
     def eval_scalar(self, fz: float, slip: float) -> float:
-        """FX0 [N] at one (F_z, slip magnitude) on Python floats (NaN slip: the first grid point, no error)."""
+        """FX0 [N] at one (F_z, slip magnitude) on Python floats (NaN slip: the first grid point, no
+        error)."""
         return self.eval_with_slope(fz, slip)[0]
 
     def eval_with_slope(self, fz: float, slip: float) -> tuple[float, float]:
-        """(FX0 [N], dFX0/dslip [N]) at one (F_z, slip magnitude) on Python floats (the estimator's per-tick
-        path): the bilinear value of :meth:`__call__` and the slope of the same piecewise-linear interpolant in
-        slip (the grid segment's, blended between the two load curves). The slope is 0 outside the slip grid
-        (the value is clamped there) and where the value is clipped to 0."""
+        """(FX0 [N], dFX0/dslip [N]) at one (F_z, slip magnitude) on Python floats (the estimator's
+        per-tick path): the bilinear value of :meth:`__call__` and the slope of the same
+        piecewise-linear interpolant in slip (the grid segment's, blended between the two load
+        curves). The slope is 0 outside the slip grid (the value is clamped there) and where the
+        value is clipped to 0."""
         sl = self._slip_l
-        if not slip > sl[0]:  # also NaN: the first point rather than an index error on the 1 ms path
+        if (
+            not slip > sl[0]
+        ):  # also NaN: the first point rather than an index error on the 1 ms path
             j, w, inside = 0, 0.0, False
         elif slip >= sl[-1]:
             j, w, inside = self._smax - 1, 1.0, False
@@ -140,7 +156,9 @@ class TireMap:
         path.parent.mkdir(parents=True, exist_ok=True)
         if path.suffix.lower() == ".csv":
             buf = io.StringIO()
-            buf.write(f"# {FORMAT}: FX0 magnitude [N] at mu0={self.mu0:g}; rows: slip, columns: Fz [N]\n")
+            buf.write(
+                f"# {FORMAT}: FX0 magnitude [N] at mu0={self.mu0:g}; rows: slip, columns: Fz [N]\n"
+            )
             if self.source:
                 buf.write(f"# source: {self.source}\n")
             w = csv.writer(buf, lineterminator="\n")
@@ -150,18 +168,28 @@ class TireMap:
             path.write_text(buf.getvalue())
         else:
             if path.suffix.lower() != ".npz":
-                raise TireMapError(f"{path}: unknown tire-map format '{path.suffix}'; use .npz or .csv")
+                raise TireMapError(
+                    f"{path}: unknown tire-map format '{path.suffix}'; use .npz or .csv"
+                )
             with open(path, "wb") as fh:  # file handle: np.savez would otherwise append .npz
-                np.savez(fh, format=np.array(FORMAT), fz_N=self.fz, slip=self.slip, fx0_N=self.fx0,
-                         mu0=np.array(self.mu0), source=np.array(self.source))
+                np.savez(
+                    fh,
+                    format=np.array(FORMAT),
+                    fz_N=self.fz,
+                    slip=self.slip,
+                    fx0_N=self.fx0,
+                    mu0=np.array(self.mu0),
+                    source=np.array(self.source),
+                )
         return path
 
     def peak_slip(self) -> float:
-        """Slip at which FX0 peaks, averaged over the load curves (the reference tire's ABS operating point)."""
+        """Slip at which FX0 peaks, averaged over the load curves (the reference tire's ABS
+        operating point)."""
         return float(np.mean(self.slip[np.argmax(self.fx0, axis=1)]))
 
     @classmethod
-    def load(cls, path: str | Path = DEFAULT_MAP_PATH) -> "TireMap":
+    def load(cls, path: str | Path = DEFAULT_MAP_PATH) -> TireMap:
         path = Path(path)
         if not path.is_file():
             raise TireMapError(f"tire map not found: {path}; {REGEN_HINT}")
@@ -171,7 +199,10 @@ class TireMap:
         elif suffix == ".npz":
             fz, slip, fx0, mu0, source = _read_npz(path)
         else:
-            raise TireMapError(f"{path}: unknown tire-map format '{path.suffix}'; use .npz or .csv, or {REGEN_HINT}")
+            raise TireMapError(
+                f"{path}: unknown tire-map format '{path.suffix}'; use .npz or .csv, or "
+                f"{REGEN_HINT}"
+            )
         _validate(fz, slip, fx0, mu0, str(path))
         return cls(fz, slip, fx0, mu0, source)
 
@@ -184,8 +215,10 @@ def _read_npz(path: Path):
         raise TireMapError(f"{path}: not a readable .npz tire map ({exc}); {REGEN_HINT}") from exc
     missing = [k for k in ("fz_N", "slip", "fx0_N") if k not in data]
     if missing:
-        raise TireMapError(f"{path}: missing key(s) {', '.join(missing)} (has: {', '.join(sorted(data))}); "
-                           f"a tire map needs fz_N [K], slip [S], fx0_N [K,S]; {REGEN_HINT}")
+        raise TireMapError(
+            f"{path}: missing key(s) {', '.join(missing)} (has: {', '.join(sorted(data))}); "
+            f"a tire map needs fz_N [K], slip [S], fx0_N [K,S]; {REGEN_HINT}"
+        )
     fmt = str(data["format"]) if "format" in data else FORMAT
     if fmt != FORMAT:
         raise TireMapError(f"{path}: format '{fmt}' is not '{FORMAT}'; {REGEN_HINT}")
@@ -205,14 +238,23 @@ def _read_csv(path: Path):
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise TireMapError(f"{path}: cannot read ({exc}); {REGEN_HINT}") from exc
-    rows = [r for r in csv.reader(line for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#"))]
+    rows = [
+        r
+        for r in csv.reader(
+            line for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")
+        )
+    ]
     if len(rows) < 3:
-        raise TireMapError(f"{path}: a CSV tire map needs a header 'slip,<Fz_1>,<Fz_2>,...' and at least two "
-                           f"slip rows; {REGEN_HINT}")
+        raise TireMapError(
+            f"{path}: a CSV tire map needs a header 'slip,<Fz_1>,<Fz_2>,...' and at least two "
+            f"slip rows; {REGEN_HINT}"
+        )
     header = rows[0]
     if header[0].strip().lower() != "slip" or len(header) < 3:
-        raise TireMapError(f"{path}: header must be 'slip,<Fz_1 [N]>,<Fz_2 [N]>,...' (at least two loads), "
-                           f"got {','.join(header)!r}")
+        raise TireMapError(
+            f"{path}: header must be 'slip,<Fz_1 [N]>,<Fz_2 [N]>,...' (at least two loads), "
+            f"got {','.join(header)!r}"
+        )
     try:
         fz = np.array([float(h) for h in header[1:]])
     except ValueError as exc:
@@ -220,7 +262,9 @@ def _read_csv(path: Path):
     body = []
     for n, r in enumerate(rows[1:], start=2):
         if len(r) != len(header):
-            raise TireMapError(f"{path}: data row {n} has {len(r)} columns, header has {len(header)}")
+            raise TireMapError(
+                f"{path}: data row {n} has {len(r)} columns, header has {len(header)}"
+            )
         try:
             body.append([float(v) for v in r])
         except ValueError as exc:
@@ -238,7 +282,10 @@ def _validate(fz: np.ndarray, slip: np.ndarray, fx0: np.ndarray, mu0: float, whe
     if slip.ndim != 1 or slip.size < 2:
         raise bad(f"needs at least two slip points (slip shape {slip.shape})")
     if fx0.shape != (fz.size, slip.size):
-        raise bad(f"fx0_N has shape {fx0.shape}, expected (len(fz_N), len(slip)) = ({fz.size}, {slip.size})")
+        raise bad(
+            f"fx0_N has shape {fx0.shape}, expected (len(fz_N), len(slip)) = ({fz.size}, "
+            f"{slip.size})"
+        )
     for name, arr in (("fz_N", fz), ("slip", slip), ("fx0_N", fx0)):
         if not np.all(np.isfinite(arr)):
             raise bad(f"{name} has non-finite values")
@@ -247,7 +294,9 @@ def _validate(fz: np.ndarray, slip: np.ndarray, fx0: np.ndarray, mu0: float, whe
     if not np.all(np.diff(slip) > 0) or slip[0] < 0:
         raise bad("slip must be >= 0 and strictly increasing (slip magnitude)")
     if np.any(fx0 < 0):
-        raise bad("fx0_N must hold force magnitudes (>= 0); negate a table of negative braking forces")
+        raise bad(
+            "fx0_N must hold force magnitudes (>= 0); negate a table of negative braking forces"
+        )
     if not mu0 == 1.0:
         raise bad(f"mu0 must be 1 (the reference friction of the similarity method), got {mu0}")
 
@@ -258,7 +307,8 @@ def build_tire_map(
     slip_grid: np.ndarray | None = None,
     source: str = "",
 ) -> TireMap:
-    """Sample ``tire.fx0`` at mu0 = 1 on braking slip ``-slip_grid`` for each load in ``fz_curves``."""
+    """Sample ``tire.fx0`` at mu0 = 1 on braking slip ``-slip_grid`` for each load in
+    ``fz_curves``."""
     tire = tire or Pac2002Tire.from_file(DEFAULT_TIR)
     fz = np.asarray(fz_curves, dtype=float)
     slip = default_slip_grid() if slip_grid is None else np.asarray(slip_grid, dtype=float)
@@ -267,24 +317,32 @@ def build_tire_map(
     return TireMap(fz, slip, np.maximum(fx, 0.0), 1.0, source or "PAC2002 fx0 at mu0=1")
 
 
-def main_build(out_path: str | Path = DEFAULT_MAP_PATH, tire_path: str | Path | None = None,
-               fz_curves: np.ndarray | tuple[float, ...] = DEFAULT_FZ_CURVES_N,
-               slip_grid: np.ndarray | None = None) -> Path:
-    """Build the reference map from a .tir file (default: the shipped sedan tire) and write it (CLI entry)."""
+def main_build(
+    out_path: str | Path = DEFAULT_MAP_PATH,
+    tire_path: str | Path | None = None,
+    fz_curves: np.ndarray | tuple[float, ...] = DEFAULT_FZ_CURVES_N,
+    slip_grid: np.ndarray | None = None,
+) -> Path:
+    """Build the reference map from a .tir file (default: the shipped sedan tire) and write it (CLI
+    entry)."""
     tir = Path(tire_path) if tire_path is not None else DEFAULT_TIR
     tire = Pac2002Tire.from_file(tir)
-    tmap = build_tire_map(tire, fz_curves, slip_grid, source=f"PAC2002 fx0 at mu0=1 from {tir.name}")
+    tmap = build_tire_map(
+        tire, fz_curves, slip_grid, source=f"PAC2002 fx0 at mu0=1 from {tir.name}"
+    )
     return tmap.save(out_path)
 
 
-def fz_curves_for(vehicle: "VehicleParams") -> tuple[float, ...]:
+def fz_curves_for(vehicle: VehicleParams) -> tuple[float, ...]:
     """Load curves of a car's tire map: the shipped ones, extended in 1500 N steps for heavier cars.
 
-    The shipped curves end at 9000 N, about the front-wheel load of the C-class at the design's top mass
-    (1.37 x empty) braking at mu = 1; a car whose front wheel carries more then (heavier, a higher CG, a
-    shorter wheelbase: m g (l_r + h) / 2 l at 1 g) gets curves up to its own.
+    The shipped curves end at 9000 N, about the front-wheel load of the C-class at the design's top
+    mass (1.37 x empty) braking at mu = 1; a car whose front wheel carries more then (heavier, a
+    higher CG, a shorter wheelbase: m g (l_r + h) / 2 l at 1 g) gets curves up to its own.
     """
-    front_share = (vehicle.lr_m + vehicle.hc_m) / (2.0 * vehicle.wheelbase_m)  # one front wheel, braking at 1 g
+    front_share = (vehicle.lr_m + vehicle.hc_m) / (
+        2.0 * vehicle.wheelbase_m
+    )  # one front wheel, braking at 1 g
     need = front_share * 1.37 * vehicle.m_empty_kg * G
     curves = list(DEFAULT_FZ_CURVES_N)
     while curves[-1] < need:

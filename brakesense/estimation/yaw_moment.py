@@ -1,25 +1,28 @@
-"""The yaw moment of the four brake forces, from how the car yaws and how it is steered (not in the paper).
+"""The yaw moment of the four brake forces, from how the car yaws and how it is steered (not in the
+paper).
 
-The force balance (:mod:`.force_balance`) pins the sum of the four forces; on a split-mu road it cannot say
-which side brakes harder. The car can: more force on one side turns it towards that side, and the driver
-holds it straight with counter-steer. With the lateral tire forces linear in the slip angles (a single-track
-model, small angles, axle cornering stiffnesses ``C_f``, ``C_r``)::
+The force balance (:mod:`.force_balance`) pins the sum of the four forces; on a split-mu road it
+cannot say which side brakes harder. The car can: more force on one side turns it towards that side,
+and the driver holds it straight with counter-steer. With the lateral tire forces linear in the slip
+angles (a single-track model, small angles, axle cornering stiffnesses ``C_f``, ``C_r``)::
 
     m a_y        = F_yf + F_yr
-    I_z r_dot    = l_f F_yf - l_r F_yr + M_x,     M_x = (t_f / 2)(F_x,FR - F_x,FL) + (t_r / 2)(F_x,RR - F_x,RL)
-    F_yf / C_f - F_yr / C_r = delta - L r / V_x      (the two slip angles less the unknown side slip)
+    I_z r_dot    = l_f F_yf - l_r F_yr + M_x,     M_x = (t_f / 2)(F_x,FR - F_x,FL) + (t_r /
+    2)(F_x,RR - F_x,RL) F_yf / C_f - F_yr / C_r = delta - L r / V_x      (the two slip angles less
+    the unknown side slip)
 
 so, with the side slip eliminated and ``C_eq = C_f C_r / (C_f + C_r)``::
 
     F_yf = C_eq (delta - L r / V_x) + (C_eq / C_r) m a_y
-    M_x  = I_z r_dot + l_r m a_y - L F_yf                                                       (N m)
+    M_x  = I_z r_dot + l_r m a_y - L F_yf                                                       (N
+    m)
 
-``delta`` is the road-wheel angle (steering-wheel angle / ratio). The stiffnesses are the tire file's
-(``Pac2002Tire.cornering_stiffness`` at the static axle loads, two tires per axle); a braked tire near its
-peak has less, so the measurement's standard deviation is ``rel_sigma`` of the lateral term plus a floor for
-the yaw-rate derivative's and accelerometer's noise. The inputs are low-passed over ``tau_s`` (the tires'
-relaxation and the ABS cycle average out); ``FrictionFilter.observe_yaw`` takes ``M_x`` as a measurement of
-the friction states.
+``delta`` is the road-wheel angle (steering-wheel angle / ratio). The stiffnesses are the tire
+file's (``Pac2002Tire.cornering_stiffness`` at the static axle loads, two tires per axle); a braked
+tire near its peak has less, so the measurement's standard deviation is ``rel_sigma`` of the lateral
+term plus a floor for the yaw-rate derivative's and accelerometer's noise. The inputs are low-passed
+over ``tau_s`` (the tires' relaxation and the ABS cycle average out); ``FrictionFilter.observe_yaw``
+takes ``M_x`` as a measurement of the friction states.
 """
 
 from __future__ import annotations
@@ -28,19 +31,52 @@ from brakesense.estimation.filters import ema_gain
 
 NAN = float("nan")
 INF = float("inf")
-V_MIN_MPS = 5.0  # below this the slip-angle model is not used (r / V_x, and a driver steering at parking speed)
+# below this the slip-angle model is not used (r / V_x, and a driver steering at parking speed)
+V_MIN_MPS = 5.0
 AY_MAX_MPS2 = 3.0  # the tires' linear range
 OFFSET_TAU_S = 1.0  # the offset is the model's mean over about this long before a braking
 
 
 class YawMoment:
-    __slots__ = ("alpha", "alpha_off", "inv_dt", "c_eq", "c_eq_over_cr", "L", "lr", "iz", "inv_ratio", "half_t",
-                 "rel_sigma", "floor_Nm", "r_f", "ay_f", "delta_f", "rdot_f", "offset", "n_off", "value", "var",
-                 "ok")
+    __slots__ = (
+        "alpha",
+        "alpha_off",
+        "inv_dt",
+        "c_eq",
+        "c_eq_over_cr",
+        "L",
+        "lr",
+        "iz",
+        "inv_ratio",
+        "half_t",
+        "rel_sigma",
+        "floor_Nm",
+        "r_f",
+        "ay_f",
+        "delta_f",
+        "rdot_f",
+        "offset",
+        "n_off",
+        "value",
+        "var",
+        "ok",
+    )
 
-    def __init__(self, dt_s: float, tau_s: float, c_front_N_per_rad: float, c_rear_N_per_rad: float, lf_m: float,
-                 lr_m: float, iz_kgm2: float, steering_ratio: float, tf_m: float, tr_m: float,
-                 rel_sigma: float = 0.4, floor_Nm: float = 150.0) -> None:
+    def __init__(
+        self,
+        dt_s: float,
+        tau_s: float,
+        c_front_N_per_rad: float,
+        c_rear_N_per_rad: float,
+        lf_m: float,
+        lr_m: float,
+        iz_kgm2: float,
+        steering_ratio: float,
+        tf_m: float,
+        tr_m: float,
+        rel_sigma: float = 0.4,
+        floor_Nm: float = 150.0,
+    ) -> None:
         cf, cr = c_front_N_per_rad, c_rear_N_per_rad
         self.alpha = ema_gain(dt_s, tau_s)
         self.alpha_off = ema_gain(dt_s, OFFSET_TAU_S)
@@ -51,7 +87,8 @@ class YawMoment:
         self.lr = lr_m
         self.iz = iz_kgm2
         self.inv_ratio = 1.0 / steering_ratio
-        # lever arm of each wheel's braking force about the CG, + right / - left (M_x = sum half_t_i * F_x,i)
+        # lever arm of each wheel's braking force about the CG, + right / - left (M_x = sum half_t_i
+        # * F_x,i)
         self.half_t = [-0.5 * tf_m, 0.5 * tf_m, -0.5 * tr_m, 0.5 * tr_m]
         self.rel_sigma = rel_sigma
         self.floor_Nm = floor_Nm
@@ -68,10 +105,13 @@ class YawMoment:
         self.var = INF
         self.ok = False
 
-    def update(self, yaw_rate: float, ay: float, swa: float, vx: float, mass: float, braking: bool) -> bool:
-        """One tick of the filters; :attr:`value` (M_x [N m]) and :attr:`var` where :attr:`ok`. While not
-        braking the brake forces have no moment: what the model reads then is its offset (a steering-angle or
-        yaw-rate sensor offset, a tire pull), learnt over ``OFFSET_TAU_S`` and taken off while braking."""
+    def update(
+        self, yaw_rate: float, ay: float, swa: float, vx: float, mass: float, braking: bool
+    ) -> bool:
+        """One tick of the filters; :attr:`value` (M_x [N m]) and :attr:`var` where :attr:`ok`.
+        While not braking the brake forces have no moment: what the model reads then is its offset
+        (a steering-angle or yaw-rate sensor offset, a tire pull), learnt over ``OFFSET_TAU_S`` and
+        taken off while braking."""
         a = self.alpha
         delta = swa * self.inv_ratio
         r_f = self.r_f
@@ -82,7 +122,9 @@ class YawMoment:
             self.ok = False
             return False
         r_new = r_f + a * (yaw_rate - r_f)
-        self.rdot_f = (r_new - r_f) * self.inv_dt  # of the low-passed rate: as filtered as the other inputs
+        self.rdot_f = (
+            r_new - r_f
+        ) * self.inv_dt  # of the low-passed rate: as filtered as the other inputs
         self.r_f = r_new
         self.ay_f += a * (ay - self.ay_f)
         self.delta_f += a * (delta - self.delta_f)

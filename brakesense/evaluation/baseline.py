@@ -4,22 +4,23 @@ Wheel spin balance (the simulator's own, less the small drive and rolling-resist
 
     J domega/dt = -r F_x - K_b p     =>     F_x = -(K_b p + J domega/dt) / r      (F_x < 0 braking)
 
-``K_b`` brake gain [N m/Pa] per wheel (front/rear), ``p`` wheel-cylinder pressure, ``J`` wheel spin inertia,
-``r`` effective radius, all from :class:`~brakesense.vehicle.VehicleParams`. ``omega`` and ``p`` go through
-the same causal 2nd-order Butterworth low-pass (default 20 Hz, bilinear transform with pre-warping) before
-``domega/dt`` is taken by backward difference, so both terms carry the same phase lag.
+``K_b`` brake gain [N m/Pa] per wheel (front/rear), ``p`` wheel-cylinder pressure, ``J`` wheel spin
+inertia, ``r`` effective radius, all from :class:`~brakesense.vehicle.VehicleParams`. ``omega`` and
+``p`` go through the same causal 2nd-order Butterworth low-pass (default 20 Hz, bilinear transform
+with pre-warping) before ``domega/dt`` is taken by backward difference, so both terms carry the same
+phase lag.
 
 Two pressure sources:
 
-* ``wheel``: the wheel-cylinder pressures (an ESC knows them internally; not a standard bus signal). With
-  them this observer is close to an oracle on our simulator, whose wheel equation it inverts;
+* ``wheel``: the wheel-cylinder pressures (an ESC knows them internally; not a standard bus signal).
+  With them this observer is close to an oracle on our simulator, whose wheel equation it inverts;
 * ``master``: the master-cylinder pressure through the first-order hydraulic lag model
-  ``dp_w/dt = (p_m - p_w) / tau`` (``tau = brake_lag_s``), what a bus-only observer has. It cannot see the
-  ABS modulation, so its force is wrong whenever ABS releases pressure.
+  ``dp_w/dt = (p_m - p_w) / tau`` (``tau = brake_lag_s``), what a bus-only observer has. It cannot
+  see the ABS modulation, so its force is wrong whenever ABS releases pressure.
 
-A stopped (locked or standing) wheel breaks the observer: the brake then holds the wheel with whatever
-torque balances the tire, not ``K_b p``. While the filtered wheel speed ``r omega`` is below
-``locked_mps`` (0.5 m/s) the observer holds its last value (0 if it never had one).
+A stopped (locked or standing) wheel breaks the observer: the brake then holds the wheel with
+whatever torque balances the tire, not ``K_b p``. While the filtered wheel speed ``r omega`` is
+below ``locked_mps`` (0.5 m/s) the observer holds its last value (0 if it never had one).
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ LOCKED_MPS = 0.5
 
 
 def butter2_coeffs(fc_hz: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """2nd-order Butterworth low-pass, bilinear transform with pre-warping: ``(b[3], a[3])``, ``a[0] = 1``."""
+    """2nd-order Butterworth low-pass, bilinear transform with pre-warping: ``(b[3], a[3])``, ``a[0]
+    = 1``."""
     fs = 1.0 / dt_s
     if not 0 < fc_hz < 0.5 * fs:
         raise ValueError(f"cut-off {fc_hz} Hz must lie in (0, {0.5 * fs}) Hz")
@@ -48,7 +50,8 @@ def butter2_coeffs(fc_hz: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def lowpass(x: np.ndarray, fc_hz: float, dt_s: float) -> np.ndarray:
-    """Causal biquad filter along axis 0 (columns independent), started in steady state at ``x[0]``."""
+    """Causal biquad filter along axis 0 (columns independent), started in steady state at
+    ``x[0]``."""
     x = np.asarray(x, dtype=float)
     b, a = butter2_coeffs(fc_hz, dt_s)
     y = np.empty_like(x)
@@ -68,8 +71,8 @@ def lowpass(x: np.ndarray, fc_hz: float, dt_s: float) -> np.ndarray:
 
 
 def hydraulic_lag(p_master: np.ndarray, tau_s: float, dt_s: float) -> np.ndarray:
-    """Wheel pressure [T, 4] from the master pressure [T] by the first-order lag (explicit Euler, as the
-    simulator's hydraulics without ABS)."""
+    """Wheel pressure [T, 4] from the master pressure [T] by the first-order lag (explicit Euler, as
+    the simulator's hydraulics without ABS)."""
     p_master = np.asarray(p_master, dtype=float)
     out = np.empty((len(p_master), 4))
     pw = 0.0
@@ -80,9 +83,16 @@ def hydraulic_lag(p_master: np.ndarray, tau_s: float, dt_s: float) -> np.ndarray
     return out
 
 
-def wheel_dynamics_observer(vehicle: VehicleParams, omega_radps: np.ndarray, pressure_Pa: np.ndarray, dt_s: float,
-                            cutoff_hz: float = DEFAULT_CUTOFF_HZ, locked_mps: float = LOCKED_MPS) -> np.ndarray:
-    """F_x [T, 4] (< 0 braking) from wheel speeds [T, 4] and brake pressures [T, 4] (or [T]: same on all)."""
+def wheel_dynamics_observer(
+    vehicle: VehicleParams,
+    omega_radps: np.ndarray,
+    pressure_Pa: np.ndarray,
+    dt_s: float,
+    cutoff_hz: float = DEFAULT_CUTOFF_HZ,
+    locked_mps: float = LOCKED_MPS,
+) -> np.ndarray:
+    """F_x [T, 4] (< 0 braking) from wheel speeds [T, 4] and brake pressures [T, 4] (or [T]: same on
+    all)."""
     om = lowpass(np.asarray(omega_radps, dtype=float), cutoff_hz, dt_s)
     p = np.asarray(pressure_Pa, dtype=float)
     if p.ndim == 1:
@@ -101,10 +111,11 @@ def wheel_dynamics_observer(vehicle: VehicleParams, omega_radps: np.ndarray, pre
     return fx
 
 
-def baseline_forces(vehicle: VehicleParams, sensors: dict, dt_s: float,
-                    cutoff_hz: float = DEFAULT_CUTOFF_HZ) -> dict[str, np.ndarray]:
-    """Both observer variants of the module doc from a run's sensor signals: ``{"wheel": .., "master": ..}``
-    (``wheel`` only if the recording has ``p_wheel_Pa``)."""
+def baseline_forces(
+    vehicle: VehicleParams, sensors: dict, dt_s: float, cutoff_hz: float = DEFAULT_CUTOFF_HZ
+) -> dict[str, np.ndarray]:
+    """Both observer variants of the module doc from a run's sensor signals: ``{"wheel": ..,
+    "master": ..}`` (``wheel`` only if the recording has ``p_wheel_Pa``)."""
     out = {}
     om = sensors["omega_radps"]
     if sensors.get("p_wheel_Pa") is not None:

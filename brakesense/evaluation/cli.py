@@ -1,25 +1,27 @@
-"""``brakesense evaluate``: run the paper's validation scenarios (and unseen ones) through the estimator.
+"""``brakesense evaluate``: run the paper's validation scenarios (and unseen ones) through the
+estimator.
 
-    brakesense evaluate [--scenario FILE ...] [--plant sim|commonroad[:N]] [--config FILE] [--json] [--plots DIR]
+    brakesense evaluate [--scenario FILE ...] [--plant sim|commonroad[:N]] [--config FILE] [--json]
+    [--plots DIR]
                         [--model PATH] [--tire-map PATH] [--paper] [--no-baseline] [--no-can]
                         [--can-cycle MESSAGE=MS ...]
 
-Prints the brake-force table (correlation eq. 29 and NRMSE per scenario and wheel, next to the paper's
-Tables 2-3 and the wheel-dynamics-observer baseline), the mass table and the targets; ``--json`` prints the
-same numbers as ``{scenario: {wheel: {metric: value}, "vehicle": {...}}}`` instead. Each run is scored twice: fed
-the simulator's 1 kHz sensor signals (the paper's setting), and through the CAN frames a car would send (the
-shipped DBC's messages at their cycle times, through the service core: ``CAN`` and ``ceil`` columns;
-``--no-can`` skips it). ``--paper`` scores the
-paper's estimators without brakesense's additions (``EstimatorConfig.paper()``: no filters, load dynamics, corner loads or force balance)
-instead of brakesense's defaults, to show what each adds.
+Prints the brake-force table (correlation eq. 29 and NRMSE per scenario and wheel, next to the
+paper's Tables 2-3 and the wheel-dynamics-observer baseline), the mass table and the targets;
+``--json`` prints the same numbers as ``{scenario: {wheel: {metric: value}, "vehicle": {...}}}``
+instead. Each run is scored twice: fed the simulator's 1 kHz sensor signals (the paper's setting),
+and through the CAN frames a car would send (the shipped DBC's messages at their cycle times,
+through the service core: ``CAN`` and ``ceil`` columns; ``--no-can`` skips it). ``--paper`` scores
+the paper's estimators without brakesense's additions (``EstimatorConfig.paper()``: no filters, load
+dynamics, corner loads or force balance) instead of brakesense's defaults, to show what each adds.
 
 ``--plant`` picks the vehicle model the scenarios run on (:mod:`brakesense.sim.plants`): ``sim``
-(default, brakesense's own simulator) or ``commonroad:N``, the CommonRoad multi-body model with parameter set
-N (1: Ford Escort, 3: VW Vanagon), an independent plant standing in for a real car; ``commonroad`` alone runs
-both, each with the calibration shipped for it. ``--config`` evaluates the estimator a service configuration
-describes (vehicle, friction model, tire map, [estimator]; its DBC on the CAN path), e.g. the
-``brakesense.toml`` that ``brakesense calibrate`` writes. With several plants, ``--json`` prints
-``{plant: {scenario: ...}}``.
+(default, brakesense's own simulator) or ``commonroad:N``, the CommonRoad multi-body model with
+parameter set N (1: Ford Escort, 3: VW Vanagon), an independent plant standing in for a real car;
+``commonroad`` alone runs both, each with the calibration shipped for it. ``--config`` evaluates the
+estimator a service configuration describes (vehicle, friction model, tire map, [estimator]; its DBC
+on the CAN path), e.g. the ``brakesense.toml`` that ``brakesense calibrate`` writes. With several
+plants, ``--json`` prints ``{plant: {scenario: ...}}``.
 """
 
 from __future__ import annotations
@@ -37,34 +39,69 @@ log = logging.getLogger("brakesense.evaluate")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", action="append", metavar="FILE",
-                   help="scenario TOML or shipped scenario name; repeatable (default: the paper's Figs. 12-16 "
-                        "scenarios, every shipped eval_*.toml and patch_front_before_rear)")
-    p.add_argument("--plant", action="append", metavar="PLANT",
-                   help="vehicle model to run the scenarios on: sim (brakesense's simulator, default), "
-                        "commonroad:1 (Ford Escort), commonroad:3 (VW Vanagon), or commonroad (both; needs the "
-                        "plant extra); repeatable: --plant sim --plant commonroad prints every plant's tables "
-                        "and a summary side by side")
-    p.add_argument("--config", default=None, metavar="FILE",
-                   help="service configuration whose estimator to evaluate (vehicle, friction model, tire map; "
-                        "its DBC on the CAN path), e.g. DIR/brakesense.toml from `brakesense calibrate` (default: "
-                        "the shipped C-class estimator on sim, each CommonRoad car's shipped calibration there)")
-    p.add_argument("--json", action="store_true", help="print the metrics as JSON instead of the tables")
-    p.add_argument("--plots", type=Path, metavar="DIR", help="write figures like the paper's Figs. 12-16 here")
+    p.add_argument(
+        "--scenario",
+        action="append",
+        metavar="FILE",
+        help="scenario TOML or shipped scenario name; repeatable (default: the paper's Figs. 12-16 "
+        "scenarios, every shipped eval_*.toml and patch_front_before_rear)",
+    )
+    p.add_argument(
+        "--plant",
+        action="append",
+        metavar="PLANT",
+        help="vehicle model to run the scenarios on: sim (brakesense's simulator, default), "
+        "commonroad:1 (Ford Escort), commonroad:3 (VW Vanagon), or commonroad (both; needs the "
+        "plant extra); repeatable: --plant sim --plant commonroad prints every plant's tables "
+        "and a summary side by side",
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help="service configuration whose estimator to evaluate (vehicle, friction model, tire "
+        "map; its DBC on the CAN path), e.g. DIR/brakesense.toml from `brakesense calibrate` "
+        "(default: the shipped C-class estimator on sim, each CommonRoad car's shipped calibration "
+        "there)",
+    )
+    p.add_argument(
+        "--json", action="store_true", help="print the metrics as JSON instead of the tables"
+    )
+    p.add_argument(
+        "--plots", type=Path, metavar="DIR", help="write figures like the paper's Figs. 12-16 here"
+    )
     p.add_argument("--model", type=Path, help="friction ONNX model (default: the shipped one)")
-    p.add_argument("--tire-map", type=Path, help="tire map FX0 (.npz or .csv; default: the shipped one)")
+    p.add_argument(
+        "--tire-map", type=Path, help="tire map FX0 (.npz or .csv; default: the shipped one)"
+    )
     p.add_argument("--no-baseline", action="store_true", help="skip the wheel-dynamics observer")
-    p.add_argument("--no-can", action="store_true",
-                   help="skip the CAN path (the runs' DBC frames at their cycle times through the service core)")
-    p.add_argument("--can-cycle", action="append", metavar="MESSAGE=MS", default=[],
-                   help="send this input message every MS milliseconds on the CAN path instead of its DBC cycle "
-                        "time, e.g. ESC_WheelSpeeds=5; repeatable")
-    p.add_argument("--sensor-seed", type=int, metavar="N",
-                   help="draw the sensor noise of every run from seed N instead of the scenario's (the same "
-                        "manoeuvres with another noise draw)")
-    p.add_argument("--paper", action="store_true",
-                   help="the paper's estimators without brakesense's filters, load dynamics, corner loads and "
-                        "force balance (EstimatorConfig.paper())")
+    p.add_argument(
+        "--no-can",
+        action="store_true",
+        help="skip the CAN path (the runs' DBC frames at their cycle times through the service "
+        "core)",
+    )
+    p.add_argument(
+        "--can-cycle",
+        action="append",
+        metavar="MESSAGE=MS",
+        default=[],
+        help="send this input message every MS milliseconds on the CAN path instead of its DBC "
+        "cycle time, e.g. ESC_WheelSpeeds=5; repeatable",
+    )
+    p.add_argument(
+        "--sensor-seed",
+        type=int,
+        metavar="N",
+        help="draw the sensor noise of every run from seed N instead of the scenario's (the same "
+        "manoeuvres with another noise draw)",
+    )
+    p.add_argument(
+        "--paper",
+        action="store_true",
+        help="the paper's estimators without brakesense's filters, load dynamics, corner loads and "
+        "force balance (EstimatorConfig.paper())",
+    )
 
 
 def _cycles(items: list[str]) -> dict[str, float]:
@@ -76,15 +113,23 @@ def _cycles(items: list[str]) -> dict[str, float]:
         except ValueError:
             v = math.nan
         if not sep or not name or not (v > 0 and math.isfinite(v)):
-            raise ConfigError(f"--can-cycle {item!r}: expected MESSAGE=MS with a positive cycle time in ms, "
-                              f"e.g. --can-cycle ESC_WheelSpeeds=5")
+            raise ConfigError(
+                f"--can-cycle {item!r}: expected MESSAGE=MS with a positive cycle time in ms, "
+                f"e.g. --can-cycle ESC_WheelSpeeds=5"
+            )
         out[name] = v
     return out
 
 
 def run(args: argparse.Namespace) -> int:
     from brakesense.estimation import EstimatorConfig, FrictionModelError, TireMapError
-    from brakesense.evaluation.evaluate import default_scenarios, evaluate, format_plant_summary, format_table, to_json
+    from brakesense.evaluation.evaluate import (
+        default_scenarios,
+        evaluate,
+        format_plant_summary,
+        format_table,
+        to_json,
+    )
     from brakesense.sim.plants import resolve_plants
 
     for flag, path in (("--model", args.model), ("--tire-map", args.tire_map)):
@@ -92,11 +137,18 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"{flag} {path}: no such file")
     cycles = _cycles(args.can_cycle)
     if args.sensor_seed is not None and args.sensor_seed < 0:
-        raise ConfigError(f"--sensor-seed {args.sensor_seed}: a noise seed is a non-negative integer")
+        raise ConfigError(
+            f"--sensor-seed {args.sensor_seed}: a noise seed is a non-negative integer"
+        )
     scenarios = args.scenario or default_scenarios()
     user_cfg = _load_config(args.config, "--config") if args.config else None
-    plants = list({pl.name: pl for spec in (args.plant or ["sim"])  # each plant once, in the order named
-                   for pl in resolve_plants(spec, user_cfg.vehicle.name if user_cfg is not None else None)}.values())
+    plants = list(
+        {
+            pl.name: pl
+            for spec in (args.plant or ["sim"])  # each plant once, in the order named
+            for pl in resolve_plants(spec, user_cfg.vehicle.name if user_cfg is not None else None)
+        }.values()
+    )
     by_plant = {}
     for plant in plants:
         cfg = user_cfg
@@ -105,25 +157,45 @@ def run(args: argparse.Namespace) -> int:
         if cfg is not None:
             cfg = _override(cfg, args)
         try:
-            evals = evaluate(scenarios, model_path=args.model, tire_map_path=args.tire_map,
-                             with_baseline=not args.no_baseline,
-                             config=EstimatorConfig.paper() if args.paper else None,
-                             via_can=not args.no_can, can_cycles_ms=cycles, sensor_seed=args.sensor_seed,
-                             progress=not args.json, plant=plant, service_config=cfg)
+            evals = evaluate(
+                scenarios,
+                model_path=args.model,
+                tire_map_path=args.tire_map,
+                with_baseline=not args.no_baseline,
+                config=EstimatorConfig.paper() if args.paper else None,
+                via_can=not args.no_can,
+                can_cycles_ms=cycles,
+                sensor_seed=args.sensor_seed,
+                progress=not args.json,
+                plant=plant,
+                service_config=cfg,
+            )
         except (FrictionModelError, TireMapError) as exc:
             raise ConfigError(str(exc)) from exc
         by_plant[plant.name] = evals
         if not args.json:
             if len(plants) > 1 or plant.name != "sim" or cfg is not None:
-                print(f"== plant: {plant.description}; estimator: "
-                      f"{cfg.source if cfg is not None else 'shipped C-class defaults'}")
-            print(format_table(evals, "the paper's estimators without brakesense's additions (EstimatorConfig.paper())")
-                  if args.paper else format_table(evals))
+                print(
+                    f"== plant: {plant.description}; estimator: "
+                    f"{cfg.source if cfg is not None else 'shipped C-class defaults'}"
+                )
+            print(
+                format_table(
+                    evals,
+                    "the paper's estimators without brakesense's additions "
+                    "(EstimatorConfig.paper())",
+                )
+                if args.paper
+                else format_table(evals)
+            )
     if len(by_plant) > 1 and not args.json:
         print(format_plant_summary(by_plant))
     if args.json:
-        doc = ({name: to_json(ev) for name, ev in by_plant.items()} if len(by_plant) > 1
-               else to_json(next(iter(by_plant.values()))))
+        doc = (
+            {name: to_json(ev) for name, ev in by_plant.items()}
+            if len(by_plant) > 1
+            else to_json(next(iter(by_plant.values())))
+        )
         json.dump(doc, sys.stdout, indent=2, sort_keys=False, allow_nan=False)
         sys.stdout.write("\n")
     evals = [ev for evs in by_plant.values() for ev in evs]
@@ -139,8 +211,10 @@ def _load_config(path, what: str):
     from brakesense.service.config import load_config
 
     if not Path(path).is_file():
-        raise ConfigError(f"{what}: {path}: no such file; `brakesense calibrate VEHICLE.toml --out DIR` writes "
-                          f"DIR/brakesense.toml")
+        raise ConfigError(
+            f"{what}: {path}: no such file; `brakesense calibrate VEHICLE.toml --out DIR` writes "
+            f"DIR/brakesense.toml"
+        )
     return load_config(path)
 
 

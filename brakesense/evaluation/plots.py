@@ -1,4 +1,5 @@
-"""Figures like the paper's Figs. 12-16: estimate vs truth (mass; per-wheel friction and brake force)."""
+"""Figures like the paper's Figs. 12-16: estimate vs truth (mass; per-wheel friction and brake
+force)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,9 @@ def _span(ev, margin_s: float = 0.7) -> tuple[float, float]:
     idx = np.flatnonzero(ev.phase)
     if idx.size == 0:
         return float(t[0]), float(t[-1])
-    return max(float(t[0]), float(t[idx[0]]) - margin_s), min(float(t[-1]), float(t[idx[-1]]) + margin_s)
+    return max(float(t[0]), float(t[idx[0]]) - margin_s), min(
+        float(t[-1]), float(t[idx[-1]]) + margin_s
+    )
 
 
 def plot_mass(ev, path: Path) -> Path:
@@ -35,7 +38,14 @@ def plot_mass(ev, path: Path) -> Path:
     m = ev.metrics["vehicle"]
     ax[2].plot(t, r.truth["mass_kg"], "k", label="true")
     ax[2].plot(t, est["mass_kg"], "r", label="estimated")
-    ax[2].fill_between(t, 0.99 * m["mass_true_kg"], 1.01 * m["mass_true_kg"], color="gray", alpha=0.2, label="+/-1 %")
+    ax[2].fill_between(
+        t,
+        0.99 * m["mass_true_kg"],
+        1.01 * m["mass_true_kg"],
+        color="gray",
+        alpha=0.2,
+        label="+/-1 %",
+    )
     ax[2].set_ylabel("mass [kg]")
     ax[2].set_xlabel("time [s]")
     conv = m["mass_conv_s"]
@@ -73,13 +83,31 @@ def plot_braking(ev, path: Path) -> Path:
         a = ax[2 + i]
         m = ev.metrics[w]
         a.plot(t[sel], r.truth["fx_N"][sel, i], "k", lw=1.2, label="true")
-        a.plot(t[sel], est["fx_N"][sel, i], "r", lw=0.7, label=f"estimated, 1 kHz signals (corr {m['corr']:.3f})")
+        a.plot(
+            t[sel],
+            est["fx_N"][sel, i],
+            "r",
+            lw=0.7,
+            label=f"estimated, 1 kHz signals (corr {m['corr']:.3f})",
+        )
         if ev.can is not None:
-            a.plot(t[sel], ev.can.est["fx_N"][sel, i], color="tab:blue", lw=0.6, alpha=0.8,
-                   label=f"estimated, CAN frames (corr {m['can_corr']:.3f})")
+            a.plot(
+                t[sel],
+                ev.can.est["fx_N"][sel, i],
+                color="tab:blue",
+                lw=0.6,
+                alpha=0.8,
+                label=f"estimated, CAN frames (corr {m['can_corr']:.3f})",
+            )
         if "wheel" in ev.baseline:
-            a.plot(t[sel], ev.baseline["wheel"][sel, i], color="tab:green", lw=0.6, alpha=0.7,
-                   label=f"WDO, wheel pressure (corr {m['wdo_corr']:.3f})")
+            a.plot(
+                t[sel],
+                ev.baseline["wheel"][sel, i],
+                color="tab:green",
+                lw=0.6,
+                alpha=0.7,
+                label=f"WDO, wheel pressure (corr {m['wdo_corr']:.3f})",
+            )
         a.set_ylabel(f"Fx {w} [N]")
         lo_f = float(np.nanmin(r.truth["fx_N"][sel, i]))
         a.set_ylim(min(-500.0, 1.6 * lo_f), max(300.0, -0.3 * lo_f))

@@ -1,10 +1,12 @@
-"""Where the estimator's input comes from: recorded/simulated sensor signals -> :class:`SensorSample` arrays.
+"""Where the estimator's input comes from: recorded/simulated sensor signals ->
+:class:`SensorSample` arrays.
 
 A *sample source* is any callable ``source(result) -> dict[str, np.ndarray]`` whose keys are
-:class:`brakesense.estimation.SensorSample` field names (arrays ``[T]``, ``[T, 4]`` for ``omega_radps`` and
-``deflection_m``), i.e. what :func:`brakesense.estimation.run_offline` takes. The evaluation and the
-training-data generator both go through one (default :func:`samples_from_sim`), so the lead can route the
-same data through another path (e.g. the CAN DBC encode/decode round trip) by passing a different source:
+:class:`brakesense.estimation.SensorSample` field names (arrays ``[T]``, ``[T, 4]`` for
+``omega_radps`` and ``deflection_m``), i.e. what :func:`brakesense.estimation.run_offline` takes.
+The evaluation and the training-data generator both go through one (default
+:func:`samples_from_sim`), so the lead can route the same data through another path (e.g. the CAN
+DBC encode/decode round trip) by passing a different source:
 
     def samples_via_can(result):
         return decode_frames(encode_frames(samples_from_sim(result)))
@@ -30,9 +32,9 @@ SampleSource = Callable[[object], dict[str, np.ndarray]]
 def sensors_to_samples(sensors: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Map simulator/CSV sensor signals (names of :mod:`brakesense.sim.io`) to SensorSample fields.
 
-    ``brake_on`` = ``p_master_Pa > 1 bar``; ``brake_pressure_Pa`` = ``p_master_Pa``; ``deflection_m`` =
-    ``defl_m`` (NaN when the recording has none). The wheel-cylinder pressures are not a bus signal and are
-    not passed on (the baseline observer uses them separately).
+    ``brake_on`` = ``p_master_Pa > 1 bar``; ``brake_pressure_Pa`` = ``p_master_Pa``;
+    ``deflection_m`` = ``defl_m`` (NaN when the recording has none). The wheel-cylinder pressures
+    are not a bus signal and are not passed on (the baseline observer uses them separately).
     """
     p = np.asarray(sensors["p_master_Pa"], dtype=float)
     n = len(p)
@@ -51,5 +53,6 @@ def sensors_to_samples(sensors: Mapping[str, np.ndarray]) -> dict[str, np.ndarra
 
 
 def samples_from_sim(result) -> dict[str, np.ndarray]:
-    """Default sample source: a :class:`brakesense.sim.engine.RunResult`'s sensors, mapped directly."""
+    """Default sample source: a :class:`brakesense.sim.engine.RunResult`'s sensors, mapped
+    directly."""
     return sensors_to_samples(result.sensors)

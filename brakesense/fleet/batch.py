@@ -1,19 +1,22 @@
-"""A fleet's logs replayed as Ray tasks: one task per file, each exactly ``brakesense replay``'s pipeline
-(:func:`~brakesense.replay.job.replay_file`), results gathered into two Parquet tables by the driver.
+"""A fleet's logs replayed as Ray tasks: one task per file, each exactly ``brakesense replay``'s
+pipeline (:func:`~brakesense.replay.job.replay_file`), results gathered into two Parquet tables by
+the driver.
 
-* Ray: no address starts a local instance sized to this machine (``--workers``: how many CPUs it gets);
-  ``auto`` joins the cluster this node belongs to (``ray start --head`` / ``ray start --address``);
-  ``ray://HOST:PORT`` connects through Ray Client (a KubeRay head service, for instance).
-* Each finished file is written at once as a part (``OUT/parts/<file sha>-<path sha>-<config sha>.json``), so an
-  interrupted batch loses only the files in flight. A rerun with the same configuration skips every file
-  whose part is there: by path, size and modification time without reading it, else by the sha256 of its
-  content (computed in the task, so a renamed or moved copy is still found done). The configuration's hash covers
-  everything that changes an estimate: its settings, the bytes of the DBC, model and tire map it uses (the
-  shipped ones where it names none), brakesense's sources on the replay path and its libraries' versions; each
-  task checks that its node has the same (else the batch stops: one line).
-* A task that raises, or whose worker dies, is retried once; then the file is recorded as ``failed`` with the
-  error, and the batch goes on. A file that gives nothing to estimate from (``replay``'s verdict) is recorded
-  as ``no_data`` with the reason and not retried (it would say the same again).
+* Ray: no address starts a local instance sized to this machine (``--workers``: how many CPUs it
+  gets); ``auto`` joins the cluster this node belongs to (``ray start --head`` / ``ray start
+  --address``); ``ray://HOST:PORT`` connects through Ray Client (a KubeRay head service, for
+  instance).
+* Each finished file is written at once as a part (``OUT/parts/<file sha>-<path sha>-<config
+  sha>.json``), so an interrupted batch loses only the files in flight. A rerun with the same
+  configuration skips every file whose part is there: by path, size and modification time without
+  reading it, else by the sha256 of its content (computed in the task, so a renamed or moved copy is
+  still found done). The configuration's hash covers everything that changes an estimate: its
+  settings, the bytes of the DBC, model and tire map it uses (the shipped ones where it names none),
+  brakesense's sources on the replay path and its libraries' versions; each task checks that its
+  node has the same (else the batch stops: one line).
+* A task that raises, or whose worker dies, is retried once; then the file is recorded as ``failed``
+  with the error, and the batch goes on. A file that gives nothing to estimate from (``replay``'s
+  verdict) is recorded as ``no_data`` with the reason and not retried (it would say the same again).
 """
 
 from __future__ import annotations
@@ -40,8 +43,22 @@ PART_DIR = "parts"
 PER_FILE_DIR = "files"
 PROGRESS_EVERY_S = 10.0
 CONNECT_TIMEOUT_S = 5.0
-BAD_FRAME_KINDS = ("dlc", "fd", "range", "nan", "e2e")  # input frames dropped as bad (error/remote frames apart)
-_CONFIG_IGNORED = {"source", "interface", "channel", "interface_named", "channel_named", "bus_kwargs", "record"}
+BAD_FRAME_KINDS = (
+    "dlc",
+    "fd",
+    "range",
+    "nan",
+    "e2e",
+)  # input frames dropped as bad (error/remote frames apart)
+_CONFIG_IGNORED = {
+    "source",
+    "interface",
+    "channel",
+    "interface_named",
+    "channel_named",
+    "bus_kwargs",
+    "record",
+}
 
 
 @dataclass(frozen=True)
@@ -49,7 +66,9 @@ class FleetOptions:
     out_dir: Path
     config: str = "c_class_can"
     ray_address: str | None = None  # None: a local instance; "auto"; "HOST:PORT"; "ray://HOST:PORT"
-    workers: int | None = None  # local: CPUs given to Ray; a cluster: tasks in flight (default: its CPUs)
+    workers: int | None = (
+        None  # local: CPUs given to Ray; a cluster: tasks in flight (default: its CPUs)
+    )
     per_file: bool = False  # also write replay's MCAP and CSV per file under OUT/files/
     progress: bool = True
 
@@ -69,50 +88,92 @@ class FleetResult:
         return [f for f in self.files if f["status"] != "ok"]
 
 
-# --- the task (runs on a Ray worker) -------------------------------------------------------------------------
+# --- the task (runs on a Ray worker)
+# -------------------------------------------------------------------------
+
 
 class NodeMismatch(RuntimeError):
-    """A worker runs other code or files than the driver: no file of the batch can be replayed comparably."""
+    """A worker runs other code or files than the driver: no file of the batch can be replayed
+    comparably."""
 
 
-def replay_task(path: str, config: str, config_sha: str, done: frozenset, per_file_dir: str | None) -> dict:
-    """Hash one file, and unless ``done`` holds its hash, replay it as ``brakesense replay`` does; returns the
-    part: the file's row and its events."""
+def replay_task(
+    path: str, config: str, config_sha: str, done: frozenset, per_file_dir: str | None
+) -> dict:
+    """Hash one file, and unless ``done`` holds its hash, replay it as ``brakesense replay`` does;
+    returns the part: the file's row and its events."""
     from brakesense.replay.job import ReplayOptions, replay_file
 
     here = config_sha256(config)
-    if here != config_sha:  # another brakesense, configuration, DBC or model on this node than on the driver
-        raise NodeMismatch(f"a node's brakesense, libraries or configuration files differ from the driver's "
-                           f"(hash {here[:12]} there, {config_sha[:12]} on the driver): install the same brakesense "
-                           f"on every node, give the same files at the same paths, and run the command outside a "
-                           f"checkout that shadows the installed package")
+    if (
+        here != config_sha
+    ):  # another brakesense, configuration, DBC or model on this node than on the driver
+        raise NodeMismatch(
+            "a node's brakesense, libraries or configuration files differ from the driver's (hash "
+            f"{here[:12]} there, {config_sha[:12]} on the driver): install the same brakesense on "
+            "every node, give the same files at the same paths, and run the command outside a "
+            "checkout that shadows the installed package"
+        )
     st = os.stat(path)
     sha = file_sha256(path)
-    ident = {"file": path, "file_sha256": sha, "size_bytes": st.st_size, "mtime_ns": st.st_mtime_ns,
-             "config": config, "config_sha256": config_sha}
+    ident = {
+        "file": path,
+        "file_sha256": sha,
+        "size_bytes": st.st_size,
+        "mtime_ns": st.st_mtime_ns,
+        "config": config,
+        "config_sha256": config_sha,
+    }
     if sha in done:
         return {"file": {**ident, "status": "done"}, "events": []}
-    out_dir = str(Path(per_file_dir) / f"{sha[:16]}_{Path(path).name.replace('.', '_')}") if per_file_dir else None
-    opts = ReplayOptions(config=config, out_dir=out_dir, mcap=out_dir is not None, csv=out_dir is not None,
-                         events=True)
+    out_dir = (
+        str(Path(per_file_dir) / f"{sha[:16]}_{Path(path).name.replace('.', '_')}")
+        if per_file_dir
+        else None
+    )
+    opts = ReplayOptions(
+        config=config,
+        out_dir=out_dir,
+        mcap=out_dir is not None,
+        csv=out_dir is not None,
+        events=True,
+    )
     s = replay_file(path, opts)
     from brakesense.service.config import load_config
 
     cfg = load_config(config)
     errs = s.diagnostics.get("frame_errors", {})
-    row = {**ident, "name": Path(path).name, "vehicle": cfg.vehicle.name, "status": "no_data" if s.error else "ok",
-           "error": s.error, "attempts": 1, "damaged": s.damaged, "data_s": s.data_s, "wall_s": s.wall_s,
-           "realtime_factor": s.realtime_factor, "frames_in": s.frames_in,
-           "frames_decoded": s.diagnostics.get("frames_decoded", 0),
-           "frames_bad": sum(int(errs.get(k, 0)) for k in BAD_FRAME_KINDS), "frames_out": s.frames_out,
-           **{f"bad_{k}": int(v) for k, v in errs.items()}, "events": len(s.events), "warnings": s.warnings,
-           "problems": s.problems, "wall_start": None, **s.status}
+    row = {
+        **ident,
+        "name": Path(path).name,
+        "vehicle": cfg.vehicle.name,
+        "status": "no_data" if s.error else "ok",
+        "error": s.error,
+        "attempts": 1,
+        "damaged": s.damaged,
+        "data_s": s.data_s,
+        "wall_s": s.wall_s,
+        "realtime_factor": s.realtime_factor,
+        "frames_in": s.frames_in,
+        "frames_decoded": s.diagnostics.get("frames_decoded", 0),
+        "frames_bad": sum(int(errs.get(k, 0)) for k in BAD_FRAME_KINDS),
+        "frames_out": s.frames_out,
+        **{f"bad_{k}": int(v) for k, v in errs.items()},
+        "events": len(s.events),
+        "warnings": s.warnings,
+        "problems": s.problems,
+        "wall_start": None,
+        **s.status,
+    }
     from brakesense.replay.events import wall_time
 
     if s.t_first_us is not None:
         row["wall_start"] = _iso(wall_time(s.t_first_us))
     common = {"file": path, "file_sha256": sha, "config": config, "vehicle": cfg.vehicle.name}
-    events = [{**common, **{k: _iso(v) if k == "wall_start" else v for k, v in e.items()}} for e in s.events]
+    events = [
+        {**common, **{k: _iso(v) if k == "wall_start" else v for k, v in e.items()}}
+        for e in s.events
+    ]
     return {"file": row, "events": events}
 
 
@@ -120,13 +181,16 @@ def _iso(t) -> str | None:
     return None if t is None else t.isoformat()
 
 
-# --- the driver ---------------------------------------------------------------------------------------------
+# --- the driver
+# ---------------------------------------------------------------------------------------------
+
 
 def config_sha256(config: str) -> str:
-    """The hash of everything that changes an estimate (module doc): the configuration's settings, the bytes of
-    the DBC, the friction model and the tire map it uses (the shipped ones where it names none), the code on
-    the replay path and the versions of the libraries it runs on (so a changed estimator is never taken for
-    done). Not cached: a file edited between two batches in one process changes it."""
+    """The hash of everything that changes an estimate (module doc): the configuration's settings,
+    the bytes of the DBC, the friction model and the tire map it uses (the shipped ones where it
+    names none), the code on the replay path and the versions of the libraries it runs on (so a
+    changed estimator is never taken for done). Not cached: a file edited between two batches in one
+    process changes it."""
     from brakesense.estimation import DEFAULT_MODEL_PATH
     from brakesense.estimation.tire_map import DEFAULT_MAP_PATH
     from brakesense.service.config import load_config
@@ -139,14 +203,23 @@ def config_sha256(config: str) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
-_REPLAY_PATH = ("estimation", "service", "replay", "vehicle.py", "tire.py", "sprung_body.py", "filekind.py",
-                "_core_build.py")  # what a replay runs (not the CLI, training, the simulator or this package)
+_REPLAY_PATH = (
+    "estimation",
+    "service",
+    "replay",
+    "vehicle.py",
+    "tire.py",
+    "sprung_body.py",
+    "filekind.py",
+    "_core_build.py",
+)  # what a replay runs (not the CLI, training, the simulator or this package)
 _LIBRARIES = ("numpy", "onnxruntime", "cantools", "python-can", "mcap")
 
 
 @functools.lru_cache(maxsize=1)
 def _code_sha256() -> str:
-    """The sources on the replay path (as installed here) and the libraries' versions, in a stable order."""
+    """The sources on the replay path (as installed here) and the libraries' versions, in a stable
+    order."""
     from importlib.metadata import PackageNotFoundError, version
 
     root = Path(__file__).resolve().parent.parent
@@ -166,7 +239,8 @@ def _code_sha256() -> str:
 
 
 def _canonical(x):
-    """A configuration as JSON: files by the sha256 of their bytes (a copy elsewhere is the same input)."""
+    """A configuration as JSON: files by the sha256 of their bytes (a copy elsewhere is the same
+    input)."""
     if dataclasses.is_dataclass(x) and not isinstance(x, type):
         return {f.name: _canonical(getattr(x, f.name)) for f in dataclasses.fields(x)}
     if isinstance(x, Path):
@@ -186,7 +260,8 @@ def _canonical(x):
 
 
 def run_fleet(files: list[Path], options: FleetOptions) -> FleetResult:
-    """Replay ``files`` as Ray tasks (module doc); writes ``OUT/events.parquet`` and ``OUT/files.parquet``."""
+    """Replay ``files`` as Ray tasks (module doc); writes ``OUT/events.parquet`` and
+    ``OUT/files.parquet``."""
     import ray
 
     from brakesense.fleet.tables import write_tables
@@ -194,10 +269,16 @@ def run_fleet(files: list[Path], options: FleetOptions) -> FleetResult:
     out = Path(options.out_dir)
     parts_dir = out / PART_DIR
     parts_dir.mkdir(parents=True, exist_ok=True)
-    cfg_sha = config_sha256(options.config)  # a bad configuration is one clear error before Ray starts
+    cfg_sha = config_sha256(
+        options.config
+    )  # a bad configuration is one clear error before Ray starts
     earlier = _load_parts(parts_dir, cfg_sha)
-    by_stat = {(p["file"]["file"], p["file"]["size_bytes"], p["file"]["mtime_ns"]): p for p in earlier}
-    parts = {p["file"]["file_sha256"]: p for p in earlier}  # by content: a copy or a moved file is done too
+    by_stat = {
+        (p["file"]["file"], p["file"]["size_bytes"], p["file"]["mtime_ns"]): p for p in earlier
+    }
+    parts = {
+        p["file"]["file_sha256"]: p for p in earlier
+    }  # by content: a copy or a moved file is done too
     result = FleetResult()
     todo: list[Path] = []
     chosen: dict[str, dict] = {}  # input path -> its part
@@ -205,7 +286,9 @@ def run_fleet(files: list[Path], options: FleetOptions) -> FleetResult:
         try:
             st = f.stat()
         except OSError as exc:  # gone since it was listed: recorded, the batch goes on
-            chosen[str(f)] = _failed(f, options.config, cfg_sha, f"cannot read it ({exc.strerror or exc})", 0)
+            chosen[str(f)] = _failed(
+                f, options.config, cfg_sha, f"cannot read it ({exc.strerror or exc})", 0
+            )
             log.warning("%s: cannot read it (%s)", f, exc.strerror or exc)
             continue
         part = by_stat.get((str(f), st.st_size, st.st_mtime_ns))
@@ -229,15 +312,24 @@ def run_fleet(files: list[Path], options: FleetOptions) -> FleetResult:
     return result
 
 
-def _run_tasks(ray, todo: list[Path], options: FleetOptions, cfg_sha: str, parts: dict, chosen: dict,
-               result: FleetResult) -> None:
-    """Every file of ``todo`` through a task, at most ``workers`` in flight, the largest first (the batch ends
-    sooner when the long files do not come last); each result written as a part when it arrives."""
+def _run_tasks(
+    ray,
+    todo: list[Path],
+    options: FleetOptions,
+    cfg_sha: str,
+    parts: dict,
+    chosen: dict,
+    result: FleetResult,
+) -> None:
+    """Every file of ``todo`` through a task, at most ``workers`` in flight, the largest first (the
+    batch ends sooner when the long files do not come last); each result written as a part when it
+    arrives."""
     task = ray.remote(num_cpus=1, max_retries=0)(replay_task)
     done_ref = ray.put(frozenset(p["file"]["file_sha256"] for p in parts.values()))
     per_file = str(Path(options.out_dir) / PER_FILE_DIR) if options.per_file else None
-    # --workers bounds the files in flight; without it a window of several times the cluster's CPUs keeps Ray
-    # (and an autoscaler) seeing more demand than there are cores, without every task spec held at once
+    # --workers bounds the files in flight; without it a window of several times the cluster's CPUs
+    # keeps Ray (and an autoscaler) seeing more demand than there are cores, without every task spec
+    # held at once
     cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
     width = options.workers or max(256, 4 * cpus)
     sizes = {f: _size(f) for f in todo}
@@ -246,7 +338,10 @@ def _run_tasks(ray, todo: list[Path], options: FleetOptions, cfg_sha: str, parts
     pending: dict = {}
 
     def submit(path: Path, attempt: int) -> None:
-        pending[task.remote(str(path), options.config, cfg_sha, done_ref, per_file)] = (path, attempt)
+        pending[task.remote(str(path), options.config, cfg_sha, done_ref, per_file)] = (
+            path,
+            attempt,
+        )
 
     while queue or pending:
         while queue and len(pending) < width:
@@ -259,7 +354,9 @@ def _run_tasks(ray, todo: list[Path], options: FleetOptions, cfg_sha: str, parts
             try:
                 part = ray.get(ref)
             except ray.exceptions.RayError as exc:
-                if isinstance(getattr(exc, "cause", None), NodeMismatch):  # the same for every file: stop
+                if isinstance(
+                    getattr(exc, "cause", None), NodeMismatch
+                ):  # the same for every file: stop
                     raise ConfigError(str(exc.cause)) from exc
                 if attempt == 1:
                     log.warning("%s: %s; retrying once", path.name, _reason(exc))
@@ -295,8 +392,9 @@ def _renamed(part: dict, ident: dict) -> dict:
 
 
 def _counted_once(rows: list[dict]) -> list[dict]:
-    """The batch's parts with each content's brakings once: the first file of a content (in input order)
-    keeps its events; a later copy in the same batch keeps its row, naming that file in ``duplicate_of``."""
+    """The batch's parts with each content's brakings once: the first file of a content (in input
+    order) keeps its events; a later copy in the same batch keeps its row, naming that file in
+    ``duplicate_of``."""
     first: dict[str, str] = {}
     out = []
     for part in rows:
@@ -318,7 +416,8 @@ def _reason(exc: BaseException) -> str:
 
     if isinstance(exc, ray.exceptions.RayTaskError) and exc.cause is not None:
         cause = exc.cause
-        return f"{type(cause).__name__}: {str(cause).strip().splitlines()[0] if str(cause).strip() else ''}"
+        text = str(cause).strip()
+        return f"{type(cause).__name__}: {text.splitlines()[0] if text else ''}"
     if isinstance(exc, ray.exceptions.WorkerCrashedError):
         return "its worker process died (out of memory, or a crash in native code)"
     text = str(exc).strip().splitlines()
@@ -326,7 +425,8 @@ def _reason(exc: BaseException) -> str:
 
 
 def _failed(path: Path, config: str, cfg_sha: str, error: str, attempts: int = 2) -> dict:
-    """The part of a file that gave an error instead of a result (no content hash: it may not be readable)."""
+    """The part of a file that gave an error instead of a result (no content hash: it may not be
+    readable)."""
     size: int | None = None
     mtime: int | None = None
     try:
@@ -334,9 +434,22 @@ def _failed(path: Path, config: str, cfg_sha: str, error: str, attempts: int = 2
         size, mtime = st.st_size, st.st_mtime_ns
     except OSError:
         pass
-    return {"file": {"file": str(path), "file_sha256": None, "size_bytes": size, "mtime_ns": mtime,
-                     "config": config, "config_sha256": cfg_sha, "name": path.name, "status": "failed",
-                     "error": error, "attempts": attempts, "events": 0}, "events": []}
+    return {
+        "file": {
+            "file": str(path),
+            "file_sha256": None,
+            "size_bytes": size,
+            "mtime_ns": mtime,
+            "config": config,
+            "config_sha256": cfg_sha,
+            "name": path.name,
+            "status": "failed",
+            "error": error,
+            "attempts": attempts,
+            "events": 0,
+        },
+        "events": [],
+    }
 
 
 def _part_path(parts_dir: Path, part: dict) -> Path:
@@ -355,7 +468,8 @@ def _write_part(parts_dir: Path, part: dict) -> None:
 
 
 def _load_parts(parts_dir: Path, cfg_sha: str) -> list[dict]:
-    """The parts of earlier runs with this configuration (an unreadable part: its file is redone)."""
+    """The parts of earlier runs with this configuration (an unreadable part: its file is
+    redone)."""
     out: list[dict] = []
     for p in sorted(parts_dir.glob(f"*-{cfg_sha[:12]}.json")):
         try:
@@ -370,7 +484,8 @@ def _load_parts(parts_dir: Path, cfg_sha: str) -> list[dict]:
 
 
 def _start_ray(options: FleetOptions) -> float:
-    """Start or join Ray; returns the seconds it took. An address nobody answers at: one line (ConfigError)."""
+    """Start or join Ray; returns the seconds it took. An address nobody answers at: one line
+    (ConfigError)."""
     import ray
 
     t0 = time.perf_counter()
@@ -378,46 +493,62 @@ def _start_ray(options: FleetOptions) -> float:
     if address is None:
         if options.workers is not None and options.workers < 1:
             raise ConfigError("--workers must be >= 1")
-        # errors only: its notices on cluster security (token authentication) concern clusters, not this instance
+        # errors only: its notices on cluster security (token authentication) concern clusters, not
+        # this instance
         try:
-            ray.init(address="local", num_cpus=options.workers or os.cpu_count() or 1, include_dashboard=False,
-                     log_to_driver=False, logging_level=logging.ERROR)
-        except Exception as exc:  # noqa: BLE001 - Ray raises plain Exceptions for start-up failures
+            ray.init(
+                address="local",
+                num_cpus=options.workers or os.cpu_count() or 1,
+                include_dashboard=False,
+                log_to_driver=False,
+                logging_level=logging.ERROR,
+            )
+        except Exception as exc:  # Ray raises plain Exceptions for start-up failures
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise ConfigError(f"cannot start a local Ray instance ({first}); check free ports and space in "
-                              f"/tmp (RAY_TMPDIR), or join a running one with --ray") from exc
+            raise ConfigError(
+                f"cannot start a local Ray instance ({first}); check free ports and space in "
+                f"/tmp (RAY_TMPDIR), or join a running one with --ray"
+            ) from exc
         return time.perf_counter() - t0
     if address != "auto":
         _check_reachable(address)
     try:
         ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
-    except Exception as exc:  # noqa: BLE001 - Ray raises plain Exceptions for connection failures
+    except Exception as exc:  # Ray raises plain Exceptions for connection failures
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ConfigError(f"--ray {address}: cannot join the Ray cluster ({first}); start one with `ray start "
-                          "--head` or check the address") from exc
+        raise ConfigError(
+            f"--ray {address}: cannot join the Ray cluster ({first}); start one with `ray start "
+            "--head` or check the address"
+        ) from exc
     return time.perf_counter() - t0
 
 
 def _check_reachable(address: str) -> None:
-    """HOST:PORT or ray://HOST:PORT answers on TCP within CONNECT_TIMEOUT_S (Ray itself waits minutes)."""
+    """HOST:PORT or ray://HOST:PORT answers on TCP within CONNECT_TIMEOUT_S (Ray itself waits
+    minutes)."""
     parts = urlsplit(address if "://" in address else f"gcs://{address}")
     try:
         port = parts.port
     except ValueError:  # not a number, or beyond 65535
         port = None
     if parts.scheme not in ("ray", "gcs") or not parts.hostname or port is None:
-        raise ConfigError(f"--ray {address}: not a Ray address; use auto, HOST:PORT (the head's GCS port, "
-                          "6379 by default) or ray://HOST:PORT (Ray Client, 10001 by default)")
+        raise ConfigError(
+            f"--ray {address}: not a Ray address; use auto, HOST:PORT (the head's GCS port, "
+            "6379 by default) or ray://HOST:PORT (Ray Client, 10001 by default)"
+        )
     try:
         with socket.create_connection((parts.hostname, port), timeout=CONNECT_TIMEOUT_S):
             pass
     except OSError as exc:
-        raise ConfigError(f"--ray {address}: nothing answers there ({exc.strerror or exc}); start the cluster "
-                          "with `ray start --head` or check the address and port") from exc
+        raise ConfigError(
+            f"--ray {address}: nothing answers there ({exc.strerror or exc}); start the cluster "
+            "with `ray start --head` or check the address and port"
+        ) from exc
 
 
 class _Progress:
-    """Files and hours of data done, the rate and the time left (by bytes), one line every PROGRESS_EVERY_S."""
+    """Files and hours of data done, the rate and the time left (by bytes), one line every
+    PROGRESS_EVERY_S."""
 
     def __init__(self, sizes: dict[Path, int], enabled: bool) -> None:
         self.enabled = enabled
@@ -441,9 +572,15 @@ class _Progress:
         self.last = now
         wall = now - self.t0
         left = wall * (self.bytes_total - self.bytes) / self.bytes if self.bytes else math.nan
-        log.info("fleet: %d/%d files, %.2f h of data in %.0f s (%.0fx real time), about %s left", self.n,
-                 self.total, self.data_s / 3600, wall, self.data_s / wall if wall > 0 else 0.0,
-                 f"{left:.0f} s" if math.isfinite(left) else "?")
+        log.info(
+            "fleet: %d/%d files, %.2f h of data in %.0f s (%.0fx real time), about %s left",
+            self.n,
+            self.total,
+            self.data_s / 3600,
+            wall,
+            self.data_s / wall if wall > 0 else 0.0,
+            f"{left:.0f} s" if math.isfinite(left) else "?",
+        )
 
     def close(self) -> None:
         self.line(force=True)

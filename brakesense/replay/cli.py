@@ -1,9 +1,11 @@
-"""``brakesense replay FILE|DIR ... [--out DIR] [--report DIR] [--json] [--to INTERFACE:CHANNEL [--speed X]]``.
+"""``brakesense replay FILE|DIR ... [--out DIR] [--report DIR] [--json] [--to INTERFACE:CHANNEL
+[--speed X]]``.
 
-Offline (default): each file runs through the service's estimation pipeline on its own data timeline, as fast
-as the machine allows; outputs go to ``--out`` (MCAP of inputs/estimates/sent frames/diagnostics, CSV of the
-decoded estimate frames). Several files or a folder use all cores, one independent job per file.
-``--to``: put the recorded frames back on a bus with their original timing (like canplayer), for HIL.
+Offline (default): each file runs through the service's estimation pipeline on its own data
+timeline, as fast as the machine allows; outputs go to ``--out`` (MCAP of inputs/estimates/sent
+frames/diagnostics, CSV of the decoded estimate frames). Several files or a folder use all cores,
+one independent job per file. ``--to``: put the recorded frames back on a bus with their original
+timing (like canplayer), for HIL.
 """
 
 from __future__ import annotations
@@ -25,63 +27,99 @@ log = logging.getLogger("brakesense.replay")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("inputs", nargs="+", type=Path, help=f"log files ({formats_text()}) or folders of them")
-    p.add_argument("--out", type=Path, default=Path("replay-out"), help="output folder (default ./replay-out)")
-    p.add_argument("--report", type=Path, metavar="DIR", help="write PNG plots and a summary per file into DIR")
+    p.add_argument(
+        "inputs", nargs="+", type=Path, help=f"log files ({formats_text()}) or folders of them"
+    )
+    p.add_argument(
+        "--out", type=Path, default=Path("replay-out"), help="output folder (default ./replay-out)"
+    )
+    p.add_argument(
+        "--report", type=Path, metavar="DIR", help="write PNG plots and a summary per file into DIR"
+    )
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
-    p.add_argument("--config", default="c_class_can", help="service configuration (name or TOML path)")
+    p.add_argument(
+        "--config", default="c_class_can", help="service configuration (name or TOML path)"
+    )
     p.add_argument("--no-mcap", action="store_true", help="do not write the replay MCAP")
     p.add_argument("--no-csv", action="store_true", help="do not write the estimates CSV")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel files (default: all cores)")
-    p.add_argument("--to", metavar="INTERFACE:CHANNEL", help="play the frames onto a bus in real time instead")
-    p.add_argument("--speed", type=float, default=1.0,
-                   help="playback speed factor with --to or --foxglove (default 1.0: real time)")
-    p.add_argument("--foxglove", metavar="[HOST:]PORT",
-                   help="stream the estimates and inputs to Foxglove while replaying at --speed (one file; "
-                        "e.g. 8765; needs the foxglove extra)")
+    p.add_argument(
+        "--jobs", type=int, default=os.cpu_count() or 1, help="parallel files (default: all cores)"
+    )
+    p.add_argument(
+        "--to", metavar="INTERFACE:CHANNEL", help="play the frames onto a bus in real time instead"
+    )
+    p.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="playback speed factor with --to or --foxglove (default 1.0: real time)",
+    )
+    p.add_argument(
+        "--foxglove",
+        metavar="[HOST:]PORT",
+        help="stream the estimates and inputs to Foxglove while replaying at --speed (one file; "
+        "e.g. 8765; needs the foxglove extra)",
+    )
 
 
 def expand_inputs(inputs: list[Path], recursive: bool = False) -> list[Path]:
-    """Files and folders (``recursive``: and their sub-folders; quoted globs such as ``logs/**/*.mcap``) -> the
-    log files, in a stable order; anything else is one ConfigError naming it."""
+    """Files and folders (``recursive``: and their sub-folders; quoted globs such as
+    ``logs/**/*.mcap``) -> the log files, in a stable order; anything else is one ConfigError naming
+    it."""
     files: list[Path] = []
     for p in inputs:
         if recursive and not p.exists() and any(c in str(p) for c in "*?["):
-            hits = [Path(h) for h in sorted(glob.glob(str(p), recursive=True)) if is_log(h) and Path(h).is_file()]
+            hits = [
+                Path(h)
+                for h in sorted(glob.glob(str(p), recursive=True))
+                if is_log(h) and Path(h).is_file()
+            ]
             if not hits:
                 raise ConfigError(f"{p}: matches no log files ({formats_text()})")
             files += hits
         elif p.is_dir():
-            found = sorted(f for f in (p.rglob("*") if recursive else p.iterdir()) if is_log(f) and f.is_file())
+            found = sorted(
+                f for f in (p.rglob("*") if recursive else p.iterdir()) if is_log(f) and f.is_file()
+            )
             if not found:
-                raise ConfigError(f"{p}: no log files ({formats_text()}) in this folder"
-                                  + (" or below it" if recursive else ""))
+                raise ConfigError(
+                    f"{p}: no log files ({formats_text()}) in this folder"
+                    + (" or below it" if recursive else "")
+                )
             files += found
         elif p.is_file():
             if not is_log(p):
-                raise ConfigError(f"{p}: unknown log format '{p.suffix}'; use one of {formats_text()}")
+                raise ConfigError(
+                    f"{p}: unknown log format '{p.suffix}'; use one of {formats_text()}"
+                )
             files.append(p)
         else:
             raise ConfigError(f"{p}: no such file or folder")
     return files
 
 
-def replay_many(files: list[Path], options: ReplayOptions, jobs: int, report_dir: Path | None = None
-                ) -> list[ReplaySummary]:
+def replay_many(
+    files: list[Path], options: ReplayOptions, jobs: int, report_dir: Path | None = None
+) -> list[ReplaySummary]:
     """One job per file, in a process pool when there are several; results in input order."""
+
     def opts(f: Path) -> ReplayOptions:
         if len(files) == 1:
             return options
         sub = f.name.replace(".", "_")  # run.log and run.mcap must not share a folder
-        return replace(options,
-                       out_dir=str(Path(options.out_dir) / sub) if options.out_dir else None,
-                       report_dir=str(Path(options.report_dir) / sub) if options.report_dir else None)
+        return replace(
+            options,
+            out_dir=str(Path(options.out_dir) / sub) if options.out_dir else None,
+            report_dir=str(Path(options.report_dir) / sub) if options.report_dir else None,
+        )
 
     if len(files) == 1 or jobs <= 1:
         results = [replay_file(str(f), opts(f)) for f in files]
     else:
         with ProcessPoolExecutor(max_workers=min(jobs, len(files))) as pool:
-            futures = [pool.submit(replay_file, str(f), replace(opts(f), progress=False)) for f in files]
+            futures = [
+                pool.submit(replay_file, str(f), replace(opts(f), progress=False)) for f in files
+            ]
             results = [fu.result() for fu in _progress(futures, options.progress)]
     if report_dir is not None:
         _reports(results, report_dir)
@@ -118,30 +156,56 @@ def run(args: argparse.Namespace) -> int:
         return _foxglove(files, args, cfg)
     for d in cfg.degradations:  # as serve says them
         log.warning("degraded: %s", d)
-    options = ReplayOptions(config=args.config, out_dir=str(args.out), mcap=not args.no_mcap, csv=not args.no_csv,
-                            report_dir=str(args.report) if args.report else None, progress=True)
+    options = ReplayOptions(
+        config=args.config,
+        out_dir=str(args.out),
+        mcap=not args.no_mcap,
+        csv=not args.no_csv,
+        report_dir=str(args.report) if args.report else None,
+        progress=True,
+    )
     results = replay_many(files, options, args.jobs, args.report)
     total_frames = sum(r.frames_in for r in results)
     if args.json:
-        print(json.dumps({"files": [r.as_dict() for r in results], "frames_in": total_frames}, indent=2, default=str))
+        print(
+            json.dumps(
+                {"files": [r.as_dict() for r in results], "frames_in": total_frames},
+                indent=2,
+                default=str,
+            )
+        )
     else:
         for r in results:
             if r.error:
                 log.error("%s", r.error)
                 continue
             state = " DAMAGED (read up to the damage)" if r.damaged else ""
-            log.info("%s: %d frames, %.1f s of data in %.2f s (%.0fx real time), %d frames out%s",
-                     Path(r.path).name, r.frames_in, r.data_s, r.wall_s, r.realtime_factor, r.frames_out, state)
+            log.info(
+                "%s: %d frames, %.1f s of data in %.2f s (%.0fx real time), %d frames out%s",
+                Path(r.path).name,
+                r.frames_in,
+                r.data_s,
+                r.wall_s,
+                r.realtime_factor,
+                r.frames_out,
+                state,
+            )
             for w in r.warnings:
                 log.warning("%s: %s", Path(r.path).name, w)
             if r.accuracy and r.accuracy.get("wheels"):
-                cells = ", ".join(f"{w} {m.get('fx_corr', float('nan')):.3f}" for w, m in r.accuracy["wheels"].items())
+                cells = ", ".join(
+                    f"{w} {m.get('fx_corr', float('nan')):.3f}"
+                    for w, m in r.accuracy["wheels"].items()
+                )
                 log.info("  brake-force correlation vs ground truth: %s", cells)
         for p in (o for r in results if not r.error for o in r.outputs):
             log.info("wrote %s", p)
         if len(results) > 1 and any(r.error for r in results):
-            log.error("%d of %d files gave nothing to estimate from", sum(1 for r in results if r.error),
-                      len(results))
+            log.error(
+                "%d of %d files gave nothing to estimate from",
+                sum(1 for r in results if r.error),
+                len(results),
+            )
     return 1 if any(r.error for r in results) else 0
 
 
@@ -156,8 +220,13 @@ def _foxglove(files: list[Path], args, cfg) -> int:
     host, port = parse_address(args.foxglove)
     live = FoxgloveLive(host, port, every_ms=cfg.output.cycle_ms, tick_us=cfg.tick_ms * 1000)
     try:
-        options = ReplayOptions(config=args.config, out_dir=str(args.out), mcap=not args.no_mcap,
-                                csv=not args.no_csv, progress=True)
+        options = ReplayOptions(
+            config=args.config,
+            out_dir=str(args.out),
+            mcap=not args.no_mcap,
+            csv=not args.no_csv,
+            progress=True,
+        )
         r = replay_file(str(files[0]), options, live=live, speed=args.speed)
     finally:
         live.stop()

@@ -1,18 +1,20 @@
 """Braking events and per-file figures of one replay, from what the car sends and what it measured.
 
-A braking event is a run of ``BS_Mass`` frames with ``BrakeActive = 1`` (the estimator's own brake detection,
-switch or pressure), gaps of less than :data:`MERGE_GAP_S` closed (one lost or flickering frame does not split a
-stop in two). Everything an event says comes from the estimate frames of that time (``BS_Mass``, ``BS_Mu``,
-``BS_BrakeForce``: what a consumer on the car's bus sees) and from the car's own measured speed and longitudinal
-acceleration, sampled every :data:`SAMPLE_US` from the estimator's inputs. The same rows come from two places:
+A braking event is a run of ``BS_Mass`` frames with ``BrakeActive = 1`` (the estimator's own brake
+detection, switch or pressure), gaps of less than :data:`MERGE_GAP_S` closed (one lost or flickering
+frame does not split a stop in two). Everything an event says comes from the estimate frames of that
+time (``BS_Mass``, ``BS_Mu``, ``BS_BrakeForce``: what a consumer on the car's bus sees) and from the
+car's own measured speed and longitudinal acceleration, sampled every :data:`SAMPLE_US` from the
+estimator's inputs. The same rows come from two places:
 
-* :func:`braking_events` on a replay's decoded frames and samples (what ``brakesense fleet`` does in each task);
+* :func:`braking_events` on a replay's decoded frames and samples (what ``brakesense fleet`` does in
+  each task);
 * :func:`events_from_recording` on the MCAP ``brakesense replay`` wrote (its ``/can/tx`` and
   ``/brakesense/inputs``), so the fleet's table can be checked against per-file replays.
 
-Forces are brake forces: positive magnitudes of the DBC's (negative) ``Fx``; decelerations positive when
-slowing. Ground-truth columns (``truth_*``) are filled where the log carries truth (``brakesense simulate``
-MCAPs) and null elsewhere.
+Forces are brake forces: positive magnitudes of the DBC's (negative) ``Fx``; decelerations positive
+when slowing. Ground-truth columns (``truth_*``) are filled where the log carries truth
+(``brakesense simulate`` MCAPs) and null elsewhere.
 """
 
 from __future__ import annotations
@@ -32,14 +34,24 @@ from brakesense.vehicle import WHEELS
 
 MERGE_GAP_S = 0.1  # BrakeActive dropouts shorter than this belong to the same event
 SAMPLE_US = 10_000  # the measured speed and acceleration, one sample per 10 ms of data
-EPOCH_MIN_US = 10**15  # data time beyond this (2001-09-09) is a wall-clock time stamp (candump -t a, python-can)
-STALE_GROUP_NAMES = ("wheels", "vx", "imu", "steering", "brake", "suspension")  # InputStale bits, INPUT_GROUPS order
+EPOCH_MIN_US = (
+    10**15
+)  # data time beyond this (2001-09-09) is a wall-clock time stamp (candump -t a, python-can)
+STALE_GROUP_NAMES = (
+    "wheels",
+    "vx",
+    "imu",
+    "steering",
+    "brake",
+    "suspension",
+)  # InputStale bits, INPUT_GROUPS order
 assert len(STALE_GROUP_NAMES) == len(INPUT_GROUPS)
 
 
 @dataclass
 class Samples:
-    """The car's measured speed and longitudinal acceleration, one row per :data:`SAMPLE_US` of data."""
+    """The car's measured speed and longitudinal acceleration, one row per :data:`SAMPLE_US` of
+    data."""
 
     t_us: np.ndarray  # [N] int64
     vx_mps: np.ndarray  # [N]
@@ -47,8 +59,8 @@ class Samples:
 
 
 class SampleCollector:
-    """A tick sink (``ServiceCore(tick_sink=...)``) that keeps one tick of each :data:`SAMPLE_US` of data
-    (``tick_us``: the service's tick)."""
+    """A tick sink (``ServiceCore(tick_sink=...)``) that keeps one tick of each :data:`SAMPLE_US` of
+    data (``tick_us``: the service's tick)."""
 
     def __init__(self, tick_us: int = 1000) -> None:
         self.tick_us = tick_us
@@ -63,17 +75,22 @@ class SampleCollector:
             self.ax.append(s.ax_mps2)
 
     def samples(self) -> Samples:
-        return Samples(np.asarray(self.t_us, np.int64), np.asarray(self.vx, float), np.asarray(self.ax, float))
+        return Samples(
+            np.asarray(self.t_us, np.int64), np.asarray(self.vx, float), np.asarray(self.ax, float)
+        )
 
 
-def _series(decoded: Iterable, name: str, keys: Sequence[str]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def _series(
+    decoded: Iterable, name: str, keys: Sequence[str]
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     rows = [d for d in decoded if d.name == name]
     t = np.array([d.t_us for d in rows], dtype=np.int64)
     return t, {k: np.array([d.values.get(k, math.nan) for d in rows], dtype=float) for k in keys}
 
 
 def _spans(t_us: np.ndarray, active: np.ndarray) -> list[tuple[int, int]]:
-    """[first, last] frame times of each run of ``active`` frames, runs closer than MERGE_GAP_S merged."""
+    """[first, last] frame times of each run of ``active`` frames, runs closer than MERGE_GAP_S
+    merged."""
     out: list[list[int]] = []
     for t, a in zip(t_us.tolist(), active.tolist(), strict=True):
         if not a:
@@ -86,7 +103,8 @@ def _spans(t_us: np.ndarray, active: np.ndarray) -> list[tuple[int, int]]:
 
 
 def _r(x: float, nd: int = 4) -> float | None:
-    """JSON/Parquet-friendly: None for NaN, rounded (the frames carry no more resolution than this)."""
+    """JSON/Parquet-friendly: None for NaN, rounded (the frames carry no more resolution than
+    this)."""
     return None if x is None or not math.isfinite(x) else round(float(x), nd)
 
 
@@ -102,19 +120,31 @@ def wall_time(t_us: int) -> _dt.datetime | None:
     """The UTC time of a data time stamp, when the log's clock is the wall clock (else None)."""
     if t_us < EPOCH_MIN_US:
         return None
-    return _dt.datetime.fromtimestamp(t_us * 1e-6, tz=_dt.timezone.utc)
+    return _dt.datetime.fromtimestamp(t_us * 1e-6, tz=_dt.UTC)
 
 
 def braking_events(decoded: Sequence, samples: Samples, truth=None) -> list[dict]:
-    """One row per braking event (module doc) of a replay's decoded estimate frames and measured samples;
-    ``truth``: a :class:`~brakesense.replay.mcap_frames.TruthRun` for the ``truth_*`` columns."""
-    tm, mass = _series(decoded, "BS_Mass", ("BrakeActive", "Mode", "Mass", "MassValid", "MassNominal", "V0"))
-    tf, fx = _series(decoded, "BS_BrakeForce", [f"Fx_{w}" for w in WHEELS] + [f"FxValid_{w}" for w in WHEELS])
-    tu, mu = _series(decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS] + [f"MuValid_{w}" for w in WHEELS])
+    """One row per braking event (module doc) of a replay's decoded estimate frames and measured
+    samples; ``truth``: a :class:`~brakesense.replay.mcap_frames.TruthRun` for the ``truth_*``
+    columns."""
+    tm, mass = _series(
+        decoded, "BS_Mass", ("BrakeActive", "Mode", "Mass", "MassValid", "MassNominal", "V0")
+    )
+    tf, fx = _series(
+        decoded, "BS_BrakeForce", [f"Fx_{w}" for w in WHEELS] + [f"FxValid_{w}" for w in WHEELS]
+    )
+    tu, mu = _series(
+        decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS] + [f"MuValid_{w}" for w in WHEELS]
+    )
     rows = []
     for n, (t0, t1) in enumerate(_spans(tm, mass["BrakeActive"] > 0.5)):
-        row: dict = {"event": n, "t_start_s": round(t0 * 1e-6, 6), "t_end_s": round(t1 * 1e-6, 6),
-                     "wall_start": wall_time(t0), "duration_s": round((t1 - t0) * 1e-6, 6)}
+        row: dict = {
+            "event": n,
+            "t_start_s": round(t0 * 1e-6, 6),
+            "t_end_s": round(t1 * 1e-6, 6),
+            "wall_start": wall_time(t0),
+            "duration_s": round((t1 - t0) * 1e-6, 6),
+        }
         im = (tm >= t0) & (tm <= t1)
         v0 = mass["V0"][im]
         v0 = v0[np.isfinite(v0) & (v0 > 0)]
@@ -142,8 +172,8 @@ def braking_events(decoded: Sequence, samples: Samples, truth=None) -> list[dict
             row[f"fx_valid_share_{w}"] = _r(_mean(ok.astype(float)), 4)
             force_total += np.where(ok, f, 0.0)
             all_valid &= ok
-        # what the estimated forces imply for the deceleration (next to the measured one: a car braking harder
-        # or softer than the estimator expects shows as a gap between the two)
+        # what the estimated forces imply for the deceleration (next to the measured one: a car
+        # braking harder or softer than the estimator expects shows as a gap between the two)
         implied = force_total[all_valid] / m_kg if math.isfinite(m_kg) and m_kg > 0 else np.empty(0)
         row["decel_from_fx_mean_mps2"] = _r(_mean(implied), 3)
         ju = (tu >= t0) & (tu <= t1)
@@ -157,12 +187,17 @@ def braking_events(decoded: Sequence, samples: Samples, truth=None) -> list[dict
     return rows
 
 
-TRUTH_COLUMNS = ("truth_mass_kg", *(f"truth_fx_peak_N_{w}" for w in WHEELS), *(f"truth_fx_mean_N_{w}" for w in WHEELS),
-                 *(f"truth_mu_mean_{w}" for w in WHEELS))
+TRUTH_COLUMNS = (
+    "truth_mass_kg",
+    *(f"truth_fx_peak_N_{w}" for w in WHEELS),
+    *(f"truth_fx_mean_N_{w}" for w in WHEELS),
+    *(f"truth_mu_mean_{w}" for w in WHEELS),
+)
 
 
 def _truth_columns(truth, t_frames: np.ndarray, t0: int, t1: int) -> dict:
-    """The truth over the event, sampled at the brake-force frames' instants (as the estimates are)."""
+    """The truth over the event, sampled at the brake-force frames' instants (as the estimates
+    are)."""
     out: dict = dict.fromkeys(TRUTH_COLUMNS)
     if truth is None or truth.n < 2:
         return out
@@ -182,23 +217,27 @@ def _truth_columns(truth, t_frames: np.ndarray, t0: int, t1: int) -> dict:
 
 
 def status_figures(decoded: Sequence) -> dict:
-    """Per file, from ``BS_Status``: the share of status cycles in each service state and with each input group
-    stale."""
+    """Per file, from ``BS_Status``: the share of status cycles in each service state and with each
+    input group stale."""
     _t, st = _series(decoded, "BS_Status", ("ServiceState", "InputStale"))
     n = len(st["ServiceState"])
     out: dict = {"status_frames": n}
     for s in ServiceState:
-        out[f"state_share_{s.name.lower()}"] = _r(float(np.mean(st["ServiceState"] == s)) if n else math.nan, 4)
+        out[f"state_share_{s.name.lower()}"] = _r(
+            float(np.mean(st["ServiceState"] == s)) if n else math.nan, 4
+        )
     stale = np.nan_to_num(st["InputStale"]).astype(np.int64)
     for bit, name in enumerate(STALE_GROUP_NAMES):
         out[f"stale_share_{name}"] = _r(float(np.mean((stale >> bit) & 1)) if n else math.nan, 4)
     return out
 
 
-def events_from_recording(replay_mcap: str | Path, config: str = "c_class_can", source: str | Path | None = None
-                          ) -> list[dict]:
-    """The braking events of an MCAP written by ``brakesense replay`` (its sent frames and recorded inputs),
-    with the ``config`` it was replayed with; ``source``: the replayed log, for its ground truth if it has one."""
+def events_from_recording(
+    replay_mcap: str | Path, config: str = "c_class_can", source: str | Path | None = None
+) -> list[dict]:
+    """The braking events of an MCAP written by ``brakesense replay`` (its sent frames and recorded
+    inputs), with the ``config`` it was replayed with; ``source``: the replayed log, for its ground
+    truth if it has one."""
     from brakesense.replay.mcap_frames import read_truth
     from brakesense.service.config import load_config
     from brakesense.service.outputs import OutputDecoder
@@ -206,11 +245,21 @@ def events_from_recording(replay_mcap: str | Path, config: str = "c_class_can", 
 
     cfg = load_config(config)
     dec = OutputDecoder(cfg)
-    decoded = [d for d in (dec.decode(frame_from_json(doc)) for _topic, _t, doc in
-                           iter_messages(replay_mcap, {"/can/tx"})) if d is not None]
+    decoded = [
+        d
+        for d in (
+            dec.decode(frame_from_json(doc))
+            for _topic, _t, doc in iter_messages(replay_mcap, {"/can/tx"})
+        )
+        if d is not None
+    ]
     rec = read_inputs(replay_mcap, cfg.tick_ms)
     t_us = np.round(rec.t_s * 1e6).astype(np.int64)
     keep = t_us % SAMPLE_US < int(round(cfg.tick_ms * 1000))
     samples = Samples(t_us[keep], rec.samples["vx_mps"][keep], rec.samples["ax_mps2"][keep])
-    truth = read_truth(Path(source)) if source is not None and Path(source).suffix.lower() == ".mcap" else None
+    truth = (
+        read_truth(Path(source))
+        if source is not None and Path(source).suffix.lower() == ".mcap"
+        else None
+    )
     return braking_events(decoded, samples, truth)

@@ -1,17 +1,19 @@
-"""``brakesense export REC.mcap --to OUT.blf``: a recording's CAN frames for the tools CAN users have.
+"""``brakesense export REC.mcap --to OUT.blf``: a recording's CAN frames for the tools CAN users
+have.
 
     brakesense export recording.mcap --to drive.blf          # CANalyzer / CANoe, SavvyCAN
     brakesense export recording.mcap --to drive.asc          # Vector ASCII
-    brakesense export recording.mcap --to drive.mf4          # ASAM MDF4 (asammdf, CANape; extra mdf)
+    brakesense export recording.mcap --to drive.mf4          # ASAM MDF4 (extra mdf)
     brakesense export recording.mcap --to drive.log.gz       # candump -L, gzip-compressed
     brakesense export recording.mcap --to drive.csv --only rx
     brakesense export recording.mcap --signals signals.csv   # every decoded signal, one row each
     brakesense export recording.mcap --signals signals.parquet   # the same as Parquet (pyarrow)
 
-Writes the frames of ``/can/rx`` (received) and ``/can/tx`` (sent by brakesense) in data-time order through
-python-can's own writers (the format by suffix, as ``can.Logger`` picks it; ``.gz`` compresses), with the
-direction (received/transmitted, in formats that keep it) and the channel the service was on (the recording's
-``interface`` metadata, else ``can0``). Every format ``brakesense replay`` reads back (test: write, then read).
+Writes the frames of ``/can/rx`` (received) and ``/can/tx`` (sent by brakesense) in data-time order
+through python-can's own writers (the format by suffix, as ``can.Logger`` picks it; ``.gz``
+compresses), with the direction (received/transmitted, in formats that keep it) and the channel the
+service was on (the recording's ``interface`` metadata, else ``can0``). Every format ``brakesense
+replay`` reads back (test: write, then read).
 """
 
 from __future__ import annotations
@@ -31,20 +33,35 @@ from brakesense.vehicle import ConfigError
 log = logging.getLogger("brakesense.export")
 
 TOPICS = {"rx": "/can/rx", "tx": "/can/tx"}
-# not .db: python-can's SqliteWriter wrote 501 of 7761 frames here before its stop() returned (it writes from a
-# thread of its own); replay reads .db
+# not .db: python-can's SqliteWriter wrote 501 of 7761 frames here before its stop() returned (it
+# writes from a thread of its own); replay reads .db
 WRITABLE = (".log", ".asc", ".blf", ".trc", ".csv", ".mf4")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("recording", type=Path, help="an MCAP written by serve, replay, demo or simulate")
-    p.add_argument("--to", type=Path, metavar="OUT",
-                   help=f"output log; format by suffix: {', '.join(WRITABLE)} (and .gz of {', '.join(GZIPPED)})")
-    p.add_argument("--signals", type=Path, metavar="OUT.csv|OUT.parquet",
-                   help="the frames' decoded signals as CSV or Parquet (t_s, dir, id, message, signal, value), "
-                        "decoded with the DBC attached to the recording (or --dbc); Parquet needs pyarrow")
-    p.add_argument("--dbc", type=Path, help="DBC for --signals instead of the recording's attached one")
-    p.add_argument("--only", choices=("rx", "tx"), help="only the received (rx) or only the sent (tx) frames")
+    p.add_argument(
+        "recording", type=Path, help="an MCAP written by serve, replay, demo or simulate"
+    )
+    p.add_argument(
+        "--to",
+        type=Path,
+        metavar="OUT",
+        help=f"output log; format by suffix: {', '.join(WRITABLE)} (and .gz of "
+        f"{', '.join(GZIPPED)})",
+    )
+    p.add_argument(
+        "--signals",
+        type=Path,
+        metavar="OUT.csv|OUT.parquet",
+        help="the frames' decoded signals as CSV or Parquet (t_s, dir, id, message, signal, "
+        "value), decoded with the DBC attached to the recording (or --dbc); Parquet needs pyarrow",
+    )
+    p.add_argument(
+        "--dbc", type=Path, help="DBC for --signals instead of the recording's attached one"
+    )
+    p.add_argument(
+        "--only", choices=("rx", "tx"), help="only the received (rx) or only the sent (tx) frames"
+    )
     p.add_argument("--channel", help="channel name to write (default: the recording's, else can0)")
 
 
@@ -57,17 +74,20 @@ def _channel(path: Path) -> str:
                 iface = rec.metadata.get("interface")
                 if iface:
                     return iface.rpartition(":")[2] or "can0"
-    except Exception:  # noqa: BLE001 - no summary (a killed writer): the stream is read below anyway
+    # no summary (a killed writer): the stream is read below anyway
+    except Exception:
         pass
     return "can0"
 
 
-def messages(path: Path, kinds=("rx", "tx"), channel: str | None = None, report: ReadReport | None = None):
+def messages(
+    path: Path, kinds=("rx", "tx"), channel: str | None = None, report: ReadReport | None = None
+):
     """python-can Messages of a recording's frames, in data-time order."""
     import can
 
-    from brakesense.service.records_pb import decode_frame
     from brakesense.service.recorder import frame_from_json
+    from brakesense.service.records_pb import decode_frame
 
     report = report if report is not None else ReadReport(path)
     chan = channel or _channel(path)
@@ -87,9 +107,18 @@ def messages(path: Path, kinds=("rx", "tx"), channel: str | None = None, report:
     rows.sort(key=lambda r: r[0])  # stable: a frame's order within one microsecond is kept
     for t_us, kind, f in rows:
         report.frames += 1
-        yield can.Message(timestamp=t_us * 1e-6, arbitration_id=f.can_id, is_extended_id=f.is_extended,
-                          is_remote_frame=f.is_remote, is_error_frame=f.is_error, is_fd=f.is_fd,
-                          dlc=len(f.data), data=f.data, is_rx=kind == "rx", channel=chan)
+        yield can.Message(
+            timestamp=t_us * 1e-6,
+            arbitration_id=f.can_id,
+            is_extended_id=f.is_extended,
+            is_remote_frame=f.is_remote,
+            is_error_frame=f.is_error,
+            is_fd=f.is_fd,
+            dlc=len(f.data),
+            data=f.data,
+            is_rx=kind == "rx",
+            channel=chan,
+        )
 
 
 def export(src: Path, dst: Path, kinds=("rx", "tx"), channel: str | None = None) -> int:
@@ -99,11 +128,16 @@ def export(src: Path, dst: Path, kinds=("rx", "tx"), channel: str | None = None)
     if not src.is_file():
         raise ConfigError(f"{src}: no such file; give an MCAP recording")
     if log_format(src) != (".mcap", False):
-        raise ConfigError(f"{src}: not an MCAP recording (export reads what serve, replay, demo or simulate wrote)")
+        raise ConfigError(
+            f"{src}: not an MCAP recording (export reads what serve, replay, demo or simulate "
+            "wrote)"
+        )
     suffix, gz = log_format(dst)
     if suffix not in WRITABLE or (gz and suffix not in GZIPPED):
-        raise ConfigError(f"--to {dst}: unknown output format '{dst.suffix}'; use one of {', '.join(WRITABLE)} "
-                          f"(.gz for the text formats)")
+        raise ConfigError(
+            f"--to {dst}: unknown output format '{dst.suffix}'; use one of {', '.join(WRITABLE)} "
+            f"(.gz for the text formats)"
+        )
     if suffix == ".mf4":
         import importlib.util
 
@@ -124,7 +158,9 @@ def export(src: Path, dst: Path, kinds=("rx", "tx"), channel: str | None = None)
         log.warning("%s; first problems: %s", report.summary(), "; ".join(report.problems[:3]))
     if n == 0:
         dst.unlink(missing_ok=True)
-        raise ConfigError(f"{src}: no CAN frames on {', '.join(TOPICS[k] for k in kinds)}; nothing written")
+        raise ConfigError(
+            f"{src}: no CAN frames on {', '.join(TOPICS[k] for k in kinds)}; nothing written"
+        )
     return n
 
 
@@ -136,9 +172,12 @@ def _attached_dbcs(path: Path) -> list[str]:
 
     try:
         with path.open("rb") as fh:
-            return [a.data.decode("utf-8", "replace") for a in make_reader(fh).iter_attachments()
-                    if a.media_type == DBC_MEDIA_TYPE]
-    except Exception:  # noqa: BLE001 - no summary (a killed writer): then --dbc is needed
+            return [
+                a.data.decode("utf-8", "replace")
+                for a in make_reader(fh).iter_attachments()
+                if a.media_type == DBC_MEDIA_TYPE
+            ]
+    except Exception:  # no summary (a killed writer): then --dbc is needed
         return []
 
 
@@ -147,17 +186,24 @@ _PARQUET_BATCH = 65536  # rows per row group: a long recording is written in par
 
 
 def export_signals(src: Path, dst: Path, kinds=("rx", "tx"), dbc: Path | None = None) -> int:
-    """Every frame's decoded signals, one row per value (t_s, dir, id, message, signal, value), as CSV or
-    Parquet by ``dst``'s suffix; returns the rows."""
+    """Every frame's decoded signals, one row per value (t_s, dir, id, message, signal, value), as
+    CSV or Parquet by ``dst``'s suffix; returns the rows."""
     suffix = dst.suffix.lower()
     if suffix not in SIGNAL_FORMATS:
-        raise ConfigError(f"--signals {dst}: unknown format '{dst.suffix}'; use {' or '.join(SIGNAL_FORMATS)}")
+        raise ConfigError(
+            f"--signals {dst}: unknown format '{dst.suffix}'; use {' or '.join(SIGNAL_FORMATS)}"
+        )
     if suffix == ".parquet" and importlib.util.find_spec("pyarrow") is None:
-        raise ConfigError("--signals OUT.parquet needs pyarrow: pip install 'brakesense[fleet]' (or pyarrow)")
+        raise ConfigError(
+            "--signals OUT.parquet needs pyarrow: pip install 'brakesense[fleet]' (or pyarrow)"
+        )
     if not src.is_file():
         raise ConfigError(f"{src}: no such file; give an MCAP recording")
     if log_format(src) != (".mcap", False):
-        raise ConfigError(f"{src}: not an MCAP recording (export reads what serve, replay, demo or simulate wrote)")
+        raise ConfigError(
+            f"{src}: not an MCAP recording (export reads what serve, replay, demo or simulate "
+            "wrote)"
+        )
     if not dst.parent.is_dir():
         raise ConfigError(f"--signals {dst}: folder {dst.parent} does not exist; create it first")
     if dbc is not None and not dbc.is_file():
@@ -166,25 +212,32 @@ def export_signals(src: Path, dst: Path, kinds=("rx", "tx"), dbc: Path | None = 
     n = _write_parquet(rows, dst) if suffix == ".parquet" else _write_signal_csv(rows, dst)
     if n == 0:
         dst.unlink(missing_ok=True)
-        raise ConfigError(f"{src}: no frame decodes with the DBC ({', '.join(TOPICS[k] for k in kinds)}); nothing "
-                          f"written (give the car's DBC with --dbc)")
+        raise ConfigError(
+            f"{src}: no frame decodes with the DBC ({', '.join(TOPICS[k] for k in kinds)}); "
+            "nothing written (give the car's DBC with --dbc)"
+        )
     return n
 
 
 def _signal_dbcs(src: Path, dbc: Path | None) -> dict:
-    """(frame id, extended) -> cantools message, from ``dbc`` or the DBCs attached to the recording."""
+    """(frame id, extended) -> cantools message, from ``dbc`` or the DBCs attached to the
+    recording."""
     import cantools
 
     texts = [dbc.read_text()] if dbc is not None else _attached_dbcs(src)
     if not texts:
-        raise ConfigError(f"{src}: no DBC attached (a recording from before they were, or a killed writer); "
-                          f"give one with --dbc FILE")
+        raise ConfigError(
+            f"{src}: no DBC attached (a recording from before they were, or a killed writer); "
+            f"give one with --dbc FILE"
+        )
     dbs = []
     for text in texts:
         try:
             dbs.append(cantools.database.load_string(text, database_format="dbc", strict=False))
-        except Exception as exc:  # noqa: BLE001 - cantools raises several types for a bad DBC
-            raise ConfigError(f"the DBC for --signals does not parse ({exc}); give another with --dbc") from None
+        except Exception as exc:  # cantools raises several types for a bad DBC
+            raise ConfigError(
+                f"the DBC for --signals does not parse ({exc}); give another with --dbc"
+            ) from None
     by_id = {}
     for db in reversed(dbs):  # the first (the inputs') wins where both define an ID
         by_id.update({(m.frame_id, bool(m.is_extended_frame)): m for m in db.messages})
@@ -199,7 +252,7 @@ def _signal_rows(src: Path, kinds, by_id: dict):
             continue
         try:
             values = m.decode(bytes(msg.data), decode_choices=False)
-        except Exception:  # noqa: BLE001 - a frame of the wrong length for its DBC message: skipped
+        except Exception:  # a frame of the wrong length for its DBC message: skipped
             continue
         d = "rx" if msg.is_rx else "tx"
         for name, v in values.items():
@@ -220,13 +273,21 @@ def _write_signal_csv(rows, dst: Path) -> int:
 
 
 def _write_parquet(rows, dst: Path) -> int:
-    """The rows as Parquet (zstd; ``id`` an integer, ``dir``, ``message`` and ``signal`` dictionary-encoded:
-    a signal name repeats on every frame), row group by row group."""
+    """The rows as Parquet (zstd; ``id`` an integer, ``dir``, ``message`` and ``signal``
+    dictionary-encoded: a signal name repeats on every frame), row group by row group."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    schema = pa.schema([("t_s", pa.float64()), ("dir", pa.string()), ("id", pa.int64()), ("message", pa.string()),
-                        ("signal", pa.string()), ("value", pa.float64())])
+    schema = pa.schema(
+        [
+            ("t_s", pa.float64()),
+            ("dir", pa.string()),
+            ("id", pa.int64()),
+            ("message", pa.string()),
+            ("signal", pa.string()),
+            ("value", pa.float64()),
+        ]
+    )
     n = 0
     with pq.ParquetWriter(dst, schema, compression="zstd") as writer:
         while True:
@@ -234,8 +295,12 @@ def _write_parquet(rows, dst: Path) -> int:
             if not batch:
                 break
             cols = list(zip(*batch, strict=True))
-            writer.write_table(pa.table([pa.array(c, type=f.type) for c, f in zip(cols, schema, strict=True)],
-                                        schema=schema))
+            writer.write_table(
+                pa.table(
+                    [pa.array(c, type=f.type) for c, f in zip(cols, schema, strict=True)],
+                    schema=schema,
+                )
+            )
             n += len(batch)
     return n
 
@@ -243,8 +308,10 @@ def _write_parquet(rows, dst: Path) -> int:
 def run(args: argparse.Namespace) -> int:
     kinds = (args.only,) if args.only else ("rx", "tx")
     if args.to is None and args.signals is None:
-        raise ConfigError("export needs --to OUT (frames as a log) and/or --signals OUT.csv|OUT.parquet (decoded "
-                          "signals)")
+        raise ConfigError(
+            "export needs --to OUT (frames as a log) and/or --signals OUT.csv|OUT.parquet (decoded "
+            "signals)"
+        )
     if args.to is not None:
         n = export(args.recording, args.to, kinds, args.channel)
         log.info("wrote %d frames to %s", n, args.to)

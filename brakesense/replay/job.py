@@ -1,9 +1,10 @@
 """One replay job: a log file in, the service's estimates out, on the data's own timeline.
 
-:func:`replay_file` is a pure function of its (picklable) arguments and returns a plain summary, so a process
-pool runs many files at once today and a distributed engine could run it tomorrow. It drives the very same
-:class:`~brakesense.service.core.ServiceCore` as ``brakesense serve``, so replaying the MCAP the service
-recorded gives exactly the frames the service sent.
+:func:`replay_file` is a pure function of its (picklable) arguments and returns a plain summary, so
+a process pool runs many files at once today and a distributed engine could run it tomorrow. It
+drives the very same
+:class:`~brakesense.service.core.ServiceCore` as ``brakesense serve``, so replaying the MCAP the
+service recorded gives exactly the frames the service sent.
 """
 
 from __future__ import annotations
@@ -31,9 +32,13 @@ class ReplayOptions:
     out_dir: str | None = None  # where outputs go (one sub-folder per input file when several)
     mcap: bool = True  # write an MCAP of inputs, estimates, sent frames and diagnostics
     csv: bool = True  # write a CSV of the decoded estimate frames
-    report_dir: str | None = None  # write PNG plots and a summary here (with ground truth: the accuracy table)
+    report_dir: str | None = (
+        None  # write PNG plots and a summary here (with ground truth: the accuracy table)
+    )
     progress: bool = False
-    events: bool = False  # derive the braking events and the status figures (brakesense.replay.events)
+    events: bool = (
+        False  # derive the braking events and the status figures (brakesense.replay.events)
+    )
 
 
 @dataclass
@@ -44,7 +49,9 @@ class ReplaySummary:
     damaged: bool = False
     problems: list[str] = field(default_factory=list)
     data_s: float = 0.0
-    t_first_us: int | None = None  # the first frame's data time (the log's own clock: epoch on candump -t a)
+    t_first_us: int | None = (
+        None  # the first frame's data time (the log's own clock: epoch on candump -t a)
+    )
     wall_s: float = 0.0
     realtime_factor: float = 0.0
     frames_out: int = 0
@@ -52,20 +59,30 @@ class ReplaySummary:
     accuracy: dict | None = None
     outputs: list[str] = field(default_factory=list)
     diagnostics: dict = field(default_factory=dict)
-    error: str | None = None  # the file gave nothing to estimate from (one line naming the problem and the fix)
-    warnings: list[str] = field(default_factory=list)  # estimated, but the user must know this (one line each)
-    events: list[dict] = field(default_factory=list)  # with ReplayOptions.events: one row per braking event
-    status: dict = field(default_factory=dict)  # with ReplayOptions.events: state and stale shares (BS_Status)
+    error: str | None = (
+        None  # the file gave nothing to estimate from (one line naming the problem and the fix)
+    )
+    warnings: list[str] = field(
+        default_factory=list
+    )  # estimated, but the user must know this (one line each)
+    events: list[dict] = field(
+        default_factory=list
+    )  # with ReplayOptions.events: one row per braking event
+    status: dict = field(
+        default_factory=dict
+    )  # with ReplayOptions.events: state and stale shares (BS_Status)
 
     def as_dict(self) -> dict:
         return asdict(self)
 
 
-def replay_file(path: str, options: ReplayOptions = ReplayOptions(), live=None, speed: float | None = None
-                ) -> ReplaySummary:
-    """Replay one file through the service core; never raises for a damaged file (see the summary). ``live``: a
-    :class:`~brakesense.service.foxglove_live.FoxgloveLive` fed the ticks, the frames paced to data time at
-    ``speed`` (x real time)."""
+def replay_file(
+    path: str, options: ReplayOptions = ReplayOptions(), live=None, speed: float | None = None
+) -> ReplaySummary:
+    """Replay one file through the service core; never raises for a damaged file (see the summary).
+    ``live``: a
+    :class:`~brakesense.service.foxglove_live.FoxgloveLive` fed the ticks, the frames paced to data
+    time at ``speed`` (x real time)."""
     from brakesense.service.config import load_config
     from brakesense.service.core import ServiceCore
 
@@ -80,19 +97,26 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions(), live=None, 
         mcap_path = out_dir / f"{src.stem}.replay.mcap"
         from brakesense.service.recorder import SyncRecorder, dbc_attachments
 
-        recorder = SyncRecorder(mcap_path, {"source": str(src), "config": options.config, "tool": "brakesense replay"},
-                                attachments=dbc_attachments(cfg))
+        recorder = SyncRecorder(
+            mcap_path,
+            {"source": str(src), "config": options.config, "tool": "brakesense replay"},
+            attachments=dbc_attachments(cfg),
+        )
         summary.outputs.append(str(mcap_path))
     seen: dict[str, list] = {"t_s": [], "vx_mps": [], "p_Pa": []}
 
-    def sample(t_us: int, s, _e) -> None:  # the log's own speed and pressure for the report, every 10 ms
+    def sample(
+        t_us: int, s, _e
+    ) -> None:  # the log's own speed and pressure for the report, every 10 ms
         if t_us % 10_000 < cfg.tick_ms * 1000:
             seen["t_s"].append(t_us * 1e-6)
             seen["vx_mps"].append(s.vx_mps)
             seen["p_Pa"].append(s.brake_pressure_Pa)
 
     collector = SampleCollector(cfg.tick_ms * 1000) if options.events else None
-    sinks = [f for f in (sample if options.report_dir is not None else None, collector) if f is not None]
+    sinks = [
+        f for f in (sample if options.report_dir is not None else None, collector) if f is not None
+    ]
     core = ServiceCore(cfg, recorder=recorder, tick_sink=_fan_out(sinks))
     out: list = []
     report = ReadReport(src)
@@ -100,7 +124,9 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions(), live=None, 
     if live is not None:
         live.attach(core)  # (the report's sampler, if any, gives way to it)
         frames = _paced(frames, speed or 1.0)
-    items = _progress(frames, options.progress, src.name, expected_items(src) if options.progress else None)
+    items = _progress(
+        frames, options.progress, src.name, expected_items(src) if options.progress else None
+    )
     wall0 = time.perf_counter()
     try:
         t_first, t_last = _feed(core, items, out, recorder)
@@ -112,11 +138,17 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions(), live=None, 
         if recorder is not None:
             recorder.close()
     summary.wall_s = round(time.perf_counter() - wall0, 3)
-    summary.frames_in, summary.skipped, summary.damaged = report.frames, report.skipped, report.damaged
+    summary.frames_in, summary.skipped, summary.damaged = (
+        report.frames,
+        report.skipped,
+        report.damaged,
+    )
     summary.problems = report.problems[:10]
     summary.data_s = round((t_last - t_first) * 1e-6, 3) if t_first is not None else 0.0
     summary.t_first_us = t_first
-    summary.realtime_factor = round(summary.data_s / summary.wall_s, 1) if summary.wall_s > 0 else 0.0
+    summary.realtime_factor = (
+        round(summary.data_s / summary.wall_s, 1) if summary.wall_s > 0 else 0.0
+    )
     summary.frames_out = len(out)
     summary.diagnostics = core.diagnostics()
     _verdict(summary, core, cfg, report, src)
@@ -140,8 +172,10 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions(), live=None, 
         if cov is not None and cov < 0.99:
             acc = summary.accuracy
             summary.warnings.append(
-                f"the ground truth covers {100 * cov:.0f} % of the estimates' time ({acc['truth_s']:.1f} s of "
-                f"{acc['estimates_s']:.1f} s): the accuracy is scored on the covered part only")
+                f"the ground truth covers {100 * cov:.0f} % of the estimates' time "
+                f"({acc['truth_s']:.1f} s of "
+                f"{acc['estimates_s']:.1f} s): the accuracy is scored on the covered part only"
+            )
     if collector is not None:
         summary.events = braking_events(decoded, collector.samples(), truth)
         summary.status = status_figures(decoded)
@@ -150,9 +184,9 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions(), live=None, 
         _write_csv(decoded, csv_path)
         summary.outputs.append(str(csv_path))
     if options.report_dir is not None:
-        from brakesense.replay.report import write_report
-
         import numpy as np
+
+        from brakesense.replay.report import write_report
 
         inputs = {k: np.asarray(v, dtype=float) for k, v in seen.items()}
         summary.outputs += write_report(decoded, summary, truth, Path(options.report_dir), inputs)
@@ -160,7 +194,8 @@ def replay_file(path: str, options: ReplayOptions = ReplayOptions(), live=None, 
 
 
 def _fan_out(sinks: list):
-    """One tick sink calling each of ``sinks`` (None without any: the core then calls nothing per tick)."""
+    """One tick sink calling each of ``sinks`` (None without any: the core then calls nothing per
+    tick)."""
     if len(sinks) <= 1:
         return sinks[0] if sinks else None
 
@@ -172,12 +207,16 @@ def _fan_out(sinks: list):
 
 
 def _verdict(summary: ReplaySummary, core, cfg, report: ReadReport, src: Path) -> None:
-    """Whether the file gave the estimator anything (else ``summary.error``), and what a user must be told."""
+    """Whether the file gave the estimator anything (else ``summary.error``), and what a user must
+    be told."""
     agg = core.agg
     dec = agg.decoder
     if report.frames == 0:
-        why = (f"nothing readable in it: not a log ({formats_text()}), or damaged from the start"
-               if report.damaged or report.skipped else "it is empty")
+        why = (
+            f"nothing readable in it: not a log ({formats_text()}), or damaged from the start"
+            if report.damaged or report.skipped
+            else "it is empty"
+        )
         summary.error = f"{src.name}: no CAN frames ({why}); check the file"
         return
     keys = {name: dec.by_name[spec.message] for name, spec in cfg.inputs.items()}
@@ -185,26 +224,38 @@ def _verdict(summary: ReplaySummary, core, cfg, report: ReadReport, src: Path) -
     bad = errs["dlc"] + errs["range"] + errs["nan"] + errs["fd"] + errs["e2e"]
     kinds = ", ".join(f"{k} {errs[k]}" for k in ("range", "nan", "dlc", "fd", "e2e") if errs[k])
     if dec.decoded == 0 and bad:
-        summary.error = (f"{src.name}: every one of its {bad} input frames was dropped as bad ({kinds}): check "
-                         f"the DBC's signal ranges, the configuration's [inputs] range / check_range and [e2e]")
+        summary.error = (
+            f"{src.name}: every one of its {bad} input frames was dropped as bad ({kinds}): check "
+            f"the DBC's signal ranges, the configuration's [inputs] range / check_range and [e2e]"
+        )
         return
     if dec.decoded == 0:
         wanted = sorted({(mc.frame_id, mc.name) for mc in keys.values()})
         seen = _ids_in(src)
         summary.error = (
-            f"{src.name}: none of its {report.frames} frames match the inputs of configuration {cfg.source} "
-            f"(it reads {', '.join(f'{n} {i:#x}' for i, n in wanted)}; the file has {len(seen)} other ID(s)"
-            + (f", e.g. {', '.join(f'{i:#x}' for i in seen[:6])}" if seen else "") + "); replay it with the "
-            "configuration of the car that recorded it: --config FILE (see `brakesense calibrate`)")
+            f"{src.name}: none of its {report.frames} frames match the inputs of configuration "
+            f"{cfg.source} (it reads {', '.join(f'{n} {i:#x}' for i, n in wanted)}; the file has "
+            f"{len(seen)} other ID(s)"
+            + (f", e.g. {', '.join(f'{i:#x}' for i in seen[:6])}" if seen else "")
+            + "); replay it with the "
+            "configuration of the car that recorded it: --config FILE (see `brakesense calibrate`)"
+        )
         return
-    never = [f"{name} ({mc.name})" for name, mc in keys.items()
-             if (mc.frame_id | (EXT_FLAG if mc.is_extended else 0)) not in agg.ever_rx]
+    never = [
+        f"{name} ({mc.name})"
+        for name, mc in keys.items()
+        if (mc.frame_id | (EXT_FLAG if mc.is_extended else 0)) not in agg.ever_rx
+    ]
     if never:
-        summary.warnings.append("inputs never received: " + ", ".join(never) + ": their estimates are invalid "
-                                "throughout (check the configuration's [inputs] against the log)")
+        summary.warnings.append(
+            "inputs never received: " + ", ".join(never) + ": their estimates are invalid "
+            "throughout (check the configuration's [inputs] against the log)"
+        )
     if bad > 0.05 * (bad + dec.decoded):
-        summary.warnings.append(f"{bad} of {bad + dec.decoded} input frames dropped as bad ({kinds}): check the DBC's "
-                                f"signal ranges, the configuration's [inputs] range / check_range and [e2e]")
+        summary.warnings.append(
+            f"{bad} of {bad + dec.decoded} input frames dropped as bad ({kinds}): check the DBC's "
+            f"signal ranges, the configuration's [inputs] range / check_range and [e2e]"
+        )
     # damage: the reader has said where it starts and how much was read (one warning, printable)
 
 
@@ -226,9 +277,9 @@ def _ids_in(src: Path) -> list[int]:
 
 
 def _feed(core, items: Iterable, out: list, recorder) -> tuple[int | None, int | None]:
-    """Every item through the core, output frames appended to ``out`` (and recorded, as the live loop records
-    what it sends); returns the first and last item's data time. The loops carry no per-item bookkeeping
-    beyond that: at full bus load they run 6000 times per second of data."""
+    """Every item through the core, output frames appended to ``out`` (and recorded, as the live
+    loop records what it sends); returns the first and last item's data time. The loops carry no
+    per-item bookkeeping beyond that: at full bus load they run 6000 times per second of data."""
     items = iter(items)
     first = next(items, None)
     if first is None:
@@ -251,12 +302,15 @@ def _feed(core, items: Iterable, out: list, recorder) -> tuple[int | None, int |
 
 
 def _paced(items, speed: float):
-    """``items`` no faster than their data time at ``speed`` x real time (a viewer follows it live)."""
+    """``items`` no faster than their data time at ``speed`` x real time (a viewer follows it
+    live)."""
     from brakesense.service.core import MAX_GAP_S
 
     t0 = first = last = None
     for x in items:
-        if first is None or x.t_us < last or x.t_us - last > MAX_GAP_S * 1e6:  # a jump in the log: start again
+        if (
+            first is None or x.t_us < last or x.t_us - last > MAX_GAP_S * 1e6
+        ):  # a jump in the log: start again
             first, t0 = x.t_us, time.monotonic()
         last = x.t_us
         wait = (x.t_us - first) * 1e-6 / speed - (time.monotonic() - t0)
@@ -266,8 +320,9 @@ def _paced(items, speed: float):
 
 
 def _progress(items: Generator, enabled: bool, name: str, total: int | None = None):
-    """``items`` with progress when enabled (a bar on a terminal, plain lines elsewhere, with the share done and
-    the time left where ``total`` is known); either way iterable and with ``close()``."""
+    """``items`` with progress when enabled (a bar on a terminal, plain lines elsewhere, with the
+    share done and the time left where ``total`` is known); either way iterable and with
+    ``close()``."""
     if enabled:
         from brakesense.progress import bar
 
@@ -290,7 +345,8 @@ _CSV_SIGNALS = {
 
 
 def _write_csv(decoded: list, path: Path) -> None:
-    """One row per output cycle: the estimate frames of that cycle side by side (SI units as in the DBC)."""
+    """One row per output cycle: the estimate frames of that cycle side by side (SI units as in the
+    DBC)."""
     rows: dict[int, dict] = {}
     for d in decoded:
         keys = _CSV_SIGNALS.get(d.name)
@@ -300,26 +356,49 @@ def _write_csv(decoded: list, path: Path) -> None:
         for k in keys:
             row[k] = d.values.get(k, math.nan)
         row[f"{d.name}_crc_ok"] = int(d.crc_ok)
-    header = ["t_s"] + [k for keys in _CSV_SIGNALS.values() for k in keys] + [f"{n}_crc_ok" for n in _CSV_SIGNALS]
+    header = (
+        ["t_s"]
+        + [k for keys in _CSV_SIGNALS.values() for k in keys]
+        + [f"{n}_crc_ok" for n in _CSV_SIGNALS]
+    )
     with path.open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=header, restval="")
         w.writeheader()
         for t in sorted(rows):
-            # the time to the frames' microsecond (6 significant digits lost it past 1000 s and for epoch stamps)
-            w.writerow({k: (f"{v:.6f}" if k == "t_s" else f"{v:.6g}" if isinstance(v, float) else v)
-                        for k, v in rows[t].items()})
+            # the time to the frames' microsecond (6 significant digits lost it past 1000 s and for
+            # epoch stamps)
+            w.writerow(
+                {
+                    k: (f"{v:.6f}" if k == "t_s" else f"{v:.6g}" if isinstance(v, float) else v)
+                    for k, v in rows[t].items()
+                }
+            )
 
 
 def _estimate_summary(decoded: list) -> dict:
     """Last valid mass, and per wheel the mean/min/max of valid mu and the peak braking force."""
     out: dict = {"output_frames": len(decoded), "crc_errors": sum(not d.crc_ok for d in decoded)}
-    mass = [d.values["Mass"] for d in decoded if d.name == "BS_Mass" and d.values.get("MassValid") == 1]
+    mass = [
+        d.values["Mass"] for d in decoded if d.name == "BS_Mass" and d.values.get("MassValid") == 1
+    ]
     out["mass_kg"] = round(mass[-1], 1) if mass else None
     for w in WHEELS:
-        mu = [d.values[f"Mu_{w}"] for d in decoded if d.name == "BS_Mu" and d.values.get(f"MuValid_{w}") == 1
-              and math.isfinite(d.values[f"Mu_{w}"])]
-        fx = [d.values[f"Fx_{w}"] for d in decoded if d.name == "BS_BrakeForce" and math.isfinite(d.values[f"Fx_{w}"])]
-        out[w] = {"mu_mean": round(sum(mu) / len(mu), 3) if mu else None,
-                  "mu_min": round(min(mu), 3) if mu else None, "mu_max": round(max(mu), 3) if mu else None,
-                  "fx_peak_N": round(min(fx), 1) if fx else None}
+        mu = [
+            d.values[f"Mu_{w}"]
+            for d in decoded
+            if d.name == "BS_Mu"
+            and d.values.get(f"MuValid_{w}") == 1
+            and math.isfinite(d.values[f"Mu_{w}"])
+        ]
+        fx = [
+            d.values[f"Fx_{w}"]
+            for d in decoded
+            if d.name == "BS_BrakeForce" and math.isfinite(d.values[f"Fx_{w}"])
+        ]
+        out[w] = {
+            "mu_mean": round(sum(mu) / len(mu), 3) if mu else None,
+            "mu_min": round(min(mu), 3) if mu else None,
+            "mu_max": round(max(mu), 3) if mu else None,
+            "fx_peak_N": round(min(fx), 1) if fx else None,
+        }
     return out

@@ -1,7 +1,8 @@
-"""Frames and ground truth from MCAP files (``brakesense serve`` recordings, ``brakesense simulate`` output).
+"""Frames and ground truth from MCAP files (``brakesense serve`` recordings, ``brakesense simulate``
+output).
 
-Read with mcap's stream reader, which needs no summary section: a file whose writer was killed is read up
-to its last complete record, and the report says it was damaged.
+Read with mcap's stream reader, which needs no summary section: a file whose writer was killed is
+read up to its last complete record, and the report says it was damaged.
 """
 
 from __future__ import annotations
@@ -25,21 +26,34 @@ FRAME_TOPIC = "/can/rx"
 TIME_TOPIC = "/brakesense/time"
 TRUTH_TOPIC = "/sim/truth"
 SENSOR_TOPIC = "/sim/sensors"
-# A /can/rx message exactly as brakesense writes it (recorder.FRAME_TEXT, json.dumps' layout): read with one
-# match instead of json.loads, which costs as much as the rest of reading a frame. Anything else (another
-# writer's layout, extra keys, escapes) goes through json.loads as before; the match accepts only what
-# json.loads reads as the same values (JSON integers without leading zeros, the literals true/false).
+# A /can/rx message exactly as brakesense writes it (recorder.FRAME_TEXT, json.dumps' layout): read
+# with one match instead of json.loads, which costs as much as the rest of reading a frame. Anything
+# else (another writer's layout, extra keys, escapes) goes through json.loads as before; the match
+# accepts only what json.loads reads as the same values (JSON integers without leading zeros, the
+# literals true/false).
 _INT = r"(-?(?:0|[1-9][0-9]*))"
 _BOOL = r"(true|false)"
-_VALUE = {"t_us": _INT, "id": _INT, "ext": _BOOL, "rtr": _BOOL, "err": _BOOL, "fd": _BOOL, "dlc": _INT,
-          "data": r"([0-9a-f]*)"}
+_VALUE = {
+    "t_us": _INT,
+    "id": _INT,
+    "ext": _BOOL,
+    "rtr": _BOOL,
+    "err": _BOOL,
+    "fd": _BOOL,
+    "dlc": _INT,
+    "data": r"([0-9a-f]*)",
+}
 
 
 def _frame_pattern() -> re.Pattern:
     parts = FRAME_TEXT.split("%s")
-    if len(parts) != len(FRAME_KEYS) + 1 or tuple(_VALUE) != FRAME_KEYS:  # the reader unpacks by position
+    if (
+        len(parts) != len(FRAME_KEYS) + 1 or tuple(_VALUE) != FRAME_KEYS
+    ):  # the reader unpacks by position
         raise RuntimeError("recorder.FRAME_TEXT and the frame reader's pattern disagree")
-    text = re.escape(parts[0]) + "".join(_VALUE[k] + re.escape(p) for k, p in zip(FRAME_KEYS, parts[1:]))
+    text = re.escape(parts[0]) + "".join(
+        _VALUE[k] + re.escape(p) for k, p in zip(FRAME_KEYS, parts[1:])
+    )
     return re.compile(text.encode())
 
 
@@ -47,8 +61,8 @@ _FRAME_DOC = _frame_pattern()
 
 
 def iter_records(path: Path, report, encodings: bool = False) -> Iterator[tuple]:
-    """(topic, log_time_ns, data) of every complete message, in file order; ``encodings``: (topic, log_time_ns,
-    data, the channel's message encoding)."""
+    """(topic, log_time_ns, data) of every complete message, in file order; ``encodings``: (topic,
+    log_time_ns, data, the channel's message encoding)."""
     from mcap.records import Channel, Message
     from mcap.stream_reader import StreamReader
 
@@ -86,11 +100,20 @@ def read_mcap_frames(path: Path, report) -> Iterator[Frame | Advance]:
             yield f
             continue
         m = plain(data) if topic == FRAME_TOPIC else None
-        if m is not None and not len(m[8]) & 1:  # an odd number of hex digits: json's path reports it
+        if (
+            m is not None and not len(m[8]) & 1
+        ):  # an odd number of hex digits: json's path reports it
             report.frames += 1
             t_us, can_id, ext, rtr, err, fd, _dlc, hexdata = m.groups()
-            yield Frame(int(t_us), int(can_id), bytes.fromhex(hexdata.decode()), ext == b"true", rtr == b"true",
-                        err == b"true", fd == b"true")  # FD kept: live, an FD frame on a classic ID is dropped
+            yield Frame(
+                int(t_us),
+                int(can_id),
+                bytes.fromhex(hexdata.decode()),
+                ext == b"true",
+                rtr == b"true",
+                err == b"true",
+                fd == b"true",
+            )  # FD kept: live, an FD frame on a classic ID is dropped
             continue
         try:
             d = json.loads(data)
@@ -105,9 +128,12 @@ def read_mcap_frames(path: Path, report) -> Iterator[Frame | Advance]:
 
 
 class TruthRun:
-    """Ground truth a ``simulate`` MCAP carries, shaped like a simulated run (``t_s``, ``truth``, ``sensors``)."""
+    """Ground truth a ``simulate`` MCAP carries, shaped like a simulated run (``t_s``, ``truth``,
+    ``sensors``)."""
 
-    def __init__(self, t_s: np.ndarray, truth: dict[str, np.ndarray], sensors: dict[str, np.ndarray]) -> None:
+    def __init__(
+        self, t_s: np.ndarray, truth: dict[str, np.ndarray], sensors: dict[str, np.ndarray]
+    ) -> None:
         self.t_s, self.truth, self.sensors = t_s, truth, sensors
 
     @property
@@ -116,7 +142,8 @@ class TruthRun:
 
 
 def read_truth(path: Path, run: int = 0) -> TruthRun | None:
-    """Ground truth (and sensors) of run ``run`` of a ``simulate`` MCAP; None if the file has none."""
+    """Ground truth (and sensors) of run ``run`` of a ``simulate`` MCAP; None if the file has
+    none."""
     from brakesense.replay.readers import ReadReport
 
     report = ReadReport(path)
@@ -133,5 +160,8 @@ def read_truth(path: Path, run: int = 0) -> TruthRun | None:
     if not truth.get("t_s"):
         return None
     n = min(len(truth["t_s"]), len(sensors.get("t_s", truth["t_s"])))
-    arr = lambda d: {k: np.asarray(v[:n], dtype=float) for k, v in d.items() if k not in ("run", "t_s")}  # noqa: E731
+
+    def arr(d):
+        return {k: np.asarray(v[:n], dtype=float) for k, v in d.items() if k not in ("run", "t_s")}  # noqa: E731
+
     return TruthRun(np.asarray(truth["t_s"][:n], dtype=float), arr(truth), arr(sensors))

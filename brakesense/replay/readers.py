@@ -1,17 +1,21 @@
-"""Read CAN frames from log files, tolerating damage: everything up to (and around) the damage is kept.
+"""Read CAN frames from log files, tolerating damage: everything up to (and around) the damage is
+kept.
 
-Formats by suffix: ``.log`` (candump ``-L`` / ``-l``), ``.asc``, ``.blf``, ``.trc``, ``.csv`` (python-can's
-readers) and ``.mcap`` (frames recorded by ``brakesense serve`` / ``simulate``, read by mcap's stream reader).
+Formats by suffix: ``.log`` (candump ``-L`` / ``-l``), ``.asc``, ``.blf``, ``.trc``, ``.csv``
+(python-can's readers) and ``.mcap`` (frames recorded by ``brakesense serve`` / ``simulate``, read
+by mcap's stream reader).
 
-candump lines are checked against the candump format before python-can parses them, because python-can's
-parser stops the whole file at the first bad line (a comment, a line cut in half by a killed writer) and
-silently mis-reads an odd number of hex digits. Bad lines are skipped and counted; the report says where.
+candump lines are checked against the candump format before python-can parses them, because
+python-can's parser stops the whole file at the first bad line (a comment, a line cut in half by a
+killed writer) and silently mis-reads an odd number of hex digits. Bad lines are skipped and
+counted; the report says where.
 
-For replay (:func:`read_frames`), the usual ``candump -L`` line (single spaces, a classic data frame) is parsed
-here straight into a :class:`~brakesense.service.frames.Frame` with python-can's exact semantics (timestamp
-through ``float``, error-flag IDs as error frames, ID masked to 29 bits): python-can's parser and the
-``can.Message`` it builds cost about four times as much per frame. Every other line the format check accepts
-(remote and CAN FD frames, tabs, several spaces) still goes through python-can, one line at a time, in order.
+For replay (:func:`read_frames`), the usual ``candump -L`` line (single spaces, a classic data
+frame) is parsed here straight into a :class:`~brakesense.service.frames.Frame` with python-can's
+exact semantics (timestamp through ``float``, error-flag IDs as error frames, ID masked to 29 bits):
+python-can's parser and the ``can.Message`` it builds cost about four times as much per frame. Every
+other line the format check accepts (remote and CAN FD frames, tabs, several spaces) still goes
+through python-can, one line at a time, in order.
 """
 
 from __future__ import annotations
@@ -31,9 +35,16 @@ from brakesense.vehicle import ConfigError
 log = logging.getLogger(__name__)
 
 SUFFIXES = (".log", ".asc", ".blf", ".trc", ".csv", ".db", ".mf4", ".mcap")
-GZIPPED = (".log", ".asc", ".trc", ".csv")  # the text formats also as FILE.SUFFIX.gz (python-can's habit)
-MDF_HINT = ("reading and writing ASAM MDF4 (.mf4) needs asammdf: pip install 'brakesense[mdf]' (tools/setup.sh "
-            "installs it)")
+GZIPPED = (
+    ".log",
+    ".asc",
+    ".trc",
+    ".csv",
+)  # the text formats also as FILE.SUFFIX.gz (python-can's habit)
+MDF_HINT = (
+    "reading and writing ASAM MDF4 (.mf4) needs asammdf: pip install 'brakesense[mdf]' "
+    "(tools/setup.sh installs it)"
+)
 
 
 def log_format(path: str | Path) -> tuple[str, bool]:
@@ -55,6 +66,7 @@ def is_log(path: str | Path) -> bool:
 def formats_text() -> str:
     return ", ".join(SUFFIXES) + " (and .gz of " + ", ".join(GZIPPED) + ")"
 
+
 # (timestamp) interface frame [flag], frame = ID#data | ID#R[len] | ID##<flags><data> (CAN FD)
 _CANDUMP = re.compile(
     r"^\(\d+\.\d+\)\s+\S+\s+"
@@ -67,7 +79,8 @@ _CHUNK_LINES = 20000
 
 @dataclass
 class ReadReport:
-    """What reading one file found: frames read, lines or records skipped, and whether it was damaged."""
+    """What reading one file found: frames read, lines or records skipped, and whether it was
+    damaged."""
 
     path: Path
     frames: int = 0
@@ -90,9 +103,10 @@ class ReadReport:
 
 
 def read_frames(path: str | Path, report: ReadReport | None = None) -> Iterator:
-    """Yield the service's input records (:class:`~brakesense.service.frames.Frame`, and for recordings
-    :class:`~brakesense.service.frames.Advance`) of one log file in file order. Problems go to ``report`` and
-    the log; nothing raises once the file is open."""
+    """Yield the service's input records (:class:`~brakesense.service.frames.Frame`, and for
+    recordings
+    :class:`~brakesense.service.frames.Advance`) of one log file in file order. Problems go to
+    ``report`` and the log; nothing raises once the file is open."""
     path = Path(path)
     suffix, gz = log_format(path)
     if suffix == ".mcap" and not gz:
@@ -116,17 +130,20 @@ _SAMPLE_BYTES = 1 << 18  # text read to learn a log's mean line length
 
 
 def expected_items(path: str | Path) -> int | None:
-    """About how many items :func:`read_frames` yields for ``path``, for a progress total and ETA, without
-    reading the file: exact for an MCAP with its summary (message counts) and SQLite (a count), a BLF's header
-    object count (its CAN frames and whatever other objects the logger wrote); estimated for text logs from the
-    file size and the mean length of the first lines (a .gz by its trailer's uncompressed size); None where the
-    format says nothing cheaply (MF4, damage)."""
+    """About how many items :func:`read_frames` yields for ``path``, for a progress total and ETA,
+    without reading the file: exact for an MCAP with its summary (message counts) and SQLite (a
+    count), a BLF's header object count (its CAN frames and whatever other objects the logger
+    wrote); estimated for text logs from the file size and the mean length of the first lines (a .gz
+    by its trailer's uncompressed size); None where the format says nothing cheaply (MF4,
+    damage)."""
     path = Path(path)
     try:
         suffix, gz = log_format(path)
         if suffix == ".mcap" and not gz:
             return _mcap_count(path)
-        if suffix == ".blf":  # the header's object count: CAN frames, and any other objects the logger wrote
+        if (
+            suffix == ".blf"
+        ):  # the header's object count: CAN frames, and any other objects the logger wrote
             reader = can.BLFReader(str(path))
             try:
                 return int(reader.object_count) or None
@@ -137,11 +154,14 @@ def expected_items(path: str | Path) -> int | None:
             from contextlib import closing
             from urllib.parse import quote
 
-            with closing(sqlite3.connect(f"file:{quote(str(path.resolve()))}?mode=ro", uri=True)) as db:
+            with closing(
+                sqlite3.connect(f"file:{quote(str(path.resolve()))}?mode=ro", uri=True)
+            ) as db:
                 return int(db.execute("SELECT COUNT(*) FROM messages").fetchone()[0])
         if suffix in (".log", ".asc", ".trc", ".csv"):
             return _text_lines(path, gz)
-    except Exception:  # noqa: BLE001 - a damaged or odd file: no total, the replay says what is wrong
+    # a damaged or odd file: no total, the replay says what is wrong
+    except Exception:
         return None
     return None
 
@@ -162,7 +182,7 @@ def _mcap_count(path: Path) -> int | None:
 def _text_lines(path: Path, gz: bool) -> int | None:
     import gzip
 
-    with (gzip.open(path, "rb") if gz else path.open("rb")) as fh:
+    with gzip.open(path, "rb") if gz else path.open("rb") as fh:
         head = fh.read(_SAMPLE_BYTES)
     if not head:
         return 0
@@ -176,13 +196,16 @@ def _text_lines(path: Path, gz: bool) -> int | None:
 
 
 def read_messages(path: str | Path, report: ReadReport | None = None) -> Iterator[can.Message]:
-    """python-can Messages of a candump/ASC/BLF/TRC/CSV log in file order (damage-tolerant, see module doc)."""
+    """python-can Messages of a candump/ASC/BLF/TRC/CSV log in file order (damage-tolerant, see
+    module doc)."""
     path = Path(path)
     report = report if report is not None else ReadReport(path)
     _require_file(path)
     suffix, _ = log_format(path)
     if not is_log(path) or suffix == ".mcap":
-        raise ConfigError(f"{path}: unknown log format '{path.suffix}'; use one of {formats_text()}")
+        raise ConfigError(
+            f"{path}: unknown log format '{path.suffix}'; use one of {formats_text()}"
+        )
     if suffix == ".mf4":
         _require_asammdf()
     gen = _read_candump(path, report) if suffix == ".log" else _read_python_can(path, report)
@@ -215,8 +238,8 @@ def _open_text(path: Path):
 
 
 def _lines(path: Path, report: ReadReport) -> Iterator[tuple[int, str]]:
-    """(line number, line) of a candump log; a .gz that is not gzip, or is cut off, ends the lines there as
-    damage (noted in ``report``) instead of raising: the lines before it are kept."""
+    """(line number, line) of a candump log; a .gz that is not gzip, or is cut off, ends the lines
+    there as damage (noted in ``report``) instead of raising: the lines before it are kept."""
     import zlib
 
     with _open_text(path) as fh:
@@ -224,13 +247,15 @@ def _lines(path: Path, report: ReadReport) -> Iterator[tuple[int, str]]:
             yield from enumerate(fh, 1)
         except (OSError, EOFError, zlib.error) as exc:  # gzip.BadGzipFile is an OSError
             report.damaged = True
-            report.note(f"after line {report.frames + report.skipped + report.comments}: the compressed stream is "
-                        f"damaged ({type(exc).__name__}: {exc})")
+            report.note(
+                f"after line {report.frames + report.skipped + report.comments}: the compressed "
+                f"stream is damaged ({type(exc).__name__}: {exc})"
+            )
 
 
 def _frame_line(line: str, stripped: str, lineno: int, report: ReadReport) -> bool:
-    """Whether a non-empty candump line is a frame to parse; a comment or a damaged line is counted (and noted)
-    in ``report`` instead."""
+    """Whether a non-empty candump line is a frame to parse; a comment or a damaged line is counted
+    (and noted) in ``report`` instead."""
     if stripped.startswith("#"):
         report.comments += 1
         return False
@@ -238,7 +263,9 @@ def _frame_line(line: str, stripped: str, lineno: int, report: ReadReport) -> bo
         report.skipped += 1
         cut = not line.endswith("\n")
         report.damaged |= cut
-        report.note(f"line {lineno}: {'cut off' if cut else 'not a candump frame'}: {stripped[:60]!r}")
+        report.note(
+            f"line {lineno}: {'cut off' if cut else 'not a candump frame'}: {stripped[:60]!r}"
+        )
         return False
     return True
 
@@ -260,8 +287,9 @@ def _read_candump(path: Path, report: ReadReport) -> Iterator[can.Message]:
 
 
 def _read_candump_frames(path: Path, report: ReadReport) -> Iterator[Frame]:
-    """Frames of a candump log: the same lines, checks, report and frames as ``read_messages`` followed by
-    ``frame_from_message``, with the common line shape parsed without python-can (module doc)."""
+    """Frames of a candump log: the same lines, checks, report and frames as ``read_messages``
+    followed by ``frame_from_message``, with the common line shape parsed without python-can (module
+    doc)."""
     plain = CANDUMP_PLAIN.fullmatch
     fast = candump_frame
     for lineno, line in _lines(path, report):
@@ -284,8 +312,9 @@ def _read_candump_frames(path: Path, report: ReadReport) -> Iterator[Frame]:
 
 
 def _python_can_frame(stripped: str, lineno: int, report: ReadReport) -> Frame | None:
-    """A line the format check accepts but the plain pattern does not (remote, CAN FD, odd spacing), parsed by
-    python-can as before; None (skipped, noted) where python-can cannot parse it (an FD flag digit A-F)."""
+    """A line the format check accepts but the plain pattern does not (remote, CAN FD, odd spacing),
+    parsed by python-can as before; None (skipped, noted) where python-can cannot parse it (an FD
+    flag digit A-F)."""
     try:
         msg = next(iter(can.CanutilsLogReader(io.StringIO(stripped))))
     except (ValueError, StopIteration) as exc:
@@ -305,7 +334,9 @@ def _read_python_can(path: Path, report: ReadReport) -> Iterator[can.Message]:
         return
     try:
         yield from reader
-    except Exception as exc:  # a truncated BLF/ASC ends python-can's generator with an error: keep what came
+    except (
+        Exception
+    ) as exc:  # a truncated BLF/ASC ends python-can's generator with an error: keep what came
         report.damaged = True
         report.note(f"after frame {report.frames}: {type(exc).__name__}: {exc}")
     finally:

@@ -1,4 +1,5 @@
-"""Replay report: PNG plots of what the estimator said (and the truth, where the file carries it) + summary."""
+"""Replay report: PNG plots of what the estimator said (and the truth, where the file carries it) +
+summary."""
 
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ def _series(decoded: list, name: str, keys: list[str]) -> tuple[np.ndarray, dict
 
 
 def _shade(ax, t: np.ndarray, on: np.ndarray) -> None:
-    """Shade where ``on`` (the braking phases the accuracy is scored on: BrakeActive in the estimate frames)."""
+    """Shade where ``on`` (the braking phases the accuracy is scored on: BrakeActive in the estimate
+    frames)."""
     on = np.nan_to_num(on) > 0.5
     if not len(t) or not on.any():
         return
@@ -28,9 +30,12 @@ def _shade(ax, t: np.ndarray, on: np.ndarray) -> None:
         ax.axvspan(t[a], t[min(b, len(t) - 1)], color="0.85", zorder=0, lw=0)
 
 
-def write_report(decoded: list, summary, truth, out_dir: Path, inputs: dict | None = None) -> list[str]:
-    """Writes overview.png and summary.md/json into ``out_dir``; returns the paths. ``inputs``: the log's own
-    vehicle speed and master pressure (``t_s``, ``vx_mps``, ``p_Pa``), drawn where the file has them."""
+def write_report(
+    decoded: list, summary, truth, out_dir: Path, inputs: dict | None = None
+) -> list[str]:
+    """Writes overview.png and summary.md/json into ``out_dir``; returns the paths. ``inputs``: the
+    log's own vehicle speed and master pressure (``t_s``, ``vx_mps``, ``p_Pa``), drawn where the
+    file has them."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -43,17 +48,31 @@ def write_report(decoded: list, summary, truth, out_dir: Path, inputs: dict | No
         _shade(a, t, v["BrakeActive"])
     dashed = " (dashed: truth)" if truth is not None else ""
     if inputs is not None and len(inputs.get("t_s", ())):
-        ax[0].plot(inputs["t_s"], inputs["vx_mps"] * 3.6, "b", lw=1, label="vehicle speed (log) [km/h]")
+        ax[0].plot(
+            inputs["t_s"], inputs["vx_mps"] * 3.6, "b", lw=1, label="vehicle speed (log) [km/h]"
+        )
         if np.isfinite(inputs["p_Pa"]).any():
-            ax[0].plot(inputs["t_s"], inputs["p_Pa"] / 1e5, "m", lw=0.8, label="master pressure (log) [bar]")
+            ax[0].plot(
+                inputs["t_s"],
+                inputs["p_Pa"] / 1e5,
+                "m",
+                lw=0.8,
+                label="master pressure (log) [bar]",
+            )
     if truth is not None:
-        ax[0].plot(truth.t_s, truth.truth["vx_mps"] * 3.6, "k--", lw=1, label="speed (truth) [km/h]")
+        ax[0].plot(
+            truth.t_s, truth.truth["vx_mps"] * 3.6, "k--", lw=1, label="speed (truth) [km/h]"
+        )
     ax[0].set_title("speed and brake (shaded: braking, BrakeActive)")
     if ax[0].get_legend_handles_labels()[0]:
         ax[0].legend(fontsize=8, loc="upper right")
-    tm, vm = _series(decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS] + [f"MuValid_{w}" for w in WHEELS])
+    tm, vm = _series(
+        decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS] + [f"MuValid_{w}" for w in WHEELS]
+    )
     for i, w in enumerate(WHEELS):
-        mu = np.where(vm[f"MuValid_{w}"] > 0.5, vm[f"Mu_{w}"], np.nan)  # only what the frames claim valid
+        mu = np.where(
+            vm[f"MuValid_{w}"] > 0.5, vm[f"Mu_{w}"], np.nan
+        )  # only what the frames claim valid
         ax[1].plot(tm, mu, color=COLORS[i], lw=1, label=f"mu {w}")
         if truth is not None:
             ax[1].plot(truth.t_s, truth.truth["mu"][:, i], "--", color=COLORS[i], lw=0.8)
@@ -64,14 +83,28 @@ def write_report(decoded: list, summary, truth, out_dir: Path, inputs: dict | No
     for i, w in enumerate(WHEELS):
         ax[2].plot(tf, vf[f"Fx_{w}"] * 1e-3, color=COLORS[i], lw=1, label=f"Fx {w}")
         if truth is not None:  # the brake force only: a drive force is not what is estimated
-            ax[2].plot(truth.t_s, np.minimum(truth.truth["fx_N"][:, i], 0.0) * 1e-3, "--", color=COLORS[i], lw=0.6)
+            ax[2].plot(
+                truth.t_s,
+                np.minimum(truth.truth["fx_N"][:, i], 0.0) * 1e-3,
+                "--",
+                color=COLORS[i],
+                lw=0.6,
+            )
     ax[2].set_title(f"brake force per wheel [kN]{dashed}")
     ax[2].legend(fontsize=8, ncol=4)
     measured = v["MassValid"] > 0.5
-    ax[3].plot(t, np.where(measured, v["Mass"], np.nan), "b", lw=1, label="estimate (from the struts)")
+    ax[3].plot(
+        t, np.where(measured, v["Mass"], np.nan), "b", lw=1, label="estimate (from the struts)"
+    )
     if (~measured).any():
-        ax[3].plot(t, np.where(measured, np.nan, v["Mass"]), color="0.5", ls=":", lw=1,
-                   label="nominal (not measured)")
+        ax[3].plot(
+            t,
+            np.where(measured, np.nan, v["Mass"]),
+            color="0.5",
+            ls=":",
+            lw=1,
+            label="nominal (not measured)",
+        )
     if truth is not None:
         ax[3].plot(truth.t_s, truth.truth["mass_kg"], "k--", lw=1, label="truth")
     ax[3].set_title("vehicle mass [kg]")
@@ -84,7 +117,9 @@ def write_report(decoded: list, summary, truth, out_dir: Path, inputs: dict | No
     png = out_dir / "overview.png"
     fig.savefig(png, dpi=90)
     plt.close(fig)
-    (out_dir / "summary.json").write_text(json.dumps(summary.as_dict(), indent=2, default=str) + "\n")
+    (out_dir / "summary.json").write_text(
+        json.dumps(summary.as_dict(), indent=2, default=str) + "\n"
+    )
     md = out_dir / "summary.md"
     md.write_text(summary_markdown(summary) + "\n![overview](overview.png)\n")
     return [str(png), str(md), str(out_dir / "summary.json")]
@@ -95,10 +130,14 @@ def _cell(v) -> str:
 
 
 def summary_markdown(s) -> str:
-    lines = [f"# Replay of {Path(s.path).name}", "",
-             f"- {s.frames_in} frames in ({s.data_s} s of data) in {s.wall_s} s: {s.realtime_factor}x real time",
-             f"- {s.frames_out} frames out; skipped input lines/records: {s.skipped}"
-             + ("; the file is damaged (read up to the damage)" if s.damaged else "")]
+    lines = [
+        f"# Replay of {Path(s.path).name}",
+        "",
+        f"- {s.frames_in} frames in ({s.data_s} s of data) in {s.wall_s} s: {s.realtime_factor}x "
+        "real time",
+        f"- {s.frames_out} frames out; skipped input lines/records: {s.skipped}"
+        + ("; the file is damaged (read up to the damage)" if s.damaged else ""),
+    ]
     e = s.estimates
     if e.get("mass_kg") is not None:
         lines.append(f"- mass: {e['mass_kg']} kg (measured from the struts)")
@@ -107,8 +146,11 @@ def summary_markdown(s) -> str:
     lines += ["", "| wheel | mu mean | mu min | mu max | peak Fx [N] |", "|---|---|---|---|---|"]
     for w in WHEELS:
         d = e.get(w, {})
-        lines.append(f"| {w} | {_cell(d.get('mu_mean'))} | {_cell(d.get('mu_min'))} | {_cell(d.get('mu_max'))} | "
-                     f"{_cell(d.get('fx_peak_N'))} |")
+        lines.append(
+            f"| {w} | {_cell(d.get('mu_mean'))} | {_cell(d.get('mu_min'))} | "
+            f"{_cell(d.get('mu_max'))} | "
+            f"{_cell(d.get('fx_peak_N'))} |"
+        )
     if s.accuracy:
         a = s.accuracy
         lines += ["", "Accuracy against the file's ground truth (braking phase):", ""]
@@ -118,5 +160,8 @@ def summary_markdown(s) -> str:
         lines += ["", "| wheel | Fx correlation | Fx NRMSE | mu MAE |", "|---|---|---|---|"]
         for w in WHEELS:
             d = a.get("wheels", {}).get(w, {})
-            lines.append(f"| {w} | {_cell(d.get('fx_corr'))} | {_cell(d.get('fx_nrmse'))} | {_cell(d.get('mu_mae'))} |")
+            lines.append(
+                f"| {w} | {_cell(d.get('fx_corr'))} | {_cell(d.get('fx_nrmse'))} | "
+                f"{_cell(d.get('mu_mae'))} |"
+            )
     return "\n".join(lines) + "\n"

@@ -1,14 +1,16 @@
-"""Opening the CAN bus as python-can users expect (the I/O boundary: everything above sees a ``can.BusABC``).
+"""Opening the CAN bus as python-can users expect (the I/O boundary: everything above sees a
+``can.BusABC``).
 
-Interface and channel, first match wins: the command line (``-i/--interface``, ``-c/--channel``), the service
-configuration's ``[can]`` table, python-can's own configuration (``CAN_INTERFACE`` / ``CAN_CHANNEL`` /
-``CAN_BITRATE`` in the environment, ``~/.canrc``, ``~/.can``, ``/etc/can.conf``, read by
-``can.util.load_config``), then ``socketcan`` on ``can0``. Bus options: ``-b/--bitrate``, ``--fd``,
-``--data-bitrate`` and ``--bus-kwargs KEY=VALUE ...`` (python-can's keyword arguments of that interface, values
-read as Python literals), each also a ``[can]`` key (``bitrate``, ``fd``, ``data_bitrate``, ``[can.bus_kwargs]``).
+Interface and channel, first match wins: the command line (``-i/--interface``, ``-c/--channel``),
+the service configuration's ``[can]`` table, python-can's own configuration (``CAN_INTERFACE`` /
+``CAN_CHANNEL`` / ``CAN_BITRATE`` in the environment, ``~/.canrc``, ``~/.can``, ``/etc/can.conf``,
+read by ``can.util.load_config``), then ``socketcan`` on ``can0``. Bus options: ``-b/--bitrate``,
+``--fd``, ``--data-bitrate`` and ``--bus-kwargs KEY=VALUE ...`` (python-can's keyword arguments of
+that interface, values read as Python literals), each also a ``[can]`` key (``bitrate``, ``fd``,
+``data_bitrate``, ``[can.bus_kwargs]``).
 
-A bus that does not open is one line naming the fix: an unknown interface lists python-can's interfaces; a
-kernel without SocketCAN (``EAFNOSUPPORT``, errno 97) says so and what to use instead.
+A bus that does not open is one line naming the fix: an unknown interface lists python-can's
+interfaces; a kernel without SocketCAN (``EAFNOSUPPORT``, errno 97) says so and what to use instead.
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ DEFAULT_CHANNEL = "can0"
 
 @dataclass(frozen=True)
 class BusChoice:
-    """Where the bus comes from: interface, channel, the options for ``can.Bus`` and which source said so."""
+    """Where the bus comes from: interface, channel, the options for ``can.Bus`` and which source
+    said so."""
 
     interface: str
     channel: str
@@ -35,26 +38,36 @@ class BusChoice:
 
 
 def python_can_defaults() -> dict:
-    """Interface, channel and bitrate from python-can's own configuration sources (empty when none names an
-    interface)."""
+    """Interface, channel and bitrate from python-can's own configuration sources (empty when none
+    names an interface)."""
     import can
 
     try:
         # load_config raises when no source names an interface: ask the sources first
-        named = can.util.load_environment_config().get("interface") or can.util.load_file_config().get("interface")
+        named = can.util.load_environment_config().get(
+            "interface"
+        ) or can.util.load_file_config().get("interface")
         if not named:
             return {}
         found = {k: v for k, v in can.util.load_config().items() if v is not None}
         if "bitrate" in found:
             found["bitrate"] = int(found["bitrate"])
-    except Exception as exc:  # noqa: BLE001 - python-can's errors for a bad file or entry (configparser's, ValueError)
-        raise ConfigError(f"python-can's configuration (CAN_INTERFACE, ~/.canrc, /etc/can.conf) is not usable: "
-                          f"{type(exc).__name__}: {exc}; fix it or give --interface") from None
+    # python-can's errors for a bad file or entry (configparser's, ValueError)
+    except Exception as exc:
+        raise ConfigError(
+            f"python-can's configuration (CAN_INTERFACE, ~/.canrc, /etc/can.conf) is not usable: "
+            f"{type(exc).__name__}: {exc}; fix it or give --interface"
+        ) from None
     return found
 
 
-def choose_bus(cli_interface: str | None, cli_channel: str | None, toml_interface: str | None,
-               toml_channel: str | None, kwargs: dict | None = None) -> BusChoice:
+def choose_bus(
+    cli_interface: str | None,
+    cli_channel: str | None,
+    toml_interface: str | None,
+    toml_channel: str | None,
+    kwargs: dict | None = None,
+) -> BusChoice:
     """The interface and channel by the precedence of the module doc."""
     kw = dict(kwargs or {})
     if cli_interface or cli_channel:
@@ -74,16 +87,21 @@ def choose_bus(cli_interface: str | None, cli_channel: str | None, toml_interfac
             if "bitrate" in pc and "bitrate" not in kw:
                 kw["bitrate"] = pc["bitrate"]
             source = "python-can configuration"
-    return BusChoice(iface or DEFAULT_INTERFACE, str(chan or DEFAULT_CHANNEL), tuple(sorted(kw.items())), source)
+    return BusChoice(
+        iface or DEFAULT_INTERFACE, str(chan or DEFAULT_CHANNEL), tuple(sorted(kw.items())), source
+    )
 
 
 def parse_bus_kwargs(items: list[str] | None) -> dict:
-    """``KEY=VALUE`` strings -> dict, values as Python literals where they are one (1, 0.5, True, 'x')."""
+    """``KEY=VALUE`` strings -> dict, values as Python literals where they are one (1, 0.5, True,
+    'x')."""
     out: dict = {}
     for item in items or ():
         key, sep, value = item.partition("=")
         if not sep or not key.isidentifier():
-            raise ConfigError(f"--bus-kwargs {item!r}: give KEY=VALUE, e.g. receive_own_messages=False")
+            raise ConfigError(
+                f"--bus-kwargs {item!r}: give KEY=VALUE, e.g. receive_own_messages=False"
+            )
         try:
             out[key] = ast.literal_eval(value)
         except (ValueError, SyntaxError):
@@ -93,15 +111,29 @@ def parse_bus_kwargs(items: list[str] | None) -> dict:
 
 def add_bus_arguments(p: argparse.ArgumentParser) -> None:
     """python-can's usual flags (``can.logger``, ``can.player``)."""
-    p.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, virtual, udp_multicast, pcan "
-                                             "(default: the configuration's [can], then python-can's own "
-                                             "configuration, then socketcan)")
-    p.add_argument("-c", "--channel", help="CAN channel, e.g. can0, vcan0 (default: as --interface; then can0)")
-    p.add_argument("-b", "--bitrate", type=int, help="bit rate in bit/s, e.g. 500000 (interfaces that set it)")
-    p.add_argument("--fd", action="store_true", default=None, help="CAN FD (interfaces that support it)")
+    p.add_argument(
+        "-i",
+        "--interface",
+        help="python-can interface, e.g. socketcan, virtual, udp_multicast, pcan "
+        "(default: the configuration's [can], then python-can's own "
+        "configuration, then socketcan)",
+    )
+    p.add_argument(
+        "-c", "--channel", help="CAN channel, e.g. can0, vcan0 (default: as --interface; then can0)"
+    )
+    p.add_argument(
+        "-b", "--bitrate", type=int, help="bit rate in bit/s, e.g. 500000 (interfaces that set it)"
+    )
+    p.add_argument(
+        "--fd", action="store_true", default=None, help="CAN FD (interfaces that support it)"
+    )
     p.add_argument("--data-bitrate", type=int, help="CAN FD data-phase bit rate in bit/s")
-    p.add_argument("--bus-kwargs", nargs="+", metavar="KEY=VALUE",
-                   help="more keyword arguments for python-can's Bus, e.g. receive_own_messages=False")
+    p.add_argument(
+        "--bus-kwargs",
+        nargs="+",
+        metavar="KEY=VALUE",
+        help="more keyword arguments for python-can's Bus, e.g. receive_own_messages=False",
+    )
 
 
 def cli_bus_kwargs(args: argparse.Namespace) -> dict:
@@ -130,13 +162,20 @@ def _open_error(interface: str, channel: str, exc: BaseException) -> str:
 
     where = f"cannot open CAN interface {interface}:{channel}"
     if interface not in can.VALID_INTERFACES:
-        return (f"{where}: python-can has no interface '{interface}'; it has: "
-                f"{', '.join(sorted(can.VALID_INTERFACES))}")
+        return (
+            f"{where}: python-can has no interface '{interface}'; it has: "
+            f"{', '.join(sorted(can.VALID_INTERFACES))}"
+        )
     code = getattr(exc, "errno", None) or getattr(exc, "error_code", None)
     if interface == "socketcan" and code == errno.EAFNOSUPPORT:
-        return (f"{where}: this kernel has no SocketCAN (socket(AF_CAN) fails with errno 97, EAFNOSUPPORT); run "
-                f"on a Linux with the can and vcan modules (tools/vcan-vm.sh boots one), or use --interface "
-                f"virtual or udp_multicast")
+        return (
+            f"{where}: this kernel has no SocketCAN (socket(AF_CAN) fails with errno 97, "
+            "EAFNOSUPPORT); run on a Linux with the can and vcan modules (tools/vcan-vm.sh boots "
+            "one), or use --interface virtual or udp_multicast"
+        )
     if interface == "socketcan" and code in (errno.ENODEV, errno.ENXIO):
-        return f"{where}: no such device; check `ip link show {channel}` (a vcan: ip link add dev {channel} type vcan)"
+        return (
+            f"{where}: no such device; check `ip link show {channel}` "
+            f"(a vcan: ip link add dev {channel} type vcan)"
+        )
     return f"{where} ({exc}); check the interface name and that the device exists"

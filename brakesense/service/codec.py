@@ -1,31 +1,34 @@
 """CAN frame codec prepared once from a DBC: generated fast paths, bad frames counted and dropped.
 
-cantools parses the DBC (once, at start-up); for every message the codec then *generates* a small Python
-function from the signal definitions (start bit, length, byte order, sign, scale, offset, range) and
-compiles it, so decoding a frame is one ``int.from_bytes`` and a shift/mask/multiply per signal instead of
-cantools' generic machinery (about 4-6x faster than ``Database.decode_message``; ``tests/test_codec.py``
-checks equality with cantools on random frames of this project's DBC and of a real Toyota DBC).
+cantools parses the DBC (once, at start-up); for every message the codec then *generates* a small
+Python function from the signal definitions (start bit, length, byte order, sign, scale, offset,
+range) and compiles it, so decoding a frame is one ``int.from_bytes`` and a shift/mask/multiply per
+signal instead of cantools' generic machinery (about 4-6x faster than ``Database.decode_message``;
+``tests/test_codec.py`` checks equality with cantools on random frames of this project's DBC and of
+a real Toyota DBC).
 
-Bit positions: a little-endian (Intel) signal with DBC start bit ``s`` is bits ``s .. s+len-1`` of the
-payload read as one little-endian integer. A big-endian (Motorola) signal's DBC start bit is its most
-significant bit in "sawtooth" numbering (byte ``s // 8``, bit ``s % 8``); in the payload read as one
-big-endian integer of ``n`` bytes that bit is at ``(n - 1 - s // 8) * 8 + s % 8``, and the signal's least
-significant bit ``len - 1`` below it.
+Bit positions: a little-endian (Intel) signal with DBC start bit ``s`` is bits ``s .. s+len-1`` of
+the payload read as one little-endian integer. A big-endian (Motorola) signal's DBC start bit is its
+most significant bit in "sawtooth" numbering (byte ``s // 8``, bit ``s % 8``); in the payload read
+as one big-endian integer of ``n`` bytes that bit is at ``(n - 1 - s // 8) * 8 + s % 8``, and the
+signal's least significant bit ``len - 1`` below it.
 
-Values come out exactly as cantools computes them (``raw * scale + offset`` with the same Python numbers,
-ints where cantools gives ints; choices are not applied). Messages with multiplexed signals fall back to
-cantools for decoding (correct, not fast).
+Values come out exactly as cantools computes them (``raw * scale + offset`` with the same Python
+numbers, ints where cantools gives ints; choices are not applied). Messages with multiplexed signals
+fall back to cantools for decoding (correct, not fast).
 
 Bad frames never raise: :meth:`FrameDecoder.decode` returns ``None`` and counts the reason in
-:attr:`FrameDecoder.errors` (``dlc``: payload length differs from the DBC; ``fd``: a CAN FD frame on a
-message the DBC defines as classic CAN; ``range``: a signal's raw value outside the DBC's ``[min|max]``
-(this includes the SNA raw values); ``nan``: an IEEE float signal is NaN or infinite; ``error_frame``,
-``remote_frame``; frames of IDs the decoder was not asked for are counted in ``ignored``, which is not an
-error: other nodes' traffic).
+:attr:`FrameDecoder.errors` (``dlc``: payload length differs from the DBC; ``fd``: a CAN FD frame on
+a message the DBC defines as classic CAN; ``range``: a signal's raw value outside the DBC's
+``[min|max]`` (this includes the SNA raw values); ``nan``: an IEEE float signal is NaN or infinite;
+``error_frame``, ``remote_frame``; frames of IDs the decoder was not asked for are counted in
+``ignored``, which is not an error: other nodes' traffic).
 
-E2E (output frames): CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, xorout 0xFF, no reflection, check("123456789")
-= 0x4B) over the 16-bit data ID (low byte, high byte) and every payload byte except the CRC byte; an alive
-counter 0..14. See :func:`crc8_sae_j1850`, :class:`E2EProtector` and the comment of ``dbc/brakesense.dbc``.
+E2E (output frames): CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, xorout 0xFF, no reflection,
+check("123456789")
+= 0x4B) over the 16-bit data ID (low byte, high byte) and every payload byte except the CRC byte; an
+alive counter 0..14. See :func:`crc8_sae_j1850`, :class:`E2EProtector` and the comment of
+``dbc/brakesense.dbc``.
 """
 
 from __future__ import annotations
@@ -50,7 +53,8 @@ ERROR_KINDS = ("dlc", "fd", "range", "nan", "error_frame", "remote_frame", "e2e"
 _CODE_KIND = {E_DLC: "dlc", E_RANGE: "range", E_NAN: "nan"}
 
 
-# --- CRC-8/SAE-J1850 --------------------------------------------------------------------------------
+# --- CRC-8/SAE-J1850
+# --------------------------------------------------------------------------------
 def _crc8_table(poly: int) -> tuple[int, ...]:
     table = []
     for b in range(256):
@@ -67,8 +71,11 @@ CRC8_XOROUT = 0xFF
 _CRC8 = _crc8_table(CRC8_POLY)
 
 
-def crc8_sae_j1850(data: bytes | bytearray | Iterable[int], init: int = CRC8_INIT, xorout: int = CRC8_XOROUT) -> int:
-    """CRC-8/SAE-J1850: polynomial 0x1D, init 0xFF, no reflection, final XOR 0xFF (check value 0x4B)."""
+def crc8_sae_j1850(
+    data: bytes | bytearray | Iterable[int], init: int = CRC8_INIT, xorout: int = CRC8_XOROUT
+) -> int:
+    """CRC-8/SAE-J1850: polynomial 0x1D, init 0xFF, no reflection, final XOR 0xFF (check value
+    0x4B)."""
     c = init
     t = _CRC8
     for b in data:
@@ -97,10 +104,11 @@ class E2EProtector:
         c = self._seed
         t = _CRC8
         k = self.crc_byte
-        # the bytes before and after the CRC byte (two slices: no per-byte index test on this 100 Hz path)
+        # the bytes before and after the CRC byte (two slices: no per-byte index test on this 100 Hz
+        # path)
         for b in payload[:k]:
             c = t[c ^ b]
-        for b in payload[k + 1:]:
+        for b in payload[k + 1 :]:
             c = t[c ^ b]
         return c ^ CRC8_XOROUT
 
@@ -112,7 +120,8 @@ class E2EProtector:
         return len(payload) == self.length and payload[self.crc_byte] == self.crc(payload)
 
 
-# --- signal layout ----------------------------------------------------------------------------------
+# --- signal layout
+# ----------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class SignalLayout:
     """Where a signal sits and how it scales, derived from a cantools signal."""
@@ -141,10 +150,18 @@ class SignalLayout:
 _SNA_NAMES = ("sna", "invalid", "not available", "notavailable", "n/a", "signal not available")
 
 
-def signal_layout(sig, msg_length: int, range_override: tuple[float | None, float | None] | None = None,
-                  check_range: bool = True) -> SignalLayout:
+def signal_layout(
+    sig,
+    msg_length: int,
+    range_override: tuple[float | None, float | None] | None = None,
+    check_range: bool = True,
+) -> SignalLayout:
     """Layout of one cantools signal in a message of ``msg_length`` bytes."""
-    from cantools.database.conversion import BaseConversion, IdentityConversion, LinearIntegerConversion
+    from cantools.database.conversion import (
+        BaseConversion,
+        IdentityConversion,
+        LinearIntegerConversion,
+    )
 
     big = sig.byte_order == "big_endian"
     if big:
@@ -153,11 +170,20 @@ def signal_layout(sig, msg_length: int, range_override: tuple[float | None, floa
     else:
         pos = sig.start
     if pos < 0 or pos + sig.length > 8 * msg_length:
-        raise ConfigError(f"DBC signal '{sig.name}' (start {sig.start}, length {sig.length}) does not fit in "
-                          f"{msg_length} bytes; fix the DBC")
-    conv = BaseConversion.factory(scale=sig.scale, offset=sig.offset, choices=None, is_float=sig.is_float)
-    kind = ("identity" if isinstance(conv, IdentityConversion)
-            else "int" if isinstance(conv, LinearIntegerConversion) else "linear")
+        raise ConfigError(
+            f"DBC signal '{sig.name}' (start {sig.start}, length {sig.length}) does not fit in "
+            f"{msg_length} bytes; fix the DBC"
+        )
+    conv = BaseConversion.factory(
+        scale=sig.scale, offset=sig.offset, choices=None, is_float=sig.is_float
+    )
+    kind = (
+        "identity"
+        if isinstance(conv, IdentityConversion)
+        else "int"
+        if isinstance(conv, LinearIntegerConversion)
+        else "linear"
+    )
     scale = conv.scale if kind == "int" else sig.scale
     offset = conv.offset if kind == "int" else sig.offset
     lo, hi = (sig.minimum, sig.maximum) if range_override is None else range_override
@@ -188,8 +214,23 @@ def signal_layout(sig, msg_length: int, range_override: tuple[float | None, floa
         if str(name).strip().lower() in _SNA_NAMES:
             sna = int(value)
             break
-    return SignalLayout(sig.name, pos, sig.length, big, bool(sig.is_signed), bool(sig.is_float), scale, offset,
-                        kind, raw_lo, raw_hi, lo, hi, sig.unit or "", sna)
+    return SignalLayout(
+        sig.name,
+        pos,
+        sig.length,
+        big,
+        bool(sig.is_signed),
+        bool(sig.is_float),
+        scale,
+        offset,
+        kind,
+        raw_lo,
+        raw_hi,
+        lo,
+        hi,
+        sig.unit or "",
+        sna,
+    )
 
 
 def _raw_expr(s: SignalLayout) -> str:
@@ -226,9 +267,20 @@ def _f64_bits(v: float) -> int:
     return int.from_bytes(struct.pack("<d", v), "little")
 
 
-_GLOBALS = {"_f32": _f32, "_f64": _f64, "_f32_bits": _f32_bits, "_f64_bits": _f64_bits, "_from": int.from_bytes,
-            "_nan": math.nan, "_inf": math.inf, "_round": round, "E_DLC": E_DLC, "E_RANGE": E_RANGE, "E_NAN": E_NAN,
-            "__builtins__": {"len": len, "bytes": bytes, "dict": dict, "zip": zip}}
+_GLOBALS = {
+    "_f32": _f32,
+    "_f64": _f64,
+    "_f32_bits": _f32_bits,
+    "_f64_bits": _f64_bits,
+    "_from": int.from_bytes,
+    "_nan": math.nan,
+    "_inf": math.inf,
+    "_round": round,
+    "E_DLC": E_DLC,
+    "E_RANGE": E_RANGE,
+    "E_NAN": E_NAN,
+    "__builtins__": {"len": len, "bytes": bytes, "dict": dict, "zip": zip},
+}
 
 
 def _compile(src: str, name: str, extra: dict | None = None):
@@ -240,18 +292,26 @@ def _compile(src: str, name: str, extra: dict | None = None):
 
 
 class MessageCodec:
-    """Generated decoder/encoder for one DBC message (all signals, or a chosen subset, in a fixed order).
+    """Generated decoder/encoder for one DBC message (all signals, or a chosen subset, in a fixed
+    order).
 
-    * ``decode_tuple(data)``: values in :attr:`signal_names` order; no length or range checks (fastest).
-    * ``decode(data)``: dict name -> value (like ``cantools decode_message(..., decode_choices=False)``).
+    * ``decode_tuple(data)``: values in :attr:`signal_names` order; no length or range checks
+      (fastest).
+    * ``decode(data)``: dict name -> value (like ``cantools decode_message(...,
+      decode_choices=False)``).
     * ``decode_checked(data)``: the value tuple, or an int error code (E_DLC, E_RANGE, E_NAN).
-    * ``encode(values)``: bytes from a dict (missing signals physical 0); for integer signals NaN or infinite
-      -> the signal's SNA raw value (0 if it has none), finite values saturate at the DBC range.
+    * ``encode(values)``: bytes from a dict (missing signals physical 0); for integer signals NaN or
+      infinite -> the signal's SNA raw value (0 if it has none), finite values saturate at the DBC
+      range.
     """
 
-    def __init__(self, message, signals: Iterable[str] | None = None,
-                 ranges: Mapping[str, tuple[float | None, float | None]] | None = None,
-                 unchecked: Iterable[str] = ()) -> None:
+    def __init__(
+        self,
+        message,
+        signals: Iterable[str] | None = None,
+        ranges: Mapping[str, tuple[float | None, float | None]] | None = None,
+        unchecked: Iterable[str] = (),
+    ) -> None:
         self.message = message
         self.name: str = message.name
         self.frame_id: int = message.frame_id
@@ -263,13 +323,19 @@ class MessageCodec:
         names = list(all_names if signals is None else signals)
         for n in names:
             if n not in all_names:
-                raise ConfigError(f"DBC message '{message.name}' has no signal '{n}'; its signals: "
-                                  f"{', '.join(all_names)}")
+                raise ConfigError(
+                    f"DBC message '{message.name}' has no signal '{n}'; its signals: "
+                    f"{', '.join(all_names)}"
+                )
         self.signal_names: tuple[str, ...] = tuple(names)
         ranges = dict(ranges or {})
         unchecked = set(unchecked)
         self.layouts: tuple[SignalLayout, ...] = tuple(
-            signal_layout(message.get_signal_by_name(n), self.length, ranges.get(n), n not in unchecked) for n in names)
+            signal_layout(
+                message.get_signal_by_name(n), self.length, ranges.get(n), n not in unchecked
+            )
+            for n in names
+        )
         self.multiplexed = bool(message.is_multiplexed())
         self._build()
 
@@ -282,7 +348,7 @@ class MessageCodec:
         need_y = any(s.big_endian for s in lay)
         head = []
         if need_x:
-            head.append(f"    x = _from(data, 'little')")
+            head.append("    x = _from(data, 'little')")
         if need_y:
             head.append("    y = _from(data, 'big')")
         if self.multiplexed:
@@ -298,7 +364,7 @@ class MessageCodec:
                     return E_DLC
                 try:
                     d = _m.decode(bytes(data), decode_choices=False)
-                except Exception:  # noqa: BLE001 - a multiplexer id the DBC lacks
+                except Exception:  # a multiplexer id the DBC lacks
                     return E_RANGE
                 return tuple(d.get(k, math.nan) for k in _names)
 
@@ -314,10 +380,24 @@ class MessageCodec:
                 vals.append(f"v{i}")
             lines.append(f"    return ({', '.join(vals)}{',' if len(vals) == 1 else ''})")
             src = "\n".join(lines) + "\n"
-            dsrc = "\n".join([f"def dic_{tag}(data):"] + lines[1:-1] + [
-                "    return {" + ", ".join(f"{s.name!r}: v{i}" for i, s in enumerate(lay)) + "}"]) + "\n"
+            dsrc = (
+                "\n".join(
+                    [f"def dic_{tag}(data):"]
+                    + lines[1:-1]
+                    + [
+                        "    return {"
+                        + ", ".join(f"{s.name!r}: v{i}" for i, s in enumerate(lay))
+                        + "}"
+                    ]
+                )
+                + "\n"
+            )
             # checked variant: length, raw range, NaN
-            cl = [f"def chk_{tag}(data):", f"    if len(data) != {n}:", "        return E_DLC"] + head
+            cl = [
+                f"def chk_{tag}(data):",
+                f"    if len(data) != {n}:",
+                "        return E_DLC",
+            ] + head
             for i, s in enumerate(lay):
                 cl.append(f"    r{i} = {_raw_expr(s)}")
                 conds = []
@@ -355,7 +435,11 @@ class MessageCodec:
         lines = [f"def enc_{tag}({args}):", "    x = 0", "    y = 0"]
         for i, s in enumerate(lay):
             lo = s.raw_lo if s.raw_lo is not None else (-(1 << (s.length - 1)) if s.signed else 0)
-            hi = s.raw_hi if s.raw_hi is not None else ((1 << (s.length - 1)) - 1 if s.signed else s.mask)
+            hi = (
+                s.raw_hi
+                if s.raw_hi is not None
+                else ((1 << (s.length - 1)) - 1 if s.signed else s.mask)
+            )
             sna = s.sna_raw if s.sna_raw is not None else 0
             var = "y" if s.big_endian else "x"
             if s.is_float:
@@ -363,18 +447,26 @@ class MessageCodec:
                 expr = f"v{i}" if s.kind == "identity" else f"(v{i} - {s.offset!r}) / {s.scale!r}"
                 lines.append(f"    r = {conv}({expr})")
             else:
-                # "+ 0": a numpy bool has no __round__, its sum with 0 (a numpy int) has; a Python value is unchanged
-                expr = f"v{i} + 0" if s.kind == "identity" else f"(v{i} - {s.offset!r}) / {s.scale!r}"
-                lines += [f"    if not -_inf < v{i} < _inf:",  # NaN or +-inf: SNA (no raw value); bools pass
-                          f"        r = {sna}",
-                          "    else:",
-                          f"        r = _round({expr})",
-                          f"        if r < {lo}:",
-                          f"            r = {lo}",
-                          f"        elif r > {hi}:",
-                          f"            r = {hi}"]
+                # "+ 0": a numpy bool has no __round__, its sum with 0 (a numpy int) has; a Python
+                # value is unchanged
+                expr = (
+                    f"v{i} + 0" if s.kind == "identity" else f"(v{i} - {s.offset!r}) / {s.scale!r}"
+                )
+                lines += [
+                    # NaN or +-inf: SNA (no raw value); bools pass
+                    f"    if not -_inf < v{i} < _inf:",
+                    f"        r = {sna}",
+                    "    else:",
+                    f"        r = _round({expr})",
+                    f"        if r < {lo}:",
+                    f"            r = {lo}",
+                    f"        elif r > {hi}:",
+                    f"            r = {hi}",
+                ]
             lines.append(f"    {var} |= (r & {s.mask:#x}) << {s.pos}")
-        if any(s.big_endian for s in lay):  # Motorola bits were placed in a big-endian integer: merge
+        if any(
+            s.big_endian for s in lay
+        ):  # Motorola bits were placed in a big-endian integer: merge
             lines.append(f"    x |= _from(y.to_bytes({n}, 'big'), 'little')")
         lines.append(f"    return x.to_bytes({n}, 'little')")
         src = "\n".join(lines) + "\n"
@@ -390,33 +482,44 @@ class MessageCodec:
 
 
 def load_dbc(path: str | Path | None = None):
-    """A cantools database from a path or a shipped DBC's name (``brakesense``); ConfigError if unusable."""
+    """A cantools database from a path or a shipped DBC's name (``brakesense``); ConfigError if
+    unusable."""
     import cantools
 
     p = Path(path) if path is not None else DEFAULT_DBC
-    if not p.suffix and not p.is_file():  # a name (a folder of that name, e.g. the source tree, is not a DBC)
+    if (
+        not p.suffix and not p.is_file()
+    ):  # a name (a folder of that name, e.g. the source tree, is not a DBC)
         p = DBC_DIR / f"{p}.dbc"
     if not p.is_file():
         shipped = ", ".join(sorted(q.stem for q in DBC_DIR.glob("*.dbc")))
-        raise ConfigError(f"DBC '{path}' not found; give a path to a .dbc file or a shipped name ({shipped})")
+        raise ConfigError(
+            f"DBC '{path}' not found; give a path to a .dbc file or a shipped name ({shipped})"
+        )
     try:
         return cantools.database.load_file(str(p), strict=False)
-    except Exception as exc:  # noqa: BLE001 - cantools raises several parse error types
-        raise ConfigError(f"{p}: cantools cannot parse it ({str(exc).splitlines()[0] if str(exc) else exc!r}); "
-                          f"fix the DBC syntax") from exc
+    except Exception as exc:  # cantools raises several parse error types
+        raise ConfigError(
+            f"{p}: cantools cannot parse it ({str(exc).splitlines()[0] if str(exc) else exc!r}); "
+            f"fix the DBC syntax"
+        ) from exc
 
 
 class FrameDecoder:
     """Dispatch table CAN ID -> :class:`MessageCodec` for the messages (and signals) a user needs.
 
-    ``wanted``: message name -> signal names (None: every message with all its signals). ``ranges`` /
-    ``unchecked``: per message, range overrides / signals whose DBC range is not enforced.
+    ``wanted``: message name -> signal names (None: every message with all its signals). ``ranges``
+    / ``unchecked``: per message, range overrides / signals whose DBC range is not enforced.
     :meth:`decode` never raises; see the module doc for the error kinds counted in :attr:`errors`.
     """
 
-    def __init__(self, db, wanted: Mapping[str, Iterable[str] | None] | None = None,
-                 ranges: Mapping[str, Mapping[str, tuple]] | None = None,
-                 unchecked: Mapping[str, Iterable[str]] | None = None) -> None:
+    def __init__(
+        self,
+        db,
+        wanted: Mapping[str, Iterable[str] | None] | None = None,
+        ranges: Mapping[str, Mapping[str, tuple]] | None = None,
+        unchecked: Mapping[str, Iterable[str]] | None = None,
+    ) -> None:
         self.db = db
         self.by_key: dict[int, MessageCodec] = {}
         self.by_name: dict[str, MessageCodec] = {}
@@ -424,8 +527,12 @@ class FrameDecoder:
         items = [(m.name, None) for m in db.messages] if wanted is None else list(wanted.items())
         for mname, sigs in items:
             if mname not in names:
-                raise ConfigError(f"DBC has no message '{mname}'; messages: {', '.join(sorted(names))}")
-            mc = MessageCodec(names[mname], sigs, (ranges or {}).get(mname), (unchecked or {}).get(mname, ()))
+                raise ConfigError(
+                    f"DBC has no message '{mname}'; messages: {', '.join(sorted(names))}"
+                )
+            mc = MessageCodec(
+                names[mname], sigs, (ranges or {}).get(mname), (unchecked or {}).get(mname, ())
+            )
             self.by_key[mc.frame_id | (EXT_FLAG if mc.is_extended else 0)] = mc
             self.by_name[mname] = mc
         self.errors: dict[str, int] = {k: 0 for k in ERROR_KINDS}
@@ -436,8 +543,15 @@ class FrameDecoder:
     def frame_ids(self) -> list[tuple[int, bool]]:
         return [(mc.frame_id, mc.is_extended) for mc in self.by_key.values()]
 
-    def decode(self, can_id: int, data: bytes, is_extended: bool = False, is_remote: bool = False,
-               is_error: bool = False, is_fd: bool = False):
+    def decode(
+        self,
+        can_id: int,
+        data: bytes,
+        is_extended: bool = False,
+        is_remote: bool = False,
+        is_error: bool = False,
+        is_fd: bool = False,
+    ):
         """``(MessageCodec, values tuple)`` or ``None`` (counted)."""
         if is_error:
             self.errors["error_frame"] += 1

@@ -1,64 +1,68 @@
-"""Service configuration (TOML): the vehicle, the CAN signals that feed the estimator, what it sends.
+"""Service configuration (TOML): the vehicle, the CAN signals that feed the estimator, what it
+sends.
 
-A file names a vehicle (shipped name or path), a DBC (any car's DBC: shipped name or path) and, for each
-estimator input, the message and signal that carry it plus the unit conversion to SI. Paths are relative
-to the configuration file. The shipped example is ``brakesense/data/configs/c_class_can.toml`` (the
-simulator's car on ``dbc/brakesense.dbc``); :func:`load_config` takes a path or a shipped name.
+A file names a vehicle (shipped name or path), a DBC (any car's DBC: shipped name or path) and, for
+each estimator input, the message and signal that carry it plus the unit conversion to SI. Paths are
+relative to the configuration file. The shipped example is
+``brakesense/data/configs/c_class_can.toml`` (the simulator's car on ``dbc/brakesense.dbc``);
+:func:`load_config` takes a path or a shipped name.
 
 Inputs (``[inputs.NAME]`` tables, or inline tables under ``[inputs]``)::
 
     NAME = { message = "ESC_WheelSpeeds", signal = "WhlSpd_FL", unit = "km/h" }
 
-* ``message``, ``signal``: DBC names. ``signal`` may be a list: the values are added (coarse + fine signals,
-  e.g. Toyota's ``STEER_ANGLE + STEER_FRACTION``); all must be in the same message.
+* ``message``, ``signal``: DBC names. ``signal`` may be a list: the values are added (coarse + fine
+  signals, e.g. Toyota's ``STEER_ANGLE + STEER_FRACTION``); all must be in the same message.
 * conversion to SI: ``value = sign * UNIT(sum * factor + offset)``. ``unit`` is a named unit (see
   :data:`UNITS`; default: the DBC signal's unit when it is a known one); ``factor`` (default 1) and
   ``offset`` (default 0) are applied first, in the signal's own unit (e.g. a yaw-rate bias);
   ``sign = -1`` flips the axis (a DBC with y to the right, or deceleration positive).
-  Wheel speeds may be given as an angular rate (rad/s, rpm) or as a circumferential speed (km/h, m/s, mph);
-  speeds are divided by the vehicle's ``r_eff_m``.
-* ``timeout_ms``: the value is stale (not used) this long after its last frame (default ``stale_factor``
-  times the message's DBC cycle time ``GenMsgCycleTime``, or 100 ms if the DBC has none).
-* ``range = [lo, hi]`` overrides the DBC signal range (physical units of the DBC); ``check_range = false``
-  turns the range check off (for DBCs with wrong ranges, e.g. ``[0|65535]`` on a signed quantity).
-  Frames with a value outside the range are dropped and counted.
+  Wheel speeds may be given as an angular rate (rad/s, rpm) or as a circumferential speed (km/h,
+  m/s, mph); speeds are divided by the vehicle's ``r_eff_m``.
+* ``timeout_ms``: the value is stale (not used) this long after its last frame (default
+  ``stale_factor`` times the message's DBC cycle time ``GenMsgCycleTime``, or 100 ms if the DBC has
+  none).
+* ``range = [lo, hi]`` overrides the DBC signal range (physical units of the DBC); ``check_range =
+  false`` turns the range check off (for DBCs with wrong ranges, e.g. ``[0|65535]`` on a signed
+  quantity). Frames with a value outside the range are dropped and counted.
 * ``brake_switch`` only: ``on_values = [1, ...]`` (default: any non-zero value means pressed).
 
-Input names and what happens when one is missing (each degradation is logged once at start and listed in
-:attr:`ServiceConfig.degradations`):
+Input names and what happens when one is missing (each degradation is logged once at start and
+listed in :attr:`ServiceConfig.degradations`):
 
-=====================================  =========================================================================
-``wheel_speed_FL|FR|RL|RR``            required
-``brake_pressure`` / ``brake_switch``  at least one; switch only: braking from the switch, pressure NaN
-``vx``                                 vehicle speed; missing: the fastest wheel's circumferential speed
-``ax``, ``ay``                         accelerations (> 0 forward / left); missing: 0 (no load transfer)
-``yaw_rate``                           > 0 to the left; missing: 0
-``swa``                                steering-wheel angle, > 0 left; missing: 0 (straight ahead assumed)
-``deflection_FL|FR|RL|RR``             all four or none; none: mass = ``nominal_mass_kg`` (MassValid = 0)
-=====================================  =========================================================================
+* ``wheel_speed_FL|FR|RL|RR``: required
+* ``brake_pressure`` / ``brake_switch``: at least one; switch only: braking from the switch,
+  pressure NaN
+* ``vx``: vehicle speed; missing: the fastest wheel's circumferential speed
+* ``ax``, ``ay``: accelerations (> 0 forward / left); missing: 0 (no load transfer)
+* ``yaw_rate``: > 0 to the left; missing: 0
+* ``swa``: steering-wheel angle, > 0 left; missing: 0 (straight ahead assumed)
+* ``deflection_FL|FR|RL|RR``: all four or none; none: mass = ``nominal_mass_kg`` (MassValid = 0)
 
-Outputs (``[output]``): ``enabled``, ``cycle_ms``, ``status_cycle_ms``, ``[output.ids]`` (CAN ID per message; the
-diagnostic frame ``BS_Diag`` is sent only when listed there, so no unlisted ID ever appears on a bus),
-``extended_ids``, ``dbc``; bus safety: ``stop_on_foreign`` (default true: when another node sends on one of these
-IDs, brakesense stops transmitting) and ``foreign_resume_ms`` (default 2000: it resumes once no such frame has been
-seen that long; 0: only a restart resumes). Recording (``[record]``): ``dir``, ``chunk_kib``, ``flush_ms``,
-rotation and retention, ``retry_s`` (after a write error, a new file is tried this often).
-Estimator (``[estimator]``): ``friction_model`` (ONNX) and ``tire_map`` (``.npz``/``.csv``), default the shipped
-C-class files (``brakesense calibrate`` writes a configuration with both for another car),
-``brake_pressure_threshold_bar``, ``mu_prior``, ``method``; ``[estimator.checks]``: the input plausibility
-checks' thresholds by their :class:`~brakesense.estimation.signal_checks.SignalCheckConfig` names (``clean_s``,
+Outputs (``[output]``): ``enabled``, ``cycle_ms``, ``status_cycle_ms``, ``[output.ids]`` (CAN ID per
+message; the diagnostic frame ``BS_Diag`` is sent only when listed there, so no unlisted ID ever
+appears on a bus), ``extended_ids``, ``dbc``; bus safety: ``stop_on_foreign`` (default true: when
+another node sends on one of these IDs, brakesense stops transmitting) and ``foreign_resume_ms``
+(default 2000: it resumes once no such frame has been seen that long; 0: only a restart resumes).
+Recording (``[record]``): ``dir``, ``chunk_kib``, ``flush_ms``, rotation and retention, ``retry_s``
+(after a write error, a new file is tried this often). Estimator (``[estimator]``):
+``friction_model`` (ONNX) and ``tire_map`` (``.npz``/``.csv``), default the shipped C-class files
+(``brakesense calibrate`` writes a configuration with both for another car),
+``brake_pressure_threshold_bar``, ``mu_prior``, ``method``; ``[estimator.checks]``: the input
+plausibility checks' thresholds by their
+:class:`~brakesense.estimation.signal_checks.SignalCheckConfig` names (``clean_s``,
 ``wheel_accel_max_mps2``, ..., ``enabled``; docs/failure-modes.md lists them).
 
-E2E protection of input messages (``[e2e.MESSAGE]``, for a DBC whose sensor frames carry an alive counter and
-a CRC): ``counter`` (signal: +1 per transmission, 0 after ``counter_max``, default the signal's DBC maximum),
-``max_delta`` (default 1: a larger step is a wrong sequence; 3 accepts up to two frames lost), ``crc`` (an 8-bit
-signal: CRC-8/SAE-J1850 over ``data_id`` low byte, high byte and the other payload bytes, the scheme of
-brakesense's own frames), ``data_id``, ``clean_ms`` (default 500). A wrong CRC, a repeated counter or a wrong
-sequence drops the frame, counts an ``e2e`` frame error and makes that message's inputs stale at once, until
-``clean_ms`` after the last failure.
+E2E protection of input messages (``[e2e.MESSAGE]``, for a DBC whose sensor frames carry an alive
+counter and a CRC): ``counter`` (signal: +1 per transmission, 0 after ``counter_max``, default the
+signal's DBC maximum), ``max_delta`` (default 1: a larger step is a wrong sequence; 3 accepts up to
+two frames lost), ``crc`` (an 8-bit signal: CRC-8/SAE-J1850 over ``data_id`` low byte, high byte and
+the other payload bytes, the scheme of brakesense's own frames), ``data_id``, ``clean_ms`` (default
+500). A wrong CRC, a repeated counter or a wrong sequence drops the frame, counts an ``e2e`` frame
+error and makes that message's inputs stale at once, until ``clean_ms`` after the last failure.
 
-Every bad value raises :class:`~brakesense.vehicle.ConfigError` with a one-line message naming the key and
-the fix.
+Every bad value raises :class:`~brakesense.vehicle.ConfigError` with a one-line message naming the
+key and the fix.
 """
 
 from __future__ import annotations
@@ -68,47 +72,82 @@ import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-from brakesense.vehicle import BAR, G, WHEELS, ConfigError, VehicleParams, load_vehicle
+from brakesense.vehicle import BAR, WHEELS, ConfigError, G, VehicleParams, load_vehicle
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "data" / "configs"
 DEFAULT_CONFIG = "c_class_can"
 
 # named units -> (dimension, factor to SI)
 UNITS: dict[str, tuple[str, float]] = {
-    "m/s": ("speed", 1.0), "km/h": ("speed", 1.0 / 3.6), "kph": ("speed", 1.0 / 3.6), "kmh": ("speed", 1.0 / 3.6),
+    "m/s": ("speed", 1.0),
+    "km/h": ("speed", 1.0 / 3.6),
+    "kph": ("speed", 1.0 / 3.6),
+    "kmh": ("speed", 1.0 / 3.6),
     "mph": ("speed", 0.44704),
-    "rad/s": ("angular_rate", 1.0), "deg/s": ("angular_rate", math.pi / 180.0), "°/s": ("angular_rate", math.pi / 180.0),
-    "rpm": ("angular_rate", 2.0 * math.pi / 60.0), "1/min": ("angular_rate", 2.0 * math.pi / 60.0),
-    "rad": ("angle", 1.0), "deg": ("angle", math.pi / 180.0), "°": ("angle", math.pi / 180.0),
-    "m/s^2": ("acceleration", 1.0), "m/s2": ("acceleration", 1.0), "m/s²": ("acceleration", 1.0),
+    "rad/s": ("angular_rate", 1.0),
+    "deg/s": ("angular_rate", math.pi / 180.0),
+    "°/s": ("angular_rate", math.pi / 180.0),
+    "rpm": ("angular_rate", 2.0 * math.pi / 60.0),
+    "1/min": ("angular_rate", 2.0 * math.pi / 60.0),
+    "rad": ("angle", 1.0),
+    "deg": ("angle", math.pi / 180.0),
+    "°": ("angle", math.pi / 180.0),
+    "m/s^2": ("acceleration", 1.0),
+    "m/s2": ("acceleration", 1.0),
+    "m/s²": ("acceleration", 1.0),
     "g": ("acceleration", G),
-    "Pa": ("pressure", 1.0), "kPa": ("pressure", 1.0e3), "MPa": ("pressure", 1.0e6), "bar": ("pressure", BAR),
-    "mbar": ("pressure", BAR * 1e-3), "psi": ("pressure", 6894.757293168),
-    "m": ("length", 1.0), "cm": ("length", 1.0e-2), "mm": ("length", 1.0e-3),
-    "": ("none", 1.0), "-": ("none", 1.0),
+    "Pa": ("pressure", 1.0),
+    "kPa": ("pressure", 1.0e3),
+    "MPa": ("pressure", 1.0e6),
+    "bar": ("pressure", BAR),
+    "mbar": ("pressure", BAR * 1e-3),
+    "psi": ("pressure", 6894.757293168),
+    "m": ("length", 1.0),
+    "cm": ("length", 1.0e-2),
+    "mm": ("length", 1.0e-3),
+    "": ("none", 1.0),
+    "-": ("none", 1.0),
 }
 
 # input name -> accepted dimensions
 INPUTS: dict[str, tuple[str, ...]] = {
-    "vx": ("speed",), "ax": ("acceleration",), "ay": ("acceleration",), "yaw_rate": ("angular_rate",),
+    "vx": ("speed",),
+    "ax": ("acceleration",),
+    "ay": ("acceleration",),
+    "yaw_rate": ("angular_rate",),
     "swa": ("angle",),
     **{f"wheel_speed_{w}": ("angular_rate", "speed") for w in WHEELS},
-    "brake_pressure": ("pressure",), "brake_switch": ("none",),
+    "brake_pressure": ("pressure",),
+    "brake_switch": ("none",),
     **{f"deflection_{w}": ("length",) for w in WHEELS},
 }
 INPUT_NAMES = tuple(INPUTS)
 WHEEL_SPEED_INPUTS = tuple(f"wheel_speed_{w}" for w in WHEELS)
 DEFLECTION_INPUTS = tuple(f"deflection_{w}" for w in WHEELS)
 INPUT_GROUPS = {  # InputStale bit -> inputs (the status frame's bitmask)
-    0: WHEEL_SPEED_INPUTS, 1: ("vx",), 2: ("ax", "ay", "yaw_rate"), 3: ("swa",),
-    4: ("brake_pressure", "brake_switch"), 5: DEFLECTION_INPUTS,
+    0: WHEEL_SPEED_INPUTS,
+    1: ("vx",),
+    2: ("ax", "ay", "yaw_rate"),
+    3: ("swa",),
+    4: ("brake_pressure", "brake_switch"),
+    5: DEFLECTION_INPUTS,
 }
 OUTPUT_MESSAGES = ("BS_Mass", "BS_Mu", "BS_BrakeForce", "BS_WheelLoad")
 STATUS_MESSAGE = "BS_Status"
 DIAG_MESSAGE = "BS_Diag"  # optional: sent with BS_Status when the output DBC has it
 ESTIMATOR_METHODS = ("brakesense", "paper")  # [estimator] method
-_INPUT_KEYS = {"message", "signal", "unit", "factor", "offset", "sign", "timeout_ms", "range", "check_range",
-               "on_values"}
+_INPUT_KEYS = {
+    "message",
+    "signal",
+    "unit",
+    "factor",
+    "offset",
+    "sign",
+    "timeout_ms",
+    "range",
+    "check_range",
+    "on_values",
+}
 
 
 def units_of(dims: tuple[str, ...]) -> list[str]:
@@ -127,9 +166,13 @@ class InputSpec:
     timeout_ms: float
     range: tuple[float | None, float | None] | None = None
     check_range: bool = True
-    on_values: tuple[float, ...] | None = None  # brake_switch: values meaning pressed (None: non-zero)
+    on_values: tuple[float, ...] | None = (
+        None  # brake_switch: values meaning pressed (None: non-zero)
+    )
     unit: str = ""
-    cycle_ms: float | None = None  # the message's DBC cycle time (GenMsgCycleTime), None where it has none
+    cycle_ms: float | None = (
+        None  # the message's DBC cycle time (GenMsgCycleTime), None where it has none
+    )
 
 
 @dataclass(frozen=True)
@@ -137,24 +180,30 @@ class OutputConfig:
     enabled: bool = True
     cycle_ms: int = 10
     status_cycle_ms: int = 100
-    ids: dict[str, int] = field(default_factory=dict)  # message name -> CAN ID (overrides of the DBC)
+    ids: dict[str, int] = field(
+        default_factory=dict
+    )  # message name -> CAN ID (overrides of the DBC)
     extended_ids: bool = False
     dbc_path: Path | None = None  # None: the shipped brakesense.dbc
-    # bus safety: another node sending on one of brakesense's output IDs stops all transmission (fail silent)
-    # until none has been seen for foreign_resume_ms of data time (0: stay silent until restarted)
+    # bus safety: another node sending on one of brakesense's output IDs stops all transmission
+    # (fail silent) until none has been seen for foreign_resume_ms of data time (0: stay silent
+    # until restarted)
     stop_on_foreign: bool = True
     foreign_resume_ms: float = 2000.0
 
 
 @dataclass(frozen=True)
 class InputE2E:
-    """End-to-end protection of one input message (``[e2e.<message>]``): its alive counter and CRC."""
+    """End-to-end protection of one input message (``[e2e.<message>]``): its alive counter and
+    CRC."""
 
     message: str
     counter: str | None = None  # counter signal: +1 per transmission, 0 after counter_max
     counter_max: int = 14
     max_delta: int = 1  # a step up to this is accepted (max_delta - 1 frames lost on the way)
-    crc: str | None = None  # CRC-8/SAE-J1850 over data_id (low, high byte) and the other payload bytes
+    crc: str | None = (
+        None  # CRC-8/SAE-J1850 over data_id (low, high byte) and the other payload bytes
+    )
     data_id: int = 0
     clean_ms: float = 500.0  # after a failure, the message's frames are used again after this long
 
@@ -171,8 +220,12 @@ class RecordConfig:
     inputs: bool = True
     estimates: bool = True
     queue_size: int = 200_000
-    retry_s: float = 5.0  # after a write error (disk full, directory gone): try a new file this often
-    encoding: str = "protobuf"  # frames, inputs and estimates as protobuf (records_pb); "json": as text
+    retry_s: float = (
+        5.0  # after a write error (disk full, directory gone): try a new file this often
+    )
+    encoding: str = (
+        "protobuf"  # frames, inputs and estimates as protobuf (records_pb); "json": as text
+    )
 
 
 @dataclass(frozen=True)
@@ -189,7 +242,9 @@ class ServiceConfig:
     channel: str = "can0"
     interface_named: bool = False  # [can] names the interface (else python-can's configuration may)
     channel_named: bool = False  # [can] names the channel
-    bus_kwargs: tuple[tuple[str, object], ...] = ()  # for can.Bus: bitrate, fd, data_bitrate, [can.bus_kwargs]
+    bus_kwargs: tuple[
+        tuple[str, object], ...
+    ] = ()  # for can.Bus: bitrate, fd, data_bitrate, [can.bus_kwargs]
     tick_ms: int = 1
     stale_factor: float = 3.0
     silence_timeout_ms: float = 500.0
@@ -198,7 +253,9 @@ class ServiceConfig:
     tire_map: Path | None = None
     brake_pressure_threshold_Pa: float = 0.5 * BAR
     mu_prior: float = 1.0
-    method: str = "brakesense"  # or "paper": without brakesense's additions (EstimatorConfig.paper())
+    method: str = (
+        "brakesense"  # or "paper": without brakesense's additions (EstimatorConfig.paper())
+    )
     degradations: tuple[str, ...] = ()
     # [estimator.checks]: SignalCheckConfig overrides (brake_switch is set from the inputs)
     signal_checks: tuple[tuple[str, float | bool], ...] = ()
@@ -212,18 +269,25 @@ class ServiceConfig:
     def brake_switch_only(self) -> bool:
         return "brake_pressure" not in self.inputs
 
-    def with_(self, **changes) -> "ServiceConfig":
+    def with_(self, **changes) -> ServiceConfig:
         return replace(self, **changes)
 
 
-# --- helpers -----------------------------------------------------------------------------------------
-def _num(v, where: str, lo: float | None = None, hi: float | None = None, integer: bool = False) -> float:
+# --- helpers
+# -----------------------------------------------------------------------------------------
+def _num(
+    v, where: str, lo: float | None = None, hi: float | None = None, integer: bool = False
+) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise ConfigError(f"{where} must be a {'whole ' if integer else ''}number, got {v!r}")
     if integer and int(v) != v:
         raise ConfigError(f"{where} must be a whole number, got {v!r}")
     if lo is not None and v < lo or hi is not None and v > hi:
-        rng = f"between {lo:g} and {hi:g}" if lo is not None and hi is not None else (f">= {lo:g}" if lo is not None else f"<= {hi:g}")
+        rng = (
+            f"between {lo:g} and {hi:g}"
+            if lo is not None and hi is not None
+            else (f">= {lo:g}" if lo is not None else f"<= {hi:g}")
+        )
         raise ConfigError(f"{where} must be {rng}, got {v!r}")
     return int(v) if integer else float(v)
 
@@ -254,7 +318,9 @@ def _unknown(table: dict, allowed: set[str], where: str) -> None:
 
         close = difflib.get_close_matches(extra[0], sorted(allowed), n=1)
         hint = f" (did you mean '{close[0]}'?)" if close else ""
-        raise ConfigError(f"{where}: unknown key '{extra[0]}'{hint}; valid keys: {', '.join(sorted(allowed))}")
+        raise ConfigError(
+            f"{where}: unknown key '{extra[0]}'{hint}; valid keys: {', '.join(sorted(allowed))}"
+        )
 
 
 def _resolve(base: Path | None, p: str) -> Path:
@@ -271,7 +337,9 @@ def resolve_config_path(name_or_path: str | Path) -> Path:
         if q.is_file():
             return q
     shipped = ", ".join(sorted(q.stem for q in CONFIG_DIR.glob("*.toml")))
-    raise ConfigError(f"configuration '{name_or_path}' not found; give a TOML path or a shipped name ({shipped})")
+    raise ConfigError(
+        f"configuration '{name_or_path}' not found; give a TOML path or a shipped name ({shipped})"
+    )
 
 
 def load_config(name_or_path: str | Path = DEFAULT_CONFIG, **overrides) -> ServiceConfig:
@@ -280,36 +348,65 @@ def load_config(name_or_path: str | Path = DEFAULT_CONFIG, **overrides) -> Servi
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not a UTF-8 text file ({exc.reason} at byte {exc.start}); save it as UTF-8 "
-                          f"TOML") from exc
+        raise ConfigError(
+            f"{path}: not a UTF-8 text file ({exc.reason} at byte {exc.start}); save it as UTF-8 "
+            f"TOML"
+        ) from exc
     except OSError as exc:
-        raise ConfigError(f"{path}: cannot read it ({exc.strerror or exc}); check the path and its permissions") from exc
+        raise ConfigError(
+            f"{path}: cannot read it ({exc.strerror or exc}); check the path and its permissions"
+        ) from exc
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc}); fix the syntax") from exc
     from brakesense.filekind import kind_of_toml, wrong_kind
 
-    if kind_of_toml(data) in ("vehicle", "scenario"):  # else its first table would be dumped into the error
+    if kind_of_toml(data) in (
+        "vehicle",
+        "scenario",
+    ):  # else its first table would be dumped into the error
         raise ConfigError(wrong_kind(path, data, "a service configuration", "--config"))
     return config_from_dict(data, str(path), path.parent, **overrides)
 
 
-def config_from_dict(data: dict, source: str = "<config>", base_dir: Path | None = None, **overrides) -> ServiceConfig:
+def config_from_dict(
+    data: dict, source: str = "<config>", base_dir: Path | None = None, **overrides
+) -> ServiceConfig:
     """Build a :class:`ServiceConfig` from a parsed TOML table (paths relative to ``base_dir``)."""
     from brakesense.service.codec import load_dbc
 
-    _unknown(data, {"vehicle", "nominal_mass_kg", "can", "inputs", "output", "estimator", "service", "record",
-                    "e2e"}, source)
+    _unknown(
+        data,
+        {
+            "vehicle",
+            "nominal_mass_kg",
+            "can",
+            "inputs",
+            "output",
+            "estimator",
+            "service",
+            "record",
+            "e2e",
+        },
+        source,
+    )
     # vehicle
     vref = data.get("vehicle", "c_class")
     if not isinstance(vref, str):
-        raise ConfigError(f"{source}: 'vehicle' must be a shipped vehicle name or a path to a vehicle TOML, got {vref!r}")
+        raise ConfigError(
+            f"{source}: 'vehicle' must be a shipped vehicle name or a path to a vehicle TOML, got "
+            f"{vref!r}"
+        )
     vpath = _resolve(base_dir, vref) if Path(vref).suffix else vref
     vehicle = load_vehicle(vpath)
     # CAN
     can = _table(data, "can", source)
-    _unknown(can, {"interface", "channel", "dbc", "bitrate", "fd", "data_bitrate", "bus_kwargs"}, f"{source} [can]")
+    _unknown(
+        can,
+        {"interface", "channel", "dbc", "bitrate", "fd", "data_bitrate", "bus_kwargs"},
+        f"{source} [can]",
+    )
     interface = _str(can.get("interface", "socketcan"), f"{source}: [can] interface")
     channel = _str(str(can.get("channel", "can0")), f"{source}: [can] channel")
     bus_kwargs = _parse_bus_kwargs(can, source)
@@ -318,61 +415,124 @@ def config_from_dict(data: dict, source: str = "<config>", base_dir: Path | None
     db = load_dbc(dbc_path)
     # service
     svc = _table(data, "service", source)
-    _unknown(svc, {"tick_ms", "stale_factor", "silence_timeout_ms", "late_ms"}, f"{source} [service]")
+    _unknown(
+        svc, {"tick_ms", "stale_factor", "silence_timeout_ms", "late_ms"}, f"{source} [service]"
+    )
     tick_ms = _num(svc.get("tick_ms", 1), f"{source}: [service] tick_ms", 1, 10, integer=True)
-    stale_factor = _num(svc.get("stale_factor", 3.0), f"{source}: [service] stale_factor", 1.0, 100.0)
-    silence_ms = _num(svc.get("silence_timeout_ms", 500.0), f"{source}: [service] silence_timeout_ms", 10.0, 60000.0)
+    stale_factor = _num(
+        svc.get("stale_factor", 3.0), f"{source}: [service] stale_factor", 1.0, 100.0
+    )
+    silence_ms = _num(
+        svc.get("silence_timeout_ms", 500.0),
+        f"{source}: [service] silence_timeout_ms",
+        10.0,
+        60000.0,
+    )
     late_ms = _num(svc.get("late_ms", 1.0), f"{source}: [service] late_ms", 0.1, 1000.0)
     # inputs
     inputs_t = _table(data, "inputs", source)
     inputs: dict[str, InputSpec] = {}
     for name, spec in inputs_t.items():
         if name not in INPUTS:
-            raise ConfigError(f"{source}: unknown input '[inputs.{name}]'; inputs are: {', '.join(INPUT_NAMES)}")
-        inputs[name] = _parse_input(name, spec, db, vehicle, stale_factor, f"{source}: [inputs.{name}]")
+            raise ConfigError(
+                f"{source}: unknown input '[inputs.{name}]'; inputs are: {', '.join(INPUT_NAMES)}"
+            )
+        inputs[name] = _parse_input(
+            name, spec, db, vehicle, stale_factor, f"{source}: [inputs.{name}]"
+        )
     degradations = _check_inputs(inputs, source)
     e2e = _parse_e2e(_table(data, "e2e", source), inputs, db, source)
     # mass
     nominal = data.get("nominal_mass_kg", vehicle.m_empty_kg)
-    nominal = _num(nominal, f"{source}: nominal_mass_kg", vehicle.m_unsprung_total_kg + 1.0, 20000.0)
+    nominal = _num(
+        nominal, f"{source}: nominal_mass_kg", vehicle.m_unsprung_total_kg + 1.0, 20000.0
+    )
     if not all(k in inputs for k in DEFLECTION_INPUTS):
-        degradations.append(f"no suspension deflection inputs: the mass is the configured nominal "
-                            f"{nominal:g} kg (set nominal_mass_kg; BS_Mass.MassNominal = 1)")
+        degradations.append(
+            f"no suspension deflection inputs: the mass is the configured nominal "
+            f"{nominal:g} kg (set nominal_mass_kg; BS_Mass.MassNominal = 1)"
+        )
     # output
-    output = _parse_output(_table(data, "output", source), base_dir, inputs, db, f"{source} [output]")
+    output = _parse_output(
+        _table(data, "output", source), base_dir, inputs, db, f"{source} [output]"
+    )
     # estimator
     est = _table(data, "estimator", source)
-    _unknown(est, {"friction_model", "tire_map", "brake_pressure_threshold_bar", "mu_prior", "method", "checks"},
-             f"{source} [estimator]")
+    _unknown(
+        est,
+        {
+            "friction_model",
+            "tire_map",
+            "brake_pressure_threshold_bar",
+            "mu_prior",
+            "method",
+            "checks",
+        },
+        f"{source} [estimator]",
+    )
     checks = _parse_checks(_table(est, "checks", f"{source} [estimator]"), source)
     fm = est.get("friction_model")
-    fm = _resolve(base_dir, _str(fm, f"{source}: [estimator] friction_model")) if fm is not None else None
+    fm = (
+        _resolve(base_dir, _str(fm, f"{source}: [estimator] friction_model"))
+        if fm is not None
+        else None
+    )
     tm = est.get("tire_map")
     tm = _resolve(base_dir, _str(tm, f"{source}: [estimator] tire_map")) if tm is not None else None
-    thr = _num(est.get("brake_pressure_threshold_bar", 0.5), f"{source}: [estimator] brake_pressure_threshold_bar",
-               0.01, 50.0)
+    thr = _num(
+        est.get("brake_pressure_threshold_bar", 0.5),
+        f"{source}: [estimator] brake_pressure_threshold_bar",
+        0.01,
+        50.0,
+    )
     mu_prior = _num(est.get("mu_prior", 1.0), f"{source}: [estimator] mu_prior", 0.05, 2.0)
     method = est.get("method", "brakesense")
     if method not in ESTIMATOR_METHODS:
-        raise ConfigError(f"{source}: [estimator] method = {method!r}; use one of {list(ESTIMATOR_METHODS)} "
-                          f"(\"paper\": the paper's algorithms without brakesense's filters and force balance)")
+        raise ConfigError(
+            f"{source}: [estimator] method = {method!r}; use one of {list(ESTIMATOR_METHODS)} "
+            f"(\"paper\": the paper's algorithms without brakesense's filters and force balance)"
+        )
     # recorder
     record = _parse_record(_table(data, "record", source), base_dir, f"{source} [record]")
-    cfg = ServiceConfig(source=source, vehicle=vehicle, vehicle_ref=vref, dbc_path=dbc_path, inputs=inputs,
-                        nominal_mass_kg=nominal, output=output, record=record, interface=interface, channel=channel,
-                        tick_ms=tick_ms, stale_factor=stale_factor, silence_timeout_ms=silence_ms, late_ms=late_ms,
-                        interface_named="interface" in can, channel_named="channel" in can, bus_kwargs=bus_kwargs,
-                        friction_model=fm, tire_map=tm, brake_pressure_threshold_Pa=thr * BAR, mu_prior=mu_prior, method=method,
-                        degradations=tuple(degradations), signal_checks=checks, e2e=e2e)
+    cfg = ServiceConfig(
+        source=source,
+        vehicle=vehicle,
+        vehicle_ref=vref,
+        dbc_path=dbc_path,
+        inputs=inputs,
+        nominal_mass_kg=nominal,
+        output=output,
+        record=record,
+        interface=interface,
+        channel=channel,
+        tick_ms=tick_ms,
+        stale_factor=stale_factor,
+        silence_timeout_ms=silence_ms,
+        late_ms=late_ms,
+        interface_named="interface" in can,
+        channel_named="channel" in can,
+        bus_kwargs=bus_kwargs,
+        friction_model=fm,
+        tire_map=tm,
+        brake_pressure_threshold_Pa=thr * BAR,
+        mu_prior=mu_prior,
+        method=method,
+        degradations=tuple(degradations),
+        signal_checks=checks,
+        e2e=e2e,
+    )
     return cfg.with_(**overrides) if overrides else cfg
 
 
 def _parse_checks(table: dict, source: str) -> tuple[tuple[str, float | bool], ...]:
-    """``[estimator.checks]``: the input checks' settings by their ``SignalCheckConfig`` names (SI units in the
-    names), validated here so that a bad value fails at load, not at the first tick."""
+    """``[estimator.checks]``: the input checks' settings by their ``SignalCheckConfig`` names (SI
+    units in the names), validated here so that a bad value fails at load, not at the first tick."""
     from brakesense.estimation.signal_checks import SignalCheckConfig
 
-    names = {f.name for f in fields(SignalCheckConfig)} - {"brake_switch", "frame_period_s"}  # from the inputs
+    names = {f.name for f in fields(SignalCheckConfig)} - {
+        "brake_switch",
+        "frame_period_s",
+    }  # from the inputs
     _unknown(table, names, f"{source} [estimator.checks]")
     where = f"{source}: [estimator.checks]"
     items = []
@@ -386,7 +546,8 @@ def _parse_checks(table: dict, source: str) -> tuple[tuple[str, float | bool], .
 
 
 def _parse_bus_kwargs(can: dict, source: str) -> tuple[tuple[str, object], ...]:
-    """``[can]`` bitrate, fd, data_bitrate and ``[can.bus_kwargs]``: keyword arguments for python-can's Bus."""
+    """``[can]`` bitrate, fd, data_bitrate and ``[can.bus_kwargs]``: keyword arguments for
+    python-can's Bus."""
     kw: dict = {}
     for key in ("bitrate", "data_bitrate"):
         if key in can:
@@ -395,8 +556,10 @@ def _parse_bus_kwargs(can: dict, source: str) -> tuple[tuple[str, object], ...]:
         kw["fd"] = _bool(can["fd"], f"{source}: [can] fd")
     extra = can.get("bus_kwargs", {})
     if not isinstance(extra, dict):
-        raise ConfigError(f"{source}: [can] bus_kwargs must be a table of python-can Bus keyword arguments, e.g. "
-                          f"bus_kwargs = {{ receive_own_messages = false }}")
+        raise ConfigError(
+            f"{source}: [can] bus_kwargs must be a table of python-can Bus keyword arguments, e.g. "
+            f"bus_kwargs = {{ receive_own_messages = false }}"
+        )
     kw.update(extra)
     return tuple(sorted(kw.items()))
 
@@ -411,10 +574,14 @@ def _parse_e2e(table: dict, inputs: dict[str, InputSpec], db, source: str) -> tu
     for mname, t in table.items():
         where = f"{source}: [e2e.{mname}]"
         if mname not in used:
-            raise ConfigError(f"{where}: '{mname}' is not an input message{_close(mname, used)}; inputs come from "
-                              f"{', '.join(used)}")
+            raise ConfigError(
+                f"{where}: '{mname}' is not an input message{_close(mname, used)}; inputs come "
+                f"from {', '.join(used)}"
+            )
         if not isinstance(t, dict):
-            raise ConfigError(f"{where} must be a table like {{ counter = \"...\", crc = \"...\", data_id = ... }}")
+            raise ConfigError(
+                f'{where} must be a table like {{ counter = "...", crc = "...", data_id = ... }}'
+            )
         _unknown(t, _E2E_KEYS, f"{source} [e2e.{mname}]")
         msg = db.get_message_by_name(mname)
         names = [sg.name for sg in msg.signals]
@@ -423,24 +590,44 @@ def _parse_e2e(table: dict, inputs: dict[str, InputSpec], db, source: str) -> tu
             raise ConfigError(f"{where} needs 'counter' or 'crc' (signal names in {mname})")
         for key, sig in (("counter", counter), ("crc", crc)):
             if sig is not None and (not isinstance(sig, str) or sig not in names):
-                raise ConfigError(f"{where} {key}: {mname} has no signal {sig!r}{_close(str(sig), names)}")
+                raise ConfigError(
+                    f"{where} {key}: {mname} has no signal {sig!r}{_close(str(sig), names)}"
+                )
         cmax = 14
         if counter is not None:
             cs = msg.get_signal_by_name(counter)
             if cs.length > 16 or cs.is_signed or cs.scale != 1 or cs.offset != 0:
-                raise ConfigError(f"{where} counter: '{counter}' must be an unsigned raw integer of at most 16 bits")
+                raise ConfigError(
+                    f"{where} counter: '{counter}' must be an unsigned raw integer of at most 16 "
+                    "bits"
+                )
             dflt = int(cs.maximum) if cs.maximum is not None else (1 << cs.length) - 1
-            cmax = int(_num(t.get("counter_max", dflt), f"{where} counter_max", 1, (1 << cs.length) - 1,
-                            integer=True))
+            cmax = int(
+                _num(
+                    t.get("counter_max", dflt),
+                    f"{where} counter_max",
+                    1,
+                    (1 << cs.length) - 1,
+                    integer=True,
+                )
+            )
         if crc is not None:
             c = msg.get_signal_by_name(crc)
             if c.length != 8 or c.start % 8 != (0 if c.byte_order == "little_endian" else 7):
                 raise ConfigError(f"{where} crc: '{crc}' must be one whole byte of the payload")
-        out.append(InputE2E(
-            message=mname, counter=counter, counter_max=cmax,
-            max_delta=int(_num(t.get("max_delta", 1), f"{where} max_delta", 1, max(1, cmax), integer=True)),
-            crc=crc, data_id=int(_num(t.get("data_id", 0), f"{where} data_id", 0, 0xFFFF, integer=True)),
-            clean_ms=_num(t.get("clean_ms", 500.0), f"{where} clean_ms", 0.0, 60000.0)))
+        out.append(
+            InputE2E(
+                message=mname,
+                counter=counter,
+                counter_max=cmax,
+                max_delta=int(
+                    _num(t.get("max_delta", 1), f"{where} max_delta", 1, max(1, cmax), integer=True)
+                ),
+                crc=crc,
+                data_id=int(_num(t.get("data_id", 0), f"{where} data_id", 0, 0xFFFF, integer=True)),
+                clean_ms=_num(t.get("clean_ms", 500.0), f"{where} clean_ms", 0.0, 60000.0),
+            )
+        )
     return tuple(out)
 
 
@@ -454,15 +641,21 @@ def _dbc_path(ref: str, base_dir: Path | None, where: str) -> Path:
     p = _resolve(base_dir, ref)
     if not p.is_file():
         shipped = ", ".join(sorted(q.stem for q in DBC_DIR.glob("*.dbc")))
-        raise ConfigError(f"{where}: DBC '{ref}' not found (looked for {p}); give a path relative to the "
-                          f"configuration file or a shipped name ({shipped})")
+        raise ConfigError(
+            f"{where}: DBC '{ref}' not found (looked for {p}); give a path relative to the "
+            f"configuration file or a shipped name ({shipped})"
+        )
     return p
 
 
-def _parse_input(name: str, spec, db, vehicle: VehicleParams, stale_factor: float, where: str) -> InputSpec:
+def _parse_input(
+    name: str, spec, db, vehicle: VehicleParams, stale_factor: float, where: str
+) -> InputSpec:
     if not isinstance(spec, dict):
-        raise ConfigError(f"{where} must be a table like {{ message = \"...\", signal = \"...\", unit = \"...\" }}, "
-                          f"got {spec!r}")
+        raise ConfigError(
+            f'{where} must be a table like {{ message = "...", signal = "...", unit = "..." }}, '
+            f"got {spec!r}"
+        )
     _unknown(spec, _INPUT_KEYS, where)
     if "message" not in spec or "signal" not in spec:
         raise ConfigError(f"{where} needs 'message' and 'signal' (names in the DBC)")
@@ -475,7 +668,9 @@ def _parse_input(name: str, spec, db, vehicle: VehicleParams, stale_factor: floa
     sigs = spec["signal"]
     sigs = [sigs] if isinstance(sigs, str) else sigs
     if not isinstance(sigs, list) or not sigs or not all(isinstance(s, str) and s for s in sigs):
-        raise ConfigError(f"{where}: 'signal' must be a signal name or a list of names, got {spec['signal']!r}")
+        raise ConfigError(
+            f"{where}: 'signal' must be a signal name or a list of names, got {spec['signal']!r}"
+        )
     names = [s.name for s in msg.signals]
     dbc_units = []
     for s in sigs:
@@ -486,7 +681,9 @@ def _parse_input(name: str, spec, db, vehicle: VehicleParams, stale_factor: floa
     if "unit" in spec:
         unit = spec["unit"]
         if not isinstance(unit, str) or unit not in UNITS:
-            raise ConfigError(f"{where}: unknown unit {unit!r}; use one of: {', '.join(units_of(dims)) or 'none'}")
+            raise ConfigError(
+                f"{where}: unknown unit {unit!r}; use one of: {', '.join(units_of(dims)) or 'none'}"
+            )
     elif name == "brake_switch":
         unit = ""
     elif "factor" in spec:
@@ -494,16 +691,22 @@ def _parse_input(name: str, spec, db, vehicle: VehicleParams, stale_factor: floa
     elif dbc_units[0] in UNITS and UNITS[dbc_units[0]][0] in dims:
         unit = dbc_units[0]
     elif dbc_units[0] in UNITS and dbc_units[0] not in ("", "-"):
-        raise ConfigError(f"{where}: signal '{sigs[0]}' is in {dbc_units[0]!r}, an {UNITS[dbc_units[0]][0]} unit but "
-                          f"{name} needs {' or '.join(dims)}; map the signal that carries it, or set unit = ... "
-                          f"if the DBC's unit is wrong")
+        raise ConfigError(
+            f"{where}: signal '{sigs[0]}' is in {dbc_units[0]!r}, an {UNITS[dbc_units[0]][0]} unit "
+            f"but {name} needs {' or '.join(dims)}; map the signal that carries it, or set unit = "
+            "... if the DBC's unit is wrong"
+        )
     else:
-        raise ConfigError(f"{where}: the DBC unit of '{sigs[0]}' is {dbc_units[0]!r}, which brakesense cannot "
-                          f"convert; add unit = one of {', '.join(units_of(dims))} (or factor = ... to SI)")
+        raise ConfigError(
+            f"{where}: the DBC unit of '{sigs[0]}' is {dbc_units[0]!r}, which brakesense cannot "
+            f"convert; add unit = one of {', '.join(units_of(dims))} (or factor = ... to SI)"
+        )
     dim, k_unit = UNITS[unit]
     if dim not in dims:
-        raise ConfigError(f"{where}: unit '{unit}' is a {dim} unit but {name} needs {' or '.join(dims)}; use one of: "
-                          f"{', '.join(units_of(dims)) or 'no unit'}")
+        raise ConfigError(
+            f"{where}: unit '{unit}' is a {dim} unit but {name} needs {' or '.join(dims)}; use one "
+            f"of: {', '.join(units_of(dims)) or 'no unit'}"
+        )
     factor = _num(spec.get("factor", 1.0), f"{where} factor")
     if factor == 0:
         raise ConfigError(f"{where} factor must not be 0")
@@ -521,117 +724,221 @@ def _parse_input(name: str, spec, db, vehicle: VehicleParams, stale_factor: floa
     timeout = _num(spec.get("timeout_ms", default_timeout), f"{where} timeout_ms", 1.0, 60000.0)
     rng = spec.get("range")
     if rng is not None:
-        if not (isinstance(rng, list) and len(rng) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                               for v in rng) and rng[0] < rng[1]):
-            raise ConfigError(f"{where} range must be [low, high] with low < high (DBC units), got {rng!r}")
+        if not (
+            isinstance(rng, list)
+            and len(rng) == 2
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in rng)
+            and rng[0] < rng[1]
+        ):
+            raise ConfigError(
+                f"{where} range must be [low, high] with low < high (DBC units), got {rng!r}"
+            )
         rng = (float(rng[0]), float(rng[1]))
     check = _bool(spec.get("check_range", True), f"{where} check_range")
     on_values = spec.get("on_values")
     if on_values is not None:
         if name != "brake_switch":
             raise ConfigError(f"{where}: on_values only applies to brake_switch; remove it")
-        if not (isinstance(on_values, list) and on_values and all(isinstance(v, (int, float)) for v in on_values)):
-            raise ConfigError(f"{where} on_values must be a list of numbers, e.g. [1], got {on_values!r}")
+        if not (
+            isinstance(on_values, list)
+            and on_values
+            and all(isinstance(v, (int, float)) for v in on_values)
+        ):
+            raise ConfigError(
+                f"{where} on_values must be a list of numbers, e.g. [1], got {on_values!r}"
+            )
         on_values = tuple(float(v) for v in on_values)
-    return InputSpec(name, mname, tuple(sigs), scale, bias, timeout, rng, check, on_values, unit,
-                     float(msg.cycle_time) if msg.cycle_time else None)
+    return InputSpec(
+        name,
+        mname,
+        tuple(sigs),
+        scale,
+        bias,
+        timeout,
+        rng,
+        check,
+        on_values,
+        unit,
+        float(msg.cycle_time) if msg.cycle_time else None,
+    )
 
 
 def _si_unit(dim: str) -> str:
-    return {"speed": "m/s", "angular_rate": "rad/s", "angle": "rad", "acceleration": "m/s^2", "pressure": "Pa",
-            "length": "m", "none": ""}[dim]
+    return {
+        "speed": "m/s",
+        "angular_rate": "rad/s",
+        "angle": "rad",
+        "acceleration": "m/s^2",
+        "pressure": "Pa",
+        "length": "m",
+        "none": "",
+    }[dim]
 
 
 def _close(name: str, options: list[str]) -> str:
     import difflib
 
     m = difflib.get_close_matches(name, options, n=3)
-    return f"; did you mean {', '.join(repr(x) for x in m)}?" if m else f"; it has: {', '.join(sorted(options)[:12])}" + (
-        ", ..." if len(options) > 12 else "")
+    return (
+        f"; did you mean {', '.join(repr(x) for x in m)}?"
+        if m
+        else f"; it has: {', '.join(sorted(options)[:12])}" + (", ..." if len(options) > 12 else "")
+    )
 
 
 def _check_inputs(inputs: dict[str, InputSpec], source: str) -> list[str]:
     missing = [k for k in WHEEL_SPEED_INPUTS if k not in inputs]
     if missing:
-        raise ConfigError(f"{source}: [inputs] lacks {', '.join(missing)}; the four wheel speeds are required "
-                          f"(e.g. {missing[0]} = {{ message = \"...\", signal = \"...\", unit = \"km/h\" }})")
+        raise ConfigError(
+            f"{source}: [inputs] lacks {', '.join(missing)}; the four wheel speeds are required "
+            f'(e.g. {missing[0]} = {{ message = "...", signal = "...", unit = "km/h" }})'
+        )
     if "brake_pressure" not in inputs and "brake_switch" not in inputs:
-        raise ConfigError(f"{source}: [inputs] needs brake_pressure or brake_switch (or both) to know when the "
-                          f"driver brakes")
+        raise ConfigError(
+            f"{source}: [inputs] needs brake_pressure or brake_switch (or both) to know when the "
+            f"driver brakes"
+        )
     defl = [k for k in DEFLECTION_INPUTS if k in inputs]
     if defl and len(defl) != 4:
-        raise ConfigError(f"{source}: [inputs] has {', '.join(defl)} but not all four deflection inputs; map "
-                          f"deflection_FL, _FR, _RL and _RR, or none")
+        raise ConfigError(
+            f"{source}: [inputs] has {', '.join(defl)} but not all four deflection inputs; map "
+            f"deflection_FL, _FR, _RL and _RR, or none"
+        )
     out = []
     if "brake_pressure" not in inputs:
-        out.append("no brake pressure input: braking is detected from the brake switch only "
-                   "(BS_Mass.BrakeSwitchOnly = 1)")
+        out.append(
+            "no brake pressure input: braking is detected from the brake switch only "
+            "(BS_Mass.BrakeSwitchOnly = 1)"
+        )
     if "vx" not in inputs:
-        out.append("no vehicle speed input: vx = the fastest wheel's circumferential speed (biased during braking)")
-    for k, what in (("ax", "longitudinal load transfer"), ("ay", "lateral load transfer"),
-                    ("yaw_rate", "wheel-axle speed correction"), ("swa", "steering checks")):
+        out.append(
+            "no vehicle speed input: vx = the fastest wheel's circumferential speed (biased during "
+            "braking)"
+        )
+    for k, what in (
+        ("ax", "longitudinal load transfer"),
+        ("ay", "lateral load transfer"),
+        ("yaw_rate", "wheel-axle speed correction"),
+        ("swa", "steering checks"),
+    ):
         if k not in inputs:
             out.append(f"no {k} input: 0 is used (no {what})")
     return out
 
 
-def _parse_output(t: dict, base_dir: Path | None, inputs: dict[str, InputSpec], in_db, where: str) -> OutputConfig:
+def _parse_output(
+    t: dict, base_dir: Path | None, inputs: dict[str, InputSpec], in_db, where: str
+) -> OutputConfig:
     from brakesense.service.codec import load_dbc
 
-    _unknown(t, {"enabled", "cycle_ms", "status_cycle_ms", "ids", "extended_ids", "dbc", "stop_on_foreign",
-                 "foreign_resume_ms"}, where)
+    _unknown(
+        t,
+        {
+            "enabled",
+            "cycle_ms",
+            "status_cycle_ms",
+            "ids",
+            "extended_ids",
+            "dbc",
+            "stop_on_foreign",
+            "foreign_resume_ms",
+        },
+        where,
+    )
     enabled = _bool(t.get("enabled", True), f"{where} enabled")
     stop_on_foreign = _bool(t.get("stop_on_foreign", True), f"{where} stop_on_foreign")
     resume_ms = _num(t.get("foreign_resume_ms", 2000.0), f"{where} foreign_resume_ms", 0.0, 3.6e6)
     cycle = _num(t.get("cycle_ms", 10), f"{where} cycle_ms", 1, 1000, integer=True)
-    status = _num(t.get("status_cycle_ms", 100), f"{where} status_cycle_ms", 10, 10000, integer=True)
+    status = _num(
+        t.get("status_cycle_ms", 100), f"{where} status_cycle_ms", 10, 10000, integer=True
+    )
     ext = _bool(t.get("extended_ids", False), f"{where} extended_ids")
     dbc = t.get("dbc")
-    dbc_path = _dbc_path(_str(dbc, f"{where} dbc"), base_dir, f"{where} dbc") if dbc is not None else None
+    dbc_path = (
+        _dbc_path(_str(dbc, f"{where} dbc"), base_dir, f"{where} dbc") if dbc is not None else None
+    )
     db = load_dbc(dbc_path)
     names = {m.name: m for m in db.messages}
     for m in (*OUTPUT_MESSAGES, STATUS_MESSAGE):
         if m not in names:
-            raise ConfigError(f"{where} dbc: the output DBC lacks message '{m}'; use dbc/brakesense.dbc or a copy of it")
+            raise ConfigError(
+                f"{where} dbc: the output DBC lacks message '{m}'; use dbc/brakesense.dbc or a "
+                "copy of it"
+            )
     ids_t = t.get("ids", {})
     if not isinstance(ids_t, dict):
         raise ConfigError(f"{where} ids must be a table of message = CAN ID, e.g. BS_Mass = 0x3A0")
     limit = 0x1FFFFFFF if ext else 0x7FF
     ids = {m: names[m].frame_id for m in (*OUTPUT_MESSAGES, STATUS_MESSAGE)}
-    if DIAG_MESSAGE in ids_t:  # optional, sent only when configured: no new ID appears on a bus unasked
+    if (
+        DIAG_MESSAGE in ids_t
+    ):  # optional, sent only when configured: no new ID appears on a bus unasked
         if DIAG_MESSAGE not in names:
-            raise ConfigError(f"{where} ids: the output DBC has no message '{DIAG_MESSAGE}'; remove it or use "
-                              f"dbc/brakesense.dbc")
+            raise ConfigError(
+                f"{where} ids: the output DBC has no message '{DIAG_MESSAGE}'; remove it or use "
+                f"dbc/brakesense.dbc"
+            )
         ids[DIAG_MESSAGE] = names[DIAG_MESSAGE].frame_id
     for k, v in ids_t.items():
         if k not in ids:
-            raise ConfigError(f"{where} ids: unknown message '{k}'; output messages: {', '.join(ids)}")
+            raise ConfigError(
+                f"{where} ids: unknown message '{k}'; output messages: {', '.join(ids)}"
+            )
         ids[k] = _num(v, f"{where} ids.{k}", 0, limit, integer=True)
     seen: dict[int, str] = {}
     for k, v in ids.items():
         if v in seen:
-            raise ConfigError(f"{where} ids: {k} and {seen[v]} both use CAN ID {v:#x}; give each its own ID")
+            raise ConfigError(
+                f"{where} ids: {k} and {seen[v]} both use CAN ID {v:#x}; give each its own ID"
+            )
         seen[v] = k
     in_ids = {in_db.get_message_by_name(s.message).frame_id: s.message for s in inputs.values()}
     ours = {*OUTPUT_MESSAGES, STATUS_MESSAGE, DIAG_MESSAGE}
-    # every other message of the car's DBC: another node sends it, and two senders on one ID corrupt both
-    # (at run time brakesense would see that node on its own ID and fall silent)
-    car = {(m.frame_id, bool(m.is_extended_frame)): m.name for m in in_db.messages if m.name not in ours}
+    # every other message of the car's DBC: another node sends it, and two senders on one ID corrupt
+    # both (at run time brakesense would see that node on its own ID and fall silent)
+    car = {
+        (m.frame_id, bool(m.is_extended_frame)): m.name
+        for m in in_db.messages
+        if m.name not in ours
+    }
     for k, v in ids.items():
         if v in in_ids:
-            raise ConfigError(f"{where} ids.{k} = {v:#x} is also the input message {in_ids[v]}; choose a free CAN ID")
+            raise ConfigError(
+                f"{where} ids.{k} = {v:#x} is also the input message {in_ids[v]}; choose a free "
+                "CAN ID"
+            )
         if (v, ext) in car:
-            raise ConfigError(f"{where} ids.{k} = {v:#x} is message {car[(v, ext)]} of the car's DBC; another node "
-                              f"sends on it: choose a CAN ID no message of the DBC uses")
+            raise ConfigError(
+                f"{where} ids.{k} = {v:#x} is message {car[(v, ext)]} of the car's DBC; another "
+                "node sends on it: choose a CAN ID no message of the DBC uses"
+            )
     return OutputConfig(enabled, cycle, status, ids, ext, dbc_path, stop_on_foreign, resume_ms)
 
 
 def _parse_record(t: dict, base_dir: Path | None, where: str) -> RecordConfig:
-    _unknown(t, {"dir", "chunk_kib", "rotate_mib", "rotate_min", "keep_mib", "flush_ms", "raw", "inputs",
-                 "estimates", "queue_size", "retry_s", "encoding"}, where)
+    _unknown(
+        t,
+        {
+            "dir",
+            "chunk_kib",
+            "rotate_mib",
+            "rotate_min",
+            "keep_mib",
+            "flush_ms",
+            "raw",
+            "inputs",
+            "estimates",
+            "queue_size",
+            "retry_s",
+            "encoding",
+        },
+        where,
+    )
     enc = t.get("encoding", "protobuf")
     if enc not in ("protobuf", "json"):
-        raise ConfigError(f"{where} encoding = {enc!r}: use \"protobuf\" (compact, Foxglove decodes it) or \"json\"")
+        raise ConfigError(
+            f'{where} encoding = {enc!r}: use "protobuf" (compact, Foxglove decodes it) or "json"'
+        )
     d = t.get("dir")
     d = _resolve(base_dir, _str(d, f"{where} dir")) if d is not None else None
     return RecordConfig(
@@ -644,7 +951,9 @@ def _parse_record(t: dict, base_dir: Path | None, where: str) -> RecordConfig:
         raw=_bool(t.get("raw", True), f"{where} raw"),
         inputs=_bool(t.get("inputs", True), f"{where} inputs"),
         estimates=_bool(t.get("estimates", True), f"{where} estimates"),
-        queue_size=_num(t.get("queue_size", 200_000), f"{where} queue_size", 1000, 10_000_000, integer=True),
+        queue_size=_num(
+            t.get("queue_size", 200_000), f"{where} queue_size", 1000, 10_000_000, integer=True
+        ),
         retry_s=_num(t.get("retry_s", 5.0), f"{where} retry_s", 0.05, 3600.0),
         encoding=enc,
     )

@@ -1,50 +1,54 @@
 """The service core: frames in, 1 ms estimator ticks of data time, estimate frames out.
 
-One class, :class:`ServiceCore`, drives both the live loop (:mod:`brakesense.service.live`) and offline
-replay (:func:`run_frames`), so the same frames give the same output frames bit for bit. (One exception, live
-only: after a stall the live loop sends only the newest frames of each ID and renumbers the alive counter so it
-stays +1 per transmission; from then on that ID's counter and CRC bytes differ from a replay's, the signals do
-not.)
+One class, :class:`ServiceCore`, drives both the live loop (:mod:`brakesense.service.live`) and
+offline replay (:func:`run_frames`), so the same frames give the same output frames bit for bit.
+(One exception, live only: after a stall the live loop sends only the newest frames of each ID and
+renumbers the alive counter so it stays +1 per transmission; from then on that ID's counter and CRC
+bytes differ from a replay's, the signals do not.)
 
 Ticks. Data time is the frames' timestamps in integer microseconds. Tick ``n`` stands for data time
 ``T_n = n * tick`` and sees every frame stamped ``<= T_n``. A frame stamped ``t`` belongs to slot
-``ceil(t / tick)``; when it arrives, every tick before its slot is run first, in order (late ticks are
-caught up, never skipped), then the frame is applied. Nothing depends on the wall clock: tick boundaries
-come only from frame timestamps (and from :class:`~.frames.Advance` records, which the live loop emits and
-records when the bus is silent). The first tick is the first frame's slot. A forward jump of more than
-``MAX_GAP_S`` in data time (log concatenation, clock step) restarts the tick grid and resets the estimator;
-a frame stamped more than ``MAX_BACK_S`` before the current tick (the clock stepped back) restarts the grid
-and keeps the estimator's state (both counted in ``stats.time_jumps``); a frame stamped slightly before the
-current tick is applied to the next tick and counted (``stats.late_frames``).
+``ceil(t / tick)``; when it arrives, every tick before its slot is run first, in order (late ticks
+are caught up, never skipped), then the frame is applied. Nothing depends on the wall clock: tick
+boundaries come only from frame timestamps (and from :class:`~.frames.Advance` records, which the
+live loop emits and records when the bus is silent). The first tick is the first frame's slot. A
+forward jump of more than ``MAX_GAP_S`` in data time (log concatenation, clock step) restarts the
+tick grid and resets the estimator; a frame stamped more than ``MAX_BACK_S`` before the current tick
+(the clock stepped back) restarts the grid and keeps the estimator's state (both counted in
+``stats.time_jumps``); a frame stamped slightly before the current tick is applied to the next tick
+and counted (``stats.late_frames``).
 
-Inputs (:class:`InputAggregator`). Each decoded signal updates the latest value of its input (SI units,
-via the configuration's conversion) and the time until which it stays fresh (frame time + timeout, the
-timeout defaulting to ``stale_factor`` times the message's DBC cycle time). At a tick, stale inputs read NaN
-(brake switch: released), which makes the estimator report ``INVALID_INPUT`` (no valid forces) from the first
-tick after the timeout; when every configured brake input is stale the brake state is unknown and the tick
-is invalid too (``SensorSample.brake_valid``); stale deflections hold the mass (``MassActive = 0``). Inputs
-the configuration does not map use the fallbacks documented in :mod:`brakesense.service.config` (the
-vehicle-speed fallback leaves out wheels the estimator found implausible). A fresh value is held between its
-frames and goes to the estimator with its age (data time of the tick minus that of its frame:
-``SensorSample.omega_age_s``, ``vx_age_s``), so that a wheel speed is compared with the vehicle speed of the
-instant it was measured and the slip filter takes each frame once.
+Inputs (:class:`InputAggregator`). Each decoded signal updates the latest value of its input (SI
+units, via the configuration's conversion) and the time until which it stays fresh (frame time +
+timeout, the timeout defaulting to ``stale_factor`` times the message's DBC cycle time). At a tick,
+stale inputs read NaN (brake switch: released), which makes the estimator report ``INVALID_INPUT``
+(no valid forces) from the first tick after the timeout; when every configured brake input is stale
+the brake state is unknown and the tick is invalid too (``SensorSample.brake_valid``); stale
+deflections hold the mass (``MassActive = 0``). Inputs the configuration does not map use the
+fallbacks documented in :mod:`brakesense.service.config` (the vehicle-speed fallback leaves out
+wheels the estimator found implausible). A fresh value is held between its frames and goes to the
+estimator with its age (data time of the tick minus that of its frame: ``SensorSample.omega_age_s``,
+``vx_age_s``), so that a wheel speed is compared with the vehicle speed of the instant it was
+measured and the slip filter takes each frame once.
 
-Bad and missing frames. Every kind of bad frame (wrong length, CAN FD on a classic message, value out of
-range or SNA, NaN/inf, remote frame, error frame) is dropped and counted per kind (:attr:`~.codec.FrameDecoder.errors`);
-frames of other IDs are ignored (counted). Gaps in the cyclic input messages (more than 1.5 cycle times
-between two good frames of one message) count the frames that never arrived (``InputAggregator.missed``,
-``BS_Diag.MissedFrames``), wherever they were lost; the live loop reports the kernel's own drop counters
-beside it (``kernel_drops``), the error frames the controller's overruns.
+Bad and missing frames. Every kind of bad frame (wrong length, CAN FD on a classic message, value
+out of range or SNA, NaN/inf, remote frame, error frame) is dropped and counted per kind
+(:attr:`~.codec.FrameDecoder.errors`); frames of other IDs are ignored (counted). Gaps in the cyclic
+input messages (more than 1.5 cycle times between two good frames of one message) count the frames
+that never arrived (``InputAggregator.missed``, ``BS_Diag.MissedFrames``), wherever they were lost;
+the live loop reports the kernel's own drop counters beside it (``kernel_drops``), the error frames
+the controller's overruns.
 
-Bus health. Error frames drive :class:`~.health.BusMonitor` (bus-off, error-passive, warnings). A frame on one
-of brakesense's own output IDs was sent by another node (the live loop never passes brakesense's own
-frames in): it is counted and, with ``[output] stop_on_foreign`` (default), all transmission stops until no
-such frame has been seen for ``foreign_resume_ms`` of data time. All of this runs on data time, so a replay
-reproduces it.
+Bus health. Error frames drive :class:`~.health.BusMonitor` (bus-off, error-passive, warnings). A
+frame on one of brakesense's own output IDs was sent by another node (the live loop never passes
+brakesense's own frames in): it is counted and, with ``[output] stop_on_foreign`` (default), all
+transmission stops until no such frame has been seen for ``foreign_resume_ms`` of data time. All of
+this runs on data time, so a replay reproduces it.
 
 Outputs. Every ``cycle_ms`` (ticks with ``n % cycle_ticks == 0``) the four estimate frames, every
-``status_cycle_ms`` the status frame and ``BS_Diag`` (per-kind counters, bus state); stamped with the tick's
-data time. With a recorder, each status cycle also records a ``health`` record (every counter in full).
+``status_cycle_ms`` the status frame and ``BS_Diag`` (per-kind counters, bus state); stamped with
+the tick's data time. With a recorder, each status cycle also records a ``health`` record (every
+counter in full).
 """
 
 from __future__ import annotations
@@ -70,24 +74,32 @@ from brakesense.vehicle import ConfigError
 
 log = logging.getLogger("brakesense.serve")
 NAN = math.nan
-MAX_GAP_S = 5.0  # a forward jump of data time beyond this restarts the tick grid and resets the estimator
-SHED_LAG_US = 20_000  # live: this far behind the bus, the per-tick records are shed (recording detail first)
+MAX_GAP_S = (
+    5.0  # a forward jump of data time beyond this restarts the tick grid and resets the estimator
+)
+SHED_LAG_US = (
+    20_000  # live: this far behind the bus, the per-tick records are shed (recording detail first)
+)
 RESUME_LAG_US = 5_000  # and recorded again once the loop is this close
-MAX_BACK_S = 0.1  # a frame stamped this much before the current tick: the clock stepped back, restart the grid
+# a frame stamped this much before the current tick: the clock stepped back, restart the grid
+MAX_BACK_S = 0.1
 SLOT = {name: i for i, name in enumerate(INPUT_NAMES)}
 _VX, _AX, _AY, _YAW, _SWA = (SLOT[k] for k in ("vx", "ax", "ay", "yaw_rate", "swa"))
 _W = tuple(SLOT[k] for k in WHEEL_SPEED_INPUTS)
 _BP, _BS = SLOT["brake_pressure"], SLOT["brake_switch"]
 _D = tuple(SLOT[k] for k in DEFLECTION_INPUTS)
 FOREVER_US = 1 << 62
-CONFLICT_REPORT_US = 1_000_000  # BS_Diag.IdConflict stays set this long after the last foreign frame
+CONFLICT_REPORT_US = (
+    1_000_000  # BS_Diag.IdConflict stays set this long after the last foreign frame
+)
 
 
 class _E2ECheck:
-    """The receiver's side of one input message's E2E protection (``[e2e.<message>]``, AUTOSAR E2E profile 1
-    like): a wrong CRC, a repeated counter (a replayed or stuck frame) or a counter step beyond ``max_delta``
-    drops the frame; after a failure the message's frames are used again only after ``clean_ms`` of data
-    time (the counter resynchronises on the failing frame). ``check`` is on every frame of that message."""
+    """The receiver's side of one input message's E2E protection (``[e2e.<message>]``, AUTOSAR E2E
+    profile 1 like): a wrong CRC, a repeated counter (a replayed or stuck frame) or a counter step
+    beyond ``max_delta`` drops the frame; after a failure the message's frames are used again only
+    after ``clean_ms`` of data time (the counter resynchronises on the failing frame). ``check`` is
+    on every frame of that message."""
 
     __slots__ = ("spec", "crc", "counter_at", "modulo", "last", "blocked_until", "failures")
 
@@ -108,20 +120,26 @@ class _E2ECheck:
         self.restart()
 
     def restart(self) -> None:
-        """Data time restarted: the counter resynchronises on the next frame, nothing stays blocked."""
+        """Data time restarted: the counter resynchronises on the next frame, nothing stays
+        blocked."""
         self.last: int | None = None
         self.blocked_until = -(1 << 62)
 
     def _counter(self, data: bytes) -> int:
-        lay = self.counter_at  # pos: the LSB in the payload read as one integer of the signal's byte order
+        lay = (
+            self.counter_at
+        )  # pos: the LSB in the payload read as one integer of the signal's byte order
         return (int.from_bytes(data, "big" if lay.big_endian else "little") >> lay.pos) & lay.mask
 
     def check(self, data: bytes, t: int) -> int:
-        """E2E_OK, E2E_FAILED (this frame) or E2E_BLOCKED (a good frame within the clean time of a failure)."""
+        """E2E_OK, E2E_FAILED (this frame) or E2E_BLOCKED (a good frame within the clean time of a
+        failure)."""
         ok = True
         if self.crc is not None and not self.crc.check(data):
             ok = False
-            if self.last is not None:  # its counter is not to be trusted: count it as the next one, lost
+            if (
+                self.last is not None
+            ):  # its counter is not to be trusted: count it as the next one, lost
                 self.last = (self.last + 1) % self.modulo
         elif self.counter_at is not None:
             c = self._counter(data)
@@ -162,8 +180,8 @@ class InputAggregator:
         self.until = [-(1 << 62)] * n  # fresh while t_us <= until
         self.stamp = [0] * n  # data time of the frame that brought the value [us]
         self.configured = [False] * n
-        # per input message: the inputs that are one scaled signal (the common case, a tight loop in apply)
-        # and the others (sums of several signals, the brake switch)
+        # per input message: the inputs that are one scaled signal (the common case, a tight loop in
+        # apply) and the others (sums of several signals, the brake switch)
         plain: dict[int, list] = {}
         other: dict[int, list] = {}
         for spec in cfg.inputs.values():
@@ -179,9 +197,12 @@ class InputAggregator:
             if len(pos) == 1 and not switch:
                 plain[key].append((i, pos[0], spec.scale, spec.bias, tmo))
             else:
-                other[key].append((i, pos, spec.scale, spec.bias, switch, spec.on_values if switch else None, tmo))
+                other[key].append(
+                    (i, pos, spec.scale, spec.bias, switch, spec.on_values if switch else None, tmo)
+                )
         self.routes = {k: (self.decoder.by_key[k], tuple(plain[k]), tuple(other[k])) for k in plain}
-        # input messages with E2E protection: their checks and the inputs they carry (made stale on a failure)
+        # input messages with E2E protection: their checks and the inputs they carry (made stale on
+        # a failure)
         self.e2e: dict[int, tuple[_E2ECheck, tuple[int, ...]]] = {}
         for spec in cfg.e2e:
             mc = self.decoder.by_name[spec.message]
@@ -189,13 +210,19 @@ class InputAggregator:
             slots = tuple(e[0] for e in plain[key]) + tuple(e[0] for e in other[key])
             self.e2e[key] = (_E2ECheck(spec, db.get_message_by_name(spec.message)), slots)
         # missing-frame detection: the DBC cycle time per input message (0: not cyclic, not checked)
-        self.cycle_us = {k: int(round((mc.cycle_time_ms or 0) * 1000)) for k, (mc, _, _) in self.routes.items()}
+        self.cycle_us = {
+            k: int(round((mc.cycle_time_ms or 0) * 1000)) for k, (mc, _, _) in self.routes.items()
+        }
         self.last_rx: dict[int, int | None] = {k: None for k in self.routes}
-        self.ever_rx: set[int] = set()  # input messages seen at least once (decodable), whatever came after
+        self.ever_rx: set[int] = (
+            set()
+        )  # input messages seen at least once (decodable), whatever came after
         self.missed = 0
         self.r_eff = cfg.vehicle.r_eff_m
-        self.stale_groups = [(1 << bit, [SLOT[k] for k in names if self.configured[SLOT[k]]])
-                             for bit, names in INPUT_GROUPS.items()]
+        self.stale_groups = [
+            (1 << bit, [SLOT[k] for k in names if self.configured[SLOT[k]]])
+            for bit, names in INPUT_GROUPS.items()
+        ]
         self.stale_groups = [(b, s) for b, s in self.stale_groups if s]
         self.ever_fresh = False
         self.applied = 0
@@ -209,8 +236,8 @@ class InputAggregator:
         return self.decoder.errors
 
     def reset_gaps(self) -> None:
-        """Data time restarted (a jump): the next frame of each message starts a new gap count and a new E2E
-        counter sequence."""
+        """Data time restarted (a jump): the next frame of each message starts a new gap count and a
+        new E2E counter sequence."""
         for k in self.last_rx:
             self.last_rx[k] = None
         for chk, _slots in self.e2e.values():
@@ -224,7 +251,8 @@ class InputAggregator:
         return self.apply_keyed(f, f.can_id | EXT_FLAG if f.is_extended else f.can_id)
 
     def apply_keyed(self, f: Frame, key: int) -> bool:
-        """:meth:`apply` of a frame that is not an error frame, its decoder key (ID | EXT_FLAG) computed."""
+        """:meth:`apply` of a frame that is not an error frame, its decoder key (ID | EXT_FLAG)
+        computed."""
         entry = self.routes.get(key)
         if entry is None:
             self.decoder.ignored += 1
@@ -242,7 +270,9 @@ class InputAggregator:
             return False
         t = f.t_us
         last = self.last_rx[key]
-        if last is None or t > last:  # gaps between the decodable frames of a message: frames that never came
+        if (
+            last is None or t > last
+        ):  # gaps between the decodable frames of a message: frames that never came
             cyc = self.cycle_us[key]
             if last is not None and cyc:
                 gap = t - last
@@ -257,7 +287,9 @@ class InputAggregator:
             if r_e2e:
                 if r_e2e == E2E_FAILED:
                     self.decoder.errors["e2e"] += 1
-                for i in slots:  # not fresh from now until the clean time has passed: stale on the next tick
+                for i in (
+                    slots
+                ):  # not fresh from now until the clean time has passed: stale on the next tick
                     self.until[i] = -(1 << 62)
                 return False
         self.decoder.decoded += 1
@@ -286,9 +318,9 @@ class InputAggregator:
         return True
 
     def fill(self, t: int, s, bad_wheels: int = 0) -> int:
-        """Write the inputs at data time ``t`` into SensorSample ``s``; returns the stale-group bitmask.
-        ``bad_wheels``: bitmask of wheels whose speed the estimator found implausible (left out of the
-        vehicle-speed fallback)."""
+        """Write the inputs at data time ``t`` into SensorSample ``s``; returns the stale-group
+        bitmask. ``bad_wheels``: bitmask of wheels whose speed the estimator found implausible (left
+        out of the vehicle-speed fallback)."""
         v = self.values
         u = self.until
         c = self.configured
@@ -301,7 +333,9 @@ class InputAggregator:
             if t <= u[i]:
                 om[k] = v[i]
                 a = t - stamp[i]
-                age[k] = a * 1e-6 if a > 0 else 0.0  # never negative (a frame stamped ahead of a stepped-back clock)
+                age[k] = (
+                    a * 1e-6 if a > 0 else 0.0
+                )  # never negative (a frame stamped ahead of a stepped-back clock)
             else:
                 om[k] = NAN
                 wheels_fresh = False
@@ -327,7 +361,9 @@ class InputAggregator:
         bs_fresh = c[_BS] and t <= u[_BS]
         s.brake_pressure_Pa = v[_BP] if bp_fresh else NAN
         s.brake_on = bool(bs_fresh and v[_BS] > 0.5)
-        s.brake_valid = bool(bp_fresh or bs_fresh)  # every configured brake input stale: braking unknown
+        s.brake_valid = bool(
+            bp_fresh or bs_fresh
+        )  # every configured brake input stale: braking unknown
         d = s.deflection_m
         for k in range(4):
             i = _D[k]
@@ -352,12 +388,20 @@ class CoreStats:
     advances: int = 0
     late_ticks: int = 0  # live only: ticks run more than late_ms behind the bus
     lag_max_us: int = 0
-    lag_hist: list = field(default_factory=lambda: [0] * 8)  # <0.1, <0.3, <1, <3, <10, <30, <100 ms, more
+    lag_hist: list = field(
+        default_factory=lambda: [0] * 8
+    )  # <0.1, <0.3, <1, <3, <10, <30, <100 ms, more
     outputs: int = 0
-    outputs_held: int = 0  # output frames not produced while transmission was held (foreign frames on our IDs)
+    outputs_held: int = (
+        0  # output frames not produced while transmission was held (foreign frames on our IDs)
+    )
     foreign_frames: int = 0  # frames on brakesense's output IDs that another node sent
-    ticks_skipped: int = 0  # data time that passed in one Advance beyond MAX_GAP_S (an outage): not run, state kept
-    shed_ticks: int = 0  # live: ticks whose input and estimate records were shed while the loop was behind
+    ticks_skipped: int = (
+        0  # data time that passed in one Advance beyond MAX_GAP_S (an outage): not run, state kept
+    )
+    shed_ticks: int = (
+        0  # live: ticks whose input and estimate records were shed while the loop was behind
+    )
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -367,39 +411,86 @@ _LAG_EDGES_US = (100, 300, 1000, 3000, 10000, 30000, 100000)
 
 
 def estimator_config(cfg: ServiceConfig):
-    """The :class:`~brakesense.estimation.EstimatorConfig` a service configuration asks for ([estimator] table;
-    ``method = "paper"``: the paper's estimators without brakesense's additions, :meth:`EstimatorConfig.paper`)."""
+    """The :class:`~brakesense.estimation.EstimatorConfig` a service configuration asks for
+    ([estimator] table; ``method = "paper"``: the paper's estimators without brakesense's additions,
+    :meth:`EstimatorConfig.paper`)."""
     from brakesense.estimation import EstimatorConfig
 
-    kw = dict(dt_s=cfg.tick_ms * 1e-3, brake_pressure_threshold_Pa=cfg.brake_pressure_threshold_Pa,
-              mu_prior=cfg.mu_prior)
+    kw = dict(
+        dt_s=cfg.tick_ms * 1e-3,
+        brake_pressure_threshold_Pa=cfg.brake_pressure_threshold_Pa,
+        mu_prior=cfg.mu_prior,
+    )
     base = EstimatorConfig.paper(**kw) if cfg.method == "paper" else EstimatorConfig(**kw)
     # the switch is checked against the pressure only where the car sends both
-    # the rate checks without sample times (IMU, steering) count a change over at most one frame period
-    periods = [cfg.inputs[n].cycle_ms * 1e-3 for n in ("ax", "yaw_rate", "swa")
-               if n in cfg.inputs and cfg.inputs[n].cycle_ms]
-    checks = replace(base.signal_checks, **dict(cfg.signal_checks),
-                     brake_switch="brake_switch" in cfg.inputs and "brake_pressure" in cfg.inputs,
-                     frame_period_s=max(periods, default=base.signal_checks.frame_period_s))
-    return replace(base, mass=replace(base.mass, nominal_kg=cfg.nominal_mass_kg), signal_checks=checks)
+    # the rate checks without sample times (IMU, steering) count a change over at most one frame
+    # period
+    periods = [
+        cfg.inputs[n].cycle_ms * 1e-3
+        for n in ("ax", "yaw_rate", "swa")
+        if n in cfg.inputs and cfg.inputs[n].cycle_ms
+    ]
+    checks = replace(
+        base.signal_checks,
+        **dict(cfg.signal_checks),
+        brake_switch="brake_switch" in cfg.inputs and "brake_pressure" in cfg.inputs,
+        frame_period_s=max(periods, default=base.signal_checks.frame_period_s),
+    )
+    return replace(
+        base, mass=replace(base.mass, nominal_kg=cfg.nominal_mass_kg), signal_checks=checks
+    )
 
 
 def input_record(t_us: int, s, stale_mask: int) -> tuple:
     """The recorder's ``in`` record of one tick (the values copied: the sample is reused)."""
-    return ("in", t_us, s.vx_mps, s.ax_mps2, s.ay_mps2, s.yaw_rate_radps, s.swa_rad, list(s.omega_radps),
-            s.brake_on, s.brake_pressure_Pa, list(s.deflection_m), s.brake_valid, s.vx_age_s, list(s.omega_age_s),
-            stale_mask)
+    return (
+        "in",
+        t_us,
+        s.vx_mps,
+        s.ax_mps2,
+        s.ay_mps2,
+        s.yaw_rate_radps,
+        s.swa_rad,
+        list(s.omega_radps),
+        s.brake_on,
+        s.brake_pressure_Pa,
+        list(s.deflection_m),
+        s.brake_valid,
+        s.vx_age_s,
+        list(s.omega_age_s),
+        stale_mask,
+    )
 
 
 def estimate_record(t_us: int, e) -> tuple:
-    """The recorder's ``est`` record of one tick (``recorder.EST_KEYS`` in order; the estimate is reused)."""
-    return ("est", t_us, int(e.state), e.mass_kg, e.mass_valid, e.mass_active, e.brake_active, e.window_ready,
-            e.v0_mps, e.mu.tolist(), e.mu_valid.tolist(), e.mu_age_s.tolist(), e.mu_used.tolist(), e.fx_N.tolist(),
-            e.fx_valid.tolist(), e.fz_N.tolist(), e.slip.tolist(), e.wheel_flags.tolist(), e.input_faults)
+    """The recorder's ``est`` record of one tick (``recorder.EST_KEYS`` in order; the estimate is
+    reused)."""
+    return (
+        "est",
+        t_us,
+        int(e.state),
+        e.mass_kg,
+        e.mass_valid,
+        e.mass_active,
+        e.brake_active,
+        e.window_ready,
+        e.v0_mps,
+        e.mu.tolist(),
+        e.mu_valid.tolist(),
+        e.mu_age_s.tolist(),
+        e.mu_used.tolist(),
+        e.fx_N.tolist(),
+        e.fx_valid.tolist(),
+        e.fz_N.tolist(),
+        e.slip.tolist(),
+        e.wheel_flags.tolist(),
+        e.input_faults,
+    )
 
 
 def build_estimator(cfg: ServiceConfig, ann=None, tire_map=None):
-    """The estimation core for a configuration (friction model and tire map files are read here, once)."""
+    """The estimation core for a configuration (friction model and tire map files are read here,
+    once)."""
     from brakesense.estimation import (
         DEFAULT_MODEL_PATH,
         Estimator,
@@ -410,17 +501,28 @@ def build_estimator(cfg: ServiceConfig, ann=None, tire_map=None):
 
     ecfg = estimator_config(cfg)
     try:
-        est = Estimator(cfg.vehicle, ecfg, model_path=cfg.friction_model, tire_map_path=cfg.tire_map, ann=ann,
-                        tire_map=tire_map)
+        est = Estimator(
+            cfg.vehicle,
+            ecfg,
+            model_path=cfg.friction_model,
+            tire_map_path=cfg.tire_map,
+            ann=ann,
+            tire_map=tire_map,
+        )
     except FrictionModelNotFound as exc:
         path = cfg.friction_model or DEFAULT_MODEL_PATH
-        raise ConfigError(f"friction model not found: {path}; train and export it with `brakesense train`, or point "
-                          f"[estimator] friction_model in {cfg.source} (or --friction-model) at an ONNX model") from exc
+        raise ConfigError(
+            f"friction model not found: {path}; train and export it with `brakesense train`, or "
+            f"point [estimator] friction_model in {cfg.source} (or --friction-model) at an ONNX "
+            "model"
+        ) from exc
     except (FrictionModelError, TireMapError) as exc:
         raise ConfigError(f"{exc} (configuration {cfg.source}: [estimator])") from exc
     warning = model_vehicle_mismatch(cfg, getattr(est.ann, "metadata", {}) or {})
     if warning and (cfg.source, warning) not in _WARNED:
-        _WARNED.add((cfg.source, warning))  # once per process: replay builds one estimator per input file
+        _WARNED.add(
+            (cfg.source, warning)
+        )  # once per process: replay builds one estimator per input file
         log.warning("%s", warning)
     return est
 
@@ -429,11 +531,12 @@ _WARNED: set[tuple[str, str]] = set()
 
 
 def model_vehicle_mismatch(cfg: ServiceConfig, meta: dict[str, str]) -> str | None:
-    """One line when the friction model was trained for another car than the configuration's, else None.
+    """One line when the friction model was trained for another car than the configuration's, else
+    None.
 
-    Compared: the vehicle name, and the sha256 of the vehicle file's text when the model records one (a
-    renamed copy of another car's file, or an edited file under the old name). A model without the
-    metadata (older exports) is not judged.
+    Compared: the vehicle name, and the sha256 of the vehicle file's text when the model records one
+    (a renamed copy of another car's file, or an edited file under the old name). A model without
+    the metadata (older exports) is not judged.
     """
     from brakesense.estimation.friction import META_VEHICLE, META_VEHICLE_SHA
     from brakesense.vehicle import file_sha256
@@ -442,36 +545,55 @@ def model_vehicle_mismatch(cfg: ServiceConfig, meta: dict[str, str]) -> str | No
     if not trained:
         return None
     model = cfg.friction_model or "the shipped friction model"
-    fix = f"calibrate one with `brakesense calibrate {cfg.vehicle.source or cfg.vehicle_ref} --out DIR`"
+    vehicle = cfg.vehicle.source or cfg.vehicle_ref
+    fix = f"calibrate one with `brakesense calibrate {vehicle} --out DIR`"
     if trained != cfg.vehicle.name:
-        return (f"{model} was trained for vehicle '{trained}' but {cfg.source} configures '{cfg.vehicle.name}'; "
-                f"its friction estimates are for the other car ({fix})")
+        return (
+            f"{model} was trained for vehicle '{trained}' but {cfg.source} configures "
+            f"'{cfg.vehicle.name}'; its friction estimates are for the other car ({fix})"
+        )
     sha = meta.get(META_VEHICLE_SHA)
     src = cfg.vehicle.source
     if sha and src and Path(src).is_file() and file_sha256(src) != sha:
-        return (f"{model} was trained for another version of vehicle '{trained}' (vehicle file sha256 "
-                f"{sha[:12]}, {src} has {file_sha256(src)[:12]}); retrain it or {fix}")
+        return (
+            f"{model} was trained for another version of vehicle '{trained}' (vehicle file sha256 "
+            f"{sha[:12]}, {src} has {file_sha256(src)[:12]}); retrain it or {fix}"
+        )
     return None
 
 
 class ServiceCore:
-    """Frames -> ticks -> estimator -> output frames (see the module doc). Not thread-safe: one owner."""
+    """Frames -> ticks -> estimator -> output frames (see the module doc). Not thread-safe: one
+    owner."""
 
-    def __init__(self, cfg: ServiceConfig, *, estimator=None, ann=None, recorder=None, clock_us=None,
-                 tick_sink=None) -> None:
-        """``tick_sink(t_us, sample, estimate)``, if given, is called after every tick (the evaluation's view of
-        what the estimator saw and said; both objects are reused: copy what you keep)."""
+    def __init__(
+        self,
+        cfg: ServiceConfig,
+        *,
+        estimator=None,
+        ann=None,
+        recorder=None,
+        clock_us=None,
+        tick_sink=None,
+    ) -> None:
+        """``tick_sink(t_us, sample, estimate)``, if given, is called after every tick (the
+        evaluation's view of what the estimator saw and said; both objects are reused: copy what you
+        keep)."""
         from brakesense.estimation import SensorSample
 
         self.cfg = cfg
         tick_ms = cfg.tick_ms
         if cfg.output.cycle_ms % tick_ms or cfg.output.status_cycle_ms % tick_ms:
-            raise ConfigError(f"{cfg.source}: [output] cycle_ms ({cfg.output.cycle_ms}) and status_cycle_ms "
-                              f"({cfg.output.status_cycle_ms}) must be multiples of [service] tick_ms ({tick_ms})")
+            raise ConfigError(
+                f"{cfg.source}: [output] cycle_ms ({cfg.output.cycle_ms}) and status_cycle_ms "
+                f"({cfg.output.status_cycle_ms}) must be multiples of [service] tick_ms ({tick_ms})"
+            )
         self.agg = InputAggregator(cfg)
         self.est = estimator if estimator is not None else build_estimator(cfg, ann=ann)
         if abs(self.est.dt - tick_ms * 1e-3) > 1e-12:
-            raise ConfigError(f"estimator dt {self.est.dt} s differs from [service] tick_ms = {tick_ms}")
+            raise ConfigError(
+                f"estimator dt {self.est.dt} s differs from [service] tick_ms = {tick_ms}"
+            )
         self.enc = OutputEncoder(cfg)
         self.out_keys = {cid | EXT_FLAG if ext else cid for cid, ext in self.enc.keys}
         self.tick_us = tick_ms * 1000
@@ -486,7 +608,9 @@ class ServiceCore:
         self.clock_us = clock_us  # live: wall clock in the frames' time base (late-tick accounting)
         self.tick_sink = tick_sink
         self.late_us = int(cfg.late_ms * 1000)
-        self.sample = SensorSample(NAN, NAN, NAN, NAN, NAN, [NAN] * 4, False, NAN, [NAN] * 4, True, 0.0, [0.0] * 4)
+        self.sample = SensorSample(
+            NAN, NAN, NAN, NAN, NAN, [NAN] * 4, False, NAN, [NAN] * 4, True, 0.0, [0.0] * 4
+        )
         self.stale_mask = 0
         self.state = ServiceState.INIT
         self.last_estimate = None
@@ -498,18 +622,30 @@ class ServiceCore:
         self.bus = BusMonitor()
         self.stop_on_foreign = cfg.output.stop_on_foreign
         self.foreign_resume_us = int(cfg.output.foreign_resume_ms * 1000) or FOREVER_US
-        self.tx_hold_until = -FOREVER_US  # no output frames while the tick's data time is before this
+        self.tx_hold_until = (
+            -FOREVER_US
+        )  # no output frames while the tick's data time is before this
         self.last_foreign_us = -FOREVER_US
         self.foreign_ids: dict[int, int] = {}  # CAN ID -> foreign frames seen
         self._early_events: list[dict] = []
-        self.shedding = False  # live: behind the bus by SHED_LAG_US: the per-tick records are not recorded
-        self.shed_episode = Episode("overload", "behind the bus: per-tick input and estimate records shed (frames, "
-                                    "estimates and outputs go on)", sink=self._event)
-        self.foreign = Episode("foreign_tx", "another node sends on brakesense's output IDs", sink=self._event)
+        self.shedding = (
+            False  # live: behind the bus by SHED_LAG_US: the per-tick records are not recorded
+        )
+        self.shed_episode = Episode(
+            "overload",
+            "behind the bus: per-tick input and estimate records shed (frames, "
+            "estimates and outputs go on)",
+            sink=self._event,
+        )
+        self.foreign = Episode(
+            "foreign_tx", "another node sends on brakesense's output IDs", sink=self._event
+        )
         self.bus_episode = Episode("bus_error", "CAN bus error state", sink=self._event)
-        # inputs no car produces (signal_checks): logged once per episode, checked every status cycle
-        self.inputs_episode = Episode("implausible_inputs", "inputs no car produces, estimates invalid",
-                                      sink=self._event)
+        # inputs no car produces (signal_checks): logged once per episode, checked every status
+        # cycle
+        self.inputs_episode = Episode(
+            "implausible_inputs", "inputs no car produces, estimates invalid", sink=self._event
+        )
         # set by the live loop (not known offline)
         self.tx_errors = 0
         self.tx_blocked = False  # sending fails at the moment (transmit buffer full, bus-off)
@@ -518,7 +654,9 @@ class ServiceCore:
 
     def _event(self, d: dict) -> None:
         if self.recorder is not None:
-            if self.next_tick is None:  # before the first frame there is no data time: recorded with it
+            if (
+                self.next_tick is None
+            ):  # before the first frame there is no data time: recorded with it
                 self._early_events.append(d)
                 return
             self.recorder.put(("event", (self.next_tick - 1) * self.tick_us, d))
@@ -580,7 +718,9 @@ class ServiceCore:
                     if lag > self.late_us:
                         st.late_ticks += slot - nt
         elif slot < nt:
-            if nt - slot > self.max_back_ticks:  # the clock stepped back: restart the grid, keep the state
+            if (
+                nt - slot > self.max_back_ticks
+            ):  # the clock stepped back: restart the grid, keep the state
                 st.time_jumps += 1
                 self.next_tick = slot
                 self.agg.reset_gaps()
@@ -605,7 +745,9 @@ class ServiceCore:
         if b.state == BusState.ERROR_ACTIVE:
             self.bus_episode.clear()
         elif not self.bus_episode.hit(b.state.name):
-            log.warning("CAN bus state now %s", b.state.name)  # a change within the episode (e.g. to bus-off)
+            log.warning(
+                "CAN bus state now %s", b.state.name
+            )  # a change within the episode (e.g. to bus-off)
 
     def _on_foreign(self, f: Frame) -> None:
         """A frame on one of our output IDs that we did not send: an ID conflict on the bus."""
@@ -613,24 +755,36 @@ class ServiceCore:
         self.foreign_ids[f.can_id] = self.foreign_ids.get(f.can_id, 0) + 1
         self.last_foreign_us = f.t_us
         if self.stop_on_foreign:
-            self.tx_hold_until = f.t_us + self.foreign_resume_us if self.foreign_resume_us < FOREVER_US else FOREVER_US
-        self.foreign.hit(f"ID {f.can_id:#x}" + ("; brakesense stops transmitting until they stop"
-                                                 if self.stop_on_foreign else "; brakesense keeps transmitting "
-                                                 "([output] stop_on_foreign = false)"))
+            self.tx_hold_until = (
+                f.t_us + self.foreign_resume_us
+                if self.foreign_resume_us < FOREVER_US
+                else FOREVER_US
+            )
+        self.foreign.hit(
+            f"ID {f.can_id:#x}"
+            + (
+                "; brakesense stops transmitting until they stop"
+                if self.stop_on_foreign
+                else "; brakesense keeps transmitting ([output] stop_on_foreign = false)"
+            )
+        )
 
     def advance(self, t_us: int, out: list) -> None:
-        """Data time is ``t_us`` and no frame stamped earlier is still to come: run the ticks up to it.
+        """Data time is ``t_us`` and no frame stamped earlier is still to come: run the ticks up to
+        it.
 
-        An Advance is time that really passed (the live loop emits it while the bus is silent or the link is
-        down), so beyond ``MAX_GAP_S`` the ticks are skipped, not run, and the estimator keeps its state (mass
-        and friction age by that time); a frame-driven jump that far is a log concatenation or a clock step
-        and resets it instead."""
+        An Advance is time that really passed (the live loop emits it while the bus is silent or the
+        link is down), so beyond ``MAX_GAP_S`` the ticks are skipped, not run, and the estimator
+        keeps its state (mass and friction age by that time); a frame-driven jump that far is a log
+        concatenation or a clock step and resets it instead."""
         if self.next_tick is None:
             return
         if self._rec_raw:
             self.recorder.put(("adv", t_us))
         self.stats.advances += 1
-        if self.clock_us is not None:  # a silent bus or a closed link: the loop is as far behind as this says
+        if (
+            self.clock_us is not None
+        ):  # a silent bus or a closed link: the loop is as far behind as this says
             self._shed(self.clock_us() - t_us)
         end = t_us // self.tick_us + 1  # ticks n with n * tick <= t_us
         if end - self.next_tick > self.max_gap_ticks:
@@ -706,8 +860,9 @@ class ServiceCore:
             self.inputs_episode.hit(", ".join(fault_names(faults)))
         elif self.inputs_episode.active:
             self.inputs_episode.clear()
-        if self.foreign.active and t - self.last_foreign_us > max(CONFLICT_REPORT_US, self.foreign_resume_us
-                                                                  if self.stop_on_foreign else 0):
+        if self.foreign.active and t - self.last_foreign_us > max(
+            CONFLICT_REPORT_US, self.foreign_resume_us if self.stop_on_foreign else 0
+        ):
             self.foreign.clear()
         if not self.outputs_enabled:
             if self.recorder is not None:
@@ -729,7 +884,8 @@ class ServiceCore:
             self.recorder.put(("health", t, self.health(t)))
 
     def _shed(self, lag_us: int) -> None:
-        """Overload sheds before it lags: recording detail first (issue #17), never frames or estimates."""
+        """Overload sheds before it lags: recording detail first (issue #17), never frames or
+        estimates."""
         if self.shedding:
             if lag_us < RESUME_LAG_US:
                 self.shedding = False
@@ -742,22 +898,37 @@ class ServiceCore:
         rec = self.recorder
         if rec is None:
             return RecorderState.OFF
-        return RecorderState.DROPPING if self.shedding and rec.state == RecorderState.RECORDING else rec.state
+        return (
+            RecorderState.DROPPING
+            if self.shedding and rec.state == RecorderState.RECORDING
+            else rec.state
+        )
 
     def _update_state(self, t: int) -> int:
-        """ServiceState at data time ``t``: FAULT (bus-off, interface down, sending fails; also before the first
-        inputs), INIT (no input fresh yet), DEGRADED (stale inputs, implausible sensors or inputs, bus warnings,
-        recorder error, transmission held), else RUNNING."""
+        """ServiceState at data time ``t``: FAULT (bus-off, interface down, sending fails; also
+        before the first inputs), INIT (no input fresh yet), DEGRADED (stale inputs, implausible
+        sensors or inputs, bus warnings, recorder error, transmission held), else RUNNING."""
         if self.state != ServiceState.STOPPING:
-            bad = (self.est.implausible_wheels | self.est.implausible_deflections) if self._plaus else 0
+            bad = (
+                (self.est.implausible_wheels | self.est.implausible_deflections)
+                if self._plaus
+                else 0
+            )
             bad |= getattr(self.est, "input_faults", 0)
             bus = self.bus_state
-            if bus >= BusState.BUS_OFF or self.tx_blocked:  # also before the first inputs: it cannot send
+            if (
+                bus >= BusState.BUS_OFF or self.tx_blocked
+            ):  # also before the first inputs: it cannot send
                 self.state = ServiceState.FAULT
             elif not self.agg.ever_fresh:
                 self.state = ServiceState.INIT
-            elif (self.stale_mask or bad or bus != BusState.ERROR_ACTIVE or t < self.tx_hold_until
-                  or self._recorder_state() == RecorderState.ERROR):
+            elif (
+                self.stale_mask
+                or bad
+                or bus != BusState.ERROR_ACTIVE
+                or t < self.tx_hold_until
+                or self._recorder_state() == RecorderState.ERROR
+            ):
                 self.state = ServiceState.DEGRADED
             else:
                 self.state = ServiceState.RUNNING
@@ -766,48 +937,82 @@ class ServiceCore:
     def _status(self, t: int):
         self._update_state(t)
         errs = self.agg.errors
-        dropped = errs["dlc"] + errs["fd"] + errs["range"] + errs["nan"] + errs["remote_frame"] + errs["e2e"]
-        return self.enc.status_frame(t, self.state, self.stats.late_ticks, dropped, errs["error_frame"],
-                                     self._recorder_state(), self.stale_mask)
+        dropped = (
+            errs["dlc"]
+            + errs["fd"]
+            + errs["range"]
+            + errs["nan"]
+            + errs["remote_frame"]
+            + errs["e2e"]
+        )
+        return self.enc.status_frame(
+            t,
+            self.state,
+            self.stats.late_ticks,
+            dropped,
+            errs["error_frame"],
+            self._recorder_state(),
+            self.stale_mask,
+        )
 
     @property
     def missed_frames(self) -> int:
-        """Input frames that never arrived (gaps in the cyclic input messages), wherever they were lost: on the
-        bus, in the controller or in the kernel. The kernel's and the controller's own drop counters (which
-        also cover other frames) are reported beside it (``kernel_drops``, ``controller_rx_overflows``)."""
+        """Input frames that never arrived (gaps in the cyclic input messages), wherever they were
+        lost: on the bus, in the controller or in the kernel. The kernel's and the controller's own
+        drop counters (which also cover other frames) are reported beside it (``kernel_drops``,
+        ``controller_rx_overflows``)."""
         return self.agg.missed
 
     def _diag(self, t: int):
-        # IdConflict: within 1 s of the last foreign frame, or of the end of the transmit hold it caused
+        # IdConflict: within 1 s of the last foreign frame, or of the end of the transmit hold it
+        # caused
         window = CONFLICT_REPORT_US
         if self.stop_on_foreign and self.foreign_resume_us < FOREVER_US:
             window += self.foreign_resume_us
-        return self.enc.diag_frame(t, self.bus_state, t - self.last_foreign_us <= window, self.agg.errors,
-                                   self.missed_frames, self.tx_errors)
+        return self.enc.diag_frame(
+            t,
+            self.bus_state,
+            t - self.last_foreign_us <= window,
+            self.agg.errors,
+            self.missed_frames,
+            self.tx_errors,
+        )
 
     def health(self, t: int | None = None) -> dict:
-        """Every health counter in full (the recording's ``/brakesense/health`` channel, diagnostics)."""
+        """Every health counter in full (the recording's ``/brakesense/health`` channel,
+        diagnostics)."""
         est = self.est
         return {
-            "state": ServiceState(self.state).name, "frame_errors": dict(self.agg.errors),
-            "frames_ignored": self.agg.decoder.ignored, "frames_decoded": self.agg.decoder.decoded,
-            "missed_frames": self.agg.missed, "kernel_drops": self.kernel_drops,
-            "controller_rx_overflows": self.bus.rx_overflows, "stale_mask": self.stale_mask,
+            "state": ServiceState(self.state).name,
+            "frame_errors": dict(self.agg.errors),
+            "frames_ignored": self.agg.decoder.ignored,
+            "frames_decoded": self.agg.decoder.decoded,
+            "missed_frames": self.agg.missed,
+            "kernel_drops": self.kernel_drops,
+            "controller_rx_overflows": self.bus.rx_overflows,
+            "stale_mask": self.stale_mask,
             "implausible_wheel_speeds": est.implausible_wheels if self._plaus else 0,
             "implausible_deflections": est.implausible_deflections if self._plaus else 0,
             "implausible_inputs": fault_names(getattr(est, "input_faults", 0)),
             "e2e_failures": {chk.spec.message: chk.failures for chk, _ in self.agg.e2e.values()},
-            "bus_state": self.bus_state.name, "error_classes": dict(self.bus.classes),
+            "bus_state": self.bus_state.name,
+            "error_classes": dict(self.bus.classes),
             "foreign_frames": self.stats.foreign_frames,
             "foreign_ids": {f"{k:#x}": v for k, v in self.foreign_ids.items()},
-            "tx_held": t is not None and t < self.tx_hold_until, "outputs_held": self.stats.outputs_held,
-            "tx_errors": self.tx_errors, "tx_blocked": self.tx_blocked, "link_down": self.link_down,
-            "late_ticks": self.stats.late_ticks, "time_jumps": self.stats.time_jumps,
-            "shed_ticks": self.stats.shed_ticks, "shedding": self.shedding,
+            "tx_held": t is not None and t < self.tx_hold_until,
+            "outputs_held": self.stats.outputs_held,
+            "tx_errors": self.tx_errors,
+            "tx_blocked": self.tx_blocked,
+            "link_down": self.link_down,
+            "late_ticks": self.stats.late_ticks,
+            "time_jumps": self.stats.time_jumps,
+            "shed_ticks": self.stats.shed_ticks,
+            "shedding": self.shedding,
         }
 
     def stopping_frame(self) -> Frame | None:
-        """A last status frame (ServiceState STOPPING) at the current data time, for a clean shutdown."""
+        """A last status frame (ServiceState STOPPING) at the current data time, for a clean
+        shutdown."""
         if self.next_tick is None or not self.outputs_enabled or self.tx_held:
             return None
         self.state = ServiceState.STOPPING
@@ -833,9 +1038,12 @@ class ServiceCore:
         return d
 
 
-def run_frames(frames, config: ServiceConfig, *, estimator=None, ann=None, recorder=None) -> list[Frame]:
-    """Offline: feed ``frames`` (Frames, Advances, python-can Messages or ``(t_s, id, data)``) through a
-    fresh :class:`ServiceCore`; returns every output frame in order. The live loop gives the same frames."""
+def run_frames(
+    frames, config: ServiceConfig, *, estimator=None, ann=None, recorder=None
+) -> list[Frame]:
+    """Offline: feed ``frames`` (Frames, Advances, python-can Messages or ``(t_s, id, data)``)
+    through a fresh :class:`ServiceCore`; returns every output frame in order. The live loop gives
+    the same frames."""
     core = ServiceCore(config, estimator=estimator, ann=ann, recorder=recorder)
     out: list[Frame] = []
     for item in frames:

@@ -2,16 +2,18 @@
 
     brakesense demo [--out DIR] [--scenario fig13_mu_transition_1800kg] [--config FILE] [--realtime]
 
-Simulates a paper scenario on the configuration's car (``--config``; a shipped scenario's masses scaled by
-that car's empty mass / 1642 kg), plays its sensor frames (the shipped DBC's) onto an in-process python-can
-``virtual`` bus, runs the live service on that bus (the same :class:`~.live.LiveService` as ``serve``,
-recording MCAP), watches the estimate frames with the monitor, and writes into DIR (default
-``./brakesense-demo``): ``recording/*.mcap`` (open in Foxglove), ``report.png`` (estimates as decoded from
-the bus vs the simulator's ground truth), ``report.json`` and ``report.md`` (the metrics), ``traffic.log``
-(the input frames, ``candump -L``) and ``estimates.jsonl`` (every decoded estimate frame).
+Simulates a paper scenario on the configuration's car (``--config``; a shipped scenario's masses
+scaled by that car's empty mass / 1642 kg), plays its sensor frames (the shipped DBC's) onto an
+in-process python-can ``virtual`` bus, runs the live service on that bus (the same
+:class:`~.live.LiveService` as ``serve``, recording MCAP), watches the estimate frames with the
+monitor, and writes into DIR (default ``./brakesense-demo``): ``recording/*.mcap`` (open in
+Foxglove), ``report.png`` (estimates as decoded from the bus vs the simulator's ground truth),
+``report.json`` and ``report.md`` (the metrics), ``traffic.log`` (the input frames, ``candump -L``)
+and ``estimates.jsonl`` (every decoded estimate frame).
 
-By default the traffic is sent as fast as the service takes it, stamped with data time, so a 33 s scenario
-takes a few seconds; ``--realtime`` paces it by the wall clock (and then the loop's lateness is measured).
+By default the traffic is sent as fast as the service takes it, stamped with data time, so a 33 s
+scenario takes a few seconds; ``--realtime`` paces it by the wall clock (and then the loop's
+lateness is measured).
 """
 
 from __future__ import annotations
@@ -36,12 +38,31 @@ DEFAULT_SCENARIO = "fig13_mu_transition_1800kg"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", type=Path, default=Path("brakesense-demo"), help="output directory (default ./brakesense-demo)")
-    p.add_argument("--scenario", default=DEFAULT_SCENARIO, help=f"scenario name or file (default {DEFAULT_SCENARIO})")
-    p.add_argument("--config", default="c_class_can", help="service configuration (default c_class_can)")
-    p.add_argument("--realtime", action="store_true", help="play the traffic in real time (default: as fast as possible)")
-    p.add_argument("--speed", type=float, default=1.0, help="time scale with --realtime (2 = twice as fast)")
-    p.add_argument("--friction-model", type=Path, help="friction ONNX model (default: the configuration's)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("brakesense-demo"),
+        help="output directory (default ./brakesense-demo)",
+    )
+    p.add_argument(
+        "--scenario",
+        default=DEFAULT_SCENARIO,
+        help=f"scenario name or file (default {DEFAULT_SCENARIO})",
+    )
+    p.add_argument(
+        "--config", default="c_class_can", help="service configuration (default c_class_can)"
+    )
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="play the traffic in real time (default: as fast as possible)",
+    )
+    p.add_argument(
+        "--speed", type=float, default=1.0, help="time scale with --realtime (2 = twice as fast)"
+    )
+    p.add_argument(
+        "--friction-model", type=Path, help="friction ONNX model (default: the configuration's)"
+    )
     p.add_argument("--quiet", action="store_true", help="no live monitor output")
 
 
@@ -58,9 +79,20 @@ class DemoResult:
     input_frames: list = field(default_factory=list)
 
 
-def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_class_can", *, realtime: bool = False,
-             speed: float = 1.0, ann=None, friction_model: Path | None = None, quiet: bool = True,
-             results=None, report: bool = True, record: bool = True) -> DemoResult:
+def run_demo(
+    out_dir: Path,
+    scenario: str = DEFAULT_SCENARIO,
+    config: str = "c_class_can",
+    *,
+    realtime: bool = False,
+    speed: float = 1.0,
+    ann=None,
+    friction_model: Path | None = None,
+    quiet: bool = True,
+    results=None,
+    report: bool = True,
+    record: bool = True,
+) -> DemoResult:
     import can
 
     from brakesense.service.config import load_config
@@ -74,40 +106,73 @@ def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_c
     out_dir.mkdir(parents=True, exist_ok=True)
     channel = f"brakesense-demo-{os.getpid()}-{id(out_dir):x}"
     cfg = load_config(config)
-    cfg = cfg.with_(interface="virtual", channel=channel,
-                    **({"friction_model": friction_model} if friction_model is not None else {}))
-    if ann is None:  # a missing or wrong friction model is said now, not after a minute of simulation
+    cfg = cfg.with_(
+        interface="virtual",
+        channel=channel,
+        **({"friction_model": friction_model} if friction_model is not None else {}),
+    )
+    if (
+        ann is None
+    ):  # a missing or wrong friction model is said now, not after a minute of simulation
         from brakesense.service.core import build_estimator
 
         build_estimator(cfg)
     if results is None:
-        from brakesense.sim.scenario import load_runs
         from brakesense.sim.engine import simulate
+        from brakesense.sim.scenario import load_runs
 
         t0 = time.perf_counter()
         # the configuration's car drives the scenario (a shipped one scaled to its empty mass)
         vehicle_file = Path(cfg.vehicle.source) if cfg.vehicle.source else None
         log.info("simulating %s (the demo's traffic; progress below)", scenario)
-        results = simulate(load_runs(scenario, vehicle_file), progress=True)  # a bar on a terminal, lines in a log
-        log.info("simulated %s: %.1f s of data in %.1f s", scenario, results[0].t_s[-1], time.perf_counter() - t0)
+        results = simulate(
+            load_runs(scenario, vehicle_file), progress=True
+        )  # a bar on a terminal, lines in a log
+        log.info(
+            "simulated %s: %.1f s of data in %.1f s",
+            scenario,
+            results[0].t_s[-1],
+            time.perf_counter() - t0,
+        )
     run = results[0]
     frames = sensor_frames(run, cfg)
     (out_dir / "traffic.log").write_text("".join(candump_line(f) + "\n" for f in frames))
 
-    recorder = McapRecorder(out_dir / "recording", cfg.record, metadata={
-        "scenario": scenario, "config": cfg.source, "mode": "realtime" if realtime else "fast"},
-        attachments=dbc_attachments(cfg)) if record else None
+    recorder = (
+        McapRecorder(
+            out_dir / "recording",
+            cfg.record,
+            metadata={
+                "scenario": scenario,
+                "config": cfg.source,
+                "mode": "realtime" if realtime else "fast",
+            },
+            attachments=dbc_attachments(cfg),
+        )
+        if record
+        else None
+    )
     svc_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     mon_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     play_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
-    state = MonitorState(cfg, data_time=not realtime)  # faster than real time: rates per second of data
+    state = MonitorState(
+        cfg, data_time=not realtime
+    )  # faster than real time: rates per second of data
     title = "(demo, virtual bus)" if realtime else "(demo, virtual bus, faster than real time)"
-    mon_bus.set_filters([{"can_id": cid, "can_mask": 0x7FF, "extended": False} for cid in state.ids])
+    mon_bus.set_filters(
+        [{"can_id": cid, "can_mask": 0x7FF, "extended": False} for cid in state.ids]
+    )
     decoded = []
     sent = []
     errors: list[BaseException] = []
-    svc = LiveService(cfg, bus=svc_bus, ann=ann, recorder=recorder, wall_clock_stamps=realtime,
-                      on_output=sent.append)
+    svc = LiveService(
+        cfg,
+        bus=svc_bus,
+        ann=ann,
+        recorder=recorder,
+        wall_clock_stamps=realtime,
+        on_output=sent.append,
+    )
     if recorder is not None:
         recorder.start()
     mon_stop = threading.Event()
@@ -123,17 +188,19 @@ def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_c
     def service():
         try:
             svc.run()
-        except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
+        except BaseException as exc:  # re-raised in the main thread
             errors.append(exc)
 
     def player():
         try:
             play_on_bus(run, bus=play_bus, frames=frames, realtime=realtime, speed=speed)
-        except BaseException as exc:  # noqa: BLE001
+        except BaseException as exc:  #
             errors.append(exc)
 
-    threads = [threading.Thread(target=monitor, name="demo-monitor", daemon=True),
-               threading.Thread(target=service, name="demo-service", daemon=True)]
+    threads = [
+        threading.Thread(target=monitor, name="demo-monitor", daemon=True),
+        threading.Thread(target=service, name="demo-service", daemon=True),
+    ]
     for t in threads:
         t.start()
     t_play = threading.Thread(target=player, name="demo-traffic", daemon=True)
@@ -149,7 +216,9 @@ def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_c
             if not quiet and time.monotonic() >= next_print:
                 next_print = time.monotonic() + 1.0
                 text = state.summary(title=title)
-                sys.stdout.write(("\x1b[H\x1b[2J" if tty else "") + text + "\n" + ("" if tty else "\n"))
+                sys.stdout.write(
+                    ("\x1b[H\x1b[2J" if tty else "") + text + "\n" + ("" if tty else "\n")
+                )
                 sys.stdout.flush()
         time.sleep(0.05)  # the service finishes the frame it holds
     finally:
@@ -164,33 +233,57 @@ def run_demo(out_dir: Path, scenario: str = DEFAULT_SCENARIO, config: str = "c_c
     if errors:
         raise errors[0]
     wall = time.monotonic() - t_wall
-    # the scenario's traffic has ended: the last frames say INVALID_INPUT / DEGRADED because the inputs stopped
+    # the scenario's traffic has ended: the last frames say INVALID_INPUT / DEGRADED because the
+    # inputs stopped
     from brakesense.service.health import BusState
 
-    # no fault of the bus or of sending: what the last frames show (INVALID_INPUT, DEGRADED) is the end of the input
+    # no fault of the bus or of sending: what the last frames show (INVALID_INPUT, DEGRADED) is the
+    # end of the input
     clean = svc.tx_errors == 0 and svc.core.bus_state == BusState.ERROR_ACTIVE
-    summary = state.summary(title=title + (": input stopped (end of the scenario), not a fault" if clean else ""))
-    res = DemoResult(out_dir, {}, decoded, list(recorder.files) if recorder else [], len(frames), len(sent), summary,
-                     sent, frames)
+    summary = state.summary(
+        title=title + (": input stopped (end of the scenario), not a fault" if clean else "")
+    )
+    res = DemoResult(
+        out_dir,
+        {},
+        decoded,
+        list(recorder.files) if recorder else [],
+        len(frames),
+        len(sent),
+        summary,
+        sent,
+        frames,
+    )
     with (out_dir / "estimates.jsonl").open("w") as fh:
         for d in decoded:
             fh.write(json.dumps(d.as_dict()) + "\n")
     res.metrics = evaluate(decoded, run)
-    res.metrics.update(scenario=scenario, wall_s=round(wall, 2), data_s=round(float(run.t_s[-1]), 3),
-                       frames_in=len(frames), frames_out=len(sent), crc_errors=state.dec.crc_errors,
-                       counter_errors=state.dec.counter_errors, realtime=realtime,
-                       late_ticks=svc.core.stats.late_ticks, recorder_dropped=recorder.dropped if recorder else 0)
+    res.metrics.update(
+        scenario=scenario,
+        wall_s=round(wall, 2),
+        data_s=round(float(run.t_s[-1]), 3),
+        frames_in=len(frames),
+        frames_out=len(sent),
+        crc_errors=state.dec.crc_errors,
+        counter_errors=state.dec.counter_errors,
+        realtime=realtime,
+        late_ticks=svc.core.stats.late_ticks,
+        recorder_dropped=recorder.dropped if recorder else 0,
+    )
     if realtime:  # lateness of the loop behind the bus (frame receive stamp -> its ticks done)
         st = svc.core.stats
         m = res.metrics
         m["lag_max_ms"] = round(st.lag_max_us / 1000.0, 3)
-        m["lag_hist_ms"] = dict(zip(("<0.1", "<0.3", "<1", "<3", "<10", "<30", "<100", ">=100"), st.lag_hist))
+        m["lag_hist_ms"] = dict(
+            zip(("<0.1", "<0.3", "<1", "<3", "<10", "<30", "<100", ">=100"), st.lag_hist)
+        )
     if report:
         write_report(res, run)
     return res
 
 
-# --- evaluation against the simulator's truth -------------------------------------------------------
+# --- evaluation against the simulator's truth
+# -------------------------------------------------------
 def _series(decoded, name: str, keys: list[str]):
     rows = [d for d in decoded if d.name == name]
     t = np.array([d.t_us for d in rows], dtype=np.int64)
@@ -199,8 +292,9 @@ def _series(decoded, name: str, keys: list[str]):
 
 
 def evaluate(decoded, run) -> dict:
-    """Metrics of the estimates as decoded from the bus vs the run's truth, sampled at the frames' data times,
-    with the same definitions as ``brakesense evaluate`` (brakesense.evaluation.metrics)."""
+    """Metrics of the estimates as decoded from the bus vs the run's truth, sampled at the frames'
+    data times, with the same definitions as ``brakesense evaluate``
+    (brakesense.evaluation.metrics)."""
     from brakesense.evaluation.metrics import braking_phase, correlation, mae, nrmse
 
     dt = float(run.t_s[1] - run.t_s[0])
@@ -211,7 +305,8 @@ def evaluate(decoded, run) -> dict:
         return np.clip(np.round(t_us * 1e-6 / dt).astype(int), 0, n - 1)
 
     def series(name, keys):
-        """The frames of ``name`` within the truth's time span (a truncated truth scores what it covers)."""
+        """The frames of ``name`` within the truth's time span (a truncated truth scores what it
+        covers)."""
         t, v = _series(decoded, name, keys)
         keep = (t * 1e-6 >= t_lo) & (t * 1e-6 <= t_hi)
         return t[keep], {k: a[keep] for k, a in v.items()}
@@ -234,7 +329,10 @@ def evaluate(decoded, run) -> dict:
             out["mass_valid_after_s"] = round(float(t[first]) * 1e-6, 3)
             out["mass_kg"] = float(v["Mass"][valid][-1])
             out["mass_error_pct"] = round(100.0 * (out["mass_kg"] - m_true) / m_true, 3)
-        out["modes"] = {int(m): int(c) for m, c in zip(*np.unique(v["Mode"][np.isfinite(v["Mode"])], return_counts=True))}
+        out["modes"] = {
+            int(m): int(c)
+            for m, c in zip(*np.unique(v["Mode"][np.isfinite(v["Mode"])], return_counts=True))
+        }
     t, v = series("BS_BrakeForce", [f"Fx_{w}" for w in WHEELS])
     if len(t):
         k = at(t)
@@ -242,7 +340,9 @@ def evaluate(decoded, run) -> dict:
         fx_true = run.truth["fx_N"][k]
         wheels = {}
         for i, w in enumerate(WHEELS):
-            est = np.nan_to_num(v[f"Fx_{w}"][brake])  # what the system outputs counts, invalid included
+            est = np.nan_to_num(
+                v[f"Fx_{w}"][brake]
+            )  # what the system outputs counts, invalid included
             tru = fx_true[brake, i]
             corr, err = correlation(tru, est), nrmse(tru, est)
             if math.isfinite(corr):
@@ -304,41 +404,75 @@ def write_report(res: DemoResult, run) -> None:
         ax.legend(fontsize=7, loc="lower left")
     for ax in axes[-1]:
         ax.set_xlabel("data time [s]")
-    fig.suptitle(f"brakesense demo: {res.metrics.get('scenario', '')} - estimates decoded from the bus vs truth")
+    fig.suptitle(
+        f"brakesense demo: {res.metrics.get('scenario', '')} - estimates decoded from the bus vs "
+        "truth"
+    )
     fig.tight_layout()
     fig.savefig(res.out_dir / "report.png", dpi=90)
     plt.close(fig)
     (res.out_dir / "report.json").write_text(json.dumps(res.metrics, indent=2) + "\n")
-    lines = [f"# brakesense demo: {res.metrics.get('scenario', '')}", "",
-             f"- {res.metrics['frames_in']} input frames in, {res.metrics['frames_out']} frames out "
-             f"({res.metrics['data_s']} s of data in {res.metrics['wall_s']} s, "
-             f"{'real time' if res.metrics['realtime'] else 'as fast as possible'})",
-             f"- E2E errors seen by the monitor: CRC {res.metrics['crc_errors']}, counter "
-             f"{res.metrics['counter_errors']}; late ticks {res.metrics['late_ticks']}; recorder drops "
-             f"{res.metrics['recorder_dropped']}"]
+    lines = [
+        f"# brakesense demo: {res.metrics.get('scenario', '')}",
+        "",
+        f"- {res.metrics['frames_in']} input frames in, {res.metrics['frames_out']} frames out "
+        f"({res.metrics['data_s']} s of data in {res.metrics['wall_s']} s, "
+        f"{'real time' if res.metrics['realtime'] else 'as fast as possible'})",
+        f"- E2E errors seen by the monitor: CRC {res.metrics['crc_errors']}, counter "
+        f"{res.metrics['counter_errors']}; late ticks {res.metrics['late_ticks']}; recorder drops "
+        f"{res.metrics['recorder_dropped']}",
+    ]
     if "mass_error_pct" in res.metrics:
-        lines.append(f"- mass: {res.metrics['mass_kg']:.1f} kg vs {res.metrics['mass_true_kg']:.1f} kg "
-                     f"({res.metrics['mass_error_pct']:+.2f} %), valid after {res.metrics['mass_valid_after_s']} s")
-    lines += ["", "| wheel | Fx correlation | Fx NRMSE | mu MAE (estimating) |", "|---|---|---|---|"]
+        lines.append(
+            f"- mass: {res.metrics['mass_kg']:.1f} kg vs {res.metrics['mass_true_kg']:.1f} kg "
+            f"({res.metrics['mass_error_pct']:+.2f} %), valid after "
+            f"{res.metrics['mass_valid_after_s']} s"
+        )
+    lines += [
+        "",
+        "| wheel | Fx correlation | Fx NRMSE | mu MAE (estimating) |",
+        "|---|---|---|---|",
+    ]
     for w in WHEELS:
         m = res.metrics.get("wheels", {}).get(w, {})
-        lines.append(f"| {w} | {m.get('fx_corr', float('nan')):.3f} | {m.get('fx_nrmse', float('nan')):.3f} | "
-                     f"{m.get('mu_mae', float('nan')):.3f} |")
-    lines += ["", "Recordings: " + ", ".join(str(p.name) for p in res.recordings), "", "![report](report.png)", ""]
+        lines.append(
+            f"| {w} | {m.get('fx_corr', float('nan')):.3f} | {m.get('fx_nrmse', float('nan')):.3f} "
+            f"| {m.get('mu_mae', float('nan')):.3f} |"
+        )
+    lines += [
+        "",
+        "Recordings: " + ", ".join(str(p.name) for p in res.recordings),
+        "",
+        "![report](report.png)",
+        "",
+    ]
     (res.out_dir / "report.md").write_text("\n".join(lines))
 
 
 def run(args: argparse.Namespace) -> int:
     if args.speed <= 0:
         raise ConfigError(f"--speed {args.speed}: must be > 0")
-    res = run_demo(args.out, args.scenario, args.config, realtime=args.realtime, speed=args.speed,
-                   friction_model=args.friction_model, quiet=args.quiet)
+    res = run_demo(
+        args.out,
+        args.scenario,
+        args.config,
+        realtime=args.realtime,
+        speed=args.speed,
+        friction_model=args.friction_model,
+        quiet=args.quiet,
+    )
     print(res.summary)
     print()
     m = res.metrics
-    print(f"{m['frames_in']} frames in, {m['frames_out']} out; {m['data_s']} s of data in {m['wall_s']} s")
+    print(
+        f"{m['frames_in']} frames in, {m['frames_out']} out; {m['data_s']} s of data in "
+        f"{m['wall_s']} s"
+    )
     if "mass_error_pct" in m:
-        print(f"mass {m['mass_kg']:.1f} kg (truth {m['mass_true_kg']:.1f}, {m['mass_error_pct']:+.2f} %)")
+        print(
+            f"mass {m['mass_kg']:.1f} kg (truth {m['mass_true_kg']:.1f}, "
+            f"{m['mass_error_pct']:+.2f} %)"
+        )
     for w, d in m.get("wheels", {}).items():
         parts = [f"{k} {v:.3f}" for k, v in d.items() if isinstance(v, float) and math.isfinite(v)]
         print(f"  {w}: " + ", ".join(parts))

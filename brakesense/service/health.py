@@ -1,24 +1,27 @@
-"""Bus and service health: CAN error frames -> bus state, fault episodes logged once, kernel drop counters.
+"""Bus and service health: CAN error frames -> bus state, fault episodes logged once, kernel drop
+counters.
 
-Bus state (:class:`BusMonitor`, driven by the core on data time, so a replay of a recording reports what the
-live service reported). SocketCAN delivers controller problems as error frames (``CAN_ERR_FLAG``; python-can
-``is_error_frame``) whose CAN ID carries the error class bits of ``linux/can/error.h`` and whose payload the
-details: ``CAN_ERR_BUSOFF`` -> ``BUS_OFF``; ``CAN_ERR_CRTL`` with ``data[1]`` RX/TX_PASSIVE ->
-``ERROR_PASSIVE``, RX/TX_WARNING -> ``ERROR_WARNING``, ACTIVE -> ``ERROR_ACTIVE``; ``CAN_ERR_CNT`` with the
-transmit/receive error counters in ``data[6]``/``data[7]`` (>= 128 passive, >= 96 warning);
-``CAN_ERR_RESTARTED`` -> ``ERROR_ACTIVE``. Controller receive overflows (``CAN_ERR_CRTL_RX_OVERFLOW``) count as
-dropped frames. Not every driver reports the way back to error-active, so WARNING/PASSIVE also decay to
-ACTIVE after ``quiet_s`` of data time without error frames while frames are received, and BUS_OFF ends
-with the first data frame received after it (the controller is back on the bus). ``DOWN`` (interface gone
-or down: receive/send fail) comes from the live loop, not from frames.
+Bus state (:class:`BusMonitor`, driven by the core on data time, so a replay of a recording reports
+what the live service reported). SocketCAN delivers controller problems as error frames
+(``CAN_ERR_FLAG``; python-can ``is_error_frame``) whose CAN ID carries the error class bits of
+``linux/can/error.h`` and whose payload the details: ``CAN_ERR_BUSOFF`` -> ``BUS_OFF``;
+``CAN_ERR_CRTL`` with ``data[1]`` RX/TX_PASSIVE -> ``ERROR_PASSIVE``, RX/TX_WARNING ->
+``ERROR_WARNING``, ACTIVE -> ``ERROR_ACTIVE``; ``CAN_ERR_CNT`` with the transmit/receive error
+counters in ``data[6]``/``data[7]`` (>= 128 passive, >= 96 warning); ``CAN_ERR_RESTARTED`` ->
+``ERROR_ACTIVE``. Controller receive overflows (``CAN_ERR_CRTL_RX_OVERFLOW``) count as dropped
+frames. Not every driver reports the way back to error-active, so WARNING/PASSIVE also decay to
+ACTIVE after ``quiet_s`` of data time without error frames while frames are received, and BUS_OFF
+ends with the first data frame received after it (the controller is back on the bus). ``DOWN``
+(interface gone or down: receive/send fail) comes from the live loop, not from frames.
 
-Episodes (:class:`Episode`): a fault that comes and goes (send buffer full, interface lost, recorder disk
-full, ...) is logged once when it starts and once when it ends, with the number of events in between,
-never once per frame.
+Episodes (:class:`Episode`): a fault that comes and goes (send buffer full, interface lost, recorder
+disk full, ...) is logged once when it starts and once when it ends, with the number of events in
+between, never once per frame.
 
-Kernel drops (:class:`KernelDrops`): frames the kernel dropped before brakesense read them: the socket's
-receive-queue overflows (``SO_MEMINFO`` ``SK_MEMINFO_DROPS``) and the interface's receive drop counters
-(``/sys/class/net/<if>/statistics``). Only SocketCAN has them; other interfaces report ``None``.
+Kernel drops (:class:`KernelDrops`): frames the kernel dropped before brakesense read them: the
+socket's receive-queue overflows (``SO_MEMINFO`` ``SK_MEMINFO_DROPS``) and the interface's receive
+drop counters (``/sys/class/net/<if>/statistics``). Only SocketCAN has them; other interfaces report
+``None``.
 """
 
 from __future__ import annotations
@@ -61,17 +64,36 @@ CAN_ERR_CRTL_RX_PASSIVE = 0x10
 CAN_ERR_CRTL_TX_PASSIVE = 0x20
 CAN_ERR_CRTL_ACTIVE = 0x40
 
-ERROR_CLASSES = {CAN_ERR_TX_TIMEOUT: "tx_timeout", CAN_ERR_LOSTARB: "lost_arbitration", CAN_ERR_CRTL: "controller",
-                 CAN_ERR_PROT: "protocol", CAN_ERR_TRX: "transceiver", CAN_ERR_ACK: "no_ack",
-                 CAN_ERR_BUSOFF: "bus_off", CAN_ERR_BUSERROR: "bus_error", CAN_ERR_RESTARTED: "restarted",
-                 CAN_ERR_CNT: "counters"}
+ERROR_CLASSES = {
+    CAN_ERR_TX_TIMEOUT: "tx_timeout",
+    CAN_ERR_LOSTARB: "lost_arbitration",
+    CAN_ERR_CRTL: "controller",
+    CAN_ERR_PROT: "protocol",
+    CAN_ERR_TRX: "transceiver",
+    CAN_ERR_ACK: "no_ack",
+    CAN_ERR_BUSOFF: "bus_off",
+    CAN_ERR_BUSERROR: "bus_error",
+    CAN_ERR_RESTARTED: "restarted",
+    CAN_ERR_CNT: "counters",
+}
 
 
 class BusMonitor:
-    """CAN controller state from error frames (see the module doc). Deterministic: data time only."""
+    """CAN controller state from error frames (see the module doc). Deterministic: data time
+    only."""
 
-    __slots__ = ("state", "since_us", "last_error_us", "quiet_us", "classes", "rx_overflows", "tx_overflows",
-                 "tec", "rec", "changes")
+    __slots__ = (
+        "state",
+        "since_us",
+        "last_error_us",
+        "quiet_us",
+        "classes",
+        "rx_overflows",
+        "tx_overflows",
+        "tec",
+        "rec",
+        "changes",
+    )
 
     def __init__(self, quiet_s: float = 2.0) -> None:
         self.quiet_us = int(quiet_s * 1e6)
@@ -120,14 +142,23 @@ class BusMonitor:
             new = BusState.ERROR_ACTIVE
         elif can_id & CAN_ERR_CNT and self.tec is not None:
             worst = max(self.tec, self.rec or 0)
-            new = (BusState.ERROR_PASSIVE if worst >= 128 else BusState.ERROR_WARNING if worst >= 96
-                   else BusState.ERROR_ACTIVE)
-        if new is None or (self.state == BusState.BUS_OFF and new in (BusState.ERROR_WARNING, BusState.ERROR_PASSIVE)):
+            new = (
+                BusState.ERROR_PASSIVE
+                if worst >= 128
+                else BusState.ERROR_WARNING
+                if worst >= 96
+                else BusState.ERROR_ACTIVE
+            )
+        if new is None or (
+            self.state == BusState.BUS_OFF
+            and new in (BusState.ERROR_WARNING, BusState.ERROR_PASSIVE)
+        ):
             return False  # warnings while bus-off do not end the bus-off
         return self._set(new, t_us)
 
     def on_frame(self, t_us: int) -> bool:
-        """A data frame was received at ``t_us``; returns True when the bus state changed (recovery)."""
+        """A data frame was received at ``t_us``; returns True when the bus state changed
+        (recovery)."""
         st = self.state
         if st == BusState.ERROR_ACTIVE:
             return False
@@ -138,21 +169,42 @@ class BusMonitor:
         return False
 
     def as_dict(self) -> dict:
-        return {"state": self.state.name, "since_us": self.since_us, "classes": dict(self.classes),
-                "rx_overflows": self.rx_overflows, "tx_overflows": self.tx_overflows, "tec": self.tec,
-                "rec": self.rec, "changes": self.changes}
+        return {
+            "state": self.state.name,
+            "since_us": self.since_us,
+            "classes": dict(self.classes),
+            "rx_overflows": self.rx_overflows,
+            "tx_overflows": self.tx_overflows,
+            "tec": self.tec,
+            "rec": self.rec,
+            "changes": self.changes,
+        }
 
 
 class Episode:
-    """A fault that comes and goes: logged once when it starts and once when it ends (see the module doc).
+    """A fault that comes and goes: logged once when it starts and once when it ends (see the module
+    doc).
 
-    ``hit()`` for every failure (cheap), ``clear()`` when things work again. ``sink(event_dict)`` (optional)
-    also gets the start and end, e.g. for the recording's event channel."""
+    ``hit()`` for every failure (cheap), ``clear()`` when things work again. ``sink(event_dict)``
+    (optional) also gets the start and end, e.g. for the recording's event channel."""
 
-    __slots__ = ("name", "what", "active", "count", "total", "episodes", "started", "detail", "sink", "level",
-                 "logger")
+    __slots__ = (
+        "name",
+        "what",
+        "active",
+        "count",
+        "total",
+        "episodes",
+        "started",
+        "detail",
+        "sink",
+        "level",
+        "logger",
+    )
 
-    def __init__(self, name: str, what: str, sink=None, level: int = logging.WARNING, logger=None) -> None:
+    def __init__(
+        self, name: str, what: str, sink=None, level: int = logging.WARNING, logger=None
+    ) -> None:
         self.name = name
         self.what = what
         self.sink = sink
@@ -176,10 +228,17 @@ class Episode:
         self.episodes += 1
         self.started = time.monotonic()
         self.detail = detail
-        self.logger.log(self.level, "%s%s (episode %d; logged once until it ends)", self.what,
-                        f": {detail}" if detail else "", self.episodes)
+        self.logger.log(
+            self.level,
+            "%s%s (episode %d; logged once until it ends)",
+            self.what,
+            f": {detail}" if detail else "",
+            self.episodes,
+        )
         if self.sink is not None:
-            self.sink({"event": self.name, "state": "start", "detail": detail, "episode": self.episodes})
+            self.sink(
+                {"event": self.name, "state": "start", "detail": detail, "episode": self.episodes}
+            )
         return True
 
     def clear(self) -> bool:
@@ -190,12 +249,20 @@ class Episode:
         dur = time.monotonic() - self.started
         self.logger.info("%s: over after %d event(s) in %.1f s", self.what, self.count, dur)
         if self.sink is not None:
-            self.sink({"event": self.name, "state": "end", "count": self.count, "duration_s": round(dur, 3),
-                       "episode": self.episodes})
+            self.sink(
+                {
+                    "event": self.name,
+                    "state": "end",
+                    "count": self.count,
+                    "duration_s": round(dur, 3),
+                    "episode": self.episodes,
+                }
+            )
         return True
 
 
-# --- kernel drop counters ----------------------------------------------------------------------------
+# --- kernel drop counters
+# ----------------------------------------------------------------------------
 SO_MEMINFO = getattr(socket, "SO_MEMINFO", 55)
 _SK_MEMINFO_DROPS = 8
 _IF_DROP_FILES = ("rx_dropped", "rx_over_errors", "rx_fifo_errors", "rx_missed_errors")
@@ -213,7 +280,8 @@ def socket_drops(sock) -> int | None:
 
 
 def interface_drops(channel: str, root: str | Path = "/sys/class/net") -> int | None:
-    """Sum of the interface's receive drop/overrun counters, or None if it has none (not a network device)."""
+    """Sum of the interface's receive drop/overrun counters, or None if it has none (not a network
+    device)."""
     base = Path(root) / channel / "statistics"
     total = 0
     found = False
@@ -227,7 +295,8 @@ def interface_drops(channel: str, root: str | Path = "/sys/class/net") -> int | 
 
 
 class KernelDrops:
-    """New kernel drops since the last :meth:`poll` for a python-can bus (SocketCAN only; else always 0)."""
+    """New kernel drops since the last :meth:`poll` for a python-can bus (SocketCAN only; else
+    always 0)."""
 
     def __init__(self, bus, channel: str | None, sys_root: str | Path = "/sys/class/net") -> None:
         self.sock = getattr(bus, "socket", None) if type(bus).__name__ == "SocketcanBus" else None

@@ -1,31 +1,38 @@
-"""The live loop: receive -> :class:`~.core.ServiceCore` -> send, plus recorder, systemd and diagnostics.
+"""The live loop: receive -> :class:`~.core.ServiceCore` -> send, plus recorder, systemd and
+diagnostics.
 
-One thread does everything on the frame path: ``bus.recv`` (kernel-side filters for the input and output
-IDs on SocketCAN; other interfaces deliver everything, so error frames and foreign frames get through), the
-core (decode, catch-up ticks, estimator, output encoding) and ``bus.send``. Once a second it pings the
-systemd watchdog, updates ``STATUS=``, polls the kernel's drop counters and hands a diagnostics record to the
-recorder. The recorder is the only other thread and does all formatting and disk I/O. When the bus is
-silent for longer than ``silence_timeout_ms``, data time follows the wall clock from the last frame
-(``Advance``, recorded, so a replay of the recording still gives the same output frames). Both need frames
-stamped with the wall clock (SocketCAN, udp_multicast, a virtual bus without preserved stamps); frames
-carrying their own data time are detected on the first frame and then drive the ticks alone.
+One thread does everything on the frame path: ``bus.recv`` (kernel-side filters for the input and
+output IDs on SocketCAN; other interfaces deliver everything, so error frames and foreign frames get
+through), the core (decode, catch-up ticks, estimator, output encoding) and ``bus.send``. Once a
+second it pings the systemd watchdog, updates ``STATUS=``, polls the kernel's drop counters and
+hands a diagnostics record to the recorder. The recorder is the only other thread and does all
+formatting and disk I/O. When the bus is silent for longer than ``silence_timeout_ms``, data time
+follows the wall clock from the last frame (``Advance``, recorded, so a replay of the recording
+still gives the same output frames). Both need frames stamped with the wall clock (SocketCAN,
+udp_multicast, a virtual bus without preserved stamps); frames carrying their own data time are
+detected on the first frame and then drive the ticks alone.
 
-Faults never stop the loop (each is logged once per episode, shown in ``STATUS=``, the status frames and the
-recording's ``/brakesense/events``; see ``docs/failure-modes.md``):
+Faults never stop the loop (each is logged once per episode, shown in ``STATUS=``, the status frames
+and the recording's ``/brakesense/events``; see ``docs/failure-modes.md``):
 
-* interface missing at start: a one-line error (exit 2), or with ``wait_for_bus`` (``serve --wait``, or
-  under systemd) retries with exponential backoff, reporting ``STATUS=`` and extending the start timeout;
-* receive fails (interface down or removed): ``BusState = DOWN``, the frames still queued are read and processed,
-  the bus is reopened with backoff, data time follows the wall clock meanwhile (inputs go stale, estimates
-  invalid, the recording goes on; a service that was behind skips the ticks beyond 5 s keeping its state);
+* interface missing at start: a one-line error (exit 2), or with ``wait_for_bus`` (``serve --wait``,
+  or under systemd) retries with exponential backoff, reporting ``STATUS=`` and extending the start
+  timeout;
+* receive fails (interface down or removed): ``BusState = DOWN``, the frames still queued are read
+  and processed, the bus is reopened with backoff, data time follows the wall clock meanwhile
+  (inputs go stale, estimates invalid, the recording goes on; a service that was behind skips the
+  ticks beyond 5 s keeping its state);
 * send fails (transmit buffer full ``ENOBUFS``, bus-off, link down): counted (``BS_Diag.TxErrors``),
-  ``ServiceState = FAULT`` while it lasts, every later frame is tried again (that is how it resumes);
-* only the configured output IDs are ever sent (anything else is refused and logged); ``listen_only`` never
-  calls ``send``; frames brakesense itself sent that come back (``is_rx`` False, or a payload it just sent:
-  udp_multicast loops datagrams back) are not taken for another node's;
+  ``ServiceState = FAULT`` while it lasts, every later frame is tried again (that is how it
+  resumes);
+* only the configured output IDs are ever sent (anything else is refused and logged);
+  ``listen_only`` never calls ``send``; frames brakesense itself sent that come back (``is_rx``
+  False, or a payload it just sent: udp_multicast loops datagrams back) are not taken for another
+  node's;
 * after a stall the catch-up would send several cycles of one frame back to back: at most
-  ``MAX_BURST`` frames per ID go out per batch (the newest; the others are counted in ``tx_skipped``), and
-  the alive counter stays +1 per transmission across the frames left out (:meth:`~.outputs.OutputEncoder.recount`).
+  ``MAX_BURST`` frames per ID go out per batch (the newest; the others are counted in
+  ``tx_skipped``), and the alive counter stays +1 per transmission across the frames left out
+  (:meth:`~.outputs.OutputEncoder.recount`).
 """
 
 from __future__ import annotations
@@ -47,18 +54,23 @@ from brakesense.vehicle import ConfigError
 log = logging.getLogger("brakesense.serve")
 
 MAX_BURST = 2  # frames of one ID sent per batch (a catch-up after a stall sends the newest only)
-DRAIN_MAX = 1_000_000  # frames read from a failed interface's queue before closing it (a kernel queue holds less)
-# an echo matches one of the last frames sent on its ID, each once: 2.56 s of sending at the 10 ms cycle, so a loop
-# that reads its echoes late (behind a backlog) still knows them
+# frames read from a failed interface's queue before closing it (a kernel queue holds less)
+DRAIN_MAX = 1_000_000
+# an echo matches one of the last frames sent on its ID, each once: 2.56 s of sending at the 10 ms
+# cycle, so a loop that reads its echoes late (behind a backlog) still knows them
 ECHO_FRAMES = 256
 _GONE = {errno.ENODEV, errno.ENXIO, errno.EBADF, errno.ENETDOWN}
 _STALE_GROUPS = ("wheels", "vx", "imu", "steering", "brake", "suspension")
 
 
 def can_filters(core: ServiceCore) -> list[dict]:
-    """Kernel filters: the input IDs and brakesense's own output IDs (to see other nodes sending on them)."""
+    """Kernel filters: the input IDs and brakesense's own output IDs (to see other nodes sending on
+    them)."""
     keys = list(dict.fromkeys([*core.input_ids, *sorted(core.enc.keys)]))
-    return [{"can_id": cid, "can_mask": 0x1FFFFFFF if ext else 0x7FF, "extended": ext} for cid, ext in keys]
+    return [
+        {"can_id": cid, "can_mask": 0x1FFFFFFF if ext else 0x7FF, "extended": ext}
+        for cid, ext in keys
+    ]
 
 
 def _is_socketcan(bus) -> bool:
@@ -74,25 +86,46 @@ def _errno(exc: BaseException) -> int | None:
 
 
 class LiveService:
-    """Run a :class:`ServiceCore` on a python-can bus until ``stop`` is set (or SIGTERM via the CLI).
+    """Run a :class:`ServiceCore` on a python-can bus until ``stop`` is set (or SIGTERM via the
+    CLI).
 
-    ``bus``: an open python-can bus; ``bus_factory``: a callable returning a new bus (used to open it and to
-    reopen it after it failed); neither: opened from the configuration's interface/channel. ``wait_for_bus``:
-    do not fail when the interface is missing, wait for it in :meth:`run` (exponential backoff from
-    ``backoff_s`` to ``backoff_max_s``). ``wall_clock_stamps``: the received frames carry wall-clock
-    timestamps; enables the lateness accounting. ``on_output``: optional callback per sent frame (tests,
-    demo). ``listen_only``: never transmit (default: when the configuration's ``[output] enabled`` is false).
+    ``bus``: an open python-can bus; ``bus_factory``: a callable returning a new bus (used to open
+    it and to reopen it after it failed); neither: opened from the configuration's
+    interface/channel. ``wait_for_bus``: do not fail when the interface is missing, wait for it in
+    :meth:`run` (exponential backoff from ``backoff_s`` to ``backoff_max_s``).
+    ``wall_clock_stamps``: the received frames carry wall-clock timestamps; enables the lateness
+    accounting. ``on_output``: optional callback per sent frame (tests, demo). ``listen_only``:
+    never transmit (default: when the configuration's ``[output] enabled`` is false).
     """
 
-    def __init__(self, cfg, *, bus=None, bus_factory=None, estimator=None, ann=None, recorder=None,
-                 notifier: Notifier | None = None, realtime: bool = False, rt_priority: int = 50,
-                 wall_clock_stamps: bool = True, recv_timeout_s: float = 0.01, on_output=None,
-                 apply_filters: bool = True, wait_for_bus: bool = False, backoff_s: float = 0.25,
-                 backoff_max_s: float = 30.0, listen_only: bool | None = None, foxglove=None) -> None:
+    def __init__(
+        self,
+        cfg,
+        *,
+        bus=None,
+        bus_factory=None,
+        estimator=None,
+        ann=None,
+        recorder=None,
+        notifier: Notifier | None = None,
+        realtime: bool = False,
+        rt_priority: int = 50,
+        wall_clock_stamps: bool = True,
+        recv_timeout_s: float = 0.01,
+        on_output=None,
+        apply_filters: bool = True,
+        wait_for_bus: bool = False,
+        backoff_s: float = 0.25,
+        backoff_max_s: float = 30.0,
+        listen_only: bool | None = None,
+        foxglove=None,
+    ) -> None:
         self.cfg = cfg
         self.recorder = recorder
         clock = (lambda: int(time.time() * 1e6)) if wall_clock_stamps else None
-        self.core = ServiceCore(cfg, estimator=estimator, ann=ann, recorder=recorder, clock_us=clock)
+        self.core = ServiceCore(
+            cfg, estimator=estimator, ann=ann, recorder=recorder, clock_us=clock
+        )
         self.foxglove = foxglove  # FoxgloveLive (serve --foxglove): the ticks and the health, live
         if foxglove is not None:
             foxglove.attach(self.core)
@@ -118,20 +151,35 @@ class LiveService:
         self.own_echoes = 0
         self.refused = 0
         self.reopens = 0
-        self.backlog_drained = 0  # frames still queued when the link failed, read and processed before closing
+        self.backlog_drained = (
+            0  # frames still queued when the link failed, read and processed before closing
+        )
         self._last_rx_wall: float | None = None  # monotonic time of the last frame taken
         self._last_rx_t = 0  # its data time [us]
-        # the payloads of the last ECHO_FRAMES frames sent per ID: an echo is one of them coming back, each once
-        self._recent_tx: dict[tuple[int, bool], deque] = {k: deque(maxlen=ECHO_FRAMES) for k in self.allowed_tx}
+        # the payloads of the last ECHO_FRAMES frames sent per ID: an echo is one of them coming
+        # back, each once
+        self._recent_tx: dict[tuple[int, bool], deque] = {
+            k: deque(maxlen=ECHO_FRAMES) for k in self.allowed_tx
+        }
         self._echoes = True  # the bus loops our frames back (set per bus in _attach)
         sink = self._event
         where = f"{cfg.interface}:{cfg.channel}"
         self.tx_episode = Episode("tx_failed", f"sending on {where} fails", sink=sink)
-        self.rx_episode = Episode("rx_failed", f"receiving on {where} fails (interface lost?)", sink=sink)
-        self.open_episode = Episode("bus_missing", f"CAN interface {where} not available", sink=sink)
-        self.drop_episode = Episode("kernel_drops", f"the kernel dropped frames on {where}", sink=sink)
-        self.refuse_episode = Episode("tx_refused", "refusing to send a frame that is not a configured output",
-                                      sink=sink, level=logging.ERROR)
+        self.rx_episode = Episode(
+            "rx_failed", f"receiving on {where} fails (interface lost?)", sink=sink
+        )
+        self.open_episode = Episode(
+            "bus_missing", f"CAN interface {where} not available", sink=sink
+        )
+        self.drop_episode = Episode(
+            "kernel_drops", f"the kernel dropped frames on {where}", sink=sink
+        )
+        self.refuse_episode = Episode(
+            "tx_refused",
+            "refusing to send a frame that is not a configured output",
+            sink=sink,
+            level=logging.ERROR,
+        )
         self.kernel_drops: KernelDrops | None = None
         self.own_bus = bus is None
         if bus is None and bus_factory is None:
@@ -141,9 +189,12 @@ class LiveService:
         if bus is not None:
             self._attach(bus)
         elif not wait_for_bus:
-            self._attach(self.bus_factory())  # ConfigError (one line, exit 2) when the interface is missing
+            self._attach(
+                self.bus_factory()
+            )  # ConfigError (one line, exit 2) when the interface is missing
 
-    # --- bus handling ---------------------------------------------------------------------------------
+    # --- bus handling
+    # ---------------------------------------------------------------------------------
     def _open_configured(self):
         from brakesense.service.bus import open_bus
 
@@ -152,7 +203,9 @@ class LiveService:
             kw["can_filters"] = can_filters(self.core)
         quiet = logging.getLogger("can")
         level = quiet.level
-        quiet.setLevel(logging.CRITICAL)  # python-can logs its own copy of the error we report in one line
+        quiet.setLevel(
+            logging.CRITICAL
+        )  # python-can logs its own copy of the error we report in one line
         try:
             return open_bus(self.cfg.interface, self.cfg.channel, **kw)
         finally:
@@ -160,14 +213,16 @@ class LiveService:
 
     def _attach(self, bus) -> None:
         if self.apply_filters and not self.own_bus:
-            # kernel filters on SocketCAN; elsewhere python-can filters in software and would drop error
-            # frames and other nodes' frames on our IDs, so take everything (unknown IDs cost one lookup)
+            # kernel filters on SocketCAN; elsewhere python-can filters in software and would drop
+            # error frames and other nodes' frames on our IDs, so take everything (unknown IDs cost
+            # one lookup)
             bus.set_filters(can_filters(self.core) if _is_socketcan(bus) else None)
         self.bus = bus
         self.kernel_drops = KernelDrops(bus, self.cfg.channel)
-        # Only an interface that loops our frames back needs them remembered: SocketCAN and python-can's virtual
-        # bus never hand a socket its own frames unless asked to (receive_own_messages), so there every frame on
-        # our IDs is another node's, also one with the bytes of a frame we sent
+        # Only an interface that loops our frames back needs them remembered: SocketCAN and
+        # python-can's virtual bus never hand a socket its own frames unless asked to
+        # (receive_own_messages), so there every frame on our IDs is another node's, also one with
+        # the bytes of a frame we sent
         own = bool(dict(self.cfg.bus_kwargs).get("receive_own_messages"))
         self._echoes = own or not (_is_socketcan(bus) or type(bus).__name__ == "VirtualBus")
         for d in self._recent_tx.values():
@@ -178,7 +233,7 @@ class LiveService:
         if bus is not None and self.bus_factory is not None:
             try:
                 bus.shutdown()
-            except Exception as exc:  # noqa: BLE001 - a dead interface may fail to close too
+            except Exception as exc:  # a dead interface may fail to close too
                 log.debug("closing the failed bus: %s", exc)
 
     def _wait_for_bus(self) -> bool:
@@ -193,7 +248,9 @@ class LiveService:
                 return True
             except ConfigError as exc:
                 self.open_episode.hit(str(exc))
-                self.notifier.status(f"waiting for CAN interface {where}: {exc}; next try in {delay:.1f} s")
+                self.notifier.status(
+                    f"waiting for CAN interface {where}: {exc}; next try in {delay:.1f} s"
+                )
                 self.notifier.notify(f"EXTEND_TIMEOUT_USEC={int((delay + 10.0) * 1e6)}")
                 self.stop_event.wait(delay)
                 delay = min(delay * 2.0, self.backoff_max)
@@ -206,18 +263,25 @@ class LiveService:
         self.core._event(d)  # on data time; before the first frame, recorded with it
 
     def _check_time_base(self, f: Frame) -> None:
-        """Frames stamped with something other than the wall clock (a log replayed with its own time stamps
-        onto a virtual bus): lateness accounting and silence handling would be meaningless, so turn them off."""
+        """Frames stamped with something other than the wall clock (a log replayed with its own time
+        stamps onto a virtual bus): lateness accounting and silence handling would be meaningless,
+        so turn them off."""
         offset = time.time() - f.t_us * 1e-6
         if abs(offset) > 5.0:
-            log.info("frame time stamps are %.0f s off the wall clock: data time is the frames' own; lateness "
-                     "accounting and bus-silence handling are off", offset)
+            log.info(
+                "frame time stamps are %.0f s off the wall clock: data time is the frames' own; "
+                "lateness accounting and bus-silence handling are off",
+                offset,
+            )
             self.wall_clock_stamps = False
             self.core.clock_us = None
 
-    # --- sending --------------------------------------------------------------------------------------
+    # --- sending
+    # --------------------------------------------------------------------------------------
     def _send(self, frames: list[Frame]) -> None:
-        if self.listen_only:  # never transmit (the core produces nothing then; this is the last guard)
+        if (
+            self.listen_only
+        ):  # never transmit (the core produces nothing then; this is the last guard)
             self.refused += len(frames)
             frames.clear()
             return
@@ -241,7 +305,8 @@ class LiveService:
                 continue
             try:
                 bus.send(frame_to_message(f))
-            except Exception as exc:  # noqa: BLE001 - can.CanError / OSError (ENOBUFS): count, report, go on
+            # can.CanError / OSError (ENOBUFS): count, report, go on
+            except Exception as exc:
                 self.tx_errors += 1
                 core.tx_errors = self.tx_errors
                 core.tx_blocked = True
@@ -263,8 +328,9 @@ class LiveService:
         frames.clear()
 
     def _cap_burst(self, frames: list[Frame]) -> list[Frame]:
-        """Keep the newest MAX_BURST frames per ID (in their order); count the rest in ``tx_skipped``. The
-        kept frames' alive counters are renumbered: a skipped cycle is a gap in time, not in the counter."""
+        """Keep the newest MAX_BURST frames per ID (in their order); count the rest in
+        ``tx_skipped``. The kept frames' alive counters are renumbered: a skipped cycle is a gap in
+        time, not in the counter."""
         seen: dict[tuple[int, bool], int] = {}
         unsent: dict[tuple[int, bool], int] = {}
         keep = []
@@ -280,15 +346,17 @@ class LiveService:
         keep.reverse()
         return self.core.enc.recount(keep, unsent) if unsent else keep
 
-    # --- receiving ------------------------------------------------------------------------------------
+    # --- receiving
+    # ------------------------------------------------------------------------------------
     def _own_echo(self, msg, f: Frame) -> bool:
-        """A frame on one of our output IDs that we sent ourselves: the bytes of one of the last ``ECHO_FRAMES``
-        frames sent on that ID coming back (udp_multicast loops datagrams back), each sent frame matched once.
-        The window counts transmissions, not seconds: a loop behind the bus reads its echoes late, behind the
-        backlog. The same bytes again, or older ones, are another node repeating brakesense's frames: foreign,
-        like any other frame on these IDs. ``is_rx`` is no evidence: python-can's SocketCAN sets it False for
-        every frame created on this host (MSG_DONTROUTE), another process's included, and the bus is opened
-        without ``receive_own_messages``, so the kernel never hands brakesense its own frames back there."""
+        """A frame on one of our output IDs that we sent ourselves: the bytes of one of the last
+        ``ECHO_FRAMES`` frames sent on that ID coming back (udp_multicast loops datagrams back),
+        each sent frame matched once. The window counts transmissions, not seconds: a loop behind
+        the bus reads its echoes late, behind the backlog. The same bytes again, or older ones, are
+        another node repeating brakesense's frames: foreign, like any other frame on these IDs.
+        ``is_rx`` is no evidence: python-can's SocketCAN sets it False for every frame created on
+        this host (MSG_DONTROUTE), another process's included, and the bus is opened without
+        ``receive_own_messages``, so the kernel never hands brakesense its own frames back there."""
         key = (f.can_id, f.is_extended)
         if key not in self.allowed_tx:
             return False
@@ -299,18 +367,22 @@ class LiveService:
             i = recent.index(f.data)
         except ValueError:
             return False
-        for _ in range(i + 1):  # echoes come back in order: older ones still outstanding were lost on the way
+        for _ in range(
+            i + 1
+        ):  # echoes come back in order: older ones still outstanding were lost on the way
             recent.popleft()
         return True
 
     def _rx_failed(self, exc: BaseException, consecutive: int, out: list) -> float:
-        """A receive error: report, mark the link down, maybe reopen; returns how long to back off. Before the
-        bus is closed, the frames still queued for it are read and processed (a service that lags behind the
-        bus has a backlog there, which closing would throw away)."""
+        """A receive error: report, mark the link down, maybe reopen; returns how long to back off.
+        Before the bus is closed, the frames still queued for it are read and processed (a service
+        that lags behind the bus has a backlog there, which closing would throw away)."""
         self.rx_errors += 1
         closing = self.bus_factory is not None and (consecutive >= 3 or _errno(exc) in _GONE)
         if closing:
-            self.core.link_down = False  # the backlog is data from before the failure: processed with the link up
+            self.core.link_down = (
+                False  # the backlog is data from before the failure: processed with the link up
+            )
             self._drain(out)
         self.core.link_down = True
         self.rx_episode.hit(str(exc) or type(exc).__name__)
@@ -325,7 +397,7 @@ class LiveService:
         while bus is not None and n < DRAIN_MAX:
             try:
                 msg = bus.recv(0.0)
-            except Exception:  # noqa: BLE001 - the failed link may refuse to give anything
+            except Exception:  # the failed link may refuse to give anything
                 break
             if msg is None:
                 break
@@ -348,7 +420,8 @@ class LiveService:
         self._last_rx_wall = time.monotonic()
         self._last_rx_t = f.t_us
 
-    # --- status ---------------------------------------------------------------------------------------
+    # --- status
+    # ---------------------------------------------------------------------------------------
     def faults(self) -> list[str]:
         core = self.core
         out = []
@@ -370,7 +443,10 @@ class LiveService:
         if rec is not None and rec.error is not None:
             out.append(f"recorder ERROR: {rec.error}")
         if core.stale_mask:
-            out.append("stale: " + ",".join(g for b, g in enumerate(_STALE_GROUPS) if core.stale_mask >> b & 1))
+            out.append(
+                "stale: "
+                + ",".join(g for b, g in enumerate(_STALE_GROUPS) if core.stale_mask >> b & 1)
+            )
         est = core.est
         bad = getattr(est, "implausible_wheels", 0) | getattr(est, "implausible_deflections", 0)
         if bad:
@@ -393,9 +469,12 @@ class LiveService:
             est = f" mode={e.state.name} mass={e.mass_kg:.0f}kg"
         mode = " listen-only" if self.listen_only else ""
         faults = self.faults()
-        return (f"{self.core.state.name.lower()}{mode} rx={self.received} tx={self.sent} ticks={st.ticks} "
-                f"late={st.late_ticks} frame_errors={errs} missed={self.core.missed_frames} "
-                f"kernel_drops={self.core.kernel_drops} tx_errors={self.tx_errors}{est}" + (" | " + "; ".join(faults) if faults else ""))
+        return (
+            f"{self.core.state.name.lower()}{mode} rx={self.received} tx={self.sent} "
+            f"ticks={st.ticks} late={st.late_ticks} frame_errors={errs} "
+            f"missed={self.core.missed_frames} kernel_drops={self.core.kernel_drops} "
+            f"tx_errors={self.tx_errors}{est}" + (" | " + "; ".join(faults) if faults else "")
+        )
 
     def _housekeeping(self) -> None:
         kd = self.kernel_drops
@@ -410,20 +489,33 @@ class LiveService:
         if self.recorder is not None:
             core = self.core
             d = core.diagnostics()
-            d.update(tx_errors=self.tx_errors, tx_skipped=self.tx_skipped, rx_errors=self.rx_errors,
-                     received=self.received, sent=self.sent, own_echoes=self.own_echoes, refused=self.refused,
-                     reopens=self.reopens, backlog_drained=self.backlog_drained,
-                     recorder_dropped=self.recorder.dropped,
-                     recorder_lost=getattr(self.recorder, "lost", 0), recorder_queue=len(self.recorder.q),
-                     recorder_error=getattr(self.recorder, "error", None), faults=self.faults())
-            if core.next_tick is not None:  # on data time: nothing before the first frame (no log time 0)
+            d.update(
+                tx_errors=self.tx_errors,
+                tx_skipped=self.tx_skipped,
+                rx_errors=self.rx_errors,
+                received=self.received,
+                sent=self.sent,
+                own_echoes=self.own_echoes,
+                refused=self.refused,
+                reopens=self.reopens,
+                backlog_drained=self.backlog_drained,
+                recorder_dropped=self.recorder.dropped,
+                recorder_lost=getattr(self.recorder, "lost", 0),
+                recorder_queue=len(self.recorder.q),
+                recorder_error=getattr(self.recorder, "error", None),
+                faults=self.faults(),
+            )
+            if (
+                core.next_tick is not None
+            ):  # on data time: nothing before the first frame (no log time 0)
                 self.recorder.put(("diag", core.next_tick * core.tick_us, d))
         fx = self.foxglove
         if fx is not None and self.core.next_tick is not None:
             t = self.core.next_tick * self.core.tick_us
             fx.health(t, self.core.health(t))
 
-    # --- the loop -------------------------------------------------------------------------------------
+    # --- the loop
+    # -------------------------------------------------------------------------------------
     def run(self, max_s: float | None = None) -> int:
         """The loop; returns the process exit status (0: stopped). Bus faults do not end it."""
         core = self.core
@@ -444,9 +536,13 @@ class LiveService:
             log.warning("degraded: %s", d)
         if self.listen_only:
             log.info("listen-only: brakesense will not transmit")
-        log.info("receiving %d input IDs (%s); estimate frames every %d ms; estimation core: %s",
-                 len(core.input_ids), ", ".join(f"{cid:#x}" for cid, _ in core.input_ids), self.cfg.output.cycle_ms,
-                 core_kind())
+        log.info(
+            "receiving %d input IDs (%s); estimate frames every %d ms; estimation core: %s",
+            len(core.input_ids),
+            ", ".join(f"{cid:#x}" for cid, _ in core.input_ids),
+            self.cfg.output.cycle_ms,
+            core_kind(),
+        )
         notifier.ready(f"receiving on {self.cfg.interface}:{self.cfg.channel}")
         t_start = time.monotonic()
         next_house = t_start + 1.0
@@ -464,17 +560,23 @@ class LiveService:
                         try:
                             self._attach(self.bus_factory())
                             self.reopens += 1
-                            log.info("CAN interface %s:%s reopened", self.cfg.interface, self.cfg.channel)
-                        except Exception as exc:  # noqa: BLE001 - ConfigError from open_bus, a factory's own
+                            log.info(
+                                "CAN interface %s:%s reopened", self.cfg.interface, self.cfg.channel
+                            )
+                        # ConfigError from open_bus, a factory's own
+                        except Exception as exc:
                             consecutive += 1
-                            reopen_at = now + min(self.backoff0 * 2.0 ** min(consecutive, 16), self.backoff_max)
+                            reopen_at = now + min(
+                                self.backoff0 * 2.0 ** min(consecutive, 16), self.backoff_max
+                            )
                             self.rx_episode.hit(str(exc))
                     if self.bus is None:
                         stop.wait(min(0.05, max(0.0, reopen_at - time.monotonic())))
                 else:
                     try:
                         msg = bus.recv(timeout)
-                    except Exception as exc:  # noqa: BLE001 - can.CanError, OSError, a driver's own errors
+                    # can.CanError, OSError, a driver's own errors
+                    except Exception as exc:
                         consecutive += 1
                         delay = self._rx_failed(exc, consecutive, out)
                         if self.bus is None:
@@ -490,8 +592,9 @@ class LiveService:
                 elif self._last_rx_wall is not None and self.wall_clock_stamps:
                     idle_us = int((time.monotonic() - self._last_rx_wall) * 1e6)
                     if self.bus is None:
-                        # the failed interface is closed: data time is the wall clock (the frames' own time
-                        # base), also when the service was behind the bus; its queue was read first (_drain)
+                        # the failed interface is closed: data time is the wall clock (the frames'
+                        # own time base), also when the service was behind the bus; its queue was
+                        # read first (_drain)
                         core.advance(max(self._last_rx_t + idle_us, int(time.time() * 1e6)), out)
                     elif idle_us > silence_us:
                         core.advance(self._last_rx_t + idle_us, out)
@@ -516,7 +619,7 @@ class LiveService:
             if self.own_bus and self.bus is not None:
                 try:
                     self.bus.shutdown()
-                except Exception as exc:  # noqa: BLE001
+                except Exception as exc:  #
                     log.debug("bus shutdown: %s", exc)
         log.info("stopped: %s", self.status_text())
         return 0

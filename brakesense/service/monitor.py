@@ -1,10 +1,12 @@
-"""``brakesense monitor``: brakesense's estimate frames, decoded live (mass, mu, forces, validity, health).
+"""``brakesense monitor``: brakesense's estimate frames, decoded live (mass, mu, forces, validity,
+health).
 
-    brakesense monitor [--config FILE] [--interface socketcan] [--channel can0] [--json] [--duration S]
+    brakesense monitor [--config FILE] [-i socketcan] [-c can0] [--json] [--duration S]
 
-The summary (refreshed once a second) shows the latest values, each message's frame rate and age, and the
-E2E errors (CRC, alive counter) the monitor found; ``--json`` prints one JSON object per decoded frame
-instead (``{"t", "id", "name", "crc_ok", "counter_ok", "signals": {...}}``; NaN/SNA as null).
+The summary (refreshed once a second) shows the latest values, each message's frame rate and age,
+and the E2E errors (CRC, alive counter) the monitor found; ``--json`` prints one JSON object per
+decoded frame instead (``{"t", "id", "name", "crc_ok", "counter_ok", "signals": {...}}``; NaN/SNA as
+null).
 """
 
 from __future__ import annotations
@@ -27,7 +29,11 @@ log = logging.getLogger("brakesense.monitor")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="c_class_can", help="service configuration (output IDs), default c_class_can")
+    p.add_argument(
+        "--config",
+        default="c_class_can",
+        help="service configuration (output IDs), default c_class_can",
+    )
     from brakesense.service.bus import add_bus_arguments
 
     add_bus_arguments(p)
@@ -39,14 +45,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 class MonitorState:
     """Decodes output frames and keeps what the summary shows (used by the CLI and the demo).
 
-    :meth:`add`, :meth:`rate` and :meth:`summary` may be called from different threads (the demo adds from its
-    receiving thread while the main thread renders); one lock keeps the arrival queues and latest values
-    consistent between them. Read the other attributes (``dec`` counters, ``frames``) once the adding thread
-    has stopped, as the demo does."""
+    :meth:`add`, :meth:`rate` and :meth:`summary` may be called from different threads (the demo
+    adds from its receiving thread while the main thread renders); one lock keeps the arrival queues
+    and latest values consistent between them. Read the other attributes (``dec`` counters,
+    ``frames``) once the adding thread has stopped, as the demo does."""
 
     def __init__(self, cfg, data_time: bool = False) -> None:
-        """``data_time``: rates per second of the frames' own time (a demo or replay faster than real time),
-        not of the wall clock."""
+        """``data_time``: rates per second of the frames' own time (a demo or replay faster than
+        real time), not of the wall clock."""
         from brakesense.service.outputs import OutputDecoder
 
         self.data_time = data_time
@@ -91,11 +97,13 @@ class MonitorState:
         return d
 
     def rate(self, name: str, now: float) -> float:
-        """Frames of ``name`` that arrived within the last second before ``now`` [1/s] (``data_time``: within the
-        last second of data before its newest frame)."""
+        """Frames of ``name`` that arrived within the last second before ``now`` [1/s]
+        (``data_time``: within the last second of data before its newest frame)."""
         with self._lock:
             if self.data_time:
-                b = self.data_arrivals.get(name)  # within the last second of the newest data of any message:
+                b = self.data_arrivals.get(
+                    name
+                )  # within the last second of the newest data of any message:
                 newest = self._newest_t  # a message that stopped goes to 0
                 return float(sum(1 for t in b if newest - t < 1_000_000)) if b else 0.0
             return float(sum(1 for t in self.arrivals[name] if now - t <= 1.0))
@@ -120,29 +128,47 @@ class MonitorState:
             except (ValueError, TypeError):
                 mode = str(mode)
             mass = "-" if not _fin(v["Mass"]) else f"{v['Mass']:.1f} kg"
-            src = "estimated" if v["MassValid"] else ("nominal: no suspension sensors" if v["MassNominal"] else "not yet valid")
+            src = (
+                "estimated"
+                if v["MassValid"]
+                else ("nominal: no suspension sensors" if v["MassNominal"] else "not yet valid")
+            )
             v0 = "" if not _fin(v["V0"]) else f"  V0 {v['V0']:.1f} km/h"
-            lines.append(f"  mode {mode:<18} brake {'ON ' if v['BrakeActive'] else 'off'}  mass {mass} ({src}){v0}")
+            lines.append(
+                f"  mode {mode:<18} brake {'ON ' if v['BrakeActive'] else 'off'}  mass {mass} "
+                f"({src}){v0}"
+            )
             faults = v.get("InputFaults")  # absent from an older or a user's output DBC
             if _fin(faults) and int(faults):
                 from brakesense.estimation.signal_checks import fault_names
 
-                lines.append("  IMPLAUSIBLE INPUTS: " + ", ".join(fault_names(int(faults)))
-                             + " (estimates not valid)")
+                lines.append(
+                    "  IMPLAUSIBLE INPUTS: "
+                    + ", ".join(fault_names(int(faults)))
+                    + " (estimates not valid)"
+                )
         lines.append("  wheel          " + "".join(f"{w:>9}" for w in WHEELS))
         mu = self.latest.get("BS_Mu")
         if mu is not None:
             v = mu.values
-            lines.append("  mu             " + "".join(_cell(v[f"Mu_{w}"], "{:.3f}", v[f"MuValid_{w}"]) for w in WHEELS)
-                         + (f"   age {v['MuAge']:.1f} s" if _fin(v["MuAge"]) else "   age -"))
+            lines.append(
+                "  mu             "
+                + "".join(_cell(v[f"Mu_{w}"], "{:.3f}", v[f"MuValid_{w}"]) for w in WHEELS)
+                + (f"   age {v['MuAge']:.1f} s" if _fin(v["MuAge"]) else "   age -")
+            )
         fx = self.latest.get("BS_BrakeForce")
         if fx is not None:
             v = fx.values
-            lines.append("  Fx [N]         " + "".join(_cell(v[f"Fx_{w}"], "{:.0f}", v[f"FxValid_{w}"]) for w in WHEELS))
+            lines.append(
+                "  Fx [N]         "
+                + "".join(_cell(v[f"Fx_{w}"], "{:.0f}", v[f"FxValid_{w}"]) for w in WHEELS)
+            )
         fz = self.latest.get("BS_WheelLoad")
         if fz is not None:
             v = fz.values
-            lines.append("  Fz [N]         " + "".join(_cell(v[f"Fz_{w}"], "{:.0f}", True) for w in WHEELS))
+            lines.append(
+                "  Fz [N]         " + "".join(_cell(v[f"Fz_{w}"], "{:.0f}", True) for w in WHEELS)
+            )
         st = self.latest.get("BS_Status")
         if st is not None:
             from brakesense.service.outputs import RecorderState, ServiceState
@@ -151,18 +177,23 @@ class MonitorState:
             stale = int(v["InputStale"])
             groups = ("wheels", "vx", "imu", "steering", "brake", "suspension")
             stale_s = ",".join(g for b, g in enumerate(groups) if stale >> b & 1) or "-"
-            lines.append(f"  service {_enum(ServiceState, v['ServiceState'])}  late ticks {v['LateTicks']}  "
-                         f"frames dropped {v['FramesDropped']}  error frames {v['ErrorFrames']}  recorder "
-                         f"{_enum(RecorderState, v['RecorderState'])}  stale inputs {stale_s}")
+            lines.append(
+                f"  service {_enum(ServiceState, v['ServiceState'])}  late ticks {v['LateTicks']}  "
+                f"frames dropped {v['FramesDropped']}  error frames {v['ErrorFrames']}  recorder "
+                f"{_enum(RecorderState, v['RecorderState'])}  stale inputs {stale_s}"
+            )
         dg = self.latest.get("BS_Diag")
         if dg is not None:
             from brakesense.service.health import BusState
 
             v = dg.values
-            lines.append(f"  bus {_enum(BusState, v['BusState'])}{'  ID CONFLICT' if v['IdConflict'] else ''}  "
-                         f"bad frames: length {v['DlcErrors']} range {v['RangeErrors']} nan {v['NanErrors']} "
-                         f"remote {v['RemoteFrames']} fd {v['FdFrames']}  missed {v['MissedFrames']}  "
-                         f"tx errors {v['TxErrors']}")
+            lines.append(
+                "  bus "
+                f"{_enum(BusState, v['BusState'])}{'  ID CONFLICT' if v['IdConflict'] else ''}  "
+                f"bad frames: length {v['DlcErrors']} range {v['RangeErrors']} nan "
+                f"{v['NanErrors']} remote {v['RemoteFrames']} fd {v['FdFrames']}  missed "
+                f"{v['MissedFrames']}  tx errors {v['TxErrors']}"
+            )
         rates = []
         for name in self.count:
             if name in self.last_wall:
@@ -172,8 +203,10 @@ class MonitorState:
             else:
                 rates.append(f"{name} -")
         lines.append("  frames  " + " | ".join(rates))
-        lines.append(f"  errors  crc {self.dec.crc_errors}  counter {self.dec.counter_errors}  "
-                     f"length {self.dec.dlc_errors}  (*: not valid)")
+        lines.append(
+            f"  errors  crc {self.dec.crc_errors}  counter {self.dec.counter_errors}  "
+            f"length {self.dec.dlc_errors}  (*: not valid)"
+        )
         return "\n".join(lines)
 
 
@@ -194,18 +227,22 @@ def _enum(cls, v) -> str:
 
 
 def _stop_on_signals(stop: threading.Event) -> Callable[[], None]:
-    """SIGTERM (how scripts, systemd and tests stop it) and SIGINT (Ctrl-C) end the monitor cleanly: exit 0
-    with the final summary. A SIGINT that was ignored when the monitor started (a background job of a
-    non-interactive shell) stays ignored, as the shell intends. Returns the function that restores the
-    previous handlers; a no-op off the main thread."""
+    """SIGTERM (how scripts, systemd and tests stop it) and SIGINT (Ctrl-C) end the monitor cleanly:
+    exit 0 with the final summary. A SIGINT that was ignored when the monitor started (a background
+    job of a non-interactive shell) stays ignored, as the shell intends. Returns the function that
+    restores the previous handlers; a no-op off the main thread."""
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
-    sigs = [signal.SIGTERM] + ([signal.SIGINT] if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN else [])
+    sigs = [signal.SIGTERM] + (
+        [signal.SIGINT] if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN else []
+    )
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in sigs}
 
     def restore() -> None:
         for s, h in old.items():
-            signal.signal(s, h if h is not None else signal.SIG_DFL)  # None: a handler installed from C
+            signal.signal(
+                s, h if h is not None else signal.SIG_DFL
+            )  # None: a handler installed from C
 
     return restore
 
@@ -215,12 +252,19 @@ def run(args: argparse.Namespace) -> int:
     from brakesense.service.config import load_config
 
     cfg = load_config(args.config)
-    choice = choose_bus(args.interface, args.channel, cfg.interface if cfg.interface_named else None,
-                        cfg.channel if cfg.channel_named else None, {**dict(cfg.bus_kwargs), **cli_bus_kwargs(args)})
+    choice = choose_bus(
+        args.interface,
+        args.channel,
+        cfg.interface if cfg.interface_named else None,
+        cfg.channel if cfg.channel_named else None,
+        {**dict(cfg.bus_kwargs), **cli_bus_kwargs(args)},
+    )
     interface, channel = choice.interface, choice.channel
     state = MonitorState(cfg)
     mask = 0x1FFFFFFF if cfg.output.extended_ids else 0x7FF
-    filters = [{"can_id": cid, "can_mask": mask, "extended": cfg.output.extended_ids} for cid in state.ids]
+    filters = [
+        {"can_id": cid, "can_mask": mask, "extended": cfg.output.extended_ids} for cid in state.ids
+    ]
     bus = open_bus(interface, channel, can_filters=filters, **dict(choice.kwargs))
     stop = threading.Event()
     restore = _stop_on_signals(stop)
@@ -230,7 +274,9 @@ def run(args: argparse.Namespace) -> int:
     next_print = t0 + args.interval
     tty = sys.stdout.isatty()
     try:
-        while not stop.is_set() and (args.duration is None or time.monotonic() - t0 < args.duration):
+        while not stop.is_set() and (
+            args.duration is None or time.monotonic() - t0 < args.duration
+        ):
             msg = bus.recv(0.05)
             now = time.monotonic()
             if msg is not None:
@@ -241,7 +287,9 @@ def run(args: argparse.Namespace) -> int:
             if not args.json and now >= next_print:
                 next_print = now + args.interval
                 text = state.summary(now, f"{interface}:{channel}")
-                sys.stdout.write(("\x1b[H\x1b[2J" if tty else "") + text + "\n" + ("" if tty else "\n"))
+                sys.stdout.write(
+                    ("\x1b[H\x1b[2J" if tty else "") + text + "\n" + ("" if tty else "\n")
+                )
                 sys.stdout.flush()
     except KeyboardInterrupt:
         pass

@@ -1,46 +1,48 @@
 """MCAP recorder in a background thread: raw frames, decoded inputs, estimates, loop diagnostics.
 
-The loop hands plain tuples to :meth:`McapRecorder.put` (a ``deque.append``: no formatting, no I/O, no
-lock on the tick path); the recorder thread encodes them (frames, inputs and estimates as compact protobuf
-messages, :mod:`.records_pb`, the default; ``[record] encoding = "json"``: JSON text; diagnostics, health and
-events always JSON: every channel one Foxglove opens and plots) and writes them with zstd/lz4-compressed
-chunks of ``chunk_kib`` (64 KiB by default). Every ``flush_ms`` (100 ms) the open chunk is closed and flushed to the OS, so a killed process
-loses at most about that much: the file then lacks its summary, but the stream reader (and
-:func:`read_frames`) recovers every complete chunk. Files rotate by size and age; :meth:`stop` drains the
-queue and finishes the file (summary, index) cleanly. When the queue is full, records are dropped and
-counted (``dropped``; status frame ``RecorderState = DROPPING``): the loop never waits for the disk.
+The loop hands plain tuples to :meth:`McapRecorder.put` (a ``deque.append``: no formatting, no I/O,
+no lock on the tick path); the recorder thread encodes them (frames, inputs and estimates as compact
+protobuf messages, :mod:`.records_pb`, the default; ``[record] encoding = "json"``: JSON text;
+diagnostics, health and events always JSON: every channel one Foxglove opens and plots) and writes
+them with zstd/lz4-compressed chunks of ``chunk_kib`` (64 KiB by default). Every ``flush_ms`` (100
+ms) the open chunk is closed and flushed to the OS, so a killed process loses at most about that
+much: the file then lacks its summary, but the stream reader (and
+:func:`read_frames`) recovers every complete chunk. Files rotate by size and age; :meth:`stop`
+drains the queue and finishes the file (summary, index) cleanly. When the queue is full, records are
+dropped and counted (``dropped``; status frame ``RecorderState = DROPPING``): the loop never waits
+for the disk.
 
-Write errors never stop the service. A directory that cannot be created or written at start, a full disk
-(``ENOSPC``) or an I/O error while writing: the recorder logs it once, reports ``RecorderState = ERROR``
-(status frame, ``STATUS=``, :attr:`McapRecorder.error`), closes what it can of the current file (everything
-up to its last flushed chunk stays readable), drops records while it cannot write (counted in ``lost``)
-and tries a new file every ``retry_s``; when that works it logs that it records again. ``opener`` (a
-callable path -> binary file) replaces :meth:`pathlib.Path.open` for tests that simulate a failing disk.
+Write errors never stop the service. A directory that cannot be created or written at start, a full
+disk (``ENOSPC``) or an I/O error while writing: the recorder logs it once, reports ``RecorderState
+= ERROR`` (status frame, ``STATUS=``, :attr:`McapRecorder.error`), closes what it can of the current
+file (everything up to its last flushed chunk stays readable), drops records while it cannot write
+(counted in ``lost``) and tries a new file every ``retry_s``; when that works it logs that it
+records again. ``opener`` (a callable path -> binary file) replaces :meth:`pathlib.Path.open` for
+tests that simulate a failing disk.
 
-Channels (message encoding ``json``, schema encoding ``jsonschema``; ``t_us`` = data time in microseconds,
-also the MCAP log time in ns):
+Channels (message encoding ``json``, schema encoding ``jsonschema``; ``t_us`` = data time in
+microseconds, also the MCAP log time in ns):
 
-=========================  ==========================================================================
-``/can/rx``                every frame the service received (id, ext, rtr, err, dlc, data hex)
-``/can/tx``                every frame it sent
-``/brakesense/time``       data-time advances during bus silence (replay needs them)
-``/brakesense/inputs``     the estimator's input each tick, every SensorSample field (SI units, NaN -> null,
-                           held values with their ages) and the stale mask: :func:`read_inputs` gives them
-                           back for :func:`~brakesense.estimation.run_offline`, which then gives the estimates
-``/brakesense/estimate``   the estimate each tick
-``/brakesense/diagnostics`` loop health once a second (ticks, lateness, frame errors, drops)
-``/brakesense/health``     every status cycle (data time): bad frames per kind, missed frames, bus state,
-                           foreign frames on brakesense's IDs, implausible sensors, stale inputs
-``/brakesense/events``     fault episodes starting and ending (bus, send, receive, recorder, ID conflict)
-=========================  ==========================================================================
+* ``/can/rx``: every frame the service received (id, ext, rtr, err, dlc, data hex)
+* ``/can/tx``: every frame it sent
+* ``/brakesense/time``: data-time advances during bus silence (replay needs them)
+* ``/brakesense/inputs``: the estimator's input each tick, every SensorSample field (SI units,
+  NaN -> null, held values with their ages) and the stale mask: :func:`read_inputs` gives them
+  back for :func:`~brakesense.estimation.run_offline`, which then gives the estimates
+* ``/brakesense/estimate``: the estimate each tick
+* ``/brakesense/diagnostics``: loop health once a second (ticks, lateness, frame errors, drops)
+* ``/brakesense/health``: every status cycle (data time): bad frames per kind, missed frames, bus
+  state, foreign frames on brakesense's IDs, implausible sensors, stale inputs
+* ``/brakesense/events``: fault episodes starting and ending (bus, send, receive, recorder, ID
+  conflict)
 """
 
 from __future__ import annotations
 
 import json
-import re
 import logging
 import math
+import re
 import struct
 import threading
 import time
@@ -60,57 +62,167 @@ log = logging.getLogger(__name__)
 # One type per field, as Foxglove's JSON Schema parser requires (it rejects a list of types such as
 # ["number", "null"]); a value that is not available (NaN, stale) is written as null all the same.
 _NUM = {"type": "number", "description": "null: not available"}
-_ARR4 = {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4,
-         "description": "FL, FR, RL, RR; null: not available"}
+_ARR4 = {
+    "type": "array",
+    "items": {"type": "number"},
+    "minItems": 4,
+    "maxItems": 4,
+    "description": "FL, FR, RL, RR; null: not available",
+}
 _BOOL4 = {"type": "array", "items": {"type": "boolean"}, "minItems": 4, "maxItems": 4}
-FRAME_SCHEMA = {"title": "brakesense.CanFrame", "type": "object", "properties": {
-    "t_us": {"type": "integer"}, "id": {"type": "integer"}, "ext": {"type": "boolean"}, "rtr": {"type": "boolean"},
-    "err": {"type": "boolean"}, "fd": {"type": "boolean"}, "dlc": {"type": "integer"},
-    "data": {"type": "string", "description": "hex"}}}
-TIME_SCHEMA = {"title": "brakesense.TimeAdvance", "type": "object", "properties": {"t_us": {"type": "integer"}}}
-# Every SensorSample field in its order (the core puts them so; read_inputs turns a record back into samples),
-# then the stale mask.
+FRAME_SCHEMA = {
+    "title": "brakesense.CanFrame",
+    "type": "object",
+    "properties": {
+        "t_us": {"type": "integer"},
+        "id": {"type": "integer"},
+        "ext": {"type": "boolean"},
+        "rtr": {"type": "boolean"},
+        "err": {"type": "boolean"},
+        "fd": {"type": "boolean"},
+        "dlc": {"type": "integer"},
+        "data": {"type": "string", "description": "hex"},
+    },
+}
+TIME_SCHEMA = {
+    "title": "brakesense.TimeAdvance",
+    "type": "object",
+    "properties": {"t_us": {"type": "integer"}},
+}
+# Every SensorSample field in its order (the core puts them so; read_inputs turns a record back into
+# samples), then the stale mask.
 INPUT_KEYS = (*SAMPLE_FIELDS, "stale")
-INPUT_SCHEMA = {"title": "brakesense.Inputs", "type": "object", "properties": {
-    "t_us": {"type": "integer"}, "vx_mps": _NUM, "ax_mps2": _NUM, "ay_mps2": _NUM, "yaw_rate_radps": _NUM,
-    "swa_rad": _NUM, "omega_radps": _ARR4, "brake_on": {"type": "boolean"}, "brake_pressure_Pa": _NUM,
-    "deflection_m": _ARR4, "brake_valid": {"type": "boolean"},
-    "vx_age_s": {**_NUM, "description": "how long ago the held vehicle speed was sampled [s]"},
-    "omega_age_s": {**_ARR4, "description": "how long ago each held wheel speed was sampled [s]"},
-    "stale": {"type": "integer", "description": "InputStale bitmask"}}}
-EST_KEYS = ("state", "mass_kg", "mass_valid", "mass_active", "brake_active", "window_ready", "v0_mps", "mu",
-            "mu_valid", "mu_age_s", "mu_used", "fx_N", "fx_valid", "fz_N", "slip", "wheel_flags", "input_faults")
-EST_SCHEMA = {"title": "brakesense.Estimate", "type": "object", "properties": {
-    "t_us": {"type": "integer"}, "state": {"type": "integer"}, "state_name": {"type": "string"}, "mass_kg": _NUM,
-    "mass_valid": {"type": "boolean"}, "mass_active": {"type": "boolean"}, "brake_active": {"type": "boolean"},
-    "window_ready": {"type": "boolean"}, "v0_mps": _NUM, "mu": _ARR4, "mu_valid": _BOOL4, "mu_age_s": _ARR4,
-    "mu_used": _ARR4, "fx_N": _ARR4, "fx_valid": _BOOL4, "fz_N": _ARR4, "slip": _ARR4,
-    "wheel_flags": {"type": "array", "items": {"type": "integer"}},
-    "input_faults": {"type": "integer", "description": "InputFault bits: inputs no car produces (0: none)"}}}
-DIAG_SCHEMA = {"title": "brakesense.Diagnostics", "type": "object", "additionalProperties": True,
-               "properties": {"t_us": {"type": "integer"}, "ticks": {"type": "integer"},
-                              "late_ticks": {"type": "integer"}, "lag_max_us": {"type": "integer"},
-                              "recorder_dropped": {"type": "integer"}}}
-HEALTH_SCHEMA = {"title": "brakesense.Health", "type": "object", "additionalProperties": True,
-                 "properties": {"t_us": {"type": "integer"}, "state": {"type": "string"},
-                                "frame_errors": {"type": "object", "properties": {
-                                    k: {"type": "integer"} for k in ERROR_KINDS}},
-                                "missed_frames": {"type": "integer"},
-                                "bus_state": {"type": "string"}, "foreign_frames": {"type": "integer"}}}
-EVENT_SCHEMA = {"title": "brakesense.Event", "type": "object", "additionalProperties": True,
-                "properties": {"t_us": {"type": "integer"}, "event": {"type": "string"},
-                               "state": {"type": "string", "description": "start or end of the episode"}}}
+INPUT_SCHEMA = {
+    "title": "brakesense.Inputs",
+    "type": "object",
+    "properties": {
+        "t_us": {"type": "integer"},
+        "vx_mps": _NUM,
+        "ax_mps2": _NUM,
+        "ay_mps2": _NUM,
+        "yaw_rate_radps": _NUM,
+        "swa_rad": _NUM,
+        "omega_radps": _ARR4,
+        "brake_on": {"type": "boolean"},
+        "brake_pressure_Pa": _NUM,
+        "deflection_m": _ARR4,
+        "brake_valid": {"type": "boolean"},
+        "vx_age_s": {**_NUM, "description": "how long ago the held vehicle speed was sampled [s]"},
+        "omega_age_s": {
+            **_ARR4,
+            "description": "how long ago each held wheel speed was sampled [s]",
+        },
+        "stale": {"type": "integer", "description": "InputStale bitmask"},
+    },
+}
+EST_KEYS = (
+    "state",
+    "mass_kg",
+    "mass_valid",
+    "mass_active",
+    "brake_active",
+    "window_ready",
+    "v0_mps",
+    "mu",
+    "mu_valid",
+    "mu_age_s",
+    "mu_used",
+    "fx_N",
+    "fx_valid",
+    "fz_N",
+    "slip",
+    "wheel_flags",
+    "input_faults",
+)
+EST_SCHEMA = {
+    "title": "brakesense.Estimate",
+    "type": "object",
+    "properties": {
+        "t_us": {"type": "integer"},
+        "state": {"type": "integer"},
+        "state_name": {"type": "string"},
+        "mass_kg": _NUM,
+        "mass_valid": {"type": "boolean"},
+        "mass_active": {"type": "boolean"},
+        "brake_active": {"type": "boolean"},
+        "window_ready": {"type": "boolean"},
+        "v0_mps": _NUM,
+        "mu": _ARR4,
+        "mu_valid": _BOOL4,
+        "mu_age_s": _ARR4,
+        "mu_used": _ARR4,
+        "fx_N": _ARR4,
+        "fx_valid": _BOOL4,
+        "fz_N": _ARR4,
+        "slip": _ARR4,
+        "wheel_flags": {"type": "array", "items": {"type": "integer"}},
+        "input_faults": {
+            "type": "integer",
+            "description": "InputFault bits: inputs no car produces (0: none)",
+        },
+    },
+}
+DIAG_SCHEMA = {
+    "title": "brakesense.Diagnostics",
+    "type": "object",
+    "additionalProperties": True,
+    "properties": {
+        "t_us": {"type": "integer"},
+        "ticks": {"type": "integer"},
+        "late_ticks": {"type": "integer"},
+        "lag_max_us": {"type": "integer"},
+        "recorder_dropped": {"type": "integer"},
+    },
+}
+HEALTH_SCHEMA = {
+    "title": "brakesense.Health",
+    "type": "object",
+    "additionalProperties": True,
+    "properties": {
+        "t_us": {"type": "integer"},
+        "state": {"type": "string"},
+        "frame_errors": {
+            "type": "object",
+            "properties": {k: {"type": "integer"} for k in ERROR_KINDS},
+        },
+        "missed_frames": {"type": "integer"},
+        "bus_state": {"type": "string"},
+        "foreign_frames": {"type": "integer"},
+    },
+}
+EVENT_SCHEMA = {
+    "title": "brakesense.Event",
+    "type": "object",
+    "additionalProperties": True,
+    "properties": {
+        "t_us": {"type": "integer"},
+        "event": {"type": "string"},
+        "state": {"type": "string", "description": "start or end of the episode"},
+    },
+}
 CHANNELS = {  # kind -> (topic, schema)
-    "rx": ("/can/rx", FRAME_SCHEMA), "tx": ("/can/tx", FRAME_SCHEMA), "adv": ("/brakesense/time", TIME_SCHEMA),
-    "in": ("/brakesense/inputs", INPUT_SCHEMA), "est": ("/brakesense/estimate", EST_SCHEMA),
-    "diag": ("/brakesense/diagnostics", DIAG_SCHEMA), "health": ("/brakesense/health", HEALTH_SCHEMA),
+    "rx": ("/can/rx", FRAME_SCHEMA),
+    "tx": ("/can/tx", FRAME_SCHEMA),
+    "adv": ("/brakesense/time", TIME_SCHEMA),
+    "in": ("/brakesense/inputs", INPUT_SCHEMA),
+    "est": ("/brakesense/estimate", EST_SCHEMA),
+    "diag": ("/brakesense/diagnostics", DIAG_SCHEMA),
+    "health": ("/brakesense/health", HEALTH_SCHEMA),
     "event": ("/brakesense/events", EVENT_SCHEMA),
 }
-_MODE_NAMES = ("INVALID_INPUT", "STANDSTILL_MASS", "DRIVING", "INACTIVE_STEERING", "BRAKE_WAIT_TRIGGER",
-               "BRAKE_ESTIMATING", "BRAKE_LOW_SPEED")
+_MODE_NAMES = (
+    "INVALID_INPUT",
+    "STANDSTILL_MASS",
+    "DRIVING",
+    "INACTIVE_STEERING",
+    "BRAKE_WAIT_TRIGGER",
+    "BRAKE_ESTIMATING",
+    "BRAKE_LOW_SPEED",
+)
 
 
-# json.dumps writes non-finite floats as these bare tokens; no key or string value of ours contains them
+# json.dumps writes non-finite floats as these bare tokens; no key or string value of ours contains
+# them
 _NON_FINITE = re.compile(r"-?Infinity|NaN")
 
 
@@ -127,50 +239,77 @@ def _clean_dict(d: dict) -> dict:
 
 
 def frame_json(f: Frame) -> dict:
-    return {"t_us": f.t_us, "id": f.can_id, "ext": f.is_extended, "rtr": f.is_remote, "err": f.is_error,
-            "fd": f.is_fd, "dlc": len(f.data), "data": f.data.hex()}
+    return {
+        "t_us": f.t_us,
+        "id": f.can_id,
+        "ext": f.is_extended,
+        "rtr": f.is_remote,
+        "err": f.is_error,
+        "fd": f.is_fd,
+        "dlc": len(f.data),
+        "data": f.data.hex(),
+    }
 
 
 def frame_from_json(d: dict) -> Frame:
-    """Inverse of :func:`frame_json` (``fd`` optional: recordings from before it existed); raises KeyError,
-    ValueError or TypeError for a document that is not one."""
-    return Frame(int(d["t_us"]), int(d["id"]), bytes.fromhex(d["data"]), bool(d["ext"]), bool(d["rtr"]),
-                 bool(d["err"]), bool(d.get("fd", False)))
+    """Inverse of :func:`frame_json` (``fd`` optional: recordings from before it existed); raises
+    KeyError, ValueError or TypeError for a document that is not one."""
+    return Frame(
+        int(d["t_us"]),
+        int(d["id"]),
+        bytes.fromhex(d["data"]),
+        bool(d["ext"]),
+        bool(d["rtr"]),
+        bool(d["err"]),
+        bool(d.get("fd", False)),
+    )
 
 
 FRAME_KEYS = ("t_us", "id", "ext", "rtr", "err", "fd", "dlc", "data")  # frame_json's, in its order
 
 
-# --- per-record JSON text ---------------------------------------------------------------------------
-# The records that come at bus rate or every tick (rx/tx frames, inputs, estimates: ~8000 a second of data
-# at full traffic) are written from a text template made once from their keys in json.dumps' layout (dict
-# order, ", " and ": " separators, a list as str() writes it), filled by one %-format; then the few tokens
-# str() spells differently from JSON are replaced: True/False -> true/false, None -> null, nan/inf/-inf ->
-# null (JSON has no NaN; Foxglove expects null). That is byte for byte the document json.dumps writes for the
-# record's dict with non-finite values as null, without building the dict or walking it. It holds because no
-# literal part of a template and no string value contains those tokens (checked when a template is made;
-# mode names are upper case), and str() of a Python int, bool or float (numpy's float64 too) is json.dumps'
-# text once they are replaced. A value inside a list prints its repr: a numpy scalar there ("np.float64(1.5)")
-# or any other type shows a "(" in the text, and such a record takes the json.dumps path instead.
-_TOKENS = (("True", "true"), ("False", "false"), ("None", "null"), ("nan", "null"), ("-inf", "null"),
-           ("inf", "null"))
+# --- per-record JSON text
+# --------------------------------------------------------------------------- The records that come
+# at bus rate or every tick (rx/tx frames, inputs, estimates: ~8000 a second of data at full
+# traffic) are written from a text template made once from their keys in json.dumps' layout (dict
+# order, ", " and ": " separators, a list as str() writes it), filled by one %-format; then the few
+# tokens str() spells differently from JSON are replaced: True/False -> true/false, None -> null,
+# nan/inf/-inf -> null (JSON has no NaN; Foxglove expects null). That is byte for byte the document
+# json.dumps writes for the record's dict with non-finite values as null, without building the dict
+# or walking it. It holds because no literal part of a template and no string value contains those
+# tokens (checked when a template is made; mode names are upper case), and str() of a Python int,
+# bool or float (numpy's float64 too) is json.dumps' text once they are replaced. A value inside a
+# list prints its repr: a numpy scalar there ("np.float64(1.5)") or any other type shows a "(" in
+# the text, and such a record takes the json.dumps path instead.
+_TOKENS = (
+    ("True", "true"),
+    ("False", "false"),
+    ("None", "null"),
+    ("nan", "null"),
+    ("-inf", "null"),
+    ("inf", "null"),
+)
 
 
 def json_template(keys: tuple[str, ...], strings: tuple[str, ...] = ()) -> str:
-    """A %-template of the JSON object with ``keys`` in order, one ``%s`` per value (``"%s"`` for the keys in
-    ``strings``, whose values must be plain ASCII without quotes or backslashes)."""
+    """A %-template of the JSON object with ``keys`` in order, one ``%s`` per value (``"%s"`` for
+    the keys in ``strings``, whose values must be plain ASCII without quotes or backslashes)."""
     parts = [f'{json.dumps(k)}: "%s"' if k in strings else f"{json.dumps(k)}: %s" for k in keys]
     text = "{" + ", ".join(parts) + "}"
     literal = text.replace("%s", "")
-    bad = [tok for tok, _ in _TOKENS if tok in literal] + (["%"] if "%" in literal or "(" in literal else [])
+    bad = [tok for tok, _ in _TOKENS if tok in literal] + (
+        ["%"] if "%" in literal or "(" in literal else []
+    )
     if bad:
-        raise ValueError(f"JSON template keys {keys} contain {bad}, which the text encoding would rewrite")
+        raise ValueError(
+            f"JSON template keys {keys} contain {bad}, which the text encoding would rewrite"
+        )
     return text
 
 
 def json_tokens(text: str) -> str:
-    """str() spellings -> JSON: True/False -> true/false, None and nan/inf/-inf -> null (``_TOKENS``, in its
-    order: "-inf" before "inf"; see the comment above)."""
+    """str() spellings -> JSON: True/False -> true/false, None and nan/inf/-inf -> null
+    (``_TOKENS``, in its order: "-inf" before "inf"; see the comment above)."""
     for tok, rep in _TOKENS:
         text = text.replace(tok, rep)
     return text
@@ -179,14 +318,27 @@ def json_tokens(text: str) -> str:
 FRAME_TEXT = json_template(FRAME_KEYS, strings=("data",))
 _IN_TEXT = json_template((*INPUT_KEYS, "t_us"))
 _EST_TEXT = json_template((*EST_KEYS, "t_us", "state_name"), strings=("state_name",))
-if any(tok in name for name in _MODE_NAMES for tok in (*dict(_TOKENS), "(")):  # they go into est as strings
+if any(
+    tok in name for name in _MODE_NAMES for tok in (*dict(_TOKENS), "(")
+):  # they go into est as strings
     raise ValueError("a mode name contains a token the text encoding would rewrite")
 
 
 def frame_text(f: Frame) -> str:
     """:func:`frame_json`'s document as JSON text."""
-    return json_tokens(FRAME_TEXT % (f.t_us, f.can_id, f.is_extended, f.is_remote, f.is_error, f.is_fd,
-                                      len(f.data), f.data.hex()))
+    return json_tokens(
+        FRAME_TEXT
+        % (
+            f.t_us,
+            f.can_id,
+            f.is_extended,
+            f.is_remote,
+            f.is_error,
+            f.is_fd,
+            len(f.data),
+            f.data.hex(),
+        )
+    )
 
 
 def inputs_text(rec: tuple) -> str | None:
@@ -207,13 +359,18 @@ def estimate_text(rec: tuple) -> str | None:
     return None if "(" in text else json_tokens(text)
 
 
-PB_MESSAGES = {"rx": "brakesense.pb.CanFrame", "tx": "brakesense.pb.CanFrame", "in": "brakesense.pb.Inputs",
-               "est": "brakesense.pb.Estimate"}  # the record kinds written as protobuf (records_pb)
+PB_MESSAGES = {
+    "rx": "brakesense.pb.CanFrame",
+    "tx": "brakesense.pb.CanFrame",
+    "in": "brakesense.pb.Inputs",
+    "est": "brakesense.pb.Estimate",
+}  # the record kinds written as protobuf (records_pb)
 
 
 def record_bytes(rec: tuple) -> tuple[str, int, bytes]:
-    """(kind, data time in us, message bytes) of one record for a protobuf recording: frames, inputs and
-    estimates as protobuf (:mod:`.records_pb`), the rest (diagnostics, health, events, time) as JSON text."""
+    """(kind, data time in us, message bytes) of one record for a protobuf recording: frames, inputs
+    and estimates as protobuf (:mod:`.records_pb`), the rest (diagnostics, health, events, time) as
+    JSON text."""
     from brakesense.service import records_pb as pb
 
     kind = rec[0]
@@ -226,7 +383,9 @@ def record_bytes(rec: tuple) -> tuple[str, int, bytes]:
     elif kind == "est" and len(rec) == 19:
         return kind, rec[1], pb.encode_estimate(rec)
     kind, t_us, text = record_text(rec)
-    if kind in PB_MESSAGES:  # a record of another shape (a numpy value, an old tuple): no such message
+    if (
+        kind in PB_MESSAGES
+    ):  # a record of another shape (a numpy value, an old tuple): no such message
         raise ValueError(f"recorder: a {kind!r} record of {len(rec)} values has no protobuf layout")
     return kind, t_us, text.encode()
 
@@ -237,8 +396,8 @@ def _record_json_bytes(rec: tuple) -> tuple[str, int, bytes]:
 
 
 def record_text(rec: tuple) -> tuple[str, int, str]:
-    """(kind, data time in us, JSON text) of one recorder record: :func:`_to_json`'s document, non-finite
-    values as null; the text encoders above where they apply, json.dumps otherwise."""
+    """(kind, data time in us, JSON text) of one recorder record: :func:`_to_json`'s document,
+    non-finite values as null; the text encoders above where they apply, json.dumps otherwise."""
     kind = rec[0]
     if kind == "rx" or kind == "tx":
         f = rec[1]
@@ -271,8 +430,9 @@ def _to_json(rec: tuple) -> tuple[str, int, dict]:
         return kind, f.t_us, frame_json(f)
     if kind == "adv":
         return kind, rec[1], {"t_us": rec[1]}
-    # Per-tick records (1 kHz) are not walked value by value for NaN/inf: dumps_null turns the non-finite
-    # tokens of the encoded text into null (and record_text writes them without a dict at all).
+    # Per-tick records (1 kHz) are not walked value by value for NaN/inf: dumps_null turns the
+    # non-finite tokens of the encoded text into null (and record_text writes them without a dict at
+    # all).
     if kind == "in":
         d = dict(zip(INPUT_KEYS, rec[2:]))
         d["t_us"] = rec[1]
@@ -280,7 +440,9 @@ def _to_json(rec: tuple) -> tuple[str, int, dict]:
     if kind == "est":
         d = dict(zip(EST_KEYS, rec[2:]))
         d["t_us"] = rec[1]
-        d["state_name"] = _MODE_NAMES[d["state"]] if 0 <= d["state"] < len(_MODE_NAMES) else str(d["state"])
+        d["state_name"] = (
+            _MODE_NAMES[d["state"]] if 0 <= d["state"] < len(_MODE_NAMES) else str(d["state"])
+        )
         return kind, rec[1], d
     if kind in ("diag", "health", "event"):
         d = _clean_dict(rec[2])
@@ -292,8 +454,15 @@ def _to_json(rec: tuple) -> tuple[str, int, dict]:
 class _File:
     """One MCAP file being written."""
 
-    def __init__(self, path: Path, chunk_size: int, metadata: dict[str, str], opener=None,
-                 attachments: tuple = (), encoding: str = "json") -> None:
+    def __init__(
+        self,
+        path: Path,
+        chunk_size: int,
+        metadata: dict[str, str],
+        opener=None,
+        attachments: tuple = (),
+        encoding: str = "json",
+    ) -> None:
         self.path = path
         self.encoding = encoding
         self.fh = path.open("wb") if opener is None else opener(path)
@@ -323,30 +492,40 @@ class _File:
                     from brakesense.service.records_pb import file_descriptor_set
 
                     fds = file_descriptor_set()
-                sid = self.writer.register_schema(name=PB_MESSAGES[kind], encoding="protobuf", data=fds)
-                self.channels[kind] = self.writer.register_channel(topic=topic, message_encoding="protobuf",
-                                                                   schema_id=sid)
+                sid = self.writer.register_schema(
+                    name=PB_MESSAGES[kind], encoding="protobuf", data=fds
+                )
+                self.channels[kind] = self.writer.register_channel(
+                    topic=topic, message_encoding="protobuf", schema_id=sid
+                )
                 continue
-            sid = self.writer.register_schema(name=schema["title"], encoding="jsonschema",
-                                              data=json.dumps(schema).encode())
-            self.channels[kind] = self.writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            sid = self.writer.register_schema(
+                name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
+            )
+            self.channels[kind] = self.writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=sid
+            )
         self.encode = record_bytes if binary else _record_json_bytes
         if metadata:
             self.writer.add_metadata("brakesense", {k: str(v) for k, v in metadata.items()})
         for name, media_type, data in attachments:
-            self.writer.add_attachment(create_time=time.time_ns(), log_time=0, name=name, media_type=media_type,
-                                       data=data)
+            self.writer.add_attachment(
+                create_time=time.time_ns(), log_time=0, name=name, media_type=media_type, data=data
+            )
         self.opened = time.monotonic()
         self.seq = 0
 
     def write_text(self, kind: str, t_us: int, text: str) -> None:
-        """One message of JSON text (see :func:`record_text`) on the channel of record kind ``kind``."""
+        """One message of JSON text (see :func:`record_text`) on the channel of record kind
+        ``kind``."""
         self.write(kind, t_us, text.encode())
 
     def write(self, kind: str, t_us: int, data: bytes) -> None:
         ns = max(0, t_us) * 1000
         self.seq += 1
-        self.writer.add_message(self.channels[kind], log_time=ns, publish_time=ns, data=data, sequence=self.seq)
+        self.writer.add_message(
+            self.channels[kind], log_time=ns, publish_time=ns, data=data, sequence=self.seq
+        )
 
     def put(self, rec: tuple) -> None:
         """One recorder record, encoded as this file's channels are (protobuf or JSON)."""
@@ -375,8 +554,16 @@ class _File:
 class McapRecorder:
     """Background MCAP writer (see the module doc). ``put`` is safe to call from the loop thread."""
 
-    def __init__(self, directory: str | Path, cfg=None, *, metadata: dict | None = None,
-                 prefix: str = "brakesense", opener=None, attachments: tuple = ()) -> None:
+    def __init__(
+        self,
+        directory: str | Path,
+        cfg=None,
+        *,
+        metadata: dict | None = None,
+        prefix: str = "brakesense",
+        opener=None,
+        attachments: tuple = (),
+    ) -> None:
         from brakesense.service.config import RecordConfig
 
         self.cfg = cfg or RecordConfig()
@@ -390,7 +577,9 @@ class McapRecorder:
         self.dropped = 0  # records dropped because the queue was full (the disk too slow)
         self.lost = 0  # records dropped because the recorder could not write (error state)
         self.written = 0
-        self.flushed = 0  # records written when the last chunk was flushed: on disk even after a SIGKILL
+        self.flushed = (
+            0  # records written when the last chunk was flushed: on disk even after a SIGKILL
+        )
         self.write_errors = 0  # write errors (episodes) since start
         self.files: list[Path] = []
         self.error: str | None = None
@@ -399,7 +588,9 @@ class McapRecorder:
         self._file: _File | None = None
         self._dropping_since = 0.0
         self._next_retry = 0.0
-        self._recovering = False  # a new file after an error: recovered once data has been flushed to it
+        self._recovering = (
+            False  # a new file after an error: recovered once data has been flushed to it
+        )
 
     # --- loop side -----------------------------------------------------------------------------
     def put(self, rec: tuple) -> None:
@@ -420,12 +611,13 @@ class McapRecorder:
         return RecorderState.RECORDING
 
     # --- control -------------------------------------------------------------------------------
-    def start(self) -> "McapRecorder":
-        """Open the first file and start the writer thread. Never raises: a directory that cannot be written
-        is reported (``error``, state ERROR, logged once) and retried every ``retry_s``."""
+    def start(self) -> McapRecorder:
+        """Open the first file and start the writer thread. Never raises: a directory that cannot be
+        written is reported (``error``, state ERROR, logged once) and retried every ``retry_s``."""
         try:
             self._open()
-        except Exception as exc:  # noqa: BLE001 - OSError, mcap errors: the service runs on without a file
+        # OSError, mcap errors: the service runs on without a file
+        except Exception as exc:
             self._failed(exc, "cannot start recording")
         self._thread = threading.Thread(target=self._run, name="brakesense-recorder", daemon=True)
         self._thread.start()
@@ -438,7 +630,7 @@ class McapRecorder:
             self._thread.join(timeout)
         self._thread = None
 
-    def __enter__(self) -> "McapRecorder":
+    def __enter__(self) -> McapRecorder:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -453,8 +645,14 @@ class McapRecorder:
         while path.exists():  # a restart within the same second
             n += 1
             path = self.dir / f"{self.prefix}-{stamp}-{n:04d}.mcap"
-        self._file = _File(path, int(self.cfg.chunk_kib) * 1024, self.metadata, self.opener, self.attachments,
-                           getattr(self.cfg, "encoding", "protobuf"))
+        self._file = _File(
+            path,
+            int(self.cfg.chunk_kib) * 1024,
+            self.metadata,
+            self.opener,
+            self.attachments,
+            getattr(self.cfg, "encoding", "protobuf"),
+        )
         self.files.append(path)
         log.info("recording to %s", path)
         try:
@@ -472,22 +670,31 @@ class McapRecorder:
         self.error = f"{what}: {type(exc).__name__}: {exc}"
         if first:
             self.write_errors += 1
-            log.error("recorder: %s; estimation goes on without recording, retrying every %g s", self.error,
-                      self.cfg.retry_s)
+            log.error(
+                "recorder: %s; estimation goes on without recording, retrying every %g s",
+                self.error,
+                self.cfg.retry_s,
+            )
         self._next_retry = time.monotonic() + self.cfg.retry_s
 
     def _retry(self) -> None:
         try:
             self._open()
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:  #
             self._failed(exc, "cannot open a new recording")
             return
-        self._recovering = True  # still ERROR until data is on disk (a nearly full disk takes a header only)
+        self._recovering = (
+            True  # still ERROR until data is on disk (a nearly full disk takes a header only)
+        )
 
     def _recovered(self) -> None:
         self._recovering = False
-        log.info("recorder: recording again to %s (after: %s; %d records lost so far)", self._file.path,
-                 self.error, self.lost)
+        log.info(
+            "recorder: recording again to %s (after: %s; %d records lost so far)",
+            self._file.path,
+            self.error,
+            self.lost,
+        )
         self.error = None
 
     def _prune(self) -> None:
@@ -495,8 +702,10 @@ class McapRecorder:
         keep = self.cfg.keep_mib * 1024 * 1024
         if keep <= 0:
             return
-        old = sorted((p for p in self.dir.glob(f"{self.prefix}-*.mcap") if p != self._file.path),
-                     key=lambda p: p.stat().st_mtime)
+        old = sorted(
+            (p for p in self.dir.glob(f"{self.prefix}-*.mcap") if p != self._file.path),
+            key=lambda p: p.stat().st_mtime,
+        )
         total = sum(p.stat().st_size for p in old)
         while old and total > keep:
             p = old.pop(0)
@@ -509,8 +718,10 @@ class McapRecorder:
 
     def _rotate_due(self) -> bool:
         f = self._file
-        return (f.size() >= self.cfg.rotate_mib * 1024 * 1024
-                or time.monotonic() - f.opened >= self.cfg.rotate_min * 60.0)
+        return (
+            f.size() >= self.cfg.rotate_mib * 1024 * 1024
+            or time.monotonic() - f.opened >= self.cfg.rotate_min * 60.0
+        )
 
     def _run(self) -> None:
         q = self.q
@@ -549,7 +760,8 @@ class McapRecorder:
                         self._file.close()
                         self._file = None
                         self._open()
-            except Exception as exc:  # noqa: BLE001 - disk full, I/O error: report, keep the service running
+            # disk full, I/O error: report, keep the service running
+            except Exception as exc:
                 self._failed(exc, "write failed")
                 continue
             if self.dropped != last_dropped:
@@ -564,7 +776,7 @@ class McapRecorder:
         if self._file is not None:
             try:
                 self._file.close()
-            except Exception as exc:  # noqa: BLE001
+            except Exception as exc:  #
                 log.error("could not finish %s: %s", self._file.path, exc)
                 self._file.abort()
             self._file = None
@@ -572,16 +784,20 @@ class McapRecorder:
 
 # --- reading back ---------------------------------------------------------------------------------
 def iter_messages(path: str | Path, topics: set[str] | None = None):
-    """(topic, log_time_ns, document) in file order, the document as the JSON channel has it (a protobuf
-    record decoded to the same keys, NaN where JSON has null); tolerant of a truncated file (killed writer)."""
+    """(topic, log_time_ns, document) in file order, the document as the JSON channel has it (a
+    protobuf record decoded to the same keys, NaN where JSON has null); tolerant of a truncated file
+    (killed writer)."""
     from mcap.exceptions import McapError
     from mcap.records import Channel, Message, Schema
     from mcap.stream_reader import StreamReader
 
     from brakesense.service import records_pb as pb
 
-    decoders = {"brakesense.pb.Inputs": pb.decode_inputs, "brakesense.pb.Estimate": pb.decode_estimate,
-                "brakesense.pb.CanFrame": lambda data: frame_json(pb.decode_frame(data))}  # the JSON channel's doc
+    decoders = {
+        "brakesense.pb.Inputs": pb.decode_inputs,
+        "brakesense.pb.Estimate": pb.decode_estimate,
+        "brakesense.pb.CanFrame": lambda data: frame_json(pb.decode_frame(data)),
+    }  # the JSON channel's doc
 
     channels: dict[int, tuple[str, object]] = {}
     schemas: dict[int, str] = {}
@@ -592,17 +808,28 @@ def iter_messages(path: str | Path, topics: set[str] | None = None):
                 if isinstance(rec, Schema):
                     schemas[rec.id] = rec.name
                 elif isinstance(rec, Channel):
-                    decode = decoders.get(schemas.get(rec.schema_id, "")) if rec.message_encoding == "protobuf" \
+                    decode = (
+                        decoders.get(schemas.get(rec.schema_id, ""))
+                        if rec.message_encoding == "protobuf"
                         else json.loads
+                    )
                     channels[rec.id] = (rec.topic, decode or _undecodable)
                 elif isinstance(rec, Message):
                     topic, decode = channels.get(rec.channel_id, (None, json.loads))
                     if topics is None or topic in topics:
                         try:
                             doc = decode(rec.data)
-                        except (ValueError, struct.error) as exc:  # one bad message, not the end of the file
-                            log.warning("%s: unreadable %s message at %d ns skipped (%s)", path, topic,
-                                        rec.log_time, exc)
+                        except (
+                            ValueError,
+                            struct.error,
+                        ) as exc:  # one bad message, not the end of the file
+                            log.warning(
+                                "%s: unreadable %s message at %d ns skipped (%s)",
+                                path,
+                                topic,
+                                rec.log_time,
+                                exc,
+                            )
                             continue
                         yield topic, rec.log_time, doc
         except (McapError, EOFError, ValueError, struct.error):
@@ -622,7 +849,11 @@ def read_frames(path: str | Path):
             yield Advance(int(d["t_us"]))
 
 
-_LATER_INPUTS = ("brake_valid", "vx_age_s", "omega_age_s")  # recorded since 2026-12: older files lack them
+_LATER_INPUTS = (
+    "brake_valid",
+    "vx_age_s",
+    "omega_age_s",
+)  # recorded since 2026-12: older files lack them
 _ROWS_PER_PART = 65536
 
 
@@ -630,25 +861,32 @@ _ROWS_PER_PART = 65536
 class RecordedInputs:
     """A recording's ``/brakesense/inputs`` (:func:`read_inputs`)."""
 
-    samples: dict[str, np.ndarray]  # run_offline's samples: SensorSample field -> [T] or [T, 4], null -> NaN
+    samples: dict[
+        str, np.ndarray
+    ]  # run_offline's samples: SensorSample field -> [T] or [T, 4], null -> NaN
     t_s: np.ndarray  # [T] data time of each tick [s]
     stale: np.ndarray  # [T] the InputStale bitmask
-    breaks: np.ndarray  # indices i where tick i does not follow tick i - 1 (a data-time jump, lost records)
+    breaks: (
+        np.ndarray
+    )  # indices i where tick i does not follow tick i - 1 (a data-time jump, lost records)
 
 
 def read_inputs(path: str | Path, tick_ms: float = 1.0) -> RecordedInputs:
-    """The estimator's inputs a recording holds, one row per tick (``tick_ms``: the service's tick). Fed to
+    """The estimator's inputs a recording holds, one row per tick (``tick_ms``: the service's tick).
+    Fed to
     :func:`~brakesense.estimation.run_offline`, a fresh estimator built like the service's
-    (:func:`~brakesense.service.core.build_estimator` with the recording's configuration) gives the recorded
-    estimates bit for bit, segment by segment: the service restarts its estimator after a jump in data time,
-    so reset it at each of ``breaks`` (also where the recorder lost records), and a rotated file's later parts
-    start from the state the previous part left. A recording made before the ages were recorded leaves them
-    and ``brake_valid`` out (run_offline then takes every value as sampled on its tick and the brake signals as
-    valid)."""
+    (:func:`~brakesense.service.core.build_estimator` with the recording's configuration) gives the
+    recorded estimates bit for bit, segment by segment: the service restarts its estimator after a
+    jump in data time, so reset it at each of ``breaks`` (also where the recorder lost records), and
+    a rotated file's later parts start from the state the previous part left. A recording made
+    before the ages were recorded leaves them and ``brake_valid`` out (run_offline then takes every
+    value as sampled on its tick and the brake signals as valid)."""
     parts: dict[str, list[np.ndarray]] = {}
     rows: list[dict] = []
 
-    def flush() -> None:  # rows -> arrays every _ROWS_PER_PART rows: an hour's file stays arrays, not objects
+    def flush() -> (
+        None
+    ):  # rows -> arrays every _ROWS_PER_PART rows: an hour's file stays arrays, not objects
         if not parts:  # one recording, one writer: the first row says which fields it has
             keys = [k for k in SAMPLE_FIELDS if k not in _LATER_INPUTS or not rows or k in rows[0]]
             parts.update((k, []) for k in (*keys, "t_us", "stale"))
@@ -660,7 +898,9 @@ def read_inputs(path: str | Path, tick_ms: float = 1.0) -> RecordedInputs:
             elif k in SAMPLE_FLAG_FIELDS:
                 out.append(np.array(col, dtype=bool))
             else:  # None (JSON null) -> NaN
-                out.append(np.array(col, dtype=float).reshape((n, 4) if k in SAMPLE_WHEEL_FIELDS else (n,)))
+                out.append(
+                    np.array(col, dtype=float).reshape((n, 4) if k in SAMPLE_WHEEL_FIELDS else (n,))
+                )
         rows.clear()
 
     for _topic, _t, d in iter_messages(path, {"/brakesense/inputs"}):
@@ -676,16 +916,27 @@ def read_inputs(path: str | Path, tick_ms: float = 1.0) -> RecordedInputs:
 
 
 class SyncRecorder:
-    """The recorder's file format written synchronously, same ``put`` as :class:`McapRecorder`: for offline
-    replay, which must not drop records and has no loop to protect from the disk."""
+    """The recorder's file format written synchronously, same ``put`` as :class:`McapRecorder`: for
+    offline replay, which must not drop records and has no loop to protect from the disk."""
 
     dropped = 0
     state = RecorderState.RECORDING
 
-    def __init__(self, path: str | Path, metadata: dict | None = None, chunk_size: int = 64 * 1024,
-                 attachments: tuple = (), encoding: str = "protobuf") -> None:
-        self.file = _File(Path(path), chunk_size, {k: str(v) for k, v in (metadata or {}).items()},
-                          attachments=attachments, encoding=encoding)
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: dict | None = None,
+        chunk_size: int = 64 * 1024,
+        attachments: tuple = (),
+        encoding: str = "protobuf",
+    ) -> None:
+        self.file = _File(
+            Path(path),
+            chunk_size,
+            {k: str(v) for k, v in (metadata or {}).items()},
+            attachments=attachments,
+            encoding=encoding,
+        )
 
     def put(self, rec: tuple) -> None:
         self.file.put(rec)
@@ -698,8 +949,9 @@ DBC_MEDIA_TYPE = "text/x-dbc"
 
 
 def dbc_attachments(cfg) -> tuple[tuple[str, str, bytes], ...]:
-    """The configuration's DBCs (inputs, and outputs where they differ) as MCAP attachments, so a recording
-    carries what decodes its frames (Foxglove lists them; ``mcap get attachment`` extracts them)."""
+    """The configuration's DBCs (inputs, and outputs where they differ) as MCAP attachments, so a
+    recording carries what decodes its frames (Foxglove lists them; ``mcap get attachment`` extracts
+    them)."""
     from brakesense.service.codec import DBC_DIR
 
     paths = [Path(cfg.dbc_path)]
@@ -709,7 +961,9 @@ def dbc_attachments(cfg) -> tuple[tuple[str, str, bytes], ...]:
     return tuple((p.name, DBC_MEDIA_TYPE, p.read_bytes()) for p in paths if p.is_file())
 
 
-def write_frames(path: str | Path, frames, metadata: dict | None = None, topic_kind: str = "rx") -> None:
+def write_frames(
+    path: str | Path, frames, metadata: dict | None = None, topic_kind: str = "rx"
+) -> None:
     """A small MCAP with frames on ``/can/rx`` (or ``/can/tx``), synchronous (simulator, tests)."""
     f = _File(Path(path), 64 * 1024, dict(metadata or {}))
     try:

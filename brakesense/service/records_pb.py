@@ -1,16 +1,19 @@
-"""Compact binary records: the per-tick inputs and estimates and the CAN frames as protobuf messages.
+"""Compact binary records: the per-tick inputs and estimates and the CAN frames as protobuf
+messages.
 
-Foxglove decodes protobuf natively from the schema MCAP carries (a serialized ``FileDescriptorSet``, schema
-encoding ``protobuf``), so the recording's busiest channels need no JSON at all. Each message has a fixed layout
-(every field written, numbers as ``double``/``fixed32``/``fixed64``, booleans and the mode as one-byte varints,
-the per-wheel arrays as packed fields of four), so a record is encoded with one ``struct.pack`` of a format made
-once, no per-value Python formatting, and decoded by one ``struct.unpack``; ``protobuf``'s own parser reads the
-same bytes (``tests/test_records_pb.py`` holds both to each other and to the descriptor). A value that is not
-available is NaN (protobuf doubles carry it; JSON wrote null).
+Foxglove decodes protobuf natively from the schema MCAP carries (a serialized ``FileDescriptorSet``,
+schema encoding ``protobuf``), so the recording's busiest channels need no JSON at all. Each message
+has a fixed layout (every field written, numbers as ``double``/``fixed32``/``fixed64``, booleans and
+the mode as one-byte varints, the per-wheel arrays as packed fields of four), so a record is encoded
+with one ``struct.pack`` of a format made once, no per-value Python formatting, and decoded by one
+``struct.unpack``; ``protobuf``'s own parser reads the same bytes (``tests/test_records_pb.py``
+holds both to each other and to the descriptor). A value that is not available is NaN (protobuf
+doubles carry it; JSON wrote null).
 
 The descriptor is built with ``google.protobuf`` only where the schema is (re)generated
-(``.venv/bin/python -m brakesense.service.records_pb`` writes ``brakesense/data/schemas/records.fds``); the
-daemon reads the shipped bytes and needs no protobuf package.
+(``.venv/bin/python -m brakesense.service.records_pb`` writes
+``brakesense/data/schemas/records.fds``); the daemon reads the shipped bytes and needs no protobuf
+package.
 """
 
 from __future__ import annotations
@@ -22,21 +25,64 @@ from brakesense.service.frames import Frame
 
 PACKAGE = "brakesense.pb"
 FDS_PATH = Path(__file__).resolve().parent.parent / "data" / "schemas" / "records.fds"
-MODES = ("INVALID_INPUT", "STANDSTILL_MASS", "DRIVING", "INACTIVE_STEERING", "BRAKE_WAIT_TRIGGER",
-         "BRAKE_ESTIMATING", "BRAKE_LOW_SPEED")  # estimation.pipeline.Mode, by value
+MODES = (
+    "INVALID_INPUT",
+    "STANDSTILL_MASS",
+    "DRIVING",
+    "INACTIVE_STEERING",
+    "BRAKE_WAIT_TRIGGER",
+    "BRAKE_ESTIMATING",
+    "BRAKE_LOW_SPEED",
+)  # estimation.pipeline.Mode, by value
 
 # (name, kind) in field-number order; kinds: d double, b bool, e Mode enum, u fixed32, q fixed64,
 # D4 four packed doubles, B4 four packed bools, U4 four packed fixed32
-INPUT_FIELDS = (("t_us", "q"), ("vx_mps", "d"), ("ax_mps2", "d"), ("ay_mps2", "d"), ("yaw_rate_radps", "d"),
-                ("swa_rad", "d"), ("omega_radps", "D4"), ("brake_on", "b"), ("brake_pressure_Pa", "d"),
-                ("deflection_m", "D4"), ("brake_valid", "b"), ("vx_age_s", "d"), ("omega_age_s", "D4"),
-                ("stale", "u"))
-ESTIMATE_FIELDS = (("t_us", "q"), ("state", "e"), ("mass_kg", "d"), ("mass_valid", "b"), ("mass_active", "b"),
-                   ("brake_active", "b"), ("window_ready", "b"), ("v0_mps", "d"), ("mu", "D4"), ("mu_valid", "B4"),
-                   ("mu_age_s", "D4"), ("mu_used", "D4"), ("fx_N", "D4"), ("fx_valid", "B4"), ("fz_N", "D4"),
-                   ("slip", "D4"), ("wheel_flags", "U4"), ("input_faults", "u"))
-FRAME_FIELDS = (("t_us", "q"), ("id", "u"), ("ext", "b"), ("rtr", "b"), ("err", "b"), ("fd", "b"),
-                ("dlc", "u"), ("data", "bytes"))
+INPUT_FIELDS = (
+    ("t_us", "q"),
+    ("vx_mps", "d"),
+    ("ax_mps2", "d"),
+    ("ay_mps2", "d"),
+    ("yaw_rate_radps", "d"),
+    ("swa_rad", "d"),
+    ("omega_radps", "D4"),
+    ("brake_on", "b"),
+    ("brake_pressure_Pa", "d"),
+    ("deflection_m", "D4"),
+    ("brake_valid", "b"),
+    ("vx_age_s", "d"),
+    ("omega_age_s", "D4"),
+    ("stale", "u"),
+)
+ESTIMATE_FIELDS = (
+    ("t_us", "q"),
+    ("state", "e"),
+    ("mass_kg", "d"),
+    ("mass_valid", "b"),
+    ("mass_active", "b"),
+    ("brake_active", "b"),
+    ("window_ready", "b"),
+    ("v0_mps", "d"),
+    ("mu", "D4"),
+    ("mu_valid", "B4"),
+    ("mu_age_s", "D4"),
+    ("mu_used", "D4"),
+    ("fx_N", "D4"),
+    ("fx_valid", "B4"),
+    ("fz_N", "D4"),
+    ("slip", "D4"),
+    ("wheel_flags", "U4"),
+    ("input_faults", "u"),
+)
+FRAME_FIELDS = (
+    ("t_us", "q"),
+    ("id", "u"),
+    ("ext", "b"),
+    ("rtr", "b"),
+    ("err", "b"),
+    ("fd", "b"),
+    ("dlc", "u"),
+    ("data", "bytes"),
+)
 MESSAGES = {"Inputs": INPUT_FIELDS, "Estimate": ESTIMATE_FIELDS, "CanFrame": FRAME_FIELDS}
 
 _WIRE = {"d": 1, "q": 1, "u": 5, "b": 0, "e": 0, "D4": 2, "B4": 2, "U4": 2, "bytes": 2}
@@ -57,8 +103,8 @@ def _varint(v: int) -> bytes:
 
 
 def _layout(fields) -> tuple[struct.Struct, tuple[bytes, ...]]:
-    """The struct of a fixed-layout message (without a trailing bytes field) and its tags (varint bytes:
-    one byte for field numbers up to 15, two above)."""
+    """The struct of a fixed-layout message (without a trailing bytes field) and its tags (varint
+    bytes: one byte for field numbers up to 15, two above)."""
     fmt = "<"
     tags = []
     for number, (_name, kind) in enumerate(fields, 1):
@@ -83,28 +129,138 @@ def encode_inputs(rec: tuple) -> bytes:
     """An ``in`` record (``core.input_record``) as an ``Inputs`` message."""
     _, t_us, vx, ax, ay, yaw, swa, om, brake_on, bp, defl, bvalid, vx_age, om_age, stale = rec
     g = _IN_TAGS
-    return _IN_PACK(g[0], t_us if t_us > 0 else 0, g[1], vx, g[2], ax, g[3], ay, g[4], yaw, g[5], swa, g[6], 32, *om, g[7],
-                    1 if brake_on else 0, g[8], bp, g[9], 32, *defl, g[10], 1 if bvalid else 0, g[11], vx_age,
-                    g[12], 32, *om_age, g[13], stale)
+    return _IN_PACK(
+        g[0],
+        t_us if t_us > 0 else 0,
+        g[1],
+        vx,
+        g[2],
+        ax,
+        g[3],
+        ay,
+        g[4],
+        yaw,
+        g[5],
+        swa,
+        g[6],
+        32,
+        *om,
+        g[7],
+        1 if brake_on else 0,
+        g[8],
+        bp,
+        g[9],
+        32,
+        *defl,
+        g[10],
+        1 if bvalid else 0,
+        g[11],
+        vx_age,
+        g[12],
+        32,
+        *om_age,
+        g[13],
+        stale,
+    )
 
 
 def encode_estimate(rec: tuple) -> bytes:
     """An ``est`` record (``core.estimate_record``) as an ``Estimate`` message."""
-    (_, t_us, state, mass, mvalid, mactive, bactive, ready, v0, mu, mu_valid, mu_age, mu_used, fx, fx_valid, fz,
-     slip, flags, faults) = rec
+    (
+        _,
+        t_us,
+        state,
+        mass,
+        mvalid,
+        mactive,
+        bactive,
+        ready,
+        v0,
+        mu,
+        mu_valid,
+        mu_age,
+        mu_used,
+        fx,
+        fx_valid,
+        fz,
+        slip,
+        flags,
+        faults,
+    ) = rec
     g = _EST_TAGS
-    return _EST_PACK(g[0], t_us if t_us > 0 else 0, g[1], state, g[2], mass, g[3], mvalid, g[4], mactive, g[5], bactive, g[6], ready,
-                     g[7], v0, g[8], 32, *mu, g[9], 4, *mu_valid, g[10], 32, *mu_age, g[11], 32, *mu_used, g[12],
-                     32, *fx, g[13], 4, *fx_valid, g[14], 32, *fz, g[15], 32, *slip, g[16], 16, *flags, g[17],
-                     faults)
+    return _EST_PACK(
+        g[0],
+        t_us if t_us > 0 else 0,
+        g[1],
+        state,
+        g[2],
+        mass,
+        g[3],
+        mvalid,
+        g[4],
+        mactive,
+        g[5],
+        bactive,
+        g[6],
+        ready,
+        g[7],
+        v0,
+        g[8],
+        32,
+        *mu,
+        g[9],
+        4,
+        *mu_valid,
+        g[10],
+        32,
+        *mu_age,
+        g[11],
+        32,
+        *mu_used,
+        g[12],
+        32,
+        *fx,
+        g[13],
+        4,
+        *fx_valid,
+        g[14],
+        32,
+        *fz,
+        g[15],
+        32,
+        *slip,
+        g[16],
+        16,
+        *flags,
+        g[17],
+        faults,
+    )
 
 
 def encode_frame(f: Frame) -> bytes:
     """A CAN frame as a ``CanFrame`` message."""
     g = _FRAME_TAGS
     n = len(f.data)
-    return _FRAME_PACK(g[0], f.t_us if f.t_us > 0 else 0, g[1], f.can_id, g[2], f.is_extended, g[3], f.is_remote, g[4], f.is_error,
-                       g[5], f.is_fd, g[6], n) + bytes((_DATA_TAG, n)) + f.data
+    return (
+        _FRAME_PACK(
+            g[0],
+            f.t_us if f.t_us > 0 else 0,
+            g[1],
+            f.can_id,
+            g[2],
+            f.is_extended,
+            g[3],
+            f.is_remote,
+            g[4],
+            f.is_error,
+            g[5],
+            f.is_fd,
+            g[6],
+            n,
+        )
+        + bytes((_DATA_TAG, n))
+        + f.data
+    )
 
 
 def _unpacked(fields, values: tuple) -> dict:
@@ -114,7 +270,7 @@ def _unpacked(fields, values: tuple) -> dict:
         if kind == "bytes":
             break
         if kind in _LEN:
-            arr = list(values[i + 1:i + 5])
+            arr = list(values[i + 1 : i + 5])
             out[name] = [bool(v) for v in arr] if kind == "B4" else arr
             i += 6
         else:
@@ -125,7 +281,8 @@ def _unpacked(fields, values: tuple) -> dict:
 
 
 def decode_inputs(data: bytes) -> dict:
-    """An ``Inputs`` message this module wrote -> the JSON document's keys and values (NaN, not null)."""
+    """An ``Inputs`` message this module wrote -> the JSON document's keys and values (NaN, not
+    null)."""
     return _unpacked(INPUT_FIELDS, _IN.unpack(data))
 
 
@@ -142,7 +299,9 @@ def decode_frame(data: bytes) -> Frame:
     n = v[13]
     if len(data) != head + 2 + n or data[head] != _DATA_TAG or data[head + 1] != n:
         raise ValueError("not a CanFrame this recorder wrote")
-    return Frame(v[1], v[3], bytes(data[head + 2:]), bool(v[5]), bool(v[7]), bool(v[9]), bool(v[11]))
+    return Frame(
+        v[1], v[3], bytes(data[head + 2 :]), bool(v[5]), bool(v[7]), bool(v[9]), bool(v[11])
+    )
 
 
 def file_descriptor_set() -> bytes:
@@ -150,7 +309,8 @@ def file_descriptor_set() -> bytes:
     return FDS_PATH.read_bytes()
 
 
-# --- the descriptor (needs google.protobuf: where the schema is generated and in the tests) -------------------
+# --- the descriptor (needs google.protobuf: where the schema is generated and in the tests)
+# -------------------
 def build_file_descriptor_set() -> bytes:
     from google.protobuf import descriptor_pb2 as d
 
@@ -158,17 +318,30 @@ def build_file_descriptor_set() -> bytes:
     mode = f.enum_type.add(name="Mode")
     for i, name in enumerate(MODES):
         mode.value.add(name=name, number=i)
-    types = {"d": d.FieldDescriptorProto.TYPE_DOUBLE, "q": d.FieldDescriptorProto.TYPE_FIXED64,
-             "u": d.FieldDescriptorProto.TYPE_FIXED32, "b": d.FieldDescriptorProto.TYPE_BOOL,
-             "e": d.FieldDescriptorProto.TYPE_ENUM, "D4": d.FieldDescriptorProto.TYPE_DOUBLE,
-             "B4": d.FieldDescriptorProto.TYPE_BOOL, "U4": d.FieldDescriptorProto.TYPE_FIXED32,
-             "bytes": d.FieldDescriptorProto.TYPE_BYTES}
+    types = {
+        "d": d.FieldDescriptorProto.TYPE_DOUBLE,
+        "q": d.FieldDescriptorProto.TYPE_FIXED64,
+        "u": d.FieldDescriptorProto.TYPE_FIXED32,
+        "b": d.FieldDescriptorProto.TYPE_BOOL,
+        "e": d.FieldDescriptorProto.TYPE_ENUM,
+        "D4": d.FieldDescriptorProto.TYPE_DOUBLE,
+        "B4": d.FieldDescriptorProto.TYPE_BOOL,
+        "U4": d.FieldDescriptorProto.TYPE_FIXED32,
+        "bytes": d.FieldDescriptorProto.TYPE_BYTES,
+    }
     for mname, fields in MESSAGES.items():
         m = f.message_type.add(name=mname)
         for number, (name, kind) in enumerate(fields, 1):
-            fd = m.field.add(name=name, number=number, type=types[kind],
-                             label=(d.FieldDescriptorProto.LABEL_REPEATED if kind in _LEN
-                                    else d.FieldDescriptorProto.LABEL_OPTIONAL))
+            fd = m.field.add(
+                name=name,
+                number=number,
+                type=types[kind],
+                label=(
+                    d.FieldDescriptorProto.LABEL_REPEATED
+                    if kind in _LEN
+                    else d.FieldDescriptorProto.LABEL_OPTIONAL
+                ),
+            )
             if kind == "e":
                 fd.type_name = f".{PACKAGE}.Mode"
     return d.FileDescriptorSet(file=[f]).SerializeToString(deterministic=True)

@@ -1,8 +1,9 @@
-"""systemd integration without dependencies: sd_notify over ``$NOTIFY_SOCKET``, watchdog interval, realtime.
+"""systemd integration without dependencies: sd_notify over ``$NOTIFY_SOCKET``, watchdog interval,
+realtime.
 
-``Type=notify`` units get ``READY=1`` once the service is receiving, ``WATCHDOG=1`` from the loop itself
-(at half of ``WatchdogSec``: a stuck loop stops pinging and systemd restarts the service), ``STATUS=...``
-once a second and ``STOPPING=1`` on shutdown. Outside systemd every call is a no-op.
+``Type=notify`` units get ``READY=1`` once the service is receiving, ``WATCHDOG=1`` from the loop
+itself (at half of ``WatchdogSec``: a stuck loop stops pinging and systemd restarts the service),
+``STATUS=...`` once a second and ``STOPPING=1`` on shutdown. Outside systemd every call is a no-op.
 """
 
 from __future__ import annotations
@@ -25,13 +26,16 @@ class Notifier:
         if addr:
             self.addr = "\0" + addr[1:] if addr.startswith("@") else addr
             try:
-                # non-blocking: the live loop sends STATUS= once a second; a notify socket nobody reads
-                # (its queue holds net.unix.max_dgram_qlen datagrams, 10 by default) must drop notifications,
-                # never stall the 1 ms loop
-                self.sock = socket.socket(socket.AF_UNIX,
-                                          socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK)
+                # non-blocking: the live loop sends STATUS= once a second; a notify socket nobody
+                # reads (its queue holds net.unix.max_dgram_qlen datagrams, 10 by default) must drop
+                # notifications, never stall the 1 ms loop
+                self.sock = socket.socket(
+                    socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK
+                )
             except OSError as exc:
-                log.warning("NOTIFY_SOCKET set but no AF_UNIX socket (%s); systemd notifications off", exc)
+                log.warning(
+                    "NOTIFY_SOCKET set but no AF_UNIX socket (%s); systemd notifications off", exc
+                )
         usec = env.get("WATCHDOG_USEC")
         pid = env.get("WATCHDOG_PID")
         self.watchdog_s: float | None = None
@@ -81,19 +85,23 @@ class Notifier:
 
 
 def enable_realtime(priority: int = 50, lock_memory: bool = False) -> list[str]:
-    """SCHED_FIFO for the calling thread (and threads it starts later); ``lock_memory``: also lock the pages
-    mapped now (``mlockall(MCL_CURRENT)``; not MCL_FUTURE, which would make later allocations fail at the
-    memlock limit). Returns the problems (empty: all done)."""
+    """SCHED_FIFO for the calling thread (and threads it starts later); ``lock_memory``: also lock
+    the pages mapped now (``mlockall(MCL_CURRENT)``; not MCL_FUTURE, which would make later
+    allocations fail at the memlock limit). Returns the problems (empty: all done)."""
     problems = []
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (OSError, AttributeError) as exc:
-        problems.append(f"cannot set SCHED_FIFO priority {priority} ({exc}); grant CAP_SYS_NICE or LimitRTPRIO")
+        problems.append(
+            f"cannot set SCHED_FIFO priority {priority} ({exc}); grant CAP_SYS_NICE or LimitRTPRIO"
+        )
     if lock_memory:
         try:
             libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
             if libc.mlockall(1) != 0:  # MCL_CURRENT
-                problems.append(f"mlockall failed ({os.strerror(ctypes.get_errno())}); raise LimitMEMLOCK")
+                problems.append(
+                    f"mlockall failed ({os.strerror(ctypes.get_errno())}); raise LimitMEMLOCK"
+                )
         except OSError as exc:
             problems.append(f"mlockall unavailable ({exc})")
     return problems

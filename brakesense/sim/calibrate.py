@@ -1,8 +1,8 @@
 """``brakesense vehicle-calibrate VEHICLE.toml``: the empty car's static strut deflections s0.
 
-Algorithm 1 subtracts s0, the deflection of the empty vehicle at rest; a car's factory calibration records it.
-For a vehicle file, s0 follows from its masses, geometry and springs; this command computes it and (with
-``--write``) updates the file's ``s0_mm`` line.
+Algorithm 1 subtracts s0, the deflection of the empty vehicle at rest; a car's factory calibration
+records it. For a vehicle file, s0 follows from its masses, geometry and springs; this command
+computes it and (with ``--write``) updates the file's ``s0_mm`` line.
 """
 
 from __future__ import annotations
@@ -15,7 +15,9 @@ from brakesense.vehicle import VEHICLE_DIR, ConfigError, empty_static_deflection
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("vehicle", nargs="?", default="c_class", help="vehicle TOML path or built-in name")
+    p.add_argument(
+        "vehicle", nargs="?", default="c_class", help="vehicle TOML path or built-in name"
+    )
     p.add_argument("--write", action="store_true", help="update the file's s0_mm line in place")
 
 
@@ -29,6 +31,8 @@ def run(args: argparse.Namespace) -> int:
         text = path.read_text()
         new, count = re.subn(r"(?m)^s0_mm\s*=.*$", line, text)
         if count != 1:
-            raise ConfigError(f"{path}: expected exactly one 's0_mm = [...]' line to update, found {count}")
+            raise ConfigError(
+                f"{path}: expected exactly one 's0_mm = [...]' line to update, found {count}"
+            )
         path.write_text(new)
     return 0

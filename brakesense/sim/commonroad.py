@@ -1,35 +1,40 @@
 """The CommonRoad multi-body plant: a vehicle model nobody here wrote, to evaluate brakesense on.
 
-brakesense's own simulator (:mod:`brakesense.sim.engine`) shares its tire file, its ABS and its load-transfer
-structure with the estimator, so figures measured on it flatter the estimator. This plant shares none of them.
-Its core is the multi-body model of the CommonRoad vehicle models (PyPI ``commonroad-vehicle-models``, TUM;
-29 states: sprung mass in roll, pitch and heave, front and rear unsprung masses with their own roll and heave,
-compliant joints, four wheel spins, its own Magic Formula tire with combined slip and camber), integrated as the
-package ships it. It is wrapped with what it lacks for braking studies, each part written for this plant and
-unlike the simulator's:
+brakesense's own simulator (:mod:`brakesense.sim.engine`) shares its tire file, its ABS and its
+load-transfer structure with the estimator, so figures measured on it flatter the estimator. This
+plant shares none of them. Its core is the multi-body model of the CommonRoad vehicle models (PyPI
+``commonroad-vehicle-models``, TUM; 29 states: sprung mass in roll, pitch and heave, front and rear
+unsprung masses with their own roll and heave, compliant joints, four wheel spins, its own Magic
+Formula tire with combined slip and camber), integrated as the package ships it. It is wrapped with
+what it lacks for braking studies, each part written for this plant and unlike the simulator's:
 
-- **brakes**: per-wheel torque from wheel-cylinder pressure; the hydraulic line is a transport delay, a
-  first-order lag and rate limits of the valves (:class:`Hydraulics`);
-- **road friction per wheel** in time and by side: each wheel's tire gets its peak coefficients ``p_dx1`` and
-  ``p_dy1`` set to the road mu (the Magic Formula's friction scaling: the slip stiffness stays);
-- **ABS** as a production unit works (:class:`AbsParams`): it does not know the car's speed (a reference
-  speed from the wheel speeds), it phases on wheel deceleration and slip thresholds (build, hold, dump, hold,
-  stepped reapply), and every wheel is controlled on its own (no select-low);
-- **strut deflections that grow with payload**: the multi-body model sets each spring's preload to the loaded
-  car's static load, so its suspension travel is zero at rest whatever the load; the sensor here reads the
-  spring's compression from its free length, the static load over the rate plus that travel;
-- **ESC-like sensors** of its own (:class:`SensorParams`): wheel speeds averaged over a tooth-period window
-  with pitch jitter, accelerometers and yaw rate with a per-run bias, quantised as an ESC puts them on the bus.
+- **brakes**: per-wheel torque from wheel-cylinder pressure; the hydraulic line is a transport
+  delay, a first-order lag and rate limits of the valves (:class:`Hydraulics`);
+- **road friction per wheel** in time and by side: each wheel's tire gets its peak coefficients
+  ``p_dx1`` and ``p_dy1`` set to the road mu (the Magic Formula's friction scaling: the slip
+  stiffness stays);
+- **ABS** as a production unit works (:class:`AbsParams`): it does not know the car's speed (a
+  reference speed from the wheel speeds), it phases on wheel deceleration and slip thresholds
+  (build, hold, dump, hold, stepped reapply), and every wheel is controlled on its own (no
+  select-low);
+- **strut deflections that grow with payload**: the multi-body model sets each spring's preload to
+  the loaded car's static load, so its suspension travel is zero at rest whatever the load; the
+  sensor here reads the spring's compression from its free length, the static load over the rate
+  plus that travel;
+- **ESC-like sensors** of its own (:class:`SensorParams`): wheel speeds averaged over a tooth-period
+  window with pitch jitter, accelerometers and yaw rate with a per-run bias, quantised as an ESC
+  puts them on the bus.
 
 The package's model is in SAE axes (y right, z down, yaw clockwise positive); the plant converts to
-brakesense's ISO axes (y left, yaw counter-clockwise positive) at its boundary. Its "left front" wheel is
-brakesense's FL.
+brakesense's ISO axes (y left, yaw counter-clockwise positive) at its boundary. Its "left front"
+wheel is brakesense's FL.
 
-Manoeuvres are brakesense scenario runs (:class:`~brakesense.sim.scenario.RunSpec`): the driver, steering,
-road and sensor options are taken as they are; the car is the plant's parameter set (1: Ford Escort,
-3: VW Vanagon), loaded with the run's payload. :func:`vehicle_file_text` and :func:`tire_file_text` describe a
-parameter set as a brakesense vehicle file and PAC2002 tire file from the parameter set alone (the shipped
-``commonroad_*`` vehicles; regenerate with ``brakesense commonroad-car N --out DIR``).
+Manoeuvres are brakesense scenario runs (:class:`~brakesense.sim.scenario.RunSpec`): the driver,
+steering, road and sensor options are taken as they are; the car is the plant's parameter set (1:
+Ford Escort, 3: VW Vanagon), loaded with the run's payload. :func:`vehicle_file_text` and
+:func:`tire_file_text` describe a parameter set as a brakesense vehicle file and PAC2002 tire file
+from the parameter set alone (the shipped ``commonroad_*`` vehicles; regenerate with ``brakesense
+commonroad-car N --out DIR``).
 
 The plant is an evaluation tool: never trained on, nothing in the estimator is tuned to it.
 """
@@ -46,7 +51,7 @@ import numpy as np
 
 from brakesense.sim.engine import RunResult
 from brakesense.sim.scenario import RunSpec
-from brakesense.vehicle import BAR, G, ConfigError
+from brakesense.vehicle import BAR, ConfigError, G
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +72,9 @@ class Hydraulics:
     lag_rear_s: float = 0.035
     build_rate_max_Pa_s: float = 1500.0 * BAR  # inlet valve open
     dump_rate_Pa_s: float = 1800.0 * BAR  # outlet valve open, pump running
-    full_pressure_Pa: float = 150.0 * BAR  # the pressure at which the brakes give the parameter set's a_max
+    full_pressure_Pa: float = (
+        150.0 * BAR
+    )  # the pressure at which the brakes give the parameter set's a_max
 
 
 @dataclass(frozen=True)
@@ -93,7 +100,9 @@ class AbsParams:
 class SensorParams:
     """The plant's sensor set: (noise std, quantum) in SI units; biases drawn once per run."""
 
-    wheel_window_s: float = 0.004  # tooth-period measurement window (averages the wheel speed over it)
+    wheel_window_s: float = (
+        0.004  # tooth-period measurement window (averages the wheel speed over it)
+    )
     wheel_noise_radps: float = 0.03
     wheel_jitter_rel: float = 0.002  # tooth-pitch error: noise proportional to speed
     wheel_quantum_radps: float = 0.02
@@ -142,24 +151,30 @@ def _require_package():
         from vehiclemodels import vehicle_dynamics_mb
         from vehiclemodels.vehicle_parameters import setup_vehicle_parameters
     except ImportError as exc:  # an optional extra: the daemon never needs it
-        raise ConfigError("the CommonRoad plant needs the package commonroad-vehicle-models: "
-                          "pip install 'brakesense[plant]' (tools/setup.sh installs it)") from exc
+        raise ConfigError(
+            "the CommonRoad plant needs the package commonroad-vehicle-models: "
+            "pip install 'brakesense[plant]' (tools/setup.sh installs it)"
+        ) from exc
     return vehicle_dynamics_mb, setup_vehicle_parameters
 
 
 def parameters(parameter_set: int):
     """The package's parameter set (1: Ford Escort, 3: VW Vanagon)."""
     if parameter_set not in PARAMETER_SETS:
-        raise ConfigError(f"CommonRoad parameter set {parameter_set}: use one of "
-                          + ", ".join(f"{k} ({v})" for k, v in PARAMETER_SETS.items()))
+        raise ConfigError(
+            f"CommonRoad parameter set {parameter_set}: use one of "
+            + ", ".join(f"{k} ({v})" for k, v in PARAMETER_SETS.items())
+        )
     _, setup = _require_package()
     return setup(vehicle_id=parameter_set)
 
 
-# --- the car as brakesense describes it ----------------------------------------------------------------
+# --- the car as brakesense describes it
+# ----------------------------------------------------------------
 def brake_gains_Nm_per_Pa(p, hyd: Hydraulics = Hydraulics()) -> tuple[float, float]:
-    """(front, rear) brake torque per wheel and wheel-cylinder pressure: the parameter set's deceleration
-    limit ``a_max`` at ``full_pressure_Pa``, split front/rear by its brake split ``T_sb``."""
+    """(front, rear) brake torque per wheel and wheel-cylinder pressure: the parameter set's
+    deceleration limit ``a_max`` at ``full_pressure_Pa``, split front/rear by its brake split
+    ``T_sb``."""
     total = p.m * p.R_w * p.longitudinal.a_max / hyd.full_pressure_Pa
     return p.T_sb * total / 2.0, (1.0 - p.T_sb) * total / 2.0
 
@@ -170,8 +185,9 @@ def _cg_offset_m(p) -> float:
 
 
 def vehicle_file_text(parameter_set: int, options: PlantOptions | None = None) -> str:
-    """A brakesense vehicle file for the parameter set, from its parameters (and the plant's brakes, drive and
-    steering ratio, which the parameter set does not hold) alone; ``s0_mm`` is left to ``calibrate``."""
+    """A brakesense vehicle file for the parameter set, from its parameters (and the plant's brakes,
+    drive and steering ratio, which the parameter set does not hold) alone; ``s0_mm`` is left to
+    ``calibrate``."""
     o = options or PlantOptions(parameter_set=parameter_set)
     p = parameters(parameter_set)
     x_cg = _cg_offset_m(p)
@@ -185,11 +201,14 @@ def vehicle_file_text(parameter_set: int, options: PlantOptions | None = None) -
         return f"{round(float(v), nd)!r}"
 
     rows = [
-        f"# CommonRoad parameter set {parameter_set} ({PARAMETER_SETS[parameter_set]}) as brakesense sees it.",
+        f"# CommonRoad parameter set {parameter_set} ({PARAMETER_SETS[parameter_set]}) as "
+        "brakesense sees it.",
         "# Written from the parameter set alone by `brakesense commonroad-car "
         f"{parameter_set} --out DIR` (brakesense.sim.commonroad.vehicle_file_text).",
-        "# The set has no brakes, drive or steering ratio: those are the CommonRoad plant's (its Hydraulics,",
-        "# DriverParams). It has no rolling resistance or drag either. Its strut rates act at the wheel (e = 1).",
+        "# The set has no brakes, drive or steering ratio: those are the CommonRoad plant's (its "
+        "Hydraulics,",
+        "# DriverParams). It has no rolling resistance or drag either. Its strut rates act at the "
+        "wheel (e = 1).",
         "# s0_mm is computed by `brakesense calibrate` (or `brakesense vehicle-calibrate`).",
         "[vehicle]",
         f'name = "{name}"',
@@ -226,34 +245,68 @@ def vehicle_file_text(parameter_set: int, options: PlantOptions | None = None) -
 
 
 def tire_file_text(parameter_set: int) -> str:
-    """The parameter set's tire as a PAC2002 ``.tir`` file. The set's formulas have no load dependence (no
-    ``*2``/``*3`` terms) and a cornering stiffness linear in Fz, which PAC2002 writes as
-    ``PKY1 Fz0 sin(2 atan(Fz / (PKY2 Fz0)))``: ``PKY2 = 10`` makes that linear to 1 % up to Fz0."""
+    """The parameter set's tire as a PAC2002 ``.tir`` file. The set's formulas have no load
+    dependence (no ``*2``/``*3`` terms) and a cornering stiffness linear in Fz, which PAC2002 writes
+    as ``PKY1 Fz0 sin(2 atan(Fz / (PKY2 Fz0)))``: ``PKY2 = 10`` makes that linear to 1 % up to
+    Fz0."""
     p = parameters(parameter_set).tire
     fz0 = 4000.0
     pky2 = 10.0
     entries = {
-        "FNOMIN": fz0, "LFZO": 1.0, "UNLOADED_RADIUS": parameters(parameter_set).R_w,
-        "PCX1": p.p_cx1, "PDX1": p.p_dx1, "PDX2": 0.0, "PEX1": p.p_ex1, "PEX2": 0.0, "PEX3": 0.0, "PEX4": 0.0,
-        "PKX1": p.p_kx1, "PKX2": 0.0, "PKX3": 0.0, "PHX1": p.p_hx1, "PVX1": p.p_vx1,
-        "PCY1": p.p_cy1, "PDY1": abs(p.p_dy1), "PDY2": 0.0, "PEY1": p.p_ey1, "PEY2": 0.0, "PEY3": 0.0,
-        "PKY1": abs(p.p_ky1) * pky2 / 2.0, "PKY2": pky2,
+        "FNOMIN": fz0,
+        "LFZO": 1.0,
+        "UNLOADED_RADIUS": parameters(parameter_set).R_w,
+        "PCX1": p.p_cx1,
+        "PDX1": p.p_dx1,
+        "PDX2": 0.0,
+        "PEX1": p.p_ex1,
+        "PEX2": 0.0,
+        "PEX3": 0.0,
+        "PEX4": 0.0,
+        "PKX1": p.p_kx1,
+        "PKX2": 0.0,
+        "PKX3": 0.0,
+        "PHX1": p.p_hx1,
+        "PVX1": p.p_vx1,
+        "PCY1": p.p_cy1,
+        "PDY1": abs(p.p_dy1),
+        "PDY2": 0.0,
+        "PEY1": p.p_ey1,
+        "PEY2": 0.0,
+        "PEY3": 0.0,
+        "PKY1": abs(p.p_ky1) * pky2 / 2.0,
+        "PKY2": pky2,
     }
-    lines = ["[MDI_HEADER]", "FILE_TYPE = 'tir'", "FILE_VERSION = 3.0", "FILE_FORMAT = 'ASCII'",
-             f"$ CommonRoad parameter set {parameter_set} tire (vehiclemodels parameters_tire), as PAC2002",
-             "[UNITS]", "LENGTH = 'meter'", "FORCE = 'newton'", "ANGLE = 'radian'", "MASS = 'kg'", "TIME = 'second'",
-             "[MODEL]", "PROPERTY_FILE_FORMAT = 'PAC2002'", "[COEFFICIENTS]"]
+    lines = [
+        "[MDI_HEADER]",
+        "FILE_TYPE = 'tir'",
+        "FILE_VERSION = 3.0",
+        "FILE_FORMAT = 'ASCII'",
+        f"$ CommonRoad parameter set {parameter_set} tire (vehiclemodels parameters_tire), as "
+        "PAC2002",
+        "[UNITS]",
+        "LENGTH = 'meter'",
+        "FORCE = 'newton'",
+        "ANGLE = 'radian'",
+        "MASS = 'kg'",
+        "TIME = 'second'",
+        "[MODEL]",
+        "PROPERTY_FILE_FORMAT = 'PAC2002'",
+        "[COEFFICIENTS]",
+    ]
     lines += [f"{k:<24} = {v!r}" for k, v in entries.items()]
     return "\n".join(lines) + "\n"
 
 
-# --- the multi-body model with per-wheel friction ------------------------------------------------------
+# --- the multi-body model with per-wheel friction
+# ------------------------------------------------------
 class _WheelTires:
     """The tire module as one evaluation of the multi-body right-hand side sees it.
 
-    The package's model calls each tire formula once per wheel in a fixed order (LF, RF, LR, RR) with one
-    shared parameter object; this stand-in answers the k-th call of each formula with wheel k's parameters
-    (its road friction) and remembers the forces, so the plant's truth is the forces that moved the car."""
+    The package's model calls each tire formula once per wheel in a fixed order (LF, RF, LR, RR)
+    with one shared parameter object; this stand-in answers the k-th call of each formula with wheel
+    k's parameters (its road friction) and remembers the forces, so the plant's truth is the forces
+    that moved the car."""
 
     def __init__(self, module, tire) -> None:
         self._m = module
@@ -306,17 +359,23 @@ class _WheelTires:
 
 
 def multibody_rhs(tires: _WheelTires) -> Callable:
-    """The package's ``vehicle_dynamics_mb`` bound to ``tires`` instead of its tire module (a new function
-    object over the same code: the package itself is left as it is)."""
+    """The package's ``vehicle_dynamics_mb`` bound to ``tires`` instead of its tire module (a new
+    function object over the same code: the package itself is left as it is)."""
     mod, _ = _require_package()
     fn = mod.vehicle_dynamics_mb
-    return types.FunctionType(fn.__code__, {**fn.__globals__, "tireModel": tires}, fn.__name__, fn.__defaults__,
-                              fn.__closure__)
+    return types.FunctionType(
+        fn.__code__,
+        {**fn.__globals__, "tireModel": tires},
+        fn.__name__,
+        fn.__defaults__,
+        fn.__closure__,
+    )
 
 
 @dataclass
 class LoadedCar:
-    """The parameter set with a payload: the package's parameter object plus what the plant derives."""
+    """The parameter set with a payload: the package's parameter object plus what the plant
+    derives."""
 
     p: object
     payload_kg: float
@@ -324,9 +383,12 @@ class LoadedCar:
     x_wheel_m: tuple[float, float, float, float]  # wheel x from the loaded sprung CG
 
 
-def load_car(parameter_set: int, payload_kg: float, payload_xyz_m: tuple[float, float, float]) -> LoadedCar:
-    """The parameter set carrying a point payload at (x from the empty car's CG, y, height above ground).
-    The multi-body model is symmetric left/right, so a lateral payload offset is not represented."""
+def load_car(
+    parameter_set: int, payload_kg: float, payload_xyz_m: tuple[float, float, float]
+) -> LoadedCar:
+    """The parameter set carrying a point payload at (x from the empty car's CG, y, height above
+    ground). The multi-body model is symmetric left/right, so a lateral payload offset is not
+    represented."""
     base = parameters(parameter_set)
     x_cg = _cg_offset_m(base)
     px, _, pz = payload_xyz_m
@@ -335,11 +397,20 @@ def load_car(parameter_set: int, payload_kg: float, payload_xyz_m: tuple[float, 
     xp = px + x_cg  # payload x from the empty sprung CG
     dx = pl * xp / m_s  # the sprung CG moves forward by dx
     h_s = (m_s0 * base.h_s + pl * pz) / m_s
-    p = replace(base, m=base.m + pl, m_s=m_s, a=base.a - dx, b=base.b + dx, h_s=h_s,
-                h_cg=(base.m * base.h_cg + pl * pz) / (base.m + pl),
-                I_y_s=base.I_y_s + m_s0 * (dx**2 + (base.h_s - h_s) ** 2) + pl * ((xp - dx) ** 2 + (pz - h_s) ** 2),
-                I_Phi_s=base.I_Phi_s + m_s0 * (base.h_s - h_s) ** 2 + pl * (pz - h_s) ** 2,
-                I_z=base.I_z + m_s0 * dx**2 + pl * (xp - dx) ** 2)
+    p = replace(
+        base,
+        m=base.m + pl,
+        m_s=m_s,
+        a=base.a - dx,
+        b=base.b + dx,
+        h_s=h_s,
+        h_cg=(base.m * base.h_cg + pl * pz) / (base.m + pl),
+        I_y_s=base.I_y_s
+        + m_s0 * (dx**2 + (base.h_s - h_s) ** 2)
+        + pl * ((xp - dx) ** 2 + (pz - h_s) ** 2),
+        I_Phi_s=base.I_Phi_s + m_s0 * (base.h_s - h_s) ** 2 + pl * (pz - h_s) ** 2,
+        I_z=base.I_z + m_s0 * dx**2 + pl * (xp - dx) ** 2,
+    )
 
     def corners(q) -> tuple[float, float, float, float]:
         f = q.m_s * G * q.b / (2.0 * (q.a + q.b))
@@ -350,15 +421,16 @@ def load_car(parameter_set: int, payload_kg: float, payload_xyz_m: tuple[float, 
 
 
 def static_deflections_m(car: LoadedCar) -> np.ndarray:
-    """Spring compression from free length at rest [m], per corner: static load over the spring rate."""
+    """Spring compression from free length at rest [m], per corner: static load over the spring
+    rate."""
     p = car.p
     k = np.array([p.K_sf, p.K_sf, p.K_sr, p.K_sr])
     return np.asarray(car.preload_N) / k
 
 
 def strut_travel_m(x: list[float], p) -> tuple[float, float, float, float]:
-    """The model's suspension travel per corner (its z_S; spring force = preload - K z_S): compression
-    positive. The same expressions as the package's ``z_S*`` terms."""
+    """The model's suspension travel per corner (its z_S; spring force = preload - K z_S):
+    compression positive. The same expressions as the package's ``z_S*`` terms."""
     c = (p.h_s - p.R_w + x[16] - x[11]) / math.cos(x[6]) - p.h_s + p.R_w + p.a * x[8]
     r = (p.h_s - p.R_w + x[21] - x[11]) / math.cos(x[6]) - p.h_s + p.R_w - p.b * x[8]
     rf, rr = 0.5 * (x[6] - x[13]) * p.T_f, 0.5 * (x[6] - x[18]) * p.T_r
@@ -368,24 +440,31 @@ def strut_travel_m(x: list[float], p) -> tuple[float, float, float, float]:
 def wheel_ground_speeds(x: list[float], p) -> tuple[float, float, float, float]:
     """Each wheel's ground speed along its heading, as the package's model computes it."""
     vx, r, vy, d = x[3], x[5], x[10], x[2]
-    return ((vx + 0.5 * p.T_f * r) * math.cos(d) + (vy + p.a * r) * math.sin(d),
-            (vx - 0.5 * p.T_f * r) * math.cos(d) + (vy + p.a * r) * math.sin(d),
-            vx + 0.5 * p.T_r * r, vx - 0.5 * p.T_r * r)
+    return (
+        (vx + 0.5 * p.T_f * r) * math.cos(d) + (vy + p.a * r) * math.sin(d),
+        (vx - 0.5 * p.T_f * r) * math.cos(d) + (vy + p.a * r) * math.sin(d),
+        vx + 0.5 * p.T_r * r,
+        vx - 0.5 * p.T_r * r,
+    )
 
 
 def equilibrium_state(p, vx_mps: float, init_mb: Callable) -> list[float]:
-    """The package's initial state with the sprung mass at its static equilibrium: ``init_mb`` puts the
-    unsprung masses where the tires carry the static load but leaves the sprung mass at zero height, so every
-    spring starts 2 cm off its preload and the car would drop onto its springs in the first second."""
+    """The package's initial state with the sprung mass at its static equilibrium: ``init_mb`` puts
+    the unsprung masses where the tires carry the static load but leaves the sprung mass at zero
+    height, so every spring starts 2 cm off its preload and the car would drop onto its springs in
+    the first second."""
     x = [float(v) for v in init_mb([0.0, 0.0, 0.0, vx_mps, 0.0, 0.0, 0.0], p)]
     z_f, z_r = x[16], x[21]
-    pitch = (z_r - z_f) / (p.a + p.b)  # SAE pitch (nose up positive) that levels both axles' springs
+    pitch = (z_r - z_f) / (
+        p.a + p.b
+    )  # SAE pitch (nose up positive) that levels both axles' springs
     x[8] = pitch
     x[11] = z_f + p.a * pitch
     return x
 
 
-# --- ABS -------------------------------------------------------------------------------------------------
+# --- ABS
+# -------------------------------------------------------------------------------------------------
 BUILD, HOLD_DECEL, DUMP, HOLD_RECOVER, STEP = 0, 1, 2, 3, 4
 
 
@@ -401,7 +480,8 @@ class Abs:
         self.step_t = [0.0] * 4
 
     def update(self, omega: list[float], braking: bool, dt: float) -> list[str]:
-        """Valve command per wheel: ``"follow"`` (the driver's pressure), ``"hold"``, ``"dump"``, ``"step"``."""
+        """Valve command per wheel: ``"follow"`` (the driver's pressure), ``"hold"``, ``"dump"``,
+        ``"step"``."""
         prm = self.prm
         v = [self.r_w * w for w in omega]
         if self.v_prev is None:
@@ -421,9 +501,9 @@ class Abs:
         return out
 
     def _wheel(self, i: int, slip: float, a_w: float, dt: float) -> str:
-        """One wheel's phase: build while stable; hold when it decelerates past -a; dump once its slip passes
-        lambda_1; hold while it recovers (dump again if it does not re-accelerate past +a and its slip stays
-        high); then reapply in steps until it decelerates past -a again."""
+        """One wheel's phase: build while stable; hold when it decelerates past -a; dump once its
+        slip passes lambda_1; hold while it recovers (dump again if it does not re-accelerate past
+        +a and its slip stays high); then reapply in steps until it decelerates past -a again."""
         prm, ph = self.prm, self.phase[i]
         self.step_t[i] += dt
         unstable = a_w < -prm.decel_threshold_mps2 and slip > prm.slip_min
@@ -436,16 +516,22 @@ class Abs:
                 ph, self.step_t[i] = DUMP, 0.0
             elif a_w > -prm.decel_threshold_mps2:
                 ph, self.step_t[i] = STEP, 0.0
-        elif ph == DUMP:  # until the wheel re-accelerates, or has stopped decelerating at a small slip
-            recovering = a_w > prm.accel_threshold_mps2 or (a_w > -prm.decel_threshold_mps2
-                                                            and slip < prm.slip_threshold)
+        elif (
+            ph == DUMP
+        ):  # until the wheel re-accelerates, or has stopped decelerating at a small slip
+            recovering = a_w > prm.accel_threshold_mps2 or (
+                a_w > -prm.decel_threshold_mps2 and slip < prm.slip_threshold
+            )
             if recovering and self.step_t[i] >= prm.dump_min_s:
                 ph, self.step_t[i] = HOLD_RECOVER, 0.0
         elif ph == HOLD_RECOVER:
             if a_w < prm.accel_threshold_mps2 and slip < prm.slip_threshold:
                 ph, self.step_t[i] = STEP, 0.0
-            elif (a_w < prm.accel_threshold_mps2 and slip > prm.slip_threshold
-                  and self.step_t[i] >= prm.recover_wait_s):
+            elif (
+                a_w < prm.accel_threshold_mps2
+                and slip > prm.slip_threshold
+                and self.step_t[i] >= prm.recover_wait_s
+            ):
                 ph, self.step_t[i] = DUMP, 0.0
         self.phase[i] = ph
         if ph == DUMP:
@@ -456,8 +542,11 @@ class Abs:
         return "hold" if ph in (HOLD_DECEL, HOLD_RECOVER) else "follow"
 
 
-# --- one run -----------------------------------------------------------------------------------------------
-def _mu_at(spec: RunSpec, t: float, dist: float, x_wheel: tuple) -> tuple[float, float, float, float]:
+# --- one run
+# -----------------------------------------------------------------------------------------------
+def _mu_at(
+    spec: RunSpec, t: float, dist: float, x_wheel: tuple
+) -> tuple[float, float, float, float]:
     mu = list(spec.mu0)
     for c in spec.mu_changes:
         if t >= c.t_s:
@@ -480,9 +569,11 @@ class _Run:
         self.spec, self.o = spec, o
         payload = spec.mass_kg - parameters(o.parameter_set).m
         if payload < -1.0:
-            raise ConfigError(f"{spec.name}: mass {spec.mass_kg:.1f} kg is below the empty "
-                              f"{PARAMETER_SETS[o.parameter_set]} ({parameters(o.parameter_set).m:.1f} kg); "
-                              f"run scenarios retargeted to the plant's car (brakesense.sim.scenario.for_vehicle)")
+            raise ConfigError(
+                f"{spec.name}: mass {spec.mass_kg:.1f} kg is below the empty "
+                f"{PARAMETER_SETS[o.parameter_set]} ({parameters(o.parameter_set).m:.1f} kg); "
+                f"run scenarios retargeted to the plant's car (brakesense.sim.scenario.for_vehicle)"
+            )
         self.car = load_car(o.parameter_set, max(payload, 0.0), spec.payload_position_m)
         p = self.car.p
         self.p = p
@@ -492,15 +583,20 @@ class _Run:
         self.tires = _WheelTires(tire_module, p.tire)
         self.rhs = multibody_rhs(self.tires)
         self.x = equilibrium_state(p, spec.initial_speed_mps, init_mb)
-        self.pitch0 = equilibrium_state(load_car(o.parameter_set, 0.0, (0.0, 0.0, 0.0)).p, 0.0, init_mb)[I_PITCH]
+        self.pitch0 = equilibrium_state(
+            load_car(o.parameter_set, 0.0, (0.0, 0.0, 0.0)).p, 0.0, init_mb
+        )[I_PITCH]
         gf, gr = brake_gains_Nm_per_Pa(parameters(o.parameter_set), o.hydraulics)
         self.gain = (gf, gf, gr, gr)
         self.abs = Abs(o.abs, p.R_w)
-        self.stopped_sliding = 0  # ticks on which a car sliding at walking pace was taken as stopped
+        self.stopped_sliding = (
+            0  # ticks on which a car sliding at walking pace was taken as stopped
+        )
 
     def _traction_share(self, x: list[float]) -> float:
-        """Traction control: the share of the requested drive the driven wheels get, falling from 1 at 5 %
-        drive slip to 0 at 10 % (the package's model spins an open-differential wheel up without it)."""
+        """Traction control: the share of the requested drive the driven wheels get, falling from 1
+        at 5 % drive slip to 0 at 10 % (the package's model spins an open-differential wheel up
+        without it)."""
         p = self.p
         driven = (0, 1) if p.T_se >= 0.5 else (2, 3)
         v = max(x[I_VX], 1.0)
@@ -513,7 +609,8 @@ class _Run:
         iw = 1.0 / self.p.I_y_w
         for i in range(4):
             w = x[I_OMEGA + i]
-            # brake torque opposes the spin; a stopped wheel is held (the package zeroes negative spin)
+            # brake torque opposes the spin; a stopped wheel is held (the package zeroes negative
+            # spin)
             f[I_OMEGA + i] -= t_brake[i] * iw if w > 0.0 else 0.0
         return f
 
@@ -529,12 +626,16 @@ class _Run:
             k3 = self._deriv(x3, u, t_brake, False)
             x4 = [a + h * b for a, b in zip(x, k3)]
             k4 = self._deriv(x4, u, t_brake, False)
-            x = [a + h / 6.0 * (b + 2.0 * c + 2.0 * d + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4)]
+            x = [
+                a + h / 6.0 * (b + 2.0 * c + 2.0 * d + e)
+                for a, b, c, d, e in zip(x, k1, k2, k3, k4)
+            ]
             for i in range(I_OMEGA, I_OMEGA + 4):
                 x[i] = max(x[i], 0.0)
         self.x = x
 
-    def run(self) -> RunResult:  # noqa: C901 - one loop over time, in the order the car's systems act
+    # one loop over time, in the order the car's systems act
+    def run(self) -> RunResult:
         spec, o, p = self.spec, self.o, self.p
         dt = o.dt_s
         hyd, drv = o.hydraulics, o.driver
@@ -547,16 +648,40 @@ class _Run:
         halted_at = math.inf
         abs_cmd = ["follow"] * 4
         abs_every = max(1, int(round(o.abs.loop_s / dt)))
-        rec: dict[str, list] = {k: [] for k in ("vx", "ax", "ay", "yaw_rate", "swa", "omega", "p_cmd", "pw", "defl",
-                                                "fx", "fy", "fz", "mu", "slip", "kappa", "dist", "abs_active",
-                                                "attitude")}
+        rec: dict[str, list] = {
+            k: []
+            for k in (
+                "vx",
+                "ax",
+                "ay",
+                "yaw_rate",
+                "swa",
+                "omega",
+                "p_cmd",
+                "pw",
+                "defl",
+                "fx",
+                "fy",
+                "fz",
+                "mu",
+                "slip",
+                "kappa",
+                "dist",
+                "abs_active",
+                "attitude",
+            )
+        }
         preload_defl = static_deflections_m(self.car)
         swa_sched_t, swa_sched = spec.steer_t_s, spec.steer_swa_rad
         k_end = steps
         for k in range(steps):
             t = k * dt
             x = self.x
-            seg = max(i for i, s in enumerate(spec.driver) if s.t_s <= t + 1e-12) if spec.driver[0].t_s <= t else 0
+            seg = (
+                max(i for i, s in enumerate(spec.driver) if s.t_s <= t + 1e-12)
+                if spec.driver[0].t_s <= t
+                else 0
+            )
             s = spec.driver[seg]
             # driver: master pressure, drive acceleration, steering (ISO: left positive)
             p_cmd = 0.0
@@ -586,12 +711,17 @@ class _Run:
             self.tires.set_mu(mu)
             # ABS and hydraulics
             if k % abs_every == 0:
-                abs_cmd = self.abs.update(x[I_OMEGA:I_OMEGA + 4], p_cmd > 0.0 and spec.abs_enabled, abs_every * dt)
+                abs_cmd = self.abs.update(
+                    x[I_OMEGA : I_OMEGA + 4], p_cmd > 0.0 and spec.abs_enabled, abs_every * dt
+                )
             p_hist.append(p_cmd)
             p_line = p_hist.pop(0)
             for i in range(4):
                 lagged = pw[i] + dt / lags[i] * (p_line - pw[i])
-                lagged = min(max(lagged, pw[i] - hyd.dump_rate_Pa_s * dt), pw[i] + hyd.build_rate_max_Pa_s * dt)
+                lagged = min(
+                    max(lagged, pw[i] - hyd.dump_rate_Pa_s * dt),
+                    pw[i] + hyd.build_rate_max_Pa_s * dt,
+                )
                 c = abs_cmd[i]
                 if c == "dump":
                     pw[i] = max(pw[i] - hyd.dump_rate_Pa_s * dt, 0.0)
@@ -602,16 +732,18 @@ class _Run:
                 else:
                     pw[i] = max(lagged, 0.0)
             t_brake = tuple(self.gain[i] * pw[i] for i in range(4))
-            # at walking pace the package switches to a kinematic model driven by the acceleration input: a
-            # braked car below it has stopped
-            # the package's slips divide by each wheel's ground speed, zero for a wheel of a car that yaws at
-            # walking pace; a car braking or coasting that slowly is taken as stopped
+            # at walking pace the package switches to a kinematic model driven by the acceleration
+            # input: a braked car below it has stopped
+            # the package's slips divide by each wheel's ground speed, zero for a wheel of a car
+            # that yaws at walking pace; a car braking or coasting that slowly is taken as stopped
             kinematic = abs(vx) < 0.1 or (s.action != "speed" and vx < STOP_SPEED_MPS)
             if kinematic and (s.action != "speed"):
                 self.x[I_VX] = 0.0
                 self.x[I_VY] = 0.0
                 self.x[I_YAW_RATE] = 0.0
-            if kinematic:  # no tire forces there: the wheels roll with the car instead of spinning up freely
+            if (
+                kinematic
+            ):  # no tire forces there: the wheels roll with the car instead of spinning up freely
                 for i in range(4):
                     self.x[I_OMEGA + i] = max(self.x[I_VX], 0.0) / p.R_w
             u = [steer_rate, a_drive]
@@ -619,8 +751,9 @@ class _Run:
             try:
                 self._step(u, t_brake, dt)
             except ZeroDivisionError:
-                # a wheel's ground speed reached zero while the car still moves: the package's slip is
-                # undefined there (a car sliding sideways at walking pace); it is taken as stopped
+                # a wheel's ground speed reached zero while the car still moves: the package's slip
+                # is undefined there (a car sliding sideways at walking pace); it is taken as
+                # stopped
                 self.x = list(x0)
                 for i in (I_VX, I_VY, I_YAW_RATE, *range(I_OMEGA, I_OMEGA + 4)):
                     self.x[i] = 0.0
@@ -636,7 +769,7 @@ class _Run:
             ax = sum_x / p.m
             ay_iso = -sum_y / p.m
             vw = wheel_ground_speeds(x0, p)
-            omega = x0[I_OMEGA:I_OMEGA + 4]
+            omega = x0[I_OMEGA : I_OMEGA + 4]
             v_roll = [p.R_w * w for w in omega]
             travel = strut_travel_m(x0, p)
             rec["vx"].append(x0[I_VX])
@@ -653,8 +786,14 @@ class _Run:
             rec["fz"].append(list(tr.fz))
             rec["mu"].append(list(mu))
             rec["kappa"].append([(v_roll[i] - vw[i]) / max(abs(vw[i]), 1.0) for i in range(4)])
-            rec["slip"].append([(v_roll[i] - vw[i]) / max(v_roll[i], vw[i], 0.1) if max(v_roll[i], vw[i]) > 0.1
-                                else 0.0 for i in range(4)])
+            rec["slip"].append(
+                [
+                    (v_roll[i] - vw[i]) / max(v_roll[i], vw[i], 0.1)
+                    if max(v_roll[i], vw[i]) > 0.1
+                    else 0.0
+                    for i in range(4)
+                ]
+            )
             rec["dist"].append(dist)
             rec["abs_active"].append([c != "follow" for c in abs_cmd])
             rec["attitude"].append([x0[I_PITCH], x0[I_ROLL]])
@@ -675,32 +814,61 @@ class _Run:
         pitch, roll = d["attitude"][:, 0], d["attitude"][:, 1]
         true_sensors = {
             "vx_mps": d["vx"],
-            # accelerometers on the sprung mass, zeroed on the empty car at rest (as the simulator's and a
-            # car's factory calibration are): gravity along the tilted axes, SAE pitch nose up and roll right
-            # side down positive
+            # accelerometers on the sprung mass, zeroed on the empty car at rest (as the simulator's
+            # and a car's factory calibration are): gravity along the tilted axes, SAE pitch nose up
+            # and roll right side down positive
             "ax_mps2": d["ax"] + G * np.sin(pitch - self.pitch0),
             "ay_mps2": d["ay"] + G * np.sin(roll),
-            "yaw_rate_radps": d["yaw_rate"], "swa_rad": d["swa"], "omega_radps": d["omega"],
-            "p_master_Pa": d["p_cmd"], "p_wheel_Pa": d["pw"], "defl_m": d["defl"],
+            "yaw_rate_radps": d["yaw_rate"],
+            "swa_rad": d["swa"],
+            "omega_radps": d["omega"],
+            "p_master_Pa": d["p_cmd"],
+            "p_wheel_Pa": d["pw"],
+            "defl_m": d["defl"],
         }
         truth = {
-            "vx_mps": d["vx"], "ax_mps2": d["ax"], "ay_mps2": d["ay"], "fx_N": d["fx"], "fy_N": d["fy"],
-            "fz_N": d["fz"], "mu": d["mu"], "slip": d["slip"], "kappa": d["kappa"], "x_m": d["dist"],
-            "abs_active": d["abs_active"].astype(bool), "mass_kg": np.full(n, spec.mass_kg),
-            "pitch_rad": pitch, "roll_rad": roll,
+            "vx_mps": d["vx"],
+            "ax_mps2": d["ax"],
+            "ay_mps2": d["ay"],
+            "fx_N": d["fx"],
+            "fy_N": d["fy"],
+            "fz_N": d["fz"],
+            "mu": d["mu"],
+            "slip": d["slip"],
+            "kappa": d["kappa"],
+            "x_m": d["dist"],
+            "abs_active": d["abs_active"].astype(bool),
+            "mass_kg": np.full(n, spec.mass_kg),
+            "pitch_rad": pitch,
+            "roll_rad": roll,
         }
-        return RunResult(spec, np.arange(n) * dt, true_sensors, truth,
-                         {"name": spec.name, "mass_kg": spec.mass_kg, "dt_s": dt, "plant": "commonroad",
-                          "parameter_set": self.o.parameter_set, "stopped_sliding_ticks": self.stopped_sliding})
+        return RunResult(
+            spec,
+            np.arange(n) * dt,
+            true_sensors,
+            truth,
+            {
+                "name": spec.name,
+                "mass_kg": spec.mass_kg,
+                "dt_s": dt,
+                "plant": "commonroad",
+                "parameter_set": self.o.parameter_set,
+                "stopped_sliding_ticks": self.stopped_sliding,
+            },
+        )
 
 
-# --- sensors -----------------------------------------------------------------------------------------------
-def apply_sensors(true: dict[str, np.ndarray], spec: RunSpec, prm: SensorParams, dt: float,
-                  run_index: int) -> dict[str, np.ndarray]:
+# --- sensors
+# -----------------------------------------------------------------------------------------------
+def apply_sensors(
+    true: dict[str, np.ndarray], spec: RunSpec, prm: SensorParams, dt: float, run_index: int
+) -> dict[str, np.ndarray]:
     """The plant's sensor view of the true signals (exact copies when the run has noise off)."""
     if not spec.sensors.noise:
         return {k: np.array(v, dtype=float) for k, v in true.items()}
-    rng = np.random.default_rng([spec.sensors.seed, run_index, 0xC0])  # another stream than the simulator's
+    rng = np.random.default_rng(
+        [spec.sensors.seed, run_index, 0xC0]
+    )  # another stream than the simulator's
 
     def q(x: np.ndarray, quantum: float) -> np.ndarray:
         return np.round(x / quantum) * quantum
@@ -711,36 +879,55 @@ def apply_sensors(true: dict[str, np.ndarray], spec: RunSpec, prm: SensorParams,
     idx = np.arange(1, len(om) + 1)
     lo = np.maximum(idx - n_win, 0)
     om_avg = (c[idx] - c[lo]) / (idx - lo)[:, None]
-    om_meas = om_avg + rng.normal(0.0, 1.0, om.shape) * (prm.wheel_noise_radps + prm.wheel_jitter_rel * om_avg)
+    om_meas = om_avg + rng.normal(0.0, 1.0, om.shape) * (
+        prm.wheel_noise_radps + prm.wheel_jitter_rel * om_avg
+    )
     out = {
         "omega_radps": np.maximum(q(om_meas, prm.wheel_quantum_radps), 0.0),
-        "vx_mps": np.maximum(q(true["vx_mps"] + rng.normal(0.0, prm.vx_noise_mps, len(om)), prm.vx_quantum_mps), 0.0),
-        "swa_rad": q(true["swa_rad"] + rng.normal(0.0, prm.swa_noise_rad, len(om)), prm.swa_quantum_rad),
+        "vx_mps": np.maximum(
+            q(true["vx_mps"] + rng.normal(0.0, prm.vx_noise_mps, len(om)), prm.vx_quantum_mps), 0.0
+        ),
+        "swa_rad": q(
+            true["swa_rad"] + rng.normal(0.0, prm.swa_noise_rad, len(om)), prm.swa_quantum_rad
+        ),
     }
     for name in ("ax_mps2", "ay_mps2"):
         bias = rng.normal(0.0, prm.accel_bias_mps2)
-        out[name] = q(true[name] + bias + rng.normal(0.0, prm.accel_noise_mps2, len(om)), prm.accel_quantum_mps2)
+        out[name] = q(
+            true[name] + bias + rng.normal(0.0, prm.accel_noise_mps2, len(om)),
+            prm.accel_quantum_mps2,
+        )
     bias = rng.normal(0.0, prm.yaw_bias_radps)
-    out["yaw_rate_radps"] = q(true["yaw_rate_radps"] + bias + rng.normal(0.0, prm.yaw_noise_radps, len(om)),
-                              prm.yaw_quantum_radps)
+    out["yaw_rate_radps"] = q(
+        true["yaw_rate_radps"] + bias + rng.normal(0.0, prm.yaw_noise_radps, len(om)),
+        prm.yaw_quantum_radps,
+    )
     for name in ("p_master_Pa", "p_wheel_Pa"):
         x = np.asarray(true[name], dtype=float)
-        out[name] = np.maximum(q(x + rng.normal(0.0, prm.pressure_noise_Pa, x.shape), prm.pressure_quantum_Pa), 0.0)
+        out[name] = np.maximum(
+            q(x + rng.normal(0.0, prm.pressure_noise_Pa, x.shape), prm.pressure_quantum_Pa), 0.0
+        )
     x = np.asarray(true["defl_m"], dtype=float)
     out["defl_m"] = q(x + rng.normal(0.0, prm.defl_noise_m, x.shape), prm.defl_quantum_m)
     return out
 
 
-def simulate(runs: list[RunSpec], options: PlantOptions | None = None, progress: bool = False) -> list[RunResult]:
-    """Run every scenario run on the plant; same result type as :func:`brakesense.sim.engine.simulate`."""
+def simulate(
+    runs: list[RunSpec], options: PlantOptions | None = None, progress: bool = False
+) -> list[RunResult]:
+    """Run every scenario run on the plant; same result type as
+    :func:`brakesense.sim.engine.simulate`."""
     from brakesense.sim.scenario import AbsTuning
 
     o = options or PlantOptions()
     out = []
     for i, spec in enumerate(runs):
         if spec.abs_tuning != AbsTuning():
-            log.warning("%s: [abs_tuning] tunes brakesense's simulator; the CommonRoad plant brakes with its own "
-                        "ABS (brakesense.sim.commonroad.AbsParams)", spec.name)
+            log.warning(
+                "%s: [abs_tuning] tunes brakesense's simulator; the CommonRoad plant brakes with "
+                "its own ABS (brakesense.sim.commonroad.AbsParams)",
+                spec.name,
+            )
         if abs(spec.dt_s - o.dt_s) > 1e-12:
             spec = replace(spec, dt_s=o.dt_s)
         if progress:

@@ -1,11 +1,13 @@
-"""``brakesense commonroad-car N --out DIR``: a CommonRoad parameter set as a brakesense vehicle and tire file.
+"""``brakesense commonroad-car N --out DIR``: a CommonRoad parameter set as a brakesense vehicle and
+tire file.
 
-Writes ``DIR/<name>.toml`` (with the empty car's ``s0_mm``) and ``DIR/<name>.tir`` from the parameter set
-alone (:func:`brakesense.sim.commonroad.vehicle_file_text`, :func:`~brakesense.sim.commonroad.tire_file_text`):
-what a user writes for their own car from its data sheet, here for the car the CommonRoad plant simulates. The
-shipped ``brakesense/data/vehicles/commonroad_*.toml`` and ``data/tires/commonroad_*.tir`` are this command's
-output (``brakesense commonroad-car 1 --out brakesense/data/vehicles --tire-dir brakesense/data/tires``).
-Needs the optional plant extra (``pip install 'brakesense[plant]'``).
+Writes ``DIR/<name>.toml`` (with the empty car's ``s0_mm``) and ``DIR/<name>.tir`` from the
+parameter set alone (:func:`brakesense.sim.commonroad.vehicle_file_text`,
+:func:`~brakesense.sim.commonroad.tire_file_text`): what a user writes for their own car from its
+data sheet, here for the car the CommonRoad plant simulates. The shipped
+``brakesense/data/vehicles/commonroad_*.toml`` and ``data/tires/commonroad_*.tir`` are this
+command's output (``brakesense commonroad-car 1 --out brakesense/data/vehicles --tire-dir
+brakesense/data/tires``). Needs the optional plant extra (``pip install 'brakesense[plant]'``).
 """
 
 from __future__ import annotations
@@ -20,11 +22,23 @@ from brakesense.vehicle import empty_static_deflections, load_vehicle
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from brakesense.sim.commonroad import PARAMETER_SETS
 
-    p.add_argument("parameter_set", type=int, choices=sorted(PARAMETER_SETS),
-                   help="CommonRoad parameter set: " + ", ".join(f"{k} = {v}" for k, v in PARAMETER_SETS.items()))
-    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder for the vehicle file")
-    p.add_argument("--tire-dir", type=Path, default=None, metavar="DIR",
-                   help="folder for the tire file (default: beside the vehicle file)")
+    p.add_argument(
+        "parameter_set",
+        type=int,
+        choices=sorted(PARAMETER_SETS),
+        help="CommonRoad parameter set: "
+        + ", ".join(f"{k} = {v}" for k, v in PARAMETER_SETS.items()),
+    )
+    p.add_argument(
+        "--out", type=Path, required=True, metavar="DIR", help="folder for the vehicle file"
+    )
+    p.add_argument(
+        "--tire-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="folder for the tire file (default: beside the vehicle file)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,7 +52,11 @@ def run(args: argparse.Namespace) -> int:
     vehicle = args.out / f"{name}.toml"
     vehicle.write_text(vehicle_file_text(args.parameter_set))
     s0 = [round(float(v) * 1e3, 4) for v in empty_static_deflections(load_vehicle(vehicle))]
-    text = re.sub(r"(?m)^s0_mm = .*$", "s0_mm = [" + ", ".join(f"{v:.4f}" for v in s0) + "]", vehicle.read_text())
+    text = re.sub(
+        r"(?m)^s0_mm = .*$",
+        "s0_mm = [" + ", ".join(f"{v:.4f}" for v in s0) + "]",
+        vehicle.read_text(),
+    )
     vehicle.write_text(text)
     print(f"wrote {vehicle} and {tire_dir / f'{name}.tir'}")
     return 0

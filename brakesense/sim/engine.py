@@ -2,21 +2,24 @@
 
 Model per run (see docs in README "The simulator"):
 - planar body: longitudinal, lateral and yaw motion; aerodynamic drag;
-- sprung mass on four spring/damper struts: heave, pitch and roll (brakesense/sprung_body.py), so every corner's
-  strut deflection responds to load, load transfer and payload; unsprung masses carry their own transfer;
-- four wheels: spin dynamics (inertia, effective radius), brake torque = gain * wheel-cylinder pressure with
-  a first-order hydraulic lag, drive torque from a speed controller (4 driven wheels, torque and power
-  limited), rolling resistance;
+- sprung mass on four spring/damper struts: heave, pitch and roll (brakesense/sprung_body.py), so
+  every corner's strut deflection responds to load, load transfer and payload; unsprung masses carry
+  their own transfer;
+- four wheels: spin dynamics (inertia, effective radius), brake torque = gain * wheel-cylinder
+  pressure with a first-order hydraulic lag, drive torque from a speed controller (4 driven wheels,
+  torque and power limited), rolling resistance;
 - PAC2002 tires, combined slip, road friction per wheel through LMUX/LMUY (tire.py);
-- ABS per wheel: slip-threshold dump/hold/build valve logic around the tire's peak slip, select-low on the
-  rear axle (as production ABS does, so that split-mu braking stays controllable); thresholds, rates and
-  select-low can be tuned per run (scenario ``[abs_tuning]``, :class:`~brakesense.sim.scenario.AbsTuning`);
-- driver: speed controller, brake pressure ramps, a steering-wheel profile, and optionally counter-steer
-  that holds the initial heading (a driver keeping the lane on split mu).
+- ABS per wheel: slip-threshold dump/hold/build valve logic around the tire's peak slip, select-low
+  on the rear axle (as production ABS does, so that split-mu braking stays controllable);
+  thresholds, rates and select-low can be tuned per run (scenario ``[abs_tuning]``,
+  :class:`~brakesense.sim.scenario.AbsTuning`);
+- driver: speed controller, brake pressure ramps, a steering-wheel profile, and optionally
+  counter-steer that holds the initial heading (a driver keeping the lane on split mu).
 
-Integration: fixed step dt (1 ms by default). The wheel-spin equation is stiff at low speed (time constant
-J*Vx/(Kx*r^2), about 1 ms at 10 m/s), so it is integrated semi-implicitly with the tire's slip stiffness;
-everything else uses semi-implicit (symplectic) Euler. The car does not reverse: Vx is clamped at zero.
+Integration: fixed step dt (1 ms by default). The wheel-spin equation is stiff at low speed (time
+constant J*Vx/(Kx*r^2), about 1 ms at 10 m/s), so it is integrated semi-implicitly with the tire's
+slip stiffness; everything else uses semi-implicit (symplectic) Euler. The car does not reverse: Vx
+is clamped at zero.
 """
 
 from __future__ import annotations
@@ -36,7 +39,8 @@ log = logging.getLogger(__name__)
 
 V_LOW_MPS = 1.0  # slip denominators never below this (the tire file's VXLOW)
 ABS_MIN_SPEED_MPS = 1.5  # ABS hands back to the driver below this speed, so the car can stop
-# thresholds, rates and select-low per run: brakesense.sim.scenario.AbsTuning (its defaults are this ABS)
+# thresholds, rates and select-low per run: brakesense.sim.scenario.AbsTuning (its defaults are this
+# ABS)
 SPEED_KP = 1.2  # [1/s] speed controller, as requested acceleration per speed error
 SPEED_KI = 0.3
 HALT_SPEED_MPS = 0.02
@@ -91,9 +95,16 @@ class _Batch:
         self.x_s = np.array([b.x_s for b in bodies])
         self.y_s = np.array([b.y_s for b in bodies])
         self.h_s = np.array([b.h_s for b in bodies])
-        self.inertia_ride = np.column_stack([self.m_s, [b.i_y for b in bodies], [b.i_x for b in bodies]])
-        self.iz = np.array([p.iz_kgm2 + r.payload_kg * (r.payload_position_m[0] ** 2 + r.payload_position_m[1] ** 2)
-                            for r in runs])
+        self.inertia_ride = np.column_stack(
+            [self.m_s, [b.i_y for b in bodies], [b.i_x for b in bodies]]
+        )
+        self.iz = np.array(
+            [
+                p.iz_kgm2
+                + r.payload_kg * (r.payload_position_m[0] ** 2 + r.payload_position_m[1] ** 2)
+                for r in runs
+            ]
+        )
         self.q_static = np.array([static_ride(p, b) for b in bodies])
         self.q_empty = static_ride(p, sprung_body(p, 0.0, (0.0, 0.0, 0.0)))
         self.a = corner_matrix(p)  # u = q @ a.T
@@ -105,10 +116,14 @@ class _Batch:
         self.m_u = np.asarray(p.m_unsprung_kg)
         self.kb = p.brake_gain_Nm_per_Pa
         self.front = np.array([1.0, 1.0, 0.0, 0.0])
-        self.drive_split = np.array([p.drive_front_share / 2] * 2 + [(1 - p.drive_front_share) / 2] * 2)
+        self.drive_split = np.array(
+            [p.drive_front_share / 2] * 2 + [(1 - p.drive_front_share) / 2] * 2
+        )
         # Driver segments and road events, padded to common widths (padding never activates).
         self.seg_t = _pad([[s.t_s for s in r.driver] for r in runs], np.inf)
-        self.seg_act = _pad([[("speed", "brake", "coast").index(s.action) for s in r.driver] for r in runs], 2)
+        self.seg_act = _pad(
+            [[("speed", "brake", "coast").index(s.action) for s in r.driver] for r in runs], 2
+        )
         self.seg_target = _pad([[s.target_mps for s in r.driver] for r in runs], 0.0)
         self.seg_p = _pad([[s.pressure_Pa for s in r.driver] for r in runs], 0.0)
         self.seg_ramp = _pad([[s.ramp_s for s in r.driver] for r in runs], 0.0)
@@ -138,7 +153,9 @@ class _Batch:
         self.abs_select_low = np.array([t.select_low for t in tun])[:, None]
         self.hold_heading = np.array([r.hold_heading for r in runs])
         self.t_end = np.array([r.duration_s for r in runs])
-        self.stop_after = np.array([np.inf if r.stop_after_halt_s is None else r.stop_after_halt_s for r in runs])
+        self.stop_after = np.array(
+            [np.inf if r.stop_after_halt_s is None else r.stop_after_halt_s for r in runs]
+        )
 
     # --- schedules ----------------------------------------------------------------------------
     def _mu(self, t: float, dist: np.ndarray) -> np.ndarray:
@@ -148,7 +165,11 @@ class _Batch:
             mu = np.where(hit, self.ch_mu[:, j], mu)
         pos = dist[:, None] + self.x_w[None, :]  # each wheel's position along the road
         for j in range(self.pa_lo.shape[1]):
-            inside = (pos >= self.pa_lo[:, j, None]) & (pos < self.pa_hi[:, j, None]) & self.pa_mask[:, j]
+            inside = (
+                (pos >= self.pa_lo[:, j, None])
+                & (pos < self.pa_hi[:, j, None])
+                & self.pa_mask[:, j]
+            )
             mu = np.where(inside, self.pa_mu[:, j, None], mu)
         return mu
 
@@ -195,10 +216,14 @@ class _Batch:
             act = self.seg_act[rows, seg]
             t0 = self.seg_t[rows, seg]
             ramp = self.seg_ramp[rows, seg]
-            ramp_frac = np.where(ramp > 0, np.clip((t - t0) / np.where(ramp > 0, ramp, 1.0), 0.0, 1.0), 1.0)
+            ramp_frac = np.where(
+                ramp > 0, np.clip((t - t0) / np.where(ramp > 0, ramp, 1.0), 0.0, 1.0), 1.0
+            )
             p_cmd = np.where(act == 1, self.seg_p[rows, seg] * ramp_frac, 0.0)
             swa = swa_all[:, k]
-            correction = np.clip(-(HEADING_GAIN * heading + YAW_RATE_GAIN * yaw_rate), -SWA_LIMIT_RAD, SWA_LIMIT_RAD)
+            correction = np.clip(
+                -(HEADING_GAIN * heading + YAW_RATE_GAIN * yaw_rate), -SWA_LIMIT_RAD, SWA_LIMIT_RAD
+            )
             swa = np.where(self.hold_heading, swa + correction, swa)
             delta = swa / p.steering_ratio
             cos_d = 1.0 - self.front * (1.0 - np.cos(delta))[:, None]
@@ -212,8 +237,12 @@ class _Batch:
             u = q @ self.a.T
             ud = qd @ self.a.T
             f_susp = self.k_w * u + self.c_w * ud
-            fz = (self.m_u * G + f_susp - axle * (lf_h * ax)[:, None]
-                  - side * (m_u_axle * p.h_unsprung_m / t_axle) * ay[:, None])
+            fz = (
+                self.m_u * G
+                + f_susp
+                - axle * (lf_h * ax)[:, None]
+                - side * (m_u_axle * p.h_unsprung_m / t_axle) * ay[:, None]
+            )
             fz = np.maximum(fz, 0.0)
             # Tire forces.
             vden = np.maximum(np.abs(vwx), V_LOW_MPS)
@@ -228,7 +257,9 @@ class _Batch:
             speed_mode = act == 0
             err = np.where(speed_mode, self.seg_target[rows, seg] - vx, 0.0)
             t_req = self.m * p.r_eff_m * (SPEED_KP * err + SPEED_KI * integ)
-            t_lim = np.minimum(p.drive_torque_max_Nm, p.drive_power_max_W / np.maximum(omega.mean(axis=1), 1.0))
+            t_lim = np.minimum(
+                p.drive_torque_max_Nm, p.drive_power_max_W / np.maximum(omega.mean(axis=1), 1.0)
+            )
             t_lim = np.minimum(t_lim, 0.9 * p.r_eff_m * (fz * mu).sum(axis=1))
             t_drive = np.clip(t_req, 0.0, t_lim)
             integ = np.where(speed_mode & (t_req < t_lim) & (t_req > 0), integ + err * dt, integ)
@@ -238,12 +269,15 @@ class _Batch:
             # Wheel spin, semi-implicit in the tire's slip stiffness; brakes hold a stopped wheel.
             t_brake = self.kb * pw
             t_rr = p.rolling_resistance * fz * p.r_eff_m * np.minimum(v_roll / 0.5, 1.0)
-            # Traction control (ideal, per wheel, as ESC brake intervention does): no wheel gets more drive
-            # torque than its road can take, so open differentials do not spin a wheel on split mu.
+            # Traction control (ideal, per wheel, as ESC brake intervention does): no wheel gets
+            # more drive torque than its road can take, so open differentials do not spin a wheel on
+            # split mu.
             t_wheel = np.minimum(t_drive[:, None] * self.drive_split, 0.9 * p.r_eff_m * mu * fz)
             net = t_wheel - t_rr - p.r_eff_m * fx - t_brake
             stiff = np.maximum(dfx * g_xa, 0.0) * p.r_eff_m**2 / vden
-            omega = np.maximum(omega + dt / p.j_wheel_kgm2 * net / (1.0 + dt / p.j_wheel_kgm2 * stiff), 0.0)
+            omega = np.maximum(
+                omega + dt / p.j_wheel_kgm2 * net / (1.0 + dt / p.j_wheel_kgm2 * stiff), 0.0
+            )
             # Body.
             fxb = fx * cos_d - fy * sin_d
             fyb = fx * sin_d + fy * cos_d
@@ -252,9 +286,27 @@ class _Batch:
             ay = fyb.sum(axis=1) / self.m
             mz = (self.x_w * fyb - self.y_w * fxb).sum(axis=1)
             slip = _paper_slip(v_roll, vwx)
-            rec.store(k, vx=vx, ax=ax, ay=ay, yaw_rate=yaw_rate, swa=swa, omega=omega, p_cmd=p_cmd, pw=pw,
-                      defl=self.e * u, fx=fx, fy=fy, fz=fz, mu=mu, slip=slip, kappa=kappa, dist=dist,
-                      q=q, abs_active=abs_active)
+            rec.store(
+                k,
+                vx=vx,
+                ax=ax,
+                ay=ay,
+                yaw_rate=yaw_rate,
+                swa=swa,
+                omega=omega,
+                p_cmd=p_cmd,
+                pw=pw,
+                defl=self.e * u,
+                fx=fx,
+                fy=fy,
+                fz=fz,
+                mu=mu,
+                slip=slip,
+                kappa=kappa,
+                dist=dist,
+                q=q,
+                abs_active=abs_active,
+            )
             vx_new = np.maximum(vx + dt * (ax + yaw_rate * vy), 0.0)
             vy = vy + dt * (ay - yaw_rate * vx)
             yaw_rate = yaw_rate + dt * mz / self.iz
@@ -266,11 +318,17 @@ class _Batch:
             dist = dist + vx * dt
             # Ride: heave, pitch, roll of the sprung mass.
             fs_sum = f_susp.sum(axis=1)
-            gen = np.column_stack([
-                self.m_s * G - fs_sum,
-                -(f_susp * self.x_w).sum(axis=1) + self.m_s * G * self.x_s - self.m_s * ax * self.h_s,
-                -(f_susp * self.y_w).sum(axis=1) + self.m_s * G * self.y_s - self.m_s * ay * self.h_s,
-            ])
+            gen = np.column_stack(
+                [
+                    self.m_s * G - fs_sum,
+                    -(f_susp * self.x_w).sum(axis=1)
+                    + self.m_s * G * self.x_s
+                    - self.m_s * ax * self.h_s,
+                    -(f_susp * self.y_w).sum(axis=1)
+                    + self.m_s * G * self.y_s
+                    - self.m_s * ay * self.h_s,
+                ]
+            )
             qd = qd + dt * gen / self.inertia_ride
             q = q + dt * qd
             # End runs that asked to stop once the car stands still after braking.
@@ -278,7 +336,9 @@ class _Batch:
             halted_at = np.where(newly, t, halted_at)
             t_end = np.minimum(t_end, halted_at + self.stop_after)
             bar.update(1)
-        if bar.total and bar.n < bar.total:  # the runs stopped early (standing still after braking): done all the same
+        if (
+            bar.total and bar.n < bar.total
+        ):  # the runs stopped early (standing still after braking): done all the same
             bar.total = bar.n
             if hasattr(bar, "refresh"):
                 bar.refresh()
@@ -290,7 +350,9 @@ class _Batch:
         p_cmd4 = p_cmd[:, None]
         lagged = pw + dt / tau * (p_cmd4 - pw)
         peak = self.tire.peak_slip(np.maximum(fz, 1.0), mu)
-        scale = np.where(self.abs_fixed, 1.0, peak)  # "fixed": absolute thresholds, blind to the tire
+        scale = np.where(
+            self.abs_fixed, 1.0, peak
+        )  # "fixed": absolute thresholds, blind to the tire
         slip_mag = -kappa
         engaged = self.abs_on & (p_cmd4 > 0) & (vx[:, None] > ABS_MIN_SPEED_MPS)
         dump = engaged & (slip_mag > self.abs_hi * scale)
@@ -300,14 +362,16 @@ class _Batch:
         pw_new = np.where(dump, np.maximum(pw - self.abs_dump * dt, 0.0), lagged)
         pw_new = np.where(build, np.minimum(pw + self.abs_build * dt, lagged), pw_new)
         pw_new = np.where(hold, np.minimum(pw, p_cmd4), pw_new)
-        if self.abs_select_low.any():  # ABS drives both rear wheels with the lower pressure (AbsTuning)
+        if (
+            self.abs_select_low.any()
+        ):  # ABS drives both rear wheels with the lower pressure (AbsTuning)
             rear_active = abs_active[:, 2:].any(axis=1, keepdims=True) & self.abs_select_low
             low = pw_new[:, 2:].min(axis=1, keepdims=True)
             pw_new[:, 2:] = np.where(rear_active, low, pw_new[:, 2:])
             abs_active[:, 2:] |= rear_active
         return pw_new, abs_active
 
-    def _results(self, rec: "_Recorder", steps: int, t_end: np.ndarray) -> list[RunResult]:
+    def _results(self, rec: _Recorder, steps: int, t_end: np.ndarray) -> list[RunResult]:
         out = []
         data = rec.data
         for i, r in enumerate(self.runs):
@@ -315,18 +379,39 @@ class _Batch:
             d = {k: v[i, :n_i] for k, v in data.items()}
             q = d["q"].astype(float) - self.q_empty  # IMU calibrated on the empty car at rest
             sensors = {
-                "vx_mps": d["vx"], "ax_mps2": d["ax"] - G * np.sin(q[:, 1]),
+                "vx_mps": d["vx"],
+                "ax_mps2": d["ax"] - G * np.sin(q[:, 1]),
                 "ay_mps2": d["ay"] - G * np.sin(q[:, 2]),
-                "yaw_rate_radps": d["yaw_rate"], "swa_rad": d["swa"], "omega_radps": d["omega"],
-                "p_master_Pa": d["p_cmd"], "p_wheel_Pa": d["pw"], "defl_m": d["defl"],
+                "yaw_rate_radps": d["yaw_rate"],
+                "swa_rad": d["swa"],
+                "omega_radps": d["omega"],
+                "p_master_Pa": d["p_cmd"],
+                "p_wheel_Pa": d["pw"],
+                "defl_m": d["defl"],
             }
             truth = {
-                "vx_mps": d["vx"], "ax_mps2": d["ax"], "ay_mps2": d["ay"], "fx_N": d["fx"], "fy_N": d["fy"],
-                "fz_N": d["fz"], "mu": d["mu"], "slip": d["slip"], "kappa": d["kappa"], "x_m": d["dist"],
-                "abs_active": d["abs_active"], "mass_kg": np.full(n_i, r.mass_kg),
+                "vx_mps": d["vx"],
+                "ax_mps2": d["ax"],
+                "ay_mps2": d["ay"],
+                "fx_N": d["fx"],
+                "fy_N": d["fy"],
+                "fz_N": d["fz"],
+                "mu": d["mu"],
+                "slip": d["slip"],
+                "kappa": d["kappa"],
+                "x_m": d["dist"],
+                "abs_active": d["abs_active"],
+                "mass_kg": np.full(n_i, r.mass_kg),
             }
-            out.append(RunResult(r, np.arange(n_i) * self.dt, sensors, truth,
-                                 {"name": r.name, "mass_kg": r.mass_kg, "dt_s": self.dt}))
+            out.append(
+                RunResult(
+                    r,
+                    np.arange(n_i) * self.dt,
+                    sensors,
+                    truth,
+                    {"name": r.name, "mass_kg": r.mass_kg, "dt_s": self.dt},
+                )
+            )
         return out
 
 
@@ -337,8 +422,8 @@ def _paper_slip(v_roll: np.ndarray, vwx: np.ndarray) -> np.ndarray:
 
 
 class _Recorder:
-    """[runs, steps] buffers grown in chunks, so memory follows the steps actually simulated (float32:
-    7 significant digits is ample for recorded signals; distance stays float64)."""
+    """[runs, steps] buffers grown in chunks, so memory follows the steps actually simulated
+    (float32: 7 significant digits is ample for recorded signals; distance stays float64)."""
 
     CHUNK = 4096
 
@@ -352,7 +437,9 @@ class _Recorder:
             bufs = self.chunks.setdefault(name, [])
             if j == 0:
                 shape = (self.n, min(self.CHUNK, self.steps - k)) + np.shape(v)[1:]
-                dtype = bool if name == "abs_active" else (np.float64 if name == "dist" else np.float32)
+                dtype = (
+                    bool if name == "abs_active" else (np.float64 if name == "dist" else np.float32)
+                )
                 bufs.append(np.zeros(shape, dtype=dtype))
             bufs[-1][:, j] = v
 

@@ -1,15 +1,16 @@
-"""Write and read simulated runs: CSV (one row per sample) and MCAP (JSON messages Foxglove can plot).
+"""Write and read simulated runs: CSV (one row per sample) and MCAP (JSON messages Foxglove can
+plot).
 
 CSV columns (SI units, wheel signals suffixed ``_fl _fr _rl _rr``)::
 
     run, t_s,
-    vx_mps, ax_mps2, ay_mps2, yaw_rate_radps, swa_rad, omega_radps_*, p_master_Pa, p_wheel_Pa_*, defl_m_*,
-    true_vx_mps, true_ax_mps2, true_ay_mps2, true_fx_N_*, true_fy_N_*, true_fz_N_*, true_mu_*, true_slip_*,
-    true_kappa_*, true_x_m, true_abs_active_*, true_mass_kg
+    vx_mps, ax_mps2, ay_mps2, yaw_rate_radps, swa_rad, omega_radps_*, p_master_Pa, p_wheel_Pa_*,
+    defl_m_*, true_vx_mps, true_ax_mps2, true_ay_mps2, true_fx_N_*, true_fy_N_*, true_fz_N_*,
+    true_mu_*, true_slip_*, true_kappa_*, true_x_m, true_abs_active_*, true_mass_kg
 
-The first group is what an ESC would report (the sensors, with the scenario's noise); ``true_*`` is ground
-truth. A user's own CarSim-style export with these columns (at any fixed sample rate) can be read back by
-``read_csv`` and used for training and evaluation.
+The first group is what an ESC would report (the sensors, with the scenario's noise); ``true_*`` is
+ground truth. A user's own CarSim-style export with these columns (at any fixed sample rate) can be
+read back by ``read_csv`` and used for training and evaluation.
 """
 
 from __future__ import annotations
@@ -47,23 +48,30 @@ def write_csv(results: list[RunResult], path: str | Path) -> None:
             if not header_written:
                 w.writerow(["run"] + [c for c, _ in cols])
                 header_written = True
-            table = np.column_stack([np.full(r.n, i)] + [np.asarray(a, dtype=float) for _, a in cols])
+            table = np.column_stack(
+                [np.full(r.n, i)] + [np.asarray(a, dtype=float) for _, a in cols]
+            )
             fmt = ["%d", "%.4f"] + ["%.7g"] * (len(cols) - 1)
             np.savetxt(fh, table, delimiter=",", fmt=fmt)
 
 
 def read_csv(path: str | Path) -> list[dict[str, np.ndarray]]:
-    """Read a CSV in the format above into one dict per run (wheel columns regrouped into [T, 4])."""
+    """Read a CSV in the format above into one dict per run (wheel columns regrouped into [T,
+    4])."""
     path = Path(path)
     try:
         with path.open() as fh:
             header = next(csv.reader(fh))
         data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
     except (OSError, StopIteration, ValueError) as exc:
-        raise ConfigError(f"{path}: cannot read as a brakesense CSV ({exc}); write one with "
-                          "`brakesense simulate SCENARIO --out run.csv`") from exc
+        raise ConfigError(
+            f"{path}: cannot read as a brakesense CSV ({exc}); write one with "
+            "`brakesense simulate SCENARIO --out run.csv`"
+        ) from exc
     if "run" not in header or "t_s" not in header:
-        raise ConfigError(f"{path}: missing 'run'/'t_s' columns; see brakesense.sim.io for the format")
+        raise ConfigError(
+            f"{path}: missing 'run'/'t_s' columns; see brakesense.sim.io for the format"
+        )
     col = {name: data[:, i] for i, name in enumerate(header)}
     runs = []
     for run_id in np.unique(col["run"]):
@@ -85,15 +93,19 @@ def read_csv(path: str | Path) -> list[dict[str, np.ndarray]]:
 def _schema(fields: dict[str, np.ndarray]) -> dict:
     props = {"run": {"type": "integer"}, "t_s": {"type": "number"}}
     for name, arr in fields.items():
-        props[name] = ({"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4}
-                       if arr.ndim == 2 else {"type": "number"})
+        props[name] = (
+            {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4}
+            if arr.ndim == 2
+            else {"type": "number"}
+        )
     return {"type": "object", "properties": props}
 
 
 def write_mcap(results: list[RunResult], path: str | Path) -> None:
-    """The runs' CAN sensor frames on ``/can/rx`` (as the service records them, so ``brakesense replay``
-    reads the file like a recording), plus one ``/sim/sensors`` and one ``/sim/truth`` JSON message per
-    sample, all stamped with data time. Runs follow each other on the bus ``traffic.RUN_GAP_S`` apart."""
+    """The runs' CAN sensor frames on ``/can/rx`` (as the service records them, so ``brakesense
+    replay`` reads the file like a recording), plus one ``/sim/sensors`` and one ``/sim/truth`` JSON
+    message per sample, all stamped with data time. Runs follow each other on the bus
+    ``traffic.RUN_GAP_S`` apart."""
     from mcap.writer import Writer
 
     from brakesense.service.recorder import FRAME_SCHEMA, frame_json
@@ -102,33 +114,60 @@ def write_mcap(results: list[RunResult], path: str | Path) -> None:
     with Path(path).open("wb") as fh:
         writer = Writer(fh)
         writer.start(profile="", library="brakesense")
-        sid = writer.register_schema(name=FRAME_SCHEMA["title"], encoding="jsonschema",
-                                     data=json.dumps(FRAME_SCHEMA).encode())
+        sid = writer.register_schema(
+            name=FRAME_SCHEMA["title"],
+            encoding="jsonschema",
+            data=json.dumps(FRAME_SCHEMA).encode(),
+        )
         cid = writer.register_channel(topic="/can/rx", message_encoding="json", schema_id=sid)
         from brakesense.service.codec import DBC_DIR
         from brakesense.service.recorder import DBC_MEDIA_TYPE
 
         dbc = DBC_DIR / "brakesense.dbc"  # the frames' DBC travels with them
-        writer.add_attachment(create_time=time.time_ns(), log_time=0, name=dbc.name, media_type=DBC_MEDIA_TYPE,
-                              data=dbc.read_bytes())
+        writer.add_attachment(
+            create_time=time.time_ns(),
+            log_time=0,
+            name=dbc.name,
+            media_type=DBC_MEDIA_TYPE,
+            data=dbc.read_bytes(),
+        )
         for f in frames_for_results(results):
-            writer.add_message(cid, log_time=f.t_us * 1000, publish_time=f.t_us * 1000,
-                               data=json.dumps(frame_json(f)).encode())
+            writer.add_message(
+                cid,
+                log_time=f.t_us * 1000,
+                publish_time=f.t_us * 1000,
+                data=json.dumps(frame_json(f)).encode(),
+            )
         channels = {}
         for topic, key in (("/sim/sensors", "sensors"), ("/sim/truth", "truth")):
             fields = getattr(results[0], key)
-            sid = writer.register_schema(name=f"brakesense.{key}", encoding="jsonschema",
-                                         data=json.dumps(_schema(fields)).encode())
-            channels[key] = writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            sid = writer.register_schema(
+                name=f"brakesense.{key}",
+                encoding="jsonschema",
+                data=json.dumps(_schema(fields)).encode(),
+            )
+            channels[key] = writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=sid
+            )
         for i, r in enumerate(results):
-            writer.add_metadata(f"run{i}", {"name": r.spec.name, "mass_kg": str(r.spec.mass_kg),
-                                            "vehicle": r.spec.vehicle.name})
-            lists = {key: {k: np.asarray(v, dtype=float).tolist() for k, v in getattr(r, key).items()}
-                     for key in channels}
+            writer.add_metadata(
+                f"run{i}",
+                {
+                    "name": r.spec.name,
+                    "mass_kg": str(r.spec.mass_kg),
+                    "vehicle": r.spec.vehicle.name,
+                },
+            )
+            lists = {
+                key: {k: np.asarray(v, dtype=float).tolist() for k, v in getattr(r, key).items()}
+                for key in channels
+            }
             for k, t in enumerate(r.t_s.tolist()):
                 stamp = int(round(t * 1e9))
                 for key, cid in channels.items():
                     msg = {"run": i, "t_s": t}
                     msg.update({name: vals[k] for name, vals in lists[key].items()})
-                    writer.add_message(cid, log_time=stamp, publish_time=stamp, data=json.dumps(msg).encode())
+                    writer.add_message(
+                        cid, log_time=stamp, publish_time=stamp, data=json.dumps(msg).encode()
+                    )
         writer.finish()

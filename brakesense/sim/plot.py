@@ -20,11 +20,19 @@ def plot_run(r: RunResult, path: str | Path) -> None:
 
     t, s, tr = r.t_s, r.sensors, r.truth
     fig, ax = plt.subplots(4, 2, figsize=(14, 13), sharex=True)
-    fig.suptitle(f"{r.spec.name} — {r.spec.mass_kg:.0f} kg, ABS {'on' if r.spec.abs_enabled else 'off'}")
+    fig.suptitle(
+        f"{r.spec.name} — {r.spec.mass_kg:.0f} kg, ABS {'on' if r.spec.abs_enabled else 'off'}"
+    )
     a = ax[0, 0]
     a.plot(t, tr["vx_mps"] * 3.6, "k", lw=2, label="Vx")
     for j, w in enumerate(WHEELS):
-        a.plot(t, s["omega_radps"][:, j] * r.spec.vehicle.r_eff_m * 3.6, color=COLORS[j], lw=0.7, label=f"r·ω {w}")
+        a.plot(
+            t,
+            s["omega_radps"][:, j] * r.spec.vehicle.r_eff_m * 3.6,
+            color=COLORS[j],
+            lw=0.7,
+            label=f"r·ω {w}",
+        )
     a.set_ylabel("speed [km/h]")
     a.legend(fontsize=7, ncol=3)
     b = a.twinx()
@@ -37,7 +45,9 @@ def plot_run(r: RunResult, path: str | Path) -> None:
     a.set_ylabel("acceleration [g]")
     a.legend(fontsize=7)
     for (row, col), key, label, scale in (
-        ((1, 0), "mu", "road μ", 1.0), ((1, 1), "fx_N", "Fx [kN]", 1e-3), ((2, 0), "fz_N", "Fz [kN]", 1e-3),
+        ((1, 0), "mu", "road μ", 1.0),
+        ((1, 1), "fx_N", "Fx [kN]", 1e-3),
+        ((2, 0), "fz_N", "Fz [kN]", 1e-3),
         ((2, 1), "slip", "slip ratio (eq. 2)", 1.0),
     ):
         for j, w in enumerate(WHEELS):

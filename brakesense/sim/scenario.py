@@ -3,8 +3,8 @@
 A scenario is plain TOML; every key is optional except what a run needs to do something. Example::
 
     name = "fig13_mu_transition_1800kg"
-    duration_s = 40.0            # or stop_after_halt_s = 1.0 to end once the car stands still after braking
-    vehicle = "c_class"          # built-in name or path to a vehicle TOML
+    duration_s = 40.0            # or stop_after_halt_s = 1.0 to end once the car stands still after
+    braking vehicle = "c_class"          # built-in name or path to a vehicle TOML
     mass_kg = 1800.0             # total mass; the payload is mass_kg - the vehicle's empty mass
     payload_position_m = [-0.25, 0.0, 0.60]   # payload point: x from the empty CG, y (left), height
     initial_speed_kph = 0.0
@@ -38,8 +38,8 @@ A scenario is plain TOML; every key is optional except what a run needs to do so
     side = "both"                # "left", "right" or "both"
 
     [abs_tuning]                 # optional: another ABS than the simulator's own (AbsTuning below)
-    strategy = "fixed"           # "peak": thresholds are multiples of the tire's peak slip; "fixed": slips
-    slip_dump = 0.10
+    strategy = "fixed"           # "peak": thresholds are multiples of the tire's peak slip;
+    "fixed": slips slip_dump = 0.10
     slip_build = 0.05
     select_low = false
 
@@ -54,9 +54,9 @@ A scenario is plain TOML; every key is optional except what a run needs to do so
     speed = [{ initial_speed_kph = 25.0, "driver.0.target_kph" = 25.0 },
              { initial_speed_kph = 79.0, "driver.0.target_kph" = 79.0 }]
 
-Sweep axes hold values for the key they are named after, or tables of ``"dotted.key" = value`` overrides
-(``driver.0.target_kph`` is the first driver segment's target). Later ``road.change`` / ``road.patch``
-entries override earlier ones where they overlap.
+Sweep axes hold values for the key they are named after, or tables of ``"dotted.key" = value``
+overrides (``driver.0.target_kph`` is the first driver segment's target). Later ``road.change`` /
+``road.patch`` entries override earlier ones where they overlap.
 """
 
 from __future__ import annotations
@@ -111,10 +111,10 @@ class SensorOptions:
 class AbsTuning:
     """How the simulator's ABS controls a wheel (defaults: brakesense's ABS, engine.py's constants).
 
-    ``strategy = "peak"``: dump above ``slip_dump`` times the tire's peak slip, build below ``slip_build``
-    times it (the ABS knows the tire); ``"fixed"``: the same thresholds as absolute slips, as an ABS that
-    knows nothing of the tire does. Training over several tunings keeps the friction networks from learning
-    one controller's signature (the slip it holds)."""
+    ``strategy = "peak"``: dump above ``slip_dump`` times the tire's peak slip, build below
+    ``slip_build`` times it (the ABS knows the tire); ``"fixed"``: the same thresholds as absolute
+    slips, as an ABS that knows nothing of the tire does. Training over several tunings keeps the
+    friction networks from learning one controller's signature (the slip it holds)."""
 
     strategy: str = "peak"
     slip_dump: float = 1.15
@@ -174,10 +174,14 @@ def resolve_scenario_path(path: str | Path) -> Path:
     if shipped.is_file():
         return shipped
     names = ", ".join(sorted(s.stem for s in SCENARIO_DIR.glob("*.toml")))
-    raise ConfigError(f"scenario '{path}' not found; give a TOML path or a shipped scenario: {names}")
+    raise ConfigError(
+        f"scenario '{path}' not found; give a TOML path or a shipped scenario: {names}"
+    )
 
 
-def scenario_runs(data: dict, source: str = "<scenario>", base_dir: Path | None = None) -> list[RunSpec]:
+def scenario_runs(
+    data: dict, source: str = "<scenario>", base_dir: Path | None = None
+) -> list[RunSpec]:
     """Expand the sweep (if any) and parse every run."""
     data = dict(data)
     sweep = data.pop("sweep", None)
@@ -195,7 +199,9 @@ def scenario_runs(data: dict, source: str = "<scenario>", base_dir: Path | None 
         overrides: dict = {}
         for o in combo:
             overrides.update(o)
-        runs.append(_parse_run(_apply_overrides(data, overrides, source), source, base_dir, overrides))
+        runs.append(
+            _parse_run(_apply_overrides(data, overrides, source), source, base_dir, overrides)
+        )
     return runs
 
 
@@ -212,7 +218,9 @@ def _apply_overrides(data: dict, overrides: dict, source: str) -> dict:
                 if not isinstance(node, (dict, list)):
                     raise KeyError(k)
         except (KeyError, IndexError, ValueError) as exc:
-            raise ConfigError(f"{source}: sweep key '{dotted}' does not exist in the scenario") from exc
+            raise ConfigError(
+                f"{source}: sweep key '{dotted}' does not exist in the scenario"
+            ) from exc
         last = keys[-1]
         try:
             if isinstance(node, list):
@@ -220,17 +228,34 @@ def _apply_overrides(data: dict, overrides: dict, source: str) -> dict:
             else:
                 node[last] = value
         except (ValueError, IndexError) as exc:
-            raise ConfigError(f"{source}: sweep key '{dotted}' does not exist in the scenario") from exc
+            raise ConfigError(
+                f"{source}: sweep key '{dotted}' does not exist in the scenario"
+            ) from exc
     return out
 
 
-_TOP_KEYS = {"name", "description", "duration_s", "stop_after_halt_s", "dt_s", "vehicle", "mass_kg",
-             "payload_position_m", "initial_speed_kph", "abs", "abs_tuning", "driver", "steering", "road",
-             "sensors"}
+_TOP_KEYS = {
+    "name",
+    "description",
+    "duration_s",
+    "stop_after_halt_s",
+    "dt_s",
+    "vehicle",
+    "mass_kg",
+    "payload_position_m",
+    "initial_speed_kph",
+    "abs",
+    "abs_tuning",
+    "driver",
+    "steering",
+    "road",
+    "sensors",
+}
 
 
 def _known_keys(table: dict, valid: set[str] | frozenset[str], where: str) -> None:
-    """A key the table does not know is a typo until proven otherwise: one line with the closest valid key."""
+    """A key the table does not know is a typo until proven otherwise: one line with the closest
+    valid key."""
     import difflib
 
     if not isinstance(table, dict):
@@ -241,7 +266,9 @@ def _known_keys(table: dict, valid: set[str] | frozenset[str], where: str) -> No
         raise ConfigError(f"{where}: unknown key '{key}'; {hint}valid: {', '.join(sorted(valid))}")
 
 
-def _num(table: dict, key: str, source: str, default: float | None = None, lo: float | None = None) -> float:
+def _num(
+    table: dict, key: str, source: str, default: float | None = None, lo: float | None = None
+) -> float:
     if key not in table:
         if default is None:
             raise ConfigError(f"{source}: missing '{key}'")
@@ -257,7 +284,9 @@ def _num(table: dict, key: str, source: str, default: float | None = None, lo: f
 def _parse_run(d: dict, source: str, base_dir: Path | None, overrides: dict) -> RunSpec:
     unknown = set(d) - _TOP_KEYS
     if unknown:
-        raise ConfigError(f"{source}: unknown scenario key(s) {sorted(unknown)}; valid: {sorted(_TOP_KEYS)}")
+        raise ConfigError(
+            f"{source}: unknown scenario key(s) {sorted(unknown)}; valid: {sorted(_TOP_KEYS)}"
+        )
     veh_ref = d.get("vehicle", "c_class")
     if base_dir is not None and isinstance(veh_ref, str) and veh_ref.endswith(".toml"):
         candidate = base_dir / veh_ref
@@ -265,7 +294,9 @@ def _parse_run(d: dict, source: str, base_dir: Path | None, overrides: dict) -> 
     vehicle = load_vehicle(veh_ref)
     mass = _num(d, "mass_kg", source, vehicle.m_empty_kg)
     if mass < vehicle.m_empty_kg - 1e-9:
-        raise ConfigError(f"{source}: mass_kg {mass} is below the vehicle's empty mass {vehicle.m_empty_kg}")
+        raise ConfigError(
+            f"{source}: mass_kg {mass} is below the vehicle's empty mass {vehicle.m_empty_kg}"
+        )
     pos = d.get("payload_position_m", [-0.25, 0.0, 0.60])
     if not (isinstance(pos, list) and len(pos) == 3):
         raise ConfigError(f"{source}: payload_position_m must be [x, y, z] in metres")
@@ -273,14 +304,23 @@ def _parse_run(d: dict, source: str, base_dir: Path | None, overrides: dict) -> 
     duration = _num(d, "duration_s", source, 120.0 if stop_after is not None else None, lo=0.01)
     name = str(d.get("name", Path(source).stem))
     if overrides:
-        name += "[" + ",".join(f"{k}={v}" for k, v in overrides.items() if not isinstance(v, dict)) + "]"
+        name += (
+            "["
+            + ",".join(f"{k}={v}" for k, v in overrides.items() if not isinstance(v, dict))
+            + "]"
+        )
     steer = d.get("steering", {"t_s": [0.0], "swa_deg": [0.0]})
     st, sw = steer.get("t_s", [0.0]), steer.get("swa_deg", [0.0])
     unknown_steer = set(steer) - {"t_s", "swa_deg", "hold_heading"}
     if unknown_steer:
-        raise ConfigError(f"{source}: unknown [steering] key(s) {sorted(unknown_steer)}; valid: t_s, swa_deg, hold_heading")
+        raise ConfigError(
+            f"{source}: unknown [steering] key(s) {sorted(unknown_steer)}; valid: t_s, swa_deg, "
+            "hold_heading"
+        )
     if len(st) != len(sw) or not st or any(b < a for a, b in zip(st, st[1:])):
-        raise ConfigError(f"{source}: [steering] t_s and swa_deg must be equal-length lists, t_s increasing")
+        raise ConfigError(
+            f"{source}: [steering] t_s and swa_deg must be equal-length lists, t_s increasing"
+        )
     import math
 
     return RunSpec(
@@ -289,7 +329,9 @@ def _parse_run(d: dict, source: str, base_dir: Path | None, overrides: dict) -> 
         mass_kg=mass,
         payload_position_m=(float(pos[0]), float(pos[1]), float(pos[2])),
         duration_s=duration,
-        stop_after_halt_s=None if stop_after is None else _num(d, "stop_after_halt_s", source, lo=0.0),
+        stop_after_halt_s=None
+        if stop_after is None
+        else _num(d, "stop_after_halt_s", source, lo=0.0),
         dt_s=_num(d, "dt_s", source, 0.001, lo=1e-5),
         initial_speed_mps=_num(d, "initial_speed_kph", source, 0.0, lo=0.0) * KPH,
         abs_enabled=bool(d.get("abs", True)),
@@ -310,27 +352,36 @@ def _parse_abs_tuning(t: dict, source: str) -> AbsTuning:
         raise ConfigError(f"{where} must be a table")
     unknown = set(t) - set(AbsTuning.__dataclass_fields__)
     if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; valid: {sorted(AbsTuning.__dataclass_fields__)}")
+        raise ConfigError(
+            f"{where}: unknown key(s) {sorted(unknown)}; valid: "
+            f"{sorted(AbsTuning.__dataclass_fields__)}"
+        )
     strategy = t.get("strategy", "peak")
     if strategy not in ABS_STRATEGIES:
         raise ConfigError(f"{where}: strategy must be one of {ABS_STRATEGIES}, got {strategy!r}")
     if strategy == "fixed" and not {"slip_dump", "slip_build"} <= set(t):
-        raise ConfigError(f"{where}: strategy \"fixed\" needs slip_dump and slip_build as slip ratios, "
-                          f"e.g. slip_dump = 0.10, slip_build = 0.05")
+        raise ConfigError(
+            f'{where}: strategy "fixed" needs slip_dump and slip_build as slip ratios, '
+            f"e.g. slip_dump = 0.10, slip_build = 0.05"
+        )
     select_low = t.get("select_low", AbsTuning.select_low)
     if not isinstance(select_low, bool):
         raise ConfigError(f"{where}: select_low must be true or false, got {select_low!r}")
     d = AbsTuning()
-    out = AbsTuning(strategy=strategy,
-                    slip_dump=_num(t, "slip_dump", where, d.slip_dump, lo=1e-3),
-                    slip_build=_num(t, "slip_build", where, d.slip_build, lo=0.0),
-                    dump_rate_bar_s=_num(t, "dump_rate_bar_s", where, d.dump_rate_bar_s, lo=1.0),
-                    build_rate_bar_s=_num(t, "build_rate_bar_s", where, d.build_rate_bar_s, lo=1.0),
-                    select_low=select_low)
+    out = AbsTuning(
+        strategy=strategy,
+        slip_dump=_num(t, "slip_dump", where, d.slip_dump, lo=1e-3),
+        slip_build=_num(t, "slip_build", where, d.slip_build, lo=0.0),
+        dump_rate_bar_s=_num(t, "dump_rate_bar_s", where, d.dump_rate_bar_s, lo=1.0),
+        build_rate_bar_s=_num(t, "build_rate_bar_s", where, d.build_rate_bar_s, lo=1.0),
+        select_low=select_low,
+    )
     if out.slip_build >= out.slip_dump:
         raise ConfigError(f"{where}: slip_build must be below slip_dump")
     if strategy == "fixed" and out.slip_dump >= 1.0:
-        raise ConfigError(f"{where}: with strategy \"fixed\" slip_dump is a slip ratio (< 1), got {out.slip_dump}")
+        raise ConfigError(
+            f'{where}: with strategy "fixed" slip_dump is a slip ratio (< 1), got {out.slip_dump}'
+        )
     return out
 
 
@@ -344,13 +395,19 @@ def _parse_driver(segments: list, source: str) -> tuple[DriverSegment, ...]:
         action = s.get("action", "speed")
         if action not in ACTIONS:
             raise ConfigError(f"{where}: action '{action}' is not one of {ACTIONS}")
-        out.append(DriverSegment(
-            t_s=_num(s, "t_s", where, 0.0, lo=0.0),
-            action=action,
-            target_mps=_num(s, "target_kph", where, 0.0 if action != "speed" else None, lo=0.0) * KPH,
-            pressure_Pa=_num(s, "pressure_bar", where, 0.0 if action != "brake" else None, lo=0.0) * BAR,
-            ramp_s=_num(s, "ramp_s", where, 0.2, lo=0.0),
-        ))
+        out.append(
+            DriverSegment(
+                t_s=_num(s, "t_s", where, 0.0, lo=0.0),
+                action=action,
+                target_mps=_num(s, "target_kph", where, 0.0 if action != "speed" else None, lo=0.0)
+                * KPH,
+                pressure_Pa=_num(
+                    s, "pressure_bar", where, 0.0 if action != "brake" else None, lo=0.0
+                )
+                * BAR,
+                ramp_s=_num(s, "ramp_s", where, 0.2, lo=0.0),
+            )
+        )
     if any(b.t_s < a.t_s for a, b in zip(out, out[1:])):
         raise ConfigError(f"{source}: driver segments must be in time order")
     return tuple(out) or (DriverSegment(0.0, "coast"),)
@@ -375,7 +432,8 @@ def _parse_road(road: dict, source: str) -> dict:
         if any(w not in WHEELS for w in wheels):
             raise ConfigError(f"{where}: wheels must be among {WHEELS}, got {wheels}")
         mask = tuple(int(w in wheels) for w in WHEELS)
-        changes.append(MuChange(_num(c, "t_s", where, lo=0.0), _mu4(c.get("mu"), where), mask))  # type: ignore[arg-type]
+        mu = _mu4(c.get("mu"), where)
+        changes.append(MuChange(_num(c, "t_s", where, lo=0.0), mu, mask))  # type: ignore[arg-type]
     patches = []
     for i, p in enumerate(road.get("patch", [])):
         where = f"{source}: road.patch[{i}]"
@@ -401,7 +459,9 @@ def _parse_sensors(s: dict, source: str) -> SensorOptions:
     for table in ("noise_std", "bias", "quantum"):
         for k in s.get(table, {}):
             if k not in SIGNALS:
-                raise ConfigError(f"{source}: sensors.{table}.{k} is not a sensor signal; signals: {SIGNALS}")
+                raise ConfigError(
+                    f"{source}: sensors.{table}.{k} is not a sensor signal; signals: {SIGNALS}"
+                )
     return SensorOptions(
         noise=bool(s.get("noise", False)),
         seed=int(s.get("seed", 0)),
@@ -411,20 +471,24 @@ def _parse_sensors(s: dict, source: str) -> SensorOptions:
     )
 
 
-# --- the shipped scenarios on another car --------------------------------------------------------------
-# The design's masses were written for the paper's C-class (1642 kg empty). For another car they are scaled
-# by the ratio of the empty masses, so the same share of payload is covered and no run is lighter than the
-# empty car; speeds and friction stay as they are. For the C-class the ratio is 1 and nothing changes.
+# --- the shipped scenarios on another car
+# -------------------------------------------------------------- The design's masses were written
+# for the paper's C-class (1642 kg empty). For another car they are scaled by the ratio of the empty
+# masses, so the same share of payload is covered and no run is lighter than the empty car; speeds
+# and friction stay as they are. For the C-class the ratio is 1 and nothing changes.
 DESIGN_EMPTY_MASS_KG = 1642.0
 
 
 def scale_design_masses(data: dict, ratio: float, m_empty_kg: float) -> dict:
-    """A scenario table with ``mass_kg`` (top level and in ``[sweep]``) times ``ratio``, at least ``m_empty_kg``."""
+    """A scenario table with ``mass_kg`` (top level and in ``[sweep]``) times ``ratio``, at least
+    ``m_empty_kg``."""
     if ratio == 1.0:
         return data
 
     def scaled(m):
-        return max(float(m_empty_kg), round(float(m) * ratio, 1)) if isinstance(m, (int, float)) else m
+        return (
+            max(float(m_empty_kg), round(float(m) * ratio, 1)) if isinstance(m, (int, float)) else m
+        )
 
     out = copy.deepcopy(data)
     if "mass_kg" in out:
@@ -441,19 +505,23 @@ def scale_design_masses(data: dict, ratio: float, m_empty_kg: float) -> dict:
 
 
 def for_vehicle(data: dict, vehicle_path: str | Path, scale_masses: bool = True) -> dict:
-    """A scenario table simulated on the car of ``vehicle_path`` instead of the one it names; ``scale_masses``:
-    the table is the shipped design (written for the C-class), so its masses follow the car's empty mass. A
-    user's own scenario is written for their car: its masses stay as written."""
+    """A scenario table simulated on the car of ``vehicle_path`` instead of the one it names;
+    ``scale_masses``: the table is the shipped design (written for the C-class), so its masses
+    follow the car's empty mass. A user's own scenario is written for their car: its masses stay as
+    written."""
     vehicle = load_vehicle(vehicle_path)
     out = dict(data)
-    out["vehicle"] = str(Path(vehicle_path).resolve()) if Path(str(vehicle_path)).suffix else str(vehicle_path)
+    out["vehicle"] = (
+        str(Path(vehicle_path).resolve()) if Path(str(vehicle_path)).suffix else str(vehicle_path)
+    )
     if not scale_masses:
         return out
     return scale_design_masses(out, vehicle.m_empty_kg / DESIGN_EMPTY_MASS_KG, vehicle.m_empty_kg)
 
 
 def load_runs(scenario: str | Path, vehicle_file: str | Path | None = None) -> list[RunSpec]:
-    """A scenario's runs; with ``vehicle_file``, on that car (a shipped scenario's masses scaled to it by
+    """A scenario's runs; with ``vehicle_file``, on that car (a shipped scenario's masses scaled to
+    it by
     :func:`for_vehicle`; a user's scenario keeps its masses)."""
     if vehicle_file is None:
         return load_scenario(scenario)
@@ -463,4 +531,8 @@ def load_runs(scenario: str | Path, vehicle_file: str | Path | None = None) -> l
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc}); fix the syntax") from exc
     shipped = path.resolve().parent == SCENARIO_DIR.resolve()
-    return scenario_runs(for_vehicle(data, vehicle_file, scale_masses=shipped), source=str(path), base_dir=path.parent)
+    return scenario_runs(
+        for_vehicle(data, vehicle_file, scale_masses=shipped),
+        source=str(path),
+        base_dir=path.parent,
+    )

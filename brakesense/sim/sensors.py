@@ -1,8 +1,9 @@
 """ESC-like sensor models: the simulator's true signals with optional noise, bias and quantisation.
 
-Noise is white Gaussian per sample, drawn from a generator seeded by (scenario seed, run index), so a run's
-sensors do not depend on which other runs share its batch. Quantisation rounds to the resolution an ESC
-would put on the bus. Defaults are typical of production ESC/IMU/strut-position sensors.
+Noise is white Gaussian per sample, drawn from a generator seeded by (scenario seed, run index), so
+a run's sensors do not depend on which other runs share its batch. Quantisation rounds to the
+resolution an ESC would put on the bus. Defaults are typical of production ESC/IMU/strut-position
+sensors.
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ DEFAULTS: dict[str, tuple[float, float]] = {
 SIGNALS = tuple(DEFAULTS)
 
 
-def apply_sensor_model(true: dict[str, np.ndarray], opts: SensorOptions, run_index: int) -> dict[str, np.ndarray]:
+def apply_sensor_model(
+    true: dict[str, np.ndarray], opts: SensorOptions, run_index: int
+) -> dict[str, np.ndarray]:
     """Return the sensor view of ``true`` (arrays [T] or [T, 4]); exact copies when noise is off."""
     rng = np.random.default_rng([opts.seed, run_index])
     out: dict[str, np.ndarray] = {}

@@ -1,20 +1,23 @@
-"""Synthetic CAN traffic from a simulated run: the sensor frames a car would send, per the service config.
+"""Synthetic CAN traffic from a simulated run: the sensor frames a car would send, per the service
+config.
 
 :func:`sensor_frames` turns a :class:`~brakesense.sim.engine.RunResult` into the frames of the input
-messages of a service configuration (default: the shipped ``c_class_can`` on ``dbc/brakesense.dbc``), each
-message at its DBC cycle time (``GenMsgCycleTime``, overridable), stamped with *data time*. The values are
-the simulator's sensor signals converted back through the configuration's mapping (exact inverse of what the
-service applies), so the same generator makes traffic for any DBC a configuration maps. Signals the
-configuration does not map carry their DBC start value (``GenSigStartValue``, e.g. the ``*_Valid`` flags).
+messages of a service configuration (default: the shipped ``c_class_can`` on
+``dbc/brakesense.dbc``), each message at its DBC cycle time (``GenMsgCycleTime``, overridable),
+stamped with *data time*. The values are the simulator's sensor signals converted back through the
+configuration's mapping (exact inverse of what the service applies), so the same generator makes
+traffic for any DBC a configuration maps. Signals the configuration does not map carry their DBC
+start value (``GenSigStartValue``, e.g. the ``*_Valid`` flags).
 
-Timing model: message ``i`` (in CAN-ID order) is sent at ``phase_i + k * cycle`` with ``phase_i = i ms``
-(modulo the cycle), carries the sensor sample of that instant, and is stamped ``TX_DELAY_US`` later (the
-time one 8-byte frame takes on a 500 kbit/s bus). The brake switch closes above ``BRAKE_SWITCH_PA`` of master
-pressure. Several runs are written one after another, ``RUN_GAP_S`` apart (a gap that makes the service
-reset its estimator, as it does after any data-time jump of more than 5 s).
+Timing model: message ``i`` (in CAN-ID order) is sent at ``phase_i + k * cycle`` with ``phase_i = i
+ms`` (modulo the cycle), carries the sensor sample of that instant, and is stamped ``TX_DELAY_US``
+later (the time one 8-byte frame takes on a 500 kbit/s bus). The brake switch closes above
+``BRAKE_SWITCH_PA`` of master pressure. Several runs are written one after another, ``RUN_GAP_S``
+apart (a gap that makes the service reset its estimator, as it does after any data-time jump of more
+than 5 s).
 
-``write_candump`` writes a ``candump -L`` log; ``write_frames_mcap`` an MCAP with the frames on ``/can/rx``
-(the recorder's schema); ``play_on_bus`` sends them to a python-can bus in real time.
+``write_candump`` writes a ``candump -L`` log; ``write_frames_mcap`` an MCAP with the frames on
+``/can/rx`` (the recorder's schema); ``play_on_bus`` sends them to a python-can bus in real time.
 """
 
 from __future__ import annotations
@@ -35,8 +38,12 @@ RUN_GAP_S = 10.0
 
 # service input -> (sensor signal of the RunResult, wheel index or None)
 SOURCES: dict[str, tuple[str, int | None]] = {
-    "vx": ("vx_mps", None), "ax": ("ax_mps2", None), "ay": ("ay_mps2", None),
-    "yaw_rate": ("yaw_rate_radps", None), "swa": ("swa_rad", None), "brake_pressure": ("p_master_Pa", None),
+    "vx": ("vx_mps", None),
+    "ax": ("ax_mps2", None),
+    "ay": ("ay_mps2", None),
+    "yaw_rate": ("yaw_rate_radps", None),
+    "swa": ("swa_rad", None),
+    "brake_pressure": ("p_master_Pa", None),
     **{f"wheel_speed_{w}": ("omega_radps", i) for i, w in enumerate(WHEELS)},
     **{f"deflection_{w}": ("defl_m", i) for i, w in enumerate(WHEELS)},
 }
@@ -51,7 +58,8 @@ def _si_series(result, name: str) -> np.ndarray:
 
 
 def _split(values: np.ndarray, layouts) -> list[np.ndarray]:
-    """Physical value -> per-signal physical values whose sum reproduces it (coarse first, then finer)."""
+    """Physical value -> per-signal physical values whose sum reproduces it (coarse first, then
+    finer)."""
     out = []
     rem = values.astype(float)
     for s in layouts:
@@ -60,7 +68,11 @@ def _split(values: np.ndarray, layouts) -> list[np.ndarray]:
         else:
             raw = np.round((rem - s.offset) / s.scale)
         lo = s.raw_lo if s.raw_lo is not None else (-(1 << (s.length - 1)) if s.signed else 0)
-        hi = s.raw_hi if s.raw_hi is not None else ((1 << (s.length - 1)) - 1 if s.signed else s.mask)
+        hi = (
+            s.raw_hi
+            if s.raw_hi is not None
+            else ((1 << (s.length - 1)) - 1 if s.signed else s.mask)
+        )
         raw = np.clip(raw, lo, hi)
         phys = raw if s.kind == "identity" else raw * s.scale + s.offset
         out.append(phys)
@@ -68,8 +80,11 @@ def _split(values: np.ndarray, layouts) -> list[np.ndarray]:
     return out
 
 
-def sensor_frames(result, config=None, *, cycles_ms: dict[str, float] | None = None, t0_s: float = 0.0):
-    """The input frames of ``config`` (default: shipped ``c_class_can``) for one run, sorted by time."""
+def sensor_frames(
+    result, config=None, *, cycles_ms: dict[str, float] | None = None, t0_s: float = 0.0
+):
+    """The input frames of ``config`` (default: shipped ``c_class_can``) for one run, sorted by
+    time."""
     from brakesense.service.codec import MessageCodec, load_dbc
     from brakesense.service.config import load_config
     from brakesense.service.frames import Frame
@@ -86,8 +101,10 @@ def sensor_frames(result, config=None, *, cycles_ms: dict[str, float] | None = N
     cycles_ms = dict(cycles_ms or {})
     unknown = sorted(set(cycles_ms) - set(by_msg))
     if unknown:
-        raise ConfigError(f"cycles_ms names {unknown[0]!r}, which is not an input message; input messages: "
-                          f"{', '.join(sorted(by_msg))}")
+        raise ConfigError(
+            f"cycles_ms names {unknown[0]!r}, which is not an input message; input messages: "
+            f"{', '.join(sorted(by_msg))}"
+        )
     frames = []
     for i, msg in enumerate(msgs):
         cycle = float(cycles_ms.get(msg.name) or msg.cycle_time or 10.0)
@@ -102,8 +119,10 @@ def sensor_frames(result, config=None, *, cycles_ms: dict[str, float] | None = N
                 on = spec.on_values[0] if spec.on_values else 1.0
                 phys = [np.where(si > 0.5, on, 0.0)]
             else:
-                phys = _split((si - spec.bias) / spec.scale,
-                              [mc.layouts[mc.signal_names.index(s)] for s in spec.signals])
+                phys = _split(
+                    (si - spec.bias) / spec.scale,
+                    [mc.layouts[mc.signal_names.index(s)] for s in spec.signals],
+                )
             for name, col in zip(spec.signals, phys):
                 cols[name] = col
         n = len(k)
@@ -116,8 +135,8 @@ def sensor_frames(result, config=None, *, cycles_ms: dict[str, float] | None = N
                 init = getattr(init, "value", init)
                 lists.append([init] * n)
         enc = mc.encode_tuple
-        # stamped at the instant of the sample it carries (for a cycle that is not a multiple of dt, t_nom falls
-        # between samples and k rounds it to one)
+        # stamped at the instant of the sample it carries (for a cycle that is not a multiple of dt,
+        # t_nom falls between samples and k rounds it to one)
         stamps = (np.round((t0_s + t[k]) * 1e6).astype(np.int64) + TX_DELAY_US).tolist()
         cid, ext = msg.frame_id, bool(msg.is_extended_frame)
         for j, row in enumerate(zip(*lists)):
@@ -148,11 +167,14 @@ def write_candump(results, path: str | Path, config=None, interface: str = "can0
 
 
 def write_frames_mcap(results, path: str | Path, config=None) -> int:
-    """MCAP with the runs' sensor frames on ``/can/rx`` (same schema as the service's recordings)."""
+    """MCAP with the runs' sensor frames on ``/can/rx`` (same schema as the service's
+    recordings)."""
     from brakesense.service.recorder import write_frames
 
     frames = frames_for_results(results, config)
-    write_frames(path, frames, metadata={"source": "brakesense simulate", "runs": str(len(results))})
+    write_frames(
+        path, frames, metadata={"source": "brakesense simulate", "runs": str(len(results))}
+    )
     return len(frames)
 
 
@@ -160,8 +182,10 @@ def parse_bus_spec(spec: str) -> tuple[str, str]:
     """``"interface:channel"`` -> (interface, channel); the channel may itself contain ':'."""
     interface, sep, channel = spec.partition(":")
     if not sep or not interface or not channel:
-        raise ConfigError(f"bus '{spec}': use INTERFACE:CHANNEL, e.g. socketcan:can0, virtual:ch0 or "
-                          f"udp_multicast:239.74.163.2")
+        raise ConfigError(
+            f"bus '{spec}': use INTERFACE:CHANNEL, e.g. socketcan:can0, virtual:ch0 or "
+            f"udp_multicast:239.74.163.2"
+        )
     return interface, channel
 
 
@@ -172,11 +196,20 @@ def open_bus(interface: str, channel: str, **kwargs):
     return _open(interface, channel, **kwargs)
 
 
-def play_on_bus(result, spec: str = "virtual:ch0", *, config=None, realtime: bool = True, speed: float = 1.0,
-                bus=None, frames=None, stop=None) -> int:
-    """Send a run's sensor frames on a bus. ``realtime``: paced by the wall clock (``speed`` x), stamped with
-    the send time; otherwise as fast as possible, stamped with data time (kept by the ``virtual`` bus).
-    ``stop``: optional ``threading.Event``. Returns the number of frames sent."""
+def play_on_bus(
+    result,
+    spec: str = "virtual:ch0",
+    *,
+    config=None,
+    realtime: bool = True,
+    speed: float = 1.0,
+    bus=None,
+    frames=None,
+    stop=None,
+) -> int:
+    """Send a run's sensor frames on a bus. ``realtime``: paced by the wall clock (``speed`` x),
+    stamped with the send time; otherwise as fast as possible, stamped with data time (kept by the
+    ``virtual`` bus). ``stop``: optional ``threading.Event``. Returns the number of frames sent."""
     import can
 
     from brakesense.service.frames import frame_to_message
@@ -202,7 +235,7 @@ def play_on_bus(result, spec: str = "virtual:ch0", *, config=None, realtime: boo
                 if delay > 0:
                     time.sleep(delay)
                 msg.timestamp = time.time()
-            for attempt in range(50):
+            for _attempt in range(50):
                 try:
                     bus.send(msg)
                     sent += 1
@@ -232,5 +265,13 @@ def summary(frames) -> dict[int, int]:
     return out
 
 
-__all__ = ["sensor_frames", "frames_for_results", "write_candump", "write_frames_mcap", "play_on_bus",
-           "parse_bus_spec", "open_bus", "summary"]
+__all__ = [
+    "sensor_frames",
+    "frames_for_results",
+    "write_candump",
+    "write_frames_mcap",
+    "play_on_bus",
+    "parse_bus_spec",
+    "open_bus",
+    "summary",
+]

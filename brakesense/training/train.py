@@ -7,12 +7,13 @@ Loss: binary cross-entropy with soft targets, per wheel, averaged over windows a
 The paper's eq. 25 as printed puts the error ``e = mu_hat - mu`` inside the logarithms,
 ``-e ln(e) - (1-e) ln(1-e)``, which is not a valid loss (undefined for e <= 0, i.e. for every
 under-estimate, and maximal rather than minimal at e = 0.5 ...). Its Appendix A gradient,
-``dJ/dW4 = sum (a4 - mu) a3``, is exactly the gradient of the cross-entropy above with target mu through a
-sigmoid output, so that is what is implemented (``binary_cross_entropy_with_logits``, numerically stable).
+``dJ/dW4 = sum (a4 - mu) a3``, is exactly the gradient of the cross-entropy above with target mu
+through a sigmoid output, so that is what is implemented (``binary_cross_entropy_with_logits``,
+numerically stable).
 
-Reproducibility: ``torch.manual_seed(seed)``, ``torch.use_deterministic_algorithms(True)``, one intra-op
-thread, all randomness (init, split, shuffling) from seeded generators; two runs with the same data and
-seed give bit-identical weights and the same ONNX bytes.
+Reproducibility: ``torch.manual_seed(seed)``, ``torch.use_deterministic_algorithms(True)``, one
+intra-op thread, all randomness (init, split, shuffling) from seeded generators; two runs with the
+same data and seed give bit-identical weights and the same ONNX bytes.
 """
 
 from __future__ import annotations
@@ -100,8 +101,15 @@ def train(ws: WindowSet, cfg: TrainConfig | None = None, log=None) -> TrainResul
     steps_per_epoch = math.ceil(n / bs)
     total = max(1, cfg.epochs * steps_per_epoch)
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda k: (cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * min(k, total) / total)))
-        / cfg.lr)
+        opt,
+        lambda k: (
+            (
+                cfg.lr_final
+                + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * min(k, total) / total))
+            )
+            / cfg.lr
+        ),
+    )
     history: dict[str, list[float]] = {"epoch": [], "train_loss": [], "val_loss": [], "lr": []}
     best = (math.inf, -1, None)
     t0 = time.perf_counter()
@@ -109,7 +117,7 @@ def train(ws: WindowSet, cfg: TrainConfig | None = None, log=None) -> TrainResul
         model.train()
         perm = torch.randperm(n, generator=gen)
         for j in range(steps_per_epoch):
-            idx = perm[j * bs:(j + 1) * bs]
+            idx = perm[j * bs : (j + 1) * bs]
             loss = F.binary_cross_entropy_with_logits(model.logits(xt[idx]), yt[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -117,7 +125,11 @@ def train(ws: WindowSet, cfg: TrainConfig | None = None, log=None) -> TrainResul
             sched.step()
         with torch.no_grad():
             tl = float(F.binary_cross_entropy_with_logits(model.logits(xt), yt))
-            vl = float(F.binary_cross_entropy_with_logits(model.logits(xv), yv)) if len(xv) else math.nan
+            vl = (
+                float(F.binary_cross_entropy_with_logits(model.logits(xv), yv))
+                if len(xv)
+                else math.nan
+            )
         history["epoch"].append(epoch)
         history["train_loss"].append(tl)
         history["val_loss"].append(vl)
@@ -139,7 +151,9 @@ def predict(model: FrictionNets, x: np.ndarray) -> np.ndarray:
         return model(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))).numpy()
 
 
-def fit_metrics(model: FrictionNets, ws: WindowSet, train_mask: np.ndarray, val_mask: np.ndarray) -> dict:
+def fit_metrics(
+    model: FrictionNets, ws: WindowSet, train_mask: np.ndarray, val_mask: np.ndarray
+) -> dict:
     """Per wheel and split: RMSE, MAE, R^2 and BCE of the network output against the true mu."""
     pred = predict(model, ws.x).astype(float)
     out: dict = {}
@@ -152,21 +166,30 @@ def fit_metrics(model: FrictionNets, ws: WindowSet, train_mask: np.ndarray, val_
             err = p - y
             ss = float(((y - y.mean()) ** 2).sum())
             pc = np.clip(p, 1e-7, 1 - 1e-7)
-            d[w] = {"rmse": float(np.sqrt(np.mean(err ** 2))), "mae": float(np.mean(np.abs(err))),
-                    "r2": float(1.0 - (err ** 2).sum() / ss) if ss > 0 else math.nan,
-                    "bce": float(-np.mean(y * np.log(pc) + (1 - y) * np.log(1 - pc))),
-                    "max_abs_err": float(np.abs(err).max())}
+            d[w] = {
+                "rmse": float(np.sqrt(np.mean(err**2))),
+                "mae": float(np.mean(np.abs(err))),
+                "r2": float(1.0 - (err**2).sum() / ss) if ss > 0 else math.nan,
+                "bce": float(-np.mean(y * np.log(pc) + (1 - y) * np.log(1 - pc))),
+                "max_abs_err": float(np.abs(err).max()),
+            }
         out[split] = d
     return out
 
 
-# --- ONNX ---------------------------------------------------------------------------------------------
-def verify_onnx(path: str | Path, model: FrictionNets, x: np.ndarray, tol: float = ONNX_TOL) -> dict:
-    """Run the exported file with onnxruntime on every window of ``x [W,4,4]`` and compare with torch (and
-    with the estimator's numpy :func:`reference_forward`). Raises :class:`TrainingError` above ``tol``."""
+# --- ONNX
+# ---------------------------------------------------------------------------------------------
+def verify_onnx(
+    path: str | Path, model: FrictionNets, x: np.ndarray, tol: float = ONNX_TOL
+) -> dict:
+    """Run the exported file with onnxruntime on every window of ``x [W,4,4]`` and compare with
+    torch (and with the estimator's numpy :func:`reference_forward`). Raises :class:`TrainingError`
+    above ``tol``."""
     from brakesense.estimation.friction import FrictionANN
 
-    ann = FrictionANN(path)  # also checks the contract the estimator enforces (names, shapes, metadata)
+    ann = FrictionANN(
+        path
+    )  # also checks the contract the estimator enforces (names, shapes, metadata)
     x = np.ascontiguousarray(x, dtype=np.float32)
     ort_out = np.empty((len(x), 4), dtype=np.float32)
     for k in range(len(x)):
@@ -175,20 +198,33 @@ def verify_onnx(path: str | Path, model: FrictionNets, x: np.ndarray, tol: float
     ref = reference_forward(model.paper_weights(), x.astype(np.float64))
     d_torch = float(np.max(np.abs(ort_out.astype(np.float64) - torch_out))) if len(x) else 0.0
     d_ref = float(np.max(np.abs(ort_out.astype(np.float64) - ref))) if len(x) else 0.0
-    result = {"windows": int(len(x)), "max_abs_diff_onnx_vs_torch": d_torch,
-              "max_abs_diff_onnx_vs_numpy_reference": d_ref, "tolerance": tol}
+    result = {
+        "windows": int(len(x)),
+        "max_abs_diff_onnx_vs_torch": d_torch,
+        "max_abs_diff_onnx_vs_numpy_reference": d_ref,
+        "tolerance": tol,
+    }
     if not (d_torch <= tol and d_ref <= tol):
-        raise TrainingError(f"ONNX model {path} disagrees with the trained network: max |onnx - torch| = "
-                            f"{d_torch:.3g}, max |onnx - numpy reference| = {d_ref:.3g} (tolerance {tol:g}); "
-                            "the export is wrong, do not ship it")
+        raise TrainingError(
+            f"ONNX model {path} disagrees with the trained network: max |onnx - torch| = "
+            f"{d_torch:.3g}, max |onnx - numpy reference| = {d_ref:.3g} (tolerance {tol:g}); "
+            "the export is wrong, do not ship it"
+        )
     return result
 
 
-def export_and_verify(res: TrainResult, ws: WindowSet, out: str | Path, window_s: float, v0_mode: str,
-                      metadata: dict[str, str], features: FrictionFeatures = DEFAULT_FEATURES,
-                      decel_source: str = "ax") -> dict:
-    """Export to a temporary file next to ``out``, verify it, then move it into place (never leaves an
-    unverified model at ``out``)."""
+def export_and_verify(
+    res: TrainResult,
+    ws: WindowSet,
+    out: str | Path,
+    window_s: float,
+    v0_mode: str,
+    metadata: dict[str, str],
+    features: FrictionFeatures = DEFAULT_FEATURES,
+    decel_source: str = "ax",
+) -> dict:
+    """Export to a temporary file next to ``out``, verify it, then move it into place (never leaves
+    an unverified model at ``out``)."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
@@ -202,9 +238,13 @@ def export_and_verify(res: TrainResult, ws: WindowSet, out: str | Path, window_s
     return check
 
 
-# --- report --------------------------------------------------------------------------------------------
-def write_report(report_dir: str | Path, res: TrainResult, ws: WindowSet, summary: dict) -> list[Path]:
-    """Loss curve, Fig. 11-like fit plots per wheel, scatter plots, ``summary.json`` and ``report.md``."""
+# --- report
+# --------------------------------------------------------------------------------------------
+def write_report(
+    report_dir: str | Path, res: TrainResult, ws: WindowSet, summary: dict
+) -> list[Path]:
+    """Loss curve, Fig. 11-like fit plots per wheel, scatter plots, ``summary.json`` and
+    ``report.md``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -238,8 +278,16 @@ def write_report(report_dir: str | Path, res: TrainResult, ws: WindowSet, summar
         ax.plot(idx, pred[order, i], "r.", ms=1.2, alpha=0.5, label="ANN output")
         val = res.val_mask[order]
         if val.any():
-            ax.fill_between(idx, 0, 1.1, where=val, color="tab:blue", alpha=0.08, step="mid",
-                            label="validation runs")
+            ax.fill_between(
+                idx,
+                0,
+                1.1,
+                where=val,
+                color="tab:blue",
+                alpha=0.08,
+                step="mid",
+                label="validation runs",
+            )
         ax.set_ylabel(f"mu {w}")
         ax.set_ylim(0, 1.1)
         ax.grid(True, alpha=0.3)
@@ -253,7 +301,10 @@ def write_report(report_dir: str | Path, res: TrainResult, ws: WindowSet, summar
 
     fig, axes = plt.subplots(1, 4, figsize=(14, 3.8), sharey=True)
     for i, (ax, w) in enumerate(zip(axes, WHEELS)):
-        for mask, c, lab in ((res.train_mask, "tab:gray", "train"), (res.val_mask, "tab:blue", "validation")):
+        for mask, c, lab in (
+            (res.train_mask, "tab:gray", "train"),
+            (res.val_mask, "tab:blue", "validation"),
+        ):
             if mask.any():
                 ax.plot(ws.y[mask, i], pred[mask, i], ".", ms=1.5, alpha=0.3, color=c, label=lab)
         ax.plot([0, 1], [0, 1], "k--", lw=1)
@@ -276,38 +327,68 @@ def write_report(report_dir: str | Path, res: TrainResult, ws: WindowSet, summar
 
 
 def _markdown(s: dict) -> str:
-    lines = ["# Friction ANN training report", "", f"Command: `{s['command']}`", "",
-             f"Output model: `{s['model_path']}`", "",
-             "## Data", ""]
+    lines = [
+        "# Friction ANN training report",
+        "",
+        f"Command: `{s['command']}`",
+        "",
+        f"Output model: `{s['model_path']}`",
+        "",
+        "## Data",
+        "",
+    ]
     for k, v in s["data"].items():
         lines.append(f"- {k}: {v}")
     lines += ["", "## Training", ""]
     for k, v in s["train_config"].items():
         lines.append(f"- {k}: {v}")
-    lines += [f"- best epoch (lowest validation BCE, kept): {s['best_epoch']}",
-              f"- training time: {s['train_seconds']:.1f} s", "", "## Fit (network output vs true mu)", "",
-              "| split | wheel | RMSE | MAE | R^2 | max abs err |", "|---|---|---|---|---|---|"]
+    lines += [
+        f"- best epoch (lowest validation BCE, kept): {s['best_epoch']}",
+        f"- training time: {s['train_seconds']:.1f} s",
+        "",
+        "## Fit (network output vs true mu)",
+        "",
+        "| split | wheel | RMSE | MAE | R^2 | max abs err |",
+        "|---|---|---|---|---|---|",
+    ]
     for split, d in s["metrics"].items():
         for w, m in d.items():
-            lines.append(f"| {split} | {w} | {m['rmse']:.4f} | {m['mae']:.4f} | {m['r2']:.4f} | "
-                         f"{m['max_abs_err']:.3f} |")
+            lines.append(
+                f"| {split} | {w} | {m['rmse']:.4f} | {m['mae']:.4f} | {m['r2']:.4f} | "
+                f"{m['max_abs_err']:.3f} |"
+            )
     o = s["onnx_check"]
-    lines += ["", "## ONNX check", "",
-              f"onnxruntime vs torch on all {o['windows']} windows: max abs diff "
-              f"{o['max_abs_diff_onnx_vs_torch']:.2e} (numpy reference: "
-              f"{o['max_abs_diff_onnx_vs_numpy_reference']:.2e}), tolerance {o['tolerance']:g}.", "",
-              "Figures: `loss.png`, `fit_per_wheel.png` (cf. paper Fig. 11), `scatter_per_wheel.png`.", ""]
+    lines += [
+        "",
+        "## ONNX check",
+        "",
+        f"onnxruntime vs torch on all {o['windows']} windows: max abs diff "
+        f"{o['max_abs_diff_onnx_vs_torch']:.2e} (numpy reference: "
+        f"{o['max_abs_diff_onnx_vs_numpy_reference']:.2e}), tolerance {o['tolerance']:g}.",
+        "",
+        "Figures: `loss.png`, `fit_per_wheel.png` (cf. paper Fig. 11), `scatter_per_wheel.png`.",
+        "",
+    ]
     return "\n".join(lines)
 
 
-def build_summary(res: TrainResult, ws: WindowSet, command: str, model_path: str, onnx_check: dict,
-                  sources: dict) -> dict:
+def build_summary(
+    res: TrainResult, ws: WindowSet, command: str, model_path: str, onnx_check: dict, sources: dict
+) -> dict:
     data = describe(ws)
     data["train_windows"] = int(res.train_mask.sum())
     data["val_windows"] = int(res.val_mask.sum())
     data["val_runs"] = sorted({ws.names[r] for r in np.unique(ws.run[res.val_mask])})
     data.update(sources)
-    return {"command": command, "model_path": model_path, "data": data, "train_config": asdict(res.config),
-            "best_epoch": res.best_epoch, "train_seconds": res.seconds, "metrics": res.metrics,
-            "onnx_check": onnx_check, "final_train_bce": res.history["train_loss"][-1],
-            "final_val_bce": res.history["val_loss"][-1]}
+    return {
+        "command": command,
+        "model_path": model_path,
+        "data": data,
+        "train_config": asdict(res.config),
+        "best_epoch": res.best_epoch,
+        "train_seconds": res.seconds,
+        "metrics": res.metrics,
+        "onnx_check": onnx_check,
+        "final_train_bce": res.history["train_loss"][-1],
+        "final_val_bce": res.history["val_loss"][-1],
+    }

@@ -1,10 +1,11 @@
-"""Real-SocketCAN tests. Run them with `bash tools/vcan-vm.sh` (boots a guest kernel with vcan where the host
-has none; its default command runs this folder only), or with `python -m pytest -q -n 0 -m vcan tests/vcan`
-directly on a Linux host with vcan0/vcan1.
+"""Real-SocketCAN tests. Run them with `bash tools/vcan-vm.sh` (boots a guest kernel with vcan where
+the host has none; its default command runs this folder only), or with `python -m pytest -q -n 0 -m
+vcan tests/vcan` directly on a Linux host with vcan0/vcan1.
 
-A vcan test never skips for want of an interface: a missing vcan0 is a failure that says how to run them.
-Nothing here assumes how fast the machine is: processes are waited on by what they report (serve's READY=1
-over a notify socket), with deadlines scaled by how long this machine takes to import brakesense."""
+A vcan test never skips for want of an interface: a missing vcan0 is a failure that says how to run
+them. Nothing here assumes how fast the machine is: processes are waited on by what they report
+(serve's READY=1 over a notify socket), with deadlines scaled by how long this machine takes to
+import brakesense."""
 
 from __future__ import annotations
 
@@ -44,21 +45,32 @@ def vcan_interfaces():
 
 @pytest.fixture(scope="session")
 def slowness() -> float:
-    """Seconds this machine takes to start a Python process that imports what `serve` imports (0.5-1 s on
-    the host, 10-20 s in the emulated guest, more when the host is loaded): every deadline is a multiple."""
+    """Seconds this machine takes to start a Python process that imports what `serve` imports (0.5-1
+    s on the host, 10-20 s in the emulated guest, more when the host is loaded): every deadline is a
+    multiple."""
     t0 = time.monotonic()
-    subprocess.run([sys.executable, "-c", "import brakesense.service.cli, onnxruntime, cantools, can"], check=True)
+    subprocess.run(
+        [sys.executable, "-c", "import brakesense.service.cli, onnxruntime, cantools, can"],
+        check=True,
+    )
     took = time.monotonic() - t0
     print(f"\nvcan: starting Python with brakesense's imports took {took:.1f} s here")
     return max(took, 0.5)
 
 
 class Serve:
-    """`brakesense serve` on a vcan interface, started and waited for like systemd does (Type=notify). A
-    thread drains the notify socket all the time (an unread socket would fill up), keeping the last STATUS=."""
+    """`brakesense serve` on a vcan interface, started and waited for like systemd does
+    (Type=notify). A thread drains the notify socket all the time (an unread socket would fill up),
+    keeping the last STATUS=."""
 
-    def __init__(self, tmp_path: Path, slowness: float, *extra: str, channel: str = "vcan0",
-                 record: bool = True) -> None:
+    def __init__(
+        self,
+        tmp_path: Path,
+        slowness: float,
+        *extra: str,
+        channel: str = "vcan0",
+        record: bool = True,
+    ) -> None:
         self.log_path = tmp_path / "serve.log"
         self.rec = tmp_path / "rec"
         self.slowness = slowness
@@ -66,15 +78,29 @@ class Serve:
         self.status = ""
         self.ready = threading.Event()
         self._changed = threading.Condition()
-        self._sock_dir = Path(tempfile.mkdtemp(prefix="bs-notify-"))  # TMPDIR: the guest's tmpfs (not 9p)
+        self._sock_dir = Path(
+            tempfile.mkdtemp(prefix="bs-notify-")
+        )  # TMPDIR: the guest's tmpfs (not 9p)
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(str(self._sock_dir / "notify"))
         self.sock.settimeout(0.2)
         env = dict(os.environ, NOTIFY_SOCKET=str(self._sock_dir / "notify"))
         with self.log_path.open("w") as log:
-            self.proc = subprocess.Popen([*CLI, "serve", "--interface", "socketcan", "--channel", channel,
-                                          *(["--record", str(self.rec)] if record else []), *extra],
-                                         stdout=log, stderr=subprocess.STDOUT, env=env)
+            self.proc = subprocess.Popen(
+                [
+                    *CLI,
+                    "serve",
+                    "--interface",
+                    "socketcan",
+                    "--channel",
+                    channel,
+                    *(["--record", str(self.rec)] if record else []),
+                    *extra,
+                ],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+            )
         self._drain = threading.Thread(target=self._read_notifications, daemon=True)
         self._drain.start()
         if not self.wait_status(lambda _: self.ready.is_set(), "READY=1", fail=False):
@@ -99,9 +125,11 @@ class Serve:
                         self.ready.set()
                 self._changed.notify_all()
 
-    def wait_status(self, ok, what: str, deadline_s: float | None = None, fail: bool = True) -> bool:
-        """Until ``ok(STATUS text)`` holds for serve's STATUS= (sent once a second); False (or a test failure
-        with ``fail``) when it does not within the deadline or serve exits."""
+    def wait_status(
+        self, ok, what: str, deadline_s: float | None = None, fail: bool = True
+    ) -> bool:
+        """Until ``ok(STATUS text)`` holds for serve's STATUS= (sent once a second); False (or a
+        test failure with ``fail``) when it does not within the deadline or serve exits."""
         end = time.monotonic() + (self.deadline_s if deadline_s is None else deadline_s)
         with self._changed:
             while not ok(self.status):
@@ -112,19 +140,25 @@ class Serve:
             else:
                 return True
         if fail:
-            pytest.fail(f"serve's STATUS= never showed {what} within the deadline; last STATUS={self.status}\n"
-                        f"{self.log_text()}")
+            pytest.fail(
+                f"serve's STATUS= never showed {what} within the deadline; last "
+                f"STATUS={self.status}\n{self.log_text()}"
+            )
         return False
 
     def wait_received(self, n: int) -> None:
-        """Until serve has taken ``n`` frames off the bus or counted them dropped by the kernel (a slow machine
-        works through the kernel's receive queue long after the sender is done). The deadline grows with n
-        (the guest takes 2-50 ms per frame) up to 15 minutes."""
+        """Until serve has taken ``n`` frames off the bus or counted them dropped by the kernel (a
+        slow machine works through the kernel's receive queue long after the sender is done). The
+        deadline grows with n (the guest takes 2-50 ms per frame) up to 15 minutes."""
+
         def taken(status: str) -> bool:
             return status_count(status, "rx") + status_count(status, "kernel_drops") >= n
 
-        self.wait_status(taken, f"{n} frames taken",
-                         min(self.deadline_s + 0.05 * self.slowness * max(n / 10.0, 1.0), 900.0))
+        self.wait_status(
+            taken,
+            f"{n} frames taken",
+            min(self.deadline_s + 0.05 * self.slowness * max(n / 10.0, 1.0), 900.0),
+        )
 
     def count(self, key: str) -> int:
         """A counter of the last STATUS= (``rx``, ``tx``, ``kernel_drops``, ...)."""
@@ -176,13 +210,15 @@ def serve(tmp_path, slowness):
         s.close()
 
 
-PROBE_ID = 0x3AC  # passes candump's output filter (3A0:7F0); neither an input nor an output of brakesense
+PROBE_ID = (
+    0x3AC  # passes candump's output filter (3A0:7F0); neither an input nor an output of brakesense
+)
 
 
 class Candump:
-    """candump -L into a file. Ready once a probe frame it was sent shows up in the file; stopped (SIGTERM,
-    which candump handles; SIGINT may be ignored in a background job) only after the frames a test expects
-    are in the file, so nothing it has not written yet is lost."""
+    """candump -L into a file. Ready once a probe frame it was sent shows up in the file; stopped
+    (SIGTERM, which candump handles; SIGINT may be ignored in a background job) only after the
+    frames a test expects are in the file, so nothing it has not written yet is lost."""
 
     def __init__(self, path: Path, spec: str, deadline_s: float) -> None:
         self.path = path
