@@ -80,7 +80,7 @@ def _run(log: Path, pure: bool, work: Path, record: bool = True) -> dict:
 
 
 def _figures(rec: Path) -> dict:
-    from brakesense.service.recorder import iter_messages
+    from brakesense.io.recorder import iter_messages
 
     files = sorted(rec.glob("*.mcap"))
     diag, last_rx, last_tick = None, None, None

@@ -387,8 +387,8 @@ def _compiled_vs_python(ticks: int, quick: bool) -> None:
 # ------------------------------------------------------------------------------------------
 def _write_logs(frames: list, tmp: Path, name: str) -> tuple[Path, Path]:
     """The frames as a candump -L log and as an MCAP (as ``brakesense simulate`` writes them)."""
+    from brakesense.io.recorder import write_frames
     from brakesense.service.frames import candump_line
-    from brakesense.service.recorder import write_frames
 
     log = tmp / f"{name}.log"
     with log.open("w") as fh:
@@ -668,8 +668,7 @@ class _Collect:
 
 
 def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
-    from brakesense.service.core import ServiceCore
-    from brakesense.service.recorder import (
+    from brakesense.io.recorder import (
         McapRecorder,
         _File,
         _to_json,
@@ -677,6 +676,7 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
         record_bytes,
         record_text,
     )
+    from brakesense.service.core import ServiceCore
 
     seconds = 20 if quick else 60
     cyc = {m: 1 for m in d.input_messages()}  # full traffic: every sensor frame every 1 ms
@@ -715,7 +715,7 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
         Writer."""
         from mcap.writer import CompressionType, Writer
 
-        from brakesense.service.recorder import CHANNELS
+        from brakesense.io.recorder import CHANNELS
 
         fh = path.open("wb")
         w = Writer(fh, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
@@ -938,9 +938,9 @@ def _fifo_ok() -> str | None:
 def live_run(d: Data, seconds: float, *, load: bool, fifo: bool, idx: int) -> dict:
     import can
 
+    from brakesense.io.systemd import enable_realtime
+    from brakesense.live.loop import LiveService
     from brakesense.service.core import build_estimator
-    from brakesense.service.live import LiveService
-    from brakesense.service.systemd import enable_realtime
     from brakesense.sim.traffic import play_on_bus
 
     cyc = {m: 1 for m in d.input_messages()}

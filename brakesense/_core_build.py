@@ -33,10 +33,9 @@ CORE_DIR = "brakesense/estimation"
 STAMP_FILE = "_compiled.json"
 PURE_ENV = "BRAKESENSE_PURE_PYTHON"
 PACKAGE = "brakesense.estimation"
-# the modules of the 1 ms tick (tire_map_cli is a command, __init__ a re-export). friction stays
-# Python: its FrictionModelNotFound(FrictionModelError, FileNotFoundError) inherits two builtin
-# exceptions, which mypyc does not compile, and its per-tick work is the window average and the
-# onnxruntime call.
+# the modules of the 1 ms tick (__init__ is a re-export). friction stays Python: its per-tick work
+# is the window average and the onnxruntime call (its exceptions now live in brakesense.errors, so
+# compiling it is open, #17).
 CORE_MODULES = (
     "pipeline",
     "kinematics",

@@ -26,7 +26,6 @@ when its load curves change), a changed ``--epochs`` only the training.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import logging
@@ -39,7 +38,13 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from brakesense.vehicle import VEHICLE_DIR, ConfigError, VehicleParams, file_sha256, load_vehicle
+from brakesense.errors import ConfigError, TireFileError
+from brakesense.estimation.tire_map import TireMap, build_tire_map, fz_curves_for
+from brakesense.filekind import check_kind
+from brakesense.service.config import resolve_config_path
+from brakesense.tire import Pac2002Tire
+from brakesense.training.job import TrainJob, check_torch, run_training
+from brakesense.vehicle import VEHICLE_DIR, VehicleParams, file_sha256, load_vehicle
 
 log = logging.getLogger("brakesense.calibrate")
 
@@ -51,55 +56,6 @@ MODEL_OUT = "friction_ann.onnx"
 CONFIG_OUT = "brakesense.toml"
 DESIGNS = ("full", "tiny")
 STEPS = ("vehicle", "tire_map", "friction_model", "config")
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    from brakesense.training.cli import DEFAULT_EPOCHS, DEFAULT_SEED
-
-    p.add_argument(
-        "vehicle", help="the car's vehicle TOML (format: brakesense/data/vehicles/c_class.toml)"
-    )
-    p.add_argument(
-        "--tire",
-        type=Path,
-        default=None,
-        metavar="FILE.tir",
-        help="the car's PAC2002 tire file (default: the vehicle file's tire_file)",
-    )
-    p.add_argument(
-        "--out",
-        type=Path,
-        required=True,
-        metavar="DIR",
-        help="directory to write the calibration into",
-    )
-    p.add_argument(
-        "--base-config",
-        default=None,
-        metavar="FILE",
-        help="service configuration whose DBC and signal mapping to use (default: the shipped "
-        "c_class_can)",
-    )
-    p.add_argument(
-        "--epochs",
-        type=int,
-        default=DEFAULT_EPOCHS,
-        help=f"training epochs (default {DEFAULT_EPOCHS})",
-    )
-    p.add_argument(
-        "--seed", type=int, default=DEFAULT_SEED, help=f"training seed (default {DEFAULT_SEED})"
-    )
-    p.add_argument(
-        "--design",
-        choices=DESIGNS,
-        default="full",
-        help="training design: full (training_set + extra runs, ~320 runs) or tiny (4 short runs, "
-        "for tests and a quick look; not for use in a car)",
-    )
-    p.add_argument(
-        "--force", action="store_true", help="redo every step even if its inputs did not change"
-    )
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 # --- the record of finished steps
@@ -178,7 +134,7 @@ def write_vehicle(
 ) -> tuple[Path, list[float]]:
     """``DIR/vehicle.toml`` (name, s0_mm, tire beside it) and the tire copy; returns the file and s0
     [mm]."""
-    from brakesense.vehicle import empty_static_deflections
+    from brakesense.sprung_body import empty_static_deflections
 
     s0_mm = [round(float(v) * 1e3, 4) for v in empty_static_deflections(params)]
     tire_copy = out_dir / tire.name
@@ -376,23 +332,49 @@ def _code_version() -> str:
         return "source"
 
 
-def run(args: argparse.Namespace) -> int:
-    from brakesense.estimation.tire_map import TireMap, build_tire_map, fz_curves_for
-    from brakesense.filekind import check_kind
-    from brakesense.service.config import resolve_config_path
-    from brakesense.tire import Pac2002Tire, TireFileError
-    from brakesense.training.cli import TrainJob, check_torch, run_training
+@dataclass(frozen=True)
+class CalibrationRequest:
+    """What ``brakesense calibrate`` was asked for (its options)."""
 
-    if args.epochs < 1:
-        raise ConfigError(f"--epochs must be >= 1, got {args.epochs}")
-    src = _vehicle_path(args.vehicle)
+    vehicle: str  # the car's vehicle TOML (or a shipped name)
+    out_dir: Path
+    tire: Path | None = None  # default: the vehicle file's tire_file
+    base_config: str | None = None  # DBC and signal mapping (default: the shipped c_class_can)
+    design: str = "full"
+    epochs: int = 60
+    seed: int = 0
+    force: bool = False
+    progress: bool = True
+
+    def command(self) -> str:
+        """The command line that repeats this calibration (recorded in the model's report)."""
+        return shlex.join(
+            ["brakesense", "calibrate", str(self.vehicle), "--out", str(self.out_dir)]
+            + (["--tire", str(self.tire)] if self.tire else [])
+            + ([] if self.design == "full" else ["--design", self.design])
+            + ["--epochs", str(self.epochs), "--seed", str(self.seed)]
+        )
+
+
+@dataclass(frozen=True)
+class _Inputs:
+    src: Path  # the car's vehicle file
+    params: VehicleParams
+    tire: Path
+    tire_model: Pac2002Tire
+    base: Path  # the base service configuration
+
+
+def _inputs(req: CalibrationRequest) -> _Inputs:
+    """The request's files, checked: one-line errors naming the option to fix."""
+    src = _vehicle_path(req.vehicle)
     params = load_vehicle(src)
-    tire = args.tire if args.tire is not None else params.tire_path()
+    tire = req.tire if req.tire is not None else params.tire_path()
     check_kind(tire, "tire", "--tire")
     if not tire.is_file():
         where = (
             "--tire"
-            if args.tire is not None
+            if req.tire is not None
             else f"tire_file of {src} (relative: beside the vehicle file)"
         )
         raise ConfigError(
@@ -402,122 +384,140 @@ def run(args: argparse.Namespace) -> int:
         tire_model = Pac2002Tire.from_file(tire)
     except TireFileError as exc:
         raise ConfigError(str(exc)) from exc
-    base = resolve_config_path(args.base_config or "c_class_can")
-    if args.base_config is not None:
+    base = resolve_config_path(req.base_config or "c_class_can")
+    if req.base_config is not None:
         check_kind(base, "config", "--base-config")
-    out_dir = args.out
-    if src.resolve() == (out_dir / VEHICLE_OUT).resolve():
+    if src.resolve() == (req.out_dir / VEHICLE_OUT).resolve():
         raise ConfigError(
-            f"{src} is the vehicle file calibrate writes into --out {out_dir}: give the car's own "
-            f"vehicle file, or another --out"
+            f"{src} is the vehicle file calibrate writes into --out {req.out_dir}: give the car's "
+            f"own vehicle file, or another --out"
         )
+    return _Inputs(src, params, tire, tire_model, base)
+
+
+def calibrate(req: CalibrationRequest) -> dict:
+    """The four steps into ``req.out_dir``, each skipped when its inputs are unchanged and its
+    outputs intact; returns the summary of the fit (also in ``calibration.json``)."""
+    if req.epochs < 1:
+        raise ConfigError(f"epochs must be >= 1, got {req.epochs}")
+    inp = _inputs(req)
+    out_dir = req.out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
     state = State.load(out_dir / STATE_FILE)
-    if args.force:
+    if req.force:
         state.steps.clear()
     version = _code_version()
     t_start = time.perf_counter()
-    log.info("calibrating '%s' from %s (tire %s) into %s", params.name, src, tire, out_dir)
+    log.info(
+        "calibrating '%s' from %s (tire %s) into %s", inp.params.name, inp.src, inp.tire, out_dir
+    )
+    s0_mm = _step_vehicle(inp, state, out_dir, version)
+    car = load_vehicle(out_dir / VEHICLE_OUT)
+    tmap = _step_tire_map(inp, car, state, out_dir, version)
+    fit = _step_friction_model(req, inp, car, state, version)
+    _step_config(inp, car, state, out_dir, version)
+    state.summary = summary(car, s0_mm, tmap, inp.tire, fit, out_dir, time.perf_counter() - t_start)
+    state.save()
+    return state.summary
 
-    # 1. vehicle file with s0
+
+def _step_vehicle(inp: _Inputs, state: State, out_dir: Path, version: str) -> list[float]:
     h = inputs_hash(
-        vehicle=file_sha256(src), tire=file_sha256(tire), tire_name=tire.name, code=version
+        vehicle=file_sha256(inp.src),
+        tire=file_sha256(inp.tire),
+        tire_name=inp.tire.name,
+        code=version,
     )
     if state.done("vehicle", h, out_dir):
         log.info("[1/4] vehicle: up to date (inputs unchanged), skipped")
-        s0_mm = state.steps["vehicle"]["info"]["s0_mm"]
-    else:
-        log.info("[1/4] vehicle: static deflections of the empty car")
-        _, s0_mm = write_vehicle(src, params, tire, out_dir)
-        state.finish("vehicle", h, out_dir, [VEHICLE_OUT, tire.name], {"s0_mm": s0_mm})
-    vehicle_file = out_dir / VEHICLE_OUT
-    car = load_vehicle(vehicle_file)
+        return state.steps["vehicle"]["info"]["s0_mm"]
+    log.info("[1/4] vehicle: static deflections of the empty car")
+    _, s0_mm = write_vehicle(inp.src, inp.params, inp.tire, out_dir)
+    state.finish("vehicle", h, out_dir, [VEHICLE_OUT, inp.tire.name], {"s0_mm": s0_mm})
+    return s0_mm
 
-    # 2. tire map
+
+def _step_tire_map(
+    inp: _Inputs, car: VehicleParams, state: State, out_dir: Path, version: str
+) -> TireMap:
     fz = fz_curves_for(car)
-    h = inputs_hash(tire=file_sha256(tire), fz=fz, code=version)
+    h = inputs_hash(tire=file_sha256(inp.tire), fz=fz, code=version)
     if state.done("tire_map", h, out_dir):
         log.info("[2/4] tire map: up to date (inputs unchanged), skipped")
     else:
         log.info(
             "[2/4] tire map: FX0(Fz, slip) of %s at %d loads %.0f..%.0f N",
-            tire.name,
+            inp.tire.name,
             len(fz),
             fz[0],
             fz[-1],
         )
-        build_tire_map(tire_model, fz, source=f"PAC2002 fx0 at mu0=1 from {tire.name}").save(
-            out_dir / TIRE_MAP_OUT
-        )
+        source = f"PAC2002 fx0 at mu0=1 from {inp.tire.name}"
+        build_tire_map(inp.tire_model, fz, source=source).save(out_dir / TIRE_MAP_OUT)
         state.finish("tire_map", h, out_dir, [TIRE_MAP_OUT])
-    tmap = TireMap.load(out_dir / TIRE_MAP_OUT)
+    return TireMap.load(out_dir / TIRE_MAP_OUT)
 
-    # 3. friction networks
-    scenarios, extra, design_hash = design(args.design)
+
+def _step_friction_model(
+    req: CalibrationRequest, inp: _Inputs, car: VehicleParams, state: State, version: str
+) -> dict:
+    out_dir = req.out_dir
+    scenarios, extra, design_hash = design(req.design)
     h = inputs_hash(
-        vehicle=file_sha256(vehicle_file),
-        tire=file_sha256(out_dir / tire.name),
+        vehicle=file_sha256(out_dir / VEHICLE_OUT),
+        tire=file_sha256(out_dir / inp.tire.name),
         tire_map=file_sha256(out_dir / TIRE_MAP_OUT),
-        design=args.design,
+        design=req.design,
         design_sha256=design_hash,
-        epochs=args.epochs,
-        seed=args.seed,
+        epochs=req.epochs,
+        seed=req.seed,
         code=version,
     )
     if state.done("friction_model", h, out_dir):
         log.info("[3/4] friction networks: up to date (inputs unchanged), skipped")
-        fit = state.steps["friction_model"]["info"]
-    else:
-        check_torch()
-        n = "training_set + extra runs" if extra else f"{len(scenarios)} short runs (tiny design)"
-        log.info(
-            "[3/4] friction networks: simulating %s on '%s', then %d epochs (the full design takes "
-            "minutes)",
-            n,
-            car.name,
-            args.epochs,
-        )
-        cmd = shlex.join(
-            ["brakesense", "calibrate", str(args.vehicle), "--out", str(out_dir)]
-            + (["--tire", str(args.tire)] if args.tire else [])
-            + ([] if args.design == "full" else ["--design", args.design])
-            + ["--epochs", str(args.epochs), "--seed", str(args.seed)]
-        )
-        fit = run_training(
-            TrainJob(
-                scenarios=scenarios,
-                csvs=[],
-                extra=extra,
-                out=out_dir / MODEL_OUT,
-                command=cmd,
-                epochs=args.epochs,
-                seed=args.seed,
-                vehicle=vehicle_file,
-                tire_map=out_dir / TIRE_MAP_OUT,
-                report=out_dir / "training",
-                progress=not args.quiet,
-            )
-        )
-        state.finish("friction_model", h, out_dir, [MODEL_OUT], fit)
+        return state.steps["friction_model"]["info"]
+    check_torch()
+    n = "training_set + extra runs" if extra else f"{len(scenarios)} short runs (tiny design)"
+    log.info(
+        "[3/4] friction networks: simulating %s on '%s', then %d epochs (the full design takes "
+        "minutes)",
+        n,
+        car.name,
+        req.epochs,
+    )
+    job = TrainJob(
+        scenarios=scenarios,
+        csvs=[],
+        extra=extra,
+        out=out_dir / MODEL_OUT,
+        command=req.command(),
+        epochs=req.epochs,
+        seed=req.seed,
+        vehicle=out_dir / VEHICLE_OUT,
+        tire_map=out_dir / TIRE_MAP_OUT,
+        report=out_dir / "training",
+        progress=req.progress,
+    )
+    fit = run_training(job)
+    state.finish("friction_model", h, out_dir, [MODEL_OUT], fit)
+    return fit
 
-    # 4. service configuration
+
+def _step_config(
+    inp: _Inputs, car: VehicleParams, state: State, out_dir: Path, version: str
+) -> None:
     h = inputs_hash(
-        base=file_sha256(base),
-        base_path=str(base.resolve()),
-        vehicle=file_sha256(vehicle_file),
+        base=file_sha256(inp.base),
+        base_path=str(inp.base.resolve()),
+        vehicle=file_sha256(out_dir / VEHICLE_OUT),
         code=version,
     )
     if state.done("config", h, out_dir):
         log.info("[4/4] configuration: up to date (inputs unchanged), skipped")
-    else:
-        log.info("[4/4] configuration: %s from %s", out_dir / CONFIG_OUT, base)
-        write_config(base, out_dir, car)
-        state.finish("config", h, out_dir, [CONFIG_OUT])
-
-    state.summary = summary(car, s0_mm, tmap, tire, fit, out_dir, time.perf_counter() - t_start)
-    state.save()
-    print(format_summary(state.summary))
-    return 0
+        return
+    log.info("[4/4] configuration: %s from %s", out_dir / CONFIG_OUT, inp.base)
+    write_config(inp.base, out_dir, car)
+    state.finish("config", h, out_dir, [CONFIG_OUT])
 
 
 def summary(

@@ -9,75 +9,31 @@ import importlib.util
 import logging
 import sys
 
-from brakesense.vehicle import ConfigError
+from brakesense.errors import USER_ERRORS
 
-# command -> (module, help). Each module provides add_arguments(parser) and run(args) -> int.
-COMMANDS: dict[str, tuple[str, str]] = {
-    "simulate": (
-        "brakesense.sim.cli",
-        "simulate a scenario file: sensors + ground truth to CSV/MCAP, plot",
-    ),
-    "vehicle-calibrate": (
-        "brakesense.sim.calibrate",
-        "compute a vehicle file's empty static deflections s0",
-    ),
+# command -> help; each command's module is brakesense.commands.<command, "-" as "_"> with
+# add_arguments(parser) and run(args) -> int
+COMMANDS: dict[str, str] = {
+    "simulate": "simulate a scenario file: sensors + ground truth to CSV/MCAP, plot",
+    "vehicle-calibrate": "compute a vehicle file's empty static deflections s0",
+    "tire-map": "build the reference tire-force map FX0(Fz, slip)",
+    "train": "train the per-wheel friction ANNs and export ONNX",
+    "calibrate": "calibrate for your own car: s0, tire map, friction ANNs, service config",
+    "commonroad-car": "write a CommonRoad parameter set as a brakesense vehicle and tire file "
+    "(plant extra)",
+    "evaluate": "run the paper's validation scenarios and print Tables 2/3",
+    "serve": "run the live CAN estimation service",
+    "monitor": "show brakesense estimate frames live",
+    "demo": "run the service on a simulated in-process bus (no hardware)",
+    "replay": "replay candump/MCAP/... logs through the estimator",
+    "fleet": "replay a fleet's logs on Ray into a Parquet table of every braking",
+    "recover": "rewrite a damaged MCAP into a valid one",
+    "export": "write a recording's CAN frames as BLF, ASC, MF4, candump, CSV, TRC",
 }
 
 
-def register(name: str, module: str, help_text: str) -> None:
-    COMMANDS[name] = (module, help_text)
-
-
-def _extra_commands() -> None:
-    """Commands of later subsystems, registered when their modules exist in this installation."""
-    for name, module, help_text in (
-        (
-            "tire-map",
-            "brakesense.estimation.tire_map_cli",
-            "build the reference tire-force map FX0(Fz, slip)",
-        ),
-        ("train", "brakesense.training.cli", "train the per-wheel friction ANNs and export ONNX"),
-        (
-            "calibrate",
-            "brakesense.calibrate",
-            "calibrate for your own car: s0, tire map, friction ANNs, service config",
-        ),
-        (
-            "commonroad-car",
-            "brakesense.sim.commonroad_cli",
-            "write a CommonRoad parameter set as a brakesense vehicle and tire file (plant extra)",
-        ),
-        (
-            "evaluate",
-            "brakesense.evaluation.cli",
-            "run the paper's validation scenarios and print Tables 2/3",
-        ),
-        ("serve", "brakesense.service.cli", "run the live CAN estimation service"),
-        ("monitor", "brakesense.service.monitor", "show brakesense estimate frames live"),
-        (
-            "demo",
-            "brakesense.service.demo",
-            "run the service on a simulated in-process bus (no hardware)",
-        ),
-        ("replay", "brakesense.replay.cli", "replay candump/MCAP/... logs through the estimator"),
-        (
-            "fleet",
-            "brakesense.fleet.cli",
-            "replay a fleet's logs on Ray into a Parquet table of every braking",
-        ),
-        ("recover", "brakesense.replay.recover", "rewrite a damaged MCAP into a valid one"),
-        (
-            "export",
-            "brakesense.replay.export",
-            "write a recording's CAN frames as BLF, ASC, MF4, candump, CSV, TRC",
-        ),
-    ):
-        try:
-            found = importlib.util.find_spec(module) is not None
-        except ModuleNotFoundError:
-            found = False
-        if found:
-            COMMANDS.setdefault(name, (module, help_text))
+def command_module(name: str) -> str:
+    return "brakesense.commands." + name.replace("-", "_")
 
 
 def _version() -> str:
@@ -200,7 +156,8 @@ def _examples(name: str, mod) -> str | None:
     return "examples:\n" + "\n".join(f"  {ln}" for ln in lines) if lines else None
 
 
-def _add_command(sub, name: str, module: str, help_text: str) -> None:
+def _add_command(sub, name: str) -> None:
+    module, help_text = command_module(name), COMMANDS[name]
     p = sub.add_parser(
         name,
         help=help_text,
@@ -215,11 +172,10 @@ def _add_command(sub, name: str, module: str, help_text: str) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    _extra_commands()
     parser = _top_parser()
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, (module, help_text) in COMMANDS.items():
-        _add_command(sub, name, module, help_text)
+    for name in COMMANDS:
+        _add_command(sub, name)
     return parser
 
 
@@ -239,32 +195,21 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
     except Exception as exc:
-        if not _is_user_error(exc):
+        if not isinstance(exc, USER_ERRORS):
             raise
         print(f"brakesense {args.command}: error: {exc}", file=sys.stderr)
         return 2
 
 
-def _is_user_error(exc: Exception) -> bool:
-    """Errors about the user's files and settings, whose messages name the fix: one line, exit 2."""
-    from brakesense.estimation.friction import FrictionModelError
-    from brakesense.estimation.tire_map import TireMapError
-    from brakesense.tire import TireFileError
-
-    return isinstance(exc, (ConfigError, TireFileError, TireMapError, FrictionModelError))
-
-
 def _lazy_parser(argv: list[str]) -> argparse.ArgumentParser:
     """Import only the chosen command's module (keeps `serve` start-up free of unrelated
     imports)."""
-    _extra_commands()
     chosen = next((a for a in argv if not a.startswith("-")), None)
     if chosen not in COMMANDS:
         return build_parser()
     parser = _top_parser()
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    module, help_text = COMMANDS[chosen]
-    _add_command(sub, chosen, module, help_text)
+    _add_command(sub, chosen)
     return parser
 
 

@@ -76,7 +76,7 @@ def wrong_kind(
 
 def check_kind(path: str | Path, kind: str, option: str) -> None:
     """Raise a one-line :class:`ConfigError` when ``path`` is recognisably another kind of file."""
-    from brakesense.vehicle import ConfigError
+    from brakesense.errors import ConfigError
 
     found = kind_of_file(path)
     if found is not None and found != kind:

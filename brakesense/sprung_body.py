@@ -15,7 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from brakesense.vehicle import G, VehicleParams
+from brakesense.units import G
+from brakesense.vehicle import VehicleParams
 
 
 @dataclass(frozen=True)
@@ -84,3 +85,14 @@ def static_spring_deflections(
     """Strut deflections s_i [m] at rest for the given payload."""
     body = sprung_body(p, payload_kg, payload_xyz_m)
     return np.asarray(p.e_projection) * (corner_matrix(p) @ static_ride(p, body))
+
+
+def empty_static_deflections(p: VehicleParams) -> np.ndarray:
+    """Spring deflections s0 [m] of the empty vehicle at rest (what the factory calibration
+    records).
+
+    The sprung body is a rigid plate on four springs: heave, pitch and roll balance gravity. The
+    empty sprung CG sits where the whole-car CG is at the origin once the unsprung masses are
+    counted.
+    """
+    return static_spring_deflections(p, payload_kg=0.0, payload_xyz_m=(0.0, 0.0, 0.0))

@@ -26,15 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
+from brakesense.errors import TireFileError
+
 DEFAULT_TIR = Path(__file__).parent / "data" / "tires" / "Sedan_Pac02Tire.tir"
 
 # Combined-slip weighting coefficients (not in the .tir file): typical passenger-car MF-Tyre values.
 R_BX1, R_BX2 = 12.35, -10.77
 R_BY1, R_BY2 = 6.46, 4.196
-
-
-class TireFileError(ValueError):
-    """A .tir file that cannot be used."""
 
 
 def parse_tir(path: str | Path) -> dict[str, float]:

@@ -14,18 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-WHEELS = ("FL", "FR", "RL", "RR")
-G = 9.80665  # standard gravity [m/s^2]
-BAR = 1.0e5  # [Pa]
-KPH = 1.0 / 3.6  # [m/s]
+from brakesense.errors import ConfigError
+from brakesense.units import BAR
 
 VEHICLE_DIR = Path(__file__).parent / "data" / "vehicles"
 TIRE_DIR = Path(__file__).parent / "data" / "tires"
 DEFAULT_VEHICLE = "c_class"
-
-
-class ConfigError(ValueError):
-    """A configuration value that cannot be used; the message names the key and the fix."""
 
 
 @dataclass(frozen=True)
@@ -233,18 +227,3 @@ def file_sha256(path: str | Path) -> str:
     fleet's ledger), read in blocks: a log of several GB is never held in memory."""
     with Path(path).open("rb") as fh:
         return hashlib.file_digest(fh, "sha256").hexdigest()
-
-
-def empty_static_deflections(p: VehicleParams) -> np.ndarray:
-    """Spring deflections s0 [m] of the empty vehicle at rest (what the factory calibration
-    records).
-
-    The sprung body is a rigid plate on four springs: heave, pitch and roll balance gravity. The
-    empty sprung CG sits where the whole-car CG is at the origin once the unsprung masses are
-    counted.
-    """
-    from brakesense.sprung_body import (
-        static_spring_deflections,
-    )  # the body statics need VehicleParams
-
-    return static_spring_deflections(p, payload_kg=0.0, payload_xyz_m=(0.0, 0.0, 0.0))

@@ -8,21 +8,21 @@ import tomllib
 import can
 import pytest
 
-from brakesense.service.bus import (
+from brakesense.commands.serve import build_service
+from brakesense.errors import ConfigError
+from brakesense.io.bus import (
     add_bus_arguments,
     choose_bus,
     cli_bus_kwargs,
     open_bus,
     parse_bus_kwargs,
 )
-from brakesense.service.cli import build_service
 from brakesense.service.config import (
     DEFAULT_CONFIG,
     config_from_dict,
     load_config,
     resolve_config_path,
 )
-from brakesense.vehicle import ConfigError
 
 
 @pytest.fixture

@@ -28,6 +28,8 @@ from simcache import simulated
 from test_reliability import RUN, estimates, flood
 
 from brakesense.estimation import ConstantFriction, Estimator
+from brakesense.io.recorder import McapRecorder, iter_messages, read_frames
+from brakesense.live.loop import LiveService
 from brakesense.service.config import load_config
 from brakesense.service.core import run_frames
 from brakesense.service.frames import Frame, candump_line, frame_to_message
@@ -41,9 +43,7 @@ from brakesense.service.health import (
     KernelDrops,
     socket_drops,
 )
-from brakesense.service.live import LiveService
 from brakesense.service.outputs import OutputDecoder, RecorderState, ServiceState
-from brakesense.service.recorder import McapRecorder, iter_messages, read_frames
 from brakesense.sim.traffic import sensor_frames
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -276,7 +276,7 @@ def test_interface_appearing_later_is_picked_up(cfg, frames):
     def factory():
         tries.append(time.monotonic())
         if len(tries) <= 4:
-            from brakesense.vehicle import ConfigError
+            from brakesense.errors import ConfigError
 
             raise ConfigError("cannot open CAN interface fake:x (No such device)")
         return FakeBus(msgs_of(frames[:300]))
@@ -632,7 +632,7 @@ KILL_CHILD = r"""
 import argparse, sys, threading, time
 from pathlib import Path
 import can
-from brakesense.service.cli import build_service
+from brakesense.commands.serve import build_service
 from brakesense.service.frames import frame_to_message, parse_candump_line
 
 log_path, rec_dir, channel, model = sys.argv[1:5]
@@ -908,7 +908,7 @@ def test_unwritable_record_directory_keeps_serving_and_reports(frames, model_dir
         sum(
             "cannot start recording" in r.getMessage()
             for r in caplog.records
-            if r.name == "brakesense.service.recorder"
+            if r.name == "brakesense.io.recorder"
         )
         == 1
     )  # logged once (retries are quiet)
@@ -1057,7 +1057,7 @@ def test_catch_up_skips_cycles_but_the_alive_counter_stays_plus_one_per_transmis
     lost."""
     from e2e_check import IndependentE2E
 
-    from brakesense.service.live import MAX_BURST
+    from brakesense.live.loop import MAX_BURST
 
     bus = FakeBus()
     svc = LiveService(cfg, bus=bus, ann=ConstantFriction(MU), wall_clock_stamps=False)
@@ -1156,7 +1156,7 @@ def test_an_outage_while_behind_keeps_the_backlog_and_the_estimator(cfg, frames,
         if state["opened"] == 1:
             return Lagging(msgs(a, t_lag))
         if time.monotonic() < state["down_until"]:
-            from brakesense.vehicle import ConfigError
+            from brakesense.errors import ConfigError
 
             raise ConfigError("CAN interface can0 not found")
         return FakeBus(msgs(b, time.time()))

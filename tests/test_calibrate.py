@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from brakesense.errors import ConfigError
 from brakesense.estimation import ConstantFriction, TireMap
 from brakesense.estimation.friction import (
     DEFAULT_MODEL_PATH,
@@ -20,7 +21,7 @@ from brakesense.estimation.tire_map import DEFAULT_MAP_PATH
 from brakesense.service.config import load_config
 from brakesense.service.core import _WARNED, build_estimator, model_vehicle_mismatch
 from brakesense.training.dataset import scale_design_masses, training_batches
-from brakesense.vehicle import VEHICLE_DIR, ConfigError, file_sha256, load_vehicle
+from brakesense.vehicle import VEHICLE_DIR, file_sha256, load_vehicle
 
 SHIPPED_VEHICLE = VEHICLE_DIR / "c_class.toml"
 SHIPPED_TIRE = VEHICLE_DIR.parent / "tires" / "Sedan_Pac02Tire.tir"
@@ -185,7 +186,7 @@ def _calibrate(vehicle: Path, out: Path, *extra: str) -> int:
 
 def _check_calibration(vehicle: Path, out: Path, m_empty: float) -> dict:
     from brakesense.estimation import FrictionANN
-    from brakesense.vehicle import empty_static_deflections
+    from brakesense.sprung_body import empty_static_deflections
 
     for f in (
         "vehicle.toml",
@@ -287,7 +288,7 @@ def test_a_users_own_scenario_keeps_its_masses_on_a_heavier_car(tmp_path):
 
 
 def test_demo_with_a_calibrated_configuration_drives_that_car(tmp_path):
-    from brakesense.service.demo import run_demo
+    from brakesense.live.demo import run_demo
 
     cfg = (
         Path(__file__).resolve().parent.parent

@@ -177,9 +177,8 @@ def test_simulate_into_a_redirected_log_writes_no_bar(tmp_path):
 
 
 def test_every_command_help_has_examples_and_shows_defaults(capsys):
-    from brakesense.cli import COMMANDS, _extra_commands, main
+    from brakesense.cli import COMMANDS, main
 
-    _extra_commands()
     for name in COMMANDS:
         with pytest.raises(SystemExit):
             main([name, "--help"])

@@ -8,6 +8,7 @@ from pathlib import Path
 import cantools
 import pytest
 
+from brakesense.errors import ConfigError
 from brakesense.service.codec import (
     DEFAULT_DBC,
     E2EProtector,
@@ -17,7 +18,6 @@ from brakesense.service.codec import (
     load_dbc,
 )
 from brakesense.service.frames import parse_candump_line
-from brakesense.vehicle import ConfigError
 
 REAL = Path(__file__).parent / "data" / "real"  # copied from shared/data/real (MIT; see its README)
 RAV4_DBC = REAL / "toyota_new_mc_pt_generated.dbc"

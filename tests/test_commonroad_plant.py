@@ -16,7 +16,9 @@ pytest.importorskip(
 
 from brakesense.sim import commonroad as cr
 from brakesense.sim.scenario import scenario_runs
-from brakesense.vehicle import G, empty_static_deflections, load_vehicle
+from brakesense.sprung_body import empty_static_deflections
+from brakesense.units import G
+from brakesense.vehicle import load_vehicle
 
 ESCORT = "commonroad_ford_escort"
 CALIBRATIONS = Path(__file__).resolve().parent.parent / "brakesense" / "data" / "calibrations"
@@ -256,8 +258,8 @@ def test_evaluate_on_the_commonroad_plant_with_its_shipped_calibration(tmp_path,
 
 
 def test_plant_choice_errors_name_the_fix(tmp_path):
+    from brakesense.errors import ConfigError
     from brakesense.sim.plants import resolve_plants
-    from brakesense.vehicle import ConfigError
 
     assert [p.name for p in resolve_plants("commonroad")] == ["commonroad:1", "commonroad:3"]
     assert [p.name for p in resolve_plants("commonroad", "commonroad_vw_vanagon")] == [

@@ -29,7 +29,7 @@ import sys, numpy as np
 sys.path.insert(0, {tools!r})
 import golden
 from brakesense._core_build import core_kind
-from brakesense.replay.readers import read_frames
+from brakesense.io.logs import read_frames
 from brakesense.service.config import load_config
 sent, est = golden.replay(read_frames({log!r}), load_config(golden.CONFIG))
 tx = np.array([f.data for f in sent], dtype=object)
@@ -117,14 +117,14 @@ def test_an_extension_the_build_did_not_compile_is_never_loaded(tmp_path):
     stamp."""
     dst = _package_copy(tmp_path)
     est = dst / "brakesense" / "estimation"
-    leftover = est / f"tire_map_cli{importlib.machinery.EXTENSION_SUFFIXES[0]}"
+    leftover = est / f"friction{importlib.machinery.EXTENSION_SUFFIXES[0]}"
     leftover.write_bytes(b"not an extension")  # would fail to import if it were ever loaded
-    code = "import brakesense.estimation.tire_map_cli as m; print(m.__file__)"
+    code = "import brakesense.estimation.friction as m; print(m.__file__)"
     env = {**{k: v for k, v in os.environ.items() if k != PURE_ENV}, "PYTHONPATH": str(dst)}
     r = subprocess.run(
         [sys.executable, "-c", code], cwd=dst, env=env, capture_output=True, text=True, timeout=60
     )
-    assert r.returncode == 0 and r.stdout.strip().endswith("tire_map_cli.py"), r.stderr[-1000:]
+    assert r.returncode == 0 and r.stdout.strip().endswith("friction.py"), r.stderr[-1000:]
     stamp = json.loads((est / "_compiled.json").read_text())
     (est / "_compiled.json").write_text(
         json.dumps({**stamp, "abi": ".cpython-399-x86_64-linux-gnu.so"})

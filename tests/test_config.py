@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from brakesense.errors import ConfigError
 from brakesense.service.config import (
     CONFIG_DIR,
     INPUT_NAMES,
@@ -18,7 +19,8 @@ from brakesense.service.config import (
 from brakesense.service.core import InputAggregator, run_frames
 from brakesense.service.frames import parse_candump_line
 from brakesense.service.outputs import OutputDecoder
-from brakesense.vehicle import BAR, ConfigError, G, load_vehicle
+from brakesense.units import BAR, G
+from brakesense.vehicle import load_vehicle
 
 REAL = Path(__file__).parent / "data" / "real"  # copied from shared/data/real (MIT; see its README)
 RAV4_DBC = REAL / "toyota_new_mc_pt_generated.dbc"

@@ -38,7 +38,8 @@ from brakesense.evaluation.metrics import (
 from brakesense.evaluation.sources import samples_from_sim, sensors_to_samples
 from brakesense.sim.engine import simulate
 from brakesense.sim.scenario import SCENARIO_DIR, load_scenario, scenario_runs
-from brakesense.vehicle import BAR, KPH, WHEELS, load_vehicle
+from brakesense.units import BAR, KPH, WHEELS
+from brakesense.vehicle import load_vehicle
 
 needs_model = pytest.mark.skipif(
     not DEFAULT_MODEL_PATH.is_file(), reason="no shipped friction model (brakesense train)"

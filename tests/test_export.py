@@ -7,11 +7,12 @@ import sys
 import pytest
 from simcache import simulated, straight_brake
 
+from brakesense.errors import ConfigError
+from brakesense.io.logs import is_log, read_frames
+from brakesense.io.read_report import ReadReport
 from brakesense.replay.export import WRITABLE, export, messages
 from brakesense.replay.job import ReplayOptions, replay_file
-from brakesense.replay.readers import ReadReport, is_log, read_frames
 from brakesense.sim.traffic import write_candump
-from brakesense.vehicle import ConfigError
 
 RUN = straight_brake(speed_kph=50.0, noise=True, seed=5)
 

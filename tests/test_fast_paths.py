@@ -10,12 +10,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from brakesense.estimation.pipeline import Estimate, Mode
-from brakesense.replay.readers import ReadReport, read_frames, read_messages
+from brakesense.io.logs import read_frames, read_messages
+from brakesense.io.read_report import ReadReport
 from brakesense.service.codec import E2EProtector, crc8_sae_j1850
 from brakesense.service.config import load_config
 from brakesense.service.frames import frame_from_message
 from brakesense.service.outputs import _EST_SIGNALS, OutputEncoder
-from brakesense.vehicle import WHEELS
+from brakesense.units import WHEELS
 
 DATA = Path(__file__).parent / "data"
 RAV4 = DATA / "real" / "toyota_rav4_2018_highway_60s.log"
@@ -223,7 +224,7 @@ def _json_frames(path: Path, report: ReadReport) -> list:
     """read_mcap_frames as it was: json.loads of every /can/rx and /brakesense/time message."""
     import json
 
-    from brakesense.replay.mcap_frames import iter_records
+    from brakesense.io.mcap_log import iter_records
     from brakesense.service.frames import Advance, Frame
 
     out = []
@@ -285,9 +286,9 @@ def _json_frames(path: Path, report: ReadReport) -> list:
     ),
 )
 def test_mcap_frame_reader_equals_json_loads(tmp_path_factory, frames, odd):
-    from brakesense.replay.mcap_frames import read_mcap_frames
+    from brakesense.io.mcap_log import read_mcap_frames
+    from brakesense.io.recorder import SyncRecorder
     from brakesense.service.frames import Frame
-    from brakesense.service.recorder import SyncRecorder
 
     path = tmp_path_factory.mktemp("mcap") / "f.mcap"
     rec = SyncRecorder(

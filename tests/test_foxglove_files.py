@@ -14,9 +14,9 @@ import pytest
 from mcap.reader import make_reader
 from simcache import simulated, straight_brake
 
+from brakesense.commands.serve import build_service
 from brakesense.estimation import ConstantFriction
 from brakesense.replay.job import ReplayOptions, replay_file
-from brakesense.service.cli import build_service
 from brakesense.service.codec import DBC_DIR
 from brakesense.service.config import load_config
 from brakesense.service.frames import frame_to_message

@@ -19,14 +19,14 @@ websockets = pytest.importorskip("websockets")
 
 from simcache import simulated, straight_brake
 
+from brakesense.commands.serve import build_service
+from brakesense.errors import ConfigError
 from brakesense.estimation import ConstantFriction
-from brakesense.service.cli import build_service
+from brakesense.io.foxglove_live import parse_address
+from brakesense.io.recorder import CHANNELS
 from brakesense.service.config import load_config
-from brakesense.service.foxglove_live import parse_address
 from brakesense.service.frames import frame_to_message
-from brakesense.service.recorder import CHANNELS
 from brakesense.sim.traffic import sensor_frames
-from brakesense.vehicle import ConfigError
 
 LAYOUT = Path(__file__).resolve().parent.parent / "foxglove" / "brakesense.json"
 SUBPROTOCOL = (
@@ -170,8 +170,8 @@ def _layout_paths(node) -> list[str]:
 def test_the_shipped_layout_plots_fields_the_channels_have():
     """In both encodings: the JSON Schemas (live, JSON recordings) and the protobuf messages
     (recordings)."""
-    from brakesense.service.recorder import PB_MESSAGES
-    from brakesense.service.records_pb import MESSAGES
+    from brakesense.io.recorder import PB_MESSAGES
+    from brakesense.io.records_pb import MESSAGES
 
     paths = _layout_paths(json.loads(LAYOUT.read_text()))
     schemas = {topic: schema for topic, schema in CHANNELS.values()}
@@ -210,7 +210,7 @@ def test_a_bad_foxglove_address_is_one_line():
 
 
 def test_replay_streams_a_log_to_a_foxglove_client_at_its_speed(tmp_path):
-    from brakesense.replay.cli import add_arguments, run
+    from brakesense.commands.replay import add_arguments, run
     from brakesense.sim.traffic import write_candump
 
     log = tmp_path / "run.log"
@@ -221,7 +221,7 @@ def test_replay_streams_a_log_to_a_foxglove_client_at_its_speed(tmp_path):
         [str(log), "--out", str(tmp_path / "o"), "--foxglove", "127.0.0.1:0", "--speed", "4"]
     )
     result: dict = {}
-    from brakesense.service import foxglove_live
+    from brakesense.io import foxglove_live
 
     started = threading.Event()
     real_init = foxglove_live.FoxgloveLive.__init__
@@ -244,7 +244,7 @@ def test_replay_streams_a_log_to_a_foxglove_client_at_its_speed(tmp_path):
     assert result["rc"] == 0
     est = [d for _, d in got["messages"]["/brakesense/estimate"]]
     assert len(est) >= 20 and all("fx_N" in d for d in est)
-    from brakesense.replay.readers import read_frames
+    from brakesense.io.logs import read_frames
 
     ts = [f.t_us for f in read_frames(log)]
     data_s = (ts[-1] - ts[0]) * 1e-6

@@ -8,18 +8,17 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
+from brakesense.errors import FrictionModelError, FrictionModelNotFound
 from brakesense.estimation.friction import (
     DEFAULT_FEATURES,
     BrakeWindowAverager,
     FrictionANN,
     FrictionFeatures,
-    FrictionModelError,
-    FrictionModelNotFound,
     FrictionWindowConfig,
     ann_inputs,
     reference_forward,
 )
-from brakesense.vehicle import KPH
+from brakesense.units import KPH
 
 
 # --- ONNX test-model builder (also used by test_pipeline.py and benchmarks/bench_estimator.py)
@@ -382,8 +381,8 @@ def test_window_with_a_locked_wheel_gives_no_friction_update():
 
 
 def test_decel_source_mismatch_between_model_and_estimator_is_refused(tmp_path):
+    from brakesense.errors import FrictionModelError
     from brakesense.estimation import Estimator, EstimatorConfig
-    from brakesense.estimation.friction import FrictionModelError
     from brakesense.vehicle import load_vehicle
 
     p = make_friction_onnx(

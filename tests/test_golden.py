@@ -21,7 +21,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 import golden
 
-from brakesense.replay.readers import read_frames
+from brakesense.io.logs import read_frames
 from brakesense.service.config import load_config
 from brakesense.service.outputs import OutputDecoder
 

@@ -12,7 +12,8 @@ from brakesense.estimation.kinematics import (
     vertical_loads,
     wheel_axle_velocities,
 )
-from brakesense.vehicle import G, VehicleParams
+from brakesense.units import G
+from brakesense.vehicle import VehicleParams
 
 P = VehicleParams()  # lf 1.12, lr 1.58, hc 0.55, tf 1.58, tr 1.55, r_eff 0.334, ratio 15.5
 

@@ -1,80 +1,86 @@
-"""The layers the architecture wants, kept by a test (issue #20): types and units -> estimation core
--> service (core, I/O) -> applications. Every import counts, module-level and in-function (an
-in-function import is still a dependency; it only defers the cost). What the daemon must never load
-is checked too."""
+"""The layers the architecture wants, kept by tests (issue #20): types, units and errors ->
+estimation core -> service core -> I/O -> applications -> one module per command. Every import
+counts, module-level and in-function (an in-function import is still a dependency; it only defers the
+cost). The contract is pyproject's ``[tool.importlinter]``; what the daemon must never load is
+checked too."""
 
-import ast
 import subprocess
 import sys
 from pathlib import Path
 
-import pytest
+import grimp
 
-ROOT = Path(__file__).resolve().parent.parent / "brakesense"
-TYPES = {
-    "vehicle",
-    "tire",
-    "filekind",
-    "sprung_body",
-    "_core_build",
-}  # parameters, units, errors, file kinds,
-# body statics, and which core modules load compiled
-ALLOWED = {
-    # package (or module) -> the brakesense packages it may import besides itself
-    "vehicle": TYPES,
-    "tire": TYPES,
-    "filekind": TYPES,
-    "sprung_body": TYPES,
-    "estimation": TYPES,  # the pure core: no I/O, no service, no simulator
-    "service": TYPES
-    | {"estimation"},  # service core and its I/O (bus, codec, recorder, outputs, Foxglove)
-}
-APPLICATIONS_IN_SERVICE = {
-    "brakesense.service.demo": "the demo drives the simulator's car through the service"
-}
+ROOT = Path(__file__).resolve().parent.parent
 
 
-def _imports(path: Path) -> set[str]:
-    out = set()
-    for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.ImportFrom):
-            assert node.level == 0, f"{path}: a relative import; the project imports absolutely"
-            if node.module == "brakesense":  # from brakesense import sim
-                out.update(f"brakesense.{a.name}" for a in node.names)
-            elif node.module:
-                out.add(node.module)
-        elif isinstance(node, ast.Import):
-            out.update(a.name for a in node.names)
-    return {n.split(".")[1] for n in out if n.startswith("brakesense.")}
-
-
-def _modules():
-    for p in sorted(ROOT.rglob("*.py")):
-        rel = p.relative_to(ROOT.parent).with_suffix("")
-        yield ".".join(rel.parts), p
-
-
-@pytest.mark.parametrize(
-    "module, path",
-    [
-        m
-        for m in _modules()
-        if m[0].split(".")[1] in ALLOWED and m[0] not in APPLICATIONS_IN_SERVICE
-    ],
-)
-def test_each_layer_imports_only_the_layers_below_it(module, path):
-    own = module.split(".")[1]  # a package, or a top-level module
-    bad = _imports(path) - ALLOWED[own] - {own}
-    assert not bad, (
-        f"{module} imports brakesense.{', brakesense.'.join(sorted(bad))}: a lower layer must not"
+def test_the_layers_contract_holds():
+    r = subprocess.run(
+        [sys.executable, "-c", "import sys, importlinter.cli as c; sys.exit(c.lint_imports())"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
     )
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
+    assert "1 kept, 0 broken" in r.stdout
+
+
+def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one node (Tarjan, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
+    for root in sorted(edges):
+        if root in index:
+            continue
+        work = [(root, iter(sorted(edges[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on.add(root)
+        while work:
+            v, it = work[-1]
+            w = next(it, None)
+            if w is not None:
+                if w not in index:
+                    index[w] = low[w] = len(index)
+                    stack.append(w)
+                    on.add(w)
+                    work.append((w, iter(sorted(edges.get(w, ())))))
+                elif w in on:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on.discard(w)
+                    comp.append(w)
+                    if w == v:
+                        break
+                if len(comp) > 1:
+                    out.append(sorted(comp))
+    return out
+
+
+def test_no_import_cycle_between_modules():
+    g = grimp.build_graph("brakesense")
+    edges = {m: set(g.find_modules_directly_imported_by(m)) for m in g.modules}
+    assert _cycles(edges) == []
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 
 def test_the_daemon_does_not_load_training_or_plotting():
     """What `serve` imports: no torch, onnx, matplotlib, Ray, pyarrow, the simulator, training, the
     evaluation, replay or the fleet."""
     code = (
-        "import sys, brakesense.service.cli, brakesense.service.live, brakesense.service.core;"
+        "import sys, brakesense.commands.serve, brakesense.live.loop, brakesense.service.core;"
         "bad = [m for m in ('torch', 'onnx', 'matplotlib', 'ray', 'pyarrow', 'brakesense.sim',"
         " 'brakesense.training', 'brakesense.evaluation', 'brakesense.replay', 'brakesense.fleet')"
         " if m in sys.modules]; print(bad)"

@@ -5,7 +5,8 @@ import math
 import pytest
 
 from brakesense.estimation.mass import MassConfig, MassEstimator
-from brakesense.vehicle import KPH, VehicleParams
+from brakesense.units import KPH
+from brakesense.vehicle import VehicleParams
 
 P = (
     VehicleParams()

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from test_friction import default_metadata, make_friction_onnx, random_weights
 
+from brakesense.errors import FrictionModelError, FrictionModelNotFound, TireMapError
 from brakesense.estimation.brake_force import brake_forces
 from brakesense.estimation.force_balance import ForceBalanceConfig
 from brakesense.estimation.friction import (
@@ -16,8 +17,6 @@ from brakesense.estimation.friction import (
     DEFAULT_MODEL_PATH,
     ConstantFriction,
     FrictionANN,
-    FrictionModelError,
-    FrictionModelNotFound,
     FrictionWindowConfig,
     ann_inputs,
     reference_forward,
@@ -33,8 +32,9 @@ from brakesense.estimation.pipeline import (
     run_offline,
 )
 from brakesense.estimation.signal_checks import SignalCheckConfig
-from brakesense.estimation.tire_map import TireMap, TireMapError
-from brakesense.vehicle import BAR, G, VehicleParams
+from brakesense.estimation.tire_map import TireMap
+from brakesense.units import BAR, G
+from brakesense.vehicle import VehicleParams
 
 P = VehicleParams()
 DS = 0.01

@@ -13,11 +13,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from brakesense.estimation import ConstantFriction, Estimator, run_offline
-from brakesense.replay.mcap_frames import read_mcap_frames
-from brakesense.replay.readers import ReadReport
-from brakesense.replay.recover import recover
-from brakesense.service.frames import Advance, Frame
-from brakesense.service.recorder import (
+from brakesense.io.mcap_log import read_mcap_frames
+from brakesense.io.read_report import ReadReport
+from brakesense.io.recorder import (
     EST_KEYS,
     INPUT_KEYS,
     SyncRecorder,
@@ -33,6 +31,8 @@ from brakesense.service.recorder import (
     read_inputs,
     record_text,
 )
+from brakesense.replay.recover import recover
+from brakesense.service.frames import Advance, Frame
 from brakesense.vehicle import VehicleParams
 
 NAN, INF = math.nan, math.inf
@@ -344,7 +344,7 @@ def test_read_inputs_gives_run_offline_samples_and_marks_breaks(tmp_path, monkey
         Estimator(VehicleParams(), ann=ConstantFriction(0.8)), got.samples
     )  # takes them as they are
     monkeypatch.setattr(
-        "brakesense.service.recorder._ROWS_PER_PART", 7
+        "brakesense.io.recorder._ROWS_PER_PART", 7
     )  # read in parts: the same arrays
     parted = read_inputs(path)
     for k, v in got.samples.items():
@@ -443,7 +443,7 @@ def test_chunked_writer_writes_the_file_mcaps_writer_writes(ops, chunk_size, com
 
     from mcap.writer import CompressionType, Writer
 
-    from brakesense.service.mcap_writer import ChunkedWriter
+    from brakesense.io.mcap_writer import ChunkedWriter
 
     ours, theirs = io.BytesIO(), io.BytesIO()
     _drive(ChunkedWriter(ours, chunk_size=chunk_size, compression=compression), ops)

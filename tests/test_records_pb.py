@@ -1,4 +1,4 @@
-"""Compact records (brakesense.service.records_pb): the shipped schema is what the code builds, the
+"""Compact records (brakesense.io.records_pb): the shipped schema is what the code builds, the
 one-pack encoding is what google.protobuf parses, and a protobuf recording reads back exactly (NaN
 and inf kept)."""
 
@@ -8,17 +8,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from brakesense.replay.mcap_frames import read_mcap_frames
-from brakesense.replay.readers import ReadReport
-from brakesense.service import records_pb as pb
-from brakesense.service.frames import Frame
-from brakesense.service.recorder import (
+from brakesense.io import records_pb as pb
+from brakesense.io.mcap_log import read_mcap_frames
+from brakesense.io.read_report import ReadReport
+from brakesense.io.recorder import (
     EST_KEYS,
     INPUT_KEYS,
     SyncRecorder,
     iter_messages,
     read_frames,
 )
+from brakesense.service.frames import Frame
 
 protobuf = pytest.importorskip("google.protobuf")
 
@@ -52,7 +52,7 @@ def same(a, b) -> bool:
 
 
 def test_the_shipped_schema_is_what_the_code_builds():
-    """`.venv/bin/python -m brakesense.service.records_pb` regenerates it."""
+    """`.venv/bin/python -m brakesense.io.records_pb` regenerates it."""
     assert pb.file_descriptor_set() == pb.build_file_descriptor_set()
 
 

@@ -16,15 +16,16 @@ from simcache import simulated
 
 from brakesense.estimation import ConstantFriction
 from brakesense.estimation.pipeline import Estimator, Mode, SensorSample, WheelFlag
+from brakesense.io.recorder import McapRecorder, iter_messages
 from brakesense.service.codec import E_NAN, FrameDecoder, MessageCodec, load_dbc
 from brakesense.service.config import config_from_dict, load_config
 from brakesense.service.core import ServiceCore, run_frames
 from brakesense.service.frames import Frame
 from brakesense.service.health import CAN_ERR_PROT
 from brakesense.service.outputs import OutputDecoder, ServiceState
-from brakesense.service.recorder import McapRecorder, iter_messages
 from brakesense.sim.traffic import sensor_frames
-from brakesense.vehicle import WHEELS, load_vehicle
+from brakesense.units import WHEELS
+from brakesense.vehicle import load_vehicle
 
 ROOT = Path(__file__).resolve().parent.parent
 MU = 0.8

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 from simcache import simulated
 
-from brakesense.replay.cli import expand_inputs, replay_many
+from brakesense.commands.replay import expand_inputs, replay_many
+from brakesense.io.mcap_log import iter_records, read_truth
+from brakesense.io.read_report import ReadReport
+from brakesense.io.recorder import McapRecorder, iter_messages
 from brakesense.replay.job import ReplayOptions, replay_file
-from brakesense.replay.mcap_frames import iter_records, read_truth
-from brakesense.replay.readers import ReadReport
 from brakesense.replay.recover import recover
 from brakesense.service.config import load_config
-from brakesense.service.recorder import McapRecorder, iter_messages
 from brakesense.sim.io import write_mcap
 from brakesense.sim.traffic import sensor_frames, write_candump
 
@@ -77,8 +77,8 @@ def test_candump_and_simulate_mcap_give_identical_estimates(logs, tmp_path):
 
 
 def test_replaying_a_service_recording_gives_exactly_what_the_service_sent(run, tmp_path):
+    from brakesense.live.loop import LiveService
     from brakesense.service.frames import frame_to_message
-    from brakesense.service.live import LiveService
 
     cfg = load_config()
     channel = "replay-equivalence"

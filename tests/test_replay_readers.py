@@ -6,16 +6,14 @@ from pathlib import Path
 import can
 import pytest
 
-from brakesense.replay.readers import (
-    ReadReport,
-)
-from brakesense.replay.readers import (
+from brakesense.errors import ConfigError
+from brakesense.io.logs import (
     read_frames as read_service_frames,
 )
-from brakesense.replay.readers import (
+from brakesense.io.logs import (
     read_messages as read_frames,
 )
-from brakesense.vehicle import ConfigError
+from brakesense.io.read_report import ReadReport
 
 DATA = Path(__file__).parent / "data"
 RAV4 = Path(__file__).parent / "data" / "real" / "toyota_rav4_2018_highway_60s.log"
@@ -138,9 +136,9 @@ def test_real_rav4_log_reads_completely():
 def test_the_mcap_frame_pattern_follows_the_recorder_template(monkeypatch):
     """The fast MCAP frame reader's pattern is built from recorder.FRAME_TEXT; a template whose keys
     are in another order (the reader unpacks by position) is refused instead of read wrong."""
-    from brakesense.replay import mcap_frames
+    from brakesense.io import mcap_log as mcap_frames
+    from brakesense.io.recorder import frame_text
     from brakesense.service.frames import Frame
-    from brakesense.service.recorder import frame_text
 
     f = Frame(123456, 0x1ABCDE0, bytes(range(8)), True, False, False, False)
     m = mcap_frames._FRAME_DOC.fullmatch(frame_text(f).encode())
@@ -159,7 +157,7 @@ def test_a_gz_log_that_is_not_gzip_or_is_cut_off_is_damage_not_a_crash(tmp_path,
     reader)."""
     import gzip
 
-    from brakesense.replay.readers import read_frames as read_service_frames
+    from brakesense.io.logs import read_frames as read_service_frames
 
     reader = read_service_frames if fast_path else read_frames
     text = RAV4.read_text()
@@ -195,9 +193,9 @@ def test_a_replay_knows_about_how_many_frames_are_coming(tmp_path, suffix, exact
     """The progress total of a single-file replay (and so its ETA): exact where the format records a
     count, within 10 % from the file size for text logs; None for what is not a log of that
     format."""
-    from brakesense.replay.readers import expected_items
+    from brakesense.io.logs import expected_items
+    from brakesense.io.recorder import write_frames
     from brakesense.service.frames import frame_from_message
-    from brakesense.service.recorder import write_frames
 
     msgs = _messages(3000)
     path = tmp_path / f"msgs{suffix}"

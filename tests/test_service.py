@@ -20,22 +20,23 @@ import pytest
 from simcache import simulated
 from test_config import shipped_dict
 
+from brakesense.errors import ConfigError
 from brakesense.estimation import ConstantFriction, run_offline
 from brakesense.estimation.pipeline import Mode
-from brakesense.service.config import config_from_dict, load_config
-from brakesense.service.core import MAX_GAP_S, ServiceCore, build_estimator, run_frames
-from brakesense.service.frames import Advance, Frame
-from brakesense.service.live import LiveService
-from brakesense.service.outputs import OutputDecoder, RecorderState, ServiceState
-from brakesense.service.recorder import (
+from brakesense.io.recorder import (
     EST_KEYS,
     McapRecorder,
     iter_messages,
     read_frames,
     read_inputs,
 )
+from brakesense.live.loop import LiveService
+from brakesense.service.config import config_from_dict, load_config
+from brakesense.service.core import MAX_GAP_S, ServiceCore, build_estimator, run_frames
+from brakesense.service.frames import Advance, Frame
+from brakesense.service.outputs import OutputDecoder, RecorderState, ServiceState
 from brakesense.sim.traffic import sensor_frames
-from brakesense.vehicle import WHEELS, ConfigError
+from brakesense.units import WHEELS
 
 ROOT = Path(__file__).resolve().parent.parent
 MU = 0.8
@@ -189,7 +190,7 @@ def test_end_to_end_estimates_match_truth(offline, run, cfg):
 
 def test_end_to_end_with_the_trained_friction_model(frames, cfg, run):
     from brakesense.estimation.friction import DEFAULT_MODEL_PATH
-    from brakesense.service.demo import evaluate
+    from brakesense.live.demo import evaluate
 
     if not DEFAULT_MODEL_PATH.is_file():
         pytest.skip("no trained friction model yet (brakesense train)")
@@ -626,7 +627,7 @@ def test_serve_process_notifies_systemd_and_stops_on_sigterm(onnx_model, tmp_pat
 
 
 def test_notifier_abstract_socket_and_watchdog_env():
-    from brakesense.service.systemd import Notifier
+    from brakesense.io.systemd import Notifier
 
     name = f"brakesense-test-{os.getpid()}"
     srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -649,7 +650,7 @@ def test_a_notify_socket_nobody_reads_drops_notifications_instead_of_blocking():
     the live loop: sends fail at once and are dropped (warned once)."""
     import threading
 
-    from brakesense.service.systemd import Notifier
+    from brakesense.io.systemd import Notifier
 
     name = f"brakesense-full-{os.getpid()}"
     srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -672,7 +673,8 @@ def test_a_notify_socket_nobody_reads_drops_notifications_instead_of_blocking():
 def test_monitor_json_and_summary(offline, cfg, capsys):
     import argparse
 
-    from brakesense.service import monitor
+    from brakesense.commands import monitor as monitor_command
+    from brakesense.live import monitor
 
     channel = "svc-monitor"
     th = _feed_when_connected(channel, offline[:300], 1)
@@ -685,7 +687,7 @@ def test_monitor_json_and_summary(offline, cfg, capsys):
         duration=3.0,
         interval=1.0,
     )
-    assert monitor.run(args) == 0
+    assert monitor_command.run(args) == 0
     th.join(60)
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert len(lines) == 300
@@ -755,7 +757,7 @@ def test_monitor_summary_while_another_thread_adds_frames(offline, cfg):
     # mutated during iteration" out of the rate count and killed the demo
     import threading
 
-    from brakesense.service import monitor
+    from brakesense.live import monitor
 
     state = monitor.MonitorState(cfg)
     stop = threading.Event()
@@ -784,7 +786,7 @@ def test_monitor_summary_while_another_thread_adds_frames(offline, cfg):
 
 
 def test_demo_writes_recording_and_report(run, tmp_path):
-    from brakesense.service.demo import run_demo
+    from brakesense.live.demo import run_demo
 
     res = run_demo(tmp_path / "demo", "brake-run", ann=ConstantFriction(MU), results=[run])
     m = res.metrics
@@ -1011,7 +1013,7 @@ def test_non_finite_estimates_go_out_as_sna_never_an_exception(cfg):
 
 
 def test_demo_with_a_missing_friction_model_fails_before_it_simulates(tmp_path):
-    from brakesense.service.demo import run_demo
+    from brakesense.live.demo import run_demo
 
     t0 = time.monotonic()
     with pytest.raises(ConfigError, match="friction model not found"):

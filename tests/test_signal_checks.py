@@ -10,6 +10,7 @@ import pytest
 from simcache import simulated, straight_brake
 from test_config import RAV4_LOG, RAV4_TOML, needs_real
 
+from brakesense.errors import ConfigError
 from brakesense.estimation import (
     ConstantFriction,
     Estimator,
@@ -34,7 +35,8 @@ from brakesense.service.core import ServiceCore, estimator_config
 from brakesense.service.frames import parse_candump_line
 from brakesense.service.outputs import OutputDecoder
 from brakesense.sim.traffic import sensor_frames
-from brakesense.vehicle import BAR, ConfigError, G, load_vehicle
+from brakesense.units import BAR, G
+from brakesense.vehicle import load_vehicle
 
 P = load_vehicle("c_class")
 DT = 0.001
@@ -381,7 +383,7 @@ def test_the_real_rav4_log_raises_no_input_fault(tmp_path):
 
 
 def test_the_monitor_names_the_implausible_inputs():
-    from brakesense.service.monitor import MonitorState
+    from brakesense.live.monitor import MonitorState
 
     cfg = load_config()
     frames = _garbage(sensor_frames(simulated(GARBAGE_RUN), cfg), int(1.1e6), int(2.1e6))

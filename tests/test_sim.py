@@ -4,10 +4,12 @@ import numpy as np
 import pytest
 from simcache import straight_brake
 
+from brakesense.errors import ConfigError
 from brakesense.sim.engine import simulate
 from brakesense.sim.scenario import SCENARIO_DIR, load_scenario, scenario_runs
-from brakesense.sprung_body import static_spring_deflections
-from brakesense.vehicle import ConfigError, G, empty_static_deflections, load_vehicle
+from brakesense.sprung_body import empty_static_deflections, static_spring_deflections
+from brakesense.units import G
+from brakesense.vehicle import load_vehicle
 
 STANDSTILL = {"duration_s": 0.5, "driver": [{"t_s": 0.0, "action": "coast"}], "road": {"mu": 0.9}}
 

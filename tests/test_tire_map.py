@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
+from brakesense.errors import TireMapError
 from brakesense.estimation.tire_map import (
     DEFAULT_FZ_CURVES_N,
     DEFAULT_MAP_PATH,
     TireMap,
-    TireMapError,
     build_tire_map,
     default_slip_grid,
     main_build,
@@ -215,7 +215,8 @@ def test_load_curves_reach_the_front_wheel_of_a_heavy_car_with_a_high_cg():
     from dataclasses import replace
 
     from brakesense.estimation.tire_map import fz_curves_for
-    from brakesense.vehicle import G, load_vehicle
+    from brakesense.units import G
+    from brakesense.vehicle import load_vehicle
 
     c = load_vehicle("c_class")
     van = replace(

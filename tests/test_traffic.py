@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from simcache import simulated
 
+from brakesense.errors import ConfigError
 from brakesense.service.config import config_from_dict, load_config
 from brakesense.service.core import InputAggregator
 from brakesense.service.frames import Frame, candump_line, parse_candump_line
@@ -26,7 +27,6 @@ from brakesense.sim.traffic import (
     write_candump,
     write_frames_mcap,
 )
-from brakesense.vehicle import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -165,7 +165,7 @@ def test_candump_line_helpers():
 
 
 def test_frames_mcap_round_trip(tmp_path, run, cfg):
-    from brakesense.service.recorder import read_frames
+    from brakesense.io.recorder import read_frames
 
     path = tmp_path / "run.mcap"
     n = write_frames_mcap([run], path)
@@ -317,7 +317,7 @@ def test_the_vcan_suites_stored_traffic_is_what_the_simulator_makes(tmp_path):
     numpy's last digit moves a value across a DBC quantisation step."""
     import importlib.util
 
-    from brakesense.replay.readers import read_frames
+    from brakesense.io.logs import read_frames
 
     spec = importlib.util.spec_from_file_location(
         "vcan_traffic", ROOT / "tests" / "vcan" / "traffic.py"

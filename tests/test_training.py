@@ -12,6 +12,7 @@ pytest.importorskip("onnx")
 
 from simcache import straight_brake
 
+from brakesense.errors import ConfigError
 from brakesense.estimation import Estimator, FrictionANN, extract_windows
 from brakesense.estimation.friction import META_NORMALISATION, META_WINDOW, reference_forward
 from brakesense.sim.engine import simulate
@@ -32,7 +33,7 @@ from brakesense.training.train import (
     train,
     verify_onnx,
 )
-from brakesense.vehicle import ConfigError, load_vehicle
+from brakesense.vehicle import load_vehicle
 
 TINY = TrainConfig(epochs=3, batch_size=256, seed=3)
 

@@ -22,7 +22,7 @@ from brakesense.service.config import load_config
 from brakesense.service.core import build_estimator
 from brakesense.sim.plants import resolve_plants
 from brakesense.sim.scenario import load_runs
-from brakesense.vehicle import WHEELS
+from brakesense.units import WHEELS
 
 
 def main() -> None:

@@ -70,7 +70,7 @@ def main() -> None:
     frames = frames_for_results(simulate(load_scenario(SCENARIO)), cfg)
     OUT.mkdir(parents=True, exist_ok=True)
     _write_log(OUT / "input.log.gz", frames)
-    from brakesense.replay.readers import read_frames
+    from brakesense.io.logs import read_frames
 
     sent, est = replay(
         read_frames(OUT / "input.log.gz"), cfg

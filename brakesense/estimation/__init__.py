@@ -4,6 +4,7 @@ brake force.
 Nothing here does I/O on the tick path; files are read once when an :class:`Estimator` is built.
 """
 
+from brakesense.errors import FrictionModelError, FrictionModelNotFound, TireMapError
 from brakesense.estimation.brake_force import BrakeForceModel, brake_forces
 from brakesense.estimation.friction import (
     DEFAULT_FEATURES,
@@ -12,8 +13,6 @@ from brakesense.estimation.friction import (
     ConstantFriction,
     FrictionANN,
     FrictionFeatures,
-    FrictionModelError,
-    FrictionModelNotFound,
     FrictionWindowConfig,
     ann_inputs,
     reference_forward,
@@ -36,13 +35,7 @@ from brakesense.estimation.pipeline import (
     extract_windows,
     run_offline,
 )
-from brakesense.estimation.tire_map import (
-    DEFAULT_MAP_PATH,
-    TireMap,
-    TireMapError,
-    build_tire_map,
-    main_build,
-)
+from brakesense.estimation.tire_map import DEFAULT_MAP_PATH, TireMap, build_tire_map, main_build
 
 __all__ = [
     "BrakeForceModel",

@@ -105,7 +105,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from brakesense.vehicle import KPH
+from brakesense.errors import FrictionModelError, FrictionModelNotFound
+from brakesense.units import KPH
 
 DEFAULT_MODEL_PATH = (
     Path(__file__).resolve().parent.parent / "data" / "models" / "friction_ann_c_class.onnx"
@@ -125,15 +126,6 @@ META_CONTRACT = "brakesense.contract"
 META_WHEELS = "brakesense.wheels"
 CONTRACT = "friction-ann/1"
 V0_MODES = ("brake_onset", "per_window")
-
-
-class FrictionModelError(ValueError):
-    """A friction model file that cannot be used; the message says what is wrong and how to fix
-    it."""
-
-
-class FrictionModelNotFound(FrictionModelError, FileNotFoundError):
-    """No friction model at the given path."""
 
 
 # --- features ---------------------------------------------------------------------------------

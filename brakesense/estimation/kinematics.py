@@ -34,7 +34,8 @@ import math
 
 import numpy as np
 
-from brakesense.vehicle import G, VehicleParams
+from brakesense.units import G
+from brakesense.vehicle import VehicleParams
 
 SLIP_V_MIN_MPS = 0.2  # below this max(r*omega, V_wx) the slip ratio is reported as 0 (eq. 2 guard)
 

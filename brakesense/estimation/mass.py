@@ -38,7 +38,8 @@ from dataclasses import dataclass
 
 from brakesense.estimation.filters import exp_decay
 from brakesense.estimation.kinematics import load_coefficients
-from brakesense.vehicle import KPH, G, VehicleParams
+from brakesense.units import KPH, G
+from brakesense.vehicle import VehicleParams
 
 
 @dataclass(frozen=True)

@@ -93,6 +93,7 @@ from typing import Any
 
 import numpy as np
 
+from brakesense.errors import FrictionModelError
 from brakesense.estimation.brake_force import MU_MIN, P_MAX, BrakeForceModel
 from brakesense.estimation.force_balance import ForceBalance, ForceBalanceConfig
 from brakesense.estimation.friction import (
@@ -102,7 +103,6 @@ from brakesense.estimation.friction import (
     ConstantFriction,
     FrictionANN,
     FrictionModel,
-    FrictionModelError,
     FrictionWindowConfig,
     ann_inputs,
 )
@@ -118,7 +118,8 @@ from brakesense.estimation.speed_filter import SpeedFilter
 from brakesense.estimation.tire_map import DEFAULT_MAP_PATH, TireMap
 from brakesense.estimation.yaw_moment import YawMoment
 from brakesense.tire import Pac2002Tire
-from brakesense.vehicle import BAR, KPH, G, VehicleParams
+from brakesense.units import BAR, KPH, G
+from brakesense.vehicle import VehicleParams
 
 log = logging.getLogger(__name__)
 NAN = math.nan

@@ -59,7 +59,7 @@ from dataclasses import dataclass, fields
 from enum import IntFlag
 
 from brakesense.estimation.filters import ema_gain
-from brakesense.vehicle import BAR, G
+from brakesense.units import BAR, G
 
 NAN = math.nan
 INF = math.inf

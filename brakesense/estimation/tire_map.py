@@ -38,8 +38,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from brakesense.errors import TireMapError
 from brakesense.tire import DEFAULT_TIR, Pac2002Tire
-from brakesense.vehicle import G
+from brakesense.units import G
 
 if TYPE_CHECKING:
     from brakesense.vehicle import VehicleParams
@@ -57,11 +58,6 @@ def default_slip_grid() -> np.ndarray:
     fine = np.round(np.arange(0, 121) * 0.0025, 10)
     coarse = np.round(0.3 + np.arange(1, 37) * 0.02, 10)
     return np.concatenate([fine, coarse])
-
-
-class TireMapError(ValueError):
-    """A tire-map file that is missing, unreadable or malformed; the message says what and how to
-    fix it."""
 
 
 class TireMap:

@@ -49,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from brakesense.errors import ConfigError
 from brakesense.estimation import Estimator, EstimatorConfig, run_offline
 from brakesense.evaluation.baseline import baseline_forces
 from brakesense.evaluation.metrics import (
@@ -59,7 +60,7 @@ from brakesense.evaluation.metrics import (
     nrmse,
 )
 from brakesense.evaluation.sources import samples_from_sim
-from brakesense.vehicle import WHEELS, ConfigError
+from brakesense.units import WHEELS
 
 PAPER_MASS_SCENARIOS = ("fig12_mass_1780", "fig12_mass_1980", "fig12_mass_2180")
 PAPER_FORCE_SCENARIOS = (

@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from brakesense.vehicle import BAR, KPH
+from brakesense.units import BAR, KPH
 
 BRAKE_ON_PA = 1.0 * BAR
 MOVING_MPS = 1.0 * KPH

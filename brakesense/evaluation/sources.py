@@ -22,7 +22,7 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
-from brakesense.vehicle import BAR
+from brakesense.units import BAR
 
 BRAKE_ON_THRESHOLD_PA = 1.0 * BAR  # brake switch: master-cylinder pressure above 1 bar
 

@@ -35,7 +35,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from brakesense.vehicle import ConfigError, file_sha256
+from brakesense.errors import ConfigError
+from brakesense.vehicle import file_sha256
 
 log = logging.getLogger("brakesense.fleet")
 

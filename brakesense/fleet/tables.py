@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 from brakesense.replay.events import STALE_GROUP_NAMES, TRUTH_COLUMNS
 from brakesense.service.codec import ERROR_KINDS
 from brakesense.service.outputs import ServiceState
-from brakesense.vehicle import WHEELS
+from brakesense.units import WHEELS
 
 _TS = pa.timestamp("us", tz="UTC")
 _STR = pa.string()

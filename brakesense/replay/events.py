@@ -30,7 +30,7 @@ import numpy as np
 from brakesense.estimation.pipeline import Mode
 from brakesense.service.config import INPUT_GROUPS
 from brakesense.service.outputs import ServiceState
-from brakesense.vehicle import WHEELS
+from brakesense.units import WHEELS
 
 MERGE_GAP_S = 0.1  # BrakeActive dropouts shorter than this belong to the same event
 SAMPLE_US = 10_000  # the measured speed and acceleration, one sample per 10 ms of data
@@ -125,7 +125,7 @@ def wall_time(t_us: int) -> _dt.datetime | None:
 
 def braking_events(decoded: Sequence, samples: Samples, truth=None) -> list[dict]:
     """One row per braking event (module doc) of a replay's decoded estimate frames and measured
-    samples; ``truth``: a :class:`~brakesense.replay.mcap_frames.TruthRun` for the ``truth_*``
+    samples; ``truth``: a :class:`~brakesense.io.mcap_log.TruthRun` for the ``truth_*``
     columns."""
     tm, mass = _series(
         decoded, "BS_Mass", ("BrakeActive", "Mode", "Mass", "MassValid", "MassNominal", "V0")
@@ -238,10 +238,10 @@ def events_from_recording(
     """The braking events of an MCAP written by ``brakesense replay`` (its sent frames and recorded
     inputs), with the ``config`` it was replayed with; ``source``: the replayed log, for its ground
     truth if it has one."""
-    from brakesense.replay.mcap_frames import read_truth
+    from brakesense.io.mcap_log import read_truth
+    from brakesense.io.recorder import frame_from_json, iter_messages, read_inputs
     from brakesense.service.config import load_config
     from brakesense.service.outputs import OutputDecoder
-    from brakesense.service.recorder import frame_from_json, iter_messages, read_inputs
 
     cfg = load_config(config)
     dec = OutputDecoder(cfg)

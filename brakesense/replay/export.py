@@ -18,7 +18,6 @@ replay`` reads back (test: write, then read).
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import itertools
 import json
@@ -26,9 +25,10 @@ import logging
 import struct
 from pathlib import Path
 
-from brakesense.replay.mcap_frames import iter_records
-from brakesense.replay.readers import GZIPPED, MDF_HINT, ReadReport, log_format
-from brakesense.vehicle import ConfigError
+from brakesense.errors import ConfigError
+from brakesense.io.logs import GZIPPED, MDF_HINT, log_format
+from brakesense.io.mcap_log import iter_records
+from brakesense.io.read_report import ReadReport
 
 log = logging.getLogger("brakesense.export")
 
@@ -36,33 +36,6 @@ TOPICS = {"rx": "/can/rx", "tx": "/can/tx"}
 # not .db: python-can's SqliteWriter wrote 501 of 7761 frames here before its stop() returned (it
 # writes from a thread of its own); replay reads .db
 WRITABLE = (".log", ".asc", ".blf", ".trc", ".csv", ".mf4")
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "recording", type=Path, help="an MCAP written by serve, replay, demo or simulate"
-    )
-    p.add_argument(
-        "--to",
-        type=Path,
-        metavar="OUT",
-        help=f"output log; format by suffix: {', '.join(WRITABLE)} (and .gz of "
-        f"{', '.join(GZIPPED)})",
-    )
-    p.add_argument(
-        "--signals",
-        type=Path,
-        metavar="OUT.csv|OUT.parquet",
-        help="the frames' decoded signals as CSV or Parquet (t_s, dir, id, message, signal, "
-        "value), decoded with the DBC attached to the recording (or --dbc); Parquet needs pyarrow",
-    )
-    p.add_argument(
-        "--dbc", type=Path, help="DBC for --signals instead of the recording's attached one"
-    )
-    p.add_argument(
-        "--only", choices=("rx", "tx"), help="only the received (rx) or only the sent (tx) frames"
-    )
-    p.add_argument("--channel", help="channel name to write (default: the recording's, else can0)")
 
 
 def _channel(path: Path) -> str:
@@ -86,8 +59,8 @@ def messages(
     """python-can Messages of a recording's frames, in data-time order."""
     import can
 
-    from brakesense.service.recorder import frame_from_json
-    from brakesense.service.records_pb import decode_frame
+    from brakesense.io.recorder import frame_from_json
+    from brakesense.io.records_pb import decode_frame
 
     report = report if report is not None else ReadReport(path)
     chan = channel or _channel(path)
@@ -168,7 +141,7 @@ def _attached_dbcs(path: Path) -> list[str]:
     """The DBC texts attached to a recording (serve, replay, demo and simulate attach theirs)."""
     from mcap.reader import make_reader
 
-    from brakesense.service.recorder import DBC_MEDIA_TYPE
+    from brakesense.io.recorder import DBC_MEDIA_TYPE
 
     try:
         with path.open("rb") as fh:
@@ -303,19 +276,3 @@ def _write_parquet(rows, dst: Path) -> int:
             )
             n += len(batch)
     return n
-
-
-def run(args: argparse.Namespace) -> int:
-    kinds = (args.only,) if args.only else ("rx", "tx")
-    if args.to is None and args.signals is None:
-        raise ConfigError(
-            "export needs --to OUT (frames as a log) and/or --signals OUT.csv|OUT.parquet (decoded "
-            "signals)"
-        )
-    if args.to is not None:
-        n = export(args.recording, args.to, kinds, args.channel)
-        log.info("wrote %d frames to %s", n, args.to)
-    if args.signals is not None:
-        n = export_signals(args.recording, args.signals, kinds, args.dbc)
-        log.info("wrote %d signal values to %s", n, args.signals)
-    return 0

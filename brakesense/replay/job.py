@@ -18,10 +18,11 @@ from collections.abc import Generator, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from brakesense.io.logs import expected_items, formats_text, read_frames
+from brakesense.io.read_report import ReadReport
 from brakesense.replay.events import SampleCollector, braking_events, status_figures
-from brakesense.replay.readers import ReadReport, expected_items, formats_text, read_frames
 from brakesense.service.codec import EXT_FLAG
-from brakesense.vehicle import WHEELS
+from brakesense.units import WHEELS
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +82,7 @@ def replay_file(
 ) -> ReplaySummary:
     """Replay one file through the service core; never raises for a damaged file (see the summary).
     ``live``: a
-    :class:`~brakesense.service.foxglove_live.FoxgloveLive` fed the ticks, the frames paced to data
+    :class:`~brakesense.io.foxglove_live.FoxgloveLive` fed the ticks, the frames paced to data
     time at ``speed`` (x real time)."""
     from brakesense.service.config import load_config
     from brakesense.service.core import ServiceCore
@@ -95,7 +96,7 @@ def replay_file(
     recorder = None
     if out_dir is not None and options.mcap:
         mcap_path = out_dir / f"{src.stem}.replay.mcap"
-        from brakesense.service.recorder import SyncRecorder, dbc_attachments
+        from brakesense.io.recorder import SyncRecorder, dbc_attachments
 
         recorder = SyncRecorder(
             mcap_path,
@@ -161,11 +162,11 @@ def replay_file(
     summary.estimates = _estimate_summary(decoded)
     truth = None
     if src.suffix.lower() == ".mcap":
-        from brakesense.replay.mcap_frames import read_truth
+        from brakesense.io.mcap_log import read_truth
 
         truth = read_truth(src)
     if truth is not None:
-        from brakesense.service.demo import evaluate
+        from brakesense.live.demo import evaluate
 
         summary.accuracy = evaluate(decoded, truth)
         cov = summary.accuracy.get("truth_coverage")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from brakesense.vehicle import WHEELS
+from brakesense.units import WHEELS
 
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 

@@ -39,7 +39,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from brakesense.vehicle import ConfigError
+from brakesense.errors import ConfigError
 
 DBC_DIR = Path(__file__).resolve().parent.parent / "data" / "dbc"
 DEFAULT_DBC = DBC_DIR / "brakesense.dbc"

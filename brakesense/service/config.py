@@ -61,7 +61,7 @@ the other payload bytes, the scheme of brakesense's own frames), ``data_id``, ``
 500). A wrong CRC, a repeated counter or a wrong sequence drops the frame, counts an ``e2e`` frame
 error and makes that message's inputs stale at once, until ``clean_ms`` after the last failure.
 
-Every bad value raises :class:`~brakesense.vehicle.ConfigError` with a one-line message naming the
+Every bad value raises :class:`~brakesense.errors.ConfigError` with a one-line message naming the
 key and the fix.
 """
 
@@ -72,7 +72,9 @@ import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-from brakesense.vehicle import BAR, WHEELS, ConfigError, G, VehicleParams, load_vehicle
+from brakesense.errors import ConfigError
+from brakesense.units import BAR, WHEELS, G
+from brakesense.vehicle import VehicleParams, load_vehicle
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "data" / "configs"
 DEFAULT_CONFIG = "c_class_can"

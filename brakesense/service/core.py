@@ -1,6 +1,6 @@
 """The service core: frames in, 1 ms estimator ticks of data time, estimate frames out.
 
-One class, :class:`ServiceCore`, drives both the live loop (:mod:`brakesense.service.live`) and
+One class, :class:`ServiceCore`, drives both the live loop (:mod:`brakesense.live.loop`) and
 offline replay (:func:`run_frames`), so the same frames give the same output frames bit for bit.
 (One exception, live only: after a stall the live loop sends only the newest frames of each ID and
 renumbers the alive counter so it stays +1 per transmission; from then on that ID's counter and CRC
@@ -58,6 +58,7 @@ import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from brakesense.errors import ConfigError
 from brakesense.estimation.signal_checks import fault_names
 from brakesense.service.codec import EXT_FLAG, FrameDecoder, load_dbc
 from brakesense.service.config import (
@@ -70,7 +71,6 @@ from brakesense.service.config import (
 from brakesense.service.frames import Advance, Frame, as_frame
 from brakesense.service.health import BusMonitor, BusState, Episode
 from brakesense.service.outputs import OutputEncoder, RecorderState, ServiceState
-from brakesense.vehicle import ConfigError
 
 log = logging.getLogger("brakesense.serve")
 NAN = math.nan
@@ -491,13 +491,8 @@ def estimate_record(t_us: int, e) -> tuple:
 def build_estimator(cfg: ServiceConfig, ann=None, tire_map=None):
     """The estimation core for a configuration (friction model and tire map files are read here,
     once)."""
-    from brakesense.estimation import (
-        DEFAULT_MODEL_PATH,
-        Estimator,
-        FrictionModelError,
-        FrictionModelNotFound,
-        TireMapError,
-    )
+    from brakesense.errors import FrictionModelError, FrictionModelNotFound, TireMapError
+    from brakesense.estimation import DEFAULT_MODEL_PATH, Estimator
 
     ecfg = estimator_config(cfg)
     try:

@@ -128,7 +128,7 @@ _CANDUMP_REMOTE = re.compile(r"\((\d+\.\d+)\) \S+ ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8}
 
 def parse_candump_line(line: str) -> Frame | None:
     """Inverse of :func:`candump_line` (data and remote frames); ``None`` for anything else (blank,
-    CAN FD, unparsable: :func:`brakesense.replay.readers.read_frames` reads those through
+    CAN FD, unparsable: :func:`brakesense.io.logs.read_frames` reads those through
     python-can)."""
     text = line.strip()
     m = CANDUMP_PLAIN.fullmatch(text)

@@ -14,10 +14,11 @@ import math
 from collections.abc import Callable
 from enum import IntEnum
 
+from brakesense.errors import ConfigError
 from brakesense.service.codec import E2EProtector, MessageCodec, load_dbc
 from brakesense.service.config import DIAG_MESSAGE, OUTPUT_MESSAGES, STATUS_MESSAGE, ServiceConfig
 from brakesense.service.frames import Frame
-from brakesense.vehicle import WHEELS, ConfigError
+from brakesense.units import WHEELS
 
 NAN = math.nan
 _FZ_EXTRAPOLATED = 8  # WheelFlag.FZ_EXTRAPOLATED (brakesense.estimation.pipeline)

@@ -49,9 +49,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from brakesense.errors import ConfigError
 from brakesense.sim.engine import RunResult
 from brakesense.sim.scenario import RunSpec
-from brakesense.vehicle import BAR, ConfigError, G
+from brakesense.units import BAR, G
 
 log = logging.getLogger(__name__)
 

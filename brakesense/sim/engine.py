@@ -33,7 +33,8 @@ from brakesense.sim.scenario import RunSpec
 from brakesense.sim.sensors import apply_sensor_model
 from brakesense.sprung_body import corner_matrix, sprung_body, static_ride
 from brakesense.tire import Pac2002Tire
-from brakesense.vehicle import BAR, G, VehicleParams
+from brakesense.units import BAR, G
+from brakesense.vehicle import VehicleParams
 
 log = logging.getLogger(__name__)
 

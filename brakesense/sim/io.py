@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from brakesense.errors import ConfigError
 from brakesense.sim.engine import RunResult
-from brakesense.vehicle import ConfigError
 
 SUFFIX = ("fl", "fr", "rl", "rr")
 
@@ -108,7 +108,7 @@ def write_mcap(results: list[RunResult], path: str | Path) -> None:
     ``traffic.RUN_GAP_S`` apart."""
     from mcap.writer import Writer
 
-    from brakesense.service.recorder import FRAME_SCHEMA, frame_json
+    from brakesense.io.recorder import FRAME_SCHEMA, frame_json
     from brakesense.sim.traffic import frames_for_results
 
     with Path(path).open("wb") as fh:
@@ -120,8 +120,8 @@ def write_mcap(results: list[RunResult], path: str | Path) -> None:
             data=json.dumps(FRAME_SCHEMA).encode(),
         )
         cid = writer.register_channel(topic="/can/rx", message_encoding="json", schema_id=sid)
+        from brakesense.io.recorder import DBC_MEDIA_TYPE
         from brakesense.service.codec import DBC_DIR
-        from brakesense.service.recorder import DBC_MEDIA_TYPE
 
         dbc = DBC_DIR / "brakesense.dbc"  # the frames' DBC travels with them
         writer.add_attachment(

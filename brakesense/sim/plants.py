@@ -20,7 +20,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from brakesense.vehicle import VEHICLE_DIR, ConfigError
+from brakesense.errors import ConfigError
+from brakesense.vehicle import VEHICLE_DIR
 
 CALIBRATION_DIR = Path(__file__).resolve().parent.parent / "data" / "calibrations"
 PLANT_NAMES = ("sim", "commonroad", "commonroad:1", "commonroad:3")

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from brakesense.sim.engine import RunResult
-from brakesense.vehicle import BAR, WHEELS
+from brakesense.units import BAR, WHEELS
 
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 

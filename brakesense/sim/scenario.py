@@ -67,7 +67,10 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from brakesense.vehicle import BAR, KPH, WHEELS, ConfigError, VehicleParams, load_vehicle
+from brakesense.errors import ConfigError
+from brakesense.sim.sensors import SIGNALS, SensorOptions
+from brakesense.units import BAR, KPH, WHEELS
+from brakesense.vehicle import VehicleParams, load_vehicle
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "data" / "scenarios"
 ACTIONS = ("speed", "brake", "coast")
@@ -96,15 +99,6 @@ class MuPatch:
     end_m: float
     mu: float
     mask: tuple[int, int, int, int]
-
-
-@dataclass(frozen=True)
-class SensorOptions:
-    noise: bool = False
-    seed: int = 0
-    noise_std: dict[str, float] = field(default_factory=dict)
-    bias: dict[str, float] = field(default_factory=dict)
-    quantum: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -453,7 +447,6 @@ def _parse_road(road: dict, source: str) -> dict:
 
 
 def _parse_sensors(s: dict, source: str) -> SensorOptions:
-    from brakesense.sim.sensors import SIGNALS
 
     _known_keys(s, {"noise", "seed", "noise_std", "bias", "quantum"}, f"{source}: [sensors]")
     for table in ("noise_std", "bias", "quantum"):

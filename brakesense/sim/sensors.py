@@ -8,10 +8,21 @@ sensors.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
-from brakesense.sim.scenario import SensorOptions
-from brakesense.vehicle import BAR, KPH
+from brakesense.units import BAR, KPH
+
+
+@dataclass(frozen=True)
+class SensorOptions:
+    noise: bool = False
+    seed: int = 0
+    noise_std: dict[str, float] = field(default_factory=dict)
+    bias: dict[str, float] = field(default_factory=dict)
+    quantum: dict[str, float] = field(default_factory=dict)
+
 
 # Sensor signal -> (noise std, quantum), SI units. Wheel signals apply per wheel.
 DEFAULTS: dict[str, tuple[float, float]] = {

@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from brakesense.vehicle import BAR, WHEELS, ConfigError
+from brakesense.errors import ConfigError
+from brakesense.units import BAR, WHEELS
 
 log = logging.getLogger(__name__)
 
@@ -169,7 +170,7 @@ def write_candump(results, path: str | Path, config=None, interface: str = "can0
 def write_frames_mcap(results, path: str | Path, config=None) -> int:
     """MCAP with the runs' sensor frames on ``/can/rx`` (same schema as the service's
     recordings)."""
-    from brakesense.service.recorder import write_frames
+    from brakesense.io.recorder import write_frames
 
     frames = frames_for_results(results, config)
     write_frames(
@@ -190,8 +191,8 @@ def parse_bus_spec(spec: str) -> tuple[str, str]:
 
 
 def open_bus(interface: str, channel: str, **kwargs):
-    """python-can bus (:func:`brakesense.service.bus.open_bus`: the one place a bus is opened)."""
-    from brakesense.service.bus import open_bus as _open
+    """python-can bus (:func:`brakesense.io.bus.open_bus`: the one place a bus is opened)."""
+    from brakesense.io.bus import open_bus as _open
 
     return _open(interface, channel, **kwargs)
 

@@ -70,6 +70,7 @@ from pathlib import Path
 
 import numpy as np
 
+from brakesense.errors import ConfigError
 from brakesense.estimation import (
     DEFAULT_FEATURES,
     ConstantFriction,
@@ -80,7 +81,8 @@ from brakesense.estimation import (
 )
 from brakesense.evaluation.sources import samples_from_sim, sensors_to_samples
 from brakesense.sim.scenario import for_vehicle, scale_design_masses
-from brakesense.vehicle import KPH, WHEELS, ConfigError, G, VehicleParams, load_vehicle
+from brakesense.units import KPH, WHEELS, G
+from brakesense.vehicle import VehicleParams, load_vehicle
 
 DEFAULT_TRAINING_SCENARIO = "training_set"
 EXTRA_SEED = 2022

@@ -33,7 +33,7 @@ from brakesense.estimation.friction import (
     META_WINDOW,
     FrictionFeatures,
 )
-from brakesense.vehicle import WHEELS
+from brakesense.units import WHEELS
 
 N_WHEELS = 4
 OPSET = 17

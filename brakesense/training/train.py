@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from brakesense.estimation.friction import DEFAULT_FEATURES, FrictionFeatures, reference_forward
 from brakesense.training.dataset import WindowSet, describe
 from brakesense.training.model import FrictionNets, export_onnx
-from brakesense.vehicle import WHEELS
+from brakesense.units import WHEELS
 
 ONNX_TOL = 1e-5
 

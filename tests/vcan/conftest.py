@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from brakesense.replay.readers import read_frames
+from brakesense.io.logs import read_frames
 
 VCAN = ("vcan0", "vcan1")
 CLI = [sys.executable, "-m", "brakesense.cli"]
@@ -50,7 +50,7 @@ def slowness() -> float:
     multiple."""
     t0 = time.monotonic()
     subprocess.run(
-        [sys.executable, "-c", "import brakesense.service.cli, onnxruntime, cantools, can"],
+        [sys.executable, "-c", "import brakesense.commands.serve, onnxruntime, cantools, can"],
         check=True,
     )
     took = time.monotonic() - t0

@@ -17,10 +17,10 @@ import pytest
 from e2e_check import IndependentE2E
 from traffic import LOG
 
+from brakesense.io.logs import read_frames
+from brakesense.io.recorder import iter_messages
 from brakesense.replay.job import ReplayOptions, replay_file
-from brakesense.replay.readers import read_frames
 from brakesense.service.config import load_config
-from brakesense.service.recorder import iter_messages
 
 pytestmark = pytest.mark.vcan
 

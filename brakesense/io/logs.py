@@ -24,13 +24,13 @@ import io
 import logging
 import re
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
 
+from brakesense.errors import ConfigError
+from brakesense.io.read_report import ReadReport
 from brakesense.service.frames import CANDUMP_PLAIN, Frame, candump_frame, frame_from_message
-from brakesense.vehicle import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -77,31 +77,6 @@ _CANDUMP = re.compile(
 _CHUNK_LINES = 20000
 
 
-@dataclass
-class ReadReport:
-    """What reading one file found: frames read, lines or records skipped, and whether it was
-    damaged."""
-
-    path: Path
-    frames: int = 0
-    skipped: int = 0
-    comments: int = 0
-    damaged: bool = False
-    problems: list[str] = field(default_factory=list)
-
-    def note(self, problem: str) -> None:
-        if len(self.problems) < 20:  # printable: a binary file's bytes must not reach the terminal
-            self.problems.append(problem.encode("ascii", "backslashreplace").decode("ascii")[:200])
-
-    def summary(self) -> str:
-        s = f"{self.path.name}: {self.frames} frames"
-        if self.skipped:
-            s += f", {self.skipped} unreadable line(s)/record(s) skipped"
-        if self.damaged:
-            s += " (file damaged: read up to the damage)"
-        return s
-
-
 def read_frames(path: str | Path, report: ReadReport | None = None) -> Iterator:
     """Yield the service's input records (:class:`~brakesense.service.frames.Frame`, and for
     recordings
@@ -110,7 +85,7 @@ def read_frames(path: str | Path, report: ReadReport | None = None) -> Iterator:
     path = Path(path)
     suffix, gz = log_format(path)
     if suffix == ".mcap" and not gz:
-        from brakesense.replay.mcap_frames import read_mcap_frames
+        from brakesense.io.mcap_log import read_mcap_frames
 
         report = report if report is not None else ReadReport(path)
         _require_file(path)
@@ -169,7 +144,7 @@ def expected_items(path: str | Path) -> int | None:
 def _mcap_count(path: Path) -> int | None:
     from mcap.reader import make_reader
 
-    from brakesense.replay.mcap_frames import FRAME_TOPIC, TIME_TOPIC
+    from brakesense.io.mcap_log import FRAME_TOPIC, TIME_TOPIC
 
     with path.open("rb") as fh:
         summary = make_reader(fh).get_summary()

@@ -45,11 +45,11 @@ import time
 from collections import deque
 
 from brakesense._core_build import core_kind
+from brakesense.errors import ConfigError
+from brakesense.io.systemd import Notifier, enable_realtime
 from brakesense.service.core import ServiceCore
 from brakesense.service.frames import Frame, frame_from_message, frame_to_message
 from brakesense.service.health import BusState, Episode, KernelDrops
-from brakesense.service.systemd import Notifier, enable_realtime
-from brakesense.vehicle import ConfigError
 
 log = logging.getLogger("brakesense.serve")
 
@@ -196,7 +196,7 @@ class LiveService:
     # --- bus handling
     # ---------------------------------------------------------------------------------
     def _open_configured(self):
-        from brakesense.service.bus import open_bus
+        from brakesense.io.bus import open_bus
 
         kw = dict(self.cfg.bus_kwargs)
         if self.cfg.interface == "socketcan" and self.apply_filters:
@@ -450,7 +450,7 @@ class LiveService:
         est = core.est
         bad = getattr(est, "implausible_wheels", 0) | getattr(est, "implausible_deflections", 0)
         if bad:
-            from brakesense.vehicle import WHEELS
+            from brakesense.units import WHEELS
 
             out.append("implausible: " + ",".join(w for i, w in enumerate(WHEELS) if bad >> i & 1))
         faults = getattr(est, "input_faults", 0)

@@ -371,7 +371,7 @@ def record_bytes(rec: tuple) -> tuple[str, int, bytes]:
     """(kind, data time in us, message bytes) of one record for a protobuf recording: frames, inputs
     and estimates as protobuf (:mod:`.records_pb`), the rest (diagnostics, health, events, time) as
     JSON text."""
-    from brakesense.service import records_pb as pb
+    from brakesense.io import records_pb as pb
 
     kind = rec[0]
     if kind == "rx" or kind == "tx":
@@ -473,7 +473,7 @@ class _File:
             raise
 
     def _start(self, chunk_size: int, metadata: dict[str, str], attachments: tuple) -> None:
-        from brakesense.service.mcap_writer import ChunkedWriter
+        from brakesense.io.mcap_writer import ChunkedWriter
 
         try:
             import zstandard  # noqa: F401
@@ -489,7 +489,7 @@ class _File:
         for kind, (topic, schema) in CHANNELS.items():
             if binary and kind in PB_MESSAGES:
                 if fds is None:
-                    from brakesense.service.records_pb import file_descriptor_set
+                    from brakesense.io.records_pb import file_descriptor_set
 
                     fds = file_descriptor_set()
                 sid = self.writer.register_schema(
@@ -791,7 +791,7 @@ def iter_messages(path: str | Path, topics: set[str] | None = None):
     from mcap.records import Channel, Message, Schema
     from mcap.stream_reader import StreamReader
 
-    from brakesense.service import records_pb as pb
+    from brakesense.io import records_pb as pb
 
     decoders = {
         "brakesense.pb.Inputs": pb.decode_inputs,

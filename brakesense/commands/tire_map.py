@@ -13,6 +13,7 @@ import argparse
 import logging
 from pathlib import Path
 
+from brakesense.errors import ConfigError, TireFileError
 from brakesense.estimation.tire_map import (
     DEFAULT_FZ_CURVES_N,
     DEFAULT_MAP_PATH,
@@ -20,8 +21,7 @@ from brakesense.estimation.tire_map import (
     fz_curves_for,
     main_build,
 )
-from brakesense.tire import DEFAULT_TIR, TireFileError
-from brakesense.vehicle import ConfigError
+from brakesense.tire import DEFAULT_TIR
 
 log = logging.getLogger("brakesense.tire_map")
 

@@ -20,7 +20,7 @@ import ast
 import errno
 from dataclasses import dataclass
 
-from brakesense.vehicle import ConfigError
+from brakesense.errors import ConfigError
 
 DEFAULT_INTERFACE = "socketcan"
 DEFAULT_CHANNEL = "can0"

@@ -14,9 +14,9 @@ import importlib.util
 import logging
 from pathlib import Path
 
-from brakesense.replay.cli import expand_inputs
-from brakesense.replay.readers import formats_text
-from brakesense.vehicle import ConfigError
+from brakesense.commands.replay import expand_inputs
+from brakesense.errors import ConfigError
+from brakesense.io.logs import formats_text
 
 log = logging.getLogger("brakesense.fleet")
 

@@ -5,7 +5,7 @@ Foxglove's WebSocket protocol through the maintained implementation, the ``foxgl
 (optional extra ``foxglove``; ``tools/setup.sh`` installs it). Open Foxglove, "Open connection",
 Foxglove WebSocket, ``ws://HOST:PORT``, and the shipped layout ``foxglove/brakesense.json`` (Fx, mu
 and Fz per wheel, mass, mode, input faults, bus health). The channels are the recording's, with the
-same JSON Schemas and JSON documents (``brakesense.service.recorder``), stamped with data time:
+same JSON Schemas and JSON documents (``brakesense.io.recorder``), stamped with data time:
 
 * ``/brakesense/estimate`` and ``/brakesense/inputs``: every ``every_ms`` of data time (default the
   output cycle, 10 ms; a 1 kHz stream of JSON would load a viewer for nothing);
@@ -22,9 +22,9 @@ import logging
 import threading
 from collections import deque
 
+from brakesense.errors import ConfigError
+from brakesense.io.recorder import CHANNELS, record_text
 from brakesense.service.core import estimate_record, input_record
-from brakesense.service.recorder import CHANNELS, record_text
-from brakesense.vehicle import ConfigError
 
 log = logging.getLogger(__name__)
 

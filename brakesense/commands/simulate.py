@@ -14,7 +14,7 @@ import logging
 import time
 from pathlib import Path
 
-from brakesense.vehicle import ConfigError
+from brakesense.errors import ConfigError
 
 log = logging.getLogger("brakesense.simulate")
 

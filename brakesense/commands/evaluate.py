@@ -33,7 +33,7 @@ import math
 import sys
 from pathlib import Path
 
-from brakesense.vehicle import ConfigError
+from brakesense.errors import ConfigError
 
 log = logging.getLogger("brakesense.evaluate")
 
@@ -122,7 +122,8 @@ def _cycles(items: list[str]) -> dict[str, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from brakesense.estimation import EstimatorConfig, FrictionModelError, TireMapError
+    from brakesense.errors import FrictionModelError, TireMapError
+    from brakesense.estimation import EstimatorConfig
     from brakesense.evaluation.evaluate import (
         default_scenarios,
         evaluate,

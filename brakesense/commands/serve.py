@@ -19,7 +19,7 @@ import logging
 import signal
 from pathlib import Path
 
-from brakesense.service.bus import add_bus_arguments, choose_bus, cli_bus_kwargs
+from brakesense.io.bus import add_bus_arguments, choose_bus, cli_bus_kwargs
 
 log = logging.getLogger("brakesense.serve")
 
@@ -62,10 +62,10 @@ def build_service(args, *, bus=None, ann=None, wall_clock_stamps: bool = True):
     import os
     from dataclasses import replace
 
+    from brakesense.errors import ConfigError
+    from brakesense.io.recorder import McapRecorder, dbc_attachments
+    from brakesense.live.loop import LiveService
     from brakesense.service.config import load_config
-    from brakesense.service.live import LiveService
-    from brakesense.service.recorder import McapRecorder, dbc_attachments
-    from brakesense.vehicle import ConfigError
 
     cfg = load_config(args.config)
     changes = {}
@@ -105,7 +105,7 @@ def build_service(args, *, bus=None, ann=None, wall_clock_stamps: bool = True):
     wait = bool(getattr(args, "wait", False) or os.environ.get("NOTIFY_SOCKET"))
     fx = None
     if getattr(args, "foxglove", None):
-        from brakesense.service.foxglove_live import FoxgloveLive, parse_address
+        from brakesense.io.foxglove_live import FoxgloveLive, parse_address
 
         host, port = parse_address(args.foxglove)
         fx = FoxgloveLive(host, port, every_ms=cfg.output.cycle_ms, tick_us=cfg.tick_ms * 1000)

@@ -11,7 +11,9 @@ import argparse
 import re
 from pathlib import Path
 
-from brakesense.vehicle import VEHICLE_DIR, ConfigError, empty_static_deflections, load_vehicle
+from brakesense.errors import ConfigError
+from brakesense.sprung_body import empty_static_deflections
+from brakesense.vehicle import VEHICLE_DIR, load_vehicle
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from brakesense.io.recorder import FRAME_KEYS, FRAME_TEXT, frame_from_json
+from brakesense.io.records_pb import decode_frame
 from brakesense.service.frames import Advance, Frame
-from brakesense.service.recorder import FRAME_KEYS, FRAME_TEXT, frame_from_json
-from brakesense.service.records_pb import decode_frame
 
 log = logging.getLogger(__name__)
 
@@ -144,7 +144,7 @@ class TruthRun:
 def read_truth(path: Path, run: int = 0) -> TruthRun | None:
     """Ground truth (and sensors) of run ``run`` of a ``simulate`` MCAP; None if the file has
     none."""
-    from brakesense.replay.readers import ReadReport
+    from brakesense.io.read_report import ReadReport
 
     report = ReadReport(path)
     cols: dict[str, dict[str, list]] = {TRUTH_TOPIC: {}, SENSOR_TOPIC: {}}

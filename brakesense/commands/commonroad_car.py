@@ -16,7 +16,8 @@ import argparse
 import re
 from pathlib import Path
 
-from brakesense.vehicle import empty_static_deflections, load_vehicle
+from brakesense.sprung_body import empty_static_deflections
+from brakesense.vehicle import load_vehicle
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

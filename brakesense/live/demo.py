@@ -18,7 +18,6 @@ lateness is measured).
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
@@ -31,39 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from brakesense.vehicle import WHEELS, ConfigError
+from brakesense.units import WHEELS
 
 log = logging.getLogger("brakesense.demo")
 DEFAULT_SCENARIO = "fig13_mu_transition_1800kg"
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=Path("brakesense-demo"),
-        help="output directory (default ./brakesense-demo)",
-    )
-    p.add_argument(
-        "--scenario",
-        default=DEFAULT_SCENARIO,
-        help=f"scenario name or file (default {DEFAULT_SCENARIO})",
-    )
-    p.add_argument(
-        "--config", default="c_class_can", help="service configuration (default c_class_can)"
-    )
-    p.add_argument(
-        "--realtime",
-        action="store_true",
-        help="play the traffic in real time (default: as fast as possible)",
-    )
-    p.add_argument(
-        "--speed", type=float, default=1.0, help="time scale with --realtime (2 = twice as fast)"
-    )
-    p.add_argument(
-        "--friction-model", type=Path, help="friction ONNX model (default: the configuration's)"
-    )
-    p.add_argument("--quiet", action="store_true", help="no live monitor output")
 
 
 @dataclass
@@ -95,11 +65,11 @@ def run_demo(
 ) -> DemoResult:
     import can
 
+    from brakesense.io.recorder import McapRecorder, dbc_attachments
+    from brakesense.live.loop import LiveService
+    from brakesense.live.monitor import MonitorState
     from brakesense.service.config import load_config
     from brakesense.service.frames import candump_line, frame_from_message
-    from brakesense.service.live import LiveService
-    from brakesense.service.monitor import MonitorState
-    from brakesense.service.recorder import McapRecorder, dbc_attachments
     from brakesense.sim.traffic import play_on_bus, sensor_frames
 
     out_dir = Path(out_dir)
@@ -447,36 +417,3 @@ def write_report(res: DemoResult, run) -> None:
         "",
     ]
     (res.out_dir / "report.md").write_text("\n".join(lines))
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.speed <= 0:
-        raise ConfigError(f"--speed {args.speed}: must be > 0")
-    res = run_demo(
-        args.out,
-        args.scenario,
-        args.config,
-        realtime=args.realtime,
-        speed=args.speed,
-        friction_model=args.friction_model,
-        quiet=args.quiet,
-    )
-    print(res.summary)
-    print()
-    m = res.metrics
-    print(
-        f"{m['frames_in']} frames in, {m['frames_out']} out; {m['data_s']} s of data in "
-        f"{m['wall_s']} s"
-    )
-    if "mass_error_pct" in m:
-        print(
-            f"mass {m['mass_kg']:.1f} kg (truth {m['mass_true_kg']:.1f}, "
-            f"{m['mass_error_pct']:+.2f} %)"
-        )
-    for w, d in m.get("wheels", {}).items():
-        parts = [f"{k} {v:.3f}" for k, v in d.items() if isinstance(v, float) and math.isfinite(v)]
-        print(f"  {w}: " + ", ".join(parts))
-    for p in res.recordings:
-        print(f"recording: {p}")
-    print(f"report:    {res.out_dir / 'report.png'}, {res.out_dir / 'report.md'}")
-    return 0

@@ -19,9 +19,9 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
+from brakesense.errors import ConfigError
+from brakesense.io.logs import formats_text, is_log
 from brakesense.replay.job import ReplayOptions, ReplaySummary, replay_file
-from brakesense.replay.readers import formats_text, is_log
-from brakesense.vehicle import ConfigError
 
 log = logging.getLogger("brakesense.replay")
 
@@ -211,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _foxglove(files: list[Path], args, cfg) -> int:
     """One file through the same pipeline, paced at ``--speed`` and streamed live to Foxglove."""
-    from brakesense.service.foxglove_live import FoxgloveLive, parse_address
+    from brakesense.io.foxglove_live import FoxgloveLive, parse_address
 
     if len(files) != 1:
         raise ConfigError(f"--foxglove replays one file at a time (got {len(files)}); give one log")
@@ -238,7 +238,7 @@ def _foxglove(files: list[Path], args, cfg) -> int:
 
 
 def _play(files: list[Path], spec: str, speed: float) -> int:
-    from brakesense.replay.readers import read_frames
+    from brakesense.io.logs import read_frames
     from brakesense.service.frames import Frame
     from brakesense.sim.traffic import open_bus, parse_bus_spec, play_on_bus
 

@@ -11,7 +11,7 @@ holds both to each other and to the descriptor). A value that is not available i
 doubles carry it; JSON wrote null).
 
 The descriptor is built with ``google.protobuf`` only where the schema is (re)generated
-(``.venv/bin/python -m brakesense.service.records_pb`` writes
+(``.venv/bin/python -m brakesense.io.records_pb`` writes
 ``brakesense/data/schemas/records.fds``); the daemon reads the shipped bytes and needs no protobuf
 package.
 """

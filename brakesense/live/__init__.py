@@ -1,0 +1,1 @@
+"""The live applications: the service loop (``serve``), the estimate-frame monitor, the demo."""
