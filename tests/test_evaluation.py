@@ -29,11 +29,14 @@ from brakesense.evaluation.evaluate import (
 )
 from brakesense.evaluation.metrics import (
     braking_phase,
-    commanded_pressure,
     convergence_time,
     correlation,
     correlation_eq29,
+    force_score,
+    friction_score,
     nrmse,
+    run_braking_phase,
+    score_frames,
 )
 from brakesense.evaluation.sources import samples_from_sim, sensors_to_samples
 from brakesense.sim.engine import simulate
@@ -114,7 +117,7 @@ def test_convergence_time():
 
 def test_braking_phase_uses_commanded_pressure_and_motion(sim_one):
     r = sim_one(straight_brake(mu=0.8, speed_kph=40.0))
-    p = commanded_pressure(r.spec, r.t_s)
+    p = r.truth["p_cmd_Pa"]  # the driver's command, noise-free
     assert p[r.t_s < 0.3].max() == 0.0
     assert p[np.searchsorted(r.t_s, 0.375)] == pytest.approx(
         75.0 * BAR, rel=0.01
@@ -124,6 +127,58 @@ def test_braking_phase_uses_commanded_pressure_and_motion(sim_one):
     assert not ph[r.t_s < 0.3].any()
     assert not ph[r.truth["vx_mps"] <= 1.0 * KPH].any()
     assert ph.sum() > 500
+    assert np.array_equal(run_braking_phase(r.truth, r.sensors), ph)
+    # a recording made before the truth carried the command: the master-pressure channel
+    old = {k: v for k, v in r.truth.items() if k != "p_cmd_Pa"}
+    assert np.array_equal(
+        run_braking_phase(old, r.sensors),
+        braking_phase(r.sensors["p_master_Pa"], r.truth["vx_mps"]),
+    )
+
+
+def test_the_scorer_counts_an_invalid_force_as_zero_and_friction_only_where_valid():
+    phase = np.array([False, True, True, True, True, False])
+    fx_true = np.array([0.0, 1000.0, 2000.0, 3000.0, 4000.0, 0.0])
+    corr, err = force_score(fx_true, fx_true, phase)
+    assert corr == pytest.approx(1.0) and err == pytest.approx(0.0)
+    corr_nan, _ = force_score(fx_true, np.array([0, 1000, np.nan, 3000, 4000, 0.0]), phase)
+    corr_zero, _ = force_score(fx_true, np.array([0, 1000, 0.0, 3000, 4000, 0.0]), phase)
+    assert corr_nan == corr_zero < 1.0  # what the system output counts, invalid included
+    mu_true = np.full(6, 0.8)
+    mu_est = np.array([0.0, 0.7, 0.9, 5.0, np.nan, 0.0])
+    valid = np.array([True, True, True, False, True, True])
+    mae, coverage = friction_score(mu_true, mu_est, valid, phase)
+    assert mae == pytest.approx(0.1) and coverage == pytest.approx(0.5)  # ticks 1 and 2 of 4
+    assert math.isnan(force_score(fx_true, fx_true, np.zeros(6, bool))[0])
+    assert math.isnan(friction_score(mu_true, mu_est, np.zeros(6, bool), phase)[0])
+
+
+def test_demo_replay_and_evaluate_score_the_same_frames_alike(sim_one):
+    """The frames-based report (demo, replay) and evaluate's CAN-path figures are one definition:
+    on estimates held between 10 ms frames that equal the truth, both give correlation 1 and MAE 0
+    where valid."""
+    from types import SimpleNamespace
+
+    r = sim_one(straight_brake(mu=0.8, speed_kph=40.0))
+    step = 10  # 10 ms frames of 1 ms truth
+    k = np.arange(0, r.n, step)
+    rows = []
+    for j in k:
+        t_us = int(round(r.t_s[j] * 1e6))
+        fx = {f"Fx_{w}": float(r.truth["fx_N"][j, i]) for i, w in enumerate(WHEELS)}
+        mu = {f"Mu_{w}": float(r.truth["mu"][j, i]) for i, w in enumerate(WHEELS)}
+        mu.update({f"MuValid_{w}": 1.0 for w in WHEELS})
+        mass = {"Mass": r.spec.mass_kg, "MassValid": 1.0, "Mode": 5.0}
+        for name, values in (("BS_BrakeForce", fx), ("BS_Mu", mu), ("BS_Mass", mass)):
+            rows.append(SimpleNamespace(name=name, t_us=t_us, values=values))
+    m = score_frames(rows, r)
+    assert set(m["wheels"]) == set(WHEELS)
+    for w in WHEELS:
+        assert m["wheels"][w]["fx_corr"] == pytest.approx(1.0)
+        assert m["wheels"][w]["mu_mae"] == pytest.approx(0.0)
+    ph = run_braking_phase(r.truth, r.sensors)
+    assert m["brake_samples"] == int(ph[k].sum())
+    assert m["mass_error_pct"] == pytest.approx(0.0)
 
 
 # --- sample source

@@ -1,7 +1,7 @@
 """The layers the architecture wants, kept by tests (issue #20): types, units and errors ->
 estimation core -> service core -> I/O -> applications -> one module per command. Every import
-counts, module-level and in-function (an in-function import is still a dependency; it only defers the
-cost). The contract is pyproject's ``[tool.importlinter]``; what the daemon must never load is
+counts, module-level and in-function (an in-function import is still a dependency; it only defers
+the cost). The contract is pyproject's ``[tool.importlinter]``; what the daemon must never load is
 checked too."""
 
 import subprocess

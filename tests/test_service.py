@@ -190,11 +190,11 @@ def test_end_to_end_estimates_match_truth(offline, run, cfg):
 
 def test_end_to_end_with_the_trained_friction_model(frames, cfg, run):
     from brakesense.estimation.friction import DEFAULT_MODEL_PATH
-    from brakesense.live.demo import evaluate
+    from brakesense.evaluation.metrics import score_frames
 
     if not DEFAULT_MODEL_PATH.is_file():
         pytest.skip("no trained friction model yet (brakesense train)")
-    m = evaluate(decode_all(cfg, run_frames(frames, cfg)), run)
+    m = score_frames(decode_all(cfg, run_frames(frames, cfg)), run)
     assert abs(m["mass_error_pct"]) < 1.0
     for w, v in m["wheels"].items():
         assert v["mu_mae"] <= 0.08, (w, v)  # the issue-3 target, here through CAN frames at 10 ms

@@ -53,11 +53,12 @@ from brakesense.errors import ConfigError
 from brakesense.estimation import Estimator, EstimatorConfig, run_offline
 from brakesense.evaluation.baseline import baseline_forces
 from brakesense.evaluation.metrics import (
-    braking_phase,
-    commanded_pressure,
     convergence_time,
     correlation,
+    force_score,
+    friction_score,
     nrmse,
+    run_braking_phase,
 )
 from brakesense.evaluation.sources import samples_from_sim
 from brakesense.units import WHEELS
@@ -162,7 +163,7 @@ def evaluate_run(
             )
     s, tr = result.sensors, result.truth
     dt = float(result.spec.dt_s)
-    phase = braking_phase(commanded_pressure(result.spec, result.t_s), tr["vx_mps"])
+    phase = run_braking_phase(tr, s)
     base = baseline_forces(result.spec.vehicle, s, dt) if with_baseline else {}
     ev = RunEvaluation(
         name=result.spec.name,
@@ -188,11 +189,8 @@ def compute_metrics(ev: RunEvaluation) -> dict[str, dict[str, float]]:
         paper = PAPER_CORRELATION.get(ev.scenario, {})
         for i, w in enumerate(WHEELS):
             x = fx_true[ph, i]
-            m: dict[str, float] = {
-                "corr": correlation(x, est["fx_N"][ph, i]),
-                "nrmse": nrmse(x, est["fx_N"][ph, i]),
-                "paper_corr": paper.get(w, math.nan),
-            }
+            corr, err = force_score(fx_true[:, i], est["fx_N"][:, i], ph)
+            m: dict[str, float] = {"corr": corr, "nrmse": err, "paper_corr": paper.get(w, math.nan)}
             if "wheel" in ev.baseline:
                 m["wdo_corr"] = correlation(x, ev.baseline["wheel"][ph, i])
                 m["wdo_nrmse"] = nrmse(x, ev.baseline["wheel"][ph, i])
@@ -200,25 +198,16 @@ def compute_metrics(ev: RunEvaluation) -> dict[str, dict[str, float]]:
                 correlation(x, ev.baseline["master"][ph, i]) if ev.baseline else math.nan
             )
             m["wdo_pm_nrmse"] = nrmse(x, ev.baseline["master"][ph, i]) if ev.baseline else math.nan
-            valid = ph & est["mu_valid"][:, i]
-            m["mu_mae"] = (
-                float(np.mean(np.abs(est["mu"][valid, i] - mu_true[valid, i])))
-                if valid.any()
-                else math.nan
+            m["mu_mae"], m["mu_coverage"] = friction_score(
+                mu_true[:, i], est["mu"][:, i], est["mu_valid"][:, i], ph
             )
-            m["mu_coverage"] = float(valid.sum() / ph.sum())
             m["mu_mae_used"] = float(np.mean(np.abs(est["mu_used"][ph, i] - mu_true[ph, i])))
             if ev.can is not None:
                 ce = ev.can.est
-                fx = np.nan_to_num(ce["fx_N"][ph, i])
-                m["can_corr"] = correlation(x, fx)
-                m["can_nrmse"] = nrmse(x, fx)
+                m["can_corr"], m["can_nrmse"] = force_score(fx_true[:, i], ce["fx_N"][:, i], ph)
                 m["can_ceiling"] = correlation(x, ev.can.held_fx[ph, i])
-                valid = ph & ce["mu_valid"][:, i]
-                m["can_mu_mae"] = (
-                    float(np.mean(np.abs(ce["mu"][valid, i] - mu_true[valid, i])))
-                    if valid.any()
-                    else math.nan
+                m["can_mu_mae"], _ = friction_score(
+                    mu_true[:, i], ce["mu"][:, i], ce["mu_valid"][:, i], ph
                 )
             out[w] = m
     mass_true = float(r.spec.mass_kg)

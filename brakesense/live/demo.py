@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import sys
 import threading
@@ -28,8 +27,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
+from brakesense.evaluation.metrics import frame_series, score_frames
 from brakesense.units import WHEELS
 
 log = logging.getLogger("brakesense.demo")
@@ -227,7 +225,7 @@ def run_demo(
     with (out_dir / "estimates.jsonl").open("w") as fh:
         for d in decoded:
             fh.write(json.dumps(d.as_dict()) + "\n")
-    res.metrics = evaluate(decoded, run)
+    res.metrics = score_frames(decoded, run)
     res.metrics.update(
         scenario=scenario,
         wall_s=round(wall, 2),
@@ -254,84 +252,6 @@ def run_demo(
 
 # --- evaluation against the simulator's truth
 # -------------------------------------------------------
-def _series(decoded, name: str, keys: list[str]):
-    rows = [d for d in decoded if d.name == name]
-    t = np.array([d.t_us for d in rows], dtype=np.int64)
-    vals = {k: np.array([d.values[k] for d in rows], dtype=float) for k in keys}
-    return t, vals
-
-
-def evaluate(decoded, run) -> dict:
-    """Metrics of the estimates as decoded from the bus vs the run's truth, sampled at the frames'
-    data times, with the same definitions as ``brakesense evaluate``
-    (brakesense.evaluation.metrics)."""
-    from brakesense.evaluation.metrics import braking_phase, correlation, mae, nrmse
-
-    dt = float(run.t_s[1] - run.t_s[0])
-    n = run.n
-    t_lo, t_hi = float(run.t_s[0]) - 0.5 * dt, float(run.t_s[-1]) + 0.5 * dt
-
-    def at(t_us):
-        return np.clip(np.round(t_us * 1e-6 / dt).astype(int), 0, n - 1)
-
-    def series(name, keys):
-        """The frames of ``name`` within the truth's time span (a truncated truth scores what it
-        covers)."""
-        t, v = _series(decoded, name, keys)
-        keep = (t * 1e-6 >= t_lo) & (t * 1e-6 <= t_hi)
-        return t[keep], {k: a[keep] for k, a in v.items()}
-
-    out: dict = {}
-    t_all = np.array([d.t_us for d in decoded], dtype=np.int64) * 1e-6
-    if len(t_all):
-        span = float(t_all.max() - t_all.min())
-        covered = float(min(t_all.max(), t_hi) - max(t_all.min(), t_lo))
-        out["estimates_s"] = round(span, 3)
-        out["truth_s"] = round(max(covered, 0.0), 3)
-        out["truth_coverage"] = round(max(covered, 0.0) / span, 4) if span > 0 else 1.0
-    t, v = series("BS_Mass", ["Mass", "MassValid", "Mode", "BrakeActive"])
-    if len(t):
-        m_true = float(run.truth["mass_kg"][0])
-        valid = v["MassValid"] > 0.5
-        out["mass_true_kg"] = m_true
-        if valid.any():
-            first = int(np.argmax(valid))
-            out["mass_valid_after_s"] = round(float(t[first]) * 1e-6, 3)
-            out["mass_kg"] = float(v["Mass"][valid][-1])
-            out["mass_error_pct"] = round(100.0 * (out["mass_kg"] - m_true) / m_true, 3)
-        out["modes"] = {
-            int(m): int(c)
-            for m, c in zip(*np.unique(v["Mode"][np.isfinite(v["Mode"])], return_counts=True))
-        }
-    t, v = series("BS_BrakeForce", [f"Fx_{w}" for w in WHEELS])
-    if len(t):
-        k = at(t)
-        brake = braking_phase(run.sensors["p_master_Pa"][k], run.truth["vx_mps"][k])
-        fx_true = run.truth["fx_N"][k]
-        wheels = {}
-        for i, w in enumerate(WHEELS):
-            est = np.nan_to_num(
-                v[f"Fx_{w}"][brake]
-            )  # what the system outputs counts, invalid included
-            tru = fx_true[brake, i]
-            corr, err = correlation(tru, est), nrmse(tru, est)
-            if math.isfinite(corr):
-                wheels[w] = {"fx_corr": round(corr, 4), "fx_nrmse": round(err, 4)}
-        out["brake_samples"] = int(brake.sum())
-        out["wheels"] = wheels
-    t, v = series("BS_Mu", [f"Mu_{w}" for w in WHEELS] + [f"MuValid_{w}" for w in WHEELS])
-    t2, v2 = series("BS_Mass", ["Mode"])
-    if len(t) and len(t) == len(t2):
-        k = at(t)
-        est_mode = v2["Mode"] == 5  # BRAKE_ESTIMATING
-        for i, w in enumerate(WHEELS):
-            sel = est_mode & (v[f"MuValid_{w}"] > 0.5) & np.isfinite(v[f"Mu_{w}"])
-            if sel.any():
-                err = mae(run.truth["mu"][k[sel], i], v[f"Mu_{w}"][sel])
-                out.setdefault("wheels", {}).setdefault(w, {})["mu_mae"] = round(err, 4)
-    return out
-
-
 def write_report(res: DemoResult, run) -> None:
     import matplotlib
 
@@ -347,13 +267,13 @@ def write_report(res: DemoResult, run) -> None:
     ax.legend(loc="upper right", fontsize=8)
     ax.set_title("drive")
     ax = axes[0, 1]
-    t, v = _series(decoded, "BS_Mass", ["Mass", "MassValid"])
+    t, v = frame_series(decoded, "BS_Mass", ["Mass", "MassValid"])
     ax.plot(ts, run.truth["mass_kg"], "k--", lw=1, label="truth")
     ax.plot(t * 1e-6, v["Mass"], "b", lw=1, label="BS_Mass.Mass")
     ax.set_ylabel("kg")
     ax.set_title("mass")
     ax.legend(fontsize=8)
-    t, v = _series(decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS])
+    t, v = frame_series(decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS])
     for j, pair in enumerate((("FL", "FR"), ("RL", "RR"))):
         ax = axes[1, j]
         for w, c in zip(pair, ("tab:blue", "tab:orange")):
@@ -363,7 +283,7 @@ def write_report(res: DemoResult, run) -> None:
         ax.set_ylim(0, 1.1)
         ax.set_title("road friction mu")
         ax.legend(fontsize=7, ncol=2)
-    t, v = _series(decoded, "BS_BrakeForce", [f"Fx_{w}" for w in WHEELS])
+    t, v = frame_series(decoded, "BS_BrakeForce", [f"Fx_{w}" for w in WHEELS])
     for i, w in enumerate(WHEELS):
         ax = axes[2 + i // 2, i % 2]
         ax.plot(ts, run.truth["fx_N"][:, i], "k", lw=0.6, label="truth")

@@ -166,9 +166,9 @@ def replay_file(
 
         truth = read_truth(src)
     if truth is not None:
-        from brakesense.live.demo import evaluate
+        from brakesense.evaluation.metrics import score_frames
 
-        summary.accuracy = evaluate(decoded, truth)
+        summary.accuracy = score_frames(decoded, truth)
         cov = summary.accuracy.get("truth_coverage")
         if cov is not None and cov < 0.99:
             acc = summary.accuracy

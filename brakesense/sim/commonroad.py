@@ -840,6 +840,7 @@ class _Run:
             "x_m": d["dist"],
             "abs_active": d["abs_active"].astype(bool),
             "mass_kg": np.full(n, spec.mass_kg),
+            "p_cmd_Pa": np.asarray(d["p_cmd"], dtype=float),  # the driver's command
             "pitch_rad": pitch,
             "roll_rad": roll,
         }

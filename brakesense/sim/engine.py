@@ -403,6 +403,7 @@ class _Batch:
                 "x_m": d["dist"],
                 "abs_active": d["abs_active"],
                 "mass_kg": np.full(n_i, r.mass_kg),
+                "p_cmd_Pa": d["p_cmd"],  # the driver's command: what the braking phase is
             }
             out.append(
                 RunResult(
