@@ -387,13 +387,10 @@ def _compiled_vs_python(ticks: int, quick: bool) -> None:
 # ------------------------------------------------------------------------------------------
 def _write_logs(frames: list, tmp: Path, name: str) -> tuple[Path, Path]:
     """The frames as a candump -L log and as an MCAP (as ``brakesense simulate`` writes them)."""
-    from brakesense.io.recorder import write_frames
-    from brakesense.service.frames import candump_line
+    from brakesense.io.logs import write_frames
 
     log = tmp / f"{name}.log"
-    with log.open("w") as fh:
-        for f in frames:
-            fh.write(candump_line(f, "can0") + "\n")
+    write_frames(log, frames)
     mcap = tmp / f"{name}.mcap"
     write_frames(mcap, frames, metadata={"source": "benchmarks/run.py"})
     return log, mcap
@@ -669,8 +666,8 @@ class _Collect:
 
 def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     from brakesense.io.recorder import (
+        McapFile,
         McapRecorder,
-        _File,
         _to_json,
         dumps_null,
         record_bytes,
@@ -699,19 +696,19 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
 
     # the default since #17: frames, inputs and estimates as protobuf (records_pb)
     def sync_file_pb():
-        fh = _File(tmp / "rec_pb.mcap", 64 * 1024, {"bench": "1"}, encoding="protobuf")
+        fh = McapFile(tmp / "rec_pb.mcap", 64 * 1024, {"bench": "1"}, encoding="protobuf")
         for r in recs:
             fh.put(r)
         fh.close()
 
     def sync_file():  # JSON text ([record] encoding = "json")
-        fh = _File(tmp / "rec_sync.mcap", 64 * 1024, {"bench": "1"})
+        fh = McapFile(tmp / "rec_sync.mcap", 64 * 1024, {"bench": "1"})
         for r in recs:
             fh.write_text(*record_text(r))
         fh.close()
 
     def mcap_lib_file(path: Path):
-        """A recording file as _File opened it before brakesense's ChunkedWriter: mcap's own
+        """A recording file as McapFile opened it before brakesense's ChunkedWriter: mcap's own
         Writer."""
         from mcap.writer import CompressionType, Writer
 
@@ -757,7 +754,7 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     texts = [(k, t, x.encode()) for k, t, x in map(record_text, recs)]
 
     def writer_only():  # brakesense's MCAP writer alone: add_message of the already-encoded texts
-        fh = _File(tmp / "rec_writer_only.mcap", 64 * 1024, {"bench": "1"})
+        fh = McapFile(tmp / "rec_writer_only.mcap", 64 * 1024, {"bench": "1"})
         add, ch = fh.writer.add_message, fh.channels
         for k, t, x in texts:
             add(ch[k], log_time=t * 1000, publish_time=t * 1000, data=x, sequence=0)
@@ -813,8 +810,8 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     out(f"| writer | records/s | x real time (records/s needed: {need:,.0f}) |")
     out("|---|---:|---:|")
     out(
-        "| `_File`: `record_text` + `ChunkedWriter` (synchronous, as replay writes; zstd chunks) "
-        f"| {n / tf:,.0f} | {n / tf / need:.1f}x |"
+        "| `McapFile`: `record_text` + `ChunkedWriter` (synchronous, as replay writes; zstd "
+        f"chunks) | {n / tf:,.0f} | {n / tf / need:.1f}x |"
     )
     out(
         f"| `McapRecorder` (background thread, put all then stop/drain; dropped {rec.dropped}) | "
@@ -837,11 +834,11 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
         f"| writing only: mcap's `Writer.add_message` of the encoded texts | {n / tm:,.0f} | "
         f"{n / tm / need:.1f}x |"
     )
-    out(f"| ratio `_File` / json-only baseline | {tj / tf:.2f} | |")
-    out(f"| ratio `_File` / before | {td / tf:.2f} | |")
+    out(f"| ratio `McapFile` / json-only baseline | {tj / tf:.2f} | |")
+    out(f"| ratio `McapFile` / before | {td / tf:.2f} | |")
     out()
     out(
-        "The file `_File` wrote is byte for byte the one the previous way (json.dumps + mcap's "
+        "The file `McapFile` wrote is byte for byte the one the previous way (json.dumps + mcap's "
         f"`Writer`) wrote: {'yes' if identical else 'NO'}."
     )
     out()
@@ -873,7 +870,7 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
         f"{size_pb / size:.2f} |"
     )
     out(
-        f"| `_File` write, records/s (x real time) | {n / tf:,.0f} ({n / tf / need:.1f}x) | "
+        f"| `McapFile` write, records/s (x real time) | {n / tf:,.0f} ({n / tf / need:.1f}x) | "
         f"{n / tp:,.0f} ({n / tp / need:.1f}x) | {tf / tp:.2f}x faster |"
     )
     out(
@@ -938,10 +935,10 @@ def _fifo_ok() -> str | None:
 def live_run(d: Data, seconds: float, *, load: bool, fifo: bool, idx: int) -> dict:
     import can
 
+    from brakesense.io.bus import play_frames
     from brakesense.io.systemd import enable_realtime
     from brakesense.live.loop import LiveService
     from brakesense.service.core import build_estimator
-    from brakesense.sim.traffic import play_on_bus
 
     cyc = {m: 1 for m in d.input_messages()}
     allf = d.frames(max(1, math.ceil(seconds / d.run_s)), cyc)
@@ -974,7 +971,7 @@ def live_run(d: Data, seconds: float, *, load: bool, fifo: bool, idx: int) -> di
     th.start()
     time.sleep(0.3)
     w0 = time.perf_counter()
-    sent = play_on_bus(None, bus=tx_bus, frames=frames, realtime=True)
+    sent = play_frames(frames, bus=tx_bus, realtime=True)
     wall = time.perf_counter() - w0
     t0 = time.monotonic()
     while svc.received < sent and time.monotonic() - t0 < 3:
@@ -1030,7 +1027,7 @@ def bench_live(d: Data, quick: bool) -> None:
     out()
     out(
         f"`LiveService` on a python-can `virtual` bus, {seconds} s of full synthetic traffic (6 "
-        "input messages every 1 ms) sent in real time by `play_on_bus` from another thread of the "
+        "input messages every 1 ms) sent in real time by `play_frames` from another thread of the "
         "same process (stamped with the wall clock at send). Tick lateness = wall clock when the "
         "tick's `Estimator.step` starts minus the tick's data time (a tick runs when the first "
         "frame after it arrives, so ~1 ms is inherent at 1 ms frame spacing). Competing load: one "
@@ -1234,13 +1231,11 @@ def bench_fleet(d: Data, quick: bool, tmp: Path) -> None:
 
 
 def _fleet_log(d: Data, logs: Path, k: int) -> Path:
-    from brakesense.service.frames import candump_line
+    from brakesense.io.logs import write_frames
     from brakesense.sim.traffic import sensor_frames
 
     path = logs / f"car{k:02d}.log"
-    with path.open("w") as fh:
-        for f in sensor_frames(d.result, d.cfg, t0_s=1000.0 * k):
-            fh.write(candump_line(f, "can0") + "\n")
+    write_frames(path, sensor_frames(d.result, d.cfg, t0_s=1000.0 * k))
     return path
 
 

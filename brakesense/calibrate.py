@@ -55,7 +55,6 @@ TIRE_MAP_OUT = "tire_map.npz"
 MODEL_OUT = "friction_ann.onnx"
 CONFIG_OUT = "brakesense.toml"
 DESIGNS = ("full", "tiny")
-STEPS = ("vehicle", "tire_map", "friction_model", "config")
 
 
 # --- the record of finished steps

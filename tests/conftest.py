@@ -43,8 +43,8 @@ class FakeClock:
 
 @pytest.fixture
 def player_clock(monkeypatch):
-    import brakesense.sim.traffic as traffic
+    import brakesense.io.bus as bus
 
     clock = FakeClock()
-    monkeypatch.setattr(traffic, "time", clock)
+    monkeypatch.setattr(bus, "time", clock)
     return clock

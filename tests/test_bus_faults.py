@@ -28,7 +28,8 @@ from simcache import simulated
 from test_reliability import RUN, estimates, flood
 
 from brakesense.estimation import ConstantFriction, Estimator
-from brakesense.io.recorder import McapRecorder, iter_messages, read_frames
+from brakesense.io.logs import read_frames
+from brakesense.io.recorder import McapRecorder, iter_messages
 from brakesense.live.loop import LiveService
 from brakesense.service.config import load_config
 from brakesense.service.core import run_frames

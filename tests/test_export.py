@@ -8,11 +8,11 @@ import pytest
 from simcache import simulated, straight_brake
 
 from brakesense.errors import ConfigError
-from brakesense.io.logs import is_log, read_frames
+from brakesense.io.logs import WRITABLE, is_log, read_frames
 from brakesense.io.read_report import ReadReport
-from brakesense.replay.export import WRITABLE, export, messages
+from brakesense.replay.export import export, recorded_frames
 from brakesense.replay.job import ReplayOptions, replay_file
-from brakesense.sim.traffic import write_candump
+from brakesense.sim.traffic import write_traffic
 
 RUN = straight_brake(speed_kph=50.0, noise=True, seed=5)
 
@@ -20,7 +20,7 @@ RUN = straight_brake(speed_kph=50.0, noise=True, seed=5)
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     d = tmp_path_factory.mktemp("rec")
-    write_candump([simulated(RUN)], d / "run.log")
+    write_traffic([simulated(RUN)], d / "run.log")
     s = replay_file(str(d / "run.log"), ReplayOptions(out_dir=str(d / "o")))
     return next(p for p in map(__import__("pathlib").Path, s.outputs) if p.suffix == ".mcap")
 
@@ -35,22 +35,19 @@ def test_every_format_written_reads_back_frame_for_frame(recording, tmp_path, su
         pytest.importorskip("asammdf")
     out = tmp_path / f"drive{suffix}"
     n = export(recording, out, ("rx", "tx"))
-    want = list(messages(recording))
-    assert n == len(want) > 1000 and is_log(out)
+    # an MCAP log's reader yields what the service received (/can/rx); what it sent stays on /can/tx
+    want = [f for f, rx in recorded_frames(recording) if rx or suffix != ".mcap"]
+    assert n == len(list(recorded_frames(recording))) > 1000 and len(want) > 1000 and is_log(out)
     report = ReadReport(out)
     got = list(read_frames(out, report))
     assert not report.damaged and not report.skipped
-    assert [_key(f) for f in got] == [
-        (m.arbitration_id, bytes(m.data), m.is_extended_id) for m in want
-    ]
-    t0 = want[0].timestamp
+    assert [_key(f) for f in got] == [_key(f) for f in want]
+    t0 = want[0].t_us
     for f, m in zip(got[::97], want[::97], strict=True):
         if suffix.startswith(".asc"):  # ASC stores time relative to the first frame
-            assert f.t_us * 1e-6 == pytest.approx(m.timestamp - t0, abs=2e-6)
+            assert f.t_us == pytest.approx(m.t_us - t0, abs=2)
         else:
-            assert f.t_us * 1e-6 == pytest.approx(
-                m.timestamp, abs=1e-4 if suffix.startswith(".trc") else 2e-6
-            )
+            assert f.t_us == pytest.approx(m.t_us, abs=100 if suffix.startswith(".trc") else 2)
 
 
 def test_directions_and_channel_are_kept_where_the_format_has_them(recording, tmp_path):

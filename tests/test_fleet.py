@@ -21,7 +21,7 @@ from brakesense.replay.events import MERGE_GAP_S, Samples, braking_events, event
 from brakesense.replay.job import ReplayOptions, replay_file
 from brakesense.service.outputs import DecodedOutput
 from brakesense.sim.io import write_mcap
-from brakesense.sim.traffic import write_candump
+from brakesense.sim.traffic import write_traffic
 
 
 def _stop(speed_kph, mass, mu, seed):
@@ -56,7 +56,7 @@ def _fleet(*args, timeout=240):
 def logs(tmp_path_factory):
     d = tmp_path_factory.mktemp("fleet_logs")
     write_mcap([simulated(_stop(60.0, 1850.0, 0.7, 4))], d / "truth.mcap")
-    write_candump([simulated(_stop(80.0, 1700.0, 0.4, 5))], d / "plain.log")
+    write_traffic([simulated(_stop(80.0, 1700.0, 0.4, 5))], d / "plain.log")
     (d / "sub").mkdir()
     (d / "sub" / "noise.log").write_bytes(
         bytes(range(256)) * 400

@@ -21,7 +21,7 @@ from brakesense.service.codec import DBC_DIR
 from brakesense.service.config import load_config
 from brakesense.service.frames import frame_to_message
 from brakesense.sim.io import write_mcap
-from brakesense.sim.traffic import sensor_frames, write_candump
+from brakesense.sim.traffic import sensor_frames, write_traffic
 
 RUN = straight_brake(mu=0.8, speed_kph=60.0, noise=True, seed=2)
 _JSON_TYPES = {
@@ -148,7 +148,7 @@ def test_a_simulated_mcap_opens_in_foxglove_with_its_dbc(tmp_path):
 
 def test_a_replay_mcap_opens_in_foxglove_with_its_dbc(tmp_path):
     log = tmp_path / "run.log"
-    write_candump([simulated(RUN)], log)
+    write_traffic([simulated(RUN)], log)
     s = replay_file(str(log), ReplayOptions(out_dir=str(tmp_path / "o")))
     rec = Path(next(o for o in s.outputs if o.endswith(".mcap")))
     assert check_recording(rec)["brakesense.dbc"] == SHIPPED_DBC

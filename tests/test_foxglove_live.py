@@ -211,10 +211,10 @@ def test_a_bad_foxglove_address_is_one_line():
 
 def test_replay_streams_a_log_to_a_foxglove_client_at_its_speed(tmp_path):
     from brakesense.commands.replay import add_arguments, run
-    from brakesense.sim.traffic import write_candump
+    from brakesense.sim.traffic import write_traffic
 
     log = tmp_path / "run.log"
-    write_candump([simulated(straight_brake(speed_kph=50.0))], log)
+    write_traffic([simulated(straight_brake(speed_kph=50.0))], log)
     p = argparse.ArgumentParser()
     add_arguments(p)
     args = p.parse_args(

@@ -13,13 +13,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from brakesense.estimation import ConstantFriction, Estimator, run_offline
+from brakesense.io.logs import read_frames
 from brakesense.io.mcap_log import read_mcap_frames
 from brakesense.io.read_report import ReadReport
 from brakesense.io.recorder import (
     EST_KEYS,
     INPUT_KEYS,
+    McapFile,
     SyncRecorder,
-    _File,
     _to_json,
     dumps_null,
     estimate_text,
@@ -27,7 +28,6 @@ from brakesense.io.recorder import (
     inputs_text,
     iter_messages,
     json_template,
-    read_frames,
     read_inputs,
     record_text,
 )
@@ -354,7 +354,7 @@ def test_read_inputs_gives_run_offline_samples_and_marks_breaks(tmp_path, monkey
 
 def test_read_inputs_of_an_older_recording_and_of_an_empty_one(tmp_path):
     old = tmp_path / "old.mcap"  # input records from before brake_valid and the ages were recorded
-    f = _File(old, 64 * 1024, {})
+    f = McapFile(old, 64 * 1024, {})
     for k in range(5):
         f.write_text(
             "in",

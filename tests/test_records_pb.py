@@ -9,15 +9,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from brakesense.io import records_pb as pb
+from brakesense.io.logs import read_frames
 from brakesense.io.mcap_log import read_mcap_frames
 from brakesense.io.read_report import ReadReport
-from brakesense.io.recorder import (
-    EST_KEYS,
-    INPUT_KEYS,
-    SyncRecorder,
-    iter_messages,
-    read_frames,
-)
+from brakesense.io.recorder import EST_KEYS, INPUT_KEYS, SyncRecorder, iter_messages
 from brakesense.service.frames import Frame
 
 protobuf = pytest.importorskip("google.protobuf")

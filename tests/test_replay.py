@@ -22,7 +22,7 @@ from brakesense.replay.job import ReplayOptions, replay_file
 from brakesense.replay.recover import recover
 from brakesense.service.config import load_config
 from brakesense.sim.io import write_mcap
-from brakesense.sim.traffic import sensor_frames, write_candump
+from brakesense.sim.traffic import sensor_frames, write_traffic
 
 RUN = {
     "duration_s": 6.0,
@@ -46,7 +46,7 @@ def run():
 @pytest.fixture(scope="module")
 def logs(run, tmp_path_factory):
     d = tmp_path_factory.mktemp("logs")
-    write_candump([run], d / "run.log")
+    write_traffic([run], d / "run.log")
     write_mcap([run], d / "run.mcap")
     return d
 

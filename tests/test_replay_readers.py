@@ -193,8 +193,7 @@ def test_a_replay_knows_about_how_many_frames_are_coming(tmp_path, suffix, exact
     """The progress total of a single-file replay (and so its ETA): exact where the format records a
     count, within 10 % from the file size for text logs; None for what is not a log of that
     format."""
-    from brakesense.io.logs import expected_items
-    from brakesense.io.recorder import write_frames
+    from brakesense.io.logs import expected_items, write_frames
     from brakesense.service.frames import frame_from_message
 
     msgs = _messages(3000)

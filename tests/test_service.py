@@ -23,13 +23,8 @@ from test_config import shipped_dict
 from brakesense.errors import ConfigError
 from brakesense.estimation import ConstantFriction, run_offline
 from brakesense.estimation.pipeline import Mode
-from brakesense.io.recorder import (
-    EST_KEYS,
-    McapRecorder,
-    iter_messages,
-    read_frames,
-    read_inputs,
-)
+from brakesense.io.logs import read_frames
+from brakesense.io.recorder import EST_KEYS, McapRecorder, iter_messages, read_inputs
 from brakesense.live.loop import LiveService
 from brakesense.service.config import config_from_dict, load_config
 from brakesense.service.core import MAX_GAP_S, ServiceCore, build_estimator, run_frames

@@ -13,6 +13,7 @@ import pytest
 from simcache import simulated
 
 from brakesense.errors import ConfigError
+from brakesense.io.bus import parse_bus_spec
 from brakesense.service.config import config_from_dict, load_config
 from brakesense.service.core import InputAggregator
 from brakesense.service.frames import Frame, candump_line, parse_candump_line
@@ -20,12 +21,10 @@ from brakesense.sim.traffic import (
     BRAKE_SWITCH_PA,
     RUN_GAP_S,
     TX_DELAY_US,
-    parse_bus_spec,
     play_on_bus,
     sensor_frames,
     summary,
-    write_candump,
-    write_frames_mcap,
+    write_traffic,
 )
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -134,7 +133,7 @@ def test_brake_switch_and_pressure(run, cfg):
 
 def test_candump_log_format_and_round_trip(tmp_path, run, cfg):
     path = tmp_path / "run.log"
-    n = write_candump([run, run], path)
+    n = write_traffic([run, run], path)
     lines = path.read_text().splitlines()
     assert len(lines) == n == 2 * len(sensor_frames(run, cfg))
     pat = re.compile(r"^\(\d+\.\d{6}\) can0 [0-9A-F]{3}#[0-9A-F]{16}$")
@@ -165,10 +164,10 @@ def test_candump_line_helpers():
 
 
 def test_frames_mcap_round_trip(tmp_path, run, cfg):
-    from brakesense.io.recorder import read_frames
+    from brakesense.io.logs import read_frames
 
     path = tmp_path / "run.mcap"
-    n = write_frames_mcap([run], path)
+    n = write_traffic([run], path)
     back = list(read_frames(path))
     assert len(back) == n
     assert back == sensor_frames(run, cfg)

@@ -11,7 +11,6 @@ never to make the test pass: its diff is the record of what moved.
 
 from __future__ import annotations
 
-import gzip
 import sys
 from pathlib import Path
 
@@ -20,9 +19,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from brakesense.io.logs import write_frames
 from brakesense.service.config import load_config
 from brakesense.service.core import ServiceCore
-from brakesense.service.frames import candump_line
 from brakesense.sim.engine import simulate
 from brakesense.sim.scenario import load_scenario
 from brakesense.sim.traffic import frames_for_results
@@ -55,14 +54,9 @@ def replay(frames, cfg):
 
 
 def _write_log(path: Path, frames) -> None:
-    """A candump .log.gz whose bytes depend on the frames only (gzip's header time 0): a
-    regeneration that moves nothing leaves no diff."""
-    text = "".join(candump_line(f, "can0") + "\n" for f in frames).encode()
-    with (
-        open(path, "wb") as raw,
-        gzip.GzipFile(fileobj=raw, mode="wb", compresslevel=9, mtime=0, filename="") as fh,
-    ):
-        fh.write(text)
+    """A candump .log.gz whose bytes depend on the frames only (brakesense.io.logs writes gzip
+    without a time): a regeneration that moves nothing leaves no diff."""
+    write_frames(path, frames)
 
 
 def main() -> None:

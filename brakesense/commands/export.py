@@ -7,8 +7,8 @@ import argparse
 from pathlib import Path
 
 from brakesense.errors import ConfigError
-from brakesense.io.logs import GZIPPED
-from brakesense.replay.export import WRITABLE, export, export_signals, log
+from brakesense.io.logs import GZIPPED, WRITABLE
+from brakesense.replay.export import export, export_signals, log
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -238,9 +238,9 @@ def _foxglove(files: list[Path], args, cfg) -> int:
 
 
 def _play(files: list[Path], spec: str, speed: float) -> int:
+    from brakesense.io.bus import open_bus, parse_bus_spec, play_frames
     from brakesense.io.logs import read_frames
     from brakesense.service.frames import Frame
-    from brakesense.sim.traffic import open_bus, parse_bus_spec, play_on_bus
 
     if speed <= 0:
         raise ConfigError(f"--speed {speed}: must be > 0")
@@ -249,7 +249,7 @@ def _play(files: list[Path], spec: str, speed: float) -> int:
         for f in files:
             frames = [x for x in read_frames(f) if isinstance(x, Frame) and not x.is_error]
             log.info("%s: playing %d frames onto %s at %.2gx", f.name, len(frames), spec, speed)
-            play_on_bus(None, spec, frames=frames, realtime=True, speed=speed, bus=bus)
+            play_frames(frames, spec, realtime=True, speed=speed, bus=bus)
     finally:
         bus.shutdown()
     return 0

@@ -84,12 +84,10 @@ def run(args: argparse.Namespace) -> int:
             from brakesense.sim.io import write_mcap
 
             write_mcap(results, args.out)
-        else:
-            from brakesense.sim.traffic import (
-                write_candump,
-            )  # CAN frames of the DBC (service issue)
+        else:  # the CAN frames of the DBC, as a log of the suffix's format
+            from brakesense.sim.traffic import write_traffic
 
-            write_candump(results, args.out)
+            write_traffic(results, args.out)
         log.info("wrote %s", args.out)
     if args.plot is not None:
         from brakesense.sim.plot import plot_run

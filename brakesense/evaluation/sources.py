@@ -1,32 +1,22 @@
-"""Where the estimator's input comes from: recorded/simulated sensor signals ->
-:class:`SensorSample` arrays.
+"""Where the estimator's input comes from: simulated sensor signals -> :class:`SensorSample` arrays.
 
-A *sample source* is any callable ``source(result) -> dict[str, np.ndarray]`` whose keys are
-:class:`brakesense.estimation.SensorSample` field names (arrays ``[T]``, ``[T, 4]`` for
-``omega_radps`` and ``deflection_m``), i.e. what :func:`brakesense.estimation.run_offline` takes.
-The evaluation and the training-data generator both go through one (default
-:func:`samples_from_sim`), so the lead can route the same data through another path (e.g. the CAN
-DBC encode/decode round trip) by passing a different source:
-
-    def samples_via_can(result):
-        return decode_frames(encode_frames(samples_from_sim(result)))
-
-    evaluate_run(result, estimator, source=samples_via_can)
-
-The sensor -> sample mapping itself is the one small function :func:`sensors_to_samples`.
+:func:`samples_from_sim` maps a simulated run's sensors to what
+:func:`brakesense.estimation.run_offline` takes (:class:`brakesense.estimation.SensorSample` field
+names, arrays ``[T]``, ``[T, 4]`` for ``omega_radps`` and ``deflection_m``); the evaluation and the
+training-data generator both use it. The CAN path (the same run encoded with the DBC and fed to the
+service core) is :mod:`brakesense.evaluation.can_path`. The sensor -> sample mapping itself is the
+one small function :func:`sensors_to_samples`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
 from brakesense.units import BAR
 
 BRAKE_ON_THRESHOLD_PA = 1.0 * BAR  # brake switch: master-cylinder pressure above 1 bar
-
-SampleSource = Callable[[object], dict[str, np.ndarray]]
 
 
 def sensors_to_samples(sensors: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -25,10 +25,6 @@ _F = pa.float64()
 _I = pa.int64()
 
 
-def _per_wheel(*names: str) -> list[tuple[str, pa.DataType]]:
-    return [(f"{n}_{w}", _F) for n in names for w in WHEELS]
-
-
 EVENT_SCHEMA = pa.schema(
     [
         ("file", _STR),

@@ -18,9 +18,13 @@ from __future__ import annotations
 import argparse
 import ast
 import errno
+import logging
+import time
 from dataclasses import dataclass
 
 from brakesense.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 DEFAULT_INTERFACE = "socketcan"
 DEFAULT_CHANNEL = "can0"
@@ -179,3 +183,76 @@ def _open_error(interface: str, channel: str, exc: BaseException) -> str:
             f"(a vcan: ip link add dev {channel} type vcan)"
         )
     return f"{where} ({exc}); check the interface name and that the device exists"
+
+
+def parse_bus_spec(spec: str) -> tuple[str, str]:
+    """``"interface:channel"`` -> (interface, channel); the channel may itself contain ':'."""
+    interface, sep, channel = spec.partition(":")
+    if not sep or not interface or not channel:
+        raise ConfigError(
+            f"bus '{spec}': use INTERFACE:CHANNEL, e.g. socketcan:can0, virtual:ch0 or "
+            f"udp_multicast:239.74.163.2"
+        )
+    return interface, channel
+
+
+def play_frames(
+    frames,
+    spec: str = "virtual:ch0",
+    *,
+    realtime: bool = True,
+    speed: float = 1.0,
+    bus=None,
+    stop=None,
+) -> int:
+    """Send frames on a bus (``spec`` opened here unless ``bus`` is given). ``realtime``: paced by
+    the wall clock (``speed`` x), stamped with the send time; otherwise as fast as possible, stamped
+    with data time (kept by the ``virtual`` bus). ``stop``: optional ``threading.Event``. Returns
+    the number of frames sent."""
+    own = bus is None
+    if own:
+        bus = open_bus(*parse_bus_spec(spec))
+    sent = errors = 0
+    try:
+        if frames:
+            sent, errors = _send_paced(bus, frames, realtime, speed, stop)
+    except KeyboardInterrupt:
+        log.info("interrupted")
+    finally:
+        if own:
+            bus.shutdown()
+    if errors:
+        log.warning("%d send attempts failed (bus busy)", errors)
+    log.info("sent %d frames%s", sent, f" to {spec}" if own else "")
+    return sent
+
+
+def _send_paced(bus, frames, realtime: bool, speed: float, stop) -> tuple[int, int]:
+    import can  # not at module level: python-can loads asammdf (and pandas) when it is installed
+
+    from brakesense.service.frames import frame_to_message
+
+    sent = errors = 0
+    t_first = frames[0].t_us
+    wall0 = last_log = time.time()
+    for f in frames:
+        if stop is not None and stop.is_set():
+            break
+        msg = frame_to_message(f)
+        if realtime:
+            delay = wall0 + (f.t_us - t_first) * 1e-6 / speed - time.time()
+            if delay > 0:
+                time.sleep(delay)
+            msg.timestamp = time.time()
+        for _attempt in range(50):
+            try:
+                bus.send(msg)
+                sent += 1
+                break
+            except can.CanError:  # e.g. ENOBUFS: the TX queue is full; wait a little
+                errors += 1
+                time.sleep(0.001)
+        if realtime and time.time() - last_log > 5.0:
+            last_log = time.time()
+            log.info("sent %d frames, data time %.1f s", sent, (f.t_us - t_first) * 1e-6)
+    return sent, errors

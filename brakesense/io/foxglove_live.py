@@ -109,7 +109,7 @@ class FoxgloveLive:
     def attach(self, core) -> None:
         """Publish ``core``'s ticks (its tick sink) and read its stale mask."""
         self._core = core
-        core.tick_sink = self.tick
+        core.set_tick_sink(self.tick)
 
     def tick(self, t_us: int, s, e) -> None:
         n = self._n = self._n + 1

@@ -1,7 +1,12 @@
-"""Read CAN frames from log files, tolerating damage: everything up to (and around) the damage is
-kept.
+"""CAN frame logs: one reader and one writer per format, chosen by suffix, as python-can's
+``can.io`` does (:func:`read_frames`, :func:`open_writer` / :func:`write_frames`). Reading
+tolerates damage: everything up to (and around) the damage is kept.
 
-Formats by suffix: ``.log`` (candump ``-L`` / ``-l``), ``.asc``, ``.blf``, ``.trc``, ``.csv``
+Writers: ``.log`` (``candump -L``, written here), ``.mcap`` (the recording's format,
+:class:`~brakesense.io.mcap_log.McapFrameWriter`), ``.asc``, ``.blf``, ``.trc``, ``.csv``, ``.mf4``
+(python-can's writers); the text formats also as ``.gz``.
+
+Readers, by suffix: ``.log`` (candump ``-L`` / ``-l``), ``.asc``, ``.blf``, ``.trc``, ``.csv``
 (python-can's readers) and ``.mcap`` (frames recorded by ``brakesense serve`` / ``simulate``, read
 by mcap's stream reader).
 
@@ -30,7 +35,14 @@ import can
 
 from brakesense.errors import ConfigError
 from brakesense.io.read_report import ReadReport
-from brakesense.service.frames import CANDUMP_PLAIN, Frame, candump_frame, frame_from_message
+from brakesense.service.frames import (
+    CANDUMP_PLAIN,
+    Frame,
+    candump_frame,
+    candump_line,
+    frame_from_message,
+    frame_to_message,
+)
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +53,7 @@ GZIPPED = (
     ".trc",
     ".csv",
 )  # the text formats also as FILE.SUFFIX.gz (python-can's habit)
+WRITABLE = (".log", ".asc", ".blf", ".trc", ".csv", ".mf4", ".mcap")
 MDF_HINT = (
     "reading and writing ASAM MDF4 (.mf4) needs asammdf: pip install 'brakesense[mdf]' "
     "(tools/setup.sh installs it)"
@@ -319,3 +332,93 @@ def _read_python_can(path: Path, report: ReadReport) -> Iterator[can.Message]:
             reader.stop()
         except Exception:  # closing a damaged file must not hide the frames already read
             pass
+
+
+# --- writing ----------------------------------------------------------------------------------
+class _CandumpWriter:
+    """``candump -L`` lines (python-can's ``CanutilsLogReader`` reads them back); candump has no
+    direction. A ``.gz`` has no time or name in its header: the same frames give the same bytes."""
+
+    def __init__(self, path: Path, gz: bool, channel: str) -> None:
+        import gzip
+
+        self._raw = path.open("wb") if gz else None
+        self._fh = (
+            io.TextIOWrapper(gzip.GzipFile(fileobj=self._raw, mode="wb", mtime=0, filename=""))
+            if self._raw is not None
+            else path.open("w")
+        )
+        self._channel = channel
+
+    def write(self, frame: Frame, rx: bool = True) -> None:
+        self._fh.write(candump_line(frame, self._channel) + "\n")
+
+    def close(self) -> None:
+        self._fh.close()
+        if self._raw is not None:
+            self._raw.close()
+
+
+class _PythonCanWriter:
+    """python-can's writer of the suffix (``can.Logger``), with direction and channel."""
+
+    def __init__(self, path: Path, channel: str) -> None:
+        self._writer = can.Logger(path)
+        self._channel = channel
+
+    def write(self, frame: Frame, rx: bool = True) -> None:
+        msg = frame_to_message(frame)
+        msg.is_rx = rx
+        msg.channel = self._channel
+        self._writer.on_message_received(msg)
+
+    def close(self) -> None:
+        self._writer.stop()
+
+
+def check_writable(path: Path, option: str = "output") -> tuple[str, bool]:
+    """(suffix, gzipped) of a log to write, or a one-line :class:`ConfigError` naming the
+    formats."""
+    suffix, gz = log_format(path)
+    if suffix not in WRITABLE or (gz and suffix not in GZIPPED):
+        raise ConfigError(
+            f"{option} {path}: unknown output format '{path.suffix}'; use one of "
+            f"{', '.join(WRITABLE)} (.gz for the text formats)"
+        )
+    if suffix == ".mf4":
+        import importlib.util
+
+        if importlib.util.find_spec("asammdf") is None:
+            raise ConfigError(MDF_HINT)
+    if not path.parent.is_dir():
+        raise ConfigError(f"{option} {path}: folder {path.parent} does not exist; create it first")
+    return suffix, gz
+
+
+def open_writer(path: str | Path, channel: str = "can0", metadata: dict | None = None):
+    """The writer of ``path``'s format: ``write(frame, rx=True)``, ``close()``. ``metadata`` goes
+    into an MCAP's metadata (other formats have nowhere to keep it)."""
+    path = Path(path)
+    suffix, gz = check_writable(path)
+    if suffix == ".log":
+        return _CandumpWriter(path, gz, channel)
+    if suffix == ".mcap":
+        from brakesense.io.mcap_log import McapFrameWriter
+
+        return McapFrameWriter(path, metadata)
+    return _PythonCanWriter(path, channel)
+
+
+def write_frames(
+    path: str | Path, frames, channel: str = "can0", metadata: dict | None = None
+) -> int:
+    """Write received frames to a log of ``path``'s format; returns how many."""
+    writer = open_writer(path, channel, metadata)
+    n = 0
+    try:
+        for f in frames:
+            writer.write(f)
+            n += 1
+    finally:
+        writer.close()
+    return n

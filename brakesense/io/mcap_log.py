@@ -165,3 +165,40 @@ def read_truth(path: Path, run: int = 0) -> TruthRun | None:
         return {k: np.asarray(v[:n], dtype=float) for k, v in d.items() if k not in ("run", "t_s")}  # noqa: E731
 
     return TruthRun(np.asarray(truth["t_s"][:n], dtype=float), arr(truth), arr(sensors))
+
+
+class McapFrameWriter:
+    """The MCAP writer of frame logs: frames on ``/can/rx`` / ``/can/tx`` as the service records
+    them (the recorder's file, so ``replay`` reads it like a recording), plus any JSON channels a
+    caller adds (``simulate``'s truth and sensors)."""
+
+    def __init__(
+        self, path: str | Path, metadata: dict | None = None, attachments: tuple = ()
+    ) -> None:
+        from brakesense.io.recorder import McapFile
+
+        self._file = McapFile(Path(path), 64 * 1024, dict(metadata or {}), attachments=attachments)
+
+    def write(self, frame: Frame, rx: bool = True) -> None:
+        from brakesense.io.recorder import frame_text
+
+        self._file.write_text("rx" if rx else "tx", frame.t_us, frame_text(frame))
+
+    def add_json_channel(self, topic: str, schema: dict) -> int:
+        """A JSON channel with its JSON schema; returns the id for :meth:`write_json`."""
+        w = self._file.writer
+        sid = w.register_schema(
+            name=schema.get("title", topic), encoding="jsonschema", data=json.dumps(schema).encode()
+        )
+        return w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+
+    def write_json(self, channel_id: int, t_ns: int, doc: dict) -> None:
+        self._file.writer.add_message(
+            channel_id, log_time=t_ns, publish_time=t_ns, data=json.dumps(doc).encode()
+        )
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._file.writer.add_metadata(name, data)
+
+    def close(self) -> None:
+        self._file.close()

@@ -47,14 +47,20 @@ import struct
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
-from brakesense.estimation.pipeline import SAMPLE_FIELDS, SAMPLE_FLAG_FIELDS, SAMPLE_WHEEL_FIELDS
+from brakesense.estimation.pipeline import (
+    SAMPLE_FIELDS,
+    SAMPLE_FLAG_FIELDS,
+    SAMPLE_WHEEL_FIELDS,
+    Estimate,
+    SensorSample,
+)
 from brakesense.service.codec import ERROR_KINDS
-from brakesense.service.frames import Advance, Frame
+from brakesense.service.frames import Frame
 from brakesense.service.outputs import RecorderState
 
 log = logging.getLogger(__name__)
@@ -89,32 +95,46 @@ TIME_SCHEMA = {
     "type": "object",
     "properties": {"t_us": {"type": "integer"}},
 }
+_WHEEL_INTS = {"type": "array", "items": {"type": "integer"}, "minItems": 4, "maxItems": 4}
+
+
+def _field_schema(value) -> dict:
+    """The JSON schema of one dataclass field from its default value's type (one type per field)."""
+    if isinstance(value, np.ndarray):
+        if value.dtype == bool:
+            return _BOOL4
+        return _WHEEL_INTS if np.issubdtype(value.dtype, np.integer) else _ARR4
+    if isinstance(value, bool):
+        return {"type": "boolean"}
+    return {"type": "integer"} if isinstance(value, int) else _NUM
+
+
+def _schema_of(instance, title: str, skip=(), **extra: dict) -> dict:
+    """A record's schema derived from its dataclass (:class:`SensorSample`, :class:`Estimate`):
+    every field, typed by its value, with ``extra`` properties (``t_us``, descriptions) over it."""
+    props = {"t_us": {"type": "integer"}}
+    props.update(
+        {
+            f.name: _field_schema(getattr(instance, f.name))
+            for f in fields(instance)
+            if f.name not in skip
+        }
+    )
+    for name, schema in extra.items():
+        props[name] = {**props.get(name, {}), **schema}
+    return {"title": title, "type": "object", "properties": props}
+
+
 # Every SensorSample field in its order (the core puts them so; read_inputs turns a record back into
 # samples), then the stale mask.
 INPUT_KEYS = (*SAMPLE_FIELDS, "stale")
-INPUT_SCHEMA = {
-    "title": "brakesense.Inputs",
-    "type": "object",
-    "properties": {
-        "t_us": {"type": "integer"},
-        "vx_mps": _NUM,
-        "ax_mps2": _NUM,
-        "ay_mps2": _NUM,
-        "yaw_rate_radps": _NUM,
-        "swa_rad": _NUM,
-        "omega_radps": _ARR4,
-        "brake_on": {"type": "boolean"},
-        "brake_pressure_Pa": _NUM,
-        "deflection_m": _ARR4,
-        "brake_valid": {"type": "boolean"},
-        "vx_age_s": {**_NUM, "description": "how long ago the held vehicle speed was sampled [s]"},
-        "omega_age_s": {
-            **_ARR4,
-            "description": "how long ago each held wheel speed was sampled [s]",
-        },
-        "stale": {"type": "integer", "description": "InputStale bitmask"},
-    },
-}
+INPUT_SCHEMA = _schema_of(
+    SensorSample(0.0, 0.0, 0.0, 0.0, 0.0, np.zeros(4)),
+    "brakesense.Inputs",
+    vx_age_s={"description": "how long ago the held vehicle speed was sampled [s]"},
+    omega_age_s={"description": "how long ago each held wheel speed was sampled [s]"},
+    stale={"type": "integer", "description": "InputStale bitmask"},
+)
 EST_KEYS = (
     "state",
     "mass_kg",
@@ -134,34 +154,13 @@ EST_KEYS = (
     "wheel_flags",
     "input_faults",
 )
-EST_SCHEMA = {
-    "title": "brakesense.Estimate",
-    "type": "object",
-    "properties": {
-        "t_us": {"type": "integer"},
-        "state": {"type": "integer"},
-        "state_name": {"type": "string"},
-        "mass_kg": _NUM,
-        "mass_valid": {"type": "boolean"},
-        "mass_active": {"type": "boolean"},
-        "brake_active": {"type": "boolean"},
-        "window_ready": {"type": "boolean"},
-        "v0_mps": _NUM,
-        "mu": _ARR4,
-        "mu_valid": _BOOL4,
-        "mu_age_s": _ARR4,
-        "mu_used": _ARR4,
-        "fx_N": _ARR4,
-        "fx_valid": _BOOL4,
-        "fz_N": _ARR4,
-        "slip": _ARR4,
-        "wheel_flags": {"type": "array", "items": {"type": "integer"}},
-        "input_faults": {
-            "type": "integer",
-            "description": "InputFault bits: inputs no car produces (0: none)",
-        },
-    },
-}
+EST_SCHEMA = _schema_of(
+    Estimate(),
+    "brakesense.Estimate",
+    skip=("t_s",),  # the record's time is t_us
+    state_name={"type": "string"},
+    input_faults={"description": "InputFault bits: inputs no car produces (0: none)"},
+)
 DIAG_SCHEMA = {
     "title": "brakesense.Diagnostics",
     "type": "object",
@@ -451,7 +450,7 @@ def _to_json(rec: tuple) -> tuple[str, int, dict]:
     raise ValueError(f"unknown record kind {kind!r}")
 
 
-class _File:
+class McapFile:
     """One MCAP file being written."""
 
     def __init__(
@@ -585,7 +584,7 @@ class McapRecorder:
         self.error: str | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._file: _File | None = None
+        self._file: McapFile | None = None
         self._dropping_since = 0.0
         self._next_retry = 0.0
         self._recovering = (
@@ -645,7 +644,7 @@ class McapRecorder:
         while path.exists():  # a restart within the same second
             n += 1
             path = self.dir / f"{self.prefix}-{stamp}-{n:04d}.mcap"
-        self._file = _File(
+        self._file = McapFile(
             path,
             int(self.cfg.chunk_kib) * 1024,
             self.metadata,
@@ -840,15 +839,6 @@ def _undecodable(data: bytes):
     raise ValueError("a protobuf schema this reader does not know")
 
 
-def read_frames(path: str | Path):
-    """The frames (and data-time advances) a recording's service processed, in order, for replay."""
-    for topic, _t, d in iter_messages(path, {"/can/rx", "/brakesense/time"}):
-        if topic == "/can/rx":
-            yield frame_from_json(d)
-        else:
-            yield Advance(int(d["t_us"]))
-
-
 _LATER_INPUTS = (
     "brake_valid",
     "vx_age_s",
@@ -930,7 +920,7 @@ class SyncRecorder:
         attachments: tuple = (),
         encoding: str = "protobuf",
     ) -> None:
-        self.file = _File(
+        self.file = McapFile(
             Path(path),
             chunk_size,
             {k: str(v) for k, v in (metadata or {}).items()},
@@ -959,15 +949,3 @@ def dbc_attachments(cfg) -> tuple[tuple[str, str, bytes], ...]:
     if Path(out_dbc).resolve() != paths[0].resolve():
         paths.append(Path(out_dbc))
     return tuple((p.name, DBC_MEDIA_TYPE, p.read_bytes()) for p in paths if p.is_file())
-
-
-def write_frames(
-    path: str | Path, frames, metadata: dict | None = None, topic_kind: str = "rx"
-) -> None:
-    """A small MCAP with frames on ``/can/rx`` (or ``/can/tx``), synchronous (simulator, tests)."""
-    f = _File(Path(path), 64 * 1024, dict(metadata or {}))
-    try:
-        for fr in frames:
-            f.write_text(topic_kind, fr.t_us, frame_text(fr))
-    finally:
-        f.close()

@@ -63,11 +63,12 @@ def run_demo(
 ) -> DemoResult:
     import can
 
+    from brakesense.io.logs import write_frames
     from brakesense.io.recorder import McapRecorder, dbc_attachments
     from brakesense.live.loop import LiveService
     from brakesense.live.monitor import MonitorState
     from brakesense.service.config import load_config
-    from brakesense.service.frames import candump_line, frame_from_message
+    from brakesense.service.frames import frame_from_message
     from brakesense.sim.traffic import play_on_bus, sensor_frames
 
     out_dir = Path(out_dir)
@@ -104,7 +105,7 @@ def run_demo(
         )
     run = results[0]
     frames = sensor_frames(run, cfg)
-    (out_dir / "traffic.log").write_text("".join(candump_line(f) + "\n" for f in frames))
+    write_frames(out_dir / "traffic.log", frames)
 
     recorder = (
         McapRecorder(

@@ -131,7 +131,7 @@ class LiveService:
             foxglove.attach(self.core)
         self.listen_only = (not cfg.output.enabled) if listen_only is None else bool(listen_only)
         if self.listen_only:
-            self.core.outputs_enabled = False
+            self.core.set_listen_only()
         self.allowed_tx = frozenset(self.core.enc.keys)
         self.apply_filters = apply_filters
         self.notifier = notifier or Notifier()
@@ -274,7 +274,7 @@ class LiveService:
                 offset,
             )
             self.wall_clock_stamps = False
-            self.core.clock_us = None
+            self.core.use_data_time_only()
 
     # --- sending
     # --------------------------------------------------------------------------------------
@@ -300,7 +300,7 @@ class LiveService:
                 continue
             if bus is None:
                 self.tx_errors += 1
-                core.tx_errors = self.tx_errors
+                core.report_send_failed(self.tx_errors)
                 self.tx_episode.hit("interface down")
                 continue
             try:
@@ -308,16 +308,11 @@ class LiveService:
             # can.CanError / OSError (ENOBUFS): count, report, go on
             except Exception as exc:
                 self.tx_errors += 1
-                core.tx_errors = self.tx_errors
-                core.tx_blocked = True
-                e = _errno(exc)
-                if e in _GONE:
-                    core.link_down = True
+                core.report_send_failed(self.tx_errors, link_gone=_errno(exc) in _GONE)
                 self.tx_episode.hit(str(exc) or type(exc).__name__)
                 continue
             self.sent += 1
-            if core.tx_blocked:
-                core.tx_blocked = False
+            if core.report_send_ok():
                 self.tx_episode.clear()
             if self._echoes:
                 self._recent_tx[key].append(f.data)
@@ -380,11 +375,10 @@ class LiveService:
         self.rx_errors += 1
         closing = self.bus_factory is not None and (consecutive >= 3 or _errno(exc) in _GONE)
         if closing:
-            self.core.link_down = (
-                False  # the backlog is data from before the failure: processed with the link up
-            )
+            # the backlog is data from before the failure: processed with the link up
+            self.core.report_link(down=False)
             self._drain(out)
-        self.core.link_down = True
+        self.core.report_link(down=True)
         self.rx_episode.hit(str(exc) or type(exc).__name__)
         delay = min(self.backoff0 * (2.0 ** min(consecutive - 1, 16)), self.backoff_max)
         if closing:
@@ -481,7 +475,7 @@ class LiveService:
         if kd is not None and kd.available:
             new = kd.poll()
             if new:
-                self.core.kernel_drops += new
+                self.core.report_kernel_drops(new)
                 self.drop_episode.hit(f"{new} frame(s) in the last second")
             else:
                 self.drop_episode.clear()
@@ -586,7 +580,7 @@ class LiveService:
                 if msg is not None:
                     if consecutive or core.link_down:
                         consecutive = 0
-                        core.link_down = False
+                        core.report_link(down=False)
                         self.rx_episode.clear()
                     self._take(msg, out)
                 elif self._last_rx_wall is not None and self.wall_clock_stamps:

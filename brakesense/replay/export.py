@@ -26,7 +26,7 @@ import struct
 from pathlib import Path
 
 from brakesense.errors import ConfigError
-from brakesense.io.logs import GZIPPED, MDF_HINT, log_format
+from brakesense.io.logs import check_writable, log_format, open_writer
 from brakesense.io.mcap_log import iter_records
 from brakesense.io.read_report import ReadReport
 
@@ -35,7 +35,6 @@ log = logging.getLogger("brakesense.export")
 TOPICS = {"rx": "/can/rx", "tx": "/can/tx"}
 # not .db: python-can's SqliteWriter wrote 501 of 7761 frames here before its stop() returned (it
 # writes from a thread of its own); replay reads .db
-WRITABLE = (".log", ".asc", ".blf", ".trc", ".csv", ".mf4")
 
 
 def _channel(path: Path) -> str:
@@ -53,17 +52,12 @@ def _channel(path: Path) -> str:
     return "can0"
 
 
-def messages(
-    path: Path, kinds=("rx", "tx"), channel: str | None = None, report: ReadReport | None = None
-):
-    """python-can Messages of a recording's frames, in data-time order."""
-    import can
-
+def recorded_frames(path: Path, kinds=("rx", "tx"), report: ReadReport | None = None):
+    """(frame, received) of a recording's frames on the chosen topics, in data-time order."""
     from brakesense.io.recorder import frame_from_json
     from brakesense.io.records_pb import decode_frame
 
     report = report if report is not None else ReadReport(path)
-    chan = channel or _channel(path)
     wanted = {TOPICS[k]: k for k in kinds}
     rows = []
     for topic, _t, data, enc in iter_records(path, report, encodings=True):
@@ -78,25 +72,13 @@ def messages(
             continue
         rows.append((f.t_us, kind, f))
     rows.sort(key=lambda r: r[0])  # stable: a frame's order within one microsecond is kept
-    for t_us, kind, f in rows:
+    for _t_us, kind, f in rows:
         report.frames += 1
-        yield can.Message(
-            timestamp=t_us * 1e-6,
-            arbitration_id=f.can_id,
-            is_extended_id=f.is_extended,
-            is_remote_frame=f.is_remote,
-            is_error_frame=f.is_error,
-            is_fd=f.is_fd,
-            dlc=len(f.data),
-            data=f.data,
-            is_rx=kind == "rx",
-            channel=chan,
-        )
+        yield f, kind == "rx"
 
 
 def export(src: Path, dst: Path, kinds=("rx", "tx"), channel: str | None = None) -> int:
     """Write ``src``'s frames to ``dst``; returns how many."""
-    import can
 
     if not src.is_file():
         raise ConfigError(f"{src}: no such file; give an MCAP recording")
@@ -105,28 +87,16 @@ def export(src: Path, dst: Path, kinds=("rx", "tx"), channel: str | None = None)
             f"{src}: not an MCAP recording (export reads what serve, replay, demo or simulate "
             "wrote)"
         )
-    suffix, gz = log_format(dst)
-    if suffix not in WRITABLE or (gz and suffix not in GZIPPED):
-        raise ConfigError(
-            f"--to {dst}: unknown output format '{dst.suffix}'; use one of {', '.join(WRITABLE)} "
-            f"(.gz for the text formats)"
-        )
-    if suffix == ".mf4":
-        import importlib.util
-
-        if importlib.util.find_spec("asammdf") is None:
-            raise ConfigError(MDF_HINT)
-    if not dst.parent.is_dir():
-        raise ConfigError(f"--to {dst}: folder {dst.parent} does not exist; create it first")
+    check_writable(dst, "--to")
     report = ReadReport(src)
     n = 0
-    writer = can.Logger(dst)
+    writer = open_writer(dst, channel or _channel(src))
     try:
-        for msg in messages(src, kinds, channel, report):
-            writer.on_message_received(msg)
+        for f, rx in recorded_frames(src, kinds, report):
+            writer.write(f, rx)
             n += 1
     finally:
-        writer.stop()
+        writer.close()
     if report.damaged or report.skipped:
         log.warning("%s; first problems: %s", report.summary(), "; ".join(report.problems[:3]))
     if n == 0:
@@ -219,17 +189,17 @@ def _signal_dbcs(src: Path, dbc: Path | None) -> dict:
 
 def _signal_rows(src: Path, kinds, by_id: dict):
     """(t_s, dir, id, message, signal, value) of every decodable frame, in data-time order."""
-    for msg in messages(src, kinds):
-        m = by_id.get((msg.arbitration_id, msg.is_extended_id))
-        if m is None or msg.is_error_frame or msg.is_remote_frame:
+    for f, rx in recorded_frames(src, kinds):
+        m = by_id.get((f.can_id, f.is_extended))
+        if m is None or f.is_error or f.is_remote:
             continue
         try:
-            values = m.decode(bytes(msg.data), decode_choices=False)
+            values = m.decode(f.data, decode_choices=False)
         except Exception:  # a frame of the wrong length for its DBC message: skipped
             continue
-        d = "rx" if msg.is_rx else "tx"
+        d = "rx" if rx else "tx"
         for name, v in values.items():
-            yield msg.timestamp, d, msg.arbitration_id, m.name, name, v
+            yield f.t_us * 1e-6, d, f.can_id, m.name, name, v
 
 
 def _write_signal_csv(rows, dst: Path) -> int:

@@ -572,7 +572,3 @@ class FrameDecoder:
             return None
         self.decoded += 1
         return mc, r
-
-    @property
-    def error_total(self) -> int:
-        return sum(self.errors.values())

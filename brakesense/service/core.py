@@ -647,6 +647,39 @@ class ServiceCore:
         self.link_down = False  # the interface is gone or down
         self.kernel_drops = 0
 
+    # --- what the live loop reports (the transport's state; offline these stay as they start)
+    def set_listen_only(self) -> None:
+        """No estimate frames from here on (``serve --listen-only``, or outputs off)."""
+        self.outputs_enabled = False
+
+    def use_data_time_only(self) -> None:
+        """The frames' stamps are no wall clock (a bus that does not stamp them): no late-tick
+        accounting against one."""
+        self.clock_us = None
+
+    def report_send_failed(self, errors: int, link_gone: bool = False) -> None:
+        """A frame could not be sent (``errors`` so far); blocked until the next success."""
+        self.tx_errors = errors
+        self.tx_blocked = True
+        if link_gone:
+            self.link_down = True
+
+    def report_send_ok(self) -> bool:
+        """A frame was sent; True if that ends a blocked episode."""
+        was, self.tx_blocked = self.tx_blocked, False
+        return was
+
+    def set_tick_sink(self, sink) -> None:
+        """``sink(t_us, sample, estimate)`` after every tick from here on (a live viewer)."""
+        self.tick_sink = sink
+
+    def report_link(self, down: bool) -> None:
+        self.link_down = down
+
+    def report_kernel_drops(self, n: int) -> None:
+        """Frames the kernel dropped since the last report (its receive-queue counter)."""
+        self.kernel_drops += n
+
     def _event(self, d: dict) -> None:
         if self.recorder is not None:
             if (

@@ -16,8 +16,6 @@ read back by ``read_csv`` and used for training and evaluation.
 from __future__ import annotations
 
 import csv
-import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -106,49 +104,22 @@ def write_mcap(results: list[RunResult], path: str | Path) -> None:
     replay`` reads the file like a recording), plus one ``/sim/sensors`` and one ``/sim/truth`` JSON
     message per sample, all stamped with data time. Runs follow each other on the bus
     ``traffic.RUN_GAP_S`` apart."""
-    from mcap.writer import Writer
-
-    from brakesense.io.recorder import FRAME_SCHEMA, frame_json
+    from brakesense.io.mcap_log import McapFrameWriter
+    from brakesense.io.recorder import DBC_MEDIA_TYPE
+    from brakesense.service.codec import DBC_DIR
     from brakesense.sim.traffic import frames_for_results
 
-    with Path(path).open("wb") as fh:
-        writer = Writer(fh)
-        writer.start(profile="", library="brakesense")
-        sid = writer.register_schema(
-            name=FRAME_SCHEMA["title"],
-            encoding="jsonschema",
-            data=json.dumps(FRAME_SCHEMA).encode(),
-        )
-        cid = writer.register_channel(topic="/can/rx", message_encoding="json", schema_id=sid)
-        from brakesense.io.recorder import DBC_MEDIA_TYPE
-        from brakesense.service.codec import DBC_DIR
-
-        dbc = DBC_DIR / "brakesense.dbc"  # the frames' DBC travels with them
-        writer.add_attachment(
-            create_time=time.time_ns(),
-            log_time=0,
-            name=dbc.name,
-            media_type=DBC_MEDIA_TYPE,
-            data=dbc.read_bytes(),
-        )
+    dbc = DBC_DIR / "brakesense.dbc"  # the frames' DBC travels with them
+    writer = McapFrameWriter(path, attachments=((dbc.name, DBC_MEDIA_TYPE, dbc.read_bytes()),))
+    try:
         for f in frames_for_results(results):
-            writer.add_message(
-                cid,
-                log_time=f.t_us * 1000,
-                publish_time=f.t_us * 1000,
-                data=json.dumps(frame_json(f)).encode(),
+            writer.write(f)
+        channels = {
+            key: writer.add_json_channel(
+                topic, {"title": f"brakesense.{key}", **_schema(getattr(results[0], key))}
             )
-        channels = {}
-        for topic, key in (("/sim/sensors", "sensors"), ("/sim/truth", "truth")):
-            fields = getattr(results[0], key)
-            sid = writer.register_schema(
-                name=f"brakesense.{key}",
-                encoding="jsonschema",
-                data=json.dumps(_schema(fields)).encode(),
-            )
-            channels[key] = writer.register_channel(
-                topic=topic, message_encoding="json", schema_id=sid
-            )
+            for topic, key in (("/sim/sensors", "sensors"), ("/sim/truth", "truth"))
+        }
         for i, r in enumerate(results):
             writer.add_metadata(
                 f"run{i}",
@@ -158,16 +129,19 @@ def write_mcap(results: list[RunResult], path: str | Path) -> None:
                     "vehicle": r.spec.vehicle.name,
                 },
             )
-            lists = {
-                key: {k: np.asarray(v, dtype=float).tolist() for k, v in getattr(r, key).items()}
-                for key in channels
-            }
-            for k, t in enumerate(r.t_s.tolist()):
-                stamp = int(round(t * 1e9))
-                for key, cid in channels.items():
-                    msg = {"run": i, "t_s": t}
-                    msg.update({name: vals[k] for name, vals in lists[key].items()})
-                    writer.add_message(
-                        cid, log_time=stamp, publish_time=stamp, data=json.dumps(msg).encode()
-                    )
-        writer.finish()
+            _write_samples(writer, channels, i, r)
+    finally:
+        writer.close()
+
+
+def _write_samples(writer, channels: dict[str, int], i: int, r: RunResult) -> None:
+    lists = {
+        key: {k: np.asarray(v, dtype=float).tolist() for k, v in getattr(r, key).items()}
+        for key in channels
+    }
+    for k, t in enumerate(r.t_s.tolist()):
+        stamp = int(round(t * 1e9))
+        for key, cid in channels.items():
+            msg = {"run": i, "t_s": t}
+            msg.update({name: vals[k] for name, vals in lists[key].items()})
+            writer.write_json(cid, stamp, msg)

@@ -16,14 +16,13 @@ later (the time one 8-byte frame takes on a 500 kbit/s bus). The brake switch cl
 apart (a gap that makes the service reset its estimator, as it does after any data-time jump of more
 than 5 s).
 
-``write_candump`` writes a ``candump -L`` log; ``write_frames_mcap`` an MCAP with the frames on
-``/can/rx`` (the recorder's schema); ``play_on_bus`` sends them to a python-can bus in real time.
+``write_traffic`` writes them as a log (any format :mod:`brakesense.io.logs` writes);
+``play_on_bus`` sends them to a python-can bus in real time.
 """
 
 from __future__ import annotations
 
 import logging
-import time
 from pathlib import Path
 
 import numpy as np
@@ -156,106 +155,22 @@ def frames_for_results(results, config=None, **kw):
     return out
 
 
-def write_candump(results, path: str | Path, config=None, interface: str = "can0") -> int:
-    """``candump -L`` log of the runs' sensor frames; returns the number of frames."""
-    from brakesense.service.frames import candump_line
+def write_traffic(results, path: str | Path, config=None) -> int:
+    """The runs' sensor frames as a log of ``path``'s format
+    (:func:`brakesense.io.logs.write_frames`: ``candump -L`` ``.log``, an MCAP with the frames on
+    ``/can/rx``, ...); returns how many."""
+    from brakesense.io.logs import write_frames
 
-    frames = frames_for_results(results, config)
-    with Path(path).open("w") as fh:
-        for f in frames:
-            fh.write(candump_line(f, interface) + "\n")
-    return len(frames)
-
-
-def write_frames_mcap(results, path: str | Path, config=None) -> int:
-    """MCAP with the runs' sensor frames on ``/can/rx`` (same schema as the service's
-    recordings)."""
-    from brakesense.io.recorder import write_frames
-
-    frames = frames_for_results(results, config)
-    write_frames(
-        path, frames, metadata={"source": "brakesense simulate", "runs": str(len(results))}
-    )
-    return len(frames)
+    meta = {"source": "brakesense simulate", "runs": str(len(results))}
+    return write_frames(path, frames_for_results(results, config), metadata=meta)
 
 
-def parse_bus_spec(spec: str) -> tuple[str, str]:
-    """``"interface:channel"`` -> (interface, channel); the channel may itself contain ':'."""
-    interface, sep, channel = spec.partition(":")
-    if not sep or not interface or not channel:
-        raise ConfigError(
-            f"bus '{spec}': use INTERFACE:CHANNEL, e.g. socketcan:can0, virtual:ch0 or "
-            f"udp_multicast:239.74.163.2"
-        )
-    return interface, channel
+def play_on_bus(result, spec: str = "virtual:ch0", *, config=None, frames=None, **kw) -> int:
+    """Send a run's sensor frames (or ``frames``) on a bus
+    (:func:`brakesense.io.bus.play_frames`)."""
+    from brakesense.io.bus import play_frames
 
-
-def open_bus(interface: str, channel: str, **kwargs):
-    """python-can bus (:func:`brakesense.io.bus.open_bus`: the one place a bus is opened)."""
-    from brakesense.io.bus import open_bus as _open
-
-    return _open(interface, channel, **kwargs)
-
-
-def play_on_bus(
-    result,
-    spec: str = "virtual:ch0",
-    *,
-    config=None,
-    realtime: bool = True,
-    speed: float = 1.0,
-    bus=None,
-    frames=None,
-    stop=None,
-) -> int:
-    """Send a run's sensor frames on a bus. ``realtime``: paced by the wall clock (``speed`` x),
-    stamped with the send time; otherwise as fast as possible, stamped with data time (kept by the
-    ``virtual`` bus). ``stop``: optional ``threading.Event``. Returns the number of frames sent."""
-    import can
-
-    from brakesense.service.frames import frame_to_message
-
-    frames = frames if frames is not None else sensor_frames(result, config)
-    own = bus is None
-    if own:
-        bus = open_bus(*parse_bus_spec(spec))
-    sent = errors = 0
-    try:
-        if not frames:
-            return 0
-        t_first = frames[0].t_us
-        wall0 = time.time()
-        last_log = wall0
-        for f in frames:
-            if stop is not None and stop.is_set():
-                break
-            msg = frame_to_message(f)
-            if realtime:
-                target = wall0 + (f.t_us - t_first) * 1e-6 / speed
-                delay = target - time.time()
-                if delay > 0:
-                    time.sleep(delay)
-                msg.timestamp = time.time()
-            for _attempt in range(50):
-                try:
-                    bus.send(msg)
-                    sent += 1
-                    break
-                except can.CanError:  # e.g. ENOBUFS: the TX queue is full; wait a little
-                    errors += 1
-                    time.sleep(0.001)
-            if realtime and time.time() - last_log > 5.0:
-                last_log = time.time()
-                log.info("sent %d frames, data time %.1f s", sent, (f.t_us - t_first) * 1e-6)
-    except KeyboardInterrupt:
-        log.info("interrupted after %d frames", sent)
-    finally:
-        if own:
-            bus.shutdown()
-    if errors:
-        log.warning("%d send attempts failed (bus busy)", errors)
-    log.info("sent %d frames%s", sent, f" to {spec}" if own else "")
-    return sent
+    return play_frames(frames if frames is not None else sensor_frames(result, config), spec, **kw)
 
 
 def summary(frames) -> dict[int, int]:
@@ -269,10 +184,7 @@ def summary(frames) -> dict[int, int]:
 __all__ = [
     "sensor_frames",
     "frames_for_results",
-    "write_candump",
-    "write_frames_mcap",
+    "write_traffic",
     "play_on_bus",
-    "parse_bus_spec",
-    "open_bus",
     "summary",
 ]

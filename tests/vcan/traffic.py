@@ -31,10 +31,10 @@ RUN = {
 def write(path: Path = LOG) -> Path:
     from brakesense.sim.engine import simulate
     from brakesense.sim.scenario import scenario_runs
-    from brakesense.sim.traffic import write_candump
+    from brakesense.sim.traffic import write_traffic
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_candump(simulate(scenario_runs(RUN)), path)
+    write_traffic(simulate(scenario_runs(RUN)), path)
     return path
 
 
