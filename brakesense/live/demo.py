@@ -61,194 +61,214 @@ def run_demo(
     report: bool = True,
     record: bool = True,
 ) -> DemoResult:
-    import can
-
     from brakesense.io.logs import write_frames
-    from brakesense.io.recorder import McapRecorder, dbc_attachments
-    from brakesense.live.loop import LiveService
-    from brakesense.live.monitor import MonitorState
-    from brakesense.service.config import load_config
-    from brakesense.service.frames import frame_from_message
-    from brakesense.sim.traffic import play_on_bus, sensor_frames
+    from brakesense.sim.traffic import sensor_frames
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    channel = f"brakesense-demo-{os.getpid()}-{id(out_dir):x}"
-    cfg = load_config(config)
-    cfg = cfg.with_(
-        interface="virtual",
-        channel=channel,
-        **({"friction_model": friction_model} if friction_model is not None else {}),
-    )
-    if (
-        ann is None
-    ):  # a missing or wrong friction model is said now, not after a minute of simulation
+    cfg = _demo_config(config, f"brakesense-demo-{os.getpid()}-{id(out_dir):x}", friction_model)
+    # a missing or wrong friction model is said now, not after a minute of simulation
+    if ann is None:
         from brakesense.service.core import build_estimator
 
         build_estimator(cfg)
-    if results is None:
-        from brakesense.sim.engine import simulate
-        from brakesense.sim.scenario import load_runs
-
-        t0 = time.perf_counter()
-        # the configuration's car drives the scenario (a shipped one scaled to its empty mass)
-        vehicle_file = Path(cfg.vehicle.source) if cfg.vehicle.source else None
-        log.info("simulating %s (the demo's traffic; progress below)", scenario)
-        results = simulate(
-            load_runs(scenario, vehicle_file), progress=True
-        )  # a bar on a terminal, lines in a log
-        log.info(
-            "simulated %s: %.1f s of data in %.1f s",
-            scenario,
-            results[0].t_s[-1],
-            time.perf_counter() - t0,
-        )
-    run = results[0]
+    run = (results if results is not None else _simulate(scenario, cfg))[0]
     frames = sensor_frames(run, cfg)
     write_frames(out_dir / "traffic.log", frames)
+    recorder = _recorder(out_dir, cfg, scenario, realtime) if record else None
+    live = _DemoRun(cfg, ann, recorder, realtime)
+    wall = live.play(frames, speed, quiet)
+    res = DemoResult(
+        out_dir,
+        {},
+        live.decoded,
+        list(recorder.files) if recorder else [],
+        len(frames),
+        len(live.sent),
+        live.final_summary(),
+        live.sent,
+        frames,
+    )
+    with (out_dir / "estimates.jsonl").open("w") as fh:
+        for d in live.decoded:
+            fh.write(json.dumps(d.as_dict()) + "\n")
+    res.metrics = score_frames(live.decoded, run)
+    res.metrics.update(live.figures(scenario, wall, run, len(frames), recorder))
+    if report:
+        write_report(res, run)
+    return res
 
-    recorder = (
-        McapRecorder(
-            out_dir / "recording",
-            cfg.record,
-            metadata={
-                "scenario": scenario,
-                "config": cfg.source,
-                "mode": "realtime" if realtime else "fast",
-            },
-            attachments=dbc_attachments(cfg),
+
+def _demo_config(config: str, channel: str, friction_model: Path | None):
+    from brakesense.service.config import load_config
+
+    extra = {"friction_model": friction_model} if friction_model is not None else {}
+    return load_config(config).with_(interface="virtual", channel=channel, **extra)
+
+
+def _simulate(scenario: str, cfg) -> list:
+    """The scenario driven by the configuration's car (a shipped one scaled to its empty mass)."""
+    from brakesense.sim.engine import simulate
+    from brakesense.sim.scenario import load_runs
+
+    t0 = time.perf_counter()
+    vehicle_file = Path(cfg.vehicle.source) if cfg.vehicle.source else None
+    log.info("simulating %s (the demo's traffic; progress below)", scenario)
+    # a bar on a terminal, lines in a log
+    results = simulate(load_runs(scenario, vehicle_file), progress=True)
+    log.info(
+        "simulated %s: %.1f s of data in %.1f s",
+        scenario,
+        results[0].t_s[-1],
+        time.perf_counter() - t0,
+    )
+    return results
+
+
+def _recorder(out_dir: Path, cfg, scenario: str, realtime: bool):
+    from brakesense.io.recorder import McapRecorder, dbc_attachments
+
+    meta = {"scenario": scenario, "config": cfg.source, "mode": "realtime" if realtime else "fast"}
+    return McapRecorder(
+        out_dir / "recording", cfg.record, metadata=meta, attachments=dbc_attachments(cfg)
+    )
+
+
+class _DemoRun:
+    """The live service, the monitor and the traffic on one in-process virtual bus, each in its
+    thread (as three nodes on a real bus)."""
+
+    def __init__(self, cfg, ann, recorder, realtime: bool) -> None:
+        import can
+
+        from brakesense.live.loop import LiveService
+        from brakesense.live.monitor import MonitorState
+
+        def bus():
+            return can.Bus(interface="virtual", channel=cfg.channel, preserve_timestamps=True)
+
+        self.svc_bus, self.mon_bus, self.play_bus = bus(), bus(), bus()
+        # faster than real time: rates per second of data
+        self.state = MonitorState(cfg, data_time=not realtime)
+        self.realtime = realtime
+        self.title = (
+            "(demo, virtual bus)" if realtime else "(demo, virtual bus, faster than real time)"
         )
-        if record
-        else None
-    )
-    svc_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
-    mon_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
-    play_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
-    state = MonitorState(
-        cfg, data_time=not realtime
-    )  # faster than real time: rates per second of data
-    title = "(demo, virtual bus)" if realtime else "(demo, virtual bus, faster than real time)"
-    mon_bus.set_filters(
-        [{"can_id": cid, "can_mask": 0x7FF, "extended": False} for cid in state.ids]
-    )
-    decoded = []
-    sent = []
-    errors: list[BaseException] = []
-    svc = LiveService(
-        cfg,
-        bus=svc_bus,
-        ann=ann,
-        recorder=recorder,
-        wall_clock_stamps=realtime,
-        on_output=sent.append,
-    )
-    if recorder is not None:
-        recorder.start()
-    mon_stop = threading.Event()
+        self.mon_bus.set_filters(
+            [{"can_id": cid, "can_mask": 0x7FF, "extended": False} for cid in self.state.ids]
+        )
+        self.decoded: list = []
+        self.sent: list = []
+        self.errors: list[BaseException] = []
+        self.recorder = recorder
+        self.svc = LiveService(
+            cfg,
+            bus=self.svc_bus,
+            ann=ann,
+            recorder=recorder,
+            wall_clock_stamps=realtime,
+            on_output=self.sent.append,
+        )
+        self._mon_stop = threading.Event()
 
-    def monitor():
-        while not mon_stop.is_set() or mon_bus.queue.qsize():
-            msg = mon_bus.recv(0.02)
+    def _monitor(self) -> None:
+        from brakesense.service.frames import frame_from_message
+
+        while not self._mon_stop.is_set() or self.mon_bus.queue.qsize():
+            msg = self.mon_bus.recv(0.02)
             if msg is not None:
-                d = state.add(frame_from_message(msg))
+                d = self.state.add(frame_from_message(msg))
                 if d is not None:
-                    decoded.append(d)
+                    self.decoded.append(d)
 
-    def service():
+    def _guarded(self, fn, *args, **kw) -> None:
         try:
-            svc.run()
+            fn(*args, **kw)
         except BaseException as exc:  # re-raised in the main thread
-            errors.append(exc)
+            self.errors.append(exc)
 
-    def player():
+    def play(self, frames, speed: float, quiet: bool) -> float:
+        """Send the frames and wait until the service has taken them; the wall time [s]."""
+        from brakesense.io.bus import play_frames
+
+        if self.recorder is not None:
+            self.recorder.start()
+        threads = [
+            threading.Thread(target=self._monitor, name="demo-monitor", daemon=True),
+            threading.Thread(target=self._guarded, args=(self.svc.run,), daemon=True),
+        ]
+        for t in threads:
+            t.start()
+        kw = {"bus": self.play_bus, "realtime": self.realtime, "speed": speed}
+        t_play = threading.Thread(target=self._guarded, args=(play_frames, frames), kwargs=kw)
+        t_play.daemon = True
+        t_wall = time.monotonic()
+        t_play.start()
         try:
-            play_on_bus(run, bus=play_bus, frames=frames, realtime=realtime, speed=speed)
-        except BaseException as exc:  #
-            errors.append(exc)
+            self._wait(t_play, quiet)
+            time.sleep(0.05)  # the service finishes the frame it holds
+        finally:
+            self._stop(threads)
+        if self.errors:
+            raise self.errors[0]
+        return time.monotonic() - t_wall
 
-    threads = [
-        threading.Thread(target=monitor, name="demo-monitor", daemon=True),
-        threading.Thread(target=service, name="demo-service", daemon=True),
-    ]
-    for t in threads:
-        t.start()
-    t_play = threading.Thread(target=player, name="demo-traffic", daemon=True)
-    t_wall = time.monotonic()
-    t_play.start()
-    tty = sys.stdout.isatty()
-    next_print = time.monotonic() + 1.0
-    try:
-        while t_play.is_alive() or svc_bus.queue.qsize():
+    def _wait(self, t_play: threading.Thread, quiet: bool) -> None:
+        tty = sys.stdout.isatty()
+        next_print = time.monotonic() + 1.0
+        while t_play.is_alive() or self.svc_bus.queue.qsize():
             t_play.join(0.05)
-            if errors:
-                break
+            if self.errors:
+                return
             if not quiet and time.monotonic() >= next_print:
                 next_print = time.monotonic() + 1.0
-                text = state.summary(title=title)
+                text = self.state.summary(title=self.title)
                 sys.stdout.write(
                     ("\x1b[H\x1b[2J" if tty else "") + text + "\n" + ("" if tty else "\n")
                 )
                 sys.stdout.flush()
-        time.sleep(0.05)  # the service finishes the frame it holds
-    finally:
-        svc.stop()
-        threads[1].join(30)
-        mon_stop.set()
-        threads[0].join(30)
-        if recorder is not None:
-            recorder.stop()
-        for b in (svc_bus, mon_bus, play_bus):
-            b.shutdown()
-    if errors:
-        raise errors[0]
-    wall = time.monotonic() - t_wall
-    # the scenario's traffic has ended: the last frames say INVALID_INPUT / DEGRADED because the
-    # inputs stopped
-    from brakesense.service.health import BusState
 
-    # no fault of the bus or of sending: what the last frames show (INVALID_INPUT, DEGRADED) is the
-    # end of the input
-    clean = svc.tx_errors == 0 and svc.core.bus_state == BusState.ERROR_ACTIVE
-    summary = state.summary(
-        title=title + (": input stopped (end of the scenario), not a fault" if clean else "")
-    )
-    res = DemoResult(
-        out_dir,
-        {},
-        decoded,
-        list(recorder.files) if recorder else [],
-        len(frames),
-        len(sent),
-        summary,
-        sent,
-        frames,
-    )
-    with (out_dir / "estimates.jsonl").open("w") as fh:
-        for d in decoded:
-            fh.write(json.dumps(d.as_dict()) + "\n")
-    res.metrics = score_frames(decoded, run)
-    res.metrics.update(
-        scenario=scenario,
-        wall_s=round(wall, 2),
-        data_s=round(float(run.t_s[-1]), 3),
-        frames_in=len(frames),
-        frames_out=len(sent),
-        crc_errors=state.dec.crc_errors,
-        counter_errors=state.dec.counter_errors,
-        realtime=realtime,
-        late_ticks=svc.core.stats.late_ticks,
-        recorder_dropped=recorder.dropped if recorder else 0,
-    )
-    if realtime:  # lateness of the loop behind the bus (frame receive stamp -> its ticks done)
-        st = svc.core.stats
-        m = res.metrics
-        m["lag_max_ms"] = round(st.lag_max_us / 1000.0, 3)
-        m["lag_hist_ms"] = dict(
-            zip(("<0.1", "<0.3", "<1", "<3", "<10", "<30", "<100", ">=100"), st.lag_hist)
-        )
-    if report:
-        write_report(res, run)
-    return res
+    def _stop(self, threads: list[threading.Thread]) -> None:
+        self.svc.stop()
+        threads[1].join(30)
+        self._mon_stop.set()
+        threads[0].join(30)
+        if self.recorder is not None:
+            self.recorder.stop()
+        for b in (self.svc_bus, self.mon_bus, self.play_bus):
+            b.shutdown()
+
+    def final_summary(self) -> str:
+        """The monitor's last summary; the scenario's traffic has ended, so with no fault of the bus
+        or of sending, what the last frames show (INVALID_INPUT, DEGRADED) is the end of the
+        input."""
+        from brakesense.service.health import BusState
+
+        clean = self.svc.tx_errors == 0 and self.svc.core.bus_state == BusState.ERROR_ACTIVE
+        note = ": input stopped (end of the scenario), not a fault" if clean else ""
+        return self.state.summary(title=self.title + note)
+
+    def figures(self, scenario: str, wall: float, run, frames_in: int, recorder) -> dict:
+        st = self.svc.core.stats
+        m = {
+            "scenario": scenario,
+            "wall_s": round(wall, 2),
+            "data_s": round(float(run.t_s[-1]), 3),
+            "frames_in": frames_in,
+            "frames_out": len(self.sent),
+            "crc_errors": self.state.dec.crc_errors,
+            "counter_errors": self.state.dec.counter_errors,
+            "realtime": self.realtime,
+            "late_ticks": st.late_ticks,
+            "recorder_dropped": recorder.dropped if recorder else 0,
+        }
+        if (
+            self.realtime
+        ):  # lateness of the loop behind the bus (frame receive stamp -> its ticks done)
+            m["lag_max_ms"] = round(st.lag_max_us / 1000.0, 3)
+            bins = ("<0.1", "<0.3", "<1", "<3", "<10", "<30", "<100", ">=100")
+            m["lag_hist_ms"] = dict(zip(bins, st.lag_hist))
+        return m
 
 
 # --- evaluation against the simulator's truth
