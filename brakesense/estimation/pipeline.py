@@ -397,6 +397,33 @@ _WHEEL_FIELDS = (
 )
 
 
+def _inputs_usable(
+    vx: float,
+    ax: float,
+    ay: float,
+    yaw: float,
+    swa: float,
+    om: list[float],
+    vx_age: float,
+    ages: list[float],
+    brake_valid: bool,
+) -> bool:
+    """One finiteness test for all required signals (and the ages: an unknown sample time is as bad
+    as an unknown value): a NaN or inf anywhere makes the sum non-finite."""
+    if len(om) != 4 or len(ages) != 4 or not brake_valid:
+        return False
+    total = vx + ax + ay + yaw + swa + om[0] + om[1] + om[2] + om[3]
+    return math.isfinite(total + vx_age + ages[0] + ages[1] + ages[2] + ages[3])
+
+
+def _drop_absurd_forces(e: Estimate) -> None:
+    """Inputs finite but absurd (overflow): such a force is never valid."""
+    for i in range(4):
+        if not math.isfinite(e.fx_N[i]):
+            e.fx_N[i] = NAN
+            e.fx_valid[i] = False
+
+
 class Estimator:
     """Integrated mass / friction / brake-force estimator for one vehicle.
 
@@ -593,29 +620,7 @@ class Estimator:
         ages = sample.omega_age_s
         if isinstance(ages, np.ndarray):
             ages = ages.tolist()
-        # one finiteness test for all required signals (and the ages: an unknown sample time is as
-        # bad as an unknown value): a NaN or inf anywhere makes the sum non-finite
-        if (
-            len(om) != 4
-            or len(ages) != 4
-            or not math.isfinite(
-                vx
-                + ax
-                + ay
-                + yaw
-                + swa
-                + om[0]
-                + om[1]
-                + om[2]
-                + om[3]
-                + sample.vx_age_s
-                + ages[0]
-                + ages[1]
-                + ages[2]
-                + ages[3]
-            )
-            or not sample.brake_valid
-        ):
+        if not _inputs_usable(vx, ax, ay, yaw, swa, om, sample.vx_age_s, ages, sample.brake_valid):
             return self._invalid(e, k)
 
         steering_ok = abs(swa) <= cfg.swa_max_rad
@@ -635,15 +640,7 @@ class Estimator:
         if self.yaw is not None:
             self.yaw.update(yaw, ay, swa, vx, mass, brake)
         sf = self.slip_filter.update(slip, ages, kin.v_wx, kin.low_speed)
-        balance = self.balance
-        if balance is not None:
-            # The accelerometer pitches with the body: nose down in braking it reads g sin(pitch) of
-            # extra deceleration (~4 % at 0.4 g), which would all land on the forces.
-            lt = self.load_transfer
-            pitch = 0.0 if lt is None else lt.pitch_rad
-            balance.update(
-                ax + G * math.sin(pitch) if -0.5 < pitch < 0.5 else ax
-            )  # False for NaN/absurd
+        self._balance_tick(ax)
         flags = self._flags
         flags[0] = flags[1] = flags[2] = flags[3] = 0
         used = self._friction(e, k, vx, slip, sf, brake, steering_ok, ax, mass, bad)
@@ -659,17 +656,23 @@ class Estimator:
         )
         if bad:
             self._implausible(e, wbad, dbad)
-            if (
-                faults & VEHICLE_FAULTS
-            ):  # inputs every wheel depends on: values kept (best effort), not valid
+            if faults & VEHICLE_FAULTS:
+                # inputs every wheel depends on: values kept (best effort), not valid
                 e.mu_valid[:] = (False, False, False, False)
                 e.fx_valid[:] = (False, False, False, False)
         if fxv and not math.isfinite(e.fx_N[0] + e.fx_N[1] + e.fx_N[2] + e.fx_N[3]):
-            for i in range(4):  # inputs finite but absurd (overflow): such a force is never valid
-                if not math.isfinite(e.fx_N[i]):
-                    e.fx_N[i] = NAN
-                    e.fx_valid[i] = False
+            _drop_absurd_forces(e)
         return e
+
+    def _balance_tick(self, ax: float) -> None:
+        balance = self.balance
+        if balance is not None:
+            # The accelerometer pitches with the body: nose down in braking it reads g sin(pitch) of
+            # extra deceleration (~4 % at 0.4 g), which would all land on the forces.
+            lt = self.load_transfer
+            pitch = 0.0 if lt is None else lt.pitch_rad
+            # (False for NaN/absurd)
+            balance.update(ax + G * math.sin(pitch) if -0.5 < pitch < 0.5 else ax)
 
     def _mass_tick(
         self, e: Estimate, sample: SensorSample, vx: float, swa: float, ax: float, ay: float

@@ -266,6 +266,7 @@ class SignalChecks:
         self._lp = ema_gain(dt, cfg.lat_filter_tau_s)
         self.faults = 0
         self.wheel_mask = 0
+        self._jump = False
         self.forget()
 
     def forget(self) -> None:
@@ -325,6 +326,47 @@ class SignalChecks:
         """One tick (``t`` data time [s]; ``v_wx``: eqs. 3-6 wheel-centre speeds); returns the fault
         mask and sets :attr:`wheel_mask` (wheels whose own speed rate failed)."""
         cfg = self.cfg
+        moving = vx > cfg.v_min_mps  # a car coming to rest jolts and stops its spin within a tick
+        faults = self._rate_checks(t, vx, vx_age, ax, yaw, swa, omega, omega_age, moving)
+        jump = self._jump
+        # The cross-checks' filters see the values clipped to what a car can do: the rate checks
+        # have flagged anything beyond, and an absurd burst must not stay in an integral or a
+        # low-pass for minutes.
+        vx = _clip(vx, _V_MAX)
+        ax = _clip(ax, _A_MAX)
+        ay = _clip(ay, _A_MAX)
+        yaw = _clip(yaw, _YAW_MAX)
+        ry = yaw * vx
+        ry_abs = ry if ry > 0.0 else -ry
+        if self._speed_accel.update(self._speed_vs_accel(vx, ax, moving, jump, ry_abs)):
+            faults |= _SPEED_VS_ACCEL
+        # wheels against the vehicle speed (not braking: then every wheel may slip below it)
+        far = False if braking else self._wheels_far(vx, omega, v_wx)
+        if self._wheels_speed.update(far):
+            faults |= _WHEELS_VS_SPEED
+        if self._lat.update(self._lat_vs_yaw(ay, ry, ry_abs, moving, jump)):
+            faults |= _LAT_ACCEL_VS_YAW
+        if cfg.brake_switch and self._switch.update(
+            not brake_on and pressure_Pa > cfg.brake_switch_pressure_Pa
+        ):
+            faults |= _BRAKE_SWITCH
+        self.faults = faults
+        return faults
+
+    def _rate_checks(
+        self,
+        t: float,
+        vx: float,
+        vx_age: float,
+        ax: float,
+        yaw: float,
+        swa: float,
+        omega: list[float],
+        omega_age: list[float],
+        moving: bool,
+    ) -> int:
+        """The rate checks' faults; sets :attr:`wheel_mask` and whether a value jumped (the
+        cross-checks restart then)."""
         r = self.r_eff
         faults = 0
         mask = 0
@@ -340,28 +382,23 @@ class SignalChecks:
             faults |= _VEHICLE_SPEED_RATE
         imu_a = self.ax.bad(ax, t)  # both rates run every tick: each keeps its own last value
         imu_y = self.yaw.bad(yaw, t)
-        moving = (
-            vx > cfg.v_min_mps
-        )  # a car coming to rest jolts and stops its spin within a tick or two
         if rl[1].update((imu_a or imu_y) and moving):
             faults |= _IMU_RATE
         if rl[2].update(self.swa.bad(swa, t)):
             faults |= _STEERING_RATE
-        # The cross-checks' filters see the values clipped to what a car can do: the rate checks
-        # have flagged anything beyond, and an absurd burst must not stay in an integral or a
-        # low-pass for minutes.
-        vx = _clip(vx, _V_MAX)
-        ax = _clip(ax, _A_MAX)
-        ay = _clip(ay, _A_MAX)
-        yaw = _clip(yaw, _YAW_MAX)
-        ry = yaw * vx
-        ry_abs = ry if ry > 0.0 else -ry
-        # vehicle speed against the integrated accelerometer (high-passed: bias and grade drift
-        # out). Only going nearly straight: in a curve the body's x axis turns (a_x = dV_x/dt - r
-        # V_y, V_y unknown), and a sliding or spinning car moves sideways while its a_x says little
-        # about its speed. A value that failed its rate check restarts the comparison: it is flagged
-        # already, and the next values are compared with each other, not with it.
-        jump = vx_jump or imu_a or imu_y
+        self.wheel_mask = mask
+        self._jump = vx_jump or imu_a or imu_y
+        return faults
+
+    def _speed_vs_accel(
+        self, vx: float, ax: float, moving: bool, jump: bool, ry_abs: float
+    ) -> bool:
+        """Vehicle speed against the integrated accelerometer (high-passed: bias and grade drift
+        out). Only going nearly straight: in a curve the body's x axis turns (a_x = dV_x/dt - r
+        V_y, V_y unknown), and a sliding or spinning car moves sideways while its a_x says little
+        about its speed. A value that failed its rate check restarts the comparison: it is flagged
+        already, and the next values are compared with each other, not with it."""
+        cfg = self.cfg
         vi = self._v_int
         if vi != vi or not moving or jump or ry_abs > cfg.speed_accel_lat_max_mps2:
             vi = vx  # starts again from here
@@ -372,29 +409,28 @@ class SignalChecks:
         d = vx - vi
         self._r_lp += self._hp * (d - self._r_lp)
         res = d - self._r_lp
-        if self._speed_accel.update(
-            (res if res > 0.0 else -res) > cfg.speed_accel_tol_mps + cfg.speed_accel_tol_rel * vx
-        ):
-            faults |= _SPEED_VS_ACCEL
-        # wheels against the vehicle speed (not braking: then every wheel may slip below it)
-        far = False
-        if not braking:
-            vbar = 0.25 * (v_wx[0] + v_wx[1] + v_wx[2] + v_wx[3])
-            a0 = r * omega[0] - (v_wx[0] - vbar)
-            a1 = r * omega[1] - (v_wx[1] - vbar)
-            a2 = r * omega[2] - (v_wx[2] - vbar)
-            a3 = r * omega[3] - (v_wx[3] - vbar)
-            lo = min(a0, a1, a2, a3)
-            hi = max(a0, a1, a2, a3)
-            dv = 0.5 * (a0 + a1 + a2 + a3 - lo - hi) - vx  # the median of four, without a list
-            far = (
-                dv if dv > 0.0 else -dv
-            ) > cfg.wheels_speed_tol_mps + cfg.wheels_speed_tol_rel * vx
-        if self._wheels_speed.update(far):
-            faults |= _WHEELS_VS_SPEED
-        # lateral acceleration against yaw rate x speed: r V beyond what tires can hold in a steady
-        # curve means the car slides (side-slip rate), where the two differ by physics, not by a
-        # fault
+        return (res if res > 0.0 else -res) > cfg.speed_accel_tol_mps + cfg.speed_accel_tol_rel * vx
+
+    def _wheels_far(self, vx: float, omega: list[float], v_wx: list[float]) -> bool:
+        """The wheels' median speed (each brought to the CG by eqs. 3-6) far from the vehicle
+        speed."""
+        cfg = self.cfg
+        r = self.r_eff
+        vbar = 0.25 * (v_wx[0] + v_wx[1] + v_wx[2] + v_wx[3])
+        a0 = r * omega[0] - (v_wx[0] - vbar)
+        a1 = r * omega[1] - (v_wx[1] - vbar)
+        a2 = r * omega[2] - (v_wx[2] - vbar)
+        a3 = r * omega[3] - (v_wx[3] - vbar)
+        lo = min(a0, a1, a2, a3)
+        hi = max(a0, a1, a2, a3)
+        dv = 0.5 * (a0 + a1 + a2 + a3 - lo - hi) - vx  # the median of four, without a list
+        return (dv if dv > 0.0 else -dv) > cfg.wheels_speed_tol_mps + cfg.wheels_speed_tol_rel * vx
+
+    def _lat_vs_yaw(self, ay: float, ry: float, ry_abs: float, moving: bool, jump: bool) -> bool:
+        """Lateral acceleration against yaw rate x speed: r V beyond what tires can hold in a steady
+        curve means the car slides (side-slip rate), where the two differ by physics, not by a
+        fault."""
+        cfg = self.cfg
         f = self._ay_f
         if f != f or jump:
             self._ay_f, self._ryaw_f = ay, ry
@@ -403,17 +439,9 @@ class SignalChecks:
             self._ryaw_f += self._lp * (ry - self._ryaw_f)
         ayf = self._ay_f
         dl = ayf - self._ryaw_f
-        if self._lat.update(
+        return (
             moving
             and ry_abs <= cfg.lat_steady_max_mps2
             and (dl if dl > 0.0 else -dl)
             > cfg.lat_tol_mps2 + cfg.lat_tol_rel * (ayf if ayf > 0.0 else -ayf)
-        ):
-            faults |= _LAT_ACCEL_VS_YAW
-        if cfg.brake_switch and self._switch.update(
-            not brake_on and pressure_Pa > cfg.brake_switch_pressure_Pa
-        ):
-            faults |= _BRAKE_SWITCH
-        self.faults = faults
-        self.wheel_mask = mask
-        return faults
+        )
