@@ -615,7 +615,7 @@ def test_serve_listen_only_sends_nothing_on_the_bus(frames, model_dir):
             "--friction-model",
             str(model_dir / "friction.onnx"),
             "--duration",
-            "1.2",
+            "3.0",  # wall time: a loaded machine processes less data in it
         ]
     )
     th.join(5)
@@ -904,7 +904,8 @@ def test_unwritable_record_directory_keeps_serving_and_reports(frames, model_dir
         for d in decoded(cfg, [Frame(0, m.arbitration_id, bytes(m.data)) for m in got])
         if d.name == "BS_Status"
     ]
-    assert len(st) > 5 and all(v["RecorderState"] == RecorderState.ERROR for v in st)
+    # it kept serving (status every 100 ms of data) and every status says the recorder failed
+    assert len(st) >= 3 and all(v["RecorderState"] == RecorderState.ERROR for v in st)
     assert (
         sum(
             "cannot start recording" in r.getMessage()

@@ -122,17 +122,45 @@ def _cycles(items: list[str]) -> dict[str, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from brakesense.errors import FrictionModelError, TireMapError
-    from brakesense.estimation import EstimatorConfig
-    from brakesense.evaluation.evaluate import (
-        default_scenarios,
-        evaluate,
-        format_plant_summary,
-        format_table,
-        to_json,
-    )
-    from brakesense.sim.plants import resolve_plants
+    from brakesense.evaluation.evaluate import default_scenarios, format_plant_summary
 
+    cycles = _checked_arguments(args)
+    scenarios = args.scenario or default_scenarios()
+    user_cfg = _load_config(args.config, "--config") if args.config else None
+    plants = _plants(args.plant or ["sim"], user_cfg)
+    by_plant = {}
+    for plant in plants:
+        cfg = user_cfg
+        if cfg is None and plant.calibration is not None:
+            cfg = _load_config(plant.calibration, f"the calibration shipped for {plant.name}")
+        if cfg is not None:
+            cfg = _override(cfg, args)
+        evals = _evaluate_plant(args, scenarios, plant, cfg, cycles)
+        by_plant[plant.name] = evals
+        if not args.json:
+            # the plant and estimator are named only where they are not the one default
+            if len(plants) > 1 or plant.name != "sim" or cfg is not None:
+                print(
+                    f"== plant: {plant.description}; estimator: "
+                    f"{cfg.source if cfg is not None else 'shipped C-class defaults'}"
+                )
+            print(_table(evals, args.paper))
+    if len(by_plant) > 1 and not args.json:
+        print(format_plant_summary(by_plant))
+    if args.json:
+        _print_json(by_plant)
+    evals = [ev for evs in by_plant.values() for ev in evs]
+    if args.plots is not None:
+        from brakesense.evaluation.plots import write_plots
+
+        files = write_plots(evals, args.plots)
+        log.info("wrote %d figure(s) to %s", len(files), args.plots)
+    return 0
+
+
+def _checked_arguments(args: argparse.Namespace) -> dict[str, float]:
+    """Reject bad --model, --tire-map, --can-cycle and --sensor-seed before anything is simulated;
+    returns the --can-cycle times (ms per message)."""
     for flag, path in (("--model", args.model), ("--tire-map", args.tire_map)):
         if path is not None and not path.is_file():
             raise ConfigError(f"{flag} {path}: no such file")
@@ -141,71 +169,67 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"--sensor-seed {args.sensor_seed}: a noise seed is a non-negative integer"
         )
-    scenarios = args.scenario or default_scenarios()
-    user_cfg = _load_config(args.config, "--config") if args.config else None
-    plants = list(
-        {
-            pl.name: pl
-            for spec in (args.plant or ["sim"])  # each plant once, in the order named
-            for pl in resolve_plants(spec, user_cfg.vehicle.name if user_cfg is not None else None)
-        }.values()
-    )
-    by_plant = {}
-    for plant in plants:
-        cfg = user_cfg
-        if cfg is None and plant.calibration is not None:
-            cfg = _load_config(plant.calibration, f"the calibration shipped for {plant.name}")
-        if cfg is not None:
-            cfg = _override(cfg, args)
-        try:
-            evals = evaluate(
-                scenarios,
-                model_path=args.model,
-                tire_map_path=args.tire_map,
-                with_baseline=not args.no_baseline,
-                config=EstimatorConfig.paper() if args.paper else None,
-                via_can=not args.no_can,
-                can_cycles_ms=cycles,
-                sensor_seed=args.sensor_seed,
-                progress=not args.json,
-                plant=plant,
-                service_config=cfg,
-            )
-        except (FrictionModelError, TireMapError) as exc:
-            raise ConfigError(str(exc)) from exc
-        by_plant[plant.name] = evals
-        if not args.json:
-            if len(plants) > 1 or plant.name != "sim" or cfg is not None:
-                print(
-                    f"== plant: {plant.description}; estimator: "
-                    f"{cfg.source if cfg is not None else 'shipped C-class defaults'}"
-                )
-            print(
-                format_table(
-                    evals,
-                    "the paper's estimators without brakesense's additions "
-                    "(EstimatorConfig.paper())",
-                )
-                if args.paper
-                else format_table(evals)
-            )
-    if len(by_plant) > 1 and not args.json:
-        print(format_plant_summary(by_plant))
-    if args.json:
-        doc = (
-            {name: to_json(ev) for name, ev in by_plant.items()}
-            if len(by_plant) > 1
-            else to_json(next(iter(by_plant.values())))
-        )
-        json.dump(doc, sys.stdout, indent=2, sort_keys=False, allow_nan=False)
-        sys.stdout.write("\n")
-    evals = [ev for evs in by_plant.values() for ev in evs]
-    if args.plots is not None:
-        from brakesense.evaluation.plots import write_plots
+    return cycles
 
-        files = write_plots(evals, args.plots)
-        log.info("wrote %d figure(s) to %s", len(files), args.plots)
-    return 0
+
+def _plants(specs: list[str], user_cfg) -> list:
+    """The plants the --plant options name, each once, in the order named."""
+    from brakesense.sim.plants import resolve_plants
+
+    vehicle = user_cfg.vehicle.name if user_cfg is not None else None
+    return list({pl.name: pl for spec in specs for pl in resolve_plants(spec, vehicle)}.values())
+
+
+def _evaluate_plant(
+    args: argparse.Namespace, scenarios: list, plant, cfg, cycles: dict[str, float]
+) -> list:
+    """The scenarios evaluated on ``plant`` with the estimator of ``cfg`` (None: the shipped
+    defaults); a friction model or tire map that does not load is the user's error."""
+    from brakesense.errors import FrictionModelError, TireMapError
+    from brakesense.estimation import EstimatorConfig
+    from brakesense.evaluation.evaluate import evaluate
+
+    try:
+        return evaluate(
+            scenarios,
+            model_path=args.model,
+            tire_map_path=args.tire_map,
+            with_baseline=not args.no_baseline,
+            config=EstimatorConfig.paper() if args.paper else None,
+            via_can=not args.no_can,
+            can_cycles_ms=cycles,
+            sensor_seed=args.sensor_seed,
+            progress=not args.json,
+            plant=plant,
+            service_config=cfg,
+        )
+    except (FrictionModelError, TireMapError) as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+def _table(evals: list, paper: bool) -> str:
+    from brakesense.evaluation.evaluate import format_table
+
+    if paper:
+        return format_table(
+            evals,
+            "the paper's estimators without brakesense's additions (EstimatorConfig.paper())",
+        )
+    return format_table(evals)
+
+
+def _print_json(by_plant: dict[str, list]) -> None:
+    """The metrics as JSON on stdout: ``{plant: {scenario: ...}}`` with several plants, else
+    that one plant's ``{scenario: ...}``."""
+    from brakesense.evaluation.evaluate import to_json
+
+    doc = (
+        {name: to_json(ev) for name, ev in by_plant.items()}
+        if len(by_plant) > 1
+        else to_json(next(iter(by_plant.values())))
+    )
+    json.dump(doc, sys.stdout, indent=2, sort_keys=False, allow_nan=False)
+    sys.stdout.write("\n")
 
 
 def _load_config(path, what: str):

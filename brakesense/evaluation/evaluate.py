@@ -274,10 +274,6 @@ def evaluate(
     (vehicle, friction model, tire map, [estimator] table) is evaluated and whose DBC the CAN path
     uses; the shipped scenarios are then retargeted to the plant's car, or to the configuration's
     car on brakesense's simulator."""
-    from dataclasses import replace
-
-    from brakesense.sim.scenario import load_runs
-
     scenarios = list(scenarios) if scenarios else default_scenarios()
     if plant is None:
         from brakesense.sim.plants import resolve_plants
@@ -286,7 +282,45 @@ def evaluate(
     vehicle_file = plant.vehicle_file
     if vehicle_file is None and service_config is not None and service_config.vehicle.source:
         vehicle_file = Path(service_config.vehicle.source)
-    results, labels = [], []
+    results, labels = _simulate_scenarios(scenarios, plant, vehicle_file, sensor_seed, progress)
+    out = []
+    estimators: dict = {}
+    for label, res in zip(labels, results):
+        estimator = _estimator_for(
+            estimators, label, res, service_config, model_path, tire_map_path, config
+        )
+        out.append(
+            evaluate_run(
+                res,
+                estimator,
+                source,
+                scenario=label,
+                with_baseline=with_baseline,
+                via_can=via_can,
+                can_config=can_config if can_config is not None else service_config,
+                can_cycles_ms=can_cycles_ms,
+            )
+        )
+        if progress:
+            log.info("%s: evaluated", label)
+    return out
+
+
+def _simulate_scenarios(
+    scenarios: Sequence[str | Path],
+    plant,
+    vehicle_file: Path | None,
+    sensor_seed: int | None,
+    progress: bool,
+) -> tuple[list, list[str]]:
+    """Every scenario's runs simulated on ``plant``, with the label each run is evaluated under
+    (the scenario's name, or the run's where a scenario has several)."""
+    from dataclasses import replace
+
+    from brakesense.sim.scenario import load_runs
+
+    results: list = []
+    labels: list[str] = []
     for sc in scenarios:
         runs = load_runs(sc, vehicle_file)
         if sensor_seed is not None:
@@ -299,46 +333,43 @@ def evaluate(
         # of which other scenarios are evaluated with it
         results += plant.simulate(runs, progress=False)  # one log line per scenario instead of bars
         labels += [label if len(runs) == 1 else r.name for r in runs]
-    out = []
-    estimators: dict = {}
-    for label, res in zip(labels, results):
-        key = (id(res.spec.vehicle), res.spec.dt_s)
-        if service_config is not None:
-            key = ("config", res.spec.dt_s)
-        if key not in estimators:
-            if service_config is not None:
-                from brakesense.service.core import build_estimator
+    return results, labels
 
-                if abs(res.spec.dt_s - service_config.tick_ms * 1e-3) > 1e-12:
-                    raise ConfigError(
-                        f"{label}: time step {res.spec.dt_s:g} s is not the tick of "
-                        f"{service_config.source} ({service_config.tick_ms} ms); set dt_s = "
-                        f"{service_config.tick_ms * 1e-3:g} in the scenario"
-                    )
-                estimators[key] = build_estimator(service_config)
-            else:
-                estimators[key] = make_estimator(
-                    res.spec.vehicle,
-                    res.spec.dt_s,
-                    model_path,
-                    tire_map_path,
-                    config=config if config is None else _with_dt(config, res.spec.dt_s),
+
+def _estimator_for(
+    estimators: dict,
+    label: str,
+    res,
+    service_config,
+    model_path,
+    tire_map_path,
+    config: EstimatorConfig | None,
+) -> Estimator:
+    """The estimator for run ``res``, built on first use and cached in ``estimators``: one per car
+    and time step, or the service configuration's one (which must run at its tick)."""
+    key = (id(res.spec.vehicle), res.spec.dt_s)
+    if service_config is not None:
+        key = ("config", res.spec.dt_s)
+    if key not in estimators:
+        if service_config is not None:
+            from brakesense.service.core import build_estimator
+
+            if abs(res.spec.dt_s - service_config.tick_ms * 1e-3) > 1e-12:
+                raise ConfigError(
+                    f"{label}: time step {res.spec.dt_s:g} s is not the tick of "
+                    f"{service_config.source} ({service_config.tick_ms} ms); set dt_s = "
+                    f"{service_config.tick_ms * 1e-3:g} in the scenario"
                 )
-        out.append(
-            evaluate_run(
-                res,
-                estimators[key],
-                source,
-                scenario=label,
-                with_baseline=with_baseline,
-                via_can=via_can,
-                can_config=can_config if can_config is not None else service_config,
-                can_cycles_ms=can_cycles_ms,
+            estimators[key] = build_estimator(service_config)
+        else:
+            estimators[key] = make_estimator(
+                res.spec.vehicle,
+                res.spec.dt_s,
+                model_path,
+                tire_map_path,
+                config=config if config is None else _with_dt(config, res.spec.dt_s),
             )
-        )
-        if progress:
-            log.info("%s: evaluated", label)
-    return out
+    return estimators[key]
 
 
 def _with_dt(cfg: EstimatorConfig, dt: float) -> EstimatorConfig:
@@ -379,53 +410,69 @@ def format_table(
     lines = []
     force = [ev for ev in evals if ev.has_braking]
     if force:
-        w_sc = max(26, max(len(ev.scenario) for ev in force))
-        can = any(ev.can is not None for ev in force)
-        lines.append(
-            "Brake force over the braking phase: correlation coefficient (eq. 29) and NRMSE; mu "
-            "MAE while braking"
-        )
-        lines.append(
-            f"  corr = {ours}, fed the simulator's 1 kHz sensor signals (the paper's setting); "
-            "paper = Tables 2/3; WDO = wheel-dynamics observer (pw: wheel pressures, pm: master "
-            "pressure + lag model)"
-        )
-        if can:
-            lines.append(
-                "  CAN = the same estimator fed the run's CAN frames (the service configuration's "
-                "DBC at its cycle times) through the service core; ceil = the truth sampled at "
-                "those frames' instants and held: the ceiling for an estimator that does not "
-                "predict between frames"
-            )
-        head = (
-            f"{'scenario':<{w_sc}} {'wheel':<5} {'corr':>6} {'paper':>6} {'NRMSE':>6} | "
-            + (f"{'CAN':>6} {'ceil':>6} {'NRMSE':>6} | " if can else "")
-            + f"{'WDOpw':>6} {'NRMSE':>6} | {'WDOpm':>6} {'NRMSE':>6} | {'muMAE':>6} {'cover':>6} "
-            f"{'MAEall':>6}"
-        )
-        lines.append(head)
-        lines.append("-" * len(head))
-        for ev in force:
-            for w in WHEELS:
-                m = ev.metrics[w]
-                cols = (
-                    " ".join(_f(m.get(k)) for k in ("can_corr", "can_ceiling", "can_nrmse")) + " | "
-                    if can
-                    else ""
-                )
-                lines.append(
-                    f"{ev.scenario if w == 'FL' else '':<{w_sc}} {w:<5} {_f(m['corr'])} "
-                    f"{_f(m['paper_corr'])} {_f(m['nrmse'])} | {cols}{_f(m.get('wdo_corr'))} "
-                    f"{_f(m.get('wdo_nrmse'))} | {_f(m['wdo_pm_corr'])} {_f(m['wdo_pm_nrmse'])} | "
-                    f"{_f(m['mu_mae'])} {_f(m['mu_coverage'], '{:.2f}')} {_f(m['mu_mae_used'])}"
-                )
+        lines += _force_table(force, ours)
         lines.append("")
+    lines += _mass_table(evals)
+    lines.append("")
+    lines += format_targets(evals)
+    return "\n".join(lines)
+
+
+def _force_table(force: Sequence[RunEvaluation], ours: str) -> list[str]:
+    """The brake force table of the runs that brake: legend, header and one row per wheel."""
+    w_sc = max(26, max(len(ev.scenario) for ev in force))
+    can = any(ev.can is not None for ev in force)
+    lines = [
+        "Brake force over the braking phase: correlation coefficient (eq. 29) and NRMSE; mu "
+        "MAE while braking",
+        f"  corr = {ours}, fed the simulator's 1 kHz sensor signals (the paper's setting); "
+        "paper = Tables 2/3; WDO = wheel-dynamics observer (pw: wheel pressures, pm: master "
+        "pressure + lag model)",
+    ]
+    if can:
+        lines.append(
+            "  CAN = the same estimator fed the run's CAN frames (the service configuration's "
+            "DBC at its cycle times) through the service core; ceil = the truth sampled at "
+            "those frames' instants and held: the ceiling for an estimator that does not "
+            "predict between frames"
+        )
+    head = (
+        f"{'scenario':<{w_sc}} {'wheel':<5} {'corr':>6} {'paper':>6} {'NRMSE':>6} | "
+        + (f"{'CAN':>6} {'ceil':>6} {'NRMSE':>6} | " if can else "")
+        + f"{'WDOpw':>6} {'NRMSE':>6} | {'WDOpm':>6} {'NRMSE':>6} | {'muMAE':>6} {'cover':>6} "
+        f"{'MAEall':>6}"
+    )
+    lines.append(head)
+    lines.append("-" * len(head))
+    for ev in force:
+        for w in WHEELS:
+            # the scenario is named on its first wheel's row only
+            lines.append(_force_row(ev.scenario if w == "FL" else "", w, ev.metrics[w], w_sc, can))
+    return lines
+
+
+def _force_row(scenario: str, wheel: str, m: dict[str, float], w_sc: int, can: bool) -> str:
+    cols = (
+        " ".join(_f(m.get(k)) for k in ("can_corr", "can_ceiling", "can_nrmse")) + " | "
+        if can
+        else ""
+    )
+    return (
+        f"{scenario:<{w_sc}} {wheel:<5} {_f(m['corr'])} "
+        f"{_f(m['paper_corr'])} {_f(m['nrmse'])} | {cols}{_f(m.get('wdo_corr'))} "
+        f"{_f(m.get('wdo_nrmse'))} | {_f(m['wdo_pm_corr'])} {_f(m['wdo_pm_nrmse'])} | "
+        f"{_f(m['mu_mae'])} {_f(m['mu_coverage'], '{:.2f}')} {_f(m['mu_mae_used'])}"
+    )
+
+
+def _mass_table(evals: Sequence[RunEvaluation]) -> list[str]:
+    """The mass table of all runs: legend, header and one row per run."""
     w_sc = max(26, max(len(ev.scenario) for ev in evals))
     can = any(ev.can is not None for ev in evals)
-    lines.append(
+    lines = [
         "Mass (Algorithm 1): estimate at the end of the run, time to stay within 1 %, mean while "
         "braking" + ("; CAN: through the CAN frames" if can else "")
-    )
+    ]
     head = (
         f"{'scenario':<{w_sc}} {'true kg':>8} {'est kg':>8} {'err %':>7} {'t(1%) s':>8} | "
         f"{'braking kg':>10} {'err %':>7}"
@@ -433,27 +480,27 @@ def format_table(
     )
     lines.append(head)
     lines.append("-" * len(head))
-    for ev in evals:
-        v = ev.metrics["vehicle"]
-        br = (
-            f"{v['mass_braking_kg']:10.1f} {v['mass_braking_err_pct']:+7.2f}"
-            if "mass_braking_kg" in v
-            else f"{'-':>10} {'-':>7}"
-        )
-        cm = (
-            f" | {_f(v.get('can_mass_est_kg'), '{:.1f}', 8)} "
-            f"{_f(v.get('can_mass_err_pct'), '{:+.2f}', 7)} "
-            f"{_f(v.get('can_mass_conv_s'), '{:.3f}', 8)}"
-            if can
-            else ""
-        )
-        lines.append(
-            f"{ev.scenario:<{w_sc}} {v['mass_true_kg']:8.1f} {v['mass_est_kg']:8.1f} "
-            f"{v['mass_err_pct']:+7.2f} {_f(v['mass_conv_s'], '{:.3f}', 8)} | {br}{cm}"
-        )
-    lines.append("")
-    lines += format_targets(evals)
-    return "\n".join(lines)
+    lines += [_mass_row(ev.scenario, ev.metrics["vehicle"], w_sc, can) for ev in evals]
+    return lines
+
+
+def _mass_row(scenario: str, v: dict[str, float], w_sc: int, can: bool) -> str:
+    br = (
+        f"{v['mass_braking_kg']:10.1f} {v['mass_braking_err_pct']:+7.2f}"
+        if "mass_braking_kg" in v
+        else f"{'-':>10} {'-':>7}"
+    )
+    cm = (
+        f" | {_f(v.get('can_mass_est_kg'), '{:.1f}', 8)} "
+        f"{_f(v.get('can_mass_err_pct'), '{:+.2f}', 7)} "
+        f"{_f(v.get('can_mass_conv_s'), '{:.3f}', 8)}"
+        if can
+        else ""
+    )
+    return (
+        f"{scenario:<{w_sc}} {v['mass_true_kg']:8.1f} {v['mass_est_kg']:8.1f} "
+        f"{v['mass_err_pct']:+7.2f} {_f(v['mass_conv_s'], '{:.3f}', 8)} | {br}{cm}"
+    )
 
 
 def target_summary(evals: Sequence[RunEvaluation]) -> dict:

@@ -276,7 +276,15 @@ class _DemoRun:
 def write_report(res: DemoResult, run) -> None:
     import matplotlib
 
-    matplotlib.use("Agg")
+    matplotlib.use("Agg")  # before pyplot is imported (by _write_report_figure): no display needed
+
+    _write_report_figure(res, run, res.out_dir / "report.png")
+    (res.out_dir / "report.json").write_text(json.dumps(res.metrics, indent=2) + "\n")
+    (res.out_dir / "report.md").write_text(_report_markdown(res))
+
+
+def _write_report_figure(res: DemoResult, run, path: Path) -> None:
+    """Drive, mass, friction and brake forces decoded from the bus, each against the run's truth."""
     import matplotlib.pyplot as plt
 
     decoded = res.decoded
@@ -320,9 +328,12 @@ def write_report(res: DemoResult, run) -> None:
         "truth"
     )
     fig.tight_layout()
-    fig.savefig(res.out_dir / "report.png", dpi=90)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
-    (res.out_dir / "report.json").write_text(json.dumps(res.metrics, indent=2) + "\n")
+
+
+def _report_markdown(res: DemoResult) -> str:
+    """``report.md``: the run's frame counts, bus errors, mass and per-wheel scores."""
     lines = [
         f"# brakesense demo: {res.metrics.get('scenario', '')}",
         "",
@@ -357,4 +368,4 @@ def write_report(res: DemoResult, run) -> None:
         "![report](report.png)",
         "",
     ]
-    (res.out_dir / "report.md").write_text("\n".join(lines))
+    return "\n".join(lines)

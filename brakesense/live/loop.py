@@ -151,9 +151,8 @@ class LiveService:
         self.own_echoes = 0
         self.refused = 0
         self.reopens = 0
-        self.backlog_drained = (
-            0  # frames still queued when the link failed, read and processed before closing
-        )
+        # frames still queued when the link failed, read and processed before closing
+        self.backlog_drained = 0
         self._last_rx_wall: float | None = None  # monotonic time of the last frame taken
         self._last_rx_t = 0  # its data time [us]
         # the payloads of the last ECHO_FRAMES frames sent per ID: an echo is one of them coming
@@ -162,8 +161,15 @@ class LiveService:
             k: deque(maxlen=ECHO_FRAMES) for k in self.allowed_tx
         }
         self._echoes = True  # the bus loops our frames back (set per bus in _attach)
+        self._init_episodes()
+        self.kernel_drops: KernelDrops | None = None
+        self._init_bus(bus, bus_factory, wait_for_bus)
+
+    def _init_episodes(self) -> None:
+        """The fault episodes: each logged once when it starts and once when it ends, and recorded
+        as an event."""
         sink = self._event
-        where = f"{cfg.interface}:{cfg.channel}"
+        where = f"{self.cfg.interface}:{self.cfg.channel}"
         self.tx_episode = Episode("tx_failed", f"sending on {where} fails", sink=sink)
         self.rx_episode = Episode(
             "rx_failed", f"receiving on {where} fails (interface lost?)", sink=sink
@@ -180,7 +186,9 @@ class LiveService:
             sink=sink,
             level=logging.ERROR,
         )
-        self.kernel_drops: KernelDrops | None = None
+
+    def _init_bus(self, bus, bus_factory, wait_for_bus: bool) -> None:
+        """Take the given bus, or open one now unless :meth:`run` is to wait for it."""
         self.own_bus = bus is None
         if bus is None and bus_factory is None:
             bus_factory = self._open_configured
@@ -189,9 +197,8 @@ class LiveService:
         if bus is not None:
             self._attach(bus)
         elif not wait_for_bus:
-            self._attach(
-                self.bus_factory()
-            )  # ConfigError (one line, exit 2) when the interface is missing
+            # ConfigError (one line, exit 2) when the interface is missing
+            self._attach(self.bus_factory())
 
     # --- bus handling
     # ---------------------------------------------------------------------------------
@@ -521,23 +528,8 @@ class LiveService:
         out: list[Frame] = []
         silence_us = int(self.cfg.silence_timeout_ms * 1000)
         ping = notifier.ping_interval_s
-        old_switch = sys.getswitchinterval()
-        sys.setswitchinterval(0.0005)  # bound how long the recorder thread can hold the GIL
-        if self.realtime:
-            for problem in enable_realtime(self.rt_priority):
-                log.error("--realtime: %s; continuing with normal scheduling", problem)
-        for d in self.cfg.degradations:
-            log.warning("degraded: %s", d)
-        if self.listen_only:
-            log.info("listen-only: brakesense will not transmit")
-        log.info(
-            "receiving %d input IDs (%s); estimate frames every %d ms; estimation core: %s",
-            len(core.input_ids),
-            ", ".join(f"{cid:#x}" for cid, _ in core.input_ids),
-            self.cfg.output.cycle_ms,
-            core_kind(),
-        )
-        notifier.ready(f"receiving on {self.cfg.interface}:{self.cfg.channel}")
+        old_switch = self._tune_scheduling()
+        self._announce()
         t_start = time.monotonic()
         next_house = t_start + 1.0
         next_ping = t_start + (ping if ping else 1e18)
@@ -549,23 +541,7 @@ class LiveService:
                 bus = self.bus
                 msg = None
                 if bus is None:  # lost: reopen with backoff, data time follows the clock meanwhile
-                    now = time.monotonic()
-                    if now >= reopen_at:
-                        try:
-                            self._attach(self.bus_factory())
-                            self.reopens += 1
-                            log.info(
-                                "CAN interface %s:%s reopened", self.cfg.interface, self.cfg.channel
-                            )
-                        # ConfigError from open_bus, a factory's own
-                        except Exception as exc:
-                            consecutive += 1
-                            reopen_at = now + min(
-                                self.backoff0 * 2.0 ** min(consecutive, 16), self.backoff_max
-                            )
-                            self.rx_episode.hit(str(exc))
-                    if self.bus is None:
-                        stop.wait(min(0.05, max(0.0, reopen_at - time.monotonic())))
+                    consecutive, reopen_at = self._reopen(consecutive, reopen_at)
                 else:
                     try:
                         msg = bus.recv(timeout)
@@ -584,14 +560,7 @@ class LiveService:
                         self.rx_episode.clear()
                     self._take(msg, out)
                 elif self._last_rx_wall is not None and self.wall_clock_stamps:
-                    idle_us = int((time.monotonic() - self._last_rx_wall) * 1e6)
-                    if self.bus is None:
-                        # the failed interface is closed: data time is the wall clock (the frames'
-                        # own time base), also when the service was behind the bus; its queue was
-                        # read first (_drain)
-                        core.advance(max(self._last_rx_t + idle_us, int(time.time() * 1e6)), out)
-                    elif idle_us > silence_us:
-                        core.advance(self._last_rx_t + idle_us, out)
+                    self._follow_wall_clock(self._last_rx_wall, silence_us, out)
                 if out:
                     self._send(out)
                 now = time.monotonic()
@@ -604,16 +573,77 @@ class LiveService:
                     if max_s is not None and now - t_start >= max_s:
                         break
         finally:
-            last = core.stopping_frame()
-            if last is not None and self.bus is not None:
-                out.append(last)
-                self._send(out)
-            notifier.stopping(self.status_text())
-            sys.setswitchinterval(old_switch)
-            if self.own_bus and self.bus is not None:
-                try:
-                    self.bus.shutdown()
-                except Exception as exc:  #
-                    log.debug("bus shutdown: %s", exc)
+            self._finish(out, old_switch)
         log.info("stopped: %s", self.status_text())
         return 0
+
+    def _tune_scheduling(self) -> float:
+        """Shorten the switch interval (and ask for real-time scheduling with ``realtime``); returns
+        the switch interval to restore."""
+        old_switch = sys.getswitchinterval()
+        sys.setswitchinterval(0.0005)  # bound how long the recorder thread can hold the GIL
+        if self.realtime:
+            for problem in enable_realtime(self.rt_priority):
+                log.error("--realtime: %s; continuing with normal scheduling", problem)
+        return old_switch
+
+    def _announce(self) -> None:
+        """The start-up log lines, then ``READY=1``."""
+        core = self.core
+        for d in self.cfg.degradations:
+            log.warning("degraded: %s", d)
+        if self.listen_only:
+            log.info("listen-only: brakesense will not transmit")
+        log.info(
+            "receiving %d input IDs (%s); estimate frames every %d ms; estimation core: %s",
+            len(core.input_ids),
+            ", ".join(f"{cid:#x}" for cid, _ in core.input_ids),
+            self.cfg.output.cycle_ms,
+            core_kind(),
+        )
+        self.notifier.ready(f"receiving on {self.cfg.interface}:{self.cfg.channel}")
+
+    def _reopen(self, consecutive: int, reopen_at: float) -> tuple[int, float]:
+        """The bus is lost: try to reopen it once ``reopen_at`` (monotonic) has come, and wait a
+        little while it is still lost; returns the consecutive failures and the next try's time."""
+        now = time.monotonic()
+        if now >= reopen_at:
+            try:
+                self._attach(self.bus_factory())
+                self.reopens += 1
+                log.info("CAN interface %s:%s reopened", self.cfg.interface, self.cfg.channel)
+            # ConfigError from open_bus, a factory's own
+            except Exception as exc:
+                consecutive += 1
+                reopen_at = now + min(self.backoff0 * 2.0 ** min(consecutive, 16), self.backoff_max)
+                self.rx_episode.hit(str(exc))
+        if self.bus is None:
+            # at most 50 ms: data time, the watchdog pings and the housekeeping go on meanwhile
+            self.stop_event.wait(min(0.05, max(0.0, reopen_at - time.monotonic())))
+        return consecutive, reopen_at
+
+    def _follow_wall_clock(self, last_rx_wall: float, silence_us: int, out: list[Frame]) -> None:
+        """No frame this time: data time follows the wall clock from the last frame ``last_rx_wall``
+        (monotonic) once the interface is closed or silent for longer than ``silence_us``."""
+        idle_us = int((time.monotonic() - last_rx_wall) * 1e6)
+        if self.bus is None:
+            # the failed interface is closed: data time is the wall clock (the frames' own time
+            # base), also when the service was behind the bus; its queue was read first (_drain)
+            self.core.advance(max(self._last_rx_t + idle_us, int(time.time() * 1e6)), out)
+        elif idle_us > silence_us:
+            self.core.advance(self._last_rx_t + idle_us, out)
+
+    def _finish(self, out: list[Frame], old_switch: float) -> None:
+        """The loop's end, also after an error: the stopping frame, ``STOPPING=1``, the switch
+        interval restored, and the bus closed if this service opened it."""
+        last = self.core.stopping_frame()
+        if last is not None and self.bus is not None:
+            out.append(last)
+            self._send(out)
+        self.notifier.stopping(self.status_text())
+        sys.setswitchinterval(old_switch)
+        if self.own_bus and self.bus is not None:
+            try:
+                self.bus.shutdown()
+            except Exception as exc:  # closing is best effort: the process is ending anyway
+                log.debug("bus shutdown: %s", exc)

@@ -97,84 +97,27 @@ class MonitorState:
         now = time.monotonic() if now is None else now
         lines = [f"brakesense monitor {title}".rstrip()]
         m = self.latest.get("BS_Mass")
-        if m is None:
-            lines.append("  no brakesense frames yet")
-        else:
-            v = m.values
-            from brakesense.estimation.pipeline import Mode
-
-            mode = v["Mode"]
-            try:
-                mode = Mode(int(mode)).name
-            except (ValueError, TypeError):
-                mode = str(mode)
-            mass = "-" if not _fin(v["Mass"]) else f"{v['Mass']:.1f} kg"
-            src = (
-                "estimated"
-                if v["MassValid"]
-                else ("nominal: no suspension sensors" if v["MassNominal"] else "not yet valid")
-            )
-            v0 = "" if not _fin(v["V0"]) else f"  V0 {v['V0']:.1f} km/h"
-            lines.append(
-                f"  mode {mode:<18} brake {'ON ' if v['BrakeActive'] else 'off'}  mass {mass} "
-                f"({src}){v0}"
-            )
-            faults = v.get("InputFaults")  # absent from an older or a user's output DBC
-            if _fin(faults) and int(faults):
-                from brakesense.estimation.signal_checks import fault_names
-
-                lines.append(
-                    "  IMPLAUSIBLE INPUTS: "
-                    + ", ".join(fault_names(int(faults)))
-                    + " (estimates not valid)"
-                )
+        lines += ["  no brakesense frames yet"] if m is None else _mass_lines(m.values)
         lines.append("  wheel          " + "".join(f"{w:>9}" for w in WHEELS))
-        mu = self.latest.get("BS_Mu")
-        if mu is not None:
-            v = mu.values
-            lines.append(
-                "  mu             "
-                + "".join(_cell(v[f"Mu_{w}"], "{:.3f}", v[f"MuValid_{w}"]) for w in WHEELS)
-                + (f"   age {v['MuAge']:.1f} s" if _fin(v["MuAge"]) else "   age -")
-            )
-        fx = self.latest.get("BS_BrakeForce")
-        if fx is not None:
-            v = fx.values
-            lines.append(
-                "  Fx [N]         "
-                + "".join(_cell(v[f"Fx_{w}"], "{:.0f}", v[f"FxValid_{w}"]) for w in WHEELS)
-            )
-        fz = self.latest.get("BS_WheelLoad")
-        if fz is not None:
-            v = fz.values
-            lines.append(
-                "  Fz [N]         " + "".join(_cell(v[f"Fz_{w}"], "{:.0f}", True) for w in WHEELS)
-            )
-        st = self.latest.get("BS_Status")
-        if st is not None:
-            from brakesense.service.outputs import RecorderState, ServiceState
+        for name, line in (
+            ("BS_Mu", _mu_line),
+            ("BS_BrakeForce", _fx_line),
+            ("BS_WheelLoad", _fz_line),
+            ("BS_Status", _status_line),
+            ("BS_Diag", _diag_line),
+        ):
+            d = self.latest.get(name)
+            if d is not None:
+                lines.append(line(d.values))
+        lines.append("  frames  " + " | ".join(self._rates(now)))
+        lines.append(
+            f"  errors  crc {self.dec.crc_errors}  counter {self.dec.counter_errors}  "
+            f"length {self.dec.dlc_errors}  (*: not valid)"
+        )
+        return "\n".join(lines)
 
-            v = st.values
-            stale = int(v["InputStale"])
-            groups = ("wheels", "vx", "imu", "steering", "brake", "suspension")
-            stale_s = ",".join(g for b, g in enumerate(groups) if stale >> b & 1) or "-"
-            lines.append(
-                f"  service {_enum(ServiceState, v['ServiceState'])}  late ticks {v['LateTicks']}  "
-                f"frames dropped {v['FramesDropped']}  error frames {v['ErrorFrames']}  recorder "
-                f"{_enum(RecorderState, v['RecorderState'])}  stale inputs {stale_s}"
-            )
-        dg = self.latest.get("BS_Diag")
-        if dg is not None:
-            from brakesense.service.health import BusState
-
-            v = dg.values
-            lines.append(
-                "  bus "
-                f"{_enum(BusState, v['BusState'])}{'  ID CONFLICT' if v['IdConflict'] else ''}  "
-                f"bad frames: length {v['DlcErrors']} range {v['RangeErrors']} nan "
-                f"{v['NanErrors']} remote {v['RemoteFrames']} fd {v['FdFrames']}  missed "
-                f"{v['MissedFrames']}  tx errors {v['TxErrors']}"
-            )
+    def _rates(self, now: float) -> list[str]:
+        """Each message's frame rate and the age of its latest frame (``-``: none yet)."""
         rates = []
         for name in self.count:
             if name in self.last_wall:
@@ -183,12 +126,82 @@ class MonitorState:
                 rates.append(f"{name} {self.rate(name, now):.0f}{unit} age {age:.0f} ms")
             else:
                 rates.append(f"{name} -")
-        lines.append("  frames  " + " | ".join(rates))
+        return rates
+
+
+def _mass_lines(v: dict) -> list[str]:
+    """BS_Mass: the mode, the brake, the mass and where it comes from, and any implausible
+    inputs."""
+    from brakesense.estimation.pipeline import Mode
+
+    mode = v["Mode"]
+    try:
+        mode = Mode(int(mode)).name
+    except (ValueError, TypeError):
+        mode = str(mode)
+    mass = "-" if not _fin(v["Mass"]) else f"{v['Mass']:.1f} kg"
+    src = (
+        "estimated"
+        if v["MassValid"]
+        else ("nominal: no suspension sensors" if v["MassNominal"] else "not yet valid")
+    )
+    v0 = "" if not _fin(v["V0"]) else f"  V0 {v['V0']:.1f} km/h"
+    lines = [
+        f"  mode {mode:<18} brake {'ON ' if v['BrakeActive'] else 'off'}  mass {mass} ({src}){v0}"
+    ]
+    faults = v.get("InputFaults")  # absent from an older or a user's output DBC
+    if _fin(faults) and int(faults):
+        from brakesense.estimation.signal_checks import fault_names
+
         lines.append(
-            f"  errors  crc {self.dec.crc_errors}  counter {self.dec.counter_errors}  "
-            f"length {self.dec.dlc_errors}  (*: not valid)"
+            "  IMPLAUSIBLE INPUTS: "
+            + ", ".join(fault_names(int(faults)))
+            + " (estimates not valid)"
         )
-        return "\n".join(lines)
+    return lines
+
+
+def _mu_line(v: dict) -> str:
+    return (
+        "  mu             "
+        + "".join(_cell(v[f"Mu_{w}"], "{:.3f}", v[f"MuValid_{w}"]) for w in WHEELS)
+        + (f"   age {v['MuAge']:.1f} s" if _fin(v["MuAge"]) else "   age -")
+    )
+
+
+def _fx_line(v: dict) -> str:
+    return "  Fx [N]         " + "".join(
+        _cell(v[f"Fx_{w}"], "{:.0f}", v[f"FxValid_{w}"]) for w in WHEELS
+    )
+
+
+def _fz_line(v: dict) -> str:
+    return "  Fz [N]         " + "".join(_cell(v[f"Fz_{w}"], "{:.0f}", True) for w in WHEELS)
+
+
+def _status_line(v: dict) -> str:
+    from brakesense.service.outputs import RecorderState, ServiceState
+
+    stale = int(v["InputStale"])
+    groups = ("wheels", "vx", "imu", "steering", "brake", "suspension")
+    stale_s = ",".join(g for b, g in enumerate(groups) if stale >> b & 1) or "-"
+    return (
+        f"  service {_enum(ServiceState, v['ServiceState'])}  late ticks {v['LateTicks']}  "
+        f"frames dropped {v['FramesDropped']}  error frames {v['ErrorFrames']}  recorder "
+        f"{_enum(RecorderState, v['RecorderState'])}  stale inputs {stale_s}"
+    )
+
+
+def _diag_line(v: dict) -> str:
+    from brakesense.service.health import BusState
+
+    return (
+        "  bus "
+        f"{_enum(BusState, v['BusState'])}{'  ID CONFLICT' if v['IdConflict'] else ''}  "
+        f"bad frames: length {v['DlcErrors']} range {v['RangeErrors']} nan "
+        f"{v['NanErrors']} remote {v['RemoteFrames']} fd {v['FdFrames']}  missed "
+        f"{v['MissedFrames']}  tx errors {v['TxErrors']}"
+    )
 
 
 def _fin(x) -> bool:

@@ -14,9 +14,10 @@ import itertools
 import logging
 import math
 import time
-from collections.abc import Generator, Iterable
+from collections.abc import Callable, Generator, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 from brakesense.io.logs import expected_items, formats_text, read_frames
 from brakesense.io.read_report import ReadReport
@@ -96,24 +97,9 @@ def replay_file(
     recorder = None
     if out_dir is not None and options.mcap:
         mcap_path = out_dir / f"{src.stem}.replay.mcap"
-        from brakesense.io.recorder import SyncRecorder, dbc_attachments
-
-        recorder = SyncRecorder(
-            mcap_path,
-            {"source": str(src), "config": options.config, "tool": "brakesense replay"},
-            attachments=dbc_attachments(cfg),
-        )
+        recorder = _open_recorder(mcap_path, src, options.config, cfg)
         summary.outputs.append(str(mcap_path))
-    seen: dict[str, list] = {"t_s": [], "vx_mps": [], "p_Pa": []}
-
-    def sample(
-        t_us: int, s, _e
-    ) -> None:  # the log's own speed and pressure for the report, every 10 ms
-        if t_us % 10_000 < cfg.tick_ms * 1000:
-            seen["t_s"].append(t_us * 1e-6)
-            seen["vx_mps"].append(s.vx_mps)
-            seen["p_Pa"].append(s.brake_pressure_Pa)
-
+    seen, sample = _input_sampler(cfg.tick_ms * 1000)
     collector = SampleCollector(cfg.tick_ms * 1000) if options.events else None
     sinks = [
         f for f in (sample if options.report_dir is not None else None, collector) if f is not None
@@ -121,13 +107,71 @@ def replay_file(
     core = ServiceCore(cfg, recorder=recorder, tick_sink=_fan_out(sinks))
     out: list = []
     report = ReadReport(src)
+    t_first, t_last, summary.wall_s = _read_through(
+        core, src, report, out, recorder, options.progress, live, speed
+    )
+    _read_figures(summary, report, t_first, t_last)
+    summary.frames_out = len(out)
+    summary.diagnostics = core.diagnostics()
+    _verdict(summary, core, cfg, report, src)
+    if summary.error:  # nothing estimated: no output file that looks like a result
+        for p in summary.outputs:
+            Path(p).unlink(missing_ok=True)
+        summary.outputs = []
+        return summary
+    decoded = _decode(out, cfg)
+    summary.estimates = _estimate_summary(decoded)
+    truth = _score(summary, decoded, src)
+    if collector is not None:
+        summary.events = braking_events(decoded, collector.samples(), truth)
+        summary.status = status_figures(decoded)
+    if out_dir is not None and options.csv:
+        csv_path = out_dir / f"{src.stem}.estimates.csv"
+        _write_csv(decoded, csv_path)
+        summary.outputs.append(str(csv_path))
+    if options.report_dir is not None:
+        summary.outputs += _write_report(decoded, summary, truth, Path(options.report_dir), seen)
+    return summary
+
+
+def _open_recorder(mcap_path: Path, src: Path, config: str, cfg):
+    """The replay's MCAP: inputs, estimates, sent frames and diagnostics, as ``serve`` records
+    them."""
+    from brakesense.io.recorder import SyncRecorder, dbc_attachments
+
+    return SyncRecorder(
+        mcap_path,
+        {"source": str(src), "config": config, "tool": "brakesense replay"},
+        attachments=dbc_attachments(cfg),
+    )
+
+
+def _input_sampler(tick_us: int) -> tuple[dict[str, list], Callable[[int, Any, Any], None]]:
+    """A tick sink keeping the log's own speed and pressure every 10 ms for the report, and the
+    lists it fills."""
+    seen: dict[str, list] = {"t_s": [], "vx_mps": [], "p_Pa": []}
+
+    def sample(t_us: int, s, _e) -> None:
+        if t_us % 10_000 < tick_us:
+            seen["t_s"].append(t_us * 1e-6)
+            seen["vx_mps"].append(s.vx_mps)
+            seen["p_Pa"].append(s.brake_pressure_Pa)
+
+    return seen, sample
+
+
+def _read_through(
+    core, src: Path, report: ReadReport, out: list, recorder, progress: bool, live, speed
+) -> tuple[int | None, int | None, float]:
+    """Every frame of ``src`` through ``core`` (see :func:`_feed`), paced to data time for
+    ``live``; the file, the progress bar and the recording are closed after, also after an error.
+    Returns the first and last frame's data time and the wall time the reading took [s]."""
     frames = reader = read_frames(src, report)
     if live is not None:
         live.attach(core)  # (the report's sampler, if any, gives way to it)
         frames = _paced(frames, speed or 1.0)
-    items = _progress(
-        frames, options.progress, src.name, expected_items(src) if options.progress else None
-    )
+    items = _progress(frames, progress, src.name, expected_items(src) if progress else None)
+    # timed from here: estimating the progress bar's total is no part of the replay
     wall0 = time.perf_counter()
     try:
         t_first, t_last = _feed(core, items, out, recorder)
@@ -138,7 +182,13 @@ def replay_file(
         reader.close()  # the reader's generator: its file is closed now, also after an error
         if recorder is not None:
             recorder.close()
-    summary.wall_s = round(time.perf_counter() - wall0, 3)
+    return t_first, t_last, round(time.perf_counter() - wall0, 3)
+
+
+def _read_figures(
+    summary: ReplaySummary, report: ReadReport, t_first: int | None, t_last: int | None
+) -> None:
+    """What was read, how much data time it spans and how fast (``summary.wall_s`` set before)."""
     summary.frames_in, summary.skipped, summary.damaged = (
         report.frames,
         report.skipped,
@@ -150,48 +200,43 @@ def replay_file(
     summary.realtime_factor = (
         round(summary.data_s / summary.wall_s, 1) if summary.wall_s > 0 else 0.0
     )
-    summary.frames_out = len(out)
-    summary.diagnostics = core.diagnostics()
-    _verdict(summary, core, cfg, report, src)
-    if summary.error:  # nothing estimated: no output file that looks like a result
-        for p in summary.outputs:
-            Path(p).unlink(missing_ok=True)
-        summary.outputs = []
-        return summary
-    decoded = _decode(out, cfg)
-    summary.estimates = _estimate_summary(decoded)
-    truth = None
-    if src.suffix.lower() == ".mcap":
-        from brakesense.io.mcap_log import read_truth
 
-        truth = read_truth(src)
-    if truth is not None:
-        from brakesense.evaluation.metrics import score_frames
 
-        summary.accuracy = score_frames(decoded, truth)
-        cov = summary.accuracy.get("truth_coverage")
-        if cov is not None and cov < 0.99:
-            acc = summary.accuracy
-            summary.warnings.append(
-                f"the ground truth covers {100 * cov:.0f} % of the estimates' time "
-                f"({acc['truth_s']:.1f} s of "
-                f"{acc['estimates_s']:.1f} s): the accuracy is scored on the covered part only"
-            )
-    if collector is not None:
-        summary.events = braking_events(decoded, collector.samples(), truth)
-        summary.status = status_figures(decoded)
-    if out_dir is not None and options.csv:
-        csv_path = out_dir / f"{src.stem}.estimates.csv"
-        _write_csv(decoded, csv_path)
-        summary.outputs.append(str(csv_path))
-    if options.report_dir is not None:
-        import numpy as np
+def _score(summary: ReplaySummary, decoded: list, src: Path):
+    """The accuracy against the file's ground truth (an MCAP from ``simulate``), with a warning
+    where the truth covers only part of the estimates; returns the truth (None: the file has
+    none)."""
+    if src.suffix.lower() != ".mcap":
+        return None
+    from brakesense.io.mcap_log import read_truth
 
-        from brakesense.replay.report import write_report
+    truth = read_truth(src)
+    if truth is None:
+        return None
+    from brakesense.evaluation.metrics import score_frames
 
-        inputs = {k: np.asarray(v, dtype=float) for k, v in seen.items()}
-        summary.outputs += write_report(decoded, summary, truth, Path(options.report_dir), inputs)
-    return summary
+    acc = summary.accuracy = score_frames(decoded, truth)
+    cov = acc.get("truth_coverage")
+    if cov is not None and cov < 0.99:
+        summary.warnings.append(
+            f"the ground truth covers {100 * cov:.0f} % of the estimates' time "
+            f"({acc['truth_s']:.1f} s of "
+            f"{acc['estimates_s']:.1f} s): the accuracy is scored on the covered part only"
+        )
+    return truth
+
+
+def _write_report(
+    decoded: list, summary: ReplaySummary, truth, report_dir: Path, seen: dict[str, list]
+) -> list[str]:
+    """The plots and the summary files (:func:`brakesense.replay.report.write_report`); returns
+    their paths."""
+    import numpy as np
+
+    from brakesense.replay.report import write_report
+
+    inputs = {k: np.asarray(v, dtype=float) for k, v in seen.items()}
+    return write_report(decoded, summary, truth, report_dir, inputs)
 
 
 def _fan_out(sinks: list):

@@ -5,10 +5,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from brakesense.units import WHEELS
+
+if TYPE_CHECKING:  # matplotlib itself is imported when a report is written (it is slow to load)
+    from matplotlib.axes import Axes
 
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 
@@ -47,69 +51,10 @@ def write_report(
     for a in ax:
         _shade(a, t, v["BrakeActive"])
     dashed = " (dashed: truth)" if truth is not None else ""
-    if inputs is not None and len(inputs.get("t_s", ())):
-        ax[0].plot(
-            inputs["t_s"], inputs["vx_mps"] * 3.6, "b", lw=1, label="vehicle speed (log) [km/h]"
-        )
-        if np.isfinite(inputs["p_Pa"]).any():
-            ax[0].plot(
-                inputs["t_s"],
-                inputs["p_Pa"] / 1e5,
-                "m",
-                lw=0.8,
-                label="master pressure (log) [bar]",
-            )
-    if truth is not None:
-        ax[0].plot(
-            truth.t_s, truth.truth["vx_mps"] * 3.6, "k--", lw=1, label="speed (truth) [km/h]"
-        )
-    ax[0].set_title("speed and brake (shaded: braking, BrakeActive)")
-    if ax[0].get_legend_handles_labels()[0]:
-        ax[0].legend(fontsize=8, loc="upper right")
-    tm, vm = _series(
-        decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS] + [f"MuValid_{w}" for w in WHEELS]
-    )
-    for i, w in enumerate(WHEELS):
-        mu = np.where(
-            vm[f"MuValid_{w}"] > 0.5, vm[f"Mu_{w}"], np.nan
-        )  # only what the frames claim valid
-        ax[1].plot(tm, mu, color=COLORS[i], lw=1, label=f"mu {w}")
-        if truth is not None:
-            ax[1].plot(truth.t_s, truth.truth["mu"][:, i], "--", color=COLORS[i], lw=0.8)
-    ax[1].set_ylim(0, 1.1)
-    ax[1].set_title(f"road friction per wheel, valid estimates{dashed}")
-    ax[1].legend(fontsize=8, ncol=4)
-    tf, vf = _series(decoded, "BS_BrakeForce", [f"Fx_{w}" for w in WHEELS])
-    for i, w in enumerate(WHEELS):
-        ax[2].plot(tf, vf[f"Fx_{w}"] * 1e-3, color=COLORS[i], lw=1, label=f"Fx {w}")
-        if truth is not None:  # the brake force only: a drive force is not what is estimated
-            ax[2].plot(
-                truth.t_s,
-                np.minimum(truth.truth["fx_N"][:, i], 0.0) * 1e-3,
-                "--",
-                color=COLORS[i],
-                lw=0.6,
-            )
-    ax[2].set_title(f"brake force per wheel [kN]{dashed}")
-    ax[2].legend(fontsize=8, ncol=4)
-    measured = v["MassValid"] > 0.5
-    ax[3].plot(
-        t, np.where(measured, v["Mass"], np.nan), "b", lw=1, label="estimate (from the struts)"
-    )
-    if (~measured).any():
-        ax[3].plot(
-            t,
-            np.where(measured, np.nan, v["Mass"]),
-            color="0.5",
-            ls=":",
-            lw=1,
-            label="nominal (not measured)",
-        )
-    if truth is not None:
-        ax[3].plot(truth.t_s, truth.truth["mass_kg"], "k--", lw=1, label="truth")
-    ax[3].set_title("vehicle mass [kg]")
-    ax[3].legend(fontsize=8)
-    ax[3].set_xlabel("data time [s]")
+    _plot_speed(ax[0], inputs, truth)
+    _plot_mu(ax[1], decoded, truth, dashed)
+    _plot_brake_force(ax[2], decoded, truth, dashed)
+    _plot_mass(ax[3], t, v, truth)
     for a in ax:
         a.grid(alpha=0.3)
     fig.suptitle(f"brakesense replay: {Path(summary.path).name}")
@@ -123,6 +68,79 @@ def write_report(
     md = out_dir / "summary.md"
     md.write_text(summary_markdown(summary) + "\n![overview](overview.png)\n")
     return [str(png), str(md), str(out_dir / "summary.json")]
+
+
+def _plot_speed(ax: Axes, inputs: dict | None, truth) -> None:
+    """The log's own vehicle speed and master pressure, and the true speed."""
+    if inputs is not None and len(inputs.get("t_s", ())):
+        ax.plot(
+            inputs["t_s"], inputs["vx_mps"] * 3.6, "b", lw=1, label="vehicle speed (log) [km/h]"
+        )
+        if np.isfinite(inputs["p_Pa"]).any():
+            ax.plot(
+                inputs["t_s"],
+                inputs["p_Pa"] / 1e5,
+                "m",
+                lw=0.8,
+                label="master pressure (log) [bar]",
+            )
+    if truth is not None:
+        ax.plot(truth.t_s, truth.truth["vx_mps"] * 3.6, "k--", lw=1, label="speed (truth) [km/h]")
+    ax.set_title("speed and brake (shaded: braking, BrakeActive)")
+    if ax.get_legend_handles_labels()[0]:  # a log without speed and no truth: nothing to label
+        ax.legend(fontsize=8, loc="upper right")
+
+
+def _plot_mu(ax: Axes, decoded: list, truth, dashed: str) -> None:
+    tm, vm = _series(
+        decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS] + [f"MuValid_{w}" for w in WHEELS]
+    )
+    for i, w in enumerate(WHEELS):
+        # only what the frames claim valid
+        mu = np.where(vm[f"MuValid_{w}"] > 0.5, vm[f"Mu_{w}"], np.nan)
+        ax.plot(tm, mu, color=COLORS[i], lw=1, label=f"mu {w}")
+        if truth is not None:
+            ax.plot(truth.t_s, truth.truth["mu"][:, i], "--", color=COLORS[i], lw=0.8)
+    ax.set_ylim(0, 1.1)
+    ax.set_title(f"road friction per wheel, valid estimates{dashed}")
+    ax.legend(fontsize=8, ncol=4)
+
+
+def _plot_brake_force(ax: Axes, decoded: list, truth, dashed: str) -> None:
+    tf, vf = _series(decoded, "BS_BrakeForce", [f"Fx_{w}" for w in WHEELS])
+    for i, w in enumerate(WHEELS):
+        ax.plot(tf, vf[f"Fx_{w}"] * 1e-3, color=COLORS[i], lw=1, label=f"Fx {w}")
+        if truth is not None:  # the brake force only: a drive force is not what is estimated
+            ax.plot(
+                truth.t_s,
+                np.minimum(truth.truth["fx_N"][:, i], 0.0) * 1e-3,
+                "--",
+                color=COLORS[i],
+                lw=0.6,
+            )
+    ax.set_title(f"brake force per wheel [kN]{dashed}")
+    ax.legend(fontsize=8, ncol=4)
+
+
+def _plot_mass(ax: Axes, t: np.ndarray, v: dict[str, np.ndarray], truth) -> None:
+    """The mass measured from the struts, the nominal mass the frames carry otherwise, and the
+    truth."""
+    measured = v["MassValid"] > 0.5
+    ax.plot(t, np.where(measured, v["Mass"], np.nan), "b", lw=1, label="estimate (from the struts)")
+    if (~measured).any():
+        ax.plot(
+            t,
+            np.where(measured, np.nan, v["Mass"]),
+            color="0.5",
+            ls=":",
+            lw=1,
+            label="nominal (not measured)",
+        )
+    if truth is not None:
+        ax.plot(truth.t_s, truth.truth["mass_kg"], "k--", lw=1, label="truth")
+    ax.set_title("vehicle mass [kg]")
+    ax.legend(fontsize=8)
+    ax.set_xlabel("data time [s]")
 
 
 def _cell(v) -> str:

@@ -157,14 +157,35 @@ def signal_layout(
     check_range: bool = True,
 ) -> SignalLayout:
     """Layout of one cantools signal in a message of ``msg_length`` bytes."""
-    from cantools.database.conversion import (
-        BaseConversion,
-        IdentityConversion,
-        LinearIntegerConversion,
+    big = sig.byte_order == "big_endian"
+    pos = _lsb_pos(sig, msg_length)
+    kind, scale, offset = _conversion(sig)
+    lo, hi = (sig.minimum, sig.maximum) if range_override is None else range_override
+    if not check_range:
+        lo = hi = None
+    raw_lo, raw_hi = _raw_range(sig, scale, offset, lo, hi)
+    return SignalLayout(
+        sig.name,
+        pos,
+        sig.length,
+        big,
+        bool(sig.is_signed),
+        bool(sig.is_float),
+        scale,
+        offset,
+        kind,
+        raw_lo,
+        raw_hi,
+        lo,
+        hi,
+        sig.unit or "",
+        _sna_raw(sig),
     )
 
-    big = sig.byte_order == "big_endian"
-    if big:
+
+def _lsb_pos(sig, msg_length: int) -> int:
+    """The signal's least significant bit in the LE or BE payload integer (see the module doc)."""
+    if sig.byte_order == "big_endian":
         msb = (msg_length - 1 - sig.start // 8) * 8 + sig.start % 8
         pos = msb - (sig.length - 1)
     else:
@@ -174,6 +195,17 @@ def signal_layout(
             f"DBC signal '{sig.name}' (start {sig.start}, length {sig.length}) does not fit in "
             f"{msg_length} bytes; fix the DBC"
         )
+    return pos
+
+
+def _conversion(sig) -> tuple[str, float | int, float | int]:
+    """``(kind, scale, offset)`` of the conversion cantools itself applies to the signal."""
+    from cantools.database.conversion import (
+        BaseConversion,
+        IdentityConversion,
+        LinearIntegerConversion,
+    )
+
     conv = BaseConversion.factory(
         scale=sig.scale, offset=sig.offset, choices=None, is_float=sig.is_float
     )
@@ -184,11 +216,16 @@ def signal_layout(
         if isinstance(conv, LinearIntegerConversion)
         else "linear"
     )
+    # an integral scale and offset as cantools' ints: decoded values are ints where cantools' are
     scale = conv.scale if kind == "int" else sig.scale
     offset = conv.offset if kind == "int" else sig.offset
-    lo, hi = (sig.minimum, sig.maximum) if range_override is None else range_override
-    if not check_range:
-        lo = hi = None
+    return kind, scale, offset
+
+
+def _raw_range(
+    sig, scale: float | int, offset: float | int, lo: float | None, hi: float | None
+) -> tuple[int | None, int | None]:
+    """The raw-value bounds of the physical range ``[lo, hi]`` (None: no check needed)."""
     raw_lo = raw_hi = None
     if not sig.is_float and scale:
         if lo is not None:
@@ -209,28 +246,15 @@ def signal_layout(
             raw_lo = None  # the check could never fail
         if raw_hi is not None and raw_hi >= full_hi:
             raw_hi = None
-    sna = None
+    return raw_lo, raw_hi
+
+
+def _sna_raw(sig) -> int | None:
+    """The raw value the DBC's value table names "SNA" (or a synonym), if any."""
     for value, name in (sig.choices or {}).items():
         if str(name).strip().lower() in _SNA_NAMES:
-            sna = int(value)
-            break
-    return SignalLayout(
-        sig.name,
-        pos,
-        sig.length,
-        big,
-        bool(sig.is_signed),
-        bool(sig.is_float),
-        scale,
-        offset,
-        kind,
-        raw_lo,
-        raw_hi,
-        lo,
-        hi,
-        sig.unit or "",
-        sna,
-    )
+            return int(value)
+    return None
 
 
 def _raw_expr(s: SignalLayout) -> str:
@@ -249,6 +273,56 @@ def _phys_expr(s: SignalLayout, raw: str) -> str:
     if s.kind == "identity":
         return raw
     return f"{raw} * {s.scale!r} + {s.offset!r}"
+
+
+def _payload_ints(lay: tuple[SignalLayout, ...]) -> list[str]:
+    """Generated lines reading the payload as the integers the signals need (x: LE, y: BE)."""
+    head = []
+    if any(not s.big_endian for s in lay):
+        head.append("    x = _from(data, 'little')")
+    if any(s.big_endian for s in lay):
+        head.append("    y = _from(data, 'big')")
+    return head
+
+
+def _return_values(count: int) -> str:
+    """The generated ``return`` of the value tuple ``(v0, v1, ...)``."""
+    return f"    return ({', '.join(f'v{i}' for i in range(count))}{',' if count == 1 else ''})"
+
+
+def _checked_source(tag: str, lay: tuple[SignalLayout, ...], length: int, head: list[str]) -> str:
+    """Source of the checked decoder ``chk_<tag>``: length, raw range and NaN checks."""
+    cl = [f"def chk_{tag}(data):", f"    if len(data) != {length}:", "        return E_DLC", *head]
+    for i, s in enumerate(lay):
+        cl += _checked_signal(i, s)
+    cl.append(_return_values(len(lay)))
+    return "\n".join(cl) + "\n"
+
+
+def _checked_signal(i: int, s: SignalLayout) -> list[str]:
+    """The checked decoder's lines for signal ``i``: its value ``v<i>`` or an early error return."""
+    cl = [f"    r{i} = {_raw_expr(s)}"]
+    conds = []
+    if s.raw_lo is not None:
+        conds.append(f"r{i} < {s.raw_lo}")
+    if s.raw_hi is not None:
+        conds.append(f"r{i} > {s.raw_hi}")
+    if conds:
+        cl.append(f"    if {' or '.join(conds)}:")
+        cl.append("        return E_RANGE")
+    cl.append(f"    v{i} = {_phys_expr(s, f'r{i}')}")
+    if s.is_float:
+        cl.append(f"    if v{i} - v{i} != 0.0:")  # NaN or +-inf (inf - inf is NaN)
+        cl.append("        return E_NAN")
+        fc = []
+        if s.minimum is not None:
+            fc.append(f"v{i} < {float(s.minimum)!r}")
+        if s.maximum is not None:
+            fc.append(f"v{i} > {float(s.maximum)!r}")
+        if fc:
+            cl.append(f"    if {' or '.join(fc)}:")
+            cl.append("        return E_RANGE")
+    return cl
 
 
 def _f32(bits: int) -> float:
@@ -341,92 +415,51 @@ class MessageCodec:
 
     # --- generation ---------------------------------------------------------------------------
     def _build(self) -> None:
-        lay = self.layouts
-        n = self.length
+        """Generate and compile this message's decoders and its encoder."""
         tag = f"{self.name}_{self.frame_id:x}".replace("-", "_")
-        need_x = any(not s.big_endian for s in lay)
-        need_y = any(s.big_endian for s in lay)
-        head = []
-        if need_x:
-            head.append("    x = _from(data, 'little')")
-        if need_y:
-            head.append("    y = _from(data, 'big')")
         if self.multiplexed:
-            msg = self.message
-            names = self.signal_names
-
-            def decode_tuple(data, _m=msg, _names=names):
-                d = _m.decode(bytes(data), decode_choices=False)
-                return tuple(d.get(k, math.nan) for k in _names)
-
-            def decode_checked(data, _m=msg, _names=names, _n=n):
-                if len(data) != _n:
-                    return E_DLC
-                try:
-                    d = _m.decode(bytes(data), decode_choices=False)
-                except Exception:  # a multiplexer id the DBC lacks
-                    return E_RANGE
-                return tuple(d.get(k, math.nan) for k in _names)
-
-            self.decode_tuple = decode_tuple
-            self.decode_checked = decode_checked
-            self.decode = lambda data: dict(zip(names, decode_tuple(data)))
-            self.source = "# multiplexed: cantools fallback"
+            self._build_cantools_fallback()
         else:
-            lines = [f"def dec_{tag}(data):"] + head
-            vals = []
-            for i, s in enumerate(lay):
-                lines.append(f"    v{i} = {_phys_expr(s, _raw_expr(s))}")
-                vals.append(f"v{i}")
-            lines.append(f"    return ({', '.join(vals)}{',' if len(vals) == 1 else ''})")
-            src = "\n".join(lines) + "\n"
-            dsrc = (
-                "\n".join(
-                    [f"def dic_{tag}(data):"]
-                    + lines[1:-1]
-                    + [
-                        "    return {"
-                        + ", ".join(f"{s.name!r}: v{i}" for i, s in enumerate(lay))
-                        + "}"
-                    ]
-                )
-                + "\n"
-            )
-            # checked variant: length, raw range, NaN
-            cl = [
-                f"def chk_{tag}(data):",
-                f"    if len(data) != {n}:",
-                "        return E_DLC",
-            ] + head
-            for i, s in enumerate(lay):
-                cl.append(f"    r{i} = {_raw_expr(s)}")
-                conds = []
-                if s.raw_lo is not None:
-                    conds.append(f"r{i} < {s.raw_lo}")
-                if s.raw_hi is not None:
-                    conds.append(f"r{i} > {s.raw_hi}")
-                if conds:
-                    cl.append(f"    if {' or '.join(conds)}:")
-                    cl.append("        return E_RANGE")
-                cl.append(f"    v{i} = {_phys_expr(s, f'r{i}')}")
-                if s.is_float:
-                    cl.append(f"    if v{i} - v{i} != 0.0:")  # NaN or +-inf (inf - inf is NaN)
-                    cl.append("        return E_NAN")
-                    fc = []
-                    if s.minimum is not None:
-                        fc.append(f"v{i} < {float(s.minimum)!r}")
-                    if s.maximum is not None:
-                        fc.append(f"v{i} > {float(s.maximum)!r}")
-                    if fc:
-                        cl.append(f"    if {' or '.join(fc)}:")
-                        cl.append("        return E_RANGE")
-            cl.append(f"    return ({', '.join(vals)}{',' if len(vals) == 1 else ''})")
-            csrc = "\n".join(cl) + "\n"
-            self.source = src + "\n" + csrc
-            self.decode_tuple = _compile(src, f"dec_{tag}")
-            self.decode = _compile(dsrc, f"dic_{tag}")
-            self.decode_checked = _compile(csrc, f"chk_{tag}")
+            self._build_decoders(tag)
         self._build_encoder(tag)
+
+    def _build_cantools_fallback(self) -> None:
+        """Decoders that call cantools: the generated code has no multiplexer switch."""
+        msg = self.message
+        names = self.signal_names
+        n = self.length
+
+        def decode_tuple(data, _m=msg, _names=names):
+            d = _m.decode(bytes(data), decode_choices=False)
+            return tuple(d.get(k, math.nan) for k in _names)
+
+        def decode_checked(data, _m=msg, _names=names, _n=n):
+            if len(data) != _n:
+                return E_DLC
+            try:
+                d = _m.decode(bytes(data), decode_choices=False)
+            except Exception:  # a multiplexer id the DBC lacks
+                return E_RANGE
+            return tuple(d.get(k, math.nan) for k in _names)
+
+        self.decode_tuple = decode_tuple
+        self.decode_checked = decode_checked
+        self.decode = lambda data: dict(zip(names, decode_tuple(data)))
+        self.source = "# multiplexed: cantools fallback"
+
+    def _build_decoders(self, tag: str) -> None:
+        """Generated decoders: ``dec_`` (value tuple), ``dic_`` (dict), ``chk_`` (checked)."""
+        lay = self.layouts
+        head = _payload_ints(lay)
+        body = [f"    v{i} = {_phys_expr(s, _raw_expr(s))}" for i, s in enumerate(lay)]
+        src = "\n".join([f"def dec_{tag}(data):", *head, *body, _return_values(len(lay))]) + "\n"
+        as_dict = "    return {" + ", ".join(f"{s.name!r}: v{i}" for i, s in enumerate(lay)) + "}"
+        dsrc = "\n".join([f"def dic_{tag}(data):", *head, *body, as_dict]) + "\n"
+        csrc = _checked_source(tag, lay, self.length, head)
+        self.source = src + "\n" + csrc
+        self.decode_tuple = _compile(src, f"dec_{tag}")
+        self.decode = _compile(dsrc, f"dic_{tag}")
+        self.decode_checked = _compile(csrc, f"chk_{tag}")
 
     def _build_encoder(self, tag: str) -> None:
         lay = self.layouts

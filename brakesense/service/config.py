@@ -71,6 +71,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
+from typing import Any
 
 from brakesense.errors import ConfigError
 from brakesense.units import BAR, WHEELS, G
@@ -149,6 +150,17 @@ _INPUT_KEYS = {
     "range",
     "check_range",
     "on_values",
+}
+_CONFIG_KEYS = {  # the top-level keys and tables
+    "vehicle",
+    "nominal_mass_kg",
+    "can",
+    "inputs",
+    "output",
+    "estimator",
+    "service",
+    "record",
+    "e2e",
 }
 
 
@@ -378,22 +390,92 @@ def config_from_dict(
     """Build a :class:`ServiceConfig` from a parsed TOML table (paths relative to ``base_dir``)."""
     from brakesense.service.codec import load_dbc
 
-    _unknown(
-        data,
-        {
-            "vehicle",
-            "nominal_mass_kg",
-            "can",
-            "inputs",
-            "output",
-            "estimator",
-            "service",
-            "record",
-            "e2e",
-        },
-        source,
+    _unknown(data, _CONFIG_KEYS, source)
+    # in dependency order: the inputs need the DBC and stale_factor, [e2e] and [output] the inputs
+    vref, vehicle = _parse_vehicle(data, base_dir, source)
+    can = _parse_can(_table(data, "can", source), base_dir, source)
+    db = load_dbc(can.dbc_path)
+    svc = _parse_service(_table(data, "service", source), source)
+    inputs = _parse_inputs(_table(data, "inputs", source), db, vehicle, svc.stale_factor, source)
+    degradations = _check_inputs(inputs, source)
+    e2e = _parse_e2e(_table(data, "e2e", source), inputs, db, source)
+    nominal = _parse_nominal_mass(data, vehicle, source)
+    if not all(k in inputs for k in DEFLECTION_INPUTS):
+        degradations.append(
+            f"no suspension deflection inputs: the mass is the configured nominal "
+            f"{nominal:g} kg (set nominal_mass_kg; BS_Mass.MassNominal = 1)"
+        )
+    output = _parse_output(
+        _table(data, "output", source), base_dir, inputs, db, f"{source} [output]"
     )
-    # vehicle
+    est = _parse_estimator(_table(data, "estimator", source), base_dir, source)
+    record = _parse_record(_table(data, "record", source), base_dir, f"{source} [record]")
+    cfg = ServiceConfig(
+        source=source,
+        vehicle=vehicle,
+        vehicle_ref=vref,
+        dbc_path=can.dbc_path,
+        inputs=inputs,
+        nominal_mass_kg=nominal,
+        output=output,
+        record=record,
+        interface=can.interface,
+        channel=can.channel,
+        tick_ms=svc.tick_ms,
+        stale_factor=svc.stale_factor,
+        silence_timeout_ms=svc.silence_timeout_ms,
+        late_ms=svc.late_ms,
+        interface_named=can.interface_named,
+        channel_named=can.channel_named,
+        bus_kwargs=can.bus_kwargs,
+        friction_model=est.friction_model,
+        tire_map=est.tire_map,
+        brake_pressure_threshold_Pa=est.brake_pressure_threshold_Pa,
+        mu_prior=est.mu_prior,
+        method=est.method,
+        degradations=tuple(degradations),
+        signal_checks=est.signal_checks,
+        e2e=e2e,
+    )
+    return cfg.with_(**overrides) if overrides else cfg
+
+
+@dataclass(frozen=True)
+class _CanSection:
+    """``[can]``: the bus to open and the car's DBC."""
+
+    interface: str
+    channel: str
+    interface_named: bool
+    channel_named: bool
+    bus_kwargs: tuple[tuple[str, object], ...]
+    dbc_path: Path
+
+
+@dataclass(frozen=True)
+class _ServiceSection:
+    """``[service]``: the tick and the input timing."""
+
+    tick_ms: int
+    stale_factor: float
+    silence_timeout_ms: float
+    late_ms: float
+
+
+@dataclass(frozen=True)
+class _EstimatorSection:
+    """``[estimator]``: the model files, the estimator's settings and its input checks."""
+
+    signal_checks: tuple[tuple[str, float | bool], ...]
+    friction_model: Path | None
+    tire_map: Path | None
+    brake_pressure_threshold_Pa: float
+    mu_prior: float
+    method: str
+
+
+def _parse_vehicle(data: dict, base_dir: Path | None, source: str) -> tuple[str, VehicleParams]:
+    """The ``vehicle`` reference as written and the vehicle it names (shipped name or path)."""
     vref = data.get("vehicle", "c_class")
     if not isinstance(vref, str):
         raise ConfigError(
@@ -401,9 +483,10 @@ def config_from_dict(
             f"{vref!r}"
         )
     vpath = _resolve(base_dir, vref) if Path(vref).suffix else vref
-    vehicle = load_vehicle(vpath)
-    # CAN
-    can = _table(data, "can", source)
+    return vref, load_vehicle(vpath)
+
+
+def _parse_can(can: dict, base_dir: Path | None, source: str) -> _CanSection:
     _unknown(
         can,
         {"interface", "channel", "dbc", "bitrate", "fd", "data_bitrate", "bus_kwargs"},
@@ -413,28 +496,37 @@ def config_from_dict(
     channel = _str(str(can.get("channel", "can0")), f"{source}: [can] channel")
     bus_kwargs = _parse_bus_kwargs(can, source)
     dbc_ref = _str(can.get("dbc", "brakesense"), f"{source}: [can] dbc")
-    dbc_path = _dbc_path(dbc_ref, base_dir, f"{source}: [can] dbc")
-    db = load_dbc(dbc_path)
-    # service
-    svc = _table(data, "service", source)
+    return _CanSection(
+        interface=interface,
+        channel=channel,
+        # whether [can] names them: else python-can's own configuration may
+        interface_named="interface" in can,
+        channel_named="channel" in can,
+        bus_kwargs=bus_kwargs,
+        dbc_path=_dbc_path(dbc_ref, base_dir, f"{source}: [can] dbc"),
+    )
+
+
+def _parse_service(svc: dict, source: str) -> _ServiceSection:
     _unknown(
         svc, {"tick_ms", "stale_factor", "silence_timeout_ms", "late_ms"}, f"{source} [service]"
     )
-    tick_ms = _num(svc.get("tick_ms", 1), f"{source}: [service] tick_ms", 1, 10, integer=True)
-    stale_factor = _num(
-        svc.get("stale_factor", 3.0), f"{source}: [service] stale_factor", 1.0, 100.0
+    where = f"{source}: [service]"
+    return _ServiceSection(
+        tick_ms=int(_num(svc.get("tick_ms", 1), f"{where} tick_ms", 1, 10, integer=True)),
+        stale_factor=_num(svc.get("stale_factor", 3.0), f"{where} stale_factor", 1.0, 100.0),
+        silence_timeout_ms=_num(
+            svc.get("silence_timeout_ms", 500.0), f"{where} silence_timeout_ms", 10.0, 60000.0
+        ),
+        late_ms=_num(svc.get("late_ms", 1.0), f"{where} late_ms", 0.1, 1000.0),
     )
-    silence_ms = _num(
-        svc.get("silence_timeout_ms", 500.0),
-        f"{source}: [service] silence_timeout_ms",
-        10.0,
-        60000.0,
-    )
-    late_ms = _num(svc.get("late_ms", 1.0), f"{source}: [service] late_ms", 0.1, 1000.0)
-    # inputs
-    inputs_t = _table(data, "inputs", source)
+
+
+def _parse_inputs(
+    table: dict, db, vehicle: VehicleParams, stale_factor: float, source: str
+) -> dict[str, InputSpec]:
     inputs: dict[str, InputSpec] = {}
-    for name, spec in inputs_t.items():
+    for name, spec in table.items():
         if name not in INPUTS:
             raise ConfigError(
                 f"{source}: unknown input '[inputs.{name}]'; inputs are: {', '.join(INPUT_NAMES)}"
@@ -442,24 +534,20 @@ def config_from_dict(
         inputs[name] = _parse_input(
             name, spec, db, vehicle, stale_factor, f"{source}: [inputs.{name}]"
         )
-    degradations = _check_inputs(inputs, source)
-    e2e = _parse_e2e(_table(data, "e2e", source), inputs, db, source)
-    # mass
-    nominal = data.get("nominal_mass_kg", vehicle.m_empty_kg)
-    nominal = _num(
-        nominal, f"{source}: nominal_mass_kg", vehicle.m_unsprung_total_kg + 1.0, 20000.0
+    return inputs
+
+
+def _parse_nominal_mass(data: dict, vehicle: VehicleParams, source: str) -> float:
+    """``nominal_mass_kg``: the mass reported without deflection inputs (default: empty)."""
+    return _num(
+        data.get("nominal_mass_kg", vehicle.m_empty_kg),
+        f"{source}: nominal_mass_kg",
+        vehicle.m_unsprung_total_kg + 1.0,
+        20000.0,
     )
-    if not all(k in inputs for k in DEFLECTION_INPUTS):
-        degradations.append(
-            f"no suspension deflection inputs: the mass is the configured nominal "
-            f"{nominal:g} kg (set nominal_mass_kg; BS_Mass.MassNominal = 1)"
-        )
-    # output
-    output = _parse_output(
-        _table(data, "output", source), base_dir, inputs, db, f"{source} [output]"
-    )
-    # estimator
-    est = _table(data, "estimator", source)
+
+
+def _parse_estimator(est: dict, base_dir: Path | None, source: str) -> _EstimatorSection:
     _unknown(
         est,
         {
@@ -472,58 +560,29 @@ def config_from_dict(
         },
         f"{source} [estimator]",
     )
+    where = f"{source}: [estimator]"
     checks = _parse_checks(_table(est, "checks", f"{source} [estimator]"), source)
-    fm = est.get("friction_model")
-    fm = (
-        _resolve(base_dir, _str(fm, f"{source}: [estimator] friction_model"))
-        if fm is not None
-        else None
-    )
-    tm = est.get("tire_map")
-    tm = _resolve(base_dir, _str(tm, f"{source}: [estimator] tire_map")) if tm is not None else None
+    fm = _optional_path(est.get("friction_model"), base_dir, f"{where} friction_model")
+    tm = _optional_path(est.get("tire_map"), base_dir, f"{where} tire_map")
     thr = _num(
         est.get("brake_pressure_threshold_bar", 0.5),
-        f"{source}: [estimator] brake_pressure_threshold_bar",
+        f"{where} brake_pressure_threshold_bar",
         0.01,
         50.0,
     )
-    mu_prior = _num(est.get("mu_prior", 1.0), f"{source}: [estimator] mu_prior", 0.05, 2.0)
+    mu_prior = _num(est.get("mu_prior", 1.0), f"{where} mu_prior", 0.05, 2.0)
     method = est.get("method", "brakesense")
     if method not in ESTIMATOR_METHODS:
         raise ConfigError(
             f"{source}: [estimator] method = {method!r}; use one of {list(ESTIMATOR_METHODS)} "
             f"(\"paper\": the paper's algorithms without brakesense's filters and force balance)"
         )
-    # recorder
-    record = _parse_record(_table(data, "record", source), base_dir, f"{source} [record]")
-    cfg = ServiceConfig(
-        source=source,
-        vehicle=vehicle,
-        vehicle_ref=vref,
-        dbc_path=dbc_path,
-        inputs=inputs,
-        nominal_mass_kg=nominal,
-        output=output,
-        record=record,
-        interface=interface,
-        channel=channel,
-        tick_ms=tick_ms,
-        stale_factor=stale_factor,
-        silence_timeout_ms=silence_ms,
-        late_ms=late_ms,
-        interface_named="interface" in can,
-        channel_named="channel" in can,
-        bus_kwargs=bus_kwargs,
-        friction_model=fm,
-        tire_map=tm,
-        brake_pressure_threshold_Pa=thr * BAR,
-        mu_prior=mu_prior,
-        method=method,
-        degradations=tuple(degradations),
-        signal_checks=checks,
-        e2e=e2e,
-    )
-    return cfg.with_(**overrides) if overrides else cfg
+    return _EstimatorSection(checks, fm, tm, thr * BAR, mu_prior, method)
+
+
+def _optional_path(v, base_dir: Path | None, where: str) -> Path | None:
+    """A path key's value relative to ``base_dir``, or None where the key is absent."""
+    return _resolve(base_dir, _str(v, where)) if v is not None else None
 
 
 def _parse_checks(table: dict, source: str) -> tuple[tuple[str, float | bool], ...]:
@@ -653,6 +712,32 @@ def _dbc_path(ref: str, base_dir: Path | None, where: str) -> Path:
 def _parse_input(
     name: str, spec, db, vehicle: VehicleParams, stale_factor: float, where: str
 ) -> InputSpec:
+    mname, msg, sigs = _input_signals(spec, db, where)
+    unit = _input_unit(name, spec, msg, sigs[0], where)
+    scale, bias = _input_scale(name, spec, unit, vehicle, where)
+    cycle = msg.cycle_time
+    default_timeout = stale_factor * cycle if cycle else 100.0
+    timeout = _num(spec.get("timeout_ms", default_timeout), f"{where} timeout_ms", 1.0, 60000.0)
+    rng = _input_range(spec.get("range"), where)
+    check = _bool(spec.get("check_range", True), f"{where} check_range")
+    on_values = _input_on_values(name, spec.get("on_values"), where)
+    return InputSpec(
+        name,
+        mname,
+        tuple(sigs),
+        scale,
+        bias,
+        timeout,
+        rng,
+        check,
+        on_values,
+        unit,
+        float(msg.cycle_time) if msg.cycle_time else None,
+    )
+
+
+def _input_signals(spec, db, where: str) -> tuple[str, Any, list[str]]:
+    """An input table's message name, its DBC message and the signal names, checked."""
     if not isinstance(spec, dict):
         raise ConfigError(
             f'{where} must be a table like {{ message = "...", signal = "...", unit = "..." }}, '
@@ -674,11 +759,14 @@ def _parse_input(
             f"{where}: 'signal' must be a signal name or a list of names, got {spec['signal']!r}"
         )
     names = [s.name for s in msg.signals]
-    dbc_units = []
     for s in sigs:
         if s not in names:
             raise ConfigError(f"{where}: message '{mname}' has no signal '{s}'{_close(s, names)}")
-        dbc_units.append(msg.get_signal_by_name(s).unit or "")
+    return mname, msg, sigs
+
+
+def _input_unit(name: str, spec: dict, msg, first_signal: str, where: str) -> str:
+    """The input's named unit (a key of :data:`UNITS`), checked against the input's dimensions."""
     dims = INPUTS[name]
     if "unit" in spec:
         unit = spec["unit"]
@@ -686,29 +774,44 @@ def _parse_input(
             raise ConfigError(
                 f"{where}: unknown unit {unit!r}; use one of: {', '.join(units_of(dims)) or 'none'}"
             )
-    elif name == "brake_switch":
-        unit = ""
-    elif "factor" in spec:
-        unit = _si_unit(dims[0])  # factor given, no unit: the factor converts to SI
-    elif dbc_units[0] in UNITS and UNITS[dbc_units[0]][0] in dims:
-        unit = dbc_units[0]
-    elif dbc_units[0] in UNITS and dbc_units[0] not in ("", "-"):
-        raise ConfigError(
-            f"{where}: signal '{sigs[0]}' is in {dbc_units[0]!r}, an {UNITS[dbc_units[0]][0]} unit "
-            f"but {name} needs {' or '.join(dims)}; map the signal that carries it, or set unit = "
-            "... if the DBC's unit is wrong"
-        )
     else:
-        raise ConfigError(
-            f"{where}: the DBC unit of '{sigs[0]}' is {dbc_units[0]!r}, which brakesense cannot "
-            f"convert; add unit = one of {', '.join(units_of(dims))} (or factor = ... to SI)"
-        )
-    dim, k_unit = UNITS[unit]
+        dbc_unit = msg.get_signal_by_name(first_signal).unit or ""
+        unit = _implied_unit(name, spec, first_signal, dbc_unit, where)
+    dim = UNITS[unit][0]
     if dim not in dims:
         raise ConfigError(
             f"{where}: unit '{unit}' is a {dim} unit but {name} needs {' or '.join(dims)}; use one "
             f"of: {', '.join(units_of(dims)) or 'no unit'}"
         )
+    return unit
+
+
+def _implied_unit(name: str, spec: dict, first_signal: str, dbc_unit: str, where: str) -> str:
+    """The unit of an input table without ``unit``: implied by ``factor`` or the DBC's unit."""
+    dims = INPUTS[name]
+    if name == "brake_switch":
+        return ""
+    if "factor" in spec:
+        return _si_unit(dims[0])  # factor given, no unit: the factor converts to SI
+    if dbc_unit in UNITS and UNITS[dbc_unit][0] in dims:
+        return dbc_unit
+    if dbc_unit in UNITS and dbc_unit not in ("", "-"):
+        raise ConfigError(
+            f"{where}: signal '{first_signal}' is in {dbc_unit!r}, an {UNITS[dbc_unit][0]} unit "
+            f"but {name} needs {' or '.join(dims)}; map the signal that carries it, or set unit = "
+            "... if the DBC's unit is wrong"
+        )
+    raise ConfigError(
+        f"{where}: the DBC unit of '{first_signal}' is {dbc_unit!r}, which brakesense cannot "
+        f"convert; add unit = one of {', '.join(units_of(dims))} (or factor = ... to SI)"
+    )
+
+
+def _input_scale(
+    name: str, spec: dict, unit: str, vehicle: VehicleParams, where: str
+) -> tuple[float, float]:
+    """``(scale, bias)`` of ``si = scale * sum(signals) + bias`` (:class:`InputSpec`)."""
+    dim, k_unit = UNITS[unit]
     factor = _num(spec.get("factor", 1.0), f"{where} factor")
     if factor == 0:
         raise ConfigError(f"{where} factor must not be 0")
@@ -721,48 +824,40 @@ def _parse_input(
     if name.startswith("wheel_speed_") and dim == "speed":
         scale /= vehicle.r_eff_m  # circumferential speed -> spin speed
         bias /= vehicle.r_eff_m
-    cycle = msg.cycle_time
-    default_timeout = stale_factor * cycle if cycle else 100.0
-    timeout = _num(spec.get("timeout_ms", default_timeout), f"{where} timeout_ms", 1.0, 60000.0)
-    rng = spec.get("range")
-    if rng is not None:
-        if not (
-            isinstance(rng, list)
-            and len(rng) == 2
-            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in rng)
-            and rng[0] < rng[1]
-        ):
-            raise ConfigError(
-                f"{where} range must be [low, high] with low < high (DBC units), got {rng!r}"
-            )
-        rng = (float(rng[0]), float(rng[1]))
-    check = _bool(spec.get("check_range", True), f"{where} check_range")
-    on_values = spec.get("on_values")
-    if on_values is not None:
-        if name != "brake_switch":
-            raise ConfigError(f"{where}: on_values only applies to brake_switch; remove it")
-        if not (
-            isinstance(on_values, list)
-            and on_values
-            and all(isinstance(v, (int, float)) for v in on_values)
-        ):
-            raise ConfigError(
-                f"{where} on_values must be a list of numbers, e.g. [1], got {on_values!r}"
-            )
-        on_values = tuple(float(v) for v in on_values)
-    return InputSpec(
-        name,
-        mname,
-        tuple(sigs),
-        scale,
-        bias,
-        timeout,
-        rng,
-        check,
-        on_values,
-        unit,
-        float(msg.cycle_time) if msg.cycle_time else None,
-    )
+    return scale, bias
+
+
+def _input_range(rng, where: str) -> tuple[float, float] | None:
+    """``range = [lo, hi]`` (DBC units), or None where the key is absent."""
+    if rng is None:
+        return None
+    if not (
+        isinstance(rng, list)
+        and len(rng) == 2
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in rng)
+        and rng[0] < rng[1]
+    ):
+        raise ConfigError(
+            f"{where} range must be [low, high] with low < high (DBC units), got {rng!r}"
+        )
+    return (float(rng[0]), float(rng[1]))
+
+
+def _input_on_values(name: str, on_values, where: str) -> tuple[float, ...] | None:
+    """``on_values`` (brake_switch only), or None where the key is absent."""
+    if on_values is None:
+        return None
+    if name != "brake_switch":
+        raise ConfigError(f"{where}: on_values only applies to brake_switch; remove it")
+    if not (
+        isinstance(on_values, list)
+        and on_values
+        and all(isinstance(v, (int, float)) for v in on_values)
+    ):
+        raise ConfigError(
+            f"{where} on_values must be a list of numbers, e.g. [1], got {on_values!r}"
+        )
+    return tuple(float(v) for v in on_values)
 
 
 def _si_unit(dim: str) -> str:
@@ -859,7 +954,15 @@ def _parse_output(
     dbc_path = (
         _dbc_path(_str(dbc, f"{where} dbc"), base_dir, f"{where} dbc") if dbc is not None else None
     )
-    db = load_dbc(dbc_path)
+    names = _output_messages(load_dbc(dbc_path), where)
+    ids = _output_ids(t.get("ids", {}), names, ext, where)
+    _check_unique_ids(ids, where)
+    _check_bus_conflicts(ids, ext, inputs, in_db, where)
+    return OutputConfig(enabled, cycle, status, ids, ext, dbc_path, stop_on_foreign, resume_ms)
+
+
+def _output_messages(db, where: str) -> dict[str, Any]:
+    """The output DBC's messages by name, checked to have every message brakesense sends."""
     names = {m.name: m for m in db.messages}
     for m in (*OUTPUT_MESSAGES, STATUS_MESSAGE):
         if m not in names:
@@ -867,7 +970,11 @@ def _parse_output(
                 f"{where} dbc: the output DBC lacks message '{m}'; use dbc/brakesense.dbc or a "
                 "copy of it"
             )
-    ids_t = t.get("ids", {})
+    return names
+
+
+def _output_ids(ids_t, names: dict[str, Any], ext: bool, where: str) -> dict[str, int]:
+    """CAN ID per output message: the output DBC's, overridden by ``[output.ids]``."""
     if not isinstance(ids_t, dict):
         raise ConfigError(f"{where} ids must be a table of message = CAN ID, e.g. BS_Mass = 0x3A0")
     limit = 0x1FFFFFFF if ext else 0x7FF
@@ -887,6 +994,10 @@ def _parse_output(
                 f"{where} ids: unknown message '{k}'; output messages: {', '.join(ids)}"
             )
         ids[k] = _num(v, f"{where} ids.{k}", 0, limit, integer=True)
+    return ids
+
+
+def _check_unique_ids(ids: dict[str, int], where: str) -> None:
     seen: dict[int, str] = {}
     for k, v in ids.items():
         if v in seen:
@@ -894,6 +1005,12 @@ def _parse_output(
                 f"{where} ids: {k} and {seen[v]} both use CAN ID {v:#x}; give each its own ID"
             )
         seen[v] = k
+
+
+def _check_bus_conflicts(
+    ids: dict[str, int], ext: bool, inputs: dict[str, InputSpec], in_db, where: str
+) -> None:
+    """No output ID may be one another node of the car sends on (an input or any DBC message)."""
     in_ids = {in_db.get_message_by_name(s.message).frame_id: s.message for s in inputs.values()}
     ours = {*OUTPUT_MESSAGES, STATUS_MESSAGE, DIAG_MESSAGE}
     # every other message of the car's DBC: another node sends it, and two senders on one ID corrupt
@@ -914,7 +1031,6 @@ def _parse_output(
                 f"{where} ids.{k} = {v:#x} is message {car[(v, ext)]} of the car's DBC; another "
                 "node sends on it: choose a CAN ID no message of the DBC uses"
             )
-    return OutputConfig(enabled, cycle, status, ids, ext, dbc_path, stop_on_foreign, resume_ms)
 
 
 def _parse_record(t: dict, base_dir: Path | None, where: str) -> RecordConfig:

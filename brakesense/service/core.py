@@ -557,6 +557,20 @@ def model_vehicle_mismatch(cfg: ServiceConfig, meta: dict[str, str]) -> str | No
     return None
 
 
+def _check_output_cycles(cfg: ServiceConfig) -> None:
+    tick_ms = cfg.tick_ms
+    if cfg.output.cycle_ms % tick_ms or cfg.output.status_cycle_ms % tick_ms:
+        raise ConfigError(
+            f"{cfg.source}: [output] cycle_ms ({cfg.output.cycle_ms}) and status_cycle_ms "
+            f"({cfg.output.status_cycle_ms}) must be multiples of [service] tick_ms ({tick_ms})"
+        )
+
+
+def _check_estimator_dt(est, tick_ms: int) -> None:
+    if abs(est.dt - tick_ms * 1e-3) > 1e-12:
+        raise ConfigError(f"estimator dt {est.dt} s differs from [service] tick_ms = {tick_ms}")
+
+
 class ServiceCore:
     """Frames -> ticks -> estimator -> output frames (see the module doc). Not thread-safe: one
     owner."""
@@ -574,23 +588,31 @@ class ServiceCore:
         """``tick_sink(t_us, sample, estimate)``, if given, is called after every tick (the
         evaluation's view of what the estimator saw and said; both objects are reused: copy what you
         keep)."""
-        from brakesense.estimation import SensorSample
-
         self.cfg = cfg
-        tick_ms = cfg.tick_ms
-        if cfg.output.cycle_ms % tick_ms or cfg.output.status_cycle_ms % tick_ms:
-            raise ConfigError(
-                f"{cfg.source}: [output] cycle_ms ({cfg.output.cycle_ms}) and status_cycle_ms "
-                f"({cfg.output.status_cycle_ms}) must be multiples of [service] tick_ms ({tick_ms})"
-            )
+        _check_output_cycles(cfg)
         self.agg = InputAggregator(cfg)
         self.est = estimator if estimator is not None else build_estimator(cfg, ann=ann)
-        if abs(self.est.dt - tick_ms * 1e-3) > 1e-12:
-            raise ConfigError(
-                f"estimator dt {self.est.dt} s differs from [service] tick_ms = {tick_ms}"
-            )
+        _check_estimator_dt(self.est, cfg.tick_ms)
         self.enc = OutputEncoder(cfg)
         self.out_keys = {cid | EXT_FLAG if ext else cid for cid, ext in self.enc.keys}
+        self._init_tick_grid(cfg)
+        self.stats = CoreStats()
+        self.recorder = recorder
+        self.clock_us = clock_us  # live: wall clock in the frames' time base (late-tick accounting)
+        self.tick_sink = tick_sink
+        self.late_us = int(cfg.late_ms * 1000)
+        self._init_tick_state(cfg, recorder)
+        self._init_bus_safety(cfg)
+        self._init_episodes()
+        # set by the live loop (not known offline)
+        self.tx_errors = 0
+        self.tx_blocked = False  # sending fails at the moment (transmit buffer full, bus-off)
+        self.link_down = False  # the interface is gone or down
+        self.kernel_drops = 0
+
+    def _init_tick_grid(self, cfg: ServiceConfig) -> None:
+        """The tick length, the output cycles in ticks and the data-time jump limits."""
+        tick_ms = cfg.tick_ms
         self.tick_us = tick_ms * 1000
         self.cycle_ticks = cfg.output.cycle_ms // tick_ms
         self.status_ticks = cfg.output.status_cycle_ms // tick_ms
@@ -598,34 +620,39 @@ class ServiceCore:
         self.max_gap_ticks = int(MAX_GAP_S * 1e6) // self.tick_us
         self.max_back_ticks = int(MAX_BACK_S * 1e6) // self.tick_us
         self.next_tick: int | None = None
-        self.stats = CoreStats()
-        self.recorder = recorder
-        self.clock_us = clock_us  # live: wall clock in the frames' time base (late-tick accounting)
-        self.tick_sink = tick_sink
-        self.late_us = int(cfg.late_ms * 1000)
+
+    def _init_tick_state(self, cfg: ServiceConfig, recorder) -> None:
+        """The sample reused by every tick, the service state and what each tick records."""
+        from brakesense.estimation import SensorSample
+
         self.sample = SensorSample(
             NAN, NAN, NAN, NAN, NAN, [NAN] * 4, False, NAN, [NAN] * 4, True, 0.0, [0.0] * 4
         )
         self.stale_mask = 0
         self.state = ServiceState.INIT
         self.last_estimate = None
+        # decided once: the 1 ms path tests one flag per record kind, not the recorder's settings
         self._rec_inputs = recorder is not None and cfg.record.inputs
         self._rec_est = recorder is not None and cfg.record.estimates
         self._rec_raw = recorder is not None and cfg.record.raw
         self._plaus = hasattr(self.est, "implausible_wheels")
-        # bus health (data time) and bus safety
+
+    def _init_bus_safety(self, cfg: ServiceConfig) -> None:
+        """Bus health (data time) and bus safety: foreign frames on our IDs hold transmission."""
         self.bus = BusMonitor()
         self.stop_on_foreign = cfg.output.stop_on_foreign
         self.foreign_resume_us = int(cfg.output.foreign_resume_ms * 1000) or FOREVER_US
-        self.tx_hold_until = (
-            -FOREVER_US
-        )  # no output frames while the tick's data time is before this
+        # no output frames while the tick's data time is before this
+        self.tx_hold_until = -FOREVER_US
         self.last_foreign_us = -FOREVER_US
         self.foreign_ids: dict[int, int] = {}  # CAN ID -> foreign frames seen
+
+    def _init_episodes(self) -> None:
+        """The faults that come and go: each logged (and recorded) as it starts and ends."""
+        # events before the first frame have no data time yet: recorded with that frame
         self._early_events: list[dict] = []
-        self.shedding = (
-            False  # live: behind the bus by SHED_LAG_US: the per-tick records are not recorded
-        )
+        # live: behind the bus by SHED_LAG_US: the per-tick records are not recorded
+        self.shedding = False
         self.shed_episode = Episode(
             "overload",
             "behind the bus: per-tick input and estimate records shed (frames, "
@@ -641,11 +668,6 @@ class ServiceCore:
         self.inputs_episode = Episode(
             "implausible_inputs", "inputs no car produces, estimates invalid", sink=self._event
         )
-        # set by the live loop (not known offline)
-        self.tx_errors = 0
-        self.tx_blocked = False  # sending fails at the moment (transmit buffer full, bus-off)
-        self.link_down = False  # the interface is gone or down
-        self.kernel_drops = 0
 
     # --- what the live loop reports (the transport's state; offline these stay as they start)
     def set_listen_only(self) -> None:

@@ -51,7 +51,7 @@ import numpy as np
 
 from brakesense.errors import ConfigError
 from brakesense.sim.engine import RunResult
-from brakesense.sim.scenario import RunSpec
+from brakesense.sim.scenario import DriverSegment, RunSpec
 from brakesense.units import BAR, G
 
 log = logging.getLogger(__name__)
@@ -559,6 +559,49 @@ def _mu_at(
     return (mu[0], mu[1], mu[2], mu[3])
 
 
+_RECORDED = (
+    "vx",
+    "ax",
+    "ay",
+    "yaw_rate",
+    "swa",
+    "omega",
+    "p_cmd",
+    "pw",
+    "defl",
+    "fx",
+    "fy",
+    "fz",
+    "mu",
+    "slip",
+    "kappa",
+    "dist",
+    "abs_active",
+    "attitude",
+)
+
+
+@dataclass
+class _Carry:
+    """What a run carries from one tick to the next besides the model's state."""
+
+    p_hist: list[float]  # master pressures on their way down the brake line, oldest first
+    pw: list[float] = field(default_factory=lambda: [0.0] * 4)  # wheel-cylinder pressures
+    abs_cmd: list[str] = field(default_factory=lambda: ["follow"] * 4)  # held between ABS loops
+    integ: float = 0.0  # the speed controller's integral
+    heading: float = 0.0  # ISO, for the lane keeper
+    dist: float = 0.0
+    halted_at: float = math.inf  # when the car first stood still under braking
+
+
+def _brake_command(s: DriverSegment, t: float) -> float:
+    """The driver's master-cylinder pressure: a brake segment's pressure reached over its ramp."""
+    if s.action != "brake":
+        return 0.0
+    frac = 1.0 if s.ramp_s <= 0 else min(max((t - s.t_s) / s.ramp_s, 0.0), 1.0)
+    return s.pressure_Pa * frac
+
+
 def _substeps(vx: float) -> int:
     """RK4 substeps per tick: the wheel-spin time constant I v / (Kx R^2) shrinks with speed."""
     return 1 if vx > 10.0 else 2 if vx > 4.0 else 4 if vx > 1.5 else 8 if vx > 0.5 else 16
@@ -593,6 +636,10 @@ class _Run:
         self.stopped_sliding = (
             0  # ticks on which a car sliding at walking pace was taken as stopped
         )
+        hyd = o.hydraulics
+        self.lags = (hyd.lag_front_s, hyd.lag_front_s, hyd.lag_rear_s, hyd.lag_rear_s)
+        self.abs_every = max(1, int(round(o.abs.loop_s / o.dt_s)))  # ticks per ABS loop
+        self.preload_defl = static_deflections_m(self.car)
 
     def _traction_share(self, x: list[float]) -> float:
         """Traction control: the share of the requested drive the driven wheels get, falling from 1
@@ -637,177 +684,190 @@ class _Run:
 
     # one loop over time, in the order the car's systems act
     def run(self) -> RunResult:
-        spec, o, p = self.spec, self.o, self.p
-        dt = o.dt_s
-        hyd, drv = o.hydraulics, o.driver
+        spec, dt = self.spec, self.o.dt_s
         steps = int(round(spec.duration_s / dt)) + 1
-        delay_n = max(1, int(round(hyd.delay_s / dt)))
-        p_hist = [0.0] * delay_n
-        pw = [0.0, 0.0, 0.0, 0.0]
-        lags = (hyd.lag_front_s, hyd.lag_front_s, hyd.lag_rear_s, hyd.lag_rear_s)
-        integ, heading, dist = 0.0, 0.0, 0.0
-        halted_at = math.inf
-        abs_cmd = ["follow"] * 4
-        abs_every = max(1, int(round(o.abs.loop_s / dt)))
-        rec: dict[str, list] = {
-            k: []
-            for k in (
-                "vx",
-                "ax",
-                "ay",
-                "yaw_rate",
-                "swa",
-                "omega",
-                "p_cmd",
-                "pw",
-                "defl",
-                "fx",
-                "fy",
-                "fz",
-                "mu",
-                "slip",
-                "kappa",
-                "dist",
-                "abs_active",
-                "attitude",
-            )
-        }
-        preload_defl = static_deflections_m(self.car)
-        swa_sched_t, swa_sched = spec.steer_t_s, spec.steer_swa_rad
+        st = _Carry(p_hist=[0.0] * max(1, int(round(self.o.hydraulics.delay_s / dt))))
+        rec: dict[str, list] = {k: [] for k in _RECORDED}
         k_end = steps
         for k in range(steps):
             t = k * dt
             x = self.x
-            seg = (
-                max(i for i, s in enumerate(spec.driver) if s.t_s <= t + 1e-12)
-                if spec.driver[0].t_s <= t
-                else 0
-            )
-            s = spec.driver[seg]
-            # driver: master pressure, drive acceleration, steering (ISO: left positive)
-            p_cmd = 0.0
-            if s.action == "brake":
-                frac = 1.0 if s.ramp_s <= 0 else min(max((t - s.t_s) / s.ramp_s, 0.0), 1.0)
-                p_cmd = s.pressure_Pa * frac
-            vx = x[I_VX]
-            a_drive = 0.0
-            if s.action == "speed":
-                err = s.target_mps - vx
-                a_req = drv.speed_kp * err + drv.speed_ki * integ
-                a_lim = min(drv.drive_accel_max_mps2, drv.drive_power_max_W / (p.m * max(vx, 1.0)))
-                a_drive = min(max(a_req, 0.0), a_lim) * self._traction_share(x)
-                if 0.0 < a_req < a_lim:
-                    integ += err * dt
-            else:
-                integ = 0.0
-            yaw_iso = -x[I_YAW_RATE]
-            swa = float(np.interp(t, swa_sched_t, swa_sched))
-            if spec.hold_heading:
-                corr = -(drv.heading_gain * heading + drv.yaw_rate_gain * yaw_iso)
-                swa += min(max(corr, -drv.swa_limit_rad), drv.swa_limit_rad)
-            delta_cr = -swa / drv.steering_ratio  # SAE: right positive
-            steer_rate = (delta_cr - x[2]) / dt
-            # road
-            mu = _mu_at(spec, t, dist, self.car.x_wheel_m)
+            s = self._segment(t)
+            p_cmd = _brake_command(s, t)
+            a_drive, st.integ = self._drive(s, x, st.integ)
+            yaw_iso = -x[I_YAW_RATE]  # this tick's, before a stopped car's yaw rate is zeroed
+            swa, steer_rate = self._steering(t, st.heading, yaw_iso)
+            mu = _mu_at(spec, t, st.dist, self.car.x_wheel_m)
             self.tires.set_mu(mu)
-            # ABS and hydraulics
-            if k % abs_every == 0:
-                abs_cmd = self.abs.update(
-                    x[I_OMEGA : I_OMEGA + 4], p_cmd > 0.0 and spec.abs_enabled, abs_every * dt
-                )
-            p_hist.append(p_cmd)
-            p_line = p_hist.pop(0)
-            for i in range(4):
-                lagged = pw[i] + dt / lags[i] * (p_line - pw[i])
-                lagged = min(
-                    max(lagged, pw[i] - hyd.dump_rate_Pa_s * dt),
-                    pw[i] + hyd.build_rate_max_Pa_s * dt,
-                )
-                c = abs_cmd[i]
-                if c == "dump":
-                    pw[i] = max(pw[i] - hyd.dump_rate_Pa_s * dt, 0.0)
-                elif c == "hold":
-                    pw[i] = min(pw[i], lagged)
-                elif c == "step":
-                    pw[i] = min(pw[i] + o.abs.step_rate_Pa_s * dt, max(lagged, pw[i]), p_line)
-                else:
-                    pw[i] = max(lagged, 0.0)
-            t_brake = tuple(self.gain[i] * pw[i] for i in range(4))
-            # at walking pace the package switches to a kinematic model driven by the acceleration
-            # input: a braked car below it has stopped
-            # the package's slips divide by each wheel's ground speed, zero for a wheel of a car
-            # that yaws at walking pace; a car braking or coasting that slowly is taken as stopped
-            kinematic = abs(vx) < 0.1 or (s.action != "speed" and vx < STOP_SPEED_MPS)
-            if kinematic and (s.action != "speed"):
-                self.x[I_VX] = 0.0
-                self.x[I_VY] = 0.0
-                self.x[I_YAW_RATE] = 0.0
-            if (
-                kinematic
-            ):  # no tire forces there: the wheels roll with the car instead of spinning up freely
-                for i in range(4):
-                    self.x[I_OMEGA + i] = max(self.x[I_VX], 0.0) / p.R_w
-            u = [steer_rate, a_drive]
-            x0 = list(self.x)
-            try:
-                self._step(u, t_brake, dt)
-            except ZeroDivisionError:
-                # a wheel's ground speed reached zero while the car still moves: the package's slip
-                # is undefined there (a car sliding sideways at walking pace); it is taken as
-                # stopped
-                self.x = list(x0)
-                for i in (I_VX, I_VY, I_YAW_RATE, *range(I_OMEGA, I_OMEGA + 4)):
-                    self.x[i] = 0.0
-                self.stopped_sliding += 1
-            # what the car did this tick (the forces recorded at its start)
-            tr = self.tires
-            d = x0[2]
-            fx, fy = tr.fx, tr.fy
-            sum_x = fx[2] + fx[3] + (fx[0] + fx[1]) * math.cos(d) - (fy[0] + fy[1]) * math.sin(d)
-            sum_y = fy[2] + fy[3] + (fy[0] + fy[1]) * math.cos(d) + (fx[0] + fx[1]) * math.sin(d)
-            if kinematic:
-                sum_x, sum_y = p.m * (self.x[I_VX] - x0[I_VX]) / dt, 0.0
-            ax = sum_x / p.m
-            ay_iso = -sum_y / p.m
-            vw = wheel_ground_speeds(x0, p)
-            omega = x0[I_OMEGA : I_OMEGA + 4]
-            v_roll = [p.R_w * w for w in omega]
-            travel = strut_travel_m(x0, p)
-            rec["vx"].append(x0[I_VX])
-            rec["ax"].append(ax)
-            rec["ay"].append(ay_iso)
-            rec["yaw_rate"].append(-x0[I_YAW_RATE])
-            rec["swa"].append(swa)
-            rec["omega"].append(omega)
-            rec["p_cmd"].append(p_cmd)
-            rec["pw"].append(list(pw))
-            rec["defl"].append([preload_defl[i] + travel[i] for i in range(4)])
-            rec["fx"].append(list(fx) if not kinematic else [0.0] * 4)
-            rec["fy"].append([-v for v in fy] if not kinematic else [0.0] * 4)
-            rec["fz"].append(list(tr.fz))
-            rec["mu"].append(list(mu))
-            rec["kappa"].append([(v_roll[i] - vw[i]) / max(abs(vw[i]), 1.0) for i in range(4)])
-            rec["slip"].append(
-                [
-                    (v_roll[i] - vw[i]) / max(v_roll[i], vw[i], 0.1)
-                    if max(v_roll[i], vw[i]) > 0.1
-                    else 0.0
-                    for i in range(4)
-                ]
-            )
-            rec["dist"].append(dist)
-            rec["abs_active"].append([c != "follow" for c in abs_cmd])
-            rec["attitude"].append([x0[I_PITCH], x0[I_ROLL]])
-            heading += dt * yaw_iso
-            dist += max(x0[I_VX], 0.0) * dt
+            t_brake = self._brakes(k, p_cmd, st)
+            kinematic = self._walking_pace(s, x[I_VX])
+            x0 = self._advance([steer_rate, a_drive], t_brake)
+            self._record(rec, x0, kinematic, swa, p_cmd, mu, st)
+            st.heading += dt * yaw_iso
+            st.dist += max(x0[I_VX], 0.0) * dt
             if self.x[I_VX] < 0.0:
                 self.x[I_VX] = 0.0
-            if s.action == "brake" and self.x[I_VX] < 0.02 and not math.isfinite(halted_at):
-                halted_at = t
-            if spec.stop_after_halt_s is not None and t >= halted_at + spec.stop_after_halt_s:
+            if self._run_ends(s, t, st):
                 k_end = k + 1
                 break
         return self._result(rec, k_end)
+
+    def _segment(self, t: float) -> DriverSegment:
+        """The driver segment in force at t (the first one before it starts)."""
+        driver = self.spec.driver
+        seg = (
+            max(i for i, s in enumerate(driver) if s.t_s <= t + 1e-12) if driver[0].t_s <= t else 0
+        )
+        return driver[seg]
+
+    def _drive(self, s: DriverSegment, x: list[float], integ: float) -> tuple[float, float]:
+        """(drive acceleration, speed controller's integral): PI on the segment's target speed,
+        within the acceleration and power limits and traction control; no drive outside "speed"
+        segments."""
+        drv, p = self.o.driver, self.p
+        if s.action != "speed":
+            return 0.0, 0.0
+        vx = x[I_VX]
+        err = s.target_mps - vx
+        a_req = drv.speed_kp * err + drv.speed_ki * integ
+        a_lim = min(drv.drive_accel_max_mps2, drv.drive_power_max_W / (p.m * max(vx, 1.0)))
+        a_drive = min(max(a_req, 0.0), a_lim) * self._traction_share(x)
+        if 0.0 < a_req < a_lim:  # anti-windup: integrate only inside the limits
+            integ += err * self.o.dt_s
+        return a_drive, integ
+
+    def _steering(self, t: float, heading: float, yaw_iso: float) -> tuple[float, float]:
+        """(steering-wheel angle, ISO: left positive; the model's steer-rate input, SAE): the
+        run's profile plus, on hold_heading runs, the lane keeper's counter-steer."""
+        drv = self.o.driver
+        swa = float(np.interp(t, self.spec.steer_t_s, self.spec.steer_swa_rad))
+        if self.spec.hold_heading:
+            corr = -(drv.heading_gain * heading + drv.yaw_rate_gain * yaw_iso)
+            swa += min(max(corr, -drv.swa_limit_rad), drv.swa_limit_rad)
+        delta_cr = -swa / drv.steering_ratio  # SAE: right positive
+        return swa, (delta_cr - self.x[2]) / self.o.dt_s
+
+    def _brakes(self, k: int, p_cmd: float, st: _Carry) -> tuple[float, ...]:
+        """Brake torque per wheel: the ABS's valve commands (once per ABS loop) applied to the
+        delayed, lagged and rate-limited line pressure; updates st.pw and st.abs_cmd."""
+        hyd, dt, pw = self.o.hydraulics, self.o.dt_s, st.pw
+        if k % self.abs_every == 0:
+            st.abs_cmd = self.abs.update(
+                self.x[I_OMEGA : I_OMEGA + 4],
+                p_cmd > 0.0 and self.spec.abs_enabled,
+                self.abs_every * dt,
+            )
+        st.p_hist.append(p_cmd)
+        p_line = st.p_hist.pop(0)
+        for i in range(4):
+            lagged = pw[i] + dt / self.lags[i] * (p_line - pw[i])
+            lagged = min(
+                max(lagged, pw[i] - hyd.dump_rate_Pa_s * dt),
+                pw[i] + hyd.build_rate_max_Pa_s * dt,
+            )
+            c = st.abs_cmd[i]
+            if c == "dump":
+                pw[i] = max(pw[i] - hyd.dump_rate_Pa_s * dt, 0.0)
+            elif c == "hold":
+                pw[i] = min(pw[i], lagged)
+            elif c == "step":
+                pw[i] = min(pw[i] + self.o.abs.step_rate_Pa_s * dt, max(lagged, pw[i]), p_line)
+            else:
+                pw[i] = max(lagged, 0.0)
+        return tuple(self.gain[i] * pw[i] for i in range(4))
+
+    def _walking_pace(self, s: DriverSegment, vx: float) -> bool:
+        """Whether the car is at walking pace, where the package's model is not used as it is
+        (then a car braking or coasting is put at rest, and the wheels roll with the car)."""
+        # at walking pace the package switches to a kinematic model driven by the acceleration
+        # input: a braked car below it has stopped
+        # the package's slips divide by each wheel's ground speed, zero for a wheel of a car
+        # that yaws at walking pace; a car braking or coasting that slowly is taken as stopped
+        kinematic = abs(vx) < 0.1 or (s.action != "speed" and vx < STOP_SPEED_MPS)
+        if kinematic and (s.action != "speed"):
+            self.x[I_VX] = 0.0
+            self.x[I_VY] = 0.0
+            self.x[I_YAW_RATE] = 0.0
+        if kinematic:  # no tire forces there: the wheels roll with the car, not spin up freely
+            for i in range(4):
+                self.x[I_OMEGA + i] = max(self.x[I_VX], 0.0) / self.p.R_w
+        return kinematic
+
+    def _advance(self, u: list[float], t_brake: tuple) -> list[float]:
+        """One tick of the model; returns the state it started from."""
+        x0 = list(self.x)
+        try:
+            self._step(u, t_brake, self.o.dt_s)
+        except ZeroDivisionError:
+            # a wheel's ground speed reached zero while the car still moves: the package's slip
+            # is undefined there (a car sliding sideways at walking pace); it is taken as
+            # stopped
+            self.x = list(x0)
+            for i in (I_VX, I_VY, I_YAW_RATE, *range(I_OMEGA, I_OMEGA + 4)):
+                self.x[i] = 0.0
+            self.stopped_sliding += 1
+        return x0
+
+    def _body_accel(self, x0: list[float], kinematic: bool) -> tuple[float, float]:
+        """(ax, ay ISO) of the tick from the tire forces recorded at its start (at walking pace:
+        the speed change, the model having no tire forces there)."""
+        p, fx, fy, d = self.p, self.tires.fx, self.tires.fy, x0[2]
+        sum_x = fx[2] + fx[3] + (fx[0] + fx[1]) * math.cos(d) - (fy[0] + fy[1]) * math.sin(d)
+        sum_y = fy[2] + fy[3] + (fy[0] + fy[1]) * math.cos(d) + (fx[0] + fx[1]) * math.sin(d)
+        if kinematic:
+            sum_x, sum_y = p.m * (self.x[I_VX] - x0[I_VX]) / self.o.dt_s, 0.0
+        return sum_x / p.m, -sum_y / p.m
+
+    def _record(
+        self,
+        rec: dict[str, list],
+        x0: list[float],
+        kinematic: bool,
+        swa: float,
+        p_cmd: float,
+        mu: tuple[float, float, float, float],
+        st: _Carry,
+    ) -> None:
+        """What the car did this tick (its state at the start, the forces recorded there)."""
+        p, tr = self.p, self.tires
+        ax, ay_iso = self._body_accel(x0, kinematic)
+        vw = wheel_ground_speeds(x0, p)
+        omega = x0[I_OMEGA : I_OMEGA + 4]
+        v_roll = [p.R_w * w for w in omega]
+        travel = strut_travel_m(x0, p)
+        rec["vx"].append(x0[I_VX])
+        rec["ax"].append(ax)
+        rec["ay"].append(ay_iso)
+        rec["yaw_rate"].append(-x0[I_YAW_RATE])
+        rec["swa"].append(swa)
+        rec["omega"].append(omega)
+        rec["p_cmd"].append(p_cmd)
+        rec["pw"].append(list(st.pw))
+        rec["defl"].append([self.preload_defl[i] + travel[i] for i in range(4)])
+        rec["fx"].append(list(tr.fx) if not kinematic else [0.0] * 4)
+        rec["fy"].append([-v for v in tr.fy] if not kinematic else [0.0] * 4)
+        rec["fz"].append(list(tr.fz))
+        rec["mu"].append(list(mu))
+        rec["kappa"].append([(v_roll[i] - vw[i]) / max(abs(vw[i]), 1.0) for i in range(4)])
+        rec["slip"].append(
+            [
+                (v_roll[i] - vw[i]) / max(v_roll[i], vw[i], 0.1)
+                if max(v_roll[i], vw[i]) > 0.1
+                else 0.0
+                for i in range(4)
+            ]
+        )
+        rec["dist"].append(st.dist)
+        rec["abs_active"].append([c != "follow" for c in st.abs_cmd])
+        rec["attitude"].append([x0[I_PITCH], x0[I_ROLL]])
+
+    def _run_ends(self, s: DriverSegment, t: float, st: _Carry) -> bool:
+        """Notes when the car first stands still under braking; true once the run has asked to
+        stop that long after."""
+        if s.action == "brake" and self.x[I_VX] < 0.02 and not math.isfinite(st.halted_at):
+            st.halted_at = t
+        stop_after = self.spec.stop_after_halt_s
+        return stop_after is not None and t >= st.halted_at + stop_after
 
     def _result(self, rec: dict[str, list], n: int) -> RunResult:
         spec, dt = self.spec, self.o.dt_s

@@ -48,6 +48,8 @@ HALT_SPEED_MPS = 0.02
 HEADING_GAIN = 6.0  # [rad SWA / rad heading error] driver counter-steer when hold_heading is set
 YAW_RATE_GAIN = 1.5  # [rad SWA / (rad/s)]
 SWA_LIMIT_RAD = np.radians(180.0)
+_AXLE = np.array([1.0, 1.0, -1.0, -1.0])  # sign of a corner's load gain under braking
+_SIDE = np.array([1.0, -1.0, 1.0, -1.0])  # sign of a corner's load loss in a left turn
 
 
 @dataclass
@@ -77,6 +79,64 @@ def simulate(runs: list[RunSpec], progress: bool = False) -> list[RunResult]:
             res.sensors = apply_sensor_model(res.sensors, res.spec.sensors, i)
             results[i] = res
     return results  # type: ignore[return-value]
+
+
+@dataclass
+class _State:
+    """What the batch carries from one step to the next: arrays [runs] or [runs, 4]."""
+
+    vx: np.ndarray
+    vy: np.ndarray
+    yaw_rate: np.ndarray
+    heading: np.ndarray  # for the counter-steer of hold_heading runs
+    dist: np.ndarray
+    omega: np.ndarray
+    pw: np.ndarray  # wheel-cylinder pressure
+    abs_active: np.ndarray
+    q: np.ndarray  # [runs, 3] ride: heave, pitch, roll
+    qd: np.ndarray
+    ax: np.ndarray  # the last step's: the load transfer lags the forces by one step
+    ay: np.ndarray
+    integ: np.ndarray  # the speed controller's integral
+    halted_at: np.ndarray
+    t_end: np.ndarray  # shrinks when a run stops after its halt
+
+
+@dataclass
+class _Command:
+    """The driver's inputs on one step, per run."""
+
+    act: np.ndarray  # segment action: 0 speed, 1 brake, 2 coast
+    target: np.ndarray  # the segment's speed target
+    p_cmd: np.ndarray  # master-cylinder pressure
+    swa: np.ndarray  # steering-wheel angle, counter-steer included
+
+
+@dataclass
+class _Wheels:
+    """One step's corner kinematics, loads and tire forces, [runs, 4], in each wheel's frame."""
+
+    cos_d: np.ndarray  # of the steer angle (1 at the rear)
+    sin_d: np.ndarray
+    vwx: np.ndarray  # ground speed along the wheel
+    vden: np.ndarray  # slip denominator
+    v_roll: np.ndarray
+    kappa: np.ndarray
+    u: np.ndarray  # strut travel
+    f_susp: np.ndarray
+    fz: np.ndarray
+    fx: np.ndarray
+    fy: np.ndarray
+    dfx: np.ndarray  # slope of the pure-slip fx in kappa
+    g_xa: np.ndarray  # combined-slip weight of fx
+
+
+def _unsprung_transfer(p: VehicleParams, m_u: np.ndarray) -> tuple[float, np.ndarray]:
+    """Load transfer of the unsprung masses per corner: (per unit ax, per unit ay)."""
+    lf_h = m_u.sum() * p.h_unsprung_m / p.wheelbase_m / 2.0
+    m_u_axle = np.array([m_u[0] + m_u[1]] * 2 + [m_u[2] + m_u[3]] * 2)
+    t_axle = np.array([p.tf_m, p.tf_m, p.tr_m, p.tr_m])
+    return lf_h, m_u_axle * p.h_unsprung_m / t_axle
 
 
 def _pad(rows: list[list], fill: float) -> np.ndarray:
@@ -157,6 +217,8 @@ class _Batch:
         self.stop_after = np.array(
             [np.inf if r.stop_after_halt_s is None else r.stop_after_halt_s for r in runs]
         )
+        self.rows = np.arange(n)
+        self.lf_h, self.roll_u = _unsprung_transfer(p, self.m_u)
 
     # --- schedules ----------------------------------------------------------------------------
     def _mu(self, t: float, dist: np.ndarray) -> np.ndarray:
@@ -180,171 +242,231 @@ class _Batch:
 
     # --- integration --------------------------------------------------------------------------
     def run(self, progress: bool) -> list[RunResult]:
-        p, dt, n = self.p, self.dt, len(self.runs)
-        steps_max = int(round(self.t_end.max() / dt)) + 1
+        steps_max = int(round(self.t_end.max() / self.dt)) + 1
         swa_all = self._steer(steps_max)
-        rows = np.arange(n)
-        vx = np.array([r.initial_speed_mps for r in self.runs])
-        vy = np.zeros(n)
-        yaw_rate = np.zeros(n)
-        heading = np.zeros(n)
-        dist = np.zeros(n)
-        omega = vx[:, None] / p.r_eff_m * np.ones(4)
-        pw = np.zeros((n, 4))
-        abs_active = np.zeros((n, 4), dtype=bool)
-        q = self.q_static.copy()
-        qd = np.zeros((n, 3))
-        ax = np.zeros(n)
-        ay = np.zeros(n)
-        integ = np.zeros(n)
-        halted_at = np.full(n, np.inf)
-        t_end = self.t_end.copy()
-        rec = _Recorder(n, steps_max)
-        lf_h = self.m_u.sum() * p.h_unsprung_m / p.wheelbase_m / 2.0
-        m_u_axle = np.array([self.m_u[0] + self.m_u[1]] * 2 + [self.m_u[2] + self.m_u[3]] * 2)
-        t_axle = np.array([p.tf_m, p.tf_m, p.tr_m, p.tr_m])
-        side = np.array([1.0, -1.0, 1.0, -1.0])
-        axle = np.array([1.0, 1.0, -1.0, -1.0])
+        s = self._initial_state()
+        rec = _Recorder(len(self.runs), steps_max)
         bar = _progress(steps_max, progress)
         k = 0
         for k in range(steps_max):
-            t = k * dt
-            if t > t_end.max() + 1e-9:
+            t = k * self.dt
+            if t > s.t_end.max() + 1e-9:
                 break
-            mu = self._mu(t, dist)
-            # Driver: current segment per run.
-            seg = np.maximum((self.seg_t <= t).sum(axis=1) - 1, 0)
-            act = self.seg_act[rows, seg]
-            t0 = self.seg_t[rows, seg]
-            ramp = self.seg_ramp[rows, seg]
-            ramp_frac = np.where(
-                ramp > 0, np.clip((t - t0) / np.where(ramp > 0, ramp, 1.0), 0.0, 1.0), 1.0
-            )
-            p_cmd = np.where(act == 1, self.seg_p[rows, seg] * ramp_frac, 0.0)
-            swa = swa_all[:, k]
-            correction = np.clip(
-                -(HEADING_GAIN * heading + YAW_RATE_GAIN * yaw_rate), -SWA_LIMIT_RAD, SWA_LIMIT_RAD
-            )
-            swa = np.where(self.hold_heading, swa + correction, swa)
-            delta = swa / p.steering_ratio
-            cos_d = 1.0 - self.front * (1.0 - np.cos(delta))[:, None]
-            sin_d = self.front * np.sin(delta)[:, None]
-            # Corner kinematics in each wheel's frame.
-            vxc = vx[:, None] - yaw_rate[:, None] * self.y_w
-            vyc = vy[:, None] + yaw_rate[:, None] * self.x_w
-            vwx = vxc * cos_d + vyc * sin_d
-            vwy = -vxc * sin_d + vyc * cos_d
-            # Vertical loads: struts plus the unsprung masses' own (rigid) load transfer.
-            u = q @ self.a.T
-            ud = qd @ self.a.T
-            f_susp = self.k_w * u + self.c_w * ud
-            fz = (
-                self.m_u * G
-                + f_susp
-                - axle * (lf_h * ax)[:, None]
-                - side * (m_u_axle * p.h_unsprung_m / t_axle) * ay[:, None]
-            )
-            fz = np.maximum(fz, 0.0)
-            # Tire forces.
-            vden = np.maximum(np.abs(vwx), V_LOW_MPS)
-            v_roll = omega * p.r_eff_m
-            kappa = (v_roll - vwx) / vden
-            alpha = np.arctan2(-vwy, vden)
-            fx0, dfx = self.tire.fx0_with_slope(kappa, fz, mu)
-            g_xa, g_yk = self.tire.combined_weights(kappa, alpha)
-            fx = fx0 * g_xa
-            fy = self.tire.fy0(alpha, fz, mu) * g_yk
-            # Drive torque: PI speed control, torque/power limits.
-            speed_mode = act == 0
-            err = np.where(speed_mode, self.seg_target[rows, seg] - vx, 0.0)
-            t_req = self.m * p.r_eff_m * (SPEED_KP * err + SPEED_KI * integ)
-            t_lim = np.minimum(
-                p.drive_torque_max_Nm, p.drive_power_max_W / np.maximum(omega.mean(axis=1), 1.0)
-            )
-            t_lim = np.minimum(t_lim, 0.9 * p.r_eff_m * (fz * mu).sum(axis=1))
-            t_drive = np.clip(t_req, 0.0, t_lim)
-            integ = np.where(speed_mode & (t_req < t_lim) & (t_req > 0), integ + err * dt, integ)
-            integ = np.where(speed_mode, integ, 0.0)
-            # Hydraulics and ABS.
-            pw, abs_active = self._hydraulics(pw, p_cmd, kappa, fz, mu, vx, abs_active)
-            # Wheel spin, semi-implicit in the tire's slip stiffness; brakes hold a stopped wheel.
-            t_brake = self.kb * pw
-            t_rr = p.rolling_resistance * fz * p.r_eff_m * np.minimum(v_roll / 0.5, 1.0)
-            # Traction control (ideal, per wheel, as ESC brake intervention does): no wheel gets
-            # more drive torque than its road can take, so open differentials do not spin a wheel on
-            # split mu.
-            t_wheel = np.minimum(t_drive[:, None] * self.drive_split, 0.9 * p.r_eff_m * mu * fz)
-            net = t_wheel - t_rr - p.r_eff_m * fx - t_brake
-            stiff = np.maximum(dfx * g_xa, 0.0) * p.r_eff_m**2 / vden
-            omega = np.maximum(
-                omega + dt / p.j_wheel_kgm2 * net / (1.0 + dt / p.j_wheel_kgm2 * stiff), 0.0
-            )
-            # Body.
-            fxb = fx * cos_d - fy * sin_d
-            fyb = fx * sin_d + fy * cos_d
-            drag = 0.5 * p.air_density_kg_m3 * p.cd_a_m2 * vx * vx
-            ax = (fxb.sum(axis=1) - drag) / self.m
-            ay = fyb.sum(axis=1) / self.m
-            mz = (self.x_w * fyb - self.y_w * fxb).sum(axis=1)
-            slip = _paper_slip(v_roll, vwx)
-            rec.store(
-                k,
-                vx=vx,
-                ax=ax,
-                ay=ay,
-                yaw_rate=yaw_rate,
-                swa=swa,
-                omega=omega,
-                p_cmd=p_cmd,
-                pw=pw,
-                defl=self.e * u,
-                fx=fx,
-                fy=fy,
-                fz=fz,
-                mu=mu,
-                slip=slip,
-                kappa=kappa,
-                dist=dist,
-                q=q,
-                abs_active=abs_active,
-            )
-            vx_new = np.maximum(vx + dt * (ax + yaw_rate * vy), 0.0)
-            vy = vy + dt * (ay - yaw_rate * vx)
-            yaw_rate = yaw_rate + dt * mz / self.iz
-            heading = heading + dt * yaw_rate
-            still = vx_new < 0.1  # a stopped car has no lateral/yaw motion left
-            vy = np.where(still, 0.0, vy)
-            yaw_rate = np.where(still, 0.0, yaw_rate)
-            vx = vx_new
-            dist = dist + vx * dt
-            # Ride: heave, pitch, roll of the sprung mass.
-            fs_sum = f_susp.sum(axis=1)
-            gen = np.column_stack(
-                [
-                    self.m_s * G - fs_sum,
-                    -(f_susp * self.x_w).sum(axis=1)
-                    + self.m_s * G * self.x_s
-                    - self.m_s * ax * self.h_s,
-                    -(f_susp * self.y_w).sum(axis=1)
-                    + self.m_s * G * self.y_s
-                    - self.m_s * ay * self.h_s,
-                ]
-            )
-            qd = qd + dt * gen / self.inertia_ride
-            q = q + dt * qd
-            # End runs that asked to stop once the car stands still after braking.
-            newly = (vx < HALT_SPEED_MPS) & (act == 1) & ~np.isfinite(halted_at)
-            halted_at = np.where(newly, t, halted_at)
-            t_end = np.minimum(t_end, halted_at + self.stop_after)
+            self._step(k, t, swa_all[:, k], s, rec)
             bar.update(1)
-        if (
-            bar.total and bar.n < bar.total
-        ):  # the runs stopped early (standing still after braking): done all the same
-            bar.total = bar.n
-            if hasattr(bar, "refresh"):
-                bar.refresh()
-        bar.close()
-        return self._results(rec, k + 1, t_end)
+        _close_progress(bar)
+        return self._results(rec, k + 1, s.t_end)
+
+    def _initial_state(self) -> _State:
+        n = len(self.runs)
+        vx = np.array([r.initial_speed_mps for r in self.runs])
+        return _State(
+            vx=vx,
+            vy=np.zeros(n),
+            yaw_rate=np.zeros(n),
+            heading=np.zeros(n),
+            dist=np.zeros(n),
+            omega=vx[:, None] / self.p.r_eff_m * np.ones(4),
+            pw=np.zeros((n, 4)),
+            abs_active=np.zeros((n, 4), dtype=bool),
+            q=self.q_static.copy(),
+            qd=np.zeros((n, 3)),
+            ax=np.zeros(n),
+            ay=np.zeros(n),
+            integ=np.zeros(n),
+            halted_at=np.full(n, np.inf),
+            t_end=self.t_end.copy(),
+        )
+
+    def _step(self, k: int, t: float, swa_sched: np.ndarray, s: _State, rec: _Recorder) -> None:
+        """One step, in the order the car's systems act. The loads use the previous step's
+        accelerations, and the records are taken before the body and ride are integrated."""
+        mu = self._mu(t, s.dist)
+        cmd = self._driver(t, swa_sched, s)
+        w = self._wheels(s, cmd.swa, mu)
+        t_drive = self._drive_torque(s, cmd, w.fz, mu)
+        s.pw, s.abs_active = self._hydraulics(
+            s.pw, cmd.p_cmd, w.kappa, w.fz, mu, s.vx, s.abs_active
+        )
+        s.omega = self._wheel_spin(s, w, t_drive, mu)
+        s.ax, s.ay, mz = self._body_forces(s.vx, w)
+        self._record(rec, k, s, cmd, w, mu)
+        self._integrate_body(s, mz)
+        self._integrate_ride(s, w.f_susp)
+        self._end_halted(s, cmd.act, t)
+
+    def _driver(self, t: float, swa_sched: np.ndarray, s: _State) -> _Command:
+        """Each run's current driver segment: brake-pressure ramp, speed target, steering."""
+        rows = self.rows
+        seg = np.maximum((self.seg_t <= t).sum(axis=1) - 1, 0)
+        act = self.seg_act[rows, seg]
+        t0 = self.seg_t[rows, seg]
+        ramp = self.seg_ramp[rows, seg]
+        ramp_frac = np.where(
+            ramp > 0, np.clip((t - t0) / np.where(ramp > 0, ramp, 1.0), 0.0, 1.0), 1.0
+        )
+        p_cmd = np.where(act == 1, self.seg_p[rows, seg] * ramp_frac, 0.0)
+        correction = np.clip(
+            -(HEADING_GAIN * s.heading + YAW_RATE_GAIN * s.yaw_rate), -SWA_LIMIT_RAD, SWA_LIMIT_RAD
+        )
+        swa = np.where(self.hold_heading, swa_sched + correction, swa_sched)
+        return _Command(act=act, target=self.seg_target[rows, seg], p_cmd=p_cmd, swa=swa)
+
+    def _vertical_loads(self, s: _State) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(strut travel u, strut forces, wheel loads): the struts plus the unsprung masses' own
+        (rigid) load transfer, which no strut carries."""
+        u = s.q @ self.a.T
+        ud = s.qd @ self.a.T
+        f_susp = self.k_w * u + self.c_w * ud
+        fz = (
+            self.m_u * G
+            + f_susp
+            - _AXLE * (self.lf_h * s.ax)[:, None]
+            - _SIDE * self.roll_u * s.ay[:, None]
+        )
+        return u, f_susp, np.maximum(fz, 0.0)
+
+    def _wheels(self, s: _State, swa: np.ndarray, mu: np.ndarray) -> _Wheels:
+        """Corner kinematics in each wheel's frame, loads, and the tires' combined-slip forces."""
+        p = self.p
+        delta = swa / p.steering_ratio
+        cos_d = 1.0 - self.front * (1.0 - np.cos(delta))[:, None]
+        sin_d = self.front * np.sin(delta)[:, None]
+        vxc = s.vx[:, None] - s.yaw_rate[:, None] * self.y_w
+        vyc = s.vy[:, None] + s.yaw_rate[:, None] * self.x_w
+        vwx = vxc * cos_d + vyc * sin_d
+        vwy = -vxc * sin_d + vyc * cos_d
+        u, f_susp, fz = self._vertical_loads(s)
+        vden = np.maximum(np.abs(vwx), V_LOW_MPS)
+        v_roll = s.omega * p.r_eff_m
+        kappa = (v_roll - vwx) / vden
+        alpha = np.arctan2(-vwy, vden)
+        fx0, dfx = self.tire.fx0_with_slope(kappa, fz, mu)
+        g_xa, g_yk = self.tire.combined_weights(kappa, alpha)
+        fx = fx0 * g_xa
+        fy = self.tire.fy0(alpha, fz, mu) * g_yk
+        return _Wheels(
+            cos_d=cos_d,
+            sin_d=sin_d,
+            vwx=vwx,
+            vden=vden,
+            v_roll=v_roll,
+            kappa=kappa,
+            u=u,
+            f_susp=f_susp,
+            fz=fz,
+            fx=fx,
+            fy=fy,
+            dfx=dfx,
+            g_xa=g_xa,
+        )
+
+    def _drive_torque(self, s: _State, cmd: _Command, fz: np.ndarray, mu: np.ndarray) -> np.ndarray:
+        """PI speed control within the drive's torque, power and grip limits; updates s.integ."""
+        p = self.p
+        speed_mode = cmd.act == 0
+        err = np.where(speed_mode, cmd.target - s.vx, 0.0)
+        t_req = self.m * p.r_eff_m * (SPEED_KP * err + SPEED_KI * s.integ)
+        t_lim = np.minimum(
+            p.drive_torque_max_Nm, p.drive_power_max_W / np.maximum(s.omega.mean(axis=1), 1.0)
+        )
+        t_lim = np.minimum(t_lim, 0.9 * p.r_eff_m * (fz * mu).sum(axis=1))
+        t_drive = np.clip(t_req, 0.0, t_lim)
+        # anti-windup: the integral only runs while the request is inside the limits
+        integ = np.where(
+            speed_mode & (t_req < t_lim) & (t_req > 0), s.integ + err * self.dt, s.integ
+        )
+        s.integ = np.where(speed_mode, integ, 0.0)
+        return t_drive
+
+    def _wheel_spin(self, s: _State, w: _Wheels, t_drive: np.ndarray, mu: np.ndarray) -> np.ndarray:
+        """The new wheel speeds: semi-implicit in the tire's slip stiffness (the spin equation is
+        stiff at low speed); brakes hold a stopped wheel."""
+        p, dt = self.p, self.dt
+        t_brake = self.kb * s.pw
+        t_rr = p.rolling_resistance * w.fz * p.r_eff_m * np.minimum(w.v_roll / 0.5, 1.0)
+        # Traction control (ideal, per wheel, as ESC brake intervention does): no wheel gets more
+        # drive torque than its road can take, so open differentials do not spin a wheel on split
+        # mu.
+        t_wheel = np.minimum(t_drive[:, None] * self.drive_split, 0.9 * p.r_eff_m * mu * w.fz)
+        net = t_wheel - t_rr - p.r_eff_m * w.fx - t_brake
+        stiff = np.maximum(w.dfx * w.g_xa, 0.0) * p.r_eff_m**2 / w.vden
+        return np.maximum(
+            s.omega + dt / p.j_wheel_kgm2 * net / (1.0 + dt / p.j_wheel_kgm2 * stiff), 0.0
+        )
+
+    def _body_forces(self, vx: np.ndarray, w: _Wheels) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ax, ay, yaw moment) of the body from the tire forces turned into the car's frame."""
+        p = self.p
+        fxb = w.fx * w.cos_d - w.fy * w.sin_d
+        fyb = w.fx * w.sin_d + w.fy * w.cos_d
+        drag = 0.5 * p.air_density_kg_m3 * p.cd_a_m2 * vx * vx
+        ax = (fxb.sum(axis=1) - drag) / self.m
+        ay = fyb.sum(axis=1) / self.m
+        mz = (self.x_w * fyb - self.y_w * fxb).sum(axis=1)
+        return ax, ay, mz
+
+    def _record(
+        self, rec: _Recorder, k: int, s: _State, cmd: _Command, w: _Wheels, mu: np.ndarray
+    ) -> None:
+        rec.store(
+            k,
+            vx=s.vx,
+            ax=s.ax,
+            ay=s.ay,
+            yaw_rate=s.yaw_rate,
+            swa=cmd.swa,
+            omega=s.omega,
+            p_cmd=cmd.p_cmd,
+            pw=s.pw,
+            defl=self.e * w.u,
+            fx=w.fx,
+            fy=w.fy,
+            fz=w.fz,
+            mu=mu,
+            slip=_paper_slip(w.v_roll, w.vwx),
+            kappa=w.kappa,
+            dist=s.dist,
+            q=s.q,
+            abs_active=s.abs_active,
+        )
+
+    def _integrate_body(self, s: _State, mz: np.ndarray) -> None:
+        """Planar motion, semi-implicit Euler; the car does not reverse."""
+        dt = self.dt
+        vx_new = np.maximum(s.vx + dt * (s.ax + s.yaw_rate * s.vy), 0.0)
+        s.vy = s.vy + dt * (s.ay - s.yaw_rate * s.vx)
+        s.yaw_rate = s.yaw_rate + dt * mz / self.iz
+        s.heading = s.heading + dt * s.yaw_rate
+        still = vx_new < 0.1  # a stopped car has no lateral/yaw motion left
+        s.vy = np.where(still, 0.0, s.vy)
+        s.yaw_rate = np.where(still, 0.0, s.yaw_rate)
+        s.vx = vx_new
+        s.dist = s.dist + s.vx * dt
+
+    def _integrate_ride(self, s: _State, f_susp: np.ndarray) -> None:
+        """Heave, pitch and roll of the sprung mass under the strut forces and this step's
+        accelerations."""
+        fs_sum = f_susp.sum(axis=1)
+        gen = np.column_stack(
+            [
+                self.m_s * G - fs_sum,
+                -(f_susp * self.x_w).sum(axis=1)
+                + self.m_s * G * self.x_s
+                - self.m_s * s.ax * self.h_s,
+                -(f_susp * self.y_w).sum(axis=1)
+                + self.m_s * G * self.y_s
+                - self.m_s * s.ay * self.h_s,
+            ]
+        )
+        s.qd = s.qd + self.dt * gen / self.inertia_ride
+        s.q = s.q + self.dt * s.qd
+
+    def _end_halted(self, s: _State, act: np.ndarray, t: float) -> None:
+        """Ends the runs that asked to stop once the car stands still after braking."""
+        newly = (s.vx < HALT_SPEED_MPS) & (act == 1) & ~np.isfinite(s.halted_at)
+        s.halted_at = np.where(newly, t, s.halted_at)
+        s.t_end = np.minimum(s.t_end, s.halted_at + self.stop_after)
 
     def _hydraulics(self, pw, p_cmd, kappa, fz, mu, vx, abs_active):
         dt, tau = self.dt, self.p.brake_lag_s
@@ -454,3 +576,12 @@ def _progress(total: int, enabled: bool):
     from brakesense.progress import bar
 
     return bar(total=total, unit="step", desc="simulate", enabled=enabled)
+
+
+def _close_progress(bar) -> None:
+    if bar.total and bar.n < bar.total:
+        # the runs stopped early (standing still after braking): done all the same
+        bar.total = bar.n
+        if hasattr(bar, "refresh"):
+            bar.refresh()
+    bar.close()

@@ -73,6 +73,7 @@ import numpy as np
 from brakesense.errors import ConfigError
 from brakesense.estimation import (
     DEFAULT_FEATURES,
+    BrakeWindowAverager,
     ConstantFriction,
     Estimator,
     EstimatorConfig,
@@ -274,21 +275,35 @@ def extract_labelled_windows(
         if avg.ready:  # a window completed on this tick (counters already reset)
             cur.append(k)
             if e.window_ready:
-                m = mu[cur]
-                rows["t_s"].append(e.t_s)
-                rows["v0_mps"].append(avg.out_v0)
-                rows["decel_mps2"].append(avg.out_decel)
-                rows["slip"].append(list(avg.out_slip))
-                rows["mass_kg"].append(e.mass_kg if mass_override is None else mass_override)
-                rows["y"].append(m.mean(axis=0))
-                rows["spread"].append(m.max(axis=0) - m.min(axis=0))
+                mass = e.mass_kg if mass_override is None else mass_override
+                _append_window(rows, e.t_s, avg, mass, mu[cur])
             cur = []
         elif avg.count == prev + 1:
             cur.append(k)
         elif avg.count == 0:
             cur = []  # window dropped (release, steering, invalid input, completed at low speed)
+    return _window_arrays(rows)
+
+
+def _append_window(
+    rows: dict[str, list], t_s: float, avg: BrakeWindowAverager, mass_kg: float, mu: np.ndarray
+) -> None:
+    """Add the window ``avg`` just completed to ``rows``; ``mu``: the true mu ``[ticks, 4]`` of
+    the ticks it accumulated."""
+    rows["t_s"].append(t_s)
+    rows["v0_mps"].append(avg.out_v0)
+    rows["decel_mps2"].append(avg.out_decel)
+    rows["slip"].append(list(avg.out_slip))
+    rows["mass_kg"].append(mass_kg)
+    rows["y"].append(mu.mean(axis=0))
+    rows["spread"].append(mu.max(axis=0) - mu.min(axis=0))
+
+
+def _window_arrays(rows: dict[str, list]) -> dict[str, np.ndarray]:
+    """The collected window rows as arrays, with the network's normalised inputs ``x``."""
     v0 = np.array(rows["v0_mps"], dtype=float)
     dv = np.array(rows["decel_mps2"], dtype=float)
+    # reshape: with no window at all the empty arrays still have their 4 wheel columns
     slip = np.array(rows["slip"], dtype=float).reshape(-1, 4)
     m = np.array(rows["mass_kg"], dtype=float)
     return {

@@ -7,6 +7,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from brakesense.errors import ConfigError
 from brakesense.estimation.tire_map import fz_curves_for
@@ -17,6 +18,11 @@ from brakesense.vehicle import (
     file_sha256,
     load_vehicle,
 )
+
+if TYPE_CHECKING:
+    # for the signatures only: train.py imports torch, which this module keeps out until it trains
+    from brakesense.training.dataset import WindowSet
+    from brakesense.training.train import TrainResult
 
 log = logging.getLogger("brakesense.train")
 
@@ -128,18 +134,76 @@ def features_tire_map(vehicle: VehicleParams, path: Path | None):
     )
 
 
+def training_data_names(job: TrainJob) -> list[str]:
+    """The scenarios' names as the model metadata and the report list them (a parsed table by its
+    ``name``)."""
+    return [sc.get("name", "<table>") if isinstance(sc, dict) else str(sc) for sc in job.scenarios]
+
+
+def model_metadata(
+    job: TrainJob,
+    vehicle: VehicleParams,
+    data_names: list[str],
+    trigger_ratio: float,
+    v_emit_mps: float,
+) -> dict[str, str]:
+    """The metadata stamped into the ONNX model: who trained it, on what, and the friction
+    window settings (of the estimator) it was trained for."""
+    from brakesense.estimation.friction import META_TRIGGER, META_V_EMIT
+
+    return {
+        "brakesense.trained_by": job.command,
+        **vehicle_metadata(vehicle),
+        "brakesense.training_data": ",".join(
+            data_names
+            + [str(c) for c in job.csvs]
+            + (["extra_training_scenarios"] if job.extra else [])
+        ),
+        "brakesense.loss": "binary cross-entropy, soft targets (paper eq. 25 / Appendix A)",
+        "brakesense.seed": str(job.seed),
+        "brakesense.epochs": str(job.epochs),
+        META_TRIGGER: repr(trigger_ratio),
+        META_V_EMIT: repr(v_emit_mps),
+    }
+
+
+def write_job_report(
+    job: TrainJob,
+    report: Path,
+    res: TrainResult,
+    ws: WindowSet,
+    check: dict,
+    vehicle: VehicleParams,
+    data_names: list[str],
+    t0: float,
+) -> None:
+    """Write the training report into ``report`` and log its files (``t0``: when the job started,
+    on ``time.perf_counter``'s clock)."""
+    from brakesense.training.train import build_summary, write_report
+
+    summary = build_summary(
+        res,
+        ws,
+        job.command,
+        display_path(job.out),
+        check,
+        {
+            "scenarios": data_names,
+            "csv": [str(c) for c in job.csvs],
+            "extra_runs": job.extra,
+            "vehicle": vehicle.name,
+            "total_seconds": time.perf_counter() - t0,
+        },
+    )
+    files = write_report(report, res, ws, summary)
+    log.info("report: %s", ", ".join(str(f) for f in files))
+
+
 def run_training(job: TrainJob) -> dict:
     """Simulate/read, train, export and verify; returns the numbers of the fit (for the summary)."""
     from brakesense.estimation import EstimatorConfig
-    from brakesense.estimation.friction import META_TRIGGER, META_V_EMIT
     from brakesense.training.dataset import build_window_set
-    from brakesense.training.train import (
-        TrainConfig,
-        build_summary,
-        export_and_verify,
-        train,
-        write_report,
-    )
+    from brakesense.training.train import TrainConfig, export_and_verify, train
 
     vehicle = load_vehicle(job.vehicle if job.vehicle is not None else DEFAULT_VEHICLE)
     tmap = features_tire_map(vehicle, job.tire_map)
@@ -162,23 +226,8 @@ def run_training(job: TrainJob) -> dict:
     res = train(ws, TrainConfig(epochs=job.epochs, seed=job.seed), log=log.info)
     log.info("trained in %.1f s, best epoch %d", res.seconds, res.best_epoch)
     cfg = EstimatorConfig().friction
-    data_names = [
-        sc.get("name", "<table>") if isinstance(sc, dict) else str(sc) for sc in job.scenarios
-    ]
-    meta = {
-        "brakesense.trained_by": job.command,
-        **vehicle_metadata(vehicle),
-        "brakesense.training_data": ",".join(
-            data_names
-            + [str(c) for c in job.csvs]
-            + (["extra_training_scenarios"] if job.extra else [])
-        ),
-        "brakesense.loss": "binary cross-entropy, soft targets (paper eq. 25 / Appendix A)",
-        "brakesense.seed": str(job.seed),
-        "brakesense.epochs": str(job.epochs),
-        META_TRIGGER: repr(cfg.trigger_ratio),
-        META_V_EMIT: repr(cfg.v_emit_mps),
-    }
+    data_names = training_data_names(job)
+    meta = model_metadata(job, vehicle, data_names, cfg.trigger_ratio, cfg.v_emit_mps)
     job.out.parent.mkdir(parents=True, exist_ok=True)
     check = export_and_verify(
         res, ws, job.out, cfg.window_s, cfg.v0_mode, meta, decel_source=cfg.decel_source
@@ -194,22 +243,7 @@ def run_training(job: TrainJob) -> dict:
         "validation RMSE per wheel: %s", ", ".join(f"{w} {m['rmse']:.3f}" for w, m in val.items())
     )
     if job.report is not None:
-        summary = build_summary(
-            res,
-            ws,
-            job.command,
-            display_path(job.out),
-            check,
-            {
-                "scenarios": data_names,
-                "csv": [str(c) for c in job.csvs],
-                "extra_runs": job.extra,
-                "vehicle": vehicle.name,
-                "total_seconds": time.perf_counter() - t0,
-            },
-        )
-        files = write_report(job.report, res, ws, summary)
-        log.info("report: %s", ", ".join(str(f) for f in files))
+        write_job_report(job, job.report, res, ws, check, vehicle, data_names, t0)
     return {
         "vehicle": vehicle.name,
         "windows": int(ws.n),

@@ -247,12 +247,25 @@ def write_report(
     ``report.md``."""
     import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    matplotlib.use("Agg")  # before pyplot is imported (by the plots below): no display needed
 
     d = Path(report_dir)
     d.mkdir(parents=True, exist_ok=True)
-    files = []
+    files = [_write_loss_plot(res, d / "loss.png")]
+    pred = predict(res.model, ws.x)
+    files.append(_write_fit_per_wheel_plot(res, ws, pred, d / "fit_per_wheel.png"))
+    files.append(_write_scatter_plot(res, ws, pred, d / "scatter_per_wheel.png"))
+    files.append(d / "summary.json")
+    files[-1].write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    files.append(d / "report.md")
+    files[-1].write_text(_markdown(summary))
+    return files
+
+
+def _write_loss_plot(res: TrainResult, path: Path) -> Path:
+    """Training (and validation) loss per epoch, with the kept epoch marked."""
+    import matplotlib.pyplot as plt
+
     h = res.history
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.semilogy(h["epoch"], h["train_loss"], label="train")
@@ -265,11 +278,15 @@ def write_report(
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    files.append(d / "loss.png")
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    return _save_figure(fig, path)
 
-    pred = predict(res.model, ws.x)
+
+def _write_fit_per_wheel_plot(
+    res: TrainResult, ws: WindowSet, pred: np.ndarray, path: Path
+) -> Path:
+    """True mu and the network's output over all windows, one panel per wheel (cf. Fig. 11)."""
+    import matplotlib.pyplot as plt
+
     order = np.lexsort((ws.t_s, ws.run))  # windows in run/time order, like Fig. 11's sample axis
     fig, axes = plt.subplots(4, 1, figsize=(11, 10), sharex=True)
     idx = np.arange(len(order))
@@ -295,9 +312,12 @@ def write_report(
     axes[-1].set_xlabel("window (runs in order)")
     fig.suptitle("True road friction vs trained ANN output per wheel (cf. paper Fig. 11)")
     fig.tight_layout()
-    files.append(d / "fit_per_wheel.png")
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    return _save_figure(fig, path)
+
+
+def _write_scatter_plot(res: TrainResult, ws: WindowSet, pred: np.ndarray, path: Path) -> Path:
+    """Network output against true mu per wheel, training and validation windows apart."""
+    import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 4, figsize=(14, 3.8), sharey=True)
     for i, (ax, w) in enumerate(zip(axes, WHEELS)):
@@ -315,15 +335,17 @@ def write_report(
     axes[0].set_ylabel("ANN mu")
     axes[0].legend(fontsize=8, markerscale=6)
     fig.tight_layout()
-    files.append(d / "scatter_per_wheel.png")
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    return _save_figure(fig, path)
 
-    files.append(d / "summary.json")
-    files[-1].write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
-    files.append(d / "report.md")
-    files[-1].write_text(_markdown(summary))
-    return files
+
+def _save_figure(fig, path: Path) -> Path:
+    """Write ``fig`` (a matplotlib figure) to ``path`` and close it, so that the report's figures
+    do not pile up in pyplot's registry."""
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def _markdown(s: dict) -> str:
