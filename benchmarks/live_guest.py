@@ -2,9 +2,10 @@
 canplayer at real time, once with the compiled estimation core and once with its Python source,
 alternately.
 
-    .venv/bin/brakesense simulate fig13_mu_transition_1800kg --out out/fig13.log      # on the host
-    (out/: ignored) bash tools/vcan-vm.sh .venv/bin/python benchmarks/live_guest.py out/fig13.log
+    # on the host (out/: ignored)
+    .venv/bin/brakesense simulate fig13_mu_transition_1800kg --out out/fig13.log
     # in the guest (~6 min)
+    bash tools/vcan-vm.sh .venv/bin/python benchmarks/live_guest.py out/fig13.log
 
 The guest is software-emulated (roughly an ECU-class core or slower; tools/vcan-vm.sh). Per run it
 prints the service's own end-of-run figures from its recording's last diagnostics record: frames

@@ -1,8 +1,8 @@
 """brakesense benchmark suite: every figure next to a baseline measured in the same run, written to
 RESULTS.md.
 
-    .venv/bin/python benchmarks/run.py [--quick] [--only
-    decode,estimator,replay,recording,live,startup,fleet]
+    .venv/bin/python benchmarks/run.py [--quick]
+        [--only decode,estimator,replay,recording,live,startup,fleet]
 
 Figures (issue 7): decode (service codec vs cantools), estimation step (p50/p99 per tick, allocation
 per tick), replay (data seconds per wall second, candump and MCAP, of a log at the DBC cycle times

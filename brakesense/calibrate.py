@@ -43,7 +43,13 @@ from brakesense.estimation.tire_map import TireMap, build_tire_map, fz_curves_fo
 from brakesense.filekind import check_kind
 from brakesense.service.config import resolve_config_path
 from brakesense.tire import Pac2002Tire
-from brakesense.training.job import TrainJob, check_torch, run_training
+from brakesense.training.job import (
+    DEFAULT_EPOCHS,
+    DEFAULT_SEED,
+    TrainJob,
+    check_torch,
+    run_training,
+)
 from brakesense.vehicle import VEHICLE_DIR, VehicleParams, file_sha256, load_vehicle
 
 log = logging.getLogger("brakesense.calibrate")
@@ -340,8 +346,8 @@ class CalibrationRequest:
     tire: Path | None = None  # default: the vehicle file's tire_file
     base_config: str | None = None  # DBC and signal mapping (default: the shipped c_class_can)
     design: str = "full"
-    epochs: int = 60
-    seed: int = 0
+    epochs: int = DEFAULT_EPOCHS
+    seed: int = DEFAULT_SEED
     force: bool = False
     progress: bool = True
 

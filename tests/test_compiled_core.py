@@ -146,7 +146,7 @@ def test_pure_python_is_chosen_for_every_core_module_and_nothing_else(tmp_path):
         _SourceWhenStale(d, pure=False).find_spec(f"{PACKAGE}.pipeline") is None
     )  # the compiled core
     assert (
-        _SourceWhenStale(d, pure=True).find_spec(f"{PACKAGE}.tire_map_cli") is None
+        _SourceWhenStale(d, pure=True).find_spec(f"{PACKAGE}.friction") is None
     )  # no extension there
     assert _SourceWhenStale(d, pure=True).find_spec("brakesense.service.core") is None
 

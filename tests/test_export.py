@@ -1,5 +1,5 @@
-"""`brakesense export`: a recording's frames through python-can's writers, and back through replay's
-readers (python-can's `can/io` habit: every format written, then read)."""
+"""`brakesense export`: a recording's frames through brakesense.io.logs' writers, and back through
+its readers (python-can's `can/io` habit: every format written, then read)."""
 
 import subprocess
 import sys

@@ -111,7 +111,7 @@ def _estimate(rng: np.random.Generator) -> Estimate:
     def pick():
         return rng.choice(
             [math.nan, math.inf, -math.inf, 0.0, -0.0, 1e9, -1e9, float(rng.normal() * 5000)]
-        )  # noqa: E731
+        )
 
     e.state = Mode(
         int(rng.integers(0, 7))

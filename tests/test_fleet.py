@@ -293,3 +293,23 @@ def test_a_file_gone_since_it_was_listed_is_recorded_without_starting_ray(tmp_pa
     (row,) = _rows(tmp_path / "out" / "files.parquet")
     assert row["status"] == "failed" and "No such file" in row["error"] and row["attempts"] == 0
     assert r.ray_start_s == 0.0 and r.failed == [r.files[0]]
+
+
+def test_the_fleet_code_hash_covers_every_module_a_replay_imports():
+    """A changed reader, scorer or estimator must not let a rerun reuse old parts."""
+    import grimp
+
+    from brakesense.fleet.batch import _REPLAY_PATH
+
+    g = grimp.build_graph("brakesense")
+    used = g.find_upstream_modules("brakesense.replay.job") | {"brakesense.replay.job"}
+
+    def covered(module: str) -> bool:
+        rel = module.removeprefix("brakesense.").replace(".", "/")
+        return any(
+            rel == p.removesuffix(".py") or rel.startswith(p + "/") or rel == p
+            for p in _REPLAY_PATH
+        )
+
+    missing = sorted(m for m in used if m != "brakesense" and not covered(m))
+    assert not missing, missing

@@ -161,11 +161,9 @@ def test_mass_feeds_loads(run):
 def test_prior_slip_is_low_passed_so_an_abs_overshoot_is_not_friction(tmap):
     # a wheel that jumps to 12 % slip at brake onset (an ABS cycle's first overshoot); ax small, so
     # the slip bound decides. Filters on V_x and slip off: the bound's slip is |slip| low-passed
-    # over 20 ms,
-    # |s| (1 - (1 - dt/tau)^n) after n ticks, against the instantaneous |s| of the paper
-    # configuration.
+    # over 20 ms, |s| (1 - (1 - dt/tau)^n) after n ticks, against the instantaneous |s| of the
+    # paper configuration.
     n, s_w = 200, -0.12
-    np.arange(n) * 0.001
     vx = np.full(n, 25.0)
     omega = np.full((n, 4), 25.0 / P.r_eff_m)
     omega[:, 0] *= 1 + s_w

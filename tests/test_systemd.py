@@ -86,7 +86,7 @@ def test_template_and_plain_unit_agree():
     def strip(t):
         return [
             line
-            for line in t.replace("%i", "can0").replace("%I", "can0").splitlines()  # noqa: E731
+            for line in t.replace("%i", "can0").replace("%I", "can0").splitlines()
             if line and not line.startswith("#")
         ]
 

@@ -2,8 +2,7 @@
 frames and 10 ms estimates the service gives for it today. tests/test_golden.py replays the log and
 fails on any change.
 
-    .venv/bin/python tools/golden.py            # after an intended change of the estimates, with
-    the reason in git
+    .venv/bin/python tools/golden.py   # after an intended change of the estimates, reason in git
 
 Regenerate only for a change that is meant to move estimates (a retrained model, a new filter),
 never to make the test pass: its diff is the record of what moved.

@@ -1,10 +1,9 @@
 """``brakesense evaluate``: run the paper's validation scenarios (and unseen ones) through the
 estimator.
 
-    brakesense evaluate [--scenario FILE ...] [--plant sim|commonroad[:N]] [--config FILE] [--json]
-    [--plots DIR]
-                        [--model PATH] [--tire-map PATH] [--paper] [--no-baseline] [--no-can]
-                        [--can-cycle MESSAGE=MS ...]
+    brakesense evaluate [--scenario FILE ...] [--plant sim|commonroad[:N]] [--config FILE]
+                        [--json] [--plots DIR] [--model PATH] [--tire-map PATH] [--paper]
+                        [--no-baseline] [--no-can] [--can-cycle MESSAGE=MS ...]
 
 Prints the brake-force table (correlation eq. 29 and NRMSE per scenario and wheel, next to the
 paper's Tables 2-3 and the wheel-dynamics-observer baseline), the mass table and the targets;

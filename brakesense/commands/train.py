@@ -2,8 +2,7 @@
 ONNX.
 
     brakesense train [--scenario FILE ...] [--csv FILE ...] [--no-extra] [--vehicle FILE]
-    [--tire-map FILE]
-                     [--out PATH.onnx] [--report DIR] [--epochs N] [--seed S]
+                     [--tire-map FILE] [--out PATH.onnx] [--report DIR] [--epochs N] [--seed S]
 
 Defaults train the shipped model's design: the paper's training design (``training_set.toml``) plus
 the extra runs of :func:`brakesense.training.dataset.extra_training_scenarios`, written to

@@ -28,8 +28,8 @@ Notes on the equations as printed:
 Sensitivities (for the force balance, :mod:`.force_balance`; not in the paper). With ``FX0'`` the
 map's slope in slip at ``p``::
 
-    dF/d(ln mu) = (mu/mu0) (FX0(p) - p FX0'(p))     how much a relative friction error moves the
-    force dF/d sigma  = FX0'(p)                           how much a slip error moves it
+    dF/d(ln mu) = (mu/mu0) (FX0(p) - p FX0'(p))   how much a relative friction error moves it
+    dF/d sigma  = FX0'(p)                         how much a slip error moves it
 
 In the linear range (``FX0 ~ C p``) the first is ~0: the similarity method keeps the slip stiffness,
 so the force there does not depend on mu. At the peak (``FX0' = 0``) it is the force itself. A

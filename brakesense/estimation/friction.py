@@ -9,9 +9,8 @@ trigger: it skips the pressure build-up; ``r = trigger_ratio``: paper 0.97, defa
 ``N = round(window_s / dt)`` samples (paper: 20 samples at 1 kHz; here specified in time, 0.020 s,
 so another sample rate gives the same window in seconds). Per window:
 
-    dVx_mean    = (1/N) sum_t (V_x,t - V_x,t-1) / dt       (eq. 15, Alg. 2 lines 8-10)    [m/s^2, <
-    0 braking] sigma_mean_i = (1/N) sum_t sigma_i,t                     (Alg. 2 lines 11-13)
-    [-, < 0 braking]
+    dVx_mean     = (1/N) sum_t (V_x,t - V_x,t-1) / dt  (eq. 15, Alg. 2 l. 8-10) [m/s^2, < 0 braking]
+    sigma_mean_i = (1/N) sum_t sigma_i,t               (Alg. 2 l. 11-13)      [-, < 0 braking]
 
 When the window is complete and ``V_x > v_emit_mps`` (paper 5 km/h, default 10 km/h) the window
 outputs are latched (``out_V0``, ``out_dVx``, ``out_sigma_i``, lines 14-17) and a *window-ready*

@@ -6,8 +6,8 @@ dampers. The body pitches, and until the pitch settles part of the braking momen
 pitch instead of loading the front axle. Pitch of the sprung mass about its CG (no anti-dive
 geometry)::
 
-    I_y th'' + C_th th' + K_th th = M(t) = m_s h_s a_x            K_th = sum_i k_w,i x_i^2,  C_th =
-    sum_i c_w,i x_i^2
+    I_y th'' + C_th th' + K_th th = M(t) = m_s h_s a_x
+    K_th = sum_i k_w,i x_i^2,  C_th = sum_i c_w,i x_i^2
 
 with wheel rates ``k_w = k e^2``, ``c_w = c e^2`` and the corners' ``x_i``; the struts carry
 ``M_s = K_th th + C_th th'`` (steady state: ``M_s = M``). The same for roll with ``I_x``, ``y_i``

@@ -7,15 +7,14 @@ and the driver holds it straight with counter-steer. With the lateral tire force
 angles (a single-track model, small angles, axle cornering stiffnesses ``C_f``, ``C_r``)::
 
     m a_y        = F_yf + F_yr
-    I_z r_dot    = l_f F_yf - l_r F_yr + M_x,     M_x = (t_f / 2)(F_x,FR - F_x,FL) + (t_r /
-    2)(F_x,RR - F_x,RL) F_yf / C_f - F_yr / C_r = delta - L r / V_x      (the two slip angles less
-    the unknown side slip)
+    I_z r_dot    = l_f F_yf - l_r F_yr + M_x
+    M_x          = (t_f / 2)(F_x,FR - F_x,FL) + (t_r / 2)(F_x,RR - F_x,RL)
+    F_yf / C_f - F_yr / C_r = delta - L r / V_x   (the two slip angles less the unknown side slip)
 
 so, with the side slip eliminated and ``C_eq = C_f C_r / (C_f + C_r)``::
 
     F_yf = C_eq (delta - L r / V_x) + (C_eq / C_r) m a_y
-    M_x  = I_z r_dot + l_r m a_y - L F_yf                                                       (N
-    m)
+    M_x  = I_z r_dot + l_r m a_y - L F_yf                                        (N m)
 
 ``delta`` is the road-wheel angle (steering-wheel angle / ratio). The stiffnesses are the tire
 file's (``Pac2002Tire.cornering_stiffness`` at the static axle loads, two tires per axle); a braked

@@ -147,10 +147,10 @@ def frame_series(decoded, name: str, keys: list[str]):
 
 
 def score_frames(decoded, run) -> dict:
-    """The figures of estimates decoded from the bus (:class:`~brakesense.service.outputs.Decoded`
-    frames) against a run's truth (``t_s``, ``truth``, ``sensors``: a simulated run or the truth a
-    ``simulate`` MCAP carries), the truth sampled at the frames' data times; what ``demo`` and
-    ``replay`` report."""
+    """The figures of estimates decoded from the bus
+    (:class:`~brakesense.service.outputs.DecodedOutput` frames) against a run's truth (``t_s``,
+    ``truth``, ``sensors``: a simulated run or the truth a ``simulate`` MCAP carries), the truth
+    sampled at the frames' data times; what ``demo`` and ``replay`` report."""
     dt = float(run.t_s[1] - run.t_s[0])
     t_lo, t_hi = float(run.t_s[0]) - 0.5 * dt, float(run.t_s[-1]) + 0.5 * dt
     phase = run_braking_phase(run.truth, run.sensors)

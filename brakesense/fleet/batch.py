@@ -204,16 +204,23 @@ def config_sha256(config: str) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
+# what a replay runs (not the CLI, training, the simulator or this package); tests/test_fleet.py
+# holds it to what brakesense.replay.job imports
 _REPLAY_PATH = (
     "estimation",
     "service",
+    "io",
     "replay",
+    "evaluation/metrics.py",
+    "units.py",
+    "errors.py",
+    "progress.py",
     "vehicle.py",
     "tire.py",
     "sprung_body.py",
     "filekind.py",
     "_core_build.py",
-)  # what a replay runs (not the CLI, training, the simulator or this package)
+)
 _LIBRARIES = ("numpy", "onnxruntime", "cantools", "python-can", "mcap")
 
 

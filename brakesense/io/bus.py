@@ -216,8 +216,6 @@ def play_frames(
     try:
         if frames:
             sent, errors = _send_paced(bus, frames, realtime, speed, stop)
-    except KeyboardInterrupt:
-        log.info("interrupted")
     finally:
         if own:
             bus.shutdown()
@@ -228,6 +226,7 @@ def play_frames(
 
 
 def _send_paced(bus, frames, realtime: bool, speed: float, stop) -> tuple[int, int]:
+    """(frames sent, failed send attempts); Ctrl-C ends it with the counts so far."""
     import can  # not at module level: python-can loads asammdf (and pandas) when it is installed
 
     from brakesense.service.frames import frame_to_message
@@ -235,24 +234,27 @@ def _send_paced(bus, frames, realtime: bool, speed: float, stop) -> tuple[int, i
     sent = errors = 0
     t_first = frames[0].t_us
     wall0 = last_log = time.time()
-    for f in frames:
-        if stop is not None and stop.is_set():
-            break
-        msg = frame_to_message(f)
-        if realtime:
-            delay = wall0 + (f.t_us - t_first) * 1e-6 / speed - time.time()
-            if delay > 0:
-                time.sleep(delay)
-            msg.timestamp = time.time()
-        for _attempt in range(50):
-            try:
-                bus.send(msg)
-                sent += 1
+    try:
+        for f in frames:
+            if stop is not None and stop.is_set():
                 break
-            except can.CanError:  # e.g. ENOBUFS: the TX queue is full; wait a little
-                errors += 1
-                time.sleep(0.001)
-        if realtime and time.time() - last_log > 5.0:
-            last_log = time.time()
-            log.info("sent %d frames, data time %.1f s", sent, (f.t_us - t_first) * 1e-6)
+            msg = frame_to_message(f)
+            if realtime:
+                delay = wall0 + (f.t_us - t_first) * 1e-6 / speed - time.time()
+                if delay > 0:
+                    time.sleep(delay)
+                msg.timestamp = time.time()
+            for _attempt in range(50):
+                try:
+                    bus.send(msg)
+                    sent += 1
+                    break
+                except can.CanError:  # e.g. ENOBUFS: the TX queue is full; wait a little
+                    errors += 1
+                    time.sleep(0.001)
+            if realtime and time.time() - last_log > 5.0:
+                last_log = time.time()
+                log.info("sent %d frames, data time %.1f s", sent, (f.t_us - t_first) * 1e-6)
+    except KeyboardInterrupt:
+        log.info("interrupted after %d frames", sent)
     return sent, errors

@@ -53,6 +53,8 @@ GZIPPED = (
     ".trc",
     ".csv",
 )  # the text formats also as FILE.SUFFIX.gz (python-can's habit)
+# not .db: python-can's SqliteWriter wrote 501 of 7761 frames before its stop() returned (it writes
+# from a thread of its own); the readers take .db
 WRITABLE = (".log", ".asc", ".blf", ".trc", ".csv", ".mf4", ".mcap")
 MDF_HINT = (
     "reading and writing ASAM MDF4 (.mf4) needs asammdf: pip install 'brakesense[mdf]' "
@@ -336,8 +338,10 @@ def _read_python_can(path: Path, report: ReadReport) -> Iterator[can.Message]:
 
 # --- writing ----------------------------------------------------------------------------------
 class _CandumpWriter:
-    """``candump -L`` lines (python-can's ``CanutilsLogReader`` reads them back); candump has no
-    direction. A ``.gz`` has no time or name in its header: the same frames give the same bytes."""
+    """``candump -L`` lines (python-can's ``CanutilsLogReader`` reads them back). A received classic
+    data frame is written as candump writes it (fast, the bulk of any log); error, remote and CAN FD
+    frames and transmitted ones by python-can's writer, which marks them (``#R``, ``##``, `` T``).
+    A ``.gz`` has no time or name in its header: the same frames give the same bytes."""
 
     def __init__(self, path: Path, gz: bool, channel: str) -> None:
         import gzip
@@ -349,9 +353,16 @@ class _CandumpWriter:
             else path.open("w")
         )
         self._channel = channel
+        self._marked = can.CanutilsLogWriter(self._fh, channel=channel)
 
     def write(self, frame: Frame, rx: bool = True) -> None:
-        self._fh.write(candump_line(frame, self._channel) + "\n")
+        if rx and not (frame.is_error or frame.is_remote or frame.is_fd):
+            self._fh.write(candump_line(frame, self._channel) + "\n")
+            return
+        msg = frame_to_message(frame)
+        msg.is_rx = rx
+        msg.channel = self._channel
+        self._marked.on_message_received(msg)
 
     def close(self) -> None:
         self._fh.close()

@@ -162,7 +162,7 @@ def read_truth(path: Path, run: int = 0) -> TruthRun | None:
     n = min(len(truth["t_s"]), len(sensors.get("t_s", truth["t_s"])))
 
     def arr(d):
-        return {k: np.asarray(v[:n], dtype=float) for k, v in d.items() if k not in ("run", "t_s")}  # noqa: E731
+        return {k: np.asarray(v[:n], dtype=float) for k, v in d.items() if k not in ("run", "t_s")}
 
     return TruthRun(np.asarray(truth["t_s"][:n], dtype=float), arr(truth), arr(sensors))
 

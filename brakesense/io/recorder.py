@@ -7,10 +7,10 @@ diagnostics, health and events always JSON: every channel one Foxglove opens and
 them with zstd/lz4-compressed chunks of ``chunk_kib`` (64 KiB by default). Every ``flush_ms`` (100
 ms) the open chunk is closed and flushed to the OS, so a killed process loses at most about that
 much: the file then lacks its summary, but the stream reader (and
-:func:`read_frames`) recovers every complete chunk. Files rotate by size and age; :meth:`stop`
-drains the queue and finishes the file (summary, index) cleanly. When the queue is full, records are
-dropped and counted (``dropped``; status frame ``RecorderState = DROPPING``): the loop never waits
-for the disk.
+:func:`brakesense.io.logs.read_frames`) recovers every complete chunk. Files rotate by size and
+age; :meth:`stop` drains the queue and finishes the file (summary, index) cleanly. When the queue is
+full, records are dropped and counted (``dropped``; status frame ``RecorderState = DROPPING``): the
+loop never waits for the disk.
 
 Write errors never stop the service. A directory that cannot be created or written at start, a full
 disk (``ENOSPC``) or an I/O error while writing: the recorder logs it once, reports ``RecorderState

@@ -33,7 +33,7 @@ MODES = (
     "BRAKE_WAIT_TRIGGER",
     "BRAKE_ESTIMATING",
     "BRAKE_LOW_SPEED",
-)  # estimation.pipeline.Mode, by value
+)  # estimation.modes.Mode, by value
 
 # (name, kind) in field-number order; kinds: d double, b bool, e Mode enum, u fixed32, q fixed64,
 # D4 four packed doubles, B4 four packed bools, U4 four packed fixed32

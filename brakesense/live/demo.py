@@ -5,7 +5,7 @@
 Simulates a paper scenario on the configuration's car (``--config``; a shipped scenario's masses
 scaled by that car's empty mass / 1642 kg), plays its sensor frames (the shipped DBC's) onto an
 in-process python-can ``virtual`` bus, runs the live service on that bus (the same
-:class:`~.live.LiveService` as ``serve``, recording MCAP), watches the estimate frames with the
+:class:`~.loop.LiveService` as ``serve``, recording MCAP), watches the estimate frames with the
 monitor, and writes into DIR (default ``./brakesense-demo``): ``recording/*.mcap`` (open in
 Foxglove), ``report.png`` (estimates as decoded from the bus vs the simulator's ground truth),
 ``report.json`` and ``report.md`` (the metrics), ``traffic.log`` (the input frames, ``candump -L``)
@@ -195,12 +195,16 @@ class _DemoRun:
             self.recorder.start()
         threads = [
             threading.Thread(target=self._monitor, name="demo-monitor", daemon=True),
-            threading.Thread(target=self._guarded, args=(self.svc.run,), daemon=True),
+            threading.Thread(
+                target=self._guarded, args=(self.svc.run,), name="demo-service", daemon=True
+            ),
         ]
         for t in threads:
             t.start()
         kw = {"bus": self.play_bus, "realtime": self.realtime, "speed": speed}
-        t_play = threading.Thread(target=self._guarded, args=(play_frames, frames), kwargs=kw)
+        t_play = threading.Thread(
+            target=self._guarded, args=(play_frames, frames), kwargs=kw, name="demo-traffic"
+        )
         t_play.daemon = True
         t_wall = time.monotonic()
         t_play.start()
@@ -271,7 +275,7 @@ class _DemoRun:
         return m
 
 
-# --- evaluation against the simulator's truth
+# --- the report
 # -------------------------------------------------------
 def write_report(res: DemoResult, run) -> None:
     import matplotlib

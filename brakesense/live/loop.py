@@ -1,5 +1,5 @@
-"""The live loop: receive -> :class:`~.core.ServiceCore` -> send, plus recorder, systemd and
-diagnostics.
+"""The live loop: receive -> :class:`~brakesense.service.core.ServiceCore` -> send, plus recorder,
+systemd and diagnostics.
 
 One thread does everything on the frame path: ``bus.recv`` (kernel-side filters for the input and
 output IDs on SocketCAN; other interfaces deliver everything, so error frames and foreign frames get
@@ -32,7 +32,7 @@ and the recording's ``/brakesense/events``; see ``docs/failure-modes.md``):
 * after a stall the catch-up would send several cycles of one frame back to back: at most
   ``MAX_BURST`` frames per ID go out per batch (the newest; the others are counted in
   ``tx_skipped``), and the alive counter stays +1 per transmission across the frames left out
-  (:meth:`~.outputs.OutputEncoder.recount`).
+  (:meth:`~brakesense.service.outputs.OutputEncoder.recount`).
 """
 
 from __future__ import annotations
@@ -307,7 +307,8 @@ class LiveService:
                 continue
             if bus is None:
                 self.tx_errors += 1
-                core.report_send_failed(self.tx_errors)
+                # counted; the link's state is the receive side's (it reopens the interface)
+                core.report_send_failed(self.tx_errors, blocked=False)
                 self.tx_episode.hit("interface down")
                 continue
             try:

@@ -3,17 +3,17 @@ have.
 
     brakesense export recording.mcap --to drive.blf          # CANalyzer / CANoe, SavvyCAN
     brakesense export recording.mcap --to drive.asc          # Vector ASCII
-    brakesense export recording.mcap --to drive.mf4          # ASAM MDF4 (extra mdf)
+    brakesense export recording.mcap --to drive.mf4          # ASAM MDF4 (asammdf, CANape)
     brakesense export recording.mcap --to drive.log.gz       # candump -L, gzip-compressed
     brakesense export recording.mcap --to drive.csv --only rx
     brakesense export recording.mcap --signals signals.csv   # every decoded signal, one row each
     brakesense export recording.mcap --signals signals.parquet   # the same as Parquet (pyarrow)
 
 Writes the frames of ``/can/rx`` (received) and ``/can/tx`` (sent by brakesense) in data-time order
-through python-can's own writers (the format by suffix, as ``can.Logger`` picks it; ``.gz``
-compresses), with the direction (received/transmitted, in formats that keep it) and the channel the
-service was on (the recording's ``interface`` metadata, else ``can0``). Every format ``brakesense
-replay`` reads back (test: write, then read).
+through :mod:`brakesense.io.logs`' writer of the suffix (python-can's writers, a fast candump
+writer, the recording's MCAP; ``.gz`` compresses), with the direction (received/transmitted, in
+formats that keep it) and the channel the service was on (the recording's ``interface`` metadata,
+else ``can0``). Every format ``brakesense replay`` reads back (test: write, then read).
 """
 
 from __future__ import annotations
@@ -33,8 +33,6 @@ from brakesense.io.read_report import ReadReport
 log = logging.getLogger("brakesense.export")
 
 TOPICS = {"rx": "/can/rx", "tx": "/can/tx"}
-# not .db: python-can's SqliteWriter wrote 501 of 7761 frames here before its stop() returned (it
-# writes from a thread of its own); replay reads .db
 
 
 def _channel(path: Path) -> str:
@@ -88,6 +86,8 @@ def export(src: Path, dst: Path, kinds=("rx", "tx"), channel: str | None = None)
             "wrote)"
         )
     check_writable(dst, "--to")
+    if dst.resolve() == src.resolve():
+        raise ConfigError(f"--to {dst}: that is the recording itself; give another file")
     report = ReadReport(src)
     n = 0
     writer = open_writer(dst, channel or _channel(src))

@@ -24,8 +24,9 @@ def _series(decoded: list, name: str, keys: list[str]) -> tuple[np.ndarray, dict
 
 
 def _shade(ax, t: np.ndarray, on: np.ndarray) -> None:
-    """Shade where ``on`` (the braking phases the accuracy is scored on: BrakeActive in the estimate
-    frames)."""
+    """Shade where ``on`` (BrakeActive in the estimate frames: where the car braked; the accuracy
+    is scored on the truth's commanded braking,
+    :func:`brakesense.evaluation.metrics.run_braking_phase`)."""
     on = np.nan_to_num(on) > 0.5
     if not len(t) or not on.any():
         return

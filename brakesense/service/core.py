@@ -679,10 +679,13 @@ class ServiceCore:
         accounting against one."""
         self.clock_us = None
 
-    def report_send_failed(self, errors: int, link_gone: bool = False) -> None:
+    def report_send_failed(
+        self, errors: int, link_gone: bool = False, blocked: bool = True
+    ) -> None:
         """A frame could not be sent (``errors`` so far); blocked until the next success."""
         self.tx_errors = errors
-        self.tx_blocked = True
+        if blocked:
+            self.tx_blocked = True
         if link_gone:
             self.link_down = True
 

@@ -6,7 +6,7 @@ CSV columns (SI units, wheel signals suffixed ``_fl _fr _rl _rr``)::
     run, t_s,
     vx_mps, ax_mps2, ay_mps2, yaw_rate_radps, swa_rad, omega_radps_*, p_master_Pa, p_wheel_Pa_*,
     defl_m_*, true_vx_mps, true_ax_mps2, true_ay_mps2, true_fx_N_*, true_fy_N_*, true_fz_N_*,
-    true_mu_*, true_slip_*, true_kappa_*, true_x_m, true_abs_active_*, true_mass_kg
+    true_mu_*, true_slip_*, true_kappa_*, true_x_m, true_abs_active_*, true_mass_kg, true_p_cmd_Pa
 
 The first group is what an ESC would report (the sensors, with the scenario's noise); ``true_*`` is
 ground truth. A user's own CarSim-style export with these columns (at any fixed sample rate) can be

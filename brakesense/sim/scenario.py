@@ -3,8 +3,8 @@
 A scenario is plain TOML; every key is optional except what a run needs to do something. Example::
 
     name = "fig13_mu_transition_1800kg"
-    duration_s = 40.0            # or stop_after_halt_s = 1.0 to end once the car stands still after
-    braking vehicle = "c_class"          # built-in name or path to a vehicle TOML
+    duration_s = 40.0            # or stop_after_halt_s = 1.0: end once stopped after braking
+    vehicle = "c_class"          # built-in name or path to a vehicle TOML
     mass_kg = 1800.0             # total mass; the payload is mass_kg - the vehicle's empty mass
     payload_position_m = [-0.25, 0.0, 0.60]   # payload point: x from the empty CG, y (left), height
     initial_speed_kph = 0.0
@@ -38,8 +38,8 @@ A scenario is plain TOML; every key is optional except what a run needs to do so
     side = "both"                # "left", "right" or "both"
 
     [abs_tuning]                 # optional: another ABS than the simulator's own (AbsTuning below)
-    strategy = "fixed"           # "peak": thresholds are multiples of the tire's peak slip;
-    "fixed": slips slip_dump = 0.10
+    strategy = "fixed"           # "peak": multiples of the tire's peak slip; "fixed": slips
+    slip_dump = 0.10
     slip_build = 0.05
     select_low = false
 
