@@ -106,7 +106,7 @@ def test_estimates_parse_with_google_protobuf_and_decode_back(
     m = CLASSES["Estimate"].FromString(data)
     d = pb.decode_estimate(data)
     assert set(d) == {"t_us", "state_name", *EST_KEYS}
-    assert d["state_name"] == pb.MODES[state] and m.state == state
+    assert d["state_name"] == pb.MODE_NAMES[state] and m.state == state
     for k, v in zip(EST_KEYS, values, strict=True):
         got = getattr(m, k)
         assert same(list(got) if isinstance(v, list) else got, v), k

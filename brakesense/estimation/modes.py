@@ -19,6 +19,9 @@ class Mode(IntEnum):
     BRAKE_LOW_SPEED = 6
 
 
+MODE_NAMES = tuple(m.name for m in sorted(Mode))  # by value: what the records' state_name says
+
+
 class WheelFlag(IntFlag):
     """Per-wheel diagnostics (``Estimate.wheel_flags``, uint8: all eight bits are used; widen it,
     and the recorder's schema, before adding a flag)."""

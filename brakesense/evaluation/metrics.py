@@ -140,10 +140,12 @@ def friction_score(mu_true, mu_est, mu_valid, phase) -> tuple[float, float]:
     return err, float(valid.sum() / ph.sum()) if ph.any() else math.nan
 
 
-def frame_series(decoded, name: str, keys: list[str]):
+def frame_series(decoded, name: str, keys) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(data time [us], signal -> values) of the decoded frames of message ``name``; a signal a
+    frame lacks is NaN."""
     rows = [d for d in decoded if d.name == name]
     t = np.array([d.t_us for d in rows], dtype=np.int64)
-    return t, {k: np.array([d.values[k] for d in rows], dtype=float) for k in keys}
+    return t, {k: np.array([d.values.get(k, math.nan) for d in rows], dtype=float) for k in keys}
 
 
 def score_frames(decoded, run) -> dict:

@@ -52,6 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
+from brakesense.estimation.modes import MODE_NAMES
 from brakesense.estimation.pipeline import (
     SAMPLE_FIELDS,
     SAMPLE_FLAG_FIELDS,
@@ -209,15 +210,6 @@ CHANNELS = {  # kind -> (topic, schema)
     "health": ("/brakesense/health", HEALTH_SCHEMA),
     "event": ("/brakesense/events", EVENT_SCHEMA),
 }
-_MODE_NAMES = (
-    "INVALID_INPUT",
-    "STANDSTILL_MASS",
-    "DRIVING",
-    "INACTIVE_STEERING",
-    "BRAKE_WAIT_TRIGGER",
-    "BRAKE_ESTIMATING",
-    "BRAKE_LOW_SPEED",
-)
 
 
 # json.dumps writes non-finite floats as these bare tokens; no key or string value of ours contains
@@ -318,7 +310,7 @@ FRAME_TEXT = json_template(FRAME_KEYS, strings=("data",))
 _IN_TEXT = json_template((*INPUT_KEYS, "t_us"))
 _EST_TEXT = json_template((*EST_KEYS, "t_us", "state_name"), strings=("state_name",))
 if any(
-    tok in name for name in _MODE_NAMES for tok in (*dict(_TOKENS), "(")
+    tok in name for name in MODE_NAMES for tok in (*dict(_TOKENS), "(")
 ):  # they go into est as strings
     raise ValueError("a mode name contains a token the text encoding would rewrite")
 
@@ -353,7 +345,7 @@ def estimate_text(rec: tuple) -> str | None:
     if len(rec) != len(EST_KEYS) + 2 or type(rec[2]) is not int:
         return None
     state = rec[2]
-    name = _MODE_NAMES[state] if 0 <= state < len(_MODE_NAMES) else str(state)
+    name = MODE_NAMES[state] if 0 <= state < len(MODE_NAMES) else str(state)
     text = _EST_TEXT % (*rec[2:], rec[1], name)
     return None if "(" in text else json_tokens(text)
 
@@ -440,7 +432,7 @@ def _to_json(rec: tuple) -> tuple[str, int, dict]:
         d = dict(zip(EST_KEYS, rec[2:]))
         d["t_us"] = rec[1]
         d["state_name"] = (
-            _MODE_NAMES[d["state"]] if 0 <= d["state"] < len(_MODE_NAMES) else str(d["state"])
+            MODE_NAMES[d["state"]] if 0 <= d["state"] < len(MODE_NAMES) else str(d["state"])
         )
         return kind, rec[1], d
     if kind in ("diag", "health", "event"):

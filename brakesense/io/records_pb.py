@@ -21,19 +21,11 @@ from __future__ import annotations
 import struct
 from pathlib import Path
 
+from brakesense.estimation.modes import MODE_NAMES
 from brakesense.service.frames import Frame
 
 PACKAGE = "brakesense.pb"
 FDS_PATH = Path(__file__).resolve().parent.parent / "data" / "schemas" / "records.fds"
-MODES = (
-    "INVALID_INPUT",
-    "STANDSTILL_MASS",
-    "DRIVING",
-    "INACTIVE_STEERING",
-    "BRAKE_WAIT_TRIGGER",
-    "BRAKE_ESTIMATING",
-    "BRAKE_LOW_SPEED",
-)  # estimation.modes.Mode, by value
 
 # (name, kind) in field-number order; kinds: d double, b bool, e Mode enum, u fixed32, q fixed64,
 # D4 four packed doubles, B4 four packed bools, U4 four packed fixed32
@@ -289,7 +281,7 @@ def decode_inputs(data: bytes) -> dict:
 def decode_estimate(data: bytes) -> dict:
     d = _unpacked(ESTIMATE_FIELDS, _EST.unpack(data))
     s = d["state"]
-    d["state_name"] = MODES[s] if 0 <= s < len(MODES) else str(s)
+    d["state_name"] = MODE_NAMES[s] if 0 <= s < len(MODE_NAMES) else str(s)
     return d
 
 
@@ -316,7 +308,7 @@ def build_file_descriptor_set() -> bytes:
 
     f = d.FileDescriptorProto(name="brakesense/records.proto", package=PACKAGE, syntax="proto3")
     mode = f.enum_type.add(name="Mode")
-    for i, name in enumerate(MODES):
+    for i, name in enumerate(MODE_NAMES):
         mode.value.add(name=name, number=i)
     types = {
         "d": d.FieldDescriptorProto.TYPE_DOUBLE,

@@ -47,6 +47,7 @@ from collections import deque
 from brakesense._core_build import core_kind
 from brakesense.errors import ConfigError
 from brakesense.io.systemd import Notifier, enable_realtime
+from brakesense.service.config import STALE_GROUP_NAMES
 from brakesense.service.core import ServiceCore
 from brakesense.service.frames import Frame, frame_from_message, frame_to_message
 from brakesense.service.health import BusState, Episode, KernelDrops
@@ -60,7 +61,6 @@ DRAIN_MAX = 1_000_000
 # cycle, so a loop that reads its echoes late (behind a backlog) still knows them
 ECHO_FRAMES = 256
 _GONE = {errno.ENODEV, errno.ENXIO, errno.EBADF, errno.ENETDOWN}
-_STALE_GROUPS = ("wheels", "vx", "imu", "steering", "brake", "suspension")
 
 
 def can_filters(core: ServiceCore) -> list[dict]:
@@ -447,7 +447,7 @@ class LiveService:
         if core.stale_mask:
             out.append(
                 "stale: "
-                + ",".join(g for b, g in enumerate(_STALE_GROUPS) if core.stale_mask >> b & 1)
+                + ",".join(g for b, g in enumerate(STALE_GROUP_NAMES) if core.stale_mask >> b & 1)
             )
         est = core.est
         bad = getattr(est, "implausible_wheels", 0) | getattr(est, "implausible_deflections", 0)

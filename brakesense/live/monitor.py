@@ -17,6 +17,7 @@ import threading
 import time
 from collections import deque
 
+from brakesense.service.config import STALE_GROUP_NAMES
 from brakesense.service.frames import Frame
 from brakesense.units import WHEELS
 
@@ -132,7 +133,7 @@ class MonitorState:
 def _mass_lines(v: dict) -> list[str]:
     """BS_Mass: the mode, the brake, the mass and where it comes from, and any implausible
     inputs."""
-    from brakesense.estimation.pipeline import Mode
+    from brakesense.estimation.modes import Mode
 
     mode = v["Mode"]
     try:
@@ -183,8 +184,7 @@ def _status_line(v: dict) -> str:
     from brakesense.service.outputs import RecorderState, ServiceState
 
     stale = int(v["InputStale"])
-    groups = ("wheels", "vx", "imu", "steering", "brake", "suspension")
-    stale_s = ",".join(g for b, g in enumerate(groups) if stale >> b & 1) or "-"
+    stale_s = ",".join(g for b, g in enumerate(STALE_GROUP_NAMES) if stale >> b & 1) or "-"
     return (
         f"  service {_enum(ServiceState, v['ServiceState'])}  late ticks {v['LateTicks']}  "
         f"frames dropped {v['FramesDropped']}  error frames {v['ErrorFrames']}  recorder "

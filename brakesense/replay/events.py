@@ -21,14 +21,15 @@ from __future__ import annotations
 
 import datetime as _dt
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from brakesense.estimation.pipeline import Mode
-from brakesense.service.config import INPUT_GROUPS
+from brakesense.evaluation.metrics import frame_series
+from brakesense.service.config import INPUT_GROUPS, STALE_GROUP_NAMES
 from brakesense.service.outputs import ServiceState
 from brakesense.units import WHEELS
 
@@ -37,14 +38,6 @@ SAMPLE_US = 10_000  # the measured speed and acceleration, one sample per 10 ms 
 EPOCH_MIN_US = (
     10**15
 )  # data time beyond this (2001-09-09) is a wall-clock time stamp (candump -t a, python-can)
-STALE_GROUP_NAMES = (
-    "wheels",
-    "vx",
-    "imu",
-    "steering",
-    "brake",
-    "suspension",
-)  # InputStale bits, INPUT_GROUPS order
 assert len(STALE_GROUP_NAMES) == len(INPUT_GROUPS)
 
 
@@ -78,14 +71,6 @@ class SampleCollector:
         return Samples(
             np.asarray(self.t_us, np.int64), np.asarray(self.vx, float), np.asarray(self.ax, float)
         )
-
-
-def _series(
-    decoded: Iterable, name: str, keys: Sequence[str]
-) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    rows = [d for d in decoded if d.name == name]
-    t = np.array([d.t_us for d in rows], dtype=np.int64)
-    return t, {k: np.array([d.values.get(k, math.nan) for d in rows], dtype=float) for k in keys}
 
 
 def _spans(t_us: np.ndarray, active: np.ndarray) -> list[tuple[int, int]]:
@@ -127,13 +112,13 @@ def braking_events(decoded: Sequence, samples: Samples, truth=None) -> list[dict
     """One row per braking event (module doc) of a replay's decoded estimate frames and measured
     samples; ``truth``: a :class:`~brakesense.io.mcap_log.TruthRun` for the ``truth_*``
     columns."""
-    tm, mass = _series(
+    tm, mass = frame_series(
         decoded, "BS_Mass", ("BrakeActive", "Mode", "Mass", "MassValid", "MassNominal", "V0")
     )
-    tf, fx = _series(
+    tf, fx = frame_series(
         decoded, "BS_BrakeForce", [f"Fx_{w}" for w in WHEELS] + [f"FxValid_{w}" for w in WHEELS]
     )
-    tu, mu = _series(
+    tu, mu = frame_series(
         decoded, "BS_Mu", [f"Mu_{w}" for w in WHEELS] + [f"MuValid_{w}" for w in WHEELS]
     )
     rows = []
@@ -219,7 +204,7 @@ def _truth_columns(truth, t_frames: np.ndarray, t0: int, t1: int) -> dict:
 def status_figures(decoded: Sequence) -> dict:
     """Per file, from ``BS_Status``: the share of status cycles in each service state and with each
     input group stale."""
-    _t, st = _series(decoded, "BS_Status", ("ServiceState", "InputStale"))
+    _t, st = frame_series(decoded, "BS_Status", ("ServiceState", "InputStale"))
     n = len(st["ServiceState"])
     out: dict = {"status_frames": n}
     for s in ServiceState:

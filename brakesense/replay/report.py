@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from brakesense.evaluation.metrics import frame_series
 from brakesense.units import WHEELS
 
 if TYPE_CHECKING:  # matplotlib itself is imported when a report is written (it is slow to load)
@@ -18,9 +19,9 @@ COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 
 
 def _series(decoded: list, name: str, keys: list[str]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    rows = [d for d in decoded if d.name == name]
-    t = np.array([d.t_us * 1e-6 for d in rows])
-    return t, {k: np.array([d.values.get(k, np.nan) for d in rows], dtype=float) for k in keys}
+    """:func:`~brakesense.evaluation.metrics.frame_series` with the time in seconds (the plots')."""
+    t_us, v = frame_series(decoded, name, keys)
+    return t_us * 1e-6, v
 
 
 def _shade(ax, t: np.ndarray, on: np.ndarray) -> None:

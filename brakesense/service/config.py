@@ -135,6 +135,8 @@ INPUT_GROUPS = {  # InputStale bit -> inputs (the status frame's bitmask)
     4: ("brake_pressure", "brake_switch"),
     5: DEFLECTION_INPUTS,
 }
+# InputStale bit -> its name (status frame, monitor, recordings, fleet tables)
+STALE_GROUP_NAMES = ("wheels", "vx", "imu", "steering", "brake", "suspension")
 OUTPUT_MESSAGES = ("BS_Mass", "BS_Mu", "BS_BrakeForce", "BS_WheelLoad")
 STATUS_MESSAGE = "BS_Status"
 DIAG_MESSAGE = "BS_Diag"  # optional: sent with BS_Status when the output DBC has it
