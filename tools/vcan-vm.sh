@@ -50,7 +50,7 @@ command -v qemu-system-x86_64 > /dev/null || need+=(qemu-system-x86)
 [ -x /bin/busybox ] && /bin/busybox --list 2> /dev/null | grep -qx insmod || need+=(busybox-static)
 command -v modprobe > /dev/null && command -v depmod > /dev/null || need+=(kmod)
 command -v candump > /dev/null || need+=(can-utils)
-command -v ip > /dev/null || need+=(iproute2)
+command -v ip > /dev/null && command -v tc > /dev/null || need+=(iproute2)
 command -v cpio > /dev/null || need+=(cpio)
 if [ ${#need[@]} -gt 0 ]; then
   echo "vcan-vm: installing ${need[*]}" >&2
@@ -74,7 +74,8 @@ if [ ! -f "$kdir/initrd.img" ]; then
   (cd "$work" && apt-get download "$pkg" > /dev/null 2>&1) || die "apt-get download $pkg failed"
   dpkg -x "$work"/*.deb "$work/root"
   depmod -b "$work/root" "$kver"
-  mods="virtio_pci virtio_blk 9pnet_virtio 9p overlay virtio_rng vcan can_raw can_bcm can_gw vxcan"
+  # sch_plug: a transmit queue that holds frames until released (the full-send-buffer test)
+  mods="virtio_pci virtio_blk 9pnet_virtio 9p overlay virtio_rng vcan can_raw can_bcm can_gw vxcan sch_plug"
   list=$(for m in $mods; do modprobe -d "$work/root" -S "$kver" --show-depends "$m"; done |
          awk '$1 == "insmod" {print $2}' | awk '!seen[$0]++')
   init="$work/initramfs"

@@ -220,6 +220,53 @@ def test_interface_down_and_up_the_service_stays_and_resumes(traffic_log, tmp_pa
     assert any(f.can_id == CFG.output.ids["BS_Mass"] for f in dump.stop()), svc.log_text()
 
 
+def tc(*args: str) -> None:
+    done = subprocess.run(["tc", *args], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, f"tc {' '.join(args)}: {done.stderr.strip()}"
+
+
+def test_full_send_buffer_loses_frames_counted_reports_and_resumes(
+    traffic_log, tmp_path, serve, candump
+):
+    """A transmit queue that takes no more frames, as a controller's full TX FIFO: a plugged qdisc
+    of four frames on vcan0, after which the kernel answers ENOBUFS. Each frame that cannot go out
+    is counted (tx_errors), serve reports the fault (FAULT, "send failing", one log line for the
+    episode) and keeps running, and sends again as soon as the queue drains."""
+    svc = serve(record=False)
+    play(traffic_log)
+    svc.wait_received(n_frames(traffic_log))
+    # plugged from the start; 4 CAN frames of 16 bytes, then every send fails. The bus is silent
+    # now, so data time follows the wall clock and serve keeps sending its cycles.
+    tc("qdisc", "add", "dev", "vcan0", "root", "plug", "limit", "64")
+    try:
+        svc.wait_status(lambda st: "send failing" in st, "the full send buffer")
+        assert svc.status.startswith("fault"), svc.status
+        assert "No buffer space" in svc.status, svc.status  # ENOBUFS, as the kernel says it
+        assert svc.running()
+        tx_before = svc.count("tx")
+        svc.wait_status(lambda st: svc.count("tx_errors") >= 10, "10 frames lost")
+        assert svc.count("tx") <= tx_before + 4  # only what the queue held went out
+    finally:
+        tc("qdisc", "change", "dev", "vcan0", "root", "plug", "release_indefinite")
+    lost = svc.count("tx_errors")
+    svc.wait_status(
+        lambda st: "send failing" not in st and svc.count("tx") > tx_before + 4, "sending again"
+    )
+    tc("qdisc", "del", "dev", "vcan0", "root")
+    dump = candump(tmp_path / "after.log")
+    play(traffic_log)
+    svc.wait_received(2 * n_frames(traffic_log))
+    assert svc.running()
+    assert svc.count("tx_errors") == lost  # nothing lost once the queue drained
+    assert svc.stop() == 0, svc.log_text()
+    assert any(f.can_id == CFG.output.ids["BS_Mass"] for f in dump.stop()), svc.log_text()
+    # one line when the episode starts and one when it ends, not one per lost frame
+    lines = svc.log_text().splitlines()
+    starts = [line for line in lines if "fails: " in line and "(episode " in line]
+    assert len(starts) == 1 and "No buffer space" in starts[0], lines
+    assert sum("fails: over after" in line for line in lines) == 1, lines
+
+
 def test_cangen_flood_service_keeps_working(traffic_log, tmp_path, serve, candump):
     svc = serve(record=False)
     # 20000 wheel-speed frames of random bytes back to back; -p: wait when the send queue is full
