@@ -37,9 +37,9 @@ class OptionalBuildExt(build_ext):
     def run(self) -> None:
         self.built: dict[str, str] = {}
         self.failed: list[str] = []
-        if (
-            self.inplace
-        ):  # an interrupted rebuild of the extensions beside the sources leaves no stamp: Python
+        # an interrupted rebuild of the extensions beside the sources leaves no stamp: the core
+        # then runs as Python until a build completes (never a stale or mixed core)
+        if self.inplace:
             (ROOT / CORE_DIR / STAMP_FILE).unlink(missing_ok=True)
         try:
             super().run()

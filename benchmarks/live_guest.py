@@ -48,9 +48,8 @@ def _run(log: Path, pure: bool, work: Path, record: bool = True) -> dict:
     ]
     svc = subprocess.Popen(args, env=env, stdout=err, stderr=subprocess.STDOUT, cwd=ROOT)
     t0 = time.monotonic()
-    while (
-        "receiving" not in (work / f"{rec.name}.log").read_text()
-    ):  # its start line (after READY's work)
+    # its start line (after READY's work)
+    while "receiving" not in (work / f"{rec.name}.log").read_text():
         if svc.poll() is not None or time.monotonic() - t0 > 600:
             raise RuntimeError((work / f"{rec.name}.log").read_text()[-2000:])
         time.sleep(0.5)

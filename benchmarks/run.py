@@ -33,6 +33,7 @@ import tempfile
 import threading
 import time
 import tracemalloc
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -197,32 +198,26 @@ def bench_decode(d: Data, quick: bool) -> None:
 
 # --- 2. estimation step
 # ---------------------------------------------------------------------------------
-def bench_estimator(d: Data, quick: bool) -> None:
-    import bench_estimator as be
+def _friction_model() -> tuple[Path, tempfile.TemporaryDirectory | None]:
+    """The shipped friction ANN, or, in a checkout without it, a random-weight one of the same
+    shape (tests/test_friction.py's) in a temporary directory the caller cleans up."""
+    from brakesense.estimation import DEFAULT_MODEL_PATH
 
-    from brakesense.estimation import DEFAULT_MODEL_PATH, Estimator
-    from brakesense.vehicle import VehicleParams
+    if DEFAULT_MODEL_PATH.is_file():
+        return DEFAULT_MODEL_PATH, None
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_friction import make_friction_onnx, random_weights
 
-    ticks = 20000 if quick else 60000
-    p = VehicleParams()
-    model = DEFAULT_MODEL_PATH if DEFAULT_MODEL_PATH.is_file() else None
-    tmp = None
-    if model is None:
-        sys.path.insert(0, str(ROOT / "tests"))
-        from test_friction import make_friction_onnx, random_weights
+    tmp = tempfile.TemporaryDirectory()
+    return Path(make_friction_onnx(Path(tmp.name) / "friction_random.onnx", random_weights(0))), tmp
 
-        tmp = tempfile.TemporaryDirectory()
-        model = Path(make_friction_onnx(Path(tmp.name) / "friction_random.onnx", random_weights(0)))
-    est = Estimator(p, model_path=model)
-    samples = be.synthetic_samples(ticks, p, np.random.default_rng(0))
-    gc.collect()
-    gc.freeze()
 
-    pe, pb, t_ns, ann, _modes = be.time_steps(est, samples, 2 if quick else 3)
-    te_us = t_ns / 1e3
-    # allocation per tick: tracemalloc peak above the level before the step (transient bytes), and
-    # the net change of live blocks over the run (sys.getallocatedblocks), on a separate pass
-    # (tracemalloc is slow)
+def _alloc_per_tick(est, samples: list, ticks: int) -> tuple[np.ndarray, float, int]:
+    """(transient bytes per tick, net live blocks per tick, ticks counted for the net figure).
+
+    Allocation per tick: tracemalloc peak above the level before the step (transient bytes), and
+    the net change of live blocks over the run (sys.getallocatedblocks), on a separate pass
+    (tracemalloc is slow)."""
     est.reset()
     n_alloc = min(ticks, 5000)
     for s in samples[:500]:
@@ -242,8 +237,10 @@ def bench_estimator(d: Data, quick: bool) -> None:
         _, peak = tracemalloc.get_traced_memory()
         transient.append(peak - cur0)
     tracemalloc.stop()
-    gc.unfreeze()
-    tr = np.array(transient)
+    return np.array(transient), blocks_net, n_alloc
+
+
+def _report_step_table(ticks: int, pe, pb, ann: np.ndarray) -> None:
     out("## 2. Estimation step")
     out()
     out(
@@ -260,9 +257,12 @@ def bench_estimator(d: Data, quick: bool) -> None:
     out()
     out(f"p99 target <= 50 us: **{'met' if pe[1] <= 50 else 'NOT met'}** ({pe[1]:.1f} us).")
     out()
-    _compiled_vs_python(ticks, quick)
+
+
+def _ann_split(te_us: np.ndarray, ann: np.ndarray) -> str:
+    """The step times of ticks with and without the ANN apart: the ANN ticks make the tail."""
     wa, na = te_us[ann], te_us[~ann]
-    split = (
+    return (
         f"Split: ticks without ANN p50 {np.percentile(na, 50):.1f} / p99 "
         f"{np.percentile(na, 99):.1f} us; "
         f"ticks with ANN ({ann.sum()}) p50 {np.percentile(wa, 50):.1f} / p99 "
@@ -270,6 +270,29 @@ def bench_estimator(d: Data, quick: bool) -> None:
         f"ticks above 50 us: {np.mean(te_us > 50) * 100:.2f} % ({np.sum((te_us > 50) & ann)} of "
         "them ANN ticks)."
     )
+
+
+def bench_estimator(d: Data, quick: bool) -> None:
+    import bench_estimator as be
+
+    from brakesense.estimation import Estimator
+    from brakesense.vehicle import VehicleParams
+
+    ticks = 20000 if quick else 60000
+    p = VehicleParams()
+    model, tmp = _friction_model()
+    est = Estimator(p, model_path=model)
+    samples = be.synthetic_samples(ticks, p, np.random.default_rng(0))
+    gc.collect()
+    gc.freeze()
+
+    pe, pb, t_ns, ann, _modes = be.time_steps(est, samples, 2 if quick else 3)
+    te_us = t_ns / 1e3
+    tr, blocks_net, n_alloc = _alloc_per_tick(est, samples, ticks)
+    gc.unfreeze()
+    _report_step_table(ticks, pe, pb, ann)
+    _compiled_vs_python(ticks, quick)
+    split = _ann_split(te_us, ann)
     out(split)
     out()
     out(
@@ -526,9 +549,8 @@ def _mcap_cost_us(case: dict) -> float:
     return (case["data_s"] / r["r2"] - case["data_s"] / r["r1"]) / case["ticks"] * 1e6
 
 
-def bench_replay(d: Data, quick: bool, tmp: Path) -> None:
-    from brakesense.replay.job import ReplayOptions, replay_file
-
+def _replay_cases(d: Data, quick: bool, tmp: Path) -> tuple[int, list[dict]]:
+    """(copies of the run in log (a), [case (a) at the DBC cycle times, case (b) full traffic])."""
     copies = max(1, round((120 if quick else 600) / d.run_s))
     full_s = (
         30 if quick else 120
@@ -542,10 +564,12 @@ def bench_replay(d: Data, quick: bool, tmp: Path) -> None:
         _replay_case(d, tmp, "cycle", d.frames(copies, keep=False)),
         _replay_case(d, tmp, "full", full),
     ]
-    ticks_per_s = 1000 // d.cfg.tick_ms
+    return copies, cases
+
+
+def _report_replay_table(copies: int, dbc: dict, fl: dict, cases: list[dict]) -> None:
     out("## 3. Replay")
     out()
-    dbc, fl = cases
     out(
         f"Two logs: (a) {copies} back-to-back copies of {SCENARIO} with the sensor messages at "
         f"their DBC cycle times (10 ms, suspension 20 ms): {dbc['data_s']:.0f} s of data, "
@@ -570,6 +594,9 @@ def bench_replay(d: Data, quick: bool, tmp: Path) -> None:
                 f"{r['r1']:.0f}x | {r['r2']:.1f}x | {r['q1']:.2f} | {r['q2']:.2f} |"
             )
     out()
+
+
+def _report_replay_baselines(dbc: dict, cases: list[dict]) -> None:
     out(
         "Baselines: candump: python-can `can.LogReader` + cantools `decode_message` of every "
         "frame; MCAP: `mcap.reader.make_reader().iter_messages` + `json.loads` + cantools "
@@ -596,6 +623,11 @@ def bench_replay(d: Data, quick: bool, tmp: Path) -> None:
         + "."
     )
     out()
+
+
+def _report_replay_targets(dbc: dict, cases: list[dict]) -> None:
+    """One target line per case; stores each case's worst ratio as ``case["worst"]``, which
+    decides whether it is profiled."""
     for c in cases:
         tag = "(a) DBC cycle times" if c is dbc else "(b) full traffic"
         worst = min(min(r["q1"], r["q2"]) for r in c["rows"])
@@ -609,6 +641,10 @@ def bench_replay(d: Data, quick: bool, tmp: Path) -> None:
             f"stretch 2x: {'met' if worst >= 2 else 'not met'}."
         )
     out()
+
+
+def _report_replay_why(d: Data, dbc: dict, fl: dict, cases: list[dict]) -> None:
+    ticks_per_s = 1000 // d.cfg.tick_ms
     base_a = min(r["base"] for r in dbc["rows"])
     out(
         f"Why: per second of data, the baseline decodes {dbc['fps']:.0f} frames in (a) and "
@@ -630,6 +666,11 @@ def bench_replay(d: Data, quick: bool, tmp: Path) -> None:
         + f", against {dbc['est_s'] / dbc['ticks'] * 1e6:.0f} us for the estimator step."
     )
     out()
+
+
+def _replay_missed(dbc: dict, cases: list[dict], tmp: Path) -> None:
+    from brakesense.replay.job import ReplayOptions, replay_file
+
     for c in cases:
         if c["worst"] >= 1:
             continue
@@ -653,6 +694,16 @@ def bench_replay(d: Data, quick: bool, tmp: Path) -> None:
             )
 
 
+def bench_replay(d: Data, quick: bool, tmp: Path) -> None:
+    copies, cases = _replay_cases(d, quick, tmp)
+    dbc, fl = cases
+    _report_replay_table(copies, dbc, fl, cases)
+    _report_replay_baselines(dbc, cases)
+    _report_replay_targets(dbc, cases)
+    _report_replay_why(d, dbc, fl, cases)
+    _replay_missed(dbc, cases, tmp)
+
+
 # --- 4. recording
 # ---------------------------------------------------------------------------------------
 class _Collect:
@@ -664,18 +715,51 @@ class _Collect:
         self.put = self.recs.append
 
 
-def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
-    from brakesense.io.recorder import (
-        McapFile,
-        McapRecorder,
-        _to_json,
-        dumps_null,
-        record_bytes,
-        record_text,
-    )
+@dataclass
+class _Records:
+    """What the service core records for a stretch of full traffic: the input of every writer."""
+
+    frames: list
+    data_s: float
+    recs: list
+    kinds: dict[str, int]
+    tick_recs: list  # the per-tick `in` and `est` records
+
+    @property
+    def n(self) -> int:
+        return len(self.recs)
+
+    @property
+    def need(self) -> float:
+        """Records per second of data: what a writer must sustain to keep up with real time."""
+        return len(self.recs) / self.data_s
+
+
+@dataclass
+class _RecordingTimes:
+    """Wall seconds of each way of encoding/writing the same records, and the checks on them."""
+
+    same: bool  # record_text's documents == json.dumps (NaN/inf as null) for every record
+    json_only: float
+    text_only: float
+    mcap_file: float  # McapFile, JSON text
+    mcap_file_pb: float  # McapFile, protobuf
+    tick_pb: float
+    size_pb: int
+    before: float  # json.dumps of a dict + mcap's Writer
+    writer_only: float
+    mcap_lib_only: float
+    identical: bool  # McapFile's file == the one json.dumps + mcap's Writer writes
+    tick_text: float
+    tick_json: float
+    size: int
+    threaded: float  # McapRecorder, put all then stop/drain
+    dropped: int
+
+
+def _recording_records(d: Data, seconds: float) -> _Records:
     from brakesense.service.core import ServiceCore
 
-    seconds = 20 if quick else 60
     cyc = {m: 1 for m in d.input_messages()}  # full traffic: every sensor frame every 1 ms
     frames = [f for f in d.frames(max(1, math.ceil(seconds / d.run_s)), cyc)]
     frames = [f for f in frames if f.t_us - frames[0].t_us <= seconds * 1e6]
@@ -693,97 +777,109 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     for r in recs:
         kinds[r[0]] = kinds.get(r[0], 0) + 1
     tick_recs = [r for r in recs if r[0] in ("in", "est")]
+    return _Records(frames, data_s, recs, kinds, tick_recs)
 
-    # the default since #17: frames, inputs and estimates as protobuf (records_pb)
-    def sync_file_pb():
-        fh = McapFile(tmp / "rec_pb.mcap", 64 * 1024, {"bench": "1"}, encoding="protobuf")
-        for r in recs:
-            fh.put(r)
-        fh.close()
 
-    def sync_file():  # JSON text ([record] encoding = "json")
-        fh = McapFile(tmp / "rec_sync.mcap", 64 * 1024, {"bench": "1"})
-        for r in recs:
-            fh.write_text(*record_text(r))
-        fh.close()
+def _write_pb(tmp: Path, recs: list) -> None:
+    """The default since #17: frames, inputs and estimates as protobuf (records_pb)."""
+    from brakesense.io.recorder import McapFile
 
-    def mcap_lib_file(path: Path):
-        """A recording file as McapFile opened it before brakesense's ChunkedWriter: mcap's own
-        Writer."""
-        from mcap.writer import CompressionType, Writer
+    fh = McapFile(tmp / "rec_pb.mcap", 64 * 1024, {"bench": "1"}, encoding="protobuf")
+    for r in recs:
+        fh.put(r)
+    fh.close()
 
-        from brakesense.io.recorder import CHANNELS
 
-        fh = path.open("wb")
-        w = Writer(fh, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
-        w.start(profile="", library="brakesense")
-        ch = {}
-        for kind, (topic, schema) in CHANNELS.items():
-            sid = w.register_schema(
-                name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
-            )
-            ch[kind] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-        w.add_metadata("brakesense", {"bench": "1"})
-        return fh, w, ch
+def _write_json(tmp: Path, recs: list) -> None:
+    """JSON text ([record] encoding = "json")."""
+    from brakesense.io.recorder import McapFile, record_text
 
-    # as replay wrote before: json.dumps of a dict per record into mcap's Writer
-    def sync_file_before():
-        fh, w, ch = mcap_lib_file(tmp / "rec_before.mcap")
-        for seq, r in enumerate(recs, 1):
-            kind, t, payload = _to_json(r)
-            ns = max(0, t) * 1000
-            w.add_message(
-                ch[kind],
-                log_time=ns,
-                publish_time=ns,
-                data=dumps_null(payload).encode(),
-                sequence=seq,
-            )
-        w.finish()
-        fh.close()
+    fh = McapFile(tmp / "rec_sync.mcap", 64 * 1024, {"bench": "1"})
+    for r in recs:
+        fh.write_text(*record_text(r))
+    fh.close()
 
-    def text_only():
-        for r in recs:
-            record_text(r)[2].encode()
 
-    def json_only():
-        dumps = json.dumps
-        for r in recs:
-            dumps(_to_json(r)[2]).encode()
+def _mcap_lib_file(path: Path):
+    """A recording file as McapFile opened it before brakesense's ChunkedWriter: mcap's own
+    Writer."""
+    from mcap.writer import CompressionType, Writer
 
-    texts = [(k, t, x.encode()) for k, t, x in map(record_text, recs)]
+    from brakesense.io.recorder import CHANNELS
 
-    def writer_only():  # brakesense's MCAP writer alone: add_message of the already-encoded texts
-        fh = McapFile(tmp / "rec_writer_only.mcap", 64 * 1024, {"bench": "1"})
-        add, ch = fh.writer.add_message, fh.channels
-        for k, t, x in texts:
-            add(ch[k], log_time=t * 1000, publish_time=t * 1000, data=x, sequence=0)
-        fh.close()
+    fh = path.open("wb")
+    w = Writer(fh, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
+    w.start(profile="", library="brakesense")
+    ch = {}
+    for kind, (topic, schema) in CHANNELS.items():
+        sid = w.register_schema(
+            name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
+        )
+        ch[kind] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+    w.add_metadata("brakesense", {"bench": "1"})
+    return fh, w, ch
 
-    def mcap_lib_only():  # the same with mcap's Writer
-        fh, w, ch = mcap_lib_file(tmp / "rec_mcap_only.mcap")
-        for k, t, x in texts:
-            w.add_message(ch[k], log_time=t * 1000, publish_time=t * 1000, data=x, sequence=0)
-        w.finish()
-        fh.close()
 
-    same = all(record_text(r)[2] == dumps_null(_to_json(r)[2]) for r in recs)
-    tj, _ = _timed(json_only)
-    tx, _ = _timed(text_only)
-    tf, _ = _timed(sync_file)
-    tp, _ = _timed(sync_file_pb)
-    t_tick_pb, _ = _timed(lambda: [record_bytes(r) for r in tick_recs])
-    size_pb = (tmp / "rec_pb.mcap").stat().st_size
-    td, _ = _timed(sync_file_before)
-    tw, _ = _timed(writer_only)
-    tm, _ = _timed(mcap_lib_only)
-    identical = (tmp / "rec_sync.mcap").read_bytes() == (tmp / "rec_before.mcap").read_bytes()
-    t_tick_text, _ = _timed(lambda: [record_text(r) for r in tick_recs])
-    t_tick_json, _ = _timed(lambda: [dumps_null(_to_json(r)[2]) for r in tick_recs])
-    size = (tmp / "rec_sync.mcap").stat().st_size
-    # the threaded recorder: put everything (queue large enough), then stop() drains and finishes
-    # the file
+def _write_before(tmp: Path, recs: list) -> None:
+    """As replay wrote before: json.dumps of a dict per record into mcap's Writer."""
+    from brakesense.io.recorder import _to_json, dumps_null
+
+    fh, w, ch = _mcap_lib_file(tmp / "rec_before.mcap")
+    for seq, r in enumerate(recs, 1):
+        kind, t, payload = _to_json(r)
+        ns = max(0, t) * 1000
+        w.add_message(
+            ch[kind],
+            log_time=ns,
+            publish_time=ns,
+            data=dumps_null(payload).encode(),
+            sequence=seq,
+        )
+    w.finish()
+    fh.close()
+
+
+def _encode_text_only(recs: list) -> None:
+    from brakesense.io.recorder import record_text
+
+    for r in recs:
+        record_text(r)[2].encode()
+
+
+def _encode_json_only(recs: list) -> None:
+    from brakesense.io.recorder import _to_json
+
+    dumps = json.dumps
+    for r in recs:
+        dumps(_to_json(r)[2]).encode()
+
+
+def _write_texts_chunked(tmp: Path, texts: list) -> None:
+    """brakesense's MCAP writer alone: add_message of the already-encoded texts."""
+    from brakesense.io.recorder import McapFile
+
+    fh = McapFile(tmp / "rec_writer_only.mcap", 64 * 1024, {"bench": "1"})
+    add, ch = fh.writer.add_message, fh.channels
+    for k, t, x in texts:
+        add(ch[k], log_time=t * 1000, publish_time=t * 1000, data=x, sequence=0)
+    fh.close()
+
+
+def _write_texts_mcap_lib(tmp: Path, texts: list) -> None:
+    """The same with mcap's Writer."""
+    fh, w, ch = _mcap_lib_file(tmp / "rec_mcap_only.mcap")
+    for k, t, x in texts:
+        w.add_message(ch[k], log_time=t * 1000, publish_time=t * 1000, data=x, sequence=0)
+    w.finish()
+    fh.close()
+
+
+def _time_threaded_recorder(d: Data, tmp: Path, recs: list) -> tuple[float, int]:
+    """(seconds, records dropped) of the threaded recorder: put everything (queue large enough),
+    then stop() drains and finishes the file."""
     from dataclasses import replace
+
+    from brakesense.io.recorder import McapRecorder
 
     rcfg = replace(d.cfg.record, queue_size=max(len(recs) + 10, 1000))
     rec = McapRecorder(tmp / "rec_thr", rcfg)
@@ -793,15 +889,67 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
         rec.put(r)
     rec.stop(timeout=300)
     tt = time.perf_counter() - t0
-    need = len(recs) / data_s
-    n = len(recs)
+    return tt, rec.dropped
+
+
+def _time_recording(d: Data, tmp: Path, rs: _Records) -> _RecordingTimes:
+    from brakesense.io.recorder import _to_json, dumps_null, record_bytes, record_text
+
+    recs, tick_recs = rs.recs, rs.tick_recs
+    texts = [(k, t, x.encode()) for k, t, x in map(record_text, recs)]
+    same = all(record_text(r)[2] == dumps_null(_to_json(r)[2]) for r in recs)
+    tj, _ = _timed(lambda: _encode_json_only(recs))
+    tx, _ = _timed(lambda: _encode_text_only(recs))
+    tf, _ = _timed(lambda: _write_json(tmp, recs))
+    tp, _ = _timed(lambda: _write_pb(tmp, recs))
+    t_tick_pb, _ = _timed(lambda: [record_bytes(r) for r in tick_recs])
+    size_pb = (tmp / "rec_pb.mcap").stat().st_size
+    td, _ = _timed(lambda: _write_before(tmp, recs))
+    tw, _ = _timed(lambda: _write_texts_chunked(tmp, texts))
+    tm, _ = _timed(lambda: _write_texts_mcap_lib(tmp, texts))
+    identical = (tmp / "rec_sync.mcap").read_bytes() == (tmp / "rec_before.mcap").read_bytes()
+    t_tick_text, _ = _timed(lambda: [record_text(r) for r in tick_recs])
+    t_tick_json, _ = _timed(lambda: [dumps_null(_to_json(r)[2]) for r in tick_recs])
+    size = (tmp / "rec_sync.mcap").stat().st_size
+    tt, dropped = _time_threaded_recorder(d, tmp, recs)
+    return _RecordingTimes(
+        same=same,
+        json_only=tj,
+        text_only=tx,
+        mcap_file=tf,
+        mcap_file_pb=tp,
+        tick_pb=t_tick_pb,
+        size_pb=size_pb,
+        before=td,
+        writer_only=tw,
+        mcap_lib_only=tm,
+        identical=identical,
+        tick_text=t_tick_text,
+        tick_json=t_tick_json,
+        size=size,
+        threaded=tt,
+        dropped=dropped,
+    )
+
+
+def _report_recording_writers(rs: _Records, t: _RecordingTimes) -> None:
+    data_s, n, need = rs.data_s, rs.n, rs.need
+    tf, tt, td, tx, tj, tw, tm = (
+        t.mcap_file,
+        t.threaded,
+        t.before,
+        t.text_only,
+        t.json_only,
+        t.writer_only,
+        t.mcap_lib_only,
+    )
     out("## 4. Recording")
     out()
     out(
         f"The records the service core produces for {data_s:.0f} s of full traffic (6 input "
-        f"messages every 1 ms, ~{len(frames) / data_s:.0f} frames/s): {n} records "
-        f"({', '.join(f'{k} {v}' for k, v in kinds.items())}), i.e. {need:,.0f} records per second "
-        "of data. Frames and the per-tick `in`/`est` records are written as JSON text from "
+        f"messages every 1 ms, ~{len(rs.frames) / data_s:.0f} frames/s): {n} records "
+        f"({', '.join(f'{k} {v}' for k, v in rs.kinds.items())}), i.e. {need:,.0f} records per "
+        "second of data. Frames and the per-tick `in`/`est` records are written as JSON text from "
         "templates (`recorder.record_text`; the other records through json.dumps of a dict, as "
         "all were before) by `mcap_writer.ChunkedWriter` (mcap's `Writer` with a one-pack "
         "`add_message`)."
@@ -814,7 +962,7 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
         f"chunks) | {n / tf:,.0f} | {n / tf / need:.1f}x |"
     )
     out(
-        f"| `McapRecorder` (background thread, put all then stop/drain; dropped {rec.dropped}) | "
+        f"| `McapRecorder` (background thread, put all then stop/drain; dropped {t.dropped}) | "
         f"{n / tt:,.0f} | {n / tt / need:.1f}x |"
     )
     out(
@@ -837,26 +985,35 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     out(f"| ratio `McapFile` / json-only baseline | {tj / tf:.2f} | |")
     out(f"| ratio `McapFile` / before | {td / tf:.2f} | |")
     out()
+
+
+def _report_recording_text(rs: _Records, t: _RecordingTimes) -> None:
+    data_s, size, n_tick = rs.data_s, t.size, len(rs.tick_recs)
     out(
         "The file `McapFile` wrote is byte for byte the one the previous way (json.dumps + mcap's "
-        f"`Writer`) wrote: {'yes' if identical else 'NO'}."
+        f"`Writer`) wrote: {'yes' if t.identical else 'NO'}."
     )
     out()
     out(
-        f"Per-tick records alone ({len(tick_recs)} `in` + `est`): "
-        f"{t_tick_text / len(tick_recs) * 2e6:.1f} us per tick as text vs "
-        f"{t_tick_json / len(tick_recs) * 2e6:.1f} us through json.dumps "
-        f"({t_tick_json / t_tick_text:.1f}x); most of what is left is float formatting (every "
+        f"Per-tick records alone ({n_tick} `in` + `est`): "
+        f"{t.tick_text / n_tick * 2e6:.1f} us per tick as text vs "
+        f"{t.tick_json / n_tick * 2e6:.1f} us through json.dumps "
+        f"({t.tick_json / t.tick_text:.1f}x); most of what is left is float formatting (every "
         "value in its shortest round-trip form, as json.dumps writes it). Documents identical to "
-        f"json.dumps with NaN/inf as null: {'yes' if same else 'NO'} ({n} records compared)."
+        f"json.dumps with NaN/inf as null: {'yes' if t.same else 'NO'} ({rs.n} records compared)."
     )
     out()
     out(
         f"File: {size / 1e6:.2f} MB for {data_s:.0f} s = **{size / data_s / 1e3:.0f} kB per second "
         f"of data** ({size / data_s * 3600 / 1e9:.2f} GB per hour); write throughput "
-        f"{size / tf / 1e6:.2f} MB/s of file."
+        f"{size / t.mcap_file / 1e6:.2f} MB/s of file."
     )
     out()
+
+
+def _report_recording_protobuf(rs: _Records, t: _RecordingTimes) -> None:
+    data_s, n, need, n_tick = rs.data_s, rs.n, rs.need, len(rs.tick_recs)
+    size, size_pb, tf, tp = t.size, t.size_pb, t.mcap_file, t.mcap_file_pb
     out(
         'Compact records (`[record] encoding = "protobuf"`, the default; `records_pb`: one '
         "`struct.pack` per record of a fixed protobuf layout), the same records, same run:"
@@ -875,22 +1032,36 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     )
     out(
         "| per-tick `in` + `est` encoding [us per tick] | "
-        f"{t_tick_text / len(tick_recs) * 2e6:.1f} | {t_tick_pb / len(tick_recs) * 2e6:.1f} | "
-        f"{t_tick_text / t_tick_pb:.1f}x faster |"
+        f"{t.tick_text / n_tick * 2e6:.1f} | {t.tick_pb / n_tick * 2e6:.1f} | "
+        f"{t.tick_text / t.tick_pb:.1f}x faster |"
     )
     out()
-    if not same or not identical:
+
+
+def _recording_missed(tmp: Path, rs: _Records, t: _RecordingTimes) -> None:
+    if not t.same or not t.identical:
         missed(
             "Recording differs from json.dumps + mcap's Writer",
-            f"texts identical: {same}, files identical: {identical}",
+            f"texts identical: {t.same}, files identical: {t.identical}",
             None,
         )
+    n, need, tf = rs.n, rs.need, t.mcap_file
     if n / tf < need:
         missed(
             "Recording slower than real time at full traffic",
             f"{n / tf:,.0f} records/s < {need:,.0f}",
-            profile_text(sync_file),
+            profile_text(lambda: _write_json(tmp, rs.recs)),
         )
+
+
+def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
+    seconds = 20 if quick else 60
+    rs = _recording_records(d, seconds)
+    t = _time_recording(d, tmp, rs)
+    _report_recording_writers(rs, t)
+    _report_recording_text(rs, t)
+    _report_recording_protobuf(rs, t)
+    _recording_missed(tmp, rs, t)
 
 
 # --- 5. live loop
@@ -932,11 +1103,26 @@ def _fifo_ok() -> str | None:
     return None if r.returncode == 0 else (r.stderr.strip().splitlines() or ["?"])[-1]
 
 
+def _service_thread(svc, fifo: bool, info: dict) -> None:
+    """Runs the service until stopped; puts its thread's CPU % (and, with ``fifo``, what
+    enable_realtime reported) into ``info``: RUSAGE_THREAD must be read on the service's own
+    thread."""
+    from brakesense.io.systemd import enable_realtime
+
+    if fifo:
+        info["fifo_problems"] = enable_realtime(50)
+    r0 = resource.getrusage(resource.RUSAGE_THREAD)
+    w0 = time.perf_counter()
+    svc.run()
+    w1 = time.perf_counter()
+    r1 = resource.getrusage(resource.RUSAGE_THREAD)
+    info["cpu_pct"] = 100 * ((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)) / (w1 - w0)
+
+
 def live_run(d: Data, seconds: float, *, load: bool, fifo: bool, idx: int) -> dict:
     import can
 
     from brakesense.io.bus import play_frames
-    from brakesense.io.systemd import enable_realtime
     from brakesense.live.loop import LiveService
     from brakesense.service.core import build_estimator
 
@@ -950,24 +1136,11 @@ def live_run(d: Data, seconds: float, *, load: bool, fifo: bool, idx: int) -> di
     est = _TimedEstimator(build_estimator(cfg), int(seconds * 1000) + 5000)
     svc = LiveService(cfg, bus=svc_bus, estimator=est, wall_clock_stamps=True)
     info = {}
-
-    def svc_thread():
-        if fifo:
-            info["fifo_problems"] = enable_realtime(50)
-        r0 = resource.getrusage(resource.RUSAGE_THREAD)
-        w0 = time.perf_counter()
-        svc.run()
-        w1 = time.perf_counter()
-        r1 = resource.getrusage(resource.RUSAGE_THREAD)
-        info["cpu_pct"] = (
-            100 * ((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)) / (w1 - w0)
-        )
-
     busy = None
     if load:
         busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     rp0 = resource.getrusage(resource.RUSAGE_SELF)
-    th = threading.Thread(target=svc_thread, daemon=True)
+    th = threading.Thread(target=_service_thread, args=(svc, fifo, info), daemon=True)
     th.start()
     time.sleep(0.3)
     w0 = time.perf_counter()

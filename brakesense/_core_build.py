@@ -96,9 +96,8 @@ def compiled_is_current(directory: Path) -> bool:
         stamps = doc["modules"]
     except (OSError, ValueError, KeyError, TypeError):
         return False
-    if (
-        doc.get("abi") != importlib.machinery.EXTENSION_SUFFIXES[0]
-    ):  # built by another Python into this tree
+    # built by another Python into this tree
+    if doc.get("abi") != importlib.machinery.EXTENSION_SUFFIXES[0]:
         return False
     for name in CORE_MODULES:
         src = directory / f"{name}.py"

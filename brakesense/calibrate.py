@@ -36,13 +36,19 @@ import shutil
 import time
 import tomllib
 from dataclasses import dataclass, field
+from importlib.metadata import version
 from pathlib import Path
 
 from brakesense.errors import ConfigError, TireFileError
 from brakesense.estimation.tire_map import TireMap, build_tire_map, fz_curves_for
 from brakesense.filekind import check_kind
-from brakesense.service.config import resolve_config_path
+from brakesense.service.codec import DBC_DIR
+from brakesense.service.config import CONFIG_DIR, load_config, resolve_config_path
+from brakesense.service.core import build_estimator
+from brakesense.sim.scenario import resolve_scenario_path
+from brakesense.sprung_body import empty_static_deflections
 from brakesense.tire import Pac2002Tire
+from brakesense.training.dataset import DEFAULT_TRAINING_SCENARIO, extra_training_scenarios
 from brakesense.training.job import (
     DEFAULT_EPOCHS,
     DEFAULT_SEED,
@@ -139,8 +145,6 @@ def write_vehicle(
 ) -> tuple[Path, list[float]]:
     """``DIR/vehicle.toml`` (name, s0_mm, tire beside it) and the tire copy; returns the file and s0
     [mm]."""
-    from brakesense.sprung_body import empty_static_deflections
-
     s0_mm = [round(float(v) * 1e3, 4) for v in empty_static_deflections(params)]
     tire_copy = out_dir / tire.name
     if tire.resolve() != tire_copy.resolve():
@@ -211,8 +215,6 @@ def dump_toml(data: dict, header: str = "") -> str:
 
 def service_config(base: Path, out_dir: Path, params: VehicleParams) -> dict:
     """The base configuration with this car's files; the base's relative paths made absolute."""
-    from brakesense.service.codec import DBC_DIR
-
     data = tomllib.loads(base.read_text(encoding="utf-8"))
 
     def absolute(ref: str, shipped_dir: Path | None = None, ext: str = "") -> str:
@@ -244,9 +246,6 @@ def service_config(base: Path, out_dir: Path, params: VehicleParams) -> dict:
 
 
 def write_config(base: Path, out_dir: Path, params: VehicleParams) -> Path:
-    from brakesense.service.config import CONFIG_DIR, load_config
-    from brakesense.service.core import build_estimator
-
     shipped = base.resolve().parent == CONFIG_DIR.resolve()
     origin = (
         f"the shipped {base.name}" if shipped else str(base.resolve())
@@ -297,9 +296,6 @@ def tiny_design() -> list[dict]:
 
 def design(name: str) -> tuple[list, bool, str]:
     """(scenarios, extra runs?, hash of the design's content) for ``--design``."""
-    from brakesense.sim.scenario import resolve_scenario_path
-    from brakesense.training.dataset import DEFAULT_TRAINING_SCENARIO, extra_training_scenarios
-
     if name == "tiny":
         sc = tiny_design()
         return sc, False, inputs_hash(design=sc)
@@ -312,8 +308,6 @@ def design(name: str) -> tuple[list, bool, str]:
 
 
 def _vehicle_path(ref: str) -> Path:
-    from brakesense.filekind import check_kind
-
     p = Path(ref)
     if not p.suffix and not p.exists():
         p = VEHICLE_DIR / f"{ref}.toml"  # a shipped name
@@ -330,8 +324,6 @@ def _code_version() -> str:
     # the simulator and estimator numerics are part of a step's inputs: a new brakesense version
     # retrains
     try:
-        from importlib.metadata import version
-
         return version("brakesense")
     except Exception:  # not installed (source tree): no version to compare
         return "source"

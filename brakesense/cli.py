@@ -8,7 +8,9 @@ import importlib
 import importlib.util
 import logging
 import sys
+from importlib.metadata import PackageNotFoundError, version
 
+from brakesense._core_build import core_kind
 from brakesense.errors import USER_ERRORS
 
 # command -> help; each command's module is brakesense.commands.<command, "-" as "_"> with
@@ -37,8 +39,6 @@ def command_module(name: str) -> str:
 
 
 def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
     try:
         return version("brakesense")
     except PackageNotFoundError:  # a source tree run without installing
@@ -50,8 +50,6 @@ class _Version(argparse.Action):
     asked: it imports the core)."""
 
     def __call__(self, parser, namespace, values, option_string=None) -> None:
-        from brakesense._core_build import core_kind
-
         print(f"brakesense {_version()} (estimation core: {core_kind()})")
         parser.exit()
 

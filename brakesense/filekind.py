@@ -11,6 +11,8 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
+from brakesense.errors import ConfigError
+
 # kind -> (what it is called, an example of the kind shipped with brakesense)
 KINDS: dict[str, tuple[str, str]] = {
     "vehicle": ("a vehicle file", "brakesense/data/vehicles/c_class.toml"),
@@ -76,8 +78,6 @@ def wrong_kind(
 
 def check_kind(path: str | Path, kind: str, option: str) -> None:
     """Raise a one-line :class:`ConfigError` when ``path`` is recognisably another kind of file."""
-    from brakesense.errors import ConfigError
-
     found = kind_of_file(path)
     if found is not None and found != kind:
         raise ConfigError(wrong_kind(path, None, KINDS[kind][0], option))

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from brakesense.errors import ConfigError
+from brakesense.filekind import wrong_kind
 from brakesense.units import BAR
 
 VEHICLE_DIR = Path(__file__).parent / "data" / "vehicles"
@@ -210,8 +211,6 @@ def load_vehicle(name_or_path: str | Path = DEFAULT_VEHICLE) -> VehicleParams:
         raise ConfigError(f"{path}: not valid TOML ({exc}); fix the syntax") from exc
     table = data.get("vehicle", data)
     if not isinstance(table, dict) or ("vehicle" not in data and _SERVICE_KEYS & set(data)):
-        from brakesense.filekind import wrong_kind
-
         raise ConfigError(wrong_kind(path, data, "a vehicle file"))
     if "name" not in table:  # a user's car without a name is called after its file, never "c_class"
         table = {"name": path.stem, **table}

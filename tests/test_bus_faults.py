@@ -309,6 +309,53 @@ def test_interface_appearing_later_is_picked_up(cfg, frames):
 
 # --- interface lost while running
 # ---------------------------------------------------------------------------
+def _play_realtime_with_one_outage(
+    svc: LiveService, frames: list[Frame], outage: dict[str, bool], buses: list[FakeBus]
+) -> list[str]:
+    """Real-time traffic stamped with the wall clock onto the newest bus; after 0.4 s the link fails
+    (frames meanwhile are lost) until the service has failed to receive 3 times, said so in its
+    status and 0.4 s have passed (longer on a loaded machine: the phases follow what the service
+    did, not the clock); then 0.5 s more traffic. Returns the (at most 3) status texts that
+    reported the outage while it lasted."""
+    status_during: list[str] = []
+    t0, f0 = time.time(), frames[0].t_us
+    out_since = back_at = None
+    for f in frames:
+        while (f.t_us - f0) * 1e-6 > time.time() - t0:
+            time.sleep(0.001)
+        now = time.time()
+        if out_since is None and now - t0 > 0.4:
+            outage["on"], out_since = True, now
+        if outage["on"]:
+            if "receive failing" in (text := svc.status_text()) and len(status_during) < 3:
+                status_during.append(text)
+            if (
+                svc.rx_errors >= 3 and status_during and now - out_since >= 0.4
+            ) or now - out_since > 120:
+                outage["on"], back_at = False, f.t_us
+            continue
+        if back_at is not None and f.t_us - back_at > 500_000:
+            break
+        m = frame_to_message(f)
+        m.timestamp = now
+        buses[-1].rx.append(m)
+    return status_during
+
+
+def _assert_recording_went_on_through_the_outage(path: Path, svc: LiveService) -> None:
+    health = [d for _, _, d in iter_messages(path, {"/brakesense/health"})]
+    down = [d["t_us"] for d in health if d["bus_state"] == "DOWN"]
+    assert down and health[-1]["bus_state"] == "ERROR_ACTIVE"
+    # data time followed the clock, estimates were recorded
+    rx_t = [f.t_us for f in read_frames(path) if isinstance(f, Frame)]
+    gap_start = max(t for t in rx_t if t < min(down))
+    est_t = [t for _, t, _ in iter_messages(path, {"/brakesense/estimate"})]
+    assert sum(1 for t in est_t if gap_start * 1000 + 100e6 < t < gap_start * 1000 + 300e6) > 150
+    events = [d for _, _, d in iter_messages(path, {"/brakesense/events"})]
+    assert [e["state"] for e in events if e["event"] == "rx_failed"] == ["start", "end"]
+    assert svc.received == sum(1 for _ in rx_t)
+
+
 @pytest.mark.parametrize("reopen", [False, True])
 def test_interface_lost_while_running_stays_up_reports_and_resumes(
     cfg, frames, tmp_path, caplog, reopen
@@ -336,32 +383,7 @@ def test_interface_lost_while_running_stays_up_reports_and_resumes(
         **kw,
     )
     th = start(svc)
-    status_during = []
-    t0, f0 = time.time(), frames[0].t_us
-    # real-time traffic stamped with the wall clock; after 0.4 s the link fails (frames meanwhile
-    # are lost) until the service has failed to receive 3 times, said so in its status and 0.4 s
-    # have passed (longer on a loaded machine: the phases follow what the service did, not the
-    # clock); then 0.5 s more traffic
-    out_since = back_at = None
-    for f in frames:
-        while (f.t_us - f0) * 1e-6 > time.time() - t0:
-            time.sleep(0.001)
-        now = time.time()
-        if out_since is None and now - t0 > 0.4:
-            outage["on"], out_since = True, now
-        if outage["on"]:
-            if "receive failing" in (text := svc.status_text()) and len(status_during) < 3:
-                status_during.append(text)
-            if (
-                svc.rx_errors >= 3 and status_during and now - out_since >= 0.4
-            ) or now - out_since > 120:
-                outage["on"], back_at = False, f.t_us
-            continue
-        if back_at is not None and f.t_us - back_at > 500_000:
-            break
-        m = frame_to_message(f)
-        m.timestamp = now
-        buses[-1].rx.append(m)
+    status_during = _play_realtime_with_one_outage(svc, frames, outage, buses)
     try:
         wait_until(lambda: not buses[-1].rx)
         time.sleep(0.2)
@@ -379,18 +401,7 @@ def test_interface_lost_while_running_stays_up_reports_and_resumes(
     assert not svc.core.link_down and svc.core.bus_state == BusState.ERROR_ACTIVE  # resumed
     if reopen:
         assert len(buses) >= 2 and svc.reopens >= 1 and buses[0].closed
-    health = [d for _, _, d in iter_messages(rec.files[0], {"/brakesense/health"})]
-    down = [d["t_us"] for d in health if d["bus_state"] == "DOWN"]
-    assert down and health[-1]["bus_state"] == "ERROR_ACTIVE"
-    # the recording kept going through the outage: data time followed the clock, estimates were
-    # recorded
-    rx_t = [f.t_us for f in read_frames(rec.files[0]) if isinstance(f, Frame)]
-    gap_start = max(t for t in rx_t if t < min(down))
-    est_t = [t for _, t, _ in iter_messages(rec.files[0], {"/brakesense/estimate"})]
-    assert sum(1 for t in est_t if gap_start * 1000 + 100e6 < t < gap_start * 1000 + 300e6) > 150
-    events = [d for _, _, d in iter_messages(rec.files[0], {"/brakesense/events"})]
-    assert [e["state"] for e in events if e["event"] == "rx_failed"] == ["start", "end"]
-    assert svc.received == sum(1 for _ in rx_t)
+    _assert_recording_went_on_through_the_outage(rec.files[0], svc)
 
 
 # --- bus-off / error-passive
@@ -494,6 +505,8 @@ def test_send_buffer_full_is_counted_reported_once_and_resumes(cfg, frames, tmp_
     starts, ends = episode_logs(caplog, "sending on socketcan:can0 fails")
     assert len(starts) == 1 and len(ends) == 1 and "No buffer space" in starts[0].getMessage()
     assert "send failing" in status_seen[-1][0]
+    # FAULT from the first failed send on, not from the next tick
+    assert status_seen[-1][0].startswith("fault") and status_seen[-1][1] == ServiceState.FAULT
     rows = decoded(
         cfg, [Frame(int(m.timestamp * 1e6), m.arbitration_id, bytes(m.data)) for m in bus.sent]
     )
@@ -786,9 +799,8 @@ def test_disk_full_keeps_estimating_reports_and_recovers(cfg, frames, tmp_path, 
     errors_seen = []
 
     def free_space(i):
-        if (
-            i == 1400 and not errors_seen
-        ):  # the 120 kB fill by frame ~400 when idle; a loaded writer lags
+        # the 120 kB fill by frame ~400 when idle; a loaded writer lags
+        if i == 1400 and not errors_seen:
             wait_until(lambda: rec.error is not None, timeout=120, step=0.01)
         if rec.error is not None:
             errors_seen.append((i, rec.error))
@@ -1142,9 +1154,8 @@ def test_an_outage_while_behind_keeps_the_backlog_and_the_estimator(cfg, frames,
 
     class Lagging(FakeBus):
         def _recv_internal(self, timeout):
-            if (
-                not state["failed"] and state["popped"] == len(a) // 2
-            ):  # half read: the link goes down once
+            # half read: the link goes down once
+            if not state["failed"] and state["popped"] == len(a) // 2:
                 state["failed"] = True
                 state["down_until"] = time.monotonic() + 2.0
                 raise can.CanOperationError("Failed to receive: Network is down", errno.ENETDOWN)

@@ -70,13 +70,13 @@ def test_signals_units_ranges_and_sna(db):
             # the range is representable
             assert raw_min * s.scale + s.offset <= s.minimum + 1e-9, f"{m.name}.{s.name}"
             assert raw_max * s.scale + s.offset >= s.maximum - 1e-9, f"{m.name}.{s.name}"
-            if (
-                s.choices and lay.sna_raw is not None
-            ):  # SNA lies outside the range, so receivers drop it
+            # SNA lies outside the range, so receivers drop it
+            if s.choices and lay.sna_raw is not None:
                 sna_phys = lay.sna_raw * s.scale + s.offset
                 assert not (s.minimum <= sna_phys <= s.maximum), (
                     f"{m.name}.{s.name}: SNA inside the range"
                 )
+            # friction is dimensionless
             if (
                 s.length > 1
                 and s.name
@@ -94,7 +94,7 @@ def test_signals_units_ranges_and_sna(db):
                     "BusState",
                 )
                 and not s.name.startswith("Mu_")
-            ):  # friction is dimensionless
+            ):
                 assert s.unit, f"{m.name}.{s.name}: unit"
             assert s.byte_order == "little_endian"
 

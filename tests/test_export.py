@@ -10,7 +10,7 @@ from simcache import simulated, straight_brake
 from brakesense.errors import ConfigError
 from brakesense.io.logs import WRITABLE, is_log, read_frames
 from brakesense.io.read_report import ReadReport
-from brakesense.replay.export import export, recorded_frames
+from brakesense.replay.export import _attached_dbcs, export, export_signals, recorded_frames
 from brakesense.replay.job import ReplayOptions, replay_file
 from brakesense.sim.traffic import write_traffic
 
@@ -153,3 +153,12 @@ def test_decoded_signals_as_parquet_equal_the_csv_rows(recording, tmp_path):
         ) == pytest.approx(b["value"])
     with pytest.raises(ConfigError, match="unknown format '.xlsx'"):
         export_signals(recording, tmp_path / "sig.xlsx")
+
+
+def test_an_exported_mcap_carries_the_recordings_dbcs_and_decodes_without_dbc(recording, tmp_path):
+    out = tmp_path / "d.mcap"
+    export(recording, out)
+    dbcs = _attached_dbcs(recording)
+    assert dbcs and _attached_dbcs(out) == dbcs
+    rows = export_signals(out, tmp_path / "signals.csv")  # no --dbc: the attached one decodes
+    assert rows == export_signals(recording, tmp_path / "signals_rec.csv") > 1000

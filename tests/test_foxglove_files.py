@@ -127,9 +127,8 @@ def check_recording(path: Path, first_data_ns: int | None = None) -> dict:
                 continue
             doc = json.loads(msg.data)  # strict JSON: no NaN or Infinity tokens
             problems += value_problems(json.loads(schema.data), doc, channel.topic)[:3]
-            if (
-                first_data_ns is not None
-            ):  # nothing stamped before the data (a diagnostic at 0 spans 1970 to now)
+            # nothing stamped before the data (a diagnostic at 0 spans 1970 to now)
+            if first_data_ns is not None:
                 assert msg.log_time >= first_data_ns, (channel.topic, msg.log_time, first_data_ns)
             n += 1
         assert n and not problems, problems[:10]

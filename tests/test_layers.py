@@ -4,6 +4,7 @@ counts, module-level and in-function (an in-function import is still a dependenc
 the cost). The contract is pyproject's ``[tool.importlinter]``; what the daemon must never load is
 checked too."""
 
+import ast
 import subprocess
 import sys
 from pathlib import Path
@@ -87,3 +88,95 @@ def test_the_daemon_does_not_load_training_or_plotting():
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert r.stdout.strip() == "[]", r.stdout
+
+
+# What may be imported inside a function, and why: everything else is imported at module level,
+# so a module's dependencies are on its first lines (issue #20).
+DEFERRED_IMPORTS = {
+    "torch": "training extra; the daemon never loads it",
+    "onnx": "training extra; the daemon never loads it",
+    "onnxruntime": "only when a friction model is loaded (~0.2 s to import)",
+    "matplotlib": "plots only; ~0.5 s to import",
+    "tqdm": "progress bars only on a terminal",
+    "ray": "fleet extra",
+    "pyarrow": "Parquet tables only (fleet, export)",
+    "vehiclemodels": "plant extra (the CommonRoad plant)",
+    "foxglove": "foxglove extra",
+    "can": "python-can loads its plugins (asammdf -> pandas -> pyarrow with the mdf extra): only "
+    "where a bus or one of its log formats is opened",
+    "cantools": "imports python-can (cantools.tester): only where a DBC is parsed",
+    "zstandard": "only the compression a recording chose",
+    "lz4": "only the compression a recording chose",
+    "google": "protobuf's descriptors only to build a recording's schema",
+    # brakesense.estimation imports brakesense._core_build (which installs the compiled core's
+    # finder first), so core_kind() cannot import the core at module level
+    "brakesense.estimation": "brakesense._core_build only",
+}
+
+
+def _function_imports() -> list[tuple[str, int, str]]:
+    out = []
+    for path in sorted((ROOT / "brakesense").rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        for fn in ast.walk(tree):
+            if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            for node in ast.walk(fn):
+                if isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                elif isinstance(node, ast.ImportFrom):
+                    names = ["." * node.level + (node.module or "")]
+                else:
+                    continue
+                rel = str(path.relative_to(ROOT))
+                out += [(rel, node.lineno, n) for n in names]
+    return sorted(set(out))
+
+
+def _deferred_ok(module: str) -> bool:
+    return any(module == k or module.startswith(k + ".") for k in DEFERRED_IMPORTS)
+
+
+def test_in_function_imports_are_only_the_deferred_ones():
+    bad = [f"{f}:{line} {m}" for f, line, m in _function_imports() if not _deferred_ok(m)]
+    assert not bad, "import these at module level (or add a reason to DEFERRED_IMPORTS):\n" + (
+        "\n".join(bad)
+    )
+
+
+def test_the_deferred_import_check_finds_an_in_function_import():
+    assert _deferred_ok("matplotlib.pyplot") and not _deferred_ok("brakesense.sim")
+    assert not _deferred_ok("canx")
+    assert ("brakesense/_core_build.py", "brakesense.estimation") in {
+        (f, m) for f, _, m in _function_imports()
+    }
+
+
+MAX_FUNCTION_LINES = 80
+
+
+def _long_functions(paths) -> list[str]:
+    out = []
+    for path in paths:
+        for fn in ast.walk(ast.parse(path.read_text())):
+            if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = fn.end_lineno - fn.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    name = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
+                    out.append(f"{name}:{fn.lineno} {fn.name} ({n} lines)")
+    return out
+
+
+def test_no_function_is_over_80_lines():
+    """The house rule (issue #20): small functions, in the package, its tests, tools and
+    benchmarks (the DBC codec's generated code is built at run time, not kept in a file)."""
+    files = [ROOT / "setup.py"] + [
+        p for d in ("brakesense", "tests", "tools", "benchmarks") for p in (ROOT / d).rglob("*.py")
+    ]
+    assert not _long_functions(sorted(files)), "\n".join(_long_functions(sorted(files)))
+
+
+def test_the_length_check_finds_a_long_function(tmp_path):
+    src = tmp_path / "long.py"
+    src.write_text("def f():\n" + "    x = 1\n" * 80 + "\n\ndef g():\n" + "    x = 1\n" * 79)
+    assert _long_functions([src]) == [f"{src}:1 f (81 lines)"]

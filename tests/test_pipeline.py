@@ -544,10 +544,11 @@ def test_slip_kalman_filter_gain_by_hand():
         slip_filter_q_per_s=1e-3, wheel_speed_noise_mps=0.02, slip_filter_jump_sigma=0.0
     )
     q = 1e-3 * cfg.dt_s
+    # the measurement noise grows as 1/V: 64 times the variance at 1/8 of the speed
     for vx in (
         20.0,
         2.5,
-    ):  # the measurement noise grows as 1/V: 64 times the variance at 1/8 of the speed
+    ):
         assert _slip_steps(vx, cfg, 3) == pytest.approx(
             _kalman(vx, q, 0.02, [1, 1, 1]), rel=1e-9, abs=1e-15
         )

@@ -134,55 +134,68 @@ def test_frames_parse_with_google_protobuf_and_decode_back(t, cid, data, flags):
     assert pb.decode_frame(b) == f
 
 
+def _inputs_record(t_us: int, k: int) -> tuple:
+    """An inputs record with NaN and inf among its values; its ``stale`` is ``k % 64``."""
+    nan, inf = math.nan, math.inf
+    return (
+        "in",
+        t_us,
+        20.0,
+        -3.0,
+        0.0,
+        nan,
+        0.0,
+        [60.0, nan, inf, -inf],
+        True,
+        5e5,
+        [0.1] * 4,
+        True,
+        0.001,
+        [0.0] * 4,
+        k % 64,
+    )
+
+
+def _estimate_record(t_us: int) -> tuple:
+    return (
+        "est",
+        t_us,
+        5,
+        1800.0,
+        True,
+        False,
+        True,
+        False,
+        math.nan,
+        [0.5] * 4,
+        [True] * 4,
+        [0.0] * 4,
+        [0.5] * 4,
+        [-1000.0] * 4,
+        [True] * 4,
+        [4000.0] * 4,
+        [-0.05] * 4,
+        [0, 1, 2, 3],
+        0,
+    )
+
+
+def _records_of_every_kind(frames: list[Frame]) -> list[tuple]:
+    """Per frame: the frame, an inputs and an estimate record, and a health record (a JSON
+    channel)."""
+    recs: list[tuple] = []
+    for k, f in enumerate(frames):
+        recs.append(("rx", f))
+        recs.append(_inputs_record(f.t_us, k))
+        recs.append(_estimate_record(f.t_us))
+        recs.append(("health", f.t_us, {"state": "RUNNING", "missed_frames": k}))
+    return recs
+
+
 def test_a_protobuf_recording_reads_back_exactly(tmp_path):
     frames = [Frame(1000 * k, 0x0D0 + k % 3, bytes([k % 256] * 8)) for k in range(50)]
     nan, inf = math.nan, math.inf
-    recs = []
-    for k, f in enumerate(frames):
-        recs.append(("rx", f))
-        recs.append(
-            (
-                "in",
-                f.t_us,
-                20.0,
-                -3.0,
-                0.0,
-                nan,
-                0.0,
-                [60.0, nan, inf, -inf],
-                True,
-                5e5,
-                [0.1] * 4,
-                True,
-                0.001,
-                [0.0] * 4,
-                k % 64,
-            )
-        )
-        recs.append(
-            (
-                "est",
-                f.t_us,
-                5,
-                1800.0,
-                True,
-                False,
-                True,
-                False,
-                nan,
-                [0.5] * 4,
-                [True] * 4,
-                [0.0] * 4,
-                [0.5] * 4,
-                [-1000.0] * 4,
-                [True] * 4,
-                [4000.0] * 4,
-                [-0.05] * 4,
-                [0, 1, 2, 3],
-                0,
-            )
-        )
-        recs.append(("health", f.t_us, {"state": "RUNNING", "missed_frames": k}))
+    recs = _records_of_every_kind(frames)
     path = tmp_path / "r.mcap"
     rec = SyncRecorder(path, {"test": "1"})
     for r in recs:

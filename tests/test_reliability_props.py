@@ -212,9 +212,8 @@ def test_random_frame_sequences_never_crash_the_core_and_estimates_stay_sane(mod
         out = []
         for item in items:
             core.process(item, out)  # never raises
-            if (
-                core.est._tick
-            ):  # stepped since the last (re)start: the estimate describes real ticks
+            # stepped since the last (re)start: the estimate describes real ticks
+            if core.est.stepped:
                 check_estimate(core.est.estimate, core.est)
             check_outputs(out, dec)
             out.clear()
@@ -260,9 +259,8 @@ def samples(draw):
                 draw(st.booleans()),
             )
         )
-        for _ in range(
-            draw(st.integers(0, 30))
-        ):  # the same sample held for a while (frames are 10 ms)
+        # the same sample held for a while (frames are 10 ms)
+        for _ in range(draw(st.integers(0, 30))):
             out.append(out[-1])
     return out
 
@@ -361,3 +359,19 @@ def test_estimator_survives_finite_but_absurd_values(field, value):
     assert flagged >= (0 if field == "ay_mps2" else clean)
     assert not e.input_faults and e.fx_valid.all()  # normal after the clean time
     assert np.all((e.fx_N < 0) & (e.fx_N > -20_000)), e.fx_N  # and no filter kept the burst
+
+
+def test_an_outage_before_the_first_tick_leaves_the_estimate_unstepped():
+    """Found by the property above: frames at t=0, then 5 s of silence (ticks skipped, none run):
+    the estimator says it has not stepped (its estimate is still the reset one), and the first
+    tick after the outage makes it a real one."""
+    core = ServiceCore(CFG, ann=ConstantFriction(0.8))
+    out: list = []
+    for _ in range(3):
+        core.process(Frame(0, 0xC8, bytes(8)), out)
+    core.process(Advance(5_000_001), out)
+    assert core.stats.ticks_skipped > 0 and not core.est.stepped
+    core.process(Frame(5_000_001, 0xC8, bytes(8)), out)
+    core.process(Advance(5_010_001), out)
+    assert core.est.stepped
+    check_estimate(core.est.estimate, core.est)

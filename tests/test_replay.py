@@ -98,9 +98,8 @@ def test_replaying_a_service_recording_gives_exactly_what_the_service_sent(run, 
         for f in frames:
             tx_bus.send(frame_to_message(f))
         t0 = time.monotonic()
-        while (
-            svc.received < len(frames) and time.monotonic() - t0 < 300
-        ):  # a bound for a loaded machine
+        # a bound for a loaded machine
+        while svc.received < len(frames) and time.monotonic() - t0 < 300:
             time.sleep(0.01)
         time.sleep(0.05)
     finally:

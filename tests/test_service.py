@@ -26,9 +26,9 @@ from brakesense.estimation.pipeline import Mode
 from brakesense.io.logs import read_frames
 from brakesense.io.recorder import EST_KEYS, McapRecorder, iter_messages, read_inputs
 from brakesense.live.loop import LiveService
-from brakesense.service.config import config_from_dict, load_config
+from brakesense.service.config import ServiceConfig, config_from_dict, load_config
 from brakesense.service.core import MAX_GAP_S, ServiceCore, build_estimator, run_frames
-from brakesense.service.frames import Advance, Frame
+from brakesense.service.frames import Advance, Frame, frame_to_message
 from brakesense.service.outputs import OutputDecoder, RecorderState, ServiceState
 from brakesense.sim.traffic import sensor_frames
 from brakesense.units import WHEELS
@@ -344,6 +344,85 @@ def _wait_connected(channel: str, n: int, timeout: float = 20.0) -> None:
         time.sleep(0.01)
 
 
+def _send_in_bursts_until_received(
+    tx_bus: can.BusABC, frames: list[Frame], svc: LiveService
+) -> None:
+    for i, f in enumerate(frames):  # bursts and pauses: arrival times must not matter
+        tx_bus.send(frame_to_message(f))
+        if i % 500 == 0:
+            time.sleep(0.02)
+    t0 = time.monotonic()
+    # a bound for a loaded machine
+    while svc.received < len(frames) and time.monotonic() - t0 < 300:
+        time.sleep(0.01)
+    time.sleep(0.05)
+
+
+def _drain(bus: can.BusABC) -> list[can.Message]:
+    seen = []
+    while (m := bus.recv(0.2)) is not None:
+        seen.append(m)
+    return seen
+
+
+def _assert_status_frames_equal_but_for_live_health(
+    cfg: ServiceConfig, sent: list[Frame], offline: list[Frame]
+) -> None:
+    live_st = [r for r in decode_all(cfg, sent) if r.name == "BS_Status"]
+    off_st = [r for r in decode_all(cfg, offline) if r.name == "BS_Status"]
+    assert len(live_st) == len(off_st)
+    for a, b in zip(live_st, off_st):
+        assert a.t_us == b.t_us and a.values["RecorderState"] == RecorderState.RECORDING
+        va = {k: v for k, v in a.values.items() if k not in ("RecorderState", "CRC")}
+        vb = {k: v for k, v in b.values.items() if k not in ("RecorderState", "CRC")}
+        assert va == vb
+
+
+def _assert_every_channel_recorded(path: Path, n_rx: int, n_tx: int, n_ticks: int) -> None:
+    """Frames, inputs and estimates as protobuf, the rest JSON; as many messages on each as went
+    through the service."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        topics = {c.topic for c in summary.channels.values()}
+        assert {"/can/rx", "/can/tx", "/brakesense/inputs", "/brakesense/estimate"} <= topics
+        enc = {
+            summary.channels[cid].topic: summary.channels[cid].message_encoding
+            for cid in summary.channels
+        }
+        assert {
+            enc[t] for t in ("/can/rx", "/can/tx", "/brakesense/inputs", "/brakesense/estimate")
+        } == {"protobuf"}
+        assert {s.encoding for s in summary.schemas.values()} == {"jsonschema", "protobuf"}
+        counts = {
+            summary.channels[cid].topic: n
+            for cid, n in summary.statistics.channel_message_counts.items()
+        }
+    assert counts["/can/rx"] == n_rx
+    assert counts["/can/tx"] == n_tx
+    assert counts["/brakesense/estimate"] == counts["/brakesense/inputs"] == n_ticks
+
+
+def _assert_recorded_inputs_give_the_recorded_estimates(
+    path: Path, cfg: ServiceConfig, n_ticks: int, est: list[dict]
+) -> None:
+    """Offline, bit for bit: the recorded inputs are held values with their ages."""
+    inputs = read_inputs(path)
+    assert (
+        len(inputs.t_s) == n_ticks and inputs.samples["omega_age_s"].max() > 0.005
+    )  # 10 ms frames held
+    assert len(inputs.breaks) == 0
+    off = run_offline(build_estimator(cfg, ann=ConstantFriction(MU)), inputs.samples)
+    for key in EST_KEYS:  # every recorded field, NaN and inf as they were (protobuf doubles)
+        np.testing.assert_array_equal(
+            np.asarray(off[key], dtype=float),
+            np.array([d[key] for d in est], dtype=float),
+            err_msg=key,
+        )
+
+
 def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_path):
     channel = "svc-live-test"
     cfg_v = cfg.with_(interface="virtual", channel=channel)
@@ -364,26 +443,13 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
     th = threading.Thread(target=svc.run, daemon=True)
     th.start()
     try:
-        from brakesense.service.frames import frame_to_message
-
-        for i, f in enumerate(frames):  # bursts and pauses: arrival times must not matter
-            tx_bus.send(frame_to_message(f))
-            if i % 500 == 0:
-                time.sleep(0.02)
-        t0 = time.monotonic()
-        while (
-            svc.received < len(frames) and time.monotonic() - t0 < 300
-        ):  # a bound for a loaded machine
-            time.sleep(0.01)
-        time.sleep(0.05)
+        _send_in_bursts_until_received(tx_bus, frames, svc)
     finally:
         svc.stop()
         th.join(10)
         rec.stop()
     assert svc.received == len(frames)
-    seen = []
-    while (m := mon_bus.recv(0.2)) is not None:
-        seen.append(m)
+    seen = _drain(mon_bus)
     for b in (svc_bus, mon_bus, tx_bus):
         b.shutdown()
     last = sent.pop()  # the STOPPING status frame at shutdown
@@ -391,14 +457,7 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
     # 1) live output == offline output: estimate frames bit for bit, status frames but for the live
     # health
     assert [f for f in sent if is_estimate(f)] == [f for f in offline if is_estimate(f)]
-    live_st = [r for r in decode_all(cfg, sent) if r.name == "BS_Status"]
-    off_st = [r for r in decode_all(cfg, offline) if r.name == "BS_Status"]
-    assert len(live_st) == len(off_st)
-    for a, b in zip(live_st, off_st):
-        assert a.t_us == b.t_us and a.values["RecorderState"] == RecorderState.RECORDING
-        va = {k: v for k, v in a.values.items() if k not in ("RecorderState", "CRC")}
-        vb = {k: v for k, v in b.values.items() if k not in ("RecorderState", "CRC")}
-        assert va == vb
+    _assert_status_frames_equal_but_for_live_health(cfg, sent, offline)
     # 2) what a consumer on the bus receives is what the service sent
     assert [(m.arbitration_id, bytes(m.data)) for m in seen] == [
         (f.can_id, f.data) for f in sent + [last]
@@ -408,49 +467,16 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
     assert len(files) == 1
     replayed = run_frames(read_frames(files[0]), cfg, ann=ConstantFriction(MU))
     assert [f for f in replayed if is_estimate(f)] == [f for f in sent if is_estimate(f)]
-    # 4) the recording has every channel: frames, inputs and estimates as protobuf, the rest JSON
-    from mcap.reader import make_reader
-
-    with open(files[0], "rb") as fh:
-        reader = make_reader(fh)
-        summary = reader.get_summary()
-        topics = {c.topic for c in summary.channels.values()}
-        assert {"/can/rx", "/can/tx", "/brakesense/inputs", "/brakesense/estimate"} <= topics
-        enc = {
-            summary.channels[cid].topic: summary.channels[cid].message_encoding
-            for cid in summary.channels
-        }
-        assert {
-            enc[t] for t in ("/can/rx", "/can/tx", "/brakesense/inputs", "/brakesense/estimate")
-        } == {"protobuf"}
-        assert {s.encoding for s in summary.schemas.values()} == {"jsonschema", "protobuf"}
-        counts = {
-            summary.channels[cid].topic: n
-            for cid, n in summary.statistics.channel_message_counts.items()
-        }
-    assert counts["/can/rx"] == len(frames)
-    assert counts["/can/tx"] == len(sent) + 1
+    # 4) the recording has every channel
     n_ticks = svc.core.stats.ticks
-    assert counts["/brakesense/estimate"] == counts["/brakesense/inputs"] == n_ticks
+    _assert_every_channel_recorded(files[0], len(frames), len(sent) + 1, n_ticks)
     est = [d for _, _, d in iter_messages(files[0], {"/brakesense/estimate"})]
     assert np.isnan(est[0]["v0_mps"]) and isinstance(
         est[-1]["mass_kg"], float
     )  # protobuf keeps NaN as NaN
     assert {"state_name", "mu", "fx_N"} <= set(est[0])
-    # 5) the recorded inputs, held values with their ages, give the recorded estimates offline, bit
-    # for bit
-    inputs = read_inputs(files[0])
-    assert (
-        len(inputs.t_s) == n_ticks and inputs.samples["omega_age_s"].max() > 0.005
-    )  # 10 ms frames held
-    assert len(inputs.breaks) == 0
-    off = run_offline(build_estimator(cfg_v, ann=ConstantFriction(MU)), inputs.samples)
-    for key in EST_KEYS:  # every recorded field, NaN and inf as they were (protobuf doubles)
-        np.testing.assert_array_equal(
-            np.asarray(off[key], dtype=float),
-            np.array([d[key] for d in est], dtype=float),
-            err_msg=key,
-        )
+    # 5) the recorded inputs give the recorded estimates offline, bit for bit
+    _assert_recorded_inputs_give_the_recorded_estimates(files[0], cfg_v, n_ticks, est)
 
 
 # --- recorder
@@ -461,9 +487,8 @@ def test_recorder_survives_kill_rotates_and_prunes(tmp_path, frames, cfg):
     for f in frames[:1000]:
         rec.put(("rx", f))
     deadline = time.monotonic() + 300  # a bound for a loaded machine
-    while (
-        rec.flushed < 1000 and time.monotonic() < deadline
-    ):  # the first 1000 are in flushed chunks
+    # the first 1000 are in flushed chunks
+    while rec.flushed < 1000 and time.monotonic() < deadline:
         time.sleep(0.01)
     for f in frames[1000:1010]:
         rec.put(("rx", f))
@@ -891,10 +916,7 @@ def _udp_possible() -> str | None:
     return None if r.returncode == 0 else f"unshare -n failed: {r.stderr.decode().strip()}"
 
 
-@pytest.mark.skipif(_udp_possible() is not None, reason=str(_udp_possible()))
-def test_three_processes_over_udp_multicast(onnx_model, tmp_path):
-    scen = tmp_path / "short.toml"
-    scen.write_text("""duration_s = 2.5
+SHORT_RUN_TOML = """duration_s = 2.5
 initial_speed_kph = 0.0
 mass_kg = 1800.0
 [[driver]]
@@ -911,10 +933,14 @@ pressure_bar = 100.0
 ramp_s = 0.1
 [road]
 mu = 0.8
-""")
+"""
+
+
+def _run_udp_script_in_a_private_network(
+    onnx_model: str, scen: Path, mon_out: Path, rec: Path
+) -> subprocess.CompletedProcess[str]:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    mon_out, rec = tmp_path / "monitor.jsonl", tmp_path / "rec"
-    r = subprocess.run(
+    return subprocess.run(
         [
             "unshare",
             "-n",
@@ -931,17 +957,19 @@ mu = 0.8
         text=True,
         timeout=900,
     )
-    assert r.returncode == 0, r.stderr[-3000:]
-    res = json.loads(r.stdout.splitlines()[-1])
-    assert res["rc_serve"] == 0 and res["rc_sim"] == 0 and res["rc_mon"] == 0, res
-    # what the service sent (its recording), checked by an independent E2E implementation: right
-    # CRCs and +1 per transmission, however far the service fell behind on a loaded machine
+
+
+def _sent_signals_checked_by_independent_e2e(
+    recording: Path, cfg_ids: dict[str, int]
+) -> dict[int, list[str]]:
+    """Per ID: every decoded signal of each frame the service sent (its recording), in order, each
+    frame checked by an independent E2E implementation: right CRCs and +1 per transmission, however
+    far the service fell behind on a loaded machine."""
     from e2e_check import IndependentE2E
 
-    sent_check = IndependentE2E(cfg_ids := load_config().output.ids)
-    recording = next(rec.glob("*.mcap"))
+    sent_check = IndependentE2E(cfg_ids)
     decoder = OutputDecoder(load_config())
-    sent: dict[int, list[str]] = {}  # per ID: every decoded signal of each frame sent, in order
+    sent: dict[int, list[str]] = {}
     for _, _, d in iter_messages(recording, {"/can/tx"}):
         data = bytes.fromhex(d["data"])
         ok, _ = sent_check.check(d["id"], data)
@@ -949,11 +977,14 @@ mu = 0.8
         signals = decoder.decode(Frame(d["t_us"], d["id"], data)).as_dict()["signals"]
         sent.setdefault(d["id"], []).append(json.dumps(signals, sort_keys=True))
     assert sent_check.report.counter_jumps == 0, sent_check.report.counters
-    # what the monitor received in another process: a subsequence of what was sent, per ID;
-    # multicast on a loaded machine may lose datagrams, and the monitor flags a counter jump exactly
-    # where one was lost
-    lines = [json.loads(line) for line in mon_out.read_text().splitlines()]
-    assert all(d["crc_ok"] for d in lines)
+    return sent
+
+
+def _assert_monitor_got_a_subsequence_flagging_each_loss(
+    sent: dict[int, list[str]], lines: list[dict]
+) -> None:
+    """Multicast on a loaded machine may lose datagrams, and the monitor flags a counter jump
+    exactly where one was lost."""
     for cid, frames in sent.items():
         got = [d for d in lines if d["id"] == cid]
         pos, i = [], 0
@@ -970,6 +1001,24 @@ mu = 0.8
         # again
         lost_before = [(b - a) % 15 != 1 for a, b in zip(pos, pos[1:], strict=False)]
         assert [not d["counter_ok"] for d in got[1:]] == lost_before, cid
+
+
+@pytest.mark.skipif(_udp_possible() is not None, reason=str(_udp_possible()))
+def test_three_processes_over_udp_multicast(onnx_model, tmp_path):
+    scen = tmp_path / "short.toml"
+    scen.write_text(SHORT_RUN_TOML)
+    mon_out, rec = tmp_path / "monitor.jsonl", tmp_path / "rec"
+    r = _run_udp_script_in_a_private_network(onnx_model, scen, mon_out, rec)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(r.stdout.splitlines()[-1])
+    assert res["rc_serve"] == 0 and res["rc_sim"] == 0 and res["rc_mon"] == 0, res
+    cfg_ids = load_config().output.ids
+    recording = next(rec.glob("*.mcap"))
+    sent = _sent_signals_checked_by_independent_e2e(recording, cfg_ids)
+    # what the monitor received in another process: a subsequence of what was sent, per ID
+    lines = [json.loads(line) for line in mon_out.read_text().splitlines()]
+    assert all(d["crc_ok"] for d in lines)
+    _assert_monitor_got_a_subsequence_flagging_each_loss(sent, lines)
     # the service took every frame (the script waited for it) and estimated the run: mass at rest,
     # then the braking, in the frames it sent (what reached the monitor depends on multicast under
     # load: checked above)

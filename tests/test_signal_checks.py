@@ -260,9 +260,8 @@ def test_a_fault_clears_after_its_clean_time_also_across_invalid_ticks():
     e = est.step(_sample(v + 5.0, a=0.0))
     assert e.input_faults & InputFault.VEHICLE_SPEED_RATE
     bad = SensorSample(math.nan, 0.0, 0.0, 0.0, 0.0, np.full(4, v / R), True, 80 * BAR)
-    for _ in range(
-        int(SignalCheckConfig().clean_s / DT) + 5
-    ):  # the inputs unknown for longer than the clean time
+    # the inputs unknown for longer than the clean time
+    for _ in range(int(SignalCheckConfig().clean_s / DT) + 5):
         est.step(bad)
     e = est.step(_sample(v + 5.0, a=0.0))
     assert e.input_faults == 0  # cleared while the inputs were away
@@ -420,9 +419,8 @@ def _e2e_config(tmp_path, e2e: dict):
     data = tomllib.loads(path.read_text())
     data["can"]["dbc"] = str(tmp_path / "e2e.dbc")
     data["e2e"] = {"ESC_Brake": e2e}
-    for k, v in list(
-        data.items()
-    ):  # the shipped configuration's relative paths stay relative to it
+    # the shipped configuration's relative paths stay relative to it
+    for k, v in list(data.items()):
         if k == "vehicle" and isinstance(v, str) and v.endswith(".toml"):
             data[k] = str(path.parent / v)
     return config_from_dict(data, "e2e.toml", path.parent)

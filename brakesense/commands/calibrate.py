@@ -8,11 +8,10 @@ from pathlib import Path
 
 from brakesense.calibrate import DESIGNS, CalibrationRequest, calibrate, format_summary
 from brakesense.errors import ConfigError
+from brakesense.training.job import DEFAULT_EPOCHS, DEFAULT_SEED
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from brakesense.training.job import DEFAULT_EPOCHS, DEFAULT_SEED
-
     p.add_argument(
         "vehicle", help="the car's vehicle TOML (format: brakesense/data/vehicles/c_class.toml)"
     )

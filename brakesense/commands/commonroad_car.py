@@ -16,13 +16,17 @@ import argparse
 import re
 from pathlib import Path
 
+from brakesense.sim.commonroad import (
+    PARAMETER_SETS,
+    VEHICLE_NAMES,
+    tire_file_text,
+    vehicle_file_text,
+)
 from brakesense.sprung_body import empty_static_deflections
 from brakesense.vehicle import load_vehicle
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from brakesense.sim.commonroad import PARAMETER_SETS
-
     p.add_argument(
         "parameter_set",
         type=int,
@@ -43,8 +47,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from brakesense.sim.commonroad import VEHICLE_NAMES, tire_file_text, vehicle_file_text
-
     name = VEHICLE_NAMES[args.parameter_set]
     args.out.mkdir(parents=True, exist_ok=True)
     tire_dir = args.tire_dir or args.out

@@ -32,7 +32,18 @@ import math
 import sys
 from pathlib import Path
 
-from brakesense.errors import ConfigError
+from brakesense.errors import ConfigError, FrictionModelError, TireMapError
+from brakesense.estimation import EstimatorConfig
+from brakesense.evaluation.evaluate import (
+    default_scenarios,
+    evaluate,
+    format_plant_summary,
+    format_table,
+    to_json,
+)
+from brakesense.evaluation.plots import write_plots
+from brakesense.service.config import load_config
+from brakesense.sim.plants import resolve_plants
 
 log = logging.getLogger("brakesense.evaluate")
 
@@ -121,8 +132,6 @@ def _cycles(items: list[str]) -> dict[str, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from brakesense.evaluation.evaluate import default_scenarios, format_plant_summary
-
     cycles = _checked_arguments(args)
     scenarios = args.scenario or default_scenarios()
     user_cfg = _load_config(args.config, "--config") if args.config else None
@@ -150,8 +159,6 @@ def run(args: argparse.Namespace) -> int:
         _print_json(by_plant)
     evals = [ev for evs in by_plant.values() for ev in evs]
     if args.plots is not None:
-        from brakesense.evaluation.plots import write_plots
-
         files = write_plots(evals, args.plots)
         log.info("wrote %d figure(s) to %s", len(files), args.plots)
     return 0
@@ -173,8 +180,6 @@ def _checked_arguments(args: argparse.Namespace) -> dict[str, float]:
 
 def _plants(specs: list[str], user_cfg) -> list:
     """The plants the --plant options name, each once, in the order named."""
-    from brakesense.sim.plants import resolve_plants
-
     vehicle = user_cfg.vehicle.name if user_cfg is not None else None
     return list({pl.name: pl for spec in specs for pl in resolve_plants(spec, vehicle)}.values())
 
@@ -184,10 +189,6 @@ def _evaluate_plant(
 ) -> list:
     """The scenarios evaluated on ``plant`` with the estimator of ``cfg`` (None: the shipped
     defaults); a friction model or tire map that does not load is the user's error."""
-    from brakesense.errors import FrictionModelError, TireMapError
-    from brakesense.estimation import EstimatorConfig
-    from brakesense.evaluation.evaluate import evaluate
-
     try:
         return evaluate(
             scenarios,
@@ -207,8 +208,6 @@ def _evaluate_plant(
 
 
 def _table(evals: list, paper: bool) -> str:
-    from brakesense.evaluation.evaluate import format_table
-
     if paper:
         return format_table(
             evals,
@@ -220,8 +219,6 @@ def _table(evals: list, paper: bool) -> str:
 def _print_json(by_plant: dict[str, list]) -> None:
     """The metrics as JSON on stdout: ``{plant: {scenario: ...}}`` with several plants, else
     that one plant's ``{scenario: ...}``."""
-    from brakesense.evaluation.evaluate import to_json
-
     doc = (
         {name: to_json(ev) for name, ev in by_plant.items()}
         if len(by_plant) > 1
@@ -232,8 +229,6 @@ def _print_json(by_plant: dict[str, list]) -> None:
 
 
 def _load_config(path, what: str):
-    from brakesense.service.config import load_config
-
     if not Path(path).is_file():
         raise ConfigError(
             f"{what}: {path}: no such file; `brakesense calibrate VEHICLE.toml --out DIR` writes "

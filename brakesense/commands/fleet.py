@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import logging
 from pathlib import Path
 
 from brakesense.commands.replay import expand_inputs
 from brakesense.errors import ConfigError
+from brakesense.fleet.batch import FleetOptions, run_fleet
 from brakesense.io.logs import formats_text
 
 log = logging.getLogger("brakesense.fleet")
@@ -73,7 +75,6 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"brakesense fleet needs {' and '.join(missing)}: pip install 'brakesense[fleet]'"
         )
-    from brakesense.fleet.batch import FleetOptions, run_fleet
 
     files = expand(args.inputs)
     if args.workers is not None and args.workers < 1:
@@ -91,8 +92,6 @@ def run(args: argparse.Namespace) -> int:
     r = run_fleet(files, opts)
     data_h = sum(f.get("data_s") or 0.0 for f in r.files if not f.get("duplicate_of")) / 3600
     if args.json:
-        import json
-
         print(json.dumps(r.files, indent=2, default=str))
     log.info(
         "fleet: %d files (%d replayed, %d done before), %.2f h of data, %d braking events, %.1f s "

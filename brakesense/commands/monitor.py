@@ -11,7 +11,9 @@ import threading
 import time
 from collections.abc import Callable
 
+from brakesense.io.bus import add_bus_arguments, choose_bus, cli_bus_kwargs, open_bus
 from brakesense.live.monitor import MonitorState, log
+from brakesense.service.config import load_config
 from brakesense.service.frames import frame_from_message
 
 
@@ -21,7 +23,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="c_class_can",
         help="service configuration (output IDs), default c_class_can",
     )
-    from brakesense.io.bus import add_bus_arguments
 
     add_bus_arguments(p)
     p.add_argument("--json", action="store_true", help="stream decoded frames as JSON lines")
@@ -51,9 +52,6 @@ def _stop_on_signals(stop: threading.Event) -> Callable[[], None]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from brakesense.io.bus import choose_bus, cli_bus_kwargs, open_bus
-    from brakesense.service.config import load_config
-
     cfg = load_config(args.config)
     choice = choose_bus(
         args.interface,

@@ -20,8 +20,14 @@ from dataclasses import replace
 from pathlib import Path
 
 from brakesense.errors import ConfigError
-from brakesense.io.logs import formats_text, is_log
+from brakesense.io.bus import open_bus, parse_bus_spec, play_frames
+from brakesense.io.foxglove_live import FoxgloveLive, parse_address
+from brakesense.io.logs import formats_text, is_log, read_frames
+from brakesense.progress import bar
 from brakesense.replay.job import ReplayOptions, ReplaySummary, replay_file
+from brakesense.replay.report import summary_markdown
+from brakesense.service.config import load_config
+from brakesense.service.frames import Frame
 
 log = logging.getLogger("brakesense.replay")
 
@@ -129,15 +135,12 @@ def replay_many(
 def _progress(futures, enabled: bool):
     if not enabled:
         return futures
-    from brakesense.progress import bar
 
     return bar(futures, unit="file", desc="replay")
 
 
 def _reports(results: list[ReplaySummary], report_dir: Path) -> None:
     """One index of every file's summary beside the per-file report folders."""
-    from brakesense.replay.report import summary_markdown
-
     report_dir.mkdir(parents=True, exist_ok=True)
     index = ["# brakesense replay", ""] + [summary_markdown(s) for s in results]
     (report_dir / "index.md").write_text("\n".join(index))
@@ -149,7 +152,6 @@ def run(args: argparse.Namespace) -> int:
         return _play(files, args.to, args.speed)
     if args.jobs < 1:
         raise ConfigError("--jobs must be >= 1")
-    from brakesense.service.config import load_config
 
     cfg = load_config(args.config)  # a bad configuration is one clear error before any job starts
     if getattr(args, "foxglove", None):
@@ -211,8 +213,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _foxglove(files: list[Path], args, cfg) -> int:
     """One file through the same pipeline, paced at ``--speed`` and streamed live to Foxglove."""
-    from brakesense.io.foxglove_live import FoxgloveLive, parse_address
-
     if len(files) != 1:
         raise ConfigError(f"--foxglove replays one file at a time (got {len(files)}); give one log")
     if args.speed <= 0:
@@ -238,10 +238,6 @@ def _foxglove(files: list[Path], args, cfg) -> int:
 
 
 def _play(files: list[Path], spec: str, speed: float) -> int:
-    from brakesense.io.bus import open_bus, parse_bus_spec, play_frames
-    from brakesense.io.logs import read_frames
-    from brakesense.service.frames import Frame
-
     if speed <= 0:
         raise ConfigError(f"--speed {speed}: must be > 0")
     bus = open_bus(*parse_bus_spec(spec))

@@ -16,10 +16,17 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
+from dataclasses import replace
 from pathlib import Path
 
+from brakesense.errors import ConfigError
 from brakesense.io.bus import add_bus_arguments, choose_bus, cli_bus_kwargs
+from brakesense.io.foxglove_live import FoxgloveLive, parse_address
+from brakesense.io.recorder import McapRecorder, dbc_attachments
+from brakesense.live.loop import LiveService
+from brakesense.service.config import load_config
 
 log = logging.getLogger("brakesense.serve")
 
@@ -59,14 +66,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def build_service(args, *, bus=None, ann=None, wall_clock_stamps: bool = True):
     """Configuration, estimator, recorder and bus from the command line (errors: ConfigError)."""
-    import os
-    from dataclasses import replace
-
-    from brakesense.errors import ConfigError
-    from brakesense.io.recorder import McapRecorder, dbc_attachments
-    from brakesense.live.loop import LiveService
-    from brakesense.service.config import load_config
-
     cfg = load_config(args.config)
     changes = {}
     choice = choose_bus(
@@ -105,8 +104,6 @@ def build_service(args, *, bus=None, ann=None, wall_clock_stamps: bool = True):
     wait = bool(getattr(args, "wait", False) or os.environ.get("NOTIFY_SOCKET"))
     fx = None
     if getattr(args, "foxglove", None):
-        from brakesense.io.foxglove_live import FoxgloveLive, parse_address
-
         host, port = parse_address(args.foxglove)
         fx = FoxgloveLive(host, port, every_ms=cfg.output.cycle_ms, tick_us=cfg.tick_ms * 1000)
     svc = LiveService(

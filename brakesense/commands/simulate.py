@@ -15,6 +15,12 @@ import time
 from pathlib import Path
 
 from brakesense.errors import ConfigError
+from brakesense.sim.engine import simulate
+from brakesense.sim.io import write_csv, write_mcap
+from brakesense.sim.plants import resolve_plants
+from brakesense.sim.plot import plot_run
+from brakesense.sim.scenario import load_runs, load_scenario
+from brakesense.sim.traffic import play_on_bus, write_traffic
 
 log = logging.getLogger("brakesense.simulate")
 
@@ -43,9 +49,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from brakesense.sim.engine import simulate
-    from brakesense.sim.scenario import load_scenario
-
     if args.out is not None and args.out.suffix not in (".csv", ".mcap", ".log"):
         raise ConfigError(f"--out {args.out}: use a .csv, .mcap or .log (candump) file name")
     if args.out is None and args.plot is None and not args.to:
@@ -62,9 +65,6 @@ def run(args: argparse.Namespace) -> int:
     if args.plant == "sim":
         results = simulate(load_scenario(args.scenario), progress=not args.quiet)
     else:
-        from brakesense.sim.plants import resolve_plants
-        from brakesense.sim.scenario import load_runs
-
         plants = resolve_plants(args.plant)
         if len(plants) != 1:
             raise ConfigError(f"--plant {args.plant}: name one car, e.g. --plant commonroad:1")
@@ -77,25 +77,15 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.out is not None:
         if args.out.suffix == ".csv":
-            from brakesense.sim.io import write_csv
-
             write_csv(results, args.out)
         elif args.out.suffix == ".mcap":
-            from brakesense.sim.io import write_mcap
-
             write_mcap(results, args.out)
         else:  # the CAN frames of the DBC, as a log of the suffix's format
-            from brakesense.sim.traffic import write_traffic
-
             write_traffic(results, args.out)
         log.info("wrote %s", args.out)
     if args.plot is not None:
-        from brakesense.sim.plot import plot_run
-
         plot_run(results[0], args.plot)
         log.info("wrote %s%s", args.plot, f" (run 1 of {len(results)})" if len(results) > 1 else "")
     if args.to:
-        from brakesense.sim.traffic import play_on_bus
-
         play_on_bus(results[0], args.to)
     return 0

@@ -21,7 +21,9 @@ from brakesense.estimation.tire_map import (
     fz_curves_for,
     main_build,
 )
+from brakesense.filekind import check_kind
 from brakesense.tire import DEFAULT_TIR
+from brakesense.vehicle import load_vehicle
 
 log = logging.getLogger("brakesense.tire_map")
 
@@ -54,9 +56,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def resolve_tire(tire: Path | None, vehicle: str | None) -> tuple[Path, str]:
     """The .tir to map and the name for the default output file."""
-    from brakesense.filekind import check_kind
-    from brakesense.vehicle import load_vehicle
-
     if tire is not None:
         check_kind(tire, "tire", "--tire")
     if vehicle is not None:
@@ -71,8 +70,6 @@ def resolve_tire(tire: Path | None, vehicle: str | None) -> tuple[Path, str]:
 def run(args: argparse.Namespace) -> int:
     tir, name = resolve_tire(args.tire, args.vehicle)
     if args.fz is None:  # the curves calibrate and train --vehicle extract features with
-        from brakesense.vehicle import load_vehicle
-
         args.fz = list(
             fz_curves_for(load_vehicle(args.vehicle)) if args.vehicle else DEFAULT_FZ_CURVES_N
         )

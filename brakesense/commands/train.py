@@ -28,6 +28,8 @@ import shlex
 from pathlib import Path
 
 from brakesense.errors import ConfigError
+from brakesense.filekind import check_kind
+from brakesense.training.dataset import DEFAULT_TRAINING_SCENARIO
 from brakesense.training.job import (
     DEFAULT_EPOCHS,
     DEFAULT_SEED,
@@ -138,8 +140,6 @@ def run(args: argparse.Namespace) -> int:
     check_torch()
     if args.epochs < 1:
         raise ConfigError(f"--epochs must be >= 1, got {args.epochs}")
-    from brakesense.filekind import check_kind
-    from brakesense.training.dataset import DEFAULT_TRAINING_SCENARIO
 
     for c in args.csv or []:
         if not c.is_file():

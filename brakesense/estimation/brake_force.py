@@ -123,9 +123,8 @@ class BrakeForceModel:
         dsl = self.dslip
         ev = self._eval_slope
         mu0, inv_mu0, p_max, mu_min = self.mu0, self.inv_mu0, self.p_max, self.mu_min
-        for i in range(
-            4
-        ):  # force()'s arithmetic inlined (this runs every tick), plus the sensitivities
+        # force()'s arithmetic inlined (this runs every tick), plus the sensitivities
+        for i in range(4):
             m = mu[i]
             if not m > mu_min:
                 m = mu_min

@@ -368,9 +368,8 @@ class BrakeWindowAverager:
             if not self.latched:  # Alg. 2 lines 1-4
                 self.v0 = vx
                 self.latched = True
-            if (
-                cfg.v_floor_mps < vx < cfg.trigger_ratio * self.v0
-            ):  # lines 5-6 with eq. 15's speed band
+            # lines 5-6 with eq. 15's speed band
+            if cfg.v_floor_mps < vx < cfg.trigger_ratio * self.v0:
                 self.triggered = True
                 pre = self.pre_vx
                 if pre == pre:  # previous speed known (not NaN)

@@ -179,9 +179,8 @@ class FrictionFilter:
         updated = 0
         for i in range(4):
             v = new[i]
-            if (
-                0.0 <= v <= mu_max and not bad >> i & 1
-            ):  # False for NaN; not from an implausible wheel
+            # False for NaN; not from an implausible wheel
+            if 0.0 <= v <= mu_max and not bad >> i & 1:
                 kt = tick[i]
                 follows = kt >= 0 and k - kt <= self.gap_ticks
                 if observer:
@@ -303,9 +302,8 @@ class FrictionFilter:
             hc = self._sensitivity(i, dmu[i], free, hc)
         h[4] = hc
         dy = self._dy
-        if not (
-            h[0] + h[1] + h[2] + h[3] + hc > 0.0
-        ):  # every wheel in its linear range: nothing to learn
+        # every wheel in its linear range: nothing to learn
+        if not (h[0] + h[1] + h[2] + h[3] + hc > 0.0):
             for j in range(NS):
                 dy[j] = 0.0
             return

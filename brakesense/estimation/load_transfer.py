@@ -127,8 +127,7 @@ class LoadTransfer:
         muh = self.m_u_h_u
         mx = self.k_p * self.th + self.c_p * self.thd + muh * ax
         my = self.k_r * self.ph + self.c_r * self.phd + muh * ay
-        if (
-            mx - mx != 0.0 or my - my != 0.0
-        ):  # overflowed (absurd inputs): start settled on the next tick
+        # overflowed (absurd inputs): start settled on the next tick
+        if mx - mx != 0.0 or my - my != 0.0:
             self.started = False
         return mx, my

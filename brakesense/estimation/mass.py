@@ -245,13 +245,14 @@ class MassEstimator:
         a_max = cfg.accel_max_mps2
         m = self.raw_mass(deflection)
         at_rest = self._at_rest(m, vx >= cfg.v_max_mps or abs(ax) > a_max or abs(ay) > a_max)
+        # NaN accelerations do not block it
         if (
             vx < cfg.v_max_mps
             and abs(swa) <= cfg.swa_max_rad  # False for NaN vx/swa
             and not abs(ax) > a_max
             and not abs(ay) > a_max
             and at_rest
-        ):  # NaN accelerations do not block it
+        ):
             if m == m:  # finite check that is cheap and NaN-safe (inf deflections give inf/NaN too)
                 if math.isinf(m):
                     st.active = False

@@ -558,6 +558,7 @@ class Estimator:
     def reset(self) -> None:
         """Forget everything (mass back to nominal, no friction estimate, tick counter 0)."""
         self._tick = 0
+        self._first_tick = 0  # the first tick that can run: skipped ticks before it never ran
         self._restart_filters()
         self.mass.reset()
         self.averager.reset()
@@ -584,12 +585,20 @@ class Estimator:
         """``n_ticks`` of data time passed without inputs (a link outage): the friction window and
         every filter start again from the next sample; mass and friction are kept and age by that
         time."""
+        if self._tick == self._first_tick:  # nothing ran yet: the estimate is still the reset one
+            self._first_tick += int(n_ticks)
         self._tick += int(n_ticks)
         self.averager.interrupt()
         self._restart_filters()
         if self.checks is not None:
             self.checks.forget()
             self.checks.idle(int(n_ticks))
+
+    @property
+    def stepped(self) -> bool:
+        """A tick ran since the last reset (the estimate describes data; skipped ticks do not
+        count)."""
+        return self._tick > self._first_tick
 
     # --- the tick --------------------------------------------------------------------------------
     def step(self, sample: SensorSample, t_s: float | None = None) -> Estimate:
@@ -736,9 +745,8 @@ class Estimator:
                 sample.brake_pressure_Pa,
             )
             wbad |= checks.wheel_mask
-        if (
-            wbad & ~self.implausible_wheels
-        ):  # a wheel just found implausible: its force fed the others' friction
+        # a wheel just found implausible: its force fed the others' friction
+        if wbad & ~self.implausible_wheels:
             self.friction_filter.distrust()
         self.implausible_wheels = wbad
         self.input_faults = e.input_faults = faults
@@ -778,9 +786,8 @@ class Estimator:
         ready = avg.update(vx, slip, brake, steering_ok, ax)
         fr = self.friction_filter
         flags = self._flags
-        if (
-            ready and avg.out_decel != 0.0
-        ):  # Alg. 2 ANN lines 2, 7-8: no estimate from a zero deceleration
+        # Alg. 2 ANN lines 2, 7-8: no estimate from a zero deceleration
+        if ready and avg.out_decel != 0.0:
             updated = fr.update(
                 k, self.ann.predict_features(avg.out_v0, avg.out_decel, avg.out_slip, mass), bad
             )
@@ -835,9 +842,8 @@ class Estimator:
         for i in range(4):
             if clamped[i]:
                 flags[i] |= _F_SLIP_CLAMPED
-            if (
-                fx[i] > 0.0
-            ):  # a braked wheel (no drive torque) cannot push: positive slip here is noise
+            # a braked wheel (no drive torque) cannot push: positive slip here is noise
+            if fx[i] > 0.0:
                 fx[i] = 0.0
                 bm.dmu[i] = bm.dslip[i] = 0.0  # and takes no share of the force balance
         # the total is attributable only when every wheel's share is believable

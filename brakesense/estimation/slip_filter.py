@@ -74,9 +74,8 @@ class SlipFilter:
                 last[i] = ag
                 continue
             p = pv[i] + q
-            if (
-                ag < last[i] + half
-            ):  # a held value is a tick older; a new one younger, also with some jitter
+            # a held value is a tick older; a new one younger, also with some jitter
+            if ag < last[i] + half:
                 d = v_wx[i]
                 if d < vmin:
                     d = vmin

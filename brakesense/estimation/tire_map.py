@@ -117,9 +117,8 @@ class TireMap:
         curves). The slope is 0 outside the slip grid (the value is clamped there) and where the
         value is clipped to 0."""
         sl = self._slip_l
-        if (
-            not slip > sl[0]
-        ):  # also NaN: the first point rather than an index error on the 1 ms path
+        # also NaN: the first point rather than an index error on the 1 ms path
+        if not slip > sl[0]:
             j, w, inside = 0, 0.0, False
         elif slip >= sl[-1]:
             j, w, inside = self._smax - 1, 1.0, False

@@ -32,6 +32,9 @@ import numpy as np
 
 from brakesense.estimation import Estimate, Estimator
 from brakesense.estimation.pipeline import ESTIMATE_FIELDS
+from brakesense.service.config import load_config
+from brakesense.service.core import ServiceCore
+from brakesense.sim.traffic import TX_DELAY_US, sensor_frames
 
 
 @dataclass
@@ -50,8 +53,6 @@ class CanRun:
 def can_path_applies(result, config=None) -> bool:
     """Whether ``result``'s time step is the service's tick (the CAN path's estimator runs on that
     tick)."""
-    from brakesense.service.config import load_config
-
     cfg = config if config is not None else load_config()
     return abs(float(result.spec.dt_s) - cfg.tick_ms * 1e-3) < 1e-12
 
@@ -63,10 +64,6 @@ def estimates_via_can(
     ``estimator`` (reset first); ``config``: a :class:`~brakesense.service.config.ServiceConfig`
     (default: the shipped one); ``cycles_ms``: message name -> cycle time [ms] instead of the DBC's
     (a car that sends faster or slower)."""
-    from brakesense.service.config import load_config
-    from brakesense.service.core import ServiceCore
-    from brakesense.sim.traffic import TX_DELAY_US, sensor_frames
-
     cfg = config if config is not None else load_config()
     cfg = replace(cfg, record=replace(cfg.record, dir=None))  # nothing is written
     t = np.asarray(result.t_s, dtype=float)

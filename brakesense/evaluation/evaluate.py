@@ -44,7 +44,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +52,7 @@ import numpy as np
 from brakesense.errors import ConfigError
 from brakesense.estimation import Estimator, EstimatorConfig, run_offline
 from brakesense.evaluation.baseline import baseline_forces
+from brakesense.evaluation.can_path import can_path_applies, estimates_via_can
 from brakesense.evaluation.metrics import (
     convergence_time,
     correlation,
@@ -61,6 +62,9 @@ from brakesense.evaluation.metrics import (
     run_braking_phase,
 )
 from brakesense.evaluation.sources import samples_from_sim
+from brakesense.service.core import build_estimator
+from brakesense.sim.plants import resolve_plants
+from brakesense.sim.scenario import SCENARIO_DIR, load_runs
 from brakesense.units import WHEELS
 
 PAPER_MASS_SCENARIOS = ("fig12_mass_1780", "fig12_mass_1980", "fig12_mass_2180")
@@ -86,8 +90,6 @@ log = logging.getLogger(__name__)
 
 def extra_scenarios() -> list[str]:
     """Shipped scenarios not used for training: ``eval_*.toml`` and ``patch_front_before_rear``."""
-    from brakesense.sim.scenario import SCENARIO_DIR
-
     names = sorted(p.stem for p in SCENARIO_DIR.glob("eval_*.toml"))
     if (SCENARIO_DIR / "patch_front_before_rear.toml").is_file():
         names.append("patch_front_before_rear")
@@ -150,8 +152,6 @@ def evaluate_run(
     seconds = time.perf_counter() - t0
     can = None
     if via_can:
-        from brakesense.evaluation.can_path import can_path_applies, estimates_via_can
-
         if can_path_applies(result, can_config):
             can = estimates_via_can(result, estimator, can_config, can_cycles_ms)
         else:
@@ -276,8 +276,6 @@ def evaluate(
     car on brakesense's simulator."""
     scenarios = list(scenarios) if scenarios else default_scenarios()
     if plant is None:
-        from brakesense.sim.plants import resolve_plants
-
         plant = resolve_plants("sim")[0]
     vehicle_file = plant.vehicle_file
     if vehicle_file is None and service_config is not None and service_config.vehicle.source:
@@ -315,10 +313,6 @@ def _simulate_scenarios(
 ) -> tuple[list, list[str]]:
     """Every scenario's runs simulated on ``plant``, with the label each run is evaluated under
     (the scenario's name, or the run's where a scenario has several)."""
-    from dataclasses import replace
-
-    from brakesense.sim.scenario import load_runs
-
     results: list = []
     labels: list[str] = []
     for sc in scenarios:
@@ -352,8 +346,6 @@ def _estimator_for(
         key = ("config", res.spec.dt_s)
     if key not in estimators:
         if service_config is not None:
-            from brakesense.service.core import build_estimator
-
             if abs(res.spec.dt_s - service_config.tick_ms * 1e-3) > 1e-12:
                 raise ConfigError(
                     f"{label}: time step {res.spec.dt_s:g} s is not the tick of "
@@ -373,8 +365,6 @@ def _estimator_for(
 
 
 def _with_dt(cfg: EstimatorConfig, dt: float) -> EstimatorConfig:
-    from dataclasses import replace
-
     return replace(cfg, dt_s=dt)
 
 

@@ -32,10 +32,17 @@ import os
 import socket
 import time
 from dataclasses import dataclass, field
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from urllib.parse import urlsplit
 
 from brakesense.errors import ConfigError
+from brakesense.estimation import DEFAULT_MODEL_PATH
+from brakesense.estimation.tire_map import DEFAULT_MAP_PATH
+from brakesense.fleet.tables import write_tables
+from brakesense.replay.events import wall_time
+from brakesense.replay.job import ReplayOptions, replay_file
+from brakesense.service.config import load_config
 from brakesense.vehicle import file_sha256
 
 log = logging.getLogger("brakesense.fleet")
@@ -103,12 +110,9 @@ def replay_task(
 ) -> dict:
     """Hash one file, and unless ``done`` holds its hash, replay it as ``brakesense replay`` does;
     returns the part: the file's row and its events."""
-    from brakesense.replay.job import ReplayOptions, replay_file
-
     here = config_sha256(config)
-    if (
-        here != config_sha
-    ):  # another brakesense, configuration, DBC or model on this node than on the driver
+    # another brakesense, configuration, DBC or model on this node than on the driver
+    if here != config_sha:
         raise NodeMismatch(
             "a node's brakesense, libraries or configuration files differ from the driver's (hash "
             f"{here[:12]} there, {config_sha[:12]} on the driver): install the same brakesense on "
@@ -140,7 +144,6 @@ def replay_task(
         events=True,
     )
     s = replay_file(path, opts)
-    from brakesense.service.config import load_config
 
     cfg = load_config(config)
     errs = s.diagnostics.get("frame_errors", {})
@@ -166,7 +169,6 @@ def replay_task(
         "wall_start": None,
         **s.status,
     }
-    from brakesense.replay.events import wall_time
 
     if s.t_first_us is not None:
         row["wall_start"] = _iso(wall_time(s.t_first_us))
@@ -192,10 +194,6 @@ def config_sha256(config: str) -> str:
     names none), the code on the replay path and the versions of the libraries it runs on (so a
     changed estimator is never taken for done). Not cached: a file edited between two batches in one
     process changes it."""
-    from brakesense.estimation import DEFAULT_MODEL_PATH
-    from brakesense.estimation.tire_map import DEFAULT_MAP_PATH
-    from brakesense.service.config import load_config
-
     cfg = load_config(config)
     doc = {k: v for k, v in _canonical(cfg).items() if k not in _CONFIG_IGNORED}
     doc["friction_model"] = _canonical(cfg.friction_model or DEFAULT_MODEL_PATH)
@@ -228,8 +226,6 @@ _LIBRARIES = ("numpy", "onnxruntime", "cantools", "python-can", "mcap")
 def _code_sha256() -> str:
     """The sources on the replay path (as installed here) and the libraries' versions, in a stable
     order."""
-    from importlib.metadata import PackageNotFoundError, version
-
     root = Path(__file__).resolve().parent.parent
     h = hashlib.sha256()
     for part in _REPLAY_PATH:
@@ -271,8 +267,6 @@ def run_fleet(files: list[Path], options: FleetOptions) -> FleetResult:
     """Replay ``files`` as Ray tasks (module doc); writes ``OUT/events.parquet`` and
     ``OUT/files.parquet``."""
     import ray
-
-    from brakesense.fleet.tables import write_tables
 
     out = Path(options.out_dir)
     parts_dir = out / PART_DIR
@@ -362,9 +356,8 @@ def _run_tasks(
             try:
                 part = ray.get(ref)
             except ray.exceptions.RayError as exc:
-                if isinstance(
-                    getattr(exc, "cause", None), NodeMismatch
-                ):  # the same for every file: stop
+                # the same for every file: stop
+                if isinstance(getattr(exc, "cause", None), NodeMismatch):
                     raise ConfigError(str(exc.cause)) from exc
                 if attempt == 1:
                     log.warning("%s: %s; retrying once", path.name, _reason(exc))

@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass
 
 from brakesense.errors import ConfigError
+from brakesense.service.frames import frame_to_message
 
 log = logging.getLogger(__name__)
 
@@ -228,8 +229,6 @@ def play_frames(
 def _send_paced(bus, frames, realtime: bool, speed: float, stop) -> tuple[int, int]:
     """(frames sent, failed send attempts); Ctrl-C ends it with the counts so far."""
     import can  # not at module level: python-can loads asammdf (and pandas) when it is installed
-
-    from brakesense.service.frames import frame_to_message
 
     sent = errors = 0
     t_first = frames[0].t_us

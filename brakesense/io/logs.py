@@ -25,15 +25,23 @@ through python-can, one line at a time, in order.
 
 from __future__ import annotations
 
+import gzip
+import importlib.util
 import io
 import logging
 import re
+import sqlite3
+import zlib
 from collections.abc import Iterator
+from contextlib import closing
 from pathlib import Path
+from urllib.parse import quote
 
 import can
+from mcap.reader import make_reader
 
 from brakesense.errors import ConfigError
+from brakesense.io.mcap_log import FRAME_TOPIC, TIME_TOPIC, McapFrameWriter, read_mcap_frames
 from brakesense.io.read_report import ReadReport
 from brakesense.service.frames import (
     CANDUMP_PLAIN,
@@ -100,8 +108,6 @@ def read_frames(path: str | Path, report: ReadReport | None = None) -> Iterator:
     path = Path(path)
     suffix, gz = log_format(path)
     if suffix == ".mcap" and not gz:
-        from brakesense.io.mcap_log import read_mcap_frames
-
         report = report if report is not None else ReadReport(path)
         _require_file(path)
         yield from read_mcap_frames(path, report)
@@ -131,19 +137,14 @@ def expected_items(path: str | Path) -> int | None:
         suffix, gz = log_format(path)
         if suffix == ".mcap" and not gz:
             return _mcap_count(path)
-        if (
-            suffix == ".blf"
-        ):  # the header's object count: CAN frames, and any other objects the logger wrote
+        # the header's object count: CAN frames, and any other objects the logger wrote
+        if suffix == ".blf":
             reader = can.BLFReader(str(path))
             try:
                 return int(reader.object_count) or None
             finally:
                 reader.stop()
         if suffix == ".db":
-            import sqlite3
-            from contextlib import closing
-            from urllib.parse import quote
-
             with closing(
                 sqlite3.connect(f"file:{quote(str(path.resolve()))}?mode=ro", uri=True)
             ) as db:
@@ -157,10 +158,6 @@ def expected_items(path: str | Path) -> int | None:
 
 
 def _mcap_count(path: Path) -> int | None:
-    from mcap.reader import make_reader
-
-    from brakesense.io.mcap_log import FRAME_TOPIC, TIME_TOPIC
-
     with path.open("rb") as fh:
         summary = make_reader(fh).get_summary()
     if summary is None or summary.statistics is None:
@@ -170,8 +167,6 @@ def _mcap_count(path: Path) -> int | None:
 
 
 def _text_lines(path: Path, gz: bool) -> int | None:
-    import gzip
-
     with gzip.open(path, "rb") if gz else path.open("rb") as fh:
         head = fh.read(_SAMPLE_BYTES)
     if not head:
@@ -212,8 +207,6 @@ def _require_file(path: Path) -> None:
 
 
 def _require_asammdf() -> None:
-    import importlib.util
-
     if importlib.util.find_spec("asammdf") is None:
         raise ConfigError(MDF_HINT)
 
@@ -221,8 +214,6 @@ def _require_asammdf() -> None:
 def _open_text(path: Path):
     """A candump log as text, gzip-compressed or not."""
     if log_format(path)[1]:
-        import gzip
-
         return gzip.open(path, "rt", encoding="ascii", errors="replace", newline="")
     return path.open("r", encoding="ascii", errors="replace", newline="")
 
@@ -230,8 +221,6 @@ def _open_text(path: Path):
 def _lines(path: Path, report: ReadReport) -> Iterator[tuple[int, str]]:
     """(line number, line) of a candump log; a .gz that is not gzip, or is cut off, ends the lines
     there as damage (noted in ``report``) instead of raising: the lines before it are kept."""
-    import zlib
-
     with _open_text(path) as fh:
         try:
             yield from enumerate(fh, 1)
@@ -344,8 +333,6 @@ class _CandumpWriter:
     A ``.gz`` has no time or name in its header: the same frames give the same bytes."""
 
     def __init__(self, path: Path, gz: bool, channel: str) -> None:
-        import gzip
-
         self._raw = path.open("wb") if gz else None
         self._fh = (
             io.TextIOWrapper(gzip.GzipFile(fileobj=self._raw, mode="wb", mtime=0, filename=""))
@@ -397,8 +384,6 @@ def check_writable(path: Path, option: str = "output") -> tuple[str, bool]:
             f"{', '.join(WRITABLE)} (.gz for the text formats)"
         )
     if suffix == ".mf4":
-        import importlib.util
-
         if importlib.util.find_spec("asammdf") is None:
             raise ConfigError(MDF_HINT)
     if not path.parent.is_dir():
@@ -406,17 +391,21 @@ def check_writable(path: Path, option: str = "output") -> tuple[str, bool]:
     return suffix, gz
 
 
-def open_writer(path: str | Path, channel: str = "can0", metadata: dict | None = None):
-    """The writer of ``path``'s format: ``write(frame, rx=True)``, ``close()``. ``metadata`` goes
-    into an MCAP's metadata (other formats have nowhere to keep it)."""
+def open_writer(
+    path: str | Path,
+    channel: str = "can0",
+    metadata: dict | None = None,
+    attachments: tuple[tuple[str, str, bytes], ...] = (),
+):
+    """The writer of ``path``'s format: ``write(frame, rx=True)``, ``close()``. ``metadata`` and
+    ``attachments`` ((name, media type, bytes), e.g. the DBCs) go into an MCAP (other formats have
+    nowhere to keep them)."""
     path = Path(path)
     suffix, gz = check_writable(path)
     if suffix == ".log":
         return _CandumpWriter(path, gz, channel)
     if suffix == ".mcap":
-        from brakesense.io.mcap_log import McapFrameWriter
-
-        return McapFrameWriter(path, metadata)
+        return McapFrameWriter(path, metadata, attachments)
     return _PythonCanWriter(path, channel)
 
 

@@ -15,8 +15,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
 
-from brakesense.io.recorder import FRAME_KEYS, FRAME_TEXT, frame_from_json
+from brakesense.io.read_report import ReadReport
+from brakesense.io.recorder import FRAME_KEYS, FRAME_TEXT, McapFile, frame_from_json, frame_text
 from brakesense.io.records_pb import decode_frame
 from brakesense.service.frames import Advance, Frame
 
@@ -47,9 +50,8 @@ _VALUE = {
 
 def _frame_pattern() -> re.Pattern:
     parts = FRAME_TEXT.split("%s")
-    if (
-        len(parts) != len(FRAME_KEYS) + 1 or tuple(_VALUE) != FRAME_KEYS
-    ):  # the reader unpacks by position
+    # the reader unpacks by position
+    if len(parts) != len(FRAME_KEYS) + 1 or tuple(_VALUE) != FRAME_KEYS:
         raise RuntimeError("recorder.FRAME_TEXT and the frame reader's pattern disagree")
     text = re.escape(parts[0]) + "".join(
         _VALUE[k] + re.escape(p) for k, p in zip(FRAME_KEYS, parts[1:])
@@ -63,9 +65,6 @@ _FRAME_DOC = _frame_pattern()
 def iter_records(path: Path, report, encodings: bool = False) -> Iterator[tuple]:
     """(topic, log_time_ns, data) of every complete message, in file order; ``encodings``: (topic,
     log_time_ns, data, the channel's message encoding)."""
-    from mcap.records import Channel, Message
-    from mcap.stream_reader import StreamReader
-
     channels: dict[int, tuple[str, str]] = {}
     with path.open("rb") as fh:
         try:
@@ -100,9 +99,8 @@ def read_mcap_frames(path: Path, report) -> Iterator[Frame | Advance]:
             yield f
             continue
         m = plain(data) if topic == FRAME_TOPIC else None
-        if (
-            m is not None and not len(m[8]) & 1
-        ):  # an odd number of hex digits: json's path reports it
+        # an odd number of hex digits: json's path reports it
+        if m is not None and not len(m[8]) & 1:
             report.frames += 1
             t_us, can_id, ext, rtr, err, fd, _dlc, hexdata = m.groups()
             yield Frame(
@@ -144,8 +142,6 @@ class TruthRun:
 def read_truth(path: Path, run: int = 0) -> TruthRun | None:
     """Ground truth (and sensors) of run ``run`` of a ``simulate`` MCAP; None if the file has
     none."""
-    from brakesense.io.read_report import ReadReport
-
     report = ReadReport(path)
     cols: dict[str, dict[str, list]] = {TRUTH_TOPIC: {}, SENSOR_TOPIC: {}}
     for topic, _t, data in iter_records(path, report):
@@ -175,13 +171,9 @@ class McapFrameWriter:
     def __init__(
         self, path: str | Path, metadata: dict | None = None, attachments: tuple = ()
     ) -> None:
-        from brakesense.io.recorder import McapFile
-
         self._file = McapFile(Path(path), 64 * 1024, dict(metadata or {}), attachments=attachments)
 
     def write(self, frame: Frame, rx: bool = True) -> None:
-        from brakesense.io.recorder import frame_text
-
         self._file.write_text("rx" if rx else "tx", frame.t_us, frame_text(frame))
 
     def add_json_channel(self, topic: str, schema: dict) -> int:

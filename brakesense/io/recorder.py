@@ -51,6 +51,9 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
 
 from brakesense.estimation.modes import MODE_NAMES
 from brakesense.estimation.pipeline import (
@@ -60,7 +63,11 @@ from brakesense.estimation.pipeline import (
     Estimate,
     SensorSample,
 )
-from brakesense.service.codec import ERROR_KINDS
+from brakesense.io import records_pb as pb
+from brakesense.io.mcap_writer import ChunkedWriter
+from brakesense.io.records_pb import file_descriptor_set
+from brakesense.service.codec import DBC_DIR, ERROR_KINDS
+from brakesense.service.config import RecordConfig
 from brakesense.service.frames import Frame
 from brakesense.service.outputs import RecorderState
 
@@ -309,9 +316,8 @@ def json_tokens(text: str) -> str:
 FRAME_TEXT = json_template(FRAME_KEYS, strings=("data",))
 _IN_TEXT = json_template((*INPUT_KEYS, "t_us"))
 _EST_TEXT = json_template((*EST_KEYS, "t_us", "state_name"), strings=("state_name",))
-if any(
-    tok in name for name in MODE_NAMES for tok in (*dict(_TOKENS), "(")
-):  # they go into est as strings
+# they go into est as strings
+if any(tok in name for name in MODE_NAMES for tok in (*dict(_TOKENS), "(")):
     raise ValueError("a mode name contains a token the text encoding would rewrite")
 
 
@@ -362,8 +368,6 @@ def record_bytes(rec: tuple) -> tuple[str, int, bytes]:
     """(kind, data time in us, message bytes) of one record for a protobuf recording: frames, inputs
     and estimates as protobuf (:mod:`.records_pb`), the rest (diagnostics, health, events, time) as
     JSON text."""
-    from brakesense.io import records_pb as pb
-
     kind = rec[0]
     if kind == "rx" or kind == "tx":
         f = rec[1]
@@ -374,9 +378,8 @@ def record_bytes(rec: tuple) -> tuple[str, int, bytes]:
     elif kind == "est" and len(rec) == 19:
         return kind, rec[1], pb.encode_estimate(rec)
     kind, t_us, text = record_text(rec)
-    if (
-        kind in PB_MESSAGES
-    ):  # a record of another shape (a numpy value, an old tuple): no such message
+    # a record of another shape (a numpy value, an old tuple): no such message
+    if kind in PB_MESSAGES:
         raise ValueError(f"recorder: a {kind!r} record of {len(rec)} values has no protobuf layout")
     return kind, t_us, text.encode()
 
@@ -464,8 +467,6 @@ class McapFile:
             raise
 
     def _start(self, chunk_size: int, metadata: dict[str, str], attachments: tuple) -> None:
-        from brakesense.io.mcap_writer import ChunkedWriter
-
         try:
             import zstandard  # noqa: F401
 
@@ -480,8 +481,6 @@ class McapFile:
         for kind, (topic, schema) in CHANNELS.items():
             if binary and kind in PB_MESSAGES:
                 if fds is None:
-                    from brakesense.io.records_pb import file_descriptor_set
-
                     fds = file_descriptor_set()
                 sid = self.writer.register_schema(
                     name=PB_MESSAGES[kind], encoding="protobuf", data=fds
@@ -555,8 +554,6 @@ class McapRecorder:
         opener=None,
         attachments: tuple = (),
     ) -> None:
-        from brakesense.service.config import RecordConfig
-
         self.cfg = cfg or RecordConfig()
         self.dir = Path(directory)
         self.prefix = prefix
@@ -778,12 +775,6 @@ def iter_messages(path: str | Path, topics: set[str] | None = None):
     """(topic, log_time_ns, document) in file order, the document as the JSON channel has it (a
     protobuf record decoded to the same keys, NaN where JSON has null); tolerant of a truncated file
     (killed writer)."""
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Message, Schema
-    from mcap.stream_reader import StreamReader
-
-    from brakesense.io import records_pb as pb
-
     decoders = {
         "brakesense.pb.Inputs": pb.decode_inputs,
         "brakesense.pb.Estimate": pb.decode_estimate,
@@ -866,9 +857,8 @@ def read_inputs(path: str | Path, tick_ms: float = 1.0) -> RecordedInputs:
     parts: dict[str, list[np.ndarray]] = {}
     rows: list[dict] = []
 
-    def flush() -> (
-        None
-    ):  # rows -> arrays every _ROWS_PER_PART rows: an hour's file stays arrays, not objects
+    # rows -> arrays every _ROWS_PER_PART rows: an hour's file stays arrays, not objects
+    def flush() -> None:
         if not parts:  # one recording, one writer: the first row says which fields it has
             keys = [k for k in SAMPLE_FIELDS if k not in _LATER_INPUTS or not rows or k in rows[0]]
             parts.update((k, []) for k in (*keys, "t_us", "stale"))
@@ -934,8 +924,6 @@ def dbc_attachments(cfg) -> tuple[tuple[str, str, bytes], ...]:
     """The configuration's DBCs (inputs, and outputs where they differ) as MCAP attachments, so a
     recording carries what decodes its frames (Foxglove lists them; ``mcap get attachment`` extracts
     them)."""
-    from brakesense.service.codec import DBC_DIR
-
     paths = [Path(cfg.dbc_path)]
     out_dbc = cfg.output.dbc_path or DBC_DIR / "brakesense.dbc"
     if Path(out_dbc).resolve() != paths[0].resolve():

@@ -28,6 +28,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from brakesense.evaluation.metrics import frame_series, score_frames
+from brakesense.io.bus import play_frames
+from brakesense.io.logs import write_frames
+from brakesense.io.recorder import McapRecorder, dbc_attachments
+from brakesense.live.loop import LiveService
+from brakesense.live.monitor import MonitorState
+from brakesense.service.config import load_config
+from brakesense.service.core import build_estimator
+from brakesense.service.frames import frame_from_message
+from brakesense.service.health import BusState
+from brakesense.sim.engine import simulate
+from brakesense.sim.scenario import load_runs
+from brakesense.sim.traffic import sensor_frames
 from brakesense.units import WHEELS
 
 log = logging.getLogger("brakesense.demo")
@@ -61,16 +73,11 @@ def run_demo(
     report: bool = True,
     record: bool = True,
 ) -> DemoResult:
-    from brakesense.io.logs import write_frames
-    from brakesense.sim.traffic import sensor_frames
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg = _demo_config(config, f"brakesense-demo-{os.getpid()}-{id(out_dir):x}", friction_model)
     # a missing or wrong friction model is said now, not after a minute of simulation
     if ann is None:
-        from brakesense.service.core import build_estimator
-
         build_estimator(cfg)
     run = (results if results is not None else _simulate(scenario, cfg))[0]
     frames = sensor_frames(run, cfg)
@@ -100,17 +107,12 @@ def run_demo(
 
 
 def _demo_config(config: str, channel: str, friction_model: Path | None):
-    from brakesense.service.config import load_config
-
     extra = {"friction_model": friction_model} if friction_model is not None else {}
     return load_config(config).with_(interface="virtual", channel=channel, **extra)
 
 
 def _simulate(scenario: str, cfg) -> list:
     """The scenario driven by the configuration's car (a shipped one scaled to its empty mass)."""
-    from brakesense.sim.engine import simulate
-    from brakesense.sim.scenario import load_runs
-
     t0 = time.perf_counter()
     vehicle_file = Path(cfg.vehicle.source) if cfg.vehicle.source else None
     log.info("simulating %s (the demo's traffic; progress below)", scenario)
@@ -126,8 +128,6 @@ def _simulate(scenario: str, cfg) -> list:
 
 
 def _recorder(out_dir: Path, cfg, scenario: str, realtime: bool):
-    from brakesense.io.recorder import McapRecorder, dbc_attachments
-
     meta = {"scenario": scenario, "config": cfg.source, "mode": "realtime" if realtime else "fast"}
     return McapRecorder(
         out_dir / "recording", cfg.record, metadata=meta, attachments=dbc_attachments(cfg)
@@ -140,9 +140,6 @@ class _DemoRun:
 
     def __init__(self, cfg, ann, recorder, realtime: bool) -> None:
         import can
-
-        from brakesense.live.loop import LiveService
-        from brakesense.live.monitor import MonitorState
 
         def bus():
             return can.Bus(interface="virtual", channel=cfg.channel, preserve_timestamps=True)
@@ -172,8 +169,6 @@ class _DemoRun:
         self._mon_stop = threading.Event()
 
     def _monitor(self) -> None:
-        from brakesense.service.frames import frame_from_message
-
         while not self._mon_stop.is_set() or self.mon_bus.queue.qsize():
             msg = self.mon_bus.recv(0.02)
             if msg is not None:
@@ -189,8 +184,6 @@ class _DemoRun:
 
     def play(self, frames, speed: float, quiet: bool) -> float:
         """Send the frames and wait until the service has taken them; the wall time [s]."""
-        from brakesense.io.bus import play_frames
-
         if self.recorder is not None:
             self.recorder.start()
         threads = [
@@ -246,8 +239,6 @@ class _DemoRun:
         """The monitor's last summary; the scenario's traffic has ended, so with no fault of the bus
         or of sending, what the last frames show (INVALID_INPUT, DEGRADED) is the end of the
         input."""
-        from brakesense.service.health import BusState
-
         clean = self.svc.tx_errors == 0 and self.svc.core.bus_state == BusState.ERROR_ACTIVE
         note = ": input stopped (end of the scenario), not a fault" if clean else ""
         return self.state.summary(title=self.title + note)
@@ -266,9 +257,8 @@ class _DemoRun:
             "late_ticks": st.late_ticks,
             "recorder_dropped": recorder.dropped if recorder else 0,
         }
-        if (
-            self.realtime
-        ):  # lateness of the loop behind the bus (frame receive stamp -> its ticks done)
+        # lateness of the loop behind the bus (frame receive stamp -> its ticks done)
+        if self.realtime:
             m["lag_max_ms"] = round(st.lag_max_us / 1000.0, 3)
             bins = ("<0.1", "<0.3", "<1", "<3", "<10", "<30", "<100", ">=100")
             m["lag_hist_ms"] = dict(zip(bins, st.lag_hist))

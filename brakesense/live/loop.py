@@ -46,11 +46,14 @@ from collections import deque
 
 from brakesense._core_build import core_kind
 from brakesense.errors import ConfigError
+from brakesense.estimation.signal_checks import fault_names
+from brakesense.io.bus import open_bus
 from brakesense.io.systemd import Notifier, enable_realtime
 from brakesense.service.config import STALE_GROUP_NAMES
 from brakesense.service.core import ServiceCore
 from brakesense.service.frames import Frame, frame_from_message, frame_to_message
 from brakesense.service.health import BusState, Episode, KernelDrops
+from brakesense.units import WHEELS
 
 log = logging.getLogger("brakesense.serve")
 
@@ -203,8 +206,6 @@ class LiveService:
     # --- bus handling
     # ---------------------------------------------------------------------------------
     def _open_configured(self):
-        from brakesense.io.bus import open_bus
-
         kw = dict(self.cfg.bus_kwargs)
         if self.cfg.interface == "socketcan" and self.apply_filters:
             kw["can_filters"] = can_filters(self.core)
@@ -286,9 +287,8 @@ class LiveService:
     # --- sending
     # --------------------------------------------------------------------------------------
     def _send(self, frames: list[Frame]) -> None:
-        if (
-            self.listen_only
-        ):  # never transmit (the core produces nothing then; this is the last guard)
+        # never transmit (the core produces nothing then; this is the last guard)
+        if self.listen_only:
             self.refused += len(frames)
             frames.clear()
             return
@@ -370,9 +370,8 @@ class LiveService:
             i = recent.index(f.data)
         except ValueError:
             return False
-        for _ in range(
-            i + 1
-        ):  # echoes come back in order: older ones still outstanding were lost on the way
+        # echoes come back in order: older ones still outstanding were lost on the way
+        for _ in range(i + 1):
             recent.popleft()
         return True
 
@@ -452,13 +451,9 @@ class LiveService:
         est = core.est
         bad = getattr(est, "implausible_wheels", 0) | getattr(est, "implausible_deflections", 0)
         if bad:
-            from brakesense.units import WHEELS
-
             out.append("implausible: " + ",".join(w for i, w in enumerate(WHEELS) if bad >> i & 1))
         faults = getattr(est, "input_faults", 0)
         if faults:
-            from brakesense.estimation.signal_checks import fault_names
-
             out.append("implausible inputs: " + ",".join(fault_names(faults)))
         return out
 
@@ -507,9 +502,8 @@ class LiveService:
                 recorder_error=getattr(self.recorder, "error", None),
                 faults=self.faults(),
             )
-            if (
-                core.next_tick is not None
-            ):  # on data time: nothing before the first frame (no log time 0)
+            # on data time: nothing before the first frame (no log time 0)
+            if core.next_tick is not None:
                 self.recorder.put(("diag", core.next_tick * core.tick_us, d))
         fx = self.foxglove
         if fx is not None and self.core.next_tick is not None:

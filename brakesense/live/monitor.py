@@ -17,8 +17,12 @@ import threading
 import time
 from collections import deque
 
+from brakesense.estimation.modes import Mode
+from brakesense.estimation.signal_checks import fault_names
 from brakesense.service.config import STALE_GROUP_NAMES
 from brakesense.service.frames import Frame
+from brakesense.service.health import BusState
+from brakesense.service.outputs import OutputDecoder, RecorderState, ServiceState
 from brakesense.units import WHEELS
 
 log = logging.getLogger("brakesense.monitor")
@@ -35,8 +39,6 @@ class MonitorState:
     def __init__(self, cfg, data_time: bool = False) -> None:
         """``data_time``: rates per second of the frames' own time (a demo or replay faster than
         real time), not of the wall clock."""
-        from brakesense.service.outputs import OutputDecoder
-
         self.data_time = data_time
         self.data_arrivals: dict[str, deque] = {}
         self._newest_t = -(1 << 62)
@@ -133,8 +135,6 @@ class MonitorState:
 def _mass_lines(v: dict) -> list[str]:
     """BS_Mass: the mode, the brake, the mass and where it comes from, and any implausible
     inputs."""
-    from brakesense.estimation.modes import Mode
-
     mode = v["Mode"]
     try:
         mode = Mode(int(mode)).name
@@ -152,8 +152,6 @@ def _mass_lines(v: dict) -> list[str]:
     ]
     faults = v.get("InputFaults")  # absent from an older or a user's output DBC
     if _fin(faults) and int(faults):
-        from brakesense.estimation.signal_checks import fault_names
-
         lines.append(
             "  IMPLAUSIBLE INPUTS: "
             + ", ".join(fault_names(int(faults)))
@@ -181,8 +179,6 @@ def _fz_line(v: dict) -> str:
 
 
 def _status_line(v: dict) -> str:
-    from brakesense.service.outputs import RecorderState, ServiceState
-
     stale = int(v["InputStale"])
     stale_s = ",".join(g for b, g in enumerate(STALE_GROUP_NAMES) if stale >> b & 1) or "-"
     return (
@@ -193,8 +189,6 @@ def _status_line(v: dict) -> str:
 
 
 def _diag_line(v: dict) -> str:
-    from brakesense.service.health import BusState
-
     return (
         "  bus "
         f"{_enum(BusState, v['BusState'])}{'  ID CONFLICT' if v['IdConflict'] else ''}  "

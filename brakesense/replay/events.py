@@ -29,8 +29,10 @@ import numpy as np
 
 from brakesense.estimation.pipeline import Mode
 from brakesense.evaluation.metrics import frame_series
-from brakesense.service.config import INPUT_GROUPS, STALE_GROUP_NAMES
-from brakesense.service.outputs import ServiceState
+from brakesense.io.mcap_log import read_truth
+from brakesense.io.recorder import frame_from_json, iter_messages, read_inputs
+from brakesense.service.config import INPUT_GROUPS, STALE_GROUP_NAMES, load_config
+from brakesense.service.outputs import OutputDecoder, ServiceState
 from brakesense.units import WHEELS
 
 MERGE_GAP_S = 0.1  # BrakeActive dropouts shorter than this belong to the same event
@@ -223,11 +225,6 @@ def events_from_recording(
     """The braking events of an MCAP written by ``brakesense replay`` (its sent frames and recorded
     inputs), with the ``config`` it was replayed with; ``source``: the replayed log, for its ground
     truth if it has one."""
-    from brakesense.io.mcap_log import read_truth
-    from brakesense.io.recorder import frame_from_json, iter_messages, read_inputs
-    from brakesense.service.config import load_config
-    from brakesense.service.outputs import OutputDecoder
-
     cfg = load_config(config)
     dec = OutputDecoder(cfg)
     decoded = [

@@ -18,6 +18,7 @@ else ``can0``). Every format ``brakesense replay`` reads back (test: write, then
 
 from __future__ import annotations
 
+import csv
 import importlib.util
 import itertools
 import json
@@ -25,10 +26,14 @@ import logging
 import struct
 from pathlib import Path
 
+from mcap.reader import make_reader
+
 from brakesense.errors import ConfigError
 from brakesense.io.logs import check_writable, log_format, open_writer
 from brakesense.io.mcap_log import iter_records
 from brakesense.io.read_report import ReadReport
+from brakesense.io.recorder import DBC_MEDIA_TYPE, frame_from_json
+from brakesense.io.records_pb import decode_frame
 
 log = logging.getLogger("brakesense.export")
 
@@ -36,8 +41,6 @@ TOPICS = {"rx": "/can/rx", "tx": "/can/tx"}
 
 
 def _channel(path: Path) -> str:
-    from mcap.reader import make_reader
-
     try:
         with path.open("rb") as fh:
             for rec in make_reader(fh).iter_metadata():
@@ -52,9 +55,6 @@ def _channel(path: Path) -> str:
 
 def recorded_frames(path: Path, kinds=("rx", "tx"), report: ReadReport | None = None):
     """(frame, received) of a recording's frames on the chosen topics, in data-time order."""
-    from brakesense.io.recorder import frame_from_json
-    from brakesense.io.records_pb import decode_frame
-
     report = report if report is not None else ReadReport(path)
     wanted = {TOPICS[k]: k for k in kinds}
     rows = []
@@ -90,7 +90,8 @@ def export(src: Path, dst: Path, kinds=("rx", "tx"), channel: str | None = None)
         raise ConfigError(f"--to {dst}: that is the recording itself; give another file")
     report = ReadReport(src)
     n = 0
-    writer = open_writer(dst, channel or _channel(src))
+    # an MCAP keeps what decodes its frames: the recording's DBCs go with them
+    writer = open_writer(dst, channel or _channel(src), attachments=_dbc_attachments(src))
     try:
         for f, rx in recorded_frames(src, kinds, report):
             writer.write(f, rx)
@@ -107,21 +108,23 @@ def export(src: Path, dst: Path, kinds=("rx", "tx"), channel: str | None = None)
     return n
 
 
-def _attached_dbcs(path: Path) -> list[str]:
-    """The DBC texts attached to a recording (serve, replay, demo and simulate attach theirs)."""
-    from mcap.reader import make_reader
-
-    from brakesense.io.recorder import DBC_MEDIA_TYPE
-
+def _dbc_attachments(path: Path) -> tuple[tuple[str, str, bytes], ...]:
+    """The DBCs attached to a recording (serve, replay, demo and simulate attach theirs) as
+    (name, media type, bytes)."""
     try:
         with path.open("rb") as fh:
-            return [
-                a.data.decode("utf-8", "replace")
+            return tuple(
+                (a.name, a.media_type, bytes(a.data))
                 for a in make_reader(fh).iter_attachments()
                 if a.media_type == DBC_MEDIA_TYPE
-            ]
+            )
     except Exception:  # no summary (a killed writer): then --dbc is needed
-        return []
+        return ()
+
+
+def _attached_dbcs(path: Path) -> list[str]:
+    """The DBC texts attached to a recording."""
+    return [data.decode("utf-8", "replace") for _, _, data in _dbc_attachments(path)]
 
 
 SIGNAL_FORMATS = (".csv", ".parquet")
@@ -203,8 +206,6 @@ def _signal_rows(src: Path, kinds, by_id: dict):
 
 
 def _write_signal_csv(rows, dst: Path) -> int:
-    import csv
-
     n = 0
     with dst.open("w", newline="") as fh:
         w = csv.writer(fh)

@@ -14,15 +14,27 @@ import itertools
 import logging
 import math
 import time
+from collections import Counter
 from collections.abc import Callable, Generator, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from brakesense.evaluation.metrics import score_frames
 from brakesense.io.logs import expected_items, formats_text, read_frames
+from brakesense.io.mcap_log import read_truth
 from brakesense.io.read_report import ReadReport
+from brakesense.io.recorder import SyncRecorder, dbc_attachments
+from brakesense.progress import bar
 from brakesense.replay.events import SampleCollector, braking_events, status_figures
+from brakesense.replay.report import write_report
 from brakesense.service.codec import EXT_FLAG
+from brakesense.service.config import load_config
+from brakesense.service.core import MAX_GAP_S, ServiceCore
+from brakesense.service.frames import Frame
+from brakesense.service.outputs import OutputDecoder
 from brakesense.units import WHEELS
 
 log = logging.getLogger(__name__)
@@ -85,9 +97,6 @@ def replay_file(
     ``live``: a
     :class:`~brakesense.io.foxglove_live.FoxgloveLive` fed the ticks, the frames paced to data
     time at ``speed`` (x real time)."""
-    from brakesense.service.config import load_config
-    from brakesense.service.core import ServiceCore
-
     src = Path(path)
     summary = ReplaySummary(str(src))
     out_dir = Path(options.out_dir) if options.out_dir else None
@@ -137,8 +146,6 @@ def replay_file(
 def _open_recorder(mcap_path: Path, src: Path, config: str, cfg):
     """The replay's MCAP: inputs, estimates, sent frames and diagnostics, as ``serve`` records
     them."""
-    from brakesense.io.recorder import SyncRecorder, dbc_attachments
-
     return SyncRecorder(
         mcap_path,
         {"source": str(src), "config": config, "tool": "brakesense replay"},
@@ -208,12 +215,10 @@ def _score(summary: ReplaySummary, decoded: list, src: Path):
     none)."""
     if src.suffix.lower() != ".mcap":
         return None
-    from brakesense.io.mcap_log import read_truth
 
     truth = read_truth(src)
     if truth is None:
         return None
-    from brakesense.evaluation.metrics import score_frames
 
     acc = summary.accuracy = score_frames(decoded, truth)
     cov = acc.get("truth_coverage")
@@ -231,10 +236,6 @@ def _write_report(
 ) -> list[str]:
     """The plots and the summary files (:func:`brakesense.replay.report.write_report`); returns
     their paths."""
-    import numpy as np
-
-    from brakesense.replay.report import write_report
-
     inputs = {k: np.asarray(v, dtype=float) for k, v in seen.items()}
     return write_report(decoded, summary, truth, report_dir, inputs)
 
@@ -307,10 +308,6 @@ def _verdict(summary: ReplaySummary, core, cfg, report: ReadReport, src: Path) -
 
 def _ids_in(src: Path) -> list[int]:
     """The CAN IDs of a file, most frequent first (read again: only when nothing in it matched)."""
-    from collections import Counter
-
-    from brakesense.service.frames import Frame
-
     counts: Counter = Counter()
     frames = read_frames(src)
     try:
@@ -350,13 +347,10 @@ def _feed(core, items: Iterable, out: list, recorder) -> tuple[int | None, int |
 def _paced(items, speed: float):
     """``items`` no faster than their data time at ``speed`` x real time (a viewer follows it
     live)."""
-    from brakesense.service.core import MAX_GAP_S
-
     t0 = first = last = None
     for x in items:
-        if (
-            first is None or x.t_us < last or x.t_us - last > MAX_GAP_S * 1e6
-        ):  # a jump in the log: start again
+        # a jump in the log: start again
+        if first is None or x.t_us < last or x.t_us - last > MAX_GAP_S * 1e6:
             first, t0 = x.t_us, time.monotonic()
         last = x.t_us
         wait = (x.t_us - first) * 1e-6 / speed - (time.monotonic() - t0)
@@ -370,15 +364,11 @@ def _progress(items: Generator, enabled: bool, name: str, total: int | None = No
     share done and the time left where ``total`` is known); either way iterable and with
     ``close()``."""
     if enabled:
-        from brakesense.progress import bar
-
         return bar(items, total=total, unit="frame", desc=name)
     return items
 
 
 def _decode(frames: list, cfg) -> list:
-    from brakesense.service.outputs import OutputDecoder
-
     dec = OutputDecoder(cfg)
     return [d for d in (dec.decode(f) for f in frames) if d is not None]
 

@@ -10,16 +10,16 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import Writer
+
 log = logging.getLogger(__name__)
 
 
 def recover(src: Path, dst: Path) -> dict:
     """Copy every complete record of ``src`` into a fresh, finished MCAP at ``dst``; returns
     counts."""
-    from mcap.records import Channel, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
-    from mcap.writer import Writer
-
     counts = {
         "schemas": 0,
         "channels": 0,

@@ -497,9 +497,8 @@ class MessageCodec:
                     f"            r = {hi}",
                 ]
             lines.append(f"    {var} |= (r & {s.mask:#x}) << {s.pos}")
-        if any(
-            s.big_endian for s in lay
-        ):  # Motorola bits were placed in a big-endian integer: merge
+        # Motorola bits were placed in a big-endian integer: merge
+        if any(s.big_endian for s in lay):
             lines.append(f"    x |= _from(y.to_bytes({n}, 'big'), 'little')")
         lines.append(f"    return x.to_bytes({n}, 'little')")
         src = "\n".join(lines) + "\n"
@@ -520,9 +519,8 @@ def load_dbc(path: str | Path | None = None):
     import cantools
 
     p = Path(path) if path is not None else DEFAULT_DBC
-    if (
-        not p.suffix and not p.is_file()
-    ):  # a name (a folder of that name, e.g. the source tree, is not a DBC)
+    # a name (a folder of that name, e.g. the source tree, is not a DBC)
+    if not p.suffix and not p.is_file():
         p = DBC_DIR / f"{p}.dbc"
     if not p.is_file():
         shipped = ", ".join(sorted(q.stem for q in DBC_DIR.glob("*.dbc")))

@@ -67,6 +67,7 @@ key and the fix.
 
 from __future__ import annotations
 
+import difflib
 import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
@@ -74,6 +75,9 @@ from pathlib import Path
 from typing import Any
 
 from brakesense.errors import ConfigError
+from brakesense.estimation.signal_checks import SignalCheckConfig
+from brakesense.filekind import kind_of_toml, wrong_kind
+from brakesense.service.codec import DBC_DIR, load_dbc
 from brakesense.units import BAR, WHEELS, G
 from brakesense.vehicle import VehicleParams, load_vehicle
 
@@ -330,8 +334,6 @@ def _table(data: dict, key: str, where: str) -> dict:
 def _unknown(table: dict, allowed: set[str], where: str) -> None:
     extra = sorted(set(table) - allowed)
     if extra:
-        import difflib
-
         close = difflib.get_close_matches(extra[0], sorted(allowed), n=1)
         hint = f" (did you mean '{close[0]}'?)" if close else ""
         raise ConfigError(
@@ -376,12 +378,12 @@ def load_config(name_or_path: str | Path = DEFAULT_CONFIG, **overrides) -> Servi
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc}); fix the syntax") from exc
-    from brakesense.filekind import kind_of_toml, wrong_kind
 
+    # else its first table would be dumped into the error
     if kind_of_toml(data) in (
         "vehicle",
         "scenario",
-    ):  # else its first table would be dumped into the error
+    ):
         raise ConfigError(wrong_kind(path, data, "a service configuration", "--config"))
     return config_from_dict(data, str(path), path.parent, **overrides)
 
@@ -390,8 +392,6 @@ def config_from_dict(
     data: dict, source: str = "<config>", base_dir: Path | None = None, **overrides
 ) -> ServiceConfig:
     """Build a :class:`ServiceConfig` from a parsed TOML table (paths relative to ``base_dir``)."""
-    from brakesense.service.codec import load_dbc
-
     _unknown(data, _CONFIG_KEYS, source)
     # in dependency order: the inputs need the DBC and stale_factor, [e2e] and [output] the inputs
     vref, vehicle = _parse_vehicle(data, base_dir, source)
@@ -590,8 +590,6 @@ def _optional_path(v, base_dir: Path | None, where: str) -> Path | None:
 def _parse_checks(table: dict, source: str) -> tuple[tuple[str, float | bool], ...]:
     """``[estimator.checks]``: the input checks' settings by their ``SignalCheckConfig`` names (SI
     units in the names), validated here so that a bad value fails at load, not at the first tick."""
-    from brakesense.estimation.signal_checks import SignalCheckConfig
-
     names = {f.name for f in fields(SignalCheckConfig)} - {
         "brake_switch",
         "frame_period_s",
@@ -695,8 +693,6 @@ def _parse_e2e(table: dict, inputs: dict[str, InputSpec], db, source: str) -> tu
 
 
 def _dbc_path(ref: str, base_dir: Path | None, where: str) -> Path:
-    from brakesense.service.codec import DBC_DIR
-
     if not Path(ref).suffix:
         p = DBC_DIR / f"{ref}.dbc"
         if p.is_file():
@@ -875,8 +871,6 @@ def _si_unit(dim: str) -> str:
 
 
 def _close(name: str, options: list[str]) -> str:
-    import difflib
-
     m = difflib.get_close_matches(name, options, n=3)
     return (
         f"; did you mean {', '.join(repr(x) for x in m)}?"
@@ -928,8 +922,6 @@ def _check_inputs(inputs: dict[str, InputSpec], source: str) -> list[str]:
 def _parse_output(
     t: dict, base_dir: Path | None, inputs: dict[str, InputSpec], in_db, where: str
 ) -> OutputConfig:
-    from brakesense.service.codec import load_dbc
-
     _unknown(
         t,
         {
@@ -981,9 +973,8 @@ def _output_ids(ids_t, names: dict[str, Any], ext: bool, where: str) -> dict[str
         raise ConfigError(f"{where} ids must be a table of message = CAN ID, e.g. BS_Mass = 0x3A0")
     limit = 0x1FFFFFFF if ext else 0x7FF
     ids = {m: names[m].frame_id for m in (*OUTPUT_MESSAGES, STATUS_MESSAGE)}
-    if (
-        DIAG_MESSAGE in ids_t
-    ):  # optional, sent only when configured: no new ID appears on a bus unasked
+    # optional, sent only when configured: no new ID appears on a bus unasked
+    if DIAG_MESSAGE in ids_t:
         if DIAG_MESSAGE not in names:
             raise ConfigError(
                 f"{where} ids: the output DBC has no message '{DIAG_MESSAGE}'; remove it or use "

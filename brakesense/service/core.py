@@ -58,9 +58,11 @@ import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from brakesense.errors import ConfigError
+from brakesense.errors import ConfigError, FrictionModelError, FrictionModelNotFound, TireMapError
+from brakesense.estimation import DEFAULT_MODEL_PATH, Estimator, EstimatorConfig, SensorSample
+from brakesense.estimation.friction import META_VEHICLE, META_VEHICLE_SHA
 from brakesense.estimation.signal_checks import fault_names
-from brakesense.service.codec import EXT_FLAG, FrameDecoder, load_dbc
+from brakesense.service.codec import EXT_FLAG, E2EProtector, FrameDecoder, load_dbc, signal_layout
 from brakesense.service.config import (
     DEFLECTION_INPUTS,
     INPUT_GROUPS,
@@ -71,6 +73,7 @@ from brakesense.service.config import (
 from brakesense.service.frames import Advance, Frame, as_frame
 from brakesense.service.health import BusMonitor, BusState, Episode
 from brakesense.service.outputs import OutputEncoder, RecorderState, ServiceState
+from brakesense.vehicle import file_sha256
 
 log = logging.getLogger("brakesense.serve")
 NAN = math.nan
@@ -104,8 +107,6 @@ class _E2ECheck:
     __slots__ = ("spec", "crc", "counter_at", "modulo", "last", "blocked_until", "failures")
 
     def __init__(self, spec, msg) -> None:
-        from brakesense.service.codec import E2EProtector, signal_layout
-
         self.spec = spec
         self.crc = None
         if spec.crc is not None:
@@ -137,9 +138,8 @@ class _E2ECheck:
         ok = True
         if self.crc is not None and not self.crc.check(data):
             ok = False
-            if (
-                self.last is not None
-            ):  # its counter is not to be trusted: count it as the next one, lost
+            # its counter is not to be trusted: count it as the next one, lost
+            if self.last is not None:
                 self.last = (self.last + 1) % self.modulo
         elif self.counter_at is not None:
             c = self._counter(data)
@@ -270,9 +270,8 @@ class InputAggregator:
             return False
         t = f.t_us
         last = self.last_rx[key]
-        if (
-            last is None or t > last
-        ):  # gaps between the decodable frames of a message: frames that never came
+        # gaps between the decodable frames of a message: frames that never came
+        if last is None or t > last:
             cyc = self.cycle_us[key]
             if last is not None and cyc:
                 gap = t - last
@@ -287,9 +286,8 @@ class InputAggregator:
             if r_e2e:
                 if r_e2e == E2E_FAILED:
                     self.decoder.errors["e2e"] += 1
-                for i in (
-                    slots
-                ):  # not fresh from now until the clean time has passed: stale on the next tick
+                # not fresh from now until the clean time has passed: stale on the next tick
+                for i in slots:
                     self.until[i] = -(1 << 62)
                 return False
         self.decoder.decoded += 1
@@ -414,8 +412,6 @@ def estimator_config(cfg: ServiceConfig):
     """The :class:`~brakesense.estimation.EstimatorConfig` a service configuration asks for
     ([estimator] table; ``method = "paper"``: the paper's estimators without brakesense's additions,
     :meth:`EstimatorConfig.paper`)."""
-    from brakesense.estimation import EstimatorConfig
-
     kw = dict(
         dt_s=cfg.tick_ms * 1e-3,
         brake_pressure_threshold_Pa=cfg.brake_pressure_threshold_Pa,
@@ -491,9 +487,6 @@ def estimate_record(t_us: int, e) -> tuple:
 def build_estimator(cfg: ServiceConfig, ann=None, tire_map=None):
     """The estimation core for a configuration (friction model and tire map files are read here,
     once)."""
-    from brakesense.errors import FrictionModelError, FrictionModelNotFound, TireMapError
-    from brakesense.estimation import DEFAULT_MODEL_PATH, Estimator
-
     ecfg = estimator_config(cfg)
     try:
         est = Estimator(
@@ -533,9 +526,6 @@ def model_vehicle_mismatch(cfg: ServiceConfig, meta: dict[str, str]) -> str | No
     (a renamed copy of another car's file, or an edited file under the old name). A model without
     the metadata (older exports) is not judged.
     """
-    from brakesense.estimation.friction import META_VEHICLE, META_VEHICLE_SHA
-    from brakesense.vehicle import file_sha256
-
     trained = meta.get(META_VEHICLE)
     if not trained:
         return None
@@ -623,8 +613,6 @@ class ServiceCore:
 
     def _init_tick_state(self, cfg: ServiceConfig, recorder) -> None:
         """The sample reused by every tick, the service state and what each tick records."""
-        from brakesense.estimation import SensorSample
-
         self.sample = SensorSample(
             NAN, NAN, NAN, NAN, NAN, [NAN] * 4, False, NAN, [NAN] * 4, True, 0.0, [0.0] * 4
         )
@@ -686,6 +674,9 @@ class ServiceCore:
         self.tx_errors = errors
         if blocked:
             self.tx_blocked = True
+            if self.state != ServiceState.STOPPING:
+                # at once, not at the next tick: STATUS= and the health say FAULT with the failure
+                self.state = ServiceState.FAULT
         if link_gone:
             self.link_down = True
 
@@ -707,9 +698,8 @@ class ServiceCore:
 
     def _event(self, d: dict) -> None:
         if self.recorder is not None:
-            if (
-                self.next_tick is None
-            ):  # before the first frame there is no data time: recorded with it
+            # before the first frame there is no data time: recorded with it
+            if self.next_tick is None:
                 self._early_events.append(d)
                 return
             self.recorder.put(("event", (self.next_tick - 1) * self.tick_us, d))
@@ -771,9 +761,8 @@ class ServiceCore:
                     if lag > self.late_us:
                         st.late_ticks += slot - nt
         elif slot < nt:
-            if (
-                nt - slot > self.max_back_ticks
-            ):  # the clock stepped back: restart the grid, keep the state
+            # the clock stepped back: restart the grid, keep the state
+            if nt - slot > self.max_back_ticks:
                 st.time_jumps += 1
                 self.next_tick = slot
                 self.agg.reset_gaps()
@@ -835,9 +824,8 @@ class ServiceCore:
         if self._rec_raw:
             self.recorder.put(("adv", t_us))
         self.stats.advances += 1
-        if (
-            self.clock_us is not None
-        ):  # a silent bus or a closed link: the loop is as far behind as this says
+        # a silent bus or a closed link: the loop is as far behind as this says
+        if self.clock_us is not None:
             self._shed(self.clock_us() - t_us)
         end = t_us // self.tick_us + 1  # ticks n with n * tick <= t_us
         if end - self.next_tick > self.max_gap_ticks:
@@ -969,9 +957,8 @@ class ServiceCore:
             )
             bad |= getattr(self.est, "input_faults", 0)
             bus = self.bus_state
-            if (
-                bus >= BusState.BUS_OFF or self.tx_blocked
-            ):  # also before the first inputs: it cannot send
+            # also before the first inputs: it cannot send
+            if bus >= BusState.BUS_OFF or self.tx_blocked:
                 self.state = ServiceState.FAULT
             elif not self.agg.ever_fresh:
                 self.state = ServiceState.INIT

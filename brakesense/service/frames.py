@@ -114,9 +114,8 @@ def candump_frame(ts: str, ident: str, data: str) -> Frame:
     except OverflowError:  # hundreds of digits: infinite as a float; frame_from_message makes it 0
         t_us = 0
     can_id = int(ident, 16)
-    if (
-        can_id & _CAN_ERR_FLAG and can_id & _CAN_ERR_BUSERROR
-    ):  # python-can: Message(is_error_frame=True)
+    # python-can: Message(is_error_frame=True)
+    if can_id & _CAN_ERR_FLAG and can_id & _CAN_ERR_BUSERROR:
         return Frame(t_us, 0, b"", True, False, True, False)
     return Frame(
         t_us, can_id & 0x1FFFFFFF, bytes.fromhex(data), len(ident) > 3, False, False, False

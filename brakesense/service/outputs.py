@@ -163,9 +163,8 @@ class OutputEncoder:
 
     def _frame_values(self, o: _Out, values: tuple, t_us: int) -> Frame:
         """Like :meth:`_frame` from the values of ``_EST_SIGNALS[o.name]`` in order (same bytes)."""
-        if (
-            o.positional is None
-        ):  # an output DBC without some of our signals: the dict path ignores them
+        # an output DBC without some of our signals: the dict path ignores them
+        if o.positional is None:
             return self._frame(o, dict(zip(_EST_SIGNALS[o.name], values)), t_us)
         c = o.counter
         o.counter = c + 1 if c < 14 else 0

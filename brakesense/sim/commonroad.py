@@ -50,8 +50,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from brakesense.errors import ConfigError
-from brakesense.sim.engine import RunResult
-from brakesense.sim.scenario import DriverSegment, RunSpec
+from brakesense.sim.engine import RunResult, true_sensor_channels, truth_channels
+from brakesense.sim.scenario import AbsTuning, DriverSegment, RunSpec
 from brakesense.units import BAR, G
 
 log = logging.getLogger(__name__)
@@ -517,9 +517,8 @@ class Abs:
                 ph, self.step_t[i] = DUMP, 0.0
             elif a_w > -prm.decel_threshold_mps2:
                 ph, self.step_t[i] = STEP, 0.0
-        elif (
-            ph == DUMP
-        ):  # until the wheel re-accelerates, or has stopped decelerating at a small slip
+        # until the wheel re-accelerates, or has stopped decelerating at a small slip
+        elif ph == DUMP:
             recovering = a_w > prm.accel_threshold_mps2 or (
                 a_w > -prm.decel_threshold_mps2 and slip < prm.slip_threshold
             )
@@ -873,37 +872,13 @@ class _Run:
         spec, dt = self.spec, self.o.dt_s
         d = {k: np.asarray(v[:n], dtype=float) for k, v in rec.items()}
         pitch, roll = d["attitude"][:, 0], d["attitude"][:, 1]
-        true_sensors = {
-            "vx_mps": d["vx"],
-            # accelerometers on the sprung mass, zeroed on the empty car at rest (as the simulator's
-            # and a car's factory calibration are): gravity along the tilted axes, SAE pitch nose up
-            # and roll right side down positive
-            "ax_mps2": d["ax"] + G * np.sin(pitch - self.pitch0),
-            "ay_mps2": d["ay"] + G * np.sin(roll),
-            "yaw_rate_radps": d["yaw_rate"],
-            "swa_rad": d["swa"],
-            "omega_radps": d["omega"],
-            "p_master_Pa": d["p_cmd"],
-            "p_wheel_Pa": d["pw"],
-            "defl_m": d["defl"],
-        }
-        truth = {
-            "vx_mps": d["vx"],
-            "ax_mps2": d["ax"],
-            "ay_mps2": d["ay"],
-            "fx_N": d["fx"],
-            "fy_N": d["fy"],
-            "fz_N": d["fz"],
-            "mu": d["mu"],
-            "slip": d["slip"],
-            "kappa": d["kappa"],
-            "x_m": d["dist"],
-            "abs_active": d["abs_active"].astype(bool),
-            "mass_kg": np.full(n, spec.mass_kg),
-            "p_cmd_Pa": np.asarray(d["p_cmd"], dtype=float),  # the driver's command
-            "pitch_rad": pitch,
-            "roll_rad": roll,
-        }
+        # accelerometers on the sprung mass, zeroed on the empty car at rest (as the simulator's and
+        # a car's factory calibration are): gravity along the tilted axes, SAE pitch nose up and
+        # roll right side down positive
+        true_sensors = true_sensor_channels(
+            d, d["ax"] + G * np.sin(pitch - self.pitch0), d["ay"] + G * np.sin(roll)
+        )
+        truth = truth_channels(d, spec.mass_kg) | {"pitch_rad": pitch, "roll_rad": roll}
         return RunResult(
             spec,
             np.arange(n) * dt,
@@ -979,8 +954,6 @@ def simulate(
 ) -> list[RunResult]:
     """Run every scenario run on the plant; same result type as
     :func:`brakesense.sim.engine.simulate`."""
-    from brakesense.sim.scenario import AbsTuning
-
     o = options or PlantOptions()
     out = []
     for i, spec in enumerate(runs):

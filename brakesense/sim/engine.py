@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from brakesense.progress import bar
 from brakesense.sim.scenario import RunSpec
 from brakesense.sim.sensors import apply_sensor_model
 from brakesense.sprung_body import corner_matrix, sprung_body, static_ride
@@ -65,6 +66,46 @@ class RunResult:
     @property
     def n(self) -> int:
         return len(self.t_s)
+
+
+def true_sensor_channels(
+    d: dict[str, np.ndarray], ax_mps2: np.ndarray, ay_mps2: np.ndarray
+) -> dict[str, np.ndarray]:
+    """What the car's sensors would read without noise, from a plant's per-step channels (``vx``,
+    ``yaw_rate``, ``swa``, ``omega``, ``p_cmd``, ``pw``, ``defl``); the accelerometers as the
+    plant's body sees them (gravity along its tilted axes), given."""
+    return {
+        "vx_mps": d["vx"],
+        "ax_mps2": ax_mps2,
+        "ay_mps2": ay_mps2,
+        "yaw_rate_radps": d["yaw_rate"],
+        "swa_rad": d["swa"],
+        "omega_radps": d["omega"],
+        "p_master_Pa": d["p_cmd"],
+        "p_wheel_Pa": d["pw"],
+        "defl_m": d["defl"],
+    }
+
+
+def truth_channels(d: dict[str, np.ndarray], mass_kg: float) -> dict[str, np.ndarray]:
+    """The ground truth every plant records (what evaluation scores against), from its per-step
+    channels; one definition for both plants, so their runs are scored alike."""
+    return {
+        "vx_mps": d["vx"],
+        "ax_mps2": d["ax"],
+        "ay_mps2": d["ay"],
+        "fx_N": d["fx"],
+        "fy_N": d["fy"],
+        "fz_N": d["fz"],
+        "mu": d["mu"],
+        "slip": d["slip"],
+        "kappa": d["kappa"],
+        "x_m": d["dist"],
+        "abs_active": np.asarray(d["abs_active"], dtype=bool),
+        "mass_kg": np.full(len(d["vx"]), mass_kg),
+        # the driver's command: what the braking phase is
+        "p_cmd_Pa": d["p_cmd"],
+    }
 
 
 def simulate(runs: list[RunSpec], progress: bool = False) -> list[RunResult]:
@@ -485,9 +526,8 @@ class _Batch:
         pw_new = np.where(dump, np.maximum(pw - self.abs_dump * dt, 0.0), lagged)
         pw_new = np.where(build, np.minimum(pw + self.abs_build * dt, lagged), pw_new)
         pw_new = np.where(hold, np.minimum(pw, p_cmd4), pw_new)
-        if (
-            self.abs_select_low.any()
-        ):  # ABS drives both rear wheels with the lower pressure (AbsTuning)
+        # ABS drives both rear wheels with the lower pressure (AbsTuning)
+        if self.abs_select_low.any():
             rear_active = abs_active[:, 2:].any(axis=1, keepdims=True) & self.abs_select_low
             low = pw_new[:, 2:].min(axis=1, keepdims=True)
             pw_new[:, 2:] = np.where(rear_active, low, pw_new[:, 2:])
@@ -501,32 +541,10 @@ class _Batch:
             n_i = min(steps, int(round(t_end[i] / self.dt)) + 1)
             d = {k: v[i, :n_i] for k, v in data.items()}
             q = d["q"].astype(float) - self.q_empty  # IMU calibrated on the empty car at rest
-            sensors = {
-                "vx_mps": d["vx"],
-                "ax_mps2": d["ax"] - G * np.sin(q[:, 1]),
-                "ay_mps2": d["ay"] - G * np.sin(q[:, 2]),
-                "yaw_rate_radps": d["yaw_rate"],
-                "swa_rad": d["swa"],
-                "omega_radps": d["omega"],
-                "p_master_Pa": d["p_cmd"],
-                "p_wheel_Pa": d["pw"],
-                "defl_m": d["defl"],
-            }
-            truth = {
-                "vx_mps": d["vx"],
-                "ax_mps2": d["ax"],
-                "ay_mps2": d["ay"],
-                "fx_N": d["fx"],
-                "fy_N": d["fy"],
-                "fz_N": d["fz"],
-                "mu": d["mu"],
-                "slip": d["slip"],
-                "kappa": d["kappa"],
-                "x_m": d["dist"],
-                "abs_active": d["abs_active"],
-                "mass_kg": np.full(n_i, r.mass_kg),
-                "p_cmd_Pa": d["p_cmd"],  # the driver's command: what the braking phase is
-            }
+            sensors = true_sensor_channels(
+                d, d["ax"] - G * np.sin(q[:, 1]), d["ay"] - G * np.sin(q[:, 2])
+            )
+            truth = truth_channels(d, r.mass_kg)
             out.append(
                 RunResult(
                     r,
@@ -573,8 +591,6 @@ class _Recorder:
 
 
 def _progress(total: int, enabled: bool):
-    from brakesense.progress import bar
-
     return bar(total=total, unit="step", desc="simulate", enabled=enabled)
 
 

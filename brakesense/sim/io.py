@@ -21,7 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from brakesense.errors import ConfigError
+from brakesense.io.mcap_log import McapFrameWriter
+from brakesense.io.recorder import DBC_MEDIA_TYPE
+from brakesense.service.codec import DBC_DIR
 from brakesense.sim.engine import RunResult
+from brakesense.sim.traffic import frames_for_results
 
 SUFFIX = ("fl", "fr", "rl", "rr")
 
@@ -104,11 +108,6 @@ def write_mcap(results: list[RunResult], path: str | Path) -> None:
     replay`` reads the file like a recording), plus one ``/sim/sensors`` and one ``/sim/truth`` JSON
     message per sample, all stamped with data time. Runs follow each other on the bus
     ``traffic.RUN_GAP_S`` apart."""
-    from brakesense.io.mcap_log import McapFrameWriter
-    from brakesense.io.recorder import DBC_MEDIA_TYPE
-    from brakesense.service.codec import DBC_DIR
-    from brakesense.sim.traffic import frames_for_results
-
     dbc = DBC_DIR / "brakesense.dbc"  # the frames' DBC travels with them
     writer = McapFrameWriter(path, attachments=((dbc.name, DBC_MEDIA_TYPE, dbc.read_bytes()),))
     try:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from brakesense.errors import ConfigError
+from brakesense.sim import commonroad, engine
 from brakesense.vehicle import VEHICLE_DIR
 
 CALIBRATION_DIR = Path(__file__).resolve().parent.parent / "data" / "calibrations"
@@ -39,32 +40,28 @@ class Plant:
 
 
 def _sim_plant(vehicle_file: Path | None) -> Plant:
-    from brakesense.sim.engine import simulate
-
     return Plant(
         "sim",
         "brakesense's simulator",
-        lambda runs, progress=False: simulate(runs, progress=progress),
+        lambda runs, progress=False: engine.simulate(runs, progress=progress),
         vehicle_file,
         None,
     )
 
 
 def commonroad_plant(parameter_set: int) -> Plant:
-    from brakesense.sim.commonroad import PARAMETER_SETS, VEHICLE_NAMES, PlantOptions, simulate
-
-    if parameter_set not in PARAMETER_SETS:
+    if parameter_set not in commonroad.PARAMETER_SETS:
         raise ConfigError(
             f"--plant commonroad:{parameter_set}: parameter sets are "
-            + ", ".join(f"{k} ({v})" for k, v in PARAMETER_SETS.items())
+            + ", ".join(f"{k} ({v})" for k, v in commonroad.PARAMETER_SETS.items())
         )
-    opts = PlantOptions(parameter_set=parameter_set)
-    name = VEHICLE_NAMES[parameter_set]
+    opts = commonroad.PlantOptions(parameter_set=parameter_set)
+    name = commonroad.VEHICLE_NAMES[parameter_set]
     return Plant(
         f"commonroad:{parameter_set}",
         f"CommonRoad multi-body model, parameter set {parameter_set} "
-        f"({PARAMETER_SETS[parameter_set]})",
-        lambda runs, progress=False: simulate(runs, opts, progress=progress),
+        f"({commonroad.PARAMETER_SETS[parameter_set]})",
+        lambda runs, progress=False: commonroad.simulate(runs, opts, progress=progress),
         VEHICLE_DIR / f"{name}.toml",
         CALIBRATION_DIR / name / "brakesense.toml",
     )
@@ -73,8 +70,6 @@ def commonroad_plant(parameter_set: int) -> Plant:
 def resolve_plants(spec: str, config_vehicle_name: str | None = None) -> list[Plant]:
     """Plants for ``--plant SPEC``. ``commonroad`` alone: the parameter set whose car the
     configuration describes, or both when no configuration is given."""
-    from brakesense.sim.commonroad import VEHICLE_NAMES
-
     if spec == "sim":
         return [_sim_plant(None)]
     kind, _, n = spec.partition(":")
@@ -87,12 +82,12 @@ def resolve_plants(spec: str, config_vehicle_name: str | None = None) -> list[Pl
             )
         return [commonroad_plant(int(n))]
     if config_vehicle_name is None:
-        return [commonroad_plant(k) for k in sorted(VEHICLE_NAMES)]
-    for k, name in VEHICLE_NAMES.items():
+        return [commonroad_plant(k) for k in sorted(commonroad.VEHICLE_NAMES)]
+    for k, name in commonroad.VEHICLE_NAMES.items():
         if name == config_vehicle_name:
             return [commonroad_plant(k)]
     raise ConfigError(
         f"--plant commonroad: the configuration's vehicle '{config_vehicle_name}' is not a "
-        f"CommonRoad car ({', '.join(VEHICLE_NAMES.values())}); name the parameter set, e.g. "
-        "--plant commonroad:1"
+        f"CommonRoad car ({', '.join(commonroad.VEHICLE_NAMES.values())}); name the parameter "
+        "set, e.g. --plant commonroad:1"
     )

@@ -62,7 +62,9 @@ overrides (``driver.0.target_kph`` is the first driver segment's target). Later 
 from __future__ import annotations
 
 import copy
+import difflib
 import itertools
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -250,8 +252,6 @@ _TOP_KEYS = {
 def _known_keys(table: dict, valid: set[str] | frozenset[str], where: str) -> None:
     """A key the table does not know is a typo until proven otherwise: one line with the closest
     valid key."""
-    import difflib
-
     if not isinstance(table, dict):
         raise ConfigError(f"{where} must be a table")
     for key in sorted(set(table) - set(valid)):
@@ -315,7 +315,6 @@ def _parse_run(d: dict, source: str, base_dir: Path | None, overrides: dict) -> 
         raise ConfigError(
             f"{source}: [steering] t_s and swa_deg must be equal-length lists, t_s increasing"
         )
-    import math
 
     return RunSpec(
         name=name,
@@ -447,7 +446,6 @@ def _parse_road(road: dict, source: str) -> dict:
 
 
 def _parse_sensors(s: dict, source: str) -> SensorOptions:
-
     _known_keys(s, {"noise", "seed", "noise_std", "bias", "quantum"}, f"{source}: [sensors]")
     for table in ("noise_std", "bias", "quantum"):
         for k in s.get(table, {}):

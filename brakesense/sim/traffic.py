@@ -28,6 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from brakesense.errors import ConfigError
+from brakesense.io.bus import play_frames
+from brakesense.io.logs import write_frames
+from brakesense.service.codec import MessageCodec, load_dbc
+from brakesense.service.config import load_config
+from brakesense.service.frames import Frame
 from brakesense.units import BAR, WHEELS
 
 log = logging.getLogger(__name__)
@@ -85,10 +90,6 @@ def sensor_frames(
 ):
     """The input frames of ``config`` (default: shipped ``c_class_can``) for one run, sorted by
     time."""
-    from brakesense.service.codec import MessageCodec, load_dbc
-    from brakesense.service.config import load_config
-    from brakesense.service.frames import Frame
-
     cfg = config if config is not None else load_config()
     db = load_dbc(cfg.dbc_path)
     by_msg: dict[str, list] = {}
@@ -159,8 +160,6 @@ def write_traffic(results, path: str | Path, config=None) -> int:
     """The runs' sensor frames as a log of ``path``'s format
     (:func:`brakesense.io.logs.write_frames`: ``candump -L`` ``.log``, an MCAP with the frames on
     ``/can/rx``, ...); returns how many."""
-    from brakesense.io.logs import write_frames
-
     meta = {"source": "brakesense simulate", "runs": str(len(results))}
     return write_frames(path, frames_for_results(results, config), metadata=meta)
 
@@ -168,8 +167,6 @@ def write_traffic(results, path: str | Path, config=None) -> int:
 def play_on_bus(result, spec: str = "virtual:ch0", *, config=None, frames=None, **kw) -> int:
     """Send a run's sensor frames (or ``frames``) on a bus
     (:func:`brakesense.io.bus.play_frames`)."""
-    from brakesense.io.bus import play_frames
-
     return play_frames(frames if frames is not None else sensor_frames(result, config), spec, **kw)
 
 

@@ -81,7 +81,17 @@ from brakesense.estimation import (
     ann_inputs,
 )
 from brakesense.evaluation.sources import samples_from_sim, sensors_to_samples
-from brakesense.sim.scenario import for_vehicle, scale_design_masses
+from brakesense.progress import bar
+from brakesense.sim.engine import simulate
+from brakesense.sim.io import read_csv
+from brakesense.sim.scenario import (
+    SCENARIO_DIR,
+    for_vehicle,
+    load_scenario,
+    resolve_scenario_path,
+    scale_design_masses,
+    scenario_runs,
+)
 from brakesense.units import KPH, WHEELS, G
 from brakesense.vehicle import VehicleParams, load_vehicle
 
@@ -172,8 +182,6 @@ def recording_from_sim(result, source: Callable = samples_from_sim) -> Recording
 def recordings_from_csv(path: str | Path, vehicle: VehicleParams | None = None) -> list[Recording]:
     """Runs of a CSV in the column format of the module doc (``brakesense simulate --out
     x.csv``)."""
-    from brakesense.sim.io import read_csv
-
     vehicle = vehicle or load_vehicle()
     out = []
     for i, run in enumerate(read_csv(path)):
@@ -338,8 +346,6 @@ def windows_from_recordings(
     recs = list(recs)
     it = recs
     if progress:
-        from brakesense.progress import bar
-
         it = bar(recs, desc="features", unit="run")
     parts = []
     for i, rec in enumerate(it):
@@ -503,16 +509,12 @@ ScenarioRef = (
 def _is_shipped_design(sc: ScenarioRef) -> bool:
     """Tables built in code (the extra runs, the tiny design) and the shipped scenario files are the
     design written for the C-class; any other file is the user's."""
-    from brakesense.sim.scenario import SCENARIO_DIR, resolve_scenario_path
-
     if isinstance(sc, dict):
         return True
     return resolve_scenario_path(sc).resolve().parent == SCENARIO_DIR.resolve()
 
 
 def _scenario_table(sc: ScenarioRef) -> tuple[dict, str, Path | None]:
-    from brakesense.sim.scenario import resolve_scenario_path
-
     if isinstance(sc, dict):
         return sc, str(sc.get("name", "<scenario>")), None
     path = resolve_scenario_path(sc)
@@ -527,8 +529,6 @@ def training_batches(
 ) -> list[list]:
     """The run specs of each scenario (and, if ``extra``, of the extra runs), on ``vehicle`` when
     given."""
-    from brakesense.sim.scenario import load_scenario, scenario_runs
-
     batches = []
     for sc in scenarios:
         if vehicle is None and not isinstance(sc, dict):
@@ -551,7 +551,6 @@ def training_batches(
 def simulate_batches(
     batches: Sequence[Sequence], progress: bool = False, source: Callable = samples_from_sim
 ) -> list[Recording]:
-    from brakesense.sim.engine import simulate
 
     # one simulate() call per scenario file (and one for the extras): the simulator seeds a run's
     # sensor noise with (scenario seed, index of the run in the call), so each file's data stays the

@@ -10,7 +10,26 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from brakesense.errors import ConfigError
-from brakesense.estimation.tire_map import fz_curves_for
+from brakesense.estimation import EstimatorConfig
+from brakesense.estimation.friction import (
+    DEFAULT_MODEL_PATH,
+    META_TIRE_SHA,
+    META_TRIGGER,
+    META_V_EMIT,
+    META_VEHICLE,
+    META_VEHICLE_SHA,
+)
+from brakesense.estimation.tire_map import DEFAULT_MAP_PATH, TireMap, build_tire_map, fz_curves_for
+from brakesense.sim.scenario import load_scenario
+from brakesense.tire import DEFAULT_TIR, Pac2002Tire
+from brakesense.training.dataset import build_window_set
+from brakesense.training.train import (
+    TrainConfig,
+    build_summary,
+    export_and_verify,
+    train,
+    write_report,
+)
 from brakesense.vehicle import (
     DEFAULT_VEHICLE,
     VEHICLE_DIR,
@@ -36,8 +55,6 @@ TORCH_HINT = "training needs PyTorch and onnx: pip install -e '.[train]'"
 
 
 def shipped_model() -> Path:
-    from brakesense.estimation.friction import DEFAULT_MODEL_PATH
-
     return DEFAULT_MODEL_PATH
 
 
@@ -78,8 +95,6 @@ class TrainJob:
 def vehicle_metadata(vehicle: VehicleParams) -> dict[str, str]:
     """The model metadata that says which car a network was trained for (name, hashes of its
     files)."""
-    from brakesense.estimation.friction import META_TIRE_SHA, META_VEHICLE, META_VEHICLE_SHA
-
     meta = {META_VEHICLE: vehicle.name}
     if vehicle.source and Path(vehicle.source).is_file():
         meta[META_VEHICLE_SHA] = file_sha256(vehicle.source)
@@ -95,8 +110,6 @@ def scenarios_vehicle(scenarios: list) -> str | None:
     So that ``train --scenario my_car.toml`` simulates its extra runs on my_car too and stamps the
     model with it, instead of the shipped C-class.
     """
-    from brakesense.sim.scenario import load_scenario
-
     sources = {
         spec.vehicle.source
         for sc in scenarios
@@ -116,9 +129,6 @@ def scenarios_vehicle(scenarios: list) -> str | None:
 def features_tire_map(vehicle: VehicleParams, path: Path | None):
     """The FX0 map the training features are extracted with: the given file, else the car's own
     tire's."""
-    from brakesense.estimation.tire_map import DEFAULT_MAP_PATH, TireMap, build_tire_map
-    from brakesense.tire import DEFAULT_TIR, Pac2002Tire
-
     if path is not None:
         return TireMap.load(path)
     tir = vehicle.tire_path()
@@ -149,8 +159,6 @@ def model_metadata(
 ) -> dict[str, str]:
     """The metadata stamped into the ONNX model: who trained it, on what, and the friction
     window settings (of the estimator) it was trained for."""
-    from brakesense.estimation.friction import META_TRIGGER, META_V_EMIT
-
     return {
         "brakesense.trained_by": job.command,
         **vehicle_metadata(vehicle),
@@ -179,8 +187,6 @@ def write_job_report(
 ) -> None:
     """Write the training report into ``report`` and log its files (``t0``: when the job started,
     on ``time.perf_counter``'s clock)."""
-    from brakesense.training.train import build_summary, write_report
-
     summary = build_summary(
         res,
         ws,
@@ -201,10 +207,6 @@ def write_job_report(
 
 def run_training(job: TrainJob) -> dict:
     """Simulate/read, train, export and verify; returns the numbers of the fit (for the summary)."""
-    from brakesense.estimation import EstimatorConfig
-    from brakesense.training.dataset import build_window_set
-    from brakesense.training.train import TrainConfig, export_and_verify, train
-
     vehicle = load_vehicle(job.vehicle if job.vehicle is not None else DEFAULT_VEHICLE)
     tmap = features_tire_map(vehicle, job.tire_map)
     t0 = time.perf_counter()

@@ -28,7 +28,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from brakesense.estimation.friction import DEFAULT_FEATURES, FrictionFeatures, reference_forward
+from brakesense.estimation.friction import (
+    DEFAULT_FEATURES,
+    FrictionANN,
+    FrictionFeatures,
+    reference_forward,
+)
 from brakesense.training.dataset import WindowSet, describe
 from brakesense.training.model import FrictionNets, export_onnx
 from brakesense.units import WHEELS
@@ -185,8 +190,6 @@ def verify_onnx(
     """Run the exported file with onnxruntime on every window of ``x [W,4,4]`` and compare with
     torch (and with the estimator's numpy :func:`reference_forward`). Raises :class:`TrainingError`
     above ``tol``."""
-    from brakesense.estimation.friction import FrictionANN
-
     ann = FrictionANN(
         path
     )  # also checks the contract the estimator enforces (names, shapes, metadata)

@@ -134,10 +134,11 @@ def test_replay_to_vcan_in_real_time_and_monitor(traffic_log, tmp_path, serve):
     simulating in the emulated guest would only cost a minute.)"""
     svc = serve(record=False)
     err, out_path = tmp_path / "monitor.err", tmp_path / "monitor.jsonl"
+    # files: an unread pipe would block the monitor
     with (
         err.open("w") as fh,
         out_path.open("w") as out_fh,
-    ):  # files: an unread pipe would block the monitor
+    ):
         mon = subprocess.Popen(
             [*CLI, "monitor", "--interface", "socketcan", "--channel", "vcan0", "--json"],
             stdout=out_fh,
