@@ -1054,6 +1054,60 @@ def _recording_missed(tmp: Path, rs: _Records, t: _RecordingTimes) -> None:
         )
 
 
+# [record] settings of each file-size variant: (label, indexes, zstd level, estimates recorded)
+_SIZE_VARIANTS = (
+    ("default (chunk and message indexes, zstd 3, estimates)", True, None, True),
+    ("`indexes = false`", False, None, True),
+    ("`indexes = false`, `compression_level = 9`", False, 9, True),
+    ("`estimates = false`", True, None, False),
+    ("compact: `indexes = false`, `estimates = false`, `compression_level = 9`", False, 9, False),
+)
+
+
+def _write_variant(path: Path, recs: list, indexes: bool, level, estimates: bool) -> float:
+    """The recorder's file with these settings, a chunk closed every 100 ms of data as the
+    daemon's ``flush_ms`` does; returns the CPU seconds it took."""
+    from brakesense.io.recorder import McapFile, record_bytes
+
+    fh = McapFile(
+        path, 64 * 1024, {"bench": "1"}, encoding="protobuf", indexes=indexes, level=level
+    )
+    next_flush = None
+    t0 = time.process_time()
+    for r in recs:
+        if r[0] == "est" and not estimates:
+            continue
+        kind, t_us, data = record_bytes(r)
+        if next_flush is None or t_us >= next_flush:
+            if next_flush is not None:
+                fh.flush()
+            next_flush = t_us + 100_000
+        fh.write(kind, t_us, data)
+    fh.close()
+    return time.process_time() - t0
+
+
+def _report_recording_size(tmp: Path, rs: _Records) -> None:
+    """File size by [record] settings, the same records (target <= 120 kB per second of data)."""
+    out(
+        "File size by `[record]` settings (protobuf, 64 KiB chunks closed every 100 ms of data as "
+        "`flush_ms` does; CPU: encoding and writing, this process):"
+    )
+    out()
+    out("| settings | kB per second of data | CPU ms per second of data |")
+    out("|---|---:|---:|")
+    sizes = []
+    for i, (label, indexes, level, estimates) in enumerate(_SIZE_VARIANTS):
+        path = tmp / f"size_{i}.mcap"
+        cpu = _write_variant(path, rs.recs, indexes, level, estimates)
+        kbps = path.stat().st_size / rs.data_s / 1e3
+        sizes.append(kbps)
+        out(f"| {label} | {kbps:.0f} | {cpu / rs.data_s * 1e3:.0f} |")
+    out()
+    if sizes[-1] > 120:
+        missed("Compact recording over 120 kB per second of data", f"{sizes[-1]:.0f} kB/s", None)
+
+
 def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     seconds = 20 if quick else 60
     rs = _recording_records(d, seconds)
@@ -1061,6 +1115,7 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     _report_recording_writers(rs, t)
     _report_recording_text(rs, t)
     _report_recording_protobuf(rs, t)
+    _report_recording_size(tmp, rs)
     _recording_missed(tmp, rs, t)
 
 

@@ -38,6 +38,7 @@ PACKAGE = "brakesense.estimation"
 # compiling it is open, #17).
 CORE_MODULES = (
     "pipeline",
+    "friction_window",
     "kinematics",
     "mass",
     "brake_force",

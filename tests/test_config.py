@@ -230,6 +230,8 @@ BAD = [
     ({"colour": "red"}, "unknown key 'colour'"),
     ({"service.tick_ms": 0}, "tick_ms must be between 1 and 10"),
     ({"record.chunk_kib": 1}, "chunk_kib must be"),
+    ({"record.indexes": "no"}, "indexes must be true or false"),
+    ({"record.compression_level": 30}, "compression_level must be between 1 and 19"),
     ({"estimator.mu_prior": 0}, "mu_prior must be"),
     ({"estimator.method": "carsim"}, r"method = 'carsim'; use one of \['brakesense', 'paper'\]"),
 ]
@@ -384,3 +386,10 @@ def test_output_ids_that_a_message_of_the_cars_dbc_uses_are_refused(tmp_path):
         ConfigError, match=r"ids.BS_Mu = 0x2e4 is message STEERING_LKA of the car's DBC"
     ):
         load_config(p)
+
+
+def test_record_indexes_and_compression_level_are_read():
+    rec = cfg_with(**{"record.indexes": False, "record.compression_level": 9}).record
+    assert rec.indexes is False and rec.compression_level == 9
+    default = load_config().record
+    assert default.indexes is True and default.compression_level == 3

@@ -3,6 +3,7 @@ its readers (python-can's `can/io` habit: every format written, then read)."""
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from simcache import simulated, straight_brake
@@ -12,6 +13,7 @@ from brakesense.io.logs import WRITABLE, is_log, read_frames
 from brakesense.io.read_report import ReadReport
 from brakesense.replay.export import _attached_dbcs, export, export_signals, recorded_frames
 from brakesense.replay.job import ReplayOptions, replay_file
+from brakesense.service.config import CONFIG_DIR
 from brakesense.sim.traffic import write_traffic
 
 RUN = straight_brake(speed_kph=50.0, noise=True, seed=5)
@@ -22,7 +24,7 @@ def recording(tmp_path_factory):
     d = tmp_path_factory.mktemp("rec")
     write_traffic([simulated(RUN)], d / "run.log")
     s = replay_file(str(d / "run.log"), ReplayOptions(out_dir=str(d / "o")))
-    return next(p for p in map(__import__("pathlib").Path, s.outputs) if p.suffix == ".mcap")
+    return next(p for p in map(Path, s.outputs) if p.suffix == ".mcap")
 
 
 def _key(f):
@@ -162,3 +164,31 @@ def test_an_exported_mcap_carries_the_recordings_dbcs_and_decodes_without_dbc(re
     assert dbcs and _attached_dbcs(out) == dbcs
     rows = export_signals(out, tmp_path / "signals.csv")  # no --dbc: the attached one decodes
     assert rows == export_signals(recording, tmp_path / "signals_rec.csv") > 1000
+
+
+def _replayed_mcap(log, out_dir, config: str = "c_class_can"):
+    s = replay_file(str(log), ReplayOptions(config=config, out_dir=str(out_dir)))
+    return next(p for p in map(Path, s.outputs) if p.suffix == ".mcap")
+
+
+def test_a_compact_recording_replays_to_the_same_estimate_frames(recording, tmp_path):
+    """``[record] indexes = false, estimates = false, compression_level = 9`` (README: the compact
+    recording): smaller, and replaying it gives the estimate frames replaying the full one gives."""
+    compact = tmp_path / "compact.toml"
+    compact.write_text(
+        (CONFIG_DIR / "c_class_can.toml")
+        .read_text()
+        .replace(
+            "[record]\n", "[record]\nindexes = false\nestimates = false\ncompression_level = 9\n"
+        )
+    )
+    full_rec = _replayed_mcap(recording, tmp_path / "full")
+    compact_rec = _replayed_mcap(recording, tmp_path / "compact", str(compact))
+    assert compact_rec.stat().st_size < 0.6 * full_rec.stat().st_size
+
+    def estimate_frames(rec, name):
+        again = _replayed_mcap(rec, tmp_path / name)
+        return [(f.t_us, f.can_id, f.data) for f, _rx in recorded_frames(again, ("tx",))]
+
+    frames = estimate_frames(full_rec, "full2")
+    assert estimate_frames(compact_rec, "compact2") == frames and len(frames) > 100

@@ -11,13 +11,12 @@ from onnx import TensorProto, helper, numpy_helper
 from brakesense.errors import FrictionModelError, FrictionModelNotFound
 from brakesense.estimation.friction import (
     DEFAULT_FEATURES,
-    BrakeWindowAverager,
     FrictionANN,
     FrictionFeatures,
-    FrictionWindowConfig,
     ann_inputs,
     reference_forward,
 )
+from brakesense.estimation.friction_window import BrakeWindowAverager, FrictionWindowConfig
 from brakesense.units import KPH
 
 

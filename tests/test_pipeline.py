@@ -17,10 +17,10 @@ from brakesense.estimation.friction import (
     DEFAULT_MODEL_PATH,
     ConstantFriction,
     FrictionANN,
-    FrictionWindowConfig,
     ann_inputs,
     reference_forward,
 )
+from brakesense.estimation.friction_window import FrictionWindowConfig
 from brakesense.estimation.pipeline import (
     Estimate,
     Estimator,

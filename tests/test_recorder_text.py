@@ -437,21 +437,52 @@ def _drive(writer, ops) -> None:
     ops=OPS,
     chunk_size=st.sampled_from([0, 100, 700, 64 * 1024]),
     compression=st.sampled_from(["zstd", "lz4", ""]),
+    indexes=st.booleans(),
 )
-def test_chunked_writer_writes_the_file_mcaps_writer_writes(ops, chunk_size, compression):
+def test_chunked_writer_writes_the_file_mcaps_writer_writes(ops, chunk_size, compression, indexes):
+    """With indexes or without (``[record] indexes = false``: mcap's writer with only the
+    attachment and metadata indexes)."""
     import io
 
-    from mcap.writer import CompressionType, Writer
+    from mcap.writer import CompressionType, IndexType, Writer
 
     from brakesense.io.mcap_writer import ChunkedWriter
 
     ours, theirs = io.BytesIO(), io.BytesIO()
-    _drive(ChunkedWriter(ours, chunk_size=chunk_size, compression=compression), ops)
+    w = ChunkedWriter(ours, chunk_size=chunk_size, compression=compression, indexes=indexes)
+    _drive(w, ops)
     kind = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "": CompressionType.NONE}[
         compression
     ]
-    _drive(Writer(theirs, chunk_size=chunk_size, compression=kind), ops)
+    index_types = IndexType.ALL if indexes else IndexType.ATTACHMENT | IndexType.METADATA
+    _drive(Writer(theirs, chunk_size=chunk_size, compression=kind, index_types=index_types), ops)
     assert ours.getvalue() == theirs.getvalue()
+
+
+def test_a_recording_without_indexes_reads_back_whole_and_smaller(tmp_path):
+    """``[record] indexes = false`` and a higher zstd level: every message back in log-time order
+    through mcap's reader and the statistics kept, in fewer bytes; no chunk or message index."""
+    from mcap.reader import make_reader
+
+    from brakesense.io.recorder import McapFile
+
+    _frames, recs = _records()
+    sizes, messages = {}, {}
+    for name, kw in (("default", {}), ("compact", {"indexes": False, "level": 9})):
+        path = tmp_path / f"{name}.mcap"
+        f = McapFile(path, 2048, {"test": "1"}, encoding="protobuf", **kw)
+        for r in recs:
+            f.put(r)
+        f.close()
+        sizes[name] = path.stat().st_size
+        with path.open("rb") as fh:
+            reader = make_reader(fh)
+            summary = reader.get_summary()
+            assert summary.statistics.message_count == len(recs)
+            assert bool(summary.chunk_indexes) == (name == "default")
+            messages[name] = [(c.topic, m.log_time, m.data) for _s, c, m in reader.iter_messages()]
+    assert messages["compact"] == messages["default"] and len(messages["default"]) == len(recs)
+    assert sizes["compact"] < 0.8 * sizes["default"]
 
 
 def test_recordings_open_in_mcaps_seeking_reader(tmp_path):

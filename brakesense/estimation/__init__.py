@@ -9,14 +9,13 @@ from brakesense.estimation.brake_force import BrakeForceModel, brake_forces
 from brakesense.estimation.friction import (
     DEFAULT_FEATURES,
     DEFAULT_MODEL_PATH,
-    BrakeWindowAverager,
     ConstantFriction,
     FrictionANN,
     FrictionFeatures,
-    FrictionWindowConfig,
     ann_inputs,
     reference_forward,
 )
+from brakesense.estimation.friction_window import BrakeWindowAverager, FrictionWindowConfig
 from brakesense.estimation.kinematics import (
     WheelKinematics,
     slip_ratio,

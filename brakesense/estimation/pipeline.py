@@ -99,14 +99,13 @@ from brakesense.estimation.force_balance import ForceBalance, ForceBalanceConfig
 from brakesense.estimation.friction import (
     DEFAULT_FEATURES,
     DEFAULT_MODEL_PATH,
-    BrakeWindowAverager,
     ConstantFriction,
     FrictionANN,
     FrictionModel,
-    FrictionWindowConfig,
     ann_inputs,
 )
 from brakesense.estimation.friction_filter import OBSERVE_EVERY, FrictionFilter, FrictionPrior
+from brakesense.estimation.friction_window import BrakeWindowAverager, FrictionWindowConfig
 from brakesense.estimation.kinematics import SLIP_V_MIN_MPS, WheelKinematics
 from brakesense.estimation.load_transfer import LoadTransfer
 from brakesense.estimation.mass import MassConfig, MassEstimator

@@ -52,14 +52,27 @@ class ChunkedWriter:
     """Writes one MCAP file to ``stream``; the subset of ``mcap.writer.Writer``'s API the recorder
     uses.
 
-    ``compression``: "zstd", "lz4" or "" (none), as mcap's ``CompressionType`` ZSTD, LZ4, NONE."""
+    ``compression``: "zstd", "lz4" or "" (none), as mcap's ``CompressionType`` ZSTD, LZ4, NONE;
+    ``level``: zstd's compression level (None: ``zstandard.compress``'s, 3, as mcap's writer).
+    ``indexes=False`` writes no chunk and no message indexes (statistics, metadata and attachment
+    indexes stay): mcap's ``Writer(index_types=IndexType.ATTACHMENT | IndexType.METADATA)``. At
+    full CAN traffic the message indexes are 16 bytes per message, uncompressed, more than a third
+    of the file; a reader then reads the chunks in order (python's mcap, Foxglove's unindexed
+    source, ``brakesense replay``). Both or neither: Foxglove's indexed reader refuses chunk indexes
+    without message indexes."""
 
     def __init__(
-        self, stream: IO[bytes], chunk_size: int = 1024 * 1024, compression: str = "zstd"
+        self,
+        stream: IO[bytes],
+        chunk_size: int = 1024 * 1024,
+        compression: str = "zstd",
+        indexes: bool = True,
+        level: int | None = None,
     ) -> None:
         self._stream = BufferedWriter(stream) if isinstance(stream, RawIOBase) else stream
         self._chunk_size = chunk_size
-        self._compress = _compressor(compression)
+        self._indexes = indexes
+        self._compress = _compressor(compression, level)
         self._compression = compression
         self._records = (
             RecordBuilder()
@@ -140,10 +153,11 @@ class ChunkedWriter:
             self._chunk_start = log_time
         if log_time > self._chunk_end:
             self._chunk_end = log_time
-        index = self._chunk_index.get(channel_id)
-        if index is None:
-            index = self._chunk_index[channel_id] = []
-        index += (log_time, len(chunk))
+        if self._indexes:
+            index = self._chunk_index.get(channel_id)
+            if index is None:
+                index = self._chunk_index[channel_id] = []
+            index += (log_time, len(chunk))
         self._chunk_messages += 1
         chunk += _MESSAGE_HEAD.pack(
             Opcode.MESSAGE,
@@ -215,6 +229,8 @@ class ChunkedWriter:
             (Opcode.METADATA_INDEX, self._metadata_indexes),
         )
         for opcode, records in groups:
+            if opcode == Opcode.CHUNK_INDEX and not self._indexes:
+                continue  # as mcap's writer without IndexType.CHUNK: no group, no offset
             group_start = summary.count
             for rec in records:
                 rec.write(summary)
@@ -283,7 +299,8 @@ class ChunkedWriter:
             self._records.write(_message_index(cid, entries))
         index.message_index_length = self._records.count
         self._flush()
-        self._chunk_indexes.append(index)
+        if self._indexes:
+            self._chunk_indexes.append(index)
         self._chunk = bytearray()
         self._chunk_index = {}
         self._chunk_messages = 0
@@ -310,11 +327,15 @@ def _record_bytes(record) -> bytes:
     return b.end()
 
 
-def _compressor(compression: str):
+def _compressor(compression: str, level: int | None = None):
     if compression == "zstd":
         import zstandard
 
-        return zstandard.compress  # what mcap's writer calls (level 3)
+        if level is None:
+            return zstandard.compress  # what mcap's writer calls (level 3)
+        # zstandard.compress(data, level) is ZstdCompressor(level=level).compress(data); one
+        # compressor object, not one per chunk
+        return zstandard.ZstdCompressor(level=level).compress
     if compression == "lz4":
         import lz4.frame
 

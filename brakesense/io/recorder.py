@@ -456,24 +456,35 @@ class McapFile:
         opener=None,
         attachments: tuple = (),
         encoding: str = "json",
+        indexes: bool = True,
+        level: int | None = None,
     ) -> None:
         self.path = path
         self.encoding = encoding
         self.fh = path.open("wb") if opener is None else opener(path)
         try:
-            self._start(chunk_size, metadata, attachments)
+            self._start(chunk_size, metadata, attachments, indexes, level)
         except BaseException:
             self.fh.close()
             raise
 
-    def _start(self, chunk_size: int, metadata: dict[str, str], attachments: tuple) -> None:
+    def _start(
+        self,
+        chunk_size: int,
+        metadata: dict[str, str],
+        attachments: tuple,
+        indexes: bool,
+        level: int | None,
+    ) -> None:
         try:
             import zstandard  # noqa: F401
 
             comp = "zstd"
         except ImportError:
             comp = "lz4"
-        self.writer = ChunkedWriter(self.fh, chunk_size=chunk_size, compression=comp)
+        self.writer = ChunkedWriter(
+            self.fh, chunk_size=chunk_size, compression=comp, indexes=indexes, level=level
+        )
         self.writer.start(profile="", library="brakesense")
         self.channels: dict[str, int] = {}
         binary = self.encoding == "protobuf"
@@ -640,6 +651,8 @@ class McapRecorder:
             self.opener,
             self.attachments,
             getattr(self.cfg, "encoding", "protobuf"),
+            indexes=getattr(self.cfg, "indexes", True),
+            level=getattr(self.cfg, "compression_level", None),
         )
         self.files.append(path)
         log.info("recording to %s", path)

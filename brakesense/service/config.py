@@ -45,7 +45,8 @@ appears on a bus), ``extended_ids``, ``dbc``; bus safety: ``stop_on_foreign`` (d
 another node sends on one of these IDs, brakesense stops transmitting) and ``foreign_resume_ms``
 (default 2000: it resumes once no such frame has been seen that long; 0: only a restart resumes).
 Recording (``[record]``): ``dir``, ``chunk_kib``, ``flush_ms``, rotation and retention, ``retry_s``
-(after a write error, a new file is tried this often). Estimator (``[estimator]``):
+(after a write error, a new file is tried this often), ``indexes`` and ``compression_level`` (the
+file's size, see README "Performance"). Estimator (``[estimator]``):
 ``friction_model`` (ONNX) and ``tire_map`` (``.npz``/``.csv``), default the shipped C-class files
 (``brakesense calibrate`` writes a configuration with both for another car),
 ``brake_pressure_threshold_bar``, ``mu_prior``, ``method``; ``[estimator.checks]``: the input
@@ -246,6 +247,10 @@ class RecordConfig:
     encoding: str = (
         "protobuf"  # frames, inputs and estimates as protobuf (records_pb); "json": as text
     )
+    # chunk and message indexes (Foxglove seeks with them); false: a third smaller at full traffic,
+    # read in file order (python's mcap, Foxglove's unindexed source, replay)
+    indexes: bool = True
+    compression_level: int = 3  # zstd's level: 9 is ~5 % smaller for ~10 ms CPU per second of data
 
 
 @dataclass(frozen=True)
@@ -1042,6 +1047,8 @@ def _parse_record(t: dict, base_dir: Path | None, where: str) -> RecordConfig:
             "queue_size",
             "retry_s",
             "encoding",
+            "indexes",
+            "compression_level",
         },
         where,
     )
@@ -1067,4 +1074,8 @@ def _parse_record(t: dict, base_dir: Path | None, where: str) -> RecordConfig:
         ),
         retry_s=_num(t.get("retry_s", 5.0), f"{where} retry_s", 0.05, 3600.0),
         encoding=enc,
+        indexes=_bool(t.get("indexes", True), f"{where} indexes"),
+        compression_level=_num(
+            t.get("compression_level", 3), f"{where} compression_level", 1, 19, integer=True
+        ),
     )

@@ -249,10 +249,10 @@ def test_full_send_buffer_loses_frames_counted_reports_and_resumes(
         assert svc.count("tx") <= tx_before + 4  # only what the queue held went out
     finally:
         tc("qdisc", "change", "dev", "vcan0", "root", "plug", "release_indefinite")
-    lost = svc.count("tx_errors")
     svc.wait_status(
         lambda st: "send failing" not in st and svc.count("tx") > tx_before + 4, "sending again"
     )
+    lost = svc.count("tx_errors")  # final: a frame went out since (STATUS= comes once a second)
     tc("qdisc", "del", "dev", "vcan0", "root")
     dump = candump(tmp_path / "after.log")
     play(traffic_log)
