@@ -484,9 +484,8 @@ def _estimator_seconds(path: Path, tmp: Path) -> tuple[float, int]:
         timers.append(_StepTimer(real(*args, **kwargs)))
         return timers[-1]
 
-    core.build_estimator = (
-        timed_estimator  # replay_file builds its core, and so its estimator, itself
-    )
+    # replay_file builds its core, and so its estimator, itself
+    core.build_estimator = timed_estimator
     try:
         s = replay_file(
             str(path), ReplayOptions(out_dir=str(tmp / "steptimer"), mcap=False, csv=False)
@@ -552,12 +551,10 @@ def _mcap_cost_us(case: dict) -> float:
 def _replay_cases(d: Data, quick: bool, tmp: Path) -> tuple[int, list[dict]]:
     """(copies of the run in log (a), [case (a) at the DBC cycle times, case (b) full traffic])."""
     copies = max(1, round((120 if quick else 600) / d.run_s))
-    full_s = (
-        30 if quick else 120
-    )  # full traffic has 11x the frames per second of data: a shorter log
-    cyc = {
-        m: 1 for m in d.input_messages()
-    }  # every sensor frame every 1 ms: section 5's live traffic
+    # full traffic has 11x the frames per second of data: a shorter log
+    full_s = 30 if quick else 120
+    # every sensor frame every 1 ms: section 5's live traffic
+    cyc = {m: 1 for m in d.input_messages()}
     full = d.frames(max(1, math.ceil(full_s / d.run_s)), cyc, keep=False)
     full = [f for f in full if f.t_us - full[0].t_us <= full_s * 1e6]
     cases = [

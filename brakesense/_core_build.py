@@ -33,9 +33,8 @@ CORE_DIR = "brakesense/estimation"
 STAMP_FILE = "_compiled.json"
 PURE_ENV = "BRAKESENSE_PURE_PYTHON"
 PACKAGE = "brakesense.estimation"
-# the modules of the 1 ms tick (__init__ is a re-export). friction stays Python: its per-tick work
-# is the window average and the onnxruntime call (its exceptions now live in brakesense.errors, so
-# compiling it is open, #17).
+# the modules of the 1 ms tick (__init__ is a re-export). friction (the ANN's model loading and its
+# onnxruntime call, once per window) stays Python; its per-tick window average is friction_window.
 CORE_MODULES = (
     "pipeline",
     "friction_window",

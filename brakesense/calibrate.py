@@ -152,9 +152,8 @@ def write_vehicle(
     text = src.read_text(encoding="utf-8")
     text = _set_key(text, "tire_file", json.dumps(tire.name))
     text = _set_key(text, "s0_mm", "[" + ", ".join(f"{v:.4f}" for v in s0_mm) + "]")
-    text = _set_key(
-        text, "name", json.dumps(params.name)
-    )  # the file is vehicle.toml: keep the car's name
+    # the file is vehicle.toml: keep the car's name
+    text = _set_key(text, "name", json.dumps(params.name))
     # the source's name only: the file's sha256 goes into the model's metadata, and the same car
     # calibrated from another folder must hash the same
     header = (
@@ -228,9 +227,8 @@ def service_config(base: Path, out_dir: Path, params: VehicleParams) -> dict:
         return str(p if p.is_absolute() else (base.parent / p).resolve())
 
     data["vehicle"] = VEHICLE_OUT
-    data["nominal_mass_kg"] = (
-        params.m_empty_kg
-    )  # the mass reported without suspension sensors: this car's
+    # the mass reported without suspension sensors: this car's
+    data["nominal_mass_kg"] = params.m_empty_kg
     can = data.get("can", {})
     if "dbc" in can:
         can["dbc"] = absolute(can["dbc"], DBC_DIR, ".dbc")
@@ -247,9 +245,8 @@ def service_config(base: Path, out_dir: Path, params: VehicleParams) -> dict:
 
 def write_config(base: Path, out_dir: Path, params: VehicleParams) -> Path:
     shipped = base.resolve().parent == CONFIG_DIR.resolve()
-    origin = (
-        f"the shipped {base.name}" if shipped else str(base.resolve())
-    )  # the same text from any clone
+    # the same text from any clone
+    origin = f"the shipped {base.name}" if shipped else str(base.resolve())
     header = (
         f"# brakesense service configuration for '{params.name}', written by `brakesense "
         f"calibrate` from\n# {origin} (DBC and signal mapping) and this directory's vehicle file, "

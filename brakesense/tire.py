@@ -177,6 +177,10 @@ class Pac2002Tire:
             * self.LKY
         )
 
+    def cornering_stiffness_curve(self) -> tuple[float, float]:
+        """``(A, B)`` of :meth:`cornering_stiffness`: ``K_y(Fz) = A sin(2 atan(Fz / B))``."""
+        return abs(self.PKY1) * self.fz0 * self.LKY, self.PKY2 * self.fz0
+
     def fy0(self, alpha: np.ndarray, fz: np.ndarray, mu: np.ndarray | float = 1.0) -> np.ndarray:
         """Pure-slip lateral force Fy0(alpha, Fz) [N], positive for positive alpha (see module
         doc)."""

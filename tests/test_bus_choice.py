@@ -145,13 +145,11 @@ def test_can_table_keys_for_the_bus(no_python_can_config):
         "data_bitrate": 2000000,
         "sjw": 2,
     }
-    assert (
-        not cfg.interface_named and not cfg.channel_named
-    )  # the shipped configuration leaves the bus to python-can
+    # the shipped configuration leaves the bus to python-can
+    assert not cfg.interface_named and not cfg.channel_named
     c = _cfg({"channel": "vcan3"})
-    assert (
-        c.channel_named and not c.interface_named
-    )  # python-can's CAN_INTERFACE may still name the interface
+    # python-can's CAN_INTERFACE may still name the interface
+    assert c.channel_named and not c.interface_named
     with pytest.raises(ConfigError, match=r"\[can\] fd must be true or false"):
         _cfg({"fd": "yes"})
     with pytest.raises(ConfigError, match=r"\[can\] bus_kwargs must be a table"):
@@ -192,9 +190,8 @@ def test_a_broken_python_can_configuration_is_one_line(no_python_can_config, tmp
 def test_the_rate_checks_frame_period_comes_from_the_dbc(no_python_can_config):
     from brakesense.service.core import estimator_config
 
-    assert estimator_config(load_config()).signal_checks.frame_period_s == pytest.approx(
-        0.01
-    )  # ACU, SAS: 10 ms
+    # ACU, SAS: 10 ms
+    assert estimator_config(load_config()).signal_checks.frame_period_s == pytest.approx(0.01)
     with pytest.raises(ConfigError, match="unknown key 'frame_period_s'"):
         _cfg_with_checks({"frame_period_s": 0.05})
 

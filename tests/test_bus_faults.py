@@ -260,13 +260,11 @@ def test_missing_interface_under_systemd_waits_with_backoff_and_reports(model_di
     assert rc == 0, err
     waits = [m for m in msgs if "next try in" in m]
     delays = [float(m.split("next try in ")[1].split(" s")[0]) for m in waits]
-    assert delays[:4] == [0.2, 0.5, 1.0, 2.0] or delays[:4] == [0.25, 0.5, 1.0, 2.0], (
-        delays
-    )  # exponential
+    # exponential
+    assert delays[:4] == [0.2, 0.5, 1.0, 2.0] or delays[:4] == [0.25, 0.5, 1.0, 2.0], delays
     assert all(m.startswith("STATUS=waiting for CAN interface nosuchbus:x") for m in waits)
-    assert (
-        sum("EXTEND_TIMEOUT_USEC=" in m for m in msgs) >= 4
-    )  # systemd's start timeout is pushed out
+    # systemd's start timeout is pushed out
+    assert sum("EXTEND_TIMEOUT_USEC=" in m for m in msgs) >= 4
     assert not any(m.startswith("READY=1") for m in msgs)
     assert sum("not available" in ln for ln in err.splitlines()) == 1  # logged once, not per retry
 
@@ -418,9 +416,8 @@ def test_bus_off_and_error_passive_are_reported_once_and_recover(cfg, frames, ca
     errs += [_err(1_500_000 + k, CAN_ERR_BUSOFF) for k in range(3)]
     errs += [_err(1_800_000, CAN_ERR_RESTARTED)]
     errs += [_err(2_500_000, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_WARNING)]
-    off_bus = [
-        f for f in frames if not 1_500_000 <= f.t_us < 1_800_000
-    ]  # bus-off: the controller hears nothing
+    # bus-off: the controller hears nothing
+    off_bus = [f for f in frames if not 1_500_000 <= f.t_us < 1_800_000]
     out = run_frames(sorted(off_bus + errs, key=lambda f: f.t_us), cfg, ann=ConstantFriction(MU))
     rows = decoded(cfg, out)
     diag = {r.t_us: r.values for r in rows if r.name == "BS_Diag"}
@@ -434,17 +431,14 @@ def test_bus_off_and_error_passive_are_reported_once_and_recover(cfg, frames, ca
     assert set(at(1_500_010, 1_800_000)) == {(BusState.BUS_OFF, ServiceState.FAULT)}
     assert set(at(1_800_000, 2_500_000)) == {(BusState.ERROR_ACTIVE, ServiceState.RUNNING)}
     assert set(at(2_500_000, 4_500_000)) == {(BusState.ERROR_WARNING, ServiceState.DEGRADED)}
-    assert set(at(4_600_000, 6e6)) == {
-        (BusState.ERROR_ACTIVE, ServiceState.RUNNING)
-    }  # 2 s quiet: decayed
+    # 2 s quiet: decayed
+    assert set(at(4_600_000, 6e6)) == {(BusState.ERROR_ACTIVE, ServiceState.RUNNING)}
     assert status[max(status)]["ErrorFrames"] == len(errs)
     starts, ends = episode_logs(caplog, "CAN bus error state")
-    assert (
-        len(starts) == 2 and len(ends) == 2
-    )  # passive..bus-off..restarted, warning..decay: 2 episodes
-    assert (
-        sum("state now BUS_OFF" in r.getMessage() for r in caplog.records) == 1
-    )  # not per error frame
+    # passive..bus-off..restarted, warning..decay: 2 episodes
+    assert len(starts) == 2 and len(ends) == 2
+    # not per error frame
+    assert sum("state now BUS_OFF" in r.getMessage() for r in caplog.records) == 1
     assert len(estimates(out)) > 2000  # it kept estimating throughout
 
 
@@ -469,9 +463,8 @@ def test_error_frames_reach_the_service_on_a_virtual_bus(cfg, frames):
         th.join(10)
         svc_bus.shutdown()
         tx.shutdown()
-    assert (
-        svc.core.bus.state == BusState.ERROR_ACTIVE
-    )  # frames after the bus-off: the controller is back
+    # frames after the bus-off: the controller is back
+    assert svc.core.bus.state == BusState.ERROR_ACTIVE
 
 
 # --- send buffer full
@@ -513,9 +506,8 @@ def test_send_buffer_full_is_counted_reported_once_and_resumes(cfg, frames, tmp_
     diag = [r.values for r in rows if r.name == "BS_Diag"]
     assert diag[0]["TxErrors"] == 0 and diag[-1]["TxErrors"] == 200
     st = [r.values["ServiceState"] for r in rows if r.name == "BS_Status"]
-    assert (
-        st[-1] == ServiceState.STOPPING and ServiceState.FAULT not in st[-5:]
-    )  # resumed, healthy again
+    # resumed, healthy again
+    assert st[-1] == ServiceState.STOPPING and ServiceState.FAULT not in st[-5:]
     # the recording went on: every received frame, every frame actually sent
     rx = [f for f in read_frames(rec.files[0]) if isinstance(f, Frame)]
     tx = list(iter_messages(rec.files[0], {"/can/tx"}))
@@ -735,9 +727,8 @@ def test_sigkill_mid_recording_loses_only_what_came_after_the_last_flush(
             proc.kill()
     reader.join(5)
     sent = [int(ln.split()[1]) for ln in lines if ln.startswith("SENT")]
-    flushed = sum(
-        ln.startswith("SENT") for ln in lines[: lines.index("FLUSHED\n")]
-    )  # frames sent before it
+    # frames sent before it
+    flushed = sum(ln.startswith("SENT") for ln in lines[: lines.index("FLUSHED\n")])
     files = sorted((tmp_path / "rec").glob("*.mcap"))
     assert len(files) == 1 and flushed > 1000
     got = [f for f in read_frames(files[0]) if isinstance(f, Frame)]
@@ -805,9 +796,8 @@ def test_disk_full_keeps_estimating_reports_and_recovers(cfg, frames, tmp_path, 
         if rec.error is not None:
             errors_seen.append((i, rec.error))
         if errors_seen and i - errors_seen[0][0] >= 600 and limit["bytes"] is not None:
-            limit["bytes"] = (
-                None  # some time later the disk has space again: recording resumes by itself
-            )
+            # some time later the disk has space again: recording resumes by itself
+            limit["bytes"] = None
             wait_until(
                 lambda: rec.put(("event", 0, {"event": "probe"})) or rec.error is None,
                 timeout=60,
@@ -918,6 +908,7 @@ def test_unwritable_record_directory_keeps_serving_and_reports(frames, model_dir
     ]
     # it kept serving (status every 100 ms of data) and every status says the recorder failed
     assert len(st) >= 3 and all(v["RecorderState"] == RecorderState.ERROR for v in st)
+    # logged once (retries are quiet)
     assert (
         sum(
             "cannot start recording" in r.getMessage()
@@ -925,7 +916,7 @@ def test_unwritable_record_directory_keeps_serving_and_reports(frames, model_dir
             if r.name == "brakesense.io.recorder"
         )
         == 1
-    )  # logged once (retries are quiet)
+    )
 
 
 # --- the live path at 100 % bus load
@@ -961,16 +952,16 @@ def _live_load(cfg, frames, seconds):
         tx.shutdown()
     assert len(allf) / seconds > 4000  # a full 500 kbit/s bus
     ref = run_frames(allf, cfg, ann=ConstantFriction(MU))
-    assert estimates(sent[:-1]) == estimates(
-        ref
-    )  # the same ticks, in order, as the data timeline says
+    # the same ticks, in order, as the data timeline says
+    assert estimates(sent[:-1]) == estimates(ref)
     assert svc.core.agg.missed == n_dropped and svc.core.stats.time_jumps == 0
     est = np.array([f.t_us for f in sent if f.can_id == 0x3A0])
     assert np.all(np.diff(est) == 10_000)
+    # a figure, not a test: benchmarks/ time it
     print(
         f"live, {len(allf) / seconds:.0f} frames/s for {seconds:g} s: max backlog {max(lag)} "
         f"frames, caught up {catch_up * 1e3:.0f} ms after the last frame"
-    )  # a figure, not a test: benchmarks/ time it
+    )
 
 
 def test_live_full_bus_load_on_a_virtual_bus_short(cfg, frames):
@@ -1076,11 +1067,12 @@ def test_catch_up_skips_cycles_but_the_alive_counter_stays_plus_one_per_transmis
     bus = FakeBus()
     svc = LiveService(cfg, bus=bus, ann=ConstantFriction(MU), wall_clock_stamps=False)
     check = IndependentE2E(cfg.output.ids)
+    # normal, a long stall, normal again
     batches = (
         frames[:300],
         frames[300:2000],
         frames[2000:2300],
-    )  # normal, a long stall, normal again
+    )
     for batch in batches:
         out: list = []
         for f in batch:
@@ -1110,10 +1102,10 @@ def test_a_node_repeating_our_frames_later_is_foreign_not_our_echo(cfg, frames):
     try:
         wait_until(lambda: svc.received == 1500 and not bus.rx)
         echoes = svc.own_echoes
-        assert (
-            echoes > 300 and svc.core.stats.foreign_frames == 0
-        )  # the immediate loop-backs are echoes
+        # the immediate loop-backs are echoes
+        assert echoes > 300 and svc.core.stats.foreign_frames == 0
         last_mu = next(m for m in reversed(bus.sent) if m.arbitration_id == 0x3A1)
+        # the bytes brakesense sent, later
         bus.rx.append(
             can.Message(
                 timestamp=last_mu.timestamp,
@@ -1122,7 +1114,7 @@ def test_a_node_repeating_our_frames_later_is_foreign_not_our_echo(cfg, frames):
                 data=bytes(last_mu.data),
                 is_rx=True,
             )
-        )  # the bytes brakesense sent, later
+        )
         wait_until(lambda: svc.received == 1501)
     finally:
         svc.stop()
@@ -1208,9 +1200,8 @@ def test_a_long_advance_skips_ticks_and_keeps_the_estimator_state(cfg, frames):
     assert core.stats.ticks_skipped > (MAX_GAP_S + 4.0) * 1000 and core.stats.time_jumps == 0
     assert est._tick >= tick + core.stats.ticks_skipped and est.mass.state.valid
     core.process(frames[0]._replace(t_us=t_end + int((2 * MAX_GAP_S + 30.0) * 1e6)), out)
-    assert (
-        core.stats.time_jumps == 1
-    )  # a frame that far ahead: a log concatenation, the estimator starts over
+    # a frame that far ahead: a log concatenation, the estimator starts over
+    assert core.stats.time_jumps == 1
     assert not est.mass.state.valid
 
 
@@ -1246,9 +1237,8 @@ def test_overload_sheds_the_per_tick_records_first_and_says_so(cfg, frames, capl
     t_mid0, t_mid1 = frames[len(frames) // 3].t_us, frames[2 * len(frames) // 3].t_us
     for f in frames:
         current["t"] = f.t_us
-        behind["us"] = (
-            200_000 if t_mid0 <= f.t_us < t_mid1 else 0
-        )  # 200 ms behind in the middle third
+        # 200 ms behind in the middle third
+        behind["us"] = 200_000 if t_mid0 <= f.t_us < t_mid1 else 0
         core.process(f, out)
     ticks_in = [r[1] for r in rec.recs if r[0] == "in"]
     rx = [r for r in rec.recs if r[0] == "rx"]
@@ -1261,9 +1251,8 @@ def test_overload_sheds_the_per_tick_records_first_and_says_so(cfg, frames, capl
     states = {d.values["RecorderState"] for d in status if t_mid0 + 50_000 < d.t_us < t_mid1}
     assert states == {RecorderState.DROPPING}
     n_est = sum(1 for d in map(dec.decode, out) if d is not None and d.name == "BS_BrakeForce")
-    assert (
-        n_est >= (frames[-1].t_us - frames[0].t_us) / 10_000 - 2
-    )  # estimate frames every 10 ms throughout
+    # estimate frames every 10 ms throughout
+    assert n_est >= (frames[-1].t_us - frames[0].t_us) / 10_000 - 2
     starts = [
         r
         for r in caplog.records

@@ -119,9 +119,8 @@ def test_mismatch_warning_names_both_vehicles_once(caplog):
     cfg = load_config("c_class_can")
     assert model_vehicle_mismatch(cfg, {}) is None  # models without the metadata are not judged
     assert model_vehicle_mismatch(cfg, {META_VEHICLE: "c_class"}) is None
-    assert (
-        build_estimator(cfg).ann.metadata[META_VEHICLE] == "c_class"
-    )  # shipped model and config agree
+    # shipped model and config agree
+    assert build_estimator(cfg).ann.metadata[META_VEHICLE] == "c_class"
     msg = model_vehicle_mismatch(cfg, {META_VEHICLE: "my_suv"})
     assert "trained for vehicle 'my_suv'" in msg and "'c_class'" in msg and "\n" not in msg
     stale = model_vehicle_mismatch(cfg, {META_VEHICLE: "c_class", META_VEHICLE_SHA: "0" * 64})
@@ -212,9 +211,8 @@ def _check_calibration(vehicle: Path, out: Path, m_empty: float) -> dict:
     cfg = load_config(out / "brakesense.toml")  # serve/replay/demo take it as it is
     assert cfg.vehicle.name == "my_suv" and cfg.friction_model == out / "friction_ann.onnx"
     assert cfg.tire_map == out / "tire_map.npz" and cfg.nominal_mass_kg == m_empty
-    assert set(cfg.inputs) == set(
-        load_config("c_class_can").inputs
-    )  # signal mapping of the base config
+    # signal mapping of the base config
+    assert set(cfg.inputs) == set(load_config("c_class_can").inputs)
     assert model_vehicle_mismatch(cfg, meta) is None
     build_estimator(cfg)
     return json.loads((out / "calibration.json").read_text())

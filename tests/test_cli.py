@@ -186,6 +186,38 @@ def test_every_command_help_has_examples_and_shows_defaults(capsys):
         assert "examples:\n  brakesense " + name in out, name
     with pytest.raises(SystemExit):
         main(["replay", "--help"])
-    assert "(default: c_class_can)" in " ".join(
-        capsys.readouterr().out.split()
-    )  # --config's default, said
+    # --config's default, said
+    assert "(default: c_class_can)" in " ".join(capsys.readouterr().out.split())
+
+
+# every optional extra's packages (pyproject's [project.optional-dependencies]), as a plain
+# `pip install brakesense` lacks them
+EXTRA_PACKAGES = (
+    "torch",
+    "onnx",
+    "ray",
+    "pyarrow",
+    "vehiclemodels",
+    "foxglove",
+    "asammdf",
+    "duckdb",
+)
+
+
+def test_without_the_extras_every_command_parses_and_train_and_fleet_name_the_extra(tmp_path):
+    """In a fresh process where no extra is installed (``import torch`` etc. fail): ``--help``
+    builds every command's parser, and ``train`` and ``fleet`` answer with the line that says what
+    to install (exit 2), not a traceback."""
+    code = (
+        "import sys\n"
+        f"for m in {EXTRA_PACKAGES!r}:\n"
+        "    sys.modules[m] = None\n"
+        "from brakesense.cli import build_parser, main\n"
+        "build_parser().format_help()\n"
+        "print('train', main(['train', '--no-extra', '--epochs', '1']))\n"
+        f"print('fleet', main(['fleet', {str(tmp_path)!r}, '--out', {str(tmp_path / 'o')!r}]))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "train 2" in r.stdout and "fleet 2" in r.stdout, r.stdout + r.stderr[-2000:]
+    assert "pip install -e '.[train]'" in r.stderr and "brakesense[fleet]" in r.stderr

@@ -26,9 +26,8 @@ needs_real = pytest.mark.skipif(
     not (RAV4_DBC.is_file() and RAV4_LOG.is_file()),
     reason="real RAV4 DBC/log not present (see tests/data/real/README.md)",
 )
-CANTOOLS_CANNOT_DECODE = {
-    "PCS_HUD"
-}  # overlapping signals in opendbc's file: cantools' decoder fails on it
+# overlapping signals in opendbc's file: cantools' decoder fails on it
+CANTOOLS_CANNOT_DECODE = {"PCS_HUD"}
 
 
 def _same(a: dict, b: dict) -> bool:
@@ -147,19 +146,16 @@ def test_bad_frames_are_counted_never_raised():
     assert fd.decode(0x0D0, good) is not None
     assert fd.decode(0x0D0, good[:7]) is None  # wrong length
     assert fd.decode(0x0D0, good + b"\0") is None
-    assert (
-        fd.decode(0x0D0, struct.pack("<4H", 65535, 5000, 5000, 5000)) is None
-    )  # SNA / out of range
-    assert (
-        fd.decode(0x0D0, struct.pack("<4H", 50001, 5000, 5000, 5000)) is None
-    )  # 500.01 km/h > max
+    # SNA / out of range
+    assert fd.decode(0x0D0, struct.pack("<4H", 65535, 5000, 5000, 5000)) is None
+    # 500.01 km/h > max
+    assert fd.decode(0x0D0, struct.pack("<4H", 50001, 5000, 5000, 5000)) is None
     assert fd.decode(0x0D0, b"", is_remote=True) is None
     assert fd.decode(0, b"", is_error=True) is None
     assert fd.decode(0x123, good) is None  # not an input: ignored, not an error
     assert fd.decode(0x0D0, good, is_extended=True) is None  # 29-bit 0xD0 is another frame
-    assert (
-        fd.decode(0x0C8, struct.pack("<hH", -32768, 0) + bytes(4)) is None
-    )  # SNA of a signed signal
+    # SNA of a signed signal
+    assert fd.decode(0x0C8, struct.pack("<hH", -32768, 0) + bytes(4)) is None
     assert fd.errors == {
         "dlc": 2,
         "fd": 0,
@@ -255,9 +251,8 @@ def test_encode_takes_numpy_scalars_and_sends_infinity_as_sna():
     vals = {"Mass": 1800.0, "MassValid": True, "V0": 50.0}
     ref = mc.encode(vals)
     assert mc.encode({"Mass": np.float32(1800.0), "MassValid": True, "V0": np.float64(50.0)}) == ref
-    assert (
-        mc.encode({**vals, "MassValid": np.bool_(True)}) == ref
-    )  # numpy bools too (Estimate's flag arrays)
+    # numpy bools too (Estimate's flag arrays)
+    assert mc.encode({**vals, "MassValid": np.bool_(True)}) == ref
     assert mc.encode({**vals, "MassValid": np.int64(1), "Mode": np.uint8(3)}) == mc.encode(
         {**vals, "Mode": 3}
     )

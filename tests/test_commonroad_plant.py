@@ -73,9 +73,8 @@ def test_per_wheel_tires_with_the_package_tire_give_the_package_model_exactly():
     p = cr.parameters(1)
     import vehiclemodels.utils.tire_model as tm
 
-    tires = cr._WheelTires(
-        tm, p.tire
-    )  # every wheel on the package's own tire, as set_mu is never called
+    # every wheel on the package's own tire, as set_mu is never called
+    tires = cr._WheelTires(tm, p.tire)
     rhs = cr.multibody_rhs(tires)
     from vehiclemodels.init_mb import init_mb
 
@@ -168,9 +167,8 @@ def test_split_mu_yaws_the_car_towards_the_high_friction_side_and_the_driver_hol
     )
     heading_free = float(np.sum(free.sensors["yaw_rate_radps"]) * 1e-3)
     heading_held = float(np.sum(held.sensors["yaw_rate_radps"]) * 1e-3)
-    assert heading_free > math.radians(
-        5.0
-    )  # left wheels brake harder: the car turns left (ISO: positive)
+    # left wheels brake harder: the car turns left (ISO: positive)
+    assert heading_free > math.radians(5.0)
     assert abs(heading_held) < 0.5 * heading_free
     assert np.min(held.sensors["swa_rad"]) < -math.radians(5.0)  # by steering right
 
@@ -397,9 +395,8 @@ def test_calibrate_the_escort_from_its_vehicle_file_then_evaluate_and_replay_wit
         )
         == 0
     )
-    run = json.loads(capsys.readouterr().out)[
-        "short_braking"
-    ]  # one plant: the car the configuration is
+    # one plant: the car the configuration is
+    run = json.loads(capsys.readouterr().out)["short_braking"]
     assert abs(run["vehicle"]["mass_braking_err_pct"]) < 0.5
     log_file = tmp_path / "escort.log"
     assert (

@@ -89,10 +89,11 @@ def _run_copy(dst: Path) -> str:
     r = subprocess.run(
         [sys.executable, "-c", _STEP], cwd=dst, env=env, capture_output=True, text=True, timeout=120
     )
+    # a mixed core died with SIGSEGV (rc -11)
     assert r.returncode == 0, (
         r.returncode,
         r.stderr[-2000:],
-    )  # a mixed core died with SIGSEGV (rc -11)
+    )
     return r.stdout.strip().splitlines()[-1]
 
 
@@ -142,12 +143,10 @@ def test_pure_python_is_chosen_for_every_core_module_and_nothing_else(tmp_path):
     (d / f"pipeline{importlib.machinery.EXTENSION_SUFFIXES[0]}").write_bytes(b"")
     spec = _SourceWhenStale(d, pure=True).find_spec(f"{PACKAGE}.pipeline")
     assert spec is not None and spec.origin == str(d / "pipeline.py")
-    assert (
-        _SourceWhenStale(d, pure=False).find_spec(f"{PACKAGE}.pipeline") is None
-    )  # the compiled core
-    assert (
-        _SourceWhenStale(d, pure=True).find_spec(f"{PACKAGE}.friction") is None
-    )  # no extension there
+    # the compiled core
+    assert _SourceWhenStale(d, pure=False).find_spec(f"{PACKAGE}.pipeline") is None
+    # no extension there
+    assert _SourceWhenStale(d, pure=True).find_spec(f"{PACKAGE}.friction") is None
     assert _SourceWhenStale(d, pure=True).find_spec("brakesense.service.core") is None
 
 

@@ -24,9 +24,8 @@ OUTPUT_MSGS = {"BS_Mass", "BS_Mu", "BS_BrakeForce", "BS_WheelLoad", "BS_Status",
 
 @pytest.fixture(scope="module")
 def db():
-    return cantools.database.load_file(
-        str(DEFAULT_DBC), strict=True
-    )  # strict: no overlapping signals
+    # strict: no overlapping signals
+    return cantools.database.load_file(str(DEFAULT_DBC), strict=True)
 
 
 def test_dbc_dir_is_a_relative_symlink_to_the_packaged_file():

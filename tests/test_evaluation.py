@@ -76,9 +76,8 @@ def test_correlation_hand_computed():
     assert correlation_eq29(x, y) == pytest.approx(want, rel=1e-12)
     assert correlation(x, y) == pytest.approx(want, rel=1e-12)
     assert correlation(x, [-v for v in y]) == pytest.approx(-want, rel=1e-12)
-    assert correlation(x, [3.0 * v + 7.0 for v in x]) == pytest.approx(
-        1.0
-    )  # scale and offset invariant
+    # scale and offset invariant
+    assert correlation(x, [3.0 * v + 7.0 for v in x]) == pytest.approx(1.0)
 
 
 def test_correlation_matches_numpy_corrcoef():
@@ -119,9 +118,8 @@ def test_braking_phase_uses_commanded_pressure_and_motion(sim_one):
     r = sim_one(straight_brake(mu=0.8, speed_kph=40.0))
     p = r.truth["p_cmd_Pa"]  # the driver's command, noise-free
     assert p[r.t_s < 0.3].max() == 0.0
-    assert p[np.searchsorted(r.t_s, 0.375)] == pytest.approx(
-        75.0 * BAR, rel=0.01
-    )  # half-way up the ramp
+    # half-way up the ramp
+    assert p[np.searchsorted(r.t_s, 0.375)] == pytest.approx(75.0 * BAR, rel=0.01)
     assert p[-1] == pytest.approx(150.0 * BAR)
     ph = braking_phase(p, r.truth["vx_mps"])
     assert not ph[r.t_s < 0.3].any()
@@ -293,9 +291,8 @@ def test_can_path_is_what_the_service_sends(sim_one):
     can = estimates_via_can(r, est, cfg)
     n = len(r.t_s)
     assert can.est["fx_N"].shape == (n, 4) and can.held_index.shape == (n, 4)
-    assert (
-        can.frames_in > 0.9 * 5 * n / 10
-    )  # five 10 ms input messages (and the 20 ms suspension one)
+    # five 10 ms input messages (and the 20 ms suspension one)
+    assert can.frames_in > 0.9 * 5 * n / 10
     assert np.isnan(can.est["fx_N"][0]).all()  # before the first frame: nothing estimated
     sent = run_frames(sensor_frames(r, cfg), cfg, estimator=Estimator(load_vehicle()))
     dec = OutputDecoder(cfg)
@@ -313,9 +310,8 @@ def test_can_path_is_what_the_service_sends(sim_one):
     # the held truth: each tick's value is the true force at the instant of the wheel speed it holds
     k = int(np.flatnonzero(can.held_index[:, 0] >= 0)[0]) + 500
     assert can.held_fx[k, 0] == r.truth["fx_N"][can.held_index[k, 0], 0]
-    assert (
-        0 <= k - can.held_index[k, 0] <= 11
-    )  # at most one 10 ms cycle (+ the frame's time on the bus) old
+    # at most one 10 ms cycle (+ the frame's time on the bus) old
+    assert 0 <= k - can.held_index[k, 0] <= 11
     ev = evaluate_run(r, est, via_can=True, can_config=cfg)
     for w in WHEELS:
         m = ev.metrics[w]
@@ -323,9 +319,10 @@ def test_can_path_is_what_the_service_sends(sim_one):
         assert m["can_mu_mae"] < 0.1
     assert abs(ev.metrics["vehicle"]["can_mass_err_pct"]) < 1.0
     table = format_table([ev])
+    # not a paper run
     assert (
         " CAN " in table and "ceil" in table and "through the CAN frames, worst wheel" not in table
-    )  # not a paper run
+    )
     js = to_json([ev])
     assert "can_corr" in js[r.spec.name]["FL"]
 
@@ -390,12 +387,10 @@ def test_sensor_seed_redraws_the_noise_of_the_same_manoeuvre(short_fig12):
         sensor_seed=a.result.spec.sensors.seed + 1,
     )
     assert b.result.spec.sensors.seed == a.result.spec.sensors.seed + 1
-    np.testing.assert_array_equal(
-        a.result.truth["vx_mps"], b.result.truth["vx_mps"]
-    )  # the same manoeuvre
-    assert not np.array_equal(
-        a.result.sensors["defl_m"], b.result.sensors["defl_m"]
-    )  # another noise draw
+    # the same manoeuvre
+    np.testing.assert_array_equal(a.result.truth["vx_mps"], b.result.truth["vx_mps"])
+    # another noise draw
+    assert not np.array_equal(a.result.sensors["defl_m"], b.result.sensors["defl_m"])
     assert abs(b.metrics["vehicle"]["mass_err_pct"]) < 1.0
 
 

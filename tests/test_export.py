@@ -23,8 +23,7 @@ RUN = straight_brake(speed_kph=50.0, noise=True, seed=5)
 def recording(tmp_path_factory):
     d = tmp_path_factory.mktemp("rec")
     write_traffic([simulated(RUN)], d / "run.log")
-    s = replay_file(str(d / "run.log"), ReplayOptions(out_dir=str(d / "o")))
-    return next(p for p in map(Path, s.outputs) if p.suffix == ".mcap")
+    return _replayed_mcap(d / "run.log", d / "o")
 
 
 def _key(f):
@@ -121,9 +120,8 @@ def test_decoded_signals_come_out_with_the_dbc_attached_to_the_recording(recordi
         and all(r["dir"] == "rx" for r in wheel)
         and 30.0 < max(float(r["value"]) for r in wheel) < 60.0
     )
-    assert any(
-        r["message"] == "BS_BrakeForce" and r["dir"] == "tx" for r in rows
-    )  # brakesense's own frames
+    # brakesense's own frames
+    assert any(r["message"] == "BS_BrakeForce" and r["dir"] == "tx" for r in rows)
     r = subprocess.run(
         [sys.executable, "-m", "brakesense.cli", "export", str(recording)],
         capture_output=True,

@@ -113,9 +113,8 @@ def _estimate(rng: np.random.Generator) -> Estimate:
             [math.nan, math.inf, -math.inf, 0.0, -0.0, 1e9, -1e9, float(rng.normal() * 5000)]
         )
 
-    e.state = Mode(
-        int(rng.integers(0, 7))
-    )  # (a compiled core checks the type, as its annotation says)
+    # (a compiled core checks the type, as its annotation says)
+    e.state = Mode(int(rng.integers(0, 7)))
     e.mass_kg = float(rng.choice([math.nan, rng.uniform(500, 4000), 1e7]))
     e.mass_valid, e.mass_active, e.brake_active = (bool(x) for x in rng.integers(0, 2, 3))
     e.v0_mps = float(rng.choice([math.nan, rng.uniform(0, 80), 500.0]))
@@ -291,9 +290,8 @@ def test_mcap_frame_reader_equals_json_loads(tmp_path_factory, frames, odd):
     from brakesense.service.frames import Frame
 
     path = tmp_path_factory.mktemp("mcap") / "f.mcap"
-    rec = SyncRecorder(
-        path, encoding="json"
-    )  # the JSON reader's fast path (protobuf: tests/test_records_pb.py)
+    # the JSON reader's fast path (protobuf: tests/test_records_pb.py)
+    rec = SyncRecorder(path, encoding="json")
     for k, fr in enumerate(frames):
         rec.put(("rx", Frame(*fr)))
         if k % 7 == 3:

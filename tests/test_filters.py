@@ -20,9 +20,8 @@ NAN = math.nan
 def test_ema_gain():
     assert ema_gain(0.001, 0.004) == pytest.approx(0.25)
     assert ema_gain(0.02, 0.08) == pytest.approx(0.25)
-    assert (
-        ema_gain(0.01, 0.004) == 1.0
-    )  # a time constant below the step: no filter, not an overshoot
+    # a time constant below the step: no filter, not an overshoot
+    assert ema_gain(0.01, 0.004) == 1.0
     assert (
         ema_gain(0.001, 0.0) == 1.0
         and ema_gain(0.001, -1.0) == 1.0
@@ -46,9 +45,8 @@ def test_speed_filter_brings_a_held_bus_speed_to_the_tick_and_follows_the_accele
     f = SpeedFilter(DT, 0.05)
     assert f.update(20.0, -8.0, 0.0) == 20.0  # the first value as it is
     g = SpeedFilter(DT, 0.05)
-    assert g.update(20.0, -8.0, 0.005) == pytest.approx(
-        20.0 - 8.0 * 0.005
-    )  # a held one brought to the tick
+    # a held one brought to the tick
+    assert g.update(20.0, -8.0, 0.005) == pytest.approx(20.0 - 8.0 * 0.005)
     # braking at 8 m/s^2, bus speed every 10 ms, exact: the filter tracks the truth whatever the
     # frame phase
     for k in range(1, 200):
@@ -62,9 +60,8 @@ def test_speed_filter_pulls_an_accelerometer_bias_back_to_the_bus_speed_over_its
     f.update(10.0, 0.0, 0.0)
     for _ in range(1000):  # 1 s of a 0.5 m/s^2 bias on a constant 10 m/s
         v = f.update(10.0, 0.5, 0.0)
-    assert v == pytest.approx(
-        10.0 + 0.5 * 0.05, rel=0.05
-    )  # the steady offset of a complementary filter: b tau
+    # the steady offset of a complementary filter: b tau
+    assert v == pytest.approx(10.0 + 0.5 * 0.05, rel=0.05)
 
 
 def test_speed_filter_never_goes_below_standstill_and_restarts_from_the_bus():
@@ -98,20 +95,22 @@ def test_slip_filter_takes_a_held_sample_once_and_a_jump_at_once():
     held = [
         f.update([-0.05] * 4, [a] * 4, [20.0] * 4, [False] * 4)[0] for a in (0.001, 0.002, 0.003)
     ]
+    # the same bus sample, a tick older each time: no new measurement
     assert held == [
         0.0,
         0.0,
         0.0,
-    ]  # the same bus sample, a tick older each time: no new measurement
+    ]
     jumpy = SlipFilter(DT, 1e-3, 0.02, 3.0, 0.5)
     calm = SlipFilter(DT, 1e-3, 0.02, 0.0, 0.5)
     for flt in (jumpy, calm):
         for _ in range(300):
             flt.update([0.0] * 4, [0.0] * 4, [2.5] * 4, [False] * 4)
     r = (0.02 / 2.5) ** 2
+    # the innovation put at 3 sigma
     assert jumpy.update([-0.05] * 4, [0.0] * 4, [2.5] * 4, [False] * 4)[0] == pytest.approx(
         -0.05 * (1 - r * 9 / 0.05**2), rel=1e-9
-    )  # the innovation put at 3 sigma
+    )
     assert (
         -0.05 * 0.13 < calm.update([-0.05] * 4, [0.0] * 4, [2.5] * 4, [False] * 4)[0] < -0.05 * 0.10
     )
@@ -138,9 +137,8 @@ def test_slip_filter_below_the_speed_guard_goes_to_the_guard_value_over_its_stop
 
 
 def test_friction_filter_low_passes_consecutive_windows_and_restarts_after_a_gap():
-    f = FrictionFilter(
-        DT, window_s=0.02, tau_s=0.04, mu_max=1.2, max_age_s=10.0
-    )  # gain 0.5 per window
+    # gain 0.5 per window
+    f = FrictionFilter(DT, window_s=0.02, tau_s=0.04, mu_max=1.2, max_age_s=10.0)
     assert f.update(0, [0.8, 0.8, 0.8, 0.8], 0) == 0b1111 and f.mu == [0.8] * 4
     f.update(20, [0.4, 0.4, 0.4, 0.4], 0)
     assert f.mu == pytest.approx([0.6] * 4)
@@ -151,9 +149,8 @@ def test_friction_filter_low_passes_consecutive_windows_and_restarts_after_a_gap
 def test_friction_filter_refuses_impossible_outputs_and_implausible_wheels_and_ages_its_values():
     f = FrictionFilter(DT, window_s=0.02, tau_s=0.0, mu_max=1.2, max_age_s=0.5)
     assert f.update(0, [NAN, -0.1, 1.5, 0.7], 0) == 0b1000
-    assert (
-        f.update(1, [0.5, 0.5, 0.5, 0.5], 0b0001) == 0b1110
-    )  # wheel FL found implausible: not taken
+    # wheel FL found implausible: not taken
+    assert f.update(1, [0.5, 0.5, 0.5, 0.5], 0b0001) == 0b1110
     f.refresh(501)
     assert (
         f.valid == [False, True, True, True]
@@ -173,15 +170,13 @@ def test_friction_prior_is_the_larger_of_the_deceleration_and_slip_bounds_within
     used = [0.0] * 4
     mask = p.fill(used, [0.9, NAN, NAN, NAN], [True, False, False, False], decel_bound=0.2)
     assert mask == 0b1110
-    assert used == pytest.approx(
-        [0.9, 1.0, 0.2, 0.2]
-    )  # estimate; slip bound capped at the prior; ax bound
+    # estimate; slip bound capped at the prior; ax bound
+    assert used == pytest.approx([0.9, 1.0, 0.2, 0.2])
     assert p.value(3, 0.01) == 0.05  # the floor
     slow = FrictionPrior(DT, 0.02, p_peak=0.1, prior=1.0, mu_min=0.05)
     slow.update([-0.1] * 4)
-    assert slow.slip_abs[0] == pytest.approx(
-        0.1 * DT / 0.02
-    )  # an ABS overshoot of one tick barely counts
+    # an ABS overshoot of one tick barely counts
+    assert slow.slip_abs[0] == pytest.approx(0.1 * DT / 0.02)
     slow.update([math.inf] * 4)
     slow.update([math.inf] * 4)  # inf - inf: NaN
     assert slow.slip_abs == [0.0] * 4  # an absurd input's overflow does not stick
@@ -231,9 +226,8 @@ def test_friction_observer_takes_the_ann_outputs_as_kalman_measurements():
     gain = p / (p + 0.15**2)
     assert f.mu[0] == pytest.approx(math.exp(math.log(0.8) + gain * math.log(0.4 / 0.8)), rel=1e-12)
     assert f.mu[1:] == pytest.approx([0.8] * 3)
-    f.update(
-        20 + 60, [0.4, 0.8, 0.8, 0.8], 0
-    )  # after a gap of 3 windows: starts again from the output
+    # after a gap of 3 windows: starts again from the output
+    f.update(20 + 60, [0.4, 0.8, 0.8, 0.8], 0)
     assert f.mu[0] == pytest.approx(0.4)
 
 
@@ -249,9 +243,8 @@ def test_friction_observer_corrects_only_the_wheels_whose_force_depends_on_their
     before = (list(f.y), list(f.mu))
     f.observe(51, fx, dmu, dslip, float("nan"), 0.02**2, 1e-6)  # a NaN total changes nothing
     f.observe(52, [NAN] * 4, dmu, dslip, -6000.0, 0.02**2, 1e-6)  # nor do NaN forces
-    f.observe(
-        53, fx, [0.0] * 4, dslip, -6000.0, 0.02**2, 1e-6
-    )  # nor four wheels in their linear range
+    # nor four wheels in their linear range
+    f.observe(53, fx, [0.0] * 4, dslip, -6000.0, 0.02**2, 1e-6)
     assert (f.y, f.mu) == (before[0], before[1])  # (the variances grow with the time that passed)
 
 
@@ -265,9 +258,8 @@ def test_friction_observer_scales_the_prior_bound_of_wheels_without_an_estimate_
     for k in range(1, 201):
         c = f.prior_factor()
         f.observe(k, [-3000.0 * c] * 4, [3000.0 * c] * 4, [0.0] * 4, -1200.0, 0.02**2, 1e-6)
-    assert f.prior_factor() == pytest.approx(0.1, rel=0.05) and all(
-        m != m for m in f.mu
-    )  # NaN: no estimate
+    # NaN: no estimate
+    assert f.prior_factor() == pytest.approx(0.1, rel=0.05) and all(m != m for m in f.mu)
     f.end_braking()
     assert f.prior_factor() == 1.0
     # a bound held at a limit (not in ``free``) does not move with the factor: no wind-up while the
@@ -282,9 +274,8 @@ def test_friction_prior_scales_only_its_slip_bound_and_says_which_wheels_follow_
     p.update([-0.09, -0.03, -0.2, -0.0005])
     used = [0.0] * 4
     assert p.fill(used, [NAN] * 4, [False] * 4, 0.2, 0.5) == 15
-    assert used == pytest.approx(
-        [0.45, 0.2, 1.0, 0.2]
-    )  # 0.9 x 0.5; the deceleration bound; 2 x 0.5 = 1; decel
+    # 0.9 x 0.5; the deceleration bound; 2 x 0.5 = 1; decel
+    assert used == pytest.approx([0.45, 0.2, 1.0, 0.2])
     assert p.free == 0b0001
     assert used == [p.value(i, 0.2, 0.5) for i in range(4)]  # the same bound, one wheel at a time
 
@@ -293,10 +284,11 @@ def test_friction_observer_tells_the_sides_apart_from_the_yaw_moment():
     f = _observer()
     _estimates(f, [0.5, 0.5, 0.5, 0.5])
     half_t = [-0.79, 0.79, -0.775, 0.775]
+    # equal forces: no yaw moment, but the car needs -1000 N m
     fx, dmu = (
         [-2000.0] * 4,
         [2000.0] * 4,
-    )  # equal forces: no yaw moment, but the car needs -1000 N m
+    )
     for k in range(1, 51):
         f.observe_yaw(k, fx, dmu, [0.0] * 4, half_t, -1000.0, 300.0**2, 0.02**2, 1e-6)
     assert f.mu[1] > 0.5 > f.mu[0] and f.mu[3] > 0.5 > f.mu[2]  # the right side brakes harder
@@ -322,11 +314,15 @@ def _yaw(**kw):
     return YawMoment(DT, 0.05, 80e3, 100e3, 1.2, 1.5, 2900.0, 15.0, 1.6, 1.6, **kw)
 
 
+FZ = [4000.0] * 4  # wheel loads [N] (used only with ky)
+FREE = [0.0] * 4  # slip ratios: free rolling
+
+
 def test_yaw_moment_of_a_steady_counter_steer_is_the_front_axle_force_times_the_wheelbase():
     y = _yaw()
     delta = 0.01  # road-wheel angle [rad]: the driver holds the car straight against the brakes
     for _ in range(1000):
-        y.update(0.0, 0.0, delta * 15.0, 20.0, 1600.0, True)
+        y.update(0.0, 0.0, delta * 15.0, 20.0, 1600.0, True, FZ, FREE)
     c_eq = 80e3 * 100e3 / 180e3
     assert y.ok and y.value == pytest.approx(-2.7 * c_eq * delta, rel=1e-6)
     assert y.var == pytest.approx((0.4 * 2.7 * c_eq * delta) ** 2 + 150.0**2, rel=1e-6)
@@ -335,13 +331,13 @@ def test_yaw_moment_of_a_steady_counter_steer_is_the_front_axle_force_times_the_
 def test_yaw_moment_is_zero_driving_straight_and_not_given_slow_or_cornering_hard():
     y = _yaw()
     for _ in range(300):
-        y.update(0.0, 0.0, 0.0, 20.0, 1600.0, True)
+        y.update(0.0, 0.0, 0.0, 20.0, 1600.0, True, FZ, FREE)
     assert y.ok and y.value == pytest.approx(0.0, abs=1e-9)
-    y.update(0.0, 0.0, 0.0, 3.0, 1600.0, True)
+    y.update(0.0, 0.0, 0.0, 3.0, 1600.0, True, FZ, FREE)
     assert not y.ok  # below 5 m/s
     y.reset()
     for _ in range(300):
-        y.update(0.0, 6.0, 0.0, 20.0, 1600.0, True)
+        y.update(0.0, 6.0, 0.0, 20.0, 1600.0, True, FZ, FREE)
     assert not y.ok  # 6 m/s^2: outside the tires' linear range
 
 
@@ -354,7 +350,7 @@ def test_yaw_moment_of_a_steady_turn_the_model_explains_is_zero():
     fyr = m * ay - fyf
     delta = fyf / cf - fyr / cr + 2.7 * r / v
     for _ in range(2000):
-        y.update(r, ay, delta * 15.0, v, m, True)
+        y.update(r, ay, delta * 15.0, v, m, True, FZ, FREE)
     assert y.ok and y.value == pytest.approx(0.0, abs=1e-6)
 
 
@@ -362,13 +358,58 @@ def test_yaw_moment_learns_its_offset_while_not_braking_and_takes_it_off_while_b
     y = _yaw()
     swa_offset = 0.01 * 15.0  # a steering-angle sensor 8.6 deg off
     for _ in range(3000):
-        y.update(0.0, 0.0, swa_offset, 20.0, 1600.0, False)  # driving straight
+        y.update(0.0, 0.0, swa_offset, 20.0, 1600.0, False, FZ, FREE)  # driving straight
     assert y.value == pytest.approx(0.0, abs=1.0)
-    for _ in range(500):
-        y.update(
-            0.0, 0.0, swa_offset + 0.01 * 15.0, 20.0, 1600.0, True
-        )  # braking: 0.01 rad of counter-steer
+    for _ in range(500):  # braking: 0.01 rad of counter-steer
+        y.update(0.0, 0.0, swa_offset + 0.01 * 15.0, 20.0, 1600.0, True, FZ, FREE)
     assert y.value == pytest.approx(-2.7 * 80e3 * 100e3 / 180e3 * 0.01, rel=1e-3)
+
+
+def test_braked_yaw_moment_uses_each_wheels_loaded_and_slipping_cornering_stiffness():
+    """With the tire's K_y(Fz) = A sin(2 atan(Fz / B)) at loads that give the static axle
+    stiffnesses, free rolling reads what the static model reads; at 10 % slip on every wheel the
+    combined-slip weight cos(atan(r_By1 0.1)) scales both axles, so the counter-steer moment."""
+    a, b, r_by1 = 60e3, 4000.0, 6.46
+
+    def load(k_tire: float) -> float:  # the load at which one tire has this stiffness
+        return b * math.tan(0.5 * math.asin(k_tire / a))
+
+    fz = [load(40e3)] * 2 + [load(50e3)] * 2
+    delta = 0.01
+    moments = []
+    for slip in (FREE, [-0.1] * 4):
+        y = _yaw(ky=(a, b, r_by1))
+        for _ in range(1000):
+            y.update(0.0, 0.0, delta * 15.0, 20.0, 1600.0, True, fz, slip)
+        moments.append(y.value)
+    c_eq = 80e3 * 100e3 / 180e3
+    assert moments[0] == pytest.approx(-2.7 * c_eq * delta, rel=1e-9)
+    assert moments[1] == pytest.approx(moments[0] * math.cos(math.atan(r_by1 * 0.1)), rel=1e-9)
+
+
+def test_braked_yaw_moment_takes_off_a_steering_offset_at_the_braked_stiffness():
+    """A steering-angle sensor offset learnt while rolling (static stiffnesses) leaves nothing
+    while braking at 10 % slip: the moment is the counter-steer's at the braked stiffness."""
+    a, b, r_by1 = 60e3, 4000.0, 6.46
+    fz = [b * math.tan(0.5 * math.asin(k / a)) for k in (40e3, 40e3, 50e3, 50e3)]
+    y = _yaw(ky=(a, b, r_by1))
+    swa_offset = 0.01 * 15.0
+    for _ in range(3000):
+        y.update(0.0, 0.0, swa_offset, 20.0, 1600.0, False, fz, FREE)
+    for _ in range(500):
+        y.update(0.0, 0.0, swa_offset + 0.01 * 15.0, 20.0, 1600.0, True, fz, [-0.1] * 4)
+    g = math.cos(math.atan(r_by1 * 0.1))
+    assert y.value == pytest.approx(-2.7 * g * 80e3 * 100e3 / 180e3 * 0.01, rel=1e-3)
+
+
+def test_braked_yaw_moment_falls_back_to_the_static_stiffness_without_a_load():
+    y, static = _yaw(ky=(60e3, 4000.0, 6.46)), _yaw()
+    for bad in ([4000.0, 4000.0, 0.0, 4000.0], [4000.0, math.nan, 4000.0, 4000.0]):
+        for yy in (y, static):
+            yy.reset()
+            for _ in range(1000):
+                yy.update(0.0, 0.0, 0.15, 20.0, 1600.0, True, bad, [-0.1] * 4)
+        assert y.value == pytest.approx(static.value, rel=1e-12)
 
 
 def test_friction_observer_distrusts_what_the_balance_taught_once_a_wheel_is_found_implausible():
@@ -379,9 +420,8 @@ def test_friction_observer_distrusts_what_the_balance_taught_once_a_wheel_is_fou
     assert f.P[0] < 0.15**2 and f.P[1] != 0.0
     y = list(f.y)
     f.distrust()
-    assert (
-        f.y == y
-    )  # the values stay; the next ANN outputs weigh as much as they did after a restart
+    # the values stay; the next ANN outputs weigh as much as they did after a restart
+    assert f.y == y
     assert (
         all(f.P[6 * i] == pytest.approx(0.15**2) for i in range(4))
         and f.P[1] == f.P[5 * 4 - 1] == 0.0

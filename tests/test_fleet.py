@@ -58,13 +58,11 @@ def logs(tmp_path_factory):
     write_mcap([simulated(_stop(60.0, 1850.0, 0.7, 4))], d / "truth.mcap")
     write_traffic([simulated(_stop(80.0, 1700.0, 0.4, 5))], d / "plain.log")
     (d / "sub").mkdir()
-    (d / "sub" / "noise.log").write_bytes(
-        bytes(range(256)) * 400
-    )  # found in a sub-folder; nothing readable
+    # found in a sub-folder; nothing readable
+    (d / "sub" / "noise.log").write_bytes(bytes(range(256)) * 400)
     text = (d / "plain.log").read_text()
-    (d / "sub" / "cut.log").write_text(
-        text[: len(text) // 2]
-    )  # damaged: cut off, the first half replays
+    # damaged: cut off, the first half replays
+    (d / "sub" / "cut.log").write_text(text[: len(text) // 2])
     return d
 
 
@@ -128,9 +126,8 @@ def test_the_events_table_equals_the_events_of_per_file_replays(batch, logs, tmp
     assert 0.6 < truth["mu_mean_FL"] < 0.8 and truth["truth_mu_mean_FL"] == pytest.approx(0.7)
     assert 0.85 < truth["fx_peak_N_FL"] / truth["truth_fx_peak_N_FL"] < 1.1
     plain = next(r for r in table if r["file"].endswith("plain.log"))
-    assert (
-        plain["truth_mass_kg"] is None and plain["wall_start"] is None
-    )  # no truth, no wall clock in the log
+    # no truth, no wall clock in the log
+    assert plain["truth_mass_kg"] is None and plain["wall_start"] is None
     assert "BRAKE_ESTIMATING" in plain["modes"] and plain["decel_peak_mps2"] > 3.0
 
 
@@ -164,9 +161,8 @@ def test_a_rerun_skips_what_is_done_and_replays_only_what_is_new(batch, logs, tm
     rc, _stdout, stderr = _fleet(
         logs2 / "truth.mcap", logs2 / "copy_of_plain.log", logs2 / "plain.log", "--out", out
     )
-    assert rc == 0 and "1 replayed, 2 done before" in stderr, (
-        stderr
-    )  # both plain.log copies by content
+    # both plain.log copies by content
+    assert rc == 0 and "1 replayed, 2 done before" in stderr, stderr
     files = {r["name"]: r for r in _rows(out / "files.parquet")}
     assert (
         files["copy_of_plain.log"]["duplicate_of"] is None
@@ -177,10 +173,11 @@ def test_a_rerun_skips_what_is_done_and_replays_only_what_is_new(batch, logs, tm
         and files["plain.log"]["events"] == 0
     )
     events = {Path(r["file"]).name: r for r in _rows(out / "events.parquet")}
+    # one content, one braking: counted once
     assert set(events) == {
         "truth.mcap",
         "copy_of_plain.log",
-    }  # one content, one braking: counted once
+    }
     plain = next(r for r in before if r["file"].endswith("plain.log"))
     assert {**events["copy_of_plain.log"], "file": None} == {**plain, "file": None}
 

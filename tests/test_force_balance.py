@@ -82,18 +82,18 @@ def test_sensitivity_weighting_limits_each_wheel_factor():
     # what a wheel at its limit cannot take goes to the others by their weights: the total is still
     # reached
     fb3 = balance(mu_rel_sigma=0.1, fz_rel_sigma=0.0, slip_sigma=0.0)
+    # wheel 0: a lightly braked wheel with most of the weight
     fx3 = [
         -100.0,
         -1000.0,
         -1000.0,
         -1000.0,
-    ]  # wheel 0: a lightly braked wheel with most of the weight
+    ]
     want = 1500.0 * -2.0 + DRAG_20
     fb3.scale(fx3, 1500.0, 20.0, [3000.0, 1000.0, 1000.0, 0.0], [0.0] * 4)
     assert fx3[0] == -50.0  # factor 0.5 (ratio_min): the correction here is positive (less braking)
-    assert (
-        fx3[1] == pytest.approx(fx3[2]) and fx3[3] == -1000.0
-    )  # the rest split 1:1, wheel 3 has no weight
+    # the rest split 1:1, wheel 3 has no weight
+    assert fx3[1] == pytest.approx(fx3[2]) and fx3[3] == -1000.0
     assert sum(fx3) == pytest.approx(want, rel=1e-12)
     # no wheel with any error variance (e.g. only zero forces and sensitivities): one common factor
     fb2 = balance(mu_rel_sigma=0.1, fz_rel_sigma=0.0, slip_sigma=0.0)
@@ -186,9 +186,8 @@ def _braking(n=400, wheel_nan=False):
 
 
 def test_estimator_forces_add_up_to_m_ax_plus_drag():
-    est = Estimator(
-        P, EstimatorConfig(load_dynamics=False), ann=ConstantFriction(0.3)
-    )  # mu far too low
+    # mu far too low
+    est = Estimator(P, EstimatorConfig(load_dynamics=False), ann=ConstantFriction(0.3))
     out = run_offline(est, _braking())
     k = 300
     vx = 20.0 - 5.0 * k * 0.001  # no noise: the filtered speed is the bus speed

@@ -29,9 +29,8 @@ from brakesense.service.frames import frame_to_message
 from brakesense.sim.traffic import sensor_frames
 
 LAYOUT = Path(__file__).resolve().parent.parent / "foxglove" / "brakesense.json"
-SUBPROTOCOL = (
-    "foxglove.sdk.v1"  # what foxglove-sdk's server speaks (the foxglove.websocket.v1 wire format)
-)
+# what foxglove-sdk's server speaks (the foxglove.websocket.v1 wire format)
+SUBPROTOCOL = "foxglove.sdk.v1"
 OP_MESSAGE_DATA = 1
 
 
@@ -120,17 +119,15 @@ def test_serve_streams_estimates_inputs_and_health_to_a_foxglove_websocket_clien
         ch = result["channels"][topic]
         kind = next(k for k, (t, _) in CHANNELS.items() if t == topic)
         assert ch["encoding"] == "json" and ch["schemaEncoding"] == "jsonschema"
-        assert (
-            json.loads(ch["schema"]) == CHANNELS[kind][1]
-        )  # the recording's schema, as advertised
+        # the recording's schema, as advertised
+        assert json.loads(ch["schema"]) == CHANNELS[kind][1]
     est = [d for _, d in result["messages"]["/brakesense/estimate"]]
     assert all(
         set(d) >= {"state_name", "mass_kg", "fx_N", "mu", "fz_N", "input_faults"} for d in est
     )
     log_times = [t for t, _ in result["messages"]["/brakesense/estimate"]]
-    assert all(
-        abs(t * 1e-9 - time.time()) < 120 for t in log_times
-    )  # data time: the frames' wall-clock stamps
+    # data time: the frames' wall-clock stamps
+    assert all(abs(t * 1e-9 - time.time()) < 120 for t in log_times)
     assert result["messages"]["/brakesense/health"][0][1]["state"] in (
         "INIT",
         "RUNNING",
@@ -249,7 +246,8 @@ def test_replay_streams_a_log_to_a_foxglove_client_at_its_speed(tmp_path):
     ts = [f.t_us for f in read_frames(log)]
     data_s = (ts[-1] - ts[0]) * 1e-6
     took = time.monotonic() - t0
+    # paced at 4x: not as fast as it can
     assert data_s / 4 * 0.9 <= took < data_s / 4 + 30, (
         took,
         data_s,
-    )  # paced at 4x: not as fast as it can
+    )

@@ -65,9 +65,8 @@ def make_friction_onnx(
     acts = ["Tanh", "Sigmoid", "Sigmoid", "Sigmoid"]
     prev = "a0"
     for layer, act in enumerate(acts, start=1):
-        w = np.ascontiguousarray(np.transpose(weights[f"W{layer}"], (0, 2, 1))).astype(
-            np.float32
-        )  # [4, in, out]
+        # [4, in, out]
+        w = np.ascontiguousarray(np.transpose(weights[f"W{layer}"], (0, 2, 1))).astype(np.float32)
         b = weights[f"b{layer}"].astype(np.float32)[:, None, :]  # [4, 1, out]
         inits += [numpy_helper.from_array(w, f"W{layer}T"), numpy_helper.from_array(b, f"b{layer}")]
         nodes += [
@@ -194,9 +193,8 @@ def test_default_trigger_at_0p99_v0_and_last_window_above_10kph():
         return max(11.0 * KPH - 2.0 * t, 0.0)
 
     assert slow and all(v(w[0]) > 10.0 * KPH for w in slow)
-    assert (
-        v(slow[-1][0]) < 10.0 * KPH + 2.0 * cfg.window_s
-    )  # and the last one: the next ends 2 m/s^2 x 20 ms lower
+    # and the last one: the next ends 2 m/s^2 x 20 ms lower
+    assert v(slow[-1][0]) < 10.0 * KPH + 2.0 * cfg.window_s
     assert FrictionWindowConfig.paper(window_s=0.01) == FrictionWindowConfig(
         trigger_ratio=0.97, v_emit_mps=5.0 * KPH, window_s=0.01
     )
@@ -252,9 +250,8 @@ def test_release_relatches_v0_and_steering_drops_partial_window():
     avg2 = BrakeWindowAverager(dt, FrictionWindowConfig.paper(decel_source="vx"))
     wins2 = drive(avg2, dt, 0.3, v, swa_ok=lambda t: not (0.165 <= t < 0.170))
     ends = [round(w[0], 6) for w in wins2]
-    assert (
-        0.159 in ends and 0.179 not in ends and 0.189 in ends
-    )  # restart at 0.170 -> 0.170 ... 0.189
+    # restart at 0.170 -> 0.170 ... 0.189
+    assert 0.159 in ends and 0.179 not in ends and 0.189 in ends
     assert all(w[1] == 20.0 for w in wins2)  # V0 kept through the steering excursion
 
 
@@ -408,9 +405,8 @@ def test_window_limits_the_model_was_trained_on_are_checked(tmp_path, caplog):
         10.0 * KPH
     )
     with caplog.at_level("WARNING", logger="brakesense.estimation.pipeline"):
-        Estimator(
-            load_vehicle(), EstimatorConfig(), model_path=p
-        )  # the defaults: what it was trained on
+        # the defaults: what it was trained on
+        Estimator(load_vehicle(), EstimatorConfig(), model_path=p)
         assert not caplog.records
         Estimator(load_vehicle(), EstimatorConfig.paper(), model_path=p)  # runs, and says so
     assert "from 0.99 V0 down to 10 km/h" in caplog.text and "0.97 V0 down to 5 km/h" in caplog.text

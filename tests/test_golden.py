@@ -48,9 +48,8 @@ def test_the_estimates_of_the_golden_log_are_unchanged(replayed):
         np.testing.assert_array_equal(est[k], want[k], err_msg=k)
     for k in golden.FIELDS:
         np.testing.assert_allclose(est[k], want[k], rtol=1e-6, atol=1e-9, equal_nan=True, err_msg=k)
-    assert (
-        len(want["t_us"]) > 2000 and np.nanmin(want["fx_N"]) < -1000.0
-    )  # it holds brakings, not zeros
+    # it holds brakings, not zeros
+    assert len(want["t_us"]) > 2000 and np.nanmin(want["fx_N"]) < -1000.0
 
 
 def test_the_estimate_frames_of_the_golden_log_are_unchanged(replayed):

@@ -105,12 +105,17 @@ DEFERRED_IMPORTS = {
     "can": "python-can loads its plugins (asammdf -> pandas -> pyarrow with the mdf extra): only "
     "where a bus or one of its log formats is opened",
     "cantools": "imports python-can (cantools.tester): only where a DBC is parsed",
-    "zstandard": "only the compression a recording chose",
-    "lz4": "only the compression a recording chose",
+    "zstandard": "the recorder falls back to lz4 where zstandard is missing",
+    "lz4": "lz4 is the recorder's fallback compression only",
     "google": "protobuf's descriptors only to build a recording's schema",
+    "brakesense.training.train": "imports torch at module level (training extra)",
+    "brakesense.fleet.tables": "imports pyarrow at module level (fleet extra)",
+}
+# (file, module): deferred in that file only
+DEFERRED_IN = {
     # brakesense.estimation imports brakesense._core_build (which installs the compiled core's
     # finder first), so core_kind() cannot import the core at module level
-    "brakesense.estimation": "brakesense._core_build only",
+    ("brakesense/_core_build.py", "brakesense.estimation"): "the core imports this module",
 }
 
 
@@ -138,7 +143,11 @@ def _deferred_ok(module: str) -> bool:
 
 
 def test_in_function_imports_are_only_the_deferred_ones():
-    bad = [f"{f}:{line} {m}" for f, line, m in _function_imports() if not _deferred_ok(m)]
+    bad = [
+        f"{f}:{line} {m}"
+        for f, line, m in _function_imports()
+        if not _deferred_ok(m) and (f, m) not in DEFERRED_IN
+    ]
     assert not bad, "import these at module level (or add a reason to DEFERRED_IMPORTS):\n" + (
         "\n".join(bad)
     )

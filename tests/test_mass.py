@@ -8,9 +8,8 @@ from brakesense.estimation.mass import MassConfig, MassEstimator
 from brakesense.units import KPH
 from brakesense.vehicle import VehicleParams
 
-P = (
-    VehicleParams()
-)  # k = (38000, 38000, 36000, 36000) N/m, e = (0.92, 0.92, 0.88, 0.88), s0 = 0, m_empty 1642
+# k = (38000, 38000, 36000, 36000) N/m, e = (0.92, 0.92, 0.88, 0.88), s0 = 0, m_empty 1642
+P = VehicleParams()
 DS = 0.01  # 10 mm more compression on every spring
 # dm = (2*38000*0.92 + 2*36000*0.88) * 0.01 / 9.80665 = (69920 + 63360) * 0.01 / 9.80665 = 135.90772
 # kg
@@ -50,9 +49,8 @@ def test_converges_within_1pct_of_step_well_under_0p3s(dt):
 
 
 def test_holds_above_10kph_and_beyond_20deg():
-    est = MassEstimator(
-        P, 0.001, MassConfig(still_dev_frac=math.inf, still_after_s=0.0)
-    )  # the gates alone
+    # the gates alone
+    est = MassEstimator(P, 0.001, MassConfig(still_dev_frac=math.inf, still_after_s=0.0))
     for _ in range(100):
         est.update(0.0, 0.0, [DS] * 4)
     held = est.value
@@ -114,9 +112,10 @@ def test_pulling_away_below_10_kph_does_not_disturb_the_estimate():
         for k in range(r.n)
     ]
     assert abs(values[-1] - 2180.0) / 2180.0 < 0.002
+    # Algorithm 1 as printed
     paper = MassEstimator(
         veh, 0.001, MassConfig(accel_max_mps2=math.inf, still_dev_frac=math.inf, still_after_s=0.0)
-    )  # Algorithm 1 as printed
+    )
     for k in range(r.n):
         paper.update(
             float(r.sensors["vx_mps"][k]),
@@ -161,9 +160,8 @@ def test_corner_shares_do_not_take_a_grade_for_payload():
     level = vertical_loads(m, 0.0, 0.0, P)
     graded = vertical_loads(m, ax, 0.0, P)
     k_e = [38000.0 * 0.92, 38000.0 * 0.92, 36000.0 * 0.88, 36000.0 * 0.88]
-    defl = [
-        (graded[i] - level[i]) / k_e[i] for i in range(4)
-    ]  # s0 = 0: only the transfer compresses springs
+    # s0 = 0: only the transfer compresses springs
+    defl = [(graded[i] - level[i]) / k_e[i] for i in range(4)]
     est = MassEstimator(P, 0.001)
     nominal = list(est.corner_share)
     for _ in range(1000):
@@ -191,9 +189,8 @@ def _rock(config: MassConfig):
 
 def test_a_rocking_body_is_not_weighed_until_it_is_still():
     settled, worst, active, est = _rock(MassConfig())
-    assert (
-        sum(active[:800]) < 30
-    )  # not while it rocks (only the first ms of the swing, within 1 % of the mean)
+    # not while it rocks (only the first ms of the swing, within 1 % of the mean)
+    assert sum(active[:800]) < 30
     assert worst < 0.01  # held through it, to within what the check lets through (still_dev_frac)
     for _ in range(1500):
         est.update(0.0, 0.0, [DS] * 4)
@@ -210,12 +207,13 @@ def test_the_instant_a_braking_ends_is_not_weighed():
     for _ in range(300):
         est.update(0.0, 0.0, [DS] * 4)
     shares = list(est.corner_share)
+    # nose down: front compressed, rear extended
     lean = [
         DS + 0.03,
         DS + 0.03,
         DS - 0.03,
         DS - 0.03,
-    ]  # nose down: front compressed, rear extended
+    ]
     for _ in range(500):  # braking to the stop
         est.update(2.0, 0.0, lean, -8.0)
     active = []
@@ -223,9 +221,8 @@ def test_the_instant_a_braking_ends_is_not_weighed():
         est.update(0.0, 0.0, lean, -0.3)
         active.append(est.active)
     assert not any(active) and est.corner_share == pytest.approx(shares)
-    est.update(
-        0.0, 0.0, lean, math.nan
-    )  # an unknown acceleration is not motion: the quiet time runs on
+    # an unknown acceleration is not motion: the quiet time runs on
+    est.update(0.0, 0.0, lean, math.nan)
     est.update(0.0, 0.0, lean, -0.3)
     assert est.active
 

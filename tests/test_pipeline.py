@@ -264,9 +264,8 @@ def test_an_unknown_sample_age_is_invalid_input(bad):
     assert est.step(SensorSample(**base)).state != Mode.INVALID_INPUT
     e = est.step(SensorSample(**base, **bad))
     assert e.state == Mode.INVALID_INPUT and np.all(np.isnan(e.fx_N))
-    assert (
-        est.step(SensorSample(**base)).state != Mode.INVALID_INPUT
-    )  # and the next good sample goes on
+    # and the next good sample goes on
+    assert est.step(SensorSample(**base)).state != Mode.INVALID_INPUT
 
 
 def test_mu_validity_expires_and_prior_returns(model_path):
@@ -554,9 +553,8 @@ def test_slip_kalman_filter_gain_by_hand():
         )
     fast, slow = _slip_steps(20.0, cfg, 1)[1], _slip_steps(2.5, cfg, 1)[1]
     assert -0.05 < fast < slow < 0.0  # less of the step comes through at low speed
-    assert _slip_steps(2.5, EstimatorConfig.paper(), 1)[1] == pytest.approx(
-        -0.05, rel=1e-12
-    )  # no filter
+    # no filter
+    assert _slip_steps(2.5, EstimatorConfig.paper(), 1)[1] == pytest.approx(-0.05, rel=1e-12)
 
 
 def test_slip_filter_updates_once_per_held_bus_sample():
@@ -699,7 +697,6 @@ def test_the_friction_observer_corrects_a_network_that_reads_the_wrong_friction(
     braking = on["mu_valid"][:, 0] & (run.truth["vx_mps"] > 5.0)
     assert braking.sum() > 1000
     assert np.all(off["mu"][braking] == 0.8)
-    late = np.flatnonzero(braking)[
-        len(np.flatnonzero(braking)) // 2 :
-    ]  # the second half of the braking
+    # the second half of the braking
+    late = np.flatnonzero(braking)[len(np.flatnonzero(braking)) // 2 :]
     assert np.abs(on["mu"][late] - 0.4).mean() < 0.1

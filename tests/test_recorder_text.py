@@ -206,12 +206,13 @@ def test_other_records_and_odd_shapes_keep_the_json_path():
         "t_us": 5,
     }
     assert record_text(("adv", 9)) == ("adv", 9, '{"t_us": 9}')
+    # not the record the core writes: still what json.dumps of its dict gives
     short = (
         "in",
         1,
         0.0,
         0.0,
-    )  # not the record the core writes: still what json.dumps of its dict gives
+    )
     assert record_text(short) == ("in", 1, expected(short))
 
 
@@ -275,9 +276,8 @@ TOPIC = {
 
 
 def _write(path: Path, recs) -> None:
-    rec = SyncRecorder(
-        path, {"test": "1"}, encoding="json"
-    )  # these tests are about the JSON text encoding
+    # these tests are about the JSON text encoding
+    rec = SyncRecorder(path, {"test": "1"}, encoding="json")
     for r in recs:
         rec.put(r)
     rec.close()
@@ -289,9 +289,8 @@ def test_round_trip_through_every_reader(tmp_path):
     _write(path, recs)
     want = [(TOPIC[r[0]], json.loads(expected(r))) for r in recs]
     got = [(topic, d) for topic, _t, d in iter_messages(path)]
-    assert json.dumps(got) == json.dumps(
-        want
-    )  # None for every non-finite value, same order, same keys
+    # None for every non-finite value, same order, same keys
+    assert json.dumps(got) == json.dumps(want)
     # the raw message bytes are json.dumps' text
     from mcap.reader import make_reader
 
@@ -323,9 +322,8 @@ def test_round_trip_through_every_reader(tmp_path):
 def test_read_inputs_gives_run_offline_samples_and_marks_breaks(tmp_path, monkeypatch):
     _frames, recs = _records()
     ins = [r for r in recs if r[0] == "in"]
-    gap = ins[:150] + [
-        ("in", r[1] + 3_000_000, *r[2:]) for r in ins[150:]
-    ]  # data time jumps 3 s at row 150
+    # data time jumps 3 s at row 150
+    gap = ins[:150] + [("in", r[1] + 3_000_000, *r[2:]) for r in ins[150:]]
     path = tmp_path / "in.mcap"
     _write(path, gap)
     got = read_inputs(path)
@@ -340,12 +338,10 @@ def test_read_inputs_gives_run_offline_samples_and_marks_breaks(tmp_path, monkey
     assert got.samples["brake_valid"].dtype == bool and not got.samples["brake_valid"][0]
     assert got.breaks.tolist() == [150] and got.t_s[150] - got.t_s[149] == pytest.approx(3.001)
     assert got.stale.tolist() == [r[-1] for r in ins]
-    run_offline(
-        Estimator(VehicleParams(), ann=ConstantFriction(0.8)), got.samples
-    )  # takes them as they are
-    monkeypatch.setattr(
-        "brakesense.io.recorder._ROWS_PER_PART", 7
-    )  # read in parts: the same arrays
+    # takes them as they are
+    run_offline(Estimator(VehicleParams(), ann=ConstantFriction(0.8)), got.samples)
+    # read in parts: the same arrays
+    monkeypatch.setattr("brakesense.io.recorder._ROWS_PER_PART", 7)
     parted = read_inputs(path)
     for k, v in got.samples.items():
         np.testing.assert_array_equal(parted.samples[k], v, err_msg=k)

@@ -216,11 +216,12 @@ def test_a_protobuf_recording_reads_back_exactly(tmp_path):
         ins[0]["yaw_rate_radps"]
     )
     assert [d["stale"] for d in ins] == [k % 64 for k in range(50)]
+    # the JSON channels stay JSON
     assert docs[3][2] == {
         "state": "RUNNING",
         "missed_frames": 0,
         "t_us": 0,
-    }  # the JSON channels stay JSON
+    }
     assert list(read_frames(path)) == frames
     report = ReadReport(path)
     assert (

@@ -141,10 +141,11 @@ def test_bad_frames_counted_per_kind_in_status_and_recording(frames, cfg, clean,
     kinds = {
         "dlc": lambda t: [Frame(t, 0x0D0, good[:5]), Frame(t, 0x0D0, good + b"\0")],  # short, long
         "fd": lambda t: [Frame(t, 0x0D0, good, is_fd=True)],  # CAN FD on a classic message
+        # > 500 km/h
         "range": lambda t: [
             Frame(t, 0x0D0, struct.pack("<4H", 65535, 5000, 5000, 5000)),  # SNA
             Frame(t, 0x0D0, struct.pack("<4H", 50001, 5000, 5000, 5000)),
-        ],  # > 500 km/h
+        ],
         "remote_frame": lambda t: [Frame(t, 0x0D0, b"", is_remote=True)],
         "error_frame": lambda t: [Frame(t, CAN_ERR_PROT, bytes(8), is_error=True)],
         "ignored": lambda t: [
@@ -253,9 +254,8 @@ def test_nan_and_inf_after_scaling_are_dropped_and_counted(tmp_path, frames):
                     Frame(f.t_us, 300, struct.pack("<ff", 0.0, -math.inf)),
                 ]
         good.append(f)  # the yaw rate still comes from ACU_Kinematics
-    mixed = sorted(
-        good + bad, key=lambda f: f.t_us
-    )  # stable: a bad frame after the good one of its time
+    # stable: a bad frame after the good one of its time
+    mixed = sorted(good + bad, key=lambda f: f.t_us)
     ref = run_frames(good, fcfg, ann=ConstantFriction(MU))
     core = ServiceCore(fcfg, ann=ConstantFriction(MU))
     out = []
@@ -285,11 +285,12 @@ def load_config_dict() -> dict:
         ("vx", 2.0, 2.3),
         ("imu", 2.0, 2.3),
         ("steering", 2.0, 2.3),
+        # while braking: a stale brake signal must not read as "released, Fx = 0 valid"
         (
             "brake",
             3.6,
             3.9,
-        ),  # while braking: a stale brake signal must not read as "released, Fx = 0 valid"
+        ),
         ("suspension", 0.15, 0.4),  # at standstill (until 0.6 s): the mass estimator stops updating
     ],
 )
@@ -308,9 +309,8 @@ def test_stale_input_invalidates_dependents_within_two_cycles_and_recovers(
     fxv = np.array([col(rows, "BS_BrakeForce", f"FxValid_{w}")[1] for w in WHEELS]).T
     gone = (t > stale_at) & (t < t_back)
     first = t[gone][0]
-    assert (
-        first - stale_at <= 2 * OUT_CYCLE_US
-    )  # the first output cycle after the timeout already shows it
+    # the first output cycle after the timeout already shows it
+    assert first - stale_at <= 2 * OUT_CYCLE_US
     back = (t >= t_back + 2 * OUT_CYCLE_US) & (
         t < min(t_back + 150_000, 550_000 if group == "suspension" else 1e12)
     )
@@ -344,13 +344,11 @@ def test_missing_input_frames_are_counted(frames, cfg):
     out = []
     for f in kept:
         core.process(f, out)
-    assert len(drop) > 40 and core.agg.missed == len(
-        drop
-    )  # each missing frame, also several in a row
+    # each missing frame, also several in a row
+    assert len(drop) > 40 and core.agg.missed == len(drop)
     diag = [r for r in decode(cfg, out) if r.name == "BS_Diag"]
-    late = sum(
-        1 for i in drop if frames[i].t_us > diag[-1].t_us - 60_000
-    )  # not yet seen as missing
+    # not yet seen as missing
+    late = sum(1 for i in drop if frames[i].t_us > diag[-1].t_us - 60_000)
     assert len(drop) - late <= diag[-1].values["MissedFrames"] <= len(drop)
     assert diag[0].values["MissedFrames"] == 0
 
@@ -394,9 +392,8 @@ def test_stuck_wheel_speed_invalidates_that_wheel_only(frames, cfg):
         _wheel_cols(rows, "MuValid"),
     )
     fx0, fxv0 = _wheel_cols(ref, "Fx"), _wheel_cols(ref, "FxValid")
-    late = (t > t_stuck + 500_000) & (
-        t < 4.3e6
-    )  # detected within 0.5 s (1.5 m/s of deceleration + 0.2 s)
+    # detected within 0.5 s (1.5 m/s of deceleration + 0.2 s)
+    late = (t > t_stuck + 500_000) & (t < 4.3e6)
     assert late.sum() > 30
     assert not fxv[late, 0].any() and not muv[late, 0].any() and np.isnan(fx[late, 0]).all()
     # the other wheels: valid throughout; once the fault is found, exactly their unbalanced values
@@ -472,10 +469,11 @@ def test_wheel_speed_far_from_the_others_invalidates_it_and_recovers(frames, cfg
 
 
 def test_deflection_out_of_range_invalidates_that_wheel_and_holds_the_mass(frames, cfg, clean):
+    # at standstill: RL reads 350 mm (in the DBC range, beyond the travel)
     t_a, t_b = (
         int(0.2e6),
         int(0.4e6),
-    )  # at standstill: RL reads 350 mm (in the DBC range, beyond the travel)
+    )
 
     def bad(t, v):
         if t_a <= t < t_b:
@@ -575,9 +573,8 @@ def test_foreign_frames_on_our_ids_are_detected_and_stop_transmission(frames, cf
     rows = decode(c, [f for f in out if f.can_id == 0x3AE])
     conflict = {r.t_us: r.values["IdConflict"] for r in rows}
     resume_us = int(resume_ms * 1000)
-    shown = (
-        last_foreign + 1_000_000 + (resume_us if stop else 0)
-    )  # IdConflict until 1 s after it is over
+    # IdConflict until 1 s after it is over
+    shown = last_foreign + 1_000_000 + (resume_us if stop else 0)
     if stop:  # fail silent from the first foreign frame until resume_ms after the last
         assert not ((sent_t >= t_a) & (sent_t < last_foreign + resume_us)).any()
         assert (sent_t >= last_foreign + resume_us).sum() > 100  # and back afterwards
@@ -623,9 +620,10 @@ def flood(base: list[Frame], seconds: float, drop_rate: float, seed: int = 1):
         t = s * slot + rng.randrange(slot)
         r = rng.random()
         if r < 0.002:
+            # junk
             others.append(
                 Frame(t, 0x0D0, bytes(rng.randrange(256) for _ in range(rng.randrange(8))))
-            )  # junk
+            )
         else:
             others.append(
                 Frame(

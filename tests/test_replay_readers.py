@@ -77,9 +77,8 @@ def test_garbage_lines_in_the_middle_are_skipped_not_fatal(tmp_path):
     report = ReadReport(path)
     frames = list(read_frames(path, report))
     assert [f.arbitration_id for f in frames] == [0x123, 0x124]
-    assert (
-        report.skipped == 2
-    )  # prose and an odd number of hex digits (python-can alone would mis-read it)
+    # prose and an odd number of hex digits (python-can alone would mis-read it)
+    assert report.skipped == 2
 
 
 @pytest.mark.parametrize("suffix", [".asc", ".blf", ".trc", ".csv", ".log"])
@@ -211,9 +210,10 @@ def test_a_replay_knows_about_how_many_frames_are_coming(tmp_path, suffix, exact
     got = expected_items(path)
     assert got == n if exact else abs(got - n) <= 0.1 * n, (got, n)
     (tmp_path / f"noise{suffix}").write_bytes(b"\x00\xff" * 100)
+    # nothing to count: no claim
     assert expected_items(tmp_path / f"noise{suffix}") in (
         None,
         0,
         1,
         2,
-    )  # nothing to count: no claim
+    )

@@ -100,9 +100,8 @@ def is_estimate(f: Frame) -> bool:
 def test_output_cycle_ids_counters(offline, frames, cfg):
     rows = decode_all(cfg, offline)
     first_slot = -(-frames[0].t_us // 1000)
-    last_tick = (
-        -(-frames[-1].t_us // 1000) - 1
-    )  # the last frame's own slot never runs (no later frame)
+    # the last frame's own slot never runs (no later frame)
+    last_tick = -(-frames[-1].t_us // 1000) - 1
     n_est = sum(1 for n in range(first_slot, last_tick + 1) if n % 10 == 0)
     n_status = sum(1 for n in range(first_slot, last_tick + 1) if n % 100 == 0)
     by_id = {}
@@ -232,6 +231,7 @@ def test_bad_frames_are_dropped_and_counted(frames, cfg, offline):
         junk.append(f)
         if i % 50 == 10:
             t = f.t_us
+            # another 29-bit frame
             junk += [
                 Frame(t, 0x0D0, f.data[:6]),  # short
                 Frame(t, 0x0D0, struct.pack("<4H", 65535, 65535, 65535, 65535)),  # SNA
@@ -240,15 +240,14 @@ def test_bad_frames_are_dropped_and_counted(frames, cfg, offline):
                 Frame(t, 0, b"", is_error=True),
                 Frame(t, 0x555, b"\x01\x02"),  # someone else's frame
                 Frame(t, 0x0D0, bytes(8), is_extended=True),
-            ]  # another 29-bit frame
+            ]
     out = run_frames(junk, cfg, ann=ConstantFriction(MU))
     assert [f for f in out if is_estimate(f)] == [f for f in offline if is_estimate(f)]
     rows = decode_all(cfg, out)
     last = [r for r in rows if r.name == "BS_Status"][-1].values
     n = sum(1 for i in range(len(frames)) if i % 50 == 10)
-    assert (
-        0 < last["FramesDropped"] <= 4 * n
-    )  # short, 2 x SNA, remote; the 29-bit frame is just ignored
+    # short, 2 x SNA, remote; the 29-bit frame is just ignored
+    assert 0 < last["FramesDropped"] <= 4 * n
     assert 0 < last["ErrorFrames"] <= n
 
 
@@ -282,9 +281,8 @@ def test_time_jumps_and_late_frames(frames, cfg):
     core.process(frames[495], out)  # a little late: applied to the next tick
     assert core.stats.late_frames == 1 and core.stats.time_jumps == 0
     ticks = core.stats.ticks
-    shift = int(
-        (MAX_GAP_S + 10) * 1e6
-    )  # forward jump: new grid, estimator reset, the gap not ticked through
+    # forward jump: new grid, estimator reset, the gap not ticked through
+    shift = int((MAX_GAP_S + 10) * 1e6)
     for f in frames[:500]:
         core.process(f._replace(t_us=f.t_us + shift), out)
     assert core.stats.time_jumps == 1 and core.stats.ticks < 2 * ticks + 10
@@ -410,9 +408,8 @@ def _assert_recorded_inputs_give_the_recorded_estimates(
 ) -> None:
     """Offline, bit for bit: the recorded inputs are held values with their ages."""
     inputs = read_inputs(path)
-    assert (
-        len(inputs.t_s) == n_ticks and inputs.samples["omega_age_s"].max() > 0.005
-    )  # 10 ms frames held
+    # 10 ms frames held
+    assert len(inputs.t_s) == n_ticks and inputs.samples["omega_age_s"].max() > 0.005
     assert len(inputs.breaks) == 0
     off = run_offline(build_estimator(cfg, ann=ConstantFriction(MU)), inputs.samples)
     for key in EST_KEYS:  # every recorded field, NaN and inf as they were (protobuf doubles)
@@ -471,9 +468,8 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
     n_ticks = svc.core.stats.ticks
     _assert_every_channel_recorded(files[0], len(frames), len(sent) + 1, n_ticks)
     est = [d for _, _, d in iter_messages(files[0], {"/brakesense/estimate"})]
-    assert np.isnan(est[0]["v0_mps"]) and isinstance(
-        est[-1]["mass_kg"], float
-    )  # protobuf keeps NaN as NaN
+    # protobuf keeps NaN as NaN
+    assert np.isnan(est[0]["v0_mps"]) and isinstance(est[-1]["mass_kg"], float)
     assert {"state_name", "mu", "fx_N"} <= set(est[0])
     # 5) the recorded inputs give the recorded estimates offline, bit for bit
     _assert_recorded_inputs_give_the_recorded_estimates(files[0], cfg_v, n_ticks, est)
@@ -493,9 +489,8 @@ def test_recorder_survives_kill_rotates_and_prunes(tmp_path, frames, cfg):
     for f in frames[1000:1010]:
         rec.put(("rx", f))
     snapshot = tmp_path / "killed.mcap"
-    shutil.copy(
-        rec.files[0], snapshot
-    )  # what a SIGKILL would leave: no summary, maybe a partial chunk
+    # what a SIGKILL would leave: no summary, maybe a partial chunk
+    shutil.copy(rec.files[0], snapshot)
     rec.stop()
     recovered = list(read_frames(snapshot))
     assert len(recovered) >= 1000 and recovered == frames[: len(recovered)]
@@ -552,6 +547,7 @@ def test_serve_command_on_a_virtual_bus(frames, onnx_model, tmp_path):
     mon = can.Bus(interface="virtual", channel=channel)
     mon.set_filters([{"can_id": 0x3A0, "can_mask": 0x7F0}])
     th = _feed_when_connected(channel, frames[:2000], 2)  # the monitor bus + the service's bus
+    # wall time: 2000 frames take ~0.1 s when idle
     rc = main(
         [
             "serve",
@@ -566,7 +562,7 @@ def test_serve_command_on_a_virtual_bus(frames, onnx_model, tmp_path):
             "--duration",
             "4",
         ]
-    )  # wall time: 2000 frames take ~0.1 s when idle
+    )
     th.join(60)
     got = []
     while (m := mon.recv(0.1)) is not None:
@@ -578,9 +574,8 @@ def test_serve_command_on_a_virtual_bus(frames, onnx_model, tmp_path):
     assert len(files) == 1
     rec = list(read_frames(files[0]))
     assert [r for r in rec if isinstance(r, Frame)] == frames[:2000]
-    assert not any(
-        isinstance(r, Advance) for r in rec
-    )  # frames with their own data time: no clock advances
+    # frames with their own data time: no clock advances
+    assert not any(isinstance(r, Advance) for r in rec)
 
 
 def test_serve_missing_interface_is_one_line(onnx_model, capsys):
@@ -683,9 +678,8 @@ def test_a_notify_socket_nobody_reads_drops_notifications_instead_of_blocking():
     t.start()
     t.join(60)  # a bound: blocking sends would never return
     assert not t.is_alive() and len(results) == 2000
-    assert results[0] and not all(
-        results
-    )  # the first went through; once the queue was full, sends dropped
+    # the first went through; once the queue was full, sends dropped
+    assert results[0] and not all(results)
     n.close()
     srv.close()
 
@@ -836,9 +830,8 @@ def test_demo_command_default_scenario(tmp_path):
     assert abs(m["mass_error_pct"]) < 1.0
     w = m["wheels"]
     assert all(v["mu_mae"] <= 0.08 for v in w.values()), w
-    assert w["FL"]["fx_corr"] > 0.9 and w["FR"]["fx_corr"] > 0.9, (
-        w
-    )  # measured 0.93 with 10 ms frames
+    # measured 0.93 with 10 ms frames
+    assert w["FL"]["fx_corr"] > 0.9 and w["FR"]["fx_corr"] > 0.9, w
     assert w["RL"]["fx_corr"] > 0.8 and w["RR"]["fx_corr"] > 0.8, w  # 0.83 (0.85 with 1 kHz data)
 
 

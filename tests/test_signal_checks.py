@@ -156,9 +156,8 @@ def test_wheels_far_from_the_vehicle_speed_are_flagged_not_braking():
     drive = Drive()
 
     def scale(k, d):
-        d["omega"] = [
-            w * 1.6 for w in d["omega"]
-        ]  # a wrong tire size or a wheel-speed signal for another car
+        # a wrong tire size or a wheel-speed signal for another car
+        d["omega"] = [w * 1.6 for w in d["omega"]]
 
     f = drive.run(1000, override=scale)
     assert np.all(f[300:] & InputFault.WHEELS_VS_SPEED) and not np.any(f[:150])
@@ -181,9 +180,8 @@ def test_pressure_without_the_brake_switch_is_flagged_only_where_the_car_sends_b
     cfg = SignalCheckConfig(brake_switch=True, frame_period_s=0.01)
     f = Drive(cfg, braking=True, brake_on=False, pressure=40 * BAR).run(1000)
     assert np.all(f[400:] & InputFault.BRAKE_SWITCH) and not np.any(f[:250])
-    assert (
-        not Drive(braking=True, brake_on=False, pressure=40 * BAR).run(1000).any()
-    )  # switch not sent
+    # switch not sent
+    assert not Drive(braking=True, brake_on=False, pressure=40 * BAR).run(1000).any()
     assert not Drive(cfg, braking=True, brake_on=True, pressure=40 * BAR).run(1000).any()
 
 
@@ -478,9 +476,8 @@ def test_input_e2e_good_frames_pass_and_a_bad_crc_or_counter_stales_the_message_
     assert cfg.e2e[0].counter_max == 14 and cfg.e2e[0].max_delta == 1
     frames = sensor_frames(simulated(GARBAGE_RUN), cfg)
     stale, core = _stale_brake_ticks(_protect(frames, cfg), cfg)
-    assert core.agg.errors["e2e"] == 0 and not [
-        t for t in stale if t > 100_000
-    ]  # all good: never stale
+    # all good: never stale
+    assert core.agg.errors["e2e"] == 0 and not [t for t in stale if t > 100_000]
 
     def bad_crc(k, c, p):
         if k == 100:  # ESC_Brake every 10 ms: at 1.0 s
@@ -513,9 +510,8 @@ def test_input_e2e_counter_steps_within_max_delta_are_frames_lost_not_faults(tmp
     cfg = _e2e_config(tmp_path, {"counter": "BrkCounter", "max_delta": 3})
     _, core = _stale_brake_ticks(two_lost(cfg), cfg)
     assert core.agg.errors["e2e"] == 0 and core.missed_frames >= 2  # counted as missing frames
-    cfg = _e2e_config(
-        tmp_path, {"counter": "BrkCounter"}
-    )  # max_delta 1: a step of 3 is a wrong sequence
+    # max_delta 1: a step of 3 is a wrong sequence
+    cfg = _e2e_config(tmp_path, {"counter": "BrkCounter"})
     _, core = _stale_brake_ticks(two_lost(cfg), cfg)
     assert core.agg.errors["e2e"] == 1
 

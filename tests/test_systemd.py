@@ -151,6 +151,5 @@ def test_security_exposure_is_low(tmp_path):
     last = [line for line in (r.stdout + r.stderr).splitlines() if "Overall exposure level" in line]
     assert last, r.stdout + r.stderr
     level = float(last[-1].split(":")[-1].split()[0])
-    assert level <= 1.0, last[
-        -1
-    ]  # 0.9 "SAFE" with systemd 252; what is left needs the host's CAN devices
+    # 0.9 "SAFE" with systemd 252; what is left needs the host's CAN devices
+    assert level <= 1.0, last[-1]

@@ -219,9 +219,8 @@ def test_load_curves_reach_the_front_wheel_of_a_heavy_car_with_a_high_cg():
     from brakesense.vehicle import load_vehicle
 
     c = load_vehicle("c_class")
-    van = replace(
-        c, m_empty_kg=2400.0, hc_m=0.9, lf_m=1.0, lr_m=1.6
-    )  # a loaded van: more on the front wheel
+    # a loaded van: more on the front wheel
+    van = replace(c, m_empty_kg=2400.0, hc_m=0.9, lf_m=1.0, lr_m=1.6)
     need = 1.37 * van.m_empty_kg * G * (van.lr_m + van.hc_m) / (2.0 * van.wheelbase_m)
     assert fz_curves_for(c)[-1] == 9000.0  # the shipped curves cover the C-class
     assert need <= fz_curves_for(van)[-1] < need + 1500.0

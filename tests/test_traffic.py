@@ -181,9 +181,8 @@ def test_simulate_cli_writes_candump(tmp_path):
     out = tmp_path / "s.log"
     assert main(["simulate", str(scen), "--out", str(out), "--quiet"]) == 0
     lines = out.read_text().splitlines()
-    assert (
-        len(lines) == 51 + 4 * 50 + 25
-    )  # 0..500 ms: 10 ms messages at phases 0..4 ms, the 20 ms one at 5 ms
+    # 0..500 ms: 10 ms messages at phases 0..4 ms, the 20 ms one at 5 ms
+    assert len(lines) == 51 + 4 * 50 + 25
 
 
 def test_any_dbc_via_its_config(run, tmp_path):

@@ -122,9 +122,8 @@ def test_onnx_matches_torch_and_loads_in_the_estimator(tiny_set, tmp_path):
     got = np.array([ann.run(xi) for xi in x])
     np.testing.assert_allclose(got, want, atol=1e-5)
     np.testing.assert_allclose(reference_forward(res.model.paper_weights(), x), want, atol=1e-5)
-    est = Estimator(
-        load_vehicle(), model_path=out
-    )  # the estimator accepts it (window/V0 mode checks)
+    # the estimator accepts it (window/V0 mode checks)
+    est = Estimator(load_vehicle(), model_path=out)
     assert est.ann.window_s == 0.02
 
 

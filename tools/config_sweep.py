@@ -2,6 +2,7 @@
 them.
 
     .venv/bin/python tools/config_sweep.py mu_filter_tau_s=0.08 mu_filter_tau_s=0.15 ...
+    .venv/bin/python tools/config_sweep.py base --scenario eval_split_mu_08_02_2000kg
 
 Each argument is one variant, ``FIELD=VALUE[,FIELD=VALUE...]`` of
 :class:`brakesense.estimation.EstimatorConfig` (``base`` for the shipped settings). Prints per
@@ -41,10 +42,22 @@ def parse_variant(text: str) -> dict:
     return out
 
 
+def _short(scenario: str) -> str:
+    """fig13 for a paper figure's scenario, else the whole name."""
+    head = scenario.split("_")[0]
+    return head if head.startswith("fig") else scenario
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("variant", nargs="+")
+    ap.add_argument(
+        "--scenario",
+        action="append",
+        help="a shipped scenario to run (repeatable; default: the paper's Figs. 13-16)",
+    )
     args = ap.parse_args()
+    scenarios = args.scenario or list(PAPER_FORCE_SCENARIOS)
     cr, sim = commonroad_plant(1), resolve_plants("sim")[0]
     plants = [
         ("sim", sim, load_config("c_class_can")),
@@ -53,7 +66,7 @@ def main() -> None:
     runs = {
         (name, sc): pl.simulate(load_runs(sc, pl.vehicle_file))[0]
         for name, pl, _ in plants
-        for sc in PAPER_FORCE_SCENARIOS
+        for sc in scenarios
     }
     for text in args.variant:
         changes = parse_variant(text)
@@ -65,11 +78,11 @@ def main() -> None:
                 ann=base.ann,
                 tire_map=base.tire_map,
             )
-            for sc in PAPER_FORCE_SCENARIOS:
+            for sc in scenarios:
                 m = evaluate_run(runs[(name, sc)], est, scenario=sc, with_baseline=False).metrics
                 corr = " / ".join(f"{m[w]['corr']:.3f}" for w in WHEELS)
                 print(
-                    f"{text:<28} {name:<13} {sc.split('_')[0]:<6} {corr}  mu MAE "
+                    f"{text:<28} {name:<13} {_short(sc):<6} {corr}  mu MAE "
                     f"{max(m[w]['mu_mae'] for w in WHEELS):.3f}",
                     flush=True,
                 )

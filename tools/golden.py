@@ -65,9 +65,8 @@ def main() -> None:
     _write_log(OUT / "input.log.gz", frames)
     from brakesense.io.logs import read_frames
 
-    sent, est = replay(
-        read_frames(OUT / "input.log.gz"), cfg
-    )  # from the file as stored, as the test reads it
+    # from the file as stored, as the test reads it
+    sent, est = replay(read_frames(OUT / "input.log.gz"), cfg)
     _write_log(OUT / "expected_tx.log.gz", sent)
     np.savez_compressed(OUT / "expected_estimates.npz", **est)
     print(

@@ -44,9 +44,8 @@ def _stop_on_signals(stop: threading.Event) -> Callable[[], None]:
 
     def restore() -> None:
         for s, h in old.items():
-            signal.signal(
-                s, h if h is not None else signal.SIG_DFL
-            )  # None: a handler installed from C
+            # None: a handler installed from C
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
 
     return restore
 

@@ -94,12 +94,13 @@ class BrakeForceModel:
         self._eval = tire_map.eval_scalar
         self._eval_slope = tire_map.eval_with_slope
         self.fx = [0.0, 0.0, 0.0, 0.0]
+        # p reached p_max (wheel near lock / mu too low)
         self.clamped = [
             False,
             False,
             False,
             False,
-        ]  # p reached p_max (wheel near lock / mu too low)
+        ]
         self.dmu = [0.0, 0.0, 0.0, 0.0]  # |dF/d(ln mu)| [N] (module doc), from the last update()
         self.dslip = [0.0, 0.0, 0.0, 0.0]  # |dF/d sigma| [N]
 
@@ -130,9 +131,8 @@ class BrakeForceModel:
                 m = mu_min
             s = slip[i]
             p = (-s if s < 0.0 else s) * mu0 / m
-            c = (
-                not p < p_max
-            )  # also a NaN slip: clamped, the force then comes out 0 (sign test below)
+            # also a NaN slip: clamped, the force then comes out 0 (sign test below)
+            c = not p < p_max
             if c:
                 p = p_max
             cl[i] = c

@@ -46,9 +46,8 @@ from brakesense.estimation.filters import ema_gain
 from brakesense.vehicle import VehicleParams
 
 WEIGHTINGS = ("sensitivity", "proportional")
-V_MIN_MPS = (
-    2.0  # the slip-noise term stops growing below this speed (the slip filter takes over there)
-)
+# the slip-noise term stops growing below this speed (the slip filter takes over there)
+V_MIN_MPS = 2.0
 
 
 @dataclass(frozen=True)
@@ -58,9 +57,8 @@ class ForceBalanceConfig:
 
     enabled: bool = True
     tau_s: float = 0.003  # low-pass time constant of a_x for the balance [s]
-    min_total_N: float = (
-        300.0  # no scaling while |sum of estimated forces| or |m a_x + F_aero| is below this
-    )
+    # no scaling while |sum of estimated forces| or |m a_x + F_aero| is below this
+    min_total_N: float = 300.0
     ratio_min: float = 0.5
     ratio_max: float = 2.0
     weighting: str = "sensitivity"  # or "proportional" (module doc)
@@ -125,9 +123,8 @@ class ForceBalance:
         self.alpha = ema_gain(dt, cfg.tau_s)
         self.half_rho_cda = 0.5 * vehicle.air_density_kg_m3 * vehicle.cd_a_m2
         self.ax_f = float("nan")
-        self.ratio = (
-            1.0  # total factor of the last tick: sum after / sum before (1.0: not balanced)
-        )
+        # total factor of the last tick: sum after / sum before (1.0: not balanced)
+        self.ratio = 1.0
         self._weighted = cfg.weighting == "sensitivity"
         self._smu2 = cfg.mu_rel_sigma**2
         self._sfz2 = cfg.fz_rel_sigma**2

@@ -264,9 +264,8 @@ class FrictionANN:
         self.v_emit_mps = self._optional_number(meta, META_V_EMIT)
         self.x = np.zeros((4, 4), dtype=np.float32)  # preallocated input, filled in place
         self._x_flat = self.x.reshape(-1)
-        first = self.session.run(["mu"], {"x": self.x})[
-            0
-        ]  # warm-up (first run allocates) and shape check
+        # warm-up (first run allocates) and shape check
+        first = self.session.run(["mu"], {"x": self.x})[0]
         if first.size != 4:
             raise FrictionModelError(
                 f"{self.path}: output 'mu' has {first.size} values, expected 4 (one per wheel)"

@@ -49,12 +49,10 @@ INF = float("inf")
 GAP_WINDOWS = 2.5  # more windows than this between two outputs: the low-pass starts again
 NS = 5  # observer states: ln mu of the four wheels, ln of the prior bound's factor
 CMAX = 3.0  # |ln| of that factor: within 1/20..20
-OBSERVE_EVERY = (
-    5  # ticks between two balance / yaw measurements (5 ms: a quarter of their correlation time)
-)
-R_MIN_N2 = (
-    1.0e4  # the force sum is never believed to better than 100 N per tick (an error model set to 0)
-)
+# ticks between two balance / yaw measurements (5 ms: a quarter of their correlation time)
+OBSERVE_EVERY = 5
+# the force sum is never believed to better than 100 N per tick (an error model set to 0)
+R_MIN_N2 = 1.0e4
 
 
 class FrictionFilter:
@@ -348,9 +346,8 @@ class FrictionFilter:
             have += a * f
             ds = a * dslip[i]
             r += var_fz * a * a * f * f + var_slip * ds * ds  # the predicted moment's own errors
-            hc = self._sensitivity(
-                i, -a * dmu[i], free, hc
-            )  # a braking force grows more negative with mu
+            # a braking force grows more negative with mu
+            hc = self._sensitivity(i, -a * dmu[i], free, hc)
         h[4] = hc
         for j in range(NS):
             have += h[j] * dy[j]  # the force-sum update of this tick, to first order
@@ -452,9 +449,8 @@ class FrictionPrior:
             if valid[i]:
                 used[i] = mu[i]
                 continue
-            b = (
-                sa[i] / p_peak * slip_factor
-            )  # value(i, decel_bound, slip_factor) without a call per wheel
+            # value(i, decel_bound, slip_factor) without a call per wheel
+            b = sa[i] / p_peak * slip_factor
             if b > decel_bound and mu_min < b < prior:
                 free |= 1 << i
             b = decel_bound if decel_bound > b else b

@@ -78,9 +78,8 @@ class FrictionWindowConfig:
     # road's RR 0.72 -> 0.85, the paper's scenarios' worst wheel 0.950 -> 0.953 (``brakesense
     # evaluate --no-can``).
     v_emit_mps: float = 10.0 * KPH
-    relatch_v0_each_window: bool = (
-        False  # True: literal Alg. 2 line 18 (V0 re-latched after every window)
-    )
+    # True: literal Alg. 2 line 18 (V0 re-latched after every window)
+    relatch_v0_each_window: bool = False
     # Where the window's mean deceleration comes from. "vx": Alg. 2 lines 8-10 / eq. 15, the mean of
     # (Vx_t - Vx_t-1)/dt, which telescopes to (Vx_end - Vx_start)/window: two samples of a speed
     # that an ESC sends every 10 ms with ~0.03 m/s noise give +-2 m/s^2 per 20 ms window, i.e. +-0.2

@@ -54,9 +54,8 @@ class MassConfig:
     # require a quasi-static car: |ax| and |ay| below this [m/s^2]. Not in the paper's Algorithm 1;
     # inf restores it exactly.
     accel_max_mps2: float = 1.0
-    settle_taus: float = (
-        5.0  # measured time (in tau) before the estimate counts as valid (5 tau: 99.3 %)
-    )
+    # measured time (in tau) before the estimate counts as valid (5 tau: 99.3 %)
+    settle_taus: float = 5.0
     # ... and a body at rest on its springs: after a stop the sprung mass heaves and pitches for a
     # second or more (the CommonRoad plant: +-4 % of mass in the deflections' sum at ~1.3 Hz) with
     # |ax| below accel_max. The raw mass must stay within still_dev_frac of the nominal mass of its
@@ -138,9 +137,8 @@ class MassEstimator:
         self._mc = list(self._m0)  # filtered corner masses [kg]
         # eqs. 7-10 transfer per unit mass and acceleration, over g: [kg per kg per m/s^2]
         self._k = (c["long"] / G, c["lat_f"] / G, c["lat_r"] / G)
-        self.corner_share = [
-            m / vehicle.m_empty_kg for m in self._m0
-        ]  # static load share per corner [-]
+        # static load share per corner [-]
+        self.corner_share = [m / vehicle.m_empty_kg for m in self._m0]
         self.state = MassState(value_kg=self.nominal_kg)
         self._still_a = exp_decay(self.dt, self.config.still_tau_s)
         self._still_hold = exp_decay(self.dt, 2.0 * self.config.still_tau_s)

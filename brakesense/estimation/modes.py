@@ -27,22 +27,18 @@ class WheelFlag(IntFlag):
     and the recorder's schema, before adding a flag)."""
 
     NONE = 0
-    MU_PRIOR = (
-        1  # no valid mu: the brake force used the prior bound (friction_filter.FrictionPrior)
-    )
+    # no valid mu: the brake force used the prior bound (friction_filter.FrictionPrior)
+    MU_PRIOR = 1
     MU_UPDATED = 2  # the ANN produced a new mu on this tick
     SLIP_CLAMPED = 4  # |sigma| mu0/mu reached 1.02 (Alg. 3 line 7): wheel near lock or mu too low
     FZ_EXTRAPOLATED = 8  # load outside the map's curves (eq. 27-28 extrapolation)
     LOW_SPEED = 16  # max(r omega, V_wx) < slip_v_min: slip reported as 0
-    WHEEL_SPEED_IMPLAUSIBLE = (
-        32  # stuck, or far from the other wheels: this wheel's estimates are invalid
-    )
-    DEFLECTION_IMPLAUSIBLE = (
-        64  # deflection outside the suspension travel: this wheel's estimates are invalid
-    )
-    FORCE_BALANCED = (
-        128  # the brake forces were corrected to the accelerometer's total (force_balance module)
-    )
+    # stuck, or far from the other wheels: this wheel's estimates are invalid
+    WHEEL_SPEED_IMPLAUSIBLE = 32
+    # deflection outside the suspension travel: this wheel's estimates are invalid
+    DEFLECTION_IMPLAUSIBLE = 64
+    # the brake forces were corrected to the accelerometer's total (force_balance module)
+    FORCE_BALANCED = 128
 
 
 def select_mode(

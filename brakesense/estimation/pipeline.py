@@ -116,7 +116,7 @@ from brakesense.estimation.slip_filter import SlipFilter
 from brakesense.estimation.speed_filter import SpeedFilter
 from brakesense.estimation.tire_map import DEFAULT_MAP_PATH, TireMap
 from brakesense.estimation.yaw_moment import YawMoment
-from brakesense.tire import Pac2002Tire
+from brakesense.tire import R_BY1, Pac2002Tire
 from brakesense.units import BAR, KPH, G
 from brakesense.vehicle import VehicleParams
 
@@ -190,12 +190,15 @@ class EstimatorConfig:
     mu_observer_ann_sigma: float = 0.15  # > 0
     # The yaw moment of the brake forces from the car's yaw and steering (yaw_moment module) as a
     # second measurement for the observer: what tells the two sides of a split-mu road apart.
-    # Relative standard deviation of its lateral term (a braked tire's cornering stiffness is below
-    # the tire file's); 0: off.
+    # Relative standard deviation of its lateral term: what the linear single-track model leaves
+    # unexplained (tires near saturation on a strongly split road: 0.15 raises the paper's split-mu
+    # brakings on both plants but costs the unseen 0.8/0.2 road's FR 0.80 -> 0.60, README); 0: off.
     mu_yaw_rel_sigma: float = 0.4
-    mu_yaw_corr_s: float = (
-        0.05  # how long its errors stay the same errors (the inputs' low-pass, an ABS phase)
-    )
+    # the yaw moment's cornering stiffness while braking at each wheel's load and slip (the tire's
+    # combined-slip weight), not the free-rolling tire's at the static loads
+    mu_yaw_braked_stiffness: bool = True
+    # how long its errors stay the same errors (the inputs' low-pass, an ABS phase)
+    mu_yaw_corr_s: float = 0.05
     # Low-pass on |slip| for the friction bound before the first window (module doc): under ABS a
     # wheel's slip overshoots its peak by ~1.5x on the first cycle, and |slip|/p_peak with it; the
     # cycle's mean sits at the peak. 0: the instantaneous slip.
@@ -212,9 +215,8 @@ class EstimatorConfig:
     mass: MassConfig = field(default_factory=MassConfig)
     friction: FrictionWindowConfig = field(default_factory=FrictionWindowConfig)
     plausibility: PlausibilityConfig = field(default_factory=PlausibilityConfig)
-    signal_checks: SignalCheckConfig = field(
-        default_factory=SignalCheckConfig
-    )  # rates and cross-checks
+    # rates and cross-checks
+    signal_checks: SignalCheckConfig = field(default_factory=SignalCheckConfig)
     force_balance: ForceBalanceConfig = field(default_factory=ForceBalanceConfig)
 
     @classmethod
@@ -288,12 +290,10 @@ class SensorSample:
     omega_radps: np.ndarray  # wheel spin speeds [rad/s]
     brake_on: bool = False  # brake switch / brake-light signal
     brake_pressure_Pa: float = NAN  # master-cylinder pressure; NaN when the car only has a switch
-    deflection_m: np.ndarray = field(
-        default_factory=lambda: np.full(4, NAN)
-    )  # spring deflections; NaN: none
-    brake_valid: bool = (
-        True  # False: the brake signals are unknown (stale): the tick is INVALID_INPUT
-    )
+    # spring deflections; NaN: none
+    deflection_m: np.ndarray = field(default_factory=lambda: np.full(4, NAN))
+    # False: the brake signals are unknown (stale): the tick is INVALID_INPUT
+    brake_valid: bool = True
     # How long ago the held values were sampled [s] (a bus message arrives every 10-20 ms and is
     # held until the next one; the service knows when each arrived): the slip compares a wheel speed
     # with the vehicle speed at that wheel speed's own instant. 0: sampled this tick (1 kHz
@@ -303,11 +303,12 @@ class SensorSample:
 
 
 SAMPLE_FIELDS = tuple(f.name for f in fields(SensorSample))
+# [4] per sample, [T, 4] in run_offline
 SAMPLE_WHEEL_FIELDS = (
     "omega_radps",
     "deflection_m",
     "omega_age_s",
-)  # [4] per sample, [T, 4] in run_offline
+)
 SAMPLE_FLAG_FIELDS = ("brake_on", "brake_valid")  # booleans
 _OPTIONAL_FIELDS = (
     "brake_on",
@@ -333,17 +334,14 @@ class Estimate:
     window_ready: bool = False  # a friction window completed (and the ANN ran) on this tick
     v0_mps: float = NAN  # speed latched at brake onset (NaN when not braking)
     input_faults: int = 0  # InputFault bits (signal_checks): inputs no car produces; 0: none
-    mu: np.ndarray = field(
-        default_factory=lambda: np.full(4, NAN)
-    )  # friction per wheel (friction_filter); NaN: never
+    # friction per wheel (friction_filter); NaN: never
+    mu: np.ndarray = field(default_factory=lambda: np.full(4, NAN))
     mu_valid: np.ndarray = field(default_factory=lambda: np.zeros(4, bool))
-    mu_age_s: np.ndarray = field(
-        default_factory=lambda: np.full(4, INF)
-    )  # since the last ANN update [s]
+    # since the last ANN update [s]
+    mu_age_s: np.ndarray = field(default_factory=lambda: np.full(4, INF))
     mu_used: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # mu the brake force used
-    fx_N: np.ndarray = field(
-        default_factory=lambda: np.full(4, NAN)
-    )  # brake force, < 0 braking [N]
+    # brake force, < 0 braking [N]
+    fx_N: np.ndarray = field(default_factory=lambda: np.full(4, NAN))
     fx_valid: np.ndarray = field(default_factory=lambda: np.zeros(4, bool))
     fz_N: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # vertical loads [N]
     slip: np.ndarray = field(default_factory=lambda: np.full(4, NAN))  # eq. 2 slip ratio [-]
@@ -485,7 +483,7 @@ class Estimator:
         self._observe_v_min = cfg.friction.v_emit_mps
         self._observe_total_min = -cfg.force_balance.min_total_N
         self.yaw = (
-            _yaw_moment(vehicle, self.dt, cfg.mu_yaw_rel_sigma)
+            _yaw_moment(vehicle, self.dt, cfg.mu_yaw_rel_sigma, cfg.mu_yaw_braked_stiffness)
             if self.friction_filter.observer and cfg.mu_yaw_rel_sigma > 0
             else None
         )
@@ -645,9 +643,9 @@ class Estimator:
             self._restart_filters()
         slip = kin.slip
         fz = self._loads(mass, ax, ay)
-        if self.yaw is not None:
-            self.yaw.update(yaw, ay, swa, vx, mass, brake)
         sf = self.slip_filter.update(slip, ages, kin.v_wx, kin.low_speed)
+        if self.yaw is not None:
+            self.yaw.update(yaw, ay, swa, vx, mass, brake, fz, sf)
         self._balance_tick(ax)
         flags = self._flags
         flags[0] = flags[1] = flags[2] = flags[3] = 0
@@ -903,9 +901,8 @@ class Estimator:
         """That wheel's estimates invalid (see the module doc); the other wheels are untouched."""
         for i in range(4):
             if wbad >> i & 1:
-                self.friction_filter.forget(
-                    i
-                )  # what the balance taught it before the fault was found
+                # what the balance taught it before the fault was found
+                self.friction_filter.forget(i)
                 e.fx_N[i] = NAN
                 e.slip[i] = NAN
                 e.mu_used[i] = NAN
@@ -957,7 +954,9 @@ class Estimator:
 _YAW_TAU_S = 0.05  # the yaw moment's inputs low-passed over this (tire relaxation, ABS cycle)
 
 
-def _yaw_moment(vehicle: VehicleParams, dt: float, rel_sigma: float) -> YawMoment | None:
+def _yaw_moment(
+    vehicle: VehicleParams, dt: float, rel_sigma: float, braked_stiffness: bool
+) -> YawMoment | None:
     """The yaw-moment measurement with the vehicle's tire file's cornering stiffness at the static
     axle loads, or None (logged) without a readable tire file."""
     fix = (
@@ -998,6 +997,7 @@ def _yaw_moment(vehicle: VehicleParams, dt: float, rel_sigma: float) -> YawMomen
         vehicle.tf_m,
         vehicle.tr_m,
         rel_sigma,
+        ky=tire.cornering_stiffness_curve() + (R_BY1,) if braked_stiffness else None,
     )
 
 
@@ -1036,9 +1036,8 @@ def _columns(samples: Mapping[str, np.ndarray]) -> tuple[int, dict[str, list]]:
 
 
 def _iter_samples(n: int, cols: dict[str, list]):
-    s = SensorSample(
-        0.0, 0.0, 0.0, 0.0, 0.0, np.zeros(4)
-    )  # every field is replaced by the first row
+    # every field is replaced by the first row
+    s = SensorSample(0.0, 0.0, 0.0, 0.0, 0.0, np.zeros(4))
     c = [cols[name] for name in SAMPLE_FIELDS]
     for k in range(n):
         (

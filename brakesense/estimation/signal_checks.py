@@ -70,13 +70,11 @@ class InputFault(IntFlag):
     doc)."""
 
     NONE = 0
-    WHEEL_SPEED_RATE = (
-        1  # a wheel speed changed faster than a wheel can (that wheel's bit in wheel_mask too)
-    )
+    # a wheel speed changed faster than a wheel can (that wheel's bit in wheel_mask too)
+    WHEEL_SPEED_RATE = 1
     VEHICLE_SPEED_RATE = 2
-    IMU_RATE = (
-        4  # longitudinal acceleration (jerk) or yaw rate (yaw acceleration): the IMU's message
-    )
+    # longitudinal acceleration (jerk) or yaw rate (yaw acceleration): the IMU's message
+    IMU_RATE = 4
     STEERING_RATE = 8
     SPEED_VS_ACCEL = 16  # vehicle speed against the integrated accelerometer
     WHEELS_VS_SPEED = 32  # wheel speeds against the vehicle speed
@@ -111,9 +109,8 @@ class SignalCheckConfig:
     enabled: bool = True
     clean_s: float = 0.5  # a fault clears this long after its last failure
     persist_s: float = 0.2  # a cross-check must fail this long in a row
-    v_min_mps: float = (
-        3.0  # below: no IMU rate, speed-vs-accelerometer or lateral check (stopping, parking)
-    )
+    # below: no IMU rate, speed-vs-accelerometer or lateral check (stopping, parking)
+    v_min_mps: float = 3.0
     # the longest frame period of the IMU and steering signals (the service sets it from the
     # configuration)
     frame_period_s: float = 0.02
@@ -160,9 +157,8 @@ def _clip(v: float, lim: float) -> float:
     return lim if v > lim else (-lim if v < -lim else v)
 
 
-_SAME_INSTANT_S = (
-    1e-7  # sample instants closer than this are the same sample (float rounding of t - age)
-)
+# sample instants closer than this are the same sample (float rounding of t - age)
+_SAME_INSTANT_S = 1e-7
 
 
 class _Rate:

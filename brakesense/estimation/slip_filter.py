@@ -34,12 +34,13 @@ class SlipFilter:
         self.v_min = v_min_mps
         self.slip = [NAN, NAN, NAN, NAN]  # the filtered slip per wheel
         self.p = [0.0, 0.0, 0.0, 0.0]  # its variance
+        # the last tick's wheel-speed ages: one not a tick older is new
         self.age = [
             INF,
             INF,
             INF,
             INF,
-        ]  # the last tick's wheel-speed ages: one not a tick older is new
+        ]
 
     def reset(self) -> None:
         """Start again from the next samples."""
@@ -86,9 +87,8 @@ class SlipFilter:
                     p = rv
                 else:
                     inn = slip[i] - f
-                    e2 = (
-                        inn * inn * jump - rv
-                    )  # variance at which this innovation is jump_sigma sigmas
+                    # variance at which this innovation is jump_sigma sigmas
+                    e2 = inn * inn * jump - rv
                     if e2 > p:
                         p = e2
                     g = p / (p + rv)

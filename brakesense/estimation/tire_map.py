@@ -98,12 +98,10 @@ class TireMap:
         w = (s - self.slip[j]) / (self.slip[j + 1] - self.slip[j])
         lo = self.fx0[k, j] * (1.0 - w) + self.fx0[k, j + 1] * w
         hi = self.fx0[k + 1, j] * (1.0 - w) + self.fx0[k + 1, j + 1] * w
-        a = (fz - self.fz[k]) / (
-            self.fz[k + 1] - self.fz[k]
-        )  # eq. 28 (a measured from the lower curve)
-        return np.where(
-            fz > 0.0, np.maximum(lo + a * (hi - lo), 0.0), 0.0
-        )  # eq. 27; no load, no force
+        # eq. 28 (a measured from the lower curve)
+        a = (fz - self.fz[k]) / (self.fz[k + 1] - self.fz[k])
+        # eq. 27; no load, no force
+        return np.where(fz > 0.0, np.maximum(lo + a * (hi - lo), 0.0), 0.0)
 
     def eval_scalar(self, fz: float, slip: float) -> float:
         """FX0 [N] at one (F_z, slip magnitude) on Python floats (NaN slip: the first grid point, no
@@ -335,9 +333,8 @@ def fz_curves_for(vehicle: VehicleParams) -> tuple[float, ...]:
     mass (1.37 x empty) braking at mu = 1; a car whose front wheel carries more then (heavier, a
     higher CG, a shorter wheelbase: m g (l_r + h) / 2 l at 1 g) gets curves up to its own.
     """
-    front_share = (vehicle.lr_m + vehicle.hc_m) / (
-        2.0 * vehicle.wheelbase_m
-    )  # one front wheel, braking at 1 g
+    # one front wheel, braking at 1 g
+    front_share = (vehicle.lr_m + vehicle.hc_m) / (2.0 * vehicle.wheelbase_m)
     need = front_share * 1.37 * vehicle.m_empty_kg * G
     curves = list(DEFAULT_FZ_CURVES_N)
     while curves[-1] < need:

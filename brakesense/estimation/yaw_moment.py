@@ -17,14 +17,19 @@ so, with the side slip eliminated and ``C_eq = C_f C_r / (C_f + C_r)``::
     M_x  = I_z r_dot + l_r m a_y - L F_yf                                        (N m)
 
 ``delta`` is the road-wheel angle (steering-wheel angle / ratio). The stiffnesses are the tire
-file's (``Pac2002Tire.cornering_stiffness`` at the static axle loads, two tires per axle); a braked
-tire near its peak has less, so the measurement's standard deviation is ``rel_sigma`` of the lateral
-term plus a floor for the yaw-rate derivative's and accelerometer's noise. The inputs are low-passed
+file's (``Pac2002Tire.cornering_stiffness``, two tires per axle): at the static axle loads, or, with
+``ky`` given, while braking each wheel's at its own load and reduced by its slip ratio with the
+Magic Formula's combined-slip weight ``G_yk = cos(atan(r_By1 kappa))`` (a braked tire near its peak
+slip has 15-20 % less; the load transfer raises the front axle's and lowers the rear's). The
+measurement's standard deviation is ``rel_sigma`` of the lateral term plus a floor for the yaw-rate
+derivative's and accelerometer's noise. The inputs are low-passed
 over ``tau_s`` (the tires' relaxation and the ABS cycle average out); ``FrictionFilter.observe_yaw``
 takes ``M_x`` as a measurement of the friction states.
 """
 
 from __future__ import annotations
+
+import math
 
 from brakesense.estimation.filters import ema_gain
 
@@ -50,6 +55,12 @@ class YawMoment:
         "half_t",
         "rel_sigma",
         "floor_Nm",
+        "ky_amp",
+        "ky_load",
+        "r_by1",
+        "cf0",
+        "cr0",
+        "c_eq0",
         "r_f",
         "ay_f",
         "delta_f",
@@ -75,13 +86,19 @@ class YawMoment:
         tr_m: float,
         rel_sigma: float = 0.4,
         floor_Nm: float = 150.0,
+        ky: tuple[float, float, float] | None = None,
     ) -> None:
-        cf, cr = c_front_N_per_rad, c_rear_N_per_rad
+        """``ky``: the tire's cornering stiffness as ``(A, B, r_By1)``, ``K_y(Fz) = A sin(2
+        atan(Fz / B))`` and the combined-slip weight's ``r_By1``, for the stiffness at each wheel's
+        load and slip while braking; None: the static axle stiffnesses throughout."""
+        self.cf0, self.cr0 = c_front_N_per_rad, c_rear_N_per_rad
+        self.ky_amp, self.ky_load, self.r_by1 = ky if ky is not None else (0.0, 1.0, 0.0)
         self.alpha = ema_gain(dt_s, tau_s)
         self.alpha_off = ema_gain(dt_s, OFFSET_TAU_S)
         self.inv_dt = 1.0 / dt_s
-        self.c_eq = cf * cr / (cf + cr)
-        self.c_eq_over_cr = cf / (cf + cr)
+        self.c_eq = self.c_eq_over_cr = 0.0
+        self._stiffness(self.cf0, self.cr0)
+        self.c_eq0 = self.c_eq
         self.L = lf_m + lr_m
         self.lr = lr_m
         self.iz = iz_kgm2
@@ -104,13 +121,44 @@ class YawMoment:
         self.var = INF
         self.ok = False
 
+    def _stiffness(self, cf: float, cr: float) -> None:
+        self.c_eq = cf * cr / (cf + cr)
+        self.c_eq_over_cr = cf / (cf + cr)
+
+    def _braked_stiffness(self, fz: list[float], slip: list[float]) -> None:
+        """The axle stiffnesses at each wheel's load ``fz`` [N] and slip ratio ``slip``; the static
+        ones where a load is not positive or a value is NaN (nothing to scale by)."""
+        b, r = self.ky_load, self.r_by1
+        cf = cr = 0.0
+        for i in range(4):
+            u, k = fz[i] / b, r * slip[i]
+            if not (u > 0.0 and k == k):
+                self._stiffness(self.cf0, self.cr0)
+                return
+            # sin(2 atan u) = 2u / (1 + u^2), cos(atan k) = 1 / sqrt(1 + k^2)
+            c = 2.0 * u / (1.0 + u * u) / math.sqrt(1.0 + k * k)
+            if i < 2:
+                cf += c
+            else:
+                cr += c
+        self._stiffness(self.ky_amp * cf, self.ky_amp * cr)
+
     def update(
-        self, yaw_rate: float, ay: float, swa: float, vx: float, mass: float, braking: bool
+        self,
+        yaw_rate: float,
+        ay: float,
+        swa: float,
+        vx: float,
+        mass: float,
+        braking: bool,
+        fz: list[float],
+        slip: list[float],
     ) -> bool:
         """One tick of the filters; :attr:`value` (M_x [N m]) and :attr:`var` where :attr:`ok`.
         While not braking the brake forces have no moment: what the model reads then is its offset
-        (a steering-angle or yaw-rate sensor offset, a tire pull), learnt over ``OFFSET_TAU_S`` and
-        taken off while braking."""
+        (a steering-angle or yaw-rate sensor offset, a tire pull), learnt over ``OFFSET_TAU_S`` with
+        the static stiffnesses and taken off while braking; ``fz`` [N] and ``slip`` per wheel give
+        the braked stiffnesses (with ``ky``)."""
         a = self.alpha
         delta = swa * self.inv_ratio
         r_f = self.r_f
@@ -131,13 +179,19 @@ class YawMoment:
         if not ok:
             self.ok = False
             return False
+        if braking and self.ky_amp > 0.0:
+            self._braked_stiffness(fz, slip)
+        else:
+            self._stiffness(self.cf0, self.cr0)
         may = mass * self.ay_f
         lat = self.c_eq * (self.delta_f - self.L * r_new / vx) + self.c_eq_over_cr * may
         m = self.iz * self.rdot_f + self.lr * may - self.L * lat
         if not braking:
             self.offset += (m - self.offset) * (1.0 if self.n_off == 0 else self.alpha_off)
             self.n_off += 1
-        self.value = m - self.offset
+        # the offset (learnt with the static stiffnesses) comes from the steering and yaw-rate
+        # terms, which scale with C_eq: taken off at the stiffness of the moment
+        self.value = m - self.offset * (self.c_eq / self.c_eq0)
         s = self.rel_sigma * self.L * lat
         self.var = s * s + self.floor_Nm * self.floor_Nm
         self.ok = ok

@@ -41,9 +41,8 @@ from brakesense.sim.traffic import TX_DELAY_US, sensor_frames
 class CanRun:
     """One run through the CAN path."""
 
-    est: dict[
-        str, np.ndarray
-    ]  # run_offline's arrays; the ticks before the first frame hold Estimate()'s defaults
+    # run_offline's arrays; the ticks before the first frame hold Estimate()'s defaults
+    est: dict[str, np.ndarray]
     held_fx: np.ndarray  # [T, 4] true force at the instant of the wheel speed held on each tick [N]
     held_index: np.ndarray  # [T, 4] the run's sample index of that instant (-1: no wheel speed yet)
     frames_in: int
@@ -72,9 +71,8 @@ def estimates_via_can(
     est = _empty_estimates(n)
     scalars = [(name, est[name]) for name in ESTIMATE_FIELDS if est[name].ndim == 1]
     wheels = [(name, est[name]) for name in ESTIMATE_FIELDS if est[name].ndim == 2]
-    src = np.full(
-        (n, 4), -1, dtype=np.int64
-    )  # sim sample index of the wheel speed held on each tick
+    # sim sample index of the wheel speed held on each tick
+    src = np.full((n, 4), -1, dtype=np.int64)
 
     def sink(t_us: int, s, e) -> None:
         k = int(round(t_us / dt_us))
@@ -94,9 +92,8 @@ def estimates_via_can(
     out: list = []
     for f in frames:
         core.process(f, out)
-    core.advance(
-        int(round(float(t[-1]) * 1e6)), out
-    )  # the ticks after the last frame, to the run's end
+    # the ticks after the last frame, to the run's end
+    core.advance(int(round(float(t[-1]) * 1e6)), out)
     fx_true = np.asarray(result.truth["fx_N"], dtype=float)
     idx = np.clip(src, 0, n - 1)
     held = np.take_along_axis(fx_true, idx, axis=0)

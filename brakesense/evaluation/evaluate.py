@@ -112,9 +112,8 @@ class RunEvaluation:
     phase: np.ndarray
     metrics: dict[str, dict[str, float]] = field(default_factory=dict)
     seconds: float = 0.0
-    can: object = (
-        None  # brakesense.evaluation.can_path.CanRun when evaluated through the CAN frames
-    )
+    # brakesense.evaluation.can_path.CanRun when evaluated through the CAN frames
+    can: object = None
 
     @property
     def has_braking(self) -> bool:

@@ -39,7 +39,6 @@ from urllib.parse import urlsplit
 from brakesense.errors import ConfigError
 from brakesense.estimation import DEFAULT_MODEL_PATH
 from brakesense.estimation.tire_map import DEFAULT_MAP_PATH
-from brakesense.fleet.tables import write_tables
 from brakesense.replay.events import wall_time
 from brakesense.replay.job import ReplayOptions, replay_file
 from brakesense.service.config import load_config
@@ -51,13 +50,14 @@ PART_DIR = "parts"
 PER_FILE_DIR = "files"
 PROGRESS_EVERY_S = 10.0
 CONNECT_TIMEOUT_S = 5.0
+# input frames dropped as bad (error/remote frames apart)
 BAD_FRAME_KINDS = (
     "dlc",
     "fd",
     "range",
     "nan",
     "e2e",
-)  # input frames dropped as bad (error/remote frames apart)
+)
 _CONFIG_IGNORED = {
     "source",
     "interface",
@@ -74,9 +74,8 @@ class FleetOptions:
     out_dir: Path
     config: str = "c_class_can"
     ray_address: str | None = None  # None: a local instance; "auto"; "HOST:PORT"; "ray://HOST:PORT"
-    workers: int | None = (
-        None  # local: CPUs given to Ray; a cluster: tasks in flight (default: its CPUs)
-    )
+    # local: CPUs given to Ray; a cluster: tasks in flight (default: its CPUs)
+    workers: int | None = None
     per_file: bool = False  # also write replay's MCAP and CSV per file under OUT/files/
     progress: bool = True
 
@@ -268,19 +267,19 @@ def run_fleet(files: list[Path], options: FleetOptions) -> FleetResult:
     ``OUT/files.parquet``."""
     import ray
 
+    from brakesense.fleet.tables import write_tables  # pyarrow (fleet extra)
+
     out = Path(options.out_dir)
     parts_dir = out / PART_DIR
     parts_dir.mkdir(parents=True, exist_ok=True)
-    cfg_sha = config_sha256(
-        options.config
-    )  # a bad configuration is one clear error before Ray starts
+    # a bad configuration is one clear error before Ray starts
+    cfg_sha = config_sha256(options.config)
     earlier = _load_parts(parts_dir, cfg_sha)
     by_stat = {
         (p["file"]["file"], p["file"]["size_bytes"], p["file"]["mtime_ns"]): p for p in earlier
     }
-    parts = {
-        p["file"]["file_sha256"]: p for p in earlier
-    }  # by content: a copy or a moved file is done too
+    # by content: a copy or a moved file is done too
+    parts = {p["file"]["file_sha256"]: p for p in earlier}
     result = FleetResult()
     todo: list[Path] = []
     chosen: dict[str, dict] = {}  # input path -> its part

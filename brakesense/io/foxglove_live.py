@@ -65,9 +65,8 @@ class FoxgloveLive:
                 "--foxglove needs the foxglove-sdk package: pip install 'brakesense[foxglove]' "
                 "(tools/setup.sh installs it)"
             ) from None
-        self._ctx = (
-            foxglove.Context()
-        )  # its own: nothing else in the process logs to these channels
+        # its own: nothing else in the process logs to these channels
+        self._ctx = foxglove.Context()
         try:
             self.server = foxglove.start_server(
                 name="brakesense", host=host, port=port, context=self._ctx

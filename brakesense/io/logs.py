@@ -35,9 +35,9 @@ import zlib
 from collections.abc import Iterator
 from contextlib import closing
 from pathlib import Path
+from typing import TYPE_CHECKING
 from urllib.parse import quote
 
-import can
 from mcap.reader import make_reader
 
 from brakesense.errors import ConfigError
@@ -52,15 +52,19 @@ from brakesense.service.frames import (
     frame_to_message,
 )
 
+if TYPE_CHECKING:
+    import can
+
 log = logging.getLogger(__name__)
 
 SUFFIXES = (".log", ".asc", ".blf", ".trc", ".csv", ".db", ".mf4", ".mcap")
+# the text formats also as FILE.SUFFIX.gz (python-can's habit)
 GZIPPED = (
     ".log",
     ".asc",
     ".trc",
     ".csv",
-)  # the text formats also as FILE.SUFFIX.gz (python-can's habit)
+)
 # not .db: python-can's SqliteWriter wrote 501 of 7761 frames before its stop() returned (it writes
 # from a thread of its own); the readers take .db
 WRITABLE = (".log", ".asc", ".blf", ".trc", ".csv", ".mf4", ".mcap")
@@ -132,6 +136,8 @@ def expected_items(path: str | Path) -> int | None:
     wrote); estimated for text logs from the file size and the mean length of the first lines (a .gz
     by its trailer's uncompressed size); None where the format says nothing cheaply (MF4,
     damage)."""
+    import can
+
     path = Path(path)
     try:
         suffix, gz = log_format(path)
@@ -250,6 +256,8 @@ def _frame_line(line: str, stripped: str, lineno: int, report: ReadReport) -> bo
 
 
 def _read_candump(path: Path, report: ReadReport) -> Iterator[can.Message]:
+    import can
+
     chunk: list[str] = []
     for lineno, line in _lines(path, report):
         stripped = line.strip()
@@ -294,6 +302,8 @@ def _python_can_frame(stripped: str, lineno: int, report: ReadReport) -> Frame |
     """A line the format check accepts but the plain pattern does not (remote, CAN FD, odd spacing),
     parsed by python-can as before; None (skipped, noted) where python-can cannot parse it (an FD
     flag digit A-F)."""
+    import can
+
     try:
         msg = next(iter(can.CanutilsLogReader(io.StringIO(stripped))))
     except (ValueError, StopIteration) as exc:
@@ -304,6 +314,8 @@ def _python_can_frame(stripped: str, lineno: int, report: ReadReport) -> Frame |
 
 
 def _read_python_can(path: Path, report: ReadReport) -> Iterator[can.Message]:
+    import can
+
     try:
         reader = can.LogReader(path)
     except Exception as exc:  # python-can raises many types for unreadable headers
@@ -333,6 +345,8 @@ class _CandumpWriter:
     A ``.gz`` has no time or name in its header: the same frames give the same bytes."""
 
     def __init__(self, path: Path, gz: bool, channel: str) -> None:
+        import can
+
         self._raw = path.open("wb") if gz else None
         self._fh = (
             io.TextIOWrapper(gzip.GzipFile(fileobj=self._raw, mode="wb", mtime=0, filename=""))
@@ -361,6 +375,8 @@ class _PythonCanWriter:
     """python-can's writer of the suffix (``can.Logger``), with direction and channel."""
 
     def __init__(self, path: Path, channel: str) -> None:
+        import can
+
         self._writer = can.Logger(path)
         self._channel = channel
 

@@ -103,6 +103,7 @@ def read_mcap_frames(path: Path, report) -> Iterator[Frame | Advance]:
         if m is not None and not len(m[8]) & 1:
             report.frames += 1
             t_us, can_id, ext, rtr, err, fd, _dlc, hexdata = m.groups()
+            # FD kept: live, an FD frame on a classic ID is dropped
             yield Frame(
                 int(t_us),
                 int(can_id),
@@ -111,7 +112,7 @@ def read_mcap_frames(path: Path, report) -> Iterator[Frame | Advance]:
                 rtr == b"true",
                 err == b"true",
                 fd == b"true",
-            )  # FD kept: live, an FD frame on a classic ID is dropped
+            )
             continue
         try:
             d = json.loads(data)

@@ -74,9 +74,8 @@ class ChunkedWriter:
         self._indexes = indexes
         self._compress = _compressor(compression, level)
         self._compression = compression
-        self._records = (
-            RecordBuilder()
-        )  # records outside chunks, written to the stream on each _flush
+        # records outside chunks, written to the stream on each _flush
+        self._records = RecordBuilder()
         self._schemas: OrderedDict[int, Schema] = OrderedDict()
         self._channels: OrderedDict[int, Channel] = OrderedDict()
         self._chunk_indexes: list[ChunkIndex] = []

@@ -356,12 +356,13 @@ def estimate_text(rec: tuple) -> str | None:
     return None if "(" in text else json_tokens(text)
 
 
+# the record kinds written as protobuf (records_pb)
 PB_MESSAGES = {
     "rx": "brakesense.pb.CanFrame",
     "tx": "brakesense.pb.CanFrame",
     "in": "brakesense.pb.Inputs",
     "est": "brakesense.pb.Estimate",
-}  # the record kinds written as protobuf (records_pb)
+}
 
 
 def record_bytes(rec: tuple) -> tuple[str, int, bytes]:
@@ -576,9 +577,8 @@ class McapRecorder:
         self.dropped = 0  # records dropped because the queue was full (the disk too slow)
         self.lost = 0  # records dropped because the recorder could not write (error state)
         self.written = 0
-        self.flushed = (
-            0  # records written when the last chunk was flushed: on disk even after a SIGKILL
-        )
+        # records written when the last chunk was flushed: on disk even after a SIGKILL
+        self.flushed = 0
         self.write_errors = 0  # write errors (episodes) since start
         self.files: list[Path] = []
         self.error: str | None = None
@@ -587,9 +587,8 @@ class McapRecorder:
         self._file: McapFile | None = None
         self._dropping_since = 0.0
         self._next_retry = 0.0
-        self._recovering = (
-            False  # a new file after an error: recovered once data has been flushed to it
-        )
+        # a new file after an error: recovered once data has been flushed to it
+        self._recovering = False
 
     # --- loop side -----------------------------------------------------------------------------
     def put(self, rec: tuple) -> None:
@@ -684,9 +683,8 @@ class McapRecorder:
         except Exception as exc:  #
             self._failed(exc, "cannot open a new recording")
             return
-        self._recovering = (
-            True  # still ERROR until data is on disk (a nearly full disk takes a header only)
-        )
+        # still ERROR until data is on disk (a nearly full disk takes a header only)
+        self._recovering = True
 
     def _recovered(self) -> None:
         self._recovering = False
@@ -788,11 +786,12 @@ def iter_messages(path: str | Path, topics: set[str] | None = None):
     """(topic, log_time_ns, document) in file order, the document as the JSON channel has it (a
     protobuf record decoded to the same keys, NaN where JSON has null); tolerant of a truncated file
     (killed writer)."""
+    # the JSON channel's doc
     decoders = {
         "brakesense.pb.Inputs": pb.decode_inputs,
         "brakesense.pb.Estimate": pb.decode_estimate,
         "brakesense.pb.CanFrame": lambda data: frame_json(pb.decode_frame(data)),
-    }  # the JSON channel's doc
+    }
 
     channels: dict[int, tuple[str, object]] = {}
     schemas: dict[int, str] = {}
@@ -835,11 +834,12 @@ def _undecodable(data: bytes):
     raise ValueError("a protobuf schema this reader does not know")
 
 
+# recorded since 2026-12: older files lack them
 _LATER_INPUTS = (
     "brake_valid",
     "vx_age_s",
     "omega_age_s",
-)  # recorded since 2026-12: older files lack them
+)
 _ROWS_PER_PART = 65536
 
 
@@ -847,14 +847,12 @@ _ROWS_PER_PART = 65536
 class RecordedInputs:
     """A recording's ``/brakesense/inputs`` (:func:`read_inputs`)."""
 
-    samples: dict[
-        str, np.ndarray
-    ]  # run_offline's samples: SensorSample field -> [T] or [T, 4], null -> NaN
+    # run_offline's samples: SensorSample field -> [T] or [T, 4], null -> NaN
+    samples: dict[str, np.ndarray]
     t_s: np.ndarray  # [T] data time of each tick [s]
     stale: np.ndarray  # [T] the InputStale bitmask
-    breaks: (
-        np.ndarray
-    )  # indices i where tick i does not follow tick i - 1 (a data-time jump, lost records)
+    # indices i where tick i does not follow tick i - 1 (a data-time jump, lost records)
+    breaks: np.ndarray
 
 
 def read_inputs(path: str | Path, tick_ms: float = 1.0) -> RecordedInputs:

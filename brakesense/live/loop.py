@@ -211,9 +211,8 @@ class LiveService:
             kw["can_filters"] = can_filters(self.core)
         quiet = logging.getLogger("can")
         level = quiet.level
-        quiet.setLevel(
-            logging.CRITICAL
-        )  # python-can logs its own copy of the error we report in one line
+        # python-can logs its own copy of the error we report in one line
+        quiet.setLevel(logging.CRITICAL)
         try:
             return open_bus(self.cfg.interface, self.cfg.channel, **kw)
         finally:

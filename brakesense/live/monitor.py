@@ -85,9 +85,8 @@ class MonitorState:
         (``data_time``: within the last second of data before its newest frame)."""
         with self._lock:
             if self.data_time:
-                b = self.data_arrivals.get(
-                    name
-                )  # within the last second of the newest data of any message:
+                # within the last second of the newest data of any message:
+                b = self.data_arrivals.get(name)
                 newest = self._newest_t  # a message that stopped goes to 0
                 return float(sum(1 for t in b if newest - t < 1_000_000)) if b else 0.0
             return float(sum(1 for t in self.arrivals[name] if now - t <= 1.0))

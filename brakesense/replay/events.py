@@ -37,9 +37,8 @@ from brakesense.units import WHEELS
 
 MERGE_GAP_S = 0.1  # BrakeActive dropouts shorter than this belong to the same event
 SAMPLE_US = 10_000  # the measured speed and acceleration, one sample per 10 ms of data
-EPOCH_MIN_US = (
-    10**15
-)  # data time beyond this (2001-09-09) is a wall-clock time stamp (candump -t a, python-can)
+# data time beyond this (2001-09-09) is a wall-clock time stamp (candump -t a, python-can)
+EPOCH_MIN_US = 10**15
 assert len(STALE_GROUP_NAMES) == len(INPUT_GROUPS)
 
 

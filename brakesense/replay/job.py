@@ -46,13 +46,11 @@ class ReplayOptions:
     out_dir: str | None = None  # where outputs go (one sub-folder per input file when several)
     mcap: bool = True  # write an MCAP of inputs, estimates, sent frames and diagnostics
     csv: bool = True  # write a CSV of the decoded estimate frames
-    report_dir: str | None = (
-        None  # write PNG plots and a summary here (with ground truth: the accuracy table)
-    )
+    # write PNG plots and a summary here (with ground truth: the accuracy table)
+    report_dir: str | None = None
     progress: bool = False
-    events: bool = (
-        False  # derive the braking events and the status figures (brakesense.replay.events)
-    )
+    # derive the braking events and the status figures (brakesense.replay.events)
+    events: bool = False
 
 
 @dataclass
@@ -63,9 +61,8 @@ class ReplaySummary:
     damaged: bool = False
     problems: list[str] = field(default_factory=list)
     data_s: float = 0.0
-    t_first_us: int | None = (
-        None  # the first frame's data time (the log's own clock: epoch on candump -t a)
-    )
+    # the first frame's data time (the log's own clock: epoch on candump -t a)
+    t_first_us: int | None = None
     wall_s: float = 0.0
     realtime_factor: float = 0.0
     frames_out: int = 0
@@ -73,18 +70,14 @@ class ReplaySummary:
     accuracy: dict | None = None
     outputs: list[str] = field(default_factory=list)
     diagnostics: dict = field(default_factory=dict)
-    error: str | None = (
-        None  # the file gave nothing to estimate from (one line naming the problem and the fix)
-    )
-    warnings: list[str] = field(
-        default_factory=list
-    )  # estimated, but the user must know this (one line each)
-    events: list[dict] = field(
-        default_factory=list
-    )  # with ReplayOptions.events: one row per braking event
-    status: dict = field(
-        default_factory=dict
-    )  # with ReplayOptions.events: state and stale shares (BS_Status)
+    # the file gave nothing to estimate from (one line naming the problem and the fix)
+    error: str | None = None
+    # estimated, but the user must know this (one line each)
+    warnings: list[str] = field(default_factory=list)
+    # with ReplayOptions.events: one row per braking event
+    events: list[dict] = field(default_factory=list)
+    # with ReplayOptions.events: state and stale shares (BS_Status)
+    status: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return asdict(self)

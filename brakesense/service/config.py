@@ -187,13 +187,11 @@ class InputSpec:
     timeout_ms: float
     range: tuple[float | None, float | None] | None = None
     check_range: bool = True
-    on_values: tuple[float, ...] | None = (
-        None  # brake_switch: values meaning pressed (None: non-zero)
-    )
+    # brake_switch: values meaning pressed (None: non-zero)
+    on_values: tuple[float, ...] | None = None
     unit: str = ""
-    cycle_ms: float | None = (
-        None  # the message's DBC cycle time (GenMsgCycleTime), None where it has none
-    )
+    # the message's DBC cycle time (GenMsgCycleTime), None where it has none
+    cycle_ms: float | None = None
 
 
 @dataclass(frozen=True)
@@ -201,9 +199,8 @@ class OutputConfig:
     enabled: bool = True
     cycle_ms: int = 10
     status_cycle_ms: int = 100
-    ids: dict[str, int] = field(
-        default_factory=dict
-    )  # message name -> CAN ID (overrides of the DBC)
+    # message name -> CAN ID (overrides of the DBC)
+    ids: dict[str, int] = field(default_factory=dict)
     extended_ids: bool = False
     dbc_path: Path | None = None  # None: the shipped brakesense.dbc
     # bus safety: another node sending on one of brakesense's output IDs stops all transmission
@@ -222,9 +219,8 @@ class InputE2E:
     counter: str | None = None  # counter signal: +1 per transmission, 0 after counter_max
     counter_max: int = 14
     max_delta: int = 1  # a step up to this is accepted (max_delta - 1 frames lost on the way)
-    crc: str | None = (
-        None  # CRC-8/SAE-J1850 over data_id (low, high byte) and the other payload bytes
-    )
+    # CRC-8/SAE-J1850 over data_id (low, high byte) and the other payload bytes
+    crc: str | None = None
     data_id: int = 0
     clean_ms: float = 500.0  # after a failure, the message's frames are used again after this long
 
@@ -241,16 +237,16 @@ class RecordConfig:
     inputs: bool = True
     estimates: bool = True
     queue_size: int = 200_000
-    retry_s: float = (
-        5.0  # after a write error (disk full, directory gone): try a new file this often
-    )
-    encoding: str = (
-        "protobuf"  # frames, inputs and estimates as protobuf (records_pb); "json": as text
-    )
+    # after a write error (disk full, directory gone): try a new file this often
+    retry_s: float = 5.0
+    # frames, inputs and estimates as protobuf (records_pb); "json": as text
+    encoding: str = "protobuf"
     # chunk and message indexes (Foxglove seeks with them); false: a third smaller at full traffic,
     # read in file order (python's mcap, Foxglove's unindexed source, replay)
     indexes: bool = True
-    compression_level: int = 3  # zstd's level: 9 is ~5 % smaller for ~10 ms CPU per second of data
+    # zstd's level; 9 at full traffic without indexes: 224 -> 216 kB/s for ~13 ms more CPU per
+    # second of data (README "Performance")
+    compression_level: int = 3
 
 
 @dataclass(frozen=True)
@@ -278,9 +274,8 @@ class ServiceConfig:
     tire_map: Path | None = None
     brake_pressure_threshold_Pa: float = 0.5 * BAR
     mu_prior: float = 1.0
-    method: str = (
-        "brakesense"  # or "paper": without brakesense's additions (EstimatorConfig.paper())
-    )
+    # or "paper": without brakesense's additions (EstimatorConfig.paper())
+    method: str = "brakesense"
     degradations: tuple[str, ...] = ()
     # [estimator.checks]: SignalCheckConfig overrides (brake_switch is set from the inputs)
     signal_checks: tuple[tuple[str, float | bool], ...] = ()
@@ -595,10 +590,11 @@ def _optional_path(v, base_dir: Path | None, where: str) -> Path | None:
 def _parse_checks(table: dict, source: str) -> tuple[tuple[str, float | bool], ...]:
     """``[estimator.checks]``: the input checks' settings by their ``SignalCheckConfig`` names (SI
     units in the names), validated here so that a bad value fails at load, not at the first tick."""
+    # from the inputs
     names = {f.name for f in fields(SignalCheckConfig)} - {
         "brake_switch",
         "frame_period_s",
-    }  # from the inputs
+    }
     _unknown(table, names, f"{source} [estimator.checks]")
     where = f"{source}: [estimator.checks]"
     items = []

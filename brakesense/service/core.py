@@ -77,12 +77,10 @@ from brakesense.vehicle import file_sha256
 
 log = logging.getLogger("brakesense.serve")
 NAN = math.nan
-MAX_GAP_S = (
-    5.0  # a forward jump of data time beyond this restarts the tick grid and resets the estimator
-)
-SHED_LAG_US = (
-    20_000  # live: this far behind the bus, the per-tick records are shed (recording detail first)
-)
+# a forward jump of data time beyond this restarts the tick grid and resets the estimator
+MAX_GAP_S = 5.0
+# live: this far behind the bus, the per-tick records are shed (recording detail first)
+SHED_LAG_US = 20_000
 RESUME_LAG_US = 5_000  # and recorded again once the loop is this close
 # a frame stamped this much before the current tick: the clock stepped back, restart the grid
 MAX_BACK_S = 0.1
@@ -92,9 +90,8 @@ _W = tuple(SLOT[k] for k in WHEEL_SPEED_INPUTS)
 _BP, _BS = SLOT["brake_pressure"], SLOT["brake_switch"]
 _D = tuple(SLOT[k] for k in DEFLECTION_INPUTS)
 FOREVER_US = 1 << 62
-CONFLICT_REPORT_US = (
-    1_000_000  # BS_Diag.IdConflict stays set this long after the last foreign frame
-)
+# BS_Diag.IdConflict stays set this long after the last foreign frame
+CONFLICT_REPORT_US = 1_000_000
 
 
 class _E2ECheck:
@@ -127,9 +124,8 @@ class _E2ECheck:
         self.blocked_until = -(1 << 62)
 
     def _counter(self, data: bytes) -> int:
-        lay = (
-            self.counter_at
-        )  # pos: the LSB in the payload read as one integer of the signal's byte order
+        # pos: the LSB in the payload read as one integer of the signal's byte order
+        lay = self.counter_at
         return (int.from_bytes(data, "big" if lay.big_endian else "little") >> lay.pos) & lay.mask
 
     def check(self, data: bytes, t: int) -> int:
@@ -214,9 +210,8 @@ class InputAggregator:
             k: int(round((mc.cycle_time_ms or 0) * 1000)) for k, (mc, _, _) in self.routes.items()
         }
         self.last_rx: dict[int, int | None] = {k: None for k in self.routes}
-        self.ever_rx: set[int] = (
-            set()
-        )  # input messages seen at least once (decodable), whatever came after
+        # input messages seen at least once (decodable), whatever came after
+        self.ever_rx: set[int] = set()
         self.missed = 0
         self.r_eff = cfg.vehicle.r_eff_m
         self.stale_groups = [
@@ -331,9 +326,8 @@ class InputAggregator:
             if t <= u[i]:
                 om[k] = v[i]
                 a = t - stamp[i]
-                age[k] = (
-                    a * 1e-6 if a > 0 else 0.0
-                )  # never negative (a frame stamped ahead of a stepped-back clock)
+                # never negative (a frame stamped ahead of a stepped-back clock)
+                age[k] = a * 1e-6 if a > 0 else 0.0
             else:
                 om[k] = NAN
                 wheels_fresh = False
@@ -359,9 +353,8 @@ class InputAggregator:
         bs_fresh = c[_BS] and t <= u[_BS]
         s.brake_pressure_Pa = v[_BP] if bp_fresh else NAN
         s.brake_on = bool(bs_fresh and v[_BS] > 0.5)
-        s.brake_valid = bool(
-            bp_fresh or bs_fresh
-        )  # every configured brake input stale: braking unknown
+        # every configured brake input stale: braking unknown
+        s.brake_valid = bool(bp_fresh or bs_fresh)
         d = s.deflection_m
         for k in range(4):
             i = _D[k]
@@ -386,20 +379,16 @@ class CoreStats:
     advances: int = 0
     late_ticks: int = 0  # live only: ticks run more than late_ms behind the bus
     lag_max_us: int = 0
-    lag_hist: list = field(
-        default_factory=lambda: [0] * 8
-    )  # <0.1, <0.3, <1, <3, <10, <30, <100 ms, more
+    # <0.1, <0.3, <1, <3, <10, <30, <100 ms, more
+    lag_hist: list = field(default_factory=lambda: [0] * 8)
     outputs: int = 0
-    outputs_held: int = (
-        0  # output frames not produced while transmission was held (foreign frames on our IDs)
-    )
+    # output frames not produced while transmission was held (foreign frames on our IDs)
+    outputs_held: int = 0
     foreign_frames: int = 0  # frames on brakesense's output IDs that another node sent
-    ticks_skipped: int = (
-        0  # data time that passed in one Advance beyond MAX_GAP_S (an outage): not run, state kept
-    )
-    shed_ticks: int = (
-        0  # live: ticks whose input and estimate records were shed while the loop was behind
-    )
+    # data time that passed in one Advance beyond MAX_GAP_S (an outage): not run, state kept
+    ticks_skipped: int = 0
+    # live: ticks whose input and estimate records were shed while the loop was behind
+    shed_ticks: int = 0
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -508,9 +497,8 @@ def build_estimator(cfg: ServiceConfig, ann=None, tire_map=None):
         raise ConfigError(f"{exc} (configuration {cfg.source}: [estimator])") from exc
     warning = model_vehicle_mismatch(cfg, getattr(est.ann, "metadata", {}) or {})
     if warning and (cfg.source, warning) not in _WARNED:
-        _WARNED.add(
-            (cfg.source, warning)
-        )  # once per process: replay builds one estimator per input file
+        # once per process: replay builds one estimator per input file
+        _WARNED.add((cfg.source, warning))
         log.warning("%s", warning)
     return est
 
@@ -787,9 +775,8 @@ class ServiceCore:
         if b.state == BusState.ERROR_ACTIVE:
             self.bus_episode.clear()
         elif not self.bus_episode.hit(b.state.name):
-            log.warning(
-                "CAN bus state now %s", b.state.name
-            )  # a change within the episode (e.g. to bus-off)
+            # a change within the episode (e.g. to bus-off)
+            log.warning("CAN bus state now %s", b.state.name)
 
     def _on_foreign(self, f: Frame) -> None:
         """A frame on one of our output IDs that we did not send: an ID conflict on the bus."""

@@ -20,9 +20,8 @@ class Frame(NamedTuple):
     is_extended: bool = False
     is_remote: bool = False
     is_error: bool = False
-    is_fd: bool = (
-        False  # a CAN FD frame (counted and dropped on IDs the DBC defines as classic CAN)
-    )
+    # a CAN FD frame (counted and dropped on IDs the DBC defines as classic CAN)
+    is_fd: bool = False
 
     @property
     def t_s(self) -> float:
@@ -108,9 +107,8 @@ def candump_frame(ts: str, ident: str, data: str) -> Frame:
     """A plain candump line's fields (``CANDUMP_PLAIN``'s groups) -> Frame, exactly as python-can's
     ``CanutilsLogReader`` followed by ``frame_from_message`` gives it."""
     try:
-        t_us = round(
-            float(ts) * 1e6
-        )  # python-can parses the timestamp as a float; frame_from_message rounds
+        # python-can parses the timestamp as a float; frame_from_message rounds
+        t_us = round(float(ts) * 1e6)
     except OverflowError:  # hundreds of digits: infinite as a float; frame_from_message makes it 0
         t_us = 0
     can_id = int(ident, 16)

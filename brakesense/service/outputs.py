@@ -86,9 +86,8 @@ class _Out:
         self.counter = 0
         alive = next(s for s in codec.layouts if s.name == "AliveCounter")
         self.counter_at = (alive.pos // 8, alive.pos % 8)  # (byte, shift): checked in _prepare
-        self.positional: Callable[..., bytes] | None = (
-            None  # (*values, counter, crc, *zeros): _positional_codec
-        )
+        # (*values, counter, crc, *zeros): _positional_codec
+        self.positional: Callable[..., bytes] | None = None
         self.zeros: tuple[int, ...] = ()
         names = _EST_SIGNALS.get(name)
         if names is not None and set(names) <= set(codec.signal_names):

@@ -73,9 +73,8 @@ class Hydraulics:
     lag_rear_s: float = 0.035
     build_rate_max_Pa_s: float = 1500.0 * BAR  # inlet valve open
     dump_rate_Pa_s: float = 1800.0 * BAR  # outlet valve open, pump running
-    full_pressure_Pa: float = (
-        150.0 * BAR
-    )  # the pressure at which the brakes give the parameter set's a_max
+    # the pressure at which the brakes give the parameter set's a_max
+    full_pressure_Pa: float = 150.0 * BAR
 
 
 @dataclass(frozen=True)
@@ -101,9 +100,8 @@ class AbsParams:
 class SensorParams:
     """The plant's sensor set: (noise std, quantum) in SI units; biases drawn once per run."""
 
-    wheel_window_s: float = (
-        0.004  # tooth-period measurement window (averages the wheel speed over it)
-    )
+    # tooth-period measurement window (averages the wheel speed over it)
+    wheel_window_s: float = 0.004
     wheel_noise_radps: float = 0.03
     wheel_jitter_rel: float = 0.002  # tooth-pitch error: noise proportional to speed
     wheel_quantum_radps: float = 0.02
@@ -456,9 +454,8 @@ def equilibrium_state(p, vx_mps: float, init_mb: Callable) -> list[float]:
     the first second."""
     x = [float(v) for v in init_mb([0.0, 0.0, 0.0, vx_mps, 0.0, 0.0, 0.0], p)]
     z_f, z_r = x[16], x[21]
-    pitch = (z_r - z_f) / (
-        p.a + p.b
-    )  # SAE pitch (nose up positive) that levels both axles' springs
+    # SAE pitch (nose up positive) that levels both axles' springs
+    pitch = (z_r - z_f) / (p.a + p.b)
     x[8] = pitch
     x[11] = z_f + p.a * pitch
     return x
@@ -632,9 +629,8 @@ class _Run:
         gf, gr = brake_gains_Nm_per_Pa(parameters(o.parameter_set), o.hydraulics)
         self.gain = (gf, gf, gr, gr)
         self.abs = Abs(o.abs, p.R_w)
-        self.stopped_sliding = (
-            0  # ticks on which a car sliding at walking pace was taken as stopped
-        )
+        # ticks on which a car sliding at walking pace was taken as stopped
+        self.stopped_sliding = 0
         hyd = o.hydraulics
         self.lags = (hyd.lag_front_s, hyd.lag_front_s, hyd.lag_rear_s, hyd.lag_rear_s)
         self.abs_every = max(1, int(round(o.abs.loop_s / o.dt_s)))  # ticks per ABS loop
@@ -903,9 +899,8 @@ def apply_sensors(
     """The plant's sensor view of the true signals (exact copies when the run has noise off)."""
     if not spec.sensors.noise:
         return {k: np.array(v, dtype=float) for k, v in true.items()}
-    rng = np.random.default_rng(
-        [spec.sensors.seed, run_index, 0xC0]
-    )  # another stream than the simulator's
+    # another stream than the simulator's
+    rng = np.random.default_rng([spec.sensors.seed, run_index, 0xC0])
 
     def q(x: np.ndarray, quantum: float) -> np.ndarray:
         return np.round(x / quantum) * quantum

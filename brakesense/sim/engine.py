@@ -514,9 +514,8 @@ class _Batch:
         p_cmd4 = p_cmd[:, None]
         lagged = pw + dt / tau * (p_cmd4 - pw)
         peak = self.tire.peak_slip(np.maximum(fz, 1.0), mu)
-        scale = np.where(
-            self.abs_fixed, 1.0, peak
-        )  # "fixed": absolute thresholds, blind to the tire
+        # "fixed": absolute thresholds, blind to the tire
+        scale = np.where(self.abs_fixed, 1.0, peak)
         slip_mag = -kappa
         engaged = self.abs_on & (p_cmd4 > 0) & (vx[:, None] > ABS_MIN_SPEED_MPS)
         dump = engaged & (slip_mag > self.abs_hi * scale)

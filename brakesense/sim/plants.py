@@ -33,9 +33,8 @@ class Plant:
     name: str  # "sim" or "commonroad:N"
     description: str
     simulate: Callable  # (runs, progress) -> list[RunResult]
-    vehicle_file: (
-        Path | None
-    )  # the car the shipped scenarios are retargeted to (None: the car they name)
+    # the car the shipped scenarios are retargeted to (None: the car they name)
+    vehicle_file: Path | None
     calibration: Path | None  # the shipped service configuration calibrated for this plant's car
 
 

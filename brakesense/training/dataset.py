@@ -501,9 +501,8 @@ def extra_training_scenarios(seed: int = EXTRA_SEED) -> list[dict]:
 
 # --- the training design for a given car
 # -------------------------------------------------------------
-ScenarioRef = (
-    str | Path | dict
-)  # shipped scenario name, path to a scenario file, or a parsed scenario table
+# shipped scenario name, path to a scenario file, or a parsed scenario table
+ScenarioRef = str | Path | dict
 
 
 def _is_shipped_design(sc: ScenarioRef) -> bool:

@@ -23,13 +23,6 @@ from brakesense.estimation.tire_map import DEFAULT_MAP_PATH, TireMap, build_tire
 from brakesense.sim.scenario import load_scenario
 from brakesense.tire import DEFAULT_TIR, Pac2002Tire
 from brakesense.training.dataset import build_window_set
-from brakesense.training.train import (
-    TrainConfig,
-    build_summary,
-    export_and_verify,
-    train,
-    write_report,
-)
 from brakesense.vehicle import (
     DEFAULT_VEHICLE,
     VEHICLE_DIR,
@@ -82,12 +75,10 @@ class TrainJob:
     command: str
     epochs: int = DEFAULT_EPOCHS
     seed: int = DEFAULT_SEED
-    vehicle: str | Path | None = (
-        None  # simulate on this car (path or shipped name); None: the scenarios' own
-    )
-    tire_map: Path | None = (
-        None  # the car's FX0 map for the features; None: the shipped one or the car's tire
-    )
+    # simulate on this car (path or shipped name); None: the scenarios' own
+    vehicle: str | Path | None = None
+    # the car's FX0 map for the features; None: the shipped one or the car's tire
+    tire_map: Path | None = None
     report: Path | None = None
     progress: bool = True
 
@@ -133,9 +124,8 @@ def features_tire_map(vehicle: VehicleParams, path: Path | None):
         return TireMap.load(path)
     tir = vehicle.tire_path()
     if tir.resolve() == Path(DEFAULT_TIR).resolve():
-        return TireMap.load(
-            DEFAULT_MAP_PATH
-        )  # the shipped map is the sedan tire's (bit-identical features)
+        # the shipped map is the sedan tire's (bit-identical features)
+        return TireMap.load(DEFAULT_MAP_PATH)
     log.info(
         "features with a tire map of %s (built in memory; `brakesense tire-map` writes one)", tir
     )
@@ -187,6 +177,8 @@ def write_job_report(
 ) -> None:
     """Write the training report into ``report`` and log its files (``t0``: when the job started,
     on ``time.perf_counter``'s clock)."""
+    from brakesense.training.train import build_summary, write_report
+
     summary = build_summary(
         res,
         ws,
@@ -207,6 +199,8 @@ def write_job_report(
 
 def run_training(job: TrainJob) -> dict:
     """Simulate/read, train, export and verify; returns the numbers of the fit (for the summary)."""
+    from brakesense.training.train import TrainConfig, export_and_verify, train
+
     vehicle = load_vehicle(job.vehicle if job.vehicle is not None else DEFAULT_VEHICLE)
     tmap = features_tire_map(vehicle, job.tire_map)
     t0 = time.perf_counter()

@@ -81,9 +81,8 @@ class FrictionNets(nn.Module):
             z = torch.bmm(a, w.transpose(1, 2)) + b[:, None, :]  # y = W a + b, eqs. 17-20
             if i == last:
                 return z[..., 0].transpose(0, 1)
-            a = (
-                torch.tanh(z) if i == 0 else torch.sigmoid(z)
-            )  # f1 = tanh (eq. 21), f2, f3 = sigmoid (eq. 22)
+            # f1 = tanh (eq. 21), f2, f3 = sigmoid (eq. 22)
+            a = torch.tanh(z) if i == 0 else torch.sigmoid(z)
         raise AssertionError("unreachable")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -135,9 +134,8 @@ def export_onnx(
     nodes = [helper.make_node("Reshape", ["x", "shape_in"], ["a0"], name="reshape_in")]
     prev = "a0"
     for i in range(1, n_layers + 1):
-        wt = np.ascontiguousarray(np.transpose(weights[f"W{i}"], (0, 2, 1))).astype(
-            np.float32
-        )  # [4, in, out]
+        # [4, in, out]
+        wt = np.ascontiguousarray(np.transpose(weights[f"W{i}"], (0, 2, 1))).astype(np.float32)
         b = weights[f"b{i}"].astype(np.float32)[:, None, :]  # [4, 1, out]
         inits += [numpy_helper.from_array(wt, f"W{i}T"), numpy_helper.from_array(b, f"b{i}")]
         act = "Tanh" if i == 1 else "Sigmoid"

@@ -190,9 +190,8 @@ def verify_onnx(
     """Run the exported file with onnxruntime on every window of ``x [W,4,4]`` and compare with
     torch (and with the estimator's numpy :func:`reference_forward`). Raises :class:`TrainingError`
     above ``tol``."""
-    ann = FrictionANN(
-        path
-    )  # also checks the contract the estimator enforces (names, shapes, metadata)
+    # also checks the contract the estimator enforces (names, shapes, metadata)
+    ann = FrictionANN(path)
     x = np.ascontiguousarray(x, dtype=np.float32)
     ort_out = np.empty((len(x), 4), dtype=np.float32)
     for k in range(len(x)):

@@ -78,9 +78,8 @@ class Serve:
         self.status = ""
         self.ready = threading.Event()
         self._changed = threading.Condition()
-        self._sock_dir = Path(
-            tempfile.mkdtemp(prefix="bs-notify-")
-        )  # TMPDIR: the guest's tmpfs (not 9p)
+        # TMPDIR: the guest's tmpfs (not 9p)
+        self._sock_dir = Path(tempfile.mkdtemp(prefix="bs-notify-"))
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(str(self._sock_dir / "notify"))
         self.sock.settimeout(0.2)
@@ -210,9 +209,8 @@ def serve(tmp_path, slowness):
         s.close()
 
 
-PROBE_ID = (
-    0x3AC  # passes candump's output filter (3A0:7F0); neither an input nor an output of brakesense
-)
+# passes candump's output filter (3A0:7F0); neither an input nor an output of brakesense
+PROBE_ID = 0x3AC
 
 
 class Candump:

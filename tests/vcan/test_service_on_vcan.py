@@ -27,10 +27,11 @@ pytestmark = pytest.mark.vcan
 CLI = [sys.executable, "-m", "brakesense.cli"]
 CFG = load_config()
 OUTPUT_IDS = set(CFG.output.ids.values())  # every frame brakesense sends, from its configuration
+# live loop / bus health: live only
 STATUS_IDS = {
     CFG.output.ids["BS_Status"],
     CFG.output.ids["BS_Diag"],
-}  # live loop / bus health: live only
+}
 
 
 @pytest.fixture(scope="module")
@@ -184,9 +185,8 @@ def test_kernel_filters_keep_foreign_ids_out_and_outputs_use_configured_ids(
     play(traffic_log)
     n = n_frames(traffic_log)
     svc.wait_received(n)
-    time.sleep(
-        2.0
-    )  # two more STATUS= (once a second): a foreign frame let through would show in rx
+    # two more STATUS= (once a second): a foreign frame let through would show in rx
+    time.sleep(2.0)
     assert svc.count("rx") == n and svc.count("kernel_drops") == 0, svc.status
     assert svc.stop() == 0, svc.log_text()
     dump.wait_for(300 + n)
@@ -246,11 +246,11 @@ def test_full_send_buffer_loses_frames_counted_reports_and_resumes(
         assert svc.running()
         tx_before = svc.count("tx")
         svc.wait_status(lambda st: svc.count("tx_errors") >= 10, "10 frames lost")
-        assert svc.count("tx") <= tx_before + 4  # only what the queue held went out
+        assert svc.count("tx") == tx_before  # nothing goes out while the queue is full
     finally:
         tc("qdisc", "change", "dev", "vcan0", "root", "plug", "release_indefinite")
     svc.wait_status(
-        lambda st: "send failing" not in st and svc.count("tx") > tx_before + 4, "sending again"
+        lambda st: "send failing" not in st and svc.count("tx") > tx_before, "sending again"
     )
     lost = svc.count("tx_errors")  # final: a frame went out since (STATUS= comes once a second)
     tc("qdisc", "del", "dev", "vcan0", "root")
@@ -309,9 +309,8 @@ def test_controller_error_frames_are_counted_bus_off_reported_and_recovered(tmp_
     subprocess.run(["cansend", "vcan0", "20000040#0000000000000000"], check=True)  # CAN_ERR_BUSOFF
     svc.wait_status(lambda st: "BUS_OFF" in st, "bus-off")
     assert svc.status.startswith("fault")
-    subprocess.run(
-        ["cansend", "vcan0", "20000100#0000000000000000"], check=True
-    )  # CAN_ERR_RESTARTED
+    # CAN_ERR_RESTARTED
+    subprocess.run(["cansend", "vcan0", "20000100#0000000000000000"], check=True)
     svc.wait_status(
         lambda st: "BUS_OFF" not in st and svc.count("frame_errors") >= 2, "the restart"
     )
