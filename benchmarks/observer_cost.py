@@ -26,6 +26,7 @@ VARIANTS = (
     ("observer on (shipped)", {}),
     ("observer off", {"mu_observer_q_per_s": 0.0}),
     ("observer, no yaw moment", {"mu_yaw_rel_sigma": 0.0}),
+    ("observer, yaw moment at the static stiffness", {"mu_yaw_braked_stiffness": False}),
 )
 
 
