@@ -360,15 +360,20 @@ class _CandumpWriter:
         if rx and not (frame.is_error or frame.is_remote or frame.is_fd):
             self._fh.write(candump_line(frame, self._channel) + "\n")
             return
-        msg = frame_to_message(frame)
-        msg.is_rx = rx
-        msg.channel = self._channel
-        self._marked.on_message_received(msg)
+        self._marked.on_message_received(_message(frame, rx, self._channel))
 
     def close(self) -> None:
         self._fh.close()
         if self._raw is not None:
             self._raw.close()
+
+
+def _message(frame: Frame, rx: bool, channel: str):
+    """The python-can message a writer logs: the frame with its direction and channel."""
+    msg = frame_to_message(frame)
+    msg.is_rx = rx
+    msg.channel = channel
+    return msg
 
 
 class _PythonCanWriter:
@@ -381,10 +386,7 @@ class _PythonCanWriter:
         self._channel = channel
 
     def write(self, frame: Frame, rx: bool = True) -> None:
-        msg = frame_to_message(frame)
-        msg.is_rx = rx
-        msg.channel = self._channel
-        self._writer.on_message_received(msg)
+        self._writer.on_message_received(_message(frame, rx, self._channel))
 
     def close(self) -> None:
         self._writer.stop()
