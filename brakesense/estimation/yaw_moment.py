@@ -61,6 +61,7 @@ class YawMoment:
         "cf0",
         "cr0",
         "c_eq0",
+        "c_eq_over_cr0",
         "r_f",
         "ay_f",
         "delta_f",
@@ -98,7 +99,7 @@ class YawMoment:
         self.inv_dt = 1.0 / dt_s
         self.c_eq = self.c_eq_over_cr = 0.0
         self._stiffness(self.cf0, self.cr0)
-        self.c_eq0 = self.c_eq
+        self.c_eq0, self.c_eq_over_cr0 = self.c_eq, self.c_eq_over_cr
         self.L = lf_m + lr_m
         self.lr = lr_m
         self.iz = iz_kgm2
@@ -125,6 +126,9 @@ class YawMoment:
         self.c_eq = cf * cr / (cf + cr)
         self.c_eq_over_cr = cf / (cf + cr)
 
+    def _static_stiffness(self) -> None:
+        self.c_eq, self.c_eq_over_cr = self.c_eq0, self.c_eq_over_cr0
+
     def _braked_stiffness(self, fz: list[float], slip: list[float]) -> None:
         """The axle stiffnesses at each wheel's load ``fz`` [N] and slip ratio ``slip``; the static
         ones where a load is not positive or a value is NaN (nothing to scale by)."""
@@ -133,7 +137,7 @@ class YawMoment:
         for i in range(4):
             u, k = fz[i] / b, r * slip[i]
             if not (u > 0.0 and k == k):
-                self._stiffness(self.cf0, self.cr0)
+                self._static_stiffness()
                 return
             # sin(2 atan u) = 2u / (1 + u^2), cos(atan k) = 1 / sqrt(1 + k^2)
             c = 2.0 * u / (1.0 + u * u) / math.sqrt(1.0 + k * k)
@@ -182,7 +186,7 @@ class YawMoment:
         if braking and self.ky_amp > 0.0:
             self._braked_stiffness(fz, slip)
         else:
-            self._stiffness(self.cf0, self.cr0)
+            self._static_stiffness()
         may = mass * self.ay_f
         lat = self.c_eq * (self.delta_f - self.L * r_new / vx) + self.c_eq_over_cr * may
         m = self.iz * self.rdot_f + self.lr * may - self.L * lat
