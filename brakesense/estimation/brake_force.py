@@ -38,12 +38,14 @@ clamped ``p`` has no slip sensitivity.
 
 from __future__ import annotations
 
+from typing import Final
+
 import numpy as np
 
 from brakesense.estimation.tire_map import TireMap
 
-P_MAX = 1.02  # Algorithm 3 line 7
-MU_MIN = 1e-3
+P_MAX: Final = 1.02  # Algorithm 3 line 7
+MU_MIN: Final = 1e-3
 
 
 def brake_forces(
@@ -77,8 +79,6 @@ class BrakeForceModel:
         "clamped",
         "dmu",
         "dslip",
-        "_eval",
-        "_eval_slope",
     )
 
     def __init__(
@@ -91,8 +91,6 @@ class BrakeForceModel:
         self.inv_mu0 = 1.0 / self.mu0
         self.p_max = float(p_max)
         self.mu_min = float(mu_min)
-        self._eval = tire_map.eval_scalar
-        self._eval_slope = tire_map.eval_with_slope
         self.fx = [0.0, 0.0, 0.0, 0.0]
         # p reached p_max (wheel near lock / mu too low)
         self.clamped = [
@@ -113,7 +111,7 @@ class BrakeForceModel:
         clamped = not p < self.p_max  # also a NaN slip, as in update()
         if clamped:
             p = self.p_max
-        f = mu * self.inv_mu0 * self._eval(fz, p)
+        f = mu * self.inv_mu0 * self.tire_map.eval_scalar(fz, p)
         return (-f if slip < 0.0 else (f if slip > 0.0 else 0.0)), clamped
 
     def update(self, fz: list[float], slip: list[float], mu: list[float]) -> list[float]:
@@ -122,7 +120,7 @@ class BrakeForceModel:
         cl = self.clamped
         dmu = self.dmu
         dsl = self.dslip
-        ev = self._eval_slope
+        tmap = self.tire_map  # a native call: never through a bound method on the 1 ms path
         mu0, inv_mu0, p_max, mu_min = self.mu0, self.inv_mu0, self.p_max, self.mu_min
         # force()'s arithmetic inlined (this runs every tick), plus the sensitivities
         for i in range(4):
@@ -136,7 +134,7 @@ class BrakeForceModel:
             if c:
                 p = p_max
             cl[i] = c
-            v, d = ev(fz[i], p)
+            v, d = tmap.eval_with_slope(fz[i], p)
             if c:
                 d = 0.0  # the clamp holds p: a slip error does not move the force
             g = m * inv_mu0

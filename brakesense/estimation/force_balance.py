@@ -41,13 +41,14 @@ total guard against what is left (road bumps, a wrong mass), not a calibration.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final
 
 from brakesense.estimation.filters import ema_gain
 from brakesense.vehicle import VehicleParams
 
-WEIGHTINGS = ("sensitivity", "proportional")
+WEIGHTINGS: Final = ("sensitivity", "proportional")
 # the slip-noise term stops growing below this speed (the slip filter takes over there)
-V_MIN_MPS = 2.0
+V_MIN_MPS: Final = 2.0
 
 
 @dataclass(frozen=True)

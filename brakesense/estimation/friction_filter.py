@@ -41,18 +41,19 @@ never more uncertain than the prior (``prior_rel_sigma``). A wheel's first ANN o
 from __future__ import annotations
 
 import math
+from typing import Final
 
 from brakesense.estimation.filters import ema_gain
 
-NAN = float("nan")
-INF = float("inf")
-GAP_WINDOWS = 2.5  # more windows than this between two outputs: the low-pass starts again
-NS = 5  # observer states: ln mu of the four wheels, ln of the prior bound's factor
-CMAX = 3.0  # |ln| of that factor: within 1/20..20
+NAN: Final = float("nan")
+INF: Final = float("inf")
+GAP_WINDOWS: Final = 2.5  # more windows than this between two outputs: the low-pass starts again
+NS: Final = 5  # observer states: ln mu of the four wheels, ln of the prior bound's factor
+CMAX: Final = 3.0  # |ln| of that factor: within 1/20..20
 # ticks between two balance / yaw measurements (5 ms: a quarter of their correlation time)
-OBSERVE_EVERY = 5
+OBSERVE_EVERY: Final = 5
 # the force sum is never believed to better than 100 N per tick (an error model set to 0)
-R_MIN_N2 = 1.0e4
+R_MIN_N2: Final = 1.0e4
 
 
 class FrictionFilter:
@@ -164,7 +165,7 @@ class FrictionFilter:
         if self.y[NS - 1] != 0.0 or self.P[NS * NS - 1] != self.prior_var:
             self._restart(NS - 1, 0.0, self.prior_var)
 
-    def update(self, k: int, new, bad: int) -> int:
+    def update(self, k: int, new: list[float], bad: int) -> int:
         """The ANN's outputs ``new`` (one per wheel) at tick ``k``; ``bad``: bitmask of wheels not
         to take an output from. Returns the bitmask of wheels updated."""
         mu = self.mu

@@ -50,11 +50,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Final
 
+from brakesense.estimation.four_wheels import min4
 from brakesense.units import KPH
 
-DECEL_SOURCES = ("ax", "vx")
+DECEL_SOURCES: Final = ("ax", "vx")
 
 
 @dataclass(frozen=True)
@@ -197,7 +198,7 @@ class BrakeWindowAverager:
     def update(
         self,
         vx: float,
-        slip: list[float] | tuple[float, ...],
+        slip: list[float],
         braking: bool,
         steering_ok: bool,
         ax: float = math.nan,
@@ -231,7 +232,7 @@ class BrakeWindowAverager:
                     s[3] += slip[3]
                     if self.count >= self.n:  # line 14
                         inv_n = 1.0 / self.count
-                        locked = min(s) * inv_n < cfg.locked_slip
+                        locked = min4(s[0], s[1], s[2], s[3]) * inv_n < cfg.locked_slip
                         if vx > cfg.v_emit_mps and not locked:
                             self.out_decel = self.sum_dv * inv_n  # line 10 / 16
                             o = self.out_slip

@@ -31,13 +31,15 @@ Deviations from the paper as printed, both typos in the source:
 from __future__ import annotations
 
 import math
+from typing import Final
 
 import numpy as np
 
 from brakesense.units import G
 from brakesense.vehicle import VehicleParams
 
-SLIP_V_MIN_MPS = 0.2  # below this max(r*omega, V_wx) the slip ratio is reported as 0 (eq. 2 guard)
+# below this max(r*omega, V_wx) the slip ratio is reported as 0 (eq. 2 guard)
+SLIP_V_MIN_MPS: Final = 0.2
 
 
 def steer_angle(swa_rad: float | np.ndarray, steering_ratio: float) -> float | np.ndarray:
@@ -202,10 +204,10 @@ class WheelKinematics:
         vx: float,
         yaw_rate: float,
         swa: float,
-        omega: list[float] | tuple[float, ...],
+        omega: list[float],
         vy: float = 0.0,
         ax: float = 0.0,
-        age: list[float] | tuple[float, ...] | None = None,
+        age: list[float] | None = None,
     ) -> None:
         """Eqs. 3-6 then eq. 2 for the four wheels (``omega`` [rad/s], FL, FR, RL, RR).
 
@@ -249,7 +251,7 @@ class WheelKinematics:
         mass: float,
         mx: float,
         my: float,
-        share: list[float] | tuple[float, ...] | None = None,
+        share: list[float] | None = None,
     ) -> list[float]:
         """Eqs. 7-10 with the load-transfer moments ``mx`` = m h_c a_x and ``my`` = m h_c a_y [N m]
         given (:mod:`.load_transfer`: the moments the struts carry so far) into ``fz`` [N]; returns

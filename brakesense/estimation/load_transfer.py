@@ -67,12 +67,12 @@ class LoadTransfer:
         e = vehicle.e_projection
         kw = [k * ei * ei for k, ei in zip(vehicle.k_spring_N_per_m, e)]
         cw = [c * ei * ei for c, ei in zip(vehicle.c_damper_Ns_per_m, e)]
-        x = vehicle.x_wheel_m.tolist()
-        y = vehicle.y_wheel_m.tolist()
-        self.k_p = sum(k * xi * xi for k, xi in zip(kw, x))
-        self.c_p = sum(c * xi * xi for c, xi in zip(cw, x))
-        self.k_r = sum(k * yi * yi for k, yi in zip(kw, y))
-        self.c_r = sum(c * yi * yi for c, yi in zip(cw, y))
+        x: list[float] = vehicle.x_wheel_m.tolist()
+        y: list[float] = vehicle.y_wheel_m.tolist()
+        self.k_p: float = sum(k * xi * xi for k, xi in zip(kw, x))
+        self.c_p: float = sum(c * xi * xi for c, xi in zip(cw, x))
+        self.k_r: float = sum(k * yi * yi for k, yi in zip(kw, y))
+        self.c_r: float = sum(c * yi * yi for c, yi in zip(cw, y))
         self.i_p = float(vehicle.iy_sprung_kgm2)
         self.i_r = float(vehicle.ix_sprung_kgm2)
         for name, v in (
@@ -86,8 +86,8 @@ class LoadTransfer:
                     f"vehicle '{vehicle.name}': {name} must be > 0 for the load-transfer dynamics, "
                     f"got {v} (fix the vehicle file, or set EstimatorConfig.load_dynamics=False)"
                 )
-        self.m_u_h_u = vehicle.m_unsprung_total_kg * vehicle.h_unsprung_m
-        self.hc = vehicle.hc_m
+        self.m_u_h_u: float = vehicle.m_unsprung_total_kg * vehicle.h_unsprung_m
+        self.hc: float = vehicle.hc_m
         self.reset()
 
     def reset(self) -> None:

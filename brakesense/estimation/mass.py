@@ -165,7 +165,7 @@ class MassEstimator:
         """Whether the last :meth:`update` fed the filter."""
         return self.state.active
 
-    def raw_mass(self, deflection: list[float] | tuple[float, ...]) -> float:
+    def raw_mass(self, deflection: list[float]) -> float:
         """Unfiltered m_raw [kg] from four deflections [m] (Algorithm 1 lines 2-3); NaN if any is
         NaN."""
         c, s0 = self._c, self._s0
@@ -184,7 +184,7 @@ class MassEstimator:
         tot = sum(self._m0)
         self.corner_share[:] = [m / tot for m in self._m0]
 
-    def _update_corners(self, deflection, mass: float, ax: float, ay: float) -> None:
+    def _update_corners(self, deflection: list[float], mass: float, ax: float, ay: float) -> None:
         a = self.alpha
         b = 1.0 - a
         c, s0, m0, mc = self._c, self._s0, self._m0, self._mc
@@ -231,7 +231,7 @@ class MassEstimator:
         self,
         vx: float,
         swa: float,
-        deflection: list[float] | tuple[float, ...],
+        deflection: list[float],
         ax: float = 0.0,
         ay: float = 0.0,
     ) -> float:

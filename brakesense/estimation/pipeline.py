@@ -89,7 +89,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 
@@ -121,9 +121,9 @@ from brakesense.units import BAR, KPH, G
 from brakesense.vehicle import VehicleParams
 
 log = logging.getLogger(__name__)
-NAN = math.nan
-INF = math.inf
-_INV_G = 1.0 / G
+NAN: Final = math.nan
+INF: Final = math.inf
+_INV_G: Final = 1.0 / G
 
 
 @dataclass(frozen=True)
@@ -370,15 +370,14 @@ class Estimate:
 
 
 # plain ints for the tick path (IntFlag arithmetic is slow)
-_F_MU_PRIOR = int(WheelFlag.MU_PRIOR)
-_F_MU_UPDATED = int(WheelFlag.MU_UPDATED)
-_F_SLIP_CLAMPED = int(WheelFlag.SLIP_CLAMPED)
-_F_FZ_EXTRAPOLATED = int(WheelFlag.FZ_EXTRAPOLATED)
-_F_LOW_SPEED = int(WheelFlag.LOW_SPEED)
-_F_SPEED_BAD = int(WheelFlag.WHEEL_SPEED_IMPLAUSIBLE)
-_F_DEFL_BAD = int(WheelFlag.DEFLECTION_IMPLAUSIBLE)
-_F_BALANCED = int(WheelFlag.FORCE_BALANCED)
-_NAN4 = (NAN, NAN, NAN, NAN)
+_F_MU_PRIOR: Final = int(WheelFlag.MU_PRIOR)
+_F_MU_UPDATED: Final = int(WheelFlag.MU_UPDATED)
+_F_SLIP_CLAMPED: Final = int(WheelFlag.SLIP_CLAMPED)
+_F_FZ_EXTRAPOLATED: Final = int(WheelFlag.FZ_EXTRAPOLATED)
+_F_LOW_SPEED: Final = int(WheelFlag.LOW_SPEED)
+_F_SPEED_BAD: Final = int(WheelFlag.WHEEL_SPEED_IMPLAUSIBLE)
+_F_DEFL_BAD: Final = int(WheelFlag.DEFLECTION_IMPLAUSIBLE)
+_F_BALANCED: Final = int(WheelFlag.FORCE_BALANCED)
 
 ESTIMATE_FIELDS = tuple(f.name for f in fields(Estimate))
 _WHEEL_FIELDS = (
@@ -413,12 +412,48 @@ def _inputs_usable(
     return math.isfinite(total + vx_age + ages[0] + ages[1] + ages[2] + ages[3])
 
 
-def _drop_absurd_forces(e: Estimate) -> None:
+class _EstimateViews:
+    """Memoryviews of one :class:`Estimate`'s per-wheel arrays: the tick writes its four values
+    through them (an element store into a memoryview costs a few tens of ns; numpy's ``a[:] =
+    list`` discovers the list's dtype and shape first and costs ~20x that). The arrays stay the
+    :class:`Estimate`'s numpy arrays for every reader."""
+
+    def __init__(self, e: Estimate) -> None:
+        # through bytes to the arrays' own formats: typed views (float, bool, int), no copy
+        self.mu = e.mu.data.cast("B").cast("d")
+        self.mu_valid = e.mu_valid.data.cast("B").cast("?")
+        self.mu_age_s = e.mu_age_s.data.cast("B").cast("d")
+        self.mu_used = e.mu_used.data.cast("B").cast("d")
+        self.fx_N = e.fx_N.data.cast("B").cast("d")
+        self.fx_valid = e.fx_valid.data.cast("B").cast("?")
+        self.fz_N = e.fz_N.data.cast("B").cast("d")
+        self.slip = e.slip.data.cast("B").cast("d")
+        self.wheel_flags = e.wheel_flags.data.cast("B")
+
+
+def _put4(view: memoryview[Any], values: list[Any]) -> None:
+    """The four values of ``values`` into ``view`` (one per wheel)."""
+    view[0] = values[0]
+    view[1] = values[1]
+    view[2] = values[2]
+    view[3] = values[3]
+
+
+def _fill4(view: memoryview[Any], value: Any) -> None:
+    """``value`` into the four wheels of ``view``."""
+    view[0] = value
+    view[1] = value
+    view[2] = value
+    view[3] = value
+
+
+def _drop_absurd_forces(v: _EstimateViews) -> None:
     """Inputs finite but absurd (overflow): such a force is never valid."""
+    fx = v.fx_N
     for i in range(4):
-        if not math.isfinite(e.fx_N[i]):
-            e.fx_N[i] = NAN
-            e.fx_valid[i] = False
+        if not math.isfinite(fx[i]):
+            fx[i] = NAN
+            v.fx_valid[i] = False
 
 
 class Estimator:
@@ -504,6 +539,7 @@ class Estimator:
         self.checks = SignalChecks(self.dt, vehicle.r_eff_m, sc) if sc.enabled else None
         self.input_faults = 0  # InputFault bits of the last tick
         self.estimate = Estimate()
+        self._views = _EstimateViews(self.estimate)
         self.reset()
 
     @property
@@ -562,6 +598,7 @@ class Estimator:
         self.friction_filter.reset()
         self._mu_used = [0.0, 0.0, 0.0, 0.0]
         self._flags = [0, 0, 0, 0]
+        self._no_deflections = [NAN, NAN, NAN, NAN]  # what the mass filter holds on (read only)
         if self.plaus is not None:
             self.plaus.reset()
         self.implausible_wheels = 0
@@ -664,10 +701,12 @@ class Estimator:
             self._implausible(e, wbad, dbad)
             if faults & VEHICLE_FAULTS:
                 # inputs every wheel depends on: values kept (best effort), not valid
-                e.mu_valid[:] = (False, False, False, False)
-                e.fx_valid[:] = (False, False, False, False)
-        if fxv and not math.isfinite(e.fx_N[0] + e.fx_N[1] + e.fx_N[2] + e.fx_N[3]):
-            _drop_absurd_forces(e)
+                _fill4(self._views.mu_valid, False)
+                _fill4(self._views.fx_valid, False)
+        if fxv:
+            fx = self._views.fx_N
+            if not math.isfinite(fx[0] + fx[1] + fx[2] + fx[3]):
+                _drop_absurd_forces(self._views)
         return e
 
     def _balance_tick(self, ax: float) -> None:
@@ -686,17 +725,17 @@ class Estimator:
         """Algorithm 1 on this tick's deflections, those found implausible (returned as a wheel
         mask) or of a tick after inputs no car produces held out; the mass fields of ``e``."""
         d = sample.deflection_m
-        defl: list[float] | tuple[float, ...] = d.tolist() if isinstance(d, np.ndarray) else d
+        defl: list[float] = d.tolist() if isinstance(d, np.ndarray) else list(d)
         plaus = self.plaus
         dbad = 0
         if self.input_faults & VEHICLE_FAULTS:  # last tick's inputs were no car's: the mass holds
-            defl = _NAN4
+            defl = self._no_deflections
         elif plaus is not None:
             dbad = self.implausible_deflections = plaus.deflections(defl)
             # the raw mass is only checked where the mass filter would take it (Algorithm 1's speed
             # gate)
             if dbad or (vx < self._mass_v_max and not plaus.mass_ok(self.mass.raw_mass(defl))):
-                defl = _NAN4  # not fed to the mass filter: it holds its value
+                defl = self._no_deflections  # not fed to the mass filter: it holds its value
         mass = self.mass.update(vx, swa, defl, ax, ay)
         st = self.mass.state
         e.mass_kg = mass
@@ -785,9 +824,9 @@ class Estimator:
         flags = self._flags
         # Alg. 2 ANN lines 2, 7-8: no estimate from a zero deceleration
         if ready and avg.out_decel != 0.0:
-            updated = fr.update(
-                k, self.ann.predict_features(avg.out_v0, avg.out_decel, avg.out_slip, mass), bad
-            )
+            mu_new = self.ann.predict_features(avg.out_v0, avg.out_decel, avg.out_slip, mass)
+            # (a model that answers a tuple or an array instead of the protocol's list still works)
+            updated = fr.update(k, mu_new if isinstance(mu_new, list) else list(mu_new), bad)
             for i in range(4):
                 if updated >> i & 1:
                     flags[i] = _F_MU_UPDATED
@@ -831,7 +870,7 @@ class Estimator:
         wheel is believable; 0 otherwise. Returns whether the forces are valid."""
         flags = self._flags
         if not brake:
-            e.fx_N[:] = (0.0, 0.0, 0.0, 0.0)
+            _fill4(self._views.fx_N, 0.0)
             return True
         bm = self.brake_model
         fx = bm.update(fz, sf, used)
@@ -873,7 +912,7 @@ class Estimator:
             if balance.scale(fx, mass, vx, bm.dmu, bm.dslip) != 1.0:
                 for i in range(4):
                     flags[i] |= _F_BALANCED
-        e.fx_N[:] = fx
+        _put4(self._views.fx_N, fx)
         return steering_ok
 
     def _publish(self, e: Estimate, fz: list[float], slip: list[float], fxv: bool) -> None:
@@ -888,31 +927,35 @@ class Estimator:
             if low[i]:
                 flags[i] |= _F_LOW_SPEED
         fr = self.friction_filter
-        e.mu[:] = fr.mu
-        e.mu_valid[:] = fr.valid
-        e.mu_age_s[:] = fr.age
-        e.mu_used[:] = self._mu_used
-        e.fx_valid[:] = (fxv, fxv, fxv, fxv)
-        e.fz_N[:] = fz
-        e.slip[:] = slip
-        e.wheel_flags[:] = flags
+        v = self._views
+        _put4(v.mu, fr.mu)
+        _put4(v.mu_valid, fr.valid)
+        _put4(v.mu_age_s, fr.age)
+        _put4(v.mu_used, self._mu_used)
+        _fill4(v.fx_valid, fxv)
+        _put4(v.fz_N, fz)
+        _put4(v.slip, slip)
+        _put4(v.wheel_flags, flags)
 
     def _implausible(self, e: Estimate, wbad: int, dbad: int) -> None:
         """That wheel's estimates invalid (see the module doc); the other wheels are untouched."""
+        v = self._views
+        flags = self._flags
         for i in range(4):
             if wbad >> i & 1:
                 # what the balance taught it before the fault was found
                 self.friction_filter.forget(i)
-                e.fx_N[i] = NAN
-                e.slip[i] = NAN
-                e.mu_used[i] = NAN
-                e.wheel_flags[i] |= _F_SPEED_BAD
+                v.fx_N[i] = NAN
+                v.slip[i] = NAN
+                v.mu_used[i] = NAN
+                flags[i] |= _F_SPEED_BAD
             elif dbad >> i & 1:
-                e.wheel_flags[i] |= _F_DEFL_BAD
+                flags[i] |= _F_DEFL_BAD
             else:
                 continue
-            e.fx_valid[i] = False
-            e.mu_valid[i] = False
+            v.wheel_flags[i] = flags[i]
+            v.fx_valid[i] = False
+            v.mu_valid[i] = False
 
     def _restart_filters(self) -> None:
         """Speed, slip, accelerometer and load-transfer filters start again from the next sample."""
@@ -939,19 +982,21 @@ class Estimator:
         e.v0_mps = self.averager.v0
         fr = self.friction_filter
         fr.refresh(k)
-        e.mu[:] = fr.mu
-        e.mu_valid[:] = fr.valid
-        e.mu_age_s[:] = fr.age
-        e.mu_used[:] = (NAN, NAN, NAN, NAN)
-        e.fx_N[:] = (NAN, NAN, NAN, NAN)
-        e.fx_valid[:] = (False, False, False, False)
-        e.fz_N[:] = (NAN, NAN, NAN, NAN)
-        e.slip[:] = (NAN, NAN, NAN, NAN)
-        e.wheel_flags[:] = (0, 0, 0, 0)
+        v = self._views
+        _put4(v.mu, fr.mu)
+        _put4(v.mu_valid, fr.valid)
+        _put4(v.mu_age_s, fr.age)
+        _fill4(v.mu_used, NAN)
+        _fill4(v.fx_N, NAN)
+        _fill4(v.fx_valid, False)
+        _fill4(v.fz_N, NAN)
+        _fill4(v.slip, NAN)
+        _fill4(v.wheel_flags, 0)
         return e
 
 
-_YAW_TAU_S = 0.05  # the yaw moment's inputs low-passed over this (tire relaxation, ABS cycle)
+# the yaw moment's inputs low-passed over this (tire relaxation, ABS cycle)
+_YAW_TAU_S: Final = 0.05
 
 
 def _yaw_moment(

@@ -45,10 +45,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Final
 
+from brakesense.estimation.four_wheels import sort4
 from brakesense.vehicle import VehicleParams
 
-NAN = math.nan
+NAN: Final = math.nan
 
 
 @dataclass(frozen=True)
@@ -152,7 +154,7 @@ class WheelPlausibility:
         itself)."""
         return not (m < self.mass_lo or m > self.mass_hi)
 
-    def deflections(self, defl) -> int:
+    def deflections(self, defl: list[float]) -> int:
         """Update the deflection check with this tick's four deflections [m]; returns the
         implausible mask."""
         lo = self.d_lo
@@ -175,7 +177,7 @@ class WheelPlausibility:
         self.defl_mask = mask
         return mask
 
-    def speeds(self, omega, v_wx, vx: float, braking: bool) -> int:
+    def speeds(self, omega: list[float], v_wx: list[float], vx: float, braking: bool) -> int:
         """Update the wheel-speed checks (``omega`` [rad/s], ``v_wx`` eqs. 3-6 [m/s], finite);
         returns the implausible mask."""
         cfg = self.cfg
@@ -186,10 +188,8 @@ class WheelPlausibility:
         a2 = r * omega[2] - (v_wx[2] - vbar)
         a3 = r * omega[3] - (v_wx[3] - vbar)
         a = (a0, a1, a2, a3)
-        srt = sorted(a)
-        hi = srt[3]
-        second = srt[2]
-        ref = 0.5 * (srt[1] + second)  # median of four
+        _, s1, second, hi = sort4(a0, a1, a2, a3)
+        ref = 0.5 * (s1 + second)  # median of four
         tol = cfg.speed_tol_mps + cfg.speed_tol_rel * (ref if ref > 0.0 else -ref)
         last = self.last
         ref_at = self.ref_at

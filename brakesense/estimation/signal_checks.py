@@ -57,12 +57,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 from enum import IntFlag
+from typing import Final
 
 from brakesense.estimation.filters import ema_gain
+from brakesense.estimation.four_wheels import max4, min4
 from brakesense.units import BAR, G
 
-NAN = math.nan
-INF = math.inf
+NAN: Final = math.nan
+INF: Final = math.inf
 
 
 class InputFault(IntFlag):
@@ -84,17 +86,17 @@ class InputFault(IntFlag):
 
 
 # plain ints for the tick path (IntFlag arithmetic is slow)
-_WHEEL_SPEED_RATE = int(InputFault.WHEEL_SPEED_RATE)
-_VEHICLE_SPEED_RATE = int(InputFault.VEHICLE_SPEED_RATE)
-_IMU_RATE = int(InputFault.IMU_RATE)
-_STEERING_RATE = int(InputFault.STEERING_RATE)
-_SPEED_VS_ACCEL = int(InputFault.SPEED_VS_ACCEL)
-_WHEELS_VS_SPEED = int(InputFault.WHEELS_VS_SPEED)
-_LAT_ACCEL_VS_YAW = int(InputFault.LAT_ACCEL_VS_YAW)
-_BRAKE_SWITCH = int(InputFault.BRAKE_SWITCH)
+_WHEEL_SPEED_RATE: Final = int(InputFault.WHEEL_SPEED_RATE)
+_VEHICLE_SPEED_RATE: Final = int(InputFault.VEHICLE_SPEED_RATE)
+_IMU_RATE: Final = int(InputFault.IMU_RATE)
+_STEERING_RATE: Final = int(InputFault.STEERING_RATE)
+_SPEED_VS_ACCEL: Final = int(InputFault.SPEED_VS_ACCEL)
+_WHEELS_VS_SPEED: Final = int(InputFault.WHEELS_VS_SPEED)
+_LAT_ACCEL_VS_YAW: Final = int(InputFault.LAT_ACCEL_VS_YAW)
+_BRAKE_SWITCH: Final = int(InputFault.BRAKE_SWITCH)
 
 # The faults that make every wheel's estimates invalid (everything but a single wheel's own rate).
-VEHICLE_FAULTS = 0xFF & ~_WHEEL_SPEED_RATE
+VEHICLE_FAULTS: Final = 0xFF & ~_WHEEL_SPEED_RATE
 
 
 def fault_names(mask: int) -> list[str]:
@@ -148,9 +150,9 @@ class SignalCheckConfig:
                 raise ValueError(f"SignalCheckConfig.{name} must be > 0, got {v!r}")
 
 
-_V_MAX = 150.0  # [m/s]
-_A_MAX = 3.0 * G
-_YAW_MAX = 5.0  # [rad/s]
+_V_MAX: Final = 150.0  # [m/s]
+_A_MAX: Final = 3.0 * G
+_YAW_MAX: Final = 5.0  # [rad/s]
 
 
 def _clip(v: float, lim: float) -> float:
@@ -158,7 +160,7 @@ def _clip(v: float, lim: float) -> float:
 
 
 # sample instants closer than this are the same sample (float rounding of t - age)
-_SAME_INSTANT_S = 1e-7
+_SAME_INSTANT_S: Final = 1e-7
 
 
 class _Rate:
@@ -417,8 +419,8 @@ class SignalChecks:
         a1 = r * omega[1] - (v_wx[1] - vbar)
         a2 = r * omega[2] - (v_wx[2] - vbar)
         a3 = r * omega[3] - (v_wx[3] - vbar)
-        lo = min(a0, a1, a2, a3)
-        hi = max(a0, a1, a2, a3)
+        lo = min4(a0, a1, a2, a3)
+        hi = max4(a0, a1, a2, a3)
         dv = 0.5 * (a0 + a1 + a2 + a3 - lo - hi) - vx  # the median of four, without a list
         return (dv if dv > 0.0 else -dv) > cfg.wheels_speed_tol_mps + cfg.wheels_speed_tol_rel * vx
 

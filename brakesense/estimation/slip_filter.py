@@ -12,11 +12,13 @@ model would say there, so that a locked wheel's -1 does not linger into the stan
 
 from __future__ import annotations
 
+from typing import Final
+
 from brakesense.estimation.filters import ema_gain
 
-SLIP_STOP_TAU_S = 0.02
-NAN = float("nan")
-INF = float("inf")
+SLIP_STOP_TAU_S: Final = 0.02
+NAN: Final = float("nan")
+INF: Final = float("inf")
 
 
 class SlipFilter:

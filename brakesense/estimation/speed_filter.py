@@ -9,9 +9,11 @@ to the tick (the paper's configuration).
 
 from __future__ import annotations
 
+from typing import Final
+
 from brakesense.estimation.filters import ema_gain
 
-NAN = float("nan")
+NAN: Final = float("nan")
 
 
 class SpeedFilter:

@@ -30,11 +30,10 @@ Regenerate the default map with ``brakesense tire-map --out PATH`` (:func:`main_
 
 from __future__ import annotations
 
-import bisect
 import csv
 import io
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Final
 
 import numpy as np
 
@@ -45,12 +44,12 @@ from brakesense.units import G
 if TYPE_CHECKING:
     from brakesense.vehicle import VehicleParams
 
-FORMAT = "brakesense.tire_map/1"
+FORMAT: Final = "brakesense.tire_map/1"
 DEFAULT_MAP_PATH = (
     Path(__file__).resolve().parent.parent / "data" / "models" / "tire_map_c_class.npz"
 )
-DEFAULT_FZ_CURVES_N = (1500.0, 3000.0, 4500.0, 6000.0, 7500.0, 9000.0)
-REGEN_HINT = "regenerate it with `brakesense tire-map --out PATH`"
+DEFAULT_FZ_CURVES_N: Final = (1500.0, 3000.0, 4500.0, 6000.0, 7500.0, 9000.0)
+REGEN_HINT: Final = "regenerate it with `brakesense tire-map --out PATH`"
 
 
 def default_slip_grid() -> np.ndarray:
@@ -58,6 +57,20 @@ def default_slip_grid() -> np.ndarray:
     fine = np.round(np.arange(0, 121) * 0.0025, 10)
     coarse = np.round(0.3 + np.arange(1, 37) * 0.02, 10)
     return np.concatenate([fine, coarse])
+
+
+def _bisect_right(a: list[float], x: float) -> int:
+    """``bisect.bisect_right`` on floats; compiled, it compares native doubles where the module
+    would call back into Python for every comparison (``x`` is never NaN here)."""
+    lo = 0
+    hi = len(a)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if x < a[mid]:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
 
 
 class TireMap:
@@ -74,11 +87,11 @@ class TireMap:
         self.source = str(source)
         _validate(self.fz, self.slip, self.fx0, self.mu0, "<arrays>")
         # per-tick form: Python lists and precomputed reciprocals
-        self._fz_l = self.fz.tolist()
-        self._slip_l = self.slip.tolist()
-        self._rows = [row.tolist() for row in self.fx0]
-        self._inv_dslip = (1.0 / np.diff(self.slip)).tolist()
-        self._inv_dfz = (1.0 / np.diff(self.fz)).tolist()
+        self._fz_l: list[float] = self.fz.tolist()
+        self._slip_l: list[float] = self.slip.tolist()
+        self._rows: list[list[float]] = [row.tolist() for row in self.fx0]
+        self._inv_dslip: list[float] = (1.0 / np.diff(self.slip)).tolist()
+        self._inv_dfz: list[float] = (1.0 / np.diff(self.fz)).tolist()
         self._kmax = len(self._fz_l) - 2
         self._smax = len(self._slip_l) - 1
 
@@ -121,13 +134,13 @@ class TireMap:
         elif slip >= sl[-1]:
             j, w, inside = self._smax - 1, 1.0, False
         else:
-            j = bisect.bisect_right(sl, slip) - 1
+            j = _bisect_right(sl, slip) - 1
             w = (slip - sl[j]) * self._inv_dslip[j]
             inside = True
         if not fz > 0.0:
             return 0.0, 0.0
         fzl = self._fz_l
-        k = bisect.bisect_right(fzl, fz) - 1
+        k = _bisect_right(fzl, fz) - 1
         if k < 0:
             k = 0
         elif k > self._kmax:

@@ -30,15 +30,16 @@ takes ``M_x`` as a measurement of the friction states.
 from __future__ import annotations
 
 import math
+from typing import Final
 
 from brakesense.estimation.filters import ema_gain
 
-NAN = float("nan")
-INF = float("inf")
+NAN: Final = float("nan")
+INF: Final = float("inf")
 # below this the slip-angle model is not used (r / V_x, and a driver steering at parking speed)
-V_MIN_MPS = 5.0
-AY_MAX_MPS2 = 3.0  # the tires' linear range
-OFFSET_TAU_S = 1.0  # the offset is the model's mean over about this long before a braking
+V_MIN_MPS: Final = 5.0
+AY_MAX_MPS2: Final = 3.0  # the tires' linear range
+OFFSET_TAU_S: Final = 1.0  # the offset is the model's mean over about this long before a braking
 
 
 class YawMoment:
