@@ -32,14 +32,14 @@ from brakesense.vehicle import VehicleParams
 
 def synthetic_samples(n: int, p: VehicleParams, rng: np.random.Generator) -> list[SensorSample]:
     """Cycles of 0.3 s cruise at 30 m/s then 1.7 s braking at 6 m/s^2, slip -0.06, with sensor
-    noise."""
+    noise. The per-wheel values are lists, as the service's samples hold them."""
     out = []
     for k in range(n):
         tc = (k % 2000) * 1e-3
         braking = tc >= 0.3
         vx = 30.0 - 6.0 * (tc - 0.3) if braking else 30.0
         slip = -0.06 if braking else 0.0
-        omega = np.full(4, vx * (1 + slip) / p.r_eff_m) + rng.normal(0, 0.05, 4)
+        omega = (np.full(4, vx * (1 + slip) / p.r_eff_m) + rng.normal(0, 0.05, 4)).tolist()
         out.append(
             SensorSample(
                 vx + rng.normal(0, 0.03),
@@ -50,7 +50,10 @@ def synthetic_samples(n: int, p: VehicleParams, rng: np.random.Generator) -> lis
                 omega,
                 braking,
                 math.nan,
-                np.full(4, 0.01),
+                [0.01] * 4,
+                True,
+                0.0,
+                [0.0] * 4,
             )
         )
     return out

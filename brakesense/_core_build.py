@@ -52,7 +52,7 @@ CORE_MODULES = (
     "friction_filter",
     "modes",
     "yaw_moment",
-    "four_wheels",
+    "native",
 )
 
 

@@ -44,6 +44,7 @@ import math
 from typing import Final
 
 from brakesense.estimation.filters import ema_gain
+from brakesense.estimation.native import finite
 
 NAN: Final = float("nan")
 INF: Final = float("inf")
@@ -236,7 +237,7 @@ class FrictionFilter:
                 a += P[NS * j + m] * h[m]
             ph[j] = a
             s += h[j] * a
-        if not (s > 0.0 and math.isfinite(e + s)):
+        if not (s > 0.0 and finite(e + s)):
             return
         y = self.y
         for j in range(NS):

@@ -52,7 +52,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Final
 
-from brakesense.estimation.four_wheels import min4
+from brakesense.estimation.native import min4
 from brakesense.units import KPH
 
 DECEL_SOURCES: Final = ("ax", "vx")

@@ -110,6 +110,7 @@ from brakesense.estimation.kinematics import SLIP_V_MIN_MPS, WheelKinematics
 from brakesense.estimation.load_transfer import LoadTransfer
 from brakesense.estimation.mass import MassConfig, MassEstimator
 from brakesense.estimation.modes import Mode, WheelFlag, select_mode
+from brakesense.estimation.native import finite
 from brakesense.estimation.plausibility import PlausibilityConfig, WheelPlausibility
 from brakesense.estimation.signal_checks import VEHICLE_FAULTS, SignalCheckConfig, SignalChecks
 from brakesense.estimation.slip_filter import SlipFilter
@@ -409,7 +410,7 @@ def _inputs_usable(
     if len(om) != 4 or len(ages) != 4 or not brake_valid:
         return False
     total = vx + ax + ay + yaw + swa + om[0] + om[1] + om[2] + om[3]
-    return math.isfinite(total + vx_age + ages[0] + ages[1] + ages[2] + ages[3])
+    return finite(total + vx_age + ages[0] + ages[1] + ages[2] + ages[3])
 
 
 class _EstimateViews:
@@ -451,7 +452,7 @@ def _drop_absurd_forces(v: _EstimateViews) -> None:
     """Inputs finite but absurd (overflow): such a force is never valid."""
     fx = v.fx_N
     for i in range(4):
-        if not math.isfinite(fx[i]):
+        if not finite(fx[i]):
             fx[i] = NAN
             v.fx_valid[i] = False
 
@@ -655,7 +656,9 @@ class Estimator:
         yaw = sample.yaw_rate_radps
         swa = sample.swa_rad
         om = sample.omega_radps
-        om = om.tolist() if isinstance(om, np.ndarray) else list(om)
+        # the service's samples hold lists (read as they are: nothing keeps them past the tick)
+        if not isinstance(om, list):
+            om = om.tolist() if isinstance(om, np.ndarray) else list(om)
         brake = bool(sample.brake_on) or sample.brake_pressure_Pa > cfg.brake_pressure_threshold_Pa
         mass, dbad = self._mass_tick(e, sample, vx, swa, ax, ay)
         e.brake_active = brake
@@ -705,7 +708,7 @@ class Estimator:
                 _fill4(self._views.fx_valid, False)
         if fxv:
             fx = self._views.fx_N
-            if not math.isfinite(fx[0] + fx[1] + fx[2] + fx[3]):
+            if not finite(fx[0] + fx[1] + fx[2] + fx[3]):
                 _drop_absurd_forces(self._views)
         return e
 
@@ -725,7 +728,10 @@ class Estimator:
         """Algorithm 1 on this tick's deflections, those found implausible (returned as a wheel
         mask) or of a tick after inputs no car produces held out; the mass fields of ``e``."""
         d = sample.deflection_m
-        defl: list[float] = d.tolist() if isinstance(d, np.ndarray) else list(d)
+        if isinstance(d, list):
+            defl: list[float] = d
+        else:
+            defl = d.tolist() if isinstance(d, np.ndarray) else list(d)
         plaus = self.plaus
         dbad = 0
         if self.input_faults & VEHICLE_FAULTS:  # last tick's inputs were no car's: the mass holds

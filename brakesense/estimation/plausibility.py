@@ -47,7 +47,7 @@ import math
 from dataclasses import dataclass
 from typing import Final
 
-from brakesense.estimation.four_wheels import sort4
+from brakesense.estimation.native import sort4
 from brakesense.vehicle import VehicleParams
 
 NAN: Final = math.nan

@@ -60,7 +60,7 @@ from enum import IntFlag
 from typing import Final
 
 from brakesense.estimation.filters import ema_gain
-from brakesense.estimation.four_wheels import max4, min4
+from brakesense.estimation.native import max4, min4
 from brakesense.units import BAR, G
 
 NAN: Final = math.nan

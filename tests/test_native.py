@@ -1,5 +1,6 @@
-"""The compiled core's native order statistics and binary search answer exactly what the builtins
-they replace answer (ties, signed zeros and NaN included where the callers allow them)."""
+"""The compiled core's native builtins (finiteness, order statistics, binary search) answer exactly
+what the builtins they replace answer (ties, signed zeros and NaN included where the callers allow
+them)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import math
 from hypothesis import given
 from hypothesis import strategies as st
 
-from brakesense.estimation.four_wheels import max4, min4, sort4
+from brakesense.estimation.native import finite, max4, min4, sort4
 from brakesense.estimation.tire_map import _bisect_right
 
 FLOATS = st.sampled_from([0.0, -0.0, 1.0, -1.0, 2.5]) | st.floats(allow_nan=False)
@@ -20,6 +21,11 @@ def _same(a: float, b: float) -> bool:
     return (math.isnan(a) and math.isnan(b)) or (
         a == b and math.copysign(1, a) == math.copysign(1, b)
     )
+
+
+@given(ANY_FLOATS | st.sampled_from([math.inf, -math.inf]))
+def test_finite_is_math_isfinite(x: float) -> None:
+    assert finite(x) is math.isfinite(x)
 
 
 @given(st.lists(ANY_FLOATS, min_size=4, max_size=4))

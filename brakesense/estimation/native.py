@@ -1,12 +1,18 @@
-"""Order statistics of four per-wheel values on native floats.
+"""Builtins the compiled core needs on native floats: the finiteness test, and the order
+statistics of four per-wheel values.
 
-The builtins ``min``, ``max`` and ``sorted`` take any iterable, so the compiled core calls them
-through Python with boxed floats (and ``sorted`` allocates a list) on every 1 ms tick; these
-compare native doubles. Each returns what the builtin returns, ties and NaN included: the first of
-equal values, and a NaN only where the builtin's comparisons would keep it.
+``math.isfinite``, ``min``, ``max`` and ``sorted`` are Python callables to mypyc: every call on the
+1 ms tick looks the function up, boxes its floats (``sorted`` also allocates a list) and calls back
+into Python; these compare native doubles. Each returns what the builtin returns, ties and NaN
+included: the first of equal values, and a NaN only where the builtin's comparisons would keep it.
 """
 
 from __future__ import annotations
+
+
+def finite(x: float) -> bool:
+    """``math.isfinite(x)``: ``x - x`` is 0 for every finite double and NaN for inf and NaN."""
+    return x - x == 0.0
 
 
 def min4(a0: float, a1: float, a2: float, a3: float) -> float:
