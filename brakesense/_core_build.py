@@ -53,6 +53,7 @@ CORE_MODULES = (
     "modes",
     "yaw_moment",
     "native",
+    "held_inputs",
 )
 
 

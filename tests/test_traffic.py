@@ -283,8 +283,9 @@ def test_simulate_cli_plays_onto_a_bus(tmp_path):
 
 def test_held_value_ages_are_never_negative_and_the_fallback_speed_has_its_wheels_age(cfg):
     from brakesense.estimation import SensorSample
-    from brakesense.service.core import _VX, _W
+    from brakesense.service.core import INPUT_SLOTS
 
+    _VX, _W = INPUT_SLOTS.vx, INPUT_SLOTS.wheels
     agg = InputAggregator(cfg)
     s = SensorSample(
         0.0, 0.0, 0.0, 0.0, 0.0, [0.0] * 4, False, math.nan, [math.nan] * 4, True, 0.0, [0.0] * 4

@@ -61,6 +61,7 @@ from pathlib import Path
 from brakesense.errors import ConfigError, FrictionModelError, FrictionModelNotFound, TireMapError
 from brakesense.estimation import DEFAULT_MODEL_PATH, Estimator, EstimatorConfig, SensorSample
 from brakesense.estimation.friction import META_VEHICLE, META_VEHICLE_SHA
+from brakesense.estimation.held_inputs import HeldInputs, InputSlots
 from brakesense.estimation.signal_checks import fault_names
 from brakesense.service.codec import EXT_FLAG, E2EProtector, FrameDecoder, load_dbc, signal_layout
 from brakesense.service.config import (
@@ -85,10 +86,20 @@ RESUME_LAG_US = 5_000  # and recorded again once the loop is this close
 # a frame stamped this much before the current tick: the clock stepped back, restart the grid
 MAX_BACK_S = 0.1
 SLOT = {name: i for i, name in enumerate(INPUT_NAMES)}
-_VX, _AX, _AY, _YAW, _SWA = (SLOT[k] for k in ("vx", "ax", "ay", "yaw_rate", "swa"))
 _W = tuple(SLOT[k] for k in WHEEL_SPEED_INPUTS)
-_BP, _BS = SLOT["brake_pressure"], SLOT["brake_switch"]
 _D = tuple(SLOT[k] for k in DEFLECTION_INPUTS)
+INPUT_SLOTS = InputSlots(
+    len(INPUT_NAMES),
+    (_W[0], _W[1], _W[2], _W[3]),
+    (_D[0], _D[1], _D[2], _D[3]),
+    SLOT["vx"],
+    SLOT["ax"],
+    SLOT["ay"],
+    SLOT["yaw_rate"],
+    SLOT["swa"],
+    SLOT["brake_pressure"],
+    SLOT["brake_switch"],
+)
 FOREVER_US = 1 << 62
 # BS_Diag.IdConflict stays set this long after the last foreign frame
 CONFLICT_REPORT_US = 1_000_000
@@ -171,11 +182,7 @@ class InputAggregator:
                 if not spec.check_range:
                     unchecked.setdefault(spec.message, []).append(s)
         self.decoder = FrameDecoder(db, wanted, ranges, unchecked)
-        n = len(INPUT_NAMES)
-        self.values = [NAN] * n
-        self.until = [-(1 << 62)] * n  # fresh while t_us <= until
-        self.stamp = [0] * n  # data time of the frame that brought the value [us]
-        self.configured = [False] * n
+        configured = [False] * len(INPUT_NAMES)
         # per input message: the inputs that are one scaled signal (the common case, a tight loop in
         # apply) and the others (sums of several signals, the brake switch)
         plain: dict[int, list] = {}
@@ -184,7 +191,7 @@ class InputAggregator:
             i = SLOT[spec.name]
             mc = self.decoder.by_name[spec.message]
             pos = tuple(mc.signal_names.index(s) for s in spec.signals)
-            self.configured[i] = True
+            configured[i] = True
             tmo = int(round(spec.timeout_ms * 1000))
             switch = spec.name == "brake_switch"
             key = mc.frame_id | (EXT_FLAG if mc.is_extended else 0)
@@ -213,14 +220,25 @@ class InputAggregator:
         # input messages seen at least once (decodable), whatever came after
         self.ever_rx: set[int] = set()
         self.missed = 0
-        self.r_eff = cfg.vehicle.r_eff_m
-        self.stale_groups = [
-            (1 << bit, [SLOT[k] for k in names if self.configured[SLOT[k]]])
+        groups = [
+            (1 << bit, [SLOT[k] for k in names if configured[SLOT[k]]])
             for bit, names in INPUT_GROUPS.items()
         ]
-        self.stale_groups = [(b, s) for b, s in self.stale_groups if s]
-        self.ever_fresh = False
+        # the held values and the tick's sample from them (compiled with the estimation core)
+        self.held = HeldInputs(
+            INPUT_SLOTS, configured, [(b, g) for b, g in groups if g], cfg.vehicle.r_eff_m
+        )
+        # the held lists themselves: apply_keyed() writes into them
+        self.values = self.held.values
+        self.until = self.held.until
+        self.stamp = self.held.stamp
+        self.configured = self.held.configured
         self.applied = 0
+
+    @property
+    def ever_fresh(self) -> bool:
+        """All four wheel speeds were fresh on some tick."""
+        return self.held.ever_fresh
 
     @property
     def frame_ids(self) -> list[tuple[int, bool]]:
@@ -310,64 +328,10 @@ class InputAggregator:
         self.applied += 1
         return True
 
-    def fill(self, t: int, s, bad_wheels: int = 0) -> int:
+    def fill(self, t: int, s: SensorSample, bad_wheels: int = 0) -> int:
         """Write the inputs at data time ``t`` into SensorSample ``s``; returns the stale-group
-        bitmask. ``bad_wheels``: bitmask of wheels whose speed the estimator found implausible (left
-        out of the vehicle-speed fallback)."""
-        v = self.values
-        u = self.until
-        c = self.configured
-        om = s.omega_radps
-        age = s.omega_age_s
-        stamp = self.stamp
-        wheels_fresh = True
-        for k in range(4):
-            i = _W[k]
-            if t <= u[i]:
-                om[k] = v[i]
-                a = t - stamp[i]
-                # never negative (a frame stamped ahead of a stepped-back clock)
-                age[k] = a * 1e-6 if a > 0 else 0.0
-            else:
-                om[k] = NAN
-                wheels_fresh = False
-        if c[_VX]:
-            s.vx_mps = v[_VX] if t <= u[_VX] else NAN
-            a = t - stamp[_VX]
-            s.vx_age_s = a * 1e-6 if a > 0 else 0.0
-        elif not wheels_fresh:
-            s.vx_mps = NAN
-        else:  # the fastest plausible wheel (all four if none is), with that wheel's age
-            skip = bad_wheels if bad_wheels != 15 else 0
-            j = -1
-            for k in range(4):
-                if not skip >> k & 1 and (j < 0 or om[k] > om[j]):
-                    j = k
-            s.vx_mps = om[j] * self.r_eff
-            s.vx_age_s = age[j]
-        s.ax_mps2 = (v[_AX] if t <= u[_AX] else NAN) if c[_AX] else 0.0
-        s.ay_mps2 = (v[_AY] if t <= u[_AY] else NAN) if c[_AY] else 0.0
-        s.yaw_rate_radps = (v[_YAW] if t <= u[_YAW] else NAN) if c[_YAW] else 0.0
-        s.swa_rad = (v[_SWA] if t <= u[_SWA] else NAN) if c[_SWA] else 0.0
-        bp_fresh = c[_BP] and t <= u[_BP]
-        bs_fresh = c[_BS] and t <= u[_BS]
-        s.brake_pressure_Pa = v[_BP] if bp_fresh else NAN
-        s.brake_on = bool(bs_fresh and v[_BS] > 0.5)
-        # every configured brake input stale: braking unknown
-        s.brake_valid = bool(bp_fresh or bs_fresh)
-        d = s.deflection_m
-        for k in range(4):
-            i = _D[k]
-            d[k] = v[i] if c[i] and t <= u[i] else NAN
-        mask = 0
-        for bit, slots in self.stale_groups:
-            for i in slots:
-                if t > u[i]:
-                    mask |= bit
-                    break
-        if wheels_fresh:
-            self.ever_fresh = True
-        return mask
+        bitmask (:meth:`HeldInputs.fill`)."""
+        return self.held.fill(t, s, bad_wheels)
 
 
 @dataclass
@@ -601,9 +565,7 @@ class ServiceCore:
 
     def _init_tick_state(self, cfg: ServiceConfig, recorder) -> None:
         """The sample reused by every tick, the service state and what each tick records."""
-        self.sample = SensorSample(
-            NAN, NAN, NAN, NAN, NAN, [NAN] * 4, False, NAN, [NAN] * 4, True, 0.0, [0.0] * 4
-        )
+        self.sample = self.agg.held.new_sample()  # holds the held lists: a tick copies nothing
         self.stale_mask = 0
         self.state = ServiceState.INIT
         self.last_estimate = None
@@ -841,7 +803,7 @@ class ServiceCore:
     def _run_until(self, end: int, out: list) -> None:
         n = self.next_tick
         tick_us = self.tick_us
-        agg = self.agg
+        fill = self.agg.held.fill
         est = self.est
         s = self.sample
         cyc = self.cycle_ticks
@@ -858,7 +820,7 @@ class ServiceCore:
         sink = self.tick_sink
         while n < end:
             t = n * tick_us
-            mask = agg.fill(t, s, est.implausible_wheels if plaus else 0)
+            mask = fill(t, s, est.implausible_wheels if plaus else 0)
             e = est.step(s, t * 1e-6)
             self.stale_mask = mask
             if sink is not None:
