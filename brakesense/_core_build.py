@@ -54,6 +54,7 @@ CORE_MODULES = (
     "yaw_moment",
     "native",
     "held_inputs",
+    "friction_net",
 )
 
 

@@ -57,6 +57,7 @@ arrays bound once (onnxruntime IO binding).
 from __future__ import annotations
 
 import json
+import logging
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -65,8 +66,12 @@ from typing import Protocol
 import numpy as np
 
 from brakesense.errors import FrictionModelError, FrictionModelNotFound
+from brakesense.estimation.friction_net import PARITY_ABS, RELU, SIGMOID, TANH, FrictionNet
 from brakesense.estimation.friction_window import DECEL_SOURCES
+from brakesense.estimation.onnx_mlp import read_stacked_mlp
 from brakesense.units import KPH
+
+log = logging.getLogger(__name__)
 
 DEFAULT_MODEL_PATH = (
     Path(__file__).resolve().parent.parent / "data" / "models" / "friction_ann_c_class.onnx"
@@ -85,6 +90,10 @@ META_CONTRACT = "brakesense.contract"
 META_WHEELS = "brakesense.wheels"
 CONTRACT = "friction-ann/1"
 V0_MODES = ("brake_onset", "per_window")
+# FrictionANN's runtimes: "auto" evaluates a stacked-MLP graph in the compiled core once it matched
+# onnxruntime (friction_net), anything else on onnxruntime; "onnxruntime" always on onnxruntime
+RUNTIMES = ("auto", "onnxruntime")
+PARITY_INPUTS = 64  # inputs the native evaluation is checked on against onnxruntime at load
 
 
 # --- features ---------------------------------------------------------------------------------
@@ -223,9 +232,12 @@ class FrictionANN:
     """Runs the friction ONNX model (contract in the module doc) with onnxruntime, all wheels in one
     call."""
 
-    def __init__(self, path: str | Path = DEFAULT_MODEL_PATH) -> None:
+    def __init__(self, path: str | Path = DEFAULT_MODEL_PATH, runtime: str = "auto") -> None:
         # imported here so that importing the estimation package stays light
         import onnxruntime as ort
+
+        if runtime not in RUNTIMES:
+            raise ValueError(f"FrictionANN: runtime must be one of {RUNTIMES}, got {runtime!r}")
 
         self.path = Path(path)
         if not self.path.is_file():
@@ -280,6 +292,40 @@ class FrictionANN:
             "mu", "cpu", 0, np.float32, list(first.shape), self.mu_out.ctypes.data
         )
         self._run_bound = self.session.run_with_iobinding
+        # "native" once the compiled core's evaluation of the same weights is used (runtime "auto"
+        # and the graph is the contract's stacked MLP, checked against onnxruntime here)
+        self.runtime = "onnxruntime"
+        self.net: FrictionNet | None = None
+        if runtime == "auto":
+            self.net, why = self._native_net()
+            if self.net is not None:
+                self.runtime = "native"
+            else:
+                log.info("%s: friction networks on onnxruntime (%s)", self.path.name, why)
+
+    def _native_net(self) -> tuple[FrictionNet | None, str]:
+        """The same weights in the compiled core, if the graph is the stacked MLP and both give the
+        same outputs (within PARITY_ABS) on a spread of inputs."""
+        layers, why = read_stacked_mlp(self.path)
+        if layers is None:
+            return None, f"graph not the stacked MLP: {why}"
+        kinds = {"Tanh": TANH, "Sigmoid": SIGMOID, "Relu": RELU}
+        net = FrictionNet(
+            [np.transpose(L.weight, (0, 2, 1)).astype(float).ravel().tolist() for L in layers],
+            [L.bias.astype(float).ravel().tolist() for L in layers],
+            [4] + [int(L.weight.shape[2]) for L in layers],
+            [kinds[L.activation] for L in layers],
+        )
+        rng = np.random.default_rng(0)
+        worst = 0.0
+        for k in range(PARITY_INPUTS):
+            x = (rng.normal(0.0, 1.0, (4, 4)) * (k % 4)).astype(np.float32)  # also all zeros
+            want = self.session.run(["mu"], {"x": x})[0].reshape(-1).tolist()
+            got = net.run(x.reshape(-1).tolist())
+            worst = max([worst] + [abs(g - w) for g, w in zip(got, want)])
+        if not worst <= PARITY_ABS:
+            return None, f"it differs from onnxruntime by {worst:.2g} (> {PARITY_ABS:g})"
+        return net, ""
 
     def _check_io(self) -> None:
         inputs = self.session.get_inputs()
@@ -349,6 +395,8 @@ class FrictionANN:
         ``self.x``)."""
         if x is not None:
             self.x[...] = x
+        if self.net is not None:  # the float32 inputs, as onnxruntime would read them
+            return self.net.run(self._x_flat.tolist())
         self._run_bound(self._binding)
         return self._mu_flat.tolist()
 

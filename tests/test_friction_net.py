@@ -1,0 +1,133 @@
+"""The friction networks in the compiled core (friction_net) against onnxruntime on the same
+weights: parity to 1e-6 (issue #17), and which graphs run where (onnx_mlp reads the stacked MLP;
+any other graph, or one that does not match, stays on onnxruntime and says why)."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+from test_friction import default_metadata, make_friction_onnx, random_weights
+
+import brakesense.estimation.friction as friction
+from brakesense.estimation import DEFAULT_MODEL_PATH
+from brakesense.estimation.friction import FrictionANN
+from brakesense.estimation.friction_net import PARITY_ABS, RELU, FrictionNet
+from brakesense.estimation.onnx_mlp import read_stacked_mlp
+
+
+def _worst(native: FrictionANN, ort: FrictionANN, n: int, seed: int) -> float:
+    rng = np.random.default_rng(seed)
+    worst = 0.0
+    for _ in range(n):
+        x = (rng.normal(0.0, 1.0, (4, 4)) * rng.uniform(0.0, 4.0)).astype(np.float32)
+        worst = max(worst, *(abs(a - b) for a, b in zip(native.run(x), ort.run(x))))
+    return worst
+
+
+def test_the_shipped_model_runs_natively_within_1e6_of_onnxruntime() -> None:
+    native, ort = FrictionANN(DEFAULT_MODEL_PATH), FrictionANN(DEFAULT_MODEL_PATH, "onnxruntime")
+    assert (native.runtime, ort.runtime) == ("native", "onnxruntime")
+    assert _worst(native, ort, 3000, seed=1) <= PARITY_ABS
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_random_weights_run_natively_within_1e6_of_onnxruntime(tmp_path, seed: int) -> None:
+    path = make_friction_onnx(tmp_path / "m.onnx", random_weights(seed, scale=1.5))
+    native, ort = FrictionANN(path), FrictionANN(path, runtime="onnxruntime")
+    assert native.runtime == "native"
+    assert _worst(native, ort, 1000, seed) <= PARITY_ABS
+    # the window path the estimator calls gives the same friction too
+    got = native.predict_features(25.0, -6.0, [-0.05, -0.04, -0.08, -0.02], 1800.0)
+    want = ort.predict_features(25.0, -6.0, [-0.05, -0.04, -0.08, -0.02], 1800.0)
+    assert got == pytest.approx(want, abs=PARITY_ABS)
+
+
+def _four_subgraphs_and_concat(path) -> str:
+    """The contract's other form: one network per wheel (Gather, Gemm layers) and a Concat."""
+    w = random_weights(3)
+    inits, nodes, outs = [], [], []
+    for i in range(4):
+        inits.append(numpy_helper.from_array(np.array([i], np.int64), f"row{i}"))
+        nodes.append(helper.make_node("Gather", ["x", f"row{i}"], [f"x{i}"], axis=0))
+        prev = f"x{i}"
+        for layer, act in enumerate(["Tanh", "Sigmoid", "Sigmoid", "Sigmoid"], start=1):
+            inits += [
+                numpy_helper.from_array(w[f"W{layer}"][i].astype(np.float32), f"W{layer}_{i}"),
+                numpy_helper.from_array(w[f"b{layer}"][i].astype(np.float32), f"b{layer}_{i}"),
+            ]
+            nodes += [
+                helper.make_node(
+                    "Gemm", [prev, f"W{layer}_{i}", f"b{layer}_{i}"], [f"g{layer}_{i}"], transB=1
+                ),
+                helper.make_node(act, [f"g{layer}_{i}"], [f"a{layer}_{i}"]),
+            ]
+            prev = f"a{layer}_{i}"
+        outs.append(prev)
+    nodes.append(helper.make_node("Concat", outs, ["mu"], axis=0))
+    graph = helper.make_graph(
+        nodes,
+        "friction_ann_concat",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [4, 4])],
+        [helper.make_tensor_value_info("mu", TensorProto.FLOAT, [4, 1])],
+        initializer=inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 9
+    for k, v in default_metadata().items():
+        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return str(path)
+
+
+def test_another_graph_stays_on_onnxruntime_and_says_why(tmp_path, caplog) -> None:
+    path = _four_subgraphs_and_concat(tmp_path / "concat.onnx")
+    layers, why = read_stacked_mlp(path)
+    assert layers is None and "nodes" in why
+    with caplog.at_level(logging.INFO, logger="brakesense.estimation.friction"):
+        ann = FrictionANN(path)
+    assert ann.runtime == "onnxruntime" and ann.net is None
+    assert "friction networks on onnxruntime (graph not the stacked MLP" in caplog.text
+    assert len(ann.run(np.zeros((4, 4), np.float32))) == 4
+
+
+def test_a_native_result_off_onnxruntime_is_not_used(tmp_path, caplog, monkeypatch) -> None:
+    monkeypatch.setattr(friction, "PARITY_ABS", 0.0)  # any float32 rounding difference is too much
+    path = make_friction_onnx(tmp_path / "m.onnx", random_weights(0, scale=1.5))
+    with caplog.at_level(logging.INFO, logger="brakesense.estimation.friction"):
+        ann = FrictionANN(path)
+    assert ann.runtime == "onnxruntime"
+    assert "differs from onnxruntime by" in caplog.text
+
+
+def test_a_damaged_file_is_not_read_as_a_network(tmp_path) -> None:
+    path = make_friction_onnx(tmp_path / "m.onnx", random_weights(0))
+    data = open(path, "rb").read()
+    (tmp_path / "cut.onnx").write_bytes(data[: len(data) // 2])
+    layers, why = read_stacked_mlp(tmp_path / "cut.onnx")
+    assert layers is None and why.startswith("not read")
+    assert read_stacked_mlp(tmp_path / "missing.onnx")[0] is None
+
+
+def test_an_unknown_runtime_is_refused() -> None:
+    with pytest.raises(ValueError, match="runtime must be one of"):
+        FrictionANN(DEFAULT_MODEL_PATH, runtime="cuda")
+
+
+def test_relu_and_the_layer_checks() -> None:
+    # one layer 4 -> 1 per wheel: relu(x . w + b), w = (1, -1, 0, 0), b = 0.5
+    net = FrictionNet([[1.0, -1.0, 0.0, 0.0] * 4], [[0.5] * 4], [4, 1], [RELU])
+    assert net.run([1.0, 0.0, 0, 0, 0.0, 2.0, 0, 0, 0.0, 0.0, 0, 0, -3.0, 0.0, 0, 0]) == [
+        1.5,
+        0.0,
+        0.5,
+        0.0,
+    ]
+    with pytest.raises(ValueError, match="do not match its sizes"):
+        FrictionNet([[1.0] * 15], [[0.5] * 4], [4, 1], [RELU])
+    with pytest.raises(ValueError, match="one output"):
+        FrictionNet([[1.0] * 16], [[0.5] * 4], [4, 2], [RELU])
