@@ -129,13 +129,17 @@ def main() -> None:
     gc.freeze()
 
     pe, pb, t_est, ann_ticks, modes = time_steps(est, samples, args.repeat)
-    ann = FrictionANN(model)
-    t_ann = []
+    ann, ort = FrictionANN(model), FrictionANN(model, runtime="onnxruntime")
+    t_ann, t_ort = [], []
     for _ in range(5000):
         t0 = clock()
         ann.run()
-        t_ann.append(clock() - t0)
+        t1 = clock()
+        ort.run()
+        t_ann.append(t1 - t0)
+        t_ort.append(clock() - t1)
     pa = percentiles(np.array(t_ann[500:]))
+    po = percentiles(np.array(t_ort[500:]))
     win = t_est[ann_ticks] / 1e3
     nowin = t_est[~ann_ticks] / 1e3
     print(
@@ -152,7 +156,8 @@ def main() -> None:
         f"  ticks with ANN     p50 {np.percentile(win, 50):7.2f} us   p99 "
         f"{np.percentile(win, 99):7.2f} us"
     )
-    print(f"FrictionANN.run only p50 {pa[0]:7.2f} us   p99 {pa[1]:7.2f} us")
+    print(f"FrictionANN.run only p50 {pa[0]:7.2f} us   p99 {pa[1]:7.2f} us   ({ann.runtime})")
+    print(f"  on onnxruntime     p50 {po[0]:7.2f} us   p99 {po[1]:7.2f} us")
     print(f"baseline loop        p50 {pb[0]:7.2f} us   p99 {pb[1]:7.2f} us")
     print(f"ratio step/baseline  p50 {pe[0] / pb[0]:7.1f} x    p99 {pe[1] / pb[1]:7.1f} x")
     print(f"p99 target < 50 us: {'met' if pe[1] < 50 else 'NOT met'}")

@@ -292,6 +292,7 @@ def bench_estimator(d: Data, quick: bool) -> None:
     gc.unfreeze()
     _report_step_table(ticks, pe, pb, ann)
     _compiled_vs_python(ticks, quick)
+    _ann_runtimes(model, 2000 if quick else 10000)
     split = _ann_split(te_us, ann)
     out(split)
     out()
@@ -311,6 +312,30 @@ def bench_estimator(d: Data, quick: bool) -> None:
         )
     if tmp is not None:
         tmp.cleanup()
+
+
+def _ann_runtimes(model: Path, calls: int) -> None:
+    """One friction-network call (the four wheels) in the compiled core against onnxruntime on the
+    same model, interleaved call by call."""
+    from brakesense.estimation.friction import FrictionANN
+
+    native, ort = FrictionANN(model), FrictionANN(model, runtime="onnxruntime")
+    clock = time.perf_counter_ns
+    t = {"native": [], "onnxruntime": []}
+    for _ in range(calls):
+        for ann in (native, ort):
+            t0 = clock()
+            ann.run()
+            t[ann.runtime].append(clock() - t0)
+    q = {k: np.percentile(np.array(v[calls // 10 :]) / 1e3, [50, 99]) for k, v in t.items()}
+    nat, on = q[native.runtime], q["onnxruntime"]
+    out(
+        f"Friction networks, one call for the four wheels ({calls} calls each, interleaved): "
+        f"runtime `{native.runtime}` (the compiled core, `friction_net`) p50 {nat[0]:.1f} / p99 "
+        f"{nat[1]:.1f} us; onnxruntime p50 {on[0]:.1f} / p99 {on[1]:.1f} us; ratio onnxruntime / "
+        f"native at p50 {on[0] / nat[0]:.2f}x."
+    )
+    out()
 
 
 _CORE_TIMING = """
@@ -397,11 +422,10 @@ def _compiled_vs_python(ticks: int, quick: bool) -> None:
         missed(
             "Compiled estimation step above the issue-17 targets",
             f"compiled p99 {c['p99']:.1f} us (without ANN {c['p99_no_ann']:.1f} us), mean "
-            f"{c['mean']:.1f} us: mypyc compiles the typed sources as they are: native classes and "
-            "C doubles, but the four wheels are Python lists, numpy arrays stay Python objects "
-            "(the Estimate's eight per-wheel arrays are written each tick), the friction module "
-            "and the ANN call stay Python, and the tick's ~40 calls between modules go through "
-            "Python's calling convention",
+            f"{c['mean']:.1f} us: mypyc compiles the typed sources to native classes and C "
+            "doubles, but the per-wheel state is lists of boxed floats (every store allocates), "
+            "the Estimate's nine per-wheel numpy arrays are written through memoryviews, and on a "
+            "shared 2-CPU machine the p99 holds preemptions",
             None,
         )
 
