@@ -321,14 +321,13 @@ def _ann_runtimes(model: Path, calls: int) -> None:
 
     native, ort = FrictionANN(model), FrictionANN(model, runtime="onnxruntime")
     clock = time.perf_counter_ns
-    t = {"native": [], "onnxruntime": []}
+    t: tuple[list[int], list[int]] = ([], [])
     for _ in range(calls):
-        for ann in (native, ort):
+        for ann, times in zip((native, ort), t):
             t0 = clock()
             ann.run()
-            t[ann.runtime].append(clock() - t0)
-    q = {k: np.percentile(np.array(v[calls // 10 :]) / 1e3, [50, 99]) for k, v in t.items()}
-    nat, on = q[native.runtime], q["onnxruntime"]
+            times.append(clock() - t0)
+    nat, on = (np.percentile(np.array(v[calls // 10 :]) / 1e3, [50, 99]) for v in t)
     out(
         f"Friction networks, one call for the four wheels ({calls} calls each, interleaved): "
         f"runtime `{native.runtime}` (the compiled core, `friction_net`) p50 {nat[0]:.1f} / p99 "

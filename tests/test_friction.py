@@ -291,9 +291,11 @@ def test_reference_forward_hand():
     assert mu == pytest.approx([0.924141820] * 4)
 
 
-def test_onnx_matches_numpy_reference(tmp_path):
+@pytest.mark.parametrize("runtime", ["onnxruntime", "auto"])
+def test_onnx_matches_numpy_reference(tmp_path, runtime):
     w = random_weights(3, scale=1.0)
-    ann = FrictionANN(make_friction_onnx(tmp_path / "m.onnx", w))
+    ann = FrictionANN(make_friction_onnx(tmp_path / "m.onnx", w), runtime=runtime)
+    assert ann.runtime == ("native" if runtime == "auto" else "onnxruntime")
     rng = np.random.default_rng(1)
     for _ in range(50):
         x = rng.normal(0, 1, (4, 4)).astype(np.float32)
@@ -309,9 +311,10 @@ def test_onnx_matches_numpy_reference(tmp_path):
     )
 
 
-def test_onnx_flat_output_shape_accepted(tmp_path):
+@pytest.mark.parametrize("runtime", ["onnxruntime", "auto"])
+def test_onnx_flat_output_shape_accepted(tmp_path, runtime):
     w = random_weights(4)
-    ann = FrictionANN(make_friction_onnx(tmp_path / "m.onnx", w, output_shape=(4,)))
+    ann = FrictionANN(make_friction_onnx(tmp_path / "m.onnx", w, output_shape=(4,)), runtime)
     x = np.full((4, 4), 0.3, np.float32)
     assert np.allclose(ann.run(x), reference_forward(w, x), atol=1e-6)
 

@@ -84,6 +84,34 @@ def _four_subgraphs_and_concat(path) -> str:
     return str(path)
 
 
+def test_the_estimators_window_path_runs_natively_without_onnxruntime(monkeypatch) -> None:
+    from brakesense.estimation import Estimator, Mode, SensorSample
+    from brakesense.vehicle import VehicleParams
+
+    ann = FrictionANN(DEFAULT_MODEL_PATH)
+    want = FrictionANN(DEFAULT_MODEL_PATH, "onnxruntime").predict_features(
+        25.0, -6.0, [-0.05] * 4, 1800.0
+    )
+
+    def no_onnxruntime(*_args: object) -> None:
+        raise AssertionError("onnxruntime called")
+
+    monkeypatch.setattr(ann, "_run_bound", no_onnxruntime)
+    assert ann.predict_features(25.0, -6.0, [-0.05] * 4, 1800.0) == pytest.approx(
+        want, abs=PARITY_ABS
+    )
+    p = VehicleParams()
+    est = Estimator(p, ann=ann)
+    windows = 0
+    for k in range(1500):  # 0.3 s rolling at 25 m/s, then braking at 6 m/s^2 and 5 % slip
+        t = max(0.0, (k - 300) * 1e-3)
+        v = 25.0 - 6.0 * t
+        om = [v * (0.95 if k >= 300 else 1.0) / p.r_eff_m] * 4
+        e = est.step(SensorSample(v, -6.0 if k >= 300 else 0.0, 0.0, 0.0, 0.0, om, k >= 300))
+        windows += e.window_ready
+    assert windows > 10 and e.state == Mode.BRAKE_ESTIMATING
+
+
 def test_another_graph_stays_on_onnxruntime_and_says_why(tmp_path, caplog) -> None:
     path = _four_subgraphs_and_concat(tmp_path / "concat.onnx")
     layers, why = read_stacked_mlp(path)
@@ -131,3 +159,40 @@ def test_relu_and_the_layer_checks() -> None:
         FrictionNet([[1.0] * 15], [[0.5] * 4], [4, 1], [RELU])
     with pytest.raises(ValueError, match="one output"):
         FrictionNet([[1.0] * 16], [[0.5] * 4], [4, 2], [RELU])
+
+
+def _varint(x: int) -> bytes:
+    out = b""
+    while True:
+        b, x = x & 0x7F, x >> 7
+        out += bytes([b | (0x80 if x else 0)])
+        if not x:
+            return out
+
+
+def _len(num: int, payload: bytes) -> bytes:
+    return _varint(num << 3 | 2) + _varint(len(payload)) + payload
+
+
+def _var(num: int, value: int) -> bytes:
+    return _varint(num << 3) + _varint(value)
+
+
+@pytest.mark.parametrize(
+    ("graph", "why"),
+    [
+        # TensorProto.float_data sent as a varint
+        (_len(5, _len(8, b"W") + _var(2, 1) + _var(4, 3)), "not read (ValueError"),
+        # a tensor name sent as a varint of a terabyte: never allocated
+        (_len(5, _var(8, 10**12)), "not read (ValueError"),
+        # a node without outputs
+        (_len(1, _len(4, b"Reshape") + _len(1, b"x")) * 5, "without exactly one output"),
+        # a length running past the end
+        (_len(1, b"")[:-1] + b"\x7f", "not read (ValueError"),
+    ],
+)
+def test_a_strange_file_is_answered_not_raised(tmp_path, graph: bytes, why: str) -> None:
+    path = tmp_path / "odd.onnx"
+    path.write_bytes(_len(7, graph))
+    layers, reason = read_stacked_mlp(path)
+    assert layers is None and why in reason

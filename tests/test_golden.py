@@ -3,10 +3,10 @@ ms estimates the service gave for it, as openpilot's process replay keeps refere
 of an estimate fails here; an intended one regenerates the files with `.venv/bin/python
 tools/golden.py` (the diff is its record).
 
-The shipped friction networks run in the compiled core in double precision (the same on every CPU);
-a core that fell back to onnxruntime's float32 kernels, which round differently with AVX2 and
-AVX-512, differs by ~1e-7: the 10 ms estimates are compared to 1e-6 relative, the frames to one step
-of each signal's resolution (exact frames return at once). On the machine that generated the files both
+The shipped friction networks run in the core in double precision (the same on every CPU); a model
+on onnxruntime's float32 kernels, which round differently with AVX2 and AVX-512, differs by ~1e-7:
+the 10 ms estimates are compared to 1e-6 relative, the frames to one step of each signal's
+resolution (exact frames return at once). On the machine that generated the files both
 are bit for bit (a 1e-3 relative change of one bound fails the estimates test;
 tests/test_compiled_core.py holds the compiled core to its source exactly)."""
 

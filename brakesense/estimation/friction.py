@@ -49,9 +49,13 @@ ONNX contract (one file for the four wheels; the training engineer exports to th
   - ``brakesense.contract`` (optional): ``"friction-ann/1"``; ``brakesense.wheels``:
     ``"FL,FR,RL,RR"``; anything else (data set, date) is kept in :attr:`FrictionANN.metadata`.
 
-The runner uses one onnxruntime session (CPU, intra_op_num_threads = inter_op_num_threads = 1,
-sequential execution) and one run per window for all four wheels, on preallocated input/output
-arrays bound once (onnxruntime IO binding).
+The runner loads the file with onnxruntime (CPU, intra_op_num_threads = inter_op_num_threads = 1,
+sequential execution), which checks the contract. A graph of the first form (the one ``brakesense
+train`` exports) then runs in the compiled core (:mod:`.friction_net`, its weights read by
+:mod:`.onnx_mlp`), once it gave onnxruntime's outputs within 1e-6 on 64 inputs: one window costs
+about half an onnxruntime call. Any other graph, or ``runtime="onnxruntime"``, runs one
+onnxruntime call per window for all four wheels, on preallocated input/output arrays bound once
+(onnxruntime IO binding).
 """
 
 from __future__ import annotations
@@ -229,8 +233,8 @@ class ConstantFriction:
 
 
 class FrictionANN:
-    """Runs the friction ONNX model (contract in the module doc) with onnxruntime, all wheels in one
-    call."""
+    """Runs the friction ONNX model (contract in the module doc), all wheels in one call: in the
+    compiled core where the graph allows (``runtime`` says which ran), else with onnxruntime."""
 
     def __init__(self, path: str | Path = DEFAULT_MODEL_PATH, runtime: str = "auto") -> None:
         # imported here so that importing the estimation package stays light
@@ -297,7 +301,10 @@ class FrictionANN:
         self.runtime = "onnxruntime"
         self.net: FrictionNet | None = None
         if runtime == "auto":
-            self.net, why = self._native_net()
+            try:
+                self.net, why = self._native_net()
+            except Exception as exc:  # any file onnxruntime loads must start the daemon
+                self.net, why = None, f"not evaluable natively ({type(exc).__name__}: {exc})"
             if self.net is not None:
                 self.runtime = "native"
             else:
@@ -317,14 +324,14 @@ class FrictionANN:
             [kinds[L.activation] for L in layers],
         )
         rng = np.random.default_rng(0)
-        worst = 0.0
         for k in range(PARITY_INPUTS):
             x = (rng.normal(0.0, 1.0, (4, 4)) * (k % 4)).astype(np.float32)  # also all zeros
             want = self.session.run(["mu"], {"x": x})[0].reshape(-1).tolist()
             got = net.run(x.reshape(-1).tolist())
-            worst = max([worst] + [abs(g - w) for g, w in zip(got, want)])
-        if not worst <= PARITY_ABS:
-            return None, f"it differs from onnxruntime by {worst:.2g} (> {PARITY_ABS:g})"
+            for g, w in zip(got, want):
+                d = abs(g - w)
+                if not d <= PARITY_ABS:  # (a NaN on either side too)
+                    return None, f"it differs from onnxruntime by {d:.2g} (> {PARITY_ABS:g})"
         return net, ""
 
     def _check_io(self) -> None:
@@ -427,5 +434,4 @@ class FrictionANN:
             slip[3] / s,
             m,
         )
-        self._run_bound(self._binding)
-        return self._mu_flat.tolist()
+        return self.run()

@@ -64,10 +64,10 @@ def _varint(buf: bytes, i: int) -> tuple[int, int]:
         shift += 7
 
 
-def _fields(buf: bytes) -> list[tuple[int, int, object]]:
-    """(field number, wire type, value) of one message: ints for varints and fixed widths, bytes
-    for length-delimited fields."""
-    out: list[tuple[int, int, object]] = []
+def _fields(buf: bytes) -> list[tuple[int, int, int | bytes]]:
+    """(field number, wire type, value) of one message: an int for a varint, the bytes of every
+    other wire type (fixed 64 and 32 bit, length-delimited)."""
+    out: list[tuple[int, int, int | bytes]] = []
     i = 0
     while i < len(buf):
         key, i = _varint(buf, i)
@@ -75,31 +75,47 @@ def _fields(buf: bytes) -> list[tuple[int, int, object]]:
         if wt == 0:
             v, i = _varint(buf, i)
             out.append((num, wt, v))
-        elif wt == 1:
-            out.append((num, wt, buf[i : i + 8]))
-            i += 8
-        elif wt == 2:
+            continue
+        if wt == 2:
             n, i = _varint(buf, i)
-            if i + n > len(buf):
-                raise ValueError("truncated field")
-            out.append((num, wt, buf[i : i + n]))
-            i += n
-        elif wt == 5:
-            out.append((num, wt, buf[i : i + 4]))
-            i += 4
+        elif wt in (1, 5):
+            n = 8 if wt == 1 else 4
         else:
             raise ValueError(f"wire type {wt}")
+        if i + n > len(buf):
+            raise ValueError("truncated field")
+        out.append((num, wt, buf[i : i + n]))
+        i += n
     return out
 
 
-def _packed_varints(value: object) -> list[int]:
-    if isinstance(value, int):
-        return [value]
-    buf, i, out = bytes(value), 0, []  # type: ignore[call-overload]
-    while i < len(buf):
-        v, i = _varint(buf, i)
-        out.append(v)
+def _bytes(v: int | bytes) -> bytes:
+    """A length-delimited field's bytes; a varint where they belong is a damaged file (never taken
+    as a length to allocate)."""
+    if not isinstance(v, bytes):
+        raise ValueError("a varint where bytes belong")
+    return v
+
+
+def _int(v: int | bytes) -> int:
+    if not isinstance(v, int):
+        raise ValueError("bytes where a varint belongs")
+    return v
+
+
+def _varints(v: int | bytes) -> list[int]:
+    """A repeated integer field: one varint, or a packed run of them."""
+    if isinstance(v, int):
+        return [v]
+    i, out = 0, []
+    while i < len(v):
+        x, i = _varint(v, i)
+        out.append(x)
     return out
+
+
+def _signed64(x: int) -> int:
+    return x - (1 << 64) if x >> 63 else x
 
 
 def _tensor(buf: bytes) -> tuple[str, np.ndarray | None]:
@@ -111,19 +127,21 @@ def _tensor(buf: bytes) -> tuple[str, np.ndarray | None]:
     ints: list[int] = []
     for num, _, v in _fields(buf):
         if num == _TENSOR_NAME:
-            name = bytes(v).decode()  # type: ignore[call-overload]
+            name = _bytes(v).decode()
         elif num == _TENSOR_DIMS:
-            dims += _packed_varints(v)
+            dims += [_signed64(x) for x in _varints(v)]
         elif num == _TENSOR_TYPE:
-            dtype = int(v)  # type: ignore[call-overload]
+            dtype = _int(v)
         elif num == _TENSOR_RAW:
-            raw = bytes(v)  # type: ignore[call-overload]
-        elif num == _TENSOR_FLOATS:
-            b = bytes(v)  # type: ignore[call-overload]
+            raw = _bytes(v)
+        elif num == _TENSOR_FLOATS:  # packed (length-delimited) or one fixed32 value
+            b = _bytes(v)
+            if len(b) % 4:
+                raise ValueError("float_data not a whole number of floats")
             floats += list(struct.unpack(f"<{len(b) // 4}f", b))
         elif num == _TENSOR_INT64S:
-            ints += [x - (1 << 64) if x >> 63 else x for x in _packed_varints(v)]
-        elif num == _TENSOR_LOCATION and v == 1:  # EXTERNAL
+            ints += [_signed64(x) for x in _varints(v)]
+        elif num == _TENSOR_LOCATION and _int(v) == 1:  # EXTERNAL
             return name, None
     if dtype == _FLOAT:
         arr = np.frombuffer(raw, "<f4") if raw is not None else np.array(floats, np.float32)
@@ -131,37 +149,34 @@ def _tensor(buf: bytes) -> tuple[str, np.ndarray | None]:
         arr = np.frombuffer(raw, "<i8") if raw is not None else np.array(ints, np.int64)
     else:
         return name, None
-    n = int(np.prod(dims)) if dims else 1
-    if arr.size != n:
+    if any(d < 0 for d in dims) or arr.size != (int(np.prod(dims)) if dims else 1):
         return name, None
     return name, arr.reshape(dims)
 
 
+def _node(buf: bytes) -> _Node:
+    node = _Node("", [], [])
+    for num, _, v in _fields(buf):
+        if num == _NODE_INPUT:
+            node.inputs.append(_bytes(v).decode())
+        elif num == _NODE_OUTPUT:
+            node.outputs.append(_bytes(v).decode())
+        elif num == _NODE_OP:
+            node.op = _bytes(v).decode()
+    return node
+
+
 def _graph(path: Path) -> tuple[list[_Node], dict[str, np.ndarray | None]]:
-    model = path.read_bytes()
-    graphs = [v for num, wt, v in _fields(model) if num == _MODEL_GRAPH and wt == 2]
+    graphs = [v for num, _, v in _fields(path.read_bytes()) if num == _MODEL_GRAPH]
     if len(graphs) != 1:
         raise ValueError("no graph")
     nodes: list[_Node] = []
     inits: dict[str, np.ndarray | None] = {}
-    for num, wt, v in _fields(bytes(graphs[0])):  # type: ignore[call-overload]
-        if wt != 2:
-            continue
+    for num, _, v in _fields(_bytes(graphs[0])):
         if num == _GRAPH_NODE:
-            node = _Node("", [], [])
-            for n, w, x in _fields(bytes(v)):  # type: ignore[call-overload]
-                if w != 2 or n not in (_NODE_INPUT, _NODE_OUTPUT, _NODE_OP):
-                    continue  # (the attributes, the name, the domain)
-                text = bytes(x).decode()  # type: ignore[call-overload]
-                if n == _NODE_INPUT:
-                    node.inputs.append(text)
-                elif n == _NODE_OUTPUT:
-                    node.outputs.append(text)
-                elif n == _NODE_OP:
-                    node.op = text
-            nodes.append(node)
+            nodes.append(_node(_bytes(v)))
         elif num == _GRAPH_INITIALIZER:
-            name, arr = _tensor(bytes(v))  # type: ignore[call-overload]
+            name, arr = _tensor(_bytes(v))
             inits[name] = arr
     return nodes, inits
 
@@ -170,10 +185,11 @@ def read_stacked_mlp(path: str | Path) -> tuple[list[MlpLayer] | None, str]:
     """The layers of ``path``'s graph if it is the contract's stacked MLP (``(layers, "")``), else
     ``(None, why)``."""
     try:
-        nodes, inits = _graph(Path(path))
-    except (OSError, ValueError, UnicodeDecodeError) as exc:
-        return None, f"not read ({exc})"
-    return _match(nodes, inits)
+        return _match(*_graph(Path(path)))
+    # whatever a damaged or unusual file makes of this reader (struct, index, decode, numpy
+    # errors): that model runs on onnxruntime, which loaded it
+    except Exception as exc:
+        return None, f"not read ({type(exc).__name__}: {exc})"
 
 
 def _match(
@@ -181,6 +197,8 @@ def _match(
 ) -> tuple[list[MlpLayer] | None, str]:
     if len(nodes) < 5 or (len(nodes) - 2) % 3:
         return None, f"{len(nodes)} nodes, not Reshape + 3 per layer + Reshape"
+    if any(len(n.outputs) != 1 for n in nodes):
+        return None, "a node without exactly one output"
     first, last = nodes[0], nodes[-1]
     if first.op != "Reshape" or first.inputs[:1] != ["x"] or last.op != "Reshape":
         return None, "not x -> Reshape ... -> Reshape"

@@ -3,9 +3,9 @@ force.
 
 One :meth:`Estimator.step` per sensor sample at a fixed rate (``EstimatorConfig.dt_s``, default 1
 kHz). Pure and deterministic: no I/O, clock or logging on the tick path; the same input sequence
-gives bit-identical outputs (Python float arithmetic and a single-threaded onnxruntime session). The
-friction network runs only on ticks where an averaging window completes (every 20 ms while
-estimating).
+gives bit-identical outputs (double-precision arithmetic, compiled or not; the friction networks in
+the same arithmetic, :mod:`.friction_net`, or a single-threaded onnxruntime session). The friction
+network runs only on ticks where an averaging window completes (every 20 ms while estimating).
 
 Per tick:
 

@@ -54,7 +54,6 @@ counter in full).
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -77,7 +76,6 @@ from brakesense.service.outputs import OutputEncoder, RecorderState, ServiceStat
 from brakesense.vehicle import file_sha256
 
 log = logging.getLogger("brakesense.serve")
-NAN = math.nan
 # a forward jump of data time beyond this restarts the tick grid and resets the estimator
 MAX_GAP_S = 5.0
 # live: this far behind the bus, the per-tick records are shed (recording detail first)

@@ -191,7 +191,7 @@ def verify_onnx(
     torch (and with the estimator's numpy :func:`reference_forward`). Raises :class:`TrainingError`
     above ``tol``."""
     # also checks the contract the estimator enforces (names, shapes, metadata)
-    ann = FrictionANN(path)
+    ann = FrictionANN(path, runtime="onnxruntime")  # the file as onnxruntime runs it
     x = np.ascontiguousarray(x, dtype=np.float32)
     ort_out = np.empty((len(x), 4), dtype=np.float32)
     for k in range(len(x)):
