@@ -291,11 +291,11 @@ def test_reference_forward_hand():
     assert mu == pytest.approx([0.924141820] * 4)
 
 
-@pytest.mark.parametrize("runtime", ["onnxruntime", "auto"])
+@pytest.mark.parametrize("runtime", ["onnxruntime", "native"])
 def test_onnx_matches_numpy_reference(tmp_path, runtime):
     w = random_weights(3, scale=1.0)
     ann = FrictionANN(make_friction_onnx(tmp_path / "m.onnx", w), runtime=runtime)
-    assert ann.runtime == ("native" if runtime == "auto" else "onnxruntime")
+    assert ann.runtime == runtime
     rng = np.random.default_rng(1)
     for _ in range(50):
         x = rng.normal(0, 1, (4, 4)).astype(np.float32)
@@ -311,7 +311,7 @@ def test_onnx_matches_numpy_reference(tmp_path, runtime):
     )
 
 
-@pytest.mark.parametrize("runtime", ["onnxruntime", "auto"])
+@pytest.mark.parametrize("runtime", ["onnxruntime", "native"])
 def test_onnx_flat_output_shape_accepted(tmp_path, runtime):
     w = random_weights(4)
     ann = FrictionANN(make_friction_onnx(tmp_path / "m.onnx", w, output_shape=(4,)), runtime)

@@ -29,7 +29,8 @@ def _worst(native: FrictionANN, ort: FrictionANN, n: int, seed: int) -> float:
 
 
 def test_the_shipped_model_runs_natively_within_1e6_of_onnxruntime() -> None:
-    native, ort = FrictionANN(DEFAULT_MODEL_PATH), FrictionANN(DEFAULT_MODEL_PATH, "onnxruntime")
+    native = FrictionANN(DEFAULT_MODEL_PATH, "native")
+    ort = FrictionANN(DEFAULT_MODEL_PATH, "onnxruntime")
     assert (native.runtime, ort.runtime) == ("native", "onnxruntime")
     assert _worst(native, ort, 3000, seed=1) <= PARITY_ABS
 
@@ -37,7 +38,7 @@ def test_the_shipped_model_runs_natively_within_1e6_of_onnxruntime() -> None:
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_random_weights_run_natively_within_1e6_of_onnxruntime(tmp_path, seed: int) -> None:
     path = make_friction_onnx(tmp_path / "m.onnx", random_weights(seed, scale=1.5))
-    native, ort = FrictionANN(path), FrictionANN(path, runtime="onnxruntime")
+    native, ort = FrictionANN(path, "native"), FrictionANN(path, runtime="onnxruntime")
     assert native.runtime == "native"
     assert _worst(native, ort, 1000, seed) <= PARITY_ABS
     # the window path the estimator calls gives the same friction too
@@ -88,7 +89,7 @@ def test_the_estimators_window_path_runs_natively_without_onnxruntime(monkeypatc
     from brakesense.estimation import Estimator, Mode, SensorSample
     from brakesense.vehicle import VehicleParams
 
-    ann = FrictionANN(DEFAULT_MODEL_PATH)
+    ann = FrictionANN(DEFAULT_MODEL_PATH, "native")
     want = FrictionANN(DEFAULT_MODEL_PATH, "onnxruntime").predict_features(
         25.0, -6.0, [-0.05] * 4, 1800.0
     )
@@ -117,7 +118,7 @@ def test_another_graph_stays_on_onnxruntime_and_says_why(tmp_path, caplog) -> No
     layers, why = read_stacked_mlp(path)
     assert layers is None and "nodes" in why
     with caplog.at_level(logging.INFO, logger="brakesense.estimation.friction"):
-        ann = FrictionANN(path)
+        ann = FrictionANN(path, "native")
     assert ann.runtime == "onnxruntime" and ann.net is None
     assert "friction networks on onnxruntime (graph not the stacked MLP" in caplog.text
     assert len(ann.run(np.zeros((4, 4), np.float32))) == 4
@@ -127,7 +128,7 @@ def test_a_native_result_off_onnxruntime_is_not_used(tmp_path, caplog, monkeypat
     monkeypatch.setattr(friction, "PARITY_ABS", 0.0)  # any float32 rounding difference is too much
     path = make_friction_onnx(tmp_path / "m.onnx", random_weights(0, scale=1.5))
     with caplog.at_level(logging.INFO, logger="brakesense.estimation.friction"):
-        ann = FrictionANN(path)
+        ann = FrictionANN(path, "native")
     assert ann.runtime == "onnxruntime"
     assert "differs from onnxruntime by" in caplog.text
 
@@ -139,6 +140,16 @@ def test_a_damaged_file_is_not_read_as_a_network(tmp_path) -> None:
     layers, why = read_stacked_mlp(tmp_path / "cut.onnx")
     assert layers is None and why.startswith("not read")
     assert read_stacked_mlp(tmp_path / "missing.onnx")[0] is None
+
+
+def test_auto_is_native_where_the_core_is_compiled_or_the_reference_asked_for(monkeypatch) -> None:
+    monkeypatch.delenv("BRAKESENSE_PURE_PYTHON", raising=False)
+    monkeypatch.setattr(friction, "core_kind", lambda: "compiled")
+    assert FrictionANN(DEFAULT_MODEL_PATH).runtime == "native"
+    monkeypatch.setattr(friction, "core_kind", lambda: "python")  # no compiler at install
+    assert FrictionANN(DEFAULT_MODEL_PATH).runtime == "onnxruntime"
+    monkeypatch.setenv("BRAKESENSE_PURE_PYTHON", "1")  # the Python reference of the compiled core
+    assert FrictionANN(DEFAULT_MODEL_PATH).runtime == "native"
 
 
 def test_an_unknown_runtime_is_refused() -> None:

@@ -63,12 +63,14 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
+from brakesense._core_build import PURE_ENV, core_kind
 from brakesense.errors import FrictionModelError, FrictionModelNotFound
 from brakesense.estimation.friction_net import PARITY_ABS, RELU, SIGMOID, TANH, FrictionNet
 from brakesense.estimation.friction_window import DECEL_SOURCES
@@ -94,9 +96,11 @@ META_CONTRACT = "brakesense.contract"
 META_WHEELS = "brakesense.wheels"
 CONTRACT = "friction-ann/1"
 V0_MODES = ("brake_onset", "per_window")
-# FrictionANN's runtimes: "auto" evaluates a stacked-MLP graph in the compiled core once it matched
-# onnxruntime (friction_net), anything else on onnxruntime; "onnxruntime" always on onnxruntime
-RUNTIMES = ("auto", "onnxruntime")
+# FrictionANN's runtimes: "native" evaluates a stacked-MLP graph in the core once it matched
+# onnxruntime (friction_net), any other graph on onnxruntime; "auto" the same where the core is
+# compiled (or BRAKESENSE_PURE_PYTHON asks for the Python reference), else onnxruntime;
+# "onnxruntime" always on onnxruntime
+RUNTIMES = ("auto", "native", "onnxruntime")
 PARITY_INPUTS = 64  # inputs the native evaluation is checked on against onnxruntime at load
 
 
@@ -300,7 +304,12 @@ class FrictionANN:
         # and the graph is the contract's stacked MLP, checked against onnxruntime here)
         self.runtime = "onnxruntime"
         self.net: FrictionNet | None = None
-        if runtime == "auto":
+        if runtime == "auto" and core_kind() != "compiled" and not os.environ.get(PURE_ENV):
+            # a core that could not be compiled (or was edited since): interpreted, the networks
+            # cost ~400 us a window, onnxruntime ~15-30 us. The Python reference run
+            # (BRAKESENSE_PURE_PYTHON) keeps the compiled core's arithmetic, the spec it checks.
+            log.info("%s: friction networks on onnxruntime (the core is not compiled)", self.path)
+        elif runtime != "onnxruntime":
             try:
                 self.net, why = self._native_net()
             except Exception as exc:  # any file onnxruntime loads must start the daemon

@@ -589,11 +589,13 @@ class LiveService:
         if self.listen_only:
             log.info("listen-only: brakesense will not transmit")
         log.info(
-            "receiving %d input IDs (%s); estimate frames every %d ms; estimation core: %s",
+            "receiving %d input IDs (%s); estimate frames every %d ms; estimation core: %s; "
+            "friction networks: %s",
             len(core.input_ids),
             ", ".join(f"{cid:#x}" for cid, _ in core.input_ids),
             self.cfg.output.cycle_ms,
             core_kind(),
+            getattr(getattr(core.est, "ann", None), "runtime", "a model of the caller's"),
         )
         self.notifier.ready(f"receiving on {self.cfg.interface}:{self.cfg.channel}")
 
