@@ -431,6 +431,12 @@ class _EstimateViews:
         self.slip = e.slip.data.cast("B").cast("d")
         self.wheel_flags = e.wheel_flags.data.cast("B")
 
+    def friction(self, fr: FrictionFilter) -> None:
+        """The friction filter's estimate, validity and age per wheel."""
+        _put4(self.mu, fr.mu)
+        _put4(self.mu_valid, fr.valid)
+        _put4(self.mu_age_s, fr.age)
+
 
 def _put4(view: memoryview[Any], values: list[Any]) -> None:
     """The four values of ``values`` into ``view`` (one per wheel)."""
@@ -932,11 +938,8 @@ class Estimator:
                 flags[i] |= _F_FZ_EXTRAPOLATED
             if low[i]:
                 flags[i] |= _F_LOW_SPEED
-        fr = self.friction_filter
         v = self._views
-        _put4(v.mu, fr.mu)
-        _put4(v.mu_valid, fr.valid)
-        _put4(v.mu_age_s, fr.age)
+        v.friction(self.friction_filter)
         _put4(v.mu_used, self._mu_used)
         _fill4(v.fx_valid, fxv)
         _put4(v.fz_N, fz)
@@ -989,9 +992,7 @@ class Estimator:
         fr = self.friction_filter
         fr.refresh(k)
         v = self._views
-        _put4(v.mu, fr.mu)
-        _put4(v.mu_valid, fr.valid)
-        _put4(v.mu_age_s, fr.age)
+        v.friction(fr)
         _fill4(v.mu_used, NAN)
         _fill4(v.fx_N, NAN)
         _fill4(v.fx_valid, False)
