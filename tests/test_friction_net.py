@@ -144,12 +144,19 @@ def test_a_damaged_file_is_not_read_as_a_network(tmp_path) -> None:
 
 def test_auto_is_native_where_the_core_is_compiled_or_the_reference_asked_for(monkeypatch) -> None:
     monkeypatch.delenv("BRAKESENSE_PURE_PYTHON", raising=False)
-    monkeypatch.setattr(friction, "core_kind", lambda: "compiled")
+    monkeypatch.setattr(friction, "nets_compiled", lambda: True)
     assert FrictionANN(DEFAULT_MODEL_PATH).runtime == "native"
-    monkeypatch.setattr(friction, "core_kind", lambda: "python")  # no compiler at install
+    monkeypatch.setattr(friction, "nets_compiled", lambda: False)  # no compiler at install
     assert FrictionANN(DEFAULT_MODEL_PATH).runtime == "onnxruntime"
     monkeypatch.setenv("BRAKESENSE_PURE_PYTHON", "1")  # the Python reference of the compiled core
     assert FrictionANN(DEFAULT_MODEL_PATH).runtime == "native"
+
+
+def test_the_reference_runs_switch_is_the_builds_and_nets_compiled_says_what_runs() -> None:
+    from brakesense._core_build import PURE_ENV, core_kind
+
+    assert friction.PURE_ENV == PURE_ENV
+    assert friction.nets_compiled() == (core_kind() == "compiled")
 
 
 def test_an_unknown_runtime_is_refused() -> None:

@@ -70,7 +70,7 @@ from typing import Protocol
 
 import numpy as np
 
-from brakesense._core_build import PURE_ENV, core_kind
+import brakesense.estimation.friction_net as _nets
 from brakesense.errors import FrictionModelError, FrictionModelNotFound
 from brakesense.estimation.friction_net import PARITY_ABS, RELU, SIGMOID, TANH, FrictionNet
 from brakesense.estimation.friction_window import DECEL_SOURCES
@@ -102,6 +102,15 @@ V0_MODES = ("brake_onset", "per_window")
 # "onnxruntime" always on onnxruntime
 RUNTIMES = ("auto", "native", "onnxruntime")
 PARITY_INPUTS = 64  # inputs the native evaluation is checked on against onnxruntime at load
+# brakesense._core_build.PURE_ENV (not imported: _core_build imports this package; a test holds them
+# equal)
+PURE_ENV = "BRAKESENSE_PURE_PYTHON"
+
+
+def nets_compiled() -> bool:
+    """Whether :mod:`.friction_net` runs as the C extension (the whole core is compiled or none of
+    it, brakesense._core_build)."""
+    return not str(getattr(_nets, "__file__", "")).endswith(".py")
 
 
 # --- features ---------------------------------------------------------------------------------
@@ -304,7 +313,7 @@ class FrictionANN:
         # and the graph is the contract's stacked MLP, checked against onnxruntime here)
         self.runtime = "onnxruntime"
         self.net: FrictionNet | None = None
-        if runtime == "auto" and core_kind() != "compiled" and not os.environ.get(PURE_ENV):
+        if runtime == "auto" and not nets_compiled() and not os.environ.get(PURE_ENV):
             # a core that could not be compiled (or was edited since): interpreted, the networks
             # cost ~400 us a window, onnxruntime ~15-30 us. The Python reference run
             # (BRAKESENSE_PURE_PYTHON) keeps the compiled core's arithmetic, the spec it checks.
