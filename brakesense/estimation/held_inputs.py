@@ -67,6 +67,7 @@ class HeldInputs:
         self.stale_groups = stale_groups
         self.r_eff = r_eff_m
         self.ever_fresh = False  # all four wheel speeds were fresh on some tick
+        # the slots as native ints: fill() reads them every tick, a tuple index would box them
         w, d = slots.wheels, slots.deflections
         self._w0, self._w1, self._w2, self._w3 = w[0], w[1], w[2], w[3]
         self._d0, self._d1, self._d2, self._d3 = d[0], d[1], d[2], d[3]

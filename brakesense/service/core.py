@@ -60,7 +60,7 @@ from pathlib import Path
 from brakesense.errors import ConfigError, FrictionModelError, FrictionModelNotFound, TireMapError
 from brakesense.estimation import DEFAULT_MODEL_PATH, Estimator, EstimatorConfig, SensorSample
 from brakesense.estimation.friction import META_VEHICLE, META_VEHICLE_SHA
-from brakesense.estimation.held_inputs import HeldInputs, InputSlots
+from brakesense.estimation.held_inputs import NEVER_US, HeldInputs, InputSlots
 from brakesense.estimation.signal_checks import fault_names
 from brakesense.service.codec import EXT_FLAG, E2EProtector, FrameDecoder, load_dbc, signal_layout
 from brakesense.service.config import (
@@ -299,7 +299,7 @@ class InputAggregator:
                     self.decoder.errors["e2e"] += 1
                 # not fresh from now until the clean time has passed: stale on the next tick
                 for i in slots:
-                    self.until[i] = -(1 << 62)
+                    self.until[i] = NEVER_US
                 return False
         self.decoder.decoded += 1
         values = self.values
