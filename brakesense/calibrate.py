@@ -317,13 +317,28 @@ def _vehicle_path(ref: str) -> Path:
     return p
 
 
-def _code_version() -> str:
-    # the simulator and estimator numerics are part of a step's inputs: a new brakesense version
-    # retrains
+# What a calibration's outputs are computed by: the simulator that makes the training runs, the
+# estimator that extracts their features, the training, the tire and the car's body.
+_NUMERICS = ("estimation", "sim", "training", "tire.py", "sprung_body.py", "vehicle.py")
+
+
+def _code_version(root: Path | None = None) -> str:
+    """The package version and a hash of the numerics' sources under ``root`` (the package): a
+    step's outputs depend on them, and a development tree (or a fix within one release) changes
+    them without a new version."""
     try:
-        return version("brakesense")
+        ver = version("brakesense")
     except Exception:  # not installed (source tree): no version to compare
-        return "source"
+        ver = "source"
+    root = Path(__file__).parent if root is None else root
+    h = hashlib.sha256()
+    for name in _NUMERICS:
+        p = root / name
+        for f in sorted(p.rglob("*.py")) if p.is_dir() else [p]:
+            if f.is_file():  # a wheel may ship compiled modules without their sources
+                h.update(f.relative_to(root).as_posix().encode())
+                h.update(f.read_bytes())
+    return f"{ver}+{h.hexdigest()[:16]}"
 
 
 @dataclass(frozen=True)

@@ -297,3 +297,24 @@ def test_demo_with_a_calibrated_configuration_drives_that_car(tmp_path):
     # payload
     assert res.metrics["mass_true_kg"] == pytest.approx(1780.0 * 1225.89 / 1642.0, abs=0.1)
     assert abs(res.metrics["mass_error_pct"]) < 0.5  # read from the estimate frames on the bus
+
+
+def test_a_change_in_the_numerics_sources_redoes_the_calibration(tmp_path):
+    # the package version stays 0.1.0 through development: the sources that compute a calibration
+    # (simulator, estimator, training) are part of its inputs
+    import brakesense
+    from brakesense.calibrate import _code_version
+
+    pkg = Path(brakesense.__file__).parent
+    root = tmp_path / "brakesense"
+    for name in ("estimation", "sim", "training"):
+        shutil.copytree(
+            pkg / name, root / name, ignore=shutil.ignore_patterns("*.so", "__pycache__")
+        )
+    before = _code_version(root)
+    assert before == _code_version(root)
+    (root / "README.txt").write_text("not a source of the numerics")
+    assert _code_version(root) == before
+    src = root / "estimation" / "speed_filter.py"
+    src.write_text(src.read_text() + "\n# a fix\n")
+    assert _code_version(root) != before

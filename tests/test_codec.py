@@ -213,6 +213,24 @@ def test_unknown_names_are_config_errors():
         load_dbc("/nonexistent/car.dbc")
 
 
+def test_a_dbc_is_parsed_once_until_its_file_changes(tmp_path):
+    import os
+
+    path = tmp_path / "car.dbc"
+    path.write_text(DEFAULT_DBC.read_text())
+    db = load_dbc(path)
+    assert load_dbc(str(path)) is db  # the replay's five users share one parse
+    text = DEFAULT_DBC.read_text().replace("BS_Mass", "BS_MassX")
+    path.write_text(text)
+    st = path.stat()
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
+    edited = load_dbc(path)
+    assert edited is not db and any(m.name == "BS_MassX" for m in edited.messages)
+    path.write_text("VERSION broken\nBO_ x")
+    with pytest.raises(ConfigError, match="cannot parse"):
+        load_dbc(path)
+
+
 def test_crc8_and_e2e():
     assert crc8_sae_j1850(b"123456789") == 0x4B
     assert crc8_sae_j1850(b"") == 0x00  # init 0xFF xor 0xFF

@@ -33,6 +33,7 @@ alive counter 0..14. See :func:`crc8_sae_j1850`, :class:`E2EProtector` and the c
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from collections.abc import Iterable, Mapping
@@ -515,9 +516,9 @@ class MessageCodec:
 
 def load_dbc(path: str | Path | None = None):
     """A cantools database from a path or a shipped DBC's name (``brakesense``); ConfigError if
-    unusable."""
-    import cantools
-
+    unusable. The same unchanged file gives the same (shared: read it, never modify it) database:
+    one replay needs it in five places, ~20 ms a parse, which a fleet run of short logs pays per
+    file."""
     p = Path(path) if path is not None else DEFAULT_DBC
     # a name (a folder of that name, e.g. the source tree, is not a DBC)
     if not p.suffix and not p.is_file():
@@ -527,11 +528,20 @@ def load_dbc(path: str | Path | None = None):
         raise ConfigError(
             f"DBC '{path}' not found; give a path to a .dbc file or a shipped name ({shipped})"
         )
+    st = p.stat()
+    return _parse_dbc(str(p.resolve()), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _parse_dbc(path: str, mtime_ns: int, size: int):
+    # keyed by the file's modification time and size too: an edited file is parsed again
+    import cantools
+
     try:
-        return cantools.database.load_file(str(p), strict=False)
+        return cantools.database.load_file(path, strict=False)
     except Exception as exc:  # cantools raises several parse error types
         raise ConfigError(
-            f"{p}: cantools cannot parse it ({str(exc).splitlines()[0] if str(exc) else exc!r}); "
+            f"{path}: cantools cannot parse it ({str(exc).splitlines()[0] if str(exc) else exc!r}); "
             f"fix the DBC syntax"
         ) from exc
 
