@@ -214,8 +214,9 @@ def test_wheel_with_positive_slip_keeps_zero_and_the_others_take_the_balance():
 
 def test_balance_takes_the_accelerometer_pitch_out():
     """Nose down by the pitch angle, the accelerometer reads a_x - g sin(pitch): the balance adds it
-    back."""
-    est = Estimator(P, EstimatorConfig(), ann=ConstantFriction(0.3))
+    back. (The V_x filter is off: it takes the same pitch out of its own input, and its
+    speed would move the drag term of ``want``.)"""
+    est = Estimator(P, EstimatorConfig(vx_filter_tau_s=0.0), ann=ConstantFriction(0.3))
     out = run_offline(est, _braking())
     k = 300
     vx = 20.0 - 5.0 * k * 0.001

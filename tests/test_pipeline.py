@@ -396,6 +396,25 @@ def test_real_ann_object_reused(model_path):
     assert est.ann is ann
 
 
+def _steady_pitch_rad(ax: float) -> float:
+    """The estimator's own body pitch in a steady deceleration ``ax``."""
+    probe = Estimator(P, EstimatorConfig(signal_checks=NO_CHECKS), ann=ConstantFriction(0.8))
+    for _ in range(1500):
+        probe.step(
+            SensorSample(
+                vx_mps=20.0,
+                ax_mps2=ax,
+                ay_mps2=0.0,
+                yaw_rate_radps=0.0,
+                swa_rad=0.0,
+                omega_radps=np.full(4, 20.0 / P.r_eff_m),
+                brake_on=False,
+            )
+        )
+    assert probe.load_transfer is not None
+    return probe.load_transfer.pitch_rad
+
+
 def test_speed_filter_removes_bus_noise_without_bias():
     """The complementary V_x filter: noisy 10 ms bus speed + accelerometer -> slip noise ~10x
     lower."""
@@ -406,6 +425,8 @@ def test_speed_filter_removes_bus_noise_without_bias():
     v_bus = v_true + rng.normal(0.0, 0.03, n)
     v_bus = v_bus[(np.arange(n) // 10) * 10]  # sample-and-hold of a 10 ms CAN cycle
     r_omega = v_true * 0.95  # 5 % braking slip
+    # a body-fixed accelerometer: nose down it also reads g sin(pitch)
+    ax_read = -6.0 - G * math.sin(_steady_pitch_rad(-6.0))
     outs = {}
     for tau in (0.0, 0.05):
         est = Estimator(P, EstimatorConfig(vx_filter_tau_s=tau), ann=ConstantFriction(0.8))
@@ -414,7 +435,7 @@ def test_speed_filter_removes_bus_noise_without_bias():
             e = est.step(
                 SensorSample(
                     vx_mps=v_bus[k],
-                    ax_mps2=-6.0,
+                    ax_mps2=ax_read,
                     ay_mps2=0.0,
                     yaw_rate_radps=0.0,
                     swa_rad=0.0,
@@ -634,8 +655,9 @@ def test_a_locked_wheel_force_ends_with_the_stop(held_ms):
 def test_held_speed_and_wheels_of_one_instant_give_the_slip_of_that_instant():
     # a free-rolling car braking at 8 m/s^2, bus speed and wheel speeds sampled together every 10 ms
     # and held: with their ages the slip stays 0, with or without the V_x filter (the paper's
-    # configuration has none)
-    for cfg in (EstimatorConfig(), EstimatorConfig.paper()):
+    # configuration has none). The accelerometer here is level: the load transfer's pitch, which
+    # the V_x filter takes out of a body-fixed one, is off (its own test).
+    for cfg in (EstimatorConfig(load_dynamics=False), EstimatorConfig.paper()):
         est = Estimator(P, cfg, ann=ConstantFriction(0.8))
         slips = []
         for k in range(200):
@@ -700,3 +722,40 @@ def test_the_friction_observer_corrects_a_network_that_reads_the_wrong_friction(
     # the second half of the braking
     late = np.flatnonzero(braking)[len(np.flatnonzero(braking)) // 2 :]
     assert np.abs(on["mu"][late] - 0.4).mean() < 0.1
+
+
+def _steady_braking_slips(cfg: EstimatorConfig, ax_read: float, n: int = 2500) -> np.ndarray:
+    """Slip of wheel 0 in a steady 6 m/s^2 braking at 5 % slip, bus speed exact every tick and
+    the accelerometer reading ``ax_read``."""
+    est = Estimator(P, cfg, ann=ConstantFriction(0.8))
+    slips = []
+    for k in range(n):
+        v = 25.0 - 6.0 * k * 1e-3
+        e = est.step(
+            SensorSample(
+                vx_mps=v,
+                ax_mps2=ax_read,
+                ay_mps2=0.0,
+                yaw_rate_radps=0.0,
+                swa_rad=0.0,
+                omega_radps=np.full(4, 0.95 * v / P.r_eff_m),
+                brake_on=True,
+            )
+        )
+        slips.append(e.slip[0])
+    return np.array(slips[1000:])
+
+
+def test_the_speed_filter_takes_the_body_pitch_out_of_the_accelerometer():
+    # Nose down in braking the accelerometer also reads g sin(pitch): integrated by the V_x filter
+    # it would bias the speed low by tau g sin(pitch) and the slip towards less braking, where the
+    # force is steepest in slip.
+    cfg = EstimatorConfig(signal_checks=NO_CHECKS)
+    pitch = _steady_pitch_rad(-6.0)
+    assert 0.005 < pitch < 0.05  # the car's own pitch at 0.6 g
+    ax_read = -6.0 - G * math.sin(pitch)
+    levelled = _steady_braking_slips(cfg, ax_read)
+    unlevelled = _steady_braking_slips(replace(cfg, load_dynamics=False), ax_read)
+    bias = cfg.vx_filter_tau_s * G * math.sin(pitch) / 15.0  # at the run's mean speed
+    assert abs(unlevelled.mean() + 0.05) > 0.5 * bias  # what the levelling removes
+    assert abs(levelled.mean() + 0.05) < 0.1 * bias

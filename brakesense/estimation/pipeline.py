@@ -678,7 +678,8 @@ class Estimator:
         steering_ok = abs(swa) <= cfg.swa_max_rad
         kin = self.kin
         vx_bus = vx
-        vx = self.speed_filter.update(vx, ax, sample.vx_age_s)
+        # the last tick's pitch: this tick's load transfer comes after the speed it needs
+        vx = self.speed_filter.update(vx, self._level_ax(ax), sample.vx_age_s)
         kin.update(vx, yaw, swa, om, 0.0, ax, ages)
         wbad, faults = self._check_inputs(e, sample, vx_bus, vx, ax, ay, yaw, swa, om, ages, brake)
         bad = wbad | dbad
@@ -718,15 +719,22 @@ class Estimator:
                 _drop_absurd_forces(self._views)
         return e
 
+    def _level_ax(self, ax: float) -> float:
+        """The accelerometer's reading with the body's pitch taken out. It pitches with the body:
+        nose down in braking it reads g sin(pitch) of extra deceleration (~4 % at 0.4 g), which
+        would all land on the forces and, integrated by the speed filter, bias the speed low by
+        ~0.01 m/s: 0.1 % of slip at 10 m/s, where the force is steep in slip."""
+        lt = self.load_transfer
+        if lt is None:
+            return ax
+        pitch = lt.pitch_rad
+        # (False for NaN/absurd)
+        return ax + G * math.sin(pitch) if -0.5 < pitch < 0.5 else ax
+
     def _balance_tick(self, ax: float) -> None:
         balance = self.balance
         if balance is not None:
-            # The accelerometer pitches with the body: nose down in braking it reads g sin(pitch) of
-            # extra deceleration (~4 % at 0.4 g), which would all land on the forces.
-            lt = self.load_transfer
-            pitch = 0.0 if lt is None else lt.pitch_rad
-            # (False for NaN/absurd)
-            balance.update(ax + G * math.sin(pitch) if -0.5 < pitch < 0.5 else ax)
+            balance.update(self._level_ax(ax))
 
     def _mass_tick(
         self, e: Estimate, sample: SensorSample, vx: float, swa: float, ax: float, ay: float

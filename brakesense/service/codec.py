@@ -540,10 +540,8 @@ def _parse_dbc(path: str, mtime_ns: int, size: int):
     try:
         return cantools.database.load_file(path, strict=False)
     except Exception as exc:  # cantools raises several parse error types
-        raise ConfigError(
-            f"{path}: cantools cannot parse it ({str(exc).splitlines()[0] if str(exc) else exc!r}); "
-            f"fix the DBC syntax"
-        ) from exc
+        why = str(exc).splitlines()[0] if str(exc) else repr(exc)
+        raise ConfigError(f"{path}: cantools cannot parse it ({why}); fix the DBC syntax") from exc
 
 
 class FrameDecoder:
