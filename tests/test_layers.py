@@ -90,6 +90,33 @@ def test_the_daemon_does_not_load_training_or_plotting():
     assert r.stdout.strip() == "[]", r.stdout
 
 
+def test_the_daemon_runs_without_python_cans_mdf_support():
+    """`serve` never reads MF4: python-can's MF4 support (asammdf, which imports pandas and sympy:
+    ~0.9 s and ~130 MB) stays out of its process, and a later explicit import still works."""
+    code = (
+        "import sys; from brakesense.cli import main;"
+        "rc = main(['serve', '--interface', 'virtual', '--channel', 'x', '--duration', '0.2']);"
+        "print(rc, [m for m in ('asammdf', 'pandas', 'sympy') if m in sys.modules]);"
+        "import importlib.util; print(importlib.util.find_spec('asammdf') is not None)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    first, second = r.stdout.strip().splitlines()[-2:]
+    assert first == "0 []", r.stdout + r.stderr
+    if second == "True":  # the mdf extra installed: still importable after serve
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                "from brakesense.commands.serve import import_python_can_without_mdf as f;"
+                "assert f(); import asammdf, can.io.mf4; print('ok')",
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        assert r.stdout.strip() == "ok"
+
+
 # What may be imported inside a function, and why: everything else is imported at module level,
 # so a module's dependencies are on its first lines (issue #20).
 DEFERRED_IMPORTS = {
