@@ -11,7 +11,7 @@ from brakesense.estimation.filters import ema_gain, exp_decay
 from brakesense.estimation.friction_filter import FrictionFilter, FrictionPrior
 from brakesense.estimation.modes import Mode, select_mode
 from brakesense.estimation.slip_filter import SLIP_STOP_TAU_S, SlipFilter
-from brakesense.estimation.speed_filter import SpeedFilter
+from brakesense.estimation.speed_filter import BIAS_MAX, SpeedFilter
 
 DT = 0.001
 NAN = math.nan
@@ -62,6 +62,31 @@ def test_speed_filter_pulls_an_accelerometer_bias_back_to_the_bus_speed_over_its
         v = f.update(10.0, 0.5, 0.0)
     # the steady offset of a complementary filter: b tau
     assert v == pytest.approx(10.0 + 0.5 * 0.05, rel=0.05)
+
+
+def test_speed_filter_learns_an_accelerometer_error_and_leaves_no_steady_speed_error():
+    # a 2 % grade or a sensor offset, 0.5 m/s^2 on a constant 10 m/s: the bias state takes it
+    f = SpeedFilter(DT, 0.05, bias_tau_s=1.0)
+    f.update(10.0, 0.0, 0.0)
+    for _ in range(8000):
+        v = f.update(10.0, 0.5, 0.0)
+    assert v == pytest.approx(10.0, abs=2e-4) and f.bias == pytest.approx(-0.5, abs=2e-3)
+    # and while braking, with the bus speed held for 10 ms: the truth, whatever the frame phase
+    for k in range(3000):
+        k0 = k - k % 10
+        v = f.update(10.0 - 3.0 * k0 * DT, -3.0 + 0.5, (k - k0) * DT)
+    assert v == pytest.approx(10.0 - 3.0 * 2999 * DT, abs=1e-3)
+    f.reset()
+    assert f.bias == 0.0 and f.update(7.0, 0.0, 0.0) == 7.0
+
+
+def test_speed_filter_bounds_the_learnt_error():
+    f = SpeedFilter(DT, 0.05, bias_tau_s=0.2)
+    f.update(10.0, 0.0, 0.0)
+    for _ in range(5000):  # an accelerometer stuck at 30 m/s^2: no car's offset
+        f.update(10.0, 30.0, 0.0)
+    assert f.bias == -BIAS_MAX
+    assert SpeedFilter(DT, 0.0, bias_tau_s=1.0).beta == 0.0  # no filter, nothing to learn
 
 
 def test_speed_filter_never_goes_below_standstill_and_restarts_from_the_bus():

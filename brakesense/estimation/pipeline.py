@@ -147,6 +147,8 @@ class EstimatorConfig:
     # accelerometer's pitch error (~0.3 m/s^2 in hard braking) biases the speed by only bias*tau =
     # 0.015 m/s. 0 disables the filter.
     vx_filter_tau_s: float = 0.05
+    # the V_x filter's accelerometer error learnt over this time (0: not learnt; speed_filter)
+    vx_filter_bias_tau_s: float = 0.0
     # Per-wheel Kalman filter on the slip that goes into the brake force (Algorithm 3), not into the
     # friction windows (the ANN was trained on eq. 2 slip). The slip is modelled as a random walk
     # whose variance grows by slip_filter_q_per_s per second; each new wheel-speed sample measures
@@ -249,6 +251,7 @@ class EstimatorConfig:
     def __post_init__(self) -> None:
         for name in (
             "vx_filter_tau_s",
+            "vx_filter_bias_tau_s",
             "slip_filter_q_per_s",
             "wheel_speed_noise_mps",
             "slip_filter_jump_sigma",
@@ -497,7 +500,7 @@ class Estimator:
         self.averager = BrakeWindowAverager(self.dt, cfg.friction)
         self.brake_model = BrakeForceModel(self.tire_map, cfg.mu0, cfg.p_max, cfg.mu_min)
         self._fz_lo, self._fz_hi = self.tire_map.fz_range
-        self.speed_filter = SpeedFilter(self.dt, cfg.vx_filter_tau_s)
+        self.speed_filter = SpeedFilter(self.dt, cfg.vx_filter_tau_s, cfg.vx_filter_bias_tau_s)
         self.slip_filter = SlipFilter(
             self.dt,
             cfg.slip_filter_q_per_s,
