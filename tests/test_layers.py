@@ -77,44 +77,43 @@ def test_the_cycle_finder_finds_a_cycle():
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 
+def _python(code: str) -> str:
+    """What ``code`` prints, run by this Python in a fresh process."""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return r.stdout.strip()
+
+
 def test_the_daemon_does_not_load_training_or_plotting():
     """What `serve` imports: no torch, onnx, matplotlib, Ray, pyarrow, the simulator, training, the
     evaluation, replay or the fleet."""
-    code = (
+    printed = _python(
         "import sys, brakesense.commands.serve, brakesense.live.loop, brakesense.service.core;"
         "bad = [m for m in ('torch', 'onnx', 'matplotlib', 'ray', 'pyarrow', 'brakesense.sim',"
         " 'brakesense.training', 'brakesense.evaluation', 'brakesense.replay', 'brakesense.fleet')"
         " if m in sys.modules]; print(bad)"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert r.stdout.strip() == "[]", r.stdout
+    assert printed == "[]", printed
 
 
 def test_the_daemon_runs_without_python_cans_mdf_support():
     """`serve` never reads MF4: python-can's MF4 support (asammdf, which imports pandas and sympy:
     ~0.9 s and ~130 MB) stays out of its process, and a later explicit import still works."""
-    code = (
+    printed = _python(
         "import sys; from brakesense.cli import main;"
         "rc = main(['serve', '--interface', 'virtual', '--channel', 'x', '--duration', '0.2']);"
         "print(rc, [m for m in ('asammdf', 'pandas', 'sympy') if m in sys.modules]);"
         "import importlib.util; print(importlib.util.find_spec('asammdf') is not None)"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    first, second = r.stdout.strip().splitlines()[-2:]
-    assert first == "0 []", r.stdout + r.stderr
+    first, second = printed.splitlines()[-2:]
+    assert first == "0 []", printed
     if second == "True":  # the mdf extra installed: still importable after serve
-        r = subprocess.run(
-            [
-                sys.executable,
-                "-c",
+        assert (
+            _python(
                 "from brakesense.commands.serve import import_python_can_without_mdf as f;"
-                "assert f(); import asammdf, can.io.mf4; print('ok')",
-            ],
-            capture_output=True,
-            text=True,
-            check=True,
+                "assert f(); import asammdf, can.io.mf4; print('ok')"
+            )
+            == "ok"
         )
-        assert r.stdout.strip() == "ok"
 
 
 # What may be imported inside a function, and why: everything else is imported at module level,

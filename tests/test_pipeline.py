@@ -396,21 +396,24 @@ def test_real_ann_object_reused(model_path):
     assert est.ann is ann
 
 
+def _straight(vx: float, ax: float, wheel_mps: float, brake: bool) -> SensorSample:
+    """Driving straight: bus speed, accelerometer, every wheel at ``wheel_mps`` on its rim."""
+    return SensorSample(
+        vx_mps=vx,
+        ax_mps2=ax,
+        ay_mps2=0.0,
+        yaw_rate_radps=0.0,
+        swa_rad=0.0,
+        omega_radps=np.full(4, wheel_mps / P.r_eff_m),
+        brake_on=brake,
+    )
+
+
 def _steady_pitch_rad(ax: float) -> float:
     """The estimator's own body pitch in a steady deceleration ``ax``."""
     probe = Estimator(P, EstimatorConfig(signal_checks=NO_CHECKS), ann=ConstantFriction(0.8))
     for _ in range(1500):
-        probe.step(
-            SensorSample(
-                vx_mps=20.0,
-                ax_mps2=ax,
-                ay_mps2=0.0,
-                yaw_rate_radps=0.0,
-                swa_rad=0.0,
-                omega_radps=np.full(4, 20.0 / P.r_eff_m),
-                brake_on=False,
-            )
-        )
+        probe.step(_straight(20.0, ax, 20.0, False))
     assert probe.load_transfer is not None
     return probe.load_transfer.pitch_rad
 
@@ -731,18 +734,7 @@ def _steady_braking_slips(cfg: EstimatorConfig, ax_read: float, n: int = 2500) -
     slips = []
     for k in range(n):
         v = 25.0 - 6.0 * k * 1e-3
-        e = est.step(
-            SensorSample(
-                vx_mps=v,
-                ax_mps2=ax_read,
-                ay_mps2=0.0,
-                yaw_rate_radps=0.0,
-                swa_rad=0.0,
-                omega_radps=np.full(4, 0.95 * v / P.r_eff_m),
-                brake_on=True,
-            )
-        )
-        slips.append(e.slip[0])
+        slips.append(est.step(_straight(v, ax_read, 0.95 * v, True)).slip[0])
     return np.array(slips[1000:])
 
 
@@ -750,7 +742,9 @@ def test_the_speed_filter_takes_the_body_pitch_out_of_the_accelerometer():
     # Nose down in braking the accelerometer also reads g sin(pitch): integrated by the V_x filter
     # it would bias the speed low by tau g sin(pitch) and the slip towards less braking, where the
     # force is steepest in slip.
-    cfg = EstimatorConfig(signal_checks=NO_CHECKS)
+    # (the levelling alone: the filter's learnt accelerometer error would take the rest over ~1 s,
+    # after the brake onset, where the pitch comes at once)
+    cfg = EstimatorConfig(signal_checks=NO_CHECKS, vx_filter_bias_tau_s=0.0)
     pitch = _steady_pitch_rad(-6.0)
     assert 0.005 < pitch < 0.05  # the car's own pitch at 0.6 g
     ax_read = -6.0 - G * math.sin(pitch)

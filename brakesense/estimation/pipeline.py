@@ -147,7 +147,11 @@ class EstimatorConfig:
     # accelerometer's pitch error (~0.3 m/s^2 in hard braking) biases the speed by only bias*tau =
     # 0.015 m/s. 0 disables the filter.
     vx_filter_tau_s: float = 0.05
-    # the V_x filter's accelerometer error learnt over this time (0: not learnt; speed_filter)
+    # The V_x filter's accelerometer error (road grade, a pitch the load transfer does not model, a
+    # sensor offset) learnt over this time (0: not learnt; speed_filter). Off: neutral on both
+    # plants (neither has a grade), and with networks retrained on it the CommonRoad Escort's worst
+    # wheel lost 0.026 (README, "Two plants"). Not for the force balance: the accelerometer's
+    # specific force is the tires' (a grade is gravity, not a tire force).
     vx_filter_bias_tau_s: float = 0.0
     # Per-wheel Kalman filter on the slip that goes into the brake force (Algorithm 3), not into the
     # friction windows (the ANN was trained on eq. 2 slip). The slip is modelled as a random walk
