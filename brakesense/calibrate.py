@@ -26,6 +26,7 @@ when its load curves change), a changed ``--epochs`` only the training.
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import json
 import logging
@@ -318,14 +319,27 @@ def _vehicle_path(ref: str) -> Path:
 
 
 # What a calibration's outputs are computed by: the simulator that makes the training runs, the
-# estimator that extracts their features, the training, the tire and the car's body.
-_NUMERICS = ("estimation", "sim", "training", "tire.py", "sprung_body.py", "vehicle.py")
+# sources that turn them into the estimator's inputs, the estimator that extracts their features,
+# the training, this module (the vehicle file and the configuration it writes), the tire, the car's
+# body and the units.
+_NUMERICS = (
+    "estimation",
+    "sim",
+    "training",
+    "evaluation/sources.py",
+    "calibrate.py",
+    "tire.py",
+    "sprung_body.py",
+    "vehicle.py",
+    "units.py",
+)
 
 
 def _code_version(root: Path | None = None) -> str:
-    """The package version and a hash of the numerics' sources under ``root`` (the package): a
-    step's outputs depend on them, and a development tree (or a fix within one release) changes
-    them without a new version."""
+    """The package version and a hash of the numerics' code under ``root`` (the package): a step's
+    outputs depend on it, and a development tree (or a fix within one release) changes it without
+    a new version. The code as Python parses it, docstrings out: an edited comment or docstring
+    retrains nothing."""
     try:
         ver = version("brakesense")
     except Exception:  # not installed (source tree): no version to compare
@@ -334,11 +348,27 @@ def _code_version(root: Path | None = None) -> str:
     h = hashlib.sha256()
     for name in _NUMERICS:
         p = root / name
-        for f in sorted(p.rglob("*.py")) if p.is_dir() else [p]:
-            if f.is_file():  # a wheel may ship compiled modules without their sources
-                h.update(f.relative_to(root).as_posix().encode())
-                h.update(f.read_bytes())
+        # a wheel may ship compiled modules without their sources: what is there is hashed
+        for f in sorted(p.rglob("*.py")) if p.is_dir() else [p] if p.is_file() else []:
+            h.update(f.relative_to(root).as_posix().encode() + b"\0")
+            h.update(_code_of(f.read_text()).encode() + b"\0")
     return f"{ver}+{h.hexdigest()[:16]}"
+
+
+def _code_of(source: str) -> str:
+    """``source``'s syntax tree without docstrings (comments are not in it)."""
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (
+            isinstance(body, list)
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+            and isinstance(body[0].value.value, str)
+        ):
+            body[0] = ast.Pass()
+    return ast.dump(tree)
 
 
 @dataclass(frozen=True)

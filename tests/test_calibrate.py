@@ -299,9 +299,10 @@ def test_demo_with_a_calibrated_configuration_drives_that_car(tmp_path):
     assert abs(res.metrics["mass_error_pct"]) < 0.5  # read from the estimate frames on the bus
 
 
-def test_a_change_in_the_numerics_sources_redoes_the_calibration(tmp_path):
-    # the package version stays 0.1.0 through development: the sources that compute a calibration
-    # (simulator, estimator, training) are part of its inputs
+def test_the_numerics_code_is_part_of_a_calibrations_inputs(tmp_path):
+    # the package version stays 0.1.0 through development: the code that computes a calibration
+    # (simulator, estimator, training) is part of every step's inputs (calibrate() passes
+    # _code_version() to each step's hash); an edited comment or docstring is not
     import brakesense
     from brakesense.calibrate import _code_version
 
@@ -313,8 +314,11 @@ def test_a_change_in_the_numerics_sources_redoes_the_calibration(tmp_path):
         )
     before = _code_version(root)
     assert before == _code_version(root)
-    (root / "README.txt").write_text("not a source of the numerics")
+    (root / "cli.py").write_text("print('not the numerics')\n")
     assert _code_version(root) == before
     src = root / "estimation" / "speed_filter.py"
-    src.write_text(src.read_text() + "\n# a fix\n")
+    code = src.read_text()
+    src.write_text(code.replace('"""', '"""An edited docstring. ', 1) + "\n# a comment\n")
+    assert _code_version(root) == before
+    src.write_text(code.replace("BIAS_MAX: Final = 2.0", "BIAS_MAX: Final = 2.5"))
     assert _code_version(root) != before

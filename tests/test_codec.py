@@ -220,14 +220,16 @@ def test_a_dbc_is_parsed_once_until_its_file_changes(tmp_path):
     path.write_text(DEFAULT_DBC.read_text())
     db = load_dbc(path)
     assert load_dbc(str(path)) is db  # the replay's five users share one parse
-    text = DEFAULT_DBC.read_text().replace("BS_Mass", "BS_MassX")
-    path.write_text(text)
+    # the same size, rewritten in place: its times tell it apart
+    text = DEFAULT_DBC.read_text().replace("BS_Mass:", "BS_Masz:")
     st = path.stat()
+    path.write_text(text)
+    assert path.stat().st_size == st.st_size
     os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
     edited = load_dbc(path)
-    assert edited is not db and any(m.name == "BS_MassX" for m in edited.messages)
+    assert edited is not db and any(m.name == "BS_Masz" for m in edited.messages)
     path.write_text("VERSION broken\nBO_ x")
-    with pytest.raises(ConfigError, match="cannot parse"):
+    with pytest.raises(ConfigError, match="car.dbc: cantools cannot parse it"):
         load_dbc(path)
 
 

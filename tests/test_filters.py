@@ -80,6 +80,21 @@ def test_speed_filter_learns_an_accelerometer_error_and_leaves_no_steady_speed_e
     assert f.bias == 0.0 and f.update(7.0, 0.0, 0.0) == 7.0
 
 
+def test_speed_filter_without_a_learnt_error_is_the_plain_complementary_filter_bit_for_bit():
+    import random
+
+    rng = random.Random(5)
+    f = SpeedFilter(DT, 0.05)
+    v = 20.0
+    f.update(v, 0.0, 0.0)
+    for _ in range(2000):
+        vx, ax, age = rng.uniform(0, 40), rng.uniform(-12, 4), rng.choice([0.0, 0.003, 0.009])
+        # the filter before the learnt error existed
+        want = max(0.0, v + (DT * ax + f.alpha * (vx - v + ax * age - DT * ax)))
+        v = f.update(vx, ax, age)
+        assert v == want
+
+
 def test_speed_filter_bounds_the_learnt_error():
     f = SpeedFilter(DT, 0.05, bias_tau_s=0.2)
     f.update(10.0, 0.0, 0.0)

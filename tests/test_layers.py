@@ -106,14 +106,16 @@ def test_the_daemon_runs_without_python_cans_mdf_support():
     )
     first, second = printed.splitlines()[-2:]
     assert first == "0 []", printed
-    if second == "True":  # the mdf extra installed: still importable after serve
-        assert (
-            _python(
-                "from brakesense.commands.serve import import_python_can_without_mdf as f;"
-                "assert f(); import asammdf, can.io.mf4; print('ok')"
-            )
-            == "ok"
+    if second == "True":  # the mdf extra installed: importable, python-can's MF4 stays off
+        printed = _python(
+            "from pathlib import Path; import tempfile;"
+            "from brakesense.commands.serve import import_python_can_without_mdf as f;"
+            "from brakesense.errors import ConfigError; from brakesense.io.logs import read_frames;"
+            "assert f(); import asammdf, can.io.mf4; assert can.io.mf4.asammdf is None;"
+            "p = Path(tempfile.mkdtemp()) / 'x.mf4'; p.write_bytes(b'MDF     ');"
+            "\ntry:\n    list(read_frames(p))\nexcept ConfigError as e:\n    print(e)"
         )
+        assert "without its MF4 support" in printed, printed
 
 
 # What may be imported inside a function, and why: everything else is imported at module level,

@@ -503,6 +503,7 @@ def test_friction_filter_is_an_ema_over_the_windows_of_a_braking():
     "name",
     [
         "vx_filter_tau_s",
+        "vx_filter_bias_tau_s",
         "slip_filter_q_per_s",
         "wheel_speed_noise_mps",
         "slip_filter_jump_sigma",
@@ -517,6 +518,13 @@ def test_friction_filter_is_an_ema_over_the_windows_of_a_braking():
 def test_negative_filter_constant_is_refused(name):
     with pytest.raises(ValueError, match=f"EstimatorConfig.{name} must be >= 0"):
         EstimatorConfig(**{name: -0.01})
+
+
+def test_a_learnt_accelerometer_error_needs_a_speed_filter_four_times_faster():
+    EstimatorConfig(vx_filter_bias_tau_s=0.2)  # 4 x 0.05 s: critically damped
+    for kw in ({"vx_filter_bias_tau_s": 0.1}, {"vx_filter_tau_s": 0.0, "vx_filter_bias_tau_s": 1}):
+        with pytest.raises(ValueError, match="vx_filter_bias_tau_s must be 0 or >= 4"):
+            EstimatorConfig(**kw)
 
 
 def _slip_steps(vx, cfg, n=3, ages=None, settle=1):
@@ -751,5 +759,17 @@ def test_the_speed_filter_takes_the_body_pitch_out_of_the_accelerometer():
     levelled = _steady_braking_slips(cfg, ax_read)
     unlevelled = _steady_braking_slips(replace(cfg, load_dynamics=False), ax_read)
     bias = cfg.vx_filter_tau_s * G * math.sin(pitch) / 15.0  # at the run's mean speed
-    assert abs(unlevelled.mean() + 0.05) > 0.5 * bias  # what the levelling removes
+    assert unlevelled.mean() + 0.05 > 0.5 * bias  # less braking read: what the levelling removes
     assert abs(levelled.mean() + 0.05) < 0.1 * bias
+
+
+def test_the_estimator_can_learn_an_accelerometer_offset_out_of_its_speed():
+    # a 0.3 m/s^2 offset (a 3 % grade): ~0.1 % of slip at 15 m/s with the plain filter, none once
+    # the filter has learnt it (vx_filter_bias_tau_s, off by default)
+    cfg = EstimatorConfig(signal_checks=NO_CHECKS, load_dynamics=False)
+    ax_read = -6.0 + 0.3
+    plain = _steady_braking_slips(cfg, ax_read)
+    learnt = _steady_braking_slips(replace(cfg, vx_filter_bias_tau_s=0.3), ax_read)
+    bias = cfg.vx_filter_tau_s * 0.3 / 15.0
+    assert plain.mean() + 0.05 < -0.5 * bias  # more braking read: the speed runs high
+    assert abs(learnt.mean() + 0.05) < 0.1 * bias

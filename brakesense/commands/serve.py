@@ -123,18 +123,19 @@ def build_service(args, *, bus=None, ann=None, wall_clock_stamps: bool = True):
 
 
 def import_python_can_without_mdf() -> bool:
-    """Import python-can with its MF4 support off; True if this call did. python-can imports
-    asammdf for MF4 where it is installed (extra ``mdf``), and asammdf imports pandas and sympy:
-    ~0.9 s of start-up and ~130 MB of a daemon that never reads or writes MF4 (``serve`` to READY
-    in ~0.6 s and ~96 MB instead of ~1.5 s and ~224 MB here). Nothing to do where python-can (or
-    asammdf) is already imported: a process that needs MF4 has it."""
+    """Import python-can with its MF4 support off for the rest of this process; True if this call
+    did. python-can imports asammdf for MF4 where it is installed (extra ``mdf``), and asammdf
+    imports pandas and sympy: ~0.9 s of start-up and ~130 MB of a daemon that never reads or writes
+    MF4 (``serve`` to READY in ~0.6 s and ~96 MB instead of ~1.5 s and ~224 MB here). python-can
+    then keeps MF4 off (brakesense's MF4 reader and writer say so, naming the fix); asammdf itself
+    stays importable. Nothing to do where python-can (or asammdf) is already imported."""
     if "can" in sys.modules or "asammdf" in sys.modules:
         return False
     sys.modules["asammdf"] = None  # type: ignore[assignment]  # import raises ImportError
     try:
         import can  # noqa: F401
     finally:
-        del sys.modules["asammdf"]  # a later explicit import of asammdf still works
+        sys.modules.pop("asammdf", None)
     return True
 
 

@@ -143,9 +143,10 @@ class EstimatorConfig:
     # Complementary filter on V_x for the slip ratios (eq. 2) and the braking windows: integrate the
     # accelerometer, pull towards the bus speed with this time constant. An ESC's speed on CAN (10
     # ms cycle, ~0.03 m/s noise) differenced against wheel speeds gives ~1 % slip noise at 10 km/h,
-    # i.e. +-0.7 kN of force noise in the tire's linear range; filtered it is ~10x less. The
-    # accelerometer's pitch error (~0.3 m/s^2 in hard braking) biases the speed by only bias*tau =
-    # 0.015 m/s. 0 disables the filter.
+    # i.e. +-0.7 kN of force noise in the tire's linear range; filtered it is ~10x less. It is fed
+    # the accelerometer with the load transfer's pitch taken out (Estimator._level_ax): the
+    # pitch's ~0.2 m/s^2 in hard braking, times tau, was 0.07-0.24 % of slip bias on the two
+    # plants (README). 0 disables the filter.
     vx_filter_tau_s: float = 0.05
     # The V_x filter's accelerometer error (road grade, a pitch the load transfer does not model, a
     # sensor offset) learnt over this time (0: not learnt; speed_filter). Off: neutral on both
@@ -271,6 +272,14 @@ class EstimatorConfig:
                 raise ValueError(
                     f"EstimatorConfig.{name} must be >= 0 (0 disables the filter), got {v!r}"
                 )
+        tau, t_b = self.vx_filter_tau_s, self.vx_filter_bias_tau_s
+        if t_b > 0 and not (tau > 0 and t_b >= 4 * tau):
+            # s^2 + s/tau + 1/(tau T_b): damping (T_b / tau)^0.5 / 2, under 1 below 4 tau
+            raise ValueError(
+                f"EstimatorConfig.vx_filter_bias_tau_s must be 0 or >= 4 vx_filter_tau_s (the "
+                f"filter learns nothing without vx_filter_tau_s > 0 and rings below 4 of it), "
+                f"got {t_b!r} with vx_filter_tau_s {tau!r}"
+            )
         for name in (
             "dt_s",
             "mu0",
@@ -685,7 +694,9 @@ class Estimator:
         steering_ok = abs(swa) <= cfg.swa_max_rad
         kin = self.kin
         vx_bus = vx
-        # the last tick's pitch: this tick's load transfer comes after the speed it needs
+        # the last tick's pitch (the force balance has this tick's): the load transfer runs after
+        # the input checks, which need this speed, so that a faulted tick restarts it; one tick of
+        # a ~1.5 Hz pitch mode is nothing
         vx = self.speed_filter.update(vx, self._level_ax(ax), sample.vx_age_s)
         kin.update(vx, yaw, swa, om, 0.0, ax, ages)
         wbad, faults = self._check_inputs(e, sample, vx_bus, vx, ax, ay, yaw, swa, om, ages, brake)
@@ -732,7 +743,7 @@ class Estimator:
         would all land on the forces and, integrated by the speed filter, bias the speed low by
         ~0.01 m/s: 0.1 % of slip at 10 m/s, where the force is steep in slip."""
         lt = self.load_transfer
-        if lt is None:
+        if lt is None:  # load_dynamics off: no pitch to take out (README says what that costs)
             return ax
         pitch = lt.pitch_rad
         # (False for NaN/absurd)

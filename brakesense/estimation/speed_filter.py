@@ -56,6 +56,7 @@ class SpeedFilter:
                 v = 0.0
             if self.beta > 0.0:
                 b = self.bias + self.beta * e
-                self.bias = BIAS_MAX if b > BIAS_MAX else -BIAS_MAX if b < -BIAS_MAX else b
+                if b == b:  # a NaN input would stick in it until a reset
+                    self.bias = BIAS_MAX if b > BIAS_MAX else -BIAS_MAX if b < -BIAS_MAX else b
         self.v = v
         return v

@@ -31,6 +31,7 @@ import io
 import logging
 import re
 import sqlite3
+import sys
 import zlib
 from collections.abc import Iterator
 from contextlib import closing
@@ -215,6 +216,13 @@ def _require_file(path: Path) -> None:
 def _require_asammdf() -> None:
     if importlib.util.find_spec("asammdf") is None:
         raise ConfigError(MDF_HINT)
+    mf4 = sys.modules.get("can.io.mf4")
+    if mf4 is not None and getattr(mf4, "asammdf", True) is None:
+        # `serve` imports python-can without it (commands/serve.py): python-can keeps MF4 off
+        raise ConfigError(
+            "this process imported python-can without its MF4 support (brakesense serve does); "
+            "read or write MF4 files in another process (brakesense replay / export)"
+        )
 
 
 def _open_text(path: Path):
@@ -402,8 +410,7 @@ def check_writable(path: Path, option: str = "output") -> tuple[str, bool]:
             f"{', '.join(WRITABLE)} (.gz for the text formats)"
         )
     if suffix == ".mf4":
-        if importlib.util.find_spec("asammdf") is None:
-            raise ConfigError(MDF_HINT)
+        _require_asammdf()
     if not path.parent.is_dir():
         raise ConfigError(f"{option} {path}: folder {path.parent} does not exist; create it first")
     return suffix, gz

@@ -517,8 +517,8 @@ class MessageCodec:
 def load_dbc(path: str | Path | None = None):
     """A cantools database from a path or a shipped DBC's name (``brakesense``); ConfigError if
     unusable. The same unchanged file gives the same (shared: read it, never modify it) database:
-    one replay needs it in five places, ~20 ms a parse, which a fleet run of short logs pays per
-    file."""
+    one replay asked for it seven times (configuration, outputs, service core, decoder), ~20 ms a
+    parse, which a fleet run of short logs pays per file."""
     p = Path(path) if path is not None else DEFAULT_DBC
     # a name (a folder of that name, e.g. the source tree, is not a DBC)
     if not p.suffix and not p.is_file():
@@ -529,19 +529,20 @@ def load_dbc(path: str | Path | None = None):
             f"DBC '{path}' not found; give a path to a .dbc file or a shipped name ({shipped})"
         )
     st = p.stat()
-    return _parse_dbc(str(p.resolve()), st.st_mtime_ns, st.st_size)
-
-
-@functools.lru_cache(maxsize=8)
-def _parse_dbc(path: str, mtime_ns: int, size: int):
-    # keyed by the file's modification time and size too: an edited file is parsed again
-    import cantools
-
     try:
-        return cantools.database.load_file(path, strict=False)
+        return _parse_dbc(str(p.resolve()), st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
     except Exception as exc:  # cantools raises several parse error types
         why = str(exc).splitlines()[0] if str(exc) else repr(exc)
-        raise ConfigError(f"{path}: cantools cannot parse it ({why}); fix the DBC syntax") from exc
+        raise ConfigError(f"{p}: cantools cannot parse it ({why}); fix the DBC syntax") from exc
+
+
+# A memo of a pure function of the file's content, keyed by what changes when the file does: the
+# one process-wide state brakesense keeps, and only parsed DBCs nobody modifies.
+@functools.lru_cache(maxsize=8)
+def _parse_dbc(path: str, inode: int, size: int, mtime_ns: int, ctime_ns: int):
+    import cantools
+
+    return cantools.database.load_file(path, strict=False)
 
 
 class FrameDecoder:
