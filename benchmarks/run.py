@@ -1325,7 +1325,18 @@ def bench_live(d: Data, quick: bool) -> None:
 
 # --- 6. start-up
 # ----------------------------------------------------------------------------------------
-def startup_once(tmp: Path, k: int) -> tuple[float, float | None]:
+def _peak_rss_mb(pid: int) -> float | None:
+    """A running process's peak resident set so far (Linux ``VmHWM``) [MB]; None elsewhere."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+def startup_once(tmp: Path, k: int) -> tuple[float | None, bool, int, str, float | None]:
     sock_path = str(tmp / f"notify{k}.sock")
     s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     s.bind(sock_path)
@@ -1344,24 +1355,31 @@ def startup_once(tmp: Path, k: int) -> tuple[float, float | None]:
                 break
     except TimeoutError:
         pass
+    rss = None
+    if t_ready is not None:
+        time.sleep(0.3)  # receiving, estimating: what it holds while it runs
+        rss = _peak_rss_mb(p.pid)
     log, _ = p.communicate(timeout=30)
     s.close()
     os.unlink(sock_path)
-    return t_ready, ("receiving" in log), p.returncode, log
+    return t_ready, ("receiving" in log), p.returncode, log, rss
 
 
 def bench_startup(quick: bool, tmp: Path) -> None:
     n = 3 if quick else 7
     ready = []
+    rss = []
     ok = True
     last = ""
     for k in range(n):
-        t, seen, rc, log = startup_once(tmp, k)
+        t, seen, rc, log, mb = startup_once(tmp, k)
         last = log
         if t is None or rc != 0:
             ok = False
         else:
             ready.append(t)
+        if mb is not None:
+            rss.append(mb)
     base = []
     imp = []
     for _ in range(n):
@@ -1398,6 +1416,18 @@ def bench_startup(quick: bool, tmp: Path) -> None:
             f"{statistics.median(ready) / statistics.median(imp):.2f}x | |"
         )
     out()
+    out(
+        "(`serve` imports python-can without its MF4 support, asammdf, which the baseline's "
+        "`import can` loads where the `mdf` extra is installed.)"
+    )
+    out()
+    if rss:
+        worst = max(rss)
+        out(
+            f"`serve` peak RSS 0.3 s after READY (VmHWM): median {statistics.median(rss):.0f} MB, "
+            f"max {worst:.0f} MB (target <= 120 MB: {'met' if worst <= 120 else '**NOT met**'})."
+        )
+        out()
     if not ok:
         out(
             "Some runs did not reach READY or exited non-zero; last "
