@@ -271,6 +271,30 @@ def test_friction_observer_takes_the_ann_outputs_as_kalman_measurements():
     assert f.mu[0] == pytest.approx(0.4)
 
 
+def test_an_ann_output_from_a_window_in_the_tires_linear_range_counts_for_less():
+    # wheel 0 at half the peak's normalised slip, wheel 1 at a tenth of it (select-low's other
+    # rear wheel), wheels 2-3 at the peak: the same reading moves them by their information
+    f = _observer(ann_rel_sigma=0.15, linear_slip=0.06)
+    slip = [-0.03 * 0.8, -0.006 * 0.8, -0.12 * 0.8, -0.12 * 0.8]  # |s| = p mu at mu 0.8
+    f.update(0, [0.8] * 4, 0, slip)
+    f.update(20, [0.4] * 4, 0, [x / 2 for x in slip])  # read at 0.4: the same normalised slips
+    p = 0.15**2 + 0.05 * 0.020
+    r = 0.15**2
+    moved = [math.log(0.8 / m) / math.log(2.0) for m in f.mu]
+    assert moved[2] == moved[3] == pytest.approx(p / (p + r), rel=1e-9)  # at the peak: as before
+    # the first outputs too started with those variances (at most the prior's)
+    p0 = min(r * (0.06 / 0.03) ** 2, 0.5**2) + 0.05 * 0.020
+    assert moved[0] == pytest.approx(p0 / (p0 + r * (0.06 / 0.03) ** 2), rel=1e-9)
+    p1 = 0.5**2  # started at the prior's variance, which the random walk never exceeds
+    assert moved[1] == pytest.approx(p1 / (p1 + r * 25.0), rel=1e-9)  # capped at 5 sigma
+    assert moved[2] > moved[0] > moved[1]
+    # without the slips (or the setting off) every output alike
+    g = _observer(ann_rel_sigma=0.15)
+    g.update(0, [0.8] * 4, 0, slip)
+    g.update(20, [0.4] * 4, 0, slip)
+    assert g.mu == pytest.approx([f.mu[2]] * 4, rel=1e-12)
+
+
 def test_friction_observer_corrects_only_the_wheels_whose_force_depends_on_their_friction():
     f = _observer()
     _estimates(f, [0.8, 0.8, 0.8, 0.8])

@@ -50,6 +50,7 @@ NAN: Final = float("nan")
 INF: Final = float("inf")
 GAP_WINDOWS: Final = 2.5  # more windows than this between two outputs: the low-pass starts again
 NS: Final = 5  # observer states: ln mu of the four wheels, ln of the prior bound's factor
+LINEAR_R_MAX: Final = 25.0  # an output far below the peak: at most 5 times the ANN's sigma
 CMAX: Final = 3.0  # |ln| of that factor: within 1/20..20
 # ticks between two balance / yaw measurements (5 ms: a quarter of their correlation time)
 OBSERVE_EVERY: Final = 5
@@ -82,6 +83,7 @@ class FrictionFilter:
         "_ph",
         "_h",
         "_dy",
+        "lin_slip",
     )
 
     def __init__(
@@ -97,6 +99,7 @@ class FrictionFilter:
         yaw_corr_s: float = 0.05,
         prior_rel_sigma: float = 0.5,
         mu_floor: float = 0.05,
+        linear_slip: float = 0.0,
     ) -> None:
         self.dt = dt_s
         self.alpha = ema_gain(window_s, tau_s)  # run once per window
@@ -127,6 +130,13 @@ class FrictionFilter:
         self._ph = [0.0] * NS
         self._h = [0.0] * NS
         self._dy = [0.0] * NS  # the change of the state by this tick's force-sum measurement
+        # A window whose slip is well below the peak slip at the friction the network reads holds
+        # little of that friction: the tire's force there is its slip stiffness's, the same on any
+        # road (the similarity method, brake_force), and a network answers what its training
+        # windows of that slip had on average. Below ``linear_slip`` (the normalised slip |s| mu0 /
+        # mu at which that is so) its variance grows with (linear_slip / normalised slip)^2, up to
+        # LINEAR_R_MAX times. 0: every output alike.
+        self.lin_slip = linear_slip
 
     def reset(self) -> None:
         """No estimate on any wheel."""
@@ -166,9 +176,10 @@ class FrictionFilter:
         if self.y[NS - 1] != 0.0 or self.P[NS * NS - 1] != self.prior_var:
             self._restart(NS - 1, 0.0, self.prior_var)
 
-    def update(self, k: int, new: list[float], bad: int) -> int:
-        """The ANN's outputs ``new`` (one per wheel) at tick ``k``; ``bad``: bitmask of wheels not
-        to take an output from. Returns the bitmask of wheels updated."""
+    def update(self, k: int, new: list[float], bad: int, slip: list[float] | None = None) -> int:
+        """The ANN's outputs ``new`` (one per wheel) at tick ``k`` of windows of mean slip ``slip``;
+        ``bad``: bitmask of wheels not to take an output from. Returns the bitmask of wheels
+        updated."""
         mu = self.mu
         tick = self.tick
         mu_max = self.mu_max
@@ -184,7 +195,10 @@ class FrictionFilter:
                 kt = tick[i]
                 follows = kt >= 0 and k - kt <= self.gap_ticks
                 if observer:
-                    v = self._take_ann(i, v, follows)
+                    w = 1.0
+                    if slip is not None and self.lin_slip > 0.0:
+                        w = self._linear_weight(abs(slip[i]), v)
+                    v = self._take_ann(i, v, follows, w)
                 elif follows and alpha < 1.0:
                     v = mu[i] + alpha * (v - mu[i])
                 mu[i] = v
@@ -253,20 +267,31 @@ class FrictionFilter:
         c = y[4]
         y[4] = -CMAX if c < -CMAX else (CMAX if c > CMAX else c)
 
-    def _take_ann(self, i: int, v: float, follows: bool) -> float:
-        """One ANN output into wheel ``i``'s state; returns the new mu. A first output (or one after
-        a gap) starts the wheel again: its value as it is, with the ANN's variance and no
-        correlation to the others."""
+    def _linear_weight(self, slip: float, mu: float) -> float:
+        """How many times the ANN's variance an output of a window of mean |slip| that reads
+        ``mu`` has (1 at and near the peak)."""
+        p = slip / mu if mu > 0.0 else INF
+        lin = self.lin_slip
+        if not p < lin:  # (and NaN)
+            return 1.0
+        if p * p * LINEAR_R_MAX <= lin * lin:
+            return LINEAR_R_MAX
+        return lin * lin / (p * p)
+
+    def _take_ann(self, i: int, v: float, follows: bool, weight: float = 1.0) -> float:
+        """One ANN output into wheel ``i``'s state, its variance ``weight`` times the ANN's;
+        returns the new mu. A first output (or one after a gap) starts the wheel again: its value
+        as it is, with that variance (at most the prior's) and no correlation to the others."""
         z = math.log(v) if v > 0.0 else self.ln_mu_min
         z = self.ln_mu_min if z < self.ln_mu_min else z
+        r = self.r_ann * weight
         if follows:
             h = self._h
             for j in range(NS):
                 h[j] = 0.0
             h[i] = 1.0
-            self._measure(h, z - self.y[i], self.r_ann)
+            self._measure(h, z - self.y[i], r)
         else:
-            r = self.r_ann
             self._restart(i, z, r if r < self.prior_var else self.prior_var)
         return math.exp(self.y[i])
 

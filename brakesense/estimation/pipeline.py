@@ -196,6 +196,11 @@ class EstimatorConfig:
     mu_observer_q_per_s: float = 0.05
     mu_observer_corr_s: float = 0.02
     mu_observer_ann_sigma: float = 0.15  # > 0
+    # An ANN output from a window whose slip |s| mu0 / mu is below this (the tire's linear range)
+    # counts for less (friction_filter.FrictionFilter._linear_weight); 0: every output alike. Off:
+    # at 0.04 the CommonRoad Escort's Fig. 16 RL gained 0.033, but our simulator's Fig. 16 RR lost
+    # 0.051 through the CAN frames (README, "Two plants").
+    mu_observer_ann_linear_slip: float = 0.0
     # The yaw moment of the brake forces from the car's yaw and steering (yaw_moment module) as a
     # second measurement for the observer: what tells the two sides of a split-mu road apart.
     # Relative standard deviation of its lateral term: what the linear single-track model leaves
@@ -264,6 +269,7 @@ class EstimatorConfig:
             "prior_slip_tau_s",
             "mu_observer_q_per_s",
             "mu_observer_corr_s",
+            "mu_observer_ann_linear_slip",
             "mu_yaw_rel_sigma",
             "mu_yaw_corr_s",
         ):
@@ -534,6 +540,7 @@ class Estimator:
             cfg.mu_observer_corr_s,
             cfg.mu_observer_ann_sigma,
             cfg.mu_yaw_corr_s,
+            linear_slip=cfg.mu_observer_ann_linear_slip,
         )
         # not below Algorithm 2's last window speed, where the slip is mostly wheel-speed noise (and
         # a wheel near lock reads any mu); not while the totals are too small to divide (the
@@ -864,7 +871,9 @@ class Estimator:
         if ready and avg.out_decel != 0.0:
             mu_new = self.ann.predict_features(avg.out_v0, avg.out_decel, avg.out_slip, mass)
             # (a model that answers a tuple or an array instead of the protocol's list still works)
-            updated = fr.update(k, mu_new if isinstance(mu_new, list) else list(mu_new), bad)
+            updated = fr.update(
+                k, mu_new if isinstance(mu_new, list) else list(mu_new), bad, avg.out_slip
+            )
             for i in range(4):
                 if updated >> i & 1:
                     flags[i] = _F_MU_UPDATED
