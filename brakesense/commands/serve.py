@@ -126,9 +126,10 @@ def import_python_can_without_mdf() -> bool:
     """Import python-can with its MF4 support off for the rest of this process; True if this call
     did. python-can imports asammdf for MF4 where it is installed (extra ``mdf``), and asammdf
     imports pandas and sympy: ~0.9 s of start-up and ~130 MB of a daemon that never reads or writes
-    MF4 (``serve`` to READY in ~0.6 s and ~96 MB instead of ~1.5 s and ~224 MB here). python-can
-    then keeps MF4 off (brakesense's MF4 reader and writer say so, naming the fix); asammdf itself
-    stays importable. Nothing to do where python-can (or asammdf) is already imported."""
+    MF4 (``benchmarks/run.py --only startup``: READY 0.45 s, 85 MB peak; READY 1.38 s before).
+    python-can then keeps MF4 off (brakesense's MF4 reader and writer say so, naming the fix);
+    asammdf itself stays importable. Nothing to do where python-can (or asammdf) is already
+    imported."""
     if "can" in sys.modules or "asammdf" in sys.modules:
         return False
     sys.modules["asammdf"] = None  # type: ignore[assignment]  # import raises ImportError
