@@ -27,6 +27,7 @@ VARIANTS = (
     ("observer off", {"mu_observer_q_per_s": 0.0}),
     ("observer, no yaw moment", {"mu_yaw_rel_sigma": 0.0}),
     ("observer, yaw moment at the static stiffness", {"mu_yaw_braked_stiffness": False}),
+    ("observer, rear wheels not measured by the fronts' track", {"mu_track_rel_sigma": 0.0}),
 )
 
 
@@ -49,7 +50,7 @@ def main() -> None:
     off = best["observer off"][2]
     for name, (p50, p99, mean) in best.items():
         print(
-            f"  {name:26s} p50 {p50:6.1f} us  p99 {p99:6.1f} us  mean {mean:6.1f} us"
+            f"  {name:56s} p50 {p50:6.1f} us  p99 {p99:6.1f} us  mean {mean:6.1f} us"
             f"  ({mean / off:.2f}x the mean off)"
         )
 

@@ -358,6 +358,70 @@ def test_friction_observer_tells_the_sides_apart_from_the_yaw_moment():
     assert f.mu[1] > 0.5 > f.mu[0] and f.mu[3] > 0.5 > f.mu[2]  # the right side brakes harder
 
 
+def _drive(f, outputs, windows, k0=0, v_mps=20.0):
+    """``windows`` ANN windows of 20 ms at ``v_mps``, each wheel's output from ``outputs``."""
+    k = k0
+    for _ in range(windows):
+        for _ in range(20):
+            f.travel(v_mps)
+            k += 1
+        f.update(k, list(outputs), 0)
+        f.refresh(k)
+    return k
+
+
+def test_friction_observer_measures_each_rear_wheel_by_its_front_a_wheelbase_of_travel_earlier():
+    # split mu: the fronts read 0.3 left / 0.5 right, the rears' networks the sides swapped (as on
+    # the CommonRoad plant); each rear runs in its front's track
+    on, off = _observer(track_m=2.5, track_rel_sigma=0.1), _observer()
+    read = [0.3, 0.5, 0.42, 0.37]
+    # 20 m/s: 0.4 m per window, so the rears reach the first front window's road after 7 windows
+    k = _drive(on, read, 6)
+    _drive(off, read, 6)
+    assert on.mu == off.mu  # no front estimate of the road behind the rears yet
+    _drive(on, read, 100, k)
+    _drive(off, read, 100, k)
+    assert off.mu[2:] == pytest.approx([0.42, 0.37], rel=1e-9)  # the networks alone
+    assert on.mu[:2] == pytest.approx([0.3, 0.5], rel=1e-9)  # the fronts as they were
+    # each rear between its own networks and its front, nearer the front (two measurements, the
+    # front's the more certain after 100 windows)
+    assert 0.3 < on.mu[2] < math.sqrt(0.3 * 0.42) and math.sqrt(0.5 * 0.37) < on.mu[3] < 0.5
+
+
+def test_a_rear_wheel_far_from_its_fronts_road_or_behind_a_road_change_is_not_measured_by_it():
+    # the rears on another surface than their fronts' track (an ice strip under them only)
+    on, off = _observer(track_m=2.5, track_rel_sigma=0.1), _observer()
+    _drive(on, [0.8, 0.8, 0.2, 0.2], 50)
+    _drive(off, [0.8, 0.8, 0.2, 0.2], 50)
+    assert on.mu == off.mu and on.P == off.P  # never taken
+    # the road changes under all four wheels at once: once the fronts' states have left the road
+    # their history holds (two windows, as their own outputs move them), a rear is no longer pulled
+    # back to the road it left: it takes its own output alone
+    on = _observer(track_m=2.5, track_rel_sigma=0.1)
+    k = _drive(on, [0.3] * 4, 50)
+    alone = []
+    for _ in range(6):
+        y, p = on.y[2], on.P[2 * 5 + 2] + 0.05 * 0.020
+        k = _drive(on, [0.9] * 4, 1, k)
+        gain = p / (p + 0.15**2)
+        alone.append(on.y[2] == pytest.approx(y + gain * (math.log(0.9) - y), rel=1e-12))
+    assert alone == [False, False, True, True, True, True]
+
+
+def test_the_track_history_counts_forward_travel_only_and_starts_again_on_reset():
+    f = _observer(track_m=2.5, track_rel_sigma=0.1)
+    f.travel(-5.0)  # reversing: the rears lead, no track to follow
+    f.travel(0.0)
+    assert f.s_m == 0.0
+    _drive(f, [0.3, 0.5, 0.42, 0.37], 20)
+    assert f.s_m == pytest.approx(8.0)
+    f.reset()
+    off = _observer()
+    _drive(f, [0.8, 0.8, 0.6, 0.6], 6)
+    _drive(off, [0.8, 0.8, 0.6, 0.6], 6)
+    assert f.s_m == pytest.approx(2.4) and f.mu == off.mu  # nothing of the road before the reset
+
+
 def test_friction_observer_is_off_without_a_random_walk():
     f = FrictionFilter(DT, window_s=0.02, tau_s=0.04, mu_max=1.2, max_age_s=10.0)
     _estimates(f, [0.8, 0.8, 0.8, 0.8])

@@ -513,6 +513,7 @@ def test_friction_filter_is_an_ema_over_the_windows_of_a_braking():
         "mu_observer_corr_s",
         "mu_yaw_rel_sigma",
         "mu_yaw_corr_s",
+        "mu_track_rel_sigma",
     ],
 )
 def test_negative_filter_constant_is_refused(name):

@@ -31,7 +31,16 @@ what the car does). Its measurements:
   |F_x,i|``. Its variance is the balance's own error model (the loads' and the slips'), times
   ``corr_s / dt``: tick after tick they are the same errors, not new ones;
 * the yaw moment of the brake forces (:meth:`FrictionFilter.observe_yaw`, :mod:`.yaw_moment`), which
-  the sum cannot give: which side of a split-mu road brakes harder.
+  the sum cannot give: which side of a split-mu road brakes harder;
+* the front wheel of its side as a measurement of each rear wheel's friction, with each rear ANN
+  output (on with ``track_m > 0``): going forwards a rear wheel runs in its front wheel's track (the
+  off-tracking of a curve of radius R is L^2 / 2R: 6 cm for L = 2.5 m at R = 50 m), so it meets the
+  road the front met a wheelbase of travel earlier. The front's state then, as it was published
+  (kept per window by distance travelled, :meth:`travel`), measures the rear's now with the front's
+  variance then plus ``track_rel_sigma^2`` (two tires on one road). It is not taken where the rear's
+  state is beyond ``TRACK_GATE`` standard deviations of it (the rear is on another surface: an ice
+  strip under it only), nor where the front's state has left it by as much since (the road changed,
+  at a patch's edge or under all four wheels at once: the rear's own windows tell more).
 
 Between measurements each state is a random walk, variance ``q_per_s`` per second (a road change),
 never more uncertain than the prior (``prior_rel_sigma``). A wheel's first ANN output of a braking
@@ -56,6 +65,12 @@ CMAX: Final = 3.0  # |ln| of that factor: within 1/20..20
 OBSERVE_EVERY: Final = 5
 # the force sum is never believed to better than 100 N per tick (an error model set to 0)
 R_MIN_N2: Final = 1.0e4
+# the front wheels' states kept for the rear ones (module doc): one entry per ANN window, 1.28 s of
+# 20 ms windows: a 3.5 m wheelbase down to 2.7 m/s (Algorithm 2 stops at 10 km/h)
+TRACK_N: Final = 64
+# an entry further than this behind the rear wheel's position is not its road [m]
+TRACK_MAX_GAP_M: Final = 1.0
+TRACK_GATE: Final = 3.0
 
 
 class FrictionFilter:
@@ -84,6 +99,13 @@ class FrictionFilter:
         "_h",
         "_dy",
         "lin_slip",
+        "track_m",
+        "r_track",
+        "s_m",
+        "_trk_s",
+        "_trk_y",
+        "_trk_p",
+        "_trk_head",
     )
 
     def __init__(
@@ -100,6 +122,8 @@ class FrictionFilter:
         prior_rel_sigma: float = 0.5,
         mu_floor: float = 0.05,
         linear_slip: float = 0.0,
+        track_m: float = 0.0,
+        track_rel_sigma: float = 0.1,
     ) -> None:
         self.dt = dt_s
         self.alpha = ema_gain(window_s, tau_s)  # run once per window
@@ -137,6 +161,14 @@ class FrictionFilter:
         # mu at which that is so) its variance grows with (linear_slip / normalised slip)^2, up to
         # LINEAR_R_MAX times. 0: every output alike.
         self.lin_slip = linear_slip
+        # the rear wheels measured by the fronts a wheelbase earlier (module doc); 0: off
+        self.track_m = track_m if self.observer else 0.0
+        self.r_track = track_rel_sigma * track_rel_sigma
+        self.s_m = 0.0  # [m] travelled forwards
+        self._trk_s = [-INF] * TRACK_N  # where each entry was taken [m], a ring
+        self._trk_y = [NAN] * (2 * TRACK_N)  # the fronts' ln mu there (NaN: no estimate)
+        self._trk_p = [NAN] * (2 * TRACK_N)  # and their variances
+        self._trk_head = 0  # the next entry to write
 
     def reset(self) -> None:
         """No estimate on any wheel."""
@@ -150,7 +182,16 @@ class FrictionFilter:
         for j in range(NS):
             self.y[j] = 0.0
         self.k_pred = 0
+        self.s_m = 0.0
+        for j in range(TRACK_N):
+            self._trk_s[j] = -INF
         self.end_braking()
+
+    def travel(self, vx_mps: float) -> None:
+        """One tick's distance travelled forwards at speed ``vx_mps`` (reversing, the rear wheels
+        lead: no track to follow)."""
+        if vx_mps > 0.0:
+            self.s_m += vx_mps * self.dt
 
     def distrust(self) -> None:
         """A wheel was just found implausible: until then its force fed the balance, and through it
@@ -205,8 +246,55 @@ class FrictionFilter:
                 tick[i] = k
                 updated |= 1 << i
         if observer and updated:
+            if self.track_m > 0.0:
+                self._follow_track(updated)
             self._publish()  # an output moves the wheels correlated with it too
         return updated
+
+    def _follow_track(self, updated: int) -> None:
+        """Each rear wheel with an output this window measured by its side's front wheel a
+        wheelbase of travel ago; then the fronts' states of this window kept (module doc)."""
+        s_back = self.s_m - self.track_m
+        ts = self._trk_s
+        # the newest entry taken at or behind the rear wheels' position
+        j = -1
+        n = self._trk_head
+        for _ in range(TRACK_N):
+            n = n - 1 if n > 0 else TRACK_N - 1
+            if ts[n] <= s_back:
+                j = n
+                break
+        if j >= 0 and s_back - ts[j] <= TRACK_MAX_GAP_M:
+            h = self._h
+            y = self.y
+            P = self.P
+            for i in (2, 3):
+                z = self._trk_y[2 * j + i - 2]
+                if not (updated >> i & 1) or z != z:
+                    continue
+                r = self.r_track + self._trk_p[2 * j + i - 2]
+                # not taken where the rear is already far from it: another surface
+                e = z - y[i]
+                if e * e > TRACK_GATE * TRACK_GATE * (P[(NS + 1) * i] + r):
+                    continue
+                # and only where the front met one road over the wheelbase since (its state now
+                # within the gate of its state then): at a road's change the rear's own windows
+                # tell more than a distance count does
+                f = y[i - 2] - z
+                if f * f > TRACK_GATE * TRACK_GATE * (P[(NS + 1) * (i - 2)] + r):
+                    continue
+                for m in range(NS):
+                    h[m] = 0.0
+                h[i] = 1.0
+                self._measure(h, e, r)
+        w = self._trk_head
+        ts[w] = self.s_m
+        P = self.P
+        for i in (0, 1):
+            # a front with an output of this window: one without has no estimate of this road
+            self._trk_y[2 * w + i] = self.y[i] if updated >> i & 1 else NAN
+            self._trk_p[2 * w + i] = P[(NS + 1) * i]
+        self._trk_head = w + 1 if w + 1 < TRACK_N else 0
 
     def _publish(self) -> None:
         """mu of every wheel that has had an estimate, from the state."""

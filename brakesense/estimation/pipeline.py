@@ -23,8 +23,9 @@ Per tick:
    :mod:`.friction_filter`, ``mu_observer_*``), whose others are the force balance (the four forces
    of step 5 must add up to what the accelerometer says) and the yaw moment of the brake forces from
    the car's yaw and counter-steer (:mod:`.yaw_moment`, ``mu_yaw_*``): Newton instead of one ABS's
-   signature. With the observer off, the ANN's outputs are low-passed over the windows of the
-   braking (``mu_filter_tau_s``).
+   signature; and each rear wheel is measured by its side's front wheel a wheelbase of travel
+   earlier (``mu_track_rel_sigma``: it runs in that track). With the observer off, the ANN's
+   outputs are low-passed over the windows of the braking (``mu_filter_tau_s``).
 5. Brake force (eq. 26, Algorithm 3, :mod:`.brake_force`) with the map FX0 (:mod:`.tire_map`) and
    the filtered slip (``slip_filter_q_per_s``) while the brake is applied; 0 when it is not. Then
    the force balance (:mod:`.force_balance`): the four forces corrected so that they add up to ``m
@@ -212,6 +213,11 @@ class EstimatorConfig:
     mu_yaw_braked_stiffness: bool = True
     # how long its errors stay the same errors (the inputs' low-pass, an ABS phase)
     mu_yaw_corr_s: float = 0.05
+    # Each rear wheel's friction also measured by its side's front wheel a wheelbase of travel
+    # earlier (friction_filter module doc: going forwards the rear runs in the front's track).
+    # Relative standard deviation of two tires' friction on one road, beyond the front's own
+    # uncertainty; 0: off.
+    mu_track_rel_sigma: float = 0.1
     # Low-pass on |slip| for the friction bound before the first window (module doc): under ABS a
     # wheel's slip overshoots its peak by ~1.5x on the first cycle, and |slip|/p_peak with it; the
     # cycle's mean sits at the peak. 0: the instantaneous slip.
@@ -272,6 +278,7 @@ class EstimatorConfig:
             "mu_observer_ann_linear_slip",
             "mu_yaw_rel_sigma",
             "mu_yaw_corr_s",
+            "mu_track_rel_sigma",
         ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0):
@@ -541,6 +548,8 @@ class Estimator:
             cfg.mu_observer_ann_sigma,
             cfg.mu_yaw_corr_s,
             linear_slip=cfg.mu_observer_ann_linear_slip,
+            track_m=vehicle.lf_m + vehicle.lr_m if cfg.mu_track_rel_sigma > 0 else 0.0,
+            track_rel_sigma=cfg.mu_track_rel_sigma,
         )
         # not below Algorithm 2's last window speed, where the slip is mostly wheel-speed noise (and
         # a wheel near lock reads any mu); not while the totals are too small to divide (the
@@ -866,6 +875,7 @@ class Estimator:
         avg = self.averager
         ready = avg.update(vx, slip, brake, steering_ok, ax)
         fr = self.friction_filter
+        fr.travel(vx)
         flags = self._flags
         # Alg. 2 ANN lines 2, 7-8: no estimate from a zero deceleration
         if ready and avg.out_decel != 0.0:
