@@ -422,6 +422,18 @@ def test_the_track_history_counts_forward_travel_only_and_starts_again_on_reset(
     assert f.s_m == pytest.approx(2.4) and f.mu == off.mu  # nothing of the road before the reset
 
 
+def test_a_wheel_found_implausible_clears_the_fronts_states_kept_for_the_rears():
+    # what the balance taught while a wheel was wrong is in the fronts' kept states too: after
+    # distrust() a rear takes its own outputs alone until the fronts have new ones a wheelbase back
+    f = _observer(track_m=2.5, track_rel_sigma=0.1)
+    k = _drive(f, [1.2, 1.2, 0.8, 0.8], 50)
+    f.distrust()
+    for _ in range(6):  # 2.4 m: not yet a wheelbase of new front states
+        y, p = f.y[2], f.P[2 * 5 + 2] + 0.05 * 0.020
+        k = _drive(f, [0.8, 0.8, 0.8, 0.8], 1, k)
+        assert f.y[2] == pytest.approx(y + p / (p + 0.15**2) * (math.log(0.8) - y), rel=1e-12)
+
+
 def test_friction_observer_is_off_without_a_random_walk():
     f = FrictionFilter(DT, window_s=0.02, tau_s=0.04, mu_max=1.2, max_age_s=10.0)
     _estimates(f, [0.8, 0.8, 0.8, 0.8])

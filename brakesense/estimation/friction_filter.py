@@ -183,8 +183,7 @@ class FrictionFilter:
             self.y[j] = 0.0
         self.k_pred = 0
         self.s_m = 0.0
-        for j in range(TRACK_N):
-            self._trk_s[j] = -INF
+        self._forget_track()
         self.end_braking()
 
     def travel(self, vx_mps: float) -> None:
@@ -196,7 +195,8 @@ class FrictionFilter:
     def distrust(self) -> None:
         """A wheel was just found implausible: until then its force fed the balance, and through it
         every wheel's state. Each wheel's variance goes back to at least one ANN output's
-        (uncorrelated), so that the next outputs take them back to what the networks read."""
+        (uncorrelated), so that the next outputs take them back to what the networks read; the
+        fronts' states kept for their rears' track held it too, and go."""
         if not self.observer:
             return
         r = self.r_ann if self.r_ann < self.prior_var else self.prior_var
@@ -204,6 +204,12 @@ class FrictionFilter:
         for i in range(4):
             v = P[(NS + 1) * i]
             self._restart(i, self.y[i], v if v > r else r)
+        self._forget_track()
+
+    def _forget_track(self) -> None:
+        """No front state kept for the rear wheels' track (module doc)."""
+        for j in range(TRACK_N):
+            self._trk_s[j] = -INF
 
     def forget(self, i: int) -> None:
         """Wheel ``i`` was found implausible: what the balance taught its state while it was wrong
