@@ -8,7 +8,7 @@ import pytest
 from test_pipeline import _kalman
 
 from brakesense.estimation.filters import ema_gain, exp_decay
-from brakesense.estimation.friction_filter import FrictionFilter, FrictionPrior
+from brakesense.estimation.friction_filter import NS, FrictionFilter, FrictionPrior
 from brakesense.estimation.modes import Mode, select_mode
 from brakesense.estimation.slip_filter import SLIP_STOP_TAU_S, SlipFilter
 from brakesense.estimation.speed_filter import BIAS_MAX, SpeedFilter
@@ -365,9 +365,18 @@ def _drive(f, outputs, windows, k0=0, v_mps=20.0):
         for _ in range(20):
             f.travel(v_mps)
             k += 1
-        f.update(k, list(outputs), 0)
-        f.refresh(k)
+        _estimates(f, list(outputs), k)
     return k
+
+
+def _rear_window(f, outputs, k):
+    """One window of :func:`_drive`; returns its last tick and whether the RL state moved as its own
+    ANN output alone moves it (the scalar Kalman update by hand: one window of random walk, the
+    ANN's variance 0.15^2), i.e. was not measured by its front's track too."""
+    y, p = f.y[2], f.P[(NS + 1) * 2] + 0.05 * 0.020
+    k = _drive(f, outputs, 1, k)
+    alone = y + p / (p + 0.15**2) * (math.log(outputs[2]) - y)
+    return k, f.y[2] == pytest.approx(alone, rel=1e-12)
 
 
 def test_friction_observer_measures_each_rear_wheel_by_its_front_a_wheelbase_of_travel_earlier():
@@ -375,10 +384,14 @@ def test_friction_observer_measures_each_rear_wheel_by_its_front_a_wheelbase_of_
     # the CommonRoad plant); each rear runs in its front's track
     on, off = _observer(track_m=2.5, track_rel_sigma=0.1), _observer()
     read = [0.3, 0.5, 0.42, 0.37]
-    # 20 m/s: 0.4 m per window, so the rears reach the first front window's road after 7 windows
-    k = _drive(on, read, 6)
-    _drive(off, read, 6)
+    # 20 m/s: 0.4 m per window; the first window's front states are kept where the car was 0.4 m
+    # into the braking, which the rears (2.5 m behind) pass in the 8th window (3.2 m)
+    k = _drive(on, read, 7)
+    _drive(off, read, 7)
     assert on.mu == off.mu  # no front estimate of the road behind the rears yet
+    k = _drive(on, read, 1, k)
+    _drive(off, read, 1, k - 20)
+    assert on.mu[:2] == off.mu[:2] and on.mu[2] < off.mu[2] and on.mu[3] > off.mu[3]
     _drive(on, read, 100, k)
     _drive(off, read, 100, k)
     assert off.mu[2:] == pytest.approx([0.42, 0.37], rel=1e-9)  # the networks alone
@@ -401,10 +414,8 @@ def test_a_rear_wheel_far_from_its_fronts_road_or_behind_a_road_change_is_not_me
     k = _drive(on, [0.3] * 4, 50)
     alone = []
     for _ in range(6):
-        y, p = on.y[2], on.P[2 * 5 + 2] + 0.05 * 0.020
-        k = _drive(on, [0.9] * 4, 1, k)
-        gain = p / (p + 0.15**2)
-        alone.append(on.y[2] == pytest.approx(y + gain * (math.log(0.9) - y), rel=1e-12))
+        k, took_own_alone = _rear_window(on, [0.9] * 4, k)
+        alone.append(took_own_alone)
     assert alone == [False, False, True, True, True, True]
 
 
@@ -416,10 +427,17 @@ def test_the_track_history_counts_forward_travel_only_and_starts_again_on_reset(
     _drive(f, [0.3, 0.5, 0.42, 0.37], 20)
     assert f.s_m == pytest.approx(8.0)
     f.reset()
+    assert f.s_m == 0.0
+    # after the reset the car travels 3.2 m without a window: a kept front state of before it
+    # would now lie behind the rears, and must not be taken
+    for _ in range(160):
+        f.travel(20.0)
     off = _observer()
-    _drive(f, [0.8, 0.8, 0.6, 0.6], 6)
-    _drive(off, [0.8, 0.8, 0.6, 0.6], 6)
-    assert f.s_m == pytest.approx(2.4) and f.mu == off.mu  # nothing of the road before the reset
+    for _ in range(160):
+        off.travel(20.0)
+    _drive(f, [0.8, 0.8, 0.5, 0.5], 1, 160)
+    _drive(off, [0.8, 0.8, 0.5, 0.5], 1, 160)
+    assert f.mu == off.mu == pytest.approx([0.8, 0.8, 0.5, 0.5])  # nothing of before the reset
 
 
 def test_a_wheel_found_implausible_clears_the_fronts_states_kept_for_the_rears():
@@ -429,9 +447,8 @@ def test_a_wheel_found_implausible_clears_the_fronts_states_kept_for_the_rears()
     k = _drive(f, [1.2, 1.2, 0.8, 0.8], 50)
     f.distrust()
     for _ in range(6):  # 2.4 m: not yet a wheelbase of new front states
-        y, p = f.y[2], f.P[2 * 5 + 2] + 0.05 * 0.020
-        k = _drive(f, [0.8, 0.8, 0.8, 0.8], 1, k)
-        assert f.y[2] == pytest.approx(y + p / (p + 0.15**2) * (math.log(0.8) - y), rel=1e-12)
+        k, took_own_alone = _rear_window(f, [0.8] * 4, k)
+        assert took_own_alone
 
 
 def test_friction_observer_is_off_without_a_random_walk():

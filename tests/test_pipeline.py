@@ -736,6 +736,33 @@ def test_the_friction_observer_corrects_a_network_that_reads_the_wrong_friction(
     assert np.abs(on["mu"][late] - 0.4).mean() < 0.1
 
 
+def test_a_link_outage_loses_the_front_states_kept_for_the_rears_track():
+    """The rears are matched to the fronts' kept states by the distance travelled since; ticks not
+    run (a link outage; an invalid or faulted tick alike, the same restart) leave that distance
+    unknown, so the states go."""
+    from simcache import simulated, straight_brake
+
+    run = simulated(straight_brake(mu=0.6))
+    s = run.sensors
+    half = int(1.5 / run.spec.dt_s)  # 1.2 s into the braking
+    samples = {
+        "vx_mps": s["vx_mps"][:half],
+        "ax_mps2": s["ax_mps2"][:half],
+        "ay_mps2": s["ay_mps2"][:half],
+        "yaw_rate_radps": s["yaw_rate_radps"][:half],
+        "swa_rad": s["swa_rad"][:half],
+        "omega_radps": s["omega_radps"][:half],
+        "brake_pressure_Pa": s["p_master_Pa"][:half],
+        "deflection_m": s["defl_m"][:half],
+    }
+    est = Estimator(run.spec.vehicle, EstimatorConfig(), ann=ConstantFriction(0.6))
+    run_offline(est, samples)
+    kept = est.friction_filter._trk_s
+    assert sum(x > -math.inf for x in kept) > 20  # a window's fronts kept every 20 ms
+    est.skip(50)
+    assert all(x == -math.inf for x in est.friction_filter._trk_s)
+
+
 def _steady_braking_slips(cfg: EstimatorConfig, ax_read: float, n: int = 2500) -> np.ndarray:
     """Slip of wheel 0 in a steady 6 m/s^2 braking at 5 % slip, bus speed exact every tick and
     the accelerometer reading ``ax_read``."""

@@ -68,8 +68,11 @@ R_MIN_N2: Final = 1.0e4
 # the front wheels' states kept for the rear ones (module doc): one entry per ANN window, 1.28 s of
 # 20 ms windows: a 3.5 m wheelbase down to 2.7 m/s (Algorithm 2 stops at 10 km/h)
 TRACK_N: Final = 64
-# an entry further than this behind the rear wheel's position is not its road [m]
+# an entry further than this behind the rear wheel's position is not its road [m] (windows are
+# V x 20 ms apart: above 180 km/h some rear windows find none)
 TRACK_MAX_GAP_M: Final = 1.0
+# standard deviations beyond which the front's kept state is another road than the rear's (the
+# usual 3 sigma of a Kalman innovation gate: 0.3 % of the measurements of one road)
 TRACK_GATE: Final = 3.0
 
 
@@ -183,7 +186,7 @@ class FrictionFilter:
             self.y[j] = 0.0
         self.k_pred = 0
         self.s_m = 0.0
-        self._forget_track()
+        self.lose_track()
         self.end_braking()
 
     def travel(self, vx_mps: float) -> None:
@@ -204,10 +207,11 @@ class FrictionFilter:
         for i in range(4):
             v = P[(NS + 1) * i]
             self._restart(i, self.y[i], v if v > r else r)
-        self._forget_track()
+        self.lose_track()
 
-    def _forget_track(self) -> None:
-        """No front state kept for the rear wheels' track (module doc)."""
+    def lose_track(self) -> None:
+        """No front state kept for the rear wheels' track (module doc): the distance travelled since
+        they were kept is not known (ticks not run, a faulted speed) or what they hold is wrong."""
         for j in range(TRACK_N):
             self._trk_s[j] = -INF
 
@@ -271,10 +275,9 @@ class FrictionFilter:
                 j = n
                 break
         if j >= 0 and s_back - ts[j] <= TRACK_MAX_GAP_M:
-            h = self._h
             y = self.y
             P = self.P
-            for i in (2, 3):
+            for i in range(2, 4):
                 z = self._trk_y[2 * j + i - 2]
                 if not (updated >> i & 1) or z != z:
                     continue
@@ -289,14 +292,11 @@ class FrictionFilter:
                 f = y[i - 2] - z
                 if f * f > TRACK_GATE * TRACK_GATE * (P[(NS + 1) * (i - 2)] + r):
                     continue
-                for m in range(NS):
-                    h[m] = 0.0
-                h[i] = 1.0
-                self._measure(h, e, r)
+                self._measure_state(i, e, r)
         w = self._trk_head
         ts[w] = self.s_m
         P = self.P
-        for i in (0, 1):
+        for i in range(2):
             # a front with an output of this window: one without has no estimate of this road
             self._trk_y[2 * w + i] = self.y[i] if updated >> i & 1 else NAN
             self._trk_p[2 * w + i] = P[(NS + 1) * i]
@@ -332,6 +332,14 @@ class FrictionFilter:
             P[NS * j + i] = 0.0
         P[(NS + 1) * i] = var
         self.y[i] = value
+
+    def _measure_state(self, i: int, e: float, r: float) -> None:
+        """:meth:`_measure` of state ``i`` itself (sensitivity 1 to it, 0 to the others)."""
+        h = self._h
+        for j in range(NS):
+            h[j] = 0.0
+        h[i] = 1.0
+        self._measure(h, e, r)
 
     def _measure(self, h: list[float], e: float, r: float) -> None:
         """Kalman update with a scalar measurement: innovation ``e``, sensitivities ``h`` to the
@@ -380,11 +388,7 @@ class FrictionFilter:
         z = self.ln_mu_min if z < self.ln_mu_min else z
         r = self.r_ann * weight
         if follows:
-            h = self._h
-            for j in range(NS):
-                h[j] = 0.0
-            h[i] = 1.0
-            self._measure(h, z - self.y[i], r)
+            self._measure_state(i, z - self.y[i], r)
         else:
             self._restart(i, z, r if r < self.prior_var else self.prior_var)
         return math.exp(self.y[i])

@@ -1017,6 +1017,8 @@ class Estimator:
         self.slip_filter.reset()
         self.prior.reset()
         self.friction_filter.end_braking()
+        # ticks not run or a faulted speed: the distance to the fronts' kept states is not known
+        self.friction_filter.lose_track()
         if self.yaw is not None:
             self.yaw.reset()
         if self.balance is not None:
