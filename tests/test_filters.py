@@ -451,6 +451,30 @@ def test_a_wheel_found_implausible_clears_the_fronts_states_kept_for_the_rears()
         assert took_own_alone
 
 
+def test_a_windows_outputs_sharing_an_error_move_the_common_level_less_than_the_sides():
+    shared, alone = _observer(ann_common_sigma=0.2), _observer()
+    k = _drive(shared, [0.5] * 4, 1)
+    _drive(alone, [0.5] * 4, 1)
+    # the sides apart, the mean (of ln mu) unchanged: the three contrasts, each the ANN's own error,
+    # move both alike
+    side = [0.5 * math.exp(0.2), 0.5 * math.exp(-0.2)] * 2
+    k = _drive(shared, side, 1, k)
+    _drive(alone, side, 1, k - 20)
+    assert shared.mu == pytest.approx(alone.mu, rel=1e-12) and shared.mu[0] > 0.5 > shared.mu[1]
+    # all four up together: what the window's common input may have done, so the level moves less
+    up = [v * 1.4 for v in side]
+    k = _drive(shared, up, 1, k)
+    _drive(alone, up, 1, k - 20)
+    assert all(a < b for a, b in zip(shared.mu, alone.mu))
+    assert shared.mu[0] / shared.mu[1] == pytest.approx(alone.mu[0] / alone.mu[1], rel=1e-9)
+    # a braking's first window, and a window without an output on one wheel: each output its own
+    # measurement, as without
+    shared, alone = _observer(ann_common_sigma=0.2), _observer()
+    for f in (shared, alone):
+        _drive(f, [0.3, 0.3, 0.3, float("nan")], 2)
+    assert shared.mu[:3] == alone.mu[:3] and shared.P == alone.P
+
+
 def test_friction_observer_is_off_without_a_random_walk():
     f = FrictionFilter(DT, window_s=0.02, tau_s=0.04, mu_max=1.2, max_age_s=10.0)
     _estimates(f, [0.8, 0.8, 0.8, 0.8])

@@ -74,6 +74,16 @@ TRACK_MAX_GAP_M: Final = 1.0
 # standard deviations beyond which the front's kept state is another road than the rear's (the
 # usual 3 sigma of a Kalman innovation gate: 0.3 % of the measurements of one road)
 TRACK_GATE: Final = 3.0
+# an orthonormal basis of the four wheels' outputs: their mean (times 2), then three contrasts
+_C1: Final = 1.0 / math.sqrt(2.0)
+_C2: Final = 1.0 / math.sqrt(6.0)
+_C3: Final = 1.0 / math.sqrt(12.0)
+CONTRASTS: Final = (
+    0.5, 0.5, 0.5, 0.5,
+    _C1, -_C1, 0.0, 0.0,
+    _C2, _C2, -2.0 * _C2, 0.0,
+    _C3, _C3, _C3, -3.0 * _C3,
+)  # fmt: skip
 
 
 class FrictionFilter:
@@ -109,6 +119,8 @@ class FrictionFilter:
         "_trk_y",
         "_trk_p",
         "_trk_head",
+        "r_common",
+        "_z",
     )
 
     def __init__(
@@ -127,6 +139,7 @@ class FrictionFilter:
         linear_slip: float = 0.0,
         track_m: float = 0.0,
         track_rel_sigma: float = 0.1,
+        ann_common_sigma: float = 0.0,
     ) -> None:
         self.dt = dt_s
         self.alpha = ema_gain(window_s, tau_s)  # run once per window
@@ -172,6 +185,10 @@ class FrictionFilter:
         self._trk_y = [NAN] * (2 * TRACK_N)  # the fronts' ln mu there (NaN: no estimate)
         self._trk_p = [NAN] * (2 * TRACK_N)  # and their variances
         self._trk_head = 0  # the next entry to write
+        # the part of one window's ANN errors all four wheels share (:meth:`_take_window`); 0: each
+        # output its own measurement
+        self.r_common = ann_common_sigma * ann_common_sigma
+        self._z = [0.0, 0.0, 0.0, 0.0]
 
     def reset(self) -> None:
         """No estimate on any wheel."""
@@ -238,6 +255,11 @@ class FrictionFilter:
         observer = self.observer
         if observer:
             self._predict(k)
+            if self.r_common > 0.0 and self._take_window(k, new, bad, slip):
+                if self.track_m > 0.0:
+                    self._follow_track(15)
+                self._publish()
+                return 15
         updated = 0
         for i in range(4):
             v = new[i]
@@ -260,6 +282,37 @@ class FrictionFilter:
                 self._follow_track(updated)
             self._publish()  # an output moves the wheels correlated with it too
         return updated
+
+    def _take_window(self, k: int, new: list[float], bad: int, slip: list[float] | None) -> bool:
+        """The four outputs of one window at once, their errors sharing a common part (the window's
+        deceleration is every wheel's input) of variance ``r_common`` beside each one's own
+        ``r_ann``: measured as their mean and three contrasts (orthonormal, so their noises are
+        independent: the mean's ``r_ann + 4 r_common``, each contrast's ``r_ann``). Only when every
+        wheel has an output that follows its last one at the ANN's own weight; False otherwise
+        (nothing done)."""
+        if slip is not None and self.lin_slip > 0.0:
+            return False
+        z = self._z
+        for i in range(4):
+            v = new[i]
+            kt = self.tick[i]
+            if not (0.0 < v <= self.mu_max) or bad >> i & 1 or kt < 0 or k - kt > self.gap_ticks:
+                return False
+            zi = math.log(v)
+            z[i] = self.ln_mu_min if zi < self.ln_mu_min else zi
+        h = self._h
+        y = self.y
+        for c in range(4):
+            row = 4 * c
+            a = 0.0
+            for j in range(4):
+                h[j] = CONTRASTS[row + j]
+                a += h[j] * (z[j] - y[j])
+            h[4] = 0.0
+            self._measure(h, a, self.r_ann + 4.0 * self.r_common if c == 0 else self.r_ann)
+        for i in range(4):
+            self.tick[i] = k
+        return True
 
     def _follow_track(self, updated: int) -> None:
         """Each rear wheel with an output this window measured by its side's front wheel a

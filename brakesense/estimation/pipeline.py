@@ -218,6 +218,10 @@ class EstimatorConfig:
     # Relative standard deviation of two tires' friction on one road, beyond the front's own
     # uncertainty; 0: off.
     mu_track_rel_sigma: float = 0.1
+    # The part of one window's four ANN errors that the wheels share (their common input, the
+    # window's deceleration, which a production ABS cycles), relative; 0: each output an
+    # independent measurement. 0.1 and 0.2 compared on both plants (README, Two plants).
+    mu_observer_ann_common_sigma: float = 0.1
     # Low-pass on |slip| for the friction bound before the first window (module doc): under ABS a
     # wheel's slip overshoots its peak by ~1.5x on the first cycle, and |slip|/p_peak with it; the
     # cycle's mean sits at the peak. 0: the instantaneous slip.
@@ -279,6 +283,7 @@ class EstimatorConfig:
             "mu_yaw_rel_sigma",
             "mu_yaw_corr_s",
             "mu_track_rel_sigma",
+            "mu_observer_ann_common_sigma",
         ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0):
@@ -550,6 +555,7 @@ class Estimator:
             linear_slip=cfg.mu_observer_ann_linear_slip,
             track_m=vehicle.lf_m + vehicle.lr_m if cfg.mu_track_rel_sigma > 0 else 0.0,
             track_rel_sigma=cfg.mu_track_rel_sigma,
+            ann_common_sigma=cfg.mu_observer_ann_common_sigma,
         )
         # not below Algorithm 2's last window speed, where the slip is mostly wheel-speed noise (and
         # a wheel near lock reads any mu); not while the totals are too small to divide (the
