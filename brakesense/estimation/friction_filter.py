@@ -23,7 +23,10 @@ of the wheels without one (a braking on ice reads
 |slip| / p_peak ~ 1 under an ABS that lets the slip run past the peak: the factor takes it down to
 what the car does). Its measurements:
 
-* each ANN output: ``ln mu_ANN,i = ln mu_i + v``, standard deviation ``ann_rel_sigma``;
+* each ANN output: ``ln mu_ANN,i = ln mu_i + v``, standard deviation ``ann_rel_sigma``; the four
+  of one window share part of their error (one common input, the window's deceleration, which the
+  ABS cycles), standard deviation ``ann_common_sigma``: such a window is measured as the mean of its
+  outputs and three contrasts between them (:meth:`FrictionFilter._take_window`);
 * on each braking tick where the force balance applies (:meth:`FrictionFilter.observe`), the sum of
   the forces of eq. 26: ``sum_i |F_x,i| = |m a_x + F_aero| + w``, linearised at the current friction
   with ``H_i = |dF_i/d(ln mu_i)|`` (:mod:`.brake_force`). A wheel in the tire's linear range has
