@@ -28,6 +28,7 @@ VARIANTS = (
     ("observer, no yaw moment", {"mu_yaw_rel_sigma": 0.0}),
     ("observer, yaw moment at the static stiffness", {"mu_yaw_braked_stiffness": False}),
     ("observer, rear wheels not measured by the fronts' track", {"mu_track_rel_sigma": 0.0}),
+    ("observer, each ANN output its own measurement", {"mu_observer_ann_common_sigma": 0.0}),
 )
 
 

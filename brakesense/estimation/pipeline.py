@@ -220,7 +220,8 @@ class EstimatorConfig:
     mu_track_rel_sigma: float = 0.1
     # The part of one window's four ANN errors that the wheels share (their common input, the
     # window's deceleration, which a production ABS cycles), relative; 0: each output an
-    # independent measurement. 0.1 and 0.2 compared on both plants (README, Two plants).
+    # independent measurement. 0.1 / 0.2 / 0.3 compared on our simulator and the Escort
+    # (tools/config_sweep.py), 0.1 evaluated on both plants (README, Two plants).
     mu_observer_ann_common_sigma: float = 0.1
     # Low-pass on |slip| for the friction bound before the first window (module doc): under ABS a
     # wheel's slip overshoots its peak by ~1.5x on the first cycle, and |slip|/p_peak with it; the
