@@ -265,3 +265,103 @@ def test_record_encoding_is_a_configuration_key(tmp_path):
     p.write_text(text.replace('encoding = "json"', 'encoding = "xml"'))
     with pytest.raises(ConfigError, match=r"encoding = 'xml': use \"protobuf\""):
         load_config(p)
+
+
+class _Collect:
+    """A recorder that keeps what the core puts; ``tick_records`` as a protobuf recorder's, or
+    none (the core then makes tuples)."""
+
+    def __init__(self, encode_at_tick: bool) -> None:
+        from brakesense.service.outputs import RecorderState
+
+        self.recs: list[tuple] = []
+        self.dropped = 0
+        self.state = RecorderState.RECORDING
+        if encode_at_tick:
+            self.tick_records = pb.TickRecords
+
+    def put(self, rec: tuple) -> None:
+        self.recs.append(rec)
+
+
+@pytest.fixture(scope="module")
+def brake_frames():
+    from simcache import simulated
+    from test_service import BRAKE_RUN, MU
+
+    from brakesense.estimation import ConstantFriction
+    from brakesense.service.config import load_config
+    from brakesense.sim.traffic import sensor_frames
+
+    cfg = load_config()
+    return cfg, sensor_frames(simulated(BRAKE_RUN), cfg), ConstantFriction(MU)
+
+
+def _tick_records(brake_frames, encode_at_tick: bool) -> tuple[list[tuple], list[Frame]]:
+    from brakesense.service.core import run_frames
+
+    cfg, frames, ann = brake_frames
+    rec = _Collect(encode_at_tick)
+    out = run_frames(frames, cfg, ann=ann, recorder=rec)
+    return [r for r in rec.recs if r[0] in ("in", "est")], out
+
+
+def test_records_encoded_at_the_tick_are_the_tuples_encoded(brake_frames):
+    """A protobuf recorder's core encodes the per-tick records at the tick, with the estimate's
+    arrays in the message's bytes: every ``in`` and ``est`` message of a braking run (standstill,
+    ABS, stop) is the one the tuple records encode to, and the output frames are unchanged."""
+    at_tick, out_a = _tick_records(brake_frames, True)
+    tuples, out_b = _tick_records(brake_frames, False)
+    assert out_a == out_b
+    assert len(at_tick) == len(tuples) > 10_000
+    encode = {"in": pb.encode_inputs, "est": pb.encode_estimate}
+    for a, b in zip(at_tick, tuples):
+        assert a[2].__class__ is bytes and (a[0], a[1]) == (b[0], b[1])
+        assert a[2] == encode[b[0]](b), (a[0], a[1])
+    assert {pb.decode_estimate(r[2])["state_name"] for r in at_tick if r[0] == "est"} >= {
+        "STANDSTILL_MASS",
+        "DRIVING",
+        "BRAKE_ESTIMATING",
+    }
+
+
+def test_the_estimate_arrays_live_in_the_message_bytes(brake_frames):
+    from brakesense.service.core import build_estimator
+
+    cfg, _, ann = brake_frames
+    est = build_estimator(cfg, ann=ann)
+    enc = pb.TickRecords(est)
+    assert all(getattr(est.estimate, k) is a for k, a in enc.arrays.items())
+    est.estimate.fx_N[2] = -1234.5
+    assert pb.decode_estimate(enc.estimate(7000, est.estimate)[2])["fx_N"][2] == -1234.5
+    # another estimate (not placed) is copied in, never encoded stale
+    other = est.estimate.copy()
+    other.fx_N[2] = -99.0
+    assert pb.decode_estimate(enc.estimate(8000, other)[2])["fx_N"][2] == -99.0
+
+
+def test_placing_the_wheel_arrays_checks_what_it_is_given(brake_frames):
+    import numpy as np
+
+    from brakesense.service.core import build_estimator
+
+    cfg, _, ann = brake_frames
+    est = build_estimator(cfg, ann=ann)
+    with pytest.raises(ValueError, match="not a per-wheel Estimate field"):
+        est.place_wheel_arrays({"mass_kg": np.zeros(4)})
+    with pytest.raises(ValueError, match="dtype float64 needed"):
+        est.place_wheel_arrays({"mu": np.zeros(4, np.float32)})
+    with pytest.raises(ValueError, match=r"shape \(4,\)"):
+        est.place_wheel_arrays({"mu": np.zeros(5)})
+
+
+def test_a_record_encoded_at_the_tick_writes_as_json_too(brake_frames):
+    """A JSON file given protobuf-encoded per-tick records decodes them: the same documents."""
+    import json
+
+    from brakesense.io.recorder import record_text
+
+    at_tick, _ = _tick_records(brake_frames, True)
+    tuples, _ = _tick_records(brake_frames, False)
+    for a, b in list(zip(at_tick, tuples))[::997]:
+        assert json.loads(record_text(a)[2]) == json.loads(record_text(b)[2])

@@ -588,6 +588,25 @@ class Estimator:
         self._views = _EstimateViews(self.estimate)
         self.reset()
 
+    def place_wheel_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Keep the estimate's per-wheel arrays (``_WHEEL_FIELDS``) in the caller's ``arrays`` from
+        now on, their values copied in: a recorder lays them out in its message's bytes, so that
+        encoding an estimate copies one buffer instead of converting every value. Each must have
+        the field's shape and dtype."""
+        e = self.estimate
+        for name, a in arrays.items():
+            if name not in _WHEEL_FIELDS:
+                raise ValueError(f"{name!r} is not a per-wheel Estimate field ({_WHEEL_FIELDS})")
+            old = getattr(e, name)
+            if a.shape != old.shape or a.dtype != old.dtype:
+                raise ValueError(
+                    f"Estimate.{name}: an array of shape {old.shape} and dtype {old.dtype} "
+                    f"needed, got {a.shape} {a.dtype}"
+                )
+            a[:] = old
+            setattr(e, name, a)
+        self._views = _EstimateViews(e)
+
     @property
     def slip_force(self) -> tuple[float, float, float, float]:
         """The filtered slip per wheel that the last tick's brake force used (``Estimate.slip`` is

@@ -45,6 +45,7 @@ MAGIC = bytes((137, 77, 67, 65, 80, 48, 13, 10))
 # opcode, record length, channel id, sequence, log time, publish time (the Message record, then its
 # data)
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_MESSAGE = int(Opcode.MESSAGE)
 _MESSAGE_FIELDS = 2 + 4 + 8 + 8
 
 
@@ -92,13 +93,10 @@ class ChunkedWriter:
             message_end_time=0,
             schema_count=0,
         )
-        # the open chunk: its records, message index (channel -> log time, offset in the chunk, log
-        # time, ...), time range
+        # the open chunk: its records and message index (channel -> log time, offset in the chunk,
+        # log time, ...)
         self._chunk = bytearray()
         self._chunk_index: dict[int, list[int]] = {}
-        self._chunk_messages = 0
-        self._chunk_start = 0
-        self._chunk_end = 0
 
     # --- the mcap Writer API
     # --------------------------------------------------------------------------
@@ -140,31 +138,15 @@ class ChunkedWriter:
     def add_message(
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
     ) -> None:
-        st = self._stats
-        if st.message_count == 0 or log_time < st.message_start_time:
-            st.message_start_time = log_time
-        if log_time > st.message_end_time:
-            st.message_end_time = log_time
-        st.channel_message_counts[channel_id] += 1
-        st.message_count += 1
+        # the chunk's message index (log time, offset, ...) per channel is all the bookkeeping:
+        # counts and time ranges are derived from it when the chunk closes
         chunk = self._chunk
-        if self._chunk_messages == 0 or log_time < self._chunk_start:
-            self._chunk_start = log_time
-        if log_time > self._chunk_end:
-            self._chunk_end = log_time
-        if self._indexes:
-            index = self._chunk_index.get(channel_id)
-            if index is None:
-                index = self._chunk_index[channel_id] = []
-            index += (log_time, len(chunk))
-        self._chunk_messages += 1
+        index = self._chunk_index.get(channel_id)
+        if index is None:
+            index = self._chunk_index[channel_id] = []
+        index += (log_time, len(chunk))
         chunk += _MESSAGE_HEAD.pack(
-            Opcode.MESSAGE,
-            _MESSAGE_FIELDS + len(data),
-            channel_id,
-            sequence,
-            log_time,
-            publish_time,
+            _MESSAGE, _MESSAGE_FIELDS + len(data), channel_id, sequence, log_time, publish_time
         )
         chunk += data
         if len(chunk) > self._chunk_size:
@@ -264,16 +246,17 @@ class ChunkedWriter:
     def _finish_chunk(self) -> None:
         """Write the open chunk and its message indexes (nothing while it holds no message: schema
         and channel records wait in it for the first one, as in mcap's writer)."""
-        if self._chunk_messages == 0:
+        if not self._chunk_index:
             return
         self._stats.chunk_count += 1
+        start, end = self._count_chunk()
         raw = bytes(self._chunk)
         packed = self._compress(raw)
         chunk = Chunk(
             compression=self._compression,
             data=packed,
-            message_start_time=self._chunk_start,
-            message_end_time=self._chunk_end,
+            message_start_time=start,
+            message_end_time=end,
             uncompressed_crc=zlib.crc32(raw),
             uncompressed_size=len(raw),
         )
@@ -281,8 +264,8 @@ class ChunkedWriter:
         chunk_offset = self._stream.tell()
         chunk.write(self._records)
         index = ChunkIndex(
-            message_start_time=self._chunk_start,
-            message_end_time=self._chunk_end,
+            message_start_time=start,
+            message_end_time=end,
             chunk_start_offset=chunk_offset,
             chunk_length=self._records.count,
             message_index_offsets={},
@@ -293,18 +276,32 @@ class ChunkedWriter:
         )
         self._flush()
         index_start = self._stream.tell()
-        for cid, entries in self._chunk_index.items():
-            index.message_index_offsets[cid] = index_start + self._records.count
-            self._records.write(_message_index(cid, entries))
-        index.message_index_length = self._records.count
-        self._flush()
         if self._indexes:
+            for cid, entries in self._chunk_index.items():
+                index.message_index_offsets[cid] = index_start + self._records.count
+                self._records.write(_message_index(cid, entries))
+            index.message_index_length = self._records.count
+            self._flush()
             self._chunk_indexes.append(index)
         self._chunk = bytearray()
         self._chunk_index = {}
-        self._chunk_messages = 0
-        self._chunk_start = 0
-        self._chunk_end = 0
+
+    def _count_chunk(self) -> tuple[int, int]:
+        """The open chunk's messages into the statistics; its (first, last) log time."""
+        st = self._stats
+        start = end = -1
+        for cid, entries in self._chunk_index.items():
+            times = entries[0::2]
+            n = len(times)
+            st.channel_message_counts[cid] += n
+            first, last = min(times), max(times)
+            start = first if start < 0 or first < start else start
+            end = last if last > end else end
+        if st.message_count == 0 or start < st.message_start_time:
+            st.message_start_time = start
+        st.message_end_time = max(st.message_end_time, end)
+        st.message_count += sum(len(e) for e in self._chunk_index.values()) // 2
+        return start, end
 
     def _flush(self) -> None:
         self._stream.write(self._records.end())

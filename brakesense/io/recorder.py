@@ -369,6 +369,8 @@ def record_bytes(rec: tuple) -> tuple[str, int, bytes]:
     """(kind, data time in us, message bytes) of one record for a protobuf recording: frames, inputs
     and estimates as protobuf (:mod:`.records_pb`), the rest (diagnostics, health, events, time) as
     JSON text."""
+    if len(rec) == 3 and rec[2].__class__ is bytes:
+        return rec  # encoded at the tick (records_pb.TickRecords)
     kind = rec[0]
     if kind == "rx" or kind == "tx":
         f = rec[1]
@@ -425,6 +427,10 @@ def _to_json(rec: tuple) -> tuple[str, int, dict]:
         return kind, f.t_us, frame_json(f)
     if kind == "adv":
         return kind, rec[1], {"t_us": rec[1]}
+    if kind in _PB_DECODERS and rec[2].__class__ is bytes:  # encoded at the tick
+        d = _PB_DECODERS[kind](rec[2])
+        d["t_us"] = rec[1]
+        return kind, rec[1], d
     # Per-tick records (1 kHz) are not walked value by value for NaN/inf: dumps_null turns the
     # non-finite tokens of the encoded text into null (and record_text writes them without a dict at
     # all).
@@ -444,6 +450,15 @@ def _to_json(rec: tuple) -> tuple[str, int, dict]:
         d["t_us"] = rec[1]
         return kind, rec[1], d
     raise ValueError(f"unknown record kind {kind!r}")
+
+
+_PB_DECODERS = {"in": pb.decode_inputs, "est": pb.decode_estimate}
+
+
+def tick_records(encoding: str, estimator) -> pb.TickRecords | None:
+    """What the service core makes its per-tick records with for a recording of ``encoding``:
+    protobuf encodes them at the tick (:class:`.records_pb.TickRecords`); JSON takes the tuples."""
+    return pb.TickRecords(estimator) if encoding == "protobuf" else None
 
 
 class McapFile:
@@ -508,6 +523,7 @@ class McapFile:
                 topic=topic, message_encoding="json", schema_id=sid
             )
         self.encode = record_bytes if binary else _record_json_bytes
+        self._add = self.writer.add_message
         if metadata:
             self.writer.add_metadata("brakesense", {k: str(v) for k, v in metadata.items()})
         for name, media_type, data in attachments:
@@ -523,15 +539,16 @@ class McapFile:
         self.write(kind, t_us, text.encode())
 
     def write(self, kind: str, t_us: int, data: bytes) -> None:
-        ns = max(0, t_us) * 1000
-        self.seq += 1
-        self.writer.add_message(
-            self.channels[kind], log_time=ns, publish_time=ns, data=data, sequence=self.seq
-        )
+        ns = t_us * 1000 if t_us > 0 else 0
+        self.seq = seq = self.seq + 1
+        self._add(self.channels[kind], ns, data, ns, seq)
 
     def put(self, rec: tuple) -> None:
         """One recorder record, encoded as this file's channels are (protobuf or JSON)."""
-        self.write(*self.encode(rec))
+        kind, t_us, data = self.encode(rec)
+        ns = t_us * 1000 if t_us > 0 else 0
+        self.seq = seq = self.seq + 1
+        self._add(self.channels[kind], ns, data, ns, seq)
 
     def size(self) -> int:
         return self.fh.tell()
@@ -597,6 +614,9 @@ class McapRecorder:
             self.dropped += 1
             return
         q.append(rec)
+
+    def tick_records(self, estimator) -> pb.TickRecords | None:
+        return tick_records(getattr(self.cfg, "encoding", "protobuf"), estimator)
 
     @property
     def state(self) -> int:
@@ -923,6 +943,9 @@ class SyncRecorder:
 
     def put(self, rec: tuple) -> None:
         self.file.put(rec)
+
+    def tick_records(self, estimator) -> pb.TickRecords | None:
+        return tick_records(self.file.encoding, estimator)
 
     def close(self) -> None:
         self.file.close()

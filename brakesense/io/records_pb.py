@@ -21,6 +21,8 @@ from __future__ import annotations
 import struct
 from pathlib import Path
 
+import numpy as np
+
 from brakesense.estimation.modes import MODE_NAMES
 from brakesense.service.frames import Frame
 
@@ -94,18 +96,27 @@ def _varint(v: int) -> bytes:
             return bytes(out)
 
 
-def _layout(fields) -> tuple[struct.Struct, tuple[bytes, ...]]:
-    """The struct of a fixed-layout message (without a trailing bytes field) and its tags (varint
-    bytes: one byte for field numbers up to 15, two above)."""
-    fmt = "<"
-    tags = []
-    for number, (_name, kind) in enumerate(fields, 1):
+def _pieces(fields) -> list[tuple[str, int, str, str]]:
+    """(name, tag, tag format, value format) of each field of a fixed-layout message up to a
+    trailing bytes field: the tag as the little-endian integer of its varint bytes (one byte for
+    field numbers up to 15, two above), so a pack writes it as a number, not as a bytes object."""
+    out = []
+    for number, (name, kind) in enumerate(fields, 1):
         if kind == "bytes":
             break
         tag = _varint(number << 3 | _WIRE[kind])
-        fmt += f"{len(tag)}s" + _VALUE[kind]
-        tags.append(tag)
-    return struct.Struct(fmt), tuple(tags)
+        out.append(
+            (name, int.from_bytes(tag, "little"), "B" if len(tag) == 1 else "H", _VALUE[kind])
+        )
+    return out
+
+
+def _layout(fields) -> tuple[struct.Struct, tuple[int, ...]]:
+    """The struct of a fixed-layout message (without a trailing bytes field) and its tags."""
+    pieces = _pieces(fields)
+    return struct.Struct("<" + "".join(tf + vf for _, _, tf, vf in pieces)), tuple(
+        tag for _, tag, _, _ in pieces
+    )
 
 
 _IN, _IN_TAGS = _layout(INPUT_FIELDS)
@@ -253,6 +264,130 @@ def encode_frame(f: Frame) -> bytes:
         + bytes((_DATA_TAG, n))
         + f.data
     )
+
+
+# the Estimate's per-wheel fields that live in TickRecords' message bytes (numpy dtype by kind);
+# wheel_flags (uint8 in the Estimate, fixed32 here) is packed on each tick
+_PLACED = {"D4": "<f8", "B4": "?"}
+
+
+class TickRecords:
+    """The service core's per-tick ``in`` and ``est`` records, encoded at the tick: ``(kind, data
+    time in us, message bytes)``, which the recorder writes as they are.
+
+    The estimate's per-wheel arrays are placed in the ``Estimate`` message's own bytes
+    (``Estimator.place_wheel_arrays``): the estimator's tick writes its values there, and encoding
+    an estimate packs its scalars and copies the buffer, instead of converting some forty values
+    (3.4 us -> 1.1 us per tick, ``benchmarks/run.py`` section 4). An estimate whose arrays are not
+    the placed ones (another estimator) is copied in first: slower, never wrong."""
+
+    def __init__(self, estimator=None) -> None:
+        pieces = _pieces(ESTIMATE_FIELDS)
+        buf = bytearray(_EST.size)
+        self._buf = buf
+        offsets: dict[str, int] = {}
+        pos = 0
+        for name, tag, tf, vf in pieces:
+            struct.pack_into("<" + tf, buf, pos, tag)
+            pos += struct.calcsize("<" + tf)
+            offsets[name] = pos  # the value (for an array: its length byte)
+            pos += struct.calcsize("<" + vf)
+        kinds = dict(ESTIMATE_FIELDS)
+        self.arrays = {}
+        for name, kind in ESTIMATE_FIELDS:
+            if kind in _LEN:
+                buf[offsets[name]] = _LEN[kind]
+            if kind in _PLACED:
+                self.arrays[name] = np.frombuffer(
+                    buf, dtype=_PLACED[kind], count=4, offset=offsets[name] + 1
+                )
+        # t_us .. v0_mps (fields before the first array), then wheel_flags and input_faults
+        n_head = next(i for i, (_, k) in enumerate(ESTIMATE_FIELDS) if k in _LEN)
+        self._head = struct.Struct("<" + "".join(tf + vf for _, _, tf, vf in pieces[:n_head]))
+        self._head_tags = tuple(tag for _, tag, _, _ in pieces[:n_head])
+        assert kinds["wheel_flags"] == "U4" and pieces[-1][0] == "input_faults"
+        _, ftag, ftf, fvf = pieces[-1]
+        self._tail = struct.Struct("<" + _VALUE["U4"] + ftf + fvf)
+        self._tail_at = offsets["wheel_flags"]
+        self._faults_tag = ftag
+        self._mu = self.arrays["mu"]
+        place = getattr(estimator, "place_wheel_arrays", None)
+        if place is not None:
+            place(self.arrays)
+
+    def inputs(self, t_us: int, s, stale: int) -> tuple[str, int, bytes]:
+        """The ``in`` record of sample ``s`` (an ``Inputs`` message, as :func:`encode_inputs`)."""
+        g = _IN_TAGS
+        return (
+            "in",
+            t_us,
+            _IN_PACK(
+                g[0],
+                t_us if t_us > 0 else 0,
+                g[1],
+                s.vx_mps,
+                g[2],
+                s.ax_mps2,
+                g[3],
+                s.ay_mps2,
+                g[4],
+                s.yaw_rate_radps,
+                g[5],
+                s.swa_rad,
+                g[6],
+                32,
+                *s.omega_radps,
+                g[7],
+                1 if s.brake_on else 0,
+                g[8],
+                s.brake_pressure_Pa,
+                g[9],
+                32,
+                *s.deflection_m,
+                g[10],
+                1 if s.brake_valid else 0,
+                g[11],
+                s.vx_age_s,
+                g[12],
+                32,
+                *s.omega_age_s,
+                g[13],
+                stale,
+            ),
+        )
+
+    def estimate(self, t_us: int, e) -> tuple[str, int, bytes]:
+        """The ``est`` record of estimate ``e`` (an ``Estimate`` message, as
+        :func:`encode_estimate`)."""
+        if e.mu is not self._mu:
+            for name, a in self.arrays.items():
+                a[:] = getattr(e, name)
+        buf = self._buf
+        g = self._head_tags
+        self._head.pack_into(
+            buf,
+            0,
+            g[0],
+            t_us if t_us > 0 else 0,
+            g[1],
+            e.state,
+            g[2],
+            e.mass_kg,
+            g[3],
+            e.mass_valid,
+            g[4],
+            e.mass_active,
+            g[5],
+            e.brake_active,
+            g[6],
+            e.window_ready,
+            g[7],
+            e.v0_mps,
+        )
+        self._tail.pack_into(
+            buf, self._tail_at, 16, *e.wheel_flags.tolist(), self._faults_tag, e.input_faults
+        )
+        return ("est", t_us, bytes(buf))
 
 
 def _unpacked(fields, values: tuple) -> dict:

@@ -572,6 +572,12 @@ class ServiceCore:
         self._rec_est = recorder is not None and cfg.record.estimates
         self._rec_raw = recorder is not None and cfg.record.raw
         self._plaus = hasattr(self.est, "implausible_wheels")
+        # the per-tick records as the recorder writes them: a protobuf recorder encodes them here
+        # (records_pb.TickRecords, the estimate's arrays in its message bytes), others take tuples
+        make = getattr(recorder, "tick_records", None)
+        records = make(self.est) if make is not None else None
+        self._input_record = records.inputs if records is not None else input_record
+        self._estimate_record = records.estimate if records is not None else estimate_record
 
     def _init_bus_safety(self, cfg: ServiceConfig) -> None:
         """Bus health (data time) and bus safety: foreign frames on our IDs hold transmission."""
@@ -811,6 +817,8 @@ class ServiceCore:
         shed = self.shedding
         rec_in = self._rec_inputs and not shed
         rec_est = self._rec_est and not shed
+        in_record = self._input_record
+        est_record = self._estimate_record
         if shed and (self._rec_inputs or self._rec_est):
             self.stats.shed_ticks += end - n
         st = self.stats
@@ -824,9 +832,9 @@ class ServiceCore:
             if sink is not None:
                 sink(t, s, e)
             if rec_in:
-                rec.put(input_record(t, s, mask))
+                rec.put(in_record(t, s, mask))
             if rec_est:
-                rec.put(estimate_record(t, e))
+                rec.put(est_record(t, e))
             if self.outputs_enabled and n % cyc == 0:
                 if t >= self.tx_hold_until:
                     k = len(out)
