@@ -1130,6 +1130,94 @@ def _report_recording_size(tmp: Path, rs: _Records) -> None:
         missed("Compact recording over 120 kB per second of data", f"{sizes[-1]:.0f} kB/s", None)
 
 
+class _TupleRecorder:
+    """A protobuf ``SyncRecorder`` without ``tick_records``: the core hands it tuples, which it
+    encodes as it writes them (the recorder before records were encoded at the tick)."""
+
+    dropped = 0
+    state = 1
+
+    def __init__(self, path: Path) -> None:
+        from brakesense.io.recorder import SyncRecorder
+
+        self._rec = SyncRecorder(path)
+        self.put = self._rec.file.put
+
+    def close(self) -> None:
+        self._rec.close()
+
+
+def _core_seconds(cfg, frames: list, recorder) -> float:
+    from brakesense.service.core import ServiceCore
+
+    core = ServiceCore(cfg, recorder=recorder)
+    o: list = []
+    on_frame = core.on_frame
+    t0 = time.perf_counter()
+    for f in frames:
+        on_frame(f, o)
+    if recorder is not None:
+        recorder.close()
+    return time.perf_counter() - t0
+
+
+def _time_tick_records(d: Data, tmp: Path, rs: _Records, repeats: int) -> tuple[float, float]:
+    """(us per tick of data) what recording the per-tick ``in`` and ``est`` records costs the
+    service core, made, encoded and written into the MCAP: a core with a protobuf recorder that
+    records nothing else (no frames) minus the core without one, best of ``repeats`` alternating
+    runs; encoded at the tick (``records_pb.TickRecords``) and as tuples encoded by the writer."""
+    from dataclasses import replace
+
+    from brakesense.io.recorder import SyncRecorder
+
+    cfg = replace(d.cfg, record=replace(d.cfg.record, raw=False))
+    ticks = rs.data_s * 1000
+    best = {"none": math.inf, "tick": math.inf, "tuple": math.inf}
+    for _ in range(repeats):
+        best["none"] = min(best["none"], _core_seconds(cfg, rs.frames, None))
+        best["tick"] = min(
+            best["tick"], _core_seconds(cfg, rs.frames, SyncRecorder(tmp / "t.mcap"))
+        )
+        best["tuple"] = min(
+            best["tuple"], _core_seconds(cfg, rs.frames, _TupleRecorder(tmp / "u.mcap"))
+        )
+    return tuple((best[k] - best["none"]) / ticks * 1e6 for k in ("tick", "tuple"))
+
+
+def _report_tick_records(per_tick: tuple[float, float]) -> None:
+    at_tick, tuples = per_tick
+    out(
+        "Per-tick records as the service records them (`ServiceCore` over the same frames with a "
+        "protobuf `SyncRecorder` recording only `in` and `est`, minus the core without a recorder, "
+        "best of 3 alternating runs): made, encoded and written into the MCAP"
+    )
+    out()
+    out("| per-tick `in` + `est` | us per tick of data |")
+    out("|---|---:|")
+    out(
+        "| encoded at the tick (`records_pb.TickRecords`: the estimate's arrays in its message's "
+        f"bytes) | {at_tick:.1f} |"
+    )
+    out(
+        "| before: tuples (`input_record`, `estimate_record`) encoded by the writer | "
+        f"{tuples:.1f} |"
+    )
+    out(f"| ratio before / at the tick | {tuples / at_tick:.2f}x |")
+    out()
+    ok = at_tick <= 5.0
+    out(
+        f"Issue 17 target (per-tick records <= 5 us per tick of data): "
+        f"{'**met**' if ok else '**NOT met**'} ({at_tick:.1f} us)."
+    )
+    out()
+    if not ok:
+        missed(
+            "Per-tick records above 5 us per tick",
+            f"{at_tick:.1f} us per tick made, encoded and written (before: {tuples:.1f})",
+            None,
+        )
+
+
 def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     seconds = 20 if quick else 60
     rs = _recording_records(d, seconds)
@@ -1137,6 +1225,7 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     _report_recording_writers(rs, t)
     _report_recording_text(rs, t)
     _report_recording_protobuf(rs, t)
+    _report_tick_records(_time_tick_records(d, tmp, rs, 3))
     _report_recording_size(tmp, rs)
     _recording_missed(tmp, rs, t)
 
