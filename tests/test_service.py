@@ -475,6 +475,35 @@ def test_live_virtual_bus_equals_offline_replay(frames, cfg, offline, run, tmp_p
     _assert_recorded_inputs_give_the_recorded_estimates(files[0], cfg_v, n_ticks, est)
 
 
+def test_the_live_loop_runs_with_the_start_up_heap_frozen(frames, cfg):
+    """What start-up built is out of the collector's generations while the loop runs (a full
+    collection of it stalls the loop ~50 ms), and back in them after it stopped."""
+    import gc
+
+    channel = "svc-gc-test"
+    svc_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    tx_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    svc = LiveService(
+        cfg.with_(interface="virtual", channel=channel),
+        bus=svc_bus,
+        ann=ConstantFriction(MU),
+        wall_clock_stamps=False,
+    )
+    frozen: list[int] = []
+    svc.core.set_tick_sink(lambda t, s, e: frozen.append(gc.get_freeze_count()))
+    th = threading.Thread(target=svc.run, daemon=True)
+    th.start()
+    try:
+        _send_in_bursts_until_received(tx_bus, frames[:300], svc)
+    finally:
+        svc.stop()
+        th.join(10)
+    for b in (svc_bus, tx_bus):
+        b.shutdown()
+    assert frozen and min(frozen) > 10_000
+    assert gc.get_freeze_count() == 0
+
+
 # --- recorder
 # -------------------------------------------------------------------------------------------
 def test_recorder_survives_kill_rotates_and_prunes(tmp_path, frames, cfg):

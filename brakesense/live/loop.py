@@ -38,6 +38,7 @@ and the recording's ``/brakesense/events``; see ``docs/failure-modes.md``):
 from __future__ import annotations
 
 import errno
+import gc
 import logging
 import sys
 import threading
@@ -572,10 +573,15 @@ class LiveService:
         return 0
 
     def _tune_scheduling(self) -> float:
-        """Shorten the switch interval (and ask for real-time scheduling with ``realtime``); returns
-        the switch interval to restore."""
+        """Shorten the switch interval, freeze the start-up heap (and ask for real-time scheduling
+        with ``realtime``); returns the switch interval to restore."""
         old_switch = sys.getswitchinterval()
         sys.setswitchinterval(0.0005)  # bound how long the recorder thread can hold the GIL
+        # What start-up built (DBC, codec, networks, configuration: ~130k objects) leaves the
+        # collector's generations: a full collection of it stops the loop for ~50 ms here (~1 s on
+        # the QEMU guest's CPU); frozen, a full collection walks only what the loop made since.
+        gc.collect()
+        gc.freeze()
         if self.realtime:
             for problem in enable_realtime(self.rt_priority):
                 log.error("--realtime: %s; continuing with normal scheduling", problem)
@@ -638,6 +644,7 @@ class LiveService:
             self._send(out)
         self.notifier.stopping(self.status_text())
         sys.setswitchinterval(old_switch)
+        gc.unfreeze()
         if self.own_bus and self.bus is not None:
             try:
                 self.bus.shutdown()
