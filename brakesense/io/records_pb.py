@@ -123,6 +123,8 @@ _IN, _IN_TAGS = _layout(INPUT_FIELDS)
 _EST, _EST_TAGS = _layout(ESTIMATE_FIELDS)
 _FRAME, _FRAME_TAGS = _layout(FRAME_FIELDS)
 _DATA_TAG = (len(FRAME_FIELDS) << 3) | 2  # field 8: one byte
+# the data field's tag and length for each CAN (FD) payload length
+_DATA_HEADS = tuple(bytes((_DATA_TAG, n)) for n in range(65))
 _IN_PACK = _IN.pack
 _EST_PACK = _EST.pack
 _FRAME_PACK = _FRAME.pack
@@ -261,7 +263,7 @@ def encode_frame(f: Frame) -> bytes:
             g[6],
             n,
         )
-        + bytes((_DATA_TAG, n))
+        + _DATA_HEADS[n]
         + f.data
     )
 
