@@ -280,8 +280,10 @@ class TickRecords:
     The estimate's per-wheel arrays are placed in the ``Estimate`` message's own bytes
     (``Estimator.place_wheel_arrays``): the estimator's tick writes its values there, and encoding
     an estimate packs its scalars and copies the buffer, instead of converting some forty values
-    (3.4 us -> 1.1 us per tick, ``benchmarks/run.py`` section 4). An estimate whose arrays are not
-    the placed ones (another estimator) is copied in first: slower, never wrong."""
+    (README "Performance": 1.35 against 3.3 us in isolation; both records made, encoded and written
+    18.4 against 23.1 us per tick in the service core, ``benchmarks/run.py`` section 4). An
+    estimate whose arrays are not the placed ones (another estimator) is copied in first: slower,
+    never wrong."""
 
     def __init__(self, estimator=None) -> None:
         pieces = _pieces(ESTIMATE_FIELDS)
