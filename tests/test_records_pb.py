@@ -117,10 +117,12 @@ def test_estimates_parse_with_google_protobuf_and_decode_back(
 @given(
     t=T,
     cid=st.integers(0, (1 << 29) - 1),
-    data=st.binary(max_size=64),
+    data=st.one_of(st.binary(max_size=64), st.binary(min_size=65, max_size=300)),
     flags=st.lists(st.booleans(), min_size=4, max_size=4),
 )
 def test_frames_parse_with_google_protobuf_and_decode_back(t, cid, data, flags):
+    """Frames of any payload length, up to CAN FD's 64 bytes and longer (a damaged log's line:
+    written, never a crash)."""
     f = Frame(t, cid, data, *flags)
     b = pb.encode_frame(f)
     m = CLASSES["CanFrame"].FromString(b)
@@ -306,12 +308,17 @@ def _tick_records(brake_frames, encode_at_tick: bool) -> tuple[list[tuple], list
     return [r for r in rec.recs if r[0] in ("in", "est")], out
 
 
-def test_records_encoded_at_the_tick_are_the_tuples_encoded(brake_frames):
+@pytest.fixture(scope="module")
+def tick_runs(brake_frames):
+    """The braking run's per-tick records and output frames, encoded at the tick and as tuples."""
+    return _tick_records(brake_frames, True), _tick_records(brake_frames, False)
+
+
+def test_records_encoded_at_the_tick_are_the_tuples_encoded(tick_runs):
     """A protobuf recorder's core encodes the per-tick records at the tick, with the estimate's
     arrays in the message's bytes: every ``in`` and ``est`` message of a braking run (standstill,
     ABS, stop) is the one the tuple records encode to, and the output frames are unchanged."""
-    at_tick, out_a = _tick_records(brake_frames, True)
-    tuples, out_b = _tick_records(brake_frames, False)
+    (at_tick, out_a), (tuples, out_b) = tick_runs
     assert out_a == out_b
     assert len(at_tick) == len(tuples) > 10_000
     encode = {"in": pb.encode_inputs, "est": pb.encode_estimate}
@@ -326,6 +333,8 @@ def test_records_encoded_at_the_tick_are_the_tuples_encoded(brake_frames):
 
 
 def test_the_estimate_arrays_live_in_the_message_bytes(brake_frames):
+    import numpy as np
+
     from brakesense.service.core import build_estimator
 
     cfg, _, ann = brake_frames
@@ -334,10 +343,15 @@ def test_the_estimate_arrays_live_in_the_message_bytes(brake_frames):
     assert all(getattr(est.estimate, k) is a for k, a in enc.arrays.items())
     est.estimate.fx_N[2] = -1234.5
     assert pb.decode_estimate(enc.estimate(7000, est.estimate)[2])["fx_N"][2] == -1234.5
-    # another estimate (not placed) is copied in, never encoded stale
+    # another estimate (not placed) is encoded from its own values; the placed one is untouched
     other = est.estimate.copy()
     other.fx_N[2] = -99.0
     assert pb.decode_estimate(enc.estimate(8000, other)[2])["fx_N"][2] == -99.0
+    assert est.estimate.fx_N[2] == -1234.5
+    # arrays placed elsewhere since: encoded from them, never from the stale buffer
+    est.place_wheel_arrays({"fx_N": np.zeros(4)})
+    est.estimate.fx_N[1] = -7.0
+    assert pb.decode_estimate(enc.estimate(9000, est.estimate)[2])["fx_N"][1:3] == [-7.0, -1234.5]
 
 
 def test_placing_the_wheel_arrays_checks_what_it_is_given(brake_frames):
@@ -355,13 +369,12 @@ def test_placing_the_wheel_arrays_checks_what_it_is_given(brake_frames):
         est.place_wheel_arrays({"mu": np.zeros(5)})
 
 
-def test_a_record_encoded_at_the_tick_writes_as_json_too(brake_frames):
+def test_a_record_encoded_at_the_tick_writes_as_json_too(tick_runs):
     """A JSON file given protobuf-encoded per-tick records decodes them: the same documents."""
     import json
 
     from brakesense.io.recorder import record_text
 
-    at_tick, _ = _tick_records(brake_frames, True)
-    tuples, _ = _tick_records(brake_frames, False)
+    (at_tick, _), (tuples, _) = tick_runs
     for a, b in list(zip(at_tick, tuples))[::997]:
         assert json.loads(record_text(a)[2]) == json.loads(record_text(b)[2])

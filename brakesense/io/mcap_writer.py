@@ -290,17 +290,19 @@ class ChunkedWriter:
         """The open chunk's messages into the statistics; its (first, last) log time."""
         st = self._stats
         start = end = -1
+        count = 0
         for cid, entries in self._chunk_index.items():
             times = entries[0::2]
             n = len(times)
             st.channel_message_counts[cid] += n
+            count += n
             first, last = min(times), max(times)
             start = first if start < 0 or first < start else start
             end = last if last > end else end
         if st.message_count == 0 or start < st.message_start_time:
             st.message_start_time = start
         st.message_end_time = max(st.message_end_time, end)
-        st.message_count += sum(len(e) for e in self._chunk_index.values()) // 2
+        st.message_count += count
         return start, end
 
     def _flush(self) -> None:

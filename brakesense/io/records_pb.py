@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from brakesense.estimation.modes import MODE_NAMES
+from brakesense.service.core import estimate_record
 from brakesense.service.frames import Frame
 
 PACKAGE = "brakesense.pb"
@@ -123,7 +124,8 @@ _IN, _IN_TAGS = _layout(INPUT_FIELDS)
 _EST, _EST_TAGS = _layout(ESTIMATE_FIELDS)
 _FRAME, _FRAME_TAGS = _layout(FRAME_FIELDS)
 _DATA_TAG = (len(FRAME_FIELDS) << 3) | 2  # field 8: one byte
-# the data field's tag and length for each CAN (FD) payload length
+# the data field's tag and length (a varint) for each payload length up to CAN FD's 64 bytes; a
+# longer one (a damaged log's line) is written as its varint says
 _DATA_HEADS = tuple(bytes((_DATA_TAG, n)) for n in range(65))
 _IN_PACK = _IN.pack
 _EST_PACK = _EST.pack
@@ -263,7 +265,7 @@ def encode_frame(f: Frame) -> bytes:
             g[6],
             n,
         )
-        + _DATA_HEADS[n]
+        + (_DATA_HEADS[n] if n < 65 else bytes((_DATA_TAG,)) + _varint(n))
         + f.data
     )
 
@@ -296,7 +298,6 @@ class TickRecords:
             pos += struct.calcsize("<" + tf)
             offsets[name] = pos  # the value (for an array: its length byte)
             pos += struct.calcsize("<" + vf)
-        kinds = dict(ESTIMATE_FIELDS)
         self.arrays = {}
         for name, kind in ESTIMATE_FIELDS:
             if kind in _LEN:
@@ -309,15 +310,18 @@ class TickRecords:
         n_head = next(i for i, (_, k) in enumerate(ESTIMATE_FIELDS) if k in _LEN)
         self._head = struct.Struct("<" + "".join(tf + vf for _, _, tf, vf in pieces[:n_head]))
         self._head_tags = tuple(tag for _, tag, _, _ in pieces[:n_head])
-        assert kinds["wheel_flags"] == "U4" and pieces[-1][0] == "input_faults"
+        assert dict(ESTIMATE_FIELDS)["wheel_flags"] == "U4" and pieces[-1][0] == "input_faults"
         _, ftag, ftf, fvf = pieces[-1]
         self._tail = struct.Struct("<" + _VALUE["U4"] + ftf + fvf)
         self._tail_at = offsets["wheel_flags"]
         self._faults_tag = ftag
-        self._mu = self.arrays["mu"]
+        # the estimate whose arrays are this buffer's (None: none placed)
+        self._placed = None
         place = getattr(estimator, "place_wheel_arrays", None)
         if place is not None:
             place(self.arrays)
+            self._placed = estimator.estimate
+        self._views = tuple(self.arrays.items())
 
     def inputs(self, t_us: int, s, stale: int) -> tuple[str, int, bytes]:
         """The ``in`` record of sample ``s`` (an ``Inputs`` message, as :func:`encode_inputs`)."""
@@ -363,9 +367,10 @@ class TickRecords:
     def estimate(self, t_us: int, e) -> tuple[str, int, bytes]:
         """The ``est`` record of estimate ``e`` (an ``Estimate`` message, as
         :func:`encode_estimate`)."""
-        if e.mu is not self._mu:
-            for name, a in self.arrays.items():
-                a[:] = getattr(e, name)
+        if e is not self._placed or not self._in_place(e):
+            # not (or no longer) the placed estimate: encoded from its values, the buffer (the
+            # placed estimator's output) untouched
+            return ("est", t_us, encode_estimate(estimate_record(t_us, e)))
         buf = self._buf
         g = self._head_tags
         self._head.pack_into(
@@ -392,6 +397,13 @@ class TickRecords:
             buf, self._tail_at, 16, *e.wheel_flags.tolist(), self._faults_tag, e.input_faults
         )
         return ("est", t_us, bytes(buf))
+
+    def _in_place(self, e) -> bool:
+        """Every placed array is still the estimate's (placing others moves them out)."""
+        for name, a in self._views:
+            if getattr(e, name) is not a:
+                return False
+        return True
 
 
 def _unpacked(fields, values: tuple) -> dict:
@@ -428,11 +440,11 @@ def decode_frame(data: bytes) -> Frame:
     head = _FRAME.size
     v = _FRAME.unpack_from(data)
     n = v[13]
-    if len(data) != head + 2 + n or data[head] != _DATA_TAG or data[head + 1] != n:
+    length = _varint(n)
+    start = head + 1 + len(length)
+    if len(data) != start + n or data[head] != _DATA_TAG or data[head + 1 : start] != length:
         raise ValueError("not a CanFrame this recorder wrote")
-    return Frame(
-        v[1], v[3], bytes(data[head + 2 :]), bool(v[5]), bool(v[7]), bool(v[9]), bool(v[11])
-    )
+    return Frame(v[1], v[3], bytes(data[start:]), bool(v[5]), bool(v[7]), bool(v[9]), bool(v[11]))
 
 
 def file_descriptor_set() -> bytes:

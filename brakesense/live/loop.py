@@ -514,16 +514,25 @@ class LiveService:
     # -------------------------------------------------------------------------------------
     def run(self, max_s: float | None = None) -> int:
         """The loop; returns the process exit status (0: stopped). Bus faults do not end it."""
+        if self.bus is None and not self._wait_for_bus():
+            self.notifier.stopping("stopped while waiting for the CAN interface")
+            return 0
+        out: list[Frame] = []
+        old_switch = self._tune_scheduling()
+        froze = _freeze_start_up_heap()
+        try:
+            return self._serve(out, old_switch, max_s)
+        finally:
+            if froze:
+                gc.unfreeze()
+
+    def _serve(self, out: list[Frame], old_switch: float, max_s: float | None) -> int:
+        """The loop proper (``run``'s, after the bus and the scheduling)."""
         core = self.core
         stop = self.stop_event
         notifier = self.notifier
-        if self.bus is None and not self._wait_for_bus():
-            notifier.stopping("stopped while waiting for the CAN interface")
-            return 0
-        out: list[Frame] = []
         silence_us = int(self.cfg.silence_timeout_ms * 1000)
         ping = notifier.ping_interval_s
-        old_switch = self._tune_scheduling()
         self._announce()
         t_start = time.monotonic()
         next_house = t_start + 1.0
@@ -573,15 +582,10 @@ class LiveService:
         return 0
 
     def _tune_scheduling(self) -> float:
-        """Shorten the switch interval, freeze the start-up heap (and ask for real-time scheduling
-        with ``realtime``); returns the switch interval to restore."""
+        """Shorten the switch interval (and ask for real-time scheduling with ``realtime``); returns
+        the switch interval to restore."""
         old_switch = sys.getswitchinterval()
         sys.setswitchinterval(0.0005)  # bound how long the recorder thread can hold the GIL
-        # What start-up built (DBC, codec, networks, configuration: ~130k objects) leaves the
-        # collector's generations: a full collection of it stops the loop for ~50 ms here (~1 s on
-        # the QEMU guest's CPU); frozen, a full collection walks only what the loop made since.
-        gc.collect()
-        gc.freeze()
         if self.realtime:
             for problem in enable_realtime(self.rt_priority):
                 log.error("--realtime: %s; continuing with normal scheduling", problem)
@@ -644,9 +648,21 @@ class LiveService:
             self._send(out)
         self.notifier.stopping(self.status_text())
         sys.setswitchinterval(old_switch)
-        gc.unfreeze()
         if self.own_bus and self.bus is not None:
             try:
                 self.bus.shutdown()
             except Exception as exc:  # closing is best effort: the process is ending anyway
                 log.debug("bus shutdown: %s", exc)
+
+
+def _freeze_start_up_heap() -> bool:
+    """Move what start-up built (DBC, codec, networks, configuration: some 127,000 objects) out of
+    the collector's generations, where a full collection of it stops the loop for tens of ms (the
+    figure: README "Performance"); frozen, a full collection walks only what the loop made since.
+    Not where something else in the process froze already (another service, the host: freezing
+    does not nest); returns whether it froze, for the caller to thaw."""
+    if gc.get_freeze_count():
+        return False
+    gc.collect()
+    gc.freeze()
+    return True

@@ -575,7 +575,8 @@ class ServiceCore:
         # the per-tick records as the recorder writes them: a protobuf recorder encodes them here
         # (records_pb.TickRecords, the estimate's arrays in its message bytes), others take tuples
         make = getattr(recorder, "tick_records", None)
-        records = make(self.est) if make is not None else None
+        wanted = self._rec_inputs or self._rec_est
+        records = make(self.est) if make is not None and wanted else None
         self._input_record = records.inputs if records is not None else input_record
         self._estimate_record = records.estimate if records is not None else estimate_record
 
