@@ -1184,6 +1184,51 @@ def _time_tick_records(d: Data, tmp: Path, rs: _Records, repeats: int) -> tuple[
     return tuple((best[k] - best["none"]) / ticks * 1e6 for k in ("tick", "tuple"))
 
 
+def _tick_calls_in_isolation(d: Data, tmp: Path, rs: _Records) -> dict[str, float]:
+    """ns per call of each step of the per-tick records, each call repeated in a loop on one
+    tick's sample and estimate (a core that ran 1 s of the frames): what they cost hot in the
+    caches, against the core's figure above."""
+    import timeit
+
+    from brakesense.io import records_pb as pb
+    from brakesense.io.recorder import McapFile
+    from brakesense.service.core import ServiceCore, estimate_record, input_record
+
+    core = ServiceCore(d.cfg)
+    o: list = []
+    for f in rs.frames[:6000]:
+        core.on_frame(f, o)
+    s, e, t = core.sample, core.est.estimate, 1_000_000
+    enc = pb.TickRecords(core.est)
+    fh = McapFile(tmp / "iso.mcap", 64 * 1024, {"bench": "1"}, encoding="protobuf")
+    msg = enc.estimate(t, e)
+    calls = {
+        "estimate at the tick (`TickRecords.estimate`)": lambda: enc.estimate(t, e),
+        "estimate as before (`estimate_record` + `encode_estimate`)": lambda: pb.encode_estimate(
+            estimate_record(t, e)
+        ),
+        "input sample at the tick (`TickRecords.inputs`)": lambda: enc.inputs(t, s, 0),
+        "input sample as before (`input_record` + `encode_inputs`)": lambda: pb.encode_inputs(
+            input_record(t, s, 0)
+        ),
+        "one encoded message written (`McapFile.put`)": lambda: fh.put(msg),
+    }
+    n = 20_000
+    res = {k: min(timeit.repeat(f, number=n, repeat=5)) / n * 1e9 for k, f in calls.items()}
+    fh.close()
+    return res
+
+
+def _report_tick_calls(calls: dict[str, float]) -> None:
+    out("The same steps in isolation (each call in a loop on one tick's values, best of 5):")
+    out()
+    out("| call | ns |")
+    out("|---|---:|")
+    for k, v in calls.items():
+        out(f"| {k} | {v:.0f} |")
+    out()
+
+
 def _report_tick_records(per_tick: tuple[float, float]) -> None:
     at_tick, tuples = per_tick
     out(
@@ -1226,6 +1271,7 @@ def bench_recording(d: Data, quick: bool, tmp: Path) -> None:
     _report_recording_text(rs, t)
     _report_recording_protobuf(rs, t)
     _report_tick_records(_time_tick_records(d, tmp, rs, 3))
+    _report_tick_calls(_tick_calls_in_isolation(d, tmp, rs))
     _report_recording_size(tmp, rs)
     _recording_missed(tmp, rs, t)
 
@@ -1517,12 +1563,50 @@ def bench_startup(quick: bool, tmp: Path) -> None:
             f"max {worst:.0f} MB (target <= 120 MB: {'met' if worst <= 120 else '**NOT met**'})."
         )
         out()
+    _report_start_up_heap()
     if not ok:
         out(
             "Some runs did not reach READY or exited non-zero; last "
             f"output:\n\n```\n{last[-1500:]}\n```"
         )
         out()
+
+
+_HEAP_PROBE = """
+import gc, json, time
+from brakesense.service.config import load_config
+from brakesense.service.core import ServiceCore
+import can
+core = ServiceCore(load_config())
+
+def full():
+    t0 = time.perf_counter()
+    gc.collect()
+    return time.perf_counter() - t0
+
+gc.collect()
+best = min(full() for _ in range(5))
+gc.freeze()
+frozen = min(full() for _ in range(5))
+h = {"objects": gc.get_freeze_count(), "full_ms": best * 1e3, "frozen_ms": frozen * 1e3}
+print(json.dumps(h))
+"""
+
+
+def _report_start_up_heap() -> None:
+    """What a full collection of the start-up heap costs, and with it frozen (the live loop freezes
+    it, `_freeze_start_up_heap`): a fresh process builds the service core as `serve` does."""
+    r = subprocess.run(
+        [sys.executable, "-c", _HEAP_PROBE], capture_output=True, text=True, check=True, cwd=ROOT
+    )
+    h = json.loads(r.stdout.strip().splitlines()[-1])
+    out(
+        f"The start-up heap (a fresh process that built the service core, as `serve` does): "
+        f"{h['objects']:,} objects; a full garbage collection of it {h['full_ms']:.1f} ms (best of "
+        "5): the loop stalls that long whenever the collector's oldest generation comes due; "
+        f"frozen (`gc.freeze()`, as the live loop does when it starts) {h['frozen_ms']:.3f} ms."
+    )
+    out()
 
 
 # --- main
