@@ -367,6 +367,11 @@ def test_placing_the_wheel_arrays_checks_what_it_is_given(brake_frames):
         est.place_wheel_arrays({"mu": np.zeros(4, np.float32)})
     with pytest.raises(ValueError, match=r"shape \(4,\)"):
         est.place_wheel_arrays({"mu": np.zeros(5)})
+    # all checked before any is placed
+    fx = est.estimate.fx_N
+    with pytest.raises(ValueError):
+        est.place_wheel_arrays({"fx_N": np.zeros(4), "mu": np.zeros(3)})
+    assert est.estimate.fx_N is fx
 
 
 def test_a_record_encoded_at_the_tick_writes_as_json_too(tick_runs):

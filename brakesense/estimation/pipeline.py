@@ -594,7 +594,7 @@ class Estimator:
         encoding an estimate copies one buffer instead of converting every value. Each must have
         the field's shape and dtype."""
         e = self.estimate
-        for name, a in arrays.items():
+        for name, a in arrays.items():  # every one checked before any is placed
             if name not in _WHEEL_FIELDS:
                 raise ValueError(f"{name!r} is not a per-wheel Estimate field ({_WHEEL_FIELDS})")
             old = getattr(e, name)
@@ -603,7 +603,8 @@ class Estimator:
                     f"Estimate.{name}: an array of shape {old.shape} and dtype {old.dtype} "
                     f"needed, got {a.shape} {a.dtype}"
                 )
-            a[:] = old
+        for name, a in arrays.items():
+            a[:] = getattr(e, name)
             setattr(e, name, a)
         self._views = _EstimateViews(e)
 
