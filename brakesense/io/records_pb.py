@@ -273,6 +273,7 @@ def encode_frame(f: Frame) -> bytes:
 # the Estimate's per-wheel fields that live in TickRecords' message bytes (numpy dtype by kind);
 # wheel_flags (uint8 in the Estimate, fixed32 here) is packed on each tick
 _PLACED = {"D4": "<f8", "B4": "?"}
+_PLACED_ORDER = ("mu", "mu_valid", "mu_age_s", "mu_used", "fx_N", "fx_valid", "fz_N", "slip")
 
 
 class TickRecords:
@@ -321,7 +322,9 @@ class TickRecords:
         if place is not None:
             place(self.arrays)
             self._placed = estimator.estimate
-        self._views = tuple(self.arrays.items())
+        # (mu, mu_valid, mu_age_s, mu_used, fx_N, fx_valid, fz_N, slip): read each tick in place
+        self._a = tuple(self.arrays.values())
+        assert tuple(self.arrays) == _PLACED_ORDER
 
     def inputs(self, t_us: int, s, stale: int) -> tuple[str, int, bytes]:
         """The ``in`` record of sample ``s`` (an ``Inputs`` message, as :func:`encode_inputs`)."""
@@ -367,7 +370,18 @@ class TickRecords:
     def estimate(self, t_us: int, e) -> tuple[str, int, bytes]:
         """The ``est`` record of estimate ``e`` (an ``Estimate`` message, as
         :func:`encode_estimate`)."""
-        if e is not self._placed or not self._in_place(e):
+        a = self._a
+        if (
+            e is not self._placed
+            or e.mu is not a[0]
+            or e.mu_valid is not a[1]
+            or e.mu_age_s is not a[2]
+            or e.mu_used is not a[3]
+            or e.fx_N is not a[4]
+            or e.fx_valid is not a[5]
+            or e.fz_N is not a[6]
+            or e.slip is not a[7]
+        ):
             # not (or no longer) the placed estimate: encoded from its values, the buffer (the
             # placed estimator's output) untouched
             return ("est", t_us, encode_estimate(estimate_record(t_us, e)))
@@ -397,13 +411,6 @@ class TickRecords:
             buf, self._tail_at, 16, *e.wheel_flags.tolist(), self._faults_tag, e.input_faults
         )
         return ("est", t_us, bytes(buf))
-
-    def _in_place(self, e) -> bool:
-        """Every placed array is still the estimate's (placing others moves them out)."""
-        for name, a in self._views:
-            if getattr(e, name) is not a:
-                return False
-        return True
 
 
 def _unpacked(fields, values: tuple) -> dict:
