@@ -546,6 +546,7 @@ class McapFile:
     def put(self, rec: tuple) -> None:
         """One recorder record, encoded as this file's channels are (protobuf or JSON)."""
         kind, t_us, data = self.encode(rec)
+        # write's body, inline: one Python call less per record (up to ~8000 a second of data)
         ns = t_us * 1000 if t_us > 0 else 0
         self.seq = seq = self.seq + 1
         self._add(self.channels[kind], ns, data, ns, seq)

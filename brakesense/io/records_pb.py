@@ -283,10 +283,10 @@ class TickRecords:
     The estimate's per-wheel arrays are placed in the ``Estimate`` message's own bytes
     (``Estimator.place_wheel_arrays``): the estimator's tick writes its values there, and encoding
     an estimate packs its scalars and copies the buffer, instead of converting some forty values
-    (README "Performance": 1.35 against 3.3 us in isolation; both records made, encoded and written
-    18.4 against 23.1 us per tick in the service core, ``benchmarks/run.py`` section 4). An
-    estimate whose arrays are not the placed ones (another estimator) is copied in first: slower,
-    never wrong."""
+    (``benchmarks/run.py`` section 4 times both ways, in isolation and in the service core). An
+    estimate whose arrays are not the placed ones (another estimator's, or arrays placed since) is
+    encoded from its own values through :func:`encode_estimate`: slower, never wrong, the placed
+    buffer untouched."""
 
     def __init__(self, estimator=None) -> None:
         pieces = _pieces(ESTIMATE_FIELDS)
@@ -328,6 +328,8 @@ class TickRecords:
 
     def inputs(self, t_us: int, s, stale: int) -> tuple[str, int, bytes]:
         """The ``in`` record of sample ``s`` (an ``Inputs`` message, as :func:`encode_inputs`)."""
+        # encode_inputs' pack, read from the sample instead of a tuple (no tuple, no call between);
+        # tests/test_records_pb.py holds the two equal on every tick of a braking run
         g = _IN_TAGS
         return (
             "in",
